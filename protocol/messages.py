@@ -108,6 +108,7 @@ class SequenceHeader:
     b0_dir: tuple[float, float, float] = (0.0, 0.0, 1.0)
     planes: tuple[PlaneGeometry, ...] = (CORONAL,)
     flip_angle_deg: float = 10.0
+    tick_us: float = 100.0  # duration of one acquisition_time_stamp tick (vendor-defined in MRD)
 
     @property
     def n_echoes(self) -> int:
