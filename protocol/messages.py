@@ -256,3 +256,14 @@ class Event:
     message: str
     time_ns: int
     context: dict[str, str | int | float | bool] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Status:
+    """Reply of the status queryable."""
+
+    server_version: str
+    uptime_s: float
+    config: dict = field(default_factory=dict)  # JSON-like: the loaded chain and session settings
+    counters: dict[str, int] = field(default_factory=dict)
+    sessions: tuple[dict, ...] = ()  # one JSON-like map per (scanner, measurement_uid) session

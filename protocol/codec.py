@@ -1,0 +1,341 @@
+"""Protocol v1 wire codec: msgpack maps with string keys, arrays as raw little-endian bytes.
+
+Every message is ``{"v": 1, "type": <kind>, ...fields}``. :func:`encode` turns a message dataclass into
+bytes; :func:`decode` turns bytes into a fully validated message and raises nothing but
+:class:`~smarttrack.protocol.errors.ProtocolError`. :func:`to_dict` / :func:`from_dict` are the same
+mapping without msgpack, for JSON files (headers, pose logs).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, TypeVar
+
+import msgpack
+import numpy as np
+
+from . import limits
+from .errors import ProtocolError
+from .fields import Fields
+from .messages import (
+    PROTOCOL_VERSION,
+    DevicePose,
+    DeviceState,
+    EncodingIdx,
+    Event,
+    FrameMetrics,
+    Image,
+    Latency,
+    Level,
+    PlaneGeometry,
+    PoseFrame,
+    ReadoutLine,
+    SequenceHeader,
+    Status,
+)
+
+Message = SequenceHeader | ReadoutLine | PoseFrame | Image | FrameMetrics | Event | Status
+M = TypeVar("M")
+
+TYPE_NAMES: dict[type, str] = {
+    SequenceHeader: "header",
+    ReadoutLine: "line",
+    PoseFrame: "poses",
+    Image: "image",
+    FrameMetrics: "metrics",
+    Event: "event",
+    Status: "status",
+}
+TRAJECTORIES = ("radial",)
+IMAGE_KINDS = ("anatomical", "pc")
+_U32 = 2**32 - 1
+_U64 = 2**64 - 1
+_I64 = 2**63 - 1
+
+
+# --------------------------------------------------------------------------------------------- encode
+def _wire_value(v: Any, arrays: bool) -> Any:
+    if isinstance(v, np.ndarray):
+        if not arrays:
+            raise TypeError("arrays have no JSON form; use encode() for messages that carry arrays")
+        le = v.astype(v.dtype.newbyteorder("<"), copy=False)
+        return {"dtype": le.dtype.str, "shape": list(v.shape), "data": np.ascontiguousarray(le).tobytes()}
+    if dataclasses.is_dataclass(v):
+        return {f.name: _wire_value(getattr(v, f.name), arrays) for f in dataclasses.fields(v)}
+    if isinstance(v, tuple | list):
+        return [_wire_value(x, arrays) for x in v]
+    if isinstance(v, dict):
+        return {str(k): _wire_value(x, arrays) for k, x in v.items()}
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def to_dict(msg: Message, arrays: bool = False) -> dict[str, Any]:
+    """The protocol map of ``msg`` (with ``v`` and ``type``); with ``arrays`` numpy arrays become byte maps."""
+    try:
+        kind = TYPE_NAMES[type(msg)]
+    except KeyError:
+        raise TypeError(f"not a protocol message: {type(msg).__name__}") from None
+    d = {"v": PROTOCOL_VERSION, "type": kind}
+    d.update(_wire_value(msg, arrays))
+    if isinstance(msg, ReadoutLine):
+        d["number_of_samples"] = msg.number_of_samples
+        d["active_channels"] = msg.active_channels
+        if msg.data.dtype != np.complex64:
+            raise TypeError(f"ReadoutLine.data must be complex64, got {msg.data.dtype}")
+        if msg.traj is not None and msg.traj.dtype != np.float32:
+            raise TypeError(f"ReadoutLine.traj must be float32, got {msg.traj.dtype}")
+    if isinstance(msg, Image) and msg.data.dtype != np.float32:
+        raise TypeError(f"Image.data must be float32, got {msg.data.dtype}")
+    return d
+
+
+def encode(msg: Message) -> bytes:
+    """Serialize a protocol message to msgpack bytes."""
+    return msgpack.packb(to_dict(msg, arrays=True), use_bin_type=True)
+
+
+# --------------------------------------------------------------------------------------------- decode
+def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = None) -> M:
+    """Parse and fully validate one message.
+
+    Parameters
+    ----------
+    payload : bytes
+        One msgpack-encoded protocol message.
+    expect : type, optional
+        The message class required on this key; anything else is a ProtocolError.
+
+    Raises
+    ------
+    ProtocolError
+        For anything that is not a valid v1 message, naming the field and what was wrong.
+    """
+    if not isinstance(payload, bytes | bytearray | memoryview):
+        raise ProtocolError("<message>", f"expected bytes, got {type(payload).__name__}")
+    if len(payload) > limits.MAX_PAYLOAD_BYTES:
+        raise ProtocolError("<message>", f"{len(payload)} bytes exceeds the limit of {limits.MAX_PAYLOAD_BYTES}")
+    try:
+        obj = msgpack.unpackb(
+            payload, raw=False, strict_map_key=True, use_list=True,
+            max_str_len=limits.MAX_PAYLOAD_BYTES, max_bin_len=limits.MAX_PAYLOAD_BYTES,
+            max_array_len=limits.MAX_LIST_ITEMS, max_map_len=limits.MAX_MAP_ITEMS, max_ext_len=0,
+        )
+    except Exception as exc:  # msgpack raises many types for broken input; all mean the same here
+        raise ProtocolError("<message>", f"not valid msgpack: {type(exc).__name__}: {exc}") from None
+    return from_dict(obj, expect)
+
+
+def from_dict(obj: Any, expect: type[M] | None = None) -> M:
+    """Validate a protocol map (from msgpack or JSON) into its message dataclass."""
+    f = Fields(obj, "")
+    v = f.int("v")
+    if v != PROTOCOL_VERSION:
+        raise ProtocolError("v", f"unsupported protocol version {v}, this is v{PROTOCOL_VERSION}")
+    kind = f.str("type", choices=_DECODERS)
+    if expect is not None and TYPE_NAMES.get(expect) != kind:
+        raise ProtocolError("type", f"expected {TYPE_NAMES.get(expect)!r} on this key, got {kind!r}")
+    try:
+        return _DECODERS[kind](f)
+    except ProtocolError:
+        raise
+    except (TypeError, ValueError, OverflowError) as exc:  # a check we did not foresee: still name it
+        raise ProtocolError(kind, f"invalid: {exc}") from None
+
+
+def header_to_dict(header: SequenceHeader) -> dict[str, Any]:
+    return to_dict(header)
+
+
+def header_from_dict(d: dict[str, Any]) -> SequenceHeader:
+    return from_dict(d, SequenceHeader)
+
+
+def _geometry(f: Fields) -> PlaneGeometry:
+    g = PlaneGeometry(
+        position_mm=f.floats("position_mm", n=3),
+        read_dir=f.unit_vector("read_dir"),
+        phase_dir=f.unit_vector("phase_dir"),
+        slice_dir=f.unit_vector("slice_dir"),
+    )
+    r, p, s = (np.asarray(x) for x in (g.read_dir, g.phase_dir, g.slice_dir))
+    if max(abs(r @ p), abs(r @ s), abs(p @ s)) > 1e-3:
+        raise ProtocolError(f.name("read_dir"), "read_dir, phase_dir and slice_dir must be orthogonal")
+    return g
+
+
+def _header(f: Fields) -> SequenceHeader:
+    n_samples = f.int("n_samples", lo=2, hi=limits.MAX_SAMPLES)
+    oversampling = f.int("oversampling", lo=1, hi=8)
+    if n_samples % oversampling:
+        raise ProtocolError("n_samples", f"{n_samples} is not a multiple of oversampling {oversampling}")
+    n_profiles = f.int("n_profiles", lo=1, hi=limits.MAX_PROFILES)
+    acceleration = f.int("acceleration", lo=1, hi=n_profiles)
+    if n_profiles % acceleration:
+        raise ProtocolError("acceleration", f"n_profiles {n_profiles} is not a multiple of {acceleration}")
+    te_ms = f.floats("te_ms", max_items=limits.MAX_ECHOES, positive=True)
+    if any(b <= a for a, b in zip(te_ms, te_ms[1:], strict=False)):
+        raise ProtocolError("te_ms", f"echo times must increase, got {list(te_ms)}")
+    planes = tuple(_geometry(g) for g in f.subs("planes", min_items=1, max_items=limits.MAX_PLANES))
+    header = SequenceHeader(
+        measurement_uid=f.str("measurement_uid", max_chars=256),
+        matrix=f.ints("matrix", n=2, lo=1, hi=limits.MAX_MATRIX),
+        fov_mm=f.floats("fov_mm", n=2, positive=True),
+        slice_thickness_mm=f.float("slice_thickness_mm", positive=True),
+        field_strength_t=f.float("field_strength_t", positive=True, hi=20.0),
+        te_ms=te_ms,
+        tr_ms=f.float("tr_ms", positive=True),
+        n_samples=n_samples,
+        oversampling=oversampling,
+        sample_time_us=f.float("sample_time_us", positive=True),
+        n_profiles=n_profiles,
+        acceleration=acceleration,
+        n_coils=f.int("n_coils", lo=1, hi=limits.MAX_CHANNELS),
+        angles_rad=f.floats("angles_rad", n=n_profiles),
+        white_marker_first_echo=f.int("white_marker_first_echo", lo=0, hi=len(te_ms)),
+        white_marker_cycles=f.float("white_marker_cycles", lo=0.0, hi=100.0),
+        trajectory=f.str("trajectory", choices=TRAJECTORIES),
+        center_sample=f.int("center_sample", lo=-1, hi=n_samples - 1),
+        b0_dir=f.unit_vector("b0_dir"),
+        planes=planes,
+        flip_angle_deg=f.float("flip_angle_deg", lo=0.0, hi=180.0),
+        tick_us=f.float("tick_us", positive=True),
+    )
+    if header.tr_ms <= header.te_ms[-1]:
+        raise ProtocolError("tr_ms", f"TR {header.tr_ms} ms must exceed the last TE {header.te_ms[-1]} ms")
+    return header
+
+
+def _line(f: Fields) -> ReadoutLine:
+    n_samples = f.int("number_of_samples", lo=1, hi=limits.MAX_SAMPLES)
+    n_channels = f.int("active_channels", lo=1, hi=limits.MAX_CHANNELS)
+    data = f.array("data", "<c8", ndim=2, max_elements=limits.MAX_CHANNELS * limits.MAX_SAMPLES)
+    if data.shape != (n_channels, n_samples):
+        raise ProtocolError("data", f"shape {list(data.shape)} does not match [active_channels, "
+                                    f"number_of_samples] = [{n_channels}, {n_samples}]")
+    traj = f.array("traj", "<f4", ndim=2, max_elements=limits.MAX_SAMPLES * 2, optional=True)
+    if traj is not None:
+        if traj.shape != (n_samples, 2):
+            raise ProtocolError("traj", f"shape {list(traj.shape)}, expected [number_of_samples, 2] = "
+                                        f"[{n_samples}, 2]")
+        if np.abs(traj).max(initial=0.0) > 0.5 + 1e-6:
+            raise ProtocolError("traj", "k outside [-0.5, 0.5] cycles per pixel")
+    idx = f.sub("idx")
+    return ReadoutLine(
+        measurement_uid=f.str("measurement_uid", max_chars=256),
+        scan_counter=f.int("scan_counter", lo=0, hi=_U32),
+        acquisition_time_stamp=f.int("acquisition_time_stamp", lo=0, hi=_U32),
+        sent_ns=f.int("sent_ns", lo=0, hi=_I64),
+        flags=f.int("flags", lo=0, hi=_U64),
+        idx=EncodingIdx(
+            kspace_encode_step_1=idx.int("kspace_encode_step_1", lo=0, hi=limits.MAX_PROFILES - 1),
+            contrast=idx.int("contrast", lo=0, hi=limits.MAX_ECHOES - 1),
+            repetition=idx.int("repetition", lo=0, hi=_U32),
+            slice=idx.int("slice", lo=0, hi=limits.MAX_PLANES - 1),
+        ),
+        data=data,
+        center_sample=f.int("center_sample", lo=0, hi=n_samples - 1),
+        position=f.floats("position", n=3),
+        read_dir=f.unit_vector("read_dir"),
+        phase_dir=f.unit_vector("phase_dir"),
+        slice_dir=f.unit_vector("slice_dir"),
+        sample_time_us=f.float("sample_time_us", lo=0.0),
+        traj=traj,
+    )
+
+
+def _pose_frame(f: Fields) -> PoseFrame:
+    lat = f.sub("latency")
+    devices = tuple(
+        DevicePose(
+            id=d.int("id", lo=0, hi=_U32),
+            position_mm=d.floats("position_mm", n=3),
+            plane_mm=d.floats("plane_mm", n=2),
+            velocity_mm_s=d.floats("velocity_mm_s", n=3),
+            score=d.float("score"),
+            state=d.str("state", choices=DeviceState.ALL),
+        )
+        for d in f.subs("devices", max_items=limits.MAX_DEVICES)
+    )
+    return PoseFrame(
+        measurement_uid=f.str("measurement_uid", max_chars=256),
+        frame=f.int("frame", lo=0, hi=_U32),
+        plane=f.int("plane", lo=0, hi=limits.MAX_PLANES - 1),
+        acquisition_time_s=f.float("acquisition_time_s"),
+        devices=devices,
+        latency=Latency(
+            last_line_received_ns=lat.int("last_line_received_ns", lo=0, hi=_I64),
+            published_ns=lat.int("published_ns", lo=0, hi=_I64),
+            processing_ms=lat.float("processing_ms", lo=0.0),
+        ),
+    )
+
+
+def _image(f: Fields) -> Image:
+    return Image(
+        measurement_uid=f.str("measurement_uid", max_chars=256),
+        frame=f.int("frame", lo=0, hi=_U32),
+        plane=f.int("plane", lo=0, hi=limits.MAX_PLANES - 1),
+        kind=f.str("kind", choices=IMAGE_KINDS),
+        data=f.array("data", "<f4", ndim=2, max_elements=limits.MAX_IMAGE_PIXELS),
+        pixel_spacing_mm=f.floats("pixel_spacing_mm", n=2, positive=True),
+        geometry=_geometry(f.sub("geometry")),
+    )
+
+
+def _metrics(f: Fields) -> FrameMetrics:
+    stage_ms = f.scalar_map("stage_ms")
+    for k, x in stage_ms.items():
+        if isinstance(x, bool) or not isinstance(x, int | float) or x < 0:
+            raise ProtocolError(f"stage_ms.{k}", f"expected a non-negative number of ms, got {x!r}")
+    return FrameMetrics(
+        measurement_uid=f.str("measurement_uid", max_chars=256),
+        frame=f.int("frame", lo=0, hi=_U32),
+        plane=f.int("plane", lo=0, hi=limits.MAX_PLANES - 1),
+        lines_expected=f.int("lines_expected", lo=0, hi=_U32),
+        lines_received=f.int("lines_received", lo=0, hi=_U32),
+        lines_missing=f.int("lines_missing", lo=0, hi=_U32),
+        lines_duplicate=f.int("lines_duplicate", lo=0, hi=_U32),
+        first_line_ns=f.int("first_line_ns", lo=0, hi=_I64),
+        last_line_ns=f.int("last_line_ns", lo=0, hi=_I64),
+        published_ns=f.int("published_ns", lo=0, hi=_I64),
+        stage_ms={k: float(x) for k, x in stage_ms.items()},
+        queue_depth=f.int("queue_depth", lo=0, hi=_U32),
+        frames_dropped=f.int("frames_dropped", lo=0, hi=_U64),
+    )
+
+
+def _event(f: Fields) -> Event:
+    return Event(
+        level=f.str("level", choices=Level.ALL),
+        code=f.str("code", max_chars=64),
+        message=f.str("message"),
+        time_ns=f.int("time_ns", lo=0, hi=_I64),
+        context=f.scalar_map("context"),
+    )
+
+
+def _status(f: Fields) -> Status:
+    counters = f.scalar_map("counters")
+    for k, x in counters.items():
+        if isinstance(x, bool) or not isinstance(x, int):
+            raise ProtocolError(f"counters.{k}", f"expected an integer count, got {x!r}")
+    return Status(
+        server_version=f.str("server_version", max_chars=64),
+        uptime_s=f.float("uptime_s", lo=0.0),
+        config=f.tree("config"),
+        counters=counters,
+        sessions=tuple(s.as_tree() for s in f.subs("sessions", max_items=limits.MAX_MAP_ITEMS)),
+    )
+
+
+_DECODERS = {
+    "header": _header,
+    "line": _line,
+    "poses": _pose_frame,
+    "image": _image,
+    "metrics": _metrics,
+    "event": _event,
+    "status": _status,
+}
