@@ -1,0 +1,157 @@
+"""finufft operators on radial k-space: one-off functions and a reusable adjoint plan.
+
+k is in cycles per recon pixel (protocol.trajectory), images are ``(ny, nx) = (phase, read)`` with pixel
+``(iy, ix)`` at ``r = (ix - nx // 2, iy - ny // 2)`` pixels from the FOV centre (finufft's default mode
+order). The forward model is ``s(k) = sum_r rho(r) exp(-2 pi i k . r)``, so the forward operator is
+finufft type 2 with ``isign=-1`` and the adjoint (gridding) is type 1 with ``isign=+1``.
+"""
+
+from __future__ import annotations
+
+import finufft
+import numpy as np
+
+from smarttrack.protocol.trajectory import to_finufft_points
+
+__all__ = ["AdjointPlan", "nufft_adjoint", "nufft_forward", "pixel_offsets"]
+
+
+def _check_traj(traj: np.ndarray) -> np.ndarray:
+    traj = np.asarray(traj)
+    if traj.ndim < 2 or traj.shape[-1] != 2:
+        raise ValueError(f"traj must be (..., 2) (k_read, k_phase) cycles/pixel, got shape {traj.shape}")
+    if not np.all(np.isfinite(traj)):
+        raise ValueError("traj contains non-finite k-space coordinates")
+    if np.abs(traj).max(initial=0.0) > 0.5 + 1e-6:
+        raise ValueError(f"traj exceeds the sampled range [-0.5, 0.5] cycles/pixel (max |k| {np.abs(traj).max()})")
+    return traj
+
+
+def _check_shape(shape: tuple[int, int]) -> tuple[int, int]:
+    if len(shape) != 2 or min(shape) < 2:
+        raise ValueError(f"image shape must be (ny, nx) with both >= 2, got {shape}")
+    return int(shape[0]), int(shape[1])
+
+
+def pixel_offsets(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel offsets from the FOV centre of each row and column: ``(ny,)``, ``(nx,)`` float64."""
+    ny, nx = _check_shape(shape)
+    return np.arange(ny) - ny // 2, np.arange(nx) - nx // 2
+
+
+def nufft_forward(traj: np.ndarray, image: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """Sample the spectrum of images at non-uniform k (finufft type 2, one-off).
+
+    Parameters
+    ----------
+    traj : (..., 2) float
+        k-space points (k_read, k_phase) in cycles/pixel.
+    image : (ny, nx) or (n_trans, ny, nx) complex
+        Images on the recon grid.
+    eps : float
+        Requested relative precision.
+
+    Returns
+    -------
+    (traj.shape[:-1]) or (n_trans, *traj.shape[:-1]) complex, same precision as ``image``.
+    """
+    traj = _check_traj(traj)
+    image = np.asarray(image)
+    single = image.dtype == np.complex64
+    x_phase, x_read = to_finufft_points(traj, np.float32 if single else np.float64)
+    out = finufft.nufft2d2(x_phase, x_read, np.ascontiguousarray(image), eps=eps, isign=-1)
+    return out.reshape(image.shape[:-2] + traj.shape[:-1])
+
+
+def nufft_adjoint(traj: np.ndarray, data: np.ndarray, shape: tuple[int, int], eps: float = 1e-6) -> np.ndarray:
+    """Grid non-uniform samples onto the recon grid (finufft type 1, one-off; no density weighting).
+
+    Parameters
+    ----------
+    traj : (..., 2) float
+        k-space points (k_read, k_phase) in cycles/pixel.
+    data : (*traj.shape[:-1]) or (n_trans, *traj.shape[:-1]) complex
+        Samples (already density-weighted if a reconstruction is wanted).
+    shape : (ny, nx)
+        Output image size.
+
+    Returns
+    -------
+    (ny, nx) or (n_trans, ny, nx) complex, same precision as ``data``.
+    """
+    traj = _check_traj(traj)
+    shape = _check_shape(shape)
+    data = np.asarray(data)
+    n_pts = int(np.prod(traj.shape[:-1]))
+    if data.size % n_pts or data.shape[data.ndim - (traj.ndim - 1):] != traj.shape[:-1]:
+        raise ValueError(f"data shape {data.shape} does not end in the trajectory shape {traj.shape[:-1]}")
+    single = data.dtype == np.complex64
+    x_phase, x_read = to_finufft_points(traj, np.float32 if single else np.float64)
+    batch = data.shape[: data.ndim - (traj.ndim - 1)]
+    flat = np.ascontiguousarray(data.reshape((-1, n_pts)) if batch else data.reshape(n_pts))
+    img = finufft.nufft2d1(x_phase, x_read, flat, shape, eps=eps, isign=+1)
+    return img.reshape(batch + shape)
+
+
+class AdjointPlan:
+    """A finufft type-1 plan for one fixed trajectory, reused for every frame that has it.
+
+    The points are set once (``setpts``); each call executes ``n_trans`` transforms at once, so all
+    echoes x coils of one frame go through one ``execute``.
+
+    Parameters
+    ----------
+    traj : (..., 2) float
+        k-space points (k_read, k_phase) in cycles/pixel; converted once to float32 radians.
+    shape : (ny, nx)
+        Output image size.
+    n_trans : int
+        Transforms per call.
+    eps : float
+        Requested relative precision (float32: about 1e-6 is the floor).
+    nthreads : int
+        finufft threads; 0 lets finufft decide.
+    upsampfac : float
+        finufft grid upsampling, 2.0 or 1.25 (smaller FFT, wider kernel).
+    """
+
+    def __init__(
+        self,
+        traj: np.ndarray,
+        shape: tuple[int, int],
+        n_trans: int,
+        eps: float = 1e-3,
+        nthreads: int = 1,
+        upsampfac: float = 2.0,
+    ):
+        traj = _check_traj(traj)
+        self.shape = _check_shape(shape)
+        if n_trans < 1:
+            raise ValueError(f"n_trans must be >= 1, got {n_trans}")
+        if not 1e-7 <= eps < 1:
+            raise ValueError(f"eps must be in [1e-7, 1) for float32 transforms, got {eps}")
+        self.n_trans = int(n_trans)
+        self.n_points = int(np.prod(traj.shape[:-1]))
+        self.points_shape = traj.shape[:-1]
+        opts = {"nthreads": int(nthreads), "upsampfac": float(upsampfac)}
+        self._plan = finufft.Plan(1, self.shape, n_trans=self.n_trans, eps=eps, isign=+1, dtype="complex64", **opts)
+        # finufft keeps references to the point arrays: hold them for the plan's lifetime.
+        self._x_phase, self._x_read = to_finufft_points(traj, np.float32)
+        self._plan.setpts(self._x_phase, self._x_read)
+        self._out = np.empty((self.n_trans, *self.shape), dtype=np.complex64)
+
+    def __call__(self, data: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Grid ``data: (n_trans, *points_shape)`` complex64 to ``(n_trans, ny, nx)`` complex64.
+
+        Without ``out`` the result is written to a buffer owned by the plan and overwritten next call.
+        """
+        if data.dtype != np.complex64:
+            raise ValueError(f"AdjointPlan takes complex64 data, got {data.dtype}")
+        if data.size != self.n_trans * self.n_points:
+            raise ValueError(
+                f"data shape {data.shape} does not hold n_trans={self.n_trans} x {self.points_shape} samples"
+            )
+        flat = np.ascontiguousarray(data).reshape(self.n_trans, self.n_points)
+        target = self._out if out is None else out
+        self._plan.execute(flat, out=target)
+        return target

@@ -1,0 +1,73 @@
+"""Per-readout preparation: forward sample order and readout-oversampling removal."""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.fft
+
+__all__ = ["remove_readout_oversampling", "to_forward_order"]
+
+
+def to_forward_order(kspace: np.ndarray, reversed_lines: np.ndarray) -> np.ndarray:
+    """Flip the samples of reversed lines so every readout runs in forward k order.
+
+    Parameters
+    ----------
+    kspace : (n_echoes, n_coils, n_profiles, n_samples) complex64
+        Readouts as acquired (lines flagged ACQ_IS_REVERSE in time order).
+    reversed_lines : (n_echoes, n_profiles) bool
+        Which lines were acquired reversed.
+
+    Returns
+    -------
+    (n_echoes, n_coils, n_profiles, n_samples) complex64, a new array.
+    """
+    if kspace.ndim != 4:
+        raise ValueError(f"kspace must be (echoes, coils, profiles, samples), got shape {kspace.shape}")
+    rev = np.asarray(reversed_lines, dtype=bool)
+    if rev.shape != (kspace.shape[0], kspace.shape[2]):
+        raise ValueError(f"reversed mask shape {rev.shape} does not match (echoes, profiles) of {kspace.shape}")
+    out = kspace.copy()
+    e, p = np.nonzero(rev)
+    out[e, :, p, :] = kspace[e, :, p, ::-1]
+    return out
+
+
+def remove_readout_oversampling(kspace: np.ndarray, oversampling: int, center_sample: int) -> np.ndarray:
+    """Crop the oversampled readout FOV: FFT along the readout, keep the central FOV, FFT back.
+
+    An oversampled readout spans the same k range [-0.5, 0.5) cycles/pixel with ``oversampling`` times
+    finer steps (protocol.trajectory); cropping the 1D image to the central ``1 / oversampling`` leaves
+    ``n_samples / oversampling`` samples at ``k = (s - n // 2) / n`` in forward order. Scaled so a sample
+    value is unchanged for an object inside the kept FOV.
+
+    Parameters
+    ----------
+    kspace : (..., n_samples) complex64
+        Forward-order readouts.
+    oversampling : int
+        Readout oversampling factor (1 returns the input).
+    center_sample : int
+        Index of k = 0; must be ``n_samples // 2`` (centred FFT convention).
+
+    Returns
+    -------
+    (..., n_samples // oversampling) complex64
+    """
+    n = kspace.shape[-1]
+    if oversampling < 1:
+        raise ValueError(f"oversampling must be >= 1, got {oversampling}")
+    if oversampling == 1:
+        return kspace
+    if n % oversampling or (n // oversampling) % 2:
+        raise ValueError(f"{n} readout samples do not divide into an even count at oversampling {oversampling}")
+    if center_sample != n // 2:
+        raise ValueError(
+            f"oversampling removal needs k = 0 at sample {n // 2}, header has center_sample {center_sample}"
+        )
+    m = n // oversampling
+    profile = scipy.fft.fftshift(scipy.fft.ifft(scipy.fft.ifftshift(kspace, axes=-1), axis=-1), axes=-1)
+    start = n // 2 - m // 2
+    cropped = profile[..., start : start + m]
+    out = scipy.fft.fftshift(scipy.fft.fft(scipy.fft.ifftshift(cropped, axes=-1), axis=-1), axes=-1)
+    return out.astype(np.complex64, copy=False)

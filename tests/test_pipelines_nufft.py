@@ -1,0 +1,56 @@
+import numpy as np
+import pytest
+from pipelines_helpers import nudft_adjoint, nudft_forward
+
+from smarttrack.pipelines.nufft import AdjointPlan, nufft_adjoint, nufft_forward
+from smarttrack.protocol.trajectory import radial_angles, radial_trajectory
+
+
+def _random_traj(rng, n):
+    return rng.uniform(-0.5, 0.5, size=(n, 2))
+
+
+def test_nufft_adjoint_vdot_identity():
+    rng = np.random.default_rng(0)
+    traj = _random_traj(rng, 300)
+    x = rng.standard_normal((20, 24)) + 1j * rng.standard_normal((20, 24))
+    y = rng.standard_normal(300) + 1j * rng.standard_normal(300)
+    lhs = np.vdot(nufft_forward(traj, x, eps=1e-12), y)
+    rhs = np.vdot(x, nufft_adjoint(traj, y, (20, 24), eps=1e-12))
+    assert abs(lhs - rhs) < 1e-9 * abs(lhs)
+
+
+def test_nufft_forward_and_adjoint_match_nudft():
+    rng = np.random.default_rng(1)
+    traj = _random_traj(rng, 200)
+    img = rng.standard_normal((16, 12)) + 1j * rng.standard_normal((16, 12))
+    data = rng.standard_normal(200) + 1j * rng.standard_normal(200)
+    np.testing.assert_allclose(nufft_forward(traj, img, eps=1e-12), nudft_forward(traj, img), atol=1e-9)
+    np.testing.assert_allclose(nufft_adjoint(traj, data, (16, 12), eps=1e-12), nudft_adjoint(traj, data, (16, 12)),
+                               atol=1e-9)
+
+
+def test_adjoint_plan_batch_matches_nudft_in_float32():
+    rng = np.random.default_rng(2)
+    traj = radial_trajectory(radial_angles(32, 4)[:8], 32)
+    data = (rng.standard_normal((3, 8, 32)) + 1j * rng.standard_normal((3, 8, 32))).astype(np.complex64)
+    plan = AdjointPlan(traj, (32, 32), n_trans=3, eps=1e-5)
+    out = plan(data).copy()
+    for t in range(3):
+        ref = nudft_adjoint(traj, data[t].astype(np.complex128), (32, 32))
+        assert np.abs(out[t] - ref).max() < 1e-4 * np.abs(ref).max()
+    # Reuse: a second frame through the same plan.
+    np.testing.assert_allclose(plan(2 * data), 2 * out, rtol=1e-5, atol=1e-5 * np.abs(out).max())
+
+
+def test_adjoint_plan_rejects_bad_input():
+    traj = radial_trajectory(radial_angles(16, 4)[:4], 16)
+    plan = AdjointPlan(traj, (16, 16), n_trans=2)
+    with pytest.raises(ValueError, match="complex64"):
+        plan(np.zeros((2, 4, 16), np.complex128))
+    with pytest.raises(ValueError, match="n_trans=2"):
+        plan(np.zeros((3, 4, 16), np.complex64))
+    with pytest.raises(ValueError, match="range"):
+        AdjointPlan(traj * 2, (16, 16), n_trans=1)
+    with pytest.raises(ValueError, match="\\(ny, nx\\)"):
+        AdjointPlan(traj, (16,), n_trans=1)
