@@ -1,0 +1,110 @@
+"""Candidate device positions in a PC image: local maxima above the noise, and sub-pixel refinement.
+
+Zijlstra et al. 2019, Appendix A: candidates are local maxima in a 7 x 7 region; the authors' code keeps
+those above one standard deviation of the image and the 50 strongest. The Discussion names sub-pixel PC
+matching as the way past the 1-pixel limit; :func:`refine_peak` fits each axis through the peak and its
+two neighbours.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+__all__ = ["Candidates", "find_candidates", "refine_peak"]
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """Candidate peaks, strongest first.
+
+    ``rows``, ``cols``: (K,) float64 pixel indices (sub-pixel once refined) in the (ny, nx) image;
+    ``values``: (K,) float32 PC values at the integer peak.
+    """
+
+    rows: np.ndarray
+    cols: np.ndarray
+    values: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.values.shape[0])
+
+    @property
+    def rc(self) -> np.ndarray:
+        """(K, 2) float64 (row, col)."""
+        return np.stack([self.rows, self.cols], axis=-1)
+
+
+def find_candidates(
+    image: np.ndarray, n_max: int = 50, neighbourhood_px: int = 7, threshold_std: float = 1.0
+) -> Candidates:
+    """Local maxima of a PC image in a square neighbourhood, above ``threshold_std`` image std.
+
+    Parameters
+    ----------
+    image : (ny, nx) float
+        PC magnitude (product over echoes).
+    n_max : int
+        Keep at most this many, strongest first.
+    neighbourhood_px : int
+        Side of the square (odd) in which a candidate must be the maximum.
+    threshold_std : float
+        Minimum value in units of the image's standard deviation (the noise floor).
+
+    Returns
+    -------
+    Candidates with integer-valued rows / cols.
+    """
+    image = np.asarray(image)
+    if image.ndim != 2:
+        raise ValueError(f"image must be (ny, nx), got shape {image.shape}")
+    if neighbourhood_px < 1 or neighbourhood_px % 2 == 0:
+        raise ValueError(f"neighbourhood_px must be a positive odd number, got {neighbourhood_px}")
+    if n_max < 1:
+        raise ValueError(f"n_max must be >= 1, got {n_max}")
+    if not np.all(np.isfinite(image)):
+        raise ValueError("PC image contains non-finite values")
+    local_max = ndimage.maximum_filter(image, size=neighbourhood_px, mode="nearest")
+    keep = (image == local_max) & (image > threshold_std * float(image.std())) & (image > 0)
+    rows, cols = np.nonzero(keep)
+    values = image[rows, cols]
+    order = np.argsort(values, kind="stable")[::-1][:n_max]
+    return Candidates(
+        rows.astype(np.float64)[order], cols.astype(np.float64)[order], values[order].astype(np.float32)
+    )
+
+
+def _axis_offset(left: np.ndarray, mid: np.ndarray, right: np.ndarray, method: str) -> np.ndarray:
+    if method == "gaussian":
+        tiny = np.finfo(np.float64).tiny
+        left, mid, right = (np.log(np.maximum(v, tiny)) for v in (left, mid, right))
+    denom = left - 2.0 * mid + right
+    with np.errstate(divide="ignore", invalid="ignore"):
+        off = np.where(denom < 0, 0.5 * (left - right) / denom, 0.0)
+    return np.clip(off, -0.5, 0.5)
+
+
+def refine_peak(image: np.ndarray, candidates: Candidates, method: str = "gaussian") -> Candidates:
+    """Sub-pixel peak positions from a 3-point fit along each axis through every candidate.
+
+    ``method``: ``"gaussian"`` (parabola through the log values: exact for a Gaussian peak) or
+    ``"parabola"``. Candidates on the image border keep their integer position along that axis.
+    """
+    if method not in ("gaussian", "parabola"):
+        raise ValueError(f"method must be 'gaussian' or 'parabola', got {method!r}")
+    image = np.asarray(image, dtype=np.float64)
+    if len(candidates) == 0:
+        return candidates
+    r = candidates.rows.round().astype(np.int64)
+    c = candidates.cols.round().astype(np.int64)
+    ny, nx = image.shape
+    inner_r = (r > 0) & (r < ny - 1)
+    inner_c = (c > 0) & (c < nx - 1)
+    rp, rm = np.clip(r + 1, 0, ny - 1), np.clip(r - 1, 0, ny - 1)
+    cp, cm = np.clip(c + 1, 0, nx - 1), np.clip(c - 1, 0, nx - 1)
+    mid = image[r, c]
+    dr = np.where(inner_r, _axis_offset(image[rm, c], mid, image[rp, c], method), 0.0)
+    dc = np.where(inner_c, _axis_offset(image[r, cm], mid, image[r, cp], method), 0.0)
+    return Candidates(r + dr, c + dc, candidates.values)

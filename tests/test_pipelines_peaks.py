@@ -1,0 +1,38 @@
+import numpy as np
+import pytest
+from pipelines_helpers import gaussian_blobs
+
+from smarttrack.pipelines.peaks import find_candidates, refine_peak
+
+
+def test_find_candidates_finds_local_maxima_strongest_first():
+    rng = np.random.default_rng(5)
+    centres = np.array([[10.0, -5.0], [-20.0, 15.0], [3.0, 25.0]])
+    img = gaussian_blobs((64, 64), centres, 1.5, np.array([1.0, 3.0, 2.0]))
+    img += 0.01 * rng.random((64, 64))
+    c = find_candidates(img, n_max=3)
+    got = np.stack([c.cols - 32, c.rows - 32], axis=-1)
+    np.testing.assert_array_equal(got, centres[[1, 2, 0]])
+    assert np.all(np.diff(c.values) <= 0)
+
+
+def test_find_candidates_suppresses_within_the_neighbourhood():
+    img = np.zeros((32, 32))
+    img[10, 10] = 5.0
+    img[10, 13] = 4.0  # inside the 7 x 7 of the stronger peak
+    img[10, 18] = 3.0  # outside it
+    c = find_candidates(img, neighbourhood_px=7, threshold_std=0.0)
+    assert list(zip(c.rows, c.cols, strict=True)) == [(10, 10), (10, 18)]
+    with pytest.raises(ValueError, match="odd"):
+        find_candidates(img, neighbourhood_px=6)
+    with pytest.raises(ValueError, match="non-finite"):
+        find_candidates(np.full((8, 8), np.nan))
+
+
+def test_refine_peak_gaussian_is_exact_for_a_gaussian():
+    centre = np.array([[4.37, -6.81]])
+    img = gaussian_blobs((32, 32), centre, 1.3)
+    c = refine_peak(img, find_candidates(img, n_max=1), method="gaussian")
+    np.testing.assert_allclose([c.cols[0] - 16, c.rows[0] - 16], centre[0], atol=1e-9)
+    p = refine_peak(img, find_candidates(img, n_max=1), method="parabola")
+    np.testing.assert_allclose([p.cols[0] - 16, p.rows[0] - 16], centre[0], atol=0.1)
