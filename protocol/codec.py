@@ -273,12 +273,15 @@ def _pose_frame(f: Fields) -> PoseFrame:
 
 
 def _image(f: Fields) -> Image:
+    data = f.array("data", "<f4", ndim=2, max_elements=limits.MAX_IMAGE_PIXELS)
+    if data.size == 0:
+        raise ProtocolError("data.shape", f"empty image of shape {list(data.shape)}")
     return Image(
         measurement_uid=f.str("measurement_uid", max_chars=256),
         frame=f.int("frame", lo=0, hi=_U32),
         plane=f.int("plane", lo=0, hi=limits.MAX_PLANES - 1),
         kind=f.str("kind", choices=IMAGE_KINDS),
-        data=f.array("data", "<f4", ndim=2, max_elements=limits.MAX_IMAGE_PIXELS),
+        data=data,
         pixel_spacing_mm=f.floats("pixel_spacing_mm", n=2, positive=True),
         geometry=_geometry(f.sub("geometry")),
     )

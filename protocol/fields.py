@@ -178,7 +178,10 @@ def check_float(v: Any, name: str, lo: float | None = None, hi: float | None = N
                 positive: bool = False) -> float:
     if isinstance(v, bool) or not isinstance(v, _NUMBER_TYPES):
         raise ProtocolError(name, f"expected a number, got {type(v).__name__}")
-    v = float(v)
+    try:
+        v = float(v)
+    except OverflowError:  # a Python int (from JSON) beyond the float range
+        raise ProtocolError(name, f"integer of {v.bit_length()} bits is too large for a float") from None
     if not math.isfinite(v):
         raise ProtocolError(name, f"not finite: {v}")
     if positive and v <= 0:
