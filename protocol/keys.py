@@ -74,6 +74,10 @@ class ScannerKeys:
 
 def selector(topic: str, prefix: str = DEFAULT_PREFIX, scanner: str = "*") -> str:
     """Key expression for one topic of one scanner or, with ``scanner="*"``, of every scanner."""
+    if topic not in TOPICS:
+        raise ValueError(f"topic {topic!r} is not one of {TOPICS}")
+    for chunk in prefix.split("/"):
+        check_chunk(chunk, "prefix chunk")
     if scanner != "*":
         check_chunk(scanner, "scanner id")
     suffix = "images/*" if topic == "images" else topic
@@ -86,7 +90,12 @@ def parse(key: str, prefix: str = DEFAULT_PREFIX) -> tuple[str, str]:
     if not key.startswith(head):
         raise ValueError(f"key {key!r} is not under prefix {prefix!r}")
     parts = key[len(head):].split("/")
-    if len(parts) < 2 or parts[1] not in TOPICS:
-        raise ValueError(f"key {key!r} is not <prefix>/<scanner>/<topic> with topic in {TOPICS}")
+    # images carry exactly one kind chunk (images/<kind>); every other topic is the last chunk
+    n_parts = 3 if len(parts) > 1 and parts[1] == "images" else 2
+    if len(parts) != n_parts or parts[1] not in TOPICS:
+        raise ValueError(f"key {key!r} is not <prefix>/<scanner>/<topic> (or .../images/<kind>) with topic in "
+                         f"{TOPICS}")
     check_chunk(parts[0], "scanner id")
+    if n_parts == 3:
+        check_chunk(parts[2], "image kind")
     return parts[0], "/".join(parts[1:])
