@@ -19,6 +19,7 @@ cannot be known is a :class:`ProtocolError` naming it.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -483,8 +484,8 @@ def _angle_from_traj(acq: ismrmrd.Acquisition, where: str) -> float:
 
 
 def _scan_acquisitions(acqs: Acquisitions, doc: Any) -> _FromAcquisitions:
-    """First-seen coils, dwell time, centre sample, plane per slice and (if the XML lacks them) angle per
-    profile of a file; reads only as far as it must (the first batch when the XML is complete)."""
+    """First-seen coils, dwell time, centre sample, plane per slice and angle per profile of a file whose XML
+    lacks some of them; reads only as far as it must (nothing when the XML is complete)."""
     found = _FromAcquisitions()
     if not doc.encoding:
         return found
@@ -495,6 +496,12 @@ def _scan_acquisitions(acqs: Acquisitions, doc: Any) -> _FromAcquisitions:
     slice_limit = enc.encodingLimits.slice if enc.encodingLimits is not None else None
     n_slices = 1 if slice_limit is None else slice_limit.maximum + 1
     need_planes = "plane0_position_x" not in doubles
+    _, longs, _ = _user_parameters(enc)
+    system = doc.acquisitionSystemInformation
+    need_first = (system is None or not system.receiverChannels or "sample_time_us" not in doubles
+                  or "center_sample" not in longs)
+    if not (need_angles or need_planes or need_first):
+        return found  # a complete XML (ours): the lines are read, and checked, while streaming
     for start in range(0, len(acqs), _BATCH):
         for j, raw in enumerate(acqs.data[start:start + _BATCH]):
             where = f"acquisition[{start + j}]"
@@ -619,7 +626,8 @@ class MrdLines(Iterator[ReadoutLine]):
         self.close()
 
     def __del__(self) -> None:
-        self.close()
+        with contextlib.suppress(Exception):  # at interpreter exit h5py may be gone already
+            self.close()
 
 
 def read_mrd(path: str | os.PathLike) -> tuple[SequenceHeader, MrdLines]:
