@@ -1,0 +1,315 @@
+"""The scanner side: publish a SequenceHeader and its readout lines over Zenoh, paced like a scanner.
+
+- The header goes out through a ``zenoh.ext`` AdvancedPublisher with a one-sample cache and publisher
+  detection, so a server that starts mid-measurement still gets it (its AdvancedSubscriber asks for
+  history).
+- Lines go out RELIABLE with BLOCK congestion control: under a burst Zenoh's default DROP silently loses
+  lines (``smart-client soak --congestion drop`` measures how many), BLOCK back-pressures the scanner side.
+- Before the first line the transport is warmed up with a few status queries that carry a 64 KiB payload:
+  the first large messages through a fresh Zenoh transport take 5-10 ms each, which would otherwise land on
+  the first frame's latency.
+
+The functional core (line sources, looping, pacing) has no Zenoh in it; :class:`Streamer` holds the
+publishers and calls it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import zenoh
+from zenoh.ext import CacheConfig, declare_advanced_publisher
+
+from smarttrack.protocol.codec import decode, encode
+from smarttrack.protocol.keys import ENCODING, ScannerKeys
+from smarttrack.protocol.messages import AcqFlag, EncodingIdx, ReadoutLine, SequenceHeader, Status
+
+log = logging.getLogger(__name__)
+
+WARMUP_QUERIES = 3
+WARMUP_PAYLOAD_BYTES = 64 * 1024
+
+
+@dataclass
+class LineSource:
+    """A measurement to stream: its header and its lines with acquisition times.
+
+    Attributes
+    ----------
+    header : SequenceHeader
+    lines : list of (acquisition_time_s, ReadoutLine)
+        In acquisition order; ``acquisition_time_s`` since the first line of the measurement.
+    truth : object or None
+        The scenario's GroundTruth (None for MRD files without one).
+    name : str
+        Scenario name or file path, for reports.
+    """
+
+    header: SequenceHeader
+    lines: list[tuple[float, ReadoutLine]]
+    truth: Any = None
+    name: str = ""
+    n_devices: int = 0
+
+    @property
+    def duration_s(self) -> float:
+        """Acquisition time covered, including one line interval after the last line."""
+        if len(self.lines) < 2:
+            return 0.0
+        t0, t1 = self.lines[0][0], self.lines[-1][0]
+        return (t1 - t0) * len(self.lines) / (len(self.lines) - 1)
+
+    @property
+    def n_repetitions(self) -> int:
+        return 1 + max((ln.idx.repetition for _, ln in self.lines), default=-1)
+
+
+def scenario_source(name: str, n_frames: int | None = None, seed: int = 0) -> LineSource:
+    """Simulate scenario ``name`` (``smarttrack.simulation.scenarios``) and keep its lines in memory."""
+    from smarttrack.simulation.scenarios import make_scenario
+
+    kwargs: dict[str, Any] = {"seed": seed}
+    if n_frames is not None:
+        kwargs["n_frames"] = n_frames
+    sc = make_scenario(name, **kwargs)
+    lines = list(sc.lines())
+    if not lines:
+        raise ValueError(f"scenario {name!r} produced no lines")
+    return LineSource(sc.header, lines, sc.truth, name, int(getattr(sc, "n_devices", 0)))
+
+
+def mrd_source(path: str | Path, n_frames: int | None = None) -> LineSource:
+    """Read an MRD file (``smarttrack.protocol.mrd``); times come from ``acquisition_time_stamp``."""
+    from smarttrack.protocol.mrd import read_mrd
+
+    header, it = read_mrd(path)
+    lines = []
+    t_first = None
+    for line in it:
+        if n_frames is not None and line.idx.repetition >= n_frames:
+            break
+        t = line.acquisition_time_stamp * header.tick_us * 1e-6
+        t_first = t if t_first is None else t_first
+        lines.append((t - t_first, line))
+    if not lines:
+        raise ValueError(f"{path}: no readout lines")
+    truth = None
+    try:
+        from smarttrack.protocol.mrd import read_truth_json
+
+        truth = read_truth_json(path)
+    except (ImportError, OSError, ValueError):
+        truth = None
+    return LineSource(header, lines, truth, str(path))
+
+
+def limit_frames(source: LineSource, n_frames: int) -> LineSource:
+    """Only the lines of repetitions ``< n_frames``; the last one gets ACQ_LAST_IN_MEASUREMENT."""
+    if n_frames < 1:
+        raise ValueError(f"--frames must be >= 1, got {n_frames}")
+    kept = [(t, ln) for t, ln in source.lines if ln.idx.repetition < n_frames]
+    if not kept:
+        raise ValueError(f"no lines in the first {n_frames} frames of {source.name}")
+    t, last = kept[-1]
+    kept[-1] = (t, dataclasses.replace(last, flags=last.flags | AcqFlag.LAST_IN_MEASUREMENT.bit))
+    return dataclasses.replace(source, lines=kept)
+
+
+def loop_period_repetitions(source: LineSource) -> int:
+    """Repetition offset between loops: a multiple of the acceleration, so every frame keeps its profiles."""
+    accel = source.header.acceleration
+    return int(math.ceil(source.n_repetitions / accel) * accel)
+
+
+def looped(source: LineSource, n_loops: int | None) -> Iterator[tuple[float, ReadoutLine]]:
+    """The source's lines repeated ``n_loops`` times (forever with None) as one continuing measurement.
+
+    Loop ``k`` shifts ``idx.repetition`` by ``k * loop_period_repetitions``, and acquisition time, time
+    stamp and scan counter by one source duration; ACQ_LAST_IN_MEASUREMENT is kept only on the last line of
+    the last loop. Frame ``r`` of the stream shows frame ``r % loop_period_repetitions`` of the source.
+    """
+    period_reps = loop_period_repetitions(source)
+    duration_s = source.duration_s
+    tick_us = source.header.tick_us
+    n_lines = len(source.lines)
+    end_bit = AcqFlag.LAST_IN_MEASUREMENT.bit
+    k = 0
+    while n_loops is None or k < n_loops:
+        last_loop = n_loops is not None and k == n_loops - 1
+        for i, (t, line) in enumerate(source.lines):
+            if k == 0 and (last_loop or not line.has(AcqFlag.LAST_IN_MEASUREMENT)):
+                yield t, line
+                continue
+            flags = line.flags if (last_loop and i == n_lines - 1) else line.flags & ~end_bit
+            idx = line.idx
+            yield t + k * duration_s, dataclasses.replace(
+                line,
+                flags=flags,
+                idx=EncodingIdx(idx.kspace_encode_step_1, idx.contrast, idx.repetition + k * period_reps, idx.slice),
+                scan_counter=(line.scan_counter + k * n_lines) % 2**32,
+                acquisition_time_stamp=int(line.acquisition_time_stamp + round(k * duration_s * 1e6 / tick_us)),
+            )
+        k += 1
+
+
+@dataclass
+class StreamStats:
+    """What a stream did. Times in ns are ``time.time_ns()`` of this host."""
+
+    lines_sent: int = 0
+    bytes_sent: int = 0
+    started_ns: int = 0
+    ended_ns: int = 0
+    max_lag_ms: float = 0.0  # worst lateness of a line against its real-time schedule
+    put_ms_max: float = 0.0
+    interrupted: bool = False
+    last_sent_ns: dict[tuple[int, int], int] = field(default_factory=dict)  # (plane, repetition) -> last line
+
+    @property
+    def duration_s(self) -> float:
+        return max(0.0, (self.ended_ns - self.started_ns) / 1e9)
+
+
+class Streamer:
+    """Publishers of one scanner namespace: header (advanced, cached) and lines (reliable, BLOCK).
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        Must have timestamping enabled (the AdvancedPublisher needs it; the shared config helper does it).
+    keys : ScannerKeys
+        The namespace to publish into.
+    congestion : {"block", "drop"}
+        Congestion control of the lines; "drop" only to measure what it loses.
+    express : bool
+        Send each line without batching.
+    """
+
+    def __init__(self, session: zenoh.Session, keys: ScannerKeys, congestion: str = "block", express: bool = False):
+        if congestion not in ("block", "drop"):
+            raise ValueError(f"congestion must be 'block' or 'drop', got {congestion!r}")
+        self.session = session
+        self.keys = keys
+        cc = zenoh.CongestionControl.BLOCK if congestion == "block" else zenoh.CongestionControl.DROP
+        self._header_pub = declare_advanced_publisher(
+            session, keys.header, encoding=ENCODING, congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE, cache=CacheConfig(max_samples=1), publisher_detection=True)
+        self._lines_pub = session.declare_publisher(keys.lines, encoding=ENCODING, congestion_control=cc,
+                                                    reliability=zenoh.Reliability.RELIABLE,
+                                                    priority=zenoh.Priority.DATA_HIGH, express=express)
+
+    def close(self) -> None:
+        self._lines_pub.undeclare()
+        self._header_pub.undeclare()
+
+    def __enter__(self) -> Streamer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------------------ server handshake
+    def wait_for_server(self, timeout_s: float) -> bool:
+        """Wait until a server's liveliness token covers this scanner; False after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            replies = self.session.liveliness().get(self.keys.alive, timeout=min(1.0, max(0.1, timeout_s)))
+            if any(r.ok is not None for r in replies):
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.05)
+
+    def query_status(self, timeout_s: float = 2.0) -> list[Status]:
+        """Status replies of the servers serving this scanner (those that answer within ``timeout_s``)."""
+        out = []
+        for reply in self.session.get(self.keys.status, timeout=timeout_s):
+            if reply.ok is not None:
+                try:
+                    out.append(decode(reply.ok.payload.to_bytes(), Status))
+                except ValueError as exc:
+                    log.warning("undecodable status reply: %s", exc)
+        return out
+
+    def warm_up(self) -> None:
+        """Push a few 64 KiB queries through the transport so the first lines do not pay its set-up."""
+        blob = bytes(WARMUP_PAYLOAD_BYTES)
+        for _ in range(WARMUP_QUERIES):
+            list(self.session.get(self.keys.status, payload=blob, timeout=1.0))
+
+    def wait_configured(self, measurement_uid: str, timeout_s: float) -> bool:
+        """Wait until a server reports the session of ``measurement_uid`` as streaming (or failed: False)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for status in self.query_status(timeout_s=1.0):
+                for s in status.sessions:
+                    if s.get("scanner") == self.keys.scanner and s.get("measurement_uid") == measurement_uid:
+                        if s.get("state") == "streaming":
+                            return True
+                        if s.get("state") == "failed":
+                            log.error("server cannot serve %s: %s", measurement_uid, s.get("failure"))
+                            return False
+            time.sleep(0.1)
+        return False
+
+    # ------------------------------------------------------------------------------------ streaming
+    def publish_header(self, header: SequenceHeader) -> None:
+        self._header_pub.put(encode(header))
+
+    def publish_line(self, line: ReadoutLine) -> int:
+        """Stamp ``sent_ns``, encode and put one line; return ``sent_ns``."""
+        sent_ns = time.time_ns()
+        payload = encode(dataclasses.replace(line, sent_ns=sent_ns))
+        self._lines_pub.put(payload)
+        return sent_ns
+
+    def stream(self, lines: Iterable[tuple[float, ReadoutLine]], rate: float | None,
+               stop: threading.Event | None = None, duration_s: float | None = None,
+               on_sent: Callable[[ReadoutLine, int], None] | None = None) -> StreamStats:
+        """Publish lines, each at ``t_first + acquisition_time / rate`` (as fast as possible with None).
+
+        Stops early when ``stop`` is set or after ``duration_s`` of wall time.
+        """
+        if rate is not None and not rate > 0:
+            raise ValueError(f"rate must be > 0, got {rate}")
+        stats = StreamStats(started_ns=time.time_ns())
+        t_start = time.perf_counter()
+        t_first: float | None = None
+        for t_acq, line in lines:
+            if stop is not None and stop.is_set():
+                stats.interrupted = True
+                break
+            now = time.perf_counter()
+            if duration_s is not None and now - t_start >= duration_s:
+                break
+            if rate is not None:
+                t_first = t_acq if t_first is None else t_first
+                due = t_start + (t_acq - t_first) / rate
+                wait = due - now
+                if wait > 0:
+                    if stop is not None:
+                        if stop.wait(wait):
+                            stats.interrupted = True
+                            break
+                    else:
+                        time.sleep(wait)
+                else:
+                    stats.max_lag_ms = max(stats.max_lag_ms, -wait * 1e3)
+            p0 = time.perf_counter()
+            sent_ns = self.publish_line(line)
+            stats.put_ms_max = max(stats.put_ms_max, (time.perf_counter() - p0) * 1e3)
+            stats.lines_sent += 1
+            stats.bytes_sent += line.data.nbytes
+            stats.last_sent_ns[(line.idx.slice, line.idx.repetition)] = sent_ns
+            if on_sent is not None:
+                on_sent(line, sent_ns)
+        stats.ended_ns = time.time_ns()
+        return stats

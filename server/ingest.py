@@ -1,0 +1,139 @@
+"""Ingest: what the Zenoh callbacks do with a sample on ``<prefix>/<scanner>/lines`` or ``.../header``.
+
+The callback runs on a Zenoh-owned thread, so it only decodes, validates and hands over: the message goes
+into a bounded FIFO that the dispatcher thread drains. It never blocks (a full FIFO counts the sample as
+``inbound_overflow`` and raises an Event instead of stalling Zenoh) and never calls the Zenoh API.
+Undecodable samples are counted per scanner and reported as rate-limited Events.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from dataclasses import dataclass
+
+from smarttrack.protocol import keys
+from smarttrack.protocol.codec import decode
+from smarttrack.protocol.errors import ProtocolError
+from smarttrack.protocol.messages import Level, ReadoutLine, SequenceHeader
+
+from .events import EventLog
+from .metrics import Counters
+
+log = logging.getLogger(__name__)
+
+UNKNOWN_SCANNER = "_unknown"  # events of samples whose key names no scanner of ours
+
+
+@dataclass(frozen=True, eq=False)
+class Inbound:
+    """One decoded message handed from a Zenoh callback to the dispatcher."""
+
+    scanner: str
+    message: ReadoutLine | SequenceHeader
+    received_ns: int
+
+
+def decode_sample(key: str, payload: bytes, prefix: str, topic: str) -> tuple[str, ReadoutLine | SequenceHeader]:
+    """Scanner id and validated message of one sample.
+
+    Parameters
+    ----------
+    key : str
+        The sample's concrete key, ``<prefix>/<scanner>/<topic>``.
+    payload : bytes
+        The msgpack payload.
+    topic : {"lines", "header"}
+        The topic the subscriber listens on; anything but a ReadoutLine on ``lines`` (a SequenceHeader on
+        ``header``) is a ProtocolError.
+
+    Raises
+    ------
+    ValueError
+        The key is not ``<prefix>/<scanner>/<topic>``.
+    ProtocolError
+        The payload is not a valid message of the expected type.
+    """
+    scanner, got_topic = keys.parse(key, prefix)
+    if got_topic != topic:
+        raise ValueError(f"key {key!r} is on topic {got_topic!r}, expected {topic!r}")
+    expect = ReadoutLine if topic == "lines" else SequenceHeader
+    return scanner, decode(payload, expect)
+
+
+class Ingest:
+    """Decodes samples on the Zenoh callback threads and queues them for the dispatcher.
+
+    Parameters
+    ----------
+    prefix : str
+        Key prefix (``smart``).
+    counters : Counters
+        Server-wide counters; per-scanner ones are named ``<scanner>.<counter>``.
+    events : EventLog
+        Where problems are reported.
+    capacity : int
+        Depth of the FIFO to the dispatcher (messages, not bytes).
+    """
+
+    def __init__(self, prefix: str, counters: Counters, events: EventLog, capacity: int = 8192):
+        if capacity < 1:
+            raise ValueError(f"ingest capacity must be >= 1, got {capacity}")
+        self.prefix = prefix
+        self.counters = counters
+        self.events = events
+        self.fifo: queue.Queue[Inbound] = queue.Queue(maxsize=capacity)
+
+    # Zenoh callbacks: one per subscribed topic. Each catches everything, because an exception escaping a
+    # callback would only be logged by Zenoh and the sample would vanish without a counter.
+    def on_line(self, sample) -> None:
+        self._on_sample(sample, "lines")
+
+    def on_header(self, sample) -> None:
+        self._on_sample(sample, "header")
+
+    def _on_sample(self, sample, topic: str) -> None:
+        received_ns = time.time_ns()
+        key = str(sample.key_expr)
+        try:
+            payload = sample.payload.to_bytes()
+            self.accept(key, payload, topic, received_ns)
+        except Exception as exc:  # never let a bug here kill the sample silently
+            self.counters.add("ingest_errors")
+            log.exception("ingest failed on %s", key)
+            self.events.emit(UNKNOWN_SCANNER, Level.ERROR, "ingest_error", f"{type(exc).__name__}: {exc}", key=key)
+
+    def accept(self, key: str, payload: bytes, topic: str, received_ns: int) -> bool:
+        """Decode, validate and queue one sample; False (counted, Event raised) if it was rejected."""
+        self.counters.add(f"{topic}_received")
+        try:
+            scanner, message = decode_sample(key, payload, self.prefix, topic)
+        except ProtocolError as exc:
+            scanner = self._scanner_of(key)
+            what = "line" if topic == "lines" else "header"
+            self.counters.add(f"{topic}_malformed")
+            self.counters.add(f"{scanner}.{topic}_malformed")
+            self.events.emit(scanner, Level.WARNING, f"malformed_{what}", f"rejected a {what}: {exc}",
+                             key=key, field=exc.field, n_bytes=len(payload))
+            return False
+        except ValueError as exc:
+            self.counters.add("bad_keys")
+            self.events.emit(UNKNOWN_SCANNER, Level.WARNING, "bad_key", str(exc), key=key)
+            return False
+        try:
+            self.fifo.put_nowait(Inbound(scanner, message, received_ns))
+        except queue.Full:
+            self.counters.add("inbound_overflow")
+            self.counters.add(f"{scanner}.inbound_overflow")
+            self.events.emit(scanner, Level.ERROR, "inbound_overflow",
+                             f"dispatcher FIFO full ({self.fifo.maxsize}); a {topic} sample was discarded",
+                             capacity=self.fifo.maxsize)
+            return False
+        return True
+
+    def _scanner_of(self, key: str) -> str:
+        try:
+            return keys.parse(key, self.prefix)[0]
+        except ValueError:
+            return UNKNOWN_SCANNER

@@ -1,0 +1,101 @@
+"""``smart-server``: the tracking daemon's command line.
+
+    smart-server --config configs/spheres.toml [--prefix smart] [--scanner '*'] [--log-level INFO]
+
+Loads the chain (a bad file exits 2 with the file, stage and key named), opens the Zenoh session (an
+embedded router on tcp/127.0.0.1:7447 unless told otherwise; with ``--connect`` it exits 1 if no router or
+peer answers), serves until SIGINT or SIGTERM, then shuts down cleanly and exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+
+from smarttrack.protocol import keys
+
+from .zenoh_config import ZenohConnectError, add_zenoh_arguments, open_session
+
+log = logging.getLogger("smarttrack.server")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="smart-server", description="SMART tracking server over Zenoh")
+    p.add_argument("--config", required=True, metavar="CHAIN.toml", help="tracking chain (configs/*.toml)")
+    p.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key prefix (default: %(default)s)")
+    p.add_argument("--scanner", default="*", help="scanner id to serve, or '*' for all (default: %(default)s)")
+    p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR (default: %(default)s)")
+    s = p.add_argument_group("bounds")
+    s.add_argument("--max-queued-frames", type=int, default=2,
+                   help="frames waiting for the pipeline before the oldest is dropped (default: %(default)s)")
+    s.add_argument("--max-buffered-lines", type=int, default=4096,
+                   help="lines held while a pipeline is configured or a header is missing (default: %(default)s)")
+    s.add_argument("--ingest-capacity", type=int, default=8192,
+                   help="messages between the Zenoh callbacks and the dispatcher (default: %(default)s)")
+    s.add_argument("--idle-flush-s", type=float, default=1.0,
+                   help="complete an open frame after this long without lines (default: %(default)s)")
+    add_zenoh_arguments(p, "server")
+    return p
+
+
+def run(args: argparse.Namespace, stop: threading.Event) -> int:
+    """Serve until ``stop`` is set; return the exit code."""
+    from smarttrack.pipelines.chain import ChainConfigError, load_chain
+
+    from .node import ServerNode, pipeline_processor
+    from .session import SessionSettings
+    from .status import chain_config
+
+    try:
+        chain = load_chain(args.config)
+        settings = SessionSettings(max_queued_frames=args.max_queued_frames,
+                                   max_buffered_lines=args.max_buffered_lines, idle_flush_s=args.idle_flush_s)
+        if args.scanner != "*":
+            keys.check_chunk(args.scanner, "--scanner")
+        for chunk in args.prefix.split("/"):
+            keys.check_chunk(chunk, "--prefix chunk")
+    except (ChainConfigError, ValueError) as exc:
+        log.error("%s", exc)
+        return 2
+    try:
+        session = open_session(args)
+    except ZenohConnectError as exc:
+        log.error("%s", exc)
+        return 1
+    except Exception as exc:  # zenoh.ZError: bad endpoint, port in use, unreachable router in client mode
+        log.error("cannot open the Zenoh session: %s", exc)
+        return 1
+    with session:
+        node = ServerNode(session, pipeline_processor(chain), prefix=args.prefix, scanner=args.scanner,
+                          config={"chain": chain_config(chain)}, settings=settings,
+                          ingest_capacity=args.ingest_capacity)
+        node.start()
+        log.info("smart-server ready: chain %s, serving %s/%s, zenoh id %s", chain.name, args.prefix,
+                 args.scanner, session.info.zid())
+        try:
+            stop.wait()
+        finally:
+            log.info("shutting down")
+            node.close()
+    log.info("stopped")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    stop = threading.Event()
+
+    def on_signal(_signum: int, _frame) -> None:
+        stop.set()  # only this: the handler interrupts the main thread wherever it is
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    return run(args, stop)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

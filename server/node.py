@@ -1,0 +1,244 @@
+"""The server node: wires one Zenoh session to ingest, sessions, workers and publishers.
+
+Threads and what they may do:
+
+- Zenoh callback threads: :class:`~smarttrack.server.ingest.Ingest` only (decode, validate, enqueue).
+- the *dispatcher* thread (here): drains the ingest FIFO into the per-scanner sessions, publishes queued
+  events, answers status queries (polled from the queryable's channel, so no reply is sent from a
+  callback), and does housekeeping. It never runs the pipeline.
+- one *worker* thread per measurement session: configures its Pipeline, processes frames, publishes.
+
+Keys (``<prefix>/<scanner>/...``, scanner may be ``*``): subscribes ``lines`` and ``header`` (an
+AdvancedSubscriber with history, so a server started mid-measurement gets the header from the scanner's
+AdvancedPublisher cache), declares the ``status`` queryable and the ``alive`` liveliness token, and publishes
+``poses``, ``metrics``, ``images/<kind>`` and ``events`` per concrete scanner.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+from zenoh.ext import HistoryConfig, declare_advanced_subscriber
+
+from smarttrack.pipelines.frame import Frame
+from smarttrack.protocol import keys
+from smarttrack.protocol.codec import encode
+from smarttrack.protocol.keys import ENCODING, ScannerKeys
+from smarttrack.protocol.messages import Level, SequenceHeader
+
+from .events import EventLog
+from .ingest import Inbound, Ingest
+from .metrics import Counters
+from .publish import ScannerPublishers
+from .session import MeasurementSession, ProcessorFactory, SessionManager, SessionSettings
+from .status import build_status
+from .worker import Processed
+
+log = logging.getLogger(__name__)
+
+MAX_NAMESPACES = 256  # distinct scanner ids this server will declare publishers for
+_DISPATCH_POLL_S = 0.01
+_MAX_BATCH = 512  # inbound messages handled between two housekeeping passes
+
+
+def pipeline_processor(chain: Any) -> ProcessorFactory:
+    """The factory that builds a configured :class:`~smarttrack.pipelines.chain.Pipeline` per header."""
+    from smarttrack.pipelines.chain import Pipeline
+
+    def make(header: SequenceHeader) -> Callable[[Frame], Any]:
+        pipeline = Pipeline(chain)
+        pipeline.configure(header)
+        return pipeline.process
+
+    return make
+
+
+class ServerNode:
+    """A running tracking server on an open Zenoh session.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        Opened by the caller (and closed by it after :meth:`close`).
+    make_processor : ProcessorFactory
+        ``header -> process(frame)``; normally :func:`pipeline_processor`.
+    prefix : str
+        Key prefix.
+    scanner : str
+        Scanner id to serve, or ``*`` for every scanner.
+    config : dict
+        JSON-like description of what the server runs (reported by the status queryable).
+    settings : SessionSettings
+        Queue and buffer bounds.
+    ingest_capacity : int
+        Depth of the FIFO between the Zenoh callbacks and the dispatcher.
+    """
+
+    def __init__(self, session: zenoh.Session, make_processor: ProcessorFactory, prefix: str = keys.DEFAULT_PREFIX,
+                 scanner: str = "*", config: dict[str, Any] | None = None,
+                 settings: SessionSettings | None = None, ingest_capacity: int = 8192):
+        if scanner != "*":
+            keys.check_chunk(scanner, "scanner id")
+        for chunk in prefix.split("/"):
+            keys.check_chunk(chunk, "prefix chunk")
+        self.session = session
+        self.prefix = prefix
+        self.scanner = scanner
+        self.config = dict(config or {})
+        self.counters = Counters()
+        self.events = EventLog()
+        self.ingest = Ingest(prefix, self.counters, self.events, capacity=ingest_capacity)
+        self.manager = SessionManager(make_processor, self._make_sink, self.events, settings)
+        self._publishers: dict[str, ScannerPublishers] = {}
+        self._publishers_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._started_s = time.monotonic()
+        self._dispatcher = threading.Thread(target=self._dispatch, name="dispatcher", daemon=True)
+        self._declared: list[Any] = []
+        self._header_sub = None
+        self._queryable = None
+
+    # ----------------------------------------------------------------------------------- lifecycle
+    def start(self) -> None:
+        """Declare everything and start the dispatcher; the liveliness token goes last (= ready)."""
+        s = self.session
+        lines_key = keys.selector("lines", self.prefix, self.scanner)
+        header_key = keys.selector("header", self.prefix, self.scanner)
+        status_key = keys.selector("status", self.prefix, self.scanner)
+        self._declared.append(s.declare_subscriber(lines_key, self.ingest.on_line))
+        self._header_sub = declare_advanced_subscriber(
+            s, header_key, self.ingest.on_header, history=HistoryConfig(detect_late_publishers=True, max_samples=1))
+        # A channel, not a callback: queries are answered by the dispatcher thread.
+        self._queryable = s.declare_queryable(status_key, zenoh.handlers.FifoChannel(64), complete=False)
+        self._dispatcher.start()
+        self._token = s.liveliness().declare_token(keys.selector("alive", self.prefix, self.scanner))
+        log.info("serving %s (lines %s, header %s, status %s)", self.prefix + "/" + self.scanner, lines_key,
+                 header_key, status_key)
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Stop taking input, finish or stop the workers, publish the last events, undeclare everything.
+
+        The AdvancedSubscriber is undeclared explicitly: one still declared makes ``Session.close`` hang.
+        """
+        self._token.undeclare()
+        for sub in self._declared:
+            sub.undeclare()
+        self._declared.clear()
+        if self._header_sub is not None:
+            self._header_sub.undeclare()
+            self._header_sub = None
+        self._stop.set()
+        self._dispatcher.join(timeout_s)
+        self.manager.close(timeout_s)
+        self._publish_events()
+        if self._queryable is not None:
+            self._queryable.undeclare()
+            self._queryable = None
+        with self._publishers_lock:
+            for pubs in self._publishers.values():
+                pubs.undeclare()
+            self._publishers.clear()
+
+    @property
+    def uptime_s(self) -> float:
+        return time.monotonic() - self._started_s
+
+    # ---------------------------------------------------------------------------------- dispatcher
+    def _dispatch(self) -> None:
+        fifo = self.ingest.fifo
+        while not self._stop.is_set():
+            try:
+                item = fifo.get(timeout=_DISPATCH_POLL_S)
+            except queue.Empty:
+                item = None
+            n = 0
+            while item is not None:
+                self._handle(item)
+                n += 1
+                if n >= _MAX_BATCH:
+                    break
+                try:
+                    item = fifo.get_nowait()
+                except queue.Empty:
+                    item = None
+            try:
+                self.manager.poll()
+                self._publish_events()
+                self._answer_queries()
+            except Exception:  # housekeeping must never end the dispatcher
+                self.counters.add("dispatcher_errors")
+                log.exception("dispatcher housekeeping failed")
+
+    def _handle(self, item: Inbound) -> None:
+        try:
+            if isinstance(item.message, SequenceHeader):
+                self.counters.add("headers_accepted")
+                self.manager.on_header(item.scanner, item.message)
+            else:
+                self.counters.add("lines_accepted")
+                self.manager.on_line(item.scanner, item.message, item.received_ns)
+        except Exception as exc:  # a bug for one message must not stop the others
+            self.counters.add("dispatcher_errors")
+            log.exception("dispatching a message of %s failed", item.scanner)
+            self.events.emit(item.scanner, Level.ERROR, "dispatch_error", f"{type(exc).__name__}: {exc}")
+
+    def _publishers_for(self, scanner: str) -> ScannerPublishers | None:
+        with self._publishers_lock:
+            pubs = self._publishers.get(scanner)
+            if pubs is None:
+                if len(self._publishers) >= MAX_NAMESPACES:
+                    self.counters.add("namespaces_refused")
+                    return None
+                pubs = ScannerPublishers(self.session, ScannerKeys(self.prefix, scanner))
+                self._publishers[scanner] = pubs
+            return pubs
+
+    def _make_sink(self, session: MeasurementSession) -> Callable[[Processed[Frame]], None]:
+        pubs = self._publishers_for(session.scanner)
+        if pubs is None:
+            raise RuntimeError(f"more than {MAX_NAMESPACES} scanner namespaces; not serving {session.scanner!r}")
+
+        def sink(p: Processed[Frame]) -> None:
+            published_ns = pubs.publish_frame(p)
+            session.latency_ms.add((published_ns - p.item.last_line_ns) / 1e6)
+            for event in p.result.events:
+                self.events.add(session.scanner, event)
+
+        return sink
+
+    def _publish_events(self) -> None:
+        for scanner, event in self.events.drain():
+            pubs = self._publishers_for(scanner)
+            if pubs is not None:
+                pubs.publish_event(event)
+
+    def _answer_queries(self) -> None:
+        if self._queryable is None:
+            return
+        while (query := self._queryable.try_recv()) is not None:
+            with query:
+                self._reply_status(query)
+
+    def _reply_status(self, query: zenoh.Query) -> None:
+        asked = str(query.key_expr)
+        scanner = None
+        parts = asked.split("/")
+        if "*" not in asked and "$" not in asked and len(parts) >= 2:
+            scanner = parts[-2]
+            reply_key = asked
+        else:
+            reply_key = f"{self.prefix}/{self.scanner if self.scanner != '*' else 'server'}/status"
+        counters = self.counters.snapshot()
+        counters.update({f"sessions.{k}": v for k, v in self.manager.counters.snapshot().items()})
+        counters.update(events_emitted=self.events.n_emitted, events_suppressed=self.events.n_suppressed,
+                        events_overflow=self.events.n_overflow, ingest_queue_depth=self.ingest.fifo.qsize())
+        config = dict(self.config, prefix=self.prefix, scanner=self.scanner)
+        status = build_status(self.uptime_s, config, counters, self.manager.summaries(), scanner)
+        query.reply(reply_key, encode(status), encoding=ENCODING)
+        self.counters.add("status_queries")
