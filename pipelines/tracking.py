@@ -21,7 +21,17 @@ from scipy.optimize import linear_sum_assignment
 
 from smarttrack.protocol.messages import DeviceState, PlaneGeometry
 
-__all__ = ["MotionModel", "Track", "TrackEvent", "Tracker", "TrackerSettings", "assign", "assignment_cost"]
+__all__ = [
+    "MotionModel",
+    "Track",
+    "TrackEvent",
+    "Tracker",
+    "TrackerSettings",
+    "assign",
+    "assignment_cost",
+    "measurement_matrix",
+    "motion_coupling",
+]
 
 _FORBIDDEN = 1e12  # cost of a gated-out pair: never chosen over a real one
 
@@ -117,15 +127,48 @@ class MotionModel:
         return np.eye(2) * std**2
 
 
-def measurement_matrix(geometry: PlaneGeometry) -> tuple[np.ndarray, np.ndarray]:
+def motion_coupling(angles_rad: np.ndarray, tau_s: np.ndarray) -> np.ndarray:
+    """Where a moving device's PC peak lands relative to its mid-frame position, per unit velocity.
+
+    Profile ``j`` (angle ``theta_j``, acquired ``tau_j`` seconds from the frame's mid-time) only encodes
+    the position component along its direction ``n_j = (cos, sin)``; the PC peak is the least-squares
+    intersection of the profiles' constraints, ``(sum n n^T)^-1 sum n n^T (d + v tau_j) = d + B v``.
+    Profiles ordered by angle within a frame make ``B`` non-zero: at 40 mm/s over the paper's 0.1 s frame
+    the peak sits ~0.5 mm off the mid-time position, across the motion.
+
+    Parameters
+    ----------
+    angles_rad : (P,) float
+        Profile angles of one frame (k_read = cos, k_phase = sin).
+    tau_s : (P,) float
+        Their acquisition times relative to the frame's mid-time.
+
+    Returns
+    -------
+    (2, 2) float64 ``B`` in seconds, acting on the in-plane (u, v) velocity.
+    """
+    angles_rad = np.asarray(angles_rad, dtype=np.float64).reshape(-1)
+    tau_s = np.asarray(tau_s, dtype=np.float64).reshape(-1)
+    if angles_rad.shape != tau_s.shape or angles_rad.size < 2:
+        raise ValueError(f"need angles and times of the same >= 2 profiles, got {angles_rad.shape}, {tau_s.shape}")
+    n = np.stack([np.cos(angles_rad), np.sin(angles_rad)], axis=-1)
+    a = n.T @ n
+    if np.linalg.cond(a) > 1e6:
+        raise ValueError("profiles of one frame must span more than one direction")
+    return np.linalg.solve(a, (n * tau_s[:, None]).T @ n)
+
+
+def measurement_matrix(geometry: PlaneGeometry, coupling: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``H`` (2, 6) and offset (2,) so that ``plane_mm = H x - offset`` for a plane.
 
     The measurement is the in-plane (u, v) position; ``offset`` is the plane centre projected on
-    (read_dir, phase_dir).
+    (read_dir, phase_dir); ``coupling`` (2, 2) s (:func:`motion_coupling`) adds the velocity term.
     """
     rows = np.array([geometry.read_dir, geometry.phase_dir], dtype=np.float64)
     h = np.zeros((2, 6))
     h[:, :3] = rows
+    if coupling is not None:
+        h[:, 3:] = np.asarray(coupling, dtype=np.float64) @ rows
     return h, rows @ np.asarray(geometry.position_mm, dtype=np.float64)
 
 
@@ -184,21 +227,25 @@ class Track:
             self.kf.predict(F=self.model.transition(dt), Q=self.model.process_noise(dt))
             self.time_s = float(time_s)
 
-    def predicted_plane_mm(self, geometry: PlaneGeometry) -> np.ndarray:
-        """(2,) in-plane (u, v) mm of the current state."""
-        h, offset = measurement_matrix(geometry)
+    def predicted_plane_mm(self, geometry: PlaneGeometry, coupling: np.ndarray | None = None) -> np.ndarray:
+        """(2,) in-plane (u, v) mm where this frame should measure the device."""
+        h, offset = measurement_matrix(geometry, coupling)
         return h @ self.kf.x - offset
 
-    def innovation_distance(self, plane_mm: np.ndarray, geometry: PlaneGeometry) -> np.ndarray:
+    def innovation_distance(
+        self, plane_mm: np.ndarray, geometry: PlaneGeometry, coupling: np.ndarray | None = None
+    ) -> np.ndarray:
         """Mahalanobis distances (K,) of in-plane measurements ``(K, 2)`` mm from the prediction."""
-        h, offset = measurement_matrix(geometry)
+        h, offset = measurement_matrix(geometry, coupling)
         s = h @ self.kf.P @ h.T + self.kf.R
         innov = np.asarray(plane_mm, dtype=np.float64).reshape(-1, 2) + offset - h @ self.kf.x
         return np.sqrt(np.einsum("ki,ij,kj->k", innov, np.linalg.inv(s), innov))
 
-    def update(self, plane_mm: np.ndarray, geometry: PlaneGeometry, score: float) -> None:
-        """Correct with one in-plane measurement (2,) mm of this plane."""
-        h, offset = measurement_matrix(geometry)
+    def update(
+        self, plane_mm: np.ndarray, geometry: PlaneGeometry, score: float, coupling: np.ndarray | None = None
+    ) -> None:
+        """Correct with one in-plane measurement (2,) mm of this plane (``coupling``: see motion_coupling)."""
+        h, offset = measurement_matrix(geometry, coupling)
         self.kf.update(np.asarray(plane_mm, dtype=np.float64) + offset, H=h)
         self.n_missed = 0
         self.score = float(score)
@@ -278,7 +325,8 @@ class Tracker:
             t.score = float(s)
 
     def step(
-        self, time_s: float, geometry: PlaneGeometry, candidates_mm: np.ndarray, scores: np.ndarray
+        self, time_s: float, geometry: PlaneGeometry, candidates_mm: np.ndarray, scores: np.ndarray,
+        coupling: np.ndarray | None = None,
     ) -> list[TrackEvent]:
         """Predict every track to ``time_s`` and correct it with this frame's candidates.
 
@@ -292,6 +340,8 @@ class Tracker:
             Candidate (u, v) mm in that plane, strongest first.
         scores : (K,) float
             Their PC values (positive).
+        coupling : (2, 2) float, optional
+            :func:`motion_coupling` of the frame's profiles (s).
         """
         if not self.initialized:
             raise RuntimeError("Tracker.step before initialize")
@@ -308,15 +358,15 @@ class Tracker:
         taken: set[int] = set()
         pairs: dict[int, int] = {}
         if live and len(cand):
-            pred = np.stack([t.predicted_plane_mm(geometry) for t in live])
+            pred = np.stack([t.predicted_plane_mm(geometry, coupling) for t in live])
             cost = assignment_cost(pred / self.model.pixel_mm, cand / self.model.pixel_mm, scores)
             dist_mm = np.linalg.norm(pred[:, None] - cand[None], axis=-1)
-            maha = np.stack([t.innovation_distance(cand, geometry) for t in live])
+            maha = np.stack([t.innovation_distance(cand, geometry, coupling) for t in live])
             pairs = assign(cost, (maha <= cfg.gate_sigma) | (dist_mm <= cfg.gate_min_mm))
         for i, t in enumerate(live):
             j = pairs.get(i)
             if j is not None:
-                t.update(cand[j], geometry, scores[j])
+                t.update(cand[j], geometry, scores[j], coupling)
                 taken.add(j)
                 t.state = DeviceState.TRACKING
                 self._remember_score(scores[j])

@@ -10,6 +10,7 @@ from smarttrack.pipelines.tracking import (
     TrackerSettings,
     assign,
     assignment_cost,
+    motion_coupling,
 )
 from smarttrack.protocol.messages import CORONAL, SAGITTAL, DeviceState
 
@@ -105,3 +106,19 @@ def test_paper_motion_model_lags_behind_acceleration():
         errors[kind] = np.mean(err[10:])
     assert errors["paper"] > 1.0
     assert errors["white_noise_acceleration"] < 0.3
+
+
+def test_motion_coupling_matches_brute_force_least_squares():
+    # Oracle: intersect the profiles' constraints n_j . p = n_j . (d + v tau_j) by least squares.
+    rng = np.random.default_rng(8)
+    angles = np.pi * np.arange(12) / 12 + 0.1
+    tau = (np.arange(12) - 5.5) * 0.00846
+    d, v = rng.normal(size=2), np.array([40.0, -10.0])
+    n = np.stack([np.cos(angles), np.sin(angles)], axis=-1)
+    p, *_ = np.linalg.lstsq(n, n @ d + (n * v).sum(axis=1) * tau, rcond=None)
+    b = motion_coupling(angles, tau)
+    np.testing.assert_allclose(p, d + b @ v, atol=1e-12)
+    assert 0.2 < np.linalg.norm(b @ v) < 1.0  # a real effect at 40 mm/s: several tenths of a mm
+    np.testing.assert_allclose(motion_coupling(angles, np.zeros(12)), 0.0)
+    with pytest.raises(ValueError, match="direction"):
+        motion_coupling(np.zeros(5), np.arange(5.0))

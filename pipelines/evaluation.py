@@ -1,0 +1,126 @@
+"""Tracking accuracy against ground truth: position errors, identity swaps, losses and re-acquisition time.
+
+Identities are fixed once, on the first evaluated frame, by the assignment of tracks to true devices that
+minimises the total distance; every later error is measured against that identity, so a swap shows up as
+error. A frame of a device is *lost* when its state is ``lost`` or its error exceeds ``loss_mm``; a loss
+episode is a run of lost frames, and its re-acquisition time is its length.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from smarttrack.protocol.messages import DeviceState
+
+__all__ = ["Evaluation", "evaluate_tracks"]
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Accuracy of one tracked stream (mm, frames, s)."""
+
+    n_frames: int
+    n_devices: int
+    mean_mm: float
+    p95_mm: float
+    max_mm: float
+    mean_tracked_mm: float  # over frames that are not lost
+    identity_swaps: int
+    frames_lost: int
+    loss_episodes: int
+    max_reacquire_frames: int
+    max_reacquire_s: float
+    unrecovered: int  # episodes still open at the end of the stream
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    def text(self) -> str:
+        return (
+            f"frames {self.n_frames}  devices {self.n_devices}\n"
+            f"error mean {self.mean_mm:.3f} mm  p95 {self.p95_mm:.3f} mm  max {self.max_mm:.3f} mm  "
+            f"(tracked frames only: mean {self.mean_tracked_mm:.3f} mm)\n"
+            f"identity swaps {self.identity_swaps}  frames lost {self.frames_lost}  "
+            f"loss episodes {self.loss_episodes}  re-acquired within {self.max_reacquire_frames} frames "
+            f"({self.max_reacquire_s:.2f} s)  unrecovered {self.unrecovered}"
+        )
+
+
+def evaluate_tracks(
+    truth: np.ndarray,
+    estimate: np.ndarray,
+    states: np.ndarray,
+    times_s: np.ndarray,
+    loss_mm: float = 2.0,
+) -> Evaluation:
+    """Compare tracked positions with the truth, frame by frame.
+
+    Parameters
+    ----------
+    truth : (n_frames, n_devices, d) float
+        True positions (mm; d = 2 for in-plane, 3 for scanner coordinates) at each frame's mid-time.
+    estimate : (n_frames, n_tracks, d) float
+        Tracked positions of the same frames (n_tracks == n_devices).
+    states : (n_frames, n_tracks) str
+        DeviceState of each track.
+    times_s : (n_frames,) float
+        Frame mid-times.
+    loss_mm : float
+        Error above which a frame counts as lost.
+    """
+    truth = np.asarray(truth, dtype=np.float64)
+    estimate = np.asarray(estimate, dtype=np.float64)
+    states = np.asarray(states)
+    times_s = np.asarray(times_s, dtype=np.float64)
+    if truth.ndim != 3 or estimate.shape != truth.shape:
+        raise ValueError(f"truth {truth.shape} and estimate {estimate.shape} must both be (frames, devices, d)")
+    if states.shape != truth.shape[:2] or times_s.shape != truth.shape[:1]:
+        raise ValueError(f"states {states.shape} / times {times_s.shape} do not match {truth.shape[:2]}")
+    n_frames, n_dev = truth.shape[:2]
+    if n_frames == 0:
+        raise ValueError("no frames to evaluate")
+
+    d0 = np.linalg.norm(estimate[0][:, None] - truth[0][None], axis=-1)
+    rows, cols = linear_sum_assignment(d0)
+    identity = np.empty(n_dev, dtype=np.int64)
+    identity[rows] = cols
+    err = np.linalg.norm(estimate - truth[:, identity], axis=-1)  # (frames, tracks)
+    lost = (states == DeviceState.LOST) | (err > loss_mm)
+    # A swap: a track sits on (within loss_mm of) another device than its own; counted when it starts.
+    d_all = np.linalg.norm(estimate[:, :, None] - truth[:, None], axis=-1)  # (frames, tracks, devices)
+    nearest = d_all.argmin(axis=-1)
+    on_other = (nearest != identity[None]) & (d_all.min(axis=-1) < loss_mm)
+    swaps = int(np.count_nonzero(on_other[0]) + np.count_nonzero(on_other[1:] & ~on_other[:-1]))
+    episodes, longest, longest_s, open_runs = 0, 0, 0.0, 0
+    for t in range(n_dev):
+        run_start = None
+        for f in range(n_frames):
+            if lost[f, t] and run_start is None:
+                run_start = f
+            elif not lost[f, t] and run_start is not None:
+                episodes += 1
+                longest = max(longest, f - run_start)
+                longest_s = max(longest_s, times_s[f] - times_s[run_start])
+                run_start = None
+        if run_start is not None:
+            episodes += 1
+            open_runs += 1
+            longest = max(longest, n_frames - run_start)
+    tracked = err[~lost]
+    return Evaluation(
+        n_frames=n_frames,
+        n_devices=n_dev,
+        mean_mm=float(err.mean()),
+        p95_mm=float(np.percentile(err, 95)),
+        max_mm=float(err.max()),
+        mean_tracked_mm=float(tracked.mean()) if tracked.size else float("nan"),
+        identity_swaps=swaps,
+        frames_lost=int(lost.any(axis=1).sum()),
+        loss_episodes=episodes,
+        max_reacquire_frames=int(longest),
+        max_reacquire_s=float(longest_s),
+        unrecovered=open_runs,
+    )

@@ -1,0 +1,218 @@
+"""Stage interface and registry: stages register under a short snake_case name with typed parameters.
+
+A stage is a small class (like a Gadgetron gadget): ``Params`` is a frozen dataclass whose fields carry a
+default and a one-line help (``param(default, "help")``); ``configure(ctx)`` runs once per SequenceHeader
+and precomputes everything (plans, weights, template subsets); ``process(frame, ctx)`` runs per frame and
+puts its results in ``frame.outputs``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from smarttrack.protocol.messages import Event, Level, SequenceHeader
+from smarttrack.protocol.trajectory import radial_trajectory
+
+from .frame import Frame
+
+__all__ = [
+    "ChainContext",
+    "ParamError",
+    "Stage",
+    "get_stage",
+    "param",
+    "parse_params",
+    "register_stage",
+    "stage_names",
+]
+
+_STAGES: dict[str, type[Stage]] = {}
+
+
+class ParamError(ValueError):
+    """A stage parameter with a bad value; ``key`` names it."""
+
+    def __init__(self, key: str, reason: str):
+        self.key = key
+        self.reason = reason
+        super().__init__(f"{key}: {reason}")
+
+
+def param(default: Any, help: str) -> Any:  # noqa: A002 - the field's help text, as Gadgetron names it
+    """A ``Params`` field with its default and one-line help."""
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass
+class ChainContext:
+    """What stages share while configuring and running for one SequenceHeader.
+
+    ``n_samples`` / ``oversampling`` / ``forward_order`` describe the working k-space at the current point
+    of the chain (a stage that changes it updates them in ``configure``); ``sample_transforms`` are the
+    same per-readout operations, applied to templates so they stay in the data's sample space;
+    ``dcf_pattern[segment]``: (P, n_samples) float32 and ``dcf_full``: (n_profiles, n_samples) float32 once
+    ``density_compensation`` has run; ``templates[plane]``: the raw template of each plane (an object with
+    ``kspace: (n_echoes, n_profiles, n_samples)`` complex64 in forward order at the raw sample positions).
+    """
+
+    header: SequenceHeader
+    n_devices: int
+    templates: dict[int, Any] = field(default_factory=dict)
+    n_samples: int = 0
+    oversampling: int = 1
+    forward_order: bool = False
+    sample_transforms: list[Callable[[np.ndarray], np.ndarray]] = field(default_factory=list)
+    dcf_pattern: list[np.ndarray] | None = None
+    dcf_full: np.ndarray | None = None
+    configured: list[str] = field(default_factory=list)  # names of the stages configured so far, in order
+    stage_params: dict[str, Any] = field(default_factory=dict)  # their Params, by name
+
+    def __post_init__(self) -> None:
+        if not self.n_samples:
+            self.n_samples = self.header.n_samples
+            self.oversampling = self.header.oversampling
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """Recon image shape (ny, nx) = (phase, read)."""
+        return (self.header.matrix[1], self.header.matrix[0])
+
+    @property
+    def center_sample(self) -> int:
+        """k = 0 sample of the working readout."""
+        if self.n_samples == self.header.n_samples:
+            return self.header.readout_center
+        return self.n_samples // 2
+
+    def segment_profiles(self, segment: int) -> np.ndarray:
+        """(P,) int64 profile numbers of undersampling pattern ``segment``."""
+        p = self.header.profiles_per_frame
+        return np.arange(segment * p, (segment + 1) * p, dtype=np.int64)
+
+    def trajectory(self, profiles: np.ndarray) -> np.ndarray:
+        """(len(profiles), n_samples, 2) float64 forward-order k of the working readouts."""
+        angles = np.asarray(self.header.angles_rad, dtype=np.float64)[np.asarray(profiles)]
+        return radial_trajectory(angles, self.n_samples, self.center_sample)
+
+    def transform_samples(self, readouts: np.ndarray) -> np.ndarray:
+        """Apply the chain's per-readout transforms so far to forward-order ``(..., n_samples_raw)`` data."""
+        for fn in self.sample_transforms:
+            readouts = fn(readouts)
+        return readouts
+
+
+def event(level: str, code: str, message: str, time_ns: int = 0, **context: str | int | float | bool) -> Event:
+    """A protocol Event; ``time_ns`` is filled in by the pipeline when left 0."""
+    if level not in Level.ALL:
+        raise ValueError(f"unknown event level {level!r}")
+    return Event(level=level, code=code, message=message, time_ns=time_ns, context=dict(context))
+
+
+class Stage:
+    """Base of all stages. Subclasses set ``Params`` and are registered with :func:`register_stage`."""
+
+    name: ClassVar[str] = ""
+
+    @dataclass(frozen=True)
+    class Params:
+        pass
+
+    def __init__(self, params: Any):
+        self.params = params
+
+    def configure(self, ctx: ChainContext) -> None:
+        """Precompute for one header (plans, weights, buffers). Raise ValueError for a header it can't serve."""
+
+    def process(self, frame: Frame, ctx: ChainContext) -> None:
+        """Work on one frame, reading and writing ``frame.outputs``."""
+        raise NotImplementedError
+
+
+def register_stage(name: str) -> Callable[[type[Stage]], type[Stage]]:
+    """Class decorator: register a stage under ``name`` (snake_case noun)."""
+    if not name or not name.replace("_", "").isalnum() or name.lower() != name:
+        raise ValueError(f"stage names are snake_case, got {name!r}")
+
+    def deco(cls: type[Stage]) -> type[Stage]:
+        if name in _STAGES and _STAGES[name] is not cls:
+            raise ValueError(f"stage {name!r} is already registered by {_STAGES[name].__qualname__}")
+        params = cls.Params
+        if not dataclasses.is_dataclass(params) or not params.__dataclass_params__.frozen:
+            raise TypeError(f"{cls.__qualname__}.Params must be a frozen dataclass")
+        cls.name = name
+        _STAGES[name] = cls
+        return cls
+
+    return deco
+
+
+def get_stage(name: str) -> type[Stage]:
+    """The stage class registered as ``name``; KeyError naming the known ones otherwise."""
+    try:
+        return _STAGES[name]
+    except KeyError:
+        raise KeyError(f"unknown stage {name!r}; known stages: {', '.join(sorted(_STAGES))}") from None
+
+
+def stage_names() -> tuple[str, ...]:
+    return tuple(sorted(_STAGES))
+
+
+def _coerce(key: str, value: Any, hint: Any) -> Any:
+    """A TOML value checked against a field type: int, float, bool, str, tuple[int|float|str, ...]."""
+    origin = typing.get_origin(hint)
+    if origin is tuple:
+        item = typing.get_args(hint)[0]
+        if not isinstance(value, list | tuple):
+            raise ParamError(key, f"expected an array, got {type(value).__name__} {value!r}")
+        return tuple(_coerce(f"{key}[{i}]", v, item) for i, v in enumerate(value))
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ParamError(key, f"expected true or false, got {type(value).__name__} {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ParamError(key, f"expected an integer, got {type(value).__name__} {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ParamError(key, f"expected a number, got {type(value).__name__} {value!r}")
+        if not np.isfinite(value):
+            raise ParamError(key, f"expected a finite number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ParamError(key, f"expected a string, got {type(value).__name__} {value!r}")
+        return value
+    raise TypeError(f"unsupported parameter type {hint!r} for {key}")
+
+
+def parse_params(stage_cls: type[Stage], values: dict[str, Any]) -> Any:
+    """Build ``stage_cls.Params`` from a dict; ParamError names the unknown, mistyped or bad key."""
+    params_cls = stage_cls.Params
+    hints = typing.get_type_hints(params_cls)
+    fields = {f.name: f for f in dataclasses.fields(params_cls)}
+    kwargs = {}
+    for key, value in values.items():
+        if key not in fields:
+            known = ", ".join(sorted(fields)) or "none"
+            raise ParamError(key, f"unknown parameter of stage {stage_cls.name!r} (parameters: {known})")
+        kwargs[key] = _coerce(key, value, hints[key])
+    try:
+        return params_cls(**kwargs)
+    except ParamError:
+        raise
+    except (ValueError, TypeError) as exc:
+        raise ParamError("<params>", str(exc)) from exc
+
+
+def check(condition: bool, key: str, reason: str) -> None:
+    """For ``Params.__post_init__``: raise ParamError(key, reason) unless ``condition``."""
+    if not condition:
+        raise ParamError(key, reason)

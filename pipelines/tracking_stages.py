@@ -1,0 +1,210 @@
+"""Tracking stages: candidate detection, sub-pixel refinement and the multi-device tracker.
+
+Outputs they leave in ``frame.outputs``:
+
+- ``"candidates"``: :class:`~smarttrack.pipelines.peaks.Candidates` in pixel (row, col) of the PC product.
+- ``"candidates_mm"``: (K, 2) float64 candidate (u, v) mm in the frame's plane.
+- ``"poses"``: tuple of protocol ``DevicePose``, one per device once the tracker is initialized.
+- ``"events"``: list of protocol ``Event`` (track lost / re-acquired, initialization).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from smarttrack.protocol.messages import DevicePose, Level, SequenceHeader
+
+from .frame import Frame
+from .peaks import Candidates, find_candidates, refine_peak
+from .registry import ChainContext, Stage, check, event, param, register_stage
+from .tracking import MotionModel, Tracker, TrackerSettings, assign, assignment_cost, motion_coupling
+
+__all__ = ["CandidateDetection", "PeakRefinement", "TrackerStage", "pixels_to_plane_mm"]
+
+
+def pixels_to_plane_mm(header: SequenceHeader, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Image pixel indices (row along phase, col along read; sub-pixel allowed) to (K, 2) (u, v) mm."""
+    nx, ny = header.matrix
+    du, dv = header.pixel_mm
+    return np.stack([(np.asarray(cols) - nx // 2) * du, (np.asarray(rows) - ny // 2) * dv], axis=-1)
+
+
+@register_stage("candidate_detection")
+class CandidateDetection(Stage):
+    """Local maxima of the PC product in a square neighbourhood above a noise threshold, strongest first."""
+
+    @dataclass(frozen=True)
+    class Params:
+        n_max: int = param(50, "keep at most this many candidates")
+        neighbourhood_px: int = param(7, "side of the square a candidate must be the maximum of (odd)")
+        threshold_std: float = param(1.0, "minimum value in image standard deviations")
+
+        def __post_init__(self) -> None:
+            check(1 <= self.n_max <= 10000, "n_max", f"must be in [1, 10000], got {self.n_max}")
+            check(self.neighbourhood_px >= 1 and self.neighbourhood_px % 2 == 1, "neighbourhood_px",
+                  f"must be a positive odd number, got {self.neighbourhood_px}")
+            check(self.threshold_std >= 0, "threshold_std", f"must be >= 0, got {self.threshold_std}")
+
+    def configure(self, ctx: ChainContext) -> None:
+        if "echo_product" not in ctx.configured:
+            raise ValueError(f"stage {self.name!r}: needs echo_product earlier in the chain")
+
+    def process(self, frame: Frame, ctx: ChainContext) -> None:
+        p = self.params
+        cands = find_candidates(frame.outputs["pc_product"], p.n_max, p.neighbourhood_px, p.threshold_std)
+        frame.outputs["candidates"] = cands
+        frame.outputs["candidates_mm"] = pixels_to_plane_mm(ctx.header, cands.rows, cands.cols)
+
+
+@register_stage("peak_refinement")
+class PeakRefinement(Stage):
+    """Sub-pixel candidate positions from a 3-point fit along each image axis."""
+
+    @dataclass(frozen=True)
+    class Params:
+        method: str = param("gaussian", "'gaussian' (parabola through log values) or 'parabola'")
+
+        def __post_init__(self) -> None:
+            check(self.method in ("gaussian", "parabola"), "method",
+                  f"must be 'gaussian' or 'parabola', got {self.method!r}")
+
+    def configure(self, ctx: ChainContext) -> None:
+        if "candidate_detection" not in ctx.configured:
+            raise ValueError(f"stage {self.name!r}: needs candidate_detection earlier in the chain")
+
+    def process(self, frame: Frame, ctx: ChainContext) -> None:
+        cands = refine_peak(frame.outputs["pc_product"], frame.outputs["candidates"], self.params.method)
+        frame.outputs["candidates"] = cands
+        frame.outputs["candidates_mm"] = pixels_to_plane_mm(ctx.header, cands.rows, cands.cols)
+
+
+@register_stage("tracker")
+class TrackerStage(Stage):
+    """Kalman tracking of ``n_devices`` devices in scanner coordinates with Hungarian assignment.
+
+    Initialized from the PC products of the first ``init_frames`` frames of a plane summed (the paper:
+    the first fully sampled frame), taking the ``n_devices`` strongest local maxima.
+    """
+
+    @dataclass(frozen=True)
+    class Params:
+        model: str = param("white_noise_acceleration", "'white_noise_acceleration' or 'paper' noise settings")
+        accel_std_mm_s2: float = param(400.0, "white-noise acceleration std (mm/s^2)")
+        meas_std_mm: float = param(0.25, "measurement std per in-plane axis (mm)")
+        init_pos_std_mm: float = param(2.0, "initial / re-acquisition position std (mm)")
+        init_vel_std_mm_s: float = param(30.0, "initial / re-acquisition velocity std (mm/s)")
+        init_frames: int = param(0, "frames summed for initialization; 0: one fully sampled frame (acceleration)")
+        init_search_mm: float = param(20.0, "init positions snap to the last init frame's candidates within (mm)")
+        gate_sigma: float = param(4.0, "Mahalanobis gate of an assignment")
+        gate_min_mm: float = param(2.0, "candidates this close to the prediction always pass the gate (mm)")
+        max_coast_frames: int = param(2, "frames without a measurement before a device is lost")
+        reacquire_min_score: float = param(0.25, "re-acquisition needs this fraction of the reference PC score")
+        min_separation_mm: float = param(4.0, "a re-acquired device starts at least this far from the others (mm)")
+        motion_coupling: bool = param(True, "model the PC peak's velocity-dependent offset within a frame")
+
+        def __post_init__(self) -> None:
+            check(self.model in ("white_noise_acceleration", "paper"), "model",
+                  f"must be 'white_noise_acceleration' or 'paper', got {self.model!r}")
+            for key in ("accel_std_mm_s2", "meas_std_mm", "init_pos_std_mm", "init_vel_std_mm_s", "gate_sigma"):
+                check(getattr(self, key) > 0, key, f"must be positive, got {getattr(self, key)}")
+            check(self.init_frames >= 0, "init_frames", f"must be >= 0, got {self.init_frames}")
+            check(self.init_search_mm >= 0, "init_search_mm", f"must be >= 0, got {self.init_search_mm}")
+            check(self.max_coast_frames >= 0, "max_coast_frames", f"must be >= 0, got {self.max_coast_frames}")
+            check(self.gate_min_mm >= 0, "gate_min_mm", f"must be >= 0, got {self.gate_min_mm}")
+            check(self.reacquire_min_score >= 0, "reacquire_min_score", "must be >= 0")
+            check(self.min_separation_mm >= 0, "min_separation_mm", "must be >= 0")
+
+    def configure(self, ctx: ChainContext) -> None:
+        if "candidate_detection" not in ctx.configured:
+            raise ValueError(f"stage {self.name!r}: needs candidate_detection earlier in the chain")
+        p = self.params
+        header = ctx.header
+        model = MotionModel(
+            kind=p.model, accel_std_mm_s2=p.accel_std_mm_s2, meas_std_mm=p.meas_std_mm,
+            init_pos_std_mm=p.init_pos_std_mm, init_vel_std_mm_s=p.init_vel_std_mm_s,
+            pixel_mm=float(np.mean(header.pixel_mm)),
+        )
+        settings = TrackerSettings(
+            n_devices=ctx.n_devices, gate_sigma=p.gate_sigma, gate_min_mm=p.gate_min_mm,
+            max_coast_frames=p.max_coast_frames, reacquire_min_score=p.reacquire_min_score,
+            min_separation_mm=p.min_separation_mm,
+        )
+        self.tracker = Tracker(settings, model)
+        self._init_frames = p.init_frames or header.acceleration
+        self._init_sum: dict[int, np.ndarray] = {}
+        self._init_count: dict[int, int] = {}
+        self._neighbourhood = ctx.stage_params["candidate_detection"].neighbourhood_px
+        # Profiles of a frame are one TR apart, centred on the frame's mid-time.
+        p_frame = header.profiles_per_frame
+        tau_s = (np.arange(p_frame) - (p_frame - 1) / 2) * header.tr_ms / 1000
+        angles = np.asarray(header.angles_rad)
+        self._coupling = [
+            motion_coupling(angles[s * p_frame:(s + 1) * p_frame], tau_s) if p.motion_coupling else None
+            for s in range(header.acceleration)
+        ]
+
+    def process(self, frame: Frame, ctx: ChainContext) -> None:
+        header = ctx.header
+        geometry = header.planes[frame.plane]
+        events = frame.outputs.setdefault("events", [])
+        if not self.tracker.initialized:
+            self._accumulate(frame, ctx, events)
+            if not self.tracker.initialized:
+                frame.outputs["poses"] = ()
+                return
+        else:
+            cands: Candidates = frame.outputs["candidates"]
+            steps = self.tracker.step(frame.time_s, geometry, frame.outputs["candidates_mm"], cands.values,
+                                      self._coupling[frame.segment])
+            for e in steps:
+                level = Level.WARNING if e.code == "track_lost" else Level.INFO
+                events.append(event(level, e.code, e.message, device=e.track_id, frame=frame.frame,
+                                    plane=frame.plane))
+        frame.outputs["poses"] = tuple(
+            DevicePose(
+                id=t.id,
+                position_mm=tuple(float(x) for x in t.position_mm),
+                plane_mm=tuple(float(x) for x in geometry.to_plane_mm(t.position_mm)),
+                velocity_mm_s=tuple(float(x) for x in t.velocity_mm_s),
+                score=float(t.score),
+                state=t.state,
+            )
+            for t in self.tracker.tracks
+        )
+
+    def _accumulate(self, frame: Frame, ctx: ChainContext, events: list) -> None:
+        pl = frame.plane
+        product = frame.outputs["pc_product"]
+        if pl not in self._init_sum:
+            self._init_sum[pl] = np.zeros_like(product, dtype=np.float64)
+            self._init_count[pl] = 0
+        self._init_sum[pl] += product
+        self._init_count[pl] += 1
+        if self._init_count[pl] < self._init_frames:
+            return
+        summed = self._init_sum[pl]
+        n = ctx.n_devices
+        cands = refine_peak(summed, find_candidates(summed, n_max=n, neighbourhood_px=self._neighbourhood,
+                                                    threshold_std=0.0))
+        if len(cands) < n:
+            # Not enough peaks yet: keep accumulating over the next frames.
+            events.append(event(Level.WARNING, "init_incomplete", f"found {len(cands)} of {n} devices",
+                                frame=frame.frame, plane=pl))
+            return
+        geometry = ctx.header.planes[pl]
+        plane_mm = pixels_to_plane_mm(ctx.header, cands.rows, cands.cols)
+        scores = cands.values / self._init_count[pl]
+        # The sum says which devices there are; moving devices are where this frame's candidates put them.
+        latest_mm, latest = frame.outputs["candidates_mm"], frame.outputs["candidates"]
+        if len(latest):
+            cost = assignment_cost(plane_mm / self.tracker.model.pixel_mm,
+                                   latest_mm / self.tracker.model.pixel_mm, latest.values)
+            near = np.linalg.norm(plane_mm[:, None] - latest_mm[None], axis=-1) <= self.params.init_search_mm
+            for i, j in assign(cost, near).items():
+                plane_mm[i] = latest_mm[j]
+                scores[i] = latest.values[j]
+        self.tracker.initialize(geometry.to_scanner_mm(plane_mm), scores, frame.time_s)
+        message = f"{n} devices from {self._init_count[pl]} frames of plane {pl}"
+        events.append(event(Level.INFO, "tracking_initialized", message, frame=frame.frame, plane=pl))

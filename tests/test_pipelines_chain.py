@@ -1,0 +1,124 @@
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pipelines_helpers import BlobTemplate, synthetic_frames
+
+from smarttrack.pipelines.chain import ChainConfigError, ConfigureError, Pipeline, load_chain, parse_chain
+from smarttrack.pipelines.evaluation import evaluate_tracks
+from smarttrack.protocol.messages import DeviceState
+from smarttrack.simulation.sequence import small_header
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def _chain_dict(n_devices=2):
+    data = tomllib.loads((CONFIGS / "spheres.toml").read_text())
+    data["n_devices"] = n_devices
+    del data["template"]  # the tests give their own template
+    return data
+
+
+@pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.toml")), ids=lambda p: p.name)
+def test_load_chain_reads_every_shipped_config(path):
+    chain = load_chain(path)
+    assert chain.stages and chain.template is not None
+    assert [n for n, _ in chain.stages][:2] == ["readout_reversal", "readout_oversampling"]
+
+
+def _write(tmp_path, text):
+    p = tmp_path / "chain.toml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize(
+    "body, where, reason",
+    [
+        ('[[stage]]\nname = "fourier_magic"\n', "stage[0] 'fourier_magic'.name", "unknown stage"),
+        ('[[stage]]\nname = "candidate_detection"\nn_maxx = 3\n', "candidate_detection'.n_maxx", "unknown parameter"),
+        ('[[stage]]\nname = "candidate_detection"\nn_max = "ten"\n', "'.n_max", "expected an integer"),
+        ('[[stage]]\nname = "candidate_detection"\nneighbourhood_px = 6\n', ".neighbourhood_px", "odd"),
+        ('[[stage]]\nname = "phase_correlation"\neps = 2.0\n', "phase_correlation'.eps", "must be in"),
+        ('[[stage]]\nname = "echo_product"\nechoes = [1, 1]\n', "echo_product'.echoes", "repeats"),
+        ('[[stage]]\nname = "tracker"\nmodel = "psychic"\n', "tracker'.model", "white_noise_acceleration"),
+        ('n_devices = 0\n[[stage]]\nname = "tracker"\n', "n_devices", "must be in"),
+        ('speed = 3\n[[stage]]\nname = "tracker"\n', "speed", "unknown key"),
+        ('[template]\ncache_dir = "x"\n[[stage]]\nname = "tracker"\n', "template.device", "missing"),
+        ("[[stage]\n", "<toml>", ""),
+        ("", "stage", "no [[stage]]"),
+    ],
+)
+def test_load_chain_errors_name_file_stage_and_key(tmp_path, body, where, reason):
+    path = _write(tmp_path, body)
+    with pytest.raises(ChainConfigError) as info:
+        load_chain(path)
+    msg = str(info.value)
+    assert msg.startswith(str(path)) and where in msg and reason in msg
+
+
+def test_configure_rejects_chains_in_the_wrong_order():
+    data = _chain_dict()
+    data["stage"] = [s for s in data["stage"] if s["name"] != "density_compensation"]
+    pipe = Pipeline(parse_chain(data, "x.toml"), templates={0: BlobTemplate(small_header())})
+    with pytest.raises(ConfigureError, match="needs density_compensation"):
+        pipe.configure(small_header())
+
+
+def test_configure_rejects_a_template_of_another_header():
+    header = small_header()
+    other = small_header(n_profiles=128)
+    pipe = Pipeline(parse_chain(_chain_dict(), "x.toml"), templates={0: BlobTemplate(other)})
+    with pytest.raises(ConfigureError, match="template of plane 0"):
+        pipe.configure(header)
+    with pytest.raises(RuntimeError, match="before configure"):
+        pipe.process(next(synthetic_frames(header, BlobTemplate(header), lambda t: [(0.0, 0.0)], 1))[0])
+
+
+def _run(header, template, positions_px, n_frames, n_devices, drop=None):
+    pipe = Pipeline(parse_chain(_chain_dict(n_devices), "x.toml"), templates={0: template})
+    pipe.configure(header)
+    truth, est, states, times, results = [], [], [], [], []
+    for frame, truth_px in synthetic_frames(header, template, positions_px, n_frames):
+        if drop is not None and frame.frame == drop:
+            frame.kspace[:, :, :3] = 0
+            frame.received[:, :3] = False
+        res = pipe.process(frame)
+        results.append(res)
+        if res.poses:
+            truth.append(truth_px * np.array(header.pixel_mm))
+            est.append([p.plane_mm for p in res.poses])
+            states.append([p.state for p in res.poses])
+            times.append(res.time_s)
+    return evaluate_tracks(truth, est, states, times), results
+
+
+def test_pipeline_tracks_stationary_synthetic_devices_sub_pixel():
+    header = small_header()
+    template = BlobTemplate(header)
+    positions = np.array([[-10.3, 5.6], [12.2, -8.7]])
+    ev, results = _run(header, template, lambda t: positions, 16, 2)
+    assert ev.n_frames == 16 - header.acceleration + 1  # poses from the initializing frame on
+    assert ev.mean_mm < 0.15 and ev.identity_swaps == 0  # mm: well inside the 1.2 mm pixel
+    last = results[-1]
+    assert [p.state for p in last.poses] == [DeviceState.TRACKING] * 2
+    assert {img.kind for img in last.images} == {"anatomical"}
+    assert last.images[0].data.shape == (64, 64) and last.images[0].data.dtype == np.float32
+    assert set(last.stage_ms) == {n for n, _ in parse_chain(_chain_dict(), "x").stages}
+
+
+def test_pipeline_follows_linear_motion_and_reports_missing_lines():
+    header = small_header()
+    template = BlobTemplate(header)
+    speed_px_s = 30.0 / header.pixel_mm[0]  # 30 mm/s
+
+    def positions(t):
+        # Parallel paths that stay in the 64-pixel FOV for the 2 s.
+        return np.array([[-25.0 + speed_px_s * t, 6.0], [-5.0 + 0.5 * speed_px_s * t, -12.0]])
+
+    ev, results = _run(header, template, positions, 20, 2, drop=12)
+    assert ev.mean_mm < 0.3 and ev.identity_swaps == 0 and ev.frames_lost == 0
+    missing = [e for r in results for e in r.events if e.code == "missing_lines"]
+    assert len(missing) == 1 and missing[0].context["frame"] == 12
+    assert not [e for r in results for e in r.events if e.code == "stage_failed"]
