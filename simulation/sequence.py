@@ -1,0 +1,162 @@
+"""The paper's SMART-tracking sequence as a SequenceHeader, and its timing.
+
+Zijlstra, Viergever, Seevinck, Physica Medica 2019, Methods "Acquisition": radial 2D gradient echo, four
+echoes (TE 1.73/3.18/4.62/6.07 ms, TR 8.46 ms), 1.2 x 1.2 x 15 mm, FOV 230 x 230 mm, 192 profiles,
+bit-reversed with acceleration 16, 1.5 T, 2-channel coil, white-marker dephasing (one cycle over the slice)
+between echo 1 and 2. Bipolar readouts: odd echoes (0-based) run backwards in time.
+
+Dwell time: the readout window (``n_samples * sample_time_us``) must fit between echo centres
+``TE[e+1] - TE[e] = 1.44-1.45 ms`` together with the bipolar gradient reversal. 384 samples at 3.0 us take
+1.152 ms, leaving about 0.29 ms for the ramp down and up; the receive bandwidth 1/3.0 us = 333 kHz over the
+2x oversampled 460 mm FOV needs 17 mT/m, reached in 0.17 ms at 100 T/m/s, so it fits. The first readout then
+starts 1.154 ms after the excitation, enough for the rest of the RF pulse and the prephasers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from smarttrack.protocol.messages import CORONAL, PlaneGeometry, SequenceHeader
+from smarttrack.protocol.trajectory import radial_angles
+
+__all__ = [
+    "GAMMA_BAR_HZ_PER_T",
+    "paper_header",
+    "small_header",
+    "check_timing",
+    "is_reversed",
+    "sample_times_s",
+    "white_marker_kz_rad_per_mm",
+    "frame_profiles",
+]
+
+# 1H gyromagnetic ratio over 2 pi, CODATA 2018 (proton, unshielded): 42.577 478 518 MHz/T.
+GAMMA_BAR_HZ_PER_T = 42.577478518e6
+
+PAPER_TE_MS = (1.73, 3.18, 4.62, 6.07)
+PAPER_TR_MS = 8.46
+
+
+def paper_header(
+    measurement_uid: str = "sim-0001",
+    *,
+    planes: tuple[PlaneGeometry, ...] = (CORONAL,),
+    acceleration: int = 16,
+    n_coils: int = 2,
+    **overrides,
+) -> SequenceHeader:
+    """The paper's protocol as a SequenceHeader; any header field can be overridden by keyword.
+
+    ``angles_rad`` are recomputed from the final ``n_profiles`` and ``acceleration`` with
+    :func:`smarttrack.protocol.trajectory.radial_angles` unless given explicitly.
+
+    Raises
+    ------
+    ValueError
+        An unknown field name, a profile count that is not a multiple of the acceleration, or a timing
+        in which the readouts overlap (see :func:`check_timing`).
+    """
+    names = {f.name for f in dataclasses.fields(SequenceHeader)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise ValueError(f"paper_header: unknown SequenceHeader fields {unknown}")
+    fields = dict(
+        measurement_uid=measurement_uid,
+        matrix=(192, 192),
+        fov_mm=(230.0, 230.0),
+        slice_thickness_mm=15.0,
+        field_strength_t=1.5,
+        te_ms=PAPER_TE_MS,
+        tr_ms=PAPER_TR_MS,
+        n_samples=384,
+        oversampling=2,
+        sample_time_us=3.0,
+        n_profiles=192,
+        acceleration=acceleration,
+        n_coils=n_coils,
+        white_marker_first_echo=1,
+        white_marker_cycles=1.0,
+        planes=tuple(planes),
+        flip_angle_deg=10.0,
+    )
+    fields.update(overrides)
+    if "angles_rad" not in overrides:
+        fields["angles_rad"] = tuple(float(a) for a in radial_angles(fields["n_profiles"], fields["acceleration"]))
+    header = SequenceHeader(**fields)
+    if len(header.angles_rad) != header.n_profiles:
+        raise ValueError(f"angles_rad has {len(header.angles_rad)} entries for {header.n_profiles} profiles")
+    check_timing(header)
+    return header
+
+
+def small_header(measurement_uid: str = "sim-small", **overrides) -> SequenceHeader:
+    """A small variant for fast tests: 64 x 64 at the paper's 1.2 mm pixel, 64 profiles, acceleration 8.
+
+    The 128-sample readout keeps the paper's 1.152 ms window (dwell 9 us), so off-resonance shifts in
+    pixels are those of the paper's protocol.
+    """
+    fields = dict(
+        matrix=(64, 64),
+        fov_mm=(76.8, 76.8),
+        n_samples=128,
+        sample_time_us=9.0,
+        n_profiles=64,
+        acceleration=8,
+    )
+    fields.update(overrides)
+    return paper_header(measurement_uid, **fields)
+
+
+def is_reversed(echo: int) -> bool:
+    """Bipolar readouts: odd echoes (0-based) are acquired backwards (ACQ_IS_REVERSE)."""
+    return echo % 2 == 1
+
+
+def sample_times_s(header: SequenceHeader) -> np.ndarray:
+    """Time after the excitation at which each forward-order sample of each echo is acquired.
+
+    Returns ``(n_echoes, n_samples)`` float64 seconds: ``TE[e] + (s - c) * dwell`` on forward echoes and
+    ``TE[e] - (s - c) * dwell`` on reversed ones, ``c`` = the k = 0 sample, so k = 0 is sampled at TE.
+    """
+    s = np.arange(header.n_samples, dtype=np.float64) - header.readout_center
+    dwell_s = header.sample_time_us * 1e-6
+    sign = np.array([-1.0 if is_reversed(e) else 1.0 for e in range(header.n_echoes)])
+    return np.asarray(header.te_ms, dtype=np.float64)[:, None] * 1e-3 + sign[:, None] * s[None, :] * dwell_s
+
+
+def check_timing(header: SequenceHeader) -> None:
+    """Raise ValueError when echoes overlap, start before the excitation or run past TR."""
+    t = sample_times_s(header)
+    lo, hi = t.min(axis=1), t.max(axis=1)
+    if lo[0] <= 0:
+        raise ValueError(
+            f"echo 0 readout would start {lo[0] * 1e3:.3f} ms after the excitation: TE {header.te_ms[0]} ms "
+            f"is shorter than the half readout ({header.readout_center * header.sample_time_us / 1e3:.3f} ms)"
+        )
+    for e in range(header.n_echoes - 1):
+        if hi[e] >= lo[e + 1]:
+            raise ValueError(
+                f"readouts of echo {e} and {e + 1} overlap: {header.n_samples} samples x "
+                f"{header.sample_time_us} us do not fit between TE {header.te_ms[e]} and {header.te_ms[e + 1]} ms"
+            )
+    if hi[-1] >= header.tr_ms * 1e-3:
+        raise ValueError(f"last readout ends at {hi[-1] * 1e3:.3f} ms, after TR {header.tr_ms} ms")
+
+
+def white_marker_kz_rad_per_mm(header: SequenceHeader) -> np.ndarray:
+    """Slice-direction dephasing moment of each echo: ``(n_echoes,)`` float64 rad/mm.
+
+    ``2 pi * white_marker_cycles / slice_thickness_mm`` from ``white_marker_first_echo`` on, 0 before: the
+    dephasing gradient sits between echo 1 and 2 and is not rephased.
+    """
+    kz = 2 * np.pi * header.white_marker_cycles / header.slice_thickness_mm
+    return np.array([kz if e >= header.white_marker_first_echo else 0.0 for e in range(header.n_echoes)])
+
+
+def frame_profiles(header: SequenceHeader, repetition: int) -> np.ndarray:
+    """Profile numbers (``kspace_encode_step_1``) of undersampled frame ``repetition`` of one plane."""
+    per = header.profiles_per_frame
+    start = (repetition % header.acceleration) * per
+    return np.arange(start, start + per)
