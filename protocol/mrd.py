@@ -7,8 +7,10 @@ The mapping (protocol/README.md, "MRD files", is the table):
   samples incl. oversampling, y = n_profiles; ``reconSpace`` matrix (nx, ny) and ``fieldOfView_mm`` (read, phase,
   z = slice thickness); ``encodedSpace/fieldOfView_mm/x`` = read FOV x oversampling; ``trajectory`` radial;
   ``encodingLimits`` (kspace_encoding_step_1, contrast, slice, repetition); ``sequenceParameters`` TR, TE (one per
-  echo), flipAngle_deg; ``trajectoryDescription`` with identifier ``smart_radial`` and our user parameters
-  (:data:`LONG_PARAMETERS`, :data:`DOUBLE_PARAMETERS`, ``angle_<p>``, ``b0_dir_<c>``, ``plane<i>_<vector>_<c>``).
+  echo), flipAngle_deg; ``trajectoryDescription`` with identifier ``smart_radial`` and our user parameters:
+  Long ``acceleration``, ``oversampling``, ``white_marker_first_echo``, ``center_sample``; Double
+  ``white_marker_cycles``, ``acquisition_tick_us``, ``sample_time_us``, ``angle_<p>``, ``b0_dir_<c>``,
+  ``plane<i>_<vector>_<c>``.
 - Acquisitions: one per ReadoutLine, header fields by their MRD names; ``traj`` (trajectory_dimensions = 2)
   when the line has one; ``sent_ns`` in ``user_int[0]`` (low 32 bits) and ``user_int[1]`` (high 32 bits).
 
@@ -56,8 +58,6 @@ logger = logging.getLogger(__name__)
 TRAJECTORY_ID = "smart_radial"
 DATASET = "dataset"  # the HDF5 group ismrmrd tools read by default
 TRUTH_GROUP, TRUTH_NAME = "smarttrack", "truth_json"  # outside the MRD group, so MRD readers never see it
-LONG_PARAMETERS = ("acceleration", "oversampling", "white_marker_first_echo", "center_sample")
-DOUBLE_PARAMETERS = ("white_marker_cycles", "acquisition_tick_us", "sample_time_us")
 PLANE_VECTORS = (("position", "position_mm"), ("read_dir", "read_dir"), ("phase_dir", "phase_dir"),
                  ("slice_dir", "slice_dir"))
 SENT_NS_USER_INT = (0, 1)  # user_int indices of sent_ns' low and high 32-bit halves
@@ -79,12 +79,20 @@ _XML_PATHS = {  # codec field -> where it comes from in MRD, for error messages
     "field_strength_t": "acquisitionSystemInformation.systemFieldStrength_T",
     "te_ms": "sequenceParameters.TE",
     "tr_ms": "sequenceParameters.TR",
+    "flip_angle_deg": "sequenceParameters.flipAngle_deg",
     "n_samples": "encoding.encodedSpace.matrixSize.x",
     "n_profiles": "encoding.encodedSpace.matrixSize.y",
     "n_coils": "acquisitionSystemInformation.receiverChannels",
-    "flip_angle_deg": "sequenceParameters.flipAngle_deg",
+    "oversampling": "trajectoryDescription.oversampling",
+    "acceleration": "trajectoryDescription.acceleration",
+    "white_marker_first_echo": "trajectoryDescription.white_marker_first_echo",
+    "white_marker_cycles": "trajectoryDescription.white_marker_cycles",
+    "center_sample": "trajectoryDescription.center_sample",
+    "sample_time_us": "trajectoryDescription.sample_time_us",
     "tick_us": "trajectoryDescription.acquisition_tick_us",
-    "b0_dir": "trajectoryDescription.b0_dir_*",
+    "angles_rad": "trajectoryDescription.angle_<p>",
+    "b0_dir": "trajectoryDescription.b0_dir_<c>",
+    "planes": "trajectoryDescription.plane<i>_<vector>_<c>",
 }
 
 
@@ -177,7 +185,6 @@ class _FromAcquisitions:
     center_sample: int | None = None
     planes: dict[int, PlaneGeometry] = field(default_factory=dict)
     angles: dict[int, float] = field(default_factory=dict)  # profile -> angle (rad) from traj
-    has_traj: bool = False
 
 
 def _user_parameters(enc: Any) -> tuple[str | None, dict[str, int], dict[str, float]]:
@@ -205,6 +212,54 @@ def _parse_xml(xml: str | bytes) -> Any:
         raise ProtocolError("xml", f"not a valid ISMRMRD header: {type(exc).__name__}: {exc}") from None
 
 
+def _oversampling(enc: Any, longs: dict[str, int]) -> int:
+    if "oversampling" in longs:
+        return longs["oversampling"]
+    # MRD convention: the encoded FOV along read is the recon FOV times the readout oversampling
+    encoded, recon = enc.encodedSpace.fieldOfView_mm.x, enc.reconSpace.fieldOfView_mm.x
+    ratio = encoded / recon if recon else math.nan
+    if not (math.isfinite(ratio) and ratio >= 1 and abs(ratio - round(ratio)) < 1e-3):
+        raise ProtocolError("encoding.encodedSpace.fieldOfView_mm.x",
+                            f"{encoded} mm is not an integer multiple of the recon FOV {recon} mm, so the "
+                            f"readout oversampling is unknown")
+    return round(ratio)
+
+
+def _angles(n_profiles: int, doubles: dict[str, float], found: _FromAcquisitions) -> list[float]:
+    if all(f"angle_{p}" in doubles for p in range(n_profiles)):
+        return [doubles[f"angle_{p}"] for p in range(n_profiles)]
+    if not found.angles:
+        raise ProtocolError("angles_rad", f"the XML has no trajectoryDescription angle_0..angle_{n_profiles - 1} "
+                                          f"and the acquisitions carry no traj to derive them from")
+    missing = [p for p in range(n_profiles) if p not in found.angles]
+    if missing:
+        raise ProtocolError("angles_rad", f"no angle_<p> in the XML and no traj for profiles {missing[:8]}"
+                                          f"{'...' if len(missing) > 8 else ''} ({len(missing)} of {n_profiles})")
+    return [found.angles[p] for p in range(n_profiles)]
+
+
+def _planes(doubles: dict[str, float], found: _FromAcquisitions, source: str) -> list[dict[str, list[float]]]:
+    planes = []
+    while f"plane{len(planes)}_position_x" in doubles:
+        i = len(planes)
+        try:
+            planes.append({attr: [doubles[f"plane{i}_{name}_{c}"] for c in "xyz"] for name, attr in PLANE_VECTORS})
+        except KeyError as exc:
+            raise ProtocolError(f"trajectoryDescription.{exc.args[0]}", "missing; a plane needs all of position, "
+                                "read_dir, phase_dir and slice_dir") from None
+    if planes:
+        return planes
+    if not found.planes:
+        raise ProtocolError("planes", "the XML has no plane<i>_* parameters and there are no acquisitions to "
+                                      "take the geometry from")
+    if sorted(found.planes) != list(range(len(found.planes))):
+        raise ProtocolError("planes", f"acquisitions cover slices {sorted(found.planes)}, expected "
+                                      f"0..{len(found.planes) - 1}")
+    logger.info("%s: plane geometry taken from the first acquisition of each slice", source)
+    return [{"position_mm": list(g.position_mm), "read_dir": list(g.read_dir), "phase_dir": list(g.phase_dir),
+             "slice_dir": list(g.slice_dir)} for _, g in sorted(found.planes.items())]
+
+
 def _header_from_document(doc: Any, found: _FromAcquisitions | None, source: str) -> SequenceHeader:
     enc = _required(doc.encoding, "encoding")[0]
     if len(doc.encoding) > 1:
@@ -212,76 +267,33 @@ def _header_from_document(doc: Any, found: _FromAcquisitions | None, source: str
     if enc.trajectory != mrdxml.trajectoryType.RADIAL:
         raise ProtocolError("encoding.trajectory", f"{enc.trajectory.value!r}: smarttrack needs 'radial'")
     ident, longs, doubles = _user_parameters(enc)
-    ours = ident == TRAJECTORY_ID
     found = found or _FromAcquisitions()
-
-    def fallback(name: str, kind: str, value: Any, default: Any = None) -> Any:
-        if value is not None:
-            logger.info("%s: %s not in the XML, taken from the %s: %r", source, name, kind, value)
-            return value
-        if default is None:
-            raise ProtocolError(f"trajectoryDescription.{name}", f"not in the MRD XML header (userParameter "
-                                f"of trajectoryDescription '{TRAJECTORY_ID}') and not derivable from the "
-                                f"acquisitions")
-        logger.warning("%s: %s not in the XML, using the default %r", source, name, default)
-        return default
-
     system = doc.acquisitionSystemInformation
     seq = _required(doc.sequenceParameters, "sequenceParameters")
-    recon, encoded = enc.reconSpace, enc.encodedSpace
+    recon, n_profiles = enc.reconSpace, enc.encodedSpace.matrixSize.y
+
+    def default(name: str, table: dict[str, Any], value: Any) -> Any:
+        """A user parameter the XML may lack: a documented default, said out loud."""
+        if name in table:
+            return table[name]
+        logger.warning("%s: trajectoryDescription has no %s, using the default %r", source, name, value)
+        return value
+
+    def from_acquisitions(xml_value: Any, found_value: Any, path: str) -> Any:
+        if xml_value is not None:
+            return xml_value
+        if found_value is None:
+            raise ProtocolError(path, "not in the MRD XML header, and no acquisition to take it from")
+        logger.info("%s: %s not in the XML, taken from the first acquisition: %r", source, path, found_value)
+        return found_value
+
     info = doc.measurementInformation
     uid = info.measurementID if info is not None and info.measurementID else None
     if uid is None:
         uid = os.path.splitext(os.path.basename(source))[0] or "mrd"
         logger.warning("%s: no measurementInformation.measurementID, using %r", source, uid)
-    n_samples = encoded.matrixSize.x
-    n_profiles = encoded.matrixSize.y
-
-    if "oversampling" in longs:
-        oversampling = longs["oversampling"]
-    else:  # MRD convention: the encoded FOV along read is the recon FOV times the readout oversampling
-        ratio = encoded.fieldOfView_mm.x / recon.fieldOfView_mm.x if recon.fieldOfView_mm.x else math.nan
-        if not (math.isfinite(ratio) and ratio >= 1 and abs(ratio - round(ratio)) < 1e-3):
-            raise ProtocolError("encoding.encodedSpace.fieldOfView_mm.x",
-                                f"{encoded.fieldOfView_mm.x} mm is not an integer multiple of the recon FOV "
-                                f"{recon.fieldOfView_mm.x} mm, so the readout oversampling is unknown")
-        oversampling = round(ratio)
-
-    if all(f"angle_{p}" in doubles for p in range(n_profiles)):
-        angles = [doubles[f"angle_{p}"] for p in range(n_profiles)]
-    elif found.angles:
-        missing = [p for p in range(n_profiles) if p not in found.angles]
-        if missing:
-            raise ProtocolError("angles_rad", f"no angle_<p> in the XML and no traj for profiles "
-                                              f"{missing[:8]}{'...' if len(missing) > 8 else ''} "
-                                              f"({len(missing)} of {n_profiles})")
-        angles = [found.angles[p] for p in range(n_profiles)]
-    else:
-        why = "the acquisitions carry no traj" if found.has_traj is False else "no usable traj"
-        raise ProtocolError("angles_rad", f"the XML has no trajectoryDescription angle_0..angle_"
-                                          f"{n_profiles - 1} and {why} to derive them from")
-
-    planes = []
-    i = 0
-    while f"plane{i}_position_x" in doubles:
-        try:
-            planes.append({attr: [doubles[f"plane{i}_{name}_{c}"] for c in "xyz"] for name, attr in PLANE_VECTORS})
-        except KeyError as exc:
-            raise ProtocolError(f"trajectoryDescription.{exc.args[0]}", "missing; plane geometry needs all "
-                                "of position, read_dir, phase_dir, slice_dir") from None
-        i += 1
-    if not planes:
-        if not found.planes:
-            raise ProtocolError("planes", "the XML has no plane<i>_* parameters and there are no "
-                                          "acquisitions to take the geometry from")
-        n_planes = max(found.planes) + 1
-        if sorted(found.planes) != list(range(n_planes)):
-            raise ProtocolError("planes", f"acquisitions cover slices {sorted(found.planes)}, "
-                                          f"expected 0..{n_planes - 1}")
-        planes = [{"position_mm": list(g.position_mm), "read_dir": list(g.read_dir), "phase_dir": list(g.phase_dir),
-                   "slice_dir": list(g.slice_dir)} for _, g in sorted(found.planes.items())]
-        logger.info("%s: plane geometry taken from the first acquisition of each slice", source)
-
+    if ident != TRAJECTORY_ID:
+        logger.info("%s: trajectoryDescription is not %r; read as a file from another tool", source, TRAJECTORY_ID)
     d = {
         "v": 1, "type": "header",
         "measurement_uid": uid,
@@ -292,33 +304,27 @@ def _header_from_document(doc: Any, found: _FromAcquisitions | None, source: str
                                       "acquisitionSystemInformation.systemFieldStrength_T"),
         "te_ms": _required(seq.TE, "sequenceParameters.TE"),
         "tr_ms": _required(seq.TR, "sequenceParameters.TR")[0],
-        "n_samples": n_samples,
-        "oversampling": oversampling,
-        "sample_time_us": doubles.get("sample_time_us") or fallback("sample_time_us", "acquisitions",
-                                                                    found.sample_time_us),
+        "n_samples": enc.encodedSpace.matrixSize.x,
+        "oversampling": _oversampling(enc, longs),
+        "sample_time_us": from_acquisitions(doubles.get("sample_time_us"), found.sample_time_us,
+                                            "trajectoryDescription.sample_time_us"),
         "n_profiles": n_profiles,
-        "acceleration": longs["acceleration"] if "acceleration" in longs else fallback(
-            "acceleration", "acquisitions", None, default=1),
-        "n_coils": (system.receiverChannels if system and system.receiverChannels
-                    else fallback("receiverChannels", "acquisitions", found.n_coils)),
-        "angles_rad": angles,
-        "white_marker_first_echo": longs["white_marker_first_echo"] if "white_marker_first_echo" in longs
-        else fallback("white_marker_first_echo", "acquisitions", None, default=min(1, len(seq.TE))),
-        "white_marker_cycles": doubles["white_marker_cycles"] if "white_marker_cycles" in doubles
-        else fallback("white_marker_cycles", "acquisitions", None, default=1.0),
+        "acceleration": default("acceleration", longs, 1),  # unknown: every repetition is a full frame
+        "n_coils": from_acquisitions(system.receiverChannels or None if system else None, found.n_coils,
+                                     "acquisitionSystemInformation.receiverChannels"),
+        "angles_rad": _angles(n_profiles, doubles, found),
+        "white_marker_first_echo": default("white_marker_first_echo", longs, SequenceHeader.white_marker_first_echo),
+        "white_marker_cycles": default("white_marker_cycles", doubles, SequenceHeader.white_marker_cycles),
         "trajectory": enc.trajectory.value,
-        "center_sample": longs["center_sample"] if "center_sample" in longs
-        else fallback("center_sample", "acquisitions", found.center_sample, default=-1),
-        "b0_dir": [doubles[f"b0_dir_{c}"] for c in "xyz"] if all(f"b0_dir_{c}" in doubles for c in "xyz")
-        else [0.0, 0.0, 1.0],  # MRD's patient coordinates put B0 along z
-        "planes": planes,
-        "flip_angle_deg": seq.flipAngle_deg[0] if seq.flipAngle_deg else fallback(
-            "flipAngle_deg", "acquisitions", None, default=10.0),
-        "tick_us": doubles["acquisition_tick_us"] if "acquisition_tick_us" in doubles else fallback(
-            "acquisition_tick_us", "acquisitions", None, default=SequenceHeader.tick_us),
+        "center_sample": from_acquisitions(longs.get("center_sample"), found.center_sample,
+                                           "trajectoryDescription.center_sample"),
+        # MRD's patient coordinates put B0 along z
+        "b0_dir": [default(f"b0_dir_{c}", doubles, float(c == "z")) for c in "xyz"],
+        "planes": _planes(doubles, found, source),
+        "flip_angle_deg": seq.flipAngle_deg[0] if seq.flipAngle_deg else default(
+            "flipAngle_deg", {}, SequenceHeader.flip_angle_deg),
+        "tick_us": default("acquisition_tick_us", doubles, SequenceHeader.tick_us),
     }
-    if not ours:
-        logger.info("%s: trajectoryDescription is not %r; read as a file from another tool", source, TRAJECTORY_ID)
     try:
         return header_from_dict(d)
     except ProtocolError as exc:
@@ -516,10 +522,8 @@ def _scan_acquisitions(acqs: Acquisitions, doc: Any) -> _FromAcquisitions:
                 found.planes[s] = PlaneGeometry(_vec(acq.position), _vec(acq.read_dir), _vec(acq.phase_dir),
                                                 _vec(acq.slice_dir))
             p = acq.idx.kspace_encode_step_1
-            if need_angles and acq.trajectory_dimensions >= 2:
-                found.has_traj = True
-                if p not in found.angles and p < n_profiles:
-                    found.angles[p] = _angle_from_traj(acq, where)
+            if need_angles and acq.trajectory_dimensions >= 2 and p not in found.angles and p < n_profiles:
+                found.angles[p] = _angle_from_traj(acq, where)
         angles_done = not need_angles or len(found.angles) == n_profiles
         planes_done = not need_planes or len(found.planes) >= n_slices
         if angles_done and planes_done:
