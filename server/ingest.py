@@ -107,6 +107,7 @@ class Ingest:
     def accept(self, key: str, payload: bytes, topic: str, received_ns: int) -> bool:
         """Decode, validate and queue one sample; False (counted, Event raised) if it was rejected."""
         self.counters.add(f"{topic}_received")
+        self.counters.add(f"{self._scanner_of(key)}.{topic}_received")
         try:
             scanner, message = decode_sample(key, payload, self.prefix, topic)
         except ProtocolError as exc:

@@ -1,0 +1,146 @@
+"""Shared by the server and live-client tests: hand-built line streams, free ports, a server process."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from smarttrack.pipelines.chain import parse_chain
+from smarttrack.protocol.messages import AcqFlag, EncodingIdx, ReadoutLine, SequenceHeader
+
+REPO = Path(__file__).resolve().parents[1]
+
+# A real chain without templates: reconstructs the anatomical image (every frame, from the first one on)
+# and tracks nothing; enough to exercise sessions, workers and publishers without FORECAST templates.
+ANATOMICAL_CHAIN = {
+    "name": "anatomical",
+    "stage": [
+        {"name": "readout_reversal"},
+        {"name": "readout_oversampling"},
+        {"name": "density_compensation", "n_iter": 5},
+        {"name": "anatomical_image", "emit_partial": True},
+    ],
+}
+
+
+def anatomical_chain():
+    return parse_chain(ANATOMICAL_CHAIN, "tests/server_helpers.py")
+
+
+def synthetic_lines(header: SequenceHeader, n_frames: int, seed: int = 0, plane: int = 0,
+                    first_frame: int = 0) -> list[tuple[float, ReadoutLine]]:
+    """Lines of ``n_frames`` frames of noise, flagged and timed like the scanner acquires them.
+
+    Profile-major, echo-minor; odd echoes ACQ_IS_REVERSE; FIRST/LAST_IN_REPETITION on the first/last line
+    of each frame. Returns ``(acquisition_time_s, line)`` with one TR per profile.
+    """
+    rng = np.random.default_rng(seed)
+    per = header.profiles_per_frame
+    g = header.planes[plane]
+    out = []
+    tr_s = header.tr_ms * 1e-3
+    for rep in range(first_frame, first_frame + n_frames):
+        first = (rep % header.acceleration) * per
+        for j in range(per):
+            for e in range(header.n_echoes):
+                flags = 0
+                if j == 0 and e == 0:
+                    flags |= AcqFlag.FIRST_IN_REPETITION.bit
+                if j == per - 1 and e == header.n_echoes - 1:
+                    flags |= AcqFlag.LAST_IN_REPETITION.bit
+                if e % 2:
+                    flags |= AcqFlag.IS_REVERSE.bit
+                t = (rep * per + j) * tr_s + header.te_ms[e] * 1e-3
+                data = (rng.standard_normal((header.n_coils, header.n_samples))
+                        + 1j * rng.standard_normal((header.n_coils, header.n_samples))).astype(np.complex64)
+                line = ReadoutLine(
+                    measurement_uid=header.measurement_uid, scan_counter=len(out),
+                    acquisition_time_stamp=int(round(t * 1e6 / header.tick_us)), sent_ns=0, flags=flags,
+                    idx=EncodingIdx(first + j, e, rep, plane), data=data, center_sample=header.readout_center,
+                    position=g.position_mm, read_dir=g.read_dir, phase_dir=g.phase_dir, slice_dir=g.slice_dir,
+                    sample_time_us=header.sample_time_us,
+                )
+                out.append((t, line))
+    return out
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def client_args(port: int, *extra: str) -> list[str]:
+    return ["-e", f"tcp/127.0.0.1:{port}", "--connect-timeout-s", "10", *extra]
+
+
+class ServerProcess:
+    """``smart-server`` as a child process on a free loopback port (multicast scouting off by default)."""
+
+    def __init__(self, config: str | Path, *extra: str, port: int | None = None, log_path: Path | None = None):
+        self.port = port or free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.log_path = log_path
+        cmd = [sys.executable, "-m", "smarttrack.server.main", "--config", str(config), "-l", self.endpoint,
+               "--log-level", "INFO", *extra]
+        self._log = open(log_path, "w") if log_path else subprocess.DEVNULL  # noqa: SIM115
+        self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT,
+                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def terminate(self, timeout_s: float = 15.0) -> int:
+        """SIGTERM and wait; returns the exit code (kills and raises if it does not stop)."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+                raise AssertionError(f"smart-server did not stop within {timeout_s} s of SIGTERM") from None
+        if self._log is not subprocess.DEVNULL:
+            self._log.close()
+        return self.proc.returncode
+
+    def log_text(self) -> str:
+        return self.log_path.read_text() if self.log_path else ""
+
+
+def wait_for(predicate, timeout_s: float, interval_s: float = 0.05) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval_s)
+    return bool(predicate())
+
+
+ANATOMICAL_CHAIN_TOML = """name = "anatomical"
+description = "test chain: anatomical image only, no templates"
+[[stage]]
+name = "readout_reversal"
+[[stage]]
+name = "readout_oversampling"
+[[stage]]
+name = "density_compensation"
+n_iter = 5
+[[stage]]
+name = "anatomical_image"
+emit_partial = true
+"""
+
+
+def write_anatomical_chain(directory: Path) -> Path:
+    path = Path(directory) / "anatomical.toml"
+    path.write_text(ANATOMICAL_CHAIN_TOML)
+    return path
