@@ -403,3 +403,14 @@ def test_single_plane_foreign_file_without_slice_limit(tmp_path):
     got_header, got = mrd.read_mrd(path)
     assert got_header.planes == (CORONAL,)
     assert len(list(got)) == len(lines)
+
+
+def test_round_trip_of_an_oblique_plane_keeps_geometry_to_float32(tmp_path):
+    header = make_header(planes=(OBLIQUE,))
+    lines = make_lines(header, 2, np.random.default_rng(8), with_traj=True)
+    mrd.write_mrd(tmp_path / "oblique.h5", header, lines)
+    got_header, got = mrd.read_mrd(tmp_path / "oblique.h5")
+    assert got_header == header  # the XML keeps doubles exactly
+    got = list(got)
+    assert_lines_equal(got, lines)
+    assert got[0].position == OBLIQUE.position_mm  # exact in float32, so exact back
