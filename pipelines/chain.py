@@ -213,6 +213,8 @@ def load_templates(config: TemplateConfig, header: SequenceHeader) -> dict[int, 
                 f"no cached template for plane {plane} of header {header.reconstruction_hash()} in {cache} "
                 f"and generate_if_missing is false (run `smart-client templates`): {exc}"
             ) from exc
+        except (OSError, ValueError) as exc:
+            raise ConfigureError(f"template for plane {plane} cannot be loaded or built: {exc}") from exc
         out[plane] = template
     return out
 

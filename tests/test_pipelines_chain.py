@@ -122,3 +122,27 @@ def test_pipeline_follows_linear_motion_and_reports_missing_lines():
     missing = [e for r in results for e in r.events if e.code == "missing_lines"]
     assert len(missing) == 1 and missing[0].context["frame"] == 12
     assert not [e for r in results for e in r.events if e.code == "stage_failed"]
+
+
+def _template_chain(cache_dir, generate=True):
+    data = tomllib.loads((CONFIGS / "spheres.toml").read_text())
+    data["template"]["cache_dir"] = str(cache_dir)
+    data["template"]["generate_if_missing"] = generate
+    return parse_chain(data, "spheres.toml")
+
+
+def test_configure_generates_caches_and_checks_templates(tmp_path):
+    header = small_header()
+    with pytest.raises(ConfigureError, match="smart-client templates"):
+        Pipeline(_template_chain(tmp_path, generate=False)).configure(header)
+    Pipeline(_template_chain(tmp_path)).configure(header)  # simulated once and cached
+    (cached,) = tmp_path.glob("*.npz")
+    Pipeline(_template_chain(tmp_path, generate=False)).configure(header)  # served from the cache
+    # A cached file under another header's name that was built for this one: named, not used.
+    other = small_header(te_ms=(1.8, 3.2, 4.6, 6.1))
+    from smarttrack.simulation.devices import make_device
+    from smarttrack.simulation.templates import template_path
+
+    cached.rename(template_path(tmp_path, "sphere", make_device("sphere").params, other, 0))
+    with pytest.raises(ConfigureError, match="te_ms"):
+        Pipeline(_template_chain(tmp_path, generate=False)).configure(other)

@@ -1,0 +1,81 @@
+"""Offline replay: a recorded or simulated line stream through FrameAssembler and a Pipeline, in-process.
+
+The same path the server takes (lines -> frames -> Pipeline), without a network: used by
+``smart-client replay``, the benchmarks and the end-to-end tests.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import IO
+
+from smarttrack.protocol.errors import ProtocolError
+from smarttrack.protocol.messages import Latency, PoseFrame, ReadoutLine, SequenceHeader
+
+from .assembly import FrameAssembler
+from .chain import FrameResult, Pipeline
+from .frame import Frame
+
+__all__ = ["pose_frame", "pose_record", "replay_lines", "write_jsonl"]
+
+log = logging.getLogger(__name__)
+
+
+def replay_lines(
+    pipeline: Pipeline, header: SequenceHeader, lines: Iterable[ReadoutLine]
+) -> Iterator[tuple[Frame, FrameResult]]:
+    """Configure ``pipeline`` for ``header`` and run every frame the lines complete, in order.
+
+    Lines that contradict the header are skipped (and counted by the assembler), as the server does.
+    Yields ``(frame, result)``; the frame's ``outputs`` hold the stages' intermediate results.
+    """
+    pipeline.configure(header)
+    assembler = FrameAssembler(header)
+    for line in lines:
+        try:
+            frames = assembler.add(line, time.time_ns())
+        except ProtocolError as exc:
+            log.warning("skipped a line: %s", exc)
+            continue
+        for frame in frames:
+            yield frame, pipeline.process(frame)
+    for frame in assembler.flush():
+        yield frame, pipeline.process(frame)
+
+
+def pose_frame(frame: Frame, result: FrameResult, published_ns: int | None = None) -> PoseFrame:
+    """The PoseFrame message of one processed frame."""
+    return PoseFrame(
+        measurement_uid=result.measurement_uid,
+        frame=result.frame,
+        plane=result.plane,
+        acquisition_time_s=result.time_s,
+        devices=result.poses,
+        latency=Latency(
+            last_line_received_ns=frame.last_line_ns,
+            published_ns=time.time_ns() if published_ns is None else published_ns,
+            processing_ms=result.processing_ms,
+        ),
+    )
+
+
+def pose_record(pose: PoseFrame) -> dict:
+    """A PoseFrame as a JSON-ready dict with the message's field names (tuples become lists)."""
+    return dataclasses.asdict(pose)
+
+
+def write_jsonl(records: Iterable[dict], out: IO[str] | str | Path) -> int:
+    """Write dicts as JSON lines to a path or an open text file; returns the count."""
+    if isinstance(out, str | Path):
+        with open(out, "w") as fh:
+            return write_jsonl(records, fh)
+    n = 0
+    for rec in records:
+        out.write(json.dumps(rec) + "\n")
+        n += 1
+    return n
