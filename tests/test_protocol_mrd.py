@@ -414,3 +414,44 @@ def test_round_trip_of_an_oblique_plane_keeps_geometry_to_float32(tmp_path):
     got = list(got)
     assert_lines_equal(got, lines)
     assert got[0].position == OBLIQUE.position_mm  # exact in float32, so exact back
+
+
+def _acquisitions(path) -> list[ismrmrd.Acquisition]:
+    dset = ismrmrd.Dataset(str(path), mode="r")
+    try:
+        return [dset.read_acquisition(i) for i in range(dset.number_of_acquisitions())]
+    finally:
+        dset.close()
+
+
+def test_ismrmrd_file_read_and_written_back_keeps_data_and_header_fields(tmp_path, header, lines):
+    """ismrmrd writes -> read_mrd -> write_mrd -> ismrmrd reads: the same acquisitions and XML fields."""
+    original, copy = tmp_path / "original.h5", tmp_path / "copy.h5"
+    doc = _document(header, ours=True)
+    _write_with_ismrmrd(original, doc, lines)
+    got_header, got = mrd.read_mrd(original)
+    assert mrd.write_mrd(copy, got_header, got) == len(lines)
+    for a, b in zip(_acquisitions(original), _acquisitions(copy), strict=True):
+        assert np.array_equal(a.data, b.data) and np.array_equal(a.traj, b.traj)
+        for name in ("flags", "scan_counter", "acquisition_time_stamp", "number_of_samples", "active_channels",
+                     "center_sample", "sample_time_us", "trajectory_dimensions"):
+            assert getattr(a, name) == getattr(b, name), name
+        for name in ("position", "read_dir", "phase_dir", "slice_dir"):
+            assert list(getattr(a, name)) == list(getattr(b, name)), name  # float32 -> decimal -> same float32
+        for name in ("kspace_encode_step_1", "contrast", "repetition", "slice"):
+            assert getattr(a.idx, name) == getattr(b.idx, name), name
+        assert list(a.user_int[:2]) == list(b.user_int[:2])  # sent_ns
+    with h5py.File(copy, "r") as h5:
+        back = mrdxml.CreateFromDocument(h5["dataset/xml"][0])
+    for get in (lambda d: d.measurementInformation.measurementID,
+                lambda d: d.acquisitionSystemInformation.systemFieldStrength_T,
+                lambda d: d.acquisitionSystemInformation.receiverChannels,
+                lambda d: d.encoding[0].encodedSpace, lambda d: d.encoding[0].reconSpace,
+                lambda d: d.encoding[0].trajectory, lambda d: d.encoding[0].encodingLimits.contrast,
+                lambda d: d.encoding[0].encodingLimits.slice,
+                lambda d: d.sequenceParameters.TR, lambda d: d.sequenceParameters.TE,
+                lambda d: d.sequenceParameters.flipAngle_deg):
+        assert get(back) == get(doc)
+    want = {p.name: p.value for p in doc.encoding[0].trajectoryDescription.userParameterDouble}
+    have = {p.name: p.value for p in back.encoding[0].trajectoryDescription.userParameterDouble}
+    assert want.items() <= have.items()
