@@ -85,15 +85,16 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     stop = threading.Event()
 
     def on_signal(_signum: int, _frame) -> None:
         stop.set()  # only this: the handler interrupts the main thread wherever it is
 
+    # First, so that a SIGTERM during start-up (loading the chain, opening Zenoh) still shuts down cleanly.
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     return run(args, stop)
 
 

@@ -79,6 +79,10 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
         connect = [DEFAULT_ENDPOINT]
     if connect is not None:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
+        if not from_file:
+            # Let open() retry for the timeout: a client started together with its router (docker compose,
+            # a test) waits for it instead of failing on the first refused connection.
+            conf.insert_json5("connect/timeout_ms", json.dumps(int(args.connect_timeout_s * 1000)))
     if listen is not None:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     if not args.multicast_scouting:

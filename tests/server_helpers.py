@@ -115,6 +115,17 @@ class ServerProcess:
     def log_text(self) -> str:
         return self.log_path.read_text() if self.log_path else ""
 
+    def wait_ready(self, timeout_s: float = 30.0) -> None:
+        """Until the server logs that it is ready (needs ``log_path``); AssertionError if it exits first."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if "smart-server ready" in self.log_text():
+                return
+            if self.proc.poll() is not None:
+                raise AssertionError(f"smart-server exited with {self.proc.returncode}:\n{self.log_text()}")
+            time.sleep(0.05)
+        raise AssertionError(f"smart-server not ready within {timeout_s} s:\n{self.log_text()}")
+
 
 def wait_for(predicate, timeout_s: float, interval_s: float = 0.05) -> bool:
     deadline = time.monotonic() + timeout_s
