@@ -250,6 +250,7 @@ class PhaseCorrelation(_PlannedStage):
             ]
         missing = set(range(len(header.planes))) - set(self._templates)
         _require(not missing, self.name, f"no template for planes {sorted(missing)}")
+        ctx.pc_templates = self._templates
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         k = working_kspace(frame)

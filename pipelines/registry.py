@@ -70,6 +70,7 @@ class ChainContext:
     sample_transforms: list[Callable[[np.ndarray], np.ndarray]] = field(default_factory=list)
     dcf_pattern: list[np.ndarray] | None = None
     dcf_full: np.ndarray | None = None
+    pc_templates: dict[int, list[np.ndarray]] | None = None  # [plane][segment]: (n_echoes, P, n_samples)
     configured: list[str] = field(default_factory=list)  # names of the stages configured so far, in order
     stage_params: dict[str, Any] = field(default_factory=dict)  # their Params, by name
 

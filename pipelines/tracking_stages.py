@@ -18,6 +18,7 @@ from smarttrack.protocol.messages import DevicePose, Level, SequenceHeader
 
 from .frame import Frame
 from .peaks import Candidates, find_candidates, refine_peak
+from .refinement import StencilPhasors, refine_with_cancellation
 from .registry import ChainContext, Stage, check, event, param, register_stage
 from .tracking import MotionModel, Tracker, TrackerSettings, assign, assignment_cost, motion_coupling
 
@@ -60,22 +61,57 @@ class CandidateDetection(Stage):
 
 @register_stage("peak_refinement")
 class PeakRefinement(Stage):
-    """Sub-pixel candidate positions from a 3-point fit along each image axis."""
+    """Sub-pixel candidate positions: a 3-point fit along each image axis, and with ``"cancellation"`` the
+    strongest ``n_devices + n_extra`` candidates re-fitted each from its own PC with the others' signal
+    subtracted (:mod:`~smarttrack.pipelines.refinement`), which removes the peak shifts several devices
+    cause one another."""
 
     @dataclass(frozen=True)
     class Params:
-        method: str = param("gaussian", "'gaussian' (parabola through log values) or 'parabola'")
+        method: str = param("gaussian", "'gaussian' / 'parabola' 3-point fit, or 'cancellation'")
+        n_iter: int = param(2, "cancellation passes")
+        n_extra: int = param(0, "candidates beyond n_devices that the cancellation models")
 
         def __post_init__(self) -> None:
-            check(self.method in ("gaussian", "parabola"), "method",
-                  f"must be 'gaussian' or 'parabola', got {self.method!r}")
+            check(self.method in ("gaussian", "parabola", "cancellation"), "method",
+                  f"must be 'gaussian', 'parabola' or 'cancellation', got {self.method!r}")
+            check(1 <= self.n_iter <= 10, "n_iter", f"must be in [1, 10], got {self.n_iter}")
+            check(0 <= self.n_extra <= 20, "n_extra", f"must be in [0, 20], got {self.n_extra}")
 
     def configure(self, ctx: ChainContext) -> None:
         if "candidate_detection" not in ctx.configured:
             raise ValueError(f"stage {self.name!r}: needs candidate_detection earlier in the chain")
+        if self.params.method != "cancellation":
+            return
+        if ctx.pc_templates is None:
+            raise ValueError(f"stage {self.name!r}: method 'cancellation' needs phase_correlation earlier")
+        self._stencils = [StencilPhasors(ctx.trajectory(ctx.segment_profiles(s)))
+                          for s in range(ctx.header.acceleration)]
+        self._echoes = ctx.stage_params["echo_product"].echoes or None
+        self._n_model = ctx.n_devices + self.params.n_extra
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
-        cands = refine_peak(frame.outputs["pc_product"], frame.outputs["candidates"], self.params.method)
+        p = self.params
+        fit = "gaussian" if p.method == "cancellation" else p.method
+        cands = refine_peak(frame.outputs["pc_product"], frame.outputs["candidates"], fit)
+        if p.method == "cancellation" and len(cands):
+            n = min(self._n_model, len(cands))
+            nx, ny = ctx.header.matrix
+            start = np.stack([cands.cols[:n] - nx // 2, cands.rows[:n] - ny // 2], axis=-1)
+            seg = frame.segment
+            k = frame.outputs["kspace"]
+            e, c = k.shape[:2]
+            refined = refine_with_cancellation(
+                k.reshape(e, c, -1), ctx.pc_templates[frame.plane][seg].reshape(e, -1),
+                ctx.dcf_pattern[seg].reshape(-1), self._stencils[seg], start, self._echoes, p.n_iter,
+            )
+            # A fit that wanders off its peak (a weak or false candidate) keeps the 3-point position.
+            keep = np.linalg.norm(refined - start, axis=-1) <= 1.0
+            refined[~keep] = start[~keep]
+            cols, rows = cands.cols.copy(), cands.rows.copy()
+            cols[:n] = refined[:, 0] + nx // 2
+            rows[:n] = refined[:, 1] + ny // 2
+            cands = Candidates(rows, cols, cands.values)
         frame.outputs["candidates"] = cands
         frame.outputs["candidates_mm"] = pixels_to_plane_mm(ctx.header, cands.rows, cands.cols)
 
