@@ -12,7 +12,7 @@ import logging
 import sys
 
 # Sub-command modules inside smarttrack.client, in the order `--help` lists them.
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("stream_cmd", "watch_cmd", "record_cmd", "soak_cmd")
 
 
 def build_parser() -> argparse.ArgumentParser:
