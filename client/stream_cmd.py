@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
+import sys
 import threading
 
 from smarttrack.protocol import keys
@@ -25,6 +26,9 @@ def add_source_arguments(p: argparse.ArgumentParser, required: bool = True) -> N
     src.add_argument("--mrd", metavar="FILE", help="an MRD (ISMRMRD HDF5) file written by smarttrack")
     p.add_argument("--frames", type=int, default=None, help="frames per plane to stream (default: all)")
     p.add_argument("--seed", type=int, default=0, help="scenario random seed (default: %(default)s)")
+    p.add_argument("--small", action="store_true", help="the small 64 x 64 protocol instead of the paper's")
+    p.add_argument("--cache-dir", default=None, metavar="DIR",
+                   help="keep simulated streams there as MRD files and reuse them (simulation is slow)")
 
 
 def add_stream_arguments(p: argparse.ArgumentParser) -> None:
@@ -40,7 +44,8 @@ def add_stream_arguments(p: argparse.ArgumentParser) -> None:
 
 def load_source(args: argparse.Namespace) -> LineSource:
     if args.scenario:
-        source = scenario_source(args.scenario, n_frames=args.frames, seed=args.seed)
+        source = scenario_source(args.scenario, n_frames=args.frames, seed=args.seed, small=args.small,
+                                 cache_dir=args.cache_dir)
     else:
         source = mrd_source(args.mrd)
     if args.frames is not None:
@@ -67,8 +72,7 @@ def run(args: argparse.Namespace) -> int:
         source = load_source(args)
         scanner_keys = keys.ScannerKeys(args.prefix, args.scanner)
     except (ValueError, OSError) as exc:
-        log.error("%s", exc)
-        print(f"smart-client stream: {exc}")
+        print(f"smart-client stream: {exc}", file=sys.stderr)
         return 2
     rate = None if args.fast else args.rate
     stop = threading.Event()
@@ -77,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         session = open_session(args)
     except ZenohConnectError as exc:
-        print(f"smart-client stream: {exc}")
+        print(f"smart-client stream: {exc}", file=sys.stderr)
         return 1
     with session, Streamer(session, scanner_keys, args.congestion) as streamer:
         prepare(streamer, source, args.wait_server_s, args.wait_configured_s)

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
 from zenoh.ext import CacheConfig, declare_advanced_publisher
 
@@ -47,10 +48,12 @@ class LineSource:
     header : SequenceHeader
     lines : list of (acquisition_time_s, ReadoutLine)
         In acquisition order; ``acquisition_time_s`` since the first line of the measurement.
-    truth : object or None
-        The scenario's GroundTruth (None for MRD files without one).
+    truth : GroundTruth or None
+        The scenario's ground truth (``smarttrack.simulation.scenarios.GroundTruth``), None if unknown.
     name : str
         Scenario name or file path, for reports.
+    n_devices : int
+        Devices in the truth (0 if unknown).
     """
 
     header: SequenceHeader
@@ -58,6 +61,7 @@ class LineSource:
     truth: Any = None
     name: str = ""
     n_devices: int = 0
+    _truth_index: dict | None = field(default=None, repr=False)
 
     @property
     def duration_s(self) -> float:
@@ -71,24 +75,66 @@ class LineSource:
     def n_repetitions(self) -> int:
         return 1 + max((ln.idx.repetition for _, ln in self.lines), default=-1)
 
+    def truth_positions(self, plane: int, frame: int) -> np.ndarray | None:
+        """True device positions ``(n_devices, 3)`` scanner mm at the mid-time of a frame, or None."""
+        if self.truth is None:
+            return None
+        if self._truth_index is None:
+            self._truth_index = {(f.plane, f.frame): f for f in self.truth.frames}
+        f = self._truth_index.get((plane, frame))
+        return None if f is None else np.asarray(f.position_mm, dtype=np.float64)
 
-def scenario_source(name: str, n_frames: int | None = None, seed: int = 0) -> LineSource:
-    """Simulate scenario ``name`` (``smarttrack.simulation.scenarios``) and keep its lines in memory."""
-    from smarttrack.simulation.scenarios import make_scenario
 
-    kwargs: dict[str, Any] = {"seed": seed}
-    if n_frames is not None:
-        kwargs["n_frames"] = n_frames
-    sc = make_scenario(name, **kwargs)
+def scenario_source(name: str, n_frames: int | None = None, seed: int = 0, small: bool = False,
+                    cache_dir: str | Path | None = None) -> LineSource:
+    """Simulate scenario ``name`` (``smarttrack.simulation.scenarios``) and keep its lines in memory.
+
+    Parameters
+    ----------
+    n_frames : int, optional
+        Frames *per plane* (the scenario's default if None).
+    small : bool
+        Use ``smarttrack.simulation.sequence.small_header`` (64 x 64, fast) instead of the paper's protocol.
+    cache_dir : path, optional
+        Keep the simulated stream there as an MRD file (with its truth) and reuse it next time: simulating
+        the paper's protocol is slower than real time.
+    """
+    from smarttrack.simulation.scenarios import SCENARIOS, make_scenario
+    from smarttrack.simulation.sequence import small_header
+
+    if name not in SCENARIOS:
+        raise ValueError(f"unknown scenario {name!r}; known: {', '.join(sorted(SCENARIOS))}")
+    planes = SCENARIOS[name].planes
+    header = small_header(f"sim-{name}-{seed}-small", planes=planes) if small else None
+    total = None if n_frames is None else n_frames * len(planes)
+    cached = None
+    if cache_dir is not None:
+        cached = Path(cache_dir) / f"{name}-{'small' if small else 'paper'}-{n_frames}-{seed}.h5"
+        if cached.exists():
+            try:
+                source = mrd_source(cached)
+                log.info("reusing the simulated stream %s", cached)
+                return dataclasses.replace(source, name=name)
+            except (OSError, ValueError) as exc:
+                log.warning("ignoring unreadable cache %s: %s", cached, exc)
+    sc = make_scenario(name, n_frames=total, seed=seed, header=header)
     lines = list(sc.lines())
     if not lines:
         raise ValueError(f"scenario {name!r} produced no lines")
-    return LineSource(sc.header, lines, sc.truth, name, int(getattr(sc, "n_devices", 0)))
+    source = LineSource(sc.header, lines, sc.truth, name, int(sc.n_devices))
+    if cached is not None:
+        from smarttrack.protocol.mrd import write_mrd
+
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cached.with_suffix(".tmp.h5")
+        write_mrd(tmp, sc.header, (ln for _, ln in lines), truth_json=sc.truth.to_jsonl())
+        tmp.replace(cached)
+    return source
 
 
 def mrd_source(path: str | Path, n_frames: int | None = None) -> LineSource:
     """Read an MRD file (``smarttrack.protocol.mrd``); times come from ``acquisition_time_stamp``."""
-    from smarttrack.protocol.mrd import read_mrd
+    from smarttrack.protocol.mrd import read_mrd, read_truth_json
 
     header, it = read_mrd(path)
     lines = []
@@ -101,14 +147,14 @@ def mrd_source(path: str | Path, n_frames: int | None = None) -> LineSource:
         lines.append((t - t_first, line))
     if not lines:
         raise ValueError(f"{path}: no readout lines")
-    truth = None
-    try:
-        from smarttrack.protocol.mrd import read_truth_json
+    truth, n_devices = None, 0
+    text = read_truth_json(path)
+    if text:
+        from smarttrack.simulation.scenarios import GroundTruth
 
-        truth = read_truth_json(path)
-    except (ImportError, OSError, ValueError):
-        truth = None
-    return LineSource(header, lines, truth, str(path))
+        truth = GroundTruth.from_jsonl(text, f"{path} truth")
+        n_devices = len(truth.frames[0].position_mm) if truth.frames else 0
+    return LineSource(header, lines, truth, str(path), n_devices)
 
 
 def limit_frames(source: LineSource, n_frames: int) -> LineSource:

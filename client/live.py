@@ -1,0 +1,379 @@
+"""A live run against a server: stream a source, collect what comes back, measure, report.
+
+Shared by ``smart-client soak`` and the demo. :class:`SpawnedServer` starts ``smart-server`` as a child
+process and always stops it (SIGTERM, then SIGKILL after a grace period), also on errors and Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from smarttrack.protocol.keys import ScannerKeys
+from smarttrack.protocol.messages import DeviceState, Status
+
+from . import report as rpt
+from .outputs import OutputCollector, Received
+from .streamer import LineSource, Streamer, StreamStats, looped
+
+log = logging.getLogger(__name__)
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class SpawnedServer:
+    """``smart-server --config CONFIG -l ENDPOINT`` as a child process; a context manager that stops it.
+
+    Parameters
+    ----------
+    config : path
+        Chain TOML.
+    endpoint : str
+        Where its embedded router listens (``tcp/127.0.0.1:7447``).
+    log_path : path
+        Its stdout and stderr.
+    extra : sequence of str
+        More ``smart-server`` arguments.
+    """
+
+    def __init__(self, config: str | Path, endpoint: str, log_path: Path, extra: tuple[str, ...] = ()):
+        self.cmd = [sys.executable, "-m", "smarttrack.server.main", "--config", str(config), "-l", endpoint,
+                    "--log-level", "INFO", *extra]
+        self.log_path = Path(log_path)
+        self.proc: subprocess.Popen | None = None
+        self.returncode: int | None = None
+
+    def __enter__(self) -> SpawnedServer:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._log = self.log_path.open("w")
+        self.proc = subprocess.Popen(self.cmd, stdout=self._log, stderr=subprocess.STDOUT,
+                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        return self
+
+    @property
+    def pid(self) -> int:
+        assert self.proc is not None
+        return self.proc.pid
+
+    def wait_ready(self, timeout_s: float) -> None:
+        """Until it logs ``smart-server ready``; RuntimeError (with its log) if it exits or times out."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if "smart-server ready" in self.log_path.read_text():
+                return
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"smart-server exited with {self.proc.returncode}; its log "
+                                   f"{self.log_path}:\n{self.log_path.read_text()[-2000:]}")
+            time.sleep(0.05)
+        raise RuntimeError(f"smart-server not ready after {timeout_s:.0f} s; see {self.log_path}")
+
+    def stop(self, grace_s: float = 15.0) -> int:
+        if self.proc is None:
+            return 0
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                log.error("smart-server did not stop within %.0f s of SIGTERM; killing it", grace_s)
+                self.proc.kill()
+                self.proc.wait()
+        self.returncode = self.proc.returncode
+        self._log.close()
+        return self.returncode
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+class RssSampler:
+    """Samples the resident memory of a process once per ``interval_s`` on a thread: ``samples`` (t_s, KiB)."""
+
+    def __init__(self, pid: int | None, interval_s: float = 1.0):
+        self.pid = pid
+        self.interval_s = interval_s
+        self.samples: list[tuple[float, int]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="rss", daemon=True)
+        self._t0 = time.monotonic()
+
+    def __enter__(self) -> RssSampler:
+        if self.pid is not None:
+            self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while True:
+            kb = rpt.read_rss_kb(self.pid)
+            if kb is not None:
+                self.samples.append((time.monotonic() - self._t0, kb))
+            if self._stop.wait(self.interval_s):
+                return
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(5)
+
+
+@dataclass
+class LiveResult:
+    """Everything a live run collected."""
+
+    source: LineSource
+    stats: StreamStats
+    poses: list[Received] = field(default_factory=list)
+    metrics: list[Received] = field(default_factory=list)
+    events: list[Received] = field(default_factory=list)
+    images: list[Received] = field(default_factory=list)
+    status_before: Status | None = None
+    status_after: Status | None = None
+    rss: list[tuple[float, int]] = field(default_factory=list)
+    configured: bool = False
+
+
+def run_live(session, keys: ScannerKeys, source: LineSource, rate: float | None, duration_s: float | None,
+             stop: threading.Event, server_pid: int | None = None, congestion: str = "block",
+             keep_images: bool = False, configure_timeout_s: float = 300.0, loop: bool = True,
+             on_progress=None) -> LiveResult:
+    """Stream ``source`` (looped as one measurement) to the server and collect its outputs.
+
+    Parameters
+    ----------
+    rate : float or None
+        Speed factor against real time (None: as fast as possible).
+    duration_s : float or None
+        Wall time to stream; None streams the source once.
+    stop : threading.Event
+        Set (Ctrl-C) to end early; what was collected is still returned.
+    on_progress : callable (list of Received) -> None, optional
+        Called about every 0.2 s with what arrived (the demo prints a table from it).
+    """
+    topics = ("poses", "metrics", "events") + (("images",) if keep_images else ())
+    collector = OutputCollector(session, keys.prefix, keys.scanner, topics=topics, keep_images=keep_images)
+    result = LiveResult(source=source, stats=StreamStats())
+
+    def absorb(items: list[Received]) -> None:
+        for r in items:
+            getattr(result, r.topic).append(r)
+        if on_progress is not None and items:
+            on_progress(items)
+
+    try:
+        with Streamer(session, keys, congestion) as streamer:
+            if not streamer.wait_for_server(30.0):
+                raise RuntimeError(f"no smart-server serves {keys.prefix}/{keys.scanner} (no liveliness token)")
+            streamer.warm_up()
+            before = streamer.query_status()
+            result.status_before = before[0] if before else None
+            streamer.publish_header(source.header)
+            result.configured = streamer.wait_configured(source.header.measurement_uid, configure_timeout_s)
+            if not result.configured:
+                raise RuntimeError(f"the server did not configure measurement {source.header.measurement_uid} "
+                                   f"within {configure_timeout_s:.0f} s (see its events/log)")
+            lines = looped(source, None) if loop and duration_s is not None else source.lines
+            done = threading.Event()
+            box: dict[str, Any] = {}
+
+            def stream() -> None:
+                try:
+                    box["stats"] = streamer.stream(lines, rate, stop=stop, duration_s=duration_s)
+                except BaseException as exc:  # re-raised on the caller's thread
+                    box["error"] = exc
+                finally:
+                    done.set()
+
+            with RssSampler(server_pid) as rss:
+                th = threading.Thread(target=stream, name="stream", daemon=True)
+                th.start()
+                while not done.wait(0.2):
+                    absorb(collector.take())
+                th.join()
+                if "error" in box:
+                    raise box["error"]
+                result.stats = box["stats"]
+                # The last frames are still in flight: wait until their poses came back (bounded).
+                n_frames = len(result.stats.last_sent_ns)
+                deadline = time.monotonic() + 5.0
+                while time.monotonic() < deadline and len(result.poses) < n_frames and not stop.is_set():
+                    absorb(collector.take())
+                    time.sleep(0.05)
+                absorb(collector.take())
+                result.rss = list(rss.samples)
+            after = streamer.query_status()
+            result.status_after = after[0] if after else None
+    finally:
+        collector.close()
+    return result
+
+
+def _session_of(status: Status | None, scanner: str, uid: str) -> dict[str, Any]:
+    if status is None:
+        return {}
+    found = [s for s in status.sessions if s.get("scanner") == scanner and s.get("measurement_uid") == uid]
+    return found[-1] if found else {}
+
+
+def analyze(result: LiveResult, keys: ScannerKeys, warmup_s: float) -> dict[str, Any]:
+    """The report of a live run (JSON-like)."""
+    src = result.source
+    stats = result.stats
+    e2e = rpt.end_to_end_latency_ms(result.poses, stats.last_sent_ns)
+    server = rpt.server_latency_ms(result.poses)
+    counter = f"{keys.scanner}.lines_received"
+    before = result.status_before.counters.get(counter, 0) if result.status_before else 0
+    after = result.status_after.counters.get(counter, 0) if result.status_after else None
+    received = None if after is None else after - before
+    sess = _session_of(result.status_after, keys.scanner, src.header.measurement_uid)
+    missing = sum(r.message.lines_missing for r in result.metrics)
+    frames_sent = len(stats.last_sent_ns)
+    pose_frames = {(r.message.plane, r.message.frame) for r in result.poses}
+    report: dict[str, Any] = {
+        "source": {"name": src.name, "measurement_uid": src.header.measurement_uid,
+                   "matrix": list(src.header.matrix), "n_planes": len(src.header.planes),
+                   "n_coils": src.header.n_coils, "n_echoes": src.header.n_echoes,
+                   "lines_per_frame": src.header.profiles_per_frame * src.header.n_echoes},
+        "stream": {"duration_s": stats.duration_s, "lines_sent": stats.lines_sent, "frames_sent": frames_sent,
+                   "mb_sent": stats.bytes_sent / 1e6, "max_lag_ms": stats.max_lag_ms,
+                   "slowest_put_ms": stats.put_ms_max, "interrupted": stats.interrupted},
+        "lines": {"received_by_server": received,
+                  "lost": None if received is None else stats.lines_sent - received,
+                  "missing_in_frames": missing},
+        "frames": {"poses_received": len(result.poses), "metrics_received": len(result.metrics),
+                   "without_pose": len(set(stats.last_sent_ns) - pose_frames),
+                   "dropped_by_server": sess.get("frames_dropped"),
+                   "failed_in_pipeline": sess.get("frames_failed")},
+        "latency_end_to_end_ms": rpt.latency_summary(e2e),
+        "latency_server_ms": rpt.latency_summary(server),
+        "stage_ms_p50_p99": _stage_summary(result.metrics),
+        "events": _event_counts(result.events),
+    }
+    if result.rss:
+        report["server_rss"] = rpt.rss_growth(result.rss, warmup_s)
+    accuracy = track_accuracy(result)
+    if accuracy is not None:
+        report["accuracy"] = accuracy[0]
+    return report
+
+
+def _stage_summary(metrics: list[Received]) -> dict[str, str]:
+    per: dict[str, list[float]] = {}
+    for r in metrics:
+        for k, v in r.message.stage_ms.items():
+            per.setdefault(k, []).append(v)
+    return {k: f"{np.percentile(v, 50):.2f} / {np.percentile(v, 99):.2f}" for k, v in per.items()}
+
+
+def _event_counts(events: list[Received]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for r in events:
+        key = f"{r.message.level}:{r.message.code}"
+        out[key] = out.get(key, 0) + 1
+    return out
+
+
+def truth_arrays(result: LiveResult) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """``(times_s, truth, estimate, states)`` over the frames that have a true position, from the first frame
+    on which the tracker reports every device (it initializes over one fully sampled frame first).
+
+    Positions are in-plane ``(u, v)`` mm for one plane and scanner xyz mm for dual-plane 3D tracking. Track
+    ``id`` is its slot. A track missing from a later frame keeps its last position and counts as lost.
+    Frame ``r`` of a looped stream is frame ``r % loop_period`` of the source.
+    """
+    from .streamer import loop_period_repetitions
+
+    src = result.source
+    if src.truth is None or not result.poses or src.n_devices < 1:
+        return None
+    header = src.header
+    planar = len(header.planes) == 1
+    period = loop_period_repetitions(src)
+    n_dev = src.n_devices
+    times, truth, est, states = [], [], [], []
+    last: np.ndarray | None = None
+    for r in sorted(result.poses, key=lambda r: (r.message.acquisition_time_s, r.message.plane)):
+        p = r.message
+        slots = {d.id: d for d in p.devices if 0 <= d.id < n_dev}
+        if last is None and len(slots) < n_dev:
+            continue  # still initializing
+        true_mm = src.truth_positions(p.plane, p.frame % period)
+        if true_mm is None:
+            continue
+        t_dev = header.planes[p.plane].to_plane_mm(true_mm) if planar else true_mm
+        e = np.empty((n_dev, t_dev.shape[-1])) if last is None else last.copy()
+        s = np.full(n_dev, DeviceState.LOST, dtype=object)
+        for k, dev in slots.items():
+            e[k] = dev.plane_mm if planar else dev.position_mm
+            s[k] = dev.state
+        last = e
+        times.append(p.acquisition_time_s)
+        truth.append(t_dev[:n_dev])
+        est.append(e)
+        states.append(s)
+    if not times:
+        return None
+    return np.asarray(times), np.asarray(truth), np.asarray(est), np.asarray(states)
+
+
+def track_accuracy(result: LiveResult) -> tuple[dict[str, Any], tuple] | None:
+    """Accuracy against ground truth with :func:`smarttrack.pipelines.evaluation.evaluate_tracks`."""
+    from smarttrack.pipelines.evaluation import evaluate_tracks
+
+    arrays = truth_arrays(result)
+    if arrays is None:
+        return None
+    times, truth, est, states = arrays
+    if truth.shape != est.shape:
+        return None
+    ev = evaluate_tracks(truth, est, states, times)
+    return ev.as_dict(), arrays
+
+
+def write_report(report: dict[str, Any], result: LiveResult, out: Path, title: str, warmup_s: float) -> dict[str, Path]:
+    """report.txt, report.json, latency_histogram.png (+ server_rss.png, position_error.png when known)."""
+    import json
+
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"text": out / "report.txt", "json": out / "report.json"}
+    paths["text"].write_text(f"{title}\n\n" + rpt.format_report(report))
+    paths["json"].write_text(json.dumps(report, indent=2, default=str))
+    e2e = rpt.end_to_end_latency_ms(result.poses, result.stats.last_sent_ns)
+    paths["latency_histogram"] = rpt.plot_latency_histogram(e2e, rpt.server_latency_ms(result.poses),
+                                                            out / "latency_histogram.png", title)
+    if result.rss:
+        paths["server_rss"] = rpt.plot_rss(result.rss, out / "server_rss.png", warmup_s)
+    acc = track_accuracy(result)
+    if acc is not None:
+        times, truth, est, _ = acc[1]
+        matched = _match_tracks(truth, est)
+        names = ("u", "v") if truth.shape[-1] == 2 else ("x", "y", "z")
+        paths["position_error"] = rpt.plot_position_error(times, truth, matched, out / "position_error.png", names)
+    return paths
+
+
+def _match_tracks(truth: np.ndarray, est: np.ndarray) -> np.ndarray:
+    """Tracks reordered to the devices they were assigned to on the first frame (as evaluate_tracks does)."""
+    from scipy.optimize import linear_sum_assignment
+
+    d0 = np.linalg.norm(est[0][:, None] - truth[0][None], axis=-1)
+    rows, cols = linear_sum_assignment(d0)
+    order = np.empty(truth.shape[1], dtype=np.int64)
+    order[cols] = rows
+    return est[:, order]

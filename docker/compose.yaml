@@ -1,0 +1,37 @@
+# A Zenoh router, the tracking server, a simulated scanner and a live table, on one Docker network.
+#   docker compose -f docker/compose.yaml up --build
+# The server joins the router (it does not embed one here), so more servers and clients, on other hosts
+# too, can join the same router; scanner namespaces are separated by --scanner.
+services:
+  zenohd:
+    # Keep this tag at the eclipse-zenoh version pip installs in the image (1.x routers and clients interoperate,
+    # but matching versions is what Zenoh tests).
+    image: eclipse/zenoh:1.10.2
+    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    ports: ["7447:7447"]
+
+  server:
+    build: {context: .., dockerfile: docker/Dockerfile}
+    image: smarttrack
+    command: ["smart-server", "--config", "configs/spheres.toml", "--scanner", "scanner0",
+              "--mode", "peer", "--connect", "tcp/zenohd:7447", "--connect-timeout-s", "30"]
+    volumes: ["templates:/opt/smarttrack/out"]
+    depends_on: [zenohd]
+
+  stream:
+    image: smarttrack
+    command: ["smart-client", "stream", "--scenario", "spheres-linear", "--frames", "300", "--loop",
+              "--scanner", "scanner0", "--cache-dir", "out/streams", "--wait-server-s", "120",
+              "--wait-configured-s", "300", "--connect", "tcp/zenohd:7447", "--connect-timeout-s", "30"]
+    volumes: ["templates:/opt/smarttrack/out"]
+    depends_on: [server]
+
+  watch:
+    image: smarttrack
+    command: ["smart-client", "watch", "--scanner", "scanner0", "--connect", "tcp/zenohd:7447",
+              "--connect-timeout-s", "30"]
+    depends_on: [zenohd]
+    tty: true
+
+volumes:
+  templates:
