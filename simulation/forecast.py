@@ -53,8 +53,9 @@ def forecast_echo(
     t2star_ms: float | None = None,
     eps: float = 1e-6,
     dtype: type = np.complex64,
+    split_hz: float | None = 5000.0,
 ) -> np.ndarray:
-    """Signal of a set of spins at the samples of one echo (one finufft type-3 transform).
+    """Signal of a set of spins at the samples of one echo (finufft type-3 transforms).
 
     Parameters
     ----------
@@ -77,6 +78,8 @@ def forecast_echo(
     eps : float
         finufft tolerance (float32 points for complex64: about 1e-6 at best).
     dtype : complex64 or complex128
+    split_hz : float or None
+        Spins with ``|offres_hz|`` above this go through a transform of their own (None: one transform).
 
     Returns
     -------
@@ -98,12 +101,19 @@ def forecast_echo(
     if n and t.size:
         c = (w * np.exp(1j * kz_rad_per_mm * z)).astype(dtype)
         x_phase, x_read = to_finufft_points(k_flat, real)
-        plan = finufft.Plan(3, 3, 1, eps=eps, isign=-1, dtype=np.dtype(dtype).name)
-        src = (np.ascontiguousarray(pos[:, 1], real), np.ascontiguousarray(pos[:, 0], real),
-               np.ascontiguousarray(f * _T_SCALE_S, real))
         tgt_t = np.ascontiguousarray(2 * np.pi * t / _T_SCALE_S, real)
-        plan.setpts(*src, x_phase, x_read, tgt_t)
-        out = plan.execute(c)
+        # The fine grid of a type-3 transform grows with (spatial extent x k range) times (frequency spread x
+        # time span). Spins far off resonance sit close to the device, so transforming them apart keeps both
+        # grids small; the sum is the same.
+        high = np.abs(f) > split_hz if split_hz else np.zeros(n, dtype=bool)
+        for group in (~high, high):
+            if not group.any():
+                continue
+            plan = finufft.Plan(3, 3, 1, eps=eps, isign=-1, dtype=np.dtype(dtype).name)
+            src = (np.ascontiguousarray(pos[group, 1], real), np.ascontiguousarray(pos[group, 0], real),
+                   np.ascontiguousarray(f[group] * _T_SCALE_S, real))
+            plan.setpts(*src, x_phase, x_read, tgt_t)
+            out += plan.execute(np.ascontiguousarray(c[group]))
     if t2star_ms is not None:
         out *= np.exp(-t / (t2star_ms * 1e-3)).astype(out.dtype)
     return out.reshape(shape)

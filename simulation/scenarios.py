@@ -1,0 +1,349 @@
+"""Named scenarios reproducing the paper's experiments, with ground truth; MRD output.
+
+``spheres-*``: five 0.5 mm steel markers in a cross in an agarose phantom (coronal plane), stationary,
+moved along B0 (feet-head) at up to 40 mm/s, rocked in the coronal plane, or moved and rotated with abrupt
+velocity changes. ``needle-*``: a 20 G titanium/nitinol needle in tissue inserted and retracted along B0 or
+at 45 degrees to it. ``dualplane-needle``: an oblique needle with coronal and sagittal frames interleaved.
+Geometry scales with the header's FOV so a small test header keeps the object in view.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from smarttrack.protocol.messages import CORONAL, SAGITTAL, ReadoutLine, SequenceHeader
+
+from .devices import DeviceModel, make_device
+from .motion import RigidMotion, insertion_path
+from .phantom import Background, CoilModel, Ellipsoid, FieldModel, Phantom
+from .sequence import paper_header
+from .spins import SimulationGrid
+from .stream import DeviceTrack, StreamSimulator
+
+__all__ = ["SCENARIOS", "Scenario", "GroundTruth", "FrameTruth", "make_scenario", "write_mrd"]
+
+DEFAULT_SNR = 40.0
+
+
+@dataclass(frozen=True)
+class FrameTruth:
+    """Device positions at the mid-time of one undersampled frame of one plane."""
+
+    measurement_uid: str
+    plane: int
+    frame: int  # idx.repetition within the plane
+    time_s: float
+    position_mm: np.ndarray  # (n_devices, 3) scanner
+    plane_mm: np.ndarray  # (n_devices, 2) (u, v) from the plane's FOV centre
+
+    def to_record(self) -> dict:
+        return {
+            "measurement_uid": self.measurement_uid,
+            "plane": self.plane,
+            "frame": self.frame,
+            "time_s": self.time_s,
+            "devices": [
+                {"id": i, "position_mm": [float(v) for v in p], "plane_mm": [float(v) for v in q]}
+                for i, (p, q) in enumerate(zip(self.position_mm, self.plane_mm, strict=True))
+            ],
+        }
+
+
+@dataclass
+class GroundTruth:
+    """Per-frame truth and, for a live scenario, the exact position at any time."""
+
+    frames: list[FrameTruth]
+    position_fn: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)
+
+    def position_at(self, t_s: float | np.ndarray) -> np.ndarray:
+        """Device origins at ``t_s``: ``(n_devices, 3)`` for a scalar, ``(n_t, n_devices, 3)`` for an array.
+
+        A loaded truth file interpolates linearly between its frame times.
+        """
+        scalar = np.ndim(t_s) == 0
+        t = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
+        if self.position_fn is not None:
+            out = self.position_fn(t)
+        else:
+            if not self.frames:
+                raise ValueError("ground truth has no frames")
+            order = sorted(self.frames, key=lambda f: f.time_s)
+            ft = np.array([f.time_s for f in order])
+            fp = np.stack([f.position_mm for f in order])  # (F, n, 3)
+            out = np.stack([[np.interp(t, ft, fp[:, d, c]) for c in range(3)] for d in range(fp.shape[1])])
+            out = np.moveaxis(out, -1, 0)  # (n_t, n_dev, 3)
+        return out[0] if scalar else out
+
+    def frame(self, plane: int, frame: int) -> FrameTruth:
+        for f in self.frames:
+            if f.plane == plane and f.frame == frame:
+                return f
+        raise KeyError(f"no truth for plane {plane} frame {frame}")
+
+    def to_jsonl(self) -> str:
+        return "".join(json.dumps(f.to_record()) + "\n" for f in self.frames)
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """JSON lines, one record per frame (measurement_uid, plane, frame, time_s, devices)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(self.to_jsonl())
+        return path
+
+    @classmethod
+    def from_jsonl(cls, text: str, source: str = "truth") -> GroundTruth:
+        frames = []
+        for n, line in enumerate(text.splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                r = json.loads(line)
+                devs = sorted(r["devices"], key=lambda d: d["id"])
+                frames.append(FrameTruth(
+                    measurement_uid=str(r["measurement_uid"]), plane=int(r["plane"]), frame=int(r["frame"]),
+                    time_s=float(r["time_s"]),
+                    position_mm=np.array([d["position_mm"] for d in devs], dtype=np.float64).reshape(-1, 3),
+                    plane_mm=np.array([d["plane_mm"] for d in devs], dtype=np.float64).reshape(-1, 2)))
+            except (KeyError, TypeError, ValueError) as exc:
+                raise ValueError(f"{source} line {n}: not a truth record ({exc})") from None
+        return cls(frames)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> GroundTruth:
+        path = Path(path)
+        return cls.from_jsonl(path.read_text(), str(path))
+
+
+@dataclass
+class Scenario:
+    """A simulated measurement: header, what to track, the line stream and its ground truth."""
+
+    name: str
+    header: SequenceHeader
+    device: DeviceModel  # what the tracker must look for
+    n_devices: int
+    n_frames: int
+    simulator: StreamSimulator
+    truth: GroundTruth
+
+    def lines(self) -> Iterator[tuple[float, ReadoutLine]]:
+        """``(acquisition_time_s since measurement start, line)`` in acquisition order."""
+        return self.simulator.lines()
+
+    def position_at(self, t_s: float | np.ndarray) -> np.ndarray:
+        return self.truth.position_at(t_s)
+
+    @property
+    def duration_s(self) -> float:
+        return self.simulator.duration_s
+
+
+# -- scenario definitions --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Spec:
+    build: Callable[..., tuple]
+    planes: tuple
+    n_frames: int
+
+
+SCENARIOS: dict[str, _Spec] = {}
+
+
+def _register(name: str, planes: tuple, n_frames: int):
+    def deco(fn):
+        SCENARIOS[name] = _Spec(fn, planes, n_frames)
+        return fn
+
+    return deco
+
+
+def _agarose(fov: float) -> Phantom:
+    """Cylindrical agarose phantom (as an ellipsoid) with two landmarks that fix its orientation."""
+    return Phantom((
+        Ellipsoid((0.0, 0.0, 0.0), (0.26 * fov, 0.2 * fov, 0.34 * fov), 1.0, 35.0),
+        Ellipsoid((0.12 * fov, 0.0, 0.2 * fov), (0.05 * fov, 0.05 * fov, 0.07 * fov), -0.5, 35.0),
+        Ellipsoid((-0.1 * fov, 0.0, -0.18 * fov), (0.04 * fov, 0.04 * fov, 0.04 * fov), 0.6, 50.0),
+    ))
+
+
+def _tissue(fov: float) -> Phantom:
+    """Ex-vivo tissue block: muscle, a brighter fatty layer, an oblique darker structure."""
+    c, s = np.cos(np.deg2rad(30)), np.sin(np.deg2rad(30))
+    tilt = ((c, 0.0, s), (0.0, 1.0, 0.0), (-s, 0.0, c))
+    return Phantom((
+        Ellipsoid((0.0, 0.0, 0.0), (0.3 * fov, 0.25 * fov, 0.38 * fov), 0.8, 28.0),
+        Ellipsoid((0.2 * fov, 0.0, 0.0), (0.06 * fov, 0.2 * fov, 0.3 * fov), 0.5, 45.0),
+        Ellipsoid((-0.14 * fov, 0.0, 0.12 * fov), (0.02 * fov, 0.2 * fov, 0.08 * fov), -0.4, 28.0, tilt),
+    ))
+
+
+def _markers(fov: float, rng: np.random.Generator) -> np.ndarray:
+    """Five markers in a cross (phantom frame), off the pixel grid and a little off the slice centre."""
+    arm = min(20.0, 0.2 * fov)
+    base = np.array([[0, 0, 0], [arm, 0, 0], [-arm, 0, 0], [0, 0, arm], [0, 0, -arm]], dtype=np.float64)
+    base += np.array([1.3, 0.0, -2.1])
+    jitter = rng.uniform(-0.4, 0.4, (5, 3)) * np.array([1.0, 2.0, 1.0])
+    return base + jitter
+
+
+def _sphere_tracks(points: np.ndarray, motion: RigidMotion, rng: np.random.Generator) -> list[DeviceTrack]:
+    # The real markers are not the tracker's model: 5000 ppm is the paper's estimate, and ball sizes vary.
+    tracks = []
+    for j in range(len(points)):
+        model = make_device("sphere", radius_mm=0.25 * rng.uniform(0.96, 1.04),
+                            delta_chi_ppm=rng.uniform(4500.0, 5500.0))
+        tracks.append(DeviceTrack(model, (lambda t, j=j: motion.apply(points[j:j + 1], t)[:, 0])))
+    return tracks
+
+
+@_register("spheres-stationary", (CORONAL,), 32)
+def _spheres_stationary(h: SequenceHeader, rng, duration_s):
+    fov = h.fov_mm[0]
+    motion = RigidMotion.stationary()
+    return _agarose(fov), motion, _sphere_tracks(_markers(fov, rng), motion, rng), make_device("sphere")
+
+
+@_register("spheres-linear", (CORONAL,), 300)
+def _spheres_linear(h, rng, duration_s):
+    fov = h.fov_mm[0]
+    motion = RigidMotion.linear((0, 0, 1), min(15.0, 0.2 * fov), 40.0, period_s=20.0)
+    return _agarose(fov), motion, _sphere_tracks(_markers(fov, rng), motion, rng), make_device("sphere")
+
+
+@_register("spheres-rotate", (CORONAL,), 300)
+def _spheres_rotate(h, rng, duration_s):
+    fov = h.fov_mm[0]
+    motion = RigidMotion.rotation((0, 1, 0), 30.0, 60.0, period_s=20.0)
+    return _agarose(fov), motion, _sphere_tracks(_markers(fov, rng), motion, rng), make_device("sphere")
+
+
+@_register("spheres-chaos", (CORONAL,), 300)
+def _spheres_chaos(h, rng, duration_s):
+    fov = h.fov_mm[0]
+    motion = RigidMotion.chaos(int(rng.integers(2**31)), duration_s, ((1, 0, 0), (0, 0, 1)), (0, 1, 0),
+                               bound_mm=min(15.0, 0.2 * fov))
+    return _agarose(fov), motion, _sphere_tracks(_markers(fov, rng), motion, rng), make_device("sphere")
+
+
+def _needle_scenario(h, rng, direction, tip0_frac):
+    fov = h.fov_mm[0]
+    d = np.asarray(direction, dtype=np.float64) / np.linalg.norm(direction)
+    needle = make_device("needle", direction=tuple(d))  # what the tracker knows
+    # The real needle: its bevel turned by an unknown angle about the axis, susceptibilities within 5 %.
+    e1 = np.asarray(needle.params["bevel_dir"])
+    spin = rng.uniform(-np.pi, np.pi)
+    bevel = np.cos(spin) * e1 + np.sin(spin) * np.cross(d, e1)
+    true = make_device("needle", direction=tuple(d), bevel_dir=tuple(bevel),
+                       cannula_ppm=190.0 * rng.uniform(0.95, 1.05), mandrin_ppm=600.0 * rng.uniform(0.95, 1.05))
+    depth = min(20.0, 0.25 * fov)
+    tip0 = np.asarray(tip0_frac) * fov + rng.uniform(-0.4, 0.4, 3) * np.array([1.0, 0.5, 1.0]) - depth / 2 * d
+    path = insertion_path(tip0, d, depth, peak_speed_mm_s=20.0, period_s=16.0)
+    return _tissue(fov), RigidMotion.stationary(), [DeviceTrack(true, path)], needle
+
+
+@_register("needle-straight", (CORONAL,), 300)
+def _needle_straight(h, rng, duration_s):
+    return _needle_scenario(h, rng, (0.0, 0.0, 1.0), (-0.02, 0.002, 0.0))
+
+
+@_register("needle-45", (CORONAL,), 300)
+def _needle_45(h, rng, duration_s):
+    return _needle_scenario(h, rng, (np.sqrt(0.5), 0.0, np.sqrt(0.5)), (-0.02, 0.002, 0.0))
+
+
+@_register("dualplane-needle", (CORONAL, SAGITTAL), 320)
+def _dualplane(h, rng, duration_s):
+    return _needle_scenario(h, rng, (0.3, 0.3, 1.0), (0.0, 0.0, 0.0))
+
+
+def _default_grid(name: str) -> SimulationGrid:
+    # The stream's own lattice: coarser than the paper's template grid (speed), larger for needles so the
+    # shaft shows beyond the tip.
+    return SimulationGrid(spacing_mm=0.25, box_mm=(40.0, 40.0) if "needle" in name else (25.0, 25.0))
+
+
+def make_scenario(
+    name: str,
+    *,
+    n_frames: int | None = None,
+    seed: int = 0,
+    header: SequenceHeader | None = None,
+    snr: float | None = None,
+    grid: SimulationGrid | None = None,
+    background: Background | None = None,
+) -> Scenario:
+    """Build a named scenario (see :data:`SCENARIOS`).
+
+    Parameters
+    ----------
+    name : str
+        ``spheres-stationary``, ``spheres-linear``, ``spheres-rotate``, ``spheres-chaos``,
+        ``needle-straight``, ``needle-45``, ``dualplane-needle``.
+    n_frames : int, optional
+        Undersampled frames in all (planes interleaved); default per scenario.
+    seed : int
+        Seeds marker jitter, motion and noise.
+    header : SequenceHeader, optional
+        Default: the paper's protocol with the scenario's planes. Must have the planes the scenario needs.
+    snr : float, optional
+        Fully sampled echo-1 image SNR (see :func:`smarttrack.simulation.stream.noise_sigma`); default 40;
+        ``float('inf')`` for no noise.
+    grid : SimulationGrid, optional
+        Device-neighbourhood lattice of the stream.
+    background : Background, optional
+        Replace the scenario's phantom/coils/field.
+    """
+    if name not in SCENARIOS:
+        raise ValueError(f"unknown scenario {name!r}; known: {sorted(SCENARIOS)}")
+    spec = SCENARIOS[name]
+    if header is None:
+        header = paper_header(f"sim-{name}-{seed}", planes=spec.planes)
+    elif len(header.planes) != len(spec.planes):
+        raise ValueError(f"scenario {name!r} needs {len(spec.planes)} plane(s), the header has {len(header.planes)}")
+    n = spec.n_frames if n_frames is None else int(n_frames)
+    if n < 1:
+        raise ValueError(f"n_frames must be >= 1, got {n_frames}")
+    rng = np.random.default_rng(seed)
+    duration = n * header.profiles_per_frame * header.tr_ms * 1e-3
+    phantom, motion, tracks, device = spec.build(header, rng, duration)
+    if background is None:
+        background = Background(phantom, CoilModel.default(header.n_coils), FieldModel())
+    sim = StreamSimulator(header, background, tracks, motion, n_frames=n, snr=DEFAULT_SNR if snr is None else snr,
+                          seed=int(rng.integers(2**31)), grid=grid or _default_grid(name))
+    truth = GroundTruth(_frame_truth(sim), position_fn=lambda t: sim.positions_at(t))
+    return Scenario(name, header, device, len(tracks), n, sim, truth)
+
+
+def _frame_truth(sim: StreamSimulator) -> list[FrameTruth]:
+    h = sim.header
+    times = np.array([sim.frame_time_s(g) for g in range(sim.n_frames)])
+    pos = sim.positions_at(times)
+    frames = []
+    for g in range(sim.n_frames):
+        plane, rep = sim.frame_of(g)
+        geom = h.planes[plane]
+        frames.append(FrameTruth(h.measurement_uid, plane, rep, float(times[g]), pos[g], geom.to_plane_mm(pos[g])))
+    return frames
+
+
+def write_mrd(scenario: Scenario, path: str | os.PathLike, *, truth_path: str | os.PathLike | None = None) -> int:
+    """Write the scenario's stream as an ISMRMRD file (truth embedded), and the truth as JSON lines.
+
+    Returns the number of acquisitions written.
+    """
+    from smarttrack.protocol import mrd
+
+    n = mrd.write_mrd(path, scenario.header, (line for _, line in scenario.lines()),
+                      truth_json=scenario.truth.to_jsonl())
+    if truth_path is not None:
+        scenario.truth.save(truth_path)
+    return n

@@ -1,0 +1,331 @@
+"""A scanner stream: ReadoutLines exactly as the scanner sends them, with devices and an analytic background.
+
+Acquisition order: frames of ``profiles_per_frame`` TRs, planes interleaved frame by frame; each TR holds
+one profile with all echoes. A line is stamped at its echo centre (``TR start + TE``), which is also the
+time at which motion is evaluated (per readout, not per frame).
+
+Signal of a line: the analytic background (:mod:`smarttrack.simulation.phantom`) plus, for each device,
+its *perturbation* of the background: inside a box around the device the signal of the true spins
+(metal removed, device field plus background off-resonance) minus the signal of the background spins it
+replaces, so the sum is the object with the device in it. The device neighbourhood is simulated on its own
+lattice (fixed in plane coordinates, so the device sits at its true sub-voxel position), at its true
+through-slice position in the excited slab, with the sphere's closed-form field (templates use the Fourier
+field of a voxelized sphere), the local background density and T2*, and the B0 gradient; coil sensitivity
+and noise are applied per line. This is not the tracker's template times a phase ramp.
+
+A neighbourhood is simulated once for all profiles ("state") and reused: in-plane motion is an exact phase
+ramp of it plus the B0 gradient's frequency change, through-slice motion selects states on a grid of slice
+offsets (``slice_step_mm``) and interpolates between the two nearest. The local background pattern is the
+one at the state's creation and travels with the device.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from smarttrack.protocol.messages import AcqFlag, EncodingIdx, ReadoutLine, SequenceHeader, flags_of
+from smarttrack.protocol.trajectory import radial_trajectory
+
+from .devices import DeviceModel
+from .forecast import forecast_echo, separable_background_echo
+from .motion import RigidMotion
+from .phantom import Background, slab_factor
+from .sequence import frame_profiles, is_reversed, sample_times_s, white_marker_kz_rad_per_mm
+from .spins import SimulationGrid, device_spins
+
+__all__ = ["DeviceTrack", "StreamSimulator", "noise_sigma", "background_lines"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class DeviceTrack:
+    """A device and its origin's scanner position over time: ``position_at((n,) s) -> (n, 3) mm``."""
+
+    model: DeviceModel
+    position_at: Callable[[np.ndarray], np.ndarray]
+
+
+def noise_sigma(header: SequenceHeader, snr: float | None) -> float:
+    """Complex noise std per k-space sample for an image SNR ``snr``.
+
+    ``snr`` is the SNR of a fully sampled echo-1 image (all ``n_profiles``) of unit proton density and unit
+    coil sensitivity, reconstructed with ideal radial density compensation ``w = |k| pi / (n_p n_s)``, for
+    which ``sum w^2 = pi^2 / (12 n_p n_s)``: ``sigma_k = sqrt(12 n_p n_s) / (pi snr)``. An undersampled
+    frame has ``sqrt(acceleration)`` times less.
+    """
+    if snr is None or np.isinf(snr):
+        return 0.0
+    if not snr > 0:
+        raise ValueError(f"snr must be positive (or None for no noise), got {snr}")
+    return float(np.sqrt(12 * header.n_profiles * header.n_samples) / (np.pi * snr))
+
+
+def background_lines(bg: Background, header: SequenceHeader, plane: int, rot: np.ndarray, trans: np.ndarray,
+                     k: np.ndarray, t_s: np.ndarray, kz: np.ndarray) -> np.ndarray:
+    """Analytic background of ``n`` lines: ``k`` ``(n, S, 2)``, ``t_s`` ``(n, S)`` after excitation,
+    ``kz`` ``(n,)`` rad/mm, pose per line -> ``(n, n_coils, S)`` complex128."""
+    geom = header.planes[plane]
+    px = np.asarray(header.pixel_mm)
+    read, phase, normal = (np.asarray(v, dtype=np.float64) for v in (geom.read_dir, geom.phase_dir, geom.slice_dir))
+    p0 = np.asarray(geom.position_mm, dtype=np.float64)
+    grad = np.asarray(bg.offres.gradient_hz_per_mm, dtype=np.float64)
+    g_px = np.array([grad @ read * px[0], grad @ phase * px[1]])
+    g_z = grad @ normal
+    f_p0 = bg.offres.at(p0)
+    amps = np.asarray(bg.coils.amplitudes)
+    out = np.zeros((k.shape[0], amps.shape[0], k.shape[1]), dtype=np.complex128)
+    for m, q in enumerate(np.asarray(bg.coils.wavevectors_per_mm, dtype=np.float64)):
+        g_m = np.array([q @ read * px[0], q @ phase * px[1]])
+        kk = k - g_m + g_px * t_s[..., None]
+        spec = bg.phantom.kspace(geom, header.pixel_mm, rot, trans, kk, t_s)
+        kappa = kz[:, None] + 2 * np.pi * (q @ normal) - 2 * np.pi * g_z * t_s
+        term = spec * slab_factor(kappa, header.slice_thickness_mm, bg.slice_scale)
+        term *= np.exp(2j * np.pi * (q @ p0)) * np.exp(-2j * np.pi * f_p0 * t_s)
+        out += amps[None, :, m, None] * term[:, None, :]
+    return out
+
+
+@dataclass
+class _Ref:
+    uv_mm: np.ndarray  # in-plane position at which the states were simulated
+    z_mm: float  # first slice offset seen: the slice-offset grid is anchored there
+    rot: np.ndarray  # phantom pose at that time (local background)
+    trans: np.ndarray
+
+
+class StreamSimulator:
+    """Lines of a simulated measurement (see the module docstring).
+
+    Parameters
+    ----------
+    header : SequenceHeader
+    background : Background
+    tracks : list of DeviceTrack
+    phantom_motion : RigidMotion
+        Pose of the background phantom over time.
+    n_frames : int
+        Undersampled frames in all (planes interleaved).
+    snr : float or None
+        See :func:`noise_sigma`.
+    seed : int
+        Noise seed.
+    grid : SimulationGrid
+        Device-neighbourhood lattice (its own, not the template's).
+    slice_step_mm : float
+        Spacing of the through-slice states.
+    lattice_phase : (3,) float
+        Offset of the neighbourhood lattice in spacings, fixed in plane coordinates.
+    eps : float
+        finufft tolerance of the neighbourhood transforms.
+    """
+
+    def __init__(self, header: SequenceHeader, background: Background, tracks: list[DeviceTrack],
+                 phantom_motion: RigidMotion, *, n_frames: int, snr: float | None, seed: int = 0,
+                 grid: SimulationGrid | None = None, slice_step_mm: float = 0.5,
+                 lattice_phase=(0.37, 0.61, 0.0), eps: float = 1e-5):
+        if n_frames < 1:
+            raise ValueError(f"n_frames must be >= 1, got {n_frames}")
+        if background.coils.n_coils != header.n_coils:
+            raise ValueError(f"coil model has {background.coils.n_coils} coils, the header {header.n_coils}")
+        self.header = header
+        self.background = background
+        self.tracks = list(tracks)
+        self.phantom_motion = phantom_motion
+        self.n_frames = int(n_frames)
+        self.sigma = noise_sigma(header, snr)
+        self.seed = seed
+        self.grid = grid or SimulationGrid(spacing_mm=0.25)
+        self.slice_step_mm = float(slice_step_mm)
+        self.lattice_phase = tuple(float(v) for v in lattice_phase)
+        self.eps = eps
+        self._k = radial_trajectory(np.asarray(header.angles_rad), header.n_samples, header.readout_center)
+        self._times = sample_times_s(header)
+        self._kz = white_marker_kz_rad_per_mm(header)
+        self._refs: dict[tuple[int, int], _Ref] = {}
+        self._states: dict[tuple[int, int, int], np.ndarray] = {}
+        self.state_seconds = 0.0
+
+    # -- timing ------------------------------------------------------------------------------------
+    @property
+    def n_planes(self) -> int:
+        return len(self.header.planes)
+
+    def frame_of(self, g: int) -> tuple[int, int]:
+        """(plane, repetition) of global frame ``g``."""
+        return g % self.n_planes, g // self.n_planes
+
+    def frame_lines(self, g: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Profiles ``(L,)``, echoes ``(L,)`` and echo-centre times ``(L,)`` s of frame ``g``'s lines."""
+        h = self.header
+        plane, rep = self.frame_of(g)
+        profiles = frame_profiles(h, rep)
+        n_e = h.n_echoes
+        tr_index = g * h.profiles_per_frame + np.arange(h.profiles_per_frame)
+        prof = np.repeat(profiles, n_e)
+        echo = np.tile(np.arange(n_e), h.profiles_per_frame)
+        t = np.repeat(tr_index * h.tr_ms * 1e-3, n_e) + np.asarray(h.te_ms)[echo] * 1e-3
+        return prof, echo, t
+
+    def frame_time_s(self, g: int) -> float:
+        """Mid-time of frame ``g``: halfway between its first and last line."""
+        _, _, t = self.frame_lines(g)
+        return float((t[0] + t[-1]) / 2)
+
+    @property
+    def duration_s(self) -> float:
+        return self.n_frames * self.header.profiles_per_frame * self.header.tr_ms * 1e-3
+
+    def positions_at(self, t_s) -> np.ndarray:
+        """Device origins ``(n_t, n_devices, 3)`` mm at times ``(n_t,)``."""
+        t = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
+        if not self.tracks:
+            return np.zeros((t.size, 0, 3))
+        return np.stack([tr.position_at(t) for tr in self.tracks], axis=1)
+
+    # -- device neighbourhoods ---------------------------------------------------------------------
+    def _state(self, i: int, plane: int, n: int) -> np.ndarray:
+        key = (i, plane, n)
+        if key in self._states:
+            return self._states[key]
+        import time
+
+        t0 = time.perf_counter()
+        h, ref, dev = self.header, self._refs[(i, plane)], self.tracks[i].model
+        geom = h.planes[plane]
+        px = np.asarray(h.pixel_mm)
+        sp = self.grid.spacing_mm
+        centre_mm = sp * np.round(ref.uv_mm / sp)
+        z_off = ref.z_mm + n * self.slice_step_mm
+        slab = h.slice_thickness_mm * self.background.slice_scale
+        spins = device_spins(dev, h, plane, self.grid, centre_px=tuple(centre_mm / px),
+                             device_offset_mm=(*(ref.uv_mm - centre_mm), z_off), grid_phase=self.lattice_phase,
+                             slice_mm=slab, analytic_field=True)
+        n_u, n_v, n_w = spins.shape
+        uu, vv = np.meshgrid(spins.u_px, spins.v_px, indexing="ij")
+        rho, t2 = self.background.phantom.density_at(
+            geom, h.pixel_mm, ref.rot, ref.trans,
+            np.concatenate([(ref.uv_mm / px)[None], np.stack([uu.ravel(), vv.ravel()], -1)]))
+        rho_uv = rho[1:].reshape(n_u, n_v)
+        read, phase, normal = (np.asarray(v, dtype=np.float64) for v in (geom.read_dir, geom.phase_dir,
+                                                                        geom.slice_dir))
+        grad = np.asarray(self.background.offres.gradient_hz_per_mm, dtype=np.float64)
+        g_px = np.array([grad @ read * px[0], grad @ phase * px[1]])
+        g_z = float(grad @ normal)
+        f_p0 = float(self.background.offres.at(np.asarray(geom.position_mm, dtype=np.float64)))
+        pos = spins.positions_px()
+        zz = np.broadcast_to(spins.z_mm, spins.shape)
+        w = spins.weight * rho_uv[:, :, None] * (1.0 - spins.fraction)
+        keep = (w != 0).ravel()
+        f_bg = f_p0 + pos[..., 0] * g_px[0] + pos[..., 1] * g_px[1] + zz * g_z
+        f_all = (spins.offres_hz + f_bg).ravel()[keep]
+        pos_k, z_k, w_k = pos.reshape(-1, 2)[keep], zz.ravel()[keep], w.ravel()[keep]
+        step = (spins.u_px[1] - spins.u_px[0], spins.v_px[1] - spins.v_px[0])
+        out = np.empty((h.n_echoes, h.n_profiles, h.n_samples), dtype=np.complex64)
+        for e in range(h.n_echoes):
+            t = np.broadcast_to(self._times[e], self._k.shape[:-1])
+            with_dev = forecast_echo(w_k, pos_k, z_k, f_all, self._k, t, self._kz[e], eps=self.eps)
+            displaced = separable_background_echo(
+                spins.weight * rho_uv, step, (spins.u_px[0], spins.v_px[0]), np.ones(n_w), spins.z_mm, self._k, t,
+                self._kz[e], f0_hz=f_p0, gradient_hz_per_px=tuple(g_px), gradient_hz_per_mm_slice=g_z, eps=self.eps)
+            out[e] = (with_dev - displaced) * np.exp(-t / (t2 * 1e-3))
+        self._states[key] = out
+        dt = time.perf_counter() - t0
+        self.state_seconds += dt
+        logger.debug("device %d plane %d slice state %d (%.2f mm) in %.2f s", i, plane, n, z_off, dt)
+        return out
+
+    def _device_lines(self, i: int, plane: int, prof, echo, t_line, pos_mm) -> np.ndarray:
+        """Device ``i``'s contribution ``(L, S)`` (unit coil) to the lines of one frame."""
+        h = self.header
+        geom = h.planes[plane]
+        uv = geom.to_plane_mm(pos_mm)
+        z = geom.slice_offset_mm(pos_mm)
+        if (i, plane) not in self._refs:
+            rot, trans = self.phantom_motion.pose_at(t_line[:1])
+            self._refs[(i, plane)] = _Ref(uv[0].copy(), float(z[0]), rot, trans)
+        ref = self._refs[(i, plane)]
+        q = (z - ref.z_mm) / self.slice_step_mm
+        n0 = np.floor(q + 1e-9).astype(int)
+        alpha = q - n0
+        out = np.zeros((prof.size, h.n_samples), dtype=np.complex128)
+        for n in np.unique(n0):
+            sel = n0 == n
+            a = alpha[sel][:, None]
+            lines = self._state(i, plane, int(n))[echo[sel], prof[sel]]
+            if np.any(a > 1e-9):
+                lines = (1 - a) * lines + a * self._state(i, plane, int(n) + 1)[echo[sel], prof[sel]]
+            out[sel] = lines
+        px = np.asarray(h.pixel_mm)
+        delta_px = (uv - ref.uv_mm) / px
+        k = self._k[prof]  # (L, S, 2)
+        grad = np.asarray(self.background.offres.gradient_hz_per_mm, dtype=np.float64)
+        g_px = np.array([grad @ np.asarray(geom.read_dir) * px[0], grad @ np.asarray(geom.phase_dir) * px[1]])
+        t_rel = self._times[echo]  # (L, S) after excitation
+        phase = np.einsum("lsj,lj->ls", k, delta_px) + (delta_px @ g_px)[:, None] * t_rel
+        return out * np.exp(-2j * np.pi * phase)
+
+    # -- frames and lines --------------------------------------------------------------------------
+    def frame_kspace(self, g: int, rng: np.random.Generator | None = None) -> tuple[np.ndarray, ...]:
+        """Forward-order data of frame ``g``: ``(profiles, echoes, times, data (L, n_coils, S) complex64)``."""
+        h = self.header
+        plane, _ = self.frame_of(g)
+        prof, echo, t_line = self.frame_lines(g)
+        rot, trans = self.phantom_motion.pose_at(t_line)
+        k = self._k[prof]
+        t_rel = self._times[echo]
+        data = background_lines(self.background, h, plane, rot, trans, k, t_rel, self._kz[echo])
+        pos = self.positions_at(t_line)  # (L, n_dev, 3)
+        for i in range(len(self.tracks)):
+            coil = self.background.coils.at(pos[:, i])  # (L, C)
+            data += coil[:, :, None] * self._device_lines(i, plane, prof, echo, t_line, pos[:, i])[:, None, :]
+        if self.sigma > 0 and rng is not None:
+            noise = rng.standard_normal((*data.shape, 2), dtype=np.float32) * np.float32(self.sigma / np.sqrt(2))
+            data += noise[..., 0] + 1j * noise[..., 1]
+        return prof, echo, t_line, data.astype(np.complex64)
+
+    def lines(self) -> Iterator[tuple[float, ReadoutLine]]:
+        """``(acquisition_time_s, line)`` in acquisition order, as the scanner sends them (sent_ns = 0)."""
+        h = self.header
+        rng = np.random.default_rng(self.seed)
+        counter = 0
+        reverse_bit = AcqFlag.IS_REVERSE.bit
+        for g in range(self.n_frames):
+            plane, rep = self.frame_of(g)
+            geom = h.planes[plane]
+            prof, echo, t_line, data = self.frame_kspace(g, rng)
+            n = prof.size
+            for j in range(n):
+                flags = 0
+                if j == 0:
+                    flags |= flags_of(AcqFlag.FIRST_IN_REPETITION)
+                if j == n - 1:
+                    flags |= flags_of(AcqFlag.LAST_IN_REPETITION)
+                    if g == self.n_frames - 1:
+                        flags |= flags_of(AcqFlag.LAST_IN_MEASUREMENT)
+                samples = data[j]
+                if is_reversed(int(echo[j])):
+                    flags |= reverse_bit
+                    samples = samples[:, ::-1]
+                line = ReadoutLine(
+                    measurement_uid=h.measurement_uid,
+                    scan_counter=counter,
+                    acquisition_time_stamp=int(round(t_line[j] * 1e6 / h.tick_us)),
+                    sent_ns=0,
+                    flags=flags,
+                    idx=EncodingIdx(kspace_encode_step_1=int(prof[j]), contrast=int(echo[j]), repetition=rep,
+                                    slice=plane),
+                    data=np.ascontiguousarray(samples),
+                    center_sample=h.readout_center,
+                    position=tuple(float(v) for v in geom.position_mm),
+                    read_dir=geom.read_dir,
+                    phase_dir=geom.phase_dir,
+                    slice_dir=geom.slice_dir,
+                    sample_time_us=h.sample_time_us,
+                )
+                counter += 1
+                yield float(t_line[j]), line
