@@ -12,7 +12,17 @@ import logging
 import sys
 
 # Sub-command modules inside smarttrack.client, in the order `--help` lists them.
-COMMAND_MODULES: tuple[str, ...] = ("stream_cmd", "watch_cmd", "record_cmd", "soak_cmd")
+COMMAND_MODULES: tuple[str, ...] = (
+    "stream_cmd",
+    "watch_cmd",
+    "record_cmd",
+    "soak_cmd",
+    "replay_cmd",
+    "evaluate_cmd",
+    "templates_cmd",
+    "simulate_cmd",
+    "figures_cmd",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -116,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
     for kind, rec in images.items():
         if rec["data"]:
             np.savez_compressed(out / f"{kind}.npz", data=np.stack(rec["data"]), frame=np.array(rec["frame"]),
+                                pixel_mm=np.array(source.header.pixel_mm),
                                 plane=np.array(rec["plane"]), time_s=np.array(rec["time_s"]))
     print(f"replayed {n_frames} frames of {source.name} in {elapsed:.2f} s "
           f"({n_frames / max(elapsed, 1e-9):.0f} frames/s, configure included) -> {out}")

@@ -159,7 +159,12 @@ def _parse_template(source: str, table: Any) -> TemplateConfig:
     device = _expect(source, "template.device", table["device"], str, "a string")
     params = _expect(source, "template.params", table.get("params", {}), dict, "a table")
     for k, v in params.items():
-        _expect(source, f"template.params.{k}", v, (int, float, str, bool), "a number, string or boolean")
+        if isinstance(v, list):
+            for i, x in enumerate(v):
+                _expect(source, f"template.params.{k}[{i}]", x, (int, float), "a number")
+            params[k] = tuple(v)
+        else:
+            _expect(source, f"template.params.{k}", v, (int, float, str, bool), "a number, string, boolean or array")
     cache_dir = _expect(source, "template.cache_dir", table.get("cache_dir", "out/templates"), str, "a string")
     generate = _expect(source, "template.generate_if_missing", table.get("generate_if_missing", True), bool,
                        "true or false")

@@ -15,7 +15,7 @@ from scipy.optimize import linear_sum_assignment
 
 from smarttrack.protocol.messages import DeviceState
 
-__all__ = ["Evaluation", "evaluate_tracks"]
+__all__ = ["AlignedTracks", "Evaluation", "align_poses", "evaluate_poses", "evaluate_tracks"]
 
 
 @dataclass(frozen=True)
@@ -124,3 +124,58 @@ def evaluate_tracks(
         max_reacquire_s=float(longest_s),
         unrecovered=open_runs,
     )
+
+
+@dataclass(frozen=True)
+class AlignedTracks:
+    """Tracked poses next to the truth of the same frames (for evaluation and figures).
+
+    ``truth``, ``estimate``: (n_frames, n_devices, d) mm; ``states``: (n_frames, n_devices) str;
+    ``times_s``, ``frames``, ``planes``: (n_frames,).
+    """
+
+    truth: np.ndarray
+    estimate: np.ndarray
+    states: np.ndarray
+    times_s: np.ndarray
+    frames: np.ndarray
+    planes: np.ndarray
+    space: str
+
+
+def align_poses(truth: object, poses: list[dict], space: str = "auto") -> AlignedTracks:
+    """Pair PoseFrame records (``smart-client replay``'s poses.jsonl) with a GroundTruth, frame by frame.
+
+    ``space``: ``"plane"`` compares in-plane (u, v) mm, ``"scanner"`` 3D scanner mm; ``"auto"`` takes
+    ``"scanner"`` when the poses come from more than one plane. Frames without poses (before the tracker
+    is initialized) are left out; a frame whose device count differs from the truth is an error.
+    """
+    if space not in ("auto", "plane", "scanner"):
+        raise ValueError(f"space must be 'auto', 'plane' or 'scanner', got {space!r}")
+    by_key = {(f.plane, f.frame): f for f in truth.frames}
+    if space == "auto":
+        space = "scanner" if len({p["plane"] for p in poses}) > 1 else "plane"
+    key = "position_mm" if space == "scanner" else "plane_mm"
+    rows = []
+    for i, rec in enumerate(poses):
+        if not rec["devices"]:
+            continue
+        ft = by_key.get((rec["plane"], rec["frame"]))
+        if ft is None:
+            raise ValueError(f"poses line {i + 1}: no truth for plane {rec['plane']} frame {rec['frame']}")
+        true = ft.position_mm if space == "scanner" else ft.plane_mm
+        if len(rec["devices"]) != len(true):
+            raise ValueError(f"poses line {i + 1}: {len(rec['devices'])} devices tracked, the truth has {len(true)}")
+        rows.append((true, [d[key] for d in rec["devices"]], [d["state"] for d in rec["devices"]],
+                     rec["acquisition_time_s"], rec["frame"], rec["plane"]))
+    if not rows:
+        raise ValueError("no poses with devices to evaluate")
+    t, e, s, ts, fr, pl = zip(*rows, strict=True)
+    return AlignedTracks(np.asarray(t, float), np.asarray(e, float), np.asarray(s), np.asarray(ts, float),
+                         np.asarray(fr), np.asarray(pl), space)
+
+
+def evaluate_poses(truth: object, poses: list[dict], space: str = "auto", loss_mm: float = 2.0) -> Evaluation:
+    """:func:`evaluate_tracks` of PoseFrame records against a GroundTruth (see :func:`align_poses`)."""
+    a = align_poses(truth, poses, space)
+    return evaluate_tracks(a.truth, a.estimate, a.states, a.times_s, loss_mm)

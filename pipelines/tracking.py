@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import KalmanFilter
+from filterpy.kalman import IMMEstimator, KalmanFilter
 from scipy.optimize import linear_sum_assignment
 
 from smarttrack.protocol.messages import DeviceState, PlaneGeometry
@@ -81,11 +81,17 @@ def assign(cost: np.ndarray, allowed: np.ndarray | None = None) -> dict[int, int
     return {int(r): int(c) for r, c in zip(rows, cols, strict=True) if allowed is None or allowed[r, c]}
 
 
+MOTION_MODELS = ("white_noise_acceleration", "imm", "paper")
+
+
 @dataclass(frozen=True)
 class MotionModel:
     """Kalman noise settings of a track, in mm and s.
 
-    ``kind``: ``"white_noise_acceleration"`` (Q from ``accel_std_mm_s2``, the discrete white-noise model)
+    ``kind``: ``"white_noise_acceleration"`` (Q from ``accel_std_mm_s2``, the discrete white-noise model);
+    ``"imm"`` (an interacting-multiple-model estimator of two such models, ``accel_low_std_mm_s2`` for a
+    device at rest or gliding and ``accel_std_mm_s2`` for manoeuvres, switching with probability
+    ``imm_switch_prob`` per frame: it averages a resting device's noise away and still follows a jerk);
     or ``"paper"`` (Appendix A: position std ``paper_pos_std_px_s * dt`` px, velocity std
     ``paper_vel_std_px_s2 * dt`` px/s, with ``pixel_mm`` converting). ``meas_std_mm``: std of one
     measured position per in-plane axis.
@@ -93,6 +99,8 @@ class MotionModel:
 
     kind: str = "white_noise_acceleration"
     accel_std_mm_s2: float = 400.0
+    accel_low_std_mm_s2: float = 5.0
+    imm_switch_prob: float = 0.05
     meas_std_mm: float = 0.25
     init_pos_std_mm: float = 2.0
     init_vel_std_mm_s: float = 30.0
@@ -101,11 +109,14 @@ class MotionModel:
     paper_vel_std_px_s2: float = 10.0
 
     def __post_init__(self) -> None:
-        if self.kind not in ("white_noise_acceleration", "paper"):
-            raise ValueError(f"motion model kind must be 'white_noise_acceleration' or 'paper', got {self.kind!r}")
-        for name in ("accel_std_mm_s2", "meas_std_mm", "init_pos_std_mm", "init_vel_std_mm_s", "pixel_mm"):
+        if self.kind not in MOTION_MODELS:
+            raise ValueError(f"motion model kind must be one of {MOTION_MODELS}, got {self.kind!r}")
+        for name in ("accel_std_mm_s2", "accel_low_std_mm_s2", "meas_std_mm", "init_pos_std_mm",
+                     "init_vel_std_mm_s", "pixel_mm"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not 0 < self.imm_switch_prob < 0.5:
+            raise ValueError(f"imm_switch_prob must be in (0, 0.5), got {self.imm_switch_prob}")
 
     def transition(self, dt_s: float) -> np.ndarray:
         """(6, 6) state transition for state ``[x, y, z, vx, vy, vz]``."""
@@ -113,14 +124,15 @@ class MotionModel:
         f[:3, 3:] = dt_s * np.eye(3)
         return f
 
-    def process_noise(self, dt_s: float) -> np.ndarray:
+    def process_noise(self, dt_s: float, accel_std_mm_s2: float | None = None) -> np.ndarray:
         """(6, 6) process noise covariance for a step of ``dt_s`` seconds."""
         if self.kind == "paper":
             pos = (self.paper_pos_std_px_s * dt_s * self.pixel_mm) ** 2
             vel = (self.paper_vel_std_px_s2 * dt_s * self.pixel_mm) ** 2
             return np.diag([pos] * 3 + [vel] * 3)
+        std = self.accel_std_mm_s2 if accel_std_mm_s2 is None else accel_std_mm_s2
         # block_size=3 with order_by_dim=False matches [x, y, z, vx, vy, vz].
-        return Q_discrete_white_noise(2, dt=dt_s, var=self.accel_std_mm_s2**2, block_size=3, order_by_dim=False)
+        return Q_discrete_white_noise(2, dt=dt_s, var=std**2, block_size=3, order_by_dim=False)
 
     def measurement_noise(self) -> np.ndarray:
         std = 0.5 * self.pixel_mm if self.kind == "paper" else self.meas_std_mm
@@ -193,7 +205,9 @@ class Track:
             raise ValueError(f"track position must be 3 finite scanner mm, got {position_mm}")
         self.id = int(track_id)
         self.model = model
-        self.kf = KalmanFilter(dim_x=6, dim_z=2)
+        n_filters = 2 if model.kind == "imm" else 1
+        self.filters = [KalmanFilter(dim_x=6, dim_z=2) for _ in range(n_filters)]
+        self.imm: IMMEstimator | None = None
         self.time_s = float(time_s)
         self.state = DeviceState.TRACKING
         self.n_missed = 0
@@ -202,11 +216,22 @@ class Track:
 
     def reset(self, position_mm: np.ndarray, time_s: float) -> None:
         """Restart the filter at a position with zero velocity and the initial uncertainty."""
-        self.kf.x = np.concatenate([np.asarray(position_mm, dtype=np.float64), np.zeros(3)])
-        self.kf.P = np.diag([self.model.init_pos_std_mm**2] * 3 + [self.model.init_vel_std_mm_s**2] * 3)
-        self.kf.R = self.model.measurement_noise()
+        m = self.model
+        for f in self.filters:
+            f.x = np.concatenate([np.asarray(position_mm, dtype=np.float64), np.zeros(3)])
+            f.P = np.diag([m.init_pos_std_mm**2] * 3 + [m.init_vel_std_mm_s**2] * 3)
+            f.R = m.measurement_noise()
+        if m.kind == "imm":
+            p = m.imm_switch_prob
+            self.imm = IMMEstimator(self.filters, mu=[0.5, 0.5], M=np.array([[1 - p, p], [p, 1 - p]]))
+            self.imm.x, self.imm.P = self.filters[0].x.copy(), self.filters[0].P.copy()
         self.time_s = float(time_s)
         self.n_missed = 0
+
+    @property
+    def kf(self) -> KalmanFilter | IMMEstimator:
+        """The estimator whose ``x`` / ``P`` are the track's state (the IMM mixture for ``"imm"``)."""
+        return self.imm if self.imm is not None else self.filters[0]
 
     @property
     def position_mm(self) -> np.ndarray:
@@ -216,6 +241,11 @@ class Track:
     def velocity_mm_s(self) -> np.ndarray:
         return self.kf.x[3:].copy()
 
+    @property
+    def mode_probabilities(self) -> np.ndarray:
+        """IMM probabilities of the (low, high) acceleration models; ``[1.0]`` for a single model."""
+        return np.asarray(self.imm.mu).copy() if self.imm is not None else np.ones(1)
+
     def predict(self, time_s: float) -> None:
         """Advance the filter to ``time_s`` (no-op for a step of zero; a step back is an error)."""
         dt = float(time_s) - self.time_s
@@ -224,7 +254,14 @@ class Track:
                 f"track {self.id}: frame time {time_s:.4f} s is before the last update {self.time_s:.4f} s"
             )
         if dt > 0:
-            self.kf.predict(F=self.model.transition(dt), Q=self.model.process_noise(dt))
+            f_mat = self.model.transition(dt)
+            if self.imm is None:
+                self.filters[0].predict(F=f_mat, Q=self.model.process_noise(dt))
+            else:
+                stds = (self.model.accel_low_std_mm_s2, self.model.accel_std_mm_s2)
+                for f, std in zip(self.filters, stds, strict=True):
+                    f.F, f.Q = f_mat, self.model.process_noise(dt, std)
+                self.imm.predict()
             self.time_s = float(time_s)
 
     def predicted_plane_mm(self, geometry: PlaneGeometry, coupling: np.ndarray | None = None) -> np.ndarray:
@@ -235,24 +272,42 @@ class Track:
     def innovation_distance(
         self, plane_mm: np.ndarray, geometry: PlaneGeometry, coupling: np.ndarray | None = None
     ) -> np.ndarray:
-        """Mahalanobis distances (K,) of in-plane measurements ``(K, 2)`` mm from the prediction."""
+        """Mahalanobis distances (K,) of in-plane measurements ``(K, 2)`` mm from the prediction.
+
+        With an IMM, each model's own prediction counts and the smallest distance is kept: a device at rest
+        for a while has all its probability on the low-noise model, and a sudden manoeuvre must still pass
+        the gate of the manoeuvre model.
+        """
         h, offset = measurement_matrix(geometry, coupling)
-        s = h @ self.kf.P @ h.T + self.kf.R
-        innov = np.asarray(plane_mm, dtype=np.float64).reshape(-1, 2) + offset - h @ self.kf.x
-        return np.sqrt(np.einsum("ki,ij,kj->k", innov, np.linalg.inv(s), innov))
+        z = np.asarray(plane_mm, dtype=np.float64).reshape(-1, 2) + offset
+        r = self.model.measurement_noise()
+        out = None
+        for est in self.filters if self.imm is not None else [self.filters[0]]:
+            s = h @ est.P @ h.T + r
+            innov = z - h @ est.x
+            d = np.sqrt(np.einsum("ki,ij,kj->k", innov, np.linalg.inv(s), innov))
+            out = d if out is None else np.minimum(out, d)
+        return out
 
     def update(
         self, plane_mm: np.ndarray, geometry: PlaneGeometry, score: float, coupling: np.ndarray | None = None
     ) -> None:
         """Correct with one in-plane measurement (2,) mm of this plane (``coupling``: see motion_coupling)."""
         h, offset = measurement_matrix(geometry, coupling)
-        self.kf.update(np.asarray(plane_mm, dtype=np.float64) + offset, H=h)
+        z = np.asarray(plane_mm, dtype=np.float64) + offset
+        if self.imm is None:
+            self.filters[0].update(z, H=h)
+        else:
+            for f in self.filters:
+                f.H = h
+            self.imm.update(z)
         self.n_missed = 0
         self.score = float(score)
 
     def coast(self) -> None:
         """No measurement this frame: keep the prediction (filterpy ``update(None)``)."""
-        self.kf.update(None)
+        if self.imm is None:
+            self.filters[0].update(None)
         self.n_missed += 1
         self.score = 0.0
 

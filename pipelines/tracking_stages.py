@@ -20,7 +20,15 @@ from .frame import Frame
 from .peaks import Candidates, find_candidates, refine_peak
 from .refinement import StencilPhasors, refine_with_cancellation
 from .registry import ChainContext, Stage, check, event, param, register_stage
-from .tracking import MotionModel, Tracker, TrackerSettings, assign, assignment_cost, motion_coupling
+from .tracking import (
+    MOTION_MODELS,
+    MotionModel,
+    Tracker,
+    TrackerSettings,
+    assign,
+    assignment_cost,
+    motion_coupling,
+)
 
 __all__ = ["CandidateDetection", "PeakRefinement", "TrackerStage", "pixels_to_plane_mm"]
 
@@ -126,8 +134,10 @@ class TrackerStage(Stage):
 
     @dataclass(frozen=True)
     class Params:
-        model: str = param("white_noise_acceleration", "'white_noise_acceleration' or 'paper' noise settings")
-        accel_std_mm_s2: float = param(400.0, "white-noise acceleration std (mm/s^2)")
+        model: str = param("white_noise_acceleration", "'white_noise_acceleration', 'imm' or 'paper'")
+        accel_std_mm_s2: float = param(400.0, "white-noise acceleration std (mm/s^2; the manoeuvre model of 'imm')")
+        accel_low_std_mm_s2: float = param(5.0, "acceleration std of the 'imm' model for a resting device (mm/s^2)")
+        imm_switch_prob: float = param(0.05, "'imm' model switching probability per frame")
         meas_std_mm: float = param(0.25, "measurement std per in-plane axis (mm)")
         init_pos_std_mm: float = param(2.0, "initial / re-acquisition position std (mm)")
         init_vel_std_mm_s: float = param(30.0, "initial / re-acquisition velocity std (mm/s)")
@@ -141,9 +151,10 @@ class TrackerStage(Stage):
         motion_coupling: bool = param(True, "model the PC peak's velocity-dependent offset within a frame")
 
         def __post_init__(self) -> None:
-            check(self.model in ("white_noise_acceleration", "paper"), "model",
-                  f"must be 'white_noise_acceleration' or 'paper', got {self.model!r}")
-            for key in ("accel_std_mm_s2", "meas_std_mm", "init_pos_std_mm", "init_vel_std_mm_s", "gate_sigma"):
+            check(self.model in MOTION_MODELS, "model", f"must be one of {MOTION_MODELS}, got {self.model!r}")
+            check(0 < self.imm_switch_prob < 0.5, "imm_switch_prob", f"must be in (0, 0.5), got {self.imm_switch_prob}")
+            for key in ("accel_std_mm_s2", "accel_low_std_mm_s2", "meas_std_mm", "init_pos_std_mm",
+                        "init_vel_std_mm_s", "gate_sigma"):
                 check(getattr(self, key) > 0, key, f"must be positive, got {getattr(self, key)}")
             check(self.init_frames >= 0, "init_frames", f"must be >= 0, got {self.init_frames}")
             check(self.init_search_mm >= 0, "init_search_mm", f"must be >= 0, got {self.init_search_mm}")
@@ -158,7 +169,8 @@ class TrackerStage(Stage):
         p = self.params
         header = ctx.header
         model = MotionModel(
-            kind=p.model, accel_std_mm_s2=p.accel_std_mm_s2, meas_std_mm=p.meas_std_mm,
+            kind=p.model, accel_std_mm_s2=p.accel_std_mm_s2, accel_low_std_mm_s2=p.accel_low_std_mm_s2,
+            imm_switch_prob=p.imm_switch_prob, meas_std_mm=p.meas_std_mm,
             init_pos_std_mm=p.init_pos_std_mm, init_vel_std_mm_s=p.init_vel_std_mm_s,
             pixel_mm=float(np.mean(header.pixel_mm)),
         )
