@@ -2,8 +2,8 @@
 
 ``spheres-*``: five 0.5 mm steel markers in a cross in an agarose phantom (coronal plane), stationary,
 moved along B0 (feet-head) at up to 40 mm/s, rocked in the coronal plane, or moved and rotated with abrupt
-velocity changes. ``needle-*``: a 20 G titanium/nitinol needle in tissue inserted and retracted along B0 or
-at 45 degrees to it. ``dualplane-needle``: an oblique needle with coronal and sagittal frames interleaved.
+velocity changes. ``needle-*``: a 20 G titanium/nitinol needle in tissue, stationary, or inserted and retracted
+along B0 or at 45 degrees to it. ``dualplane-needle``: an oblique needle with coronal and sagittal frames interleaved.
 Geometry scales with the header's FOV so a small test header keeps the object in view.
 """
 
@@ -234,7 +234,7 @@ def _spheres_chaos(h, rng, duration_s):
     return _agarose(fov), motion, _sphere_tracks(_markers(fov, rng), motion, rng), make_device("sphere")
 
 
-def _needle_scenario(h, rng, direction, tip0_frac):
+def _needle_scenario(h, rng, direction, tip0_frac, moving=True):
     fov = h.fov_mm[0]
     d = np.asarray(direction, dtype=np.float64) / np.linalg.norm(direction)
     needle = make_device("needle", direction=tuple(d))  # what the tracker knows
@@ -246,8 +246,13 @@ def _needle_scenario(h, rng, direction, tip0_frac):
                        cannula_ppm=190.0 * rng.uniform(0.95, 1.05), mandrin_ppm=600.0 * rng.uniform(0.95, 1.05))
     depth = min(20.0, 0.25 * fov)
     tip0 = np.asarray(tip0_frac) * fov + rng.uniform(-0.4, 0.4, 3) * np.array([1.0, 0.5, 1.0]) - depth / 2 * d
-    path = insertion_path(tip0, d, depth, peak_speed_mm_s=20.0, period_s=16.0)
+    path = insertion_path(tip0, d, depth, peak_speed_mm_s=20.0 if moving else 0.0, period_s=16.0)
     return _tissue(fov), RigidMotion.stationary(), [DeviceTrack(true, path)], needle
+
+
+@_register("needle-stationary", (CORONAL,), 32)
+def _needle_stationary(h, rng, duration_s):
+    return _needle_scenario(h, rng, (0.0, 0.0, 1.0), (-0.02, 0.002, 0.0), moving=False)
 
 
 @_register("needle-straight", (CORONAL,), 300)
@@ -287,7 +292,7 @@ def make_scenario(
     ----------
     name : str
         ``spheres-stationary``, ``spheres-linear``, ``spheres-rotate``, ``spheres-chaos``,
-        ``needle-straight``, ``needle-45``, ``dualplane-needle``.
+        ``needle-stationary``, ``needle-straight``, ``needle-45``, ``dualplane-needle``.
     n_frames : int, optional
         Undersampled frames in all (planes interleaved); default per scenario.
     seed : int
