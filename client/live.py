@@ -237,10 +237,14 @@ def analyze(result: LiveResult, keys: ScannerKeys, warmup_s: float) -> dict[str,
     stats = result.stats
     e2e = rpt.end_to_end_latency_ms(result.poses, stats.last_sent_ns)
     server = rpt.server_latency_ms(result.poses)
-    counter = f"{keys.scanner}.lines_received"
-    before = result.status_before.counters.get(counter, 0) if result.status_before else 0
-    after = result.status_after.counters.get(counter, 0) if result.status_after else None
-    received = None if after is None else after - before
+    def delta(name: str) -> int | None:
+        key = f"{keys.scanner}.{name}"
+        if result.status_after is None:
+            return None
+        before = result.status_before.counters.get(key, 0) if result.status_before else 0
+        return result.status_after.counters.get(key, 0) - before
+
+    received = delta("lines_received")
     sess = _session_of(result.status_after, keys.scanner, src.header.measurement_uid)
     missing = sum(r.message.lines_missing for r in result.metrics)
     frames_sent = len(stats.last_sent_ns)
@@ -255,6 +259,8 @@ def analyze(result: LiveResult, keys: ScannerKeys, warmup_s: float) -> dict[str,
                    "slowest_put_ms": stats.put_ms_max, "interrupted": stats.interrupted},
         "lines": {"received_by_server": received,
                   "lost": None if received is None else stats.lines_sent - received,
+                  "discarded_by_server_fifo": delta("inbound_overflow"),
+                  "malformed": delta("lines_malformed"),
                   "missing_in_frames": missing},
         "frames": {"poses_received": len(result.poses), "metrics_received": len(result.metrics),
                    "without_pose": len(set(stats.last_sent_ns) - pose_frames),
@@ -267,9 +273,13 @@ def analyze(result: LiveResult, keys: ScannerKeys, warmup_s: float) -> dict[str,
     }
     if result.rss:
         report["server_rss"] = rpt.rss_growth(result.rss, warmup_s)
-    accuracy = track_accuracy(result)
-    if accuracy is not None:
-        report["accuracy"] = accuracy[0]
+    first = track_accuracy(result, first_pass=True)
+    if first is not None:
+        report["accuracy"] = first[0]
+    looped_acc = track_accuracy(result)
+    if looped_acc is not None and first is not None and looped_acc[0]["n_frames"] > first[0]["n_frames"]:
+        # Every loop restarts the motion: the jump back costs a re-acquisition, which this includes.
+        report["accuracy_all_loops"] = looped_acc[0]
     return report
 
 
@@ -289,13 +299,14 @@ def _event_counts(events: list[Received]) -> dict[str, int]:
     return out
 
 
-def truth_arrays(result: LiveResult) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+def truth_arrays(result: LiveResult, first_pass: bool = False) -> tuple[np.ndarray, ...] | None:
     """``(times_s, truth, estimate, states)`` over the frames that have a true position, from the first frame
     on which the tracker reports every device (it initializes over one fully sampled frame first).
 
     Positions are in-plane ``(u, v)`` mm for one plane and scanner xyz mm for dual-plane 3D tracking. Track
     ``id`` is its slot. A track missing from a later frame keeps its last position and counts as lost.
-    Frame ``r`` of a looped stream is frame ``r % loop_period`` of the source.
+    Frame ``r`` of a looped stream is frame ``r % loop_period`` of the source; the devices jump back to their
+    start at every loop, so ``first_pass`` keeps only the first time through the source.
     """
     from .streamer import loop_period_repetitions
 
@@ -310,6 +321,8 @@ def truth_arrays(result: LiveResult) -> tuple[np.ndarray, np.ndarray, np.ndarray
     last: np.ndarray | None = None
     for r in sorted(result.poses, key=lambda r: (r.message.acquisition_time_s, r.message.plane)):
         p = r.message
+        if first_pass and p.frame >= period:
+            continue
         slots = {d.id: d for d in p.devices if 0 <= d.id < n_dev}
         if last is None and len(slots) < n_dev:
             continue  # still initializing
@@ -332,11 +345,11 @@ def truth_arrays(result: LiveResult) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return np.asarray(times), np.asarray(truth), np.asarray(est), np.asarray(states)
 
 
-def track_accuracy(result: LiveResult) -> tuple[dict[str, Any], tuple] | None:
+def track_accuracy(result: LiveResult, first_pass: bool = False) -> tuple[dict[str, Any], tuple] | None:
     """Accuracy against ground truth with :func:`smarttrack.pipelines.evaluation.evaluate_tracks`."""
     from smarttrack.pipelines.evaluation import evaluate_tracks
 
-    arrays = truth_arrays(result)
+    arrays = truth_arrays(result, first_pass)
     if arrays is None:
         return None
     times, truth, est, states = arrays
@@ -359,7 +372,7 @@ def write_report(report: dict[str, Any], result: LiveResult, out: Path, title: s
                                                             out / "latency_histogram.png", title)
     if result.rss:
         paths["server_rss"] = rpt.plot_rss(result.rss, out / "server_rss.png", warmup_s)
-    acc = track_accuracy(result)
+    acc = track_accuracy(result, first_pass=True)
     if acc is not None:
         times, truth, est, _ = acc[1]
         matched = _match_tracks(truth, est)

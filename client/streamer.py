@@ -322,20 +322,24 @@ class Streamer:
                on_sent: Callable[[ReadoutLine, int], None] | None = None) -> StreamStats:
         """Publish lines, each at ``t_first + acquisition_time / rate`` (as fast as possible with None).
 
-        Stops early when ``stop`` is set or after ``duration_s`` of wall time.
+        Stops early when ``stop`` is set, or at the first frame boundary after ``duration_s`` of wall time.
         """
         if rate is not None and not rate > 0:
             raise ValueError(f"rate must be > 0, got {rate}")
         stats = StreamStats(started_ns=time.time_ns())
         t_start = time.perf_counter()
         t_first: float | None = None
+        current: tuple[int, int] | None = None
         for t_acq, line in lines:
             if stop is not None and stop.is_set():
                 stats.interrupted = True
                 break
             now = time.perf_counter()
-            if duration_s is not None and now - t_start >= duration_s:
+            frame_key = (line.idx.slice, line.idx.repetition)
+            # After duration_s, finish the frame in progress: a frame cut short would count as missing lines.
+            if duration_s is not None and now - t_start >= duration_s and frame_key != current:
                 break
+            current = frame_key
             if rate is not None:
                 t_first = t_acq if t_first is None else t_first
                 due = t_start + (t_acq - t_first) / rate
