@@ -89,23 +89,31 @@ class Phantom:
 
         Pose ``n`` applies to row ``n`` of ``k``.
         """
+        return self.kspaces(plane, pixel_mm, rot, trans, k, np.zeros((1, 2)), t_s)[0]
+
+    def kspaces(self, plane, pixel_mm, rot, trans, k: np.ndarray, shifts: np.ndarray, t_s: np.ndarray) -> list:
+        """:meth:`kspace` at ``k - shifts[m]`` for each in-plane shift ``(m, 2)`` (the coil plane waves), which
+        share poses, times and all but a per-line factor of the position phase."""
         centre, lmat, valid = self.sections(plane, pixel_mm, rot, trans)
-        dens = np.array([e.density for e in self.ellipsoids])
-        r2 = np.array([e.t2star_ms for e in self.ellipsoids]) * 1e-3
-        out = np.zeros(k.shape[:-1], dtype=np.complex128)
-        for i in range(len(self.ellipsoids)):
+        shifts = np.asarray(shifts, dtype=np.float64).reshape(-1, 2)
+        outs = [np.zeros(k.shape[:-1], dtype=np.complex128) for _ in shifts]
+        k0, k1 = k[..., 0], k[..., 1]
+        for i, e in enumerate(self.ellipsoids):
             ok = valid[:, i]
             if not ok.any():
                 continue
-            lk = np.einsum("nij,nsj->nsi", lmat[:, i], k)
-            q = np.linalg.norm(lk, axis=-1)
-            arg = 2 * np.pi * q
-            jinc = np.where(q > 1e-9, j1(arg) / np.where(q > 1e-9, q, 1.0), np.pi)
-            area = np.abs(np.linalg.det(lmat[:, i]))
-            shift = np.exp(-2j * np.pi * np.einsum("nsj,nj->ns", k, centre[:, i]))
-            term = (dens[i] * area * ok)[:, None] * jinc * shift * np.exp(-t_s / r2[i])
-            out += term
-        return out
+            lm = lmat[:, i, :, :, None]  # (n, 2, 2, 1) broadcasts over samples
+            c = centre[:, i]
+            scale = (e.density * np.abs(lm[:, 0, 0] * lm[:, 1, 1] - lm[:, 0, 1] * lm[:, 1, 0]) * ok[:, None])
+            base = scale * np.exp(-t_s / (e.t2star_ms * 1e-3)) * np.exp(-2j * np.pi * (k0 * c[:, :1] + k1 * c[:, 1:]))
+            for g, out in zip(shifts, outs, strict=True):
+                s0, s1 = k0 - g[0], k1 - g[1]
+                q = np.hypot(lm[:, 0, 0] * s0 + lm[:, 0, 1] * s1, lm[:, 1, 0] * s0 + lm[:, 1, 1] * s1)
+                small = q < 1e-9
+                jinc = j1(2 * np.pi * q) / np.where(small, 1.0, q)
+                jinc[small] = np.pi
+                out += (base * np.exp(2j * np.pi * (c @ g))[:, None]) * jinc
+        return outs
 
     def density_at(self, plane, pixel_mm, rot, trans, points_px: np.ndarray) -> tuple[np.ndarray, float]:
         """Density of the sections at in-plane points ``(m, 2)`` px for one pose, and the T2* (ms) of the

@@ -79,13 +79,15 @@ def background_lines(bg: Background, header: SequenceHeader, plane: int, rot: np
     f_p0 = bg.offres.at(p0)
     amps = np.asarray(bg.coils.amplitudes)
     out = np.zeros((k.shape[0], amps.shape[0], k.shape[1]), dtype=np.complex128)
-    for m, q in enumerate(np.asarray(bg.coils.wavevectors_per_mm, dtype=np.float64)):
-        g_m = np.array([q @ read * px[0], q @ phase * px[1]])
-        kk = k - g_m + g_px * t_s[..., None]
-        spec = bg.phantom.kspace(geom, header.pixel_mm, rot, trans, kk, t_s)
+    waves = np.asarray(bg.coils.wavevectors_per_mm, dtype=np.float64)
+    g_m = np.stack([waves @ read * px[0], waves @ phase * px[1]], -1)  # (m, 2) cycles/pixel
+    moved = k + g_px * t_s[..., None]
+    specs = bg.phantom.kspaces(geom, header.pixel_mm, rot, trans, moved, g_m, t_s)
+    demod = np.exp(-2j * np.pi * f_p0 * t_s)
+    for m, q in enumerate(waves):
         kappa = kz[:, None] + 2 * np.pi * (q @ normal) - 2 * np.pi * g_z * t_s
-        term = spec * slab_factor(kappa, header.slice_thickness_mm, bg.slice_scale)
-        term *= np.exp(2j * np.pi * (q @ p0)) * np.exp(-2j * np.pi * f_p0 * t_s)
+        term = specs[m] * slab_factor(kappa, header.slice_thickness_mm, bg.slice_scale) * demod
+        term *= np.exp(2j * np.pi * (q @ p0))
         out += amps[None, :, m, None] * term[:, None, :]
     return out
 
@@ -266,6 +268,8 @@ class StreamSimulator:
         grad = np.asarray(self.background.offres.gradient_hz_per_mm, dtype=np.float64)
         g_px = np.array([grad @ np.asarray(geom.read_dir) * px[0], grad @ np.asarray(geom.phase_dir) * px[1]])
         t_rel = self._times[echo]  # (L, S) after excitation
+        if not np.any(delta_px):
+            return out  # still at the state's position
         phase = np.einsum("lsj,lj->ls", k, delta_px) + (delta_px @ g_px)[:, None] * t_rel
         return out * np.exp(-2j * np.pi * phase)
 
