@@ -99,7 +99,7 @@ def test_pipeline_tracks_stationary_synthetic_devices_sub_pixel():
     template = BlobTemplate(header)
     positions = np.array([[-10.3, 5.6], [12.2, -8.7]])
     ev, results = _run(header, template, lambda t: positions, 16, 2)
-    assert ev.n_frames == 16 - header.acceleration + 1  # poses from the initializing frame on
+    assert ev.n_frames == 16  # init_frames = 1: poses from the first frame on
     assert ev.mean_mm < 0.15 and ev.identity_swaps == 0  # mm: well inside the 1.2 mm pixel
     last = results[-1]
     assert [p.state for p in last.poses] == [DeviceState.TRACKING] * 2
