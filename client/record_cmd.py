@@ -88,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
     rec = Recording(max_images=args.max_images)
     with session:
         collector = OutputCollector(session, args.prefix, args.scanner, topics=("poses", "images"))
+        print(f"recording {args.prefix}/{args.scanner} into {args.out} (Ctrl-C to stop)", file=sys.stderr, flush=True)
         t_end = None if args.duration_s is None else time.monotonic() + args.duration_s
         try:
             while not stop.wait(0.5) and (t_end is None or time.monotonic() < t_end):

@@ -59,24 +59,31 @@ def watch(collector: OutputCollector, out: TextIO, stop: threading.Event, durati
     counts = {"poses": 0, "metrics": 0, "events": 0}
     if not quiet:
         print(HEADER, file=out, flush=True)
-    while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
-        for r in collector.take():
+    while True:
+        finished = stop.is_set() or (t_end is not None and time.monotonic() >= t_end)
+        for r in collector.take():  # once more after the end: what arrived meanwhile is kept too
             counts[r.topic] = counts.get(r.topic, 0) + 1
             if jsonl is not None:
                 jsonl.write(jsonl_record(r) + "\n")
-            if quiet:
-                continue
-            if isinstance(r.message, PoseFrame):
-                for row in format_pose_rows(r.scanner, r.message):
-                    print(row, file=out)
-            elif isinstance(r.message, Event):
-                print(format_event(r.scanner, r.message), file=out)
-            elif isinstance(r.message, FrameMetrics) and r.message.lines_missing:
-                m = r.message
-                print(f"[{r.scanner}] frame {m.frame} plane {m.plane}: {m.lines_missing} lines missing", file=out)
+            if not quiet:
+                _print(r, out)
         out.flush()
+        if jsonl is not None:
+            jsonl.flush()
+        if finished:
+            return counts
         stop.wait(0.05)
-    return counts
+
+
+def _print(r: Received, out: TextIO) -> None:
+    if isinstance(r.message, PoseFrame):
+        for row in format_pose_rows(r.scanner, r.message):
+            print(row, file=out)
+    elif isinstance(r.message, Event):
+        print(format_event(r.scanner, r.message), file=out)
+    elif isinstance(r.message, FrameMetrics) and r.message.lines_missing:
+        m = r.message
+        print(f"[{r.scanner}] frame {m.frame} plane {m.plane}: {m.lines_missing} lines missing", file=out)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -92,6 +99,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         with session:
             collector = OutputCollector(session, args.prefix, args.scanner, topics=("poses", "metrics", "events"))
+            print(f"watching {args.prefix}/{args.scanner} (Ctrl-C to stop)", file=sys.stderr, flush=True)
             try:
                 counts = watch(collector, sys.stdout, stop, args.duration_s, jsonl, quiet=args.quiet)
             finally:

@@ -42,7 +42,8 @@ def scenario_file(tmp_path_factory):
 
 def test_client_stream_watch_record_track_the_spheres_within_pipeline_accuracy(scenario_file, tmp_path):
     path, source = scenario_file
-    server = ServerProcess(CONFIG, "--scanner", "live", log_path=tmp_path / "server.log")
+    # Frames queue up rather than drop here (a loaded test machine): this test is about correct poses.
+    server = ServerProcess(CONFIG, "--scanner", "live", "--max-queued-frames", "64", log_path=tmp_path / "server.log")
     try:
         server.wait_ready()
         zenoh = client_args(server.port)
@@ -50,14 +51,15 @@ def test_client_stream_watch_record_track_the_spheres_within_pipeline_accuracy(s
                         log=tmp_path / "watch.log")
         record = _client("record", "--scanner", "live", "--out", str(tmp_path / "rec"), *zenoh,
                          log=tmp_path / "record.log")
-        wait_for(lambda: False, 2.0)  # both subscribed before the first frame (their start-up is ~1-2 s)
+        for name in ("watch", "record"):  # both subscribed before the first frame
+            assert wait_for(lambda n=name: "(Ctrl-C to stop)" in (tmp_path / f"{n}.log").read_text(), 30), name
         stream = subprocess.run(
             [sys.executable, "-m", "smarttrack.client.main", "stream", "--mrd", str(path), "--scanner", "live",
              "--rate", "2", "--wait-configured-s", "120", *zenoh],
             cwd=REPO, capture_output=True, text=True, timeout=240)
         assert stream.returncode == 0, stream.stdout + stream.stderr + server.log_text()
         assert f"streamed {len(source.lines)} lines" in stream.stdout
-        wait_for(lambda: sum(1 for _ in open(tmp_path / "watch.jsonl")) >= 2 * N_FRAMES, 10)
+        wait_for(lambda: (tmp_path / "watch.jsonl").read_text().count('"type": "poses"') >= N_FRAMES, 20)
         for p in (watch, record):
             p.send_signal(signal.SIGINT)
         assert watch.wait(30) == 0, (tmp_path / "watch.log").read_text()
