@@ -273,7 +273,9 @@ def _dualplane(h, rng, duration_s):
 def _default_grid(name: str) -> SimulationGrid:
     # The stream's own lattice: coarser than the paper's template grid (speed), larger for needles so the
     # shaft shows beyond the tip.
-    return SimulationGrid(spacing_mm=0.25, box_mm=(40.0, 40.0) if "needle" in name else (25.0, 25.0))
+    if "needle" in name:
+        return SimulationGrid(spacing_mm=0.3, box_mm=(32.0, 32.0))
+    return SimulationGrid(spacing_mm=0.25, box_mm=(25.0, 25.0))
 
 
 def make_scenario(
@@ -323,7 +325,8 @@ def make_scenario(
     if background is None:
         background = Background(phantom, CoilModel.default(header.n_coils), FieldModel())
     sim = StreamSimulator(header, background, tracks, motion, n_frames=n, snr=DEFAULT_SNR if snr is None else snr,
-                          seed=int(rng.integers(2**31)), grid=grid or _default_grid(name))
+                          seed=int(rng.integers(2**31)), grid=grid or _default_grid(name),
+                          slice_step_mm=1.0 if "needle" in name else 0.5)
     truth = GroundTruth(_frame_truth(sim), position_fn=lambda t: sim.positions_at(t))
     return Scenario(name, header, device, len(tracks), n, sim, truth)
 
