@@ -1,0 +1,271 @@
+"""``make bench``: speed and accuracy of the SMART pipeline on simulated streams (prints tables, no asserts).
+
+    python -m smarttrack.client.bench [--frames N] [--speed-frames N] [--only speed,eps,accuracy,kalman]
+                                      [--json FILE]
+
+- speed: per-stage p50 / p99 per frame at the paper's protocol (192 matrix, 4 echoes, 2 coils, 12 x 384
+  samples), and measured in the same run, frame by frame, the compute floor: the bare batched finufft
+  transforms of one frame (all echoes x coils of the PC plus the anatomical coils, one ``execute``) with
+  the chain's eps / upsampfac / threads; plus offline replay throughput (assembly included).
+- eps: PC time and peak displacement against eps = 1e-6, to choose the finufft precision by measurement.
+- accuracy: the issue's table, every scenario through its chain against the ground truth.
+- kalman: spheres-linear with the paper's fixed noise, one white-noise-acceleration model, and the IMM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+# scenario, chain, goal text, goal check on an Evaluation
+TABLE = [
+    ("spheres-stationary", "spheres.toml", "mean <= 0.15 mm, no swaps",
+     lambda e: e.mean_mm <= 0.15 and e.identity_swaps == 0),
+    ("spheres-linear", "spheres.toml", "mean <= 0.30 mm, no swaps",
+     lambda e: e.mean_mm <= 0.30 and e.identity_swaps == 0),
+    ("spheres-rotate", "spheres.toml", "(no goal; reported)", lambda e: True),
+    ("spheres-chaos", "spheres.toml", "re-acquired within 3 frames",
+     lambda e: e.max_reacquire_frames <= 3),
+    ("needle-straight", "needle.toml", "tip mean <= 0.5 mm", lambda e: e.mean_mm <= 0.5),
+    ("needle-45", "needle-45.toml", "tip mean <= 0.5 mm", lambda e: e.mean_mm <= 0.5),
+    ("dualplane-needle", "needle-dualplane.toml", "(no goal; 3D error reported)", lambda e: True),
+]
+
+
+def _chain(config: str, **stage_overrides):
+    from smarttrack.pipelines.chain import parse_chain
+
+    data = tomllib.loads((CONFIGS / config).read_text())
+    for stage in data["stage"]:
+        stage.update(stage_overrides.get(stage["name"], {}))
+    return parse_chain(data, str(CONFIGS / config))
+
+
+def _frames(header, lines):
+    from smarttrack.pipelines.assembly import FrameAssembler
+
+    asm = FrameAssembler(header)
+    out = []
+    for line in lines:
+        out += asm.add(line, time.time_ns())
+    return out + asm.flush()
+
+
+def _fresh(frame):
+    import dataclasses
+
+    return dataclasses.replace(frame, outputs={})
+
+
+def _floor_plan(pipe, header):
+    """A plan doing one frame's batched transforms: PC echoes x coils + anatomical coils."""
+    from smarttrack.pipelines.nufft import AdjointPlan
+
+    pc = next(s for s in pipe.stages if s.name == "phase_correlation").params
+    ctx = pipe.ctx
+    n_trans = header.n_echoes * header.n_coils + header.n_coils
+    plan = AdjointPlan(ctx.trajectory(ctx.segment_profiles(0)), ctx.shape, n_trans=n_trans, eps=pc.eps,
+                       nthreads=pc.nthreads, upsampfac=pc.upsampfac)
+    rng = np.random.default_rng(0)
+    data = (rng.standard_normal((n_trans, plan.n_points)) + 1j * rng.standard_normal((n_trans, plan.n_points)))
+    return plan, data.astype(np.complex64)
+
+
+def _pct(v, q):
+    return float(np.percentile(np.asarray(v), q))
+
+
+def bench_speed(n_frames: int, passes: int = 3) -> dict:
+    from smarttrack.pipelines.chain import Pipeline
+    from smarttrack.simulation.scenarios import make_scenario
+
+    sc = make_scenario("spheres-stationary", n_frames=n_frames, seed=0)
+    lines = [line for _, line in sc.lines()]
+    frames = _frames(sc.header, lines)
+    pipe = Pipeline(_chain("spheres.toml"))
+    stage_ms: dict[str, list[float]] = {}
+    total, floor = [], []
+    configure_s = []
+    plan = data = None
+    for _ in range(passes):
+        t0 = time.perf_counter()
+        pipe.configure(sc.header)
+        configure_s.append(time.perf_counter() - t0)
+        if plan is None:
+            plan, data = _floor_plan(pipe, sc.header)
+            for _ in range(5):
+                plan(data)
+        for f in frames:
+            res = pipe.process(_fresh(f))
+            total.append(res.processing_ms)
+            for k, v in res.stage_ms.items():
+                stage_ms.setdefault(k, []).append(v)
+            t1 = time.perf_counter_ns()
+            plan(data)
+            floor.append((time.perf_counter_ns() - t1) / 1e6)
+    # Offline throughput: lines -> assembly -> pipeline, configure excluded.
+    pipe.configure(sc.header)
+    t0 = time.perf_counter()
+    n = sum(1 for _ in replay_lines_configured(pipe, sc.header, lines))
+    throughput = n / (time.perf_counter() - t0)
+    return {
+        "frames": len(total),
+        "stage_ms": {k: {"p50": _pct(v, 50), "p99": _pct(v, 99)} for k, v in stage_ms.items()},
+        "total_ms": {"p50": _pct(total, 50), "p99": _pct(total, 99)},
+        "floor_ms": {"p50": _pct(floor, 50), "p99": _pct(floor, 99)},
+        "ratio_p50": _pct(total, 50) / _pct(floor, 50),
+        "throughput_fps": throughput,
+        "configure_s": float(np.median(configure_s)),
+    }
+
+
+def replay_lines_configured(pipe, header, lines):
+    """Like replay_lines for an already configured pipeline (no second configure)."""
+    from smarttrack.pipelines.assembly import FrameAssembler
+
+    asm = FrameAssembler(header)
+    for line in lines:
+        for f in asm.add(line, time.time_ns()):
+            yield pipe.process(f)
+    for f in asm.flush():
+        yield pipe.process(f)
+
+
+def bench_eps(n_frames: int) -> list[dict]:
+    from smarttrack.pipelines.chain import Pipeline
+    from smarttrack.simulation.scenarios import make_scenario
+
+    sc = make_scenario("spheres-stationary", n_frames=n_frames, seed=0)
+    frames = _frames(sc.header, [line for _, line in sc.lines()])
+
+    def run(eps, upsampfac=None):
+        ov = {"eps": eps} if upsampfac is None else {"eps": eps, "upsampfac": upsampfac}
+        pipe = Pipeline(_chain("spheres.toml", phase_correlation=ov, anatomical_image=ov))
+        pipe.configure(sc.header)
+        out, ms = [], []
+        for f in frames:
+            res = pipe.process(_fresh(f))
+            ms.append(res.stage_ms["phase_correlation"])
+            c = res.outputs["candidates"]
+            out.append(np.stack([c.rows[:5], c.cols[:5]], axis=-1))
+        return out, ms
+
+    ref, _ = run(1e-6, upsampfac=2.0)  # the reference needs the wider grid at float32's precision floor
+    rows = []
+    for eps in (1e-2, 1e-3, 1e-4, 1e-5):
+        got, ms = run(eps)
+        shift = max(float(np.abs(a - b).max()) if a.shape == b.shape else float("inf") for a, b in zip(got, ref,
+                                                                                                      strict=True))
+        rows.append({"eps": eps, "pc_ms_p50": _pct(ms, 50), "max_peak_shift_px": shift})
+    return rows
+
+
+def _evaluate(name: str, config: str, n_frames: int | None, seed: int = 0, **overrides):
+    from smarttrack.pipelines.chain import Pipeline
+    from smarttrack.pipelines.evaluation import evaluate_poses
+    from smarttrack.pipelines.replay import pose_frame, pose_record, replay_lines
+    from smarttrack.simulation.scenarios import make_scenario
+
+    sc = make_scenario(name, n_frames=n_frames, seed=seed)
+    lines = [line for _, line in sc.lines()]
+    results = {}
+    variants = overrides or {"": {}}
+    for label, ov in variants.items():
+        pipe = Pipeline(_chain(config, **ov))
+        poses, ms = [], []
+        for frame, res in replay_lines(pipe, sc.header, lines):
+            poses.append(pose_record(pose_frame(frame, res)))
+            ms.append(res.processing_ms)
+        results[label] = (evaluate_poses(sc.truth, poses), _pct(ms, 50), sc.n_frames)
+    return results
+
+
+def bench_accuracy(n_frames: int | None, names: list[str] | None = None) -> list[dict]:
+    rows = []
+    for name, config, goal, ok in TABLE:
+        if names and name not in names:
+            continue
+        ev, p50, n = _evaluate(name, config, n_frames)[""]
+        rows.append({"scenario": name, "config": config, "frames": n, "goal": goal, "pass": bool(ok(ev)),
+                     "ms_p50": p50, **ev.as_dict()})
+    return rows
+
+
+def bench_kalman(n_frames: int | None) -> list[dict]:
+    variants = {
+        "paper (fixed noise, Appendix A)": {"tracker": {"model": "paper"}},
+        "white-noise acceleration 400 mm/s^2": {"tracker": {"model": "white_noise_acceleration"}},
+        "IMM 5 / 400 mm/s^2 (default)": {"tracker": {"model": "imm"}},
+    }
+    out = _evaluate("spheres-linear", "spheres.toml", n_frames, **variants)
+    return [{"model": k, "frames": v[2], **v[0].as_dict()} for k, v in out.items()]
+
+
+def _print_speed(s: dict) -> None:
+    print(f"\n== speed: paper protocol, {s['frames']} frames (spheres-stationary, configs/spheres.toml) ==")
+    print(f"{'stage':24s} {'p50 ms':>8s} {'p99 ms':>8s}")
+    for k, v in s["stage_ms"].items():
+        print(f"{k:24s} {v['p50']:8.3f} {v['p99']:8.3f}")
+    print(f"{'per frame (all stages)':24s} {s['total_ms']['p50']:8.3f} {s['total_ms']['p99']:8.3f}")
+    print(f"{'compute floor':24s} {s['floor_ms']['p50']:8.3f} {s['floor_ms']['p99']:8.3f}"
+          "   (bare batched finufft of one frame, measured frame by frame in this run)")
+    print(f"ratio to floor (p50): {s['ratio_p50']:.2f}x   offline replay throughput: {s['throughput_fps']:.0f} frames/s"
+          f"   configure: {s['configure_s']:.2f} s")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="smarttrack.client.bench", description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=None, help="frames per accuracy scenario (default: each's own)")
+    parser.add_argument("--speed-frames", type=int, default=48, help="frames of the speed stream (default 48)")
+    parser.add_argument("--only", default="speed,eps,accuracy,kalman", help="sections to run")
+    parser.add_argument("--scenarios", default="", help="comma-separated subset of the accuracy table")
+    parser.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    sections = {s.strip() for s in args.only.split(",") if s.strip()}
+    report: dict = {}
+    t_start = time.perf_counter()
+    if "speed" in sections:
+        report["speed"] = bench_speed(args.speed_frames)
+        _print_speed(report["speed"])
+    if "eps" in sections:
+        report["eps"] = bench_eps(16)
+        print("\n== finufft eps, chosen by measurement (PC stage, 16 frames; 5 strongest peaks vs eps 1e-6) ==")
+        for r in report["eps"]:
+            print(f"eps {r['eps']:7.0e}   PC p50 {r['pc_ms_p50']:6.3f} ms   "
+                  f"max peak shift {r['max_peak_shift_px']:.4f} px")
+    if "accuracy" in sections:
+        names = [s for s in args.scenarios.split(",") if s] or None
+        report["accuracy"] = bench_accuracy(args.frames, names)
+        print("\n== accuracy against ground truth (error vs truth at frame mid-time) ==")
+        print(f"{'scenario':20s} {'frames':>6s} {'mean':>6s} {'p95':>6s} {'max':>6s} {'swaps':>5s} {'lost':>5s} "
+              f"{'reacq':>5s}  goal")
+        for r in report["accuracy"]:
+            print(f"{r['scenario']:20s} {r['frames']:6d} {r['mean_mm']:6.3f} {r['p95_mm']:6.3f} {r['max_mm']:6.3f} "
+                  f"{r['identity_swaps']:5d} {r['frames_lost']:5d} {r['max_reacquire_frames']:5d}  {r['goal']}"
+                  f"  [{'PASS' if r['pass'] else 'FAIL'}]")
+        print("(mm; lost = frames with a device > 2 mm off or lost; reacq = longest loss in frames)")
+    if "kalman" in sections:
+        report["kalman"] = bench_kalman(args.frames)
+        print("\n== Kalman motion model on spheres-linear (40 mm/s back and forth) ==")
+        for r in report["kalman"]:
+            print(f"{r['model']:38s} mean {r['mean_mm']:6.3f}  p95 {r['p95_mm']:6.3f}  max {r['max_mm']:6.3f} mm  "
+                  f"lost {r['frames_lost']}  swaps {r['identity_swaps']}")
+    print(f"\nbench took {time.perf_counter() - t_start:.0f} s")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
