@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -93,6 +94,11 @@ def main(argv: list[str] | None = None) -> int:
     # First, so that a SIGTERM during start-up (loading the chain, opening Zenoh) still shuts down cleanly.
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    # finufft's OpenMP threads share the CPUs with Zenoh's and ours; spinning at barriers (the default) then
+    # stalls frames for whole scheduler slices. Measured on the 2-core dev machine under load: per-frame
+    # processing p50 48-125 ms spinning vs 20-25 ms passive. Read when libgomp loads, i.e. before the
+    # pipeline import in run(); an explicit setting in the environment wins.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     return run(args, stop)

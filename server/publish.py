@@ -10,8 +10,11 @@
 BLOCK means a subscriber that stops reading stalls this publisher until Zenoh closes that subscriber's
 transport (5 s by default); the scanner-facing side is unaffected.
 
-Publishers are declared once per scanner and warmed up: the first large puts through a new transport
-pay for buffer allocation (measured: ~8-10 ms for each of the first two 256 KB puts, then < 1 ms).
+Publishers are declared once per scanner, when its first header arrives (before the first frame). The
+first large puts through a *new transport* pay for its set-up (measured on loopback: 5-10 ms for each of the
+first two or three 24-256 KB puts, then < 1 ms); that cost is per subscriber connection, not per publisher,
+so the server cannot pre-pay it for clients that have not connected yet. Images go after the pose, so only
+a new subscriber's first images see it.
 """
 
 from __future__ import annotations
