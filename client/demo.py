@@ -35,11 +35,12 @@ def demo(args: argparse.Namespace, stop: threading.Event) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     n_frames = int(round(args.duration_s * 10))  # the paper's protocol: ~10 frames per second per plane
-    print(f"[demo] simulating {args.scenario}: {n_frames} frames (slower than real time; kept in "
-          f"{out / 'stream-cache'} for the next run) ...", flush=True)
+    print(f"[demo] scenario {args.scenario}: {n_frames} frames (simulated once, slower than real time, and kept "
+          f"in {out / 'stream-cache'}) ...", flush=True)
     t0 = time.monotonic()
     source = scenario_source(args.scenario, n_frames=n_frames, seed=args.seed, cache_dir=out / "stream-cache")
-    print(f"[demo] simulated {len(source.lines)} readout lines in {time.monotonic() - t0:.1f} s", flush=True)
+    how = "simulated" if source.origin == "simulated" else f"read from {source.origin}"
+    print(f"[demo] {len(source.lines)} readout lines {how} in {time.monotonic() - t0:.1f} s", flush=True)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     scanner_keys = keys.ScannerKeys(keys.DEFAULT_PREFIX, "demo")
     printed = {"n": 0}

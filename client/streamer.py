@@ -54,6 +54,8 @@ class LineSource:
         Scenario name or file path, for reports.
     n_devices : int
         Devices in the truth (0 if unknown).
+    origin : str
+        ``simulated``, or the MRD file it was read from (a cached simulation or a recording).
     """
 
     header: SequenceHeader
@@ -61,6 +63,7 @@ class LineSource:
     truth: Any = None
     name: str = ""
     n_devices: int = 0
+    origin: str = "simulated"
     _truth_index: dict | None = field(default=None, repr=False)
 
     @property
@@ -154,7 +157,7 @@ def mrd_source(path: str | Path, n_frames: int | None = None) -> LineSource:
 
         truth = GroundTruth.from_jsonl(text, f"{path} truth")
         n_devices = len(truth.frames[0].position_mm) if truth.frames else 0
-    return LineSource(header, lines, truth, str(path), n_devices)
+    return LineSource(header, lines, truth, str(path), n_devices, origin=str(path))
 
 
 def limit_frames(source: LineSource, n_frames: int) -> LineSource:

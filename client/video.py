@@ -88,7 +88,7 @@ def render_tracking_video(images: Sequence[Image], poses: Sequence[PoseFrame], o
         title = ax.set_title(f"plane {plane}")
         panels[plane] = {"im": art, "ax": ax, "title": title, "dots": [], "history": {}}
     colors = plt.get_cmap("tab10")
-    with writer.saving(fig, str(out), dpi=90):
+    with writer.saving(fig, str(out), dpi=72):
         for im in anat:
             panel = panels[im.plane]
             panel["im"].set_data(im.data)
