@@ -29,7 +29,7 @@ bench: $(STAMP)
 	$(PY) -m smarttrack.client.bench
 
 soak: $(STAMP)
-	$(PY) -m smarttrack.client.main soak --duration-s 1800 --rate 1 --out out/soak
+	$(PY) -m smarttrack.client.main soak --scenario spheres-linear --duration-s 1800 --rate 1 --out out/soak --spawn-server --config configs/spheres.toml
 
 figures: $(STAMP)
 	$(PY) -m smarttrack.client.main figures --out docs/figures
