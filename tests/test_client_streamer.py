@@ -1,0 +1,69 @@
+"""The scanner side's functional core: frame limits, looping as one measurement, pacing; no Zenoh."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+from server_helpers import synthetic_lines
+
+from smarttrack.client.report import end_to_end_latency_ms, read_rss_kb, rss_growth
+from smarttrack.client.streamer import LineSource, limit_frames, loop_period_repetitions, looped
+from smarttrack.pipelines.assembly import FrameAssembler
+from smarttrack.protocol.consistency import check_line
+from smarttrack.protocol.messages import AcqFlag
+from smarttrack.simulation.sequence import small_header
+
+
+def _source(n_frames: int) -> LineSource:
+    header = small_header("m-loop")
+    return LineSource(header, synthetic_lines(header, n_frames), name="synthetic")
+
+
+def test_limit_frames_keeps_whole_frames_and_marks_the_end():
+    src = limit_frames(_source(5), 3)
+    assert {ln.idx.repetition for _, ln in src.lines} == {0, 1, 2}
+    assert src.lines[-1][1].has(AcqFlag.LAST_IN_MEASUREMENT)
+    assert not any(ln.has(AcqFlag.LAST_IN_MEASUREMENT) for _, ln in src.lines[:-1])
+    with pytest.raises(ValueError, match="frames"):
+        limit_frames(src, 0)
+
+
+def test_looped_stream_is_one_valid_measurement_with_continuing_counters():
+    src = limit_frames(_source(5), 5)  # 5 frames, acceleration 8: a loop period of 8 repetitions
+    assert loop_period_repetitions(src) == 8
+    out = list(looped(src, 3))
+    assert len(out) == 3 * len(src.lines)
+    times = np.array([t for t, _ in out])
+    assert np.all(np.diff(times) > 0)  # time keeps running across loops
+    reps = sorted({ln.idx.repetition for _, ln in out})
+    assert reps == [0, 1, 2, 3, 4, 8, 9, 10, 11, 12, 16, 17, 18, 19, 20]
+    ends = [i for i, (_, ln) in enumerate(out) if ln.has(AcqFlag.LAST_IN_MEASUREMENT)]
+    assert ends == [len(out) - 1]
+    stamps = [ln.acquisition_time_stamp for _, ln in out]
+    assert stamps == sorted(stamps)
+    asm = FrameAssembler(src.header)  # every shifted line still fits its header and completes its frame
+    frames = []
+    for _, ln in out:
+        check_line(ln, src.header)
+        frames += asm.add(ln, 0)
+    assert [f.frame for f in frames] == reps and all(f.complete for f in frames)
+    np.testing.assert_array_equal(out[len(src.lines)][1].data, src.lines[0][1].data)
+
+
+def test_looped_forever_keeps_going():
+    src = _source(1)
+    it = looped(src, None)
+    n = 5 * len(src.lines)
+    got = [next(it) for _ in range(n)]
+    assert got[-1][1].idx.repetition == 4 * loop_period_repetitions(src)
+
+
+def test_report_reads_rss_and_growth_and_latency():
+    assert read_rss_kb(os.getpid()) > 1000
+    assert read_rss_kb(2**22 + 12345) is None
+    samples = [(float(t), 100_000 + (t >= 10) * 1000) for t in range(20)]
+    g = rss_growth(samples, warmup_s=5)
+    assert g["rss_warm_kb"] == 100_000 and g["rss_end_kb"] == 101_000 and g["growth_pct"] == pytest.approx(1.0)
+    assert end_to_end_latency_ms([], {}).size == 0
