@@ -8,12 +8,15 @@ the same path is tested with the simulated scenarios in test_client_live.py.
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 import threading
 import time
 
 import pytest
 import zenoh
 from server_helpers import (
+    REPO,
     ServerProcess,
     client_args,
     free_port,
@@ -178,3 +181,18 @@ def test_server_started_mid_measurement_gets_the_header_and_tracks_from_next_ful
     assert frames[0] > 0, "the late server cannot have seen frame 0"
     assert frames == list(range(frames[0], n_frames)), late.log_text()  # every frame from the first full one on
     assert all(m.lines_missing == 0 for m in metrics)  # it started at a full frame, not mid-way
+
+
+def test_server_exits_loudly_when_connect_reaches_nobody_or_the_chain_is_bad(tmp_path):
+    def run(*argv):
+        return subprocess.run([sys.executable, "-m", "smarttrack.server.main", *argv], cwd=REPO,
+                              capture_output=True, text=True, timeout=60)
+
+    nobody = f"tcp/127.0.0.1:{free_port()}"
+    r = run("--config", str(write_anatomical_chain(tmp_path)), "--mode", "peer", "-e", nobody,
+            "--connect-timeout-s", "0.5")
+    assert r.returncode == 1 and nobody in r.stderr and "no Zenoh router or peer" in r.stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[stage]]\nname = "anatomical_image"\nechoo = 0\n')
+    r = run("--config", str(bad), "-l", f"tcp/127.0.0.1:{free_port()}")
+    assert r.returncode == 2 and "bad.toml" in r.stderr and "echoo" in r.stderr
