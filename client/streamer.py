@@ -248,9 +248,11 @@ class Streamer:
         self.session = session
         self.keys = keys
         cc = zenoh.CongestionControl.BLOCK if congestion == "block" else zenoh.CongestionControl.DROP
+        # Same priority as the lines: Zenoh keeps order only within a priority, and the header must come first.
         self._header_pub = declare_advanced_publisher(
             session, keys.header, encoding=ENCODING, congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE, cache=CacheConfig(max_samples=1), publisher_detection=True)
+            priority=zenoh.Priority.DATA_HIGH, reliability=zenoh.Reliability.RELIABLE,
+            cache=CacheConfig(max_samples=1), publisher_detection=True)
         self._lines_pub = session.declare_publisher(keys.lines, encoding=ENCODING, congestion_control=cc,
                                                     reliability=zenoh.Reliability.RELIABLE,
                                                     priority=zenoh.Priority.DATA_HIGH, express=express)
