@@ -12,6 +12,7 @@ lag behind accelerating motion; the default model here is the discrete white-noi
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -131,8 +132,7 @@ class MotionModel:
             vel = (self.paper_vel_std_px_s2 * dt_s * self.pixel_mm) ** 2
             return np.diag([pos] * 3 + [vel] * 3)
         std = self.accel_std_mm_s2 if accel_std_mm_s2 is None else accel_std_mm_s2
-        # block_size=3 with order_by_dim=False matches [x, y, z, vx, vy, vz].
-        return Q_discrete_white_noise(2, dt=dt_s, var=std**2, block_size=3, order_by_dim=False)
+        return _white_noise_q(round(dt_s, 9), float(std))
 
     def measurement_noise(self) -> np.ndarray:
         std = 0.5 * self.pixel_mm if self.kind == "paper" else self.meas_std_mm
@@ -168,6 +168,32 @@ def motion_coupling(angles_rad: np.ndarray, tau_s: np.ndarray) -> np.ndarray:
     if np.linalg.cond(a) > 1e6:
         raise ValueError("profiles of one frame must span more than one direction")
     return np.linalg.solve(a, (n * tau_s[:, None]).T @ n)
+
+
+@functools.lru_cache(maxsize=64)
+def _white_noise_q(dt_s: float, std: float) -> np.ndarray:
+    # Frames repeat a handful of time steps: build each Q once. block_size=3 with order_by_dim=False
+    # matches [x, y, z, vx, vy, vz].
+    q = Q_discrete_white_noise(2, dt=dt_s, var=std**2, block_size=3, order_by_dim=False)
+    q.setflags(write=False)
+    return q
+
+
+class _KalmanFilter(KalmanFilter):
+    """filterpy's KalmanFilter with the Gaussian log-likelihood of its innovation in closed form.
+
+    filterpy evaluates it through ``scipy.stats.multivariate_normal`` (~0.1 ms a call, the IMM needs one
+    per model per update); for the 2-element innovation ``-(y^T S^-1 y + log det(2 pi S)) / 2`` is the
+    same number (checked against filterpy in the tests) in microseconds.
+    """
+
+    @property
+    def log_likelihood(self) -> float:
+        if self._log_likelihood is None:
+            y = np.asarray(self.y, dtype=np.float64).reshape(-1)
+            sign, logdet = np.linalg.slogdet(2 * np.pi * np.asarray(self.S, dtype=np.float64))
+            self._log_likelihood = -0.5 * (float(y @ np.linalg.solve(self.S, y)) + logdet) if sign > 0 else -np.inf
+        return self._log_likelihood
 
 
 def measurement_matrix(geometry: PlaneGeometry, coupling: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -206,7 +232,7 @@ class Track:
         self.id = int(track_id)
         self.model = model
         n_filters = 2 if model.kind == "imm" else 1
-        self.filters = [KalmanFilter(dim_x=6, dim_z=2) for _ in range(n_filters)]
+        self.filters = [_KalmanFilter(dim_x=6, dim_z=2) for _ in range(n_filters)]
         self.imm: IMMEstimator | None = None
         self.time_s = float(time_s)
         self.state = DeviceState.TRACKING

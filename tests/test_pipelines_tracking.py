@@ -122,3 +122,21 @@ def test_motion_coupling_matches_brute_force_least_squares():
     np.testing.assert_allclose(motion_coupling(angles, np.zeros(12)), 0.0)
     with pytest.raises(ValueError, match="direction"):
         motion_coupling(np.zeros(5), np.arange(5.0))
+
+
+def test_closed_form_likelihood_matches_filterpy():
+    from filterpy.kalman import KalmanFilter
+
+    from smarttrack.pipelines.tracking import _KalmanFilter
+
+    rng = np.random.default_rng(10)
+    ours, ref = _KalmanFilter(dim_x=6, dim_z=2), KalmanFilter(dim_x=6, dim_z=2)
+    h = np.zeros((2, 6))
+    h[0, 0] = h[1, 2] = 1.0
+    p0 = np.diag(rng.uniform(0.5, 2.0, 6))
+    for kf in (ours, ref):
+        kf.x = np.arange(6.0)
+        kf.P = p0.copy()
+        kf.R = np.eye(2) * 0.1
+        kf.update(np.array([0.7, 1.4]), H=h)
+    assert ours.log_likelihood == pytest.approx(ref.log_likelihood, rel=1e-10)
