@@ -230,6 +230,7 @@ class PhaseCorrelation(_PlannedStage):
         eps: float = param(1e-3, "finufft precision")
         nthreads: int = param(1, "finufft threads")
         upsampfac: float = param(2.0, "finufft grid upsampling (2.0 or 1.25)")
+        motion_compensation: bool = param(False, "undo the tracked devices' mean motion within the frame")
 
         def __post_init__(self) -> None:
             _nufft_params(self.eps, self.nthreads, self.upsampfac)
@@ -238,6 +239,13 @@ class PhaseCorrelation(_PlannedStage):
         self._check_ready(ctx)
         header = ctx.header
         _require(bool(ctx.templates), self.name, "no template configured (the chain's [template] section)")
+        # Per pattern: 2 pi k * tau (cycles/pixel x s) of every sample, for the motion compensation.
+        p_frame = header.profiles_per_frame
+        tau_s = (np.arange(p_frame) - (p_frame - 1) / 2) * header.tr_ms / 1000
+        self._k_tau = [
+            (2 * np.pi * ctx.trajectory(ctx.segment_profiles(s)) * tau_s[:, None, None]).astype(np.float32)
+            for s in range(header.acceleration)
+        ]
         self._plans_ = self._plans(ctx, header.n_echoes * header.n_coils)
         self._templates: dict[int, list[np.ndarray]] = {}
         for plane, template in ctx.templates.items():
@@ -256,6 +264,13 @@ class PhaseCorrelation(_PlannedStage):
         k = working_kspace(frame)
         self._check_frame(frame, ctx, k)
         seg = frame.segment
+        velocity = ctx.motion_hint_mm_s if self.params.motion_compensation else None
+        if velocity is not None:
+            # Shift every profile back to the frame's mid-time: S_j e^{+2 pi i k . v tau_j}.
+            geometry = ctx.header.planes[frame.plane]
+            v_px = np.array([geometry.read_dir, geometry.phase_dir]) @ velocity / np.array(ctx.header.pixel_mm)
+            k = k * np.exp(1j * (self._k_tau[seg] @ v_px.astype(np.float32))).astype(np.complex64)
+            frame.outputs["motion_compensation_mm_s"] = velocity
         m = phase_correlate(k, self._templates[frame.plane][seg])
         m *= ctx.dcf_pattern[seg]
         e, c = m.shape[:2]

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from smarttrack.protocol.messages import DevicePose, Level, SequenceHeader
+from smarttrack.protocol.messages import DevicePose, DeviceState, Level, SequenceHeader
 
 from .frame import Frame
 from .peaks import Candidates, find_candidates, refine_peak
@@ -204,12 +204,20 @@ class TrackerStage(Stage):
                 return
         else:
             cands: Candidates = frame.outputs["candidates"]
-            steps = self.tracker.step(frame.time_s, geometry, frame.outputs["candidates_mm"], cands.values,
-                                      self._coupling[frame.segment])
+            coupling = self._coupling[frame.segment]
+            measured = frame.outputs["candidates_mm"]
+            v_comp = frame.outputs.get("motion_compensation_mm_s")
+            if v_comp is not None and coupling is not None:
+                # The PC removed v_comp's motion: the peak sits at R p + B R (v - v_comp).
+                rows = np.array([geometry.read_dir, geometry.phase_dir])
+                measured = measured + coupling @ (rows @ v_comp)
+            steps = self.tracker.step(frame.time_s, geometry, measured, cands.values, coupling)
             for e in steps:
                 level = Level.WARNING if e.code == "track_lost" else Level.INFO
                 events.append(event(level, e.code, e.message, device=e.track_id, frame=frame.frame,
                                     plane=frame.plane))
+        moving = [t.velocity_mm_s for t in self.tracker.tracks if t.state == DeviceState.TRACKING]
+        ctx.motion_hint_mm_s = np.mean(moving, axis=0) if moving else None
         frame.outputs["poses"] = tuple(
             DevicePose(
                 id=t.id,

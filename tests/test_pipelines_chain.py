@@ -146,3 +146,32 @@ def test_configure_generates_caches_and_checks_templates(tmp_path):
     cached.rename(template_path(tmp_path, "sphere", make_device("sphere").params, other, 0))
     with pytest.raises(ConfigureError, match="te_ms"):
         Pipeline(_template_chain(tmp_path, generate=False)).configure(other)
+
+
+def test_motion_compensation_keeps_fast_devices_on_their_mid_frame_position():
+    header = small_header()
+    template = BlobTemplate(header)
+    speed_px_s = 60.0 / header.pixel_mm[0]  # 60 mm/s: 4 mm of motion within one 68 ms frame
+
+    def positions(t):
+        return np.array([[-20.0 + speed_px_s * t, 8.0], [-10.0 + speed_px_s * t, -10.0]])
+
+    errors = {}
+    for on in (False, True):
+        data = _chain_dict(2)
+        for stage in data["stage"]:
+            if stage["name"] == "phase_correlation":
+                stage["motion_compensation"] = on
+        pipe = Pipeline(parse_chain(data, "x.toml"), templates={0: template})
+        pipe.configure(header)
+        err = []
+        for frame, truth_px in synthetic_frames(header, template, positions, 14):
+            res = pipe.process(frame)
+            if frame.frame >= 4 and res.poses:  # once the velocity is known
+                est = np.array([p.plane_mm for p in res.poses])
+                d = np.linalg.norm(est[:, None] - truth_px[None] * np.array(header.pixel_mm), axis=-1)
+                err.append(d.min(axis=1))
+        errors[on] = float(np.mean(err))
+    # Measured: 1.07 mm without, 0.30 mm with the compensation.
+    assert errors[True] < 0.4
+    assert errors[True] < 0.5 * errors[False]
