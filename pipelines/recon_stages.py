@@ -87,6 +87,7 @@ class ReadoutOversampling(Stage):
     def configure(self, ctx: ChainContext) -> None:
         _require(ctx.forward_order, self.name, "needs readout_reversal earlier in the chain")
         os_factor, center = ctx.oversampling, ctx.center_sample
+        self._factor, self._center = os_factor, center
         if os_factor == 1:
             return
         n = ctx.n_samples
@@ -95,10 +96,9 @@ class ReadoutOversampling(Stage):
         ctx.sample_transforms.append(lambda x: remove_readout_oversampling(x, os_factor, center))
         ctx.n_samples = n // os_factor
         ctx.oversampling = 1
-        self._factor, self._center = os_factor, center
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
-        if getattr(self, "_factor", 1) > 1:
+        if self._factor > 1:
             frame.outputs["kspace"] = remove_readout_oversampling(working_kspace(frame), self._factor, self._center)
 
 
@@ -128,7 +128,6 @@ class DensityCompensation(Stage):
             pipe_menon_dcf(ctx.trajectory(ctx.segment_profiles(s)), ctx.shape, **kw) for s in range(header.acceleration)
         ]
         ctx.dcf_full = pipe_menon_dcf(ctx.trajectory(np.arange(header.n_profiles)), ctx.shape, **kw)
-        self._n_samples = ctx.n_samples
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         frame.outputs["dcf"] = ctx.dcf_pattern[frame.segment]
