@@ -175,3 +175,9 @@ def test_motion_compensation_keeps_fast_devices_on_their_mid_frame_position():
     # Measured: 1.07 mm without, 0.30 mm with the compensation.
     assert errors[True] < 0.4
     assert errors[True] < 0.5 * errors[False]
+
+
+def test_configure_without_a_template_section_names_it():
+    pipe = Pipeline(parse_chain(_chain_dict(), "x.toml"))  # no [template], none given
+    with pytest.raises(ConfigureError, match=r"no template configured \(the chain's \[template\] section\)"):
+        pipe.configure(small_header())
