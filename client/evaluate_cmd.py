@@ -20,7 +20,7 @@ import numpy as np
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("evaluate", help="accuracy of tracked poses against ground truth",
-                              description=__doc__.splitlines()[0])
+                              description="Tracking accuracy of replayed poses against ground truth.")
     p.add_argument("--truth", required=True, metavar="JSONL", help="ground truth (GroundTruth JSON lines)")
     p.add_argument("--poses", required=True, metavar="JSONL", help="poses.jsonl written by `smart-client replay`")
     p.add_argument("--space", choices=("auto", "plane", "scanner"), default="auto",

@@ -26,7 +26,7 @@ log = logging.getLogger(__name__)
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("replay", help="run a recorded stream through a pipeline offline",
-                              description=__doc__.splitlines()[0])
+                              description="Run a recorded or simulated stream through a pipeline in-process.")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--mrd", metavar="FILE", help="MRD (ISMRMRD HDF5) recording")
     src.add_argument("--scenario", metavar="NAME", help="simulated scenario instead of a file")
