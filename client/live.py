@@ -372,6 +372,8 @@ def write_report(report: dict[str, Any], result: LiveResult, out: Path, title: s
                                                             out / "latency_histogram.png", title)
     if result.rss:
         paths["server_rss"] = rpt.plot_rss(result.rss, out / "server_rss.png", warmup_s)
+        paths["server_rss_samples"] = out / "server_rss.csv"
+        paths["server_rss_samples"].write_text("t_s,rss_kb\n" + "".join(f"{t:.1f},{kb}\n" for t, kb in result.rss))
     acc = track_accuracy(result, first_pass=True)
     if acc is not None:
         times, truth, est, _ = acc[1]

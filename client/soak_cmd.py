@@ -103,8 +103,9 @@ def register(subparsers) -> None:
     p.add_argument("--scanner", default="soak", help="scanner id to stream as (default: %(default)s)")
     p.add_argument("--congestion", choices=("block", "drop"), default="block",
                    help="congestion control of the lines (drop: to measure what it loses)")
-    p.add_argument("--warmup-s", type=float, default=60.0,
-                   help="RSS growth is measured after this much of the run (default: %(default)s)")
+    p.add_argument("--warmup-s", type=float, default=300.0,
+                   help="RSS growth is measured after this much of the run, at most half of it (default: "
+                        "%(default)s; the server's RSS levels off after about 250 s of the paper protocol)")
     p.add_argument("--configure-timeout-s", type=float, default=300.0,
                    help="how long the server may take to configure (template generation)")
     srv = p.add_mutually_exclusive_group()
