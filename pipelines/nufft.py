@@ -13,7 +13,12 @@ import numpy as np
 
 from smarttrack.protocol.trajectory import to_finufft_points
 
-__all__ = ["AdjointPlan", "nufft_adjoint", "nufft_forward", "pixel_offsets"]
+__all__ = ["FFTW_PLANNING", "AdjointPlan", "nufft_adjoint", "nufft_forward", "pixel_offsets"]
+
+# FFTW planner flags (fftw3.h) for finufft's ``fftw`` option. MEASURE times candidate FFT algorithms once
+# per size in a process (~0.6 s, then FFTW's wisdom makes later plans of that size instant) and halves the
+# 240^2 batched FFT against finufft's default ESTIMATE on the development machine (README, Numbers).
+FFTW_PLANNING = {"estimate": 64, "measure": 0, "patient": 32}
 
 
 def _check_traj(traj: np.ndarray) -> np.ndarray:
@@ -113,6 +118,8 @@ class AdjointPlan:
         finufft threads; 0 lets finufft decide.
     upsampfac : float
         finufft grid upsampling, 2.0 or 1.25 (smaller FFT, wider kernel).
+    fftw : str
+        FFTW planning, a key of ``FFTW_PLANNING`` (``"measure"``: slower first plan, faster transforms).
     """
 
     def __init__(
@@ -123,6 +130,7 @@ class AdjointPlan:
         eps: float = 1e-3,
         nthreads: int = 1,
         upsampfac: float = 2.0,
+        fftw: str = "measure",
     ):
         traj = _check_traj(traj)
         self.shape = _check_shape(shape)
@@ -130,10 +138,12 @@ class AdjointPlan:
             raise ValueError(f"n_trans must be >= 1, got {n_trans}")
         if not 1e-7 <= eps < 1:
             raise ValueError(f"eps must be in [1e-7, 1) for float32 transforms, got {eps}")
+        if fftw not in FFTW_PLANNING:
+            raise ValueError(f"fftw must be one of {sorted(FFTW_PLANNING)}, got {fftw!r}")
         self.n_trans = int(n_trans)
         self.n_points = int(np.prod(traj.shape[:-1]))
         self.points_shape = traj.shape[:-1]
-        opts = {"nthreads": int(nthreads), "upsampfac": float(upsampfac)}
+        opts = {"nthreads": int(nthreads), "upsampfac": float(upsampfac), "fftw": FFTW_PLANNING[fftw]}
         self._plan = finufft.Plan(1, self.shape, n_trans=self.n_trans, eps=eps, isign=+1, dtype="complex64", **opts)
         # finufft keeps references to the point arrays: hold them for the plan's lifetime.
         self._x_phase, self._x_read = to_finufft_points(traj, np.float32)

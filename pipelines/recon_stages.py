@@ -23,7 +23,7 @@ from smarttrack.protocol.messages import Image
 from .correlation import coil_combine_sos, echo_product, phase_correlate
 from .density import pipe_menon_dcf
 from .frame import Frame
-from .nufft import AdjointPlan
+from .nufft import FFTW_PLANNING, AdjointPlan
 from .readout import remove_readout_oversampling, to_forward_order
 from .registry import ChainContext, Stage, check, param, register_stage
 
@@ -140,7 +140,7 @@ class _PlannedStage(Stage):
         p = self.params
         return [
             AdjointPlan(ctx.trajectory(ctx.segment_profiles(s)), ctx.shape, n_trans=n_trans, eps=p.eps,
-                        nthreads=p.nthreads, upsampfac=p.upsampfac)
+                        nthreads=p.nthreads, upsampfac=p.upsampfac, fftw=p.fftw)
             for s in range(ctx.header.acceleration)
         ]
 
@@ -162,10 +162,11 @@ class _PlannedStage(Stage):
             raise ValueError(f"frame readouts have {k.shape[-1]} samples, the chain expects {ctx.n_samples}")
 
 
-def _nufft_params(eps: float, nthreads: int, upsampfac: float) -> None:
+def _nufft_params(eps: float, nthreads: int, upsampfac: float, fftw: str) -> None:
     check(1e-6 <= eps <= 0.1, "eps", f"must be in [1e-6, 0.1] for float32 transforms, got {eps}")
     check(0 <= nthreads <= 64, "nthreads", f"must be in [0, 64], got {nthreads}")
     check(upsampfac in (1.25, 2.0), "upsampfac", f"must be 1.25 or 2.0, got {upsampfac}")
+    check(fftw in FFTW_PLANNING, "fftw", f"must be one of {sorted(FFTW_PLANNING)}, got {fftw!r}")
 
 
 @register_stage("anatomical_image")
@@ -179,12 +180,13 @@ class AnatomicalImage(_PlannedStage):
         eps: float = param(1e-3, "finufft precision")
         nthreads: int = param(1, "finufft threads")
         upsampfac: float = param(2.0, "finufft grid upsampling (2.0 or 1.25)")
+        fftw: str = param("measure", "FFTW planning: 'estimate', 'measure' or 'patient'")
         emit_partial: bool = param(False, "publish before the window holds every pattern")
         publish: bool = param(True, "add the image to the frame's published images")
 
         def __post_init__(self) -> None:
             check(self.echo >= 0, "echo", f"must be >= 0, got {self.echo}")
-            _nufft_params(self.eps, self.nthreads, self.upsampfac)
+            _nufft_params(self.eps, self.nthreads, self.upsampfac, self.fftw)
 
     def configure(self, ctx: ChainContext) -> None:
         self._check_ready(ctx)
@@ -229,10 +231,11 @@ class PhaseCorrelation(_PlannedStage):
         eps: float = param(1e-3, "finufft precision")
         nthreads: int = param(1, "finufft threads")
         upsampfac: float = param(2.0, "finufft grid upsampling (2.0 or 1.25)")
+        fftw: str = param("measure", "FFTW planning: 'estimate', 'measure' or 'patient'")
         motion_compensation: bool = param(False, "undo the tracked devices' mean motion within the frame")
 
         def __post_init__(self) -> None:
-            _nufft_params(self.eps, self.nthreads, self.upsampfac)
+            _nufft_params(self.eps, self.nthreads, self.upsampfac, self.fftw)
 
     def configure(self, ctx: ChainContext) -> None:
         self._check_ready(ctx)
