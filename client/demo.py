@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 import time
@@ -22,6 +21,7 @@ from pathlib import Path
 
 from smarttrack.protocol import keys
 from smarttrack.protocol.messages import PoseFrame
+from smarttrack.server.signals import stop_on_signals
 from smarttrack.server.zenoh_config import add_zenoh_arguments, open_session
 
 from .live import SpawnedServer, analyze, free_port, run_live, write_report
@@ -100,9 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--log-level", default="WARNING")
     args = p.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         return demo(args, stop)
     except RuntimeError as exc:

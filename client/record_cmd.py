@@ -11,9 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
-import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -23,6 +21,7 @@ import numpy as np
 from smarttrack.protocol import keys
 from smarttrack.protocol.codec import to_dict
 from smarttrack.protocol.messages import Image, PoseFrame
+from smarttrack.server.signals import stop_on_signals
 from smarttrack.server.zenoh_config import ZenohConnectError, add_zenoh_arguments, open_session
 
 from .outputs import OutputCollector, Received
@@ -77,9 +76,7 @@ def save_recording(rec: Recording, out: Path, fps: float = 10.0, video: bool = T
 
 
 def run(args: argparse.Namespace) -> int:
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         session = open_session(args)
     except ZenohConnectError as exc:

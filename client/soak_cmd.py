@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 from pathlib import Path
 
 from smarttrack.protocol import keys
+from smarttrack.server.signals import stop_on_signals
 from smarttrack.server.zenoh_config import ZenohConnectError, add_zenoh_arguments, open_session
 
 from .live import SpawnedServer, analyze, free_port, run_live, write_report
@@ -74,9 +74,7 @@ def run(args: argparse.Namespace) -> int:
     if args.spawn_server and not args.config:
         print("smart-client soak: --spawn-server needs --config CHAIN.toml", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         return soak(args, stop)
     except ZenohConnectError as exc:

@@ -8,11 +8,10 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
-import threading
 
 from smarttrack.protocol import keys
+from smarttrack.server.signals import stop_on_signals
 from smarttrack.server.zenoh_config import ZenohConnectError, add_zenoh_arguments, open_session
 
 from .streamer import LineSource, Streamer, StreamStats, limit_frames, looped, mrd_source, scenario_source
@@ -75,9 +74,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"smart-client stream: {exc}", file=sys.stderr)
         return 2
     rate = None if args.fast else args.rate
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         session = open_session(args)
     except ZenohConnectError as exc:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import threading
 import time
@@ -21,6 +20,7 @@ from typing import TextIO
 from smarttrack.protocol import keys
 from smarttrack.protocol.codec import to_dict
 from smarttrack.protocol.messages import Event, FrameMetrics, PoseFrame
+from smarttrack.server.signals import stop_on_signals
 from smarttrack.server.zenoh_config import ZenohConnectError, add_zenoh_arguments, open_session
 
 from .outputs import OutputCollector, Received
@@ -87,9 +87,7 @@ def _print(r: Received, out: TextIO) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         session = open_session(args)
     except ZenohConnectError as exc:

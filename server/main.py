@@ -12,12 +12,12 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
 import sys
 import threading
 
 from smarttrack.protocol import keys
 
+from .signals import stop_on_signals
 from .zenoh_config import ZenohConnectError, add_zenoh_arguments, open_session
 
 log = logging.getLogger("smarttrack.server")
@@ -86,14 +86,8 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    stop = threading.Event()
-
-    def on_signal(_signum: int, _frame) -> None:
-        stop.set()  # only this: the handler interrupts the main thread wherever it is
-
     # First, so that a SIGTERM during start-up (loading the chain, opening Zenoh) still shuts down cleanly.
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = stop_on_signals()
     # finufft's OpenMP threads share the CPUs with Zenoh's and ours; spinning at barriers (the default) then
     # stalls frames for whole scheduler slices. Measured on the 2-core dev machine under load: per-frame
     # processing p50 48-125 ms spinning vs 20-25 ms passive. Read when libgomp loads, i.e. before the
