@@ -92,8 +92,16 @@ def to_dict(msg: Message, arrays: bool = False) -> dict[str, Any]:
 
 
 def encode(msg: Message) -> bytes:
-    """Serialize a protocol message to msgpack bytes."""
-    return msgpack.packb(to_dict(msg, arrays=True), use_bin_type=True)
+    """Serialize a protocol message to msgpack bytes.
+
+    Every message but a ReadoutLine is validated on the way out as a receiver would validate it, so a bad
+    message fails loudly at its sender (ProtocolError) instead of being refused by every subscriber. Lines
+    are the per-sample hot path of an adapter; they are checked by their receivers.
+    """
+    d = to_dict(msg, arrays=True)
+    if not isinstance(msg, ReadoutLine):
+        from_dict(d)
+    return msgpack.packb(d, use_bin_type=True)
 
 
 # --------------------------------------------------------------------------------------------- decode

@@ -78,7 +78,7 @@ class Fields:
         if len(v) > max_chars:
             raise ProtocolError(self.name(key), f"string of {len(v)} characters exceeds {max_chars}")
         if choices is not None and v not in choices:
-            raise ProtocolError(self.name(key), f"{v!r} is not one of {sorted(choices)}")
+            raise ProtocolError(self.name(key), f"{v[:64]!r} is not one of {sorted(choices)}")
         return v
 
     def list(self, key: str, min_items: int = 0, max_items: int = limits.MAX_LIST_ITEMS) -> list:

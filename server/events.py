@@ -14,6 +14,7 @@ import time
 from collections import deque
 from dataclasses import replace
 
+from smarttrack.protocol.limits import MAX_STRING_CHARS
 from smarttrack.protocol.messages import Event, Level
 
 log = logging.getLogger(__name__)
@@ -60,7 +61,8 @@ class EventLog:
             suppressed = self._suppressed.pop(key, 0)
             if suppressed:
                 context["suppressed_since_last"] = suppressed
-            event = Event(level=level, code=code, message=message, time_ns=time.time_ns(), context=dict(context))
+            event = Event(level=level, code=code, message=_bounded(message), time_ns=time.time_ns(),
+                          context={k: _bounded(v) if isinstance(v, str) else v for k, v in context.items()})
             if len(self._pending) == self._pending.maxlen:
                 self.n_overflow += 1
             self._pending.append((scanner, event))
@@ -72,6 +74,8 @@ class EventLog:
         """Queue an event made elsewhere (a pipeline stage's), stamped now if it has no time."""
         if event.time_ns <= 0:
             event = replace(event, time_ns=time.time_ns())
+        if len(event.message) > MAX_STRING_CHARS:
+            event = replace(event, message=_bounded(event.message))
         with self._lock:
             if len(self._pending) == self._pending.maxlen:
                 self.n_overflow += 1
@@ -85,3 +89,11 @@ class EventLog:
             out = list(self._pending)
             self._pending.clear()
         return out
+
+
+def _bounded(text: str) -> str:
+    """``text`` cut to what a protocol string may hold, visibly (a garbage line's repr can be long)."""
+    if len(text) <= MAX_STRING_CHARS:
+        return text
+    marker = " ... (truncated)"
+    return text[: MAX_STRING_CHARS - len(marker)] + marker

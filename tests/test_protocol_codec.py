@@ -378,3 +378,13 @@ def test_every_message_type_refuses_a_missing_field(rng, msg_type):
     d = _wire(msgs[msg_type])
     first_field = dataclasses.fields(msg_type)[0].name
     _refused(_set(d, first_field, _DELETE), first_field, "missing", expect=msg_type)
+
+
+def test_encode_refuses_a_message_its_receivers_would_refuse():
+    too_long = Event(level="warning", code="x", message="m" * (limits.MAX_STRING_CHARS + 1), time_ns=1)
+    with pytest.raises(ProtocolError) as err:
+        encode(too_long)
+    assert err.value.field == "message"
+    with pytest.raises(ProtocolError) as err:
+        encode(Event(level="loud", code="x", message="m", time_ns=1))
+    assert err.value.field == "level"

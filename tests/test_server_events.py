@@ -32,3 +32,15 @@ def test_event_log_rejects_unknown_level_and_stamps_foreign_events():
     log.add("a", Event(Level.INFO, "stage_note", "from a stage", 0))
     (_, e), = log.drain()
     assert e.time_ns > 0
+
+
+def test_event_log_bounds_long_messages_so_they_still_encode():
+    from smarttrack.protocol.codec import decode, encode
+    from smarttrack.protocol.limits import MAX_STRING_CHARS
+
+    log = EventLog(min_interval_s=0.0)
+    assert log.emit("s0", Level.WARNING, "malformed_line", "x" * (3 * MAX_STRING_CHARS), detail="y" * 10_000)
+    log.add("s0", Event(level=Level.ERROR, code="stage", message="z" * (2 * MAX_STRING_CHARS), time_ns=5))
+    for _, event in log.drain():
+        assert len(event.message) == MAX_STRING_CHARS and event.message.endswith("(truncated)")
+        assert decode(encode(event), Event) == event
