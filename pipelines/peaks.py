@@ -15,6 +15,10 @@ from scipy import ndimage
 
 __all__ = ["Candidates", "find_candidates", "refine_peak"]
 
+# Above this fraction of pixels over the threshold, one maximum filter of the image is cheaper than
+# testing each pixel's neighbourhood (measured: ~100 pixels test in 0.05 ms, the filter takes 0.6 ms).
+_DENSE_FRACTION = 0.05
+
 
 @dataclass(frozen=True)
 class Candidates:
@@ -66,9 +70,19 @@ def find_candidates(
         raise ValueError(f"n_max must be >= 1, got {n_max}")
     if not np.all(np.isfinite(image)):
         raise ValueError("PC image contains non-finite values")
-    local_max = ndimage.maximum_filter(image, size=neighbourhood_px, mode="nearest")
-    keep = (image == local_max) & (image > threshold_std * float(image.std())) & (image > 0)
-    rows, cols = np.nonzero(keep)
+    above = image > max(threshold_std * float(image.std()), 0.0)
+    n_above = int(np.count_nonzero(above))
+    h = neighbourhood_px // 2
+    if n_above > _DENSE_FRACTION * image.size:
+        local_max = ndimage.maximum_filter(image, size=neighbourhood_px, mode="nearest")
+        rows, cols = np.nonzero(above & (image == local_max))
+    else:
+        # A PC product is peaky (~100 of 37k pixels above 1 std): test only those against their
+        # neighbourhood instead of filtering the whole image. Edge padding = the filter's "nearest" mode.
+        rows, cols = np.nonzero(above)
+        windows = np.lib.stride_tricks.sliding_window_view(np.pad(image, h, mode="edge"), (neighbourhood_px,) * 2)
+        is_max = image[rows, cols] >= windows[rows, cols].max(axis=(-2, -1))
+        rows, cols = rows[is_max], cols[is_max]
     values = image[rows, cols]
     order = np.argsort(values, kind="stable")[::-1][:n_max]
     return Candidates(

@@ -36,3 +36,24 @@ def test_refine_peak_gaussian_is_exact_for_a_gaussian():
     np.testing.assert_allclose([c.cols[0] - 16, c.rows[0] - 16], centre[0], atol=1e-9)
     p = refine_peak(img, find_candidates(img, n_max=1), method="parabola")
     np.testing.assert_allclose([p.cols[0] - 16, p.rows[0] - 16], centre[0], atol=0.1)
+
+
+def _oracle_maxima(img, size, threshold_std):
+    from scipy import ndimage
+
+    keep = (img == ndimage.maximum_filter(img, size=size, mode="nearest")) & (img > threshold_std * img.std())
+    keep &= img > 0
+    return set(zip(*np.nonzero(keep), strict=True))
+
+
+def test_find_candidates_matches_a_full_maximum_filter_sparse_and_dense():
+    rng = np.random.default_rng(3)
+    sparse = rng.random((64, 48)).astype(np.float32) ** 8  # peaky: few pixels above 1 std
+    sparse[0, 0], sparse[63, 20], sparse[30, 47] = 5.0, 4.0, 3.0  # maxima on the border
+    dense = rng.random((64, 48)).astype(np.float32)  # threshold 0: every pixel is tested
+    for img, thr in ((sparse, 1.0), (dense, 0.0)):
+        for size in (3, 7):
+            c = find_candidates(img, n_max=10000, neighbourhood_px=size, threshold_std=thr)
+            got = set(zip(c.rows.astype(int), c.cols.astype(int), strict=True))
+            assert got == _oracle_maxima(img, size, thr)
+            assert np.all(np.diff(c.values) <= 0)
