@@ -74,7 +74,8 @@ def _floor_plan(pipe, header):
     ctx = pipe.ctx
     n_trans = header.n_echoes * header.n_coils + header.n_coils
     plan = AdjointPlan(ctx.trajectory(ctx.segment_profiles(0)), ctx.shape, n_trans=n_trans, eps=pc.eps,
-                       nthreads=pc.nthreads, upsampfac=pc.upsampfac, fftw=pc.fftw)
+                       nthreads=pc.nthreads, upsampfac=pc.upsampfac, fftw=pc.fftw,
+                       maxbatchsize=pc.maxbatchsize)
     rng = np.random.default_rng(0)
     data = (rng.standard_normal((n_trans, plan.n_points)) + 1j * rng.standard_normal((n_trans, plan.n_points)))
     return plan, data.astype(np.complex64)

@@ -120,6 +120,8 @@ class AdjointPlan:
         finufft grid upsampling, 2.0 or 1.25 (smaller FFT, wider kernel).
     fftw : str
         FFTW planning, a key of ``FFTW_PLANNING`` (``"measure"``: slower first plan, faster transforms).
+    maxbatchsize : int
+        Transforms finufft spreads and FFTs together; 0 lets finufft decide (one per thread).
     """
 
     def __init__(
@@ -131,6 +133,7 @@ class AdjointPlan:
         nthreads: int = 1,
         upsampfac: float = 2.0,
         fftw: str = "measure",
+        maxbatchsize: int = 0,
     ):
         traj = _check_traj(traj)
         self.shape = _check_shape(shape)
@@ -140,10 +143,13 @@ class AdjointPlan:
             raise ValueError(f"eps must be in [1e-7, 1) for float32 transforms, got {eps}")
         if fftw not in FFTW_PLANNING:
             raise ValueError(f"fftw must be one of {sorted(FFTW_PLANNING)}, got {fftw!r}")
+        if maxbatchsize < 0:
+            raise ValueError(f"maxbatchsize must be >= 0, got {maxbatchsize}")
         self.n_trans = int(n_trans)
         self.n_points = int(np.prod(traj.shape[:-1]))
         self.points_shape = traj.shape[:-1]
-        opts = {"nthreads": int(nthreads), "upsampfac": float(upsampfac), "fftw": FFTW_PLANNING[fftw]}
+        opts = {"nthreads": int(nthreads), "upsampfac": float(upsampfac), "fftw": FFTW_PLANNING[fftw],
+                "maxbatchsize": int(maxbatchsize)}
         self._plan = finufft.Plan(1, self.shape, n_trans=self.n_trans, eps=eps, isign=+1, dtype="complex64", **opts)
         # finufft keeps references to the point arrays: hold them for the plan's lifetime.
         self._x_phase, self._x_read = to_finufft_points(traj, np.float32)

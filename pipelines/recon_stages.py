@@ -140,7 +140,8 @@ class _PlannedStage(Stage):
         p = self.params
         return [
             AdjointPlan(ctx.trajectory(ctx.segment_profiles(s)), ctx.shape, n_trans=n_trans, eps=p.eps,
-                        nthreads=p.nthreads, upsampfac=p.upsampfac, fftw=p.fftw)
+                        nthreads=p.nthreads, upsampfac=p.upsampfac, fftw=p.fftw,
+                        maxbatchsize=p.maxbatchsize)
             for s in range(ctx.header.acceleration)
         ]
 
@@ -162,11 +163,12 @@ class _PlannedStage(Stage):
             raise ValueError(f"frame readouts have {k.shape[-1]} samples, the chain expects {ctx.n_samples}")
 
 
-def _nufft_params(eps: float, nthreads: int, upsampfac: float, fftw: str) -> None:
+def _nufft_params(eps: float, nthreads: int, upsampfac: float, fftw: str, maxbatchsize: int) -> None:
     check(1e-6 <= eps <= 0.1, "eps", f"must be in [1e-6, 0.1] for float32 transforms, got {eps}")
     check(0 <= nthreads <= 64, "nthreads", f"must be in [0, 64], got {nthreads}")
     check(upsampfac in (1.25, 2.0), "upsampfac", f"must be 1.25 or 2.0, got {upsampfac}")
     check(fftw in FFTW_PLANNING, "fftw", f"must be one of {sorted(FFTW_PLANNING)}, got {fftw!r}")
+    check(0 <= maxbatchsize <= 64, "maxbatchsize", f"must be in [0, 64], got {maxbatchsize}")
 
 
 @register_stage("anatomical_image")
@@ -181,12 +183,14 @@ class AnatomicalImage(_PlannedStage):
         nthreads: int = param(1, "finufft threads")
         upsampfac: float = param(2.0, "finufft grid upsampling (2.0 or 1.25)")
         fftw: str = param("measure", "FFTW planning: 'estimate', 'measure' or 'patient'")
+        maxbatchsize: int = param(0, "finufft transforms per spread / FFT batch (0: finufft decides)")
         emit_partial: bool = param(False, "publish before the window holds every pattern")
         publish: bool = param(True, "add the image to the frame's published images")
+        share_pc_transform: bool = param(True, "grid in phase_correlation's execute when its finufft options match")
 
         def __post_init__(self) -> None:
             check(self.echo >= 0, "echo", f"must be >= 0, got {self.echo}")
-            _nufft_params(self.eps, self.nthreads, self.upsampfac, self.fftw)
+            _nufft_params(self.eps, self.nthreads, self.upsampfac, self.fftw, self.maxbatchsize)
 
     def configure(self, ctx: ChainContext) -> None:
         self._check_ready(ctx)
@@ -199,14 +203,40 @@ class AnatomicalImage(_PlannedStage):
         self._window = {pl: np.zeros(shape, np.complex64) for pl in range(len(header.planes))}
         self._sum = {pl: np.zeros(shape[1:], np.complex64) for pl in range(len(header.planes))}
         self._filled = {pl: np.zeros(header.acceleration, bool) for pl in range(len(header.planes))}
+        self._rows: np.ndarray | None = None
+        self._pending: Frame | None = None
+        if self.params.share_pc_transform:
+            ctx.adjoint_rider = self
+
+    @property
+    def n_coils(self) -> int:
+        return self._window[0].shape[1]
+
+    def ride_in(self, rows: np.ndarray) -> None:
+        """Called by phase_correlation's configure: from now on ``process`` only writes this frame's weighted
+        segment to ``rows: (n_coils, P * n_samples)`` complex64 (part of its batch) and :meth:`finish` takes
+        the coil images of that batch; one ``execute`` of 10 transforms costs far less than 8 plus 2."""
+        self._rows = rows
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         k = working_kspace(frame)
         self._check_frame(frame, ctx, k)
+        seg = frame.segment
+        if self._rows is not None:
+            np.multiply(k[self.params.echo], self._weights[seg], out=self._rows.reshape(k.shape[1:]))
+            self._pending = frame
+            return
+        self._accumulate(frame, self._plans_[seg](k[self.params.echo] * self._weights[seg]))
+
+    def finish(self, frame: Frame, coil_images: np.ndarray) -> None:
+        """The ridden transform's result ``coil_images: (n_coils, ny, nx)`` complex64 for ``frame``."""
+        if self._pending is frame:  # not when this stage failed on the frame
+            self._pending = None
+            self._accumulate(frame, coil_images)
+
+    def _accumulate(self, frame: Frame, new: np.ndarray) -> None:
         seg, pl = frame.segment, frame.plane
-        weighted = k[self.params.echo] * self._weights[seg]
         window, total = self._window[pl], self._sum[pl]
-        new = self._plans_[seg](weighted)
         if seg == 0:
             window[seg] = new
             np.sum(window, axis=0, out=total)  # refresh once per window against float32 drift
@@ -232,10 +262,11 @@ class PhaseCorrelation(_PlannedStage):
         nthreads: int = param(1, "finufft threads")
         upsampfac: float = param(2.0, "finufft grid upsampling (2.0 or 1.25)")
         fftw: str = param("measure", "FFTW planning: 'estimate', 'measure' or 'patient'")
+        maxbatchsize: int = param(0, "finufft transforms per spread / FFT batch (0: finufft decides)")
         motion_compensation: bool = param(False, "undo the tracked devices' mean motion within the frame")
 
         def __post_init__(self) -> None:
-            _nufft_params(self.eps, self.nthreads, self.upsampfac, self.fftw)
+            _nufft_params(self.eps, self.nthreads, self.upsampfac, self.fftw, self.maxbatchsize)
 
     def configure(self, ctx: ChainContext) -> None:
         self._check_ready(ctx)
@@ -248,7 +279,17 @@ class PhaseCorrelation(_PlannedStage):
             (2 * np.pi * ctx.trajectory(ctx.segment_profiles(s)) * tau_s[:, None, None]).astype(np.float32)
             for s in range(header.acceleration)
         ]
-        self._plans_ = self._plans(ctx, header.n_echoes * header.n_coils)
+        n_pc = header.n_echoes * header.n_coils
+        rider = ctx.adjoint_rider
+        keys = ("eps", "nthreads", "upsampfac", "fftw", "maxbatchsize")
+        if rider is not None and any(getattr(self.params, key) != getattr(rider.params, key) for key in keys):
+            rider = None  # different finufft options: it runs its own transforms
+        self._rider = rider
+        n_rows = n_pc + (rider.n_coils if rider is not None else 0)
+        self._plans_ = self._plans(ctx, n_rows)
+        self._batch = np.zeros((n_rows, header.profiles_per_frame * ctx.n_samples), np.complex64)
+        if rider is not None:
+            rider.ride_in(self._batch[n_pc:])
         self._templates: dict[int, list[np.ndarray]] = {}
         for plane, template in ctx.templates.items():
             raw = np.asarray(template.kspace)
@@ -276,8 +317,11 @@ class PhaseCorrelation(_PlannedStage):
         m = phase_correlate(k, self._templates[frame.plane][seg])
         m *= ctx.dcf_pattern[seg]
         e, c = m.shape[:2]
-        images = self._plans_[seg](m.reshape(e * c, -1)).reshape(e, c, *ctx.shape)
-        frame.outputs["pc_images"] = coil_combine_sos(images, axis=1)
+        self._batch[: e * c] = m.reshape(e * c, -1)
+        images = self._plans_[seg](self._batch)
+        frame.outputs["pc_images"] = coil_combine_sos(images[: e * c].reshape(e, c, *ctx.shape), axis=1)
+        if self._rider is not None:
+            self._rider.finish(frame, images[e * c:])
 
 
 @register_stage("echo_product")

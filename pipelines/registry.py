@@ -72,6 +72,8 @@ class ChainContext:
     dcf_full: np.ndarray | None = None
     pc_templates: dict[int, list[np.ndarray]] | None = None  # [plane][segment]: (n_echoes, P, n_samples)
     motion_hint_mm_s: np.ndarray | None = None  # (3,) mean velocity of the tracked devices, set by the tracker
+    # A stage (anatomical_image) whose adjoint NUFFT may ride in phase_correlation's batched execute.
+    adjoint_rider: Any = None
     configured: list[str] = field(default_factory=list)  # names of the stages configured so far, in order
     stage_params: dict[str, Any] = field(default_factory=dict)  # their Params, by name
 

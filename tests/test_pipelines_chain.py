@@ -181,3 +181,32 @@ def test_configure_without_a_template_section_names_it():
     pipe = Pipeline(parse_chain(_chain_dict(), "x.toml"))  # no [template], none given
     with pytest.raises(ConfigureError, match=r"no template configured \(the chain's \[template\] section\)"):
         pipe.configure(small_header())
+
+
+def _anatomical_images(header, template, share, anatomical_eps=None):
+    data = _chain_dict()
+    for stage in data["stage"]:
+        if stage["name"] == "anatomical_image":
+            stage["share_pc_transform"] = share
+            stage["emit_partial"] = True
+            if anatomical_eps is not None:
+                stage["eps"] = anatomical_eps
+    pipe = Pipeline(parse_chain(data, "x.toml"), templates={0: template})
+    pipe.configure(header)
+    frames = synthetic_frames(header, template, lambda t: np.array([[-10.3, 5.6], [12.2, -8.7]]), 12)
+    stage = next(s for s in pipe.stages if s.name == "anatomical_image")
+    return [pipe.process(f).outputs["anatomical"] for f, _ in frames], stage._rows is not None
+
+
+def test_anatomical_image_in_the_pc_batch_equals_its_own_transforms():
+    header = small_header()
+    template = BlobTemplate(header)
+    own, shared_own = _anatomical_images(header, template, share=False)
+    ridden, shared = _anatomical_images(header, template, share=True)
+    assert shared and not shared_own
+    for a, b in zip(own, ridden, strict=True):
+        assert a.max() > 0
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6 * float(a.max()))
+    # Other finufft options than the PC's: the stage keeps its own plans.
+    _, shared_eps = _anatomical_images(header, template, share=True, anatomical_eps=1e-4)
+    assert not shared_eps
