@@ -179,20 +179,44 @@ def _white_noise_q(dt_s: float, std: float) -> np.ndarray:
     return q
 
 
+def _inv(a: np.ndarray) -> np.ndarray:
+    """Matrix inverse, in closed form for 2 x 2 (the innovation covariance; np.linalg.inv costs ~10 us)."""
+    if a.shape != (2, 2):
+        return np.linalg.inv(a)
+    det = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+    if det == 0 or not np.isfinite(det):
+        return np.linalg.inv(a)  # raises LinAlgError as filterpy expects of its inv
+    return np.array([[a[1, 1], -a[0, 1]], [-a[1, 0], a[0, 0]]]) / det
+
+
 class _KalmanFilter(KalmanFilter):
     """filterpy's KalmanFilter with the Gaussian log-likelihood of its innovation in closed form.
 
     filterpy evaluates it through ``scipy.stats.multivariate_normal`` (~0.1 ms a call, the IMM needs one
     per model per update); for the 2-element innovation ``-(y^T S^-1 y + log det(2 pi S)) / 2`` is the
-    same number (checked against filterpy in the tests) in microseconds.
+    same number (checked against filterpy in the tests) in microseconds. The inverse of ``S`` in
+    ``update`` goes through filterpy's ``inv`` hook, set to the 2 x 2 closed form.
     """
+
+    def __init__(self, dim_x: int, dim_z: int):
+        super().__init__(dim_x=dim_x, dim_z=dim_z)
+        self.inv = _inv
 
     @property
     def log_likelihood(self) -> float:
         if self._log_likelihood is None:
             y = np.asarray(self.y, dtype=np.float64).reshape(-1)
-            sign, logdet = np.linalg.slogdet(2 * np.pi * np.asarray(self.S, dtype=np.float64))
-            self._log_likelihood = -0.5 * (float(y @ np.linalg.solve(self.S, y)) + logdet) if sign > 0 else -np.inf
+            s = np.asarray(self.S, dtype=np.float64)
+            if s.shape == (2, 2):
+                det = float(s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0])
+                if det > 0:
+                    quad = float(s[1, 1] * y[0] ** 2 - (s[0, 1] + s[1, 0]) * y[0] * y[1] + s[0, 0] * y[1] ** 2) / det
+                    self._log_likelihood = -0.5 * (quad + np.log((2 * np.pi) ** 2 * det))
+                else:
+                    self._log_likelihood = -np.inf
+            else:
+                sign, logdet = np.linalg.slogdet(2 * np.pi * s)
+                self._log_likelihood = -0.5 * (float(y @ np.linalg.solve(s, y)) + logdet) if sign > 0 else -np.inf
         return self._log_likelihood
 
 
@@ -311,7 +335,7 @@ class Track:
         for est in self.filters if self.imm is not None else [self.filters[0]]:
             s = h @ est.P @ h.T + r
             innov = z - h @ est.x
-            d = np.sqrt(np.einsum("ki,ij,kj->k", innov, np.linalg.inv(s), innov))
+            d = np.sqrt(np.einsum("ki,ij,kj->k", innov, _inv(s), innov))
             out = d if out is None else np.minimum(out, d)
         return out
 

@@ -140,3 +140,5 @@ def test_closed_form_likelihood_matches_filterpy():
         kf.R = np.eye(2) * 0.1
         kf.update(np.array([0.7, 1.4]), H=h)
     assert ours.log_likelihood == pytest.approx(ref.log_likelihood, rel=1e-10)
+    np.testing.assert_allclose(ours.x, ref.x, rtol=1e-12)  # the closed-form inverse of S in update
+    np.testing.assert_allclose(ours.P, ref.P, rtol=1e-12, atol=1e-15)
