@@ -66,8 +66,9 @@ def remove_readout_oversampling(kspace: np.ndarray, oversampling: int, center_sa
             f"oversampling removal needs k = 0 at sample {n // 2}, header has center_sample {center_sample}"
         )
     m = n // oversampling
-    profile = scipy.fft.fftshift(scipy.fft.ifft(scipy.fft.ifftshift(kspace, axes=-1), axis=-1), axes=-1)
-    start = n // 2 - m // 2
-    cropped = profile[..., start : start + m]
-    out = scipy.fft.fftshift(scipy.fft.fft(scipy.fft.ifftshift(cropped, axes=-1), axis=-1), axes=-1)
+    # Centred FFTs without the shifts: with n, m and n - m even, the (-1)^j factors of the four
+    # (i)fftshifts cancel, so the central FOV is the unshifted 1D image's first and last m / 2 samples.
+    profile = scipy.fft.ifft(kspace, axis=-1)
+    cropped = np.concatenate([profile[..., : m // 2], profile[..., n - m // 2 :]], axis=-1)
+    out = scipy.fft.fft(cropped, axis=-1, overwrite_x=True)
     return out.astype(np.complex64, copy=False)

@@ -241,7 +241,8 @@ class AnatomicalImage(_PlannedStage):
             window[seg] = new
             np.sum(window, axis=0, out=total)  # refresh once per window against float32 drift
         else:
-            total += new - window[seg]
+            total -= window[seg]  # in place: no (n_coils, ny, nx) temporary
+            total += new
             window[seg] = new
         self._filled[pl][seg] = True
         if self.params.emit_partial or self._filled[pl].all():
