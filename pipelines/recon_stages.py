@@ -316,9 +316,8 @@ class PhaseCorrelation(_PlannedStage):
             k = k * np.exp(1j * (self._k_tau[seg] @ v_px.astype(np.float32))).astype(np.complex64)
             frame.outputs["motion_compensation_mm_s"] = velocity
         m = phase_correlate(k, self._templates[frame.plane][seg])
-        m *= ctx.dcf_pattern[seg]
         e, c = m.shape[:2]
-        self._batch[: e * c] = m.reshape(e * c, -1)
+        np.multiply(m, ctx.dcf_pattern[seg], out=self._batch[: e * c].reshape(m.shape))
         images = self._plans_[seg](self._batch)
         frame.outputs["pc_images"] = coil_combine_sos(images[: e * c].reshape(e, c, *ctx.shape), axis=1)
         if self._rider is not None:

@@ -76,3 +76,13 @@ def test_echo_product_multiplies_selected_echoes_and_checks_range():
 def test_coil_combine_sos_is_root_sum_of_squares():
     x = np.array([[3 + 0j, 0 + 4j]], np.complex64).reshape(1, 2, 1, 1)
     np.testing.assert_allclose(coil_combine_sos(x, axis=1), [[[5.0]]])
+
+
+def test_coil_combine_sos_matches_the_definition_on_every_axis():
+    rng = np.random.default_rng(12)
+    x = (rng.standard_normal((3, 4, 5, 6)) + 1j * rng.standard_normal((3, 4, 5, 6))).astype(np.complex64)
+    for axis in range(4):
+        ref = np.sqrt((np.abs(x.astype(np.complex128)) ** 2).sum(axis=axis))
+        got = coil_combine_sos(x, axis=axis)
+        assert got.dtype == np.float32 and got.shape == ref.shape
+        np.testing.assert_allclose(got, ref, rtol=1e-6)
