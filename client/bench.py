@@ -4,9 +4,11 @@
                                       [--json FILE]
 
 - speed: per-stage p50 / p99 per frame at the paper's protocol (192 matrix, 4 echoes, 2 coils, 12 x 384
-  samples), and measured in the same run, frame by frame, the compute floor: the bare batched finufft
-  transforms of one frame (all echoes x coils of the PC plus the anatomical coils, one ``execute``) with
-  the chain's eps / upsampfac / threads; plus offline replay throughput (assembly included).
+  samples), and measured in the same run, frame by frame, the compute floor: the bare finufft work one
+  frame of this chain needs, one ``execute`` of 10 type-1 transforms (PC: 4 echoes x 2 coils, anatomical
+  segment: 2 coils) on the 12 x 192 points of one pattern to the 192^2 grid, with the chain's eps /
+  upsampfac / threads / fftw / maxbatchsize (the chain does exactly this call: the anatomical segment rides
+  in the PC's batch); plus offline replay throughput (assembly included).
 - eps: PC time and peak displacement against eps = 1e-6, to choose the finufft precision by measurement.
 - accuracy: the issue's table, every scenario through its chain against the ground truth.
 - kalman: spheres-linear with the paper's fixed noise, one white-noise-acceleration model, and the IMM.
@@ -123,6 +125,7 @@ def bench_speed(n_frames: int, passes: int = 3) -> dict:
         "stage_ms": {k: {"p50": _pct(v, 50), "p99": _pct(v, 99)} for k, v in stage_ms.items()},
         "total_ms": {"p50": _pct(total, 50), "p99": _pct(total, 99)},
         "floor_ms": {"p50": _pct(floor, 50), "p99": _pct(floor, 99)},
+        "floor_n_trans": plan.n_trans,
         "ratio_p50": _pct(total, 50) / _pct(floor, 50),
         "throughput_fps": throughput,
         "configure_s": float(np.median(configure_s)),
@@ -218,7 +221,7 @@ def _print_speed(s: dict) -> None:
         print(f"{k:24s} {v['p50']:8.3f} {v['p99']:8.3f}")
     print(f"{'per frame (all stages)':24s} {s['total_ms']['p50']:8.3f} {s['total_ms']['p99']:8.3f}")
     print(f"{'compute floor':24s} {s['floor_ms']['p50']:8.3f} {s['floor_ms']['p99']:8.3f}"
-          "   (bare batched finufft of one frame, measured frame by frame in this run)")
+          f"   (one finufft execute of the frame's {s['floor_n_trans']} transforms, measured after each frame)")
     print(f"ratio to floor (p50): {s['ratio_p50']:.2f}x   offline replay throughput: {s['throughput_fps']:.0f} frames/s"
           f"   configure: {s['configure_s']:.2f} s")
 
