@@ -108,7 +108,7 @@ def refine_peak(image: np.ndarray, candidates: Candidates, method: str = "gaussi
     """
     if method not in ("gaussian", "parabola"):
         raise ValueError(f"method must be 'gaussian' or 'parabola', got {method!r}")
-    image = np.asarray(image, dtype=np.float64)
+    image = np.asarray(image)  # only the stencil pixels are cast to float64 below, not the whole image
     if len(candidates) == 0:
         return candidates
     r = candidates.rows.round().astype(np.int64)
@@ -118,7 +118,10 @@ def refine_peak(image: np.ndarray, candidates: Candidates, method: str = "gaussi
     inner_c = (c > 0) & (c < nx - 1)
     rp, rm = np.clip(r + 1, 0, ny - 1), np.clip(r - 1, 0, ny - 1)
     cp, cm = np.clip(c + 1, 0, nx - 1), np.clip(c - 1, 0, nx - 1)
-    mid = image[r, c]
-    dr = np.where(inner_r, _axis_offset(image[rm, c], mid, image[rp, c], method), 0.0)
-    dc = np.where(inner_c, _axis_offset(image[r, cm], mid, image[r, cp], method), 0.0)
+    def at(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        return image[rows, cols].astype(np.float64)
+
+    mid = at(r, c)
+    dr = np.where(inner_r, _axis_offset(at(rm, c), mid, at(rp, c), method), 0.0)
+    dc = np.where(inner_c, _axis_offset(at(r, cm), mid, at(r, cp), method), 0.0)
     return Candidates(r + dr, c + dc, candidates.values)
