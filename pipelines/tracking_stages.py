@@ -221,9 +221,9 @@ class TrackerStage(Stage):
         frame.outputs["poses"] = tuple(
             DevicePose(
                 id=t.id,
-                position_mm=tuple(float(x) for x in t.position_mm),
-                plane_mm=tuple(float(x) for x in geometry.to_plane_mm(t.position_mm)),
-                velocity_mm_s=tuple(float(x) for x in t.velocity_mm_s),
+                position_mm=tuple(t.position_mm.tolist()),
+                plane_mm=tuple(geometry.to_plane_mm(t.position_mm).tolist()),
+                velocity_mm_s=tuple(t.velocity_mm_s.tolist()),
                 score=float(t.score),
                 state=t.state,
             )
