@@ -7,7 +7,7 @@ A chain file (configs/*.toml)::
 
     [template]
     device = "sphere"                 # simulation.devices model name
-    params = { diameter_mm = 0.5 }    # its parameters
+    params = { radius_mm = 0.25 }     # its parameters
     cache_dir = "out/templates"       # relative to the working directory
     generate_if_missing = true        # build and cache a template for a new header
 

@@ -48,8 +48,12 @@ def replay_lines(
         yield frame, pipeline.process(frame)
 
 
-def pose_frame(frame: Frame, result: FrameResult, published_ns: int | None = None) -> PoseFrame:
-    """The PoseFrame message of one processed frame."""
+def pose_frame(frame: Frame, result: FrameResult, published_ns: int | None = None,
+               processing_ms: float | None = None) -> PoseFrame:
+    """The PoseFrame message of one processed frame (offline replay and the server alike).
+
+    ``processing_ms`` defaults to the pipeline's own time; the server passes its worker's measurement.
+    """
     return PoseFrame(
         measurement_uid=result.measurement_uid,
         frame=result.frame,
@@ -59,7 +63,7 @@ def pose_frame(frame: Frame, result: FrameResult, published_ns: int | None = Non
         latency=Latency(
             last_line_received_ns=frame.last_line_ns,
             published_ns=time.time_ns() if published_ns is None else published_ns,
-            processing_ms=result.processing_ms,
+            processing_ms=result.processing_ms if processing_ms is None else processing_ms,
         ),
     )
 

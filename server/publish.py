@@ -26,9 +26,10 @@ from typing import Any
 import zenoh
 
 from smarttrack.pipelines.frame import Frame
+from smarttrack.pipelines.replay import pose_frame
 from smarttrack.protocol.codec import encode
 from smarttrack.protocol.keys import ENCODING, ScannerKeys
-from smarttrack.protocol.messages import Event, Image, Latency, PoseFrame
+from smarttrack.protocol.messages import Event, Image
 
 from .metrics import frame_metrics
 from .worker import Processed
@@ -75,16 +76,7 @@ class ScannerPublishers:
         frame: Frame = p.item
         result: Any = p.result
         published_ns = time.time_ns()
-        pose = PoseFrame(
-            measurement_uid=frame.measurement_uid,
-            frame=frame.frame,
-            plane=frame.plane,
-            acquisition_time_s=frame.time_s,
-            devices=tuple(result.poses),
-            latency=Latency(last_line_received_ns=frame.last_line_ns, published_ns=published_ns,
-                            processing_ms=p.processing_ms),
-        )
-        self.poses.put(encode(pose))
+        self.poses.put(encode(pose_frame(frame, result, published_ns, processing_ms=p.processing_ms)))
         self.n_published["poses"] += 1
         stage_ms = dict(result.stage_ms)
         stage_ms["queue_wait"] = p.queue_wait_ms
