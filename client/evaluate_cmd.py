@@ -102,10 +102,7 @@ def write_figures(aligned, out: Path, images_npz: str | None, title: str = "") -
     ax.set_ylabel("feet-head position (mm)")
     ax.set_title(prefix + "tracked feet-head position vs truth")
     ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    written.append(out / "position_fh.png")
-    fig.savefig(written[-1], dpi=110)
-    plt.close(fig)
+    written.append(_save(fig, out / "position_fh.png"))
 
     ev = evaluate_tracks(aligned.truth, aligned.estimate, aligned.states, aligned.times_s)
     fig, ax = plt.subplots(figsize=(8, 2.6))
@@ -115,10 +112,7 @@ def write_figures(aligned, out: Path, images_npz: str | None, title: str = "") -
     ax.set_ylabel("error (mm)")
     ax.set_title(prefix + "position error vs truth")
     ax.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
-    written.append(out / "error.png")
-    fig.savefig(written[-1], dpi=110)
-    plt.close(fig)
+    written.append(_save(fig, out / "error.png"))
 
     if images_npz:
         z = np.load(images_npz)
@@ -141,8 +135,15 @@ def write_figures(aligned, out: Path, images_npz: str | None, title: str = "") -
                 ax.set_xticks([])
                 ax.set_yticks([])
             fig.suptitle(prefix + "anatomical sliding window with tracked positions", fontsize=10)
-            fig.tight_layout()
-            written.append(out / "anatomical_overlay.png")
-            fig.savefig(written[-1], dpi=110)
-            plt.close(fig)
+            written.append(_save(fig, out / "anatomical_overlay.png"))
     return written
+
+
+def _save(fig, path: Path) -> Path:
+    """Write ``fig`` as a PNG at ``path`` and close it."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
