@@ -47,12 +47,12 @@ class Case:
 
 
 def _case(scenario: str, small: bool, seed: int, anatomical_only: bool = False) -> Case:
+    from smarttrack.forward.spins import SimulationGrid
+    from smarttrack.forward.templates import build_template
     from smarttrack.protocol.messages import AcqFlag
     from smarttrack.protocol.trajectory import forward_order
     from smarttrack.simulation.scenarios import make_scenario
     from smarttrack.simulation.sequence import frame_profiles, paper_header, small_header
-    from smarttrack.simulation.spins import SimulationGrid
-    from smarttrack.simulation.templates import build_template
 
     extra = {"white_marker_first_echo": 4} if anatomical_only else {}
     header = small_header(**extra) if small else paper_header(f"fig-{scenario}", **extra)

@@ -50,9 +50,9 @@ def load_header(path: str | None, planes: str | None, small: bool):
 
 
 def run(args: argparse.Namespace) -> int:
-    from smarttrack.simulation.devices import make_device
-    from smarttrack.simulation.spins import SimulationGrid
-    from smarttrack.simulation.templates import build_library, load_or_build, needle_directions
+    from smarttrack.forward.devices import make_device
+    from smarttrack.forward.spins import SimulationGrid
+    from smarttrack.forward.templates import build_library, load_or_build, needle_directions
 
     try:
         params = parse_params(args.param or [])

@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from smarttrack.forward.devices import make_device
+from smarttrack.forward.templates import TemplateMismatch, load_or_build
 from smarttrack.protocol.messages import DevicePose, Event, Image, Level, SequenceHeader
 
 from . import recon_stages, tracking_stages  # noqa: F401 - registers the stages
@@ -169,11 +171,7 @@ def _parse_template(source: str, table: Any) -> TemplateConfig:
     generate = _expect(source, "template.generate_if_missing", table.get("generate_if_missing", True), bool,
                        "true or false")
     try:
-        from smarttrack.simulation.devices import make_device
-
         make_device(device, **params)
-    except ImportError:
-        pass  # checked again when a header arrives
     except (KeyError, TypeError, ValueError) as exc:
         raise ChainConfigError(source, "template", f"device {device!r} with {params}: {exc}") from None
     return TemplateConfig(device, dict(params), cache_dir, generate)
@@ -198,9 +196,6 @@ class FrameResult:
 def load_templates(config: TemplateConfig, header: SequenceHeader) -> dict[int, Any]:
     """The template of every plane of ``header``: from the cache keyed by the header hash, else simulated
     (and cached) when ``generate_if_missing``. Raises ConfigureError naming what is wrong."""
-    from smarttrack.simulation.devices import make_device
-    from smarttrack.simulation.templates import TemplateMismatch, load_or_build
-
     try:
         device = make_device(config.device, **config.params)
     except (KeyError, TypeError, ValueError) as exc:

@@ -13,20 +13,21 @@ import time
 
 import numpy as np
 
-from .devices import make_device
+from smarttrack.forward.devices import make_device
+from smarttrack.forward.spins import SimulationGrid, device_spins
+from smarttrack.forward.templates import build_template
+from smarttrack.forward.timing import sample_times_s, white_marker_kz_rad_per_mm
+
 from .scenarios import make_scenario
-from .sequence import paper_header, sample_times_s, white_marker_kz_rad_per_mm
-from .spins import SimulationGrid, device_spins
-from .templates import build_template
+from .sequence import paper_header
 
 __all__ = ["bench_template", "bench_stream", "run_benchmarks", "main"]
 
 
 def bench_template(device_name: str, repeats: int = 3, **params) -> dict:
     """Median build time of a template at the paper's protocol and grid, and its split into stages."""
+    from smarttrack.forward.forecast import forecast_echo
     from smarttrack.protocol.trajectory import radial_trajectory
-
-    from .forecast import forecast_echo
 
     header = paper_header()
     device = make_device(device_name, **params)

@@ -17,13 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
+from smarttrack.forward.devices import DeviceModel, make_device
+from smarttrack.forward.spins import SimulationGrid
 from smarttrack.protocol.messages import CORONAL, SAGITTAL, ReadoutLine, SequenceHeader
 
-from .devices import DeviceModel, make_device
 from .motion import RigidMotion, insertion_path
 from .phantom import Background, CoilModel, Ellipsoid, FieldModel, Phantom
 from .sequence import paper_header
-from .spins import SimulationGrid
 from .stream import DeviceTrack, StreamSimulator
 
 __all__ = ["SCENARIOS", "Scenario", "GroundTruth", "FrameTruth", "make_scenario", "write_mrd"]

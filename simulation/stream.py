@@ -27,15 +27,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from smarttrack.forward.devices import DeviceModel
+from smarttrack.forward.forecast import forecast_echo, separable_background_echo
+from smarttrack.forward.spins import SimulationGrid, device_spins
+from smarttrack.forward.timing import is_reversed, sample_times_s, white_marker_kz_rad_per_mm
 from smarttrack.protocol.messages import AcqFlag, EncodingIdx, ReadoutLine, SequenceHeader, flags_of
 from smarttrack.protocol.trajectory import radial_trajectory
 
-from .devices import DeviceModel
-from .forecast import forecast_echo, separable_background_echo
 from .motion import RigidMotion
 from .phantom import Background, slab_factor
-from .sequence import frame_profiles, is_reversed, sample_times_s, white_marker_kz_rad_per_mm
-from .spins import SimulationGrid, device_spins
+from .sequence import frame_profiles
 
 __all__ = ["DeviceTrack", "StreamSimulator", "noise_sigma", "background_lines"]
 

@@ -140,8 +140,8 @@ def test_configure_generates_caches_and_checks_templates(tmp_path):
     Pipeline(_template_chain(tmp_path, generate=False)).configure(header)  # served from the cache
     # A cached file under another header's name that was built for this one: named, not used.
     other = small_header(te_ms=(1.8, 3.2, 4.6, 6.1))
-    from smarttrack.simulation.devices import make_device
-    from smarttrack.simulation.templates import template_path
+    from smarttrack.forward.devices import make_device
+    from smarttrack.forward.templates import template_path
 
     cached.rename(template_path(tmp_path, "sphere", make_device("sphere").params, other, 0))
     with pytest.raises(ConfigureError, match="te_ms"):

@@ -1,7 +1,7 @@
 import numpy as np
 
+from smarttrack.forward.forecast import direct_signal
 from smarttrack.protocol.messages import CORONAL
-from smarttrack.simulation.forecast import direct_signal
 from smarttrack.simulation.phantom import Background, CoilModel, Ellipsoid, FieldModel, Phantom, slab_factor
 from smarttrack.simulation.sequence import small_header
 from smarttrack.simulation.stream import background_lines

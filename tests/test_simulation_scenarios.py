@@ -1,6 +1,8 @@
 import numpy as np
 import pytest
 
+from smarttrack.forward.spins import SimulationGrid
+from smarttrack.forward.templates import build_template
 from smarttrack.pipelines.correlation import echo_product, phase_correlate
 from smarttrack.pipelines.density import pipe_menon_dcf
 from smarttrack.pipelines.nufft import nufft_adjoint
@@ -10,8 +12,6 @@ from smarttrack.protocol.messages import CORONAL, SAGITTAL, AcqFlag
 from smarttrack.protocol.trajectory import forward_order, radial_trajectory
 from smarttrack.simulation.scenarios import SCENARIOS, GroundTruth, make_scenario, write_mrd
 from smarttrack.simulation.sequence import small_header
-from smarttrack.simulation.spins import SimulationGrid
-from smarttrack.simulation.templates import build_template
 
 STREAM_GRID = SimulationGrid(spacing_mm=0.3, box_mm=(15.0, 15.0))
 TINY_GRID = SimulationGrid(spacing_mm=0.5, box_mm=(8.0, 8.0))

@@ -1,15 +1,10 @@
 import numpy as np
 import pytest
 
+from smarttrack.forward.timing import sample_times_s, white_marker_kz_rad_per_mm
 from smarttrack.protocol.messages import CORONAL, SAGITTAL
 from smarttrack.protocol.trajectory import radial_angles
-from smarttrack.simulation.sequence import (
-    frame_profiles,
-    paper_header,
-    sample_times_s,
-    small_header,
-    white_marker_kz_rad_per_mm,
-)
+from smarttrack.simulation.sequence import frame_profiles, paper_header, small_header
 
 
 def test_paper_header_matches_paper_protocol():

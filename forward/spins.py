@@ -14,7 +14,7 @@ import numpy as np
 from smarttrack.protocol.messages import PlaneGeometry, SequenceHeader
 
 from .fieldshift import device_field_t
-from .sequence import GAMMA_BAR_HZ_PER_T
+from .timing import GAMMA_BAR_HZ_PER_T
 
 __all__ = ["SimulationGrid", "DeviceSpins", "plane_axes", "device_spins"]
 

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from smarttrack.simulation.devices import grid_points_mm, make_device
-from smarttrack.simulation.fieldshift import device_field_t, field_shift_t, sphere_field_t
+from smarttrack.forward.devices import grid_points_mm, make_device
+from smarttrack.forward.fieldshift import device_field_t, field_shift_t, sphere_field_t
 
 B0 = 1.5
 

@@ -1,13 +1,9 @@
 import numpy as np
 import pytest
 
-from smarttrack.pipelines.density import pipe_menon_dcf
-from smarttrack.pipelines.nufft import nufft_adjoint
-from smarttrack.protocol.trajectory import radial_trajectory
-from smarttrack.simulation.devices import make_device
-from smarttrack.simulation.sequence import small_header
-from smarttrack.simulation.spins import SimulationGrid
-from smarttrack.simulation.templates import (
+from smarttrack.forward.devices import make_device
+from smarttrack.forward.spins import SimulationGrid
+from smarttrack.forward.templates import (
     Template,
     TemplateMismatch,
     build_library,
@@ -16,6 +12,10 @@ from smarttrack.simulation.templates import (
     needle_directions,
     template_path,
 )
+from smarttrack.pipelines.density import pipe_menon_dcf
+from smarttrack.pipelines.nufft import nufft_adjoint
+from smarttrack.protocol.trajectory import radial_trajectory
+from smarttrack.simulation.sequence import small_header
 
 GRID = SimulationGrid(spacing_mm=0.3, box_mm=(12.0, 12.0))
 

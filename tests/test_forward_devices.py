@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from smarttrack.simulation.devices import FileDevice, grid_points_mm, make_device
+from smarttrack.forward.devices import FileDevice, grid_points_mm, make_device
 
 
 def test_sphere_rasterize_volume_and_subvoxel_centroid():

@@ -1,9 +1,10 @@
 import numpy as np
 
+from smarttrack.forward.fieldshift import sphere_field_t
+from smarttrack.forward.forecast import direct_signal, forecast_echo, separable_background_echo
+from smarttrack.forward.timing import GAMMA_BAR_HZ_PER_T, sample_times_s
 from smarttrack.protocol.trajectory import radial_trajectory
-from smarttrack.simulation.fieldshift import sphere_field_t
-from smarttrack.simulation.forecast import direct_signal, forecast_echo, separable_background_echo
-from smarttrack.simulation.sequence import GAMMA_BAR_HZ_PER_T, sample_times_s, small_header
+from smarttrack.simulation.sequence import small_header
 
 
 def _sphere_spins(n_uv=24, n_z=10, h=0.3, px=1.2, slice_mm=3.0):

@@ -233,7 +233,7 @@ def device_field_t(
     Parameters
     ----------
     device : DeviceModel
-        Anything with ``rasterize_materials`` and ``extent_mm`` (:mod:`smarttrack.simulation.devices`).
+        Anything with ``rasterize_materials`` and ``extent_mm`` (:mod:`smarttrack.forward.devices`).
     shape, spacing_mm, offset_mm, axes
         The grid as in ``DeviceModel.rasterize_materials``.
     b0_t : float

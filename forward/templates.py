@@ -32,8 +32,8 @@ from smarttrack.protocol.trajectory import radial_trajectory
 
 from .devices import DeviceModel, make_device
 from .forecast import forecast_echo, separable_background_echo
-from .sequence import sample_times_s, white_marker_kz_rad_per_mm
 from .spins import SimulationGrid, device_spins
+from .timing import sample_times_s, white_marker_kz_rad_per_mm
 
 __all__ = [
     "TEMPLATE_VERSION",
