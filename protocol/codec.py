@@ -208,7 +208,11 @@ def _header(f: Fields) -> SequenceHeader:
         b0_dir=f.unit_vector("b0_dir"),
         planes=planes,
         flip_angle_deg=f.float("flip_angle_deg", lo=0.0, hi=180.0),
-        tick_us=f.float("tick_us", positive=True),
+        tick_us=f.float("tick_us", positive=True) if f.has("tick_us") else None,
+        echo_center_samples=(f.floats("echo_center_samples", n=len(te_ms), lo=0.0, hi=n_samples - 1.0)
+                             if f.has("echo_center_samples") and f.raw("echo_center_samples") else ()),
+        echo_reversed=(tuple(f.bools("echo_reversed", n=len(te_ms)))
+                       if f.has("echo_reversed") and f.raw("echo_reversed") else ()),
     )
     if header.tr_ms <= header.te_ms[-1]:
         raise ProtocolError("tr_ms", f"TR {header.tr_ms} ms must exceed the last TE {header.te_ms[-1]} ms")
@@ -227,8 +231,8 @@ def _line(f: Fields) -> ReadoutLine:
         if traj.shape != (n_samples, 2):
             raise ProtocolError("traj", f"shape {list(traj.shape)}, expected [number_of_samples, 2] = "
                                         f"[{n_samples}, 2]")
-        if np.abs(traj).max(initial=0.0) > 0.5 + 1e-6:
-            raise ProtocolError("traj", "k outside [-0.5, 0.5] cycles per pixel")
+        if np.abs(traj).max(initial=0.0) > limits.MAX_TRAJ_K:
+            raise ProtocolError("traj", f"|k| {np.abs(traj).max():.4g} beyond {limits.MAX_TRAJ_K} cycles per pixel")
     idx = f.sub("idx")
     return ReadoutLine(
         measurement_uid=f.str("measurement_uid", max_chars=256),

@@ -33,12 +33,6 @@ def check_line(line: ReadoutLine, header: SequenceHeader) -> None:
         raise ProtocolError("idx.contrast", f"echo {idx.contrast} >= {header.n_echoes} echoes")
     if idx.slice >= len(header.planes):
         raise ProtocolError("idx.slice", f"plane {idx.slice} >= {len(header.planes)} planes")
-    per_frame = header.profiles_per_frame
-    segment = idx.repetition % header.acceleration
-    if idx.kspace_encode_step_1 // per_frame != segment:
-        raise ProtocolError("idx.kspace_encode_step_1",
-                            f"profile {idx.kspace_encode_step_1} does not belong to frame {idx.repetition}, "
-                            f"which covers profiles {segment * per_frame}..{(segment + 1) * per_frame - 1}")
     plane = header.planes[idx.slice]
     for name in ("read_dir", "phase_dir", "slice_dir"):
         got, want = np.asarray(getattr(line, name)), np.asarray(getattr(plane, name))

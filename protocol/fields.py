@@ -104,6 +104,13 @@ class Fields:
             out.append(int(x))
         return tuple(out)
 
+    def bools(self, key: str, n: int) -> tuple[bool, ...]:
+        items = self.list(key, min_items=n, max_items=n)
+        for i, x in enumerate(items):
+            if not isinstance(x, bool):
+                raise ProtocolError(f"{self.name(key)}[{i}]", f"expected a boolean, got {type(x).__name__}")
+        return tuple(items)
+
     def unit_vector(self, key: str) -> tuple[float, float, float]:
         v = self.floats(key, n=3)
         norm = math.sqrt(sum(x * x for x in v))

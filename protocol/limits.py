@@ -16,3 +16,6 @@ MAX_DEVICES = 256
 MAX_IMAGE_PIXELS = 4096 * 4096
 MAX_MAP_ITEMS = 1024
 MAX_NESTING = 8
+# A line's traj may reach beyond the sampled [-0.5, 0.5) (an off-centre echo, a gradient-delay correction);
+# samples past the recon matrix's Nyquist get no weight, and a |k| above this is not a radial readout.
+MAX_TRAJ_K = 1.0

@@ -108,7 +108,12 @@ class SequenceHeader:
     b0_dir: tuple[float, float, float] = (0.0, 0.0, 1.0)
     planes: tuple[PlaneGeometry, ...] = (CORONAL,)
     flip_angle_deg: float = 10.0
-    tick_us: float = 100.0  # duration of one acquisition_time_stamp tick (vendor-defined in MRD)
+    tick_us: float | None = 100.0  # one acquisition_time_stamp tick (vendor-defined in MRD); None: infer from TR
+    # Per echo: where k = 0 sits in forward sample order (raw, oversampled samples; fractional allowed). An
+    # off-centre bipolar echo has its own; empty means ``readout_center`` for every echo.
+    echo_center_samples: tuple[float, ...] = ()
+    # Per echo: acquired backwards in time (ACQ_IS_REVERSE); empty means the odd echoes (bipolar readout).
+    echo_reversed: tuple[bool, ...] = ()
 
     @property
     def n_echoes(self) -> int:
@@ -121,6 +126,14 @@ class SequenceHeader:
     @property
     def readout_center(self) -> int:
         return self.n_samples // 2 if self.center_sample < 0 else self.center_sample
+
+    def echo_center(self, echo: int) -> float:
+        """k = 0 of echo ``echo`` in forward sample order (raw samples)."""
+        return float(self.echo_center_samples[echo]) if self.echo_center_samples else float(self.readout_center)
+
+    def is_echo_reversed(self, echo: int) -> bool:
+        """Whether echo ``echo`` is acquired backwards in time (its lines carry ACQ_IS_REVERSE)."""
+        return bool(self.echo_reversed[echo]) if self.echo_reversed else echo % 2 == 1
 
     @property
     def pixel_mm(self) -> tuple[float, float]:

@@ -30,7 +30,7 @@ import numpy as np
 from smarttrack.forward.devices import DeviceModel
 from smarttrack.forward.forecast import forecast_echo, separable_background_echo
 from smarttrack.forward.spins import SimulationGrid, device_spins
-from smarttrack.forward.timing import is_reversed, sample_times_s, white_marker_kz_rad_per_mm
+from smarttrack.forward.timing import sample_times_s, white_marker_kz_rad_per_mm
 from smarttrack.protocol.messages import AcqFlag, EncodingIdx, ReadoutLine, SequenceHeader, flags_of
 from smarttrack.protocol.trajectory import radial_trajectory
 
@@ -313,7 +313,7 @@ class StreamSimulator:
                     if g == self.n_frames - 1:
                         flags |= flags_of(AcqFlag.LAST_IN_MEASUREMENT)
                 samples = data[j]
-                if is_reversed(int(echo[j])):
+                if h.is_echo_reversed(int(echo[j])):
                     flags |= reverse_bit
                     samples = samples[:, ::-1]
                 line = ReadoutLine(

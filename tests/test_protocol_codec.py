@@ -71,6 +71,26 @@ def test_header_round_trip_oblique_plane_and_explicit_center():
     assert decode(encode(header)) == header
 
 
+def test_header_round_trip_per_echo_centres_reversal_and_unknown_tick():
+    header = dataclasses.replace(make_header(), echo_center_samples=(32.0, 33.0, 32.0, 33.0),
+                                 echo_reversed=(False, True, False, True), tick_us=None)
+    back = decode(encode(header))
+    assert back == header
+    assert back.echo_center(1) == 33.0 and back.is_echo_reversed(1) and back.tick_us is None
+
+
+@pytest.mark.parametrize("key, value, field", [
+    ("echo_center_samples", [32.0, 33.0], "echo_center_samples"),  # one per echo
+    ("echo_center_samples", [32.0, 33.0, 32.0, 64.0], "echo_center_samples[3]"),  # past the last sample
+    ("echo_reversed", [False, True, 1, True], "echo_reversed[2]"),
+    ("tick_us", 0.0, "tick_us"),
+])
+def test_header_per_echo_fields_are_validated(header_dict, key, value, field):
+    with pytest.raises(ProtocolError) as info:
+        decode(msgpack.packb({**header_dict, key: value}, use_bin_type=True))
+    assert info.value.field == field
+
+
 def test_header_dict_round_trip_through_json():
     header = make_header(n_planes=2)
     d = json.loads(json.dumps(header_to_dict(header)))
@@ -236,8 +256,15 @@ def test_line_with_inf_in_traj_is_refused(line_dict):
 
 def test_line_with_traj_out_of_range_is_refused(line_dict):
     traj = np.frombuffer(line_dict["traj"]["data"], "<f4").copy()
-    traj[3] = 0.75
-    _refused(_set(line_dict, "traj.data", _bytes(traj)), "traj", "outside [-0.5, 0.5]")
+    traj[3] = 1.02
+    _refused(_set(line_dict, "traj.data", _bytes(traj)), "traj", "beyond 1.0 cycles per pixel")
+
+
+def test_line_with_traj_past_nyquist_decodes(line_dict):
+    """An off-centre echo reaches |k| = 0.5026: within the 1.0 cycles/pixel a radial line may span."""
+    traj = np.frombuffer(line_dict["traj"]["data"], "<f4").copy()
+    traj[3] = 0.5026
+    assert decode(msgpack.packb(_set(line_dict, "traj.data", _bytes(traj)), use_bin_type=True)).traj is not None
 
 
 def test_line_without_traj_field_decodes(line_dict):

@@ -28,20 +28,12 @@ def test_every_line_of_a_valid_stream_passes(header):
         check_line(line, header)
 
 
-def test_frame_r_covers_its_profile_segment(header):
-    per_frame = header.profiles_per_frame
-    for frame in range(2 * header.acceleration):
-        segment = frame % header.acceleration
+def test_any_profile_in_range_belongs_to_any_frame(header):
+    """MRD ties no profile numbering to the repetition: angle-numbered profiles are as valid as ours."""
+    for frame in range(2):
         for profile in range(header.n_profiles):
             line = make_line(header, frame, 0, 0, 0, np.random.default_rng(0))
-            line = dataclasses.replace(line, idx=EncodingIdx(profile, 0, frame, 0))
-            if profile // per_frame == segment:
-                check_line(line, header)
-            else:
-                with pytest.raises(ProtocolError) as info:
-                    check_line(line, header)
-                assert info.value.field == "idx.kspace_encode_step_1"
-                assert f"{segment * per_frame}..{(segment + 1) * per_frame - 1}" in info.value.reason
+            check_line(dataclasses.replace(line, idx=EncodingIdx(profile, 0, frame, 0)), header)
 
 
 def _idx(line, **kw):
