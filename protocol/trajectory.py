@@ -12,6 +12,8 @@ Conventions (protocol/README.md states them for adapter writers):
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 __all__ = [
@@ -21,7 +23,13 @@ __all__ = [
     "radial_trajectory",
     "forward_order",
     "to_finufft_points",
+    "RadialLine",
+    "fit_radial_line",
+    "RADIAL_FIT_TOLERANCE",
 ]
+
+# cycles/pixel a measured traj may deviate from a straight radial line (float32 storage and rounding)
+RADIAL_FIT_TOLERANCE = 1e-3
 
 
 def bit_reversed_frame_offsets(acceleration: int) -> np.ndarray:
@@ -94,3 +102,35 @@ def to_finufft_points(k: np.ndarray, dtype: type = np.float64) -> tuple[np.ndarr
         raise ValueError(f"trajectory must end in an axis of 2 (read, phase), got shape {k.shape}")
     pts = (2 * np.pi * k.reshape(-1, 2)).astype(dtype)
     return np.ascontiguousarray(pts[:, 1]), np.ascontiguousarray(pts[:, 0])
+
+
+class RadialLine(NamedTuple):
+    """A straight radial readout ``k[s] = (s - center) / n_samples * (cos angle, sin angle)``, forward order."""
+
+    angle_rad: float  # in [0, 2 pi): the direction k runs in as s increases
+    center: float  # the (fractional) forward sample index of k = 0
+    residual: float  # max |k - model| over the samples, cycles/pixel
+
+
+def fit_radial_line(k: np.ndarray) -> RadialLine:
+    """Angle and k = 0 position of a measured forward-order radial traj ``k: (n_samples, 2)`` (read, phase).
+
+    The k step along the line is fixed at ``1 / n_samples`` (an oversampled readout spans [-0.5, 0.5) in
+    ``n_samples`` steps); what a vendor trajectory adds, an off-centre echo or a gradient-delay shift along
+    the spoke, moves ``center``. A line that is not straight, or steps differently, shows in ``residual``:
+    compare it with :data:`RADIAL_FIT_TOLERANCE`.
+    """
+    k = np.asarray(k, dtype=np.float64)
+    if k.ndim != 2 or k.shape[1] != 2 or k.shape[0] < 2:
+        raise ValueError(f"traj must be (n_samples >= 2, 2), got shape {k.shape}")
+    n = k.shape[0]
+    s = np.arange(n, dtype=np.float64)
+    # The direction is the least-squares slope of k against s; k = 0's position is where the line crosses 0.
+    ds = s - s.mean()
+    slope = ds @ (k - k.mean(axis=0)) / (ds @ ds)
+    angle = float(np.arctan2(slope[1], slope[0]))
+    u = np.array([np.cos(angle), np.sin(angle)])
+    center = float(np.mean(s - n * (k @ u)))
+    model = ((s - center) / n)[:, None] * u[None, :]
+    residual = float(np.abs(k - model).max())
+    return RadialLine(angle % (2 * np.pi), center, residual if np.isfinite(residual) else np.inf)

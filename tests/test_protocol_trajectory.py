@@ -143,3 +143,20 @@ def test_point_source_lands_at_its_pixel_with_phase_first(u, v):
     for jy, jx in [(iy, ix), (3, 60), (40, 7)]:
         direct = np.sum(signal * np.exp(2j * np.pi * ((jy - ny // 2) * kp + (jx - nx // 2) * kr)))
         np.testing.assert_allclose(image[jy, jx], direct, rtol=1e-4, atol=1e-3 * abs(image[iy, ix]))
+
+
+def test_fit_radial_line_recovers_angle_and_off_centre_echo():
+    from smarttrack.protocol.trajectory import RADIAL_FIT_TOLERANCE, fit_radial_line
+
+    n = 384
+    for angle in (0.0, 0.3, 2.0, 3.9, 6.1):
+        for center in (192.0, 193.0, 191.4):
+            k = radial_trajectory(np.array([angle]), n)[0] + (n // 2 - center) / n * np.array(
+                [np.cos(angle), np.sin(angle)])
+            fit = fit_radial_line(k.astype(np.float32))
+            assert fit.angle_rad == pytest.approx(angle, abs=1e-5)
+            assert fit.center == pytest.approx(center, abs=1e-3)
+            assert fit.residual < RADIAL_FIT_TOLERANCE
+    bent = radial_trajectory(np.array([0.5]), n)[0]
+    bent[:, 1] += 0.01 * np.sin(np.linspace(0, np.pi, n))
+    assert fit_radial_line(bent).residual > RADIAL_FIT_TOLERANCE
