@@ -10,6 +10,7 @@ RUN apt-get update \
 WORKDIR /opt/smarttrack
 COPY pyproject.toml README.md ./
 COPY protocol protocol
+COPY forward forward
 COPY simulation simulation
 COPY pipelines pipelines
 COPY server server
