@@ -1,4 +1,10 @@
-"""``smart-client templates``: simulate (or refresh) the FORECAST templates of a device for a sequence."""
+"""``smart-client templates``: simulate the FORECAST template tables of a device for a sequence into the cache.
+
+Run it before a procedure so the server finds the templates of the protocol cached (keyed by the device,
+the header hash and the settings) and configures in well under a second. ``--config CHAIN.toml`` takes the
+device and the settings from the chain's ``[template]``, so the tables are exactly the ones that chain looks
+for. ``--bench`` measures the provider instead (build time, ``spokes()`` cost, interpolation accuracy).
+"""
 
 from __future__ import annotations
 
@@ -49,51 +55,96 @@ def load_header(path: str | None, planes: str | None, small: bool):
     return small_header(planes=chosen) if small else paper_header(planes=chosen)
 
 
+def _device_and_settings(args: argparse.Namespace):
+    """(device name, params, TableSettings) from ``--config`` or from the command line."""
+    from smarttrack.forward.provider import TableSettings
+    from smarttrack.forward.spins import SimulationGrid
+
+    if args.config:
+        from smarttrack.pipelines.chain import load_chain
+
+        chain = load_chain(args.config)
+        if chain.template is None:
+            raise ValueError(f"{args.config} has no [template] section")
+        if args.device or args.param:
+            raise ValueError("--device / --param come from the chain's [template] with --config")
+        return chain.template.device, dict(chain.template.params), chain.template.settings
+    if not args.device:
+        raise ValueError("give --device (sphere, needle or file) or --config CHAIN.toml")
+    grid = SimulationGrid(spacing_mm=args.spacing_mm, box_mm=(args.box_mm, args.box_mm))
+    return args.device, parse_params(args.param or []), TableSettings(grid=grid, t2star_ms=args.t2star_ms,
+                                                                       eps=args.eps, n_theta=args.n_theta)
+
+
+def _bench(device, header, quick: bool) -> int:
+    from smarttrack.forward.bench import bench_accuracy, bench_build, bench_spokes, format_report
+    from smarttrack.forward.provider import TemplateProvider
+
+    build = bench_build(device, header, repeats=3)
+    spokes = bench_spokes(TemplateProvider.build(device, header))
+    accuracy = None if quick else bench_accuracy(device, header)
+    print("\n".join(format_report(build, spokes, accuracy)))
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     from smarttrack.forward.devices import make_device
-    from smarttrack.forward.spins import SimulationGrid
-    from smarttrack.forward.templates import build_library, load_or_build, needle_directions
+    from smarttrack.forward.provider import build_library, load_or_build, template_path
+    from smarttrack.forward.templates import needle_directions
+    from smarttrack.pipelines.cache import cache_subdir
 
     try:
-        params = parse_params(args.param or [])
+        name, params, settings = _device_and_settings(args)
         header = load_header(args.header, args.planes, args.small)
-        device = make_device(args.device, **params)
-        grid = SimulationGrid(spacing_mm=args.spacing_mm, box_mm=(args.box_mm, args.box_mm))
-    except (OSError, ValueError, TypeError) as exc:
+        device = make_device(name, **params)
+    except (OSError, ValueError, TypeError, KeyError) as exc:
         print(f"templates: {exc}", file=sys.stderr)
         return 2
-    out = Path(args.out)
+    if args.library_deg and name != "needle":
+        print("templates: --library-deg needs a needle device", file=sys.stderr)
+        return 2
+    if args.bench:
+        return _bench(device, header, args.quick)
+    cache = cache_subdir(args.cache_dir, "templates")
+    devices = [device]
+    if args.library_deg:
+        dirs = needle_directions(device.params["direction"], args.library_deg, args.library_rings)
+        devices = [make_device("needle", **{**device.params, "direction": tuple(d), "bevel_dir": None}) for d in dirs]
     for plane in range(len(header.planes)):
+        paths = [template_path(cache, dev.name, dev.params, header, plane, settings) for dev in devices]
+        before = [p.stat().st_mtime_ns if p.exists() else None for p in paths]
         if args.library_deg:
-            if args.device != "needle":
-                print("templates: --library-deg needs --device needle", file=sys.stderr)
-                return 2
-            dirs = needle_directions(device.params["direction"], args.library_deg, args.library_rings)
-            devices = [make_device("needle", **{**device.params, "direction": tuple(d), "bevel_dir": None})
-                       for d in dirs]
-            tpls = build_library(devices, header, plane, cache_dir=out, grid=grid, progress=not args.quiet)
+            tables = build_library(devices, header, plane, settings, cache_dir=cache, progress=not args.quiet)
         else:
-            tpls = [load_or_build(out, device, header, plane, grid=grid, progress=not args.quiet)]
-        for t in tpls:
-            print(f"plane {plane}: {t.device} {json.dumps(t.device_params)} ({t.build_s:.1f} s) "
-                  f"hash {t.header_hash}")
+            tables = [load_or_build(cache, device, header, plane, settings, progress=not args.quiet)]
+        for t, path, mtime in zip(tables, paths, before, strict=True):
+            how = "cached" if mtime == path.stat().st_mtime_ns else "built"
+            print(f"plane {plane}: {t.device} {json.dumps(t.device_params)} {t.n_theta} angles x "
+                  f"{t.samples.shape[0]} tables ({how}; build {t.build_s:.1f} s) hash {t.header_hash} -> {path}")
     return 0
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("templates", help="simulate FORECAST device templates for a sequence",
+    p = subparsers.add_parser("templates", help="simulate FORECAST device templates for a sequence into the cache",
                               description=__doc__)
-    p.add_argument("--device", required=True, help="device model: sphere, needle or file")
+    p.add_argument("--device", help="device model: sphere, needle or file")
     p.add_argument("--param", action="append", metavar="K=V",
                    help="device parameter, e.g. radius_mm=0.25 or direction=[0,0,1] (repeatable)")
+    p.add_argument("--config", metavar="CHAIN.toml", help="take the device and settings from a chain's [template]")
     p.add_argument("--header", metavar="JSON", help="SequenceHeader JSON (default: the paper's protocol)")
     p.add_argument("--planes", help="comma list of coronal,sagittal (with the default header)")
     p.add_argument("--small", action="store_true", help="the small 64 x 64 test protocol")
     p.add_argument("--spacing-mm", type=float, default=0.15, help="spin spacing (default %(default)s)")
     p.add_argument("--box-mm", type=float, default=25.0, help="in-plane simulation box (default %(default)s)")
+    p.add_argument("--t2star-ms", type=float, default=30.0, help="background T2* (default %(default)s)")
+    p.add_argument("--eps", type=float, default=1e-6, help="finufft tolerance (default %(default)s)")
+    p.add_argument("--n-theta", type=int, default=None, help="table angles (default: from the header and the box)")
     p.add_argument("--library-deg", type=float, default=0.0,
                    help="needle only: also directions on cones up to this angle around --param direction")
     p.add_argument("--library-rings", type=int, default=1, help="cones of the library (default %(default)s)")
+    p.add_argument("--cache-dir", metavar="DIR",
+                   help="cache root, tables go to DIR/templates (default $SMARTTRACK_CACHE_DIR, else the XDG cache)")
+    p.add_argument("--bench", action="store_true", help="measure build time, spokes() cost and accuracy instead")
+    p.add_argument("--quick", action="store_true", help="with --bench: skip the accuracy measurement")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--out", required=True, metavar="DIR", help="template cache directory")
     p.set_defaults(func=run)

@@ -6,14 +6,21 @@ A chain file (configs/*.toml)::
     n_devices = 5                     # devices to track
 
     [template]
-    device = "sphere"                 # simulation.devices model name
+    device = "sphere"                 # smarttrack.forward.devices model name
     params = { radius_mm = 0.25 }     # its parameters
-    cache_dir = "out/templates"       # relative to the working directory
-    generate_if_missing = true        # build and cache a template for a new header
+    generate_if_missing = true        # build and cache the templates of a new header
+    spacing_mm = 0.15                 # optional: the FORECAST spin grid (smarttrack.forward.spins.SimulationGrid),
+    box_mm = [25.0, 25.0]             #   the background T2*, the transforms' eps and the angular table
+    t2star_ms = 30.0                  #   (smarttrack.forward.provider.TableSettings); defaults as shown
+    eps = 1e-6
 
     [[stage]]
     name = "readout_reversal"         # a registered stage; every other key is one of its parameters
     ...
+
+The templates are a :class:`~smarttrack.forward.provider.TemplateProvider`, cached under
+``cache_subdir(cache_dir, "templates")`` of the Pipeline's cache directory (default
+:func:`~smarttrack.pipelines.cache.default_cache_dir`, never the working directory).
 
 Every mistake (unknown stage, unknown key, wrong type, bad value) raises :class:`ChainConfigError` naming
 the file, the stage (by position and name) and the key.
@@ -22,6 +29,7 @@ the file, the stage (by position and name) and the key.
 from __future__ import annotations
 
 import logging
+import math
 import time
 import tomllib
 from dataclasses import dataclass, field
@@ -29,10 +37,13 @@ from pathlib import Path
 from typing import Any
 
 from smarttrack.forward.devices import make_device
-from smarttrack.forward.templates import TemplateMismatch, load_or_build
+from smarttrack.forward.provider import TableSettings, TemplateProvider, load_or_build
+from smarttrack.forward.spins import SimulationGrid
+from smarttrack.forward.templates import TemplateMismatch, header_differences
 from smarttrack.protocol.messages import DevicePose, Event, Image, Level, SequenceHeader
 
 from . import recon_stages, tracking_stages  # noqa: F401 - registers the stages
+from .cache import cache_subdir, default_cache_dir
 from .frame import Frame
 from .registry import ChainContext, ParamError, Stage, event, get_stage, parse_params
 
@@ -44,13 +55,16 @@ __all__ = [
     "Pipeline",
     "TemplateConfig",
     "load_chain",
+    "load_templates",
     "parse_chain",
 ]
 
 log = logging.getLogger(__name__)
 
 _TOP_KEYS = {"name", "description", "n_devices", "template", "stage"}
-_TEMPLATE_KEYS = {"device", "params", "cache_dir", "generate_if_missing"}
+_GRID_KEYS = ("spacing_mm", "box_mm", "coarse_factor", "supersample")
+_TEMPLATE_KEYS = {"device", "params", "generate_if_missing", *_GRID_KEYS, "t2star_ms", "eps", "n_theta",
+                  "max_center_shift"}
 
 
 class ChainConfigError(ValueError):
@@ -69,12 +83,13 @@ class ConfigureError(ValueError):
 
 @dataclass(frozen=True)
 class TemplateConfig:
-    """Which device the templates simulate and where they are cached (keyed by the header hash)."""
+    """Which device the templates simulate, how (grid, T2*, eps, angular table), and whether a header whose
+    templates are not cached may have them built."""
 
     device: str
     params: dict[str, Any] = field(default_factory=dict)
-    cache_dir: str = "out/templates"
     generate_if_missing: bool = True
+    settings: TableSettings = TableSettings()
 
 
 @dataclass(frozen=True)
@@ -150,16 +165,38 @@ def parse_chain(data: dict[str, Any], source: str = "<chain>") -> Chain:
     return Chain(source, name, n_devices, template, tuple(stages), description)
 
 
+def _number(source: str, key: str, value: Any, lo: float, hi: float, unit: str = "") -> float:
+    """A finite number in [lo, hi] (ChainConfigError naming ``template.<key>`` otherwise)."""
+    where = f"template.{key}"
+    _expect(source, where, value, (int, float), "a number")
+    if not (math.isfinite(value) and lo <= value <= hi):
+        raise ChainConfigError(source, where, f"must be in [{lo:g}, {hi:g}]{unit}, got {value!r}")
+    return float(value)
+
+
+def _integer(source: str, key: str, value: Any, lo: int, hi: int) -> int:
+    where = f"template.{key}"
+    _expect(source, where, value, int, "an integer")
+    if not lo <= value <= hi:
+        raise ChainConfigError(source, where, f"must be in [{lo}, {hi}], got {value}")
+    return value
+
+
 def _parse_template(source: str, table: Any) -> TemplateConfig:
     _expect(source, "template", table, dict, "a table")
+    if "cache_dir" in table:
+        raise ChainConfigError(source, "template.cache_dir",
+                               "no longer a chain setting: templates are cached under the pipeline's cache directory "
+                               "(<cache>/templates; smart-server --cache-dir, $SMARTTRACK_CACHE_DIR, default "
+                               f"{default_cache_dir()}); remove the key")
     unknown = set(table) - _TEMPLATE_KEYS
     if unknown:
         raise ChainConfigError(source, f"template.{sorted(unknown)[0]}",
                                f"unknown key (template keys: {', '.join(sorted(_TEMPLATE_KEYS))})")
     if "device" not in table:
-        raise ChainConfigError(source, "template.device", "missing (the simulation device model name)")
+        raise ChainConfigError(source, "template.device", "missing (the forward device model name)")
     device = _expect(source, "template.device", table["device"], str, "a string")
-    params = _expect(source, "template.params", table.get("params", {}), dict, "a table")
+    params = dict(_expect(source, "template.params", table.get("params", {}), dict, "a table"))
     for k, v in params.items():
         if isinstance(v, list):
             for i, x in enumerate(v):
@@ -167,14 +204,44 @@ def _parse_template(source: str, table: Any) -> TemplateConfig:
             params[k] = tuple(v)
         else:
             _expect(source, f"template.params.{k}", v, (int, float, str, bool), "a number, string, boolean or array")
-    cache_dir = _expect(source, "template.cache_dir", table.get("cache_dir", "out/templates"), str, "a string")
     generate = _expect(source, "template.generate_if_missing", table.get("generate_if_missing", True), bool,
                        "true or false")
     try:
         make_device(device, **params)
     except (KeyError, TypeError, ValueError) as exc:
         raise ChainConfigError(source, "template", f"device {device!r} with {params}: {exc}") from None
-    return TemplateConfig(device, dict(params), cache_dir, generate)
+    return TemplateConfig(device, params, generate, _parse_settings(source, table))
+
+
+def _parse_settings(source: str, table: dict[str, Any]) -> TableSettings:
+    """The FORECAST grid, background and table of ``[template]``; defaults where a key is absent."""
+    default, grid0 = TableSettings(), SimulationGrid()
+    spacing = _number(source, "spacing_mm", table.get("spacing_mm", grid0.spacing_mm), 0.01, 2.0, " mm")
+    box = table.get("box_mm", list(grid0.box_mm))
+    if isinstance(box, int | float) and not isinstance(box, bool):
+        box = [box, box]
+    _expect(source, "template.box_mm", box, list, "a number or an array [read, phase] of mm")
+    if len(box) != 2:
+        raise ChainConfigError(source, "template.box_mm", f"expected [read, phase] mm, got {len(box)} values")
+    box_mm = tuple(_number(source, f"box_mm[{i}]", b, 0.0, 1000.0, " mm") for i, b in enumerate(box))
+    if min(box_mm) < 4 * spacing:
+        raise ChainConfigError(source, "template.box_mm",
+                               f"{list(box_mm)} mm holds fewer than 4 spins of spacing_mm {spacing} across")
+    grid = SimulationGrid(
+        spacing_mm=spacing,
+        box_mm=box_mm,
+        coarse_factor=_integer(source, "coarse_factor", table.get("coarse_factor", grid0.coarse_factor), 1, 16),
+        supersample=_integer(source, "supersample", table.get("supersample", grid0.supersample), 1, 16),
+    )
+    n_theta = table.get("n_theta")
+    return TableSettings(
+        grid=grid,
+        t2star_ms=_number(source, "t2star_ms", table.get("t2star_ms", default.t2star_ms), 0.1, 1e5, " ms"),
+        eps=_number(source, "eps", table.get("eps", default.eps), 1e-9, 1e-2),
+        n_theta=None if n_theta is None else _integer(source, "n_theta", n_theta, 8, 65536),
+        max_center_shift=_number(source, "max_center_shift",
+                                 table.get("max_center_shift", default.max_center_shift), 0.0, 64.0, " samples"),
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -193,30 +260,36 @@ class FrameResult:
     outputs: dict[str, Any] = field(default_factory=dict, repr=False)
 
 
-def load_templates(config: TemplateConfig, header: SequenceHeader) -> dict[int, Any]:
-    """The template of every plane of ``header``: from the cache keyed by the header hash, else simulated
-    (and cached) when ``generate_if_missing``. Raises ConfigureError naming what is wrong."""
+def load_templates(config: TemplateConfig, header: SequenceHeader, cache_dir: str | Path) -> TemplateProvider:
+    """The templates of every plane of ``header`` from ``cache_dir`` (the templates folder), keyed by the device,
+    the header hash and the settings; simulated and cached when missing and ``generate_if_missing``.
+
+    Raises ConfigureError naming what is wrong (the plane, the fields that differ, the file expected).
+    """
     try:
         device = make_device(config.device, **config.params)
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigureError(f"template device {config.device!r} with {config.params}: {exc}") from exc
-    cache = Path(config.cache_dir).expanduser()
-    out = {}
+    cache = Path(cache_dir).expanduser()
+    tables = []
     for plane in range(len(header.planes)):
+        t0 = time.perf_counter()
         try:
-            template = load_or_build(cache, device, header, plane, build_if_missing=config.generate_if_missing)
-            template.check_matches(header, plane)
+            table = load_or_build(cache, device, header, plane, config.settings,
+                                  build_if_missing=config.generate_if_missing)
         except TemplateMismatch as exc:
-            raise ConfigureError(f"template for plane {plane} does not match the header: {exc}") from exc
+            raise ConfigureError(f"template of plane {plane} does not match the header: {exc}") from exc
         except FileNotFoundError as exc:
             raise ConfigureError(
                 f"no cached template for plane {plane} of header {header.reconstruction_hash()} in {cache} "
                 f"and generate_if_missing is false (run `smart-client templates`): {exc}"
             ) from exc
         except (OSError, ValueError) as exc:
-            raise ConfigureError(f"template for plane {plane} cannot be loaded or built: {exc}") from exc
-        out[plane] = template
-    return out
+            raise ConfigureError(f"template of plane {plane} cannot be loaded or built: {exc}") from exc
+        log.info("template of plane %d: %s table of %d angles in %.2f s", plane, config.device, table.n_theta,
+                 time.perf_counter() - t0)
+        tables.append(table)
+    return TemplateProvider(header, tables)
 
 
 class Pipeline:
@@ -228,13 +301,18 @@ class Pipeline:
     ----------
     chain : Chain
         From :func:`load_chain`.
-    templates : dict, optional
-        Per-plane templates to use instead of loading or generating them from the chain's ``[template]``.
+    templates : TemplateProvider, optional
+        Templates to use as they are (checked against each header), instead of the chain's ``[template]``.
+    cache_dir : path, optional
+        The cache root (templates under ``cache_subdir(cache_dir, "templates")``); None:
+        :func:`~smarttrack.pipelines.cache.default_cache_dir`.
     """
 
-    def __init__(self, chain: Chain, templates: dict[int, Any] | None = None):
+    def __init__(self, chain: Chain, templates: TemplateProvider | None = None,
+                 cache_dir: str | Path | None = None):
         self.chain = chain
         self._given_templates = templates
+        self.cache_dir = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
         self.stages: list[Stage] = [get_stage(name)(params) for name, params in chain.stages]
         self.header: SequenceHeader | None = None
         self.ctx: ChainContext | None = None
@@ -247,13 +325,13 @@ class Pipeline:
         """Prepare every stage for ``header``; ConfigureError says why a header cannot be served."""
         self.ctx = None
         self._check_header(header)
-        if self._given_templates is not None:
-            templates = dict(self._given_templates)
+        templates = self._given_templates
+        if templates is not None:
+            self._check_templates(templates, header)
         elif self.chain.template is not None:
-            templates = load_templates(self.chain.template, header)
-        else:
-            templates = {}
-        ctx = ChainContext(header=header, n_devices=self.chain.n_devices, templates=templates)
+            templates = load_templates(self.chain.template, header, cache_subdir(self.cache_dir, "templates"))
+        ctx = ChainContext(header=header, n_devices=self.chain.n_devices, templates=templates,
+                           cache_dir=self.cache_dir)
         for stage in self.stages:
             try:
                 stage.configure(ctx)
@@ -266,6 +344,19 @@ class Pipeline:
         self.header = header
         self._hash = header.reconstruction_hash()
         self.ctx = ctx
+
+    @staticmethod
+    def _check_templates(templates: TemplateProvider, header: SequenceHeader) -> None:
+        """Given templates serve ``header`` when they were made for its reconstruction hash and planes."""
+        if templates.n_planes != len(header.planes):
+            raise ConfigureError(f"templates for {templates.n_planes} planes, the header has {len(header.planes)}")
+        if templates.header.reconstruction_hash() == header.reconstruction_hash():
+            return
+        for plane in range(len(header.planes)):
+            diffs = header_differences(templates.header, header, plane)
+            if diffs:
+                text = "; ".join(f"{name}: template {a!r}, scan {b!r}" for name, a, b in diffs)
+                raise ConfigureError(f"template of plane {plane} does not match the header: {text}")
 
     @staticmethod
     def _check_header(header: SequenceHeader) -> None:

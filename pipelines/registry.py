@@ -12,6 +12,7 @@ import dataclasses
 import typing
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
@@ -74,6 +75,7 @@ class ChainContext:
     motion_hint_mm_s: np.ndarray | None = None  # (3,) mean velocity of the tracked devices, set by the tracker
     # A stage (anatomical_image) whose adjoint NUFFT may ride in phase_correlation's batched execute.
     adjoint_rider: Any = None
+    cache_dir: Path | None = None  # the pipeline's cache root (smarttrack.pipelines.cache)
     configured: list[str] = field(default_factory=list)  # names of the stages configured so far, in order
     stage_params: dict[str, Any] = field(default_factory=dict)  # their Params, by name
 

@@ -1,23 +1,41 @@
+import json
+import logging
+
 import numpy as np
 import pytest
 
 from smarttrack.forward.devices import make_device
-from smarttrack.forward.spins import SimulationGrid
-from smarttrack.forward.templates import (
-    Template,
-    TemplateMismatch,
+from smarttrack.forward.provider import (
+    DENSE_N_THETA,
+    TableSettings,
+    TemplateProvider,
+    angular_grid_divisions,
+    box_radius_px,
     build_library,
-    build_template,
+    build_table,
+    choose_n_theta,
     load_or_build,
-    needle_directions,
+    nyquist_n_theta,
     template_path,
 )
+from smarttrack.forward.spins import SimulationGrid
+from smarttrack.forward.templates import (
+    TEMPLATE_VERSION,
+    DevicePerturbation,
+    TemplateMismatch,
+    TemplateTable,
+    build_template,
+    needle_directions,
+    padded_sample_times_s,
+)
+from smarttrack.forward.timing import sample_times_s
 from smarttrack.pipelines.density import pipe_menon_dcf
 from smarttrack.pipelines.nufft import nufft_adjoint
-from smarttrack.protocol.trajectory import radial_trajectory
-from smarttrack.simulation.sequence import small_header
+from smarttrack.protocol.trajectory import radial_angles, radial_trajectory
+from smarttrack.simulation.sequence import paper_header, small_header
 
-GRID = SimulationGrid(spacing_mm=0.3, box_mm=(12.0, 12.0))
+GRID = SimulationGrid(spacing_mm=0.15, box_mm=(15.0, 15.0))
+COARSE = TableSettings(grid=SimulationGrid(spacing_mm=0.3, box_mm=(12.0, 12.0)))
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +45,21 @@ def header():
 
 @pytest.fixture(scope="module")
 def sphere_template(header):
-    return build_template(make_device("sphere"), header, grid=SimulationGrid(spacing_mm=0.15, box_mm=(15.0, 15.0)))
+    return build_template(make_device("sphere"), header, grid=GRID)
+
+
+@pytest.fixture(scope="module")
+def sphere_provider(header):
+    return TemplateProvider.build(make_device("sphere"), header, TableSettings(grid=GRID))
+
+
+@pytest.fixture(scope="module")
+def sphere_physics(header):
+    return DevicePerturbation(make_device("sphere"), header, grid=GRID)
+
+
+def _rel(a, b):
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
 
 
 def _images(header, kspace):
@@ -46,8 +78,8 @@ def test_template_shape_metadata_and_scale(header, sphere_template):
     assert np.allclose(dc, dc[0], rtol=1e-3) and -10 < dc[0].real < -0.2
 
 
-def test_sphere_template_white_marker_is_positive_contrast(header, sphere_template):
-    img = _images(header, sphere_template.kspace)  # perturbation of a unit background
+def test_sphere_template_white_marker_is_positive_contrast(header, sphere_provider):
+    img = _images(header, sphere_provider.profiles(0))  # perturbation of a unit background
     c = header.matrix[0] // 2
     echo1 = 1.0 + img[0]  # add the uniform background back (echo 1 only; it dephases on the others)
     near = slice(c - 3, c + 4)
@@ -63,27 +95,142 @@ def test_sphere_template_white_marker_is_positive_contrast(header, sphere_templa
     assert abs((w * xx).sum() / w.sum() - c) < 0.2 and abs((w * yy).sum() / w.sum() - c) < 0.2
 
 
-def test_template_save_load_roundtrip(tmp_path, sphere_template):
-    p = sphere_template.save(tmp_path / "t.npz")
-    back = Template.load(p)
-    np.testing.assert_array_equal(back.kspace, sphere_template.kspace)
-    assert back.metadata() == sphere_template.metadata()
+def test_n_theta_makes_the_header_spokes_table_rows_above_nyquist():
+    paper = paper_header()
+    assert angular_grid_divisions(paper.angles_rad) == 384  # multiples of pi / 192
+    assert angular_grid_divisions(small_header().angles_rad) == 128
+    assert angular_grid_divisions(radial_angles(192, 16, alternate=False)) == 384
+    golden = np.mod(np.arange(192) * np.pi * (3 - np.sqrt(5)), 2 * np.pi)
+    assert angular_grid_divisions(golden) is None
+    # Nyquist: 4 pi rho_max R, R the box corner (12.5 mm / 1.198 mm per pixel * sqrt 2), rho_max 198 / 384.
+    grid, pad = SimulationGrid(), TableSettings().pad
+    r = box_radius_px(paper, grid)
+    assert r == pytest.approx(np.hypot(83, 83) * 0.15 / paper.pixel_mm[0])
+    assert nyquist_n_theta(paper, grid, pad) == pytest.approx(4 * np.pi * (192 + pad) / 384 * r)
+    assert choose_n_theta(paper, grid, pad) == 384  # 4 x Nyquist = 381 -> the grid's own 384
+    wide = SimulationGrid(box_mm=(40.0, 40.0))
+    assert choose_n_theta(paper, wide, pad) == 768  # 4 x Nyquist = 610: the next multiple of 384
+    off_grid = paper_header(angles_rad=tuple(golden))
+    assert choose_n_theta(off_grid, grid, pad) == DENSE_N_THETA
+
+
+def test_spokes_at_table_angles_are_exact_forecast(header, sphere_template, sphere_provider):
+    table = sphere_provider.tables[0]
+    assert table.samples.shape == (4, 256, 128 + 2 * table.pad) and table.n_theta == 256
+    got = sphere_provider.profiles(0)
+    assert got.shape == sphere_template.kspace.shape and got.dtype == np.complex64
+    # Two FORECAST evaluations of the same k (one for the table, one per profile): float32 precision.
+    for e in range(header.n_echoes):
+        assert _rel(got[e], sphere_template.kspace[e]) < 2e-5
+    # And a table angle is the table row itself, bit for bit.
+    rows = np.array([0, 3, 100, 255])
+    centers = np.array([[header.echo_center(e)] * rows.size for e in range(4)])
+    out = sphere_provider.spokes(0, 2 * np.pi * rows / 256, centers)
+    np.testing.assert_array_equal(out, table.samples[:, rows, table.pad:table.pad + 128])
+
+
+def test_spokes_off_table_match_forecast_within_the_measured_error(header, sphere_provider, sphere_physics):
+    rng = np.random.default_rng(3)
+    n = 8
+    angles = rng.uniform(0, 2 * np.pi, n)
+    shift = rng.uniform(-1.5, 1.5, (header.n_echoes, n))
+    centers = np.array([[header.echo_center(e)] * n for e in range(4)])
+    linear = TemplateProvider(header, sphere_provider.tables, interpolation="linear")
+    cubic_a, linear_a = sphere_provider.spokes(0, angles, centers), linear.spokes(0, angles, centers)
+    shifted = sphere_provider.spokes(0, angles, centers + shift)
+    for e in range(header.n_echoes):
+        times = sample_times_s(header)[e][None]
+        exact = sphere_physics.echo(e, radial_trajectory(angles, header.n_samples, header.echo_center(e)), times)
+        # Measured: cubic 0.7-3e-6 (FORECAST's own precision), linear 1.4e-4.
+        assert _rel(cubic_a[e], exact) < 2e-5
+        assert 1e-5 < _rel(linear_a[e], exact) < 1e-3
+        k = np.stack([radial_trajectory(angles[p:p + 1], header.n_samples, centers[e, p] + shift[e, p])[0]
+                      for p in range(n)])
+        exact = sphere_physics.echo(e, k, times)
+        # Up to 1.5 samples off the table's k = 0: measured 1.5-3.7e-3, the sample-time mismatch (9 us dwell).
+        assert _rel(shifted[e], exact) < 8e-3
+
+
+def _blob(f0_hz):
+    """An analytic template: an off-centre Gaussian blob whose phase turns at f0 over the readout."""
+
+    def evaluate(plane, echo, k, t):
+        k = np.asarray(k)
+        g = np.exp(-2 * np.pi**2 * 1.5**2 * (k[..., 0] ** 2 + k[..., 1] ** 2))
+        return g * np.exp(-2j * np.pi * (k[..., 0] * 3.0 - k[..., 1] * 2.0 + f0_hz * t)) * (echo + 1)
+
+    return evaluate
+
+
+def test_extra_centre_tables_are_exact_and_shifts_keep_k_at_the_tables_sample_time(header):
+    evaluate = _blob(2000.0)
+    c = header.readout_center
+    prov = TemplateProvider.from_function(header, evaluate, TableSettings(extra_centers=((1, c + 1.0),)))
+    assert prov.tables[0].samples.shape[0] == 5 and list(prov.tables[0].echoes) == [0, 1, 2, 3, 1]
+    angles = np.array([0.3, 2.0, 5.5])
+    times = sample_times_s(header)
+    # Echo 1 served at the declared centre c + 1: its own table, exact up to the angle interpolation.
+    centers = np.array([[c] * 3, [c + 1.0] * 3, [c] * 3, [c] * 3])
+    got = prov.spokes(0, angles, centers)
+    for e in range(4):
+        ref = evaluate(0, e, radial_trajectory(angles, header.n_samples, centers[e, 0]), times[e][None])
+        assert _rel(got[e], ref) < 1e-5
+    # Echo 2 half a sample off its table: k is right (cubic along the readout: 1.5e-4 here), the time is the
+    # table's sample at that k, 4.5 us early: 0.057 rad at 2 kHz.
+    shifted = prov.spokes(0, angles, centers + np.array([[0], [0], [0.5], [0]]))
+    k = radial_trajectory(angles, header.n_samples, c + 0.5)
+    dwell = times[2][1] - times[2][0]
+    assert _rel(shifted[2], evaluate(0, 2, k, times[2][None] - 0.5 * dwell)) < 5e-4
+    mismatch = _rel(shifted[2], evaluate(0, 2, k, times[2][None]))
+    assert mismatch == pytest.approx(2 * np.sin(np.pi * 2000.0 * 0.5 * dwell), rel=1e-2)  # |1 - e^{i phi}|
+
+
+def test_spokes_refuses_what_it_cannot_serve(header):
+    prov = TemplateProvider.from_function(header, _blob(0.0), TableSettings(n_theta=64, max_center_shift=2.0))
+    c = np.full((4, 2), float(header.readout_center))
+    assert prov.spokes(0, np.array([0.1, 0.2]), c).shape == (4, 2, 128)
+    assert prov.spokes(0, np.zeros(0), np.zeros((4, 0))).shape == (4, 0, 128)
+    with pytest.raises(ValueError, match="plane 1 out of range"):
+        prov.spokes(1, np.array([0.1, 0.2]), c)
+    with pytest.raises(ValueError, match=r"centers must be \(n_echoes, P\)"):
+        prov.spokes(0, np.array([0.1, 0.2]), c[:, :1])
+    with pytest.raises(ValueError, match="non-finite"):
+        prov.spokes(0, np.array([0.1, np.nan]), c)
+    far = c.copy()
+    far[3, 1] += 2.5
+    with pytest.raises(ValueError, match=r"echo 3: spoke 1's k = 0 .* 2\.500 samples .* serve up to 2 \(declare"):
+        prov.spokes(0, np.array([0.1, 0.2]), far)
+    with pytest.raises(ValueError, match="interpolation"):
+        TemplateProvider(header, prov.tables, interpolation="sinc")
+
+
+def test_table_save_load_roundtrip_and_bad_files(tmp_path, sphere_provider):
+    table = sphere_provider.tables[0]
+    back = TemplateTable.load(table.save(tmp_path / "t.npz"))
+    np.testing.assert_array_equal(back.samples, table.samples)
+    np.testing.assert_array_equal(back.centers, table.centers)
+    assert back.metadata() == table.metadata() and back.version == TEMPLATE_VERSION == 2
     (tmp_path / "bad.npz").write_bytes(b"nope")
     with pytest.raises(ValueError, match="not a template file"):
-        Template.load(tmp_path / "bad.npz")
+        TemplateTable.load(tmp_path / "bad.npz")
 
 
-def test_check_matches_names_the_mismatching_fields(header, sphere_template):
-    sphere_template.check_matches(header, 0)
+def test_check_matches_names_the_mismatching_fields(header, sphere_provider):
+    table = sphere_provider.tables[0]
+    table.check_matches(header, 0, TableSettings(grid=GRID).resolved(header))
     other = small_header(te_ms=(1.73, 3.18, 4.62, 6.2))
     with pytest.raises(TemplateMismatch, match="te_ms") as exc:
-        sphere_template.check_matches(other, 0)
+        table.check_matches(other, 0)
     assert exc.value.fields == ("te_ms",)
     with pytest.raises(TemplateMismatch, match="plane"):
-        sphere_template.check_matches(header, 1)
-    bigger = small_header(n_profiles=128, acceleration=8)
-    with pytest.raises(TemplateMismatch, match="kspace shape"):
-        sphere_template.check_matches(bigger, 0)
+        table.check_matches(header, 1)
+    with pytest.raises(TemplateMismatch, match="table samples"):
+        table.check_matches(small_header(n_samples=256, sample_time_us=4.5), 0)
+    with pytest.raises(TemplateMismatch, match="settings.eps") as exc:
+        table.check_matches(header, 0, TableSettings(grid=GRID, eps=1e-4).resolved(header))
+    assert exc.value.fields == ("settings.eps",)
+    with pytest.raises(TemplateMismatch, match="te_ms"):
+        TemplateProvider(other, [table])
 
 
 def test_template_path_keys_and_load_or_build_cache(tmp_path, header):
@@ -91,22 +238,66 @@ def test_template_path_keys_and_load_or_build_cache(tmp_path, header):
     assert p1 == template_path(tmp_path, "sphere", {"radius_mm": 0.25}, header, 0)
     assert p1 != template_path(tmp_path, "sphere", {"radius_mm": 0.3}, header, 0)
     assert p1 != template_path(tmp_path, "sphere", {}, small_header(tr_ms=9.0), 0)
-    assert p1 != template_path(tmp_path, "sphere", {}, header, 0, grid=GRID)
+    assert p1 != template_path(tmp_path, "sphere", {}, header, 0, COARSE)
+    assert p1 != template_path(tmp_path, "sphere", {}, header, 0, TableSettings(n_theta=512))
+    assert p1 != template_path(tmp_path, "sphere", {}, header, 0, TableSettings(extra_centers=((1, 63.0),)))
     dev = make_device("sphere")
     with pytest.raises(FileNotFoundError, match="expected"):
-        load_or_build(tmp_path, dev, header, grid=GRID, build_if_missing=False)
-    built = load_or_build(tmp_path, dev, header, grid=GRID)
-    path = template_path(tmp_path, "sphere", {}, header, 0, grid=GRID)
-    assert path.exists()
-    again = load_or_build(tmp_path, dev, header, grid=GRID, build_if_missing=False)
-    np.testing.assert_array_equal(again.kspace, built.kspace)
+        load_or_build(tmp_path, dev, header, 0, COARSE, build_if_missing=False)
+    built = load_or_build(tmp_path, dev, header, 0, COARSE)
+    path = template_path(tmp_path, "sphere", {}, header, 0, COARSE)
+    assert path.exists() and not list(tmp_path.glob("*.tmp*"))
+    again = load_or_build(tmp_path, dev, header, 0, COARSE, build_if_missing=False)
+    np.testing.assert_array_equal(again.samples, built.samples)
+    assert again.settings == COARSE.resolved(header) and again.settings["n_theta"] == 256
 
 
-def test_needle_library_templates_differ_by_orientation(header):
+def test_old_template_files_are_rebuilt_with_a_log_line_not_misread(tmp_path, header, caplog):
+    dev = make_device("sphere")
+    path = template_path(tmp_path, "sphere", {}, header, 0, COARSE)
+    # A version 1 file: the per-profile (n_echoes, n_profiles, n_samples) k-space under the same name.
+    meta = {"version": 1, "device": "sphere", "plane": 0, "header_hash": header.reconstruction_hash()}
+    np.savez(path, kspace=np.zeros((4, 64, 128), np.complex64), metadata=np.array(json.dumps(meta)))
+    with pytest.raises(FileNotFoundError, match="version 1, this code reads 2.*building is off"):
+        load_or_build(tmp_path, dev, header, 0, COARSE, build_if_missing=False)
+    with caplog.at_level(logging.INFO, logger="smarttrack.forward.provider"):
+        table = load_or_build(tmp_path, dev, header, 0, COARSE)
+    assert any("template file version 1, this code reads 2: rebuilding" in r.getMessage() for r in caplog.records)
+    assert TemplateTable.load(path).version == 2 and np.abs(table.samples).max() > 0
+    # A file that is not a template at all (a disk error, a stray write): rebuilt too.
+    path.write_bytes(b"nope")
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="smarttrack.forward.provider"):
+        again = load_or_build(tmp_path, dev, header, 0, COARSE)
+    assert any("is not a template file" in r.getMessage() for r in caplog.records)
+    np.testing.assert_allclose(again.samples, table.samples, rtol=0, atol=1e-5 * np.abs(table.samples).max())
+
+
+def test_padded_sample_times_continue_the_readout(header):
+    for e in (0, 1):
+        t = padded_sample_times_s(header, e, 3)
+        np.testing.assert_allclose(t[3:-3], sample_times_s(header)[e], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(np.diff(t), np.diff(t)[0], rtol=0, atol=1e-15)
+
+
+def test_needle_library_tables_differ_by_orientation(header):
     dirs = needle_directions((0, 0, 1), 30.0, n_rings=1, per_ring=2)
     assert len(dirs) == 3 and all(abs(np.linalg.norm(d) - 1) < 1e-12 for d in dirs)
-    lib = build_library([make_device("needle", direction=d, shaft_length_mm=20.0) for d in dirs[:2]], header,
-                        grid=GRID)
-    a, b = (t.kspace[2] for t in lib)
+    lib = build_library([make_device("needle", direction=d, shaft_length_mm=20.0) for d in dirs[:2]], header, 0,
+                        COARSE)
+    a, b = (TemplateProvider(header, [t]).profiles(0)[2] for t in lib)
     assert np.linalg.norm(a - b) > 0.2 * np.linalg.norm(a)
     assert lib[1].device_params["direction"] == pytest.approx(list(dirs[1]))
+
+
+def test_build_table_matches_its_own_forecast_points(header):
+    # The table's k and times, rebuilt independently: row r, column j is angle 2 pi r / n_theta, sample j - pad.
+    table = build_table(make_device("sphere"), header, 0, COARSE)
+    physics = DevicePerturbation(make_device("sphere"), header, grid=COARSE.grid)
+    r, pad = np.array([5, 77]), table.pad
+    s = np.arange(-pad, header.n_samples + pad)
+    e = 1
+    u = np.stack([np.cos(2 * np.pi * r / table.n_theta), np.sin(2 * np.pi * r / table.n_theta)], -1)
+    k = ((s - header.echo_center(e)) / header.n_samples)[None, :, None] * u[:, None, :]
+    t = header.te_ms[e] * 1e-3 - (s - header.echo_center(e)) * header.sample_time_us * 1e-6  # echo 1 reversed
+    assert _rel(table.samples[e, r], physics.echo(e, k, t[None])) < 2e-5

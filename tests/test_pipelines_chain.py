@@ -5,12 +5,20 @@ import numpy as np
 import pytest
 from pipelines_helpers import BlobTemplate, synthetic_frames
 
+from smarttrack.forward.devices import make_device
+from smarttrack.forward.provider import TableSettings, TemplateProvider, template_path
+from smarttrack.forward.spins import SimulationGrid
 from smarttrack.pipelines.chain import ChainConfigError, ConfigureError, Pipeline, load_chain, parse_chain
 from smarttrack.pipelines.evaluation import evaluate_tracks
 from smarttrack.protocol.messages import DeviceState
 from smarttrack.simulation.sequence import small_header
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def _provider(header, blob):
+    """The blob template served the way the pipeline gets every template: a provider's angular tables."""
+    return TemplateProvider.from_function(header, lambda plane, echo, k, t: blob.echo_kspace(echo, k), name="blob")
 
 
 def _chain_dict(n_devices=2):
@@ -24,7 +32,19 @@ def _chain_dict(n_devices=2):
 def test_load_chain_reads_every_shipped_config(path):
     chain = load_chain(path)
     assert chain.stages and chain.template is not None
+    assert chain.template.settings == TableSettings()  # the paper's grid, T2* and eps
     assert [n for n, _ in chain.stages][:2] == ["readout_reversal", "readout_oversampling"]
+
+
+def test_template_section_sets_the_grid_background_and_table():
+    data = {"template": {"device": "sphere", "spacing_mm": 0.2, "box_mm": [20, 16.0], "coarse_factor": 2,
+                         "t2star_ms": 45, "eps": 1e-5, "n_theta": 512, "max_center_shift": 1.5},
+            "stage": [{"name": "tracker"}]}
+    settings = parse_chain(data, "x.toml").template.settings
+    assert settings == TableSettings(grid=SimulationGrid(spacing_mm=0.2, box_mm=(20.0, 16.0), coarse_factor=2),
+                                     t2star_ms=45.0, eps=1e-5, n_theta=512, max_center_shift=1.5)
+    data["template"]["box_mm"] = 18
+    assert parse_chain(data, "x.toml").template.settings.grid.box_mm == (18.0, 18.0)
 
 
 def _write(tmp_path, text):
@@ -45,7 +65,27 @@ def _write(tmp_path, text):
         ('[[stage]]\nname = "tracker"\nmodel = "psychic"\n', "tracker'.model", "white_noise_acceleration"),
         ('n_devices = 0\n[[stage]]\nname = "tracker"\n', "n_devices", "must be in"),
         ('speed = 3\n[[stage]]\nname = "tracker"\n', "speed", "unknown key"),
-        ('[template]\ncache_dir = "x"\n[[stage]]\nname = "tracker"\n', "template.device", "missing"),
+        ('[template]\nparams = {}\n[[stage]]\nname = "tracker"\n', "template.device", "missing"),
+        ('[template]\ndevice = "sphere"\ncache_dir = "out/templates"\n[[stage]]\nname = "tracker"\n',
+         "template.cache_dir", "pipeline's cache directory"),
+        ('[template]\ndevice = "sphere"\nspacing_mm = 0\n[[stage]]\nname = "tracker"\n', "template.spacing_mm",
+         "must be in [0.01, 2] mm"),
+        ('[template]\ndevice = "sphere"\nbox_mm = [10, 10, 10]\n[[stage]]\nname = "tracker"\n', "template.box_mm",
+         "[read, phase]"),
+        ('[template]\ndevice = "sphere"\nbox_mm = [10, "x"]\n[[stage]]\nname = "tracker"\n', "template.box_mm[1]",
+         "expected a number"),
+        ('[template]\ndevice = "sphere"\nbox_mm = 0.3\n[[stage]]\nname = "tracker"\n', "template.box_mm",
+         "fewer than 4 spins"),
+        ('[template]\ndevice = "sphere"\nt2star_ms = -3\n[[stage]]\nname = "tracker"\n', "template.t2star_ms",
+         "must be in"),
+        ('[template]\ndevice = "sphere"\neps = 0.5\n[[stage]]\nname = "tracker"\n', "template.eps", "must be in"),
+        ('[template]\ndevice = "sphere"\nn_theta = 4.5\n[[stage]]\nname = "tracker"\n', "template.n_theta",
+         "expected an integer"),
+        ('[template]\ndevice = "sphere"\nsupersample = 0\n[[stage]]\nname = "tracker"\n', "template.supersample",
+         "must be in [1, 16]"),
+        ('[template]\ndevice = "sphere"\ngrid = 1\n[[stage]]\nname = "tracker"\n', "template.grid", "unknown key"),
+        ('[template]\ndevice = "sphere"\nparams = { radius_mm = -1 }\n[[stage]]\nname = "tracker"\n', "template",
+         "device 'sphere'"),
         ("[[stage]\n", "<toml>", ""),
         ("", "stage", "no [[stage]]"),
     ],
@@ -61,7 +101,8 @@ def test_load_chain_errors_name_file_stage_and_key(tmp_path, body, where, reason
 def test_configure_rejects_chains_in_the_wrong_order():
     data = _chain_dict()
     data["stage"] = [s for s in data["stage"] if s["name"] != "density_compensation"]
-    pipe = Pipeline(parse_chain(data, "x.toml"), templates={0: BlobTemplate(small_header())})
+    header = small_header()
+    pipe = Pipeline(parse_chain(data, "x.toml"), templates=_provider(header, BlobTemplate(header)))
     with pytest.raises(ConfigureError, match="needs density_compensation"):
         pipe.configure(small_header())
 
@@ -69,15 +110,15 @@ def test_configure_rejects_chains_in_the_wrong_order():
 def test_configure_rejects_a_template_of_another_header():
     header = small_header()
     other = small_header(n_profiles=128)
-    pipe = Pipeline(parse_chain(_chain_dict(), "x.toml"), templates={0: BlobTemplate(other)})
-    with pytest.raises(ConfigureError, match="template of plane 0"):
+    pipe = Pipeline(parse_chain(_chain_dict(), "x.toml"), templates=_provider(other, BlobTemplate(other)))
+    with pytest.raises(ConfigureError, match="template of plane 0 does not match the header: .*n_profiles"):
         pipe.configure(header)
     with pytest.raises(RuntimeError, match="before configure"):
         pipe.process(next(synthetic_frames(header, BlobTemplate(header), lambda t: [(0.0, 0.0)], 1))[0])
 
 
 def _run(header, template, positions_px, n_frames, n_devices, drop=None):
-    pipe = Pipeline(parse_chain(_chain_dict(n_devices), "x.toml"), templates={0: template})
+    pipe = Pipeline(parse_chain(_chain_dict(n_devices), "x.toml"), templates=_provider(header, template))
     pipe.configure(header)
     truth, est, states, times, results = [], [], [], [], []
     for frame, truth_px in synthetic_frames(header, template, positions_px, n_frames):
@@ -124,28 +165,60 @@ def test_pipeline_follows_linear_motion_and_reports_missing_lines():
     assert not [e for r in results for e in r.events if e.code == "stage_failed"]
 
 
-def _template_chain(cache_dir, generate=True):
+def _template_chain(generate=True, stages=None):
     data = tomllib.loads((CONFIGS / "spheres.toml").read_text())
-    data["template"]["cache_dir"] = str(cache_dir)
-    data["template"]["generate_if_missing"] = generate
+    data["template"].update(generate_if_missing=generate, spacing_mm=0.3, box_mm=12.0)  # a quick simulation
+    if stages is not None:
+        data["stage"] = [{"name": n} for n in stages]
     return parse_chain(data, "spheres.toml")
 
 
-def test_configure_generates_caches_and_checks_templates(tmp_path):
+def test_configure_builds_caches_and_checks_templates_under_the_cache_dir(tmp_path, monkeypatch):
     header = small_header()
+    monkeypatch.chdir(tmp_path)
+    cache = tmp_path / "cache"
+    # The template section alone: the chain's stages need not be able to run for the templates to be made.
+    chain = _template_chain(stages=["readout_reversal"])
     with pytest.raises(ConfigureError, match="smart-client templates"):
-        Pipeline(_template_chain(tmp_path, generate=False)).configure(header)
-    Pipeline(_template_chain(tmp_path)).configure(header)  # simulated once and cached
-    (cached,) = tmp_path.glob("*.npz")
-    Pipeline(_template_chain(tmp_path, generate=False)).configure(header)  # served from the cache
+        Pipeline(_template_chain(generate=False, stages=["readout_reversal"]), cache_dir=cache).configure(header)
+    pipe = Pipeline(chain, cache_dir=cache)
+    pipe.configure(header)  # simulated once and cached
+    provider = pipe.ctx.templates
+    assert isinstance(provider, TemplateProvider) and provider.n_planes == 1 and pipe.ctx.cache_dir == cache
+    assert provider.spokes(0, np.array([0.5]), np.full((4, 1), 64.0)).shape == (4, 1, 128)
+    (cached,) = (cache / "templates").glob("*.npz")
+    assert [p for p in tmp_path.rglob("*.npz")] == [cached]  # nothing in the working directory
+    again = Pipeline(_template_chain(generate=False, stages=["readout_reversal"]), cache_dir=cache)
+    again.configure(header)  # served from the cache
+    np.testing.assert_array_equal(again.ctx.templates.tables[0].samples, provider.tables[0].samples)
     # A cached file under another header's name that was built for this one: named, not used.
     other = small_header(te_ms=(1.8, 3.2, 4.6, 6.1))
-    from smarttrack.forward.devices import make_device
-    from smarttrack.forward.templates import template_path
-
-    cached.rename(template_path(tmp_path, "sphere", make_device("sphere").params, other, 0))
+    cached.rename(template_path(cache / "templates", "sphere", make_device("sphere").params, other, 0,
+                                chain.template.settings))
     with pytest.raises(ConfigureError, match="te_ms"):
-        Pipeline(_template_chain(tmp_path, generate=False)).configure(other)
+        Pipeline(_template_chain(generate=False, stages=["readout_reversal"]), cache_dir=cache).configure(other)
+
+
+def test_templates_command_fills_the_cache_the_chain_reads(tmp_path):
+    from smarttrack.client.main import main
+
+    chain = tmp_path / "spheres.toml"
+    text = (CONFIGS / "spheres.toml").read_text()
+    chain.write_text(text.replace("generate_if_missing = true", "generate_if_missing = false\nspacing_mm = 0.3\n"
+                                  "box_mm = 12.0"))
+    assert main(["templates", "--small", "--config", str(chain), "--cache-dir", str(tmp_path / "c"), "--quiet"]) == 0
+    pipe = Pipeline(parse_chain({**tomllib.loads(chain.read_text()), "stage": [{"name": "readout_reversal"}]},
+                                str(chain)), cache_dir=tmp_path / "c")
+    pipe.configure(small_header())  # no build allowed: the command made exactly these tables
+    assert pipe.ctx.templates.tables[0].settings["spacing_mm"] == 0.3
+
+
+def test_the_default_cache_dir_is_the_xdg_one(tmp_path, monkeypatch):
+    monkeypatch.setenv("SMARTTRACK_CACHE_DIR", str(tmp_path / "xdg"))
+    pipe = Pipeline(_template_chain(stages=["readout_reversal"]))
+    assert pipe.cache_dir == tmp_path / "xdg"
+    pipe.configure(small_header())
+    assert len(list((tmp_path / "xdg" / "templates").glob("*.npz"))) == 1
 
 
 def test_motion_compensation_keeps_fast_devices_on_their_mid_frame_position():
@@ -162,7 +235,7 @@ def test_motion_compensation_keeps_fast_devices_on_their_mid_frame_position():
         for stage in data["stage"]:
             if stage["name"] == "phase_correlation":
                 stage["motion_compensation"] = on
-        pipe = Pipeline(parse_chain(data, "x.toml"), templates={0: template})
+        pipe = Pipeline(parse_chain(data, "x.toml"), templates=_provider(header, template))
         pipe.configure(header)
         err = []
         for frame, truth_px in synthetic_frames(header, template, positions, 14):
@@ -191,7 +264,7 @@ def _anatomical_images(header, template, share, anatomical_eps=None):
             stage["emit_partial"] = True
             if anatomical_eps is not None:
                 stage["eps"] = anatomical_eps
-    pipe = Pipeline(parse_chain(data, "x.toml"), templates={0: template})
+    pipe = Pipeline(parse_chain(data, "x.toml"), templates=_provider(header, template))
     pipe.configure(header)
     frames = synthetic_frames(header, template, lambda t: np.array([[-10.3, 5.6], [12.2, -8.7]]), 12)
     stage = next(s for s in pipe.stages if s.name == "anatomical_image")

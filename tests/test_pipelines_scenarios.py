@@ -24,9 +24,8 @@ def template_cache(tmp_path_factory):
 
 def _run(name, config, n_frames, cache):
     data = tomllib.loads((CONFIGS / config).read_text())
-    data["template"]["cache_dir"] = str(cache)
     sc = make_scenario(name, n_frames=n_frames, seed=1)
-    pipe = Pipeline(parse_chain(data, config))
+    pipe = Pipeline(parse_chain(data, config), cache_dir=cache)
     results = list(replay_lines(pipe, sc.header, (line for _, line in sc.lines())))
     poses = [pose_record(pose_frame(f, r)) for f, r in results]
     failures = [e for _, r in results for e in r.events if e.code == "stage_failed"]
@@ -65,14 +64,14 @@ def test_dualplane_needle_tracked_in_3d(template_cache):
     assert ev.max_reacquire_frames <= 1 and ev.mean_tracked_mm <= 0.5
 
 
-def test_replay_and_evaluate_commands_on_an_mrd_recording(tmp_path, template_cache, capsys):
+def test_replay_and_evaluate_commands_on_an_mrd_recording(tmp_path, template_cache, capsys, monkeypatch):
     from smarttrack.client.main import main
     from smarttrack.simulation.scenarios import write_mrd
 
     mrd = tmp_path / "needle.h5"
     write_mrd(make_scenario("needle-straight", n_frames=17, seed=2), mrd)  # one full sliding window
-    config = tmp_path / "needle.toml"
-    config.write_text((CONFIGS / "needle.toml").read_text().replace('"out/templates"', json.dumps(str(template_cache))))
+    monkeypatch.setenv("SMARTTRACK_CACHE_DIR", str(template_cache))
+    config = CONFIGS / "needle.toml"
     out = tmp_path / "replay"
     assert main(["replay", "--mrd", str(mrd), "--config", str(config), "--out", str(out),
                  "--images", "anatomical"]) == 0
