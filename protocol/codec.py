@@ -71,6 +71,38 @@ def _wire_value(v: Any, arrays: bool) -> Any:
     return v
 
 
+def _scalar(v: Any) -> Any:
+    return v.item() if isinstance(v, np.generic) else v
+
+
+def _vector(v: Any) -> Any:
+    return [_scalar(x) for x in v] if isinstance(v, tuple | list) else _wire_value(v, False)
+
+
+def _line_value(line: ReadoutLine, arrays: bool) -> dict[str, Any]:
+    """``_wire_value(line)`` spelled out (no dataclass walk): the per-line hot path of adapters and MRD reading."""
+    idx = line.idx
+    if not isinstance(idx, EncodingIdx):
+        return _wire_value(line, arrays)
+    return {
+        "measurement_uid": line.measurement_uid,
+        "scan_counter": _scalar(line.scan_counter),
+        "acquisition_time_stamp": _scalar(line.acquisition_time_stamp),
+        "sent_ns": _scalar(line.sent_ns),
+        "flags": _scalar(line.flags),
+        "idx": {"kspace_encode_step_1": _scalar(idx.kspace_encode_step_1), "contrast": _scalar(idx.contrast),
+                "repetition": _scalar(idx.repetition), "slice": _scalar(idx.slice)},
+        "data": _wire_value(line.data, arrays),
+        "center_sample": _scalar(line.center_sample),
+        "position": _vector(line.position),
+        "read_dir": _vector(line.read_dir),
+        "phase_dir": _vector(line.phase_dir),
+        "slice_dir": _vector(line.slice_dir),
+        "sample_time_us": _scalar(line.sample_time_us),
+        "traj": _wire_value(line.traj, arrays),
+    }
+
+
 def to_dict(msg: Message, arrays: bool = False) -> dict[str, Any]:
     """The protocol map of ``msg`` (with ``v`` and ``type``); with ``arrays`` numpy arrays become byte maps."""
     try:
@@ -78,7 +110,7 @@ def to_dict(msg: Message, arrays: bool = False) -> dict[str, Any]:
     except KeyError:
         raise TypeError(f"not a protocol message: {type(msg).__name__}") from None
     d = {"v": PROTOCOL_VERSION, "type": kind}
-    d.update(_wire_value(msg, arrays))
+    d.update(_line_value(msg, arrays) if isinstance(msg, ReadoutLine) else _wire_value(msg, arrays))
     if isinstance(msg, ReadoutLine):
         d["number_of_samples"] = msg.number_of_samples
         d["active_channels"] = msg.active_channels

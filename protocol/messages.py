@@ -83,8 +83,9 @@ SAGITTAL = PlaneGeometry((0.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0), (1.0
 class SequenceHeader:
     """Everything needed to reconstruct a measurement; published once, kept for late joiners.
 
-    ``angles_rad[p]`` is the angle of profile ``p`` (= ``idx.kspace_encode_step_1``); forward samples
-    of that profile lie at ``radial_trajectory(angles_rad, n_samples, center_sample)``.
+    ``angles_rad[p]`` is the angle of profile ``p`` (= ``idx.kspace_encode_step_1``, any numbering); forward
+    sample ``s`` of echo ``e`` of that profile lies at ``(s - echo_center(e)) / n_samples * (cos, sin)``. A
+    line that carries ``traj`` is placed by its traj instead (the traj is the truth).
     """
 
     measurement_uid: str
@@ -170,7 +171,7 @@ class ReadoutLine:
     flags: int
     idx: EncodingIdx
     data: np.ndarray
-    center_sample: int
+    center_sample: int  # k = 0 in FORWARD sample order, also for reversed lines (MRD counts in acquisition order)
     position: tuple[float, float, float] = (0.0, 0.0, 0.0)
     read_dir: tuple[float, float, float] = (1.0, 0.0, 0.0)
     phase_dir: tuple[float, float, float] = (0.0, 0.0, 1.0)

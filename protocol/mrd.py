@@ -8,23 +8,30 @@ The mapping (protocol/README.md, "MRD files", is the table):
   z = slice thickness); ``encodedSpace/fieldOfView_mm/x`` = read FOV x oversampling; ``trajectory`` radial;
   ``encodingLimits`` (kspace_encoding_step_1, contrast, slice, repetition); ``sequenceParameters`` TR, TE (one per
   echo), flipAngle_deg; ``trajectoryDescription`` with identifier ``smart_radial`` and our user parameters:
-  Long ``acceleration``, ``oversampling``, ``white_marker_first_echo``, ``center_sample``; Double
-  ``white_marker_cycles``, ``acquisition_tick_us``, ``sample_time_us``, ``angle_<p>``, ``b0_dir_<c>``,
+  Long ``acceleration``, ``oversampling``, ``white_marker_first_echo``, ``center_sample``,
+  ``center_sample_in_acquisition_order``, ``echo_reversed_<e>``; Double ``white_marker_cycles``,
+  ``acquisition_tick_us``, ``sample_time_us``, ``echo_center_sample_<e>``, ``angle_<p>``, ``b0_dir_<c>``,
   ``plane<i>_<vector>_<c>``.
 - Acquisitions: one per ReadoutLine, header fields by their MRD names; ``traj`` (trajectory_dimensions = 2)
   when the line has one; ``sent_ns`` in ``user_int[0]`` (low 32 bits) and ``user_int[1]`` (high 32 bits).
+  MRD's ``center_sample`` counts in acquisition order: a reversed line's is ``number_of_samples - 1 -`` our
+  (forward-order) ``ReadoutLine.center_sample``; the writer and the reader convert.
 
-Files from other tools read too: what our user parameters would give is taken from the acquisitions (angles
-from ``traj``, plane geometry from the first line of each slice, coils, dwell time, centre sample), and what
-cannot be known is a :class:`ProtocolError` naming it.
+Files from other tools read too (the reader takes them as vendors and Gadgetron write them): what our user
+parameters would give is taken from the acquisitions (angles, per-echo centres and reversal, the tick, the
+acceleration, plane geometry, coils, dwell time), ``traj`` is the truth where present, counters and flags are
+hints, and what cannot be known is a :class:`ProtocolError` naming it. Everything the reader infers, defaults
+or tolerates is a :class:`MrdNote` on :attr:`MrdLines.notes` (and a log line).
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import math
 import os
+import time
 import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -34,23 +41,26 @@ import h5py
 import ismrmrd
 import ismrmrd.xsd as mrdxml
 import numpy as np
-from ismrmrd.file import Acquisitions
+from ismrmrd.hdf5 import acquisition_header_dtype
 
 from . import limits
 from .codec import from_dict, header_from_dict, to_dict
 from .consistency import check_line
 from .errors import ProtocolError
-from .messages import EncodingIdx, PlaneGeometry, ReadoutLine, SequenceHeader
-from .trajectory import forward_order, radial_profile_k
+from .messages import AcqFlag, EncodingIdx, Event, Level, PlaneGeometry, ReadoutLine, SequenceHeader
+from .timebase import TICK_TOLERANCE, infer_tick_us, tick_error
+from .trajectory import RADIAL_FIT_TOLERANCE, RadialLine, fit_radial_line
 
 __all__ = [
     "TRAJECTORY_ID",
+    "SKIPPED_KINDS",
     "header_to_xml",
     "header_from_xml",
     "write_mrd",
     "read_mrd",
     "read_truth_json",
     "MrdLines",
+    "MrdNote",
 ]
 
 logger = logging.getLogger(__name__)
@@ -61,16 +71,36 @@ TRUTH_GROUP, TRUTH_NAME = "smarttrack", "truth_json"  # outside the MRD group, s
 PLANE_VECTORS = (("position", "position_mm"), ("read_dir", "read_dir"), ("phase_dir", "phase_dir"),
                  ("slice_dir", "slice_dir"))
 SENT_NS_USER_INT = (0, 1)  # user_int indices of sent_ns' low and high 32-bit halves
+# Our files from before this parameter existed stored the forward-order centre on reversed lines too.
+CENTER_ORDER_PARAMETER = "center_sample_in_acquisition_order"
 # Proton gyromagnetic ratio / 2 pi, CODATA 2018: 42.577 478 518 MHz/T (for the required H1resonanceFrequency_Hz).
 GAMMA_H1_HZ_PER_T = 42.577478518e6
-# Acquisitions of these kinds are not imaging readouts of the tracking sequence; read_mrd skips them.
-SKIPPED_FLAGS = (ismrmrd.ACQ_IS_NOISE_MEASUREMENT, ismrmrd.ACQ_IS_NAVIGATION_DATA, ismrmrd.ACQ_IS_PHASECORR_DATA,
-                 ismrmrd.ACQ_IS_DUMMYSCAN_DATA, ismrmrd.ACQ_IS_PARALLEL_CALIBRATION,
-                 ismrmrd.ACQ_IS_HPFEEDBACK_DATA, ismrmrd.ACQ_IS_RTFEEDBACK_DATA,
-                 ismrmrd.ACQ_IS_SURFACECOILCORRECTIONSCAN_DATA)
+# Acquisitions that are not imaging readouts of the tracking sequence, by kind: read_mrd skips them and counts
+# each kind (``MrdLines.skipped``). An acquisition counts under the first kind whose flags it carries; those of
+# another encoding space (``encoding_space_ref != 0``) count as ``other_encoding_space``.
+OTHER_ENCODING_SPACE = "other_encoding_space"
+SKIPPED_KINDS: tuple[tuple[str, tuple[int, ...]], ...] = (
+    ("noise", (ismrmrd.ACQ_IS_NOISE_MEASUREMENT,)),
+    ("calibration", (ismrmrd.ACQ_IS_PARALLEL_CALIBRATION,)),
+    ("navigator", (ismrmrd.ACQ_IS_NAVIGATION_DATA,)),
+    ("phase_correction", (ismrmrd.ACQ_IS_PHASECORR_DATA,)),
+    ("dummy", (ismrmrd.ACQ_IS_DUMMYSCAN_DATA,)),
+    ("feedback", (ismrmrd.ACQ_IS_HPFEEDBACK_DATA, ismrmrd.ACQ_IS_RTFEEDBACK_DATA)),
+    ("surface_coil_correction", (ismrmrd.ACQ_IS_SURFACECOILCORRECTIONSCAN_DATA,)),
+    ("phase_stabilization", (ismrmrd.ACQ_IS_PHASE_STABILIZATION_REFERENCE, ismrmrd.ACQ_IS_PHASE_STABILIZATION)),
+)
+SKIPPED_FLAGS = tuple(f for _, flags in SKIPPED_KINDS for f in flags)
+# Two traj of one profile number whose angles differ by more than this are different spokes (the fit of a
+# float32 traj is good to ~1e-6 rad).
+ANGLE_TOLERANCE_RAD = 1e-3
+CENTER_DECIMALS = 3  # a fitted k = 0 position is kept to 1/1000 sample
 _U16 = 2**16 - 1
 _BATCH = 512  # acquisitions per HDF5 read/write: bounded memory, few HDF5 calls
-_TRAJ_TOLERANCE = 1e-3  # cycles/pixel a traj may deviate from a straight radial line (float32 + rounding)
+_SURVEY_BATCH = 16384  # acquisition headers per read when a file opens
+_REVERSE_BIT = AcqFlag.IS_REVERSE.bit
+# bytes of an acquisition header from sample_time_us to slice_dir: 13 float32, contiguous in MRD's layout
+_GEOMETRY = slice(acquisition_header_dtype.fields["sample_time_us"][1],
+                  acquisition_header_dtype.fields["slice_dir"][1] + 12)
 _XML_PATHS = {  # codec field -> where it comes from in MRD, for error messages
     "measurement_uid": "measurementInformation.measurementID",
     "matrix": "encoding.reconSpace.matrixSize",
@@ -93,7 +123,42 @@ _XML_PATHS = {  # codec field -> where it comes from in MRD, for error messages
     "angles_rad": "trajectoryDescription.angle_<p>",
     "b0_dir": "trajectoryDescription.b0_dir_<c>",
     "planes": "trajectoryDescription.plane<i>_<vector>_<c>",
+    "echo_center_samples": "trajectoryDescription.echo_center_sample_<e>",
+    "echo_reversed": "trajectoryDescription.echo_reversed_<e>",
 }
+
+
+# ---------------------------------------------------------------------------------------------------- notes
+@dataclass(frozen=True)
+class MrdNote:
+    """Something the reader inferred, defaulted, skipped or tolerated in a file: a printable Event to be.
+
+    ``code`` is a snake_case Event code (protocol/README.md, "MRD files", lists them), ``level`` one of
+    :class:`~smarttrack.protocol.messages.Level`, ``context`` scalars only (it becomes ``Event.context``).
+    """
+
+    code: str
+    level: str
+    message: str
+    context: dict[str, str | int | float | bool] = field(default_factory=dict)
+
+    def to_event(self, time_ns: int | None = None) -> Event:
+        """This note as an :class:`~smarttrack.protocol.messages.Event` stamped ``time_ns`` (now if None)."""
+        return Event(level=self.level, code=self.code, message=self.message,
+                     time_ns=time.time_ns() if time_ns is None else time_ns, context=dict(self.context))
+
+
+class _Notes(list):
+    """The notes of one file: each is logged as it is added."""
+
+    def __init__(self, source: str):
+        super().__init__()
+        self.source = source
+
+    def add(self, code: str, level: str, message: str, **context: str | int | float | bool) -> None:
+        note = MrdNote(code, level, message, context)
+        self.append(note)
+        logger.log(logging.WARNING if level == Level.WARNING else logging.INFO, "%s: %s", self.source, message)
 
 
 # ----------------------------------------------------------------------------------------------- XML header
@@ -103,9 +168,14 @@ def _limit(maximum: int, center: int = 0) -> mrdxml.limitType:
 
 def _header_document(header: SequenceHeader, repetition_max: int | None) -> mrdxml.ismrmrdHeader:
     longs = {"acceleration": header.acceleration, "oversampling": header.oversampling,
-             "white_marker_first_echo": header.white_marker_first_echo, "center_sample": header.center_sample}
+             "white_marker_first_echo": header.white_marker_first_echo, "center_sample": header.center_sample,
+             CENTER_ORDER_PARAMETER: 1}
+    longs.update({f"echo_reversed_{e}": int(r) for e, r in enumerate(header.echo_reversed)})
     doubles: dict[str, float] = {"white_marker_cycles": header.white_marker_cycles,
-                                 "acquisition_tick_us": header.tick_us, "sample_time_us": header.sample_time_us}
+                                 "sample_time_us": header.sample_time_us}
+    if header.tick_us is not None:  # unknown: left out, so a reader infers it as we would
+        doubles["acquisition_tick_us"] = header.tick_us
+    doubles.update({f"echo_center_sample_{e}": c for e, c in enumerate(header.echo_center_samples)})
     doubles.update({f"b0_dir_{c}": v for c, v in zip("xyz", header.b0_dir, strict=True)})
     for i, plane in enumerate(header.planes):
         for name, attr in PLANE_VECTORS:
@@ -178,13 +248,22 @@ def header_to_xml(header: SequenceHeader, *, repetition_max: int | None = None) 
 
 @dataclass
 class _FromAcquisitions:
-    """What a foreign file's XML may lack, taken from its acquisitions."""
+    """What a file's acquisitions say about the measurement, for what its XML lacks or contradicts."""
 
-    n_coils: int | None = None
+    n_coils: int | None = None  # active_channels of the first imaging acquisition
+    uniform_coils: bool = True  # every imaging acquisition has n_coils channels
     sample_time_us: float | None = None
-    center_sample: int | None = None
+    center_sample: int | None = None  # forward order, of the first imaging acquisition
     planes: dict[int, PlaneGeometry] = field(default_factory=dict)
-    angles: dict[int, float] = field(default_factory=dict)  # profile -> angle (rad) from traj
+    angles: dict[int, float] = field(default_factory=dict)  # profile -> angle (rad) of its first traj
+    angles_vary: tuple[int, int] = (0, 0)  # (profiles whose angle changes between frames, profiles compared)
+    echo_centers: dict[int, float] = field(default_factory=dict)  # echo -> forward k = 0 of its first line
+    echo_centers_from: str = ""  # "traj" or "center_sample"
+    echo_reversed: dict[int, bool] = field(default_factory=dict)  # echo -> ACQ_IS_REVERSE of its first line
+    max_contrast: int | None = None
+    first_over_contrast: int | None = None  # first acquisition with the largest contrast
+    frame_profiles: tuple[int, int, int] | None = None  # (profiles in most frames, frames with it, frames)
+    tr_stamps: np.ndarray | None = None  # acquisition_time_stamp of the first line of each TR, acquisition order
 
 
 def _user_parameters(enc: Any) -> tuple[str | None, dict[str, int], dict[str, float]]:
@@ -225,7 +304,12 @@ def _oversampling(enc: Any, longs: dict[str, int]) -> int:
     return round(ratio)
 
 
-def _angles(n_profiles: int, doubles: dict[str, float], found: _FromAcquisitions) -> list[float]:
+def _center_order_is_acquisition(ident: str | None, longs: dict[str, int]) -> bool:
+    """Whether the file's ``center_sample`` counts in acquisition order (MRD's meaning; all but our old files)."""
+    return ident != TRAJECTORY_ID or bool(longs.get(CENTER_ORDER_PARAMETER, 0))
+
+
+def _angles(n_profiles: int, doubles: dict[str, float], found: _FromAcquisitions, notes: _Notes) -> list[float]:
     if all(f"angle_{p}" in doubles for p in range(n_profiles)):
         return [doubles[f"angle_{p}"] for p in range(n_profiles)]
     if not found.angles:
@@ -235,10 +319,18 @@ def _angles(n_profiles: int, doubles: dict[str, float], found: _FromAcquisitions
     if missing:
         raise ProtocolError("angles_rad", f"no angle_<p> in the XML and no traj for profiles {missing[:8]}"
                                           f"{'...' if len(missing) > 8 else ''} ({len(missing)} of {n_profiles})")
+    notes.add("angles_from_traj", Level.INFO, f"no angle table in the XML: the angles of the {n_profiles} profiles "
+              f"are those of each profile's first traj", n_profiles=n_profiles)
+    varying, compared = found.angles_vary
+    if varying:
+        notes.add("traj_governs", Level.INFO,
+                  f"{varying} of {compared} profile numbers seen in more than one frame change angle between frames "
+                  f"(e.g. golden angle): the header's angle table holds the first angle of each profile, and every "
+                  f"line's own traj governs where it lies", profiles_varying=varying, profiles_compared=compared)
     return [found.angles[p] for p in range(n_profiles)]
 
 
-def _planes(doubles: dict[str, float], found: _FromAcquisitions, source: str) -> list[dict[str, list[float]]]:
+def _planes(doubles: dict[str, float], found: _FromAcquisitions, notes: _Notes) -> list[dict[str, list[float]]]:
     planes = []
     while f"plane{len(planes)}_position_x" in doubles:
         i = len(planes)
@@ -255,18 +347,117 @@ def _planes(doubles: dict[str, float], found: _FromAcquisitions, source: str) ->
     if sorted(found.planes) != list(range(len(found.planes))):
         raise ProtocolError("planes", f"acquisitions cover slices {sorted(found.planes)}, expected "
                                       f"0..{len(found.planes) - 1}")
-    logger.info("%s: plane geometry taken from the first acquisition of each slice", source)
+    notes.add("planes_from_acquisitions", Level.INFO, f"plane geometry of {len(found.planes)} slice(s) taken from "
+              f"the first acquisition of each slice", n_planes=len(found.planes))
     return [{"position_mm": list(g.position_mm), "read_dir": list(g.read_dir), "phase_dir": list(g.phase_dir),
              "slice_dir": list(g.slice_dir)} for _, g in sorted(found.planes.items())]
 
 
-def _header_from_document(doc: Any, found: _FromAcquisitions | None, source: str) -> SequenceHeader:
+def _echo_count(enc: Any, te_ms: list[float], found: _FromAcquisitions, notes: _Notes) -> None:
+    """The TE list gives the echoes; ``encodingLimits.contrast`` disagreeing with it is said, or refused."""
+    lim = enc.encodingLimits.contrast if enc.encodingLimits is not None else None
+    if lim is None or lim.maximum is None or lim.maximum + 1 == len(te_ms):
+        return
+    n_limit, n_te = lim.maximum + 1, len(te_ms)
+    if found.max_contrast is not None and found.max_contrast >= n_te:
+        raise ProtocolError("sequenceParameters.TE", f"{n_te} echo times, but encodingLimits.contrast says "
+                            f"{n_limit} echoes and acquisition[{found.first_over_contrast}] is echo "
+                            f"{found.max_contrast}: the echo count is unknown")
+    used = "" if found.max_contrast is None else f"; the lines use echoes 0..{found.max_contrast}"
+    notes.add("echo_count_mismatch", Level.WARNING, f"encodingLimits.contrast says {n_limit} echoes, "
+              f"sequenceParameters.TE has {n_te}: using the {n_te} echo times{used}",
+              n_echoes_te=n_te, n_echoes_limit=n_limit)
+
+
+def _acceleration(longs: dict[str, int], n_profiles: int, found: _FromAcquisitions, notes: _Notes) -> int:
+    if "acceleration" in longs:
+        return longs["acceleration"]
+    if found.frame_profiles is not None:
+        per_frame, n_with, n_frames = found.frame_profiles
+        if 0 < per_frame < n_profiles and n_profiles % per_frame == 0:
+            acceleration = n_profiles // per_frame
+            notes.add("acceleration_inferred", Level.INFO, f"no acceleration in the XML: {n_with} of {n_frames} "
+                      f"frames hold {per_frame} of the {n_profiles} profiles, so acceleration {acceleration}",
+                      acceleration=acceleration, profiles_per_frame=per_frame)
+            return acceleration
+    notes.add("header_default", Level.WARNING, "trajectoryDescription has no acceleration and the frames do not "
+              "tell it: every repetition is taken as a full frame (acceleration 1)", parameter="acceleration")
+    return 1
+
+
+def _tick_us(doubles: dict[str, float], tr_ms: float, found: _FromAcquisitions, notes: _Notes) -> float | None:
+    """The declared tick, checked against the stamps; else the tick inferred from them; never a silent default."""
+    stamps = found.tr_stamps
+    declared = doubles.get("acquisition_tick_us")
+    if declared is not None:
+        error = None if stamps is None else tick_error(stamps, tr_ms, declared)
+        if error is not None and abs(error) > TICK_TOLERANCE:
+            inferred = infer_tick_us(stamps, tr_ms)
+            notes.add("tick_mismatch", Level.WARNING, f"acquisition_tick_us {declared:g} us and TR {tr_ms:g} ms "
+                      f"disagree with the time stamps of {len(stamps)} TRs by {100 * error:+.0f} % (the stamps say "
+                      f"{inferred:.4g} us a tick); keeping the declared tick", tick_us=float(declared),
+                      inferred_tick_us=float(inferred), relative_error=float(error), n_trs=len(stamps))
+        return declared
+    inferred = None if stamps is None else infer_tick_us(stamps, tr_ms)
+    if inferred is None:
+        n = 0 if stamps is None else len(stamps)
+        notes.add("tick_unknown", Level.WARNING, f"no acquisition_tick_us in the XML and the time stamps of {n} TRs "
+                  f"cannot give it: the tick is unknown (tick_us None)", n_trs=n)
+        return None
+    notes.add("tick_inferred", Level.INFO, f"no acquisition_tick_us in the XML: {inferred:.4g} us a tick, "
+              f"inferred from the time stamps of {len(stamps)} TRs against TR {tr_ms:g} ms",
+              tick_us=float(inferred), n_trs=len(stamps), tr_ms=float(tr_ms))
+    return inferred
+
+
+def _echo_parameters(longs: dict[str, int], doubles: dict[str, float], n_echoes: int, fill: bool,
+                     found: _FromAcquisitions, default_center: int, notes: _Notes) -> tuple[list, list]:
+    """``echo_center_samples`` and ``echo_reversed``: from the XML, else (files of other tools) the lines."""
+    centers = [doubles.get(f"echo_center_sample_{e}") for e in range(n_echoes)]
+    reversed_ = [longs.get(f"echo_reversed_{e}") for e in range(n_echoes)]
+    for name, values in (("echo_center_sample", centers), ("echo_reversed", reversed_)):
+        given = [v is not None for v in values]
+        if any(given) and not all(given):
+            raise ProtocolError(f"trajectoryDescription.{name}_{given.index(False)}",
+                                f"missing; give {name}_<e> for all {n_echoes} echoes or none")
+    centers_out = centers if centers[0] is not None else []
+    reversed_out = [bool(v) for v in reversed_] if reversed_[0] is not None else []
+    if not fill or (centers_out and reversed_out):
+        return centers_out, reversed_out
+    unseen = [e for e in range(n_echoes) if e not in found.echo_reversed]
+    if not centers_out:
+        centers_out = [found.echo_centers.get(e, float(default_center)) for e in range(n_echoes)]
+        notes.add("echo_centers_from_acquisitions", Level.INFO, f"per-echo k = 0 (forward order) from each echo's "
+                  f"first {found.echo_centers_from or 'line'}: {', '.join(f'{c:g}' for c in centers_out)}",
+                  echo_center_samples=",".join(f"{c:g}" for c in centers_out), source=found.echo_centers_from)
+    if not reversed_out:
+        reversed_out = [found.echo_reversed.get(e, e % 2 == 1) for e in range(n_echoes)]
+        notes.add("echo_reversal_from_acquisitions", Level.INFO, "readout direction of each echo from its first "
+                  "line's ACQ_IS_REVERSE: " + ", ".join("reversed" if r else "forward" for r in reversed_out),
+                  echo_reversed=",".join(str(int(r)) for r in reversed_out))
+    if unseen:
+        notes.add("echoes_without_lines", Level.WARNING, f"echoes {unseen} have no lines: their centre and direction "
+                  f"are the defaults", echoes=",".join(map(str, unseen)))
+    return centers_out, reversed_out
+
+
+def _b0_dir(doubles: dict[str, float], notes: _Notes) -> list[float]:
+    if all(f"b0_dir_{c}" in doubles for c in "xyz"):
+        return [doubles[f"b0_dir_{c}"] for c in "xyz"]
+    notes.add("header_default", Level.INFO, "no b0_dir_x/y/z in the XML: B0 along z, as MRD's patient coordinates "
+              "have it", parameter="b0_dir")
+    return [0.0, 0.0, 1.0]
+
+
+def _header_from_document(doc: Any, found: _FromAcquisitions | None, source: str, notes: _Notes) -> SequenceHeader:
     enc = _required(doc.encoding, "encoding")[0]
     if len(doc.encoding) > 1:
-        logger.warning("%s has %d encodings; using encoding 0 only", source, len(doc.encoding))
+        notes.add("encodings_ignored", Level.WARNING, f"{len(doc.encoding)} encodings; using encoding 0 only "
+                  f"(acquisitions of the others are skipped)", n_encodings=len(doc.encoding))
     if enc.trajectory != mrdxml.trajectoryType.RADIAL:
         raise ProtocolError("encoding.trajectory", f"{enc.trajectory.value!r}: smarttrack needs 'radial'")
     ident, longs, doubles = _user_parameters(enc)
+    ours = ident == TRAJECTORY_ID
     found = found or _FromAcquisitions()
     system = doc.acquisitionSystemInformation
     seq = _required(doc.sequenceParameters, "sequenceParameters")
@@ -276,7 +467,8 @@ def _header_from_document(doc: Any, found: _FromAcquisitions | None, source: str
         """A user parameter the XML may lack: a documented default, said out loud."""
         if name in table:
             return table[name]
-        logger.warning("%s: trajectoryDescription has no %s, using the default %r", source, name, value)
+        notes.add("header_default", Level.WARNING, f"trajectoryDescription has no {name}, using the default "
+                  f"{value!r}", parameter=name)
         return value
 
     def from_acquisitions(xml_value: Any, found_value: Any, path: str) -> Any:
@@ -284,16 +476,33 @@ def _header_from_document(doc: Any, found: _FromAcquisitions | None, source: str
             return xml_value
         if found_value is None:
             raise ProtocolError(path, "not in the MRD XML header, and no acquisition to take it from")
-        logger.info("%s: %s not in the XML, taken from the first acquisition: %r", source, path, found_value)
+        notes.add("header_from_acquisitions", Level.INFO, f"{path} not in the XML, taken from the first "
+                  f"acquisition: {found_value!r}", parameter=path)
         return found_value
 
     info = doc.measurementInformation
     uid = info.measurementID if info is not None and info.measurementID else None
     if uid is None:
         uid = os.path.splitext(os.path.basename(source))[0] or "mrd"
-        logger.warning("%s: no measurementInformation.measurementID, using %r", source, uid)
-    if ident != TRAJECTORY_ID:
-        logger.info("%s: trajectoryDescription is not %r; read as a file from another tool", source, TRAJECTORY_ID)
+        notes.add("header_default", Level.WARNING, f"no measurementInformation.measurementID, using {uid!r}",
+                  parameter="measurementID")
+    if not ours:
+        notes.add("foreign_file", Level.INFO, f"trajectoryDescription is not {TRAJECTORY_ID!r}: read as a file "
+                  f"from another tool (center_sample in acquisition order, traj is the truth)")
+    te_ms = _required(seq.TE, "sequenceParameters.TE")
+    tr_ms = _required(seq.TR, "sequenceParameters.TR")[0]
+    _echo_count(enc, te_ms, found, notes)
+    n_coils = system.receiverChannels or None if system else None
+    if n_coils is not None and found.n_coils is not None and found.uniform_coils and found.n_coils != n_coils:
+        notes.add("receiver_channels_mismatch", Level.WARNING, f"receiverChannels is {n_coils}, every imaging "
+                  f"acquisition has {found.n_coils} active channels: using {found.n_coils} coils",
+                  receiver_channels=n_coils, active_channels=found.n_coils)
+        n_coils = found.n_coils
+    center_sample = from_acquisitions(longs.get("center_sample"), found.center_sample,
+                                      "trajectoryDescription.center_sample")
+    n_samples = enc.encodedSpace.matrixSize.x
+    centers, reversed_ = _echo_parameters(longs, doubles, len(te_ms), not ours and found.n_coils is not None,
+                                          found, n_samples // 2 if center_sample < 0 else center_sample, notes)
     d = {
         "v": 1, "type": "header",
         "measurement_uid": uid,
@@ -302,28 +511,28 @@ def _header_from_document(doc: Any, found: _FromAcquisitions | None, source: str
         "slice_thickness_mm": recon.fieldOfView_mm.z,
         "field_strength_t": _required(system and system.systemFieldStrength_T,
                                       "acquisitionSystemInformation.systemFieldStrength_T"),
-        "te_ms": _required(seq.TE, "sequenceParameters.TE"),
-        "tr_ms": _required(seq.TR, "sequenceParameters.TR")[0],
-        "n_samples": enc.encodedSpace.matrixSize.x,
+        "te_ms": te_ms,
+        "tr_ms": tr_ms,
+        "n_samples": n_samples,
         "oversampling": _oversampling(enc, longs),
         "sample_time_us": from_acquisitions(doubles.get("sample_time_us"), found.sample_time_us,
                                             "trajectoryDescription.sample_time_us"),
         "n_profiles": n_profiles,
-        "acceleration": default("acceleration", longs, 1),  # unknown: every repetition is a full frame
-        "n_coils": from_acquisitions(system.receiverChannels or None if system else None, found.n_coils,
-                                     "acquisitionSystemInformation.receiverChannels"),
-        "angles_rad": _angles(n_profiles, doubles, found),
+        "acceleration": _acceleration(longs, n_profiles, found, notes),
+        "n_coils": from_acquisitions(n_coils, found.n_coils, "acquisitionSystemInformation.receiverChannels"),
+        "angles_rad": _angles(n_profiles, doubles, found, notes),
         "white_marker_first_echo": default("white_marker_first_echo", longs, SequenceHeader.white_marker_first_echo),
         "white_marker_cycles": default("white_marker_cycles", doubles, SequenceHeader.white_marker_cycles),
         "trajectory": enc.trajectory.value,
-        "center_sample": from_acquisitions(longs.get("center_sample"), found.center_sample,
-                                           "trajectoryDescription.center_sample"),
+        "center_sample": center_sample,
         # MRD's patient coordinates put B0 along z
-        "b0_dir": [default(f"b0_dir_{c}", doubles, float(c == "z")) for c in "xyz"],
-        "planes": _planes(doubles, found, source),
+        "b0_dir": _b0_dir(doubles, notes),
+        "planes": _planes(doubles, found, notes),
         "flip_angle_deg": seq.flipAngle_deg[0] if seq.flipAngle_deg else default(
             "flipAngle_deg", {}, SequenceHeader.flip_angle_deg),
-        "tick_us": default("acquisition_tick_us", doubles, SequenceHeader.tick_us),
+        "tick_us": _tick_us(doubles, tr_ms, found, notes),
+        "echo_center_samples": centers,
+        "echo_reversed": reversed_,
     }
     try:
         return header_from_dict(d)
@@ -336,14 +545,250 @@ def header_from_xml(xml: str | bytes) -> SequenceHeader:
     """A SequenceHeader from ISMRMRD XML text, validated as a decoded header is.
 
     The XML must carry everything itself (as :func:`header_to_xml` writes it); a file whose XML lacks the
-    per-profile angles or plane geometry needs :func:`read_mrd`, which takes them from the acquisitions.
+    per-profile angles or plane geometry needs :func:`read_mrd`, which takes them from the acquisitions. Without
+    ``acquisition_tick_us`` the tick is None (unknown: :func:`read_mrd` infers it from the time stamps).
 
     Raises
     ------
     ProtocolError
         Naming the XML element (and the header field) that is missing or wrong.
     """
-    return _header_from_document(_parse_xml(xml), None, "<xml>")
+    return _header_from_document(_parse_xml(xml), None, "<xml>", _Notes("<xml>"))
+
+
+# ------------------------------------------------------------------------------------ what the acquisitions say
+@dataclass
+class _Survey:
+    """The acquisition headers of a file, read once when it opens (no data, no traj).
+
+    The per-line columns cover the imaging acquisitions only, in acquisition order.
+    """
+
+    imaging: np.ndarray  # (n_acquisitions,) bool: read as ReadoutLines; the others are skipped
+    skipped: dict[str, int]  # kind -> acquisitions skipped
+    index: np.ndarray  # acquisition index of each imaging acquisition
+    reverse: np.ndarray  # ACQ_IS_REVERSE
+    stamp: np.ndarray  # acquisition_time_stamp
+    profile: np.ndarray
+    contrast: np.ndarray
+    repetition: np.ndarray
+    slice: np.ndarray
+    center: np.ndarray  # center_sample as stored
+    n_samples: np.ndarray
+    channels: np.ndarray  # active_channels
+    traj_dims: np.ndarray
+    mask_channels: np.ndarray  # channels set in channel_mask (0: none set)
+    mask_conflict: tuple[int, int] | None  # two acquisitions whose non-zero channel masks differ
+    first_head: dict[int, np.void]  # slice -> header of its first imaging acquisition
+
+
+def _popcount(masks: np.ndarray) -> np.ndarray:
+    """Set bits of each row of ``masks`` (m, words) uint64."""
+    return np.unpackbits(np.ascontiguousarray(masks).view(np.uint8), axis=1).sum(axis=1, dtype=np.int64)
+
+
+def _survey(dset: h5py.Dataset) -> _Survey:
+    n = len(dset)
+    names = [OTHER_ENCODING_SPACE] + [name for name, _ in SKIPPED_KINDS]
+    bits = [0] + [sum(1 << (f - 1) for f in flags) for _, flags in SKIPPED_KINDS]
+    counts = np.zeros(len(names), np.int64)
+    imaging = np.zeros(n, bool)
+    columns: dict[str, list[np.ndarray]] = {k: [] for k in (
+        "index", "reverse", "stamp", "profile", "contrast", "repetition", "slice", "center", "n_samples", "channels",
+        "traj_dims", "mask_channels")}
+    first_head: dict[int, np.void] = {}
+    first_mask, mask_conflict = None, None
+    for start in range(0, n, _SURVEY_BATCH):
+        heads = dset.fields("head")[start:start + _SURVEY_BATCH]
+        flags = heads["flags"]
+        kind = np.where(heads["encoding_space_ref"] != 0, 0, -1)
+        for k in range(1, len(names)):
+            kind[(kind < 0) & (flags & np.uint64(bits[k]) != 0)] = k
+        counts += np.bincount(kind[kind >= 0], minlength=len(names))
+        keep = kind < 0
+        imaging[start:start + len(heads)] = keep
+        h = heads[keep]
+        idx = h["idx"]
+        masks = h["channel_mask"]
+        for name, values in (("index", np.flatnonzero(keep) + start), ("reverse", h["flags"] & _REVERSE_BIT != 0),
+                             ("stamp", h["acquisition_time_stamp"]), ("profile", idx["kspace_encode_step_1"]),
+                             ("contrast", idx["contrast"]), ("repetition", idx["repetition"]),
+                             ("slice", idx["slice"]), ("center", h["center_sample"]),
+                             ("n_samples", h["number_of_samples"]), ("channels", h["active_channels"]),
+                             ("traj_dims", h["trajectory_dimensions"]), ("mask_channels", _popcount(masks))):
+            columns[name].append(np.asarray(values))
+        for s, i in zip(*np.unique(idx["slice"], return_index=True), strict=True):
+            first_head.setdefault(int(s), h[i].copy())
+        if mask_conflict is None:
+            nonzero = np.flatnonzero(masks.any(axis=1))
+            if nonzero.size and first_mask is None:
+                first_mask = (int(np.flatnonzero(keep)[nonzero[0]] + start), masks[nonzero[0]].copy())
+            if nonzero.size:
+                differ = nonzero[(masks[nonzero] != first_mask[1]).any(axis=1)]
+                if differ.size:
+                    mask_conflict = (first_mask[0], int(np.flatnonzero(keep)[differ[0]] + start))
+    cols = {k: np.concatenate(v) if v else np.zeros(0, np.int64) for k, v in columns.items()}
+    for k in cols:
+        if k != "reverse":
+            cols[k] = cols[k].astype(np.int64)
+    skipped = {names[k]: int(c) for k, c in enumerate(counts) if c}
+    return _Survey(imaging=imaging, skipped=skipped, mask_conflict=mask_conflict, first_head=first_head, **cols)
+
+
+def _read_traj(dset: h5py.Dataset, rows: Iterable[int]) -> dict[int, np.ndarray]:
+    """The raw ``traj`` (flat float32) of the given acquisitions, one contiguous read per batch of rows."""
+    rows = sorted(set(rows))
+    out: dict[int, np.ndarray] = {}
+    traj = dset.fields("traj")
+    i = 0
+    while i < len(rows):
+        lo = rows[i]
+        j = i
+        while j + 1 < len(rows) and rows[j + 1] < lo + _BATCH:
+            j += 1
+        block = traj[lo:rows[j] + 1]
+        for r in rows[i:j + 1]:
+            out[r] = block[r - lo]
+        i = j + 1
+    return out
+
+
+def _fit(raw_traj: np.ndarray, n_samples: int, dims: int, reverse: bool, where: str) -> RadialLine:
+    """The radial line a traj describes, in forward order; a traj that is not one is refused naming it."""
+    if raw_traj.size != n_samples * dims:
+        raise ProtocolError(f"{where}.traj", f"{raw_traj.size} values, expected number_of_samples * "
+                                             f"trajectory_dimensions = {n_samples * dims}")
+    k = raw_traj.reshape(n_samples, dims)[:, :2]
+    line = fit_radial_line(k[::-1] if reverse else k)
+    if not line.residual <= RADIAL_FIT_TOLERANCE:
+        raise ProtocolError(f"{where}.traj", f"not a straight radial line k[s] = (s - c) / number_of_samples * "
+                                             f"(cos, sin) in cycles per pixel (off by {line.residual:.3g})")
+    return line
+
+
+def _first_per(values: np.ndarray, among: np.ndarray | None = None) -> dict[int, int]:
+    """value -> position (into the survey columns) of its first occurrence, optionally among a mask."""
+    pos = np.arange(values.size) if among is None else np.flatnonzero(among)
+    uniq, first = np.unique(values[pos], return_index=True)
+    return {int(u): int(pos[f]) for u, f in zip(uniq, first, strict=True)}
+
+
+def _second_frame_of_profile(sv: _Survey, first: dict[int, int], among: np.ndarray) -> dict[int, int]:
+    """profile -> position of its first line (among a mask) in another (slice, repetition) than ``first``'s, of
+    the same echo."""
+    if not first:
+        return {}
+    profiles = np.fromiter(first, dtype=np.int64)
+    firsts = np.fromiter(first.values(), dtype=np.int64)
+    lookup = np.full(int(sv.profile.max()) + 1, -1, np.int64)
+    lookup[profiles] = firsts
+    f = lookup[sv.profile]
+    other_frame = (sv.slice != sv.slice[f]) | (sv.repetition != sv.repetition[f])
+    other = among & (f >= 0) & (sv.contrast == sv.contrast[f]) & other_frame
+    return _first_per(sv.profile, other)
+
+
+def _from_acquisitions(dset: h5py.Dataset, sv: _Survey, doc: Any, notes: _Notes) -> _FromAcquisitions:
+    """What the XML may lack, from the survey and the few traj that tell it; the tolerance notes on the way."""
+    found = _FromAcquisitions()
+    if sv.skipped:
+        total = sum(sv.skipped.values())
+        notes.add("acquisitions_skipped", Level.INFO, f"{total} acquisitions that are not imaging readouts skipped: "
+                  + ", ".join(f"{c} {k}" for k, c in sv.skipped.items()), total=total, **sv.skipped)
+    if sv.index.size == 0 or not doc.encoding:
+        return found
+    enc = doc.encoding[0]
+    ident, longs, doubles = _user_parameters(enc)
+    acq_order = _center_order_is_acquisition(ident, longs)
+    _channel_notes(sv, notes)
+    found.n_coils = int(sv.channels[0])
+    found.uniform_coils = bool((sv.channels == found.n_coils).all())
+    head = sv.first_head[int(sv.slice[0])]
+    found.sample_time_us = _f32(head["sample_time_us"]) or None
+    found.center_sample = _forward_center(int(sv.center[0]), int(sv.n_samples[0]), bool(sv.reverse[0]), acq_order)
+    found.planes = {s: PlaneGeometry(*_geometry(h.tobytes()[_GEOMETRY])[1:]) for s, h in sv.first_head.items()
+                    if s < limits.MAX_PLANES}
+    found.max_contrast = int(sv.contrast.max())
+    found.first_over_contrast = int(sv.index[np.argmax(sv.contrast)])
+    found.tr_stamps = _tr_stamps(sv)
+    found.frame_profiles = _frame_profiles(sv)
+    # the traj the header needs: each profile's first (angles) and one in a later frame (do angles vary?), each
+    # echo's first (its k = 0)
+    n_profiles = enc.encodedSpace.matrixSize.y
+    need_angles = not all(f"angle_{p}" in doubles for p in range(n_profiles))
+    has_traj = sv.traj_dims >= 2
+    angle_first = _first_per(sv.profile, has_traj) if need_angles else {}
+    angle_second = _second_frame_of_profile(sv, angle_first, has_traj) if need_angles else {}
+    n_echoes = len(doc.sequenceParameters.TE or []) if doc.sequenceParameters else 0
+    fill_echoes = ident != TRAJECTORY_ID and f"echo_center_sample_{0}" not in doubles
+    echo_first = _first_per(sv.contrast) if fill_echoes else {}
+    echo_traj = _first_per(sv.contrast, has_traj) if fill_echoes else {}
+    wanted = sorted({*angle_first.values(), *angle_second.values(), *echo_traj.values()})
+    trajs = _read_traj(dset, (int(sv.index[p]) for p in wanted))
+    fits: dict[int, RadialLine] = {}
+    for p in wanted:  # in acquisition order, so the first bad traj is the one named
+        i = int(sv.index[p])
+        fits[p] = _fit(trajs[i], int(sv.n_samples[p]), int(sv.traj_dims[p]), bool(sv.reverse[p]), f"acquisition[{i}]")
+    found.angles = {prof: fits[p].angle_rad for prof, p in angle_first.items() if prof < n_profiles}
+    varying = sum(_angle_apart(fits[p].angle_rad, found.angles[prof]) > ANGLE_TOLERANCE_RAD
+                  for prof, p in angle_second.items() if prof in found.angles)
+    found.angles_vary = (int(varying), len([p for p in angle_second if p in found.angles]))
+    for e, p in echo_first.items():
+        if e >= max(n_echoes, 1):
+            continue
+        found.echo_reversed[e] = bool(sv.reverse[p])
+        if e in echo_traj:
+            found.echo_centers[e] = round(fits[echo_traj[e]].center, CENTER_DECIMALS)
+            found.echo_centers_from = "traj"
+        else:
+            found.echo_centers[e] = float(_forward_center(int(sv.center[p]), int(sv.n_samples[p]),
+                                                          bool(sv.reverse[p]), acq_order))
+            found.echo_centers_from = found.echo_centers_from or "center_sample"
+    return found
+
+
+def _angle_apart(a: float, b: float) -> float:
+    return abs((a - b + math.pi) % (2 * math.pi) - math.pi)
+
+
+def _forward_center(center: int, n_samples: int, reverse: bool, acquisition_order: bool) -> int:
+    """MRD's ``center_sample`` (acquisition order, or forward order in our old files) in forward order."""
+    return n_samples - 1 - center if reverse and acquisition_order else center
+
+
+def _channel_notes(sv: _Survey, notes: _Notes) -> None:
+    """channel_mask is a hint: the data's rows are the coils. A mask that changes between lines would mix coils."""
+    if sv.mask_conflict is not None:
+        a, b = sv.mask_conflict
+        raise ProtocolError(f"acquisition[{b}].channel_mask", f"differs from acquisition[{a}]'s: the coils of the "
+                            f"data rows change between lines, so they cannot be combined")
+    empty = int((sv.mask_channels == 0).sum())
+    if empty:
+        notes.add("channel_mask_empty", Level.INFO, f"channel_mask is 0 in {empty} of {sv.index.size} imaging "
+                  f"acquisitions: their coils are the active_channels rows of the data", n_acquisitions=empty)
+    odd = np.flatnonzero((sv.mask_channels != 0) & (sv.mask_channels != sv.channels))
+    if odd.size:
+        p = int(odd[0])
+        notes.add("channel_mask_mismatch", Level.WARNING, f"channel_mask sets {int(sv.mask_channels[p])} channels but "
+                  f"active_channels is {int(sv.channels[p])} in {odd.size} acquisitions (first acquisition"
+                  f"[{int(sv.index[p])}]): the coils are the active_channels rows of the data",
+                  n_acquisitions=int(odd.size), first=int(sv.index[p]))
+
+
+def _tr_stamps(sv: _Survey) -> np.ndarray:
+    """The stamp of each TR's first line: one per (slice, repetition, profile), in acquisition order."""
+    key = (sv.slice << 40) | (sv.repetition << 20) | sv.profile
+    _, first = np.unique(key, return_index=True)
+    return sv.stamp[np.sort(first)]
+
+
+def _frame_profiles(sv: _Survey) -> tuple[int, int, int]:
+    """(profiles in most frames, frames with that many, frames): a frame is one (slice, repetition)."""
+    frames = np.unique(np.stack([(sv.slice << 20) | sv.repetition, sv.profile]), axis=1)[0]
+    _, per_frame = np.unique(frames, return_counts=True)
+    sizes, n_with = np.unique(per_frame, return_counts=True)
+    best = int(np.argmax(n_with))
+    return int(sizes[best]), int(n_with[best]), int(per_frame.size)
 
 
 # ------------------------------------------------------------------------------------------- acquisitions
@@ -362,7 +807,9 @@ def _acquisition(line: ReadoutLine, uid32: int) -> ismrmrd.Acquisition:
         measurement_uid=uid32,
         scan_counter=line.scan_counter,
         acquisition_time_stamp=line.acquisition_time_stamp,
-        center_sample=line.center_sample,
+        # MRD counts the centre in acquisition order (our lines: forward order)
+        center_sample=_forward_center(line.center_sample, line.number_of_samples, line.has(AcqFlag.IS_REVERSE),
+                                      True),
         sample_time_us=line.sample_time_us,
         position=tuple(line.position),
         read_dir=tuple(line.read_dir),
@@ -401,7 +848,8 @@ def write_mrd(path: str | os.PathLike, header: SequenceHeader, lines: Iterable[R
         The measurement's header; written as the XML header (:func:`header_to_xml`).
     lines : iterable of ReadoutLine
         Consumed once, in order, and written in batches (a generator of any length is fine). Each is
-        validated as the decoder and :func:`~smarttrack.protocol.consistency.check_line` would.
+        validated as the decoder and :func:`~smarttrack.protocol.consistency.check_line` would. A reversed
+        line's ``center_sample`` is written in MRD's acquisition order (``number_of_samples - 1 -`` ours).
     truth_json : str, optional
         Ground truth of a simulated scenario, stored as ``/smarttrack/truth_json`` beside the MRD group
         (read it back with :func:`read_truth_json`).
@@ -471,68 +919,15 @@ def _vec(v: Any) -> tuple[float, float, float]:
     return tuple(_f32(x) for x in v)
 
 
-def _skipped(acq: ismrmrd.Acquisition) -> bool:
-    return acq.encoding_space_ref != 0 or any(acq.is_flag_set(f) for f in SKIPPED_FLAGS)
+@functools.lru_cache(maxsize=4096)
+def _geometry(raw: bytes) -> tuple[float, tuple, tuple, tuple, tuple]:
+    """``sample_time_us, position, read_dir, phase_dir, slice_dir`` of an acquisition header's bytes
+    ``[_GEOMETRY]``; cached, as every line of a plane repeats them."""
+    v = np.frombuffer(raw, dtype="<f4")
+    return _f32(v[0]), _vec(v[1:4]), _vec(v[4:7]), _vec(v[7:10]), _vec(v[10:13])
 
 
-def _angle_from_traj(acq: ismrmrd.Acquisition, where: str) -> float:
-    n = acq.number_of_samples
-    k = forward_order(np.asarray(acq.traj[:, :2], dtype=np.float64).T, acq.is_flag_set(ismrmrd.ACQ_IS_REVERSE)).T
-    kr = radial_profile_k(n, acq.center_sample)
-    direction = kr @ k  # least squares: k[s] = kr[s] * (cos, sin)
-    theta = math.atan2(direction[1], direction[0])
-    model = kr[:, None] * np.array([math.cos(theta), math.sin(theta)])
-    err = float(np.abs(k - model).max(initial=0.0))
-    if not np.isfinite(err) or err > _TRAJ_TOLERANCE:
-        raise ProtocolError(f"{where}.traj", f"not a radial line k[s] = (s - center_sample) / number_of_samples "
-                                             f"* (cos, sin) in cycles per pixel (off by {err:.3g})")
-    return theta % (2 * math.pi)
-
-
-def _scan_acquisitions(acqs: Acquisitions, doc: Any) -> _FromAcquisitions:
-    """First-seen coils, dwell time, centre sample, plane per slice and angle per profile of a file whose XML
-    lacks some of them; reads only as far as it must (nothing when the XML is complete)."""
-    found = _FromAcquisitions()
-    if not doc.encoding:
-        return found
-    enc = doc.encoding[0]
-    n_profiles = enc.encodedSpace.matrixSize.y
-    _, _, doubles = _user_parameters(enc)
-    need_angles = not all(f"angle_{p}" in doubles for p in range(n_profiles))
-    slice_limit = enc.encodingLimits.slice if enc.encodingLimits is not None else None
-    n_slices = 1 if slice_limit is None else slice_limit.maximum + 1
-    need_planes = "plane0_position_x" not in doubles
-    _, longs, _ = _user_parameters(enc)
-    system = doc.acquisitionSystemInformation
-    need_first = (system is None or not system.receiverChannels or "sample_time_us" not in doubles
-                  or "center_sample" not in longs)
-    if not (need_angles or need_planes or need_first):
-        return found  # a complete XML (ours): the lines are read, and checked, while streaming
-    for start in range(0, len(acqs), _BATCH):
-        for j, raw in enumerate(acqs.data[start:start + _BATCH]):
-            where = f"acquisition[{start + j}]"
-            acq = _from_row(raw, where)
-            if _skipped(acq):
-                continue
-            if found.n_coils is None:
-                found.n_coils, found.center_sample = acq.active_channels, acq.center_sample
-                found.sample_time_us = _f32(acq.sample_time_us) or None
-            s = acq.idx.slice
-            if s not in found.planes and s < limits.MAX_PLANES:
-                found.planes[s] = PlaneGeometry(_vec(acq.position), _vec(acq.read_dir), _vec(acq.phase_dir),
-                                                _vec(acq.slice_dir))
-            p = acq.idx.kspace_encode_step_1
-            if need_angles and acq.trajectory_dimensions >= 2 and p not in found.angles and p < n_profiles:
-                found.angles[p] = _angle_from_traj(acq, where)
-        angles_done = not need_angles or len(found.angles) == n_profiles
-        planes_done = not need_planes or len(found.planes) >= n_slices
-        if angles_done and planes_done:
-            break
-    return found
-
-
-def _from_row(raw: Any, where: str) -> ismrmrd.Acquisition:
-    head = raw["head"]
+def _checked_row(head: np.void, raw: Any, where: str) -> tuple[int, int, int]:
     ns, nc, nt = int(head["number_of_samples"]), int(head["active_channels"]), int(head["trajectory_dimensions"])
     if not 1 <= ns <= limits.MAX_SAMPLES:
         raise ProtocolError(f"{where}.number_of_samples", f"{ns}, expected 1 to {limits.MAX_SAMPLES}")
@@ -546,26 +941,43 @@ def _from_row(raw: Any, where: str) -> ismrmrd.Acquisition:
                                              f"trajectory_dimensions = {ns * nt}")
     if nt == 1:
         raise ProtocolError(f"{where}.trajectory_dimensions", "1; a 2D radial traj needs 2 (or more)")
-    return Acquisitions.from_numpy(raw)
+    return ns, nc, nt
 
 
 class MrdLines(Iterator[ReadoutLine]):
     """The ReadoutLines of an open MRD file, read a batch at a time; closes the file when exhausted.
 
-    Use as an iterator, or as a context manager to close the file early. Imaging acquisitions only:
-    noise, navigator, phase-correction, calibration and dummy-scan acquisitions and those of another
-    encoding space are skipped (counted in ``n_skipped``).
+    Use as an iterator, or as a context manager to close the file early. Imaging acquisitions only: those of
+    the kinds in :data:`SKIPPED_KINDS` (noise, calibration, navigator, phase correction, dummy scans, feedback,
+    surface-coil correction, phase stabilisation) and of another encoding space are skipped, counted per kind
+    in ``skipped`` (``n_skipped`` in all).
+
+    Attributes
+    ----------
+    notes : tuple of MrdNote
+        What the reader inferred, defaulted, skipped or tolerated, known when the file opened (the header's
+        notes included): ``[n.to_event() for n in lines.notes]`` are the Events to show an operator.
+    skipped : dict of str to int
+        Acquisitions skipped, per kind.
+    n_acquisitions, n_skipped : int
+        Acquisitions in the file, and those skipped.
     """
 
-    def __init__(self, h5: ismrmrd.File, acqs: Acquisitions | None, header: SequenceHeader, ours: bool):
+    def __init__(self, h5: ismrmrd.File, dset: h5py.Dataset | None, header: SequenceHeader, ours: bool,
+                 acquisition_order: bool, imaging: np.ndarray | None = None,
+                 skipped: dict[str, int] | None = None, notes: Iterable[MrdNote] = ()):
         self._file = h5
-        self._acqs = acqs
+        self._dset = dset
         self._header = header
         self._ours = ours
+        self._acquisition_order = acquisition_order
         self._next = 0
         self._buffer: list[tuple[int, Any]] = []
-        self.n_acquisitions = 0 if acqs is None else len(acqs)
-        self.n_skipped = 0
+        self.n_acquisitions = 0 if dset is None else len(dset)
+        self._imaging = np.ones(self.n_acquisitions, bool) if imaging is None else imaging
+        self.skipped = dict(skipped or {})
+        self.n_skipped = int(self.n_acquisitions - self._imaging.sum())
+        self.notes = tuple(notes)
 
     def __iter__(self) -> MrdLines:
         return self
@@ -577,43 +989,46 @@ class MrdLines(Iterator[ReadoutLine]):
                     self.close()
                     raise StopIteration
                 stop = min(self._next + _BATCH, self.n_acquisitions)
-                self._buffer = list(enumerate(self._acqs.data[self._next:stop], start=self._next))[::-1]
+                rows = np.flatnonzero(self._imaging[self._next:stop]) + self._next
+                if rows.size:
+                    block = self._dset[self._next:stop]
+                    self._buffer = [(int(i), block[i - self._next]) for i in rows[::-1]]
                 self._next = stop
+                continue
             i, raw = self._buffer.pop()
             try:
-                line = self._line(raw, f"acquisition[{i}]")
+                return self._line(raw, f"acquisition[{i}]")
             except BaseException:
                 self.close()
                 raise
-            if line is not None:
-                return line
-            self.n_skipped += 1
 
-    def _line(self, raw: Any, where: str) -> ReadoutLine | None:
-        acq = _from_row(raw, where)
-        if _skipped(acq):
-            return None
+    def _line(self, raw: Any, where: str) -> ReadoutLine:
+        head = raw["head"]
+        ns, nc, nt = _checked_row(head, raw, where)
+        flags = int(head["flags"])
+        center = _forward_center(int(head["center_sample"]), ns, bool(flags & _REVERSE_BIT), self._acquisition_order)
         sent_ns = 0
         if self._ours:
-            halves = np.array([acq.user_int[i] for i in SENT_NS_USER_INT], dtype=np.int32).view(np.uint32)
+            halves = np.asarray(head["user_int"][list(SENT_NS_USER_INT)], dtype=np.int32).view(np.uint32)
             sent_ns = int(halves[0]) | (int(halves[1]) << 32)
-        idx = acq.idx
+        idx = head["idx"]
+        dwell, position, read_dir, phase_dir, slice_dir = _geometry(head.tobytes()[_GEOMETRY])
         line = ReadoutLine(
             measurement_uid=self._header.measurement_uid,
-            scan_counter=int(acq.scan_counter),
-            acquisition_time_stamp=int(acq.acquisition_time_stamp),
+            scan_counter=int(head["scan_counter"]),
+            acquisition_time_stamp=int(head["acquisition_time_stamp"]),
             sent_ns=sent_ns,
-            flags=int(acq.flags),
-            idx=EncodingIdx(kspace_encode_step_1=int(idx.kspace_encode_step_1), contrast=int(idx.contrast),
-                            repetition=int(idx.repetition), slice=int(idx.slice)),
-            data=np.ascontiguousarray(acq.data, dtype=np.complex64),
-            center_sample=int(acq.center_sample),
-            position=_vec(acq.position),
-            read_dir=_vec(acq.read_dir),
-            phase_dir=_vec(acq.phase_dir),
-            slice_dir=_vec(acq.slice_dir),
-            sample_time_us=_f32(acq.sample_time_us),
-            traj=np.ascontiguousarray(acq.traj[:, :2], dtype=np.float32) if acq.trajectory_dimensions else None,
+            flags=flags,
+            idx=EncodingIdx(kspace_encode_step_1=int(idx["kspace_encode_step_1"]), contrast=int(idx["contrast"]),
+                            repetition=int(idx["repetition"]), slice=int(idx["slice"])),
+            data=raw["data"].view(np.complex64).reshape(nc, ns),
+            center_sample=center,
+            position=position,
+            read_dir=read_dir,
+            phase_dir=phase_dir,
+            slice_dir=slice_dir,
+            sample_time_us=dwell,
+            traj=np.ascontiguousarray(raw["traj"].reshape(ns, nt)[:, :2]) if nt else None,
         )
         return _validated(line, self._header, where)
 
@@ -621,7 +1036,7 @@ class MrdLines(Iterator[ReadoutLine]):
         """Close the file (idempotent); iteration then stops."""
         if self._file is not None:
             self._file.close()
-            self._file, self._acqs, self._buffer = None, None, []
+            self._file, self._dset, self._buffer = None, None, []
 
     def __enter__(self) -> MrdLines:
         return self
@@ -646,12 +1061,17 @@ def read_mrd(path: str | os.PathLike) -> tuple[SequenceHeader, MrdLines]:
     Returns
     -------
     header : SequenceHeader
-        Validated as a decoded header is. For a file without our user parameters, the per-profile angles come
-        from each profile's ``traj``, the plane geometry from the first acquisition of each slice.
+        Validated as a decoded header is. For a file without our user parameters: the per-profile angles come
+        from each profile's first ``traj``, the per-echo centres (forward order) from each echo's first traj
+        (else its first ``center_sample``, converted from MRD's acquisition order), the readout direction of
+        each echo from its first line's ACQ_IS_REVERSE, the acceleration from the profiles per frame, the
+        plane geometry from the first acquisition of each slice, and without ``acquisition_tick_us`` the tick
+        from the time stamps against TR (None when they cannot tell; never a silent default).
     lines : MrdLines
         Iterator of validated ReadoutLines (checked against ``header`` as
         :func:`~smarttrack.protocol.consistency.check_line` does), read ``_BATCH`` acquisitions at a time; the
-        file stays open until it is exhausted or closed.
+        file stays open until it is exhausted or closed. ``lines.notes`` says what was inferred, defaulted,
+        skipped or tolerated (:class:`MrdNote`, each also logged).
 
     Raises
     ------
@@ -668,6 +1088,7 @@ def read_mrd(path: str | os.PathLike) -> tuple[SequenceHeader, MrdLines]:
         h5 = ismrmrd.File(path, "r")
     except OSError as exc:
         raise ProtocolError("<file>", f"{path} is not an HDF5 file: {exc}") from None
+    notes = _Notes(path)
     try:
         if DATASET not in h5:
             raise ProtocolError("<file>", f"{path} has no MRD group {DATASET!r}")
@@ -678,11 +1099,14 @@ def read_mrd(path: str | os.PathLike) -> tuple[SequenceHeader, MrdLines]:
             doc = container.header
         except Exception as exc:  # xsdata raises parser, converter and value errors alike
             raise ProtocolError("xml", f"not a valid ISMRMRD header: {type(exc).__name__}: {exc}") from None
-        acqs = container.acquisitions if container.has_acquisitions() else None
-        found = _scan_acquisitions(acqs, doc) if acqs is not None else None
-        header = _header_from_document(doc, found, path)
-        ours = _user_parameters(doc.encoding[0])[0] == TRAJECTORY_ID
+        dset = container.acquisitions.data if container.has_acquisitions() else None
+        survey = _survey(dset) if dset is not None else None
+        found = _from_acquisitions(dset, survey, doc, notes) if survey is not None else None
+        header = _header_from_document(doc, found, path, notes)
+        ident, longs, _ = _user_parameters(doc.encoding[0])
     except BaseException:
         h5.close()
         raise
-    return header, MrdLines(h5, acqs, header, ours)
+    return header, MrdLines(h5, dset, header, ident == TRAJECTORY_ID, _center_order_is_acquisition(ident, longs),
+                            None if survey is None else survey.imaging, None if survey is None else survey.skipped,
+                            notes)

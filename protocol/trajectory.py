@@ -49,7 +49,8 @@ def bit_reversed_frame_offsets(acceleration: int) -> np.ndarray:
 def radial_angles(n_profiles: int, acceleration: int, alternate: bool = True) -> np.ndarray:
     """Per-profile angles (rad) of a bit-reversed, undersampled radial scan, in acquisition order.
 
-    Profile ``p`` belongs to undersampled frame ``p // (n_profiles // acceleration)``. The profiles of one
+    In the numbering of this table (the simulator's; the protocol allows any), profile ``p`` is acquired in
+    undersampled frames ``f`` with ``f % acceleration == p // (n_profiles // acceleration)``. The profiles of one
     frame are spread evenly over 180 degrees; with ``alternate`` every second profile of a frame is
     traversed in the opposite direction (angle + pi), as the paper's sequence does.
 

@@ -21,7 +21,7 @@ from protocol_factories import (
     make_status,
 )
 
-from smarttrack.protocol import limits
+from smarttrack.protocol import codec, limits
 from smarttrack.protocol.codec import decode, encode, from_dict, header_from_dict, header_to_dict, to_dict
 from smarttrack.protocol.errors import ProtocolError
 from smarttrack.protocol.messages import (
@@ -108,6 +108,20 @@ def test_line_round_trip_with_and_without_traj(rng, with_traj, echo):
     assert back.has(AcqFlag.IS_REVERSE) == (echo == 1)
     assert back.has(AcqFlag.LAST_IN_REPETITION)
     assert (back.number_of_samples, back.active_channels) == (header.n_samples, header.n_coils)
+
+
+@pytest.mark.parametrize("with_traj", [False, True])
+def test_line_map_is_the_generic_map_of_its_fields(rng, with_traj):
+    """to_dict spells a ReadoutLine out for speed: the same map as the dataclass walk, numpy scalars included."""
+    line = make_line(make_header(), frame=1, j=2, echo=1, plane=0, rng=rng, with_traj=with_traj)
+    line = dataclasses.replace(line, scan_counter=np.uint32(7), position=tuple(np.float32(x) for x in (1, 2, 3)))
+    fast = to_dict(line, arrays=True)
+    generic = {"v": 1, "type": "line", **codec._wire_value(line, True), "number_of_samples": 64, "active_channels": 2}
+    assert fast == generic
+    assert type(fast["scan_counter"]) is int and all(type(x) is float for x in fast["position"])
+    assert list(fast) == list(generic)  # the field order too
+    with pytest.raises(TypeError):
+        to_dict(line)  # arrays have no JSON form
 
 
 def test_line_round_trip_keeps_full_64_bit_fields(rng):

@@ -10,7 +10,7 @@ from protocol_factories import make_header, make_line, make_lines
 
 from smarttrack.protocol.consistency import check_line
 from smarttrack.protocol.errors import ProtocolError
-from smarttrack.protocol.messages import EncodingIdx
+from smarttrack.protocol.messages import AcqFlag, EncodingIdx
 
 
 @pytest.fixture
@@ -62,3 +62,37 @@ def test_contradictions_name_the_field(header, line, change, field):
 def test_direction_tolerance_accepts_float32_rounding(header, line):
     jitter = tuple(float(np.float32(x + 1e-7)) for x in line.read_dir)
     check_line(dataclasses.replace(line, read_dir=jitter), header)
+
+
+def test_centre_is_checked_per_echo_and_a_fractional_one_within_a_sample(header, line):
+    """``line`` is echo 2; echo 3 (reversed) sits off centre: 33.5 in forward order."""
+    per_echo = dataclasses.replace(header, echo_center_samples=(32.0, 33.0, 32.0, 33.5))
+    check_line(line, per_echo)  # echo 2: 32
+    rev = make_line(per_echo, frame=6, j=3, echo=3, plane=1, rng=np.random.default_rng(3))
+    for center in (33, 34):
+        check_line(dataclasses.replace(rev, center_sample=center), per_echo)
+    for center in (32, 35):
+        with pytest.raises(ProtocolError) as info:
+            check_line(dataclasses.replace(rev, center_sample=center), per_echo)
+        assert info.value.field == "center_sample" and "33.5 for echo 3" in info.value.reason
+    with pytest.raises(ProtocolError):  # an integer header centre must match exactly
+        check_line(dataclasses.replace(line, center_sample=33), per_echo)
+
+
+def test_a_line_with_traj_is_placed_by_its_traj_not_its_center_sample(header):
+    line = make_line(header, frame=1, j=2, echo=1, plane=0, rng=np.random.default_rng(5), with_traj=True)
+    check_line(dataclasses.replace(line, center_sample=0), header)  # informational when traj is given
+    with pytest.raises(ProtocolError):
+        check_line(dataclasses.replace(line, center_sample=0, traj=None), header)
+
+
+def test_readout_direction_must_match_the_header(header, line):
+    flipped = dataclasses.replace(line, flags=line.flags | AcqFlag.IS_REVERSE.bit)  # echo 2 is forward
+    with pytest.raises(ProtocolError) as info:
+        check_line(flipped, header)
+    assert info.value.field == "flags" and "echo_reversed" in info.value.reason
+    monopolar = dataclasses.replace(header, echo_reversed=(False,) * header.n_echoes)
+    rev = make_line(header, frame=0, j=0, echo=1, plane=0, rng=np.random.default_rng(6))
+    with pytest.raises(ProtocolError):
+        check_line(rev, monopolar)
+    check_line(dataclasses.replace(rev, flags=rev.flags & ~AcqFlag.IS_REVERSE.bit), monopolar)

@@ -78,7 +78,8 @@ def test_header_xml_uses_the_mrd_elements_of_the_mapping(header):
     assert desc.identifier == "smart_radial"
     longs = {p.name: p.value for p in desc.userParameterLong}
     doubles = {p.name: p.value for p in desc.userParameterDouble}
-    assert longs == {"acceleration": 4, "oversampling": 2, "white_marker_first_echo": 1, "center_sample": -1}
+    assert longs == {"acceleration": 4, "oversampling": 2, "white_marker_first_echo": 1, "center_sample": -1,
+                     "center_sample_in_acquisition_order": 1}
     assert doubles["white_marker_cycles"] == 1.0 and doubles["acquisition_tick_us"] == 2500.0
     assert [doubles[f"angle_{p}"] for p in range(header.n_profiles)] == list(header.angles_rad)
     assert [doubles[f"plane1_read_dir_{c}"] for c in "xyz"] == list(header.planes[1].read_dir)
@@ -148,7 +149,8 @@ def test_files_we_write_read_with_the_ismrmrd_library(tmp_path, header, lines):
     assert (acq.idx.kspace_encode_step_1, acq.idx.contrast, acq.idx.repetition, acq.idx.slice) == (
         want.idx.kspace_encode_step_1, want.idx.contrast, want.idx.repetition, want.idx.slice)
     assert acq.is_flag_set(ismrmrd.ACQ_IS_REVERSE) == want.has(AcqFlag.IS_REVERSE)
-    assert acq.scan_counter == want.scan_counter and acq.center_sample == want.center_sample
+    assert acq.scan_counter == want.scan_counter
+    assert want.has(AcqFlag.IS_REVERSE) and acq.center_sample == header.n_samples - 1 - want.center_sample  # MRD's order
     assert all(acq.isChannelActive(c) for c in range(header.n_coils))
 
 
@@ -250,7 +252,9 @@ def _acquisition(line: ReadoutLine, traj_dims: int, ours: bool) -> ismrmrd.Acqui
     acq.flags = line.flags
     acq.scan_counter = line.scan_counter
     acq.acquisition_time_stamp = line.acquisition_time_stamp
-    acq.center_sample = line.center_sample
+    # MRD counts the centre in acquisition order; our files from before that convention (ours) did not
+    reverse = line.has(AcqFlag.IS_REVERSE)
+    acq.center_sample = line.number_of_samples - 1 - line.center_sample if reverse and not ours else line.center_sample
     acq.sample_time_us = line.sample_time_us
     acq.position[:] = line.position
     acq.read_dir[:] = line.read_dir
@@ -293,7 +297,7 @@ def test_file_from_another_tool_takes_angles_from_traj(tmp_path, header, lines, 
     _write_with_ismrmrd(path, _document(header, ours=False), lines, traj_dims=3, ours=False, noise=True)
     got_header, got = mrd.read_mrd(path)
     np.testing.assert_allclose(got_header.angles_rad, header.angles_rad, atol=1e-6)
-    assert got_header.acceleration == 1  # unknown: every repetition is taken as a full frame
+    assert got_header.acceleration == header.acceleration  # from the 8 of 32 profiles in every frame
     assert got_header.white_marker_cycles == 1.0 and got_header.white_marker_first_echo == 1
     assert got_header.sample_time_us == header.sample_time_us and got_header.center_sample == header.readout_center
     assert (got_header.n_coils, got_header.oversampling, got_header.te_ms) == (2, 2, header.te_ms)
@@ -425,7 +429,10 @@ def _acquisitions(path) -> list[ismrmrd.Acquisition]:
 
 
 def test_ismrmrd_file_read_and_written_back_keeps_data_and_header_fields(tmp_path, header, lines):
-    """ismrmrd writes -> read_mrd -> write_mrd -> ismrmrd reads: the same acquisitions and XML fields."""
+    """ismrmrd writes -> read_mrd -> write_mrd -> ismrmrd reads: the same acquisitions and XML fields.
+
+    The original is one of our files from before MRD's centre convention (forward order on reversed lines, no
+    ``center_sample_in_acquisition_order``); the copy has it in acquisition order."""
     original, copy = tmp_path / "original.h5", tmp_path / "copy.h5"
     doc = _document(header, ours=True)
     _write_with_ismrmrd(original, doc, lines)
@@ -434,8 +441,10 @@ def test_ismrmrd_file_read_and_written_back_keeps_data_and_header_fields(tmp_pat
     for a, b in zip(_acquisitions(original), _acquisitions(copy), strict=True):
         assert np.array_equal(a.data, b.data) and np.array_equal(a.traj, b.traj)
         for name in ("flags", "scan_counter", "acquisition_time_stamp", "number_of_samples", "active_channels",
-                     "center_sample", "sample_time_us", "trajectory_dimensions"):
+                     "sample_time_us", "trajectory_dimensions"):
             assert getattr(a, name) == getattr(b, name), name
+        reverse = a.is_flag_set(ismrmrd.ACQ_IS_REVERSE)
+        assert b.center_sample == (a.number_of_samples - 1 - a.center_sample if reverse else a.center_sample)
         for name in ("position", "read_dir", "phase_dir", "slice_dir"):
             assert list(getattr(a, name)) == list(getattr(b, name)), name  # float32 -> decimal -> same float32
         for name in ("kspace_encode_step_1", "contrast", "repetition", "slice"):
@@ -455,3 +464,54 @@ def test_ismrmrd_file_read_and_written_back_keeps_data_and_header_fields(tmp_pat
     want = {p.name: p.value for p in doc.encoding[0].trajectoryDescription.userParameterDouble}
     have = {p.name: p.value for p in back.encoding[0].trajectoryDescription.userParameterDouble}
     assert want.items() <= have.items()
+
+
+# ------------------------------------------------------------------------ per-echo centres, direction, tick
+def test_header_xml_round_trip_of_per_echo_centres_directions_and_unknown_tick():
+    header = dataclasses.replace(make_header(), echo_center_samples=(32.0, 33.0, 32.0, 33.5),
+                                 echo_reversed=(False, True, False, True), tick_us=None)
+    doc = mrdxml.CreateFromDocument(mrd.header_to_xml(header))
+    desc = doc.encoding[0].trajectoryDescription
+    longs = {p.name: p.value for p in desc.userParameterLong}
+    doubles = {p.name: p.value for p in desc.userParameterDouble}
+    assert [doubles[f"echo_center_sample_{e}"] for e in range(4)] == [32.0, 33.0, 32.0, 33.5]
+    assert [longs[f"echo_reversed_{e}"] for e in range(4)] == [0, 1, 0, 1]
+    assert "acquisition_tick_us" not in doubles  # unknown: left for a reader to infer
+    assert mrd.header_from_xml(mrd.header_to_xml(header)) == header
+
+
+def test_header_xml_with_centres_for_some_echoes_only_is_refused(header):
+    doc = mrd._header_document(dataclasses.replace(header, echo_center_samples=(32.0, 33.0, 32.0, 33.0)), None)
+    desc = doc.encoding[0].trajectoryDescription
+    desc.userParameterDouble = [p for p in desc.userParameterDouble if p.name != "echo_center_sample_2"]
+    with pytest.raises(ProtocolError) as info:
+        mrd.header_from_xml(mrdxml.ToXML(doc))
+    assert info.value.field == "trajectoryDescription.echo_center_sample_2"
+
+
+def test_our_files_store_mrds_acquisition_order_centre_and_read_back_forward(tmp_path):
+    header = dataclasses.replace(make_header(), echo_center_samples=(32.0, 33.0, 32.0, 33.0))
+    lines = [dataclasses.replace(ln, center_sample=int(header.echo_center(ln.idx.contrast)))
+             for ln in make_lines(header, 4, np.random.default_rng(9))]
+    mrd.write_mrd(tmp_path / "c.h5", header, lines)
+    raw = _acquisitions(tmp_path / "c.h5")
+    assert [a.center_sample for a in raw[:4]] == [32, 64 - 1 - 33, 32, 64 - 1 - 33]  # MRD: acquisition order
+    got_header, got = mrd.read_mrd(tmp_path / "c.h5")
+    assert got_header == header
+    assert_lines_equal(list(got), lines)
+
+
+def test_a_file_without_a_tick_gets_it_from_its_stamps(tmp_path, header, lines):
+    mrd.write_mrd(tmp_path / "t.h5", dataclasses.replace(header, tick_us=None), lines)
+    got_header, got = mrd.read_mrd(tmp_path / "t.h5")
+    ticks_per_tr = 3 * header.n_echoes  # make_lines stamps 3 ticks a line
+    assert got_header.tick_us == pytest.approx(header.tr_ms * 1e3 / ticks_per_tr, rel=1e-6)
+    assert {n.code for n in got.notes} == {"tick_inferred"}
+    got.close()
+
+
+def test_our_file_says_when_its_declared_tick_contradicts_its_stamps(tmp_path, header, lines):
+    mrd.write_mrd(tmp_path / "t.h5", header, lines)  # 2500 us declared, the stamps say 706 us
+    _, got = mrd.read_mrd(tmp_path / "t.h5")
+    assert [n.code for n in got.notes] == ["tick_mismatch"]
+    got.close()
