@@ -77,6 +77,10 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     _save_truth(source.truth, out / "truth.jsonl")
+    from .watch_cmd import format_event
+
+    for e in source.events:  # what reading the source inferred or tolerated (a tick, skipped scans, ...)
+        print(format_event(source.name, e))
 
     pipeline = Pipeline(chain)
     images: dict[str, dict[str, list]] = {k: {"data": [], "frame": [], "plane": [], "time_s": []} for k in kinds}
@@ -90,6 +94,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         with open(out / "poses.jsonl", "w") as poses, open(out / "events.jsonl", "w") as events, \
                 open(out / "stage_ms.jsonl", "w") as timings:
+            for e in source.events:
+                events.write(json.dumps(dataclasses.asdict(e)) + "\n")
             for frame, result in replay_lines(pipeline, source.header, lines):
                 n_frames += 1
                 poses.write(json.dumps(pose_record(pose_frame(frame, result))) + "\n")

@@ -31,7 +31,7 @@ from zenoh.ext import CacheConfig, declare_advanced_publisher
 
 from smarttrack.protocol.codec import decode, encode
 from smarttrack.protocol.keys import ENCODING, ScannerKeys
-from smarttrack.protocol.messages import AcqFlag, EncodingIdx, ReadoutLine, SequenceHeader, Status
+from smarttrack.protocol.messages import AcqFlag, EncodingIdx, Event, ReadoutLine, SequenceHeader, Status
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +56,8 @@ class LineSource:
         Devices in the truth (0 if unknown).
     origin : str
         ``simulated``, or the MRD file it was read from (a cached simulation or a recording).
+    events : tuple of Event
+        What reading the source inferred, defaulted or tolerated (the MRD reader's notes), for the operator.
     """
 
     header: SequenceHeader
@@ -64,6 +66,7 @@ class LineSource:
     name: str = ""
     n_devices: int = 0
     origin: str = "simulated"
+    events: tuple[Event, ...] = ()
     _truth_index: dict | None = field(default=None, repr=False)
 
     @property
@@ -140,6 +143,10 @@ def mrd_source(path: str | Path, n_frames: int | None = None) -> LineSource:
     from smarttrack.protocol.mrd import read_mrd, read_truth_json
 
     header, it = read_mrd(path)
+    if header.tick_us is None:
+        it.close()
+        raise ValueError(f"{path}: the tick of acquisition_time_stamp is unknown (no acquisition_tick_us and too "
+                         f"few TRs to infer it), so the lines have no times")
     lines = []
     t_first = None
     for line in it:
@@ -157,7 +164,8 @@ def mrd_source(path: str | Path, n_frames: int | None = None) -> LineSource:
 
         truth = GroundTruth.from_jsonl(text, f"{path} truth")
         n_devices = len(truth.frames[0].position_mm) if truth.frames else 0
-    return LineSource(header, lines, truth, str(path), n_devices, origin=str(path))
+    return LineSource(header, lines, truth, str(path), n_devices, origin=str(path),
+                      events=tuple(n.to_event() for n in it.notes))
 
 
 def limit_frames(source: LineSource, n_frames: int) -> LineSource:

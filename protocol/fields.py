@@ -43,6 +43,8 @@ class Fields:
         if default is not None and key not in self._m:
             return default
         v = self.raw(key)
+        if type(v) is int and (lo is None or v >= lo) and (hi is None or v <= hi):
+            return v  # the common case, checked at once (lines are the hot path)
         if isinstance(v, bool) or not isinstance(v, _INT_TYPES):
             raise ProtocolError(self.name(key), f"expected an integer, got {type(v).__name__}")
         if lo is not None and v < lo:
@@ -92,6 +94,10 @@ class Fields:
     def floats(self, key: str, n: int | None = None, min_items: int = 1, max_items: int = limits.MAX_LIST_ITEMS,
                lo: float | None = None, hi: float | None = None, positive: bool = False) -> tuple[float, ...]:
         items = self.list(key, min_items=n if n is not None else min_items, max_items=n if n is not None else max_items)
+        # the common case at once: plain floats whose sum is finite are each finite
+        if lo is None and hi is None and not positive and all(type(x) is float for x in items) \
+                and math.isfinite(sum(items)):
+            return tuple(items)
         return tuple(check_float(x, f"{self.name(key)}[{i}]", lo, hi, positive) for i, x in enumerate(items))
 
     def ints(self, key: str, n: int, lo: int | None = None, hi: int | None = None) -> tuple[int, ...]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -40,7 +41,7 @@ def _idx(line, **kw):
     return dataclasses.replace(line.idx, **kw)
 
 
-@pytest.mark.parametrize("change, field", [
+CONTRADICTIONS = [
     (lambda ln: {"measurement_uid": "other"}, "measurement_uid"),
     (lambda ln: {"data": ln.data[:1]}, "active_channels"),
     (lambda ln: {"data": ln.data[:, :-2]}, "number_of_samples"),
@@ -51,7 +52,11 @@ def _idx(line, **kw):
     (lambda ln: {"read_dir": (1.0, 0.0, 0.0)}, "read_dir"),  # plane 1 is sagittal: read along y
     (lambda ln: {"phase_dir": (0.0, 1.0, 0.0)}, "phase_dir"),
     (lambda ln: {"slice_dir": (-1.0, 0.0, 0.0)}, "slice_dir"),
-])
+    (lambda ln: {"flags": ln.flags | AcqFlag.IS_REVERSE.bit}, "flags"),  # echo 2 runs forwards
+]
+
+
+@pytest.mark.parametrize("change, field", CONTRADICTIONS)
 def test_contradictions_name_the_field(header, line, change, field):
     check_line(line, header)
     with pytest.raises(ProtocolError) as info:
@@ -96,3 +101,10 @@ def test_readout_direction_must_match_the_header(header, line):
     with pytest.raises(ProtocolError):
         check_line(rev, monopolar)
     check_line(dataclasses.replace(rev, flags=rev.flags & ~AcqFlag.IS_REVERSE.bit), monopolar)
+
+
+def test_the_readme_rules_table_names_what_check_line_checks():
+    text = (Path(__file__).parents[1] / "protocol" / "README.md").read_text()
+    table = text.split("| rule | field |")[1].split("\n\n")[0].strip().splitlines()[1:]
+    fields = {f.strip(" `") for row in table for f in row.rstrip("|").rsplit("|", 1)[1].split(",")}
+    assert fields == {field for _, field in CONTRADICTIONS}

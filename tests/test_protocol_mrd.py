@@ -150,7 +150,8 @@ def test_files_we_write_read_with_the_ismrmrd_library(tmp_path, header, lines):
         want.idx.kspace_encode_step_1, want.idx.contrast, want.idx.repetition, want.idx.slice)
     assert acq.is_flag_set(ismrmrd.ACQ_IS_REVERSE) == want.has(AcqFlag.IS_REVERSE)
     assert acq.scan_counter == want.scan_counter
-    assert want.has(AcqFlag.IS_REVERSE) and acq.center_sample == header.n_samples - 1 - want.center_sample  # MRD's order
+    assert want.has(AcqFlag.IS_REVERSE)
+    assert acq.center_sample == header.n_samples - 1 - want.center_sample  # MRD's acquisition order
     assert all(acq.isChannelActive(c) for c in range(header.n_coils))
 
 

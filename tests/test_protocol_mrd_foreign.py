@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
+from pathlib import Path
 
 import ismrmrd
 import ismrmrd.xsd as mrdxml
@@ -174,6 +176,7 @@ def vendor_acquisitions(v: Vendor, rng: np.random.Generator) -> list[ismrmrd.Acq
 
 def write_vendor(path, v: Vendor, acqs: list[ismrmrd.Acquisition] | None = None, seed: int = 7) -> list:
     acqs = vendor_acquisitions(v, np.random.default_rng(seed)) if acqs is None else acqs
+    Path(path).unlink(missing_ok=True)  # ismrmrd.Dataset appends to an existing file
     dset = ismrmrd.Dataset(str(path), create_if_needed=True)
     try:
         dset.write_xml_header(mrdxml.ToXML(vendor_document(v)))
@@ -377,7 +380,7 @@ def test_every_kind_of_non_imaging_acquisition_is_skipped_and_counted(tmp_path):
              "surface_coil_correction": ismrmrd.ACQ_IS_SURFACECOILCORRECTIONSCAN_DATA,
              "phase_stabilization": ismrmrd.ACQ_IS_PHASE_STABILIZATION_REFERENCE}
     extra = []
-    for n, (kind, flag) in enumerate(kinds.items()):
+    for n, flag in enumerate(kinds.values()):
         # other sizes and contents than the imaging lines: never read as one
         acq = _acquisition(v, np.ones((1, 16), np.complex64), None, CORONAL, 0, 0, (flag,))
         acq.idx.contrast = 9
@@ -441,3 +444,11 @@ def test_notes_are_logged(tmp_path, caplog):
     lines.close()
     text = caplog.text
     assert "inferred from the time stamps" in text and "channel_mask is 0" in text
+
+
+def test_the_readme_lists_every_note_code():
+    root = Path(__file__).parents[1] / "protocol"
+    emitted = set(re.findall(r'notes\.add\("(\w+)"', (root / "mrd.py").read_text()))
+    section = (root / "README.md").read_text().split("### Notes of the reader")[1].split("\n## ")[0]
+    listed = set(re.findall(r"^\| `(\w+)`(?:, `(\w+)`)?", section, flags=re.M))
+    assert emitted == {c for pair in listed for c in pair if c} and len(emitted) > 10
