@@ -720,7 +720,7 @@ def _from_acquisitions(dset: h5py.Dataset, sv: _Survey, doc: Any, notes: _Notes)
     angle_first = _first_per(sv.profile, has_traj) if need_angles else {}
     angle_second = _second_frame_of_profile(sv, angle_first, has_traj) if need_angles else {}
     n_echoes = len(doc.sequenceParameters.TE or []) if doc.sequenceParameters else 0
-    fill_echoes = ident != TRAJECTORY_ID and f"echo_center_sample_{0}" not in doubles
+    fill_echoes = ident != TRAJECTORY_ID  # our files say it in the XML (or mean the defaults)
     echo_first = _first_per(sv.contrast) if fill_echoes else {}
     echo_traj = _first_per(sv.contrast, has_traj) if fill_echoes else {}
     wanted = sorted({*angle_first.values(), *angle_second.values(), *echo_traj.values()})

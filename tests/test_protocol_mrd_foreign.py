@@ -418,11 +418,27 @@ def test_lines_beyond_the_te_list_with_a_disagreeing_limit_are_refused_naming_bo
     assert "3 echo times" in info.value.reason and "4 echoes" in info.value.reason and "echo 3" in info.value.reason
 
 
-def test_fewer_echoes_in_the_lines_than_te_list_is_fine(tmp_path):
-    v = Vendor(contrast_limit=None)
-    write_vendor(tmp_path / "nolimit.h5", v)
+def test_a_contrast_limit_below_the_te_list_uses_the_te_list_when_the_lines_fit_it(tmp_path):
+    write_vendor(tmp_path / "low.h5", Vendor(contrast_limit=2))
+    header, lines = mrd.read_mrd(tmp_path / "low.h5")
+    assert header.n_echoes == 4
+    assert codes(lines)["echo_count_mismatch"].context == {"n_echoes_te": 4, "n_echoes_limit": 2}
+    assert {ln.idx.contrast for ln in lines} == {0, 1, 2, 3}
+
+
+def test_without_a_contrast_limit_the_te_list_says_it_all(tmp_path):
+    write_vendor(tmp_path / "nolimit.h5", Vendor(contrast_limit=None))
     _, lines = mrd.read_mrd(tmp_path / "nolimit.h5")
     assert "echo_count_mismatch" not in codes(lines)
+
+
+def test_echoes_of_the_te_list_without_lines_get_the_defaults_and_are_said(tmp_path):
+    write_vendor(tmp_path / "two.h5", Vendor(n_echoes=2, contrast_limit=4))
+    header, lines = mrd.read_mrd(tmp_path / "two.h5")
+    assert header.n_echoes == 4 and header.echo_reversed == (False, True, False, True)
+    assert header.echo_center_samples == (32.0, 33.0, 32.0, 32.0)  # echo 3: the header's centre
+    note = codes(lines)["echoes_without_lines"]
+    assert note.level == Level.WARNING and note.context == {"echoes": "2,3"}
 
 
 # ----------------------------------------------------------------------------------------------- the notes
