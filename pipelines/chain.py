@@ -33,6 +33,7 @@ from smarttrack.forward.templates import TemplateMismatch, load_or_build
 from smarttrack.protocol.messages import DevicePose, Event, Image, Level, SequenceHeader
 
 from . import recon_stages, tracking_stages  # noqa: F401 - registers the stages
+from .cache import cache_subdir
 from .frame import Frame
 from .registry import ChainContext, ParamError, Stage, event, get_stage, parse_params
 
@@ -193,14 +194,20 @@ class FrameResult:
     outputs: dict[str, Any] = field(default_factory=dict, repr=False)
 
 
-def load_templates(config: TemplateConfig, header: SequenceHeader) -> dict[int, Any]:
+def load_templates(config: TemplateConfig, header: SequenceHeader,
+                   cache_dir: str | Path | None = None) -> dict[int, Any]:
     """The template of every plane of ``header``: from the cache keyed by the header hash, else simulated
-    (and cached) when ``generate_if_missing``. Raises ConfigureError naming what is wrong."""
+    (and cached) when ``generate_if_missing``. The cache is ``cache_subdir(cache_dir, "templates")`` when
+    ``cache_dir`` is given, else the chain's ``[template] cache_dir``. Raises ConfigureError naming what is
+    wrong."""
     try:
         device = make_device(config.device, **config.params)
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigureError(f"template device {config.device!r} with {config.params}: {exc}") from exc
-    cache = Path(config.cache_dir).expanduser()
+    if cache_dir is not None:
+        cache = cache_subdir(cache_dir, "templates")
+    else:
+        cache = Path(config.cache_dir).expanduser()
     out = {}
     for plane in range(len(header.planes)):
         try:
@@ -230,11 +237,16 @@ class Pipeline:
         From :func:`load_chain`.
     templates : dict, optional
         Per-plane templates to use instead of loading or generating them from the chain's ``[template]``.
+    cache_dir : path, optional
+        The smarttrack cache root (:mod:`~smarttrack.pipelines.cache`); templates are kept in its
+        ``templates/`` folder. None: the chain's ``[template] cache_dir``.
     """
 
-    def __init__(self, chain: Chain, templates: dict[int, Any] | None = None):
+    def __init__(self, chain: Chain, templates: dict[int, Any] | None = None,
+                 cache_dir: str | Path | None = None):
         self.chain = chain
         self._given_templates = templates
+        self.cache_dir = Path(cache_dir).expanduser() if cache_dir is not None else None
         self.stages: list[Stage] = [get_stage(name)(params) for name, params in chain.stages]
         self.header: SequenceHeader | None = None
         self.ctx: ChainContext | None = None
@@ -250,7 +262,7 @@ class Pipeline:
         if self._given_templates is not None:
             templates = dict(self._given_templates)
         elif self.chain.template is not None:
-            templates = load_templates(self.chain.template, header)
+            templates = load_templates(self.chain.template, header, self.cache_dir)
         else:
             templates = {}
         ctx = ChainContext(header=header, n_devices=self.chain.n_devices, templates=templates)

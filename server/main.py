@@ -1,10 +1,13 @@
 """``smart-server``: the tracking daemon's command line.
 
-    smart-server --config configs/spheres.toml [--prefix smart] [--scanner '*'] [--log-level INFO]
+    smart-server --config configs/spheres.toml [--cache-dir DIR] [--prepare FILE ...] [--prefix smart]
+                 [--scanner '*'] [--log-level INFO]
 
-Loads the chain (a bad file exits 2 with the file, stage and key named), opens the Zenoh session (an
-embedded router on tcp/127.0.0.1:7447 unless told otherwise; with ``--connect`` it exits 1 if no router or
-peer answers), serves until SIGINT or SIGTERM, then shuts down cleanly and exits 0.
+Loads the chain (a bad file exits 2 with the file, stage and key named), prepares the pipeline for every
+``--prepare`` header (a ``.json`` header or an MRD file: templates simulated or loaded into the cache, FFTs
+planned in this process; a file it cannot use exits 2), opens the Zenoh session (an embedded router on
+tcp/127.0.0.1:7447 unless told otherwise; with ``--connect`` it exits 1 if no router or peer answers),
+serves until SIGINT or SIGTERM, then shuts down cleanly and exits 0.
 """
 
 from __future__ import annotations
@@ -24,16 +27,25 @@ log = logging.getLogger("smarttrack.server")
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .session import SessionSettings  # here, not at import: main() sets OMP_WAIT_POLICY first
+
     p = argparse.ArgumentParser(prog="smart-server", description="SMART tracking server over Zenoh")
     p.add_argument("--config", required=True, metavar="CHAIN.toml", help="tracking chain (configs/*.toml)")
     p.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key prefix (default: %(default)s)")
     p.add_argument("--scanner", default="*", help="scanner id to serve, or '*' for all (default: %(default)s)")
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR (default: %(default)s)")
+    p.add_argument("--cache-dir", default=None, metavar="DIR",
+                   help="templates, density weights and configure times (default: $SMARTTRACK_CACHE_DIR, else "
+                        "$XDG_CACHE_HOME/smarttrack, else ~/.cache/smarttrack)")
+    p.add_argument("--prepare", nargs="+", default=[], metavar="FILE",
+                   help="configure for these headers (.json, or MRD files) before serving")
     s = p.add_argument_group("bounds")
     s.add_argument("--max-queued-frames", type=int, default=2,
                    help="frames waiting for the pipeline before the oldest is dropped (default: %(default)s)")
-    s.add_argument("--max-buffered-lines", type=int, default=4096,
+    s.add_argument("--max-buffered-lines", type=int, default=SessionSettings.max_buffered_lines,
                    help="lines held while a pipeline is configured or a header is missing (default: %(default)s)")
+    s.add_argument("--max-buffered-mib", type=float, default=SessionSettings.max_buffered_mib,
+                   help="the same, in MiB of line data (default: %(default)s)")
     s.add_argument("--ingest-capacity", type=int, default=8192,
                    help="messages between the Zenoh callbacks and the dispatcher (default: %(default)s)")
     s.add_argument("--idle-flush-s", type=float, default=1.0,
@@ -44,16 +56,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace, stop: threading.Event) -> int:
     """Serve until ``stop`` is set; return the exit code."""
+    from smarttrack.pipelines import fftw_wisdom
     from smarttrack.pipelines.chain import ChainConfigError, load_chain
 
-    from .node import ServerNode, pipeline_processor
+    from .configure import PipelineFactory, prepare, read_header_file
+    from .node import ServerNode
     from .session import SessionSettings
     from .status import chain_config
 
     try:
         chain = load_chain(args.config)
         settings = SessionSettings(max_queued_frames=args.max_queued_frames,
-                                   max_buffered_lines=args.max_buffered_lines, idle_flush_s=args.idle_flush_s)
+                                   max_buffered_lines=args.max_buffered_lines,
+                                   max_buffered_mib=args.max_buffered_mib, idle_flush_s=args.idle_flush_s)
         if args.scanner != "*":
             keys.check_chunk(args.scanner, "--scanner")
         for chunk in args.prefix.split("/"):
@@ -61,6 +76,18 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     except (ChainConfigError, ValueError) as exc:
         log.error("%s", exc)
         return 2
+    factory = PipelineFactory(chain, args.cache_dir)
+    log.info("cache directory %s", factory.cache_dir)
+    for path in args.prepare:
+        if stop.is_set():
+            return 0
+        try:
+            report = prepare(factory, read_header_file(path))
+        except (OSError, ValueError) as exc:  # ConfigureError and ProtocolError are ValueErrors
+            log.error("--prepare %s: %s", path, exc)
+            return 2
+        for line in report.text().splitlines():
+            log.info("%s", line)
     try:
         session = open_session(args)
     except ZenohConnectError as exc:
@@ -70,9 +97,10 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         log.error("cannot open the Zenoh session: %s", exc)
         return 1
     with session:
-        node = ServerNode(session, pipeline_processor(chain), prefix=args.prefix, scanner=args.scanner,
-                          config={"chain": chain_config(chain)}, settings=settings,
-                          ingest_capacity=args.ingest_capacity)
+        config = {"chain": chain_config(chain), "cache_dir": str(factory.cache_dir),
+                  "fftw_wisdom": fftw_wisdom.probe().reason, "prepared": list(args.prepare)}
+        node = ServerNode(session, factory, prefix=args.prefix, scanner=args.scanner, config=config,
+                          settings=settings, ingest_capacity=args.ingest_capacity)
         node.start()
         log.info("smart-server ready: chain %s, serving %s/%s, zenoh id %s", chain.name, args.prefix,
                  args.scanner, session.info.zid())

@@ -21,6 +21,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -32,6 +33,7 @@ from smarttrack.protocol.codec import encode
 from smarttrack.protocol.keys import ENCODING, ScannerKeys
 from smarttrack.protocol.messages import Level, SequenceHeader
 
+from .configure import PipelineFactory
 from .events import EventLog
 from .ingest import Inbound, Ingest
 from .metrics import Counters
@@ -47,16 +49,10 @@ _DISPATCH_POLL_S = 0.01
 _MAX_BATCH = 512  # inbound messages handled between two housekeeping passes
 
 
-def pipeline_processor(chain: Any) -> ProcessorFactory:
-    """The factory that builds a configured :class:`~smarttrack.pipelines.chain.Pipeline` per header."""
-    from smarttrack.pipelines.chain import Pipeline
-
-    def make(header: SequenceHeader) -> Callable[[Frame], Any]:
-        pipeline = Pipeline(chain)
-        pipeline.configure(header)
-        return pipeline.process
-
-    return make
+def pipeline_processor(chain: Any, cache_dir: str | Path | None = None) -> PipelineFactory:
+    """The factory that builds a configured :class:`~smarttrack.pipelines.chain.Pipeline` per header, with
+    its templates (and density weights) kept under ``cache_dir`` (None: the default cache directory)."""
+    return PipelineFactory(chain, cache_dir)
 
 
 class ServerNode:
@@ -238,7 +234,14 @@ class ServerNode:
         counters.update({f"sessions.{k}": v for k, v in self.manager.counters.snapshot().items()})
         counters.update(events_emitted=self.events.n_emitted, events_suppressed=self.events.n_suppressed,
                         events_overflow=self.events.n_overflow, ingest_queue_depth=self.ingest.fifo.qsize())
+        backlog_lines, backlog_mib = self.manager.backlog()
+        counters.update(backlog_lines=backlog_lines, backlog_kib=int(backlog_mib * 1024))
         config = dict(self.config, prefix=self.prefix, scanner=self.scanner)
+        estimator = getattr(self.manager.make_processor, "estimator", None)
+        if estimator is not None:
+            configure = estimator.snapshot()
+            counters.update(cache_hits=configure["cache_hits"], cache_misses=configure["cache_misses"])
+            config["configure"] = configure
         status = build_status(self.uptime_s, config, counters, self.manager.summaries(), scanner)
         query.reply(reply_key, encode(status), encoding=ENCODING)
         self.counters.add("status_queries")

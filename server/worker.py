@@ -3,6 +3,11 @@
 When the pipeline falls behind, the *oldest* waiting frame is dropped (latest-frame-wins) and counted, so
 latency stays bounded by ``capacity`` frame times instead of growing without limit. Configuration of the
 pipeline (plans, templates: seconds) runs on this thread too, never on the dispatcher or a Zenoh thread.
+
+After a cold start the queue first runs in *catch-up* mode: the frames that arrived while the pipeline was
+being configured are a backlog to process in order, every one of them (dropping them would make the
+tracker jump seconds of motion). Catch-up holds up to its own item and byte bounds and ends at the first
+``get`` that empties the queue once the backlog has been handed over; from then on latest-frame-wins.
 """
 
 from __future__ import annotations
@@ -26,29 +31,96 @@ class LatestFrameQueue(Generic[T]):
     Parameters
     ----------
     capacity : int
-        Items that may wait; the ``capacity + 1``-th put drops the oldest.
+        Items that may wait in latest-frame-wins mode; the ``capacity + 1``-th put drops the oldest.
+    size_of : callable (item) -> int, optional
+        Bytes an item holds, for the byte bound of catch-up mode (without it items count 0 bytes).
+
+    Attributes
+    ----------
+    n_put, n_dropped : int
+        Items queued, and dropped to make room (in either mode).
+    n_dropped_catching_up : int
+        Of ``n_dropped``, those dropped because catch-up reached its bounds.
     """
 
-    def __init__(self, capacity: int):
+    def __init__(self, capacity: int, size_of: Callable[[T], int] | None = None):
         if capacity < 1:
             raise ValueError(f"queue capacity must be >= 1, got {capacity}")
         self.capacity = capacity
-        self._items: deque[tuple[T, int]] = deque()
+        self._size_of = size_of or (lambda item: 0)
+        self._items: deque[tuple[T, int, int]] = deque()
+        self._bytes = 0
         self._cond = threading.Condition()
         self._closed = False
+        self._catching_up = False
+        self._catch_up_items = capacity
+        self._catch_up_bytes: int | None = None
+        self._backlog_handed_over = False
+        self._caught_up = False
         self.n_put = 0
         self.n_dropped = 0
+        self.n_dropped_catching_up = 0
+
+    @property
+    def catching_up(self) -> bool:
+        """True while the queue holds a backlog in order (no latest-frame-wins)."""
+        with self._cond:
+            return self._catching_up
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the items waiting (by ``size_of``)."""
+        with self._cond:
+            return self._bytes
+
+    def catch_up(self, max_items: int, max_bytes: int | None = None) -> None:
+        """Hold every item in order, up to ``max_items`` and ``max_bytes``, until the backlog is processed.
+
+        Beyond a bound the oldest item is dropped (and counted in ``n_dropped_catching_up``): the backlog
+        grows only when the pipeline is slower than the scanner, and then it would never clear.
+        """
+        if max_items < 1 or (max_bytes is not None and max_bytes < 1):
+            raise ValueError(f"catch-up bounds must be >= 1, got {max_items} items, {max_bytes} bytes")
+        with self._cond:
+            self._catching_up = True
+            self._catch_up_items = max(max_items, self.capacity)
+            self._catch_up_bytes = max_bytes
+            self._backlog_handed_over = False
+
+    def backlog_handed_over(self) -> bool:
+        """No more backlog is coming: catch-up ends at the first :meth:`get` that empties the queue.
+
+        Returns True if it ended here already (nothing left waiting); :meth:`take_caught_up` then stays
+        False, since no item remains whose processing would end it.
+        """
+        with self._cond:
+            self._backlog_handed_over = True
+            if self._catching_up and not self._items:
+                self._catching_up = False
+                return True
+            return not self._catching_up
+
+    def take_caught_up(self) -> bool:
+        """True once after catch-up ended (the last backlog item has been taken)."""
+        with self._cond:
+            done, self._caught_up = self._caught_up, False
+            return done
 
     def put(self, item: T) -> T | None:
-        """Queue ``item``; return the item dropped to make room, if any. Puts after close are refused."""
+        """Queue ``item``; return the item dropped to make room, if any (the newest of them when a large item
+        needed more than one; ``n_dropped`` counts every one). Puts after close are refused."""
+        size = int(self._size_of(item))
         with self._cond:
             if self._closed:
                 raise RuntimeError("put on a closed LatestFrameQueue")
             dropped = None
-            if len(self._items) >= self.capacity:
-                dropped = self._items.popleft()[0]
+            while self._items and self._full(size):
+                dropped = self._pop_oldest()
                 self.n_dropped += 1
-            self._items.append((item, time.perf_counter_ns()))
+                if self._catching_up:
+                    self.n_dropped_catching_up += 1
+            self._items.append((item, time.perf_counter_ns(), size))
+            self._bytes += size
             self.n_put += 1
             self._cond.notify()
             return dropped
@@ -60,8 +132,27 @@ class LatestFrameQueue(Generic[T]):
                 return None
             if not self._items:
                 return None
-            item, t_ns = self._items.popleft()
+            item, t_ns, size = self._items.popleft()
+            self._bytes -= size
+            if self._catching_up and self._backlog_handed_over and not self._items:
+                self._end_catch_up()
             return item, t_ns, len(self._items)
+
+    def _full(self, size: int) -> bool:
+        """No room for one more item of ``size`` bytes."""
+        if not self._catching_up:
+            return len(self._items) >= self.capacity
+        over_bytes = self._catch_up_bytes is not None and self._bytes + size > self._catch_up_bytes
+        return len(self._items) >= self._catch_up_items or over_bytes
+
+    def _pop_oldest(self) -> T:
+        item, _, size = self._items.popleft()
+        self._bytes -= size
+        return item
+
+    def _end_catch_up(self) -> None:
+        self._catching_up = False
+        self._caught_up = True
 
     def close(self) -> None:
         """No more puts; :meth:`get` returns what is left, then None."""
@@ -74,6 +165,7 @@ class LatestFrameQueue(Generic[T]):
         with self._cond:
             n = len(self._items)
             self._items.clear()
+            self._bytes = 0
             return n
 
     def __len__(self) -> int:
@@ -111,12 +203,18 @@ class Worker(Generic[T]):
         Called when processing one item raised; the worker goes on with the next.
     capacity : int
         Depth of the latest-frame-wins queue.
+    on_caught_up : callable () -> None, optional
+        Called once the last item of a catch-up backlog (:meth:`LatestFrameQueue.catch_up`) is processed.
+    size_of : callable (item) -> int, optional
+        Bytes of an item, for the queue's catch-up byte bound.
     """
 
     def __init__(self, name: str, configure: Callable[[], Callable[[T], Any]], sink: Callable[[Processed[T]], None],
                  on_ready: Callable[[], None], on_failure: Callable[[BaseException], None],
-                 on_error: Callable[[T, BaseException], None], capacity: int = 2):
-        self.queue: LatestFrameQueue[T] = LatestFrameQueue(capacity)
+                 on_error: Callable[[T, BaseException], None], capacity: int = 2,
+                 on_caught_up: Callable[[], None] | None = None, size_of: Callable[[T], int] | None = None):
+        self.queue: LatestFrameQueue[T] = LatestFrameQueue(capacity, size_of)
+        self._on_caught_up = on_caught_up
         self._configure = configure
         self._sink = sink
         self._on_ready = on_ready
@@ -184,3 +282,5 @@ class Worker(Generic[T]):
                 self.n_failed += 1
                 log.exception("%s: processing or publishing failed", self._thread.name)
                 self._on_error(item, exc)
+            if self.queue.take_caught_up() and self._on_caught_up is not None:
+                self._on_caught_up()

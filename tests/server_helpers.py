@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -82,14 +84,26 @@ def client_args(port: int, *extra: str) -> list[str]:
 
 
 class ServerProcess:
-    """``smart-server`` as a child process on a free loopback port (multicast scouting off by default)."""
+    """``smart-server`` as a child process on a free loopback port (multicast scouting off by default).
 
-    def __init__(self, config: str | Path, *extra: str, port: int | None = None, log_path: Path | None = None):
+    Its cache is ``cache_dir``, else ``cache`` beside ``log_path``, else a temporary folder removed on
+    :meth:`terminate`: a test never writes into the user's cache.
+    """
+
+    def __init__(self, config: str | Path, *extra: str, port: int | None = None, log_path: Path | None = None,
+                 cache_dir: Path | None = None):
         self.port = port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.log_path = log_path
+        self._own_cache = None
+        if cache_dir is None:
+            if log_path is not None:
+                cache_dir = Path(log_path).parent / "cache"
+            else:
+                cache_dir = self._own_cache = Path(tempfile.mkdtemp(prefix="smarttrack-cache-"))
+        self.cache_dir = Path(cache_dir)
         cmd = [sys.executable, "-m", "smarttrack.server.main", "--config", str(config), "-l", self.endpoint,
-               "--log-level", "INFO", *extra]
+               "--log-level", "INFO", "--cache-dir", str(self.cache_dir), *extra]
         self._log = open(log_path, "w") if log_path else subprocess.DEVNULL  # noqa: SIM115
         self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT,
                                      env=dict(os.environ, PYTHONUNBUFFERED="1"))
@@ -110,6 +124,8 @@ class ServerProcess:
                 raise AssertionError(f"smart-server did not stop within {timeout_s} s of SIGTERM") from None
         if self._log is not subprocess.DEVNULL:
             self._log.close()
+        if self._own_cache is not None:
+            shutil.rmtree(self._own_cache, ignore_errors=True)
         return self.proc.returncode
 
     def log_text(self) -> str:

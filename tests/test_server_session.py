@@ -1,16 +1,28 @@
-"""Session state machine with the real (anatomical-only) pipeline and hand-built line streams, no Zenoh."""
+"""Session state machine with the real (anatomical-only) pipeline and hand-built line streams, no Zenoh.
+
+Cold starts are staged with :class:`GatedStart`: the real pipeline, configured when the test says so.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import threading
 
 import numpy as np
+import pytest
 from server_helpers import anatomical_chain, synthetic_lines, wait_for
 
+from smarttrack.pipelines.assembly import FrameAssembler
 from smarttrack.protocol.messages import AcqFlag
 from smarttrack.server.events import EventLog
 from smarttrack.server.node import pipeline_processor
-from smarttrack.server.session import SessionManager, SessionSettings, State
+from smarttrack.server.session import (
+    BACKLOG_LINES_PER_POLL,
+    SessionManager,
+    SessionSettings,
+    State,
+    line_nbytes,
+)
 from smarttrack.simulation.sequence import small_header
 
 
@@ -25,10 +37,10 @@ class Collected:
         return out.append
 
 
-def _manager(**settings):
+def _manager(cache_dir, factory=None, **settings):
     sink = Collected()
     events = EventLog(min_interval_s=0.0)
-    mgr = SessionManager(pipeline_processor(anatomical_chain()), sink.make_sink, events,
+    mgr = SessionManager(factory or pipeline_processor(anatomical_chain(), cache_dir), sink.make_sink, events,
                          SessionSettings(**settings))
     return mgr, sink, events
 
@@ -46,8 +58,8 @@ def _codes(events):
     return [e.code for _, e in events.drain()]
 
 
-def test_session_header_then_lines_processes_every_frame_and_ends():
-    mgr, sink, events = _manager(max_queued_frames=16)  # lines arrive at once here: queue them all
+def test_session_header_then_lines_processes_every_frame_and_ends(tmp_path):
+    mgr, sink, events = _manager(tmp_path, max_queued_frames=16)  # lines arrive at once here: queue them all
     header = small_header("m-a")
     lines = synthetic_lines(header, 5)
     lines[-1] = (lines[-1][0], _ended(lines[-1][1]))
@@ -60,12 +72,14 @@ def test_session_header_then_lines_processes_every_frame_and_ends():
     image = done[-1].result.images[0]
     assert image.kind == "anatomical" and image.data.shape == (header.matrix[1], header.matrix[0])
     assert session.end_reason == "last_in_measurement"
+    # Every line arrived while the pipeline was configuring, the last one ends the measurement: the session
+    # ends while it catches up, and the worker still processes every frame of the backlog.
     codes = _codes(events)
-    assert codes[0] == "session_started" and "session_streaming" in codes and codes[-1] == "session_ended"
+    assert codes == ["session_started", "session_configuring", "session_catching_up", "session_ended"]
 
 
-def test_session_lines_before_header_are_held_and_tracking_starts_at_next_full_frame():
-    mgr, sink, _ = _manager(max_queued_frames=16)
+def test_session_lines_before_header_are_held_and_tracking_starts_at_next_full_frame(tmp_path):
+    mgr, sink, _ = _manager(tmp_path, max_queued_frames=16)
     header = small_header("m-late")
     lines = synthetic_lines(header, 4)
     per_frame = header.profiles_per_frame * header.n_echoes
@@ -81,8 +95,8 @@ def test_session_lines_before_header_are_held_and_tracking_starts_at_next_full_f
     assert session.counters["lines_before_first_frame"] == per_frame - 5
 
 
-def test_session_new_measurement_uid_ends_the_old_session_and_reconfigures():
-    mgr, sink, events = _manager(max_queued_frames=16)
+def test_session_new_measurement_uid_ends_the_old_session_and_reconfigures(tmp_path):
+    mgr, sink, events = _manager(tmp_path, max_queued_frames=16)
     first, second = small_header("m-1"), small_header("m-2")
     s1 = mgr.on_header("s0", first)
     _feed(mgr, "s0", synthetic_lines(first, 2))
@@ -99,8 +113,8 @@ def test_session_new_measurement_uid_ends_the_old_session_and_reconfigures():
     assert "session_ended" in _codes(events)
 
 
-def test_session_lines_that_contradict_the_header_are_counted_and_tracking_goes_on():
-    mgr, sink, events = _manager(max_queued_frames=16)
+def test_session_lines_that_contradict_the_header_are_counted_and_tracking_goes_on(tmp_path):
+    mgr, sink, events = _manager(tmp_path, max_queued_frames=16)
     header = small_header("m-bad")
     lines = synthetic_lines(header, 3)
     t, victim = lines[10]
@@ -113,8 +127,8 @@ def test_session_lines_that_contradict_the_header_are_counted_and_tracking_goes_
     mgr.close()
 
 
-def test_session_header_the_pipeline_cannot_serve_fails_with_an_event():
-    mgr, _, events = _manager()
+def test_session_header_the_pipeline_cannot_serve_fails_with_an_event(tmp_path):
+    mgr, _, events = _manager(tmp_path)
     header = small_header("m-tiny", matrix=(4, 4), fov_mm=(4.8, 4.8), n_samples=8, sample_time_us=144.0)
     session = mgr.on_header("s0", header)
     _feed(mgr, "s0", synthetic_lines(header, 1))
@@ -124,12 +138,152 @@ def test_session_header_the_pipeline_cannot_serve_fails_with_an_event():
     assert session.summary()["failure"] and "matrix" in session.summary()["failure"]
 
 
-def test_session_stalled_stream_completes_the_open_frame_after_idle_flush():
-    mgr, sink, _ = _manager(idle_flush_s=0.2, max_queued_frames=16)
+def test_session_stalled_stream_completes_the_open_frame_after_idle_flush(tmp_path):
+    mgr, sink, _ = _manager(tmp_path, idle_flush_s=0.2, max_queued_frames=16)
     header = small_header("m-stall")
     lines = synthetic_lines(header, 2)
     session = mgr.on_header("s0", header)
     _feed(mgr, "s0", lines[:-3])  # the last frame stops three lines short
     assert wait_for(lambda: (mgr.poll(), session.worker.n_processed == 2)[1], 20)
     assert sink.by_uid["m-stall"][-1].item.lines_missing == 3
+    mgr.close()
+
+
+class GatedStart:
+    """The real anatomical pipeline, configured only once the test opens the gate: a cold start, whose
+    template simulation takes seconds, at the moment the test chooses."""
+
+    def __init__(self, cache_dir):
+        self.factory = pipeline_processor(anatomical_chain(), cache_dir)
+        self.gate = threading.Event()
+
+    def estimate(self, header):
+        return self.factory.estimate(header)
+
+    def __call__(self, header):
+        assert self.gate.wait(20), "the test never let the pipeline configure"
+        return self.factory(header)
+
+
+def _events(events):
+    return [e for _, e in events.drain()]
+
+
+def _session_codes(evs):
+    lifecycle = {"session_started", "session_configuring", "session_catching_up", "session_streaming",
+                 "session_ended"}
+    return [e.code for e in evs if e.code in lifecycle]
+
+
+def test_session_cold_start_processes_the_whole_backlog_in_order_then_streams(tmp_path):
+    start = GatedStart(tmp_path)
+    mgr, sink, events = _manager(tmp_path, start, max_queued_frames=1)
+    header = small_header("m-cold")
+    per_frame = header.profiles_per_frame * header.n_echoes
+    lines = synthetic_lines(header, 12)
+    session = mgr.on_header("s0", header)
+    _feed(mgr, "s0", lines[:10 * per_frame])  # ten frames arrive while the pipeline configures
+    mgr.poll()
+    assert session.state == State.CONFIGURING and len(session.backlog) == 10 * per_frame
+    assert session.summary()["backlog_lines"] == 10 * per_frame
+    start.gate.set()
+    assert wait_for(lambda: (mgr.poll(), session.state != State.CONFIGURING)[1], 20)
+    _feed(mgr, "s0", lines[10 * per_frame:], t0_ns=10**6)  # the scanner goes on meanwhile
+    assert wait_for(lambda: (mgr.poll(), session.state == State.STREAMING and session.worker.n_processed == 12)[1],
+                    20)
+    assert [p.item.frame for p in sink.by_uid["m-cold"]] == list(range(12))  # in order, none dropped
+    assert session.worker.queue.n_dropped == 0 and not session.worker.queue.catching_up
+    evs = _events(events)
+    assert _session_codes(evs) == ["session_started", "session_configuring", "session_catching_up",
+                                   "session_streaming"]
+    by_code = {e.code: e for e in evs}
+    assert by_code["session_configuring"].context["estimate_s"] > 0
+    assert by_code["session_configuring"].context["templates"] == "none"  # the anatomical chain has none
+    assert by_code["session_catching_up"].context["frames"] == 10
+    summary = session.summary()
+    assert summary["catch_up_frames"] == 10 and summary["catch_up_s"] >= 0 and summary["configure_s"] > 0
+    mgr.close()
+
+
+def test_session_lines_during_catch_up_queue_behind_the_backlog(tmp_path):
+    start = GatedStart(tmp_path)
+    mgr, sink, _ = _manager(tmp_path, start, max_queued_frames=1)
+    header = small_header("m-behind")
+    per_frame = header.profiles_per_frame * header.n_echoes
+    n_backlog = BACKLOG_LINES_PER_POLL // per_frame + 8  # more than one dispatcher pass assembles
+    lines = synthetic_lines(header, n_backlog + 3)
+    session = mgr.on_header("s0", header)
+    _feed(mgr, "s0", lines[:n_backlog * per_frame])
+    start.gate.set()
+    assert wait_for(lambda: session.pipeline_ready, 20)
+    mgr.poll()  # configured: catching up, one pass of the backlog assembled
+    assert session.state == State.CATCHING_UP and 0 < len(session.backlog) < n_backlog * per_frame
+    held = len(session.backlog)
+    _feed(mgr, "s0", lines[n_backlog * per_frame:], t0_ns=10**6)
+    assert len(session.backlog) == held + 3 * per_frame  # behind the backlog, not around it
+    assert wait_for(lambda: (mgr.poll(), session.worker.n_processed == n_backlog + 3)[1], 30)
+    assert [p.item.frame for p in sink.by_uid["m-behind"]] == list(range(n_backlog + 3))
+    assert session.worker.queue.n_dropped == 0
+    mgr.close()
+
+
+def test_session_backlog_is_bounded_in_bytes_and_counts_what_it_discards(tmp_path):
+    start = GatedStart(tmp_path)
+    mgr, sink, events = _manager(tmp_path, start, max_buffered_mib=0.1)
+    header = small_header("m-full")
+    lines = synthetic_lines(header, 4)
+    size = line_nbytes(lines[0][1])
+    session = mgr.on_header("s0", header)
+    _feed(mgr, "s0", lines)
+    fits = int(0.1 * 2**20) // size
+    assert len(session.backlog) == fits and session.backlog.nbytes <= 0.1 * 2**20
+    assert session.counters["lines_dropped_configuring"] == len(lines) - fits
+    full = [e for e in _events(events) if e.code == "configure_buffer_full"]
+    assert full and full[0].context["lines_dropped"] >= 1
+    start.gate.set()
+    # The newest lines were kept; tracking starts at the first full frame among them.
+    assert wait_for(lambda: (mgr.poll(), session.state == State.STREAMING)[1], 20)
+    assert wait_for(lambda: (mgr.poll(), session.worker.n_processed >= 1)[1], 20)
+    assert sink.by_uid["m-full"][-1].item.frame == 3
+    mgr.close()
+
+
+def test_session_header_without_tick_is_reported_when_it_starts(tmp_path):
+    mgr, _, events = _manager(tmp_path)
+    header = small_header("m-notick", tick_us=None)
+    mgr.on_header("s0", header)
+    unknown = [e for e in _events(events) if e.code == "tick_unknown"]
+    assert len(unknown) == 1 and unknown[0].level == "warning" and "TR" in unknown[0].message
+    assert mgr.current["s0"].summary()["tick_us"] is None
+    mgr.close()
+
+
+def _assembler_takes_notes(header) -> bool:
+    assembler = FrameAssembler(header)
+    return hasattr(assembler, "take_notes") or hasattr(assembler, "notes")
+
+
+def _tick_stream(tick_us: float, n_frames: int):
+    timed = small_header("m-tick", tick_us=tick_us)
+    return timed, synthetic_lines(timed, n_frames)
+
+
+@pytest.mark.skipif(not _assembler_takes_notes(small_header()),
+                    reason="FrameAssembler has no tick notes yet (pipelines/assembly.py, tick inference)")
+def test_session_turns_the_assemblers_tick_notes_into_events(tmp_path):
+    mgr, sink, events = _manager(tmp_path, max_queued_frames=16)
+    timed, lines = _tick_stream(2500.0, 3)  # stamps in 2.5 ms ticks
+    session = mgr.on_header("s0", dataclasses.replace(timed, tick_us=None))
+    _feed(mgr, "s0", lines)
+    assert wait_for(lambda: (mgr.poll(), session.worker.n_processed == 3)[1], 20)
+    inferred = [e for e in _events(events) if e.code == "tick_inferred"]
+    assert inferred and abs(inferred[0].context["tick_us"] - 2500.0) < 250.0
+    assert session.summary()["tick_us"] == pytest.approx(2500.0, rel=0.1)
+    mgr.close()
+    # A declared tick that the stamps contradict (25x off) is an event, not a silent time base.
+    mgr, _, events = _manager(tmp_path, max_queued_frames=16)
+    session = mgr.on_header("s0", dataclasses.replace(timed, tick_us=100.0))
+    _feed(mgr, "s0", lines)
+    assert wait_for(lambda: (mgr.poll(), session.worker.n_processed == 3)[1], 20)
+    assert [e for e in _events(events) if e.code == "tick_mismatch"]
     mgr.close()

@@ -89,3 +89,58 @@ def test_worker_configuration_failure_is_reported_not_raised():
     w.start()
     assert w.join(5)
     assert [str(f) for f in failures] == ["cannot serve this header"]
+
+
+def test_latest_frame_queue_catch_up_keeps_the_backlog_in_order_then_latest_frame_wins():
+    q: LatestFrameQueue[int] = LatestFrameQueue(2)
+    q.catch_up(max_items=100)
+    assert [q.put(i) for i in range(10)] == [None] * 10  # no latest-frame-wins while catching up
+    assert q.catching_up and not q.backlog_handed_over()  # handed over, but ten still wait
+    got = [q.get(timeout_s=0)[0] for _ in range(9)]
+    assert got == list(range(9)) and q.catching_up and not q.take_caught_up()
+    assert q.put(10) is None  # a live frame queued behind the backlog: still kept
+    assert [q.get(timeout_s=0)[0] for _ in range(2)] == [9, 10]
+    assert not q.catching_up and q.take_caught_up() and not q.take_caught_up()  # reported once
+    assert [q.put(i) for i in range(11, 15)] == [None, None, 11, 12]  # latest-frame-wins again
+    assert q.n_dropped == 2 and q.n_dropped_catching_up == 0
+
+
+def test_latest_frame_queue_catch_up_is_bounded_in_items_and_bytes():
+    q: LatestFrameQueue[bytes] = LatestFrameQueue(1, size_of=len)
+    q.catch_up(max_items=4, max_bytes=1000)
+    assert [q.put(bytes(300)) for _ in range(3)] == [None] * 3 and q.nbytes == 900
+    dropped = q.put(bytes(300))  # 1200 bytes would exceed the bound: the oldest goes
+    assert dropped is not None and q.nbytes == 900 and len(q) == 3
+    assert q.n_dropped == q.n_dropped_catching_up == 1
+    q.catch_up(max_items=2)
+    assert q.put(b"x") is not None and len(q) == 2 and q.n_dropped_catching_up == 3  # two made room
+
+
+def test_latest_frame_queue_backlog_handed_over_to_an_empty_queue_ends_catch_up_at_once():
+    q: LatestFrameQueue[int] = LatestFrameQueue(2)
+    q.catch_up(max_items=10)
+    assert q.backlog_handed_over() and not q.catching_up
+    assert not q.take_caught_up()  # no item left whose processing would report it
+
+
+def test_worker_processes_a_catch_up_backlog_without_dropping_and_reports_caught_up():
+    seen: list[int] = []
+    caught_up = threading.Event()
+
+    def process(i: int) -> int:
+        seen.append(i)
+        return i
+
+    done: list[Processed[int]] = []
+    ready = threading.Event()
+    w = Worker("test", lambda: (time.sleep(0.2), process)[1], done.append, ready.set, lambda e: None,
+               lambda i, e: None, capacity=1, on_caught_up=caught_up.set)
+    w.queue.catch_up(max_items=64)
+    w.start()
+    for i in range(20):  # arrive while the worker is still configuring
+        assert w.submit(i) is None
+    w.queue.backlog_handed_over()
+    assert caught_up.wait(5)
+    assert seen == list(range(20)) and w.queue.n_dropped == 0 and not w.queue.catching_up
+    w.finish()
+    assert w.join(5)
