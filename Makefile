@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test demo bench soak lint figures clean
+.PHONY: setup test demo bench soak coldstart lint figures clean
 
 setup: $(STAMP)
 
@@ -18,6 +18,11 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	@$(PY) -m pytest -q; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; fi; exit $$rc
+
+# Fresh servers meeting the paper protocol: an empty cache (cold), then the cache it filled plus --prepare
+# (warm); header then lines at once, 128 frames in real time. A few minutes; prints the goals met or missed.
+coldstart: $(STAMP)
+	$(PY) -m smarttrack.client.main soak --cold-start --scenario spheres-linear --frames 128 --starts cold,warm --config configs/spheres.toml --out out/coldstart
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

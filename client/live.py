@@ -152,7 +152,7 @@ class LiveResult:
 def run_live(session, keys: ScannerKeys, source: LineSource, rate: float | None, duration_s: float | None,
              stop: threading.Event, server_pid: int | None = None, congestion: str = "block",
              keep_images: bool = False, configure_timeout_s: float = 300.0, loop: bool = True,
-             on_progress=None) -> LiveResult:
+             on_progress=None, wait_configured: bool = True) -> LiveResult:
     """Stream ``source`` (looped as one measurement) to the server and collect its outputs.
 
     Parameters
@@ -165,6 +165,9 @@ def run_live(session, keys: ScannerKeys, source: LineSource, rate: float | None,
         Set (Ctrl-C) to end early; what was collected is still returned.
     on_progress : callable (list of Received) -> None, optional
         Called about every 0.2 s with what arrived (the demo prints a table from it).
+    wait_configured : bool
+        Wait until the server's pipeline is configured before the first line; False sends the header and
+        then the lines at once, as a scanner does (what a cold start has to cope with).
     """
     topics = ("poses", "metrics", "events") + (("images",) if keep_images else ())
     collector = OutputCollector(session, keys.prefix, keys.scanner, topics=topics, keep_images=keep_images)
@@ -184,7 +187,8 @@ def run_live(session, keys: ScannerKeys, source: LineSource, rate: float | None,
             before = streamer.query_status()
             result.status_before = before[0] if before else None
             streamer.publish_header(source.header)
-            result.configured = streamer.wait_configured(source.header.measurement_uid, configure_timeout_s)
+            result.configured = (not wait_configured
+                                 or streamer.wait_configured(source.header.measurement_uid, configure_timeout_s))
             if not result.configured:
                 raise RuntimeError(f"the server did not configure measurement {source.header.measurement_uid} "
                                    f"within {configure_timeout_s:.0f} s (see its events/log)")

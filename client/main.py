@@ -19,6 +19,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "soak_cmd",
     "replay_cmd",
     "evaluate_cmd",
+    "prepare_cmd",
     "templates_cmd",
     "simulate_cmd",
     "figures_cmd",

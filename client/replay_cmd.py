@@ -2,6 +2,10 @@
 
     smart-client replay --mrd FILE.h5 --config configs/spheres.toml --out DIR [--images anatomical,pc]
     smart-client replay --scenario spheres-linear --frames 64 --config configs/spheres.toml --out DIR
+                        [--cache-dir DIR]
+
+Templates (and density weights) come from the cache directory a server uses (``--cache-dir``, default the
+XDG cache), so a replay and a live server share what either built.
 
 Writes ``DIR/poses.jsonl`` (one PoseFrame per frame, the message's field names), ``DIR/events.jsonl``,
 ``DIR/stage_ms.jsonl`` (per-frame stage timings), ``DIR/truth.jsonl`` when the source carries ground truth,
@@ -37,6 +41,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--images", default="", metavar="KINDS",
                    help="comma-separated image kinds to save: anatomical, pc (default: none)")
     p.add_argument("--progress", action="store_true", help="show a progress bar")
+    p.add_argument("--cache-dir", default=None, metavar="DIR",
+                   help="cache directory (default: $SMARTTRACK_CACHE_DIR, else $XDG_CACHE_HOME/smarttrack, "
+                        "else ~/.cache/smarttrack)")
     p.set_defaults(func=run)
 
 
@@ -52,6 +59,7 @@ def _save_truth(truth: object, path: Path) -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
+    from smarttrack.pipelines.cache import default_cache_dir
     from smarttrack.pipelines.chain import ChainConfigError, ConfigureError, Pipeline, load_chain
     from smarttrack.pipelines.replay import pose_frame, pose_record, replay_lines
 
@@ -78,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     _save_truth(source.truth, out / "truth.jsonl")
 
-    pipeline = Pipeline(chain)
+    pipeline = Pipeline(chain, cache_dir=args.cache_dir if args.cache_dir is not None else default_cache_dir())
     images: dict[str, dict[str, list]] = {k: {"data": [], "frame": [], "plane": [], "time_s": []} for k in kinds}
     lines = (line for _, line in source.lines)
     n_frames, t0 = 0, time.perf_counter()

@@ -56,6 +56,9 @@ class LineSource:
         Devices in the truth (0 if unknown).
     origin : str
         ``simulated``, or the MRD file it was read from (a cached simulation or a recording).
+    stamp_tick_us : float or None
+        The tick of the lines' ``acquisition_time_stamp``: the header's, or inferred from the stamps when
+        the header has none (the header is streamed as it is, without a tick).
     """
 
     header: SequenceHeader
@@ -64,7 +67,12 @@ class LineSource:
     name: str = ""
     n_devices: int = 0
     origin: str = "simulated"
+    stamp_tick_us: float | None = None
     _truth_index: dict | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.stamp_tick_us is None:
+            self.stamp_tick_us = self.header.tick_us
 
     @property
     def duration_s(self) -> float:
@@ -140,16 +148,16 @@ def mrd_source(path: str | Path, n_frames: int | None = None) -> LineSource:
     from smarttrack.protocol.mrd import read_mrd, read_truth_json
 
     header, it = read_mrd(path)
-    lines = []
-    t_first = None
+    read = []
     for line in it:
         if n_frames is not None and line.idx.repetition >= n_frames:
             break
-        t = line.acquisition_time_stamp * header.tick_us * 1e-6
-        t_first = t if t_first is None else t_first
-        lines.append((t - t_first, line))
-    if not lines:
+        read.append(line)
+    if not read:
         raise ValueError(f"{path}: no readout lines")
+    tick_us = header.tick_us if header.tick_us is not None else stamps_tick_us(header, read, str(path))
+    t_first = read[0].acquisition_time_stamp * tick_us * 1e-6
+    lines = [(ln.acquisition_time_stamp * tick_us * 1e-6 - t_first, ln) for ln in read]
     truth, n_devices = None, 0
     text = read_truth_json(path)
     if text:
@@ -157,7 +165,24 @@ def mrd_source(path: str | Path, n_frames: int | None = None) -> LineSource:
 
         truth = GroundTruth.from_jsonl(text, f"{path} truth")
         n_devices = len(truth.frames[0].position_mm) if truth.frames else 0
-    return LineSource(header, lines, truth, str(path), n_devices, origin=str(path))
+    return LineSource(header, lines, truth, str(path), n_devices, origin=str(path), stamp_tick_us=tick_us)
+
+
+def stamps_tick_us(header: SequenceHeader, lines: list[ReadoutLine], where: str) -> float:
+    """The tick of the lines' time stamps for a header without one, from one stamp per TR against TR.
+
+    Raises ValueError naming ``where`` when the stamps cannot give it (too few TRs, not increasing).
+    """
+    from smarttrack.protocol.timebase import MIN_TRS, infer_tick_us
+
+    # One stamp per TR: the first echo of every readout, in acquisition order (every plane: planes take turns
+    # TR by TR, frame by frame). The first 256 TRs are plenty for the fit and keep a long file cheap.
+    tr_stamps = [ln.acquisition_time_stamp for ln in lines if ln.idx.contrast == 0][:256]
+    tick = infer_tick_us(tr_stamps, header.tr_ms)
+    if tick is None:
+        raise ValueError(f"{where}: the header has no tick_us and the time stamps of {len(tr_stamps)} TRs do not "
+                         f"give one (at least {MIN_TRS} increasing stamps, one per TR)")
+    return tick
 
 
 def limit_frames(source: LineSource, n_frames: int) -> LineSource:
@@ -187,7 +212,7 @@ def looped(source: LineSource, n_loops: int | None) -> Iterator[tuple[float, Rea
     """
     period_reps = loop_period_repetitions(source)
     duration_s = source.duration_s
-    tick_us = source.header.tick_us
+    tick_us = source.stamp_tick_us
     n_lines = len(source.lines)
     end_bit = AcqFlag.LAST_IN_MEASUREMENT.bit
     k = 0

@@ -32,6 +32,12 @@ def _client(*argv: str, log: Path) -> subprocess.Popen:
 
 
 @pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """One cache directory for this module's servers: the template is simulated once."""
+    return tmp_path_factory.mktemp("cache")
+
+
+@pytest.fixture(scope="module")
 def scenario_file(tmp_path_factory):
     d = tmp_path_factory.mktemp("scenario")
     source = scenario_source("spheres-linear", n_frames=N_FRAMES, seed=3, small=True)
@@ -40,10 +46,11 @@ def scenario_file(tmp_path_factory):
     return path, source
 
 
-def test_client_stream_watch_record_track_the_spheres_within_pipeline_accuracy(scenario_file, tmp_path):
+def test_client_stream_watch_record_track_the_spheres_within_pipeline_accuracy(scenario_file, cache, tmp_path):
     path, source = scenario_file
     # Frames queue up rather than drop here (a loaded test machine): this test is about correct poses.
-    server = ServerProcess(CONFIG, "--scanner", "live", "--max-queued-frames", "64", log_path=tmp_path / "server.log")
+    server = ServerProcess(CONFIG, "--scanner", "live", "--max-queued-frames", "64", log_path=tmp_path / "server.log",
+                           cache_dir=cache)
     try:
         server.wait_ready()
         zenoh = client_args(server.port)
@@ -92,12 +99,13 @@ def test_client_stream_watch_record_track_the_spheres_within_pipeline_accuracy(s
     assert ("GIF" in (rec.parent / "record.log").read_text()) == (videos[0].suffix == ".gif")
 
 
-def test_client_soak_reports_latency_losses_memory_and_accuracy(tmp_path):
+def test_client_soak_reports_latency_losses_memory_and_accuracy(cache, tmp_path):
     out = tmp_path / "soak"
     proc = subprocess.run(
         [sys.executable, "-m", "smarttrack.client.main", "soak", "--scenario", "spheres-linear", "--small",
-         "--frames", "24", "--duration-s", "6", "--rate", "1", "--out", str(out), "--cache-dir",
-         str(tmp_path / "streams"), "--warmup-s", "2", "--spawn-server", "--config", str(CONFIG)],
+         "--frames", "24", "--duration-s", "6", "--rate", "1", "--out", str(out), "--streams-dir",
+         str(tmp_path / "streams"), "--cache-dir", str(cache), "--warmup-s", "2", "--spawn-server",
+         "--config", str(CONFIG)],
         cwd=REPO, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     report = json.loads((out / "report.json").read_text())

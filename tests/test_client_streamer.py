@@ -67,3 +67,22 @@ def test_report_reads_rss_and_growth_and_latency():
     g = rss_growth(samples, warmup_s=5)
     assert g["rss_warm_kb"] == 100_000 and g["rss_end_kb"] == 101_000 and g["growth_pct"] == pytest.approx(1.0)
     assert end_to_end_latency_ms([], {}).size == 0
+
+
+
+def test_stamps_give_the_tick_of_a_header_without_one_and_looping_uses_it():
+    import dataclasses
+
+    from smarttrack.client.streamer import stamps_tick_us
+
+    timed = small_header("no-tick", tick_us=2500.0)  # stamps in 2.5 ms ticks, coarser than TR
+    lines = synthetic_lines(timed, 2)
+    untimed = dataclasses.replace(timed, tick_us=None)
+    tick = stamps_tick_us(untimed, [ln for _, ln in lines], "test")
+    assert tick == pytest.approx(2500.0, rel=0.05)
+    with pytest.raises(ValueError, match="no tick_us"):
+        stamps_tick_us(untimed, [ln for _, ln in lines[:8]], "test")  # two TRs only
+    source = LineSource(untimed, lines, name="no-tick", stamp_tick_us=tick)
+    second = [ln for _, ln in looped(source, 2)][len(lines)]
+    shift = second.acquisition_time_stamp - lines[0][1].acquisition_time_stamp
+    assert shift * tick * 1e-6 == pytest.approx(source.duration_s, rel=0.05)
