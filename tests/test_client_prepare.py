@@ -34,8 +34,9 @@ def test_client_prepare_builds_the_templates_once_and_then_finds_them(tmp_path, 
     assert "wisdom" in first["fftw_wisdom"]
     assert templates_cached(chain, header, cache) is True
     # The measured times make the next estimate: a cold one per plane, a warm one for this process.
+    # (cold-fresh, or cold-planned when this process planned 64 x 64 FFTs in an earlier test)
     times = ConfigureEstimator(cache).snapshot()["measured_s"]
-    assert set(times) == {"cold-fresh", "warm-planned"}
+    assert len(times) == 2 and "warm-planned" in times and any(k.startswith("cold-") for k in times)
 
     # The same protocol from an MRD file (another uid, same reconstruction): found in the cache.
     scan = small_header("prep-2")
