@@ -287,6 +287,8 @@ def make_scenario(
     snr: float | None = None,
     grid: SimulationGrid | None = None,
     background: Background | None = None,
+    traj: bool = False,
+    stamp_tick_us: float | None = None,
 ) -> Scenario:
     """Build a named scenario (see :data:`SCENARIOS`).
 
@@ -308,6 +310,12 @@ def make_scenario(
         Device-neighbourhood lattice of the stream.
     background : Background, optional
         Replace the scenario's phantom/coils/field.
+    traj : bool
+        Lines carry their k positions as ``traj`` (acquisition order), as a scanner with a measured or
+        computed trajectory sends them.
+    stamp_tick_us : float, optional
+        Tick of the lines' ``acquisition_time_stamp`` (default ``header.tick_us``; required for a header
+        without a tick).
     """
     if name not in SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; known: {sorted(SCENARIOS)}")
@@ -326,7 +334,8 @@ def make_scenario(
         background = Background(phantom, CoilModel.default(header.n_coils), FieldModel())
     sim = StreamSimulator(header, background, tracks, motion, n_frames=n, snr=DEFAULT_SNR if snr is None else snr,
                           seed=int(rng.integers(2**31)), grid=grid or _default_grid(name),
-                          slice_step_mm=1.0 if "needle" in name else 0.5)
+                          slice_step_mm=1.0 if "needle" in name else 0.5, traj=traj,
+                          stamp_tick_us=stamp_tick_us)
     truth = GroundTruth(_frame_truth(sim), position_fn=lambda t: sim.positions_at(t))
     return Scenario(name, header, device, len(tracks), n, sim, truth)
 

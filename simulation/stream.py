@@ -4,6 +4,12 @@ Acquisition order: frames of ``profiles_per_frame`` TRs, planes interleaved fram
 one profile with all echoes. A line is stamped at its echo centre (``TR start + TE``), which is also the
 time at which motion is evaluated (per readout, not per frame).
 
+Each echo is sampled where the header says it is: forward sample ``s`` of echo ``e`` on profile ``p`` lies at
+``k = (s - header.echo_center(e)) / n_samples * (cos, sin)(angles_rad[p])`` and is acquired at
+``sample_times_s(header)[e, s]``, so an off-centre reversed echo (``echo_center_samples``) reaches past
+|k| = 0.5. A line can carry that k as its ``traj`` (acquisition order); its ``center_sample`` is its echo's
+forward-order centre, rounded to a sample, as the wire protocol has it.
+
 Signal of a line: the analytic background (:mod:`smarttrack.simulation.phantom`) plus, for each device,
 its *perturbation* of the background: inside a box around the device the signal of the true spins
 (metal removed, device field plus background off-resonance) minus the signal of the background spins it
@@ -125,14 +131,24 @@ class StreamSimulator:
         Offset of the neighbourhood lattice in spacings, fixed in plane coordinates.
     eps : float
         finufft tolerance of the neighbourhood transforms.
+    traj : bool
+        Lines carry their k positions as ``traj`` (float32, acquisition order, cycles/pixel).
+    stamp_tick_us : float, optional
+        Tick of ``acquisition_time_stamp``; default ``header.tick_us``. Required when the header has no tick
+        (``tick_us=None``: a vendor stream whose receiver must infer it).
     """
 
     def __init__(self, header: SequenceHeader, background: Background, tracks: list[DeviceTrack],
                  phantom_motion: RigidMotion, *, n_frames: int, snr: float | None, seed: int = 0,
                  grid: SimulationGrid | None = None, slice_step_mm: float = 0.5,
-                 lattice_phase=(0.37, 0.61, 0.0), eps: float = 1e-5):
+                 lattice_phase=(0.37, 0.61, 0.0), eps: float = 1e-5, traj: bool = False,
+                 stamp_tick_us: float | None = None):
         if n_frames < 1:
             raise ValueError(f"n_frames must be >= 1, got {n_frames}")
+        tick_us = header.tick_us if stamp_tick_us is None else stamp_tick_us
+        if tick_us is None or not tick_us > 0:
+            raise ValueError(f"stamp_tick_us must be positive when the header's tick_us is {header.tick_us}, "
+                             f"got {stamp_tick_us}")
         if background.coils.n_coils != header.n_coils:
             raise ValueError(f"coil model has {background.coils.n_coils} coils, the header {header.n_coils}")
         self.header = header
@@ -146,7 +162,12 @@ class StreamSimulator:
         self.slice_step_mm = float(slice_step_mm)
         self.lattice_phase = tuple(float(v) for v in lattice_phase)
         self.eps = eps
-        self._k = radial_trajectory(np.asarray(header.angles_rad), header.n_samples, header.readout_center)
+        self.traj = bool(traj)
+        self.stamp_tick_us = float(tick_us)
+        # (n_echoes, n_profiles, n_samples, 2) forward-order k: each echo at its own k = 0 sample
+        angles = np.asarray(header.angles_rad)
+        self._k = np.stack([radial_trajectory(angles, header.n_samples, header.echo_center(e))
+                            for e in range(header.n_echoes)])
         self._times = sample_times_s(header)
         self._kz = white_marker_kz_rad_per_mm(header)
         self._refs: dict[tuple[int, int], _Ref] = {}
@@ -230,10 +251,11 @@ class StreamSimulator:
         step = (spins.u_px[1] - spins.u_px[0], spins.v_px[1] - spins.v_px[0])
         out = np.empty((h.n_echoes, h.n_profiles, h.n_samples), dtype=np.complex64)
         for e in range(h.n_echoes):
-            t = np.broadcast_to(self._times[e], self._k.shape[:-1])
-            with_dev = forecast_echo(w_k, pos_k, z_k, f_all, self._k, t, self._kz[e], eps=self.eps)
+            k_e = self._k[e]
+            t = np.broadcast_to(self._times[e], k_e.shape[:-1])
+            with_dev = forecast_echo(w_k, pos_k, z_k, f_all, k_e, t, self._kz[e], eps=self.eps)
             displaced = separable_background_echo(
-                spins.weight * rho_uv, step, (spins.u_px[0], spins.v_px[0]), np.ones(n_w), spins.z_mm, self._k, t,
+                spins.weight * rho_uv, step, (spins.u_px[0], spins.v_px[0]), np.ones(n_w), spins.z_mm, k_e, t,
                 self._kz[e], f0_hz=f_p0, gradient_hz_per_px=tuple(g_px), gradient_hz_per_mm_slice=g_z, eps=self.eps)
             out[e] = (with_dev - displaced) * np.exp(-t / (t2 * 1e-3))
         self._states[key] = out
@@ -265,7 +287,7 @@ class StreamSimulator:
             out[sel] = lines
         px = np.asarray(h.pixel_mm)
         delta_px = (uv - ref.uv_mm) / px
-        k = self._k[prof]  # (L, S, 2)
+        k = self._k[echo, prof]  # (L, S, 2)
         grad = np.asarray(self.background.offres.gradient_hz_per_mm, dtype=np.float64)
         g_px = np.array([grad @ np.asarray(geom.read_dir) * px[0], grad @ np.asarray(geom.phase_dir) * px[1]])
         t_rel = self._times[echo]  # (L, S) after excitation
@@ -281,7 +303,7 @@ class StreamSimulator:
         plane, _ = self.frame_of(g)
         prof, echo, t_line = self.frame_lines(g)
         rot, trans = self.phantom_motion.pose_at(t_line)
-        k = self._k[prof]
+        k = self._k[echo, prof]
         t_rel = self._times[echo]
         data = background_lines(self.background, h, plane, rot, trans, k, t_rel, self._kz[echo])
         pos = self.positions_at(t_line)  # (L, n_dev, 3)
@@ -299,6 +321,8 @@ class StreamSimulator:
         rng = np.random.default_rng(self.seed)
         counter = 0
         reverse_bit = AcqFlag.IS_REVERSE.bit
+        # The wire's centre is forward order, per echo (MRD files count it in acquisition order instead).
+        centres = [int(round(h.echo_center(e))) for e in range(h.n_echoes)]
         for g in range(self.n_frames):
             plane, rep = self.frame_of(g)
             geom = h.planes[plane]
@@ -313,24 +337,27 @@ class StreamSimulator:
                     if g == self.n_frames - 1:
                         flags |= flags_of(AcqFlag.LAST_IN_MEASUREMENT)
                 samples = data[j]
+                traj = self._k[echo[j], prof[j]].astype(np.float32) if self.traj else None
                 if h.is_echo_reversed(int(echo[j])):
                     flags |= reverse_bit
                     samples = samples[:, ::-1]
+                    traj = None if traj is None else traj[::-1]
                 line = ReadoutLine(
                     measurement_uid=h.measurement_uid,
                     scan_counter=counter,
-                    acquisition_time_stamp=int(round(t_line[j] * 1e6 / h.tick_us)),
+                    acquisition_time_stamp=int(round(t_line[j] * 1e6 / self.stamp_tick_us)),
                     sent_ns=0,
                     flags=flags,
                     idx=EncodingIdx(kspace_encode_step_1=int(prof[j]), contrast=int(echo[j]), repetition=rep,
                                     slice=plane),
                     data=np.ascontiguousarray(samples),
-                    center_sample=h.readout_center,
+                    center_sample=centres[echo[j]],
                     position=tuple(float(v) for v in geom.position_mm),
                     read_dir=geom.read_dir,
                     phase_dir=geom.phase_dir,
                     slice_dir=geom.slice_dir,
                     sample_time_us=h.sample_time_us,
+                    traj=None if traj is None else np.ascontiguousarray(traj),
                 )
                 counter += 1
                 yield float(t_line[j]), line

@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -7,11 +9,13 @@ from smarttrack.pipelines.correlation import echo_product, phase_correlate
 from smarttrack.pipelines.density import pipe_menon_dcf
 from smarttrack.pipelines.nufft import nufft_adjoint
 from smarttrack.pipelines.peaks import find_candidates, refine_peak
+from smarttrack.protocol.codec import decode, encode
 from smarttrack.protocol.consistency import check_line
 from smarttrack.protocol.messages import CORONAL, SAGITTAL, AcqFlag
-from smarttrack.protocol.trajectory import forward_order, radial_trajectory
+from smarttrack.protocol.timebase import infer_tick_us
+from smarttrack.protocol.trajectory import fit_radial_line, forward_order, radial_trajectory
 from smarttrack.simulation.scenarios import SCENARIOS, GroundTruth, make_scenario, write_mrd
-from smarttrack.simulation.sequence import small_header
+from smarttrack.simulation.sequence import golden_angle_header, offcentre_reversed_echoes, small_header
 
 STREAM_GRID = SimulationGrid(spacing_mm=0.3, box_mm=(15.0, 15.0))
 TINY_GRID = SimulationGrid(spacing_mm=0.5, box_mm=(8.0, 8.0))
@@ -225,3 +229,61 @@ def test_every_scenario_builds_with_devices_in_view(name):
 def test_make_scenario_rejects_unknown_names():
     with pytest.raises(ValueError, match="unknown scenario 'spheres'"):
         make_scenario("spheres")
+
+
+def test_offcentre_echoes_are_simulated_at_their_own_k():
+    # Every spoke passes through k = 0 at TE; on a stationary, noise-free stream the sample at k = 0 is the
+    # same on all profiles of a frame, and only at the echo's own centre (65 on the reversed echoes).
+    h = offcentre_reversed_echoes(small_header())
+    sc = make_scenario("spheres-stationary", header=h, n_frames=1, grid=TINY_GRID, snr=float("inf"), traj=True)
+    lines = [ln for _, ln in sc.lines()]
+    for e in range(h.n_echoes):
+        fwd = np.stack([forward_order(ln.data, ln.has(AcqFlag.IS_REVERSE)) for ln in lines if ln.idx.contrast == e])
+        spread = np.abs(fwd - fwd.mean(axis=0)).max(axis=0).sum(axis=0)  # (n_samples,) over profiles and coils
+        c = int(h.echo_center(e))
+        assert c == (65 if e % 2 else 64)
+        assert spread[c] < 1e-3 * spread[c - 1] and spread[c] < 1e-3 * spread[c + 1]
+
+
+def test_lines_carry_their_traj_in_acquisition_order():
+    h = offcentre_reversed_echoes(small_header())
+    sc = make_scenario("needle-stationary", header=h, n_frames=2, grid=TINY_GRID, traj=True)
+    lines = [ln for _, ln in sc.lines()]
+    k_max = max(float(np.abs(ln.traj).max()) for ln in lines)
+    assert k_max == pytest.approx(65 / 128)  # 0.5078: past the sampled [-0.5, 0.5)
+    for ln in lines:
+        e, p = ln.idx.contrast, ln.idx.kspace_encode_step_1
+        assert ln.traj.dtype == np.float32 and ln.traj.shape == (h.n_samples, 2)
+        assert ln.center_sample == round(h.echo_center(e))  # forward order on the wire
+        fit = fit_radial_line(forward_order(ln.traj.T, ln.has(AcqFlag.IS_REVERSE)).T)
+        assert fit.residual < 1e-6 and fit.center == pytest.approx(h.echo_center(e), abs=1e-4)
+        assert np.cos(fit.angle_rad - h.angles_rad[p]) == pytest.approx(1.0)
+        back = decode(encode(ln))
+        np.testing.assert_array_equal(back.traj, ln.traj)
+    # Without traj the wire order is the same, only the traj is absent.
+    plain = [ln for _, ln in make_scenario("needle-stationary", header=h, n_frames=2, grid=TINY_GRID).lines()]
+    assert all(a.traj is None and np.array_equal(a.data, b.data) for a, b in zip(plain, lines, strict=True))
+
+
+def test_stamps_in_a_vendor_tick_for_a_header_without_one():
+    h = dataclasses.replace(small_header(), tick_us=None)
+    with pytest.raises(ValueError, match="stamp_tick_us"):
+        make_scenario("spheres-stationary", header=h, n_frames=1, grid=TINY_GRID)
+    sc = make_scenario("spheres-stationary", header=h, n_frames=2, grid=TINY_GRID, stamp_tick_us=2500.0)
+    lines = list(sc.lines())
+    assert all(ln.acquisition_time_stamp == round(t * 1e6 / 2500.0) for t, ln in lines)
+    first_echo = [ln.acquisition_time_stamp for _, ln in lines if ln.idx.contrast == 0]
+    assert infer_tick_us(first_echo, h.tr_ms) == pytest.approx(2500.0, rel=0.05)
+
+
+def test_golden_angle_stream_has_a_new_pattern_every_frame():
+    h = golden_angle_header(6, small_header("golden"))
+    sc = make_scenario("spheres-stationary", header=h, n_frames=6, grid=TINY_GRID)
+    lines = [ln for _, ln in sc.lines()]
+    per_frame = {}
+    for ln in lines:
+        check_line(ln, h)
+        per_frame.setdefault(ln.idx.repetition, set()).add(ln.idx.kspace_encode_step_1)
+    assert sorted(per_frame) == list(range(6))
+    assert all(len(p) == h.profiles_per_frame for p in per_frame.values())
+    assert set().union(*per_frame.values()) == set(range(h.n_profiles))
