@@ -249,7 +249,7 @@ def test_lines_carry_their_traj_in_acquisition_order():
     h = offcentre_reversed_echoes(small_header())
     sc = make_scenario("needle-stationary", header=h, n_frames=2, grid=TINY_GRID, traj=True)
     lines = [ln for _, ln in sc.lines()]
-    k_max = max(float(np.abs(ln.traj).max()) for ln in lines)
+    k_max = max(float(np.linalg.norm(ln.traj, axis=-1).max()) for ln in lines)
     assert k_max == pytest.approx(65 / 128)  # 0.5078: past the sampled [-0.5, 0.5)
     for ln in lines:
         e, p = ln.idx.contrast, ln.idx.kspace_encode_step_1
