@@ -30,7 +30,7 @@ from smarttrack.server.zenoh_config import add_zenoh_arguments, open_session
 README = REPO / "protocol" / "README.md"
 ALLOWED_IMPORTS = {"sys", "threading", "time", "msgpack", "numpy", "zenoh", "zenoh.ext"}
 # Codes documented ahead of the server that emits them (cold-start and time-base work lands in parallel).
-ANNOUNCED_CODES = {"session_configuring", "session_catching_up", "tick_inferred", "tick_mismatch"}
+ANNOUNCED_CODES = {"session_configuring", "session_catching_up", "tick_unknown", "tick_inferred", "tick_mismatch"}
 # Runs the adapter as __main__ with every smarttrack import refused, and fails if one slipped through.
 NO_SMARTTRACK = """
 import runpy, sys
