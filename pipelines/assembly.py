@@ -1,75 +1,196 @@
-"""Frame assembly: readout lines in, complete undersampled frames out.
+"""Frame assembly: readout lines in, undersampled frames out, each with the spoke of every profile.
 
 Accumulating readouts is its own step (Gadgetron's AcquisitionAccumulateTriggerGadget), shared by the
-server and the offline replay. A frame is the set of lines with one ``(idx.slice, idx.repetition)``; it
-completes on its ACQ_LAST_IN_REPETITION line, or when a line of another frame arrives, or on
-:meth:`FrameAssembler.flush`. Lines may arrive in any order within their frame.
+server and the offline replay. A frame is the set of lines with one ``(idx.slice, idx.repetition)``, with
+any profile numbering: lines take profile slots in arrival order, at most ``profiles_per_frame`` distinct
+profiles, and the frame lists them in acquisition order (by time stamp). A frame completes on its
+ACQ_LAST_IN_REPETITION line, as soon as all its expected lines are in, when a line of another frame
+arrives, or on :meth:`FrameAssembler.flush`.
+
+Each line's spoke (angle, k = 0 sample) comes from its ``traj`` when it has one (fitted with
+:func:`~smarttrack.protocol.trajectory.fit_radial_line`), else from the header's table. The scanner's
+time base is the header's ``tick_us``, checked against TR; when the header has none, it is inferred from
+the stamps of the first TRs (:mod:`smarttrack.protocol.timebase`). What the assembler learns about the
+stream this way it reports as :class:`AssemblyNote`\\ s.
 """
 
 from __future__ import annotations
 
 from collections import Counter
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from smarttrack.protocol.consistency import check_line
 from smarttrack.protocol.errors import ProtocolError
-from smarttrack.protocol.messages import AcqFlag, ReadoutLine, SequenceHeader
-from smarttrack.protocol.trajectory import forward_order
+from smarttrack.protocol.messages import AcqFlag, Event, Level, ReadoutLine, SequenceHeader
+from smarttrack.protocol.timebase import MIN_TRS, TICK_TOLERANCE, infer_tick_us, tick_error
+from smarttrack.protocol.trajectory import RADIAL_FIT_TOLERANCE, fit_radial_line
 
 from .frame import Frame
 
+__all__ = ["ANGLE_TOLERANCE_RAD", "MAX_HELD_FRAMES", "AssemblyNote", "FrameAssembler"]
+
+# The echoes of one profile share its spoke. At |k| = 0.5 this angle moves a sample by the fit tolerance.
+ANGLE_TOLERANCE_RAD = 2 * RADIAL_FIT_TOLERANCE
+# Frames held back while an unknown tick is being inferred; past this the frame times count TRs instead.
+MAX_HELD_FRAMES = 8
+_FIT_CACHE_SIZE = 4096  # fitted traj of repeated lines (a file repeats its trajectory every full frame)
+
+
+@dataclass(frozen=True)
+class AssemblyNote:
+    """Something the assembler learned about the stream that the operator should know.
+
+    ``code``: ``tick_inferred`` (info: the header had no tick; context ``tick_us``, ``n_trs``, ``tr_ms``),
+    ``tick_mismatch`` (warning, once per measurement: the declared tick and TR disagree with the stamps by
+    more than ``TICK_TOLERANCE``; context ``tick_us``, ``implied_tick_us``, ``relative_error``,
+    ``frame``, ``plane``; every such frame is counted in ``frames_tick_mismatch``), ``tick_unknown``
+    (warning: no tick declared and none could be inferred; frame times count TRs instead).
+    """
+
+    level: str
+    code: str
+    message: str
+    context: dict[str, str | int | float | bool] = field(default_factory=dict)
+
+    def to_event(self, time_ns: int = 0) -> Event:
+        """The protocol Event that reports this note."""
+        return Event(level=self.level, code=self.code, message=self.message, time_ns=time_ns,
+                     context=dict(self.context))
+
+
+def _angle_diff(a: float, b: float) -> float:
+    return abs((a - b + np.pi) % (2 * np.pi) - np.pi)
+
 
 class _OpenFrame:
-    """Buffers of the frame being filled."""
+    """Buffers of a frame being filled; profile slots are taken in arrival order."""
 
     def __init__(self, header: SequenceHeader, plane: int, repetition: int, first_ns: int):
-        p = header.profiles_per_frame
+        p, e = header.profiles_per_frame, header.n_echoes
         self.plane = plane
         self.repetition = repetition
-        self.first_profile = (repetition % header.acceleration) * p
-        self.kspace = np.zeros((header.n_echoes, header.n_coils, p, header.n_samples), np.complex64)
-        self.reversed = np.zeros((header.n_echoes, p), bool)
-        self.received = np.zeros((header.n_echoes, p), bool)
-        self.traj: np.ndarray | None = None
+        self.slots: dict[int, int] = {}  # profile number -> slot
+        self.kspace = np.zeros((e, header.n_coils, p, header.n_samples), np.complex64)
+        self.reversed = np.zeros((e, p), bool)
+        self.received = np.zeros((e, p), bool)
+        self.angles = np.zeros(p, np.float64)
+        self.centers = np.zeros((e, p), np.float64)
+        self.traj_centers = np.zeros((e, p), bool)  # centre measured from a traj
+        self.stamps = np.zeros(p, np.int64)  # earliest stamp of each profile's lines: its TR
+        self.tr_ordinal = np.zeros(p, np.int64)  # TR count in the stream (for a frame time without a tick)
+        self.n_lines = 0
         self.stamp_min = np.inf
         self.stamp_max = -np.inf
         self.first_ns = first_ns
         self.last_ns = first_ns
         self.duplicates = 0
 
-    def put(self, line: ReadoutLine, received_ns: int) -> bool:
-        """Store ``line``; False if that (echo, profile) was already there (a duplicate, not stored)."""
-        e, j = line.idx.contrast, line.idx.kspace_encode_step_1 - self.first_profile
-        self.last_ns = max(self.last_ns, received_ns)
-        if self.received[e, j]:
-            self.duplicates += 1
-            return False
-        self.kspace[e, :, j] = line.data
-        reverse = line.has(AcqFlag.IS_REVERSE)
-        self.reversed[e, j] = reverse
-        self.received[e, j] = True
-        if line.traj is not None:
-            if self.traj is None:
-                self.traj = np.zeros(self.kspace.shape[2:] + (2,), np.float32)
-            self.traj[j] = forward_order(line.traj.T, reverse).T
-        self.stamp_min = min(self.stamp_min, line.acquisition_time_stamp)
-        self.stamp_max = max(self.stamp_max, line.acquisition_time_stamp)
-        return True
+    @property
+    def n_profiles(self) -> int:
+        return len(self.slots)
 
-    def close(self, header: SequenceHeader) -> Frame:
-        p = header.profiles_per_frame
-        mid_tick = 0.5 * (self.stamp_min + self.stamp_max)
+    def has(self, profile: int, echo: int) -> bool:
+        j = self.slots.get(profile)
+        return j is not None and bool(self.received[echo, j])
+
+    def check_fits(self, profile: int, angle: float) -> None:
+        """ProtocolError if the line's profile would be one too many, or its spoke contradicts its echoes'."""
+        j = self.slots.get(profile)
+        if j is None:
+            if len(self.slots) >= self.angles.size:
+                raise ProtocolError("idx.kspace_encode_step_1", (
+                    f"profile {profile} would be profile {len(self.slots) + 1} of frame {self.repetition} of plane "
+                    f"{self.plane}, which holds profiles_per_frame = {self.angles.size} already "
+                    f"({sorted(self.slots)})"))
+            return
+        if _angle_diff(angle, self.angles[j]) > ANGLE_TOLERANCE_RAD:
+            raise ProtocolError("traj", (
+                f"spoke angle {np.degrees(angle):.4f} deg of profile {profile} differs from "
+                f"{np.degrees(self.angles[j]):.4f} deg of its other echoes by more than "
+                f"{np.degrees(ANGLE_TOLERANCE_RAD):.3f} deg"))
+
+    def put(self, line: ReadoutLine, angle: float, center: float, measured: bool, received_ns: int,
+            tr_ordinal: int) -> bool:
+        """Store a line that passed :meth:`check_fits`; True when it opened a new profile slot (a new TR)."""
+        profile, e = line.idx.kspace_encode_step_1, line.idx.contrast
+        j = self.slots.get(profile)
+        new_tr = j is None
+        stamp = int(line.acquisition_time_stamp)
+        if new_tr:
+            j = self.slots[profile] = len(self.slots)
+            self.angles[j] = angle
+            self.stamps[j] = stamp
+            self.tr_ordinal[j] = tr_ordinal
+        self.last_ns = max(self.last_ns, received_ns)
+        self.kspace[e, :, j] = line.data
+        self.reversed[e, j] = line.has(AcqFlag.IS_REVERSE)
+        self.received[e, j] = True
+        self.centers[e, j] = center
+        self.traj_centers[e, j] = measured
+        self.stamps[j] = min(self.stamps[j], stamp)
+        self.stamp_min = min(self.stamp_min, stamp)
+        self.stamp_max = max(self.stamp_max, stamp)
+        self.n_lines += 1
+        return new_tr
+
+    @property
+    def full(self) -> bool:
+        return self.n_lines == self.received.size
+
+    def tr_stamps(self) -> np.ndarray:
+        """(P,) int64 stamps of the frame's TRs in acquisition order."""
+        n = self.n_profiles
+        return np.sort(self.stamps[:n], kind="stable")
+
+    def close(self, header: SequenceHeader, tick_us: float | None) -> Frame:
+        """The Frame, profiles in acquisition order; ``tick_us`` None: times from TR counting (no tick known)."""
+        n = self.n_profiles
+        profiles = np.fromiter(self.slots, dtype=np.int64, count=n)
+        # Acquisition order: by TR stamp, then arrival. Whatever the numbering, the same acquisition gives
+        # the same spokes in the same order, so its pattern is found in the cache.
+        order = np.lexsort((np.arange(n), self.stamps[:n]))
+        sort = not np.array_equal(order, np.arange(n))
+        pick = order if sort else slice(0, n)
+        if sort:
+            kspace = self.kspace[:, :, order]
+        elif n < self.angles.size:
+            kspace = np.ascontiguousarray(self.kspace[:, :, :n])
+        else:
+            kspace = self.kspace
+        centers = self.centers[:, pick].copy()
+        received = self.received[:, pick]
+        measured = self.traj_centers[:, pick]
+        for e in np.nonzero(~received.all(axis=1))[0]:
+            # A missing line takes its echo's centre, so the frame's pattern stays its echoes' pattern.
+            have = received[e] & measured[e]
+            centers[e, ~received[e]] = np.median(centers[e, have]) if have.any() else header.echo_center(int(e))
+        # TR of each profile: the stamp gap in TRs when the tick is known (a missing TR leaves its gap),
+        # else (or when two profiles would share a TR) the acquisition rank.
+        stamps = self.stamps[:n][order]
+        tr_index = np.arange(n, dtype=np.int64)
+        if tick_us is not None and n:
+            gap = np.rint((stamps - stamps[0]) * tick_us / (header.tr_ms * 1e3)).astype(np.int64)
+            if np.all(np.diff(gap) > 0):
+                tr_index = gap
+        if tick_us is not None:
+            time_s = 0.5 * (self.stamp_min + self.stamp_max) * tick_us * 1e-6
+        else:
+            ordinals = self.tr_ordinal[:n]
+            time_s = 0.5 * (ordinals.min() + ordinals.max()) * header.tr_ms * 1e-3
         return Frame(
             header=header,
             frame=self.repetition,
             plane=self.plane,
-            profiles=np.arange(self.first_profile, self.first_profile + p, dtype=np.int64),
-            kspace=self.kspace,
-            reversed=self.reversed,
-            received=self.received,
-            traj=self.traj,
-            time_s=float(mid_tick * header.tick_us * 1e-6),
+            profiles=profiles[order],
+            kspace=kspace,
+            reversed=self.reversed[:, pick],
+            received=received,
+            angles_rad=self.angles[:n][order],
+            centers=centers,
+            tr_index=tr_index,
+            time_s=float(time_s),
             first_line_ns=self.first_ns,
             last_line_ns=self.last_ns,
             lines_duplicate=self.duplicates,
@@ -88,62 +209,192 @@ class FrameAssembler:
     ----------
     counters : collections.Counter
         ``lines_accepted``, ``lines_duplicate``, ``lines_stale`` (a line of a frame already completed),
-        ``lines_rejected`` (contradicts the header), ``frames_completed``, ``frames_incomplete``.
+        ``lines_rejected`` (contradicts the header, one profile too many, a traj that is no radial line),
+        ``frames_completed``, ``frames_incomplete``, ``frames_tick_mismatch``.
+    notes : list of AssemblyNote
+        Everything learned about the stream so far, in order (see :meth:`take_notes`).
+    tick_source : str
+        ``"header"``, ``"inferred"``, ``"tr_count"`` (none could be inferred) or ``"pending"``.
     """
 
     def __init__(self, header: SequenceHeader):
         self.header = header
         self.counters: Counter[str] = Counter()
+        self.notes: list[AssemblyNote] = []
+        self._notes_taken = 0
+        self._tick_us = header.tick_us
+        self.tick_source = "header" if header.tick_us is not None else "pending"
         self._open: _OpenFrame | None = None
         self._done_through: dict[int, int] = {}  # plane -> highest completed repetition
+        self._held: list[_OpenFrame] = []  # closed while the tick is unknown
+        self._tr_run: list[int] = []  # stamps of consecutive TRs of whole frames, for the time base
+        self._tr_count = 0
+        self._mismatch_noted = False
+        self._angles = np.asarray(header.angles_rad, dtype=np.float64)
+        self._centers = [header.echo_center(e) for e in range(header.n_echoes)]
+        self._fits: dict[tuple[bytes, bool], tuple[float, float]] = {}
+
+    @property
+    def tick_us(self) -> float | None:
+        """The tick frame times use: the header's, or the inferred one; None while unknown."""
+        return self._tick_us
+
+    @property
+    def held_frames(self) -> int:
+        """Completed frames waiting for the tick to be inferred (released by the next frame or flush)."""
+        return len(self._held)
+
+    def take_notes(self) -> list[AssemblyNote]:
+        """The notes added since the last call (each note is taken once)."""
+        new = self.notes[self._notes_taken:]
+        self._notes_taken = len(self.notes)
+        return new
 
     def add(self, line: ReadoutLine, received_ns: int) -> list[Frame]:
-        """Accumulate one line; return the frames it completed (zero, one or two).
+        """Accumulate one line; return the frames it completed, in order (usually none or one).
 
         Raises
         ------
         ProtocolError
-            The line contradicts the header, or belongs to a frame that already completed. It is counted
-            and not stored; the assembler stays usable.
+            The line contradicts the header, belongs to a frame that already completed, is one profile too
+            many for its frame, or carries a traj that is no straight radial line (or not its profile's
+            spoke). It is counted and not stored; the assembler stays usable.
         """
         try:
             check_line(line, self.header)
         except ProtocolError:
             self.counters["lines_rejected"] += 1
             raise
-        plane, rep = line.idx.slice, line.idx.repetition
+        idx = line.idx
+        plane, rep = idx.slice, idx.repetition
         if rep <= self._done_through.get(plane, -1):
             self.counters["lines_stale"] += 1
             raise ProtocolError("idx.repetition", f"frame {rep} of plane {plane} already completed "
                                                   f"(line arrived too late or was resent)")
+        current = self._open is not None and (self._open.plane, self._open.repetition) == (plane, rep)
         done: list[Frame] = []
-        if self._open is not None and (self._open.plane, self._open.repetition) != (plane, rep):
-            done.append(self._finish())
-        if self._open is None:
-            self._open = _OpenFrame(self.header, plane, rep, received_ns)
-        if self._open.put(line, received_ns):
-            self.counters["lines_accepted"] += 1
-        else:
+        if current and self._open.has(idx.kspace_encode_step_1, idx.contrast):
+            self._open.duplicates += 1
+            self._open.last_ns = max(self._open.last_ns, received_ns)
             self.counters["lines_duplicate"] += 1
-        if line.has(AcqFlag.LAST_IN_REPETITION) or line.has(AcqFlag.LAST_IN_MEASUREMENT):
-            done.append(self._finish())
+        else:
+            try:
+                angle, center, measured = self._spoke(line)
+                if current:
+                    self._open.check_fits(idx.kspace_encode_step_1, angle)
+            except ProtocolError:
+                self.counters["lines_rejected"] += 1
+                raise
+            if self._open is not None and not current:
+                done += self._finish()
+            if self._open is None:
+                self._open = _OpenFrame(self.header, plane, rep, received_ns)
+            if self._open.put(line, angle, center, measured, received_ns, self._tr_count):
+                self._tr_count += 1
+            self.counters["lines_accepted"] += 1
+        if line.has(AcqFlag.LAST_IN_REPETITION) or line.has(AcqFlag.LAST_IN_MEASUREMENT) or self._open.full:
+            done += self._finish()
         return done
 
     def flush(self) -> list[Frame]:
-        """Complete the open frame, if any (end of stream, or the stream went quiet)."""
-        return [self._finish()] if self._open is not None else []
+        """Complete the open frame and any held back (end of stream, or the stream went quiet)."""
+        done = self._finish() if self._open is not None else []
+        if self._held:
+            self._give_up_tick()
+            done += self._release()
+        return done
 
     @property
     def open_frame(self) -> tuple[int, int] | None:
         """``(plane, repetition)`` of the frame being filled."""
         return None if self._open is None else (self._open.plane, self._open.repetition)
 
-    def _finish(self) -> Frame:
+    # -- spokes ------------------------------------------------------------------------------------
+    def _spoke(self, line: ReadoutLine) -> tuple[float, float, bool]:
+        """(angle rad, forward raw centre, from traj) of a line; ProtocolError for a traj that is no spoke."""
+        if line.traj is None:
+            return float(self._angles[line.idx.kspace_encode_step_1]), self._centers[line.idx.contrast], False
+        reverse = line.has(AcqFlag.IS_REVERSE)
+        key = (line.traj.tobytes(), reverse)
+        fit = self._fits.get(key)
+        if fit is None:
+            k = np.asarray(line.traj, dtype=np.float64)
+            try:
+                angle, center, residual = fit_radial_line(k[::-1] if reverse else k)
+            except ValueError as exc:
+                raise ProtocolError("traj", str(exc)) from None
+            if not residual <= RADIAL_FIT_TOLERANCE:
+                raise ProtocolError("traj", (
+                    f"not a straight radial line k[s] = (s - c) / {line.number_of_samples} (cos, sin): it departs "
+                    f"{residual:.3g} cycles/pixel from the best such spoke (angle {np.degrees(angle):.3f} deg, "
+                    f"c = {center:.3f}), more than {RADIAL_FIT_TOLERANCE}"))
+            if len(self._fits) >= _FIT_CACHE_SIZE:
+                self._fits.clear()
+            fit = self._fits[key] = (angle, center)
+        return fit[0], fit[1], True
+
+    # -- completion and time base --------------------------------------------------------------------
+    def _finish(self) -> list[Frame]:
         assert self._open is not None
-        frame = self._open.close(self.header)
-        self._open = None
-        self._done_through[frame.plane] = max(frame.frame, self._done_through.get(frame.plane, -1))
+        done, self._open = self._open, None
+        self._done_through[done.plane] = max(done.repetition, self._done_through.get(done.plane, -1))
         self.counters["frames_completed"] += 1
-        if not frame.complete:
+        if not done.full:
             self.counters["frames_incomplete"] += 1
-        return frame
+        self._learn_time(done)
+        self._held.append(done)
+        if self.tick_source == "pending" and len(self._held) <= MAX_HELD_FRAMES:
+            return []
+        if self.tick_source == "pending":
+            self._give_up_tick()
+        return self._release()
+
+    def _release(self) -> list[Frame]:
+        held, self._held = self._held, []
+        return [f.close(self.header, self._tick_us) for f in held]
+
+    def _learn_time(self, done: _OpenFrame) -> None:
+        """Infer the tick from, or check it against, the TRs of whole frames (one stamp per TR)."""
+        if done.n_profiles < self.header.profiles_per_frame:
+            self._tr_run.clear()  # a wholly missing profile is a missing TR: the run would miscount
+            return
+        if self.tick_source not in ("pending", "header"):
+            return
+        self._tr_run.extend(done.tr_stamps().tolist())
+        if len(self._tr_run) < MIN_TRS:
+            return
+        run, self._tr_run = self._tr_run, []
+        tr_ms = self.header.tr_ms
+        if self.tick_source == "pending":
+            tick = infer_tick_us(run, tr_ms)
+            if tick is None:
+                return
+            self._tick_us, self.tick_source = tick, "inferred"
+            self.notes.append(AssemblyNote(
+                Level.INFO, "tick_inferred",
+                f"the header declares no acquisition tick: {tick:.4g} us per tick, inferred from the stamps of "
+                f"{len(run)} TRs against TR {tr_ms} ms", {"tick_us": tick, "n_trs": len(run), "tr_ms": tr_ms}))
+            return
+        err = tick_error(run, tr_ms, self._tick_us)
+        if err is None or abs(err) <= TICK_TOLERANCE:
+            return
+        self.counters["frames_tick_mismatch"] += 1
+        if not self._mismatch_noted:
+            self._mismatch_noted = True
+            implied = infer_tick_us(run, tr_ms)
+            self.notes.append(AssemblyNote(
+                Level.WARNING, "tick_mismatch",
+                f"time stamps step {1 + err:.3g} x TR {tr_ms} ms at the declared tick of {self._tick_us:g} us "
+                f"(the stamps imply {implied:.4g} us): frame times and velocities are off by that factor",
+                {"tick_us": float(self._tick_us), "implied_tick_us": float(implied), "relative_error": float(err),
+                 "frame": done.repetition, "plane": done.plane}))
+
+    def _give_up_tick(self) -> None:
+        if self.tick_source != "pending":
+            return
+        self.tick_source = "tr_count"
+        self.notes.append(AssemblyNote(
+            Level.WARNING, "tick_unknown",
+            f"the header declares no acquisition tick and none could be inferred from the stamps of "
+            f"{len(self._held)} frames: frame times count TRs of {self.header.tr_ms} ms instead",
+            {"frames": len(self._held), "tr_ms": self.header.tr_ms}))

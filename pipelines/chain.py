@@ -34,7 +34,8 @@ from smarttrack.protocol.messages import DevicePose, Event, Image, Level, Sequen
 
 from . import recon_stages, tracking_stages  # noqa: F401 - registers the stages
 from .frame import Frame
-from .registry import ChainContext, ParamError, Stage, event, get_stage, parse_params
+from .patterns import TableTemplateProvider
+from .registry import ChainContext, ParamError, Stage, TemplateProvider, event, get_stage, parse_params
 
 __all__ = [
     "Chain",
@@ -228,13 +229,17 @@ class Pipeline:
     ----------
     chain : Chain
         From :func:`load_chain`.
-    templates : dict, optional
-        Per-plane templates to use instead of loading or generating them from the chain's ``[template]``.
+    templates : TemplateProvider, optional
+        Template samples at any spoke, used as given instead of the chain's ``[template]``.
+    cache_dir : str or Path, optional
+        The on-disk cache root (density weights under ``cache_dir/dcf``); None: no disk cache.
     """
 
-    def __init__(self, chain: Chain, templates: dict[int, Any] | None = None):
+    def __init__(self, chain: Chain, templates: TemplateProvider | None = None,
+                 cache_dir: str | Path | None = None):
         self.chain = chain
         self._given_templates = templates
+        self.cache_dir = Path(cache_dir).expanduser() if cache_dir is not None else None
         self.stages: list[Stage] = [get_stage(name)(params) for name, params in chain.stages]
         self.header: SequenceHeader | None = None
         self.ctx: ChainContext | None = None
@@ -247,13 +252,16 @@ class Pipeline:
         """Prepare every stage for ``header``; ConfigureError says why a header cannot be served."""
         self.ctx = None
         self._check_header(header)
+        templates: TemplateProvider | None = None
         if self._given_templates is not None:
-            templates = dict(self._given_templates)
+            templates = self._given_templates
         elif self.chain.template is not None:
-            templates = load_templates(self.chain.template, header)
-        else:
-            templates = {}
-        ctx = ChainContext(header=header, n_devices=self.chain.n_devices, templates=templates)
+            try:
+                templates = TableTemplateProvider(header, load_templates(self.chain.template, header))
+            except ValueError as exc:
+                raise ConfigureError(str(exc)) from exc
+        ctx = ChainContext(header=header, n_devices=self.chain.n_devices, templates=templates,
+                           cache_dir=self.cache_dir)
         for stage in self.stages:
             try:
                 stage.configure(ctx)

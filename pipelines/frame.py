@@ -9,10 +9,28 @@ import numpy as np
 
 from smarttrack.protocol.messages import SequenceHeader
 
+__all__ = ["Frame", "header_spokes"]
+
+
+def header_spokes(header: SequenceHeader, profiles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The header table's spokes of ``profiles``: ``angles_rad (P,)`` and forward raw centres ``(n_echoes, P)``.
+
+    What a line without ``traj`` is taken to sample: ``angles_rad[kspace_encode_step_1]``, and k = 0 at
+    ``header.echo_center(echo)``.
+    """
+    profiles = np.asarray(profiles, dtype=np.int64)
+    angles = np.asarray(header.angles_rad, dtype=np.float64)[profiles]
+    centers = np.repeat([[header.echo_center(e)] for e in range(header.n_echoes)], profiles.size, axis=1)
+    return angles, centers.astype(np.float64)
+
 
 @dataclass
 class Frame:
-    """Readouts of one undersampled frame (all echoes, coils and profiles of one ``(plane, repetition)``).
+    """Readouts of one undersampled frame: the lines of one ``(idx.slice, idx.repetition)``.
+
+    Every profile of the frame is one radial spoke, ``k[s] = (s - centers[e, j]) / n_samples * (cos, sin)
+    (angles_rad[j])`` in forward sample order at the raw (oversampled) samples; the stages derive the k
+    points of the working readout from these numbers, never from the profile number.
 
     Attributes
     ----------
@@ -23,18 +41,26 @@ class Frame:
     plane : int
         ``idx.slice``: index into ``header.planes``.
     profiles : (P,) int64
-        Profile numbers (``kspace_encode_step_1``) of this frame, ascending.
+        Profile numbers (``kspace_encode_step_1``) that arrived, any numbering, in acquisition order (by
+        time stamp, then arrival): the same acquisition numbered otherwise gives the same spokes in the same
+        order. ``P`` is at most ``header.profiles_per_frame`` (less when a profile is wholly missing).
     kspace : (n_echoes, n_coils, P, n_samples) complex64
         Readouts as acquired: ACQ_IS_REVERSE lines still in time order, zeros where a line is missing.
     reversed : (n_echoes, P) bool
         ACQ_IS_REVERSE of each line (as flagged by the scanner; meaningless where not received).
     received : (n_echoes, P) bool
         Which lines arrived.
-    traj : (P, n_samples, 2) float32 or None
-        Forward-order k (cycles/pixel, (read, phase)) when the lines carried a trajectory; otherwise the
-        stages derive it from ``header.angles_rad``.
+    angles_rad : (P,) float64
+        Forward direction of each profile's spoke: from its ``traj`` when the lines carried one, else the
+        header's ``angles_rad[profile]``.
+    centers : (n_echoes, P) float64
+        Forward raw-sample index of k = 0 of each line: from its ``traj``, else ``header.echo_center(echo)``
+        (a missing line takes its echo's centre in this frame).
+    tr_index : (P,) int64
+        The TR each profile was acquired in, counted from the frame's first TR (ascending; from the time
+        stamps, so a wholly missing profile leaves its gap).
     time_s : float
-        Mid-frame acquisition time, seconds since the start of the measurement.
+        Mid-frame acquisition time in seconds on the scanner's clock (``acquisition_time_stamp`` x tick).
     first_line_ns, last_line_ns : int
         Receive clock (Unix-epoch ns) of the first and the last line of the frame.
     lines_duplicate : int
@@ -50,7 +76,9 @@ class Frame:
     kspace: np.ndarray
     reversed: np.ndarray
     received: np.ndarray
-    traj: np.ndarray | None
+    angles_rad: np.ndarray
+    centers: np.ndarray
+    tr_index: np.ndarray
     time_s: float
     first_line_ns: int
     last_line_ns: int
@@ -62,8 +90,14 @@ class Frame:
         return self.header.measurement_uid
 
     @property
+    def n_profiles(self) -> int:
+        """Profiles that arrived (``P``)."""
+        return int(self.profiles.size)
+
+    @property
     def lines_expected(self) -> int:
-        return int(self.received.size)
+        """``profiles_per_frame x n_echoes`` from the header: a wholly missing profile counts too."""
+        return self.header.profiles_per_frame * self.header.n_echoes
 
     @property
     def lines_received(self) -> int:
@@ -78,6 +112,14 @@ class Frame:
         return self.lines_missing == 0
 
     @property
-    def segment(self) -> int:
-        """Which of the ``acceleration`` undersampling patterns this frame uses."""
-        return self.frame % self.header.acceleration
+    def tau_s(self) -> np.ndarray:
+        """(P,) float64 seconds from the frame's mid-time to each profile's TR."""
+        return tau_from_tr_index(self.tr_index, self.header.tr_ms)
+
+
+def tau_from_tr_index(tr_index: np.ndarray, tr_ms: float) -> np.ndarray:
+    """(P,) float64 seconds of each TR from the middle of the first and the last one."""
+    tr = np.asarray(tr_index, dtype=np.float64)
+    if tr.size == 0:
+        return tr
+    return (tr - 0.5 * (tr.min() + tr.max())) * tr_ms * 1e-3

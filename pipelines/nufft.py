@@ -3,7 +3,9 @@
 k is in cycles per recon pixel (protocol.trajectory), images are ``(ny, nx) = (phase, read)`` with pixel
 ``(iy, ix)`` at ``r = (ix - nx // 2, iy - ny // 2)`` pixels from the FOV centre (finufft's default mode
 order). The forward model is ``s(k) = sum_r rho(r) exp(-2 pi i k . r)``, so the forward operator is
-finufft type 2 with ``isign=-1`` and the adjoint (gridding) is type 1 with ``isign=+1``.
+finufft type 2 with ``isign=-1`` and the adjoint (gridding) is type 1 with ``isign=+1``. Points may reach
+``|k| = MAX_TRAJ_K = 1`` cycle/pixel (a measured trajectory a little past the grid edge); finufft treats k
+periodically, so weight such samples zero where they must not alias (the density compensation does).
 """
 
 from __future__ import annotations
@@ -11,9 +13,10 @@ from __future__ import annotations
 import finufft
 import numpy as np
 
+from smarttrack.protocol.limits import MAX_TRAJ_K
 from smarttrack.protocol.trajectory import to_finufft_points
 
-__all__ = ["FFTW_PLANNING", "AdjointPlan", "nufft_adjoint", "nufft_forward", "pixel_offsets"]
+__all__ = ["FFTW_PLANNING", "AdjointPlan", "NufftPoints", "nufft_adjoint", "nufft_forward", "pixel_offsets"]
 
 # FFTW planner flags (fftw3.h) for finufft's ``fftw`` option. MEASURE times candidate FFT algorithms once
 # per size in a process (~0.6 s, then FFTW's wisdom makes later plans of that size instant) and halves the
@@ -27,8 +30,9 @@ def _check_traj(traj: np.ndarray) -> np.ndarray:
         raise ValueError(f"traj must be (..., 2) (k_read, k_phase) cycles/pixel, got shape {traj.shape}")
     if not np.all(np.isfinite(traj)):
         raise ValueError("traj contains non-finite k-space coordinates")
-    if np.abs(traj).max(initial=0.0) > 0.5 + 1e-6:
-        raise ValueError(f"traj exceeds the sampled range [-0.5, 0.5] cycles/pixel (max |k| {np.abs(traj).max()})")
+    if np.abs(traj).max(initial=0.0) > MAX_TRAJ_K + 1e-6:
+        raise ValueError(f"traj exceeds the range [-{MAX_TRAJ_K:g}, {MAX_TRAJ_K:g}] cycles/pixel "
+                         f"(max |k| {np.abs(traj).max()})")
     return traj
 
 
@@ -98,16 +102,36 @@ def nufft_adjoint(traj: np.ndarray, data: np.ndarray, shape: tuple[int, int], ep
     return img.reshape(batch + shape)
 
 
-class AdjointPlan:
-    """A finufft type-1 plan for one fixed trajectory, reused for every frame that has it.
+class NufftPoints:
+    """k-space points converted once to finufft's float32 radians, to set on an :class:`AdjointPlan`.
 
-    The points are set once (``setpts``); each call executes ``n_trans`` transforms at once, so all
-    echoes x coils of one frame go through one ``execute``.
+    ``traj``: (..., 2) (k_read, k_phase) cycles/pixel. finufft keeps pointers to the arrays while they are
+    a plan's points, so the object holds them for as long as any plan may use it.
+    """
+
+    __slots__ = ("x_phase", "x_read", "shape", "n_points")
+
+    def __init__(self, traj: np.ndarray):
+        traj = _check_traj(traj)
+        self.shape = tuple(traj.shape[:-1])
+        self.n_points = int(np.prod(self.shape))
+        self.x_phase, self.x_read = to_finufft_points(traj, np.float32)
+
+
+class AdjointPlan:
+    """A finufft type-1 plan, reused for every frame; its points change only when a frame's pattern does.
+
+    The plan (and FFTW's planning) is made once; :meth:`set_points` calls finufft's ``setpts`` when the
+    points differ from the current ones (measured: ~0.04 ms for 12 x 192 points against ~2.2 ms for the
+    10-transform ``execute``; one plan re-pointed per pattern was as fast as a plan per pattern). Each
+    call executes ``n_trans`` transforms at once, so all echoes x coils of one frame go through one
+    ``execute``.
 
     Parameters
     ----------
-    traj : (..., 2) float
-        k-space points (k_read, k_phase) in cycles/pixel; converted once to float32 radians.
+    traj : (..., 2) float or NufftPoints or None
+        Initial k-space points (k_read, k_phase) in cycles/pixel; None: set them with :meth:`set_points`
+        before the first call.
     shape : (ny, nx)
         Output image size.
     n_trans : int
@@ -126,7 +150,7 @@ class AdjointPlan:
 
     def __init__(
         self,
-        traj: np.ndarray,
+        traj: np.ndarray | NufftPoints | None,
         shape: tuple[int, int],
         n_trans: int,
         eps: float = 1e-3,
@@ -135,7 +159,6 @@ class AdjointPlan:
         fftw: str = "measure",
         maxbatchsize: int = 0,
     ):
-        traj = _check_traj(traj)
         self.shape = _check_shape(shape)
         if n_trans < 1:
             raise ValueError(f"n_trans must be >= 1, got {n_trans}")
@@ -146,21 +169,42 @@ class AdjointPlan:
         if maxbatchsize < 0:
             raise ValueError(f"maxbatchsize must be >= 0, got {maxbatchsize}")
         self.n_trans = int(n_trans)
-        self.n_points = int(np.prod(traj.shape[:-1]))
-        self.points_shape = traj.shape[:-1]
         opts = {"nthreads": int(nthreads), "upsampfac": float(upsampfac), "fftw": FFTW_PLANNING[fftw],
                 "maxbatchsize": int(maxbatchsize)}
         self._plan = finufft.Plan(1, self.shape, n_trans=self.n_trans, eps=eps, isign=+1, dtype="complex64", **opts)
-        # finufft keeps references to the point arrays: hold them for the plan's lifetime.
-        self._x_phase, self._x_read = to_finufft_points(traj, np.float32)
-        self._plan.setpts(self._x_phase, self._x_read)
+        self._points: NufftPoints | None = None
+        self.setpts_calls = 0
         self._out = np.empty((self.n_trans, *self.shape), dtype=np.complex64)
+        if traj is not None:
+            self.set_points(traj if isinstance(traj, NufftPoints) else NufftPoints(traj))
+
+    @property
+    def points(self) -> NufftPoints | None:
+        return self._points
+
+    @property
+    def n_points(self) -> int:
+        return 0 if self._points is None else self._points.n_points
+
+    @property
+    def points_shape(self) -> tuple[int, ...]:
+        return () if self._points is None else self._points.shape
+
+    def set_points(self, points: NufftPoints) -> None:
+        """Make ``points`` the plan's points (``setpts`` only if they are not the current object)."""
+        if points is self._points:
+            return
+        self._plan.setpts(points.x_phase, points.x_read)
+        self._points = points  # finufft holds pointers into these arrays: keep them alive
+        self.setpts_calls += 1
 
     def __call__(self, data: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Grid ``data: (n_trans, *points_shape)`` complex64 to ``(n_trans, ny, nx)`` complex64.
 
         Without ``out`` the result is written to a buffer owned by the plan and overwritten next call.
         """
+        if self._points is None:
+            raise ValueError("AdjointPlan has no points: call set_points first")
         if data.dtype != np.complex64:
             raise ValueError(f"AdjointPlan takes complex64 data, got {data.dtype}")
         if data.size != self.n_trans * self.n_points:

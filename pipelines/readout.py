@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.fft
 
-__all__ = ["remove_readout_oversampling", "to_forward_order"]
+__all__ = ["remove_readout_oversampling", "to_forward_order", "working_center"]
 
 
 def to_forward_order(kspace: np.ndarray, reversed_lines: np.ndarray) -> np.ndarray:
@@ -33,13 +33,17 @@ def to_forward_order(kspace: np.ndarray, reversed_lines: np.ndarray) -> np.ndarr
     return out
 
 
-def remove_readout_oversampling(kspace: np.ndarray, oversampling: int, center_sample: int) -> np.ndarray:
+def remove_readout_oversampling(kspace: np.ndarray, oversampling: int) -> np.ndarray:
     """Crop the oversampled readout FOV: FFT along the readout, keep the central FOV, FFT back.
 
-    An oversampled readout spans the same k range [-0.5, 0.5) cycles/pixel with ``oversampling`` times
-    finer steps (protocol.trajectory); cropping the 1D image to the central ``1 / oversampling`` leaves
-    ``n_samples / oversampling`` samples at ``k = (s - n // 2) / n`` in forward order. Scaled so a sample
-    value is unchanged for an object inside the kept FOV.
+    An oversampled readout of ``n`` samples spans the same k range with ``oversampling`` times finer steps
+    (protocol.trajectory), ``k[s] = (s - c) / n`` for the line's k = 0 sample ``c`` (fractional allowed, an
+    off-centre echo). Its inverse DFT holds ``rho(x) exp(2 pi i c x / n)`` at pixel ``x`` of the ``n``-pixel
+    FOV; keeping the central ``m = n / oversampling`` pixels and transforming back gives
+    ``sum_x rho(x) exp(-2 pi i (s' - c / oversampling) x / m)``: the object's spectrum at
+    ``k[s'] = (s' - c / oversampling) / m`` (:func:`working_center`). So the crop needs no centre, and k = 0
+    of the working readout is the raw centre over the oversampling, on or off the sample grid. Exact for an
+    object inside the kept FOV; a sample value is unchanged.
 
     Parameters
     ----------
@@ -47,8 +51,6 @@ def remove_readout_oversampling(kspace: np.ndarray, oversampling: int, center_sa
         Forward-order readouts.
     oversampling : int
         Readout oversampling factor (1 returns the input).
-    center_sample : int
-        Index of k = 0; must be ``n_samples // 2`` (centred FFT convention).
 
     Returns
     -------
@@ -61,10 +63,6 @@ def remove_readout_oversampling(kspace: np.ndarray, oversampling: int, center_sa
         return kspace
     if n % oversampling or (n // oversampling) % 2:
         raise ValueError(f"{n} readout samples do not divide into an even count at oversampling {oversampling}")
-    if center_sample != n // 2:
-        raise ValueError(
-            f"oversampling removal needs k = 0 at sample {n // 2}, header has center_sample {center_sample}"
-        )
     m = n // oversampling
     # Centred FFTs without the shifts: with n, m and n - m even, the (-1)^j factors of the four
     # (i)fftshifts cancel, so the central FOV is the unshifted 1D image's first and last m / 2 samples.
@@ -72,3 +70,8 @@ def remove_readout_oversampling(kspace: np.ndarray, oversampling: int, center_sa
     cropped = np.concatenate([profile[..., : m // 2], profile[..., n - m // 2 :]], axis=-1)
     out = scipy.fft.fft(cropped, axis=-1, overwrite_x=True)
     return out.astype(np.complex64, copy=False)
+
+
+def working_center(center: np.ndarray | float, oversampling: int) -> np.ndarray | float:
+    """k = 0 sample of a readout after :func:`remove_readout_oversampling`: the raw centre / oversampling."""
+    return center / oversampling

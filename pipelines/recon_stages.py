@@ -4,9 +4,13 @@ Outputs they leave in ``frame.outputs``:
 
 - ``"kspace"``: (n_echoes, n_coils, P, n_samples) complex64, the working k-space (forward order once
   ``readout_reversal`` ran, ``n_samples`` without oversampling once ``readout_oversampling`` ran).
-- ``"dcf"``: (P, n_samples) float32 density weights of the frame's undersampling pattern.
+- ``"pattern"``: the frame's :class:`~smarttrack.pipelines.patterns.Pattern` (its spokes and what is cached
+  with them: points, weights, template samples).
+- ``"dcf"``: (n_echoes, P, n_samples) float32 density weights of the frame's pattern (read-only).
 - ``"anatomical"``: (ny, nx) float32 sliding-window sum-of-squares image of one echo, once the window is
   full (or every frame with ``emit_partial``).
+- ``"pc_template"``: (n_echoes, P, n_samples) complex64 working-readout template samples of the frame's
+  spokes (cached with the pattern; read-only by convention).
 - ``"pc_images"``: (n_echoes, ny, nx) float32 coil-combined PC magnitudes per echo.
 - ``"pc_product"``: (ny, nx) float32 product over the configured echoes.
 - ``"images"``: list of protocol ``Image`` to publish.
@@ -20,10 +24,12 @@ import numpy as np
 
 from smarttrack.protocol.messages import Image
 
+from .cache import cache_subdir
 from .correlation import coil_combine_sos, echo_product, phase_correlate
-from .density import pipe_menon_dcf
-from .frame import Frame
+from .density import DCF_METHODS, pipe_menon_dcf, radial_dcf
+from .frame import Frame, header_spokes
 from .nufft import FFTW_PLANNING, AdjointPlan
+from .patterns import DcfDiskCache, EchoGroup, Pattern, PatternCache
 from .readout import remove_readout_oversampling, to_forward_order
 from .registry import ChainContext, Stage, check, param, register_stage
 
@@ -78,7 +84,10 @@ class ReadoutReversal(Stage):
 
 @register_stage("readout_oversampling")
 class ReadoutOversampling(Stage):
-    """Remove readout oversampling (FFT, crop the central FOV, FFT back), halving the NUFFT work."""
+    """Remove readout oversampling (FFT, crop the central FOV, FFT back), halving the NUFFT work.
+
+    Any echo centre works, on or off the sample grid: k = 0 of the working readout is the raw centre
+    over the oversampling (:func:`~smarttrack.pipelines.readout.remove_readout_oversampling`)."""
 
     @dataclass(frozen=True)
     class Params:
@@ -86,81 +95,106 @@ class ReadoutOversampling(Stage):
 
     def configure(self, ctx: ChainContext) -> None:
         _require(ctx.forward_order, self.name, "needs readout_reversal earlier in the chain")
-        os_factor, center = ctx.oversampling, ctx.center_sample
-        self._factor, self._center = os_factor, center
+        os_factor = ctx.oversampling
+        self._factor = os_factor
         if os_factor == 1:
             return
         n = ctx.n_samples
         # Fail now, with the header's numbers, rather than on the first frame.
-        remove_readout_oversampling(np.zeros((1, n), np.complex64), os_factor, center)
-        ctx.sample_transforms.append(lambda x: remove_readout_oversampling(x, os_factor, center))
+        remove_readout_oversampling(np.zeros((1, n), np.complex64), os_factor)
+        ctx.sample_transforms.append(lambda x: remove_readout_oversampling(x, os_factor))
         ctx.n_samples = n // os_factor
         ctx.oversampling = 1
+        ctx.decimation *= os_factor
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         if self._factor > 1:
-            frame.outputs["kspace"] = remove_readout_oversampling(working_kspace(frame), self._factor, self._center)
+            frame.outputs["kspace"] = remove_readout_oversampling(working_kspace(frame), self._factor)
 
 
 @register_stage("density_compensation")
 class DensityCompensation(Stage):
-    """Pipe-Menon density weights per undersampling pattern and for the fully sampled frame."""
+    """Density weights per sampling pattern, cached with the pattern (bounded LRU, optionally on disk).
+
+    Puts the frame's :class:`~smarttrack.pipelines.patterns.Pattern` in ``outputs["pattern"]`` and its
+    weights in ``outputs["dcf"]``; samples beyond ``|k| = 0.5`` get none. At configure it builds the
+    header table's own patterns (``acceleration`` of them, when they fit the cache), so a stream in the
+    header's order never computes weights while it runs."""
 
     @dataclass(frozen=True)
     class Params:
-        n_iter: int = param(30, "fixed-point iterations")
-        kernel_width_px: float = param(4.0, "kernel diameter in recon-grid cells")
-        beta: float = param(8.0, "Kaiser-Bessel shape parameter of the kernel")
+        method: str = param("pipe_menon", "'pipe_menon' (iterative, ~2.7 ms a new pattern) or 'radial' (analytic)")
+        n_iter: int = param(30, "fixed-point iterations (pipe_menon)")
+        kernel_width_px: float = param(4.0, "kernel diameter in recon-grid cells (pipe_menon)")
+        beta: float = param(8.0, "Kaiser-Bessel shape parameter of the kernel (pipe_menon)")
+        max_patterns: int = param(64, "sampling patterns kept in memory (least recently used go first)")
+        disk_cache: bool = param(True, "keep pipe_menon weights under the pipeline's cache_dir/dcf")
 
         def __post_init__(self) -> None:
+            check(self.method in DCF_METHODS, "method", f"must be one of {DCF_METHODS}, got {self.method!r}")
             check(1 <= self.n_iter <= 1000, "n_iter", f"must be in [1, 1000], got {self.n_iter}")
             check(0.5 <= self.kernel_width_px <= 16, "kernel_width_px",
                   f"must be in [0.5, 16], got {self.kernel_width_px}")
             check(self.beta > 0, "beta", f"must be positive, got {self.beta}")
+            check(1 <= self.max_patterns <= 4096, "max_patterns", f"must be in [1, 4096], got {self.max_patterns}")
 
     def configure(self, ctx: ChainContext) -> None:
         p = self.params
         header = ctx.header
         _require(header.trajectory == "radial", self.name,
                  f"only radial trajectories, header has {header.trajectory!r}")
-        kw = {"n_iter": p.n_iter, "kernel_width_px": p.kernel_width_px, "beta": p.beta}
-        ctx.dcf_pattern = [
-            pipe_menon_dcf(ctx.trajectory(ctx.segment_profiles(s)), ctx.shape, **kw) for s in range(header.acceleration)
-        ]
-        ctx.dcf_full = pipe_menon_dcf(ctx.trajectory(np.arange(header.n_profiles)), ctx.shape, **kw)
+        shape, n = ctx.shape, ctx.n_samples
+        if p.method == "radial":
+            def dcf(k: np.ndarray, angles: np.ndarray, centers: np.ndarray) -> np.ndarray:
+                return radial_dcf(angles, centers, n)
+
+            settings = "radial"
+        else:
+            kw = {"n_iter": p.n_iter, "kernel_width_px": p.kernel_width_px, "beta": p.beta}
+
+            def dcf(k: np.ndarray, angles: np.ndarray, centers: np.ndarray) -> np.ndarray:
+                return pipe_menon_dcf(k, shape, **kw)
+
+            settings = f"pipe_menon|n_iter={p.n_iter}|kernel_width_px={p.kernel_width_px!r}|beta={p.beta!r}"
+        disk = None
+        if ctx.cache_dir is not None and p.disk_cache and p.method == "pipe_menon":
+            disk = DcfDiskCache(cache_subdir(ctx.cache_dir, "dcf"), header, settings)
+        ctx.patterns = PatternCache(n, ctx.decimation, shape, header.tr_ms, dcf, capacity=p.max_patterns, disk=disk,
+                                    disk_writes=p.max_patterns)
+        if header.acceleration <= p.max_patterns:
+            tr_index = np.arange(header.profiles_per_frame)
+            for s in range(header.acceleration):
+                angles, centers = header_spokes(header, ctx.segment_profiles(s))
+                ctx.patterns.get(angles, centers, tr_index)
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
-        frame.outputs["dcf"] = ctx.dcf_pattern[frame.segment]
+        pattern = ctx.patterns.get(frame.angles_rad, frame.centers, frame.tr_index)
+        frame.outputs["pattern"] = pattern
+        frame.outputs["dcf"] = pattern.dcf
 
 
 class _PlannedStage(Stage):
-    """Shared configure checks and one AdjointPlan per undersampling pattern."""
+    """Shared configure checks and finufft options."""
 
-    def _plans(self, ctx: ChainContext, n_trans: int) -> list[AdjointPlan]:
+    def _new_plan(self, shape: tuple[int, int], n_trans: int) -> AdjointPlan:
         p = self.params
-        return [
-            AdjointPlan(ctx.trajectory(ctx.segment_profiles(s)), ctx.shape, n_trans=n_trans, eps=p.eps,
-                        nthreads=p.nthreads, upsampfac=p.upsampfac, fftw=p.fftw,
-                        maxbatchsize=p.maxbatchsize)
-            for s in range(ctx.header.acceleration)
-        ]
+        return AdjointPlan(None, shape, n_trans=n_trans, eps=p.eps, nthreads=p.nthreads, upsampfac=p.upsampfac,
+                           fftw=p.fftw, maxbatchsize=p.maxbatchsize)
 
     def _check_ready(self, ctx: ChainContext) -> None:
         _require(ctx.forward_order, self.name, "needs readout_reversal earlier in the chain")
-        _require(ctx.dcf_pattern is not None, self.name, "needs density_compensation earlier in the chain")
-        _require(ctx.dcf_pattern[0].shape[-1] == ctx.n_samples, self.name,
+        _require(ctx.patterns is not None, self.name, "needs density_compensation earlier in the chain")
+        _require(ctx.patterns.n_samples == ctx.n_samples, self.name,
                  "density_compensation ran on a different readout length (put it after readout_oversampling)")
 
     @staticmethod
-    def _check_frame(frame: Frame, ctx: ChainContext, k: np.ndarray) -> None:
-        expected = ctx.segment_profiles(frame.segment)
-        if not np.array_equal(frame.profiles, expected):
-            raise ValueError(
-                f"frame {frame.frame} of plane {frame.plane} holds profiles {frame.profiles[:3]}..., "
-                f"pattern {frame.segment} expects {expected[:3]}..."
-            )
+    def _pattern(frame: Frame, ctx: ChainContext, k: np.ndarray) -> Pattern:
         if k.shape[-1] != ctx.n_samples:
             raise ValueError(f"frame readouts have {k.shape[-1]} samples, the chain expects {ctx.n_samples}")
+        pattern: Pattern = frame.outputs["pattern"]
+        if k.shape[2] != pattern.n_profiles:
+            raise ValueError(f"frame holds {k.shape[2]} profiles, its pattern {pattern.n_profiles}")
+        return pattern
 
 
 def _nufft_params(eps: float, nthreads: int, upsampfac: float, fftw: str, maxbatchsize: int) -> None:
@@ -171,10 +205,51 @@ def _nufft_params(eps: float, nthreads: int, upsampfac: float, fftw: str, maxbat
     check(0 <= maxbatchsize <= 64, "maxbatchsize", f"must be in [0, 64], got {maxbatchsize}")
 
 
+MAX_AUTO_WINDOW = 32  # frames of the default sliding window when the header's acceleration is larger
+
+
+class _Window:
+    """The sliding window of one plane: one slot per frame, a frame of a pattern already in the window
+    replaces that pattern's slot (a dropped frame leaves its older data, as a fixed segment slot did),
+    a new pattern takes a free slot or the oldest."""
+
+    def __init__(self, n_slots: int, n_coils: int, shape: tuple[int, int]):
+        self.images = np.zeros((n_slots, n_coils, *shape), np.complex64)
+        self.total = np.zeros((n_coils, *shape), np.complex64)
+        self.keys: list[tuple | None] = [None] * n_slots
+        self.age = np.zeros(n_slots, np.int64)  # update count when each slot was last written
+        self.updates = 0
+
+    def put(self, key: tuple, new: np.ndarray) -> None:
+        try:
+            slot = self.keys.index(key)
+        except ValueError:
+            slot = self.keys.index(None) if None in self.keys else int(np.argmin(self.age))
+            self.keys[slot] = key
+        self.updates += 1
+        self.age[slot] = self.updates
+        if self.updates % len(self.keys) == 0:
+            self.images[slot] = new
+            np.sum(self.images, axis=0, out=self.total)  # refresh once per window against float32 drift
+        else:
+            self.total -= self.images[slot]  # in place: no (n_coils, ny, nx) temporary
+            self.total += new
+            self.images[slot] = new
+
+    @property
+    def full(self) -> bool:
+        return None not in self.keys
+
+
 @register_stage("anatomical_image")
 class AnatomicalImage(_PlannedStage):
-    """Sliding-window image of one echo: the last ``acceleration`` frames, full-frame density weights,
-    adjoint NUFFT per coil, sum of squares over coils (Zijlstra et al. 2019, Methods)."""
+    """Sliding-window image of one echo over the last ``window_frames`` frames: density-weighted adjoint
+    NUFFT per coil, sum of squares over coils (Zijlstra et al. 2019, Methods).
+
+    Weights: when the window is one fully sampled frame of the header's table (``acceleration`` frames)
+    and a frame's spokes are the table's, its share of the Pipe-Menon weights of the whole table;
+    otherwise its pattern's own weights over the window length (each frame a reconstruction of its own,
+    averaged)."""
 
     @dataclass(frozen=True)
     class Params:
@@ -187,66 +262,93 @@ class AnatomicalImage(_PlannedStage):
         emit_partial: bool = param(False, "publish before the window holds every pattern")
         publish: bool = param(True, "add the image to the frame's published images")
         share_pc_transform: bool = param(True, "grid in phase_correlation's execute when its finufft options match")
+        window_frames: int = param(0, f"frames in the window; 0: the header's acceleration, at most {MAX_AUTO_WINDOW}")
 
         def __post_init__(self) -> None:
             check(self.echo >= 0, "echo", f"must be >= 0, got {self.echo}")
+            check(0 <= self.window_frames <= 1024, "window_frames", f"must be in [0, 1024], got {self.window_frames}")
             _nufft_params(self.eps, self.nthreads, self.upsampfac, self.fftw, self.maxbatchsize)
 
     def configure(self, ctx: ChainContext) -> None:
         self._check_ready(ctx)
         header = ctx.header
-        _require(self.params.echo < header.n_echoes, self.name,
-                 f"echo {self.params.echo} but the header has {header.n_echoes} echoes")
-        self._plans_ = self._plans(ctx, header.n_coils)
-        self._weights = [ctx.dcf_full[ctx.segment_profiles(s)] for s in range(header.acceleration)]
-        shape = (header.acceleration, header.n_coils, *ctx.shape)
-        self._window = {pl: np.zeros(shape, np.complex64) for pl in range(len(header.planes))}
-        self._sum = {pl: np.zeros(shape[1:], np.complex64) for pl in range(len(header.planes))}
-        self._filled = {pl: np.zeros(header.acceleration, bool) for pl in range(len(header.planes))}
-        self._rows: np.ndarray | None = None
-        self._pending: Frame | None = None
+        echo = self.params.echo
+        _require(echo < header.n_echoes, self.name, f"echo {echo} but the header has {header.n_echoes} echoes")
+        n_slots = self.params.window_frames or min(header.acceleration, MAX_AUTO_WINDOW)
+        self._n_slots = n_slots
+        self._decimation = ctx.decimation
+        self._table_dcf: np.ndarray | None = None
+        if n_slots == header.acceleration:
+            angles, centers = header_spokes(header, np.arange(header.n_profiles))
+            self._table_dcf = ctx.patterns.table(angles, centers[echo:echo + 1]).groups[0].dcf
+        self._own_plan = self._new_plan(ctx.shape, header.n_coils)
+        self._windows = {pl: _Window(n_slots, header.n_coils, ctx.shape) for pl in range(len(header.planes))}
+        self._riding = False
+        self._pending: tuple[Frame, np.ndarray] | None = None
         if self.params.share_pc_transform:
             ctx.adjoint_rider = self
 
     @property
     def n_coils(self) -> int:
-        return self._window[0].shape[1]
+        return self._windows[0].images.shape[1]
 
-    def ride_in(self, rows: np.ndarray) -> None:
-        """Called by phase_correlation's configure: from now on ``process`` only writes this frame's weighted
-        segment to ``rows: (n_coils, P * n_samples)`` complex64 (part of its batch) and :meth:`finish` takes
-        the coil images of that batch; one ``execute`` of 10 transforms costs far less than 8 plus 2."""
-        self._rows = rows
+    @property
+    def riding(self) -> bool:
+        """Whether this stage's transform rides in phase_correlation's batched execute."""
+        return self._riding
+
+    def ride_in(self) -> None:
+        """Called by phase_correlation's configure: from now on ``process`` only weighs this frame's echo and
+        phase_correlation's batch takes it (:meth:`fill`), returning the coil images (:meth:`finish`); one
+        ``execute`` of 10 transforms costs far less than 8 plus 2."""
+        self._riding = True
+
+    def _weights(self, frame: Frame, pattern: Pattern) -> np.ndarray:
+        echo = self.params.echo
+
+        def build() -> np.ndarray:
+            if self._table_dcf is not None:
+                header = frame.header
+                angles = np.asarray(header.angles_rad)[frame.profiles]
+                turn = np.abs((pattern.angles_rad - angles + np.pi) % (2 * np.pi) - np.pi)
+                shift = np.abs(pattern.centers[echo] * self._decimation - header.echo_center(echo))
+                on_table = turn.max() < 1e-6 and shift.max() < 1e-3
+                if on_table:
+                    return np.ascontiguousarray(self._table_dcf[frame.profiles])
+            return pattern.group_of(echo).dcf / np.float32(self._n_slots)
+
+        return pattern.memo(("anatomical_weights", echo, frame.profiles.tobytes()), build)
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         k = working_kspace(frame)
-        self._check_frame(frame, ctx, k)
-        seg = frame.segment
-        if self._rows is not None:
-            np.multiply(k[self.params.echo], self._weights[seg], out=self._rows.reshape(k.shape[1:]))
-            self._pending = frame
+        pattern = self._pattern(frame, ctx, k)
+        weights = self._weights(frame, pattern)
+        if self._riding:
+            self._pending = (frame, weights)
             return
-        self._accumulate(frame, self._plans_[seg](k[self.params.echo] * self._weights[seg]))
+        self._own_plan.set_points(pattern.group_of(self.params.echo).points)
+        self._accumulate(frame, pattern, self._own_plan(k[self.params.echo] * weights))
+
+    def rides_with(self, frame: Frame) -> bool:
+        """Whether ``frame``'s weighted echo waits for phase_correlation's batch (not when this stage failed)."""
+        return self._pending is not None and self._pending[0] is frame
+
+    def fill(self, frame: Frame, rows: np.ndarray) -> None:
+        """Write the weighted echo into ``rows: (n_coils, P * n_samples)`` complex64 of the PC's batch."""
+        k = working_kspace(frame)[self.params.echo]
+        np.multiply(k, self._pending[1], out=rows.reshape(k.shape))
 
     def finish(self, frame: Frame, coil_images: np.ndarray) -> None:
         """The ridden transform's result ``coil_images: (n_coils, ny, nx)`` complex64 for ``frame``."""
-        if self._pending is frame:  # not when this stage failed on the frame
+        if self.rides_with(frame):
             self._pending = None
-            self._accumulate(frame, coil_images)
+            self._accumulate(frame, frame.outputs["pattern"], coil_images)
 
-    def _accumulate(self, frame: Frame, new: np.ndarray) -> None:
-        seg, pl = frame.segment, frame.plane
-        window, total = self._window[pl], self._sum[pl]
-        if seg == 0:
-            window[seg] = new
-            np.sum(window, axis=0, out=total)  # refresh once per window against float32 drift
-        else:
-            total -= window[seg]  # in place: no (n_coils, ny, nx) temporary
-            total += new
-            window[seg] = new
-        self._filled[pl][seg] = True
-        if self.params.emit_partial or self._filled[pl].all():
-            img = coil_combine_sos(total, axis=0)
+    def _accumulate(self, frame: Frame, pattern: Pattern, new: np.ndarray) -> None:
+        window = self._windows[frame.plane]
+        window.put(pattern.key, new)
+        if self.params.emit_partial or window.full:
+            img = coil_combine_sos(window.total, axis=0)
             frame.outputs["anatomical"] = img
             if self.params.publish:
                 frame.outputs.setdefault("images", []).append(_image(frame, "anatomical", img))
@@ -254,8 +356,9 @@ class AnatomicalImage(_PlannedStage):
 
 @register_stage("phase_correlation")
 class PhaseCorrelation(_PlannedStage):
-    """Per-echo phase correlation against the plane's template subset, density-weighted adjoint NUFFT of
-    all echoes x coils in one batched call, sum of squares over coils."""
+    """Per-echo phase correlation against the template samples of the frame's spokes, density-weighted
+    adjoint NUFFT of all echoes x coils in one batched call per group of echoes with the same points,
+    sum of squares over coils."""
 
     @dataclass(frozen=True)
     class Params:
@@ -272,56 +375,104 @@ class PhaseCorrelation(_PlannedStage):
     def configure(self, ctx: ChainContext) -> None:
         self._check_ready(ctx)
         header = ctx.header
-        _require(bool(ctx.templates), self.name, "no template configured (the chain's [template] section)")
-        # Per pattern: 2 pi k * tau (cycles/pixel x s) of every sample, for the motion compensation.
-        p_frame = header.profiles_per_frame
-        tau_s = (np.arange(p_frame) - (p_frame - 1) / 2) * header.tr_ms / 1000
-        self._k_tau = [
-            (2 * np.pi * ctx.trajectory(ctx.segment_profiles(s)) * tau_s[:, None, None]).astype(np.float32)
-            for s in range(header.acceleration)
-        ]
-        n_pc = header.n_echoes * header.n_coils
+        provider = ctx.templates
+        _require(provider is not None, self.name, "no template configured (the chain's [template] section)")
+        _require(provider.header.reconstruction_hash() == header.reconstruction_hash(), self.name,
+                 f"template provider is for header {provider.header.reconstruction_hash()}, "
+                 f"not this header {header.reconstruction_hash()}")
+        _require(provider.n_planes >= len(header.planes), self.name,
+                 f"template provider has {provider.n_planes} planes, the header {len(header.planes)}")
+        self._provider = provider
+        self._shape = ctx.shape
+        self._transform = ctx.transform_samples
+        self._decimation = ctx.decimation
         rider = ctx.adjoint_rider
         keys = ("eps", "nthreads", "upsampfac", "fftw", "maxbatchsize")
         if rider is not None and any(getattr(self.params, key) != getattr(rider.params, key) for key in keys):
             rider = None  # different finufft options: it runs its own transforms
         self._rider = rider
-        n_rows = n_pc + (rider.n_coils if rider is not None else 0)
-        self._plans_ = self._plans(ctx, n_rows)
-        self._batch = np.zeros((n_rows, header.profiles_per_frame * ctx.n_samples), np.complex64)
+        c = header.n_coils
+        n_rows = header.n_echoes * c + (rider.n_coils if rider is not None else 0)
+        self._buffer = np.zeros(n_rows * header.profiles_per_frame * ctx.n_samples, np.complex64)
+        # One plan per batch size, made now (FFTW planning) for the header's own echo groups; a frame whose
+        # echoes group otherwise gets its plans on first sight. Points change by setpts, per pattern.
+        self._plans: dict[int, AdjointPlan] = {}
+        first = next(iter(ctx.patterns), None)
+        if first is not None:
+            for g in first.groups:
+                self._plan_for(self._group_rows(g, c))
         if rider is not None:
-            rider.ride_in(self._batch[n_pc:])
-        self._templates: dict[int, list[np.ndarray]] = {}
-        for plane, template in ctx.templates.items():
-            raw = np.asarray(template.kspace)
-            expect = (header.n_echoes, header.n_profiles, header.n_samples)
-            _require(raw.shape == expect, self.name, f"template of plane {plane} is {raw.shape}, header needs {expect}")
-            full = ctx.transform_samples(raw.astype(np.complex64))
-            self._templates[plane] = [
-                np.ascontiguousarray(full[:, ctx.segment_profiles(s)]) for s in range(header.acceleration)
-            ]
-        missing = set(range(len(header.planes))) - set(self._templates)
-        _require(not missing, self.name, f"no template for planes {sorted(missing)}")
-        ctx.pc_templates = self._templates
+            rider.ride_in()
+        for pattern in ctx.patterns:  # the header's own patterns: template samples now, not on frame 1
+            for plane in range(len(header.planes)):
+                self._template(pattern, plane)
+
+    def _group_rows(self, group: EchoGroup, n_coils: int) -> int:
+        ride = self._rider is not None and self._rider.params.echo in group.echoes
+        return len(group.echoes) * n_coils + (self._rider.n_coils if ride else 0)
+
+    def _plan_for(self, n_trans: int) -> AdjointPlan:
+        plan = self._plans.get(n_trans)
+        if plan is None:
+            plan = self._plans[n_trans] = self._new_plan(self._shape, n_trans)
+        return plan
+
+    def _template(self, pattern: Pattern, plane: int) -> np.ndarray:
+        """(n_echoes, P, n_samples) complex64 working-readout template samples of the pattern's spokes."""
+
+        def build() -> np.ndarray:
+            raw = np.asarray(self._provider.spokes(plane, pattern.angles_rad, pattern.centers * self._decimation))
+            expect = (pattern.n_echoes, pattern.n_profiles, self._provider.header.n_samples)
+            if raw.shape != expect:
+                raise ValueError(f"template provider gave {raw.shape} samples for plane {plane}, expected {expect}")
+            return np.ascontiguousarray(self._transform(raw.astype(np.complex64, copy=False)))
+
+        return pattern.memo(("pc_template", plane), build)
+
+    def _k_tau(self, pattern: Pattern) -> np.ndarray:
+        """(n_groups, P, n_samples, 2) float32: 2 pi k tau of every sample (cycles/pixel x s)."""
+        tau = pattern.tau_s[:, None, None]
+        return pattern.memo("k_tau", lambda: np.stack([(2 * np.pi * g.k * tau).astype(np.float32)
+                                                       for g in pattern.groups]))
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         k = working_kspace(frame)
-        self._check_frame(frame, ctx, k)
-        seg = frame.segment
+        pattern = self._pattern(frame, ctx, k)
         velocity = ctx.motion_hint_mm_s if self.params.motion_compensation else None
         if velocity is not None:
             # Shift every profile back to the frame's mid-time: S_j e^{+2 pi i k . v tau_j}.
             geometry = ctx.header.planes[frame.plane]
             v_px = np.array([geometry.read_dir, geometry.phase_dir]) @ velocity / np.array(ctx.header.pixel_mm)
-            k = k * np.exp(1j * (self._k_tau[seg] @ v_px.astype(np.float32))).astype(np.complex64)
+            phase = np.exp(1j * (self._k_tau(pattern) @ v_px.astype(np.float32))).astype(np.complex64)
+            k = k * (phase[0] if len(pattern.groups) == 1 else phase[pattern.echo_group][:, None])
             frame.outputs["motion_compensation_mm_s"] = velocity
-        m = phase_correlate(k, self._templates[frame.plane][seg])
-        e, c = m.shape[:2]
-        np.multiply(m, ctx.dcf_pattern[seg], out=self._batch[: e * c].reshape(m.shape))
-        images = self._plans_[seg](self._batch)
-        frame.outputs["pc_images"] = coil_combine_sos(images[: e * c].reshape(e, c, *ctx.shape), axis=1)
-        if self._rider is not None:
-            self._rider.finish(frame, images[e * c:])
+        template = self._template(pattern, frame.plane)
+        frame.outputs["pc_template"] = template
+        m = phase_correlate(k, template)
+        e, c, p, n = m.shape
+        rider = self._rider if self._rider is not None and self._rider.rides_with(frame) else None
+        single = len(pattern.groups) == 1
+        pc_images = None if single else np.empty((e, *ctx.shape), np.float32)
+        for group in pattern.groups:
+            sel = group.contiguous or list(group.echoes)
+            n_e = len(group.echoes)
+            ride = rider is not None and rider.params.echo in group.echoes
+            n_rows = n_e * c + (rider.n_coils if ride else 0)
+            rows = self._buffer[: n_rows * p * n].reshape(n_rows, p * n)
+            np.multiply(m[sel], group.dcf, out=rows[: n_e * c].reshape(n_e, c, p, n))
+            if ride:
+                rider.fill(frame, rows[n_e * c:])
+            plan = self._plan_for(n_rows)
+            plan.set_points(group.points)
+            images = plan(rows)
+            sos = coil_combine_sos(images[: n_e * c].reshape(n_e, c, *ctx.shape), axis=1)
+            if single:
+                pc_images = sos
+            else:
+                pc_images[sel] = sos
+            if ride:
+                rider.finish(frame, images[n_e * c:])
+        frame.outputs["pc_images"] = pc_images
 
 
 @register_stage("echo_product")

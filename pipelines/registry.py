@@ -12,19 +12,23 @@ import dataclasses
 import typing
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
 from smarttrack.protocol.messages import Event, Level, SequenceHeader
-from smarttrack.protocol.trajectory import radial_trajectory
 
 from .frame import Frame
+
+if TYPE_CHECKING:
+    from .patterns import PatternCache
 
 __all__ = [
     "ChainContext",
     "ParamError",
     "Stage",
+    "TemplateProvider",
     "get_stage",
     "param",
     "parse_params",
@@ -49,28 +53,44 @@ def param(default: Any, help: str) -> Any:  # noqa: A002 - the field's help text
     return field(default=default, metadata={"help": help})
 
 
+@runtime_checkable
+class TemplateProvider(Protocol):
+    """Template samples at any radial spoke (``smarttrack.forward.provider`` builds the real one).
+
+    ``spokes(plane, angles_rad (P,), centers (n_echoes, P))`` returns ``(n_echoes, P, n_samples)`` complex64
+    raw (oversampled) forward-order samples at ``k[s] = (s - centers[e, p]) / n_samples * (cos, sin)``, at
+    that echo's sample times, for the device at the FOV centre.
+    """
+
+    header: SequenceHeader
+    n_planes: int
+
+    def spokes(self, plane: int, angles_rad: np.ndarray, centers: np.ndarray) -> np.ndarray: ...
+
+
 @dataclass
 class ChainContext:
     """What stages share while configuring and running for one SequenceHeader.
 
     ``n_samples`` / ``oversampling`` / ``forward_order`` describe the working k-space at the current point
-    of the chain (a stage that changes it updates them in ``configure``); ``sample_transforms`` are the
-    same per-readout operations, applied to templates so they stay in the data's sample space;
-    ``dcf_pattern[segment]``: (P, n_samples) float32 and ``dcf_full``: (n_profiles, n_samples) float32 once
-    ``density_compensation`` has run; ``templates[plane]``: the raw template of each plane (an object with
-    ``kspace: (n_echoes, n_profiles, n_samples)`` complex64 in forward order at the raw sample positions).
+    of the chain (a stage that changes it updates them in ``configure``); ``decimation`` is how many raw
+    samples make one working sample (a raw centre ``c`` is ``c / decimation`` on the working readout);
+    ``sample_transforms`` are the same per-readout operations, applied to templates so they stay in the
+    data's sample space. ``patterns`` (set by ``density_compensation``) holds what is computed once per
+    sampling pattern (points, density weights, template samples); ``templates`` serves template samples
+    at any spoke; ``cache_dir`` is the pipeline's on-disk cache root (None: no disk cache).
     """
 
     header: SequenceHeader
     n_devices: int
-    templates: dict[int, Any] = field(default_factory=dict)
+    templates: TemplateProvider | None = None
+    cache_dir: Path | None = None
     n_samples: int = 0
     oversampling: int = 1
+    decimation: int = 1
     forward_order: bool = False
     sample_transforms: list[Callable[[np.ndarray], np.ndarray]] = field(default_factory=list)
-    dcf_pattern: list[np.ndarray] | None = None
-    dcf_full: np.ndarray | None = None
-    pc_templates: dict[int, list[np.ndarray]] | None = None  # [plane][segment]: (n_echoes, P, n_samples)
+    patterns: PatternCache | None = None
     motion_hint_mm_s: np.ndarray | None = None  # (3,) mean velocity of the tracked devices, set by the tracker
     # A stage (anatomical_image) whose adjoint NUFFT may ride in phase_correlation's batched execute.
     adjoint_rider: Any = None
@@ -87,22 +107,20 @@ class ChainContext:
         """Recon image shape (ny, nx) = (phase, read)."""
         return (self.header.matrix[1], self.header.matrix[0])
 
-    @property
-    def center_sample(self) -> int:
-        """k = 0 sample of the working readout."""
-        if self.n_samples == self.header.n_samples:
-            return self.header.readout_center
-        return self.n_samples // 2
-
     def segment_profiles(self, segment: int) -> np.ndarray:
-        """(P,) int64 profile numbers of undersampling pattern ``segment``."""
+        """(P,) int64 profiles of undersampled frame ``segment`` in the header table's own numbering
+        (``segment * P ...``): what the project's simulator sends, and what the benchmarks and the
+        configure-time warm-up use. Frames themselves may number their profiles any way."""
         p = self.header.profiles_per_frame
         return np.arange(segment * p, (segment + 1) * p, dtype=np.int64)
 
-    def trajectory(self, profiles: np.ndarray) -> np.ndarray:
-        """(len(profiles), n_samples, 2) float64 forward-order k of the working readouts."""
+    def trajectory(self, profiles: np.ndarray, echo: int = 0) -> np.ndarray:
+        """(len(profiles), n_samples, 2) float64 working-readout k of the header table's spokes of one echo."""
+        from .patterns import spoke_points
+
         angles = np.asarray(self.header.angles_rad, dtype=np.float64)[np.asarray(profiles)]
-        return radial_trajectory(angles, self.n_samples, self.center_sample)
+        centers = np.full(angles.size, self.header.echo_center(echo) / self.decimation)
+        return spoke_points(angles, centers, self.n_samples)
 
     def transform_samples(self, readouts: np.ndarray) -> np.ndarray:
         """Apply the chain's per-readout transforms so far to forward-order ``(..., n_samples_raw)`` data."""

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import IO
 
 from smarttrack.protocol.errors import ProtocolError
-from smarttrack.protocol.messages import Latency, PoseFrame, ReadoutLine, SequenceHeader
+from smarttrack.protocol.messages import Latency, Level, PoseFrame, ReadoutLine, SequenceHeader
 
 from .assembly import FrameAssembler
 from .chain import FrameResult, Pipeline
@@ -31,7 +31,8 @@ def replay_lines(
 ) -> Iterator[tuple[Frame, FrameResult]]:
     """Configure ``pipeline`` for ``header`` and run every frame the lines complete, in order.
 
-    Lines that contradict the header are skipped (and counted by the assembler), as the server does.
+    Lines that contradict the header are skipped (and counted by the assembler), as the server does; what
+    the assembler notes about the stream (an inferred or mismatching tick) is logged.
     Yields ``(frame, result)``; the frame's ``outputs`` hold the stages' intermediate results.
     """
     pipeline.configure(header)
@@ -42,10 +43,19 @@ def replay_lines(
         except ProtocolError as exc:
             log.warning("skipped a line: %s", exc)
             continue
+        _log_notes(assembler)
         for frame in frames:
             yield frame, pipeline.process(frame)
-    for frame in assembler.flush():
+    frames = assembler.flush()
+    _log_notes(assembler)
+    for frame in frames:
         yield frame, pipeline.process(frame)
+
+
+def _log_notes(assembler: FrameAssembler) -> None:
+    for note in assembler.take_notes():
+        level = logging.WARNING if note.level in (Level.WARNING, Level.ERROR) else logging.INFO
+        log.log(level, "%s: %s", note.code, note.message)
 
 
 def pose_frame(frame: Frame, result: FrameResult, published_ns: int | None = None,

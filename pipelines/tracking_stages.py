@@ -91,10 +91,8 @@ class PeakRefinement(Stage):
             raise ValueError(f"stage {self.name!r}: needs candidate_detection earlier in the chain")
         if self.params.method != "cancellation":
             return
-        if ctx.pc_templates is None:
+        if "phase_correlation" not in ctx.configured:
             raise ValueError(f"stage {self.name!r}: method 'cancellation' needs phase_correlation earlier")
-        self._stencils = [StencilPhasors(ctx.trajectory(ctx.segment_profiles(s)))
-                          for s in range(ctx.header.acceleration)]
         self._echoes = ctx.stage_params["echo_product"].echoes or None
         self._n_model = ctx.n_devices + self.params.n_extra
 
@@ -106,12 +104,16 @@ class PeakRefinement(Stage):
             n = min(self._n_model, len(cands))
             nx, ny = ctx.header.matrix
             start = np.stack([cands.cols[:n] - nx // 2, cands.rows[:n] - ny // 2], axis=-1)
-            seg = frame.segment
+            pattern = frame.outputs["pattern"]
             k = frame.outputs["kspace"]
             e, c = k.shape[:2]
+            # One k for all echoes: the first echo group's (other groups differ by a fraction of a sample
+            # along each spoke, far below what moves a stencil phasor).
+            group = pattern.groups[0]
+            stencil = pattern.memo("cancellation_stencil", lambda: StencilPhasors(group.k))
             refined = refine_with_cancellation(
-                k.reshape(e, c, -1), ctx.pc_templates[frame.plane][seg].reshape(e, -1),
-                ctx.dcf_pattern[seg].reshape(-1), self._stencils[seg], start, self._echoes, p.n_iter,
+                k.reshape(e, c, -1), frame.outputs["pc_template"].reshape(e, -1), group.dcf.reshape(-1), stencil,
+                start, self._echoes, p.n_iter,
             )
             # A fit that wanders off its peak (a weak or false candidate) keeps the 3-point position.
             keep = np.linalg.norm(refined - start, axis=-1) <= 1.0
@@ -184,14 +186,7 @@ class TrackerStage(Stage):
         self._init_sum: dict[int, np.ndarray] = {}
         self._init_count: dict[int, int] = {}
         self._neighbourhood = ctx.stage_params["candidate_detection"].neighbourhood_px
-        # Profiles of a frame are one TR apart, centred on the frame's mid-time.
-        p_frame = header.profiles_per_frame
-        tau_s = (np.arange(p_frame) - (p_frame - 1) / 2) * header.tr_ms / 1000
-        angles = np.asarray(header.angles_rad)
-        self._coupling = [
-            motion_coupling(angles[s * p_frame:(s + 1) * p_frame], tau_s) if p.motion_coupling else None
-            for s in range(header.acceleration)
-        ]
+        self._motion_coupling = p.motion_coupling
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         header = ctx.header
@@ -204,7 +199,11 @@ class TrackerStage(Stage):
                 return
         else:
             cands: Candidates = frame.outputs["candidates"]
-            coupling = self._coupling[frame.segment]
+            coupling = None
+            if self._motion_coupling:
+                # Where the PC peak of a moving device lands depends on the frame's spokes and their TRs.
+                pattern = frame.outputs["pattern"]
+                coupling = pattern.memo("motion_coupling", lambda: motion_coupling(pattern.angles_rad, pattern.tau_s))
             measured = frame.outputs["candidates_mm"]
             v_comp = frame.outputs.get("motion_compensation_mm_s")
             if v_comp is not None and coupling is not None:

@@ -53,62 +53,198 @@ def blob_kspace(traj: np.ndarray, centres_px: np.ndarray, sigma_px: float,
     return out
 
 
+def spoke_k(header, angles_rad: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """Raw forward-order k ``(n_echoes, P, n_samples, 2)`` of spokes with per-line centres ``(n_echoes, P)``."""
+    angles = np.asarray(angles_rad, dtype=np.float64)
+    s = np.arange(header.n_samples, dtype=np.float64)
+    r = (s[None, None, :] - np.asarray(centers, dtype=np.float64)[:, :, None]) / header.n_samples
+    return np.stack([r * np.cos(angles)[None, :, None], r * np.sin(angles)[None, :, None]], axis=-1)
+
+
 class BlobTemplate:
-    """A template stand-in with the simulator's layout: ``kspace (n_echoes, n_profiles, n_samples)`` complex64,
-    forward order at the header's raw sample positions, device at the FOV centre. The 'device' of each echo
-    is a few blobs of random complex amplitude (a compact, echo-dependent artefact)."""
+    """A TemplateProvider of an analytic 'device': per echo a few blobs of random complex amplitude (a
+    compact, echo-dependent artefact) at the FOV centre, exact at any spoke (its continuous spectrum)."""
 
-    def __init__(self, header, seed: int = 0, sigma_px: float = 1.2):
-        from smarttrack.protocol.trajectory import radial_trajectory
-
+    def __init__(self, header, seed: int = 0, sigma_px: float = 1.2, n_planes: int | None = None):
         rng = np.random.default_rng(seed)
+        self.header = header
+        self.n_planes = len(header.planes) if n_planes is None else n_planes
         self.sigma_px = sigma_px
         self.blobs = [
             (rng.uniform(-2.0, 2.0, size=(4, 2)), rng.standard_normal(4) + 1j * rng.standard_normal(4))
             for _ in range(header.n_echoes)
         ]
-        traj = radial_trajectory(np.asarray(header.angles_rad), header.n_samples, header.readout_center)
-        self.kspace = np.stack([self.echo_kspace(e, traj) for e in range(header.n_echoes)]).astype(np.complex64)
+        self.calls = 0
 
     def echo_kspace(self, echo: int, traj: np.ndarray, offset_px=(0.0, 0.0)) -> np.ndarray:
         centres, amps = self.blobs[echo]
         return blob_kspace(traj, centres + np.asarray(offset_px), self.sigma_px, amps)
 
+    def spokes(self, plane: int, angles_rad: np.ndarray, centers: np.ndarray) -> np.ndarray:
+        self.calls += 1
+        k = spoke_k(self.header, angles_rad, centers)
+        return np.stack([self.echo_kspace(e, k[e]) for e in range(self.header.n_echoes)]).astype(np.complex64)
+
+
+class ForecastTemplates:
+    """A TemplateProvider that runs FORECAST (forward.templates' model) exactly at the requested spokes.
+
+    Slow (a FORECAST evaluation per call) but exact: the reference the angular-table provider is checked
+    against, and a template for off-table spokes (measured traj, off-centre echoes) in tests. Sample
+    times follow each line's own centre: ``TE +- (s - c) dwell``, so k = 0 is sampled at TE.
+    """
+
+    def __init__(self, device, header, grid=None, t2star_ms: float | None = 30.0, eps: float = 1e-6):
+        from smarttrack.forward.spins import SimulationGrid
+
+        self.device = device
+        self.header = header
+        self.n_planes = len(header.planes)
+        self.grid = grid or SimulationGrid()
+        self.t2star_ms = t2star_ms
+        self.eps = eps
+        self._spins = {}
+        self.calls = 0
+
+    def _spins_of(self, plane: int):
+        from smarttrack.forward.spins import device_spins
+
+        if plane not in self._spins:
+            self._spins[plane] = device_spins(self.device, self.header, plane, self.grid)
+        return self._spins[plane]
+
+    def spokes(self, plane: int, angles_rad: np.ndarray, centers: np.ndarray) -> np.ndarray:
+        from smarttrack.forward.forecast import forecast_echo, separable_background_echo
+        from smarttrack.forward.timing import white_marker_kz_rad_per_mm
+
+        self.calls += 1
+        h = self.header
+        spins = self._spins_of(plane)
+        keep = (spins.fraction < 1).ravel()
+        pos = spins.positions_px().reshape(-1, 2)[keep]
+        z = np.broadcast_to(spins.z_mm, spins.shape).ravel()[keep]
+        w = (spins.weight * (1.0 - spins.fraction)).ravel()[keep]
+        f = spins.offres_hz.ravel()[keep]
+        n_u, n_v, n_w = spins.shape
+        step = (spins.u_px[1] - spins.u_px[0], spins.v_px[1] - spins.v_px[0])
+        kz = white_marker_kz_rad_per_mm(h)
+        k_all = spoke_k(h, angles_rad, centers)
+        s = np.arange(h.n_samples, dtype=np.float64)
+        out = np.empty((h.n_echoes, len(angles_rad), h.n_samples), np.complex64)
+        for e in range(h.n_echoes):
+            sign = -1.0 if h.is_echo_reversed(e) else 1.0
+            t = h.te_ms[e] * 1e-3 + sign * (s[None, :] - np.asarray(centers)[e][:, None]) * h.sample_time_us * 1e-6
+            with_device = forecast_echo(w, pos, z, f, k_all[e], t, kz[e], eps=self.eps)
+            background = separable_background_echo(np.full((n_u, n_v), spins.weight), step,
+                                                   (spins.u_px[0], spins.v_px[0]), np.ones(n_w), spins.z_mm,
+                                                   k_all[e], t, kz[e], eps=self.eps)
+            decay = np.exp(-t / (self.t2star_ms * 1e-3)) if self.t2star_ms is not None else 1.0
+            out[e] = (with_device - background) * decay
+        return out
+
+
+def table_sampling(header):
+    """The simulator's sampling: frame ``r`` holds profiles ``(r % acceleration) * P ...`` of the header table,
+    each echo at its header centre, acquired in profile order."""
+    from smarttrack.pipelines.frame import header_spokes
+
+    p = header.profiles_per_frame
+
+    def sampling(r: int):
+        profiles = np.arange((r % header.acceleration) * p, (r % header.acceleration + 1) * p)
+        return (profiles, *header_spokes(header, profiles), np.arange(p))
+
+    return sampling
+
+
+def golden_angle_sampling(header, centers=None):
+    """Golden-angle spokes (111.246 deg steps), a new pattern every frame, numbered in acquisition order."""
+    p = header.profiles_per_frame
+    golden = np.pi * (3 - np.sqrt(5))  # 111.246 deg: the angle that never repeats
+    centers = np.array([header.echo_center(e) for e in range(header.n_echoes)]) if centers is None else centers
+
+    def sampling(r: int):
+        idx = r * p + np.arange(p)
+        angles = np.mod(idx * golden, 2 * np.pi)
+        return idx % header.n_profiles, angles, np.repeat(np.asarray(centers, float)[:, None], p, axis=1), np.arange(p)
+
+    return sampling
+
 
 def synthetic_frames(header, template: BlobTemplate, positions_px, n_frames: int, noise: float = 0.02,
-                     seed: int = 1, plane: int = 0):
+                     seed: int = 1, plane: int = 0, sampling=None):
     """Frames of devices that move: ``positions_px(t_s) -> (n_devices, 2)`` (x_read, y_phase) px.
 
     Each profile sees the devices where they are at its own acquisition time (TR per profile); echo 0 also
-    holds a smooth 'anatomy'. Odd echoes are stored reversed, as acquired. Yields ``(Frame, truth_px)`` with
-    the truth at the frame's mid-time.
+    holds a smooth 'anatomy'. ``sampling(r) -> (profiles (P,), angles_rad (P,), centers (n_echoes, P),
+    tr_index (P,))`` gives frame ``r``'s spokes (default :func:`table_sampling`); profiles come ascending,
+    the data at the raw forward k of each line, reversed echoes stored reversed, as acquired. Yields
+    ``(Frame, truth_px)`` with the truth at the frame's mid-time.
     """
     from smarttrack.pipelines.frame import Frame
-    from smarttrack.protocol.trajectory import radial_trajectory
 
+    sampling = sampling or table_sampling(header)
     rng = np.random.default_rng(seed)
-    p = header.profiles_per_frame
     tr_s = header.tr_ms / 1000
     coil = np.exp(1j * np.linspace(0, 2, header.n_coils)) * np.linspace(1, 0.6, header.n_coils)
-    scale = np.abs(template.kspace).mean()
+    _, angles0, centers0, _ = sampling(0)
+    k0 = spoke_k(header, angles0, centers0)
+    scale = np.mean([np.abs(template.echo_kspace(e, k0[e])).mean() for e in range(header.n_echoes)])
+    first_tr = 0
     for r in range(n_frames):
-        seg = r % header.acceleration
-        profiles = np.arange(seg * p, (seg + 1) * p)
-        traj = radial_trajectory(np.asarray(header.angles_rad)[profiles], header.n_samples, header.readout_center)
+        profiles, angles, centers, tr_index = sampling(r)
+        order = np.argsort(profiles)
+        profiles, angles, centers, tr_index = profiles[order], angles[order], centers[:, order], tr_index[order]
+        p = profiles.size
+        rev = np.array([[header.is_echo_reversed(e)] * p for e in range(header.n_echoes)])
+        traj = spoke_k(header, angles, centers)
         k = np.zeros((header.n_echoes, header.n_coils, p, header.n_samples), np.complex128)
         for j in range(p):
-            t = (r * p + j) * tr_s
+            t = (first_tr + tr_index[j]) * tr_s
             for e in range(header.n_echoes):
-                s = sum(template.echo_kspace(e, traj[j], d) for d in positions_px(t))
+                s = sum(template.echo_kspace(e, traj[e, j], d) for d in positions_px(t))
                 if e == 0:
-                    s = s + 3 * blob_kspace(traj[j], np.array([[4.0, -3.0]]), 6.0)
+                    s = s + 3 * blob_kspace(traj[e, j], np.array([[4.0, -3.0]]), 6.0)
                 k[e, :, j] = coil[:, None] * s[None, :]
         k += noise * scale * (rng.standard_normal(k.shape) + 1j * rng.standard_normal(k.shape))
-        rev = np.zeros((header.n_echoes, p), bool)
-        rev[1::2] = True
-        k[1::2] = k[1::2, ..., ::-1]
-        t_mid = (r * p + (p - 1) / 2) * tr_s
+        for e in range(header.n_echoes):
+            if header.is_echo_reversed(e):
+                k[e] = k[e, ..., ::-1]
+        t_mid = (first_tr + 0.5 * (tr_index.min() + tr_index.max())) * tr_s
+        first_tr += header.profiles_per_frame
         frame = Frame(header=header, frame=r, plane=plane, profiles=profiles, kspace=k.astype(np.complex64),
-                      reversed=rev, received=np.ones((header.n_echoes, p), bool), traj=None, time_s=t_mid,
-                      first_line_ns=0, last_line_ns=0)
+                      reversed=rev, received=np.ones((header.n_echoes, p), bool), angles_rad=angles,
+                      centers=centers, tr_index=tr_index, time_s=t_mid, first_line_ns=0, last_line_ns=0)
         yield frame, np.asarray(positions_px(t_mid))
+
+
+def frame_lines(frame, numbering=None, with_traj: bool = False, tick_us: float = 100.0, first_tr: int = 0):
+    """The ReadoutLines a scanner would send for ``frame``, in acquisition order (TR by TR, echo by echo).
+
+    ``numbering``: profile number -> the number the lines carry (e.g. the angular index); ``with_traj``:
+    every line carries its forward k (flipped on reversed lines, as acquired); stamps at ``tick_us``
+    count TRs from ``first_tr``.
+    """
+    from smarttrack.protocol.messages import AcqFlag, EncodingIdx, ReadoutLine, flags_of
+
+    h = frame.header
+    geometry = h.planes[frame.plane]
+    k = spoke_k(h, frame.angles_rad, frame.centers).astype(np.float32) if with_traj else None
+    order = np.argsort(frame.tr_index, kind="stable")
+    out = []
+    for n, j in enumerate(order):
+        for e in range(h.n_echoes):
+            rev = bool(frame.reversed[e, j])
+            flags = flags_of(AcqFlag.IS_REVERSE) if rev else 0
+            if n == len(order) - 1 and e == h.n_echoes - 1:
+                flags |= flags_of(AcqFlag.LAST_IN_REPETITION)
+            profile = int(frame.profiles[j]) if numbering is None else int(numbering[frame.profiles[j]])
+            t_ms = (first_tr + frame.tr_index[j]) * h.tr_ms + h.te_ms[e]
+            traj = None if k is None else np.ascontiguousarray(k[e, j, ::-1] if rev else k[e, j])
+            out.append(ReadoutLine(
+                measurement_uid=h.measurement_uid, scan_counter=len(out),
+                acquisition_time_stamp=int(round(t_ms * 1000 / tick_us)), sent_ns=0, flags=flags,
+                idx=EncodingIdx(profile, e, frame.frame, frame.plane), data=frame.kspace[e, :, j],
+                center_sample=h.readout_center, read_dir=geometry.read_dir, phase_dir=geometry.phase_dir,
+                slice_dir=geometry.slice_dir, sample_time_us=h.sample_time_us, traj=traj))
+    return out

@@ -1,38 +1,51 @@
-"""Frame assembly against hand-built line streams: order, gaps, duplicates, stale and foreign lines."""
+"""Frame assembly against hand-built line streams: numbering, order, gaps, duplicates, traj, the time base."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
 
-from smarttrack.pipelines.assembly import FrameAssembler
+from smarttrack.pipelines.assembly import MAX_HELD_FRAMES, FrameAssembler
 from smarttrack.protocol.errors import ProtocolError
 from smarttrack.protocol.messages import (
     CORONAL,
     SAGITTAL,
     AcqFlag,
     EncodingIdx,
+    Level,
     ReadoutLine,
     SequenceHeader,
     flags_of,
 )
-from smarttrack.protocol.trajectory import radial_angles, radial_trajectory
+from smarttrack.protocol.trajectory import radial_angles
 
-N_PROFILES, ACCEL, N_SAMPLES, N_COILS = 16, 4, 32, 2
+N_PROFILES, ACCEL, N_SAMPLES, N_COILS = 48, 4, 32, 2
+P = N_PROFILES // ACCEL  # 12 profiles per frame: one frame holds enough TRs to infer a tick
+TR_MS = 5.0
 
 
-def _header(planes=(CORONAL,)) -> SequenceHeader:
-    return SequenceHeader(
+def _header(planes=(CORONAL,), **kw) -> SequenceHeader:
+    header = SequenceHeader(
         measurement_uid="m-test", matrix=(16, 16), fov_mm=(100.0, 100.0), slice_thickness_mm=10.0,
-        field_strength_t=1.5, te_ms=(1.0, 2.0, 3.0), tr_ms=5.0, n_samples=N_SAMPLES, oversampling=2,
+        field_strength_t=1.5, te_ms=(1.0, 2.0, 3.0), tr_ms=TR_MS, n_samples=N_SAMPLES, oversampling=2,
         sample_time_us=4.0, n_profiles=N_PROFILES, acceleration=ACCEL, n_coils=N_COILS,
         angles_rad=tuple(radial_angles(N_PROFILES, ACCEL)), planes=planes,
     )
+    return dataclasses.replace(header, **kw)
+
+
+def _traj(angle: float, center: float, reverse: bool) -> np.ndarray:
+    """A line's traj in acquisition order: forward-order k[s] = (s - center) / n (cos, sin), flipped if reversed."""
+    s = np.arange(N_SAMPLES)
+    k = ((s - center) / N_SAMPLES)[:, None] * np.array([np.cos(angle), np.sin(angle)])[None]
+    return (k[::-1] if reverse else k).astype(np.float32)
 
 
 def _line(header: SequenceHeader, rep: int, profile: int, echo: int, plane: int = 0, last: bool = False,
-          with_traj: bool = False) -> ReadoutLine:
-    """A line whose data encodes its own (rep, profile, echo) so placement can be checked exactly."""
+          tr: int | None = None, tick_us: float = 100.0, traj: np.ndarray | None = None) -> ReadoutLine:
+    """A line whose data encodes (rep, profile, echo); stamped at TR ``tr`` (default: its slot) + TE."""
     value = rep * 10000 + profile * 10 + echo
     data = np.full((N_COILS, N_SAMPLES), value, np.complex64)
     data[1] *= 1j
@@ -41,26 +54,31 @@ def _line(header: SequenceHeader, rep: int, profile: int, echo: int, plane: int 
     flags = flags_of(AcqFlag.IS_REVERSE) if reverse else 0
     if last:
         flags |= flags_of(AcqFlag.LAST_IN_REPETITION)
-    traj = None
-    if with_traj:
-        traj = radial_trajectory(np.asarray(header.angles_rad[profile:profile + 1]), N_SAMPLES)[0]
-        traj = traj[::-1] if reverse else traj
-        traj = traj.astype(np.float32)
+    tr = rep * P + profile % P if tr is None else tr
+    stamp = int(round((tr * header.tr_ms + header.te_ms[echo]) * 1000 / tick_us))
     g = header.planes[plane]
     return ReadoutLine(
-        measurement_uid=header.measurement_uid, scan_counter=value, acquisition_time_stamp=rep * 100 + profile,
+        measurement_uid=header.measurement_uid, scan_counter=value, acquisition_time_stamp=stamp,
         sent_ns=0, flags=flags, idx=EncodingIdx(profile, echo, rep, plane), data=data,
         center_sample=N_SAMPLES // 2, read_dir=g.read_dir, phase_dir=g.phase_dir, slice_dir=g.slice_dir, traj=traj,
     )
 
 
-def _frame_lines(header: SequenceHeader, rep: int, plane: int = 0, **kw) -> list[ReadoutLine]:
-    per = header.profiles_per_frame
-    first = (rep % header.acceleration) * per
-    lines = [_line(header, rep, p, e, plane, **kw) for p in range(first, first + per) for e in range(header.n_echoes)]
-    last = lines[-1]
-    lines[-1] = _line(header, rep, last.idx.kspace_encode_step_1, last.idx.contrast, plane, last=True, **kw)
+def _frame_lines(header: SequenceHeader, rep: int, plane: int = 0, profiles=None, last=True, **kw):
+    """All lines of a frame in acquisition order (``profiles``: default the simulator's numbering)."""
+    if profiles is None:
+        first = (rep % header.acceleration) * P
+        profiles = range(first, first + P)
+    lines = [_line(header, rep, p, e, plane, tr=rep * P + j, **kw)
+             for j, p in enumerate(profiles) for e in range(header.n_echoes)]
+    if last:
+        ln = lines[-1]
+        lines[-1] = dataclasses.replace(ln, flags=ln.flags | flags_of(AcqFlag.LAST_IN_REPETITION))
     return lines
+
+
+def _feed(asm, lines, ns=1):
+    return [f for line in lines for f in asm.add(line, ns)]
 
 
 def test_assembler_places_every_line_and_completes_on_last_flag():
@@ -69,43 +87,96 @@ def test_assembler_places_every_line_and_completes_on_last_flag():
     rng = np.random.default_rng(0)
     lines = _frame_lines(header, rep=5)
     body, last = lines[:-1], lines[-1]
-    order = rng.permutation(len(body))
-    for i in order:
+    for i in rng.permutation(len(body)):
         assert asm.add(body[i], received_ns=1000 + int(i)) == []
     (frame,) = asm.add(last, received_ns=5000)
     assert frame.complete and frame.frame == 5 and frame.plane == 0
-    assert frame.profiles.tolist() == [4, 5, 6, 7]  # segment 5 % 4 = 1
+    assert frame.profiles.tolist() == list(range(12, 24))  # frame 5 of 4 patterns: the second
     for e in range(header.n_echoes):
         for j, p in enumerate(frame.profiles):
             expected = 5 * 10000 + p * 10 + e
             assert frame.kspace[e, 0, j, 1] == expected
             assert frame.kspace[e, 1, j, 1] == 1j * expected
             assert frame.reversed[e, j] == (e % 2 == 1)
+    # Without traj the spokes are the header table's, at the header's centre for every echo.
+    np.testing.assert_array_equal(frame.angles_rad, np.asarray(header.angles_rad)[12:24])
+    assert frame.centers.shape == (3, P) and np.all(frame.centers == N_SAMPLES // 2)
+    assert frame.tr_index.tolist() == list(range(P))  # from the stamps, whatever the arrival order
     assert frame.last_line_ns == 5000
-    assert frame.time_s == pytest.approx(0.5 * (504 + 507) * header.tick_us * 1e-6)
+    first, final = 5 * P * TR_MS + 1.0, (5 * P + P - 1) * TR_MS + 3.0  # ms: first and last line's stamp
+    assert frame.time_s == pytest.approx(0.5 * (first + final) * 1e-3)
     assert asm.counters["lines_accepted"] == len(lines)
 
 
-def test_assembler_counts_missing_and_duplicate_lines():
+def test_assembler_takes_any_profile_numbering_in_acquisition_order():
+    header = _header()
+    asm = FrameAssembler(header)
+    # Angle-numbered profiles, acquired out of numerical order (40, 4, 36, ...), their lines arriving
+    # in any order: the frame lists them as acquired.
+    profiles = [40, 4, 36, 8, 32, 12, 28, 16, 24, 20, 44, 0]
+    lines = _frame_lines(header, rep=0, profiles=profiles, last=False)
+    (frame,) = _feed(asm, [lines[i] for i in np.random.default_rng(1).permutation(len(lines))])
+    assert frame.complete and frame.profiles.tolist() == profiles
+    np.testing.assert_array_equal(frame.angles_rad, np.asarray(header.angles_rad)[profiles])
+    assert frame.tr_index.tolist() == list(range(P))
+    assert frame.kspace[2, 0, 1, 1] == 4 * 10 + 2  # profile 4 sits in the second column
+    # The same acquisition numbered the simulator's way gives the same spokes in the same order.
+    asm = FrameAssembler(header)
+    (native,) = _feed(asm, [dataclasses.replace(ln, idx=dataclasses.replace(
+        ln.idx, kspace_encode_step_1=profiles.index(ln.idx.kspace_encode_step_1))) for ln in lines])
+    assert native.profiles.tolist() == list(range(P))
+
+
+def test_assembler_refuses_one_profile_too_many_and_counts_it():
+    header = _header()
+    asm = FrameAssembler(header)
+    lines = _frame_lines(header, rep=0, last=False)
+    _feed(asm, lines[:-3])  # 11 profiles and ...
+    _feed(asm, [_line(header, 0, 40, 0, tr=11)])  # ... a 12th one: fine
+    with pytest.raises(ProtocolError, match="profiles_per_frame = 12") as err:
+        asm.add(_line(header, 0, 41, 0, tr=12), 1)
+    assert err.value.field == "idx.kspace_encode_step_1"
+    assert asm.counters["lines_rejected"] == 1
+    with pytest.raises(ProtocolError) as err:
+        asm.add(_line(header, 0, N_PROFILES, 0), 1)  # out of range: the header check names it
+    assert err.value.field == "idx.kspace_encode_step_1" and asm.counters["lines_rejected"] == 2
+    (frame,) = asm.flush()
+    assert frame.n_profiles == 12 and 40 in frame.profiles and 41 not in frame.profiles
+
+
+def test_assembler_counts_missing_and_duplicate_lines_and_missing_profiles():
     header = _header()
     asm = FrameAssembler(header)
     lines = _frame_lines(header, rep=0)
-    dropped = lines.pop(3)
+    dropped = lines.pop(3)  # one line
     lines.insert(5, lines[1])  # duplicate
-    frames = [f for line in lines for f in asm.add(line, received_ns=1)]
-    (frame,) = frames
+    (frame,) = _feed(asm, lines)
     assert frame.lines_missing == 1 and frame.lines_duplicate == 1
-    j = dropped.idx.kspace_encode_step_1 - frame.profiles[0]
+    j = frame.profiles.tolist().index(dropped.idx.kspace_encode_step_1)
     assert not frame.received[dropped.idx.contrast, j]
     assert np.all(frame.kspace[dropped.idx.contrast, :, j] == 0)
-    assert asm.counters["frames_incomplete"] == 1
+    assert asm.counters["frames_incomplete"] == 1 and asm.counters["lines_duplicate"] == 1
+    # A wholly missing profile: the frame has 11 profiles, and its 3 lines count as missing.
+    lines = [ln for ln in _frame_lines(header, rep=1) if ln.idx.kspace_encode_step_1 != 15]
+    (frame,) = _feed(asm, lines)
+    assert frame.n_profiles == 11 and 15 not in frame.profiles
+    assert frame.lines_expected == 36 and frame.lines_missing == 3
+    assert frame.tr_index.tolist() == [0, 1, 2, 4, 5, 6, 7, 8, 9, 10, 11]  # the stamps keep the gap
+
+
+def test_assembler_completes_as_soon_as_every_line_is_in():
+    header = _header()
+    asm = FrameAssembler(header)
+    lines = _frame_lines(header, rep=0, last=False)
+    assert _feed(asm, lines[:-1]) == []
+    (frame,) = asm.add(lines[-1], 1)
+    assert frame.complete and asm.open_frame is None
 
 
 def test_assembler_next_frame_completes_a_frame_without_last_line():
     header = _header()
     asm = FrameAssembler(header)
-    lines0 = _frame_lines(header, rep=0)[:-1]  # the LAST_IN_REPETITION line is lost
-    for line in lines0:
+    for line in _frame_lines(header, rep=0)[:-1]:  # the LAST_IN_REPETITION line is lost
         assert asm.add(line, 1) == []
     done = asm.add(_frame_lines(header, rep=1)[0], 2)
     assert [f.frame for f in done] == [0]
@@ -116,17 +187,16 @@ def test_assembler_next_frame_completes_a_frame_without_last_line():
 def test_assembler_rejects_stale_and_foreign_lines_and_keeps_going():
     header = _header()
     asm = FrameAssembler(header)
-    for line in _frame_lines(header, rep=0):
-        asm.add(line, 1)
+    _feed(asm, _frame_lines(header, rep=0))
     with pytest.raises(ProtocolError, match="already completed") as err:
         asm.add(_frame_lines(header, rep=0)[0], 2)
     assert err.value.field == "idx.repetition"
-    wrong_profile = _line(header, rep=1, profile=0, echo=0)  # profile 0 belongs to segment 0, not 1
+    foreign = dataclasses.replace(_line(header, 1, 0, 0), measurement_uid="other")
     with pytest.raises(ProtocolError) as err:
-        asm.add(wrong_profile, 3)
-    assert err.value.field == "idx.kspace_encode_step_1"
+        asm.add(foreign, 3)
+    assert err.value.field == "measurement_uid"
     assert asm.counters["lines_stale"] == 1 and asm.counters["lines_rejected"] == 1
-    frames = [f for line in _frame_lines(header, rep=1) for f in asm.add(line, 4)]
+    frames = _feed(asm, _frame_lines(header, rep=1), 4)
     assert len(frames) == 1 and frames[0].complete
 
 
@@ -134,15 +204,115 @@ def test_assembler_interleaved_planes_give_one_frame_each():
     header = _header(planes=(CORONAL, SAGITTAL))
     asm = FrameAssembler(header)
     stream = _frame_lines(header, 0, plane=0) + _frame_lines(header, 0, plane=1) + _frame_lines(header, 1, plane=0)
-    frames = [f for line in stream for f in asm.add(line, 1)]
+    frames = _feed(asm, stream)
     assert [(f.plane, f.frame) for f in frames] == [(0, 0), (1, 0), (0, 1)]
     assert all(f.complete for f in frames)
 
 
-def test_assembler_traj_is_stored_in_forward_order():
+def test_assembler_takes_each_lines_spoke_from_its_traj():
     header = _header()
     asm = FrameAssembler(header)
-    frames = [f for line in _frame_lines(header, 2, with_traj=True) for f in asm.add(line, 1)]
-    (frame,) = frames
-    expected = radial_trajectory(np.asarray(header.angles_rad)[frame.profiles], N_SAMPLES)
-    np.testing.assert_allclose(frame.traj, expected, atol=1e-7)
+    rng = np.random.default_rng(3)
+    angles = rng.uniform(0, 2 * np.pi, P)  # not the header's table
+    centers = {0: 16.0, 1: 17.0, 2: 16.0}  # bipolar: the reversed echo one raw sample off centre
+    lines = []
+    for j in range(P):
+        for e in range(3):
+            traj = _traj(angles[j], centers[e], reverse=e % 2 == 1)
+            lines.append(_line(header, 0, j, e, tr=j, traj=traj))
+    (frame,) = _feed(asm, lines)
+    np.testing.assert_allclose(frame.angles_rad, angles % (2 * np.pi), atol=1e-5)
+    np.testing.assert_allclose(frame.centers, np.array([[centers[e]] * P for e in range(3)]), atol=1e-3)
+
+
+def test_assembler_gives_a_missing_line_its_echos_measured_centre():
+    header = _header()
+    asm = FrameAssembler(header)
+    lines = [_line(header, 0, j, e, tr=j, traj=_traj(header.angles_rad[j], 15.5 + e, e % 2 == 1))
+             for j in range(P) for e in range(3)]
+    del lines[4]  # profile 1, echo 1
+    assert _feed(asm, lines) == []  # one line short of complete, no LAST flag
+    (frame,) = asm.flush()
+    assert not frame.received[1, 1]
+    assert frame.centers[1, 1] == pytest.approx(16.5, abs=1e-3)
+
+
+@pytest.mark.parametrize("bad, reason", [
+    (lambda t: t + np.float32(0.01) * np.sin(np.arange(N_SAMPLES))[:, None].astype(np.float32), "not a straight"),
+    (lambda t: t * np.float32(1.5), "not a straight"),  # steps of 1.5 / n_samples: no spoke of this readout
+])
+def test_assembler_refuses_a_traj_that_is_no_radial_line(bad, reason):
+    header = _header()
+    asm = FrameAssembler(header)
+    traj = bad(_traj(0.3, 16.0, False))
+    with pytest.raises(ProtocolError, match=reason) as err:
+        asm.add(_line(header, 0, 0, 0, traj=traj), 1)
+    assert err.value.field == "traj" and asm.counters["lines_rejected"] == 1
+    assert asm.open_frame is None  # nothing was opened for the refused line
+
+
+def test_assembler_refuses_echoes_of_one_profile_on_different_spokes():
+    header = _header()
+    asm = FrameAssembler(header)
+    asm.add(_line(header, 0, 0, 0, traj=_traj(0.3, 16.0, False)), 1)
+    asm.add(_line(header, 0, 0, 1, traj=_traj(0.3 + 1e-4, 17.0, True)), 1)  # within the tolerance
+    with pytest.raises(ProtocolError, match="differs from") as err:
+        asm.add(_line(header, 0, 0, 2, traj=_traj(0.35, 16.0, False)), 1)
+    assert err.value.field == "traj"
+    with pytest.raises(ProtocolError, match="differs from"):  # no traj: the header's angle, also not this spoke
+        asm.add(_line(header, 0, 0, 2), 1)
+    assert asm.counters["lines_rejected"] == 2 and asm.counters["lines_accepted"] == 2
+
+
+def test_assembler_infers_a_missing_tick_from_the_first_frame():
+    header = _header(tick_us=None)
+    asm = FrameAssembler(header)
+    assert asm.tick_us is None and asm.tick_source == "pending"
+    frames = _feed(asm, _frame_lines(header, 0, tick_us=2500.0) + _frame_lines(header, 1, tick_us=2500.0))
+    assert [f.frame for f in frames] == [0, 1]
+    assert asm.tick_source == "inferred" and asm.tick_us == pytest.approx(2500.0, rel=0.03)
+    (note,) = asm.take_notes()
+    assert note.code == "tick_inferred" and note.level == Level.INFO and "2500 us per tick" in note.message
+    assert note.context["n_trs"] == P and note.to_event(7).time_ns == 7
+    assert asm.take_notes() == []  # taken once
+    # Frame times on the inferred tick: 12 TRs of 5 ms apart.
+    assert frames[1].time_s - frames[0].time_s == pytest.approx(P * TR_MS * 1e-3, rel=0.05)
+
+
+def test_assembler_holds_frames_until_enough_trs_are_in():
+    header = _header(tick_us=None, n_profiles=16, acceleration=4, angles_rad=tuple(radial_angles(16, 4)))
+    asm = FrameAssembler(header)
+    lines = [_line(header, r, r * 4 + j, e, tr=r * 4 + j, tick_us=2500.0) for r in range(3) for j in range(4)
+             for e in range(3)]
+    done = []
+    for i, line in enumerate(lines):
+        done += asm.add(line, 1)
+        if i == 11:
+            assert done == [] and asm.held_frames == 1  # 4 TRs are too few to fit a tick
+    assert [f.frame for f in done] == [0, 1, 2]  # released together once 8 TRs were in
+    assert asm.tick_us == pytest.approx(2500.0, rel=0.05)
+
+
+def test_assembler_without_any_usable_stamp_counts_trs_and_says_so():
+    header = _header(tick_us=None)
+    asm = FrameAssembler(header)
+    lines = [dataclasses.replace(ln, acquisition_time_stamp=0) for r in range(MAX_HELD_FRAMES + 1)
+             for ln in _frame_lines(header, r)]
+    frames = _feed(asm, lines)
+    assert len(frames) == MAX_HELD_FRAMES + 1 and asm.tick_source == "tr_count"
+    (note,) = asm.take_notes()
+    assert note.code == "tick_unknown" and note.level == Level.WARNING
+    assert frames[1].time_s - frames[0].time_s == pytest.approx(P * TR_MS * 1e-3)
+
+
+def test_assembler_notes_a_declared_tick_that_contradicts_the_stamps_once():
+    header = _header(tick_us=100.0)  # declared 100 us, stamped in 2.5 ms ticks: 25x wrong
+    asm = FrameAssembler(header)
+    _feed(asm, [ln for r in range(3) for ln in _frame_lines(header, r, tick_us=2500.0)])
+    (note,) = asm.take_notes()
+    assert note.code == "tick_mismatch" and note.level == Level.WARNING
+    assert note.context["implied_tick_us"] == pytest.approx(2500.0, rel=0.05)
+    assert asm.counters["frames_tick_mismatch"] == 3
+    good = FrameAssembler(header)
+    _feed(good, _frame_lines(header, 0, tick_us=100.0))
+    assert good.take_notes() == [] and good.counters["frames_tick_mismatch"] == 0

@@ -61,7 +61,7 @@ def test_load_chain_errors_name_file_stage_and_key(tmp_path, body, where, reason
 def test_configure_rejects_chains_in_the_wrong_order():
     data = _chain_dict()
     data["stage"] = [s for s in data["stage"] if s["name"] != "density_compensation"]
-    pipe = Pipeline(parse_chain(data, "x.toml"), templates={0: BlobTemplate(small_header())})
+    pipe = Pipeline(parse_chain(data, "x.toml"), templates=BlobTemplate(small_header()))
     with pytest.raises(ConfigureError, match="needs density_compensation"):
         pipe.configure(small_header())
 
@@ -69,15 +69,15 @@ def test_configure_rejects_chains_in_the_wrong_order():
 def test_configure_rejects_a_template_of_another_header():
     header = small_header()
     other = small_header(n_profiles=128)
-    pipe = Pipeline(parse_chain(_chain_dict(), "x.toml"), templates={0: BlobTemplate(other)})
-    with pytest.raises(ConfigureError, match="template of plane 0"):
+    pipe = Pipeline(parse_chain(_chain_dict(), "x.toml"), templates=BlobTemplate(other))
+    with pytest.raises(ConfigureError, match="template provider is for header"):
         pipe.configure(header)
     with pytest.raises(RuntimeError, match="before configure"):
         pipe.process(next(synthetic_frames(header, BlobTemplate(header), lambda t: [(0.0, 0.0)], 1))[0])
 
 
 def _run(header, template, positions_px, n_frames, n_devices, drop=None):
-    pipe = Pipeline(parse_chain(_chain_dict(n_devices), "x.toml"), templates={0: template})
+    pipe = Pipeline(parse_chain(_chain_dict(n_devices), "x.toml"), templates=template)
     pipe.configure(header)
     truth, est, states, times, results = [], [], [], [], []
     for frame, truth_px in synthetic_frames(header, template, positions_px, n_frames):
@@ -162,7 +162,7 @@ def test_motion_compensation_keeps_fast_devices_on_their_mid_frame_position():
         for stage in data["stage"]:
             if stage["name"] == "phase_correlation":
                 stage["motion_compensation"] = on
-        pipe = Pipeline(parse_chain(data, "x.toml"), templates={0: template})
+        pipe = Pipeline(parse_chain(data, "x.toml"), templates=template)
         pipe.configure(header)
         err = []
         for frame, truth_px in synthetic_frames(header, template, positions, 14):
@@ -191,11 +191,11 @@ def _anatomical_images(header, template, share, anatomical_eps=None):
             stage["emit_partial"] = True
             if anatomical_eps is not None:
                 stage["eps"] = anatomical_eps
-    pipe = Pipeline(parse_chain(data, "x.toml"), templates={0: template})
+    pipe = Pipeline(parse_chain(data, "x.toml"), templates=template)
     pipe.configure(header)
     frames = synthetic_frames(header, template, lambda t: np.array([[-10.3, 5.6], [12.2, -8.7]]), 12)
     stage = next(s for s in pipe.stages if s.name == "anatomical_image")
-    return [pipe.process(f).outputs["anatomical"] for f, _ in frames], stage._rows is not None
+    return [pipe.process(f).outputs["anatomical"] for f, _ in frames], stage.riding
 
 
 def test_anatomical_image_in_the_pc_batch_equals_its_own_transforms():

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from pipelines_helpers import blob_kspace, gaussian_blobs
 
-from smarttrack.pipelines.density import pipe_menon_dcf
+from smarttrack.pipelines.density import pipe_menon_dcf, radial_dcf
 from smarttrack.pipelines.nufft import nufft_adjoint
 from smarttrack.protocol.trajectory import radial_angles, radial_trajectory
 
@@ -48,3 +48,51 @@ def test_pipe_menon_dcf_rejects_bad_input():
         pipe_menon_dcf(np.full((10, 2), np.nan), (N, N))
     with pytest.raises(ValueError, match="kernel_width_px"):
         pipe_menon_dcf(np.zeros((10, 2)), (N, N), kernel_width_px=0)
+
+
+def test_radial_dcf_is_the_annular_area_of_each_sample():
+    # Oracle: evenly spread full spokes tile the disk of radius 0.5; each sample stands for its annular
+    # sector, so the weights sum to pi / 4 and follow |k| (pi / n_spokes) / n_samples away from k = 0.
+    n_spokes = 32
+    angles = np.pi * np.arange(n_spokes) / n_spokes + np.pi * (np.arange(n_spokes) % 2)  # alternating directions
+    w = radial_dcf(angles, np.full(n_spokes, N / 2), N)
+    assert w.shape == (n_spokes, N) and w.dtype == np.float32
+    # The cells run from -0.5 - dk / 2 to 0.5 - dk / 2: pi (0.25 + dk^2 / 4).
+    assert w.sum() == pytest.approx(np.pi * (0.25 + 0.25 / N**2), rel=1e-5)
+    kr = np.abs(np.arange(N) - N / 2) / N
+    far = kr > 2 / N
+    np.testing.assert_allclose(w[:, far], np.broadcast_to(kr[far] * np.pi / n_spokes / N, w[:, far].shape), rtol=1e-5)
+    assert np.all(w > 0)
+
+
+def test_radial_dcf_shares_the_angles_by_half_gaps():
+    # Lines through k = 0 at 0, 0.3 and 1.0 rad (mod pi); the last spoke runs the second one's line
+    # backwards, so the two split that line's share.
+    angles = np.array([0.0, 0.3, 1.0, 0.3 + np.pi])
+    w = radial_dcf(angles, np.full(4, N / 2), N)
+    per_spoke = w.sum(axis=1) / w.sum() * np.pi  # each spoke's share of pi
+    line_03 = (0.3 + 0.7) / 2
+    np.testing.assert_allclose(per_spoke, [(np.pi - 1.0 + 0.3) / 2, line_03 / 2, (0.7 + np.pi - 1.0) / 2,
+                                           line_03 / 2], rtol=1e-5)
+
+
+def test_radial_dcf_reconstructs_like_pipe_menon_when_fully_sampled():
+    traj = radial_trajectory(radial_angles(N, 4), N)
+    centres = np.array([[5.3, -7.6], [-9.0, 4.2]])
+    obj = gaussian_blobs((N, N), centres, 2.5)
+    data = blob_kspace(traj, centres, 2.5)
+    errors = {}
+    for name, w in (("radial", radial_dcf(radial_angles(N, 4), np.full(N, N / 2), N)),
+                    ("pipe_menon", pipe_menon_dcf(traj, (N, N)))):
+        rec = nufft_adjoint(traj, data * w, (N, N), eps=1e-9)
+        errors[name] = np.linalg.norm(rec - obj) / np.linalg.norm(obj)
+    assert errors["radial"] < 0.05 and errors["pipe_menon"] < 0.05
+
+
+def test_radial_dcf_follows_an_off_centre_spoke():
+    # k = 0 half a sample off the grid: no sample sits at k = 0, and the two nearest share the centre.
+    w = radial_dcf(np.array([0.0]), np.array([N / 2 + 0.5]), N)[0]
+    c = N // 2
+    assert w[c] == pytest.approx(w[c + 1]) and w[c] > 0
+    with pytest.raises(ValueError, match="one centre per spoke"):
+        radial_dcf(np.zeros(3), np.zeros(2), N)

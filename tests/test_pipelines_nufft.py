@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from pipelines_helpers import nudft_adjoint, nudft_forward
 
-from smarttrack.pipelines.nufft import AdjointPlan, nufft_adjoint, nufft_forward
+from smarttrack.pipelines.nufft import AdjointPlan, NufftPoints, nufft_adjoint, nufft_forward
 from smarttrack.protocol.trajectory import radial_angles, radial_trajectory
 
 
@@ -51,6 +51,37 @@ def test_adjoint_plan_rejects_bad_input():
     with pytest.raises(ValueError, match="n_trans=2"):
         plan(np.zeros((3, 4, 16), np.complex64))
     with pytest.raises(ValueError, match="range"):
-        AdjointPlan(traj * 2, (16, 16), n_trans=1)
+        AdjointPlan(traj * 2.1, (16, 16), n_trans=1)  # |k| 1.05: beyond MAX_TRAJ_K
+    with pytest.raises(ValueError, match="set_points"):
+        AdjointPlan(None, (16, 16), n_trans=2)(np.zeros((2, 4, 16), np.complex64))
     with pytest.raises(ValueError, match="\\(ny, nx\\)"):
         AdjointPlan(traj, (16,), n_trans=1)
+
+
+def test_adjoint_accepts_k_up_to_one_cycle_per_pixel():
+    # A measured traj a little past the grid edge (|k| up to 1.0) is still transformed exactly.
+    rng = np.random.default_rng(5)
+    traj = rng.uniform(-1.0, 1.0, size=(150, 2))
+    data = rng.standard_normal(150) + 1j * rng.standard_normal(150)
+    np.testing.assert_allclose(nufft_adjoint(traj, data, (12, 10), eps=1e-12), nudft_adjoint(traj, data, (12, 10)),
+                               atol=1e-9)
+
+
+def test_adjoint_plan_set_points_re_points_one_plan():
+    rng = np.random.default_rng(6)
+    angles = radial_angles(32, 4)
+    a, b = (NufftPoints(radial_trajectory(angles[s * 8:(s + 1) * 8], 32)) for s in (0, 1))
+    data = (rng.standard_normal((2, 8, 32)) + 1j * rng.standard_normal((2, 8, 32))).astype(np.complex64)
+    plan = AdjointPlan(None, (32, 32), n_trans=2, eps=1e-5)
+    plan.set_points(a)
+    out_a = plan(data).copy()
+    plan.set_points(b)
+    out_b = plan(data).copy()
+    plan.set_points(b)  # the current points: no setpts
+    assert plan.setpts_calls == 2 and plan.points is b and plan.points_shape == (8, 32)
+    for pts, out in ((a, out_a), (b, out_b)):
+        traj = np.stack([pts.x_read, pts.x_phase], axis=-1).astype(np.float64) / (2 * np.pi)
+        for t in range(2):
+            ref = nudft_adjoint(traj, data[t].reshape(-1).astype(np.complex128), (32, 32))
+            assert np.abs(out[t] - ref).max() < 1e-4 * np.abs(ref).max()
+    assert np.abs(out_a - out_b).max() > 0.1 * np.abs(out_a).max()  # different points, different images

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
+from pipelines_helpers import nudft_forward
 
-from smarttrack.pipelines.readout import remove_readout_oversampling, to_forward_order
+from smarttrack.pipelines.readout import remove_readout_oversampling, to_forward_order, working_center
 from smarttrack.protocol.trajectory import radial_profile_k
 
 
@@ -29,14 +30,40 @@ def test_remove_readout_oversampling_matches_direct_sampling():
         k = radial_profile_k(n)
         return (np.exp(-2j * np.pi * np.outer(k, x)) @ obj).astype(np.complex64)
 
-    out = remove_readout_oversampling(spectrum(384)[None, :], 2, 192)
+    out = remove_readout_oversampling(spectrum(384)[None, :], 2)
     assert out.shape == (1, 192) and out.dtype == np.complex64
     ref = spectrum(192)
     assert np.abs(out[0] - ref).max() < 1e-4 * np.abs(ref).max()
 
 
-def test_remove_readout_oversampling_rejects_off_centre_echo():
-    with pytest.raises(ValueError, match="center_sample"):
-        remove_readout_oversampling(np.zeros((2, 384), np.complex64), 2, 150)
+@pytest.mark.parametrize("center", [193.0, 191.0, 190.4, 200.0])
+@pytest.mark.parametrize("angle", [0.0, np.pi / 2, np.pi])
+def test_remove_readout_oversampling_of_an_off_centre_echo_moves_k0_to_centre_over_oversampling(center, angle):
+    # Oracle: a direct NUDFT of a 2D object (pixels of a 192-pixel recon grid, inside its FOV) on one
+    # spoke whose raw samples are k = (s - c) / 384 with c off the centre sample, even fractional (a
+    # bipolar echo, a gradient delay). After the crop the samples are the spectrum at k = (s' - c / 2) / 192.
+    # Spokes along the grid axes keep every pixel at an integer readout position, where the crop is exact.
+    rng = np.random.default_rng(4)
+    image = np.zeros((48, 48), np.complex128)
+    image[8:40, 8:40] = rng.standard_normal((32, 32)) + 1j * rng.standard_normal((32, 32))
+    n, os_factor = 384, 2
+    direction = np.array([np.cos(angle), np.sin(angle)])
+
+    def line(n_samples, c):
+        return nudft_forward(((np.arange(n_samples) - c) / n_samples)[:, None] * direction[None], image)
+
+    raw = line(n, center).astype(np.complex64)
+    out = remove_readout_oversampling(raw[None], os_factor)[0]
+    c_work = working_center(center, os_factor)
+    assert c_work == center / 2
+    ref = line(n // os_factor, c_work)
+    assert np.abs(out - ref).max() < 1e-5 * np.abs(ref).max()
+    # The same readout taken as centred (what the stage refused to do before) is far off.
+    assert np.abs(out - line(n // os_factor, n // (2 * os_factor))).max() > 0.1 * np.abs(ref).max()
+
+
+def test_remove_readout_oversampling_rejects_an_odd_working_length():
     with pytest.raises(ValueError, match="even count"):
-        remove_readout_oversampling(np.zeros((2, 383), np.complex64), 2, 191)
+        remove_readout_oversampling(np.zeros((2, 383), np.complex64), 2)
+    with pytest.raises(ValueError, match="oversampling"):
+        remove_readout_oversampling(np.zeros((2, 384), np.complex64), 0)
