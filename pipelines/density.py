@@ -11,10 +11,13 @@ Weights come out in k-space area units (cycles/pixel squared): a uniform density
 ``dk`` gets ``w = dk**2``, so ``sum(w)`` is the sampled area (``pi / 4`` for a fully sampled disk of
 radius 0.5) and the weighted adjoint NUFFT of a point object of unit amplitude peaks at ``sum(w)``.
 
-:func:`radial_dcf` gives radial spokes the area they stand for in closed form (``|k|`` times each spoke's
-share of the angles), ~50 times faster than Pipe-Menon's kernel matrix: the choice where every frame is a
-new pattern (golden angle). It differs from Pipe-Menon where spokes lie further apart than the kernel
-(the outer k-space of an undersampled frame), which Pipe-Menon weights by the kernel, not by the gap.
+:func:`radial_dcf` gives radial spokes their weights in closed form, ~50 times faster than Pipe-Menon's
+kernel matrix: the choice where every frame is a new pattern (golden angle). Each sample stands for the
+area it covers, ``|k|`` times its spoke's share of the angles, up to the Pipe-Menon weight of a spoke with
+no other spoke within the kernel (:func:`isolated_spoke_dcf`). The cap matters: in an undersampled frame
+the spokes part further than the kernel over most of k-space, where Pipe-Menon (and so the chain's
+phase correlation, whose samples all have magnitude 1) weighs each sample by the kernel and not by the
+gap. Without it the outer samples outweigh the inner ones 15 to 1 and a PC image is mostly streaks.
 """
 
 from __future__ import annotations
@@ -24,9 +27,9 @@ from scipy import sparse
 from scipy.spatial import cKDTree
 from scipy.special import i0
 
-__all__ = ["DCF_METHODS", "kaiser_bessel_kernel", "pipe_menon_dcf", "radial_dcf"]
+__all__ = ["DCF_METHODS", "isolated_spoke_dcf", "kaiser_bessel_kernel", "pipe_menon_dcf", "radial_dcf"]
 
-DCF_METHODS = ("pipe_menon", "radial")
+DCF_METHODS = ("auto", "pipe_menon", "radial")  # the density_compensation stage's choices
 
 
 def kaiser_bessel_kernel(distance_px: np.ndarray, width_px: float, beta: float) -> np.ndarray:
@@ -103,7 +106,8 @@ def pipe_menon_dcf(
     return w.reshape(traj.shape[:-1]).astype(np.float32)
 
 
-def radial_dcf(angles_rad: np.ndarray, centers: np.ndarray, n_samples: int) -> np.ndarray:
+def radial_dcf(angles_rad: np.ndarray, centers: np.ndarray, n_samples: int,
+               cap: np.ndarray | None = None) -> np.ndarray:
     """Analytic density weights of straight radial spokes: the k-space area each sample stands for.
 
     Sample ``s`` of spoke ``j`` sits at the signed radius ``r = (s - centers[j]) / n_samples`` along
@@ -122,6 +126,9 @@ def radial_dcf(angles_rad: np.ndarray, centers: np.ndarray, n_samples: int) -> n
         Sample index of k = 0 of each spoke (fractional allowed).
     n_samples : int
         Samples per spoke; the step along it is ``1 / n_samples`` cycles/pixel.
+    cap : (n_samples,) or (P, n_samples) float, optional
+        Upper bound of each weight (:func:`isolated_spoke_dcf`: where the spokes part further than a
+        density kernel, a sample stands for the kernel's area, not the gap's).
 
     Returns
     -------
@@ -147,4 +154,21 @@ def radial_dcf(angles_rad: np.ndarray, centers: np.ndarray, n_samples: int) -> n
     r = (np.arange(n_samples, dtype=np.float64)[None, :] - centers[:, None]) * dk
     lo, hi = r - dk / 2, r + dk / 2
     ring = 0.5 * (hi * np.abs(hi) - lo * np.abs(lo))  # integral of |k| over the sample's cell
-    return (share[:, None] * ring).astype(np.float32)
+    w = share[:, None] * ring
+    if cap is not None:
+        w = np.minimum(w, cap)
+    return w.astype(np.float32)
+
+
+def isolated_spoke_dcf(n_samples: int, shape: tuple[int, int], angle_rad: float = 0.0, n_iter: int = 30,
+                       kernel_width_px: float = 4.0, beta: float = 8.0) -> np.ndarray:
+    """Pipe-Menon weights ``(n_samples,)`` float32 of one spoke with no other spoke within the kernel.
+
+    What Pipe-Menon gives a sample of a radial frame far enough from k = 0 that its neighbours on other
+    spokes are outside the kernel: the kernel's area over the sum of the kernel at its neighbours on its
+    own spoke (the ends of the spoke, with fewer neighbours, weigh more). It depends on the step along the
+    spoke in grid cells (``angle_rad`` matters for a non-square matrix only), not on where k = 0 sits.
+    """
+    r = (np.arange(n_samples, dtype=np.float64) - n_samples / 2) / n_samples
+    k = r[:, None] * np.array([np.cos(angle_rad), np.sin(angle_rad)])[None, :]
+    return pipe_menon_dcf(k, shape, n_iter=n_iter, kernel_width_px=kernel_width_px, beta=beta)

@@ -42,24 +42,24 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-# Rounding of the pattern key: float32 traj gives angles to ~1e-7 rad and centres to ~1e-4 samples, and
+# Resolution of the pattern key: float32 traj gives angles to ~1e-7 rad and centres to ~1e-4 samples, and
 # a spoke 1e-6 rad or 1e-3 samples off changes a 192-sample readout's k by far less than finufft's eps.
-ANGLE_DECIMALS = 6
-CENTER_DECIMALS = 3
+ANGLE_STEPS_PER_RAD = 1e6
+CENTER_STEPS_PER_SAMPLE = 1e3
 
 # density weights of one echo group: (k (P, n, 2), angles (P,), working centres (P,)) -> (P, n) float32
 DcfFunction = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 
-def _rounded(values: np.ndarray, decimals: int) -> bytes:
-    # + 0.0 turns -0.0 into 0.0, so equal spokes give equal bytes
-    return (np.round(np.asarray(values, dtype=np.float64), decimals) + 0.0).tobytes()
+def _quantized(values: np.ndarray, steps: float) -> bytes:
+    # integers: no -0.0 / 0.0 distinction, and cheaper than np.round (the key is made every frame)
+    return (np.asarray(values, dtype=np.float64) * steps).round().astype(np.int64).tobytes()
 
 
 def pattern_key(angles_rad: np.ndarray, centers: np.ndarray, tr_index: np.ndarray) -> tuple:
-    """Hashable key of a set of spokes: rounded angles ``(P,)``, centres ``(n_echoes, P)`` and TR order."""
+    """Hashable key of a set of spokes: quantized angles ``(P,)``, centres ``(n_echoes, P)`` and TR order."""
     centers = np.asarray(centers)
-    return (centers.shape, _rounded(angles_rad, ANGLE_DECIMALS), _rounded(centers, CENTER_DECIMALS),
+    return (centers.shape, _quantized(angles_rad, ANGLE_STEPS_PER_RAD), _quantized(centers, CENTER_STEPS_PER_SAMPLE),
             np.asarray(tr_index, dtype=np.int64).tobytes())
 
 
@@ -117,7 +117,8 @@ class Pattern:
     groups : tuple of EchoGroup
         Echoes by identical points; ``echo_group[e]`` is the group of echo ``e``.
     dcf : (n_echoes, P, n_samples) float32
-        Density weights per echo (read-only; a broadcast view when all echoes share the points).
+        Density weights per echo (read-only; a broadcast view when all echoes share the points). They may
+        be replaced once (first-sight weights made precise): read them per frame, never memoize them.
     """
 
     def __init__(self, key: tuple, angles_rad: np.ndarray, centers: np.ndarray, tr_index: np.ndarray,
@@ -128,7 +129,7 @@ class Pattern:
         self.tr_index = np.asarray(tr_index, dtype=np.int64)
         self.tau_s = tau_from_tr_index(self.tr_index, tr_ms)
         self.n_samples = n_samples
-        rows = np.round(self.centers, CENTER_DECIMALS)
+        rows = (self.centers * CENTER_STEPS_PER_SAMPLE).round().astype(np.int64)
         groups: dict[bytes, list[int]] = {}
         for e in range(rows.shape[0]):
             groups.setdefault(rows[e].tobytes(), []).append(e)
@@ -138,6 +139,7 @@ class Pattern:
         for i, g in enumerate(self.groups):
             self.echo_group[list(g.echoes)] = i
         self.dcf: np.ndarray | None = None
+        self.precise = True  # False while the weights are a cheaper first-sight estimate
         self._memo: dict[Any, Any] = {}
 
     @property
@@ -178,7 +180,7 @@ class DcfDiskCache:
     """Density weights of patterns on disk: one ``.npy`` per pattern under ``directory``.
 
     The file name hashes the header's reconstruction hash, the pattern's spokes (angles and working
-    centres, rounded as in the key), the working readout length, the image shape and the DCF parameters,
+    centres, quantized as in the key), the working readout length, the image shape and the DCF parameters,
     so a file is only ever read back for the same weights. Writes are atomic (temporary file, rename).
     """
 
@@ -236,19 +238,24 @@ class PatternCache:
         TR, for each profile's time within its frame.
     dcf : callable
         ``dcf(k (P, n, 2), angles (P,), working centres (P,)) -> (P, n) float32`` for one echo group.
+    first_sight : callable, optional
+        A cheaper ``dcf`` for a pattern first met while streaming (``get(..., precise=False)``); a pattern
+        met a second time repeats, and gets ``dcf``'s weights then. None: ``dcf`` from the start.
     capacity : int
         Patterns kept; the least recently used goes first.
     disk : DcfDiskCache, optional
-        Where density weights are read from and written to; ``disk_writes`` bounds the writes.
+        Where ``dcf``'s weights are read from and written to; ``disk_writes`` bounds the writes.
 
     Attributes
     ----------
     counters : collections.Counter
-        ``hits``, ``misses``, ``evictions``, ``dcf_computed``, ``dcf_disk_hits``, ``dcf_disk_writes``.
+        ``hits``, ``misses``, ``evictions``, ``dcf_computed`` (by ``dcf``), ``dcf_first_sight``,
+        ``dcf_refined`` (first-sight weights replaced on a repeat), ``dcf_disk_hits``, ``dcf_disk_writes``.
     """
 
     def __init__(self, n_samples: int, decimation: int, shape: tuple[int, int], tr_ms: float, dcf: DcfFunction,
-                 capacity: int = 64, disk: DcfDiskCache | None = None, disk_writes: int = 64):
+                 first_sight: DcfFunction | None = None, capacity: int = 64, disk: DcfDiskCache | None = None,
+                 disk_writes: int = 64):
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
         self.n_samples = n_samples
@@ -257,6 +264,7 @@ class PatternCache:
         self.tr_ms = tr_ms
         self.capacity = capacity
         self._dcf = dcf
+        self._first_sight = first_sight
         self._disk = disk
         self._disk_writes_left = disk_writes
         self._patterns: OrderedDict[tuple, Pattern] = OrderedDict()
@@ -269,18 +277,26 @@ class PatternCache:
     def __iter__(self) -> Iterator[Pattern]:
         return iter(list(self._patterns.values()))
 
-    def get(self, angles_rad: np.ndarray, centers_raw: np.ndarray, tr_index: np.ndarray) -> Pattern:
-        """The pattern of these spokes (raw forward centres ``(n_echoes, P)``), built on first sight."""
+    def get(self, angles_rad: np.ndarray, centers_raw: np.ndarray, tr_index: np.ndarray,
+            precise: bool = False) -> Pattern:
+        """The pattern of these spokes (raw forward centres ``(n_echoes, P)``), built on first sight.
+
+        ``precise``: give a new pattern ``dcf``'s weights at once (configure-time warm-up), not the
+        first-sight ones.
+        """
         centers = np.asarray(centers_raw, dtype=np.float64) / self.decimation
         key = pattern_key(angles_rad, centers, tr_index)
         pattern = self._patterns.get(key)
         if pattern is not None:
             self._patterns.move_to_end(key)
             self.counters["hits"] += 1
+            if not pattern.precise:  # it repeats: worth the precise weights now
+                pattern.set_dcf(self._weights(pattern, precise=True))
+                self.counters["dcf_refined"] += 1
             return pattern
         self.counters["misses"] += 1
         pattern = Pattern(key, angles_rad, centers, tr_index, self.n_samples, self.tr_ms)
-        pattern.set_dcf(self._weights(pattern))
+        pattern.set_dcf(self._weights(pattern, precise or self._first_sight is None))
         self._patterns[key] = pattern
         if len(self._patterns) > self.capacity:
             self._patterns.popitem(last=False)
@@ -289,30 +305,32 @@ class PatternCache:
 
     def table(self, angles_rad: np.ndarray, centers_raw: np.ndarray) -> Pattern:
         """A pattern of many spokes kept outside the LRU (a whole header table, for a sliding window's
-        weights); built once per (angles, centres)."""
+        weights), with ``dcf``'s weights; built once per (angles, centres)."""
         centers = np.asarray(centers_raw, dtype=np.float64) / self.decimation
         tr_index = np.zeros(np.asarray(angles_rad).size, np.int64)
         key = pattern_key(angles_rad, centers, tr_index)
         pattern = self._tables.get(key)
         if pattern is None:
             pattern = self._tables[key] = Pattern(key, angles_rad, centers, tr_index, self.n_samples, self.tr_ms)
-            pattern.set_dcf(self._weights(pattern))
+            pattern.set_dcf(self._weights(pattern, precise=True))
         return pattern
 
-    def _weights(self, pattern: Pattern) -> list[np.ndarray]:
-        if self._disk is not None:
+    def _weights(self, pattern: Pattern, precise: bool) -> list[np.ndarray]:
+        pattern.precise = precise
+        if precise and self._disk is not None:
             cached = self._disk.load(pattern, self.shape)
             if cached is not None:
                 self.counters["dcf_disk_hits"] += 1
                 return cached
+        fn = self._dcf if precise else self._first_sight
         per_group = []
         for g in pattern.groups:
-            w = np.asarray(self._dcf(g.k, pattern.angles_rad, g.centers), dtype=np.float32)
+            w = np.array(fn(g.k, pattern.angles_rad, g.centers), dtype=np.float32)
             # Beyond the grid's Nyquist radius a sample would alias (finufft is periodic in k): no weight.
             w[np.einsum("psi,psi->ps", g.k, g.k) > 0.25 + 1e-9] = 0.0
             per_group.append(w)
-        self.counters["dcf_computed"] += 1
-        if self._disk is not None and self._disk_writes_left > 0:
+        self.counters["dcf_computed" if precise else "dcf_first_sight"] += 1
+        if precise and self._disk is not None and self._disk_writes_left > 0:
             self._disk_writes_left -= 1
             self._disk.save(pattern, self.shape, per_group)
             self.counters["dcf_disk_writes"] += 1

@@ -26,10 +26,10 @@ from smarttrack.protocol.messages import Image
 
 from .cache import cache_subdir
 from .correlation import coil_combine_sos, echo_product, phase_correlate
-from .density import DCF_METHODS, pipe_menon_dcf, radial_dcf
+from .density import DCF_METHODS, isolated_spoke_dcf, pipe_menon_dcf, radial_dcf
 from .frame import Frame, header_spokes
 from .nufft import FFTW_PLANNING, AdjointPlan
-from .patterns import DcfDiskCache, EchoGroup, Pattern, PatternCache
+from .patterns import DcfDiskCache, Pattern, PatternCache
 from .readout import remove_readout_oversampling, to_forward_order
 from .registry import ChainContext, Stage, check, param, register_stage
 
@@ -118,15 +118,19 @@ class DensityCompensation(Stage):
 
     Puts the frame's :class:`~smarttrack.pipelines.patterns.Pattern` in ``outputs["pattern"]`` and its
     weights in ``outputs["dcf"]``; samples beyond ``|k| = 0.5`` get none. At configure it builds the
-    header table's own patterns (``acceleration`` of them, when they fit the cache), so a stream in the
-    header's order never computes weights while it runs."""
+    header table's own patterns (``acceleration`` of them, when they fit the cache) with Pipe-Menon's
+    weights, so a stream in the header's order never computes weights while it runs. With ``auto`` a
+    pattern first met while streaming (every frame of a golden-angle stream) gets the closed-form radial
+    weights, within 5-7 % of Pipe-Menon's, at a 30th of the cost; if it comes again it repeats, and gets
+    Pipe-Menon's."""
 
     @dataclass(frozen=True)
     class Params:
-        method: str = param("pipe_menon", "'pipe_menon' (iterative, ~2.7 ms a new pattern) or 'radial' (analytic)")
-        n_iter: int = param(30, "fixed-point iterations (pipe_menon)")
-        kernel_width_px: float = param(4.0, "kernel diameter in recon-grid cells (pipe_menon)")
-        beta: float = param(8.0, "Kaiser-Bessel shape parameter of the kernel (pipe_menon)")
+        method: str = param("auto", "'pipe_menon' (~2.7 ms a pattern), 'radial' (closed form, ~0.1 ms) or 'auto' "
+                                    "(radial for a pattern first met while streaming, pipe_menon once it repeats)")
+        n_iter: int = param(30, "fixed-point iterations")
+        kernel_width_px: float = param(4.0, "kernel diameter in recon-grid cells")
+        beta: float = param(8.0, "Kaiser-Bessel shape parameter of the kernel")
         max_patterns: int = param(64, "sampling patterns kept in memory (least recently used go first)")
         disk_cache: bool = param(True, "keep pipe_menon weights under the pipeline's cache_dir/dcf")
 
@@ -144,28 +148,36 @@ class DensityCompensation(Stage):
         _require(header.trajectory == "radial", self.name,
                  f"only radial trajectories, header has {header.trajectory!r}")
         shape, n = ctx.shape, ctx.n_samples
-        if p.method == "radial":
-            def dcf(k: np.ndarray, angles: np.ndarray, centers: np.ndarray) -> np.ndarray:
-                return radial_dcf(angles, centers, n)
+        kw = {"n_iter": p.n_iter, "kernel_width_px": p.kernel_width_px, "beta": p.beta}
+        caps: dict[float, np.ndarray] = {}  # by the step along a spoke in grid cells
+        ny, nx = shape
 
-            settings = "radial"
-        else:
-            kw = {"n_iter": p.n_iter, "kernel_width_px": p.kernel_width_px, "beta": p.beta}
+        def radial(k: np.ndarray, angles: np.ndarray, centers: np.ndarray) -> np.ndarray:
+            steps = np.round(np.hypot(np.cos(angles) * nx, np.sin(angles) * ny) / n, 6)
+            cap = np.empty((angles.size, n), np.float32)
+            for step in np.unique(steps):
+                pick = steps == step
+                if step not in caps:
+                    caps[step] = isolated_spoke_dcf(n, shape, float(angles[pick][0]), **kw)
+                cap[pick] = caps[step]
+            return radial_dcf(angles, centers, n, cap)
 
-            def dcf(k: np.ndarray, angles: np.ndarray, centers: np.ndarray) -> np.ndarray:
-                return pipe_menon_dcf(k, shape, **kw)
+        def pipe_menon(k: np.ndarray, angles: np.ndarray, centers: np.ndarray) -> np.ndarray:
+            return pipe_menon_dcf(k, shape, **kw)
 
-            settings = f"pipe_menon|n_iter={p.n_iter}|kernel_width_px={p.kernel_width_px!r}|beta={p.beta!r}"
+        precise, first_sight = {"pipe_menon": (pipe_menon, None), "radial": (radial, None),
+                                "auto": (pipe_menon, radial)}[p.method]
         disk = None
-        if ctx.cache_dir is not None and p.disk_cache and p.method == "pipe_menon":
+        if ctx.cache_dir is not None and p.disk_cache and precise is pipe_menon:
+            settings = f"pipe_menon|n_iter={p.n_iter}|kernel_width_px={p.kernel_width_px!r}|beta={p.beta!r}"
             disk = DcfDiskCache(cache_subdir(ctx.cache_dir, "dcf"), header, settings)
-        ctx.patterns = PatternCache(n, ctx.decimation, shape, header.tr_ms, dcf, capacity=p.max_patterns, disk=disk,
-                                    disk_writes=p.max_patterns)
+        ctx.patterns = PatternCache(n, ctx.decimation, shape, header.tr_ms, precise, first_sight,
+                                    capacity=p.max_patterns, disk=disk, disk_writes=p.max_patterns)
         if header.acceleration <= p.max_patterns:
             tr_index = np.arange(header.profiles_per_frame)
             for s in range(header.acceleration):
                 angles, centers = header_spokes(header, ctx.segment_profiles(s))
-                ctx.patterns.get(angles, centers, tr_index)
+                ctx.patterns.get(angles, centers, tr_index, precise=True)
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         pattern = ctx.patterns.get(frame.angles_rad, frame.centers, frame.tr_index)
@@ -217,15 +229,17 @@ class _Window:
         self.images = np.zeros((n_slots, n_coils, *shape), np.complex64)
         self.total = np.zeros((n_coils, *shape), np.complex64)
         self.keys: list[tuple | None] = [None] * n_slots
+        self._slot_of: dict[tuple, int] = {}
         self.age = np.zeros(n_slots, np.int64)  # update count when each slot was last written
         self.updates = 0
 
     def put(self, key: tuple, new: np.ndarray) -> None:
-        try:
-            slot = self.keys.index(key)
-        except ValueError:
-            slot = self.keys.index(None) if None in self.keys else int(np.argmin(self.age))
+        slot = self._slot_of.get(key)
+        if slot is None:
+            slot = len(self._slot_of) if len(self._slot_of) < len(self.keys) else int(np.argmin(self.age))
+            self._slot_of.pop(self.keys[slot], None)
             self.keys[slot] = key
+            self._slot_of[key] = slot
         self.updates += 1
         self.age[slot] = self.updates
         if self.updates % len(self.keys) == 0:
@@ -238,7 +252,7 @@ class _Window:
 
     @property
     def full(self) -> bool:
-        return None not in self.keys
+        return len(self._slot_of) == len(self.keys)
 
 
 @register_stage("anatomical_image")
@@ -304,20 +318,23 @@ class AnatomicalImage(_PlannedStage):
         self._riding = True
 
     def _weights(self, frame: Frame, pattern: Pattern) -> np.ndarray:
+        """(P, n_samples) float32 weights of this frame's echo in the window."""
         echo = self.params.echo
+        if self._table_dcf is not None:
 
-        def build() -> np.ndarray:
-            if self._table_dcf is not None:
+            def table_share() -> np.ndarray | None:
                 header = frame.header
                 angles = np.asarray(header.angles_rad)[frame.profiles]
                 turn = np.abs((pattern.angles_rad - angles + np.pi) % (2 * np.pi) - np.pi)
                 shift = np.abs(pattern.centers[echo] * self._decimation - header.echo_center(echo))
                 on_table = turn.max() < 1e-6 and shift.max() < 1e-3
-                if on_table:
-                    return np.ascontiguousarray(self._table_dcf[frame.profiles])
-            return pattern.group_of(echo).dcf / np.float32(self._n_slots)
+                return np.ascontiguousarray(self._table_dcf[frame.profiles]) if on_table else None
 
-        return pattern.memo(("anatomical_weights", echo, frame.profiles.tobytes()), build)
+            share = pattern.memo(("anatomical_table_share", echo, frame.profiles.tobytes()), table_share)
+            if share is not None:
+                return share
+        # Not memoized: the pattern's weights may still be refined.
+        return pattern.group_of(echo).dcf * np.float32(1.0 / self._n_slots)
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         k = working_kspace(frame)
@@ -397,19 +414,22 @@ class PhaseCorrelation(_PlannedStage):
         # One plan per batch size, made now (FFTW planning) for the header's own echo groups; a frame whose
         # echoes group otherwise gets its plans on first sight. Points change by setpts, per pattern.
         self._plans: dict[int, AdjointPlan] = {}
-        first = next(iter(ctx.patterns), None)
-        if first is not None:
-            for g in first.groups:
-                self._plan_for(self._group_rows(g, c))
+        by_center: dict[float, list[int]] = {}
+        for e in range(header.n_echoes):
+            by_center.setdefault(header.echo_center(e), []).append(e)
+        for echoes in by_center.values():
+            self._plan_for(self._group_rows(tuple(echoes), c))
         if rider is not None:
             rider.ride_in()
         for pattern in ctx.patterns:  # the header's own patterns: template samples now, not on frame 1
             for plane in range(len(header.planes)):
                 self._template(pattern, plane)
 
-    def _group_rows(self, group: EchoGroup, n_coils: int) -> int:
-        ride = self._rider is not None and self._rider.params.echo in group.echoes
-        return len(group.echoes) * n_coils + (self._rider.n_coils if ride else 0)
+    def _group_rows(self, echoes: tuple[int, ...], n_coils: int) -> int:
+        """Transforms of one echo group's batch: its echoes x coils, plus the anatomical image's coils when
+        its echo is one of them."""
+        ride = self._rider is not None and self._rider.params.echo in echoes
+        return len(echoes) * n_coils + (self._rider.n_coils if ride else 0)
 
     def _plan_for(self, n_trans: int) -> AdjointPlan:
         plan = self._plans.get(n_trans)
@@ -457,7 +477,7 @@ class PhaseCorrelation(_PlannedStage):
             sel = group.contiguous or list(group.echoes)
             n_e = len(group.echoes)
             ride = rider is not None and rider.params.echo in group.echoes
-            n_rows = n_e * c + (rider.n_coils if ride else 0)
+            n_rows = n_e * c + (rider.n_coils if ride else 0)  # not _group_rows: the rider may sit this frame out
             rows = self._buffer[: n_rows * p * n].reshape(n_rows, p * n)
             np.multiply(m[sel], group.dcf, out=rows[: n_e * c].reshape(n_e, c, p, n))
             if ride:

@@ -96,3 +96,33 @@ def test_radial_dcf_follows_an_off_centre_spoke():
     assert w[c] == pytest.approx(w[c + 1]) and w[c] > 0
     with pytest.raises(ValueError, match="one centre per spoke"):
         radial_dcf(np.zeros(3), np.zeros(2), N)
+
+
+def test_isolated_spoke_weight_is_the_kernel_area_over_its_own_neighbours():
+    # Oracle: on a lone spoke with a step of one cell, an interior sample sees itself and its two
+    # neighbours: w = kernel area / (1 + 2 K(1)) cells, in cycles/pixel squared over the grid.
+    from smarttrack.pipelines.density import _kernel_area_px2, isolated_spoke_dcf, kaiser_bessel_kernel
+
+    w = isolated_spoke_dcf(N, (N, N))
+    interior = _kernel_area_px2(4.0, 8.0) / (1 + 2 * kaiser_bessel_kernel(1.0, 4.0, 8.0)) / N**2
+    np.testing.assert_allclose(w[16:-16], interior, rtol=1e-3)  # the end effect rings over a few samples
+    assert w[0] > 1.2 * interior  # the ends have one neighbour
+
+
+def test_capped_radial_dcf_is_close_to_pipe_menon_on_undersampled_frames():
+    # The paper protocol's frames (12 of 192 spokes, 192 samples) and golden-angle frames: the closed form
+    # with the isolated-spoke cap is within 8 % (L2) of Pipe-Menon; without the cap it is 8 times larger.
+    from smarttrack.pipelines.density import isolated_spoke_dcf
+    from smarttrack.pipelines.patterns import spoke_points
+
+    n = 192
+    golden = np.pi * (3 - np.sqrt(5))
+    frames = [radial_angles(192, 16)[s * 12:(s + 1) * 12] for s in (0, 5, 11)]
+    frames += [np.mod(np.arange(12 * f, 12 * f + 12) * golden, 2 * np.pi) for f in (3, 40)]
+    cap = isolated_spoke_dcf(n, (n, n))
+    for angles in frames:
+        centers = np.full(12, n / 2)
+        pm = pipe_menon_dcf(spoke_points(angles, centers, n), (n, n))
+        capped = radial_dcf(angles, centers, n, cap)
+        assert np.linalg.norm(capped - pm) < 0.08 * np.linalg.norm(pm)
+        assert np.linalg.norm(radial_dcf(angles, centers, n) - pm) > 5 * np.linalg.norm(pm)

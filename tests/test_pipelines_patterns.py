@@ -133,3 +133,20 @@ def test_table_template_provider_serves_the_header_spokes_only():
         provider.spokes(0, angles, centers + 1)
     with pytest.raises(ValueError, match="no template for planes"):
         TableTemplateProvider(header, {})
+
+
+def test_pattern_cache_refines_first_sight_weights_when_a_pattern_repeats():
+    def precise(k, angles, centers):
+        return np.full(k.shape[:2], 2.0, np.float32)
+
+    def cheap(k, angles, centers):
+        return np.full(k.shape[:2], 1.0, np.float32)
+
+    cache = PatternCache(N, 2, (N, N), 8.46, precise, first_sight=cheap, capacity=4)
+    spokes = _spokes(4)
+    pattern = cache.get(*spokes)
+    assert not pattern.precise and pattern.dcf.max() == 1.0
+    assert cache.get(*spokes) is pattern and pattern.precise and pattern.dcf.max() == 2.0
+    assert cache.counters["dcf_first_sight"] == 1 and cache.counters["dcf_refined"] == 1
+    warm = cache.get(*_spokes(5), precise=True)  # the configure-time warm-up: precise at once
+    assert warm.precise and cache.counters["dcf_computed"] == 2

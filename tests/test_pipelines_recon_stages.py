@@ -117,7 +117,7 @@ def test_off_centre_echoes_from_traj_are_reconstructed_at_their_own_points():
     assert np.abs(pipe.process(wrong).outputs["pc_images"][1] - out["pc_images"][1]).max() > 0.05 * ref.max()
 
 
-@pytest.mark.parametrize("method", ["pipe_menon", "radial"])
+@pytest.mark.parametrize("method", ["auto", "pipe_menon", "radial"])
 def test_golden_angle_stream_tracks_with_every_frame_a_new_pattern(method):
     header = small_header()
     template = BlobTemplate(header)
@@ -130,6 +130,8 @@ def test_golden_angle_stream_tracks_with_every_frame_a_new_pattern(method):
     assert ev.n_frames == 24 and ev.mean_mm < 0.15 and ev.identity_swaps == 0
     counters = pipe.ctx.patterns.counters
     assert counters["misses"] - before["misses"] == 24 and len(pipe.ctx.patterns) == 16
+    # auto: the closed form for every pattern first met while streaming (none repeats here)
+    assert counters["dcf_first_sight"] == (24 if method == "auto" else 0)
     assert not [e for r in results for e in r.events if e.code == "stage_failed"]
     # The window of 8 frames (the header's acceleration) publishes once full.
     assert [bool(r.images) for r in results] == [False] * 7 + [True] * 17
