@@ -28,7 +28,7 @@ from .cache import cache_subdir
 from .correlation import coil_combine_sos, echo_product, phase_correlate
 from .density import DCF_METHODS, isolated_spoke_dcf, pipe_menon_dcf, radial_dcf
 from .frame import Frame, header_spokes
-from .nufft import FFTW_PLANNING, AdjointPlan
+from .nufft import FFTW_PLANNING, AdjointPlan, PlanPool
 from .patterns import DcfDiskCache, Pattern, PatternCache
 from .readout import remove_readout_oversampling, to_forward_order
 from .registry import ChainContext, Stage, check, param, register_stage
@@ -188,10 +188,13 @@ class DensityCompensation(Stage):
 class _PlannedStage(Stage):
     """Shared configure checks and finufft options."""
 
-    def _new_plan(self, shape: tuple[int, int], n_trans: int) -> AdjointPlan:
+    def _options(self) -> dict:
         p = self.params
-        return AdjointPlan(None, shape, n_trans=n_trans, eps=p.eps, nthreads=p.nthreads, upsampfac=p.upsampfac,
-                           fftw=p.fftw, maxbatchsize=p.maxbatchsize)
+        return {"eps": p.eps, "nthreads": p.nthreads, "upsampfac": p.upsampfac, "fftw": p.fftw,
+                "maxbatchsize": p.maxbatchsize}
+
+    def _new_plan(self, shape: tuple[int, int], n_trans: int) -> AdjointPlan:
+        return AdjointPlan(None, shape, n_trans=n_trans, **self._options())
 
     def _check_ready(self, ctx: ChainContext) -> None:
         _require(ctx.forward_order, self.name, "needs readout_reversal earlier in the chain")
@@ -218,6 +221,7 @@ def _nufft_params(eps: float, nthreads: int, upsampfac: float, fftw: str, maxbat
 
 
 MAX_AUTO_WINDOW = 32  # frames of the default sliding window when the header's acceleration is larger
+MAX_POOLED_PLANS = 32  # finufft plans kept per batch size, one per repeating pattern (~1 MB each)
 
 
 class _Window:
@@ -411,19 +415,24 @@ class PhaseCorrelation(_PlannedStage):
         c = header.n_coils
         n_rows = header.n_echoes * c + (rider.n_coils if rider is not None else 0)
         self._buffer = np.zeros(n_rows * header.profiles_per_frame * ctx.n_samples, np.complex64)
-        # One plan per batch size, made now (FFTW planning) for the header's own echo groups; a frame whose
-        # echoes group otherwise gets its plans on first sight. Points change by setpts, per pattern.
-        self._plans: dict[int, AdjointPlan] = {}
+        # Plans per batch size, the first made now (FFTW planning) for each of the header's own echo groups;
+        # a frame whose echoes group otherwise gets its pool on first sight. A pool holds a plan per repeating
+        # pattern (the header's acceleration of them, up to MAX_POOLED_PLANS) and re-points one plan for a
+        # stream of new ones.
+        self._pool_size = header.acceleration if header.acceleration <= MAX_POOLED_PLANS else 1
+        self._pools: dict[int, PlanPool] = {}
         by_center: dict[float, list[int]] = {}
         for e in range(header.n_echoes):
             by_center.setdefault(header.echo_center(e), []).append(e)
         for echoes in by_center.values():
-            self._plan_for(self._group_rows(tuple(echoes), c))
+            self._pool_for(self._group_rows(tuple(echoes), c))
         if rider is not None:
             rider.ride_in()
-        for pattern in ctx.patterns:  # the header's own patterns: template samples now, not on frame 1
+        for pattern in ctx.patterns:  # the header's own patterns: template samples and plans now, not on frame 1
             for plane in range(len(header.planes)):
                 self._template(pattern, plane)
+            for group in pattern.groups:
+                self._pool_for(self._group_rows(group.echoes, c)).plan_for(group.points)
 
     def _group_rows(self, echoes: tuple[int, ...], n_coils: int) -> int:
         """Transforms of one echo group's batch: its echoes x coils, plus the anatomical image's coils when
@@ -431,11 +440,16 @@ class PhaseCorrelation(_PlannedStage):
         ride = self._rider is not None and self._rider.params.echo in echoes
         return len(echoes) * n_coils + (self._rider.n_coils if ride else 0)
 
-    def _plan_for(self, n_trans: int) -> AdjointPlan:
-        plan = self._plans.get(n_trans)
-        if plan is None:
-            plan = self._plans[n_trans] = self._new_plan(self._shape, n_trans)
-        return plan
+    @property
+    def plan_pools(self) -> dict[int, PlanPool]:
+        """The finufft plans, by batch size (transforms per execute)."""
+        return dict(self._pools)
+
+    def _pool_for(self, n_trans: int) -> PlanPool:
+        pool = self._pools.get(n_trans)
+        if pool is None:
+            pool = self._pools[n_trans] = PlanPool(self._shape, n_trans, self._pool_size, **self._options())
+        return pool
 
     def _template(self, pattern: Pattern, plane: int) -> np.ndarray:
         """(n_echoes, P, n_samples) complex64 working-readout template samples of the pattern's spokes."""
@@ -482,9 +496,7 @@ class PhaseCorrelation(_PlannedStage):
             np.multiply(m[sel], group.dcf, out=rows[: n_e * c].reshape(n_e, c, p, n))
             if ride:
                 rider.fill(frame, rows[n_e * c:])
-            plan = self._plan_for(n_rows)
-            plan.set_points(group.points)
-            images = plan(rows)
+            images = self._pool_for(n_rows).plan_for(group.points)(rows)
             sos = coil_combine_sos(images[: n_e * c].reshape(n_e, c, *ctx.shape), axis=1)
             if single:
                 pc_images = sos

@@ -248,3 +248,76 @@ def frame_lines(frame, numbering=None, with_traj: bool = False, tick_us: float =
                 center_sample=h.readout_center, read_dir=geometry.read_dir, phase_dir=geometry.phase_dir,
                 slice_dir=geometry.slice_dir, sample_time_us=h.sample_time_us, traj=traj))
     return out
+
+
+def golden_angle_speed(n_frames: int = 144, methods=("auto", "pipe_menon"), passes: int = 3,
+                       scenario: str = "spheres-stationary", golden: bool = True) -> dict:
+    """Per-frame cost and accuracy of the shipped chain (configs/spheres.toml) on a golden-angle stream.
+
+    The paper protocol with ``angles_rad`` in golden-angle steps (111.246 deg), ``n_profiles = n_frames x
+    12`` and ``acceleration = n_frames``: every frame is a new sampling pattern (the pattern cache holds
+    64). Simulated by the project's simulator, assembled, then per method one pass to warm up and
+    ``passes`` timed passes (``FrameResult.processing_ms``; the chain is configured before each).
+    ``golden=False`` runs the bit-reversed paper protocol for comparison.
+    """
+    import dataclasses
+    import time
+    import tomllib
+    from pathlib import Path
+
+    from smarttrack.pipelines.assembly import FrameAssembler
+    from smarttrack.pipelines.chain import Pipeline, parse_chain
+    from smarttrack.pipelines.evaluation import evaluate_poses
+    from smarttrack.pipelines.replay import pose_frame, pose_record
+    from smarttrack.simulation.scenarios import make_scenario
+    from smarttrack.simulation.sequence import paper_header
+
+    if golden:
+        step = np.deg2rad(111.246117975)
+        n_prof = n_frames * 12
+        angles = tuple(float(a) for a in np.mod(np.arange(n_prof) * step, 2 * np.pi))
+        header = paper_header("golden", angles_rad=angles, n_profiles=n_prof, acceleration=n_frames)
+    else:
+        header = paper_header("bit-reversed")
+    sc = make_scenario(scenario, n_frames=n_frames, seed=0, header=header)
+    asm = FrameAssembler(sc.header)
+    frames = [f for _, line in sc.lines() for f in asm.add(line, time.time_ns())] + asm.flush()
+    config = Path(__file__).resolve().parents[1] / "configs" / "spheres.toml"
+    report = {}
+    for method in methods:
+        data = tomllib.loads(config.read_text())
+        for stage in data["stage"]:
+            if stage["name"] == "density_compensation":
+                stage["method"] = method
+        pipe = Pipeline(parse_chain(data, str(config)))
+        timed, poses = [], []
+        for p in range(passes + 1):
+            pipe.configure(sc.header)
+            for frame in frames:
+                res = pipe.process(dataclasses.replace(frame, outputs={}))
+                if p == 0:
+                    poses.append(pose_record(pose_frame(frame, res)))
+                else:
+                    timed.append(res.processing_ms)
+        ev = evaluate_poses(sc.truth, poses)
+        report[method] = {
+            "frames": len(timed), "p50_ms": float(np.percentile(timed, 50)), "p99_ms": float(np.percentile(timed, 99)),
+            "max_ms": float(np.max(timed)), "mean_mm": ev.mean_mm, "p95_mm": ev.p95_mm, "swaps": ev.identity_swaps,
+            "frames_lost": ev.frames_lost, "patterns": dict(pipe.ctx.patterns.counters),
+        }
+    return report
+
+
+if __name__ == "__main__":  # .venv/bin/python tests/pipelines_helpers.py golden-angle [n_frames] [methods]
+    import json
+    import sys
+
+    if len(sys.argv) < 2 or sys.argv[1] not in ("golden-angle", "bit-reversed"):
+        sys.exit("usage: pipelines_helpers.py golden-angle|bit-reversed [n_frames] [method,method] [scenario]")
+    args = sys.argv[2:]
+    result = golden_angle_speed(int(args[0]) if args else 144,
+                                tuple(args[1].split(",")) if len(args) > 1 else ("auto", "pipe_menon"),
+                                scenario=args[2] if len(args) > 2 else "spheres-stationary",
+                                golden=sys.argv[1] == "golden-angle")
+    for method, row in result.items():
+        print(method, json.dumps(row))

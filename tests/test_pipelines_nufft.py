@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from pipelines_helpers import nudft_adjoint, nudft_forward
 
-from smarttrack.pipelines.nufft import AdjointPlan, NufftPoints, nufft_adjoint, nufft_forward
+from smarttrack.pipelines.nufft import AdjointPlan, NufftPoints, PlanPool, nufft_adjoint, nufft_forward
 from smarttrack.protocol.trajectory import radial_angles, radial_trajectory
 
 
@@ -85,3 +85,18 @@ def test_adjoint_plan_set_points_re_points_one_plan():
             ref = nudft_adjoint(traj, data[t].reshape(-1).astype(np.complex128), (32, 32))
             assert np.abs(out[t] - ref).max() < 1e-4 * np.abs(ref).max()
     assert np.abs(out_a - out_b).max() > 0.1 * np.abs(out_a).max()  # different points, different images
+
+
+def test_plan_pool_keeps_a_plan_per_repeating_pattern_and_re_points_the_oldest():
+    angles = radial_angles(32, 4)
+    points = [NufftPoints(radial_trajectory(angles[s * 8:(s + 1) * 8], 32)) for s in range(4)]
+    pool = PlanPool((32, 32), 2, size=3, eps=1e-5)
+    plans = [pool.plan_for(p) for p in points[:3]]
+    assert len({id(p) for p in plans}) == 3 and pool.setpts_calls == 3
+    assert pool.plan_for(points[1]) is plans[1] and pool.setpts_calls == 3  # its own plan: no setpts
+    fourth = pool.plan_for(points[3])  # a new pattern: the least recently used plan (points[0]'s)
+    assert fourth is plans[0] and fourth.points is points[3] and len(pool) == 3
+    assert pool.plan_for(points[0]) is plans[2]  # points[0] lost its plan; the oldest now is points[2]'s
+    assert pool.setpts_calls == 5
+    data = np.ones((2, 8, 32), np.complex64)
+    np.testing.assert_array_equal(pool.plan_for(points[1])(data), plans[1](data))

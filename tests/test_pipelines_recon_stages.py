@@ -145,12 +145,13 @@ def test_repeating_patterns_are_built_at_configure_and_reused():
     calls = template.calls
     assert len(pipe.ctx.patterns) == header.acceleration and calls == header.acceleration
     pc = next(s for s in pipe.stages if s.name == "phase_correlation")
-    (plan,) = pc._plans.values()  # one plan: 4 echoes x 2 coils + the anatomical segment's 2 coils
-    assert plan.n_trans == 10
+    (pool,) = pc.plan_pools.values()  # one batch size: 4 echoes x 2 coils + the anatomical segment's 2 coils
+    assert pool.n_trans == 10 and len(pool) == header.acceleration  # a plan per pattern, pointed at configure
+    assert pool.setpts_calls == header.acceleration
     ev, _ = _track(pipe, synthetic_frames(header, template, lambda t: POSITIONS, 20), header)
     assert ev.mean_mm < 0.15
     assert pipe.ctx.patterns.counters["misses"] == header.acceleration and template.calls == calls
-    assert plan.setpts_calls == 20  # re-pointed per frame: consecutive frames differ
+    assert pool.setpts_calls == header.acceleration  # no setpts while streaming
 
 
 def test_header_echo_centres_without_traj_make_echo_groups():
@@ -160,7 +161,7 @@ def test_header_echo_centres_without_traj_make_echo_groups():
                     templates=template)
     pipe.configure(header)
     pc = next(s for s in pipe.stages if s.name == "phase_correlation")
-    assert sorted(p.n_trans for p in pc._plans.values()) == [4, 6]  # echoes (1, 3); echoes (0, 2) + anatomy
+    assert sorted(pc.plan_pools) == [4, 6]  # echoes (1, 3); echoes (0, 2) + anatomy
     ev, results = _track(pipe, synthetic_frames(header, template, lambda t: POSITIONS, 12), header)
     assert ev.mean_mm < 0.15 and ev.identity_swaps == 0
     assert not [e for r in results for e in r.events if e.code == "stage_failed"]
