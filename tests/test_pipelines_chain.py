@@ -268,7 +268,7 @@ def _anatomical_images(header, template, share, anatomical_eps=None):
     pipe.configure(header)
     frames = synthetic_frames(header, template, lambda t: np.array([[-10.3, 5.6], [12.2, -8.7]]), 12)
     stage = next(s for s in pipe.stages if s.name == "anatomical_image")
-    return [pipe.process(f).outputs["anatomical"] for f, _ in frames], stage._rows is not None
+    return [pipe.process(f).outputs["anatomical"] for f, _ in frames], stage.riding
 
 
 def test_anatomical_image_in_the_pc_batch_equals_its_own_transforms():
