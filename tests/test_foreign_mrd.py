@@ -9,7 +9,6 @@ own conventions; the goal is the same mean error within 0.02 mm and no identity 
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 
 import h5py
@@ -192,12 +191,15 @@ def _header(kind: str):
 
 
 @pytest.fixture(scope="module")
-def chain(tmp_path_factory):
-    from smarttrack.pipelines.chain import parse_chain
+def chain():
+    from smarttrack.pipelines.chain import load_chain
 
-    data = tomllib.loads((CONFIGS / "spheres.toml").read_text())
-    data["template"]["cache_dir"] = str(tmp_path_factory.mktemp("templates"))
-    return parse_chain(data, "spheres.toml")
+    return load_chain(CONFIGS / "spheres.toml")
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("cache")
 
 
 @pytest.fixture(scope="module")
@@ -213,31 +215,28 @@ def simulated():
     return get
 
 
-def _evaluate(chain, header, lines, truth):
+def _evaluate(chain, cache, header, lines, truth):
     from smarttrack.pipelines.chain import Pipeline
     from smarttrack.pipelines.evaluation import evaluate_poses
     from smarttrack.pipelines.replay import pose_frame, pose_record, replay_lines
 
-    results = list(replay_lines(Pipeline(chain), header, lines))
+    results = list(replay_lines(Pipeline(chain, cache_dir=cache), header, lines))
     failures = [e for _, r in results for e in r.events if e.code == "stage_failed"]
     assert not failures, failures
     return evaluate_poses(truth, [pose_record(pose_frame(f, r)) for f, r in results])
 
 
-@pytest.mark.xfail(strict=False, reason="needs the MRD reader for vendor files (angles, frames, centres and tick "
-                                        "from the acquisitions) and the traj-honouring pipeline, which land in "
-                                        "parallel")
 @pytest.mark.parametrize("case", sorted(ACCURACY_CASES))
-def test_foreign_file_tracks_as_well_as_our_own_stream(case, simulated, chain, tmp_path):
+def test_foreign_file_tracks_as_well_as_our_own_stream(case, simulated, chain, cache, tmp_path):
     from smarttrack.protocol.mrd import read_mrd
 
     convention, kind = ACCURACY_CASES[case]
     sc, lines = simulated(kind)
-    ours = _evaluate(chain, sc.header, (ln for _, ln in lines), sc.truth)
+    ours = _evaluate(chain, cache, sc.header, (ln for _, ln in lines), sc.truth)
     ff = write_foreign_mrd(tmp_path / f"{case}.h5", sc.header, lines, CONVENTIONS[convention])
     header, file_lines = read_mrd(ff.path)
     with file_lines:
-        foreign = _evaluate(chain, header, file_lines, sc.truth)
+        foreign = _evaluate(chain, cache, header, file_lines, sc.truth)
     print(f"{case}: ours {ours.mean_mm:.3f} mm ({ours.identity_swaps} swaps), "
           f"foreign {foreign.mean_mm:.3f} mm ({foreign.identity_swaps} swaps)")
     assert header.n_profiles == sc.header.n_profiles and header.profiles_per_frame == sc.header.profiles_per_frame

@@ -30,7 +30,7 @@ from smarttrack.server.zenoh_config import add_zenoh_arguments, open_session
 README = REPO / "protocol" / "README.md"
 ALLOWED_IMPORTS = {"sys", "threading", "time", "msgpack", "numpy", "zenoh", "zenoh.ext"}
 # Codes documented ahead of the server that emits them (cold-start and time-base work lands in parallel).
-ANNOUNCED_CODES = {"session_configuring", "session_catching_up", "tick_unknown", "tick_inferred", "tick_mismatch"}
+ANNOUNCED_CODES: set[str] = set()
 # Runs the adapter as __main__ with every smarttrack import refused, and fails if one slipped through.
 NO_SMARTTRACK = """
 import runpy, sys
@@ -120,7 +120,8 @@ def _code_levels(paths) -> dict[str, set[str]]:
     """Event codes emitted in the source, with the levels they are emitted at (empty: decided at run time)."""
     found: dict[str, set[str]] = {}
     emit = re.compile(r"\.emit\(\s*[^,]+,\s*Level\.(\w+),\s*f?\"([a-z_{}]+)\"")
-    event = re.compile(r"\bevent\(\s*Level\.(\w+),\s*\"([a-z_]+)\"")
+    # pipelines' event() helper, and the frame assembler's notes, which the session relays as events
+    event = re.compile(r"\b(?:event|AssemblyNote)\(\s*Level\.(\w+),\s*\"([a-z_]+)\"")
     track = re.compile(r"TrackEvent\(\s*\"([a-z_]+)\"")
     for path in paths:
         text = path.read_text()
