@@ -217,3 +217,39 @@ def test_forecast_provider_matches_the_template_table():
     angles, centers = header_spokes(header, profiles)
     shifted = provider.spokes(0, angles, centers + 1.0)
     assert np.abs(shifted - got).max() > 0.01 * np.abs(got).max()
+
+
+def test_phase_correlation_asks_the_provider_for_each_patterns_raw_spokes():
+    # FORECAST evaluated at the frame's own spokes (the tests' exact provider) against the cached full
+    # table: the same template samples for the header's spokes; only the provider serves off-table ones.
+    from smarttrack.forward.devices import make_device
+    from smarttrack.forward.spins import SimulationGrid
+    from smarttrack.forward.templates import template_kspace
+    from smarttrack.pipelines.patterns import TableTemplateProvider
+
+    header = small_header()
+    grid = SimulationGrid(spacing_mm=0.3, box_mm=(8.0, 8.0))
+    device = make_device("sphere")
+
+    class Table:
+        kspace = template_kspace(device, header, 0, grid=grid)
+
+    exact, table = ForecastTemplates(device, header, grid=grid), TableTemplateProvider(header, {0: Table()})
+    blob = BlobTemplate(header)
+    (on_table, _), = synthetic_frames(header, blob, lambda t: POSITIONS, 1)
+    sampling = golden_angle_sampling(header, _bipolar(header))
+    (off_table, _), = synthetic_frames(header, blob, lambda t: POSITIONS, 1, sampling=sampling)
+    outs = {}
+    for name, provider in (("exact", exact), ("table", table)):
+        pipe = Pipeline(_chain(), templates=provider)
+        pipe.configure(header)
+        outs[name] = [pipe.process(dataclasses.replace(f, outputs={})) for f in (on_table, off_table)]
+    a, b = (outs[n][0].outputs["pc_template"] for n in ("exact", "table"))
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * np.abs(b).max())
+    assert not outs["exact"][1].events or all(e.code != "stage_failed" for e in outs["exact"][1].events)
+    direct = remove_readout_oversampling(exact.spokes(0, off_table.angles_rad, off_table.centers), 2)
+    # (FORECAST's finufft sums are not bit-reproducible between calls: float32 tolerance)
+    np.testing.assert_allclose(outs["exact"][1].outputs["pc_template"], direct, rtol=1e-4,
+                               atol=1e-5 * np.abs(direct).max())
+    (failed,) = [e for e in outs["table"][1].events if e.code == "stage_failed"]
+    assert "phase_correlation" in failed.message and "template table holds the header's spokes" in failed.message
