@@ -217,3 +217,36 @@ def test_forecast_provider_matches_the_template_table():
     angles, centers = header_spokes(header, profiles)
     shifted = provider.spokes(0, angles, centers + 1.0)
     assert np.abs(shifted - got).max() > 0.01 * np.abs(got).max()
+
+
+def test_phase_correlation_asks_the_provider_for_each_patterns_raw_spokes():
+    # FORECAST evaluated exactly at the frame's own spokes (the tests' provider) against the angular-table
+    # provider the chains use: the same template samples for the header's spokes (table rows), and samples
+    # within the table's interpolation error for off-table spokes (golden angle, off-centre echoes).
+    from smarttrack.forward.devices import make_device
+    from smarttrack.forward.provider import TableSettings, TemplateProvider
+    from smarttrack.forward.spins import SimulationGrid
+
+    header = small_header()
+    grid = SimulationGrid(spacing_mm=0.3, box_mm=(8.0, 8.0))
+    device = make_device("sphere")
+    exact = ForecastTemplates(device, header, grid=grid)
+    table = TemplateProvider.build(device, header, TableSettings(grid=grid))
+    blob = BlobTemplate(header)
+    (on_table, _), = synthetic_frames(header, blob, lambda t: POSITIONS, 1)
+    sampling = golden_angle_sampling(header, _bipolar(header))
+    (off_table, _), = synthetic_frames(header, blob, lambda t: POSITIONS, 1, sampling=sampling)
+    outs = {}
+    for name, provider in (("exact", exact), ("table", table)):
+        pipe = Pipeline(_chain(), templates=provider)
+        pipe.configure(header)
+        outs[name] = [pipe.process(dataclasses.replace(f, outputs={})) for f in (on_table, off_table)]
+        assert all(e.code != "stage_failed" for r in outs[name] for e in r.events), name
+    for i, rtol in ((0, 1e-4), (1, 2e-3)):
+        a, b = (outs[n][i].outputs["pc_template"] for n in ("exact", "table"))
+        np.testing.assert_allclose(b, a, rtol=rtol, atol=rtol * np.abs(a).max())
+    direct = remove_readout_oversampling(exact.spokes(0, off_table.angles_rad, off_table.centers), 2)
+    # (FORECAST's finufft sums are not bit-reproducible between calls: float32 tolerance)
+    np.testing.assert_allclose(outs["exact"][1].outputs["pc_template"], direct, rtol=1e-4,
+                               atol=1e-5 * np.abs(direct).max())
+
