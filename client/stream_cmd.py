@@ -22,11 +22,11 @@ log = logging.getLogger(__name__)
 def add_source_arguments(p: argparse.ArgumentParser, required: bool = True) -> None:
     src = p.add_mutually_exclusive_group(required=required)
     src.add_argument("--scenario", metavar="NAME", help="simulated scenario (smarttrack.simulation.scenarios)")
-    src.add_argument("--mrd", metavar="FILE", help="an MRD (ISMRMRD HDF5) file written by smarttrack")
+    src.add_argument("--mrd", metavar="FILE", help="an MRD (ISMRMRD HDF5) file, ours or another tool's")
     p.add_argument("--frames", type=int, default=None, help="frames per plane to stream (default: all)")
     p.add_argument("--seed", type=int, default=0, help="scenario random seed (default: %(default)s)")
     p.add_argument("--small", action="store_true", help="the small 64 x 64 protocol instead of the paper's")
-    p.add_argument("--cache-dir", default=None, metavar="DIR",
+    p.add_argument("--streams-dir", default=None, metavar="DIR",
                    help="keep simulated streams there as MRD files and reuse them (simulation is slow)")
 
 
@@ -44,7 +44,7 @@ def add_stream_arguments(p: argparse.ArgumentParser) -> None:
 def load_source(args: argparse.Namespace) -> LineSource:
     if args.scenario:
         source = scenario_source(args.scenario, n_frames=args.frames, seed=args.seed, small=args.small,
-                                 cache_dir=args.cache_dir)
+                                 cache_dir=args.streams_dir)
     else:
         source = mrd_source(args.mrd)
     if args.frames is not None:
@@ -73,6 +73,10 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as exc:
         print(f"smart-client stream: {exc}", file=sys.stderr)
         return 2
+    from .watch_cmd import format_event
+
+    for e in source.events:  # what the MRD reader inferred or tolerated, before anything is sent
+        print(format_event(source.name, e))
     rate = None if args.fast else args.rate
     stop = stop_on_signals()
     try:

@@ -21,7 +21,7 @@ services:
   stream:
     image: smarttrack
     command: ["smart-client", "stream", "--scenario", "spheres-linear", "--frames", "300", "--loop",
-              "--scanner", "scanner0", "--cache-dir", "out/streams", "--wait-server-s", "120",
+              "--scanner", "scanner0", "--streams-dir", "out/streams", "--wait-server-s", "120",
               "--wait-configured-s", "300", "--connect", "tcp/zenohd:7447", "--connect-timeout-s", "30"]
     volumes: ["templates:/opt/smarttrack/out"]
     depends_on: [server]

@@ -188,9 +188,12 @@ def test_session_cold_start_processes_the_whole_backlog_in_order_then_streams(tm
     assert session.summary()["backlog_lines"] == 10 * per_frame
     start.gate.set()
     assert wait_for(lambda: (mgr.poll(), session.state != State.CONFIGURING)[1], 20)
-    _feed(mgr, "s0", lines[10 * per_frame:], t0_ns=10**6)  # the scanner goes on meanwhile
-    assert wait_for(lambda: (mgr.poll(), session.state == State.STREAMING and session.worker.n_processed == 12)[1],
-                    20)
+    # The scanner goes on meanwhile, a frame per frame time: behind the backlog while it lasts, then live (a
+    # burst of two frames into the one-frame queue after the catch-up would be latest-frame-wins, by design).
+    for f in (10, 11):
+        _feed(mgr, "s0", lines[f * per_frame:(f + 1) * per_frame], t0_ns=10**6 * f)
+        assert wait_for(lambda f=f: (mgr.poll(), session.worker.n_processed == f + 1)[1], 20)
+    assert wait_for(lambda: (mgr.poll(), session.state == State.STREAMING)[1], 20)
     assert [p.item.frame for p in sink.by_uid["m-cold"]] == list(range(12))  # in order, none dropped
     assert session.worker.queue.n_dropped == 0 and not session.worker.queue.catching_up
     evs = _events(events)
