@@ -17,36 +17,16 @@ import tempfile
 import time
 from pathlib import Path
 
-from foreign_mrd import CONVENTIONS, write_foreign_mrd
+from foreign_mrd import ACCURACY_CASES, CONVENTIONS, accuracy_header, write_foreign_mrd
 
 from smarttrack.pipelines.chain import Pipeline, load_chain
 from smarttrack.pipelines.evaluation import evaluate_poses
 from smarttrack.pipelines.replay import pose_frame, pose_record, replay_lines
 from smarttrack.protocol.mrd import read_mrd
 from smarttrack.simulation.scenarios import make_scenario
-from smarttrack.simulation.sequence import golden_angle_header, offcentre_reversed_echoes, paper_header
+from smarttrack.simulation.sequence import paper_header
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "spheres.toml"
-# case -> (convention, protocol), as in tests/test_foreign_mrd.py's ACCURACY_CASES
-CASES = {
-    "angle_numbered": ("angle_numbered", "centred"),
-    "offcentre_traj": ("plain", "offcentre"),
-    "vendor_tick": ("vendor_tick", "centred"),
-    "channel_mask_zero": ("channel_mask_zero", "centred"),
-    "vendor": ("vendor", "offcentre"),
-    "golden": ("vendor", "golden"),
-}
-
-
-def _header(kind: str, n_frames: int):
-    h = paper_header(f"foreign-{kind}")
-    if kind in ("offcentre", "golden"):
-        h = offcentre_reversed_echoes(h)
-    if kind == "golden":
-        h = golden_angle_header(n_frames, h)
-    return h
-
-
 def _evaluate(chain, cache: Path, header, lines, truth):
     results = list(replay_lines(Pipeline(chain, cache_dir=cache), header, lines))
     return evaluate_poses(truth, [pose_record(pose_frame(f, r)) for f, r in results])
@@ -56,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--frames", type=int, default=64)
     p.add_argument("--scenario", default="spheres-linear")
-    p.add_argument("--cases", default=",".join(CASES))
+    p.add_argument("--cases", default=",".join(ACCURACY_CASES))
     args = p.parse_args(argv)
     chain = load_chain(CONFIG)
     simulated: dict[str, tuple] = {}
@@ -64,10 +44,11 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="smarttrack-foreign-") as tmp:
         tmp_path = Path(tmp)
         for case in args.cases.split(","):
-            convention, kind = CASES[case]
+            convention, kind = ACCURACY_CASES[case]
             if kind not in simulated:
                 t0 = time.perf_counter()
-                sc = make_scenario(args.scenario, header=_header(kind, args.frames), n_frames=args.frames, seed=1)
+                header = accuracy_header(kind, paper_header(f"foreign-{kind}"), args.frames)
+                sc = make_scenario(args.scenario, header=header, n_frames=args.frames, seed=1)
                 simulated[kind] = (sc, list(sc.lines()))
                 print(f"simulated {kind} ({args.frames} frames) in {time.perf_counter() - t0:.0f} s", flush=True)
             sc, lines = simulated[kind]
@@ -80,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{case}: ours {ours.mean_mm:.3f} mm, foreign {foreign.mean_mm:.3f} mm", flush=True)
     print(f"\n{args.scenario}, paper protocol, {args.frames} frames, {CONFIG.name}\n")
     print("| file convention | protocol | ours: mean mm (swaps) | foreign file: mean mm (swaps) | difference mm "
-          "| tick read |")
+          "| tick inferred |")
     print("|---|---|---|---|---|---|")
     for case, kind, ours, foreign, tick in rows:
         print(f"| {case} | {kind} | {ours.mean_mm:.3f} ({ours.identity_swaps}) | {foreign.mean_mm:.3f} "

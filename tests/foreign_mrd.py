@@ -44,6 +44,8 @@ __all__ = [
     "vendor_xml",
     "write_foreign_mrd",
     "write_scenario",
+    "ACCURACY_CASES",
+    "accuracy_header",
 ]
 
 GAMMA_H1_HZ_PER_T = 42.577478518e6
@@ -291,3 +293,24 @@ def write_scenario(path: str | os.PathLike, scenario, convention: Convention) ->
     written = write_foreign_mrd(path, scenario.header, scenario.lines(), convention)
     scenario.truth.save(Path(path).with_suffix(".truth.jsonl"))
     return written
+
+
+# (convention, protocol) of each accuracy case: each foreign convention alone on the plain centred protocol, the
+# off-centre echoes with traj alone, everything at once, and everything on a golden-angle protocol.
+ACCURACY_CASES: dict[str, tuple[str, str]] = {
+    "angle_numbered": ("angle_numbered", "centred"),
+    "offcentre_traj": ("plain", "offcentre"),
+    "vendor_tick": ("vendor_tick", "centred"),
+    "channel_mask_zero": ("channel_mask_zero", "centred"),
+    "vendor": ("vendor", "offcentre"),
+    "golden": ("vendor", "golden"),
+}
+
+
+def accuracy_header(kind: str, base: SequenceHeader, n_frames: int) -> SequenceHeader:
+    """The protocol of an accuracy case: ``base`` as it is (``centred``), with its reversed echoes one raw sample
+    off centre (``offcentre``), or that on a golden-angle table of ``n_frames`` frames (``golden``)."""
+    from smarttrack.simulation.sequence import golden_angle_header, offcentre_reversed_echoes
+
+    h = offcentre_reversed_echoes(base) if kind in ("offcentre", "golden") else base
+    return golden_angle_header(n_frames, h) if kind == "golden" else h

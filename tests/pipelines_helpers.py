@@ -321,3 +321,19 @@ if __name__ == "__main__":  # .venv/bin/python tests/pipelines_helpers.py golden
                                 golden=sys.argv[1] == "golden-angle")
     for method, row in result.items():
         print(method, json.dumps(row))
+
+
+def track_frames(pipe, frames, header):
+    """Run ``(frame, truth_px)`` pairs through a configured pipeline; ``(evaluate_tracks(...), results)``."""
+    from smarttrack.pipelines.evaluation import evaluate_tracks
+
+    truth, est, states, times, results = [], [], [], [], []
+    for frame, truth_px in frames:
+        res = pipe.process(frame)
+        results.append(res)
+        if res.poses:
+            truth.append(truth_px * np.array(header.pixel_mm))
+            est.append([p.plane_mm for p in res.poses])
+            states.append([p.state for p in res.poses])
+            times.append(res.time_s)
+    return evaluate_tracks(truth, est, states, times), results

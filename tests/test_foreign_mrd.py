@@ -17,7 +17,9 @@ import ismrmrd.xsd as mrdxml
 import numpy as np
 import pytest
 from foreign_mrd import (
+    ACCURACY_CASES,
     CONVENTIONS,
+    accuracy_header,
     acquisition_traj,
     angular_index,
     mrd_center_sample,
@@ -168,26 +170,11 @@ def test_golden_angle_file_has_a_new_pattern_every_repetition(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------------ accuracy
-# (convention, header): each foreign convention alone on the plain centred protocol, the off-centre echoes with
-# traj alone, everything at once, and everything on a golden-angle protocol.
-ACCURACY_CASES = {
-    "angle_numbered": ("angle_numbered", "centred"),
-    "offcentre_traj": ("plain", "offcentre"),
-    "vendor_tick": ("vendor_tick", "centred"),
-    "channel_mask_zero": ("channel_mask_zero", "centred"),
-    "vendor": ("vendor", "offcentre"),
-    "golden": ("vendor", "golden"),
-}
 ACCURACY_FRAMES = 16  # two full sets of the small protocol's 8 bit-reversed frames
 
 
 def _header(kind: str):
-    h = small_header(f"foreign-{kind}")
-    if kind in ("offcentre", "golden"):
-        h = offcentre_reversed_echoes(h)
-    if kind == "golden":
-        h = golden_angle_header(ACCURACY_FRAMES, h)
-    return h
+    return accuracy_header(kind, small_header(f"foreign-{kind}"), ACCURACY_FRAMES)
 
 
 @pytest.fixture(scope="module")

@@ -3,13 +3,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pipelines_helpers import BlobTemplate, synthetic_frames
+from pipelines_helpers import BlobTemplate, synthetic_frames, track_frames
 
 from smarttrack.forward.devices import make_device
 from smarttrack.forward.provider import TableSettings, TemplateProvider, template_path
 from smarttrack.forward.spins import SimulationGrid
 from smarttrack.pipelines.chain import ChainConfigError, ConfigureError, Pipeline, load_chain, parse_chain
-from smarttrack.pipelines.evaluation import evaluate_tracks
 from smarttrack.protocol.messages import DeviceState
 from smarttrack.simulation.sequence import small_header
 
@@ -120,19 +119,15 @@ def test_configure_rejects_a_template_of_another_header():
 def _run(header, template, positions_px, n_frames, n_devices, drop=None):
     pipe = Pipeline(parse_chain(_chain_dict(n_devices), "x.toml"), templates=_provider(header, template))
     pipe.configure(header)
-    truth, est, states, times, results = [], [], [], [], []
-    for frame, truth_px in synthetic_frames(header, template, positions_px, n_frames):
-        if drop is not None and frame.frame == drop:
-            frame.kspace[:, :, :3] = 0
-            frame.received[:, :3] = False
-        res = pipe.process(frame)
-        results.append(res)
-        if res.poses:
-            truth.append(truth_px * np.array(header.pixel_mm))
-            est.append([p.plane_mm for p in res.poses])
-            states.append([p.state for p in res.poses])
-            times.append(res.time_s)
-    return evaluate_tracks(truth, est, states, times), results
+
+    def frames():
+        for frame, truth_px in synthetic_frames(header, template, positions_px, n_frames):
+            if drop is not None and frame.frame == drop:
+                frame.kspace[:, :, :3] = 0
+                frame.received[:, :3] = False
+            yield frame, truth_px
+
+    return track_frames(pipe, frames(), header)
 
 
 def test_pipeline_tracks_stationary_synthetic_devices_sub_pixel():

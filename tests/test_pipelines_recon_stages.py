@@ -15,12 +15,12 @@ from pipelines_helpers import (
     frame_lines,
     golden_angle_sampling,
     synthetic_frames,
+    track_frames,
 )
 
 from smarttrack.pipelines.assembly import FrameAssembler
 from smarttrack.pipelines.chain import Pipeline, parse_chain
 from smarttrack.pipelines.correlation import coil_combine_sos, phase_correlate
-from smarttrack.pipelines.evaluation import evaluate_tracks
 from smarttrack.pipelines.frame import header_spokes
 from smarttrack.pipelines.nufft import nufft_adjoint
 from smarttrack.pipelines.patterns import spoke_points
@@ -39,19 +39,6 @@ def _chain(n_devices=2, **stage_overrides):
     for stage in data["stage"]:
         stage.update(stage_overrides.get(stage["name"], {}))
     return parse_chain(data, "x.toml")
-
-
-def _track(pipe, frames, header):
-    truth, est, states, times, results = [], [], [], [], []
-    for frame, truth_px in frames:
-        res = pipe.process(frame)
-        results.append(res)
-        if res.poses:
-            truth.append(truth_px * np.array(header.pixel_mm))
-            est.append([p.plane_mm for p in res.poses])
-            states.append([p.state for p in res.poses])
-            times.append(res.time_s)
-    return evaluate_tracks(truth, est, states, times), results
 
 
 def _assembled(header, lines):
@@ -126,7 +113,8 @@ def test_golden_angle_stream_tracks_with_every_frame_a_new_pattern(method):
                            anatomical_image={"emit_partial": False}), templates=template)
     pipe.configure(header)
     before = dict(pipe.ctx.patterns.counters)
-    ev, results = _track(pipe, synthetic_frames(header, template, lambda t: POSITIONS, 24, sampling=sampling), header)
+    frames = synthetic_frames(header, template, lambda t: POSITIONS, 24, sampling=sampling)
+    ev, results = track_frames(pipe, frames, header)
     assert ev.n_frames == 24 and ev.mean_mm < 0.15 and ev.identity_swaps == 0
     counters = pipe.ctx.patterns.counters
     assert counters["misses"] - before["misses"] == 24 and len(pipe.ctx.patterns) == 16
@@ -148,7 +136,7 @@ def test_repeating_patterns_are_built_at_configure_and_reused():
     (pool,) = pc.plan_pools.values()  # one batch size: 4 echoes x 2 coils + the anatomical segment's 2 coils
     assert pool.n_trans == 10 and len(pool) == header.acceleration  # a plan per pattern, pointed at configure
     assert pool.setpts_calls == header.acceleration
-    ev, _ = _track(pipe, synthetic_frames(header, template, lambda t: POSITIONS, 20), header)
+    ev, _ = track_frames(pipe, synthetic_frames(header, template, lambda t: POSITIONS, 20), header)
     assert ev.mean_mm < 0.15
     assert pipe.ctx.patterns.counters["misses"] == header.acceleration and template.calls == calls
     assert pool.setpts_calls == header.acceleration  # no setpts while streaming
@@ -162,7 +150,7 @@ def test_header_echo_centres_without_traj_make_echo_groups():
     pipe.configure(header)
     pc = next(s for s in pipe.stages if s.name == "phase_correlation")
     assert sorted(pc.plan_pools) == [4, 6]  # echoes (1, 3); echoes (0, 2) + anatomy
-    ev, results = _track(pipe, synthetic_frames(header, template, lambda t: POSITIONS, 12), header)
+    ev, results = track_frames(pipe, synthetic_frames(header, template, lambda t: POSITIONS, 12), header)
     assert ev.mean_mm < 0.15 and ev.identity_swaps == 0
     assert not [e for r in results for e in r.events if e.code == "stage_failed"]
 
