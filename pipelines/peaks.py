@@ -3,7 +3,7 @@
 Zijlstra et al. 2019, Appendix A: candidates are local maxima in a 7 x 7 region; the authors' code keeps
 those above one standard deviation of the image and the 50 strongest. The Discussion names sub-pixel PC
 matching as the way past the 1-pixel limit; :func:`refine_peak` fits each axis through the peak and its
-two neighbours.
+two neighbours (:func:`peak_offset`, also used by :mod:`~smarttrack.pipelines.refinement`).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["Candidates", "find_candidates", "refine_peak"]
+__all__ = ["Candidates", "find_candidates", "peak_offset", "refine_peak"]
 
 # Above this fraction of pixels over the threshold, one maximum filter of the image is cheaper than
 # testing each pixel's neighbourhood (measured: ~100 pixels test in 0.05 ms, the filter takes 0.6 ms).
@@ -90,10 +90,29 @@ def find_candidates(
     )
 
 
-def _axis_offset(left: np.ndarray, mid: np.ndarray, right: np.ndarray, method: str) -> np.ndarray:
+def peak_offset(left: np.ndarray, mid: np.ndarray, right: np.ndarray, method: str = "gaussian") -> np.ndarray:
+    """Sub-pixel offset of a peak from three equally spaced samples, clipped to half a pixel.
+
+    ``method``: ``"gaussian"`` (vertex of the parabola through the log values: exact for a Gaussian peak)
+    or ``"parabola"`` (through the values). A triple that is not a maximum (no downward curvature) gives 0.
+
+    Parameters
+    ----------
+    left, mid, right : (K,) float
+        Values at offsets -1, 0, +1 pixel (cast to float64).
+    method : str
+        ``"gaussian"`` or ``"parabola"``.
+
+    Returns
+    -------
+    (K,) float64 offsets in [-0.5, 0.5] pixel.
+    """
+    left, mid, right = (np.asarray(v, dtype=np.float64) for v in (left, mid, right))
     if method == "gaussian":
         tiny = np.finfo(np.float64).tiny
         left, mid, right = (np.log(np.maximum(v, tiny)) for v in (left, mid, right))
+    elif method != "parabola":
+        raise ValueError(f"method must be 'gaussian' or 'parabola', got {method!r}")
     denom = left - 2.0 * mid + right
     with np.errstate(divide="ignore", invalid="ignore"):
         off = np.where(denom < 0, 0.5 * (left - right) / denom, 0.0)
@@ -122,6 +141,6 @@ def refine_peak(image: np.ndarray, candidates: Candidates, method: str = "gaussi
         return image[rows, cols].astype(np.float64)
 
     mid = at(r, c)
-    dr = np.where(inner_r, _axis_offset(at(rm, c), mid, at(rp, c), method), 0.0)
-    dc = np.where(inner_c, _axis_offset(at(r, cm), mid, at(r, cp), method), 0.0)
+    dr = np.where(inner_r, peak_offset(at(rm, c), mid, at(rp, c), method), 0.0)
+    dc = np.where(inner_c, peak_offset(at(r, cm), mid, at(r, cp), method), 0.0)
     return Candidates(r + dr, c + dc, candidates.values)

@@ -6,7 +6,8 @@ sign of a sum of phasors mixes them, moving every peak by a few tenths of a pixe
 five spheres). Here each device's PC is recomputed from the data with the *other* devices' modelled
 signal subtracted (their complex amplitudes per echo and coil by least squares), and its peak is found by
 evaluating that PC image exactly (a direct sum over the samples) at the peak and its four neighbours,
-then a 3-point Gaussian fit per axis. The PC image of one device is cheap to evaluate at a few points:
+then a 3-point Gaussian fit per axis (:func:`~smarttrack.pipelines.peaks.peak_offset`). The PC image of one
+device is cheap to evaluate at a few points:
 ``I(r0 + delta) = sum_j c_j e^{2 pi i k_j . r0} e^{2 pi i k_j . delta}``, with the stencil phasors fixed per
 undersampling pattern.
 """
@@ -16,6 +17,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+
+from .peaks import peak_offset
 
 __all__ = ["StencilPhasors", "refine_with_cancellation"]
 
@@ -32,16 +35,6 @@ class StencilPhasors:
         k = np.asarray(traj, dtype=np.float64).reshape(-1, 2)
         self.k = k.astype(np.float32)
         self.phasors = np.exp(2j * np.pi * (k @ _STENCIL.T)).astype(np.complex64)
-
-
-def _gauss_offsets(left: np.ndarray, mid: np.ndarray, right: np.ndarray) -> np.ndarray:
-    """Vertex of the parabola through the log values (exact for a Gaussian), clipped to half a pixel."""
-    tiny = np.finfo(np.float64).tiny
-    lm, mm, rm = (np.log(np.maximum(np.asarray(v, dtype=np.float64), tiny)) for v in (left, mid, right))
-    denom = lm - 2 * mm + rm
-    with np.errstate(divide="ignore", invalid="ignore"):
-        off = np.where(denom < 0, 0.5 * (lm - rm) / denom, 0.0)
-    return np.clip(off, -0.5, 0.5)
 
 
 def refine_with_cancellation(
@@ -110,7 +103,7 @@ def refine_with_cancellation(
         own *= np.conj(ramps)  # centre each device's stencil on its position
         values = own @ stencil.phasors  # (E, C, N, 5): each device's PC image at its stencil points
         pc = np.sqrt((values.real**2 + values.imag**2).sum(axis=1)).prod(axis=0)  # (N, 5)
-        step = np.stack([_gauss_offsets(pc[:, 1], pc[:, 0], pc[:, 2]),
-                         _gauss_offsets(pc[:, 3], pc[:, 0], pc[:, 4])], axis=-1)
+        step = np.stack([peak_offset(pc[:, 1], pc[:, 0], pc[:, 2]),
+                         peak_offset(pc[:, 3], pc[:, 0], pc[:, 4])], axis=-1)
         pos = pos + step
     return pos

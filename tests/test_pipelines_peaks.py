@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from pipelines_helpers import gaussian_blobs
 
-from smarttrack.pipelines.peaks import find_candidates, refine_peak
+from smarttrack.pipelines.peaks import find_candidates, peak_offset, refine_peak
 
 
 def test_find_candidates_finds_local_maxima_strongest_first():
@@ -57,3 +57,18 @@ def test_find_candidates_matches_a_full_maximum_filter_sparse_and_dense():
             got = set(zip(c.rows.astype(int), c.cols.astype(int), strict=True))
             assert got == _oracle_maxima(img, size, thr)
             assert np.all(np.diff(c.values) <= 0)
+
+
+def test_peak_offset_is_exact_for_its_model_and_zero_off_a_maximum():
+    true = np.array([-0.4, -0.1, 0.0, 0.25, 0.45])
+    x = np.array([-1.0, 0.0, 1.0])
+    gauss = np.exp(-((x[:, None] - true[None]) ** 2) / (2 * 1.3**2))  # (3, K) samples at -1, 0, +1
+    np.testing.assert_allclose(peak_offset(*gauss), true, atol=1e-12)
+    para = 5.0 - (x[:, None] - true[None]) ** 2
+    np.testing.assert_allclose(peak_offset(*para, method="parabola"), true, atol=1e-12)
+    assert peak_offset(*gauss.astype(np.float32)).dtype == np.float64
+    # Not a maximum (flat or a valley): no offset; a shoulder is clipped to half a pixel.
+    np.testing.assert_array_equal(peak_offset(np.ones(2), np.ones(2), np.array([1.0, 2.0])), [0.0, 0.0])
+    assert peak_offset(np.array([1.0]), np.array([2.0]), np.array([2.5]), "parabola")[0] == 0.5  # vertex at 1.5
+    with pytest.raises(ValueError, match="method"):
+        peak_offset(*gauss, method="cubic")
