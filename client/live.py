@@ -388,11 +388,7 @@ def write_report(report: dict[str, Any], result: LiveResult, out: Path, title: s
 
 
 def _match_tracks(truth: np.ndarray, est: np.ndarray) -> np.ndarray:
-    """Tracks reordered to the devices they were assigned to on the first frame (as evaluate_tracks does)."""
-    from scipy.optimize import linear_sum_assignment
+    """Tracks reordered to the devices they were paired with on the first frame (as evaluate_tracks does)."""
+    from smarttrack.pipelines.evaluation import track_identity
 
-    d0 = np.linalg.norm(est[0][:, None] - truth[0][None], axis=-1)
-    rows, cols = linear_sum_assignment(d0)
-    order = np.empty(truth.shape[1], dtype=np.int64)
-    order[cols] = rows
-    return est[:, order]
+    return est[:, np.argsort(track_identity(truth[0], est[0]))]

@@ -15,7 +15,7 @@ from scipy.optimize import linear_sum_assignment
 
 from smarttrack.protocol.messages import DeviceState
 
-__all__ = ["AlignedTracks", "Evaluation", "align_poses", "evaluate_poses", "evaluate_tracks"]
+__all__ = ["AlignedTracks", "Evaluation", "align_poses", "evaluate_poses", "evaluate_tracks", "track_identity"]
 
 
 @dataclass(frozen=True)
@@ -47,6 +47,31 @@ class Evaluation:
             f"loss episodes {self.loss_episodes}  re-acquired within {self.max_reacquire_frames} frames "
             f"({self.max_reacquire_s:.2f} s)  unrecovered {self.unrecovered}"
         )
+
+
+def track_identity(truth_mm: np.ndarray, estimate_mm: np.ndarray) -> np.ndarray:
+    """The true device of each track: the one-to-one pairing that minimises the total distance.
+
+    Parameters
+    ----------
+    truth_mm : (n_devices, d) float
+        True positions of one frame (the first evaluated one).
+    estimate_mm : (n_tracks, d) float
+        Tracked positions of the same frame (n_tracks == n_devices).
+
+    Returns
+    -------
+    (n_tracks,) int64 ``identity``: track ``i`` is device ``identity[i]``; ``truth[..., identity, :]`` lines
+    the truth up with the tracks and ``estimate[..., np.argsort(identity), :]`` the tracks with the devices.
+    """
+    truth_mm = np.asarray(truth_mm, dtype=np.float64)
+    estimate_mm = np.asarray(estimate_mm, dtype=np.float64)
+    if truth_mm.ndim != 2 or estimate_mm.shape != truth_mm.shape:
+        raise ValueError(f"truth {truth_mm.shape} and estimate {estimate_mm.shape} must both be (devices, d)")
+    rows, cols = linear_sum_assignment(np.linalg.norm(estimate_mm[:, None] - truth_mm[None], axis=-1))
+    identity = np.empty(truth_mm.shape[0], dtype=np.int64)
+    identity[rows] = cols
+    return identity
 
 
 def evaluate_tracks(
@@ -83,10 +108,7 @@ def evaluate_tracks(
     if n_frames == 0:
         raise ValueError("no frames to evaluate")
 
-    d0 = np.linalg.norm(estimate[0][:, None] - truth[0][None], axis=-1)
-    rows, cols = linear_sum_assignment(d0)
-    identity = np.empty(n_dev, dtype=np.int64)
-    identity[rows] = cols
+    identity = track_identity(truth[0], estimate[0])
     err = np.linalg.norm(estimate - truth[:, identity], axis=-1)  # (frames, tracks)
     lost = (states == DeviceState.LOST) | (err > loss_mm)
     # A swap: a track sits on (within loss_mm of) another device than its own; counted when it starts.

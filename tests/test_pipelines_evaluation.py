@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from smarttrack.pipelines.evaluation import evaluate_tracks
+from smarttrack.pipelines.evaluation import evaluate_tracks, track_identity
 from smarttrack.protocol.messages import DeviceState
 
 T, L = DeviceState.TRACKING, DeviceState.LOST
@@ -35,3 +35,14 @@ def test_evaluate_tracks_counts_swaps_losses_and_reacquisition():
 def test_evaluate_tracks_rejects_mismatched_shapes():
     with pytest.raises(ValueError, match="frames, devices"):
         evaluate_tracks(np.zeros((3, 2, 2)), np.zeros((3, 1, 2)), np.full((3, 2), T), np.zeros(3))
+
+
+def test_track_identity_pairs_tracks_with_the_nearest_devices_overall():
+    truth = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]])
+    # Track 0 is nearest device 1 alone, but the total distance pairs it with device 0.
+    est = np.array([[6.0, 0.0], [21.0, 0.0], [11.0, 0.0]])
+    identity = track_identity(truth, est)
+    np.testing.assert_array_equal(identity, [0, 2, 1])
+    np.testing.assert_array_equal(est[np.argsort(identity)], est[[0, 2, 1]])  # tracks in device order
+    with pytest.raises(ValueError, match="devices, d"):
+        track_identity(truth, est[:2])
