@@ -13,25 +13,39 @@ lag behind accelerating motion; the default model here is the discrete white-noi
 from __future__ import annotations
 
 import functools
+import math
+import sys
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import IMMEstimator, KalmanFilter
+from filterpy.kalman import KalmanFilter
 from scipy.optimize import linear_sum_assignment
 
 from smarttrack.protocol.messages import DeviceState, PlaneGeometry
 
+from .registry import check, param
+
 __all__ = [
+    "MOTION_MODELS",
+    "ImmEstimator",
+    "ImmModel",
+    "KalmanEstimator",
     "MotionModel",
+    "PaperModel",
     "Track",
     "TrackEvent",
     "Tracker",
     "TrackerSettings",
     "assign",
+    "WhiteNoiseAcceleration",
     "assignment_cost",
+    "gaussian_log_likelihood",
     "measurement_matrix",
     "motion_coupling",
+    "motion_model",
+    "register_motion_model",
 ]
 
 _FORBIDDEN = 1e12  # cost of a gated-out pair: never chosen over a real one
@@ -82,61 +96,138 @@ def assign(cost: np.ndarray, allowed: np.ndarray | None = None) -> dict[int, int
     return {int(r): int(c) for r, c in zip(rows, cols, strict=True) if allowed is None or allowed[r, c]}
 
 
-MOTION_MODELS = ("white_noise_acceleration", "imm", "paper")
-
-
 @dataclass(frozen=True)
-class MotionModel:
-    """Kalman noise settings of a track, in mm and s.
+class TrackerSettings:
+    """Every tunable setting of a :class:`Tracker`, with its default, help and validation (the tracker
+    stage's parameters are this class plus the stage's own).
 
-    ``kind``: ``"white_noise_acceleration"`` (Q from ``accel_std_mm_s2``, the discrete white-noise model);
-    ``"imm"`` (an interacting-multiple-model estimator of two such models, ``accel_low_std_mm_s2`` for a
-    device at rest or gliding and ``accel_std_mm_s2`` for manoeuvres, switching with probability
-    ``imm_switch_prob`` per frame: it averages a resting device's noise away and still follows a jerk);
-    or ``"paper"`` (Appendix A: position std ``paper_pos_std_px_s * dt`` px, velocity std
-    ``paper_vel_std_px_s2 * dt`` px/s, with ``pixel_mm`` converting). ``meas_std_mm``: std of one
-    measured position per in-plane axis.
+    Motion: ``model`` names a :data:`MOTION_MODELS` class; ``meas_std_mm`` is the std of one measured
+    position per in-plane axis. Assignment: a candidate is only given to a track within ``gate_sigma``
+    Mahalanobis distance of its predicted measurement, or within ``gate_min_mm``. Loss: after
+    ``max_coast_frames`` frames without a measurement a track is ``lost``; it is re-acquired from a
+    candidate not taken by a live track, at least ``min_separation_mm`` from every live track and scoring
+    ``reacquire_min_score`` times the running reference score of accepted detections.
     """
 
-    kind: str = "white_noise_acceleration"
-    accel_std_mm_s2: float = 400.0
-    accel_low_std_mm_s2: float = 5.0
-    imm_switch_prob: float = 0.05
-    meas_std_mm: float = 0.25
-    init_pos_std_mm: float = 2.0
-    init_vel_std_mm_s: float = 30.0
-    pixel_mm: float = 1.2
-    paper_pos_std_px_s: float = 1.0
-    paper_vel_std_px_s2: float = 10.0
+    model: str = param("white_noise_acceleration", "'white_noise_acceleration', 'imm' or 'paper'")
+    accel_std_mm_s2: float = param(400.0, "white-noise acceleration std (mm/s^2; the manoeuvre model of 'imm')")
+    accel_low_std_mm_s2: float = param(5.0, "acceleration std of the 'imm' model for a resting device (mm/s^2)")
+    imm_switch_prob: float = param(0.05, "'imm' model switching probability per frame")
+    meas_std_mm: float = param(0.25, "measurement std per in-plane axis (mm)")
+    init_pos_std_mm: float = param(2.0, "initial / re-acquisition position std (mm)")
+    init_vel_std_mm_s: float = param(30.0, "initial / re-acquisition velocity std (mm/s)")
+    paper_pos_std_px_s: float = param(1.0, "'paper' model: position std per second of step (px/s)")
+    paper_vel_std_px_s2: float = param(10.0, "'paper' model: velocity std per second of step (px/s^2)")
+    gate_sigma: float = param(4.0, "Mahalanobis gate of an assignment")
+    gate_min_mm: float = param(2.0, "candidates this close to the prediction always pass the gate (mm)")
+    max_coast_frames: int = param(2, "frames without a measurement before a device is lost")
+    reacquire_min_score: float = param(0.25, "re-acquisition needs this fraction of the reference PC score")
+    min_separation_mm: float = param(4.0, "a re-acquired device starts at least this far from the others (mm)")
+    score_memory: float = param(0.9, "weight of the past in the running reference PC score, in [0, 1)")
 
     def __post_init__(self) -> None:
-        if self.kind not in MOTION_MODELS:
-            raise ValueError(f"motion model kind must be one of {MOTION_MODELS}, got {self.kind!r}")
-        for name in ("accel_std_mm_s2", "accel_low_std_mm_s2", "meas_std_mm", "init_pos_std_mm",
-                     "init_vel_std_mm_s", "pixel_mm"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        if not 0 < self.imm_switch_prob < 0.5:
-            raise ValueError(f"imm_switch_prob must be in (0, 0.5), got {self.imm_switch_prob}")
+        check(self.model in MOTION_MODELS, "model", f"must be one of {tuple(MOTION_MODELS)}, got {self.model!r}")
+        check(0 < self.imm_switch_prob < 0.5, "imm_switch_prob", f"must be in (0, 0.5), got {self.imm_switch_prob}")
+        for key in ("accel_std_mm_s2", "accel_low_std_mm_s2", "meas_std_mm", "init_pos_std_mm",
+                    "init_vel_std_mm_s", "paper_pos_std_px_s", "paper_vel_std_px_s2", "gate_sigma"):
+            check(getattr(self, key) > 0, key, f"must be positive, got {getattr(self, key)}")
+        for key in ("gate_min_mm", "max_coast_frames", "reacquire_min_score", "min_separation_mm"):
+            check(getattr(self, key) >= 0, key, f"must be >= 0, got {getattr(self, key)}")
+        check(0 <= self.score_memory < 1, "score_memory", f"must be in [0, 1), got {self.score_memory}")
+
+
+class MotionModel:
+    """How a track's state ``[x, y, z, vx, vy, vz]`` (mm, mm/s) moves and how well it is measured.
+
+    A model is a small class registered in :data:`MOTION_MODELS` under its ``model`` setting name; it
+    gives the noise of its Kalman filter(s) and builds the track's estimator (:class:`KalmanEstimator` for
+    one filter). ``pixel_mm`` converts the settings given in pixels.
+    """
+
+    name: ClassVar[str] = ""
+
+    def __init__(self, settings: TrackerSettings, pixel_mm: float):
+        if not pixel_mm > 0:
+            raise ValueError(f"pixel_mm must be positive, got {pixel_mm}")
+        self.settings = settings
+        self.pixel_mm = float(pixel_mm)
 
     def transition(self, dt_s: float) -> np.ndarray:
-        """(6, 6) state transition for state ``[x, y, z, vx, vy, vz]``."""
+        """(6, 6) constant-velocity state transition over ``dt_s`` seconds."""
         f = np.eye(6)
         f[:3, 3:] = dt_s * np.eye(3)
         return f
 
-    def process_noise(self, dt_s: float, accel_std_mm_s2: float | None = None) -> np.ndarray:
-        """(6, 6) process noise covariance for a step of ``dt_s`` seconds."""
-        if self.kind == "paper":
-            pos = (self.paper_pos_std_px_s * dt_s * self.pixel_mm) ** 2
-            vel = (self.paper_vel_std_px_s2 * dt_s * self.pixel_mm) ** 2
-            return np.diag([pos] * 3 + [vel] * 3)
-        std = self.accel_std_mm_s2 if accel_std_mm_s2 is None else accel_std_mm_s2
-        return _white_noise_q(round(dt_s, 9), float(std))
+    def process_noise(self, dt_s: float) -> tuple[np.ndarray, ...]:
+        """(6, 6) process noise covariance of each of the estimator's filters for a step of ``dt_s``."""
+        raise NotImplementedError
 
     def measurement_noise(self) -> np.ndarray:
-        std = 0.5 * self.pixel_mm if self.kind == "paper" else self.meas_std_mm
-        return np.eye(2) * std**2
+        """(2, 2) covariance of one in-plane measurement (mm^2)."""
+        return np.eye(2) * self.settings.meas_std_mm**2
+
+    def estimator(self, x: np.ndarray, p: np.ndarray) -> KalmanEstimator:
+        """A fresh estimator at state ``x`` (6,) with covariance ``p`` (6, 6)."""
+        return KalmanEstimator([_kalman_filter(x, p, self.measurement_noise())])
+
+
+MOTION_MODELS: dict[str, type[MotionModel]] = {}
+
+
+def register_motion_model(cls: type[MotionModel]) -> type[MotionModel]:
+    """Class decorator: make ``cls`` selectable as ``model = cls.name``."""
+    MOTION_MODELS[cls.name] = cls
+    return cls
+
+
+def motion_model(settings: TrackerSettings, pixel_mm: float) -> MotionModel:
+    """The :class:`MotionModel` that ``settings.model`` names."""
+    return MOTION_MODELS[settings.model](settings, pixel_mm)
+
+
+@register_motion_model
+class WhiteNoiseAcceleration(MotionModel):
+    """Discrete white-noise acceleration of std ``accel_std_mm_s2`` (filterpy ``Q_discrete_white_noise``)."""
+
+    name = "white_noise_acceleration"
+
+    def process_noise(self, dt_s: float) -> tuple[np.ndarray, ...]:
+        return (_white_noise_q(round(dt_s, 9), float(self.settings.accel_std_mm_s2)),)
+
+
+@register_motion_model
+class PaperModel(MotionModel):
+    """Zijlstra et al. 2019, Appendix A: position std ``paper_pos_std_px_s * dt`` px, velocity std
+    ``paper_vel_std_px_s2 * dt`` px/s, measurement std 0.5 px."""
+
+    name = "paper"
+
+    def process_noise(self, dt_s: float) -> tuple[np.ndarray, ...]:
+        s = self.settings
+        pos = (s.paper_pos_std_px_s * dt_s * self.pixel_mm) ** 2
+        vel = (s.paper_vel_std_px_s2 * dt_s * self.pixel_mm) ** 2
+        return (np.diag([pos] * 3 + [vel] * 3),)
+
+    def measurement_noise(self) -> np.ndarray:
+        return np.eye(2) * (0.5 * self.pixel_mm) ** 2
+
+
+@register_motion_model
+class ImmModel(MotionModel):
+    """An interacting-multiple-model estimator of two white-noise-acceleration models:
+    ``accel_low_std_mm_s2`` for a device at rest or gliding, ``accel_std_mm_s2`` for manoeuvres,
+    switching with probability ``imm_switch_prob`` per frame. It averages a resting device's noise away
+    and still follows a jerk."""
+
+    name = "imm"
+
+    def process_noise(self, dt_s: float) -> tuple[np.ndarray, ...]:
+        s = self.settings
+        return tuple(_white_noise_q(round(dt_s, 9), float(std)) for std in (s.accel_low_std_mm_s2, s.accel_std_mm_s2))
+
+    def estimator(self, x: np.ndarray, p: np.ndarray) -> KalmanEstimator:
+        r = self.measurement_noise()
+        return ImmEstimator([_kalman_filter(x, p, r) for _ in range(2)], self.settings.imm_switch_prob)
 
 
 def motion_coupling(angles_rad: np.ndarray, tau_s: np.ndarray) -> np.ndarray:
@@ -189,35 +280,131 @@ def _inv(a: np.ndarray) -> np.ndarray:
     return np.array([[a[1, 1], -a[0, 1]], [-a[1, 0], a[0, 0]]]) / det
 
 
-class _KalmanFilter(KalmanFilter):
-    """filterpy's KalmanFilter with the Gaussian log-likelihood of its innovation in closed form.
+def gaussian_log_likelihood(y: np.ndarray, s: np.ndarray) -> float:
+    """``log N(y; 0, S)`` of an innovation ``y`` (n,) with covariance ``S`` (n, n); ``-inf`` if S is not PD.
 
-    filterpy evaluates it through ``scipy.stats.multivariate_normal`` (~0.1 ms a call, the IMM needs one
-    per model per update); for the 2-element innovation ``-(y^T S^-1 y + log det(2 pi S)) / 2`` is the
-    same number (checked against filterpy in the tests) in microseconds. The inverse of ``S`` in
-    ``update`` goes through filterpy's ``inv`` hook, set to the 2 x 2 closed form.
+    filterpy computes it through ``scipy.stats.multivariate_normal`` (``filterpy.stats.logpdf``, ~0.1 ms a
+    call, and the IMM needs one per model per update); for the 2-element innovation of a plane,
+    ``-(y^T S^-1 y + log det(2 pi S)) / 2`` in closed form is the same number in microseconds.
+    """
+    y = np.asarray(y, dtype=np.float64).reshape(-1)
+    s = np.asarray(s, dtype=np.float64)
+    if s.shape == (2, 2):
+        det = float(s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0])
+        if det <= 0:
+            return -np.inf
+        quad = float(s[1, 1] * y[0] ** 2 - (s[0, 1] + s[1, 0]) * y[0] * y[1] + s[0, 0] * y[1] ** 2) / det
+        return -0.5 * (quad + np.log((2 * np.pi) ** 2 * det))
+    sign, logdet = np.linalg.slogdet(2 * np.pi * s)
+    return -0.5 * (float(y @ np.linalg.solve(s, y)) + logdet) if sign > 0 else -np.inf
+
+
+def _kalman_filter(x: np.ndarray, p: np.ndarray, r: np.ndarray) -> KalmanFilter:
+    kf = KalmanFilter(dim_x=6, dim_z=2)
+    kf.x, kf.P, kf.R = np.array(x, dtype=np.float64), np.array(p, dtype=np.float64), r
+    kf.inv = _inv  # filterpy's hook for the inverse of S in update
+    return kf
+
+
+class KalmanEstimator:
+    """One filterpy ``KalmanFilter``: ``predict(F, Q)`` then ``update(z, H)``, or ``coast()``.
+
+    ``x`` / ``P`` are the track's state; ``filters`` the filterpy filters behind it (one here).
     """
 
-    def __init__(self, dim_x: int, dim_z: int):
-        super().__init__(dim_x=dim_x, dim_z=dim_z)
-        self.inv = _inv
+    def __init__(self, filters: list[KalmanFilter]):
+        self.filters = filters
 
     @property
-    def log_likelihood(self) -> float:
-        if self._log_likelihood is None:
-            y = np.asarray(self.y, dtype=np.float64).reshape(-1)
-            s = np.asarray(self.S, dtype=np.float64)
-            if s.shape == (2, 2):
-                det = float(s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0])
-                if det > 0:
-                    quad = float(s[1, 1] * y[0] ** 2 - (s[0, 1] + s[1, 0]) * y[0] * y[1] + s[0, 0] * y[1] ** 2) / det
-                    self._log_likelihood = -0.5 * (quad + np.log((2 * np.pi) ** 2 * det))
-                else:
-                    self._log_likelihood = -np.inf
-            else:
-                sign, logdet = np.linalg.slogdet(2 * np.pi * s)
-                self._log_likelihood = -0.5 * (float(y @ np.linalg.solve(s, y)) + logdet) if sign > 0 else -np.inf
-        return self._log_likelihood
+    def x(self) -> np.ndarray:
+        return self.filters[0].x
+
+    @property
+    def P(self) -> np.ndarray:  # noqa: N802 - filterpy's name
+        return self.filters[0].P
+
+    def predict(self, f_mat: np.ndarray, qs: tuple[np.ndarray, ...]) -> None:
+        self.filters[0].predict(F=f_mat, Q=qs[0])
+
+    def update(self, z: np.ndarray, h: np.ndarray) -> None:
+        self.filters[0].update(z, H=h)
+
+    def coast(self) -> None:
+        """No measurement: keep the prediction (filterpy ``update(None)``)."""
+        self.filters[0].update(None)
+
+
+class ImmEstimator(KalmanEstimator):
+    """Interacting multiple models (Bar-Shalom; the steps of filterpy's ``IMMEstimator``) over filterpy
+    ``KalmanFilter`` s, with each model's likelihood from :func:`gaussian_log_likelihood`.
+
+    filterpy's ``IMMEstimator`` reads each filter's ``likelihood``, which filterpy evaluates through
+    scipy with no public way to replace it; owning the ~30 lines of mixing keeps the closed form without
+    reaching into filterpy's private state (the tests compare both on the same measurements).
+    """
+
+    def __init__(self, filters: list[KalmanFilter], switch_prob: float):
+        super().__init__(filters)
+        n = len(filters)
+        self.m = np.full((n, n), switch_prob / (n - 1))
+        np.fill_diagonal(self.m, 1 - switch_prob)
+        self.mu = np.full(n, 1.0 / n)
+        self._mix()
+        self._x, self._P = filters[0].x.copy(), filters[0].P.copy()
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._x
+
+    @property
+    def P(self) -> np.ndarray:  # noqa: N802 - filterpy's name
+        return self._P
+
+    def _mix(self) -> None:
+        # Predicted mode probabilities cbar and the mixing weights omega[i, j] = P(model i | model j next).
+        self.cbar = np.dot(self.mu, self.m)
+        self.omega = (self.m * self.mu[:, None]) / self.cbar[None, :]
+
+    def _combine(self) -> None:
+        x = np.zeros(self._x.shape)
+        for f, mu in zip(self.filters, self.mu, strict=True):
+            x += f.x * mu
+        p = np.zeros(self._P.shape)
+        for f, mu in zip(self.filters, self.mu, strict=True):
+            y = f.x - x
+            p += mu * (np.outer(y, y) + f.P)
+        self._x, self._P = x, p
+
+    def predict(self, f_mat: np.ndarray, qs: tuple[np.ndarray, ...]) -> None:
+        xs, ps = [], []
+        for w in self.omega.T:
+            x = np.zeros(self._x.shape)
+            for f, wj in zip(self.filters, w, strict=True):
+                x += f.x * wj
+            p = np.zeros(self._P.shape)
+            for f, wj in zip(self.filters, w, strict=True):
+                y = f.x - x
+                p += wj * (np.outer(y, y) + f.P)
+            xs.append(x)
+            ps.append(p)
+        for f, x, p, q in zip(self.filters, xs, ps, qs, strict=True):
+            f.x, f.P = x, p
+            f.predict(F=f_mat, Q=q)
+        self._combine()
+
+    def update(self, z: np.ndarray, h: np.ndarray) -> None:
+        like = np.empty(len(self.filters))
+        for i, f in enumerate(self.filters):
+            f.update(z, H=h)
+            # As filterpy: a likelihood that underflows counts as the smallest float, not zero.
+            like[i] = math.exp(gaussian_log_likelihood(f.y, f.S)) or sys.float_info.min
+        self.mu = self.cbar * like
+        self.mu /= np.sum(self.mu)
+        self._mix()
+        self._combine()
+
+    def coast(self) -> None:
+        """No measurement: the mixture stays at its prediction, the mode probabilities unchanged."""
 
 
 def measurement_matrix(geometry: PlaneGeometry, coupling: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -235,7 +422,7 @@ def measurement_matrix(geometry: PlaneGeometry, coupling: np.ndarray | None = No
 
 
 class Track:
-    """One device: a filterpy ``KalmanFilter`` (state ``[x, y, z, vx, vy, vz]`` mm, mm/s) and its state.
+    """One device: its motion model's estimator (state ``[x, y, z, vx, vy, vz]`` mm, mm/s) and its state.
 
     Parameters
     ----------
@@ -246,7 +433,7 @@ class Track:
     time_s : float
         Time of that position (s since measurement start).
     model : MotionModel
-        Noise settings.
+        Motion and noise (:func:`motion_model`).
     """
 
     def __init__(self, track_id: int, position_mm: np.ndarray, time_s: float, model: MotionModel):
@@ -255,9 +442,6 @@ class Track:
             raise ValueError(f"track position must be 3 finite scanner mm, got {position_mm}")
         self.id = int(track_id)
         self.model = model
-        n_filters = 2 if model.kind == "imm" else 1
-        self.filters = [_KalmanFilter(dim_x=6, dim_z=2) for _ in range(n_filters)]
-        self.imm: IMMEstimator | None = None
         self.time_s = float(time_s)
         self.state = DeviceState.TRACKING
         self.n_missed = 0
@@ -265,23 +449,13 @@ class Track:
         self.reset(position_mm, time_s)
 
     def reset(self, position_mm: np.ndarray, time_s: float) -> None:
-        """Restart the filter at a position with zero velocity and the initial uncertainty."""
-        m = self.model
-        for f in self.filters:
-            f.x = np.concatenate([np.asarray(position_mm, dtype=np.float64), np.zeros(3)])
-            f.P = np.diag([m.init_pos_std_mm**2] * 3 + [m.init_vel_std_mm_s**2] * 3)
-            f.R = m.measurement_noise()
-        if m.kind == "imm":
-            p = m.imm_switch_prob
-            self.imm = IMMEstimator(self.filters, mu=[0.5, 0.5], M=np.array([[1 - p, p], [p, 1 - p]]))
-            self.imm.x, self.imm.P = self.filters[0].x.copy(), self.filters[0].P.copy()
+        """Restart the estimator at a position with zero velocity and the initial uncertainty."""
+        s = self.model.settings
+        x = np.concatenate([np.asarray(position_mm, dtype=np.float64), np.zeros(3)])
+        p = np.diag([s.init_pos_std_mm**2] * 3 + [s.init_vel_std_mm_s**2] * 3)
+        self.kf = self.model.estimator(x, p)
         self.time_s = float(time_s)
         self.n_missed = 0
-
-    @property
-    def kf(self) -> KalmanFilter | IMMEstimator:
-        """The estimator whose ``x`` / ``P`` are the track's state (the IMM mixture for ``"imm"``)."""
-        return self.imm if self.imm is not None else self.filters[0]
 
     @property
     def position_mm(self) -> np.ndarray:
@@ -291,27 +465,15 @@ class Track:
     def velocity_mm_s(self) -> np.ndarray:
         return self.kf.x[3:].copy()
 
-    @property
-    def mode_probabilities(self) -> np.ndarray:
-        """IMM probabilities of the (low, high) acceleration models; ``[1.0]`` for a single model."""
-        return np.asarray(self.imm.mu).copy() if self.imm is not None else np.ones(1)
-
     def predict(self, time_s: float) -> None:
-        """Advance the filter to ``time_s`` (no-op for a step of zero; a step back is an error)."""
+        """Advance the estimator to ``time_s`` (no-op for a step of zero; a step back is an error)."""
         dt = float(time_s) - self.time_s
         if dt < -1e-9:
             raise ValueError(
                 f"track {self.id}: frame time {time_s:.4f} s is before the last update {self.time_s:.4f} s"
             )
         if dt > 0:
-            f_mat = self.model.transition(dt)
-            if self.imm is None:
-                self.filters[0].predict(F=f_mat, Q=self.model.process_noise(dt))
-            else:
-                stds = (self.model.accel_low_std_mm_s2, self.model.accel_std_mm_s2)
-                for f, std in zip(self.filters, stds, strict=True):
-                    f.F, f.Q = f_mat, self.model.process_noise(dt, std)
-                self.imm.predict()
+            self.kf.predict(self.model.transition(dt), self.model.process_noise(dt))
             self.time_s = float(time_s)
 
     def predicted_plane_mm(self, geometry: PlaneGeometry, coupling: np.ndarray | None = None) -> np.ndarray:
@@ -324,15 +486,15 @@ class Track:
     ) -> np.ndarray:
         """Mahalanobis distances (K,) of in-plane measurements ``(K, 2)`` mm from the prediction.
 
-        With an IMM, each model's own prediction counts and the smallest distance is kept: a device at rest
-        for a while has all its probability on the low-noise model, and a sudden manoeuvre must still pass
-        the gate of the manoeuvre model.
+        With several filters (an IMM), each filter's own prediction counts and the smallest distance is kept:
+        a device at rest for a while has all its probability on the low-noise model, and a sudden manoeuvre
+        must still pass the gate of the manoeuvre model.
         """
         h, offset = measurement_matrix(geometry, coupling)
         z = np.asarray(plane_mm, dtype=np.float64).reshape(-1, 2) + offset
         r = self.model.measurement_noise()
         out = None
-        for est in self.filters if self.imm is not None else [self.filters[0]]:
+        for est in self.kf.filters:
             s = h @ est.P @ h.T + r
             innov = z - h @ est.x
             d = np.sqrt(np.einsum("ki,ij,kj->k", innov, _inv(s), innov))
@@ -344,20 +506,13 @@ class Track:
     ) -> None:
         """Correct with one in-plane measurement (2,) mm of this plane (``coupling``: see motion_coupling)."""
         h, offset = measurement_matrix(geometry, coupling)
-        z = np.asarray(plane_mm, dtype=np.float64) + offset
-        if self.imm is None:
-            self.filters[0].update(z, H=h)
-        else:
-            for f in self.filters:
-                f.H = h
-            self.imm.update(z)
+        self.kf.update(np.asarray(plane_mm, dtype=np.float64) + offset, h)
         self.n_missed = 0
         self.score = float(score)
 
     def coast(self) -> None:
-        """No measurement this frame: keep the prediction (filterpy ``update(None)``)."""
-        if self.imm is None:
-            self.filters[0].update(None)
+        """No measurement this frame: keep the prediction."""
+        self.kf.coast()
         self.n_missed += 1
         self.score = 0.0
 
@@ -371,46 +526,29 @@ class TrackEvent:
     message: str
 
 
-@dataclass(frozen=True)
-class TrackerSettings:
-    """Assignment, gating and loss handling of a :class:`Tracker`.
-
-    ``gate_sigma``: a candidate is only given to a track within this Mahalanobis distance of its predicted
-    measurement, or within ``gate_min_mm``; ``max_coast_frames``: frames a track may go without a
-    measurement before it is ``lost``; a lost track is re-acquired from a candidate not taken by a live track,
-    at least ``min_separation_mm`` from every live track and scoring ``reacquire_min_score`` times the
-    running reference score of accepted detections.
-    """
-
-    n_devices: int = 1
-    gate_sigma: float = 4.0
-    gate_min_mm: float = 2.0
-    max_coast_frames: int = 2
-    reacquire_min_score: float = 0.25
-    min_separation_mm: float = 4.0
-    score_memory: float = 0.9
-
-    def __post_init__(self) -> None:
-        if self.n_devices < 1:
-            raise ValueError(f"n_devices must be >= 1, got {self.n_devices}")
-        if self.gate_sigma <= 0 or self.gate_min_mm < 0 or self.min_separation_mm < 0:
-            raise ValueError("gate_sigma must be positive, gate_min_mm and min_separation_mm non-negative")
-        if self.max_coast_frames < 0:
-            raise ValueError(f"max_coast_frames must be >= 0, got {self.max_coast_frames}")
-        if not 0 <= self.score_memory < 1:
-            raise ValueError(f"score_memory must be in [0, 1), got {self.score_memory}")
-
-
 class Tracker:
     """All devices of one measurement: Hungarian assignment of candidates, coasting, loss, re-acquisition.
 
     Plain and stateful: ``initialize`` once with the first positions, then ``step`` per frame with that
     frame's candidates in its plane's (u, v) mm.
+
+    Parameters
+    ----------
+    settings : TrackerSettings
+        Motion model and assignment, gating and loss settings.
+    n_devices : int
+        Devices to track.
+    pixel_mm : float
+        Image pixel size (mm): the assignment cost is in pixels, and the ``paper`` model's noise.
     """
 
-    def __init__(self, settings: TrackerSettings, model: MotionModel):
+    def __init__(self, settings: TrackerSettings, n_devices: int, pixel_mm: float):
+        if n_devices < 1:
+            raise ValueError(f"n_devices must be >= 1, got {n_devices}")
         self.settings = settings
-        self.model = model
+        self.n_devices = int(n_devices)
+        self.model = motion_model(settings, pixel_mm)
+        self.pixel_mm = self.model.pixel_mm
         self.tracks: list[Track] = []
         self.reference_score = 0.0
 
@@ -421,8 +559,8 @@ class Tracker:
     def initialize(self, positions_mm: np.ndarray, scores: np.ndarray, time_s: float) -> None:
         """Start one track per row of ``positions_mm: (n_devices, 3)`` scanner mm (strongest first)."""
         positions_mm = np.asarray(positions_mm, dtype=np.float64).reshape(-1, 3)
-        if positions_mm.shape[0] != self.settings.n_devices:
-            raise ValueError(f"{positions_mm.shape[0]} initial positions for {self.settings.n_devices} devices")
+        if positions_mm.shape[0] != self.n_devices:
+            raise ValueError(f"{positions_mm.shape[0]} initial positions for {self.n_devices} devices")
         self.tracks = [Track(i, p, time_s, self.model) for i, p in enumerate(positions_mm)]
         scores = np.asarray(scores, dtype=np.float64).reshape(-1)
         self.reference_score = float(np.median(scores)) if scores.size else 0.0
@@ -464,7 +602,7 @@ class Tracker:
         pairs: dict[int, int] = {}
         if live and len(cand):
             pred = np.stack([t.predicted_plane_mm(geometry, coupling) for t in live])
-            cost = assignment_cost(pred / self.model.pixel_mm, cand / self.model.pixel_mm, scores)
+            cost = assignment_cost(pred / self.pixel_mm, cand / self.pixel_mm, scores)
             dist_mm = np.linalg.norm(pred[:, None] - cand[None], axis=-1)
             maha = np.stack([t.innovation_distance(cand, geometry, coupling) for t in live])
             pairs = assign(cost, (maha <= cfg.gate_sigma) | (dist_mm <= cfg.gate_min_mm))
@@ -508,7 +646,7 @@ class Tracker:
         if not free:
             return []
         last = np.stack([t.predicted_plane_mm(geometry) for t in lost])
-        cost = assignment_cost(last / self.model.pixel_mm, cand[free] / self.model.pixel_mm, scores[free])
+        cost = assignment_cost(last / self.pixel_mm, cand[free] / self.pixel_mm, scores[free])
         events = []
         for i, k in assign(cost).items():
             t, j = lost[i], free[k]

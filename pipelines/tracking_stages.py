@@ -20,15 +20,7 @@ from .frame import Frame
 from .peaks import Candidates, find_candidates, refine_peak
 from .refinement import StencilPhasors, refine_with_cancellation
 from .registry import ChainContext, Stage, check, event, param, register_stage
-from .tracking import (
-    MOTION_MODELS,
-    MotionModel,
-    Tracker,
-    TrackerSettings,
-    assign,
-    assignment_cost,
-    motion_coupling,
-)
+from .tracking import Tracker, TrackerSettings, assign, assignment_cost, motion_coupling
 
 __all__ = ["CandidateDetection", "PeakRefinement", "TrackerStage", "pixels_to_plane_mm"]
 
@@ -135,53 +127,24 @@ class TrackerStage(Stage):
     """
 
     @dataclass(frozen=True)
-    class Params:
-        model: str = param("white_noise_acceleration", "'white_noise_acceleration', 'imm' or 'paper'")
-        accel_std_mm_s2: float = param(400.0, "white-noise acceleration std (mm/s^2; the manoeuvre model of 'imm')")
-        accel_low_std_mm_s2: float = param(5.0, "acceleration std of the 'imm' model for a resting device (mm/s^2)")
-        imm_switch_prob: float = param(0.05, "'imm' model switching probability per frame")
-        meas_std_mm: float = param(0.25, "measurement std per in-plane axis (mm)")
-        init_pos_std_mm: float = param(2.0, "initial / re-acquisition position std (mm)")
-        init_vel_std_mm_s: float = param(30.0, "initial / re-acquisition velocity std (mm/s)")
+    class Params(TrackerSettings):
+        """The tracker's own settings (:class:`~smarttrack.pipelines.tracking.TrackerSettings`) and these."""
+
         init_frames: int = param(0, "frames summed for initialization; 0: one fully sampled frame (acceleration)")
         init_search_mm: float = param(20.0, "init positions snap to the last init frame's candidates within (mm)")
-        gate_sigma: float = param(4.0, "Mahalanobis gate of an assignment")
-        gate_min_mm: float = param(2.0, "candidates this close to the prediction always pass the gate (mm)")
-        max_coast_frames: int = param(2, "frames without a measurement before a device is lost")
-        reacquire_min_score: float = param(0.25, "re-acquisition needs this fraction of the reference PC score")
-        min_separation_mm: float = param(4.0, "a re-acquired device starts at least this far from the others (mm)")
         motion_coupling: bool = param(True, "model the PC peak's velocity-dependent offset within a frame")
 
         def __post_init__(self) -> None:
-            check(self.model in MOTION_MODELS, "model", f"must be one of {MOTION_MODELS}, got {self.model!r}")
-            check(0 < self.imm_switch_prob < 0.5, "imm_switch_prob", f"must be in (0, 0.5), got {self.imm_switch_prob}")
-            for key in ("accel_std_mm_s2", "accel_low_std_mm_s2", "meas_std_mm", "init_pos_std_mm",
-                        "init_vel_std_mm_s", "gate_sigma"):
-                check(getattr(self, key) > 0, key, f"must be positive, got {getattr(self, key)}")
+            super().__post_init__()
             check(self.init_frames >= 0, "init_frames", f"must be >= 0, got {self.init_frames}")
             check(self.init_search_mm >= 0, "init_search_mm", f"must be >= 0, got {self.init_search_mm}")
-            check(self.max_coast_frames >= 0, "max_coast_frames", f"must be >= 0, got {self.max_coast_frames}")
-            check(self.gate_min_mm >= 0, "gate_min_mm", f"must be >= 0, got {self.gate_min_mm}")
-            check(self.reacquire_min_score >= 0, "reacquire_min_score", "must be >= 0")
-            check(self.min_separation_mm >= 0, "min_separation_mm", "must be >= 0")
 
     def configure(self, ctx: ChainContext) -> None:
         if "candidate_detection" not in ctx.configured:
             raise ValueError(f"stage {self.name!r}: needs candidate_detection earlier in the chain")
         p = self.params
         header = ctx.header
-        model = MotionModel(
-            kind=p.model, accel_std_mm_s2=p.accel_std_mm_s2, accel_low_std_mm_s2=p.accel_low_std_mm_s2,
-            imm_switch_prob=p.imm_switch_prob, meas_std_mm=p.meas_std_mm,
-            init_pos_std_mm=p.init_pos_std_mm, init_vel_std_mm_s=p.init_vel_std_mm_s,
-            pixel_mm=float(np.mean(header.pixel_mm)),
-        )
-        settings = TrackerSettings(
-            n_devices=ctx.n_devices, gate_sigma=p.gate_sigma, gate_min_mm=p.gate_min_mm,
-            max_coast_frames=p.max_coast_frames, reacquire_min_score=p.reacquire_min_score,
-            min_separation_mm=p.min_separation_mm,
-        )
-        self.tracker = Tracker(settings, model)
+        self.tracker = Tracker(p, ctx.n_devices, float(np.mean(header.pixel_mm)))
         self._init_frames = p.init_frames or header.acceleration
         self._init_sum: dict[int, np.ndarray] = {}
         self._init_count: dict[int, int] = {}
@@ -254,8 +217,8 @@ class TrackerStage(Stage):
         # The sum says which devices there are; moving devices are where this frame's candidates put them.
         latest_mm, latest = frame.outputs["candidates_mm"], frame.outputs["candidates"]
         if len(latest):
-            cost = assignment_cost(plane_mm / self.tracker.model.pixel_mm,
-                                   latest_mm / self.tracker.model.pixel_mm, latest.values)
+            cost = assignment_cost(plane_mm / self.tracker.pixel_mm,
+                                   latest_mm / self.tracker.pixel_mm, latest.values)
             near = np.linalg.norm(plane_mm[:, None] - latest_mm[None], axis=-1) <= self.params.init_search_mm
             for i, j in assign(cost, near).items():
                 plane_mm[i] = latest_mm[j]

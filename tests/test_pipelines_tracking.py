@@ -3,14 +3,17 @@ import itertools
 import numpy as np
 import pytest
 
+from smarttrack.pipelines.registry import ParamError
 from smarttrack.pipelines.tracking import (
-    MotionModel,
+    ImmEstimator,
     Track,
     Tracker,
     TrackerSettings,
     assign,
     assignment_cost,
+    gaussian_log_likelihood,
     motion_coupling,
+    motion_model,
 )
 from smarttrack.protocol.messages import CORONAL, SAGITTAL, DeviceState
 
@@ -41,7 +44,7 @@ def test_assign_leaves_gated_out_tracks_unassigned():
 
 
 def test_track_follows_constant_velocity_motion():
-    model = MotionModel(accel_std_mm_s2=10.0, meas_std_mm=0.2)
+    model = motion_model(TrackerSettings(accel_std_mm_s2=10.0, meas_std_mm=0.2), pixel_mm=1.2)
     track = Track(0, np.zeros(3), 0.0, model)
     rng = np.random.default_rng(7)
     v = np.array([30.0, 0.0, -20.0])  # mm/s in x, z: coronal plane (u = x, v = z)
@@ -57,7 +60,7 @@ def test_track_follows_constant_velocity_motion():
 
 
 def test_track_in_two_planes_updates_all_three_axes():
-    track = Track(0, np.zeros(3), 0.0, MotionModel())
+    track = Track(0, np.zeros(3), 0.0, motion_model(TrackerSettings(), pixel_mm=1.2))
     target = np.array([3.0, -4.0, 5.0])
     for i in range(1, 21):
         plane = CORONAL if i % 2 else SAGITTAL
@@ -67,8 +70,7 @@ def test_track_in_two_planes_updates_all_three_axes():
 
 
 def test_tracker_coasts_loses_and_reacquires():
-    settings = TrackerSettings(n_devices=2, max_coast_frames=1)
-    tracker = Tracker(settings, MotionModel())
+    tracker = Tracker(TrackerSettings(max_coast_frames=1), n_devices=2, pixel_mm=1.2)
     pos = np.array([[0.0, 0.0, 0.0], [20.0, 0.0, 0.0]])
     tracker.initialize(pos, np.array([1.0, 1.0]), 0.0)
     cands = CORONAL.to_plane_mm(pos)
@@ -97,7 +99,7 @@ def test_paper_motion_model_lags_behind_acceleration():
     u = 40.0 / (2 * np.pi / 2.0) * np.sin(2 * np.pi * t / 2.0)  # 2 s period, peak speed 40 mm/s
     errors = {}
     for kind in ("paper", "white_noise_acceleration"):
-        track = Track(0, np.zeros(3), 0.0, MotionModel(kind=kind))
+        track = Track(0, np.zeros(3), 0.0, motion_model(TrackerSettings(model=kind), pixel_mm=1.2))
         err = []
         for ti, ui in zip(t, u, strict=True):
             track.predict(ti)
@@ -124,21 +126,81 @@ def test_motion_coupling_matches_brute_force_least_squares():
         motion_coupling(np.zeros(5), np.arange(5.0))
 
 
+def test_tracker_settings_name_the_bad_key():
+    with pytest.raises(ParamError, match="model"):
+        TrackerSettings(model="constant_acceleration")
+    for key, value in (("meas_std_mm", 0.0), ("gate_min_mm", -1.0), ("score_memory", 1.0), ("imm_switch_prob", 0.5)):
+        with pytest.raises(ParamError) as err:
+            TrackerSettings(**{key: value})
+        assert err.value.key == key
+    with pytest.raises(ValueError, match="n_devices"):
+        Tracker(TrackerSettings(), n_devices=0, pixel_mm=1.2)
+
+
 def test_closed_form_likelihood_matches_filterpy():
     from filterpy.kalman import KalmanFilter
+    from filterpy.stats import logpdf
 
-    from smarttrack.pipelines.tracking import _KalmanFilter
+    from smarttrack.pipelines.tracking import _kalman_filter
 
     rng = np.random.default_rng(10)
-    ours, ref = _KalmanFilter(dim_x=6, dim_z=2), KalmanFilter(dim_x=6, dim_z=2)
+    for _ in range(20):
+        a = rng.normal(size=(2, 2))
+        s = a @ a.T + 0.1 * np.eye(2)
+        y = rng.normal(scale=2.0, size=2)
+        assert gaussian_log_likelihood(y, s) == pytest.approx(logpdf(x=y, cov=s), rel=1e-10)
+        assert gaussian_log_likelihood(np.append(y, 0.3), np.eye(3) * 0.7) == pytest.approx(
+            logpdf(x=np.append(y, 0.3), cov=np.eye(3) * 0.7), rel=1e-10)
+    assert gaussian_log_likelihood(np.ones(2), np.zeros((2, 2))) == -np.inf
+    # On a filter's own innovation: the same number as filterpy's log_likelihood, and the closed-form
+    # inverse of S (filterpy's inv hook) gives the same update.
     h = np.zeros((2, 6))
     h[0, 0] = h[1, 2] = 1.0
     p0 = np.diag(rng.uniform(0.5, 2.0, 6))
+    ours = _kalman_filter(np.arange(6.0), p0, np.eye(2) * 0.1)
+    ref = KalmanFilter(dim_x=6, dim_z=2)
+    ref.x, ref.P, ref.R = np.arange(6.0), p0.copy(), np.eye(2) * 0.1
     for kf in (ours, ref):
-        kf.x = np.arange(6.0)
-        kf.P = p0.copy()
-        kf.R = np.eye(2) * 0.1
         kf.update(np.array([0.7, 1.4]), H=h)
-    assert ours.log_likelihood == pytest.approx(ref.log_likelihood, rel=1e-10)
-    np.testing.assert_allclose(ours.x, ref.x, rtol=1e-12)  # the closed-form inverse of S in update
+    assert gaussian_log_likelihood(ours.y, ours.S) == pytest.approx(ref.log_likelihood, rel=1e-10)
+    np.testing.assert_allclose(ours.x, ref.x, rtol=1e-12)
     np.testing.assert_allclose(ours.P, ref.P, rtol=1e-12, atol=1e-15)
+
+
+def test_imm_estimator_matches_filterpy_imm():
+    from filterpy.kalman import IMMEstimator, KalmanFilter
+
+    model = motion_model(TrackerSettings(model="imm"), pixel_mm=1.2)
+    x0, p0 = np.array([1.0, 2.0, 3.0, 0.0, 0.0, 0.0]), np.diag([4.0] * 3 + [900.0] * 3)
+    ours = model.estimator(x0, p0)
+    assert isinstance(ours, ImmEstimator)
+    filters = []
+    for _ in range(2):
+        kf = KalmanFilter(dim_x=6, dim_z=2)
+        kf.x, kf.P, kf.R = x0.copy(), p0.copy(), model.measurement_noise()
+        filters.append(kf)
+    p = model.settings.imm_switch_prob
+    ref = IMMEstimator(filters, mu=[0.5, 0.5], M=np.array([[1 - p, p], [p, 1 - p]]))
+    rng = np.random.default_rng(11)
+    high = []
+    for i in range(40):
+        dt = 0.1
+        f_mat, qs = model.transition(dt), model.process_noise(dt)
+        ours.predict(f_mat, qs)
+        for kf, q in zip(filters, qs, strict=True):
+            kf.F, kf.Q = f_mat, q
+        ref.predict()
+        plane = CORONAL if i % 2 else SAGITTAL
+        h = np.zeros((2, 6))
+        h[:, :3] = [plane.read_dir, plane.phase_dir]
+        # A jerk half-way: the mode probabilities must move to the manoeuvre model in both.
+        z = h[:, :3] @ (x0[:3] + (0.0 if i < 20 else 3.0 * (i - 20))) + rng.normal(0, 0.25, 2)
+        ours.update(z, h)
+        for kf in filters:
+            kf.H = h
+        ref.update(z)
+        np.testing.assert_allclose(ours.x, ref.x, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(ours.P, ref.P, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(ours.mu, ref.mu, rtol=1e-9, atol=1e-12)
+        high.append(ref.mu[1])
+    assert max(high[:20]) < 0.5 < max(high[20:])  # the comparison covered a switch to the manoeuvre model
