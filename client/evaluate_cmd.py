@@ -76,19 +76,13 @@ def write_figures(aligned, out: Path, images_npz: str | None, title: str = "") -
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from smarttrack.pipelines.evaluation import evaluate_tracks
+    from smarttrack.pipelines.evaluation import evaluate_tracks, track_identity
 
     out.mkdir(parents=True, exist_ok=True)
     written = []
     prefix = (title + ": ") if title else ""
     # Identity as the evaluation fixes it, so colours and errors follow one device each.
-    from scipy.optimize import linear_sum_assignment
-
-    d0 = np.linalg.norm(aligned.estimate[0][:, None] - aligned.truth[0][None], axis=-1)
-    rows, cols = linear_sum_assignment(d0)
-    ident = np.empty(len(rows), dtype=int)
-    ident[rows] = cols
-    truth = aligned.truth[:, ident]
+    truth = aligned.truth[:, track_identity(aligned.truth[0], aligned.estimate[0])]
     err = np.linalg.norm(aligned.estimate - truth, axis=-1)
     t = aligned.times_s
     # Feet-head is along B0 (scanner z): the in-plane v axis of a coronal plane, or z in scanner space.
