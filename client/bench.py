@@ -176,7 +176,8 @@ def bench_eps(n_frames: int) -> list[dict]:
 def _evaluate(name: str, config: str, n_frames: int | None, seed: int = 0, **overrides):
     from smarttrack.pipelines.chain import Pipeline
     from smarttrack.pipelines.evaluation import evaluate_poses
-    from smarttrack.pipelines.replay import pose_frame, pose_record, replay_lines
+    from smarttrack.pipelines.replay import pose_record, replay_lines
+    from smarttrack.pipelines.result import pose_frame
     from smarttrack.simulation.scenarios import make_scenario
 
     sc = make_scenario(name, n_frames=n_frames, seed=seed)

@@ -21,8 +21,8 @@ from pathlib import Path
 
 from smarttrack.protocol import keys
 from smarttrack.protocol.messages import PoseFrame
-from smarttrack.server.signals import stop_on_signals
-from smarttrack.server.zenoh_config import add_zenoh_arguments, open_session
+from smarttrack.transport.signals import stop_on_signals
+from smarttrack.transport.zenoh_config import add_zenoh_arguments, open_session
 
 from .live import SpawnedServer, analyze, free_port, run_live, write_report
 from .streamer import scenario_source

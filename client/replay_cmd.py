@@ -61,7 +61,8 @@ def _save_truth(truth: object, path: Path) -> bool:
 def run(args: argparse.Namespace) -> int:
     from smarttrack.pipelines.cache import default_cache_dir
     from smarttrack.pipelines.chain import ChainConfigError, ConfigureError, Pipeline, load_chain
-    from smarttrack.pipelines.replay import pose_frame, pose_record, replay_lines
+    from smarttrack.pipelines.replay import pose_record, replay_lines
+    from smarttrack.pipelines.result import pose_frame
 
     from .streamer import limit_frames, mrd_source, scenario_source
 

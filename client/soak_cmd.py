@@ -34,8 +34,8 @@ from typing import Any
 import numpy as np
 
 from smarttrack.protocol import keys
-from smarttrack.server.signals import stop_on_signals
-from smarttrack.server.zenoh_config import ZenohConnectError, add_zenoh_arguments, open_session
+from smarttrack.transport.signals import stop_on_signals
+from smarttrack.transport.zenoh_config import ZenohConnectError, add_zenoh_arguments, open_session
 
 from .live import SpawnedServer, analyze, free_port, run_live, write_report
 from .report import format_report

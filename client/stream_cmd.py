@@ -11,8 +11,8 @@ import logging
 import sys
 
 from smarttrack.protocol import keys
-from smarttrack.server.signals import stop_on_signals
-from smarttrack.server.zenoh_config import ZenohConnectError, add_zenoh_arguments, open_session
+from smarttrack.transport.signals import stop_on_signals
+from smarttrack.transport.zenoh_config import ZenohConnectError, add_zenoh_arguments, open_session
 
 from .streamer import LineSource, Streamer, StreamStats, limit_frames, looped, mrd_source, scenario_source
 

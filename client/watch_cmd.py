@@ -20,8 +20,8 @@ from typing import TextIO
 from smarttrack.protocol import keys
 from smarttrack.protocol.codec import to_dict
 from smarttrack.protocol.messages import Event, FrameMetrics, PoseFrame
-from smarttrack.server.signals import stop_on_signals
-from smarttrack.server.zenoh_config import ZenohConnectError, add_zenoh_arguments, open_session
+from smarttrack.transport.signals import stop_on_signals
+from smarttrack.transport.zenoh_config import ZenohConnectError, add_zenoh_arguments, open_session
 
 from .outputs import OutputCollector, Received
 

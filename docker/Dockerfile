@@ -13,6 +13,7 @@ COPY protocol protocol
 COPY forward forward
 COPY simulation simulation
 COPY pipelines pipelines
+COPY transport transport
 COPY server server
 COPY client client
 COPY configs configs

@@ -40,18 +40,18 @@ from smarttrack.forward.devices import make_device
 from smarttrack.forward.provider import TableSettings, TemplateProvider, load_or_build
 from smarttrack.forward.spins import SimulationGrid
 from smarttrack.forward.templates import TemplateMismatch, header_differences
-from smarttrack.protocol.messages import DevicePose, Event, Image, Level, SequenceHeader
+from smarttrack.protocol.messages import Event, Level, SequenceHeader
 
 from . import recon_stages, tracking_stages  # noqa: F401 - registers the stages
 from .cache import cache_subdir, default_cache_dir
 from .frame import Frame
 from .registry import ChainContext, ParamError, Stage, event, get_stage, parse_params
+from .result import FrameResult
 
 __all__ = [
     "Chain",
     "ChainConfigError",
     "ConfigureError",
-    "FrameResult",
     "Pipeline",
     "TemplateConfig",
     "load_chain",
@@ -242,22 +242,6 @@ def _parse_settings(source: str, table: dict[str, Any]) -> TableSettings:
         max_center_shift=_number(source, "max_center_shift",
                                  table.get("max_center_shift", default.max_center_shift), 0.0, 64.0, " samples"),
     )
-
-
-@dataclass(frozen=True, eq=False)
-class FrameResult:
-    """What one frame produced: poses, images to publish, per-stage wall time (ms) and events."""
-
-    measurement_uid: str
-    frame: int
-    plane: int
-    time_s: float
-    poses: tuple[DevicePose, ...]
-    images: tuple[Image, ...]
-    stage_ms: dict[str, float]
-    events: tuple[Event, ...]
-    processing_ms: float
-    outputs: dict[str, Any] = field(default_factory=dict, repr=False)
 
 
 def load_templates(config: TemplateConfig, header: SequenceHeader, cache_dir: str | Path) -> TemplateProvider:

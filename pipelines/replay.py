@@ -15,13 +15,14 @@ from pathlib import Path
 from typing import IO
 
 from smarttrack.protocol.errors import ProtocolError
-from smarttrack.protocol.messages import Latency, Level, PoseFrame, ReadoutLine, SequenceHeader
+from smarttrack.protocol.messages import Level, PoseFrame, ReadoutLine, SequenceHeader
 
 from .assembly import FrameAssembler
-from .chain import FrameResult, Pipeline
+from .chain import Pipeline
 from .frame import Frame
+from .result import FrameResult
 
-__all__ = ["pose_frame", "pose_record", "replay_lines", "write_jsonl"]
+__all__ = ["pose_record", "replay_lines", "write_jsonl"]
 
 log = logging.getLogger(__name__)
 
@@ -56,26 +57,6 @@ def _log_notes(assembler: FrameAssembler) -> None:
     for note in assembler.take_notes():
         level = logging.WARNING if note.level in (Level.WARNING, Level.ERROR) else logging.INFO
         log.log(level, "%s: %s", note.code, note.message)
-
-
-def pose_frame(frame: Frame, result: FrameResult, published_ns: int | None = None,
-               processing_ms: float | None = None) -> PoseFrame:
-    """The PoseFrame message of one processed frame (offline replay and the server alike).
-
-    ``processing_ms`` defaults to the pipeline's own time; the server passes its worker's measurement.
-    """
-    return PoseFrame(
-        measurement_uid=result.measurement_uid,
-        frame=result.frame,
-        plane=result.plane,
-        acquisition_time_s=result.time_s,
-        devices=result.poses,
-        latency=Latency(
-            last_line_received_ns=frame.last_line_ns,
-            published_ns=time.time_ns() if published_ns is None else published_ns,
-            processing_ms=result.processing_ms if processing_ms is None else processing_ms,
-        ),
-    )
 
 
 def pose_record(pose: PoseFrame) -> dict:

@@ -19,9 +19,8 @@ import sys
 import threading
 
 from smarttrack.protocol import keys
-
-from .signals import stop_on_signals
-from .zenoh_config import ZenohConnectError, add_zenoh_arguments, open_session
+from smarttrack.transport.signals import stop_on_signals
+from smarttrack.transport.zenoh_config import ZenohConnectError, add_zenoh_arguments, open_session
 
 log = logging.getLogger("smarttrack.server")
 

@@ -26,7 +26,7 @@ from typing import Any
 import zenoh
 
 from smarttrack.pipelines.frame import Frame
-from smarttrack.pipelines.replay import pose_frame
+from smarttrack.pipelines.result import pose_frame
 from smarttrack.protocol.codec import encode
 from smarttrack.protocol.keys import ENCODING, ScannerKeys
 from smarttrack.protocol.messages import Event, Image

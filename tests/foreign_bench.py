@@ -21,7 +21,8 @@ from foreign_mrd import ACCURACY_CASES, CONVENTIONS, accuracy_header, write_fore
 
 from smarttrack.pipelines.chain import Pipeline, load_chain
 from smarttrack.pipelines.evaluation import evaluate_poses
-from smarttrack.pipelines.replay import pose_frame, pose_record, replay_lines
+from smarttrack.pipelines.replay import pose_record, replay_lines
+from smarttrack.pipelines.result import pose_frame
 from smarttrack.protocol.mrd import read_mrd
 from smarttrack.simulation.scenarios import make_scenario
 from smarttrack.simulation.sequence import paper_header

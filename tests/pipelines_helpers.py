@@ -268,7 +268,8 @@ def golden_angle_speed(n_frames: int = 144, methods=("auto", "pipe_menon"), pass
     from smarttrack.pipelines.assembly import FrameAssembler
     from smarttrack.pipelines.chain import Pipeline, parse_chain
     from smarttrack.pipelines.evaluation import evaluate_poses
-    from smarttrack.pipelines.replay import pose_frame, pose_record
+    from smarttrack.pipelines.replay import pose_record
+    from smarttrack.pipelines.result import pose_frame
     from smarttrack.simulation.scenarios import make_scenario
     from smarttrack.simulation.sequence import paper_header
 

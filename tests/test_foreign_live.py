@@ -22,11 +22,12 @@ from smarttrack.client.live import run_live, track_accuracy
 from smarttrack.client.streamer import mrd_source
 from smarttrack.pipelines.chain import Pipeline, load_chain
 from smarttrack.pipelines.evaluation import evaluate_poses
-from smarttrack.pipelines.replay import pose_frame, pose_record, replay_lines
+from smarttrack.pipelines.replay import pose_record, replay_lines
+from smarttrack.pipelines.result import pose_frame
 from smarttrack.protocol.keys import ScannerKeys
-from smarttrack.server.zenoh_config import add_zenoh_arguments, open_session
 from smarttrack.simulation.scenarios import GroundTruth, make_scenario
 from smarttrack.simulation.sequence import offcentre_reversed_echoes, small_header
+from smarttrack.transport.zenoh_config import add_zenoh_arguments, open_session
 
 CONFIG = REPO / "configs" / "spheres.toml"
 N_FRAMES = 48  # 3.2 s of scan at the small protocol; the cold template takes seconds, so frames back up

@@ -205,7 +205,8 @@ def simulated():
 def _evaluate(chain, cache, header, lines, truth):
     from smarttrack.pipelines.chain import Pipeline
     from smarttrack.pipelines.evaluation import evaluate_poses
-    from smarttrack.pipelines.replay import pose_frame, pose_record, replay_lines
+    from smarttrack.pipelines.replay import pose_record, replay_lines
+    from smarttrack.pipelines.result import pose_frame
 
     results = list(replay_lines(Pipeline(chain, cache_dir=cache), header, lines))
     failures = [e for _, r in results for e in r.events if e.code == "stage_failed"]

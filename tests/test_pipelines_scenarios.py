@@ -11,7 +11,8 @@ import pytest
 
 from smarttrack.pipelines.chain import Pipeline, parse_chain
 from smarttrack.pipelines.evaluation import evaluate_poses
-from smarttrack.pipelines.replay import pose_frame, pose_record, replay_lines
+from smarttrack.pipelines.replay import pose_record, replay_lines
+from smarttrack.pipelines.result import pose_frame
 from smarttrack.simulation.scenarios import make_scenario
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"

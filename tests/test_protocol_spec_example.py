@@ -25,7 +25,7 @@ from smarttrack.protocol.codec import decode
 from smarttrack.protocol.consistency import check_line
 from smarttrack.protocol.messages import ReadoutLine, SequenceHeader
 from smarttrack.protocol.trajectory import radial_angles
-from smarttrack.server.zenoh_config import add_zenoh_arguments, open_session
+from smarttrack.transport.zenoh_config import add_zenoh_arguments, open_session
 
 README = REPO / "protocol" / "README.md"
 ALLOWED_IMPORTS = {"sys", "threading", "time", "msgpack", "numpy", "zenoh", "zenoh.ext"}

@@ -21,7 +21,7 @@ from smarttrack.client.live import run_live, track_accuracy
 from smarttrack.client.streamer import scenario_source
 from smarttrack.protocol.codec import header_to_dict
 from smarttrack.protocol.keys import ScannerKeys
-from smarttrack.server.zenoh_config import add_zenoh_arguments, open_session
+from smarttrack.transport.zenoh_config import add_zenoh_arguments, open_session
 
 CONFIG = REPO / "configs" / "spheres.toml"
 N_FRAMES = 64  # 4.3 s of scan; the cold template takes about 3-5 s, so both backlog and live frames occur

@@ -29,8 +29,8 @@ from smarttrack.client.outputs import OutputCollector
 from smarttrack.client.streamer import Streamer
 from smarttrack.protocol.keys import ScannerKeys
 from smarttrack.protocol.messages import FrameMetrics, Image, PoseFrame
-from smarttrack.server.zenoh_config import add_zenoh_arguments, open_session
 from smarttrack.simulation.sequence import small_header
+from smarttrack.transport.zenoh_config import add_zenoh_arguments, open_session
 
 
 def _client(port: int):

@@ -8,7 +8,7 @@ import json
 import pytest
 from server_helpers import free_port
 
-from smarttrack.server.zenoh_config import (
+from smarttrack.transport.zenoh_config import (
     DEFAULT_ENDPOINT,
     ZenohConnectError,
     add_zenoh_arguments,

@@ -1,0 +1,53 @@
+"""What one processed frame gives: the :class:`FrameResult` of a Pipeline and its PoseFrame message.
+
+Kept apart from the chain so that whoever publishes or records results (the server, offline replay, the
+benchmarks) builds the same PoseFrame from a FrameResult without reaching into the replay module.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from smarttrack.protocol.messages import DevicePose, Event, Image, Latency, PoseFrame
+
+from .frame import Frame
+
+__all__ = ["FrameResult", "pose_frame"]
+
+
+@dataclass(frozen=True, eq=False)
+class FrameResult:
+    """What one frame produced: poses, images to publish, per-stage wall time (ms) and events."""
+
+    measurement_uid: str
+    frame: int
+    plane: int
+    time_s: float
+    poses: tuple[DevicePose, ...]
+    images: tuple[Image, ...]
+    stage_ms: dict[str, float]
+    events: tuple[Event, ...]
+    processing_ms: float
+    outputs: dict[str, Any] = field(default_factory=dict, repr=False)
+
+
+def pose_frame(frame: Frame, result: FrameResult, published_ns: int | None = None,
+               processing_ms: float | None = None) -> PoseFrame:
+    """The PoseFrame message of one processed frame (offline replay and the server alike).
+
+    ``processing_ms`` defaults to the pipeline's own time; the server passes its worker's measurement.
+    """
+    return PoseFrame(
+        measurement_uid=result.measurement_uid,
+        frame=result.frame,
+        plane=result.plane,
+        acquisition_time_s=result.time_s,
+        devices=result.poses,
+        latency=Latency(
+            last_line_received_ns=frame.last_line_ns,
+            published_ns=time.time_ns() if published_ns is None else published_ns,
+            processing_ms=result.processing_ms if processing_ms is None else processing_ms,
+        ),
+    )
