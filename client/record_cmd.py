@@ -22,8 +22,9 @@ from smarttrack.protocol import keys
 from smarttrack.protocol.codec import to_dict
 from smarttrack.protocol.messages import Image, PoseFrame
 from smarttrack.transport.signals import stop_on_signals
-from smarttrack.transport.zenoh_config import ZenohConnectError, add_zenoh_arguments, open_session
+from smarttrack.transport.zenoh_config import add_zenoh_arguments
 
+from .connect import open_client_session
 from .outputs import OutputCollector, Received
 
 
@@ -77,10 +78,8 @@ def save_recording(rec: Recording, out: Path, fps: float = 10.0, video: bool = T
 
 def run(args: argparse.Namespace) -> int:
     stop = stop_on_signals()
-    try:
-        session = open_session(args)
-    except ZenohConnectError as exc:
-        print(f"smart-client record: {exc}", file=sys.stderr)
+    session = open_client_session(args, "record")
+    if session is None:
         return 1
     rec = Recording(max_images=args.max_images)
     with session:

@@ -35,8 +35,9 @@ import numpy as np
 
 from smarttrack.protocol import keys
 from smarttrack.transport.signals import stop_on_signals
-from smarttrack.transport.zenoh_config import ZenohConnectError, add_zenoh_arguments, open_session
+from smarttrack.transport.zenoh_config import add_zenoh_arguments
 
+from .connect import open_client_session
 from .live import SpawnedServer, analyze, free_port, run_live, write_report
 from .report import format_report
 from .streamer import scenario_source
@@ -63,7 +64,10 @@ def soak(args: argparse.Namespace, stop: threading.Event) -> int:
             server_pid = spawned.pid
         else:
             server_pid = args.server_pid
-        with open_session(args) as session:
+        session = open_client_session(args, "soak")
+        if session is None:
+            return 1
+        with session:
             rate = None if args.rate <= 0 else args.rate
             print(f"streaming for {args.duration_s:.0f} s at {args.rate:g}x real time ...", file=sys.stderr)
             result = run_live(session, scanner_keys, source, rate, args.duration_s, stop, server_pid=server_pid,
@@ -225,7 +229,10 @@ def cold_start(args: argparse.Namespace, stop: threading.Event) -> int:
               file=sys.stderr)
         with SpawnedServer(args.config, endpoint, run_dir / "server.log", tuple(extra)) as spawned:
             spawned.wait_ready(300.0)
-            with open_session(args) as session:
+            session = open_client_session(args, "soak")
+            if session is None:
+                return 1
+            with session:
                 result = run_live(session, keys.ScannerKeys(args.prefix, args.scanner), source, 1.0, None, stop,
                                   server_pid=spawned.pid, congestion=args.congestion, loop=False,
                                   wait_configured=False)
@@ -258,9 +265,6 @@ def run(args: argparse.Namespace) -> int:
         if args.cold_start:
             return cold_start(args, stop)
         return soak(args, stop)
-    except ZenohConnectError as exc:
-        print(f"smart-client soak: {exc}", file=sys.stderr)
-        return 1
     except RuntimeError as exc:
         print(f"smart-client soak: {exc}", file=sys.stderr)
         return 1

@@ -12,8 +12,9 @@ import sys
 
 from smarttrack.protocol import keys
 from smarttrack.transport.signals import stop_on_signals
-from smarttrack.transport.zenoh_config import ZenohConnectError, add_zenoh_arguments, open_session
+from smarttrack.transport.zenoh_config import add_zenoh_arguments
 
+from .connect import open_client_session
 from .streamer import LineSource, Streamer, StreamStats, limit_frames, looped, mrd_source, scenario_source
 
 log = logging.getLogger(__name__)
@@ -79,10 +80,8 @@ def run(args: argparse.Namespace) -> int:
         print(format_event(source.name, e))
     rate = None if args.fast else args.rate
     stop = stop_on_signals()
-    try:
-        session = open_session(args)
-    except ZenohConnectError as exc:
-        print(f"smart-client stream: {exc}", file=sys.stderr)
+    session = open_client_session(args, "stream")
+    if session is None:
         return 1
     with session, Streamer(session, scanner_keys, args.congestion) as streamer:
         prepare(streamer, source, args.wait_server_s, args.wait_configured_s)

@@ -21,8 +21,9 @@ from smarttrack.protocol import keys
 from smarttrack.protocol.codec import to_dict
 from smarttrack.protocol.messages import Event, FrameMetrics, PoseFrame
 from smarttrack.transport.signals import stop_on_signals
-from smarttrack.transport.zenoh_config import ZenohConnectError, add_zenoh_arguments, open_session
+from smarttrack.transport.zenoh_config import add_zenoh_arguments
 
+from .connect import open_client_session
 from .outputs import OutputCollector, Received
 
 HEADER = f"{'scanner':<10} {'frame':>6} {'pl':>2} {'dev':>3} {'x mm':>8} {'y mm':>8} {'z mm':>8} " \
@@ -88,10 +89,8 @@ def _print(r: Received, out: TextIO) -> None:
 
 def run(args: argparse.Namespace) -> int:
     stop = stop_on_signals()
-    try:
-        session = open_session(args)
-    except ZenohConnectError as exc:
-        print(f"smart-client watch: {exc}", file=sys.stderr)
+    session = open_client_session(args, "watch")
+    if session is None:
         return 1
     jsonl = Path(args.jsonl).open("w") if args.jsonl else None
     try:
