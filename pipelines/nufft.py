@@ -18,7 +18,7 @@ import numpy as np
 from smarttrack.protocol.limits import MAX_TRAJ_K
 from smarttrack.protocol.trajectory import to_finufft_points
 
-__all__ = ["FFTW_PLANNING", "AdjointPlan", "NufftPoints", "PlanPool", "nufft_adjoint", "nufft_forward", "pixel_offsets"]
+__all__ = ["FFTW_PLANNING", "AdjointPlan", "NufftPoints", "PlanPool", "nufft_adjoint", "nufft_forward"]
 
 # FFTW planner flags (fftw3.h) for finufft's ``fftw`` option. MEASURE times candidate FFT algorithms once
 # per size in a process (~0.6 s, then FFTW's wisdom makes later plans of that size instant) and halves the
@@ -42,12 +42,6 @@ def _check_shape(shape: tuple[int, int]) -> tuple[int, int]:
     if len(shape) != 2 or min(shape) < 2:
         raise ValueError(f"image shape must be (ny, nx) with both >= 2, got {shape}")
     return int(shape[0]), int(shape[1])
-
-
-def pixel_offsets(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel offsets from the FOV centre of each row and column: ``(ny,)``, ``(nx,)`` float64."""
-    ny, nx = _check_shape(shape)
-    return np.arange(ny) - ny // 2, np.arange(nx) - nx // 2
 
 
 def nufft_forward(traj: np.ndarray, image: np.ndarray, eps: float = 1e-6) -> np.ndarray:

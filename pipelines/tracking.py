@@ -291,11 +291,6 @@ class Track:
     def velocity_mm_s(self) -> np.ndarray:
         return self.kf.x[3:].copy()
 
-    @property
-    def mode_probabilities(self) -> np.ndarray:
-        """IMM probabilities of the (low, high) acceleration models; ``[1.0]`` for a single model."""
-        return np.asarray(self.imm.mu).copy() if self.imm is not None else np.ones(1)
-
     def predict(self, time_s: float) -> None:
         """Advance the filter to ``time_s`` (no-op for a step of zero; a step back is an error)."""
         dt = float(time_s) - self.time_s

@@ -60,7 +60,6 @@ class ScannerPublishers:
         self.events = session.declare_publisher(keys.events, encoding=ENCODING, congestion_control=cc,
                                                 priority=zenoh.Priority.DATA, express=True)
         self._images: dict[str, zenoh.Publisher] = {}
-        self.n_published: dict[str, int] = {"poses": 0, "metrics": 0, "events": 0, "images": 0}
 
     def image_publisher(self, kind: str) -> zenoh.Publisher:
         pub = self._images.get(kind)
@@ -77,22 +76,18 @@ class ScannerPublishers:
         result: Any = p.result
         published_ns = time.time_ns()
         self.poses.put(encode(pose_frame(frame, result, published_ns, processing_ms=p.processing_ms)))
-        self.n_published["poses"] += 1
         stage_ms = dict(result.stage_ms)
         stage_ms["queue_wait"] = p.queue_wait_ms
         self.metrics.put(encode(frame_metrics(frame, stage_ms, published_ns, p.depth_behind, p.n_dropped)))
-        self.n_published["metrics"] += 1
         for image in result.images:
             self.publish_image(image)
         return published_ns
 
     def publish_image(self, image: Image) -> None:
         self.image_publisher(image.kind).put(encode(image))
-        self.n_published["images"] += 1
 
     def publish_event(self, event: Event) -> None:
         self.events.put(encode(event))
-        self.n_published["events"] += 1
 
     def undeclare(self) -> None:
         for pub in [self.poses, self.metrics, self.events, *self._images.values()]:
