@@ -21,7 +21,6 @@ import json
 import logging
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -44,9 +43,9 @@ TABLE = [
 
 
 def _chain(config: str, **stage_overrides):
-    from smarttrack.pipelines.chain import parse_chain
+    from smarttrack.pipelines.chain import parse_chain, read_chain_data
 
-    data = tomllib.loads((CONFIGS / config).read_text())
+    data = read_chain_data(CONFIGS / config)
     for stage in data["stage"]:
         stage.update(stage_overrides.get(stage["name"], {}))
     return parse_chain(data, str(CONFIGS / config))

@@ -18,6 +18,23 @@ A chain file (configs/*.toml)::
     name = "readout_reversal"         # a registered stage; every other key is one of its parameters
     ...
 
+A chain may name a ``base`` file (a path relative to the file that names it), which may name its own::
+
+    base = "base/radial-smart.toml"   # the [[stage]] tables (and any other key) come from here
+    name = "needle"
+    n_devices = 1
+
+    [template]                        # merged key by key over the base's [template]
+    device = "needle"
+
+    [stage.tracker]                   # overrides of the base's stages, by stage name, key by key
+    max_coast_frames = 3
+
+Top-level keys replace the base's; ``[template]`` keys replace the base's one by one; a ``[stage.<name>]``
+table changes those keys of the base's stage ``<name>`` (which must exist), and ``[[stage]]`` tables replace
+the base's stages entirely. A cycle of bases is a :class:`ChainConfigError` naming the files.
+:func:`read_chain_data` gives the resolved dict, :func:`load_chain` the validated :class:`Chain`.
+
 The templates are a :class:`~smarttrack.forward.provider.TemplateProvider`, cached under
 ``cache_subdir(cache_dir, "templates")`` of the Pipeline's cache directory (default
 :func:`~smarttrack.pipelines.cache.default_cache_dir`, never the working directory).
@@ -57,6 +74,7 @@ __all__ = [
     "load_chain",
     "load_templates",
     "parse_chain",
+    "read_chain_data",
 ]
 
 log = logging.getLogger(__name__)
@@ -105,17 +123,70 @@ class Chain:
 
 
 def load_chain(path: str | Path) -> Chain:
-    """Read and validate a chain TOML file."""
-    path = Path(path)
+    """Read and validate a chain TOML file, its ``base`` files resolved (:func:`read_chain_data`)."""
+    return parse_chain(read_chain_data(path), str(path))
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
     try:
         text = path.read_text()
     except OSError as exc:
         raise ChainConfigError(str(path), "<file>", f"cannot read: {exc.strerror or exc}") from exc
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ChainConfigError(str(path), "<toml>", str(exc)) from exc
-    return parse_chain(data, str(path))
+
+
+def read_chain_data(path: str | Path) -> dict[str, Any]:
+    """The chain file at ``path`` as one dict, its ``base`` chain merged in (recursively).
+
+    The result is what :func:`parse_chain` validates: ``stage`` is a list of tables, and there is no ``base``
+    key. Raises ChainConfigError for an unreadable file, a missing base, a base cycle (naming every file in it)
+    or an override of a stage the base does not have.
+    """
+    return _resolve(Path(path), ())
+
+
+def _resolve(path: Path, chain_of: tuple[Path, ...]) -> dict[str, Any]:
+    # Resolved paths tell two spellings of one file apart from two files; the messages use the given ones.
+    key = path.resolve()
+    if key in (p.resolve() for p in chain_of):
+        files = " -> ".join(str(p) for p in (*chain_of, path))
+        raise ChainConfigError(str(path), "base", f"the bases form a cycle: {files}")
+    data = _read_toml(path)
+    if "base" not in data:
+        if isinstance(data.get("stage"), dict):
+            raise ChainConfigError(str(path), "stage", "[stage.<name>] overrides need a base file (key 'base')")
+        return data
+    base_name = _expect(str(path), "base", data.pop("base"), str, "a path to the base chain file")
+    base = _resolve(path.parent / base_name, (*chain_of, path))
+    merged = {**base, **{k: v for k, v in data.items() if k not in ("template", "stage")}}
+    if "template" in data:
+        template = _expect(str(path), "template", data["template"], dict, "a table")
+        base_template = base.get("template", {})
+        merged["template"] = {**base_template, **template} if isinstance(base_template, dict) else template
+    if "stage" in data:
+        merged["stage"] = _override_stages(str(path), base.get("stage", []), data["stage"])
+    return merged
+
+
+def _override_stages(source: str, base_stages: Any, stages: Any) -> list[Any]:
+    """``[[stage]]`` tables replace the base's; a ``[stage.<name>]`` table updates that stage's keys."""
+    if isinstance(stages, list):
+        return stages
+    _expect(source, "stage", stages, dict, "[[stage]] tables or [stage.<name>] override tables")
+    merged = [dict(t) if isinstance(t, dict) else t for t in base_stages]
+    names = [t.get("name") if isinstance(t, dict) else None for t in merged]
+    for name, overrides in stages.items():
+        where = f"stage.{name}"
+        _expect(source, where, overrides, dict, "a table of the stage's parameters")
+        if name not in names:
+            raise ChainConfigError(source, where, f"the base chain has no stage {name!r} (it has {names})")
+        if "name" in overrides:
+            raise ChainConfigError(source, f"{where}.name", "an override cannot rename a stage")
+        merged[names.index(name)].update(overrides)
+    return merged
 
 
 def _expect(source: str, where: str, value: Any, kind: type | tuple[type, ...], what: str) -> Any:

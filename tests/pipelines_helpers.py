@@ -262,11 +262,10 @@ def golden_angle_speed(n_frames: int = 144, methods=("auto", "pipe_menon"), pass
     """
     import dataclasses
     import time
-    import tomllib
     from pathlib import Path
 
     from smarttrack.pipelines.assembly import FrameAssembler
-    from smarttrack.pipelines.chain import Pipeline, parse_chain
+    from smarttrack.pipelines.chain import Pipeline, parse_chain, read_chain_data
     from smarttrack.pipelines.evaluation import evaluate_poses
     from smarttrack.pipelines.replay import pose_frame, pose_record
     from smarttrack.simulation.scenarios import make_scenario
@@ -285,7 +284,7 @@ def golden_angle_speed(n_frames: int = 144, methods=("auto", "pipe_menon"), pass
     config = Path(__file__).resolve().parents[1] / "configs" / "spheres.toml"
     report = {}
     for method in methods:
-        data = tomllib.loads(config.read_text())
+        data = read_chain_data(config)
         for stage in data["stage"]:
             if stage["name"] == "density_compensation":
                 stage["method"] = method

@@ -1,4 +1,4 @@
-import tomllib
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -8,7 +8,14 @@ from pipelines_helpers import BlobTemplate, synthetic_frames, track_frames
 from smarttrack.forward.devices import make_device
 from smarttrack.forward.provider import TableSettings, TemplateProvider, template_path
 from smarttrack.forward.spins import SimulationGrid
-from smarttrack.pipelines.chain import ChainConfigError, ConfigureError, Pipeline, load_chain, parse_chain
+from smarttrack.pipelines.chain import (
+    ChainConfigError,
+    ConfigureError,
+    Pipeline,
+    load_chain,
+    parse_chain,
+    read_chain_data,
+)
 from smarttrack.protocol.messages import DeviceState
 from smarttrack.simulation.sequence import small_header
 
@@ -21,7 +28,7 @@ def _provider(header, blob):
 
 
 def _chain_dict(n_devices=2):
-    data = tomllib.loads((CONFIGS / "spheres.toml").read_text())
+    data = read_chain_data(CONFIGS / "spheres.toml")
     data["n_devices"] = n_devices
     del data["template"]  # the tests give their own template
     return data
@@ -161,7 +168,7 @@ def test_pipeline_follows_linear_motion_and_reports_missing_lines():
 
 
 def _template_chain(generate=True, stages=None):
-    data = tomllib.loads((CONFIGS / "spheres.toml").read_text())
+    data = read_chain_data(CONFIGS / "spheres.toml")
     data["template"].update(generate_if_missing=generate, spacing_mm=0.3, box_mm=12.0)  # a quick simulation
     if stages is not None:
         data["stage"] = [{"name": n} for n in stages]
@@ -198,11 +205,11 @@ def test_templates_command_fills_the_cache_the_chain_reads(tmp_path):
     from smarttrack.client.main import main
 
     chain = tmp_path / "spheres.toml"
-    text = (CONFIGS / "spheres.toml").read_text()
+    text = (CONFIGS / "spheres.toml").read_text().replace("base/", f"{CONFIGS.as_posix()}/base/")
     chain.write_text(text.replace("generate_if_missing = true", "generate_if_missing = false\nspacing_mm = 0.3\n"
                                   "box_mm = 12.0"))
     assert main(["templates", "--small", "--config", str(chain), "--cache-dir", str(tmp_path / "c"), "--quiet"]) == 0
-    pipe = Pipeline(parse_chain({**tomllib.loads(chain.read_text()), "stage": [{"name": "readout_reversal"}]},
+    pipe = Pipeline(parse_chain({**read_chain_data(chain), "stage": [{"name": "readout_reversal"}]},
                                 str(chain)), cache_dir=tmp_path / "c")
     pipe.configure(small_header())  # no build allowed: the command made exactly these tables
     assert pipe.ctx.templates.tables[0].settings["spacing_mm"] == 0.3
@@ -278,3 +285,58 @@ def test_anatomical_image_in_the_pc_batch_equals_its_own_transforms():
     # Other finufft options than the PC's: the stage keeps its own plans.
     _, shared_eps = _anatomical_images(header, template, share=True, anatomical_eps=1e-4)
     assert not shared_eps
+
+
+FULL_CHAINS = Path(__file__).resolve().parent / "data" / "chains-full"
+
+
+@pytest.mark.parametrize("path", sorted(FULL_CHAINS.glob("*.toml")), ids=lambda p: p.name)
+def test_shipped_chain_with_a_base_equals_its_full_form(path):
+    """Each shipped chain, its stages from configs/base, parses to the Chain of the full file it replaced."""
+    shipped = load_chain(CONFIGS / path.name)
+    assert dataclasses.replace(shipped, source=str(path)) == load_chain(path)
+    assert "base" not in read_chain_data(CONFIGS / path.name)
+
+
+def test_base_overrides_stages_and_template_key_by_key(tmp_path):
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "root.toml").write_text(
+        'n_devices = 3\n[template]\ndevice = "sphere"\nspacing_mm = 0.3\n'
+        '[[stage]]\nname = "candidate_detection"\nn_max = 9\n[[stage]]\nname = "tracker"\nmax_coast_frames = 4\n')
+    (tmp_path / "b" / "mid.toml").write_text('base = "root.toml"\nname = "mid"\n[stage.tracker]\nmeas_std_mm = 0.5\n')
+    (tmp_path / "top.toml").write_text('base = "b/mid.toml"\n[template]\nbox_mm = 12.0\n'
+                                       '[stage.candidate_detection]\nthreshold_std = 2.0\n')
+    chain = load_chain(tmp_path / "top.toml")
+    assert (chain.name, chain.n_devices) == ("mid", 3)
+    assert chain.template.settings.grid.spacing_mm == 0.3 and chain.template.settings.grid.box_mm == (12.0, 12.0)
+    params = dict(chain.stages)
+    assert (params["candidate_detection"].n_max, params["candidate_detection"].threshold_std) == (9, 2.0)
+    assert (params["tracker"].max_coast_frames, params["tracker"].meas_std_mm) == (4, 0.5)
+    (tmp_path / "own.toml").write_text('base = "b/mid.toml"\n[[stage]]\nname = "tracker"\n')
+    assert [n for n, _ in load_chain(tmp_path / "own.toml").stages] == ["tracker"]  # [[stage]] replaces them
+
+
+@pytest.mark.parametrize(
+    "files, where, reason",
+    [
+        ({"a.toml": 'base = "b.toml"\n', "b.toml": 'base = "a.toml"\n'}, "base", "a.toml -> "),
+        ({"a.toml": 'base = "a.toml"\n'}, "base", "cycle"),
+        ({"a.toml": 'base = "none.toml"\n'}, "<file>", "cannot read"),
+        ({"a.toml": 'base = 3\n'}, "base", "expected a path"),
+        ({"a.toml": 'base = "b.toml"\n[stage.tracker]\nn_max = 1\n', "b.toml": '[[stage]]\nname = "peak_refinement"\n'},
+         "stage.tracker", "has no stage 'tracker'"),
+        ({"a.toml": 'base = "b.toml"\n[stage.tracker]\nname = "x"\n', "b.toml": '[[stage]]\nname = "tracker"\n'},
+         "stage.tracker.name", "cannot rename"),
+        ({"a.toml": '[stage.tracker]\nn_max = 1\n'}, "stage", "need a base file"),
+        ({"a.toml": 'base = "b.toml"\n[stage.tracker]\nmodel = "psychic"\n', "b.toml": '[[stage]]\nname = "tracker"\n'},
+         "stage[0] 'tracker'.model", "white_noise_acceleration"),
+    ],
+)
+def test_bad_base_names_the_files_and_key(tmp_path, files, where, reason):
+    for name, text in files.items():
+        (tmp_path / name).write_text(text)
+    with pytest.raises(ChainConfigError) as info:
+        load_chain(tmp_path / "a.toml")
+    assert info.value.where == where and reason in info.value.reason, str(info.value)
+    if "cycle" in reason or "->" in reason:
+        assert str(tmp_path / "a.toml") in info.value.reason

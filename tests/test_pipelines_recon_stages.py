@@ -4,7 +4,6 @@ the pattern cache and the density weights on disk."""
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +18,7 @@ from pipelines_helpers import (
 )
 
 from smarttrack.pipelines.assembly import FrameAssembler
-from smarttrack.pipelines.chain import Pipeline, parse_chain
+from smarttrack.pipelines.chain import Pipeline, parse_chain, read_chain_data
 from smarttrack.pipelines.correlation import coil_combine_sos, phase_correlate
 from smarttrack.pipelines.frame import header_spokes
 from smarttrack.pipelines.nufft import nufft_adjoint
@@ -33,7 +32,7 @@ POSITIONS = np.array([[-10.3, 5.6], [12.2, -8.7]])  # px, stationary
 
 
 def _chain(n_devices=2, **stage_overrides):
-    data = tomllib.loads((CONFIGS / "spheres.toml").read_text())
+    data = read_chain_data(CONFIGS / "spheres.toml")
     data["n_devices"] = n_devices
     del data["template"]
     for stage in data["stage"]:

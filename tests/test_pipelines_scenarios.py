@@ -4,12 +4,11 @@ The full table (300-frame streams) is in `make bench`; these use a few seconds o
 """
 
 import json
-import tomllib
 from pathlib import Path
 
 import pytest
 
-from smarttrack.pipelines.chain import Pipeline, parse_chain
+from smarttrack.pipelines.chain import Pipeline, parse_chain, read_chain_data
 from smarttrack.pipelines.evaluation import evaluate_poses
 from smarttrack.pipelines.replay import pose_frame, pose_record, replay_lines
 from smarttrack.simulation.scenarios import make_scenario
@@ -23,7 +22,7 @@ def template_cache(tmp_path_factory):
 
 
 def _run(name, config, n_frames, cache):
-    data = tomllib.loads((CONFIGS / config).read_text())
+    data = read_chain_data(CONFIGS / config)
     sc = make_scenario(name, n_frames=n_frames, seed=1)
     pipe = Pipeline(parse_chain(data, config), cache_dir=cache)
     results = list(replay_lines(pipe, sc.header, (line for _, line in sc.lines())))
