@@ -274,9 +274,11 @@ class AnatomicalImage(_PlannedStage):
         echo: int = param(0, "0-based echo with anatomical contrast")
         eps: float = param(1e-3, "finufft precision")
         nthreads: int = param(1, "finufft threads")
-        upsampfac: float = param(2.0, "finufft grid upsampling (2.0 or 1.25)")
+        upsampfac: float = param(1.25, "finufft grid upsampling (1.25 or 2.0); 1.25 measured: the smaller FFT "
+                                               "halves the time (pipelines/README.md)")
         fftw: str = param("measure", "FFTW planning: 'estimate', 'measure' or 'patient'")
-        maxbatchsize: int = param(0, "finufft transforms per spread / FFT batch (0: finufft decides)")
+        maxbatchsize: int = param(2, "finufft transforms per spread / FFT batch (0: finufft decides); 2 "
+                                              "measured fastest (pipelines/README.md)")
         emit_partial: bool = param(False, "publish before the window holds every pattern")
         publish: bool = param(True, "add the image to the frame's published images")
         share_pc_transform: bool = param(True, "grid in phase_correlation's execute when its finufft options match")
@@ -385,10 +387,13 @@ class PhaseCorrelation(_PlannedStage):
     class Params:
         eps: float = param(1e-3, "finufft precision")
         nthreads: int = param(1, "finufft threads")
-        upsampfac: float = param(2.0, "finufft grid upsampling (2.0 or 1.25)")
+        upsampfac: float = param(1.25, "finufft grid upsampling (1.25 or 2.0); 1.25 measured: the smaller FFT "
+                                               "halves the time (pipelines/README.md)")
         fftw: str = param("measure", "FFTW planning: 'estimate', 'measure' or 'patient'")
-        maxbatchsize: int = param(0, "finufft transforms per spread / FFT batch (0: finufft decides)")
-        motion_compensation: bool = param(False, "undo the tracked devices' mean motion within the frame")
+        maxbatchsize: int = param(2, "finufft transforms per spread / FFT batch (0: finufft decides); 2 "
+                                              "measured fastest (pipelines/README.md)")
+        motion_compensation: bool = param(True, "undo the tracked devices' mean motion within the frame; measured "
+                                                 "at 60 mm/s: 1.07 -> 0.30 mm (pipelines/README.md)")
 
         def __post_init__(self) -> None:
             _nufft_params(self.eps, self.nthreads, self.upsampfac, self.fftw, self.maxbatchsize)

@@ -136,14 +136,16 @@ class TrackerStage(Stage):
 
     @dataclass(frozen=True)
     class Params:
-        model: str = param("white_noise_acceleration", "'white_noise_acceleration', 'imm' or 'paper'")
+        model: str = param("imm", "'imm' (measured: follows manoeuvres, averages rest; make bench), "
+                                  "'white_noise_acceleration' or 'paper'")
         accel_std_mm_s2: float = param(400.0, "white-noise acceleration std (mm/s^2; the manoeuvre model of 'imm')")
         accel_low_std_mm_s2: float = param(5.0, "acceleration std of the 'imm' model for a resting device (mm/s^2)")
         imm_switch_prob: float = param(0.05, "'imm' model switching probability per frame")
         meas_std_mm: float = param(0.25, "measurement std per in-plane axis (mm)")
         init_pos_std_mm: float = param(2.0, "initial / re-acquisition position std (mm)")
         init_vel_std_mm_s: float = param(30.0, "initial / re-acquisition velocity std (mm/s)")
-        init_frames: int = param(0, "frames summed for initialization; 0: one fully sampled frame (acceleration)")
+        init_frames: int = param(1, "frames summed for initialization; 0: one fully sampled frame (acceleration, "
+                                     "the paper); 1 measured: moving devices do not smear")
         init_search_mm: float = param(20.0, "init positions snap to the last init frame's candidates within (mm)")
         gate_sigma: float = param(4.0, "Mahalanobis gate of an assignment")
         gate_min_mm: float = param(2.0, "candidates this close to the prediction always pass the gate (mm)")

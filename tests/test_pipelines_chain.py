@@ -340,3 +340,15 @@ def test_bad_base_names_the_files_and_key(tmp_path, files, where, reason):
     assert info.value.where == where and reason in info.value.reason, str(info.value)
     if "cycle" in reason or "->" in reason:
         assert str(tmp_path / "a.toml") in info.value.reason
+
+
+def test_stage_defaults_are_the_values_the_shipped_chains_measured():
+    """A key the base chain leaves out gets the stage's default, so each default is the shipped, measured value."""
+    full = read_chain_data(FULL_CHAINS / "spheres.toml")
+    stages = {t["name"]: t for t in full["stage"]}
+    parsed = dict(parse_chain({"stage": [{"name": n} for n in stages]}, "defaults.toml").stages)
+    for name, table in stages.items():
+        for key, value in table.items():
+            if key != "name" and not (name == "echo_product" and key == "echoes"):  # () means every echo
+                got = getattr(parsed[name], key)
+                assert (list(got) if isinstance(got, tuple) else got) == value, (name, key)
