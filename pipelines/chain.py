@@ -50,6 +50,7 @@ import math
 import time
 import tomllib
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -71,10 +72,13 @@ __all__ = [
     "FrameResult",
     "Pipeline",
     "TemplateConfig",
+    "chain_path",
     "load_chain",
     "load_templates",
     "parse_chain",
     "read_chain_data",
+    "shipped_chains",
+    "shipped_chains_dir",
 ]
 
 log = logging.getLogger(__name__)
@@ -122,8 +126,41 @@ class Chain:
     description: str = ""
 
 
+SHIPPED_CHAINS_PACKAGE = "smarttrack.configs"
+
+
+def shipped_chains_dir() -> Path:
+    """The folder of the shipped chains (package data of ``smarttrack.configs``; ``configs/`` in a checkout)."""
+    # A plain install and an editable one both keep the package on disk, so files() is a real folder and the
+    # chains' relative ``base`` paths resolve against it.
+    return Path(str(resources.files(SHIPPED_CHAINS_PACKAGE)))
+
+
+def shipped_chains() -> tuple[str, ...]:
+    """The names of the shipped chains (``smart-server --config NAME``), sorted."""
+    return tuple(sorted(p.stem for p in shipped_chains_dir().glob("*.toml")))
+
+
+def chain_path(config: str | Path) -> Path:
+    """The file of ``config``: a path to a chain file, or the name of a shipped chain (``"spheres"``).
+
+    A bare name (no folder, no ``.toml``) that is not a file in the working directory is a shipped chain;
+    ChainConfigError naming the shipped ones when there is none of that name.
+    """
+    path = Path(config)
+    if path.suffix or len(path.parts) != 1 or path.exists():
+        return path
+    shipped = shipped_chains_dir() / f"{path.name}.toml"
+    if not shipped.is_file():
+        names = ", ".join(shipped_chains())
+        raise ChainConfigError(str(config), "<file>", f"no such file and no shipped chain of that name ({names})")
+    return shipped
+
+
 def load_chain(path: str | Path) -> Chain:
-    """Read and validate a chain TOML file, its ``base`` files resolved (:func:`read_chain_data`)."""
+    """Read and validate a chain TOML file (or a shipped chain by name, :func:`chain_path`), its ``base`` files
+    resolved (:func:`read_chain_data`)."""
+    path = chain_path(path)
     return parse_chain(read_chain_data(path), str(path))
 
 

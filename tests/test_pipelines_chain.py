@@ -352,3 +352,16 @@ def test_stage_defaults_are_the_values_the_shipped_chains_measured():
             if key != "name" and not (name == "echo_product" and key == "echoes"):  # () means every echo
                 got = getattr(parsed[name], key)
                 assert (list(got) if isinstance(got, tuple) else got) == value, (name, key)
+
+
+def test_a_shipped_chain_is_found_by_name_from_any_directory(tmp_path, monkeypatch):
+    from smarttrack.pipelines.chain import chain_path, shipped_chains
+
+    monkeypatch.chdir(tmp_path)
+    assert set(shipped_chains()) == {p.stem for p in CONFIGS.glob("*.toml")}
+    assert load_chain("spheres") == load_chain(CONFIGS / "spheres.toml")
+    assert chain_path("spheres.toml") == Path("spheres.toml")  # a file name is a path, as before
+    with pytest.raises(ChainConfigError, match="no shipped chain of that name.*needle-45"):
+        load_chain("spheres-fast")
+    (tmp_path / "mine").write_text('[[stage]]\nname = "tracker"\n')
+    assert chain_path("mine") == Path("mine")  # a file in the working directory wins over a shipped name
