@@ -10,7 +10,7 @@
   upsampfac / threads / fftw / maxbatchsize (the chain does exactly this call: the anatomical segment rides
   in the PC's batch); plus offline replay throughput (assembly included).
 - eps: PC time and peak displacement against eps = 1e-6, to choose the finufft precision by measurement.
-- accuracy: the issue's table, every scenario through its chain against the ground truth.
+- accuracy: the cases of configs/cases/accuracy.toml, every scenario through its chain against the ground truth.
 - kalman: spheres-linear with the paper's fixed noise, one white-noise-acceleration model, and the IMM.
 """
 
@@ -21,34 +21,58 @@ import json
 import logging
 import sys
 import time
+import tomllib
+from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
-# scenario, chain, goal text, goal check on an Evaluation
-TABLE = [
-    ("spheres-stationary", "spheres.toml", "mean <= 0.15 mm, no swaps",
-     lambda e: e.mean_mm <= 0.15 and e.identity_swaps == 0),
-    ("spheres-linear", "spheres.toml", "mean <= 0.30 mm, no swaps",
-     lambda e: e.mean_mm <= 0.30 and e.identity_swaps == 0),
-    ("spheres-rotate", "spheres.toml", "(no goal; reported)", lambda e: True),
-    ("spheres-chaos", "spheres.toml", "re-acquired within 3 frames",
-     lambda e: e.max_reacquire_frames <= 3),
-    ("needle-straight", "needle.toml", "tip mean <= 0.5 mm", lambda e: e.mean_mm <= 0.5),
-    ("needle-45", "needle-45.toml", "tip mean <= 0.5 mm", lambda e: e.mean_mm <= 0.5),
-    ("dualplane-needle", "needle-dualplane.toml", "(no goal; 3D error reported)", lambda e: True),
-]
+@dataclass(frozen=True)
+class Case:
+    """One accuracy goal of ``configs/cases/accuracy.toml``: a scenario through a shipped chain, with limits.
+
+    ``max`` is the goal (each :class:`~smarttrack.pipelines.evaluation.Evaluation` field at most its value);
+    ``test_frames`` / ``test_max``: the short stream of the tests and the limits it meets besides ``max``.
+    """
+
+    scenario: str
+    chain: str
+    goal: str
+    max: dict[str, float]
+    test_frames: int | None = None
+    test_max: dict[str, float] = field(default_factory=dict)
+
+    def failures(self, ev: Any, short: bool = False) -> list[str]:
+        """The limits ``ev`` misses, as ``"field value > limit"`` (empty: the goal is met)."""
+        limits = {**self.max, **self.test_max} if short else self.max
+        return [f"{k} {getattr(ev, k)} > {v}" for k, v in limits.items() if getattr(ev, k) > v]
+
+
+def load_cases(path: str | Path | None = None) -> list[Case]:
+    """The accuracy cases (default: the shipped ``accuracy.toml`` of ``smarttrack.configs``)."""
+    from smarttrack.pipelines.chain import shipped_chains_dir
+    from smarttrack.pipelines.evaluation import Evaluation
+
+    path = Path(path) if path is not None else shipped_chains_dir() / "cases" / "accuracy.toml"
+    cases = [Case(**c) for c in tomllib.loads(path.read_text())["case"]]
+    known = {f.name for f in fields(Evaluation)}
+    for case in cases:
+        unknown = (set(case.max) | set(case.test_max)) - known
+        if unknown:  # a misspelt limit would otherwise never be checked
+            raise ValueError(f"{path}: case {case.scenario!r}: unknown Evaluation fields {sorted(unknown)}")
+    return cases
 
 
 def _chain(config: str, **stage_overrides):
-    from smarttrack.pipelines.chain import parse_chain, read_chain_data
+    from smarttrack.pipelines.chain import chain_path, parse_chain, read_chain_data
 
-    data = read_chain_data(CONFIGS / config)
+    path = chain_path(config)
+    data = read_chain_data(path)
     for stage in data["stage"]:
         stage.update(stage_overrides.get(stage["name"], {}))
-    return parse_chain(data, str(CONFIGS / config))
+    return parse_chain(data, str(path))
 
 
 def _frames(header, lines):
@@ -93,7 +117,7 @@ def bench_speed(n_frames: int, passes: int = 3) -> dict:
     sc = make_scenario("spheres-stationary", n_frames=n_frames, seed=0)
     lines = [line for _, line in sc.lines()]
     frames = _frames(sc.header, lines)
-    pipe = Pipeline(_chain("spheres.toml"))
+    pipe = Pipeline(_chain("spheres"))
     stage_ms: dict[str, list[float]] = {}
     total, floor = [], []
     configure_s = []
@@ -152,7 +176,7 @@ def bench_eps(n_frames: int) -> list[dict]:
 
     def run(eps, upsampfac=None):
         ov = {"eps": eps} if upsampfac is None else {"eps": eps, "upsampfac": upsampfac}
-        pipe = Pipeline(_chain("spheres.toml", phase_correlation=ov, anatomical_image=ov))
+        pipe = Pipeline(_chain("spheres", phase_correlation=ov, anatomical_image=ov))
         pipe.configure(sc.header)
         out, ms = [], []
         for f in frames:
@@ -194,12 +218,12 @@ def _evaluate(name: str, config: str, n_frames: int | None, seed: int = 0, **ove
 
 def bench_accuracy(n_frames: int | None, names: list[str] | None = None) -> list[dict]:
     rows = []
-    for name, config, goal, ok in TABLE:
-        if names and name not in names:
+    for case in load_cases():
+        if names and case.scenario not in names:
             continue
-        ev, p50, n = _evaluate(name, config, n_frames)[""]
-        rows.append({"scenario": name, "config": config, "frames": n, "goal": goal, "pass": bool(ok(ev)),
-                     "ms_p50": p50, **ev.as_dict()})
+        ev, p50, n = _evaluate(case.scenario, case.chain, n_frames)[""]
+        rows.append({"scenario": case.scenario, "config": case.chain, "frames": n, "goal": case.goal,
+                     "pass": not case.failures(ev), "ms_p50": p50, **ev.as_dict()})
     return rows
 
 
@@ -209,7 +233,7 @@ def bench_kalman(n_frames: int | None) -> list[dict]:
         "white-noise acceleration 400 mm/s^2": {"tracker": {"model": "white_noise_acceleration"}},
         "IMM 5 / 400 mm/s^2 (default)": {"tracker": {"model": "imm"}},
     }
-    out = _evaluate("spheres-linear", "spheres.toml", n_frames, **variants)
+    out = _evaluate("spheres-linear", "spheres", n_frames, **variants)
     return [{"model": k, "frames": v[2], **v[0].as_dict()} for k, v in out.items()]
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from smarttrack.client.bench import load_cases
 from smarttrack.pipelines.chain import Pipeline, parse_chain, read_chain_data
 from smarttrack.pipelines.evaluation import evaluate_poses
 from smarttrack.pipelines.replay import pose_frame, pose_record, replay_lines
@@ -32,35 +33,29 @@ def _run(name, config, n_frames, cache):
     return evaluate_poses(sc.truth, poses), results
 
 
-def test_spheres_stationary_sub_pixel_without_swaps(template_cache):
-    ev, _ = _run("spheres-stationary", "spheres.toml", 10, template_cache)
-    assert ev.n_frames == 10 and ev.n_devices == 5
-    assert ev.mean_mm <= 0.15 and ev.identity_swaps == 0 and ev.frames_lost == 0
+CASES = [c for c in load_cases() if c.test_frames is not None]
 
 
-def test_spheres_linear_follows_motion(template_cache):
-    ev, _ = _run("spheres-linear", "spheres.toml", 16, template_cache)
-    assert ev.mean_mm <= 0.30 and ev.identity_swaps == 0
+@pytest.mark.parametrize("case", CASES, ids=lambda c: c.scenario)
+def test_scenario_meets_its_accuracy_case(template_cache, case):
+    """The goals of configs/cases/accuracy.toml on each case's short stream."""
+    ev, results = _run(case.scenario, f"{case.chain}.toml", case.test_frames, template_cache)
+    assert ev.n_frames == case.test_frames
+    assert not case.failures(ev, short=True), case.failures(ev, short=True)
+    if case.scenario.startswith("spheres"):
+        assert ev.n_devices == 5
+    if case.scenario == "dualplane-needle":
+        assert {f.plane for f, _ in results} == {0, 1}
 
 
-def test_spheres_chaos_reacquires_within_three_frames(template_cache):
-    ev, _ = _run("spheres-chaos", "spheres.toml", 24, template_cache)
-    assert ev.identity_swaps == 0
-    assert ev.max_reacquire_frames <= 3
+def test_the_cases_name_shipped_chains_and_scenarios():
+    from smarttrack.pipelines.chain import shipped_chains
+    from smarttrack.simulation.scenarios import SCENARIOS
 
-
-@pytest.mark.parametrize("name, config", [("needle-straight", "needle.toml"), ("needle-45", "needle-45.toml")])
-def test_needle_tip_within_half_a_millimetre(template_cache, name, config):
-    ev, _ = _run(name, config, 10, template_cache)
-    assert ev.mean_mm <= 0.5 and ev.frames_lost == 0
-
-
-def test_dualplane_needle_tracked_in_3d(template_cache):
-    ev, results = _run("dualplane-needle", "needle-dualplane.toml", 10, template_cache)
-    assert {f.plane for f, _ in results} == {0, 1}
-    # 3D error in scanner coordinates; the first (coronal) frame cannot know the anterior-posterior
-    # position yet, the first sagittal frame supplies it.
-    assert ev.max_reacquire_frames <= 1 and ev.mean_tracked_mm <= 0.5
+    cases = load_cases()
+    assert {c.chain for c in cases} <= set(shipped_chains())
+    assert {c.scenario for c in cases} <= set(SCENARIOS)
+    assert len(CASES) == 6 and all(c.max or c.scenario in ("spheres-rotate", "dualplane-needle") for c in cases)
 
 
 def test_replay_and_evaluate_commands_on_an_mrd_recording(tmp_path, template_cache, capsys, monkeypatch):
