@@ -1,8 +1,8 @@
 """``make demo``: the whole system on one machine in about half a minute.
 
-    python -m smarttrack.client.demo --out out/demo
+    smart-client demo --out out/demo          (or: python -m smarttrack.client.demo --out out/demo)
 
-Starts ``smart-server`` (embedded Zenoh router, configs/spheres.toml) as a child process, streams the
+Starts ``smart-server`` (embedded Zenoh router, the shipped chain ``spheres``) as a child process, streams the
 ``spheres-linear`` scenario in real time for about 20 s, prints a live table of the tracked spheres, and
 leaves in ``--out``: the tracking video (``tracking.mp4``, or ``tracking.gif`` without ffmpeg), the
 position/error plot (``position_error.png``), the latency report (``report.txt``, ``report.json``,
@@ -27,8 +27,6 @@ from smarttrack.server.zenoh_config import add_zenoh_arguments, open_session
 from .live import SpawnedServer, analyze, free_port, run_live, write_report
 from .streamer import scenario_source
 from .watch_cmd import HEADER, format_pose_rows
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def demo(args: argparse.Namespace, stop: threading.Event) -> int:
@@ -90,22 +88,40 @@ def demo(args: argparse.Namespace, stop: threading.Event) -> int:
     return 0 if server.returncode == 0 else 1
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="smarttrack.client.demo", description=__doc__.splitlines()[0])
+def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="out/demo", help="output directory (default: %(default)s)")
-    p.add_argument("--scenario", default="spheres-linear")
-    p.add_argument("--config", default=str(REPO / "configs" / "spheres.toml"))
-    p.add_argument("--duration-s", type=float, default=20.0)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--log-level", default="WARNING")
-    args = p.parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    p.add_argument("--scenario", default="spheres-linear", help="simulated scenario (default: %(default)s)")
+    # A shipped chain's name, not a path into a checkout: the demo runs from an installed package too.
+    p.add_argument("--config", default="spheres", metavar="CHAIN",
+                   help="shipped chain name or CHAIN.toml path (default: %(default)s)")
+    p.add_argument("--duration-s", type=float, default=20.0, help="stream length in seconds (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="scenario seed (default: %(default)s)")
+
+
+def _run(args: argparse.Namespace) -> int:
     stop = stop_on_signals()
     try:
         return demo(args, stop)
     except RuntimeError as exc:
         print(f"[demo] failed: {exc}", file=sys.stderr)
         return 1
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """``smart-client demo``."""
+    p = sub.add_parser("demo", help="the whole system on one machine in about half a minute",
+                       description=__doc__.splitlines()[0])
+    _add_arguments(p)
+    p.set_defaults(func=_run)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="smarttrack.client.demo", description=__doc__.splitlines()[0])
+    _add_arguments(p)
+    p.add_argument("--log-level", default="WARNING")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    return _run(args)
 
 
 if __name__ == "__main__":

@@ -54,7 +54,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--header", metavar="FILE.json", help="SequenceHeader in its dict form (JSON)")
     src.add_argument("--mrd", metavar="FILE", help="an MRD file whose header to prepare for")
-    p.add_argument("--config", default="configs/spheres.toml", metavar="CHAIN.toml",
+    p.add_argument("--config", default="spheres", metavar="CHAIN",
                    help="the chain the server runs (default: %(default)s)")
     p.add_argument("--cache-dir", default=None, metavar="DIR",
                    help="cache directory (default: $SMARTTRACK_CACHE_DIR, else $XDG_CACHE_HOME/smarttrack, "

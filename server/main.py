@@ -1,6 +1,6 @@
 """``smart-server``: the tracking daemon's command line.
 
-    smart-server --config configs/spheres.toml [--cache-dir DIR] [--prepare FILE ...] [--prefix smart]
+    smart-server --config spheres [--cache-dir DIR] [--prepare FILE ...] [--prefix smart]
                  [--scanner '*'] [--log-level INFO]
 
 Loads the chain (a bad file exits 2 with the file, stage and key named), prepares the pipeline for every
@@ -30,7 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .session import SessionSettings  # here, not at import: main() sets OMP_WAIT_POLICY first
 
     p = argparse.ArgumentParser(prog="smart-server", description="SMART tracking server over Zenoh")
-    p.add_argument("--config", required=True, metavar="CHAIN.toml", help="tracking chain (configs/*.toml)")
+    p.add_argument("--config", required=True, metavar="CHAIN",
+                   help="tracking chain: a shipped chain's name (spheres, needle, needle-45, needle-dualplane) "
+                        "or a CHAIN.toml path")
     p.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key prefix (default: %(default)s)")
     p.add_argument("--scanner", default="*", help="scanner id to serve, or '*' for all (default: %(default)s)")
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR (default: %(default)s)")
