@@ -8,12 +8,13 @@ services:
     # but matching versions is what Zenoh tests).
     image: eclipse/zenoh:1.10.2
     command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
-    ports: ["7447:7447"]
+    # Published on the loopback only: other hosts join through a router of their own network, not this port.
+    ports: ["127.0.0.1:7447:7447"]
 
   server:
     build: {context: .., dockerfile: docker/Dockerfile}
     image: smarttrack
-    command: ["smart-server", "--config", "configs/spheres.toml", "--scanner", "scanner0",
+    command: ["smart-server", "--config", "spheres", "--scanner", "scanner0",
               "--mode", "peer", "--connect", "tcp/zenohd:7447", "--connect-timeout-s", "30"]
     volumes: ["templates:/opt/smarttrack/out"]
     depends_on: [zenohd]
