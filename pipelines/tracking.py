@@ -109,7 +109,8 @@ class TrackerSettings:
     ``reacquire_min_score`` times the running reference score of accepted detections.
     """
 
-    model: str = param("white_noise_acceleration", "'white_noise_acceleration', 'imm' or 'paper'")
+    model: str = param("imm", "'imm' (measured: follows manoeuvres, averages rest; make bench), "
+                                "'white_noise_acceleration' or 'paper'")
     accel_std_mm_s2: float = param(400.0, "white-noise acceleration std (mm/s^2; the manoeuvre model of 'imm')")
     accel_low_std_mm_s2: float = param(5.0, "acceleration std of the 'imm' model for a resting device (mm/s^2)")
     imm_switch_prob: float = param(0.05, "'imm' model switching probability per frame")

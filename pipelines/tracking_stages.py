@@ -130,7 +130,8 @@ class TrackerStage(Stage):
     class Params(TrackerSettings):
         """The tracker's own settings (:class:`~smarttrack.pipelines.tracking.TrackerSettings`) and these."""
 
-        init_frames: int = param(0, "frames summed for initialization; 0: one fully sampled frame (acceleration)")
+        init_frames: int = param(1, "frames summed for initialization; 0: one fully sampled frame (acceleration, "
+                                     "the paper); 1 measured: moving devices do not smear")
         init_search_mm: float = param(20.0, "init positions snap to the last init frame's candidates within (mm)")
         motion_coupling: bool = param(True, "model the PC peak's velocity-dependent offset within a frame")
 
