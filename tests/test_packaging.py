@@ -6,14 +6,16 @@ import shutil
 import site
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-# What a wheel is built from: pyproject's readme and package-dir folders (no .venv, out/ or .git).
-SOURCES = ("pyproject.toml", "README.md", "protocol", "forward", "simulation", "pipelines", "server", "client",
-           "configs")
+# What `pip install .` reads: the project files and every package folder pyproject maps (so a new package is
+# copied without touching this test).
+SOURCES = ("pyproject.toml", "README.md",
+           *tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"].values())
 
 
 @pytest.fixture(scope="module")
