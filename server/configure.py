@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from smarttrack.forward.provider import template_path
 from smarttrack.pipelines.cache import CACHE_KINDS, cache_subdir, default_cache_dir
 from smarttrack.pipelines.frame import Frame
 from smarttrack.protocol.messages import SequenceHeader
@@ -54,23 +55,18 @@ _planned_matrices: set[tuple[int, int]] = set()
 def templates_cached(chain: Any, header: SequenceHeader, cache_dir: str | os.PathLike | None) -> bool | None:
     """Whether the cache holds the chain's templates for every plane of ``header`` (None: it uses none).
 
-    A template file is named after the device and the header's reconstruction hash (and its plane);
-    this looks for those names, so an estimate never pays for opening the files.
+    Looks for the files the template provider would read (``forward.provider.template_path``), so an
+    estimate never pays for opening them.
     """
     config = getattr(chain, "template", None)
     if config is None:
         return None
     folder = cache_subdir(cache_dir, "templates")
-    key = header.reconstruction_hash()
     try:
-        names = [p.name for p in folder.iterdir() if p.name.startswith(f"{config.device}-") and key in p.name]
-    except OSError:  # no folder yet: an empty cache
+        return all(template_path(folder, config.device, config.params, header, plane, config.settings).exists()
+                   for plane in range(len(header.planes)))
+    except (KeyError, TypeError, ValueError):  # a device the chain cannot build: configure will say so
         return False
-    if not names:
-        return False
-    if any("plane" in n for n in names):
-        return all(any(f"plane{p}" in n for n in names) for p in range(len(header.planes)))
-    return True
 
 
 @dataclass(frozen=True)
