@@ -4,9 +4,14 @@ Threads and what they may do:
 
 - Zenoh callback threads: :class:`~smarttrack.server.ingest.Ingest` only (decode, validate, enqueue).
 - the *dispatcher* thread (here): drains the ingest FIFO into the per-scanner sessions, publishes queued
-  events, answers status queries (polled from the queryable's channel, so no reply is sent from a
-  callback), and does housekeeping. It never runs the pipeline.
-- one *worker* thread per measurement session: configures its Pipeline, processes frames, publishes.
+  events, takes a status snapshot when the status thread asks for one, and does housekeeping. It never
+  runs the pipeline, never encodes or sends a status reply.
+- one *worker* thread per measurement session: configures its Pipeline, processes frames, publishes poses
+  and metrics; one *image* thread per scanner puts its images (latest wins, :mod:`.publish`).
+- the *status* thread (:class:`~smarttrack.server.status.StatusService`): answers status queries from the
+  dispatcher's snapshot, rate-limited.
+- the *consumers* thread (:class:`~smarttrack.server.consumers.ConsumerMonitor`): names subscribers that
+  do not read.
 
 Keys (``<prefix>/<scanner>/...``, scanner may be ``*``): subscribes ``lines`` and ``header`` (an
 AdvancedSubscriber with history, so a server started mid-measurement gets the header from the scanner's
@@ -29,17 +34,17 @@ from zenoh.ext import HistoryConfig, declare_advanced_subscriber
 
 from smarttrack.pipelines.frame import Frame
 from smarttrack.protocol import keys
-from smarttrack.protocol.codec import encode
-from smarttrack.protocol.keys import ENCODING, ScannerKeys
+from smarttrack.protocol.keys import ScannerKeys
 from smarttrack.protocol.messages import Level, SequenceHeader
 
 from .configure import PipelineFactory
+from .consumers import ConsumerMonitor
 from .events import EventLog
 from .ingest import Inbound, Ingest
 from .metrics import Counters
 from .publish import ScannerPublishers
 from .session import MeasurementSession, ProcessorFactory, SessionManager, SessionSettings
-from .status import build_status
+from .status import StatusService, StatusSnapshot
 from .worker import Processed
 
 log = logging.getLogger(__name__)
@@ -98,7 +103,8 @@ class ServerNode:
         self._dispatcher = threading.Thread(target=self._dispatch, name="dispatcher", daemon=True)
         self._declared: list[Any] = []
         self._header_sub = None
-        self._queryable = None
+        self._status: StatusService | None = None
+        self._consumers: ConsumerMonitor | None = None
 
     # ----------------------------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -110,8 +116,10 @@ class ServerNode:
         self._declared.append(s.declare_subscriber(lines_key, self.ingest.on_line))
         self._header_sub = declare_advanced_subscriber(
             s, header_key, self.ingest.on_header, history=HistoryConfig(detect_late_publishers=True, max_samples=1))
-        # A channel, not a callback: queries are answered by the dispatcher thread.
-        self._queryable = s.declare_queryable(status_key, zenoh.handlers.FifoChannel(64), complete=False)
+        # Answered on the status thread from the dispatcher's snapshots: a query flood never delays frames.
+        self._status = StatusService(s, status_key, self._status_reply_key, self.counters)
+        self._consumers = ConsumerMonitor(s, self.counters, self.events, self._scanners_with_outputs)
+        self._consumers.start()
         self._dispatcher.start()
         self._token = s.liveliness().declare_token(keys.selector("alive", self.prefix, self.scanner))
         log.info("serving %s (lines %s, header %s, status %s)", self.prefix + "/" + self.scanner, lines_key,
@@ -132,10 +140,12 @@ class ServerNode:
         self._stop.set()
         self._dispatcher.join(timeout_s)
         self.manager.close(timeout_s)
+        if self._consumers is not None:
+            self._consumers.close()
         self._publish_events()
-        if self._queryable is not None:
-            self._queryable.undeclare()
-            self._queryable = None
+        if self._status is not None:
+            self._status.close()
+            self._status = None
         with self._publishers_lock:
             for pubs in self._publishers.values():
                 pubs.undeclare()
@@ -166,7 +176,7 @@ class ServerNode:
             try:
                 self.manager.poll()
                 self._publish_events()
-                self._answer_queries()
+                self._provide_status()
             except Exception:  # housekeeping must never end the dispatcher
                 self.counters.add("dispatcher_errors")
                 log.exception("dispatcher housekeeping failed")
@@ -191,7 +201,7 @@ class ServerNode:
                 if len(self._publishers) >= MAX_NAMESPACES:
                     self.counters.add("namespaces_refused")
                     return None
-                pubs = ScannerPublishers(self.session, ScannerKeys(self.prefix, scanner))
+                pubs = ScannerPublishers(self.session, ScannerKeys(self.prefix, scanner), self.counters)
                 self._publishers[scanner] = pubs
             return pubs
 
@@ -214,34 +224,35 @@ class ServerNode:
             if pubs is not None:
                 pubs.publish_event(event)
 
-    def _answer_queries(self) -> None:
-        if self._queryable is None:
-            return
-        while (query := self._queryable.try_recv()) is not None:
-            with query:
-                self._reply_status(query)
+    def _scanners_with_outputs(self) -> list[str]:
+        with self._publishers_lock:
+            return list(self._publishers)
 
-    def _reply_status(self, query: zenoh.Query) -> None:
-        asked = str(query.key_expr)
-        scanner = None
+    def _provide_status(self) -> None:
+        if self._status is not None and self._status.want_snapshot():
+            self._status.publish(self._status_snapshot())
+
+    def _status_reply_key(self, asked: str) -> tuple[str, str | None]:
+        """The key a status reply goes out on, and the scanner it is about (None: all)."""
         parts = asked.split("/")
         if "*" not in asked and "$" not in asked and len(parts) >= 2:
-            scanner = parts[-2]
-            reply_key = asked
-        else:
-            reply_key = f"{self.prefix}/{self.scanner if self.scanner != '*' else 'server'}/status"
+            return asked, parts[-2]
+        return f"{self.prefix}/{self.scanner if self.scanner != '*' else 'server'}/status", None
+
+    def _status_snapshot(self) -> StatusSnapshot:
+        """Counters, configuration and sessions now (on the dispatcher, which owns the sessions)."""
         counters = self.counters.snapshot()
         counters.update({f"sessions.{k}": v for k, v in self.manager.counters.snapshot().items()})
         counters.update(events_emitted=self.events.n_emitted, events_suppressed=self.events.n_suppressed,
                         events_overflow=self.events.n_overflow, ingest_queue_depth=self.ingest.fifo.qsize())
         backlog_lines, backlog_mib = self.manager.backlog()
         counters.update(backlog_lines=backlog_lines, backlog_kib=int(backlog_mib * 1024))
+        if self._consumers is not None:
+            counters.update(slow_consumers_now=self._consumers.n_slow_now)
         config = dict(self.config, prefix=self.prefix, scanner=self.scanner)
         estimator = getattr(self.manager.make_processor, "estimator", None)
         if estimator is not None:
             configure = estimator.snapshot()
             counters.update(cache_hits=configure["cache_hits"], cache_misses=configure["cache_misses"])
             config["configure"] = configure
-        status = build_status(self.uptime_s, config, counters, self.manager.summaries(), scanner)
-        query.reply(reply_key, encode(status), encoding=ENCODING)
-        self.counters.add("status_queries")
+        return StatusSnapshot(self.uptime_s, config, counters, self.manager.summaries(), time.monotonic())

@@ -1,25 +1,36 @@
-"""Publishers of one scanner namespace, with the QoS each kind of output needs.
+"""Publishers of one scanner namespace, with the QoS that keeps one slow consumer from stalling the others.
 
-- poses: ``express`` (no batching delay), REAL_TIME priority, BLOCK: small and latency-critical, and a
-  navigation client must not silently miss one.
-- metrics and events: DATA priority, BLOCK, ``express``: small, one per frame.
-- images: BLOCK at DATA_LOW priority: 100+ KB messages are fragmented, and with DROP a fragment that meets
-  a full queue makes the whole image vanish without a trace. They go out *after* the pose of their frame,
-  so a slow image never delays a pose.
+Zenoh applies congestion control *per transport*: one put goes into the transmit queue of every
+subscriber's transport in turn. With BLOCK, a subscriber that stops reading (a callback that blocks, a
+FIFO never drained, a stopped process, a dead link) fills its queue, and the next put waits for it, up to
+``congestion_control/block/wait_before_close`` (5 s), for *every* subscriber: measured with
+``smart-client bench-fanout``, poses stopped for 5 s and frames were lost (server/README.md). With DROP the
+put waits at most ``congestion_control/drop/wait_before_drop`` (1 ms) for that one full queue and drops the
+message *for that transport only*; every healthy subscriber still gets it. So:
 
-BLOCK means a subscriber that stops reading stalls this publisher until Zenoh closes that subscriber's
-transport (5 s by default); the scanner-facing side is unaffected.
+- poses: DROP, ``express`` (no batching delay), REAL_TIME priority, reliable: small, latency-critical; only
+  a subscriber that does not read misses one, and that is detected and counted (:mod:`.consumers`).
+- metrics: DROP, DATA, ``express``: one small message per frame, published on the worker after the pose.
+- events: DROP, DATA, ``express``: published by the dispatcher, which must never wait for a client.
+- images: DROP, DATA_LOW, previews. They are handed to their own thread through a latest-wins slot per
+  kind, so an image put (fragmented, up to ``max_wait_before_drop_fragments`` = 50 ms per full transport)
+  never delays the next frame's pose; an image replaced before it went out is counted.
+
+Every put is timed: one slower than :data:`SLOW_PUT_MS` met a full queue (DROP waits ``wait_before_drop``
+for it), so some subscriber missed it; those puts are counted per output kind
+(``output_puts_slow.<kind>``), and :class:`~smarttrack.server.consumers.ConsumerMonitor` names the
+subscriber whose link is not draining.
 
 Publishers are declared once per scanner, when its first header arrives (before the first frame). The
 first large puts through a *new transport* pay for its set-up (measured on loopback: 5-10 ms for each of the
-first two or three 24-256 KB puts, then < 1 ms); that cost is per subscriber connection, not per publisher,
-so the server cannot pre-pay it for clients that have not connected yet. Images go after the pose, so only
-a new subscriber's first images see it.
+first two or three 24-256 KB puts, then < 1 ms); with images on their own thread that no longer touches
+the pose path.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from typing import Any
 
@@ -31,10 +42,16 @@ from smarttrack.protocol.codec import encode
 from smarttrack.protocol.keys import ENCODING, ScannerKeys
 from smarttrack.protocol.messages import Event, Image
 
-from .metrics import frame_metrics
+from .metrics import Counters, frame_metrics
 from .worker import Processed
 
 log = logging.getLogger(__name__)
+
+# A put into a full transport queue waits ``wait_before_drop`` (Zenoh default 1 ms) before it drops; an
+# unhindered put of a pose takes ~0.05 ms on loopback. Between the two, and under the 1 ms so that the
+# default wait is seen even when the clock rounds down.
+SLOW_PUT_MS = 0.8
+OUTPUT_KINDS = ("poses", "metrics", "events", "images")
 
 
 class ScannerPublishers:
@@ -46,50 +63,138 @@ class ScannerPublishers:
         The server's session.
     keys : ScannerKeys
         The scanner namespace.
+    counters : Counters, optional
+        Where puts are counted: ``output_puts.<kind>``, ``output_puts_slow.<kind>`` (met a full queue: some
+        subscriber missed it), ``images_superseded`` (replaced by a newer image before it went out).
     """
 
-    def __init__(self, session: zenoh.Session, keys: ScannerKeys):
+    def __init__(self, session: zenoh.Session, keys: ScannerKeys, counters: Counters | None = None):
         self.keys = keys
         self._session = session
-        cc = zenoh.CongestionControl.BLOCK
-        self.poses = session.declare_publisher(keys.poses, encoding=ENCODING, congestion_control=cc,
+        self.counters = counters if counters is not None else Counters()
+        drop = zenoh.CongestionControl.DROP
+        self.poses = session.declare_publisher(keys.poses, encoding=ENCODING, congestion_control=drop,
                                                priority=zenoh.Priority.REAL_TIME, express=True,
                                                reliability=zenoh.Reliability.RELIABLE)
-        self.metrics = session.declare_publisher(keys.metrics, encoding=ENCODING, congestion_control=cc,
+        self.metrics = session.declare_publisher(keys.metrics, encoding=ENCODING, congestion_control=drop,
                                                  priority=zenoh.Priority.DATA, express=True)
-        self.events = session.declare_publisher(keys.events, encoding=ENCODING, congestion_control=cc,
+        self.events = session.declare_publisher(keys.events, encoding=ENCODING, congestion_control=drop,
                                                 priority=zenoh.Priority.DATA, express=True)
         self._images: dict[str, zenoh.Publisher] = {}
+        self._images_lock = threading.Lock()
+        self._image_thread = ImageThread(self, f"images-{keys.scanner}")
+        self.last_publish_ms = 0.0  # the worker's time in publish_frame for the last frame
 
     def image_publisher(self, kind: str) -> zenoh.Publisher:
-        pub = self._images.get(kind)
-        if pub is None:
-            pub = self._session.declare_publisher(self.keys.images(kind), encoding=ENCODING,
-                                                  congestion_control=zenoh.CongestionControl.BLOCK,
-                                                  priority=zenoh.Priority.DATA_LOW)
-            self._images[kind] = pub
-        return pub
+        with self._images_lock:
+            pub = self._images.get(kind)
+            if pub is None:
+                pub = self._session.declare_publisher(self.keys.images(kind), encoding=ENCODING,
+                                                      congestion_control=zenoh.CongestionControl.DROP,
+                                                      priority=zenoh.Priority.DATA_LOW)
+                self._images[kind] = pub
+            return pub
+
+    def _put(self, kind: str, pub: zenoh.Publisher, payload: bytes) -> float:
+        """Put and count; return the put's duration in ms."""
+        t0 = time.perf_counter_ns()
+        pub.put(payload)
+        put_ms = (time.perf_counter_ns() - t0) / 1e6
+        self.counters.add(f"output_puts.{kind}")
+        if put_ms >= SLOW_PUT_MS:
+            self.counters.add(f"output_puts_slow.{kind}")
+        return put_ms
 
     def publish_frame(self, p: Processed[Frame]) -> int:
-        """Publish pose, metrics and images of one processed frame; return the pose's published_ns."""
+        """Publish pose and metrics of one processed frame, hand its images to the image thread; return the
+        pose's published_ns."""
+        t0 = time.perf_counter_ns()
         frame: Frame = p.item
         result: Any = p.result
         published_ns = time.time_ns()
-        self.poses.put(encode(pose_frame(frame, result, published_ns, processing_ms=p.processing_ms)))
+        self._put("poses", self.poses, encode(pose_frame(frame, result, published_ns, processing_ms=p.processing_ms)))
         stage_ms = dict(result.stage_ms)
         stage_ms["queue_wait"] = p.queue_wait_ms
-        self.metrics.put(encode(frame_metrics(frame, stage_ms, published_ns, p.depth_behind, p.n_dropped)))
+        self._put("metrics", self.metrics,
+                  encode(frame_metrics(frame, stage_ms, published_ns, p.depth_behind, p.n_dropped)))
         for image in result.images:
-            self.publish_image(image)
+            self._image_thread.offer(image)
+        self.last_publish_ms = (time.perf_counter_ns() - t0) / 1e6
         return published_ns
 
     def publish_image(self, image: Image) -> None:
-        self.image_publisher(image.kind).put(encode(image))
+        """Encode and put one image now (on the calling thread)."""
+        self._put("images", self.image_publisher(image.kind), encode(image))
 
     def publish_event(self, event: Event) -> None:
-        self.events.put(encode(event))
+        self._put("events", self.events, encode(event))
+
+    def flush_images(self, timeout_s: float = 2.0) -> bool:
+        """Wait until the image thread has put every image offered so far; False on timeout."""
+        return self._image_thread.flush(timeout_s)
 
     def undeclare(self) -> None:
-        for pub in [self.poses, self.metrics, self.events, *self._images.values()]:
+        self._image_thread.close()
+        with self._images_lock:
+            images = list(self._images.values())
+            self._images.clear()
+        for pub in [self.poses, self.metrics, self.events, *images]:
             pub.undeclare()
-        self._images.clear()
+
+
+class ImageThread:
+    """Puts images of one scanner from its own thread; one waiting slot per image kind, latest wins.
+
+    The worker only drops an image into its kind's slot and goes on to the next frame. If the slot still
+    holds an image that has not gone out (the image puts are slower than the frames: a full queue), the old
+    one is replaced and counted in ``images_superseded``: a preview is only worth its latest frame.
+    """
+
+    def __init__(self, publishers: ScannerPublishers, name: str):
+        self._pubs = publishers
+        self._cond = threading.Condition()
+        self._slots: dict[str, Image] = {}
+        self._busy = False
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def offer(self, image: Image) -> None:
+        with self._cond:
+            if self._closed:
+                return
+            if image.kind in self._slots:
+                self._pubs.counters.add("images_superseded")
+            self._slots[image.kind] = image
+            self._cond.notify_all()
+
+    def flush(self, timeout_s: float) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: not self._slots and not self._busy, timeout=timeout_s)
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Put what is waiting (bounded by ``timeout_s``), then end the thread."""
+        self.flush(timeout_s)
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._slots or self._closed)
+                if not self._slots:
+                    return
+                kind = next(iter(self._slots))
+                image = self._slots.pop(kind)
+                self._busy = True
+            try:
+                self._pubs.publish_image(image)
+            except Exception:  # a failed preview must not end the thread; it is counted
+                self._pubs.counters.add("images_failed")
+                log.exception("publishing image %s failed", image.kind)
+            finally:
+                with self._cond:
+                    self._busy = False
+                    self._cond.notify_all()

@@ -1,13 +1,22 @@
-"""The status queryable's answer: server version, configuration, counters, uptime and sessions."""
+"""The status queryable: its answer (server version, configuration, counters, uptime, sessions) and the
+thread that answers it from a snapshot, rate-limited, so that no number of queries delays a frame."""
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
 from importlib import metadata
 from typing import Any
 
 from smarttrack.protocol.messages import Status
+
+log = logging.getLogger(__name__)
 
 
 def server_version() -> str:
@@ -53,3 +62,154 @@ def build_status(uptime_s: float, config: dict[str, Any], counters: dict[str, in
         sessions = [s for s in sessions if s.get("scanner") == scanner]
     return Status(server_version=server_version(), uptime_s=max(0.0, uptime_s), config=json_like(config),
                   counters={k: int(v) for k, v in counters.items()}, sessions=tuple(json_like(s) for s in sessions))
+
+
+@dataclass(frozen=True)
+class StatusSnapshot:
+    """What a status reply reports, taken at one instant by the thread that owns the sessions."""
+
+    uptime_s: float
+    config: dict[str, Any]
+    counters: dict[str, int]
+    sessions: list[dict]
+    taken_s: float  # time.monotonic() when it was taken
+
+
+class StatusService:
+    """Answers the status queryable on its own thread, from a snapshot, rate-limited.
+
+    The Zenoh callback only appends the query to a bounded backlog (a full backlog refuses it: counted in
+    ``status_queries_refused``, the querier gets no reply). The service thread asks the owner of the state
+    (the dispatcher) for a fresh snapshot with :meth:`want_snapshot`, waits for it at most
+    ``max_wait_s`` (else it answers from the last one), and replies from it: the dispatcher builds at most one
+    snapshot per pass and at most one per ``min_snapshot_interval_s``, however many queries arrive, and
+    never encodes or sends a reply. Queries beyond ``rate_per_s`` (a token bucket of ``burst``) get a short
+    error reply ``rate limited`` and are counted in ``status_queries_rate_limited``.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+    key : str
+        The queryable's key expression.
+    reply_key : callable (asked key) -> (reply key, scanner filter or None)
+    counters : Counters-like
+        ``add(name)`` for ``status_queries``, ``status_queries_rate_limited``, ``status_queries_refused``.
+    """
+
+    def __init__(self, session: Any, key: str, reply_key: Callable[[str], tuple[str, str | None]], counters: Any,
+                 rate_per_s: float = 50.0, burst: int = 100, backlog: int = 1024, max_wait_s: float = 0.2,
+                 min_snapshot_interval_s: float = 0.02):
+        if rate_per_s <= 0 or burst < 1 or backlog < 1:
+            raise ValueError(f"rate_per_s > 0, burst >= 1 and backlog >= 1 expected, got {rate_per_s}, {burst}, "
+                             f"{backlog}")
+        self.rate_per_s = rate_per_s
+        self.burst = burst
+        self.max_wait_s = max_wait_s
+        self.min_snapshot_interval_s = min_snapshot_interval_s
+        self._reply_key = reply_key
+        self._counters = counters
+        self._cond = threading.Condition()
+        self._backlog: deque[Any] = deque()
+        self._capacity = backlog
+        self._snapshot: StatusSnapshot | None = None
+        self._wanted = False
+        self._tokens = float(burst)
+        self._refill_s = time.monotonic()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="status", daemon=True)
+        self._thread.start()
+        self._queryable = session.declare_queryable(key, self._on_query, complete=False)
+
+    # ------------------------------------------------------------------------------ Zenoh callback
+    def _on_query(self, query: Any) -> None:
+        with self._cond:
+            if len(self._backlog) >= self._capacity:
+                refused = True
+            else:
+                refused = False
+                self._backlog.append(query)
+                self._wanted = True
+                self._cond.notify_all()
+        if refused:  # dropping the query ends it without a reply
+            self._counters.add("status_queries_refused")
+
+    # ------------------------------------------------------------------------------ the owner's side
+    def want_snapshot(self) -> bool:
+        """True when a snapshot is wanted now (queries wait and the last one is old enough)."""
+        with self._cond:
+            if not self._wanted:
+                return False
+            last = self._snapshot
+            return last is None or time.monotonic() - last.taken_s >= self.min_snapshot_interval_s
+
+    def publish(self, snapshot: StatusSnapshot) -> None:
+        """Hand over a new snapshot (from the thread that owns the state)."""
+        with self._cond:
+            self._snapshot = snapshot
+            self._wanted = False
+            self._cond.notify_all()
+
+    # ------------------------------------------------------------------------------ the service thread
+    def _take_token(self) -> bool:
+        now = time.monotonic()
+        self._tokens = min(float(self.burst), self._tokens + (now - self._refill_s) * self.rate_per_s)
+        self._refill_s = now
+        if self._tokens >= 1.0:
+            self._tokens -= 1.0
+            return True
+        return False
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            with self._cond:
+                if not self._cond.wait_for(lambda: self._backlog or self._stop.is_set(), timeout=0.5):
+                    continue
+                if self._stop.is_set():
+                    break
+                # A snapshot taken after the first waiting query arrived, or the last one after max_wait_s.
+                self._cond.wait_for(self._fresh_after(time.monotonic()), timeout=self.max_wait_s)
+                snapshot = self._snapshot
+                queries = list(self._backlog)
+                self._backlog.clear()
+            encoded: dict[str | None, bytes] = {}
+            for query in queries:
+                try:
+                    self._answer(query, snapshot, encoded)
+                except Exception:  # one failed reply must not end the service
+                    self._counters.add("status_reply_errors")
+                    log.exception("status reply failed")
+                finally:
+                    query.drop()
+
+    def _fresh_after(self, arrived_s: float) -> Callable[[], bool]:
+        return lambda: (self._snapshot is not None and self._snapshot.taken_s >= arrived_s) or self._stop.is_set()
+
+    def _answer(self, query: Any, snapshot: StatusSnapshot | None, encoded: dict[str | None, bytes]) -> None:
+        from smarttrack.protocol.codec import encode
+        from smarttrack.protocol.keys import ENCODING
+
+        if not self._take_token():
+            self._counters.add("status_queries_rate_limited")
+            query.reply_err(b"rate limited")
+            return
+        if snapshot is None:
+            self._counters.add("status_queries_refused")
+            query.reply_err(b"status not ready")
+            return
+        reply_key, scanner = self._reply_key(str(query.key_expr))
+        if scanner not in encoded:
+            encoded[scanner] = encode(build_status(snapshot.uptime_s, snapshot.config, snapshot.counters,
+                                                   snapshot.sessions, scanner))
+        query.reply(reply_key, encoded[scanner], encoding=ENCODING)
+        self._counters.add("status_queries")
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        self._queryable.undeclare()
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        self._thread.join(timeout_s)
+        with self._cond:
+            for query in self._backlog:
+                query.drop()
+            self._backlog.clear()

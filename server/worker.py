@@ -223,6 +223,7 @@ class Worker(Generic[T]):
         self._stop = threading.Event()
         self.n_processed = 0
         self.n_failed = 0
+        self.last_sink_ms = 0.0  # how long the sink (publishing) took for the last item
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
 
     def start(self) -> None:
@@ -278,6 +279,7 @@ class Worker(Generic[T]):
                 self._sink(Processed(item=item, result=result, processing_ms=(t1 - t0) / 1e6,
                                      queue_wait_ms=(t0 - queued_ns) / 1e6, depth_behind=depth,
                                      n_dropped=self.queue.n_dropped))
+                self.last_sink_ms = (time.perf_counter_ns() - t1) / 1e6
             except Exception as exc:  # one bad frame (or a failed publish) must not end the session
                 self.n_failed += 1
                 log.exception("%s: processing or publishing failed", self._thread.name)
