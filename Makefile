@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test demo bench soak coldstart lint figures clean
+.PHONY: setup test demo bench soak coldstart fanout lint figures clean
 
 setup: $(STAMP)
 
@@ -23,6 +23,11 @@ test: $(STAMP)
 # (warm); header then lines at once, 128 frames in real time. A few minutes; prints the goals met or missed.
 coldstart: $(STAMP)
 	$(PY) -m smarttrack.client.main soak --cold-start --scenario spheres-linear --frames 128 --starts cold,warm --config configs/spheres.toml --out out/coldstart
+
+# A healthy subscriber's poses while each kind of stalled subscriber (blocking callback, undrained FIFO,
+# SIGSTOP, dead link, status flood) is attached for 60 s; paper protocol in real time. About 7 minutes.
+fanout: $(STAMP)
+	$(PY) -m smarttrack.client.main bench-fanout --duration-s 60 --frames 128 --out out/fanout
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

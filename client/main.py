@@ -17,6 +17,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "watch_cmd",
     "record_cmd",
     "soak_cmd",
+    "fanout_bench",
     "replay_cmd",
     "evaluate_cmd",
     "prepare_cmd",

@@ -9,13 +9,14 @@ locator) to their socket's send queue; a link whose queue stays above ``send_que
 ``n_polls`` polls in a row is a *slow consumer*:
 
 - event ``slow_consumer`` (WARNING) naming its Zenoh id and address, counter ``slow_consumers_detected``;
-- while it is slow, the puts that met a full queue (``output_puts_slow.<kind>``, counted by the publishers)
-  are what it missed; when it drains or disconnects (Zenoh closes a transport whose lease expires),
-  event ``slow_consumer_cleared`` (INFO) with the number of poses, images, metrics and events it missed,
-  added to ``slow_consumer_missed.<kind>``.
+- while it is slow its Zenoh queue is full, so every output put in that time (``output_puts.<kind>``,
+  counted by the publishers) was dropped for it: that is what it missed; when it drains or disconnects
+  (Zenoh closes a transport whose lease expires), event ``slow_consumer_cleared`` (INFO) with the number
+  of poses, images, metrics and events it missed, added to ``slow_consumer_missed.<kind>``.
 
-Where the queues cannot be read (not Linux, not TCP), slow pose puts in ``n_polls`` polls in a row still
-raise ``slow_consumer`` with ``zid`` ``unknown``.
+Where the queues cannot be read (no ``/proc/net/tcp``), slow pose puts in ``n_polls`` polls in a row
+still raise ``slow_consumer`` with ``zid`` ``unknown`` (at most one per 10 s; a loaded host makes a single
+put slow now and then, so this fallback is the less certain sign).
 """
 
 from __future__ import annotations
@@ -169,9 +170,9 @@ class ConsumerMonitor:
                 self.counters.add("consumer_monitor_errors")
                 log.exception("consumer monitor poll failed")
 
-    def _slow_counts(self) -> dict[str, int]:
+    def _slow_counts(self, prefix: str = "output_puts_slow") -> dict[str, int]:
         snap = self.counters.snapshot()
-        return {k: snap.get(f"output_puts_slow.{k}", 0) for k in OUTPUT_KINDS}
+        return {k: snap.get(f"{prefix}.{k}", 0) for k in OUTPUT_KINDS}
 
     def _emit(self, level: str, code: str, message: str, **context) -> None:
         for scanner in self.scanners() or []:
@@ -182,7 +183,6 @@ class ConsumerMonitor:
         queues = tcp_send_queues()
         now = time.monotonic()
         seen: set[tuple[str, str]] = set()
-        named = False
         if queues is not None:
             for link in self.session.info.links():
                 local, remote = parse_locator(str(link.src)), parse_locator(str(link.dst))
@@ -201,7 +201,6 @@ class ConsumerMonitor:
                     s.peak_kib = max(s.peak_kib, tx // 1024)
                     if not s.slow and s.polls_over >= self.n_polls:
                         self._detected(s, tx, now)
-                    named = named or s.slow
                 elif s is not None:
                     if s.slow:
                         self._cleared(s, "drained", now)
@@ -210,12 +209,13 @@ class ConsumerMonitor:
             s = self._suspects.pop(key)
             if s.slow:
                 self._cleared(s, "disconnected", now)
-        self._check_unknown(named, now)
+        if queues is None:  # on a loaded host single puts are slow now and then: only a fallback
+            self._check_unknown(now)
 
     def _detected(self, s: _Suspect, tx: int, now: float) -> None:
         s.slow = True
         s.since_s = now
-        s.slow_at_start = self._slow_counts()
+        s.slow_at_start = self._slow_counts("output_puts")
         self.counters.add("slow_consumers_detected")
         self._emit(Level.WARNING, "slow_consumer",
                    f"subscriber {s.zid} at {s.remote} is not reading: {tx // 1024} KiB wait in its send queue; "
@@ -223,7 +223,7 @@ class ConsumerMonitor:
                    zid=s.zid, remote=s.remote, send_queue_kib=int(tx // 1024))
 
     def _cleared(self, s: _Suspect, why: str, now: float) -> None:
-        counts = self._slow_counts()
+        counts = self._slow_counts("output_puts")
         missed = {k: max(0, counts[k] - s.slow_at_start.get(k, 0)) for k in OUTPUT_KINDS}
         for k, v in missed.items():
             if v:
@@ -235,12 +235,12 @@ class ConsumerMonitor:
                    zid=s.zid, remote=s.remote, reason=why, slow_s=round(now - s.since_s, 1),
                    peak_send_queue_kib=s.peak_kib, **{f"missed_{k}": v for k, v in missed.items()})
 
-    def _check_unknown(self, named: bool, now: float) -> None:
+    def _check_unknown(self, now: float) -> None:
         """Slow pose puts that no link explains (queues unreadable): still say that someone is slow."""
         slow_poses = self._slow_counts()["poses"]
         grew = slow_poses > self._last_slow_poses
         self._last_slow_poses = slow_poses
-        self._unknown_polls = self._unknown_polls + 1 if grew and not named else 0
+        self._unknown_polls = self._unknown_polls + 1 if grew else 0
         if self._unknown_polls >= self.n_polls and now - self._unknown_reported_s > 10.0:
             self._unknown_reported_s = now
             self.counters.add("slow_consumers_detected")
