@@ -11,7 +11,7 @@ scanner (``poses``, ``images/**``, ``metrics``, ``events``) for ``--duration-s``
 the server settle for ``--settle-s``:
 
 - ``none``: no second subscriber (the reference on this machine);
-- ``callback``: its callback blocks the Zenoh thread forever from the first sample on;
+- ``callback``: its callback blocks the Zenoh receive thread forever from the first sample on;
 - ``fifo``: a FifoChannel handler that is never drained;
 - ``sigstop``: a well-behaved subscriber process, stopped with SIGSTOP (SIGCONT at the end);
 - ``deadlink``: a well-behaved subscriber behind a TCP relay that stops forwarding both ways (the link
@@ -62,13 +62,19 @@ OUTPUT_TOPICS = ("poses", "images/**", "metrics", "events")
 
 
 def client_config(endpoint: str) -> zenoh.Config:
-    """A Zenoh client of ``endpoint`` with multicast scouting off (loopback only)."""
+    """A Zenoh client of ``endpoint`` with multicast scouting off and shared memory off.
+
+    Without shared memory a loopback client behaves as one on another host: every output crosses its TCP
+    link. (With it, payloads over 3 KiB go through a 16 MiB pool and only their descriptors through TCP,
+    so a stalled client takes that much longer to fill its link.)
+    """
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
     conf.insert_json5("connect/timeout_ms", "10000")
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("timestamping/enabled", "true")
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     return conf
 
 
@@ -94,9 +100,14 @@ def run_child(mode: str, endpoint: str, prefix: str, scanner: str) -> int:
     for topic in OUTPUT_TOPICS:
         key = f"{prefix}/{scanner}/{topic}"
         if mode == "fifo":
-            subs.append(session.declare_subscriber(key, zenoh.handlers.FifoChannel(16)))
+            handler: Any = zenoh.handlers.FifoChannel(16)
+        elif mode == "callback":
+            # On Zenoh's own receive thread (indirect=False): it blocks that thread at once, where the default
+            # indirect callback first fills a ~256-sample channel of its own.
+            handler = zenoh.handlers.Callback(blocking, indirect=False)
         else:
-            subs.append(session.declare_subscriber(key, blocking if mode == "callback" else draining))
+            handler = draining
+        subs.append(session.declare_subscriber(key, handler))
     print(f"ready {session.zid()}", flush=True)
     while True:
         time.sleep(3600)

@@ -40,7 +40,7 @@ log = logging.getLogger(__name__)
 
 # Healthy loopback and LAN links hold well under this between two frames (a paper image is ~256 KiB and
 # goes out in < 1 ms); a stalled one fills its whole send buffer (MiBs) within seconds.
-DEFAULT_SEND_QUEUE_KIB = 512
+DEFAULT_SEND_QUEUE_KIB = 256
 _PROC_TCP = (Path("/proc/net/tcp"), Path("/proc/net/tcp6"))
 
 
@@ -131,7 +131,7 @@ class ConsumerMonitor:
 
     def __init__(self, session: zenoh.Session, counters: Counters, events: EventLog,
                  scanners: Callable[[], list[str]], interval_s: float = 0.5,
-                 send_queue_kib: int = DEFAULT_SEND_QUEUE_KIB, n_polls: int = 2):
+                 send_queue_kib: int = DEFAULT_SEND_QUEUE_KIB, n_polls: int = 3):
         if interval_s <= 0 or send_queue_kib < 1 or n_polls < 1:
             raise ValueError(f"interval_s > 0, send_queue_kib >= 1 and n_polls >= 1 expected, got "
                              f"{interval_s}, {send_queue_kib}, {n_polls}")

@@ -49,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the same, in MiB of line data (default: %(default)s)")
     s.add_argument("--ingest-capacity", type=int, default=8192,
                    help="messages between the Zenoh callbacks and the dispatcher (default: %(default)s)")
+    s.add_argument("--slow-consumer-kib", type=int, default=256,
+                   help="a subscriber whose link holds more than this unsent for 1.5 s is reported as a slow "
+                        "consumer (default: %(default)s)")
     s.add_argument("--idle-flush-s", type=float, default=1.0,
                    help="complete an open frame after this long without lines (default: %(default)s)")
     add_zenoh_arguments(p, "server")
@@ -101,7 +104,8 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         config = {"chain": chain_config(chain), "cache_dir": str(factory.cache_dir),
                   "fftw_wisdom": fftw_wisdom.probe().reason, "prepared": list(args.prepare)}
         node = ServerNode(session, factory, prefix=args.prefix, scanner=args.scanner, config=config,
-                          settings=settings, ingest_capacity=args.ingest_capacity)
+                          settings=settings, ingest_capacity=args.ingest_capacity,
+                          slow_consumer_kib=args.slow_consumer_kib)
         node.start()
         log.info("smart-server ready: chain %s, serving %s/%s, zenoh id %s", chain.name, args.prefix,
                  args.scanner, session.info.zid())

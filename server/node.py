@@ -38,7 +38,7 @@ from smarttrack.protocol.keys import ScannerKeys
 from smarttrack.protocol.messages import Level, SequenceHeader
 
 from .configure import PipelineFactory
-from .consumers import ConsumerMonitor
+from .consumers import DEFAULT_SEND_QUEUE_KIB, ConsumerMonitor
 from .events import EventLog
 from .ingest import Inbound, Ingest
 from .metrics import Counters
@@ -79,11 +79,14 @@ class ServerNode:
         Queue and buffer bounds.
     ingest_capacity : int
         Depth of the FIFO between the Zenoh callbacks and the dispatcher.
+    slow_consumer_kib : int
+        A subscriber link holding more than this in its send queue for 1.5 s is a slow consumer.
     """
 
     def __init__(self, session: zenoh.Session, make_processor: ProcessorFactory, prefix: str = keys.DEFAULT_PREFIX,
                  scanner: str = "*", config: dict[str, Any] | None = None,
-                 settings: SessionSettings | None = None, ingest_capacity: int = 8192):
+                 settings: SessionSettings | None = None, ingest_capacity: int = 8192,
+                 slow_consumer_kib: int = DEFAULT_SEND_QUEUE_KIB):
         if scanner != "*":
             keys.check_chunk(scanner, "scanner id")
         for chunk in prefix.split("/"):
@@ -105,6 +108,7 @@ class ServerNode:
         self._header_sub = None
         self._status: StatusService | None = None
         self._consumers: ConsumerMonitor | None = None
+        self._slow_consumer_kib = slow_consumer_kib
 
     # ----------------------------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -118,7 +122,8 @@ class ServerNode:
             s, header_key, self.ingest.on_header, history=HistoryConfig(detect_late_publishers=True, max_samples=1))
         # Answered on the status thread from the dispatcher's snapshots: a query flood never delays frames.
         self._status = StatusService(s, status_key, self._status_reply_key, self.counters)
-        self._consumers = ConsumerMonitor(s, self.counters, self.events, self._scanners_with_outputs)
+        self._consumers = ConsumerMonitor(s, self.counters, self.events, self._scanners_with_outputs,
+                                          send_queue_kib=self._slow_consumer_kib)
         self._consumers.start()
         self._dispatcher.start()
         self._token = s.liveliness().declare_token(keys.selector("alive", self.prefix, self.scanner))
