@@ -231,6 +231,7 @@ class HealthySubscriber:
     def __init__(self, session: zenoh.Session, prefix: str, scanner: str):
         self._lock = threading.Lock()
         self.poses: list[tuple[int, int, int]] = []  # (plane, frame, received_ns)
+        self.server_ms: dict[tuple[int, int], float] = {}  # last line received -> pose published, server clock
         self.events: list[tuple[int, Event]] = []
         self._subs = [session.declare_subscriber(f"{prefix}/{scanner}/poses", self._on_pose),
                       session.declare_subscriber(f"{prefix}/{scanner}/events", self._on_event)]
@@ -243,6 +244,7 @@ class HealthySubscriber:
             return
         with self._lock:
             self.poses.append((p.plane, p.frame, t))
+            self.server_ms[(p.plane, p.frame)] = (p.latency.published_ns - p.latency.last_line_received_ns) / 1e6
 
     def _on_event(self, sample: zenoh.Sample) -> None:
         t = time.time_ns()
@@ -253,9 +255,9 @@ class HealthySubscriber:
         with self._lock:
             self.events.append((t, e))
 
-    def snapshot(self) -> tuple[list[tuple[int, int, int]], list[tuple[int, Event]]]:
+    def snapshot(self) -> tuple[list[tuple[int, int, int]], list[tuple[int, Event]], dict[tuple[int, int], float]]:
         with self._lock:
-            return list(self.poses), list(self.events)
+            return list(self.poses), list(self.events), dict(self.server_ms)
 
     def close(self) -> None:
         for s in self._subs:
@@ -276,6 +278,7 @@ class Window:
     longest_gap_ms: float = 0.0
     latency_p50_ms: float | None = None
     latency_p99_ms: float | None = None
+    server_p99_ms: float | None = None
     events: dict[str, int] = field(default_factory=dict)
     status_queries: int = 0
     status_replies: int = 0
@@ -286,7 +289,7 @@ class Window:
 
     def as_dict(self) -> dict[str, Any]:
         d = {k: getattr(self, k) for k in ("variant", "staller_zid", "expected", "received", "longest_gap_ms",
-                                            "latency_p50_ms", "latency_p99_ms", "events")}
+                                            "latency_p50_ms", "latency_p99_ms", "server_p99_ms", "events")}
         if self.variant == "flood":
             d.update(status_queries=self.status_queries, status_replies=self.status_replies)
         d["goal_met"] = self.ok
@@ -297,15 +300,19 @@ class Window:
         p99 = "-" if self.latency_p99_ms is None else f"{self.latency_p99_ms:.1f}"
         ev = ", ".join(f"{k} x{v}" for k, v in sorted(self.events.items())) or "none"
         extra = f"  status {self.status_replies}/{self.status_queries} answered" if self.variant == "flood" else ""
+        srv = "-" if self.server_p99_ms is None else f"{self.server_p99_ms:.1f}"
         return (f"{self.variant:9s} poses {self.received}/{self.expected}  longest gap {self.longest_gap_ms:.0f} ms  "
-                f"latency p50 {p50} ms p99 {p99} ms  {'ok' if self.ok else 'MISSED'}  events: {ev}{extra}")
+                f"latency p50 {p50} ms p99 {p99} ms (server p99 {srv} ms)  {'ok' if self.ok else 'MISSED'}  "
+                f"events: {ev}{extra}")
 
 
 def measure_window(w: Window, sent: dict[tuple[int, int], int], poses: list[tuple[int, int, int]],
-                   events: list[tuple[int, Event]]) -> Window:
+                   events: list[tuple[int, Event]], server_ms: dict[tuple[int, int], float] | None = None) -> Window:
     """Fill ``w`` from the frames sent (``(plane, frame) -> last line sent_ns``) and what arrived.
 
     A frame counts if its last line was sent in the window; its pose may arrive after the window ends.
+    ``server_ms`` (the poses' own last-line-in -> published time) tells a slow pipeline (a loaded host)
+    from a slow delivery.
     The longest gap is between consecutive pose arrivals from the last one before the window to the first
     one after it, so a stall that starts or ends the window is seen whole.
     """
@@ -319,6 +326,9 @@ def measure_window(w: Window, sent: dict[tuple[int, int], int], poses: list[tupl
     if lat.size:
         w.latency_p50_ms = float(np.percentile(lat, 50))
         w.latency_p99_ms = float(np.percentile(lat, 99))
+    srv = np.array([server_ms[k] for k in frames & set(got) if server_ms and k in server_ms])
+    if srv.size:
+        w.server_p99_ms = float(np.percentile(srv, 99))
     times = sorted(t for _, _, t in poses)
     before = [t for t in times if t < w.start_ns]
     after = [t for t in times if t > w.end_ns]
@@ -373,10 +383,10 @@ def run_fanout(endpoint: str, port: int, source: LineSource, variants: list[str]
                     staller.close()
                     w.status_queries, w.status_replies = staller.n_queries, staller.n_replies
                 stop.wait(settle_s)
-                poses, events = healthy.snapshot()
+                poses, events, server_ms = healthy.snapshot()
                 with sent_lock:
                     sent_now = dict(sent)
-                windows.append(measure_window(w, sent_now, poses, events))
+                windows.append(measure_window(w, sent_now, poses, events, server_ms))
                 if on_window is not None:
                     on_window(windows[-1])
             stream_stop.set()
