@@ -102,8 +102,8 @@ LINE_OVERHEAD_BYTES = 512
 # Backlog lines assembled per dispatcher pass while catching up: the dispatcher keeps draining the ingest
 # FIFO in between (a 256 MiB backlog at once would hold it for seconds).
 BACKLOG_LINES_PER_POLL = 1024
-# A frame dropped while the last publish took this long was dropped because publishing waited for a
-# client (a blocked put), not because the pipeline is slow; the event says so.
+# A frame dropped while the publish in progress (or the last one) took this long was dropped because
+# publishing waited for a client (a blocked put), not because the pipeline is slow; the event says so.
 BLOCKED_PUBLISH_MS = 50.0
 
 
@@ -490,9 +490,9 @@ class MeasurementSession:
         dropped = self.worker.submit(frame)
         if dropped is not None:
             why = ("catch-up backlog over its bounds" if catching_up else "pipeline behind")
-            publish_ms = self.worker.last_sink_ms
+            publish_ms = self.worker.publish_ms
             if not catching_up and publish_ms >= BLOCKED_PUBLISH_MS:  # the worker waited for a client
-                why = f"publishing blocked ({publish_ms:.0f} ms for the last frame: a slow consumer)"
+                why = f"publishing blocked for {publish_ms:.0f} ms (a client not reading?)"
             how = "oldest first" if catching_up else "latest frame wins"
             self.events.emit(self.scanner, Level.WARNING, "frame_dropped",
                              f"{why}: dropped frame {dropped.frame} plane {dropped.plane} ({how})",

@@ -224,6 +224,7 @@ class Worker(Generic[T]):
         self.n_processed = 0
         self.n_failed = 0
         self.last_sink_ms = 0.0  # how long the sink (publishing) took for the last item
+        self._sink_since_ns = 0  # perf_counter_ns when the sink call in progress began; 0: none
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
 
     def start(self) -> None:
@@ -247,6 +248,12 @@ class Worker(Generic[T]):
         """Wait for the thread; True if it ended."""
         self._thread.join(timeout_s)
         return not self._thread.is_alive()
+
+    @property
+    def publish_ms(self) -> float:
+        """How long the publish in progress has taken so far, else how long the last one took (ms)."""
+        since = self._sink_since_ns
+        return (time.perf_counter_ns() - since) / 1e6 if since else self.last_sink_ms
 
     @property
     def alive(self) -> bool:
@@ -274,13 +281,15 @@ class Worker(Generic[T]):
             t0 = time.perf_counter_ns()
             try:
                 result = process(item)
-                t1 = time.perf_counter_ns()
+                t1 = self._sink_since_ns = time.perf_counter_ns()
                 self.n_processed += 1
                 self._sink(Processed(item=item, result=result, processing_ms=(t1 - t0) / 1e6,
                                      queue_wait_ms=(t0 - queued_ns) / 1e6, depth_behind=depth,
                                      n_dropped=self.queue.n_dropped))
                 self.last_sink_ms = (time.perf_counter_ns() - t1) / 1e6
+                self._sink_since_ns = 0
             except Exception as exc:  # one bad frame (or a failed publish) must not end the session
+                self._sink_since_ns = 0
                 self.n_failed += 1
                 log.exception("%s: processing or publishing failed", self._thread.name)
                 self._on_error(item, exc)

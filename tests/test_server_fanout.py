@@ -154,3 +154,42 @@ def test_fanout_status_flood_does_not_stop_poses(server, healthy):
     assert wait_for(lambda: limited.append(status_counter(healthy, scanner, "status_queries_rate_limited"))
                     or limited[-1] > 0, 10)
     assert limited[-1] + status_counter(healthy, scanner, "status_queries_refused") >= replies["err"]
+
+
+def test_fanout_frame_dropped_while_publishing_blocks_names_the_cause(tmp_path):
+    """A frame dropped while the worker waits in a publish says so, not ``pipeline behind``."""
+    from server_helpers import anatomical_chain
+
+    from smarttrack.server.events import EventLog
+    from smarttrack.server.node import pipeline_processor
+    from smarttrack.server.session import SessionManager, SessionSettings, State
+
+    entered, gate = threading.Event(), threading.Event()
+
+    def make_sink(_session):
+        def sink(_p):
+            entered.set()
+            gate.wait(20)  # the first publish blocks, as a BLOCK put to a full queue does
+        return sink
+
+    events = EventLog(min_interval_s=0.0)
+    mgr = SessionManager(pipeline_processor(anatomical_chain(), tmp_path), make_sink, events,
+                         SessionSettings(max_queued_frames=2))
+    header = small_header("blocked-1")
+    lines = synthetic_lines(header, 6)
+    per_frame = header.profiles_per_frame * header.n_echoes
+    session = mgr.on_header("s0", header)
+    try:
+        assert wait_for(lambda: (mgr.poll(), session.state == State.STREAMING)[1], 20)
+        for _, line in lines[:per_frame]:
+            mgr.on_line("s0", line, 1)
+        assert entered.wait(20)
+        assert wait_for(lambda: session.worker.publish_ms > 60, 5)
+        for _, line in lines[per_frame:]:
+            mgr.on_line("s0", line, 1)
+    finally:
+        gate.set()
+        mgr.close(5)
+    dropped = [e for _, e in events.drain() if e.code == "frame_dropped"]
+    assert len(dropped) == 3  # frames 1-5 wait behind the blocked publish; two fit, three are dropped
+    assert all(e.message.startswith("publishing blocked") and e.context["publish_ms"] > 50 for e in dropped)
