@@ -8,6 +8,7 @@ listener. Counts are asserted, not timings (timings: ``smart-client bench-fanout
 
 from __future__ import annotations
 
+import socket
 import threading
 
 import pytest
@@ -193,3 +194,19 @@ def test_fanout_frame_dropped_while_publishing_blocks_names_the_cause(tmp_path):
     dropped = [e for _, e in events.drain() if e.code == "frame_dropped"]
     assert len(dropped) == 3  # frames 1-5 wait behind the blocked publish; two fit, three are dropped
     assert all(e.message.startswith("publishing blocked") and e.context["publish_ms"] > 50 for e in dropped)
+
+
+def test_fanout_consumer_monitor_reads_proc_tcp_addresses_and_zenoh_locators():
+    from smarttrack.server.consumers import _decode_addr, parse_locator, tcp_send_queues
+
+    assert _decode_addr("0100007F:1D17") == ("127.0.0.1", 7447)
+    assert _decode_addr("00000000000000000000000001000000:1D17") == ("::1", 7447)
+    assert _decode_addr("0000000000000000FFFF00000100007F:0050") == ("127.0.0.1", 80)
+    assert parse_locator("tcp/127.0.0.1:7447") == ("127.0.0.1", 7447)
+    assert parse_locator("tcp/[::1]:7447#so_sndbuf=32768") == ("::1", 7447)
+    assert parse_locator("udp/127.0.0.1:7447") is None
+    # This process's own connection shows up with the addresses the kernel reports.
+    with socket.create_server(("127.0.0.1", 0)) as srv, \
+            socket.create_connection(srv.getsockname()) as cli:
+        queues = tcp_send_queues()
+        assert queues is not None and (cli.getsockname(), srv.getsockname()) in queues
