@@ -27,6 +27,8 @@ from smarttrack.pipelines.cache import CACHE_KINDS, cache_subdir, default_cache_
 from smarttrack.pipelines.frame import Frame
 from smarttrack.protocol.messages import SequenceHeader
 
+from .budget import ResourceEstimate, estimate_resources
+
 log = logging.getLogger(__name__)
 
 __all__ = [
@@ -199,6 +201,11 @@ class PipelineFactory:
 
     def estimate(self, header: SequenceHeader) -> ConfigureEstimate:
         return self.estimator.estimate(self.chain, header)
+
+    def resources(self, header: SequenceHeader, max_queued_frames: int = 2) -> ResourceEstimate:
+        """Memory and per-frame compute of this chain's pipeline for ``header`` (nothing is allocated)."""
+        cached = templates_cached(self.chain, header, self.cache_dir)
+        return estimate_resources(self.chain, header, max_queued_frames, templates_cached=cached)
 
     def configure(self, header: SequenceHeader) -> tuple[Any, float]:
         """A Pipeline configured for ``header`` and the seconds it took (measured and recorded)."""

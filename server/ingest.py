@@ -1,8 +1,10 @@
 """Ingest: what the Zenoh callbacks do with a sample on ``<prefix>/<scanner>/lines`` or ``.../header``.
 
 The callback runs on a Zenoh-owned thread, so it only decodes, validates and hands over: the message goes
-into a bounded FIFO that the dispatcher thread drains. It never blocks (a full FIFO counts the sample as
-``inbound_overflow`` and raises an Event instead of stalling Zenoh) and never calls the Zenoh API.
+into a FIFO that the dispatcher thread drains, bounded in messages and in MiB of payload (a hundred valid
+16 MiB lines would fit a bound in messages only). It never blocks (a full FIFO counts the sample as
+``inbound_overflow`` and raises an Event naming the bound instead of stalling Zenoh) and never calls the
+Zenoh API.
 Undecodable samples are counted per scanner and reported as rate-limited Events.
 """
 
@@ -24,6 +26,9 @@ from .metrics import Counters
 log = logging.getLogger(__name__)
 
 UNKNOWN_SCANNER = "_unknown"  # events of samples whose key names no scanner of ours
+# The paper protocol sends 2.8 MiB of lines a second: 128 MiB is 45 s of them, a dispatcher stall far longer
+# than any real one, and a bound that keeps a flood of valid 16 MiB lines from taking gigabytes.
+DEFAULT_CAPACITY_MIB = 128.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -33,6 +38,47 @@ class Inbound:
     scanner: str
     message: ReadoutLine | SequenceHeader
     received_ns: int
+    nbytes: int = 0  # payload bytes, for the FIFO's byte bound
+
+
+class InboundQueue(queue.Queue):
+    """The FIFO to the dispatcher: ``queue.Queue`` bounded in items (``maxsize``) and in payload bytes.
+
+    Producers call :meth:`offer` (never blocks); the dispatcher uses the ordinary ``get`` / ``get_nowait``.
+    The byte count is kept under the queue's own lock, by the ``_put`` / ``_get`` hooks ``queue.Queue``
+    calls with it held.
+    """
+
+    def __init__(self, maxsize: int, max_bytes: int):
+        super().__init__(maxsize=maxsize)
+        self.max_bytes = max_bytes
+        self.nbytes = 0
+
+    def offer(self, item: Inbound) -> str | None:
+        """Queue ``item`` unless a bound is reached; return the bound (``"messages"``, ``"bytes"``) if not."""
+        with self.not_full:
+            if self._qsize() >= self.maxsize:
+                return "messages"
+            # One item is always let in, however large: a valid message is at most the protocol's payload limit.
+            if self._qsize() and self.nbytes + item.nbytes > self.max_bytes:
+                return "bytes"
+            self._put(item)
+            self.unfinished_tasks += 1
+            self.not_empty.notify()
+            return None
+
+    def _put(self, item: Inbound) -> None:
+        self.queue.append(item)
+        self.nbytes += item.nbytes
+
+    def _get(self) -> Inbound:
+        item = self.queue.popleft()
+        self.nbytes -= item.nbytes
+        return item
+
+    @property
+    def mib(self) -> float:
+        return self.nbytes / 2**20
 
 
 def decode_sample(key: str, payload: bytes, prefix: str, topic: str) -> tuple[str, ReadoutLine | SequenceHeader]:
@@ -74,16 +120,20 @@ class Ingest:
     events : EventLog
         Where problems are reported.
     capacity : int
-        Depth of the FIFO to the dispatcher (messages, not bytes).
+        Depth of the FIFO to the dispatcher, in messages.
+    capacity_mib : float
+        The same FIFO's bound in MiB of payload.
     """
 
-    def __init__(self, prefix: str, counters: Counters, events: EventLog, capacity: int = 8192):
-        if capacity < 1:
-            raise ValueError(f"ingest capacity must be >= 1, got {capacity}")
+    def __init__(self, prefix: str, counters: Counters, events: EventLog, capacity: int = 8192,
+                 capacity_mib: float = DEFAULT_CAPACITY_MIB):
+        if capacity < 1 or not capacity_mib > 0:
+            raise ValueError(f"ingest capacity must be >= 1 message and > 0 MiB, got {capacity}, {capacity_mib}")
         self.prefix = prefix
         self.counters = counters
         self.events = events
-        self.fifo: queue.Queue[Inbound] = queue.Queue(maxsize=capacity)
+        self.capacity_mib = capacity_mib
+        self.fifo = InboundQueue(capacity, int(capacity_mib * 2**20))
 
     # Zenoh callbacks: one per subscribed topic. Each catches everything, because an exception escaping a
     # callback would only be logged by Zenoh and the sample would vanish without a counter.
@@ -122,14 +172,18 @@ class Ingest:
             self.counters.add("bad_keys")
             self.events.emit(UNKNOWN_SCANNER, Level.WARNING, "bad_key", str(exc), key=key)
             return False
-        try:
-            self.fifo.put_nowait(Inbound(scanner, message, received_ns))
-        except queue.Full:
+        full = self.fifo.offer(Inbound(scanner, message, received_ns, len(payload)))
+        if full is not None:
             self.counters.add("inbound_overflow")
             self.counters.add(f"{scanner}.inbound_overflow")
+            if full == "bytes":
+                self.counters.add("inbound_overflow_bytes")
+            held = (f"{self.fifo.mib:.1f} MiB of {self.capacity_mib:g} MiB" if full == "bytes"
+                    else f"{self.fifo.maxsize} messages")
             self.events.emit(scanner, Level.ERROR, "inbound_overflow",
-                             f"dispatcher FIFO full ({self.fifo.maxsize}); a {topic} sample was discarded",
-                             capacity=self.fifo.maxsize)
+                             f"dispatcher FIFO full ({held}); a {topic} sample of {len(payload)} bytes was discarded",
+                             capacity=self.fifo.maxsize, capacity_mib=self.capacity_mib, bound=full,
+                             n_bytes=len(payload))
             return False
         return True
 

@@ -1,7 +1,8 @@
 """``smart-server``: the tracking daemon's command line.
 
     smart-server --config spheres [--cache-dir DIR] [--prepare FILE ...] [--prefix smart]
-                 [--scanner '*'] [--log-level INFO]
+                 [--scanner '*'] [--log-level INFO] [bounds: --max-sessions 4 --max-scanners 16
+                 --memory-budget-mib M --idle-timeout-s 120 ...]
 
 Loads the chain (a bad file exits 2 with the file, stage and key named), prepares the pipeline for every
 ``--prepare`` header (a ``.json`` header or an MRD file: templates simulated or loaded into the cache, FFTs
@@ -26,6 +27,7 @@ log = logging.getLogger("smarttrack.server")
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .ingest import DEFAULT_CAPACITY_MIB
     from .session import SessionSettings  # here, not at import: main() sets OMP_WAIT_POLICY first
 
     p = argparse.ArgumentParser(prog="smart-server", description="SMART tracking server over Zenoh")
@@ -49,8 +51,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the same, in MiB of line data (default: %(default)s)")
     s.add_argument("--ingest-capacity", type=int, default=8192,
                    help="messages between the Zenoh callbacks and the dispatcher (default: %(default)s)")
+    s.add_argument("--ingest-capacity-mib", type=float, default=DEFAULT_CAPACITY_MIB,
+                   help="the same, in MiB of payload (default: %(default)s)")
     s.add_argument("--idle-flush-s", type=float, default=1.0,
                    help="complete an open frame after this long without lines (default: %(default)s)")
+    d = SessionSettings()
+    s.add_argument("--max-sessions", type=int, default=d.max_sessions,
+                   help="sessions configuring or running at once; a header beyond is refused (default: %(default)s)")
+    s.add_argument("--max-scanners", type=int, default=d.max_scanners,
+                   help="scanner ids with a session or held lines at once (default: %(default)s)")
+    s.add_argument("--max-waiting-mib", type=float, default=d.max_waiting_mib,
+                   help="MiB of lines held for headers not seen yet, over every scanner (default: %(default)s)")
+    s.add_argument("--idle-timeout-s", type=float, default=d.idle_timeout_s,
+                   help="end a session that gets no line for this long, and discard lines held this long "
+                        "for a header that never came (default: %(default)s)")
+    s.add_argument("--memory-budget-mib", type=float, default=None,
+                   help="estimated MiB all pipelines together may hold; a header beyond is refused (default: "
+                        f"a quarter of this machine's memory, at most 4096: {d.memory_budget_mib:.0f})")
+    s.add_argument("--max-compute-ratio", type=float, default=d.max_compute_ratio,
+                   help="refuse a header whose frames would take longer than this many frame times to "
+                        "process (default: %(default)s)")
     add_zenoh_arguments(p, "server")
     return p
 
@@ -69,7 +89,12 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         chain = load_chain(args.config)
         settings = SessionSettings(max_queued_frames=args.max_queued_frames,
                                    max_buffered_lines=args.max_buffered_lines,
-                                   max_buffered_mib=args.max_buffered_mib, idle_flush_s=args.idle_flush_s)
+                                   max_buffered_mib=args.max_buffered_mib, idle_flush_s=args.idle_flush_s,
+                                   max_sessions=args.max_sessions, max_scanners=args.max_scanners,
+                                   max_waiting_mib=args.max_waiting_mib, idle_timeout_s=args.idle_timeout_s,
+                                   max_compute_ratio=args.max_compute_ratio,
+                                   **({} if args.memory_budget_mib is None
+                                      else {"memory_budget_mib": args.memory_budget_mib}))
         if args.scanner != "*":
             keys.check_chunk(args.scanner, "--scanner")
         for chunk in args.prefix.split("/"):
@@ -101,7 +126,8 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         config = {"chain": chain_config(chain), "cache_dir": str(factory.cache_dir),
                   "fftw_wisdom": fftw_wisdom.probe().reason, "prepared": list(args.prepare)}
         node = ServerNode(session, factory, prefix=args.prefix, scanner=args.scanner, config=config,
-                          settings=settings, ingest_capacity=args.ingest_capacity)
+                          settings=settings, ingest_capacity=args.ingest_capacity,
+                          ingest_capacity_mib=args.ingest_capacity_mib)
         node.start()
         log.info("smart-server ready: chain %s, serving %s/%s, zenoh id %s", chain.name, args.prefix,
                  args.scanner, session.info.zid())

@@ -35,7 +35,7 @@ from smarttrack.protocol.messages import Level, SequenceHeader
 
 from .configure import PipelineFactory
 from .events import EventLog
-from .ingest import Inbound, Ingest
+from .ingest import DEFAULT_CAPACITY_MIB, Inbound, Ingest
 from .metrics import Counters
 from .publish import ScannerPublishers
 from .session import MeasurementSession, ProcessorFactory, SessionManager, SessionSettings
@@ -74,11 +74,14 @@ class ServerNode:
         Queue and buffer bounds.
     ingest_capacity : int
         Depth of the FIFO between the Zenoh callbacks and the dispatcher.
+    ingest_capacity_mib : float
+        The same FIFO's bound in MiB of payload.
     """
 
     def __init__(self, session: zenoh.Session, make_processor: ProcessorFactory, prefix: str = keys.DEFAULT_PREFIX,
                  scanner: str = "*", config: dict[str, Any] | None = None,
-                 settings: SessionSettings | None = None, ingest_capacity: int = 8192):
+                 settings: SessionSettings | None = None, ingest_capacity: int = 8192,
+                 ingest_capacity_mib: float = DEFAULT_CAPACITY_MIB):
         if scanner != "*":
             keys.check_chunk(scanner, "scanner id")
         for chunk in prefix.split("/"):
@@ -89,7 +92,8 @@ class ServerNode:
         self.config = dict(config or {})
         self.counters = Counters()
         self.events = EventLog()
-        self.ingest = Ingest(prefix, self.counters, self.events, capacity=ingest_capacity)
+        self.ingest = Ingest(prefix, self.counters, self.events, capacity=ingest_capacity,
+                             capacity_mib=ingest_capacity_mib)
         self.manager = SessionManager(make_processor, self._make_sink, self.events, settings)
         self._publishers: dict[str, ScannerPublishers] = {}
         self._publishers_lock = threading.Lock()

@@ -34,7 +34,7 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from smarttrack.pipelines.assembly import FrameAssembler
@@ -42,6 +42,7 @@ from smarttrack.pipelines.frame import Frame
 from smarttrack.protocol.errors import ProtocolError
 from smarttrack.protocol.messages import AcqFlag, Level, ReadoutLine, SequenceHeader
 
+from .budget import ResourceEstimate, default_memory_budget_mib
 from .configure import ConfigureEstimate
 from .events import EventLog
 from .metrics import Counters, LatencyWindow
@@ -76,7 +77,27 @@ class SessionSettings:
     idle_flush_s : float
         An open frame that gets no line for this long is completed as it is (the stream stalled).
     history : int
-        Ended sessions kept for the status queryable.
+        Ended sessions whose summaries are kept for the status queryable (summaries only: an ended
+        session's pipeline, assembler and worker are freed).
+    max_sessions : int
+        Sessions configuring or running at once, over every scanner; a header beyond is refused
+        (``session_refused``, bound ``max_sessions``).
+    max_scanners : int
+        Scanner ids with a running session or held lines at once; a header or line of one more is refused
+        (bound ``max_scanners``).
+    max_waiting_mib : float
+        Lines held for headers not seen yet, over every scanner together (the largest backlog loses its
+        oldest lines first).
+    idle_timeout_s : float
+        A configured session that gets no line for this long ends (``session_idle``) and frees its
+        pipeline; lines held this long for a header that never came are discarded (``waiting_expired``).
+    memory_budget_mib : float
+        What the pipelines of all running sessions may take together, by
+        :func:`~smarttrack.server.budget.estimate_resources`; a header whose pipeline would exceed it is
+        refused before anything is allocated (bound ``memory_budget``).
+    max_compute_ratio : float
+        The estimated processing time of a frame over the frame time beyond which a header is refused
+        (bound ``compute_budget``): at 2, latest-frame-wins would drop every other frame.
     """
 
     max_queued_frames: int = 2
@@ -86,11 +107,26 @@ class SessionSettings:
     max_buffered_mib: float = 256.0
     idle_flush_s: float = 1.0
     history: int = 16
+    # One scanner room runs one measurement at a time; 4 sessions and 16 ids leave room for a few rooms and
+    # for a header change (the old session finishes while the new one configures) without letting a stranger
+    # build hundreds of pipelines.
+    max_sessions: int = 4
+    max_scanners: int = 16
+    max_waiting_mib: float = 64.0
+    idle_timeout_s: float = 120.0
+    memory_budget_mib: float = field(default_factory=default_memory_budget_mib)
+    max_compute_ratio: float = 2.0
 
     def __post_init__(self) -> None:
         if (self.max_queued_frames < 1 or self.max_buffered_lines < 1 or not self.max_buffered_mib > 0
-                or self.idle_flush_s <= 0 or self.history < 0):
+                or self.idle_flush_s <= 0 or self.history < 0 or self.max_sessions < 1 or self.max_scanners < 1
+                or not self.max_waiting_mib > 0 or not self.idle_timeout_s > 0 or not self.memory_budget_mib > 0
+                or not self.max_compute_ratio > 0):
             raise ValueError(f"invalid session settings: {self}")
+
+    @property
+    def max_waiting_bytes(self) -> int:
+        return int(self.max_waiting_mib * 2**20)
 
     @property
     def max_buffered_bytes(self) -> int:
@@ -515,13 +551,15 @@ class MeasurementSession:
 
 
 class SessionManager:
-    """Routes decoded messages of every scanner to its current MeasurementSession.
+    """Routes decoded messages of every scanner to its current MeasurementSession, within the bounds.
 
     Parameters
     ----------
     make_processor, make_sink : factories
         See :class:`MeasurementSession`. A ``make_processor`` with an ``estimate(header)`` method
-        (:class:`~smarttrack.server.configure.PipelineFactory`) also says how long configuring will take.
+        (:class:`~smarttrack.server.configure.PipelineFactory`) also says how long configuring will take;
+        one with ``resources(header, max_queued_frames)`` says what the pipeline will hold and take per
+        frame, and headers beyond the settings' budgets are refused.
     events : EventLog
         Shared event queue.
     settings : SessionSettings
@@ -537,29 +575,50 @@ class SessionManager:
         self.counters = Counters()
         self.current: dict[str, MeasurementSession] = {}
         self._waiting: dict[str, LineBacklog] = {}
-        self._ended: deque[MeasurementSession] = deque(maxlen=self.settings.history)
+        self._waiting_seen: dict[str, float] = {}  # scanner -> monotonic time of its last held line
+        # Summaries, not sessions: an ended session would keep its assembler and worker (and, through
+        # them, whatever the pipeline left behind) alive for as long as it stays in the history.
+        self._ended: deque[dict[str, Any]] = deque(maxlen=self.settings.history)
         self._retiring: list[MeasurementSession] = []
+        self._refused: dict[str, str] = {}  # scanner -> measurement_uid of its last refused header
+        self._resources: dict[int, ResourceEstimate] = {}  # id(session) -> its estimate, while it runs
 
     def on_header(self, scanner: str, header: SequenceHeader) -> MeasurementSession | None:
-        """Start a session for ``header`` unless it is the one already running; return the new one."""
+        """Start a session for ``header`` unless it is the one already running or it is refused (a bound or
+        a budget: counted, event ``session_refused``); return the new one."""
         cur = self.current.get(scanner)
         if cur is not None and cur.state in State.ACTIVE and cur.header == header:
             self.counters.add("headers_repeated")
             return None
-        if cur is not None:
+        if self._refused.get(scanner) == header.measurement_uid:
+            self.counters.add("headers_refused_repeated")
+            return None
+        resources = self._resources_of(header)
+        refusal = self._refusal(scanner, cur, resources)
+        if cur is not None and (refusal is None or refusal[0] in BUDGET_BOUNDS):
+            # The scanner moved on to another measurement: the old one ends even if the new one is refused.
             reason = ("new_measurement" if cur.measurement_uid != header.measurement_uid else "header_changed")
             cur.end(reason)
             self._retire(cur)
+            del self.current[scanner]
+        if refusal is not None:
+            self._refuse(scanner, header, *refusal, resources)
+            return None
+        self._refused.pop(scanner, None)
         session = MeasurementSession(scanner, header, self.make_processor, self.make_sink, self.events,
                                      self.settings, self._estimate(header))
+        if resources is not None:
+            self._resources[id(session)] = resources
         self.current[scanner] = session
         self.counters.add("sessions_started")
+        context: dict[str, Any] = {} if resources is None else resources.context()
         self.events.emit(scanner, Level.INFO, "session_started",
                          f"header of measurement {header.measurement_uid}: configuring the pipeline",
                          measurement_uid=header.measurement_uid, n_planes=len(header.planes),
-                         n_echoes=header.n_echoes, matrix=f"{header.matrix[0]}x{header.matrix[1]}")
+                         n_echoes=header.n_echoes, matrix=f"{header.matrix[0]}x{header.matrix[1]}", **context)
         session.start()
         held = self._waiting.pop(scanner, None)
+        self._waiting_seen.pop(scanner, None)
         for line, received_ns in held or ():
             if line.measurement_uid == header.measurement_uid:
                 session.add_line(line, received_ns)
@@ -572,28 +631,54 @@ class SessionManager:
         if cur is not None and cur.measurement_uid == line.measurement_uid:
             cur.add_line(line, received_ns)
             return
+        if self._refused.get(scanner) == line.measurement_uid:
+            self.counters.add("lines_refused")
+            self.events.emit(scanner, Level.WARNING, "lines_refused",
+                             f"lines of measurement {line.measurement_uid}, whose header was refused: discarded",
+                             measurement_uid=line.measurement_uid, lines_refused=self.counters["lines_refused"])
+            return
         # No header for this measurement yet (late joiner before its history reply, or a scanner that sends
         # lines first): hold a bounded number, count the rest.
         held = self._waiting.get(scanner)
         if held is None:
-            held = self._waiting[scanner] = LineBacklog(self.settings.max_buffered_lines,
-                                                        self.settings.max_buffered_bytes)
+            if scanner not in self.current and self._live_scanners() >= self.settings.max_scanners:
+                self.counters.add("lines_refused")
+                self.counters.add("sessions_refused_max_scanners_lines")
+                self.events.emit(scanner, Level.ERROR, "session_refused",
+                                 f"lines of a new scanner id, but {self.settings.max_scanners} scanner ids are "
+                                 f"active (bound max_scanners): discarded", measurement_uid=line.measurement_uid,
+                                 bound="max_scanners", limit=self.settings.max_scanners)
+                return
+            s = self.settings
+            held = self._waiting[scanner] = LineBacklog(s.max_buffered_lines,
+                                                        min(s.max_buffered_bytes, s.max_waiting_bytes))
         if held.last_uid() != line.measurement_uid:
             self.events.emit(scanner, Level.WARNING, "waiting_for_header",
                              f"lines of measurement {line.measurement_uid} but no header for it yet; holding "
-                             f"up to {self.settings.max_buffered_lines} lines / {self.settings.max_buffered_mib:g} "
-                             f"MiB", measurement_uid=line.measurement_uid)
-        self.counters.add("lines_without_header", held.append(line, received_ns))
+                             f"up to {self.settings.max_buffered_lines} lines / "
+                             f"{min(self.settings.max_buffered_mib, self.settings.max_waiting_mib):g} MiB",
+                             measurement_uid=line.measurement_uid)
+        self._waiting_seen[scanner] = time.monotonic()
+        dropped = held.append(line, received_ns)
+        dropped += self._bound_waiting(scanner)
+        if dropped:
+            self.counters.add("lines_without_header", dropped)
+            self.events.emit(scanner, Level.WARNING, "waiting_buffer_full",
+                             f"lines held for headers not seen yet are over their bound "
+                             f"({self.settings.max_waiting_mib:g} MiB over every scanner): oldest discarded",
+                             measurement_uid=line.measurement_uid, lines_dropped=dropped,
+                             lines_without_header=self.counters["lines_without_header"])
 
     def poll(self) -> None:
         for session in list(self.current.values()):
             session.poll()
+        self._end_idle()
         still = []
         for s in self._retiring:
             if s.worker.alive:
                 still.append(s)
             else:
-                self._ended.append(s)
+                self._forget(s)
         self._retiring = still
 
     def close(self, timeout_s: float = 5.0) -> None:
@@ -619,7 +704,7 @@ class SessionManager:
 
     def summaries(self) -> list[dict[str, Any]]:
         """Status of current, finishing and recently ended sessions, plus scanners still waiting for a header."""
-        out = [s.summary() for s in self._ended]
+        out = [dict(s) for s in self._ended]
         out += [s.summary() for s in self._retiring]
         out += [s.summary() for s in self.current.values()]
         for scanner, held in self._waiting.items():
@@ -628,6 +713,126 @@ class SessionManager:
                             "state": State.WAITING_FOR_HEADER, "held_lines": len(held),
                             "held_mib": round(held.mib, 3)})
         return out
+
+    def active_sessions(self) -> list[MeasurementSession]:
+        """Sessions configuring or running, and ended ones whose worker still finishes its queue."""
+        out = [s for s in self.current.values() if s.state in State.ACTIVE or s.worker.alive]
+        return out + [s for s in self._retiring if s not in out]
+
+    def memory_in_use_mib(self) -> float:
+        """Estimated memory of the pipelines of :meth:`active_sessions`."""
+        return sum(r.memory_mib for s in self.active_sessions() if (r := self._resources.get(id(s))) is not None)
+
+    # --------------------------------------------------------------------------------------- bounds
+    def _live_scanners(self) -> int:
+        """Scanner ids holding resources: a session that runs (or finishes), or lines held for a header."""
+        ids = {s.scanner for s in self.active_sessions()}
+        ids.update(scanner for scanner, held in self._waiting.items() if held)
+        return len(ids)
+
+    def _resources_of(self, header: SequenceHeader) -> ResourceEstimate | None:
+        resources = getattr(self.make_processor, "resources", None)
+        if resources is None:
+            return None
+        try:
+            return resources(header, self.settings.max_queued_frames)
+        except Exception:  # an estimate that fails must not keep a valid header from being served
+            log.exception("estimating the resources of a pipeline failed")
+            return None
+
+    def _refusal(self, scanner: str, cur: MeasurementSession | None,
+                 resources: ResourceEstimate | None) -> tuple[str, float, str] | None:
+        """``(bound, limit, why)`` if a new session for ``scanner`` is beyond a bound, else None."""
+        s = self.settings
+        replaced = cur if cur is not None and cur.state in State.ACTIVE else None
+        others = [x for x in self.active_sessions() if x is not replaced]
+        running = [x for x in others if x.state in State.ACTIVE]
+        if len(running) >= s.max_sessions:
+            return "max_sessions", s.max_sessions, f"{len(running)} sessions are running"
+        if scanner not in {x.scanner for x in others} | set(self._waiting) and self._live_scanners() >= s.max_scanners:
+            return "max_scanners", s.max_scanners, f"{self._live_scanners()} scanner ids are active"
+        if resources is None:
+            return None
+        in_use = sum(r.memory_mib for x in others if (r := self._resources.get(id(x))) is not None)
+        if resources.memory_mib + in_use > s.memory_budget_mib:
+            return ("memory_budget", s.memory_budget_mib,
+                    f"its pipeline needs about {resources.memory_mib:.0f} MiB, with {in_use:.0f} MiB in use")
+        if resources.compute_ratio > s.max_compute_ratio:
+            return ("compute_budget", s.max_compute_ratio,
+                    f"a frame would take about {resources.compute_ms_per_frame:.0f} ms to process, "
+                    f"{resources.compute_ratio:.1f} x its {resources.frame_ms:.0f} ms frame time")
+        return None
+
+    def _refuse(self, scanner: str, header: SequenceHeader, bound: str, limit: float, why: str,
+                resources: ResourceEstimate | None) -> None:
+        self._refused[scanner] = header.measurement_uid
+        self.counters.add("sessions_refused")
+        self.counters.add(f"sessions_refused_{bound}")
+        unit = {"memory_budget": " MiB", "compute_budget": " x the frame time"}.get(bound, "")
+        context: dict[str, Any] = {} if resources is None else resources.context()
+        if resources is not None and bound == "memory_budget":
+            context["memory_in_use_mib"] = round(self.memory_in_use_mib(), 1)
+        self.events.emit(scanner, Level.ERROR, "session_refused",
+                         f"header of measurement {header.measurement_uid} refused: {why} (bound {bound}: "
+                         f"{limit:g}{unit})", measurement_uid=header.measurement_uid, bound=bound, limit=limit,
+                         matrix=f"{header.matrix[0]}x{header.matrix[1]}", n_profiles=header.n_profiles, **context)
+        held = self._waiting.pop(scanner, None)
+        self._waiting_seen.pop(scanner, None)
+        if held:
+            self.counters.add("lines_refused", held.clear())
+
+    def _bound_waiting(self, scanner: str) -> int:
+        """Discard the oldest lines of the largest waiting backlogs until all of them fit their bound."""
+        limit = self.settings.max_waiting_bytes
+        total = sum(b.nbytes for b in self._waiting.values())
+        dropped = 0
+        while total > limit:
+            largest = max(self._waiting.values(), key=lambda b: b.nbytes)
+            if len(largest) <= (1 if largest is self._waiting[scanner] else 0):
+                break  # the line just held is never the one discarded
+            before = largest.nbytes
+            largest.popleft()
+            total -= before - largest.nbytes
+            dropped += 1
+        return dropped
+
+    def _end_idle(self) -> None:
+        """End configured sessions that got no line for ``idle_timeout_s``; discard held lines as old."""
+        timeout_s = self.settings.idle_timeout_s
+        now = time.perf_counter()
+        for session in list(self.current.values()):
+            if session.state not in (State.CATCHING_UP, State.STREAMING):
+                continue
+            last = max(session._last_line_perf, session._configured_perf or 0.0)
+            if now - last > timeout_s:
+                self.counters.add("sessions_idle")
+                self.events.emit(session.scanner, Level.WARNING, "session_idle",
+                                 f"no line for {now - last:.0f} s (idle timeout {timeout_s:g} s): the session "
+                                 f"ends and frees its pipeline", measurement_uid=session.measurement_uid,
+                                 idle_s=round(now - last, 1), idle_timeout_s=timeout_s)
+                session.end("idle")
+        mono = time.monotonic()
+        for scanner, seen in list(self._waiting_seen.items()):
+            if mono - seen > timeout_s:
+                held = self._waiting.pop(scanner, None)
+                del self._waiting_seen[scanner]
+                if held:
+                    n, mib, uid = len(held), held.mib, held.last_uid()
+                    self.counters.add("lines_without_header", held.clear())
+                    self.counters.add("waiting_expired")
+                    self.events.emit(scanner, Level.WARNING, "waiting_expired",
+                                     f"{n} lines ({mib:.1f} MiB) of measurement {uid} held {timeout_s:g} s for a "
+                                     f"header that never came: discarded", measurement_uid=uid, lines=n)
+        # A scanner whose session ended and whose worker is done keeps only its summary.
+        for scanner, session in list(self.current.items()):
+            if session.state in (State.ENDED, State.FAILED) and not session.worker.alive \
+                    and now - session._last_line_perf > timeout_s:
+                del self.current[scanner]
+                self._forget(session)
+
+    def _forget(self, session: MeasurementSession) -> None:
+        self._resources.pop(id(session), None)
+        self._ended.append(session.summary())
 
     def _estimate(self, header: SequenceHeader) -> ConfigureEstimate | None:
         estimate = getattr(self.make_processor, "estimate", None)
@@ -641,3 +846,7 @@ class SessionManager:
 
     def _retire(self, session: MeasurementSession) -> None:
         self._retiring.append(session)
+
+
+# Refusals by a budget of the new header's own: the scanner did move on, so its running session ends.
+BUDGET_BOUNDS = ("memory_budget", "compute_budget")

@@ -1,0 +1,361 @@
+"""``make attack``: a real ``smart-server`` under resource attacks; RSS, liveness and events (prints, no asserts).
+
+    python -m smarttrack.client.attack_bench [--only headerless,scanners,limits,measurements]
+                                             [--config spheres] [--cache-dir DIR] [--measurements 30]
+                                             [--frames 20] [--json FILE] [-- SERVER ARGS ...]
+
+Each attack gets a fresh server (a child process on a free loopback port) so the figures do not mix:
+
+- headerless: 100 valid lines of 16 MiB (128 channels x 16384 samples) for a scanner that never sends a header;
+- scanners: the paper protocol's header for 15 new scanner ids;
+- limits: one valid header at the protocol's limits (matrix 2048, 65536 profiles);
+- measurements: ``--measurements`` measurements of ``--frames`` frames back to back, distinct uids; RSS is
+  also printed after the 5th and the last.
+
+For each: RSS of the server before, after (once it settled) and at peak (sampled every 50 ms), whether it is
+still alive and answers a status query, and the events it published (code: count). Figures from a loaded
+machine are indicative.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ATTACKS = ("headerless", "scanners", "limits", "measurements")
+
+
+def rss_mib(pid: int) -> float:
+    """Resident set size of process ``pid`` in MiB (0 once it is gone)."""
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
+class RssSampler:
+    """The peak RSS of a process, sampled on a thread."""
+
+    def __init__(self, pid: int, interval_s: float = 0.05):
+        self.pid = pid
+        self.peak_mib = rss_mib(pid)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(interval_s,), daemon=True)
+        self._thread.start()
+
+    def _run(self, interval_s: float) -> None:
+        while not self._stop.wait(interval_s):
+            self.peak_mib = max(self.peak_mib, rss_mib(self.pid))
+
+    def stop(self) -> float:
+        self._stop.set()
+        self._thread.join()
+        return self.peak_mib
+
+
+@dataclass
+class AttackResult:
+    name: str
+    rss_before_mib: float
+    rss_after_mib: float = 0.0
+    rss_peak_mib: float = 0.0
+    alive: bool = False
+    answers_status: bool = False
+    events: dict[str, int] = field(default_factory=dict)
+    notes: dict[str, Any] = field(default_factory=dict)
+
+    def text(self) -> str:
+        ok = "yes" if self.alive and self.answers_status else ("alive, no status" if self.alive else "NO")
+        ev = ", ".join(f"{k} {v}" for k, v in sorted(self.events.items())) or "none"
+        notes = "".join(f"\n    {k}: {v}" for k, v in self.notes.items())
+        return (f"{self.name}: RSS {self.rss_before_mib:.0f} -> {self.rss_after_mib:.0f} MiB (peak "
+                f"{self.rss_peak_mib:.0f}), server alive: {ok}\n    events: {ev}{notes}")
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    """``smart-server`` as a child process on a free loopback port."""
+
+    def __init__(self, config: str, cache_dir: str | None, extra: list[str], log_dir: Path, name: str):
+        self.port = _free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.log_path = log_dir / f"server-{name}.log"
+        cmd = [sys.executable, "-m", "smarttrack.server.main", "--config", config, "-l", self.endpoint,
+               *(["--cache-dir", cache_dir] if cache_dir else []), *extra]
+        self._log = open(self.log_path, "w")  # noqa: SIM115 - closed in stop()
+        self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT,
+                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+    def wait_ready(self, timeout_s: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if "smart-server ready" in self.log_path.read_text():
+                return
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"smart-server exited with {self.proc.returncode}; see {self.log_path}")
+            time.sleep(0.1)
+        raise RuntimeError(f"smart-server not ready within {timeout_s} s; see {self.log_path}")
+
+    @property
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
+
+
+class Client:
+    """A Zenoh client session to one server: streamers per scanner id and every event the server publishes."""
+
+    def __init__(self, endpoint: str, prefix: str = "smart"):
+        import zenoh
+
+        from smarttrack.protocol.codec import decode
+        from smarttrack.protocol.messages import Event
+
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("timestamping/enabled", "true")
+        self.session = zenoh.open(conf)
+        self.prefix = prefix
+        self.events: Counter[str] = Counter()
+        self.event_log: list[tuple[str, Any]] = []
+        self._lock = threading.Lock()
+
+        def on_event(sample) -> None:
+            try:
+                ev = decode(sample.payload.to_bytes(), Event)
+            except ValueError:
+                return
+            with self._lock:
+                self.events[ev.code] += 1
+                self.event_log.append((str(sample.key_expr), ev))
+
+        self._sub = self.session.declare_subscriber(f"{prefix}/*/events", on_event)
+        self._streamers: dict[str, Any] = {}
+
+    def streamer(self, scanner: str):
+        from smarttrack.client.streamer import Streamer
+        from smarttrack.protocol.keys import ScannerKeys
+
+        if scanner not in self._streamers:
+            self._streamers[scanner] = Streamer(self.session, ScannerKeys(self.prefix, scanner))
+        return self._streamers[scanner]
+
+    def events_since(self, n: int) -> list[Any]:
+        with self._lock:
+            return [ev for _, ev in self.event_log[n:]]
+
+    def answers_status(self) -> bool:
+        replies = list(self.session.get(f"{self.prefix}/server/status", timeout=5.0))
+        return any(r.ok is not None for r in replies)
+
+    def close(self) -> None:
+        for s in self._streamers.values():
+            s.close()
+        self._sub.undeclare()
+        self.session.close()
+
+
+def noise_lines(header, n_frames: int, seed: int = 0, last_in_measurement: bool = True) -> list[Any]:
+    """Lines of ``n_frames`` frames of noise, flagged like a scanner's (the last ends the measurement)."""
+    from smarttrack.protocol.messages import AcqFlag, EncodingIdx, ReadoutLine
+
+    rng = np.random.default_rng(seed)
+    per, g = header.profiles_per_frame, header.planes[0]
+    out = []
+    for rep in range(n_frames):
+        first = (rep % header.acceleration) * per
+        for j in range(per):
+            for e in range(header.n_echoes):
+                flags = 0
+                if j == 0 and e == 0:
+                    flags |= AcqFlag.FIRST_IN_REPETITION.bit
+                if j == per - 1 and e == header.n_echoes - 1:
+                    flags |= AcqFlag.LAST_IN_REPETITION.bit
+                    if last_in_measurement and rep == n_frames - 1:
+                        flags |= AcqFlag.LAST_IN_MEASUREMENT.bit
+                if e % 2:
+                    flags |= AcqFlag.IS_REVERSE.bit
+                t_us = ((rep * per + j) * header.tr_ms + header.te_ms[e]) * 1e3
+                data = (rng.standard_normal((header.n_coils, header.n_samples))
+                        + 1j * rng.standard_normal((header.n_coils, header.n_samples))).astype(np.complex64)
+                out.append(ReadoutLine(
+                    measurement_uid=header.measurement_uid, scan_counter=len(out),
+                    acquisition_time_stamp=int(round(t_us / (header.tick_us or 2.5))), sent_ns=0, flags=flags,
+                    idx=EncodingIdx(first + j, e, rep, 0), data=data, center_sample=header.readout_center,
+                    position=g.position_mm, read_dir=g.read_dir, phase_dir=g.phase_dir, slice_dir=g.slice_dir,
+                    sample_time_us=header.sample_time_us))
+    return out
+
+
+def _settle(pid: int, seconds: float = 3.0) -> float:
+    """RSS once the server had ``seconds`` to finish what it was doing."""
+    time.sleep(seconds)
+    return rss_mib(pid)
+
+
+def attack_headerless(client: Client, server: Server, n_lines: int = 100) -> dict[str, Any]:
+    from smarttrack.protocol.limits import MAX_CHANNELS, MAX_SAMPLES
+    from smarttrack.protocol.messages import EncodingIdx, ReadoutLine
+
+    data = np.ones((MAX_CHANNELS, MAX_SAMPLES), np.complex64)  # 16 MiB
+    st = client.streamer("ghost")
+    for i in range(n_lines):
+        st.publish_line(ReadoutLine(measurement_uid="never-a-header", scan_counter=i, acquisition_time_stamp=i,
+                                    sent_ns=0, flags=0, idx=EncodingIdx(i, 0, 0, 0), data=data,
+                                    center_sample=MAX_SAMPLES // 2))
+    return {"lines_sent": n_lines, "mib_sent": n_lines * data.nbytes / 2**20}
+
+
+def attack_scanners(client: Client, server: Server, n_ids: int = 15) -> dict[str, Any]:
+    from smarttrack.simulation.sequence import paper_header
+
+    for i in range(n_ids):
+        client.streamer(f"intruder{i:02d}").publish_header(paper_header(f"intruder-{i:02d}"))
+    time.sleep(8.0)  # let whatever was accepted configure
+    return {"scanner_ids": n_ids}
+
+
+def attack_limits(client: Client, server: Server) -> dict[str, Any]:
+    from smarttrack.protocol.limits import MAX_MATRIX, MAX_PROFILES
+    from smarttrack.simulation.sequence import paper_header
+
+    header = paper_header("at-the-limits", matrix=(MAX_MATRIX, MAX_MATRIX), n_samples=2 * MAX_MATRIX,
+                          n_profiles=MAX_PROFILES, acceleration=16)
+    client.streamer("limits").publish_header(header)
+    time.sleep(10.0)
+    return {"matrix": MAX_MATRIX, "n_profiles": MAX_PROFILES}
+
+
+def _wait_state(streamer, uid: str, states: tuple[str, ...], timeout_s: float) -> bool:
+    """Until the server's status shows the session of ``uid`` in one of ``states``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for status in streamer.query_status(timeout_s=1.0):
+            if any(s.get("measurement_uid") == uid and s.get("state") in states for s in status.sessions):
+                return True
+        time.sleep(0.05)
+    return False
+
+
+def attack_measurements(client: Client, server: Server, n_measurements: int = 30, n_frames: int = 20,
+                        rate: float = 4.0) -> dict[str, Any]:
+    from smarttrack.simulation.sequence import paper_header
+
+    base = paper_header("m-base")
+    template = noise_lines(base, n_frames)
+    st = client.streamer("scanner0")
+    rss_at: dict[int, float] = {}
+    ended = 0
+    for m in range(n_measurements):
+        uid = f"m-{m:03d}"
+        header = dataclasses.replace(base, measurement_uid=uid)
+        st.publish_header(header)
+        if not st.wait_configured(uid, 60.0):
+            return {"failed_at": m, "rss_at": rss_at}
+        st.stream(((ln.acquisition_time_stamp * 2.5e-6, dataclasses.replace(ln, measurement_uid=uid))
+                   for ln in template), rate=rate)
+        if _wait_state(st, uid, ("ended",), 30.0):
+            ended += 1
+        if m + 1 in (5, n_measurements):
+            rss_at[m + 1] = _settle(server.proc.pid, 2.0)
+    first, last = rss_at.get(5), rss_at.get(n_measurements)
+    growth = None if not first or not last else round(100 * (last - first) / first, 1)
+    return {"measurements_ended": ended, "rss_after_5_mib": round(first or 0), f"rss_after_{n_measurements}_mib":
+            round(last or 0), "growth_pct": growth}
+
+
+def run_attack(name: str, args: argparse.Namespace, log_dir: Path) -> AttackResult:
+    server = Server(args.config, args.cache_dir, list(args.server_args), log_dir, name)
+    client = None
+    try:
+        server.wait_ready()
+        client = Client(server.endpoint)
+        time.sleep(0.5)
+        result = AttackResult(name, rss_before_mib=rss_mib(server.proc.pid))
+        sampler = RssSampler(server.proc.pid)
+        if name == "headerless":
+            result.notes = attack_headerless(client, server)
+        elif name == "scanners":
+            result.notes = attack_scanners(client, server)
+        elif name == "limits":
+            result.notes = attack_limits(client, server)
+        else:
+            result.notes = attack_measurements(client, server, args.measurements, args.frames)
+        result.rss_after_mib = _settle(server.proc.pid)
+        result.rss_peak_mib = sampler.stop()
+        result.alive = server.alive
+        result.answers_status = result.alive and client.answers_status()
+        result.events = dict(client.events)
+        return result
+    finally:
+        if client is not None:
+            client.close()
+        server.stop()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="attack_bench", description=__doc__.splitlines()[0])
+    p.add_argument("--only", default=",".join(ATTACKS), help="comma-separated attacks (default: all)")
+    p.add_argument("--config", default="spheres", help="the server's chain (default: %(default)s)")
+    p.add_argument("--cache-dir", default=None, help="the server's cache (default: its default cache)")
+    p.add_argument("--measurements", type=int, default=30)
+    p.add_argument("--frames", type=int, default=20, help="frames per measurement (default: %(default)s)")
+    p.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON")
+    p.add_argument("server_args", nargs="*", help="extra smart-server arguments (after --)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    names = [n.strip() for n in args.only.split(",") if n.strip()]
+    unknown = sorted(set(names) - set(ATTACKS))
+    if unknown:
+        print(f"attack_bench: unknown attacks {unknown}; known: {', '.join(ATTACKS)}", file=sys.stderr)
+        return 2
+    results = []
+    with tempfile.TemporaryDirectory(prefix="smarttrack-attack-") as tmp:
+        for name in names:
+            result = run_attack(name, args, Path(tmp))
+            print(result.text(), flush=True)
+            results.append(result)
+    if args.json:
+        Path(args.json).write_text(json.dumps([dataclasses.asdict(r) for r in results], indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
