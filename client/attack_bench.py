@@ -249,12 +249,21 @@ def attack_scanners(client: Client, server: Server, n_ids: int = 15) -> dict[str
     return {"scanner_ids": n_ids}
 
 
-def attack_limits(client: Client, server: Server) -> dict[str, Any]:
+def limits_header(measurement_uid: str = "at-the-limits"):
+    """A valid header at the protocol's limits: matrix 2048 (4096 samples, oversampling 2), 65536 profiles,
+    4 echoes (the paper's protocol stretched so that its readouts fit: 1 us dwell, TE 2.5-16 ms, TR 20 ms)."""
     from smarttrack.protocol.limits import MAX_MATRIX, MAX_PROFILES
     from smarttrack.simulation.sequence import paper_header
 
-    header = paper_header("at-the-limits", matrix=(MAX_MATRIX, MAX_MATRIX), n_samples=2 * MAX_MATRIX,
-                          n_profiles=MAX_PROFILES, acceleration=16)
+    return paper_header(measurement_uid, matrix=(MAX_MATRIX, MAX_MATRIX), n_samples=2 * MAX_MATRIX,
+                        n_profiles=MAX_PROFILES, acceleration=16, sample_time_us=1.0,
+                        te_ms=(2.5, 7.0, 11.5, 16.0), tr_ms=20.0)
+
+
+def attack_limits(client: Client, server: Server) -> dict[str, Any]:
+    from smarttrack.protocol.limits import MAX_MATRIX, MAX_PROFILES
+
+    header = limits_header()
     client.streamer("limits").publish_header(header)
     time.sleep(10.0)
     return {"matrix": MAX_MATRIX, "n_profiles": MAX_PROFILES}

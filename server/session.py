@@ -45,6 +45,7 @@ from smarttrack.protocol.messages import AcqFlag, Level, ReadoutLine, SequenceHe
 from .budget import ResourceEstimate, default_memory_budget_mib
 from .configure import ConfigureEstimate
 from .events import EventLog
+from .memory import release_free_memory
 from .metrics import Counters, LatencyWindow
 from .worker import Processed, Worker
 
@@ -582,6 +583,9 @@ class SessionManager:
         self._retiring: list[MeasurementSession] = []
         self._refused: dict[str, str] = {}  # scanner -> measurement_uid of its last refused header
         self._resources: dict[int, ResourceEstimate] = {}  # id(session) -> its estimate, while it runs
+        self._released: set[int] = set()  # ids of the ended current sessions whose memory was given back
+        self._release_pending = False  # a retired session was forgotten: its memory is to be given back
+        self.release_ms: float | None = None  # how long the last release took
 
     def on_header(self, scanner: str, header: SequenceHeader) -> MeasurementSession | None:
         """Start a session for ``header`` unless it is the one already running or it is refused (a bound or
@@ -680,6 +684,14 @@ class SessionManager:
             else:
                 self._forget(s)
         self._retiring = still
+        # A worker that just ended dropped its pipeline: give its memory back (see server.memory).
+        done = [s for s in self.current.values() if not s.worker.alive and s.state in (State.ENDED, State.FAILED)]
+        released = {id(s) for s in done}
+        if released - self._released or self._release_pending:
+            self._release_pending = False
+            self.counters.add("memory_releases")
+            self.release_ms = release_free_memory()
+        self._released = released
 
     def close(self, timeout_s: float = 5.0) -> None:
         for session in list(self.current.values()) + self._retiring:
@@ -833,6 +845,7 @@ class SessionManager:
     def _forget(self, session: MeasurementSession) -> None:
         self._resources.pop(id(session), None)
         self._ended.append(session.summary())
+        self._release_pending = True
 
     def _estimate(self, header: SequenceHeader) -> ConfigureEstimate | None:
         estimate = getattr(self.make_processor, "estimate", None)

@@ -1,0 +1,49 @@
+"""Giving back the memory of an ended session's pipeline to the operating system.
+
+Each session configures and runs its pipeline on a worker thread of its own, so glibc serves its
+allocations from a per-thread malloc arena. When the session ends, its arrays are freed, but the arena
+keeps the pages (a free chunk below a live one is never returned by ``free``), and the next session's
+thread may be handed another arena: measured on 30 back-to-back measurements of 20 frames of the paper
+protocol in one server process, RSS 236 -> 373 MiB without, 230 -> 237 MiB with a ``malloc_trim(0)``
+after each measurement. A pipeline can also sit in a reference cycle (stages and their context), which
+only a full collection frees; so a collection comes first.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import logging
+import time
+
+log = logging.getLogger(__name__)
+
+__all__ = ["release_free_memory"]
+
+
+def _malloc_trim():
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name) if name else None
+        trim = getattr(libc, "malloc_trim", None)
+    except OSError:
+        return None
+    if trim is not None:
+        trim.argtypes = [ctypes.c_size_t]
+        trim.restype = ctypes.c_int
+    return trim
+
+
+_TRIM = _malloc_trim()  # None off glibc (musl, macOS): nothing to trim there
+
+
+def release_free_memory() -> float:
+    """Collect unreachable objects, then return free heap pages of every malloc arena; the ms it took."""
+    t0 = time.perf_counter()
+    gc.collect()
+    if _TRIM is not None:
+        _TRIM(0)
+    ms = (time.perf_counter() - t0) * 1e3
+    log.debug("released free memory in %.1f ms", ms)
+    return ms
