@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test demo bench soak coldstart lint figures clean
+.PHONY: setup test demo bench attack soak coldstart lint figures clean
 
 setup: $(STAMP)
 
@@ -32,6 +32,11 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m smarttrack.client.bench
+
+# A real server under resource attacks (headerless 16 MiB lines, 15 scanner ids, a header at the protocol's
+# limits, 30 measurements): RSS before/after/peak, alive or not, the events raised. A few minutes.
+attack: $(STAMP)
+	$(PY) -m smarttrack.client.attack_bench
 
 soak: $(STAMP)
 	$(PY) -m smarttrack.client.main soak --scenario spheres-linear --duration-s 1800 --rate 1 --out out/soak --spawn-server --config configs/spheres.toml

@@ -18,7 +18,8 @@ chain's ``upsampfac`` sigma, ``L`` planes):
   float32 copy finufft holds), weights and template samples per plane (``E P n 8 L``); the header's whole
   table once more for the anatomical window's weights;
 - NUFFT plans: one per repeating pattern (up to 32) per batch size, each a fine grid per batch
-  (``maxbatchsize``) and finufft's sort indices; the anatomical stage's own plan;
+  (``maxbatchsize``), finufft's sort indices and the plan's output buffer (``n_trans`` images: the largest
+  term of the paper protocol, 16 plans x 2.9 MB); the anatomical stage's own plan;
 - images: the anatomical sliding window ``(slots + 1) C ny nx 8`` per plane and the PC images.
 
 Compute: a type-1 NUFFT per frame of ``E C`` (+ ``C``) transforms: spreading ``w^2`` kernel points per
@@ -153,7 +154,8 @@ def estimate_resources(chain: Any, header: SequenceHeader, max_queued_frames: in
         sigma = float(getattr(params, "upsampfac", 1.25))
         grid = math.ceil(sigma * ny) * math.ceil(sigma * nx)
         batch = int(getattr(params, "maxbatchsize", 2)) or n_trans
-        per_plan = grid * 8 * min(batch, n_trans) + P * n * 8
+        # finufft's fine grid per batch and its sort indices, and the plan's own output (n_trans images)
+        per_plan = grid * 8 * min(batch, n_trans) + P * n * 8 + n_trans * ny * nx * 8
         count = (min(A, MAX_POOLED_PLANS) if A <= MAX_POOLED_PLANS else 1) if params is pc else 1
         plans += count * per_plan + grid * 8 * min(batch, n_trans)  # + FFTW's work array of the first
     parts["nufft_plans"] = plans
