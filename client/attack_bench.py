@@ -301,10 +301,13 @@ def attack_measurements(client: Client, server: Server, n_measurements: int = 30
             ended += 1
         if m + 1 in (5, n_measurements):
             rss_at[m + 1] = _settle(server.proc.pid, 2.0)
+        elif (m + 1) % 5 == 0:
+            rss_at[m + 1] = rss_mib(server.proc.pid)
     first, last = rss_at.get(5), rss_at.get(n_measurements)
     growth = None if not first or not last else round(100 * (last - first) / first, 1)
     return {"measurements_ended": ended, "rss_after_5_mib": round(first or 0), f"rss_after_{n_measurements}_mib":
-            round(last or 0), "growth_pct": growth}
+            round(last or 0), "growth_pct": growth,
+            "rss_every_5_mib": " ".join(f"{k}:{v:.0f}" for k, v in sorted(rss_at.items()))}
 
 
 def run_attack(name: str, args: argparse.Namespace, log_dir: Path) -> AttackResult:

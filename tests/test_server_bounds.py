@@ -192,3 +192,39 @@ def test_ended_sessions_do_not_keep_their_pipelines_alive(tmp_path):
     assert [ref() for ref in factory.pipelines] == [None] * 6  # no explicit gc here: the manager collected
     assert len(mgr.summaries()) == 5  # 4 summaries kept (history), plus the current, ended session
     assert mgr.counters["memory_releases"] >= 1
+
+
+def test_server_flags_bound_sessions_over_zenoh(tmp_path):
+    import subprocess
+    import sys
+
+    from server_helpers import REPO, ServerProcess, free_port, write_anatomical_chain
+
+    from smarttrack.client.attack_bench import Client
+
+    chain = write_anatomical_chain(tmp_path)
+    r = subprocess.run([sys.executable, "-m", "smarttrack.server.main", "--config", str(chain), "-l",
+                        f"tcp/127.0.0.1:{free_port()}", "--max-sessions", "0"], cwd=REPO, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "invalid session settings" in r.stderr
+    server = ServerProcess(chain, "--max-sessions", "1", "--memory-budget-mib", "512", log_path=tmp_path / "log")
+    client = None
+    try:
+        server.wait_ready()
+        client = Client(server.endpoint)
+        assert client.streamer("s0").wait_for_server(10)
+        client.streamer("s0").publish_header(small_header("m-0"))
+        assert client.streamer("s0").wait_configured("m-0", 30)
+        client.streamer("s1").publish_header(small_header("m-1"))
+
+        def refused():
+            return [ev for _, ev in client.event_log if ev.code == "session_refused"]
+
+        assert wait_for(lambda: refused(), 10), server.log_text()
+        (ev,) = refused()
+        assert ev.context["bound"] == "max_sessions" and ev.context["limit"] == 1
+        assert ev.context["measurement_uid"] == "m-1"
+    finally:
+        if client is not None:
+            client.close()
+        assert server.terminate() == 0
