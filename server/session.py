@@ -645,7 +645,7 @@ class SessionManager:
         # lines first): hold a bounded number, count the rest.
         held = self._waiting.get(scanner)
         if held is None:
-            if scanner not in self.current and self._live_scanners() >= self.settings.max_scanners:
+            if scanner not in self.current and len(self._live_scanner_ids()) >= self.settings.max_scanners:
                 self.counters.add("lines_refused")
                 self.counters.add("sessions_refused_max_scanners_lines")
                 self.events.emit(scanner, Level.ERROR, "session_refused",
@@ -736,11 +736,11 @@ class SessionManager:
         return sum(r.memory_mib for s in self.active_sessions() if (r := self._resources.get(id(s))) is not None)
 
     # --------------------------------------------------------------------------------------- bounds
-    def _live_scanners(self) -> int:
+    def _live_scanner_ids(self) -> set[str]:
         """Scanner ids holding resources: a session that runs (or finishes), or lines held for a header."""
         ids = {s.scanner for s in self.active_sessions()}
         ids.update(scanner for scanner, held in self._waiting.items() if held)
-        return len(ids)
+        return ids
 
     def _resources_of(self, header: SequenceHeader) -> ResourceEstimate | None:
         resources = getattr(self.make_processor, "resources", None)
@@ -761,8 +761,9 @@ class SessionManager:
         running = [x for x in others if x.state in State.ACTIVE]
         if len(running) >= s.max_sessions:
             return "max_sessions", s.max_sessions, f"{len(running)} sessions are running"
-        if scanner not in {x.scanner for x in others} | set(self._waiting) and self._live_scanners() >= s.max_scanners:
-            return "max_scanners", s.max_scanners, f"{self._live_scanners()} scanner ids are active"
+        live = self._live_scanner_ids()
+        if scanner not in live and len(live) >= s.max_scanners:
+            return "max_scanners", s.max_scanners, f"{len(live)} scanner ids are active"
         if resources is None:
             return None
         in_use = sum(r.memory_mib for x in others if (r := self._resources.get(id(x))) is not None)

@@ -110,6 +110,9 @@ def test_scanner_ids_beyond_the_bound_are_refused(tmp_path):
         refusals = _refusals(events)
         assert [e.context["bound"] for e in refusals] == ["max_scanners", "max_scanners"]
         assert mgr.counters["sessions_refused_max_scanners"] == 1 and mgr.counters["lines_refused"] == 1
+        # The scanners that hold their ids go on: a new measurement, and the header of the held lines.
+        assert mgr.on_header("s0", small_header("m-0b")) is not None
+        assert mgr.on_header("waiting", small_header("m-w")) is not None
     finally:
         mgr.close()
 
