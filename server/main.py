@@ -25,6 +25,10 @@ from smarttrack.transport.zenoh_config import ZenohConnectError, add_zenoh_argum
 
 log = logging.getLogger("smarttrack.server")
 
+# glibc malloc arenas of the server process: few threads allocate much (the dispatcher, one worker per running
+# session), and each extra arena keeps memory that cannot be given back.
+MALLOC_ARENAS = 4
+
 
 def build_parser() -> argparse.ArgumentParser:
     from .ingest import DEFAULT_CAPACITY_MIB
@@ -149,6 +153,10 @@ def main(argv: list[str] | None = None) -> int:
     # pipeline import in run(); an explicit setting in the environment wins.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     args = build_parser().parse_args(argv)
+    if "MALLOC_ARENA_MAX" not in os.environ:  # before Zenoh's and the workers' threads; see server.memory
+        from .memory import limit_malloc_arenas
+
+        limit_malloc_arenas(MALLOC_ARENAS)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     return run(args, stop)
 

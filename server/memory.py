@@ -19,7 +19,9 @@ import time
 
 log = logging.getLogger(__name__)
 
-__all__ = ["release_free_memory"]
+__all__ = ["limit_malloc_arenas", "release_free_memory"]
+
+M_ARENA_MAX = -8  # glibc's mallopt parameter (malloc.h)
 
 
 def _malloc_trim():
@@ -36,6 +38,25 @@ def _malloc_trim():
 
 
 _TRIM = _malloc_trim()  # None off glibc (musl, macOS): nothing to trim there
+
+
+def limit_malloc_arenas(n_arenas: int) -> bool:
+    """Let glibc create at most ``n_arenas`` malloc arenas from now on (False where it cannot be set).
+
+    Every arena keeps a few MiB that ``malloc_trim`` cannot give back (its top and the chunks around live
+    ones); by default glibc makes up to 8 per core, one for each new thread until then, and a server starts a
+    thread per measurement.
+    """
+    name = ctypes.util.find_library("c")
+    try:
+        mallopt = getattr(ctypes.CDLL(name), "mallopt", None) if name else None
+    except OSError:
+        return False
+    if mallopt is None:
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    mallopt.restype = ctypes.c_int
+    return bool(mallopt(M_ARENA_MAX, int(n_arenas)))
 
 
 def release_free_memory() -> float:
