@@ -48,7 +48,7 @@ class Case:
 
 def _case(scenario: str, small: bool, seed: int, anatomical_only: bool = False) -> Case:
     from smarttrack.forward.spins import SimulationGrid
-    from smarttrack.forward.templates import build_template
+    from smarttrack.forward.templates import DevicePerturbation, build_template
     from smarttrack.protocol.messages import AcqFlag
     from smarttrack.protocol.trajectory import forward_order
     from smarttrack.simulation.scenarios import make_scenario
@@ -61,7 +61,7 @@ def _case(scenario: str, small: bool, seed: int, anatomical_only: bool = False) 
     for _, ln in sc.lines():
         ks[ln.idx.contrast, :, ln.idx.kspace_encode_step_1] = forward_order(ln.data, ln.has(AcqFlag.IS_REVERSE))
     grid = SimulationGrid(spacing_mm=0.15, box_mm=(25.0, 25.0))
-    tpl = build_template(sc.device, header, grid=grid)
+    tpl = build_template(DevicePerturbation(sc.device, header, grid=grid))
     centre = sc.truth.frames[0].plane_mm[0] / np.array(header.pixel_mm) + np.array(header.matrix) // 2
     return Case(scenario, header, ks, tpl, centre, frame_profiles(header, 0))
 

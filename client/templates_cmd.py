@@ -89,8 +89,7 @@ def _bench(device, header, quick: bool) -> int:
 
 def run(args: argparse.Namespace) -> int:
     from smarttrack.forward.devices import make_device
-    from smarttrack.forward.provider import build_library, load_or_build, template_path
-    from smarttrack.forward.templates import needle_directions
+    from smarttrack.forward.provider import load_or_build, template_path
     from smarttrack.pipelines.cache import cache_subdir
 
     try:
@@ -100,27 +99,16 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, ValueError, TypeError, KeyError) as exc:
         print(f"templates: {exc}", file=sys.stderr)
         return 2
-    if args.library_deg and name != "needle":
-        print("templates: --library-deg needs a needle device", file=sys.stderr)
-        return 2
     if args.bench:
         return _bench(device, header, args.quick)
     cache = cache_subdir(args.cache_dir, "templates")
-    devices = [device]
-    if args.library_deg:
-        dirs = needle_directions(device.params["direction"], args.library_deg, args.library_rings)
-        devices = [make_device("needle", **{**device.params, "direction": tuple(d), "bevel_dir": None}) for d in dirs]
     for plane in range(len(header.planes)):
-        paths = [template_path(cache, dev.name, dev.params, header, plane, settings) for dev in devices]
-        before = [p.stat().st_mtime_ns if p.exists() else None for p in paths]
-        if args.library_deg:
-            tables = build_library(devices, header, plane, settings, cache_dir=cache, progress=not args.quiet)
-        else:
-            tables = [load_or_build(cache, device, header, plane, settings, progress=not args.quiet)]
-        for t, path, mtime in zip(tables, paths, before, strict=True):
-            how = "cached" if mtime == path.stat().st_mtime_ns else "built"
-            print(f"plane {plane}: {t.device} {json.dumps(t.device_params)} {t.n_theta} angles x "
-                  f"{t.samples.shape[0]} tables ({how}; build {t.build_s:.1f} s) hash {t.header_hash} -> {path}")
+        path = template_path(cache, device.name, device.params, header, plane, settings)
+        mtime = path.stat().st_mtime_ns if path.exists() else None
+        t = load_or_build(cache, device, header, plane, settings, progress=not args.quiet)
+        how = "cached" if mtime == path.stat().st_mtime_ns else "built"
+        print(f"plane {plane}: {t.device} {json.dumps(t.device_params)} {t.n_theta} angles x "
+              f"{t.samples.shape[0]} tables ({how}; build {t.build_s:.1f} s) hash {t.header_hash} -> {path}")
     return 0
 
 
@@ -139,9 +127,6 @@ def register(subparsers) -> None:
     p.add_argument("--t2star-ms", type=float, default=30.0, help="background T2* (default %(default)s)")
     p.add_argument("--eps", type=float, default=1e-6, help="finufft tolerance (default %(default)s)")
     p.add_argument("--n-theta", type=int, default=None, help="table angles (default: from the header and the box)")
-    p.add_argument("--library-deg", type=float, default=0.0,
-                   help="needle only: also directions on cones up to this angle around --param direction")
-    p.add_argument("--library-rings", type=int, default=1, help="cones of the library (default %(default)s)")
     p.add_argument("--cache-dir", metavar="DIR",
                    help="cache root, tables go to DIR/templates (default $SMARTTRACK_CACHE_DIR, else the XDG cache)")
     p.add_argument("--bench", action="store_true", help="measure build time, spokes() cost and accuracy instead")

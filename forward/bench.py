@@ -37,7 +37,7 @@ def bench_build(device: DeviceModel, header: SequenceHeader, repeats: int = 1) -
         table = build_table(device, header)
         tables.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        build_template(device, header)
+        build_template(DevicePerturbation(device, header))
         templates.append(time.perf_counter() - t0)
     return {"device": device.name, "table_s": statistics.median(tables), "template_s": statistics.median(templates),
             "table_shape": list(table.samples.shape), "table_mb": table.samples.nbytes / 2**20,

@@ -70,7 +70,6 @@ __all__ = [
     "TemplateProvider",
     "angular_grid_divisions",
     "box_radius_px",
-    "build_library",
     "build_table",
     "choose_n_theta",
     "load_or_build",
@@ -348,26 +347,6 @@ def load_or_build(
     table = build_table(device, header, plane, settings, progress=progress)
     table.save(path)
     return table
-
-
-def build_library(
-    devices: Sequence[DeviceModel],
-    header: SequenceHeader,
-    plane: int = 0,
-    settings: TableSettings | None = None,
-    *,
-    cache_dir: str | os.PathLike | None = None,
-    progress: bool = False,
-) -> list[TemplateTable]:
-    """Tables of several devices (e.g. one needle per direction, :func:`needle_directions`) for one plane,
-    cached in ``cache_dir`` when given."""
-    out = []
-    for dev in tqdm(devices, desc="library", unit="template", disable=not progress):
-        if cache_dir is None:
-            out.append(build_table(dev, header, plane, settings))
-        else:
-            out.append(load_or_build(cache_dir, dev, header, plane, settings))
-    return out
 
 
 def _kernel(frac: np.ndarray, kind: str) -> tuple[np.ndarray, np.ndarray]:

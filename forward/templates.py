@@ -53,7 +53,6 @@ __all__ = [
     "build_template",
     "header_differences",
     "header_fields",
-    "needle_directions",
     "padded_sample_times_s",
     "physics_settings",
     "template_kspace",
@@ -188,24 +187,14 @@ class DevicePerturbation:
         return ((with_device - background) * decay).astype(np.complex64)
 
 
-def template_kspace(
-    device: DeviceModel,
-    header: SequenceHeader,
-    plane: int = 0,
-    *,
-    grid: SimulationGrid | None = None,
-    t2star_ms: float | None = DEFAULT_T2STAR_MS,
-    eps: float = DEFAULT_EPS,
-    progress: bool = False,
-) -> np.ndarray:
+def template_kspace(physics: DevicePerturbation, *, progress: bool = False) -> np.ndarray:
     """The template at the header's own spokes: ``(n_echoes, n_profiles, n_samples)`` complex64.
 
     Forward sample order; echo ``e`` at ``radial_trajectory(header.angles_rad, n_samples,
-    header.echo_center(e))`` and ``sample_times_s(header)[e]``.
+    header.echo_center(e))`` and ``sample_times_s(header)[e]``, for ``physics.header``.
     """
-    bar = tqdm(total=header.n_echoes + 1, desc=f"template {device.name}", unit="step", disable=not progress)
-    physics = DevicePerturbation(device, header, plane, grid=grid, t2star_ms=t2star_ms, eps=eps)
-    bar.update(1)
+    header = physics.header
+    bar = tqdm(total=header.n_echoes, desc=f"template {physics.device.name}", unit="echo", disable=not progress)
     times = sample_times_s(header)
     angles = np.asarray(header.angles_rad, dtype=np.float64)
     out = np.empty((header.n_echoes, header.n_profiles, header.n_samples), dtype=np.complex64)
@@ -246,32 +235,22 @@ class Template:
     build_s: float = 0.0
 
 
-def build_template(
-    device: DeviceModel,
-    header: SequenceHeader,
-    plane: int = 0,
-    *,
-    grid: SimulationGrid | None = None,
-    t2star_ms: float | None = DEFAULT_T2STAR_MS,
-    eps: float = DEFAULT_EPS,
-    progress: bool = False,
-) -> Template:
-    """Simulate the template of ``device`` at the spokes of plane ``plane`` of ``header`` (FORECAST, Appendix A).
+def build_template(physics: DevicePerturbation, *, progress: bool = False) -> Template:
+    """Simulate the template of ``physics.device`` at the spokes of its plane (FORECAST, Appendix A).
 
-    Parameters are those of :class:`DevicePerturbation`; ``progress`` shows a bar (the CLI; libraries stay
-    quiet). The reconstruction uses :class:`~smarttrack.forward.provider.TemplateProvider` instead, which
-    serves any spoke.
+    ``progress`` shows a bar (the CLI; libraries stay quiet). The reconstruction uses
+    :class:`~smarttrack.forward.provider.TemplateProvider` instead, which serves any spoke. The build time
+    counts the echoes only: ``physics`` (the spins) is built by the caller.
     """
-    grid = grid or SimulationGrid()
     t0 = time.perf_counter()
-    kspace = template_kspace(device, header, plane, grid=grid, t2star_ms=t2star_ms, eps=eps, progress=progress)
+    kspace = template_kspace(physics, progress=progress)
     return Template(
         kspace=kspace,
-        device=device.name,
-        device_params=_jsonable(device.params),
-        header_hash=header.reconstruction_hash(),
-        plane=plane,
-        settings=physics_settings(grid, t2star_ms, eps),
+        device=physics.device.name,
+        device_params=_jsonable(physics.device.params),
+        header_hash=physics.header.reconstruction_hash(),
+        plane=physics.plane,
+        settings=physics.settings,
         build_s=time.perf_counter() - t0,
     )
 
@@ -433,23 +412,3 @@ class TemplateTable:
         if diffs:
             text = "; ".join(f"{name}: template {a!r}, scan {b!r}" for name, a, b in diffs)
             raise TemplateMismatch([d[0] for d in diffs], f"template for {self.device} does not match: {text}")
-
-
-def needle_directions(axis, max_angle_deg: float, n_rings: int = 1, per_ring: int = 6) -> list[np.ndarray]:
-    """Unit vectors around ``axis``: the axis itself and ``n_rings`` cones up to ``max_angle_deg``.
-
-    For a template library of needle orientations (the paper's Discussion: a deflecting tip).
-    """
-    a = np.asarray(axis, dtype=np.float64)
-    a = a / np.linalg.norm(a)
-    helper = np.array([1.0, 0, 0]) if abs(a[0]) < 0.9 else np.array([0, 1.0, 0])
-    e1 = np.cross(a, helper)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(a, e1)
-    out = [a]
-    for ring in range(1, n_rings + 1):
-        theta = np.deg2rad(max_angle_deg) * ring / n_rings
-        for j in range(per_ring):
-            phi = 2 * np.pi * j / per_ring
-            out.append(np.cos(theta) * a + np.sin(theta) * (np.cos(phi) * e1 + np.sin(phi) * e2))
-    return out

@@ -15,7 +15,7 @@ import numpy as np
 
 from smarttrack.forward.devices import make_device
 from smarttrack.forward.spins import SimulationGrid, device_spins
-from smarttrack.forward.templates import build_template
+from smarttrack.forward.templates import DevicePerturbation, build_template
 from smarttrack.forward.timing import sample_times_s, white_marker_kz_rad_per_mm
 
 from .scenarios import make_scenario
@@ -34,7 +34,7 @@ def bench_template(device_name: str, repeats: int = 3, **params) -> dict:
     totals, fields, transforms = [], [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        build_template(device, header)
+        build_template(DevicePerturbation(device, header))
         totals.append(time.perf_counter() - t0)
         # The stages again, timed apart: field (rasterize + dipole kernel) and one echo's type-3 transform.
         t0 = time.perf_counter()

@@ -11,7 +11,6 @@ from smarttrack.forward.provider import (
     TemplateProvider,
     angular_grid_divisions,
     box_radius_px,
-    build_library,
     build_table,
     choose_n_theta,
     load_or_build,
@@ -25,7 +24,6 @@ from smarttrack.forward.templates import (
     TemplateMismatch,
     TemplateTable,
     build_template,
-    needle_directions,
     padded_sample_times_s,
 )
 from smarttrack.forward.timing import sample_times_s
@@ -45,7 +43,7 @@ def header():
 
 @pytest.fixture(scope="module")
 def sphere_template(header):
-    return build_template(make_device("sphere"), header, grid=GRID)
+    return build_template(DevicePerturbation(make_device("sphere"), header, grid=GRID))
 
 
 @pytest.fixture(scope="module")
@@ -278,16 +276,6 @@ def test_padded_sample_times_continue_the_readout(header):
         t = padded_sample_times_s(header, e, 3)
         np.testing.assert_allclose(t[3:-3], sample_times_s(header)[e], rtol=0, atol=1e-15)
         np.testing.assert_allclose(np.diff(t), np.diff(t)[0], rtol=0, atol=1e-15)
-
-
-def test_needle_library_tables_differ_by_orientation(header):
-    dirs = needle_directions((0, 0, 1), 30.0, n_rings=1, per_ring=2)
-    assert len(dirs) == 3 and all(abs(np.linalg.norm(d) - 1) < 1e-12 for d in dirs)
-    lib = build_library([make_device("needle", direction=d, shaft_length_mm=20.0) for d in dirs[:2]], header, 0,
-                        COARSE)
-    a, b = (TemplateProvider(header, [t]).profiles(0)[2] for t in lib)
-    assert np.linalg.norm(a - b) > 0.2 * np.linalg.norm(a)
-    assert lib[1].device_params["direction"] == pytest.approx(list(dirs[1]))
 
 
 def test_build_table_matches_its_own_forecast_points(header):

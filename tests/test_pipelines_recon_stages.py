@@ -190,12 +190,12 @@ def test_forecast_provider_matches_the_template_table():
     # The tests' exact provider is the model of forward.templates, evaluated at the spokes asked for.
     from smarttrack.forward.devices import make_device
     from smarttrack.forward.spins import SimulationGrid
-    from smarttrack.forward.templates import template_kspace
+    from smarttrack.forward.templates import DevicePerturbation, template_kspace
 
     header = small_header()
     grid = SimulationGrid(spacing_mm=0.3, box_mm=(8.0, 8.0))
     device = make_device("sphere")
-    table = template_kspace(device, header, 0, grid=grid)
+    table = template_kspace(DevicePerturbation(device, header, 0, grid=grid))
     provider = ForecastTemplates(device, header, grid=grid)
     profiles = np.array([5, 17, 40])
     got = provider.spokes(0, *header_spokes(header, profiles))

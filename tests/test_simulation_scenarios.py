@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from smarttrack.forward.spins import SimulationGrid
-from smarttrack.forward.templates import build_template
+from smarttrack.forward.templates import DevicePerturbation, build_template
 from smarttrack.pipelines.correlation import echo_product, phase_correlate
 from smarttrack.pipelines.density import pipe_menon_dcf
 from smarttrack.pipelines.nufft import nufft_adjoint
@@ -30,7 +30,8 @@ def stationary():
 @pytest.fixture(scope="module")
 def template(stationary):
     sc, _ = stationary
-    return build_template(sc.device, sc.header, grid=SimulationGrid(spacing_mm=0.15, box_mm=(15.0, 15.0)))
+    grid = SimulationGrid(spacing_mm=0.15, box_mm=(15.0, 15.0))
+    return build_template(DevicePerturbation(sc.device, sc.header, grid=grid))
 
 
 def _kspace(h, lines, profiles):
