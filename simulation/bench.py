@@ -1,7 +1,7 @@
 """Simulation benchmarks: template build time at the paper's protocol and stream speed vs real time.
 
 ``python -m smarttrack.simulation.bench [--repeats N] [--quick]`` prints medians; :func:`run_benchmarks`
-returns them for the project's bench runner. Targets (issue 3): sphere template <= 10 s and needle tip
+returns them for the project's bench runner. Targets: sphere template <= 10 s and needle tip
 <= 30 s on 2 cores, stream >= 5x real time.
 """
 
