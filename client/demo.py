@@ -65,10 +65,11 @@ def demo(args: argparse.Namespace, stop: threading.Event) -> int:
                               keep_images=True, loop=False, on_progress=show)
     report = analyze(result, scanner_keys, warmup_s=2.0)
     paths = write_report(report, result, out, f"demo: {args.scenario}, real time", warmup_s=2.0)
+    from .plotting import have_matplotlib
     from .video import render_tracking_video
 
     images = [r.message for r in result.images]
-    if images:
+    if images and have_matplotlib():
         paths["video"] = render_tracking_video(images, [r.message for r in result.poses], out / "tracking")
     lat = report["latency_end_to_end_ms"]
     acc = report.get("accuracy")

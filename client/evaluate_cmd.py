@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .plotting import pyplot
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("evaluate", help="accuracy of tracked poses against ground truth",
@@ -71,10 +73,7 @@ def run(args: argparse.Namespace) -> int:
 
 def write_figures(aligned, out: Path, images_npz: str | None, title: str = "") -> list[Path]:
     """The paper-style figures of one replay; returns the files written."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     from smarttrack.pipelines.evaluation import evaluate_tracks, track_identity
 

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .plotting import pyplot
+
 log = logging.getLogger(__name__)
 
 FIGURES: dict[str, Callable] = {}
@@ -195,9 +197,7 @@ def _save(fig, path: Path) -> Path:
 
 def make_figures(out: str | Path, *, small: bool = False, seed: int = 0, only: list[str] | None = None) -> list[Path]:
     """Simulate the cases and write the registered figures to ``out``; returns the written paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
+    pyplot()  # Agg, or a clear error when matplotlib is missing
     names = list(FIGURES) if not only else only
     unknown = [n for n in names if n not in FIGURES]
     if unknown:

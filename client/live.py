@@ -24,6 +24,7 @@ from smarttrack.protocol.messages import DeviceState, Status
 
 from . import report as rpt
 from .outputs import OutputCollector, Received
+from .plotting import PLOTS_EXTRA, have_matplotlib
 from .streamer import LineSource, Streamer, StreamStats, looped
 
 log = logging.getLogger(__name__)
@@ -364,20 +365,25 @@ def track_accuracy(result: LiveResult, first_pass: bool = False) -> tuple[dict[s
 
 
 def write_report(report: dict[str, Any], result: LiveResult, out: Path, title: str, warmup_s: float) -> dict[str, Path]:
-    """report.txt, report.json, latency_histogram.png (+ server_rss.png, position_error.png when known)."""
+    """report.txt, report.json, latency_histogram.png (+ server_rss.png, position_error.png when known; the
+    figures only with matplotlib, the ``plots`` extra)."""
     import json
 
     out.mkdir(parents=True, exist_ok=True)
     paths = {"text": out / "report.txt", "json": out / "report.json"}
     paths["text"].write_text(f"{title}\n\n" + rpt.format_report(report))
     paths["json"].write_text(json.dumps(report, indent=2, default=str))
+    if result.rss:
+        paths["server_rss_samples"] = out / "server_rss.csv"
+        paths["server_rss_samples"].write_text("t_s,rss_kb\n" + "".join(f"{t:.1f},{kb}\n" for t, kb in result.rss))
+    if not have_matplotlib():
+        log.warning("no figures in %s: matplotlib is not installed (%s)", out, PLOTS_EXTRA)
+        return paths
     e2e = rpt.end_to_end_latency_ms(result.poses, result.stats.last_sent_ns)
     paths["latency_histogram"] = rpt.plot_latency_histogram(e2e, rpt.server_latency_ms(result.poses),
                                                             out / "latency_histogram.png", title)
     if result.rss:
         paths["server_rss"] = rpt.plot_rss(result.rss, out / "server_rss.png", warmup_s)
-        paths["server_rss_samples"] = out / "server_rss.csv"
-        paths["server_rss_samples"].write_text("t_s,rss_kb\n" + "".join(f"{t:.1f},{kb}\n" for t, kb in result.rss))
     acc = track_accuracy(result, first_pass=True)
     if acc is not None:
         times, truth, est, _ = acc[1]

@@ -97,9 +97,9 @@ def run(args: argparse.Namespace) -> int:
     n_frames, t0 = 0, time.perf_counter()
     bar = None
     if args.progress:
-        from tqdm import tqdm
+        from smarttrack.forward.progress import progress_bar
 
-        bar = tqdm(total=len(source.lines), unit="line")
+        bar = progress_bar(len(source.lines), unit="line")
     try:
         with open(out / "poses.jsonl", "w") as poses, open(out / "events.jsonl", "w") as events, \
                 open(out / "stage_ms.jsonl", "w") as timings:

@@ -18,6 +18,7 @@ from smarttrack.protocol.messages import PoseFrame
 from smarttrack.server.metrics import percentiles_ms
 
 from .outputs import Received
+from .plotting import pyplot
 
 log = logging.getLogger(__name__)
 
@@ -67,10 +68,7 @@ def latency_summary(values_ms: np.ndarray) -> dict[str, float]:
 
 
 def plot_latency_histogram(e2e_ms: np.ndarray, server_ms: np.ndarray, path: Path, title: str) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(7, 4))
     hi = float(np.percentile(e2e_ms, 99.9)) * 1.2 if e2e_ms.size else 1.0
@@ -97,10 +95,7 @@ def plot_latency_histogram(e2e_ms: np.ndarray, server_ms: np.ndarray, path: Path
 
 
 def plot_rss(samples: Sequence[tuple[float, int]], path: Path, warmup_s: float) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(7, 3))
     if samples:
@@ -122,10 +117,7 @@ def plot_position_error(times_s: np.ndarray, truth: np.ndarray, estimate: np.nda
 
     ``truth``/``estimate``: (n_frames, n_devices, d) mm, tracks already matched to devices.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     d = truth.shape[-1]
     fig, axes = plt.subplots(d + 1, 1, figsize=(8, 2.0 * (d + 1)), sharex=True)

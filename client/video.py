@@ -17,6 +17,8 @@ import numpy as np
 
 from smarttrack.protocol.messages import DeviceState, Image, PoseFrame
 
+from .plotting import pyplot
+
 log = logging.getLogger(__name__)
 
 STATE_MARKERS = {DeviceState.TRACKING: "o", DeviceState.REACQUIRED: "o", DeviceState.COASTING: "x",
@@ -62,10 +64,7 @@ def render_tracking_video(images: Sequence[Image], poses: Sequence[PoseFrame], o
     -------
     Path of the written video.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     anat = [im for im in images if im.kind == "anatomical"]
     if not anat:

@@ -45,12 +45,12 @@ from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from smarttrack.protocol.messages import SequenceHeader
 from smarttrack.protocol.trajectory import radial_trajectory
 
 from .devices import DeviceModel, make_device
+from .progress import Progress, progress_bar
 from .spins import SimulationGrid
 from .templates import (
     DEFAULT_EPS,
@@ -223,7 +223,7 @@ def _table_points(header: SequenceHeader, n_theta: int, echo: int, center: float
 
 
 def _tables(header: SequenceHeader, plane: int, evaluate: TemplateFunction, settings: TableSettings,
-            bar: tqdm) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+            bar: Progress) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     n_theta = settings.resolved(header)["n_theta"]
     pad = settings.pad
     centers = _table_centers(header, settings.extra_centers)
@@ -255,7 +255,7 @@ def build_table(
     """
     settings = settings or TableSettings()
     t0 = time.perf_counter()
-    bar = tqdm(total=header.n_echoes + 1, desc=f"template {device.name}", unit="step", disable=not progress)
+    bar = progress_bar(header.n_echoes + 1, f"template {device.name}", "step", enabled=progress)
     physics = DevicePerturbation(device, header, plane, grid=settings.grid, t2star_ms=settings.t2star_ms,
                                  eps=settings.eps)
     bar.update(1)
@@ -289,7 +289,7 @@ def table_from_function(
     t0 = time.perf_counter()
     samples, echoes, centers, pad = _tables(
         header, plane, lambda p, e, k, t: np.asarray(evaluate(p, e, k, t), dtype=np.complex64), settings,
-        tqdm(disable=True))
+        progress_bar(0, enabled=False))
     return TemplateTable(samples=samples, echoes=echoes, centers=centers, pad=pad, device=name, device_params={},
                          header_hash=header.reconstruction_hash(), plane=plane,
                          header_fields=header_fields(header, plane), settings=settings.resolved(header),

@@ -31,13 +31,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from smarttrack.protocol.messages import SequenceHeader
 from smarttrack.protocol.trajectory import radial_trajectory
 
 from .devices import DeviceModel
 from .forecast import forecast_echo, separable_background_echo
+from .progress import progress_bar
 from .spins import SimulationGrid, device_spins
 from .timing import sample_times_s, white_marker_kz_rad_per_mm
 
@@ -194,7 +194,7 @@ def template_kspace(physics: DevicePerturbation, *, progress: bool = False) -> n
     header.echo_center(e))`` and ``sample_times_s(header)[e]``, for ``physics.header``.
     """
     header = physics.header
-    bar = tqdm(total=header.n_echoes, desc=f"template {physics.device.name}", unit="echo", disable=not progress)
+    bar = progress_bar(header.n_echoes, f"template {physics.device.name}", "echo", enabled=progress)
     times = sample_times_s(header)
     angles = np.asarray(header.angles_rad, dtype=np.float64)
     out = np.empty((header.n_echoes, header.n_profiles, header.n_samples), dtype=np.complex64)
