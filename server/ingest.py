@@ -12,6 +12,7 @@ import logging
 import queue
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from smarttrack.protocol import keys
 from smarttrack.protocol.codec import decode
@@ -20,6 +21,9 @@ from smarttrack.protocol.messages import Level, ReadoutLine, SequenceHeader
 
 from .events import EventLog
 from .metrics import Counters
+
+if TYPE_CHECKING:
+    from .prometheus import ServerMetrics
 
 log = logging.getLogger(__name__)
 
@@ -75,14 +79,18 @@ class Ingest:
         Where problems are reported.
     capacity : int
         Depth of the FIFO to the dispatcher (messages, not bytes).
+    metrics : ServerMetrics, optional
+        Prometheus counters of lines received and malformed.
     """
 
-    def __init__(self, prefix: str, counters: Counters, events: EventLog, capacity: int = 8192):
+    def __init__(self, prefix: str, counters: Counters, events: EventLog, capacity: int = 8192,
+                 metrics: ServerMetrics | None = None):
         if capacity < 1:
             raise ValueError(f"ingest capacity must be >= 1, got {capacity}")
         self.prefix = prefix
         self.counters = counters
         self.events = events
+        self.metrics = metrics
         self.fifo: queue.Queue[Inbound] = queue.Queue(maxsize=capacity)
 
     # Zenoh callbacks: one per subscribed topic. Each catches everything, because an exception escaping a
@@ -106,8 +114,11 @@ class Ingest:
 
     def accept(self, key: str, payload: bytes, topic: str, received_ns: int) -> bool:
         """Decode, validate and queue one sample; False (counted, Event raised) if it was rejected."""
+        key_scanner = self._scanner_of(key)
         self.counters.add(f"{topic}_received")
-        self.counters.add(f"{self._scanner_of(key)}.{topic}_received")
+        self.counters.add(f"{key_scanner}.{topic}_received")
+        if self.metrics is not None and topic == "lines":
+            self.metrics.line_received(key_scanner)
         try:
             scanner, message = decode_sample(key, payload, self.prefix, topic)
         except ProtocolError as exc:
@@ -115,6 +126,8 @@ class Ingest:
             what = "line" if topic == "lines" else "header"
             self.counters.add(f"{topic}_malformed")
             self.counters.add(f"{scanner}.{topic}_malformed")
+            if self.metrics is not None and topic == "lines":
+                self.metrics.line_malformed(scanner)
             self.events.emit(scanner, Level.WARNING, f"malformed_{what}", f"rejected a {what}: {exc}",
                              key=key, field=exc.field, n_bytes=len(payload))
             return False

@@ -1,13 +1,14 @@
 """``smart-server``: the tracking daemon's command line.
 
     smart-server --config spheres [--cache-dir DIR] [--prepare FILE ...] [--prefix smart]
-                 [--scanner '*'] [--log-level INFO]
+                 [--scanner '*'] [--log-level INFO] [--metrics-port 9464 [--metrics-host 127.0.0.1]]
 
 Loads the chain (a bad file exits 2 with the file, stage and key named), prepares the pipeline for every
 ``--prepare`` header (a ``.json`` header or an MRD file: templates simulated or loaded into the cache, FFTs
 planned in this process; a file it cannot use exits 2), opens the Zenoh session (an embedded router on
 tcp/127.0.0.1:7447 unless told otherwise; with ``--connect`` it exits 1 if no router or peer answers),
-serves until SIGINT or SIGTERM, then shuts down cleanly and exits 0.
+serves until SIGINT or SIGTERM, then shuts down cleanly and exits 0. With ``--metrics-port`` it serves its
+Prometheus metrics over HTTP (a port it cannot bind exits 1).
 """
 
 from __future__ import annotations
@@ -51,8 +52,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="messages between the Zenoh callbacks and the dispatcher (default: %(default)s)")
     s.add_argument("--idle-flush-s", type=float, default=1.0,
                    help="complete an open frame after this long without lines (default: %(default)s)")
+    m = p.add_argument_group("metrics")
+    m.add_argument("--metrics-port", type=_port, default=0, metavar="PORT",
+                   help="serve Prometheus metrics on http://HOST:PORT/metrics (Prometheus' usual port for an "
+                        "exporter like this is 9464; default 0: off)")
+    m.add_argument("--metrics-host", default="127.0.0.1", metavar="HOST",
+                   help="address the metrics endpoint binds (default: %(default)s; 0.0.0.0 in a container)")
     add_zenoh_arguments(p, "server")
     return p
+
+
+def _port(text: str) -> int:
+    port = int(text)
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 0-65535, got {port}")
+    return port
 
 
 def run(args: argparse.Namespace, stop: threading.Event) -> int:
@@ -62,6 +76,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
 
     from .configure import PipelineFactory, prepare, read_header_file
     from .node import ServerNode
+    from .prometheus import MetricsServer, ServerMetrics
     from .session import SessionSettings
     from .status import chain_config
 
@@ -97,11 +112,21 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     except Exception as exc:  # zenoh.ZError: bad endpoint, port in use, unreachable router in client mode
         log.error("cannot open the Zenoh session: %s", exc)
         return 1
+    metrics = ServerMetrics()
+    exporter = None
+    if args.metrics_port:
+        try:
+            exporter = MetricsServer(metrics.registry, args.metrics_host, args.metrics_port)
+        except OSError as exc:  # port in use, unknown host
+            log.error("cannot serve metrics on %s:%d: %s", args.metrics_host, args.metrics_port, exc)
+            session.close()
+            return 1
+        log.info("metrics on %s", exporter.url)
     with session:
         config = {"chain": chain_config(chain), "cache_dir": str(factory.cache_dir),
                   "fftw_wisdom": fftw_wisdom.probe().reason, "prepared": list(args.prepare)}
         node = ServerNode(session, factory, prefix=args.prefix, scanner=args.scanner, config=config,
-                          settings=settings, ingest_capacity=args.ingest_capacity)
+                          settings=settings, ingest_capacity=args.ingest_capacity, metrics=metrics)
         node.start()
         log.info("smart-server ready: chain %s, serving %s/%s, zenoh id %s", chain.name, args.prefix,
                  args.scanner, session.info.zid())
@@ -110,6 +135,8 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         finally:
             log.info("shutting down")
             node.close()
+            if exporter is not None:
+                exporter.close()
     log.info("stopped")
     return 0
 

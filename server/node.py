@@ -21,6 +21,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -37,8 +38,9 @@ from .configure import PipelineFactory
 from .events import EventLog
 from .ingest import Inbound, Ingest
 from .metrics import Counters
+from .prometheus import ServerMetrics
 from .publish import ScannerPublishers
-from .session import MeasurementSession, ProcessorFactory, SessionManager, SessionSettings
+from .session import MeasurementSession, ProcessorFactory, SessionManager, SessionSettings, State
 from .status import build_status
 from .worker import Processed
 
@@ -74,11 +76,14 @@ class ServerNode:
         Queue and buffer bounds.
     ingest_capacity : int
         Depth of the FIFO between the Zenoh callbacks and the dispatcher.
+    metrics : ServerMetrics, optional
+        Prometheus metrics to observe into (a new registry of this node's own by default).
     """
 
     def __init__(self, session: zenoh.Session, make_processor: ProcessorFactory, prefix: str = keys.DEFAULT_PREFIX,
                  scanner: str = "*", config: dict[str, Any] | None = None,
-                 settings: SessionSettings | None = None, ingest_capacity: int = 8192):
+                 settings: SessionSettings | None = None, ingest_capacity: int = 8192,
+                 metrics: ServerMetrics | None = None):
         if scanner != "*":
             keys.check_chunk(scanner, "scanner id")
         for chunk in prefix.split("/"):
@@ -89,8 +94,10 @@ class ServerNode:
         self.config = dict(config or {})
         self.counters = Counters()
         self.events = EventLog()
-        self.ingest = Ingest(prefix, self.counters, self.events, capacity=ingest_capacity)
+        self.prometheus = metrics if metrics is not None else ServerMetrics()
+        self.ingest = Ingest(prefix, self.counters, self.events, capacity=ingest_capacity, metrics=self.prometheus)
         self.manager = SessionManager(make_processor, self._make_sink, self.events, settings)
+        self.prometheus.watch_sessions(self._sessions_active)
         self._publishers: dict[str, ScannerPublishers] = {}
         self._publishers_lock = threading.Lock()
         self._stop = threading.Event()
@@ -200,13 +207,20 @@ class ServerNode:
         if pubs is None:
             raise RuntimeError(f"more than {MAX_NAMESPACES} scanner namespaces; not serving {session.scanner!r}")
 
+        session.on_frame = partial(self.prometheus.frame_assembled, session.scanner)
+
         def sink(p: Processed[Frame]) -> None:
             published_ns = pubs.publish_frame(p)
             session.latency_ms.add((published_ns - p.item.last_line_ns) / 1e6)
+            self.prometheus.frame_published(session.scanner, p, published_ns)
             for event in p.result.events:
                 self.events.add(session.scanner, event)
 
         return sink
+
+    def _sessions_active(self) -> dict[str, bool]:
+        """Scanner -> whether its current session is active (read by a metrics scrape, off the dispatcher)."""
+        return {scanner: s.state in State.ACTIVE for scanner, s in list(self.manager.current.items())}
 
     def _publish_events(self) -> None:
         for scanner, event in self.events.drain():

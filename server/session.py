@@ -239,6 +239,9 @@ class MeasurementSession:
         self._ready = threading.Event()
         self._failed = threading.Event()
         self._caught_up = threading.Event()
+        # Told of every frame handed to the worker queue and the frame dropped for it, if any (dispatcher
+        # thread); the sink factory may set it (the node's Prometheus counters).
+        self.on_frame: Callable[[Frame, Frame | None], None] | None = None
         sink = make_sink(self)
         self.worker: Worker[Frame] = Worker(
             name=f"pipeline-{scanner}-{header.measurement_uid}",
@@ -493,6 +496,8 @@ class MeasurementSession:
                              measurement_uid=self.measurement_uid,
                              frame=dropped.frame, plane=dropped.plane, frames_dropped=self.worker.queue.n_dropped,
                              catching_up=catching_up)
+        if self.on_frame is not None:
+            self.on_frame(frame, dropped)
 
     # ---------------------------------------------------------------------------------- worker thread
     def _counting(self, sink: Callable[[Processed[Frame]], None]) -> Callable[[Processed[Frame]], None]:

@@ -1,0 +1,225 @@
+"""Prometheus metrics of one server: what is observed where, and the HTTP endpoint that exposes them.
+
+Every :class:`~smarttrack.server.node.ServerNode` has its own :class:`ServerMetrics` on its own
+``CollectorRegistry`` (several nodes in one process, as in the tests, never share a time series);
+``smart-server --metrics-port`` serves it with ``prometheus_client``'s HTTP server (:class:`MetricsServer`).
+
+Observations are made where the numbers already exist, on the thread that has them:
+
+- Zenoh callback threads (:class:`~smarttrack.server.ingest.Ingest`): lines received and malformed;
+- the dispatcher (a session's frame assembly): lines missing and duplicate per assembled frame, frames
+  dropped by the worker queue;
+- the worker (the node's sink, after the pose is handed to Zenoh): frames processed, the frame latency,
+  the stage times and the devices of the pose.
+
+Label children are looked up once per (scanner, plane[, stage]) and kept, so an observation is the
+``prometheus_client`` update alone (a lock per value). Active sessions and device counts are read when
+scraped. Scanner labels are bounded (:data:`MAX_SCANNER_LABELS`; beyond it ``_other``) because scanner ids
+come from the network.
+
+Units are Prometheus base units: seconds, bytes.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections import Counter as CountOf
+from collections.abc import Callable, Iterator
+from typing import Any
+
+from prometheus_client import CollectorRegistry, Counter, Histogram, ProcessCollector, start_http_server
+from prometheus_client.core import GaugeMetricFamily
+from prometheus_client.registry import Collector
+
+from smarttrack.pipelines.frame import Frame
+from smarttrack.protocol.messages import DeviceState
+
+from .worker import Processed
+
+log = logging.getLogger(__name__)
+
+NAMESPACE = "smarttrack"
+MAX_SCANNER_LABELS = 256  # as many scanner namespaces as a node declares publishers for
+OTHER_SCANNER = "_other"
+# Last line in -> pose out: ~10 ms on the paper's protocol, up to seconds when frames queue (catch-up).
+LATENCY_BUCKETS_S = (0.002, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5,
+                     1.0, 2.0, 5.0, float("inf"))
+# One stage: 0.06 ms (queue wait) to ~10 ms (phase correlation) measured, 200 ms on a loaded machine.
+STAGE_BUCKETS_S = (0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.075, 0.1,
+                   0.2, float("inf"))
+QUEUE_WAIT_STAGE = "queue_wait"  # the server's own stage in stage_ms: queued -> taken by the worker
+
+
+class ServerMetrics:
+    """The metrics of one server on a registry of its own.
+
+    Parameters
+    ----------
+    registry : CollectorRegistry, optional
+        Where to register; a new one by default.
+    process : bool
+        Also register the process collector (``process_resident_memory_bytes``, CPU seconds, open fds).
+
+    Attributes
+    ----------
+    registry : CollectorRegistry
+        What :class:`MetricsServer` exposes.
+    """
+
+    def __init__(self, registry: CollectorRegistry | None = None, process: bool = True):
+        self.registry = registry if registry is not None else CollectorRegistry()
+        r = self.registry
+        self.lines_received = Counter(
+            "lines_received", "Samples received on the lines key (every one, malformed too)", ["scanner"],
+            namespace=NAMESPACE, registry=r)
+        self.lines_malformed = Counter(
+            "lines_malformed", "Samples on the lines key that are not a valid ReadoutLine", ["scanner"],
+            namespace=NAMESPACE, registry=r)
+        self.lines_missing = Counter(
+            "lines_missing", "Lines an assembled frame lacks", ["scanner", "plane"], namespace=NAMESPACE, registry=r)
+        self.lines_duplicate = Counter(
+            "lines_duplicate", "Lines that arrived a second time for their frame", ["scanner", "plane"],
+            namespace=NAMESPACE, registry=r)
+        self.frames_processed = Counter(
+            "frames_processed", "Frames processed and posed (PoseFrame handed to Zenoh)", ["scanner", "plane"],
+            namespace=NAMESPACE, registry=r)
+        self.frames_dropped = Counter(
+            "frames_dropped", "Frames dropped by the worker queue (latest-frame-wins or catch-up bounds)",
+            ["scanner", "plane"], namespace=NAMESPACE, registry=r)
+        self.frame_latency = Histogram(
+            "frame_latency_seconds", "Server latency per frame: receive time of its last line -> pose handed to Zenoh",
+            ["scanner", "plane"], namespace=NAMESPACE, registry=r, buckets=LATENCY_BUCKETS_S)
+        self.stage_duration = Histogram(
+            "stage_duration_seconds", "Wall time per chain stage and frame (stage queue_wait: queued -> taken)",
+            ["scanner", "plane", "stage"], namespace=NAMESPACE, registry=r, buckets=STAGE_BUCKETS_S)
+        if process:
+            ProcessCollector(registry=r)
+        self._scanners: set[str] = set()
+        self._children: dict[tuple[Any, ...], Any] = {}
+        self._children_lock = threading.Lock()
+        # (scanner, plane) -> device count by state, of the latest posed frame; written by workers, read
+        # when scraped (a dict item assignment, atomic under the GIL).
+        self._devices: dict[tuple[str, str], CountOf[str]] = {}
+        self._sessions: Callable[[], dict[str, bool]] | None = None
+        r.register(_StateCollector(self))
+
+    # ---------------------------------------------------------------------------------- observations
+    def line_received(self, scanner: str) -> None:
+        """One sample on ``<prefix>/<scanner>/lines`` (Zenoh callback thread)."""
+        self._child(self.lines_received, self._scanner(scanner)).inc()
+
+    def line_malformed(self, scanner: str) -> None:
+        """One sample on the lines key that did not decode into a valid line (Zenoh callback thread)."""
+        self._child(self.lines_malformed, self._scanner(scanner)).inc()
+
+    def frame_assembled(self, scanner: str, frame: Frame, dropped: Frame | None) -> None:
+        """A frame handed to the worker queue, and the one dropped for it (dispatcher thread)."""
+        s = self._scanner(scanner)
+        plane = str(frame.plane)
+        if frame.lines_missing:
+            self._child(self.lines_missing, s, plane).inc(frame.lines_missing)
+        if frame.lines_duplicate:
+            self._child(self.lines_duplicate, s, plane).inc(frame.lines_duplicate)
+        if dropped is not None:
+            self._child(self.frames_dropped, s, str(dropped.plane)).inc()
+
+    def frame_published(self, scanner: str, p: Processed[Frame], published_ns: int) -> None:
+        """A processed frame whose pose went out at ``published_ns`` (worker thread, in the sink)."""
+        s = self._scanner(scanner)
+        frame = p.item
+        plane = str(frame.plane)
+        self._child(self.frames_processed, s, plane).inc()
+        self._child(self.frame_latency, s, plane).observe(max(0.0, (published_ns - frame.last_line_ns) / 1e9))
+        for stage, ms in p.result.stage_ms.items():
+            self._child(self.stage_duration, s, plane, stage).observe(max(0.0, ms / 1e3))
+        self._child(self.stage_duration, s, plane, QUEUE_WAIT_STAGE).observe(max(0.0, p.queue_wait_ms / 1e3))
+        self._devices[(s, plane)] = CountOf(d.state for d in p.result.poses)
+
+    def watch_sessions(self, sessions: Callable[[], dict[str, bool]]) -> None:
+        """Where the scrape reads the scanners and whether each has an active measurement session."""
+        self._sessions = sessions
+
+    # --------------------------------------------------------------------------------------- helpers
+    def _scanner(self, scanner: str) -> str:
+        if scanner in self._scanners:
+            return scanner
+        with self._children_lock:
+            if len(self._scanners) < MAX_SCANNER_LABELS:
+                self._scanners.add(scanner)
+                return scanner
+        return OTHER_SCANNER
+
+    def _child(self, metric: Any, *labels: str) -> Any:
+        key = (id(metric), *labels)
+        child = self._children.get(key)
+        if child is None:
+            with self._children_lock:
+                child = self._children.get(key)
+                if child is None:
+                    child = self._children[key] = metric.labels(*labels)
+        return child
+
+    def _collect_state(self) -> Iterator[GaugeMetricFamily]:
+        active = dict(self._sessions()) if self._sessions is not None else {}
+        sessions = GaugeMetricFamily(f"{NAMESPACE}_sessions_active",
+                                     "Measurement sessions configuring, catching up or streaming", labels=["scanner"])
+        for scanner, is_active in sorted(active.items()):
+            sessions.add_metric([scanner], 1.0 if is_active else 0.0)
+        yield sessions
+        devices = GaugeMetricFamily(f"{NAMESPACE}_tracked_devices",
+                                    "Devices in the latest posed frame, by tracker state (0 once the session ended)",
+                                    labels=["scanner", "plane", "state"])
+        for (scanner, plane), by_state in sorted(self._devices.copy().items()):
+            live = active.get(scanner, False)
+            for state in DeviceState.ALL:
+                devices.add_metric([scanner, plane, state], float(by_state.get(state, 0)) if live else 0.0)
+        yield devices
+
+
+class _StateCollector(Collector):
+    """Gauges read at scrape time: active sessions per scanner, devices per state."""
+
+    def __init__(self, metrics: ServerMetrics):
+        self._metrics = metrics
+
+    def collect(self) -> Iterator[GaugeMetricFamily]:
+        return self._metrics._collect_state()
+
+    def describe(self) -> list:
+        return []  # names known only when scraped; registering never collects
+
+
+class MetricsServer:
+    """``prometheus_client``'s HTTP server for one registry, on a thread of its own.
+
+    Parameters
+    ----------
+    registry : CollectorRegistry
+        What ``GET /metrics`` (any path) returns, in the Prometheus text format.
+    host : str
+        Address to bind (``127.0.0.1``: this host only; ``0.0.0.0`` in a container).
+    port : int
+        TCP port (0: any free one, see :attr:`port`).
+
+    Raises
+    ------
+    OSError
+        The address cannot be bound (port in use, unknown host).
+    """
+
+    def __init__(self, registry: CollectorRegistry, host: str = "127.0.0.1", port: int = 9464):
+        self._httpd, self._thread = start_http_server(port, addr=host, registry=registry)
+        self.host = host
+        self.port = int(self._httpd.server_address[1])
+
+    @property
+    def url(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"http://{host}:{self.port}/metrics"
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Stop serving and release the port."""
+        self._httpd.shutdown()
+        self._httpd.server_close()
+        self._thread.join(timeout_s)
