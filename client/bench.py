@@ -1,6 +1,6 @@
 """``make bench``: speed and accuracy of the SMART pipeline on simulated streams (prints tables, no asserts).
 
-    python -m smarttrack.client.bench [--frames N] [--speed-frames N] [--only speed,eps,accuracy,kalman]
+    python -m smarttrack.client.bench [--frames N] [--speed-frames N] [--only speed,eps,accuracy,kalman,metrics]
                                       [--json FILE]
 
 - speed: per-stage p50 / p99 per frame at the paper's protocol (192 matrix, 4 echoes, 2 coils, 12 x 384
@@ -12,6 +12,8 @@
 - eps: PC time and peak displacement against eps = 1e-6, to choose the finufft precision by measurement.
 - accuracy: the cases of configs/cases/accuracy.toml, every scenario through its chain against the ground truth.
 - kalman: spheres-linear with the paper's fixed noise, one white-noise-acceleration model, and the IMM.
+- metrics: what the server's Prometheus observations cost per frame of the paper protocol (48 lines, the
+  spheres chain's 9 stages, 5 devices) and what one scrape costs.
 """
 
 from __future__ import annotations
@@ -238,6 +240,69 @@ def bench_kalman(n_frames: int | None) -> list[dict]:
     return [{"model": k, "frames": v[2], **v[0].as_dict()} for k, v in out.items()]
 
 
+def bench_metrics(n_frames: int = 20000, lines_per_frame: int = 48, n_devices: int = 5) -> dict:
+    """Cost of :class:`~smarttrack.server.prometheus.ServerMetrics` observations, in microseconds.
+
+    A real frame (small protocol, assembled) and a FrameResult with the spheres chain's stage names and
+    ``n_devices`` poses; per frame: ``lines_per_frame`` line observations (ingest), the frame's assembly
+    observation and its sink observation (latency, 9 + 1 stage histograms, processed counter, devices).
+    """
+    from prometheus_client import generate_latest
+
+    from smarttrack.pipelines.chain import Pipeline
+    from smarttrack.pipelines.result import FrameResult
+    from smarttrack.protocol.messages import DevicePose
+    from smarttrack.server.prometheus import ServerMetrics
+    from smarttrack.server.worker import Processed
+    from smarttrack.simulation.scenarios import make_scenario
+    from smarttrack.simulation.sequence import small_header
+
+    sc = make_scenario("spheres-stationary", n_frames=1, header=small_header("bench-metrics"))
+    (frame,) = _frames(sc.header, [line for _, line in sc.lines()])
+    stages = [s.name for s in Pipeline(_chain("spheres")).stages]
+    poses = tuple(DevicePose(i, (0.0, 0.0, 0.0), (0.0, 0.0), (0.0, 0.0, 0.0), 1.0, "tracking")
+                  for i in range(n_devices))
+    result = FrameResult(frame.header.measurement_uid, frame.frame, frame.plane, frame.time_s, poses, (),
+                         {name: 1.0 + i for i, name in enumerate(stages)}, (), 10.0)
+    p = Processed(item=frame, result=result, processing_ms=10.0, queue_wait_ms=0.05, depth_behind=0, n_dropped=0)
+    m = ServerMetrics()
+    published_ns = frame.last_line_ns + 10_000_000
+    per_line, per_frame = [], []
+    for _ in range(n_frames):
+        t0 = time.perf_counter_ns()
+        for _ in range(lines_per_frame):
+            m.line_received("scanner0")
+        t1 = time.perf_counter_ns()
+        m.frame_assembled("scanner0", frame, None)
+        m.frame_published("scanner0", p, published_ns)
+        t2 = time.perf_counter_ns()
+        per_line.append((t1 - t0) / lines_per_frame / 1e3)
+        per_frame.append((t2 - t1) / 1e3)
+    scrape_ms = []
+    for _ in range(50):
+        t0 = time.perf_counter_ns()
+        text = generate_latest(m.registry)
+        scrape_ms.append((time.perf_counter_ns() - t0) / 1e6)
+    total = [f + n * lines_per_frame for f, n in zip(per_frame, per_line, strict=True)]
+    return {
+        "frames": n_frames, "lines_per_frame": lines_per_frame, "stages": len(stages) + 1, "devices": n_devices,
+        "line_us": {"p50": _pct(per_line, 50), "p99": _pct(per_line, 99)},
+        "frame_us": {"p50": _pct(per_frame, 50), "p99": _pct(per_frame, 99)},
+        "total_per_frame_us": {"p50": _pct(total, 50), "p99": _pct(total, 99)},
+        "scrape_ms": {"p50": _pct(scrape_ms, 50), "p99": _pct(scrape_ms, 99)}, "scrape_bytes": len(text),
+    }
+
+
+def _print_metrics(r: dict) -> None:
+    print(f"\n== Prometheus observations: {r['frames']} frames of {r['lines_per_frame']} lines, {r['stages']} stage "
+          f"histograms, {r['devices']} devices ==")
+    for what, key in (("per line (ingest)", "line_us"), ("per frame (assembly + sink)", "frame_us"),
+                      ("per frame, lines included", "total_per_frame_us")):
+        print(f"{what:30s} p50 {r[key]['p50']:7.2f} us   p99 {r[key]['p99']:7.2f} us")
+    print(f"{'one scrape':30s} p50 {r['scrape_ms']['p50']:7.2f} ms   p99 {r['scrape_ms']['p99']:7.2f} ms   "
+          f"({r['scrape_bytes']} bytes)")
+
+
 def _print_speed(s: dict) -> None:
     print(f"\n== speed: paper protocol, {s['frames']} frames (spheres-stationary, configs/spheres.toml) ==")
     print(f"{'stage':24s} {'p50 ms':>8s} {'p99 ms':>8s}")
@@ -288,6 +353,9 @@ def main(argv: list[str] | None = None) -> int:
         for r in report["kalman"]:
             print(f"{r['model']:38s} mean {r['mean_mm']:6.3f}  p95 {r['p95_mm']:6.3f}  max {r['max_mm']:6.3f} mm  "
                   f"lost {r['frames_lost']}  swaps {r['identity_swaps']}")
+    if "metrics" in sections:
+        report["metrics"] = bench_metrics()
+        _print_metrics(report["metrics"])
     print(f"\nbench took {time.perf_counter() - t_start:.0f} s")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

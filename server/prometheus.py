@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections import Counter as CountOf
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -95,46 +94,49 @@ class ServerMetrics:
             ["scanner", "plane", "stage"], namespace=NAMESPACE, registry=r, buckets=STAGE_BUCKETS_S)
         if process:
             ProcessCollector(registry=r)
+        # Label children by scanner id (and plane), created under the lock, then read without it (a dict
+        # lookup is atomic under the GIL): the hot path is the lookup and prometheus_client's own update.
+        self._lock = threading.Lock()
         self._scanners: set[str] = set()
-        self._children: dict[tuple[Any, ...], Any] = {}
-        self._children_lock = threading.Lock()
-        # (scanner, plane) -> device count by state, of the latest posed frame; written by workers, read
-        # when scraped (a dict item assignment, atomic under the GIL).
-        self._devices: dict[tuple[str, str], CountOf[str]] = {}
+        self._lines: dict[str, tuple[Any, Any]] = {}
+        self._planes: dict[tuple[str, int], _PlaneSeries] = {}
         self._sessions: Callable[[], dict[str, bool]] | None = None
         r.register(_StateCollector(self))
 
     # ---------------------------------------------------------------------------------- observations
     def line_received(self, scanner: str) -> None:
         """One sample on ``<prefix>/<scanner>/lines`` (Zenoh callback thread)."""
-        self._child(self.lines_received, self._scanner(scanner)).inc()
+        (self._lines.get(scanner) or self._line_series(scanner))[0].inc()
 
     def line_malformed(self, scanner: str) -> None:
         """One sample on the lines key that did not decode into a valid line (Zenoh callback thread)."""
-        self._child(self.lines_malformed, self._scanner(scanner)).inc()
+        (self._lines.get(scanner) or self._line_series(scanner))[1].inc()
 
     def frame_assembled(self, scanner: str, frame: Frame, dropped: Frame | None) -> None:
         """A frame handed to the worker queue, and the one dropped for it (dispatcher thread)."""
-        s = self._scanner(scanner)
-        plane = str(frame.plane)
-        if frame.lines_missing:
-            self._child(self.lines_missing, s, plane).inc(frame.lines_missing)
-        if frame.lines_duplicate:
-            self._child(self.lines_duplicate, s, plane).inc(frame.lines_duplicate)
+        if frame.lines_missing or frame.lines_duplicate:
+            series = self._plane_series(scanner, frame.plane)
+            if frame.lines_missing:
+                series.lines_missing.inc(frame.lines_missing)
+            if frame.lines_duplicate:
+                series.lines_duplicate.inc(frame.lines_duplicate)
         if dropped is not None:
-            self._child(self.frames_dropped, s, str(dropped.plane)).inc()
+            self._plane_series(scanner, dropped.plane).frames_dropped.inc()
 
     def frame_published(self, scanner: str, p: Processed[Frame], published_ns: int) -> None:
         """A processed frame whose pose went out at ``published_ns`` (worker thread, in the sink)."""
-        s = self._scanner(scanner)
         frame = p.item
-        plane = str(frame.plane)
-        self._child(self.frames_processed, s, plane).inc()
-        self._child(self.frame_latency, s, plane).observe(max(0.0, (published_ns - frame.last_line_ns) / 1e9))
+        series = self._plane_series(scanner, frame.plane)
+        series.frames_processed.inc()
+        series.frame_latency.observe(max(0.0, (published_ns - frame.last_line_ns) / 1e9))
+        stages = series.stages
         for stage, ms in p.result.stage_ms.items():
-            self._child(self.stage_duration, s, plane, stage).observe(max(0.0, ms / 1e3))
-        self._child(self.stage_duration, s, plane, QUEUE_WAIT_STAGE).observe(max(0.0, p.queue_wait_ms / 1e3))
-        self._devices[(s, plane)] = CountOf(d.state for d in p.result.poses)
+            (stages.get(stage) or series.stage(stage)).observe(max(0.0, ms / 1e3))
+        (stages.get(QUEUE_WAIT_STAGE) or series.stage(QUEUE_WAIT_STAGE)).observe(max(0.0, p.queue_wait_ms / 1e3))
+        by_state: dict[str, int] = {}
+        for d in p.result.poses:
+            by_state[d.state] = by_state.get(d.state, 0) + 1
+        series.devices = by_state  # one reference assignment: the scrape reads whole dicts, never a half one
 
     def watch_sessions(self, sessions: Callable[[], dict[str, bool]]) -> None:
         """Where the scrape reads the scanners and whether each has an active measurement session."""
@@ -142,23 +144,30 @@ class ServerMetrics:
 
     # --------------------------------------------------------------------------------------- helpers
     def _scanner(self, scanner: str) -> str:
-        if scanner in self._scanners:
+        """The label of ``scanner``: itself while fewer than MAX_SCANNER_LABELS are known, else ``_other``."""
+        if scanner in self._scanners or len(self._scanners) < MAX_SCANNER_LABELS:
+            self._scanners.add(scanner)
             return scanner
-        with self._children_lock:
-            if len(self._scanners) < MAX_SCANNER_LABELS:
-                self._scanners.add(scanner)
-                return scanner
         return OTHER_SCANNER
 
-    def _child(self, metric: Any, *labels: str) -> Any:
-        key = (id(metric), *labels)
-        child = self._children.get(key)
-        if child is None:
-            with self._children_lock:
-                child = self._children.get(key)
-                if child is None:
-                    child = self._children[key] = metric.labels(*labels)
-        return child
+    def _line_series(self, scanner: str) -> tuple[Any, Any]:
+        with self._lock:
+            label = self._scanner(scanner)
+            pair = (self.lines_received.labels(label), self.lines_malformed.labels(label))
+            if label == scanner:  # ids past the bound are not kept: a flood of them must not grow the dict
+                self._lines[scanner] = pair
+            return pair
+
+    def _plane_series(self, scanner: str, plane: int) -> _PlaneSeries:
+        series = self._planes.get((scanner, plane))
+        if series is None:
+            with self._lock:
+                series = self._planes.get((scanner, plane))
+                if series is None:
+                    series = _PlaneSeries(self, self._scanner(scanner), str(plane))
+                    if series.scanner == scanner:
+                        self._planes[(scanner, plane)] = series
+        return series
 
     def _collect_state(self) -> Iterator[GaugeMetricFamily]:
         active = dict(self._sessions()) if self._sessions is not None else {}
@@ -170,11 +179,34 @@ class ServerMetrics:
         devices = GaugeMetricFamily(f"{NAMESPACE}_tracked_devices",
                                     "Devices in the latest posed frame, by tracker state (0 once the session ended)",
                                     labels=["scanner", "plane", "state"])
-        for (scanner, plane), by_state in sorted(self._devices.copy().items()):
-            live = active.get(scanner, False)
+        for (scanner, _), series in sorted(self._planes.copy().items()):
+            if series.devices is None:
+                continue
+            by_state = series.devices if active.get(scanner, False) else {}
             for state in DeviceState.ALL:
-                devices.add_metric([scanner, plane, state], float(by_state.get(state, 0)) if live else 0.0)
+                devices.add_metric([scanner, series.plane, state], float(by_state.get(state, 0)))
         yield devices
+
+
+class _PlaneSeries:
+    """The label children of one (scanner, plane), looked up once, and the devices of its latest frame."""
+
+    def __init__(self, m: ServerMetrics, scanner: str, plane: str):
+        self._m = m
+        self.scanner = scanner
+        self.plane = plane
+        self.lines_missing = m.lines_missing.labels(scanner, plane)
+        self.lines_duplicate = m.lines_duplicate.labels(scanner, plane)
+        self.frames_processed = m.frames_processed.labels(scanner, plane)
+        self.frames_dropped = m.frames_dropped.labels(scanner, plane)
+        self.frame_latency = m.frame_latency.labels(scanner, plane)
+        self.stages: dict[str, Any] = {}
+        self.devices: dict[str, int] | None = None
+
+    def stage(self, name: str) -> Any:
+        child = self._m.stage_duration.labels(self.scanner, self.plane, name)
+        self.stages[name] = child
+        return child
 
 
 class _StateCollector(Collector):

@@ -26,10 +26,14 @@ from server_helpers import (
 
 from smarttrack.client.outputs import OutputCollector
 from smarttrack.client.streamer import Streamer
+from smarttrack.pipelines.assembly import FrameAssembler
+from smarttrack.pipelines.result import FrameResult
 from smarttrack.protocol.keys import ScannerKeys
+from smarttrack.protocol.messages import DevicePose
 from smarttrack.server.node import ServerNode, pipeline_processor
 from smarttrack.server.prometheus import MAX_SCANNER_LABELS, OTHER_SCANNER, MetricsServer, ServerMetrics
 from smarttrack.server.session import SessionSettings
+from smarttrack.server.worker import Processed
 from smarttrack.simulation.sequence import small_header
 from smarttrack.transport.zenoh_config import add_zenoh_arguments, open_session
 
@@ -223,6 +227,40 @@ def test_prometheus_scanner_labels_are_bounded():
     assert reg.get_sample_value("smarttrack_lines_received_total", {"scanner": f"s{MAX_SCANNER_LABELS - 1}"}) == 1
     assert reg.get_sample_value("smarttrack_lines_received_total", {"scanner": f"s{MAX_SCANNER_LABELS}"}) is None
     assert reg.get_sample_value("smarttrack_lines_received_total", {"scanner": OTHER_SCANNER}) == 5
+
+
+def test_prometheus_devices_by_state_of_the_latest_frame_while_the_session_is_active():
+    header = small_header("devices")
+    asm = FrameAssembler(header)
+    frames = [f for i, (_, line) in enumerate(synthetic_lines(header, 2)) for f in asm.add(line, 1_000 + i)]
+    m = ServerMetrics(process=False)
+    active = {"s": True}
+    m.watch_sessions(lambda: active)
+
+    def publish(frame, states):
+        poses = tuple(DevicePose(i, (0.0, 0.0, 0.0), (0.0, 0.0), (0.0, 0.0, 0.0), 1.0, state)
+                      for i, state in enumerate(states))
+        result = FrameResult(header.measurement_uid, frame.frame, frame.plane, frame.time_s, poses, (),
+                             {"tracker": 2.5}, (), 3.0)
+        m.frame_published("s", Processed(frame, result, 3.0, 0.25, 0, 0), frame.last_line_ns + 7_000_000)
+
+    def gauge(state):
+        return m.registry.get_sample_value("smarttrack_tracked_devices", {"scanner": "s", "plane": "0", "state": state})
+
+    publish(frames[0], ["tracking", "tracking", "coasting"])
+    publish(frames[1], ["tracking", "lost", "reacquired"])
+    assert [gauge(s) for s in ("tracking", "coasting", "lost", "reacquired")] == [1, 0, 1, 1]
+    assert m.registry.get_sample_value("smarttrack_sessions_active", {"scanner": "s"}) == 1
+    latency = {"scanner": "s", "plane": "0"}
+    assert m.registry.get_sample_value("smarttrack_frame_latency_seconds_count", latency) == 2
+    assert m.registry.get_sample_value("smarttrack_frame_latency_seconds_sum", latency) == pytest.approx(0.014)
+    assert m.registry.get_sample_value("smarttrack_stage_duration_seconds_sum",
+                                       {**latency, "stage": "tracker"}) == pytest.approx(0.005)
+    assert m.registry.get_sample_value("smarttrack_stage_duration_seconds_bucket",
+                                       {**latency, "stage": "queue_wait", "le": "0.0005"}) == 2
+    active["s"] = False  # the measurement ended: no device is tracked any more
+    assert m.registry.get_sample_value("smarttrack_sessions_active", {"scanner": "s"}) == 0
+    assert [gauge(s) for s in ("tracking", "coasting", "lost", "reacquired")] == [0, 0, 0, 0]
 
 
 def test_server_metrics_port_in_use_exits_1_naming_it(tmp_path):
