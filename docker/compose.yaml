@@ -15,8 +15,11 @@ services:
     build: {context: .., dockerfile: docker/Dockerfile}
     image: smarttrack
     command: ["smart-server", "--config", "spheres", "--scanner", "scanner0",
-              "--mode", "peer", "--connect", "tcp/zenohd:7447", "--connect-timeout-s", "30"]
+              "--mode", "peer", "--connect", "tcp/zenohd:7447", "--connect-timeout-s", "30",
+              "--metrics-port", "9464", "--metrics-host", "0.0.0.0"]
     volumes: ["templates:/opt/smarttrack/out"]
+    # Prometheus metrics (http://127.0.0.1:9464/metrics): all interfaces inside the container, this host only outside.
+    ports: ["127.0.0.1:9464:9464"]
     depends_on: [zenohd]
 
   stream:
