@@ -273,7 +273,7 @@ def bench_metrics(n_frames: int = 20000, lines_per_frame: int = 48, n_devices: i
         for _ in range(lines_per_frame):
             m.line_received("scanner0")
         t1 = time.perf_counter_ns()
-        m.frame_assembled("scanner0", frame, None)
+        m.frame_assembled("scanner0", frame, None, 0)
         m.frame_published("scanner0", p, published_ns)
         t2 = time.perf_counter_ns()
         per_line.append((t1 - t0) / lines_per_frame / 1e3)

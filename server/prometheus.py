@@ -112,16 +112,17 @@ class ServerMetrics:
         """One sample on the lines key that did not decode into a valid line (Zenoh callback thread)."""
         (self._lines.get(scanner) or self._line_series(scanner))[1].inc()
 
-    def frame_assembled(self, scanner: str, frame: Frame, dropped: Frame | None) -> None:
-        """A frame handed to the worker queue, and the one dropped for it (dispatcher thread)."""
+    def frame_assembled(self, scanner: str, frame: Frame, dropped: Frame | None, n_dropped: int = 1) -> None:
+        """A frame handed to the worker queue, the (newest) one dropped for it and how many were (dispatcher
+        thread); the drops are labelled with ``dropped``'s plane."""
         if frame.lines_missing or frame.lines_duplicate:
             series = self._plane_series(scanner, frame.plane)
             if frame.lines_missing:
                 series.lines_missing.inc(frame.lines_missing)
             if frame.lines_duplicate:
                 series.lines_duplicate.inc(frame.lines_duplicate)
-        if dropped is not None:
-            self._plane_series(scanner, dropped.plane).frames_dropped.inc()
+        if dropped is not None and n_dropped > 0:
+            self._plane_series(scanner, dropped.plane).frames_dropped.inc(n_dropped)
 
     def frame_published(self, scanner: str, p: Processed[Frame], published_ns: int) -> None:
         """A processed frame whose pose went out at ``published_ns`` (worker thread, in the sink)."""

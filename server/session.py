@@ -239,9 +239,10 @@ class MeasurementSession:
         self._ready = threading.Event()
         self._failed = threading.Event()
         self._caught_up = threading.Event()
-        # Told of every frame handed to the worker queue and the frame dropped for it, if any (dispatcher
-        # thread); the sink factory may set it (the node's Prometheus counters).
-        self.on_frame: Callable[[Frame, Frame | None], None] | None = None
+        # Told of every frame handed to the worker queue, the frame dropped for it (if any) and how many were
+        # dropped (more than one when a catch-up byte bound needed room); the sink factory may set it (the
+        # node's Prometheus counters). Dispatcher thread.
+        self.on_frame: Callable[[Frame, Frame | None, int], None] | None = None
         sink = make_sink(self)
         self.worker: Worker[Frame] = Worker(
             name=f"pipeline-{scanner}-{header.measurement_uid}",
@@ -487,6 +488,7 @@ class MeasurementSession:
                              f"frame {frame.frame} plane {frame.plane}: {frame.lines_duplicate} duplicate lines",
                              measurement_uid=self.measurement_uid, frame=frame.frame, plane=frame.plane)
         catching_up = self.worker.queue.catching_up
+        n_dropped_before = self.worker.queue.n_dropped
         dropped = self.worker.submit(frame)
         if dropped is not None:
             why = ("catch-up backlog over its bounds" if catching_up else "pipeline behind")
@@ -497,7 +499,7 @@ class MeasurementSession:
                              frame=dropped.frame, plane=dropped.plane, frames_dropped=self.worker.queue.n_dropped,
                              catching_up=catching_up)
         if self.on_frame is not None:
-            self.on_frame(frame, dropped)
+            self.on_frame(frame, dropped, self.worker.queue.n_dropped - n_dropped_before)
 
     # ---------------------------------------------------------------------------------- worker thread
     def _counting(self, sink: Callable[[Processed[Frame]], None]) -> Callable[[Processed[Frame]], None]:
