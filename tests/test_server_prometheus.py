@@ -103,6 +103,9 @@ def test_prometheus_scrape_of_live_server_matches_poses_and_lines_sent(tmp_path)
             st.stream(plan[:half], 2.0)
             for _ in range(2):
                 client.put(st.keys.lines, GARBAGE)
+            # Mid-measurement: the session is streaming and the garbage has been counted.
+            assert wait_for(lambda: _total(_scrape(url), "smarttrack_lines_malformed_total", scanner=scanner) == 2, 10)
+            assert _total(_scrape(url), "smarttrack_sessions_active", scanner=scanner) == 1
             second = threading.Thread(target=st.stream, args=(plan[half:], 2.0))
             second.start()
             while second.is_alive():  # scrapes while lines are coming in and frames are processed
@@ -140,13 +143,14 @@ def test_prometheus_scrape_of_live_server_matches_poses_and_lines_sent(tmp_path)
     devices = {lab["state"]: v for lab, v in final["smarttrack_tracked_devices"] if lab["scanner"] == scanner}
     assert devices == {"tracking": 0, "coasting": 0, "lost": 0, "reacquired": 0}  # this chain tracks nothing
     assert _total(final, "process_resident_memory_bytes") > 20 * 2**20
-    # Scraped while streaming: counters only grow, and the histogram never counts more than was processed.
+    # Scraped while streaming: the counters only grow (a scrape reads each metric at its own moment, so
+    # only the final scrape compares two of them).
     assert len(during) >= 2
-    processed = [_total(s, "smarttrack_frames_processed_total", scanner=scanner) for s in during]
-    assert processed == sorted(processed) and processed[-1] <= n_frames
-    assert all(_total(s, "smarttrack_frame_latency_seconds_count", scanner=scanner)
-               == _total(s, "smarttrack_frames_processed_total", scanner=scanner) for s in during)
-    assert _total(during[0], "smarttrack_lines_malformed_total", scanner=scanner) == 2
+    for name in ("smarttrack_frames_processed_total", "smarttrack_frame_latency_seconds_count",
+                 "smarttrack_lines_received_total"):
+        seen = [_total(s, name, scanner=scanner) for s in during]
+        assert seen == sorted(seen) and seen[-1] <= _total(final, name, scanner=scanner), name
+    assert all(_total(s, "smarttrack_sessions_active", scanner=scanner) == 1 for s in during)
 
 
 def test_prometheus_nodes_in_one_process_keep_their_own_series_and_count_drops(tmp_path):
