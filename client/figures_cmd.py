@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .plotting import pyplot
+
 log = logging.getLogger(__name__)
 
 FIGURES: dict[str, Callable] = {}
@@ -48,7 +50,7 @@ class Case:
 
 def _case(scenario: str, small: bool, seed: int, anatomical_only: bool = False) -> Case:
     from smarttrack.forward.spins import SimulationGrid
-    from smarttrack.forward.templates import build_template
+    from smarttrack.forward.templates import DevicePerturbation, build_template
     from smarttrack.protocol.messages import AcqFlag
     from smarttrack.protocol.trajectory import forward_order
     from smarttrack.simulation.scenarios import make_scenario
@@ -61,7 +63,7 @@ def _case(scenario: str, small: bool, seed: int, anatomical_only: bool = False) 
     for _, ln in sc.lines():
         ks[ln.idx.contrast, :, ln.idx.kspace_encode_step_1] = forward_order(ln.data, ln.has(AcqFlag.IS_REVERSE))
     grid = SimulationGrid(spacing_mm=0.15, box_mm=(25.0, 25.0))
-    tpl = build_template(sc.device, header, grid=grid)
+    tpl = build_template(DevicePerturbation(sc.device, header, grid=grid))
     centre = sc.truth.frames[0].plane_mm[0] / np.array(header.pixel_mm) + np.array(header.matrix) // 2
     return Case(scenario, header, ks, tpl, centre, frame_profiles(header, 0))
 
@@ -195,9 +197,7 @@ def _save(fig, path: Path) -> Path:
 
 def make_figures(out: str | Path, *, small: bool = False, seed: int = 0, only: list[str] | None = None) -> list[Path]:
     """Simulate the cases and write the registered figures to ``out``; returns the written paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
+    pyplot()  # Agg, or a clear error when matplotlib is missing
     names = list(FIGURES) if not only else only
     unknown = [n for n in names if n not in FIGURES]
     if unknown:

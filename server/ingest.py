@@ -14,6 +14,7 @@ import logging
 import queue
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from smarttrack.protocol import keys
 from smarttrack.protocol.codec import decode
@@ -22,6 +23,9 @@ from smarttrack.protocol.messages import Level, ReadoutLine, SequenceHeader
 
 from .events import EventLog
 from .metrics import Counters
+
+if TYPE_CHECKING:
+    from .prometheus import ServerMetrics
 
 log = logging.getLogger(__name__)
 
@@ -123,16 +127,19 @@ class Ingest:
         Depth of the FIFO to the dispatcher, in messages.
     capacity_mib : float
         The same FIFO's bound in MiB of payload.
+    metrics : ServerMetrics, optional
+        Prometheus counters of lines received and malformed.
     """
 
     def __init__(self, prefix: str, counters: Counters, events: EventLog, capacity: int = 8192,
-                 capacity_mib: float = DEFAULT_CAPACITY_MIB):
+                 capacity_mib: float = DEFAULT_CAPACITY_MIB, metrics: ServerMetrics | None = None):
         if capacity < 1 or not capacity_mib > 0:
             raise ValueError(f"ingest capacity must be >= 1 message and > 0 MiB, got {capacity}, {capacity_mib}")
         self.prefix = prefix
         self.counters = counters
         self.events = events
         self.capacity_mib = capacity_mib
+        self.metrics = metrics
         self.fifo = InboundQueue(capacity, int(capacity_mib * 2**20))
 
     # Zenoh callbacks: one per subscribed topic. Each catches everything, because an exception escaping a
@@ -156,8 +163,11 @@ class Ingest:
 
     def accept(self, key: str, payload: bytes, topic: str, received_ns: int) -> bool:
         """Decode, validate and queue one sample; False (counted, Event raised) if it was rejected."""
+        key_scanner = self._scanner_of(key)
         self.counters.add(f"{topic}_received")
-        self.counters.add(f"{self._scanner_of(key)}.{topic}_received")
+        self.counters.add(f"{key_scanner}.{topic}_received")
+        if self.metrics is not None and topic == "lines":
+            self.metrics.line_received(key_scanner)
         try:
             scanner, message = decode_sample(key, payload, self.prefix, topic)
         except ProtocolError as exc:
@@ -165,6 +175,8 @@ class Ingest:
             what = "line" if topic == "lines" else "header"
             self.counters.add(f"{topic}_malformed")
             self.counters.add(f"{scanner}.{topic}_malformed")
+            if self.metrics is not None and topic == "lines":
+                self.metrics.line_malformed(scanner)
             self.events.emit(scanner, Level.WARNING, f"malformed_{what}", f"rejected a {what}: {exc}",
                              key=key, field=exc.field, n_bytes=len(payload))
             return False
