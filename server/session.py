@@ -601,9 +601,6 @@ class SessionManager:
         if cur is not None and cur.state in State.ACTIVE and cur.header == header:
             self.counters.add("headers_repeated")
             return None
-        if self._refused.get(scanner) == header.measurement_uid:
-            self.counters.add("headers_refused_repeated")
-            return None
         resources = self._resources_of(header)
         refusal = self._refusal(scanner, cur, resources)
         if cur is not None and (refusal is None or refusal[0] in BUDGET_BOUNDS):

@@ -95,6 +95,9 @@ def test_sessions_beyond_the_bound_are_refused_with_an_event(tmp_path):
         assert mgr.counters["lines_refused"] == 1 and mgr.backlog()[0] == 0
         # A running scanner's new measurement replaces its session: not a session more.
         assert mgr.on_header("s1", small_header("m-1b")) is not None
+        # Once a session has ended, the refused header sent again is served.
+        mgr.current["s0"].end("test")
+        assert mgr.on_header("s2", small_header("m-2")) is not None
     finally:
         mgr.close()
 
