@@ -60,7 +60,11 @@ def limit_malloc_arenas(n_arenas: int) -> bool:
 
 
 def release_free_memory() -> float:
-    """Collect unreachable objects, then return free heap pages of every malloc arena; the ms it took."""
+    """Collect unreachable objects, then return free heap pages of every malloc arena; the ms it took.
+
+    Once per ended session, on the dispatcher thread: 12-50 ms with four paper-protocol pipelines alive on
+    the loaded development machine, nearly all of it the collection (which holds the GIL: workers wait).
+    """
     t0 = time.perf_counter()
     gc.collect()
     if _TRIM is not None:

@@ -23,6 +23,14 @@ A header without ``tick_us`` (a spec-only adapter that does not know its scanner
 (``tick_unknown``); the frame assembler infers the tick from the stamps against TR, and its notes become
 events (``tick_inferred``, ``tick_mismatch``).
 
+Resources are bounded (:class:`SessionSettings`): sessions running at once, scanner ids holding resources,
+the MiB of lines held for headers not seen yet (per scanner and over all of them), and the memory and
+per-frame compute a header's pipeline would take (:mod:`~smarttrack.server.budget`, estimated from the
+shapes before anything is allocated). A header beyond a bound is refused (``session_refused``, naming the
+bound). A configured session that gets no line for ``idle_timeout_s`` ends (``session_idle``); held lines
+that long without their header are discarded (``waiting_expired``). An ended session leaves only its
+summary, and its memory is given back to the system once its worker is done (:mod:`~smarttrack.server.memory`).
+
 Everything here runs on the dispatcher thread except what the worker thread calls back; no Zenoh here.
 """
 
