@@ -811,10 +811,13 @@ class SessionManager:
         limit = self.settings.max_waiting_bytes
         total = sum(b.nbytes for b in self._waiting.values())
         dropped = 0
+        mine = self._waiting[scanner]
         while total > limit:
-            largest = max(self._waiting.values(), key=lambda b: b.nbytes)
-            if len(largest) <= (1 if largest is self._waiting[scanner] else 0):
-                break  # the line just held is never the one discarded
+            # the line just held is never the one discarded
+            candidates = [b for b in self._waiting.values() if len(b) > (1 if b is mine else 0)]
+            if not candidates:
+                break
+            largest = max(candidates, key=lambda b: b.nbytes)
             before = largest.nbytes
             largest.popleft()
             total -= before - largest.nbytes
