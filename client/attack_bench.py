@@ -174,10 +174,6 @@ class Client:
             self._streamers[scanner] = Streamer(self.session, ScannerKeys(self.prefix, scanner))
         return self._streamers[scanner]
 
-    def events_since(self, n: int) -> list[Any]:
-        with self._lock:
-            return [ev for _, ev in self.event_log[n:]]
-
     def answers_status(self) -> bool:
         replies = list(self.session.get(f"{self.prefix}/server/status", timeout=5.0))
         return any(r.ok is not None for r in replies)
