@@ -51,20 +51,30 @@ class SpawnedServer:
         Its stdout and stderr.
     extra : sequence of str
         More ``smart-server`` arguments.
+    connect : bool
+        Join a router at ``endpoint`` as a Zenoh peer (``--mode peer -e ENDPOINT``) instead of embedding one.
     """
 
-    def __init__(self, config: str | Path, endpoint: str, log_path: Path, extra: tuple[str, ...] = ()):
-        self.cmd = [sys.executable, "-m", "smarttrack.server.main", "--config", str(config), "-l", endpoint,
+    ready_text = "smart-server ready"
+
+    def __init__(self, config: str | Path, endpoint: str, log_path: Path, extra: tuple[str, ...] = (),
+                 connect: bool = False):
+        where = ["--mode", "peer", "-e", endpoint] if connect else ["-l", endpoint]
+        self.cmd = [sys.executable, "-m", "smarttrack.server.main", "--config", str(config), *where,
                     "--log-level", "INFO", *extra]
         self.log_path = Path(log_path)
         self.proc: subprocess.Popen | None = None
         self.returncode: int | None = None
+        self.n_starts = 0
 
     def __enter__(self) -> SpawnedServer:
+        """Start the process (again, after :meth:`kill` or :meth:`stop`: a restart appends to the same log)."""
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        self._log = self.log_path.open("w")
+        self._log = self.log_path.open("a" if self.n_starts else "w")
+        self.n_starts += 1
         self.proc = subprocess.Popen(self.cmd, stdout=self._log, stderr=subprocess.STDOUT,
                                      env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        self._log_offset = self.log_path.stat().st_size
         return self
 
     @property
@@ -75,14 +85,25 @@ class SpawnedServer:
     def wait_ready(self, timeout_s: float) -> None:
         """Until it logs ``smart-server ready``; RuntimeError (with its log) if it exits or times out."""
         deadline = time.monotonic() + timeout_s
+        name = self.ready_text.split()[0]
         while time.monotonic() < deadline:
-            if "smart-server ready" in self.log_path.read_text():
-                return
+            with self.log_path.open() as f:
+                f.seek(self._log_offset)
+                if self.ready_text in f.read():
+                    return
             if self.proc.poll() is not None:
-                raise RuntimeError(f"smart-server exited with {self.proc.returncode}; its log "
+                raise RuntimeError(f"{name} exited with {self.proc.returncode}; its log "
                                    f"{self.log_path}:\n{self.log_path.read_text()[-2000:]}")
             time.sleep(0.05)
-        raise RuntimeError(f"smart-server not ready after {timeout_s:.0f} s; see {self.log_path}")
+        raise RuntimeError(f"{name} not ready after {timeout_s:.0f} s; see {self.log_path}")
+
+    def kill(self) -> None:
+        """SIGKILL, as a crash would end it: no clean-up, no goodbye on Zenoh."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self.returncode = None if self.proc is None else self.proc.returncode
+        self._log.close()
 
     def stop(self, grace_s: float = 15.0) -> int:
         if self.proc is None:
@@ -92,7 +113,7 @@ class SpawnedServer:
             try:
                 self.proc.wait(grace_s)
             except subprocess.TimeoutExpired:
-                log.error("smart-server did not stop within %.0f s of SIGTERM; killing it", grace_s)
+                log.error("%s did not stop within %.0f s of SIGTERM; killing it", self.cmd[2], grace_s)
                 self.proc.kill()
                 self.proc.wait()
         self.returncode = self.proc.returncode
@@ -101,6 +122,21 @@ class SpawnedServer:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+class SpawnedRouter(SpawnedServer):
+    """``smart-router -l ENDPOINT`` as a child process (the production topology's router); stops like the server."""
+
+    ready_text = "smart-router ready"
+
+    def __init__(self, endpoint: str, log_path: Path, extra: tuple[str, ...] = ()):
+        self.cmd = [sys.executable, "-m", "smarttrack.transport.router", "-l", endpoint, "--log-level", "INFO",
+                    *extra]
+        self.endpoint = endpoint
+        self.log_path = Path(log_path)
+        self.proc = None
+        self.returncode = None
+        self.n_starts = 0
 
 
 class RssSampler:

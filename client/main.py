@@ -17,6 +17,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "watch_cmd",
     "record_cmd",
     "soak_cmd",
+    "chaos_cmd",
+    "router_cmd",
     "replay_cmd",
     "evaluate_cmd",
     "prepare_cmd",
