@@ -188,7 +188,8 @@ class ChaosLines:
     Yields ``(pace_s, line)``: ``pace_s`` is when to send it (wall s after the first line), which runs faster
     during a burst and is shifted by the time the stream was held. Each pass through the source is a
     measurement of its own (uid ``<uid>-m<k>``); its header goes out (through ``publish_header``) before its
-    first line, and a requested TE change before the next frame. :meth:`hold` stops it between two lines.
+    first line, and a requested TE change before the next frame. It ends at the first frame boundary after
+    ``plan.duration_s``. :meth:`hold` stops it between two lines.
     """
 
     def __init__(self, source: LineSource, plan: ChaosPlan, publish_header: Callable[[SequenceHeader], None],
@@ -244,10 +245,14 @@ class ChaosLines:
         tr_s = self.source.header.tr_ms * 1e-3
         base_uid = self.source.header.measurement_uid
         k = 0
+        t_start = time.monotonic()
         while True:
             header = dataclasses.replace(self.source.header, measurement_uid=f"{base_uid}-m{k:03d}")
             self._send_header(header, "new_measurement")
             for frame in self._frames:
+                # The run ends here, at a frame boundary, so that every frame counted is sent whole.
+                if time.monotonic() - t_start >= self.plan.duration_s:
+                    return
                 if self._te_change.is_set():
                     self._te_change.clear()
                     header = dataclasses.replace(header, te_ms=tuple(te + TE_CHANGE_MS for te in header.te_ms))
@@ -419,8 +424,7 @@ def _run_stream(args, session: zenoh.Session, keys: ScannerKeys, source: LineSou
 
             def stream() -> None:
                 try:
-                    box["stats"] = streamer.stream(lines, 1.0, stop=stop, duration_s=plan.duration_s,
-                                                   on_sent=lines.on_sent)
+                    box["stats"] = streamer.stream(lines, 1.0, stop=stop, on_sent=lines.on_sent)
                 except BaseException as exc:  # re-raised on this thread
                     box["error"] = exc
                 finally:
@@ -539,8 +543,10 @@ def line_accounting(rec: ChaosRecord) -> dict[str, Any]:
             per.append({"pid": ep.pid, "complete": False})
             continue
         sent = ep.end_sent - ep.start_sent
-        delta = {k[len(key):]: v - ep.start_counters.get(k, 0) for k, v in ep.end_counters.items()
-                 if k.startswith(key) and v - ep.start_counters.get(k, 0)}
+        # The scanner's own counters and the session manager's (one scanner streams here).
+        delta = {k[len(key):] if k.startswith(key) else k: v - ep.start_counters.get(k, 0)
+                 for k, v in ep.end_counters.items()
+                 if (k.startswith(key) or k.startswith("sessions.")) and v - ep.start_counters.get(k, 0)}
         got = delta.get("lines_received", 0)
         in_epochs += sent
         counted += got
