@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test demo bench soak coldstart lint figures clean
+.PHONY: setup test demo bench soak chaos-soak router coldstart lint figures clean
 
 setup: $(STAMP)
 
@@ -35,6 +35,16 @@ bench: $(STAMP)
 
 soak: $(STAMP)
 	$(PY) -m smarttrack.client.main soak --scenario spheres-linear --duration-s 1800 --rate 1 --out out/soak --spawn-server --config configs/spheres.toml
+
+# 30 min of real-time streaming through smart-router with random faults (kills, stalls, header changes,
+# floods, bursts, line drops/duplicates/reorders); DURATION_S=180 for a short run. See server/README.md.
+DURATION_S ?= 1800
+chaos-soak: $(STAMP)
+	$(PY) -m smarttrack.client.main chaos-soak --duration-s $(DURATION_S) --config spheres --out out/chaos
+
+# The production topology's router on tcp/127.0.0.1:7447; start smart-server with --mode peer -e tcp/127.0.0.1:7447.
+router: $(STAMP)
+	$(PY) -m smarttrack.transport.router
 
 figures: $(STAMP)
 	$(PY) -m smarttrack.client.main figures --out docs/figures

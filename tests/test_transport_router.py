@@ -76,3 +76,19 @@ def test_router_keeps_scanner_and_subscriber_connected_across_a_server_kill(tmp_
     assert len(resumed) >= 10, server.log_path.read_text()
     assert resumed[-1] == N_FRAMES - 1  # posed to the end of the stream
     assert server.log_path.read_text().count("smart-server ready") == 2
+
+
+def test_router_refuses_a_mode_that_is_not_a_router_and_stops_cleanly_on_sigterm(tmp_path):
+    import subprocess
+    import sys
+
+    bad = subprocess.run([sys.executable, "-m", "smarttrack.transport.router", "--mode", "client"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "mode 'client'" in bad.stderr
+    router = SpawnedRouter(f"tcp/127.0.0.1:{free_port()}", tmp_path / "router.log").__enter__()
+    try:
+        router.wait_ready(30)
+    finally:
+        rc = router.stop()
+    log = router.log_path.read_text()
+    assert rc == 0 and "shutting down" in log and "stopped" in log, log
