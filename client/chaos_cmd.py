@@ -629,7 +629,9 @@ def tracking_integrity(rec: ChaosRecord) -> dict[str, Any]:
     silent = [c for c in changes if not c["with_event"]]
     return {"tracking_reports": n_tracking, "tracking_off_2mm": n_off, "tracking_off_max_mm": worst_off,
             "tracking_off_examples": off_examples, "identity_changes": len(changes),
-            "identity_changes_silent": len(silent), "identity_reset_events": len(resets),
+            "identity_changes_silent": len(silent),
+            "frames_with_silent_identity_changes": len({(c["uid"], c["frame"]) for c in silent}),
+            "identity_reset_events": len(resets),
             "identity_change_examples": changes[:10]}
 
 
@@ -659,6 +661,22 @@ def pose_gaps(rec: ChaosRecord, top: int = 5) -> dict[str, Any]:
         longest.append({"gap_ms": g / 1e6, "at_s": at_s, "during": sorted(set(during))})
     return {"longest_outside_restarts_ms": gaps[0][0] / 1e6 if gaps else None, "restarts": restarts,
             "longest": longest}
+
+
+def header_to_pose_s(rec: ChaosRecord) -> dict[str, list[float | None]]:
+    """Per header sent, by why: s until the first pose of a frame whose lines all went out after it (None: none)."""
+    poses = sorted(rec.poses, key=lambda r: r.received_ns)
+    out: dict[str, list[float | None]] = {}
+    for h in rec.headers:
+        first = next((r.received_ns for r in poses if r.received_ns > h["time_ns"]
+                      and r.message.measurement_uid == h["uid"]
+                      and rec.last_sent_ns.get((h["uid"], r.message.plane, r.message.frame), 0) > h["time_ns"]),
+                     None)
+        # A header of the last moments has no frame after it: not a figure.
+        if first is None and h["time_ns"] > rec.ended_ns - 5e9:
+            continue
+        out.setdefault(h["why"], []).append(None if first is None else (first - h["time_ns"]) / 1e9)
+    return out
 
 
 def pose_latency(rec: ChaosRecord) -> dict[str, float]:
@@ -697,6 +715,7 @@ def analyze_chaos(rec: ChaosRecord) -> dict[str, Any]:
                    "measurements": sum(1 for h in rec.headers if h["why"] == "new_measurement")},
         "integrity": integrity,
         "pose_gaps": gaps,
+        "header_to_pose_s": header_to_pose_s(rec),
         "latency_end_to_end_ms": pose_latency(rec),
         "server_rss": rss_over_time(rec),
         "faults": _fault_counts(rec.faults),
@@ -736,12 +755,17 @@ def format_chaos(report: dict[str, Any]) -> str:
         f"{report['frames']['measurements']} measurements",
         f"tracking reports > {TRACKING_OFF_MM:g} mm from a true device: {it['tracking_off_2mm']} of "
         f"{it['tracking_reports']} (worst {it['tracking_off_max_mm']:.1f} mm)",
-        f"identity changes without identity_reset: {it['identity_changes_silent']} (of {it['identity_changes']}; "
+        f"identity changes without identity_reset: {it['identity_changes_silent']} in "
+        f"{it['frames_with_silent_identity_changes']} frames (of {it['identity_changes']}; "
         f"{it['identity_reset_events']} identity_reset events)",
         f"longest pose gap outside restarts: {f(gaps['longest_outside_restarts_ms'])} ms; "
         + "; ".join(f"{g['gap_ms']:.0f} ms at {g['at_s']:.0f} s ({', '.join(g['during']) or 'no fault'})"
                     for g in gaps["longest"][:3]),
         "restarts: kill -> first pose " + ", ".join(f"{r['kill_to_pose_s']:.1f} s" for r in gaps["restarts"]),
+        "header -> first pose of a frame after it: " + "; ".join(
+            f"{why} median {f(_median(v), '.2f')} s, max {f(_max(v), '.2f')} s ({len(v)}"
+            + (f", {v.count(None)} never" if None in v else "") + ")"
+            for why, v in report["header_to_pose_s"].items()),
         f"pose latency end to end: p50 {f(lat.get('p50'))} ms, p99 {f(lat.get('p99'))} ms, "
         f"max {f(lat.get('max'))} ms (n {lat.get('n', 0)})",
         f"server RSS: max {rss['max_mib']:.0f} MiB; per process "
@@ -750,6 +774,16 @@ def format_chaos(report: dict[str, Any]) -> str:
         "goals: " + ", ".join(f"{k} {'ok' if v else 'MISSED'}" for k, v in report["goals"].items()),
     ]
     return "\n".join(out) + "\n"
+
+
+def _median(v: list[float | None]) -> float | None:
+    got = [x for x in v if x is not None]
+    return float(np.median(got)) if got else None
+
+
+def _max(v: list[float | None]) -> float | None:
+    got = [x for x in v if x is not None]
+    return max(got) if got else None
 
 
 def write_chaos(report: dict[str, Any], rec: ChaosRecord, out: Path) -> list[Path]:

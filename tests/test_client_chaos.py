@@ -79,6 +79,8 @@ def test_chaos_soak_short_dense_run_reports_consistent_accounting(tmp_path):
     it = r["integrity"]
     assert it["tracking_reports"] > 0 and 0 <= it["tracking_off_2mm"] <= it["tracking_reports"]
     assert it["identity_changes_silent"] <= it["identity_changes"]
+    assert it["frames_with_silent_identity_changes"] <= it["identity_changes_silent"]
+    assert len(r["header_to_pose_s"]["new_measurement"]) >= 1
     assert set(r["goals"]) == {"lines_lost_silently==0", "tracking_off_2mm==0", "silent_identity_changes==0"}
     text = (out / "report.txt").read_text()
     assert "lines lost silently" in text and text in proc.stdout
