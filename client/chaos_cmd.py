@@ -347,6 +347,7 @@ class Epoch:
     end_sent: int | None = None
     end_counters: dict[str, int] | None = None
     killed: bool = False
+    exact: bool = True  # the stream was held at both readings (False: a reading raced lines in flight)
 
 
 @dataclass
@@ -440,15 +441,14 @@ def _run_stream(args, session: zenoh.Session, keys: ScannerKeys, source: LineSou
             def now_s() -> float:
                 return time.monotonic() - t0
 
-            def snapshot() -> tuple[dict[str, int] | None, int]:
+            def snapshot() -> tuple[dict[str, int] | None, int, bool]:
                 """The server's counters and the lines sent, with the stream held and in-flight lines landed."""
                 held = lines.hold()
                 try:
                     time.sleep(SETTLE_S)
-                    return _status_counters(streamer.query_status(timeout_s=5.0)), lines.n_sent
+                    return _status_counters(streamer.query_status(timeout_s=5.0)), lines.n_sent, held
                 finally:
-                    if held or not done.is_set():
-                        lines.release()
+                    lines.release()
 
             while not done.wait(0.1):
                 for r in collector.take():
@@ -468,17 +468,18 @@ def _run_stream(args, session: zenoh.Session, keys: ScannerKeys, source: LineSou
                     entry: dict[str, Any] = {"t_s": now_s(), "kind": fault.kind, **fault.params}
                     rec.faults.append(entry)
                     if fault.kind == "kill":
-                        counters, sent = snapshot()
+                        counters, sent, held = snapshot()
                         ep = rec.epochs[-1]
                         ep.end_s, ep.end_sent, ep.end_counters, ep.killed = now_s(), sent, counters, True
+                        ep.exact = ep.exact and held
                         rec.kills_ns.append(time.time_ns())
                         server.kill()
                         entry["pid"] = ep.pid
                         server.__enter__()
                         server.wait_ready(300.0)
                         streamer.wait_for_server(30.0)
-                        counters, sent = snapshot()
-                        rec.epochs.append(Epoch(server.pid, now_s(), sent, counters or {}))
+                        counters, sent, held = snapshot()
+                        rec.epochs.append(Epoch(server.pid, now_s(), sent, counters or {}, exact=held))
                         entry["restarted_s"] = now_s()
                     elif fault.kind == "stall":
                         if stalled is None:
@@ -536,7 +537,7 @@ def line_accounting(rec: ChaosRecord) -> dict[str, Any]:
     key = f"{rec.scanner}."
     per = []
     in_epochs = counted = 0
-    complete = True
+    complete = exact = True
     for ep in rec.epochs:
         if ep.end_counters is None or ep.end_sent is None:
             complete = False
@@ -550,14 +551,17 @@ def line_accounting(rec: ChaosRecord) -> dict[str, Any]:
         got = delta.get("lines_received", 0)
         in_epochs += sent
         counted += got
-        per.append({"pid": ep.pid, "complete": True, "start_s": ep.start_s, "end_s": ep.end_s, "killed": ep.killed,
-                    "lines_sent": sent, "lines_counted": got, "lost_silently": sent - got, "counters": delta})
+        exact = exact and ep.exact
+        per.append({"pid": ep.pid, "complete": True, "exact": ep.exact, "start_s": ep.start_s, "end_s": ep.end_s,
+                    "killed": ep.killed, "lines_sent": sent, "lines_counted": got, "lost_silently": sent - got,
+                    "counters": delta})
     sent_total = rec.lines.get("sent", 0)
     return {"generated": rec.lines.get("generated", 0), "sent": sent_total,
             "dropped_on_purpose": rec.lines.get("dropped_on_purpose", 0),
             "duplicated": rec.lines.get("duplicated", 0), "reordered_frames": rec.lines.get("reordered_frames", 0),
             "sent_while_server_up": in_epochs, "sent_during_restarts": sent_total - in_epochs,
             "counted_by_server": counted, "lost_silently": in_epochs - counted if complete else None,
+            "exact": exact,
             "per_server_process": per}
 
 
@@ -749,7 +753,7 @@ def format_chaos(report: dict[str, Any]) -> str:
         f"lines: sent {ln['sent']} (generated {ln['generated']}, dropped on purpose {ln['dropped_on_purpose']}, "
         f"duplicated {ln['duplicated']}, {ln['reordered_frames']} frames reordered); sent while a server was up "
         f"{ln['sent_while_server_up']}, counted by the server {ln['counted_by_server']}, during restarts "
-        f"{ln['sent_during_restarts']}",
+        f"{ln['sent_during_restarts']}" + ("" if ln["exact"] else " (a reading raced lines in flight: not exact)"),
         f"lines lost silently: {ln['lost_silently']}",
         f"frames: {report['frames']['posed']}/{report['frames']['sent']} posed, "
         f"{report['frames']['measurements']} measurements",
@@ -794,7 +798,10 @@ def write_chaos(report: dict[str, Any], rec: ChaosRecord, out: Path) -> list[Pat
     paths[2].write_text("".join(json.dumps(f, default=str) + "\n" for f in rec.faults))
     paths[3].write_text("t_s,pid,rss_kb\n" + "".join(f"{t:.1f},{pid},{kb}\n" for t, pid, kb in rec.rss))
     if rec.rss:
-        paths.append(rpt.plot_rss([(t, kb) for t, _, kb in rec.rss], out / "server_rss.png", 0.0))
+        try:
+            paths.append(rpt.plot_rss([(t, kb) for t, _, kb in rec.rss], out / "server_rss.png", 0.0))
+        except ImportError as exc:  # the figure is extra: the numbers are in report.json and server_rss.csv
+            print(f"smart-client chaos-soak: no server_rss.png ({exc})", file=sys.stderr)
     return paths
 
 

@@ -66,6 +66,7 @@ def test_chaos_soak_short_dense_run_reports_consistent_accounting(tmp_path):
     assert ln["sent"] == ln["sent_while_server_up"] + ln["sent_during_restarts"]
     per = ln["per_server_process"]
     assert len(per) == r["faults"]["kill"] + 1 == 2 and all(p["complete"] for p in per)
+    assert ln["exact"] and all(p["exact"] for p in per)  # the stream was held at every reading
     assert sum(p["lines_sent"] for p in per) == ln["sent_while_server_up"] > 0
     assert sum(p["lines_counted"] for p in per) == ln["counted_by_server"] > 0
     assert ln["lost_silently"] == ln["sent_while_server_up"] - ln["counted_by_server"]
