@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test demo bench soak coldstart lint figures clean
+.PHONY: setup test demo bench soak coldstart lint figures certs clean
 
 setup: $(STAMP)
 
@@ -38,6 +38,16 @@ soak: $(STAMP)
 
 figures: $(STAMP)
 	$(PY) -m smarttrack.client.main figures --out docs/figures
+
+# The secure profile's site directory: a CA, router and principal certificates, passwords, the ACL and one
+# Zenoh file per principal (README "Security"). SITE, SCANNERS, NAVIGATION and HOSTS override the defaults.
+SITE ?= out/secure
+SCANNERS ?= scanner-1
+NAVIGATION ?= navigation-1
+HOSTS ?= localhost 127.0.0.1
+certs: $(STAMP)
+	$(PY) -m smarttrack.client.main secure-site --out $(SITE) $(addprefix --scanner ,$(SCANNERS)) \
+		$(addprefix --navigation ,$(NAVIGATION)) $(addprefix --host ,$(HOSTS))
 
 clean:
 	rm -rf out .pytest_cache

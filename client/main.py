@@ -23,6 +23,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "templates_cmd",
     "simulate_cmd",
     "figures_cmd",
+    "secure_cmd",
     "demo",
 )
 

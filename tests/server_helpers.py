@@ -86,14 +86,15 @@ def client_args(port: int, *extra: str) -> list[str]:
 class ServerProcess:
     """``smart-server`` as a child process on a free loopback port (multicast scouting off by default).
 
+    ``scheme="tls"`` listens on TLS (the secure profile's ``--zenoh-config`` then gives the certificates).
     Its cache is ``cache_dir``, else ``cache`` beside ``log_path``, else a temporary folder removed on
     :meth:`terminate`: a test never writes into the user's cache.
     """
 
     def __init__(self, config: str | Path, *extra: str, port: int | None = None, log_path: Path | None = None,
-                 cache_dir: Path | None = None):
+                 cache_dir: Path | None = None, scheme: str = "tcp"):
         self.port = port or free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.endpoint = f"{scheme}/127.0.0.1:{self.port}"
         self.log_path = log_path
         self._own_cache = None
         if cache_dir is None:
