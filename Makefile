@@ -40,14 +40,16 @@ figures: $(STAMP)
 	$(PY) -m smarttrack.client.main figures --out docs/figures
 
 # The secure profile's site directory: a CA, router and principal certificates, passwords, the ACL and one
-# Zenoh file per principal (README "Security"). SITE, SCANNERS, NAVIGATION and HOSTS override the defaults.
+# Zenoh file per principal (README "Security"). SITE, SCANNERS, NAVIGATION and HOSTS override the defaults;
+# INSTALL_DIR=/site writes the files' paths as they will be where the site is mounted (a container).
 SITE ?= out/secure
 SCANNERS ?= scanner-1
 NAVIGATION ?= navigation-1
 HOSTS ?= localhost 127.0.0.1
 certs: $(STAMP)
 	$(PY) -m smarttrack.client.main secure-site --out $(SITE) $(addprefix --scanner ,$(SCANNERS)) \
-		$(addprefix --navigation ,$(NAVIGATION)) $(addprefix --host ,$(HOSTS))
+		$(addprefix --navigation ,$(NAVIGATION)) $(addprefix --host ,$(HOSTS)) \
+		$(if $(INSTALL_DIR),--install-dir $(INSTALL_DIR))
 
 clean:
 	rm -rf out .pytest_cache

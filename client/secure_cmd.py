@@ -1,7 +1,7 @@
 """``smart-client secure-site``: certificates, passwords, ACL and Zenoh files of a secure deployment.
 
     smart-client secure-site --out DIR [--scanner ID ...] [--navigation NAME ...] [--host NAME ...]
-                             [--port 7447] [--prefix smart] [--days 365]
+                             [--port 7447] [--prefix smart] [--days 365] [--install-dir DIR]
 
 Writes the site directory that :mod:`smarttrack.transport.secure` describes (a CA is reused when DIR already
 holds one, so adding a principal keeps the others' certificates valid; every password is new). Then::
@@ -37,6 +37,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(default: localhost, 127.0.0.1)")
     p.add_argument("--port", type=int, default=7447, help="router TLS port (default: %(default)s)")
     p.add_argument("--prefix", default="smart", help="key prefix (default: %(default)s)")
+    p.add_argument("--install-dir", type=Path, default=None, metavar="DIR",
+                   help="where DIR will be on the machines using it (e.g. /site in a container); the Zenoh "
+                        "files name their certificates there (default: DIR, absolute)")
     p.add_argument("--days", type=int, default=365, help="certificate validity; the CA's is 10x (default: %(default)s)")
     p.set_defaults(func=run)
 
@@ -47,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
                         navigation=tuple(args.navigation or ("navigation-1",)),
                         hosts=tuple(args.host or ("localhost", "127.0.0.1")), port=args.port, prefix=args.prefix,
                         server=args.server, days=args.days)
-        files = write_site(plan, args.out)
+        files = write_site(plan, args.out, args.install_dir)
     except (SecureSiteError, OSError) as exc:
         print(f"smart-client secure-site: {exc}", file=sys.stderr)
         return 2

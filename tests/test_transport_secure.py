@@ -251,10 +251,12 @@ def test_secure_server_streams_scanner_to_navigation_and_refuses_forged_poses(si
                 got = lambda: [decode(p, PoseFrame) for p in poses.payloads()]  # noqa: E731
                 assert wait_for(lambda: len(got()) >= n_frames - 1, 30), srv.log_text()
                 sessions = st.query_status()[0].sessions
+            # The documented run-time check: the status replier's Zenoh id is the id in each pose's timestamp.
+            repliers = {str(r.replier_id.zid) for r in nav.get(keys.status, timeout=2) if r.ok is not None}
             sub.undeclare()
         frames = got()
         assert {f.measurement_uid for f in frames} == {header.measurement_uid}  # nothing forged got through
-        assert {ts for _, _, ts in poses.samples} == {server_zid}
+        assert {ts for _, _, ts in poses.samples} == {server_zid} == repliers
         assert [s.get("measurement_uid") for s in sessions] == [header.measurement_uid]  # no hijack
     finally:
         assert srv.terminate() == 0, srv.log_text()
@@ -264,9 +266,10 @@ def test_secure_site_command_writes_a_site_and_refuses_bad_names(tmp_path, capsy
     from smarttrack.client.main import main
 
     assert main(["secure-site", "--out", str(tmp_path / "s"), "--scanner", "mr-3t", "--navigation", "nav-a",
-                 "--host", "mri-router.example", "--port", "7450"]) == 0
+                 "--host", "mri-router.example", "--port", "7450", "--install-dir", "/site"]) == 0
     conf = zenoh.Config.from_file(str(tmp_path / "s" / "mr-3t.json5"))
     assert json.loads(conf.get_json("connect/endpoints")) == ["tls/mri-router.example:7450"]
+    assert json.loads(conf.get_json("transport/link/tls/connect_certificate")) == "/site/mr-3t.pem"
     router = json.loads(zenoh.Config.from_file(str(tmp_path / "s" / "router.json5")).get_json("access_control"))
     assert {s["id"] for s in router["subjects"]} == {"principal-mr-3t", "principal-nav-a", "principal-server"}
     assert main(["secure-site", "--out", str(tmp_path / "bad"), "--scanner", "a/b"]) == 2

@@ -200,8 +200,11 @@ def _base(mode: str) -> dict:
 
 
 def router_config(plan: SitePlan, site: Path, listen: str | None = None) -> dict:
-    """Zenoh config of the router (smart-server's embedded one, or a separate router) enforcing the ACL."""
-    site = Path(site).resolve()
+    """Zenoh config of the router (smart-server's embedded one, or a separate router) enforcing the ACL.
+
+    ``site`` is the site directory as the router will see it (its file paths are written as given).
+    """
+    site = Path(site)
     conf = _base("router")
     conf["listen"] = {"endpoints": [listen or plan.listen_endpoint]}
     tls = _tls_common(site)
@@ -214,7 +217,7 @@ def router_config(plan: SitePlan, site: Path, listen: str | None = None) -> dict
 
 def client_config(plan: SitePlan, site: Path, principal: str, password: str, connect: str | None = None) -> dict:
     """Zenoh config of one principal: a client of the router, with its certificate and password."""
-    site = Path(site).resolve()
+    site = Path(site)
     conf = _base("client")
     host = _endpoint_host(plan.hosts[0])
     conf["connect"] = {"endpoints": [connect or f"tls/{host}:{plan.port}"], "timeout_ms": 10000}
@@ -276,7 +279,7 @@ def _is_ip(host: str) -> bool:
 
 
 def _write_json5(path: Path, conf: dict, what: str) -> None:
-    text = f"// {what}\n// Written by `smart-client secure-site`; paths are absolute.\n" + json.dumps(conf, indent=2)
+    text = f"// {what}\n// Written by `smart-client secure-site`.\n" + json.dumps(conf, indent=2)
     _write_private(path, text + "\n")
 
 
@@ -292,13 +295,20 @@ def _write_private(path: Path, text: str) -> None:
         raise
 
 
-def write_site(plan: SitePlan, site: Path) -> dict[str, Path]:
+def write_site(plan: SitePlan, site: Path, install_dir: Path | None = None) -> dict[str, Path]:
     """Write the whole site directory (see the module docstring); returns ``{principal or file role: path}``.
+
+    Parameters
+    ----------
+    install_dir : Path, optional
+        Where the directory will be on the machines that use it (``/site`` in a container); the Zenoh files
+        name their certificates there. Default: ``site`` itself, made absolute.
 
     Passwords come from ``plan.passwords`` where given, else 24 random bytes each (URL-safe base64).
     Key, password and Zenoh files are made readable by their owner only.
     """
     site = Path(site)
+    there = Path(install_dir) if install_dir is not None else site.resolve()
     site.mkdir(parents=True, exist_ok=True)
     make_certificates(plan, site)
     passwords = {name: plan.passwords.get(name) or secrets.token_urlsafe(24) for name in plan.principals}
@@ -307,11 +317,11 @@ def write_site(plan: SitePlan, site: Path) -> dict[str, Path]:
             raise SecureSiteError(f"the password of {name!r} must not contain ':' or a line break")
     _write_private(site / "credentials.txt", "".join(f"{n}:{pw}\n" for n, pw in passwords.items()))
     out = {"router": site / "router.json5"}
-    _write_json5(out["router"], router_config(plan, site),
+    _write_json5(out["router"], router_config(plan, there),
                  "smart-server with its embedded router (or a separate router): TLS, mTLS, user/password, ACL")
     for name in plan.principals:
         out[name] = site / f"{name}.json5"
         role = "scanner" if name in plan.scanners else "navigation" if name in plan.navigation else "server"
-        _write_json5(out[name], client_config(plan, site, name, passwords[name]),
+        _write_json5(out[name], client_config(plan, there, name, passwords[name]),
                      f"principal {name} ({role}): a client of the site router")
     return out
