@@ -154,11 +154,23 @@ def test_secure_router_refuses_clients_without_certificate_password_or_tls(site,
         open_session(_args(*plain)).close()
 
 
-def test_secure_acl_navigation_read_only_scanner_own_namespace_no_forged_poses(site, router):
-    server, port = router  # the router's own session is the server's side: trusted, outside the ACL
+@pytest.fixture(params=["embedded", "separate"])
+def server_side(request, site, router):
+    """The server's session: the router's own (smart-server's embedded router), or the ``server`` principal
+    connected to it as a client (a separate router), which the ACL then restricts too."""
+    session, port = router
+    if request.param == "embedded":
+        yield session
+    else:
+        with _open(site, "server", port) as server:
+            yield server
+
+
+def test_secure_acl_navigation_read_only_scanner_own_namespace_no_forged_poses(site, router, server_side):
+    observer, port = router  # the router's own session sees whatever the ACL lets in: the trusted witness
+    server = server_side
     seen = Inbox()
-    subs = [server.declare_subscriber(f"{P}/*/lines", seen), server.declare_subscriber(f"{P}/*/header", seen),
-            server.declare_subscriber(f"{P}/*/events", seen), server.declare_subscriber(f"{P}/*/poses", seen)]
+    subs = [observer.declare_subscriber(f"{P}/*/{topic}", seen) for topic in ("lines", "header", "events", "poses")]
     status = server.declare_queryable(f"{P}/*/status", lambda q: q.reply(q.key_expr, b"real status"),
                                       complete=False)
     poses_pub = server.declare_publisher(f"{P}/{SCANNER}/poses")
@@ -181,6 +193,9 @@ def test_secure_acl_navigation_read_only_scanner_own_namespace_no_forged_poses(s
         scanner.put(f"{P}/scanner-2/header", b"scanner-1 header for scanner-2")
         mixed.put(ns.lines, b"mixed line")
         mixed.put(ns.poses, b"mixed pose")
+        if server is not observer:  # a server behind a separate router may publish outputs only
+            server.put(ns.lines, b"server line")
+            server.put(ns.header, b"server header")
         fake_status = attacker.declare_queryable(ns.status, lambda q: q.reply(q.key_expr, b"fake status"),
                                                  complete=False)
         fake_alive = attacker.liveliness().declare_token(f"{P}/scanner-2/alive")
@@ -188,26 +203,29 @@ def test_secure_acl_navigation_read_only_scanner_own_namespace_no_forged_poses(s
         header_pub = declare_advanced_publisher(scanner, ns.header, cache=CacheConfig(max_samples=1),
                                                 publisher_detection=True)
         lines_pub = scanner.declare_publisher(ns.lines)
-        time.sleep(0.3)
-        header_pub.put(b"real header")
-        lines_pub.put(b"real line")
-        poses_pub.put(b"real pose")
-        assert wait_for(lambda: b"real line" in seen.payloads() and b"real pose" in watched.payloads(), 5)
+        # Repeated until seen, so a slow propagation of declarations on a loaded machine cannot fail the test.
+        deadline = time.monotonic() + 20
+        while not (b"real line" in seen.payloads() and b"real pose" in watched.payloads()):
+            assert time.monotonic() < deadline, "the legitimate flow did not get through"
+            header_pub.put(b"real header")
+            lines_pub.put(b"real line")
+            poses_pub.put(b"real pose")
+            time.sleep(0.1)
         # A server joining late still gets the header from the scanner's cache through the ACL.
         late = Inbox()
         late_sub = declare_advanced_subscriber(server, ns.header, late,
                                                history=HistoryConfig(detect_late_publishers=True, max_samples=1))
-        assert wait_for(lambda: late.payloads() == [b"real header"], 5)
+        assert wait_for(lambda: late.payloads() == [b"real header"], 10)
         replies = [r.ok.payload.to_bytes() for r in scanner.get(ns.status, timeout=2) if r.ok is not None]
         nav_replies = [r.ok.payload.to_bytes() for r in nav.get(ns.status, timeout=2) if r.ok is not None]
         alive_2 = [r for r in nav.liveliness().get(f"{P}/scanner-2/alive", timeout=1) if r.ok is not None]
         time.sleep(0.3)
-        assert sorted(seen.payloads()) == sorted([b"real header", b"real line", b"real pose"])
-        assert watched.payloads() == [b"real pose"]
+        assert set(seen.payloads()) == {b"real header", b"real line", b"real pose"}
+        assert set(watched.payloads()) == {b"real pose"}
         assert replies == [b"real status"] and nav_replies == [b"real status"]
         assert alive_2 == []
         # What a subscriber can check on top of the ACL: the pose's timestamp names the server's session.
-        assert [ts for _, _, ts in watched.samples] == [str(server.info.zid())]
+        assert {ts for _, _, ts in watched.samples} == {str(server.info.zid())}
         for entity in (late_sub, header_pub, lines_pub, fake_status, fake_alive, nav_sub):
             entity.undeclare()
     for entity in (*subs, status, poses_pub):
