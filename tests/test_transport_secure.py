@@ -29,7 +29,7 @@ from smarttrack.protocol.keys import ScannerKeys
 from smarttrack.protocol.messages import PoseFrame
 from smarttrack.simulation.sequence import small_header
 from smarttrack.transport.secure import SitePlan, access_control, write_site
-from smarttrack.transport.zenoh_config import ZenohConnectError, add_zenoh_arguments, open_session
+from smarttrack.transport.zenoh_config import ZenohConnectError, add_zenoh_arguments, config_from_args, open_session
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="the secure profile needs openssl")
 
@@ -152,6 +152,13 @@ def test_secure_router_refuses_clients_without_certificate_password_or_tls(site,
     plain = ["-e", f"tcp/127.0.0.1:{port}", "--connect-timeout-s", "0.5"]
     with pytest.raises(ZenohConnectError):
         open_session(_args(*plain)).close()
+    # Nor can the secure router be told to listen on plain TCP: its link protocols are TLS only.
+    p = argparse.ArgumentParser()
+    add_zenoh_arguments(p, "server")
+    conf = config_from_args(p.parse_args(["--zenoh-config", str(site.files["router"]), "-l",
+                                          f"tcp/127.0.0.1:{free_port()}"]))
+    with pytest.raises(zenoh.ZError, match="(?i)protocol"):
+        zenoh.open(conf).close()
 
 
 @pytest.fixture(params=["embedded", "separate"])
