@@ -3,8 +3,9 @@
     smart-client secure-site --out DIR [--scanner ID ...] [--navigation NAME ...] [--host NAME ...]
                              [--port 7447] [--prefix smart] [--days 365] [--install-dir DIR]
 
-Writes the site directory that :mod:`smarttrack.transport.secure` describes (a CA is reused when DIR already
-holds one, so adding a principal keeps the others' certificates valid; every password is new). Then::
+Writes the site directory that :mod:`smarttrack.transport.secure` describes. Written again into the same DIR
+(a principal added), it keeps the CA and the passwords already there, so the files the other principals
+hold stay valid. Then::
 
     smart-server --config spheres --zenoh-config DIR/router.json5
     smart-client stream --scanner scanner-1 --zenoh-config DIR/scanner-1.json5 ...

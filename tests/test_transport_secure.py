@@ -297,5 +297,12 @@ def test_secure_site_command_writes_a_site_and_refuses_bad_names(tmp_path, capsy
     assert json.loads(conf.get_json("transport/link/tls/connect_certificate")) == "/site/mr-3t.pem"
     router = json.loads(zenoh.Config.from_file(str(tmp_path / "s" / "router.json5")).get_json("access_control"))
     assert {s["id"] for s in router["subjects"]} == {"principal-mr-3t", "principal-nav-a", "principal-server"}
+    # Written again with one more scanner: same CA, same passwords, so the others' files stay valid.
+    before = {n: (tmp_path / "s" / n).read_bytes() for n in ("ca.pem", "ca.key")}
+    creds = (tmp_path / "s" / "credentials.txt").read_text().splitlines()
+    assert main(["secure-site", "--out", str(tmp_path / "s"), "--scanner", "mr-3t", "--scanner", "mr-1t",
+                 "--navigation", "nav-a", "--host", "mri-router.example", "--port", "7450"]) == 0
+    assert before == {n: (tmp_path / "s" / n).read_bytes() for n in ("ca.pem", "ca.key")}
+    assert set(creds) < set((tmp_path / "s" / "credentials.txt").read_text().splitlines())
     assert main(["secure-site", "--out", str(tmp_path / "bad"), "--scanner", "a/b"]) == 2
     assert "secure-site" in capsys.readouterr().err

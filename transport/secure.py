@@ -295,6 +295,17 @@ def _write_private(path: Path, text: str) -> None:
         raise
 
 
+def _read_credentials(path: Path) -> dict[str, str]:
+    if not path.exists():
+        return {}
+    out = {}
+    for line in path.read_text().splitlines():
+        name, sep, pw = line.partition(":")
+        if sep and name:
+            out[name] = pw
+    return out
+
+
 def write_site(plan: SitePlan, site: Path, install_dir: Path | None = None) -> dict[str, Path]:
     """Write the whole site directory (see the module docstring); returns ``{principal or file role: path}``.
 
@@ -304,14 +315,18 @@ def write_site(plan: SitePlan, site: Path, install_dir: Path | None = None) -> d
         Where the directory will be on the machines that use it (``/site`` in a container); the Zenoh files
         name their certificates there. Default: ``site`` itself, made absolute.
 
-    Passwords come from ``plan.passwords`` where given, else 24 random bytes each (URL-safe base64).
+    Passwords come from ``plan.passwords`` where given, else from the site's ``credentials.txt`` when it
+    already names the principal, else 24 random bytes each (URL-safe base64).
     Key, password and Zenoh files are made readable by their owner only.
     """
     site = Path(site)
     there = Path(install_dir) if install_dir is not None else site.resolve()
     site.mkdir(parents=True, exist_ok=True)
     make_certificates(plan, site)
-    passwords = {name: plan.passwords.get(name) or secrets.token_urlsafe(24) for name in plan.principals}
+    # A site written again (a principal added) keeps the passwords it had: the others' files stay valid.
+    kept = _read_credentials(site / "credentials.txt")
+    passwords = {name: plan.passwords.get(name) or kept.get(name) or secrets.token_urlsafe(24)
+                 for name in plan.principals}
     for name, pw in passwords.items():
         if ":" in pw or "\n" in pw:
             raise SecureSiteError(f"the password of {name!r} must not contain ':' or a line break")
