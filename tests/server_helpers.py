@@ -86,13 +86,14 @@ def client_args(port: int, *extra: str) -> list[str]:
 class ServerProcess:
     """``smart-server`` as a child process on a free loopback port (multicast scouting off by default).
 
-    ``scheme="tls"`` listens on TLS (the secure profile's ``--zenoh-config`` then gives the certificates).
+    ``scheme="tls"`` listens on TLS (the secure profile's ``--zenoh-config`` then gives the certificates);
+    ``listen=False`` passes no ``-l`` (a server that is a client of a separate router).
     Its cache is ``cache_dir``, else ``cache`` beside ``log_path``, else a temporary folder removed on
     :meth:`terminate`: a test never writes into the user's cache.
     """
 
     def __init__(self, config: str | Path, *extra: str, port: int | None = None, log_path: Path | None = None,
-                 cache_dir: Path | None = None, scheme: str = "tcp"):
+                 cache_dir: Path | None = None, scheme: str = "tcp", listen: bool = True):
         self.port = port or free_port()
         self.endpoint = f"{scheme}/127.0.0.1:{self.port}"
         self.log_path = log_path
@@ -103,8 +104,9 @@ class ServerProcess:
             else:
                 cache_dir = self._own_cache = Path(tempfile.mkdtemp(prefix="smarttrack-cache-"))
         self.cache_dir = Path(cache_dir)
-        cmd = [sys.executable, "-m", "smarttrack.server.main", "--config", str(config), "-l", self.endpoint,
-               "--log-level", "INFO", "--cache-dir", str(self.cache_dir), *extra]
+        cmd = [sys.executable, "-m", "smarttrack.server.main", "--config", str(config),
+               *(["-l", self.endpoint] if listen else []), "--log-level", "INFO", "--cache-dir", str(self.cache_dir),
+               *extra]
         self._log = open(log_path, "w") if log_path else subprocess.DEVNULL  # noqa: SIM115
         self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT,
                                      env=dict(os.environ, PYTHONUNBUFFERED="1"))

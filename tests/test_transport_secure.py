@@ -247,17 +247,26 @@ def _password(site: Site, principal: str) -> str:
     raise KeyError(principal)
 
 
-def test_secure_server_streams_scanner_to_navigation_and_refuses_forged_poses(site, tmp_path):
-    """smart-server with its embedded router under router.json5: a real stream, poses only from the server."""
-    srv = ServerProcess(write_anatomical_chain(tmp_path), "--zenoh-config", str(site.files["router"]),
-                        "--max-queued-frames", "16", scheme="tls", log_path=tmp_path / "server.log")
+@pytest.mark.parametrize("deployment", ["embedded", "separate"])
+def test_secure_server_streams_scanner_to_navigation_and_refuses_forged_poses(site, router, tmp_path, deployment):
+    """A real stream, poses only from the server: smart-server with its embedded router under router.json5,
+    or smart-server as the ``server`` principal (server.json5) behind a separate router."""
+    chain = write_anatomical_chain(tmp_path)
+    if deployment == "embedded":
+        srv = ServerProcess(chain, "--zenoh-config", str(site.files["router"]), "--max-queued-frames", "16",
+                            scheme="tls", log_path=tmp_path / "server.log")
+        port = srv.port
+    else:
+        port = router[1]
+        srv = ServerProcess(chain, "--zenoh-config", str(site.files["server"]), "-e", f"tls/127.0.0.1:{port}",
+                            "--max-queued-frames", "16", listen=False, log_path=tmp_path / "server.log")
     try:
         srv.wait_ready()
         server_zid = srv.log_text().split("zenoh id ")[1].split()[0]
         header = small_header("secure-stream")
         n_frames = 6
-        with _open(site, SCANNER, srv.port) as scanner, _open(site, NAV, srv.port) as nav, \
-                _open(site, NAV, srv.port) as attacker:
+        with _open(site, SCANNER, port) as scanner, _open(site, NAV, port) as nav, \
+                _open(site, NAV, port) as attacker:
             poses = Inbox()
             sub = nav.declare_subscriber(f"{P}/{SCANNER}/poses", poses)
             forged = encode(dataclasses.replace(make_pose_frame(), measurement_uid="forged"))
