@@ -113,12 +113,14 @@ def test_secure_site_keys_and_passwords_are_private_and_acl_denies_by_default(si
     for pol in acl["policies"]:
         puts = [k for rid in pol["rules"] for k in rules[rid]["key_exprs"]
                 if "put" in rules[rid]["messages"] and "ingress" in rules[rid]["flows"]]
-        if pol["id"] == f"policy-scanner-{SCANNER}":
+        if pol["id"] == f"policy:scanner:{SCANNER}":
             assert sorted(puts) == [f"{P}/{SCANNER}/header", f"{P}/{SCANNER}/lines"]
-        elif pol["id"] == "policy-navigation":
+        elif pol["id"] == "policy:navigation":
             assert puts == []
-        elif pol["id"] == "policy-server":
+        elif pol["id"] == "policy:server":
             assert all(not k.endswith(("/header", "/lines")) for k in puts) and f"{P}/*/poses" in puts
+    # Each policy is one principal's or the navigation group's, with rules that are its own.
+    assert len(rules) == len(acl["rules"]) and sum(len(p["rules"]) for p in acl["policies"]) == len(rules)
     # Both factors name the same principal.
     for subj in acl["subjects"]:
         assert subj["cert_common_names"] == subj["usernames"]
@@ -305,7 +307,7 @@ def test_secure_site_command_writes_a_site_and_refuses_bad_names(tmp_path, capsy
     assert json.loads(conf.get_json("connect/endpoints")) == ["tls/mri-router.example:7450"]
     assert json.loads(conf.get_json("transport/link/tls/connect_certificate")) == "/site/mr-3t.pem"
     router = json.loads(zenoh.Config.from_file(str(tmp_path / "s" / "router.json5")).get_json("access_control"))
-    assert {s["id"] for s in router["subjects"]} == {"principal-mr-3t", "principal-nav-a", "principal-server"}
+    assert {s["id"] for s in router["subjects"]} == {"principal:mr-3t", "principal:nav-a", "principal:server"}
     # Written again with one more scanner: same CA, same passwords, so the others' files stay valid.
     before = {n: (tmp_path / "s" / n).read_bytes() for n in ("ca.pem", "ca.key")}
     creds = (tmp_path / "s" / "credentials.txt").read_text().splitlines()

@@ -128,62 +128,67 @@ def access_control(plan: SitePlan) -> dict:
     policies: list[dict] = []
 
     def subject(principal: str) -> str:
-        sid = f"principal-{principal}"
+        sid = f"principal:{principal}"
         subjects.append({"id": sid, "cert_common_names": [principal], "usernames": [principal]})
         return sid
 
     for sc in plan.scanners:
         ns = f"{p}/{sc}"
         adv = f"{ns}/header/@adv/**"
-        rid = f"scanner-{sc}"
+        # ':' cannot occur in a principal name, so rule ids of different principals never collide.
+        rid = f"scanner:{sc}"
+        first = len(rules)
         # What the router forwards to the scanner carries the server's key expressions, which may cover
         # every scanner (``smart/*/lines``): harmless to see, and without them the scanner's publishers
         # would think nobody listens and send nothing.
         server_side = [f"{p}/*/header", f"{p}/*/lines", f"{ns}/header", f"{ns}/lines"]
         server_adv = [f"{p}/*/header/@adv/**", adv]
         rules += [
-            _rule(f"{rid}-publish", ["put"], ["ingress"], [f"{ns}/header", f"{ns}/lines"]),
+            _rule(f"{rid}:publish", ["put"], ["ingress"], [f"{ns}/header", f"{ns}/lines"]),
             # The header's AdvancedPublisher: a cache queryable and a liveliness token under header/@adv,
             # replying to history queries with the header sample itself.
-            _rule(f"{rid}-header-cache", ["declare_queryable", "liveliness_token", "reply"], ["ingress"],
+            _rule(f"{rid}:header-cache", ["declare_queryable", "liveliness_token", "reply"], ["ingress"],
                   [adv, f"{ns}/header"]),
-            _rule(f"{rid}-header-cache-in", ["query", "declare_subscriber", "declare_liveliness_subscriber"],
+            _rule(f"{rid}:header-cache-in", ["query", "declare_subscriber", "declare_liveliness_subscriber"],
                   ["egress"], server_adv),
-            _rule(f"{rid}-input-interest", ["declare_subscriber"], ["egress"], server_side),
-            _rule(f"{rid}-ask", ["query", "liveliness_query", "declare_liveliness_subscriber"], ["ingress"],
+            _rule(f"{rid}:input-interest", ["declare_subscriber"], ["egress"], server_side),
+            _rule(f"{rid}:ask", ["query", "liveliness_query", "declare_liveliness_subscriber"], ["ingress"],
                   [f"{ns}/status", f"{ns}/alive"]),
-            _rule(f"{rid}-answers", ["reply", "liveliness_token", "declare_queryable"], ["egress"],
+            _rule(f"{rid}:answers", ["reply", "liveliness_token", "declare_queryable"], ["egress"],
                   [f"{ns}/status", f"{ns}/alive", f"{p}/*/status", f"{p}/*/alive"]),
-            _rule(f"{rid}-read-own", ["declare_subscriber"], ["ingress"], [f"{ns}/{t}" for t in OUTPUT_TOPICS]),
-            _rule(f"{rid}-read-own-in", ["put"], ["egress"], [f"{ns}/{t}" for t in OUTPUT_TOPICS]),
+            _rule(f"{rid}:read-own", ["declare_subscriber"], ["ingress"], [f"{ns}/{t}" for t in OUTPUT_TOPICS]),
+            _rule(f"{rid}:read-own-in", ["put"], ["egress"], [f"{ns}/{t}" for t in OUTPUT_TOPICS]),
         ]
-        policies.append({"id": f"policy-{rid}", "subjects": [subject(sc)],
-                         "rules": [r["id"] for r in rules if r["id"].startswith(rid + "-")]})
+        policies.append({"id": f"policy:{rid}", "subjects": [subject(sc)], "rules": [r["id"] for r in rules[first:]]})
 
     outputs = [f"{p}/*/{t}" for t in OUTPUT_TOPICS]
     asks = [f"{p}/*/status", f"{p}/*/alive"]
     inputs = [f"{p}/*/header", f"{p}/*/lines"]
     advs = [f"{p}/*/header/@adv/**"]
+    first = len(rules)
     rules += [
-        _rule("server-publish", ["put"], ["ingress"], outputs),
-        _rule("server-answer", ["declare_queryable", "reply", "liveliness_token"], ["ingress"], asks),
-        _rule("server-asked", ["query", "liveliness_query", "declare_liveliness_subscriber", "declare_subscriber"],
+        _rule("server:publish", ["put"], ["ingress"], outputs),
+        _rule("server:answer", ["declare_queryable", "reply", "liveliness_token"], ["ingress"], asks),
+        _rule("server:asked", ["query", "liveliness_query", "declare_liveliness_subscriber", "declare_subscriber"],
               ["egress"], asks + outputs),
-        _rule("server-subscribe", ["declare_subscriber"], ["ingress"], inputs),
-        _rule("server-receive", ["put"], ["egress"], inputs),
-        _rule("server-history", ["query", "declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
+        _rule("server:subscribe", ["declare_subscriber"], ["ingress"], inputs),
+        _rule("server:receive", ["put"], ["egress"], inputs),
+        _rule("server:history", ["query", "declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
               ["ingress"], advs),
-        _rule("server-history-in", ["reply", "liveliness_token", "declare_queryable"], ["egress"], advs + inputs),
-        _rule("navigation-read", ["declare_subscriber"], ["ingress"], outputs),
-        _rule("navigation-read-in", ["put"], ["egress"], outputs),
-        _rule("navigation-ask", ["query", "liveliness_query", "declare_liveliness_subscriber"], ["ingress"], asks),
-        _rule("navigation-answers", ["reply", "liveliness_token", "declare_queryable"], ["egress"], asks),
+        _rule("server:history-in", ["reply", "liveliness_token", "declare_queryable"], ["egress"], advs + inputs),
     ]
-    policies.append({"id": "policy-server", "subjects": [subject(plan.server)],
-                     "rules": [r["id"] for r in rules if r["id"].startswith("server-")]})
+    policies.append({"id": "policy:server", "subjects": [subject(plan.server)],
+                     "rules": [r["id"] for r in rules[first:]]})
+    first = len(rules)
+    rules += [
+        _rule("navigation:read", ["declare_subscriber"], ["ingress"], outputs),
+        _rule("navigation:read-in", ["put"], ["egress"], outputs),
+        _rule("navigation:ask", ["query", "liveliness_query", "declare_liveliness_subscriber"], ["ingress"], asks),
+        _rule("navigation:answers", ["reply", "liveliness_token", "declare_queryable"], ["egress"], asks),
+    ]
     if plan.navigation:
-        policies.append({"id": "policy-navigation", "subjects": [subject(n) for n in plan.navigation],
-                         "rules": [r["id"] for r in rules if r["id"].startswith("navigation-")]})
+        policies.append({"id": "policy:navigation", "subjects": [subject(n) for n in plan.navigation],
+                         "rules": [r["id"] for r in rules[first:]]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 
