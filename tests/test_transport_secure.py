@@ -87,12 +87,14 @@ class Inbox:
     def __init__(self):
         self.lock = threading.Lock()
         self.samples: list[tuple[str, bytes, str | None]] = []
+        self.n_source_info = 0  # samples whose publisher set a source info (sender-declared, like the id)
 
     def __call__(self, sample: zenoh.Sample) -> None:
         ts = sample.timestamp
         with self.lock:
             self.samples.append((str(sample.key_expr), sample.payload.to_bytes(),
                                  None if ts is None else str(ts.get_id())))
+            self.n_source_info += sample.source_info is not None
 
     def payloads(self, key: str | None = None) -> list[bytes]:
         with self.lock:
@@ -293,6 +295,7 @@ def test_secure_server_streams_scanner_to_navigation_and_refuses_forged_poses(si
         frames = got()
         assert {f.measurement_uid for f in frames} == {header.measurement_uid}  # nothing forged got through
         assert {ts for _, _, ts in poses.samples} == {server_zid} == repliers
+        assert poses.n_source_info == 0  # the server sets none: the timestamp's id is what there is
         assert [s.get("measurement_uid") for s in sessions] == [header.measurement_uid]  # no hijack
     finally:
         assert srv.terminate() == 0, srv.log_text()
