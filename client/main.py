@@ -17,12 +17,15 @@ COMMAND_MODULES: tuple[str, ...] = (
     "watch_cmd",
     "record_cmd",
     "soak_cmd",
+    "chaos_cmd",
+    "router_cmd",
     "replay_cmd",
     "evaluate_cmd",
     "prepare_cmd",
     "templates_cmd",
     "simulate_cmd",
     "figures_cmd",
+    "secure_cmd",
     "demo",
 )
 
