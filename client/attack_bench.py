@@ -2,7 +2,7 @@
 
     python -m smarttrack.client.attack_bench [--only headerless,scanners,limits,measurements]
                                              [--config spheres] [--cache-dir DIR] [--measurements 30]
-                                             [--frames 20] [--json FILE] [-- SERVER ARGS ...]
+                                             [--frames 20] [--healthy] [--json FILE] [-- SERVER ARGS ...]
 
 Each attack gets a fresh server (a child process on a free loopback port) so the figures do not mix:
 
@@ -13,8 +13,9 @@ Each attack gets a fresh server (a child process on a free loopback port) so the
   also printed after the 5th and the last.
 
 For each: RSS of the server before, after (once it settled) and at peak (sampled every 50 ms), whether it is
-still alive and answers a status query, and the events it published (code: count). Figures from a loaded
-machine are indicative.
+still alive and answers a status query, and the events it published (code: count). With ``--healthy`` a
+scanner of its own Zenoh session streams the paper protocol in real time through the attack, and the
+longest gap between its poses is printed. Figures from a loaded machine are indicative.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from typing import Any
 import numpy as np
 
 ATTACKS = ("headerless", "scanners", "limits", "measurements")
+BASELINE = "baseline"  # no attack: 10 s of the server as it is (with --healthy: the pose gaps of a quiet server)
 
 
 def rss_mib(pid: int) -> float:
@@ -306,16 +308,70 @@ def attack_measurements(client: Client, server: Server, n_measurements: int = 30
             "rss_every_5_mib": " ".join(f"{k}:{v:.0f}" for k, v in sorted(rss_at.items()))}
 
 
+class HealthyScanner:
+    """A scanner of its own Zenoh session streaming the paper protocol in real time through an attack, and the
+    arrival times of its poses (the longest gap between two is what a navigation client would see)."""
+
+    def __init__(self, endpoint: str, scanner: str = "healthy"):
+        from smarttrack.client.streamer import LineSource
+        from smarttrack.simulation.sequence import paper_header
+
+        self.client = Client(endpoint)
+        self.streamer = self.client.streamer(scanner)
+        header = paper_header("healthy-0")
+        lines = noise_lines(header, 64, last_in_measurement=False)
+        tr_s = header.tr_ms * 1e-3
+        self.source = LineSource(header, [(i // header.n_echoes * tr_s, ln) for i, ln in enumerate(lines)],
+                                 name="healthy")
+        self.arrivals: list[float] = []
+        self._sub = self.client.session.declare_subscriber(f"{self.client.prefix}/{scanner}/poses",
+                                                           lambda sample: self.arrivals.append(time.monotonic()))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._stream, daemon=True)
+
+    def start(self, timeout_s: float = 60.0) -> bool:
+        """Send the header, wait until it is served, then stream in real time on a thread."""
+        self.streamer.publish_header(self.source.header)
+        ok = self.streamer.wait_configured(self.source.header.measurement_uid, timeout_s)
+        self._thread.start()
+        time.sleep(1.0)  # a second of poses before the attack
+        return ok
+
+    def _stream(self) -> None:
+        from smarttrack.client.streamer import looped
+
+        self.streamer.stream(looped(self.source, None), rate=1.0, stop=self._stop)
+
+    def max_gap_ms(self, t0: float, t1: float) -> float:
+        """The longest time without a pose between ``t0`` and ``t1`` (monotonic s), edges included."""
+        times = [t0] + [t for t in self.arrivals if t0 <= t <= t1] + [t1]
+        return max(b - a for a, b in zip(times, times[1:], strict=False)) * 1e3
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(5.0)
+        self._sub.undeclare()
+        self.client.close()
+
+
 def run_attack(name: str, args: argparse.Namespace, log_dir: Path) -> AttackResult:
     server = Server(args.config, args.cache_dir, list(args.server_args), log_dir, name)
-    client = None
+    client = healthy = None
     try:
         server.wait_ready()
         client = Client(server.endpoint)
         time.sleep(0.5)
+        if args.healthy:
+            healthy = HealthyScanner(server.endpoint)
+            if not healthy.start():
+                raise RuntimeError("the healthy scanner's session did not start")
         result = AttackResult(name, rss_before_mib=rss_mib(server.proc.pid))
         sampler = RssSampler(server.proc.pid)
-        if name == "headerless":
+        t0 = time.monotonic()
+        if name == BASELINE:
+            time.sleep(10.0)
+        elif name == "headerless":
             result.notes = attack_headerless(client, server)
         elif name == "scanners":
             result.notes = attack_scanners(client, server)
@@ -323,6 +379,10 @@ def run_attack(name: str, args: argparse.Namespace, log_dir: Path) -> AttackResu
             result.notes = attack_limits(client, server)
         else:
             result.notes = attack_measurements(client, server, args.measurements, args.frames)
+        if healthy is not None:
+            t1 = time.monotonic()
+            result.notes["healthy_poses"] = len([t for t in healthy.arrivals if t0 <= t <= t1])
+            result.notes["healthy_max_pose_gap_ms"] = round(healthy.max_gap_ms(t0, t1))
         result.rss_after_mib = _settle(server.proc.pid)
         result.rss_peak_mib = sampler.stop()
         result.alive = server.alive
@@ -330,6 +390,8 @@ def run_attack(name: str, args: argparse.Namespace, log_dir: Path) -> AttackResu
         result.events = dict(client.events)
         return result
     finally:
+        if healthy is not None:
+            healthy.close()
         if client is not None:
             client.close()
         server.stop()
@@ -337,12 +399,16 @@ def run_attack(name: str, args: argparse.Namespace, log_dir: Path) -> AttackResu
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="attack_bench", description=__doc__.splitlines()[0])
-    p.add_argument("--only", default=",".join(ATTACKS), help="comma-separated attacks (default: all)")
+    p.add_argument("--only", default=",".join(ATTACKS),
+                   help=f"comma-separated attacks (default: all; {BASELINE!r}: none, 10 s of a quiet server)")
     p.add_argument("--config", default="spheres", help="the server's chain (default: %(default)s)")
     p.add_argument("--cache-dir", default=None, help="the server's cache (default: its default cache)")
     p.add_argument("--measurements", type=int, default=30)
     p.add_argument("--frames", type=int, default=20, help="frames per measurement (default: %(default)s)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON")
+    p.add_argument("--healthy", action="store_true",
+                   help="stream a healthy scanner in real time through each attack and report the longest gap "
+                        "between its poses")
     p.add_argument("server_args", nargs="*", help="extra smart-server arguments (after --)")
     return p
 
@@ -350,7 +416,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     names = [n.strip() for n in args.only.split(",") if n.strip()]
-    unknown = sorted(set(names) - set(ATTACKS))
+    unknown = sorted(set(names) - {*ATTACKS, BASELINE})
     if unknown:
         print(f"attack_bench: unknown attacks {unknown}; known: {', '.join(ATTACKS)}", file=sys.stderr)
         return 2
