@@ -28,13 +28,14 @@ from .messages import (
     Latency,
     Level,
     PlaneGeometry,
+    PlaneRequest,
     PoseFrame,
     ReadoutLine,
     SequenceHeader,
     Status,
 )
 
-Message = SequenceHeader | ReadoutLine | PoseFrame | Image | FrameMetrics | Event | Status
+Message = SequenceHeader | ReadoutLine | PoseFrame | Image | FrameMetrics | Event | Status | PlaneRequest
 M = TypeVar("M")
 
 TYPE_NAMES: dict[type, str] = {
@@ -45,6 +46,7 @@ TYPE_NAMES: dict[type, str] = {
     FrameMetrics: "metrics",
     Event: "event",
     Status: "status",
+    PlaneRequest: "plane_request",
 }
 TRAJECTORIES = ("radial",)
 IMAGE_KINDS = ("anatomical", "pc")
@@ -377,6 +379,15 @@ def _status(f: Fields) -> Status:
     )
 
 
+def _plane_request(f: Fields) -> PlaneRequest:
+    return PlaneRequest(
+        plane=f.int("plane", lo=0, hi=limits.MAX_PLANES - 1),
+        geometry=_geometry(f.sub("geometry")),
+        source=f.str("source", max_chars=256),
+        time_ns=f.int("time_ns", lo=0, hi=_I64),
+    )
+
+
 _DECODERS = {
     "header": _header,
     "line": _line,
@@ -385,4 +396,5 @@ _DECODERS = {
     "metrics": _metrics,
     "event": _event,
     "status": _status,
+    "plane_request": _plane_request,
 }

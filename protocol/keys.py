@@ -13,7 +13,7 @@ DEFAULT_SCANNER = "scanner0"
 # Zenoh encoding string put on every payload: msgpack, with our schema and version.
 ENCODING = "application/msgpack;smarttrack/1"
 
-TOPICS = ("header", "lines", "poses", "images", "metrics", "events", "status", "alive")
+TOPICS = ("header", "lines", "poses", "images", "metrics", "events", "status", "alive", "plane_request")
 _CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 
@@ -65,6 +65,11 @@ class ScannerKeys:
     @property
     def status(self) -> str:
         return self._key("status")
+
+    @property
+    def plane_request(self) -> str:
+        """Requests to move an imaging plane (PlaneRequest), e.g. from a navigation system."""
+        return self._key("plane_request")
 
     @property
     def alive(self) -> str:

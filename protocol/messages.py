@@ -273,6 +273,17 @@ class Event:
 
 
 @dataclass(frozen=True)
+class PlaneRequest:
+    """A request to move imaging plane ``plane`` to ``geometry`` (scanner coordinates), e.g. from a navigation
+    system over OpenIGTLink. Advisory: a server or scanner adapter may honour it or not."""
+
+    plane: int  # index into SequenceHeader.planes
+    geometry: PlaneGeometry
+    source: str  # who asked, for the log, e.g. "igtl 127.0.0.1:53122 PLANE_0"
+    time_ns: int  # Unix-epoch ns when the request was received
+
+
+@dataclass(frozen=True)
 class Status:
     """Reply of the status queryable."""
 

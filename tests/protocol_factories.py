@@ -18,6 +18,7 @@ from smarttrack.protocol.messages import (
     Image,
     Latency,
     PlaneGeometry,
+    PlaneRequest,
     PoseFrame,
     ReadoutLine,
     SequenceHeader,
@@ -143,3 +144,7 @@ def make_status() -> Status:
                   config={"stage": [{"name": "nufft", "eps": 1e-6}, {"name": "tracker", "gate": None}]},
                   counters={"lines": 12000, "frames": 250},
                   sessions=({"scanner": "scanner0", "measurement_uid": "meas-001", "state": "streaming"},))
+
+
+def make_plane_request() -> PlaneRequest:
+    return PlaneRequest(plane=1, geometry=OBLIQUE, source="igtl 127.0.0.1:53122 PLANE_1", time_ns=SENT_NS0)

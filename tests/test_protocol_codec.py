@@ -17,6 +17,7 @@ from protocol_factories import (
     make_image,
     make_line,
     make_metrics,
+    make_plane_request,
     make_pose_frame,
     make_status,
 )
@@ -29,6 +30,7 @@ from smarttrack.protocol.messages import (
     Event,
     FrameMetrics,
     Image,
+    PlaneRequest,
     PoseFrame,
     ReadoutLine,
     SequenceHeader,
@@ -137,7 +139,7 @@ def test_line_round_trip_of_non_contiguous_data(rng):
     assert np.array_equal(back.data, line.data)
 
 
-@pytest.mark.parametrize("make", [make_pose_frame, make_metrics, make_event, make_status])
+@pytest.mark.parametrize("make", [make_pose_frame, make_metrics, make_event, make_status, make_plane_request])
 def test_message_round_trip(make):
     msg = make()
     back = decode(encode(msg), type(msg))
@@ -326,6 +328,9 @@ def test_header_validation_names_the_field(header_dict, path, value, field, reas
     (make_event, "level", "fatal", "level", "not one of"),
     (make_event, "context", {"nested": {"a": 1}}, "context.nested", "expected a scalar"),
     (make_status, "counters", {"lines": 1.5}, "counters.lines", "integer count"),
+    (make_plane_request, "plane", 8, "plane", "above the maximum"),
+    (make_plane_request, "geometry.phase_dir", [1.0, 0.0, 0.0], "geometry.read_dir", "orthogonal"),
+    (make_plane_request, "geometry.position_mm", [0.0, float("nan"), 0.0], "geometry.position_mm[1]", "finite"),
     (make_status, "config", {"a": {"b": {"c": {"d": {"e": {"f": {"g": {"h": {"i": 1}}}}}}}}},
      "config.a.b.c.d.e.f.g.h.i", "nested deeper"),
 ])
@@ -411,11 +416,12 @@ def test_protocol_error_is_a_value_error_carrying_field_and_reason():
     assert str(err) == "idx.contrast: echo 5 >= 4 echoes"
 
 
-@pytest.mark.parametrize("msg_type", [SequenceHeader, ReadoutLine, PoseFrame, Image, FrameMetrics, Event, Status])
+@pytest.mark.parametrize("msg_type", [SequenceHeader, ReadoutLine, PoseFrame, Image, FrameMetrics, Event, Status,
+                                      PlaneRequest])
 def test_every_message_type_refuses_a_missing_field(rng, msg_type):
     msgs = {SequenceHeader: make_header(), ReadoutLine: make_line(make_header(), 0, 0, 0, 0, rng),
             PoseFrame: make_pose_frame(), Image: make_image(rng), FrameMetrics: make_metrics(), Event: make_event(),
-            Status: make_status()}
+            Status: make_status(), PlaneRequest: make_plane_request()}
     d = _wire(msgs[msg_type])
     first_field = dataclasses.fields(msg_type)[0].name
     _refused(_set(d, first_field, _DELETE), first_field, "missing", expect=msg_type)
