@@ -15,6 +15,7 @@ import sys
 COMMAND_MODULES: tuple[str, ...] = (
     "stream_cmd",
     "watch_cmd",
+    "igtl_cmd",
     "record_cmd",
     "soak_cmd",
     "replay_cmd",
