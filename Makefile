@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test demo bench soak coldstart lint figures clean
+.PHONY: setup test demo bench bench-igtl interop soak coldstart lint figures clean
 
 setup: $(STAMP)
 
@@ -32,6 +32,10 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m smarttrack.client.bench
+
+# The latency the OpenIGTLink bridge adds (Zenoh pose received -> TRANSFORM written): p50/p99, goal p99 <= 2 ms.
+bench-igtl: $(STAMP)
+	$(PY) -m smarttrack.client.igtl_bench
 
 soak: $(STAMP)
 	$(PY) -m smarttrack.client.main soak --scenario spheres-linear --duration-s 1800 --rate 1 --out out/soak --spawn-server --config configs/spheres.toml

@@ -400,6 +400,7 @@ class _Client:
     items: collections.deque = field(default_factory=collections.deque)
     cond: threading.Condition = field(default_factory=threading.Condition)
     closed: bool = False
+    sending: bool = False  # the writer is inside sendall (outside the lock): a direct send would interleave
     n_dropped: int = 0
 
 
@@ -441,6 +442,7 @@ class IgtlBridge:
         # Bridge latency, Zenoh pose received -> its TRANSFORMs written to a client socket (ns), per write.
         self.latencies_ns: collections.deque[int] = collections.deque(maxlen=100_000)
         self._lock = threading.Lock()
+        self._state_lock = threading.Lock()
         self._clients: list[_Client] = []
         self._lost: dict[str, set[int]] = {}
         self._image_sent_s: dict[str, float] = {}
@@ -464,26 +466,37 @@ class IgtlBridge:
 
     # ---- Zenoh side: the callback only stamps and queues
     def _on_sample(self, topic: str, expect: type):
+        if topic == "poses":
+            # Poses are handled in the callback: decode, pack and non-blocking writes (nothing here waits on a
+            # client), because a hand-over to another thread costs milliseconds on a loaded host.
+            def on_pose(sample: zenoh.Sample) -> None:
+                self._handle(time.perf_counter_ns(), topic, expect, sample.payload.to_bytes())
+            return on_pose
+
         def on_sample(sample: zenoh.Sample) -> None:
             self._inbox.put((time.perf_counter_ns(), topic, expect, sample.payload.to_bytes()))
         return on_sample
 
+    def _handle(self, received_ns: int, topic: str, expect: type, payload: bytes) -> None:
+        try:
+            message = decode(payload, expect)
+        except ProtocolError as exc:
+            self.counters.undecodable_samples += 1
+            log.warning("igtl: a %s sample does not decode, skipped: %s", topic, exc)
+            return
+        try:
+            with self._state_lock:  # the pose callback and the dispatcher share the clock and the lost sets
+                self._dispatch(message, received_ns)
+        except Exception:  # a bug must not end the bridge: say so and go on with the next sample
+            log.exception("igtl: handling a %s message failed", topic)
+
     def _dispatch_loop(self) -> None:
         while not self._stop.is_set():
             try:
-                received_ns, topic, expect, payload = self._inbox.get(timeout=0.2)
+                item = self._inbox.get(timeout=0.2)
             except queue.Empty:
                 continue
-            try:
-                message = decode(payload, expect)
-            except ProtocolError as exc:
-                self.counters.undecodable_samples += 1
-                log.warning("igtl: a %s sample does not decode, skipped: %s", topic, exc)
-                continue
-            try:
-                self._dispatch(message, received_ns)
-            except Exception:  # a bug must not end the bridge: say so and go on with the next sample
-                log.exception("igtl: handling a %s message failed", topic)
+            self._handle(*item)
 
     def _dispatch(self, message, received_ns: int) -> None:
         if isinstance(message, PoseFrame):
@@ -528,14 +541,32 @@ class IgtlBridge:
             clients = list(self._clients)
         for c in clients:
             with c.cond:
-                if len(c.items) >= c.queue_size:
-                    c.items.popleft()
+                # Full: the oldest whole message goes (one whose start is on the wire already must finish).
+                oldest = 1 if c.items and c.items[0][2] else 0
+                if len(c.items) >= c.queue_size and oldest < len(c.items):
+                    del c.items[oldest]
                     c.n_dropped += 1
                     self.counters.messages_dropped_slow_client += 1
                     if c.n_dropped in (1, 10, 100, 1000) or c.n_dropped % 10000 == 0:
                         log.warning("igtl client %s is not reading: %d messages dropped so far", c.peer,
                                     c.n_dropped)
-                c.items.append((data, received_ns))
+                if not c.items and not c.sending and not c.closed:
+                    # Nothing queued: write now without blocking (the common case; saves the writer's wake-up).
+                    try:
+                        n = c.sock.send(data, socket.MSG_DONTWAIT)
+                    except BlockingIOError:
+                        n = 0
+                    except OSError:
+                        n = 0  # the writer meets the same error on its next send and disconnects the client
+                    if n == len(data):
+                        if received_ns is not None:
+                            self.latencies_ns.append(time.perf_counter_ns() - received_ns)
+                        continue
+                    if n:
+                        c.items.append((memoryview(data)[n:], received_ns, True))  # the writer sends the rest
+                        c.cond.notify()
+                        continue
+                c.items.append((data, received_ns, False))
                 c.cond.notify()
 
     # ---- socket side
@@ -570,7 +601,8 @@ class IgtlBridge:
                     c.cond.wait()
                 if c.closed:
                     return
-                data, received_ns = c.items.popleft()
+                data, received_ns, _ = c.items.popleft()
+                c.sending = True
             try:
                 c.sock.sendall(data)
             except OSError as exc:
@@ -579,6 +611,9 @@ class IgtlBridge:
                     log.info("igtl client %s: send failed (%s), disconnecting", c.peer, exc)
                 self._drop(c)
                 return
+            finally:
+                with c.cond:
+                    c.sending = False
             if received_ns is not None:
                 self.latencies_ns.append(time.perf_counter_ns() - received_ns)
 
@@ -609,7 +644,7 @@ class IgtlBridge:
                 reply = StatusMessage(StatusCode.CONFIG_ERROR, 0, "plane_request", f"refused: {exc}",
                                       device_name=msg.device_name[:20])
                 with c.cond:
-                    c.items.append((reply.pack(), None))
+                    c.items.append((reply.pack(), None, False))
                     c.cond.notify()
                 return
             self._plane_pub.put(payload)
