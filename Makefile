@@ -37,6 +37,18 @@ bench: $(STAMP)
 bench-igtl: $(STAMP)
 	$(PY) -m smarttrack.client.igtl_bench
 
+# The bridge against the reference C++ OpenIGTLink library: installs it when missing (Debian packages, as root),
+# builds the clients in tests/interop/ and runs their test, where a missing library fails instead of skipping.
+# About a minute (the install adds about a minute on a fresh machine).
+INTEROP_BUILD := build/interop
+interop: $(STAMP)
+	@dpkg -s libopenigtlink-dev openigtlink-examples cmake g++ >/dev/null 2>&1 || \
+	  { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libopenigtlink-dev \
+	    openigtlink-examples cmake g++; }
+	cmake -S tests/interop -B $(INTEROP_BUILD) -DCMAKE_BUILD_TYPE=Release
+	cmake --build $(INTEROP_BUILD) -j2
+	SMARTTRACK_INTEROP=1 SMARTTRACK_INTEROP_BUILD=$(abspath $(INTEROP_BUILD)) $(PY) -m pytest -q tests/test_igtl_interop.py
+
 soak: $(STAMP)
 	$(PY) -m smarttrack.client.main soak --scenario spheres-linear --duration-s 1800 --rate 1 --out out/soak --spawn-server --config configs/spheres.toml
 
