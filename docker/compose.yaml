@@ -1,4 +1,5 @@
-# A Zenoh router, the tracking server, a simulated scanner and a live table, on one Docker network.
+# A Zenoh router, the tracking server, a simulated scanner, a live table and the OpenIGTLink bridge for 3D Slicer,
+# on one Docker network.
 #   docker compose -f docker/compose.yaml up --build
 # The server joins the router (it does not embed one here), so more servers and clients, on other hosts
 # too, can join the same router; scanner namespaces are separated by --scanner.
@@ -33,6 +34,15 @@ services:
               "--connect-timeout-s", "30"]
     depends_on: [zenohd]
     tty: true
+
+  igtl:
+    # OpenIGTLink for 3D Slicer: it listens on every interface of its container, published on this machine's
+    # loopback only (Slicer on this machine connects to localhost:18944).
+    image: smarttrack
+    command: ["smart-client", "igtl", "--host", "0.0.0.0", "--port", "18944", "--scanner", "scanner0",
+              "--connect", "tcp/zenohd:7447", "--connect-timeout-s", "30"]
+    ports: ["127.0.0.1:18944:18944"]
+    depends_on: [zenohd]
 
 volumes:
   templates:

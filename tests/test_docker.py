@@ -36,12 +36,14 @@ def _check(command, where):
 def test_compose_commands_are_valid_cli_invocations():
     compose = yaml.safe_load((DOCKER / "compose.yaml").read_text())
     ours = {name: s for name, s in compose["services"].items() if s.get("image") == "smarttrack" or "build" in s}
-    assert set(ours) == {"server", "stream", "watch"}
+    assert set(ours) == {"server", "stream", "watch", "igtl"}
     commands = {name: s["command"] for name, s in ours.items()}
     assert commands["server"][0] == "smart-server"
     for name, command in commands.items():
         _check(command, f"compose.yaml service {name!r}")
     assert _check(commands["stream"], "stream").command == "stream"
+    igtl = _check(commands["igtl"], "igtl")
+    assert igtl.command == "igtl" and f"127.0.0.1:{igtl.port}:{igtl.port}" in compose["services"]["igtl"]["ports"]
     for service in compose["services"].values():  # published ports stay on this machine
         for port in service.get("ports", []):
             assert str(port).startswith("127.0.0.1:"), port
