@@ -67,7 +67,7 @@ EVENTS_DEVICE = "SmartTrack"  # device name of the STATUS messages that carry se
 IMAGE_NAMES = {"anatomical": "Anatomical", "pc": "PC"}
 PLANE_PREFIX = "PLANE_"
 HEADER_SIZE = igtl_messages.MessageBase.IGTL_HEADER_SIZE  # 58 bytes
-MAX_INCOMING_BODY_BYTES = 1 << 20  # we accept TRANSFORMs (48 bytes); a client may send more, never this much
+MAX_INCOMING_BODY_BYTES = 16 << 20  # we take TRANSFORMs (48 bytes); more than a 2048^2 float image is garbage
 ORTHONORMAL_TOLERANCE = 1e-3  # as the protocol's unit and orthogonal vectors
 _FLIP = np.array([-1.0, -1.0, 1.0])
 

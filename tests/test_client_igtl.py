@@ -362,7 +362,7 @@ def test_stalled_client_neither_delays_a_good_one_nor_the_zenoh_side(zenoh_hub, 
     assert wait_for(lambda: bridge.n_clients == 1, 10)
     good = _client(bridge)
     late = None
-    n_frames, n_devices = 600, 50  # ~5 kB a frame: megabytes, far more than the stalled socket's buffers
+    n_frames, n_devices = 1000, 80  # 8.5 kB a frame: 8.5 MB, more than the socket buffers can take (4 MB each)
     try:
         for f in range(n_frames):
             devices = [(d, (float(f), float(d), 0.0), "tracking") for d in range(n_devices)]

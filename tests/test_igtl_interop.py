@@ -148,8 +148,7 @@ def test_reference_library_receives_crc_valid_transforms_images_and_status(inter
     transforms = [ln for ln in lines if ln.startswith("TRANSFORM ")]
     images = [ln for ln in lines if ln.startswith("IMAGE ")]
     statuses = [ln for ln in lines if ln.startswith("STATUS ")]
-    assert len(transforms) == N_FRAMES * source.n_devices - sum(
-        d.state == "lost" for pose in poses.values() for d in pose.devices), len(transforms)
+    assert len(transforms) == sum(d.state != "lost" for pose in poses.values() for d in pose.devices) > 0
     assert all(" crc=1 " in ln for ln in transforms + images + statuses), [ln for ln in lines if " crc=0 " in ln]
 
     slice_ras = lps_to_ras(source.header.planes[0].slice_dir)
