@@ -485,8 +485,11 @@ class IgtlBridge:
             log.warning("igtl: a %s sample does not decode, skipped: %s", topic, exc)
             return
         try:
-            with self._state_lock:  # the pose callback and the dispatcher share the clock and the lost sets
-                self._dispatch(message, received_ns)
+            if isinstance(message, Image):
+                self._dispatch_image(message)  # packing an image must not hold up a pose: outside the lock
+            else:
+                with self._state_lock:  # the pose callback and the dispatcher share the clock and the lost sets
+                    self._dispatch(message, received_ns)
         except Exception:  # a bug must not end the bridge: say so and go on with the next sample
             log.exception("igtl: handling a %s message failed", topic)
 
@@ -520,8 +523,6 @@ class IgtlBridge:
             if status is not None:
                 self.counters.statuses += 1
                 self._broadcast(status.pack(), None)
-        elif isinstance(message, Image):
-            self._dispatch_image(message)
 
     def _dispatch_image(self, image: Image) -> None:
         if self.image_rate_hz == 0 or (image.kind == "pc" and not self.send_pc):
@@ -532,7 +533,8 @@ class IgtlBridge:
             self.counters.images_skipped_rate += 1
             return
         self._image_sent_s[name] = now
-        ts = self.clock.frame_time_s(image.measurement_uid, image.plane, image.frame) or time.time()
+        with self._state_lock:
+            ts = self.clock.frame_time_s(image.measurement_uid, image.plane, image.frame) or time.time()
         self.counters.images_sent += 1
         self._broadcast(image_message(image, ts, self.k_spacing_mm).pack(), None)
 
