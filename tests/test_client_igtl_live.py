@@ -53,6 +53,7 @@ class _Poller:
         self.client.stop()
 
 
+@pytest.mark.slow  # a live server, a stream and its clients: 30-60 s
 def test_transforms_match_the_truth_in_ras_and_land_on_the_bright_spots(scenario_file, tmp_path):
     path, source = scenario_file
     config = tmp_path / "spheres-pc.toml"  # the shipped chain, publishing its phase-correlation product too

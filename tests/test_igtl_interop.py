@@ -39,7 +39,8 @@ N_FRAMES = 32
 CONFIG = REPO / "configs" / "spheres.toml"
 SCANNER = "interop"
 INTEROP_DIR = REPO / "tests" / "interop"
-LIBRARY_CONFIG = Path("/usr/lib/openigtlink/OpenIGTLinkConfig.cmake")  # where libopenigtlink-dev puts it
+# Where libopenigtlink-dev puts it (another path for another install of the library).
+LIBRARY_CONFIG = Path(os.environ.get("SMARTTRACK_OPENIGTLINK_CONFIG", "/usr/lib/openigtlink/OpenIGTLinkConfig.cmake"))
 
 
 def _required() -> bool:
@@ -93,6 +94,7 @@ def _fields(line: str, key: str) -> list[float]:
     return [float(x) for x in part.split()]
 
 
+@pytest.mark.slow  # a live server, a stream and its clients: 30-60 s
 def test_reference_library_receives_crc_valid_transforms_images_and_status(interop_clients, tmp_path):
     source = scenario_source("spheres-linear", n_frames=N_FRAMES, seed=3, small=True)
     mrd = tmp_path / "spheres-linear-small.h5"
