@@ -3,9 +3,23 @@
 Accumulating readouts is its own step (Gadgetron's AcquisitionAccumulateTriggerGadget), shared by the
 server and the offline replay. A frame is the set of lines with one ``(idx.slice, idx.repetition)``, with
 any profile numbering: lines take profile slots in arrival order, at most ``profiles_per_frame`` distinct
-profiles, and the frame lists them in acquisition order (by time stamp). A frame completes on its
-ACQ_LAST_IN_REPETITION line, as soon as all its expected lines are in, when a line of another frame
-arrives, or on :meth:`FrameAssembler.flush`.
+profiles, and the frame lists them in acquisition order (by time stamp).
+
+Lines of a frame may arrive in any order, and a few frames may be open at once (``reorder_frames`` + 1).
+Frames are ordered as they open (their first line), which is acquisition order; a line of a frame of a
+plane older than that plane's newest open frame cannot start a frame any more. A frame completes
+
+- as soon as all its expected lines are in (an in-order frame at its last line, without waiting);
+- when more than ``reorder_frames`` newer frames have opened after it (a line of the frame after the next);
+- when a newer frame opens after its ACQ_LAST_IN_REPETITION line came (the flag is a hint: it never closes a
+  frame by itself, as a reordered frame's lines may still be in flight; it only shortens the wait to the
+  start of the next frame);
+- on :meth:`FrameAssembler.flush` (the stream went quiet, or ended).
+
+Completing a frame completes every older open frame, and frames leave in acquisition order: a whole frame
+waits behind an older one still filling. A line of a frame that has already left is refused as late
+(:class:`LateLine`), counted, and never put in another frame. ACQ_LAST_IN_MEASUREMENT is no completion of its
+own for the same reason: nothing newer follows it, so its frames complete when whole or at the flush.
 
 Each line's spoke (angle, k = 0 sample) comes from its ``traj`` when it has one (fitted with
 :func:`~smarttrack.protocol.trajectory.fit_radial_line`), else from the header's table. The scanner's
@@ -16,7 +30,7 @@ stream this way it reports as :class:`AssemblyNote`\\ s.
 
 from __future__ import annotations
 
-from collections import Counter
+from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,13 +43,31 @@ from smarttrack.protocol.trajectory import RADIAL_FIT_TOLERANCE, fit_radial_line
 
 from .frame import Frame
 
-__all__ = ["ANGLE_TOLERANCE_RAD", "MAX_HELD_FRAMES", "AssemblyNote", "FrameAssembler"]
+__all__ = ["ANGLE_TOLERANCE_RAD", "MAX_HELD_FRAMES", "REORDER_FRAMES", "AssemblyNote", "FrameAssembler", "LateLine"]
 
 # The echoes of one profile share its spoke. At |k| = 0.5 this angle moves a sample by the fit tolerance.
 ANGLE_TOLERANCE_RAD = 2 * RADIAL_FIT_TOLERANCE
 # Frames held back while an unknown tick is being inferred; past this the frame times count TRs instead.
 MAX_HELD_FRAMES = 8
 _FIT_CACHE_SIZE = 4096  # fitted traj of repeated lines (a file repeats its trajectory every full frame)
+# Frames that may open after a frame before it completes with lines missing. One tolerates lines of a frame that
+# arrive after the next frame started (a multi-threaded adapter) and costs an incomplete frame one frame of
+# latency when its ACQ_LAST_IN_REPETITION line is lost too; whole frames never wait for it.
+REORDER_FRAMES = 1
+# Completed frames whose received lines are remembered, to tell a late line from a resent copy.
+_DONE_HISTORY = 64
+
+
+class LateLine(ProtocolError):
+    """A line of a frame that has already completed: refused, never folded into another frame.
+
+    ``late`` is True when the frame completed without this line (it came too late to be used, or the frame
+    is too old to tell), False for a copy of a line the frame had (resent).
+    """
+
+    def __init__(self, message: str, late: bool):
+        super().__init__("idx.repetition", message)
+        self.late = late
 
 
 @dataclass(frozen=True)
@@ -86,6 +118,8 @@ class _OpenFrame:
         self.first_ns = first_ns
         self.last_ns = first_ns
         self.duplicates = 0
+        self.flagged = False  # its ACQ_LAST_IN_REPETITION line came: done once a newer frame opens
+        self.closed = False  # completed (by a newer frame); leaves once the older frames have
 
     @property
     def n_profiles(self) -> int:
@@ -138,6 +172,11 @@ class _OpenFrame:
     @property
     def full(self) -> bool:
         return self.n_lines == self.received.size
+
+    def received_keys(self) -> frozenset[tuple[int, int]]:
+        """(profile, echo) of every line the frame got."""
+        slot_profile = {j: p for p, j in self.slots.items()}
+        return frozenset((slot_profile[int(j)], int(e)) for e, j in zip(*np.nonzero(self.received), strict=True))
 
     def tr_stamps(self) -> np.ndarray:
         """(P,) int64 stamps of the frame's TRs in acquisition order."""
@@ -204,28 +243,38 @@ class FrameAssembler:
     ----------
     header : SequenceHeader
         The measurement's header; every line is checked against it.
+    reorder_frames : int
+        Frames that may open after a frame before it completes with lines missing (see the module
+        docstring); at most ``reorder_frames + 1`` frames are open at once. 0: the next frame completes it.
 
     Attributes
     ----------
     counters : collections.Counter
-        ``lines_accepted``, ``lines_duplicate``, ``lines_stale`` (a line of a frame already completed),
-        ``lines_rejected`` (contradicts the header, one profile too many, a traj that is no radial line),
-        ``frames_completed``, ``frames_incomplete``, ``frames_tick_mismatch``.
+        ``lines_accepted``, ``lines_duplicate`` (a copy of a line its frame had, while the frame was open),
+        ``lines_stale`` (a line of a frame already completed: refused), ``lines_late`` (those of them their
+        frame lacked when it completed, or whose frame is too old to tell: they came too late; the rest of
+        ``lines_stale`` were resent copies), ``lines_rejected`` (contradicts the header, one profile too
+        many, a traj that is no radial line), ``frames_completed``, ``frames_incomplete``,
+        ``frames_tick_mismatch``.
     notes : list of AssemblyNote
         Everything learned about the stream so far, in order (see :meth:`take_notes`).
     tick_source : str
         ``"header"``, ``"inferred"``, ``"tr_count"`` (none could be inferred) or ``"pending"``.
     """
 
-    def __init__(self, header: SequenceHeader):
+    def __init__(self, header: SequenceHeader, reorder_frames: int = REORDER_FRAMES):
+        if reorder_frames < 0:
+            raise ValueError(f"reorder_frames must be >= 0, got {reorder_frames}")
         self.header = header
+        self.reorder_frames = int(reorder_frames)
         self.counters: Counter[str] = Counter()
         self.notes: list[AssemblyNote] = []
         self._notes_taken = 0
         self._tick_us = header.tick_us
         self.tick_source = "header" if header.tick_us is not None else "pending"
-        self._open: _OpenFrame | None = None
-        self._done_through: dict[int, int] = {}  # plane -> highest completed repetition
+        self._open: dict[tuple[int, int], _OpenFrame] = {}  # (plane, repetition), in acquisition order
+        self._newest: dict[int, int] = {}  # plane -> highest repetition opened
+        self._done: OrderedDict[tuple[int, int], frozenset[tuple[int, int]]] = OrderedDict()  # recent, received
         self._held: list[_OpenFrame] = []  # closed while the tick is unknown
         self._tr_run: list[int] = []  # stamps of consecutive TRs of whole frames, for the time base
         self._tr_count = 0
@@ -251,14 +300,17 @@ class FrameAssembler:
         return new
 
     def add(self, line: ReadoutLine, received_ns: int) -> list[Frame]:
-        """Accumulate one line; return the frames it completed, in order (usually none or one).
+        """Accumulate one line; return the frames it completed, in acquisition order (usually none or one).
 
         Raises
         ------
+        LateLine
+            The line belongs to a frame that already completed (or to a frame older than its plane's newest,
+            which would leave out of order). Counted in ``lines_stale`` (and ``lines_late``), not stored.
         ProtocolError
-            The line contradicts the header, belongs to a frame that already completed, is one profile too
-            many for its frame, or carries a traj that is no straight radial line (or not its profile's
-            spoke). It is counted and not stored; the assembler stays usable.
+            The line contradicts the header, is one profile too many for its frame, or carries a traj that is
+            no straight radial line (or not its profile's spoke). It is counted and not stored; the assembler
+            stays usable.
         """
         try:
             check_line(line, self.header)
@@ -266,39 +318,37 @@ class FrameAssembler:
             self.counters["lines_rejected"] += 1
             raise
         idx = line.idx
-        plane, rep = idx.slice, idx.repetition
-        if rep <= self._done_through.get(plane, -1):
-            self.counters["lines_stale"] += 1
-            raise ProtocolError("idx.repetition", f"frame {rep} of plane {plane} already completed "
-                                                  f"(line arrived too late or was resent)")
-        current = self._open is not None and (self._open.plane, self._open.repetition) == (plane, rep)
-        done: list[Frame] = []
-        if current and self._open.has(idx.kspace_encode_step_1, idx.contrast):
-            self._open.duplicates += 1
-            self._open.last_ns = max(self._open.last_ns, received_ns)
+        key = (idx.slice, idx.repetition)
+        frame = self._open.get(key)
+        if frame is None and idx.repetition <= self._newest.get(idx.slice, -1):
+            self._refuse_late(line, key)
+        if frame is not None and frame.has(idx.kspace_encode_step_1, idx.contrast):
+            frame.duplicates += 1
+            frame.last_ns = max(frame.last_ns, received_ns)
             self.counters["lines_duplicate"] += 1
         else:
             try:
                 angle, center, measured = self._spoke(line)
-                if current:
-                    self._open.check_fits(idx.kspace_encode_step_1, angle)
+                if frame is not None:
+                    frame.check_fits(idx.kspace_encode_step_1, angle)
             except ProtocolError:
                 self.counters["lines_rejected"] += 1
                 raise
-            if self._open is not None and not current:
-                done += self._finish()
-            if self._open is None:
-                self._open = _OpenFrame(self.header, plane, rep, received_ns)
-            if self._open.put(line, angle, center, measured, received_ns, self._tr_count):
+            if frame is None:
+                frame = self._open[key] = _OpenFrame(self.header, idx.slice, idx.repetition, received_ns)
+                self._newest[idx.slice] = idx.repetition
+            if frame.put(line, angle, center, measured, received_ns, self._tr_count):
                 self._tr_count += 1
             self.counters["lines_accepted"] += 1
-        if line.has(AcqFlag.LAST_IN_REPETITION) or line.has(AcqFlag.LAST_IN_MEASUREMENT) or self._open.full:
-            done += self._finish()
-        return done
+        if line.has(AcqFlag.LAST_IN_REPETITION):
+            frame.flagged = True
+        return self._complete()
 
     def flush(self) -> list[Frame]:
-        """Complete the open frame and any held back (end of stream, or the stream went quiet)."""
-        done = self._finish() if self._open is not None else []
+        """Complete every open frame and any held back (end of stream, or the stream went quiet)."""
+        for frame in self._open.values():
+            frame.closed = True
+        done = self._complete()
         if self._held:
             self._give_up_tick()
             done += self._release()
@@ -306,8 +356,31 @@ class FrameAssembler:
 
     @property
     def open_frame(self) -> tuple[int, int] | None:
-        """``(plane, repetition)`` of the frame being filled."""
-        return None if self._open is None else (self._open.plane, self._open.repetition)
+        """``(plane, repetition)`` of the oldest frame being filled, None when none is."""
+        return next(iter(self._open), None)
+
+    @property
+    def open_frames(self) -> list[tuple[int, int]]:
+        """``(plane, repetition)`` of every frame being filled, in acquisition order."""
+        return list(self._open)
+
+    def _refuse_late(self, line: ReadoutLine, key: tuple[int, int]) -> None:
+        """Count and refuse a line whose frame has completed (or could only leave out of order)."""
+        plane, rep = key
+        received = self._done.get(key)
+        late = received is None or (line.idx.kspace_encode_step_1, line.idx.contrast) not in received
+        self.counters["lines_stale"] += 1
+        if late:
+            self.counters["lines_late"] += 1
+        if received is not None:
+            what = (f"frame {rep} of plane {plane} already completed without this line (profile "
+                    f"{line.idx.kspace_encode_step_1}, echo {line.idx.contrast}): it arrived too late" if late else
+                    f"frame {rep} of plane {plane} already completed with this line (profile "
+                    f"{line.idx.kspace_encode_step_1}, echo {line.idx.contrast}): resent")
+        else:
+            what = (f"frame {rep} of plane {plane} already completed, or would start after frame "
+                    f"{self._newest[plane]} of its plane (out of acquisition order): the line arrived too late")
+        raise LateLine(what, late)
 
     # -- spokes ------------------------------------------------------------------------------------
     def _spoke(self, line: ReadoutLine) -> tuple[float, float, bool]:
@@ -334,10 +407,29 @@ class FrameAssembler:
         return fit[0], fit[1], True
 
     # -- completion and time base --------------------------------------------------------------------
-    def _finish(self) -> list[Frame]:
-        assert self._open is not None
-        done, self._open = self._open, None
-        self._done_through[done.plane] = max(done.repetition, self._done_through.get(done.plane, -1))
+    def _complete(self) -> list[Frame]:
+        """Close the frames the rules close, then let every closed or whole frame at the head leave."""
+        frames = list(self._open.values())
+        n = len(frames)
+        last = -1
+        for i, frame in enumerate(frames):
+            newer = n - 1 - i
+            if newer > self.reorder_frames or (frame.flagged and newer > 0) or frame.closed:
+                last = i
+        for frame in frames[:last + 1]:
+            frame.closed = True  # completing a frame completes every older one: frames leave in order
+        done: list[Frame] = []
+        for frame in frames:
+            if not (frame.closed or frame.full):
+                break
+            del self._open[(frame.plane, frame.repetition)]
+            done += self._finish(frame)
+        return done
+
+    def _finish(self, done: _OpenFrame) -> list[Frame]:
+        self._done[(done.plane, done.repetition)] = done.received_keys()
+        while len(self._done) > _DONE_HISTORY:
+            self._done.popitem(last=False)
         self.counters["frames_completed"] += 1
         if not done.full:
             self.counters["frames_incomplete"] += 1

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from smarttrack.pipelines.assembly import MAX_HELD_FRAMES, FrameAssembler
+from smarttrack.pipelines.assembly import MAX_HELD_FRAMES, FrameAssembler, LateLine
 from smarttrack.protocol.errors import ProtocolError
 from smarttrack.protocol.messages import (
     CORONAL,
@@ -150,15 +150,18 @@ def test_assembler_counts_missing_and_duplicate_lines_and_missing_profiles():
     lines = _frame_lines(header, rep=0)
     dropped = lines.pop(3)  # one line
     lines.insert(5, lines[1])  # duplicate
-    (frame,) = _feed(asm, lines)
+    assert _feed(asm, lines) == []  # flagged but short of a line: it may still be in flight
+    frame1 = _frame_lines(header, rep=1)
+    (frame,) = asm.add(frame1[0], 1)  # the next frame started: the flag's frame is done
     assert frame.lines_missing == 1 and frame.lines_duplicate == 1
     j = frame.profiles.tolist().index(dropped.idx.kspace_encode_step_1)
     assert not frame.received[dropped.idx.contrast, j]
     assert np.all(frame.kspace[dropped.idx.contrast, :, j] == 0)
     assert asm.counters["frames_incomplete"] == 1 and asm.counters["lines_duplicate"] == 1
     # A wholly missing profile: the frame has 11 profiles, and its 3 lines count as missing.
-    lines = [ln for ln in _frame_lines(header, rep=1) if ln.idx.kspace_encode_step_1 != 15]
-    (frame,) = _feed(asm, lines)
+    lines = [ln for ln in frame1[1:] if ln.idx.kspace_encode_step_1 != 15]
+    assert _feed(asm, lines) == []
+    (frame,) = asm.flush()
     assert frame.n_profiles == 11 and 15 not in frame.profiles
     assert frame.lines_expected == 36 and frame.lines_missing == 3
     assert frame.tr_index.tolist() == [0, 1, 2, 4, 5, 6, 7, 8, 9, 10, 11]  # the stamps keep the gap
@@ -173,15 +176,29 @@ def test_assembler_completes_as_soon_as_every_line_is_in():
     assert frame.complete and asm.open_frame is None
 
 
-def test_assembler_next_frame_completes_a_frame_without_last_line():
+def test_assembler_frame_after_next_completes_a_frame_without_last_line():
     header = _header()
     asm = FrameAssembler(header)
     for line in _frame_lines(header, rep=0)[:-1]:  # the LAST_IN_REPETITION line is lost
         assert asm.add(line, 1) == []
+    # Frame 1 may still bring frame 0's last line (reordered across the boundary): frame 0 stays open, and
+    # frame 1, whole, waits behind it so that frames leave in acquisition order.
+    assert _feed(asm, _frame_lines(header, rep=1), 2) == []
+    assert asm.open_frames == [(0, 0), (0, 1)]
+    done = asm.add(_frame_lines(header, rep=2)[0], 3)
+    assert [(f.frame, f.lines_missing) for f in done] == [(0, 1), (1, 0)]
+    assert asm.open_frame == (0, 2)
+
+
+def test_assembler_next_frame_completes_a_frame_without_last_line_when_reordering_is_off():
+    header = _header()
+    asm = FrameAssembler(header, reorder_frames=0)
+    assert _feed(asm, _frame_lines(header, rep=0)[:-1]) == []
     done = asm.add(_frame_lines(header, rep=1)[0], 2)
-    assert [f.frame for f in done] == [0]
-    assert done[0].lines_missing == 1
+    assert [(f.frame, f.lines_missing) for f in done] == [(0, 1)]
     assert asm.open_frame == (0, 1)
+    with pytest.raises(ValueError, match="reorder_frames"):
+        FrameAssembler(header, reorder_frames=-1)
 
 
 def test_assembler_rejects_stale_and_foreign_lines_and_keeps_going():
@@ -316,3 +333,138 @@ def test_assembler_notes_a_declared_tick_that_contradicts_the_stamps_once():
     good = FrameAssembler(header)
     _feed(good, _frame_lines(header, 0, tick_us=100.0))
     assert good.take_notes() == [] and good.counters["frames_tick_mismatch"] == 0
+
+
+# -- reordered streams: lines of a frame in any order, a few frames open ---------------------------------------
+def _shuffled(lines_per_frame, seed):
+    """Each frame's lines in a random order; flags stay on their original lines (the last may come first)."""
+    rng = np.random.default_rng(seed)
+    return [[lines[i] for i in rng.permutation(len(lines))] for lines in lines_per_frame]
+
+
+def _same_frames(a, b):
+    assert [(f.plane, f.frame) for f in a] == [(f.plane, f.frame) for f in b]
+    for x, y in zip(a, b, strict=True):
+        assert x.profiles.tolist() == y.profiles.tolist() and x.time_s == y.time_s
+        np.testing.assert_array_equal(x.kspace, y.kspace)
+        np.testing.assert_array_equal(x.received, y.received)
+        np.testing.assert_array_equal(x.tr_index, y.tr_index)
+
+
+def test_assembler_shuffled_frames_complete_whole_at_their_last_line_like_ordered_ones():
+    header = _header()
+    ordered = [_frame_lines(header, r) for r in range(8)]
+    asm = FrameAssembler(header)
+    shuffled, streams = [], _shuffled(ordered, seed=4)
+    assert sum(not lines[-1].has(AcqFlag.LAST_IN_REPETITION) for lines in streams) == 8  # every flag moved
+    for lines in streams:
+        assert _feed(asm, lines[:-1]) == []  # the flag, wherever it came, closes nothing by itself
+        (frame,) = asm.add(lines[-1], 1)  # complete at the frame's last arriving line: no wait
+        shuffled.append(frame)
+    ref = FrameAssembler(header)
+    _same_frames(shuffled, _feed(ref, [ln for lines in ordered for ln in lines]))
+    assert all(f.complete for f in shuffled) and asm.counters["lines_stale"] == 0
+    assert asm.counters["frames_incomplete"] == 0 and asm.counters["lines_accepted"] == 8 * P * 3
+
+
+def test_assembler_shuffled_interleaved_planes_leave_in_acquisition_order():
+    header = _header(planes=(CORONAL, SAGITTAL))
+    # The simulator's order: planes interleaved frame by frame, repetition counted per plane.
+    ordered = [_frame_lines(header, r, plane=p) for r in range(4) for p in range(2)]
+    asm = FrameAssembler(header)
+    frames = _feed(asm, [ln for lines in _shuffled(ordered, seed=5) for ln in lines])
+    assert [(f.plane, f.frame) for f in frames] == [(p, r) for r in range(4) for p in range(2)]
+    _same_frames(frames, _feed(FrameAssembler(header), [ln for lines in ordered for ln in lines]))
+
+
+def test_assembler_shuffled_frame_with_a_dropped_line_completes_when_the_next_frame_starts():
+    header = _header()
+    (f0, f1, f2, f3) = _shuffled([_frame_lines(header, r) for r in range(4)], seed=6)
+    flagged = next(i for i, ln in enumerate(f0) if ln.has(AcqFlag.LAST_IN_REPETITION))
+    dropped = f0.pop(flagged + 1 if flagged + 1 < len(f0) else 0)  # a line other than the flagged one
+    asm = FrameAssembler(header)
+    assert _feed(asm, f0) == []
+    (frame,) = asm.add(f1[0], 2)  # the flag's hint: done once a newer frame opened
+    assert frame.frame == 0 and frame.lines_missing == 1
+    assert not frame.received[dropped.idx.contrast, frame.profiles.tolist().index(dropped.idx.kspace_encode_step_1)]
+    # Frame 1 loses its flagged line: it waits for the frame after next (its lines might still come), and
+    # frame 2, whole, waits behind it; then both leave, in order.
+    f1 = [ln for ln in f1[1:] if not ln.has(AcqFlag.LAST_IN_REPETITION)]
+    assert len(f1) == P * 3 - 2 and _feed(asm, f1 + f2) == []
+    done = asm.add(f3[0], 3)
+    assert [(f.frame, f.lines_missing) for f in done] == [(1, 1), (2, 0)]
+    assert asm.counters["frames_incomplete"] == 2 and asm.counters["lines_stale"] == 0
+
+
+def test_assembler_duplicates_in_a_shuffled_frame_are_counted_and_not_used():
+    header = _header()
+    (lines,) = _shuffled([_frame_lines(header, 0)], seed=7)
+    copy = dataclasses.replace(lines[3], data=np.zeros_like(lines[3].data))  # a resent line, other samples
+    lines.insert(10, copy)
+    asm = FrameAssembler(header)
+    (frame,) = _feed(asm, lines)
+    assert frame.complete and frame.lines_duplicate == 1 and asm.counters["lines_duplicate"] == 1
+    j = frame.profiles.tolist().index(copy.idx.kspace_encode_step_1)
+    assert frame.kspace[copy.idx.contrast, 0, j, 1] != 0  # the first copy's samples
+
+
+def test_assembler_takes_a_line_late_by_one_frame_and_refuses_one_later_without_folding_it():
+    header = _header()
+    f0, f1, f2, f3 = (_frame_lines(header, r) for r in range(4))
+    straggler, lost = f0.pop(), f1.pop(4)
+    asm = FrameAssembler(header)
+    assert _feed(asm, f0 + f1[:5]) == []  # frame 0 is short of a line: still open while frame 1 comes in
+    (frame0,) = asm.add(straggler, 2)  # frame 0's (flagged) last line after frame 1 started: still its own
+    assert frame0.frame == 0 and frame0.complete
+    (frame1,) = _feed(asm, f1[5:] + [f2[0]])  # frame 1's flag and the next frame: done, a line short
+    assert frame1.frame == 1 and frame1.lines_missing == 1
+    with pytest.raises(LateLine, match="without this line") as err:  # frame 1's line after it completed
+        asm.add(lost, 3)
+    assert err.value.late and err.value.field == "idx.repetition"
+    with pytest.raises(LateLine, match="resent") as err:  # a copy of a line frame 0 had
+        asm.add(f0[0], 4)
+    assert not err.value.late
+    (frame2,) = _feed(asm, f2[1:])
+    assert frame2.complete and frame2.lines_duplicate == 0  # nothing of frame 1 folded into it
+    assert asm.counters["lines_stale"] == 2 and asm.counters["lines_late"] == 1
+    _feed(asm, f3)
+    assert asm.counters["lines_accepted"] == 4 * P * 3 - 1
+
+
+def test_assembler_refuses_a_frame_that_would_start_after_a_newer_frame_of_its_plane():
+    header = _header()
+    asm = FrameAssembler(header)
+    _feed(asm, _frame_lines(header, 0) + _frame_lines(header, 2)[:4])  # frame 1 never came
+    with pytest.raises(LateLine, match="out of acquisition order") as err:
+        asm.add(_frame_lines(header, 1)[0], 2)
+    assert err.value.late and asm.counters["lines_late"] == 1
+    assert asm.open_frames == [(0, 2)]
+
+
+def test_assembler_keeps_at_most_reorder_frames_plus_one_open():
+    header = _header(planes=(CORONAL, SAGITTAL))
+    for reorder in (0, 1, 3):
+        asm = FrameAssembler(header, reorder_frames=reorder)
+        frames, most = [], 0
+        for r in range(6):
+            for p in range(2):
+                lines = [ln for ln in _frame_lines(header, r, plane=p) if not ln.has(AcqFlag.LAST_IN_REPETITION)]
+                for ln in lines[1:]:  # every frame short of two lines, its flag among them
+                    frames += asm.add(ln, 1)
+                    most = max(most, len(asm.open_frames))
+        frames += asm.flush()
+        assert most == reorder + 1
+        assert [(f.plane, f.frame) for f in frames] == [(p, r) for r in range(6) for p in range(2)]
+        assert all(f.lines_missing == 2 for f in frames)
+
+
+def test_assembler_last_in_measurement_on_a_shuffled_frame_waits_for_the_frames_lines():
+    header = _header()
+    (lines,) = _shuffled([_frame_lines(header, 0)], seed=8)
+    i = next(i for i, ln in enumerate(lines) if ln.has(AcqFlag.LAST_IN_REPETITION))
+    lines[i] = dataclasses.replace(lines[i], flags=lines[i].flags | AcqFlag.LAST_IN_MEASUREMENT.bit)
+    assert i < len(lines) - 1
+    asm = FrameAssembler(header)
+    assert _feed(asm, lines[:-1]) == []
+    (frame,) = asm.add(lines[-1], 1)
+    assert frame.complete
