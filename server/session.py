@@ -16,8 +16,10 @@ header has not been seen yet are held (bounded) and counted. A header starts a
   (the pipeline could not be configured for this header).
 
 A new ``measurement_uid``, or a changed header under the same uid, ends the current session and starts a
-new one. Tracking starts at the first *full* frame: a server that joins mid-measurement skips lines until a
-frame starts (a line flagged ACQ_FIRST_IN_REPETITION, or the first echo of the first profile of a frame).
+new one. Tracking starts at the first *full* frame: a server that joins mid-measurement drops the frame in
+progress (the first frame out of the assembler, when it lacks lines; the lines of a frame may arrive in any
+order, so no single line marks its start). ACQ_LAST_IN_MEASUREMENT ends the session once every open frame has
+completed (whole, or at the idle flush), as reordered lines of the last frame may still follow it.
 
 A header without ``tick_us`` (a spec-only adapter that does not know its scanner's tick) is reported
 (``tick_unknown``); the frame assembler infers the tick from the stamps against TR, and its notes become
@@ -37,7 +39,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from smarttrack.pipelines.assembly import FrameAssembler
+from smarttrack.pipelines.assembly import FrameAssembler, LateLine
 from smarttrack.pipelines.frame import Frame
 from smarttrack.protocol.errors import ProtocolError
 from smarttrack.protocol.messages import AcqFlag, Level, ReadoutLine, SequenceHeader
@@ -183,14 +185,6 @@ ProcessorFactory = Callable[[SequenceHeader], Callable[[Frame], Any]]
 SinkFactory = Callable[["MeasurementSession"], Callable[[Processed[Frame]], None]]
 
 
-def is_frame_start(line: ReadoutLine, header: SequenceHeader) -> bool:
-    """True if ``line`` is the first one a scanner acquires of its frame."""
-    if line.has(AcqFlag.FIRST_IN_REPETITION):
-        return True
-    first_profile = (line.idx.repetition % header.acceleration) * header.profiles_per_frame
-    return line.idx.kspace_encode_step_1 == first_profile and line.idx.contrast == 0
-
-
 class MeasurementSession:
     """One (scanner, measurement_uid): assembler, backlog, worker and counters.
 
@@ -234,7 +228,8 @@ class MeasurementSession:
         self._t0 = time.perf_counter()
         self._configured_perf: float | None = None
         self._backlog = LineBacklog(settings.max_buffered_lines, settings.max_buffered_bytes)
-        self._gate_open = False
+        self._gate_open = False  # opens with the first frame that leaves the assembler
+        self._end_seen = False  # the ACQ_LAST_IN_MEASUREMENT line came
         self._last_line_perf = time.perf_counter()
         self._ready = threading.Event()
         self._failed = threading.Event()
@@ -316,8 +311,10 @@ class MeasurementSession:
                 and self.assembler.open_frame is not None:
             if time.perf_counter() - self._last_line_perf > self.settings.idle_flush_s:
                 for frame in self.assembler.flush():
-                    self._submit(frame)
+                    self._submit_first_whole(frame)
                 self._relay_assembler_notes()
+                if self._end_seen:
+                    self.end("last_in_measurement")
 
     def end(self, reason: str, drain_backlog: bool = True) -> None:
         """Complete the open frame, let the worker finish its queue, and stop taking lines.
@@ -335,7 +332,7 @@ class MeasurementSession:
                 self._assemble(*self._backlog.popleft())
         if was in (State.STREAMING, State.CATCHING_UP):
             for frame in self.assembler.flush():
-                self._submit(frame)
+                self._submit_first_whole(frame)
             self._relay_assembler_notes()
         left = self._backlog.clear()
         if left:
@@ -438,24 +435,31 @@ class MeasurementSession:
         self.events.emit(self.scanner, Level.INFO, "session_streaming", message, **context)
 
     def _assemble(self, line: ReadoutLine, received_ns: int) -> None:
-        if not self._gate_open:
-            if not is_frame_start(line, self.header):
-                self.counters.add("lines_before_first_frame")
-                return
-            self._gate_open = True
+        if line.has(AcqFlag.LAST_IN_MEASUREMENT):
+            self._end_seen = True  # its frame may still miss reordered lines: the end waits for them
         try:
             frames = self.assembler.add(line, received_ns)
         except ProtocolError as exc:
-            self.events.emit(self.scanner, Level.WARNING, "line_rejected", str(exc),
+            late = isinstance(exc, LateLine) and exc.late
+            self.events.emit(self.scanner, Level.WARNING, "line_late" if late else "line_rejected", str(exc),
                              measurement_uid=self.measurement_uid, field=exc.field,
                              repetition=line.idx.repetition, plane=line.idx.slice)
-            self._relay_assembler_notes()
-            return
+            frames = []
         self._relay_assembler_notes()
         for frame in frames:
-            self._submit(frame)
-        if line.has(AcqFlag.LAST_IN_MEASUREMENT):
+            self._submit_first_whole(frame)
+        if self._end_seen and self.assembler.open_frame is None:
             self.end("last_in_measurement", drain_backlog=False)
+
+    def _submit_first_whole(self, frame: Frame) -> None:
+        """Submit ``frame``, unless it is the first and lacks lines: the frame in progress when this server
+        joined mid-measurement (its lines may arrive in any order, so no single line marks a frame's start)."""
+        if not self._gate_open:
+            self._gate_open = True
+            if not frame.complete:
+                self.counters.add("lines_before_first_frame", frame.lines_received)
+                return
+        self._submit(frame)
 
     def _relay_assembler_notes(self) -> None:
         """The assembler's notes on the time base (tick inferred, tick against TR) as events."""

@@ -290,3 +290,70 @@ def test_session_turns_the_assemblers_tick_notes_into_events(tmp_path):
     assert wait_for(lambda: (mgr.poll(), session.worker.n_processed == 3)[1], 20)
     assert [e for e in _events(events) if e.code == "tick_mismatch"]
     mgr.close()
+
+
+def _shuffled_within_frames(lines, per_frame, seed):
+    """Each frame's lines in a random order, flags on their original lines, at the original times."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for f in range(0, len(lines), per_frame):
+        chunk = lines[f:f + per_frame]
+        out += [(chunk[k][0], chunk[i][1]) for k, i in enumerate(rng.permutation(len(chunk)))]
+    return out
+
+
+def test_session_joining_a_shuffled_stream_mid_frame_starts_at_the_next_whole_frame(tmp_path):
+    mgr, sink, _ = _manager(tmp_path, max_queued_frames=16)
+    header = small_header("m-join-shuffled")
+    per_frame = header.profiles_per_frame * header.n_echoes
+    lines = _shuffled_within_frames(synthetic_lines(header, 4), per_frame, seed=2)
+    joined = lines[per_frame + 5:]  # joined mid-way through frame 1: the frame-start line may be anywhere
+    session = mgr.on_header("s0", header)
+    _feed(mgr, "s0", joined)
+    assert wait_for(lambda: (mgr.poll(), session.worker.n_processed >= 2)[1], 20)
+    session.end("test")
+    assert session.worker.join(10)
+    done = sink.by_uid["m-join-shuffled"]
+    assert [p.item.frame for p in done] == [2, 3] and all(p.item.complete for p in done)
+    assert session.counters["lines_before_first_frame"] == per_frame - 5
+
+
+def test_session_shuffled_stream_uses_every_line_and_ends_after_its_last_frame(tmp_path):
+    mgr, sink, events = _manager(tmp_path, max_queued_frames=16)
+    header = small_header("m-shuffled")
+    per_frame = header.profiles_per_frame * header.n_echoes
+    lines = synthetic_lines(header, 4)
+    lines[-1] = (lines[-1][0], _ended(lines[-1][1]))
+    lines = _shuffled_within_frames(lines, per_frame, seed=3)
+    assert not lines[-1][1].has(AcqFlag.LAST_IN_MEASUREMENT)  # the end flag arrives before the frame's last line
+    session = mgr.on_header("s0", header)
+    _feed(mgr, "s0", lines)
+    assert wait_for(lambda: (mgr.poll(), session.state == State.ENDED and not session.worker.alive)[1], 20)
+    done = sink.by_uid["m-shuffled"]
+    assert [p.item.frame for p in done] == [0, 1, 2, 3] and all(p.item.complete for p in done)
+    assert session.end_reason == "last_in_measurement" and session.counters["lines_while_ended"] == 0
+    summary = session.summary()["counters"]
+    assert summary["assembler_lines_accepted"] == 4 * per_frame and "assembler_lines_stale" not in summary
+    assert "line_rejected" not in _codes(events)
+
+
+def test_session_line_late_for_a_processed_frame_is_an_event_and_not_used(tmp_path):
+    mgr, sink, events = _manager(tmp_path, max_queued_frames=16)
+    header = small_header("m-late-line")
+    per_frame = header.profiles_per_frame * header.n_echoes
+    lines = synthetic_lines(header, 3)
+    straggler = lines.pop(per_frame + 4)  # a line of frame 1, arriving after frame 2 ...
+    lines.append(straggler)
+    lines.append(lines[3])  # ... and a copy of a line frame 0 had
+    session = mgr.on_header("s0", header)
+    _feed(mgr, "s0", lines)
+    assert wait_for(lambda: (mgr.poll(), session.worker.n_processed == 3)[1], 20)
+    assert [(p.item.frame, p.item.lines_missing) for p in sink.by_uid["m-late-line"]] == [(0, 0), (1, 1), (2, 0)]
+    evs = _events(events)
+    (late,) = [e for e in evs if e.code == "line_late"]
+    assert late.context["repetition"] == 1 and late.context["field"] == "idx.repetition"
+    (resent,) = [e for e in evs if e.code == "line_rejected"]
+    assert "resent" in resent.message and resent.context["repetition"] == 0
+    counters = session.summary()["counters"]
+    assert counters["assembler_lines_stale"] == 2 and counters["assembler_lines_late"] == 1
+    mgr.close()
