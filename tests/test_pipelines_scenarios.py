@@ -6,6 +6,7 @@ The full table (300-frame streams) is in `make bench`; these use a few seconds o
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from smarttrack.client.bench import load_cases
@@ -13,7 +14,8 @@ from smarttrack.pipelines.chain import Pipeline, parse_chain, read_chain_data
 from smarttrack.pipelines.evaluation import evaluate_poses
 from smarttrack.pipelines.replay import pose_record, replay_lines
 from smarttrack.pipelines.result import pose_frame
-from smarttrack.simulation.scenarios import make_scenario
+from smarttrack.simulation.scenarios import SCENARIOS, make_scenario
+from smarttrack.simulation.sequence import small_header
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -78,3 +80,38 @@ def test_replay_and_evaluate_commands_on_an_mrd_recording(tmp_path, template_cac
     assert report["n_frames"] == 17 and report["mean_mm"] <= 0.5
     assert {p.name for p in (tmp_path / "fig").glob("*.png")} == {"position_fh.png", "error.png",
                                                                   "anatomical_overlay.png"}
+
+
+def _shuffled_within_frames(lines, per_frame, seed):
+    """Each frame's lines in a random order (the simulator sends frames whole, planes interleaved frame by
+    frame); the ACQ_*_IN_REPETITION flags stay on their original lines."""
+    rng = np.random.default_rng(seed)
+    assert len(lines) % per_frame == 0
+    return [ln for f in range(0, len(lines), per_frame)
+            for ln in (lines[f + i] for i in rng.permutation(per_frame))]
+
+
+@pytest.mark.parametrize("name, config, n_frames", [
+    ("spheres-linear", "spheres.toml", 24),
+    pytest.param("dualplane-needle", "needle-dualplane.toml", 16, marks=pytest.mark.slow),
+])
+def test_lines_shuffled_within_each_frame_track_as_well_as_ordered(template_cache, name, config, n_frames):
+    """The spec lets a frame's lines arrive in any order: the same stream shuffled frame by frame poses every
+    frame, with the accuracy of the ordered stream."""
+    sc = make_scenario(name, n_frames=n_frames, seed=3, header=small_header(f"shuffled-{name}",
+                                                                             planes=SCENARIOS[name].planes))
+    ordered = [line for _, line in sc.lines()]
+    shuffled = _shuffled_within_frames(ordered, sc.header.profiles_per_frame * sc.header.n_echoes, seed=11)
+    assert sum(a is not b for a, b in zip(ordered, shuffled, strict=True)) > 0.9 * len(ordered)
+    runs = []
+    for lines in (ordered, shuffled):
+        pipe = Pipeline(parse_chain(read_chain_data(CONFIGS / config), config), cache_dir=template_cache)
+        results = list(replay_lines(pipe, sc.header, lines))
+        assert [(f.plane, f.frame) for f, _ in results] == [(t.plane, t.frame) for t in sc.truth.frames]
+        assert all(f.complete for f, _ in results)
+        runs.append(evaluate_poses(sc.truth, [pose_record(pose_frame(f, r)) for f, r in results]))
+    ref, got = runs
+    print(f"{name}: ordered {ref.mean_mm:.3f} mm, shuffled {got.mean_mm:.3f} mm")
+    assert got.n_frames == ref.n_frames == n_frames
+    assert got.identity_swaps == ref.identity_swaps == 0 and got.frames_lost == ref.frames_lost
+    assert abs(got.mean_mm - ref.mean_mm) <= 0.01 and abs(got.max_mm - ref.max_mm) <= 0.05
