@@ -440,10 +440,12 @@ class MeasurementSession:
         try:
             frames = self.assembler.add(line, received_ns)
         except ProtocolError as exc:
-            late = isinstance(exc, LateLine) and exc.late
-            self.events.emit(self.scanner, Level.WARNING, "line_late" if late else "line_rejected", str(exc),
-                             measurement_uid=self.measurement_uid, field=exc.field,
-                             repetition=line.idx.repetition, plane=line.idx.slice)
+            context = {"measurement_uid": self.measurement_uid, "field": exc.field,
+                       "repetition": line.idx.repetition, "plane": line.idx.slice}
+            if isinstance(exc, LateLine) and exc.late:  # its frame was processed without it
+                self.events.emit(self.scanner, Level.WARNING, "line_late", str(exc), **context)
+            else:
+                self.events.emit(self.scanner, Level.WARNING, "line_rejected", str(exc), **context)
             frames = []
         self._relay_assembler_notes()
         for frame in frames:
