@@ -468,3 +468,13 @@ def test_assembler_last_in_measurement_on_a_shuffled_frame_waits_for_the_frames_
     assert _feed(asm, lines[:-1]) == []
     (frame,) = asm.add(lines[-1], 1)
     assert frame.complete
+
+
+def test_assembler_last_flag_on_a_wrong_line_closes_nothing_early():
+    header = _header()
+    lines = _frame_lines(header, 0, last=False) + _frame_lines(header, 1, last=False)
+    lines[2] = dataclasses.replace(lines[2], flags=lines[2].flags | AcqFlag.LAST_IN_REPETITION.bit)  # frame 0's
+    asm = FrameAssembler(header)
+    done = [(i, f.frame) for i, line in enumerate(lines) for f in asm.add(line, 1)]
+    assert done == [(P * 3 - 1, 0), (2 * P * 3 - 1, 1)]  # each at its own last line, whole
+    assert asm.counters["frames_incomplete"] == 0 and asm.counters["lines_stale"] == 0
