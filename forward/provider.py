@@ -45,12 +45,12 @@ from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from smarttrack.protocol.messages import SequenceHeader
 from smarttrack.protocol.trajectory import radial_trajectory
 
 from .devices import DeviceModel, make_device
+from .progress import Progress, progress_bar
 from .spins import SimulationGrid
 from .templates import (
     DEFAULT_EPS,
@@ -70,7 +70,6 @@ __all__ = [
     "TemplateProvider",
     "angular_grid_divisions",
     "box_radius_px",
-    "build_library",
     "build_table",
     "choose_n_theta",
     "load_or_build",
@@ -224,7 +223,7 @@ def _table_points(header: SequenceHeader, n_theta: int, echo: int, center: float
 
 
 def _tables(header: SequenceHeader, plane: int, evaluate: TemplateFunction, settings: TableSettings,
-            bar: tqdm) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+            bar: Progress) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     n_theta = settings.resolved(header)["n_theta"]
     pad = settings.pad
     centers = _table_centers(header, settings.extra_centers)
@@ -256,7 +255,7 @@ def build_table(
     """
     settings = settings or TableSettings()
     t0 = time.perf_counter()
-    bar = tqdm(total=header.n_echoes + 1, desc=f"template {device.name}", unit="step", disable=not progress)
+    bar = progress_bar(header.n_echoes + 1, f"template {device.name}", "step", enabled=progress)
     physics = DevicePerturbation(device, header, plane, grid=settings.grid, t2star_ms=settings.t2star_ms,
                                  eps=settings.eps)
     bar.update(1)
@@ -290,7 +289,7 @@ def table_from_function(
     t0 = time.perf_counter()
     samples, echoes, centers, pad = _tables(
         header, plane, lambda p, e, k, t: np.asarray(evaluate(p, e, k, t), dtype=np.complex64), settings,
-        tqdm(disable=True))
+        progress_bar(0, enabled=False))
     return TemplateTable(samples=samples, echoes=echoes, centers=centers, pad=pad, device=name, device_params={},
                          header_hash=header.reconstruction_hash(), plane=plane,
                          header_fields=header_fields(header, plane), settings=settings.resolved(header),
@@ -348,26 +347,6 @@ def load_or_build(
     table = build_table(device, header, plane, settings, progress=progress)
     table.save(path)
     return table
-
-
-def build_library(
-    devices: Sequence[DeviceModel],
-    header: SequenceHeader,
-    plane: int = 0,
-    settings: TableSettings | None = None,
-    *,
-    cache_dir: str | os.PathLike | None = None,
-    progress: bool = False,
-) -> list[TemplateTable]:
-    """Tables of several devices (e.g. one needle per direction, :func:`needle_directions`) for one plane,
-    cached in ``cache_dir`` when given."""
-    out = []
-    for dev in tqdm(devices, desc="library", unit="template", disable=not progress):
-        if cache_dir is None:
-            out.append(build_table(dev, header, plane, settings))
-        else:
-            out.append(load_or_build(cache_dir, dev, header, plane, settings))
-    return out
 
 
 def _kernel(frac: np.ndarray, kind: str) -> tuple[np.ndarray, np.ndarray]:
