@@ -83,8 +83,9 @@ class StatusService:
     (the dispatcher) for a fresh snapshot with :meth:`want_snapshot`, waits for it at most
     ``max_wait_s`` (else it answers from the last one), and replies from it: the dispatcher builds at most one
     snapshot per pass and at most one per ``min_snapshot_interval_s``, however many queries arrive, and
-    never encodes or sends a reply. Queries beyond ``rate_per_s`` (a token bucket of ``burst``) get a short
-    error reply ``rate limited`` and are counted in ``status_queries_rate_limited``.
+    never encodes or sends a reply. Queries beyond ``rate_per_s`` (a token bucket of ``burst``) are counted
+    in ``status_queries_rate_limited`` and get a short error reply ``rate limited``, as many as the same
+    rate allows; the rest of a flood is dropped without a reply (``status_queries_refused`` too).
 
     Parameters
     ----------
@@ -113,8 +114,7 @@ class StatusService:
         self._capacity = backlog
         self._snapshot: StatusSnapshot | None = None
         self._wanted = False
-        self._tokens = float(burst)
-        self._refill_s = time.monotonic()
+        self._buckets: dict[str, tuple[float, float]] = {}  # name -> (tokens, refilled at monotonic s)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="status", daemon=True)
         self._thread.start()
@@ -150,14 +150,13 @@ class StatusService:
             self._cond.notify_all()
 
     # ------------------------------------------------------------------------------ the service thread
-    def _take_token(self) -> bool:
+    def _take_token(self, bucket: str = "reply") -> bool:
         now = time.monotonic()
-        self._tokens = min(float(self.burst), self._tokens + (now - self._refill_s) * self.rate_per_s)
-        self._refill_s = now
-        if self._tokens >= 1.0:
-            self._tokens -= 1.0
-            return True
-        return False
+        tokens, since = self._buckets.get(bucket, (float(self.burst), now))
+        tokens = min(float(self.burst), tokens + (now - since) * self.rate_per_s)
+        ok = tokens >= 1.0
+        self._buckets[bucket] = (tokens - 1.0 if ok else tokens, now)
+        return ok
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -190,7 +189,11 @@ class StatusService:
 
         if not self._take_token():
             self._counters.add("status_queries_rate_limited")
-            query.reply_err(b"rate limited")
+            # The error replies are rate-limited too: beyond them a flood costs no reply at all.
+            if self._take_token("error"):
+                query.reply_err(b"rate limited")
+            else:
+                self._counters.add("status_queries_refused")
             return
         if snapshot is None:
             self._counters.add("status_queries_refused")
