@@ -120,8 +120,8 @@ def _code_levels(paths) -> dict[str, set[str]]:
     """Event codes emitted in the source, with the levels they are emitted at (empty: decided at run time)."""
     found: dict[str, set[str]] = {}
     emit = re.compile(r"\.emit\(\s*[^,]+,\s*Level\.(\w+),\s*f?\"([a-z_{}]+)\"")
-    # pipelines' event() helper, and the frame assembler's notes, which the session relays as events
-    event = re.compile(r"\b(?:event|AssemblyNote)\(\s*Level\.(\w+),\s*\"([a-z_]+)\"")
+    # pipelines' event() helper, the frame assembler's notes (the session relays them), a monitor's _emit()
+    event = re.compile(r"\b(?:event|AssemblyNote|_emit)\(\s*Level\.(\w+),\s*\"([a-z_]+)\"")
     track = re.compile(r"TrackEvent\(\s*\"([a-z_]+)\"")
     for path in paths:
         text = path.read_text()
