@@ -15,13 +15,15 @@ from __future__ import annotations
 import functools
 import math
 import sys
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 from scipy.optimize import linear_sum_assignment
+from scipy.stats import chi2
 
 from smarttrack.protocol.messages import DeviceState, PlaneGeometry
 
@@ -49,6 +51,7 @@ __all__ = [
 ]
 
 _FORBIDDEN = 1e12  # cost of a gated-out pair: never chosen over a real one
+_MISS = 1e6  # cost of leaving a track unassigned in the identity check: above any gated pair, below forbidden
 
 
 def assignment_cost(predicted_px: np.ndarray, candidates_px: np.ndarray, scores: np.ndarray) -> np.ndarray:
@@ -125,6 +128,16 @@ class TrackerSettings:
     reacquire_min_score: float = param(0.25, "re-acquisition needs this fraction of the reference PC score")
     min_separation_mm: float = param(4.0, "a re-acquired device starts at least this far from the others (mm)")
     score_memory: float = param(0.9, "weight of the past in the running reference PC score, in [0, 1)")
+    max_speed_mm_s: float = param(150.0, "divergence: a device faster than this is lost (mm/s; measured: the "
+                                         "simulated scenarios reach 56 mm/s)")
+    max_accel_mm_s2: float = param(5000.0, "divergence: a velocity change faster than this between two "
+                                           "supported updates is lost (mm/s^2)")
+    nis_window: int = param(5, "divergence: updates in the windowed innovation chi-square (NIS) test")
+    nis_p: float = param(1e-6, "divergence: false-alarm probability of the windowed NIS test")
+    slab_margin_mm: float = param(10.0, "divergence: lost when farther than half the slice thickness plus this "
+                                        "from the frame's plane (mm)")
+    identity_margin: float = param(9.0, "identity is kept only when every other association is this much less "
+                                        "likely, in -2 log likelihood (9: 90 times)")
 
     def __post_init__(self) -> None:
         check(self.model in MOTION_MODELS, "model", f"must be one of {tuple(MOTION_MODELS)}, got {self.model!r}")
@@ -135,6 +148,11 @@ class TrackerSettings:
         for key in ("gate_min_mm", "max_coast_frames", "reacquire_min_score", "min_separation_mm"):
             check(getattr(self, key) >= 0, key, f"must be >= 0, got {getattr(self, key)}")
         check(0 <= self.score_memory < 1, "score_memory", f"must be in [0, 1), got {self.score_memory}")
+        for key in ("max_speed_mm_s", "max_accel_mm_s2", "identity_margin"):
+            check(getattr(self, key) > 0, key, f"must be positive, got {getattr(self, key)}")
+        check(self.nis_window >= 1, "nis_window", f"must be >= 1, got {self.nis_window}")
+        check(0 < self.nis_p < 0.5, "nis_p", f"must be in (0, 0.5), got {self.nis_p}")
+        check(self.slab_margin_mm >= 0, "slab_margin_mm", f"must be >= 0, got {self.slab_margin_mm}")
 
 
 class MotionModel:
@@ -334,6 +352,14 @@ class KalmanEstimator:
         """No measurement: keep the prediction (filterpy ``update(None)``)."""
         self.filters[0].update(None)
 
+    def snapshot(self) -> dict:
+        """A copy of the estimator's state (:meth:`restore` puts it back; :meth:`to_dict` for a file)."""
+        return {"x": [f.x.copy() for f in self.filters], "P": [f.P.copy() for f in self.filters]}
+
+    def restore(self, snap: dict) -> None:
+        for f, x, p in zip(self.filters, snap["x"], snap["P"], strict=True):
+            f.x, f.P = np.array(x, dtype=np.float64), np.array(p, dtype=np.float64)
+
 
 class ImmEstimator(KalmanEstimator):
     """Interacting multiple models (Bar-Shalom; the steps of filterpy's ``IMMEstimator``) over filterpy
@@ -407,6 +433,17 @@ class ImmEstimator(KalmanEstimator):
     def coast(self) -> None:
         """No measurement: the mixture stays at its prediction, the mode probabilities unchanged."""
 
+    def snapshot(self) -> dict:
+        snap = super().snapshot()
+        snap["mu"] = self.mu.copy()
+        return snap
+
+    def restore(self, snap: dict) -> None:
+        super().restore(snap)
+        self.mu = np.array(snap["mu"], dtype=np.float64)
+        self._mix()
+        self._combine()
+
 
 def measurement_matrix(geometry: PlaneGeometry, coupling: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``H`` (2, 6) and offset (2,) so that ``plane_mm = H x - offset`` for a plane.
@@ -457,6 +494,28 @@ class Track:
         self.kf = self.model.estimator(x, p)
         self.time_s = float(time_s)
         self.n_missed = 0
+        # Divergence bookkeeping: the innovation chi-square of the latest updates, and the last state every
+        # check passed (a failed check goes back to it: the lost device is searched for from there).
+        self.nis: deque[float] = deque(maxlen=s.nis_window)
+        self.n_updates = 0
+        self.commit()
+
+    def commit(self) -> None:
+        """Remember the current state as the last one every divergence check passed."""
+        self.good = self.kf.snapshot()
+        self.good_position_mm = self.kf.x[:3].copy()
+        self.good_time_s = self.time_s
+        self.good_velocity_mm_s = self.kf.x[3:].copy()
+
+    def revert(self) -> None:
+        """Back to the last state every check passed (at its time: a lost device's position stays there)."""
+        self.kf.restore(self.good)
+        self.time_s = self.good_time_s
+
+    @property
+    def position_sd_mm(self) -> np.ndarray:
+        """(3,) standard deviation of the scanner position estimate (mm), from the covariance's diagonal."""
+        return np.sqrt(np.clip(np.diag(self.kf.P)[:3], 0.0, None))
 
     @property
     def position_mm(self) -> np.ndarray:
@@ -502,13 +561,39 @@ class Track:
             out = d if out is None else np.minimum(out, d)
         return out
 
+    def innovation_nll(
+        self, plane_mm: np.ndarray, geometry: PlaneGeometry, coupling: np.ndarray | None = None
+    ) -> np.ndarray:
+        """``-2 log N`` (K,) of in-plane measurements ``(K, 2)`` mm, up to a constant: the squared Mahalanobis
+        distance plus ``log det S`` (S in mm^2), the smallest over the estimator's filters.
+
+        Unlike the distance alone it compares tracks of different uncertainty: a candidate on a well-known
+        device's prediction is far likelier its own than that of a device whose gate has grown over a gap.
+        """
+        h, offset = measurement_matrix(geometry, coupling)
+        z = np.asarray(plane_mm, dtype=np.float64).reshape(-1, 2) + offset
+        r = self.model.measurement_noise()
+        out = None
+        for est in self.kf.filters:
+            s = h @ est.P @ h.T + r
+            innov = z - h @ est.x
+            nll = np.einsum("ki,ij,kj->k", innov, _inv(s), innov) + np.log(np.linalg.det(s))
+            out = nll if out is None else np.minimum(out, nll)
+        return out
+
     def update(
         self, plane_mm: np.ndarray, geometry: PlaneGeometry, score: float, coupling: np.ndarray | None = None
     ) -> None:
         """Correct with one in-plane measurement (2,) mm of this plane (``coupling``: see motion_coupling)."""
         h, offset = measurement_matrix(geometry, coupling)
-        self.kf.update(np.asarray(plane_mm, dtype=np.float64) + offset, h)
+        z = np.asarray(plane_mm, dtype=np.float64) + offset
+        # The normalised innovation squared against the combined prediction, for the windowed NIS test.
+        y = z - h @ self.kf.x
+        s_mat = h @ self.kf.P @ h.T + self.model.measurement_noise()
+        self.nis.append(float(y @ _inv(s_mat) @ y))
+        self.kf.update(z, h)
         self.n_missed = 0
+        self.n_updates += 1
         self.score = float(score)
 
     def coast(self) -> None:
@@ -520,11 +605,19 @@ class Track:
 
 @dataclass(frozen=True)
 class TrackEvent:
-    """Something a :class:`Tracker` step changed: ``code`` is ``"track_lost"`` or ``"track_reacquired"``."""
+    """Something a :class:`Tracker` step changed.
+
+    ``code``: ``"track_lost"`` (not seen for too long), ``"track_diverged"`` (a divergence check failed;
+    ``context["check"]`` names it: ``nis``, ``speed``, ``acceleration``, ``fov`` or ``slab``),
+    ``"track_reacquired"`` (a lost device found again, identity kept) or ``"identity_reset"`` (identities that
+    cannot be guaranteed got new ids; ``context["old_ids"]`` / ``["new_ids"]`` list them, comma separated, in
+    the same order). ``track_id`` is the device's id, None for an event about several.
+    """
 
     code: str
-    track_id: int
+    track_id: int | None
     message: str
+    context: dict[str, str | int | float | bool] = field(default_factory=dict)
 
 
 class Tracker:
@@ -532,6 +625,12 @@ class Tracker:
 
     Plain and stateful: ``initialize`` once with the first positions, then ``step`` per frame with that
     frame's candidates in its plane's (u, v) mm.
+
+    Integrity: a device is ``tracking`` only in a frame where a gated candidate updated it and every
+    divergence check passed (windowed NIS, speed, acceleration, field of view, slab); a failed check sends it
+    back to its last good state as ``lost``. Identities are kept only when the association is unambiguous
+    (:meth:`ambiguous`); otherwise the devices get new ids and an ``identity_reset`` event says so. Time
+    steps are the frames' own times, so a gap (dropped frames, a restart) grows every covariance.
 
     Parameters
     ----------
@@ -541,17 +640,27 @@ class Tracker:
         Devices to track.
     pixel_mm : float
         Image pixel size (mm): the assignment cost is in pixels, and the ``paper`` model's noise.
+    fov_mm : (float, float), optional
+        In-plane field of view (read, phase); a device outside it is lost (check ``fov``).
+    slice_thickness_mm : float, optional
+        Slab thickness; a device farther than half of it plus ``slab_margin_mm`` from the frame's plane is
+        lost (check ``slab``).
     """
 
-    def __init__(self, settings: TrackerSettings, n_devices: int, pixel_mm: float):
+    def __init__(self, settings: TrackerSettings, n_devices: int, pixel_mm: float,
+                 fov_mm: tuple[float, float] | None = None, slice_thickness_mm: float | None = None):
         if n_devices < 1:
             raise ValueError(f"n_devices must be >= 1, got {n_devices}")
         self.settings = settings
         self.n_devices = int(n_devices)
         self.model = motion_model(settings, pixel_mm)
         self.pixel_mm = self.model.pixel_mm
+        self.fov_mm = None if fov_mm is None else (float(fov_mm[0]), float(fov_mm[1]))
+        self.slice_thickness_mm = None if slice_thickness_mm is None else float(slice_thickness_mm)
         self.tracks: list[Track] = []
         self.reference_score = 0.0
+        self.next_id = self.n_devices
+        self._nis_limits = [float(chi2.ppf(1 - settings.nis_p, 2 * n)) for n in range(1, settings.nis_window + 1)]
 
     @property
     def initialized(self) -> bool:
@@ -594,69 +703,237 @@ class Tracker:
         scores = np.asarray(scores, dtype=np.float64).reshape(-1)
         if scores.shape[0] != cand.shape[0]:
             raise ValueError(f"{scores.shape[0]} scores for {cand.shape[0]} candidates")
-        for t in self.tracks:
-            t.predict(time_s)
-        events: list[TrackEvent] = []
         live = [t for t in self.tracks if t.state != DeviceState.LOST]
         lost = [t for t in self.tracks if t.state == DeviceState.LOST]
+        for t in live:
+            t.predict(time_s)
+        events: list[TrackEvent] = []
         taken: set[int] = set()
         pairs: dict[int, int] = {}
+        ambiguous: set[int] = set()
         if live and len(cand):
             pred = np.stack([t.predicted_plane_mm(geometry, coupling) for t in live])
             cost = assignment_cost(pred / self.pixel_mm, cand / self.pixel_mm, scores)
             dist_mm = np.linalg.norm(pred[:, None] - cand[None], axis=-1)
             maha = np.stack([t.innovation_distance(cand, geometry, coupling) for t in live])
-            pairs = assign(cost, (maha <= cfg.gate_sigma) | (dist_mm <= cfg.gate_min_mm))
+            gated = ((maha <= cfg.gate_sigma) | (dist_mm <= cfg.gate_min_mm)) & self._reachable(
+                live, cand, geometry, time_s)
+            pairs = assign(cost, gated)
+            nll = np.stack([t.innovation_nll(cand, geometry, coupling) for t in live])
+            ambiguous = self.ambiguous(nll, gated, pairs, self._device_like(scores))
+        resets: list[tuple[int, int]] = []
         for i, t in enumerate(live):
             j = pairs.get(i)
+            if j is not None and i in ambiguous:
+                taken.add(j)
+                resets.append((t.id, self._restart(t, geometry, cand[j], scores[j], time_s)))
+                continue
             if j is not None:
                 t.update(cand[j], geometry, scores[j], coupling)
                 taken.add(j)
-                t.state = DeviceState.TRACKING
-                self._remember_score(scores[j])
+                failed = self.divergence(t, geometry)
+                if failed is None:
+                    t.state = DeviceState.TRACKING
+                    t.commit()
+                    self._remember_score(scores[j])
+                else:
+                    events.append(self._diverged(t, *failed))
                 continue
             t.coast()
-            if t.n_missed > cfg.max_coast_frames:
+            failed = self._outside(t, geometry)
+            if failed is not None:
+                events.append(self._diverged(t, *failed))
+            elif t.n_missed > cfg.max_coast_frames:
+                t.revert()
                 t.state = DeviceState.LOST
                 events.append(TrackEvent("track_lost", t.id, f"device {t.id} lost after {t.n_missed} frames"))
             else:
                 t.state = DeviceState.COASTING
         for t in lost:
-            t.coast()
+            t.n_missed += 1
+            t.score = 0.0
         if lost and len(cand):
-            events += self._reacquire(lost, geometry, cand, scores, taken, time_s)
+            found, reset = self._reacquire(lost, geometry, cand, scores, taken, time_s)
+            events += found
+            resets += reset
+        if resets:
+            old, new = ",".join(str(a) for a, _ in resets), ",".join(str(b) for _, b in resets)
+            events.append(TrackEvent("identity_reset", None,
+                                     f"identity not guaranteed: devices {old} are now {new}",
+                                     {"old_ids": old, "new_ids": new}))
         return events
+
+    def position_sd_mm(self, t: Track, time_s: float) -> np.ndarray:
+        """(3,) position standard deviation (mm) of a track to publish at ``time_s``: its covariance's, and
+        for a lost device (held at its last good position) grown by ``max_speed_mm_s`` over the time since."""
+        sd = t.position_sd_mm
+        if t.state == DeviceState.LOST:
+            sd = np.hypot(sd, self.settings.max_speed_mm_s * max(float(time_s) - t.good_time_s, 0.0))
+        return sd
+
+    def _device_like(self, scores: np.ndarray) -> np.ndarray:
+        """Which candidates score like a device (the re-acquisition threshold of the reference score)."""
+        return scores >= self.settings.reacquire_min_score * self.reference_score
+
+    def _reachable(self, tracks: list[Track], cand: np.ndarray, geometry: PlaneGeometry,
+                   time_s: float) -> np.ndarray:
+        """(n_tracks, K) whether a device could have moved from its last good position to each candidate
+        at ``max_speed_mm_s`` (plus ``gate_min_mm``): a gate that has grown over a gap stays physical."""
+        cfg = self.settings
+        last = np.stack([geometry.to_plane_mm(t.good_position_mm) for t in tracks])
+        reach = np.array([cfg.max_speed_mm_s * max(time_s - t.good_time_s, 0.0) for t in tracks]) + cfg.gate_min_mm
+        return np.linalg.norm(last[:, None] - cand[None], axis=-1) <= reach[:, None]
+
+    def ambiguous(self, nll: np.ndarray, gated: np.ndarray, pairs: dict[int, int],
+                  device_like: np.ndarray) -> set[int]:
+        """Tracks whose assigned candidate does not prove their identity.
+
+        Over the gated device-like candidates, the association of least total ``-2 log`` likelihood
+        (:meth:`Track.innovation_nll`; a track that cannot be given a candidate stays unassigned) must be
+        the chosen one, and giving any track another candidate, or giving its candidate to another track,
+        must cost at least ``identity_margin`` more. Near devices, or a gate grown over a gap that takes in
+        two of them, fail this: their identities cannot be guaranteed.
+
+        Parameters
+        ----------
+        nll : (n_tracks, K) float
+            :meth:`Track.innovation_nll` of every candidate for each track.
+        gated : (n_tracks, K) bool
+            Pairs that pass the gate.
+        pairs : dict
+            The chosen ``{track: candidate}``.
+        device_like : (K,) bool
+            Candidates strong enough to be a device.
+        """
+        if not pairs:
+            return set()
+        cfg = self.settings
+        n = nll.shape[0]
+        cols = sorted(set(np.flatnonzero(device_like).tolist()) | set(pairs.values()))
+        cost = np.where(gated[:, cols], nll[:, cols], _FORBIDDEN)
+        # Staying unassigned costs more than any gated pair: the alternatives compared are other candidates
+        # for a track and other tracks for a candidate, never "nobody saw it".
+        dummy = np.full((n, n), _FORBIDDEN)
+        np.fill_diagonal(dummy, _MISS)
+        full = np.hstack([cost, dummy])
+
+        def solve(c: np.ndarray) -> tuple[float, np.ndarray]:
+            r, k = linear_sum_assignment(c)
+            out = np.empty(n, dtype=np.int64)
+            out[r] = k
+            return float(c[r, k].sum()), out
+
+        best, chosen = solve(full)
+        out = set()
+        for i, j in pairs.items():
+            c = cols.index(j)
+            if chosen[i] != c:
+                out.add(i)
+                continue
+            alt = full.copy()
+            alt[i, c] = _FORBIDDEN
+            if solve(alt)[0] - best < cfg.identity_margin:
+                out.add(i)
+        return out
+
+    def divergence(self, t: Track, geometry: PlaneGeometry) -> tuple[str, float, float] | None:
+        """The first divergence check an updated track fails, as ``(check, value, limit)``, or None.
+
+        ``nis``: the sum of the latest ``nis_window`` normalised innovations squared beyond the chi-square
+        quantile ``1 - nis_p`` (2 degrees of freedom per update); ``speed``: faster than ``max_speed_mm_s``;
+        ``acceleration``: the velocity changed faster than ``max_accel_mm_s2`` since the last good state
+        (once three updates have settled the velocity); ``fov`` / ``slab``: :meth:`_outside`.
+        """
+        cfg = self.settings
+        nis = float(sum(t.nis))
+        limit = self._nis_limits[len(t.nis) - 1]
+        if nis > limit:
+            return "nis", nis, limit
+        speed = float(np.linalg.norm(t.velocity_mm_s))
+        if speed > cfg.max_speed_mm_s:
+            return "speed", speed, cfg.max_speed_mm_s
+        dt = t.time_s - t.good_time_s
+        if t.n_updates >= 3 and dt > 0:
+            accel = float(np.linalg.norm(t.velocity_mm_s - t.good_velocity_mm_s)) / dt
+            if accel > cfg.max_accel_mm_s2:
+                return "acceleration", accel, cfg.max_accel_mm_s2
+        return self._outside(t, geometry)
+
+    def _outside(self, t: Track, geometry: PlaneGeometry) -> tuple[str, float, float] | None:
+        """``("fov", |offset|, half FOV)`` for a device outside the in-plane FOV, ``("slab", ...)`` for one
+        too far from the frame's plane, else None."""
+        pos = t.position_mm
+        if self.fov_mm is not None:
+            uv = np.abs(geometry.to_plane_mm(pos))
+            half = np.asarray(self.fov_mm) / 2
+            if np.any(uv > half):
+                k = int(np.argmax(uv - half))
+                return "fov", float(uv[k]), float(half[k])
+        if self.slice_thickness_mm is not None:
+            off = abs(float(geometry.slice_offset_mm(pos)))
+            limit = self.slice_thickness_mm / 2 + self.settings.slab_margin_mm
+            if off > limit:
+                return "slab", off, limit
+        return None
+
+    def _diverged(self, t: Track, check_name: str, value: float, limit: float) -> TrackEvent:
+        t.revert()
+        t.state = DeviceState.LOST
+        t.score = 0.0
+        return TrackEvent("track_diverged", t.id, f"device {t.id} lost: {check_name} {value:.4g} beyond {limit:.4g}",
+                          {"check": check_name, "value": float(value), "limit": float(limit)})
 
     def _remember_score(self, score: float) -> None:
         m = self.settings.score_memory
         self.reference_score = m * self.reference_score + (1 - m) * float(score)
 
+    def _restart(self, t: Track, geometry: PlaneGeometry, plane_mm: np.ndarray, score: float,
+                 time_s: float) -> int:
+        """Restart ``t`` at a candidate as a new device (identity not guaranteed); returns the new id."""
+        # Replace the in-plane components, keep the out-of-plane estimate.
+        h, offset = measurement_matrix(geometry)
+        rows = h[:, :3]
+        base = t.position_mm
+        t.reset(base + rows.T @ (plane_mm + offset - rows @ base), time_s)
+        t.id = self.next_id
+        self.next_id += 1
+        t.score = float(score)
+        t.state = DeviceState.REACQUIRED
+        return t.id
+
     def _reacquire(
         self, lost: list[Track], geometry: PlaneGeometry, cand: np.ndarray, scores: np.ndarray,
         taken: set[int], time_s: float,
-    ) -> list[TrackEvent]:
+    ) -> tuple[list[TrackEvent], list[tuple[int, int]]]:
+        """Give strong free candidates to lost tracks. A track keeps its id only when its candidate is the
+        one free candidate it could have reached and no other lost track could have reached it."""
         cfg = self.settings
         others = [t.predicted_plane_mm(geometry) for t in self.tracks if t.state != DeviceState.LOST]
+        strong = self._device_like(scores)
         free = []
         for j in range(len(cand)):
-            if j in taken or scores[j] < cfg.reacquire_min_score * self.reference_score:
+            if j in taken or not strong[j]:
                 continue
             if others and np.min(np.linalg.norm(np.asarray(others) - cand[j], axis=-1)) < cfg.min_separation_mm:
                 continue
             free.append(j)
         if not free:
-            return []
-        last = np.stack([t.predicted_plane_mm(geometry) for t in lost])
+            return [], []
+        last = np.stack([geometry.to_plane_mm(t.position_mm) for t in lost])
         cost = assignment_cost(last / self.pixel_mm, cand[free] / self.pixel_mm, scores[free])
-        events = []
+        reach = self._reachable(lost, cand[free], geometry, time_s)
+        events, resets = [], []
         for i, k in assign(cost).items():
             t, j = lost[i], free[k]
-            # Replace the in-plane components, keep the out-of-plane estimate.
-            h, offset = measurement_matrix(geometry)
-            rows = h[:, :3]
-            pos = t.position_mm + rows.T @ (cand[j] + offset - rows @ t.position_mm)
-            t.reset(pos, time_s)
-            t.score = float(scores[j])
-            t.state = DeviceState.REACQUIRED
-            events.append(TrackEvent("track_reacquired", t.id, f"device {t.id} re-acquired"))
-        return events
+            if reach[i, k] and reach[i].sum() == 1 and reach[:, k].sum() == 1:
+                h, offset = measurement_matrix(geometry)
+                rows = h[:, :3]
+                base = t.position_mm
+                t.reset(base + rows.T @ (cand[j] + offset - rows @ base), time_s)
+                t.score = float(scores[j])
+                t.state = DeviceState.REACQUIRED
+                events.append(TrackEvent("track_reacquired", t.id, f"device {t.id} re-acquired"))
+            else:
+                old = t.id
+                resets.append((old, self._restart(t, geometry, cand[j], scores[j], time_s)))
+        return events, resets

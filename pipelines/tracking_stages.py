@@ -145,7 +145,8 @@ class TrackerStage(Stage):
             raise ValueError(f"stage {self.name!r}: needs candidate_detection earlier in the chain")
         p = self.params
         header = ctx.header
-        self.tracker = Tracker(p, ctx.n_devices, float(np.mean(header.pixel_mm)))
+        self.tracker = Tracker(p, ctx.n_devices, float(np.mean(header.pixel_mm)), fov_mm=header.fov_mm,
+                               slice_thickness_mm=header.slice_thickness_mm)
         self._init_frames = p.init_frames or header.acceleration
         self._init_sum: dict[int, np.ndarray] = {}
         self._init_count: dict[int, int] = {}
@@ -176,8 +177,9 @@ class TrackerStage(Stage):
                 measured = measured + coupling @ (rows @ v_comp)
             steps = self.tracker.step(frame.time_s, geometry, measured, cands.values, coupling)
             for e in steps:
-                level = Level.WARNING if e.code == "track_lost" else Level.INFO
-                events.append(event(level, e.code, e.message, device=e.track_id, frame=frame.frame,
+                level = Level.INFO if e.code == "track_reacquired" else Level.WARNING
+                where = {} if e.track_id is None else {"device": e.track_id}
+                events.append(event(level, e.code, e.message, **where, **e.context, frame=frame.frame,
                                     plane=frame.plane))
         moving = [t.velocity_mm_s for t in self.tracker.tracks if t.state == DeviceState.TRACKING]
         ctx.motion_hint_mm_s = np.mean(moving, axis=0) if moving else None
@@ -189,6 +191,7 @@ class TrackerStage(Stage):
                 velocity_mm_s=tuple(t.velocity_mm_s.tolist()),
                 score=float(t.score),
                 state=t.state,
+                position_sd_mm=tuple(self.tracker.position_sd_mm(t, frame.time_s).tolist()),
             )
             for t in self.tracker.tracks
         )

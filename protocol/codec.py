@@ -299,6 +299,7 @@ def _pose_frame(f: Fields) -> PoseFrame:
             velocity_mm_s=d.floats("velocity_mm_s", n=3),
             score=d.float("score"),
             state=d.str("state", choices=DeviceState.ALL),
+            position_sd_mm=d.floats("position_sd_mm", n=3, lo=0.0) if d.has("position_sd_mm") else None,
         )
         for d in f.subs("devices", max_items=limits.MAX_DEVICES)
     )

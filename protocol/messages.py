@@ -207,6 +207,8 @@ class DevicePose:
     velocity_mm_s: tuple[float, float, float]
     score: float
     state: str
+    # Standard deviation of position_mm per scanner axis (mm); None from a sender that does not estimate it.
+    position_sd_mm: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True)
