@@ -15,7 +15,8 @@ from scipy.optimize import linear_sum_assignment
 
 from smarttrack.protocol.messages import DeviceState
 
-__all__ = ["AlignedTracks", "Evaluation", "align_poses", "evaluate_poses", "evaluate_tracks", "track_identity"]
+__all__ = ["AlignedTracks", "Evaluation", "Integrity", "align_poses", "evaluate_integrity", "evaluate_poses",
+           "evaluate_tracks", "track_identity"]
 
 
 @dataclass(frozen=True)
@@ -201,3 +202,82 @@ def evaluate_poses(truth: object, poses: list[dict], space: str = "auto", loss_m
     """:func:`evaluate_tracks` of PoseFrame records against a GroundTruth (see :func:`align_poses`)."""
     a = align_poses(truth, poses, space)
     return evaluate_tracks(a.truth, a.estimate, a.states, a.times_s, loss_mm)
+
+
+@dataclass(frozen=True)
+class Integrity:
+    """What a navigation client would have been told, against the truth (mm, counts).
+
+    ``tracking_off``: ``tracking`` reports farther than ``off_mm`` from every true device (must be 0).
+    ``silent_swaps``: times a device id moved onto another true device than the one it named before,
+    with no ``identity_reset`` (ids are never reused after one, so every such move is silent; must be 0).
+    ``tracking_p50_mm`` / ``tracking_p99_mm`` / ``tracking_max_mm``: error of the ``tracking`` reports.
+    """
+
+    frames_posed: int
+    device_reports: int
+    tracking_reports: int
+    tracking_off: int
+    tracking_p50_mm: float
+    tracking_p99_mm: float
+    tracking_max_mm: float
+    silent_swaps: int
+    identity_resets: int
+    diverged: int
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    def text(self) -> str:
+        return (f"frames posed {self.frames_posed}  device reports {self.device_reports}  "
+                f"tracking {self.tracking_reports}
+"
+                f"tracking reports off > 2 mm {self.tracking_off}  error p50 {self.tracking_p50_mm:.3f} mm  "
+                f"p99 {self.tracking_p99_mm:.3f} mm  max {self.tracking_max_mm:.3f} mm
+"
+                f"silent swaps {self.silent_swaps}  identity resets {self.identity_resets}  "
+                f"diverged {self.diverged}")
+
+
+def evaluate_integrity(truth: object, poses: list[dict], event_codes: list[str] | tuple[str, ...] = (),
+                       off_mm: float = 2.0) -> Integrity:
+    """:class:`Integrity` of PoseFrame records (``pose_record`` dicts) against a GroundTruth.
+
+    Identity per frame is :func:`track_identity` of the frame's devices against its truth (scanner mm when
+    the records have more than one plane, else in-plane); a device id is held to the true device of its
+    first report within ``off_mm``. ``event_codes``: the codes of every event of the stream (counted).
+    """
+    by_key = {(f.plane, f.frame): f for f in truth.frames}
+    key = "position_mm" if len({p["plane"] for p in poses}) > 1 else "plane_mm"
+    named: dict[int, int] = {}
+    errors: list[float] = []
+    posed = reports = off = swaps = 0
+    for rec in poses:
+        devices = rec["devices"]
+        if not devices:
+            continue
+        posed += 1
+        ft = by_key[(rec["plane"], rec["frame"])]
+        true = np.asarray(ft.position_mm if key == "position_mm" else ft.plane_mm, dtype=np.float64)
+        est = np.asarray([d[key] for d in devices], dtype=np.float64)
+        identity = track_identity(true, est) if len(est) == len(true) else None
+        for i, d in enumerate(devices):
+            reports += 1
+            dist = np.linalg.norm(true - est[i], axis=-1)
+            if d["state"] == DeviceState.TRACKING:
+                errors.append(float(dist.min()))
+                off += int(dist.min() > off_mm)
+            if d["state"] == DeviceState.LOST or identity is None or dist[identity[i]] > off_mm:
+                continue  # a report on no device says nothing about identity (tracking_off counts it)
+            first = named.setdefault(int(d["id"]), int(identity[i]))
+            if first != identity[i]:
+                swaps += 1
+                named[int(d["id"])] = int(identity[i])
+    err = np.asarray(errors) if errors else np.full(1, np.nan)
+    codes = list(event_codes)
+    return Integrity(
+        frames_posed=posed, device_reports=reports, tracking_reports=len(errors), tracking_off=off,
+        tracking_p50_mm=float(np.percentile(err, 50)), tracking_p99_mm=float(np.percentile(err, 99)),
+        tracking_max_mm=float(err.max()), silent_swaps=swaps, identity_resets=codes.count("identity_reset"),
+        diverged=codes.count("track_diverged"),
+    )

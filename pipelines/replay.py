@@ -28,16 +28,30 @@ log = logging.getLogger(__name__)
 
 
 def replay_lines(
-    pipeline: Pipeline, header: SequenceHeader, lines: Iterable[ReadoutLine]
+    pipeline: Pipeline, header: SequenceHeader, lines: Iterable[ReadoutLine], every: int = 1,
 ) -> Iterator[tuple[Frame, FrameResult]]:
     """Configure ``pipeline`` for ``header`` and run every frame the lines complete, in order.
 
     Lines that contradict the header are skipped (and counted by the assembler), as the server does; what
     the assembler notes about the stream (an inferred or mismatching tick) is logged.
     Yields ``(frame, result)``; the frame's ``outputs`` hold the stages' intermediate results.
+
+    ``every``: process only every ``every``-th completed frame (the first always), as a server that is
+    ``every`` times too slow for the stream drops the others (latest frame wins): input faster than real time.
     """
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every}")
     pipeline.configure(header)
     assembler = FrameAssembler(header)
+    n_done = 0
+
+    def run(frames: list[Frame]) -> Iterator[tuple[Frame, FrameResult]]:
+        nonlocal n_done
+        for frame in frames:
+            n_done += 1
+            if (n_done - 1) % every == 0:
+                yield frame, pipeline.process(frame)
+
     for line in lines:
         try:
             frames = assembler.add(line, time.time_ns())
@@ -45,12 +59,10 @@ def replay_lines(
             log.warning("skipped a line: %s", exc)
             continue
         _log_notes(assembler)
-        for frame in frames:
-            yield frame, pipeline.process(frame)
+        yield from run(frames)
     frames = assembler.flush()
     _log_notes(assembler)
-    for frame in frames:
-        yield frame, pipeline.process(frame)
+    yield from run(frames)
 
 
 def _log_notes(assembler: FrameAssembler) -> None:

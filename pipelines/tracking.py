@@ -660,7 +660,7 @@ class Tracker:
         self.tracks: list[Track] = []
         self.reference_score = 0.0
         self.next_id = self.n_devices
-        self._nis_limits = [float(chi2.ppf(1 - settings.nis_p, 2 * n)) for n in range(1, settings.nis_window + 1)]
+        self._nis_limits = [float(chi2.isf(settings.nis_p, 2 * n)) for n in range(1, settings.nis_window + 1)]
 
     @property
     def initialized(self) -> bool:
@@ -724,20 +724,24 @@ class Tracker:
         resets: list[tuple[int, int]] = []
         for i, t in enumerate(live):
             j = pairs.get(i)
-            if j is not None and i in ambiguous:
-                taken.add(j)
-                resets.append((t.id, self._restart(t, geometry, cand[j], scores[j], time_s)))
-                continue
             if j is not None:
                 t.update(cand[j], geometry, scores[j], coupling)
                 taken.add(j)
                 failed = self.divergence(t, geometry)
-                if failed is None:
-                    t.state = DeviceState.TRACKING
-                    t.commit()
-                    self._remember_score(scores[j])
-                else:
+                if failed is not None:
                     events.append(self._diverged(t, *failed))
+                    continue
+                t.commit()
+                self._remember_score(scores[j])
+                if i in ambiguous:
+                    # The candidate is a device, but maybe another one: the estimate goes on (restarting it
+                    # would forget the velocity that makes the next association clear), under a new id.
+                    resets.append((t.id, self.next_id))
+                    t.id = self.next_id
+                    self.next_id += 1
+                    t.state = DeviceState.REACQUIRED
+                else:
+                    t.state = DeviceState.TRACKING
                 continue
             t.coast()
             failed = self._outside(t, geometry)

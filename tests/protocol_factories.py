@@ -113,7 +113,7 @@ def make_pose_frame() -> PoseFrame:
     return PoseFrame(
         measurement_uid="meas-001", frame=17, plane=1, acquisition_time_s=1.75,
         devices=(
-            DevicePose(0, (1.5, -2.25, 30.0), (1.5, 30.0), (0.0, 0.5, -1.0), 0.93, "tracking"),
+            DevicePose(0, (1.5, -2.25, 30.0), (1.5, 30.0), (0.0, 0.5, -1.0), 0.93, "tracking", (0.12, 40.0, 0.25)),
             DevicePose(3, (0.0, 4.0, -8.0), (4.0, -8.0), (0.0, 0.0, 0.0), 0.12, "coasting"),
         ),
         latency=Latency(last_line_received_ns=SENT_NS0, published_ns=SENT_NS0 + 41_000_000, processing_ms=12.5),

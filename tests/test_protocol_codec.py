@@ -157,6 +157,26 @@ def test_pose_frame_without_devices_round_trips():
     assert decode(encode(msg)) == msg
 
 
+def test_pose_position_sd_is_optional_and_round_trips():
+    msg = make_pose_frame()
+    back = decode(encode(msg), PoseFrame)
+    assert back.devices[0].position_sd_mm == (0.12, 40.0, 0.25)
+    assert back.devices[1].position_sd_mm is None
+    # A v1 sender that never heard of the field: the map has no key at all.
+    d = _wire(msg)
+    del d["devices"][0]["position_sd_mm"]
+    assert from_dict(d, PoseFrame).devices[0].position_sd_mm is None
+
+
+@pytest.mark.parametrize("value, field, reason", [
+    ([0.1, 0.2], "devices[0].position_sd_mm", "2 items"),
+    ([0.1, -0.2, 0.3], "devices[0].position_sd_mm[1]", "below the minimum"),
+    ([0.1, float("nan"), 0.3], "devices[0].position_sd_mm[1]", "finite"),
+])
+def test_pose_position_sd_is_validated(value, field, reason):
+    _refused(_set(_wire(make_pose_frame()), "devices.0.position_sd_mm", value), field, reason)
+
+
 def test_encode_is_a_msgpack_map_with_version_type_and_raw_array_bytes(rng):
     line = make_line(make_header(), 0, 0, 0, 0, rng, with_traj=True)
     obj = msgpack.unpackb(encode(line), raw=False)

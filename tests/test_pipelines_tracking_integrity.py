@@ -1,0 +1,163 @@
+"""The tracker's integrity checks: divergence tests, identity checks after gaps, uncertainty over time."""
+
+import numpy as np
+import pytest
+
+from smarttrack.pipelines.tracking import Tracker, TrackerSettings
+from smarttrack.protocol.messages import CORONAL, DeviceState
+
+DT_S = 0.1
+
+
+def _tracker(n=1, positions=((0.0, 0.0, 0.0),), **settings):
+    tracker = Tracker(TrackerSettings(**settings), n_devices=n, pixel_mm=1.2, fov_mm=(100.0, 100.0),
+                      slice_thickness_mm=5.0)
+    tracker.initialize(np.asarray(positions, dtype=float), np.ones(n), 0.0)
+    return tracker
+
+
+def _follow(tracker, uv_of_t, times):
+    """Step ``tracker`` with one candidate per device at ``uv_of_t(t)`` (K, 2); returns every event."""
+    events = []
+    for t in times:
+        uv = np.atleast_2d(uv_of_t(t))
+        events += tracker.step(t, CORONAL, uv, np.ones(len(uv)))
+    return events
+
+
+def _checks(events):
+    return [e.context["check"] for e in events if e.code == "track_diverged"]
+
+
+def test_a_steady_device_is_tracking_with_a_small_sd():
+    tracker = _tracker()
+    events = _follow(tracker, lambda t: [0.0, 0.0], DT_S * np.arange(1, 30))
+    assert events == []
+    t = tracker.tracks[0]
+    assert t.state == DeviceState.TRACKING
+    sd = tracker.position_sd_mm(t, 2.9)
+    assert sd[0] < 0.25 and sd[2] < 0.25  # measured axes (x, z of a coronal plane)
+    assert sd[1] > 1.0  # y is never measured in a coronal-only stream
+
+
+def test_innovations_consistently_off_fail_the_windowed_nis_test():
+    tracker = _tracker()
+    _follow(tracker, lambda t: [0.0, 0.0], DT_S * np.arange(1, 30))
+    # 1.5 mm either side, frame by frame: inside gate_min_mm (2 mm), so the gate takes each, but 6 sigma of
+    # the 0.25 mm measurements the model expects.
+    for t_s in DT_S * np.arange(30, 36):
+        before = tracker.tracks[0].position_mm
+        events = _follow(tracker, lambda t: [1.5 if round(t / DT_S) % 2 else -1.5, 0.0], [t_s])
+        if events:
+            break
+    assert _checks(events) == ["nis"]
+    t = tracker.tracks[0]
+    assert t.state == DeviceState.LOST
+    np.testing.assert_allclose(t.position_mm, before, atol=1e-9)  # back at its last good state
+
+
+def test_a_device_faster_than_the_limit_is_lost_for_speed():
+    tracker = _tracker(max_speed_mm_s=20.0)
+    events = _follow(tracker, lambda t: [40.0 * t, 0.0], DT_S * np.arange(1, 20))
+    assert _checks(events)[:1] == ["speed"]
+    assert any(e.context["value"] > 20.0 for e in events if e.code == "track_diverged")
+
+
+def test_a_sudden_reversal_fails_the_acceleration_limit():
+    tracker = _tracker(max_accel_mm_s2=150.0, max_speed_mm_s=500.0, nis_p=1e-300)  # NIS off: it fires first
+    # 30 mm/s for 1.5 s, then back at 30 mm/s: a 600 mm/s^2 reversal over one frame.
+    u = lambda t: 30.0 * t if t <= 1.5 else 45.0 - 30.0 * (t - 1.5)  # noqa: E731
+    events = _follow(tracker, lambda t: [u(t), 0.0], DT_S * np.arange(1, 15))
+    assert events == []
+    events = _follow(tracker, lambda t: [u(t), 0.0], DT_S * np.arange(15, 25))
+    assert "acceleration" in _checks(events)
+
+
+def test_a_coasting_device_predicted_out_of_the_fov_is_lost():
+    tracker = _tracker(positions=((30.0, 0.0, 0.0),), max_coast_frames=50)
+    _follow(tracker, lambda t: [30.0 + 40.0 * t, 0.0], DT_S * np.arange(1, 5))
+    events = []
+    for t in DT_S * np.arange(5, 20):  # no candidate: it coasts on at 40 mm/s towards the FOV edge at 50 mm
+        events += tracker.step(t, CORONAL, np.zeros((0, 2)), np.zeros(0))
+    assert _checks(events) == ["fov"]
+    t = tracker.tracks[0]
+    assert t.state == DeviceState.LOST and abs(t.position_mm[0]) <= 50.0
+
+
+def test_a_device_far_from_the_plane_fails_the_slab_check():
+    tracker = _tracker(positions=((0.0, 20.0, 0.0),))  # 20 mm off a 5 mm slab (margin 10 mm)
+    events = _follow(tracker, lambda t: [0.0, 0.0], [DT_S])
+    assert _checks(events) == ["slab"]
+
+
+def test_a_gap_grows_the_uncertainty_with_its_duration():
+    a, b = _tracker(), _tracker()
+    _follow(a, lambda t: [0.0, 0.0], DT_S * np.arange(1, 20))
+    _follow(b, lambda t: [0.0, 0.0], DT_S * np.arange(1, 20))
+    a.tracks[0].predict(2.0)
+    b.tracks[0].predict(4.0)
+    assert b.tracks[0].position_sd_mm[0] > 2 * a.tracks[0].position_sd_mm[0]
+
+
+def _two_devices(separation_mm):
+    pos = ((0.0, 0.0, 0.0), (separation_mm, 0.0, 0.0))
+    tracker = _tracker(n=2, positions=pos)
+    uv = np.array([[0.0, 0.0], [separation_mm, 0.0]])
+    _follow(tracker, lambda t: uv, DT_S * np.arange(1, 20))
+    return tracker, uv
+
+
+def test_identities_are_kept_at_frame_rate_and_reset_after_an_ambiguous_gap():
+    tracker, uv = _two_devices(8.0)
+    ids = [t.id for t in tracker.tracks]
+    assert _follow(tracker, lambda t: uv, [2.0]) == []  # next frame: unambiguous
+    assert [t.id for t in tracker.tracks] == ids
+    # 3 s without a frame: either device could now be at either candidate.
+    events = _follow(tracker, lambda t: uv, [5.0])
+    resets = [e for e in events if e.code == "identity_reset"]
+    assert len(resets) == 1
+    new = [max(ids) + 1, max(ids) + 2]
+    assert resets[0].context == {"old_ids": f"{ids[0]},{ids[1]}", "new_ids": f"{new[0]},{new[1]}"}
+    assert [t.id for t in tracker.tracks] == new
+    assert all(t.state == DeviceState.REACQUIRED for t in tracker.tracks)
+    # Their estimates went on through the reset: the next frame is unambiguous again.
+    assert _follow(tracker, lambda t: uv, [5.1]) == []
+    assert all(t.state == DeviceState.TRACKING for t in tracker.tracks)
+
+
+def test_a_gap_between_well_separated_devices_keeps_identities():
+    tracker, uv = _two_devices(40.0)
+    events = _follow(tracker, lambda t: uv, [3.0])
+    assert events == [] and [t.id for t in tracker.tracks] == [0, 1]
+    assert all(t.state == DeviceState.TRACKING for t in tracker.tracks)
+
+
+def test_a_device_back_out_of_reach_gets_a_new_id():
+    tracker, uv = _two_devices(30.0)
+    for t in DT_S * np.arange(20, 24):  # device 1 vanishes: coasting, then lost
+        tracker.step(t, CORONAL, uv[:1], np.ones(1))
+    assert tracker.tracks[1].state == DeviceState.LOST
+    # 0.5 s after its last update a candidate 85 mm away: farther than max_speed_mm_s (150) allows.
+    back = np.array([uv[0], [-45.0, 40.0]])
+    events = tracker.step(2.4, CORONAL, back, np.ones(2))
+    assert [e.code for e in events] == ["identity_reset"]
+    assert events[0].context == {"old_ids": "1", "new_ids": "2"}
+    assert tracker.tracks[1].id == 2 and tracker.tracks[1].state == DeviceState.REACQUIRED
+
+
+def test_a_device_back_within_reach_keeps_its_id():
+    tracker, uv = _two_devices(30.0)
+    for t in DT_S * np.arange(20, 24):
+        tracker.step(t, CORONAL, uv[:1], np.ones(1))
+    back = np.array([uv[0], [33.0, 2.0]])
+    events = tracker.step(2.4, CORONAL, back, np.ones(2))
+    assert [(e.code, e.track_id) for e in events] == [("track_reacquired", 1)]
+
+
+@pytest.mark.parametrize("key, value", [("max_speed_mm_s", 0.0), ("nis_window", 0), ("nis_p", 0.6),
+                                        ("identity_margin", -1.0), ("slab_margin_mm", -1.0)])
+def test_integrity_settings_are_validated(key, value):
+    from smarttrack.pipelines.registry import ParamError
+
+    with pytest.raises(ParamError, match=key):
+        TrackerSettings(**{key: value})
