@@ -13,7 +13,7 @@ from pathlib import Path
 
 __all__ = ["CACHE_KINDS", "cache_subdir", "default_cache_dir"]
 
-CACHE_KINDS = ("templates", "dcf", "fftw")
+CACHE_KINDS = ("templates", "dcf", "fftw", "tracker_state")
 
 
 def default_cache_dir() -> Path:

@@ -398,11 +398,15 @@ class Pipeline:
     cache_dir : path, optional
         The cache root (templates under ``cache_subdir(cache_dir, "templates")``); None:
         :func:`~smarttrack.pipelines.cache.default_cache_dir`.
+    state_dir : path, optional
+        Where stateful stages checkpoint their state per measurement, so that a new pipeline for the same
+        measurement (a changed header, a restarted server) resumes it; None: no checkpoints.
     """
 
     def __init__(self, chain: Chain, templates: TemplateProvider | None = None,
-                 cache_dir: str | Path | None = None):
+                 cache_dir: str | Path | None = None, state_dir: str | Path | None = None):
         self.chain = chain
+        self.state_dir = Path(state_dir).expanduser() if state_dir is not None else None
         self._given_templates = templates
         self.cache_dir = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
         self.stages: list[Stage] = [get_stage(name)(params) for name, params in chain.stages]
@@ -423,7 +427,7 @@ class Pipeline:
         elif self.chain.template is not None:
             templates = load_templates(self.chain.template, header, cache_subdir(self.cache_dir, "templates"))
         ctx = ChainContext(header=header, n_devices=self.chain.n_devices, templates=templates,
-                           cache_dir=self.cache_dir)
+                           cache_dir=self.cache_dir, state_dir=self.state_dir)
         for stage in self.stages:
             try:
                 stage.configure(ctx)

@@ -230,11 +230,9 @@ class Integrity:
 
     def text(self) -> str:
         return (f"frames posed {self.frames_posed}  device reports {self.device_reports}  "
-                f"tracking {self.tracking_reports}
-"
+                f"tracking {self.tracking_reports}\n"
                 f"tracking reports off > 2 mm {self.tracking_off}  error p50 {self.tracking_p50_mm:.3f} mm  "
-                f"p99 {self.tracking_p99_mm:.3f} mm  max {self.tracking_max_mm:.3f} mm
-"
+                f"p99 {self.tracking_p99_mm:.3f} mm  max {self.tracking_max_mm:.3f} mm\n"
                 f"silent swaps {self.silent_swaps}  identity resets {self.identity_resets}  "
                 f"diverged {self.diverged}")
 

@@ -85,6 +85,9 @@ class ChainContext:
     n_devices: int
     templates: TemplateProvider | None = None
     cache_dir: Path | None = None
+    # Where stateful stages keep a checkpoint of their state per measurement (the server's
+    # cache_subdir(cache_dir, "tracker_state")); None (offline replay, tests): no checkpoints.
+    state_dir: Path | None = None
     n_samples: int = 0
     oversampling: int = 1
     decimation: int = 1

@@ -14,7 +14,7 @@ from smarttrack.protocol.messages import DevicePose, Event, Image, Latency, Pose
 
 from .frame import Frame
 
-__all__ = ["FrameResult", "pose_frame"]
+__all__ = ["STALE_AFTER_MS", "FrameResult", "is_stale", "pose_frame"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -33,12 +33,19 @@ class FrameResult:
     outputs: dict[str, Any] = field(default_factory=dict, repr=False)
 
 
+STALE_AFTER_MS = 500.0  # a pose published later than this after its frame's last line is marked stale
+
+
 def pose_frame(frame: Frame, result: FrameResult, published_ns: int | None = None,
-               processing_ms: float | None = None) -> PoseFrame:
+               processing_ms: float | None = None, stale_after_ms: float | None = None) -> PoseFrame:
     """The PoseFrame message of one processed frame (offline replay and the server alike).
 
     ``processing_ms`` defaults to the pipeline's own time; the server passes its worker's measurement.
+    With ``stale_after_ms`` (the server: :data:`STALE_AFTER_MS`), a frame published more than that after its
+    last line arrived has ``stale`` set: its positions are where the devices were, not where they are.
+    Offline replay leaves it out (no live clock to be late against).
     """
+    published_ns = time.time_ns() if published_ns is None else published_ns
     return PoseFrame(
         measurement_uid=result.measurement_uid,
         frame=result.frame,
@@ -47,7 +54,14 @@ def pose_frame(frame: Frame, result: FrameResult, published_ns: int | None = Non
         devices=result.poses,
         latency=Latency(
             last_line_received_ns=frame.last_line_ns,
-            published_ns=time.time_ns() if published_ns is None else published_ns,
+            published_ns=published_ns,
             processing_ms=result.processing_ms if processing_ms is None else processing_ms,
         ),
+        stale=stale_after_ms is not None and is_stale(frame.last_line_ns, published_ns, stale_after_ms),
     )
+
+
+def is_stale(last_line_ns: int, published_ns: int, stale_after_ms: float = STALE_AFTER_MS) -> bool:
+    """Whether a frame whose last line arrived at ``last_line_ns`` is stale when published at ``published_ns``
+    (offline replay of old recordings has no arrival time to compare: ``last_line_ns`` 0 is never stale)."""
+    return bool(last_line_ns) and (published_ns - last_line_ns) / 1e6 > stale_after_ms

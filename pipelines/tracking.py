@@ -565,21 +565,26 @@ class Track:
         self, plane_mm: np.ndarray, geometry: PlaneGeometry, coupling: np.ndarray | None = None
     ) -> np.ndarray:
         """``-2 log N`` (K,) of in-plane measurements ``(K, 2)`` mm, up to a constant: the squared Mahalanobis
-        distance plus ``log det S`` (S in mm^2), the smallest over the estimator's filters.
+        distance plus ``log det S`` (S in mm^2), under the estimator's least certain filter (the manoeuvre
+        model of an IMM).
 
         Unlike the distance alone it compares tracks of different uncertainty: a candidate on a well-known
         device's prediction is far likelier its own than that of a device whose gate has grown over a gap.
+        The least certain filter, because identity must hold whatever manoeuvre the device made: over a gap
+        a resting model's confident prediction can sit on the neighbouring device (measured at 10x input).
         """
         h, offset = measurement_matrix(geometry, coupling)
         z = np.asarray(plane_mm, dtype=np.float64).reshape(-1, 2) + offset
         r = self.model.measurement_noise()
-        out = None
+        widest = None
         for est in self.kf.filters:
             s = h @ est.P @ h.T + r
-            innov = z - h @ est.x
-            nll = np.einsum("ki,ij,kj->k", innov, _inv(s), innov) + np.log(np.linalg.det(s))
-            out = nll if out is None else np.minimum(out, nll)
-        return out
+            det = float(np.linalg.det(s))
+            if widest is None or det > widest[0]:
+                widest = (det, s, est.x)
+        det, s, x = widest
+        innov = z - h @ x
+        return np.einsum("ki,ij,kj->k", innov, _inv(s), innov) + np.log(det)
 
     def update(
         self, plane_mm: np.ndarray, geometry: PlaneGeometry, score: float, coupling: np.ndarray | None = None
@@ -766,6 +771,55 @@ class Tracker:
                                      f"identity not guaranteed: devices {old} are now {new}",
                                      {"old_ids": old, "new_ids": new}))
         return events
+
+    def to_dict(self) -> dict:
+        """The tracker's state as a JSON-ready dict (:meth:`restore` reads it): a checkpoint."""
+
+        def snap(d: dict) -> dict:
+            return {k: [np.asarray(a).tolist() for a in v] if k != "mu" else np.asarray(v).tolist()
+                    for k, v in d.items()}
+
+        return {
+            "n_devices": self.n_devices, "next_id": self.next_id, "reference_score": self.reference_score,
+            "tracks": [{
+                "id": t.id, "state": t.state, "n_missed": t.n_missed, "score": t.score, "time_s": t.time_s,
+                "estimator": snap(t.kf.snapshot()), "good": snap(t.good),
+                "good_position_mm": t.good_position_mm.tolist(), "good_time_s": t.good_time_s,
+                "good_velocity_mm_s": t.good_velocity_mm_s.tolist(), "nis": list(t.nis), "n_updates": t.n_updates,
+            } for t in self.tracks],
+        }
+
+    def restore(self, d: dict, shift_s: float = 0.0) -> None:
+        """Take the state of :meth:`to_dict` (another session's, or a checkpoint on disk).
+
+        ``shift_s`` is added to every time in it (a new session whose frame times restarted: the last
+        update then lies ``gap`` before the first new frame, and the first prediction grows the covariance
+        over that gap). Devices that were ``tracking`` come back ``coasting``: the next frame must support
+        them, through the identity check, before they are ``tracking`` again.
+        """
+        if int(d["n_devices"]) != self.n_devices:
+            raise ValueError(f"state of {d['n_devices']} devices for a tracker of {self.n_devices}")
+        tracks = []
+        for td in d["tracks"]:
+            t = Track(int(td["id"]), np.asarray(td["good_position_mm"]), float(td["time_s"]) + shift_s, self.model)
+            t.kf.restore(td["estimator"])
+            t.good = {k: ([np.asarray(a) for a in v] if k != "mu" else np.asarray(v)) for k, v in td["good"].items()}
+            t.good_position_mm = np.asarray(td["good_position_mm"], dtype=np.float64)
+            t.good_time_s = float(td["good_time_s"]) + shift_s
+            t.good_velocity_mm_s = np.asarray(td["good_velocity_mm_s"], dtype=np.float64)
+            t.nis.extend(float(x) for x in td["nis"])
+            t.n_updates, t.n_missed, t.score = int(td["n_updates"]), int(td["n_missed"]), float(td["score"])
+            state = str(td["state"])
+            t.state = DeviceState.LOST if state == DeviceState.LOST else DeviceState.COASTING
+            tracks.append(t)
+        self.tracks = tracks
+        self.next_id = int(d["next_id"])
+        self.reference_score = float(d["reference_score"])
+
+    @property
+    def last_time_s(self) -> float:
+        """The latest time any track has reached (s)."""
+        return max(t.time_s for t in self.tracks)
 
     def position_sd_mm(self, t: Track, time_s: float) -> np.ndarray:
         """(3,) position standard deviation (mm) of a track to publish at ``time_s``: its covariance's, and

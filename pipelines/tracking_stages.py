@@ -10,7 +10,12 @@ Outputs they leave in ``frame.outputs``:
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
+import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -22,7 +27,22 @@ from .refinement import StencilPhasors, refine_with_cancellation
 from .registry import ChainContext, Stage, check, event, param, register_stage
 from .tracking import Tracker, TrackerSettings, assign, assignment_cost, motion_coupling
 
-__all__ = ["CandidateDetection", "PeakRefinement", "TrackerStage", "pixels_to_plane_mm"]
+__all__ = ["CandidateDetection", "PeakRefinement", "TrackerStage", "checkpoint_path", "pixels_to_plane_mm",
+           "write_checkpoint"]
+
+
+def checkpoint_path(state_dir: str | os.PathLike, measurement_uid: str) -> Path:
+    """The tracker checkpoint of one measurement: ``<state_dir>/<sha256(uid)[:16]>.json``."""
+    return Path(state_dir) / f"{hashlib.sha256(measurement_uid.encode()).hexdigest()[:16]}.json"
+
+
+def write_checkpoint(path: Path, data: dict) -> None:
+    """Write ``data`` as JSON atomically (a temporary file renamed over ``path``): a reader, or a server
+    killed mid-write, sees the old checkpoint or the new one, never half of one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data))
+    os.replace(tmp, path)
 
 
 def pixels_to_plane_mm(header: SequenceHeader, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -134,9 +154,12 @@ class TrackerStage(Stage):
                                      "the paper); 1 measured: moving devices do not smear")
         init_search_mm: float = param(20.0, "init positions snap to the last init frame's candidates within (mm)")
         motion_coupling: bool = param(True, "model the PC peak's velocity-dependent offset within a frame")
+        resume_max_gap_s: float = param(30.0, "a checkpoint of the same measurement at most this old (wall s) is "
+                                              "resumed by a new pipeline (changed header, restarted server)")
 
         def __post_init__(self) -> None:
             super().__post_init__()
+            check(self.resume_max_gap_s >= 0, "resume_max_gap_s", f"must be >= 0, got {self.resume_max_gap_s}")
             check(self.init_frames >= 0, "init_frames", f"must be >= 0, got {self.init_frames}")
             check(self.init_search_mm >= 0, "init_search_mm", f"must be >= 0, got {self.init_search_mm}")
 
@@ -152,11 +175,17 @@ class TrackerStage(Stage):
         self._init_count: dict[int, int] = {}
         self._neighbourhood = ctx.stage_params["candidate_detection"].neighbourhood_px
         self._motion_coupling = p.motion_coupling
+        self._state_path = checkpoint_path(ctx.state_dir, header.measurement_uid) if ctx.state_dir else None
+        self._checkpoint_failed = False
+        self._resume = self._load_checkpoint(header) if self._state_path is not None else None
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         header = ctx.header
         geometry = header.planes[frame.plane]
         events = frame.outputs.setdefault("events", [])
+        if not self.tracker.initialized and self._resume is not None:
+            self._resume_from(self._resume, frame, events)
+            self._resume = None
         if not self.tracker.initialized:
             self._accumulate(frame, ctx, events)
             if not self.tracker.initialized:
@@ -195,6 +224,50 @@ class TrackerStage(Stage):
             )
             for t in self.tracker.tracks
         )
+        if self._state_path is not None:
+            self._save_checkpoint(ctx.header, frame, events)
+
+    def _load_checkpoint(self, header: SequenceHeader) -> dict | None:
+        try:
+            data = json.loads(self._state_path.read_text())
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError):
+            return None  # a torn or foreign file: start afresh (writes are atomic, so it is not ours)
+        age_s = (time.time_ns() - int(data.get("wall_ns", 0))) / 1e9
+        if (data.get("measurement_uid") != header.measurement_uid or not 0 <= age_s <= self.params.resume_max_gap_s
+                or data.get("tracker", {}).get("n_devices") != self.tracker.n_devices):
+            return None
+        data["age_s"] = age_s
+        return data
+
+    def _resume_from(self, data: dict, frame: Frame, events: list) -> None:
+        """Continue the checkpointed tracker: its devices, ids and covariances, grown over the gap."""
+        last_s = float(data["time_s"])
+        gap_s = frame.time_s - last_s
+        shift_s = 0.0
+        if gap_s < 0:
+            # Frame times restarted (a new time base): the gap is the wall time since the checkpoint.
+            shift_s = frame.time_s - float(data["age_s"]) - last_s
+            gap_s = float(data["age_s"])
+        self.tracker.restore(data["tracker"], shift_s)
+        ids = ",".join(str(t.id) for t in self.tracker.tracks)
+        events.append(event(Level.INFO, "tracking_resumed",
+                            f"{len(self.tracker.tracks)} devices resumed from the state of {gap_s:.2f} s before",
+                            gap_s=float(gap_s), ids=ids, frame=frame.frame, plane=frame.plane))
+
+    def _save_checkpoint(self, header: SequenceHeader, frame: Frame, events: list) -> None:
+        if not self.tracker.initialized:
+            return
+        data = {"measurement_uid": header.measurement_uid, "wall_ns": time.time_ns(),
+                "time_s": float(self.tracker.last_time_s), "tracker": self.tracker.to_dict()}
+        try:
+            write_checkpoint(self._state_path, data)
+        except OSError as exc:
+            if not self._checkpoint_failed:  # once: every later frame would say the same
+                events.append(event(Level.WARNING, "checkpoint_failed", f"tracker state not saved: {exc}",
+                                    frame=frame.frame, plane=frame.plane))
+            self._checkpoint_failed = True
 
     def _accumulate(self, frame: Frame, ctx: ChainContext, events: list) -> None:
         pl = frame.plane

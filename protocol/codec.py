@@ -314,6 +314,7 @@ def _pose_frame(f: Fields) -> PoseFrame:
             published_ns=lat.int("published_ns", lo=0, hi=_I64),
             processing_ms=lat.float("processing_ms", lo=0.0),
         ),
+        stale=f.bool("stale", default=False),
     )
 
 

@@ -226,6 +226,8 @@ class PoseFrame:
     acquisition_time_s: float  # mid-frame time since the first line of the measurement
     devices: tuple[DevicePose, ...]
     latency: Latency
+    # Published well after its last line arrived (the server fell behind): positions of the past, not now.
+    stale: bool = False
 
 
 @dataclass(frozen=True, eq=False)

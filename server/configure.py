@@ -206,7 +206,8 @@ class PipelineFactory:
 
         estimate = self.estimate(header)
         t0 = time.perf_counter()
-        pipeline = Pipeline(self.chain, cache_dir=self.cache_dir)
+        pipeline = Pipeline(self.chain, cache_dir=self.cache_dir,
+                            state_dir=cache_subdir(self.cache_dir, "tracker_state"))
         pipeline.configure(header)
         seconds = time.perf_counter() - t0
         self.estimator.record(estimate, header, seconds)

@@ -28,6 +28,7 @@ import zenoh
 from zenoh.ext import HistoryConfig, declare_advanced_subscriber
 
 from smarttrack.pipelines.frame import Frame
+from smarttrack.pipelines.result import STALE_AFTER_MS, is_stale
 from smarttrack.protocol import keys
 from smarttrack.protocol.codec import encode
 from smarttrack.protocol.keys import ENCODING, ScannerKeys
@@ -203,6 +204,13 @@ class ServerNode:
         def sink(p: Processed[Frame]) -> None:
             published_ns = pubs.publish_frame(p)
             session.latency_ms.add((published_ns - p.item.last_line_ns) / 1e6)
+            if is_stale(p.item.last_line_ns, published_ns, STALE_AFTER_MS):
+                # Published with stale = true (pipelines.result.pose_frame); counted and said.
+                session.counters.add("frames_stale")
+                self.events.emit(session.scanner, Level.WARNING, "frame_stale",
+                                 f"frame {p.item.frame} published {(published_ns - p.item.last_line_ns) / 1e6:.0f} ms "
+                                 "after its last line: marked stale", measurement_uid=session.measurement_uid,
+                                 frame=p.item.frame, plane=p.item.plane)
             for event in p.result.events:
                 self.events.add(session.scanner, event)
 

@@ -26,7 +26,7 @@ from typing import Any
 import zenoh
 
 from smarttrack.pipelines.frame import Frame
-from smarttrack.pipelines.result import pose_frame
+from smarttrack.pipelines.result import STALE_AFTER_MS, pose_frame
 from smarttrack.protocol.codec import encode
 from smarttrack.protocol.keys import ENCODING, ScannerKeys
 from smarttrack.protocol.messages import Event, Image
@@ -75,7 +75,8 @@ class ScannerPublishers:
         frame: Frame = p.item
         result: Any = p.result
         published_ns = time.time_ns()
-        self.poses.put(encode(pose_frame(frame, result, published_ns, processing_ms=p.processing_ms)))
+        self.poses.put(encode(pose_frame(frame, result, published_ns, processing_ms=p.processing_ms,
+                                          stale_after_ms=STALE_AFTER_MS)))
         stage_ms = dict(result.stage_ms)
         stage_ms["queue_wait"] = p.queue_wait_ms
         self.metrics.put(encode(frame_metrics(frame, stage_ms, published_ns, p.depth_behind, p.n_dropped)))

@@ -126,8 +126,8 @@ def test_identities_are_kept_at_frame_rate_and_reset_after_an_ambiguous_gap():
 
 
 def test_a_gap_between_well_separated_devices_keeps_identities():
-    tracker, uv = _two_devices(40.0)
-    events = _follow(tracker, lambda t: uv, [3.0])
+    tracker, uv = _two_devices(45.0)
+    events = _follow(tracker, lambda t: uv, [2.15])  # 0.25 s: no manoeuvre covers 45 mm
     assert events == [] and [t.id for t in tracker.tracks] == [0, 1]
     assert all(t.state == DeviceState.TRACKING for t in tracker.tracks)
 
