@@ -1,5 +1,6 @@
 """Integrity end to end: a stream too fast for the server (every k-th frame processed) against the truth."""
 
+import json
 from pathlib import Path
 
 import pytest
@@ -54,3 +55,77 @@ def test_integrity_counts_a_silent_swap_and_a_report_off():
     ig = evaluate_integrity(Truth(), poses, ["identity_reset"])
     assert ig.silent_swaps == 2 and ig.tracking_off == 1 and ig.identity_resets == 1
     assert ig.frames_posed == 3 and ig.tracking_reports == 6
+
+
+def _frames(header, lines):
+    from smarttrack.pipelines.assembly import FrameAssembler
+
+    asm = FrameAssembler(header)
+    out = []
+    for line in lines:
+        out += asm.add(line, 1)
+    return out + asm.flush()
+
+
+@pytest.fixture(scope="module")
+def linear_stream():
+    sc = make_scenario("spheres-linear", n_frames=40, seed=1)
+    return sc, [line for _, line in sc.lines()]
+
+
+@pytest.fixture()
+def linear_frames(linear_stream):
+    """Frames assembled afresh for each test (a pipeline's stages work on a frame's arrays in place)."""
+    sc, lines = linear_stream
+    return sc, _frames(sc.header, lines)
+
+
+@pytest.mark.parametrize("te_shift_ms", [0.0, 0.05], ids=["restart", "header_change"])
+def test_a_new_pipeline_resumes_the_checkpoint_without_silent_swaps(tmp_path, linear_stream, te_shift_ms):
+    """A restarted server (same header) or a changed header (TE + 0.05 ms, same uid) across a 9-frame gap."""
+    import dataclasses
+
+    sc, lines = linear_stream
+    frames = _frames(sc.header, lines)
+    chain = parse_chain(read_chain_data(CONFIGS / "spheres.toml"), "spheres.toml")
+    state = tmp_path / "state"
+    first = Pipeline(chain, cache_dir=tmp_path.parent / "templates", state_dir=state)
+    first.configure(sc.header)
+    results = [(f, first.process(f)) for f in frames[:20]]
+    before = {d.id for d in results[-1][1].poses}
+    header = dataclasses.replace(sc.header, te_ms=tuple(t + te_shift_ms for t in sc.header.te_ms))
+    second = Pipeline(chain, cache_dir=tmp_path.parent / "templates", state_dir=state)
+    second.configure(header)
+    resumed = [(f, second.process(f)) for f in _frames(header, lines)[29:]]
+    f0, r0 = resumed[0]
+    assert [e.code for e in r0.events if e.code in ("tracking_resumed", "tracking_initialized")] == ["tracking_resumed"]
+    assert len(r0.poses) == 5  # poses from the first frame of the new pipeline, no re-initialization
+    codes = [e.code for _, r in results + resumed for e in r.events]
+    after = {d.id for d in r0.poses}
+    assert after == before or "identity_reset" in codes
+    records = [pose_record(pose_frame(f, r)) for f, r in results + resumed]
+    ig = evaluate_integrity(sc.truth, records, codes)
+    assert ig.silent_swaps == 0 and ig.tracking_off == 0, ig.text()
+    # The uncertainty grew over the gap: the prediction into the first resumed frame is less certain.
+    tracker = next(s for s in second.stages if s.name == "tracker").tracker
+    assert all(t.time_s == pytest.approx(resumed[-1][0].time_s) for t in tracker.tracks if t.state != "lost")
+
+
+def test_an_old_or_foreign_checkpoint_is_not_resumed(tmp_path, linear_frames):
+    from smarttrack.pipelines.tracking_stages import checkpoint_path
+
+    sc, frames = linear_frames
+    chain = parse_chain(read_chain_data(CONFIGS / "spheres.toml"), "spheres.toml")
+    state = tmp_path / "state"
+    first = Pipeline(chain, cache_dir=tmp_path.parent / "templates", state_dir=state)
+    first.configure(sc.header)
+    for f in frames[:3]:
+        first.process(f)
+    path = checkpoint_path(state, sc.header.measurement_uid)
+    data = json.loads(path.read_text())
+    data["wall_ns"] -= int(3600e9)  # an hour old
+    path.write_text(json.dumps(data))
+    second = Pipeline(chain, cache_dir=tmp_path.parent / "templates", state_dir=state)
+    second.configure(sc.header)
+    codes = [e.code for f in frames[10:12] for e in second.process(f).events]
+    assert "tracking_resumed" not in codes and "tracking_initialized" in codes

@@ -161,3 +161,26 @@ def test_integrity_settings_are_validated(key, value):
 
     with pytest.raises(ParamError, match=key):
         TrackerSettings(**{key: value})
+
+
+def test_a_restored_tracker_keeps_ids_and_grows_its_uncertainty_over_the_gap():
+    import json
+
+    tracker, uv = _two_devices(45.0)
+    before = [t.position_sd_mm[0] for t in tracker.tracks]
+    state = json.loads(json.dumps(tracker.to_dict()))  # through JSON, as the checkpoint file
+    again = Tracker(TrackerSettings(), n_devices=2, pixel_mm=1.2, fov_mm=(100.0, 100.0), slice_thickness_mm=5.0)
+    again.restore(state, shift_s=-1.0)  # the new session's clock starts 1 s earlier
+    assert [t.id for t in again.tracks] == [t.id for t in tracker.tracks]
+    assert all(t.state == DeviceState.COASTING for t in again.tracks)
+    for t in again.tracks:
+        t.predict(1.15)  # 0.25 s after the last update (1.9 s on the old clock)
+    assert all(t.position_sd_mm[0] > 3 * b for t, b in zip(again.tracks, before, strict=True))
+    events = again.step(1.15, CORONAL, uv, np.ones(2))
+    assert events == [] and all(t.state == DeviceState.TRACKING for t in again.tracks)
+
+
+def test_a_restored_state_must_have_as_many_devices():
+    tracker, _ = _two_devices(45.0)
+    with pytest.raises(ValueError, match="2 devices"):
+        Tracker(TrackerSettings(), n_devices=3, pixel_mm=1.2).restore(tracker.to_dict())
