@@ -1,6 +1,6 @@
 """``make bench``: speed and accuracy of the SMART pipeline on simulated streams (prints tables, no asserts).
 
-    python -m smarttrack.client.bench [--frames N] [--speed-frames N] [--only speed,eps,accuracy,kalman]
+    python -m smarttrack.client.bench [--frames N] [--speed-frames N] [--only speed,eps,accuracy,kalman,integrity]
                                       [--json FILE]
 
 - speed: per-stage p50 / p99 per frame at the paper's protocol (192 matrix, 4 echoes, 2 coils, 12 x 384
@@ -12,6 +12,9 @@
 - eps: PC time and peak displacement against eps = 1e-6, to choose the finufft precision by measurement.
 - accuracy: the cases of configs/cases/accuracy.toml, every scenario through its chain against the ground truth.
 - kalman: spheres-linear with the paper's fixed noise, one white-noise-acceleration model, and the IMM.
+- integrity (not in the default run): ``--only integrity [--frames 128]``: spheres-linear and spheres-chaos
+  with every frame and with every 6th (10x real-time input on a server that keeps one frame in six):
+  `tracking` reports > 2 mm off, their p50 / p99 error, silent identity swaps, identity resets.
 """
 
 from __future__ import annotations
@@ -228,6 +231,30 @@ def bench_accuracy(n_frames: int | None, names: list[str] | None = None) -> list
     return rows
 
 
+def bench_integrity(n_frames: int, rates: list[int], scenarios: list[str]) -> list[dict]:
+    """Input ``rate`` times faster than the server: every ``rate``-th frame processed (latest frame wins),
+    what navigation would have been told against the truth (pipelines.evaluation.Integrity)."""
+    from smarttrack.pipelines.chain import Pipeline
+    from smarttrack.pipelines.evaluation import evaluate_integrity
+    from smarttrack.pipelines.replay import pose_record, replay_lines
+    from smarttrack.pipelines.result import pose_frame
+    from smarttrack.simulation.scenarios import make_scenario
+
+    rows = []
+    for name in scenarios:
+        sc = make_scenario(name, n_frames=n_frames, seed=1)
+        lines = [line for _, line in sc.lines()]
+        for rate in rates:
+            pipe = Pipeline(_chain("spheres"))
+            poses, codes = [], []
+            for frame, res in replay_lines(pipe, sc.header, lines, every=rate):
+                poses.append(pose_record(pose_frame(frame, res)))
+                codes += [e.code for e in res.events]
+            rows.append({"scenario": name, "rate": rate, "frames": n_frames,
+                         **evaluate_integrity(sc.truth, poses, codes).as_dict()})
+    return rows
+
+
 def bench_kalman(n_frames: int | None) -> list[dict]:
     variants = {
         "paper (fixed noise, Appendix A)": {"tracker": {"model": "paper"}},
@@ -288,6 +315,19 @@ def main(argv: list[str] | None = None) -> int:
         for r in report["kalman"]:
             print(f"{r['model']:38s} mean {r['mean_mm']:6.3f}  p95 {r['p95_mm']:6.3f}  max {r['max_mm']:6.3f} mm  "
                   f"lost {r['frames_lost']}  swaps {r['identity_swaps']}")
+    if "integrity" in sections:
+        scen = [s for s in args.scenarios.split(",") if s] or ["spheres-linear", "spheres-chaos"]
+        report["integrity"] = bench_integrity(args.frames or 128, [1, 6], scen)
+        print("\n== integrity: input k times faster than the server (every k-th frame processed) ==")
+        print(f"{'scenario':16s} {'k':>2s} {'posed':>5s} {'reports':>7s} {'tracking':>8s} {'off>2mm':>7s} "
+              f"{'p50':>6s} {'p99':>6s} {'max':>6s} {'silent':>6s} {'resets':>6s} {'diverged':>8s}")
+        for r in report["integrity"]:
+            print(f"{r['scenario']:16s} {r['rate']:2d} {r['frames_posed']:5d} {r['device_reports']:7d} "
+                  f"{r['tracking_reports']:8d} {r['tracking_off']:7d} {r['tracking_p50_mm']:6.3f} "
+                  f"{r['tracking_p99_mm']:6.3f} {r['tracking_max_mm']:6.3f} {r['silent_swaps']:6d} "
+                  f"{r['identity_resets']:6d} {r['diverged']:8d}")
+        print("(mm, error of `tracking` reports to the nearest true device; silent = id moved to another device "
+              "without identity_reset)")
     print(f"\nbench took {time.perf_counter() - t_start:.0f} s")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -85,17 +85,19 @@ def test_a_new_pipeline_resumes_the_checkpoint_without_silent_swaps(tmp_path, li
     """A restarted server (same header) or a changed header (TE + 0.05 ms, same uid) across a 9-frame gap."""
     import dataclasses
 
+    from smarttrack.server.configure import PipelineFactory
+
     sc, lines = linear_stream
     frames = _frames(sc.header, lines)
     chain = parse_chain(read_chain_data(CONFIGS / "spheres.toml"), "spheres.toml")
-    state = tmp_path / "state"
-    first = Pipeline(chain, cache_dir=tmp_path.parent / "templates", state_dir=state)
-    first.configure(sc.header)
+    # The server's factory: its pipelines checkpoint under <cache>/tracker_state; a second factory on the
+    # same cache is the restarted server (or the session of the changed header).
+    first, _ = PipelineFactory(chain, tmp_path / "cache").configure(sc.header)
     results = [(f, first.process(f)) for f in frames[:20]]
+    assert list((tmp_path / "cache" / "tracker_state").glob("*.json"))
     before = {d.id for d in results[-1][1].poses}
     header = dataclasses.replace(sc.header, te_ms=tuple(t + te_shift_ms for t in sc.header.te_ms))
-    second = Pipeline(chain, cache_dir=tmp_path.parent / "templates", state_dir=state)
-    second.configure(header)
+    second, _ = PipelineFactory(chain, tmp_path / "cache").configure(header)
     resumed = [(f, second.process(f)) for f in _frames(header, lines)[29:]]
     f0, r0 = resumed[0]
     assert [e.code for e in r0.events if e.code in ("tracking_resumed", "tracking_initialized")] == ["tracking_resumed"]
