@@ -136,10 +136,6 @@ class TrackerSettings:
     nis_p: float = param(1e-6, "divergence: false-alarm probability of the windowed NIS test")
     slab_margin_mm: float = param(10.0, "divergence: lost when farther than half the slice thickness plus this "
                                         "from the frame's plane (mm)")
-    group_motion: bool = param(False, "the devices move as one rigid body (markers on one phantom or tool): an "
-                                      "association that keeps their constellation also proves identity")
-    group_residual_mm: float = param(2.0, "with group_motion: how far a device may stray from the common motion "
-                                          "between two processed frames (mm; rotation, deformation)")
     identity_margin: float = param(9.0, "identity is kept only when every other association is this much less "
                                         "likely, in -2 log likelihood (9: 90 times)")
 
@@ -152,7 +148,7 @@ class TrackerSettings:
         for key in ("gate_min_mm", "max_coast_frames", "reacquire_min_score", "min_separation_mm"):
             check(getattr(self, key) >= 0, key, f"must be >= 0, got {getattr(self, key)}")
         check(0 <= self.score_memory < 1, "score_memory", f"must be in [0, 1), got {self.score_memory}")
-        for key in ("max_speed_mm_s", "max_accel_mm_s2", "identity_margin", "group_residual_mm"):
+        for key in ("max_speed_mm_s", "max_accel_mm_s2", "identity_margin"):
             check(getattr(self, key) > 0, key, f"must be positive, got {getattr(self, key)}")
         check(self.nis_window >= 1, "nis_window", f"must be >= 1, got {self.nis_window}")
         check(0 < self.nis_p < 0.5, "nis_p", f"must be in (0, 0.5), got {self.nis_p}")
@@ -730,8 +726,6 @@ class Tracker:
             pairs = assign(cost, gated)
             nll = np.stack([t.innovation_nll(cand, geometry, coupling) for t in live])
             ambiguous = self.ambiguous(nll, gated, pairs, self._device_like(scores))
-            if ambiguous and cfg.group_motion:
-                ambiguous &= self.ambiguous_in_group(pred, cand, gated, pairs, self._device_like(scores))
         resets: list[tuple[int, int]] = []
         for i, t in enumerate(live):
             j = pairs.get(i)
@@ -900,56 +894,6 @@ class Tracker:
             alt = full.copy()
             alt[i, c] = _FORBIDDEN
             if solve(alt)[0] - best < cfg.identity_margin:
-                out.add(i)
-        return out
-
-    def ambiguous_in_group(self, pred_mm: np.ndarray, cand_mm: np.ndarray, gated: np.ndarray,
-                           pairs: dict[int, int], device_like: np.ndarray) -> set[int]:
-        """:meth:`ambiguous` for devices that move as one body (``group_motion``).
-
-        Each association's innovations are taken relative to their mean (the common motion, however large
-        the gap made it); a device's residual is scored against ``group_residual_mm``. Swapping devices or
-        shifting them onto each other breaks the constellation and costs far more than the margin, so a
-        grown gate that takes in several devices no longer makes the association ambiguous. Needs two or
-        more assigned devices (one alone has no constellation): otherwise every track stays ambiguous.
-        """
-        n = pred_mm.shape[0]
-        if len(pairs) < 2:
-            return set(pairs)
-        cfg = self.settings
-        cols = sorted(set(np.flatnonzero(device_like).tolist()) | set(pairs.values()))
-        c_mm = cand_mm[cols]
-        allowed = gated[:, cols]
-
-        def cost_for(assignment: dict[int, int]) -> np.ndarray:
-            common = np.mean([c_mm[k] - pred_mm[i] for i, k in assignment.items()], axis=0)
-            res = np.linalg.norm(c_mm[None] - pred_mm[:, None] - common, axis=-1) / cfg.group_residual_mm
-            cost = np.where(allowed, res**2, _FORBIDDEN)
-            dummy = np.full((n, n), _FORBIDDEN)
-            np.fill_diagonal(dummy, _MISS)
-            return np.hstack([cost, dummy])
-
-        def solve(c: np.ndarray) -> tuple[float, dict[int, int]]:
-            r, k = linear_sum_assignment(c)
-            return float(c[r, k].sum()), {int(i): int(j) for i, j in zip(r, k, strict=True) if j < len(cols)}
-
-        chosen = {i: cols.index(j) for i, j in pairs.items()}
-        full = cost_for(chosen)
-        best, solution = solve(full)
-        out = set()
-        for i, c in chosen.items():
-            if solution.get(i) != c:
-                out.add(i)
-                continue
-            alt = full.copy()
-            alt[i, c] = _FORBIDDEN
-            alt_cost, alt_solution = solve(alt)
-            if len(alt_solution) >= 2:
-                # The alternative with its own common motion (one refinement), forbidding the same pair.
-                refit = cost_for(alt_solution)
-                refit[i, c] = _FORBIDDEN
-                alt_cost = min(alt_cost, solve(refit)[0])
-            if alt_cost - best < cfg.identity_margin:
                 out.add(i)
         return out
 

@@ -240,7 +240,9 @@ def test_motion_compensation_keeps_fast_devices_on_their_mid_frame_position():
         pipe = Pipeline(parse_chain(data, "x.toml"), templates=_provider(header, template))
         pipe.configure(header)
         err = []
-        for frame, truth_px in synthetic_frames(header, template, positions, 14):
+        # 13 frames: in the 14th the second device is past the FOV edge (42.6 mm > 38.4 mm), lost by the
+        # tracker's FOV check.
+        for frame, truth_px in synthetic_frames(header, template, positions, 13):
             res = pipe.process(frame)
             if frame.frame >= 4 and res.poses:  # once the velocity is known
                 est = np.array([p.plane_mm for p in res.poses])

@@ -185,27 +185,3 @@ def test_a_restored_state_must_have_as_many_devices():
     with pytest.raises(ValueError, match="2 devices"):
         Tracker(TrackerSettings(), n_devices=3, pixel_mm=1.2).restore(tracker.to_dict())
 
-
-def test_a_rigid_group_keeps_identities_over_a_gap_its_devices_alone_could_not():
-    pos = ((0.0, 0.0, 0.0), (8.0, 0.0, 0.0), (0.0, 0.0, 12.0))
-    uv = np.array([[0.0, 0.0], [8.0, 0.0], [0.0, 12.0]])
-    results = {}
-    for group in (False, True):
-        tracker = _tracker(n=3, positions=pos, group_motion=group)
-        _follow(tracker, lambda t: uv, DT_S * np.arange(1, 20))
-        ids = [t.id for t in tracker.tracks]
-        # 1 s later the whole constellation moved 15 mm: each device alone could be at any candidate.
-        events = tracker.step(2.9, CORONAL, uv + [15.0, -5.0], np.ones(3))
-        results[group] = ([e.code for e in events], [t.id for t in tracker.tracks] == ids)
-    assert results[False] == (["identity_reset"], False)
-    assert results[True] == ([], True)
-
-
-def test_a_rigid_group_still_resets_when_the_constellation_is_symmetric():
-    # Two devices only, and the gap lets them trade places with the same common motion: no proof.
-    pos = ((0.0, 0.0, 0.0), (8.0, 0.0, 0.0))
-    uv = np.array([[0.0, 0.0], [8.0, 0.0]])
-    tracker = _tracker(n=2, positions=pos, group_motion=True, group_residual_mm=10.0)
-    _follow(tracker, lambda t: uv, DT_S * np.arange(1, 20))
-    events = tracker.step(2.9, CORONAL, uv, np.ones(2))
-    assert [e.code for e in events] == ["identity_reset"]
