@@ -307,8 +307,9 @@ def truth_arrays(result: LiveResult, first_pass: bool = False) -> tuple[np.ndarr
     """``(times_s, truth, estimate, states)`` over the frames that have a true position, from the first frame
     on which the tracker reports every device (it initializes over one fully sampled frame first).
 
-    Positions are in-plane ``(u, v)`` mm for one plane and scanner xyz mm for dual-plane 3D tracking. Track
-    ``id`` is its slot. A track missing from a later frame keeps its last position and counts as lost.
+    Positions are in-plane ``(u, v)`` mm for one plane and scanner xyz mm for dual-plane 3D tracking. A
+    track's slot is its place in the PoseFrame's device list. A track missing from a later frame keeps its
+    last position and counts as lost.
     Frame ``r`` of a looped stream is frame ``r % loop_period`` of the source; the devices jump back to their
     start at every loop, so ``first_pass`` keeps only the first time through the source.
     """
@@ -327,7 +328,9 @@ def truth_arrays(result: LiveResult, first_pass: bool = False) -> tuple[np.ndarr
         p = r.message
         if first_pass and p.frame >= period:
             continue
-        slots = {d.id: d for d in p.devices if 0 <= d.id < n_dev}
+        # The server lists devices in slot order; an id is not a slot (after an identity_reset the tracker
+        # gives new ids, never reusing one), so the slot is the place in the list.
+        slots = dict(enumerate(p.devices[:n_dev]))
         if last is None and len(slots) < n_dev:
             continue  # still initializing
         true_mm = src.truth_positions(p.plane, p.frame % period)

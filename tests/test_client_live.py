@@ -86,8 +86,8 @@ def test_client_stream_watch_record_track_the_spheres_within_pipeline_accuracy(s
     assert len(tracked) >= N_FRAMES - source.header.acceleration  # initialized within one window
     truth = np.stack([source.truth_positions(0, p["frame"]) for p in tracked])
     plane = source.header.planes[0]
-    est = np.stack([[d["plane_mm"] for d in sorted(p["devices"], key=lambda d: d["id"])] for p in tracked])
-    states = np.asarray([[d["state"] for d in sorted(p["devices"], key=lambda d: d["id"])] for p in tracked])
+    est = np.stack([[d["plane_mm"] for d in p["devices"]] for p in tracked])
+    states = np.asarray([[d["state"] for d in p["devices"]] for p in tracked])
     ev = evaluate_tracks(plane.to_plane_mm(truth), est, states, np.asarray([p["acquisition_time_s"] for p in tracked]))
     assert ev.mean_mm < 1.0 and ev.max_mm < 3.0 and ev.identity_swaps == 0, ev.text()
     rec = tmp_path / "rec"
