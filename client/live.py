@@ -280,6 +280,9 @@ def analyze(result: LiveResult, keys: ScannerKeys, warmup_s: float) -> dict[str,
     first = track_accuracy(result, first_pass=True)
     if first is not None:
         report["accuracy"] = first[0]
+    integrity = live_integrity(result)
+    if integrity is not None:
+        report["integrity"] = integrity
     looped_acc = track_accuracy(result)
     if looped_acc is not None and first is not None and looped_acc[0]["n_frames"] > first[0]["n_frames"]:
         # Every loop restarts the motion: the jump back costs a re-acquisition, which this includes.
@@ -350,6 +353,37 @@ def truth_arrays(result: LiveResult, first_pass: bool = False) -> tuple[np.ndarr
     if not times:
         return None
     return np.asarray(times), np.asarray(truth), np.asarray(est), np.asarray(states)
+
+
+def live_integrity(result: LiveResult, off_mm: float = 2.0) -> dict[str, Any] | None:
+    """What navigation was told, against the truth, over every pose received (all loops):
+    :func:`~smarttrack.pipelines.evaluation.integrity_counts` (``tracking`` reports off, silent swaps, and
+    where: ``frame/frame in the loop``), identity resets, divergences and ``stale`` poses."""
+    from smarttrack.pipelines.evaluation import integrity_counts
+
+    from .streamer import loop_period_repetitions
+
+    src = result.source
+    if src.truth is None or not result.poses or src.n_devices < 1:
+        return None
+    planar = len(src.header.planes) == 1
+    period = loop_period_repetitions(src)
+
+    def rows():
+        for r in sorted(result.poses, key=lambda r: (r.message.acquisition_time_s, r.message.plane)):
+            p = r.message
+            true_mm = src.truth_positions(p.plane, p.frame % period)
+            if true_mm is None:
+                continue
+            true = src.header.planes[p.plane].to_plane_mm(true_mm) if planar else np.asarray(true_mm)
+            yield (true, [d.plane_mm if planar else d.position_mm for d in p.devices], [d.state for d in p.devices],
+                   [d.id for d in p.devices], f"{p.frame}/{p.frame % period}")
+
+    counts = integrity_counts(rows(), off_mm)
+    codes = [r.message.code for r in result.events]
+    counts["where"] = ", ".join(counts["where"][:20])
+    return {**counts, "identity_resets": codes.count("identity_reset"), "diverged": codes.count("track_diverged"),
+            "stale_poses": sum(bool(getattr(r.message, "stale", False)) for r in result.poses)}
 
 
 def track_accuracy(result: LiveResult, first_pass: bool = False) -> tuple[dict[str, Any], tuple] | None:

@@ -8,7 +8,9 @@ episode is a run of lost frames, and its re-acquisition time is its length.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -16,7 +18,7 @@ from scipy.optimize import linear_sum_assignment
 from smarttrack.protocol.messages import DeviceState
 
 __all__ = ["AlignedTracks", "Evaluation", "Integrity", "align_poses", "evaluate_integrity", "evaluate_poses",
-           "evaluate_tracks", "track_identity"]
+           "evaluate_tracks", "integrity_counts", "track_identity"]
 
 
 @dataclass(frozen=True)
@@ -237,45 +239,62 @@ class Integrity:
                 f"diverged {self.diverged}")
 
 
+def integrity_counts(rows: Iterable[tuple[np.ndarray, np.ndarray, list[str], list[int], str]],
+                     off_mm: float = 2.0) -> dict[str, Any]:
+    """The counts behind :class:`Integrity`, over frames given as ``(true (n, d), estimate (m, d), states (m,),
+    ids (m,), label)``: ``tracking`` errors to the nearest true device, reports farther than ``off_mm``, and
+    silent swaps (an id within ``off_mm`` of another true device than the one it named first; identity per
+    frame by :func:`track_identity` when ``m == n``). ``where`` lists the first labels of both.
+    """
+    named: dict[int, int] = {}
+    errors: list[float] = []
+    posed = reports = off = swaps = 0
+    where: list[str] = []
+    for true, est, states, ids, label in rows:
+        true = np.asarray(true, dtype=np.float64)
+        est = np.asarray(est, dtype=np.float64)
+        if not len(est):
+            continue
+        posed += 1
+        identity = track_identity(true, est) if len(est) == len(true) else None
+        for i, (state, dev_id) in enumerate(zip(states, ids, strict=True)):
+            reports += 1
+            dist = np.linalg.norm(true - est[i], axis=-1)
+            if state == DeviceState.TRACKING:
+                errors.append(float(dist.min()))
+                if dist.min() > off_mm:
+                    off += 1
+                    where.append(f"off {label}")
+            if state == DeviceState.LOST or identity is None or dist[identity[i]] > off_mm:
+                continue  # a report on no device says nothing about identity (tracking_off counts it)
+            if named.setdefault(int(dev_id), int(identity[i])) != identity[i]:
+                swaps += 1
+                named[int(dev_id)] = int(identity[i])
+                where.append(f"swap {label} id {dev_id} {state}")
+    err = np.asarray(errors) if errors else np.full(1, np.nan)
+    return {"frames_posed": posed, "device_reports": reports, "tracking_reports": len(errors), "tracking_off": off,
+            "tracking_p50_mm": float(np.percentile(err, 50)), "tracking_p99_mm": float(np.percentile(err, 99)),
+            "tracking_max_mm": float(err.max()), "silent_swaps": swaps, "where": where}
+
+
 def evaluate_integrity(truth: object, poses: list[dict], event_codes: list[str] | tuple[str, ...] = (),
                        off_mm: float = 2.0) -> Integrity:
     """:class:`Integrity` of PoseFrame records (``pose_record`` dicts) against a GroundTruth.
 
-    Identity per frame is :func:`track_identity` of the frame's devices against its truth (scanner mm when
-    the records have more than one plane, else in-plane); a device id is held to the true device of its
-    first report within ``off_mm``. ``event_codes``: the codes of every event of the stream (counted).
+    In scanner mm when the records have more than one plane, else in-plane (:func:`integrity_counts`).
+    ``event_codes``: the codes of every event of the stream (counted).
     """
     by_key = {(f.plane, f.frame): f for f in truth.frames}
     key = "position_mm" if len({p["plane"] for p in poses}) > 1 else "plane_mm"
-    named: dict[int, int] = {}
-    errors: list[float] = []
-    posed = reports = off = swaps = 0
-    for rec in poses:
-        devices = rec["devices"]
-        if not devices:
-            continue
-        posed += 1
-        ft = by_key[(rec["plane"], rec["frame"])]
-        true = np.asarray(ft.position_mm if key == "position_mm" else ft.plane_mm, dtype=np.float64)
-        est = np.asarray([d[key] for d in devices], dtype=np.float64)
-        identity = track_identity(true, est) if len(est) == len(true) else None
-        for i, d in enumerate(devices):
-            reports += 1
-            dist = np.linalg.norm(true - est[i], axis=-1)
-            if d["state"] == DeviceState.TRACKING:
-                errors.append(float(dist.min()))
-                off += int(dist.min() > off_mm)
-            if d["state"] == DeviceState.LOST or identity is None or dist[identity[i]] > off_mm:
-                continue  # a report on no device says nothing about identity (tracking_off counts it)
-            first = named.setdefault(int(d["id"]), int(identity[i]))
-            if first != identity[i]:
-                swaps += 1
-                named[int(d["id"])] = int(identity[i])
-    err = np.asarray(errors) if errors else np.full(1, np.nan)
+
+    def rows():
+        for rec in poses:
+            ft = by_key[(rec["plane"], rec["frame"])]
+            devices = rec["devices"]
+            yield (ft.position_mm if key == "position_mm" else ft.plane_mm, [d[key] for d in devices],
+                   [d["state"] for d in devices], [d["id"] for d in devices], f"{rec['plane']}/{rec['frame']}")
+
+    counts = integrity_counts(rows(), off_mm)
+    counts.pop("where")
     codes = list(event_codes)
-    return Integrity(
-        frames_posed=posed, device_reports=reports, tracking_reports=len(errors), tracking_off=off,
-        tracking_p50_mm=float(np.percentile(err, 50)), tracking_p99_mm=float(np.percentile(err, 99)),
-        tracking_max_mm=float(err.max()), silent_swaps=swaps, identity_resets=codes.count("identity_reset"),
-        diverged=codes.count("track_diverged"),
-    )
+    return Integrity(**counts, identity_resets=codes.count("identity_reset"), diverged=codes.count("track_diverged"))
