@@ -968,7 +968,8 @@ class Tracker:
     ) -> tuple[list[TrackEvent], list[tuple[int, int]]]:
         """Give strong free candidates to lost tracks. A track keeps its id only when its candidate is the
         one device-like candidate it could have reached that no proven device (``proven``) holds, and no
-        other lost track could have reached it; otherwise it gets a new id (``identity_reset``)."""
+        other device without a proven update could have reached it; otherwise it gets a new id
+        (``identity_reset``)."""
         cfg = self.settings
         others = [t.predicted_plane_mm(geometry) for t in self.tracks if t.state != DeviceState.LOST]
         strong = self._device_like(scores)
@@ -985,11 +986,16 @@ class Tracker:
         cost = assignment_cost(last / self.pixel_mm, cand[free] / self.pixel_mm, scores[free])
         pool = [j for j in range(len(cand)) if strong[j] and j not in proven]
         reach = self._reachable(lost, cand[pool], geometry, time_s)
+        # Every device without a proven update this frame (coasting, lost in this step, restarted) may own a
+        # pool candidate: the elimination holds only if none of them could have reached it.
+        unproven = [t for t in self.tracks if t.state != DeviceState.TRACKING and t not in lost]
+        claimed = (self._reachable(unproven, cand[pool], geometry, time_s).any(axis=0) if unproven
+                   else np.zeros(len(pool), dtype=bool))
         events, resets = [], []
         for i, k in assign(cost).items():
             t, j = lost[i], free[k]
             p = pool.index(j)
-            if reach[i, p] and reach[i].sum() == 1 and reach[:, p].sum() == 1:
+            if reach[i, p] and reach[i].sum() == 1 and reach[:, p].sum() == 1 and not claimed[p]:
                 h, offset = measurement_matrix(geometry)
                 rows = h[:, :3]
                 base = t.position_mm

@@ -185,3 +185,15 @@ def test_a_restored_state_must_have_as_many_devices():
     with pytest.raises(ValueError, match="2 devices"):
         Tracker(TrackerSettings(), n_devices=3, pixel_mm=1.2).restore(tracker.to_dict())
 
+
+
+def test_a_lost_device_does_not_take_the_candidate_a_coasting_one_could_own():
+    tracker, uv = _two_devices(12.0)
+    for t in DT_S * np.arange(20, 24):  # device 1 vanishes: coasting, then lost
+        tracker.step(t, CORONAL, uv[:1], np.ones(1))
+    assert tracker.tracks[1].state == DeviceState.LOST
+    # Device 0 is missed in a frame with a candidate just past its gate: device 1 could not have reached its
+    # old place's neighbour without device 0 coasting nearby, so the elimination fails: a new id.
+    events = tracker.step(2.35, CORONAL, np.array([[6.0, 0.0]]), np.ones(1))
+    assert tracker.tracks[0].state == DeviceState.COASTING
+    assert [e.code for e in events] == ["identity_reset"]
