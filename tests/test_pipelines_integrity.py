@@ -131,3 +131,19 @@ def test_an_old_or_foreign_checkpoint_is_not_resumed(tmp_path, linear_frames):
     second.configure(sc.header)
     codes = [e.code for f in frames[10:12] for e in second.process(f).events]
     assert "tracking_resumed" not in codes and "tracking_initialized" in codes
+
+
+def test_pose_frame_marks_a_late_frame_stale_only_when_asked(linear_frames, tmp_path):
+    from smarttrack.pipelines.result import STALE_AFTER_MS, is_stale
+
+    sc, frames = linear_frames
+    pipe = Pipeline(parse_chain(read_chain_data(CONFIGS / "spheres.toml"), "spheres.toml"), cache_dir=tmp_path)
+    pipe.configure(sc.header)
+    frame = frames[0]
+    result = pipe.process(frame)
+    late_ns = frame.last_line_ns + int((STALE_AFTER_MS + 1) * 1e6)
+    on_time_ns = frame.last_line_ns + int((STALE_AFTER_MS - 1) * 1e6)
+    assert pose_frame(frame, result, late_ns, stale_after_ms=STALE_AFTER_MS).stale
+    assert not pose_frame(frame, result, on_time_ns, stale_after_ms=STALE_AFTER_MS).stale
+    assert not pose_frame(frame, result, late_ns).stale  # offline replay: never
+    assert not is_stale(0, late_ns)  # no arrival time known

@@ -168,6 +168,15 @@ def test_pose_position_sd_is_optional_and_round_trips():
     assert from_dict(d, PoseFrame).devices[0].position_sd_mm is None
 
 
+def test_pose_frame_stale_flag_round_trips_and_defaults_to_false():
+    msg = dataclasses.replace(make_pose_frame(), stale=True)
+    assert decode(encode(msg), PoseFrame).stale is True
+    d = _wire(make_pose_frame())
+    del d["stale"]  # a v1 sender before the field
+    assert from_dict(d, PoseFrame).stale is False
+    _refused(_set(_wire(make_pose_frame()), "stale", 1), "stale", "boolean")
+
+
 @pytest.mark.parametrize("value, field, reason", [
     ([0.1, 0.2], "devices[0].position_sd_mm", "2 items"),
     ([0.1, -0.2, 0.3], "devices[0].position_sd_mm[1]", "below the minimum"),
