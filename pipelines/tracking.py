@@ -966,10 +966,9 @@ class Tracker:
         self, lost: list[Track], geometry: PlaneGeometry, cand: np.ndarray, scores: np.ndarray,
         taken: set[int], proven: set[int], time_s: float,
     ) -> tuple[list[TrackEvent], list[tuple[int, int]]]:
-        """Give strong free candidates to lost tracks. A track keeps its id only when its candidate is the
-        one device-like candidate it could have reached that no proven device (``proven``) holds, and no
-        other device without a proven update could have reached it; otherwise it gets a new id
-        (``identity_reset``)."""
+        """Give strong free candidates to lost tracks. Only a lone device (``n_devices == 1``) keeps its id,
+        when its candidate is the one device-like candidate within its reach; one of several always gets a
+        new id (``identity_reset``): which device came back cannot be proven from one frame."""
         cfg = self.settings
         others = [t.predicted_plane_mm(geometry) for t in self.tracks if t.state != DeviceState.LOST]
         strong = self._device_like(scores)
@@ -995,7 +994,10 @@ class Tracker:
         for i, k in assign(cost).items():
             t, j = lost[i], free[k]
             p = pool.index(j)
-            if reach[i, p] and reach[i].sum() == 1 and reach[:, p].sum() == 1 and not claimed[p]:
+            # Elimination among several devices was measured to fail (10x live soak: a lost device's own peak
+            # missing, a neighbour's taken by elimination), so only a lone device keeps its id.
+            if (self.n_devices == 1 and reach[i, p] and reach[i].sum() == 1 and reach[:, p].sum() == 1
+                    and not claimed[p]):
                 h, offset = measurement_matrix(geometry)
                 rows = h[:, :3]
                 base = t.position_mm

@@ -82,11 +82,12 @@ def test_tracker_coasts_loses_and_reacquires():
     events = tracker.step(0.3, CORONAL, cands[:1], np.ones(1))
     assert tracker.tracks[1].state == DeviceState.LOST
     assert [(e.code, e.track_id) for e in events] == [("track_lost", 1)]
-    # It comes back elsewhere: re-acquired there, device 0 keeps its identity.
+    # It comes back elsewhere: re-acquired there under a new id (one of two devices: not provably device 1),
+    # device 0 keeps its identity.
     moved = np.array([cands[0], [-25.0, 10.0]])
     events = tracker.step(0.4, CORONAL, moved, np.ones(2))
-    assert [(e.code, e.track_id) for e in events] == [("track_reacquired", 1)]
-    assert tracker.tracks[1].state == DeviceState.REACQUIRED
+    assert [(e.code, e.context) for e in events] == [("identity_reset", {"old_ids": "1", "new_ids": "2"})]
+    assert tracker.tracks[1].state == DeviceState.REACQUIRED and tracker.tracks[0].id == 0
     np.testing.assert_allclose(tracker.tracks[1].position_mm, [-25.0, 0.0, 10.0], atol=1e-9)
     np.testing.assert_allclose(tracker.tracks[0].position_mm, [0.0, 0.0, 0.0], atol=0.05)
     tracker.step(0.5, CORONAL, moved, np.ones(2))

@@ -145,13 +145,19 @@ def test_a_device_back_out_of_reach_gets_a_new_id():
     assert tracker.tracks[1].id == 2 and tracker.tracks[1].state == DeviceState.REACQUIRED
 
 
-def test_a_device_back_within_reach_keeps_its_id():
+def test_a_lone_device_back_within_reach_keeps_its_id_one_of_several_does_not():
+    tracker = _tracker()
+    _follow(tracker, lambda t: [0.0, 0.0], DT_S * np.arange(1, 20))
+    for t in DT_S * np.arange(20, 24):
+        tracker.step(t, CORONAL, np.zeros((0, 2)), np.zeros(0))
+    assert tracker.tracks[0].state == DeviceState.LOST
+    events = tracker.step(2.4, CORONAL, np.array([[3.0, 2.0]]), np.ones(1))
+    assert [(e.code, e.track_id) for e in events] == [("track_reacquired", 0)]
     tracker, uv = _two_devices(30.0)
     for t in DT_S * np.arange(20, 24):
         tracker.step(t, CORONAL, uv[:1], np.ones(1))
-    back = np.array([uv[0], [33.0, 2.0]])
-    events = tracker.step(2.4, CORONAL, back, np.ones(2))
-    assert [(e.code, e.track_id) for e in events] == [("track_reacquired", 1)]
+    events = tracker.step(2.4, CORONAL, np.array([uv[0], [33.0, 2.0]]), np.ones(2))
+    assert [e.code for e in events] == ["identity_reset"]
 
 
 @pytest.mark.parametrize("key, value", [("max_speed_mm_s", 0.0), ("nis_window", 0), ("nis_p", 0.6),
