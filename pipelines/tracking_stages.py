@@ -184,8 +184,15 @@ class TrackerStage(Stage):
         geometry = header.planes[frame.plane]
         events = frame.outputs.setdefault("events", [])
         if not self.tracker.initialized and self._resume is not None:
-            self._resume_from(self._resume, frame, events)
-            self._resume = None
+            data, self._resume = self._resume, None
+            try:
+                self._resume_from(data, frame, events)
+            except (KeyError, TypeError, ValueError) as exc:
+                # A checkpoint of another version or a damaged one: track afresh, and say so.
+                self.tracker.tracks = []
+                events.append(event(Level.WARNING, "checkpoint_failed",
+                                    f"tracker state not resumed: {type(exc).__name__}: {exc}",
+                                    frame=frame.frame, plane=frame.plane))
         if not self.tracker.initialized:
             self._accumulate(frame, ctx, events)
             if not self.tracker.initialized:

@@ -147,3 +147,23 @@ def test_pose_frame_marks_a_late_frame_stale_only_when_asked(linear_frames, tmp_
     assert not pose_frame(frame, result, on_time_ns, stale_after_ms=STALE_AFTER_MS).stale
     assert not pose_frame(frame, result, late_ns).stale  # offline replay: never
     assert not is_stale(0, late_ns)  # no arrival time known
+
+
+def test_a_damaged_checkpoint_is_said_and_tracking_starts_afresh(tmp_path, linear_frames):
+    from smarttrack.pipelines.tracking_stages import checkpoint_path
+
+    sc, frames = linear_frames
+    chain = parse_chain(read_chain_data(CONFIGS / "spheres.toml"), "spheres.toml")
+    state = tmp_path / "state"
+    first = Pipeline(chain, cache_dir=tmp_path.parent / "templates", state_dir=state)
+    first.configure(sc.header)
+    for f in frames[:3]:
+        first.process(f)
+    path = checkpoint_path(state, sc.header.measurement_uid)
+    data = json.loads(path.read_text())
+    del data["tracker"]["tracks"][0]["estimator"]
+    path.write_text(json.dumps(data))
+    second = Pipeline(chain, cache_dir=tmp_path.parent / "templates", state_dir=state)
+    second.configure(sc.header)
+    codes = [e.code for f in frames[10:12] for e in second.process(f).events]
+    assert codes[:2] == ["checkpoint_failed", "tracking_initialized"]
