@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test demo bench soak coldstart lint figures clean
+.PHONY: setup test demo bench bench-igtl interop attack soak chaos-soak router coldstart fanout lint figures certs clean
 
 setup: $(STAMP)
 
@@ -24,6 +24,11 @@ test: $(STAMP)
 coldstart: $(STAMP)
 	$(PY) -m smarttrack.client.main soak --cold-start --scenario spheres-linear --frames 128 --starts cold,warm --config configs/spheres.toml --out out/coldstart
 
+# A healthy subscriber's poses while each kind of stalled subscriber (blocking callback, undrained FIFO,
+# SIGSTOP, dead link, status flood) is attached for 60 s; paper protocol in real time. About 7 minutes.
+fanout: $(STAMP)
+	$(PY) -m smarttrack.client.main bench-fanout --duration-s 60 --frames 128 --out out/fanout
+
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
@@ -33,11 +38,54 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m smarttrack.client.bench
 
+# A real server under resource attacks (headerless 16 MiB lines, 15 scanner ids, a header at the protocol's
+# limits, 30 measurements): RSS before/after/peak, alive or not, the events raised. A few minutes.
+attack: $(STAMP)
+	$(PY) -m smarttrack.client.attack_bench
+
+# The latency the OpenIGTLink bridge adds (Zenoh pose received -> TRANSFORM written): p50/p99, goal p99 <= 2 ms.
+bench-igtl: $(STAMP)
+	$(PY) -m smarttrack.client.igtl_bench
+
+# The bridge against the reference C++ OpenIGTLink library: installs it when missing (Debian packages, as root),
+# builds the clients in tests/interop/ and runs their test, where a missing library fails instead of skipping.
+# About a minute (the install adds about a minute on a fresh machine).
+INTEROP_BUILD := build/interop
+interop: $(STAMP)
+	@dpkg -s libopenigtlink-dev openigtlink-examples cmake g++ >/dev/null 2>&1 || \
+	  { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libopenigtlink-dev \
+	    openigtlink-examples cmake g++; }
+	cmake -S tests/interop -B $(INTEROP_BUILD) -DCMAKE_BUILD_TYPE=Release
+	cmake --build $(INTEROP_BUILD) -j2
+	SMARTTRACK_INTEROP=1 SMARTTRACK_INTEROP_BUILD=$(abspath $(INTEROP_BUILD)) $(PY) -m pytest -q tests/test_igtl_interop.py
+
 soak: $(STAMP)
 	$(PY) -m smarttrack.client.main soak --scenario spheres-linear --duration-s 1800 --rate 1 --out out/soak --spawn-server --config configs/spheres.toml
 
+# 30 min of real-time streaming through smart-router with random faults (kills, stalls, header changes,
+# floods, bursts, line drops/duplicates/reorders); DURATION_S=180 for a short run. See server/README.md.
+DURATION_S ?= 1800
+chaos-soak: $(STAMP)
+	$(PY) -m smarttrack.client.main chaos-soak --duration-s $(DURATION_S) --config spheres --out out/chaos
+
+# The production topology's router on tcp/127.0.0.1:7447; start smart-server with --mode peer -e tcp/127.0.0.1:7447.
+router: $(STAMP)
+	$(PY) -m smarttrack.transport.router
+
 figures: $(STAMP)
 	$(PY) -m smarttrack.client.main figures --out docs/figures
+
+# The secure profile's site directory: a CA, router and principal certificates, passwords, the ACL and one
+# Zenoh file per principal (README "Security"). SITE, SCANNERS, NAVIGATION and HOSTS override the defaults;
+# INSTALL_DIR=/site writes the files' paths as they will be where the site is mounted (a container).
+SITE ?= out/secure
+SCANNERS ?= scanner-1
+NAVIGATION ?= navigation-1
+HOSTS ?= localhost 127.0.0.1
+certs: $(STAMP)
+	$(PY) -m smarttrack.client.main secure-site --out $(SITE) $(addprefix --scanner ,$(SCANNERS)) \
+		$(addprefix --navigation ,$(NAVIGATION)) $(addprefix --host ,$(HOSTS)) \
+		$(if $(INSTALL_DIR),--install-dir $(INSTALL_DIR))
 
 clean:
 	rm -rf out .pytest_cache

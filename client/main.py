@@ -15,14 +15,19 @@ import sys
 COMMAND_MODULES: tuple[str, ...] = (
     "stream_cmd",
     "watch_cmd",
+    "igtl_cmd",
     "record_cmd",
     "soak_cmd",
+    "fanout_bench",
+    "chaos_cmd",
+    "router_cmd",
     "replay_cmd",
     "evaluate_cmd",
     "prepare_cmd",
     "templates_cmd",
     "simulate_cmd",
     "figures_cmd",
+    "secure_cmd",
     "demo",
 )
 

@@ -16,12 +16,22 @@ header has not been seen yet are held (bounded) and counted. A header starts a
   (the pipeline could not be configured for this header).
 
 A new ``measurement_uid``, or a changed header under the same uid, ends the current session and starts a
-new one. Tracking starts at the first *full* frame: a server that joins mid-measurement skips lines until a
-frame starts (a line flagged ACQ_FIRST_IN_REPETITION, or the first echo of the first profile of a frame).
+new one. Tracking starts at the first *full* frame: a server that joins mid-measurement drops the frame in
+progress (the first frame out of the assembler, when it lacks lines; the lines of a frame may arrive in any
+order, so no single line marks its start). ACQ_LAST_IN_MEASUREMENT ends the session once every open frame has
+completed (whole, or at the idle flush), as reordered lines of the last frame may still follow it.
 
 A header without ``tick_us`` (a spec-only adapter that does not know its scanner's tick) is reported
 (``tick_unknown``); the frame assembler infers the tick from the stamps against TR, and its notes become
 events (``tick_inferred``, ``tick_mismatch``).
+
+Resources are bounded (:class:`SessionSettings`): sessions running at once, scanner ids holding resources,
+the MiB of lines held for headers not seen yet (per scanner and over all of them), and the memory and
+per-frame compute a header's pipeline would take (:mod:`~smarttrack.server.budget`, estimated from the
+shapes before anything is allocated). A header beyond a bound is refused (``session_refused``, naming the
+bound). A configured session that gets no line for ``idle_timeout_s`` ends (``session_idle``); held lines
+that long without their header are discarded (``waiting_expired``). An ended session leaves only its
+summary, and its memory is given back to the system once its worker is done (:mod:`~smarttrack.server.memory`).
 
 Everything here runs on the dispatcher thread except what the worker thread calls back; no Zenoh here.
 """
@@ -34,16 +44,18 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
-from smarttrack.pipelines.assembly import FrameAssembler
+from smarttrack.pipelines.assembly import FrameAssembler, LateLine
 from smarttrack.pipelines.frame import Frame
 from smarttrack.protocol.errors import ProtocolError
 from smarttrack.protocol.messages import AcqFlag, Level, ReadoutLine, SequenceHeader
 
+from .budget import ResourceEstimate, default_memory_budget_mib
 from .configure import ConfigureEstimate
 from .events import EventLog
+from .memory import release_free_memory
 from .metrics import Counters, LatencyWindow
 from .worker import Processed, Worker
 
@@ -76,7 +88,27 @@ class SessionSettings:
     idle_flush_s : float
         An open frame that gets no line for this long is completed as it is (the stream stalled).
     history : int
-        Ended sessions kept for the status queryable.
+        Ended sessions whose summaries are kept for the status queryable (summaries only: an ended
+        session's pipeline, assembler and worker are freed).
+    max_sessions : int
+        Sessions configuring or running at once, over every scanner; a header beyond is refused
+        (``session_refused``, bound ``max_sessions``).
+    max_scanners : int
+        Scanner ids with a running session or held lines at once; a header or line of one more is refused
+        (bound ``max_scanners``).
+    max_waiting_mib : float
+        Lines held for headers not seen yet, over every scanner together (the largest backlog loses its
+        oldest lines first).
+    idle_timeout_s : float
+        A configured session that gets no line for this long ends (``session_idle``) and frees its
+        pipeline; lines held this long for a header that never came are discarded (``waiting_expired``).
+    memory_budget_mib : float
+        What the pipelines of all running sessions may take together, by
+        :func:`~smarttrack.server.budget.estimate_resources`; a header whose pipeline would exceed it is
+        refused before anything is allocated (bound ``memory_budget``).
+    max_compute_ratio : float
+        The estimated processing time of a frame over the frame time beyond which a header is refused
+        (bound ``compute_budget``): at 2, latest-frame-wins would drop every other frame.
     """
 
     max_queued_frames: int = 2
@@ -86,11 +118,26 @@ class SessionSettings:
     max_buffered_mib: float = 256.0
     idle_flush_s: float = 1.0
     history: int = 16
+    # One scanner room runs one measurement at a time; 4 sessions and 16 ids leave room for a few rooms and
+    # for a header change (the old session finishes while the new one configures) without letting a stranger
+    # build hundreds of pipelines.
+    max_sessions: int = 4
+    max_scanners: int = 16
+    max_waiting_mib: float = 64.0
+    idle_timeout_s: float = 120.0
+    memory_budget_mib: float = field(default_factory=default_memory_budget_mib)
+    max_compute_ratio: float = 2.0
 
     def __post_init__(self) -> None:
         if (self.max_queued_frames < 1 or self.max_buffered_lines < 1 or not self.max_buffered_mib > 0
-                or self.idle_flush_s <= 0 or self.history < 0):
+                or self.idle_flush_s <= 0 or self.history < 0 or self.max_sessions < 1 or self.max_scanners < 1
+                or not self.max_waiting_mib > 0 or not self.idle_timeout_s > 0 or not self.memory_budget_mib > 0
+                or not self.max_compute_ratio > 0):
             raise ValueError(f"invalid session settings: {self}")
+
+    @property
+    def max_waiting_bytes(self) -> int:
+        return int(self.max_waiting_mib * 2**20)
 
     @property
     def max_buffered_bytes(self) -> int:
@@ -102,6 +149,9 @@ LINE_OVERHEAD_BYTES = 512
 # Backlog lines assembled per dispatcher pass while catching up: the dispatcher keeps draining the ingest
 # FIFO in between (a 256 MiB backlog at once would hold it for seconds).
 BACKLOG_LINES_PER_POLL = 1024
+# A frame dropped while the publish in progress (or the last one) took this long was dropped because
+# publishing waited for a client (a blocked put), not because the pipeline is slow; the event says so.
+BLOCKED_PUBLISH_MS = 50.0
 
 
 def line_nbytes(line: ReadoutLine) -> int:
@@ -183,14 +233,6 @@ ProcessorFactory = Callable[[SequenceHeader], Callable[[Frame], Any]]
 SinkFactory = Callable[["MeasurementSession"], Callable[[Processed[Frame]], None]]
 
 
-def is_frame_start(line: ReadoutLine, header: SequenceHeader) -> bool:
-    """True if ``line`` is the first one a scanner acquires of its frame."""
-    if line.has(AcqFlag.FIRST_IN_REPETITION):
-        return True
-    first_profile = (line.idx.repetition % header.acceleration) * header.profiles_per_frame
-    return line.idx.kspace_encode_step_1 == first_profile and line.idx.contrast == 0
-
-
 class MeasurementSession:
     """One (scanner, measurement_uid): assembler, backlog, worker and counters.
 
@@ -234,11 +276,16 @@ class MeasurementSession:
         self._t0 = time.perf_counter()
         self._configured_perf: float | None = None
         self._backlog = LineBacklog(settings.max_buffered_lines, settings.max_buffered_bytes)
-        self._gate_open = False
+        self._gate_open = False  # opens with the first frame that leaves the assembler
+        self._end_seen = False  # the ACQ_LAST_IN_MEASUREMENT line came
         self._last_line_perf = time.perf_counter()
         self._ready = threading.Event()
         self._failed = threading.Event()
         self._caught_up = threading.Event()
+        # Told of every frame handed to the worker queue, the frame dropped for it (if any) and how many were
+        # dropped (more than one when a catch-up byte bound needed room); the sink factory may set it (the
+        # node's Prometheus counters). Dispatcher thread.
+        self.on_frame: Callable[[Frame, Frame | None, int], None] | None = None
         sink = make_sink(self)
         self.worker: Worker[Frame] = Worker(
             name=f"pipeline-{scanner}-{header.measurement_uid}",
@@ -312,8 +359,10 @@ class MeasurementSession:
                 and self.assembler.open_frame is not None:
             if time.perf_counter() - self._last_line_perf > self.settings.idle_flush_s:
                 for frame in self.assembler.flush():
-                    self._submit(frame)
+                    self._submit_first_whole(frame)
                 self._relay_assembler_notes()
+                if self._end_seen:
+                    self.end("last_in_measurement")
 
     def end(self, reason: str, drain_backlog: bool = True) -> None:
         """Complete the open frame, let the worker finish its queue, and stop taking lines.
@@ -331,7 +380,7 @@ class MeasurementSession:
                 self._assemble(*self._backlog.popleft())
         if was in (State.STREAMING, State.CATCHING_UP):
             for frame in self.assembler.flush():
-                self._submit(frame)
+                self._submit_first_whole(frame)
             self._relay_assembler_notes()
         left = self._backlog.clear()
         if left:
@@ -434,24 +483,33 @@ class MeasurementSession:
         self.events.emit(self.scanner, Level.INFO, "session_streaming", message, **context)
 
     def _assemble(self, line: ReadoutLine, received_ns: int) -> None:
-        if not self._gate_open:
-            if not is_frame_start(line, self.header):
-                self.counters.add("lines_before_first_frame")
-                return
-            self._gate_open = True
+        if line.has(AcqFlag.LAST_IN_MEASUREMENT):
+            self._end_seen = True  # its frame may still miss reordered lines: the end waits for them
         try:
             frames = self.assembler.add(line, received_ns)
         except ProtocolError as exc:
-            self.events.emit(self.scanner, Level.WARNING, "line_rejected", str(exc),
-                             measurement_uid=self.measurement_uid, field=exc.field,
-                             repetition=line.idx.repetition, plane=line.idx.slice)
-            self._relay_assembler_notes()
-            return
+            context = {"measurement_uid": self.measurement_uid, "field": exc.field,
+                       "repetition": line.idx.repetition, "plane": line.idx.slice}
+            if isinstance(exc, LateLine) and exc.late:  # its frame was processed without it
+                self.events.emit(self.scanner, Level.WARNING, "line_late", str(exc), **context)
+            else:
+                self.events.emit(self.scanner, Level.WARNING, "line_rejected", str(exc), **context)
+            frames = []
         self._relay_assembler_notes()
         for frame in frames:
-            self._submit(frame)
-        if line.has(AcqFlag.LAST_IN_MEASUREMENT):
+            self._submit_first_whole(frame)
+        if self._end_seen and self.assembler.open_frame is None:
             self.end("last_in_measurement", drain_backlog=False)
+
+    def _submit_first_whole(self, frame: Frame) -> None:
+        """Submit ``frame``, unless it is the first and lacks lines: the frame in progress when this server
+        joined mid-measurement (its lines may arrive in any order, so no single line marks a frame's start)."""
+        if not self._gate_open:
+            self._gate_open = True
+            if not frame.complete:
+                self.counters.add("lines_before_first_frame", frame.lines_received)
+                return
+        self._submit(frame)
 
     def _relay_assembler_notes(self) -> None:
         """The assembler's notes on the time base (tick inferred, tick against TR) as events."""
@@ -484,15 +542,21 @@ class MeasurementSession:
                              f"frame {frame.frame} plane {frame.plane}: {frame.lines_duplicate} duplicate lines",
                              measurement_uid=self.measurement_uid, frame=frame.frame, plane=frame.plane)
         catching_up = self.worker.queue.catching_up
+        n_dropped_before = self.worker.queue.n_dropped
         dropped = self.worker.submit(frame)
         if dropped is not None:
             why = ("catch-up backlog over its bounds" if catching_up else "pipeline behind")
+            publish_ms = self.worker.publish_ms
+            if not catching_up and publish_ms >= BLOCKED_PUBLISH_MS:  # the worker waited for a client
+                why = f"publishing blocked for {publish_ms:.0f} ms (a client not reading?)"
             how = "oldest first" if catching_up else "latest frame wins"
             self.events.emit(self.scanner, Level.WARNING, "frame_dropped",
                              f"{why}: dropped frame {dropped.frame} plane {dropped.plane} ({how})",
                              measurement_uid=self.measurement_uid,
                              frame=dropped.frame, plane=dropped.plane, frames_dropped=self.worker.queue.n_dropped,
-                             catching_up=catching_up)
+                             catching_up=catching_up, publish_ms=round(publish_ms, 1))
+        if self.on_frame is not None:
+            self.on_frame(frame, dropped, self.worker.queue.n_dropped - n_dropped_before)
 
     # ---------------------------------------------------------------------------------- worker thread
     def _counting(self, sink: Callable[[Processed[Frame]], None]) -> Callable[[Processed[Frame]], None]:
@@ -515,13 +579,15 @@ class MeasurementSession:
 
 
 class SessionManager:
-    """Routes decoded messages of every scanner to its current MeasurementSession.
+    """Routes decoded messages of every scanner to its current MeasurementSession, within the bounds.
 
     Parameters
     ----------
     make_processor, make_sink : factories
         See :class:`MeasurementSession`. A ``make_processor`` with an ``estimate(header)`` method
-        (:class:`~smarttrack.server.configure.PipelineFactory`) also says how long configuring will take.
+        (:class:`~smarttrack.server.configure.PipelineFactory`) also says how long configuring will take;
+        one with ``resources(header, max_queued_frames)`` says what the pipeline will hold and take per
+        frame, and headers beyond the settings' budgets are refused.
     events : EventLog
         Shared event queue.
     settings : SessionSettings
@@ -537,29 +603,50 @@ class SessionManager:
         self.counters = Counters()
         self.current: dict[str, MeasurementSession] = {}
         self._waiting: dict[str, LineBacklog] = {}
-        self._ended: deque[MeasurementSession] = deque(maxlen=self.settings.history)
+        self._waiting_seen: dict[str, float] = {}  # scanner -> monotonic time of its last held line
+        # Summaries, not sessions: an ended session would keep its assembler and worker (and, through
+        # them, whatever the pipeline left behind) alive for as long as it stays in the history.
+        self._ended: deque[dict[str, Any]] = deque(maxlen=self.settings.history)
         self._retiring: list[MeasurementSession] = []
+        self._refused: dict[str, str] = {}  # scanner -> measurement_uid of its last refused header
+        self._resources: dict[int, ResourceEstimate] = {}  # id(session) -> its estimate, while it runs
+        self._released: set[int] = set()  # ids of the ended current sessions whose memory was given back
+        self._release_pending = False  # a retired session was forgotten: its memory is to be given back
+        self.release_ms: float | None = None  # how long the last release took
 
     def on_header(self, scanner: str, header: SequenceHeader) -> MeasurementSession | None:
-        """Start a session for ``header`` unless it is the one already running; return the new one."""
+        """Start a session for ``header`` unless it is the one already running or it is refused (a bound or
+        a budget: counted, event ``session_refused``); return the new one."""
         cur = self.current.get(scanner)
         if cur is not None and cur.state in State.ACTIVE and cur.header == header:
             self.counters.add("headers_repeated")
             return None
-        if cur is not None:
+        resources = self._resources_of(header)
+        refusal = self._refusal(scanner, cur, resources)
+        if cur is not None and (refusal is None or refusal[0] in BUDGET_BOUNDS):
+            # The scanner moved on to another measurement: the old one ends even if the new one is refused.
             reason = ("new_measurement" if cur.measurement_uid != header.measurement_uid else "header_changed")
             cur.end(reason)
             self._retire(cur)
+            del self.current[scanner]
+        if refusal is not None:
+            self._refuse(scanner, header, *refusal, resources)
+            return None
+        self._refused.pop(scanner, None)
         session = MeasurementSession(scanner, header, self.make_processor, self.make_sink, self.events,
                                      self.settings, self._estimate(header))
+        if resources is not None:
+            self._resources[id(session)] = resources
         self.current[scanner] = session
         self.counters.add("sessions_started")
+        context: dict[str, Any] = {} if resources is None else resources.context()
         self.events.emit(scanner, Level.INFO, "session_started",
                          f"header of measurement {header.measurement_uid}: configuring the pipeline",
                          measurement_uid=header.measurement_uid, n_planes=len(header.planes),
-                         n_echoes=header.n_echoes, matrix=f"{header.matrix[0]}x{header.matrix[1]}")
+                         n_echoes=header.n_echoes, matrix=f"{header.matrix[0]}x{header.matrix[1]}", **context)
         session.start()
         held = self._waiting.pop(scanner, None)
+        self._waiting_seen.pop(scanner, None)
         for line, received_ns in held or ():
             if line.measurement_uid == header.measurement_uid:
                 session.add_line(line, received_ns)
@@ -572,29 +659,63 @@ class SessionManager:
         if cur is not None and cur.measurement_uid == line.measurement_uid:
             cur.add_line(line, received_ns)
             return
+        if self._refused.get(scanner) == line.measurement_uid:
+            self.counters.add("lines_refused")
+            self.events.emit(scanner, Level.WARNING, "lines_refused",
+                             f"lines of measurement {line.measurement_uid}, whose header was refused: discarded",
+                             measurement_uid=line.measurement_uid, lines_refused=self.counters["lines_refused"])
+            return
         # No header for this measurement yet (late joiner before its history reply, or a scanner that sends
         # lines first): hold a bounded number, count the rest.
         held = self._waiting.get(scanner)
         if held is None:
-            held = self._waiting[scanner] = LineBacklog(self.settings.max_buffered_lines,
-                                                        self.settings.max_buffered_bytes)
+            if scanner not in self.current and len(self._live_scanner_ids()) >= self.settings.max_scanners:
+                self.counters.add("lines_refused")
+                self.counters.add("sessions_refused_max_scanners_lines")
+                self.events.emit(scanner, Level.ERROR, "session_refused",
+                                 f"lines of a new scanner id, but {self.settings.max_scanners} scanner ids are "
+                                 f"active (bound max_scanners): discarded", measurement_uid=line.measurement_uid,
+                                 bound="max_scanners", limit=self.settings.max_scanners)
+                return
+            s = self.settings
+            held = self._waiting[scanner] = LineBacklog(s.max_buffered_lines,
+                                                        min(s.max_buffered_bytes, s.max_waiting_bytes))
         if held.last_uid() != line.measurement_uid:
             self.events.emit(scanner, Level.WARNING, "waiting_for_header",
                              f"lines of measurement {line.measurement_uid} but no header for it yet; holding "
-                             f"up to {self.settings.max_buffered_lines} lines / {self.settings.max_buffered_mib:g} "
-                             f"MiB", measurement_uid=line.measurement_uid)
-        self.counters.add("lines_without_header", held.append(line, received_ns))
+                             f"up to {self.settings.max_buffered_lines} lines / "
+                             f"{min(self.settings.max_buffered_mib, self.settings.max_waiting_mib):g} MiB",
+                             measurement_uid=line.measurement_uid)
+        self._waiting_seen[scanner] = time.monotonic()
+        dropped = held.append(line, received_ns)
+        dropped += self._bound_waiting(scanner)
+        if dropped:
+            self.counters.add("lines_without_header", dropped)
+            self.events.emit(scanner, Level.WARNING, "waiting_buffer_full",
+                             f"lines held for headers not seen yet are over their bound "
+                             f"({self.settings.max_waiting_mib:g} MiB over every scanner): oldest discarded",
+                             measurement_uid=line.measurement_uid, lines_dropped=dropped,
+                             lines_without_header=self.counters["lines_without_header"])
 
     def poll(self) -> None:
         for session in list(self.current.values()):
             session.poll()
+        self._end_idle()
         still = []
         for s in self._retiring:
             if s.worker.alive:
                 still.append(s)
             else:
-                self._ended.append(s)
+                self._forget(s)
         self._retiring = still
+        # A worker that just ended dropped its pipeline: give its memory back (see server.memory).
+        done = [s for s in self.current.values() if not s.worker.alive and s.state in (State.ENDED, State.FAILED)]
+        released = {id(s) for s in done}
+        if released - self._released or self._release_pending:
+            self._release_pending = False
+            self.counters.add("memory_releases")
+            self.release_ms = release_free_memory()
+        self._released = released
 
     def close(self, timeout_s: float = 5.0) -> None:
         for session in list(self.current.values()) + self._retiring:
@@ -619,7 +740,7 @@ class SessionManager:
 
     def summaries(self) -> list[dict[str, Any]]:
         """Status of current, finishing and recently ended sessions, plus scanners still waiting for a header."""
-        out = [s.summary() for s in self._ended]
+        out = [dict(s) for s in self._ended]
         out += [s.summary() for s in self._retiring]
         out += [s.summary() for s in self.current.values()]
         for scanner, held in self._waiting.items():
@@ -628,6 +749,131 @@ class SessionManager:
                             "state": State.WAITING_FOR_HEADER, "held_lines": len(held),
                             "held_mib": round(held.mib, 3)})
         return out
+
+    def active_sessions(self) -> list[MeasurementSession]:
+        """Sessions configuring or running, and ended ones whose worker still finishes its queue."""
+        out = [s for s in self.current.values() if s.state in State.ACTIVE or s.worker.alive]
+        return out + [s for s in self._retiring if s not in out]
+
+    def memory_in_use_mib(self) -> float:
+        """Estimated memory of the pipelines of :meth:`active_sessions`."""
+        return sum(r.memory_mib for s in self.active_sessions() if (r := self._resources.get(id(s))) is not None)
+
+    # --------------------------------------------------------------------------------------- bounds
+    def _live_scanner_ids(self) -> set[str]:
+        """Scanner ids holding resources: a session that runs (or finishes), or lines held for a header."""
+        ids = {s.scanner for s in self.active_sessions()}
+        ids.update(scanner for scanner, held in self._waiting.items() if held)
+        return ids
+
+    def _resources_of(self, header: SequenceHeader) -> ResourceEstimate | None:
+        resources = getattr(self.make_processor, "resources", None)
+        if resources is None:
+            return None
+        try:
+            return resources(header, self.settings.max_queued_frames)
+        except Exception:  # an estimate that fails must not keep a valid header from being served
+            log.exception("estimating the resources of a pipeline failed")
+            return None
+
+    def _refusal(self, scanner: str, cur: MeasurementSession | None,
+                 resources: ResourceEstimate | None) -> tuple[str, float, str] | None:
+        """``(bound, limit, why)`` if a new session for ``scanner`` is beyond a bound, else None."""
+        s = self.settings
+        replaced = cur if cur is not None and cur.state in State.ACTIVE else None
+        others = [x for x in self.active_sessions() if x is not replaced]
+        running = [x for x in others if x.state in State.ACTIVE]
+        if len(running) >= s.max_sessions:
+            return "max_sessions", s.max_sessions, f"{len(running)} sessions are running"
+        live = self._live_scanner_ids()
+        if scanner not in live and len(live) >= s.max_scanners:
+            return "max_scanners", s.max_scanners, f"{len(live)} scanner ids are active"
+        if resources is None:
+            return None
+        in_use = sum(r.memory_mib for x in others if (r := self._resources.get(id(x))) is not None)
+        if resources.memory_mib + in_use > s.memory_budget_mib:
+            return ("memory_budget", s.memory_budget_mib,
+                    f"its pipeline needs about {resources.memory_mib:.0f} MiB, with {in_use:.0f} MiB in use")
+        if resources.compute_ratio > s.max_compute_ratio:
+            return ("compute_budget", s.max_compute_ratio,
+                    f"a frame would take about {resources.compute_ms_per_frame:.0f} ms to process, "
+                    f"{resources.compute_ratio:.1f} x its {resources.frame_ms:.0f} ms frame time")
+        return None
+
+    def _refuse(self, scanner: str, header: SequenceHeader, bound: str, limit: float, why: str,
+                resources: ResourceEstimate | None) -> None:
+        self._refused[scanner] = header.measurement_uid
+        self.counters.add("sessions_refused")
+        self.counters.add(f"sessions_refused_{bound}")
+        unit = {"memory_budget": " MiB", "compute_budget": " x the frame time"}.get(bound, "")
+        context: dict[str, Any] = {} if resources is None else resources.context()
+        if resources is not None and bound == "memory_budget":
+            context["memory_in_use_mib"] = round(self.memory_in_use_mib(), 1)
+        self.events.emit(scanner, Level.ERROR, "session_refused",
+                         f"header of measurement {header.measurement_uid} refused: {why} (bound {bound}: "
+                         f"{limit:g}{unit})", measurement_uid=header.measurement_uid, bound=bound, limit=limit,
+                         matrix=f"{header.matrix[0]}x{header.matrix[1]}", n_profiles=header.n_profiles, **context)
+        held = self._waiting.pop(scanner, None)
+        self._waiting_seen.pop(scanner, None)
+        if held:
+            self.counters.add("lines_refused", held.clear())
+
+    def _bound_waiting(self, scanner: str) -> int:
+        """Discard the oldest lines of the largest waiting backlogs until all of them fit their bound."""
+        limit = self.settings.max_waiting_bytes
+        total = sum(b.nbytes for b in self._waiting.values())
+        dropped = 0
+        mine = self._waiting[scanner]
+        while total > limit:
+            # the line just held is never the one discarded
+            candidates = [b for b in self._waiting.values() if len(b) > (1 if b is mine else 0)]
+            if not candidates:
+                break
+            largest = max(candidates, key=lambda b: b.nbytes)
+            before = largest.nbytes
+            largest.popleft()
+            total -= before - largest.nbytes
+            dropped += 1
+        return dropped
+
+    def _end_idle(self) -> None:
+        """End configured sessions that got no line for ``idle_timeout_s``; discard held lines as old."""
+        timeout_s = self.settings.idle_timeout_s
+        now = time.perf_counter()
+        for session in list(self.current.values()):
+            if session.state not in (State.CATCHING_UP, State.STREAMING):
+                continue
+            last = max(session._last_line_perf, session._configured_perf or 0.0)
+            if now - last > timeout_s:
+                self.counters.add("sessions_idle")
+                self.events.emit(session.scanner, Level.WARNING, "session_idle",
+                                 f"no line for {now - last:.0f} s (idle timeout {timeout_s:g} s): the session "
+                                 f"ends and frees its pipeline", measurement_uid=session.measurement_uid,
+                                 idle_s=round(now - last, 1), idle_timeout_s=timeout_s)
+                session.end("idle")
+        mono = time.monotonic()
+        for scanner, seen in list(self._waiting_seen.items()):
+            if mono - seen > timeout_s:
+                held = self._waiting.pop(scanner, None)
+                del self._waiting_seen[scanner]
+                if held:
+                    n, mib, uid = len(held), held.mib, held.last_uid()
+                    self.counters.add("lines_without_header", held.clear())
+                    self.counters.add("waiting_expired")
+                    self.events.emit(scanner, Level.WARNING, "waiting_expired",
+                                     f"{n} lines ({mib:.1f} MiB) of measurement {uid} held {timeout_s:g} s for a "
+                                     f"header that never came: discarded", measurement_uid=uid, lines=n)
+        # A scanner whose session ended and whose worker is done keeps only its summary.
+        for scanner, session in list(self.current.items()):
+            if session.state in (State.ENDED, State.FAILED) and not session.worker.alive \
+                    and now - session._last_line_perf > timeout_s:
+                del self.current[scanner]
+                self._forget(session)
+
+    def _forget(self, session: MeasurementSession) -> None:
+        self._resources.pop(id(session), None)
+        self._ended.append(session.summary())
+        self._release_pending = True
 
     def _estimate(self, header: SequenceHeader) -> ConfigureEstimate | None:
         estimate = getattr(self.make_processor, "estimate", None)
@@ -641,3 +887,7 @@ class SessionManager:
 
     def _retire(self, session: MeasurementSession) -> None:
         self._retiring.append(session)
+
+
+# Refusals by a budget of the new header's own: the scanner did move on, so its running session ends.
+BUDGET_BOUNDS = ("memory_budget", "compute_budget")
