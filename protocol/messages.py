@@ -207,6 +207,8 @@ class DevicePose:
     velocity_mm_s: tuple[float, float, float]
     score: float
     state: str
+    # Standard deviation of position_mm per scanner axis (mm); None from a sender that does not estimate it.
+    position_sd_mm: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -224,6 +226,8 @@ class PoseFrame:
     acquisition_time_s: float  # mid-frame time since the first line of the measurement
     devices: tuple[DevicePose, ...]
     latency: Latency
+    # Published well after its last line arrived (the server fell behind): positions of the past, not now.
+    stale: bool = False
 
 
 @dataclass(frozen=True, eq=False)

@@ -37,7 +37,7 @@ from typing import Any
 import zenoh
 
 from smarttrack.pipelines.frame import Frame
-from smarttrack.pipelines.result import pose_frame
+from smarttrack.pipelines.result import STALE_AFTER_MS, pose_frame
 from smarttrack.protocol.codec import encode
 from smarttrack.protocol.keys import ENCODING, ScannerKeys
 from smarttrack.protocol.messages import Event, Image
@@ -112,7 +112,8 @@ class ScannerPublishers:
         frame: Frame = p.item
         result: Any = p.result
         published_ns = time.time_ns()
-        self._put("poses", self.poses, encode(pose_frame(frame, result, published_ns, processing_ms=p.processing_ms)))
+        self._put("poses", self.poses, encode(pose_frame(frame, result, published_ns, processing_ms=p.processing_ms,
+                                                         stale_after_ms=STALE_AFTER_MS)))
         stage_ms = dict(result.stage_ms)
         stage_ms["queue_wait"] = p.queue_wait_ms
         self._put("metrics", self.metrics,
