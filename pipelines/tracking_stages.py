@@ -177,12 +177,19 @@ class TrackerStage(Stage):
         self._motion_coupling = p.motion_coupling
         self._state_path = checkpoint_path(ctx.state_dir, header.measurement_uid) if ctx.state_dir else None
         self._checkpoint_failed = False
-        self._resume = self._load_checkpoint(header) if self._state_path is not None else None
+        # Read at the first frame, not here: a pipeline configured while another one of the same measurement
+        # still processes its frames (a bridged header change) resumes that one's latest state.
+        self._resume: dict | None = None
+        self._resume_pending = self._state_path is not None
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         header = ctx.header
         geometry = header.planes[frame.plane]
         events = frame.outputs.setdefault("events", [])
+        if self._resume_pending:
+            self._resume_pending = False
+            if not self.tracker.initialized:
+                self._resume = self._load_checkpoint(header)
         if not self.tracker.initialized and self._resume is not None:
             data, self._resume = self._resume, None
             try:

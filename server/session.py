@@ -38,6 +38,7 @@ Everything here runs on the dispatcher thread except what the worker thread call
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -109,6 +110,10 @@ class SessionSettings:
     max_compute_ratio : float
         The estimated processing time of a frame over the frame time beyond which a header is refused
         (bound ``compute_budget``): at 2, latest-frame-wins would drop every other frame.
+    bridge_header_changes : bool
+        A changed header under the same uid that keeps the reconstruction (:func:`bridgeable_changes`) is
+        served by the running pipeline until its own is configured (``session_bridged``); False: its lines
+        wait in the backlog like those of any new header.
     """
 
     max_queued_frames: int = 2
@@ -127,6 +132,7 @@ class SessionSettings:
     idle_timeout_s: float = 120.0
     memory_budget_mib: float = field(default_factory=default_memory_budget_mib)
     max_compute_ratio: float = 2.0
+    bridge_header_changes: bool = True
 
     def __post_init__(self) -> None:
         if (self.max_queued_frames < 1 or self.max_buffered_lines < 1 or not self.max_buffered_mib > 0
@@ -152,6 +158,33 @@ BACKLOG_LINES_PER_POLL = 1024
 # A frame dropped while the publish in progress (or the last one) took this long was dropped because
 # publishing waited for a client (a blocked put), not because the pipeline is slow; the event says so.
 BLOCKED_PUBLISH_MS = 50.0
+
+
+# Header fields a running pipeline may keep serving across (contrast, not reconstruction shape or geometry):
+# the templates were simulated for the old values, so the peaks are a little weaker, never elsewhere.
+BRIDGEABLE_FIELDS = ("te_ms", "flip_angle_deg")
+# Beyond this TE change the old templates' white-marker phase would differ too much to lean on.
+BRIDGE_MAX_TE_CHANGE_MS = 0.5
+# Once the new pipeline is ready, the handover waits for the old assembler to be between frames, at most this
+# long (then the open frame is completed as it is: the new assembler drops its remainder as a partial frame).
+HANDOVER_WAIT_S = 0.25
+
+
+def bridgeable_changes(old: SequenceHeader, new: SequenceHeader) -> tuple[str, ...] | None:
+    """The fields ``new`` changes if the pipeline of ``old`` can reconstruct ``new``'s lines, else None.
+
+    Bridgeable: the same measurement_uid, and the headers differ at most in :data:`BRIDGEABLE_FIELDS`, with
+    as many echoes and each TE within :data:`BRIDGE_MAX_TE_CHANGE_MS`. Every other field (matrix, FOV,
+    samples, profiles, angles, acceleration, coils, planes and their geometry, timing) must be equal: the old
+    pipeline's density weights, NUFFT plans and plane-to-scanner mapping hold only for them.
+    """
+    if old.measurement_uid != new.measurement_uid or len(old.te_ms) != len(new.te_ms):
+        return None
+    if any(abs(a - b) > BRIDGE_MAX_TE_CHANGE_MS for a, b in zip(old.te_ms, new.te_ms, strict=True)):
+        return None
+    if dataclasses.replace(new, **{f: getattr(old, f) for f in BRIDGEABLE_FIELDS}) != old:
+        return None
+    return tuple(f for f in BRIDGEABLE_FIELDS if getattr(old, f) != getattr(new, f))
 
 
 def line_nbytes(line: ReadoutLine) -> int:
@@ -252,11 +285,18 @@ class MeasurementSession:
         Queue and buffer bounds.
     estimate : ConfigureEstimate, optional
         How long configuring should take (reported in ``session_configuring``).
+    bridge : MeasurementSession, optional
+        The running session of the previous header of this measurement, whose pipeline processes this
+        header's lines while this one configures (:func:`bridgeable_changes` says it can); it ends at the
+        handover, and this session starts with the frame after.
+    bridge_changes : tuple of str
+        The header fields that changed (for the events).
     """
 
     def __init__(self, scanner: str, header: SequenceHeader, make_processor: ProcessorFactory,
                  make_sink: SinkFactory, events: EventLog, settings: SessionSettings,
-                 estimate: ConfigureEstimate | None = None):
+                 estimate: ConfigureEstimate | None = None, bridge: MeasurementSession | None = None,
+                 bridge_changes: tuple[str, ...] = ()):
         self.scanner = scanner
         self.header = header
         self.events = events
@@ -282,6 +322,10 @@ class MeasurementSession:
         self._ready = threading.Event()
         self._failed = threading.Event()
         self._caught_up = threading.Event()
+        self._bridge = bridge
+        self._bridge_changes = bridge_changes
+        self._bridge_frames0 = 0 if bridge is None else bridge.counters["frames_submitted"]
+        self._ready_perf: float | None = None  # when poll first saw the pipeline ready
         # Told of every frame handed to the worker queue, the frame dropped for it (if any) and how many were
         # dropped (more than one when a catch-up byte bound needed room); the sink factory may set it (the
         # node's Prometheus counters). Dispatcher thread.
@@ -325,6 +369,15 @@ class MeasurementSession:
         else:
             message = "configuring the pipeline"
         self.events.emit(self.scanner, Level.INFO, "session_configuring", message, **context)
+        if self._bridge is not None:
+            self.counters.add("sessions_bridged")
+            changed = ", ".join(self._bridge_changes) or "nothing"
+            self.events.emit(self.scanner, Level.WARNING, "session_bridged",
+                             f"header changed ({changed}) but not the reconstruction: the previous pipeline and "
+                             f"its templates serve the new header's lines until its own pipeline is configured",
+                             measurement_uid=self.measurement_uid, changed=changed,
+                             **{f"{f}_before": _plain(getattr(self._bridge.header, f)) for f in self._bridge_changes},
+                             **{f"{f}_after": _plain(getattr(self.header, f)) for f in self._bridge_changes})
         if self.header.tick_us is None:
             self.events.emit(self.scanner, Level.WARNING, "tick_unknown",
                              f"header has no tick_us: frame times wait for the tick inferred from the time stamps "
@@ -335,6 +388,13 @@ class MeasurementSession:
     def add_line(self, line: ReadoutLine, received_ns: int) -> None:
         """Take one line of this measurement (its uid was checked by the caller)."""
         self._last_line_perf = time.perf_counter()
+        if self.state == State.CONFIGURING and self._bridging:
+            if self._ready.is_set() and self._bridge.assembler.open_frame is None:
+                self._hand_over()  # between frames: this line starts the first frame of the new pipeline
+            else:
+                self.counters.add("lines_bridged")
+                self._bridge.add_line(line, received_ns)
+                return
         if self.state == State.CONFIGURING or (self.state == State.CATCHING_UP and self._backlog):
             self._hold(line, received_ns)
             return
@@ -346,11 +406,17 @@ class MeasurementSession:
     def poll(self) -> None:
         """Housekeeping: leave configuring, work off the backlog, start streaming, complete a stalled frame."""
         if self.state == State.CONFIGURING:
+            if self._bridging:
+                self._poll_bridge()
             if self._failed.is_set():
                 self.state = State.FAILED
                 self.counters.add("lines_dropped_configuring", self._backlog.clear())
-            elif self._ready.is_set():
+                if self._bridging:
+                    self._bridge.end("header_changed")
+            elif self._ready.is_set() and self._bridge_done:
                 self._configured()
+                if self._end_seen and not self._backlog and self.assembler.open_frame is None:
+                    self.end("last_in_measurement")
         if self.state == State.CATCHING_UP:
             self._drain_backlog(BACKLOG_LINES_PER_POLL)
             if self.state == State.CATCHING_UP and self._caught_up.is_set():
@@ -372,6 +438,8 @@ class MeasurementSession:
         """
         if self.state in (State.ENDED, State.FAILED):
             return
+        if self._bridging:
+            self._bridge.end(reason)
         was = self.state
         self.state = State.ENDED
         self.end_reason = reason
@@ -428,6 +496,46 @@ class MeasurementSession:
             "counters": c,
             "latency_ms": latency,
         }
+
+    @property
+    def _bridging(self) -> bool:
+        """The previous header's pipeline still serves this session's lines."""
+        return self._bridge is not None and self._bridge.state in (State.CATCHING_UP, State.STREAMING)
+
+    @property
+    def _bridge_done(self) -> bool:
+        """No bridge, or it ended and its worker has processed its last frame (and saved the tracker state
+        this session's pipeline resumes)."""
+        return self._bridge is None or (not self._bridging and not self._bridge.worker.alive)
+
+    def _poll_bridge(self) -> None:
+        bridge = self._bridge
+        bridge.poll()  # its idle flush; the manager polls only current sessions
+        if bridge.end_reason == "last_in_measurement":
+            self._end_seen = True
+        if not self._bridging or not self._ready.is_set():
+            return
+        now = time.perf_counter()
+        if self._ready_perf is None:
+            self._ready_perf = now
+        if bridge.assembler.open_frame is None or now - self._ready_perf > HANDOVER_WAIT_S:
+            self._hand_over()
+
+    def _hand_over(self) -> None:
+        """End the bridge (its open frame completes as it is); this session holds lines until its worker is
+        done, then catches up from them."""
+        bridge = self._bridge
+        frames = bridge.counters["frames_submitted"] - self._bridge_frames0
+        open_frame = bridge.assembler.open_frame
+        bridge.end("header_changed")
+        self.counters.add("frames_bridged", frames)
+        self.events.emit(self.scanner, Level.INFO, "session_handed_over",
+                         f"pipeline of the new header configured; the previous one served {frames} frames "
+                         f"({self.counters['lines_bridged']} lines) of it meanwhile and hands over"
+                         + ("" if open_frame is None else f" (frame {open_frame[1]} plane {open_frame[0]} "
+                                                          "completed as it was)"),
+                         measurement_uid=self.measurement_uid, frames_bridged=frames,
+                         lines_bridged=self.counters["lines_bridged"], changed=", ".join(self._bridge_changes))
 
     def _hold(self, line: ReadoutLine, received_ns: int) -> None:
         dropped = self._backlog.append(line, received_ns)
@@ -532,6 +640,7 @@ class MeasurementSession:
             self.events.emit(self.scanner, level, code, str(note.message), **context)
 
     def _submit(self, frame: Frame) -> None:
+        self.counters.add("frames_submitted")
         if not frame.complete:
             self.events.emit(self.scanner, Level.WARNING, "lines_missing",
                              f"frame {frame.frame} plane {frame.plane}: {frame.lines_missing} of "
@@ -623,10 +732,16 @@ class SessionManager:
             return None
         resources = self._resources_of(header)
         refusal = self._refusal(scanner, cur, resources)
+        changes = None
+        if cur is not None and refusal is None and self.settings.bridge_header_changes \
+                and cur.state in (State.CATCHING_UP, State.STREAMING):
+            changes = bridgeable_changes(cur.header, header)
         if cur is not None and (refusal is None or refusal[0] in BUDGET_BOUNDS):
-            # The scanner moved on to another measurement: the old one ends even if the new one is refused.
+            # The scanner moved on to another measurement: the old one ends even if the new one is refused;
+            # a bridged one ends at the handover (the new session ends it).
             reason = ("new_measurement" if cur.measurement_uid != header.measurement_uid else "header_changed")
-            cur.end(reason)
+            if changes is None:
+                cur.end(reason)
             self._retire(cur)
             del self.current[scanner]
         if refusal is not None:
@@ -634,7 +749,8 @@ class SessionManager:
             return None
         self._refused.pop(scanner, None)
         session = MeasurementSession(scanner, header, self.make_processor, self.make_sink, self.events,
-                                     self.settings, self._estimate(header))
+                                     self.settings, self._estimate(header),
+                                     bridge=cur if changes is not None else None, bridge_changes=changes or ())
         if resources is not None:
             self._resources[id(session)] = resources
         self.current[scanner] = session
@@ -887,6 +1003,11 @@ class SessionManager:
 
     def _retire(self, session: MeasurementSession) -> None:
         self._retiring.append(session)
+
+
+def _plain(value: Any) -> str | int | float | bool:
+    """A header value as an event context value (a tuple as its comma-joined items)."""
+    return ",".join(f"{v:g}" for v in value) if isinstance(value, tuple) else value
 
 
 # Refusals by a budget of the new header's own: the scanner did move on, so its running session ends.

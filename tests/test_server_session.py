@@ -357,3 +357,100 @@ def test_session_line_late_for_a_processed_frame_is_an_event_and_not_used(tmp_pa
     counters = session.summary()["counters"]
     assert counters["assembler_lines_stale"] == 2 and counters["assembler_lines_late"] == 1
     mgr.close()
+
+
+class SessionSink:
+    """Processed frames per session: a bridged header change runs two sessions of one measurement_uid."""
+
+    def __init__(self):
+        self.by_session: dict[int, list] = {}
+
+    def make_sink(self, session):
+        return self.by_session.setdefault(id(session), []).append
+
+    def frames(self, session) -> list[int]:
+        return [p.item.frame for p in self.by_session.get(id(session), [])]
+
+
+def test_bridgeable_changes_are_contrast_only():
+    from smarttrack.server.session import BRIDGE_MAX_TE_CHANGE_MS, bridgeable_changes
+
+    h = small_header("m-b")
+    te = dataclasses.replace(h, te_ms=tuple(t + 0.05 for t in h.te_ms))
+    assert bridgeable_changes(h, te) == ("te_ms",)
+    assert bridgeable_changes(h, dataclasses.replace(te, flip_angle_deg=h.flip_angle_deg + 5)) == (
+        "te_ms", "flip_angle_deg")
+    assert bridgeable_changes(h, h) == ()
+    far = dataclasses.replace(h, te_ms=tuple(t + 2 * BRIDGE_MAX_TE_CHANGE_MS for t in h.te_ms))
+    for other in (far, dataclasses.replace(te, measurement_uid="m-other"),
+                  dataclasses.replace(te, fov_mm=(h.fov_mm[0] + 10, h.fov_mm[1])),
+                  dataclasses.replace(te, n_coils=h.n_coils + 1), dataclasses.replace(te, tr_ms=h.tr_ms + 1),
+                  dataclasses.replace(te, te_ms=h.te_ms[:-1])):
+        assert bridgeable_changes(h, other) is None
+
+
+def test_a_changed_header_is_bridged_by_the_running_pipeline_until_its_own_is_configured(tmp_path):
+    start = GatedStart(tmp_path)
+    sink = SessionSink()
+    events = EventLog(min_interval_s=0.0)
+    mgr = SessionManager(start, sink.make_sink, events, SessionSettings(max_queued_frames=16))
+    header = small_header("m-bridge")
+    changed = dataclasses.replace(header, te_ms=tuple(t + 0.05 for t in header.te_ms))
+    per_frame = header.profiles_per_frame * header.n_echoes
+    lines = synthetic_lines(header, 10)
+    start.gate.set()
+    old = mgr.on_header("s0", header)
+    _feed(mgr, "s0", lines[:2 * per_frame])
+    assert wait_for(lambda: (mgr.poll(), old.worker.n_processed == 2)[1], 20)
+    start.gate.clear()  # the new header's pipeline configures only when the test says (a cold cache)
+    new = mgr.on_header("s0", changed)
+    assert mgr.current["s0"] is new and new.state == State.CONFIGURING and old.state == State.STREAMING
+    for f in range(2, 6):  # four frames while the new pipeline configures: the old one poses them
+        _feed(mgr, "s0", lines[f * per_frame:(f + 1) * per_frame], t0_ns=10**6 * f)
+        mgr.poll()
+    assert wait_for(lambda: (mgr.poll(), old.worker.n_processed == 6)[1], 20)
+    assert len(new.backlog) == 0 and new.counters["lines_bridged"] == 4 * per_frame
+    start.gate.set()
+    assert wait_for(lambda: (mgr.poll(), new.state == State.STREAMING)[1], 20)
+    assert old.state == State.ENDED and old.end_reason == "header_changed" and not old.worker.alive
+    for f in range(6, 10):
+        _feed(mgr, "s0", lines[f * per_frame:(f + 1) * per_frame], t0_ns=10**6 * f)
+        mgr.poll()
+    assert wait_for(lambda: (mgr.poll(), new.worker.n_processed == 4)[1], 20)
+    # Every frame posed once: by the old pipeline up to the handover, by the new one after it.
+    assert sink.frames(old) == list(range(6)) and sink.frames(new) == list(range(6, 10))
+    evs = _events(events)
+    codes = [e.code for e in evs]
+    assert codes.count("session_bridged") == 1 and codes.count("session_handed_over") == 1
+    bridged = next(e for e in evs if e.code == "session_bridged")
+    assert bridged.context["changed"] == "te_ms" and bridged.context["te_ms_after"].startswith(f"{changed.te_ms[0]:g}")
+    handed = next(e for e in evs if e.code == "session_handed_over")
+    assert handed.context["frames_bridged"] == 4 and handed.context["lines_bridged"] == 4 * per_frame
+    assert new.counters["frames_bridged"] == 4 and new.counters["sessions_bridged"] == 1
+    assert "lines_dropped_configuring" not in new.counters.snapshot()
+    mgr.close()
+
+
+def test_a_header_change_of_the_reconstruction_waits_for_its_pipeline(tmp_path):
+    start = GatedStart(tmp_path)
+    sink = SessionSink()
+    events = EventLog(min_interval_s=0.0)
+    mgr = SessionManager(start, sink.make_sink, events, SessionSettings(max_queued_frames=16))
+    header = small_header("m-nobridge")
+    changed = dataclasses.replace(header, fov_mm=(header.fov_mm[0] + 10, header.fov_mm[1]))
+    per_frame = header.profiles_per_frame * header.n_echoes
+    lines = synthetic_lines(header, 4)
+    start.gate.set()
+    old = mgr.on_header("s0", header)
+    _feed(mgr, "s0", lines[:per_frame])
+    assert wait_for(lambda: (mgr.poll(), old.worker.n_processed == 1)[1], 20)
+    start.gate.clear()
+    new = mgr.on_header("s0", changed)
+    assert old.state == State.ENDED and old.end_reason == "header_changed"
+    _feed(mgr, "s0", lines[per_frame:], t0_ns=10**6)
+    assert len(new.backlog) == 3 * per_frame and "lines_bridged" not in new.counters.snapshot()
+    start.gate.set()
+    assert wait_for(lambda: (mgr.poll(), new.worker.n_processed == 3)[1], 20)
+    assert sink.frames(old) == [0] and sink.frames(new) == [1, 2, 3]
+    assert "session_bridged" not in _codes(events)
+    mgr.close()
