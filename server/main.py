@@ -79,6 +79,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-compute-ratio", type=float, default=d.max_compute_ratio,
                    help="refuse a header whose frames would take longer than this many frame times to "
                         "process (default: %(default)s)")
+    s.add_argument("--min-frame-profiles-fraction", type=float, default=d.min_frame_profiles_fraction,
+                   help="a frame with fewer profiles than this fraction of a frame's (at least 2) is not "
+                        "processed, counted as frames_too_sparse (default: %(default)s)")
+    s.add_argument("--no-bridge", dest="bridge_header_changes", action="store_false",
+                   help="a changed header under the same uid waits for its own pipeline, even when the running "
+                        "one could serve it meanwhile")
     m = p.add_argument_group("metrics")
     m.add_argument("--metrics-port", type=_port, default=0, metavar="PORT",
                    help="serve Prometheus metrics on http://HOST:PORT/metrics (Prometheus' usual port for an "
@@ -115,6 +121,8 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                                    max_sessions=args.max_sessions, max_scanners=args.max_scanners,
                                    max_waiting_mib=args.max_waiting_mib, idle_timeout_s=args.idle_timeout_s,
                                    max_compute_ratio=args.max_compute_ratio,
+                                   min_frame_profiles_fraction=args.min_frame_profiles_fraction,
+                                   bridge_header_changes=args.bridge_header_changes,
                                    **({} if args.memory_budget_mib is None
                                       else {"memory_budget_mib": args.memory_budget_mib}))
         if args.scanner != "*":

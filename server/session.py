@@ -110,6 +110,10 @@ class SessionSettings:
     max_compute_ratio : float
         The estimated processing time of a frame over the frame time beyond which a header is refused
         (bound ``compute_budget``): at 2, latest-frame-wins would drop every other frame.
+    min_frame_profiles_fraction : float
+        A frame with fewer profiles than ``max(2, ceil(fraction * profiles_per_frame))``
+        (:meth:`min_frame_profiles`) is not sent to the pipeline: counted (``frames_too_sparse``), event
+        ``frame_too_sparse``.
     bridge_header_changes : bool
         A changed header under the same uid that keeps the reconstruction (:func:`bridgeable_changes`) is
         served by the running pipeline until its own is configured (``session_bridged``); False: its lines
@@ -133,13 +137,21 @@ class SessionSettings:
     memory_budget_mib: float = field(default_factory=default_memory_budget_mib)
     max_compute_ratio: float = 2.0
     bridge_header_changes: bool = True
+    # A frame with fewer profiles than this fraction of profiles_per_frame (and never fewer than 2, what the
+    # tracker's motion model needs) is not processed: an idle flush after a line or two, or the partial frame
+    # a join lands in, gives a PC image of streaks, not of devices.
+    min_frame_profiles_fraction: float = 0.25
 
     def __post_init__(self) -> None:
         if (self.max_queued_frames < 1 or self.max_buffered_lines < 1 or not self.max_buffered_mib > 0
                 or self.idle_flush_s <= 0 or self.history < 0 or self.max_sessions < 1 or self.max_scanners < 1
                 or not self.max_waiting_mib > 0 or not self.idle_timeout_s > 0 or not self.memory_budget_mib > 0
-                or not self.max_compute_ratio > 0):
+                or not self.max_compute_ratio > 0 or not 0 <= self.min_frame_profiles_fraction <= 1):
             raise ValueError(f"invalid session settings: {self}")
+
+    def min_frame_profiles(self, header: SequenceHeader) -> int:
+        """Fewest profiles a frame of ``header`` must have to be processed."""
+        return max(MIN_FRAME_PROFILES, math.ceil(self.min_frame_profiles_fraction * header.profiles_per_frame))
 
     @property
     def max_waiting_bytes(self) -> int:
@@ -150,6 +162,8 @@ class SessionSettings:
         return int(self.max_buffered_mib * 2**20)
 
 
+# The tracker's motion model needs the angles and times of at least two profiles (pipelines.tracking).
+MIN_FRAME_PROFILES = 2
 # A held line costs its samples plus the ReadoutLine object, its idx and geometry tuples.
 LINE_OVERHEAD_BYTES = 512
 # Backlog lines assembled per dispatcher pass while catching up: the dispatcher keeps draining the ingest
@@ -640,6 +654,17 @@ class MeasurementSession:
             self.events.emit(self.scanner, level, code, str(note.message), **context)
 
     def _submit(self, frame: Frame) -> None:
+        n_profiles, minimum = len(frame.profiles), self.settings.min_frame_profiles(self.header)
+        if n_profiles < minimum:
+            self.counters.add("frames_too_sparse")
+            self.events.emit(self.scanner, Level.WARNING, "frame_too_sparse",
+                             f"frame {frame.frame} plane {frame.plane}: {n_profiles} of "
+                             f"{self.header.profiles_per_frame} profiles ({frame.lines_received} lines), fewer "
+                             f"than the {minimum} a frame needs: not processed", measurement_uid=self.measurement_uid,
+                             frame=frame.frame, plane=frame.plane, profiles=n_profiles, min_profiles=minimum,
+                             lines_received=frame.lines_received, lines_expected=frame.lines_expected,
+                             frames_too_sparse=self.counters["frames_too_sparse"])
+            return
         self.counters.add("frames_submitted")
         if not frame.complete:
             self.events.emit(self.scanner, Level.WARNING, "lines_missing",

@@ -454,3 +454,32 @@ def test_a_header_change_of_the_reconstruction_waits_for_its_pipeline(tmp_path):
     assert sink.frames(old) == [0] and sink.frames(new) == [1, 2, 3]
     assert "session_bridged" not in _codes(events)
     mgr.close()
+
+
+def test_a_frame_with_too_few_profiles_is_counted_and_not_processed(tmp_path):
+    mgr, sink, events = _manager(tmp_path, idle_flush_s=0.05, min_frame_profiles_fraction=0.5)
+    header = small_header("m-sparse")
+    per_frame = header.profiles_per_frame * header.n_echoes
+    minimum = SessionSettings(min_frame_profiles_fraction=0.5).min_frame_profiles(header)
+    assert minimum == header.profiles_per_frame // 2
+    assert SessionSettings(min_frame_profiles_fraction=0.0).min_frame_profiles(header) == 2  # the tracker's floor
+    lines = synthetic_lines(header, 4)
+    session = mgr.on_header("s0", header)
+    assert wait_for(lambda: (mgr.poll(), session.state == State.STREAMING)[1], 20)
+    _feed(mgr, "s0", lines[:per_frame])  # frame 0 whole
+    # frame 1: every echo of one profile fewer than the minimum, then the stream stalls (the idle flush)
+    _feed(mgr, "s0", lines[per_frame:per_frame + (minimum - 1) * header.n_echoes], t0_ns=10**6)
+    assert wait_for(lambda: (mgr.poll(), session.counters["frames_too_sparse"] == 1)[1], 20)
+    # frame 2 with exactly the minimum is processed (lines missing, said as before)
+    _feed(mgr, "s0", lines[2 * per_frame:2 * per_frame + minimum * header.n_echoes], t0_ns=2 * 10**6)
+    assert wait_for(lambda: (mgr.poll(), session.worker.n_processed == 2)[1], 20)
+    assert [p.item.frame for p in sink.by_uid["m-sparse"]] == [0, 2]
+    evs = _events(events)
+    sparse = [e for e in evs if e.code == "frame_too_sparse"]
+    assert len(sparse) == 1 and sparse[0].context["frame"] == 1
+    assert sparse[0].context["profiles"] == minimum - 1 and sparse[0].context["min_profiles"] == minimum
+    assert sparse[0].context["lines_received"] == (minimum - 1) * header.n_echoes
+    assert [e.context["frame"] for e in evs if e.code == "lines_missing"] == [2]
+    assert not [e for e in evs if e.code in ("frame_failed", "stage_failed")]
+    assert session.summary()["counters"]["frames_too_sparse"] == 1
+    mgr.close()
