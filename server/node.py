@@ -21,6 +21,7 @@ AdvancedPublisher cache), declares the ``status`` queryable and the ``alive`` li
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import queue
 import threading
@@ -36,8 +37,9 @@ from zenoh.ext import HistoryConfig, declare_advanced_subscriber
 from smarttrack.pipelines.frame import Frame
 from smarttrack.pipelines.result import STALE_AFTER_MS, is_stale
 from smarttrack.protocol import keys
+from smarttrack.protocol.codec import encode
 from smarttrack.protocol.keys import ScannerKeys
-from smarttrack.protocol.messages import Level, SequenceHeader
+from smarttrack.protocol.messages import Event, Level, SequenceHeader
 
 from .configure import PipelineFactory
 from .consumers import DEFAULT_SEND_QUEUE_KIB, ConsumerMonitor
@@ -52,7 +54,10 @@ from .worker import Processed
 
 log = logging.getLogger(__name__)
 
-MAX_NAMESPACES = 256  # distinct scanner ids this server will declare publishers for
+# The namespace of the events of scanners that get no publishers of their own (over the bound below): the
+# scanner id goes into the event's context. A scanner id of this name is served like any other, its events
+# share the key.
+SHARED_NAMESPACE = "_server"
 _DISPATCH_POLL_S = 0.01
 _MAX_BATCH = 512  # inbound messages handled between two housekeeping passes
 
@@ -112,6 +117,7 @@ class ServerNode:
         self.prometheus.watch_sessions(self._sessions_active)
         self._publishers: dict[str, ScannerPublishers] = {}
         self._publishers_lock = threading.Lock()
+        self._shared_events: zenoh.Publisher | None = None  # <prefix>/_server/events, declared when first needed
         self._stop = threading.Event()
         self._started_s = time.monotonic()
         self._dispatcher = threading.Thread(target=self._dispatch, name="dispatcher", daemon=True)
@@ -166,6 +172,9 @@ class ServerNode:
             for pubs in self._publishers.values():
                 pubs.undeclare()
             self._publishers.clear()
+        if self._shared_events is not None:
+            self._shared_events.undeclare()
+            self._shared_events = None
 
     @property
     def uptime_s(self) -> float:
@@ -211,10 +220,24 @@ class ServerNode:
             self.events.emit(item.scanner, Level.ERROR, "dispatch_error", f"{type(exc).__name__}: {exc}")
 
     def _publishers_for(self, scanner: str) -> ScannerPublishers | None:
+        """The publishers of ``scanner``'s namespace; None when ``max_scanners`` namespaces have publishers
+        and each of them has a session running (counted, ``namespaces_refused``).
+
+        At most ``max_scanners`` namespaces hold publishers, the bound of the scanner ids with resources: a
+        namespace whose scanner has no running session (it ended, was refused, or only sent lines) gives its
+        publishers back to make room. The session manager admits at most ``max_scanners`` ids, so a session
+        always finds room.
+        """
         with self._publishers_lock:
             pubs = self._publishers.get(scanner)
             if pubs is None:
-                if len(self._publishers) >= MAX_NAMESPACES:
+                limit = self.manager.settings.max_scanners
+                if len(self._publishers) >= limit:
+                    running = {s.scanner for s in self.manager.active_sessions()}
+                    for idle in [k for k in self._publishers if k not in running][:len(self._publishers) - limit + 1]:
+                        self._publishers.pop(idle).undeclare()
+                        self.counters.add("namespaces_released")
+                if len(self._publishers) >= limit:
                     self.counters.add("namespaces_refused")
                     return None
                 pubs = ScannerPublishers(self.session, ScannerKeys(self.prefix, scanner), self.counters)
@@ -224,7 +247,8 @@ class ServerNode:
     def _make_sink(self, session: MeasurementSession) -> Callable[[Processed[Frame]], None]:
         pubs = self._publishers_for(session.scanner)
         if pubs is None:
-            raise RuntimeError(f"more than {MAX_NAMESPACES} scanner namespaces; not serving {session.scanner!r}")
+            raise RuntimeError(f"{self.manager.settings.max_scanners} scanner namespaces have running sessions; "
+                               f"not serving {session.scanner!r}")
 
         session.on_frame = partial(self.prometheus.frame_assembled, session.scanner)
 
@@ -253,6 +277,18 @@ class ServerNode:
             pubs = self._publishers_for(scanner)
             if pubs is not None:
                 pubs.publish_event(event)
+            else:
+                self._publish_shared_event(scanner, event)
+
+    def _publish_shared_event(self, scanner: str, event: Event) -> None:
+        """An event of a scanner without publishers of its own (refused, over ``max_scanners``): on
+        ``<prefix>/_server/events``, its scanner id in the context (``scanner``); counted."""
+        if self._shared_events is None:
+            self._shared_events = self.session.declare_publisher(
+                ScannerKeys(self.prefix, SHARED_NAMESPACE).events, encoding=keys.ENCODING,
+                congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA, express=True)
+        self.counters.add("events_shared_namespace")
+        self._shared_events.put(encode(dataclasses.replace(event, context={**event.context, "scanner": scanner})))
 
     def _scanners_with_outputs(self) -> list[str]:
         with self._publishers_lock:

@@ -116,6 +116,8 @@ def run(frames: int = 60, change_at: int = 20, te_shift_ms: float = 0.05, bridge
         "posed_twice": len(frames_seen) - len(set(frames_seen)),
         "longest_gap_s": max(gaps, default=float("nan")),
         "median_gap_s": statistics.median(gaps) if gaps else float("nan"),
+        "missing_after_header": sorted(set(range(change_at, frames)) - set(frames_seen)),
+        "frames_dropped_events": sum(e.code == "frame_dropped" for e in evs),
         "session_events": [e.code for e in evs if e.code in SESSION_CODES],
         "pipeline_events": [c for x in got for c in x[4] if c in SESSION_CODES],
         "configure_s": [s.configure_s for s in sessions],
@@ -140,6 +142,8 @@ def main() -> None:
     print(f"  frames after the header posed: {r['posed_after_header']} / {r['frames_after_header']} "
           f"(posed twice: {r['posed_twice']}); pose gaps median {r['median_gap_s'] * 1e3:.0f} ms, "
           f"longest {r['longest_gap_s'] * 1e3:.0f} ms")
+    print(f"  frames after the header not posed: {r['missing_after_header']} "
+          f"({r['frames_dropped_events']} frame_dropped events)")
     print(f"  session events: {' '.join(r['session_events'])}")
     print(f"  pipeline events: {' '.join(r['pipeline_events'])}")
     print(f"  integrity: {r['integrity']}")

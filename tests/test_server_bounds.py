@@ -234,3 +234,39 @@ def test_server_flags_bound_sessions_over_zenoh(tmp_path):
         if client is not None:
             client.close()
         assert server.terminate() == 0
+
+
+def test_events_of_scanner_ids_beyond_the_bound_share_one_namespace(tmp_path):
+    """Refused scanner ids get no publishers of their own: their events go to <prefix>/_server/events."""
+    from server_helpers import ServerProcess, write_anatomical_chain
+
+    from smarttrack.client.attack_bench import Client
+
+    server = ServerProcess(write_anatomical_chain(tmp_path), "--max-scanners", "1", log_path=tmp_path / "log")
+    client = None
+    try:
+        server.wait_ready()
+        client = Client(server.endpoint)
+        assert client.streamer("s0").wait_for_server(10)
+        client.streamer("s0").publish_header(small_header("m-0"))
+        assert client.streamer("s0").wait_configured("m-0", 30)
+        strangers = [f"x{i}" for i in range(3)]
+        for scanner in strangers:
+            client.streamer(scanner).publish_header(small_header(f"m-{scanner}"))
+
+        def refused():
+            return [(key, ev) for key, ev in client.event_log if ev.code == "session_refused"]
+
+        assert wait_for(lambda: len(refused()) == 3, 15), server.log_text()
+        assert {key for key, _ in refused()} == {"smart/_server/events"}
+        assert sorted(ev.context["scanner"] for _, ev in refused()) == strangers
+        assert all(ev.context["bound"] == "max_scanners" for _, ev in refused())
+        own = {key for key, ev in client.event_log if ev.code == "session_streaming"}
+        assert own == {"smart/s0/events"}
+        (status,) = client.streamer("s0").query_status()
+        assert status.counters["events_shared_namespace"] >= 3
+        assert status.counters["namespaces_refused"] >= 3
+    finally:
+        if client is not None:
+            client.close()
+        assert server.terminate() == 0
