@@ -483,3 +483,71 @@ def test_a_frame_with_too_few_profiles_is_counted_and_not_processed(tmp_path):
     assert not [e for e in evs if e.code in ("frame_failed", "stage_failed")]
     assert session.summary()["counters"]["frames_too_sparse"] == 1
     mgr.close()
+
+
+@pytest.mark.slow  # the templates of both headers are simulated (a cold cache): 20-60 s on a loaded machine
+def test_a_bridged_header_change_keeps_tracking_and_identities_with_a_cold_template_cache(tmp_path):
+    """The shipped spheres chain, the small protocol: TE + 0.05 ms at frame 8, whose templates are not
+    cached; the old pipeline poses every frame while the new one configures (a frame a second, so that
+    any configure time up to 40 s is bridged), then the new one takes over with the tracker's state."""
+    from pathlib import Path
+
+    from smarttrack.pipelines.chain import load_chain
+    from smarttrack.pipelines.evaluation import evaluate_integrity
+    from smarttrack.pipelines.replay import pose_record
+    from smarttrack.pipelines.result import pose_frame
+    from smarttrack.server.configure import PipelineFactory
+    from smarttrack.simulation.scenarios import SCENARIOS, make_scenario
+
+    n_frames = 60
+    chain = load_chain(str(Path(__file__).resolve().parents[1] / "configs" / "spheres.toml"))
+    sc = make_scenario("spheres-linear", n_frames=n_frames, seed=2,
+                       header=small_header("m-te", planes=SCENARIOS["spheres-linear"].planes))
+    header = sc.header
+    changed = dataclasses.replace(header, te_ms=tuple(t + 0.05 for t in header.te_ms))
+    lines = [line for _, line in sc.lines()]
+    per_frame = header.profiles_per_frame * header.n_echoes
+    sink = SessionSink()
+    events = EventLog(min_interval_s=0.0)
+    mgr = SessionManager(PipelineFactory(chain, tmp_path / "cache"), sink.make_sink, events,
+                         SessionSettings(max_queued_frames=64))
+
+    def feed(frames):
+        for f in frames:
+            for i, line in enumerate(lines[f * per_frame:(f + 1) * per_frame]):
+                mgr.on_line("s0", line, 10**9 * f + i)
+            mgr.poll()
+
+    old = mgr.on_header("s0", header)
+    assert wait_for(lambda: (mgr.poll(), old.state == State.STREAMING)[1], 120)
+    feed(range(8))
+    assert wait_for(lambda: (mgr.poll(), old.worker.n_processed == 8)[1], 60)
+    new = mgr.on_header("s0", changed)
+    f = 8
+    while new.state == State.CONFIGURING and f < n_frames - 10:
+        feed([f])
+        f += 1
+        wait_for(lambda: (mgr.poll(), new.state != State.CONFIGURING)[1], 1.0)
+    assert wait_for(lambda: (mgr.poll(), new.state == State.STREAMING)[1], 60)
+    handed_over_at = f
+    feed(range(f, n_frames))
+    assert wait_for(lambda: (mgr.poll(), new.worker.n_processed == n_frames - handed_over_at)[1], 60)
+    mgr.close()
+    # Every frame posed once: by the old pipeline up to the handover, by the new one after it.
+    assert sink.frames(old) == list(range(handed_over_at))
+    assert sink.frames(new) == list(range(handed_over_at, n_frames))
+    evs = _events(events)
+    configuring = [e for e in evs if e.code == "session_configuring"]
+    assert [e.context["templates"] for e in configuring] == ["miss", "miss"]  # a cold cache for each header
+    handed = [e for e in evs if e.code == "session_handed_over"]
+    assert len(handed) == 1 and handed[0].context["frames_bridged"] == handed_over_at - 8
+    processed = sink.by_session[id(old)] + sink.by_session[id(new)]
+    first_new = sink.by_session[id(new)][0].result
+    new_codes = [e.code for e in first_new.events]
+    assert "tracking_resumed" in new_codes and "tracking_initialized" not in new_codes
+    last_old = sink.by_session[id(old)][-1].result
+    assert len(first_new.poses) == len(last_old.poses) == 5  # no re-initialization
+    codes = [e.code for p in processed for e in p.result.events]
+    assert {d.id for d in first_new.poses} == {d.id for d in last_old.poses} or "identity_reset" in codes
+    ig = evaluate_integrity(sc.truth, [pose_record(pose_frame(p.item, p.result)) for p in processed], codes)
+    assert ig.silent_swaps == 0 and ig.tracking_off == 0, ig.text()
