@@ -40,7 +40,7 @@ SESSION_CODES = ("session_started", "session_bridged", "session_handed_over", "s
 
 
 def run(frames: int = 60, change_at: int = 20, te_shift_ms: float = 0.05, bridge: bool = True,
-        small: bool = False, cache_dir: Path | None = None, rate: float = 1.0) -> dict:
+        small: bool = False, cache_dir: Path | None = None, rate: float = 1.0, resimulate: bool = True) -> dict:
     """Stream a scenario through a SessionManager with a TE change at frame ``change_at``; the figures."""
     planes = SCENARIOS["spheres-linear"].planes
     sc = make_scenario("spheres-linear", n_frames=frames, seed=3,
@@ -48,6 +48,14 @@ def run(frames: int = 60, change_at: int = 20, te_shift_ms: float = 0.05, bridge
     timed = list(sc.lines())
     header = sc.header
     changed = dataclasses.replace(header, te_ms=tuple(t + te_shift_ms for t in header.te_ms))
+    per_frame = header.profiles_per_frame * header.n_echoes
+    if resimulate:
+        # The scanner's data after the change is acquired at the new TE: the same devices and noise seed,
+        # simulated with the changed header (what the old templates then meet).
+        sc2 = make_scenario("spheres-linear", n_frames=frames, seed=3, header=changed)
+        probe_s = [t for t, _ in timed[::per_frame]]
+        assert all((sc.position_at(t) == sc2.position_at(t)).all() for t in probe_s), "the devices differ"
+        timed = timed[:change_at * per_frame] + list(sc2.lines())[change_at * per_frame:]
     chain = load_chain(str(CONFIGS / "spheres.toml"))
     tmp = None
     if cache_dir is None:
@@ -133,8 +141,11 @@ def main() -> None:
     ap.add_argument("--te-shift-ms", type=float, default=0.05)
     ap.add_argument("--no-bridge", action="store_true")
     ap.add_argument("--small", action="store_true", help="the small protocol instead of the paper's")
+    ap.add_argument("--same-data", action="store_true",
+                    help="the lines after the change as simulated for the old TE (default: for the new one)")
     args = ap.parse_args()
-    r = run(args.frames, args.change_at, args.te_shift_ms, not args.no_bridge, args.small)
+    r = run(args.frames, args.change_at, args.te_shift_ms, not args.no_bridge, args.small,
+            resimulate=not args.same_data)
     print(f"bridge {'on' if r['bridge'] else 'off'}: TE change at frame {r['change_at']} of {r['frames']} "
           f"(frame time {r['frame_s'] * 1e3:.1f} ms); configure times {r['configure_s']}")
     print(f"  header -> first pose of a frame after it: {r['header_to_pose_s']:.3f} s")
