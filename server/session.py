@@ -16,7 +16,12 @@ header has not been seen yet are held (bounded) and counted. A header starts a
   (the pipeline could not be configured for this header).
 
 A new ``measurement_uid``, or a changed header under the same uid, ends the current session and starts a
-new one. Tracking starts at the first *full* frame: a server that joins mid-measurement drops the frame in
+new one. A changed header that keeps the reconstruction (:func:`bridgeable_changes`: TE or flip angle only)
+is *bridged*: the running session's pipeline keeps processing the new header's lines while the new one
+configures (``session_bridged``), then hands over between two frames (``session_handed_over``); the new
+pipeline's tracker resumes the old one's checkpoint. A frame with too few profiles to track
+(:meth:`SessionSettings.min_frame_profiles`) is counted and not processed (``frame_too_sparse``).
+Tracking starts at the first *full* frame: a server that joins mid-measurement drops the frame in
 progress (the first frame out of the assembler, when it lacks lines; the lines of a frame may arrive in any
 order, so no single line marks its start). ACQ_LAST_IN_MEASUREMENT ends the session once every open frame has
 completed (whole, or at the idle flush), as reordered lines of the last frame may still follow it.
