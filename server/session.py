@@ -144,10 +144,10 @@ class SessionSettings:
     bridge_header_changes: bool = True
     # A frame with fewer profiles than this fraction of profiles_per_frame (and never fewer than 2, what the
     # tracker's motion model needs) is not processed: an idle flush after a line or two, or the partial frame
-    # a join lands in, gives a PC image of streaks, not of devices. Measured (small protocol, 8 profiles a
-    # frame, every third frame cut short): 2 of 8 gave a `tracking` report 3.7 mm off and 5 divergences,
-    # 3 of 8 none (p99 1.06 mm against 0.45 mm whole).
-    min_frame_profiles_fraction: float = 0.375
+    # a join lands in, gives a PC image of streaks, not of devices. Measured (tests/sparse_frames_bench.py,
+    # every third frame cut short): the paper protocol's frames with 4 of 12 profiles still gave a `tracking`
+    # report 2.1 mm off, 6 of 12 none; the small protocol's 2 of 8 one 3.7 mm off, 3 and 4 of 8 none.
+    min_frame_profiles_fraction: float = 0.5
 
     def __post_init__(self) -> None:
         if (self.max_queued_frames < 1 or self.max_buffered_lines < 1 or not self.max_buffered_mib > 0
