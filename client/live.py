@@ -186,6 +186,17 @@ class LiveResult:
     configured: bool = False
 
 
+def _still_preparing(events: list[Received]) -> bool:
+    """True while the last session event says the server is configuring or catching up (poses will follow)."""
+    for r in reversed(events):
+        code = getattr(r.message, "code", "")
+        if code in ("session_configuring", "session_catching_up", "session_started"):
+            return True
+        if code in ("session_streaming", "session_ended", "configure_failed", "session_refused"):
+            return False
+    return False
+
+
 def run_live(session, keys: ScannerKeys, source: LineSource, rate: float | None, duration_s: float | None,
              stop: threading.Event, server_pid: int | None = None, congestion: str = "block",
              keep_images: bool = False, configure_timeout_s: float = 300.0, loop: bool = True,
@@ -250,11 +261,19 @@ def run_live(session, keys: ScannerKeys, source: LineSource, rate: float | None,
                 if "error" in box:
                     raise box["error"]
                 result.stats = box["stats"]
-                # The last frames are still in flight: wait until their poses came back (bounded).
+                # The last frames are still in flight: wait until their poses came back. Bounded: 5 s after
+                # the last sign of progress (a pose, or the server still configuring or catching up; a cold
+                # configure on a busy machine outlasts a short stream), at most configure_timeout_s.
                 n_frames = len(result.stats.last_sent_ns)
-                deadline = time.monotonic() + 5.0
-                while time.monotonic() < deadline and len(result.poses) < n_frames and not stop.is_set():
+                t_end = time.monotonic()
+                last_progress, seen = t_end, len(result.poses)
+                while len(result.poses) < n_frames and not stop.is_set():
+                    now = time.monotonic()
+                    if now - last_progress > 5.0 or now - t_end > configure_timeout_s:
+                        break
                     absorb(collector.take())
+                    if len(result.poses) > seen or _still_preparing(result.events):
+                        last_progress, seen = now, len(result.poses)
                     time.sleep(0.05)
                 absorb(collector.take())
                 result.rss = list(rss.samples)
