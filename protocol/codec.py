@@ -172,10 +172,10 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = Non
 def from_dict(obj: Any, expect: type[M] | None = None) -> M:
     """Validate a protocol map (from msgpack or JSON) into its message dataclass."""
     f = Fields(obj, "")
-    v = f.int("v")
+    v = f.integer("v")
     if v != PROTOCOL_VERSION:
         raise ProtocolError("v", f"unsupported protocol version {v}, this is v{PROTOCOL_VERSION}")
-    kind = f.str("type", choices=_DECODERS)
+    kind = f.string("type", choices=_DECODERS)
     if expect is not None and TYPE_NAMES.get(expect) != kind:
         raise ProtocolError("type", f"expected {TYPE_NAMES.get(expect)!r} on this key, got {kind!r}")
     try:
@@ -208,12 +208,12 @@ def _geometry(f: Fields) -> PlaneGeometry:
 
 
 def _header(f: Fields) -> SequenceHeader:
-    n_samples = f.int("n_samples", lo=2, hi=limits.MAX_SAMPLES)
-    oversampling = f.int("oversampling", lo=1, hi=8)
+    n_samples = f.integer("n_samples", lo=2, hi=limits.MAX_SAMPLES)
+    oversampling = f.integer("oversampling", lo=1, hi=8)
     if n_samples % oversampling:
         raise ProtocolError("n_samples", f"{n_samples} is not a multiple of oversampling {oversampling}")
-    n_profiles = f.int("n_profiles", lo=1, hi=limits.MAX_PROFILES)
-    acceleration = f.int("acceleration", lo=1, hi=n_profiles)
+    n_profiles = f.integer("n_profiles", lo=1, hi=limits.MAX_PROFILES)
+    acceleration = f.integer("acceleration", lo=1, hi=n_profiles)
     if n_profiles % acceleration:
         raise ProtocolError("acceleration", f"n_profiles {n_profiles} is not a multiple of {acceleration}")
     te_ms = f.floats("te_ms", max_items=limits.MAX_ECHOES, positive=True)
@@ -221,28 +221,28 @@ def _header(f: Fields) -> SequenceHeader:
         raise ProtocolError("te_ms", f"echo times must increase, got {list(te_ms)}")
     planes = tuple(_geometry(g) for g in f.subs("planes", min_items=1, max_items=limits.MAX_PLANES))
     header = SequenceHeader(
-        measurement_uid=f.str("measurement_uid", max_chars=256),
+        measurement_uid=f.string("measurement_uid", max_chars=256),
         matrix=f.ints("matrix", n=2, lo=1, hi=limits.MAX_MATRIX),
         fov_mm=f.floats("fov_mm", n=2, positive=True),
-        slice_thickness_mm=f.float("slice_thickness_mm", positive=True),
-        field_strength_t=f.float("field_strength_t", positive=True, hi=20.0),
+        slice_thickness_mm=f.number("slice_thickness_mm", positive=True),
+        field_strength_t=f.number("field_strength_t", positive=True, hi=20.0),
         te_ms=te_ms,
-        tr_ms=f.float("tr_ms", positive=True),
+        tr_ms=f.number("tr_ms", positive=True),
         n_samples=n_samples,
         oversampling=oversampling,
-        sample_time_us=f.float("sample_time_us", positive=True),
+        sample_time_us=f.number("sample_time_us", positive=True),
         n_profiles=n_profiles,
         acceleration=acceleration,
-        n_coils=f.int("n_coils", lo=1, hi=limits.MAX_CHANNELS),
+        n_coils=f.integer("n_coils", lo=1, hi=limits.MAX_CHANNELS),
         angles_rad=f.floats("angles_rad", n=n_profiles),
-        white_marker_first_echo=f.int("white_marker_first_echo", lo=0, hi=len(te_ms)),
-        white_marker_cycles=f.float("white_marker_cycles", lo=0.0, hi=100.0),
-        trajectory=f.str("trajectory", choices=TRAJECTORIES),
-        center_sample=f.int("center_sample", lo=-1, hi=n_samples - 1),
+        white_marker_first_echo=f.integer("white_marker_first_echo", lo=0, hi=len(te_ms)),
+        white_marker_cycles=f.number("white_marker_cycles", lo=0.0, hi=100.0),
+        trajectory=f.string("trajectory", choices=TRAJECTORIES),
+        center_sample=f.integer("center_sample", lo=-1, hi=n_samples - 1),
         b0_dir=f.unit_vector("b0_dir"),
         planes=planes,
-        flip_angle_deg=f.float("flip_angle_deg", lo=0.0, hi=180.0),
-        tick_us=f.float("tick_us", positive=True) if f.has("tick_us") else None,
+        flip_angle_deg=f.number("flip_angle_deg", lo=0.0, hi=180.0),
+        tick_us=f.number("tick_us", positive=True) if f.has("tick_us") else None,
         echo_center_samples=(f.floats("echo_center_samples", n=len(te_ms), lo=0.0, hi=n_samples - 1.0)
                              if f.has("echo_center_samples") and f.raw("echo_center_samples") else ()),
         echo_reversed=(tuple(f.bools("echo_reversed", n=len(te_ms)))
@@ -254,8 +254,8 @@ def _header(f: Fields) -> SequenceHeader:
 
 
 def _line(f: Fields) -> ReadoutLine:
-    n_samples = f.int("number_of_samples", lo=1, hi=limits.MAX_SAMPLES)
-    n_channels = f.int("active_channels", lo=1, hi=limits.MAX_CHANNELS)
+    n_samples = f.integer("number_of_samples", lo=1, hi=limits.MAX_SAMPLES)
+    n_channels = f.integer("active_channels", lo=1, hi=limits.MAX_CHANNELS)
     data = f.array("data", "<c8", ndim=2, max_elements=limits.MAX_CHANNELS * limits.MAX_SAMPLES)
     if data.shape != (n_channels, n_samples):
         raise ProtocolError("data", f"shape {list(data.shape)} does not match [active_channels, "
@@ -269,24 +269,24 @@ def _line(f: Fields) -> ReadoutLine:
             raise ProtocolError("traj", f"|k| {np.abs(traj).max():.4g} beyond {limits.MAX_TRAJ_K} cycles per pixel")
     idx = f.sub("idx")
     return ReadoutLine(
-        measurement_uid=f.str("measurement_uid", max_chars=256),
-        scan_counter=f.int("scan_counter", lo=0, hi=_U32),
-        acquisition_time_stamp=f.int("acquisition_time_stamp", lo=0, hi=_U32),
-        sent_ns=f.int("sent_ns", lo=0, hi=_I64),
-        flags=f.int("flags", lo=0, hi=_U64),
+        measurement_uid=f.string("measurement_uid", max_chars=256),
+        scan_counter=f.integer("scan_counter", lo=0, hi=_U32),
+        acquisition_time_stamp=f.integer("acquisition_time_stamp", lo=0, hi=_U32),
+        sent_ns=f.integer("sent_ns", lo=0, hi=_I64),
+        flags=f.integer("flags", lo=0, hi=_U64),
         idx=EncodingIdx(
-            kspace_encode_step_1=idx.int("kspace_encode_step_1", lo=0, hi=limits.MAX_PROFILES - 1),
-            contrast=idx.int("contrast", lo=0, hi=limits.MAX_ECHOES - 1),
-            repetition=idx.int("repetition", lo=0, hi=_U32),
-            slice=idx.int("slice", lo=0, hi=limits.MAX_PLANES - 1),
+            kspace_encode_step_1=idx.integer("kspace_encode_step_1", lo=0, hi=limits.MAX_PROFILES - 1),
+            contrast=idx.integer("contrast", lo=0, hi=limits.MAX_ECHOES - 1),
+            repetition=idx.integer("repetition", lo=0, hi=_U32),
+            slice=idx.integer("slice", lo=0, hi=limits.MAX_PLANES - 1),
         ),
         data=data,
-        center_sample=f.int("center_sample", lo=0, hi=n_samples - 1),
+        center_sample=f.integer("center_sample", lo=0, hi=n_samples - 1),
         position=f.floats("position", n=3),
         read_dir=f.unit_vector("read_dir"),
         phase_dir=f.unit_vector("phase_dir"),
         slice_dir=f.unit_vector("slice_dir"),
-        sample_time_us=f.float("sample_time_us", lo=0.0),
+        sample_time_us=f.number("sample_time_us", lo=0.0),
         traj=traj,
     )
 
@@ -295,28 +295,28 @@ def _pose_frame(f: Fields) -> PoseFrame:
     lat = f.sub("latency")
     devices = tuple(
         DevicePose(
-            id=d.int("id", lo=0, hi=_U32),
+            id=d.integer("id", lo=0, hi=_U32),
             position_mm=d.floats("position_mm", n=3),
             plane_mm=d.floats("plane_mm", n=2),
             velocity_mm_s=d.floats("velocity_mm_s", n=3),
-            score=d.float("score"),
-            state=d.str("state", choices=DeviceState.ALL),
+            score=d.number("score"),
+            state=d.string("state", choices=DeviceState.ALL),
             position_sd_mm=d.floats("position_sd_mm", n=3, lo=0.0) if d.has("position_sd_mm") else None,
         )
         for d in f.subs("devices", max_items=limits.MAX_DEVICES)
     )
     return PoseFrame(
-        measurement_uid=f.str("measurement_uid", max_chars=256),
-        frame=f.int("frame", lo=0, hi=_U32),
-        plane=f.int("plane", lo=0, hi=limits.MAX_PLANES - 1),
-        acquisition_time_s=f.float("acquisition_time_s"),
+        measurement_uid=f.string("measurement_uid", max_chars=256),
+        frame=f.integer("frame", lo=0, hi=_U32),
+        plane=f.integer("plane", lo=0, hi=limits.MAX_PLANES - 1),
+        acquisition_time_s=f.number("acquisition_time_s"),
         devices=devices,
         latency=Latency(
-            last_line_received_ns=lat.int("last_line_received_ns", lo=0, hi=_I64),
-            published_ns=lat.int("published_ns", lo=0, hi=_I64),
-            processing_ms=lat.float("processing_ms", lo=0.0),
+            last_line_received_ns=lat.integer("last_line_received_ns", lo=0, hi=_I64),
+            published_ns=lat.integer("published_ns", lo=0, hi=_I64),
+            processing_ms=lat.number("processing_ms", lo=0.0),
         ),
-        stale=f.bool("stale", default=False),
+        stale=f.boolean("stale", default=False),
     )
 
 
@@ -325,10 +325,10 @@ def _image(f: Fields) -> Image:
     if data.size == 0:
         raise ProtocolError("data.shape", f"empty image of shape {list(data.shape)}")
     return Image(
-        measurement_uid=f.str("measurement_uid", max_chars=256),
-        frame=f.int("frame", lo=0, hi=_U32),
-        plane=f.int("plane", lo=0, hi=limits.MAX_PLANES - 1),
-        kind=f.str("kind", choices=IMAGE_KINDS),
+        measurement_uid=f.string("measurement_uid", max_chars=256),
+        frame=f.integer("frame", lo=0, hi=_U32),
+        plane=f.integer("plane", lo=0, hi=limits.MAX_PLANES - 1),
+        kind=f.string("kind", choices=IMAGE_KINDS),
         data=data,
         pixel_spacing_mm=f.floats("pixel_spacing_mm", n=2, positive=True),
         geometry=_geometry(f.sub("geometry")),
@@ -341,28 +341,28 @@ def _metrics(f: Fields) -> FrameMetrics:
         if isinstance(x, bool) or not isinstance(x, int | float) or x < 0:
             raise ProtocolError(f"stage_ms.{k}", f"expected a non-negative number of ms, got {x!r}")
     return FrameMetrics(
-        measurement_uid=f.str("measurement_uid", max_chars=256),
-        frame=f.int("frame", lo=0, hi=_U32),
-        plane=f.int("plane", lo=0, hi=limits.MAX_PLANES - 1),
-        lines_expected=f.int("lines_expected", lo=0, hi=_U32),
-        lines_received=f.int("lines_received", lo=0, hi=_U32),
-        lines_missing=f.int("lines_missing", lo=0, hi=_U32),
-        lines_duplicate=f.int("lines_duplicate", lo=0, hi=_U32),
-        first_line_ns=f.int("first_line_ns", lo=0, hi=_I64),
-        last_line_ns=f.int("last_line_ns", lo=0, hi=_I64),
-        published_ns=f.int("published_ns", lo=0, hi=_I64),
+        measurement_uid=f.string("measurement_uid", max_chars=256),
+        frame=f.integer("frame", lo=0, hi=_U32),
+        plane=f.integer("plane", lo=0, hi=limits.MAX_PLANES - 1),
+        lines_expected=f.integer("lines_expected", lo=0, hi=_U32),
+        lines_received=f.integer("lines_received", lo=0, hi=_U32),
+        lines_missing=f.integer("lines_missing", lo=0, hi=_U32),
+        lines_duplicate=f.integer("lines_duplicate", lo=0, hi=_U32),
+        first_line_ns=f.integer("first_line_ns", lo=0, hi=_I64),
+        last_line_ns=f.integer("last_line_ns", lo=0, hi=_I64),
+        published_ns=f.integer("published_ns", lo=0, hi=_I64),
         stage_ms={k: float(x) for k, x in stage_ms.items()},
-        queue_depth=f.int("queue_depth", lo=0, hi=_U32),
-        frames_dropped=f.int("frames_dropped", lo=0, hi=_U64),
+        queue_depth=f.integer("queue_depth", lo=0, hi=_U32),
+        frames_dropped=f.integer("frames_dropped", lo=0, hi=_U64),
     )
 
 
 def _event(f: Fields) -> Event:
     return Event(
-        level=f.str("level", choices=Level.ALL),
-        code=f.str("code", max_chars=64),
-        message=f.str("message"),
-        time_ns=f.int("time_ns", lo=0, hi=_I64),
+        level=f.string("level", choices=Level.ALL),
+        code=f.string("code", max_chars=64),
+        message=f.string("message"),
+        time_ns=f.integer("time_ns", lo=0, hi=_I64),
         context=f.scalar_map("context"),
     )
 
@@ -373,8 +373,8 @@ def _status(f: Fields) -> Status:
         if isinstance(x, bool) or not isinstance(x, int):
             raise ProtocolError(f"counters.{k}", f"expected an integer count, got {x!r}")
     return Status(
-        server_version=f.str("server_version", max_chars=64),
-        uptime_s=f.float("uptime_s", lo=0.0),
+        server_version=f.string("server_version", max_chars=64),
+        uptime_s=f.number("uptime_s", lo=0.0),
         config=f.tree("config"),
         counters=counters,
         sessions=tuple(s.as_tree() for s in f.subs("sessions", max_items=limits.MAX_MAP_ITEMS)),
@@ -383,10 +383,10 @@ def _status(f: Fields) -> Status:
 
 def _plane_request(f: Fields) -> PlaneRequest:
     return PlaneRequest(
-        plane=f.int("plane", lo=0, hi=limits.MAX_PLANES - 1),
+        plane=f.integer("plane", lo=0, hi=limits.MAX_PLANES - 1),
         geometry=_geometry(f.sub("geometry")),
-        source=f.str("source", max_chars=256),
-        time_ns=f.int("time_ns", lo=0, hi=_I64),
+        source=f.string("source", max_chars=256),
+        time_ns=f.integer("time_ns", lo=0, hi=_I64),
     )
 
 

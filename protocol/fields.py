@@ -18,7 +18,7 @@ _NUMBER_TYPES = (int, float)
 class Fields:
     """A view of one msgpack map with a dotted path prefix for error messages.
 
-    >>> Fields({"n": 3}, "header").int("n", lo=1)
+    >>> Fields({"n": 3}, "header").integer("n", lo=1)
     3
     """
 
@@ -39,7 +39,7 @@ class Fields:
             raise ProtocolError(self.name(key), "missing")
         return self._m[key]
 
-    def int(self, key: str, lo: int | None = None, hi: int | None = None, default: int | None = None) -> int:
+    def integer(self, key: str, lo: int | None = None, hi: int | None = None, default: int | None = None) -> int:
         if default is not None and key not in self._m:
             return default
         v = self.raw(key)
@@ -53,7 +53,7 @@ class Fields:
             raise ProtocolError(self.name(key), f"{v} is above the maximum {hi}")
         return int(v)
 
-    def float(
+    def number(
         self, key: str, lo: float | None = None, hi: float | None = None, default: float | None = None,
         positive: bool = False,
     ) -> float:
@@ -62,7 +62,7 @@ class Fields:
         v = self.raw(key)
         return check_float(v, self.name(key), lo, hi, positive)
 
-    def bool(self, key: str, default: bool | None = None) -> bool:
+    def boolean(self, key: str, default: bool | None = None) -> bool:
         if default is not None and key not in self._m:
             return default
         v = self.raw(key)
@@ -70,7 +70,7 @@ class Fields:
             raise ProtocolError(self.name(key), f"expected a boolean, got {type(v).__name__}")
         return v
 
-    def str(self, key: str, choices: Iterable[str] | None = None, default: str | None = None,
+    def string(self, key: str, choices: Iterable[str] | None = None, default: str | None = None,
             max_chars: int = limits.MAX_STRING_CHARS) -> str:
         if default is not None and key not in self._m:
             return default
@@ -83,7 +83,7 @@ class Fields:
             raise ProtocolError(self.name(key), f"{v[:64]!r} is not one of {sorted(choices)}")
         return v
 
-    def list(self, key: str, min_items: int = 0, max_items: int = limits.MAX_LIST_ITEMS) -> list:
+    def items(self, key: str, min_items: int = 0, max_items: int = limits.MAX_LIST_ITEMS) -> list[Any]:
         v = self.raw(key)
         if not isinstance(v, list | tuple):
             raise ProtocolError(self.name(key), f"expected a list, got {type(v).__name__}")
@@ -93,7 +93,7 @@ class Fields:
 
     def floats(self, key: str, n: int | None = None, min_items: int = 1, max_items: int = limits.MAX_LIST_ITEMS,
                lo: float | None = None, hi: float | None = None, positive: bool = False) -> tuple[float, ...]:
-        items = self.list(key, min_items=n if n is not None else min_items, max_items=n if n is not None else max_items)
+        items = self.items(key, min_items=n if n is not None else min_items, max_items=n if n is not None else max_items)
         # the common case at once: plain floats whose sum is finite are each finite
         if lo is None and hi is None and not positive and all(type(x) is float for x in items) \
                 and math.isfinite(sum(items)):
@@ -101,7 +101,7 @@ class Fields:
         return tuple(check_float(x, f"{self.name(key)}[{i}]", lo, hi, positive) for i, x in enumerate(items))
 
     def ints(self, key: str, n: int, lo: int | None = None, hi: int | None = None) -> tuple[int, ...]:
-        items = self.list(key, min_items=n, max_items=n)
+        items = self.items(key, min_items=n, max_items=n)
         out = []
         for i, x in enumerate(items):
             in_range = (lo is None or x >= lo) and (hi is None or x <= hi) if isinstance(x, int) else False
@@ -111,7 +111,7 @@ class Fields:
         return tuple(out)
 
     def bools(self, key: str, n: int) -> tuple[bool, ...]:
-        items = self.list(key, min_items=n, max_items=n)
+        items = self.items(key, min_items=n, max_items=n)
         for i, x in enumerate(items):
             if not isinstance(x, bool):
                 raise ProtocolError(f"{self.name(key)}[{i}]", f"expected a boolean, got {type(x).__name__}")
@@ -129,7 +129,7 @@ class Fields:
 
     def subs(self, key: str, max_items: int = limits.MAX_LIST_ITEMS, min_items: int = 0) -> list[Fields]:
         return [Fields(x, f"{self.name(key)}[{i}]")
-                for i, x in enumerate(self.list(key, min_items=min_items, max_items=max_items))]
+                for i, x in enumerate(self.items(key, min_items=min_items, max_items=max_items))]
 
     def scalar_map(self, key: str, default: dict | None = None) -> dict[str, Any]:
         """A flat map of string keys to scalars (str, int, float, bool)."""
@@ -166,7 +166,7 @@ class Fields:
         if optional and not self.has(key):
             return None
         f = self.sub(key)
-        got = f.str("dtype", max_chars=16)
+        got = f.string("dtype", max_chars=16)
         if got != dtype:
             raise ProtocolError(f.name("dtype"), f"expected {dtype!r}, got {got!r}")
         shape = f.ints("shape", n=ndim, lo=0, hi=max_elements)
