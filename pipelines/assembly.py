@@ -152,7 +152,7 @@ class _OpenFrame:
         j = self.slots.get(profile)
         new_tr = j is None
         stamp = int(line.acquisition_time_stamp)
-        if new_tr:
+        if j is None:
             j = self.slots[profile] = len(self.slots)
             self.angles[j] = angle
             self.stamps[j] = stamp
@@ -467,18 +467,21 @@ class FrameAssembler:
                 f"the header declares no acquisition tick: {tick:.4g} us per tick, inferred from the stamps of "
                 f"{len(run)} TRs against TR {tr_ms} ms", {"tick_us": tick, "n_trs": len(run), "tr_ms": tr_ms}))
             return
-        err = tick_error(run, tr_ms, self._tick_us)
+        tick_us = self._tick_us
+        assert tick_us is not None  # tick_source "header": the header declared it
+        err = tick_error(run, tr_ms, tick_us)
         if err is None or abs(err) <= TICK_TOLERANCE:
             return
         self.counters["frames_tick_mismatch"] += 1
         if not self._mismatch_noted:
             self._mismatch_noted = True
             implied = infer_tick_us(run, tr_ms)
+            assert implied is not None  # the stamps that gave err give a slope, so a tick
             self.notes.append(AssemblyNote(
                 Level.WARNING, "tick_mismatch",
-                f"time stamps step {1 + err:.3g} x TR {tr_ms} ms at the declared tick of {self._tick_us:g} us "
+                f"time stamps step {1 + err:.3g} x TR {tr_ms} ms at the declared tick of {tick_us:g} us "
                 f"(the stamps imply {implied:.4g} us): frame times and velocities are off by that factor",
-                {"tick_us": float(self._tick_us), "implied_tick_us": float(implied), "relative_error": float(err),
+                {"tick_us": float(tick_us), "implied_tick_us": float(implied), "relative_error": float(err),
                  "frame": done.repetition, "plane": done.plane}))
 
     def _give_up_tick(self) -> None:

@@ -250,7 +250,7 @@ def parse_chain(data: dict[str, Any], source: str = "<chain>") -> Chain:
     _expect(source, "stage", raw_stages, list, "an array of [[stage]] tables")
     if not raw_stages:
         raise ChainConfigError(source, "stage", "the chain has no [[stage]] tables")
-    stages = []
+    stages: list[tuple[str, Any]] = []
     for i, table in enumerate(raw_stages):
         where = f"stage[{i}]"
         _expect(source, where, table, dict, "a table")
@@ -331,7 +331,8 @@ def _parse_settings(source: str, table: dict[str, Any]) -> TableSettings:
     _expect(source, "template.box_mm", box, list, "a number or an array [read, phase] of mm")
     if len(box) != 2:
         raise ChainConfigError(source, "template.box_mm", f"expected [read, phase] mm, got {len(box)} values")
-    box_mm = tuple(_number(source, f"box_mm[{i}]", b, 0.0, 1000.0, " mm") for i, b in enumerate(box))
+    box_mm = (_number(source, "box_mm[0]", box[0], 0.0, 1000.0, " mm"),
+              _number(source, "box_mm[1]", box[1], 0.0, 1000.0, " mm"))
     if min(box_mm) < 4 * spacing:
         raise ChainConfigError(source, "template.box_mm",
                                f"{list(box_mm)} mm holds fewer than 4 spins of spacing_mm {spacing} across")
@@ -471,9 +472,9 @@ class Pipeline:
 
     def process(self, frame: Frame) -> FrameResult:
         """Run every stage on one frame. A stage that fails ends this frame with an error event."""
-        if self.ctx is None:
-            raise RuntimeError("Pipeline.process before configure")
         header = self.header
+        if self.ctx is None or header is None:  # configure sets both
+            raise RuntimeError("Pipeline.process before configure")
         if frame.header is not header and (
             frame.header.reconstruction_hash() != self._hash or frame.header.n_coils != header.n_coils
         ):

@@ -10,12 +10,15 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from smarttrack.protocol.messages import DeviceState
+
+if TYPE_CHECKING:  # for annotations only
+    from smarttrack.simulation.scenarios import GroundTruth
 
 __all__ = ["AlignedTracks", "Evaluation", "Integrity", "align_poses", "evaluate_integrity", "evaluate_poses",
            "evaluate_tracks", "integrity_counts", "track_identity"]
@@ -168,7 +171,7 @@ class AlignedTracks:
     space: str
 
 
-def align_poses(truth: object, poses: list[dict], space: str = "auto") -> AlignedTracks:
+def align_poses(truth: GroundTruth, poses: list[dict], space: str = "auto") -> AlignedTracks:
     """Pair PoseFrame records (``smart-client replay``'s poses.jsonl) with a GroundTruth, frame by frame.
 
     ``space``: ``"plane"`` compares in-plane (u, v) mm, ``"scanner"`` 3D scanner mm; ``"auto"`` takes
@@ -200,7 +203,7 @@ def align_poses(truth: object, poses: list[dict], space: str = "auto") -> Aligne
                          np.asarray(fr), np.asarray(pl), space)
 
 
-def evaluate_poses(truth: object, poses: list[dict], space: str = "auto", loss_mm: float = 2.0) -> Evaluation:
+def evaluate_poses(truth: GroundTruth, poses: list[dict], space: str = "auto", loss_mm: float = 2.0) -> Evaluation:
     """:func:`evaluate_tracks` of PoseFrame records against a GroundTruth (see :func:`align_poses`)."""
     a = align_poses(truth, poses, space)
     return evaluate_tracks(a.truth, a.estimate, a.states, a.times_s, loss_mm)
@@ -277,7 +280,7 @@ def integrity_counts(rows: Iterable[tuple[np.ndarray, np.ndarray, list[str], lis
             "tracking_max_mm": float(err.max()), "silent_swaps": swaps, "where": where}
 
 
-def evaluate_integrity(truth: object, poses: list[dict], event_codes: list[str] | tuple[str, ...] = (),
+def evaluate_integrity(truth: GroundTruth, poses: list[dict], event_codes: list[str] | tuple[str, ...] = (),
                        off_mm: float = 2.0) -> Integrity:
     """:class:`Integrity` of PoseFrame records (``pose_record`` dicts) against a GroundTruth.
 

@@ -155,15 +155,18 @@ class Pattern:
     def set_dcf(self, per_group: list[np.ndarray]) -> None:
         """Store each group's ``(P, n_samples)`` float32 weights and the per-echo view."""
         shape = (self.n_profiles, self.n_samples)
+        weights = []
         for g, w in zip(self.groups, per_group, strict=True):
             if w.shape != shape:
                 raise ValueError(f"density weights {w.shape} for a pattern of {shape}")
-            g.dcf = np.ascontiguousarray(w, dtype=np.float32)
-            g.dcf.setflags(write=False)
-        if len(self.groups) == 1:
-            self.dcf = np.broadcast_to(self.groups[0].dcf, (self.n_echoes, *shape))
+            dcf = np.ascontiguousarray(w, dtype=np.float32)
+            dcf.setflags(write=False)
+            g.dcf = dcf
+            weights.append(dcf)
+        if len(weights) == 1:
+            self.dcf = np.broadcast_to(weights[0], (self.n_echoes, *shape))
         else:
-            self.dcf = np.stack([self.group_of(e).dcf for e in range(self.n_echoes)])
+            self.dcf = np.stack([weights[int(self.echo_group[e])] for e in range(self.n_echoes)])
             self.dcf.setflags(write=False)
 
     def memo(self, name: Any, build: Callable[[], Any]) -> Any:
@@ -322,6 +325,7 @@ class PatternCache:
                 self.counters["dcf_disk_hits"] += 1
                 return cached
         fn = self._dcf if precise else self._first_sight
+        assert fn is not None  # precise whenever there is no first-sight estimate (callers above)
         per_group = []
         for g in pattern.groups:
             w = np.array(fn(g.k, pattern.angles_rad, g.centers), dtype=np.float32)

@@ -132,8 +132,11 @@ class ChainContext:
         return readouts
 
 
-def event(level: str, code: str, message: str, time_ns: int = 0, **context: str | int | float | bool) -> Event:
-    """A protocol Event; ``time_ns`` is filled in by the pipeline when left 0."""
+def event(level: str, code: str, message: str, time_ns: int = 0, /, **context: str | int | float | bool) -> Event:
+    """A protocol Event; ``time_ns`` is filled in by the pipeline when left 0.
+
+    The first four are positional, so that any context key (``time_ns`` or ``code`` too) goes to the context.
+    """
     if level not in Level.ALL:
         raise ValueError(f"unknown event level {level!r}")
     return Event(level=level, code=code, message=message, time_ns=time_ns, context=dict(context))
@@ -168,7 +171,8 @@ def register_stage(name: str) -> Callable[[type[Stage]], type[Stage]]:
         if name in _STAGES and _STAGES[name] is not cls:
             raise ValueError(f"stage {name!r} is already registered by {_STAGES[name].__qualname__}")
         params = cls.Params
-        if not dataclasses.is_dataclass(params) or not params.__dataclass_params__.frozen:
+        # dataclasses has no public reader of the frozen flag; typeshed leaves __dataclass_params__ out
+        if not dataclasses.is_dataclass(params) or not params.__dataclass_params__.frozen:  # type: ignore[attr-defined]
             raise TypeError(f"{cls.__qualname__}.Params must be a frozen dataclass")
         cls.name = name
         _STAGES[name] = cls

@@ -559,6 +559,7 @@ class Track:
             innov = z - h @ est.x
             d = np.sqrt(np.einsum("ki,ij,kj->k", innov, _inv(s), innov))
             out = d if out is None else np.minimum(out, d)
+        assert out is not None  # an estimator holds at least one filter
         return out
 
     def innovation_nll(
@@ -582,6 +583,7 @@ class Track:
             det = float(np.linalg.det(s))
             if widest is None or det > widest[0]:
                 widest = (det, s, est.x)
+        assert widest is not None  # an estimator holds at least one filter
         det, s, x = widest
         innov = z - h @ x
         return np.einsum("ki,ij,kj->k", innov, _inv(s), innov) + np.log(det)
@@ -988,7 +990,8 @@ class Tracker:
         # Every device without a proven update this frame (coasting, lost in this step, restarted) may own a
         # pool candidate: the elimination holds only if none of them could have reached it.
         unproven = [t for t in self.tracks if t.state != DeviceState.TRACKING and t not in lost]
-        claimed = (self._reachable(unproven, cand[pool], geometry, time_s).any(axis=0) if unproven
+        # asarray: numpy's stubs type any(axis=0) as a scalar or an array; it is the (n_pool,) array
+        claimed = (np.asarray(self._reachable(unproven, cand[pool], geometry, time_s).any(axis=0)) if unproven
                    else np.zeros(len(pool), dtype=bool))
         events, resets = [], []
         for i, k in assign(cost).items():

@@ -177,7 +177,7 @@ class TrackerStage(Stage):
         self._motion_coupling = p.motion_coupling
         self._state_path = checkpoint_path(ctx.state_dir, header.measurement_uid) if ctx.state_dir else None
         self._checkpoint_failed = False
-        self._resume = self._load_checkpoint(header) if self._state_path is not None else None
+        self._resume = self._load_checkpoint(self._state_path, header) if self._state_path is not None else None
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         header = ctx.header
@@ -232,11 +232,11 @@ class TrackerStage(Stage):
             for t in self.tracker.tracks
         )
         if self._state_path is not None:
-            self._save_checkpoint(ctx.header, frame, events)
+            self._save_checkpoint(self._state_path, ctx.header, frame, events)
 
-    def _load_checkpoint(self, header: SequenceHeader) -> dict | None:
+    def _load_checkpoint(self, path: Path, header: SequenceHeader) -> dict | None:
         try:
-            data = json.loads(self._state_path.read_text())
+            data = json.loads(path.read_text())
         except FileNotFoundError:
             return None
         except (OSError, ValueError):
@@ -263,13 +263,13 @@ class TrackerStage(Stage):
                             f"{len(self.tracker.tracks)} devices resumed from the state of {gap_s:.2f} s before",
                             gap_s=float(gap_s), ids=ids, frame=frame.frame, plane=frame.plane))
 
-    def _save_checkpoint(self, header: SequenceHeader, frame: Frame, events: list) -> None:
+    def _save_checkpoint(self, path: Path, header: SequenceHeader, frame: Frame, events: list) -> None:
         if not self.tracker.initialized:
             return
         data = {"measurement_uid": header.measurement_uid, "wall_ns": time.time_ns(),
                 "time_s": float(self.tracker.last_time_s), "tracker": self.tracker.to_dict()}
         try:
-            write_checkpoint(self._state_path, data)
+            write_checkpoint(path, data)
         except OSError as exc:
             if not self._checkpoint_failed:  # once: every later frame would say the same
                 events.append(event(Level.WARNING, "checkpoint_failed", f"tracker state not saved: {exc}",

@@ -9,7 +9,8 @@ mapping without msgpack, for JSON files (headers, pose logs).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, TypeVar
+from collections.abc import Callable
+from typing import Any, TypeVar, overload
 
 import msgpack
 import numpy as np
@@ -139,7 +140,16 @@ def encode(msg: Message) -> bytes:
 
 
 # --------------------------------------------------------------------------------------------- decode
-def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = None) -> M:
+# With `expect` the result is that class (checked at run time); without, any message.
+@overload
+def decode(payload: bytes | bytearray | memoryview, expect: type[M]) -> M: ...
+
+
+@overload
+def decode(payload: bytes | bytearray | memoryview, expect: None = None) -> Message: ...
+
+
+def decode(payload: bytes | bytearray | memoryview, expect: type[Any] | None = None) -> Any:
     """Parse and fully validate one message.
 
     Parameters
@@ -169,7 +179,15 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = Non
     return from_dict(obj, expect)
 
 
-def from_dict(obj: Any, expect: type[M] | None = None) -> M:
+@overload
+def from_dict(obj: Any, expect: type[M]) -> M: ...
+
+
+@overload
+def from_dict(obj: Any, expect: None = None) -> Message: ...
+
+
+def from_dict(obj: Any, expect: type[Any] | None = None) -> Any:
     """Validate a protocol map (from msgpack or JSON) into its message dataclass."""
     f = Fields(obj, "")
     v = f.integer("v")
@@ -390,7 +408,7 @@ def _plane_request(f: Fields) -> PlaneRequest:
     )
 
 
-_DECODERS = {
+_DECODERS: dict[str, Callable[[Fields], Message]] = {
     "header": _header,
     "line": _line,
     "poses": _pose_frame,

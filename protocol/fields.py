@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from typing import Any
+from typing import Any, Literal, overload
 
 import numpy as np
 
@@ -91,14 +91,35 @@ class Fields:
             raise ProtocolError(self.name(key), f"{len(v)} items, expected {min_items} to {max_items}")
         return list(v)
 
+    # A fixed count of 2 or 3 (a plane point, a position) reads as a tuple of that length for the type checker.
+    @overload
+    def floats(self, key: str, n: Literal[2], min_items: int = 1, max_items: int = limits.MAX_LIST_ITEMS,
+               lo: float | None = None, hi: float | None = None, positive: bool = False) -> tuple[float, float]: ...
+
+    @overload
+    def floats(self, key: str, n: Literal[3], min_items: int = 1, max_items: int = limits.MAX_LIST_ITEMS,
+               lo: float | None = None, hi: float | None = None,
+               positive: bool = False) -> tuple[float, float, float]: ...
+
+    @overload
+    def floats(self, key: str, n: int | None = None, min_items: int = 1, max_items: int = limits.MAX_LIST_ITEMS,
+               lo: float | None = None, hi: float | None = None, positive: bool = False) -> tuple[float, ...]: ...
+
     def floats(self, key: str, n: int | None = None, min_items: int = 1, max_items: int = limits.MAX_LIST_ITEMS,
                lo: float | None = None, hi: float | None = None, positive: bool = False) -> tuple[float, ...]:
-        items = self.items(key, min_items=n if n is not None else min_items, max_items=n if n is not None else max_items)
+        items = self.items(key, min_items=n if n is not None else min_items,
+                           max_items=n if n is not None else max_items)
         # the common case at once: plain floats whose sum is finite are each finite
         if lo is None and hi is None and not positive and all(type(x) is float for x in items) \
                 and math.isfinite(sum(items)):
             return tuple(items)
         return tuple(check_float(x, f"{self.name(key)}[{i}]", lo, hi, positive) for i, x in enumerate(items))
+
+    @overload
+    def ints(self, key: str, n: Literal[2], lo: int | None = None, hi: int | None = None) -> tuple[int, int]: ...
+
+    @overload
+    def ints(self, key: str, n: int, lo: int | None = None, hi: int | None = None) -> tuple[int, ...]: ...
 
     def ints(self, key: str, n: int, lo: int | None = None, hi: int | None = None) -> tuple[int, ...]:
         items = self.items(key, min_items=n, max_items=n)
@@ -159,6 +180,14 @@ class Fields:
         """This whole map, checked as a JSON-like tree."""
         _check_tree(self._m, self._path, 0)
         return self._m
+
+    @overload
+    def array(self, key: str, dtype: str, ndim: int, max_elements: int, optional: Literal[False] = False,
+              finite: bool = True) -> np.ndarray: ...
+
+    @overload
+    def array(self, key: str, dtype: str, ndim: int, max_elements: int, optional: bool = False,
+              finite: bool = True) -> np.ndarray | None: ...
 
     def array(self, key: str, dtype: str, ndim: int, max_elements: int, optional: bool = False,
               finite: bool = True) -> np.ndarray | None:

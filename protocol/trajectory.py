@@ -101,7 +101,7 @@ def to_finufft_points(k: np.ndarray, dtype: type = np.float64) -> tuple[np.ndarr
     k = np.asarray(k)
     if k.shape[-1] != 2:
         raise ValueError(f"trajectory must end in an axis of 2 (read, phase), got shape {k.shape}")
-    pts = (2 * np.pi * k.reshape(-1, 2)).astype(dtype)
+    pts: np.ndarray = (2 * np.pi * k.reshape(-1, 2)).astype(dtype)
     return np.ascontiguousarray(pts[:, 1]), np.ascontiguousarray(pts[:, 0])
 
 

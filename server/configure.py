@@ -51,7 +51,7 @@ _HISTORY = 8  # measurements kept per category
 
 # FFTW keeps its planning (wisdom) per process, by transform size: a matrix planned once plans instantly again.
 _planned_lock = threading.Lock()
-_planned_matrices: set[tuple[int, int]] = set()
+_planned_matrices: set[tuple[int, ...]] = set()
 
 
 def templates_cached(chain: Any, header: SequenceHeader, cache_dir: str | os.PathLike | None) -> bool | None:
@@ -231,7 +231,7 @@ class PrepareReport:
 
     measurement_uid: str
     header_hash: str
-    matrix: tuple[int, int]
+    matrix: tuple[int, ...]
     n_planes: int
     chain: str
     cache_dir: str

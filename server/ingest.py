@@ -108,7 +108,7 @@ def decode_sample(key: str, payload: bytes, prefix: str, topic: str) -> tuple[st
     scanner, got_topic = keys.parse(key, prefix)
     if got_topic != topic:
         raise ValueError(f"key {key!r} is on topic {got_topic!r}, expected {topic!r}")
-    expect = ReadoutLine if topic == "lines" else SequenceHeader
+    expect: type[ReadoutLine] | type[SequenceHeader] = ReadoutLine if topic == "lines" else SequenceHeader
     return scanner, decode(payload, expect)
 
 

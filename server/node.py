@@ -116,7 +116,7 @@ class ServerNode:
         self._started_s = time.monotonic()
         self._dispatcher = threading.Thread(target=self._dispatch, name="dispatcher", daemon=True)
         self._declared: list[Any] = []
-        self._header_sub = None
+        self._header_sub: zenoh.ext.AdvancedSubscriber[None] | None = None
         self._status: StatusService | None = None
         self._consumers: ConsumerMonitor | None = None
         self._slow_consumer_kib = slow_consumer_kib

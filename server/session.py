@@ -470,11 +470,13 @@ class MeasurementSession:
 
     def _streaming(self) -> None:
         was_catching_up = self.state == State.CATCHING_UP
+        configure_s, configured_perf = self.configure_s, self._configured_perf
+        assert configure_s is not None and configured_perf is not None  # set by _configured, which comes first
         self.state = State.STREAMING
-        context: dict[str, Any] = {"measurement_uid": self.measurement_uid, "configure_s": round(self.configure_s, 3),
+        context: dict[str, Any] = {"measurement_uid": self.measurement_uid, "configure_s": round(configure_s, 3),
                                    "caught_up_frames": self.catch_up_frames or 0}
         if was_catching_up:
-            self.catch_up_s = time.perf_counter() - self._configured_perf
+            self.catch_up_s = time.perf_counter() - configured_perf
             context["catch_up_s"] = round(self.catch_up_s, 3)
             message = (f"caught up with {self.catch_up_frames} frames in {self.catch_up_s:.2f} s "
                        f"(configured in {self.configure_s:.2f} s); tracking live")
@@ -488,7 +490,7 @@ class MeasurementSession:
         try:
             frames = self.assembler.add(line, received_ns)
         except ProtocolError as exc:
-            context = {"measurement_uid": self.measurement_uid, "field": exc.field,
+            context: dict[str, Any] = {"measurement_uid": self.measurement_uid, "field": exc.field,
                        "repetition": line.idx.repetition, "plane": line.idx.slice}
             if isinstance(exc, LateLine) and exc.late:  # its frame was processed without it
                 self.events.emit(self.scanner, Level.WARNING, "line_late", str(exc), **context)
@@ -858,6 +860,7 @@ class SessionManager:
                 del self._waiting_seen[scanner]
                 if held:
                     n, mib, uid = len(held), held.mib, held.last_uid()
+                    assert uid is not None  # held is not empty
                     self.counters.add("lines_without_header", held.clear())
                     self.counters.add("waiting_expired")
                     self.events.emit(scanner, Level.WARNING, "waiting_expired",
