@@ -180,6 +180,7 @@ class DensityCompensation(Stage):
                 ctx.patterns.get(angles, centers, tr_index, precise=True)
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
+        assert ctx.patterns is not None  # set by configure
         pattern = ctx.patterns.get(frame.angles_rad, frame.centers, frame.tr_index)
         frame.outputs["pattern"] = pattern
         frame.outputs["dcf"] = pattern.dcf
@@ -199,6 +200,7 @@ class _PlannedStage(Stage):
     def _check_ready(self, ctx: ChainContext) -> None:
         _require(ctx.forward_order, self.name, "needs readout_reversal earlier in the chain")
         _require(ctx.patterns is not None, self.name, "needs density_compensation earlier in the chain")
+        assert ctx.patterns is not None  # _require raised otherwise
         _require(ctx.patterns.n_samples == ctx.n_samples, self.name,
                  "density_compensation ran on a different readout length (put it after readout_oversampling)")
 
@@ -233,7 +235,7 @@ class _Window:
         self.images = np.zeros((n_slots, n_coils, *shape), np.complex64)
         self.total = np.zeros((n_coils, *shape), np.complex64)
         self.keys: list[tuple | None] = [None] * n_slots
-        self._slot_of: dict[tuple, int] = {}
+        self._slot_of: dict[tuple | None, int] = {}  # None: an empty slot's key, never stored
         self.age = np.zeros(n_slots, np.int64)  # update count when each slot was last written
         self.updates = 0
 
@@ -300,6 +302,7 @@ class AnatomicalImage(_PlannedStage):
         self._table_dcf: np.ndarray | None = None
         if n_slots == header.acceleration:
             angles, centers = header_spokes(header, np.arange(header.n_profiles))
+            assert ctx.patterns is not None  # _check_ready
             self._table_dcf = ctx.patterns.table(angles, centers[echo:echo + 1]).groups[0].dcf
         self._own_plan = self._new_plan(ctx.shape, header.n_coils)
         self._windows = {pl: _Window(n_slots, header.n_coils, ctx.shape) for pl in range(len(header.planes))}
@@ -326,7 +329,8 @@ class AnatomicalImage(_PlannedStage):
     def _weights(self, frame: Frame, pattern: Pattern) -> np.ndarray:
         """(P, n_samples) float32 weights of this frame's echo in the window."""
         echo = self.params.echo
-        if self._table_dcf is not None:
+        table_dcf = self._table_dcf
+        if table_dcf is not None:
 
             def table_share() -> np.ndarray | None:
                 header = frame.header
@@ -334,13 +338,15 @@ class AnatomicalImage(_PlannedStage):
                 turn = np.abs((pattern.angles_rad - angles + np.pi) % (2 * np.pi) - np.pi)
                 shift = np.abs(pattern.centers[echo] * self._decimation - header.echo_center(echo))
                 on_table = turn.max() < 1e-6 and shift.max() < 1e-3
-                return np.ascontiguousarray(self._table_dcf[frame.profiles]) if on_table else None
+                return np.ascontiguousarray(table_dcf[frame.profiles]) if on_table else None
 
             share = pattern.memo(("anatomical_table_share", echo, frame.profiles.tobytes()), table_share)
             if share is not None:
                 return share
         # Not memoized: the pattern's weights may still be refined.
-        return pattern.group_of(echo).dcf * np.float32(1.0 / self._n_slots)
+        dcf = pattern.group_of(echo).dcf
+        assert dcf is not None  # PatternCache hands out patterns with their weights
+        return dcf * np.float32(1.0 / self._n_slots)
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         k = working_kspace(frame)
@@ -359,6 +365,7 @@ class AnatomicalImage(_PlannedStage):
     def fill(self, frame: Frame, rows: np.ndarray) -> None:
         """Write the weighted echo into ``rows: (n_coils, P * n_samples)`` complex64 of the PC's batch."""
         k = working_kspace(frame)[self.params.echo]
+        assert self._pending is not None  # rides_with(frame) held
         np.multiply(k, self._pending[1], out=rows.reshape(k.shape))
 
     def finish(self, frame: Frame, coil_images: np.ndarray) -> None:
@@ -403,6 +410,7 @@ class PhaseCorrelation(_PlannedStage):
         header = ctx.header
         provider = ctx.templates
         _require(provider is not None, self.name, "no template configured (the chain's [template] section)")
+        assert provider is not None  # _require raised otherwise
         _require(provider.header.reconstruction_hash() == header.reconstruction_hash(), self.name,
                  f"template provider is for header {provider.header.reconstruction_hash()}, "
                  f"not this header {header.reconstruction_hash()}")
@@ -433,6 +441,7 @@ class PhaseCorrelation(_PlannedStage):
             self._pool_for(self._group_rows(tuple(echoes), c))
         if rider is not None:
             rider.ride_in()
+        assert ctx.patterns is not None  # _check_ready
         for pattern in ctx.patterns:  # the header's own patterns: template samples and plans now, not on frame 1
             for plane in range(len(header.planes)):
                 self._template(pattern, plane)
@@ -491,24 +500,25 @@ class PhaseCorrelation(_PlannedStage):
         e, c, p, n = m.shape
         rider = self._rider if self._rider is not None and self._rider.rides_with(frame) else None
         single = len(pattern.groups) == 1
-        pc_images = None if single else np.empty((e, *ctx.shape), np.float32)
+        pc_images: np.ndarray | None = None if single else np.empty((e, *ctx.shape), np.float32)
         for group in pattern.groups:
             sel = group.contiguous or list(group.echoes)
             n_e = len(group.echoes)
-            ride = rider is not None and rider.params.echo in group.echoes
-            n_rows = n_e * c + (rider.n_coils if ride else 0)  # not _group_rows: the rider may sit this frame out
+            ride = rider if rider is not None and rider.params.echo in group.echoes else None
+            n_rows = n_e * c + (ride.n_coils if ride is not None else 0)  # not _group_rows: the rider may sit out
             rows = self._buffer[: n_rows * p * n].reshape(n_rows, p * n)
+            assert group.dcf is not None  # PatternCache hands out patterns with their weights
             np.multiply(m[sel], group.dcf, out=rows[: n_e * c].reshape(n_e, c, p, n))
-            if ride:
-                rider.fill(frame, rows[n_e * c:])
+            if ride is not None:
+                ride.fill(frame, rows[n_e * c:])
             images = self._pool_for(n_rows).plan_for(group.points)(rows)
             sos = coil_combine_sos(images[: n_e * c].reshape(n_e, c, *ctx.shape), axis=1)
-            if single:
+            if pc_images is None:  # single: the one group's images are the frame's
                 pc_images = sos
             else:
                 pc_images[sel] = sos
-            if ride:
-                rider.finish(frame, images[n_e * c:])
+            if ride is not None:
+                ride.finish(frame, images[n_e * c:])
         frame.outputs["pc_images"] = pc_images
 
 

@@ -18,7 +18,7 @@ MIN_TRS = 8  # TRs a fit needs: fewer leave a coarse tick's quantisation above t
 TICK_TOLERANCE = 0.10  # relative TR x tick mismatch that is reported
 
 
-def _ticks_per_tr(stamps: Sequence[int]) -> float | None:
+def _ticks_per_tr(stamps: Sequence[int] | np.ndarray) -> float | None:
     t = np.asarray(stamps, dtype=np.float64)
     if t.size < MIN_TRS or np.ptp(t) <= 0:
         return None
@@ -26,7 +26,7 @@ def _ticks_per_tr(stamps: Sequence[int]) -> float | None:
     return float(slope) if slope > 0 else None
 
 
-def infer_tick_us(tr_stamps: Sequence[int], tr_ms: float) -> float | None:
+def infer_tick_us(tr_stamps: Sequence[int] | np.ndarray, tr_ms: float) -> float | None:
     """Tick duration (us) from the stamps of successive TRs.
 
     Parameters
@@ -47,7 +47,7 @@ def infer_tick_us(tr_stamps: Sequence[int], tr_ms: float) -> float | None:
     return None if slope is None else tr_ms * 1e3 / slope
 
 
-def tick_error(tr_stamps: Sequence[int], tr_ms: float, tick_us: float) -> float | None:
+def tick_error(tr_stamps: Sequence[int] | np.ndarray, tr_ms: float, tick_us: float) -> float | None:
     """Relative mismatch ``slope * tick / TR - 1`` of declared tick and TR against the stamps (None: too few)."""
     slope = _ticks_per_tr(tr_stamps)
     return None if slope is None else slope * tick_us / (tr_ms * 1e3) - 1.0
