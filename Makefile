@@ -29,8 +29,10 @@ coldstart: $(STAMP)
 fanout: $(STAMP)
 	$(PY) -m smarttrack.client.main bench-fanout --duration-s 60 --frames 128 --out out/fanout
 
+# Style and types: ruff on the tree, mypy on protocol/, pipelines/ and server/ (.ci/run and the pre-commit hooks too).
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+	.ci/mypy
 
 demo: $(STAMP)
 	$(PY) -m smarttrack.client.demo --out out/demo
