@@ -3,7 +3,17 @@ from dataclasses import dataclass
 import pytest
 
 from smarttrack.pipelines import chain  # noqa: F401 - registers the stages
-from smarttrack.pipelines.registry import ParamError, Stage, get_stage, param, parse_params, register_stage, stage_names
+from smarttrack.pipelines.registry import (
+    ParamError,
+    Stage,
+    event,
+    get_stage,
+    param,
+    parse_params,
+    register_stage,
+    stage_names,
+)
+from smarttrack.protocol.messages import Level
 
 
 def test_every_stage_declares_typed_params_with_help():
@@ -44,3 +54,12 @@ def test_register_stage_wants_snake_case_names_and_frozen_params():
 
     with pytest.raises(KeyError, match="known stages"):
         get_stage("no_such_stage")
+
+
+def test_event_context_may_use_any_key():
+    # level, code, message and time_ns are positional: a context key of the same name is context, not a clash
+    e = event(Level.WARNING, "track_lost", "lost", 7, time_ns=5, code="x", frame=3)
+    assert (e.level, e.code, e.message, e.time_ns) == (Level.WARNING, "track_lost", "lost", 7)
+    assert e.context == {"time_ns": 5, "code": "x", "frame": 3}
+    with pytest.raises(ValueError, match="unknown event level"):
+        event("loud", "c", "m")
