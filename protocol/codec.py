@@ -387,6 +387,10 @@ def _plane_request(f: Fields) -> PlaneRequest:
         geometry=_geometry(f.sub("geometry")),
         source=f.str("source", max_chars=256),
         time_ns=f.int("time_ns", lo=0, hi=_I64),
+        reason=f.str("reason", max_chars=64, default=""),
+        measurement_uid=f.str("measurement_uid", max_chars=256, default=""),
+        frame=f.int("frame", lo=-1, hi=_I64, default=-1),
+        from_plane=f.int("from_plane", lo=-1, hi=limits.MAX_PLANES - 1, default=-1),
     )
 
 

@@ -284,7 +284,15 @@ class PlaneRequest:
     plane: int  # index into SequenceHeader.planes
     geometry: PlaneGeometry
     source: str  # who asked, for the log, e.g. "igtl 127.0.0.1:53122 PLANE_0"
-    time_ns: int  # Unix-epoch ns when the request was received
+    time_ns: int  # Unix-epoch ns when the request was received (or computed)
+    # Why, as a short snake_case code: "follow" / "follow_clamped" from the server's plane_follow stage;
+    # "" from a sender that does not say (the OpenIGTLink bridge).
+    reason: str = ""
+    # The frame the request was computed from (measurement_uid, idx.repetition of the plane ``from_plane``);
+    # "" / -1 when it does not come from a frame.
+    measurement_uid: str = ""
+    frame: int = -1
+    from_plane: int = -1
 
 
 @dataclass(frozen=True)

@@ -148,3 +148,9 @@ def make_status() -> Status:
 
 def make_plane_request() -> PlaneRequest:
     return PlaneRequest(plane=1, geometry=OBLIQUE, source="igtl 127.0.0.1:53122 PLANE_1", time_ns=SENT_NS0)
+
+
+def make_follow_request() -> PlaneRequest:
+    """A request of the server's plane_follow stage: it says why and which frame it was computed from."""
+    return PlaneRequest(plane=0, geometry=OBLIQUE, source="plane_follow device 0", time_ns=SENT_NS0,
+                        reason="follow_clamped", measurement_uid="meas-001", frame=41, from_plane=1)

@@ -17,6 +17,7 @@ from protocol_factories import (
     make_image,
     make_line,
     make_metrics,
+    make_follow_request,
     make_plane_request,
     make_pose_frame,
     make_status,
@@ -139,7 +140,8 @@ def test_line_round_trip_of_non_contiguous_data(rng):
     assert np.array_equal(back.data, line.data)
 
 
-@pytest.mark.parametrize("make", [make_pose_frame, make_metrics, make_event, make_status, make_plane_request])
+@pytest.mark.parametrize("make", [make_pose_frame, make_metrics, make_event, make_status, make_plane_request,
+                                  make_follow_request])
 def test_message_round_trip(make):
     msg = make()
     back = decode(encode(msg), type(msg))
@@ -360,11 +362,24 @@ def test_header_validation_names_the_field(header_dict, path, value, field, reas
     (make_plane_request, "plane", 8, "plane", "above the maximum"),
     (make_plane_request, "geometry.phase_dir", [1.0, 0.0, 0.0], "geometry.read_dir", "orthogonal"),
     (make_plane_request, "geometry.position_mm", [0.0, float("nan"), 0.0], "geometry.position_mm[1]", "finite"),
+    (make_follow_request, "frame", -2, "frame", "below the minimum"),
+    (make_follow_request, "from_plane", 8, "from_plane", "above the maximum"),
+    (make_follow_request, "reason", 3, "reason", "expected a string"),
     (make_status, "config", {"a": {"b": {"c": {"d": {"e": {"f": {"g": {"h": {"i": 1}}}}}}}}},
      "config.a.b.c.d.e.f.g.h.i", "nested deeper"),
 ])
 def test_small_message_validation_names_the_field(make, path, value, field, reason):
     _refused(_set(_wire(make()), path, value), field, reason)
+
+
+def test_plane_request_of_an_older_sender_decodes_with_the_defaults():
+    """reason, measurement_uid, frame and from_plane are additive: a request without them still decodes."""
+    d = _wire(make_follow_request())
+    for key in ("reason", "measurement_uid", "frame", "from_plane"):
+        d = _set(d, key, _DELETE)
+    back = from_dict(d)
+    assert (back.reason, back.measurement_uid, back.frame, back.from_plane) == ("", "", -1, -1)
+    assert back.geometry == make_follow_request().geometry
 
 
 def test_image_validation_names_the_field(rng):

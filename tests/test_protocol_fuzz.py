@@ -16,6 +16,7 @@ from protocol_factories import (
     make_image,
     make_line,
     make_metrics,
+    make_follow_request,
     make_plane_request,
     make_pose_frame,
     make_status,
@@ -36,6 +37,7 @@ MESSAGES = [
     make_event(),
     make_status(),
     make_plane_request(),
+    make_follow_request(),
 ]
 PAYLOADS = [encode(m) for m in MESSAGES]
 DICTS = [to_dict(m, arrays=True) for m in MESSAGES]
