@@ -60,7 +60,7 @@ from smarttrack.forward.spins import SimulationGrid
 from smarttrack.forward.templates import TemplateMismatch, header_differences
 from smarttrack.protocol.messages import Event, Level, SequenceHeader
 
-from . import recon_stages, tracking_stages  # noqa: F401 - registers the stages
+from . import follow, recon_stages, tracking_stages  # noqa: F401 - registers the stages
 from .cache import cache_subdir, default_cache_dir
 from .frame import Frame
 from .registry import ChainContext, ParamError, Stage, event, get_stage, parse_params
@@ -487,6 +487,7 @@ class Pipeline:
                                 f"{frame.lines_missing} of {frame.lines_expected} lines missing",
                                 frame=frame.frame, plane=frame.plane, missing=frame.lines_missing))
         stage_ms: dict[str, float] = {}
+        failed = False
         for stage in self.stages:
             t0 = time.perf_counter_ns()
             try:
@@ -496,6 +497,7 @@ class Pipeline:
                 events.append(event(Level.ERROR, "stage_failed", f"{stage.name}: {exc}", stage=stage.name,
                                     frame=frame.frame, plane=frame.plane))
                 stage_ms[stage.name] = (time.perf_counter_ns() - t0) / 1e6
+                failed = True
                 break
             stage_ms[stage.name] = (time.perf_counter_ns() - t0) / 1e6
         now = time.time_ns()
@@ -513,5 +515,7 @@ class Pipeline:
             stage_ms=stage_ms,
             events=stamped,
             processing_ms=(time.perf_counter_ns() - start) / 1e6,
+            # A frame that failed moves no plane, whatever a stage put there before the failure.
+            plane_requests=() if failed else tuple(frame.outputs.get("plane_requests", ())),
             outputs=frame.outputs,
         )

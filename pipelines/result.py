@@ -10,7 +10,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from smarttrack.protocol.messages import DevicePose, Event, Image, Latency, PoseFrame
+from smarttrack.protocol.messages import DevicePose, Event, Image, Latency, PlaneRequest, PoseFrame
 
 from .frame import Frame
 
@@ -19,7 +19,8 @@ __all__ = ["STALE_AFTER_MS", "FrameResult", "is_stale", "pose_frame"]
 
 @dataclass(frozen=True, eq=False)
 class FrameResult:
-    """What one frame produced: poses, images to publish, per-stage wall time (ms) and events."""
+    """What one frame produced: poses, images to publish, per-stage wall time (ms), events, and the plane
+    moves a ``plane_follow`` stage asks for (published on ``plane_request``; empty for a failed frame)."""
 
     measurement_uid: str
     frame: int
@@ -31,6 +32,7 @@ class FrameResult:
     events: tuple[Event, ...]
     processing_ms: float
     outputs: dict[str, Any] = field(default_factory=dict, repr=False)
+    plane_requests: tuple[PlaneRequest, ...] = ()
 
 
 STALE_AFTER_MS = 500.0  # a pose published later than this after its frame's last line is marked stale

@@ -13,11 +13,11 @@ import pytest
 from protocol_factories import (
     OBLIQUE,
     make_event,
+    make_follow_request,
     make_header,
     make_image,
     make_line,
     make_metrics,
-    make_follow_request,
     make_plane_request,
     make_pose_frame,
     make_status,

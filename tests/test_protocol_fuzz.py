@@ -12,11 +12,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from protocol_factories import (
     make_event,
+    make_follow_request,
     make_header,
     make_image,
     make_line,
     make_metrics,
-    make_follow_request,
     make_plane_request,
     make_pose_frame,
     make_status,
