@@ -16,6 +16,12 @@ message *for that transport only*; every healthy subscriber still gets it. So:
   kind, so an image put (fragmented, up to ``max_wait_before_drop_fragments`` = 50 ms per full transport)
   never delays the next frame's pose; an image replaced before it went out is counted.
 
+- plane requests (``plane_request``, from a chain's ``plane_follow`` stage): RELIABLE, BLOCK, ``express``,
+  INTERACTIVE_HIGH, as protocol/README.md documents for that key: a command must not be lost. They go out
+  from a thread of their own with a latest-wins slot per plane (a consumer takes the latest per plane), so a
+  subscriber that does not read can hold back requests, never a pose. A stale frame's requests are withheld
+  (counted in ``plane_requests_withheld_stale``): moving a plane to where the device was is worse than not.
+
 Every put is timed: one slower than :data:`SLOW_PUT_MS` met a full queue (DROP waits ``wait_before_drop``
 for it), so some subscriber missed it; those puts are counted per output kind
 (``output_puts_slow.<kind>``), and :class:`~smarttrack.server.consumers.ConsumerMonitor` names the
@@ -37,10 +43,10 @@ from typing import Any
 import zenoh
 
 from smarttrack.pipelines.frame import Frame
-from smarttrack.pipelines.result import STALE_AFTER_MS, pose_frame
+from smarttrack.pipelines.result import STALE_AFTER_MS, is_stale, pose_frame
 from smarttrack.protocol.codec import encode
 from smarttrack.protocol.keys import ENCODING, ScannerKeys
-from smarttrack.protocol.messages import Event, Image
+from smarttrack.protocol.messages import Event, Image, PlaneRequest
 
 from .metrics import Counters, frame_metrics
 from .worker import Processed
@@ -51,7 +57,7 @@ log = logging.getLogger(__name__)
 # unhindered put of a pose takes ~0.05 ms on loopback. Between the two, and under the 1 ms so that the
 # default wait is seen even when the clock rounds down.
 SLOW_PUT_MS = 0.8
-OUTPUT_KINDS = ("poses", "metrics", "events", "images")
+OUTPUT_KINDS = ("poses", "metrics", "events", "images")  # the DROP outputs a slow consumer misses
 
 
 class ScannerPublishers:
@@ -80,9 +86,14 @@ class ScannerPublishers:
                                                  priority=zenoh.Priority.DATA, express=True)
         self.events = session.declare_publisher(keys.events, encoding=ENCODING, congestion_control=drop,
                                                 priority=zenoh.Priority.DATA, express=True)
+        self.plane_requests = session.declare_publisher(keys.plane_request, encoding=ENCODING,
+                                                        congestion_control=zenoh.CongestionControl.BLOCK,
+                                                        priority=zenoh.Priority.INTERACTIVE_HIGH, express=True,
+                                                        reliability=zenoh.Reliability.RELIABLE)
         self._images: dict[str, zenoh.Publisher] = {}
         self._images_lock = threading.Lock()
         self._image_thread = ImageThread(self, f"images-{keys.scanner}")
+        self._request_thread = RequestThread(self, f"plane-requests-{keys.scanner}")
         self.last_publish_ms = 0.0  # the worker's time in publish_frame for the last frame
 
     def image_publisher(self, kind: str) -> zenoh.Publisher:
@@ -120,12 +131,26 @@ class ScannerPublishers:
                   encode(frame_metrics(frame, stage_ms, published_ns, p.depth_behind, p.n_dropped)))
         for image in result.images:
             self._image_thread.offer(image)
+        requests = getattr(result, "plane_requests", ())
+        if requests and is_stale(frame.last_line_ns, published_ns, STALE_AFTER_MS):
+            self.counters.add("plane_requests_withheld_stale", len(requests))
+        else:
+            for request in requests:
+                self._request_thread.offer(request)
         self.last_publish_ms = (time.perf_counter_ns() - t0) / 1e6
         return published_ns
 
     def publish_image(self, image: Image) -> None:
         """Encode and put one image now (on the calling thread)."""
         self._put("images", self.image_publisher(image.kind), encode(image))
+
+    def publish_plane_request(self, request: PlaneRequest) -> None:
+        """Encode and put one plane request now (on the calling thread)."""
+        self._put("plane_request", self.plane_requests, encode(request))
+
+    def flush_plane_requests(self, timeout_s: float = 2.0) -> bool:
+        """Wait until the request thread has put every request offered so far; False on timeout."""
+        return self._request_thread.flush(timeout_s)
 
     def publish_event(self, event: Event) -> None:
         self._put("events", self.events, encode(event))
@@ -136,10 +161,11 @@ class ScannerPublishers:
 
     def undeclare(self) -> None:
         self._image_thread.close()
+        self._request_thread.close()
         with self._images_lock:
             images = list(self._images.values())
             self._images.clear()
-        for pub in [self.poses, self.metrics, self.events, *images]:
+        for pub in [self.poses, self.metrics, self.events, self.plane_requests, *images]:
             pub.undeclare()
 
 
@@ -151,22 +177,32 @@ class ImageThread:
     one is replaced and counted in ``images_superseded``: a preview is only worth its latest frame.
     """
 
+    superseded_counter = "images_superseded"
+    failed_counter = "images_failed"
+
     def __init__(self, publishers: ScannerPublishers, name: str):
         self._pubs = publishers
         self._cond = threading.Condition()
-        self._slots: dict[str, Image] = {}
+        self._slots: dict[Any, Any] = {}
         self._busy = False
         self._closed = False
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
+    def _slot(self, item: Image) -> str:
+        return item.kind
+
+    def _deliver(self, item: Image) -> None:
+        self._pubs.publish_image(item)
+
     def offer(self, image: Image) -> None:
         with self._cond:
             if self._closed:
                 return
-            if image.kind in self._slots:
-                self._pubs.counters.add("images_superseded")
-            self._slots[image.kind] = image
+            slot = self._slot(image)
+            if slot in self._slots:
+                self._pubs.counters.add(self.superseded_counter)
+            self._slots[slot] = image
             self._cond.notify_all()
 
     def flush(self, timeout_s: float) -> bool:
@@ -191,11 +227,26 @@ class ImageThread:
                 image = self._slots.pop(kind)
                 self._busy = True
             try:
-                self._pubs.publish_image(image)
-            except Exception:  # a failed preview must not end the thread; it is counted
-                self._pubs.counters.add("images_failed")
-                log.exception("publishing image %s failed", image.kind)
+                self._deliver(image)
+            except Exception:  # a failed put must not end the thread; it is counted
+                self._pubs.counters.add(self.failed_counter)
+                log.exception("publishing %s %s failed", type(image).__name__, kind)
             finally:
                 with self._cond:
                     self._busy = False
                     self._cond.notify_all()
+
+
+class RequestThread(ImageThread):
+    """Puts the plane requests of one scanner from its own thread, one waiting slot per plane, latest wins:
+    a request replaced before it went out is counted in ``plane_requests_superseded`` (the newer one holds
+    the newer tip position)."""
+
+    superseded_counter = "plane_requests_superseded"
+    failed_counter = "plane_requests_failed"
+
+    def _slot(self, item: PlaneRequest) -> int:  # type: ignore[override]
+        return item.plane
+
+    def _deliver(self, item: PlaneRequest) -> None:  # type: ignore[override]
+        self._pubs.publish_plane_request(item)
