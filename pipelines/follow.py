@@ -126,6 +126,7 @@ class PlaneFollow(Stage):
         self._off_count: dict[int, int] = dict.fromkeys(self._planes, 0)
         self._off_sign: dict[int, int] = dict.fromkeys(self._planes, 0)
         self._unfinished: set[int] = set()  # planes whose last move was cut by the step limit
+        self._started = False  # the device has been tracking in some frame
         self._paused_since: int | None = None
         self._paused_frames = 0
         self.n_requests = 0
@@ -147,6 +148,9 @@ class PlaneFollow(Stage):
         pose = self._pose(frame)
         device = p.device if pose is None else pose.id
         why = "absent" if pose is None else pose.state if pose.state != DeviceState.TRACKING else None
+        if why is not None and not self._started:
+            self.n_refused += 1  # not tracked yet (the tracker initializes): nothing to pause
+            return
         if why is not None:
             self.n_refused += 1
             self._paused_frames += 1
@@ -160,6 +164,7 @@ class PlaneFollow(Stage):
                 self._off_count[i] = 0
             self._unfinished.clear()
             return
+        self._started = True
         if self._paused_since is not None:
             events.append(event(Level.INFO, "plane_follow_resumed", f"device {device} is tracking again",
                                 device=device, paused_frames=self._paused_frames, frame=frame.frame,

@@ -157,12 +157,14 @@ def test_no_request_while_the_device_is_not_tracking(state):
     header = _header()
     stage, ctx = _stage(header, confirm_frames=1, min_interval_s=0.0)
     tip = (8.0, 8.0, 0.0)  # far off both slab centres
+    assert _run(stage, ctx, [None] * 3) == [([], [])] * 3  # before the tracker has the device: silent
+    assert _requests(_run(stage, ctx, [(0.0, 0.0, 0.0)] * 2, start=3)) == []  # tracking, centred
     tips = [None] * 10 if state is None else [tip] * 10
-    out = _run(stage, ctx, tips, states=[state] * 10)
-    assert _requests(out) == [] and stage.n_refused == 10
+    out = _run(stage, ctx, tips, states=[state] * 10, start=5)
+    assert _requests(out) == [] and stage.n_refused == 13
     paused = _events(out, "plane_follow_paused")
     assert len(paused) == 1 and paused[0].context["state"] == (state or "absent")
-    back = _run(stage, ctx, [tip] * 2, start=10)
+    back = _run(stage, ctx, [tip] * 2, start=15)
     assert len(_events(back, "plane_follow_resumed")) == 1 and back[0][1][0].context["paused_frames"] == 10
     assert {q.plane for q in _requests(back)} == {0, 1}
 
