@@ -260,6 +260,6 @@ class PlaneFollow(Stage):
                  frame: Frame) -> None:
         self.n_clamped += 1
         events.append(event(Level.WARNING, "plane_request_clamped",
-                            f"plane {i} request cut to its {limit} limit: {wanted_mm:.1f} mm wanted, "
-                            f"{limit_mm:.1f} mm allowed", limit=limit, wanted_mm=wanted_mm, limit_mm=limit_mm,
+                            f"plane {i} request cut to its {limit} limit: {wanted_mm:.2f} mm wanted, "
+                            f"{limit_mm:.2f} mm allowed", limit=limit, wanted_mm=wanted_mm, limit_mm=limit_mm,
                             device=device, request_plane=i, frame=frame.frame, plane=frame.plane))

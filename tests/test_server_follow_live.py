@@ -7,11 +7,14 @@ PlaneRequests computed from frames of that measurement, orientation kept.
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
+import pytest
 import zenoh
 from server_helpers import REPO, ServerProcess, client_args, wait_for
 
@@ -35,6 +38,7 @@ def _follow_chain(directory):
     return path
 
 
+@pytest.mark.slow  # the needle templates of the small protocol are simulated first (~40 s on a loaded machine)
 def test_server_publishes_the_follow_stage_plane_requests(tmp_path):
     server = ServerProcess(_follow_chain(tmp_path), "--scanner", "follow", "--max-queued-frames", "64",
                            log_path=tmp_path / "server.log")
@@ -51,11 +55,11 @@ def test_server_publishes_the_follow_stage_plane_requests(tmp_path):
             sub = session.declare_subscriber(ScannerKeys(scanner="follow").plane_request, on_request)
             stream = subprocess.run(
                 [sys.executable, "-m", "smarttrack.client.main", "stream", "--scenario", "dualplane-needle",
-                 "--small", "--frames", str(N_FRAMES), "--scanner", "follow", "--fast",
+                 "--small", "--frames", str(N_FRAMES), "--scanner", "follow", "--rate", "1",
                  "--wait-configured-s", "240", *client_args(server.port)],
                 cwd=REPO, capture_output=True, text=True, timeout=400)
             assert stream.returncode == 0, stream.stdout + stream.stderr + server.log_text()
-            assert wait_for(lambda: len(received) >= 2, 30), server.log_text()
+            assert wait_for(lambda: {q.plane for q in received} == {0, 1}, 30), server.log_text()
             sub.undeclare()
     finally:
         assert server.terminate() == 0
@@ -72,3 +76,67 @@ def test_server_publishes_the_follow_stage_plane_requests(tmp_path):
         move = np.asarray(g.position_mm) - np.asarray(p.position_mm)
         assert np.allclose(move - (move @ np.asarray(p.slice_dir)) * np.asarray(p.slice_dir), 0.0, atol=1e-9)
         assert np.linalg.norm(move) <= 40.0 + 1e-9
+
+
+def _router_config(endpoint: str) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", f'["{endpoint}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def test_publishers_put_a_frames_requests_and_withhold_a_stale_frames(tmp_path):
+    """ScannerPublishers over a real loopback link: a fresh frame's requests arrive on plane_request (latest
+    per plane), a stale frame's are counted in plane_requests_withheld_stale and never sent."""
+    from server_helpers import free_port, synthetic_lines
+
+    from smarttrack.pipelines.assembly import FrameAssembler
+    from smarttrack.pipelines.result import STALE_AFTER_MS, FrameResult
+    from smarttrack.server.metrics import Counters
+    from smarttrack.server.publish import ScannerPublishers
+    from smarttrack.server.worker import Processed
+    from smarttrack.simulation.sequence import small_header
+
+    header = small_header("publish-follow", planes=(CORONAL, SAGITTAL))
+    asm = FrameAssembler(header)
+    frames = [f for i, (_, line) in enumerate(synthetic_lines(header, 2)) for f in asm.add(line, 1_000 + i)]
+    frames += asm.flush()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    received: list[PlaneRequest] = []
+    lock = threading.Lock()
+
+    def on_request(sample: zenoh.Sample) -> None:
+        with lock:
+            received.append(decode(sample.payload.to_bytes(), PlaneRequest))
+
+    def processed(frame, requests):
+        result = FrameResult(header.measurement_uid, frame.frame, frame.plane, frame.time_s, (), (), {}, (), 1.0,
+                             plane_requests=tuple(requests))
+        return Processed(frame, result, 1.0, 0.0, 0, 0)
+
+    def request(plane, y_mm, frame):
+        return PlaneRequest(plane, dataclasses.replace(header.planes[plane], position_mm=(0.0, y_mm, 0.0)),
+                            "plane_follow device 0", 1, "follow", header.measurement_uid, frame.frame, frame.plane)
+
+    counters = Counters()
+    keys = ScannerKeys(scanner="pubfollow")
+    with zenoh.open(_router_config(endpoint)) as server, zenoh.open(client_config(endpoint)) as client:
+        sub = client.declare_subscriber(keys.plane_request, on_request)
+        pubs = ScannerPublishers(server, keys, counters)
+        try:
+            time.sleep(0.5)  # the subscription reaches the router
+            fresh, stale = frames[0], frames[1]
+            fresh.last_line_ns = time.time_ns()
+            stale.last_line_ns = time.time_ns() - int(2 * STALE_AFTER_MS * 1e6)
+            pubs.publish_frame(processed(fresh, [request(0, 2.0, fresh)]))
+            pubs.publish_frame(processed(stale, [request(0, 9.0, stale)]))
+            assert pubs.flush_plane_requests(5.0)
+            assert wait_for(lambda: len(received) >= 1, 10)
+            time.sleep(0.3)  # anything else sent would have arrived by now
+        finally:
+            pubs.undeclare()
+            sub.undeclare()
+    assert [q.geometry.position_mm for q in received] == [(0.0, 2.0, 0.0)]
+    assert received[0].frame == frames[0].frame and received[0].reason == "follow"
+    assert counters["plane_requests_withheld_stale"] == 1 and counters["output_puts.plane_request"] == 1
