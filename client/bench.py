@@ -1,7 +1,7 @@
 """``make bench``: speed and accuracy of the SMART pipeline on simulated streams (prints tables, no asserts).
 
     python -m smarttrack.client.bench [--frames N] [--speed-frames N]
-                                      [--only speed,eps,accuracy,kalman,metrics,integrity] [--json FILE]
+                                      [--only speed,eps,accuracy,kalman,metrics,integrity,crlb] [--json FILE]
 
 - speed: per-stage p50 / p99 per frame at the paper's protocol (192 matrix, 4 echoes, 2 coils, 12 x 384
   samples), and measured in the same run, frame by frame, the compute floor: the bare finufft work one
@@ -17,6 +17,9 @@
 - integrity (not in the default run): ``--only integrity [--frames 128]``: spheres-linear and spheres-chaos
   with every frame and with every 6th (10x real-time input on a server that keeps one frame in six):
   `tracking` reports > 2 mm off, their p50 / p99 error, silent identity swaps, identity resets.
+- crlb (not in the default run): ``--only crlb [--scenarios spheres-stationary] [--crlb-snr 10,20,40]
+  [--crlb-figure FILE]``: the detector's per-frame error against the Cramér-Rao bound over SNR
+  (:mod:`smarttrack.client.crlb_bench`).
 """
 
 from __future__ import annotations
@@ -349,6 +352,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", default="speed,eps,accuracy,kalman", help="sections to run")
     parser.add_argument("--scenarios", default="", help="comma-separated subset of the accuracy table")
     parser.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
+    parser.add_argument("--crlb-snr", default="10,15,20,25,40,60", help="SNRs of the crlb section")
+    parser.add_argument("--crlb-figure", metavar="FILE", help="crlb section: also draw error and ratio vs SNR")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     sections = {s.strip() for s in args.only.split(",") if s.strip()}
@@ -396,6 +401,16 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['identity_resets']:6d} {r['diverged']:8d}")
         print("(mm, error of `tracking` reports to the nearest true device; silent = id moved to another device "
               "without identity_reset)")
+    if "crlb" in sections:
+        from .crlb_bench import DEFAULT_SCENARIOS, bench_crlb, plot_crlb, print_crlb
+
+        scen = [s for s in args.scenarios.split(",") if s] or list(DEFAULT_SCENARIOS)
+        snrs = [float(v) for v in args.crlb_snr.split(",") if v]
+        report["crlb"] = bench_crlb(scen, snrs, args.frames)
+        print_crlb(report["crlb"])
+        if args.crlb_figure:
+            plot_crlb(report["crlb"], args.crlb_figure)
+            print(f"figure: {args.crlb_figure}")
     print(f"\nbench took {time.perf_counter() - t_start:.0f} s")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

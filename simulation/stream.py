@@ -297,6 +297,15 @@ class StreamSimulator:
         return out * np.exp(-2j * np.pi * phase)
 
     # -- frames and lines --------------------------------------------------------------------------
+    def device_kspace(self, g: int, i: int) -> np.ndarray:
+        """Device ``i``'s own noise-free contribution to frame ``g``: ``(L, n_coils, S)`` complex128, forward order,
+        the lines of :meth:`frame_lines` (what :meth:`frame_kspace` adds for it; the truth a bound is fitted to)."""
+        plane, _ = self.frame_of(g)
+        prof, echo, t_line = self.frame_lines(g)
+        pos = self.positions_at(t_line)[:, i]
+        coil = self.background.coils.at(pos)  # (L, C)
+        return coil[:, :, None] * self._device_lines(i, plane, prof, echo, t_line, pos)[:, None, :]
+
     def frame_kspace(self, g: int, rng: np.random.Generator | None = None) -> tuple[np.ndarray, ...]:
         """Forward-order data of frame ``g``: ``(profiles, echoes, times, data (L, n_coils, S) complex64)``."""
         h = self.header

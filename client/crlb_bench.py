@@ -1,0 +1,174 @@
+"""Detector efficiency: the shipped chain's per-frame positions against the Cramér-Rao bound, over SNR.
+
+``python -m smarttrack.client.bench --only crlb [--frames N] [--scenarios a,b] [--crlb-snr 10,20,40]
+[--crlb-figure FILE]``
+
+For every frame of a simulated scenario and every device: the detector's position is the candidate of
+``peak_refinement`` (PC product, peak, 3-point Gaussian fit; ``outputs["candidates_mm"]``, before the tracker)
+nearest the true mid-frame position (a device with no candidate within :data:`MATCH_MM` counts as missed); its
+bound is :func:`smarttrack.pipelines.crlb.position_crlb` at the frame's own spokes and echo centres, with the
+chain's template, the simulator's noise sigma and the amplitudes ``a_ec`` of the device's own noise-free
+signal fitted to the template at its true position (``StreamSimulator.device_kspace``: the device as the
+stream has it, so any template mismatch shows as a ratio above 1, never as a lower bound). The same frames
+at every SNR (the simulator's sigma changed, one noise stream per SNR).
+
+Reported per scenario and SNR: ``rms_mm`` (radial RMS error of the detector against the truth),
+``bound_mm`` (``sqrt(mean trace(cov))``, the RMS radial bound; ``bound_dephased_mm`` from echoes 2-4 only,
+those the white-marker dephasing clears of the background), their ratio, the ratio with each device's mean
+error removed (``ratio_sd``; for a moving device its mean over the run), ``floor_mm``: the detector's error on
+the same frames without noise (undersampling streaks, the background, the other devices, template
+mismatch), and ``noise_mm``: the RMS of noisy minus noise-free estimates, the part noise causes, whose ratio to
+the bound (``ratio_noise``) is the detector's statistical efficiency.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+DEFAULT_SNRS = (10.0, 15.0, 20.0, 25.0, 40.0, 60.0)
+DEFAULT_SCENARIOS = ("spheres-stationary",)
+MATCH_MM = 2.0
+
+
+def _chain_name(scenario: str) -> str:
+    return "spheres" if scenario.startswith("spheres") else "needle-45" if scenario == "needle-45" else "needle"
+
+
+def _device_truth_mm(sc, frame) -> np.ndarray:
+    return sc.truth.frame(frame.plane, frame.frame).plane_mm  # (n_devices, 2)
+
+
+def _frame_index(sc, frame) -> int:
+    return frame.frame * sc.simulator.n_planes + frame.plane
+
+
+def _unit_bounds(sc, pipe, frames, echoes=None) -> dict:
+    """``(g, device) -> cov at sigma = 1`` (mm^2) for every frame the chain completed (``echoes``: a subset)."""
+    from smarttrack.pipelines import crlb
+
+    h, sim = sc.header, sc.simulator
+    templates = pipe.ctx.templates
+    sel = list(range(h.n_echoes)) if echoes is None else list(echoes)
+    out = {}
+    px = np.asarray(h.pixel_mm)
+    for frame in frames:
+        g = _frame_index(sc, frame)
+        angles, centers = frame.angles_rad, frame.centers
+        t = np.asarray(templates.spokes(frame.plane, angles, centers), dtype=np.complex128)
+        k = crlb.spoke_k_cycles(h.n_samples, angles, centers)
+        truth = _device_truth_mm(sc, frame)
+        prof, _, _ = sim.frame_lines(g)
+        if not np.array_equal(prof[:: h.n_echoes], frame.profiles):
+            raise RuntimeError(f"frame {g}: the chain's profiles {frame.profiles} are not the simulator's")
+        for i in range(len(sim.tracks)):
+            own = sim.device_kspace(g, i)  # (P * E, C, S), TR-major
+            own = own.reshape(len(frame.profiles), h.n_echoes, h.n_coils, h.n_samples).transpose(1, 2, 0, 3)
+            a = crlb.fit_amplitudes(own, t, k, truth[i] / px)
+            b = crlb.bound_from_fisher(crlb.position_fisher_px(t[sel], k[sel], a[sel], 1.0), h.pixel_mm)
+            out[(g, i)] = b.cov_mm2
+    return out
+
+
+def _detections(sc, pipe) -> tuple[dict, list, int]:
+    """``(g, device) -> (u, v) error mm`` of the detector, the frames, and the devices missed."""
+    from smarttrack.pipelines.replay import replay_lines
+
+    errs, frames, missed = {}, [], 0
+    for frame, _ in replay_lines(pipe, sc.header, [line for _, line in sc.lines()]):
+        frames.append(frame)
+        cand = frame.outputs.get("candidates_mm")
+        for i, p in enumerate(_device_truth_mm(sc, frame)):
+            d = np.linalg.norm(cand - p, axis=1) if cand is not None and len(cand) else np.array([np.inf])
+            j = int(np.argmin(d))
+            if d[j] > MATCH_MM:
+                missed += 1
+                continue
+            errs[(_frame_index(sc, frame), i)] = cand[j] - p
+    return errs, frames, missed
+
+
+def _rms(v: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(v**2, axis=1)))) if len(v) else float("nan")
+
+
+def bench_crlb(scenarios=DEFAULT_SCENARIOS, snrs=DEFAULT_SNRS, n_frames: int | None = None,
+               seed: int = 0) -> list[dict]:
+    """One row per scenario and SNR (module docstring); the detector run through the shipped chain."""
+    from smarttrack.pipelines.chain import Pipeline
+    from smarttrack.simulation.scenarios import make_scenario
+    from smarttrack.simulation.stream import noise_sigma
+
+    from .bench import _chain
+
+    rows = []
+    for name in scenarios:
+        sc = make_scenario(name, n_frames=n_frames, seed=seed)
+        pipe = Pipeline(_chain(_chain_name(name)))
+        sc.simulator.sigma = 0.0  # the same frames without noise: what the detector does that noise does not
+        clean, frames, _ = _detections(sc, pipe)
+        unit = _unit_bounds(sc, pipe, frames)
+        unit_dephased = _unit_bounds(sc, pipe, frames, echoes=range(1, sc.header.n_echoes))
+        for snr in snrs:
+            sc.simulator.sigma = noise_sigma(sc.header, snr)
+            sc.simulator.seed = seed + int(snr * 1000)  # a fresh noise stream per SNR, same frames
+            found, _, missed = _detections(sc, pipe)
+            keys = sorted(found)
+            err = np.array([found[key] for key in keys]).reshape(-1, 2)
+            noise_part = np.array([found[key] - clean[key] for key in keys if key in clean]).reshape(-1, 2)
+            devs = np.array([key[1] for key in keys])
+            centred = err.copy()
+            for i in np.unique(devs):
+                centred[devs == i] -= err[devs == i].mean(axis=0)
+            sigma2 = sc.simulator.sigma ** 2
+            cov = np.array([unit[key] for key in keys]).reshape(-1, 2, 2) * sigma2
+            cov_d = np.array([unit_dephased[key] for key in keys]).reshape(-1, 2, 2) * sigma2
+            bound = float(np.sqrt(np.mean(np.trace(cov, axis1=1, axis2=2))))
+            bound_d = float(np.sqrt(np.mean(np.trace(cov_d, axis1=1, axis2=2))))
+            rows.append({
+                "scenario": name, "snr": float(snr), "sigma": float(sc.simulator.sigma), "detections": len(err),
+                "missed": missed, "rms_mm": _rms(err), "rms_sd_mm": _rms(centred),
+                "floor_mm": _rms(np.array([clean[key] for key in keys if key in clean]).reshape(-1, 2)),
+                "noise_mm": _rms(noise_part),
+                "rms_axis_mm": [float(v) for v in np.sqrt(np.mean(err**2, axis=0))],
+                "bound_mm": bound, "bound_dephased_mm": bound_d,
+                "bound_axis_mm": [float(v) for v in np.sqrt(np.mean(cov[:, [0, 1], [0, 1]], axis=0))],
+                "ratio": _rms(err) / bound, "ratio_sd": _rms(centred) / bound, "ratio_noise": _rms(noise_part) / bound,
+            })
+    return rows
+
+
+def print_crlb(rows: list[dict]) -> None:
+    print("\n== detector efficiency: per-frame error of the PC peak + Gaussian fit against the Cramér-Rao bound ==")
+    print(f"{'scenario':20s} {'snr':>4s} {'dets':>5s} {'miss':>4s} {'rms':>6s} {'sd':>6s} {'floor':>6s} "
+          f"{'noise':>6s} {'bound':>7s} {'bnd1-3':>7s} {'rms/b':>6s} {'sd/b':>6s} {'noise/b':>7s}")
+    for r in rows:
+        print(f"{r['scenario']:20s} {r['snr']:4.0f} {r['detections']:5d} {r['missed']:4d} {r['rms_mm']:6.3f} "
+              f"{r['rms_sd_mm']:6.3f} {r['floor_mm']:6.3f} {r['noise_mm']:6.3f} {r['bound_mm']:7.4f} "
+              f"{r['bound_dephased_mm']:7.4f} {r['ratio']:6.2f} {r['ratio_sd']:6.2f} {r['ratio_noise']:7.2f}")
+    print("(mm, radial RMS over devices and frames; sd: each device's mean error removed; floor: the same frames "
+          "without noise; noise: noisy minus noise-free estimate; bound: sqrt(mean trace CRLB), all echoes; "
+          "bnd1-3: echoes 2-4 only)")
+
+
+def plot_crlb(rows: list[dict], path: str) -> None:
+    """Ratio to the bound against SNR, one line per scenario (needs the ``plots`` extra)."""
+    from .plotting import pyplot
+
+    plt = pyplot()
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9, 3.5))
+    for name in dict.fromkeys(r["scenario"] for r in rows):
+        rs = [r for r in rows if r["scenario"] == name]
+        snr = [r["snr"] for r in rs]
+        ax1.plot(snr, [r["rms_mm"] for r in rs], "o-", label=f"{name} detector")
+        ax1.plot(snr, [r["bound_mm"] for r in rs], "k--", label=f"{name} CRLB")
+        ax2.plot(snr, [r["ratio"] for r in rs], "o-", label=f"{name} rms / bound")
+        ax2.plot(snr, [r["ratio_sd"] for r in rs], "s:", label=f"{name} sd / bound")
+    ax1.set(xlabel="SNR (fully sampled echo 1)", ylabel="radial RMS error, mm", yscale="log")
+    ax2.set(xlabel="SNR (fully sampled echo 1)", ylabel="error / bound")
+    ax2.axhline(1.0, color="k", lw=0.5)
+    for ax in (ax1, ax2):
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
