@@ -402,15 +402,17 @@ def main(argv: list[str] | None = None) -> int:
         print("(mm, error of `tracking` reports to the nearest true device; silent = id moved to another device "
               "without identity_reset)")
     if "crlb" in sections:
-        from .crlb_bench import DEFAULT_SCENARIOS, bench_crlb, plot_crlb, print_crlb
+        from . import crlb_bench
 
-        scen = [s for s in args.scenarios.split(",") if s] or list(DEFAULT_SCENARIOS)
+        scen = [s for s in args.scenarios.split(",") if s] or list(crlb_bench.DEFAULT_SCENARIOS)
         snrs = [float(v) for v in args.crlb_snr.split(",") if v]
-        report["crlb"] = bench_crlb(scen, snrs, args.frames)
-        print_crlb(report["crlb"])
+        report["crlb"] = crlb_bench.bench_crlb(scen, snrs, args.frames)
+        crlb_bench.print_crlb(report["crlb"])
         if args.crlb_figure:
-            plot_crlb(report["crlb"], args.crlb_figure)
+            crlb_bench.plot_crlb(report["crlb"], args.crlb_figure)
             print(f"figure: {args.crlb_figure}")
+        report["crlb_interference"] = crlb_bench.bench_interference(scen[0])
+        crlb_bench.print_interference(report["crlb_interference"])
     print(f"\nbench took {time.perf_counter() - t_start:.0f} s")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

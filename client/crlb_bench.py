@@ -137,6 +137,53 @@ def bench_crlb(scenarios=DEFAULT_SCENARIOS, snrs=DEFAULT_SNRS, n_frames: int | N
     return rows
 
 
+def bench_interference(name: str = "spheres-stationary", n_frames: int = 8, seed: int = 0) -> list[dict]:
+    """What the bound's model leaves out, measured: the ML estimate (:func:`~smarttrack.pipelines.crlb.ml_position`,
+    echoes 2-4, started at the truth) on noise-free parts of the frames: the device alone (template mismatch),
+    all devices (their mutual interference), the device with the background, and everything. One row each,
+    the radial RMS error in mm over devices and frames."""
+    from smarttrack.pipelines import crlb
+    from smarttrack.pipelines.chain import Pipeline
+    from smarttrack.simulation.scenarios import make_scenario
+
+    from .bench import _chain
+
+    sc = make_scenario(name, n_frames=n_frames, seed=seed)
+    h, sim = sc.header, sc.simulator
+    pipe = Pipeline(_chain(_chain_name(name)))
+    pipe.configure(h)
+    px = np.asarray(h.pixel_mm)
+    errs: dict[str, list] = {"device alone": [], "all devices": [], "device + background": [], "everything": []}
+
+    def shaped(x):
+        return x.reshape(-1, h.n_echoes, h.n_coils, h.n_samples).transpose(1, 2, 0, 3)[1:]
+
+    for g in range(sim.n_frames):
+        plane, rep = sim.frame_of(g)
+        prof, _, _ = sim.frame_lines(g)
+        angles, centers = crlb.frame_spokes(h, prof[:: h.n_echoes])
+        t = np.asarray(pipe.ctx.templates.spokes(plane, angles, centers), dtype=np.complex128)[1:]
+        k = crlb.spoke_k_cycles(h.n_samples, angles, centers)[1:]
+        data = shaped(sim.frame_kspace(g, None)[3].astype(np.complex128))
+        own = [shaped(sim.device_kspace(g, i)) for i in range(len(sim.tracks))]
+        devices = sum(own)
+        truth = sc.truth.frame(plane, rep).plane_mm
+        for i, p in enumerate(truth):
+            parts = {"device alone": own[i], "all devices": devices, "device + background": data - devices + own[i],
+                     "everything": data}
+            for label, d in parts.items():
+                r = crlb.ml_position(d, t, k, p / px, 1.0, n_iter=20)
+                errs[label].append((r - p / px) * px)
+    return [{"scenario": name, "data": label, "frames": sim.n_frames, "rms_mm": _rms(np.array(v))}
+            for label, v in errs.items()]
+
+
+def print_interference(rows: list[dict]) -> None:
+    print("\n== what the bound leaves out: raw k-space ML (echoes 2-4, from the truth), noise-free parts of frames ==")
+    for r in rows:
+        print(f"{r['scenario']:20s} {r['data']:22s} {r['frames']:3d} frames  rms {r['rms_mm']:.3f} mm")
+
+
 def print_crlb(rows: list[dict]) -> None:
     print("\n== detector efficiency: per-frame error of the PC peak + Gaussian fit against the Cramér-Rao bound ==")
     print(f"{'scenario':20s} {'snr':>4s} {'dets':>5s} {'miss':>4s} {'rms':>6s} {'sd':>6s} {'floor':>6s} "
@@ -160,9 +207,10 @@ def plot_crlb(rows: list[dict], path: str) -> None:
         rs = [r for r in rows if r["scenario"] == name]
         snr = [r["snr"] for r in rs]
         ax1.plot(snr, [r["rms_mm"] for r in rs], "o-", label=f"{name} detector")
+        ax1.plot(snr, [r["floor_mm"] for r in rs], ":", label=f"{name} detector without noise")
         ax1.plot(snr, [r["bound_mm"] for r in rs], "k--", label=f"{name} CRLB")
         ax2.plot(snr, [r["ratio"] for r in rs], "o-", label=f"{name} rms / bound")
-        ax2.plot(snr, [r["ratio_sd"] for r in rs], "s:", label=f"{name} sd / bound")
+        ax2.plot(snr, [r["ratio_noise"] for r in rs], "s:", label=f"{name} noise part / bound")
     ax1.set(xlabel="SNR (fully sampled echo 1)", ylabel="radial RMS error, mm", yscale="log")
     ax2.set(xlabel="SNR (fully sampled echo 1)", ylabel="error / bound")
     ax2.axhline(1.0, color="k", lw=0.5)
