@@ -10,9 +10,7 @@ Outputs they leave in ``frame.outputs``:
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +19,7 @@ import numpy as np
 
 from smarttrack.protocol.messages import DevicePose, DeviceState, Level, SequenceHeader
 
+from .checkpoints import WRITER, checkpoint_path, write_checkpoint
 from .frame import Frame
 from .peaks import Candidates, find_candidates, refine_peak
 from .refinement import StencilPhasors, refine_with_cancellation
@@ -29,20 +28,6 @@ from .tracking import Tracker, TrackerSettings, assign, assignment_cost, motion_
 
 __all__ = ["CandidateDetection", "PeakRefinement", "TrackerStage", "checkpoint_path", "pixels_to_plane_mm",
            "write_checkpoint"]
-
-
-def checkpoint_path(state_dir: str | os.PathLike, measurement_uid: str) -> Path:
-    """The tracker checkpoint of one measurement: ``<state_dir>/<sha256(uid)[:16]>.json``."""
-    return Path(state_dir) / f"{hashlib.sha256(measurement_uid.encode()).hexdigest()[:16]}.json"
-
-
-def write_checkpoint(path: Path, data: dict) -> None:
-    """Write ``data`` as JSON atomically (a temporary file renamed over ``path``): a reader, or a server
-    killed mid-write, sees the old checkpoint or the new one, never half of one."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data))
-    os.replace(tmp, path)
 
 
 def pixels_to_plane_mm(header: SequenceHeader, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -235,6 +220,7 @@ class TrackerStage(Stage):
             self._save_checkpoint(self._state_path, ctx.header, frame, events)
 
     def _load_checkpoint(self, path: Path, header: SequenceHeader) -> dict | None:
+        WRITER.flush(path)  # a previous session of this process may still be writing it
         try:
             data = json.loads(path.read_text())
         except FileNotFoundError:
@@ -268,9 +254,9 @@ class TrackerStage(Stage):
             return
         data = {"measurement_uid": header.measurement_uid, "wall_ns": time.time_ns(),
                 "time_s": float(self.tracker.last_time_s), "tracker": self.tracker.to_dict()}
-        try:
-            write_checkpoint(path, data)
-        except OSError as exc:
+        WRITER.submit(path, data)  # written on the writer's thread: no file I/O before the pose goes out
+        exc = WRITER.take_error(path)  # an earlier frame's write that failed
+        if exc is not None:
             if not self._checkpoint_failed:  # once: every later frame would say the same
                 events.append(event(Level.WARNING, "checkpoint_failed", f"tracker state not saved: {exc}",
                                     frame=frame.frame, plane=frame.plane))

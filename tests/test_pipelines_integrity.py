@@ -114,7 +114,7 @@ def test_a_new_pipeline_resumes_the_checkpoint_without_silent_swaps(tmp_path, li
 
 
 def test_an_old_or_foreign_checkpoint_is_not_resumed(tmp_path, linear_frames):
-    from smarttrack.pipelines.tracking_stages import checkpoint_path
+    from smarttrack.pipelines.checkpoints import WRITER, checkpoint_path
 
     sc, frames = linear_frames
     chain = parse_chain(read_chain_data(CONFIGS / "spheres.toml"), "spheres.toml")
@@ -124,6 +124,7 @@ def test_an_old_or_foreign_checkpoint_is_not_resumed(tmp_path, linear_frames):
     for f in frames[:3]:
         first.process(f)
     path = checkpoint_path(state, sc.header.measurement_uid)
+    assert WRITER.flush(path)  # written off the pose's path, on the writer's thread
     data = json.loads(path.read_text())
     data["wall_ns"] -= int(3600e9)  # an hour old
     path.write_text(json.dumps(data))
@@ -150,7 +151,7 @@ def test_pose_frame_marks_a_late_frame_stale_only_when_asked(linear_frames, tmp_
 
 
 def test_a_damaged_checkpoint_is_said_and_tracking_starts_afresh(tmp_path, linear_frames):
-    from smarttrack.pipelines.tracking_stages import checkpoint_path
+    from smarttrack.pipelines.checkpoints import WRITER, checkpoint_path
 
     sc, frames = linear_frames
     chain = parse_chain(read_chain_data(CONFIGS / "spheres.toml"), "spheres.toml")
@@ -160,6 +161,7 @@ def test_a_damaged_checkpoint_is_said_and_tracking_starts_afresh(tmp_path, linea
     for f in frames[:3]:
         first.process(f)
     path = checkpoint_path(state, sc.header.measurement_uid)
+    assert WRITER.flush(path)  # written off the pose's path, on the writer's thread
     data = json.loads(path.read_text())
     del data["tracker"]["tracks"][0]["estimator"]
     path.write_text(json.dumps(data))
