@@ -409,12 +409,13 @@ class MeasurementSession:
     def add_line(self, line: ReadoutLine, received_ns: int) -> None:
         """Take one line of this measurement (its uid was checked by the caller)."""
         self._last_line_perf = time.perf_counter()
-        if self.state == State.CONFIGURING and self._bridging:
-            if self._ready.is_set() and self._bridge.assembler.open_frame is None:
-                self._hand_over()  # between frames: this line starts the first frame of the new pipeline
+        bridge = self._bridging() if self.state == State.CONFIGURING else None
+        if bridge is not None:
+            if self._ready.is_set() and bridge.assembler.open_frame is None:
+                self._hand_over(bridge)  # between frames: this line starts the first frame of the new pipeline
             else:
                 self.counters.add("lines_bridged")
-                self._bridge.add_line(line, received_ns)
+                bridge.add_line(line, received_ns)
                 return
         if self.state == State.CONFIGURING or (self.state == State.CATCHING_UP and self._backlog):
             self._hold(line, received_ns)
@@ -427,13 +428,14 @@ class MeasurementSession:
     def poll(self) -> None:
         """Housekeeping: leave configuring, work off the backlog, start streaming, complete a stalled frame."""
         if self.state == State.CONFIGURING:
-            if self._bridging:
-                self._poll_bridge()
+            bridge = self._bridging()
+            if bridge is not None:
+                self._poll_bridge(bridge)
             if self._failed.is_set():
                 self.state = State.FAILED
                 self.counters.add("lines_dropped_configuring", self._backlog.clear())
-                if self._bridging:
-                    self._bridge.end("header_changed")
+                if (bridge := self._bridging()) is not None:
+                    bridge.end("header_changed")
             elif self._ready.is_set() and self._bridge_done:
                 self._configured()
                 if self._end_seen and not self._backlog and self.assembler.open_frame is None:
@@ -459,8 +461,8 @@ class MeasurementSession:
         """
         if self.state in (State.ENDED, State.FAILED):
             return
-        if self._bridging:
-            self._bridge.end(reason)
+        if (bridge := self._bridging()) is not None:
+            bridge.end(reason)
         was = self.state
         self.state = State.ENDED
         self.end_reason = reason
@@ -518,34 +520,32 @@ class MeasurementSession:
             "latency_ms": latency,
         }
 
-    @property
-    def _bridging(self) -> bool:
-        """The previous header's pipeline still serves this session's lines."""
-        return self._bridge is not None and self._bridge.state in (State.CATCHING_UP, State.STREAMING)
+    def _bridging(self) -> MeasurementSession | None:
+        """The previous header's session while its pipeline still serves this session's lines, else None."""
+        b = self._bridge
+        return b if b is not None and b.state in (State.CATCHING_UP, State.STREAMING) else None
 
     @property
     def _bridge_done(self) -> bool:
         """No bridge, or it ended and its worker has processed its last frame (and saved the tracker state
         this session's pipeline resumes)."""
-        return self._bridge is None or (not self._bridging and not self._bridge.worker.alive)
+        return self._bridge is None or (self._bridging() is None and not self._bridge.worker.alive)
 
-    def _poll_bridge(self) -> None:
-        bridge = self._bridge
+    def _poll_bridge(self, bridge: MeasurementSession) -> None:
         bridge.poll()  # its idle flush; the manager polls only current sessions
         if bridge.end_reason == "last_in_measurement":
             self._end_seen = True
-        if not self._bridging or not self._ready.is_set():
+        if self._bridging() is None or not self._ready.is_set():
             return
         now = time.perf_counter()
         if self._ready_perf is None:
             self._ready_perf = now
         if bridge.assembler.open_frame is None or now - self._ready_perf > HANDOVER_WAIT_S:
-            self._hand_over()
+            self._hand_over(bridge)
 
-    def _hand_over(self) -> None:
+    def _hand_over(self, bridge: MeasurementSession) -> None:
         """End the bridge (its open frame completes as it is); this session holds lines until its worker is
         done, then catches up from them."""
-        bridge = self._bridge
         frames = bridge.counters["frames_submitted"] - self._bridge_frames0
         open_frame = bridge.assembler.open_frame
         bridge.end("header_changed")
@@ -599,11 +599,13 @@ class MeasurementSession:
 
     def _streaming(self) -> None:
         was_catching_up = self.state == State.CATCHING_UP
+        configure_s, configured_perf = self.configure_s, self._configured_perf
+        assert configure_s is not None and configured_perf is not None  # set by _configured, which comes first
         self.state = State.STREAMING
-        context: dict[str, Any] = {"measurement_uid": self.measurement_uid, "configure_s": round(self.configure_s, 3),
+        context: dict[str, Any] = {"measurement_uid": self.measurement_uid, "configure_s": round(configure_s, 3),
                                    "caught_up_frames": self.catch_up_frames or 0}
         if was_catching_up:
-            self.catch_up_s = time.perf_counter() - self._configured_perf
+            self.catch_up_s = time.perf_counter() - configured_perf
             context["catch_up_s"] = round(self.catch_up_s, 3)
             message = (f"caught up with {self.catch_up_frames} frames in {self.catch_up_s:.2f} s "
                        f"(configured in {self.configure_s:.2f} s); tracking live")
@@ -617,7 +619,7 @@ class MeasurementSession:
         try:
             frames = self.assembler.add(line, received_ns)
         except ProtocolError as exc:
-            context = {"measurement_uid": self.measurement_uid, "field": exc.field,
+            context: dict[str, Any] = {"measurement_uid": self.measurement_uid, "field": exc.field,
                        "repetition": line.idx.repetition, "plane": line.idx.slice}
             if isinstance(exc, LateLine) and exc.late:  # its frame was processed without it
                 self.events.emit(self.scanner, Level.WARNING, "line_late", str(exc), **context)
@@ -1006,6 +1008,7 @@ class SessionManager:
                 del self._waiting_seen[scanner]
                 if held:
                     n, mib, uid = len(held), held.mib, held.last_uid()
+                    assert uid is not None  # held is not empty
                     self.counters.add("lines_without_header", held.clear())
                     self.counters.add("waiting_expired")
                     self.events.emit(scanner, Level.WARNING, "waiting_expired",

@@ -12,6 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from protocol_factories import (
     make_event,
+    make_follow_request,
     make_header,
     make_image,
     make_line,
@@ -36,6 +37,7 @@ MESSAGES = [
     make_event(),
     make_status(),
     make_plane_request(),
+    make_follow_request(),
 ]
 PAYLOADS = [encode(m) for m in MESSAGES]
 DICTS = [to_dict(m, arrays=True) for m in MESSAGES]
