@@ -15,9 +15,9 @@ from __future__ import annotations
 from .errors import ProtocolError
 from .messages import AcqFlag, ReadoutLine, SequenceHeader
 
-__all__ = ["check_line", "CENTER_TOLERANCE"]
+__all__ = ["check_line", "CENTER_TOLERANCE", "DIRECTION_TOLERANCE"]
 
-_DIRECTION_TOLERANCE = 1e-3
+DIRECTION_TOLERANCE = 1e-3
 # A line's integer centre matches a (possibly fractional) header centre when it is less than one sample away:
 # an integer header centre must match exactly, a fractional one (64.5) by either neighbour.
 CENTER_TOLERANCE = 1.0
@@ -53,5 +53,5 @@ def check_line(line: ReadoutLine, header: SequenceHeader) -> None:
     plane = header.planes[idx.slice]
     for name in ("read_dir", "phase_dir", "slice_dir"):
         got, want = getattr(line, name), getattr(plane, name)
-        if max(abs(float(a) - float(b)) for a, b in zip(got, want, strict=True)) > _DIRECTION_TOLERANCE:
+        if max(abs(float(a) - float(b)) for a, b in zip(got, want, strict=True)) > DIRECTION_TOLERANCE:
             raise ProtocolError(name, f"{tuple(got)} differs from plane {idx.slice}'s {tuple(want)}")

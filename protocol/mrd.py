@@ -45,7 +45,7 @@ from ismrmrd.hdf5 import acquisition_header_dtype
 
 from . import limits
 from .codec import from_dict, header_from_dict, to_dict
-from .consistency import check_line
+from .consistency import CENTER_TOLERANCE, DIRECTION_TOLERANCE, check_line
 from .errors import ProtocolError
 from .messages import AcqFlag, EncodingIdx, Event, Level, PlaneGeometry, ReadoutLine, SequenceHeader
 from .timebase import TICK_TOLERANCE, infer_tick_us, tick_error
@@ -944,6 +944,92 @@ def _checked_row(head: np.void, raw: Any, where: str) -> tuple[int, int, int]:
     return ns, nc, nt
 
 
+# The batch checks float32 values, the per-line reader their shortest decimals (``_f32``, within 1e-7 of them):
+# a batch tolerance this much tighter than the reader's keeps every line the batch passes one the reader passes.
+_BATCH_MARGIN = 1e-6
+_I64_MAX = 2**63 - 1
+
+
+def _row_reduce(arrays: list[np.ndarray], ufunc: np.ufunc, width: int = 1) -> np.ndarray:
+    """``ufunc`` over each of ``arrays`` (flat, each non-empty; ``width`` values a sample, of which the first two
+    count), one concatenation and one ``reduceat`` for them all."""
+    flat = np.concatenate(arrays)
+    if width > 1:
+        flat = np.abs(flat.reshape(-1, width)[:, :2]).max(axis=1)
+        sizes = np.fromiter((a.size // width for a in arrays), np.int64, len(arrays))
+    else:
+        sizes = np.fromiter((a.size for a in arrays), np.int64, len(arrays))
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    return ufunc.reduceat(flat, starts, dtype=np.float64) if ufunc is np.add else ufunc.reduceat(flat, starts)
+
+
+def _batch_checked(block: np.ndarray, header: SequenceHeader, ours: bool,
+                   acquisition_order: bool) -> list[tuple | None]:
+    """Every check the per-line reader makes (:func:`_checked_row`, the decoder's, :func:`check_line`), made on a
+    batch of acquisitions at once.
+
+    Returns, per acquisition, the values :meth:`MrdLines._fast_line` builds its line from when it passes them all,
+    else None: that acquisition goes through the per-line reader, which raises the error naming what is wrong (or
+    accepts a line within a hair of a tolerance). So a batch never accepts what the per-line reader refuses.
+    """
+    heads = block["head"]
+    n = len(heads)
+    out: list[tuple | None] = [None] * n
+    if n == 0:
+        return out
+    ns = heads["number_of_samples"].astype(np.int64)
+    nc = heads["active_channels"].astype(np.int64)
+    nt = heads["trajectory_dimensions"].astype(np.int64)
+    flags = heads["flags"]
+    idx = heads["idx"]
+    profile = idx["kspace_encode_step_1"].astype(np.int64)
+    contrast = idx["contrast"].astype(np.int64)
+    slice_ = idx["slice"].astype(np.int64)
+    data_size = np.fromiter((d.size for d in block["data"]), np.int64, n)
+    traj_size = np.fromiter((t.size for t in block["traj"]), np.int64, n)
+    reverse = (flags & np.uint64(_REVERSE_BIT)) != 0
+    n_echoes, n_planes = header.n_echoes, len(header.planes)
+    # the header's own ranges imply the protocol limits (samples, channels, profiles, echoes, planes)
+    ok = ((ns == header.n_samples) & (nc == header.n_coils) & (data_size == 2 * ns * nc) & (traj_size == ns * nt)
+          & ((nt == 0) | (nt >= 2)) & (profile < header.n_profiles) & (contrast < n_echoes) & (slice_ < n_planes))
+    echo = np.minimum(contrast, n_echoes - 1)
+    plane = np.minimum(slice_, n_planes - 1)
+    ok &= reverse == np.array([header.is_echo_reversed(e) for e in range(n_echoes)])[echo]
+    stored = heads["center_sample"].astype(np.int64)
+    center = np.where(reverse & acquisition_order, ns - 1 - stored, stored)
+    ok &= (center >= 0) & (center <= ns - 1)
+    echo_center = np.array([header.echo_center(e) for e in range(n_echoes)])[echo]
+    ok &= (nt != 0) | (np.abs(center - echo_center) < CENTER_TOLERANCE - _BATCH_MARGIN)
+    raw_heads = np.ascontiguousarray(heads).view(np.uint8).reshape(n, -1)
+    geo_bytes = np.ascontiguousarray(raw_heads[:, _GEOMETRY])
+    geo = geo_bytes.view("<f4").astype(np.float64)  # sample_time_us, position, read_dir, phase_dir, slice_dir
+    ok &= np.isfinite(geo).all(axis=1) & (geo[:, 0] >= 0)
+    dirs = geo[:, 4:13].reshape(n, 3, 3)
+    ok &= (np.abs(np.linalg.norm(dirs, axis=2) - 1.0) <= 1e-3 - _BATCH_MARGIN).all(axis=1)
+    plane_dirs = np.array([[p.read_dir, p.phase_dir, p.slice_dir] for p in header.planes], dtype=np.float64)
+    ok &= (np.abs(dirs - plane_dirs[plane]) <= DIRECTION_TOLERANCE - _BATCH_MARGIN).all(axis=(1, 2))
+    sent_ns = np.zeros(n, np.int64)
+    if ours:
+        halves = heads["user_int"][:, list(SENT_NS_USER_INT)].astype(np.int32).view(np.uint32).astype(np.int64)
+        ok &= halves[:, 1] < 2**31  # sent_ns within int64, as the decoder requires
+        sent_ns = np.where(ok, (halves[:, 1] << 32) | halves[:, 0], 0)
+    rows = np.flatnonzero(ok)
+    if rows.size:  # finite data, and traj finite within MAX_TRAJ_K cycles per pixel
+        finite = np.isfinite(_row_reduce([block["data"][k] for k in rows], np.add))
+        ok[rows[~finite]] = False
+    for dims in np.unique(nt[ok & (nt >= 2)]):
+        rows = np.flatnonzero(ok & (nt == dims))
+        k_max = _row_reduce([block["traj"][k] for k in rows], np.maximum, int(dims))
+        ok[rows[~(k_max <= limits.MAX_TRAJ_K)]] = False  # NaN fails too
+    columns = zip(heads["scan_counter"].tolist(), heads["acquisition_time_stamp"].tolist(), sent_ns.tolist(),
+                  flags.tolist(), profile.tolist(), contrast.tolist(), idx["repetition"].tolist(), slice_.tolist(),
+                  center.tolist(), ns.tolist(), nc.tolist(), nt.tolist(), strict=True)
+    for k, (row, good) in enumerate(zip(columns, ok.tolist(), strict=True)):
+        if good:
+            out[k] = (*row, geo_bytes[k].tobytes())
+    return out
+
+
 class MrdLines(Iterator[ReadoutLine]):
     """The ReadoutLines of an open MRD file, read a batch at a time; closes the file when exhausted.
 
@@ -972,7 +1058,9 @@ class MrdLines(Iterator[ReadoutLine]):
         self._ours = ours
         self._acquisition_order = acquisition_order
         self._next = 0
-        self._buffer: list[tuple[int, Any]] = []
+        self._buffer: list[tuple[int, Any, tuple | None]] = []
+        # False: every line through the per-line reader (:meth:`_line`), the reference the batch checks match
+        self._bulk = True
         self.n_acquisitions = 0 if dset is None else len(dset)
         self._imaging = np.ones(self.n_acquisitions, bool) if imaging is None else imaging
         self.skipped = dict(skipped or {})
@@ -988,19 +1076,45 @@ class MrdLines(Iterator[ReadoutLine]):
                 if self._file is None or self._next >= self.n_acquisitions:
                     self.close()
                     raise StopIteration
-                stop = min(self._next + _BATCH, self.n_acquisitions)
-                rows = np.flatnonzero(self._imaging[self._next:stop]) + self._next
-                if rows.size:
-                    block = self._dset[self._next:stop]
-                    self._buffer = [(int(i), block[i - self._next]) for i in rows[::-1]]
-                self._next = stop
+                self._read_batch()
                 continue
-            i, raw = self._buffer.pop()
+            i, raw, fast = self._buffer.pop()
             try:
-                return self._line(raw, f"acquisition[{i}]")
+                return self._fast_line(raw, fast) if fast is not None else self._line(raw, f"acquisition[{i}]")
             except BaseException:
                 self.close()
                 raise
+
+    def _read_batch(self) -> None:
+        """The next ``_BATCH`` acquisitions in one HDF5 read, checked vectorised (:func:`_batch_checked`)."""
+        assert self._dset is not None  # open: __next__ checked it
+        stop = min(self._next + _BATCH, self.n_acquisitions)
+        rows = np.flatnonzero(self._imaging[self._next:stop])
+        if rows.size:
+            block = self._dset[self._next:stop][rows]
+            fast = _batch_checked(block, self._header, self._ours, self._acquisition_order) if self._bulk else None
+            self._buffer = [(int(i) + self._next, block[k], None if fast is None else fast[k])
+                            for k, i in reversed(list(enumerate(rows)))]
+        self._next = stop
+
+    def _fast_line(self, raw: Any, fast: tuple) -> ReadoutLine:
+        """The ReadoutLine of an acquisition that passed every check of :func:`_batch_checked`: the line that
+        :meth:`_line` gives, without its per-line validation (which the batch did)."""
+        scan_counter, stamp, sent_ns, flags, profile, contrast, repetition, slice_, center, ns, nc, nt, geo = fast
+        dwell, position, read_dir, phase_dir, slice_dir = _geometry(geo)
+        data = raw["data"].view(np.complex64).reshape(nc, ns)
+        data.flags.writeable = False  # as the decoder's lines: a view of what was read
+        traj = None
+        if nt:
+            traj = np.ascontiguousarray(raw["traj"].reshape(ns, nt)[:, :2])
+            traj.flags.writeable = False
+        return ReadoutLine(
+            measurement_uid=self._header.measurement_uid, scan_counter=scan_counter, acquisition_time_stamp=stamp,
+            sent_ns=sent_ns, flags=flags,
+            idx=EncodingIdx(kspace_encode_step_1=profile, contrast=contrast, repetition=repetition, slice=slice_),
+            data=data, center_sample=center, position=position, read_dir=read_dir, phase_dir=phase_dir,
+            slice_dir=slice_dir, sample_time_us=dwell, traj=traj,
+        )
 
     def _line(self, raw: Any, where: str) -> ReadoutLine:
         head = raw["head"]
