@@ -1047,6 +1047,9 @@ class MrdLines(Iterator[ReadoutLine]):
         Acquisitions skipped, per kind.
     n_acquisitions, n_skipped : int
         Acquisitions in the file, and those skipped.
+    n_per_line : int
+        Lines read so far through the per-line reader instead of from their checked batch (all of them with
+        ``read_mrd(..., bulk=False)``; else those a batch check refused, to have the per-line reader name why).
     """
 
     def __init__(self, h5: ismrmrd.File, dset: h5py.Dataset | None, header: SequenceHeader, ours: bool,
@@ -1061,6 +1064,7 @@ class MrdLines(Iterator[ReadoutLine]):
         self._buffer: list[tuple[int, Any, tuple | None]] = []
         # False: every line through the per-line reader (:meth:`_line`), the reference the batch checks match
         self._bulk = True
+        self.n_per_line = 0
         self.n_acquisitions = 0 if dset is None else len(dset)
         self._imaging = np.ones(self.n_acquisitions, bool) if imaging is None else imaging
         self.skipped = dict(skipped or {})
@@ -1080,7 +1084,10 @@ class MrdLines(Iterator[ReadoutLine]):
                 continue
             i, raw, fast = self._buffer.pop()
             try:
-                return self._fast_line(raw, fast) if fast is not None else self._line(raw, f"acquisition[{i}]")
+                if fast is not None:
+                    return self._fast_line(raw, fast)
+                self.n_per_line += 1
+                return self._line(raw, f"acquisition[{i}]")
             except BaseException:
                 self.close()
                 raise
@@ -1163,7 +1170,7 @@ class MrdLines(Iterator[ReadoutLine]):
             self.close()
 
 
-def read_mrd(path: str | os.PathLike) -> tuple[SequenceHeader, MrdLines]:
+def read_mrd(path: str | os.PathLike, *, bulk: bool = True) -> tuple[SequenceHeader, MrdLines]:
     """Open an ISMRMRD HDF5 file: its header now, its lines as a stream.
 
     Parameters
@@ -1171,6 +1178,10 @@ def read_mrd(path: str | os.PathLike) -> tuple[SequenceHeader, MrdLines]:
     path : path-like
         An MRD ``.h5`` file with group ``dataset`` (``xml`` + ``data``), written by :func:`write_mrd` or by
         any tool that writes ISMRMRD.
+    bulk : bool
+        Check each batch of acquisitions vectorised and build the lines that pass from the batch (the default);
+        False: every line through the per-line reader, the reference the batch path gives identical lines to
+        (and the one that names what is wrong with a line either way).
 
     Returns
     -------
@@ -1221,6 +1232,7 @@ def read_mrd(path: str | os.PathLike) -> tuple[SequenceHeader, MrdLines]:
     except BaseException:
         h5.close()
         raise
-    return header, MrdLines(h5, dset, header, ident == TRAJECTORY_ID, _center_order_is_acquisition(ident, longs),
-                            None if survey is None else survey.imaging, None if survey is None else survey.skipped,
-                            notes)
+    lines = MrdLines(h5, dset, header, ident == TRAJECTORY_ID, _center_order_is_acquisition(ident, longs),
+                     None if survey is None else survey.imaging, None if survey is None else survey.skipped, notes)
+    lines._bulk = bulk
+    return header, lines
