@@ -1,7 +1,7 @@
 """``make bench``: speed and accuracy of the SMART pipeline on simulated streams (prints tables, no asserts).
 
     python -m smarttrack.client.bench [--frames N] [--speed-frames N]
-                                      [--only speed,eps,accuracy,kalman,metrics,integrity] [--json FILE]
+                                      [--only speed,mrd,eps,accuracy,kalman,metrics,integrity] [--json FILE]
 
 - speed: per-stage p50 / p99 per frame at the paper's protocol (192 matrix, 4 echoes, 2 coils, 12 x 384
   samples), and measured in the same run, frame by frame, the compute floor: the bare finufft work one
@@ -9,6 +9,9 @@
   segment: 2 coils) on the 12 x 192 points of one pattern to the 192^2 grid, with the chain's eps /
   upsampfac / threads / fftw / maxbatchsize (the chain does exactly this call: the anatomical segment rides
   in the PC's batch); plus offline replay throughput (assembly included).
+- mrd: offline replay of an MRD file of the paper protocol (spheres-linear, ``--speed-frames`` frames), MRD
+  reading included: us a line of the batch and the per-line reader, per-line ingest p50 / p99 / max (read +
+  validate + assemble), frames/s and the ratio of ms a frame to the compute floor.
 - eps: PC time and peak displacement against eps = 1e-6, to choose the finufft precision by measurement.
 - accuracy: the cases of configs/cases/accuracy.toml, every scenario through its chain against the ground truth.
 - kalman: spheres-linear with the paper's fixed noise, one white-noise-acceleration model, and the IMM.
@@ -170,6 +173,106 @@ def replay_lines_configured(pipe, header, lines):
             yield pipe.process(f)
     for f in asm.flush():
         yield pipe.process(f)
+
+
+def bench_mrd(n_frames: int, scenario: str = "spheres-linear") -> dict:
+    """Offline replay of an MRD file of the paper protocol, MRD reading included, against the compute floor.
+
+    Writes the scenario's lines to a temporary MRD file (``write_mrd``), then: reading it with the batch reader
+    and with the per-line reference reader (us a line); the per-line ingest (next line from the file, its
+    validation, ``FrameAssembler.add``) p50 / p99 / max, batch reads included in the line that triggers them;
+    and frames/s of the whole replay (open, read, assemble, process; configure excluded) with ms a frame next
+    to the finufft floor of the same frames.
+    """
+    import tempfile
+
+    from smarttrack.pipelines.assembly import FrameAssembler
+    from smarttrack.pipelines.chain import Pipeline
+    from smarttrack.protocol.mrd import read_mrd, write_mrd
+    from smarttrack.simulation.scenarios import make_scenario
+
+    sc = make_scenario(scenario, n_frames=n_frames, seed=0)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "replay.h5"
+        write_mrd(path, sc.header, (line for _, line in sc.lines()))
+        read_us, read_cpu_us, open_ms = {}, {}, []
+        for name, bulk in (("batch", True), ("per_line", False)):
+            t0 = time.perf_counter()
+            _, it = read_mrd(path, bulk=bulk)
+            t1, c1 = time.perf_counter(), time.thread_time()
+            n_lines = sum(1 for _ in it)
+            read_us[name] = (time.perf_counter() - t1) * 1e6 / n_lines
+            read_cpu_us[name] = (time.thread_time() - c1) * 1e6 / n_lines
+            open_ms.append((t1 - t0) * 1e3)
+        header, it = read_mrd(path)
+        asm = FrameAssembler(header)
+        ingest_ms, ingest_cpu_ms, frames = [], [], []
+        while True:
+            t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+            line = next(it, None)
+            if line is None:
+                break
+            done = asm.add(line, time.time_ns())
+            ingest_ms.append((time.perf_counter_ns() - t0) / 1e6)
+            ingest_cpu_ms.append((time.thread_time_ns() - c0) / 1e6)
+            frames += done
+        frames += asm.flush()
+        # the live path's per-line work: decode a wire message, validate it, assemble
+        from smarttrack.protocol.codec import decode, encode
+        from smarttrack.protocol.messages import ReadoutLine
+
+        payloads = [encode(line) for _, line in sc.lines()]
+        asm = FrameAssembler(header)
+        wire_ms, wire_cpu_ms = [], []
+        for payload in payloads:
+            t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+            asm.add(decode(payload, ReadoutLine), time.time_ns())
+            wire_ms.append((time.perf_counter_ns() - t0) / 1e6)
+            wire_cpu_ms.append((time.thread_time_ns() - c0) / 1e6)
+        pipe = Pipeline(_chain("spheres"))
+        pipe.configure(header)
+        plan, data = _floor_plan(pipe, header)
+        for _ in range(3):
+            plan(data)
+        floor = []
+        for _ in range(len(frames)):
+            t1 = time.perf_counter_ns()
+            plan(data)
+            floor.append((time.perf_counter_ns() - t1) / 1e6)
+        t0 = time.perf_counter()
+        header, it = read_mrd(path)
+        n = sum(1 for _ in replay_lines_configured(pipe, header, it))
+        replay_s = time.perf_counter() - t0
+    frame_ms = 1e3 * replay_s / n
+    return {
+        "scenario": scenario, "frames": n, "lines": len(ingest_ms),
+        "read_us_per_line": read_us, "read_cpu_us_per_line": read_cpu_us, "open_ms": float(np.median(open_ms)),
+        "ingest_ms": {"p50": _pct(ingest_ms, 50), "p99": _pct(ingest_ms, 99), "max": max(ingest_ms)},
+        "ingest_cpu_ms": {"p50": _pct(ingest_cpu_ms, 50), "p99": _pct(ingest_cpu_ms, 99)},
+        "ingest_ms_per_frame": sum(ingest_ms) / n,
+        "wire_ingest_ms": {"p50": _pct(wire_ms, 50), "p99": _pct(wire_ms, 99), "max": max(wire_ms)},
+        "wire_ingest_cpu_ms": {"p50": _pct(wire_cpu_ms, 50), "p99": _pct(wire_cpu_ms, 99)},
+        "replay_fps": n / replay_s, "replay_ms_per_frame": frame_ms,
+        "floor_ms": {"p50": _pct(floor, 50)},
+        "ratio_to_floor": frame_ms / _pct(floor, 50),
+    }
+
+
+def _print_mrd(r: dict) -> None:
+    print(f"\n== MRD replay: {r['scenario']}, {r['frames']} frames, {r['lines']} lines (write_mrd file, "
+          f"configs/spheres.toml) ==")
+    wall, cpu = r["read_us_per_line"], r["read_cpu_us_per_line"]
+    print(f"open (XML + header survey): {r['open_ms']:.0f} ms; read + validate a line: batch reader "
+          f"{wall['batch']:.1f} us ({cpu['batch']:.1f} us thread CPU), per-line reader {wall['per_line']:.1f} us "
+          f"({cpu['per_line']:.1f} us CPU)")
+    for title, wall, cpu in (("MRD (read + validate + assemble)", r["ingest_ms"], r["ingest_cpu_ms"]),
+                             ("live (decode + validate + assemble)", r["wire_ingest_ms"], r["wire_ingest_cpu_ms"])):
+        print(f"per-line ingest, {title:36s} p50 {wall['p50']:.3f} ms  p99 {wall['p99']:.3f} ms  max "
+              f"{wall['max']:.3f} ms   thread CPU p50 {cpu['p50']:.3f} p99 {cpu['p99']:.3f} ms   (goal p99 <= 0.3 ms)")
+    print(f"MRD ingest a frame: {r['ingest_ms_per_frame']:.2f} ms = "
+          f"{r['ingest_ms_per_frame'] / r['floor_ms']['p50']:.2f}x the floor")
+    print(f"replay, MRD reading included: {r['replay_fps']:.0f} frames/s = {r['replay_ms_per_frame']:.2f} ms a frame, "
+          f"{r['ratio_to_floor']:.2f}x the floor {r['floor_ms']['p50']:.3f} ms   (goal >= 200 frames/s)")
 
 
 def bench_eps(n_frames: int) -> list[dict]:
@@ -346,7 +449,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="smarttrack.client.bench", description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=None, help="frames per accuracy scenario (default: each's own)")
     parser.add_argument("--speed-frames", type=int, default=48, help="frames of the speed stream (default 48)")
-    parser.add_argument("--only", default="speed,eps,accuracy,kalman", help="sections to run")
+    parser.add_argument("--only", default="speed,mrd,eps,accuracy,kalman", help="sections to run")
     parser.add_argument("--scenarios", default="", help="comma-separated subset of the accuracy table")
     parser.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
     args = parser.parse_args(argv)
@@ -357,6 +460,9 @@ def main(argv: list[str] | None = None) -> int:
     if "speed" in sections:
         report["speed"] = bench_speed(args.speed_frames)
         _print_speed(report["speed"])
+    if "mrd" in sections:
+        report["mrd"] = bench_mrd(args.speed_frames)
+        _print_mrd(report["mrd"])
     if "eps" in sections:
         report["eps"] = bench_eps(16)
         print("\n== finufft eps, chosen by measurement (PC stage, 16 frames; 5 strongest peaks vs eps 1e-6) ==")
