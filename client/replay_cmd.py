@@ -76,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
     except ChainConfigError as exc:
         print(f"replay: {exc}", file=sys.stderr)
         return 2
+    t_read = time.perf_counter()
     try:
         source = scenario_source(args.scenario, seed=args.seed) if args.scenario else mrd_source(args.mrd)
         if args.frames is not None:
@@ -83,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         print(f"replay: cannot read the source: {exc}", file=sys.stderr)
         return 2
+    read_s = time.perf_counter() - t_read  # the MRD file read and validated (or the scenario simulated)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     _save_truth(source.truth, out / "truth.jsonl")
@@ -134,5 +136,6 @@ def run(args: argparse.Namespace) -> int:
                                 pixel_mm=np.array(source.header.pixel_mm),
                                 plane=np.array(rec["plane"]), time_s=np.array(rec["time_s"]))
     print(f"replayed {n_frames} frames of {source.name} in {elapsed:.2f} s "
-          f"({n_frames / max(elapsed, 1e-9):.0f} frames/s, configure included) -> {out}")
+          f"({n_frames / max(elapsed, 1e-9):.0f} frames/s, configure included; reading the source took "
+          f"{read_s:.2f} s more: {n_frames / max(elapsed + read_s, 1e-9):.0f} frames/s with it) -> {out}")
     return 0

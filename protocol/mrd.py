@@ -37,11 +37,11 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
-import h5py
-import ismrmrd
-import ismrmrd.xsd as mrdxml
+import h5py  # type: ignore[import-untyped]
+import ismrmrd  # type: ignore[import-untyped]
+import ismrmrd.xsd as mrdxml  # type: ignore[import-untyped]
 import numpy as np
-from ismrmrd.hdf5 import acquisition_header_dtype
+from ismrmrd.hdf5 import acquisition_header_dtype  # type: ignore[import-untyped]
 
 from . import limits
 from .codec import from_dict, header_from_dict, to_dict
@@ -331,7 +331,7 @@ def _angles(n_profiles: int, doubles: dict[str, float], found: _FromAcquisitions
 
 
 def _planes(doubles: dict[str, float], found: _FromAcquisitions, notes: _Notes) -> list[dict[str, list[float]]]:
-    planes = []
+    planes: list[dict[str, list[float]]] = []
     while f"plane{len(planes)}_position_x" in doubles:
         i = len(planes)
         try:
@@ -387,26 +387,28 @@ def _acceleration(longs: dict[str, int], n_profiles: int, found: _FromAcquisitio
 
 def _tick_us(doubles: dict[str, float], tr_ms: float, found: _FromAcquisitions, notes: _Notes) -> float | None:
     """The declared tick, checked against the stamps; else the tick inferred from them; never a silent default."""
-    stamps = found.tr_stamps
+    # the stamps as ints, as timebase takes them
+    stamps: list[int] | None = None if found.tr_stamps is None else found.tr_stamps.tolist()
+    n_trs = 0 if stamps is None else len(stamps)
     declared = doubles.get("acquisition_tick_us")
     if declared is not None:
         error = None if stamps is None else tick_error(stamps, tr_ms, declared)
-        if error is not None and abs(error) > TICK_TOLERANCE:
+        if stamps is not None and error is not None and abs(error) > TICK_TOLERANCE:
             inferred = infer_tick_us(stamps, tr_ms)
+            inferred_tick = math.nan if inferred is None else float(inferred)
             notes.add("tick_mismatch", Level.WARNING, f"acquisition_tick_us {declared:g} us and TR {tr_ms:g} ms "
-                      f"disagree with the time stamps of {len(stamps)} TRs by {100 * error:+.0f} % (the stamps say "
-                      f"{inferred:.4g} us a tick); keeping the declared tick", tick_us=float(declared),
-                      inferred_tick_us=float(inferred), relative_error=float(error), n_trs=len(stamps))
+                      f"disagree with the time stamps of {n_trs} TRs by {100 * error:+.0f} % (the stamps say "
+                      f"{inferred_tick:.4g} us a tick); keeping the declared tick", tick_us=float(declared),
+                      inferred_tick_us=inferred_tick, relative_error=float(error), n_trs=n_trs)
         return declared
     inferred = None if stamps is None else infer_tick_us(stamps, tr_ms)
     if inferred is None:
-        n = 0 if stamps is None else len(stamps)
-        notes.add("tick_unknown", Level.WARNING, f"no acquisition_tick_us in the XML and the time stamps of {n} TRs "
-                  f"cannot give it: the tick is unknown (tick_us None)", n_trs=n)
+        notes.add("tick_unknown", Level.WARNING, f"no acquisition_tick_us in the XML and the time stamps of {n_trs} "
+                  f"TRs cannot give it: the tick is unknown (tick_us None)", n_trs=n_trs)
         return None
     notes.add("tick_inferred", Level.INFO, f"no acquisition_tick_us in the XML: {inferred:.4g} us a tick, "
-              f"inferred from the time stamps of {len(stamps)} TRs against TR {tr_ms:g} ms",
-              tick_us=float(inferred), n_trs=len(stamps), tr_ms=float(tr_ms))
+              f"inferred from the time stamps of {n_trs} TRs against TR {tr_ms:g} ms",
+              tick_us=float(inferred), n_trs=n_trs, tr_ms=float(tr_ms))
     return inferred
 
 
@@ -597,7 +599,8 @@ def _survey(dset: h5py.Dataset) -> _Survey:
         "index", "reverse", "stamp", "profile", "contrast", "repetition", "slice", "center", "n_samples", "channels",
         "traj_dims", "mask_channels")}
     first_head: dict[int, np.void] = {}
-    first_mask, mask_conflict = None, None
+    first_mask: tuple[int, np.ndarray] | None = None
+    mask_conflict: tuple[int, int] | None = None
     for start in range(0, n, _SURVEY_BATCH):
         heads = dset.fields("head")[start:start + _SURVEY_BATCH]
         flags = heads["flags"]
@@ -621,16 +624,16 @@ def _survey(dset: h5py.Dataset) -> _Survey:
             first_head.setdefault(int(s), h[i].copy())
         if mask_conflict is None:
             nonzero = np.flatnonzero(masks.any(axis=1))
-            if nonzero.size and first_mask is None:
-                first_mask = (int(np.flatnonzero(keep)[nonzero[0]] + start), masks[nonzero[0]].copy())
             if nonzero.size:
+                if first_mask is None:
+                    first_mask = (int(np.flatnonzero(keep)[nonzero[0]] + start), masks[nonzero[0]].copy())
                 differ = nonzero[(masks[nonzero] != first_mask[1]).any(axis=1)]
                 if differ.size:
                     mask_conflict = (first_mask[0], int(np.flatnonzero(keep)[differ[0]] + start))
-    cols = {k: np.concatenate(v) if v else np.zeros(0, np.int64) for k, v in columns.items()}
-    for k in cols:
-        if k != "reverse":
-            cols[k] = cols[k].astype(np.int64)
+    cols = {name: np.concatenate(v) if v else np.zeros(0, np.int64) for name, v in columns.items()}
+    for name in cols:
+        if name != "reverse":
+            cols[name] = cols[name].astype(np.int64)
     skipped = {names[k]: int(c) for k, c in enumerate(counts) if c}
     return _Survey(imaging=imaging, skipped=skipped, mask_conflict=mask_conflict, first_head=first_head, **cols)
 
@@ -916,7 +919,8 @@ def _f32(v: Any) -> float:
 
 
 def _vec(v: Any) -> tuple[float, float, float]:
-    return tuple(_f32(x) for x in v)
+    x, y, z = v
+    return _f32(x), _f32(y), _f32(z)
 
 
 @functools.lru_cache(maxsize=4096)
