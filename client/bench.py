@@ -249,7 +249,7 @@ def bench_mrd(n_frames: int, scenario: str = "spheres-linear") -> dict:
         "read_us_per_line": read_us, "read_cpu_us_per_line": read_cpu_us, "open_ms": float(np.median(open_ms)),
         "ingest_ms": {"p50": _pct(ingest_ms, 50), "p99": _pct(ingest_ms, 99), "max": max(ingest_ms)},
         "ingest_cpu_ms": {"p50": _pct(ingest_cpu_ms, 50), "p99": _pct(ingest_cpu_ms, 99)},
-        "ingest_ms_per_frame": sum(ingest_ms) / n,
+        "ingest_ms_per_frame": sum(ingest_ms) / n, "ingest_cpu_ms_per_frame": sum(ingest_cpu_ms) / n,
         "wire_ingest_ms": {"p50": _pct(wire_ms, 50), "p99": _pct(wire_ms, 99), "max": max(wire_ms)},
         "wire_ingest_cpu_ms": {"p50": _pct(wire_cpu_ms, 50), "p99": _pct(wire_cpu_ms, 99)},
         "replay_fps": n / replay_s, "replay_ms_per_frame": frame_ms,
@@ -269,8 +269,9 @@ def _print_mrd(r: dict) -> None:
                              ("live (decode + validate + assemble)", r["wire_ingest_ms"], r["wire_ingest_cpu_ms"])):
         print(f"per-line ingest, {title:36s} p50 {wall['p50']:.3f} ms  p99 {wall['p99']:.3f} ms  max "
               f"{wall['max']:.3f} ms   thread CPU p50 {cpu['p50']:.3f} p99 {cpu['p99']:.3f} ms   (goal p99 <= 0.3 ms)")
-    print(f"MRD ingest a frame: {r['ingest_ms_per_frame']:.2f} ms = "
-          f"{r['ingest_ms_per_frame'] / r['floor_ms']['p50']:.2f}x the floor")
+    floor = r["floor_ms"]["p50"]
+    print(f"MRD ingest a frame: {r['ingest_ms_per_frame']:.2f} ms = {r['ingest_ms_per_frame'] / floor:.2f}x the "
+          f"floor ({r['ingest_cpu_ms_per_frame']:.2f} ms thread CPU = {r['ingest_cpu_ms_per_frame'] / floor:.2f}x)")
     print(f"replay, MRD reading included: {r['replay_fps']:.0f} frames/s = {r['replay_ms_per_frame']:.2f} ms a frame, "
           f"{r['ratio_to_floor']:.2f}x the floor {r['floor_ms']['p50']:.3f} ms   (goal >= 200 frames/s)")
 
