@@ -129,3 +129,34 @@ def test_batch_reader_refuses_a_bad_line_as_the_per_line_reader_does(files, tmp_
     assert len(good_b) == len(good_r) > 0
     for a, b in zip(good_b, good_r, strict=True):
         _assert_same_line(a, b)
+
+
+def test_batch_reader_reads_a_traj_of_three_dimensions_as_the_per_line_reader(files, tmp_path):
+    """Gadgetron-style traj (kx, ky, density weight): the weight may exceed 1 and is not the line's traj."""
+    import ismrmrd
+
+    with ismrmrd.File(str(files["vendor"]), "r") as f:
+        container = f["dataset"]
+        doc = container.header
+        acqs = list(container.acquisitions)
+    out = []
+    for acq in acqs:
+        traj = None
+        if acq.traj.size:
+            weight = np.full((acq.number_of_samples, 1), 2.5, np.float32)
+            traj = np.hstack([acq.traj[:, :2], weight])
+        new = ismrmrd.Acquisition.from_array(acq.data, traj)
+        head = acq.getHead()
+        head.trajectory_dimensions = 0 if traj is None else 3
+        new.setHead(head)
+        out.append(new)
+    path = tmp_path / "traj3.h5"
+    with ismrmrd.File(str(path), "w") as f:
+        f["dataset"].acquisitions = out
+        f["dataset"].header = doc
+    _, bulk, it_bulk = _read_all(path, True)
+    _, ref, _ = _read_all(path, False)
+    assert any(line.traj is not None for line in bulk)
+    assert it_bulk.n_per_line == 0
+    for a, b in zip(bulk, ref, strict=True):
+        _assert_same_line(a, b)
