@@ -37,11 +37,11 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
-import h5py  # type: ignore[import-untyped]
-import ismrmrd  # type: ignore[import-untyped]
-import ismrmrd.xsd as mrdxml  # type: ignore[import-untyped]
+import h5py
+import ismrmrd
+import ismrmrd.xsd as mrdxml
 import numpy as np
-from ismrmrd.hdf5 import acquisition_header_dtype  # type: ignore[import-untyped]
+from ismrmrd.hdf5 import acquisition_header_dtype
 
 from . import limits
 from .codec import from_dict, header_from_dict, to_dict
