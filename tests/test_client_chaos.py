@@ -48,6 +48,7 @@ def test_chaos_frame_faults_account_for_every_line():
     assert all(v > 0 for v in seen.values())
 
 
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_chaos_soak_short_dense_run_reports_consistent_accounting(tmp_path):
     out = tmp_path / "chaos"

@@ -13,6 +13,8 @@ from smarttrack.client import record_cmd, watch_cmd
 from smarttrack.client.connect import open_client_session
 from smarttrack.transport.zenoh_config import add_zenoh_arguments
 
+pytestmark = pytest.mark.zenoh
+
 
 def test_open_client_session_reports_an_absent_router_under_the_command_name(capsys):
     port = free_port()  # nothing listens there

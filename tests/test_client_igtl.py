@@ -257,6 +257,7 @@ def _client(b: IgtlBridge, n_before: int | None = None) -> pyigtl.OpenIGTLinkCli
     return c
 
 
+@pytest.mark.zenoh
 def test_bridge_sends_transforms_and_status_for_a_lost_device_and_server_events(zenoh_hub, bridge):
     _, _, server = zenoh_hub
     k = keys.ScannerKeys(scanner="s1")
@@ -284,6 +285,7 @@ def test_bridge_sends_transforms_and_status_for_a_lost_device_and_server_events(
         c.stop()
 
 
+@pytest.mark.zenoh
 def test_bridge_sends_rate_limited_images_with_their_matrix(zenoh_hub, bridge, rng):
     _, _, server = zenoh_hub
     k = keys.ScannerKeys(scanner="s1")
@@ -304,6 +306,7 @@ def test_bridge_sends_rate_limited_images_with_their_matrix(zenoh_hub, bridge, r
         c.stop()
 
 
+@pytest.mark.zenoh
 def test_plane_request_from_a_client_arrives_on_zenoh_and_a_bad_one_is_refused(zenoh_hub, bridge):
     _, _, server = zenoh_hub
     received: list[PlaneRequest] = []
@@ -334,6 +337,7 @@ def test_plane_request_from_a_client_arrives_on_zenoh_and_a_bad_one_is_refused(z
         sub.undeclare()
 
 
+@pytest.mark.zenoh
 def test_garbage_closes_that_connection_only_and_disconnects_are_cleaned_up(zenoh_hub, bridge, caplog):
     _, _, server = zenoh_hub
     good = _client(bridge)
@@ -353,6 +357,7 @@ def test_garbage_closes_that_connection_only_and_disconnects_are_cleaned_up(zeno
     assert bridge.counters.clients_disconnected == 2
 
 
+@pytest.mark.zenoh
 def test_stalled_client_neither_delays_a_good_one_nor_the_zenoh_side(zenoh_hub, bridge):
     _, _, server = zenoh_hub
     k = keys.ScannerKeys(scanner="s1")

@@ -20,6 +20,8 @@ from smarttrack.client.streamer import scenario_source
 from smarttrack.protocol.mrd import write_mrd
 from smarttrack.transport.zenoh_config import add_zenoh_arguments, open_session
 
+pytestmark = pytest.mark.zenoh
+
 N_FRAMES = 32
 CONFIG = REPO / "configs" / "spheres.toml"
 SCANNER = "igtl"

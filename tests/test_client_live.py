@@ -22,6 +22,8 @@ from smarttrack.client.streamer import scenario_source
 from smarttrack.pipelines.evaluation import evaluate_tracks
 from smarttrack.protocol.mrd import write_mrd
 
+pytestmark = pytest.mark.zenoh
+
 N_FRAMES = 32  # four fully sampled windows of the small protocol (acceleration 8)
 CONFIG = REPO / "configs" / "spheres.toml"
 

@@ -29,6 +29,8 @@ from smarttrack.simulation.scenarios import GroundTruth, make_scenario
 from smarttrack.simulation.sequence import offcentre_reversed_echoes, small_header
 from smarttrack.transport.zenoh_config import add_zenoh_arguments, open_session
 
+pytestmark = pytest.mark.zenoh
+
 CONFIG = REPO / "configs" / "spheres.toml"
 N_FRAMES = 48  # 3.2 s of scan at the small protocol; the cold template takes seconds, so frames back up
 

@@ -35,6 +35,8 @@ from smarttrack.protocol.messages import Event
 from smarttrack.protocol.mrd import write_mrd
 from smarttrack.transport.zenoh_config import add_zenoh_arguments, open_session
 
+pytestmark = pytest.mark.zenoh
+
 N_FRAMES = 32
 CONFIG = REPO / "configs" / "spheres.toml"
 SCANNER = "interop"

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.zenoh
+
 REPO = Path(__file__).resolve().parents[1]
 # What `pip install .` reads: the project files and every package folder pyproject maps (so a new package is
 # copied without touching this test).

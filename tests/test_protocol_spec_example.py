@@ -160,6 +160,7 @@ def server(tmp_path):
     assert srv.terminate() == 0, srv.log_text()
 
 
+@pytest.mark.zenoh
 def test_spec_example_streams_to_a_live_server_and_gets_its_poses(server, tmp_path):
     script = tmp_path / "adapter.py"
     script.write_text(_example_code())

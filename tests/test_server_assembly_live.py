@@ -11,6 +11,7 @@ import argparse
 import threading
 
 import numpy as np
+import pytest
 from server_helpers import REPO, ServerProcess, client_args
 
 from smarttrack.client.live import run_live, track_accuracy
@@ -23,6 +24,8 @@ from smarttrack.protocol.keys import ScannerKeys
 from smarttrack.simulation.scenarios import make_scenario
 from smarttrack.simulation.sequence import small_header
 from smarttrack.transport.zenoh_config import add_zenoh_arguments, open_session
+
+pytestmark = pytest.mark.zenoh
 
 CONFIG = REPO / "configs" / "spheres.toml"
 N_FRAMES = 24  # 1.6 s of scan at the small protocol

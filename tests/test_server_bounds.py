@@ -8,6 +8,7 @@ import tracemalloc
 import weakref
 
 import numpy as np
+import pytest
 from server_helpers import anatomical_chain, synthetic_lines, wait_for
 
 from smarttrack.client.attack_bench import limits_header
@@ -200,6 +201,7 @@ def test_ended_sessions_do_not_keep_their_pipelines_alive(tmp_path):
     assert mgr.counters["memory_releases"] >= 1
 
 
+@pytest.mark.zenoh
 def test_server_flags_bound_sessions_over_zenoh(tmp_path):
     import subprocess
     import sys

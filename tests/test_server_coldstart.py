@@ -23,6 +23,8 @@ from smarttrack.protocol.codec import header_to_dict
 from smarttrack.protocol.keys import ScannerKeys
 from smarttrack.transport.zenoh_config import add_zenoh_arguments, open_session
 
+pytestmark = pytest.mark.zenoh
+
 CONFIG = REPO / "configs" / "spheres.toml"
 N_FRAMES = 64  # 4.3 s of scan; the cold template takes about 3-5 s, so both backlog and live frames occur
 

@@ -60,6 +60,7 @@ def _staller(server, scanner: str, mode: str) -> Staller:
     return Staller(mode, server.slow_endpoint, server.port, "smart", scanner)
 
 
+@pytest.mark.zenoh
 @pytest.mark.parametrize("mode", ["callback", "fifo"])
 def test_fanout_stalled_subscriber_does_not_cost_a_healthy_one_a_pose(server, healthy, mode):
     scanner = f"fan-{mode}"
@@ -88,6 +89,7 @@ def test_fanout_stalled_subscriber_does_not_cost_a_healthy_one_a_pose(server, he
     assert status.counters["output_puts.poses"] >= N_FRAMES
 
 
+@pytest.mark.zenoh
 def test_fanout_slow_consumer_cleared_counts_what_it_missed(server, healthy):
     scanner = "fan-missed"
     staller = _staller(server, scanner, "callback")
@@ -120,6 +122,7 @@ def status_counter(session, scanner: str, name: str) -> int:
     return found[0].counters.get(name, 0) if found else 0
 
 
+@pytest.mark.zenoh
 def test_fanout_status_flood_does_not_stop_poses(server, healthy):
     scanner = "fan-flood"
     col = OutputCollector(healthy, scanner=scanner, topics=("poses",))

@@ -32,6 +32,8 @@ from smarttrack.protocol.messages import FrameMetrics, Image, PoseFrame
 from smarttrack.simulation.sequence import small_header
 from smarttrack.transport.zenoh_config import add_zenoh_arguments, open_session
 
+pytestmark = pytest.mark.zenoh
+
 
 def _client(port: int):
     p = argparse.ArgumentParser()

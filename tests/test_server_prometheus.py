@@ -77,6 +77,7 @@ def _plan(header, n_frames: int, drop: list[tuple[int, int]], duplicate: list[tu
     return out
 
 
+@pytest.mark.zenoh
 def test_prometheus_scrape_of_live_server_matches_poses_and_lines_sent(tmp_path):
     n_frames, scanner = 16, "prom"
     header = small_header("live-prom")
@@ -153,6 +154,7 @@ def test_prometheus_scrape_of_live_server_matches_poses_and_lines_sent(tmp_path)
     assert all(_total(s, "smarttrack_sessions_active", scanner=scanner) == 1 for s in during)
 
 
+@pytest.mark.zenoh
 def test_prometheus_nodes_in_one_process_keep_their_own_series_and_count_drops(tmp_path):
     port = free_port()
     conf = zenoh.Config()
@@ -267,6 +269,7 @@ def test_prometheus_devices_by_state_of_the_latest_frame_while_the_session_is_ac
     assert [gauge(s) for s in ("tracking", "coasting", "lost", "reacquired")] == [0, 0, 0, 0]
 
 
+@pytest.mark.zenoh
 def test_server_metrics_port_in_use_exits_1_naming_it(tmp_path):
     port = _listening_port()
     chain = write_anatomical_chain(tmp_path)

@@ -18,6 +18,8 @@ from smarttrack.protocol.keys import ScannerKeys
 from smarttrack.simulation.sequence import small_header
 from smarttrack.transport.zenoh_config import add_zenoh_arguments, open_session
 
+pytestmark = pytest.mark.zenoh
+
 N_FRAMES = 150  # 68 ms each at 1x: ~10 s, the kill and the restart happen inside it
 
 

@@ -134,6 +134,7 @@ def test_shipped_access_control_example_is_what_the_generator_writes():
     assert shipped == access_control(SitePlan())
 
 
+@pytest.mark.zenoh
 def test_secure_router_refuses_clients_without_certificate_password_or_tls(site, other_site, router):
     _, port = router
     with _open(site, SCANNER, port) as ok:  # the control: the right files connect
@@ -177,6 +178,7 @@ def server_side(request, site, router):
             yield server
 
 
+@pytest.mark.zenoh
 def test_secure_acl_navigation_read_only_scanner_own_namespace_no_forged_poses(site, router, server_side):
     observer, port = router  # the router's own session sees whatever the ACL lets in: the trusted witness
     server = server_side
@@ -251,6 +253,7 @@ def _password(site: Site, principal: str) -> str:
     raise KeyError(principal)
 
 
+@pytest.mark.zenoh
 @pytest.mark.parametrize("deployment", ["embedded", "separate"])
 def test_secure_server_streams_scanner_to_navigation_and_refuses_forged_poses(site, router, tmp_path, deployment):
     """A real stream, poses only from the server: smart-server with its embedded router under router.json5,

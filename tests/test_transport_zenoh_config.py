@@ -56,6 +56,7 @@ def test_zenoh_config_bad_cfg_names_the_option(item):
         config_from_args(_args("client", "--cfg", item))
 
 
+@pytest.mark.zenoh
 def test_zenoh_config_connect_to_nobody_fails_loudly():
     port = free_port()  # nothing listens there
     with pytest.raises(ZenohConnectError, match=f"127.0.0.1:{port}"):
