@@ -4,20 +4,40 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test demo bench bench-igtl interop attack soak chaos-soak router coldstart fanout lint figures certs clean
+.PHONY: setup upgrade constraints test test-fast demo bench bench-igtl interop attack soak chaos-soak router coldstart fanout lint figures certs clean
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml
+# The exact versions tested (constraints.txt), within the ranges pyproject.toml declares.
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[test]'
 	touch $(STAMP)
+
+# The newest versions pyproject.toml's ranges allow, ignoring constraints.txt; then `make test` and, when it
+# passes, `make constraints` records them (README "Development").
+upgrade:
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet --upgrade --upgrade-strategy eager -e '.[test]'
+	touch $(STAMP)
+
+# Writes the venv's versions into constraints.txt, keeping its comment header.
+constraints: $(STAMP)
+	{ grep '^#' constraints.txt; $(PY) -m pip freeze --exclude-editable; } > constraints.txt.new
+	mv constraints.txt.new constraints.txt
 
 # pytest exits 5 when it collected nothing: that fails the target, with a word why.
 test: $(STAMP)
 	@$(PY) -m pytest -q; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; fi; exit $$rc
+
+# The quick loop while editing (under a minute on 2 cores): no Zenoh sessions, no server/router/client processes,
+# nothing marked slow. `make test` (CI) still runs everything.
+test-fast: $(STAMP)
+	@$(PY) -m pytest -q -m "not slow and not zenoh"; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "make test-fast: pytest collected no tests" >&2; fi; exit $$rc
 
 # Fresh servers meeting the paper protocol: an empty cache (cold), then the cache it filled plus --prepare
 # (warm); header then lines at once, 128 frames in real time. A few minutes; prints the goals met or missed.
