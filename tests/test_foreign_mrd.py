@@ -214,13 +214,27 @@ def _evaluate(chain, cache, header, lines, truth):
     return evaluate_poses(truth, [pose_record(pose_frame(f, r)) for f, r in results])
 
 
+@pytest.fixture(scope="module")
+def own_accuracy(simulated, chain, cache):
+    """Our own stream's accuracy, per protocol kind: replayed once and compared with each convention's file."""
+    done = {}
+
+    def get(kind: str):
+        if kind not in done:
+            sc, lines = simulated(kind)
+            done[kind] = _evaluate(chain, cache, sc.header, (ln for _, ln in lines), sc.truth)
+        return done[kind]
+
+    return get
+
+
 @pytest.mark.parametrize("case", sorted(ACCURACY_CASES))
-def test_foreign_file_tracks_as_well_as_our_own_stream(case, simulated, chain, cache, tmp_path):
+def test_foreign_file_tracks_as_well_as_our_own_stream(case, simulated, own_accuracy, chain, cache, tmp_path):
     from smarttrack.protocol.mrd import read_mrd
 
     convention, kind = ACCURACY_CASES[case]
     sc, lines = simulated(kind)
-    ours = _evaluate(chain, cache, sc.header, (ln for _, ln in lines), sc.truth)
+    ours = own_accuracy(kind)
     ff = write_foreign_mrd(tmp_path / f"{case}.h5", sc.header, lines, CONVENTIONS[convention])
     header, file_lines = read_mrd(ff.path)
     with file_lines:
