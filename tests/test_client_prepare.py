@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from server_helpers import REPO, synthetic_lines
 
 from smarttrack.client.main import main
@@ -15,6 +16,7 @@ from smarttrack.simulation.sequence import small_header
 CONFIG = str(REPO / "configs" / "spheres.toml")
 
 
+@pytest.mark.slow  # builds the spheres chain's templates from scratch
 def test_client_prepare_builds_the_templates_once_and_then_finds_them(tmp_path, capsys):
     from smarttrack.pipelines.chain import load_chain
 

@@ -228,6 +228,7 @@ def own_accuracy(simulated, chain, cache):
     return get
 
 
+@pytest.mark.slow  # two full-stream replays through the spheres chain per case
 @pytest.mark.parametrize("case", sorted(ACCURACY_CASES))
 def test_foreign_file_tracks_as_well_as_our_own_stream(case, simulated, own_accuracy, chain, cache, tmp_path):
     from smarttrack.protocol.mrd import read_mrd

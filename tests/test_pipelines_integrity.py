@@ -80,6 +80,7 @@ def linear_frames(linear_stream):
     return sc, _frames(sc.header, lines)
 
 
+@pytest.mark.slow  # a 40-frame stream replayed through two pipelines
 @pytest.mark.parametrize("te_shift_ms", [0.0, 0.05], ids=["restart", "header_change"])
 def test_a_new_pipeline_resumes_the_checkpoint_without_silent_swaps(tmp_path, linear_stream, te_shift_ms):
     """A restarted server (same header) or a changed header (TE + 0.05 ms, same uid) across a 9-frame gap."""

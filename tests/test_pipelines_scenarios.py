@@ -39,6 +39,7 @@ def _run(name, config, n_frames, cache):
 CASES = [c for c in load_cases() if c.test_frames is not None]
 
 
+@pytest.mark.slow  # a full scenario replayed through its chain, per accuracy case
 @pytest.mark.parametrize("case", CASES, ids=lambda c: c.scenario)
 def test_scenario_meets_its_accuracy_case(template_cache, case):
     """The goals of configs/cases/accuracy.toml on each case's short stream."""

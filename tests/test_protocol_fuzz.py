@@ -7,7 +7,6 @@ import tracemalloc
 
 import msgpack
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from protocol_factories import (
@@ -47,24 +46,23 @@ FUZZ = settings(max_examples=150, deadline=None, derandomize=True, database=None
 
 
 def _decode_only_protocol_errors(payload: bytes) -> None:
-    """Decode under tracemalloc: a valid message of a known type, or ProtocolError; small peak memory."""
-    tracemalloc.reset_peak()
-    before, _ = tracemalloc.get_traced_memory()
-    try:
-        msg = decode(payload)
-    except ProtocolError as exc:
-        assert exc.field and exc.reason
-    else:
-        assert type(msg) in TYPE_NAMES
-    _, peak = tracemalloc.get_traced_memory()
-    assert peak - before < 4 * len(payload) + _SLACK_BYTES, f"peak {peak - before} bytes for {len(payload)}"
+    """Decode under tracemalloc: a valid message of a known type, or ProtocolError; small peak memory.
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _traced():
+    Tracing runs only around the decode: building the mutated payloads under it cost most of the module's time.
+    """
     tracemalloc.start()
-    yield
-    tracemalloc.stop()
+    try:
+        before, _ = tracemalloc.get_traced_memory()
+        try:
+            msg = decode(payload)
+        except ProtocolError as exc:
+            assert exc.field and exc.reason
+        else:
+            assert type(msg) in TYPE_NAMES
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak - before < 4 * len(payload) + _SLACK_BYTES, f"peak {peak - before} bytes for {len(payload)}"
 
 
 def test_every_sample_message_decodes():
