@@ -206,6 +206,7 @@ def test_forecast_provider_matches_the_template_table():
     assert np.abs(shifted - got).max() > 0.01 * np.abs(got).max()
 
 
+@pytest.mark.slow  # FORECAST evaluated at every spoke of three samplings, and as a table
 def test_phase_correlation_asks_the_provider_for_each_patterns_raw_spokes():
     # FORECAST evaluated exactly at the frame's own spokes (the tests' provider) against the angular-table
     # provider the chains use: the same template samples for the header's spokes (table rows), and samples

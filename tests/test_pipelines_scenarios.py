@@ -92,6 +92,7 @@ def _shuffled_within_frames(lines, per_frame, seed):
             for ln in (lines[f + i] for i in rng.permutation(per_frame))]
 
 
+@pytest.mark.slow  # each case replays its scenario twice, ordered and shuffled
 @pytest.mark.parametrize("name, config, n_frames", [
     ("spheres-linear", "spheres.toml", 24),
     pytest.param("dualplane-needle", "needle-dualplane.toml", 16, marks=pytest.mark.slow),
