@@ -114,6 +114,7 @@ def test_a_new_pipeline_resumes_the_checkpoint_without_silent_swaps(tmp_path, li
     assert all(t.time_s == pytest.approx(resumed[-1][0].time_s) for t in tracker.tracks if t.state != "lost")
 
 
+@pytest.mark.slow  # the paper protocol's templates and a replayed stream
 def test_an_old_or_foreign_checkpoint_is_not_resumed(tmp_path, linear_frames):
     from smarttrack.pipelines.checkpoints import WRITER, checkpoint_path
 
@@ -135,6 +136,7 @@ def test_an_old_or_foreign_checkpoint_is_not_resumed(tmp_path, linear_frames):
     assert "tracking_resumed" not in codes and "tracking_initialized" in codes
 
 
+@pytest.mark.slow  # the paper protocol's templates and a replayed stream
 def test_pose_frame_marks_a_late_frame_stale_only_when_asked(linear_frames, tmp_path):
     from smarttrack.pipelines.result import STALE_AFTER_MS, is_stale
 
@@ -151,6 +153,7 @@ def test_pose_frame_marks_a_late_frame_stale_only_when_asked(linear_frames, tmp_
     assert not is_stale(0, late_ns)  # no arrival time known
 
 
+@pytest.mark.slow  # the paper protocol's templates and a replayed stream
 def test_a_damaged_checkpoint_is_said_and_tracking_starts_afresh(tmp_path, linear_frames):
     from smarttrack.pipelines.checkpoints import WRITER, checkpoint_path
 

@@ -62,6 +62,7 @@ def test_the_cases_name_shipped_chains_and_scenarios():
     assert len(CASES) == 6 and all(c.max or c.scenario in ("spheres-rotate", "dualplane-needle") for c in cases)
 
 
+@pytest.mark.slow  # a recording simulated, replayed and evaluated end to end
 def test_replay_and_evaluate_commands_on_an_mrd_recording(tmp_path, template_cache, capsys, monkeypatch):
     from smarttrack.client.main import main
     from smarttrack.simulation.scenarios import write_mrd

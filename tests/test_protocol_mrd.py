@@ -429,6 +429,7 @@ def _acquisitions(path) -> list[ismrmrd.Acquisition]:
         dset.close()
 
 
+@pytest.mark.slow  # a full paper-protocol stream written and read back twice
 def test_ismrmrd_file_read_and_written_back_keeps_data_and_header_fields(tmp_path, header, lines):
     """ismrmrd writes -> read_mrd -> write_mrd -> ismrmrd reads: the same acquisitions and XML fields.
 

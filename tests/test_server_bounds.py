@@ -238,6 +238,7 @@ def test_server_flags_bound_sessions_over_zenoh(tmp_path):
         assert server.terminate() == 0
 
 
+@pytest.mark.zenoh
 def test_events_of_scanner_ids_beyond_the_bound_share_one_namespace(tmp_path):
     """Refused scanner ids get no publishers of their own: their events go to <prefix>/_server/events."""
     from server_helpers import ServerProcess, write_anatomical_chain

@@ -23,6 +23,8 @@ from smarttrack.protocol.codec import decode
 from smarttrack.protocol.keys import ScannerKeys
 from smarttrack.protocol.messages import CORONAL, SAGITTAL, PlaneRequest
 
+pytestmark = pytest.mark.zenoh  # a real server or Zenoh sessions on loopback
+
 N_FRAMES = 24  # per plane
 
 
