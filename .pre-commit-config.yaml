@@ -9,6 +9,12 @@ repos:
         language: system
         types: [python]
         pass_filenames: false
+      - id: ruff-format
+        name: ruff format --check .
+        entry: .venv/bin/ruff format --check .
+        language: system
+        types: [python]
+        pass_filenames: false
       - id: mypy
         name: mypy on protocol/, pipelines/ and server/
         entry: .ci/mypy

@@ -52,6 +52,7 @@ fanout: $(STAMP)
 # Style and types: ruff on the tree, mypy on protocol/, pipelines/ and server/ (.ci/run and the pre-commit hooks too).
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 	.ci/mypy
 
 demo: $(STAMP)

@@ -88,8 +88,10 @@ class AttackResult:
         ok = "yes" if self.alive and self.answers_status else ("alive, no status" if self.alive else "NO")
         ev = ", ".join(f"{k} {v}" for k, v in sorted(self.events.items())) or "none"
         notes = "".join(f"\n    {k}: {v}" for k, v in self.notes.items())
-        return (f"{self.name}: RSS {self.rss_before_mib:.0f} -> {self.rss_after_mib:.0f} MiB (peak "
-                f"{self.rss_peak_mib:.0f}), server alive: {ok}\n    events: {ev}{notes}")
+        return (
+            f"{self.name}: RSS {self.rss_before_mib:.0f} -> {self.rss_after_mib:.0f} MiB (peak "
+            f"{self.rss_peak_mib:.0f}), server alive: {ok}\n    events: {ev}{notes}"
+        )
 
 
 def _free_port() -> int:
@@ -105,11 +107,21 @@ class Server:
         self.port = _free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.log_path = log_dir / f"server-{name}.log"
-        cmd = [sys.executable, "-m", "smarttrack.server.main", "--config", config, "-l", self.endpoint,
-               *(["--cache-dir", cache_dir] if cache_dir else []), *extra]
+        cmd = [
+            sys.executable,
+            "-m",
+            "smarttrack.server.main",
+            "--config",
+            config,
+            "-l",
+            self.endpoint,
+            *(["--cache-dir", cache_dir] if cache_dir else []),
+            *extra,
+        ]
         self._log = open(self.log_path, "w")  # noqa: SIM115 - closed in stop()
-        self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT,
-                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        self.proc = subprocess.Popen(
+            cmd, stdout=self._log, stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1")
+        )
 
     def wait_ready(self, timeout_s: float = 60.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -208,14 +220,27 @@ def noise_lines(header, n_frames: int, seed: int = 0, last_in_measurement: bool 
                 if e % 2:
                     flags |= AcqFlag.IS_REVERSE.bit
                 t_us = ((rep * per + j) * header.tr_ms + header.te_ms[e]) * 1e3
-                data = (rng.standard_normal((header.n_coils, header.n_samples))
-                        + 1j * rng.standard_normal((header.n_coils, header.n_samples))).astype(np.complex64)
-                out.append(ReadoutLine(
-                    measurement_uid=header.measurement_uid, scan_counter=len(out),
-                    acquisition_time_stamp=int(round(t_us / (header.tick_us or 2.5))), sent_ns=0, flags=flags,
-                    idx=EncodingIdx(first + j, e, rep, 0), data=data, center_sample=header.readout_center,
-                    position=g.position_mm, read_dir=g.read_dir, phase_dir=g.phase_dir, slice_dir=g.slice_dir,
-                    sample_time_us=header.sample_time_us))
+                data = (
+                    rng.standard_normal((header.n_coils, header.n_samples))
+                    + 1j * rng.standard_normal((header.n_coils, header.n_samples))
+                ).astype(np.complex64)
+                out.append(
+                    ReadoutLine(
+                        measurement_uid=header.measurement_uid,
+                        scan_counter=len(out),
+                        acquisition_time_stamp=int(round(t_us / (header.tick_us or 2.5))),
+                        sent_ns=0,
+                        flags=flags,
+                        idx=EncodingIdx(first + j, e, rep, 0),
+                        data=data,
+                        center_sample=header.readout_center,
+                        position=g.position_mm,
+                        read_dir=g.read_dir,
+                        phase_dir=g.phase_dir,
+                        slice_dir=g.slice_dir,
+                        sample_time_us=header.sample_time_us,
+                    )
+                )
     return out
 
 
@@ -232,9 +257,18 @@ def attack_headerless(client: Client, server: Server, n_lines: int = 100) -> dic
     data = np.ones((MAX_CHANNELS, MAX_SAMPLES), np.complex64)  # 16 MiB
     st = client.streamer("ghost")
     for i in range(n_lines):
-        st.publish_line(ReadoutLine(measurement_uid="never-a-header", scan_counter=i, acquisition_time_stamp=i,
-                                    sent_ns=0, flags=0, idx=EncodingIdx(i, 0, 0, 0), data=data,
-                                    center_sample=MAX_SAMPLES // 2))
+        st.publish_line(
+            ReadoutLine(
+                measurement_uid="never-a-header",
+                scan_counter=i,
+                acquisition_time_stamp=i,
+                sent_ns=0,
+                flags=0,
+                idx=EncodingIdx(i, 0, 0, 0),
+                data=data,
+                center_sample=MAX_SAMPLES // 2,
+            )
+        )
     return {"lines_sent": n_lines, "mib_sent": n_lines * data.nbytes / 2**20}
 
 
@@ -253,9 +287,16 @@ def limits_header(measurement_uid: str = "at-the-limits"):
     from smarttrack.protocol.limits import MAX_MATRIX, MAX_PROFILES
     from smarttrack.simulation.sequence import paper_header
 
-    return paper_header(measurement_uid, matrix=(MAX_MATRIX, MAX_MATRIX), n_samples=2 * MAX_MATRIX,
-                        n_profiles=MAX_PROFILES, acceleration=16, sample_time_us=1.0,
-                        te_ms=(2.5, 7.0, 11.5, 16.0), tr_ms=20.0)
+    return paper_header(
+        measurement_uid,
+        matrix=(MAX_MATRIX, MAX_MATRIX),
+        n_samples=2 * MAX_MATRIX,
+        n_profiles=MAX_PROFILES,
+        acceleration=16,
+        sample_time_us=1.0,
+        te_ms=(2.5, 7.0, 11.5, 16.0),
+        tr_ms=20.0,
+    )
 
 
 def attack_limits(client: Client, server: Server) -> dict[str, Any]:
@@ -278,8 +319,9 @@ def _wait_state(streamer, uid: str, states: tuple[str, ...], timeout_s: float) -
     return False
 
 
-def attack_measurements(client: Client, server: Server, n_measurements: int = 30, n_frames: int = 20,
-                        rate: float = 4.0) -> dict[str, Any]:
+def attack_measurements(
+    client: Client, server: Server, n_measurements: int = 30, n_frames: int = 20, rate: float = 4.0
+) -> dict[str, Any]:
     from smarttrack.simulation.sequence import paper_header
 
     base = paper_header("m-base")
@@ -293,8 +335,10 @@ def attack_measurements(client: Client, server: Server, n_measurements: int = 30
         st.publish_header(header)
         if not st.wait_configured(uid, 60.0):
             return {"failed_at": m, "rss_at": rss_at}
-        st.stream(((ln.acquisition_time_stamp * 2.5e-6, dataclasses.replace(ln, measurement_uid=uid))
-                   for ln in template), rate=rate)
+        st.stream(
+            ((ln.acquisition_time_stamp * 2.5e-6, dataclasses.replace(ln, measurement_uid=uid)) for ln in template),
+            rate=rate,
+        )
         if _wait_state(st, uid, ("ended",), 30.0):
             ended += 1
         if m + 1 in (5, n_measurements):
@@ -303,9 +347,13 @@ def attack_measurements(client: Client, server: Server, n_measurements: int = 30
             rss_at[m + 1] = rss_mib(server.proc.pid)
     first, last = rss_at.get(5), rss_at.get(n_measurements)
     growth = None if not first or not last else round(100 * (last - first) / first, 1)
-    return {"measurements_ended": ended, "rss_after_5_mib": round(first or 0), f"rss_after_{n_measurements}_mib":
-            round(last or 0), "growth_pct": growth,
-            "rss_every_5_mib": " ".join(f"{k}:{v:.0f}" for k, v in sorted(rss_at.items()))}
+    return {
+        "measurements_ended": ended,
+        "rss_after_5_mib": round(first or 0),
+        f"rss_after_{n_measurements}_mib": round(last or 0),
+        "growth_pct": growth,
+        "rss_every_5_mib": " ".join(f"{k}:{v:.0f}" for k, v in sorted(rss_at.items())),
+    }
 
 
 class HealthyScanner:
@@ -321,11 +369,13 @@ class HealthyScanner:
         header = paper_header("healthy-0")
         lines = noise_lines(header, 64, last_in_measurement=False)
         tr_s = header.tr_ms * 1e-3
-        self.source = LineSource(header, [(i // header.n_echoes * tr_s, ln) for i, ln in enumerate(lines)],
-                                 name="healthy")
+        self.source = LineSource(
+            header, [(i // header.n_echoes * tr_s, ln) for i, ln in enumerate(lines)], name="healthy"
+        )
         self.arrivals: list[float] = []
-        self._sub = self.client.session.declare_subscriber(f"{self.client.prefix}/{scanner}/poses",
-                                                           lambda sample: self.arrivals.append(time.monotonic()))
+        self._sub = self.client.session.declare_subscriber(
+            f"{self.client.prefix}/{scanner}/poses", lambda sample: self.arrivals.append(time.monotonic())
+        )
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._stream, daemon=True)
 
@@ -399,16 +449,21 @@ def run_attack(name: str, args: argparse.Namespace, log_dir: Path) -> AttackResu
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="attack_bench", description=__doc__.splitlines()[0])
-    p.add_argument("--only", default=",".join(ATTACKS),
-                   help=f"comma-separated attacks (default: all; {BASELINE!r}: none, 10 s of a quiet server)")
+    p.add_argument(
+        "--only",
+        default=",".join(ATTACKS),
+        help=f"comma-separated attacks (default: all; {BASELINE!r}: none, 10 s of a quiet server)",
+    )
     p.add_argument("--config", default="spheres", help="the server's chain (default: %(default)s)")
     p.add_argument("--cache-dir", default=None, help="the server's cache (default: its default cache)")
     p.add_argument("--measurements", type=int, default=30)
     p.add_argument("--frames", type=int, default=20, help="frames per measurement (default: %(default)s)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON")
-    p.add_argument("--healthy", action="store_true",
-                   help="stream a healthy scanner in real time through each attack and report the longest gap "
-                        "between its poses")
+    p.add_argument(
+        "--healthy",
+        action="store_true",
+        help="stream a healthy scanner in real time through each attack and report the longest gap between its poses",
+    )
     p.add_argument("server_args", nargs="*", help="extra smart-server arguments (after --)")
     return p
 

@@ -109,11 +109,18 @@ def _floor_plan(pipe, header):
     pc = next(s for s in pipe.stages if s.name == "phase_correlation").params
     ctx = pipe.ctx
     n_trans = header.n_echoes * header.n_coils + header.n_coils
-    plan = AdjointPlan(ctx.trajectory(ctx.segment_profiles(0)), ctx.shape, n_trans=n_trans, eps=pc.eps,
-                       nthreads=pc.nthreads, upsampfac=pc.upsampfac, fftw=pc.fftw,
-                       maxbatchsize=pc.maxbatchsize)
+    plan = AdjointPlan(
+        ctx.trajectory(ctx.segment_profiles(0)),
+        ctx.shape,
+        n_trans=n_trans,
+        eps=pc.eps,
+        nthreads=pc.nthreads,
+        upsampfac=pc.upsampfac,
+        fftw=pc.fftw,
+        maxbatchsize=pc.maxbatchsize,
+    )
     rng = np.random.default_rng(0)
-    data = (rng.standard_normal((n_trans, plan.n_points)) + 1j * rng.standard_normal((n_trans, plan.n_points)))
+    data = rng.standard_normal((n_trans, plan.n_points)) + 1j * rng.standard_normal((n_trans, plan.n_points))
     return plan, data.astype(np.complex64)
 
 
@@ -248,35 +255,53 @@ def bench_mrd(n_frames: int, scenario: str = "spheres-linear") -> dict:
         replay_s = time.perf_counter() - t0
     frame_ms = 1e3 * replay_s / n
     return {
-        "scenario": scenario, "frames": n, "lines": len(ingest_ms),
-        "read_us_per_line": read_us, "read_cpu_us_per_line": read_cpu_us, "open_ms": float(np.median(open_ms)),
+        "scenario": scenario,
+        "frames": n,
+        "lines": len(ingest_ms),
+        "read_us_per_line": read_us,
+        "read_cpu_us_per_line": read_cpu_us,
+        "open_ms": float(np.median(open_ms)),
         "ingest_ms": {"p50": _pct(ingest_ms, 50), "p99": _pct(ingest_ms, 99), "max": max(ingest_ms)},
         "ingest_cpu_ms": {"p50": _pct(ingest_cpu_ms, 50), "p99": _pct(ingest_cpu_ms, 99)},
-        "ingest_ms_per_frame": sum(ingest_ms) / n, "ingest_cpu_ms_per_frame": sum(ingest_cpu_ms) / n,
+        "ingest_ms_per_frame": sum(ingest_ms) / n,
+        "ingest_cpu_ms_per_frame": sum(ingest_cpu_ms) / n,
         "wire_ingest_ms": {"p50": _pct(wire_ms, 50), "p99": _pct(wire_ms, 99), "max": max(wire_ms)},
         "wire_ingest_cpu_ms": {"p50": _pct(wire_cpu_ms, 50), "p99": _pct(wire_cpu_ms, 99)},
-        "replay_fps": n / replay_s, "replay_ms_per_frame": frame_ms,
+        "replay_fps": n / replay_s,
+        "replay_ms_per_frame": frame_ms,
         "floor_ms": {"p50": _pct(floor, 50)},
         "ratio_to_floor": frame_ms / _pct(floor, 50),
     }
 
 
 def _print_mrd(r: dict) -> None:
-    print(f"\n== MRD replay: {r['scenario']}, {r['frames']} frames, {r['lines']} lines (write_mrd file, "
-          f"configs/spheres.toml) ==")
+    print(
+        f"\n== MRD replay: {r['scenario']}, {r['frames']} frames, {r['lines']} lines (write_mrd file, "
+        f"configs/spheres.toml) =="
+    )
     wall, cpu = r["read_us_per_line"], r["read_cpu_us_per_line"]
-    print(f"open (XML + header survey): {r['open_ms']:.0f} ms; read + validate a line: batch reader "
-          f"{wall['batch']:.1f} us ({cpu['batch']:.1f} us thread CPU), per-line reader {wall['per_line']:.1f} us "
-          f"({cpu['per_line']:.1f} us CPU)")
-    for title, wall, cpu in (("MRD (read + validate + assemble)", r["ingest_ms"], r["ingest_cpu_ms"]),
-                             ("live (decode + validate + assemble)", r["wire_ingest_ms"], r["wire_ingest_cpu_ms"])):
-        print(f"per-line ingest, {title:36s} p50 {wall['p50']:.3f} ms  p99 {wall['p99']:.3f} ms  max "
-              f"{wall['max']:.3f} ms   thread CPU p50 {cpu['p50']:.3f} p99 {cpu['p99']:.3f} ms   (goal p99 <= 0.3 ms)")
+    print(
+        f"open (XML + header survey): {r['open_ms']:.0f} ms; read + validate a line: batch reader "
+        f"{wall['batch']:.1f} us ({cpu['batch']:.1f} us thread CPU), per-line reader {wall['per_line']:.1f} us "
+        f"({cpu['per_line']:.1f} us CPU)"
+    )
+    for title, wall, cpu in (
+        ("MRD (read + validate + assemble)", r["ingest_ms"], r["ingest_cpu_ms"]),
+        ("live (decode + validate + assemble)", r["wire_ingest_ms"], r["wire_ingest_cpu_ms"]),
+    ):
+        print(
+            f"per-line ingest, {title:36s} p50 {wall['p50']:.3f} ms  p99 {wall['p99']:.3f} ms  max "
+            f"{wall['max']:.3f} ms   thread CPU p50 {cpu['p50']:.3f} p99 {cpu['p99']:.3f} ms   (goal p99 <= 0.3 ms)"
+        )
     floor = r["floor_ms"]["p50"]
-    print(f"MRD ingest a frame: {r['ingest_ms_per_frame']:.2f} ms = {r['ingest_ms_per_frame'] / floor:.2f}x the "
-          f"floor ({r['ingest_cpu_ms_per_frame']:.2f} ms thread CPU = {r['ingest_cpu_ms_per_frame'] / floor:.2f}x)")
-    print(f"replay, MRD reading included: {r['replay_fps']:.0f} frames/s = {r['replay_ms_per_frame']:.2f} ms a frame, "
-          f"{r['ratio_to_floor']:.2f}x the floor {r['floor_ms']['p50']:.3f} ms   (goal >= 200 frames/s)")
+    print(
+        f"MRD ingest a frame: {r['ingest_ms_per_frame']:.2f} ms = {r['ingest_ms_per_frame'] / floor:.2f}x the "
+        f"floor ({r['ingest_cpu_ms_per_frame']:.2f} ms thread CPU = {r['ingest_cpu_ms_per_frame'] / floor:.2f}x)"
+    )
+    print(
+        f"replay, MRD reading included: {r['replay_fps']:.0f} frames/s = {r['replay_ms_per_frame']:.2f} ms a frame, "
+        f"{r['ratio_to_floor']:.2f}x the floor {r['floor_ms']['p50']:.3f} ms   (goal >= 200 frames/s)"
+    )
 
 
 def bench_eps(n_frames: int) -> list[dict]:
@@ -302,8 +327,9 @@ def bench_eps(n_frames: int) -> list[dict]:
     rows = []
     for eps in (1e-2, 1e-3, 1e-4, 1e-5):
         got, ms = run(eps)
-        shift = max(float(np.abs(a - b).max()) if a.shape == b.shape else float("inf") for a, b in zip(got, ref,
-                                                                                                      strict=True))
+        shift = max(
+            float(np.abs(a - b).max()) if a.shape == b.shape else float("inf") for a, b in zip(got, ref, strict=True)
+        )
         rows.append({"eps": eps, "pc_ms_p50": _pct(ms, 50), "max_peak_shift_px": shift})
     return rows
 
@@ -335,8 +361,17 @@ def bench_accuracy(n_frames: int | None, names: list[str] | None = None) -> list
         if names and case.scenario not in names:
             continue
         ev, p50, n = _evaluate(case.scenario, case.chain, n_frames)[""]
-        rows.append({"scenario": case.scenario, "config": case.chain, "frames": n, "goal": case.goal,
-                     "pass": not case.failures(ev), "ms_p50": p50, **ev.as_dict()})
+        rows.append(
+            {
+                "scenario": case.scenario,
+                "config": case.chain,
+                "frames": n,
+                "goal": case.goal,
+                "pass": not case.failures(ev),
+                "ms_p50": p50,
+                **ev.as_dict(),
+            }
+        )
     return rows
 
 
@@ -359,8 +394,14 @@ def bench_integrity(n_frames: int, rates: list[int], scenarios: list[str]) -> li
             for frame, res in replay_lines(pipe, sc.header, lines, every=rate):
                 poses.append(pose_record(pose_frame(frame, res)))
                 codes += [e.code for e in res.events]
-            rows.append({"scenario": name, "rate": rate, "frames": n_frames,
-                         **evaluate_integrity(sc.truth, poses, codes).as_dict()})
+            rows.append(
+                {
+                    "scenario": name,
+                    "rate": rate,
+                    "frames": n_frames,
+                    **evaluate_integrity(sc.truth, poses, codes).as_dict(),
+                }
+            )
     return rows
 
 
@@ -394,10 +435,20 @@ def bench_metrics(n_frames: int = 20000, lines_per_frame: int = 48, n_devices: i
     sc = make_scenario("spheres-stationary", n_frames=1, header=small_header("bench-metrics"))
     (frame,) = _frames(sc.header, [line for _, line in sc.lines()])
     stages = [s.name for s in Pipeline(_chain("spheres")).stages]
-    poses = tuple(DevicePose(i, (0.0, 0.0, 0.0), (0.0, 0.0), (0.0, 0.0, 0.0), 1.0, "tracking")
-                  for i in range(n_devices))
-    result = FrameResult(frame.header.measurement_uid, frame.frame, frame.plane, frame.time_s, poses, (),
-                         {name: 1.0 + i for i, name in enumerate(stages)}, (), 10.0)
+    poses = tuple(
+        DevicePose(i, (0.0, 0.0, 0.0), (0.0, 0.0), (0.0, 0.0, 0.0), 1.0, "tracking") for i in range(n_devices)
+    )
+    result = FrameResult(
+        frame.header.measurement_uid,
+        frame.frame,
+        frame.plane,
+        frame.time_s,
+        poses,
+        (),
+        {name: 1.0 + i for i, name in enumerate(stages)},
+        (),
+        10.0,
+    )
     p = Processed(item=frame, result=result, processing_ms=10.0, queue_wait_ms=0.05, depth_behind=0, n_dropped=0)
     m = ServerMetrics()
     published_ns = frame.last_line_ns + 10_000_000
@@ -419,22 +470,33 @@ def bench_metrics(n_frames: int = 20000, lines_per_frame: int = 48, n_devices: i
         scrape_ms.append((time.perf_counter_ns() - t0) / 1e6)
     total = [f + n * lines_per_frame for f, n in zip(per_frame, per_line, strict=True)]
     return {
-        "frames": n_frames, "lines_per_frame": lines_per_frame, "stages": len(stages) + 1, "devices": n_devices,
+        "frames": n_frames,
+        "lines_per_frame": lines_per_frame,
+        "stages": len(stages) + 1,
+        "devices": n_devices,
         "line_us": {"p50": _pct(per_line, 50), "p99": _pct(per_line, 99)},
         "frame_us": {"p50": _pct(per_frame, 50), "p99": _pct(per_frame, 99)},
         "total_per_frame_us": {"p50": _pct(total, 50), "p99": _pct(total, 99)},
-        "scrape_ms": {"p50": _pct(scrape_ms, 50), "p99": _pct(scrape_ms, 99)}, "scrape_bytes": len(text),
+        "scrape_ms": {"p50": _pct(scrape_ms, 50), "p99": _pct(scrape_ms, 99)},
+        "scrape_bytes": len(text),
     }
 
 
 def _print_metrics(r: dict) -> None:
-    print(f"\n== Prometheus observations: {r['frames']} frames of {r['lines_per_frame']} lines, {r['stages']} stage "
-          f"histograms, {r['devices']} devices ==")
-    for what, key in (("per line (ingest)", "line_us"), ("per frame (assembly + sink)", "frame_us"),
-                      ("per frame, lines included", "total_per_frame_us")):
+    print(
+        f"\n== Prometheus observations: {r['frames']} frames of {r['lines_per_frame']} lines, {r['stages']} stage "
+        f"histograms, {r['devices']} devices =="
+    )
+    for what, key in (
+        ("per line (ingest)", "line_us"),
+        ("per frame (assembly + sink)", "frame_us"),
+        ("per frame, lines included", "total_per_frame_us"),
+    ):
         print(f"{what:30s} p50 {r[key]['p50']:7.2f} us   p99 {r[key]['p99']:7.2f} us")
-    print(f"{'one scrape':30s} p50 {r['scrape_ms']['p50']:7.2f} ms   p99 {r['scrape_ms']['p99']:7.2f} ms   "
-          f"({r['scrape_bytes']} bytes)")
+    print(
+        f"{'one scrape':30s} p50 {r['scrape_ms']['p50']:7.2f} ms   p99 {r['scrape_ms']['p99']:7.2f} ms   "
+        f"({r['scrape_bytes']} bytes)"
+    )
 
 
 def _print_speed(s: dict) -> None:
@@ -443,10 +505,14 @@ def _print_speed(s: dict) -> None:
     for k, v in s["stage_ms"].items():
         print(f"{k:24s} {v['p50']:8.3f} {v['p99']:8.3f}")
     print(f"{'per frame (all stages)':24s} {s['total_ms']['p50']:8.3f} {s['total_ms']['p99']:8.3f}")
-    print(f"{'compute floor':24s} {s['floor_ms']['p50']:8.3f} {s['floor_ms']['p99']:8.3f}"
-          f"   (one finufft execute of the frame's {s['floor_n_trans']} transforms, measured after each frame)")
-    print(f"ratio to floor (p50): {s['ratio_p50']:.2f}x   offline replay throughput: {s['throughput_fps']:.0f} frames/s"
-          f"   configure: {s['configure_s']:.2f} s")
+    print(
+        f"{'compute floor':24s} {s['floor_ms']['p50']:8.3f} {s['floor_ms']['p99']:8.3f}"
+        f"   (one finufft execute of the frame's {s['floor_n_trans']} transforms, measured after each frame)"
+    )
+    print(
+        f"ratio to floor (p50): {s['ratio_p50']:.2f}x   offline replay throughput: {s['throughput_fps']:.0f} frames/s"
+        f"   configure: {s['configure_s']:.2f} s"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -473,25 +539,33 @@ def main(argv: list[str] | None = None) -> int:
         report["eps"] = bench_eps(16)
         print("\n== finufft eps, chosen by measurement (PC stage, 16 frames; 5 strongest peaks vs eps 1e-6) ==")
         for r in report["eps"]:
-            print(f"eps {r['eps']:7.0e}   PC p50 {r['pc_ms_p50']:6.3f} ms   "
-                  f"max peak shift {r['max_peak_shift_px']:.4f} px")
+            print(
+                f"eps {r['eps']:7.0e}   PC p50 {r['pc_ms_p50']:6.3f} ms   "
+                f"max peak shift {r['max_peak_shift_px']:.4f} px"
+            )
     if "accuracy" in sections:
         names = [s for s in args.scenarios.split(",") if s] or None
         report["accuracy"] = bench_accuracy(args.frames, names)
         print("\n== accuracy against ground truth (error vs truth at frame mid-time) ==")
-        print(f"{'scenario':20s} {'frames':>6s} {'mean':>6s} {'p95':>6s} {'max':>6s} {'swaps':>5s} {'lost':>5s} "
-              f"{'reacq':>5s}  goal")
+        print(
+            f"{'scenario':20s} {'frames':>6s} {'mean':>6s} {'p95':>6s} {'max':>6s} {'swaps':>5s} {'lost':>5s} "
+            f"{'reacq':>5s}  goal"
+        )
         for r in report["accuracy"]:
-            print(f"{r['scenario']:20s} {r['frames']:6d} {r['mean_mm']:6.3f} {r['p95_mm']:6.3f} {r['max_mm']:6.3f} "
-                  f"{r['identity_swaps']:5d} {r['frames_lost']:5d} {r['max_reacquire_frames']:5d}  {r['goal']}"
-                  f"  [{'PASS' if r['pass'] else 'FAIL'}]")
+            print(
+                f"{r['scenario']:20s} {r['frames']:6d} {r['mean_mm']:6.3f} {r['p95_mm']:6.3f} {r['max_mm']:6.3f} "
+                f"{r['identity_swaps']:5d} {r['frames_lost']:5d} {r['max_reacquire_frames']:5d}  {r['goal']}"
+                f"  [{'PASS' if r['pass'] else 'FAIL'}]"
+            )
         print("(mm; lost = frames with a device > 2 mm off or lost; reacq = longest loss in frames)")
     if "kalman" in sections:
         report["kalman"] = bench_kalman(args.frames)
         print("\n== Kalman motion model on spheres-linear (40 mm/s back and forth) ==")
         for r in report["kalman"]:
-            print(f"{r['model']:38s} mean {r['mean_mm']:6.3f}  p95 {r['p95_mm']:6.3f}  max {r['max_mm']:6.3f} mm  "
-                  f"lost {r['frames_lost']}  swaps {r['identity_swaps']}")
+            print(
+                f"{r['model']:38s} mean {r['mean_mm']:6.3f}  p95 {r['p95_mm']:6.3f}  max {r['max_mm']:6.3f} mm  "
+                f"lost {r['frames_lost']}  swaps {r['identity_swaps']}"
+            )
     if "metrics" in sections:
         report["metrics"] = bench_metrics()
         _print_metrics(report["metrics"])
@@ -499,15 +573,21 @@ def main(argv: list[str] | None = None) -> int:
         scen = [s for s in args.scenarios.split(",") if s] or ["spheres-linear", "spheres-chaos"]
         report["integrity"] = bench_integrity(args.frames or 128, [1, 6], scen)
         print("\n== integrity: input k times faster than the server (every k-th frame processed) ==")
-        print(f"{'scenario':16s} {'k':>2s} {'posed':>5s} {'reports':>7s} {'tracking':>8s} {'off>2mm':>7s} "
-              f"{'p50':>6s} {'p99':>6s} {'max':>6s} {'silent':>6s} {'resets':>6s} {'diverged':>8s}")
+        print(
+            f"{'scenario':16s} {'k':>2s} {'posed':>5s} {'reports':>7s} {'tracking':>8s} {'off>2mm':>7s} "
+            f"{'p50':>6s} {'p99':>6s} {'max':>6s} {'silent':>6s} {'resets':>6s} {'diverged':>8s}"
+        )
         for r in report["integrity"]:
-            print(f"{r['scenario']:16s} {r['rate']:2d} {r['frames_posed']:5d} {r['device_reports']:7d} "
-                  f"{r['tracking_reports']:8d} {r['tracking_off']:7d} {r['tracking_p50_mm']:6.3f} "
-                  f"{r['tracking_p99_mm']:6.3f} {r['tracking_max_mm']:6.3f} {r['silent_swaps']:6d} "
-                  f"{r['identity_resets']:6d} {r['diverged']:8d}")
-        print("(mm, error of `tracking` reports to the nearest true device; silent = id moved to another device "
-              "without identity_reset)")
+            print(
+                f"{r['scenario']:16s} {r['rate']:2d} {r['frames_posed']:5d} {r['device_reports']:7d} "
+                f"{r['tracking_reports']:8d} {r['tracking_off']:7d} {r['tracking_p50_mm']:6.3f} "
+                f"{r['tracking_p99_mm']:6.3f} {r['tracking_max_mm']:6.3f} {r['silent_swaps']:6d} "
+                f"{r['identity_resets']:6d} {r['diverged']:8d}"
+            )
+        print(
+            "(mm, error of `tracking` reports to the nearest true device; silent = id moved to another device "
+            "without identity_reset)"
+        )
     if "crlb" in sections:
         from . import crlb_bench
 

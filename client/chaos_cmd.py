@@ -120,8 +120,12 @@ def fault_schedule(plan: ChaosPlan) -> list[Fault]:
                 break
             out.append(Fault(float(t), "kill"))
             k += 1
-    every = {"stall": plan.stall_every_s, "te_change": plan.te_change_every_s, "flood": plan.flood_every_s,
-             "burst": plan.burst_every_s}
+    every = {
+        "stall": plan.stall_every_s,
+        "te_change": plan.te_change_every_s,
+        "flood": plan.flood_every_s,
+        "burst": plan.burst_every_s,
+    }
     for kind, every_s in every.items():
         n = int(round(d / every_s)) if every_s > 0 else 0
         for i, t in enumerate(sorted(rng.uniform(0.05 * d, 0.95 * d, n))):
@@ -136,8 +140,11 @@ def fault_schedule(plan: ChaosPlan) -> list[Fault]:
     return sorted(out, key=lambda f: f.t_s)
 
 
-def frame_faults(lines: list[tuple[float, ReadoutLine]], rng: np.random.Generator, plan: ChaosPlan,
-                 ) -> tuple[list[tuple[float, ReadoutLine]], dict[str, int]]:
+def frame_faults(
+    lines: list[tuple[float, ReadoutLine]],
+    rng: np.random.Generator,
+    plan: ChaosPlan,
+) -> tuple[list[tuple[float, ReadoutLine]], dict[str, int]]:
     """One frame's lines with its line faults applied: shuffled, then some dropped, then some duplicated.
 
     Times stay in order (a shuffled frame sends other lines at the same instants); a duplicate goes out
@@ -192,8 +199,13 @@ class ChaosLines:
     ``plan.duration_s``. :meth:`hold` stops it between two lines.
     """
 
-    def __init__(self, source: LineSource, plan: ChaosPlan, publish_header: Callable[[SequenceHeader], None],
-                 stop: threading.Event):
+    def __init__(
+        self,
+        source: LineSource,
+        plan: ChaosPlan,
+        publish_header: Callable[[SequenceHeader], None],
+        stop: threading.Event,
+    ):
         self.source = source
         self.plan = plan
         self.publish_header = publish_header
@@ -236,8 +248,15 @@ class ChaosLines:
     # ------------------------------------------------------------------------------------- the stream
     def _send_header(self, header: SequenceHeader, why: str) -> None:
         self.publish_header(header)
-        self.headers.append({"time_ns": time.time_ns(), "uid": header.measurement_uid, "why": why,
-                             "te_ms": list(header.te_ms), "after_line": self.n_sent})
+        self.headers.append(
+            {
+                "time_ns": time.time_ns(),
+                "uid": header.measurement_uid,
+                "why": why,
+                "te_ms": list(header.te_ms),
+                "after_line": self.n_sent,
+            }
+        )
 
     def __iter__(self) -> Iterator[tuple[float, ReadoutLine]]:
         pace = 0.0
@@ -374,15 +393,20 @@ def _status_counters(statuses: list[Status]) -> dict[str, int] | None:
     return dict(statuses[0].counters) if statuses else None
 
 
-def run_chaos(args: argparse.Namespace, source: LineSource, plan: ChaosPlan, out: Path,
-              stop: threading.Event) -> ChaosRecord:
+def run_chaos(
+    args: argparse.Namespace, source: LineSource, plan: ChaosPlan, out: Path, stop: threading.Event
+) -> ChaosRecord:
     """Run the router, the server and the faulty stream; return what was collected (see the module doc)."""
     keys = ScannerKeys(args.prefix, args.scanner)
     rec = ChaosRecord(source=source, plan=plan, scanner=args.scanner)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     args.connect = [endpoint]
-    extra = ("--scanner", args.scanner, *(("--cache-dir", args.cache_dir) if args.cache_dir else ()),
-             *shlex.split(args.server_args))
+    extra = (
+        "--scanner",
+        args.scanner,
+        *(("--cache-dir", args.cache_dir) if args.cache_dir else ()),
+        *shlex.split(args.server_args),
+    )
     router = SpawnedRouter(endpoint, out / "router.log")
     server = SpawnedServer(args.config, endpoint, out / "server.log", extra, connect=True)
     schedule = fault_schedule(plan)
@@ -401,8 +425,17 @@ def run_chaos(args: argparse.Namespace, source: LineSource, plan: ChaosPlan, out
     return rec
 
 
-def _run_stream(args, session: zenoh.Session, keys: ScannerKeys, source: LineSource, plan: ChaosPlan,
-                schedule: list[Fault], server: SpawnedServer, rec: ChaosRecord, stop: threading.Event) -> None:
+def _run_stream(
+    args,
+    session: zenoh.Session,
+    keys: ScannerKeys,
+    source: LineSource,
+    plan: ChaosPlan,
+    schedule: list[Fault],
+    server: SpawnedServer,
+    rec: ChaosRecord,
+    stop: threading.Event,
+) -> None:
     collector = OutputCollector(session, keys.prefix, keys.scanner, topics=("poses", "events"))
     stalled: tuple[StalledSubscriber, float, dict] | None = None
     floods: list[threading.Thread] = []
@@ -416,8 +449,9 @@ def _run_stream(args, session: zenoh.Session, keys: ScannerKeys, source: LineSou
             first = dataclasses.replace(source.header, measurement_uid=f"{source.header.measurement_uid}-m000")
             streamer.publish_header(first)
             if not streamer.wait_configured(first.measurement_uid, args.configure_timeout_s):
-                raise RuntimeError(f"the server did not configure {first.measurement_uid} within "
-                                   f"{args.configure_timeout_s:.0f} s")
+                raise RuntimeError(
+                    f"the server did not configure {first.measurement_uid} within {args.configure_timeout_s:.0f} s"
+                )
             counters = _status_counters(streamer.query_status())
             rec.epochs.append(Epoch(server.pid, 0.0, 0, counters or {}))
             done = threading.Event()
@@ -490,6 +524,7 @@ def _run_stream(args, session: zenoh.Session, keys: ScannerKeys, source: LineSou
                     elif fault.kind == "te_change":
                         lines.request_te_change()
                     elif fault.kind == "flood":
+
                         def flood(e=entry, n=fault.params["queries"]) -> None:
                             e.update(status_flood(session, keys, n))
 
@@ -502,8 +537,7 @@ def _run_stream(args, session: zenoh.Session, keys: ScannerKeys, source: LineSou
             if "error" in box:
                 raise box["error"]
             if stalled is not None:
-                stalled[2].update(released_s=now_s(), closed_cleanly=stalled[0].close(),
-                                  samples=stalled[0].n_samples)
+                stalled[2].update(released_s=now_s(), closed_cleanly=stalled[0].close(), samples=stalled[0].n_samples)
                 stalled = None
             for f in floods:
                 f.join(15.0)
@@ -515,8 +549,13 @@ def _run_stream(args, session: zenoh.Session, keys: ScannerKeys, source: LineSou
             ep.end_s, ep.end_sent = now_s(), lines.n_sent
             for r in collector.take():
                 getattr(rec, r.topic).append(r)
-            rec.lines = {"generated": lines.n_generated, "sent": lines.n_sent, "dropped_on_purpose": lines.n_dropped,
-                         "duplicated": lines.n_duplicated, "reordered_frames": lines.n_reordered_frames}
+            rec.lines = {
+                "generated": lines.n_generated,
+                "sent": lines.n_sent,
+                "dropped_on_purpose": lines.n_dropped,
+                "duplicated": lines.n_duplicated,
+                "reordered_frames": lines.n_reordered_frames,
+            }
             rec.last_sent_ns = dict(lines.last_sent_ns)
             rec.headers = list(lines.headers)
             rec.faults.append({"t_s": now_s(), "kind": "end", "held_s": lines.held_s})
@@ -545,24 +584,43 @@ def line_accounting(rec: ChaosRecord) -> dict[str, Any]:
             continue
         sent = ep.end_sent - ep.start_sent
         # The scanner's own counters and the session manager's (one scanner streams here).
-        delta = {k[len(key):] if k.startswith(key) else k: v - ep.start_counters.get(k, 0)
-                 for k, v in ep.end_counters.items()
-                 if (k.startswith(key) or k.startswith("sessions.")) and v - ep.start_counters.get(k, 0)}
+        delta = {
+            k[len(key) :] if k.startswith(key) else k: v - ep.start_counters.get(k, 0)
+            for k, v in ep.end_counters.items()
+            if (k.startswith(key) or k.startswith("sessions.")) and v - ep.start_counters.get(k, 0)
+        }
         got = delta.get("lines_received", 0)
         in_epochs += sent
         counted += got
         exact = exact and ep.exact
-        per.append({"pid": ep.pid, "complete": True, "exact": ep.exact, "start_s": ep.start_s, "end_s": ep.end_s,
-                    "killed": ep.killed, "lines_sent": sent, "lines_counted": got, "lost_silently": sent - got,
-                    "counters": delta})
+        per.append(
+            {
+                "pid": ep.pid,
+                "complete": True,
+                "exact": ep.exact,
+                "start_s": ep.start_s,
+                "end_s": ep.end_s,
+                "killed": ep.killed,
+                "lines_sent": sent,
+                "lines_counted": got,
+                "lost_silently": sent - got,
+                "counters": delta,
+            }
+        )
     sent_total = rec.lines.get("sent", 0)
-    return {"generated": rec.lines.get("generated", 0), "sent": sent_total,
-            "dropped_on_purpose": rec.lines.get("dropped_on_purpose", 0),
-            "duplicated": rec.lines.get("duplicated", 0), "reordered_frames": rec.lines.get("reordered_frames", 0),
-            "sent_while_server_up": in_epochs, "sent_during_restarts": sent_total - in_epochs,
-            "counted_by_server": counted, "lost_silently": in_epochs - counted if complete else None,
-            "exact": exact,
-            "per_server_process": per}
+    return {
+        "generated": rec.lines.get("generated", 0),
+        "sent": sent_total,
+        "dropped_on_purpose": rec.lines.get("dropped_on_purpose", 0),
+        "duplicated": rec.lines.get("duplicated", 0),
+        "reordered_frames": rec.lines.get("reordered_frames", 0),
+        "sent_while_server_up": in_epochs,
+        "sent_during_restarts": sent_total - in_epochs,
+        "counted_by_server": counted,
+        "lost_silently": in_epochs - counted if complete else None,
+        "exact": exact,
+        "per_server_process": per,
+    }
 
 
 def _true_positions(source: LineSource, plane: int, frame: int) -> np.ndarray | None:
@@ -599,7 +657,7 @@ def tracking_integrity(rec: ChaosRecord) -> dict[str, Any]:
         truth = _true_positions(src, p.plane, p.frame)
         if truth is None or src.n_devices < 1:
             continue
-        truth = truth[:src.n_devices]
+        truth = truth[: src.n_devices]
         devs, pos = _reported(p, planar)
         for d, xy in zip(devs, pos, strict=True):
             if d.state != DeviceState.TRACKING:
@@ -626,17 +684,30 @@ def tracking_integrity(rec: ChaosRecord) -> dict[str, Any]:
             tid = devs[i].id
             if dev in mine and mine[dev] != tid:
                 explained = any(since <= t <= r.received_ns + EVENT_WINDOW_S * 1e9 for t in resets)
-                changes.append({"uid": p.measurement_uid, "frame": p.frame, "device": int(dev),
-                                "old_id": mine[dev], "new_id": tid, "with_event": explained})
+                changes.append(
+                    {
+                        "uid": p.measurement_uid,
+                        "frame": p.frame,
+                        "device": int(dev),
+                        "old_id": mine[dev],
+                        "new_id": tid,
+                        "with_event": explained,
+                    }
+                )
             mine[dev] = tid
         prev_ns[p.measurement_uid] = r.received_ns
     silent = [c for c in changes if not c["with_event"]]
-    return {"tracking_reports": n_tracking, "tracking_off_2mm": n_off, "tracking_off_max_mm": worst_off,
-            "tracking_off_examples": off_examples, "identity_changes": len(changes),
-            "identity_changes_silent": len(silent),
-            "frames_with_silent_identity_changes": len({(c["uid"], c["frame"]) for c in silent}),
-            "identity_reset_events": len(resets),
-            "identity_change_examples": changes[:10]}
+    return {
+        "tracking_reports": n_tracking,
+        "tracking_off_2mm": n_off,
+        "tracking_off_max_mm": worst_off,
+        "tracking_off_examples": off_examples,
+        "identity_changes": len(changes),
+        "identity_changes_silent": len(silent),
+        "frames_with_silent_identity_changes": len({(c["uid"], c["frame"]) for c in silent}),
+        "identity_reset_events": len(resets),
+        "identity_change_examples": changes[:10],
+    }
 
 
 def pose_gaps(rec: ChaosRecord, top: int = 5) -> dict[str, Any]:
@@ -650,21 +721,27 @@ def pose_gaps(rec: ChaosRecord, top: int = 5) -> dict[str, Any]:
     for a, b in zip(t[:-1], t[1:], strict=True):
         spans_kill = bool(((kills >= a) & (kills <= b)).any()) if len(kills) else False
         if spans_kill:
-            restarts.append({"kill_to_pose_s": float((b - kills[(kills >= a) & (kills <= b)][0]) / 1e9),
-                             "gap_ms": float((b - a) / 1e6)})
+            restarts.append(
+                {
+                    "kill_to_pose_s": float((b - kills[(kills >= a) & (kills <= b)][0]) / 1e9),
+                    "gap_ms": float((b - a) / 1e6),
+                }
+            )
         else:
             gaps.append((int(b - a), int(a)))
     gaps.sort(reverse=True)
     longest = []
     for g, a in gaps[:top]:
         at_s = (a - rec.started_ns) / 1e9
-        during = [f["kind"] + (f"({f['variant']})" if "variant" in f else "") for f in rec.faults
-                  if f["kind"] in ("stall", "flood", "burst", "te_change") and f["t_s"] - 1.0 <= at_s
-                  <= f["t_s"] + f.get("for_s", 1.0) + 1.0]
+        during = [
+            f["kind"] + (f"({f['variant']})" if "variant" in f else "")
+            for f in rec.faults
+            if f["kind"] in ("stall", "flood", "burst", "te_change")
+            and f["t_s"] - 1.0 <= at_s <= f["t_s"] + f.get("for_s", 1.0) + 1.0
+        ]
         during += [h["why"] for h in rec.headers if a - 1e9 <= h["time_ns"] <= a + g]
         longest.append({"gap_ms": g / 1e6, "at_s": at_s, "during": sorted(set(during))})
-    return {"longest_outside_restarts_ms": gaps[0][0] / 1e6 if gaps else None, "restarts": restarts,
-            "longest": longest}
+    return {"longest_outside_restarts_ms": gaps[0][0] / 1e6 if gaps else None, "restarts": restarts, "longest": longest}
 
 
 def header_to_pose_s(rec: ChaosRecord) -> dict[str, list[float | None]]:
@@ -672,10 +749,16 @@ def header_to_pose_s(rec: ChaosRecord) -> dict[str, list[float | None]]:
     poses = sorted(rec.poses, key=lambda r: r.received_ns)
     out: dict[str, list[float | None]] = {}
     for h in rec.headers:
-        first = next((r.received_ns for r in poses if r.received_ns > h["time_ns"]
-                      and r.message.measurement_uid == h["uid"]
-                      and rec.last_sent_ns.get((h["uid"], r.message.plane, r.message.frame), 0) > h["time_ns"]),
-                     None)
+        first = next(
+            (
+                r.received_ns
+                for r in poses
+                if r.received_ns > h["time_ns"]
+                and r.message.measurement_uid == h["uid"]
+                and rec.last_sent_ns.get((h["uid"], r.message.plane, r.message.frame), 0) > h["time_ns"]
+            ),
+            None,
+        )
         # A header of the last moments has no frame after it: not a figure.
         if first is None and h["time_ns"] > rec.ended_ns - 5e9:
             continue
@@ -684,8 +767,11 @@ def header_to_pose_s(rec: ChaosRecord) -> dict[str, list[float | None]]:
 
 
 def pose_latency(rec: ChaosRecord) -> dict[str, float]:
-    e2e = [(r.received_ns - rec.last_sent_ns[k]) / 1e6 for r in rec.poses
-           if (k := (r.message.measurement_uid, r.message.plane, r.message.frame)) in rec.last_sent_ns]
+    e2e = [
+        (r.received_ns - rec.last_sent_ns[k]) / 1e6
+        for r in rec.poses
+        if (k := (r.message.measurement_uid, r.message.plane, r.message.frame)) in rec.last_sent_ns
+    ]
     return rpt.latency_summary(np.asarray(e2e, dtype=np.float64))
 
 
@@ -693,10 +779,22 @@ def rss_over_time(rec: ChaosRecord) -> dict[str, Any]:
     per: dict[int, list[tuple[float, int]]] = {}
     for t, pid, kb in rec.rss:
         per.setdefault(pid, []).append((t, kb))
-    procs = [{"pid": pid, "from_s": s[0][0], "to_s": s[-1][0], "start_mib": s[0][1] / 1024,
-              "end_mib": s[-1][1] / 1024, "max_mib": max(kb for _, kb in s) / 1024} for pid, s in per.items()]
-    return {"max_mib": max((kb for *_, kb in rec.rss), default=0) / 1024, "per_server_process": procs,
-            "samples": len(rec.rss)}
+    procs = [
+        {
+            "pid": pid,
+            "from_s": s[0][0],
+            "to_s": s[-1][0],
+            "start_mib": s[0][1] / 1024,
+            "end_mib": s[-1][1] / 1024,
+            "max_mib": max(kb for _, kb in s) / 1024,
+        }
+        for pid, s in per.items()
+    ]
+    return {
+        "max_mib": max((kb for *_, kb in rec.rss), default=0) / 1024,
+        "per_server_process": procs,
+        "samples": len(rec.rss),
+    }
 
 
 def analyze_chaos(rec: ChaosRecord) -> dict[str, Any]:
@@ -711,12 +809,20 @@ def analyze_chaos(rec: ChaosRecord) -> dict[str, Any]:
         events[f"{r.message.level}:{r.message.code}"] = events.get(f"{r.message.level}:{r.message.code}", 0) + 1
     report = {
         "settings": dataclasses.asdict(rec.plan),
-        "source": {"name": rec.source.name, "matrix": list(rec.source.header.matrix),
-                   "frames_per_pass": len(frames_of(rec.source)), "n_devices": rec.source.n_devices},
+        "source": {
+            "name": rec.source.name,
+            "matrix": list(rec.source.header.matrix),
+            "frames_per_pass": len(frames_of(rec.source)),
+            "n_devices": rec.source.n_devices,
+        },
         "duration_s": (rec.ended_ns - rec.started_ns) / 1e9,
         "lines": lines,
-        "frames": {"sent": frames_sent, "posed": len(posed & set(rec.last_sent_ns)), "poses_received": len(rec.poses),
-                   "measurements": sum(1 for h in rec.headers if h["why"] == "new_measurement")},
+        "frames": {
+            "sent": frames_sent,
+            "posed": len(posed & set(rec.last_sent_ns)),
+            "poses_received": len(rec.poses),
+            "measurements": sum(1 for h in rec.headers if h["why"] == "new_measurement"),
+        },
         "integrity": integrity,
         "pose_gaps": gaps,
         "header_to_pose_s": header_to_pose_s(rec),
@@ -725,9 +831,11 @@ def analyze_chaos(rec: ChaosRecord) -> dict[str, Any]:
         "faults": _fault_counts(rec.faults),
         "events": events,
     }
-    report["goals"] = {"lines_lost_silently==0": lines["lost_silently"] == 0,
-                       "tracking_off_2mm==0": integrity["tracking_off_2mm"] == 0,
-                       "silent_identity_changes==0": integrity["identity_changes_silent"] == 0}
+    report["goals"] = {
+        "lines_lost_silently==0": lines["lost_silently"] == 0,
+        "tracking_off_2mm==0": integrity["tracking_off_2mm"] == 0,
+        "silent_identity_changes==0": integrity["identity_changes_silent"] == 0,
+    }
     return report
 
 
@@ -741,8 +849,13 @@ def _fault_counts(faults: list[dict[str, Any]]) -> dict[str, int]:
 
 
 def format_chaos(report: dict[str, Any]) -> str:
-    ln, it, gaps, lat, rss = (report["lines"], report["integrity"], report["pose_gaps"],
-                              report["latency_end_to_end_ms"], report["server_rss"])
+    ln, it, gaps, lat, rss = (
+        report["lines"],
+        report["integrity"],
+        report["pose_gaps"],
+        report["latency_end_to_end_ms"],
+        report["server_rss"],
+    )
 
     def f(v, fmt=".1f"):
         return "-" if v is None else format(v, fmt)
@@ -763,18 +876,25 @@ def format_chaos(report: dict[str, Any]) -> str:
         f"{it['frames_with_silent_identity_changes']} frames (of {it['identity_changes']}; "
         f"{it['identity_reset_events']} identity_reset events)",
         f"longest pose gap outside restarts: {f(gaps['longest_outside_restarts_ms'])} ms; "
-        + "; ".join(f"{g['gap_ms']:.0f} ms at {g['at_s']:.0f} s ({', '.join(g['during']) or 'no fault'})"
-                    for g in gaps["longest"][:3]),
+        + "; ".join(
+            f"{g['gap_ms']:.0f} ms at {g['at_s']:.0f} s ({', '.join(g['during']) or 'no fault'})"
+            for g in gaps["longest"][:3]
+        ),
         "restarts: kill -> first pose " + ", ".join(f"{r['kill_to_pose_s']:.1f} s" for r in gaps["restarts"]),
-        "header -> first pose of a frame after it: " + "; ".join(
+        "header -> first pose of a frame after it: "
+        + "; ".join(
             f"{why} median {f(_median(v), '.2f')} s, max {f(_max(v), '.2f')} s ({len(v)}"
-            + (f", {v.count(None)} never" if None in v else "") + ")"
-            for why, v in report["header_to_pose_s"].items()),
+            + (f", {v.count(None)} never" if None in v else "")
+            + ")"
+            for why, v in report["header_to_pose_s"].items()
+        ),
         f"pose latency end to end: p50 {f(lat.get('p50'))} ms, p99 {f(lat.get('p99'))} ms, "
         f"max {f(lat.get('max'))} ms (n {lat.get('n', 0)})",
         f"server RSS: max {rss['max_mib']:.0f} MiB; per process "
-        + ", ".join(f"{p['start_mib']:.0f}->{p['end_mib']:.0f} (max {p['max_mib']:.0f})"
-                    for p in rss["per_server_process"]) + " MiB",
+        + ", ".join(
+            f"{p['start_mib']:.0f}->{p['end_mib']:.0f} (max {p['max_mib']:.0f})" for p in rss["per_server_process"]
+        )
+        + " MiB",
         "goals: " + ", ".join(f"{k} {'ok' if v else 'MISSED'}" for k, v in report["goals"].items()),
     ]
     return "\n".join(out) + "\n"
@@ -806,17 +926,29 @@ def write_chaos(report: dict[str, Any], rec: ChaosRecord, out: Path) -> list[Pat
 
 
 def run(args: argparse.Namespace) -> int:
-    plan = ChaosPlan(duration_s=args.duration_s, seed=args.seed, kill_every_s=args.kill_every_s,
-                     stall_every_s=args.stall_every_s, stall_s=args.stall_s, te_change_every_s=args.te_change_every_s,
-                     flood_every_s=args.flood_every_s, flood_queries=args.flood_queries,
-                     burst_every_s=args.burst_every_s, burst_s=args.burst_s, burst_rate=args.burst_rate,
-                     p_drop=args.p_drop, p_duplicate=args.p_duplicate, p_reorder=args.p_reorder)
+    plan = ChaosPlan(
+        duration_s=args.duration_s,
+        seed=args.seed,
+        kill_every_s=args.kill_every_s,
+        stall_every_s=args.stall_every_s,
+        stall_s=args.stall_s,
+        te_change_every_s=args.te_change_every_s,
+        flood_every_s=args.flood_every_s,
+        flood_queries=args.flood_queries,
+        burst_every_s=args.burst_every_s,
+        burst_s=args.burst_s,
+        burst_rate=args.burst_rate,
+        p_drop=args.p_drop,
+        p_duplicate=args.p_duplicate,
+        p_reorder=args.p_reorder,
+    )
     stop = stop_on_signals()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"simulating scenario {args.scenario} ({args.frames} frames per pass) ...", file=sys.stderr)
-    source = scenario_source(args.scenario, n_frames=args.frames, seed=args.seed, small=args.small,
-                             cache_dir=args.streams_dir)
+    source = scenario_source(
+        args.scenario, n_frames=args.frames, seed=args.seed, small=args.small, cache_dir=args.streams_dir
+    )
     print(f"chaos soak for {plan.duration_s:.0f} s through smart-router; logs in {out}", file=sys.stderr)
     try:
         rec = run_chaos(args, source, plan, out, stop)
@@ -831,32 +963,49 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("chaos-soak", help="real-time stream through smart-router with random faults",
-                              description=__doc__.splitlines()[0])
+    p = subparsers.add_parser(
+        "chaos-soak",
+        help="real-time stream through smart-router with random faults",
+        description=__doc__.splitlines()[0],
+    )
     p.add_argument("--duration-s", type=float, default=1800.0, help="wall time to stream (default: %(default)s)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--config", default="spheres", metavar="CHAIN", help="chain of the server (default: %(default)s)")
-    p.add_argument("--scenario", default="spheres-linear",
-                   help="scenario, one pass per measurement (default: %(default)s)")
+    p.add_argument(
+        "--scenario", default="spheres-linear", help="scenario, one pass per measurement (default: %(default)s)"
+    )
     p.add_argument("--frames", type=int, default=128, help="frames per plane in one pass (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="seeds the scenario and the fault schedule")
     p.add_argument("--small", action="store_true", help="the small 64 x 64 protocol instead of the paper's")
-    p.add_argument("--streams-dir", default="out/streams", metavar="DIR",
-                   help="reuse simulated streams kept there as MRD files (default: %(default)s)")
+    p.add_argument(
+        "--streams-dir",
+        default="out/streams",
+        metavar="DIR",
+        help="reuse simulated streams kept there as MRD files (default: %(default)s)",
+    )
     p.add_argument("--cache-dir", default=None, metavar="DIR", help="cache directory of the server")
-    p.add_argument("--server-args", default="", metavar="ARGS",
-                   help="more smart-server arguments, one string (e.g. '--max-queued-frames 4')")
+    p.add_argument(
+        "--server-args",
+        default="",
+        metavar="ARGS",
+        help="more smart-server arguments, one string (e.g. '--max-queued-frames 4')",
+    )
     p.add_argument("--prefix", default=keyspace.DEFAULT_PREFIX)
     p.add_argument("--scanner", default="chaos", help="scanner id to stream as (default: %(default)s)")
-    p.add_argument("--configure-timeout-s", type=float, default=300.0,
-                   help="how long the server may take to configure the first measurement")
+    p.add_argument(
+        "--configure-timeout-s",
+        type=float,
+        default=300.0,
+        help="how long the server may take to configure the first measurement",
+    )
     d = ChaosPlan()
     f = p.add_argument_group("faults (every ...: mean interval in s of wall time; 0 turns a fault off)")
     f.add_argument("--kill-every-s", type=float, default=d.kill_every_s, help="SIGKILL and restart the server")
     f.add_argument("--stall-every-s", type=float, default=d.stall_every_s, help="attach a stalled subscriber")
     f.add_argument("--stall-s", type=float, default=d.stall_s, help="how long it stays attached")
-    f.add_argument("--te-change-every-s", type=float, default=d.te_change_every_s,
-                   help=f"same uid, every TE +{TE_CHANGE_MS} ms")
+    f.add_argument(
+        "--te-change-every-s", type=float, default=d.te_change_every_s, help=f"same uid, every TE +{TE_CHANGE_MS} ms"
+    )
     f.add_argument("--flood-every-s", type=float, default=d.flood_every_s, help="a flood of status queries")
     f.add_argument("--flood-queries", type=int, default=d.flood_queries)
     f.add_argument("--burst-every-s", type=float, default=d.burst_every_s, help="stream faster than real time")

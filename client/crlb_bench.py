@@ -91,8 +91,9 @@ def _rms(v: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(v**2, axis=1)))) if len(v) else float("nan")
 
 
-def bench_crlb(scenarios=DEFAULT_SCENARIOS, snrs=DEFAULT_SNRS, n_frames: int | None = None,
-               seed: int = 0) -> list[dict]:
+def bench_crlb(
+    scenarios=DEFAULT_SCENARIOS, snrs=DEFAULT_SNRS, n_frames: int | None = None, seed: int = 0
+) -> list[dict]:
     """One row per scenario and SNR (module docstring); the detector run through the shipped chain."""
     from smarttrack.pipelines.chain import Pipeline
     from smarttrack.simulation.scenarios import make_scenario
@@ -119,21 +120,31 @@ def bench_crlb(scenarios=DEFAULT_SCENARIOS, snrs=DEFAULT_SNRS, n_frames: int | N
             centred = err.copy()
             for i in np.unique(devs):
                 centred[devs == i] -= err[devs == i].mean(axis=0)
-            sigma2 = sc.simulator.sigma ** 2
+            sigma2 = sc.simulator.sigma**2
             cov = np.array([unit[key] for key in keys]).reshape(-1, 2, 2) * sigma2
             cov_d = np.array([unit_dephased[key] for key in keys]).reshape(-1, 2, 2) * sigma2
             bound = float(np.sqrt(np.mean(np.trace(cov, axis1=1, axis2=2))))
             bound_d = float(np.sqrt(np.mean(np.trace(cov_d, axis1=1, axis2=2))))
-            rows.append({
-                "scenario": name, "snr": float(snr), "sigma": float(sc.simulator.sigma), "detections": len(err),
-                "missed": missed, "rms_mm": _rms(err), "rms_sd_mm": _rms(centred),
-                "floor_mm": _rms(np.array([clean[key] for key in keys if key in clean]).reshape(-1, 2)),
-                "noise_mm": _rms(noise_part),
-                "rms_axis_mm": [float(v) for v in np.sqrt(np.mean(err**2, axis=0))],
-                "bound_mm": bound, "bound_dephased_mm": bound_d,
-                "bound_axis_mm": [float(v) for v in np.sqrt(np.mean(cov[:, [0, 1], [0, 1]], axis=0))],
-                "ratio": _rms(err) / bound, "ratio_sd": _rms(centred) / bound, "ratio_noise": _rms(noise_part) / bound,
-            })
+            rows.append(
+                {
+                    "scenario": name,
+                    "snr": float(snr),
+                    "sigma": float(sc.simulator.sigma),
+                    "detections": len(err),
+                    "missed": missed,
+                    "rms_mm": _rms(err),
+                    "rms_sd_mm": _rms(centred),
+                    "floor_mm": _rms(np.array([clean[key] for key in keys if key in clean]).reshape(-1, 2)),
+                    "noise_mm": _rms(noise_part),
+                    "rms_axis_mm": [float(v) for v in np.sqrt(np.mean(err**2, axis=0))],
+                    "bound_mm": bound,
+                    "bound_dephased_mm": bound_d,
+                    "bound_axis_mm": [float(v) for v in np.sqrt(np.mean(cov[:, [0, 1], [0, 1]], axis=0))],
+                    "ratio": _rms(err) / bound,
+                    "ratio_sd": _rms(centred) / bound,
+                    "ratio_noise": _rms(noise_part) / bound,
+                }
+            )
     return rows
 
 
@@ -169,13 +180,19 @@ def bench_interference(name: str = "spheres-stationary", n_frames: int = 8, seed
         devices = sum(own)
         truth = sc.truth.frame(plane, rep).plane_mm
         for i, p in enumerate(truth):
-            parts = {"device alone": own[i], "all devices": devices, "device + background": data - devices + own[i],
-                     "everything": data}
+            parts = {
+                "device alone": own[i],
+                "all devices": devices,
+                "device + background": data - devices + own[i],
+                "everything": data,
+            }
             for label, d in parts.items():
                 r = crlb.ml_position(d, t, k, p / px, 1.0, n_iter=20)
                 errs[label].append((r - p / px) * px)
-    return [{"scenario": name, "data": label, "frames": sim.n_frames, "rms_mm": _rms(np.array(v))}
-            for label, v in errs.items()]
+    return [
+        {"scenario": name, "data": label, "frames": sim.n_frames, "rms_mm": _rms(np.array(v))}
+        for label, v in errs.items()
+    ]
 
 
 def print_interference(rows: list[dict]) -> None:
@@ -186,15 +203,21 @@ def print_interference(rows: list[dict]) -> None:
 
 def print_crlb(rows: list[dict]) -> None:
     print("\n== detector efficiency: per-frame error of the PC peak + Gaussian fit against the Cramér-Rao bound ==")
-    print(f"{'scenario':20s} {'snr':>4s} {'dets':>5s} {'miss':>4s} {'rms':>6s} {'sd':>6s} {'floor':>6s} "
-          f"{'noise':>6s} {'bound':>7s} {'bnd1-3':>7s} {'rms/b':>6s} {'sd/b':>6s} {'noise/b':>7s}")
+    print(
+        f"{'scenario':20s} {'snr':>4s} {'dets':>5s} {'miss':>4s} {'rms':>6s} {'sd':>6s} {'floor':>6s} "
+        f"{'noise':>6s} {'bound':>7s} {'bnd1-3':>7s} {'rms/b':>6s} {'sd/b':>6s} {'noise/b':>7s}"
+    )
     for r in rows:
-        print(f"{r['scenario']:20s} {r['snr']:4.0f} {r['detections']:5d} {r['missed']:4d} {r['rms_mm']:6.3f} "
-              f"{r['rms_sd_mm']:6.3f} {r['floor_mm']:6.3f} {r['noise_mm']:6.3f} {r['bound_mm']:7.4f} "
-              f"{r['bound_dephased_mm']:7.4f} {r['ratio']:6.2f} {r['ratio_sd']:6.2f} {r['ratio_noise']:7.2f}")
-    print("(mm, radial RMS over devices and frames; sd: each device's mean error removed; floor: the same frames "
-          "without noise; noise: noisy minus noise-free estimate; bound: sqrt(mean trace CRLB), all echoes; "
-          "bnd1-3: echoes 2-4 only)")
+        print(
+            f"{r['scenario']:20s} {r['snr']:4.0f} {r['detections']:5d} {r['missed']:4d} {r['rms_mm']:6.3f} "
+            f"{r['rms_sd_mm']:6.3f} {r['floor_mm']:6.3f} {r['noise_mm']:6.3f} {r['bound_mm']:7.4f} "
+            f"{r['bound_dephased_mm']:7.4f} {r['ratio']:6.2f} {r['ratio_sd']:6.2f} {r['ratio_noise']:7.2f}"
+        )
+    print(
+        "(mm, radial RMS over devices and frames; sd: each device's mean error removed; floor: the same frames "
+        "without noise; noise: noisy minus noise-free estimate; bound: sqrt(mean trace CRLB), all echoes; "
+        "bnd1-3: echoes 2-4 only)"
+    )
 
 
 def plot_crlb(rows: list[dict], path: str) -> None:

@@ -33,8 +33,11 @@ def demo(args: argparse.Namespace, stop: threading.Event) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     n_frames = int(round(args.duration_s * 10))  # the paper's protocol: ~10 frames per second per plane
-    print(f"[demo] scenario {args.scenario}: {n_frames} frames (simulated once, slower than real time, and kept "
-          f"in {out / 'stream-cache'}) ...", flush=True)
+    print(
+        f"[demo] scenario {args.scenario}: {n_frames} frames (simulated once, slower than real time, and kept "
+        f"in {out / 'stream-cache'}) ...",
+        flush=True,
+    )
     t0 = time.monotonic()
     source = scenario_source(args.scenario, n_frames=n_frames, seed=args.seed, cache_dir=out / "stream-cache")
     how = "simulated" if source.origin == "simulated" else f"read from {source.origin}"
@@ -61,8 +64,18 @@ def demo(args: argparse.Namespace, stop: threading.Event) -> int:
         zargs = zp.parse_args(["-e", endpoint, "--connect-timeout-s", "10"])
         with open_session(zargs) as session:
             print("[demo] server configuring (templates are simulated once and cached) ...", flush=True)
-            result = run_live(session, scanner_keys, source, 1.0, None, stop, server_pid=server.pid,
-                              keep_images=True, loop=False, on_progress=show)
+            result = run_live(
+                session,
+                scanner_keys,
+                source,
+                1.0,
+                None,
+                stop,
+                server_pid=server.pid,
+                keep_images=True,
+                loop=False,
+                on_progress=show,
+            )
     report = analyze(result, scanner_keys, warmup_s=2.0)
     paths = write_report(report, result, out, f"demo: {args.scenario}, real time", warmup_s=2.0)
     from .plotting import have_matplotlib
@@ -74,11 +87,15 @@ def demo(args: argparse.Namespace, stop: threading.Event) -> int:
     lat = report["latency_end_to_end_ms"]
     acc = report.get("accuracy")
     print()
-    print(f"[demo] frames: {report['frames']['poses_received']} poses for {report['stream']['frames_sent']} frames "
-          f"sent; lines lost: {report['lines']['lost']}; frames dropped: {report['frames']['dropped_by_server']}")
+    print(
+        f"[demo] frames: {report['frames']['poses_received']} poses for {report['stream']['frames_sent']} frames "
+        f"sent; lines lost: {report['lines']['lost']}; frames dropped: {report['frames']['dropped_by_server']}"
+    )
     if acc is not None:
-        print(f"[demo] mean error {acc['mean_mm']:.2f} mm (p95 {acc['p95_mm']:.2f} mm, max {acc['max_mm']:.2f} mm) "
-              f"over {acc['n_devices']} devices")
+        print(
+            f"[demo] mean error {acc['mean_mm']:.2f} mm (p95 {acc['p95_mm']:.2f} mm, max {acc['max_mm']:.2f} mm) "
+            f"over {acc['n_devices']} devices"
+        )
     else:
         print("[demo] no ground truth to compare with")
     print(f"[demo] end-to-end latency p50 {lat['p50']:.1f} ms, p99 {lat['p99']:.1f} ms, max {lat['max']:.1f} ms")
@@ -93,8 +110,12 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="out/demo", help="output directory (default: %(default)s)")
     p.add_argument("--scenario", default="spheres-linear", help="simulated scenario (default: %(default)s)")
     # A shipped chain's name, not a path into a checkout: the demo runs from an installed package too.
-    p.add_argument("--config", default="spheres", metavar="CHAIN",
-                   help="shipped chain name or CHAIN.toml path (default: %(default)s)")
+    p.add_argument(
+        "--config",
+        default="spheres",
+        metavar="CHAIN",
+        help="shipped chain name or CHAIN.toml path (default: %(default)s)",
+    )
     p.add_argument("--duration-s", type=float, default=20.0, help="stream length in seconds (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="scenario seed (default: %(default)s)")
 
@@ -110,8 +131,9 @@ def _run(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """``smart-client demo``."""
-    p = sub.add_parser("demo", help="the whole system on one machine in about half a minute",
-                       description=__doc__.splitlines()[0])
+    p = sub.add_parser(
+        "demo", help="the whole system on one machine in about half a minute", description=__doc__.splitlines()[0]
+    )
     _add_arguments(p)
     p.set_defaults(func=_run)
 

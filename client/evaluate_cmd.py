@@ -21,12 +21,19 @@ from .plotting import pyplot
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("evaluate", help="accuracy of tracked poses against ground truth",
-                              description="Tracking accuracy of replayed poses against ground truth.")
+    p = subparsers.add_parser(
+        "evaluate",
+        help="accuracy of tracked poses against ground truth",
+        description="Tracking accuracy of replayed poses against ground truth.",
+    )
     p.add_argument("--truth", required=True, metavar="JSONL", help="ground truth (GroundTruth JSON lines)")
     p.add_argument("--poses", required=True, metavar="JSONL", help="poses.jsonl written by `smart-client replay`")
-    p.add_argument("--space", choices=("auto", "plane", "scanner"), default="auto",
-                   help="compare in-plane (u, v) or 3D scanner positions (default: scanner for dual-plane)")
+    p.add_argument(
+        "--space",
+        choices=("auto", "plane", "scanner"),
+        default="auto",
+        help="compare in-plane (u, v) or 3D scanner positions (default: scanner for dual-plane)",
+    )
     p.add_argument("--loss-mm", type=float, default=2.0, help="error counted as lost (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.add_argument("--figures", metavar="DIR", help="write PNG figures to DIR")
@@ -89,7 +96,7 @@ def write_figures(aligned, out: Path, images_npz: str | None, title: str = "") -
 
     fig, ax = plt.subplots(figsize=(8, 3.2))
     for d in range(truth.shape[1]):
-        line, = ax.plot(t, aligned.estimate[:, d, fh], lw=1.2, label="tracked" if d == 0 else None)
+        (line,) = ax.plot(t, aligned.estimate[:, d, fh], lw=1.2, label="tracked" if d == 0 else None)
         ax.plot(t, truth[:, d, fh], "--", color=line.get_color(), lw=0.8, alpha=0.7, label="truth" if d == 0 else None)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("feet-head position (mm)")
@@ -111,8 +118,11 @@ def write_figures(aligned, out: Path, images_npz: str | None, title: str = "") -
         z = np.load(images_npz)
         data, frames, planes = z["data"], z["frame"], z["plane"]
         keyed = {(int(p), int(f)): i for i, (p, f) in enumerate(zip(planes, frames, strict=True))}
-        picks = [i for i in np.linspace(0, len(aligned.frames) - 1, 5).astype(int)
-                 if (int(aligned.planes[i]), int(aligned.frames[i])) in keyed]
+        picks = [
+            i
+            for i in np.linspace(0, len(aligned.frames) - 1, 5).astype(int)
+            if (int(aligned.planes[i]), int(aligned.frames[i])) in keyed
+        ]
         if picks and aligned.space == "plane":
             fig, axes = plt.subplots(1, len(picks), figsize=(3 * len(picks), 3.2))
             axes = np.atleast_1d(axes)

@@ -178,8 +178,9 @@ class Staller:
         if variant == "none":
             return
         if variant == "flood":
-            self._flood_thread = threading.Thread(target=self._flood, args=(endpoint, prefix, scanner, flood_n),
-                                                  name="status-flood", daemon=True)
+            self._flood_thread = threading.Thread(
+                target=self._flood, args=(endpoint, prefix, scanner, flood_n), name="status-flood", daemon=True
+            )
             self._flood_thread.start()
             return
         mode = {"callback": "callback", "fifo": "fifo"}.get(variant, "drain")
@@ -188,8 +189,23 @@ class Staller:
             self.relay = Relay(port)
             ep = f"tcp/127.0.0.1:{self.relay.port}"
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "smarttrack.client.fanout_bench", "--child", mode, "-e", ep, "--prefix", prefix,
-             "--scanner", scanner], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+            [
+                sys.executable,
+                "-m",
+                "smarttrack.client.fanout_bench",
+                "--child",
+                mode,
+                "-e",
+                ep,
+                "--prefix",
+                prefix,
+                "--scanner",
+                scanner,
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+        )
         line = self.proc.stdout.readline() if self.proc.stdout else ""
         if not line.startswith("ready"):
             self.close()
@@ -233,8 +249,10 @@ class HealthySubscriber:
         self.poses: list[tuple[int, int, int]] = []  # (plane, frame, received_ns)
         self.server_ms: dict[tuple[int, int], float] = {}  # last line received -> pose published, server clock
         self.events: list[tuple[int, Event]] = []
-        self._subs = [session.declare_subscriber(f"{prefix}/{scanner}/poses", self._on_pose),
-                      session.declare_subscriber(f"{prefix}/{scanner}/events", self._on_event)]
+        self._subs = [
+            session.declare_subscriber(f"{prefix}/{scanner}/poses", self._on_pose),
+            session.declare_subscriber(f"{prefix}/{scanner}/events", self._on_event),
+        ]
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
         t = time.time_ns()
@@ -288,8 +306,20 @@ class Window:
         return self.received == self.expected and self.longest_gap_ms <= GOAL_GAP_MS
 
     def as_dict(self) -> dict[str, Any]:
-        d = {k: getattr(self, k) for k in ("variant", "staller_zid", "expected", "received", "longest_gap_ms",
-                                            "latency_p50_ms", "latency_p99_ms", "server_p99_ms", "events")}
+        d = {
+            k: getattr(self, k)
+            for k in (
+                "variant",
+                "staller_zid",
+                "expected",
+                "received",
+                "longest_gap_ms",
+                "latency_p50_ms",
+                "latency_p99_ms",
+                "server_p99_ms",
+                "events",
+            )
+        }
         if self.variant == "flood":
             d.update(status_queries=self.status_queries, status_replies=self.status_replies)
         d["goal_met"] = self.ok
@@ -301,13 +331,20 @@ class Window:
         ev = ", ".join(f"{k} x{v}" for k, v in sorted(self.events.items())) or "none"
         extra = f"  status {self.status_replies}/{self.status_queries} answered" if self.variant == "flood" else ""
         srv = "-" if self.server_p99_ms is None else f"{self.server_p99_ms:.1f}"
-        return (f"{self.variant:9s} poses {self.received}/{self.expected}  longest gap {self.longest_gap_ms:.0f} ms  "
-                f"latency p50 {p50} ms p99 {p99} ms (server p99 {srv} ms)  {'ok' if self.ok else 'MISSED'}  "
-                f"events: {ev}{extra}")
+        return (
+            f"{self.variant:9s} poses {self.received}/{self.expected}  longest gap {self.longest_gap_ms:.0f} ms  "
+            f"latency p50 {p50} ms p99 {p99} ms (server p99 {srv} ms)  {'ok' if self.ok else 'MISSED'}  "
+            f"events: {ev}{extra}"
+        )
 
 
-def measure_window(w: Window, sent: dict[tuple[int, int], int], poses: list[tuple[int, int, int]],
-                   events: list[tuple[int, Event]], server_ms: dict[tuple[int, int], float] | None = None) -> Window:
+def measure_window(
+    w: Window,
+    sent: dict[tuple[int, int], int],
+    poses: list[tuple[int, int, int]],
+    events: list[tuple[int, Event]],
+    server_ms: dict[tuple[int, int], float] | None = None,
+) -> Window:
     """Fill ``w`` from the frames sent (``(plane, frame) -> last line sent_ns``) and what arrived.
 
     A frame counts if its last line was sent in the window; its pose may arrive after the window ends.
@@ -341,10 +378,21 @@ def measure_window(w: Window, sent: dict[tuple[int, int], int], poses: list[tupl
     return w
 
 
-def run_fanout(endpoint: str, port: int, source: LineSource, variants: list[str], duration_s: float,
-               settle_s: float, warmup_s: float, prefix: str = pkeys.DEFAULT_PREFIX, scanner: str = "scanner0",
-               flood_n: int = 1000, stop: threading.Event | None = None,
-               configure_timeout_s: float = 300.0, on_window=None) -> list[Window]:
+def run_fanout(
+    endpoint: str,
+    port: int,
+    source: LineSource,
+    variants: list[str],
+    duration_s: float,
+    settle_s: float,
+    warmup_s: float,
+    prefix: str = pkeys.DEFAULT_PREFIX,
+    scanner: str = "scanner0",
+    flood_n: int = 1000,
+    stop: threading.Event | None = None,
+    configure_timeout_s: float = 300.0,
+    on_window=None,
+) -> list[Window]:
     """Stream ``source`` in real time to the server at ``endpoint`` and measure each variant's window."""
     stop = stop or threading.Event()
     scanner_keys = pkeys.ScannerKeys(prefix, scanner)
@@ -356,8 +404,7 @@ def run_fanout(endpoint: str, port: int, source: LineSource, variants: list[str]
         with sent_lock:
             sent[(line.idx.slice, line.idx.repetition)] = sent_ns
 
-    with zenoh.open(client_config(endpoint)) as scanner_session, \
-            zenoh.open(client_config(endpoint)) as healthy_session:
+    with zenoh.open(client_config(endpoint)) as scanner_session, zenoh.open(client_config(endpoint)) as healthy_session:
         healthy = HealthySubscriber(healthy_session, prefix, scanner)
         streamer = Streamer(scanner_session, scanner_keys)
         stream_stop = threading.Event()
@@ -367,8 +414,13 @@ def run_fanout(endpoint: str, port: int, source: LineSource, variants: list[str]
             streamer.publish_header(source.header)
             if not streamer.wait_configured(source.header.measurement_uid, configure_timeout_s):
                 raise RuntimeError(f"the server did not configure {source.header.measurement_uid}")
-            th = threading.Thread(target=streamer.stream, args=(looped(source, None), 1.0),
-                                  kwargs={"stop": stream_stop, "on_sent": on_sent}, name="stream", daemon=True)
+            th = threading.Thread(
+                target=streamer.stream,
+                args=(looped(source, None), 1.0),
+                kwargs={"stop": stream_stop, "on_sent": on_sent},
+                name="stream",
+                daemon=True,
+            )
             th.start()
             stop.wait(warmup_s)
             for variant in variants:
@@ -426,28 +478,48 @@ def bench(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"simulating {args.scenario} ...", file=sys.stderr)
-    source = scenario_source(args.scenario, n_frames=args.frames, seed=0, small=args.small,
-                             cache_dir=args.streams_dir)
+    source = scenario_source(args.scenario, n_frames=args.frames, seed=0, small=args.small, cache_dir=args.streams_dir)
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     extra = ("--cache-dir", args.cache_dir) if args.cache_dir else ()
     load = os.getloadavg()
     with SpawnedServer(args.config, endpoint, out / "server.log", extra) as server:
         server.wait_ready(300.0)
-        windows = run_fanout(endpoint, port, source, variants, args.duration_s, args.settle_s, args.warmup_s,
-                             flood_n=args.status_flood, stop=stop, on_window=lambda w: print(w.line(), flush=True))
-    report = {"scenario": args.scenario, "small": args.small, "duration_s": args.duration_s,
-              "load_average_1_5_15": list(load), "cpus": os.cpu_count(), "goal_gap_ms": GOAL_GAP_MS,
-              "windows": [w.as_dict() for w in windows]}
+        windows = run_fanout(
+            endpoint,
+            port,
+            source,
+            variants,
+            args.duration_s,
+            args.settle_s,
+            args.warmup_s,
+            flood_n=args.status_flood,
+            stop=stop,
+            on_window=lambda w: print(w.line(), flush=True),
+        )
+    report = {
+        "scenario": args.scenario,
+        "small": args.small,
+        "duration_s": args.duration_s,
+        "load_average_1_5_15": list(load),
+        "cpus": os.cpu_count(),
+        "goal_gap_ms": GOAL_GAP_MS,
+        "windows": [w.as_dict() for w in windows],
+    }
     (out / "report.json").write_text(json.dumps(report, indent=2))
-    print(f"load average at start {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} on {os.cpu_count()} CPUs; "
-          f"wrote {out / 'report.json'}")
+    print(
+        f"load average at start {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} on {os.cpu_count()} CPUs; "
+        f"wrote {out / 'report.json'}"
+    )
     return 0 if all(w.ok for w in windows) else 1
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench-fanout", help="does a stalled subscriber delay the poses of a healthy one?",
-                       description=__doc__.split("\n\n")[0])
+    p = sub.add_parser(
+        "bench-fanout",
+        help="does a stalled subscriber delay the poses of a healthy one?",
+        description=__doc__.split("\n\n")[0],
+    )
     add_arguments(p)
     p.set_defaults(func=bench)
 

@@ -167,8 +167,10 @@ def fig4(cases: dict[str, Case], out: Path) -> Path:
     rows = []
     for key in ("spheres", "needle"):
         c = cases[key]
-        for label, profiles in (("full", np.arange(c.header.n_profiles)),
-                                (f"{c.header.acceleration}x under", c.frame_profiles)):
+        for label, profiles in (
+            ("full", np.arange(c.header.n_profiles)),
+            (f"{c.header.acceleration}x under", c.frame_profiles),
+        ):
             img, pc = _pc_maps(c, profiles)
             prod = np.cumprod(pc / pc.reshape(pc.shape[0], -1).max(axis=1)[:, None, None], axis=0)
             half = 24
@@ -181,8 +183,9 @@ def fig4(cases: dict[str, Case], out: Path) -> Path:
         for e, img in enumerate(imgs):
             _show(axes[i, e], img, f"echo {e + 1}" if i == 0 else None)
         axes[i, 0].set_ylabel(label, fontsize=6)
-    fig.suptitle("Fully sampled vs one undersampled frame; product of PC maps up to each echo (cf. paper Fig. 4)",
-                 fontsize=8)
+    fig.suptitle(
+        "Fully sampled vs one undersampled frame; product of PC maps up to each echo (cf. paper Fig. 4)", fontsize=8
+    )
     return _save(fig, out / "fig4_undersampling.png")
 
 

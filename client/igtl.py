@@ -157,8 +157,15 @@ class StatusMessage(igtl_messages.MessageBase):
     pyigtl packs the header and CRC; this class packs only the body, on pyigtl's MessageBase.
     """
 
-    def __init__(self, code: int = StatusCode.OK, subcode: int = 0, error_name: str = "", status_string: str = "",
-                 timestamp: float | None = None, device_name: str | None = None):
+    def __init__(
+        self,
+        code: int = StatusCode.OK,
+        subcode: int = 0,
+        error_name: str = "",
+        status_string: str = "",
+        timestamp: float | None = None,
+        device_name: str | None = None,
+    ):
         super().__init__(timestamp=timestamp, device_name=device_name)
         self._message_type = "STATUS"
         self.code = int(code)
@@ -172,8 +179,11 @@ class StatusMessage(igtl_messages.MessageBase):
 
     def _pack_content(self) -> bytes:
         name = self.error_name.encode("ascii", "replace")[:20]
-        return (struct.pack("> H q 20s", self.code, self.subcode, name)
-                + self.status_string.encode("utf-8", "replace") + b"\0")
+        return (
+            struct.pack("> H q 20s", self.code, self.subcode, name)
+            + self.status_string.encode("utf-8", "replace")
+            + b"\0"
+        )
 
     def _unpack_content(self, content: bytes) -> None:
         self.code, self.subcode, name = struct.unpack("> H q 20s", content[:30])
@@ -195,10 +205,14 @@ def event_status(event: Event, timestamp_s: float) -> StatusMessage | None:
         return None
     where = ", ".join(f"{k} {event.context[k]}" for k in ("device", "frame", "plane") if k in event.context)
     text = f"{event.level} {event.code}: {event.message}" + (f" ({where})" if where else "")
-    return StatusMessage(code=EVENT_STATUS_CODES.get(event.code, StatusCode.UNKNOWN_ERROR),
-                         subcode=SUBCODE_ERROR if event.level == Level.ERROR else SUBCODE_WARNING,
-                         error_name=event.code[:20], status_string=text, timestamp=timestamp_s,
-                         device_name=EVENTS_DEVICE)
+    return StatusMessage(
+        code=EVENT_STATUS_CODES.get(event.code, StatusCode.UNKNOWN_ERROR),
+        subcode=SUBCODE_ERROR if event.level == Level.ERROR else SUBCODE_WARNING,
+        error_name=event.code[:20],
+        status_string=text,
+        timestamp=timestamp_s,
+        device_name=EVENTS_DEVICE,
+    )
 
 
 # ------------------------------------------------------------------------------------------ poses and images
@@ -261,14 +275,24 @@ def pose_messages(pose: PoseFrame, timestamp_s: float, lost: set[int]) -> list[i
         if d.state == DeviceState.LOST:
             if d.id not in lost:
                 lost.add(d.id)
-                out.append(StatusMessage(StatusCode.NOT_FOUND, 0, "track_lost",
-                                         f"device {d.id} lost at frame {pose.frame} (plane {pose.plane}); "
-                                         "its last TRANSFORM is stale", timestamp_s, name))
+                out.append(
+                    StatusMessage(
+                        StatusCode.NOT_FOUND,
+                        0,
+                        "track_lost",
+                        f"device {d.id} lost at frame {pose.frame} (plane {pose.plane}); its last TRANSFORM is stale",
+                        timestamp_s,
+                        name,
+                    )
+                )
             continue
         if d.id in lost:
             lost.discard(d.id)
-            out.append(StatusMessage(StatusCode.OK, 0, "", f"device {d.id} tracked again at frame {pose.frame}",
-                                     timestamp_s, name))
+            out.append(
+                StatusMessage(
+                    StatusCode.OK, 0, "", f"device {d.id} tracked again at frame {pose.frame}", timestamp_s, name
+                )
+            )
         out.append(pyigtl.TransformMessage(device_transform(d.position_mm), timestamp=timestamp_s, device_name=name))
     return out
 
@@ -276,18 +300,21 @@ def pose_messages(pose: PoseFrame, timestamp_s: float, lost: set[int]) -> list[i
 def image_message(image: Image, timestamp_s: float, k_spacing_mm: float = 1.0) -> pyigtl.ImageMessage:
     """IMAGE ``Anatomical`` / ``PC`` (:func:`image_name`), float32, its IJK -> RAS from the plane geometry."""
     # pyigtl's image axes are (k, j, i): one slice of (rows, columns).
-    return pyigtl.ImageMessage(np.ascontiguousarray(image.data[None], dtype=np.float32),
-                               ijk_to_world_matrix=image_ijk_to_ras(image, k_spacing_mm),
-                               world_coordinate_system="ras", timestamp=timestamp_s,
-                               device_name=image_name(image.kind, image.plane))
+    return pyigtl.ImageMessage(
+        np.ascontiguousarray(image.data[None], dtype=np.float32),
+        ijk_to_world_matrix=image_ijk_to_ras(image, k_spacing_mm),
+        world_coordinate_system="ras",
+        timestamp=timestamp_s,
+        device_name=image_name(image.kind, image.plane),
+    )
 
 
 # ------------------------------------------------------------------------------------------ plane requests
 def plane_index(name: str) -> int | None:
     """The plane of a ``PLANE_<n>`` TRANSFORM name, or None for any other name."""
-    if not name.startswith(PLANE_PREFIX) or not name[len(PLANE_PREFIX):].isdigit():
+    if not name.startswith(PLANE_PREFIX) or not name[len(PLANE_PREFIX) :].isdigit():
         return None
-    return int(name[len(PLANE_PREFIX):])
+    return int(name[len(PLANE_PREFIX) :])
 
 
 def plane_request_from_transform(name: str, matrix: np.ndarray, source: str, time_ns: int) -> PlaneRequest:
@@ -310,8 +337,10 @@ def plane_request_from_transform(name: str, matrix: np.ndarray, source: str, tim
     r = m[:3, :3]
     err = float(np.abs(r.T @ r - np.eye(3)).max())
     if err > ORTHONORMAL_TOLERANCE:
-        raise ValueError(f"{name}: the rotation columns (read, phase, slice) are not orthonormal "
-                         f"(|R^T R - I| = {err:.3g} > {ORTHONORMAL_TOLERANCE})")
+        raise ValueError(
+            f"{name}: the rotation columns (read, phase, slice) are not orthonormal "
+            f"(|R^T R - I| = {err:.3g} > {ORTHONORMAL_TOLERANCE})"
+        )
     cols = [lps_to_ras(r[:, i]) for i in range(3)]
     cols = [c / np.linalg.norm(c) for c in cols]  # exactly unit after float32 transport
     geometry = PlaneGeometry(tuple(lps_to_ras(m[:3, 3]).tolist()), *(tuple(c.tolist()) for c in cols))
@@ -364,7 +393,7 @@ def read_message(sock: socket.socket) -> igtl_messages.MessageBase | tuple[str, 
     header = _recv_exactly(sock, HEADER_SIZE)
     if header is None:
         return None
-    version, = struct.unpack_from("> H", header, 0)
+    (version,) = struct.unpack_from("> H", header, 0)
     if version not in (1, 2):
         raise GarbageError(f"header version {version} (OpenIGTLink has 1 and 2)")
     try:
@@ -379,7 +408,7 @@ def read_message(sock: socket.socket) -> igtl_messages.MessageBase | tuple[str, 
     body = _recv_exactly(sock, fields["body_size"])
     if body is None:
         raise GarbageError(f"connection closed inside a {mtype} body")
-    crc, = struct.unpack_from("> Q", header, 50)
+    (crc,) = struct.unpack_from("> Q", header, 50)
     if igtl_messages.CRC64(body) != crc:
         raise GarbageError(f"{mtype} {fields['device_name']!r}: CRC-64 mismatch")
     msg = igtl_messages.MessageBase.create_message(mtype)
@@ -424,10 +453,18 @@ class IgtlBridge:
         Slice spacing given to the single-slice IMAGE (display thickness in Slicer).
     """
 
-    def __init__(self, session: zenoh.Session, prefix: str = keys.DEFAULT_PREFIX,
-                 scanner: str = keys.DEFAULT_SCANNER, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
-                 image_rate_hz: float = 5.0, send_pc: bool = False, queue_size: int = 64,
-                 k_spacing_mm: float = 1.0):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        prefix: str = keys.DEFAULT_PREFIX,
+        scanner: str = keys.DEFAULT_SCANNER,
+        host: str = "127.0.0.1",
+        port: int = DEFAULT_PORT,
+        image_rate_hz: float = 5.0,
+        send_pc: bool = False,
+        queue_size: int = 64,
+        k_spacing_mm: float = 1.0,
+    ):
         if queue_size < 1:
             raise ValueError(f"queue_size must be >= 1, got {queue_size}")
         if not image_rate_hz >= 0:
@@ -452,15 +489,26 @@ class IgtlBridge:
         self._listener.settimeout(0.2)
         self.host, self.port = self._listener.getsockname()[:2]
         self._plane_pub = session.declare_publisher(
-            self.keys.plane_request, encoding=keys.ENCODING, reliability=zenoh.Reliability.RELIABLE,
-            congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
-        topics = {"poses": (self.keys.poses, PoseFrame), "events": (self.keys.events, Event),
-                  "metrics": (self.keys.metrics, FrameMetrics), "images": (f"{self.keys.prefix}/{scanner}/images/*",
-                                                                           Image)}
-        self._subs = [session.declare_subscriber(key, self._on_sample(topic, expect))
-                      for topic, (key, expect) in topics.items()]
-        self._threads = [threading.Thread(target=self._accept_loop, name="igtl-accept", daemon=True),
-                         threading.Thread(target=self._dispatch_loop, name="igtl-dispatch", daemon=True)]
+            self.keys.plane_request,
+            encoding=keys.ENCODING,
+            reliability=zenoh.Reliability.RELIABLE,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.INTERACTIVE_HIGH,
+            express=True,
+        )
+        topics = {
+            "poses": (self.keys.poses, PoseFrame),
+            "events": (self.keys.events, Event),
+            "metrics": (self.keys.metrics, FrameMetrics),
+            "images": (f"{self.keys.prefix}/{scanner}/images/*", Image),
+        }
+        self._subs = [
+            session.declare_subscriber(key, self._on_sample(topic, expect)) for topic, (key, expect) in topics.items()
+        ]
+        self._threads = [
+            threading.Thread(target=self._accept_loop, name="igtl-accept", daemon=True),
+            threading.Thread(target=self._dispatch_loop, name="igtl-dispatch", daemon=True),
+        ]
         for t in self._threads:
             t.start()
 
@@ -471,10 +519,12 @@ class IgtlBridge:
             # client), because a hand-over to another thread costs milliseconds on a loaded host.
             def on_pose(sample: zenoh.Sample) -> None:
                 self._handle(time.perf_counter_ns(), topic, expect, sample.payload.to_bytes())
+
             return on_pose
 
         def on_sample(sample: zenoh.Sample) -> None:
             self._inbox.put((time.perf_counter_ns(), topic, expect, sample.payload.to_bytes()))
+
         return on_sample
 
     def _handle(self, received_ns: int, topic: str, expect: type, payload: bytes) -> None:
@@ -550,8 +600,7 @@ class IgtlBridge:
                     c.n_dropped += 1
                     self.counters.messages_dropped_slow_client += 1
                     if c.n_dropped in (1, 10, 100, 1000) or c.n_dropped % 10000 == 0:
-                        log.warning("igtl client %s is not reading: %d messages dropped so far", c.peer,
-                                    c.n_dropped)
+                        log.warning("igtl client %s is not reading: %d messages dropped so far", c.peer, c.n_dropped)
                 if not c.items and not c.sending and not c.closed:
                     # Nothing queued: write now without blocking (the common case; saves the writer's wake-up).
                     try:
@@ -591,10 +640,12 @@ class IgtlBridge:
                 self._clients.append(client)
             self.counters.clients_connected += 1
             log.info("igtl client %s connected (%d now)", client.peer, self.n_clients)
-            threading.Thread(target=self._write_loop, args=(client,), name=f"igtl-write-{client.peer}",
-                             daemon=True).start()
-            threading.Thread(target=self._read_loop, args=(client,), name=f"igtl-read-{client.peer}",
-                             daemon=True).start()
+            threading.Thread(
+                target=self._write_loop, args=(client,), name=f"igtl-write-{client.peer}", daemon=True
+            ).start()
+            threading.Thread(
+                target=self._read_loop, args=(client,), name=f"igtl-read-{client.peer}", daemon=True
+            ).start()
 
     def _write_loop(self, c: _Client) -> None:
         while True:
@@ -643,8 +694,9 @@ class IgtlBridge:
             except (ValueError, ProtocolError) as exc:
                 self.counters.plane_requests_rejected += 1
                 log.warning("igtl client %s: plane request refused: %s", c.peer, exc)
-                reply = StatusMessage(StatusCode.CONFIG_ERROR, 0, "plane_request", f"refused: {exc}",
-                                      device_name=msg.device_name[:20])
+                reply = StatusMessage(
+                    StatusCode.CONFIG_ERROR, 0, "plane_request", f"refused: {exc}", device_name=msg.device_name[:20]
+                )
                 with c.cond:
                     c.items.append((reply.pack(), None, False))
                     c.cond.notify()

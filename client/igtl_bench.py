@@ -59,11 +59,19 @@ def run_bench(n_frames: int, rate_hz: float, n_devices: int, n_clients: int, n_s
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     k = keys.ScannerKeys(scanner="bench")
     stop = threading.Event()
-    with zenoh.open(_config("router", endpoint)), zenoh.open(_config("client", endpoint)) as pub_session, \
-            zenoh.open(_config("client", endpoint)) as bridge_session:
-        pub = pub_session.declare_publisher(k.poses, encoding=keys.ENCODING, reliability=zenoh.Reliability.RELIABLE,
-                                            congestion_control=zenoh.CongestionControl.BLOCK,
-                                            priority=zenoh.Priority.REAL_TIME, express=True)
+    with (
+        zenoh.open(_config("router", endpoint)),
+        zenoh.open(_config("client", endpoint)) as pub_session,
+        zenoh.open(_config("client", endpoint)) as bridge_session,
+    ):
+        pub = pub_session.declare_publisher(
+            k.poses,
+            encoding=keys.ENCODING,
+            reliability=zenoh.Reliability.RELIABLE,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+        )
         with IgtlBridge(bridge_session, scanner="bench", port=0) as bridge:
             socks = [socket.create_connection(("127.0.0.1", bridge.port)) for _ in range(n_clients + n_stalled)]
             for s in socks[n_stalled:]:
@@ -77,8 +85,10 @@ def run_bench(n_frames: int, rate_hz: float, n_devices: int, n_clients: int, n_s
             for f in range(n_frames):
                 time.sleep(max(0.0, t0 + f / rate_hz - time.monotonic()))
                 now_ns = time.time_ns()
-                devices = tuple(DevicePose(d, tuple(rng.uniform(-50, 50, 3)), (0.0, 0.0), (0.0, 0.0, 0.0), 1.0,
-                                           "tracking") for d in range(n_devices))
+                devices = tuple(
+                    DevicePose(d, tuple(rng.uniform(-50, 50, 3)), (0.0, 0.0), (0.0, 0.0, 0.0), 1.0, "tracking")
+                    for d in range(n_devices)
+                )
                 pub.put(encode(PoseFrame("bench", f, 0, f / rate_hz, devices, Latency(now_ns, now_ns, 1.0))))
             expected = n_frames * n_clients
             deadline = time.monotonic() + 10
@@ -89,8 +99,12 @@ def run_bench(n_frames: int, rate_hz: float, n_devices: int, n_clients: int, n_s
             stop.set()
             for s in socks:
                 s.close()
-    out = {"n": float(len(lat_ms)), "p50_ms": float(np.percentile(lat_ms, 50)),
-           "p99_ms": float(np.percentile(lat_ms, 99)), "max_ms": float(lat_ms.max())}
+    out = {
+        "n": float(len(lat_ms)),
+        "p50_ms": float(np.percentile(lat_ms, 50)),
+        "p99_ms": float(np.percentile(lat_ms, 99)),
+        "max_ms": float(lat_ms.max()),
+    }
     out.update({k: float(v) for k, v in counters.items()})
     return out
 
@@ -104,12 +118,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stalled", type=int, default=1, help="clients that never read")
     args = p.parse_args(argv)
     r = run_bench(args.frames, args.rate_hz, args.devices, args.clients, args.stalled)
-    print(f"bridge latency (Zenoh pose received -> TRANSFORMs written), {int(r['n'])} writes of {args.frames} frames "
-          f"x {args.devices} devices to {args.clients} reading clients (+{args.stalled} stalled): "
-          f"p50 {r['p50_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, max {r['max_ms']:.3f} ms "
-          f"(goal p99 <= {GOAL_P99_MS} ms: {'met' if r['p99_ms'] <= GOAL_P99_MS else 'MISSED'})")
-    print(f"dropped for the stalled clients: {int(r['messages_dropped_slow_client'])}; "
-          f"transforms {int(r['transforms'])}")
+    print(
+        f"bridge latency (Zenoh pose received -> TRANSFORMs written), {int(r['n'])} writes of {args.frames} frames "
+        f"x {args.devices} devices to {args.clients} reading clients (+{args.stalled} stalled): "
+        f"p50 {r['p50_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, max {r['max_ms']:.3f} ms "
+        f"(goal p99 <= {GOAL_P99_MS} ms: {'met' if r['p99_ms'] <= GOAL_P99_MS else 'MISSED'})"
+    )
+    print(
+        f"dropped for the stalled clients: {int(r['messages_dropped_slow_client'])}; transforms {int(r['transforms'])}"
+    )
     return 0
 
 

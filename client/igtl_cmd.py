@@ -27,14 +27,18 @@ def run(args: argparse.Namespace) -> int:
         return 1
     with session:
         try:
-            bridge = IgtlBridge(session, args.prefix, args.scanner, args.host, args.port, args.image_rate_hz,
-                                args.pc, args.queue_size)
+            bridge = IgtlBridge(
+                session, args.prefix, args.scanner, args.host, args.port, args.image_rate_hz, args.pc, args.queue_size
+            )
         except OSError as exc:
             print(f"smart-client igtl: cannot listen on {args.host}:{args.port}: {exc}", file=sys.stderr)
             return 1
         with bridge:
-            print(f"serving OpenIGTLink on {bridge.host}:{bridge.port} for {args.prefix}/{args.scanner} "
-                  "(Ctrl-C to stop)", file=sys.stderr, flush=True)
+            print(
+                f"serving OpenIGTLink on {bridge.host}:{bridge.port} for {args.prefix}/{args.scanner} (Ctrl-C to stop)",
+                file=sys.stderr,
+                flush=True,
+            )
             stop.wait(args.duration_s)
         counts = bridge.counters.as_dict()
     print("igtl: " + ", ".join(f"{k} {v}" for k, v in counts.items()), file=sys.stderr)
@@ -42,18 +46,30 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("igtl", help="OpenIGTLink server for 3D Slicer (poses, images, events, planes)",
-                              description=__doc__.splitlines()[0])
+    p = subparsers.add_parser(
+        "igtl",
+        help="OpenIGTLink server for 3D Slicer (poses, images, events, planes)",
+        description=__doc__.splitlines()[0],
+    )
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help="TCP port (default: %(default)s)")
-    p.add_argument("--host", default="127.0.0.1",
-                   help="address to listen on (default: %(default)s; 0.0.0.0 for every interface)")
+    p.add_argument(
+        "--host", default="127.0.0.1", help="address to listen on (default: %(default)s; 0.0.0.0 for every interface)"
+    )
     p.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key prefix (default: %(default)s)")
     p.add_argument("--scanner", default=keys.DEFAULT_SCANNER, help="scanner id (default: %(default)s)")
-    p.add_argument("--image-rate-hz", type=float, default=5.0,
-                   help="at most this many IMAGE messages per second per image; 0: none (default: %(default)s)")
+    p.add_argument(
+        "--image-rate-hz",
+        type=float,
+        default=5.0,
+        help="at most this many IMAGE messages per second per image; 0: none (default: %(default)s)",
+    )
     p.add_argument("--pc", action="store_true", help="also send the phase-correlation image as IMAGE 'PC'")
-    p.add_argument("--queue-size", type=int, default=64,
-                   help="messages queued per client before the oldest is dropped (default: %(default)s)")
+    p.add_argument(
+        "--queue-size",
+        type=int,
+        default=64,
+        help="messages queued per client before the oldest is dropped (default: %(default)s)",
+    )
     p.add_argument("--duration-s", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
     add_zenoh_arguments(p, "client")
     p.set_defaults(func=run)

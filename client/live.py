@@ -58,11 +58,21 @@ class SpawnedServer:
 
     ready_text = "smart-server ready"
 
-    def __init__(self, config: str | Path, endpoint: str, log_path: Path, extra: tuple[str, ...] = (),
-                 connect: bool = False):
+    def __init__(
+        self, config: str | Path, endpoint: str, log_path: Path, extra: tuple[str, ...] = (), connect: bool = False
+    ):
         where = ["--mode", "peer", "-e", endpoint] if connect else ["-l", endpoint]
-        self.cmd = [sys.executable, "-m", "smarttrack.server.main", "--config", str(config), *where,
-                    "--log-level", "INFO", *extra]
+        self.cmd = [
+            sys.executable,
+            "-m",
+            "smarttrack.server.main",
+            "--config",
+            str(config),
+            *where,
+            "--log-level",
+            "INFO",
+            *extra,
+        ]
         self.log_path = Path(log_path)
         self.proc: subprocess.Popen | None = None
         self.returncode: int | None = None
@@ -73,8 +83,9 @@ class SpawnedServer:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = self.log_path.open("a" if self.n_starts else "w")
         self.n_starts += 1
-        self.proc = subprocess.Popen(self.cmd, stdout=self._log, stderr=subprocess.STDOUT,
-                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        self.proc = subprocess.Popen(
+            self.cmd, stdout=self._log, stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1")
+        )
         self._log_offset = self.log_path.stat().st_size
         return self
 
@@ -93,8 +104,10 @@ class SpawnedServer:
                 if self.ready_text in f.read():
                     return
             if self.proc.poll() is not None:
-                raise RuntimeError(f"{name} exited with {self.proc.returncode}; its log "
-                                   f"{self.log_path}:\n{self.log_path.read_text()[-2000:]}")
+                raise RuntimeError(
+                    f"{name} exited with {self.proc.returncode}; its log "
+                    f"{self.log_path}:\n{self.log_path.read_text()[-2000:]}"
+                )
             time.sleep(0.05)
         raise RuntimeError(f"{name} not ready after {timeout_s:.0f} s; see {self.log_path}")
 
@@ -131,8 +144,7 @@ class SpawnedRouter(SpawnedServer):
     ready_text = "smart-router ready"
 
     def __init__(self, endpoint: str, log_path: Path, extra: tuple[str, ...] = ()):
-        self.cmd = [sys.executable, "-m", "smarttrack.transport.router", "-l", endpoint, "--log-level", "INFO",
-                    *extra]
+        self.cmd = [sys.executable, "-m", "smarttrack.transport.router", "-l", endpoint, "--log-level", "INFO", *extra]
         self.endpoint = endpoint
         self.log_path = Path(log_path)
         self.proc = None
@@ -197,10 +209,21 @@ def _still_preparing(events: list[Received]) -> bool:
     return False
 
 
-def run_live(session, keys: ScannerKeys, source: LineSource, rate: float | None, duration_s: float | None,
-             stop: threading.Event, server_pid: int | None = None, congestion: str = "block",
-             keep_images: bool = False, configure_timeout_s: float = 300.0, loop: bool = True,
-             on_progress=None, wait_configured: bool = True) -> LiveResult:
+def run_live(
+    session,
+    keys: ScannerKeys,
+    source: LineSource,
+    rate: float | None,
+    duration_s: float | None,
+    stop: threading.Event,
+    server_pid: int | None = None,
+    congestion: str = "block",
+    keep_images: bool = False,
+    configure_timeout_s: float = 300.0,
+    loop: bool = True,
+    on_progress=None,
+    wait_configured: bool = True,
+) -> LiveResult:
     """Stream ``source`` (looped as one measurement) to the server and collect its outputs.
 
     Parameters
@@ -235,11 +258,14 @@ def run_live(session, keys: ScannerKeys, source: LineSource, rate: float | None,
             before = streamer.query_status()
             result.status_before = before[0] if before else None
             streamer.publish_header(source.header)
-            result.configured = (not wait_configured
-                                 or streamer.wait_configured(source.header.measurement_uid, configure_timeout_s))
+            result.configured = not wait_configured or streamer.wait_configured(
+                source.header.measurement_uid, configure_timeout_s
+            )
             if not result.configured:
-                raise RuntimeError(f"the server did not configure measurement {source.header.measurement_uid} "
-                                   f"within {configure_timeout_s:.0f} s (see its events/log)")
+                raise RuntimeError(
+                    f"the server did not configure measurement {source.header.measurement_uid} "
+                    f"within {configure_timeout_s:.0f} s (see its events/log)"
+                )
             lines = looped(source, None) if loop and duration_s is not None else source.lines
             done = threading.Event()
             box: dict[str, Any] = {}
@@ -297,6 +323,7 @@ def analyze(result: LiveResult, keys: ScannerKeys, warmup_s: float) -> dict[str,
     stats = result.stats
     e2e = rpt.end_to_end_latency_ms(result.poses, stats.last_sent_ns)
     server = rpt.server_latency_ms(result.poses)
+
     def delta(name: str) -> int | None:
         key = f"{keys.scanner}.{name}"
         if result.status_after is None:
@@ -310,22 +337,38 @@ def analyze(result: LiveResult, keys: ScannerKeys, warmup_s: float) -> dict[str,
     frames_sent = len(stats.last_sent_ns)
     pose_frames = {(r.message.plane, r.message.frame) for r in result.poses}
     report: dict[str, Any] = {
-        "source": {"name": src.name, "measurement_uid": src.header.measurement_uid,
-                   "matrix": list(src.header.matrix), "n_planes": len(src.header.planes),
-                   "n_coils": src.header.n_coils, "n_echoes": src.header.n_echoes,
-                   "lines_per_frame": src.header.profiles_per_frame * src.header.n_echoes},
-        "stream": {"duration_s": stats.duration_s, "lines_sent": stats.lines_sent, "frames_sent": frames_sent,
-                   "mb_sent": stats.bytes_sent / 1e6, "max_lag_ms": stats.max_lag_ms,
-                   "slowest_put_ms": stats.put_ms_max, "interrupted": stats.interrupted},
-        "lines": {"received_by_server": received,
-                  "lost": None if received is None else stats.lines_sent - received,
-                  "discarded_by_server_fifo": delta("inbound_overflow"),
-                  "malformed": delta("lines_malformed"),
-                  "missing_in_frames": missing},
-        "frames": {"poses_received": len(result.poses), "metrics_received": len(result.metrics),
-                   "without_pose": len(set(stats.last_sent_ns) - pose_frames),
-                   "dropped_by_server": sess.get("frames_dropped"),
-                   "failed_in_pipeline": sess.get("frames_failed")},
+        "source": {
+            "name": src.name,
+            "measurement_uid": src.header.measurement_uid,
+            "matrix": list(src.header.matrix),
+            "n_planes": len(src.header.planes),
+            "n_coils": src.header.n_coils,
+            "n_echoes": src.header.n_echoes,
+            "lines_per_frame": src.header.profiles_per_frame * src.header.n_echoes,
+        },
+        "stream": {
+            "duration_s": stats.duration_s,
+            "lines_sent": stats.lines_sent,
+            "frames_sent": frames_sent,
+            "mb_sent": stats.bytes_sent / 1e6,
+            "max_lag_ms": stats.max_lag_ms,
+            "slowest_put_ms": stats.put_ms_max,
+            "interrupted": stats.interrupted,
+        },
+        "lines": {
+            "received_by_server": received,
+            "lost": None if received is None else stats.lines_sent - received,
+            "discarded_by_server_fifo": delta("inbound_overflow"),
+            "malformed": delta("lines_malformed"),
+            "missing_in_frames": missing,
+        },
+        "frames": {
+            "poses_received": len(result.poses),
+            "metrics_received": len(result.metrics),
+            "without_pose": len(set(stats.last_sent_ns) - pose_frames),
+            "dropped_by_server": sess.get("frames_dropped"),
+            "failed_in_pipeline": sess.get("frames_failed"),
+        },
         "latency_end_to_end_ms": rpt.latency_summary(e2e),
         "latency_server_ms": rpt.latency_summary(server),
         "stage_ms_p50_p99": _stage_summary(result.metrics),
@@ -432,14 +475,23 @@ def live_integrity(result: LiveResult, off_mm: float = 2.0) -> dict[str, Any] | 
             if true_mm is None:
                 continue
             true = src.header.planes[p.plane].to_plane_mm(true_mm) if planar else np.asarray(true_mm)
-            yield (true, [d.plane_mm if planar else d.position_mm for d in p.devices], [d.state for d in p.devices],
-                   [d.id for d in p.devices], f"{p.frame}/{p.frame % period}")
+            yield (
+                true,
+                [d.plane_mm if planar else d.position_mm for d in p.devices],
+                [d.state for d in p.devices],
+                [d.id for d in p.devices],
+                f"{p.frame}/{p.frame % period}",
+            )
 
     counts = integrity_counts(rows(), off_mm)
     codes = [r.message.code for r in result.events]
     counts["where"] = ", ".join(counts["where"][:20])
-    return {**counts, "identity_resets": codes.count("identity_reset"), "diverged": codes.count("track_diverged"),
-            "stale_poses": sum(bool(getattr(r.message, "stale", False)) for r in result.poses)}
+    return {
+        **counts,
+        "identity_resets": codes.count("identity_reset"),
+        "diverged": codes.count("track_diverged"),
+        "stale_poses": sum(bool(getattr(r.message, "stale", False)) for r in result.poses),
+    }
 
 
 def track_accuracy(result: LiveResult, first_pass: bool = False) -> tuple[dict[str, Any], tuple] | None:
@@ -472,8 +524,9 @@ def write_report(report: dict[str, Any], result: LiveResult, out: Path, title: s
         log.warning("no figures in %s: matplotlib is not installed (%s)", out, PLOTS_EXTRA)
         return paths
     e2e = rpt.end_to_end_latency_ms(result.poses, result.stats.last_sent_ns)
-    paths["latency_histogram"] = rpt.plot_latency_histogram(e2e, rpt.server_latency_ms(result.poses),
-                                                            out / "latency_histogram.png", title)
+    paths["latency_histogram"] = rpt.plot_latency_histogram(
+        e2e, rpt.server_latency_ms(result.poses), out / "latency_histogram.png", title
+    )
     if result.rss:
         paths["server_rss"] = rpt.plot_rss(result.rss, out / "server_rss.png", warmup_s)
     acc = track_accuracy(result, first_pass=True)

@@ -45,8 +45,14 @@ class OutputCollector:
         Images are large; without this they are counted but not kept.
     """
 
-    def __init__(self, session: zenoh.Session, prefix: str = keys.DEFAULT_PREFIX, scanner: str = "*",
-                 topics: tuple[str, ...] = ("poses", "metrics", "events"), keep_images: bool = True):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        prefix: str = keys.DEFAULT_PREFIX,
+        scanner: str = "*",
+        topics: tuple[str, ...] = ("poses", "metrics", "events"),
+        keep_images: bool = True,
+    ):
         unknown = set(topics) - set(TOPIC_TYPES)
         if unknown:
             raise ValueError(f"unknown output topics {sorted(unknown)}; choose from {sorted(TOPIC_TYPES)}")
@@ -56,8 +62,7 @@ class OutputCollector:
         self._new: list[Received] = []
         self.counts: dict[str, int] = {t: 0 for t in topics}
         self.n_undecodable = 0
-        self._subs = [session.declare_subscriber(keys.selector(t, prefix, scanner), self._callback(t))
-                      for t in topics]
+        self._subs = [session.declare_subscriber(keys.selector(t, prefix, scanner), self._callback(t)) for t in topics]
 
     def _callback(self, topic: str):
         expect = TOPIC_TYPES[topic]

@@ -37,8 +37,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"prepare: cannot read a header from {path}: {exc}", file=sys.stderr)
         return 2
     factory = PipelineFactory(chain, args.cache_dir)
-    print(f"configuring chain {chain.name} for {header.measurement_uid} (cache {factory.cache_dir}) ...",
-          file=sys.stderr)
+    print(
+        f"configuring chain {chain.name} for {header.measurement_uid} (cache {factory.cache_dir}) ...", file=sys.stderr
+    )
     try:
         report = prepare(factory, header)
     except ConfigureError as exc:
@@ -49,15 +50,21 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("prepare", help="fill the cache (templates, weights, plans) for a protocol",
-                              description=__doc__.splitlines()[0])
+    p = subparsers.add_parser(
+        "prepare", help="fill the cache (templates, weights, plans) for a protocol", description=__doc__.splitlines()[0]
+    )
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--header", metavar="FILE.json", help="SequenceHeader in its dict form (JSON)")
     src.add_argument("--mrd", metavar="FILE", help="an MRD file whose header to prepare for")
-    p.add_argument("--config", default="spheres", metavar="CHAIN",
-                   help="the chain the server runs (default: %(default)s)")
-    p.add_argument("--cache-dir", default=None, metavar="DIR",
-                   help="cache directory (default: $SMARTTRACK_CACHE_DIR, else $XDG_CACHE_HOME/smarttrack, "
-                        "else ~/.cache/smarttrack); give the server the same")
+    p.add_argument(
+        "--config", default="spheres", metavar="CHAIN", help="the chain the server runs (default: %(default)s)"
+    )
+    p.add_argument(
+        "--cache-dir",
+        default=None,
+        metavar="DIR",
+        help="cache directory (default: $SMARTTRACK_CACHE_DIR, else $XDG_CACHE_HOME/smarttrack, "
+        "else ~/.cache/smarttrack); give the server the same",
+    )
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=run)

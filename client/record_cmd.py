@@ -63,16 +63,20 @@ def save_recording(rec: Recording, out: Path, fps: float = 10.0, video: bool = T
         shapes = {im.data.shape for im in rec.images}
         images_path = out / "images.npz"
         if len(shapes) == 1:
-            np.savez_compressed(images_path, data=np.stack([im.data for im in rec.images]),
-                                plane=np.asarray([im.plane for im in rec.images]),
-                                frame=np.asarray([im.frame for im in rec.images]),
-                                pixel_spacing_mm=np.asarray(rec.images[0].pixel_spacing_mm))
+            np.savez_compressed(
+                images_path,
+                data=np.stack([im.data for im in rec.images]),
+                plane=np.asarray([im.plane for im in rec.images]),
+                frame=np.asarray([im.frame for im in rec.images]),
+                pixel_spacing_mm=np.asarray(rec.images[0].pixel_spacing_mm),
+            )
             written["images"] = images_path
         if video:
             from .video import render_tracking_video
 
-            written["video"] = render_tracking_video(rec.images, [r.message for r in rec.poses], out / "tracking",
-                                                     fps=fps)
+            written["video"] = render_tracking_video(
+                rec.images, [r.message for r in rec.poses], out / "tracking", fps=fps
+            )
     return written
 
 
@@ -102,8 +106,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("record", help="save images and poses, render a tracking video",
-                              description=__doc__.splitlines()[0])
+    p = subparsers.add_parser(
+        "record", help="save images and poses, render a tracking video", description=__doc__.splitlines()[0]
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key prefix (default: %(default)s)")
     p.add_argument("--scanner", default="*", help="scanner id, or '*' for all (default: %(default)s)")

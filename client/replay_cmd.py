@@ -29,8 +29,11 @@ log = logging.getLogger(__name__)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("replay", help="run a recorded stream through a pipeline offline",
-                              description="Run a recorded or simulated stream through a pipeline in-process.")
+    p = subparsers.add_parser(
+        "replay",
+        help="run a recorded stream through a pipeline offline",
+        description="Run a recorded or simulated stream through a pipeline in-process.",
+    )
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--mrd", metavar="FILE", help="MRD (ISMRMRD HDF5) recording")
     src.add_argument("--scenario", metavar="NAME", help="simulated scenario instead of a file")
@@ -38,12 +41,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
     p.add_argument("--frames", type=int, default=None, help="only the first N frames of each plane")
     p.add_argument("--seed", type=int, default=0, help="scenario random seed (default: %(default)s)")
-    p.add_argument("--images", default="", metavar="KINDS",
-                   help="comma-separated image kinds to save: anatomical, pc (default: none)")
+    p.add_argument(
+        "--images",
+        default="",
+        metavar="KINDS",
+        help="comma-separated image kinds to save: anatomical, pc (default: none)",
+    )
     p.add_argument("--progress", action="store_true", help="show a progress bar")
-    p.add_argument("--cache-dir", default=None, metavar="DIR",
-                   help="cache directory (default: $SMARTTRACK_CACHE_DIR, else $XDG_CACHE_HOME/smarttrack, "
-                        "else ~/.cache/smarttrack)")
+    p.add_argument(
+        "--cache-dir",
+        default=None,
+        metavar="DIR",
+        help="cache directory (default: $SMARTTRACK_CACHE_DIR, else $XDG_CACHE_HOME/smarttrack, "
+        "else ~/.cache/smarttrack)",
+    )
     p.set_defaults(func=run)
 
 
@@ -103,15 +114,27 @@ def run(args: argparse.Namespace) -> int:
 
         bar = progress_bar(len(source.lines), unit="line")
     try:
-        with open(out / "poses.jsonl", "w") as poses, open(out / "events.jsonl", "w") as events, \
-                open(out / "stage_ms.jsonl", "w") as timings:
+        with (
+            open(out / "poses.jsonl", "w") as poses,
+            open(out / "events.jsonl", "w") as events,
+            open(out / "stage_ms.jsonl", "w") as timings,
+        ):
             for e in source.events:
                 events.write(json.dumps(dataclasses.asdict(e)) + "\n")
             for frame, result in replay_lines(pipeline, source.header, lines):
                 n_frames += 1
                 poses.write(json.dumps(pose_record(pose_frame(frame, result))) + "\n")
-                timings.write(json.dumps({"frame": result.frame, "plane": result.plane,
-                                          "processing_ms": result.processing_ms, **result.stage_ms}) + "\n")
+                timings.write(
+                    json.dumps(
+                        {
+                            "frame": result.frame,
+                            "plane": result.plane,
+                            "processing_ms": result.processing_ms,
+                            **result.stage_ms,
+                        }
+                    )
+                    + "\n"
+                )
                 for e in result.events:
                     events.write(json.dumps(dataclasses.asdict(e)) + "\n")
                 for img in result.images:
@@ -132,10 +155,17 @@ def run(args: argparse.Namespace) -> int:
     elapsed = time.perf_counter() - t0
     for kind, rec in images.items():
         if rec["data"]:
-            np.savez_compressed(out / f"{kind}.npz", data=np.stack(rec["data"]), frame=np.array(rec["frame"]),
-                                pixel_mm=np.array(source.header.pixel_mm),
-                                plane=np.array(rec["plane"]), time_s=np.array(rec["time_s"]))
-    print(f"replayed {n_frames} frames of {source.name} in {elapsed:.2f} s "
-          f"({n_frames / max(elapsed, 1e-9):.0f} frames/s, configure included; reading the source took "
-          f"{read_s:.2f} s more: {n_frames / max(elapsed + read_s, 1e-9):.0f} frames/s with it) -> {out}")
+            np.savez_compressed(
+                out / f"{kind}.npz",
+                data=np.stack(rec["data"]),
+                frame=np.array(rec["frame"]),
+                pixel_mm=np.array(source.header.pixel_mm),
+                plane=np.array(rec["plane"]),
+                time_s=np.array(rec["time_s"]),
+            )
+    print(
+        f"replayed {n_frames} frames of {source.name} in {elapsed:.2f} s "
+        f"({n_frames / max(elapsed, 1e-9):.0f} frames/s, configure included; reading the source took "
+        f"{read_s:.2f} s more: {n_frames / max(elapsed + read_s, 1e-9):.0f} frames/s with it) -> {out}"
+    )
     return 0

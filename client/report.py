@@ -42,8 +42,12 @@ def rss_growth(samples: Sequence[tuple[float, int]], warmup_s: float) -> dict[st
         return {"rss_warm_kb": None, "rss_end_kb": None, "rss_max_kb": None, "growth_pct": None}
     warm = float(np.median([kb for _, kb in after[:5]]))
     end = float(np.median([kb for _, kb in after[-5:]]))
-    return {"rss_warm_kb": warm, "rss_end_kb": end, "rss_max_kb": float(max(kb for _, kb in after)),
-            "growth_pct": 100.0 * (end - warm) / warm if warm else None}
+    return {
+        "rss_warm_kb": warm,
+        "rss_end_kb": end,
+        "rss_max_kb": float(max(kb for _, kb in after)),
+        "growth_pct": 100.0 * (end - warm) / warm if warm else None,
+    }
 
 
 def end_to_end_latency_ms(poses: Sequence[Received], last_sent_ns: Mapping[tuple[int, int], int]) -> np.ndarray:
@@ -59,8 +63,10 @@ def end_to_end_latency_ms(poses: Sequence[Received], last_sent_ns: Mapping[tuple
 
 def server_latency_ms(poses: Sequence[Received]) -> np.ndarray:
     """Server-side latency of each PoseFrame: last line received -> pose published (ms)."""
-    return np.asarray([(r.message.latency.published_ns - r.message.latency.last_line_received_ns) / 1e6
-                       for r in poses], dtype=np.float64)
+    return np.asarray(
+        [(r.message.latency.published_ns - r.message.latency.last_line_received_ns) / 1e6 for r in poses],
+        dtype=np.float64,
+    )
 
 
 def latency_summary(values_ms: np.ndarray) -> dict[str, float]:
@@ -74,11 +80,11 @@ def plot_latency_histogram(e2e_ms: np.ndarray, server_ms: np.ndarray, path: Path
     hi = float(np.percentile(e2e_ms, 99.9)) * 1.2 if e2e_ms.size else 1.0
     bins = np.linspace(0.0, max(hi, 1.0), 80)
     if e2e_ms.size:
-        ax.hist(np.clip(e2e_ms, 0, bins[-1]), bins=bins, alpha=0.7,
-                label="end to end (last line sent -> pose received)")
+        ax.hist(
+            np.clip(e2e_ms, 0, bins[-1]), bins=bins, alpha=0.7, label="end to end (last line sent -> pose received)"
+        )
     if server_ms.size:
-        ax.hist(np.clip(server_ms, 0, bins[-1]), bins=bins, alpha=0.6,
-                label="server (last line received -> pose sent)")
+        ax.hist(np.clip(server_ms, 0, bins[-1]), bins=bins, alpha=0.6, label="server (last line received -> pose sent)")
     for q, ls in ((50, "--"), (99, ":")):
         if e2e_ms.size:
             v = float(np.percentile(e2e_ms, q))
@@ -111,8 +117,13 @@ def plot_rss(samples: Sequence[tuple[float, int]], path: Path, warmup_s: float) 
     return path
 
 
-def plot_position_error(times_s: np.ndarray, truth: np.ndarray, estimate: np.ndarray, path: Path,
-                        axis_names: Sequence[str] = ("x", "y", "z")) -> Path:
+def plot_position_error(
+    times_s: np.ndarray,
+    truth: np.ndarray,
+    estimate: np.ndarray,
+    path: Path,
+    axis_names: Sequence[str] = ("x", "y", "z"),
+) -> Path:
     """Tracked vs true position per coordinate and the error per device over time.
 
     ``truth``/``estimate``: (n_frames, n_devices, d) mm, tracks already matched to devices.

@@ -18,7 +18,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("router", help="standalone Zenoh router (server restarts keep clients connected)",
-                              description=__doc__.splitlines()[0])
+    p = subparsers.add_parser(
+        "router",
+        help="standalone Zenoh router (server restarts keep clients connected)",
+        description=__doc__.splitlines()[0],
+    )
     add_router_arguments(p)
     p.set_defaults(func=run)

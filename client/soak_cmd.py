@@ -49,8 +49,9 @@ def soak(args: argparse.Namespace, stop: threading.Event) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"simulating scenario {args.scenario} ({args.frames} frames per loop) ...", file=sys.stderr)
-    source = scenario_source(args.scenario, n_frames=args.frames, seed=args.seed, small=args.small,
-                             cache_dir=args.streams_dir)
+    source = scenario_source(
+        args.scenario, n_frames=args.frames, seed=args.seed, small=args.small, cache_dir=args.streams_dir
+    )
     scanner_keys = keys.ScannerKeys(args.prefix, args.scanner)
     spawned = None
     try:
@@ -70,8 +71,17 @@ def soak(args: argparse.Namespace, stop: threading.Event) -> int:
         with session:
             rate = None if args.rate <= 0 else args.rate
             print(f"streaming for {args.duration_s:.0f} s at {args.rate:g}x real time ...", file=sys.stderr)
-            result = run_live(session, scanner_keys, source, rate, args.duration_s, stop, server_pid=server_pid,
-                              congestion=args.congestion, configure_timeout_s=args.configure_timeout_s)
+            result = run_live(
+                session,
+                scanner_keys,
+                source,
+                rate,
+                args.duration_s,
+                stop,
+                server_pid=server_pid,
+                congestion=args.congestion,
+                configure_timeout_s=args.configure_timeout_s,
+            )
     finally:
         if spawned is not None:
             rc = spawned.stop()
@@ -79,9 +89,15 @@ def soak(args: argparse.Namespace, stop: threading.Event) -> int:
                 print(f"smart-server exited with {rc}; see {out / 'server.log'}", file=sys.stderr)
     warmup_s = min(args.warmup_s, 0.5 * args.duration_s)
     report = analyze(result, scanner_keys, warmup_s)
-    report["settings"] = {"rate": args.rate, "duration_s": args.duration_s, "congestion": args.congestion,
-                          "frames_per_loop": args.frames, "warmup_s": warmup_s, "server_pid": server_pid,
-                          "spawned_server": bool(args.spawn_server)}
+    report["settings"] = {
+        "rate": args.rate,
+        "duration_s": args.duration_s,
+        "congestion": args.congestion,
+        "frames_per_loop": args.frames,
+        "warmup_s": warmup_s,
+        "server_pid": server_pid,
+        "spawned_server": bool(args.spawn_server),
+    }
     title = f"soak: {args.scenario} at {args.rate:g}x for {args.duration_s:.0f} s ({args.congestion})"
     paths = write_report(report, result, out, title, warmup_s)
     print(format_report(report))
@@ -118,11 +134,19 @@ def cold_start_numbers(result, n_devices: int) -> dict[str, Any]:
     first_key = min(sent, key=sent.get) if sent else None
     full = [r for r in result.poses if len(r.message.devices) >= max(1, n_devices)]
     posed = {(r.message.plane, r.message.frame) for r in full}
-    e2e = np.array([(r.received_ns - sent[(r.message.plane, r.message.frame)]) / 1e6 for r in result.poses
-                    if (r.message.plane, r.message.frame) in sent])
+    e2e = np.array(
+        [
+            (r.received_ns - sent[(r.message.plane, r.message.frame)]) / 1e6
+            for r in result.poses
+            if (r.message.plane, r.message.frame) in sent
+        ]
+    )
     received = np.array([r.received_ns for r in result.poses if (r.message.plane, r.message.frame) in sent])
-    out: dict[str, Any] = {"frames_sent": len(sent), "frames_posed": len(posed & set(sent)),
-                           "posed_fraction": len(posed & set(sent)) / max(1, len(sent))}
+    out: dict[str, Any] = {
+        "frames_sent": len(sent),
+        "frames_posed": len(posed & set(sent)),
+        "posed_fraction": len(posed & set(sent)) / max(1, len(sent)),
+    }
     started = _events_of(result, "session_started")
     configuring = _events_of(result, "session_configuring")
     ready = _events_of(result, "session_catching_up") or _events_of(result, "session_streaming")
@@ -179,13 +203,15 @@ def _summary_line(start: str, n: dict[str, Any]) -> str:
         v = n.get(key)
         return "-" if v is None else format(v, fmt)
 
-    return (f"{start:5s} posed {n['frames_posed']}/{n['frames_sent']} ({100 * n['posed_fraction']:.1f} %), "
-            f"swaps {f('identity_swaps', 'd')}, error {f('mean_error_mm', '.3f')} mm, "
-            f"configure {f('configure_s', '.2f')} s (estimate {f('estimate_s', '.2f')} s, templates "
-            f"{n.get('templates', '-')}), catch-up {f('catch_up_frames', 'd')} frames in {f('catch_up_s', '.2f')} s, "
-            f"steady {f('steady_after_s', '.2f')} s after configured, first pose {f('first_pose_s', '.3f')} s "
-            f"after frame 0, e2e p50/p99 {f('p50_ms', '.1f')}/{f('p99_ms', '.1f')} ms from {P99_FROM_S:g} s on, "
-            f"frames dropped {n['frames_dropped']}")
+    return (
+        f"{start:5s} posed {n['frames_posed']}/{n['frames_sent']} ({100 * n['posed_fraction']:.1f} %), "
+        f"swaps {f('identity_swaps', 'd')}, error {f('mean_error_mm', '.3f')} mm, "
+        f"configure {f('configure_s', '.2f')} s (estimate {f('estimate_s', '.2f')} s, templates "
+        f"{n.get('templates', '-')}), catch-up {f('catch_up_frames', 'd')} frames in {f('catch_up_s', '.2f')} s, "
+        f"steady {f('steady_after_s', '.2f')} s after configured, first pose {f('first_pose_s', '.3f')} s "
+        f"after frame 0, e2e p50/p99 {f('p50_ms', '.1f')}/{f('p99_ms', '.1f')} ms from {P99_FROM_S:g} s on, "
+        f"frames dropped {n['frames_dropped']}"
+    )
 
 
 def cold_start(args: argparse.Namespace, stop: threading.Event) -> int:
@@ -204,13 +230,19 @@ def cold_start(args: argparse.Namespace, stop: threading.Event) -> int:
     out.mkdir(parents=True, exist_ok=True)
     cache = Path(args.cache_dir) if args.cache_dir else out / "cache"
     print(f"simulating scenario {args.scenario} ({args.frames} frames) ...", file=sys.stderr)
-    source = scenario_source(args.scenario, n_frames=args.frames, seed=args.seed, small=args.small,
-                             cache_dir=args.streams_dir)
+    source = scenario_source(
+        args.scenario, n_frames=args.frames, seed=args.seed, small=args.small, cache_dir=args.streams_dir
+    )
     header_path = out / "header.json"
     header_path.write_text(json.dumps(header_to_dict(source.header), indent=1))
     chain = load_chain(args.config)
-    summary: dict[str, Any] = {"scenario": args.scenario, "frames": args.frames, "config": str(args.config),
-                               "cache_dir": str(cache), "starts": {}}
+    summary: dict[str, Any] = {
+        "scenario": args.scenario,
+        "frames": args.frames,
+        "config": str(args.config),
+        "cache_dir": str(cache),
+        "starts": {},
+    }
     for start in starts:
         if stop.is_set():
             break
@@ -225,25 +257,43 @@ def cold_start(args: argparse.Namespace, stop: threading.Event) -> int:
             extra += ["--prepare", str(header_path)]
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         args.connect = [endpoint]
-        print(f"[{start}] fresh smart-server, header then {len(source.lines)} lines at once, real time ...",
-              file=sys.stderr)
+        print(
+            f"[{start}] fresh smart-server, header then {len(source.lines)} lines at once, real time ...",
+            file=sys.stderr,
+        )
         with SpawnedServer(args.config, endpoint, run_dir / "server.log", tuple(extra)) as spawned:
             spawned.wait_ready(300.0)
             session = open_client_session(args, "soak")
             if session is None:
                 return 1
             with session:
-                result = run_live(session, keys.ScannerKeys(args.prefix, args.scanner), source, 1.0, None, stop,
-                                  server_pid=spawned.pid, congestion=args.congestion, loop=False,
-                                  wait_configured=False)
+                result = run_live(
+                    session,
+                    keys.ScannerKeys(args.prefix, args.scanner),
+                    source,
+                    1.0,
+                    None,
+                    stop,
+                    server_pid=spawned.pid,
+                    congestion=args.congestion,
+                    loop=False,
+                    wait_configured=False,
+                )
         numbers = cold_start_numbers(result, source.n_devices)
         numbers["goals"] = _goals(start, numbers)
         summary["starts"][start] = numbers
-        write_report(analyze(result, keys.ScannerKeys(args.prefix, args.scanner), 0.0), result, run_dir,
-                     f"cold start ({start}): {args.scenario}, {args.frames} frames", 0.0)
+        write_report(
+            analyze(result, keys.ScannerKeys(args.prefix, args.scanner), 0.0),
+            result,
+            run_dir,
+            f"cold start ({start}): {args.scenario}, {args.frames} frames",
+            0.0,
+        )
         print(_summary_line(start, numbers))
-        print("       goals: " + ", ".join(f"{k} {'ok' if v else ('-' if v is None else 'MISSED')}"
-                                         for k, v in numbers["goals"].items()))
+        print(
+            "       goals: "
+            + ", ".join(f"{k} {'ok' if v else ('-' if v is None else 'MISSED')}" for k, v in numbers["goals"].items())
+        )
     (out / "coldstart.json").write_text(json.dumps(summary, indent=2, default=str))
     print(f"wrote {out / 'coldstart.json'}")
     return 0
@@ -271,34 +321,62 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("soak", help="latency/loss/memory soak test against a server",
-                              description=__doc__.splitlines()[0])
+    p = subparsers.add_parser(
+        "soak", help="latency/loss/memory soak test against a server", description=__doc__.splitlines()[0]
+    )
     p.add_argument("--scenario", default="spheres-linear", help="scenario to loop (default: %(default)s)")
     p.add_argument("--frames", type=int, default=200, help="frames per plane in one loop (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--small", action="store_true", help="the small 64 x 64 protocol instead of the paper's")
-    p.add_argument("--streams-dir", default="out/streams", metavar="DIR",
-                   help="reuse simulated streams kept there as MRD files (default: %(default)s)")
-    p.add_argument("--cache-dir", default=None, metavar="DIR",
-                   help="cache directory of the spawned server (default: the server's; with --cold-start: "
-                        "OUT/cache, emptied for the cold start)")
+    p.add_argument(
+        "--streams-dir",
+        default="out/streams",
+        metavar="DIR",
+        help="reuse simulated streams kept there as MRD files (default: %(default)s)",
+    )
+    p.add_argument(
+        "--cache-dir",
+        default=None,
+        metavar="DIR",
+        help="cache directory of the spawned server (default: the server's; with --cold-start: "
+        "OUT/cache, emptied for the cold start)",
+    )
     p.add_argument("--duration-s", type=float, default=None, help="wall time to stream")
     p.add_argument("--rate", type=float, default=1.0, help="speed factor vs real time; 0 = as fast as possible")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--prefix", default=keys.DEFAULT_PREFIX)
     p.add_argument("--scanner", default="soak", help="scanner id to stream as (default: %(default)s)")
-    p.add_argument("--congestion", choices=("block", "drop"), default="block",
-                   help="congestion control of the lines (drop: to measure what it loses)")
-    p.add_argument("--warmup-s", type=float, default=300.0,
-                   help="RSS growth is measured after this much of the run, at most half of it (default: "
-                        "%(default)s; the server's RSS levels off after about 250 s of the paper protocol)")
-    p.add_argument("--configure-timeout-s", type=float, default=300.0,
-                   help="how long the server may take to configure (template generation)")
-    p.add_argument("--cold-start", action="store_true",
-                   help="measure fresh servers meeting the protocol (see --starts) instead of a soak")
-    p.add_argument("--starts", default="cold,warm", metavar="LIST",
-                   help="with --cold-start: cold (empty cache), warm (cache + --prepare), disk (cache only) "
-                        "(default: %(default)s)")
+    p.add_argument(
+        "--congestion",
+        choices=("block", "drop"),
+        default="block",
+        help="congestion control of the lines (drop: to measure what it loses)",
+    )
+    p.add_argument(
+        "--warmup-s",
+        type=float,
+        default=300.0,
+        help="RSS growth is measured after this much of the run, at most half of it (default: "
+        "%(default)s; the server's RSS levels off after about 250 s of the paper protocol)",
+    )
+    p.add_argument(
+        "--configure-timeout-s",
+        type=float,
+        default=300.0,
+        help="how long the server may take to configure (template generation)",
+    )
+    p.add_argument(
+        "--cold-start",
+        action="store_true",
+        help="measure fresh servers meeting the protocol (see --starts) instead of a soak",
+    )
+    p.add_argument(
+        "--starts",
+        default="cold,warm",
+        metavar="LIST",
+        help="with --cold-start: cold (empty cache), warm (cache + --prepare), disk (cache only) "
+        "(default: %(default)s)",
+    )
     srv = p.add_mutually_exclusive_group()
     srv.add_argument("--server-pid", type=int, default=None, help="PID of a running smart-server (for its RSS)")
     srv.add_argument("--spawn-server", action="store_true", help="start smart-server for the soak, stop it after")

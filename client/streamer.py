@@ -99,8 +99,9 @@ class LineSource:
         return None if f is None else np.asarray(f.position_mm, dtype=np.float64)
 
 
-def scenario_source(name: str, n_frames: int | None = None, seed: int = 0, small: bool = False,
-                    cache_dir: str | Path | None = None) -> LineSource:
+def scenario_source(
+    name: str, n_frames: int | None = None, seed: int = 0, small: bool = False, cache_dir: str | Path | None = None
+) -> LineSource:
     """Simulate scenario ``name`` (``smarttrack.simulation.scenarios``) and keep its lines in memory.
 
     Parameters
@@ -168,8 +169,16 @@ def mrd_source(path: str | Path, n_frames: int | None = None) -> LineSource:
 
         truth = GroundTruth.from_jsonl(text, f"{path} truth")
         n_devices = len(truth.frames[0].position_mm) if truth.frames else 0
-    return LineSource(header, lines, truth, str(path), n_devices, origin=str(path), stamp_tick_us=tick_us,
-                      events=tuple(n.to_event() for n in it.notes))
+    return LineSource(
+        header,
+        lines,
+        truth,
+        str(path),
+        n_devices,
+        origin=str(path),
+        stamp_tick_us=tick_us,
+        events=tuple(n.to_event() for n in it.notes),
+    )
 
 
 def stamps_tick_us(header: SequenceHeader, lines: list[ReadoutLine], where: str) -> float:
@@ -184,8 +193,10 @@ def stamps_tick_us(header: SequenceHeader, lines: list[ReadoutLine], where: str)
     tr_stamps = [ln.acquisition_time_stamp for ln in lines if ln.idx.contrast == 0][:256]
     tick = infer_tick_us(tr_stamps, header.tr_ms)
     if tick is None:
-        raise ValueError(f"{where}: the header has no tick_us and the time stamps of {len(tr_stamps)} TRs do not "
-                         f"give one (at least {MIN_TRS} increasing stamps, one per TR)")
+        raise ValueError(
+            f"{where}: the header has no tick_us and the time stamps of {len(tr_stamps)} TRs do not "
+            f"give one (at least {MIN_TRS} increasing stamps, one per TR)"
+        )
     return tick
 
 
@@ -228,12 +239,17 @@ def looped(source: LineSource, n_loops: int | None) -> Iterator[tuple[float, Rea
                 continue
             flags = line.flags if (last_loop and i == n_lines - 1) else line.flags & ~end_bit
             idx = line.idx
-            yield t + k * duration_s, dataclasses.replace(
-                line,
-                flags=flags,
-                idx=EncodingIdx(idx.kspace_encode_step_1, idx.contrast, idx.repetition + k * period_reps, idx.slice),
-                scan_counter=(line.scan_counter + k * n_lines) % 2**32,
-                acquisition_time_stamp=int(line.acquisition_time_stamp + round(k * duration_s * 1e6 / tick_us)),
+            yield (
+                t + k * duration_s,
+                dataclasses.replace(
+                    line,
+                    flags=flags,
+                    idx=EncodingIdx(
+                        idx.kspace_encode_step_1, idx.contrast, idx.repetition + k * period_reps, idx.slice
+                    ),
+                    scan_counter=(line.scan_counter + k * n_lines) % 2**32,
+                    acquisition_time_stamp=int(line.acquisition_time_stamp + round(k * duration_s * 1e6 / tick_us)),
+                ),
             )
         k += 1
 
@@ -279,12 +295,23 @@ class Streamer:
         cc = zenoh.CongestionControl.BLOCK if congestion == "block" else zenoh.CongestionControl.DROP
         # Same priority as the lines: Zenoh keeps order only within a priority, and the header must come first.
         self._header_pub = declare_advanced_publisher(
-            session, keys.header, encoding=ENCODING, congestion_control=zenoh.CongestionControl.BLOCK,
-            priority=zenoh.Priority.DATA_HIGH, reliability=zenoh.Reliability.RELIABLE,
-            cache=CacheConfig(max_samples=1), publisher_detection=True)
-        self._lines_pub = session.declare_publisher(keys.lines, encoding=ENCODING, congestion_control=cc,
-                                                    reliability=zenoh.Reliability.RELIABLE,
-                                                    priority=zenoh.Priority.DATA_HIGH, express=express)
+            session,
+            keys.header,
+            encoding=ENCODING,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.DATA_HIGH,
+            reliability=zenoh.Reliability.RELIABLE,
+            cache=CacheConfig(max_samples=1),
+            publisher_detection=True,
+        )
+        self._lines_pub = session.declare_publisher(
+            keys.lines,
+            encoding=ENCODING,
+            congestion_control=cc,
+            reliability=zenoh.Reliability.RELIABLE,
+            priority=zenoh.Priority.DATA_HIGH,
+            express=express,
+        )
 
     def close(self) -> None:
         self._lines_pub.undeclare()
@@ -351,9 +378,14 @@ class Streamer:
         self._lines_pub.put(payload)
         return sent_ns
 
-    def stream(self, lines: Iterable[tuple[float, ReadoutLine]], rate: float | None,
-               stop: threading.Event | None = None, duration_s: float | None = None,
-               on_sent: Callable[[ReadoutLine, int], None] | None = None) -> StreamStats:
+    def stream(
+        self,
+        lines: Iterable[tuple[float, ReadoutLine]],
+        rate: float | None,
+        stop: threading.Event | None = None,
+        duration_s: float | None = None,
+        on_sent: Callable[[ReadoutLine, int], None] | None = None,
+    ) -> StreamStats:
         """Publish lines, each at ``t_first + acquisition_time / rate`` (as fast as possible with None).
 
         Stops early when ``stop`` is set, or at the first frame boundary after ``duration_s`` of wall time.

@@ -72,8 +72,11 @@ def _device_and_settings(args: argparse.Namespace):
     if not args.device:
         raise ValueError("give --device (sphere, needle or file) or --config CHAIN.toml")
     grid = SimulationGrid(spacing_mm=args.spacing_mm, box_mm=(args.box_mm, args.box_mm))
-    return args.device, parse_params(args.param or []), TableSettings(grid=grid, t2star_ms=args.t2star_ms,
-                                                                       eps=args.eps, n_theta=args.n_theta)
+    return (
+        args.device,
+        parse_params(args.param or []),
+        TableSettings(grid=grid, t2star_ms=args.t2star_ms, eps=args.eps, n_theta=args.n_theta),
+    )
 
 
 def _bench(device, header, quick: bool) -> int:
@@ -107,17 +110,24 @@ def run(args: argparse.Namespace) -> int:
         mtime = path.stat().st_mtime_ns if path.exists() else None
         t = load_or_build(cache, device, header, plane, settings, progress=not args.quiet)
         how = "cached" if mtime == path.stat().st_mtime_ns else "built"
-        print(f"plane {plane}: {t.device} {json.dumps(t.device_params)} {t.n_theta} angles x "
-              f"{t.samples.shape[0]} tables ({how}; build {t.build_s:.1f} s) hash {t.header_hash} -> {path}")
+        print(
+            f"plane {plane}: {t.device} {json.dumps(t.device_params)} {t.n_theta} angles x "
+            f"{t.samples.shape[0]} tables ({how}; build {t.build_s:.1f} s) hash {t.header_hash} -> {path}"
+        )
     return 0
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("templates", help="simulate FORECAST device templates for a sequence into the cache",
-                              description=__doc__)
+    p = subparsers.add_parser(
+        "templates", help="simulate FORECAST device templates for a sequence into the cache", description=__doc__
+    )
     p.add_argument("--device", help="device model: sphere, needle or file")
-    p.add_argument("--param", action="append", metavar="K=V",
-                   help="device parameter, e.g. radius_mm=0.25 or direction=[0,0,1] (repeatable)")
+    p.add_argument(
+        "--param",
+        action="append",
+        metavar="K=V",
+        help="device parameter, e.g. radius_mm=0.25 or direction=[0,0,1] (repeatable)",
+    )
     p.add_argument("--config", metavar="CHAIN.toml", help="take the device and settings from a chain's [template]")
     p.add_argument("--header", metavar="JSON", help="SequenceHeader JSON (default: the paper's protocol)")
     p.add_argument("--planes", help="comma list of coronal,sagittal (with the default header)")
@@ -127,8 +137,11 @@ def register(subparsers) -> None:
     p.add_argument("--t2star-ms", type=float, default=30.0, help="background T2* (default %(default)s)")
     p.add_argument("--eps", type=float, default=1e-6, help="finufft tolerance (default %(default)s)")
     p.add_argument("--n-theta", type=int, default=None, help="table angles (default: from the header and the box)")
-    p.add_argument("--cache-dir", metavar="DIR",
-                   help="cache root, tables go to DIR/templates (default $SMARTTRACK_CACHE_DIR, else the XDG cache)")
+    p.add_argument(
+        "--cache-dir",
+        metavar="DIR",
+        help="cache root, tables go to DIR/templates (default $SMARTTRACK_CACHE_DIR, else the XDG cache)",
+    )
     p.add_argument("--bench", action="store_true", help="measure build time, spokes() cost and accuracy instead")
     p.add_argument("--quick", action="store_true", help="with --bench: skip the accuracy measurement")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

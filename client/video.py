@@ -21,8 +21,12 @@ from .plotting import pyplot
 
 log = logging.getLogger(__name__)
 
-STATE_MARKERS = {DeviceState.TRACKING: "o", DeviceState.REACQUIRED: "o", DeviceState.COASTING: "x",
-                 DeviceState.LOST: "x"}
+STATE_MARKERS = {
+    DeviceState.TRACKING: "o",
+    DeviceState.REACQUIRED: "o",
+    DeviceState.COASTING: "x",
+    DeviceState.LOST: "x",
+}
 
 
 def image_extent_mm(image: Image) -> tuple[float, float, float, float]:
@@ -43,8 +47,14 @@ def video_writer(fps: float):
     return animation.PillowWriter(fps=fps), ".gif"
 
 
-def render_tracking_video(images: Sequence[Image], poses: Sequence[PoseFrame], out_stem: str | Path,
-                          fps: float = 10.0, trail: int = 15, max_frames: int | None = None) -> Path:
+def render_tracking_video(
+    images: Sequence[Image],
+    poses: Sequence[PoseFrame],
+    out_stem: str | Path,
+    fps: float = 10.0,
+    trail: int = 15,
+    max_frames: int | None = None,
+) -> Path:
     """Render one panel per plane: each anatomical image with the devices of its (plane, frame).
 
     Parameters
@@ -103,8 +113,9 @@ def render_tracking_video(images: Sequence[Image], poses: Sequence[PoseFrame], o
                 c = colors(d.id % 10)
                 h = np.asarray(hist)
                 (line,) = panel["ax"].plot(h[:, 0], h[:, 1], "-", color=c, alpha=0.5, lw=1)
-                (dot,) = panel["ax"].plot([d.plane_mm[0]], [d.plane_mm[1]], STATE_MARKERS.get(d.state, "o"),
-                                          mfc="none", mec=c, ms=9, mew=1.5)
+                (dot,) = panel["ax"].plot(
+                    [d.plane_mm[0]], [d.plane_mm[1]], STATE_MARKERS.get(d.state, "o"), mfc="none", mec=c, ms=9, mew=1.5
+                )
                 panel["dots"] += [line, dot]
             t = pose.acquisition_time_s if pose is not None else float("nan")
             panel["title"].set_text(f"plane {im.plane}  frame {im.frame}  t = {t:.1f} s  devices {len(devices)}")

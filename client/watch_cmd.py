@@ -26,8 +26,10 @@ from smarttrack.transport.zenoh_config import add_zenoh_arguments
 from .connect import open_client_session
 from .outputs import OutputCollector, Received
 
-HEADER = f"{'scanner':<10} {'frame':>6} {'pl':>2} {'dev':>3} {'x mm':>8} {'y mm':>8} {'z mm':>8} " \
-         f"{'state':<10} {'lat ms':>7} {'proc ms':>7}"
+HEADER = (
+    f"{'scanner':<10} {'frame':>6} {'pl':>2} {'dev':>3} {'x mm':>8} {'y mm':>8} {'z mm':>8} "
+    f"{'state':<10} {'lat ms':>7} {'proc ms':>7}"
+)
 
 
 def format_pose_rows(scanner: str, pose: PoseFrame) -> list[str]:
@@ -35,11 +37,16 @@ def format_pose_rows(scanner: str, pose: PoseFrame) -> list[str]:
     lat = pose.latency
     lat_ms = (lat.published_ns - lat.last_line_received_ns) / 1e6
     if not pose.devices:
-        return [f"{scanner:<10} {pose.frame:>6} {pose.plane:>2} {'-':>3} {'':>8} {'':>8} {'':>8} {'-':<10} "
-                f"{lat_ms:>7.1f} {lat.processing_ms:>7.1f}"]
-    return [f"{scanner:<10} {pose.frame:>6} {pose.plane:>2} {d.id:>3} {d.position_mm[0]:>8.2f} "
-            f"{d.position_mm[1]:>8.2f} {d.position_mm[2]:>8.2f} {d.state:<10} {lat_ms:>7.1f} "
-            f"{lat.processing_ms:>7.1f}" for d in pose.devices]
+        return [
+            f"{scanner:<10} {pose.frame:>6} {pose.plane:>2} {'-':>3} {'':>8} {'':>8} {'':>8} {'-':<10} "
+            f"{lat_ms:>7.1f} {lat.processing_ms:>7.1f}"
+        ]
+    return [
+        f"{scanner:<10} {pose.frame:>6} {pose.plane:>2} {d.id:>3} {d.position_mm[0]:>8.2f} "
+        f"{d.position_mm[1]:>8.2f} {d.position_mm[2]:>8.2f} {d.state:<10} {lat_ms:>7.1f} "
+        f"{lat.processing_ms:>7.1f}"
+        for d in pose.devices
+    ]
 
 
 def format_event(scanner: str, event: Event) -> str:
@@ -53,8 +60,14 @@ def jsonl_record(r: Received) -> str:
     return json.dumps(d)
 
 
-def watch(collector: OutputCollector, out: TextIO, stop: threading.Event, duration_s: float | None,
-          jsonl: TextIO | None = None, quiet: bool = False) -> dict[str, int]:
+def watch(
+    collector: OutputCollector,
+    out: TextIO,
+    stop: threading.Event,
+    duration_s: float | None,
+    jsonl: TextIO | None = None,
+    quiet: bool = False,
+) -> dict[str, int]:
     """Print rows as outputs arrive until ``stop`` or ``duration_s``; return message counts."""
     t_end = None if duration_s is None else time.monotonic() + duration_s
     counts = {"poses": 0, "metrics": 0, "events": 0}
@@ -104,14 +117,18 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if jsonl is not None:
             jsonl.close()
-    print(f"received {counts.get('poses', 0)} pose frames, {counts.get('metrics', 0)} metrics, "
-          f"{counts.get('events', 0)} events", file=sys.stderr)
+    print(
+        f"received {counts.get('poses', 0)} pose frames, {counts.get('metrics', 0)} metrics, "
+        f"{counts.get('events', 0)} events",
+        file=sys.stderr,
+    )
     return 0
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("watch", help="live table of tracked devices and latency",
-                              description=__doc__.splitlines()[0])
+    p = subparsers.add_parser(
+        "watch", help="live table of tracked devices and latency", description=__doc__.splitlines()[0]
+    )
     p.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key prefix (default: %(default)s)")
     p.add_argument("--scanner", default="*", help="scanner id, or '*' for all (default: %(default)s)")
     p.add_argument("--jsonl", metavar="FILE", help="also record every message as JSON lines")

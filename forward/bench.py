@@ -39,17 +39,31 @@ def bench_build(device: DeviceModel, header: SequenceHeader, repeats: int = 1) -
         t0 = time.perf_counter()
         build_template(DevicePerturbation(device, header))
         templates.append(time.perf_counter() - t0)
-    return {"device": device.name, "table_s": statistics.median(tables), "template_s": statistics.median(templates),
-            "table_shape": list(table.samples.shape), "table_mb": table.samples.nbytes / 2**20,
-            "nyquist_n_theta": nyquist_n_theta(header, TableSettings().grid, table.pad)}
+    return {
+        "device": device.name,
+        "table_s": statistics.median(tables),
+        "template_s": statistics.median(templates),
+        "table_shape": list(table.samples.shape),
+        "table_mb": table.samples.nbytes / 2**20,
+        "nyquist_n_theta": nyquist_n_theta(header, TableSettings().grid, table.pad),
+    }
 
 
 def _sliced(table: TemplateTable, step: int) -> TemplateTable:
     """Every ``step``-th row of a table: the table of ``n_theta / step`` angles, without rebuilding it."""
     settings = {**table.settings, "n_theta": table.n_theta // step}
-    return TemplateTable(np.ascontiguousarray(table.samples[:, ::step]), table.echoes, table.centers, table.pad,
-                         table.device, table.device_params, table.header_hash, table.plane, table.header_fields,
-                         settings)
+    return TemplateTable(
+        np.ascontiguousarray(table.samples[:, ::step]),
+        table.echoes,
+        table.centers,
+        table.pad,
+        table.device,
+        table.device_params,
+        table.header_hash,
+        table.plane,
+        table.header_fields,
+        settings,
+    )
 
 
 def bench_spokes(provider: TemplateProvider, repeats: int = 200) -> dict:
@@ -111,8 +125,8 @@ def bench_accuracy(device: DeviceModel, header: SequenceHeader, n_angles: int = 
         t = np.concatenate([np.broadcast_to(times, (n_angles + k_c.shape[0], n)), t_table])
         got = physics.echo(e, k, t)
         exact_angle.append(got[:n_angles])
-        exact_center.append(got[n_angles:n_angles + k_c.shape[0]])
-        exact_center_table_time.append(got[n_angles + k_c.shape[0]:])
+        exact_center.append(got[n_angles : n_angles + k_c.shape[0]])
+        exact_center_table_time.append(got[n_angles + k_c.shape[0] :])
     for step in steps:
         table = _sliced(fine, step) if step > 1 else fine
         for kind in ("linear", "cubic"):
@@ -139,13 +153,17 @@ def _fmt(values) -> str:
 
 def format_report(build: dict, spokes: dict, accuracy: dict | None) -> list[str]:
     """Printable lines of :func:`bench_build`, :func:`bench_spokes` and :func:`bench_accuracy` results."""
-    lines = [f"{build['device']}: table {build['table_shape']} ({build['table_mb']:.1f} MB, Nyquist "
-             f"{build['nyquist_n_theta']:.0f} angles) built in {build['table_s']:.2f} s; per-profile template "
-             f"{build['template_s']:.2f} s",
-             "spokes(), 12 spokes x all echoes: " + ", ".join(f"{k} {v:.3f}" for k, v in spokes.items())]
+    lines = [
+        f"{build['device']}: table {build['table_shape']} ({build['table_mb']:.1f} MB, Nyquist "
+        f"{build['nyquist_n_theta']:.0f} angles) built in {build['table_s']:.2f} s; per-profile template "
+        f"{build['template_s']:.2f} s",
+        "spokes(), 12 spokes x all echoes: " + ", ".join(f"{k} {v:.3f}" for k, v in spokes.items()),
+    ]
     if accuracy is not None:
         lines.append(f"accuracy ({accuracy['n_angles']} random angles; relative error per echo):")
         lines += [f"  angle {name}: {_fmt(errs)}" for name, errs in accuracy["angle"].items()]
-        lines += [f"  centre {name} samples: " + "; ".join(f"{k} {_fmt(v)}" for k, v in parts.items())
-                  for name, parts in accuracy["center"].items()]
+        lines += [
+            f"  centre {name} samples: " + "; ".join(f"{k} {_fmt(v)}" for k, v in parts.items())
+            for name, parts in accuracy["center"].items()
+        ]
     return lines

@@ -313,8 +313,9 @@ class Needle(DeviceModel):
                 f"needle diameters must satisfy 0 < inner < outer, got {inner_diameter_mm}, {outer_diameter_mm}"
             )
         if not 0 < bevel_deg < 90 or not 0 < cone_half_angle_deg < 90:
-            raise ValueError(f"bevel_deg and cone_half_angle_deg must be in (0, 90), got {bevel_deg}, "
-                             f"{cone_half_angle_deg}")
+            raise ValueError(
+                f"bevel_deg and cone_half_angle_deg must be in (0, 90), got {bevel_deg}, {cone_half_angle_deg}"
+            )
         if not shaft_length_mm > 0:
             raise ValueError(f"shaft_length_mm must be positive, got {shaft_length_mm}")
         self.tip = tip
@@ -377,8 +378,10 @@ class Needle(DeviceModel):
         def mandrin(p):
             return np.maximum(self._body_sdf(p), self._local(p)[1] - ri)
 
-        return [Material("cannula", self.cannula_ppm * PPM, cannula),
-                Material("mandrin", self.mandrin_ppm * PPM, mandrin)]
+        return [
+            Material("cannula", self.cannula_ppm * PPM, cannula),
+            Material("mandrin", self.mandrin_ppm * PPM, mandrin),
+        ]
 
     def extent_mm(self) -> np.ndarray:
         e1 = self.bevel_dir
@@ -406,15 +409,19 @@ class FileDevice(DeviceModel):
             raise ValueError(f"device file {path!r} does not exist")
         with np.load(p, allow_pickle=False) as z:
             if "delta_chi_ppm" not in z or "spacing_mm" not in z:
-                raise ValueError(f"device file {path!r} needs keys 'delta_chi_ppm' and 'spacing_mm', has "
-                                 f"{sorted(z.files)}")
+                raise ValueError(
+                    f"device file {path!r} needs keys 'delta_chi_ppm' and 'spacing_mm', has {sorted(z.files)}"
+                )
             chi = np.asarray(z["delta_chi_ppm"], dtype=np.float64)
             if chi.ndim != 3:
                 raise ValueError(f"device file {path!r}: delta_chi_ppm must be 3D, got shape {chi.shape}")
             self.spacing_mm = float(z["spacing_mm"])
             self.axes = _orthonormal_axes(z["axes"]) if "axes" in z else np.eye(3)
-            self.origin_index = (np.asarray(z["origin_index"], dtype=np.float64).reshape(3) if "origin_index" in z
-                                 else (np.array(chi.shape) - 1) / 2)
+            self.origin_index = (
+                np.asarray(z["origin_index"], dtype=np.float64).reshape(3)
+                if "origin_index" in z
+                else (np.array(chi.shape) - 1) / 2
+            )
             frac = np.asarray(z["fraction"], dtype=np.float64) if "fraction" in z else (chi != 0).astype(float)
         if frac.shape != chi.shape:
             raise ValueError(f"device file {path!r}: fraction shape {frac.shape} != delta_chi_ppm {chi.shape}")
@@ -464,6 +471,7 @@ class FileDevice(DeviceModel):
 
     def extent_mm(self) -> np.ndarray:
         n = np.array(self._chi.shape)
-        corners = np.array([[a, b, c] for a in (-0.5, n[0] - 0.5) for b in (-0.5, n[1] - 0.5)
-                            for c in (-0.5, n[2] - 0.5)])
+        corners = np.array(
+            [[a, b, c] for a in (-0.5, n[0] - 0.5) for b in (-0.5, n[1] - 0.5) for c in (-0.5, n[2] - 0.5)]
+        )
         return ((corners - self.origin_index) * self.spacing_mm) @ self.axes

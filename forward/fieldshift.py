@@ -268,8 +268,9 @@ def device_field_t(
         far_shape = tuple(int(v) for v in ext_n // f + lo_pad + hi_pad)
         shift = (hi_pad - lo_pad) / 2 * big_h  # far-grid centre relative to the field-grid centre
         far_chi, _ = device.rasterize_materials(far_shape, big_h, off - shift, axes, supersample)
-        field = field_shift_t(chi, spacing_mm, b0_t, b0_grid, coarse_factor=f, far_chi=far_chi,
-                              far_origin=tuple(int(v) for v in lo_pad))
+        field = field_shift_t(
+            chi, spacing_mm, b0_t, b0_grid, coarse_factor=f, far_chi=far_chi, far_origin=tuple(int(v) for v in lo_pad)
+        )
     else:
         field = field_shift_t(chi, spacing_mm, b0_t, b0_grid, coarse_factor=f)
     sl = tuple(slice(m, m + int(v)) for v in n)

@@ -110,8 +110,11 @@ def forecast_echo(
             if not group.any():
                 continue
             plan = finufft.Plan(3, 3, 1, eps=eps, isign=-1, dtype=np.dtype(dtype).name)
-            src = (np.ascontiguousarray(pos[group, 1], real), np.ascontiguousarray(pos[group, 0], real),
-                   np.ascontiguousarray(f[group] * _T_SCALE_S, real))
+            src = (
+                np.ascontiguousarray(pos[group, 1], real),
+                np.ascontiguousarray(pos[group, 0], real),
+                np.ascontiguousarray(f[group] * _T_SCALE_S, real),
+            )
             plan.setpts(*src, x_phase, x_read, tgt_t)
             out += plan.execute(np.ascontiguousarray(c[group]))
     if t2star_ms is not None:
@@ -186,8 +189,11 @@ def separable_background_echo(
     inplane = finufft.nufft2d2(x_phase, x_read, modes, eps=eps, isign=-1)
     inplane = inplane * np.exp(-2j * np.pi * (kk @ mode0_px))
     kz_t = kz_rad_per_mm - 2 * np.pi * gradient_hz_per_mm_slice * t
-    slab = np.exp(1j * np.outer(kz_t, z)) @ prof if gradient_hz_per_mm_slice else np.full(
-        t.size, np.sum(prof * np.exp(1j * kz_rad_per_mm * z)))
+    slab = (
+        np.exp(1j * np.outer(kz_t, z)) @ prof
+        if gradient_hz_per_mm_slice
+        else np.full(t.size, np.sum(prof * np.exp(1j * kz_rad_per_mm * z)))
+    )
     out = inplane * slab * np.exp(-2j * np.pi * f0_hz * t)
     if t2star_ms is not None:
         out = out * np.exp(-t / (t2star_ms * 1e-3))

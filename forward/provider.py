@@ -145,9 +145,12 @@ class TableSettings:
 
     def to_dict(self) -> dict:
         """As JSON values, ``n_theta`` unresolved (None: chosen per header)."""
-        return {**physics_settings(self.grid, self.t2star_ms, self.eps), "n_theta": self.n_theta,
-                "max_center_shift": float(self.max_center_shift),
-                "extra_centers": sorted([int(e), float(c)] for e, c in self.extra_centers)}
+        return {
+            **physics_settings(self.grid, self.t2star_ms, self.eps),
+            "n_theta": self.n_theta,
+            "max_center_shift": float(self.max_center_shift),
+            "extra_centers": sorted([int(e), float(c)] for e, c in self.extra_centers),
+        }
 
     def resolved(self, header: SequenceHeader) -> dict:
         """:meth:`to_dict` with ``n_theta`` as it is for ``header``: what a table file records."""
@@ -192,8 +195,9 @@ def nyquist_n_theta(header: SequenceHeader, grid: SimulationGrid, pad: int) -> f
     return 4 * np.pi * rho_max * box_radius_px(header, grid)
 
 
-def choose_n_theta(header: SequenceHeader, grid: SimulationGrid, pad: int,
-                   oversampling: float = ANGULAR_OVERSAMPLING) -> int:
+def choose_n_theta(
+    header: SequenceHeader, grid: SimulationGrid, pad: int, oversampling: float = ANGULAR_OVERSAMPLING
+) -> int:
     """Table angles for ``header``: a multiple of the header's angular grid at or above ``oversampling`` x
     Nyquist, so its own spokes are table rows; without a grid, at least :data:`DENSE_N_THETA`."""
     n_min = math.ceil(oversampling * nyquist_n_theta(header, grid, pad))
@@ -218,12 +222,14 @@ def _table_points(header: SequenceHeader, n_theta: int, echo: int, center: float
     """k: (n_theta, n_samples + 2 pad, 2) cycles/pixel and t: (n_samples + 2 pad,) s of one table."""
     angles = 2 * np.pi * np.arange(n_theta) / n_theta
     k = radial_trajectory(angles, header.n_samples + 2 * pad, center + pad) * (
-        (header.n_samples + 2 * pad) / header.n_samples)
+        (header.n_samples + 2 * pad) / header.n_samples
+    )
     return k, padded_sample_times_s(header, echo, pad)
 
 
-def _tables(header: SequenceHeader, plane: int, evaluate: TemplateFunction, settings: TableSettings,
-            bar: Progress) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+def _tables(
+    header: SequenceHeader, plane: int, evaluate: TemplateFunction, settings: TableSettings, bar: Progress
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     n_theta = settings.resolved(header)["n_theta"]
     pad = settings.pad
     centers = _table_centers(header, settings.extra_centers)
@@ -256,19 +262,34 @@ def build_table(
     settings = settings or TableSettings()
     t0 = time.perf_counter()
     bar = progress_bar(header.n_echoes + 1, f"template {device.name}", "step", enabled=progress)
-    physics = DevicePerturbation(device, header, plane, grid=settings.grid, t2star_ms=settings.t2star_ms,
-                                 eps=settings.eps)
+    physics = DevicePerturbation(
+        device, header, plane, grid=settings.grid, t2star_ms=settings.t2star_ms, eps=settings.eps
+    )
     bar.update(1)
     samples, echoes, centers, pad = _tables(header, plane, lambda _p, e, k, t: physics.echo(e, k, t), settings, bar)
     bar.close()
     build_s = time.perf_counter() - t0
-    logger.info("built %s template table for plane %d (%d angles x %d samples x %d tables) in %.2f s", device.name,
-                plane, samples.shape[1], samples.shape[2], samples.shape[0], build_s)
+    logger.info(
+        "built %s template table for plane %d (%d angles x %d samples x %d tables) in %.2f s",
+        device.name,
+        plane,
+        samples.shape[1],
+        samples.shape[2],
+        samples.shape[0],
+        build_s,
+    )
     return TemplateTable(
-        samples=samples, echoes=echoes, centers=centers, pad=pad, device=device.name,
+        samples=samples,
+        echoes=echoes,
+        centers=centers,
+        pad=pad,
+        device=device.name,
         device_params=json.loads(json.dumps(device.params, default=float)),
-        header_hash=header.reconstruction_hash(), plane=plane, header_fields=header_fields(header, plane),
-        settings=settings.resolved(header), build_s=build_s,
+        header_hash=header.reconstruction_hash(),
+        plane=plane,
+        header_fields=header_fields(header, plane),
+        settings=settings.resolved(header),
+        build_s=build_s,
     )
 
 
@@ -288,16 +309,35 @@ def table_from_function(
     settings = settings or TableSettings()
     t0 = time.perf_counter()
     samples, echoes, centers, pad = _tables(
-        header, plane, lambda p, e, k, t: np.asarray(evaluate(p, e, k, t), dtype=np.complex64), settings,
-        progress_bar(0, enabled=False))
-    return TemplateTable(samples=samples, echoes=echoes, centers=centers, pad=pad, device=name, device_params={},
-                         header_hash=header.reconstruction_hash(), plane=plane,
-                         header_fields=header_fields(header, plane), settings=settings.resolved(header),
-                         build_s=time.perf_counter() - t0)
+        header,
+        plane,
+        lambda p, e, k, t: np.asarray(evaluate(p, e, k, t), dtype=np.complex64),
+        settings,
+        progress_bar(0, enabled=False),
+    )
+    return TemplateTable(
+        samples=samples,
+        echoes=echoes,
+        centers=centers,
+        pad=pad,
+        device=name,
+        device_params={},
+        header_hash=header.reconstruction_hash(),
+        plane=plane,
+        header_fields=header_fields(header, plane),
+        settings=settings.resolved(header),
+        build_s=time.perf_counter() - t0,
+    )
 
 
-def template_path(cache_dir: str | os.PathLike, device_name: str, device_params: dict, header: SequenceHeader,
-                  plane: int, settings: TableSettings | None = None) -> Path:
+def template_path(
+    cache_dir: str | os.PathLike,
+    device_name: str,
+    device_params: dict,
+    header: SequenceHeader,
+    plane: int,
+    settings: TableSettings | None = None,
+) -> Path:
     """Cache file of a table: ``<device>-<params hash>-<header hash>-plane<i>[-s<settings>].npz``.
 
     ``device_params`` may be partial: the device is built to fill in its defaults before hashing.
@@ -336,8 +376,9 @@ def load_or_build(
             table = TemplateTable.load(path)
         except ValueError as exc:  # another version's file, or not a template file: the cache is disposable
             if not build_if_missing:
-                raise FileNotFoundError(f"cached {device.name} template for plane {plane} cannot be used ({exc}) "
-                                        "and building is off") from exc
+                raise FileNotFoundError(
+                    f"cached {device.name} template for plane {plane} cannot be used ({exc}) and building is off"
+                ) from exc
             logger.warning("%s: rebuilding", exc)
         else:
             table.check_matches(header, plane, settings.resolved(header))
@@ -355,8 +396,14 @@ def _kernel(frac: np.ndarray, kind: str) -> tuple[np.ndarray, np.ndarray]:
     if kind == "linear":
         return np.array([0, 1]), np.hstack([1 - f, f]).astype(np.float32)
     # 4-point Lagrange: exact for cubics, error O(h^4) on smooth (oversampled) data, 1 at the nodes.
-    w = np.hstack([-f * (f - 1) * (f - 2) / 6, (f + 1) * (f - 1) * (f - 2) / 2, -(f + 1) * f * (f - 2) / 2,
-                   (f + 1) * f * (f - 1) / 6])
+    w = np.hstack(
+        [
+            -f * (f - 1) * (f - 2) / 6,
+            (f + 1) * (f - 1) * (f - 2) / 2,
+            -(f + 1) * f * (f - 2) / 2,
+            (f + 1) * f * (f - 1) / 6,
+        ]
+    )
     return np.array([-1, 0, 1, 2]), w.astype(np.float32)
 
 
@@ -412,25 +459,49 @@ class TemplateProvider:
             self._lut.append(per_echo)
 
     @classmethod
-    def build(cls, device: DeviceModel, header: SequenceHeader, settings: TableSettings | None = None, *,
-              interpolation: str = "cubic", progress: bool = False) -> TemplateProvider:
+    def build(
+        cls,
+        device: DeviceModel,
+        header: SequenceHeader,
+        settings: TableSettings | None = None,
+        *,
+        interpolation: str = "cubic",
+        progress: bool = False,
+    ) -> TemplateProvider:
         """Simulate the tables of every plane (not cached)."""
         tables = [build_table(device, header, p, settings, progress=progress) for p in range(len(header.planes))]
         return cls(header, tables, interpolation=interpolation)
 
     @classmethod
-    def load_or_build(cls, cache_dir: str | os.PathLike, device: DeviceModel, header: SequenceHeader,
-                      settings: TableSettings | None = None, *, build_if_missing: bool = True,
-                      interpolation: str = "cubic", progress: bool = False) -> TemplateProvider:
+    def load_or_build(
+        cls,
+        cache_dir: str | os.PathLike,
+        device: DeviceModel,
+        header: SequenceHeader,
+        settings: TableSettings | None = None,
+        *,
+        build_if_missing: bool = True,
+        interpolation: str = "cubic",
+        progress: bool = False,
+    ) -> TemplateProvider:
         """The tables of every plane from ``cache_dir`` (the templates folder), built and cached if missing;
         raises as :func:`load_or_build`."""
-        tables = [load_or_build(cache_dir, device, header, p, settings, build_if_missing=build_if_missing,
-                                progress=progress) for p in range(len(header.planes))]
+        tables = [
+            load_or_build(cache_dir, device, header, p, settings, build_if_missing=build_if_missing, progress=progress)
+            for p in range(len(header.planes))
+        ]
         return cls(header, tables, interpolation=interpolation)
 
     @classmethod
-    def from_function(cls, header: SequenceHeader, evaluate: TemplateFunction, settings: TableSettings | None = None,
-                      *, name: str = "function", interpolation: str = "cubic") -> TemplateProvider:
+    def from_function(
+        cls,
+        header: SequenceHeader,
+        evaluate: TemplateFunction,
+        settings: TableSettings | None = None,
+        *,
+        name: str = "function",
+        interpolation: str = "cubic",
+    ) -> TemplateProvider:
         """Tables of an analytic template ``evaluate(plane, echo, k, t_s)`` (:func:`table_from_function`)."""
         tables = [table_from_function(header, p, evaluate, settings, name=name) for p in range(len(header.planes))]
         return cls(header, tables, interpolation=interpolation)
@@ -517,7 +588,8 @@ class TemplateProvider:
                     raise ValueError(
                         f"echo {e}: spoke {sel[j]}'s k = 0 at sample {centers[e, sel[j]]:.3f} is {abs(shift[j]):.3f} "
                         f"samples from the nearest table centre {lut.centers[i]:.3f}; the tables serve up to {pad - 2} "
-                        "(declare the centre in header.echo_center_samples or build with extra_centers)")
+                        "(declare the centre in header.echo_center_samples or build with extra_centers)"
+                    )
                 start, sub = _split(shift + pad)
                 if not sub.any():
                     out[e, sel] = line[np.arange(sel.size)[:, None], start[:, None] + columns[None, :]]
@@ -525,8 +597,9 @@ class TemplateProvider:
                 k_off, w_sample = _kernel(sub, self.interpolation)
                 acc = np.zeros((sel.size, n), dtype=np.complex64)
                 for j, off in enumerate(k_off):
-                    acc += w_sample[:, j:j + 1] * np.take_along_axis(line, start[:, None] + off + columns[None, :],
-                                                                     axis=1)
+                    acc += w_sample[:, j : j + 1] * np.take_along_axis(
+                        line, start[:, None] + off + columns[None, :], axis=1
+                    )
                 out[e, sel] = acc
         return out
 

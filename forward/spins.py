@@ -153,8 +153,17 @@ def device_spins(
         _, metal = device.materials_at(p)
         frac = metal.astype(np.float32)
     else:
-        field, frac = device_field_t(device, shape, h, header.field_strength_t, b0_grid, offset_mm=offset,
-                                     axes=axes, coarse_factor=grid.coarse_factor, supersample=grid.supersample)
+        field, frac = device_field_t(
+            device,
+            shape,
+            h,
+            header.field_strength_t,
+            b0_grid,
+            offset_mm=offset,
+            axes=axes,
+            coarse_factor=grid.coarse_factor,
+            supersample=grid.supersample,
+        )
     centres = [(np.arange(n) - (n - 1) / 2 + g) * h for n, g in zip(shape, gp, strict=True)]
     return DeviceSpins(
         offres_hz=GAMMA_BAR_HZ_PER_T * field,

@@ -178,11 +178,13 @@ class DevicePerturbation:
         # is their small difference: in single precision it is off by about 5e-4 (relative, measured on the
         # paper protocol), in double by 4e-6 like the other echoes, for 1.2 s more per such echo.
         dtype = np.complex128 if kz == 0 else np.complex64
-        with_device = forecast_echo(self._weights, self._positions_px, self._z_mm, self._offres_hz, k, t, kz,
-                                    eps=self.eps, dtype=dtype)
+        with_device = forecast_echo(
+            self._weights, self._positions_px, self._z_mm, self._offres_hz, k, t, kz, eps=self.eps, dtype=dtype
+        )
         density, step, origin, profile, z_mm = self._background
-        background = separable_background_echo(density, step, origin, profile, z_mm, k, t, kz, eps=self.eps,
-                                               dtype=dtype)
+        background = separable_background_echo(
+            density, step, origin, profile, z_mm, k, t, kz, eps=self.eps, dtype=dtype
+        )
         decay = np.exp(-t / (self.t2star_ms * 1e-3)) if self.t2star_ms is not None else 1.0
         return ((with_device - background) * decay).astype(np.complex64)
 
@@ -333,9 +335,13 @@ class TemplateTable:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + f".tmp{os.getpid()}")
         with open(tmp, "wb") as fh:
-            np.savez(fh, samples=np.ascontiguousarray(self.samples, dtype=np.complex64),
-                     echoes=np.asarray(self.echoes, dtype=np.int64), centers=np.asarray(self.centers, np.float64),
-                     metadata=np.array(json.dumps(self.metadata(), sort_keys=True)))
+            np.savez(
+                fh,
+                samples=np.ascontiguousarray(self.samples, dtype=np.complex64),
+                echoes=np.asarray(self.echoes, dtype=np.int64),
+                centers=np.asarray(self.centers, np.float64),
+                metadata=np.array(json.dumps(self.metadata(), sort_keys=True)),
+            )
         os.replace(tmp, path)
         return path
 
@@ -362,8 +368,9 @@ class TemplateTable:
         except (OSError, KeyError, ValueError) as exc:
             raise ValueError(f"{path} is not a template file: {exc}") from None
         if samples.ndim != 3 or samples.dtype != np.complex64:
-            raise ValueError(f"{path}: samples must be (tables, n_theta, samples) complex64, got "
-                             f"{samples.shape} {samples.dtype}")
+            raise ValueError(
+                f"{path}: samples must be (tables, n_theta, samples) complex64, got {samples.shape} {samples.dtype}"
+            )
         if echoes.shape != (samples.shape[0],) or centers.shape != (samples.shape[0],):
             raise ValueError(f"{path}: {samples.shape[0]} tables but echoes {echoes.shape}, centers {centers.shape}")
         if list(samples.shape) != meta.get("shape"):

@@ -88,8 +88,9 @@ class AssemblyNote:
 
     def to_event(self, time_ns: int = 0) -> Event:
         """The protocol Event that reports this note."""
-        return Event(level=self.level, code=self.code, message=self.message, time_ns=time_ns,
-                     context=dict(self.context))
+        return Event(
+            level=self.level, code=self.code, message=self.message, time_ns=time_ns, context=dict(self.context)
+        )
 
 
 def _angle_diff(a: float, b: float) -> float:
@@ -134,19 +135,28 @@ class _OpenFrame:
         j = self.slots.get(profile)
         if j is None:
             if len(self.slots) >= self.angles.size:
-                raise ProtocolError("idx.kspace_encode_step_1", (
-                    f"profile {profile} would be profile {len(self.slots) + 1} of frame {self.repetition} of plane "
-                    f"{self.plane}, which holds profiles_per_frame = {self.angles.size} already "
-                    f"({sorted(self.slots)})"))
+                raise ProtocolError(
+                    "idx.kspace_encode_step_1",
+                    (
+                        f"profile {profile} would be profile {len(self.slots) + 1} of frame {self.repetition} of plane "
+                        f"{self.plane}, which holds profiles_per_frame = {self.angles.size} already "
+                        f"({sorted(self.slots)})"
+                    ),
+                )
             return
         if _angle_diff(angle, self.angles[j]) > ANGLE_TOLERANCE_RAD:
-            raise ProtocolError("traj", (
-                f"spoke angle {np.degrees(angle):.4f} deg of profile {profile} differs from "
-                f"{np.degrees(self.angles[j]):.4f} deg of its other echoes by more than "
-                f"{np.degrees(ANGLE_TOLERANCE_RAD):.3f} deg"))
+            raise ProtocolError(
+                "traj",
+                (
+                    f"spoke angle {np.degrees(angle):.4f} deg of profile {profile} differs from "
+                    f"{np.degrees(self.angles[j]):.4f} deg of its other echoes by more than "
+                    f"{np.degrees(ANGLE_TOLERANCE_RAD):.3f} deg"
+                ),
+            )
 
-    def put(self, line: ReadoutLine, angle: float, center: float, measured: bool, received_ns: int,
-            tr_ordinal: int) -> bool:
+    def put(
+        self, line: ReadoutLine, angle: float, center: float, measured: bool, received_ns: int, tr_ordinal: int
+    ) -> bool:
         """Store a line that passed :meth:`check_fits`; True when it opened a new profile slot (a new TR)."""
         profile, e = line.idx.kspace_encode_step_1, line.idx.contrast
         j = self.slots.get(profile)
@@ -295,7 +305,7 @@ class FrameAssembler:
 
     def take_notes(self) -> list[AssemblyNote]:
         """The notes added since the last call (each note is taken once)."""
-        new = self.notes[self._notes_taken:]
+        new = self.notes[self._notes_taken :]
         self._notes_taken = len(self.notes)
         return new
 
@@ -373,13 +383,18 @@ class FrameAssembler:
         if late:
             self.counters["lines_late"] += 1
         if received is not None:
-            what = (f"frame {rep} of plane {plane} already completed without this line (profile "
-                    f"{line.idx.kspace_encode_step_1}, echo {line.idx.contrast}): it arrived too late" if late else
-                    f"frame {rep} of plane {plane} already completed with this line (profile "
-                    f"{line.idx.kspace_encode_step_1}, echo {line.idx.contrast}): resent")
+            what = (
+                f"frame {rep} of plane {plane} already completed without this line (profile "
+                f"{line.idx.kspace_encode_step_1}, echo {line.idx.contrast}): it arrived too late"
+                if late
+                else f"frame {rep} of plane {plane} already completed with this line (profile "
+                f"{line.idx.kspace_encode_step_1}, echo {line.idx.contrast}): resent"
+            )
         else:
-            what = (f"frame {rep} of plane {plane} already completed, or would start after frame "
-                    f"{self._newest[plane]} of its plane (out of acquisition order): the line arrived too late")
+            what = (
+                f"frame {rep} of plane {plane} already completed, or would start after frame "
+                f"{self._newest[plane]} of its plane (out of acquisition order): the line arrived too late"
+            )
         raise LateLine(what, late)
 
     # -- spokes ------------------------------------------------------------------------------------
@@ -397,10 +412,14 @@ class FrameAssembler:
             except ValueError as exc:
                 raise ProtocolError("traj", str(exc)) from None
             if not residual <= RADIAL_FIT_TOLERANCE:
-                raise ProtocolError("traj", (
-                    f"not a straight radial line k[s] = (s - c) / {line.number_of_samples} (cos, sin): it departs "
-                    f"{residual:.3g} cycles/pixel from the best such spoke (angle {np.degrees(angle):.3f} deg, "
-                    f"c = {center:.3f}), more than {RADIAL_FIT_TOLERANCE}"))
+                raise ProtocolError(
+                    "traj",
+                    (
+                        f"not a straight radial line k[s] = (s - c) / {line.number_of_samples} (cos, sin): it departs "
+                        f"{residual:.3g} cycles/pixel from the best such spoke (angle {np.degrees(angle):.3f} deg, "
+                        f"c = {center:.3f}), more than {RADIAL_FIT_TOLERANCE}"
+                    ),
+                )
             if len(self._fits) >= _FIT_CACHE_SIZE:
                 self._fits.clear()
             fit = self._fits[key] = (angle, center)
@@ -416,7 +435,7 @@ class FrameAssembler:
             newer = n - 1 - i
             if newer > self.reorder_frames or (frame.flagged and newer > 0) or frame.closed:
                 last = i
-        for frame in frames[:last + 1]:
+        for frame in frames[: last + 1]:
             frame.closed = True  # completing a frame completes every older one: frames leave in order
         done: list[Frame] = []
         for frame in frames:
@@ -462,10 +481,15 @@ class FrameAssembler:
             if tick is None:
                 return
             self._tick_us, self.tick_source = tick, "inferred"
-            self.notes.append(AssemblyNote(
-                Level.INFO, "tick_inferred",
-                f"the header declares no acquisition tick: {tick:.4g} us per tick, inferred from the stamps of "
-                f"{len(run)} TRs against TR {tr_ms} ms", {"tick_us": tick, "n_trs": len(run), "tr_ms": tr_ms}))
+            self.notes.append(
+                AssemblyNote(
+                    Level.INFO,
+                    "tick_inferred",
+                    f"the header declares no acquisition tick: {tick:.4g} us per tick, inferred from the stamps of "
+                    f"{len(run)} TRs against TR {tr_ms} ms",
+                    {"tick_us": tick, "n_trs": len(run), "tr_ms": tr_ms},
+                )
+            )
             return
         tick_us = self._tick_us
         assert tick_us is not None  # tick_source "header": the header declared it
@@ -477,19 +501,32 @@ class FrameAssembler:
             self._mismatch_noted = True
             implied = infer_tick_us(run, tr_ms)
             assert implied is not None  # the stamps that gave err give a slope, so a tick
-            self.notes.append(AssemblyNote(
-                Level.WARNING, "tick_mismatch",
-                f"time stamps step {1 + err:.3g} x TR {tr_ms} ms at the declared tick of {tick_us:g} us "
-                f"(the stamps imply {implied:.4g} us): frame times and velocities are off by that factor",
-                {"tick_us": float(tick_us), "implied_tick_us": float(implied), "relative_error": float(err),
-                 "frame": done.repetition, "plane": done.plane}))
+            self.notes.append(
+                AssemblyNote(
+                    Level.WARNING,
+                    "tick_mismatch",
+                    f"time stamps step {1 + err:.3g} x TR {tr_ms} ms at the declared tick of {tick_us:g} us "
+                    f"(the stamps imply {implied:.4g} us): frame times and velocities are off by that factor",
+                    {
+                        "tick_us": float(tick_us),
+                        "implied_tick_us": float(implied),
+                        "relative_error": float(err),
+                        "frame": done.repetition,
+                        "plane": done.plane,
+                    },
+                )
+            )
 
     def _give_up_tick(self) -> None:
         if self.tick_source != "pending":
             return
         self.tick_source = "tr_count"
-        self.notes.append(AssemblyNote(
-            Level.WARNING, "tick_unknown",
-            f"the header declares no acquisition tick and none could be inferred from the stamps of "
-            f"{len(self._held)} frames: frame times count TRs of {self.header.tr_ms} ms instead",
-            {"frames": len(self._held), "tr_ms": self.header.tr_ms}))
+        self.notes.append(
+            AssemblyNote(
+                Level.WARNING,
+                "tick_unknown",
+                f"the header declares no acquisition tick and none could be inferred from the stamps of "
+                f"{len(self._held)} frames: frame times count TRs of {self.header.tr_ms} ms instead",
+                {"frames": len(self._held), "tr_ms": self.header.tr_ms},
+            )
+        )

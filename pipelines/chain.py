@@ -85,8 +85,16 @@ log = logging.getLogger(__name__)
 
 _TOP_KEYS = {"name", "description", "n_devices", "template", "stage"}
 _GRID_KEYS = ("spacing_mm", "box_mm", "coarse_factor", "supersample")
-_TEMPLATE_KEYS = {"device", "params", "generate_if_missing", *_GRID_KEYS, "t2star_ms", "eps", "n_theta",
-                  "max_center_shift"}
+_TEMPLATE_KEYS = {
+    "device",
+    "params",
+    "generate_if_missing",
+    *_GRID_KEYS,
+    "t2star_ms",
+    "eps",
+    "n_theta",
+    "max_center_shift",
+}
 
 
 class ChainConfigError(ValueError):
@@ -293,14 +301,20 @@ def _integer(source: str, key: str, value: Any, lo: int, hi: int) -> int:
 def _parse_template(source: str, table: Any) -> TemplateConfig:
     _expect(source, "template", table, dict, "a table")
     if "cache_dir" in table:
-        raise ChainConfigError(source, "template.cache_dir",
-                               "no longer a chain setting: templates are cached under the pipeline's cache directory "
-                               "(<cache>/templates; smart-server --cache-dir, $SMARTTRACK_CACHE_DIR, default "
-                               f"{default_cache_dir()}); remove the key")
+        raise ChainConfigError(
+            source,
+            "template.cache_dir",
+            "no longer a chain setting: templates are cached under the pipeline's cache directory "
+            "(<cache>/templates; smart-server --cache-dir, $SMARTTRACK_CACHE_DIR, default "
+            f"{default_cache_dir()}); remove the key",
+        )
     unknown = set(table) - _TEMPLATE_KEYS
     if unknown:
-        raise ChainConfigError(source, f"template.{sorted(unknown)[0]}",
-                               f"unknown key (template keys: {', '.join(sorted(_TEMPLATE_KEYS))})")
+        raise ChainConfigError(
+            source,
+            f"template.{sorted(unknown)[0]}",
+            f"unknown key (template keys: {', '.join(sorted(_TEMPLATE_KEYS))})",
+        )
     if "device" not in table:
         raise ChainConfigError(source, "template.device", "missing (the forward device model name)")
     device = _expect(source, "template.device", table["device"], str, "a string")
@@ -312,8 +326,9 @@ def _parse_template(source: str, table: Any) -> TemplateConfig:
             params[k] = tuple(v)
         else:
             _expect(source, f"template.params.{k}", v, (int, float, str, bool), "a number, string, boolean or array")
-    generate = _expect(source, "template.generate_if_missing", table.get("generate_if_missing", True), bool,
-                       "true or false")
+    generate = _expect(
+        source, "template.generate_if_missing", table.get("generate_if_missing", True), bool, "true or false"
+    )
     try:
         make_device(device, **params)
     except (KeyError, TypeError, ValueError) as exc:
@@ -331,11 +346,14 @@ def _parse_settings(source: str, table: dict[str, Any]) -> TableSettings:
     _expect(source, "template.box_mm", box, list, "a number or an array [read, phase] of mm")
     if len(box) != 2:
         raise ChainConfigError(source, "template.box_mm", f"expected [read, phase] mm, got {len(box)} values")
-    box_mm = (_number(source, "box_mm[0]", box[0], 0.0, 1000.0, " mm"),
-              _number(source, "box_mm[1]", box[1], 0.0, 1000.0, " mm"))
+    box_mm = (
+        _number(source, "box_mm[0]", box[0], 0.0, 1000.0, " mm"),
+        _number(source, "box_mm[1]", box[1], 0.0, 1000.0, " mm"),
+    )
     if min(box_mm) < 4 * spacing:
-        raise ChainConfigError(source, "template.box_mm",
-                               f"{list(box_mm)} mm holds fewer than 4 spins of spacing_mm {spacing} across")
+        raise ChainConfigError(
+            source, "template.box_mm", f"{list(box_mm)} mm holds fewer than 4 spins of spacing_mm {spacing} across"
+        )
     grid = SimulationGrid(
         spacing_mm=spacing,
         box_mm=box_mm,
@@ -348,8 +366,9 @@ def _parse_settings(source: str, table: dict[str, Any]) -> TableSettings:
         t2star_ms=_number(source, "t2star_ms", table.get("t2star_ms", default.t2star_ms), 0.1, 1e5, " ms"),
         eps=_number(source, "eps", table.get("eps", default.eps), 1e-9, 1e-2),
         n_theta=None if n_theta is None else _integer(source, "n_theta", n_theta, 8, 65536),
-        max_center_shift=_number(source, "max_center_shift",
-                                 table.get("max_center_shift", default.max_center_shift), 0.0, 64.0, " samples"),
+        max_center_shift=_number(
+            source, "max_center_shift", table.get("max_center_shift", default.max_center_shift), 0.0, 64.0, " samples"
+        ),
     )
 
 
@@ -368,8 +387,9 @@ def load_templates(config: TemplateConfig, header: SequenceHeader, cache_dir: st
     for plane in range(len(header.planes)):
         t0 = time.perf_counter()
         try:
-            table = load_or_build(cache, device, header, plane, config.settings,
-                                  build_if_missing=config.generate_if_missing)
+            table = load_or_build(
+                cache, device, header, plane, config.settings, build_if_missing=config.generate_if_missing
+            )
         except TemplateMismatch as exc:
             raise ConfigureError(f"template of plane {plane} does not match the header: {exc}") from exc
         except FileNotFoundError as exc:
@@ -379,8 +399,13 @@ def load_templates(config: TemplateConfig, header: SequenceHeader, cache_dir: st
             ) from exc
         except (OSError, ValueError) as exc:
             raise ConfigureError(f"template of plane {plane} cannot be loaded or built: {exc}") from exc
-        log.info("template of plane %d: %s table of %d angles in %.2f s", plane, config.device, table.n_theta,
-                 time.perf_counter() - t0)
+        log.info(
+            "template of plane %d: %s table of %d angles in %.2f s",
+            plane,
+            config.device,
+            table.n_theta,
+            time.perf_counter() - t0,
+        )
         tables.append(table)
     return TemplateProvider(header, tables)
 
@@ -404,8 +429,13 @@ class Pipeline:
         measurement (a changed header, a restarted server) resumes it; None: no checkpoints.
     """
 
-    def __init__(self, chain: Chain, templates: TemplateProvider | None = None,
-                 cache_dir: str | Path | None = None, state_dir: str | Path | None = None):
+    def __init__(
+        self,
+        chain: Chain,
+        templates: TemplateProvider | None = None,
+        cache_dir: str | Path | None = None,
+        state_dir: str | Path | None = None,
+    ):
         self.chain = chain
         self.state_dir = Path(state_dir).expanduser() if state_dir is not None else None
         self._given_templates = templates
@@ -427,8 +457,13 @@ class Pipeline:
             self._check_templates(templates, header)
         elif self.chain.template is not None:
             templates = load_templates(self.chain.template, header, cache_subdir(self.cache_dir, "templates"))
-        ctx = ChainContext(header=header, n_devices=self.chain.n_devices, templates=templates,
-                           cache_dir=self.cache_dir, state_dir=self.state_dir)
+        ctx = ChainContext(
+            header=header,
+            n_devices=self.chain.n_devices,
+            templates=templates,
+            cache_dir=self.cache_dir,
+            state_dir=self.state_dir,
+        )
         for stage in self.stages:
             try:
                 stage.configure(ctx)
@@ -484,9 +519,16 @@ class Pipeline:
         start = time.perf_counter_ns()
         events: list[Event] = []
         if frame.lines_missing:
-            events.append(event(Level.WARNING, "missing_lines",
-                                f"{frame.lines_missing} of {frame.lines_expected} lines missing",
-                                frame=frame.frame, plane=frame.plane, missing=frame.lines_missing))
+            events.append(
+                event(
+                    Level.WARNING,
+                    "missing_lines",
+                    f"{frame.lines_missing} of {frame.lines_expected} lines missing",
+                    frame=frame.frame,
+                    plane=frame.plane,
+                    missing=frame.lines_missing,
+                )
+            )
         stage_ms: dict[str, float] = {}
         failed = False
         for stage in self.stages:
@@ -495,17 +537,23 @@ class Pipeline:
                 stage.process(frame, self.ctx)
             except Exception as exc:  # a broken frame must not end the stream: report it and go on
                 log.warning("stage %s failed on frame %d plane %d: %s", stage.name, frame.frame, frame.plane, exc)
-                events.append(event(Level.ERROR, "stage_failed", f"{stage.name}: {exc}", stage=stage.name,
-                                    frame=frame.frame, plane=frame.plane))
+                events.append(
+                    event(
+                        Level.ERROR,
+                        "stage_failed",
+                        f"{stage.name}: {exc}",
+                        stage=stage.name,
+                        frame=frame.frame,
+                        plane=frame.plane,
+                    )
+                )
                 stage_ms[stage.name] = (time.perf_counter_ns() - t0) / 1e6
                 failed = True
                 break
             stage_ms[stage.name] = (time.perf_counter_ns() - t0) / 1e6
         now = time.time_ns()
         events += frame.outputs.get("events", [])
-        stamped = tuple(
-            e if e.time_ns else Event(e.level, e.code, e.message, now, e.context) for e in events
-        )
+        stamped = tuple(e if e.time_ns else Event(e.level, e.code, e.message, now, e.context) for e in events)
         return FrameResult(
             measurement_uid=header.measurement_uid,
             frame=frame.frame,

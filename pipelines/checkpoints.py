@@ -64,6 +64,7 @@ class CheckpointWriter:
 
     def flush(self, path: Path | None = None, timeout_s: float = 5.0) -> bool:
         """Wait until ``path`` (None: every file) has no write pending or in progress; False on timeout."""
+
         def done() -> bool:
             if path is None:
                 return not self._pending and self._writing is None

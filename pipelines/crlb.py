@@ -69,8 +69,9 @@ class PositionBound:
         return float(np.sqrt(np.trace(self.cov_mm2)))
 
 
-def frame_spokes(header: SequenceHeader, profiles: np.ndarray,
-                 centers: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def frame_spokes(
+    header: SequenceHeader, profiles: np.ndarray, centers: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Angles ``(P,)`` rad and centres ``(n_echoes, P)`` raw samples of a frame's profiles.
 
     ``centers`` None: every echo at ``header.echo_center(e)`` (what the simulator and a header-only stream
@@ -102,8 +103,9 @@ def _per_coil(sigma: float | np.ndarray, n_coils: int) -> np.ndarray:
     return s
 
 
-def position_fisher_px(template: np.ndarray, k: np.ndarray, amplitude: np.ndarray,
-                       sigma: float | np.ndarray) -> np.ndarray:
+def position_fisher_px(
+    template: np.ndarray, k: np.ndarray, amplitude: np.ndarray, sigma: float | np.ndarray
+) -> np.ndarray:
     """Fisher information of the in-plane position with the complex amplitudes eliminated, pixels^-2.
 
     Parameters
@@ -155,9 +157,17 @@ def bound_from_fisher(fisher_px: np.ndarray, pixel_mm: tuple[float, float]) -> P
     return PositionBound(cov, np.sqrt(np.diag(cov)), np.asarray(fisher_px, dtype=np.float64))
 
 
-def position_crlb(header: SequenceHeader, templates, plane: int, profiles: np.ndarray,
-                  amplitude: np.ndarray, sigma: float | np.ndarray, *,
-                  centers: np.ndarray | None = None, echoes: tuple[int, ...] | None = None) -> PositionBound:
+def position_crlb(
+    header: SequenceHeader,
+    templates,
+    plane: int,
+    profiles: np.ndarray,
+    amplitude: np.ndarray,
+    sigma: float | np.ndarray,
+    *,
+    centers: np.ndarray | None = None,
+    echoes: tuple[int, ...] | None = None,
+) -> PositionBound:
     """Cramér-Rao bound on a device's in-plane (u, v) position from one frame.
 
     Parameters
@@ -224,8 +234,9 @@ def fit_amplitudes(data: np.ndarray, template: np.ndarray, k: np.ndarray, r_px: 
     return z / w[:, None]
 
 
-def concentrated_log_likelihood(data: np.ndarray, template: np.ndarray, k: np.ndarray, r_px: np.ndarray,
-                                sigma: float | np.ndarray = 1.0) -> float:
+def concentrated_log_likelihood(
+    data: np.ndarray, template: np.ndarray, k: np.ndarray, r_px: np.ndarray, sigma: float | np.ndarray = 1.0
+) -> float:
     """``sum_ec |m_e(r)^H s_ec|^2 / (sigma_c^2 W_e)``: the log likelihood up to a constant, amplitudes solved."""
     z, _, _ = _correlations(data, template, k, r_px, 0)
     s = _per_coil(sigma, z.shape[1])
@@ -233,9 +244,17 @@ def concentrated_log_likelihood(data: np.ndarray, template: np.ndarray, k: np.nd
     return float(np.sum(np.abs(z) ** 2 / (w[:, None] * s[None, :] ** 2)))
 
 
-def ml_position(data: np.ndarray, template: np.ndarray, k: np.ndarray, start_px: np.ndarray,
-                sigma: float | np.ndarray = 1.0, *, n_iter: int = 8, max_step_px: float = 0.5,
-                tol_px: float = 1e-6) -> np.ndarray:
+def ml_position(
+    data: np.ndarray,
+    template: np.ndarray,
+    k: np.ndarray,
+    start_px: np.ndarray,
+    sigma: float | np.ndarray = 1.0,
+    *,
+    n_iter: int = 8,
+    max_step_px: float = 0.5,
+    tol_px: float = 1e-6,
+) -> np.ndarray:
     """Maximum-likelihood position (pixels, read / phase) near ``start_px``: Newton on the concentrated likelihood.
 
     Parameters
@@ -267,8 +286,13 @@ def ml_position(data: np.ndarray, template: np.ndarray, k: np.ndarray, start_px:
         z, dz, d2z = _correlations(data, template, k, r, 2)
         # f = sum scale |z|^2: gradient 2 Re(conj(z) dz), Hessian 2 Re(conj(dz_a) dz_b + conj(z) d2z_ab)
         grad = 2 * np.einsum("ec,ec,eca->a", scale, np.conj(z), dz).real
-        hess = 2 * (np.einsum("ec,eca,ecb->ab", scale, np.conj(dz), dz)
-                    + np.einsum("ec,ec,ecab->ab", scale, np.conj(z), d2z)).real
+        hess = (
+            2
+            * (
+                np.einsum("ec,eca,ecb->ab", scale, np.conj(dz), dz)
+                + np.einsum("ec,ec,ecab->ab", scale, np.conj(z), d2z)
+            ).real
+        )
         eig = np.linalg.eigvalsh(hess)
         if eig.max() < 0:  # concave here: Newton step towards the maximum
             step = -np.linalg.solve(hess, grad)

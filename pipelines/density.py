@@ -106,8 +106,9 @@ def pipe_menon_dcf(
     return w.reshape(traj.shape[:-1]).astype(np.float32)
 
 
-def radial_dcf(angles_rad: np.ndarray, centers: np.ndarray, n_samples: int,
-               cap: np.ndarray | None = None) -> np.ndarray:
+def radial_dcf(
+    angles_rad: np.ndarray, centers: np.ndarray, n_samples: int, cap: np.ndarray | None = None
+) -> np.ndarray:
     """Analytic density weights of straight radial spokes: the k-space area each sample stands for.
 
     Sample ``s`` of spoke ``j`` sits at the signed radius ``r = (s - centers[j]) / n_samples`` along
@@ -160,8 +161,14 @@ def radial_dcf(angles_rad: np.ndarray, centers: np.ndarray, n_samples: int,
     return w.astype(np.float32)
 
 
-def isolated_spoke_dcf(n_samples: int, shape: tuple[int, int], angle_rad: float = 0.0, n_iter: int = 30,
-                       kernel_width_px: float = 4.0, beta: float = 8.0) -> np.ndarray:
+def isolated_spoke_dcf(
+    n_samples: int,
+    shape: tuple[int, int],
+    angle_rad: float = 0.0,
+    n_iter: int = 30,
+    kernel_width_px: float = 4.0,
+    beta: float = 8.0,
+) -> np.ndarray:
     """Pipe-Menon weights ``(n_samples,)`` float32 of one spoke with no other spoke within the kernel.
 
     What Pipe-Menon gives a sample of a radial frame far enough from k = 0 that its neighbours on other

@@ -20,8 +20,17 @@ from smarttrack.protocol.messages import DeviceState
 if TYPE_CHECKING:  # for annotations only
     from smarttrack.simulation.scenarios import GroundTruth
 
-__all__ = ["AlignedTracks", "Evaluation", "Integrity", "align_poses", "evaluate_integrity", "evaluate_poses",
-           "evaluate_tracks", "integrity_counts", "track_identity"]
+__all__ = [
+    "AlignedTracks",
+    "Evaluation",
+    "Integrity",
+    "align_poses",
+    "evaluate_integrity",
+    "evaluate_poses",
+    "evaluate_tracks",
+    "integrity_counts",
+    "track_identity",
+]
 
 
 @dataclass(frozen=True)
@@ -194,13 +203,28 @@ def align_poses(truth: GroundTruth, poses: list[dict], space: str = "auto") -> A
         true = ft.position_mm if space == "scanner" else ft.plane_mm
         if len(rec["devices"]) != len(true):
             raise ValueError(f"poses line {i + 1}: {len(rec['devices'])} devices tracked, the truth has {len(true)}")
-        rows.append((true, [d[key] for d in rec["devices"]], [d["state"] for d in rec["devices"]],
-                     rec["acquisition_time_s"], rec["frame"], rec["plane"]))
+        rows.append(
+            (
+                true,
+                [d[key] for d in rec["devices"]],
+                [d["state"] for d in rec["devices"]],
+                rec["acquisition_time_s"],
+                rec["frame"],
+                rec["plane"],
+            )
+        )
     if not rows:
         raise ValueError("no poses with devices to evaluate")
     t, e, s, ts, fr, pl = zip(*rows, strict=True)
-    return AlignedTracks(np.asarray(t, float), np.asarray(e, float), np.asarray(s), np.asarray(ts, float),
-                         np.asarray(fr), np.asarray(pl), space)
+    return AlignedTracks(
+        np.asarray(t, float),
+        np.asarray(e, float),
+        np.asarray(s),
+        np.asarray(ts, float),
+        np.asarray(fr),
+        np.asarray(pl),
+        space,
+    )
 
 
 def evaluate_poses(truth: GroundTruth, poses: list[dict], space: str = "auto", loss_mm: float = 2.0) -> Evaluation:
@@ -234,16 +258,19 @@ class Integrity:
         return asdict(self)
 
     def text(self) -> str:
-        return (f"frames posed {self.frames_posed}  device reports {self.device_reports}  "
-                f"tracking {self.tracking_reports}\n"
-                f"tracking reports off > 2 mm {self.tracking_off}  error p50 {self.tracking_p50_mm:.3f} mm  "
-                f"p99 {self.tracking_p99_mm:.3f} mm  max {self.tracking_max_mm:.3f} mm\n"
-                f"silent swaps {self.silent_swaps}  identity resets {self.identity_resets}  "
-                f"diverged {self.diverged}")
+        return (
+            f"frames posed {self.frames_posed}  device reports {self.device_reports}  "
+            f"tracking {self.tracking_reports}\n"
+            f"tracking reports off > 2 mm {self.tracking_off}  error p50 {self.tracking_p50_mm:.3f} mm  "
+            f"p99 {self.tracking_p99_mm:.3f} mm  max {self.tracking_max_mm:.3f} mm\n"
+            f"silent swaps {self.silent_swaps}  identity resets {self.identity_resets}  "
+            f"diverged {self.diverged}"
+        )
 
 
-def integrity_counts(rows: Iterable[tuple[np.ndarray, np.ndarray, list[str], list[int], str]],
-                     off_mm: float = 2.0) -> dict[str, Any]:
+def integrity_counts(
+    rows: Iterable[tuple[np.ndarray, np.ndarray, list[str], list[int], str]], off_mm: float = 2.0
+) -> dict[str, Any]:
     """The counts behind :class:`Integrity`, over frames given as ``(true (n, d), estimate (m, d), states (m,),
     ids (m,), label)``: ``tracking`` errors to the nearest true device, reports farther than ``off_mm``, and
     silent swaps (an id within ``off_mm`` of another true device than the one it named first; identity per
@@ -275,13 +302,22 @@ def integrity_counts(rows: Iterable[tuple[np.ndarray, np.ndarray, list[str], lis
                 named[int(dev_id)] = int(identity[i])
                 where.append(f"swap {label} id {dev_id} {state}")
     err = np.asarray(errors) if errors else np.full(1, np.nan)
-    return {"frames_posed": posed, "device_reports": reports, "tracking_reports": len(errors), "tracking_off": off,
-            "tracking_p50_mm": float(np.percentile(err, 50)), "tracking_p99_mm": float(np.percentile(err, 99)),
-            "tracking_max_mm": float(err.max()), "silent_swaps": swaps, "where": where}
+    return {
+        "frames_posed": posed,
+        "device_reports": reports,
+        "tracking_reports": len(errors),
+        "tracking_off": off,
+        "tracking_p50_mm": float(np.percentile(err, 50)),
+        "tracking_p99_mm": float(np.percentile(err, 99)),
+        "tracking_max_mm": float(err.max()),
+        "silent_swaps": swaps,
+        "where": where,
+    }
 
 
-def evaluate_integrity(truth: GroundTruth, poses: list[dict], event_codes: list[str] | tuple[str, ...] = (),
-                       off_mm: float = 2.0) -> Integrity:
+def evaluate_integrity(
+    truth: GroundTruth, poses: list[dict], event_codes: list[str] | tuple[str, ...] = (), off_mm: float = 2.0
+) -> Integrity:
     """:class:`Integrity` of PoseFrame records (``pose_record`` dicts) against a GroundTruth.
 
     In scanner mm when the records have more than one plane, else in-plane (:func:`integrity_counts`).
@@ -294,8 +330,13 @@ def evaluate_integrity(truth: GroundTruth, poses: list[dict], event_codes: list[
         for rec in poses:
             ft = by_key[(rec["plane"], rec["frame"])]
             devices = rec["devices"]
-            yield (ft.position_mm if key == "position_mm" else ft.plane_mm, [d[key] for d in devices],
-                   [d["state"] for d in devices], [d["id"] for d in devices], f"{rec['plane']}/{rec['frame']}")
+            yield (
+                ft.position_mm if key == "position_mm" else ft.plane_mm,
+                [d[key] for d in devices],
+                [d["state"] for d in devices],
+                [d["id"] for d in devices],
+                f"{rec['plane']}/{rec['frame']}",
+            )
 
     counts = integrity_counts(rows(), off_mm)
     counts.pop("where")

@@ -63,8 +63,12 @@ def probe() -> WisdomSupport:
     lib = _finufft_library()
     path = str(Path(lib._name).resolve()) if getattr(lib, "_name", None) else "<finufft library>"
     if not hasattr(lib, PLANNER_FUNCTION):
-        return WisdomSupport(False, path, WISDOM_FUNCTIONS,
-                             f"{Path(path).name} does not hold the FFTW it plans with ({PLANNER_FUNCTION} absent)")
+        return WisdomSupport(
+            False,
+            path,
+            WISDOM_FUNCTIONS,
+            f"{Path(path).name} does not hold the FFTW it plans with ({PLANNER_FUNCTION} absent)",
+        )
     missing = tuple(name for name in WISDOM_FUNCTIONS if not hasattr(lib, name))
     if missing:
         more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""

@@ -74,30 +74,52 @@ class PlaneFollow(Stage):
 
     @dataclass(frozen=True)
     class Params:
-        device: int = param(-1, "id of the device whose tip is followed; -1: the chain's only device "
-                                "(n_devices 1), whatever id the tracker gave it")
+        device: int = param(
+            -1,
+            "id of the device whose tip is followed; -1: the chain's only device "
+            "(n_devices 1), whatever id the tracker gave it",
+        )
         planes: tuple[int, ...] = param((), "planes to move (indices into the header's planes); empty: all")
-        dead_band_mm: float = param(1.5, "no request while the tip is within this of the slab centre (mm); "
-                                         "a tenth of the 15 mm slab: the white marker signal barely changes")
+        dead_band_mm: float = param(
+            1.5,
+            "no request while the tip is within this of the slab centre (mm); "
+            "a tenth of the 15 mm slab: the white marker signal barely changes",
+        )
         in_plane: bool = param(False, "also move the FOV centre onto the tip (in-plane translation)")
-        in_plane_dead_band_mm: float = param(10.0, "with in_plane: no in-plane move while the tip is within "
-                                                   "this of the FOV centre (mm)")
-        max_step_mm: float = param(3.0, "largest move of a plane in one request (mm); a larger one is cut to "
-                                        "this, with a plane_request_clamped event")
-        max_offset_mm: float = param(40.0, "farthest a plane may be moved from its prescribed position (mm); "
-                                           "a request beyond is cut back, with a plane_request_clamped event")
+        in_plane_dead_band_mm: float = param(
+            10.0, "with in_plane: no in-plane move while the tip is within this of the FOV centre (mm)"
+        )
+        max_step_mm: float = param(
+            3.0,
+            "largest move of a plane in one request (mm); a larger one is cut to "
+            "this, with a plane_request_clamped event",
+        )
+        max_offset_mm: float = param(
+            40.0,
+            "farthest a plane may be moved from its prescribed position (mm); "
+            "a request beyond is cut back, with a plane_request_clamped event",
+        )
         min_interval_s: float = param(0.5, "at most one request per plane per this much acquisition time (s)")
-        confirm_frames: int = param(2, "evaluations in a row with the tip off centre, on the same side, before "
-                                       "a plane moves: one outlier that passed the tracker's gate moves nothing")
-        max_position_sd_mm: float = param(1.0, "a direction (through-plane, in-plane) along which the tip's "
-                                               "position SD is above this (mm) is not followed")
+        confirm_frames: int = param(
+            2,
+            "evaluations in a row with the tip off centre, on the same side, before "
+            "a plane moves: one outlier that passed the tracker's gate moves nothing",
+        )
+        max_position_sd_mm: float = param(
+            1.0,
+            "a direction (through-plane, in-plane) along which the tip's "
+            "position SD is above this (mm) is not followed",
+        )
 
         def __post_init__(self) -> None:
             check(self.device >= -1, "device", f"must be a device id or -1, got {self.device}")
             check(all(0 <= p < 8 for p in self.planes), "planes", f"plane indices are 0..7, got {self.planes}")
             check(self.dead_band_mm >= 0, "dead_band_mm", f"must be >= 0, got {self.dead_band_mm}")
-            check(self.in_plane_dead_band_mm >= 0, "in_plane_dead_band_mm",
-                  f"must be >= 0, got {self.in_plane_dead_band_mm}")
+            check(
+                self.in_plane_dead_band_mm >= 0,
+                "in_plane_dead_band_mm",
+                f"must be >= 0, got {self.in_plane_dead_band_mm}",
+            )
             check(self.max_step_mm > 0, "max_step_mm", f"must be > 0, got {self.max_step_mm}")
             check(self.max_offset_mm >= 0, "max_offset_mm", f"must be >= 0, got {self.max_offset_mm}")
             check(self.min_interval_s >= 0, "min_interval_s", f"must be >= 0, got {self.min_interval_s}")
@@ -113,8 +135,10 @@ class PlaneFollow(Stage):
         if bad:
             raise ValueError(f"stage {self.name!r}: planes {bad} not in the header's {n_planes} planes")
         if p.device == -1 and ctx.n_devices != 1:
-            raise ValueError(f"stage {self.name!r}: device -1 (the only device) needs n_devices 1, "
-                             f"the chain has {ctx.n_devices}; name the device id")
+            raise ValueError(
+                f"stage {self.name!r}: device -1 (the only device) needs n_devices 1, "
+                f"the chain has {ctx.n_devices}; name the device id"
+            )
         self._planes = p.planes or tuple(range(n_planes))
         self._uid = ctx.header.measurement_uid
         self._prescribed = {i: ctx.header.planes[i] for i in self._planes}
@@ -157,9 +181,17 @@ class PlaneFollow(Stage):
             self._paused_frames += 1
             if self._paused_since is None:
                 self._paused_since = frame.frame
-                events.append(event(Level.WARNING, "plane_follow_paused",
-                                    f"device {device} is {why}: no plane requests until it is tracking",
-                                    device=device, state=why, frame=frame.frame, plane=frame.plane))
+                events.append(
+                    event(
+                        Level.WARNING,
+                        "plane_follow_paused",
+                        f"device {device} is {why}: no plane requests until it is tracking",
+                        device=device,
+                        state=why,
+                        frame=frame.frame,
+                        plane=frame.plane,
+                    )
+                )
             # Nothing seen this frame counts towards a move: the confirmation starts again afterwards.
             for i in self._planes:
                 self._off_count[i] = 0
@@ -167,9 +199,17 @@ class PlaneFollow(Stage):
             return
         self._started = True
         if self._paused_since is not None:
-            events.append(event(Level.INFO, "plane_follow_resumed", f"device {device} is tracking again",
-                                device=device, paused_frames=self._paused_frames, frame=frame.frame,
-                                plane=frame.plane))
+            events.append(
+                event(
+                    Level.INFO,
+                    "plane_follow_resumed",
+                    f"device {device} is tracking again",
+                    device=device,
+                    paused_frames=self._paused_frames,
+                    frame=frame.frame,
+                    plane=frame.plane,
+                )
+            )
             self._paused_since, self._paused_frames = None, 0
         assert pose is not None  # why is None only for a present, tracking device
         self._observe(frame, ctx)
@@ -195,15 +235,17 @@ class PlaneFollow(Stage):
         """Whether the tip is known to ``max_position_sd_mm`` along ``direction`` (per-axis SDs projected)."""
         return float(np.sqrt(np.sum((sd_mm * np.asarray(direction)) ** 2))) <= self.params.max_position_sd_mm
 
-    def _request(self, i: int, tip: np.ndarray, sd_mm: np.ndarray, frame: Frame, device: int,
-                 events: list) -> PlaneRequest | None:
+    def _request(
+        self, i: int, tip: np.ndarray, sd_mm: np.ndarray, frame: Frame, device: int, events: list
+    ) -> PlaneRequest | None:
         p = self.params
         current = self._commanded[i]
         # A direction along which the tip is not known well enough is not followed: through-plane in a
         # single-plane measurement (nothing measures it), or anywhere after a long coast.
         follow_through = self._certain(sd_mm, current.slice_dir)
-        follow_lateral = p.in_plane and self._certain(sd_mm, current.read_dir) and self._certain(
-            sd_mm, current.phase_dir)
+        follow_lateral = (
+            p.in_plane and self._certain(sd_mm, current.read_dir) and self._certain(sd_mm, current.phase_dir)
+        )
         if not follow_through or (p.in_plane and not follow_lateral):
             self.n_uncertain += 1
         # A move cut by the step limit is finished without waiting for the dead band or a confirmation: the
@@ -242,8 +284,9 @@ class PlaneFollow(Stage):
         target = np.asarray(current.position_mm) + move
         excursion, cut = clamp_move(target - prescribed, p.max_offset_mm)
         if cut:
-            self._clamped(events, "range", float(np.linalg.norm(target - prescribed)), p.max_offset_mm, device, i,
-                          frame)
+            self._clamped(
+                events, "range", float(np.linalg.norm(target - prescribed)), p.max_offset_mm, device, i, frame
+            )
             target = prescribed + excursion
             clamped = True
             self._unfinished.discard(i)  # at the limit: nothing left to finish
@@ -254,14 +297,32 @@ class PlaneFollow(Stage):
         self._last_request_s[i] = frame.time_s
         self._off_count[i] = 0
         self.n_requests += 1
-        return PlaneRequest(plane=i, geometry=geometry, source=f"plane_follow device {device}",
-                            time_ns=time.time_ns(), reason="follow_clamped" if clamped else "follow",
-                            measurement_uid=self._uid, frame=frame.frame, from_plane=frame.plane)
+        return PlaneRequest(
+            plane=i,
+            geometry=geometry,
+            source=f"plane_follow device {device}",
+            time_ns=time.time_ns(),
+            reason="follow_clamped" if clamped else "follow",
+            measurement_uid=self._uid,
+            frame=frame.frame,
+            from_plane=frame.plane,
+        )
 
-    def _clamped(self, events: list, limit: str, wanted_mm: float, limit_mm: float, device: int, i: int,
-                 frame: Frame) -> None:
+    def _clamped(
+        self, events: list, limit: str, wanted_mm: float, limit_mm: float, device: int, i: int, frame: Frame
+    ) -> None:
         self.n_clamped += 1
-        events.append(event(Level.WARNING, "plane_request_clamped",
-                            f"plane {i} request cut to its {limit} limit: {wanted_mm:.2f} mm wanted, "
-                            f"{limit_mm:.2f} mm allowed", limit=limit, wanted_mm=wanted_mm, limit_mm=limit_mm,
-                            device=device, request_plane=i, frame=frame.frame, plane=frame.plane))
+        events.append(
+            event(
+                Level.WARNING,
+                "plane_request_clamped",
+                f"plane {i} request cut to its {limit} limit: {wanted_mm:.2f} mm wanted, {limit_mm:.2f} mm allowed",
+                limit=limit,
+                wanted_mm=wanted_mm,
+                limit_mm=limit_mm,
+                device=device,
+                request_plane=i,
+                frame=frame.frame,
+                plane=frame.plane,
+            )
+        )

@@ -24,8 +24,9 @@ GUARD_FRACTION = 0.1
 EDGE_FRACTION = 0.05
 
 
-def readout_margin_bins(n_samples: int, oversampling: int, guard_fraction: float = GUARD_FRACTION,
-                        edge_fraction: float = EDGE_FRACTION) -> np.ndarray:
+def readout_margin_bins(
+    n_samples: int, oversampling: int, guard_fraction: float = GUARD_FRACTION, edge_fraction: float = EDGE_FRACTION
+) -> np.ndarray:
     """Indices (after ``fftshift``) of the noise-only projection bins of an oversampled readout.
 
     Bin ``b`` is at ``x = b - n_samples // 2`` (raw pixels); kept are
@@ -47,8 +48,14 @@ def readout_margin_bins(n_samples: int, oversampling: int, guard_fraction: float
     return bins
 
 
-def estimate_noise_sigma(kspace: np.ndarray, oversampling: int, received: np.ndarray | None = None, *,
-                         guard_fraction: float = GUARD_FRACTION, edge_fraction: float = EDGE_FRACTION) -> np.ndarray:
+def estimate_noise_sigma(
+    kspace: np.ndarray,
+    oversampling: int,
+    received: np.ndarray | None = None,
+    *,
+    guard_fraction: float = GUARD_FRACTION,
+    edge_fraction: float = EDGE_FRACTION,
+) -> np.ndarray:
     """Complex noise standard deviation per raw sample, per coil, from one frame's oversampled readouts.
 
     Parameters

@@ -33,8 +33,9 @@ def _check_traj(traj: np.ndarray) -> np.ndarray:
     if not np.all(np.isfinite(traj)):
         raise ValueError("traj contains non-finite k-space coordinates")
     if np.abs(traj).max(initial=0.0) > MAX_TRAJ_K + 1e-6:
-        raise ValueError(f"traj exceeds the range [-{MAX_TRAJ_K:g}, {MAX_TRAJ_K:g}] cycles/pixel "
-                         f"(max |k| {np.abs(traj).max()})")
+        raise ValueError(
+            f"traj exceeds the range [-{MAX_TRAJ_K:g}, {MAX_TRAJ_K:g}] cycles/pixel (max |k| {np.abs(traj).max()})"
+        )
     return traj
 
 
@@ -88,7 +89,7 @@ def nufft_adjoint(traj: np.ndarray, data: np.ndarray, shape: tuple[int, int], ep
     shape = _check_shape(shape)
     data = np.asarray(data)
     n_pts = int(np.prod(traj.shape[:-1]))
-    if data.size % n_pts or data.shape[data.ndim - (traj.ndim - 1):] != traj.shape[:-1]:
+    if data.size % n_pts or data.shape[data.ndim - (traj.ndim - 1) :] != traj.shape[:-1]:
         raise ValueError(f"data shape {data.shape} does not end in the trajectory shape {traj.shape[:-1]}")
     single = data.dtype == np.complex64
     x_phase, x_read = to_finufft_points(traj, np.float32 if single else np.float64)
@@ -164,8 +165,12 @@ class AdjointPlan:
         if maxbatchsize < 0:
             raise ValueError(f"maxbatchsize must be >= 0, got {maxbatchsize}")
         self.n_trans = int(n_trans)
-        opts = {"nthreads": int(nthreads), "upsampfac": float(upsampfac), "fftw": FFTW_PLANNING[fftw],
-                "maxbatchsize": int(maxbatchsize)}
+        opts = {
+            "nthreads": int(nthreads),
+            "upsampfac": float(upsampfac),
+            "fftw": FFTW_PLANNING[fftw],
+            "maxbatchsize": int(maxbatchsize),
+        }
         self._plan = finufft.Plan(1, self.shape, n_trans=self.n_trans, eps=eps, isign=+1, dtype="complex64", **opts)
         self._points: NufftPoints | None = None
         self.setpts_calls = 0

@@ -58,8 +58,12 @@ def _quantized(values: np.ndarray, steps: float) -> bytes:
 def pattern_key(angles_rad: np.ndarray, centers: np.ndarray, tr_index: np.ndarray) -> tuple:
     """Hashable key of a set of spokes: quantized angles ``(P,)``, centres ``(n_echoes, P)`` and TR order."""
     centers = np.asarray(centers)
-    return (centers.shape, _quantized(angles_rad, ANGLE_STEPS_PER_RAD), _quantized(centers, CENTER_STEPS_PER_SAMPLE),
-            np.asarray(tr_index, dtype=np.int64).tobytes())
+    return (
+        centers.shape,
+        _quantized(angles_rad, ANGLE_STEPS_PER_RAD),
+        _quantized(centers, CENTER_STEPS_PER_SAMPLE),
+        np.asarray(tr_index, dtype=np.int64).tobytes(),
+    )
 
 
 def spoke_points(angles_rad: np.ndarray, centers: np.ndarray, n_samples: int) -> np.ndarray:
@@ -120,8 +124,15 @@ class Pattern:
         be replaced once (first-sight weights made precise): read them per frame, never memoize them.
     """
 
-    def __init__(self, key: tuple, angles_rad: np.ndarray, centers: np.ndarray, tr_index: np.ndarray,
-                 n_samples: int, tr_ms: float):
+    def __init__(
+        self,
+        key: tuple,
+        angles_rad: np.ndarray,
+        centers: np.ndarray,
+        tr_index: np.ndarray,
+        n_samples: int,
+        tr_ms: float,
+    ):
         self.key = key
         self.angles_rad = np.asarray(angles_rad, dtype=np.float64)
         self.centers = np.asarray(centers, dtype=np.float64)
@@ -132,8 +143,9 @@ class Pattern:
         groups: dict[bytes, list[int]] = {}
         for e in range(rows.shape[0]):
             groups.setdefault(rows[e].tobytes(), []).append(e)
-        self.groups = tuple(EchoGroup(tuple(g), self.angles_rad, self.centers[g[0]], n_samples)
-                            for g in groups.values())
+        self.groups = tuple(
+            EchoGroup(tuple(g), self.angles_rad, self.centers[g[0]], n_samples) for g in groups.values()
+        )
         self.echo_group = np.empty(rows.shape[0], np.int64)
         for i, g in enumerate(self.groups):
             self.echo_group[list(g.echoes)] = i
@@ -208,8 +220,9 @@ class DcfDiskCache:
             return None
         want = (len(pattern.groups), pattern.n_profiles, pattern.n_samples)
         if stacked.shape != want or stacked.dtype != np.float32:
-            log.warning("ignoring density cache file %s: %s %s, expected %s float32", path, stacked.shape,
-                        stacked.dtype, want)
+            log.warning(
+                "ignoring density cache file %s: %s %s, expected %s float32", path, stacked.shape, stacked.dtype, want
+            )
             return None
         return list(stacked)
 
@@ -255,9 +268,18 @@ class PatternCache:
         ``dcf_refined`` (first-sight weights replaced on a repeat), ``dcf_disk_hits``, ``dcf_disk_writes``.
     """
 
-    def __init__(self, n_samples: int, decimation: int, shape: tuple[int, int], tr_ms: float, dcf: DcfFunction,
-                 first_sight: DcfFunction | None = None, capacity: int = 64, disk: DcfDiskCache | None = None,
-                 disk_writes: int = 64):
+    def __init__(
+        self,
+        n_samples: int,
+        decimation: int,
+        shape: tuple[int, int],
+        tr_ms: float,
+        dcf: DcfFunction,
+        first_sight: DcfFunction | None = None,
+        capacity: int = 64,
+        disk: DcfDiskCache | None = None,
+        disk_writes: int = 64,
+    ):
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
         self.n_samples = n_samples
@@ -279,8 +301,9 @@ class PatternCache:
     def __iter__(self) -> Iterator[Pattern]:
         return iter(list(self._patterns.values()))
 
-    def get(self, angles_rad: np.ndarray, centers_raw: np.ndarray, tr_index: np.ndarray,
-            precise: bool = False) -> Pattern:
+    def get(
+        self, angles_rad: np.ndarray, centers_raw: np.ndarray, tr_index: np.ndarray, precise: bool = False
+    ) -> Pattern:
         """The pattern of these spokes (raw forward centres ``(n_echoes, P)``), built on first sight.
 
         ``precise``: give a new pattern ``dcf``'s weights at once (configure-time warm-up), not the
@@ -338,4 +361,3 @@ class PatternCache:
             self._disk.save(pattern, self.shape, per_group)
             self.counters["dcf_disk_writes"] += 1
         return per_group
-

@@ -85,9 +85,7 @@ def find_candidates(
         rows, cols = rows[is_max], cols[is_max]
     values = image[rows, cols]
     order = np.argsort(values, kind="stable")[::-1][:n_max]
-    return Candidates(
-        rows.astype(np.float64)[order], cols.astype(np.float64)[order], values[order].astype(np.float32)
-    )
+    return Candidates(rows.astype(np.float64)[order], cols.astype(np.float64)[order], values[order].astype(np.float32))
 
 
 def peak_offset(left: np.ndarray, mid: np.ndarray, right: np.ndarray, method: str = "gaussian") -> np.ndarray:
@@ -137,6 +135,7 @@ def refine_peak(image: np.ndarray, candidates: Candidates, method: str = "gaussi
     inner_c = (c > 0) & (c < nx - 1)
     rp, rm = np.clip(r + 1, 0, ny - 1), np.clip(r - 1, 0, ny - 1)
     cp, cm = np.clip(c + 1, 0, nx - 1), np.clip(c - 1, 0, nx - 1)
+
     def at(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         return image[rows, cols].astype(np.float64)
 

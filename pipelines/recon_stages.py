@@ -126,8 +126,11 @@ class DensityCompensation(Stage):
 
     @dataclass(frozen=True)
     class Params:
-        method: str = param("auto", "'pipe_menon' (~2.7 ms a pattern), 'radial' (closed form, ~0.1 ms) or 'auto' "
-                                    "(radial for a pattern first met while streaming, pipe_menon once it repeats)")
+        method: str = param(
+            "auto",
+            "'pipe_menon' (~2.7 ms a pattern), 'radial' (closed form, ~0.1 ms) or 'auto' "
+            "(radial for a pattern first met while streaming, pipe_menon once it repeats)",
+        )
         n_iter: int = param(30, "fixed-point iterations")
         kernel_width_px: float = param(4.0, "kernel diameter in recon-grid cells")
         beta: float = param(8.0, "Kaiser-Bessel shape parameter of the kernel")
@@ -137,16 +140,20 @@ class DensityCompensation(Stage):
         def __post_init__(self) -> None:
             check(self.method in DCF_METHODS, "method", f"must be one of {DCF_METHODS}, got {self.method!r}")
             check(1 <= self.n_iter <= 1000, "n_iter", f"must be in [1, 1000], got {self.n_iter}")
-            check(0.5 <= self.kernel_width_px <= 16, "kernel_width_px",
-                  f"must be in [0.5, 16], got {self.kernel_width_px}")
+            check(
+                0.5 <= self.kernel_width_px <= 16,
+                "kernel_width_px",
+                f"must be in [0.5, 16], got {self.kernel_width_px}",
+            )
             check(self.beta > 0, "beta", f"must be positive, got {self.beta}")
             check(1 <= self.max_patterns <= 4096, "max_patterns", f"must be in [1, 4096], got {self.max_patterns}")
 
     def configure(self, ctx: ChainContext) -> None:
         p = self.params
         header = ctx.header
-        _require(header.trajectory == "radial", self.name,
-                 f"only radial trajectories, header has {header.trajectory!r}")
+        _require(
+            header.trajectory == "radial", self.name, f"only radial trajectories, header has {header.trajectory!r}"
+        )
         shape, n = ctx.shape, ctx.n_samples
         kw = {"n_iter": p.n_iter, "kernel_width_px": p.kernel_width_px, "beta": p.beta}
         caps: dict[float, np.ndarray] = {}  # by the step along a spoke in grid cells
@@ -165,14 +172,26 @@ class DensityCompensation(Stage):
         def pipe_menon(k: np.ndarray, angles: np.ndarray, centers: np.ndarray) -> np.ndarray:
             return pipe_menon_dcf(k, shape, **kw)
 
-        precise, first_sight = {"pipe_menon": (pipe_menon, None), "radial": (radial, None),
-                                "auto": (pipe_menon, radial)}[p.method]
+        precise, first_sight = {
+            "pipe_menon": (pipe_menon, None),
+            "radial": (radial, None),
+            "auto": (pipe_menon, radial),
+        }[p.method]
         disk = None
         if ctx.cache_dir is not None and p.disk_cache and precise is pipe_menon:
             settings = f"pipe_menon|n_iter={p.n_iter}|kernel_width_px={p.kernel_width_px!r}|beta={p.beta!r}"
             disk = DcfDiskCache(cache_subdir(ctx.cache_dir, "dcf"), header, settings)
-        ctx.patterns = PatternCache(n, ctx.decimation, shape, header.tr_ms, precise, first_sight,
-                                    capacity=p.max_patterns, disk=disk, disk_writes=p.max_patterns)
+        ctx.patterns = PatternCache(
+            n,
+            ctx.decimation,
+            shape,
+            header.tr_ms,
+            precise,
+            first_sight,
+            capacity=p.max_patterns,
+            disk=disk,
+            disk_writes=p.max_patterns,
+        )
         if header.acceleration <= p.max_patterns:
             tr_index = np.arange(header.profiles_per_frame)
             for s in range(header.acceleration):
@@ -191,8 +210,13 @@ class _PlannedStage(Stage):
 
     def _options(self) -> dict:
         p = self.params
-        return {"eps": p.eps, "nthreads": p.nthreads, "upsampfac": p.upsampfac, "fftw": p.fftw,
-                "maxbatchsize": p.maxbatchsize}
+        return {
+            "eps": p.eps,
+            "nthreads": p.nthreads,
+            "upsampfac": p.upsampfac,
+            "fftw": p.fftw,
+            "maxbatchsize": p.maxbatchsize,
+        }
 
     def _new_plan(self, shape: tuple[int, int], n_trans: int) -> AdjointPlan:
         return AdjointPlan(None, shape, n_trans=n_trans, **self._options())
@@ -201,8 +225,11 @@ class _PlannedStage(Stage):
         _require(ctx.forward_order, self.name, "needs readout_reversal earlier in the chain")
         _require(ctx.patterns is not None, self.name, "needs density_compensation earlier in the chain")
         assert ctx.patterns is not None  # _require raised otherwise
-        _require(ctx.patterns.n_samples == ctx.n_samples, self.name,
-                 "density_compensation ran on a different readout length (put it after readout_oversampling)")
+        _require(
+            ctx.patterns.n_samples == ctx.n_samples,
+            self.name,
+            "density_compensation ran on a different readout length (put it after readout_oversampling)",
+        )
 
     @staticmethod
     def _pattern(frame: Frame, ctx: ChainContext, k: np.ndarray) -> Pattern:
@@ -276,11 +303,16 @@ class AnatomicalImage(_PlannedStage):
         echo: int = param(0, "0-based echo with anatomical contrast")
         eps: float = param(1e-3, "finufft precision")
         nthreads: int = param(1, "finufft threads")
-        upsampfac: float = param(1.25, "finufft grid upsampling (1.25 or 2.0); 1.25 measured: the smaller FFT "
-                                               "halves the time (pipelines/README.md)")
+        upsampfac: float = param(
+            1.25,
+            "finufft grid upsampling (1.25 or 2.0); 1.25 measured: the smaller FFT "
+            "halves the time (pipelines/README.md)",
+        )
         fftw: str = param("measure", "FFTW planning: 'estimate', 'measure' or 'patient'")
-        maxbatchsize: int = param(2, "finufft transforms per spread / FFT batch (0: finufft decides); 2 "
-                                              "measured fastest (pipelines/README.md)")
+        maxbatchsize: int = param(
+            2,
+            "finufft transforms per spread / FFT batch (0: finufft decides); 2 measured fastest (pipelines/README.md)",
+        )
         emit_partial: bool = param(False, "publish before the window holds every pattern")
         publish: bool = param(True, "add the image to the frame's published images")
         share_pc_transform: bool = param(True, "grid in phase_correlation's execute when its finufft options match")
@@ -303,7 +335,7 @@ class AnatomicalImage(_PlannedStage):
         if n_slots == header.acceleration:
             angles, centers = header_spokes(header, np.arange(header.n_profiles))
             assert ctx.patterns is not None  # _check_ready
-            self._table_dcf = ctx.patterns.table(angles, centers[echo:echo + 1]).groups[0].dcf
+            self._table_dcf = ctx.patterns.table(angles, centers[echo : echo + 1]).groups[0].dcf
         self._own_plan = self._new_plan(ctx.shape, header.n_coils)
         self._windows = {pl: _Window(n_slots, header.n_coils, ctx.shape) for pl in range(len(header.planes))}
         self._riding = False
@@ -394,13 +426,21 @@ class PhaseCorrelation(_PlannedStage):
     class Params:
         eps: float = param(1e-3, "finufft precision")
         nthreads: int = param(1, "finufft threads")
-        upsampfac: float = param(1.25, "finufft grid upsampling (1.25 or 2.0); 1.25 measured: the smaller FFT "
-                                               "halves the time (pipelines/README.md)")
+        upsampfac: float = param(
+            1.25,
+            "finufft grid upsampling (1.25 or 2.0); 1.25 measured: the smaller FFT "
+            "halves the time (pipelines/README.md)",
+        )
         fftw: str = param("measure", "FFTW planning: 'estimate', 'measure' or 'patient'")
-        maxbatchsize: int = param(2, "finufft transforms per spread / FFT batch (0: finufft decides); 2 "
-                                              "measured fastest (pipelines/README.md)")
-        motion_compensation: bool = param(True, "undo the tracked devices' mean motion within the frame; measured "
-                                                 "at 60 mm/s: 1.07 -> 0.30 mm (pipelines/README.md)")
+        maxbatchsize: int = param(
+            2,
+            "finufft transforms per spread / FFT batch (0: finufft decides); 2 measured fastest (pipelines/README.md)",
+        )
+        motion_compensation: bool = param(
+            True,
+            "undo the tracked devices' mean motion within the frame; measured "
+            "at 60 mm/s: 1.07 -> 0.30 mm (pipelines/README.md)",
+        )
 
         def __post_init__(self) -> None:
             _nufft_params(self.eps, self.nthreads, self.upsampfac, self.fftw, self.maxbatchsize)
@@ -411,11 +451,17 @@ class PhaseCorrelation(_PlannedStage):
         provider = ctx.templates
         _require(provider is not None, self.name, "no template configured (the chain's [template] section)")
         assert provider is not None  # _require raised otherwise
-        _require(provider.header.reconstruction_hash() == header.reconstruction_hash(), self.name,
-                 f"template provider is for header {provider.header.reconstruction_hash()}, "
-                 f"not this header {header.reconstruction_hash()}")
-        _require(provider.n_planes >= len(header.planes), self.name,
-                 f"template provider has {provider.n_planes} planes, the header {len(header.planes)}")
+        _require(
+            provider.header.reconstruction_hash() == header.reconstruction_hash(),
+            self.name,
+            f"template provider is for header {provider.header.reconstruction_hash()}, "
+            f"not this header {header.reconstruction_hash()}",
+        )
+        _require(
+            provider.n_planes >= len(header.planes),
+            self.name,
+            f"template provider has {provider.n_planes} planes, the header {len(header.planes)}",
+        )
         self._provider = provider
         self._shape = ctx.shape
         self._transform = ctx.transform_samples
@@ -480,8 +526,9 @@ class PhaseCorrelation(_PlannedStage):
     def _k_tau(self, pattern: Pattern) -> np.ndarray:
         """(n_groups, P, n_samples, 2) float32: 2 pi k tau of every sample (cycles/pixel x s)."""
         tau = pattern.tau_s[:, None, None]
-        return pattern.memo("k_tau", lambda: np.stack([(2 * np.pi * g.k * tau).astype(np.float32)
-                                                       for g in pattern.groups]))
+        return pattern.memo(
+            "k_tau", lambda: np.stack([(2 * np.pi * g.k * tau).astype(np.float32) for g in pattern.groups])
+        )
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         k = working_kspace(frame)
@@ -510,7 +557,7 @@ class PhaseCorrelation(_PlannedStage):
             assert group.dcf is not None  # PatternCache hands out patterns with their weights
             np.multiply(m[sel], group.dcf, out=rows[: n_e * c].reshape(n_e, c, p, n))
             if ride is not None:
-                ride.fill(frame, rows[n_e * c:])
+                ride.fill(frame, rows[n_e * c :])
             images = self._pool_for(n_rows).plan_for(group.points)(rows)
             sos = coil_combine_sos(images[: n_e * c].reshape(n_e, c, *ctx.shape), axis=1)
             if pc_images is None:  # single: the one group's images are the frame's
@@ -518,7 +565,7 @@ class PhaseCorrelation(_PlannedStage):
             else:
                 pc_images[sel] = sos
             if ride is not None:
-                ride.finish(frame, images[n_e * c:])
+                ride.finish(frame, images[n_e * c :])
         frame.outputs["pc_images"] = pc_images
 
 

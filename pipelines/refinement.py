@@ -103,7 +103,6 @@ def refine_with_cancellation(
         own *= np.conj(ramps)  # centre each device's stencil on its position
         values = own @ stencil.phasors  # (E, C, N, 5): each device's PC image at its stencil points
         pc = np.sqrt((values.real**2 + values.imag**2).sum(axis=1)).prod(axis=0)  # (N, 5)
-        step = np.stack([peak_offset(pc[:, 1], pc[:, 0], pc[:, 2]),
-                         peak_offset(pc[:, 3], pc[:, 0], pc[:, 4])], axis=-1)
+        step = np.stack([peak_offset(pc[:, 1], pc[:, 0], pc[:, 2]), peak_offset(pc[:, 3], pc[:, 0], pc[:, 4])], axis=-1)
         pos = pos + step
     return pos

@@ -28,7 +28,10 @@ log = logging.getLogger(__name__)
 
 
 def replay_lines(
-    pipeline: Pipeline, header: SequenceHeader, lines: Iterable[ReadoutLine], every: int = 1,
+    pipeline: Pipeline,
+    header: SequenceHeader,
+    lines: Iterable[ReadoutLine],
+    every: int = 1,
 ) -> Iterator[tuple[Frame, FrameResult]]:
     """Configure ``pipeline`` for ``header`` and run every frame the lines complete, in order.
 

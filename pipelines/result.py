@@ -38,8 +38,13 @@ class FrameResult:
 STALE_AFTER_MS = 500.0  # a pose published later than this after its frame's last line is marked stale
 
 
-def pose_frame(frame: Frame, result: FrameResult, published_ns: int | None = None,
-               processing_ms: float | None = None, stale_after_ms: float | None = None) -> PoseFrame:
+def pose_frame(
+    frame: Frame,
+    result: FrameResult,
+    published_ns: int | None = None,
+    processing_ms: float | None = None,
+    stale_after_ms: float | None = None,
+) -> PoseFrame:
     """The PoseFrame message of one processed frame (offline replay and the server alike).
 
     ``processing_ms`` defaults to the pipeline's own time; the server passes its worker's measurement.

@@ -112,8 +112,9 @@ class TrackerSettings:
     ``reacquire_min_score`` times the running reference score of accepted detections.
     """
 
-    model: str = param("imm", "'imm' (measured: follows manoeuvres, averages rest; make bench), "
-                                "'white_noise_acceleration' or 'paper'")
+    model: str = param(
+        "imm", "'imm' (measured: follows manoeuvres, averages rest; make bench), 'white_noise_acceleration' or 'paper'"
+    )
     accel_std_mm_s2: float = param(400.0, "white-noise acceleration std (mm/s^2; the manoeuvre model of 'imm')")
     accel_low_std_mm_s2: float = param(5.0, "acceleration std of the 'imm' model for a resting device (mm/s^2)")
     imm_switch_prob: float = param(0.05, "'imm' model switching probability per frame")
@@ -128,22 +129,36 @@ class TrackerSettings:
     reacquire_min_score: float = param(0.25, "re-acquisition needs this fraction of the reference PC score")
     min_separation_mm: float = param(4.0, "a re-acquired device starts at least this far from the others (mm)")
     score_memory: float = param(0.9, "weight of the past in the running reference PC score, in [0, 1)")
-    max_speed_mm_s: float = param(150.0, "divergence: a device faster than this is lost (mm/s; measured: the "
-                                         "simulated scenarios reach 56 mm/s)")
-    max_accel_mm_s2: float = param(5000.0, "divergence: a velocity change faster than this between two "
-                                           "supported updates is lost (mm/s^2)")
+    max_speed_mm_s: float = param(
+        150.0, "divergence: a device faster than this is lost (mm/s; measured: the simulated scenarios reach 56 mm/s)"
+    )
+    max_accel_mm_s2: float = param(
+        5000.0, "divergence: a velocity change faster than this between two supported updates is lost (mm/s^2)"
+    )
     nis_window: int = param(5, "divergence: updates in the windowed innovation chi-square (NIS) test")
     nis_p: float = param(1e-6, "divergence: false-alarm probability of the windowed NIS test")
-    slab_margin_mm: float = param(10.0, "divergence: lost when farther than half the slice thickness plus this "
-                                        "from the frame's plane (mm)")
-    identity_margin: float = param(9.0, "identity is kept only when every other association is this much less "
-                                        "likely, in -2 log likelihood (9: 90 times)")
+    slab_margin_mm: float = param(
+        10.0, "divergence: lost when farther than half the slice thickness plus this from the frame's plane (mm)"
+    )
+    identity_margin: float = param(
+        9.0,
+        "identity is kept only when every other association is this much less "
+        "likely, in -2 log likelihood (9: 90 times)",
+    )
 
     def __post_init__(self) -> None:
         check(self.model in MOTION_MODELS, "model", f"must be one of {tuple(MOTION_MODELS)}, got {self.model!r}")
         check(0 < self.imm_switch_prob < 0.5, "imm_switch_prob", f"must be in (0, 0.5), got {self.imm_switch_prob}")
-        for key in ("accel_std_mm_s2", "accel_low_std_mm_s2", "meas_std_mm", "init_pos_std_mm",
-                    "init_vel_std_mm_s", "paper_pos_std_px_s", "paper_vel_std_px_s2", "gate_sigma"):
+        for key in (
+            "accel_std_mm_s2",
+            "accel_low_std_mm_s2",
+            "meas_std_mm",
+            "init_pos_std_mm",
+            "init_vel_std_mm_s",
+            "paper_pos_std_px_s",
+            "paper_vel_std_px_s2",
+            "gate_sigma",
+        ):
             check(getattr(self, key) > 0, key, f"must be positive, got {getattr(self, key)}")
         for key in ("gate_min_mm", "max_coast_frames", "reacquire_min_score", "min_separation_mm"):
             check(getattr(self, key) >= 0, key, f"must be >= 0, got {getattr(self, key)}")
@@ -654,8 +669,14 @@ class Tracker:
         lost (check ``slab``).
     """
 
-    def __init__(self, settings: TrackerSettings, n_devices: int, pixel_mm: float,
-                 fov_mm: tuple[float, float] | None = None, slice_thickness_mm: float | None = None):
+    def __init__(
+        self,
+        settings: TrackerSettings,
+        n_devices: int,
+        pixel_mm: float,
+        fov_mm: tuple[float, float] | None = None,
+        slice_thickness_mm: float | None = None,
+    ):
         if n_devices < 1:
             raise ValueError(f"n_devices must be >= 1, got {n_devices}")
         self.settings = settings
@@ -685,7 +706,11 @@ class Tracker:
             t.score = float(s)
 
     def step(
-        self, time_s: float, geometry: PlaneGeometry, candidates_mm: np.ndarray, scores: np.ndarray,
+        self,
+        time_s: float,
+        geometry: PlaneGeometry,
+        candidates_mm: np.ndarray,
+        scores: np.ndarray,
         coupling: np.ndarray | None = None,
     ) -> list[TrackEvent]:
         """Predict every track to ``time_s`` and correct it with this frame's candidates.
@@ -724,7 +749,8 @@ class Tracker:
             dist_mm = np.linalg.norm(pred[:, None] - cand[None], axis=-1)
             maha = np.stack([t.innovation_distance(cand, geometry, coupling) for t in live])
             gated = ((maha <= cfg.gate_sigma) | (dist_mm <= cfg.gate_min_mm)) & self._reachable(
-                live, cand, geometry, time_s)
+                live, cand, geometry, time_s
+            )
             pairs = assign(cost, gated)
             nll = np.stack([t.innovation_nll(cand, geometry, coupling) for t in live])
             ambiguous = self.ambiguous(nll, gated, pairs, self._device_like(scores))
@@ -772,26 +798,45 @@ class Tracker:
             resets += reset
         if resets:
             old, new = ",".join(str(a) for a, _ in resets), ",".join(str(b) for _, b in resets)
-            events.append(TrackEvent("identity_reset", None,
-                                     f"identity not guaranteed: devices {old} are now {new}",
-                                     {"old_ids": old, "new_ids": new}))
+            events.append(
+                TrackEvent(
+                    "identity_reset",
+                    None,
+                    f"identity not guaranteed: devices {old} are now {new}",
+                    {"old_ids": old, "new_ids": new},
+                )
+            )
         return events
 
     def to_dict(self) -> dict:
         """The tracker's state as a JSON-ready dict (:meth:`restore` reads it): a checkpoint."""
 
         def snap(d: dict) -> dict:
-            return {k: [np.asarray(a).tolist() for a in v] if k != "mu" else np.asarray(v).tolist()
-                    for k, v in d.items()}
+            return {
+                k: [np.asarray(a).tolist() for a in v] if k != "mu" else np.asarray(v).tolist() for k, v in d.items()
+            }
 
         return {
-            "n_devices": self.n_devices, "next_id": self.next_id, "reference_score": self.reference_score,
-            "tracks": [{
-                "id": t.id, "state": t.state, "n_missed": t.n_missed, "score": t.score, "time_s": t.time_s,
-                "estimator": snap(t.kf.snapshot()), "good": snap(t.good),
-                "good_position_mm": t.good_position_mm.tolist(), "good_time_s": t.good_time_s,
-                "good_velocity_mm_s": t.good_velocity_mm_s.tolist(), "nis": list(t.nis), "n_updates": t.n_updates,
-            } for t in self.tracks],
+            "n_devices": self.n_devices,
+            "next_id": self.next_id,
+            "reference_score": self.reference_score,
+            "tracks": [
+                {
+                    "id": t.id,
+                    "state": t.state,
+                    "n_missed": t.n_missed,
+                    "score": t.score,
+                    "time_s": t.time_s,
+                    "estimator": snap(t.kf.snapshot()),
+                    "good": snap(t.good),
+                    "good_position_mm": t.good_position_mm.tolist(),
+                    "good_time_s": t.good_time_s,
+                    "good_velocity_mm_s": t.good_velocity_mm_s.tolist(),
+                    "nis": list(t.nis),
+                    "n_updates": t.n_updates,
+                }
+                for t in self.tracks
+            ],
         }
 
     def restore(self, d: dict, shift_s: float = 0.0) -> None:
@@ -838,8 +883,7 @@ class Tracker:
         """Which candidates score like a device (the re-acquisition threshold of the reference score)."""
         return scores >= self.settings.reacquire_min_score * self.reference_score
 
-    def _reachable(self, tracks: list[Track], cand: np.ndarray, geometry: PlaneGeometry,
-                   time_s: float) -> np.ndarray:
+    def _reachable(self, tracks: list[Track], cand: np.ndarray, geometry: PlaneGeometry, time_s: float) -> np.ndarray:
         """(n_tracks, K) whether a device could have moved from its last good position to each candidate
         at ``max_speed_mm_s`` (plus ``gate_min_mm``): a gate that has grown over a gap stays physical."""
         cfg = self.settings
@@ -847,8 +891,7 @@ class Tracker:
         reach = np.array([cfg.max_speed_mm_s * max(time_s - t.good_time_s, 0.0) for t in tracks]) + cfg.gate_min_mm
         return np.linalg.norm(last[:, None] - cand[None], axis=-1) <= reach[:, None]
 
-    def ambiguous(self, nll: np.ndarray, gated: np.ndarray, pairs: dict[int, int],
-                  device_like: np.ndarray) -> set[int]:
+    def ambiguous(self, nll: np.ndarray, gated: np.ndarray, pairs: dict[int, int], device_like: np.ndarray) -> set[int]:
         """Tracks whose assigned candidate does not prove their identity.
 
         Over the gated device-like candidates, the association of least total ``-2 log`` likelihood
@@ -943,15 +986,18 @@ class Tracker:
         t.revert()
         t.state = DeviceState.LOST
         t.score = 0.0
-        return TrackEvent("track_diverged", t.id, f"device {t.id} lost: {check_name} {value:.4g} beyond {limit:.4g}",
-                          {"check": check_name, "value": float(value), "limit": float(limit)})
+        return TrackEvent(
+            "track_diverged",
+            t.id,
+            f"device {t.id} lost: {check_name} {value:.4g} beyond {limit:.4g}",
+            {"check": check_name, "value": float(value), "limit": float(limit)},
+        )
 
     def _remember_score(self, score: float) -> None:
         m = self.settings.score_memory
         self.reference_score = m * self.reference_score + (1 - m) * float(score)
 
-    def _restart(self, t: Track, geometry: PlaneGeometry, plane_mm: np.ndarray, score: float,
-                 time_s: float) -> int:
+    def _restart(self, t: Track, geometry: PlaneGeometry, plane_mm: np.ndarray, score: float, time_s: float) -> int:
         """Restart ``t`` at a candidate as a new device (identity not guaranteed); returns the new id."""
         # Replace the in-plane components, keep the out-of-plane estimate.
         h, offset = measurement_matrix(geometry)
@@ -965,8 +1011,14 @@ class Tracker:
         return t.id
 
     def _reacquire(
-        self, lost: list[Track], geometry: PlaneGeometry, cand: np.ndarray, scores: np.ndarray,
-        taken: set[int], proven: set[int], time_s: float,
+        self,
+        lost: list[Track],
+        geometry: PlaneGeometry,
+        cand: np.ndarray,
+        scores: np.ndarray,
+        taken: set[int],
+        proven: set[int],
+        time_s: float,
     ) -> tuple[list[TrackEvent], list[tuple[int, int]]]:
         """Give strong free candidates to lost tracks. Only a lone device (``n_devices == 1``) keeps its id,
         when its candidate is the one device-like candidate within its reach; one of several always gets a
@@ -991,16 +1043,24 @@ class Tracker:
         # pool candidate: the elimination holds only if none of them could have reached it.
         unproven = [t for t in self.tracks if t.state != DeviceState.TRACKING and t not in lost]
         # asarray: numpy's stubs type any(axis=0) as a scalar or an array; it is the (n_pool,) array
-        claimed = (np.asarray(self._reachable(unproven, cand[pool], geometry, time_s).any(axis=0)) if unproven
-                   else np.zeros(len(pool), dtype=bool))
+        claimed = (
+            np.asarray(self._reachable(unproven, cand[pool], geometry, time_s).any(axis=0))
+            if unproven
+            else np.zeros(len(pool), dtype=bool)
+        )
         events, resets = [], []
         for i, k in assign(cost).items():
             t, j = lost[i], free[k]
             p = pool.index(j)
             # Elimination among several devices was measured to fail (10x live soak: a lost device's own peak
             # missing, a neighbour's taken by elimination), so only a lone device keeps its id.
-            if (self.n_devices == 1 and reach[i, p] and reach[i].sum() == 1 and reach[:, p].sum() == 1
-                    and not claimed[p]):
+            if (
+                self.n_devices == 1
+                and reach[i, p]
+                and reach[i].sum() == 1
+                and reach[:, p].sum() == 1
+                and not claimed[p]
+            ):
                 h, offset = measurement_matrix(geometry)
                 rows = h[:, :3]
                 base = t.position_mm

@@ -26,8 +26,14 @@ from .refinement import StencilPhasors, refine_with_cancellation
 from .registry import ChainContext, Stage, check, event, param, register_stage
 from .tracking import Tracker, TrackerSettings, assign, assignment_cost, motion_coupling
 
-__all__ = ["CandidateDetection", "PeakRefinement", "TrackerStage", "checkpoint_path", "pixels_to_plane_mm",
-           "write_checkpoint"]
+__all__ = [
+    "CandidateDetection",
+    "PeakRefinement",
+    "TrackerStage",
+    "checkpoint_path",
+    "pixels_to_plane_mm",
+    "write_checkpoint",
+]
 
 
 def pixels_to_plane_mm(header: SequenceHeader, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -49,8 +55,11 @@ class CandidateDetection(Stage):
 
         def __post_init__(self) -> None:
             check(1 <= self.n_max <= 10000, "n_max", f"must be in [1, 10000], got {self.n_max}")
-            check(self.neighbourhood_px >= 1 and self.neighbourhood_px % 2 == 1, "neighbourhood_px",
-                  f"must be a positive odd number, got {self.neighbourhood_px}")
+            check(
+                self.neighbourhood_px >= 1 and self.neighbourhood_px % 2 == 1,
+                "neighbourhood_px",
+                f"must be a positive odd number, got {self.neighbourhood_px}",
+            )
             check(self.threshold_std >= 0, "threshold_std", f"must be >= 0, got {self.threshold_std}")
 
     def configure(self, ctx: ChainContext) -> None:
@@ -78,8 +87,11 @@ class PeakRefinement(Stage):
         n_extra: int = param(0, "candidates beyond n_devices that the cancellation models")
 
         def __post_init__(self) -> None:
-            check(self.method in ("gaussian", "parabola", "cancellation"), "method",
-                  f"must be 'gaussian', 'parabola' or 'cancellation', got {self.method!r}")
+            check(
+                self.method in ("gaussian", "parabola", "cancellation"),
+                "method",
+                f"must be 'gaussian', 'parabola' or 'cancellation', got {self.method!r}",
+            )
             check(1 <= self.n_iter <= 10, "n_iter", f"must be in [1, 10], got {self.n_iter}")
             check(0 <= self.n_extra <= 20, "n_extra", f"must be in [0, 20], got {self.n_extra}")
 
@@ -109,8 +121,13 @@ class PeakRefinement(Stage):
             group = pattern.groups[0]
             stencil = pattern.memo("cancellation_stencil", lambda: StencilPhasors(group.k))
             refined = refine_with_cancellation(
-                k.reshape(e, c, -1), frame.outputs["pc_template"].reshape(e, -1), group.dcf.reshape(-1), stencil,
-                start, self._echoes, p.n_iter,
+                k.reshape(e, c, -1),
+                frame.outputs["pc_template"].reshape(e, -1),
+                group.dcf.reshape(-1),
+                stencil,
+                start,
+                self._echoes,
+                p.n_iter,
             )
             # A fit that wanders off its peak (a weak or false candidate) keeps the 3-point position.
             keep = np.linalg.norm(refined - start, axis=-1) <= 1.0
@@ -135,12 +152,18 @@ class TrackerStage(Stage):
     class Params(TrackerSettings):
         """The tracker's own settings (:class:`~smarttrack.pipelines.tracking.TrackerSettings`) and these."""
 
-        init_frames: int = param(1, "frames summed for initialization; 0: one fully sampled frame (acceleration, "
-                                     "the paper); 1 measured: moving devices do not smear")
+        init_frames: int = param(
+            1,
+            "frames summed for initialization; 0: one fully sampled frame (acceleration, "
+            "the paper); 1 measured: moving devices do not smear",
+        )
         init_search_mm: float = param(20.0, "init positions snap to the last init frame's candidates within (mm)")
         motion_coupling: bool = param(True, "model the PC peak's velocity-dependent offset within a frame")
-        resume_max_gap_s: float = param(30.0, "a checkpoint of the same measurement at most this old (wall s) is "
-                                              "resumed by a new pipeline (changed header, restarted server)")
+        resume_max_gap_s: float = param(
+            30.0,
+            "a checkpoint of the same measurement at most this old (wall s) is "
+            "resumed by a new pipeline (changed header, restarted server)",
+        )
 
         def __post_init__(self) -> None:
             super().__post_init__()
@@ -153,8 +176,13 @@ class TrackerStage(Stage):
             raise ValueError(f"stage {self.name!r}: needs candidate_detection earlier in the chain")
         p = self.params
         header = ctx.header
-        self.tracker = Tracker(p, ctx.n_devices, float(np.mean(header.pixel_mm)), fov_mm=header.fov_mm,
-                               slice_thickness_mm=header.slice_thickness_mm)
+        self.tracker = Tracker(
+            p,
+            ctx.n_devices,
+            float(np.mean(header.pixel_mm)),
+            fov_mm=header.fov_mm,
+            slice_thickness_mm=header.slice_thickness_mm,
+        )
         self._init_frames = p.init_frames or header.acceleration
         self._init_sum: dict[int, np.ndarray] = {}
         self._init_count: dict[int, int] = {}
@@ -182,9 +210,15 @@ class TrackerStage(Stage):
             except (KeyError, TypeError, ValueError) as exc:
                 # A checkpoint of another version or a damaged one: track afresh, and say so.
                 self.tracker.tracks = []
-                events.append(event(Level.WARNING, "checkpoint_failed",
-                                    f"tracker state not resumed: {type(exc).__name__}: {exc}",
-                                    frame=frame.frame, plane=frame.plane))
+                events.append(
+                    event(
+                        Level.WARNING,
+                        "checkpoint_failed",
+                        f"tracker state not resumed: {type(exc).__name__}: {exc}",
+                        frame=frame.frame,
+                        plane=frame.plane,
+                    )
+                )
         if not self.tracker.initialized:
             self._accumulate(frame, ctx, events)
             if not self.tracker.initialized:
@@ -207,8 +241,9 @@ class TrackerStage(Stage):
             for e in steps:
                 level = Level.INFO if e.code == "track_reacquired" else Level.WARNING
                 where = {} if e.track_id is None else {"device": e.track_id}
-                events.append(event(level, e.code, e.message, **where, **e.context, frame=frame.frame,
-                                    plane=frame.plane))
+                events.append(
+                    event(level, e.code, e.message, **where, **e.context, frame=frame.frame, plane=frame.plane)
+                )
         moving = [t.velocity_mm_s for t in self.tracker.tracks if t.state == DeviceState.TRACKING]
         ctx.motion_hint_mm_s = np.mean(moving, axis=0) if moving else None
         frame.outputs["poses"] = tuple(
@@ -235,8 +270,11 @@ class TrackerStage(Stage):
         except (OSError, ValueError):
             return None  # a torn or foreign file: start afresh (writes are atomic, so it is not ours)
         age_s = (time.time_ns() - int(data.get("wall_ns", 0))) / 1e9
-        if (data.get("measurement_uid") != header.measurement_uid or not 0 <= age_s <= self.params.resume_max_gap_s
-                or data.get("tracker", {}).get("n_devices") != self.tracker.n_devices):
+        if (
+            data.get("measurement_uid") != header.measurement_uid
+            or not 0 <= age_s <= self.params.resume_max_gap_s
+            or data.get("tracker", {}).get("n_devices") != self.tracker.n_devices
+        ):
             return None
         data["age_s"] = age_s
         return data
@@ -252,21 +290,40 @@ class TrackerStage(Stage):
             gap_s = float(data["age_s"])
         self.tracker.restore(data["tracker"], shift_s)
         ids = ",".join(str(t.id) for t in self.tracker.tracks)
-        events.append(event(Level.INFO, "tracking_resumed",
-                            f"{len(self.tracker.tracks)} devices resumed from the state of {gap_s:.2f} s before",
-                            gap_s=float(gap_s), ids=ids, frame=frame.frame, plane=frame.plane))
+        events.append(
+            event(
+                Level.INFO,
+                "tracking_resumed",
+                f"{len(self.tracker.tracks)} devices resumed from the state of {gap_s:.2f} s before",
+                gap_s=float(gap_s),
+                ids=ids,
+                frame=frame.frame,
+                plane=frame.plane,
+            )
+        )
 
     def _save_checkpoint(self, path: Path, header: SequenceHeader, frame: Frame, events: list) -> None:
         if not self.tracker.initialized:
             return
-        data = {"measurement_uid": header.measurement_uid, "wall_ns": time.time_ns(),
-                "time_s": float(self.tracker.last_time_s), "tracker": self.tracker.to_dict()}
+        data = {
+            "measurement_uid": header.measurement_uid,
+            "wall_ns": time.time_ns(),
+            "time_s": float(self.tracker.last_time_s),
+            "tracker": self.tracker.to_dict(),
+        }
         WRITER.submit(path, data)  # written on the writer's thread: no file I/O before the pose goes out
         exc = WRITER.take_error(path)  # an earlier frame's write that failed
         if exc is not None:
             if not self._checkpoint_failed:  # once: every later frame would say the same
-                events.append(event(Level.WARNING, "checkpoint_failed", f"tracker state not saved: {exc}",
-                                    frame=frame.frame, plane=frame.plane))
+                events.append(
+                    event(
+                        Level.WARNING,
+                        "checkpoint_failed",
+                        f"tracker state not saved: {exc}",
+                        frame=frame.frame,
+                        plane=frame.plane,
+                    )
+                )
             self._checkpoint_failed = True
 
     def _accumulate(self, frame: Frame, ctx: ChainContext, events: list) -> None:
@@ -281,12 +338,16 @@ class TrackerStage(Stage):
             return
         summed = self._init_sum[pl]
         n = ctx.n_devices
-        cands = refine_peak(summed, find_candidates(summed, n_max=n, neighbourhood_px=self._neighbourhood,
-                                                    threshold_std=0.0))
+        cands = refine_peak(
+            summed, find_candidates(summed, n_max=n, neighbourhood_px=self._neighbourhood, threshold_std=0.0)
+        )
         if len(cands) < n:
             # Not enough peaks yet: keep accumulating over the next frames.
-            events.append(event(Level.WARNING, "init_incomplete", f"found {len(cands)} of {n} devices",
-                                frame=frame.frame, plane=pl))
+            events.append(
+                event(
+                    Level.WARNING, "init_incomplete", f"found {len(cands)} of {n} devices", frame=frame.frame, plane=pl
+                )
+            )
             return
         geometry = ctx.header.planes[pl]
         plane_mm = pixels_to_plane_mm(ctx.header, cands.rows, cands.cols)
@@ -294,8 +355,7 @@ class TrackerStage(Stage):
         # The sum says which devices there are; moving devices are where this frame's candidates put them.
         latest_mm, latest = frame.outputs["candidates_mm"], frame.outputs["candidates"]
         if len(latest):
-            cost = assignment_cost(plane_mm / self.tracker.pixel_mm,
-                                   latest_mm / self.tracker.pixel_mm, latest.values)
+            cost = assignment_cost(plane_mm / self.tracker.pixel_mm, latest_mm / self.tracker.pixel_mm, latest.values)
             near = np.linalg.norm(plane_mm[:, None] - latest_mm[None], axis=-1) <= self.params.init_search_mm
             for i, j in assign(cost, near).items():
                 plane_mm[i] = latest_mm[j]

@@ -93,8 +93,12 @@ def _line_value(line: ReadoutLine, arrays: bool) -> dict[str, Any]:
         "acquisition_time_stamp": _scalar(line.acquisition_time_stamp),
         "sent_ns": _scalar(line.sent_ns),
         "flags": _scalar(line.flags),
-        "idx": {"kspace_encode_step_1": _scalar(idx.kspace_encode_step_1), "contrast": _scalar(idx.contrast),
-                "repetition": _scalar(idx.repetition), "slice": _scalar(idx.slice)},
+        "idx": {
+            "kspace_encode_step_1": _scalar(idx.kspace_encode_step_1),
+            "contrast": _scalar(idx.contrast),
+            "repetition": _scalar(idx.repetition),
+            "slice": _scalar(idx.slice),
+        },
         "data": _wire_value(line.data, arrays),
         "center_sample": _scalar(line.center_sample),
         "position": _vector(line.position),
@@ -170,9 +174,15 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[Any] | None = N
         raise ProtocolError("<message>", f"{len(payload)} bytes exceeds the limit of {limits.MAX_PAYLOAD_BYTES}")
     try:
         obj = msgpack.unpackb(
-            payload, raw=False, strict_map_key=True, use_list=True,
-            max_str_len=limits.MAX_PAYLOAD_BYTES, max_bin_len=limits.MAX_PAYLOAD_BYTES,
-            max_array_len=limits.MAX_LIST_ITEMS, max_map_len=limits.MAX_MAP_ITEMS, max_ext_len=0,
+            payload,
+            raw=False,
+            strict_map_key=True,
+            use_list=True,
+            max_str_len=limits.MAX_PAYLOAD_BYTES,
+            max_bin_len=limits.MAX_PAYLOAD_BYTES,
+            max_array_len=limits.MAX_LIST_ITEMS,
+            max_map_len=limits.MAX_MAP_ITEMS,
+            max_ext_len=0,
         )
     except Exception as exc:  # msgpack raises many types for broken input; all mean the same here
         raise ProtocolError("<message>", f"not valid msgpack: {type(exc).__name__}: {exc}") from None
@@ -261,10 +271,14 @@ def _header(f: Fields) -> SequenceHeader:
         planes=planes,
         flip_angle_deg=f.number("flip_angle_deg", lo=0.0, hi=180.0),
         tick_us=f.number("tick_us", positive=True) if f.has("tick_us") else None,
-        echo_center_samples=(f.floats("echo_center_samples", n=len(te_ms), lo=0.0, hi=n_samples - 1.0)
-                             if f.has("echo_center_samples") and f.raw("echo_center_samples") else ()),
-        echo_reversed=(tuple(f.bools("echo_reversed", n=len(te_ms)))
-                       if f.has("echo_reversed") and f.raw("echo_reversed") else ()),
+        echo_center_samples=(
+            f.floats("echo_center_samples", n=len(te_ms), lo=0.0, hi=n_samples - 1.0)
+            if f.has("echo_center_samples") and f.raw("echo_center_samples")
+            else ()
+        ),
+        echo_reversed=(
+            tuple(f.bools("echo_reversed", n=len(te_ms))) if f.has("echo_reversed") and f.raw("echo_reversed") else ()
+        ),
     )
     if header.tr_ms <= header.te_ms[-1]:
         raise ProtocolError("tr_ms", f"TR {header.tr_ms} ms must exceed the last TE {header.te_ms[-1]} ms")
@@ -276,13 +290,15 @@ def _line(f: Fields) -> ReadoutLine:
     n_channels = f.integer("active_channels", lo=1, hi=limits.MAX_CHANNELS)
     data = f.array("data", "<c8", ndim=2, max_elements=limits.MAX_CHANNELS * limits.MAX_SAMPLES)
     if data.shape != (n_channels, n_samples):
-        raise ProtocolError("data", f"shape {list(data.shape)} does not match [active_channels, "
-                                    f"number_of_samples] = [{n_channels}, {n_samples}]")
+        raise ProtocolError(
+            "data",
+            f"shape {list(data.shape)} does not match [active_channels, "
+            f"number_of_samples] = [{n_channels}, {n_samples}]",
+        )
     traj = f.array("traj", "<f4", ndim=2, max_elements=limits.MAX_SAMPLES * 2, optional=True)
     if traj is not None:
         if traj.shape != (n_samples, 2):
-            raise ProtocolError("traj", f"shape {list(traj.shape)}, expected [number_of_samples, 2] = "
-                                        f"[{n_samples}, 2]")
+            raise ProtocolError("traj", f"shape {list(traj.shape)}, expected [number_of_samples, 2] = [{n_samples}, 2]")
         if np.abs(traj).max(initial=0.0) > limits.MAX_TRAJ_K:
             raise ProtocolError("traj", f"|k| {np.abs(traj).max():.4g} beyond {limits.MAX_TRAJ_K} cycles per pixel")
     idx = f.sub("idx")

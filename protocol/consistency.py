@@ -26,30 +26,37 @@ CENTER_TOLERANCE = 1.0
 def check_line(line: ReadoutLine, header: SequenceHeader) -> None:
     """Raise ProtocolError naming the first field of ``line`` that contradicts ``header``."""
     if line.measurement_uid != header.measurement_uid:
-        raise ProtocolError("measurement_uid", f"{line.measurement_uid!r} is not the header's "
-                                               f"{header.measurement_uid!r}")
+        raise ProtocolError(
+            "measurement_uid", f"{line.measurement_uid!r} is not the header's {header.measurement_uid!r}"
+        )
     if line.active_channels != header.n_coils:
         raise ProtocolError("active_channels", f"{line.active_channels}, the header has {header.n_coils} coils")
     if line.number_of_samples != header.n_samples:
         raise ProtocolError("number_of_samples", f"{line.number_of_samples}, the header has {header.n_samples}")
     idx = line.idx
     if idx.kspace_encode_step_1 >= header.n_profiles:
-        raise ProtocolError("idx.kspace_encode_step_1", f"profile {idx.kspace_encode_step_1} >= n_profiles "
-                                                        f"{header.n_profiles}")
+        raise ProtocolError(
+            "idx.kspace_encode_step_1", f"profile {idx.kspace_encode_step_1} >= n_profiles {header.n_profiles}"
+        )
     if idx.contrast >= header.n_echoes:
         raise ProtocolError("idx.contrast", f"echo {idx.contrast} >= {header.n_echoes} echoes")
     if idx.slice >= len(header.planes):
         raise ProtocolError("idx.slice", f"plane {idx.slice} >= {len(header.planes)} planes")
     reversed_ = header.is_echo_reversed(idx.contrast)
     if line.has(AcqFlag.IS_REVERSE) != reversed_:
-        raise ProtocolError("flags", f"ACQ_IS_REVERSE is {'clear' if reversed_ else 'set'}, but the header has echo "
-                                     f"{idx.contrast} acquired {'backwards' if reversed_ else 'forwards'} "
-                                     f"(echo_reversed)")
+        raise ProtocolError(
+            "flags",
+            f"ACQ_IS_REVERSE is {'clear' if reversed_ else 'set'}, but the header has echo "
+            f"{idx.contrast} acquired {'backwards' if reversed_ else 'forwards'} "
+            f"(echo_reversed)",
+        )
     if line.traj is None:
         center = header.echo_center(idx.contrast)
         if abs(line.center_sample - center) >= CENTER_TOLERANCE:
-            raise ProtocolError("center_sample", f"{line.center_sample} (forward order), the header has "
-                                                 f"{center:g} for echo {idx.contrast}")
+            raise ProtocolError(
+                "center_sample",
+                f"{line.center_sample} (forward order), the header has {center:g} for echo {idx.contrast}",
+            )
     plane = header.planes[idx.slice]
     for name in ("read_dir", "phase_dir", "slice_dir"):
         got, want = getattr(line, name), getattr(plane, name)

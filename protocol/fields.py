@@ -54,7 +54,11 @@ class Fields:
         return int(v)
 
     def number(
-        self, key: str, lo: float | None = None, hi: float | None = None, default: float | None = None,
+        self,
+        key: str,
+        lo: float | None = None,
+        hi: float | None = None,
+        default: float | None = None,
         positive: bool = False,
     ) -> float:
         if default is not None and key not in self._m:
@@ -70,8 +74,13 @@ class Fields:
             raise ProtocolError(self.name(key), f"expected a boolean, got {type(v).__name__}")
         return v
 
-    def string(self, key: str, choices: Iterable[str] | None = None, default: str | None = None,
-            max_chars: int = limits.MAX_STRING_CHARS) -> str:
+    def string(
+        self,
+        key: str,
+        choices: Iterable[str] | None = None,
+        default: str | None = None,
+        max_chars: int = limits.MAX_STRING_CHARS,
+    ) -> str:
         if default is not None and key not in self._m:
             return default
         v = self.raw(key)
@@ -93,25 +102,62 @@ class Fields:
 
     # A fixed count of 2 or 3 (a plane point, a position) reads as a tuple of that length for the type checker.
     @overload
-    def floats(self, key: str, n: Literal[2], min_items: int = 1, max_items: int = limits.MAX_LIST_ITEMS,
-               lo: float | None = None, hi: float | None = None, positive: bool = False) -> tuple[float, float]: ...
+    def floats(
+        self,
+        key: str,
+        n: Literal[2],
+        min_items: int = 1,
+        max_items: int = limits.MAX_LIST_ITEMS,
+        lo: float | None = None,
+        hi: float | None = None,
+        positive: bool = False,
+    ) -> tuple[float, float]: ...
 
     @overload
-    def floats(self, key: str, n: Literal[3], min_items: int = 1, max_items: int = limits.MAX_LIST_ITEMS,
-               lo: float | None = None, hi: float | None = None,
-               positive: bool = False) -> tuple[float, float, float]: ...
+    def floats(
+        self,
+        key: str,
+        n: Literal[3],
+        min_items: int = 1,
+        max_items: int = limits.MAX_LIST_ITEMS,
+        lo: float | None = None,
+        hi: float | None = None,
+        positive: bool = False,
+    ) -> tuple[float, float, float]: ...
 
     @overload
-    def floats(self, key: str, n: int | None = None, min_items: int = 1, max_items: int = limits.MAX_LIST_ITEMS,
-               lo: float | None = None, hi: float | None = None, positive: bool = False) -> tuple[float, ...]: ...
+    def floats(
+        self,
+        key: str,
+        n: int | None = None,
+        min_items: int = 1,
+        max_items: int = limits.MAX_LIST_ITEMS,
+        lo: float | None = None,
+        hi: float | None = None,
+        positive: bool = False,
+    ) -> tuple[float, ...]: ...
 
-    def floats(self, key: str, n: int | None = None, min_items: int = 1, max_items: int = limits.MAX_LIST_ITEMS,
-               lo: float | None = None, hi: float | None = None, positive: bool = False) -> tuple[float, ...]:
-        items = self.items(key, min_items=n if n is not None else min_items,
-                           max_items=n if n is not None else max_items)
+    def floats(
+        self,
+        key: str,
+        n: int | None = None,
+        min_items: int = 1,
+        max_items: int = limits.MAX_LIST_ITEMS,
+        lo: float | None = None,
+        hi: float | None = None,
+        positive: bool = False,
+    ) -> tuple[float, ...]:
+        items = self.items(
+            key, min_items=n if n is not None else min_items, max_items=n if n is not None else max_items
+        )
         # the common case at once: plain floats whose sum is finite are each finite
-        if lo is None and hi is None and not positive and all(type(x) is float for x in items) \
-                and math.isfinite(sum(items)):
+        if (
+            lo is None
+            and hi is None
+            and not positive
+            and all(type(x) is float for x in items)
+            and math.isfinite(sum(items))
+        ):
             return tuple(items)
         return tuple(check_float(x, f"{self.name(key)}[{i}]", lo, hi, positive) for i, x in enumerate(items))
 
@@ -149,8 +195,10 @@ class Fields:
         return Fields(self.raw(key), self.name(key))
 
     def subs(self, key: str, max_items: int = limits.MAX_LIST_ITEMS, min_items: int = 0) -> list[Fields]:
-        return [Fields(x, f"{self.name(key)}[{i}]")
-                for i, x in enumerate(self.items(key, min_items=min_items, max_items=max_items))]
+        return [
+            Fields(x, f"{self.name(key)}[{i}]")
+            for i, x in enumerate(self.items(key, min_items=min_items, max_items=max_items))
+        ]
 
     def scalar_map(self, key: str, default: dict | None = None) -> dict[str, Any]:
         """A flat map of string keys to scalars (str, int, float, bool)."""
@@ -182,15 +230,18 @@ class Fields:
         return self._m
 
     @overload
-    def array(self, key: str, dtype: str, ndim: int, max_elements: int, optional: Literal[False] = False,
-              finite: bool = True) -> np.ndarray: ...
+    def array(
+        self, key: str, dtype: str, ndim: int, max_elements: int, optional: Literal[False] = False, finite: bool = True
+    ) -> np.ndarray: ...
 
     @overload
-    def array(self, key: str, dtype: str, ndim: int, max_elements: int, optional: bool = False,
-              finite: bool = True) -> np.ndarray | None: ...
+    def array(
+        self, key: str, dtype: str, ndim: int, max_elements: int, optional: bool = False, finite: bool = True
+    ) -> np.ndarray | None: ...
 
-    def array(self, key: str, dtype: str, ndim: int, max_elements: int, optional: bool = False,
-              finite: bool = True) -> np.ndarray | None:
+    def array(
+        self, key: str, dtype: str, ndim: int, max_elements: int, optional: bool = False, finite: bool = True
+    ) -> np.ndarray | None:
         """An array sent as ``{"dtype", "shape", "data"}`` with raw little-endian bytes; read-only view."""
         if optional and not self.has(key):
             return None
@@ -207,8 +258,9 @@ class Fields:
             raise ProtocolError(f.name("data"), f"expected raw bytes, got {type(blob).__name__}")
         dt = np.dtype(dtype)
         if len(blob) != n * dt.itemsize:
-            raise ProtocolError(f.name("data"), f"{len(blob)} bytes for shape {list(shape)} of {dtype}, "
-                                                f"expected {n * dt.itemsize}")
+            raise ProtocolError(
+                f.name("data"), f"{len(blob)} bytes for shape {list(shape)} of {dtype}, expected {n * dt.itemsize}"
+            )
         arr = np.frombuffer(blob, dtype=dt).reshape(shape)
         if finite and dt.kind in "fc" and not np.isfinite(arr).all():
             bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
@@ -216,8 +268,7 @@ class Fields:
         return arr
 
 
-def check_float(v: Any, name: str, lo: float | None = None, hi: float | None = None,
-                positive: bool = False) -> float:
+def check_float(v: Any, name: str, lo: float | None = None, hi: float | None = None, positive: bool = False) -> float:
     if isinstance(v, bool) or not isinstance(v, _NUMBER_TYPES):
         raise ProtocolError(name, f"expected a number, got {type(v).__name__}")
     try:

@@ -94,12 +94,11 @@ def parse(key: str, prefix: str = DEFAULT_PREFIX) -> tuple[str, str]:
     head = prefix + "/"
     if not key.startswith(head):
         raise ValueError(f"key {key!r} is not under prefix {prefix!r}")
-    parts = key[len(head):].split("/")
+    parts = key[len(head) :].split("/")
     # images carry exactly one kind chunk (images/<kind>); every other topic is the last chunk
     n_parts = 3 if len(parts) > 1 and parts[1] == "images" else 2
     if len(parts) != n_parts or parts[1] not in TOPICS:
-        raise ValueError(f"key {key!r} is not <prefix>/<scanner>/<topic> (or .../images/<kind>) with topic in "
-                         f"{TOPICS}")
+        raise ValueError(f"key {key!r} is not <prefix>/<scanner>/<topic> (or .../images/<kind>) with topic in {TOPICS}")
     check_chunk(parts[0], "scanner id")
     if n_parts == 3:
         check_chunk(parts[2], "image kind")

@@ -68,8 +68,12 @@ logger = logging.getLogger(__name__)
 TRAJECTORY_ID = "smart_radial"
 DATASET = "dataset"  # the HDF5 group ismrmrd tools read by default
 TRUTH_GROUP, TRUTH_NAME = "smarttrack", "truth_json"  # outside the MRD group, so MRD readers never see it
-PLANE_VECTORS = (("position", "position_mm"), ("read_dir", "read_dir"), ("phase_dir", "phase_dir"),
-                 ("slice_dir", "slice_dir"))
+PLANE_VECTORS = (
+    ("position", "position_mm"),
+    ("read_dir", "read_dir"),
+    ("phase_dir", "phase_dir"),
+    ("slice_dir", "slice_dir"),
+)
 SENT_NS_USER_INT = (0, 1)  # user_int indices of sent_ns' low and high 32-bit halves
 # Our files from before this parameter existed stored the forward-order centre on reversed lines too.
 CENTER_ORDER_PARAMETER = "center_sample_in_acquisition_order"
@@ -99,8 +103,9 @@ _BATCH = 512  # acquisitions per HDF5 read/write: bounded memory, few HDF5 calls
 _SURVEY_BATCH = 16384  # acquisition headers per read when a file opens
 _REVERSE_BIT = AcqFlag.IS_REVERSE.bit
 # bytes of an acquisition header from sample_time_us to slice_dir: 13 float32, contiguous in MRD's layout
-_GEOMETRY = slice(acquisition_header_dtype.fields["sample_time_us"][1],
-                  acquisition_header_dtype.fields["slice_dir"][1] + 12)
+_GEOMETRY = slice(
+    acquisition_header_dtype.fields["sample_time_us"][1], acquisition_header_dtype.fields["slice_dir"][1] + 12
+)
 _XML_PATHS = {  # codec field -> where it comes from in MRD, for error messages
     "measurement_uid": "measurementInformation.measurementID",
     "matrix": "encoding.reconSpace.matrixSize",
@@ -144,8 +149,13 @@ class MrdNote:
 
     def to_event(self, time_ns: int | None = None) -> Event:
         """This note as an :class:`~smarttrack.protocol.messages.Event` stamped ``time_ns`` (now if None)."""
-        return Event(level=self.level, code=self.code, message=self.message,
-                     time_ns=time.time_ns() if time_ns is None else time_ns, context=dict(self.context))
+        return Event(
+            level=self.level,
+            code=self.code,
+            message=self.message,
+            time_ns=time.time_ns() if time_ns is None else time_ns,
+            context=dict(self.context),
+        )
 
 
 class _Notes(list):
@@ -167,12 +177,18 @@ def _limit(maximum: int, center: int = 0) -> mrdxml.limitType:
 
 
 def _header_document(header: SequenceHeader, repetition_max: int | None) -> mrdxml.ismrmrdHeader:
-    longs = {"acceleration": header.acceleration, "oversampling": header.oversampling,
-             "white_marker_first_echo": header.white_marker_first_echo, "center_sample": header.center_sample,
-             CENTER_ORDER_PARAMETER: 1}
+    longs = {
+        "acceleration": header.acceleration,
+        "oversampling": header.oversampling,
+        "white_marker_first_echo": header.white_marker_first_echo,
+        "center_sample": header.center_sample,
+        CENTER_ORDER_PARAMETER: 1,
+    }
     longs.update({f"echo_reversed_{e}": int(r) for e, r in enumerate(header.echo_reversed)})
-    doubles: dict[str, float] = {"white_marker_cycles": header.white_marker_cycles,
-                                 "sample_time_us": header.sample_time_us}
+    doubles: dict[str, float] = {
+        "white_marker_cycles": header.white_marker_cycles,
+        "sample_time_us": header.sample_time_us,
+    }
     if header.tick_us is not None:  # unknown: left out, so a reader infers it as we would
         doubles["acquisition_tick_us"] = header.tick_us
     doubles.update({f"echo_center_sample_{e}": c for e, c in enumerate(header.echo_center_samples)})
@@ -193,8 +209,9 @@ def _header_document(header: SequenceHeader, repetition_max: int | None) -> mrdx
     encoding = mrdxml.encodingType(
         encodedSpace=mrdxml.encodingSpaceType(
             matrixSize=mrdxml.matrixSizeType(x=header.n_samples, y=header.n_profiles, z=1),
-            fieldOfView_mm=mrdxml.fieldOfViewMm(x=fov_read * header.oversampling, y=fov_phase,
-                                                z=header.slice_thickness_mm),
+            fieldOfView_mm=mrdxml.fieldOfViewMm(
+                x=fov_read * header.oversampling, y=fov_phase, z=header.slice_thickness_mm
+            ),
         ),
         reconSpace=mrdxml.encodingSpaceType(
             matrixSize=mrdxml.matrixSizeType(x=nx, y=ny, z=1),
@@ -211,18 +228,22 @@ def _header_document(header: SequenceHeader, repetition_max: int | None) -> mrdx
     )
     return mrdxml.ismrmrdHeader(
         measurementInformation=mrdxml.measurementInformationType(
-            measurementID=header.measurement_uid, patientPosition=mrdxml.patientPositionType.HFS,
+            measurementID=header.measurement_uid,
+            patientPosition=mrdxml.patientPositionType.HFS,
             protocolName="smarttrack",
         ),
         acquisitionSystemInformation=mrdxml.acquisitionSystemInformationType(
-            systemFieldStrength_T=header.field_strength_t, receiverChannels=header.n_coils,
+            systemFieldStrength_T=header.field_strength_t,
+            receiverChannels=header.n_coils,
         ),
         experimentalConditions=mrdxml.experimentalConditionsType(
             H1resonanceFrequency_Hz=round(GAMMA_H1_HZ_PER_T * header.field_strength_t),
         ),
         encoding=[encoding],
         sequenceParameters=mrdxml.sequenceParametersType(
-            TR=[header.tr_ms], TE=list(header.te_ms), flipAngle_deg=[header.flip_angle_deg],
+            TR=[header.tr_ms],
+            TE=list(header.te_ms),
+            flipAngle_deg=[header.flip_angle_deg],
         ),
     )
 
@@ -270,8 +291,11 @@ def _user_parameters(enc: Any) -> tuple[str | None, dict[str, int], dict[str, fl
     desc = enc.trajectoryDescription
     if desc is None:
         return None, {}, {}
-    return (desc.identifier, {p.name: p.value for p in desc.userParameterLong},
-            {p.name: p.value for p in desc.userParameterDouble})
+    return (
+        desc.identifier,
+        {p.name: p.value for p in desc.userParameterLong},
+        {p.name: p.value for p in desc.userParameterDouble},
+    )
 
 
 def _required(value: Any, path: str) -> Any:
@@ -298,9 +322,11 @@ def _oversampling(enc: Any, longs: dict[str, int]) -> int:
     encoded, recon = enc.encodedSpace.fieldOfView_mm.x, enc.reconSpace.fieldOfView_mm.x
     ratio = encoded / recon if recon else math.nan
     if not (math.isfinite(ratio) and ratio >= 1 and abs(ratio - round(ratio)) < 1e-3):
-        raise ProtocolError("encoding.encodedSpace.fieldOfView_mm.x",
-                            f"{encoded} mm is not an integer multiple of the recon FOV {recon} mm, so the "
-                            f"readout oversampling is unknown")
+        raise ProtocolError(
+            "encoding.encodedSpace.fieldOfView_mm.x",
+            f"{encoded} mm is not an integer multiple of the recon FOV {recon} mm, so the "
+            f"readout oversampling is unknown",
+        )
     return round(ratio)
 
 
@@ -313,20 +339,35 @@ def _angles(n_profiles: int, doubles: dict[str, float], found: _FromAcquisitions
     if all(f"angle_{p}" in doubles for p in range(n_profiles)):
         return [doubles[f"angle_{p}"] for p in range(n_profiles)]
     if not found.angles:
-        raise ProtocolError("angles_rad", f"the XML has no trajectoryDescription angle_0..angle_{n_profiles - 1} "
-                                          f"and the acquisitions carry no traj to derive them from")
+        raise ProtocolError(
+            "angles_rad",
+            f"the XML has no trajectoryDescription angle_0..angle_{n_profiles - 1} "
+            f"and the acquisitions carry no traj to derive them from",
+        )
     missing = [p for p in range(n_profiles) if p not in found.angles]
     if missing:
-        raise ProtocolError("angles_rad", f"no angle_<p> in the XML and no traj for profiles {missing[:8]}"
-                                          f"{'...' if len(missing) > 8 else ''} ({len(missing)} of {n_profiles})")
-    notes.add("angles_from_traj", Level.INFO, f"no angle table in the XML: the angles of the {n_profiles} profiles "
-              f"are those of each profile's first traj", n_profiles=n_profiles)
+        raise ProtocolError(
+            "angles_rad",
+            f"no angle_<p> in the XML and no traj for profiles {missing[:8]}"
+            f"{'...' if len(missing) > 8 else ''} ({len(missing)} of {n_profiles})",
+        )
+    notes.add(
+        "angles_from_traj",
+        Level.INFO,
+        f"no angle table in the XML: the angles of the {n_profiles} profiles are those of each profile's first traj",
+        n_profiles=n_profiles,
+    )
     varying, compared = found.angles_vary
     if varying:
-        notes.add("traj_governs", Level.INFO,
-                  f"{varying} of {compared} profile numbers seen in more than one frame change angle between frames "
-                  f"(e.g. golden angle): the header's angle table holds the first angle of each profile, and every "
-                  f"line's own traj governs where it lies", profiles_varying=varying, profiles_compared=compared)
+        notes.add(
+            "traj_governs",
+            Level.INFO,
+            f"{varying} of {compared} profile numbers seen in more than one frame change angle between frames "
+            f"(e.g. golden angle): the header's angle table holds the first angle of each profile, and every "
+            f"line's own traj governs where it lies",
+            profiles_varying=varying,
+            profiles_compared=compared,
+        )
     return [found.angles[p] for p in range(n_profiles)]
 
 
@@ -337,20 +378,35 @@ def _planes(doubles: dict[str, float], found: _FromAcquisitions, notes: _Notes) 
         try:
             planes.append({attr: [doubles[f"plane{i}_{name}_{c}"] for c in "xyz"] for name, attr in PLANE_VECTORS})
         except KeyError as exc:
-            raise ProtocolError(f"trajectoryDescription.{exc.args[0]}", "missing; a plane needs all of position, "
-                                "read_dir, phase_dir and slice_dir") from None
+            raise ProtocolError(
+                f"trajectoryDescription.{exc.args[0]}",
+                "missing; a plane needs all of position, read_dir, phase_dir and slice_dir",
+            ) from None
     if planes:
         return planes
     if not found.planes:
-        raise ProtocolError("planes", "the XML has no plane<i>_* parameters and there are no acquisitions to "
-                                      "take the geometry from")
+        raise ProtocolError(
+            "planes", "the XML has no plane<i>_* parameters and there are no acquisitions to take the geometry from"
+        )
     if sorted(found.planes) != list(range(len(found.planes))):
-        raise ProtocolError("planes", f"acquisitions cover slices {sorted(found.planes)}, expected "
-                                      f"0..{len(found.planes) - 1}")
-    notes.add("planes_from_acquisitions", Level.INFO, f"plane geometry of {len(found.planes)} slice(s) taken from "
-              f"the first acquisition of each slice", n_planes=len(found.planes))
-    return [{"position_mm": list(g.position_mm), "read_dir": list(g.read_dir), "phase_dir": list(g.phase_dir),
-             "slice_dir": list(g.slice_dir)} for _, g in sorted(found.planes.items())]
+        raise ProtocolError(
+            "planes", f"acquisitions cover slices {sorted(found.planes)}, expected 0..{len(found.planes) - 1}"
+        )
+    notes.add(
+        "planes_from_acquisitions",
+        Level.INFO,
+        f"plane geometry of {len(found.planes)} slice(s) taken from the first acquisition of each slice",
+        n_planes=len(found.planes),
+    )
+    return [
+        {
+            "position_mm": list(g.position_mm),
+            "read_dir": list(g.read_dir),
+            "phase_dir": list(g.phase_dir),
+            "slice_dir": list(g.slice_dir),
+        }
+        for _, g in sorted(found.planes.items())
+    ]
 
 
 def _echo_count(enc: Any, te_ms: list[float], found: _FromAcquisitions, notes: _Notes) -> None:
@@ -360,13 +416,21 @@ def _echo_count(enc: Any, te_ms: list[float], found: _FromAcquisitions, notes: _
         return
     n_limit, n_te = lim.maximum + 1, len(te_ms)
     if found.max_contrast is not None and found.max_contrast >= n_te:
-        raise ProtocolError("sequenceParameters.TE", f"{n_te} echo times, but encodingLimits.contrast says "
-                            f"{n_limit} echoes and acquisition[{found.first_over_contrast}] is echo "
-                            f"{found.max_contrast}: the echo count is unknown")
+        raise ProtocolError(
+            "sequenceParameters.TE",
+            f"{n_te} echo times, but encodingLimits.contrast says "
+            f"{n_limit} echoes and acquisition[{found.first_over_contrast}] is echo "
+            f"{found.max_contrast}: the echo count is unknown",
+        )
     used = "" if found.max_contrast is None else f"; the lines use echoes 0..{found.max_contrast}"
-    notes.add("echo_count_mismatch", Level.WARNING, f"encodingLimits.contrast says {n_limit} echoes, "
-              f"sequenceParameters.TE has {n_te}: using the {n_te} echo times{used}",
-              n_echoes_te=n_te, n_echoes_limit=n_limit)
+    notes.add(
+        "echo_count_mismatch",
+        Level.WARNING,
+        f"encodingLimits.contrast says {n_limit} echoes, "
+        f"sequenceParameters.TE has {n_te}: using the {n_te} echo times{used}",
+        n_echoes_te=n_te,
+        n_echoes_limit=n_limit,
+    )
 
 
 def _acceleration(longs: dict[str, int], n_profiles: int, found: _FromAcquisitions, notes: _Notes) -> int:
@@ -376,12 +440,22 @@ def _acceleration(longs: dict[str, int], n_profiles: int, found: _FromAcquisitio
         per_frame, n_with, n_frames = found.frame_profiles
         if 0 < per_frame < n_profiles and n_profiles % per_frame == 0:
             acceleration = n_profiles // per_frame
-            notes.add("acceleration_inferred", Level.INFO, f"no acceleration in the XML: {n_with} of {n_frames} "
-                      f"frames hold {per_frame} of the {n_profiles} profiles, so acceleration {acceleration}",
-                      acceleration=acceleration, profiles_per_frame=per_frame)
+            notes.add(
+                "acceleration_inferred",
+                Level.INFO,
+                f"no acceleration in the XML: {n_with} of {n_frames} "
+                f"frames hold {per_frame} of the {n_profiles} profiles, so acceleration {acceleration}",
+                acceleration=acceleration,
+                profiles_per_frame=per_frame,
+            )
             return acceleration
-    notes.add("header_default", Level.WARNING, "trajectoryDescription has no acceleration and the frames do not "
-              "tell it: every repetition is taken as a full frame (acceleration 1)", parameter="acceleration")
+    notes.add(
+        "header_default",
+        Level.WARNING,
+        "trajectoryDescription has no acceleration and the frames do not "
+        "tell it: every repetition is taken as a full frame (acceleration 1)",
+        parameter="acceleration",
+    )
     return 1
 
 
@@ -396,32 +470,59 @@ def _tick_us(doubles: dict[str, float], tr_ms: float, found: _FromAcquisitions, 
         if stamps is not None and error is not None and abs(error) > TICK_TOLERANCE:
             inferred = infer_tick_us(stamps, tr_ms)
             inferred_tick = math.nan if inferred is None else float(inferred)
-            notes.add("tick_mismatch", Level.WARNING, f"acquisition_tick_us {declared:g} us and TR {tr_ms:g} ms "
-                      f"disagree with the time stamps of {n_trs} TRs by {100 * error:+.0f} % (the stamps say "
-                      f"{inferred_tick:.4g} us a tick); keeping the declared tick", tick_us=float(declared),
-                      inferred_tick_us=inferred_tick, relative_error=float(error), n_trs=n_trs)
+            notes.add(
+                "tick_mismatch",
+                Level.WARNING,
+                f"acquisition_tick_us {declared:g} us and TR {tr_ms:g} ms "
+                f"disagree with the time stamps of {n_trs} TRs by {100 * error:+.0f} % (the stamps say "
+                f"{inferred_tick:.4g} us a tick); keeping the declared tick",
+                tick_us=float(declared),
+                inferred_tick_us=inferred_tick,
+                relative_error=float(error),
+                n_trs=n_trs,
+            )
         return declared
     inferred = None if stamps is None else infer_tick_us(stamps, tr_ms)
     if inferred is None:
-        notes.add("tick_unknown", Level.WARNING, f"no acquisition_tick_us in the XML and the time stamps of {n_trs} "
-                  f"TRs cannot give it: the tick is unknown (tick_us None)", n_trs=n_trs)
+        notes.add(
+            "tick_unknown",
+            Level.WARNING,
+            f"no acquisition_tick_us in the XML and the time stamps of {n_trs} "
+            f"TRs cannot give it: the tick is unknown (tick_us None)",
+            n_trs=n_trs,
+        )
         return None
-    notes.add("tick_inferred", Level.INFO, f"no acquisition_tick_us in the XML: {inferred:.4g} us a tick, "
-              f"inferred from the time stamps of {n_trs} TRs against TR {tr_ms:g} ms",
-              tick_us=float(inferred), n_trs=n_trs, tr_ms=float(tr_ms))
+    notes.add(
+        "tick_inferred",
+        Level.INFO,
+        f"no acquisition_tick_us in the XML: {inferred:.4g} us a tick, "
+        f"inferred from the time stamps of {n_trs} TRs against TR {tr_ms:g} ms",
+        tick_us=float(inferred),
+        n_trs=n_trs,
+        tr_ms=float(tr_ms),
+    )
     return inferred
 
 
-def _echo_parameters(longs: dict[str, int], doubles: dict[str, float], n_echoes: int, fill: bool,
-                     found: _FromAcquisitions, default_center: int, notes: _Notes) -> tuple[list, list]:
+def _echo_parameters(
+    longs: dict[str, int],
+    doubles: dict[str, float],
+    n_echoes: int,
+    fill: bool,
+    found: _FromAcquisitions,
+    default_center: int,
+    notes: _Notes,
+) -> tuple[list, list]:
     """``echo_center_samples`` and ``echo_reversed``: from the XML, else (files of other tools) the lines."""
     centers = [doubles.get(f"echo_center_sample_{e}") for e in range(n_echoes)]
     reversed_ = [longs.get(f"echo_reversed_{e}") for e in range(n_echoes)]
     for name, values in (("echo_center_sample", centers), ("echo_reversed", reversed_)):
         given = [v is not None for v in values]
         if any(given) and not all(given):
-            raise ProtocolError(f"trajectoryDescription.{name}_{given.index(False)}",
-                                f"missing; give {name}_<e> for all {n_echoes} echoes or none")
+            raise ProtocolError(
+                f"trajectoryDescription.{name}_{given.index(False)}",
+                f"missing; give {name}_<e> for all {n_echoes} echoes or none",
+            )
     centers_out = centers if centers[0] is not None else []
     reversed_out = [bool(v) for v in reversed_] if reversed_[0] is not None else []
     if not fill or (centers_out and reversed_out):
@@ -429,33 +530,54 @@ def _echo_parameters(longs: dict[str, int], doubles: dict[str, float], n_echoes:
     unseen = [e for e in range(n_echoes) if e not in found.echo_reversed]
     if not centers_out:
         centers_out = [found.echo_centers.get(e, float(default_center)) for e in range(n_echoes)]
-        notes.add("echo_centers_from_acquisitions", Level.INFO, f"per-echo k = 0 (forward order) from each echo's "
-                  f"first {found.echo_centers_from or 'line'}: {', '.join(f'{c:g}' for c in centers_out)}",
-                  echo_center_samples=",".join(f"{c:g}" for c in centers_out), source=found.echo_centers_from)
+        notes.add(
+            "echo_centers_from_acquisitions",
+            Level.INFO,
+            f"per-echo k = 0 (forward order) from each echo's "
+            f"first {found.echo_centers_from or 'line'}: {', '.join(f'{c:g}' for c in centers_out)}",
+            echo_center_samples=",".join(f"{c:g}" for c in centers_out),
+            source=found.echo_centers_from,
+        )
     if not reversed_out:
         reversed_out = [found.echo_reversed.get(e, e % 2 == 1) for e in range(n_echoes)]
-        notes.add("echo_reversal_from_acquisitions", Level.INFO, "readout direction of each echo from its first "
-                  "line's ACQ_IS_REVERSE: " + ", ".join("reversed" if r else "forward" for r in reversed_out),
-                  echo_reversed=",".join(str(int(r)) for r in reversed_out))
+        notes.add(
+            "echo_reversal_from_acquisitions",
+            Level.INFO,
+            "readout direction of each echo from its first "
+            "line's ACQ_IS_REVERSE: " + ", ".join("reversed" if r else "forward" for r in reversed_out),
+            echo_reversed=",".join(str(int(r)) for r in reversed_out),
+        )
     if unseen:
-        notes.add("echoes_without_lines", Level.WARNING, f"echoes {unseen} have no lines: their centre and direction "
-                  f"are the defaults", echoes=",".join(map(str, unseen)))
+        notes.add(
+            "echoes_without_lines",
+            Level.WARNING,
+            f"echoes {unseen} have no lines: their centre and direction are the defaults",
+            echoes=",".join(map(str, unseen)),
+        )
     return centers_out, reversed_out
 
 
 def _b0_dir(doubles: dict[str, float], notes: _Notes) -> list[float]:
     if all(f"b0_dir_{c}" in doubles for c in "xyz"):
         return [doubles[f"b0_dir_{c}"] for c in "xyz"]
-    notes.add("header_default", Level.INFO, "no b0_dir_x/y/z in the XML: B0 along z, as MRD's patient coordinates "
-              "have it", parameter="b0_dir")
+    notes.add(
+        "header_default",
+        Level.INFO,
+        "no b0_dir_x/y/z in the XML: B0 along z, as MRD's patient coordinates have it",
+        parameter="b0_dir",
+    )
     return [0.0, 0.0, 1.0]
 
 
 def _header_from_document(doc: Any, found: _FromAcquisitions | None, source: str, notes: _Notes) -> SequenceHeader:
     enc = _required(doc.encoding, "encoding")[0]
     if len(doc.encoding) > 1:
-        notes.add("encodings_ignored", Level.WARNING, f"{len(doc.encoding)} encodings; using encoding 0 only "
-                  f"(acquisitions of the others are skipped)", n_encodings=len(doc.encoding))
+        notes.add(
+            "encodings_ignored",
+            Level.WARNING,
+            f"{len(doc.encoding)} encodings; using encoding 0 only (acquisitions of the others are skipped)",
+            n_encodings=len(doc.encoding),
+        )
     if enc.trajectory != mrdxml.trajectoryType.RADIAL:
         raise ProtocolError("encoding.trajectory", f"{enc.trajectory.value!r}: smarttrack needs 'radial'")
     ident, longs, doubles = _user_parameters(enc)
@@ -469,8 +591,12 @@ def _header_from_document(doc: Any, found: _FromAcquisitions | None, source: str
         """A user parameter the XML may lack: a documented default, said out loud."""
         if name in table:
             return table[name]
-        notes.add("header_default", Level.WARNING, f"trajectoryDescription has no {name}, using the default "
-                  f"{value!r}", parameter=name)
+        notes.add(
+            "header_default",
+            Level.WARNING,
+            f"trajectoryDescription has no {name}, using the default {value!r}",
+            parameter=name,
+        )
         return value
 
     def from_acquisitions(xml_value: Any, found_value: Any, path: str) -> Any:
@@ -478,47 +604,75 @@ def _header_from_document(doc: Any, found: _FromAcquisitions | None, source: str
             return xml_value
         if found_value is None:
             raise ProtocolError(path, "not in the MRD XML header, and no acquisition to take it from")
-        notes.add("header_from_acquisitions", Level.INFO, f"{path} not in the XML, taken from the first "
-                  f"acquisition: {found_value!r}", parameter=path)
+        notes.add(
+            "header_from_acquisitions",
+            Level.INFO,
+            f"{path} not in the XML, taken from the first acquisition: {found_value!r}",
+            parameter=path,
+        )
         return found_value
 
     info = doc.measurementInformation
     uid = info.measurementID if info is not None and info.measurementID else None
     if uid is None:
         uid = os.path.splitext(os.path.basename(source))[0] or "mrd"
-        notes.add("header_default", Level.WARNING, f"no measurementInformation.measurementID, using {uid!r}",
-                  parameter="measurementID")
+        notes.add(
+            "header_default",
+            Level.WARNING,
+            f"no measurementInformation.measurementID, using {uid!r}",
+            parameter="measurementID",
+        )
     if not ours:
-        notes.add("foreign_file", Level.INFO, f"trajectoryDescription is not {TRAJECTORY_ID!r}: read as a file "
-                  f"from another tool (center_sample in acquisition order, traj is the truth)")
+        notes.add(
+            "foreign_file",
+            Level.INFO,
+            f"trajectoryDescription is not {TRAJECTORY_ID!r}: read as a file "
+            f"from another tool (center_sample in acquisition order, traj is the truth)",
+        )
     te_ms = _required(seq.TE, "sequenceParameters.TE")
     tr_ms = _required(seq.TR, "sequenceParameters.TR")[0]
     _echo_count(enc, te_ms, found, notes)
     n_coils = system.receiverChannels or None if system else None
     if n_coils is not None and found.n_coils is not None and found.uniform_coils and found.n_coils != n_coils:
-        notes.add("receiver_channels_mismatch", Level.WARNING, f"receiverChannels is {n_coils}, every imaging "
-                  f"acquisition has {found.n_coils} active channels: using {found.n_coils} coils",
-                  receiver_channels=n_coils, active_channels=found.n_coils)
+        notes.add(
+            "receiver_channels_mismatch",
+            Level.WARNING,
+            f"receiverChannels is {n_coils}, every imaging "
+            f"acquisition has {found.n_coils} active channels: using {found.n_coils} coils",
+            receiver_channels=n_coils,
+            active_channels=found.n_coils,
+        )
         n_coils = found.n_coils
-    center_sample = from_acquisitions(longs.get("center_sample"), found.center_sample,
-                                      "trajectoryDescription.center_sample")
+    center_sample = from_acquisitions(
+        longs.get("center_sample"), found.center_sample, "trajectoryDescription.center_sample"
+    )
     n_samples = enc.encodedSpace.matrixSize.x
-    centers, reversed_ = _echo_parameters(longs, doubles, len(te_ms), not ours and found.n_coils is not None,
-                                          found, n_samples // 2 if center_sample < 0 else center_sample, notes)
+    centers, reversed_ = _echo_parameters(
+        longs,
+        doubles,
+        len(te_ms),
+        not ours and found.n_coils is not None,
+        found,
+        n_samples // 2 if center_sample < 0 else center_sample,
+        notes,
+    )
     d = {
-        "v": 1, "type": "header",
+        "v": 1,
+        "type": "header",
         "measurement_uid": uid,
         "matrix": [recon.matrixSize.x, recon.matrixSize.y],
         "fov_mm": [recon.fieldOfView_mm.x, recon.fieldOfView_mm.y],
         "slice_thickness_mm": recon.fieldOfView_mm.z,
-        "field_strength_t": _required(system and system.systemFieldStrength_T,
-                                      "acquisitionSystemInformation.systemFieldStrength_T"),
+        "field_strength_t": _required(
+            system and system.systemFieldStrength_T, "acquisitionSystemInformation.systemFieldStrength_T"
+        ),
         "te_ms": te_ms,
         "tr_ms": tr_ms,
         "n_samples": n_samples,
         "oversampling": _oversampling(enc, longs),
-        "sample_time_us": from_acquisitions(doubles.get("sample_time_us"), found.sample_time_us,
-                                            "trajectoryDescription.sample_time_us"),
+        "sample_time_us": from_acquisitions(
+            doubles.get("sample_time_us"), found.sample_time_us, "trajectoryDescription.sample_time_us"
+        ),
         "n_profiles": n_profiles,
         "acceleration": _acceleration(longs, n_profiles, found, notes),
         "n_coils": from_acquisitions(n_coils, found.n_coils, "acquisitionSystemInformation.receiverChannels"),
@@ -530,8 +684,9 @@ def _header_from_document(doc: Any, found: _FromAcquisitions | None, source: str
         # MRD's patient coordinates put B0 along z
         "b0_dir": _b0_dir(doubles, notes),
         "planes": _planes(doubles, found, notes),
-        "flip_angle_deg": seq.flipAngle_deg[0] if seq.flipAngle_deg else default(
-            "flipAngle_deg", {}, SequenceHeader.flip_angle_deg),
+        "flip_angle_deg": seq.flipAngle_deg[0]
+        if seq.flipAngle_deg
+        else default("flipAngle_deg", {}, SequenceHeader.flip_angle_deg),
         "tick_us": _tick_us(doubles, tr_ms, found, notes),
         "echo_center_samples": centers,
         "echo_reversed": reversed_,
@@ -595,30 +750,52 @@ def _survey(dset: h5py.Dataset) -> _Survey:
     bits = [0] + [sum(1 << (f - 1) for f in flags) for _, flags in SKIPPED_KINDS]
     counts = np.zeros(len(names), np.int64)
     imaging = np.zeros(n, bool)
-    columns: dict[str, list[np.ndarray]] = {k: [] for k in (
-        "index", "reverse", "stamp", "profile", "contrast", "repetition", "slice", "center", "n_samples", "channels",
-        "traj_dims", "mask_channels")}
+    columns: dict[str, list[np.ndarray]] = {
+        k: []
+        for k in (
+            "index",
+            "reverse",
+            "stamp",
+            "profile",
+            "contrast",
+            "repetition",
+            "slice",
+            "center",
+            "n_samples",
+            "channels",
+            "traj_dims",
+            "mask_channels",
+        )
+    }
     first_head: dict[int, np.void] = {}
     first_mask: tuple[int, np.ndarray] | None = None
     mask_conflict: tuple[int, int] | None = None
     for start in range(0, n, _SURVEY_BATCH):
-        heads = dset.fields("head")[start:start + _SURVEY_BATCH]
+        heads = dset.fields("head")[start : start + _SURVEY_BATCH]
         flags = heads["flags"]
         kind = np.where(heads["encoding_space_ref"] != 0, 0, -1)
         for k in range(1, len(names)):
             kind[(kind < 0) & (flags & np.uint64(bits[k]) != 0)] = k
         counts += np.bincount(kind[kind >= 0], minlength=len(names))
         keep = kind < 0
-        imaging[start:start + len(heads)] = keep
+        imaging[start : start + len(heads)] = keep
         h = heads[keep]
         idx = h["idx"]
         masks = h["channel_mask"]
-        for name, values in (("index", np.flatnonzero(keep) + start), ("reverse", h["flags"] & _REVERSE_BIT != 0),
-                             ("stamp", h["acquisition_time_stamp"]), ("profile", idx["kspace_encode_step_1"]),
-                             ("contrast", idx["contrast"]), ("repetition", idx["repetition"]),
-                             ("slice", idx["slice"]), ("center", h["center_sample"]),
-                             ("n_samples", h["number_of_samples"]), ("channels", h["active_channels"]),
-                             ("traj_dims", h["trajectory_dimensions"]), ("mask_channels", _popcount(masks))):
+        for name, values in (
+            ("index", np.flatnonzero(keep) + start),
+            ("reverse", h["flags"] & _REVERSE_BIT != 0),
+            ("stamp", h["acquisition_time_stamp"]),
+            ("profile", idx["kspace_encode_step_1"]),
+            ("contrast", idx["contrast"]),
+            ("repetition", idx["repetition"]),
+            ("slice", idx["slice"]),
+            ("center", h["center_sample"]),
+            ("n_samples", h["number_of_samples"]),
+            ("channels", h["active_channels"]),
+            ("traj_dims", h["trajectory_dimensions"]),
+            ("mask_channels", _popcount(masks)),
+        ):
             columns[name].append(np.asarray(values))
         for s, i in zip(*np.unique(idx["slice"], return_index=True), strict=True):
             first_head.setdefault(int(s), h[i].copy())
@@ -649,8 +826,8 @@ def _read_traj(dset: h5py.Dataset, rows: Iterable[int]) -> dict[int, np.ndarray]
         j = i
         while j + 1 < len(rows) and rows[j + 1] < lo + _BATCH:
             j += 1
-        block = traj[lo:rows[j] + 1]
-        for r in rows[i:j + 1]:
+        block = traj[lo : rows[j] + 1]
+        for r in rows[i : j + 1]:
             out[r] = block[r - lo]
         i = j + 1
     return out
@@ -659,13 +836,18 @@ def _read_traj(dset: h5py.Dataset, rows: Iterable[int]) -> dict[int, np.ndarray]
 def _fit(raw_traj: np.ndarray, n_samples: int, dims: int, reverse: bool, where: str) -> RadialLine:
     """The radial line a traj describes, in forward order; a traj that is not one is refused naming it."""
     if raw_traj.size != n_samples * dims:
-        raise ProtocolError(f"{where}.traj", f"{raw_traj.size} values, expected number_of_samples * "
-                                             f"trajectory_dimensions = {n_samples * dims}")
+        raise ProtocolError(
+            f"{where}.traj",
+            f"{raw_traj.size} values, expected number_of_samples * trajectory_dimensions = {n_samples * dims}",
+        )
     k = raw_traj.reshape(n_samples, dims)[:, :2]
     line = fit_radial_line(k[::-1] if reverse else k)
     if not line.residual <= RADIAL_FIT_TOLERANCE:
-        raise ProtocolError(f"{where}.traj", f"not a straight radial line k[s] = (s - c) / number_of_samples * "
-                                             f"(cos, sin) in cycles per pixel (off by {line.residual:.3g})")
+        raise ProtocolError(
+            f"{where}.traj",
+            f"not a straight radial line k[s] = (s - c) / number_of_samples * "
+            f"(cos, sin) in cycles per pixel (off by {line.residual:.3g})",
+        )
     return line
 
 
@@ -696,8 +878,14 @@ def _from_acquisitions(dset: h5py.Dataset, sv: _Survey, doc: Any, notes: _Notes)
     found = _FromAcquisitions()
     if sv.skipped:
         total = sum(sv.skipped.values())
-        notes.add("acquisitions_skipped", Level.INFO, f"{total} acquisitions that are not imaging readouts skipped: "
-                  + ", ".join(f"{c} {k}" for k, c in sv.skipped.items()), total=total, **sv.skipped)
+        notes.add(
+            "acquisitions_skipped",
+            Level.INFO,
+            f"{total} acquisitions that are not imaging readouts skipped: "
+            + ", ".join(f"{c} {k}" for k, c in sv.skipped.items()),
+            total=total,
+            **sv.skipped,
+        )
     if sv.index.size == 0 or not doc.encoding:
         return found
     enc = doc.encoding[0]
@@ -709,8 +897,11 @@ def _from_acquisitions(dset: h5py.Dataset, sv: _Survey, doc: Any, notes: _Notes)
     head = sv.first_head[int(sv.slice[0])]
     found.sample_time_us = _f32(head["sample_time_us"]) or None
     found.center_sample = _forward_center(int(sv.center[0]), int(sv.n_samples[0]), bool(sv.reverse[0]), acq_order)
-    found.planes = {s: PlaneGeometry(*_geometry(h.tobytes()[_GEOMETRY])[1:]) for s, h in sv.first_head.items()
-                    if s < limits.MAX_PLANES}
+    found.planes = {
+        s: PlaneGeometry(*_geometry(h.tobytes()[_GEOMETRY])[1:])
+        for s, h in sv.first_head.items()
+        if s < limits.MAX_PLANES
+    }
     found.max_contrast = int(sv.contrast.max())
     found.first_over_contrast = int(sv.index[np.argmax(sv.contrast)])
     found.tr_stamps = _tr_stamps(sv)
@@ -733,8 +924,11 @@ def _from_acquisitions(dset: h5py.Dataset, sv: _Survey, doc: Any, notes: _Notes)
         i = int(sv.index[p])
         fits[p] = _fit(trajs[i], int(sv.n_samples[p]), int(sv.traj_dims[p]), bool(sv.reverse[p]), f"acquisition[{i}]")
     found.angles = {prof: fits[p].angle_rad for prof, p in angle_first.items() if prof < n_profiles}
-    varying = sum(_angle_apart(fits[p].angle_rad, found.angles[prof]) > ANGLE_TOLERANCE_RAD
-                  for prof, p in angle_second.items() if prof in found.angles)
+    varying = sum(
+        _angle_apart(fits[p].angle_rad, found.angles[prof]) > ANGLE_TOLERANCE_RAD
+        for prof, p in angle_second.items()
+        if prof in found.angles
+    )
     found.angles_vary = (int(varying), len([p for p in angle_second if p in found.angles]))
     for e, p in echo_first.items():
         if e >= max(n_echoes, 1):
@@ -744,8 +938,9 @@ def _from_acquisitions(dset: h5py.Dataset, sv: _Survey, doc: Any, notes: _Notes)
             found.echo_centers[e] = round(fits[echo_traj[e]].center, CENTER_DECIMALS)
             found.echo_centers_from = "traj"
         else:
-            found.echo_centers[e] = float(_forward_center(int(sv.center[p]), int(sv.n_samples[p]),
-                                                          bool(sv.reverse[p]), acq_order))
+            found.echo_centers[e] = float(
+                _forward_center(int(sv.center[p]), int(sv.n_samples[p]), bool(sv.reverse[p]), acq_order)
+            )
             found.echo_centers_from = found.echo_centers_from or "center_sample"
     return found
 
@@ -763,19 +958,32 @@ def _channel_notes(sv: _Survey, notes: _Notes) -> None:
     """channel_mask is a hint: the data's rows are the coils. A mask that changes between lines would mix coils."""
     if sv.mask_conflict is not None:
         a, b = sv.mask_conflict
-        raise ProtocolError(f"acquisition[{b}].channel_mask", f"differs from acquisition[{a}]'s: the coils of the "
-                            f"data rows change between lines, so they cannot be combined")
+        raise ProtocolError(
+            f"acquisition[{b}].channel_mask",
+            f"differs from acquisition[{a}]'s: the coils of the "
+            f"data rows change between lines, so they cannot be combined",
+        )
     empty = int((sv.mask_channels == 0).sum())
     if empty:
-        notes.add("channel_mask_empty", Level.INFO, f"channel_mask is 0 in {empty} of {sv.index.size} imaging "
-                  f"acquisitions: their coils are the active_channels rows of the data", n_acquisitions=empty)
+        notes.add(
+            "channel_mask_empty",
+            Level.INFO,
+            f"channel_mask is 0 in {empty} of {sv.index.size} imaging "
+            f"acquisitions: their coils are the active_channels rows of the data",
+            n_acquisitions=empty,
+        )
     odd = np.flatnonzero((sv.mask_channels != 0) & (sv.mask_channels != sv.channels))
     if odd.size:
         p = int(odd[0])
-        notes.add("channel_mask_mismatch", Level.WARNING, f"channel_mask sets {int(sv.mask_channels[p])} channels but "
-                  f"active_channels is {int(sv.channels[p])} in {odd.size} acquisitions (first acquisition"
-                  f"[{int(sv.index[p])}]): the coils are the active_channels rows of the data",
-                  n_acquisitions=int(odd.size), first=int(sv.index[p]))
+        notes.add(
+            "channel_mask_mismatch",
+            Level.WARNING,
+            f"channel_mask sets {int(sv.mask_channels[p])} channels but "
+            f"active_channels is {int(sv.channels[p])} in {odd.size} acquisitions (first acquisition"
+            f"[{int(sv.index[p])}]): the coils are the active_channels rows of the data",
+            n_acquisitions=int(odd.size),
+            first=int(sv.index[p]),
+        )
 
 
 def _tr_stamps(sv: _Survey) -> np.ndarray:
@@ -811,15 +1019,18 @@ def _acquisition(line: ReadoutLine, uid32: int) -> ismrmrd.Acquisition:
         scan_counter=line.scan_counter,
         acquisition_time_stamp=line.acquisition_time_stamp,
         # MRD counts the centre in acquisition order (our lines: forward order)
-        center_sample=_forward_center(line.center_sample, line.number_of_samples, line.has(AcqFlag.IS_REVERSE),
-                                      True),
+        center_sample=_forward_center(line.center_sample, line.number_of_samples, line.has(AcqFlag.IS_REVERSE), True),
         sample_time_us=line.sample_time_us,
         position=tuple(line.position),
         read_dir=tuple(line.read_dir),
         phase_dir=tuple(line.phase_dir),
         slice_dir=tuple(line.slice_dir),
-        idx=ismrmrd.EncodingCounters(kspace_encode_step_1=idx.kspace_encode_step_1, contrast=idx.contrast,
-                                     repetition=idx.repetition, slice=idx.slice),
+        idx=ismrmrd.EncodingCounters(
+            kspace_encode_step_1=idx.kspace_encode_step_1,
+            contrast=idx.contrast,
+            repetition=idx.repetition,
+            slice=idx.slice,
+        ),
         user_int=tuple(user_int),
     )
     for c in range(line.active_channels):
@@ -839,8 +1050,9 @@ def _validated(line: ReadoutLine, header: SequenceHeader, where: str) -> Readout
     return checked
 
 
-def write_mrd(path: str | os.PathLike, header: SequenceHeader, lines: Iterable[ReadoutLine], *,
-              truth_json: str | None = None) -> int:
+def write_mrd(
+    path: str | os.PathLike, header: SequenceHeader, lines: Iterable[ReadoutLine], *, truth_json: str | None = None
+) -> int:
     """Record a measurement as an ISMRMRD HDF5 file (group ``dataset``), overwriting ``path``.
 
     Parameters
@@ -938,11 +1150,15 @@ def _checked_row(head: np.void, raw: Any, where: str) -> tuple[int, int, int]:
     if not 1 <= nc <= limits.MAX_CHANNELS:
         raise ProtocolError(f"{where}.active_channels", f"{nc}, expected 1 to {limits.MAX_CHANNELS}")
     if raw["data"].size != 2 * ns * nc:
-        raise ProtocolError(f"{where}.data", f"{raw['data'].size // 2} complex samples, expected "
-                                             f"active_channels * number_of_samples = {nc * ns}")
+        raise ProtocolError(
+            f"{where}.data",
+            f"{raw['data'].size // 2} complex samples, expected active_channels * number_of_samples = {nc * ns}",
+        )
     if raw["traj"].size != ns * nt:
-        raise ProtocolError(f"{where}.traj", f"{raw['traj'].size} values, expected number_of_samples * "
-                                             f"trajectory_dimensions = {ns * nt}")
+        raise ProtocolError(
+            f"{where}.traj",
+            f"{raw['traj'].size} values, expected number_of_samples * trajectory_dimensions = {ns * nt}",
+        )
     if nt == 1:
         raise ProtocolError(f"{where}.trajectory_dimensions", "1; a 2D radial traj needs 2 (or more)")
     return ns, nc, nt
@@ -967,8 +1183,9 @@ def _row_reduce(arrays: list[np.ndarray], ufunc: np.ufunc, width: int = 1) -> np
     return ufunc.reduceat(flat, starts, dtype=np.float64) if ufunc is np.add else ufunc.reduceat(flat, starts)
 
 
-def _batch_checked(block: np.ndarray, header: SequenceHeader, ours: bool,
-                   acquisition_order: bool) -> list[tuple | None]:
+def _batch_checked(
+    block: np.ndarray, header: SequenceHeader, ours: bool, acquisition_order: bool
+) -> list[tuple | None]:
     """Every check the per-line reader makes (:func:`_checked_row`, the decoder's, :func:`check_line`), made on a
     batch of acquisitions at once.
 
@@ -994,8 +1211,16 @@ def _batch_checked(block: np.ndarray, header: SequenceHeader, ours: bool,
     reverse = (flags & np.uint64(_REVERSE_BIT)) != 0
     n_echoes, n_planes = header.n_echoes, len(header.planes)
     # the header's own ranges imply the protocol limits (samples, channels, profiles, echoes, planes)
-    ok = ((ns == header.n_samples) & (nc == header.n_coils) & (data_size == 2 * ns * nc) & (traj_size == ns * nt)
-          & ((nt == 0) | (nt >= 2)) & (profile < header.n_profiles) & (contrast < n_echoes) & (slice_ < n_planes))
+    ok = (
+        (ns == header.n_samples)
+        & (nc == header.n_coils)
+        & (data_size == 2 * ns * nc)
+        & (traj_size == ns * nt)
+        & ((nt == 0) | (nt >= 2))
+        & (profile < header.n_profiles)
+        & (contrast < n_echoes)
+        & (slice_ < n_planes)
+    )
     echo = np.minimum(contrast, n_echoes - 1)
     plane = np.minimum(slice_, n_planes - 1)
     ok &= reverse == np.array([header.is_echo_reversed(e) for e in range(n_echoes)])[echo]
@@ -1025,9 +1250,21 @@ def _batch_checked(block: np.ndarray, header: SequenceHeader, ours: bool,
         rows = np.flatnonzero(ok & (nt == dims))
         k_max = _row_reduce([block["traj"][k] for k in rows], np.maximum, int(dims))
         ok[rows[~(k_max <= limits.MAX_TRAJ_K)]] = False  # NaN fails too
-    columns = zip(heads["scan_counter"].tolist(), heads["acquisition_time_stamp"].tolist(), sent_ns.tolist(),
-                  flags.tolist(), profile.tolist(), contrast.tolist(), idx["repetition"].tolist(), slice_.tolist(),
-                  center.tolist(), ns.tolist(), nc.tolist(), nt.tolist(), strict=True)
+    columns = zip(
+        heads["scan_counter"].tolist(),
+        heads["acquisition_time_stamp"].tolist(),
+        sent_ns.tolist(),
+        flags.tolist(),
+        profile.tolist(),
+        contrast.tolist(),
+        idx["repetition"].tolist(),
+        slice_.tolist(),
+        center.tolist(),
+        ns.tolist(),
+        nc.tolist(),
+        nt.tolist(),
+        strict=True,
+    )
     for k, (row, good) in enumerate(zip(columns, ok.tolist(), strict=True)):
         if good:
             out[k] = (*row, geo_bytes[k].tobytes())
@@ -1056,9 +1293,17 @@ class MrdLines(Iterator[ReadoutLine]):
         ``read_mrd(..., bulk=False)``; else those a batch check refused, to have the per-line reader name why).
     """
 
-    def __init__(self, h5: ismrmrd.File, dset: h5py.Dataset | None, header: SequenceHeader, ours: bool,
-                 acquisition_order: bool, imaging: np.ndarray | None = None,
-                 skipped: dict[str, int] | None = None, notes: Iterable[MrdNote] = ()):
+    def __init__(
+        self,
+        h5: ismrmrd.File,
+        dset: h5py.Dataset | None,
+        header: SequenceHeader,
+        ours: bool,
+        acquisition_order: bool,
+        imaging: np.ndarray | None = None,
+        skipped: dict[str, int] | None = None,
+        notes: Iterable[MrdNote] = (),
+    ):
         self._file = h5
         self._dset = dset
         self._header = header
@@ -1100,12 +1345,14 @@ class MrdLines(Iterator[ReadoutLine]):
         """The next ``_BATCH`` acquisitions in one HDF5 read, checked vectorised (:func:`_batch_checked`)."""
         assert self._dset is not None  # open: __next__ checked it
         stop = min(self._next + _BATCH, self.n_acquisitions)
-        rows = np.flatnonzero(self._imaging[self._next:stop])
+        rows = np.flatnonzero(self._imaging[self._next : stop])
         if rows.size:
-            block = self._dset[self._next:stop][rows]
+            block = self._dset[self._next : stop][rows]
             fast = _batch_checked(block, self._header, self._ours, self._acquisition_order) if self._bulk else None
-            self._buffer = [(int(i) + self._next, block[k], None if fast is None else fast[k])
-                            for k, i in reversed(list(enumerate(rows)))]
+            self._buffer = [
+                (int(i) + self._next, block[k], None if fast is None else fast[k])
+                for k, i in reversed(list(enumerate(rows)))
+            ]
         self._next = stop
 
     def _fast_line(self, raw: Any, fast: tuple) -> ReadoutLine:
@@ -1120,11 +1367,20 @@ class MrdLines(Iterator[ReadoutLine]):
             traj = np.ascontiguousarray(raw["traj"].reshape(ns, nt)[:, :2])
             traj.flags.writeable = False
         return ReadoutLine(
-            measurement_uid=self._header.measurement_uid, scan_counter=scan_counter, acquisition_time_stamp=stamp,
-            sent_ns=sent_ns, flags=flags,
+            measurement_uid=self._header.measurement_uid,
+            scan_counter=scan_counter,
+            acquisition_time_stamp=stamp,
+            sent_ns=sent_ns,
+            flags=flags,
             idx=EncodingIdx(kspace_encode_step_1=profile, contrast=contrast, repetition=repetition, slice=slice_),
-            data=data, center_sample=center, position=position, read_dir=read_dir, phase_dir=phase_dir,
-            slice_dir=slice_dir, sample_time_us=dwell, traj=traj,
+            data=data,
+            center_sample=center,
+            position=position,
+            read_dir=read_dir,
+            phase_dir=phase_dir,
+            slice_dir=slice_dir,
+            sample_time_us=dwell,
+            traj=traj,
         )
 
     def _line(self, raw: Any, where: str) -> ReadoutLine:
@@ -1144,8 +1400,12 @@ class MrdLines(Iterator[ReadoutLine]):
             acquisition_time_stamp=int(head["acquisition_time_stamp"]),
             sent_ns=sent_ns,
             flags=flags,
-            idx=EncodingIdx(kspace_encode_step_1=int(idx["kspace_encode_step_1"]), contrast=int(idx["contrast"]),
-                            repetition=int(idx["repetition"]), slice=int(idx["slice"])),
+            idx=EncodingIdx(
+                kspace_encode_step_1=int(idx["kspace_encode_step_1"]),
+                contrast=int(idx["contrast"]),
+                repetition=int(idx["repetition"]),
+                slice=int(idx["slice"]),
+            ),
             data=raw["data"].view(np.complex64).reshape(nc, ns),
             center_sample=center,
             position=position,
@@ -1236,7 +1496,15 @@ def read_mrd(path: str | os.PathLike, *, bulk: bool = True) -> tuple[SequenceHea
     except BaseException:
         h5.close()
         raise
-    lines = MrdLines(h5, dset, header, ident == TRAJECTORY_ID, _center_order_is_acquisition(ident, longs),
-                     None if survey is None else survey.imaging, None if survey is None else survey.skipped, notes)
+    lines = MrdLines(
+        h5,
+        dset,
+        header,
+        ident == TRAJECTORY_ID,
+        _center_order_is_acquisition(ident, longs),
+        None if survey is None else survey.imaging,
+        None if survey is None else survey.skipped,
+        notes,
+    )
     lines._bulk = bulk
     return header, lines

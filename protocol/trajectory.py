@@ -81,9 +81,7 @@ def radial_trajectory(angles_rad: np.ndarray, n_samples: int, center_sample: int
     """Forward-order k-space points of radial profiles: ``(n_profiles, n_samples, 2)`` float64."""
     kr = radial_profile_k(n_samples, center_sample)
     angles = np.asarray(angles_rad, dtype=np.float64)
-    return np.stack(
-        [kr[None, :] * np.cos(angles)[:, None], kr[None, :] * np.sin(angles)[:, None]], axis=-1
-    )
+    return np.stack([kr[None, :] * np.cos(angles)[:, None], kr[None, :] * np.sin(angles)[:, None]], axis=-1)
 
 
 def forward_order(samples: np.ndarray, is_reverse: bool) -> np.ndarray:

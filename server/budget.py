@@ -86,8 +86,11 @@ class ResourceEstimate:
 
     def context(self) -> dict[str, float]:
         """As event context."""
-        return {"estimate_mib": round(self.memory_mib, 1), "estimate_ms_per_frame": round(self.compute_ms_per_frame, 1),
-                "frame_ms": round(self.frame_ms, 1)}
+        return {
+            "estimate_mib": round(self.memory_mib, 1),
+            "estimate_ms_per_frame": round(self.compute_ms_per_frame, 1),
+            "frame_ms": round(self.frame_ms, 1),
+        }
 
 
 def _stage_params(chain: Any, name: str) -> Any:
@@ -113,8 +116,9 @@ def _template_entries(chain: Any, header: SequenceHeader, n_raw: int) -> float:
     return float(len(header.planes) * n_centres * n_theta * (n_raw + 2 * settings.pad))
 
 
-def estimate_resources(chain: Any, header: SequenceHeader, max_queued_frames: int = 2,
-                       templates_cached: bool | None = True) -> ResourceEstimate:
+def estimate_resources(
+    chain: Any, header: SequenceHeader, max_queued_frames: int = 2, templates_cached: bool | None = True
+) -> ResourceEstimate:
     """The memory and compute a pipeline of ``chain`` for ``header`` will take (see the module docstring).
 
     Parameters
@@ -181,5 +185,9 @@ def estimate_resources(chain: Any, header: SequenceHeader, max_queued_frames: in
         grid = math.ceil(1.25 * ny) * math.ceil(1.25 * nx)
         compute_ms += C * 5 * grid * math.log2(max(2, grid)) * FFT_NS_PER_FLOP / 1e6
     compute_ms += E * ny * nx * PIXEL_NS / 1e6
-    return ResourceEstimate(memory_mib=memory_mib, compute_ms_per_frame=compute_ms, frame_ms=P * header.tr_ms,
-                            parts_mib={k: round(v / MIB, 2) for k, v in parts.items()})
+    return ResourceEstimate(
+        memory_mib=memory_mib,
+        compute_ms_per_frame=compute_ms,
+        frame_ms=P * header.tr_ms,
+        parts_mib={k: round(v / MIB, 2) for k, v in parts.items()},
+    )

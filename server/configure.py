@@ -65,8 +65,10 @@ def templates_cached(chain: Any, header: SequenceHeader, cache_dir: str | os.Pat
         return None
     folder = cache_subdir(cache_dir, "templates")
     try:
-        return all(template_path(folder, config.device, config.params, header, plane, config.settings).exists()
-                   for plane in range(len(header.planes)))
+        return all(
+            template_path(folder, config.device, config.params, header, plane, config.settings).exists()
+            for plane in range(len(header.planes))
+        )
     except (KeyError, TypeError, ValueError):  # a device the chain cannot build: configure will say so
         return False
 
@@ -178,9 +180,12 @@ class ConfigureEstimator:
     def snapshot(self) -> dict[str, Any]:
         """JSON-like state for the status queryable."""
         with self._lock:
-            return {"cache_hits": self.n_hits, "cache_misses": self.n_misses,
-                    "last_configure_s": self.last_configure_s,
-                    "measured_s": {k: list(v) for k, v in self._times.items()}}
+            return {
+                "cache_hits": self.n_hits,
+                "cache_misses": self.n_misses,
+                "last_configure_s": self.last_configure_s,
+                "measured_s": {k: list(v) for k, v in self._times.items()},
+            }
 
 
 class PipelineFactory:
@@ -213,8 +218,9 @@ class PipelineFactory:
 
         estimate = self.estimate(header)
         t0 = time.perf_counter()
-        pipeline = Pipeline(self.chain, cache_dir=self.cache_dir,
-                            state_dir=cache_subdir(self.cache_dir, "tracker_state"))
+        pipeline = Pipeline(
+            self.chain, cache_dir=self.cache_dir, state_dir=cache_subdir(self.cache_dir, "tracker_state")
+        )
         pipeline.configure(header)
         seconds = time.perf_counter() - t0
         self.estimator.record(estimate, header, seconds)
@@ -245,15 +251,22 @@ class PrepareReport:
         return asdict(self)
 
     def text(self) -> str:
-        head = (f"prepared {self.measurement_uid} (hash {self.header_hash}, {self.matrix[0]}x{self.matrix[1]}, "
-                f"{self.n_planes} plane{'s' if self.n_planes > 1 else ''}) for chain {self.chain}: configured in "
-                f"{self.configure_s:.2f} s (templates: {self.templates})")
+        head = (
+            f"prepared {self.measurement_uid} (hash {self.header_hash}, {self.matrix[0]}x{self.matrix[1]}, "
+            f"{self.n_planes} plane{'s' if self.n_planes > 1 else ''}) for chain {self.chain}: configured in "
+            f"{self.configure_s:.2f} s (templates: {self.templates})"
+        )
         lines = [head]
         if self.warm_configure_s is not None:
             lines.append(f"  a server that prepared it configures a session in {self.warm_configure_s:.2f} s")
-        lines.append(f"  cache {self.cache_dir}: "
-                     + (f"{len(self.created)} new file{'s' if len(self.created) != 1 else ''}" if self.created
-                        else "nothing new"))
+        lines.append(
+            f"  cache {self.cache_dir}: "
+            + (
+                f"{len(self.created)} new file{'s' if len(self.created) != 1 else ''}"
+                if self.created
+                else "nothing new"
+            )
+        )
         lines += [f"    {path} ({size / 2**20:.1f} MiB)" for path, size in self.created]
         if self.fftw_wisdom:
             lines.append(f"  fftw: {self.fftw_wisdom}")
@@ -298,11 +311,18 @@ def prepare(factory: PipelineFactory, header: SequenceHeader, measure_warm: bool
     created = sorted((p, n) for p, n in after.items() if p not in before)
     support = fftw_wisdom.probe()
     return PrepareReport(
-        measurement_uid=header.measurement_uid, header_hash=header.reconstruction_hash(),
-        matrix=tuple(header.matrix), n_planes=len(header.planes), chain=factory.chain.name,
-        cache_dir=str(factory.cache_dir), templates=estimate.cache, configure_s=configure_s,
-        warm_configure_s=warm_s, created=created,
-        fftw_wisdom=f"planning is kept for this process only: {support.reason}")
+        measurement_uid=header.measurement_uid,
+        header_hash=header.reconstruction_hash(),
+        matrix=tuple(header.matrix),
+        n_planes=len(header.planes),
+        chain=factory.chain.name,
+        cache_dir=str(factory.cache_dir),
+        templates=estimate.cache,
+        configure_s=configure_s,
+        warm_configure_s=warm_s,
+        created=created,
+        fftw_wisdom=f"planning is kept for this process only: {support.reason}",
+    )
 
 
 def read_header_file(path: str | os.PathLike) -> SequenceHeader:

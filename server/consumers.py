@@ -64,7 +64,7 @@ def _decode_addr(hex_addr: str) -> tuple[str, int]:
     if len(raw) == 4:
         host = ".".join(str(b) for b in raw[::-1])
     else:  # IPv6: four little-endian 32-bit words
-        words = [raw[i:i + 4][::-1] for i in range(0, 16, 4)]
+        words = [raw[i : i + 4][::-1] for i in range(0, 16, 4)]
         b = b"".join(words)
         if b[:12] == b"\x00" * 10 + b"\xff\xff":  # IPv4-mapped
             host = ".".join(str(x) for x in b[12:])
@@ -129,12 +129,21 @@ class ConsumerMonitor:
         ... for this many polls in a row is slow.
     """
 
-    def __init__(self, session: zenoh.Session, counters: Counters, events: EventLog,
-                 scanners: Callable[[], list[str]], interval_s: float = 0.5,
-                 send_queue_kib: int = DEFAULT_SEND_QUEUE_KIB, n_polls: int = 3):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        counters: Counters,
+        events: EventLog,
+        scanners: Callable[[], list[str]],
+        interval_s: float = 0.5,
+        send_queue_kib: int = DEFAULT_SEND_QUEUE_KIB,
+        n_polls: int = 3,
+    ):
         if interval_s <= 0 or send_queue_kib < 1 or n_polls < 1:
-            raise ValueError(f"interval_s > 0, send_queue_kib >= 1 and n_polls >= 1 expected, got "
-                             f"{interval_s}, {send_queue_kib}, {n_polls}")
+            raise ValueError(
+                f"interval_s > 0, send_queue_kib >= 1 and n_polls >= 1 expected, got "
+                f"{interval_s}, {send_queue_kib}, {n_polls}"
+            )
         self.session = session
         self.counters = counters
         self.events = events
@@ -217,10 +226,15 @@ class ConsumerMonitor:
         s.since_s = now
         s.slow_at_start = self._slow_counts("output_puts")
         self.counters.add("slow_consumers_detected")
-        self._emit(Level.WARNING, "slow_consumer",
-                   f"subscriber {s.zid} at {s.remote} is not reading: {tx // 1024} KiB wait in its send queue; "
-                   f"outputs to it are dropped (other subscribers are not affected)",
-                   zid=s.zid, remote=s.remote, send_queue_kib=int(tx // 1024))
+        self._emit(
+            Level.WARNING,
+            "slow_consumer",
+            f"subscriber {s.zid} at {s.remote} is not reading: {tx // 1024} KiB wait in its send queue; "
+            f"outputs to it are dropped (other subscribers are not affected)",
+            zid=s.zid,
+            remote=s.remote,
+            send_queue_kib=int(tx // 1024),
+        )
 
     def _cleared(self, s: _Suspect, why: str, now: float) -> None:
         counts = self._slow_counts("output_puts")
@@ -228,12 +242,19 @@ class ConsumerMonitor:
         for k, v in missed.items():
             if v:
                 self.counters.add(f"slow_consumer_missed.{k}", v)
-        self._emit(Level.INFO, "slow_consumer_cleared",
-                   f"subscriber {s.zid} at {s.remote} {why} after {now - s.since_s:.1f} s; it missed "
-                   f"{missed['poses']} poses, {missed['images']} images, {missed['metrics']} metrics, "
-                   f"{missed['events']} events",
-                   zid=s.zid, remote=s.remote, reason=why, slow_s=round(now - s.since_s, 1),
-                   peak_send_queue_kib=s.peak_kib, **{f"missed_{k}": v for k, v in missed.items()})
+        self._emit(
+            Level.INFO,
+            "slow_consumer_cleared",
+            f"subscriber {s.zid} at {s.remote} {why} after {now - s.since_s:.1f} s; it missed "
+            f"{missed['poses']} poses, {missed['images']} images, {missed['metrics']} metrics, "
+            f"{missed['events']} events",
+            zid=s.zid,
+            remote=s.remote,
+            reason=why,
+            slow_s=round(now - s.since_s, 1),
+            peak_send_queue_kib=s.peak_kib,
+            **{f"missed_{k}": v for k, v in missed.items()},
+        )
 
     def _check_unknown(self, now: float) -> None:
         """Slow pose puts that no link explains (queues unreadable): still say that someone is slow."""
@@ -244,7 +265,12 @@ class ConsumerMonitor:
         if self._unknown_polls >= self.n_polls and now - self._unknown_reported_s > 10.0:
             self._unknown_reported_s = now
             self.counters.add("slow_consumers_detected")
-            self._emit(Level.WARNING, "slow_consumer",
-                       f"pose puts met a full queue in {self._unknown_polls} polls in a row: a subscriber is not "
-                       f"reading ({slow_poses} slow pose puts so far); which one is unknown here",
-                       zid="unknown", remote="unknown", slow_pose_puts=slow_poses)
+            self._emit(
+                Level.WARNING,
+                "slow_consumer",
+                f"pose puts met a full queue in {self._unknown_polls} polls in a row: a subscriber is not "
+                f"reading ({slow_poses} slow pose puts so far); which one is unknown here",
+                zid="unknown",
+                remote="unknown",
+                slow_pose_puts=slow_poses,
+            )

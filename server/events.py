@@ -61,8 +61,13 @@ class EventLog:
             suppressed = self._suppressed.pop(key, 0)
             if suppressed:
                 context["suppressed_since_last"] = suppressed
-            event = Event(level=level, code=code, message=_bounded(message), time_ns=time.time_ns(),
-                          context={k: _bounded(v) if isinstance(v, str) else v for k, v in context.items()})
+            event = Event(
+                level=level,
+                code=code,
+                message=_bounded(message),
+                time_ns=time.time_ns(),
+                context={k: _bounded(v) if isinstance(v, str) else v for k, v in context.items()},
+            )
             if len(self._pending) == self._pending.maxlen:
                 self.n_overflow += 1
             self._pending.append((scanner, event))

@@ -131,8 +131,15 @@ class Ingest:
         Prometheus counters of lines received and malformed.
     """
 
-    def __init__(self, prefix: str, counters: Counters, events: EventLog, capacity: int = 8192,
-                 capacity_mib: float = DEFAULT_CAPACITY_MIB, metrics: ServerMetrics | None = None):
+    def __init__(
+        self,
+        prefix: str,
+        counters: Counters,
+        events: EventLog,
+        capacity: int = 8192,
+        capacity_mib: float = DEFAULT_CAPACITY_MIB,
+        metrics: ServerMetrics | None = None,
+    ):
         if capacity < 1 or not capacity_mib > 0:
             raise ValueError(f"ingest capacity must be >= 1 message and > 0 MiB, got {capacity}, {capacity_mib}")
         self.prefix = prefix
@@ -177,8 +184,15 @@ class Ingest:
             self.counters.add(f"{scanner}.{topic}_malformed")
             if self.metrics is not None and topic == "lines":
                 self.metrics.line_malformed(scanner)
-            self.events.emit(scanner, Level.WARNING, f"malformed_{what}", f"rejected a {what}: {exc}",
-                             key=key, field=exc.field, n_bytes=len(payload))
+            self.events.emit(
+                scanner,
+                Level.WARNING,
+                f"malformed_{what}",
+                f"rejected a {what}: {exc}",
+                key=key,
+                field=exc.field,
+                n_bytes=len(payload),
+            )
             return False
         except ValueError as exc:
             self.counters.add("bad_keys")
@@ -190,12 +204,21 @@ class Ingest:
             self.counters.add(f"{scanner}.inbound_overflow")
             if full == "bytes":
                 self.counters.add("inbound_overflow_bytes")
-            held = (f"{self.fifo.mib:.1f} MiB of {self.capacity_mib:g} MiB" if full == "bytes"
-                    else f"{self.fifo.maxsize} messages")
-            self.events.emit(scanner, Level.ERROR, "inbound_overflow",
-                             f"dispatcher FIFO full ({held}); a {topic} sample of {len(payload)} bytes was discarded",
-                             capacity=self.fifo.maxsize, capacity_mib=self.capacity_mib, bound=full,
-                             n_bytes=len(payload))
+            held = (
+                f"{self.fifo.mib:.1f} MiB of {self.capacity_mib:g} MiB"
+                if full == "bytes"
+                else f"{self.fifo.maxsize} messages"
+            )
+            self.events.emit(
+                scanner,
+                Level.ERROR,
+                "inbound_overflow",
+                f"dispatcher FIFO full ({held}); a {topic} sample of {len(payload)} bytes was discarded",
+                capacity=self.fifo.maxsize,
+                capacity_mib=self.capacity_mib,
+                bound=full,
+                n_bytes=len(payload),
+            )
             return False
         return True
 

@@ -36,61 +36,143 @@ def build_parser() -> argparse.ArgumentParser:
     from .session import SessionSettings  # here, not at import: main() sets OMP_WAIT_POLICY first
 
     p = argparse.ArgumentParser(prog="smart-server", description="SMART tracking server over Zenoh")
-    p.add_argument("--config", required=True, metavar="CHAIN",
-                   help="tracking chain: a shipped chain's name (spheres, needle, needle-45, needle-dualplane) "
-                        "or a CHAIN.toml path")
+    p.add_argument(
+        "--config",
+        required=True,
+        metavar="CHAIN",
+        help="tracking chain: a shipped chain's name (spheres, needle, needle-45, needle-dualplane) "
+        "or a CHAIN.toml path",
+    )
     p.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key prefix (default: %(default)s)")
     p.add_argument("--scanner", default="*", help="scanner id to serve, or '*' for all (default: %(default)s)")
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR (default: %(default)s)")
-    p.add_argument("--cache-dir", default=None, metavar="DIR",
-                   help="templates, density weights and configure times (default: $SMARTTRACK_CACHE_DIR, else "
-                        "$XDG_CACHE_HOME/smarttrack, else ~/.cache/smarttrack)")
-    p.add_argument("--prepare", nargs="+", default=[], metavar="FILE",
-                   help="configure for these headers (.json, or MRD files) before serving")
+    p.add_argument(
+        "--cache-dir",
+        default=None,
+        metavar="DIR",
+        help="templates, density weights and configure times (default: $SMARTTRACK_CACHE_DIR, else "
+        "$XDG_CACHE_HOME/smarttrack, else ~/.cache/smarttrack)",
+    )
+    p.add_argument(
+        "--prepare",
+        nargs="+",
+        default=[],
+        metavar="FILE",
+        help="configure for these headers (.json, or MRD files) before serving",
+    )
     s = p.add_argument_group("bounds")
-    s.add_argument("--max-queued-frames", type=int, default=2,
-                   help="frames waiting for the pipeline before the oldest is dropped (default: %(default)s)")
-    s.add_argument("--max-buffered-lines", type=int, default=SessionSettings.max_buffered_lines,
-                   help="lines held while a pipeline is configured or a header is missing (default: %(default)s)")
-    s.add_argument("--max-buffered-mib", type=float, default=SessionSettings.max_buffered_mib,
-                   help="the same, in MiB of line data (default: %(default)s)")
-    s.add_argument("--ingest-capacity", type=int, default=8192,
-                   help="messages between the Zenoh callbacks and the dispatcher (default: %(default)s)")
-    s.add_argument("--ingest-capacity-mib", type=float, default=DEFAULT_CAPACITY_MIB,
-                   help="the same, in MiB of payload (default: %(default)s)")
-    s.add_argument("--slow-consumer-kib", type=int, default=256,
-                   help="a subscriber whose link holds more than this unsent for 1.5 s is reported as a slow "
-                        "consumer (default: %(default)s)")
-    s.add_argument("--idle-flush-s", type=float, default=1.0,
-                   help="complete an open frame after this long without lines (default: %(default)s)")
+    s.add_argument(
+        "--max-queued-frames",
+        type=int,
+        default=2,
+        help="frames waiting for the pipeline before the oldest is dropped (default: %(default)s)",
+    )
+    s.add_argument(
+        "--max-buffered-lines",
+        type=int,
+        default=SessionSettings.max_buffered_lines,
+        help="lines held while a pipeline is configured or a header is missing (default: %(default)s)",
+    )
+    s.add_argument(
+        "--max-buffered-mib",
+        type=float,
+        default=SessionSettings.max_buffered_mib,
+        help="the same, in MiB of line data (default: %(default)s)",
+    )
+    s.add_argument(
+        "--ingest-capacity",
+        type=int,
+        default=8192,
+        help="messages between the Zenoh callbacks and the dispatcher (default: %(default)s)",
+    )
+    s.add_argument(
+        "--ingest-capacity-mib",
+        type=float,
+        default=DEFAULT_CAPACITY_MIB,
+        help="the same, in MiB of payload (default: %(default)s)",
+    )
+    s.add_argument(
+        "--slow-consumer-kib",
+        type=int,
+        default=256,
+        help="a subscriber whose link holds more than this unsent for 1.5 s is reported as a slow "
+        "consumer (default: %(default)s)",
+    )
+    s.add_argument(
+        "--idle-flush-s",
+        type=float,
+        default=1.0,
+        help="complete an open frame after this long without lines (default: %(default)s)",
+    )
     d = SessionSettings()
-    s.add_argument("--max-sessions", type=int, default=d.max_sessions,
-                   help="sessions configuring or running at once; a header beyond is refused (default: %(default)s)")
-    s.add_argument("--max-scanners", type=int, default=d.max_scanners,
-                   help="scanner ids with a session or held lines at once (default: %(default)s)")
-    s.add_argument("--max-waiting-mib", type=float, default=d.max_waiting_mib,
-                   help="MiB of lines held for headers not seen yet, over every scanner (default: %(default)s)")
-    s.add_argument("--idle-timeout-s", type=float, default=d.idle_timeout_s,
-                   help="end a session that gets no line for this long, and discard lines held this long "
-                        "for a header that never came (default: %(default)s)")
-    s.add_argument("--memory-budget-mib", type=float, default=None,
-                   help="estimated MiB all pipelines together may hold; a header beyond is refused (default: "
-                        f"a quarter of this machine's memory, at most 4096: {d.memory_budget_mib:.0f})")
-    s.add_argument("--max-compute-ratio", type=float, default=d.max_compute_ratio,
-                   help="refuse a header whose frames would take longer than this many frame times to "
-                        "process (default: %(default)s)")
-    s.add_argument("--min-frame-profiles-fraction", type=float, default=d.min_frame_profiles_fraction,
-                   help="a frame with fewer profiles than this fraction of a frame's (at least 2) is not "
-                        "processed, counted as frames_too_sparse (default: %(default)s)")
-    s.add_argument("--no-bridge", dest="bridge_header_changes", action="store_false",
-                   help="a changed header under the same uid waits for its own pipeline, even when the running "
-                        "one could serve it meanwhile")
+    s.add_argument(
+        "--max-sessions",
+        type=int,
+        default=d.max_sessions,
+        help="sessions configuring or running at once; a header beyond is refused (default: %(default)s)",
+    )
+    s.add_argument(
+        "--max-scanners",
+        type=int,
+        default=d.max_scanners,
+        help="scanner ids with a session or held lines at once (default: %(default)s)",
+    )
+    s.add_argument(
+        "--max-waiting-mib",
+        type=float,
+        default=d.max_waiting_mib,
+        help="MiB of lines held for headers not seen yet, over every scanner (default: %(default)s)",
+    )
+    s.add_argument(
+        "--idle-timeout-s",
+        type=float,
+        default=d.idle_timeout_s,
+        help="end a session that gets no line for this long, and discard lines held this long "
+        "for a header that never came (default: %(default)s)",
+    )
+    s.add_argument(
+        "--memory-budget-mib",
+        type=float,
+        default=None,
+        help="estimated MiB all pipelines together may hold; a header beyond is refused (default: "
+        f"a quarter of this machine's memory, at most 4096: {d.memory_budget_mib:.0f})",
+    )
+    s.add_argument(
+        "--max-compute-ratio",
+        type=float,
+        default=d.max_compute_ratio,
+        help="refuse a header whose frames would take longer than this many frame times to "
+        "process (default: %(default)s)",
+    )
+    s.add_argument(
+        "--min-frame-profiles-fraction",
+        type=float,
+        default=d.min_frame_profiles_fraction,
+        help="a frame with fewer profiles than this fraction of a frame's (at least 2) is not "
+        "processed, counted as frames_too_sparse (default: %(default)s)",
+    )
+    s.add_argument(
+        "--no-bridge",
+        dest="bridge_header_changes",
+        action="store_false",
+        help="a changed header under the same uid waits for its own pipeline, even when the running "
+        "one could serve it meanwhile",
+    )
     m = p.add_argument_group("metrics")
-    m.add_argument("--metrics-port", type=_port, default=0, metavar="PORT",
-                   help="serve Prometheus metrics on http://HOST:PORT/metrics (Prometheus' usual port for an "
-                        "exporter like this is 9464; default 0: off)")
-    m.add_argument("--metrics-host", default="127.0.0.1", metavar="HOST",
-                   help="address the metrics endpoint binds (default: %(default)s; 0.0.0.0 in a container)")
+    m.add_argument(
+        "--metrics-port",
+        type=_port,
+        default=0,
+        metavar="PORT",
+        help="serve Prometheus metrics on http://HOST:PORT/metrics (Prometheus' usual port for an "
+        "exporter like this is 9464; default 0: off)",
+    )
+    m.add_argument(
+        "--metrics-host",
+        default="127.0.0.1",
+        metavar="HOST",
+        help="address the metrics endpoint binds (default: %(default)s; 0.0.0.0 in a container)",
+    )
     add_zenoh_arguments(p, "server")
     return p
 
@@ -115,16 +197,20 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
 
     try:
         chain = load_chain(args.config)
-        settings = SessionSettings(max_queued_frames=args.max_queued_frames,
-                                   max_buffered_lines=args.max_buffered_lines,
-                                   max_buffered_mib=args.max_buffered_mib, idle_flush_s=args.idle_flush_s,
-                                   max_sessions=args.max_sessions, max_scanners=args.max_scanners,
-                                   max_waiting_mib=args.max_waiting_mib, idle_timeout_s=args.idle_timeout_s,
-                                   max_compute_ratio=args.max_compute_ratio,
-                                   min_frame_profiles_fraction=args.min_frame_profiles_fraction,
-                                   bridge_header_changes=args.bridge_header_changes,
-                                   **({} if args.memory_budget_mib is None
-                                      else {"memory_budget_mib": args.memory_budget_mib}))
+        settings = SessionSettings(
+            max_queued_frames=args.max_queued_frames,
+            max_buffered_lines=args.max_buffered_lines,
+            max_buffered_mib=args.max_buffered_mib,
+            idle_flush_s=args.idle_flush_s,
+            max_sessions=args.max_sessions,
+            max_scanners=args.max_scanners,
+            max_waiting_mib=args.max_waiting_mib,
+            idle_timeout_s=args.idle_timeout_s,
+            max_compute_ratio=args.max_compute_ratio,
+            min_frame_profiles_fraction=args.min_frame_profiles_fraction,
+            bridge_header_changes=args.bridge_header_changes,
+            **({} if args.memory_budget_mib is None else {"memory_budget_mib": args.memory_budget_mib}),
+        )
         if args.scanner != "*":
             keys.check_chunk(args.scanner, "--scanner")
         for chunk in args.prefix.split("/"):
@@ -163,15 +249,32 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
             return 1
         log.info("metrics on %s", exporter.url)
     with session:
-        config = {"chain": chain_config(chain), "cache_dir": str(factory.cache_dir),
-                  "fftw_wisdom": fftw_wisdom.probe().reason, "prepared": list(args.prepare)}
-        node = ServerNode(session, factory, prefix=args.prefix, scanner=args.scanner, config=config,
-                          settings=settings, ingest_capacity=args.ingest_capacity,
-                          ingest_capacity_mib=args.ingest_capacity_mib, metrics=metrics,
-                          slow_consumer_kib=args.slow_consumer_kib)
+        config = {
+            "chain": chain_config(chain),
+            "cache_dir": str(factory.cache_dir),
+            "fftw_wisdom": fftw_wisdom.probe().reason,
+            "prepared": list(args.prepare),
+        }
+        node = ServerNode(
+            session,
+            factory,
+            prefix=args.prefix,
+            scanner=args.scanner,
+            config=config,
+            settings=settings,
+            ingest_capacity=args.ingest_capacity,
+            ingest_capacity_mib=args.ingest_capacity_mib,
+            metrics=metrics,
+            slow_consumer_kib=args.slow_consumer_kib,
+        )
         node.start()
-        log.info("smart-server ready: chain %s, serving %s/%s, zenoh id %s", chain.name, args.prefix,
-                 args.scanner, session.info.zid())
+        log.info(
+            "smart-server ready: chain %s, serving %s/%s, zenoh id %s",
+            chain.name,
+            args.prefix,
+            args.scanner,
+            session.info.zid(),
+        )
         try:
             stop.wait()
         finally:

@@ -73,8 +73,9 @@ class LatencyWindow:
         return percentiles_ms(values)
 
 
-def frame_metrics(frame: Frame, stage_ms: Mapping[str, float], published_ns: int, queue_depth: int,
-                  frames_dropped: int) -> FrameMetrics:
+def frame_metrics(
+    frame: Frame, stage_ms: Mapping[str, float], published_ns: int, queue_depth: int, frames_dropped: int
+) -> FrameMetrics:
     """The FrameMetrics message of one processed frame.
 
     Parameters

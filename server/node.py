@@ -95,11 +95,19 @@ class ServerNode:
         A subscriber link holding more than this in its send queue for 1.5 s is a slow consumer.
     """
 
-    def __init__(self, session: zenoh.Session, make_processor: ProcessorFactory, prefix: str = keys.DEFAULT_PREFIX,
-                 scanner: str = "*", config: dict[str, Any] | None = None,
-                 settings: SessionSettings | None = None, ingest_capacity: int = 8192,
-                 ingest_capacity_mib: float = DEFAULT_CAPACITY_MIB, metrics: ServerMetrics | None = None,
-                 slow_consumer_kib: int = DEFAULT_SEND_QUEUE_KIB):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        make_processor: ProcessorFactory,
+        prefix: str = keys.DEFAULT_PREFIX,
+        scanner: str = "*",
+        config: dict[str, Any] | None = None,
+        settings: SessionSettings | None = None,
+        ingest_capacity: int = 8192,
+        ingest_capacity_mib: float = DEFAULT_CAPACITY_MIB,
+        metrics: ServerMetrics | None = None,
+        slow_consumer_kib: int = DEFAULT_SEND_QUEUE_KIB,
+    ):
         if scanner != "*":
             keys.check_chunk(scanner, "scanner id")
         for chunk in prefix.split("/"):
@@ -111,8 +119,14 @@ class ServerNode:
         self.counters = Counters()
         self.events = EventLog()
         self.prometheus = metrics if metrics is not None else ServerMetrics()
-        self.ingest = Ingest(prefix, self.counters, self.events, capacity=ingest_capacity,
-                             capacity_mib=ingest_capacity_mib, metrics=self.prometheus)
+        self.ingest = Ingest(
+            prefix,
+            self.counters,
+            self.events,
+            capacity=ingest_capacity,
+            capacity_mib=ingest_capacity_mib,
+            metrics=self.prometheus,
+        )
         self.manager = SessionManager(make_processor, self._make_sink, self.events, settings)
         self.prometheus.watch_sessions(self._sessions_active)
         self._publishers: dict[str, ScannerPublishers] = {}
@@ -136,16 +150,23 @@ class ServerNode:
         status_key = keys.selector("status", self.prefix, self.scanner)
         self._declared.append(s.declare_subscriber(lines_key, self.ingest.on_line))
         self._header_sub = declare_advanced_subscriber(
-            s, header_key, self.ingest.on_header, history=HistoryConfig(detect_late_publishers=True, max_samples=1))
+            s, header_key, self.ingest.on_header, history=HistoryConfig(detect_late_publishers=True, max_samples=1)
+        )
         # Answered on the status thread from the dispatcher's snapshots: a query flood never delays frames.
         self._status = StatusService(s, status_key, self._status_reply_key, self.counters)
-        self._consumers = ConsumerMonitor(s, self.counters, self.events, self._scanners_with_outputs,
-                                          send_queue_kib=self._slow_consumer_kib)
+        self._consumers = ConsumerMonitor(
+            s, self.counters, self.events, self._scanners_with_outputs, send_queue_kib=self._slow_consumer_kib
+        )
         self._consumers.start()
         self._dispatcher.start()
         self._token = s.liveliness().declare_token(keys.selector("alive", self.prefix, self.scanner))
-        log.info("serving %s (lines %s, header %s, status %s)", self.prefix + "/" + self.scanner, lines_key,
-                 header_key, status_key)
+        log.info(
+            "serving %s (lines %s, header %s, status %s)",
+            self.prefix + "/" + self.scanner,
+            lines_key,
+            header_key,
+            status_key,
+        )
 
     def close(self, timeout_s: float = 5.0) -> None:
         """Stop taking input, finish or stop the workers, publish the last events, undeclare everything.
@@ -234,7 +255,7 @@ class ServerNode:
                 limit = self.manager.settings.max_scanners
                 if len(self._publishers) >= limit:
                     running = {s.scanner for s in self.manager.active_sessions()}
-                    for idle in [k for k in self._publishers if k not in running][:len(self._publishers) - limit + 1]:
+                    for idle in [k for k in self._publishers if k not in running][: len(self._publishers) - limit + 1]:
                         self._publishers.pop(idle).undeclare()
                         self.counters.add("namespaces_released")
                 if len(self._publishers) >= limit:
@@ -247,8 +268,10 @@ class ServerNode:
     def _make_sink(self, session: MeasurementSession) -> Callable[[Processed[Frame]], None]:
         pubs = self._publishers_for(session.scanner)
         if pubs is None:
-            raise RuntimeError(f"{self.manager.settings.max_scanners} scanner namespaces have running sessions; "
-                               f"not serving {session.scanner!r}")
+            raise RuntimeError(
+                f"{self.manager.settings.max_scanners} scanner namespaces have running sessions; "
+                f"not serving {session.scanner!r}"
+            )
 
         session.on_frame = partial(self.prometheus.frame_assembled, session.scanner)
 
@@ -259,10 +282,16 @@ class ServerNode:
             if is_stale(p.item.last_line_ns, published_ns, STALE_AFTER_MS):
                 # Published with stale = true (pipelines.result.pose_frame); counted and said.
                 session.counters.add("frames_stale")
-                self.events.emit(session.scanner, Level.WARNING, "frame_stale",
-                                 f"frame {p.item.frame} published {(published_ns - p.item.last_line_ns) / 1e6:.0f} ms "
-                                 "after its last line: marked stale", measurement_uid=session.measurement_uid,
-                                 frame=p.item.frame, plane=p.item.plane)
+                self.events.emit(
+                    session.scanner,
+                    Level.WARNING,
+                    "frame_stale",
+                    f"frame {p.item.frame} published {(published_ns - p.item.last_line_ns) / 1e6:.0f} ms "
+                    "after its last line: marked stale",
+                    measurement_uid=session.measurement_uid,
+                    frame=p.item.frame,
+                    plane=p.item.plane,
+                )
             for event in p.result.events:
                 self.events.add(session.scanner, event)
 
@@ -285,8 +314,12 @@ class ServerNode:
         ``<prefix>/_server/events``, its scanner id in the context (``scanner``); counted."""
         if self._shared_events is None:
             self._shared_events = self.session.declare_publisher(
-                ScannerKeys(self.prefix, SHARED_NAMESPACE).events, encoding=keys.ENCODING,
-                congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA, express=True)
+                ScannerKeys(self.prefix, SHARED_NAMESPACE).events,
+                encoding=keys.ENCODING,
+                congestion_control=zenoh.CongestionControl.DROP,
+                priority=zenoh.Priority.DATA,
+                express=True,
+            )
         self.counters.add("events_shared_namespace")
         self._shared_events.put(encode(dataclasses.replace(event, context={**event.context, "scanner": scanner})))
 
@@ -309,8 +342,12 @@ class ServerNode:
         """Counters, configuration and sessions now (on the dispatcher, which owns the sessions)."""
         counters = self.counters.snapshot()
         counters.update({f"sessions.{k}": v for k, v in self.manager.counters.snapshot().items()})
-        counters.update(events_emitted=self.events.n_emitted, events_suppressed=self.events.n_suppressed,
-                        events_overflow=self.events.n_overflow, ingest_queue_depth=self.ingest.fifo.qsize())
+        counters.update(
+            events_emitted=self.events.n_emitted,
+            events_suppressed=self.events.n_suppressed,
+            events_overflow=self.events.n_overflow,
+            ingest_queue_depth=self.ingest.fifo.qsize(),
+        )
         backlog_lines, backlog_mib = self.manager.backlog()
         counters.update(backlog_lines=backlog_lines, backlog_kib=int(backlog_mib * 1024))
         if self._consumers is not None:

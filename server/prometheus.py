@@ -42,11 +42,44 @@ NAMESPACE = "smarttrack"
 MAX_SCANNER_LABELS = 256  # as many scanner namespaces as a node declares publishers for
 OTHER_SCANNER = "_other"
 # Last line in -> pose out: ~10 ms on the paper's protocol, up to seconds when frames queue (catch-up).
-LATENCY_BUCKETS_S = (0.002, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5,
-                     1.0, 2.0, 5.0, float("inf"))
+LATENCY_BUCKETS_S = (
+    0.002,
+    0.005,
+    0.0075,
+    0.01,
+    0.015,
+    0.02,
+    0.03,
+    0.05,
+    0.075,
+    0.1,
+    0.15,
+    0.2,
+    0.3,
+    0.5,
+    1.0,
+    2.0,
+    5.0,
+    float("inf"),
+)
 # One stage: 0.06 ms (queue wait) to ~10 ms (phase correlation) measured, 200 ms on a loaded machine.
-STAGE_BUCKETS_S = (0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.075, 0.1,
-                   0.2, float("inf"))
+STAGE_BUCKETS_S = (
+    0.0005,
+    0.001,
+    0.002,
+    0.003,
+    0.005,
+    0.0075,
+    0.01,
+    0.015,
+    0.02,
+    0.03,
+    0.05,
+    0.075,
+    0.1,
+    0.2,
+    float("inf"),
+)
 QUEUE_WAIT_STAGE = "queue_wait"  # the server's own stage in stage_ms: queued -> taken by the worker
 
 
@@ -70,28 +103,59 @@ class ServerMetrics:
         self.registry = registry if registry is not None else CollectorRegistry()
         r = self.registry
         self.lines_received = Counter(
-            "lines_received", "Samples received on the lines key (every one, malformed too)", ["scanner"],
-            namespace=NAMESPACE, registry=r)
+            "lines_received",
+            "Samples received on the lines key (every one, malformed too)",
+            ["scanner"],
+            namespace=NAMESPACE,
+            registry=r,
+        )
         self.lines_malformed = Counter(
-            "lines_malformed", "Samples on the lines key that are not a valid ReadoutLine", ["scanner"],
-            namespace=NAMESPACE, registry=r)
+            "lines_malformed",
+            "Samples on the lines key that are not a valid ReadoutLine",
+            ["scanner"],
+            namespace=NAMESPACE,
+            registry=r,
+        )
         self.lines_missing = Counter(
-            "lines_missing", "Lines an assembled frame lacks", ["scanner", "plane"], namespace=NAMESPACE, registry=r)
+            "lines_missing", "Lines an assembled frame lacks", ["scanner", "plane"], namespace=NAMESPACE, registry=r
+        )
         self.lines_duplicate = Counter(
-            "lines_duplicate", "Lines that arrived a second time for their frame", ["scanner", "plane"],
-            namespace=NAMESPACE, registry=r)
+            "lines_duplicate",
+            "Lines that arrived a second time for their frame",
+            ["scanner", "plane"],
+            namespace=NAMESPACE,
+            registry=r,
+        )
         self.frames_processed = Counter(
-            "frames_processed", "Frames processed and posed (PoseFrame handed to Zenoh)", ["scanner", "plane"],
-            namespace=NAMESPACE, registry=r)
+            "frames_processed",
+            "Frames processed and posed (PoseFrame handed to Zenoh)",
+            ["scanner", "plane"],
+            namespace=NAMESPACE,
+            registry=r,
+        )
         self.frames_dropped = Counter(
-            "frames_dropped", "Frames dropped by the worker queue (latest-frame-wins or catch-up bounds)",
-            ["scanner", "plane"], namespace=NAMESPACE, registry=r)
+            "frames_dropped",
+            "Frames dropped by the worker queue (latest-frame-wins or catch-up bounds)",
+            ["scanner", "plane"],
+            namespace=NAMESPACE,
+            registry=r,
+        )
         self.frame_latency = Histogram(
-            "frame_latency_seconds", "Server latency per frame: receive time of its last line -> pose handed to Zenoh",
-            ["scanner", "plane"], namespace=NAMESPACE, registry=r, buckets=LATENCY_BUCKETS_S)
+            "frame_latency_seconds",
+            "Server latency per frame: receive time of its last line -> pose handed to Zenoh",
+            ["scanner", "plane"],
+            namespace=NAMESPACE,
+            registry=r,
+            buckets=LATENCY_BUCKETS_S,
+        )
         self.stage_duration = Histogram(
-            "stage_duration_seconds", "Wall time per chain stage and frame (stage queue_wait: queued -> taken)",
-            ["scanner", "plane", "stage"], namespace=NAMESPACE, registry=r, buckets=STAGE_BUCKETS_S)
+            "stage_duration_seconds",
+            "Wall time per chain stage and frame (stage queue_wait: queued -> taken)",
+            ["scanner", "plane", "stage"],
+            namespace=NAMESPACE,
+            registry=r,
+            buckets=STAGE_BUCKETS_S,
+        )
         if process:
             ProcessCollector(registry=r)
         # Label children by scanner id (and plane), created under the lock, then read without it (a dict
@@ -172,14 +236,19 @@ class ServerMetrics:
 
     def _collect_state(self) -> Iterator[GaugeMetricFamily]:
         active = dict(self._sessions()) if self._sessions is not None else {}
-        sessions = GaugeMetricFamily(f"{NAMESPACE}_sessions_active",
-                                     "Measurement sessions configuring, catching up or streaming", labels=["scanner"])
+        sessions = GaugeMetricFamily(
+            f"{NAMESPACE}_sessions_active",
+            "Measurement sessions configuring, catching up or streaming",
+            labels=["scanner"],
+        )
         for scanner, is_active in sorted(active.items()):
             sessions.add_metric([scanner], 1.0 if is_active else 0.0)
         yield sessions
-        devices = GaugeMetricFamily(f"{NAMESPACE}_tracked_devices",
-                                    "Devices in the latest posed frame, by tracker state (0 once the session ended)",
-                                    labels=["scanner", "plane", "state"])
+        devices = GaugeMetricFamily(
+            f"{NAMESPACE}_tracked_devices",
+            "Devices in the latest posed frame, by tracker state (0 once the session ended)",
+            labels=["scanner", "plane", "state"],
+        )
         for (scanner, _), series in sorted(self._planes.copy().items()):
             if series.devices is None:
                 continue

@@ -79,17 +79,28 @@ class ScannerPublishers:
         self._session = session
         self.counters = counters if counters is not None else Counters()
         drop = zenoh.CongestionControl.DROP
-        self.poses = session.declare_publisher(keys.poses, encoding=ENCODING, congestion_control=drop,
-                                               priority=zenoh.Priority.REAL_TIME, express=True,
-                                               reliability=zenoh.Reliability.RELIABLE)
-        self.metrics = session.declare_publisher(keys.metrics, encoding=ENCODING, congestion_control=drop,
-                                                 priority=zenoh.Priority.DATA, express=True)
-        self.events = session.declare_publisher(keys.events, encoding=ENCODING, congestion_control=drop,
-                                                priority=zenoh.Priority.DATA, express=True)
-        self.plane_requests = session.declare_publisher(keys.plane_request, encoding=ENCODING,
-                                                        congestion_control=zenoh.CongestionControl.BLOCK,
-                                                        priority=zenoh.Priority.INTERACTIVE_HIGH, express=True,
-                                                        reliability=zenoh.Reliability.RELIABLE)
+        self.poses = session.declare_publisher(
+            keys.poses,
+            encoding=ENCODING,
+            congestion_control=drop,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        self.metrics = session.declare_publisher(
+            keys.metrics, encoding=ENCODING, congestion_control=drop, priority=zenoh.Priority.DATA, express=True
+        )
+        self.events = session.declare_publisher(
+            keys.events, encoding=ENCODING, congestion_control=drop, priority=zenoh.Priority.DATA, express=True
+        )
+        self.plane_requests = session.declare_publisher(
+            keys.plane_request,
+            encoding=ENCODING,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.INTERACTIVE_HIGH,
+            express=True,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
         self._images: dict[str, zenoh.Publisher] = {}
         self._images_lock = threading.Lock()
         self._image_thread = ImageThread(self, f"images-{keys.scanner}")
@@ -100,9 +111,12 @@ class ScannerPublishers:
         with self._images_lock:
             pub = self._images.get(kind)
             if pub is None:
-                pub = self._session.declare_publisher(self.keys.images(kind), encoding=ENCODING,
-                                                      congestion_control=zenoh.CongestionControl.DROP,
-                                                      priority=zenoh.Priority.DATA_LOW)
+                pub = self._session.declare_publisher(
+                    self.keys.images(kind),
+                    encoding=ENCODING,
+                    congestion_control=zenoh.CongestionControl.DROP,
+                    priority=zenoh.Priority.DATA_LOW,
+                )
                 self._images[kind] = pub
             return pub
 
@@ -123,12 +137,18 @@ class ScannerPublishers:
         frame: Frame = p.item
         result: Any = p.result
         published_ns = time.time_ns()
-        self._put("poses", self.poses, encode(pose_frame(frame, result, published_ns, processing_ms=p.processing_ms,
-                                                         stale_after_ms=STALE_AFTER_MS)))
+        self._put(
+            "poses",
+            self.poses,
+            encode(
+                pose_frame(frame, result, published_ns, processing_ms=p.processing_ms, stale_after_ms=STALE_AFTER_MS)
+            ),
+        )
         stage_ms = dict(result.stage_ms)
         stage_ms["queue_wait"] = p.queue_wait_ms
-        self._put("metrics", self.metrics,
-                  encode(frame_metrics(frame, stage_ms, published_ns, p.depth_behind, p.n_dropped)))
+        self._put(
+            "metrics", self.metrics, encode(frame_metrics(frame, stage_ms, published_ns, p.depth_behind, p.n_dropped))
+        )
         for image in result.images:
             self._image_thread.offer(image)
         requests = getattr(result, "plane_requests", ())

@@ -150,10 +150,20 @@ class SessionSettings:
     min_frame_profiles_fraction: float = 0.5
 
     def __post_init__(self) -> None:
-        if (self.max_queued_frames < 1 or self.max_buffered_lines < 1 or not self.max_buffered_mib > 0
-                or self.idle_flush_s <= 0 or self.history < 0 or self.max_sessions < 1 or self.max_scanners < 1
-                or not self.max_waiting_mib > 0 or not self.idle_timeout_s > 0 or not self.memory_budget_mib > 0
-                or not self.max_compute_ratio > 0 or not 0 <= self.min_frame_profiles_fraction <= 1):
+        if (
+            self.max_queued_frames < 1
+            or self.max_buffered_lines < 1
+            or not self.max_buffered_mib > 0
+            or self.idle_flush_s <= 0
+            or self.history < 0
+            or self.max_sessions < 1
+            or self.max_scanners < 1
+            or not self.max_waiting_mib > 0
+            or not self.idle_timeout_s > 0
+            or not self.memory_budget_mib > 0
+            or not self.max_compute_ratio > 0
+            or not 0 <= self.min_frame_profiles_fraction <= 1
+        ):
             raise ValueError(f"invalid session settings: {self}")
 
     def min_frame_profiles(self, header: SequenceHeader) -> int:
@@ -314,10 +324,18 @@ class MeasurementSession:
         The header fields that changed (for the events).
     """
 
-    def __init__(self, scanner: str, header: SequenceHeader, make_processor: ProcessorFactory,
-                 make_sink: SinkFactory, events: EventLog, settings: SessionSettings,
-                 estimate: ConfigureEstimate | None = None, bridge: MeasurementSession | None = None,
-                 bridge_changes: tuple[str, ...] = ()):
+    def __init__(
+        self,
+        scanner: str,
+        header: SequenceHeader,
+        make_processor: ProcessorFactory,
+        make_sink: SinkFactory,
+        events: EventLog,
+        settings: SessionSettings,
+        estimate: ConfigureEstimate | None = None,
+        bridge: MeasurementSession | None = None,
+        bridge_changes: tuple[str, ...] = (),
+    ):
         self.scanner = scanner
         self.header = header
         self.events = events
@@ -382,10 +400,15 @@ class MeasurementSession:
         """Report what configuring will take, then configure on the worker thread."""
         context: dict[str, Any] = {"measurement_uid": self.measurement_uid}
         if self.estimate is not None:
-            context.update(estimate_s=round(self.estimate.estimate_s, 3), templates=self.estimate.cache,
-                           fftw_planned=self.estimate.fftw_planned, estimate_measured=self.estimate.measured)
-            what = {"miss": "simulating templates", "hit": "templates cached",
-                    "none": "no templates"}[self.estimate.cache]
+            context.update(
+                estimate_s=round(self.estimate.estimate_s, 3),
+                templates=self.estimate.cache,
+                fftw_planned=self.estimate.fftw_planned,
+                estimate_measured=self.estimate.measured,
+            )
+            what = {"miss": "simulating templates", "hit": "templates cached", "none": "no templates"}[
+                self.estimate.cache
+            ]
             message = f"configuring the pipeline ({what}), about {self.estimate.estimate_s:.1f} s"
         else:
             message = "configuring the pipeline"
@@ -393,16 +416,26 @@ class MeasurementSession:
         if self._bridge is not None:
             self.counters.add("sessions_bridged")
             changed = ", ".join(self._bridge_changes) or "nothing"
-            self.events.emit(self.scanner, Level.WARNING, "session_bridged",
-                             f"header changed ({changed}) but not the reconstruction: the previous pipeline and "
-                             f"its templates serve the new header's lines until its own pipeline is configured",
-                             measurement_uid=self.measurement_uid, changed=changed,
-                             **{f"{f}_before": _plain(getattr(self._bridge.header, f)) for f in self._bridge_changes},
-                             **{f"{f}_after": _plain(getattr(self.header, f)) for f in self._bridge_changes})
+            self.events.emit(
+                self.scanner,
+                Level.WARNING,
+                "session_bridged",
+                f"header changed ({changed}) but not the reconstruction: the previous pipeline and "
+                f"its templates serve the new header's lines until its own pipeline is configured",
+                measurement_uid=self.measurement_uid,
+                changed=changed,
+                **{f"{f}_before": _plain(getattr(self._bridge.header, f)) for f in self._bridge_changes},
+                **{f"{f}_after": _plain(getattr(self.header, f)) for f in self._bridge_changes},
+            )
         if self.header.tick_us is None:
-            self.events.emit(self.scanner, Level.WARNING, "tick_unknown",
-                             f"header has no tick_us: frame times wait for the tick inferred from the time stamps "
-                             f"against TR {self.header.tr_ms:g} ms", measurement_uid=self.measurement_uid)
+            self.events.emit(
+                self.scanner,
+                Level.WARNING,
+                "tick_unknown",
+                f"header has no tick_us: frame times wait for the tick inferred from the time stamps "
+                f"against TR {self.header.tr_ms:g} ms",
+                measurement_uid=self.measurement_uid,
+            )
         self.worker.start()
 
     # ------------------------------------------------------------------------------ dispatcher thread
@@ -444,8 +477,11 @@ class MeasurementSession:
             self._drain_backlog(BACKLOG_LINES_PER_POLL)
             if self.state == State.CATCHING_UP and self._caught_up.is_set():
                 self._streaming()
-        if self.state in (State.STREAMING, State.CATCHING_UP) and not self._backlog \
-                and self.assembler.open_frame is not None:
+        if (
+            self.state in (State.STREAMING, State.CATCHING_UP)
+            and not self._backlog
+            and self.assembler.open_frame is not None
+        ):
             if time.perf_counter() - self._last_line_perf > self.settings.idle_flush_s:
                 for frame in self.assembler.flush():
                     self._submit_first_whole(frame)
@@ -479,8 +515,14 @@ class MeasurementSession:
         if was == State.CATCHING_UP:
             self.worker.queue.backlog_handed_over()
         self.worker.finish()
-        self.events.emit(self.scanner, Level.INFO, "session_ended", f"measurement ended ({reason})",
-                         measurement_uid=self.measurement_uid, reason=reason)
+        self.events.emit(
+            self.scanner,
+            Level.INFO,
+            "session_ended",
+            f"measurement ended ({reason})",
+            measurement_uid=self.measurement_uid,
+            reason=reason,
+        )
 
     def stop(self, timeout_s: float = 5.0) -> bool:
         """Server shutdown: end, drop waiting frames, wait for the worker; True if it stopped in time."""
@@ -550,24 +592,33 @@ class MeasurementSession:
         open_frame = bridge.assembler.open_frame
         bridge.end("header_changed")
         self.counters.add("frames_bridged", frames)
-        self.events.emit(self.scanner, Level.INFO, "session_handed_over",
-                         f"pipeline of the new header configured; the previous one served {frames} frames "
-                         f"({self.counters['lines_bridged']} lines) of it meanwhile and hands over"
-                         + ("" if open_frame is None else f" (frame {open_frame[1]} plane {open_frame[0]} "
-                                                          "completed as it was)"),
-                         measurement_uid=self.measurement_uid, frames_bridged=frames,
-                         lines_bridged=self.counters["lines_bridged"], changed=", ".join(self._bridge_changes))
+        self.events.emit(
+            self.scanner,
+            Level.INFO,
+            "session_handed_over",
+            f"pipeline of the new header configured; the previous one served {frames} frames "
+            f"({self.counters['lines_bridged']} lines) of it meanwhile and hands over"
+            + ("" if open_frame is None else f" (frame {open_frame[1]} plane {open_frame[0]} completed as it was)"),
+            measurement_uid=self.measurement_uid,
+            frames_bridged=frames,
+            lines_bridged=self.counters["lines_bridged"],
+            changed=", ".join(self._bridge_changes),
+        )
 
     def _hold(self, line: ReadoutLine, received_ns: int) -> None:
         dropped = self._backlog.append(line, received_ns)
         if dropped:
             self.counters.add("lines_dropped_configuring", dropped)
             s = self.settings
-            self.events.emit(self.scanner, Level.WARNING, "configure_buffer_full",
-                             f"backlog full ({s.max_buffered_lines} lines / {s.max_buffered_mib:g} MiB) while the "
-                             f"pipeline is {self.state.replace('_', ' ')}: oldest lines discarded",
-                             measurement_uid=self.measurement_uid,
-                             lines_dropped=self.counters["lines_dropped_configuring"])
+            self.events.emit(
+                self.scanner,
+                Level.WARNING,
+                "configure_buffer_full",
+                f"backlog full ({s.max_buffered_lines} lines / {s.max_buffered_mib:g} MiB) while the "
+                f"pipeline is {self.state.replace('_', ' ')}: oldest lines discarded",
+                measurement_uid=self.measurement_uid,
+                lines_dropped=self.counters["lines_dropped_configuring"],
+            )
 
     def _configured(self) -> None:
         now = time.perf_counter()
@@ -580,14 +631,23 @@ class MeasurementSession:
         self.catch_up_frames = self._backlog.n_frames
         # Catch-up holds at most what the line backlog could: the frames are those lines, assembled.
         per_frame = max(1, self.header.profiles_per_frame * self.header.n_echoes)
-        self.worker.queue.catch_up(max_items=math.ceil(self.settings.max_buffered_lines / per_frame) + 1,
-                                   max_bytes=self.settings.max_buffered_bytes)
+        self.worker.queue.catch_up(
+            max_items=math.ceil(self.settings.max_buffered_lines / per_frame) + 1,
+            max_bytes=self.settings.max_buffered_bytes,
+        )
         self.state = State.CATCHING_UP
-        self.events.emit(self.scanner, Level.INFO, "session_catching_up",
-                         f"pipeline configured in {self.configure_s:.2f} s; processing the {self.catch_up_frames} "
-                         f"frames that arrived meanwhile ({len(self._backlog)} lines, {self._backlog.mib:.1f} MiB) "
-                         f"in order", measurement_uid=self.measurement_uid, frames=self.catch_up_frames,
-                         lines=len(self._backlog), configure_s=round(self.configure_s, 3))
+        self.events.emit(
+            self.scanner,
+            Level.INFO,
+            "session_catching_up",
+            f"pipeline configured in {self.configure_s:.2f} s; processing the {self.catch_up_frames} "
+            f"frames that arrived meanwhile ({len(self._backlog)} lines, {self._backlog.mib:.1f} MiB) "
+            f"in order",
+            measurement_uid=self.measurement_uid,
+            frames=self.catch_up_frames,
+            lines=len(self._backlog),
+            configure_s=round(self.configure_s, 3),
+        )
 
     def _drain_backlog(self, max_lines: int) -> None:
         for _ in range(max_lines):
@@ -602,13 +662,18 @@ class MeasurementSession:
         configure_s, configured_perf = self.configure_s, self._configured_perf
         assert configure_s is not None and configured_perf is not None  # set by _configured, which comes first
         self.state = State.STREAMING
-        context: dict[str, Any] = {"measurement_uid": self.measurement_uid, "configure_s": round(configure_s, 3),
-                                   "caught_up_frames": self.catch_up_frames or 0}
+        context: dict[str, Any] = {
+            "measurement_uid": self.measurement_uid,
+            "configure_s": round(configure_s, 3),
+            "caught_up_frames": self.catch_up_frames or 0,
+        }
         if was_catching_up:
             self.catch_up_s = time.perf_counter() - configured_perf
             context["catch_up_s"] = round(self.catch_up_s, 3)
-            message = (f"caught up with {self.catch_up_frames} frames in {self.catch_up_s:.2f} s "
-                       f"(configured in {self.configure_s:.2f} s); tracking live")
+            message = (
+                f"caught up with {self.catch_up_frames} frames in {self.catch_up_s:.2f} s "
+                f"(configured in {self.configure_s:.2f} s); tracking live"
+            )
         else:
             message = f"pipeline configured in {self.configure_s:.2f} s; tracking"
         self.events.emit(self.scanner, Level.INFO, "session_streaming", message, **context)
@@ -619,8 +684,12 @@ class MeasurementSession:
         try:
             frames = self.assembler.add(line, received_ns)
         except ProtocolError as exc:
-            context: dict[str, Any] = {"measurement_uid": self.measurement_uid, "field": exc.field,
-                       "repetition": line.idx.repetition, "plane": line.idx.slice}
+            context: dict[str, Any] = {
+                "measurement_uid": self.measurement_uid,
+                "field": exc.field,
+                "repetition": line.idx.repetition,
+                "plane": line.idx.slice,
+            }
             if isinstance(exc, LateLine) and exc.late:  # its frame was processed without it
                 self.events.emit(self.scanner, Level.WARNING, "line_late", str(exc), **context)
             else:
@@ -666,38 +735,67 @@ class MeasurementSession:
         n_profiles, minimum = len(frame.profiles), self.settings.min_frame_profiles(self.header)
         if n_profiles < minimum:
             self.counters.add("frames_too_sparse")
-            self.events.emit(self.scanner, Level.WARNING, "frame_too_sparse",
-                             f"frame {frame.frame} plane {frame.plane}: {n_profiles} of "
-                             f"{self.header.profiles_per_frame} profiles ({frame.lines_received} lines), fewer "
-                             f"than the {minimum} a frame needs: not processed", measurement_uid=self.measurement_uid,
-                             frame=frame.frame, plane=frame.plane, profiles=n_profiles, min_profiles=minimum,
-                             lines_received=frame.lines_received, lines_expected=frame.lines_expected,
-                             frames_too_sparse=self.counters["frames_too_sparse"])
+            self.events.emit(
+                self.scanner,
+                Level.WARNING,
+                "frame_too_sparse",
+                f"frame {frame.frame} plane {frame.plane}: {n_profiles} of "
+                f"{self.header.profiles_per_frame} profiles ({frame.lines_received} lines), fewer "
+                f"than the {minimum} a frame needs: not processed",
+                measurement_uid=self.measurement_uid,
+                frame=frame.frame,
+                plane=frame.plane,
+                profiles=n_profiles,
+                min_profiles=minimum,
+                lines_received=frame.lines_received,
+                lines_expected=frame.lines_expected,
+                frames_too_sparse=self.counters["frames_too_sparse"],
+            )
             return
         self.counters.add("frames_submitted")
         if not frame.complete:
-            self.events.emit(self.scanner, Level.WARNING, "lines_missing",
-                             f"frame {frame.frame} plane {frame.plane}: {frame.lines_missing} of "
-                             f"{frame.lines_expected} lines missing", measurement_uid=self.measurement_uid,
-                             frame=frame.frame, plane=frame.plane, lines_missing=frame.lines_missing)
+            self.events.emit(
+                self.scanner,
+                Level.WARNING,
+                "lines_missing",
+                f"frame {frame.frame} plane {frame.plane}: {frame.lines_missing} of "
+                f"{frame.lines_expected} lines missing",
+                measurement_uid=self.measurement_uid,
+                frame=frame.frame,
+                plane=frame.plane,
+                lines_missing=frame.lines_missing,
+            )
         if frame.lines_duplicate:
-            self.events.emit(self.scanner, Level.WARNING, "lines_duplicate",
-                             f"frame {frame.frame} plane {frame.plane}: {frame.lines_duplicate} duplicate lines",
-                             measurement_uid=self.measurement_uid, frame=frame.frame, plane=frame.plane)
+            self.events.emit(
+                self.scanner,
+                Level.WARNING,
+                "lines_duplicate",
+                f"frame {frame.frame} plane {frame.plane}: {frame.lines_duplicate} duplicate lines",
+                measurement_uid=self.measurement_uid,
+                frame=frame.frame,
+                plane=frame.plane,
+            )
         catching_up = self.worker.queue.catching_up
         n_dropped_before = self.worker.queue.n_dropped
         dropped = self.worker.submit(frame)
         if dropped is not None:
-            why = ("catch-up backlog over its bounds" if catching_up else "pipeline behind")
+            why = "catch-up backlog over its bounds" if catching_up else "pipeline behind"
             publish_ms = self.worker.publish_ms
             if not catching_up and publish_ms >= BLOCKED_PUBLISH_MS:  # the worker waited for a client
                 why = f"publishing blocked for {publish_ms:.0f} ms (a client not reading?)"
             how = "oldest first" if catching_up else "latest frame wins"
-            self.events.emit(self.scanner, Level.WARNING, "frame_dropped",
-                             f"{why}: dropped frame {dropped.frame} plane {dropped.plane} ({how})",
-                             measurement_uid=self.measurement_uid,
-                             frame=dropped.frame, plane=dropped.plane, frames_dropped=self.worker.queue.n_dropped,
-                             catching_up=catching_up, publish_ms=round(publish_ms, 1))
+            self.events.emit(
+                self.scanner,
+                Level.WARNING,
+                "frame_dropped",
+                f"{why}: dropped frame {dropped.frame} plane {dropped.plane} ({how})",
+                measurement_uid=self.measurement_uid,
+                frame=dropped.frame,
+                plane=dropped.plane,
+                frames_dropped=self.worker.queue.n_dropped,
+                catching_up=catching_up,
+                publish_ms=round(publish_ms, 1),
+            )
         if self.on_frame is not None:
             self.on_frame(frame, dropped, self.worker.queue.n_dropped - n_dropped_before)
 
@@ -706,19 +804,30 @@ class MeasurementSession:
         def counted(p: Processed[Frame]) -> None:
             sink(p)
             self.counters.add("frames_published")
+
         return counted
 
     def _on_failure(self, exc: BaseException) -> None:
         self.failure = f"{type(exc).__name__}: {exc}"
-        self.events.emit(self.scanner, Level.ERROR, "configure_failed",
-                         f"cannot serve measurement {self.measurement_uid}: {self.failure}",
-                         measurement_uid=self.measurement_uid)
+        self.events.emit(
+            self.scanner,
+            Level.ERROR,
+            "configure_failed",
+            f"cannot serve measurement {self.measurement_uid}: {self.failure}",
+            measurement_uid=self.measurement_uid,
+        )
         self._failed.set()
 
     def _on_error(self, frame: Frame, exc: BaseException) -> None:
-        self.events.emit(self.scanner, Level.ERROR, "frame_failed",
-                         f"frame {frame.frame} plane {frame.plane}: {type(exc).__name__}: {exc}",
-                         measurement_uid=self.measurement_uid, frame=frame.frame, plane=frame.plane)
+        self.events.emit(
+            self.scanner,
+            Level.ERROR,
+            "frame_failed",
+            f"frame {frame.frame} plane {frame.plane}: {type(exc).__name__}: {exc}",
+            measurement_uid=self.measurement_uid,
+            frame=frame.frame,
+            plane=frame.plane,
+        )
 
 
 class SessionManager:
@@ -737,8 +846,13 @@ class SessionManager:
         Bounds.
     """
 
-    def __init__(self, make_processor: ProcessorFactory, make_sink: SinkFactory, events: EventLog,
-                 settings: SessionSettings | None = None):
+    def __init__(
+        self,
+        make_processor: ProcessorFactory,
+        make_sink: SinkFactory,
+        events: EventLog,
+        settings: SessionSettings | None = None,
+    ):
         self.make_processor = make_processor
         self.make_sink = make_sink
         self.events = events
@@ -767,13 +881,17 @@ class SessionManager:
         resources = self._resources_of(header)
         refusal = self._refusal(scanner, cur, resources)
         changes = None
-        if cur is not None and refusal is None and self.settings.bridge_header_changes \
-                and cur.state in (State.CATCHING_UP, State.STREAMING):
+        if (
+            cur is not None
+            and refusal is None
+            and self.settings.bridge_header_changes
+            and cur.state in (State.CATCHING_UP, State.STREAMING)
+        ):
             changes = bridgeable_changes(cur.header, header)
         if cur is not None and (refusal is None or refusal[0] in BUDGET_BOUNDS):
             # The scanner moved on to another measurement: the old one ends even if the new one is refused;
             # a bridged one ends at the handover (the new session ends it).
-            reason = ("new_measurement" if cur.measurement_uid != header.measurement_uid else "header_changed")
+            reason = "new_measurement" if cur.measurement_uid != header.measurement_uid else "header_changed"
             if changes is None:
                 cur.end(reason)
             self._retire(cur)
@@ -782,18 +900,33 @@ class SessionManager:
             self._refuse(scanner, header, *refusal, resources)
             return None
         self._refused.pop(scanner, None)
-        session = MeasurementSession(scanner, header, self.make_processor, self.make_sink, self.events,
-                                     self.settings, self._estimate(header),
-                                     bridge=cur if changes is not None else None, bridge_changes=changes or ())
+        session = MeasurementSession(
+            scanner,
+            header,
+            self.make_processor,
+            self.make_sink,
+            self.events,
+            self.settings,
+            self._estimate(header),
+            bridge=cur if changes is not None else None,
+            bridge_changes=changes or (),
+        )
         if resources is not None:
             self._resources[id(session)] = resources
         self.current[scanner] = session
         self.counters.add("sessions_started")
         context: dict[str, Any] = {} if resources is None else resources.context()
-        self.events.emit(scanner, Level.INFO, "session_started",
-                         f"header of measurement {header.measurement_uid}: configuring the pipeline",
-                         measurement_uid=header.measurement_uid, n_planes=len(header.planes),
-                         n_echoes=header.n_echoes, matrix=f"{header.matrix[0]}x{header.matrix[1]}", **context)
+        self.events.emit(
+            scanner,
+            Level.INFO,
+            "session_started",
+            f"header of measurement {header.measurement_uid}: configuring the pipeline",
+            measurement_uid=header.measurement_uid,
+            n_planes=len(header.planes),
+            n_echoes=header.n_echoes,
+            matrix=f"{header.matrix[0]}x{header.matrix[1]}",
+            **context,
+        )
         session.start()
         held = self._waiting.pop(scanner, None)
         self._waiting_seen.pop(scanner, None)
@@ -811,9 +944,14 @@ class SessionManager:
             return
         if self._refused.get(scanner) == line.measurement_uid:
             self.counters.add("lines_refused")
-            self.events.emit(scanner, Level.WARNING, "lines_refused",
-                             f"lines of measurement {line.measurement_uid}, whose header was refused: discarded",
-                             measurement_uid=line.measurement_uid, lines_refused=self.counters["lines_refused"])
+            self.events.emit(
+                scanner,
+                Level.WARNING,
+                "lines_refused",
+                f"lines of measurement {line.measurement_uid}, whose header was refused: discarded",
+                measurement_uid=line.measurement_uid,
+                lines_refused=self.counters["lines_refused"],
+            )
             return
         # No header for this measurement yet (late joiner before its history reply, or a scanner that sends
         # lines first): hold a bounded number, count the rest.
@@ -822,30 +960,46 @@ class SessionManager:
             if scanner not in self.current and len(self._live_scanner_ids()) >= self.settings.max_scanners:
                 self.counters.add("lines_refused")
                 self.counters.add("sessions_refused_max_scanners_lines")
-                self.events.emit(scanner, Level.ERROR, "session_refused",
-                                 f"lines of a new scanner id, but {self.settings.max_scanners} scanner ids are "
-                                 f"active (bound max_scanners): discarded", measurement_uid=line.measurement_uid,
-                                 bound="max_scanners", limit=self.settings.max_scanners)
+                self.events.emit(
+                    scanner,
+                    Level.ERROR,
+                    "session_refused",
+                    f"lines of a new scanner id, but {self.settings.max_scanners} scanner ids are "
+                    f"active (bound max_scanners): discarded",
+                    measurement_uid=line.measurement_uid,
+                    bound="max_scanners",
+                    limit=self.settings.max_scanners,
+                )
                 return
             s = self.settings
-            held = self._waiting[scanner] = LineBacklog(s.max_buffered_lines,
-                                                        min(s.max_buffered_bytes, s.max_waiting_bytes))
+            held = self._waiting[scanner] = LineBacklog(
+                s.max_buffered_lines, min(s.max_buffered_bytes, s.max_waiting_bytes)
+            )
         if held.last_uid() != line.measurement_uid:
-            self.events.emit(scanner, Level.WARNING, "waiting_for_header",
-                             f"lines of measurement {line.measurement_uid} but no header for it yet; holding "
-                             f"up to {self.settings.max_buffered_lines} lines / "
-                             f"{min(self.settings.max_buffered_mib, self.settings.max_waiting_mib):g} MiB",
-                             measurement_uid=line.measurement_uid)
+            self.events.emit(
+                scanner,
+                Level.WARNING,
+                "waiting_for_header",
+                f"lines of measurement {line.measurement_uid} but no header for it yet; holding "
+                f"up to {self.settings.max_buffered_lines} lines / "
+                f"{min(self.settings.max_buffered_mib, self.settings.max_waiting_mib):g} MiB",
+                measurement_uid=line.measurement_uid,
+            )
         self._waiting_seen[scanner] = time.monotonic()
         dropped = held.append(line, received_ns)
         dropped += self._bound_waiting(scanner)
         if dropped:
             self.counters.add("lines_without_header", dropped)
-            self.events.emit(scanner, Level.WARNING, "waiting_buffer_full",
-                             f"lines held for headers not seen yet are over their bound "
-                             f"({self.settings.max_waiting_mib:g} MiB over every scanner): oldest discarded",
-                             measurement_uid=line.measurement_uid, lines_dropped=dropped,
-                             lines_without_header=self.counters["lines_without_header"])
+            self.events.emit(
+                scanner,
+                Level.WARNING,
+                "waiting_buffer_full",
+                f"lines held for headers not seen yet are over their bound "
+                f"({self.settings.max_waiting_mib:g} MiB over every scanner): oldest discarded",
+                measurement_uid=line.measurement_uid,
+                lines_dropped=dropped,
+                lines_without_header=self.counters["lines_without_header"],
+            )
 
     def poll(self) -> None:
         for session in list(self.current.values()):
@@ -870,8 +1024,9 @@ class SessionManager:
     def close(self, timeout_s: float = 5.0) -> None:
         for session in list(self.current.values()) + self._retiring:
             if not session.stop(timeout_s):
-                log.warning("worker of %s/%s did not stop within %.1f s", session.scanner,
-                            session.measurement_uid, timeout_s)
+                log.warning(
+                    "worker of %s/%s did not stop within %.1f s", session.scanner, session.measurement_uid, timeout_s
+                )
 
     def state_of(self, scanner: str) -> str:
         cur = self.current.get(scanner)
@@ -895,9 +1050,15 @@ class SessionManager:
         out += [s.summary() for s in self.current.values()]
         for scanner, held in self._waiting.items():
             if held and scanner not in self.current:
-                out.append({"scanner": scanner, "measurement_uid": held.last_uid(),
-                            "state": State.WAITING_FOR_HEADER, "held_lines": len(held),
-                            "held_mib": round(held.mib, 3)})
+                out.append(
+                    {
+                        "scanner": scanner,
+                        "measurement_uid": held.last_uid(),
+                        "state": State.WAITING_FOR_HEADER,
+                        "held_lines": len(held),
+                        "held_mib": round(held.mib, 3),
+                    }
+                )
         return out
 
     def active_sessions(self) -> list[MeasurementSession]:
@@ -926,8 +1087,9 @@ class SessionManager:
             log.exception("estimating the resources of a pipeline failed")
             return None
 
-    def _refusal(self, scanner: str, cur: MeasurementSession | None,
-                 resources: ResourceEstimate | None) -> tuple[str, float, str] | None:
+    def _refusal(
+        self, scanner: str, cur: MeasurementSession | None, resources: ResourceEstimate | None
+    ) -> tuple[str, float, str] | None:
         """``(bound, limit, why)`` if a new session for ``scanner`` is beyond a bound, else None."""
         s = self.settings
         replaced = cur if cur is not None and cur.state in State.ACTIVE else None
@@ -942,16 +1104,29 @@ class SessionManager:
             return None
         in_use = sum(r.memory_mib for x in others if (r := self._resources.get(id(x))) is not None)
         if resources.memory_mib + in_use > s.memory_budget_mib:
-            return ("memory_budget", s.memory_budget_mib,
-                    f"its pipeline needs about {resources.memory_mib:.0f} MiB, with {in_use:.0f} MiB in use")
+            return (
+                "memory_budget",
+                s.memory_budget_mib,
+                f"its pipeline needs about {resources.memory_mib:.0f} MiB, with {in_use:.0f} MiB in use",
+            )
         if resources.compute_ratio > s.max_compute_ratio:
-            return ("compute_budget", s.max_compute_ratio,
-                    f"a frame would take about {resources.compute_ms_per_frame:.0f} ms to process, "
-                    f"{resources.compute_ratio:.1f} x its {resources.frame_ms:.0f} ms frame time")
+            return (
+                "compute_budget",
+                s.max_compute_ratio,
+                f"a frame would take about {resources.compute_ms_per_frame:.0f} ms to process, "
+                f"{resources.compute_ratio:.1f} x its {resources.frame_ms:.0f} ms frame time",
+            )
         return None
 
-    def _refuse(self, scanner: str, header: SequenceHeader, bound: str, limit: float, why: str,
-                resources: ResourceEstimate | None) -> None:
+    def _refuse(
+        self,
+        scanner: str,
+        header: SequenceHeader,
+        bound: str,
+        limit: float,
+        why: str,
+        resources: ResourceEstimate | None,
+    ) -> None:
         self._refused[scanner] = header.measurement_uid
         self.counters.add("sessions_refused")
         self.counters.add(f"sessions_refused_{bound}")
@@ -959,10 +1134,18 @@ class SessionManager:
         context: dict[str, Any] = {} if resources is None else resources.context()
         if resources is not None and bound == "memory_budget":
             context["memory_in_use_mib"] = round(self.memory_in_use_mib(), 1)
-        self.events.emit(scanner, Level.ERROR, "session_refused",
-                         f"header of measurement {header.measurement_uid} refused: {why} (bound {bound}: "
-                         f"{limit:g}{unit})", measurement_uid=header.measurement_uid, bound=bound, limit=limit,
-                         matrix=f"{header.matrix[0]}x{header.matrix[1]}", n_profiles=header.n_profiles, **context)
+        self.events.emit(
+            scanner,
+            Level.ERROR,
+            "session_refused",
+            f"header of measurement {header.measurement_uid} refused: {why} (bound {bound}: {limit:g}{unit})",
+            measurement_uid=header.measurement_uid,
+            bound=bound,
+            limit=limit,
+            matrix=f"{header.matrix[0]}x{header.matrix[1]}",
+            n_profiles=header.n_profiles,
+            **context,
+        )
         held = self._waiting.pop(scanner, None)
         self._waiting_seen.pop(scanner, None)
         if held:
@@ -996,10 +1179,16 @@ class SessionManager:
             last = max(session._last_line_perf, session._configured_perf or 0.0)
             if now - last > timeout_s:
                 self.counters.add("sessions_idle")
-                self.events.emit(session.scanner, Level.WARNING, "session_idle",
-                                 f"no line for {now - last:.0f} s (idle timeout {timeout_s:g} s): the session "
-                                 f"ends and frees its pipeline", measurement_uid=session.measurement_uid,
-                                 idle_s=round(now - last, 1), idle_timeout_s=timeout_s)
+                self.events.emit(
+                    session.scanner,
+                    Level.WARNING,
+                    "session_idle",
+                    f"no line for {now - last:.0f} s (idle timeout {timeout_s:g} s): the session "
+                    f"ends and frees its pipeline",
+                    measurement_uid=session.measurement_uid,
+                    idle_s=round(now - last, 1),
+                    idle_timeout_s=timeout_s,
+                )
                 session.end("idle")
         mono = time.monotonic()
         for scanner, seen in list(self._waiting_seen.items()):
@@ -1011,13 +1200,22 @@ class SessionManager:
                     assert uid is not None  # held is not empty
                     self.counters.add("lines_without_header", held.clear())
                     self.counters.add("waiting_expired")
-                    self.events.emit(scanner, Level.WARNING, "waiting_expired",
-                                     f"{n} lines ({mib:.1f} MiB) of measurement {uid} held {timeout_s:g} s for a "
-                                     f"header that never came: discarded", measurement_uid=uid, lines=n)
+                    self.events.emit(
+                        scanner,
+                        Level.WARNING,
+                        "waiting_expired",
+                        f"{n} lines ({mib:.1f} MiB) of measurement {uid} held {timeout_s:g} s for a "
+                        f"header that never came: discarded",
+                        measurement_uid=uid,
+                        lines=n,
+                    )
         # A scanner whose session ended and whose worker is done keeps only its summary.
         for scanner, session in list(self.current.items()):
-            if session.state in (State.ENDED, State.FAILED) and not session.worker.alive \
-                    and now - session._last_line_perf > timeout_s:
+            if (
+                session.state in (State.ENDED, State.FAILED)
+                and not session.worker.alive
+                and now - session._last_line_perf > timeout_s
+            ):
                 del self.current[scanner]
                 self._forget(session)
 

@@ -55,13 +55,19 @@ def chain_config(chain: Any) -> dict[str, Any]:
     }
 
 
-def build_status(uptime_s: float, config: dict[str, Any], counters: dict[str, int], sessions: list[dict],
-                 scanner: str | None = None) -> Status:
+def build_status(
+    uptime_s: float, config: dict[str, Any], counters: dict[str, int], sessions: list[dict], scanner: str | None = None
+) -> Status:
     """The Status message; with ``scanner`` only that scanner's sessions are listed."""
     if scanner is not None:
         sessions = [s for s in sessions if s.get("scanner") == scanner]
-    return Status(server_version=server_version(), uptime_s=max(0.0, uptime_s), config=json_like(config),
-                  counters={k: int(v) for k, v in counters.items()}, sessions=tuple(json_like(s) for s in sessions))
+    return Status(
+        server_version=server_version(),
+        uptime_s=max(0.0, uptime_s),
+        config=json_like(config),
+        counters={k: int(v) for k, v in counters.items()},
+        sessions=tuple(json_like(s) for s in sessions),
+    )
 
 
 @dataclass(frozen=True)
@@ -97,12 +103,22 @@ class StatusService:
         ``add(name)`` for ``status_queries``, ``status_queries_rate_limited``, ``status_queries_refused``.
     """
 
-    def __init__(self, session: Any, key: str, reply_key: Callable[[str], tuple[str, str | None]], counters: Any,
-                 rate_per_s: float = 50.0, burst: int = 100, backlog: int = 1024, max_wait_s: float = 0.2,
-                 min_snapshot_interval_s: float = 0.02):
+    def __init__(
+        self,
+        session: Any,
+        key: str,
+        reply_key: Callable[[str], tuple[str, str | None]],
+        counters: Any,
+        rate_per_s: float = 50.0,
+        burst: int = 100,
+        backlog: int = 1024,
+        max_wait_s: float = 0.2,
+        min_snapshot_interval_s: float = 0.02,
+    ):
         if rate_per_s <= 0 or burst < 1 or backlog < 1:
-            raise ValueError(f"rate_per_s > 0, burst >= 1 and backlog >= 1 expected, got {rate_per_s}, {burst}, "
-                             f"{backlog}")
+            raise ValueError(
+                f"rate_per_s > 0, burst >= 1 and backlog >= 1 expected, got {rate_per_s}, {burst}, {backlog}"
+            )
         self.rate_per_s = rate_per_s
         self.burst = burst
         self.max_wait_s = max_wait_s
@@ -201,8 +217,9 @@ class StatusService:
             return
         reply_key, scanner = self._reply_key(str(query.key_expr))
         if scanner not in encoded:
-            encoded[scanner] = encode(build_status(snapshot.uptime_s, snapshot.config, snapshot.counters,
-                                                   snapshot.sessions, scanner))
+            encoded[scanner] = encode(
+                build_status(snapshot.uptime_s, snapshot.config, snapshot.counters, snapshot.sessions, scanner)
+            )
         query.reply(reply_key, encoded[scanner], encoding=ENCODING)
         self._counters.add("status_queries")
 

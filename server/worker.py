@@ -209,10 +209,18 @@ class Worker(Generic[T]):
         Bytes of an item, for the queue's catch-up byte bound.
     """
 
-    def __init__(self, name: str, configure: Callable[[], Callable[[T], Any]], sink: Callable[[Processed[T]], None],
-                 on_ready: Callable[[], None], on_failure: Callable[[BaseException], None],
-                 on_error: Callable[[T, BaseException], None], capacity: int = 2,
-                 on_caught_up: Callable[[], None] | None = None, size_of: Callable[[T], int] | None = None):
+    def __init__(
+        self,
+        name: str,
+        configure: Callable[[], Callable[[T], Any]],
+        sink: Callable[[Processed[T]], None],
+        on_ready: Callable[[], None],
+        on_failure: Callable[[BaseException], None],
+        on_error: Callable[[T, BaseException], None],
+        capacity: int = 2,
+        on_caught_up: Callable[[], None] | None = None,
+        size_of: Callable[[T], int] | None = None,
+    ):
         self.queue: LatestFrameQueue[T] = LatestFrameQueue(capacity, size_of)
         self._on_caught_up = on_caught_up
         self._configure = configure
@@ -283,9 +291,16 @@ class Worker(Generic[T]):
                 result = process(item)
                 t1 = self._sink_since_ns = time.perf_counter_ns()
                 self.n_processed += 1
-                self._sink(Processed(item=item, result=result, processing_ms=(t1 - t0) / 1e6,
-                                     queue_wait_ms=(t0 - queued_ns) / 1e6, depth_behind=depth,
-                                     n_dropped=self.queue.n_dropped))
+                self._sink(
+                    Processed(
+                        item=item,
+                        result=result,
+                        processing_ms=(t1 - t0) / 1e6,
+                        queue_wait_ms=(t0 - queued_ns) / 1e6,
+                        depth_behind=depth,
+                        n_dropped=self.queue.n_dropped,
+                    )
+                )
                 self.last_sink_ms = (time.perf_counter_ns() - t1) / 1e6
                 self._sink_since_ns = 0
             except Exception as exc:  # one bad frame (or a failed publish) must not end the session

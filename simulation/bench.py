@@ -43,9 +43,15 @@ def bench_template(device_name: str, repeats: int = 3, **params) -> dict:
         k = radial_trajectory(np.asarray(header.angles_rad), header.n_samples)
         keep = (spins.fraction < 1).ravel()
         t0 = time.perf_counter()
-        forecast_echo((spins.weight * (1 - spins.fraction)).ravel()[keep], spins.positions_px().reshape(-1, 2)[keep],
-                      np.broadcast_to(spins.z_mm, spins.shape).ravel()[keep], spins.offres_hz.ravel()[keep], k,
-                      np.broadcast_to(sample_times_s(header)[3], k.shape[:-1]), white_marker_kz_rad_per_mm(header)[3])
+        forecast_echo(
+            (spins.weight * (1 - spins.fraction)).ravel()[keep],
+            spins.positions_px().reshape(-1, 2)[keep],
+            np.broadcast_to(spins.z_mm, spins.shape).ravel()[keep],
+            spins.offres_hz.ravel()[keep],
+            k,
+            np.broadcast_to(sample_times_s(header)[3], k.shape[:-1]),
+            white_marker_kz_rad_per_mm(header)[3],
+        )
         transforms.append(time.perf_counter() - t0)
     return {
         "name": f"template_{device_name}_paper_s",

@@ -51,8 +51,9 @@ class RigidMotion:
         return cls(lambda t: (np.broadcast_to(np.eye(3), (t.size, 3, 3)), np.zeros((t.size, 3))), pivot_mm)
 
     @classmethod
-    def linear(cls, axis, amplitude_mm: float, peak_speed_mm_s: float, period_s: float = 20.0,
-               pivot_mm=(0.0, 0.0, 0.0)) -> RigidMotion:
+    def linear(
+        cls, axis, amplitude_mm: float, peak_speed_mm_s: float, period_s: float = 20.0, pivot_mm=(0.0, 0.0, 0.0)
+    ) -> RigidMotion:
         """Back and forth along ``axis``, ``amplitude * sin(phase)``, peak speed ``peak_speed_mm_s``."""
         a = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
         hi = peak_speed_mm_s / amplitude_mm
@@ -65,8 +66,9 @@ class RigidMotion:
         return cls(pose, pivot_mm)
 
     @classmethod
-    def rotation(cls, axis, max_angle_deg: float, peak_rate_deg_s: float, period_s: float = 20.0,
-                 pivot_mm=(0.0, 0.0, 0.0)) -> RigidMotion:
+    def rotation(
+        cls, axis, max_angle_deg: float, peak_rate_deg_s: float, period_s: float = 20.0, pivot_mm=(0.0, 0.0, 0.0)
+    ) -> RigidMotion:
         """Rocking about ``axis`` through the pivot, ``max_angle * sin(phase)``."""
         hi = peak_rate_deg_s / max_angle_deg
         lo = hi / 5
@@ -78,9 +80,20 @@ class RigidMotion:
         return cls(pose, pivot_mm)
 
     @classmethod
-    def chaos(cls, seed: int, duration_s: float, in_plane_axes, normal, *, max_speed_mm_s: float = 40.0,
-              max_rate_deg_s: float = 90.0, bound_mm: float = 15.0, bound_deg: float = 40.0,
-              segment_s=(0.3, 1.2), pivot_mm=(0.0, 0.0, 0.0)) -> RigidMotion:
+    def chaos(
+        cls,
+        seed: int,
+        duration_s: float,
+        in_plane_axes,
+        normal,
+        *,
+        max_speed_mm_s: float = 40.0,
+        max_rate_deg_s: float = 90.0,
+        bound_mm: float = 15.0,
+        bound_deg: float = 40.0,
+        segment_s=(0.3, 1.2),
+        pivot_mm=(0.0, 0.0, 0.0),
+    ) -> RigidMotion:
         """Translation in a plane plus rotation about its normal with piecewise-constant velocities.
 
         Each segment (random length in ``segment_s``) draws a new velocity and angular rate, so velocity

@@ -104,7 +104,7 @@ class Phantom:
                 continue
             lm = lmat[:, i, :, :, None]  # (n, 2, 2, 1) broadcasts over samples
             c = centre[:, i]
-            scale = (e.density * np.abs(lm[:, 0, 0] * lm[:, 1, 1] - lm[:, 0, 1] * lm[:, 1, 0]) * ok[:, None])
+            scale = e.density * np.abs(lm[:, 0, 0] * lm[:, 1, 1] - lm[:, 0, 1] * lm[:, 1, 0]) * ok[:, None]
             base = scale * np.exp(-t_s / (e.t2star_ms * 1e-3)) * np.exp(-2j * np.pi * (k0 * c[:, :1] + k1 * c[:, 1:]))
             for g, out in zip(shifts, outs, strict=True):
                 s0, s1 = k0 - g[0], k1 - g[1]

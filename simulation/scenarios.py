@@ -106,11 +106,16 @@ class GroundTruth:
             try:
                 r = json.loads(line)
                 devs = sorted(r["devices"], key=lambda d: d["id"])
-                frames.append(FrameTruth(
-                    measurement_uid=str(r["measurement_uid"]), plane=int(r["plane"]), frame=int(r["frame"]),
-                    time_s=float(r["time_s"]),
-                    position_mm=np.array([d["position_mm"] for d in devs], dtype=np.float64).reshape(-1, 3),
-                    plane_mm=np.array([d["plane_mm"] for d in devs], dtype=np.float64).reshape(-1, 2)))
+                frames.append(
+                    FrameTruth(
+                        measurement_uid=str(r["measurement_uid"]),
+                        plane=int(r["plane"]),
+                        frame=int(r["frame"]),
+                        time_s=float(r["time_s"]),
+                        position_mm=np.array([d["position_mm"] for d in devs], dtype=np.float64).reshape(-1, 3),
+                        plane_mm=np.array([d["plane_mm"] for d in devs], dtype=np.float64).reshape(-1, 2),
+                    )
+                )
             except (KeyError, TypeError, ValueError) as exc:
                 raise ValueError(f"{source} line {n}: not a truth record ({exc})") from None
         return cls(frames)
@@ -168,22 +173,26 @@ def _register(name: str, planes: tuple, n_frames: int):
 
 def _agarose(fov: float) -> Phantom:
     """Cylindrical agarose phantom (as an ellipsoid) with two landmarks that fix its orientation."""
-    return Phantom((
-        Ellipsoid((0.0, 0.0, 0.0), (0.26 * fov, 0.2 * fov, 0.34 * fov), 1.0, 35.0),
-        Ellipsoid((0.12 * fov, 0.0, 0.2 * fov), (0.05 * fov, 0.05 * fov, 0.07 * fov), -0.5, 35.0),
-        Ellipsoid((-0.1 * fov, 0.0, -0.18 * fov), (0.04 * fov, 0.04 * fov, 0.04 * fov), 0.6, 50.0),
-    ))
+    return Phantom(
+        (
+            Ellipsoid((0.0, 0.0, 0.0), (0.26 * fov, 0.2 * fov, 0.34 * fov), 1.0, 35.0),
+            Ellipsoid((0.12 * fov, 0.0, 0.2 * fov), (0.05 * fov, 0.05 * fov, 0.07 * fov), -0.5, 35.0),
+            Ellipsoid((-0.1 * fov, 0.0, -0.18 * fov), (0.04 * fov, 0.04 * fov, 0.04 * fov), 0.6, 50.0),
+        )
+    )
 
 
 def _tissue(fov: float) -> Phantom:
     """Ex-vivo tissue block: muscle, a brighter fatty layer, an oblique darker structure."""
     c, s = np.cos(np.deg2rad(30)), np.sin(np.deg2rad(30))
     tilt = ((c, 0.0, s), (0.0, 1.0, 0.0), (-s, 0.0, c))
-    return Phantom((
-        Ellipsoid((0.0, 0.0, 0.0), (0.3 * fov, 0.25 * fov, 0.38 * fov), 0.8, 28.0),
-        Ellipsoid((0.2 * fov, 0.0, 0.0), (0.06 * fov, 0.2 * fov, 0.3 * fov), 0.5, 45.0),
-        Ellipsoid((-0.14 * fov, 0.0, 0.12 * fov), (0.02 * fov, 0.2 * fov, 0.08 * fov), -0.4, 28.0, tilt),
-    ))
+    return Phantom(
+        (
+            Ellipsoid((0.0, 0.0, 0.0), (0.3 * fov, 0.25 * fov, 0.38 * fov), 0.8, 28.0),
+            Ellipsoid((0.2 * fov, 0.0, 0.0), (0.06 * fov, 0.2 * fov, 0.3 * fov), 0.5, 45.0),
+            Ellipsoid((-0.14 * fov, 0.0, 0.12 * fov), (0.02 * fov, 0.2 * fov, 0.08 * fov), -0.4, 28.0, tilt),
+        )
+    )
 
 
 def _markers(fov: float, rng: np.random.Generator) -> np.ndarray:
@@ -199,9 +208,10 @@ def _sphere_tracks(points: np.ndarray, motion: RigidMotion, rng: np.random.Gener
     # The real markers are not the tracker's model: 5000 ppm is the paper's estimate, and ball sizes vary.
     tracks = []
     for j in range(len(points)):
-        model = make_device("sphere", radius_mm=0.25 * rng.uniform(0.96, 1.04),
-                            delta_chi_ppm=rng.uniform(4500.0, 5500.0))
-        tracks.append(DeviceTrack(model, (lambda t, j=j: motion.apply(points[j:j + 1], t)[:, 0])))
+        model = make_device(
+            "sphere", radius_mm=0.25 * rng.uniform(0.96, 1.04), delta_chi_ppm=rng.uniform(4500.0, 5500.0)
+        )
+        tracks.append(DeviceTrack(model, (lambda t, j=j: motion.apply(points[j : j + 1], t)[:, 0])))
     return tracks
 
 
@@ -229,8 +239,9 @@ def _spheres_rotate(h, rng, duration_s):
 @_register("spheres-chaos", (CORONAL,), 300)
 def _spheres_chaos(h, rng, duration_s):
     fov = h.fov_mm[0]
-    motion = RigidMotion.chaos(int(rng.integers(2**31)), duration_s, ((1, 0, 0), (0, 0, 1)), (0, 1, 0),
-                               bound_mm=min(15.0, 0.2 * fov))
+    motion = RigidMotion.chaos(
+        int(rng.integers(2**31)), duration_s, ((1, 0, 0), (0, 0, 1)), (0, 1, 0), bound_mm=min(15.0, 0.2 * fov)
+    )
     return _agarose(fov), motion, _sphere_tracks(_markers(fov, rng), motion, rng), make_device("sphere")
 
 
@@ -242,8 +253,13 @@ def _needle_scenario(h, rng, direction, tip0_frac, moving=True):
     e1 = np.asarray(needle.params["bevel_dir"])
     spin = rng.uniform(-np.pi, np.pi)
     bevel = np.cos(spin) * e1 + np.sin(spin) * np.cross(d, e1)
-    true = make_device("needle", direction=tuple(d), bevel_dir=tuple(bevel),
-                       cannula_ppm=190.0 * rng.uniform(0.95, 1.05), mandrin_ppm=600.0 * rng.uniform(0.95, 1.05))
+    true = make_device(
+        "needle",
+        direction=tuple(d),
+        bevel_dir=tuple(bevel),
+        cannula_ppm=190.0 * rng.uniform(0.95, 1.05),
+        mandrin_ppm=600.0 * rng.uniform(0.95, 1.05),
+    )
     depth = min(20.0, 0.25 * fov)
     tip0 = np.asarray(tip0_frac) * fov + rng.uniform(-0.4, 0.4, 3) * np.array([1.0, 0.5, 1.0]) - depth / 2 * d
     path = insertion_path(tip0, d, depth, peak_speed_mm_s=20.0 if moving else 0.0, period_s=16.0)
@@ -332,10 +348,19 @@ def make_scenario(
     phantom, motion, tracks, device = spec.build(header, rng, duration)
     if background is None:
         background = Background(phantom, CoilModel.default(header.n_coils), FieldModel())
-    sim = StreamSimulator(header, background, tracks, motion, n_frames=n, snr=DEFAULT_SNR if snr is None else snr,
-                          seed=int(rng.integers(2**31)), grid=grid or _default_grid(name),
-                          slice_step_mm=1.0 if "needle" in name else 0.5, traj=traj,
-                          stamp_tick_us=stamp_tick_us)
+    sim = StreamSimulator(
+        header,
+        background,
+        tracks,
+        motion,
+        n_frames=n,
+        snr=DEFAULT_SNR if snr is None else snr,
+        seed=int(rng.integers(2**31)),
+        grid=grid or _default_grid(name),
+        slice_step_mm=1.0 if "needle" in name else 0.5,
+        traj=traj,
+        stamp_tick_us=stamp_tick_us,
+    )
     truth = GroundTruth(_frame_truth(sim), position_fn=lambda t: sim.positions_at(t))
     return Scenario(name, header, device, len(tracks), n, sim, truth)
 
@@ -359,8 +384,9 @@ def write_mrd(scenario: Scenario, path: str | os.PathLike, *, truth_path: str | 
     """
     from smarttrack.protocol import mrd
 
-    n = mrd.write_mrd(path, scenario.header, (line for _, line in scenario.lines()),
-                      truth_json=scenario.truth.to_jsonl())
+    n = mrd.write_mrd(
+        path, scenario.header, (line for _, line in scenario.lines()), truth_json=scenario.truth.to_jsonl()
+    )
     if truth_path is not None:
         scenario.truth.save(truth_path)
     return n

@@ -156,8 +156,13 @@ def golden_angle_header(n_frames: int, base: SequenceHeader | None = None, **ove
     if not 1 <= n_frames * per <= MAX_PROFILES:
         raise ValueError(f"n_frames={n_frames} x {per} profiles per frame must be 1..{MAX_PROFILES} profiles")
     n_profiles = n_frames * per
-    header = dataclasses.replace(base, n_profiles=n_profiles, acceleration=n_frames,
-                                 angles_rad=tuple(float(a) for a in golden_angles(n_profiles)), **overrides)
+    header = dataclasses.replace(
+        base,
+        n_profiles=n_profiles,
+        acceleration=n_frames,
+        angles_rad=tuple(float(a) for a in golden_angles(n_profiles)),
+        **overrides,
+    )
     check_timing(header)
     return header
 
@@ -169,8 +174,9 @@ def offcentre_reversed_echoes(header: SequenceHeader, shift_samples: float = 1.0
     protocol its forward k = 0 sits at sample 193 of 384 instead of 192, so its first forward sample is at
     k = -193/384 = -0.5026 cycles/pixel. Forward echoes keep ``header.echo_center``.
     """
-    centres = tuple(header.echo_center(e) + (shift_samples if header.is_echo_reversed(e) else 0.0)
-                    for e in range(header.n_echoes))
+    centres = tuple(
+        header.echo_center(e) + (shift_samples if header.is_echo_reversed(e) else 0.0) for e in range(header.n_echoes)
+    )
     if not all(0.0 <= c <= header.n_samples - 1 for c in centres):
         raise ValueError(f"echo centres {centres} outside the readout of {header.n_samples} samples")
     out = dataclasses.replace(header, echo_center_samples=centres)

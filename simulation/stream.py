@@ -72,8 +72,16 @@ def noise_sigma(header: SequenceHeader, snr: float | None) -> float:
     return float(np.sqrt(12 * header.n_profiles * header.n_samples) / (np.pi * snr))
 
 
-def background_lines(bg: Background, header: SequenceHeader, plane: int, rot: np.ndarray, trans: np.ndarray,
-                     k: np.ndarray, t_s: np.ndarray, kz: np.ndarray) -> np.ndarray:
+def background_lines(
+    bg: Background,
+    header: SequenceHeader,
+    plane: int,
+    rot: np.ndarray,
+    trans: np.ndarray,
+    k: np.ndarray,
+    t_s: np.ndarray,
+    kz: np.ndarray,
+) -> np.ndarray:
     """Analytic background of ``n`` lines: ``k`` ``(n, S, 2)``, ``t_s`` ``(n, S)`` after excitation,
     ``kz`` ``(n,)`` rad/mm, pose per line -> ``(n, n_coils, S)`` complex128."""
     geom = header.planes[plane]
@@ -138,17 +146,30 @@ class StreamSimulator:
         (``tick_us=None``: a vendor stream whose receiver must infer it).
     """
 
-    def __init__(self, header: SequenceHeader, background: Background, tracks: list[DeviceTrack],
-                 phantom_motion: RigidMotion, *, n_frames: int, snr: float | None, seed: int = 0,
-                 grid: SimulationGrid | None = None, slice_step_mm: float = 0.5,
-                 lattice_phase=(0.37, 0.61, 0.0), eps: float = 1e-5, traj: bool = False,
-                 stamp_tick_us: float | None = None):
+    def __init__(
+        self,
+        header: SequenceHeader,
+        background: Background,
+        tracks: list[DeviceTrack],
+        phantom_motion: RigidMotion,
+        *,
+        n_frames: int,
+        snr: float | None,
+        seed: int = 0,
+        grid: SimulationGrid | None = None,
+        slice_step_mm: float = 0.5,
+        lattice_phase=(0.37, 0.61, 0.0),
+        eps: float = 1e-5,
+        traj: bool = False,
+        stamp_tick_us: float | None = None,
+    ):
         if n_frames < 1:
             raise ValueError(f"n_frames must be >= 1, got {n_frames}")
         tick_us = header.tick_us if stamp_tick_us is None else stamp_tick_us
         if tick_us is None or not tick_us > 0:
-            raise ValueError(f"stamp_tick_us must be positive when the header's tick_us is {header.tick_us}, "
-                             f"got {stamp_tick_us}")
+            raise ValueError(
+                f"stamp_tick_us must be positive when the header's tick_us is {header.tick_us}, got {stamp_tick_us}"
+            )
         if background.coils.n_coils != header.n_coils:
             raise ValueError(f"coil model has {background.coils.n_coils} coils, the header {header.n_coils}")
         self.header = header
@@ -166,8 +187,9 @@ class StreamSimulator:
         self.stamp_tick_us = float(tick_us)
         # (n_echoes, n_profiles, n_samples, 2) forward-order k: each echo at its own k = 0 sample
         angles = np.asarray(header.angles_rad)
-        self._k = np.stack([radial_trajectory(angles, header.n_samples, header.echo_center(e))
-                            for e in range(header.n_echoes)])
+        self._k = np.stack(
+            [radial_trajectory(angles, header.n_samples, header.echo_center(e)) for e in range(header.n_echoes)]
+        )
         self._times = sample_times_s(header)
         self._kz = white_marker_kz_rad_per_mm(header)
         self._refs: dict[tuple[int, int], _Ref] = {}
@@ -226,17 +248,28 @@ class StreamSimulator:
         centre_mm = sp * np.round(ref.uv_mm / sp)
         z_off = ref.z_mm + n * self.slice_step_mm
         slab = h.slice_thickness_mm * self.background.slice_scale
-        spins = device_spins(dev, h, plane, self.grid, centre_px=tuple(centre_mm / px),
-                             device_offset_mm=(*(ref.uv_mm - centre_mm), z_off), grid_phase=self.lattice_phase,
-                             slice_mm=slab, analytic_field=True)
+        spins = device_spins(
+            dev,
+            h,
+            plane,
+            self.grid,
+            centre_px=tuple(centre_mm / px),
+            device_offset_mm=(*(ref.uv_mm - centre_mm), z_off),
+            grid_phase=self.lattice_phase,
+            slice_mm=slab,
+            analytic_field=True,
+        )
         n_u, n_v, n_w = spins.shape
         uu, vv = np.meshgrid(spins.u_px, spins.v_px, indexing="ij")
         rho, t2 = self.background.phantom.density_at(
-            geom, h.pixel_mm, ref.rot, ref.trans,
-            np.concatenate([(ref.uv_mm / px)[None], np.stack([uu.ravel(), vv.ravel()], -1)]))
+            geom,
+            h.pixel_mm,
+            ref.rot,
+            ref.trans,
+            np.concatenate([(ref.uv_mm / px)[None], np.stack([uu.ravel(), vv.ravel()], -1)]),
+        )
         rho_uv = rho[1:].reshape(n_u, n_v)
-        read, phase, normal = (np.asarray(v, dtype=np.float64) for v in (geom.read_dir, geom.phase_dir,
-                                                                        geom.slice_dir))
+        read, phase, normal = (np.asarray(v, dtype=np.float64) for v in (geom.read_dir, geom.phase_dir, geom.slice_dir))
         grad = np.asarray(self.background.offres.gradient_hz_per_mm, dtype=np.float64)
         g_px = np.array([grad @ read * px[0], grad @ phase * px[1]])
         g_z = float(grad @ normal)
@@ -255,8 +288,19 @@ class StreamSimulator:
             t = np.broadcast_to(self._times[e], k_e.shape[:-1])
             with_dev = forecast_echo(w_k, pos_k, z_k, f_all, k_e, t, self._kz[e], eps=self.eps)
             displaced = separable_background_echo(
-                spins.weight * rho_uv, step, (spins.u_px[0], spins.v_px[0]), np.ones(n_w), spins.z_mm, k_e, t,
-                self._kz[e], f0_hz=f_p0, gradient_hz_per_px=tuple(g_px), gradient_hz_per_mm_slice=g_z, eps=self.eps)
+                spins.weight * rho_uv,
+                step,
+                (spins.u_px[0], spins.v_px[0]),
+                np.ones(n_w),
+                spins.z_mm,
+                k_e,
+                t,
+                self._kz[e],
+                f0_hz=f_p0,
+                gradient_hz_per_px=tuple(g_px),
+                gradient_hz_per_mm_slice=g_z,
+                eps=self.eps,
+            )
             out[e] = (with_dev - displaced) * np.exp(-t / (t2 * 1e-3))
         self._states[key] = out
         dt = time.perf_counter() - t0
@@ -357,8 +401,9 @@ class StreamSimulator:
                     acquisition_time_stamp=int(round(t_line[j] * 1e6 / self.stamp_tick_us)),
                     sent_ns=0,
                     flags=flags,
-                    idx=EncodingIdx(kspace_encode_step_1=int(prof[j]), contrast=int(echo[j]), repetition=rep,
-                                    slice=plane),
+                    idx=EncodingIdx(
+                        kspace_encode_step_1=int(prof[j]), contrast=int(echo[j]), repetition=rep, slice=plane
+                    ),
                     data=np.ascontiguousarray(samples),
                     center_sample=centres[echo[j]],
                     position=tuple(float(v) for v in geom.position_mm),

@@ -52,8 +52,12 @@ def run(chain, cache: Path, sc, lines, assembler=FrameAssembler) -> dict:
     pipe.configure(sc.header)
     poses = [pose_record(pose_frame(f, pipe.process(dataclasses.replace(f, outputs={})))) for f in frames]
     ev = evaluate_poses(sc.truth, poses)
-    return {"frames": len(frames), "whole": sum(f.complete for f in frames), "counters": dict(asm.counters),
-            "evaluation": ev}
+    return {
+        "frames": len(frames),
+        "whole": sum(f.complete for f in frames),
+        "counters": dict(asm.counters),
+        "evaluation": ev,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -68,16 +72,21 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     sc = make_scenario(args.scenario, header=header, n_frames=args.frames, seed=1)
     ordered = [ln for _, ln in sc.lines()]
-    print(f"simulated {args.scenario} ({args.frames} frames, {len(ordered)} lines) in "
-          f"{time.perf_counter() - t0:.0f} s", flush=True)
+    print(
+        f"simulated {args.scenario} ({args.frames} frames, {len(ordered)} lines) in {time.perf_counter() - t0:.0f} s",
+        flush=True,
+    )
     chain = load_chain(CONFIGS / f"{CHAINS.get(args.scenario, args.scenario.split('-')[0])}.toml")
     shuffled = shuffled_within_frames(ordered, sc.header.profiles_per_frame * sc.header.n_echoes, args.seed)
     with tempfile.TemporaryDirectory(prefix="smarttrack-assembly-") as tmp:
         for name, lines in (("ordered", ordered), ("shuffled", shuffled)):
             r = run(chain, Path(tmp) / "cache", sc, lines)
             ev = r["evaluation"]
-            print(f"{name:9s} frames {r['frames']}/{args.frames} (whole {r['whole']})  counters {r['counters']}\n"
-                  f"          {ev.text().replace(chr(10), chr(10) + ' ' * 10)}", flush=True)
+            print(
+                f"{name:9s} frames {r['frames']}/{args.frames} (whole {r['whole']})  counters {r['counters']}\n"
+                f"          {ev.text().replace(chr(10), chr(10) + ' ' * 10)}",
+                flush=True,
+            )
     return 0
 
 

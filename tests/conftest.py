@@ -15,8 +15,14 @@ import zenoh
 
 # Command-line words that start a process of ours which opens a Zenoh session (or is meant to, when the test
 # checks how it refuses its arguments: still a server start, with its interpreter and import cost).
-_PROCESS_WORDS = ("smarttrack.server.main", "smarttrack.transport.router", "smarttrack.client.main",
-                  "smart-server", "smart-router", "smart-client")
+_PROCESS_WORDS = (
+    "smarttrack.server.main",
+    "smarttrack.transport.router",
+    "smarttrack.client.main",
+    "smart-server",
+    "smart-router",
+    "smart-client",
+)
 
 _current: pytest.Item | None = None
 _violations: dict[str, list[str]] = {}

@@ -28,6 +28,8 @@ from smarttrack.simulation.scenarios import make_scenario
 from smarttrack.simulation.sequence import paper_header
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "spheres.toml"
+
+
 def _evaluate(chain, cache: Path, header, lines, truth):
     results = list(replay_lines(Pipeline(chain, cache_dir=cache), header, lines))
     return evaluate_poses(truth, [pose_record(pose_frame(f, r)) for f, r in results])
@@ -61,12 +63,16 @@ def main(argv: list[str] | None = None) -> int:
             rows.append((case, kind, ours, foreign, header.tick_us))
             print(f"{case}: ours {ours.mean_mm:.3f} mm, foreign {foreign.mean_mm:.3f} mm", flush=True)
     print(f"\n{args.scenario}, paper protocol, {args.frames} frames, {CONFIG.name}\n")
-    print("| file convention | protocol | ours: mean mm (swaps) | foreign file: mean mm (swaps) | difference mm "
-          "| tick inferred |")
+    print(
+        "| file convention | protocol | ours: mean mm (swaps) | foreign file: mean mm (swaps) | difference mm "
+        "| tick inferred |"
+    )
     print("|---|---|---|---|---|---|")
     for case, kind, ours, foreign, tick in rows:
-        print(f"| {case} | {kind} | {ours.mean_mm:.3f} ({ours.identity_swaps}) | {foreign.mean_mm:.3f} "
-              f"({foreign.identity_swaps}) | {foreign.mean_mm - ours.mean_mm:+.3f} | {tick:.1f} us |")
+        print(
+            f"| {case} | {kind} | {ours.mean_mm:.3f} ({ours.identity_swaps}) | {foreign.mean_mm:.3f} "
+            f"({foreign.identity_swaps}) | {foreign.mean_mm - ours.mean_mm:+.3f} | {tick:.1f} us |"
+        )
     worst = max(abs(f.mean_mm - o.mean_mm) for _, _, o, f, _ in rows)
     swaps = sum(f.identity_swaps for _, _, _, f, _ in rows)
     return 0 if worst <= 0.02 and swaps == 0 else 1

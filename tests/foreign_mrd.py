@@ -83,13 +83,16 @@ class Convention:
 
 
 # "plain" is foreign only in what every file here shares; each other one adds one convention, "vendor" all.
-CONVENTIONS: dict[str, Convention] = {c.name: c for c in (
-    Convention("plain"),
-    Convention("angle_numbered", angle_numbering=True),
-    Convention("vendor_tick", tick_us=2500.0, stamp_origin_ticks=14_400_000),  # 10:00 in 2.5 ms ticks
-    Convention("channel_mask_zero", channel_mask=False),
-    Convention("vendor", angle_numbering=True, tick_us=2500.0, stamp_origin_ticks=14_400_000, channel_mask=False),
-)}
+CONVENTIONS: dict[str, Convention] = {
+    c.name: c
+    for c in (
+        Convention("plain"),
+        Convention("angle_numbered", angle_numbering=True),
+        Convention("vendor_tick", tick_us=2500.0, stamp_origin_ticks=14_400_000),  # 10:00 in 2.5 ms ticks
+        Convention("channel_mask_zero", channel_mask=False),
+        Convention("vendor", angle_numbering=True, tick_us=2500.0, stamp_origin_ticks=14_400_000, channel_mask=False),
+    )
+}
 
 
 @dataclass(frozen=True)
@@ -173,34 +176,46 @@ def vendor_xml(header: SequenceHeader, n_repetitions: int) -> str:
     encoding = mrdxml.encodingType(
         encodedSpace=mrdxml.encodingSpaceType(
             matrixSize=mrdxml.matrixSizeType(x=header.n_samples, y=header.n_profiles, z=1),
-            fieldOfView_mm=mrdxml.fieldOfViewMm(x=fov_read * header.oversampling, y=fov_phase,
-                                                z=header.slice_thickness_mm)),
+            fieldOfView_mm=mrdxml.fieldOfViewMm(
+                x=fov_read * header.oversampling, y=fov_phase, z=header.slice_thickness_mm
+            ),
+        ),
         reconSpace=mrdxml.encodingSpaceType(
             matrixSize=mrdxml.matrixSizeType(x=nx, y=ny, z=1),
-            fieldOfView_mm=mrdxml.fieldOfViewMm(x=fov_read, y=fov_phase, z=header.slice_thickness_mm)),
+            fieldOfView_mm=mrdxml.fieldOfViewMm(x=fov_read, y=fov_phase, z=header.slice_thickness_mm),
+        ),
         encodingLimits=mrdxml.encodingLimitsType(
             kspace_encoding_step_0=_limit(header.n_samples - 1, header.n_samples // 2),
             kspace_encoding_step_1=_limit(header.n_profiles - 1),
             kspace_encoding_step_2=_limit(0),
             slice=_limit(len(header.planes) - 1),
             contrast=_limit(header.n_echoes - 1),
-            repetition=_limit(n_repetitions - 1)),
+            repetition=_limit(n_repetitions - 1),
+        ),
         trajectory=mrdxml.trajectoryType("radial"),
         echoTrainLength=header.n_echoes,
     )
     doc = mrdxml.ismrmrdHeader(
         measurementInformation=mrdxml.measurementInformationType(
-            measurementID=header.measurement_uid, patientPosition=mrdxml.patientPositionType.HFS,
-            protocolName="radial_me_gre", sequenceName="gre_radial_bipolar"),
+            measurementID=header.measurement_uid,
+            patientPosition=mrdxml.patientPositionType.HFS,
+            protocolName="radial_me_gre",
+            sequenceName="gre_radial_bipolar",
+        ),
         acquisitionSystemInformation=mrdxml.acquisitionSystemInformationType(
-            systemVendor="SIMULATED", systemModel="smarttrack.simulation",
-            systemFieldStrength_T=header.field_strength_t, relativeReceiverNoiseBandwidth=0.793,
-            receiverChannels=header.n_coils),
+            systemVendor="SIMULATED",
+            systemModel="smarttrack.simulation",
+            systemFieldStrength_T=header.field_strength_t,
+            relativeReceiverNoiseBandwidth=0.793,
+            receiverChannels=header.n_coils,
+        ),
         experimentalConditions=mrdxml.experimentalConditionsType(
-            H1resonanceFrequency_Hz=round(GAMMA_H1_HZ_PER_T * header.field_strength_t)),
+            H1resonanceFrequency_Hz=round(GAMMA_H1_HZ_PER_T * header.field_strength_t)
+        ),
         encoding=[encoding],
         sequenceParameters=mrdxml.sequenceParametersType(
-            TR=[header.tr_ms], TE=list(header.te_ms), flipAngle_deg=[header.flip_angle_deg]),
+            TR=[header.tr_ms], TE=list(header.te_ms), flipAngle_deg=[header.flip_angle_deg]
+        ),
     )
     return mrdxml.ToXML(doc)
 
@@ -212,39 +227,57 @@ def _channels(acq: ismrmrd.Acquisition, n_coils: int, convention: Convention) ->
             acq.setChannelActive(c)
 
 
-def _noise(header: SequenceHeader, convention: Convention, rng: np.random.Generator, counter: int
-           ) -> ismrmrd.Acquisition:
+def _noise(
+    header: SequenceHeader, convention: Convention, rng: np.random.Generator, counter: int
+) -> ismrmrd.Acquisition:
     shape = (header.n_coils, header.n_samples)
     data = ((rng.standard_normal(shape) + 1j * rng.standard_normal(shape)) / np.sqrt(2)).astype(np.complex64)
     acq = ismrmrd.Acquisition.from_array(
-        data, None, scan_counter=counter, measurement_uid=VENDOR_MEASUREMENT_UID,
-        acquisition_time_stamp=convention.stamp_origin_ticks, sample_time_us=NOISE_DWELL_US,
-        read_dir=(1.0, 0.0, 0.0), phase_dir=(0.0, 1.0, 0.0), slice_dir=(0.0, 0.0, 1.0))
+        data,
+        None,
+        scan_counter=counter,
+        measurement_uid=VENDOR_MEASUREMENT_UID,
+        acquisition_time_stamp=convention.stamp_origin_ticks,
+        sample_time_us=NOISE_DWELL_US,
+        read_dir=(1.0, 0.0, 0.0),
+        phase_dir=(0.0, 1.0, 0.0),
+        slice_dir=(0.0, 0.0, 1.0),
+    )
     acq.setFlag(ismrmrd.ACQ_IS_NOISE_MEASUREMENT)
     _channels(acq, header.n_coils, convention)
     return acq
 
 
-def _imaging(header: SequenceHeader, line: ReadoutLine, t_s: float, file_profile: int, convention: Convention,
-             counter: int) -> ismrmrd.Acquisition:
+def _imaging(
+    header: SequenceHeader, line: ReadoutLine, t_s: float, file_profile: int, convention: Convention, counter: int
+) -> ismrmrd.Acquisition:
     idx = line.idx
     # A vendor clock counts whole ticks: the stamp is the tick the readout's echo centre falls in.
     stamp = convention.stamp_origin_ticks + math.floor(t_s * 1e6 / convention.tick_us + 1e-9)
     acq = ismrmrd.Acquisition.from_array(
         np.ascontiguousarray(line.data, dtype=np.complex64),
         acquisition_traj(header, idx.kspace_encode_step_1, idx.contrast),
-        flags=int(line.flags), scan_counter=counter, measurement_uid=VENDOR_MEASUREMENT_UID,
-        acquisition_time_stamp=stamp, center_sample=mrd_center_sample(header, idx.contrast),
-        sample_time_us=line.sample_time_us, position=tuple(line.position), read_dir=tuple(line.read_dir),
-        phase_dir=tuple(line.phase_dir), slice_dir=tuple(line.slice_dir),
-        idx=ismrmrd.EncodingCounters(kspace_encode_step_1=file_profile, contrast=idx.contrast,
-                                     repetition=idx.repetition, slice=idx.slice))
+        flags=int(line.flags),
+        scan_counter=counter,
+        measurement_uid=VENDOR_MEASUREMENT_UID,
+        acquisition_time_stamp=stamp,
+        center_sample=mrd_center_sample(header, idx.contrast),
+        sample_time_us=line.sample_time_us,
+        position=tuple(line.position),
+        read_dir=tuple(line.read_dir),
+        phase_dir=tuple(line.phase_dir),
+        slice_dir=tuple(line.slice_dir),
+        idx=ismrmrd.EncodingCounters(
+            kspace_encode_step_1=file_profile, contrast=idx.contrast, repetition=idx.repetition, slice=idx.slice
+        ),
+    )
     _channels(acq, line.active_channels, convention)
     return acq
 
 
-def write_foreign_mrd(path: str | os.PathLike, header: SequenceHeader, lines: Iterable[tuple[float, ReadoutLine]],
-                      convention: Convention) -> ForeignFile:
+def write_foreign_mrd(
+    path: str | os.PathLike, header: SequenceHeader, lines: Iterable[tuple[float, ReadoutLine]], convention: Convention
+) -> ForeignFile:
     """Write a measurement as an MRD file in ``convention`` with ``ismrmrd.Dataset`` (overwrites ``path``).
 
     Parameters

@@ -35,16 +35,37 @@ from smarttrack.simulation.scenarios import SCENARIOS, make_scenario
 from smarttrack.simulation.sequence import paper_header, small_header
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-SESSION_CODES = ("session_started", "session_bridged", "session_handed_over", "session_catching_up",
-                 "session_streaming", "session_ended", "tracking_resumed", "identity_reset", "tracking_initialized")
+SESSION_CODES = (
+    "session_started",
+    "session_bridged",
+    "session_handed_over",
+    "session_catching_up",
+    "session_streaming",
+    "session_ended",
+    "tracking_resumed",
+    "identity_reset",
+    "tracking_initialized",
+)
 
 
-def run(frames: int = 60, change_at: int = 20, te_shift_ms: float = 0.05, bridge: bool = True,
-        small: bool = False, cache_dir: Path | None = None, rate: float = 1.0, resimulate: bool = True) -> dict:
+def run(
+    frames: int = 60,
+    change_at: int = 20,
+    te_shift_ms: float = 0.05,
+    bridge: bool = True,
+    small: bool = False,
+    cache_dir: Path | None = None,
+    rate: float = 1.0,
+    resimulate: bool = True,
+) -> dict:
     """Stream a scenario through a SessionManager with a TE change at frame ``change_at``; the figures."""
     planes = SCENARIOS["spheres-linear"].planes
-    sc = make_scenario("spheres-linear", n_frames=frames, seed=3,
-                       header=(small_header if small else paper_header)("header-change-bench", planes=planes))
+    sc = make_scenario(
+        "spheres-linear",
+        n_frames=frames,
+        seed=3,
+        header=(small_header if small else paper_header)("header-change-bench", planes=planes),
+    )
     timed = list(sc.lines())
     header = sc.header
     changed = dataclasses.replace(header, te_ms=tuple(t + te_shift_ms for t in header.te_ms))
@@ -55,7 +76,7 @@ def run(frames: int = 60, change_at: int = 20, te_shift_ms: float = 0.05, bridge
         sc2 = make_scenario("spheres-linear", n_frames=frames, seed=3, header=changed)
         probe_s = [t for t, _ in timed[::per_frame]]
         assert all((sc.position_at(t) == sc2.position_at(t)).all() for t in probe_s), "the devices differ"
-        timed = timed[:change_at * per_frame] + list(sc2.lines())[change_at * per_frame:]
+        timed = timed[: change_at * per_frame] + list(sc2.lines())[change_at * per_frame :]
     chain = load_chain(str(CONFIGS / "spheres.toml"))
     tmp = None
     if cache_dir is None:
@@ -72,13 +93,14 @@ def run(frames: int = 60, change_at: int = 20, te_shift_ms: float = 0.05, bridge
         def sink(p):
             codes = [e.code for e in p.result.events]
             with lock:
-                posed.append((no, p.item.frame, time.perf_counter(), pose_record(pose_frame(p.item, p.result)),
-                              codes))
+                posed.append((no, p.item.frame, time.perf_counter(), pose_record(pose_frame(p.item, p.result)), codes))
+
         return sink
 
     events = EventLog(min_interval_s=0.0)
-    mgr = SessionManager(PipelineFactory(chain, cache_dir), make_sink, events,
-                         SessionSettings(bridge_header_changes=bridge))
+    mgr = SessionManager(
+        PipelineFactory(chain, cache_dir), make_sink, events, SessionSettings(bridge_header_changes=bridge)
+    )
     first = mgr.on_header("s0", header)
     while first.state == State.CONFIGURING:
         mgr.poll()
@@ -99,8 +121,11 @@ def run(frames: int = 60, change_at: int = 20, te_shift_ms: float = 0.05, bridge
     while any(s.state in State.ACTIVE or s.worker.alive for s in sessions) and time.perf_counter() < deadline:
         mgr.poll()
         time.sleep(0.01)
-        if all(s.state not in State.ACTIVE for s in sessions[:-1]) and sessions[-1].state == State.STREAMING \
-                and len(posed) >= frames - 2:
+        if (
+            all(s.state not in State.ACTIVE for s in sessions[:-1])
+            and sessions[-1].state == State.STREAMING
+            and len(posed) >= frames - 2
+        ):
             break
     mgr.close()
     evs = [e for _, e in events.drain()]
@@ -117,8 +142,12 @@ def run(frames: int = 60, change_at: int = 20, te_shift_ms: float = 0.05, bridge
     if tmp is not None:
         tmp.cleanup()
     return {
-        "bridge": bridge, "frames": frames, "change_at": change_at, "frame_s": frame_s,
-        "header_to_pose_s": first_after, "header_to_new_pipeline_pose_s": first_new,
+        "bridge": bridge,
+        "frames": frames,
+        "change_at": change_at,
+        "frame_s": frame_s,
+        "header_to_pose_s": first_after,
+        "header_to_new_pipeline_pose_s": first_new,
         "frames_after_header": frames - change_at,
         "posed_after_header": len({f for f in frames_seen if f >= change_at}),
         "posed_twice": len(frames_seen) - len(set(frames_seen)),
@@ -129,7 +158,9 @@ def run(frames: int = 60, change_at: int = 20, te_shift_ms: float = 0.05, bridge
         "session_events": [e.code for e in evs if e.code in SESSION_CODES],
         "pipeline_events": [c for x in got for c in x[4] if c in SESSION_CODES],
         "configure_s": [s.configure_s for s in sessions],
-        "silent_swaps": ig.silent_swaps, "tracking_off": ig.tracking_off, "identity_resets": ig.identity_resets,
+        "silent_swaps": ig.silent_swaps,
+        "tracking_off": ig.tracking_off,
+        "identity_resets": ig.identity_resets,
         "integrity": ig.text(),
     }
 
@@ -141,20 +172,30 @@ def main() -> None:
     ap.add_argument("--te-shift-ms", type=float, default=0.05)
     ap.add_argument("--no-bridge", action="store_true")
     ap.add_argument("--small", action="store_true", help="the small protocol instead of the paper's")
-    ap.add_argument("--same-data", action="store_true",
-                    help="the lines after the change as simulated for the old TE (default: for the new one)")
+    ap.add_argument(
+        "--same-data",
+        action="store_true",
+        help="the lines after the change as simulated for the old TE (default: for the new one)",
+    )
     args = ap.parse_args()
-    r = run(args.frames, args.change_at, args.te_shift_ms, not args.no_bridge, args.small,
-            resimulate=not args.same_data)
-    print(f"bridge {'on' if r['bridge'] else 'off'}: TE change at frame {r['change_at']} of {r['frames']} "
-          f"(frame time {r['frame_s'] * 1e3:.1f} ms); configure times {r['configure_s']}")
+    r = run(
+        args.frames, args.change_at, args.te_shift_ms, not args.no_bridge, args.small, resimulate=not args.same_data
+    )
+    print(
+        f"bridge {'on' if r['bridge'] else 'off'}: TE change at frame {r['change_at']} of {r['frames']} "
+        f"(frame time {r['frame_s'] * 1e3:.1f} ms); configure times {r['configure_s']}"
+    )
     print(f"  header -> first pose of a frame after it: {r['header_to_pose_s']:.3f} s")
     print(f"  header -> first pose of the new pipeline: {r['header_to_new_pipeline_pose_s']:.3f} s")
-    print(f"  frames after the header posed: {r['posed_after_header']} / {r['frames_after_header']} "
-          f"(posed twice: {r['posed_twice']}); pose gaps median {r['median_gap_s'] * 1e3:.0f} ms, "
-          f"longest {r['longest_gap_s'] * 1e3:.0f} ms")
-    print(f"  frames after the header not posed: {r['missing_after_header']} "
-          f"({r['frames_dropped_events']} frame_dropped events)")
+    print(
+        f"  frames after the header posed: {r['posed_after_header']} / {r['frames_after_header']} "
+        f"(posed twice: {r['posed_twice']}); pose gaps median {r['median_gap_s'] * 1e3:.0f} ms, "
+        f"longest {r['longest_gap_s'] * 1e3:.0f} ms"
+    )
+    print(
+        f"  frames after the header not posed: {r['missing_after_header']} "
+        f"({r['frames_dropped_events']} frame_dropped events)"
+    )
     print(f"  session events: {' '.join(r['session_events'])}")
     print(f"  pipeline events: {' '.join(r['pipeline_events'])}")
     print(f"  integrity: {r['integrity']}")

@@ -27,8 +27,9 @@ def nudft_adjoint(traj: np.ndarray, data: np.ndarray, shape: tuple[int, int]) ->
     return (phase @ data.ravel()).reshape(shape)
 
 
-def gaussian_blobs(shape: tuple[int, int], centres_px: np.ndarray, sigma_px: float,
-                   amplitudes: np.ndarray | None = None) -> np.ndarray:
+def gaussian_blobs(
+    shape: tuple[int, int], centres_px: np.ndarray, sigma_px: float, amplitudes: np.ndarray | None = None
+) -> np.ndarray:
     """Sum of Gaussian blobs at ``centres_px: (n, 2)`` (x_read, y_phase) pixels from the FOV centre."""
     ny, nx = shape
     y, x = np.mgrid[:ny, :nx]
@@ -41,8 +42,9 @@ def gaussian_blobs(shape: tuple[int, int], centres_px: np.ndarray, sigma_px: flo
     return img
 
 
-def blob_kspace(traj: np.ndarray, centres_px: np.ndarray, sigma_px: float,
-                amplitudes: np.ndarray | None = None) -> np.ndarray:
+def blob_kspace(
+    traj: np.ndarray, centres_px: np.ndarray, sigma_px: float, amplitudes: np.ndarray | None = None
+) -> np.ndarray:
     """Analytic (continuous) spectrum of :func:`gaussian_blobs` at ``traj`` (exact for sigma >= 1 px)."""
     k = np.asarray(traj, dtype=np.float64)
     amplitudes = np.ones(len(centres_px)) if amplitudes is None else amplitudes
@@ -135,9 +137,17 @@ class ForecastTemplates:
             sign = -1.0 if h.is_echo_reversed(e) else 1.0
             t = h.te_ms[e] * 1e-3 + sign * (s[None, :] - np.asarray(centers)[e][:, None]) * h.sample_time_us * 1e-6
             with_device = forecast_echo(w, pos, z, f, k_all[e], t, kz[e], eps=self.eps)
-            background = separable_background_echo(np.full((n_u, n_v), spins.weight), step,
-                                                   (spins.u_px[0], spins.v_px[0]), np.ones(n_w), spins.z_mm,
-                                                   k_all[e], t, kz[e], eps=self.eps)
+            background = separable_background_echo(
+                np.full((n_u, n_v), spins.weight),
+                step,
+                (spins.u_px[0], spins.v_px[0]),
+                np.ones(n_w),
+                spins.z_mm,
+                k_all[e],
+                t,
+                kz[e],
+                eps=self.eps,
+            )
             decay = np.exp(-t / (self.t2star_ms * 1e-3)) if self.t2star_ms is not None else 1.0
             out[e] = (with_device - background) * decay
         return out
@@ -171,8 +181,16 @@ def golden_angle_sampling(header, centers=None):
     return sampling
 
 
-def synthetic_frames(header, template: BlobTemplate, positions_px, n_frames: int, noise: float = 0.02,
-                     seed: int = 1, plane: int = 0, sampling=None):
+def synthetic_frames(
+    header,
+    template: BlobTemplate,
+    positions_px,
+    n_frames: int,
+    noise: float = 0.02,
+    seed: int = 1,
+    plane: int = 0,
+    sampling=None,
+):
     """Frames of devices that move: ``positions_px(t_s) -> (n_devices, 2)`` (x_read, y_phase) px.
 
     Each profile sees the devices where they are at its own acquisition time (TR per profile); echo 0 also
@@ -212,9 +230,21 @@ def synthetic_frames(header, template: BlobTemplate, positions_px, n_frames: int
                 k[e] = k[e, ..., ::-1]
         t_mid = (first_tr + 0.5 * (tr_index.min() + tr_index.max())) * tr_s
         first_tr += header.profiles_per_frame
-        frame = Frame(header=header, frame=r, plane=plane, profiles=profiles, kspace=k.astype(np.complex64),
-                      reversed=rev, received=np.ones((header.n_echoes, p), bool), angles_rad=angles,
-                      centers=centers, tr_index=tr_index, time_s=t_mid, first_line_ns=0, last_line_ns=0)
+        frame = Frame(
+            header=header,
+            frame=r,
+            plane=plane,
+            profiles=profiles,
+            kspace=k.astype(np.complex64),
+            reversed=rev,
+            received=np.ones((header.n_echoes, p), bool),
+            angles_rad=angles,
+            centers=centers,
+            tr_index=tr_index,
+            time_s=t_mid,
+            first_line_ns=0,
+            last_line_ns=0,
+        )
         yield frame, np.asarray(positions_px(t_mid))
 
 
@@ -241,17 +271,33 @@ def frame_lines(frame, numbering=None, with_traj: bool = False, tick_us: float =
             profile = int(frame.profiles[j]) if numbering is None else int(numbering[frame.profiles[j]])
             t_ms = (first_tr + frame.tr_index[j]) * h.tr_ms + h.te_ms[e]
             traj = None if k is None else np.ascontiguousarray(k[e, j, ::-1] if rev else k[e, j])
-            out.append(ReadoutLine(
-                measurement_uid=h.measurement_uid, scan_counter=len(out),
-                acquisition_time_stamp=int(round(t_ms * 1000 / tick_us)), sent_ns=0, flags=flags,
-                idx=EncodingIdx(profile, e, frame.frame, frame.plane), data=frame.kspace[e, :, j],
-                center_sample=h.readout_center, read_dir=geometry.read_dir, phase_dir=geometry.phase_dir,
-                slice_dir=geometry.slice_dir, sample_time_us=h.sample_time_us, traj=traj))
+            out.append(
+                ReadoutLine(
+                    measurement_uid=h.measurement_uid,
+                    scan_counter=len(out),
+                    acquisition_time_stamp=int(round(t_ms * 1000 / tick_us)),
+                    sent_ns=0,
+                    flags=flags,
+                    idx=EncodingIdx(profile, e, frame.frame, frame.plane),
+                    data=frame.kspace[e, :, j],
+                    center_sample=h.readout_center,
+                    read_dir=geometry.read_dir,
+                    phase_dir=geometry.phase_dir,
+                    slice_dir=geometry.slice_dir,
+                    sample_time_us=h.sample_time_us,
+                    traj=traj,
+                )
+            )
     return out
 
 
-def golden_angle_speed(n_frames: int = 144, methods=("auto", "pipe_menon"), passes: int = 3,
-                       scenario: str = "spheres-stationary", golden: bool = True) -> dict:
+def golden_angle_speed(
+    n_frames: int = 144,
+    methods=("auto", "pipe_menon"),
+    passes: int = 3,
+    scenario: str = "spheres-stationary",
+    golden: bool = True,
+) -> dict:
     """Per-frame cost and accuracy of the shipped chain (configs/spheres.toml) on a golden-angle stream.
 
     The paper protocol with ``angles_rad`` in golden-angle steps (111.246 deg), ``n_profiles = n_frames x
@@ -301,9 +347,15 @@ def golden_angle_speed(n_frames: int = 144, methods=("auto", "pipe_menon"), pass
                     timed.append(res.processing_ms)
         ev = evaluate_poses(sc.truth, poses)
         report[method] = {
-            "frames": len(timed), "p50_ms": float(np.percentile(timed, 50)), "p99_ms": float(np.percentile(timed, 99)),
-            "max_ms": float(np.max(timed)), "mean_mm": ev.mean_mm, "p95_mm": ev.p95_mm, "swaps": ev.identity_swaps,
-            "frames_lost": ev.frames_lost, "patterns": dict(pipe.ctx.patterns.counters),
+            "frames": len(timed),
+            "p50_ms": float(np.percentile(timed, 50)),
+            "p99_ms": float(np.percentile(timed, 99)),
+            "max_ms": float(np.max(timed)),
+            "mean_mm": ev.mean_mm,
+            "p95_mm": ev.p95_mm,
+            "swaps": ev.identity_swaps,
+            "frames_lost": ev.frames_lost,
+            "patterns": dict(pipe.ctx.patterns.counters),
         }
     return report
 
@@ -315,10 +367,12 @@ if __name__ == "__main__":  # .venv/bin/python tests/pipelines_helpers.py golden
     if len(sys.argv) < 2 or sys.argv[1] not in ("golden-angle", "bit-reversed"):
         sys.exit("usage: pipelines_helpers.py golden-angle|bit-reversed [n_frames] [method,method] [scenario]")
     args = sys.argv[2:]
-    result = golden_angle_speed(int(args[0]) if args else 144,
-                                tuple(args[1].split(",")) if len(args) > 1 else ("auto", "pipe_menon"),
-                                scenario=args[2] if len(args) > 2 else "spheres-stationary",
-                                golden=sys.argv[1] == "golden-angle")
+    result = golden_angle_speed(
+        int(args[0]) if args else 144,
+        tuple(args[1].split(",")) if len(args) > 1 else ("auto", "pipe_menon"),
+        scenario=args[2] if len(args) > 2 else "spheres-stationary",
+        golden=sys.argv[1] == "golden-angle",
+    )
     for method, row in result.items():
         print(method, json.dumps(row))
 

@@ -32,9 +32,17 @@ _S = math.sqrt(0.5)
 OBLIQUE = PlaneGeometry((12.5, -3.0, 40.0), (_S, _S, 0.0), (0.0, 0.0, 1.0), (_S, -_S, 0.0))
 
 
-def make_header(n_planes: int = 1, n_echoes: int = 4, n_profiles: int = 32, acceleration: int = 4,
-                n_samples: int = 64, oversampling: int = 2, n_coils: int = 2, uid: str = "meas-001",
-                planes: tuple[PlaneGeometry, ...] | None = None) -> SequenceHeader:
+def make_header(
+    n_planes: int = 1,
+    n_echoes: int = 4,
+    n_profiles: int = 32,
+    acceleration: int = 4,
+    n_samples: int = 64,
+    oversampling: int = 2,
+    n_coils: int = 2,
+    uid: str = "meas-001",
+    planes: tuple[PlaneGeometry, ...] | None = None,
+) -> SequenceHeader:
     te = tuple(1.73 + 1.45 * e for e in range(n_echoes))
     return SequenceHeader(
         measurement_uid=uid,
@@ -56,8 +64,17 @@ def make_header(n_planes: int = 1, n_echoes: int = 4, n_profiles: int = 32, acce
     )
 
 
-def make_line(header: SequenceHeader, frame: int, j: int, echo: int, plane: int, rng: np.random.Generator,
-              scan_counter: int = 0, with_traj: bool = False, flags: int = 0) -> ReadoutLine:
+def make_line(
+    header: SequenceHeader,
+    frame: int,
+    j: int,
+    echo: int,
+    plane: int,
+    rng: np.random.Generator,
+    scan_counter: int = 0,
+    with_traj: bool = False,
+    flags: int = 0,
+) -> ReadoutLine:
     """Profile ``j`` of undersampled ``frame`` of ``plane``, echo ``echo``; odd echoes reversed."""
     per_frame = header.profiles_per_frame
     profile = (frame % header.acceleration) * per_frame + j
@@ -89,8 +106,9 @@ def make_line(header: SequenceHeader, frame: int, j: int, echo: int, plane: int,
     )
 
 
-def make_lines(header: SequenceHeader, n_frames: int, rng: np.random.Generator,
-               with_traj: bool = False) -> list[ReadoutLine]:
+def make_lines(
+    header: SequenceHeader, n_frames: int, rng: np.random.Generator, with_traj: bool = False
+) -> list[ReadoutLine]:
     """A whole stream: frames of every plane in turn, profile-major, all echoes of a profile together."""
     out = []
     per_frame = header.profiles_per_frame
@@ -103,8 +121,11 @@ def make_lines(header: SequenceHeader, n_frames: int, rng: np.random.Generator,
                         flags |= flags_of(AcqFlag.FIRST_IN_REPETITION)
                     if j == per_frame - 1 and echo == header.n_echoes - 1:
                         flags |= flags_of(AcqFlag.LAST_IN_REPETITION)
-                    out.append(make_line(header, frame, j, echo, plane, rng, scan_counter=len(out),
-                                         with_traj=with_traj, flags=flags))
+                    out.append(
+                        make_line(
+                            header, frame, j, echo, plane, rng, scan_counter=len(out), with_traj=with_traj, flags=flags
+                        )
+                    )
     last = out[-1]
     out[-1] = dataclasses.replace(last, flags=last.flags | AcqFlag.LAST_IN_MEASUREMENT.bit)
     return out
@@ -112,7 +133,10 @@ def make_lines(header: SequenceHeader, n_frames: int, rng: np.random.Generator,
 
 def make_pose_frame() -> PoseFrame:
     return PoseFrame(
-        measurement_uid="meas-001", frame=17, plane=1, acquisition_time_s=1.75,
+        measurement_uid="meas-001",
+        frame=17,
+        plane=1,
+        acquisition_time_s=1.75,
         devices=(
             DevicePose(0, (1.5, -2.25, 30.0), (1.5, 30.0), (0.0, 0.5, -1.0), 0.93, "tracking", (0.12, 40.0, 0.25)),
             DevicePose(3, (0.0, 4.0, -8.0), (4.0, -8.0), (0.0, 0.0, 0.0), 0.12, "coasting"),
@@ -122,28 +146,53 @@ def make_pose_frame() -> PoseFrame:
 
 
 def make_image(rng: np.random.Generator, kind: str = "pc") -> Image:
-    return Image(measurement_uid="meas-001", frame=4, plane=0, kind=kind,
-                 data=rng.standard_normal((24, 32)).astype(np.float32), pixel_spacing_mm=(1.2, 1.25),
-                 geometry=OBLIQUE)
+    return Image(
+        measurement_uid="meas-001",
+        frame=4,
+        plane=0,
+        kind=kind,
+        data=rng.standard_normal((24, 32)).astype(np.float32),
+        pixel_spacing_mm=(1.2, 1.25),
+        geometry=OBLIQUE,
+    )
 
 
 def make_metrics() -> FrameMetrics:
-    return FrameMetrics(measurement_uid="meas-001", frame=4, plane=0, lines_expected=48, lines_received=47,
-                        lines_missing=1, lines_duplicate=2, first_line_ns=SENT_NS0, last_line_ns=SENT_NS0 + 99_000,
-                        published_ns=SENT_NS0 + 150_000, stage_ms={"nufft": 3.25, "phase_correlation": 1.0},
-                        queue_depth=3, frames_dropped=1)
+    return FrameMetrics(
+        measurement_uid="meas-001",
+        frame=4,
+        plane=0,
+        lines_expected=48,
+        lines_received=47,
+        lines_missing=1,
+        lines_duplicate=2,
+        first_line_ns=SENT_NS0,
+        last_line_ns=SENT_NS0 + 99_000,
+        published_ns=SENT_NS0 + 150_000,
+        stage_ms={"nufft": 3.25, "phase_correlation": 1.0},
+        queue_depth=3,
+        frames_dropped=1,
+    )
 
 
 def make_event() -> Event:
-    return Event(level="warning", code="malformed_line", message="data: 1 non-finite values", time_ns=SENT_NS0,
-                 context={"scanner": "scanner0", "scan_counter": 12, "ratio": 0.5, "first": True})
+    return Event(
+        level="warning",
+        code="malformed_line",
+        message="data: 1 non-finite values",
+        time_ns=SENT_NS0,
+        context={"scanner": "scanner0", "scan_counter": 12, "ratio": 0.5, "first": True},
+    )
 
 
 def make_status() -> Status:
-    return Status(server_version="0.1.0", uptime_s=12.5,
-                  config={"stage": [{"name": "nufft", "eps": 1e-6}, {"name": "tracker", "gate": None}]},
-                  counters={"lines": 12000, "frames": 250},
-                  sessions=({"scanner": "scanner0", "measurement_uid": "meas-001", "state": "streaming"},))
+    return Status(
+        server_version="0.1.0",
+        uptime_s=12.5,
+        config={"stage": [{"name": "nufft", "eps": 1e-6}, {"name": "tracker", "gate": None}]},
+        counters={"lines": 12000, "frames": 250},
+        sessions=({"scanner": "scanner0", "measurement_uid": "meas-001", "state": "streaming"},),
+    )
 
 
 def make_plane_request() -> PlaneRequest:
@@ -152,5 +201,13 @@ def make_plane_request() -> PlaneRequest:
 
 def make_follow_request() -> PlaneRequest:
     """A request of the server's plane_follow stage: it says why and which frame it was computed from."""
-    return PlaneRequest(plane=0, geometry=OBLIQUE, source="plane_follow device 0", time_ns=SENT_NS0,
-                        reason="follow_clamped", measurement_uid="meas-001", frame=41, from_plane=1)
+    return PlaneRequest(
+        plane=0,
+        geometry=OBLIQUE,
+        source="plane_follow device 0",
+        time_ns=SENT_NS0,
+        reason="follow_clamped",
+        measurement_uid="meas-001",
+        frame=41,
+        from_plane=1,
+    )

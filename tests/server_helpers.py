@@ -36,8 +36,9 @@ def anatomical_chain():
     return parse_chain(ANATOMICAL_CHAIN, "tests/server_helpers.py")
 
 
-def synthetic_lines(header: SequenceHeader, n_frames: int, seed: int = 0, plane: int = 0,
-                    first_frame: int = 0) -> list[tuple[float, ReadoutLine]]:
+def synthetic_lines(
+    header: SequenceHeader, n_frames: int, seed: int = 0, plane: int = 0, first_frame: int = 0
+) -> list[tuple[float, ReadoutLine]]:
     """Lines of ``n_frames`` frames of noise, flagged and timed like the scanner acquires them.
 
     Profile-major, echo-minor; odd echoes ACQ_IS_REVERSE; FIRST/LAST_IN_REPETITION on the first/last line
@@ -60,13 +61,23 @@ def synthetic_lines(header: SequenceHeader, n_frames: int, seed: int = 0, plane:
                 if e % 2:
                     flags |= AcqFlag.IS_REVERSE.bit
                 t = (rep * per + j) * tr_s + header.te_ms[e] * 1e-3
-                data = (rng.standard_normal((header.n_coils, header.n_samples))
-                        + 1j * rng.standard_normal((header.n_coils, header.n_samples))).astype(np.complex64)
+                data = (
+                    rng.standard_normal((header.n_coils, header.n_samples))
+                    + 1j * rng.standard_normal((header.n_coils, header.n_samples))
+                ).astype(np.complex64)
                 line = ReadoutLine(
-                    measurement_uid=header.measurement_uid, scan_counter=len(out),
-                    acquisition_time_stamp=int(round(t * 1e6 / header.tick_us)), sent_ns=0, flags=flags,
-                    idx=EncodingIdx(first + j, e, rep, plane), data=data, center_sample=header.readout_center,
-                    position=g.position_mm, read_dir=g.read_dir, phase_dir=g.phase_dir, slice_dir=g.slice_dir,
+                    measurement_uid=header.measurement_uid,
+                    scan_counter=len(out),
+                    acquisition_time_stamp=int(round(t * 1e6 / header.tick_us)),
+                    sent_ns=0,
+                    flags=flags,
+                    idx=EncodingIdx(first + j, e, rep, plane),
+                    data=data,
+                    center_sample=header.readout_center,
+                    position=g.position_mm,
+                    read_dir=g.read_dir,
+                    phase_dir=g.phase_dir,
+                    slice_dir=g.slice_dir,
                     sample_time_us=header.sample_time_us,
                 )
                 out.append((t, line))
@@ -92,8 +103,16 @@ class ServerProcess:
     :meth:`terminate`: a test never writes into the user's cache.
     """
 
-    def __init__(self, config: str | Path, *extra: str, port: int | None = None, log_path: Path | None = None,
-                 cache_dir: Path | None = None, scheme: str = "tcp", listen: bool = True):
+    def __init__(
+        self,
+        config: str | Path,
+        *extra: str,
+        port: int | None = None,
+        log_path: Path | None = None,
+        cache_dir: Path | None = None,
+        scheme: str = "tcp",
+        listen: bool = True,
+    ):
         self.port = port or free_port()
         self.endpoint = f"{scheme}/127.0.0.1:{self.port}"
         self.log_path = log_path
@@ -104,12 +123,23 @@ class ServerProcess:
             else:
                 cache_dir = self._own_cache = Path(tempfile.mkdtemp(prefix="smarttrack-cache-"))
         self.cache_dir = Path(cache_dir)
-        cmd = [sys.executable, "-m", "smarttrack.server.main", "--config", str(config),
-               *(["-l", self.endpoint] if listen else []), "--log-level", "INFO", "--cache-dir", str(self.cache_dir),
-               *extra]
+        cmd = [
+            sys.executable,
+            "-m",
+            "smarttrack.server.main",
+            "--config",
+            str(config),
+            *(["-l", self.endpoint] if listen else []),
+            "--log-level",
+            "INFO",
+            "--cache-dir",
+            str(self.cache_dir),
+            *extra,
+        ]
         self._log = open(log_path, "w") if log_path else subprocess.DEVNULL  # noqa: SIM115
-        self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT,
-                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        self.proc = subprocess.Popen(
+            cmd, cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1")
+        )
 
     @property
     def pid(self) -> int:

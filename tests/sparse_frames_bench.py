@@ -50,8 +50,12 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=40)
     args = ap.parse_args()
     make_header = small_header if args.small else paper_header
-    sc = make_scenario("spheres-linear", n_frames=args.frames, seed=1,
-                       header=make_header("sparse-bench", planes=SCENARIOS["spheres-linear"].planes))
+    sc = make_scenario(
+        "spheres-linear",
+        n_frames=args.frames,
+        seed=1,
+        header=make_header("sparse-bench", planes=SCENARIOS["spheres-linear"].planes),
+    )
     header = sc.header
     per = header.profiles_per_frame
     lines = [line for _, line in sc.lines()]
@@ -72,9 +76,12 @@ def main() -> None:
                 records.append(pose_record(pose_frame(f, r)))
                 codes += [e.code for e in r.events]
             ig = evaluate_integrity(sc.truth, records, codes)
-            print(f"keep {keep}/{per} of every third frame: stage_failed {codes.count('stage_failed')}  "
-                  f"tracking > 2 mm {ig.tracking_off}  p99 {ig.tracking_p99_mm:.3f} mm  max {ig.tracking_max_mm:.3f} mm"
-                  f"  silent swaps {ig.silent_swaps}  resets {ig.identity_resets}  diverged {ig.diverged}", flush=True)
+            print(
+                f"keep {keep}/{per} of every third frame: stage_failed {codes.count('stage_failed')}  "
+                f"tracking > 2 mm {ig.tracking_off}  p99 {ig.tracking_p99_mm:.3f} mm  max {ig.tracking_max_mm:.3f} mm"
+                f"  silent swaps {ig.silent_swaps}  resets {ig.identity_resets}  diverged {ig.diverged}",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

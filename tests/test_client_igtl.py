@@ -56,13 +56,23 @@ def rng():
     return np.random.default_rng(11)
 
 
-def _pose(frame: int, devices: list[tuple[int, tuple, str]], uid: str = "m1", t_s: float | None = None,
-          received_ns: int | None = None) -> PoseFrame:
+def _pose(
+    frame: int,
+    devices: list[tuple[int, tuple, str]],
+    uid: str = "m1",
+    t_s: float | None = None,
+    received_ns: int | None = None,
+) -> PoseFrame:
     t_s = 0.1 * frame + 0.05 if t_s is None else t_s
     received_ns = T0_NS + int((t_s + 0.05) * 1e9) if received_ns is None else received_ns
-    return PoseFrame(uid, frame, 0, t_s,
-                     tuple(DevicePose(i, p, (p[0], p[2]), (0.0, 0.0, 0.0), 1.0, s) for i, p, s in devices),
-                     Latency(received_ns, received_ns + 1_000_000, 1.0))
+    return PoseFrame(
+        uid,
+        frame,
+        0,
+        t_s,
+        tuple(DevicePose(i, p, (p[0], p[2]), (0.0, 0.0, 0.0), 1.0, s) for i, p, s in devices),
+        Latency(received_ns, received_ns + 1_000_000, 1.0),
+    )
 
 
 # ------------------------------------------------------------------------------------------ functional core
@@ -115,8 +125,10 @@ def test_pose_messages_stop_a_lost_device_and_say_so_once():
     lost: set[int] = set()
     tracked = [(0, (1.0, 2.0, 3.0), "tracking"), (1, (4.0, 5.0, 6.0), "coasting")]
     msgs = pose_messages(_pose(0, tracked), 10.0, lost)
-    assert [(type(m).__name__, m.device_name) for m in msgs] == [("TransformMessage", "Device0ToRAS"),
-                                                                  ("TransformMessage", "Device1ToRAS")]
+    assert [(type(m).__name__, m.device_name) for m in msgs] == [
+        ("TransformMessage", "Device0ToRAS"),
+        ("TransformMessage", "Device1ToRAS"),
+    ]
     assert np.allclose(msgs[1].matrix[:3, 3], [-4.0, -5.0, 6.0]) and msgs[1].timestamp == 10.0
     one_lost = [tracked[0], (1, (4.0, 5.0, 6.0), "lost")]
     msgs = pose_messages(_pose(1, one_lost), 10.1, lost)
@@ -124,8 +136,10 @@ def test_pose_messages_stop_a_lost_device_and_say_so_once():
     assert msgs[1].device_name == "Device1ToRAS" and msgs[1].code == StatusCode.NOT_FOUND
     assert [type(m).__name__ for m in pose_messages(_pose(2, one_lost), 10.2, lost)] == ["TransformMessage"]
     msgs = pose_messages(_pose(3, [tracked[0], (1, (4.0, 5.0, 6.0), "reacquired")]), 10.3, lost)
-    assert [(type(m).__name__, m.device_name) for m in msgs][1:] == [("StatusMessage", "Device1ToRAS"),
-                                                                      ("TransformMessage", "Device1ToRAS")]
+    assert [(type(m).__name__, m.device_name) for m in msgs][1:] == [
+        ("StatusMessage", "Device1ToRAS"),
+        ("TransformMessage", "Device1ToRAS"),
+    ]
     assert msgs[1].code == StatusCode.OK and not lost
 
 
@@ -134,8 +148,12 @@ def test_event_status_for_warnings_and_errors_only():
     assert event_status(info, 1.0) is None
     ev = Event("warning", "track_lost", "device 2 not seen for 0.5 s", T0_NS, {"device": 2, "frame": 40})
     st = event_status(ev, 1.0)
-    assert (st.device_name, st.code, st.subcode, st.error_name) == (EVENTS_DEVICE, StatusCode.NOT_FOUND, 1,
-                                                                    "track_lost")
+    assert (st.device_name, st.code, st.subcode, st.error_name) == (
+        EVENTS_DEVICE,
+        StatusCode.NOT_FOUND,
+        1,
+        "track_lost",
+    )
     assert st.status_string == "warning track_lost: device 2 not seen for 0.5 s (device 2, frame 40)"
     err = event_status(Event("error", "frame_failed_with_a_very_long_code", "boom", T0_NS), 1.0)
     assert (err.code, err.subcode, err.error_name) == (StatusCode.UNKNOWN_ERROR, 2, "frame_failed_with_a_")
@@ -165,13 +183,16 @@ def test_plane_request_from_a_ras_transform_is_in_scanner_lps():
     assert decode(encode(req), PlaneRequest) == req
 
 
-@pytest.mark.parametrize("name, change, reason", [
-    ("PLANE_0", lambda m: m.__setitem__((0, 1), 0.5), "not orthonormal"),
-    ("PLANE_0", lambda m: m.__setitem__((2, 2), 2.0), "not orthonormal"),
-    ("PLANE_0", lambda m: m.__setitem__((1, 3), np.nan), "finite"),
-    ("PLANE_8", lambda m: None, "beyond the 8 planes"),
-    ("PLANEX", lambda m: None, "not a plane request"),
-])
+@pytest.mark.parametrize(
+    "name, change, reason",
+    [
+        ("PLANE_0", lambda m: m.__setitem__((0, 1), 0.5), "not orthonormal"),
+        ("PLANE_0", lambda m: m.__setitem__((2, 2), 2.0), "not orthonormal"),
+        ("PLANE_0", lambda m: m.__setitem__((1, 3), np.nan), "finite"),
+        ("PLANE_8", lambda m: None, "beyond the 8 planes"),
+        ("PLANEX", lambda m: None, "not a plane request"),
+    ],
+)
 def test_plane_request_refuses_what_is_not_a_plane(name, change, reason):
     m = np.eye(4)
     change(m)
@@ -185,8 +206,9 @@ def test_scanner_clock_takes_the_least_late_arrival_and_prefers_the_mid_frame():
     # Lines of frame 0 (acquired 0 .. 0.1 s, mid 0.05 s) arrive 2 ms late; its last line at 0.1 s.
     p0 = _pose(0, [], t_s=0.05, received_ns=T0_NS + 102_000_000)
     assert clock.pose_time_s(p0) == pytest.approx(offset_s + 0.05 + 0.052, abs=1e-6)  # half a frame late
-    clock.observe_metrics(FrameMetrics("m1", 0, 0, 8, 8, 0, 0, T0_NS + 2_000_000, T0_NS + 102_000_000,
-                                       T0_NS + 110_000_000))
+    clock.observe_metrics(
+        FrameMetrics("m1", 0, 0, 8, 8, 0, 0, T0_NS + 2_000_000, T0_NS + 102_000_000, T0_NS + 110_000_000)
+    )
     assert clock.frame_time_s("m1", 0, 0) == pytest.approx(offset_s + 0.052, abs=1e-6)
     p1 = _pose(1, [], t_s=0.15, received_ns=T0_NS + 250_000_000)  # a late frame does not move the estimate
     assert clock.pose_time_s(p1) == pytest.approx(offset_s + 0.152, abs=1e-6)
@@ -272,8 +294,17 @@ def test_bridge_sends_transforms_and_status_for_a_lost_device_and_server_events(
         assert isinstance(st, StatusMessage) and st.code == StatusCode.NOT_FOUND and "lost" in st.status_string
         assert np.allclose(c.wait_for_message("Device0ToRAS", timeout=10).matrix[:3, 3], [-1.5, -2.0, 3.0])
         # A forced track_lost from the server, as the tracker publishes it
-        _put(server, k.events, Event("warning", "track_lost", "device 1 was not seen for 0.6 s", time.time_ns(),
-                                     {"device": 1, "frame": 1, "plane": 0}))
+        _put(
+            server,
+            k.events,
+            Event(
+                "warning",
+                "track_lost",
+                "device 1 was not seen for 0.6 s",
+                time.time_ns(),
+                {"device": 1, "frame": 1, "plane": 0},
+            ),
+        )
         _put(server, k.events, Event("info", "session_started", "not an alarm", time.time_ns()))
         ev = c.wait_for_message(EVENTS_DEVICE, timeout=10)
         assert isinstance(ev, StatusMessage) and ev.code == StatusCode.NOT_FOUND and ev.error_name == "track_lost"
@@ -310,8 +341,10 @@ def test_bridge_sends_rate_limited_images_with_their_matrix(zenoh_hub, bridge, r
 def test_plane_request_from_a_client_arrives_on_zenoh_and_a_bad_one_is_refused(zenoh_hub, bridge):
     _, _, server = zenoh_hub
     received: list[PlaneRequest] = []
-    sub = server.declare_subscriber(keys.ScannerKeys(scanner="s1").plane_request,
-                                    lambda s: received.append(decode(s.payload.to_bytes(), PlaneRequest)))
+    sub = server.declare_subscriber(
+        keys.ScannerKeys(scanner="s1").plane_request,
+        lambda s: received.append(decode(s.payload.to_bytes(), PlaneRequest)),
+    )
     c = _client(bridge)
     try:
         m = np.eye(4)

@@ -60,8 +60,15 @@ def test_transforms_match_the_truth_in_ras_and_land_on_the_bright_spots(scenario
     path, source = scenario_file
     config = tmp_path / "spheres-pc.toml"  # the shipped chain, publishing its phase-correlation product too
     config.write_text(f'base = "{CONFIG}"\nname = "spheres-pc"\n[stage.echo_product]\npublish = true\n')
-    server = ServerProcess(config, "--scanner", SCANNER, "--max-queued-frames", "64", log_path=tmp_path / "server.log",
-                           cache_dir=tmp_path / "cache")
+    server = ServerProcess(
+        config,
+        "--scanner",
+        SCANNER,
+        "--max-queued-frames",
+        "64",
+        log_path=tmp_path / "server.log",
+        cache_dir=tmp_path / "cache",
+    )
     try:
         server.wait_ready()
         p = argparse.ArgumentParser()
@@ -73,9 +80,26 @@ def test_transforms_match_the_truth_in_ras_and_land_on_the_bright_spots(scenario
                 try:
                     assert wait_for(lambda: bridge.n_clients == 1, 10)
                     stream = subprocess.run(
-                        [sys.executable, "-m", "smarttrack.client.main", "stream", "--mrd", str(path), "--scanner",
-                         SCANNER, "--rate", "2", "--wait-configured-s", "120", *client_args(server.port)],
-                        cwd=REPO, capture_output=True, text=True, timeout=240)
+                        [
+                            sys.executable,
+                            "-m",
+                            "smarttrack.client.main",
+                            "stream",
+                            "--mrd",
+                            str(path),
+                            "--scanner",
+                            SCANNER,
+                            "--rate",
+                            "2",
+                            "--wait-configured-s",
+                            "120",
+                            *client_args(server.port),
+                        ],
+                        cwd=REPO,
+                        capture_output=True,
+                        text=True,
+                        timeout=240,
+                    )
                     assert stream.returncode == 0, stream.stdout + stream.stderr + server.log_text()
                     assert wait_for(lambda: bridge.counters.frames >= N_FRAMES, 30), bridge.counters
                     time.sleep(0.5)  # the last messages on their way to the client
@@ -98,11 +122,15 @@ def test_transforms_match_the_truth_in_ras_and_land_on_the_bright_spots(scenario
     slice_ras = lps_to_ras(source.header.planes[0].slice_dir)
     in_plane, full, by_frame = [], [], {}
     for m in transforms:
-        dev = int(m.device_name[len("Device"):-len("ToRAS")])
+        dev = int(m.device_name[len("Device") : -len("ToRAS")])
         t_ras = m.matrix[:3, 3]
         assert np.array_equal(m.matrix[:3, :3], np.eye(3))
-        frames = [f for f, pose in poses.items() for d in pose.devices
-                  if d.id == dev and np.allclose(lps_to_ras(d.position_mm), t_ras, atol=1e-3)]
+        frames = [
+            f
+            for f, pose in poses.items()
+            for d in pose.devices
+            if d.id == dev and np.allclose(lps_to_ras(d.position_mm), t_ras, atol=1e-3)
+        ]
         assert frames, f"{m.device_name} at {t_ras} is no pose the server published"
         f = frames[0]
         by_frame.setdefault(f, {})[dev] = t_ras
@@ -111,8 +139,10 @@ def test_transforms_match_the_truth_in_ras_and_land_on_the_bright_spots(scenario
         full.append(np.linalg.norm(diff[nearest]))
         in_plane.append(np.linalg.norm(diff[nearest] - (diff[nearest] @ slice_ras) * slice_ras))
     in_plane, full = np.asarray(in_plane), np.asarray(full)
-    print(f"TRANSFORM vs truth in RAS over {len(full)} transforms: in-plane median {np.median(in_plane):.3f} mm, "
-          f"max {in_plane.max():.3f} mm; 3D median {np.median(full):.3f} mm, max {full.max():.3f} mm")
+    print(
+        f"TRANSFORM vs truth in RAS over {len(full)} transforms: in-plane median {np.median(in_plane):.3f} mm, "
+        f"max {in_plane.max():.3f} mm; 3D median {np.median(full):.3f} mm, max {full.max():.3f} mm"
+    )
     assert in_plane.max() < 0.5
 
     # The PC image's bright spots are where the TRANSFORMs of the same frame are.
@@ -129,7 +159,7 @@ def test_transforms_match_the_truth_in_ras_and_land_on_the_bright_spots(scenario
         for t_ras in by_frame[frame].values():
             i, j = (inv @ [*t_ras, 1.0])[:2]
             col, row = int(round(i)), int(round(j))
-            win = img[row - 3:row + 4, col - 3:col + 4]
+            win = img[row - 3 : row + 4, col - 3 : col + 4]
             peak_row, peak_col = np.unravel_index(np.argmax(win), win.shape)
             assert abs(peak_row - 3) <= 1 and abs(peak_col - 3) <= 1, (frame, t_ras, (row, col))
         checked += 1

@@ -29,8 +29,13 @@ CONFIG = REPO / "configs" / "spheres.toml"
 
 
 def _client(*argv: str, log: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "smarttrack.client.main", *argv], cwd=REPO,
-                            stdout=log.open("w"), stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    return subprocess.Popen(
+        [sys.executable, "-m", "smarttrack.client.main", *argv],
+        cwd=REPO,
+        stdout=log.open("w"),
+        stderr=subprocess.STDOUT,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -51,21 +56,41 @@ def scenario_file(tmp_path_factory):
 def test_client_stream_watch_record_track_the_spheres_within_pipeline_accuracy(scenario_file, cache, tmp_path):
     path, source = scenario_file
     # Frames queue up rather than drop here (a loaded test machine): this test is about correct poses.
-    server = ServerProcess(CONFIG, "--scanner", "live", "--max-queued-frames", "64", log_path=tmp_path / "server.log",
-                           cache_dir=cache)
+    server = ServerProcess(
+        CONFIG, "--scanner", "live", "--max-queued-frames", "64", log_path=tmp_path / "server.log", cache_dir=cache
+    )
     try:
         server.wait_ready()
         zenoh = client_args(server.port)
-        watch = _client("watch", "--scanner", "live", "--jsonl", str(tmp_path / "watch.jsonl"), *zenoh,
-                        log=tmp_path / "watch.log")
-        record = _client("record", "--scanner", "live", "--out", str(tmp_path / "rec"), *zenoh,
-                         log=tmp_path / "record.log")
+        watch = _client(
+            "watch", "--scanner", "live", "--jsonl", str(tmp_path / "watch.jsonl"), *zenoh, log=tmp_path / "watch.log"
+        )
+        record = _client(
+            "record", "--scanner", "live", "--out", str(tmp_path / "rec"), *zenoh, log=tmp_path / "record.log"
+        )
         for name in ("watch", "record"):  # both subscribed before the first frame
             assert wait_for(lambda n=name: "(Ctrl-C to stop)" in (tmp_path / f"{n}.log").read_text(), 30), name
         stream = subprocess.run(
-            [sys.executable, "-m", "smarttrack.client.main", "stream", "--mrd", str(path), "--scanner", "live",
-             "--rate", "2", "--wait-configured-s", "120", *zenoh],
-            cwd=REPO, capture_output=True, text=True, timeout=240)
+            [
+                sys.executable,
+                "-m",
+                "smarttrack.client.main",
+                "stream",
+                "--mrd",
+                str(path),
+                "--scanner",
+                "live",
+                "--rate",
+                "2",
+                "--wait-configured-s",
+                "120",
+                *zenoh,
+            ],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=240,
+        )
         assert stream.returncode == 0, stream.stdout + stream.stderr + server.log_text()
         assert f"streamed {len(source.lines)} lines" in stream.stdout
         wait_for(lambda: (tmp_path / "watch.jsonl").read_text().count('"type": "poses"') >= N_FRAMES, 20)
@@ -104,11 +129,37 @@ def test_client_stream_watch_record_track_the_spheres_within_pipeline_accuracy(s
 def test_client_soak_reports_latency_losses_memory_and_accuracy(cache, tmp_path):
     out = tmp_path / "soak"
     proc = subprocess.run(
-        [sys.executable, "-m", "smarttrack.client.main", "soak", "--scenario", "spheres-linear", "--small",
-         "--frames", "24", "--duration-s", "6", "--rate", "1", "--out", str(out), "--streams-dir",
-         str(tmp_path / "streams"), "--cache-dir", str(cache), "--warmup-s", "2", "--spawn-server",
-         "--config", str(CONFIG)],
-        cwd=REPO, capture_output=True, text=True, timeout=300)
+        [
+            sys.executable,
+            "-m",
+            "smarttrack.client.main",
+            "soak",
+            "--scenario",
+            "spheres-linear",
+            "--small",
+            "--frames",
+            "24",
+            "--duration-s",
+            "6",
+            "--rate",
+            "1",
+            "--out",
+            str(out),
+            "--streams-dir",
+            str(tmp_path / "streams"),
+            "--cache-dir",
+            str(cache),
+            "--warmup-s",
+            "2",
+            "--spawn-server",
+            "--config",
+            str(CONFIG),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     report = json.loads((out / "report.json").read_text())
     assert report["lines"]["lost"] == 0

@@ -26,8 +26,7 @@ def test_client_prepare_builds_the_templates_once_and_then_finds_them(tmp_path, 
     cache = tmp_path / "cache"
     chain = load_chain(CONFIG)
     assert templates_cached(chain, header, cache) is False
-    assert main(["prepare", "--header", str(header_file), "--config", CONFIG, "--cache-dir", str(cache),
-                 "--json"]) == 0
+    assert main(["prepare", "--header", str(header_file), "--config", CONFIG, "--cache-dir", str(cache), "--json"]) == 0
     first = json.loads(capsys.readouterr().out)
     assert first["templates"] == "miss" and first["header_hash"] == header.reconstruction_hash()
     built = [path for path, size in first["created"] if path.startswith("templates/") and size > 0]
@@ -52,8 +51,7 @@ def test_client_prepare_builds_the_templates_once_and_then_finds_them(tmp_path, 
 
 def test_client_prepare_refuses_what_it_cannot_use(tmp_path, capsys):
     cache = str(tmp_path / "cache")
-    assert main(["prepare", "--header", str(tmp_path / "missing.json"), "--config", CONFIG, "--cache-dir",
-                 cache]) == 2
+    assert main(["prepare", "--header", str(tmp_path / "missing.json"), "--config", CONFIG, "--cache-dir", cache]) == 2
     assert "missing.json" in capsys.readouterr().err
     mrd_as_header = tmp_path / "scan.h5"
     mrd_as_header.write_bytes(b"")
@@ -65,6 +63,5 @@ def test_client_prepare_refuses_what_it_cannot_use(tmp_path, capsys):
     assert "bad.json" in capsys.readouterr().err
     tiny = small_header("prep-tiny", matrix=(4, 4), fov_mm=(4.8, 4.8), n_samples=8, sample_time_us=144.0)
     (tmp_path / "tiny.json").write_text(json.dumps(header_to_dict(tiny)))
-    assert main(["prepare", "--header", str(tmp_path / "tiny.json"), "--config", CONFIG, "--cache-dir",
-                 cache]) == 1
+    assert main(["prepare", "--header", str(tmp_path / "tiny.json"), "--config", CONFIG, "--cache-dir", cache]) == 1
     assert "cannot serve" in capsys.readouterr().err

@@ -69,7 +69,6 @@ def test_report_reads_rss_and_growth_and_latency():
     assert end_to_end_latency_ms([], {}).size == 0
 
 
-
 def test_stamps_give_the_tick_of_a_header_without_one_and_looping_uses_it():
     import dataclasses
 

@@ -37,32 +37,52 @@ N_FRAMES = 48  # 3.2 s of scan at the small protocol; the cold template takes se
 
 @pytest.fixture(scope="module")
 def scenario():
-    return make_scenario("spheres-linear", header=offcentre_reversed_echoes(small_header("vendor-live")),
-                         n_frames=N_FRAMES, seed=3)
+    return make_scenario(
+        "spheres-linear", header=offcentre_reversed_echoes(small_header("vendor-live")), n_frames=N_FRAMES, seed=3
+    )
 
 
 def test_vendor_file_streamed_live_into_a_cold_server_tracks_as_our_own_stream(scenario, tmp_path):
     written = write_scenario(tmp_path / "vendor.h5", scenario, CONVENTIONS["vendor"])
     source = mrd_source(written.path)
-    source = dataclasses.replace(source, truth=GroundTruth.load(written.path.with_suffix(".truth.jsonl")),
-                                 n_devices=len(scenario.truth.frames[0].position_mm))
+    source = dataclasses.replace(
+        source,
+        truth=GroundTruth.load(written.path.with_suffix(".truth.jsonl")),
+        n_devices=len(scenario.truth.frames[0].position_mm),
+    )
     codes = {e.code for e in source.events}
     assert {"tick_inferred", "channel_mask_empty"} <= codes, codes  # said, not silently assumed
 
-    ours = evaluate_poses(scenario.truth, [
-        pose_record(pose_frame(f, r))
-        for f, r in replay_lines(Pipeline(load_chain(CONFIG), cache_dir=tmp_path / "replay-cache"),
-                                 scenario.header, (ln for _, ln in scenario.lines()))])
+    ours = evaluate_poses(
+        scenario.truth,
+        [
+            pose_record(pose_frame(f, r))
+            for f, r in replay_lines(
+                Pipeline(load_chain(CONFIG), cache_dir=tmp_path / "replay-cache"),
+                scenario.header,
+                (ln for _, ln in scenario.lines()),
+            )
+        ],
+    )
 
-    server = ServerProcess(CONFIG, "--scanner", "vendor", log_path=tmp_path / "server.log",
-                           cache_dir=tmp_path / "empty-cache")
+    server = ServerProcess(
+        CONFIG, "--scanner", "vendor", log_path=tmp_path / "server.log", cache_dir=tmp_path / "empty-cache"
+    )
     try:
         server.wait_ready()
         p = argparse.ArgumentParser()
         add_zenoh_arguments(p, "client")
         with open_session(p.parse_args(client_args(server.port))) as session:
-            result = run_live(session, ScannerKeys("smart", "vendor"), source, 1.0, None, threading.Event(),
-                              loop=False, wait_configured=False)
+            result = run_live(
+                session,
+                ScannerKeys("smart", "vendor"),
+                source,
+                1.0,
+                None,
+                threading.Event(),
+                loop=False,
+                wait_configured=False,
+            )
     finally:
         assert server.terminate() == 0, server.log_text()
     frames = [r.message.frame for r in result.poses]
@@ -72,7 +92,9 @@ def test_vendor_file_streamed_live_into_a_cold_server_tracks_as_our_own_stream(s
     acc = track_accuracy(result, first_pass=True)
     assert acc is not None
     live = acc[0]
-    print(f"vendor file live from a cold server: {live['mean_mm']:.3f} mm ({live['identity_swaps']} swaps); "
-          f"our conventions replayed: {ours.mean_mm:.3f} mm ({ours.identity_swaps} swaps)")
+    print(
+        f"vendor file live from a cold server: {live['mean_mm']:.3f} mm ({live['identity_swaps']} swaps); "
+        f"our conventions replayed: {ours.mean_mm:.3f} mm ({ours.identity_swaps} swaps)"
+    )
     assert live["identity_swaps"] == 0 and ours.identity_swaps == 0
     assert abs(live["mean_mm"] - ours.mean_mm) <= 0.02, (live, ours)

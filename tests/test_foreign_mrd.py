@@ -87,7 +87,7 @@ def test_foreign_file_is_plain_mrd_that_ismrmrd_reads(files, stream, name):
     assert doc.sequenceParameters.TE == list(h.te_ms) and doc.sequenceParameters.TR == [h.tr_ms]
     assert doc.acquisitionSystemInformation.receiverChannels == h.n_coils
     assert len(acqs) == ff.n_noise + len(lines) == 2 + 8 * h.profiles_per_frame * h.n_echoes
-    noise, imaging = acqs[:ff.n_noise], acqs[ff.n_noise:]
+    noise, imaging = acqs[: ff.n_noise], acqs[ff.n_noise :]
     assert all(a.isFlagSet(ismrmrd.ACQ_IS_NOISE_MEASUREMENT) and a.trajectory_dimensions == 0 for a in noise)
     assert not any(a.isFlagSet(ismrmrd.ACQ_IS_NOISE_MEASUREMENT) for a in imaging)
     assert [a.scan_counter for a in acqs] == list(range(1, len(acqs) + 1))
@@ -99,7 +99,7 @@ def test_foreign_file_holds_what_its_convention_says(files, stream, name):
     ff = files[name]
     conv = ff.convention
     _, acqs, _, _ = _read(ff.path)
-    imaging = acqs[ff.n_noise:]
+    imaging = acqs[ff.n_noise :]
     for (t, line), acq in zip(lines, imaging, strict=True):
         e, p = line.idx.contrast, line.idx.kspace_encode_step_1
         np.testing.assert_array_equal(acq.data, line.data)  # as acquired: reversed echoes stay reversed
@@ -131,7 +131,7 @@ def test_vendor_stamps_give_the_tick_back_against_tr(files, stream):
     h, _ = stream
     ff = files["vendor"]
     _, acqs, _, _ = _read(ff.path)
-    first_echo = [a.acquisition_time_stamp for a in acqs[ff.n_noise:] if a.idx.contrast == 0]
+    first_echo = [a.acquisition_time_stamp for a in acqs[ff.n_noise :] if a.idx.contrast == 0]
     assert first_echo[0] >= 14_400_000  # a clock since midnight, not since the first line
     assert infer_tick_us(first_echo, h.tr_ms) == pytest.approx(2500.0, rel=0.02)
 
@@ -163,7 +163,7 @@ def test_golden_angle_file_has_a_new_pattern_every_repetition(tmp_path):
     assert doc.encoding[0].encodingLimits.kspace_encoding_step_1.maximum == h.n_profiles - 1 == 31
     assert sorted(ff.numbering.tolist()) == list(range(32))
     sets = {}
-    for a in acqs[ff.n_noise:]:
+    for a in acqs[ff.n_noise :]:
         sets.setdefault(a.idx.repetition, set()).add(a.idx.kspace_encode_step_1)
     assert sorted(sets) == [0, 1, 2, 3] and all(len(s) == h.profiles_per_frame for s in sets.values())
     assert set().union(*sets.values()) == set(range(32))
@@ -240,8 +240,10 @@ def test_foreign_file_tracks_as_well_as_our_own_stream(case, simulated, own_accu
     header, file_lines = read_mrd(ff.path)
     with file_lines:
         foreign = _evaluate(chain, cache, header, file_lines, sc.truth)
-    print(f"{case}: ours {ours.mean_mm:.3f} mm ({ours.identity_swaps} swaps), "
-          f"foreign {foreign.mean_mm:.3f} mm ({foreign.identity_swaps} swaps)")
+    print(
+        f"{case}: ours {ours.mean_mm:.3f} mm ({ours.identity_swaps} swaps), "
+        f"foreign {foreign.mean_mm:.3f} mm ({foreign.identity_swaps} swaps)"
+    )
     assert header.n_profiles == sc.header.n_profiles and header.profiles_per_frame == sc.header.profiles_per_frame
     assert header.tick_us == pytest.approx(CONVENTIONS[convention].tick_us, rel=0.02)
     assert foreign.n_frames == ours.n_frames == ACCURACY_FRAMES

@@ -64,7 +64,8 @@ def test_device_field_includes_shaft_outside_the_grid():
     chi_big = needle.rasterize((40, 40, 120), h, offset_mm=(0, 0, 6.0))
     big = field_shift_t(chi_big, h, B0, method="zero_pad", pad=2.0)
     ref = big[10:30, 10:30, 80:100]  # the small box inside the big grid (tip 6 mm above its centre)
-    without_shaft, _ = device_field_t(make_device("needle", direction=(0, 0, 1), tip="cone", shaft_length_mm=2.0),
-                                      (20, 20, 20), h, B0, (0, 0, 1))
+    without_shaft, _ = device_field_t(
+        make_device("needle", direction=(0, 0, 1), tip="cone", shaft_length_mm=2.0), (20, 20, 20), h, B0, (0, 0, 1)
+    )
     assert _rel(small, ref) < 0.05
     assert _rel(without_shaft, ref) > 0.2

@@ -54,8 +54,7 @@ def test_separable_background_matches_direct_sum():
     rho = rng.random((n_u, n_v)) + 1j * rng.random((n_u, n_v))
     prof, z = rng.random(n_z), np.linspace(-6, 6, n_z)
     origin = (-1.1, 0.4)
-    U, V, Z = np.meshgrid(origin[0] + step[0] * np.arange(n_u), origin[1] + step[1] * np.arange(n_v), z,
-                          indexing="ij")
+    U, V, Z = np.meshgrid(origin[0] + step[0] * np.arange(n_u), origin[1] + step[1] * np.arange(n_v), z, indexing="ij")
     w = (rho[:, :, None] * prof[None, None, :]).ravel()
     g, gz, f0 = (4.0, -3.0), 2.0, 25.0
     f = f0 + g[0] * U.ravel() + g[1] * V.ravel() + gz * Z.ravel()
@@ -63,8 +62,22 @@ def test_separable_background_matches_direct_sum():
     t = rng.uniform(1e-3, 7e-3, 300)
     pos = np.stack([U.ravel(), V.ravel()], -1)
     ref = direct_signal(w, pos, Z.ravel(), f, k, t, 0.5, t2star_ms=40.0)
-    got = separable_background_echo(rho, step, origin, prof, z, k, t, 0.5, f0_hz=f0, gradient_hz_per_px=g,
-                                    gradient_hz_per_mm_slice=gz, t2star_ms=40.0, eps=1e-12, dtype=np.complex128)
+    got = separable_background_echo(
+        rho,
+        step,
+        origin,
+        prof,
+        z,
+        k,
+        t,
+        0.5,
+        f0_hz=f0,
+        gradient_hz_per_px=g,
+        gradient_hz_per_mm_slice=gz,
+        t2star_ms=40.0,
+        eps=1e-12,
+        dtype=np.complex128,
+    )
     assert _rel(got, ref) < 1e-9
 
 

@@ -124,7 +124,7 @@ def test_spokes_at_table_angles_are_exact_forecast(header, sphere_template, sphe
     rows = np.array([0, 3, 100, 255])
     centers = np.array([[header.echo_center(e)] * rows.size for e in range(4)])
     out = sphere_provider.spokes(0, 2 * np.pi * rows / 256, centers)
-    np.testing.assert_array_equal(out, table.samples[:, rows, table.pad:table.pad + 128])
+    np.testing.assert_array_equal(out, table.samples[:, rows, table.pad : table.pad + 128])
 
 
 def test_spokes_off_table_match_forecast_within_the_measured_error(header, sphere_provider, sphere_physics):
@@ -142,8 +142,9 @@ def test_spokes_off_table_match_forecast_within_the_measured_error(header, spher
         # Measured: cubic 0.7-3e-6 (FORECAST's own precision), linear 1.4e-4.
         assert _rel(cubic_a[e], exact) < 2e-5
         assert 1e-5 < _rel(linear_a[e], exact) < 1e-3
-        k = np.stack([radial_trajectory(angles[p:p + 1], header.n_samples, centers[e, p] + shift[e, p])[0]
-                      for p in range(n)])
+        k = np.stack(
+            [radial_trajectory(angles[p : p + 1], header.n_samples, centers[e, p] + shift[e, p])[0] for p in range(n)]
+        )
         exact = sphere_physics.echo(e, k, times)
         # Up to 1.5 samples off the table's k = 0: measured 1.5-3.7e-3, the sample-time mismatch (9 us dwell).
         assert _rel(shifted[e], exact) < 8e-3

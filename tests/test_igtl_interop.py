@@ -51,19 +51,30 @@ def _required() -> bool:
 
 @pytest.fixture(scope="module")
 def interop_clients(tmp_path_factory) -> dict[str, Path]:
-    missing = [what for what, ok in [("libopenigtlink-dev", LIBRARY_CONFIG.exists()),
-                                     ("cmake", shutil.which("cmake")), ("g++", shutil.which("g++"))] if not ok]
+    missing = [
+        what
+        for what, ok in [
+            ("libopenigtlink-dev", LIBRARY_CONFIG.exists()),
+            ("cmake", shutil.which("cmake")),
+            ("g++", shutil.which("g++")),
+        ]
+        if not ok
+    ]
     if missing:
-        reason = (f"{', '.join(missing)} not installed: `make interop` installs them (apt-get install -y "
-                  "libopenigtlink-dev openigtlink-examples cmake g++) and runs this test")
+        reason = (
+            f"{', '.join(missing)} not installed: `make interop` installs them (apt-get install -y "
+            "libopenigtlink-dev openigtlink-examples cmake g++) and runs this test"
+        )
         if _required():
             pytest.fail(reason)
         if os.environ.get("CI", "").lower() == "true":
             reason += " (.ci/run runs `make interop` next, where a missing library fails)"
         pytest.skip(reason)
     build = Path(os.environ.get("SMARTTRACK_INTEROP_BUILD") or tmp_path_factory.mktemp("interop-build"))
-    for cmd in (["cmake", "-S", str(INTEROP_DIR), "-B", str(build), "-DCMAKE_BUILD_TYPE=Release"],
-                ["cmake", "--build", str(build), "-j2"]):
+    for cmd in (
+        ["cmake", "-S", str(INTEROP_DIR), "-B", str(build), "-DCMAKE_BUILD_TYPE=Release"],
+        ["cmake", "--build", str(build), "-j2"],
+    ):
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
         assert done.returncode == 0, done.stdout + done.stderr
     clients = {"receiver": build / "igtl_receiver", "example": build / "ReceiveClient"}
@@ -75,8 +86,9 @@ def interop_clients(tmp_path_factory) -> dict[str, Path]:
 
 
 def _proc(cmd: list[str], log: Path) -> subprocess.Popen:
-    return subprocess.Popen(cmd, cwd=REPO, stdout=log.open("w"), stderr=subprocess.STDOUT,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    return subprocess.Popen(
+        cmd, cwd=REPO, stdout=log.open("w"), stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1")
+    )
 
 
 def _stop(proc: subprocess.Popen, timeout_s: float = 20.0) -> int:
@@ -103,22 +115,45 @@ def test_reference_library_receives_crc_valid_transforms_images_and_status(inter
     write_mrd(mrd, source.header, (ln for _, ln in source.lines), truth_json=source.truth.to_jsonl())
     config = tmp_path / "spheres-pc.toml"
     config.write_text(f'base = "{CONFIG}"\nname = "spheres-pc"\n[stage.echo_product]\npublish = true\n')
-    server = ServerProcess(config, "--scanner", SCANNER, "--max-queued-frames", "64", log_path=tmp_path / "server.log",
-                           cache_dir=tmp_path / "cache")
+    server = ServerProcess(
+        config,
+        "--scanner",
+        SCANNER,
+        "--max-queued-frames",
+        "64",
+        log_path=tmp_path / "server.log",
+        cache_dir=tmp_path / "cache",
+    )
     procs: dict[str, subprocess.Popen] = {}
     try:
         server.wait_ready()
         port = free_port()
-        procs["igtl"] = _proc([sys.executable, "-m", "smarttrack.client.main", "igtl", "--port", str(port),
-                               "--scanner", SCANNER, "--image-rate-hz", "5", *client_args(server.port)],
-                              tmp_path / "igtl.log")
-        assert wait_for(lambda: "serving OpenIGTLink" in (tmp_path / "igtl.log").read_text(), 30), \
-            (tmp_path / "igtl.log").read_text()
-        procs["receiver"] = _proc([str(interop_clients["receiver"]), "127.0.0.1", str(port), "1000000"],
-                                  tmp_path / "receiver.log")
+        procs["igtl"] = _proc(
+            [
+                sys.executable,
+                "-m",
+                "smarttrack.client.main",
+                "igtl",
+                "--port",
+                str(port),
+                "--scanner",
+                SCANNER,
+                "--image-rate-hz",
+                "5",
+                *client_args(server.port),
+            ],
+            tmp_path / "igtl.log",
+        )
+        assert wait_for(lambda: "serving OpenIGTLink" in (tmp_path / "igtl.log").read_text(), 30), (
+            tmp_path / "igtl.log"
+        ).read_text()
+        procs["receiver"] = _proc(
+            [str(interop_clients["receiver"]), "127.0.0.1", str(port), "1000000"], tmp_path / "receiver.log"
+        )
         if "example" in interop_clients:
-            procs["example"] = _proc([str(interop_clients["example"]), "127.0.0.1", str(port)],
-                                     tmp_path / "example.log")
+            procs["example"] = _proc(
+                [str(interop_clients["example"]), "127.0.0.1", str(port)], tmp_path / "example.log"
+            )
         assert wait_for(lambda: "CONNECTED" in (tmp_path / "receiver.log").read_text(), 10)
         time.sleep(0.5)  # the example client prints nothing when it connects
         p = argparse.ArgumentParser()
@@ -126,16 +161,44 @@ def test_reference_library_receives_crc_valid_transforms_images_and_status(inter
         with open_session(p.parse_args(client_args(server.port))) as session:
             collector = OutputCollector(session, scanner=SCANNER, topics=("poses",))
             stream = subprocess.run(
-                [sys.executable, "-m", "smarttrack.client.main", "stream", "--mrd", str(mrd), "--scanner", SCANNER,
-                 "--rate", "2", "--wait-configured-s", "120", *client_args(server.port)],
-                cwd=REPO, capture_output=True, text=True, timeout=240)
+                [
+                    sys.executable,
+                    "-m",
+                    "smarttrack.client.main",
+                    "stream",
+                    "--mrd",
+                    str(mrd),
+                    "--scanner",
+                    SCANNER,
+                    "--rate",
+                    "2",
+                    "--wait-configured-s",
+                    "120",
+                    *client_args(server.port),
+                ],
+                cwd=REPO,
+                capture_output=True,
+                text=True,
+                timeout=240,
+            )
             assert stream.returncode == 0, stream.stdout + stream.stderr + server.log_text()
             assert wait_for(lambda: collector.counts["poses"] >= N_FRAMES, 30)
-            session.put(keys.ScannerKeys(scanner=SCANNER).events,
-                        encode(Event("warning", "track_lost", "device 2 was not seen for 0.6 s", time.time_ns(),
-                                     {"device": 2, "frame": 31, "plane": 0})), encoding=keys.ENCODING)
-            assert wait_for(lambda: "STATUS SmartTrack" in (tmp_path / "receiver.log").read_text(), 10), \
-                (tmp_path / "receiver.log").read_text()[-2000:]
+            session.put(
+                keys.ScannerKeys(scanner=SCANNER).events,
+                encode(
+                    Event(
+                        "warning",
+                        "track_lost",
+                        "device 2 was not seen for 0.6 s",
+                        time.time_ns(),
+                        {"device": 2, "frame": 31, "plane": 0},
+                    )
+                ),
+                encoding=keys.ENCODING,
+            )
+            assert wait_for(lambda: "STATUS SmartTrack" in (tmp_path / "receiver.log").read_text(), 10), (
+                tmp_path / "receiver.log"
+            ).read_text()[-2000:]
             poses = {r.message.frame: r.message for r in collector.take()}
             collector.close()
         assert _stop(procs.pop("igtl")) == 0, (tmp_path / "igtl.log").read_text()
@@ -161,8 +224,12 @@ def test_reference_library_receives_crc_valid_transforms_images_and_status(inter
         dev = int(re.match(r"TRANSFORM Device(\d+)ToRAS ", ln).group(1))
         t_ras = np.asarray(_fields(ln, "t"))
         assert np.allclose(_fields(ln, "r"), [1, 0, 0, 0, 1, 0, 0, 0, 1])
-        frames = [f for f, pose in poses.items() for d in pose.devices
-                  if d.id == dev and np.allclose(lps_to_ras(d.position_mm), t_ras, atol=1e-3)]
+        frames = [
+            f
+            for f, pose in poses.items()
+            for d in pose.devices
+            if d.id == dev and np.allclose(lps_to_ras(d.position_mm), t_ras, atol=1e-3)
+        ]
         assert frames, f"{ln}: no pose the server published"
         diff = lps_to_ras(source.truth_positions(0, frames[0])) - t_ras
         d = diff[np.argmin(np.linalg.norm(diff, axis=1))]

@@ -48,8 +48,20 @@ def _read_all(path, bulk):
 
 
 def _assert_same_line(a, b):
-    for name in ("measurement_uid", "scan_counter", "acquisition_time_stamp", "sent_ns", "flags", "idx",
-                 "center_sample", "position", "read_dir", "phase_dir", "slice_dir", "sample_time_us"):
+    for name in (
+        "measurement_uid",
+        "scan_counter",
+        "acquisition_time_stamp",
+        "sent_ns",
+        "flags",
+        "idx",
+        "center_sample",
+        "position",
+        "read_dir",
+        "phase_dir",
+        "slice_dir",
+        "sample_time_us",
+    ):
         va, vb = getattr(a, name), getattr(b, name)
         assert va == vb and type(va) is type(vb), name
     for name in ("position", "read_dir", "phase_dir", "slice_dir"):

@@ -28,10 +28,21 @@ TR_MS = 5.0
 
 def _header(planes=(CORONAL,), **kw) -> SequenceHeader:
     header = SequenceHeader(
-        measurement_uid="m-test", matrix=(16, 16), fov_mm=(100.0, 100.0), slice_thickness_mm=10.0,
-        field_strength_t=1.5, te_ms=(1.0, 2.0, 3.0), tr_ms=TR_MS, n_samples=N_SAMPLES, oversampling=2,
-        sample_time_us=4.0, n_profiles=N_PROFILES, acceleration=ACCEL, n_coils=N_COILS,
-        angles_rad=tuple(radial_angles(N_PROFILES, ACCEL)), planes=planes,
+        measurement_uid="m-test",
+        matrix=(16, 16),
+        fov_mm=(100.0, 100.0),
+        slice_thickness_mm=10.0,
+        field_strength_t=1.5,
+        te_ms=(1.0, 2.0, 3.0),
+        tr_ms=TR_MS,
+        n_samples=N_SAMPLES,
+        oversampling=2,
+        sample_time_us=4.0,
+        n_profiles=N_PROFILES,
+        acceleration=ACCEL,
+        n_coils=N_COILS,
+        angles_rad=tuple(radial_angles(N_PROFILES, ACCEL)),
+        planes=planes,
     )
     return dataclasses.replace(header, **kw)
 
@@ -43,8 +54,17 @@ def _traj(angle: float, center: float, reverse: bool) -> np.ndarray:
     return (k[::-1] if reverse else k).astype(np.float32)
 
 
-def _line(header: SequenceHeader, rep: int, profile: int, echo: int, plane: int = 0, last: bool = False,
-          tr: int | None = None, tick_us: float = 100.0, traj: np.ndarray | None = None) -> ReadoutLine:
+def _line(
+    header: SequenceHeader,
+    rep: int,
+    profile: int,
+    echo: int,
+    plane: int = 0,
+    last: bool = False,
+    tr: int | None = None,
+    tick_us: float = 100.0,
+    traj: np.ndarray | None = None,
+) -> ReadoutLine:
     """A line whose data encodes (rep, profile, echo); stamped at TR ``tr`` (default: its slot) + TE."""
     value = rep * 10000 + profile * 10 + echo
     data = np.full((N_COILS, N_SAMPLES), value, np.complex64)
@@ -58,9 +78,18 @@ def _line(header: SequenceHeader, rep: int, profile: int, echo: int, plane: int 
     stamp = int(round((tr * header.tr_ms + header.te_ms[echo]) * 1000 / tick_us))
     g = header.planes[plane]
     return ReadoutLine(
-        measurement_uid=header.measurement_uid, scan_counter=value, acquisition_time_stamp=stamp,
-        sent_ns=0, flags=flags, idx=EncodingIdx(profile, echo, rep, plane), data=data,
-        center_sample=N_SAMPLES // 2, read_dir=g.read_dir, phase_dir=g.phase_dir, slice_dir=g.slice_dir, traj=traj,
+        measurement_uid=header.measurement_uid,
+        scan_counter=value,
+        acquisition_time_stamp=stamp,
+        sent_ns=0,
+        flags=flags,
+        idx=EncodingIdx(profile, echo, rep, plane),
+        data=data,
+        center_sample=N_SAMPLES // 2,
+        read_dir=g.read_dir,
+        phase_dir=g.phase_dir,
+        slice_dir=g.slice_dir,
+        traj=traj,
     )
 
 
@@ -69,8 +98,11 @@ def _frame_lines(header: SequenceHeader, rep: int, plane: int = 0, profiles=None
     if profiles is None:
         first = (rep % header.acceleration) * P
         profiles = range(first, first + P)
-    lines = [_line(header, rep, p, e, plane, tr=rep * P + j, **kw)
-             for j, p in enumerate(profiles) for e in range(header.n_echoes)]
+    lines = [
+        _line(header, rep, p, e, plane, tr=rep * P + j, **kw)
+        for j, p in enumerate(profiles)
+        for e in range(header.n_echoes)
+    ]
     if last:
         ln = lines[-1]
         lines[-1] = dataclasses.replace(ln, flags=ln.flags | flags_of(AcqFlag.LAST_IN_REPETITION))
@@ -122,8 +154,15 @@ def test_assembler_takes_any_profile_numbering_in_acquisition_order():
     assert frame.kspace[2, 0, 1, 1] == 4 * 10 + 2  # profile 4 sits in the second column
     # The same acquisition numbered the simulator's way gives the same spokes in the same order.
     asm = FrameAssembler(header)
-    (native,) = _feed(asm, [dataclasses.replace(ln, idx=dataclasses.replace(
-        ln.idx, kspace_encode_step_1=profiles.index(ln.idx.kspace_encode_step_1))) for ln in lines])
+    (native,) = _feed(
+        asm,
+        [
+            dataclasses.replace(
+                ln, idx=dataclasses.replace(ln.idx, kspace_encode_step_1=profiles.index(ln.idx.kspace_encode_step_1))
+            )
+            for ln in lines
+        ],
+    )
     assert native.profiles.tolist() == list(range(P))
 
 
@@ -245,8 +284,11 @@ def test_assembler_takes_each_lines_spoke_from_its_traj():
 def test_assembler_gives_a_missing_line_its_echos_measured_centre():
     header = _header()
     asm = FrameAssembler(header)
-    lines = [_line(header, 0, j, e, tr=j, traj=_traj(header.angles_rad[j], 15.5 + e, e % 2 == 1))
-             for j in range(P) for e in range(3)]
+    lines = [
+        _line(header, 0, j, e, tr=j, traj=_traj(header.angles_rad[j], 15.5 + e, e % 2 == 1))
+        for j in range(P)
+        for e in range(3)
+    ]
     del lines[4]  # profile 1, echo 1
     assert _feed(asm, lines) == []  # one line short of complete, no LAST flag
     (frame,) = asm.flush()
@@ -254,10 +296,13 @@ def test_assembler_gives_a_missing_line_its_echos_measured_centre():
     assert frame.centers[1, 1] == pytest.approx(16.5, abs=1e-3)
 
 
-@pytest.mark.parametrize("bad, reason", [
-    (lambda t: t + np.float32(0.01) * np.sin(np.arange(N_SAMPLES))[:, None].astype(np.float32), "not a straight"),
-    (lambda t: t * np.float32(1.5), "not a straight"),  # steps of 1.5 / n_samples: no spoke of this readout
-])
+@pytest.mark.parametrize(
+    "bad, reason",
+    [
+        (lambda t: t + np.float32(0.01) * np.sin(np.arange(N_SAMPLES))[:, None].astype(np.float32), "not a straight"),
+        (lambda t: t * np.float32(1.5), "not a straight"),  # steps of 1.5 / n_samples: no spoke of this readout
+    ],
+)
 def test_assembler_refuses_a_traj_that_is_no_radial_line(bad, reason):
     header = _header()
     asm = FrameAssembler(header)
@@ -299,8 +344,12 @@ def test_assembler_infers_a_missing_tick_from_the_first_frame():
 def test_assembler_holds_frames_until_enough_trs_are_in():
     header = _header(tick_us=None, n_profiles=16, acceleration=4, angles_rad=tuple(radial_angles(16, 4)))
     asm = FrameAssembler(header)
-    lines = [_line(header, r, r * 4 + j, e, tr=r * 4 + j, tick_us=2500.0) for r in range(3) for j in range(4)
-             for e in range(3)]
+    lines = [
+        _line(header, r, r * 4 + j, e, tr=r * 4 + j, tick_us=2500.0)
+        for r in range(3)
+        for j in range(4)
+        for e in range(3)
+    ]
     done = []
     for i, line in enumerate(lines):
         done += asm.add(line, 1)
@@ -313,8 +362,11 @@ def test_assembler_holds_frames_until_enough_trs_are_in():
 def test_assembler_without_any_usable_stamp_counts_trs_and_says_so():
     header = _header(tick_us=None)
     asm = FrameAssembler(header)
-    lines = [dataclasses.replace(ln, acquisition_time_stamp=0) for r in range(MAX_HELD_FRAMES + 1)
-             for ln in _frame_lines(header, r)]
+    lines = [
+        dataclasses.replace(ln, acquisition_time_stamp=0)
+        for r in range(MAX_HELD_FRAMES + 1)
+        for ln in _frame_lines(header, r)
+    ]
     frames = _feed(asm, lines)
     assert len(frames) == MAX_HELD_FRAMES + 1 and asm.tick_source == "tr_count"
     (note,) = asm.take_notes()

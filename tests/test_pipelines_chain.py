@@ -43,12 +43,27 @@ def test_load_chain_reads_every_shipped_config(path):
 
 
 def test_template_section_sets_the_grid_background_and_table():
-    data = {"template": {"device": "sphere", "spacing_mm": 0.2, "box_mm": [20, 16.0], "coarse_factor": 2,
-                         "t2star_ms": 45, "eps": 1e-5, "n_theta": 512, "max_center_shift": 1.5},
-            "stage": [{"name": "tracker"}]}
+    data = {
+        "template": {
+            "device": "sphere",
+            "spacing_mm": 0.2,
+            "box_mm": [20, 16.0],
+            "coarse_factor": 2,
+            "t2star_ms": 45,
+            "eps": 1e-5,
+            "n_theta": 512,
+            "max_center_shift": 1.5,
+        },
+        "stage": [{"name": "tracker"}],
+    }
     settings = parse_chain(data, "x.toml").template.settings
-    assert settings == TableSettings(grid=SimulationGrid(spacing_mm=0.2, box_mm=(20.0, 16.0), coarse_factor=2),
-                                     t2star_ms=45.0, eps=1e-5, n_theta=512, max_center_shift=1.5)
+    assert settings == TableSettings(
+        grid=SimulationGrid(spacing_mm=0.2, box_mm=(20.0, 16.0), coarse_factor=2),
+        t2star_ms=45.0,
+        eps=1e-5,
+        n_theta=512,
+        max_center_shift=1.5,
+    )
     data["template"]["box_mm"] = 18
     assert parse_chain(data, "x.toml").template.settings.grid.box_mm == (18.0, 18.0)
 
@@ -72,26 +87,53 @@ def _write(tmp_path, text):
         ('n_devices = 0\n[[stage]]\nname = "tracker"\n', "n_devices", "must be in"),
         ('speed = 3\n[[stage]]\nname = "tracker"\n', "speed", "unknown key"),
         ('[template]\nparams = {}\n[[stage]]\nname = "tracker"\n', "template.device", "missing"),
-        ('[template]\ndevice = "sphere"\ncache_dir = "out/templates"\n[[stage]]\nname = "tracker"\n',
-         "template.cache_dir", "pipeline's cache directory"),
-        ('[template]\ndevice = "sphere"\nspacing_mm = 0\n[[stage]]\nname = "tracker"\n', "template.spacing_mm",
-         "must be in [0.01, 2] mm"),
-        ('[template]\ndevice = "sphere"\nbox_mm = [10, 10, 10]\n[[stage]]\nname = "tracker"\n', "template.box_mm",
-         "[read, phase]"),
-        ('[template]\ndevice = "sphere"\nbox_mm = [10, "x"]\n[[stage]]\nname = "tracker"\n', "template.box_mm[1]",
-         "expected a number"),
-        ('[template]\ndevice = "sphere"\nbox_mm = 0.3\n[[stage]]\nname = "tracker"\n', "template.box_mm",
-         "fewer than 4 spins"),
-        ('[template]\ndevice = "sphere"\nt2star_ms = -3\n[[stage]]\nname = "tracker"\n', "template.t2star_ms",
-         "must be in"),
+        (
+            '[template]\ndevice = "sphere"\ncache_dir = "out/templates"\n[[stage]]\nname = "tracker"\n',
+            "template.cache_dir",
+            "pipeline's cache directory",
+        ),
+        (
+            '[template]\ndevice = "sphere"\nspacing_mm = 0\n[[stage]]\nname = "tracker"\n',
+            "template.spacing_mm",
+            "must be in [0.01, 2] mm",
+        ),
+        (
+            '[template]\ndevice = "sphere"\nbox_mm = [10, 10, 10]\n[[stage]]\nname = "tracker"\n',
+            "template.box_mm",
+            "[read, phase]",
+        ),
+        (
+            '[template]\ndevice = "sphere"\nbox_mm = [10, "x"]\n[[stage]]\nname = "tracker"\n',
+            "template.box_mm[1]",
+            "expected a number",
+        ),
+        (
+            '[template]\ndevice = "sphere"\nbox_mm = 0.3\n[[stage]]\nname = "tracker"\n',
+            "template.box_mm",
+            "fewer than 4 spins",
+        ),
+        (
+            '[template]\ndevice = "sphere"\nt2star_ms = -3\n[[stage]]\nname = "tracker"\n',
+            "template.t2star_ms",
+            "must be in",
+        ),
         ('[template]\ndevice = "sphere"\neps = 0.5\n[[stage]]\nname = "tracker"\n', "template.eps", "must be in"),
-        ('[template]\ndevice = "sphere"\nn_theta = 4.5\n[[stage]]\nname = "tracker"\n', "template.n_theta",
-         "expected an integer"),
-        ('[template]\ndevice = "sphere"\nsupersample = 0\n[[stage]]\nname = "tracker"\n', "template.supersample",
-         "must be in [1, 16]"),
+        (
+            '[template]\ndevice = "sphere"\nn_theta = 4.5\n[[stage]]\nname = "tracker"\n',
+            "template.n_theta",
+            "expected an integer",
+        ),
+        (
+            '[template]\ndevice = "sphere"\nsupersample = 0\n[[stage]]\nname = "tracker"\n',
+            "template.supersample",
+            "must be in [1, 16]",
+        ),
         ('[template]\ndevice = "sphere"\ngrid = 1\n[[stage]]\nname = "tracker"\n', "template.grid", "unknown key"),
-        ('[template]\ndevice = "sphere"\nparams = { radius_mm = -1 }\n[[stage]]\nname = "tracker"\n', "template",
-         "device 'sphere'"),
+        (
+            '[template]\ndevice = "sphere"\nparams = { radius_mm = -1 }\n[[stage]]\nname = "tracker"\n',
+            "template",
+            "device 'sphere'",
+        ),
         ("[[stage]\n", "<toml>", ""),
         ("", "stage", "no [[stage]]"),
     ],
@@ -195,8 +237,9 @@ def test_configure_builds_caches_and_checks_templates_under_the_cache_dir(tmp_pa
     np.testing.assert_array_equal(again.ctx.templates.tables[0].samples, provider.tables[0].samples)
     # A cached file under another header's name that was built for this one: named, not used.
     other = small_header(te_ms=(1.8, 3.2, 4.6, 6.1))
-    cached.rename(template_path(cache / "templates", "sphere", make_device("sphere").params, other, 0,
-                                chain.template.settings))
+    cached.rename(
+        template_path(cache / "templates", "sphere", make_device("sphere").params, other, 0, chain.template.settings)
+    )
     with pytest.raises(ConfigureError, match="te_ms"):
         Pipeline(_template_chain(generate=False, stages=["readout_reversal"]), cache_dir=cache).configure(other)
 
@@ -206,11 +249,14 @@ def test_templates_command_fills_the_cache_the_chain_reads(tmp_path):
 
     chain = tmp_path / "spheres.toml"
     text = (CONFIGS / "spheres.toml").read_text().replace("base/", f"{CONFIGS.as_posix()}/base/")
-    chain.write_text(text.replace("generate_if_missing = true", "generate_if_missing = false\nspacing_mm = 0.3\n"
-                                  "box_mm = 12.0"))
+    chain.write_text(
+        text.replace("generate_if_missing = true", "generate_if_missing = false\nspacing_mm = 0.3\nbox_mm = 12.0")
+    )
     assert main(["templates", "--small", "--config", str(chain), "--cache-dir", str(tmp_path / "c"), "--quiet"]) == 0
-    pipe = Pipeline(parse_chain({**read_chain_data(chain), "stage": [{"name": "readout_reversal"}]},
-                                str(chain)), cache_dir=tmp_path / "c")
+    pipe = Pipeline(
+        parse_chain({**read_chain_data(chain), "stage": [{"name": "readout_reversal"}]}, str(chain)),
+        cache_dir=tmp_path / "c",
+    )
     pipe.configure(small_header())  # no build allowed: the command made exactly these tables
     assert pipe.ctx.templates.tables[0].settings["spacing_mm"] == 0.3
 
@@ -304,10 +350,12 @@ def test_base_overrides_stages_and_template_key_by_key(tmp_path):
     (tmp_path / "b").mkdir()
     (tmp_path / "b" / "root.toml").write_text(
         'n_devices = 3\n[template]\ndevice = "sphere"\nspacing_mm = 0.3\n'
-        '[[stage]]\nname = "candidate_detection"\nn_max = 9\n[[stage]]\nname = "tracker"\nmax_coast_frames = 4\n')
+        '[[stage]]\nname = "candidate_detection"\nn_max = 9\n[[stage]]\nname = "tracker"\nmax_coast_frames = 4\n'
+    )
     (tmp_path / "b" / "mid.toml").write_text('base = "root.toml"\nname = "mid"\n[stage.tracker]\nmeas_std_mm = 0.5\n')
-    (tmp_path / "top.toml").write_text('base = "b/mid.toml"\n[template]\nbox_mm = 12.0\n'
-                                       '[stage.candidate_detection]\nthreshold_std = 2.0\n')
+    (tmp_path / "top.toml").write_text(
+        'base = "b/mid.toml"\n[template]\nbox_mm = 12.0\n[stage.candidate_detection]\nthreshold_std = 2.0\n'
+    )
     chain = load_chain(tmp_path / "top.toml")
     assert (chain.name, chain.n_devices) == ("mid", 3)
     assert chain.template.settings.grid.spacing_mm == 0.3 and chain.template.settings.grid.box_mm == (12.0, 12.0)
@@ -324,14 +372,29 @@ def test_base_overrides_stages_and_template_key_by_key(tmp_path):
         ({"a.toml": 'base = "b.toml"\n', "b.toml": 'base = "a.toml"\n'}, "base", "a.toml -> "),
         ({"a.toml": 'base = "a.toml"\n'}, "base", "cycle"),
         ({"a.toml": 'base = "none.toml"\n'}, "<file>", "cannot read"),
-        ({"a.toml": 'base = 3\n'}, "base", "expected a path"),
-        ({"a.toml": 'base = "b.toml"\n[stage.tracker]\nn_max = 1\n', "b.toml": '[[stage]]\nname = "peak_refinement"\n'},
-         "stage.tracker", "has no stage 'tracker'"),
-        ({"a.toml": 'base = "b.toml"\n[stage.tracker]\nname = "x"\n', "b.toml": '[[stage]]\nname = "tracker"\n'},
-         "stage.tracker.name", "cannot rename"),
-        ({"a.toml": '[stage.tracker]\nn_max = 1\n'}, "stage", "need a base file"),
-        ({"a.toml": 'base = "b.toml"\n[stage.tracker]\nmodel = "psychic"\n', "b.toml": '[[stage]]\nname = "tracker"\n'},
-         "stage[0] 'tracker'.model", "white_noise_acceleration"),
+        ({"a.toml": "base = 3\n"}, "base", "expected a path"),
+        (
+            {
+                "a.toml": 'base = "b.toml"\n[stage.tracker]\nn_max = 1\n',
+                "b.toml": '[[stage]]\nname = "peak_refinement"\n',
+            },
+            "stage.tracker",
+            "has no stage 'tracker'",
+        ),
+        (
+            {"a.toml": 'base = "b.toml"\n[stage.tracker]\nname = "x"\n', "b.toml": '[[stage]]\nname = "tracker"\n'},
+            "stage.tracker.name",
+            "cannot rename",
+        ),
+        ({"a.toml": "[stage.tracker]\nn_max = 1\n"}, "stage", "need a base file"),
+        (
+            {
+                "a.toml": 'base = "b.toml"\n[stage.tracker]\nmodel = "psychic"\n',
+                "b.toml": '[[stage]]\nname = "tracker"\n',
+            },
+            "stage[0] 'tracker'.model",
+            "white_noise_acceleration",
+        ),
     ],
 )
 def test_bad_base_names_the_files_and_key(tmp_path, files, where, reason):

@@ -37,9 +37,13 @@ def test_phase_correlation_peaks_at_the_shift_of_an_undersampled_frame(shift_px)
     template = _device_templates(rng, traj, n_echoes)
     shift = np.exp(-2j * np.pi * (traj[..., 0] * shift_px[0] + traj[..., 1] * shift_px[1]))
     coil = np.array([0.8 + 0.3j, -0.2 + 0.6j])
-    noise = 0.05 * np.abs(template).mean() * (
-        rng.standard_normal((n_echoes, n_coils) + traj.shape[:-1])
-        + 1j * rng.standard_normal((n_echoes, n_coils) + traj.shape[:-1])
+    noise = (
+        0.05
+        * np.abs(template).mean()
+        * (
+            rng.standard_normal((n_echoes, n_coils) + traj.shape[:-1])
+            + 1j * rng.standard_normal((n_echoes, n_coils) + traj.shape[:-1])
+        )
     )
     data = (template[:, None] * shift * coil[None, :, None, None] + noise).astype(np.complex64)
     pc = _pc_product(data, template.astype(np.complex64), traj, weights)

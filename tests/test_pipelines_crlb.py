@@ -16,8 +16,9 @@ SIGMA = np.array([3.0, 2.4])
 def frame():
     """The small protocol's frame 3, an off-centre reversed echo, and the sphere's template (coarse grid)."""
     header = offcentre_reversed_echoes(small_header(), 1.0)
-    provider = TemplateProvider.build(make_device("sphere"), header,
-                                      TableSettings(grid=SimulationGrid(spacing_mm=0.3, box_mm=(12.0, 12.0))))
+    provider = TemplateProvider.build(
+        make_device("sphere"), header, TableSettings(grid=SimulationGrid(spacing_mm=0.3, box_mm=(12.0, 12.0)))
+    )
     profiles = frame_profiles(header, 3)
     angles, centers = crlb.frame_spokes(header, profiles)
     template = provider.spokes(0, angles, centers).astype(np.complex128)

@@ -72,8 +72,9 @@ def test_radial_dcf_shares_the_angles_by_half_gaps():
     w = radial_dcf(angles, np.full(4, N / 2), N)
     per_spoke = w.sum(axis=1) / w.sum() * np.pi  # each spoke's share of pi
     line_03 = (0.3 + 0.7) / 2
-    np.testing.assert_allclose(per_spoke, [(np.pi - 1.0 + 0.3) / 2, line_03 / 2, (0.7 + np.pi - 1.0) / 2,
-                                           line_03 / 2], rtol=1e-5)
+    np.testing.assert_allclose(
+        per_spoke, [(np.pi - 1.0 + 0.3) / 2, line_03 / 2, (0.7 + np.pi - 1.0) / 2, line_03 / 2], rtol=1e-5
+    )
 
 
 def test_radial_dcf_reconstructs_like_pipe_menon_when_fully_sampled():
@@ -82,8 +83,10 @@ def test_radial_dcf_reconstructs_like_pipe_menon_when_fully_sampled():
     obj = gaussian_blobs((N, N), centres, 2.5)
     data = blob_kspace(traj, centres, 2.5)
     errors = {}
-    for name, w in (("radial", radial_dcf(radial_angles(N, 4), np.full(N, N / 2), N)),
-                    ("pipe_menon", pipe_menon_dcf(traj, (N, N)))):
+    for name, w in (
+        ("radial", radial_dcf(radial_angles(N, 4), np.full(N, N / 2), N)),
+        ("pipe_menon", pipe_menon_dcf(traj, (N, N))),
+    ):
         rec = nufft_adjoint(traj, data * w, (N, N), eps=1e-9)
         errors[name] = np.linalg.norm(rec - obj) / np.linalg.norm(obj)
     assert errors["radial"] < 0.05 and errors["pipe_menon"] < 0.05
@@ -117,7 +120,7 @@ def test_capped_radial_dcf_is_close_to_pipe_menon_on_undersampled_frames():
 
     n = 192
     golden = np.pi * (3 - np.sqrt(5))
-    frames = [radial_angles(192, 16)[s * 12:(s + 1) * 12] for s in (0, 5, 11)]
+    frames = [radial_angles(192, 16)[s * 12 : (s + 1) * 12] for s in (0, 5, 11)]
     frames += [np.mod(np.arange(12 * f, 12 * f + 12) * golden, 2 * np.pi) for f in (3, 40)]
     cap = isolated_spoke_dcf(n, (n, n))
     for angles in frames:

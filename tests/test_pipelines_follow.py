@@ -37,16 +37,35 @@ def _stage(header, **params):
 def _frame(header, r: int, plane: int, pose: DevicePose | None) -> Frame:
     """A frame as the stage sees it after the tracker: its number, plane, time and the tracker's poses."""
     empty = np.zeros((header.n_echoes, header.n_coils, 0, header.n_samples), np.complex64)
-    frame = Frame(header, r, plane, np.zeros(0, np.int64), empty, np.zeros((header.n_echoes, 0), bool),
-                  np.zeros((header.n_echoes, 0), bool), np.zeros(0), np.zeros((header.n_echoes, 0)),
-                  np.zeros(0, np.int64), r * FRAME_S, 0, 0)
+    frame = Frame(
+        header,
+        r,
+        plane,
+        np.zeros(0, np.int64),
+        empty,
+        np.zeros((header.n_echoes, 0), bool),
+        np.zeros((header.n_echoes, 0), bool),
+        np.zeros(0),
+        np.zeros((header.n_echoes, 0)),
+        np.zeros(0, np.int64),
+        r * FRAME_S,
+        0,
+        0,
+    )
     frame.outputs["poses"] = () if pose is None else (pose,)
     return frame
 
 
 def _pose(tip_mm, state=DeviceState.TRACKING, sd_mm=0.2, device=0) -> DevicePose:
-    return DevicePose(id=device, position_mm=tuple(float(x) for x in tip_mm), plane_mm=(0.0, 0.0),
-                      velocity_mm_s=(0.0, 0.0, 0.0), score=1.0, state=state, position_sd_mm=(sd_mm,) * 3)
+    return DevicePose(
+        id=device,
+        position_mm=tuple(float(x) for x in tip_mm),
+        plane_mm=(0.0, 0.0),
+        velocity_mm_s=(0.0, 0.0, 0.0),
+        score=1.0,
+        state=state,
+        position_sd_mm=(sd_mm,) * 3,
+    )
 
 
 def _run(stage, ctx, tips, states=None, start=0):
@@ -97,7 +116,10 @@ def test_tip_outside_the_dead_band_centres_each_slab_keeping_orientation():
     for q in reqs:
         prescribed = header.planes[q.plane]
         assert (q.geometry.read_dir, q.geometry.phase_dir, q.geometry.slice_dir) == (
-            prescribed.read_dir, prescribed.phase_dir, prescribed.slice_dir)
+            prescribed.read_dir,
+            prescribed.phase_dir,
+            prescribed.slice_dir,
+        )
         assert abs(q.geometry.slice_offset_mm(np.array([2.5, -2.0, 20.0]))) < 1e-9  # tip at the slab centre
         assert q.reason == "follow" and q.source == "plane_follow device 0"
         assert (q.measurement_uid, q.frame, q.from_plane) == ("follow-test", 1, 1)
@@ -113,8 +135,10 @@ def test_in_plane_option_also_centres_the_fov_on_the_tip():
     reqs = _requests(_run(stage, ctx, [(0.5, 0.2, 12.0)] * 3))
     assert {q.plane for q in reqs} == {0, 1}
     # The FOV centre goes onto the tip in-plane; through-plane the tip is inside the dead band and stays.
-    assert {q.plane: q.geometry.position_mm for q in reqs} == {0: pytest.approx((0.5, 0.0, 12.0)),
-                                                               1: pytest.approx((0.0, 0.2, 12.0))}
+    assert {q.plane: q.geometry.position_mm for q in reqs} == {
+        0: pytest.approx((0.5, 0.0, 12.0)),
+        1: pytest.approx((0.0, 0.2, 12.0)),
+    }
 
 
 def test_a_large_move_is_cut_to_the_step_limit_with_an_event_and_continued_later():
@@ -132,8 +156,7 @@ def test_a_large_move_is_cut_to_the_step_limit_with_an_event_and_continued_later
 
 def test_a_plane_never_goes_farther_than_the_range_limit_from_its_prescription():
     header = _header()
-    stage, ctx = _stage(header, max_step_mm=30.0, max_offset_mm=5.0, min_interval_s=0.0, confirm_frames=1,
-                        planes=(1,))
+    stage, ctx = _stage(header, max_step_mm=30.0, max_offset_mm=5.0, min_interval_s=0.0, confirm_frames=1, planes=(1,))
     out = _run(stage, ctx, [(20.0, 0.0, 0.0)] * 5)
     reqs = _requests(out)
     assert len(reqs) == 1 and reqs[0].geometry.position_mm == pytest.approx((5.0, 0.0, 0.0))
@@ -172,8 +195,15 @@ def test_no_request_while_the_device_is_not_tracking(state):
 def test_no_move_along_a_direction_where_the_tip_is_too_uncertain():
     header = _header()
     stage, ctx = _stage(header, confirm_frames=1, max_position_sd_mm=1.0, planes=(0,))
-    uncertain_y = DevicePose(id=0, position_mm=(8.0, 8.0, 0.0), plane_mm=(0.0, 0.0), velocity_mm_s=(0.0,) * 3,
-                             score=1.0, state=DeviceState.TRACKING, position_sd_mm=(0.2, 2.5, 0.2))
+    uncertain_y = DevicePose(
+        id=0,
+        position_mm=(8.0, 8.0, 0.0),
+        plane_mm=(0.0, 0.0),
+        velocity_mm_s=(0.0,) * 3,
+        score=1.0,
+        state=DeviceState.TRACKING,
+        position_sd_mm=(0.2, 2.5, 0.2),
+    )
     for r in range(6):
         frame = _frame(header, r, 0, uncertain_y)  # coronal only: its slab normal y is what is not known
         stage.process(frame, ctx)
@@ -212,13 +242,22 @@ def _dual_plane_track(tips_mm, outliers, seed=3):
             if outliers[r] is not None:
                 offset, replace_true = outliers[r]
                 false = true + np.asarray(offset)
-                cand, scores = ((false[None], np.array([1.5])) if replace_true
-                                else (np.stack([false, true]), np.array([1.5, 1.0])))
+                cand, scores = (
+                    (false[None], np.array([1.5])) if replace_true else (np.stack([false, true]), np.array([1.5, 1.0]))
+                )
             tracker.step(t, geometry, cand, scores)
         tr = tracker.tracks[0]
-        poses.append(DevicePose(id=tr.id, position_mm=tuple(tr.position_mm.tolist()), plane_mm=(0.0, 0.0),
-                                velocity_mm_s=tuple(tr.velocity_mm_s.tolist()), score=float(tr.score),
-                                state=tr.state, position_sd_mm=tuple(tracker.position_sd_mm(tr, t).tolist())))
+        poses.append(
+            DevicePose(
+                id=tr.id,
+                position_mm=tuple(tr.position_mm.tolist()),
+                plane_mm=(0.0, 0.0),
+                velocity_mm_s=tuple(tr.velocity_mm_s.tolist()),
+                score=float(tr.score),
+                state=tr.state,
+                position_sd_mm=tuple(tracker.position_sd_mm(tr, t).tolist()),
+            )
+        )
     return header, poses
 
 
@@ -289,10 +328,10 @@ def test_the_chain_carries_the_requests_in_its_result_and_a_failed_frame_has_non
     are in FrameResult.plane_requests; a frame whose stages fail has none, and the next frame goes on."""
     header = small_header("follow-chain")
     template = BlobTemplate(header)
-    provider = TemplateProvider.from_function(header, lambda plane, echo, k, t: template.echo_kspace(echo, k),
-                                              name="blob")
-    pipe = Pipeline(_follow_chain(in_plane=True, in_plane_dead_band_mm=5.0, min_interval_s=0.0),
-                    templates=provider)
+    provider = TemplateProvider.from_function(
+        header, lambda plane, echo, k, t: template.echo_kspace(echo, k), name="blob"
+    )
+    pipe = Pipeline(_follow_chain(in_plane=True, in_plane_dead_band_mm=5.0, min_interval_s=0.0), templates=provider)
     pipe.configure(header)
     device_px = np.array([[12.5, 0.0]])  # 15 mm along read
     results = []

@@ -42,16 +42,25 @@ def test_integrity_counts_a_silent_swap_and_a_report_off():
             self.plane, self.frame, self.plane_mm, self.position_mm = 0, frame, plane_mm, None
 
     class Truth:
-        frames = [Frame(0, [[0.0, 0.0], [10.0, 0.0]]), Frame(1, [[0.0, 0.0], [10.0, 0.0]]),
-                  Frame(2, [[0.0, 0.0], [10.0, 0.0]])]
+        frames = [
+            Frame(0, [[0.0, 0.0], [10.0, 0.0]]),
+            Frame(1, [[0.0, 0.0], [10.0, 0.0]]),
+            Frame(2, [[0.0, 0.0], [10.0, 0.0]]),
+        ]
 
     def rec(frame, devices):
-        return {"plane": 0, "frame": frame, "acquisition_time_s": 0.1 * frame,
-                "devices": [{"id": i, "plane_mm": p, "state": s} for i, p, s in devices]}
+        return {
+            "plane": 0,
+            "frame": frame,
+            "acquisition_time_s": 0.1 * frame,
+            "devices": [{"id": i, "plane_mm": p, "state": s} for i, p, s in devices],
+        }
 
-    poses = [rec(0, [(0, [0.0, 0.0], "tracking"), (1, [10.0, 0.0], "tracking")]),
-             rec(1, [(0, [10.0, 0.1], "tracking"), (1, [0.0, 0.1], "tracking")]),  # swapped, same ids
-             rec(2, [(0, [10.0, 0.0], "tracking"), (1, [5.0, 0.0], "tracking")])]  # id 1 on no device
+    poses = [
+        rec(0, [(0, [0.0, 0.0], "tracking"), (1, [10.0, 0.0], "tracking")]),
+        rec(1, [(0, [10.0, 0.1], "tracking"), (1, [0.0, 0.1], "tracking")]),  # swapped, same ids
+        rec(2, [(0, [10.0, 0.0], "tracking"), (1, [5.0, 0.0], "tracking")]),
+    ]  # id 1 on no device
     ig = evaluate_integrity(Truth(), poses, ["identity_reset"])
     assert ig.silent_swaps == 2 and ig.tracking_off == 1 and ig.identity_resets == 1
     assert ig.frames_posed == 3 and ig.tracking_reports == 6

@@ -10,8 +10,14 @@ from smarttrack.simulation.stream import StreamSimulator
 
 @pytest.fixture(scope="module")
 def stationary():
-    return make_scenario("spheres-stationary", header=small_header(), n_frames=2, seed=4,
-                         grid=SimulationGrid(spacing_mm=0.5, box_mm=(8.0, 8.0)), snr=20.0)
+    return make_scenario(
+        "spheres-stationary",
+        header=small_header(),
+        n_frames=2,
+        seed=4,
+        grid=SimulationGrid(spacing_mm=0.5, box_mm=(8.0, 8.0)),
+        snr=20.0,
+    )
 
 
 def _frame(sc, g, rng):

@@ -26,8 +26,9 @@ def test_nufft_forward_and_adjoint_match_nudft():
     img = rng.standard_normal((16, 12)) + 1j * rng.standard_normal((16, 12))
     data = rng.standard_normal(200) + 1j * rng.standard_normal(200)
     np.testing.assert_allclose(nufft_forward(traj, img, eps=1e-12), nudft_forward(traj, img), atol=1e-9)
-    np.testing.assert_allclose(nufft_adjoint(traj, data, (16, 12), eps=1e-12), nudft_adjoint(traj, data, (16, 12)),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        nufft_adjoint(traj, data, (16, 12), eps=1e-12), nudft_adjoint(traj, data, (16, 12)), atol=1e-9
+    )
 
 
 def test_adjoint_plan_batch_matches_nudft_in_float32():
@@ -63,14 +64,15 @@ def test_adjoint_accepts_k_up_to_one_cycle_per_pixel():
     rng = np.random.default_rng(5)
     traj = rng.uniform(-1.0, 1.0, size=(150, 2))
     data = rng.standard_normal(150) + 1j * rng.standard_normal(150)
-    np.testing.assert_allclose(nufft_adjoint(traj, data, (12, 10), eps=1e-12), nudft_adjoint(traj, data, (12, 10)),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        nufft_adjoint(traj, data, (12, 10), eps=1e-12), nudft_adjoint(traj, data, (12, 10)), atol=1e-9
+    )
 
 
 def test_adjoint_plan_set_points_re_points_one_plan():
     rng = np.random.default_rng(6)
     angles = radial_angles(32, 4)
-    a, b = (NufftPoints(radial_trajectory(angles[s * 8:(s + 1) * 8], 32)) for s in (0, 1))
+    a, b = (NufftPoints(radial_trajectory(angles[s * 8 : (s + 1) * 8], 32)) for s in (0, 1))
     data = (rng.standard_normal((2, 8, 32)) + 1j * rng.standard_normal((2, 8, 32))).astype(np.complex64)
     plan = AdjointPlan(None, (32, 32), n_trans=2, eps=1e-5)
     plan.set_points(a)
@@ -89,7 +91,7 @@ def test_adjoint_plan_set_points_re_points_one_plan():
 
 def test_plan_pool_keeps_a_plan_per_repeating_pattern_and_re_points_the_oldest():
     angles = radial_angles(32, 4)
-    points = [NufftPoints(radial_trajectory(angles[s * 8:(s + 1) * 8], 32)) for s in range(4)]
+    points = [NufftPoints(radial_trajectory(angles[s * 8 : (s + 1) * 8], 32)) for s in range(4)]
     pool = PlanPool((32, 32), 2, size=3, eps=1e-5)
     plans = [pool.plan_for(p) for p in points[:3]]
     assert len({id(p) for p in plans}) == 3 and pool.setpts_calls == 3

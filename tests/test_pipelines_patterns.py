@@ -20,11 +20,14 @@ N = 64  # working samples of the small header (128 raw, oversampling 2)
 
 def _cache(capacity=8, disk=None, method="radial"):
     if method == "radial":
+
         def dcf(k, angles, centers):
             return radial_dcf(angles, centers, N)
     else:
+
         def dcf(k, angles, centers):
             return pipe_menon_dcf(k, (N, N))
+
     return PatternCache(N, 2, (N, N), 8.46, dcf, capacity=capacity, disk=disk)
 
 

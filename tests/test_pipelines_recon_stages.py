@@ -54,8 +54,9 @@ def test_any_profile_numbering_and_traj_give_the_frames_the_same_reconstruction(
     angular = np.argsort(np.argsort(np.asarray(header.angles_rad)))
     streams = {
         "native": [ln for f in frames for ln in frame_lines(f, first_tr=f.frame * 8)],
-        "angle-numbered, traj": [ln for f in frames for ln in frame_lines(f, angular, with_traj=True,
-                                                                         first_tr=f.frame * 8)],
+        "angle-numbered, traj": [
+            ln for f in frames for ln in frame_lines(f, angular, with_traj=True, first_tr=f.frame * 8)
+        ],
     }
     products = {}
     for name, lines in streams.items():
@@ -71,8 +72,9 @@ def test_any_profile_numbering_and_traj_give_the_frames_the_same_reconstruction(
 
 def _bipolar(header):
     """The reversed echoes one raw sample off centre, as bipolar readouts do (|k| up to 0.508 here)."""
-    return np.array([header.readout_center + (1.0 if header.is_echo_reversed(e) else 0.0)
-                     for e in range(header.n_echoes)])
+    return np.array(
+        [header.readout_center + (1.0 if header.is_echo_reversed(e) else 0.0) for e in range(header.n_echoes)]
+    )
 
 
 def test_off_centre_echoes_from_traj_are_reconstructed_at_their_own_points():
@@ -80,7 +82,7 @@ def test_off_centre_echoes_from_traj_are_reconstructed_at_their_own_points():
     template = BlobTemplate(header)
     centers = _bipolar(header)
     sampling = golden_angle_sampling(header, centers)
-    (frame, _), = synthetic_frames(header, template, lambda t: POSITIONS, 1, sampling=sampling)
+    ((frame, _),) = synthetic_frames(header, template, lambda t: POSITIONS, 1, sampling=sampling)
     (assembled,), _ = _assembled(header, frame_lines(frame, with_traj=True))
     np.testing.assert_allclose(assembled.centers, frame.centers, atol=1e-3)
     pipe = Pipeline(_chain(), templates=template)
@@ -98,8 +100,7 @@ def test_off_centre_echoes_from_traj_are_reconstructed_at_their_own_points():
         ref = coil_combine_sos(nufft_adjoint(traj, weighted, (64, 64), eps=1e-9), axis=0)
         assert np.abs(out["pc_images"][e] - ref).max() < 5e-3 * ref.max()
     # The same data read as centred (the traj ignored) puts the off-centre echoes' points wrong.
-    wrong = dataclasses.replace(assembled, centers=np.full_like(assembled.centers, header.readout_center),
-                                outputs={})
+    wrong = dataclasses.replace(assembled, centers=np.full_like(assembled.centers, header.readout_center), outputs={})
     assert np.abs(pipe.process(wrong).outputs["pc_images"][1] - out["pc_images"][1]).max() > 0.05 * ref.max()
 
 
@@ -108,8 +109,10 @@ def test_golden_angle_stream_tracks_with_every_frame_a_new_pattern(method):
     header = small_header()
     template = BlobTemplate(header)
     sampling = golden_angle_sampling(header, _bipolar(header))
-    pipe = Pipeline(_chain(density_compensation={"method": method, "max_patterns": 16},
-                           anatomical_image={"emit_partial": False}), templates=template)
+    pipe = Pipeline(
+        _chain(density_compensation={"method": method, "max_patterns": 16}, anatomical_image={"emit_partial": False}),
+        templates=template,
+    )
     pipe.configure(header)
     before = dict(pipe.ctx.patterns.counters)
     frames = synthetic_frames(header, template, lambda t: POSITIONS, 24, sampling=sampling)
@@ -144,8 +147,10 @@ def test_repeating_patterns_are_built_at_configure_and_reused():
 def test_header_echo_centres_without_traj_make_echo_groups():
     header = dataclasses.replace(small_header(), echo_center_samples=(64.0, 65.0, 64.0, 65.0))
     template = BlobTemplate(header)
-    pipe = Pipeline(_chain(peak_refinement={"method": "cancellation"}, phase_correlation={"motion_compensation": True}),
-                    templates=template)
+    pipe = Pipeline(
+        _chain(peak_refinement={"method": "cancellation"}, phase_correlation={"motion_compensation": True}),
+        templates=template,
+    )
     pipe.configure(header)
     pc = next(s for s in pipe.stages if s.name == "phase_correlation")
     assert sorted(pc.plan_pools) == [4, 6]  # echoes (1, 3); echoes (0, 2) + anatomy
@@ -166,8 +171,9 @@ def test_density_weights_are_kept_on_disk_between_pipelines(tmp_path):
     counters = again.ctx.patterns.counters
     assert counters["dcf_disk_hits"] == header.acceleration + 1 and counters["dcf_computed"] == 0
     frame, _ = next(synthetic_frames(header, template, lambda t: POSITIONS, 1))
-    np.testing.assert_array_equal(again.process(frame).outputs["dcf"],
-                                  first.process(dataclasses.replace(frame, outputs={})).outputs["dcf"])
+    np.testing.assert_array_equal(
+        again.process(frame).outputs["dcf"], first.process(dataclasses.replace(frame, outputs={})).outputs["dcf"]
+    )
     radial = Pipeline(_chain(density_compensation={"method": "radial"}), templates=template, cache_dir=tmp_path)
     radial.configure(header)  # analytic weights cost less than a file: not cached
     assert len(list((tmp_path / "dcf").glob("*.npy"))) == header.acceleration + 1
@@ -221,9 +227,9 @@ def test_phase_correlation_asks_the_provider_for_each_patterns_raw_spokes():
     exact = ForecastTemplates(device, header, grid=grid)
     table = TemplateProvider.build(device, header, TableSettings(grid=grid))
     blob = BlobTemplate(header)
-    (on_table, _), = synthetic_frames(header, blob, lambda t: POSITIONS, 1)
+    ((on_table, _),) = synthetic_frames(header, blob, lambda t: POSITIONS, 1)
     sampling = golden_angle_sampling(header, _bipolar(header))
-    (off_table, _), = synthetic_frames(header, blob, lambda t: POSITIONS, 1, sampling=sampling)
+    ((off_table, _),) = synthetic_frames(header, blob, lambda t: POSITIONS, 1, sampling=sampling)
     outs = {}
     for name, provider in (("exact", exact), ("table", table)):
         pipe = Pipeline(_chain(), templates=provider)
@@ -235,6 +241,6 @@ def test_phase_correlation_asks_the_provider_for_each_patterns_raw_spokes():
         np.testing.assert_allclose(b, a, rtol=rtol, atol=rtol * np.abs(a).max())
     direct = remove_readout_oversampling(exact.spokes(0, off_table.angles_rad, off_table.centers), 2)
     # (FORECAST's finufft sums are not bit-reproducible between calls: float32 tolerance)
-    np.testing.assert_allclose(outs["exact"][1].outputs["pc_template"], direct, rtol=1e-4,
-                               atol=1e-5 * np.abs(direct).max())
-
+    np.testing.assert_allclose(
+        outs["exact"][1].outputs["pc_template"], direct, rtol=1e-4, atol=1e-5 * np.abs(direct).max()
+    )

@@ -31,8 +31,9 @@ def test_cancellation_removes_the_peak_shifts_devices_cause_each_other():
     order = np.argmin(np.linalg.norm(plain[:, None] - truth[None], axis=-1), axis=1)
     assert sorted(order) == list(range(5))
     plain_err = np.linalg.norm(plain - truth[order], axis=-1)
-    refined = refine_with_cancellation(data.reshape(4, 2, -1), tmpl.reshape(4, -1), weights.reshape(-1),
-                                       StencilPhasors(traj), plain, n_iter=3)
+    refined = refine_with_cancellation(
+        data.reshape(4, 2, -1), tmpl.reshape(4, -1), weights.reshape(-1), StencilPhasors(traj), plain, n_iter=3
+    )
     err = np.linalg.norm(refined - truth[order], axis=-1)
     assert plain_err.max() > 0.1  # the interference is real ...
     assert err.max() < 0.05  # ... and cancelled (pixels)
@@ -41,5 +42,10 @@ def test_cancellation_removes_the_peak_shifts_devices_cause_each_other():
 def test_refine_with_cancellation_checks_shapes():
     traj = np.zeros((10, 2))
     with pytest.raises(ValueError, match="same samples"):
-        refine_with_cancellation(np.zeros((2, 1, 10), np.complex64), np.zeros((2, 9), np.complex64),
-                                 np.ones(10, np.float32), StencilPhasors(traj), np.zeros((1, 2)))
+        refine_with_cancellation(
+            np.zeros((2, 1, 10), np.complex64),
+            np.zeros((2, 9), np.complex64),
+            np.ones(10, np.float32),
+            StencilPhasors(traj),
+            np.zeros((1, 2)),
+        )

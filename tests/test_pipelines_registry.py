@@ -18,8 +18,17 @@ from smarttrack.protocol.messages import Level
 
 def test_every_stage_declares_typed_params_with_help():
     names = stage_names()
-    assert {"readout_reversal", "readout_oversampling", "density_compensation", "anatomical_image",
-            "phase_correlation", "echo_product", "candidate_detection", "peak_refinement", "tracker"} <= set(names)
+    assert {
+        "readout_reversal",
+        "readout_oversampling",
+        "density_compensation",
+        "anatomical_image",
+        "phase_correlation",
+        "echo_product",
+        "candidate_detection",
+        "peak_refinement",
+        "tracker",
+    } <= set(names)
     import dataclasses
 
     for name in names:

@@ -72,16 +72,35 @@ def test_replay_and_evaluate_commands_on_an_mrd_recording(tmp_path, template_cac
     monkeypatch.setenv("SMARTTRACK_CACHE_DIR", str(template_cache))
     config = CONFIGS / "needle.toml"
     out = tmp_path / "replay"
-    assert main(["replay", "--mrd", str(mrd), "--config", str(config), "--out", str(out),
-                 "--images", "anatomical"]) == 0
+    assert (
+        main(["replay", "--mrd", str(mrd), "--config", str(config), "--out", str(out), "--images", "anatomical"]) == 0
+    )
     assert (out / "truth.jsonl").exists() and (out / "anatomical.npz").exists()
     capsys.readouterr()
-    assert main(["evaluate", "--truth", str(out / "truth.jsonl"), "--poses", str(out / "poses.jsonl"), "--json",
-                 "--figures", str(tmp_path / "fig"), "--images", str(out / "anatomical.npz")]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                "--truth",
+                str(out / "truth.jsonl"),
+                "--poses",
+                str(out / "poses.jsonl"),
+                "--json",
+                "--figures",
+                str(tmp_path / "fig"),
+                "--images",
+                str(out / "anatomical.npz"),
+            ]
+        )
+        == 0
+    )
     report = json.loads(capsys.readouterr().out)
     assert report["n_frames"] == 17 and report["mean_mm"] <= 0.5
-    assert {p.name for p in (tmp_path / "fig").glob("*.png")} == {"position_fh.png", "error.png",
-                                                                  "anatomical_overlay.png"}
+    assert {p.name for p in (tmp_path / "fig").glob("*.png")} == {
+        "position_fh.png",
+        "error.png",
+        "anatomical_overlay.png",
+    }
 
 
 def _shuffled_within_frames(lines, per_frame, seed):
@@ -89,20 +108,23 @@ def _shuffled_within_frames(lines, per_frame, seed):
     frame); the ACQ_*_IN_REPETITION flags stay on their original lines."""
     rng = np.random.default_rng(seed)
     assert len(lines) % per_frame == 0
-    return [ln for f in range(0, len(lines), per_frame)
-            for ln in (lines[f + i] for i in rng.permutation(per_frame))]
+    return [ln for f in range(0, len(lines), per_frame) for ln in (lines[f + i] for i in rng.permutation(per_frame))]
 
 
 @pytest.mark.slow  # each case replays its scenario twice, ordered and shuffled
-@pytest.mark.parametrize("name, config, n_frames", [
-    ("spheres-linear", "spheres.toml", 24),
-    pytest.param("dualplane-needle", "needle-dualplane.toml", 16, marks=pytest.mark.slow),
-])
+@pytest.mark.parametrize(
+    "name, config, n_frames",
+    [
+        ("spheres-linear", "spheres.toml", 24),
+        pytest.param("dualplane-needle", "needle-dualplane.toml", 16, marks=pytest.mark.slow),
+    ],
+)
 def test_lines_shuffled_within_each_frame_track_as_well_as_ordered(template_cache, name, config, n_frames):
     """The spec lets a frame's lines arrive in any order: the same stream shuffled frame by frame poses every
     frame, with the accuracy of the ordered stream."""
-    sc = make_scenario(name, n_frames=n_frames, seed=3, header=small_header(f"shuffled-{name}",
-                                                                             planes=SCENARIOS[name].planes))
+    sc = make_scenario(
+        name, n_frames=n_frames, seed=3, header=small_header(f"shuffled-{name}", planes=SCENARIOS[name].planes)
+    )
     ordered = [line for _, line in sc.lines()]
     shuffled = _shuffled_within_frames(ordered, sc.header.profiles_per_frame * sc.header.n_echoes, seed=11)
     assert sum(a is not b for a, b in zip(ordered, shuffled, strict=True)) > 0.9 * len(ordered)

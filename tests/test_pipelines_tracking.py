@@ -151,7 +151,8 @@ def test_closed_form_likelihood_matches_filterpy():
         y = rng.normal(scale=2.0, size=2)
         assert gaussian_log_likelihood(y, s) == pytest.approx(logpdf(x=y, cov=s), rel=1e-10)
         assert gaussian_log_likelihood(np.append(y, 0.3), np.eye(3) * 0.7) == pytest.approx(
-            logpdf(x=np.append(y, 0.3), cov=np.eye(3) * 0.7), rel=1e-10)
+            logpdf(x=np.append(y, 0.3), cov=np.eye(3) * 0.7), rel=1e-10
+        )
     assert gaussian_log_likelihood(np.ones(2), np.zeros((2, 2))) == -np.inf
     # On a filter's own innovation: the same number as filterpy's log_likelihood, and the closed-form
     # inverse of S (filterpy's inv hook) gives the same update.

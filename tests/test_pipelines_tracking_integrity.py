@@ -10,8 +10,9 @@ DT_S = 0.1
 
 
 def _tracker(n=1, positions=((0.0, 0.0, 0.0),), **settings):
-    tracker = Tracker(TrackerSettings(**settings), n_devices=n, pixel_mm=1.2, fov_mm=(100.0, 100.0),
-                      slice_thickness_mm=5.0)
+    tracker = Tracker(
+        TrackerSettings(**settings), n_devices=n, pixel_mm=1.2, fov_mm=(100.0, 100.0), slice_thickness_mm=5.0
+    )
     tracker.initialize(np.asarray(positions, dtype=float), np.ones(n), 0.0)
     return tracker
 
@@ -160,8 +161,10 @@ def test_a_lone_device_back_within_reach_keeps_its_id_one_of_several_does_not():
     assert [e.code for e in events] == ["identity_reset"]
 
 
-@pytest.mark.parametrize("key, value", [("max_speed_mm_s", 0.0), ("nis_window", 0), ("nis_p", 0.6),
-                                        ("identity_margin", -1.0), ("slab_margin_mm", -1.0)])
+@pytest.mark.parametrize(
+    "key, value",
+    [("max_speed_mm_s", 0.0), ("nis_window", 0), ("nis_p", 0.6), ("identity_margin", -1.0), ("slab_margin_mm", -1.0)],
+)
 def test_integrity_settings_are_validated(key, value):
     from smarttrack.pipelines.registry import ParamError
 
@@ -190,7 +193,6 @@ def test_a_restored_state_must_have_as_many_devices():
     tracker, _ = _two_devices(45.0)
     with pytest.raises(ValueError, match="2 devices"):
         Tracker(TrackerSettings(), n_devices=3, pixel_mm=1.2).restore(tracker.to_dict())
-
 
 
 def test_a_lost_device_does_not_take_the_candidate_a_coasting_one_could_own():

@@ -69,25 +69,33 @@ def test_header_round_trip_single_and_dual_plane(n_planes):
 
 
 def test_header_round_trip_oblique_plane_and_explicit_center():
-    header = dataclasses.replace(make_header(), planes=(OBLIQUE,), center_sample=30, white_marker_cycles=1.5,
-                                 b0_dir=(0.0, 0.0, -1.0))
+    header = dataclasses.replace(
+        make_header(), planes=(OBLIQUE,), center_sample=30, white_marker_cycles=1.5, b0_dir=(0.0, 0.0, -1.0)
+    )
     assert decode(encode(header)) == header
 
 
 def test_header_round_trip_per_echo_centres_reversal_and_unknown_tick():
-    header = dataclasses.replace(make_header(), echo_center_samples=(32.0, 33.0, 32.0, 33.0),
-                                 echo_reversed=(False, True, False, True), tick_us=None)
+    header = dataclasses.replace(
+        make_header(),
+        echo_center_samples=(32.0, 33.0, 32.0, 33.0),
+        echo_reversed=(False, True, False, True),
+        tick_us=None,
+    )
     back = decode(encode(header))
     assert back == header
     assert back.echo_center(1) == 33.0 and back.is_echo_reversed(1) and back.tick_us is None
 
 
-@pytest.mark.parametrize("key, value, field", [
-    ("echo_center_samples", [32.0, 33.0], "echo_center_samples"),  # one per echo
-    ("echo_center_samples", [32.0, 33.0, 32.0, 64.0], "echo_center_samples[3]"),  # past the last sample
-    ("echo_reversed", [False, True, 1, True], "echo_reversed[2]"),
-    ("tick_us", 0.0, "tick_us"),
-])
+@pytest.mark.parametrize(
+    "key, value, field",
+    [
+        ("echo_center_samples", [32.0, 33.0], "echo_center_samples"),  # one per echo
+        ("echo_center_samples", [32.0, 33.0, 32.0, 64.0], "echo_center_samples[3]"),  # past the last sample
+        ("echo_reversed", [False, True, 1, True], "echo_reversed[2]"),
+        ("tick_us", 0.0, "tick_us"),
+    ],
+)
 def test_header_per_echo_fields_are_validated(header_dict, key, value, field):
     with pytest.raises(ProtocolError) as info:
         decode(msgpack.packb({**header_dict, key: value}, use_bin_type=True))
@@ -104,8 +112,17 @@ def test_header_dict_round_trip_through_json():
 @pytest.mark.parametrize("echo", [0, 1])
 def test_line_round_trip_with_and_without_traj(rng, with_traj, echo):
     header = make_header()
-    line = make_line(header, frame=5, j=3, echo=echo, plane=0, rng=rng, scan_counter=77, with_traj=with_traj,
-                     flags=AcqFlag.LAST_IN_REPETITION.bit)
+    line = make_line(
+        header,
+        frame=5,
+        j=3,
+        echo=echo,
+        plane=0,
+        rng=rng,
+        scan_counter=77,
+        with_traj=with_traj,
+        flags=AcqFlag.LAST_IN_REPETITION.bit,
+    )
     back = decode(encode(line), ReadoutLine)
     assert_same(line, back)
     assert back.has(AcqFlag.IS_REVERSE) == (echo == 1)
@@ -128,8 +145,9 @@ def test_line_map_is_the_generic_map_of_its_fields(rng, with_traj):
 
 
 def test_line_round_trip_keeps_full_64_bit_fields(rng):
-    line = dataclasses.replace(make_line(make_header(), 0, 0, 0, 0, rng), sent_ns=2**63 - 1, flags=2**64 - 1,
-                               scan_counter=2**32 - 1)
+    line = dataclasses.replace(
+        make_line(make_header(), 0, 0, 0, 0, rng), sent_ns=2**63 - 1, flags=2**64 - 1, scan_counter=2**32 - 1
+    )
     assert_same(line, decode(encode(line)))
 
 
@@ -140,8 +158,9 @@ def test_line_round_trip_of_non_contiguous_data(rng):
     assert np.array_equal(back.data, line.data)
 
 
-@pytest.mark.parametrize("make", [make_pose_frame, make_metrics, make_event, make_status, make_plane_request,
-                                  make_follow_request])
+@pytest.mark.parametrize(
+    "make", [make_pose_frame, make_metrics, make_event, make_status, make_plane_request, make_follow_request]
+)
 def test_message_round_trip(make):
     msg = make()
     back = decode(encode(msg), type(msg))
@@ -181,11 +200,14 @@ def test_pose_frame_stale_flag_round_trips_and_defaults_to_false():
     _refused(_set(_wire(make_pose_frame()), "stale", 1), "stale", "boolean")
 
 
-@pytest.mark.parametrize("value, field, reason", [
-    ([0.1, 0.2], "devices[0].position_sd_mm", "2 items"),
-    ([0.1, -0.2, 0.3], "devices[0].position_sd_mm[1]", "below the minimum"),
-    ([0.1, float("nan"), 0.3], "devices[0].position_sd_mm[1]", "finite"),
-])
+@pytest.mark.parametrize(
+    "value, field, reason",
+    [
+        ([0.1, 0.2], "devices[0].position_sd_mm", "2 items"),
+        ([0.1, -0.2, 0.3], "devices[0].position_sd_mm[1]", "below the minimum"),
+        ([0.1, float("nan"), 0.3], "devices[0].position_sd_mm[1]", "finite"),
+    ],
+)
 def test_pose_position_sd_is_validated(value, field, reason):
     _refused(_set(_wire(make_pose_frame()), "devices.0.position_sd_mm", value), field, reason)
 
@@ -256,34 +278,37 @@ def _bytes(a: np.ndarray) -> bytes:
     return np.ascontiguousarray(a).tobytes()
 
 
-@pytest.mark.parametrize("path, value, field, reason", [
-    ("data.dtype", "<c16", "data.dtype", "expected '<c8'"),
-    ("data.dtype", ">c8", "data.dtype", "expected '<c8'"),
-    ("number_of_samples", 65, "data", "does not match"),
-    ("active_channels", 3, "data", "does not match"),
-    ("data.shape", [4, 32], "data", "does not match"),
-    ("data.data", b"\0" * 10, "data.data", "10 bytes"),
-    ("traj.shape", [32, 4], "traj", "expected [number_of_samples, 2]"),
-    ("traj.dtype", "<f8", "traj.dtype", "expected '<f4'"),
-    ("read_dir", [1.0, 0.1, 0.0], "read_dir", "unit vector"),
-    ("phase_dir", [0.0, 0.0, 2.0], "phase_dir", "unit vector"),
-    ("slice_dir", [0.0, 1.0], "slice_dir", "3 to 3"),
-    ("position", [0.0, float("nan"), 0.0], "position[1]", "not finite"),
-    ("center_sample", 64, "center_sample", "above the maximum"),
-    ("scan_counter", -1, "scan_counter", "below the minimum"),
-    ("scan_counter", "7", "scan_counter", "expected an integer"),
-    ("flags", True, "flags", "expected an integer"),
-    ("sent_ns", 1.5, "sent_ns", "expected an integer"),
-    ("idx.contrast", 32, "idx.contrast", "above the maximum"),
-    ("idx.slice", -1, "idx.slice", "below the minimum"),
-    ("idx", [0, 1], "idx", "expected a map"),
-    ("idx.repetition", _DELETE, "idx.repetition", "missing"),
-    ("measurement_uid", "u" * 257, "measurement_uid", "exceeds 256"),
-    ("measurement_uid", 12, "measurement_uid", "expected a string"),
-    ("sample_time_us", -1.0, "sample_time_us", "below the minimum"),
-    ("data", b"raw", "data", "expected a map"),
-    ("data.data", [1, 2, 3], "data.data", "expected raw bytes"),
-])
+@pytest.mark.parametrize(
+    "path, value, field, reason",
+    [
+        ("data.dtype", "<c16", "data.dtype", "expected '<c8'"),
+        ("data.dtype", ">c8", "data.dtype", "expected '<c8'"),
+        ("number_of_samples", 65, "data", "does not match"),
+        ("active_channels", 3, "data", "does not match"),
+        ("data.shape", [4, 32], "data", "does not match"),
+        ("data.data", b"\0" * 10, "data.data", "10 bytes"),
+        ("traj.shape", [32, 4], "traj", "expected [number_of_samples, 2]"),
+        ("traj.dtype", "<f8", "traj.dtype", "expected '<f4'"),
+        ("read_dir", [1.0, 0.1, 0.0], "read_dir", "unit vector"),
+        ("phase_dir", [0.0, 0.0, 2.0], "phase_dir", "unit vector"),
+        ("slice_dir", [0.0, 1.0], "slice_dir", "3 to 3"),
+        ("position", [0.0, float("nan"), 0.0], "position[1]", "not finite"),
+        ("center_sample", 64, "center_sample", "above the maximum"),
+        ("scan_counter", -1, "scan_counter", "below the minimum"),
+        ("scan_counter", "7", "scan_counter", "expected an integer"),
+        ("flags", True, "flags", "expected an integer"),
+        ("sent_ns", 1.5, "sent_ns", "expected an integer"),
+        ("idx.contrast", 32, "idx.contrast", "above the maximum"),
+        ("idx.slice", -1, "idx.slice", "below the minimum"),
+        ("idx", [0, 1], "idx", "expected a map"),
+        ("idx.repetition", _DELETE, "idx.repetition", "missing"),
+        ("measurement_uid", "u" * 257, "measurement_uid", "exceeds 256"),
+        ("measurement_uid", 12, "measurement_uid", "expected a string"),
+        ("sample_time_us", -1.0, "sample_time_us", "below the minimum"),
+        ("data", b"raw", "data", "expected a map"),
+        ("data.data", [1, 2, 3], "data.data", "expected raw bytes"),
+    ],
+)
 def test_line_validation_names_the_field(line_dict, path, value, field, reason):
     _refused(_set(line_dict, path, value), field, reason)
 
@@ -319,55 +344,66 @@ def test_line_without_traj_field_decodes(line_dict):
     assert line.traj is None
 
 
-@pytest.mark.parametrize("path, value, field, reason", [
-    ("te_ms", [1.73, 3.18, 3.18, 6.07], "te_ms", "must increase"),
-    ("te_ms", [4.0, 3.0], "te_ms", "must increase"),
-    ("te_ms", [], "te_ms", "0 items"),
-    ("te_ms", [1.0, -2.0], "te_ms[1]", "positive"),
-    ("n_profiles", 30, "acceleration", "not a multiple"),
-    ("acceleration", 5, "acceleration", "not a multiple"),
-    ("acceleration", 0, "acceleration", "below the minimum"),
-    ("n_samples", 63, "n_samples", "not a multiple of oversampling"),
-    ("angles_rad", [0.0] * 31, "angles_rad", "31 items"),
-    ("tr_ms", 5.0, "tr_ms", "must exceed the last TE"),
-    ("fov_mm", [230.0, 0.0], "fov_mm[1]", "positive"),
-    ("matrix", [32, 4096], "matrix[1]", "expected an integer in [1, 2048]"),
-    ("n_coils", 129, "n_coils", "above the maximum"),
-    ("field_strength_t", float("inf"), "field_strength_t", "not finite"),
-    ("trajectory", "spiral", "trajectory", "not one of"),
-    ("b0_dir", [0.0, 0.0, 0.5], "b0_dir", "unit vector"),
-    ("planes", [], "planes", "0 items"),
-    ("planes.0.read_dir", [0.0, 0.0, 1.0], "planes[0].read_dir", "orthogonal"),
-    ("planes.1.slice_dir", [1.0, 1.0, 0.0], "planes[1].slice_dir", "unit vector"),
-    ("white_marker_first_echo", 5, "white_marker_first_echo", "above the maximum"),
-    ("center_sample", 64, "center_sample", "above the maximum"),
-    ("tick_us", 0.0, "tick_us", "positive"),
-    ("measurement_uid", _DELETE, "measurement_uid", "missing"),
-])
+@pytest.mark.parametrize(
+    "path, value, field, reason",
+    [
+        ("te_ms", [1.73, 3.18, 3.18, 6.07], "te_ms", "must increase"),
+        ("te_ms", [4.0, 3.0], "te_ms", "must increase"),
+        ("te_ms", [], "te_ms", "0 items"),
+        ("te_ms", [1.0, -2.0], "te_ms[1]", "positive"),
+        ("n_profiles", 30, "acceleration", "not a multiple"),
+        ("acceleration", 5, "acceleration", "not a multiple"),
+        ("acceleration", 0, "acceleration", "below the minimum"),
+        ("n_samples", 63, "n_samples", "not a multiple of oversampling"),
+        ("angles_rad", [0.0] * 31, "angles_rad", "31 items"),
+        ("tr_ms", 5.0, "tr_ms", "must exceed the last TE"),
+        ("fov_mm", [230.0, 0.0], "fov_mm[1]", "positive"),
+        ("matrix", [32, 4096], "matrix[1]", "expected an integer in [1, 2048]"),
+        ("n_coils", 129, "n_coils", "above the maximum"),
+        ("field_strength_t", float("inf"), "field_strength_t", "not finite"),
+        ("trajectory", "spiral", "trajectory", "not one of"),
+        ("b0_dir", [0.0, 0.0, 0.5], "b0_dir", "unit vector"),
+        ("planes", [], "planes", "0 items"),
+        ("planes.0.read_dir", [0.0, 0.0, 1.0], "planes[0].read_dir", "orthogonal"),
+        ("planes.1.slice_dir", [1.0, 1.0, 0.0], "planes[1].slice_dir", "unit vector"),
+        ("white_marker_first_echo", 5, "white_marker_first_echo", "above the maximum"),
+        ("center_sample", 64, "center_sample", "above the maximum"),
+        ("tick_us", 0.0, "tick_us", "positive"),
+        ("measurement_uid", _DELETE, "measurement_uid", "missing"),
+    ],
+)
 def test_header_validation_names_the_field(header_dict, path, value, field, reason):
     _refused(_set(header_dict, path, value), field, reason)
 
 
-@pytest.mark.parametrize("make, path, value, field, reason", [
-    (make_pose_frame, "devices.0.state", "gone", "devices[0].state", "not one of"),
-    (make_pose_frame, "devices.1.position_mm", [0.0, 1.0], "devices[1].position_mm", "2 items"),
-    (make_pose_frame, "latency.processing_ms", -1.0, "latency.processing_ms", "below the minimum"),
-    (make_pose_frame, "plane", 8, "plane", "above the maximum"),
-    (make_metrics, "stage_ms", {"nufft": -1.0}, "stage_ms.nufft", "non-negative"),
-    (make_metrics, "stage_ms", {"nufft": "fast"}, "stage_ms.nufft", "non-negative"),
-    (make_metrics, "lines_missing", -2, "lines_missing", "below the minimum"),
-    (make_event, "level", "fatal", "level", "not one of"),
-    (make_event, "context", {"nested": {"a": 1}}, "context.nested", "expected a scalar"),
-    (make_status, "counters", {"lines": 1.5}, "counters.lines", "integer count"),
-    (make_plane_request, "plane", 8, "plane", "above the maximum"),
-    (make_plane_request, "geometry.phase_dir", [1.0, 0.0, 0.0], "geometry.read_dir", "orthogonal"),
-    (make_plane_request, "geometry.position_mm", [0.0, float("nan"), 0.0], "geometry.position_mm[1]", "finite"),
-    (make_follow_request, "frame", -2, "frame", "below the minimum"),
-    (make_follow_request, "from_plane", 8, "from_plane", "above the maximum"),
-    (make_follow_request, "reason", 3, "reason", "expected a string"),
-    (make_status, "config", {"a": {"b": {"c": {"d": {"e": {"f": {"g": {"h": {"i": 1}}}}}}}}},
-     "config.a.b.c.d.e.f.g.h.i", "nested deeper"),
-])
+@pytest.mark.parametrize(
+    "make, path, value, field, reason",
+    [
+        (make_pose_frame, "devices.0.state", "gone", "devices[0].state", "not one of"),
+        (make_pose_frame, "devices.1.position_mm", [0.0, 1.0], "devices[1].position_mm", "2 items"),
+        (make_pose_frame, "latency.processing_ms", -1.0, "latency.processing_ms", "below the minimum"),
+        (make_pose_frame, "plane", 8, "plane", "above the maximum"),
+        (make_metrics, "stage_ms", {"nufft": -1.0}, "stage_ms.nufft", "non-negative"),
+        (make_metrics, "stage_ms", {"nufft": "fast"}, "stage_ms.nufft", "non-negative"),
+        (make_metrics, "lines_missing", -2, "lines_missing", "below the minimum"),
+        (make_event, "level", "fatal", "level", "not one of"),
+        (make_event, "context", {"nested": {"a": 1}}, "context.nested", "expected a scalar"),
+        (make_status, "counters", {"lines": 1.5}, "counters.lines", "integer count"),
+        (make_plane_request, "plane", 8, "plane", "above the maximum"),
+        (make_plane_request, "geometry.phase_dir", [1.0, 0.0, 0.0], "geometry.read_dir", "orthogonal"),
+        (make_plane_request, "geometry.position_mm", [0.0, float("nan"), 0.0], "geometry.position_mm[1]", "finite"),
+        (make_follow_request, "frame", -2, "frame", "below the minimum"),
+        (make_follow_request, "from_plane", 8, "from_plane", "above the maximum"),
+        (make_follow_request, "reason", 3, "reason", "expected a string"),
+        (
+            make_status,
+            "config",
+            {"a": {"b": {"c": {"d": {"e": {"f": {"g": {"h": {"i": 1}}}}}}}}},
+            "config.a.b.c.d.e.f.g.h.i",
+            "nested deeper",
+        ),
+    ],
+)
 def test_small_message_validation_names_the_field(make, path, value, field, reason):
     _refused(_set(_wire(make()), path, value), field, reason)
 
@@ -391,14 +427,17 @@ def test_image_validation_names_the_field(rng):
     _refused(_set(_set(d, "data.shape", [0, 32]), "data.data", b""), "data.shape", "empty")
 
 
-@pytest.mark.parametrize("payload, reason", [
-    (b"", "not valid msgpack"),
-    (b"\xc1", "not valid msgpack"),
-    (msgpack.packb([1, 2, 3]), "expected a map"),
-    (msgpack.packb({"v": 1, "type": "event"}) + b"\x00", "not valid msgpack"),
-    (msgpack.packb({1: 2}), "not valid msgpack"),
-    (b"\x92\xd7\xff" + b"\0" * 8, "not valid msgpack"),  # msgpack timestamp extension
-])
+@pytest.mark.parametrize(
+    "payload, reason",
+    [
+        (b"", "not valid msgpack"),
+        (b"\xc1", "not valid msgpack"),
+        (msgpack.packb([1, 2, 3]), "expected a map"),
+        (msgpack.packb({"v": 1, "type": "event"}) + b"\x00", "not valid msgpack"),
+        (msgpack.packb({1: 2}), "not valid msgpack"),
+        (b"\x92\xd7\xff" + b"\0" * 8, "not valid msgpack"),  # msgpack timestamp extension
+    ],
+)
 def test_envelope_errors_name_the_message(payload, reason):
     with pytest.raises(ProtocolError) as info:
         decode(payload)
@@ -422,13 +461,16 @@ def test_payload_over_the_size_limit_is_refused_before_parsing():
     assert info.value.field == "<message>" and "exceeds" in info.value.reason
 
 
-@pytest.mark.parametrize("path, shape, field", [
-    ("data", [limits.MAX_CHANNELS, limits.MAX_SAMPLES * 1000], "data.shape[1]"),
-    ("data", [2**31, 2**31], "data.shape[0]"),
-    ("data", [limits.MAX_SAMPLES, limits.MAX_SAMPLES], "data.shape"),
-    ("traj", [limits.MAX_SAMPLES, limits.MAX_SAMPLES], "traj.shape"),
-    ("traj", [limits.MAX_SAMPLES, 2], "traj.data"),
-])
+@pytest.mark.parametrize(
+    "path, shape, field",
+    [
+        ("data", [limits.MAX_CHANNELS, limits.MAX_SAMPLES * 1000], "data.shape[1]"),
+        ("data", [2**31, 2**31], "data.shape[0]"),
+        ("data", [limits.MAX_SAMPLES, limits.MAX_SAMPLES], "data.shape"),
+        ("traj", [limits.MAX_SAMPLES, limits.MAX_SAMPLES], "traj.shape"),
+        ("traj", [limits.MAX_SAMPLES, 2], "traj.data"),
+    ],
+)
 def test_oversized_shape_claims_are_refused_before_allocating(line_dict, path, shape, field):
     d = _set(line_dict, f"{path}.shape", shape)  # the claim alone: the bytes stay those of a small line
     payload = msgpack.packb(d, use_bin_type=True)
@@ -460,12 +502,20 @@ def test_protocol_error_is_a_value_error_carrying_field_and_reason():
     assert str(err) == "idx.contrast: echo 5 >= 4 echoes"
 
 
-@pytest.mark.parametrize("msg_type", [SequenceHeader, ReadoutLine, PoseFrame, Image, FrameMetrics, Event, Status,
-                                      PlaneRequest])
+@pytest.mark.parametrize(
+    "msg_type", [SequenceHeader, ReadoutLine, PoseFrame, Image, FrameMetrics, Event, Status, PlaneRequest]
+)
 def test_every_message_type_refuses_a_missing_field(rng, msg_type):
-    msgs = {SequenceHeader: make_header(), ReadoutLine: make_line(make_header(), 0, 0, 0, 0, rng),
-            PoseFrame: make_pose_frame(), Image: make_image(rng), FrameMetrics: make_metrics(), Event: make_event(),
-            Status: make_status(), PlaneRequest: make_plane_request()}
+    msgs = {
+        SequenceHeader: make_header(),
+        ReadoutLine: make_line(make_header(), 0, 0, 0, 0, rng),
+        PoseFrame: make_pose_frame(),
+        Image: make_image(rng),
+        FrameMetrics: make_metrics(),
+        Event: make_event(),
+        Status: make_status(),
+        PlaneRequest: make_plane_request(),
+    }
     d = _wire(msgs[msg_type])
     first_field = dataclasses.fields(msg_type)[0].name
     _refused(_set(d, first_field, _DELETE), first_field, "missing", expect=msg_type)

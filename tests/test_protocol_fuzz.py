@@ -43,8 +43,13 @@ DICTS = [to_dict(m, arrays=True) for m in MESSAGES]
 # What the decoder may allocate beyond the payload: a few copies of it plus small bookkeeping.
 _SLACK_BYTES = 2_000_000
 
-FUZZ = settings(max_examples=150, deadline=None, derandomize=True, database=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+FUZZ = settings(
+    max_examples=150,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 
 
 def _decode_only_protocol_errors(payload: bytes) -> None:
@@ -85,8 +90,10 @@ def test_decode_truncated_messages(payload, fraction):
 
 
 @FUZZ
-@given(st.sampled_from(PAYLOADS), st.lists(st.tuples(st.floats(0.0, 1.0, exclude_max=True),
-                                                     st.integers(0, 255)), min_size=1, max_size=8))
+@given(
+    st.sampled_from(PAYLOADS),
+    st.lists(st.tuples(st.floats(0.0, 1.0, exclude_max=True), st.integers(0, 255)), min_size=1, max_size=8),
+)
 def test_decode_byte_mutated_messages(payload, edits):
     b = bytearray(payload)
     for where, value in edits:
@@ -96,19 +103,26 @@ def test_decode_byte_mutated_messages(payload, edits):
 
 # Values a hostile or broken sender might put anywhere: every msgpack type, extremes, nesting.
 _SCALARS = st.one_of(
-    st.none(), st.booleans(),
+    st.none(),
+    st.booleans(),
     st.integers(-(2**63), 2**64 - 1),
     st.sampled_from([0, -1, 2**31, 2**32, 2**63 - 1, 2**64 - 1, -(2**63)]),
     st.floats(allow_nan=True, allow_infinity=True),
-    st.text(max_size=20), st.binary(max_size=64),
+    st.text(max_size=20),
+    st.binary(max_size=64),
 )
-_JUNK = st.recursive(_SCALARS, lambda inner: st.one_of(
-    st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=8), inner, max_size=4)), max_leaves=12)
-_HUGE_ARRAY = st.fixed_dictionaries({
-    "dtype": st.sampled_from(["<c8", "<f4", "<f8", "|b1", "O", ""]),
-    "shape": st.lists(st.integers(-5, 2**40), min_size=0, max_size=4),
-    "data": st.binary(max_size=64),
-})
+_JUNK = st.recursive(
+    _SCALARS,
+    lambda inner: st.one_of(st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=8), inner, max_size=4)),
+    max_leaves=12,
+)
+_HUGE_ARRAY = st.fixed_dictionaries(
+    {
+        "dtype": st.sampled_from(["<c8", "<f4", "<f8", "|b1", "O", ""]),
+        "shape": st.lists(st.integers(-5, 2**40), min_size=0, max_size=4),
+        "data": st.binary(max_size=64),
+    }
+)
 
 
 def _paths(obj, prefix=()):
@@ -129,8 +143,11 @@ def _node(obj, path):
     return obj
 
 
-_MUTATION = st.tuples(st.sampled_from(["delete", "replace", "array"]), st.floats(0.0, 1.0, exclude_max=True),
-                      st.one_of(_JUNK, _HUGE_ARRAY))
+_MUTATION = st.tuples(
+    st.sampled_from(["delete", "replace", "array"]),
+    st.floats(0.0, 1.0, exclude_max=True),
+    st.one_of(_JUNK, _HUGE_ARRAY),
+)
 
 
 @FUZZ

@@ -65,16 +65,19 @@ def test_parse_image_keys_keep_their_kind():
     assert parse(ScannerKeys(scanner="s7").images("pc")) == ("s7", "images/pc")
 
 
-@pytest.mark.parametrize("key", [
-    "other/s1/lines",  # wrong prefix
-    "smartx/s1/lines",  # prefix is a whole chunk
-    "smart/s1",  # no topic
-    "smart/s1/pose",  # unknown topic
-    "smart/s1/lines/extra",  # extra chunk
-    "smart/s1/images",  # image without kind
-    "smart/s1/images/pc/x",  # image kind of two chunks
-    "smart/a*b/lines",  # scanner with a wildcard
-])
+@pytest.mark.parametrize(
+    "key",
+    [
+        "other/s1/lines",  # wrong prefix
+        "smartx/s1/lines",  # prefix is a whole chunk
+        "smart/s1",  # no topic
+        "smart/s1/pose",  # unknown topic
+        "smart/s1/lines/extra",  # extra chunk
+        "smart/s1/images",  # image without kind
+        "smart/s1/images/pc/x",  # image kind of two chunks
+        "smart/a*b/lines",  # scanner with a wildcard
+    ],
+)
 def test_parse_refuses_keys_that_are_not_ours(key):
     with pytest.raises(ValueError):
         parse(key)

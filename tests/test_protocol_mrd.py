@@ -51,8 +51,15 @@ def test_header_xml_round_trip_is_exact(n_planes):
 
 
 def test_header_xml_round_trip_of_an_oblique_plane_and_odd_values():
-    header = dataclasses.replace(make_header(), planes=(OBLIQUE,), center_sample=29, white_marker_cycles=1 / 3,
-                                 white_marker_first_echo=2, b0_dir=(0.0, 0.0, -1.0), flip_angle_deg=12.5)
+    header = dataclasses.replace(
+        make_header(),
+        planes=(OBLIQUE,),
+        center_sample=29,
+        white_marker_cycles=1 / 3,
+        white_marker_first_echo=2,
+        b0_dir=(0.0, 0.0, -1.0),
+        flip_angle_deg=12.5,
+    )
     assert mrd.header_from_xml(mrd.header_to_xml(header)) == header
 
 
@@ -78,8 +85,13 @@ def test_header_xml_uses_the_mrd_elements_of_the_mapping(header):
     assert desc.identifier == "smart_radial"
     longs = {p.name: p.value for p in desc.userParameterLong}
     doubles = {p.name: p.value for p in desc.userParameterDouble}
-    assert longs == {"acceleration": 4, "oversampling": 2, "white_marker_first_echo": 1, "center_sample": -1,
-                     "center_sample_in_acquisition_order": 1}
+    assert longs == {
+        "acceleration": 4,
+        "oversampling": 2,
+        "white_marker_first_echo": 1,
+        "center_sample": -1,
+        "center_sample_in_acquisition_order": 1,
+    }
     assert doubles["white_marker_cycles"] == 1.0 and doubles["acquisition_tick_us"] == 2500.0
     assert [doubles[f"angle_{p}"] for p in range(header.n_profiles)] == list(header.angles_rad)
     assert [doubles[f"plane1_read_dir_{c}"] for c in "xyz"] == list(header.planes[1].read_dir)
@@ -147,7 +159,11 @@ def test_files_we_write_read_with_the_ismrmrd_library(tmp_path, header, lines):
     assert np.array_equal(acq.data, want.data) and np.array_equal(acq.traj, want.traj)
     assert acq.trajectory_dimensions == 2
     assert (acq.idx.kspace_encode_step_1, acq.idx.contrast, acq.idx.repetition, acq.idx.slice) == (
-        want.idx.kspace_encode_step_1, want.idx.contrast, want.idx.repetition, want.idx.slice)
+        want.idx.kspace_encode_step_1,
+        want.idx.contrast,
+        want.idx.repetition,
+        want.idx.slice,
+    )
     assert acq.is_flag_set(ismrmrd.ACQ_IS_REVERSE) == want.has(AcqFlag.IS_REVERSE)
     assert acq.scan_counter == want.scan_counter
     assert want.has(AcqFlag.IS_REVERSE)
@@ -198,46 +214,62 @@ def test_write_refuses_an_invalid_header(tmp_path, header):
 
 
 # ------------------------------------------------------------------------- files from the ismrmrd library
-def _document(header, *, ours: bool, field_strength: bool = True, trajectory: str = "radial",
-              slice_limit: bool = True) -> mrdxml.ismrmrdHeader:
+def _document(
+    header, *, ours: bool, field_strength: bool = True, trajectory: str = "radial", slice_limit: bool = True
+) -> mrdxml.ismrmrdHeader:
     """An XML header built with ismrmrd.xsd by hand; ``ours`` adds our trajectoryDescription parameters."""
     nx, ny = header.matrix
     space = mrdxml.encodingSpaceType
     enc = mrdxml.encodingType(
-        encodedSpace=space(matrixSize=mrdxml.matrixSizeType(x=header.n_samples, y=header.n_profiles, z=1),
-                           fieldOfView_mm=mrdxml.fieldOfViewMm(x=2 * header.fov_mm[0], y=header.fov_mm[1],
-                                                               z=header.slice_thickness_mm)),
-        reconSpace=space(matrixSize=mrdxml.matrixSizeType(x=nx, y=ny, z=1),
-                         fieldOfView_mm=mrdxml.fieldOfViewMm(x=header.fov_mm[0], y=header.fov_mm[1],
-                                                             z=header.slice_thickness_mm)),
+        encodedSpace=space(
+            matrixSize=mrdxml.matrixSizeType(x=header.n_samples, y=header.n_profiles, z=1),
+            fieldOfView_mm=mrdxml.fieldOfViewMm(
+                x=2 * header.fov_mm[0], y=header.fov_mm[1], z=header.slice_thickness_mm
+            ),
+        ),
+        reconSpace=space(
+            matrixSize=mrdxml.matrixSizeType(x=nx, y=ny, z=1),
+            fieldOfView_mm=mrdxml.fieldOfViewMm(x=header.fov_mm[0], y=header.fov_mm[1], z=header.slice_thickness_mm),
+        ),
         encodingLimits=mrdxml.encodingLimitsType(
             contrast=mrdxml.limitType(minimum=0, maximum=header.n_echoes - 1, center=0),
-            slice=mrdxml.limitType(minimum=0, maximum=len(header.planes) - 1, center=0) if slice_limit else None),
+            slice=mrdxml.limitType(minimum=0, maximum=len(header.planes) - 1, center=0) if slice_limit else None,
+        ),
         trajectory=mrdxml.trajectoryType(trajectory),
     )
     if ours:
-        longs = {"acceleration": header.acceleration, "white_marker_first_echo": header.white_marker_first_echo,
-                 "center_sample": header.center_sample}
+        longs = {
+            "acceleration": header.acceleration,
+            "white_marker_first_echo": header.white_marker_first_echo,
+            "center_sample": header.center_sample,
+        }
         doubles = {"white_marker_cycles": header.white_marker_cycles, "acquisition_tick_us": header.tick_us}
         doubles |= {f"angle_{p}": a for p, a in enumerate(header.angles_rad)}
         for i, g in enumerate(header.planes):
-            for name, vec in (("position", g.position_mm), ("read_dir", g.read_dir), ("phase_dir", g.phase_dir),
-                              ("slice_dir", g.slice_dir)):
+            for name, vec in (
+                ("position", g.position_mm),
+                ("read_dir", g.read_dir),
+                ("phase_dir", g.phase_dir),
+                ("slice_dir", g.slice_dir),
+            ):
                 doubles |= {f"plane{i}_{name}_{c}": x for c, x in zip("xyz", vec, strict=True)}
         enc.trajectoryDescription = mrdxml.trajectoryDescriptionType(
             identifier="smart_radial",
             userParameterLong=[mrdxml.userParameterLongType(name=k, value=v) for k, v in longs.items()],
-            userParameterDouble=[mrdxml.userParameterDoubleType(name=k, value=v) for k, v in doubles.items()])
+            userParameterDouble=[mrdxml.userParameterDoubleType(name=k, value=v) for k, v in doubles.items()],
+        )
     return mrdxml.ismrmrdHeader(
         measurementInformation=mrdxml.measurementInformationType(
-            measurementID=header.measurement_uid, patientPosition=mrdxml.patientPositionType.HFS),
+            measurementID=header.measurement_uid, patientPosition=mrdxml.patientPositionType.HFS
+        ),
         acquisitionSystemInformation=mrdxml.acquisitionSystemInformationType(
-            systemFieldStrength_T=header.field_strength_t if field_strength else None,
-            receiverChannels=header.n_coils),
+            systemFieldStrength_T=header.field_strength_t if field_strength else None, receiverChannels=header.n_coils
+        ),
         experimentalConditions=mrdxml.experimentalConditionsType(H1resonanceFrequency_Hz=63_866_218),
         encoding=[enc],
-        sequenceParameters=mrdxml.sequenceParametersType(TR=[header.tr_ms], TE=list(header.te_ms),
-                                                         flipAngle_deg=[header.flip_angle_deg]),
+        sequenceParameters=mrdxml.sequenceParametersType(
+            TR=[header.tr_ms], TE=list(header.te_ms), flipAngle_deg=[header.flip_angle_deg]
+        ),
     )
 
 
@@ -442,8 +474,15 @@ def test_ismrmrd_file_read_and_written_back_keeps_data_and_header_fields(tmp_pat
     assert mrd.write_mrd(copy, got_header, got) == len(lines)
     for a, b in zip(_acquisitions(original), _acquisitions(copy), strict=True):
         assert np.array_equal(a.data, b.data) and np.array_equal(a.traj, b.traj)
-        for name in ("flags", "scan_counter", "acquisition_time_stamp", "number_of_samples", "active_channels",
-                     "sample_time_us", "trajectory_dimensions"):
+        for name in (
+            "flags",
+            "scan_counter",
+            "acquisition_time_stamp",
+            "number_of_samples",
+            "active_channels",
+            "sample_time_us",
+            "trajectory_dimensions",
+        ):
             assert getattr(a, name) == getattr(b, name), name
         reverse = a.is_flag_set(ismrmrd.ACQ_IS_REVERSE)
         assert b.center_sample == (a.number_of_samples - 1 - a.center_sample if reverse else a.center_sample)
@@ -454,14 +493,19 @@ def test_ismrmrd_file_read_and_written_back_keeps_data_and_header_fields(tmp_pat
         assert list(a.user_int[:2]) == list(b.user_int[:2])  # sent_ns
     with h5py.File(copy, "r") as h5:
         back = mrdxml.CreateFromDocument(h5["dataset/xml"][0])
-    for get in (lambda d: d.measurementInformation.measurementID,
-                lambda d: d.acquisitionSystemInformation.systemFieldStrength_T,
-                lambda d: d.acquisitionSystemInformation.receiverChannels,
-                lambda d: d.encoding[0].encodedSpace, lambda d: d.encoding[0].reconSpace,
-                lambda d: d.encoding[0].trajectory, lambda d: d.encoding[0].encodingLimits.contrast,
-                lambda d: d.encoding[0].encodingLimits.slice,
-                lambda d: d.sequenceParameters.TR, lambda d: d.sequenceParameters.TE,
-                lambda d: d.sequenceParameters.flipAngle_deg):
+    for get in (
+        lambda d: d.measurementInformation.measurementID,
+        lambda d: d.acquisitionSystemInformation.systemFieldStrength_T,
+        lambda d: d.acquisitionSystemInformation.receiverChannels,
+        lambda d: d.encoding[0].encodedSpace,
+        lambda d: d.encoding[0].reconSpace,
+        lambda d: d.encoding[0].trajectory,
+        lambda d: d.encoding[0].encodingLimits.contrast,
+        lambda d: d.encoding[0].encodingLimits.slice,
+        lambda d: d.sequenceParameters.TR,
+        lambda d: d.sequenceParameters.TE,
+        lambda d: d.sequenceParameters.flipAngle_deg,
+    ):
         assert get(back) == get(doc)
     want = {p.name: p.value for p in doc.encoding[0].trajectoryDescription.userParameterDouble}
     have = {p.name: p.value for p in back.encoding[0].trajectoryDescription.userParameterDouble}
@@ -470,8 +514,12 @@ def test_ismrmrd_file_read_and_written_back_keeps_data_and_header_fields(tmp_pat
 
 # ------------------------------------------------------------------------ per-echo centres, direction, tick
 def test_header_xml_round_trip_of_per_echo_centres_directions_and_unknown_tick():
-    header = dataclasses.replace(make_header(), echo_center_samples=(32.0, 33.0, 32.0, 33.5),
-                                 echo_reversed=(False, True, False, True), tick_us=None)
+    header = dataclasses.replace(
+        make_header(),
+        echo_center_samples=(32.0, 33.0, 32.0, 33.5),
+        echo_reversed=(False, True, False, True),
+        tick_us=None,
+    )
     doc = mrdxml.CreateFromDocument(mrd.header_to_xml(header))
     desc = doc.encoding[0].trajectoryDescription
     longs = {p.name: p.value for p in desc.userParameterLong}
@@ -493,8 +541,10 @@ def test_header_xml_with_centres_for_some_echoes_only_is_refused(header):
 
 def test_our_files_store_mrds_acquisition_order_centre_and_read_back_forward(tmp_path):
     header = dataclasses.replace(make_header(), echo_center_samples=(32.0, 33.0, 32.0, 33.0))
-    lines = [dataclasses.replace(ln, center_sample=int(header.echo_center(ln.idx.contrast)))
-             for ln in make_lines(header, 4, np.random.default_rng(9))]
+    lines = [
+        dataclasses.replace(ln, center_sample=int(header.echo_center(ln.idx.contrast)))
+        for ln in make_lines(header, 4, np.random.default_rng(9))
+    ]
     mrd.write_mrd(tmp_path / "c.h5", header, lines)
     raw = _acquisitions(tmp_path / "c.h5")
     assert [a.center_sample for a in raw[:4]] == [32, 64 - 1 - 33, 32, 64 - 1 - 33]  # MRD: acquisition order

@@ -93,33 +93,42 @@ def vendor_document(v: Vendor) -> mrdxml.ismrmrdHeader:
             doubles["acquisition_tick_us"] = v.tick_us
         desc = mrdxml.trajectoryDescriptionType(
             identifier="vendor_radial",
-            userParameterDouble=[mrdxml.userParameterDoubleType(name=k, value=x) for k, x in doubles.items()])
+            userParameterDouble=[mrdxml.userParameterDoubleType(name=k, value=x) for k, x in doubles.items()],
+        )
     enc = mrdxml.encodingType(
-        encodedSpace=space(matrixSize=mrdxml.matrixSizeType(x=v.n_samples, y=v.n_profiles, z=1),
-                           fieldOfView_mm=mrdxml.fieldOfViewMm(x=2 * fov, y=fov, z=thickness)),
-        reconSpace=space(matrixSize=mrdxml.matrixSizeType(x=nx, y=nx, z=1),
-                         fieldOfView_mm=mrdxml.fieldOfViewMm(x=fov, y=fov, z=thickness)),
+        encodedSpace=space(
+            matrixSize=mrdxml.matrixSizeType(x=v.n_samples, y=v.n_profiles, z=1),
+            fieldOfView_mm=mrdxml.fieldOfViewMm(x=2 * fov, y=fov, z=thickness),
+        ),
+        reconSpace=space(
+            matrixSize=mrdxml.matrixSizeType(x=nx, y=nx, z=1),
+            fieldOfView_mm=mrdxml.fieldOfViewMm(x=fov, y=fov, z=thickness),
+        ),
         encodingLimits=mrdxml.encodingLimitsType(
             kspace_encoding_step_1=limit(minimum=0, maximum=v.n_profiles - 1, center=0),
             contrast=None if v.contrast_limit is None else limit(minimum=0, maximum=v.contrast_limit - 1, center=0),
             slice=limit(minimum=0, maximum=len(v.planes) - 1, center=0),
-            repetition=limit(minimum=0, maximum=v.n_frames - 1, center=0)),
+            repetition=limit(minimum=0, maximum=v.n_frames - 1, center=0),
+        ),
         trajectory=mrdxml.trajectoryType("radial"),
         trajectoryDescription=desc,
     )
     return mrdxml.ismrmrdHeader(
         measurementInformation=mrdxml.measurementInformationType(
-            measurementID="vendor-0042", patientPosition=mrdxml.patientPositionType.HFS),
+            measurementID="vendor-0042", patientPosition=mrdxml.patientPositionType.HFS
+        ),
         acquisitionSystemInformation=mrdxml.acquisitionSystemInformationType(
-            systemFieldStrength_T=1.5, receiverChannels=v.receiver_channels or v.n_coils),
+            systemFieldStrength_T=1.5, receiverChannels=v.receiver_channels or v.n_coils
+        ),
         experimentalConditions=mrdxml.experimentalConditionsType(H1resonanceFrequency_Hz=63_866_218),
         encoding=[enc],
         sequenceParameters=mrdxml.sequenceParametersType(TR=[v.tr_ms], TE=list(v.te_ms), flipAngle_deg=[10.0]),
     )
 
 
-def _acquisition(v: Vendor, data: np.ndarray, traj: np.ndarray | None, plane, stamp: int, counter: int,
-                 flags: tuple[int, ...] = ()) -> ismrmrd.Acquisition:
+def _acquisition(
+    v: Vendor, data: np.ndarray, traj: np.ndarray | None, plane, stamp: int, counter: int, flags: tuple[int, ...] = ()
+) -> ismrmrd.Acquisition:
     acq = ismrmrd.Acquisition.from_array(data, traj)
     acq.version = 1
     acq.scan_counter = counter
@@ -143,9 +152,10 @@ def vendor_acquisitions(v: Vendor, rng: np.random.Generator) -> list[ismrmrd.Acq
     """Noise first, then the frames of every plane in turn, one TR per profile, the echoes of a TR together."""
     acqs = []
     for _ in range(v.noise):
-        noise = (rng.standard_normal((v.n_coils, 128)) + 1j * rng.standard_normal((v.n_coils, 128)))
-        acqs.append(_acquisition(v, noise.astype(np.complex64), None, v.planes[0], 0, 0,
-                                 (ismrmrd.ACQ_IS_NOISE_MEASUREMENT,)))
+        noise = rng.standard_normal((v.n_coils, 128)) + 1j * rng.standard_normal((v.n_coils, 128))
+        acqs.append(
+            _acquisition(v, noise.astype(np.complex64), None, v.planes[0], 0, 0, (ismrmrd.ACQ_IS_NOISE_MEASUREMENT,))
+        )
     tr_index = 0
     for r in range(v.n_frames):
         for s, plane in enumerate(v.planes):
@@ -161,8 +171,9 @@ def vendor_acquisitions(v: Vendor, rng: np.random.Generator) -> list[ismrmrd.Acq
                         flags.append(ismrmrd.ACQ_FIRST_IN_REPETITION)
                     if j == len(profiles) - 1 and e == v.n_echoes - 1:
                         flags.append(ismrmrd.ACQ_LAST_IN_REPETITION)
-                    acq = _acquisition(v, data, v.traj_of(r, p, e) if v.traj else None, plane, stamp,
-                                       len(acqs), tuple(flags))
+                    acq = _acquisition(
+                        v, data, v.traj_of(r, p, e) if v.traj else None, plane, stamp, len(acqs), tuple(flags)
+                    )
                     # MRD: the centre in acquisition order
                     acq.center_sample = v.n_samples - 1 - v.center(e) if e % 2 else v.center(e)
                     acq.idx.kspace_encode_step_1 = int(p)
@@ -206,9 +217,17 @@ def test_vendor_file_reads_into_the_right_header(tmp_path):
         assert header.planes == (CORONAL,) and header.n_samples == 64 and header.oversampling == 2
         assert header.sample_time_us == v.sample_time_us
         notes = codes(lines)
-        for code in ("tick_inferred", "channel_mask_empty", "acquisitions_skipped", "echo_count_mismatch",
-                     "angles_from_traj", "echo_centers_from_acquisitions", "echo_reversal_from_acquisitions",
-                     "acceleration_inferred", "foreign_file"):
+        for code in (
+            "tick_inferred",
+            "channel_mask_empty",
+            "acquisitions_skipped",
+            "echo_count_mismatch",
+            "angles_from_traj",
+            "echo_centers_from_acquisitions",
+            "echo_reversal_from_acquisitions",
+            "acceleration_inferred",
+            "foreign_file",
+        ):
             assert code in notes, code
         assert "traj_governs" not in notes  # a profile number keeps its angle from frame to frame
         assert notes["tick_inferred"].context["tick_us"] == pytest.approx(TICK_US, rel=0.01)
@@ -223,7 +242,7 @@ def test_vendor_file_reads_into_the_right_lines(tmp_path):
     acqs = write_vendor(tmp_path / "vendor.h5", v)
     header, lines = mrd.read_mrd(tmp_path / "vendor.h5")
     got = list(lines)
-    imaging = acqs[v.noise:]
+    imaging = acqs[v.noise :]
     assert len(got) == len(imaging) == v.n_frames * v.per_frame * v.n_echoes  # no noise scan among them
     for line, acq in zip(got, imaging, strict=True):
         e = line.idx.contrast
@@ -231,7 +250,7 @@ def test_vendor_file_reads_into_the_right_lines(tmp_path):
         assert np.array_equal(line.traj, acq.traj) and np.array_equal(line.data, acq.data)
         assert line.idx.kspace_encode_step_1 == acq.idx.kspace_encode_step_1  # angle-numbered, kept
         assert line.active_channels == header.n_coils
-    assert [ln.idx.kspace_encode_step_1 for ln in got[:4 * 8:4]] == [0, 4, 8, 12, 16, 20, 24, 28]
+    assert [ln.idx.kspace_encode_step_1 for ln in got[: 4 * 8 : 4]] == [0, 4, 8, 12, 16, 20, 24, 28]
 
 
 def test_reversed_echo_one_sample_off_centre_at_the_paper_readout(tmp_path):
@@ -332,7 +351,7 @@ def test_tick_of_two_interleaved_planes(tmp_path):
 def test_channel_mask_that_disagrees_with_active_channels_is_said(tmp_path):
     v = Vendor(channel_mask=True, n_frames=4)
     acqs = vendor_acquisitions(v, np.random.default_rng(2))
-    for acq in acqs[v.noise:]:
+    for acq in acqs[v.noise :]:
         acq.setChannelActive(5)  # 3 channels flagged, 2 in the data
     write_vendor(tmp_path / "mask.h5", v, acqs)
     header, lines = mrd.read_mrd(tmp_path / "mask.h5")
@@ -374,11 +393,16 @@ def test_receiver_channels_that_disagree_with_the_data_are_said(tmp_path):
 def test_every_kind_of_non_imaging_acquisition_is_skipped_and_counted(tmp_path):
     v = Vendor(n_frames=4, noise=0)
     acqs = vendor_acquisitions(v, np.random.default_rng(4))
-    kinds = {"noise": ismrmrd.ACQ_IS_NOISE_MEASUREMENT, "calibration": ismrmrd.ACQ_IS_PARALLEL_CALIBRATION,
-             "navigator": ismrmrd.ACQ_IS_NAVIGATION_DATA, "phase_correction": ismrmrd.ACQ_IS_PHASECORR_DATA,
-             "dummy": ismrmrd.ACQ_IS_DUMMYSCAN_DATA, "feedback": ismrmrd.ACQ_IS_RTFEEDBACK_DATA,
-             "surface_coil_correction": ismrmrd.ACQ_IS_SURFACECOILCORRECTIONSCAN_DATA,
-             "phase_stabilization": ismrmrd.ACQ_IS_PHASE_STABILIZATION_REFERENCE}
+    kinds = {
+        "noise": ismrmrd.ACQ_IS_NOISE_MEASUREMENT,
+        "calibration": ismrmrd.ACQ_IS_PARALLEL_CALIBRATION,
+        "navigator": ismrmrd.ACQ_IS_NAVIGATION_DATA,
+        "phase_correction": ismrmrd.ACQ_IS_PHASECORR_DATA,
+        "dummy": ismrmrd.ACQ_IS_DUMMYSCAN_DATA,
+        "feedback": ismrmrd.ACQ_IS_RTFEEDBACK_DATA,
+        "surface_coil_correction": ismrmrd.ACQ_IS_SURFACECOILCORRECTIONSCAN_DATA,
+        "phase_stabilization": ismrmrd.ACQ_IS_PHASE_STABILIZATION_REFERENCE,
+    }
     extra = []
     for n, flag in enumerate(kinds.values()):
         # other sizes and contents than the imaging lines: never read as one
@@ -402,7 +426,7 @@ def test_every_kind_of_non_imaging_acquisition_is_skipped_and_counted(tmp_path):
 def test_parallel_calibration_and_imaging_lines_are_imaging_lines(tmp_path):
     v = Vendor(n_frames=4)
     acqs = vendor_acquisitions(v, np.random.default_rng(5))
-    for acq in acqs[v.noise:]:
+    for acq in acqs[v.noise :]:
         acq.set_flag(ismrmrd.ACQ_IS_PARALLEL_CALIBRATION_AND_IMAGING)
     write_vendor(tmp_path / "pat.h5", v, acqs)
     _, lines = mrd.read_mrd(tmp_path / "pat.h5")
@@ -464,7 +488,7 @@ def test_notes_are_logged(tmp_path, caplog):
 
 def test_the_readme_lists_every_note_code():
     root = Path(__file__).parents[1] / "protocol"
-    emitted = set(re.findall(r'notes\.add\("(\w+)"', (root / "mrd.py").read_text()))
+    emitted = set(re.findall(r'notes\.add\(\s*"(\w+)"', (root / "mrd.py").read_text()))
     section = (root / "README.md").read_text().split("### Notes of the reader")[1].split("\n## ")[0]
     listed = set(re.findall(r"^\| `(\w+)`(?:, `(\w+)`)?", section, flags=re.M))
     assert emitted == {c for pair in listed for c in pair if c} and len(emitted) > 10

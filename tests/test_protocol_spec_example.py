@@ -83,8 +83,9 @@ def test_spec_example_imports_only_zenoh_msgpack_and_numpy():
 def test_spec_angle_formula_is_radial_angles():
     ns = _example_namespace()
     for n_profiles, acceleration in [(192, 16), (64, 8), (256, 32), (12, 1), (24, 2), (48, 4)]:
-        np.testing.assert_allclose(ns["radial_angles"](n_profiles, acceleration),
-                                   radial_angles(n_profiles, acceleration), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(
+            ns["radial_angles"](n_profiles, acceleration), radial_angles(n_profiles, acceleration), rtol=0, atol=1e-12
+        )
     text = _section("Conventions")
     assert "theta_p = pi * (j + b(f) / A) / P  +  pi * (j mod 2),   taken modulo 2 pi" in text
     # The worked numbers under the formula are those of the table.
@@ -126,7 +127,7 @@ def _code_levels(paths) -> dict[str, set[str]]:
     for path in paths:
         text = path.read_text()
         for level, code in emit.findall(text) + event.findall(text):
-            for c in ([code.replace("{what}", w) for w in ("line", "header")] if "{what}" in code else [code]):
+            for c in [code.replace("{what}", w) for w in ("line", "header")] if "{what}" in code else [code]:
                 found.setdefault(c, set()).add(level.lower())
         for code in track.findall(text):
             found.setdefault(code, set())
@@ -172,8 +173,13 @@ def test_spec_example_streams_to_a_live_server_and_gets_its_poses(server, tmp_pa
     try:
         # -I: isolated (no PYTHONPATH, no script directory or working directory on the path), from a folder
         # outside the repository; the bootstrap refuses any smarttrack import.
-        run = subprocess.run([sys.executable, "-I", "-c", NO_SMARTTRACK, str(script), server.endpoint, str(n_frames),
-                              scanner], cwd=tmp_path, capture_output=True, text=True, timeout=90)
+        run = subprocess.run(
+            [sys.executable, "-I", "-c", NO_SMARTTRACK, str(script), server.endpoint, str(n_frames), scanner],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=90,
+        )
         out = run.stdout + run.stderr
         assert run.returncode == 0, out
         assert "event info session_streaming" in out and f"poses for {n_frames} of {n_frames} frames" in out, out

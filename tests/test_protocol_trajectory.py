@@ -44,10 +44,11 @@ def test_aligned_runs_of_2_to_the_m_frames_interleave_evenly(n_profiles, acceler
     while 2**m <= acceleration:
         run = 2**m
         for f0 in range(0, acceleration, run):
-            o = _orientations(frames[f0:f0 + run].ravel())
+            o = _orientations(frames[f0 : f0 + run].ravel())
             steps = np.diff(np.concatenate([o, [o[0] + np.pi]]))
-            np.testing.assert_allclose(steps, np.pi / (per_frame * run), atol=1e-12,
-                                       err_msg=f"frames {f0}..{f0 + run - 1}")
+            np.testing.assert_allclose(
+                steps, np.pi / (per_frame * run), atol=1e-12, err_msg=f"frames {f0}..{f0 + run - 1}"
+            )
         m += 1
 
 
@@ -152,7 +153,8 @@ def test_fit_radial_line_recovers_angle_and_off_centre_echo():
     for angle in (0.0, 0.3, 2.0, 3.9, 6.1):
         for center in (192.0, 193.0, 191.4):
             k = radial_trajectory(np.array([angle]), n)[0] + (n // 2 - center) / n * np.array(
-                [np.cos(angle), np.sin(angle)])
+                [np.cos(angle), np.sin(angle)]
+            )
             fit = fit_radial_line(k.astype(np.float32))
             assert fit.angle_rad == pytest.approx(angle, abs=1e-5)
             assert fit.center == pytest.approx(center, abs=1e-3)

@@ -36,7 +36,7 @@ def _shuffled_within_frames(timed, per_frame, seed):
     rng = np.random.default_rng(seed)
     out = []
     for f in range(0, len(timed), per_frame):
-        chunk = timed[f:f + per_frame]
+        chunk = timed[f : f + per_frame]
         out += [(chunk[k][0], chunk[i][1]) for k, i in enumerate(rng.permutation(len(chunk)))]
     return out
 
@@ -46,21 +46,27 @@ def test_server_tracks_a_stream_shuffled_within_each_frame_as_the_ordered_one(tm
     timed = list(sc.lines())
     cache = tmp_path / "cache"
     # The ordered stream offline: the reference, and it leaves the template in the server's cache.
-    ordered = evaluate_poses(sc.truth, [
-        pose_record(pose_frame(f, r))
-        for f, r in replay_lines(Pipeline(load_chain(CONFIG), cache_dir=cache), sc.header, (ln for _, ln in timed))])
+    ordered = evaluate_poses(
+        sc.truth,
+        [
+            pose_record(pose_frame(f, r))
+            for f, r in replay_lines(Pipeline(load_chain(CONFIG), cache_dir=cache), sc.header, (ln for _, ln in timed))
+        ],
+    )
     shuffled = _shuffled_within_frames(timed, sc.header.profiles_per_frame * sc.header.n_echoes, seed=5)
     source = LineSource(sc.header, shuffled, sc.truth, "spheres-linear shuffled", int(sc.n_devices))
 
-    server = ServerProcess(CONFIG, "--scanner", "shuffled", "--max-queued-frames", "64",
-                           log_path=tmp_path / "server.log", cache_dir=cache)
+    server = ServerProcess(
+        CONFIG, "--scanner", "shuffled", "--max-queued-frames", "64", log_path=tmp_path / "server.log", cache_dir=cache
+    )
     try:
         server.wait_ready()
         p = argparse.ArgumentParser()
         add_zenoh_arguments(p, "client")
         with open_session(p.parse_args(client_args(server.port))) as session:
-            result = run_live(session, ScannerKeys("smart", "shuffled"), source, 1.0, None, threading.Event(),
-                              loop=False)
+            result = run_live(
+                session, ScannerKeys("smart", "shuffled"), source, 1.0, None, threading.Event(), loop=False
+            )
     finally:
         assert server.terminate() == 0, server.log_text()
     assert [r.message.frame for r in result.poses] == list(range(N_FRAMES)), server.log_text()
@@ -70,8 +76,10 @@ def test_server_tracks_a_stream_shuffled_within_each_frame_as_the_ordered_one(tm
     acc = track_accuracy(result, first_pass=True)
     assert acc is not None
     live = acc[0]
-    print(f"shuffled live: {live['mean_mm']:.3f} mm ({live['identity_swaps']} swaps); "
-          f"ordered offline: {ordered.mean_mm:.3f} mm ({ordered.identity_swaps} swaps)")
+    print(
+        f"shuffled live: {live['mean_mm']:.3f} mm ({live['identity_swaps']} swaps); "
+        f"ordered offline: {ordered.mean_mm:.3f} mm ({ordered.identity_swaps} swaps)"
+    )
     assert live["n_frames"] == ordered.n_frames == N_FRAMES
     assert live["identity_swaps"] == 0 and ordered.identity_swaps == 0
     assert abs(live["mean_mm"] - ordered.mean_mm) <= 0.02, (live, ordered)

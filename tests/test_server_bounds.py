@@ -38,15 +38,22 @@ class TrackedFactory(PipelineFactory):
 
 def _manager(factory, **settings):
     events = EventLog(min_interval_s=0.0)
-    mgr = SessionManager(factory, lambda session: (lambda processed: None), events, SessionSettings(**settings))
+    mgr = SessionManager(factory, lambda session: lambda processed: None, events, SessionSettings(**settings))
     return mgr, events
 
 
 def _big_line(uid: str, i: int, n_coils: int = 8, n_samples: int = 4096) -> ReadoutLine:
     """A valid line of ``n_coils * n_samples * 8`` bytes (256 KiB by default)."""
-    return ReadoutLine(measurement_uid=uid, scan_counter=i, acquisition_time_stamp=i, sent_ns=0, flags=0,
-                       idx=EncodingIdx(i, 0, 0, 0), data=np.ones((n_coils, n_samples), np.complex64),
-                       center_sample=n_samples // 2)
+    return ReadoutLine(
+        measurement_uid=uid,
+        scan_counter=i,
+        acquisition_time_stamp=i,
+        sent_ns=0,
+        flags=0,
+        idx=EncodingIdx(i, 0, 0, 0),
+        data=np.ones((n_coils, n_samples), np.complex64),
+        center_sample=n_samples // 2,
+    )
 
 
 def _refusals(events):
@@ -211,9 +218,23 @@ def test_server_flags_bound_sessions_over_zenoh(tmp_path):
     from smarttrack.client.attack_bench import Client
 
     chain = write_anatomical_chain(tmp_path)
-    r = subprocess.run([sys.executable, "-m", "smarttrack.server.main", "--config", str(chain), "-l",
-                        f"tcp/127.0.0.1:{free_port()}", "--max-sessions", "0"], cwd=REPO, capture_output=True,
-                       text=True, timeout=60)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "smarttrack.server.main",
+            "--config",
+            str(chain),
+            "-l",
+            f"tcp/127.0.0.1:{free_port()}",
+            "--max-sessions",
+            "0",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2 and "invalid session settings" in r.stderr
     server = ServerProcess(chain, "--max-sessions", "1", "--memory-budget-mib", "512", log_path=tmp_path / "log")
     client = None

@@ -43,8 +43,16 @@ def _live(server: ServerProcess, source, scanner: str):
     p = argparse.ArgumentParser()
     add_zenoh_arguments(p, "client")
     with open_session(p.parse_args(client_args(server.port))) as session:
-        return run_live(session, ScannerKeys("smart", scanner), source, 1.0, None, threading.Event(), loop=False,
-                        wait_configured=False)
+        return run_live(
+            session,
+            ScannerKeys("smart", scanner),
+            source,
+            1.0,
+            None,
+            threading.Event(),
+            loop=False,
+            wait_configured=False,
+        )
 
 
 def _codes(result):
@@ -88,8 +96,9 @@ def test_server_cold_start_poses_every_frame_in_order_without_a_swap(source, cac
 def test_server_prepared_at_start_poses_the_first_frame_at_once(source, cache, tmp_path):
     header_file = tmp_path / "protocol.json"
     header_file.write_text(json.dumps(header_to_dict(source.header)))
-    server = ServerProcess(CONFIG, "--scanner", "warm", "--prepare", str(header_file),
-                           log_path=tmp_path / "server.log", cache_dir=cache)
+    server = ServerProcess(
+        CONFIG, "--scanner", "warm", "--prepare", str(header_file), log_path=tmp_path / "server.log", cache_dir=cache
+    )
     try:
         server.wait_ready(60)
         result = _live(server, source, "warm")
@@ -109,7 +118,23 @@ def test_server_prepared_at_start_poses_the_first_frame_at_once(source, cache, t
 def test_server_prepare_of_an_unusable_file_exits_2_naming_it(tmp_path):
     bad = tmp_path / "protocol.json"
     bad.write_text('{"matrix": [64, 64]}')
-    r = subprocess.run([sys.executable, "-m", "smarttrack.server.main", "--config", str(CONFIG), "--cache-dir",
-                        str(tmp_path / "cache"), "--prepare", str(bad), "-l", f"tcp/127.0.0.1:{free_port()}"],
-                       cwd=REPO, capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "smarttrack.server.main",
+            "--config",
+            str(CONFIG),
+            "--cache-dir",
+            str(tmp_path / "cache"),
+            "--prepare",
+            str(bad),
+            "-l",
+            f"tcp/127.0.0.1:{free_port()}",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2 and "protocol.json" in r.stderr, r.stderr

@@ -30,7 +30,7 @@ def test_event_log_rejects_unknown_level_and_stamps_foreign_events():
     with pytest.raises(ValueError, match="level"):
         log.emit("a", "fatal", "x", "no such level")
     log.add("a", Event(Level.INFO, "stage_note", "from a stage", 0))
-    (_, e), = log.drain()
+    ((_, e),) = log.drain()
     assert e.time_ns > 0
 
 

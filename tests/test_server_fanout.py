@@ -28,8 +28,16 @@ N_FRAMES = 150  # ~17 KB of outputs per frame: the small-buffer link is full aft
 def server(tmp_path_factory):
     d = tmp_path_factory.mktemp("fanout")
     slow_port = free_port()
-    srv = ServerProcess(write_anatomical_chain(d), "--max-queued-frames", "16", "--slow-consumer-kib", "32",
-                        "-l", f"tcp/127.0.0.1:{slow_port}#so_sndbuf=32768", log_path=d / "server.log")
+    srv = ServerProcess(
+        write_anatomical_chain(d),
+        "--max-queued-frames",
+        "16",
+        "--slow-consumer-kib",
+        "32",
+        "-l",
+        f"tcp/127.0.0.1:{slow_port}#so_sndbuf=32768",
+        log_path=d / "server.log",
+    )
     srv.wait_ready()
     srv.slow_endpoint = f"tcp/127.0.0.1:{slow_port}#so_rcvbuf=8192"
     yield srv
@@ -70,8 +78,10 @@ def test_fanout_stalled_subscriber_does_not_cost_a_healthy_one_a_pose(server, he
 
     def named() -> bool:
         got.extend(col.take())
-        return any(r.topic == "events" and r.message.code == "slow_consumer"
-                   and r.message.context.get("zid") == staller.zid for r in got)
+        return any(
+            r.topic == "events" and r.message.code == "slow_consumer" and r.message.context.get("zid") == staller.zid
+            for r in got
+        )
 
     try:
         _stream(healthy, scanner, f"fan-{mode}-1")
@@ -155,8 +165,9 @@ def test_fanout_status_flood_does_not_stop_poses(server, healthy):
     assert sorted(r.message.frame for r in got) == list(range(N_FRAMES))
     assert replies["ok"] > 0 and replies["err"] > 0  # answered, and the excess refused as rate limited
     limited = []
-    assert wait_for(lambda: limited.append(status_counter(healthy, scanner, "status_queries_rate_limited"))
-                    or limited[-1] > 0, 10)
+    assert wait_for(
+        lambda: limited.append(status_counter(healthy, scanner, "status_queries_rate_limited")) or limited[-1] > 0, 10
+    )
     assert limited[-1] + status_counter(healthy, scanner, "status_queries_refused") >= replies["err"]
 
 
@@ -174,11 +185,13 @@ def test_fanout_frame_dropped_while_publishing_blocks_names_the_cause(tmp_path):
         def sink(_p):
             entered.set()
             gate.wait(20)  # the first publish blocks, as a BLOCK put to a full queue does
+
         return sink
 
     events = EventLog(min_interval_s=0.0)
-    mgr = SessionManager(pipeline_processor(anatomical_chain(), tmp_path), make_sink, events,
-                         SessionSettings(max_queued_frames=2))
+    mgr = SessionManager(
+        pipeline_processor(anatomical_chain(), tmp_path), make_sink, events, SessionSettings(max_queued_frames=2)
+    )
     header = small_header("blocked-1")
     lines = synthetic_lines(header, 6)
     per_frame = header.profiles_per_frame * header.n_echoes
@@ -209,7 +222,6 @@ def test_fanout_consumer_monitor_reads_proc_tcp_addresses_and_zenoh_locators():
     assert parse_locator("tcp/[::1]:7447#so_sndbuf=32768") == ("::1", 7447)
     assert parse_locator("udp/127.0.0.1:7447") is None
     # This process's own connection shows up with the addresses the kernel reports.
-    with socket.create_server(("127.0.0.1", 0)) as srv, \
-            socket.create_connection(srv.getsockname()) as cli:
+    with socket.create_server(("127.0.0.1", 0)) as srv, socket.create_connection(srv.getsockname()) as cli:
         queues = tcp_send_queues()
         assert queues is not None and (cli.getsockname(), srv.getsockname()) in queues

@@ -32,18 +32,21 @@ def _follow_chain(directory):
     """needle-dualplane with plane_follow after its tracker: every stage of the base, then the follow stage,
     set to ask on any offset (no dead band) so that a short stream surely gives requests."""
     base = (REPO / "configs" / "base" / "radial-smart.toml").read_text()
-    stages = base[base.index("[[stage]]"):]
+    stages = base[base.index("[[stage]]") :]
     path = directory / "follow.toml"
-    path.write_text(f'base = "{REPO / "configs" / "needle-dualplane.toml"}"\nname = "needle-dualplane-follow"\n\n'
-                    f'{stages}\n[[stage]]\nname = "plane_follow"\ndead_band_mm = 0.0\nconfirm_frames = 1\n'
-                    'min_interval_s = 0.2\n')
+    path.write_text(
+        f'base = "{REPO / "configs" / "needle-dualplane.toml"}"\nname = "needle-dualplane-follow"\n\n'
+        f'{stages}\n[[stage]]\nname = "plane_follow"\ndead_band_mm = 0.0\nconfirm_frames = 1\n'
+        "min_interval_s = 0.2\n"
+    )
     return path
 
 
 @pytest.mark.slow  # the needle templates of the small protocol are simulated first (~40 s on a loaded machine)
 def test_server_publishes_the_follow_stage_plane_requests(tmp_path):
-    server = ServerProcess(_follow_chain(tmp_path), "--scanner", "follow", "--max-queued-frames", "64",
-                           log_path=tmp_path / "server.log")
+    server = ServerProcess(
+        _follow_chain(tmp_path), "--scanner", "follow", "--max-queued-frames", "64", log_path=tmp_path / "server.log"
+    )
     received: list[PlaneRequest] = []
     lock = threading.Lock()
 
@@ -56,10 +59,29 @@ def test_server_publishes_the_follow_stage_plane_requests(tmp_path):
         with zenoh.open(client_config(server.endpoint)) as session:
             sub = session.declare_subscriber(ScannerKeys(scanner="follow").plane_request, on_request)
             stream = subprocess.run(
-                [sys.executable, "-m", "smarttrack.client.main", "stream", "--scenario", "dualplane-needle",
-                 "--small", "--frames", str(N_FRAMES), "--scanner", "follow", "--rate", "1",
-                 "--wait-configured-s", "240", *client_args(server.port)],
-                cwd=REPO, capture_output=True, text=True, timeout=400)
+                [
+                    sys.executable,
+                    "-m",
+                    "smarttrack.client.main",
+                    "stream",
+                    "--scenario",
+                    "dualplane-needle",
+                    "--small",
+                    "--frames",
+                    str(N_FRAMES),
+                    "--scanner",
+                    "follow",
+                    "--rate",
+                    "1",
+                    "--wait-configured-s",
+                    "240",
+                    *client_args(server.port),
+                ],
+                cwd=REPO,
+                capture_output=True,
+                text=True,
+                timeout=400,
+            )
             assert stream.returncode == 0, stream.stdout + stream.stderr + server.log_text()
             assert wait_for(lambda: {q.plane for q in received} == {0, 1}, 30), server.log_text()
             sub.undeclare()
@@ -113,13 +135,31 @@ def test_publishers_put_a_frames_requests_and_withhold_a_stale_frames(tmp_path):
             received.append(decode(sample.payload.to_bytes(), PlaneRequest))
 
     def processed(frame, requests):
-        result = FrameResult(header.measurement_uid, frame.frame, frame.plane, frame.time_s, (), (), {}, (), 1.0,
-                             plane_requests=tuple(requests))
+        result = FrameResult(
+            header.measurement_uid,
+            frame.frame,
+            frame.plane,
+            frame.time_s,
+            (),
+            (),
+            {},
+            (),
+            1.0,
+            plane_requests=tuple(requests),
+        )
         return Processed(frame, result, 1.0, 0.0, 0, 0)
 
     def request(plane, y_mm, frame):
-        return PlaneRequest(plane, dataclasses.replace(header.planes[plane], position_mm=(0.0, y_mm, 0.0)),
-                            "plane_follow device 0", 1, "follow", header.measurement_uid, frame.frame, frame.plane)
+        return PlaneRequest(
+            plane,
+            dataclasses.replace(header.planes[plane], position_mm=(0.0, y_mm, 0.0)),
+            "plane_follow device 0",
+            1,
+            "follow",
+            header.measurement_uid,
+            frame.frame,
+            frame.plane,
+        )
 
     counters = Counters()
     keys = ScannerKeys(scanner="pubfollow")

@@ -47,7 +47,7 @@ def test_ingest_key_outside_the_namespace_is_a_bad_key_event():
     header = small_header("m-1")
     assert not ing.accept("other/s1/lines", encode(header), "lines", 1)
     assert ing.counters["bad_keys"] == 1
-    (scanner, event), = ing.events.drain()
+    ((scanner, event),) = ing.events.drain()
     assert scanner == UNKNOWN_SCANNER and event.code == "bad_key"
 
 

@@ -74,7 +74,7 @@ def _stream(session, scanner, header, lines, rate=2.0, garbage_every=None):
             return st.stream(lines, rate)
         stats = None
         for i in range(0, len(lines), garbage_every):
-            stats = st.stream(lines[i:i + garbage_every], rate)
+            stats = st.stream(lines[i : i + garbage_every], rate)
             session.put(st.keys.lines, b"\x93garbage\xff")  # not msgpack of a line
         return stats
 
@@ -111,8 +111,14 @@ def test_server_two_scanner_namespaces_in_parallel_with_garbage_on_one(client):
 
     def run(scanner, header, garbage_every):
         try:
-            _stream(client, scanner, header, synthetic_lines(header, 12, seed=hash(scanner) % 100), rate=2.0,
-                    garbage_every=garbage_every)
+            _stream(
+                client,
+                scanner,
+                header,
+                synthetic_lines(header, 12, seed=hash(scanner) % 100),
+                rate=2.0,
+                garbage_every=garbage_every,
+            )
         except BaseException as exc:  # surfaced below
             errors.append(exc)
 
@@ -170,8 +176,16 @@ def test_server_started_mid_measurement_gets_the_header_and_tracks_from_next_ful
             th = threading.Thread(target=st.stream, args=(lines, 1.0))
             th.start()
             time.sleep(0.3)
-            late = ServerProcess(write_anatomical_chain(tmp_path), "--mode", "client", "-e", f"tcp/127.0.0.1:{port}",
-                                 "--max-queued-frames", "16", log_path=tmp_path / "late.log")
+            late = ServerProcess(
+                write_anatomical_chain(tmp_path),
+                "--mode",
+                "client",
+                "-e",
+                f"tcp/127.0.0.1:{port}",
+                "--max-queued-frames",
+                "16",
+                log_path=tmp_path / "late.log",
+            )
             th.join(60)
         wait_for(lambda: col.counts["metrics"] > 0, 5)
         time.sleep(0.5)
@@ -187,12 +201,18 @@ def test_server_started_mid_measurement_gets_the_header_and_tracks_from_next_ful
 
 def test_server_exits_loudly_when_connect_reaches_nobody_or_the_chain_is_bad(tmp_path):
     def run(*argv):
-        return subprocess.run([sys.executable, "-m", "smarttrack.server.main", *argv], cwd=REPO,
-                              capture_output=True, text=True, timeout=60)
+        return subprocess.run(
+            [sys.executable, "-m", "smarttrack.server.main", *argv],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
 
     nobody = f"tcp/127.0.0.1:{free_port()}"
-    r = run("--config", str(write_anatomical_chain(tmp_path)), "--mode", "peer", "-e", nobody,
-            "--connect-timeout-s", "0.5")
+    r = run(
+        "--config", str(write_anatomical_chain(tmp_path)), "--mode", "peer", "-e", nobody, "--connect-timeout-s", "0.5"
+    )
     assert r.returncode == 1 and nobody in r.stderr and "no Zenoh router or peer" in r.stderr
     bad = tmp_path / "bad.toml"
     bad.write_text('[[stage]]\nname = "anatomical_image"\nechoo = 0\n')

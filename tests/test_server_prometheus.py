@@ -86,8 +86,14 @@ def test_prometheus_scrape_of_live_server_matches_poses_and_lines_sent(tmp_path)
     plan = _plan(header, n_frames, drop, duplicate)
     half = len(plan) // 2
     metrics_port = free_port()
-    server = ServerProcess(write_anatomical_chain(tmp_path), "--max-queued-frames", "64", "--metrics-port",
-                           str(metrics_port), log_path=tmp_path / "server.log")
+    server = ServerProcess(
+        write_anatomical_chain(tmp_path),
+        "--max-queued-frames",
+        "64",
+        "--metrics-port",
+        str(metrics_port),
+        log_path=tmp_path / "server.log",
+    )
     url = f"http://127.0.0.1:{metrics_port}/metrics"
     client = None
     try:
@@ -115,8 +121,9 @@ def test_prometheus_scrape_of_live_server_matches_poses_and_lines_sent(tmp_path)
             client.put(st.keys.lines, GARBAGE)
         assert wait_for(lambda: poses.counts["poses"] >= n_frames, 20), server.log_text()
         # The sink observes just after handing the pose to Zenoh: the scrape may lag the subscriber by a hair.
-        assert wait_for(lambda: _total(_scrape(url), "smarttrack_frames_processed_total", scanner=scanner)
-                        >= n_frames, 10)
+        assert wait_for(
+            lambda: _total(_scrape(url), "smarttrack_frames_processed_total", scanner=scanner) >= n_frames, 10
+        )
         # The last garbage sample comes after the last line: wait until the ingest has counted it.
         assert wait_for(lambda: _total(_scrape(url), "smarttrack_lines_malformed_total", scanner=scanner) >= 3, 10)
         final = _scrape(url)
@@ -147,8 +154,11 @@ def test_prometheus_scrape_of_live_server_matches_poses_and_lines_sent(tmp_path)
     # Scraped while streaming: the counters only grow (a scrape reads each metric at its own moment, so
     # only the final scrape compares two of them).
     assert len(during) >= 2
-    for name in ("smarttrack_frames_processed_total", "smarttrack_frame_latency_seconds_count",
-                 "smarttrack_lines_received_total"):
+    for name in (
+        "smarttrack_frames_processed_total",
+        "smarttrack_frame_latency_seconds_count",
+        "smarttrack_lines_received_total",
+    ):
         seen = [_total(s, name, scanner=scanner) for s in during]
         assert seen == sorted(seen) and seen[-1] <= _total(final, name, scanner=scanner), name
     assert all(_total(s, "smarttrack_sessions_active", scanner=scanner) == 1 for s in during)
@@ -185,8 +195,11 @@ def test_prometheus_nodes_in_one_process_keep_their_own_series_and_count_drops(t
 
                 def settled():
                     s = _scrape(exporter.url)
-                    return (_total(s, "smarttrack_frames_processed_total", scanner="fast")
-                            + _total(s, "smarttrack_frames_dropped_total", scanner="fast")) >= n_frames
+                    return (
+                        _total(s, "smarttrack_frames_processed_total", scanner="fast")
+                        + _total(s, "smarttrack_frames_dropped_total", scanner="fast")
+                    ) >= n_frames
+
                 assert wait_for(settled, 20)
             finally:
                 client.close()
@@ -244,10 +257,12 @@ def test_prometheus_devices_by_state_of_the_latest_frame_while_the_session_is_ac
     m.watch_sessions(lambda: active)
 
     def publish(frame, states):
-        poses = tuple(DevicePose(i, (0.0, 0.0, 0.0), (0.0, 0.0), (0.0, 0.0, 0.0), 1.0, state)
-                      for i, state in enumerate(states))
-        result = FrameResult(header.measurement_uid, frame.frame, frame.plane, frame.time_s, poses, (),
-                             {"tracker": 2.5}, (), 3.0)
+        poses = tuple(
+            DevicePose(i, (0.0, 0.0, 0.0), (0.0, 0.0), (0.0, 0.0, 0.0), 1.0, state) for i, state in enumerate(states)
+        )
+        result = FrameResult(
+            header.measurement_uid, frame.frame, frame.plane, frame.time_s, poses, (), {"tracker": 2.5}, (), 3.0
+        )
         m.frame_published("s", Processed(frame, result, 3.0, 0.25, 0, 0), frame.last_line_ns + 7_000_000)
 
     def gauge(state):
@@ -260,10 +275,15 @@ def test_prometheus_devices_by_state_of_the_latest_frame_while_the_session_is_ac
     latency = {"scanner": "s", "plane": "0"}
     assert m.registry.get_sample_value("smarttrack_frame_latency_seconds_count", latency) == 2
     assert m.registry.get_sample_value("smarttrack_frame_latency_seconds_sum", latency) == pytest.approx(0.014)
-    assert m.registry.get_sample_value("smarttrack_stage_duration_seconds_sum",
-                                       {**latency, "stage": "tracker"}) == pytest.approx(0.005)
-    assert m.registry.get_sample_value("smarttrack_stage_duration_seconds_bucket",
-                                       {**latency, "stage": "queue_wait", "le": "0.0005"}) == 2
+    assert m.registry.get_sample_value(
+        "smarttrack_stage_duration_seconds_sum", {**latency, "stage": "tracker"}
+    ) == pytest.approx(0.005)
+    assert (
+        m.registry.get_sample_value(
+            "smarttrack_stage_duration_seconds_bucket", {**latency, "stage": "queue_wait", "le": "0.0005"}
+        )
+        == 2
+    )
     active["s"] = False  # the measurement ended: no device is tracked any more
     assert m.registry.get_sample_value("smarttrack_sessions_active", {"scanner": "s"}) == 0
     assert [gauge(s) for s in ("tracking", "coasting", "lost", "reacquired")] == [0, 0, 0, 0]
@@ -273,7 +293,21 @@ def test_prometheus_devices_by_state_of_the_latest_frame_while_the_session_is_ac
 def test_server_metrics_port_in_use_exits_1_naming_it(tmp_path):
     port = _listening_port()
     chain = write_anatomical_chain(tmp_path)
-    r = subprocess.run([sys.executable, "-m", "smarttrack.server.main", "--config", str(chain),
-                        "-l", f"tcp/127.0.0.1:{free_port()}", "--metrics-port", str(port)],
-                       cwd=REPO, capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "smarttrack.server.main",
+            "--config",
+            str(chain),
+            "-l",
+            f"tcp/127.0.0.1:{free_port()}",
+            "--metrics-port",
+            str(port),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 1 and f"cannot serve metrics on 127.0.0.1:{port}" in r.stderr

@@ -40,8 +40,12 @@ class Collected:
 def _manager(cache_dir, factory=None, **settings):
     sink = Collected()
     events = EventLog(min_interval_s=0.0)
-    mgr = SessionManager(factory or pipeline_processor(anatomical_chain(), cache_dir), sink.make_sink, events,
-                         SessionSettings(**settings))
+    mgr = SessionManager(
+        factory or pipeline_processor(anatomical_chain(), cache_dir),
+        sink.make_sink,
+        events,
+        SessionSettings(**settings),
+    )
     return mgr, sink, events
 
 
@@ -83,7 +87,7 @@ def test_session_lines_before_header_are_held_and_tracking_starts_at_next_full_f
     header = small_header("m-late")
     lines = synthetic_lines(header, 4)
     per_frame = header.profiles_per_frame * header.n_echoes
-    joined = lines[per_frame + 5:]  # joined mid-way through frame 1
+    joined = lines[per_frame + 5 :]  # joined mid-way through frame 1
     _feed(mgr, "s0", joined[:20])
     assert mgr.state_of("s0") == State.WAITING_FOR_HEADER
     session = mgr.on_header("s0", header)
@@ -170,8 +174,7 @@ def _events(events):
 
 
 def _session_codes(evs):
-    lifecycle = {"session_started", "session_configuring", "session_catching_up", "session_streaming",
-                 "session_ended"}
+    lifecycle = {"session_started", "session_configuring", "session_catching_up", "session_streaming", "session_ended"}
     return [e.code for e in evs if e.code in lifecycle]
 
 
@@ -182,7 +185,7 @@ def test_session_cold_start_processes_the_whole_backlog_in_order_then_streams(tm
     per_frame = header.profiles_per_frame * header.n_echoes
     lines = synthetic_lines(header, 12)
     session = mgr.on_header("s0", header)
-    _feed(mgr, "s0", lines[:10 * per_frame])  # ten frames arrive while the pipeline configures
+    _feed(mgr, "s0", lines[: 10 * per_frame])  # ten frames arrive while the pipeline configures
     mgr.poll()
     assert session.state == State.CONFIGURING and len(session.backlog) == 10 * per_frame
     assert session.summary()["backlog_lines"] == 10 * per_frame
@@ -191,14 +194,13 @@ def test_session_cold_start_processes_the_whole_backlog_in_order_then_streams(tm
     # The scanner goes on meanwhile, a frame per frame time: behind the backlog while it lasts, then live (a
     # burst of two frames into the one-frame queue after the catch-up would be latest-frame-wins, by design).
     for f in (10, 11):
-        _feed(mgr, "s0", lines[f * per_frame:(f + 1) * per_frame], t0_ns=10**6 * f)
+        _feed(mgr, "s0", lines[f * per_frame : (f + 1) * per_frame], t0_ns=10**6 * f)
         assert wait_for(lambda f=f: (mgr.poll(), session.worker.n_processed == f + 1)[1], 20)
     assert wait_for(lambda: (mgr.poll(), session.state == State.STREAMING)[1], 20)
     assert [p.item.frame for p in sink.by_uid["m-cold"]] == list(range(12))  # in order, none dropped
     assert session.worker.queue.n_dropped == 0 and not session.worker.queue.catching_up
     evs = _events(events)
-    assert _session_codes(evs) == ["session_started", "session_configuring", "session_catching_up",
-                                   "session_streaming"]
+    assert _session_codes(evs) == ["session_started", "session_configuring", "session_catching_up", "session_streaming"]
     by_code = {e.code: e for e in evs}
     assert by_code["session_configuring"].context["estimate_s"] > 0
     assert by_code["session_configuring"].context["templates"] == "none"  # the anatomical chain has none
@@ -216,13 +218,13 @@ def test_session_lines_during_catch_up_queue_behind_the_backlog(tmp_path):
     n_backlog = BACKLOG_LINES_PER_POLL // per_frame + 8  # more than one dispatcher pass assembles
     lines = synthetic_lines(header, n_backlog + 3)
     session = mgr.on_header("s0", header)
-    _feed(mgr, "s0", lines[:n_backlog * per_frame])
+    _feed(mgr, "s0", lines[: n_backlog * per_frame])
     start.gate.set()
     assert wait_for(lambda: session.pipeline_ready, 20)
     mgr.poll()  # configured: catching up, one pass of the backlog assembled
     assert session.state == State.CATCHING_UP and 0 < len(session.backlog) < n_backlog * per_frame
     held = len(session.backlog)
-    _feed(mgr, "s0", lines[n_backlog * per_frame:], t0_ns=10**6)
+    _feed(mgr, "s0", lines[n_backlog * per_frame :], t0_ns=10**6)
     assert len(session.backlog) == held + 3 * per_frame  # behind the backlog, not around it
     assert wait_for(lambda: (mgr.poll(), session.worker.n_processed == n_backlog + 3)[1], 30)
     assert [p.item.frame for p in sink.by_uid["m-behind"]] == list(range(n_backlog + 3))
@@ -271,8 +273,10 @@ def _tick_stream(tick_us: float, n_frames: int):
     return timed, synthetic_lines(timed, n_frames)
 
 
-@pytest.mark.skipif(not _assembler_takes_notes(small_header()),
-                    reason="FrameAssembler has no tick notes yet (pipelines/assembly.py, tick inference)")
+@pytest.mark.skipif(
+    not _assembler_takes_notes(small_header()),
+    reason="FrameAssembler has no tick notes yet (pipelines/assembly.py, tick inference)",
+)
 def test_session_turns_the_assemblers_tick_notes_into_events(tmp_path):
     mgr, sink, events = _manager(tmp_path, max_queued_frames=16)
     timed, lines = _tick_stream(2500.0, 3)  # stamps in 2.5 ms ticks
@@ -297,7 +301,7 @@ def _shuffled_within_frames(lines, per_frame, seed):
     rng = np.random.default_rng(seed)
     out = []
     for f in range(0, len(lines), per_frame):
-        chunk = lines[f:f + per_frame]
+        chunk = lines[f : f + per_frame]
         out += [(chunk[k][0], chunk[i][1]) for k, i in enumerate(rng.permutation(len(chunk)))]
     return out
 
@@ -307,7 +311,7 @@ def test_session_joining_a_shuffled_stream_mid_frame_starts_at_the_next_whole_fr
     header = small_header("m-join-shuffled")
     per_frame = header.profiles_per_frame * header.n_echoes
     lines = _shuffled_within_frames(synthetic_lines(header, 4), per_frame, seed=2)
-    joined = lines[per_frame + 5:]  # joined mid-way through frame 1: the frame-start line may be anywhere
+    joined = lines[per_frame + 5 :]  # joined mid-way through frame 1: the frame-start line may be anywhere
     session = mgr.on_header("s0", header)
     _feed(mgr, "s0", joined)
     assert wait_for(lambda: (mgr.poll(), session.worker.n_processed >= 2)[1], 20)
@@ -379,13 +383,19 @@ def test_bridgeable_changes_are_contrast_only():
     te = dataclasses.replace(h, te_ms=tuple(t + 0.05 for t in h.te_ms))
     assert bridgeable_changes(h, te) == ("te_ms",)
     assert bridgeable_changes(h, dataclasses.replace(te, flip_angle_deg=h.flip_angle_deg + 5)) == (
-        "te_ms", "flip_angle_deg")
+        "te_ms",
+        "flip_angle_deg",
+    )
     assert bridgeable_changes(h, h) == ()
     far = dataclasses.replace(h, te_ms=tuple(t + 2 * BRIDGE_MAX_TE_CHANGE_MS for t in h.te_ms))
-    for other in (far, dataclasses.replace(te, measurement_uid="m-other"),
-                  dataclasses.replace(te, fov_mm=(h.fov_mm[0] + 10, h.fov_mm[1])),
-                  dataclasses.replace(te, n_coils=h.n_coils + 1), dataclasses.replace(te, tr_ms=h.tr_ms + 1),
-                  dataclasses.replace(te, te_ms=h.te_ms[:-1])):
+    for other in (
+        far,
+        dataclasses.replace(te, measurement_uid="m-other"),
+        dataclasses.replace(te, fov_mm=(h.fov_mm[0] + 10, h.fov_mm[1])),
+        dataclasses.replace(te, n_coils=h.n_coils + 1),
+        dataclasses.replace(te, tr_ms=h.tr_ms + 1),
+        dataclasses.replace(te, te_ms=h.te_ms[:-1]),
+    ):
         assert bridgeable_changes(h, other) is None
 
 
@@ -400,13 +410,13 @@ def test_a_changed_header_is_bridged_by_the_running_pipeline_until_its_own_is_co
     lines = synthetic_lines(header, 10)
     start.gate.set()
     old = mgr.on_header("s0", header)
-    _feed(mgr, "s0", lines[:2 * per_frame])
+    _feed(mgr, "s0", lines[: 2 * per_frame])
     assert wait_for(lambda: (mgr.poll(), old.worker.n_processed == 2)[1], 20)
     start.gate.clear()  # the new header's pipeline configures only when the test says (a cold cache)
     new = mgr.on_header("s0", changed)
     assert mgr.current["s0"] is new and new.state == State.CONFIGURING and old.state == State.STREAMING
     for f in range(2, 6):  # four frames while the new pipeline configures: the old one poses them
-        _feed(mgr, "s0", lines[f * per_frame:(f + 1) * per_frame], t0_ns=10**6 * f)
+        _feed(mgr, "s0", lines[f * per_frame : (f + 1) * per_frame], t0_ns=10**6 * f)
         mgr.poll()
     assert wait_for(lambda: (mgr.poll(), old.worker.n_processed == 6)[1], 20)
     assert len(new.backlog) == 0 and new.counters["lines_bridged"] == 4 * per_frame
@@ -414,7 +424,7 @@ def test_a_changed_header_is_bridged_by_the_running_pipeline_until_its_own_is_co
     assert wait_for(lambda: (mgr.poll(), new.state == State.STREAMING)[1], 20)
     assert old.state == State.ENDED and old.end_reason == "header_changed" and not old.worker.alive
     for f in range(6, 10):
-        _feed(mgr, "s0", lines[f * per_frame:(f + 1) * per_frame], t0_ns=10**6 * f)
+        _feed(mgr, "s0", lines[f * per_frame : (f + 1) * per_frame], t0_ns=10**6 * f)
         mgr.poll()
     assert wait_for(lambda: (mgr.poll(), new.worker.n_processed == 4)[1], 20)
     # Every frame posed once: by the old pipeline up to the handover, by the new one after it.
@@ -468,10 +478,10 @@ def test_a_frame_with_too_few_profiles_is_counted_and_not_processed(tmp_path):
     assert wait_for(lambda: (mgr.poll(), session.state == State.STREAMING)[1], 20)
     _feed(mgr, "s0", lines[:per_frame])  # frame 0 whole
     # frame 1: every echo of one profile fewer than the minimum, then the stream stalls (the idle flush)
-    _feed(mgr, "s0", lines[per_frame:per_frame + (minimum - 1) * header.n_echoes], t0_ns=10**6)
+    _feed(mgr, "s0", lines[per_frame : per_frame + (minimum - 1) * header.n_echoes], t0_ns=10**6)
     assert wait_for(lambda: (mgr.poll(), session.counters["frames_too_sparse"] == 1)[1], 20)
     # frame 2 with exactly the minimum is processed (lines missing, said as before)
-    _feed(mgr, "s0", lines[2 * per_frame:2 * per_frame + minimum * header.n_echoes], t0_ns=2 * 10**6)
+    _feed(mgr, "s0", lines[2 * per_frame : 2 * per_frame + minimum * header.n_echoes], t0_ns=2 * 10**6)
     assert wait_for(lambda: (mgr.poll(), session.worker.n_processed == 2)[1], 20)
     assert [p.item.frame for p in sink.by_uid["m-sparse"]] == [0, 2]
     evs = _events(events)
@@ -501,20 +511,25 @@ def test_a_bridged_header_change_keeps_tracking_and_identities_with_a_cold_templ
 
     n_frames = 60
     chain = load_chain(str(Path(__file__).resolve().parents[1] / "configs" / "spheres.toml"))
-    sc = make_scenario("spheres-linear", n_frames=n_frames, seed=2,
-                       header=small_header("m-te", planes=SCENARIOS["spheres-linear"].planes))
+    sc = make_scenario(
+        "spheres-linear",
+        n_frames=n_frames,
+        seed=2,
+        header=small_header("m-te", planes=SCENARIOS["spheres-linear"].planes),
+    )
     header = sc.header
     changed = dataclasses.replace(header, te_ms=tuple(t + 0.05 for t in header.te_ms))
     lines = [line for _, line in sc.lines()]
     per_frame = header.profiles_per_frame * header.n_echoes
     sink = SessionSink()
     events = EventLog(min_interval_s=0.0)
-    mgr = SessionManager(PipelineFactory(chain, tmp_path / "cache"), sink.make_sink, events,
-                         SessionSettings(max_queued_frames=64))
+    mgr = SessionManager(
+        PipelineFactory(chain, tmp_path / "cache"), sink.make_sink, events, SessionSettings(max_queued_frames=64)
+    )
 
     def feed(frames):
         for f in frames:
-            for i, line in enumerate(lines[f * per_frame:(f + 1) * per_frame]):
+            for i, line in enumerate(lines[f * per_frame : (f + 1) * per_frame]):
                 mgr.on_line("s0", line, 10**9 * f + i)
             mgr.poll()
 

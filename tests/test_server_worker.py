@@ -38,8 +38,15 @@ def _worker(process, capacity=1, configure_delay_s=0.0):
         time.sleep(configure_delay_s)
         return process
 
-    w = Worker("test", configure, done.append, ready.set, failures.append, lambda i, e: errors.append((i, e)),
-               capacity=capacity)
+    w = Worker(
+        "test",
+        configure,
+        done.append,
+        ready.set,
+        failures.append,
+        lambda i, e: errors.append((i, e)),
+        capacity=capacity,
+    )
     return w, done, errors, failures, ready
 
 
@@ -133,8 +140,16 @@ def test_worker_processes_a_catch_up_backlog_without_dropping_and_reports_caught
 
     done: list[Processed[int]] = []
     ready = threading.Event()
-    w = Worker("test", lambda: (time.sleep(0.2), process)[1], done.append, ready.set, lambda e: None,
-               lambda i, e: None, capacity=1, on_caught_up=caught_up.set)
+    w = Worker(
+        "test",
+        lambda: (time.sleep(0.2), process)[1],
+        done.append,
+        ready.set,
+        lambda e: None,
+        lambda i, e: None,
+        capacity=1,
+        on_caught_up=caught_up.set,
+    )
     w.queue.catch_up(max_items=64)
     w.start()
     for i in range(20):  # arrive while the worker is still configuring

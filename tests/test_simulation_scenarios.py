@@ -213,8 +213,9 @@ def test_write_mrd_round_trips_lines_and_truth(tmp_path):
     orig = [ln for _, ln in sc.lines()]
     assert len(back) == n and all(np.array_equal(a.data, b.data) for a, b in zip(back, orig, strict=True))
     embedded = GroundTruth.from_jsonl(read_truth_json(tmp_path / "s.h5"))
-    np.testing.assert_allclose(embedded.frames[1].position_mm, GroundTruth.load(tmp_path / "s.jsonl").frames[1]
-                               .position_mm)
+    np.testing.assert_allclose(
+        embedded.frames[1].position_mm, GroundTruth.load(tmp_path / "s.jsonl").frames[1].position_mm
+    )
 
 
 @pytest.mark.parametrize("name", sorted(SCENARIOS))

@@ -33,9 +33,13 @@ def _session(port: int):
 def test_router_keeps_scanner_and_subscriber_connected_across_a_server_kill(tmp_path):
     port = free_port()
     router = SpawnedRouter(f"tcp/127.0.0.1:{port}", tmp_path / "router.log").__enter__()
-    server = SpawnedServer(write_anatomical_chain(tmp_path), router.endpoint, tmp_path / "server.log",
-                           ("--max-queued-frames", "16", "--cache-dir", str(tmp_path / "cache"),
-                            "--scanner", "s-router"), connect=True)
+    server = SpawnedServer(
+        write_anatomical_chain(tmp_path),
+        router.endpoint,
+        tmp_path / "server.log",
+        ("--max-queued-frames", "16", "--cache-dir", str(tmp_path / "cache"), "--scanner", "s-router"),
+        connect=True,
+    )
     header = small_header("router-restart")
     lines = synthetic_lines(header, N_FRAMES)
     try:
@@ -84,8 +88,12 @@ def test_router_refuses_a_mode_that_is_not_a_router_and_stops_cleanly_on_sigterm
     import subprocess
     import sys
 
-    bad = subprocess.run([sys.executable, "-m", "smarttrack.transport.router", "--mode", "client"],
-                         capture_output=True, text=True, timeout=60)
+    bad = subprocess.run(
+        [sys.executable, "-m", "smarttrack.transport.router", "--mode", "client"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert bad.returncode == 2 and "mode 'client'" in bad.stderr
     router = SpawnedRouter(f"tcp/127.0.0.1:{free_port()}", tmp_path / "router.log").__enter__()
     try:

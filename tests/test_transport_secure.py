@@ -68,8 +68,15 @@ def _args(*argv: str) -> argparse.Namespace:
 def _open(site: Site, principal: str, port: int, **edits) -> zenoh.Session:
     """The principal's session through the project's CLI helper, with ``edits`` applied (``--cfg``)."""
     cfg = [f"{k}:{json.dumps(v)}" for k, v in edits.items()]
-    argv = ["--zenoh-config", str(site.files[principal]), "-e", f"tls/127.0.0.1:{port}",
-            "--connect-timeout-s", "3", *sum((["--cfg", c] for c in cfg), [])]
+    argv = [
+        "--zenoh-config",
+        str(site.files[principal]),
+        "-e",
+        f"tls/127.0.0.1:{port}",
+        "--connect-timeout-s",
+        "3",
+        *sum((["--cfg", c] for c in cfg), []),
+    ]
     return open_session(_args(*argv))
 
 
@@ -92,8 +99,9 @@ class Inbox:
     def __call__(self, sample: zenoh.Sample) -> None:
         ts = sample.timestamp
         with self.lock:
-            self.samples.append((str(sample.key_expr), sample.payload.to_bytes(),
-                                 None if ts is None else str(ts.get_id())))
+            self.samples.append(
+                (str(sample.key_expr), sample.payload.to_bytes(), None if ts is None else str(ts.get_id()))
+            )
             self.n_source_info += sample.source_info is not None
 
     def payloads(self, key: str | None = None) -> list[bytes]:
@@ -104,8 +112,12 @@ class Inbox:
 def test_secure_site_keys_and_passwords_are_private_and_acl_denies_by_default(site):
     for name in ("ca.key", "router.key", f"{SCANNER}.key", "credentials.txt", f"{NAV}.json5", "router.json5"):
         assert stat.S_IMODE((site.root / name).stat().st_mode) == 0o600, name
-    subject = subprocess.run(["openssl", "x509", "-noout", "-subject", "-in", str(site.root / f"{SCANNER}.pem")],
-                             capture_output=True, text=True, check=True).stdout
+    subject = subprocess.run(
+        ["openssl", "x509", "-noout", "-subject", "-in", str(site.root / f"{SCANNER}.pem")],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     assert f"CN = {SCANNER}" in subject or f"CN={SCANNER}" in subject
     acl = access_control(site.plan)
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
@@ -113,8 +125,12 @@ def test_secure_site_keys_and_passwords_are_private_and_acl_denies_by_default(si
     # Every put a scanner may send is in its own namespace, and only header and lines.
     rules = {r["id"]: r for r in acl["rules"]}
     for pol in acl["policies"]:
-        puts = [k for rid in pol["rules"] for k in rules[rid]["key_exprs"]
-                if "put" in rules[rid]["messages"] and "ingress" in rules[rid]["flows"]]
+        puts = [
+            k
+            for rid in pol["rules"]
+            for k in rules[rid]["key_exprs"]
+            if "put" in rules[rid]["messages"] and "ingress" in rules[rid]["flows"]
+        ]
         if pol["id"] == f"policy:scanner:{SCANNER}":
             assert sorted(puts) == [f"{P}/{SCANNER}/header", f"{P}/{SCANNER}/lines"]
         elif pol["id"] == "policy:navigation":
@@ -129,8 +145,13 @@ def test_secure_site_keys_and_passwords_are_private_and_acl_denies_by_default(si
 
 
 def test_shipped_access_control_example_is_what_the_generator_writes():
-    shipped = json.loads("\n".join(line for line in (REPO / "configs/secure/access_control.json5").read_text()
-                                   .splitlines() if not line.lstrip().startswith("//")))
+    shipped = json.loads(
+        "\n".join(
+            line
+            for line in (REPO / "configs/secure/access_control.json5").read_text().splitlines()
+            if not line.lstrip().startswith("//")
+        )
+    )
     assert shipped == access_control(SitePlan())
 
 
@@ -160,8 +181,9 @@ def test_secure_router_refuses_clients_without_certificate_password_or_tls(site,
     # Nor can the secure router be told to listen on plain TCP: its link protocols are TLS only.
     p = argparse.ArgumentParser()
     add_zenoh_arguments(p, "server")
-    conf = config_from_args(p.parse_args(["--zenoh-config", str(site.files["router"]), "-l",
-                                          f"tcp/127.0.0.1:{free_port()}"]))
+    conf = config_from_args(
+        p.parse_args(["--zenoh-config", str(site.files["router"]), "-l", f"tcp/127.0.0.1:{free_port()}"])
+    )
     with pytest.raises(zenoh.ZError, match="(?i)protocol"):
         zenoh.open(conf).close()
 
@@ -184,14 +206,20 @@ def test_secure_acl_navigation_read_only_scanner_own_namespace_no_forged_poses(s
     server = server_side
     seen = Inbox()
     subs = [observer.declare_subscriber(f"{P}/*/{topic}", seen) for topic in ("lines", "header", "events", "poses")]
-    status = server.declare_queryable(f"{P}/*/status", lambda q: q.reply(q.key_expr, b"real status"),
-                                      complete=False)
+    status = server.declare_queryable(f"{P}/*/status", lambda q: q.reply(q.key_expr, b"real status"), complete=False)
     poses_pub = server.declare_publisher(f"{P}/{SCANNER}/poses")
     ns = ScannerKeys(P, SCANNER)
-    with _open(site, SCANNER, port) as scanner, _open(site, NAV, port) as nav, \
-            _open(site, NAV, port) as attacker, \
-            _open(site, NAV, port, **{"transport/auth/usrpwd/user": SCANNER,
-                                     "transport/auth/usrpwd/password": _password(site, SCANNER)}) as mixed:
+    with (
+        _open(site, SCANNER, port) as scanner,
+        _open(site, NAV, port) as nav,
+        _open(site, NAV, port) as attacker,
+        _open(
+            site,
+            NAV,
+            port,
+            **{"transport/auth/usrpwd/user": SCANNER, "transport/auth/usrpwd/password": _password(site, SCANNER)},
+        ) as mixed,
+    ):
         watched = Inbox()
         nav_sub = nav.declare_subscriber(f"{P}/*/poses", watched)
         time.sleep(0.3)
@@ -209,12 +237,14 @@ def test_secure_acl_navigation_read_only_scanner_own_namespace_no_forged_poses(s
         if server is not observer:  # a server behind a separate router may publish outputs only
             server.put(ns.lines, b"server line")
             server.put(ns.header, b"server header")
-        fake_status = attacker.declare_queryable(ns.status, lambda q: q.reply(q.key_expr, b"fake status"),
-                                                 complete=False)
+        fake_status = attacker.declare_queryable(
+            ns.status, lambda q: q.reply(q.key_expr, b"fake status"), complete=False
+        )
         fake_alive = attacker.liveliness().declare_token(f"{P}/scanner-2/alive")
         # The legitimate flow through the same router, after the forgeries.
-        header_pub = declare_advanced_publisher(scanner, ns.header, cache=CacheConfig(max_samples=1),
-                                                publisher_detection=True)
+        header_pub = declare_advanced_publisher(
+            scanner, ns.header, cache=CacheConfig(max_samples=1), publisher_detection=True
+        )
         lines_pub = scanner.declare_publisher(ns.lines)
         # Repeated until seen, so a slow propagation of declarations on a loaded machine cannot fail the test.
         deadline = time.monotonic() + 20
@@ -226,8 +256,9 @@ def test_secure_acl_navigation_read_only_scanner_own_namespace_no_forged_poses(s
             time.sleep(0.1)
         # A server joining late still gets the header from the scanner's cache through the ACL.
         late = Inbox()
-        late_sub = declare_advanced_subscriber(server, ns.header, late,
-                                               history=HistoryConfig(detect_late_publishers=True, max_samples=1))
+        late_sub = declare_advanced_subscriber(
+            server, ns.header, late, history=HistoryConfig(detect_late_publishers=True, max_samples=1)
+        )
         assert wait_for(lambda: late.payloads() == [b"real header"], 10)
         replies = [r.ok.payload.to_bytes() for r in scanner.get(ns.status, timeout=2) if r.ok is not None]
         nav_replies = [r.ok.payload.to_bytes() for r in nav.get(ns.status, timeout=2) if r.ok is not None]
@@ -260,20 +291,35 @@ def test_secure_server_streams_scanner_to_navigation_and_refuses_forged_poses(si
     or smart-server as the ``server`` principal (server.json5) behind a separate router."""
     chain = write_anatomical_chain(tmp_path)
     if deployment == "embedded":
-        srv = ServerProcess(chain, "--zenoh-config", str(site.files["router"]), "--max-queued-frames", "16",
-                            scheme="tls", log_path=tmp_path / "server.log")
+        srv = ServerProcess(
+            chain,
+            "--zenoh-config",
+            str(site.files["router"]),
+            "--max-queued-frames",
+            "16",
+            scheme="tls",
+            log_path=tmp_path / "server.log",
+        )
         port = srv.port
     else:
         port = router[1]
-        srv = ServerProcess(chain, "--zenoh-config", str(site.files["server"]), "-e", f"tls/127.0.0.1:{port}",
-                            "--max-queued-frames", "16", listen=False, log_path=tmp_path / "server.log")
+        srv = ServerProcess(
+            chain,
+            "--zenoh-config",
+            str(site.files["server"]),
+            "-e",
+            f"tls/127.0.0.1:{port}",
+            "--max-queued-frames",
+            "16",
+            listen=False,
+            log_path=tmp_path / "server.log",
+        )
     try:
         srv.wait_ready()
         server_zid = srv.log_text().split("zenoh id ")[1].split()[0]
         header = small_header("secure-stream")
         n_frames = 6
-        with _open(site, SCANNER, port) as scanner, _open(site, NAV, port) as nav, \
-                _open(site, NAV, port) as attacker:
+        with _open(site, SCANNER, port) as scanner, _open(site, NAV, port) as nav, _open(site, NAV, port) as attacker:
             poses = Inbox()
             sub = nav.declare_subscriber(f"{P}/{SCANNER}/poses", poses)
             forged = encode(dataclasses.replace(make_pose_frame(), measurement_uid="forged"))
@@ -307,8 +353,26 @@ def test_secure_server_streams_scanner_to_navigation_and_refuses_forged_poses(si
 def test_secure_site_command_writes_a_site_and_refuses_bad_names(tmp_path, capsys):
     from smarttrack.client.main import main
 
-    assert main(["secure-site", "--out", str(tmp_path / "s"), "--scanner", "mr-3t", "--navigation", "nav-a",
-                 "--host", "mri-router.example", "--port", "7450", "--install-dir", "/site"]) == 0
+    assert (
+        main(
+            [
+                "secure-site",
+                "--out",
+                str(tmp_path / "s"),
+                "--scanner",
+                "mr-3t",
+                "--navigation",
+                "nav-a",
+                "--host",
+                "mri-router.example",
+                "--port",
+                "7450",
+                "--install-dir",
+                "/site",
+            ]
+        )
+        == 0
+    )
     conf = zenoh.Config.from_file(str(tmp_path / "s" / "mr-3t.json5"))
     assert json.loads(conf.get_json("connect/endpoints")) == ["tls/mri-router.example:7450"]
     assert json.loads(conf.get_json("transport/link/tls/connect_certificate")) == "/site/mr-3t.pem"
@@ -317,8 +381,26 @@ def test_secure_site_command_writes_a_site_and_refuses_bad_names(tmp_path, capsy
     # Written again with one more scanner: same CA, same passwords, so the others' files stay valid.
     before = {n: (tmp_path / "s" / n).read_bytes() for n in ("ca.pem", "ca.key")}
     creds = (tmp_path / "s" / "credentials.txt").read_text().splitlines()
-    assert main(["secure-site", "--out", str(tmp_path / "s"), "--scanner", "mr-3t", "--scanner", "mr-1t",
-                 "--navigation", "nav-a", "--host", "mri-router.example", "--port", "7450"]) == 0
+    assert (
+        main(
+            [
+                "secure-site",
+                "--out",
+                str(tmp_path / "s"),
+                "--scanner",
+                "mr-3t",
+                "--scanner",
+                "mr-1t",
+                "--navigation",
+                "nav-a",
+                "--host",
+                "mri-router.example",
+                "--port",
+                "7450",
+            ]
+        )
+        == 0
+    )
     assert before == {n: (tmp_path / "s" / n).read_bytes() for n in ("ca.pem", "ca.key")}
     assert set(creds) < set((tmp_path / "s" / "credentials.txt").read_text().splitlines())
     assert main(["secure-site", "--out", str(tmp_path / "bad"), "--scanner", "a/b"]) == 2

@@ -41,8 +41,20 @@ def test_zenoh_config_defaults_server_router_listens_client_connects_no_multicas
 
 
 def test_zenoh_config_flags_and_cfg_pairs_override():
-    conf = config_from_args(_args("server", "--mode", "peer", "-e", "tcp/10.0.0.1:7447", "-l", "tcp/0.0.0.0:7448",
-                                  "--cfg", "transport/unicast/max_links:2", "--multicast-scouting"))
+    conf = config_from_args(
+        _args(
+            "server",
+            "--mode",
+            "peer",
+            "-e",
+            "tcp/10.0.0.1:7447",
+            "-l",
+            "tcp/0.0.0.0:7448",
+            "--cfg",
+            "transport/unicast/max_links:2",
+            "--multicast-scouting",
+        )
+    )
     assert _get(conf, "mode") == "peer"
     assert connect_endpoints(conf) == ["tcp/10.0.0.1:7447"]
     assert _get(conf, "listen/endpoints") == ["tcp/0.0.0.0:7448"]

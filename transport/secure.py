@@ -147,15 +147,31 @@ def access_control(plan: SitePlan) -> dict:
             _rule(f"{rid}:publish", ["put"], ["ingress"], [f"{ns}/header", f"{ns}/lines"]),
             # The header's AdvancedPublisher: a cache queryable and a liveliness token under header/@adv,
             # replying to history queries with the header sample itself.
-            _rule(f"{rid}:header-cache", ["declare_queryable", "liveliness_token", "reply"], ["ingress"],
-                  [adv, f"{ns}/header"]),
-            _rule(f"{rid}:header-cache-in", ["query", "declare_subscriber", "declare_liveliness_subscriber"],
-                  ["egress"], server_adv),
+            _rule(
+                f"{rid}:header-cache",
+                ["declare_queryable", "liveliness_token", "reply"],
+                ["ingress"],
+                [adv, f"{ns}/header"],
+            ),
+            _rule(
+                f"{rid}:header-cache-in",
+                ["query", "declare_subscriber", "declare_liveliness_subscriber"],
+                ["egress"],
+                server_adv,
+            ),
             _rule(f"{rid}:input-interest", ["declare_subscriber"], ["egress"], server_side),
-            _rule(f"{rid}:ask", ["query", "liveliness_query", "declare_liveliness_subscriber"], ["ingress"],
-                  [f"{ns}/status", f"{ns}/alive"]),
-            _rule(f"{rid}:answers", ["reply", "liveliness_token", "declare_queryable"], ["egress"],
-                  [f"{ns}/status", f"{ns}/alive", f"{p}/*/status", f"{p}/*/alive"]),
+            _rule(
+                f"{rid}:ask",
+                ["query", "liveliness_query", "declare_liveliness_subscriber"],
+                ["ingress"],
+                [f"{ns}/status", f"{ns}/alive"],
+            ),
+            _rule(
+                f"{rid}:answers",
+                ["reply", "liveliness_token", "declare_queryable"],
+                ["egress"],
+                [f"{ns}/status", f"{ns}/alive", f"{p}/*/status", f"{p}/*/alive"],
+            ),
             _rule(f"{rid}:read-own", ["declare_subscriber"], ["ingress"], [f"{ns}/{t}" for t in OUTPUT_TOPICS]),
             _rule(f"{rid}:read-own-in", ["put"], ["egress"], [f"{ns}/{t}" for t in OUTPUT_TOPICS]),
         ]
@@ -169,16 +185,25 @@ def access_control(plan: SitePlan) -> dict:
     rules += [
         _rule("server:publish", ["put"], ["ingress"], outputs),
         _rule("server:answer", ["declare_queryable", "reply", "liveliness_token"], ["ingress"], asks),
-        _rule("server:asked", ["query", "liveliness_query", "declare_liveliness_subscriber", "declare_subscriber"],
-              ["egress"], asks + outputs),
+        _rule(
+            "server:asked",
+            ["query", "liveliness_query", "declare_liveliness_subscriber", "declare_subscriber"],
+            ["egress"],
+            asks + outputs,
+        ),
         _rule("server:subscribe", ["declare_subscriber"], ["ingress"], inputs),
         _rule("server:receive", ["put"], ["egress"], inputs),
-        _rule("server:history", ["query", "declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
-              ["ingress"], advs),
+        _rule(
+            "server:history",
+            ["query", "declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
+            ["ingress"],
+            advs,
+        ),
         _rule("server:history-in", ["reply", "liveliness_token", "declare_queryable"], ["egress"], advs + inputs),
     ]
-    policies.append({"id": "policy:server", "subjects": [subject(plan.server)],
-                     "rules": [r["id"] for r in rules[first:]]})
+    policies.append(
+        {"id": "policy:server", "subjects": [subject(plan.server)], "rules": [r["id"] for r in rules[first:]]}
+    )
     first = len(rules)
     rules += [
         _rule("navigation:read", ["declare_subscriber"], ["ingress"], outputs),
@@ -187,21 +212,32 @@ def access_control(plan: SitePlan) -> dict:
         _rule("navigation:answers", ["reply", "liveliness_token", "declare_queryable"], ["egress"], asks),
     ]
     if plan.navigation:
-        policies.append({"id": "policy:navigation", "subjects": [subject(n) for n in plan.navigation],
-                         "rules": [r["id"] for r in rules[first:]]})
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
-            "policies": policies}
+        policies.append(
+            {
+                "id": "policy:navigation",
+                "subjects": [subject(n) for n in plan.navigation],
+                "rules": [r["id"] for r in rules[first:]],
+            }
+        )
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
 def _tls_common(site: Path) -> dict:
-    return {"root_ca_certificate": str(site / "ca.pem"), "enable_mtls": True, "verify_name_on_connect": True,
-            "close_link_on_expiration": True}
+    return {
+        "root_ca_certificate": str(site / "ca.pem"),
+        "enable_mtls": True,
+        "verify_name_on_connect": True,
+        "close_link_on_expiration": True,
+    }
 
 
 def _base(mode: str) -> dict:
     # timestamping: the header's AdvancedPublisher needs it; a --zenoh-config file is taken as it is.
-    return {"mode": mode, "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-            "timestamping": {"enabled": True}}
+    return {
+        "mode": mode,
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "timestamping": {"enabled": True},
+    }
 
 
 def router_config(plan: SitePlan, site: Path, listen: str | None = None) -> dict:
@@ -214,8 +250,10 @@ def router_config(plan: SitePlan, site: Path, listen: str | None = None) -> dict
     conf["listen"] = {"endpoints": [listen or plan.listen_endpoint]}
     tls = _tls_common(site)
     tls.update(listen_private_key=str(site / f"{ROUTER_CERT}.key"), listen_certificate=str(site / f"{ROUTER_CERT}.pem"))
-    conf["transport"] = {"link": {"protocols": ["tls"], "tls": tls},
-                         "auth": {"usrpwd": {"dictionary_file": str(site / "credentials.txt")}}}
+    conf["transport"] = {
+        "link": {"protocols": ["tls"], "tls": tls},
+        "auth": {"usrpwd": {"dictionary_file": str(site / "credentials.txt")}},
+    }
     conf["access_control"] = access_control(plan)
     return conf
 
@@ -228,8 +266,10 @@ def client_config(plan: SitePlan, site: Path, principal: str, password: str, con
     conf["connect"] = {"endpoints": [connect or f"tls/{host}:{plan.port}"], "timeout_ms": 10000}
     tls = _tls_common(site)
     tls.update(connect_private_key=str(site / f"{principal}.key"), connect_certificate=str(site / f"{principal}.pem"))
-    conf["transport"] = {"link": {"protocols": ["tls"], "tls": tls},
-                         "auth": {"usrpwd": {"user": principal, "password": password}}}
+    conf["transport"] = {
+        "link": {"protocols": ["tls"], "tls": tls},
+        "auth": {"usrpwd": {"user": principal, "password": password}},
+    }
     return conf
 
 
@@ -244,15 +284,46 @@ def _openssl(*args: str, cwd: Path) -> None:
 
 def _new_key_and_csr(name: str, cwd: Path) -> None:
     # ECDSA P-256: small, fast, and accepted by rustls (Zenoh's TLS).
-    _openssl("req", "-new", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
-             "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", f"/CN={name}", cwd=cwd)
+    _openssl(
+        "req",
+        "-new",
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:P-256",
+        "-nodes",
+        "-keyout",
+        f"{name}.key",
+        "-out",
+        f"{name}.csr",
+        "-subj",
+        f"/CN={name}",
+        cwd=cwd,
+    )
 
 
 def _sign(name: str, days: int, extensions: str, cwd: Path) -> None:
     (cwd / f"{name}.ext").write_text(extensions)
-    _openssl("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-set_serial",
-             str(secrets.randbits(63)), "-days", str(days), "-sha256", "-extfile", f"{name}.ext",
-             "-out", f"{name}.pem", cwd=cwd)
+    _openssl(
+        "x509",
+        "-req",
+        "-in",
+        f"{name}.csr",
+        "-CA",
+        "ca.pem",
+        "-CAkey",
+        "ca.key",
+        "-set_serial",
+        str(secrets.randbits(63)),
+        "-days",
+        str(days),
+        "-sha256",
+        "-extfile",
+        f"{name}.ext",
+        "-out",
+        f"{name}.pem",
+        cwd=cwd,
+    )
     (cwd / f"{name}.csr").unlink()
     (cwd / f"{name}.ext").unlink()
 
@@ -261,20 +332,49 @@ def make_certificates(plan: SitePlan, site: Path) -> None:
     """A CA (reused if ``site/ca.pem`` and ``ca.key`` exist), the router's certificate and one per principal."""
     site = Path(site)
     if not ((site / "ca.pem").exists() and (site / "ca.key").exists()):
-        _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
-                 "-keyout", "ca.key", "-out", "ca.pem", "-days", str(plan.days * 10), "-sha256",
-                 "-subj", "/CN=smarttrack site CA", "-addext", "basicConstraints=critical,CA:TRUE,pathlen:0",
-                 "-addext", "keyUsage=critical,keyCertSign,cRLSign", cwd=site)
+        _openssl(
+            "req",
+            "-x509",
+            "-newkey",
+            "ec",
+            "-pkeyopt",
+            "ec_paramgen_curve:P-256",
+            "-nodes",
+            "-keyout",
+            "ca.key",
+            "-out",
+            "ca.pem",
+            "-days",
+            str(plan.days * 10),
+            "-sha256",
+            "-subj",
+            "/CN=smarttrack site CA",
+            "-addext",
+            "basicConstraints=critical,CA:TRUE,pathlen:0",
+            "-addext",
+            "keyUsage=critical,keyCertSign,cRLSign",
+            cwd=site,
+        )
     sans = ",".join(("IP:" if _is_ip(h) else "DNS:") + h for h in plan.hosts)
     _new_key_and_csr(ROUTER_CERT, site)
-    _sign(ROUTER_CERT, plan.days, "basicConstraints=critical,CA:FALSE\nkeyUsage=critical,digitalSignature\n"
-          f"extendedKeyUsage=serverAuth,clientAuth\nsubjectAltName={sans}\n", site)
+    _sign(
+        ROUTER_CERT,
+        plan.days,
+        "basicConstraints=critical,CA:FALSE\nkeyUsage=critical,digitalSignature\n"
+        f"extendedKeyUsage=serverAuth,clientAuth\nsubjectAltName={sans}\n",
+        site,
+    )
     for name in plan.principals:
         _new_key_and_csr(name, site)
         # clientAuth only: a principal's key cannot pose as the router. The server's may also act as a
         # router of its own (a separate router is then given router.pem, not this one).
-        _sign(name, plan.days, "basicConstraints=critical,CA:FALSE\nkeyUsage=critical,digitalSignature\n"
-              f"extendedKeyUsage=clientAuth\nsubjectAltName=DNS:{name}\n", site)
+        _sign(
+            name,
+            plan.days,
+            "basicConstraints=critical,CA:FALSE\nkeyUsage=critical,digitalSignature\n"
+            f"extendedKeyUsage=clientAuth\nsubjectAltName=DNS:{name}\n",
+            site,
+        )
     for key in site.glob("*.key"):
         key.chmod(0o600)
 
@@ -330,18 +430,25 @@ def write_site(plan: SitePlan, site: Path, install_dir: Path | None = None) -> d
     make_certificates(plan, site)
     # A site written again (a principal added) keeps the passwords it had: the others' files stay valid.
     kept = _read_credentials(site / "credentials.txt")
-    passwords = {name: plan.passwords.get(name) or kept.get(name) or secrets.token_urlsafe(24)
-                 for name in plan.principals}
+    passwords = {
+        name: plan.passwords.get(name) or kept.get(name) or secrets.token_urlsafe(24) for name in plan.principals
+    }
     for name, pw in passwords.items():
         if ":" in pw or "\n" in pw:
             raise SecureSiteError(f"the password of {name!r} must not contain ':' or a line break")
     _write_private(site / "credentials.txt", "".join(f"{n}:{pw}\n" for n, pw in passwords.items()))
     out = {"router": site / "router.json5"}
-    _write_json5(out["router"], router_config(plan, there),
-                 "smart-server with its embedded router (or a separate router): TLS, mTLS, user/password, ACL")
+    _write_json5(
+        out["router"],
+        router_config(plan, there),
+        "smart-server with its embedded router (or a separate router): TLS, mTLS, user/password, ACL",
+    )
     for name in plan.principals:
         out[name] = site / f"{name}.json5"
         role = "scanner" if name in plan.scanners else "navigation" if name in plan.navigation else "server"
-        _write_json5(out[name], client_config(plan, there, name, passwords[name]),
-                     f"principal {name} ({role}): a client of the site router")
+        _write_json5(
+            out[name],
+            client_config(plan, there, name, passwords[name]),
+            f"principal {name} ({role}): a client of the site router",
+        )
     return out

@@ -39,18 +39,38 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, role: str) -> None:
         raise ValueError(f"role must be 'server' or 'client', got {role!r}")
     g = parser.add_argument_group("zenoh")
     default_mode = "router" if role == "server" else "client"
-    g.add_argument("--mode", choices=MODES, default=None,
-                   help=f"Zenoh session mode (default: {default_mode})")
-    g.add_argument("-e", "--connect", metavar="ENDPOINT", action="append", default=None,
-                   help=f"endpoint to connect to, repeatable (client default: {DEFAULT_ENDPOINT})")
-    g.add_argument("-l", "--listen", metavar="ENDPOINT", action="append", default=None,
-                   help=f"endpoint to listen on, repeatable (server default: {DEFAULT_ENDPOINT})")
+    g.add_argument("--mode", choices=MODES, default=None, help=f"Zenoh session mode (default: {default_mode})")
+    g.add_argument(
+        "-e",
+        "--connect",
+        metavar="ENDPOINT",
+        action="append",
+        default=None,
+        help=f"endpoint to connect to, repeatable (client default: {DEFAULT_ENDPOINT})",
+    )
+    g.add_argument(
+        "-l",
+        "--listen",
+        metavar="ENDPOINT",
+        action="append",
+        default=None,
+        help=f"endpoint to listen on, repeatable (server default: {DEFAULT_ENDPOINT})",
+    )
     g.add_argument("--zenoh-config", metavar="FILE", default=None, help="a Zenoh JSON5 configuration file")
-    g.add_argument("--cfg", metavar="KEY:VALUE", action="append", default=[],
-                   help="set one Zenoh config key to a JSON5 value, e.g. --cfg 'transport/unicast/max_links:2'")
+    g.add_argument(
+        "--cfg",
+        metavar="KEY:VALUE",
+        action="append",
+        default=[],
+        help="set one Zenoh config key to a JSON5 value, e.g. --cfg 'transport/unicast/max_links:2'",
+    )
     g.add_argument("--multicast-scouting", action="store_true", help="enable multicast scouting (off by default)")
-    g.add_argument("--connect-timeout-s", type=float, default=5.0,
-                   help="with --connect, how long to wait for a router or peer before giving up")
+    g.add_argument(
+        "--connect-timeout-s",
+        type=float,
+        default=5.0,
+        help="with --connect, how long to wait for a router or peer before giving up",
+    )
     parser.set_defaults(zenoh_role=role)
 
 
@@ -125,8 +145,10 @@ def open_session(args: argparse.Namespace) -> zenoh.Session:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:  # client mode fails here when no router answers
         if endpoints:
-            raise ZenohConnectError(f"cannot reach a Zenoh router at {', '.join(endpoints)}: {exc} "
-                                    f"(is smart-server or zenohd running there?)") from None
+            raise ZenohConnectError(
+                f"cannot reach a Zenoh router at {', '.join(endpoints)}: {exc} "
+                f"(is smart-server or zenohd running there?)"
+            ) from None
         raise
     if endpoints:
         try:
@@ -146,6 +168,8 @@ def wait_connected(session: zenoh.Session, timeout_s: float, endpoints: list[str
             return
         if time.monotonic() >= deadline:
             where = ", ".join(endpoints or []) or "the configured endpoints"
-            raise ZenohConnectError(f"no Zenoh router or peer reached at {where} within {timeout_s:g} s "
-                                    f"(is smart-server or zenohd running there?)")
+            raise ZenohConnectError(
+                f"no Zenoh router or peer reached at {where} within {timeout_s:g} s "
+                f"(is smart-server or zenohd running there?)"
+            )
         time.sleep(0.02)
