@@ -102,43 +102,27 @@ class ServerMetrics:
     def __init__(self, registry: CollectorRegistry | None = None, process: bool = True):
         self.registry = registry if registry is not None else CollectorRegistry()
         r = self.registry
-        self.lines_received = Counter(
-            "lines_received",
-            "Samples received on the lines key (every one, malformed too)",
-            ["scanner"],
-            namespace=NAMESPACE,
-            registry=r,
+
+        def counter(name: str, documentation: str, labels: list[str]) -> Counter:
+            return Counter(name, documentation, labels, namespace=NAMESPACE, registry=r)
+
+        self.lines_received = counter(
+            "lines_received", "Samples received on the lines key (every one, malformed too)", ["scanner"]
         )
-        self.lines_malformed = Counter(
-            "lines_malformed",
-            "Samples on the lines key that are not a valid ReadoutLine",
-            ["scanner"],
-            namespace=NAMESPACE,
-            registry=r,
+        self.lines_malformed = counter(
+            "lines_malformed", "Samples on the lines key that are not a valid ReadoutLine", ["scanner"]
         )
-        self.lines_missing = Counter(
-            "lines_missing", "Lines an assembled frame lacks", ["scanner", "plane"], namespace=NAMESPACE, registry=r
+        self.lines_missing = counter("lines_missing", "Lines an assembled frame lacks", ["scanner", "plane"])
+        self.lines_duplicate = counter(
+            "lines_duplicate", "Lines that arrived a second time for their frame", ["scanner", "plane"]
         )
-        self.lines_duplicate = Counter(
-            "lines_duplicate",
-            "Lines that arrived a second time for their frame",
-            ["scanner", "plane"],
-            namespace=NAMESPACE,
-            registry=r,
+        self.frames_processed = counter(
+            "frames_processed", "Frames processed and posed (PoseFrame handed to Zenoh)", ["scanner", "plane"]
         )
-        self.frames_processed = Counter(
-            "frames_processed",
-            "Frames processed and posed (PoseFrame handed to Zenoh)",
-            ["scanner", "plane"],
-            namespace=NAMESPACE,
-            registry=r,
-        )
-        self.frames_dropped = Counter(
+        self.frames_dropped = counter(
             "frames_dropped",
             "Frames dropped by the worker queue (latest-frame-wins or catch-up bounds)",
             ["scanner", "plane"],
-            namespace=NAMESPACE,
-            registry=r,
         )
         self.frame_latency = Histogram(
             "frame_latency_seconds",

@@ -123,11 +123,11 @@ def test_a_new_pipeline_resumes_the_checkpoint_without_silent_swaps(tmp_path, li
     assert all(t.time_s == pytest.approx(resumed[-1][0].time_s) for t in tracker.tracks if t.state != "lost")
 
 
-@pytest.mark.slow  # the paper protocol's templates and a replayed stream
-def test_an_old_or_foreign_checkpoint_is_not_resumed(tmp_path, linear_frames):
+def _checkpoint_after_three_frames(tmp_path, sc, frames):
+    """A pipeline with a state directory runs three frames: its chain, the directory, the checkpoint's path
+    and what it holds."""
     from smarttrack.pipelines.checkpoints import WRITER, checkpoint_path
 
-    sc, frames = linear_frames
     chain = parse_chain(read_chain_data(CONFIGS / "spheres.toml"), "spheres.toml")
     state = tmp_path / "state"
     first = Pipeline(chain, cache_dir=tmp_path.parent / "templates", state_dir=state)
@@ -136,7 +136,13 @@ def test_an_old_or_foreign_checkpoint_is_not_resumed(tmp_path, linear_frames):
         first.process(f)
     path = checkpoint_path(state, sc.header.measurement_uid)
     assert WRITER.flush(path)  # written off the pose's path, on the writer's thread
-    data = json.loads(path.read_text())
+    return chain, state, path, json.loads(path.read_text())
+
+
+@pytest.mark.slow  # the paper protocol's templates and a replayed stream
+def test_an_old_or_foreign_checkpoint_is_not_resumed(tmp_path, linear_frames):
+    sc, frames = linear_frames
+    chain, state, path, data = _checkpoint_after_three_frames(tmp_path, sc, frames)
     data["wall_ns"] -= int(3600e9)  # an hour old
     path.write_text(json.dumps(data))
     second = Pipeline(chain, cache_dir=tmp_path.parent / "templates", state_dir=state)
@@ -164,18 +170,8 @@ def test_pose_frame_marks_a_late_frame_stale_only_when_asked(linear_frames, tmp_
 
 @pytest.mark.slow  # the paper protocol's templates and a replayed stream
 def test_a_damaged_checkpoint_is_said_and_tracking_starts_afresh(tmp_path, linear_frames):
-    from smarttrack.pipelines.checkpoints import WRITER, checkpoint_path
-
     sc, frames = linear_frames
-    chain = parse_chain(read_chain_data(CONFIGS / "spheres.toml"), "spheres.toml")
-    state = tmp_path / "state"
-    first = Pipeline(chain, cache_dir=tmp_path.parent / "templates", state_dir=state)
-    first.configure(sc.header)
-    for f in frames[:3]:
-        first.process(f)
-    path = checkpoint_path(state, sc.header.measurement_uid)
-    assert WRITER.flush(path)  # written off the pose's path, on the writer's thread
-    data = json.loads(path.read_text())
+    chain, state, path, data = _checkpoint_after_three_frames(tmp_path, sc, frames)
     del data["tracker"]["tracks"][0]["estimator"]
     path.write_text(json.dumps(data))
     second = Pipeline(chain, cache_dir=tmp_path.parent / "templates", state_dir=state)
