@@ -176,6 +176,32 @@ class ServerProcess:
         raise AssertionError(f"smart-server not ready within {timeout_s} s:\n{self.log_text()}")
 
 
+def stream_mrd(path: str | Path, scanner: str, zenoh_args: list[str], rate: str = "2") -> subprocess.CompletedProcess:
+    """``smart-client stream --mrd PATH`` as a child process (waiting up to 120 s for the server to configure),
+    run to its end; stdout and stderr captured."""
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "smarttrack.client.main",
+            "stream",
+            "--mrd",
+            str(path),
+            "--scanner",
+            scanner,
+            "--rate",
+            rate,
+            "--wait-configured-s",
+            "120",
+            *zenoh_args,
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+
+
 def wait_for(predicate, timeout_s: float, interval_s: float = 0.05) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:

@@ -4,15 +4,13 @@ plays them, the bridge serves them and pyigtl's client reads TRANSFORMs and IMAG
 from __future__ import annotations
 
 import argparse
-import subprocess
-import sys
 import threading
 import time
 
 import numpy as np
 import pyigtl
 import pytest
-from server_helpers import REPO, ServerProcess, client_args, wait_for
+from server_helpers import REPO, ServerProcess, client_args, stream_mrd, wait_for
 
 from smarttrack.client.igtl import IgtlBridge, lps_to_ras
 from smarttrack.client.outputs import OutputCollector
@@ -79,27 +77,7 @@ def test_transforms_match_the_truth_in_ras_and_land_on_the_bright_spots(scenario
                 poller = _Poller(pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=bridge.port))
                 try:
                     assert wait_for(lambda: bridge.n_clients == 1, 10)
-                    stream = subprocess.run(
-                        [
-                            sys.executable,
-                            "-m",
-                            "smarttrack.client.main",
-                            "stream",
-                            "--mrd",
-                            str(path),
-                            "--scanner",
-                            SCANNER,
-                            "--rate",
-                            "2",
-                            "--wait-configured-s",
-                            "120",
-                            *client_args(server.port),
-                        ],
-                        cwd=REPO,
-                        capture_output=True,
-                        text=True,
-                        timeout=240,
-                    )
+                    stream = stream_mrd(path, SCANNER, client_args(server.port))
                     assert stream.returncode == 0, stream.stdout + stream.stderr + server.log_text()
                     assert wait_for(lambda: bridge.counters.frames >= N_FRAMES, 30), bridge.counters
                     time.sleep(0.5)  # the last messages on their way to the client

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from server_helpers import REPO, ServerProcess, client_args, wait_for
+from server_helpers import REPO, ServerProcess, client_args, stream_mrd, wait_for
 
 from smarttrack.client.streamer import scenario_source
 from smarttrack.pipelines.evaluation import evaluate_tracks
@@ -70,27 +70,7 @@ def test_client_stream_watch_record_track_the_spheres_within_pipeline_accuracy(s
         )
         for name in ("watch", "record"):  # both subscribed before the first frame
             assert wait_for(lambda n=name: "(Ctrl-C to stop)" in (tmp_path / f"{n}.log").read_text(), 30), name
-        stream = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "smarttrack.client.main",
-                "stream",
-                "--mrd",
-                str(path),
-                "--scanner",
-                "live",
-                "--rate",
-                "2",
-                "--wait-configured-s",
-                "120",
-                *zenoh,
-            ],
-            cwd=REPO,
-            capture_output=True,
-            text=True,
-            timeout=240,
-        )
+        stream = stream_mrd(path, "live", zenoh)
         assert stream.returncode == 0, stream.stdout + stream.stderr + server.log_text()
         assert f"streamed {len(source.lines)} lines" in stream.stdout
         wait_for(lambda: (tmp_path / "watch.jsonl").read_text().count('"type": "poses"') >= N_FRAMES, 20)

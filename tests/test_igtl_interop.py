@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from server_helpers import REPO, ServerProcess, client_args, free_port, wait_for
+from server_helpers import REPO, ServerProcess, client_args, free_port, stream_mrd, wait_for
 
 from smarttrack.client.igtl import lps_to_ras
 from smarttrack.client.outputs import OutputCollector
@@ -160,27 +160,7 @@ def test_reference_library_receives_crc_valid_transforms_images_and_status(inter
         add_zenoh_arguments(p, "client")
         with open_session(p.parse_args(client_args(server.port))) as session:
             collector = OutputCollector(session, scanner=SCANNER, topics=("poses",))
-            stream = subprocess.run(
-                [
-                    sys.executable,
-                    "-m",
-                    "smarttrack.client.main",
-                    "stream",
-                    "--mrd",
-                    str(mrd),
-                    "--scanner",
-                    SCANNER,
-                    "--rate",
-                    "2",
-                    "--wait-configured-s",
-                    "120",
-                    *client_args(server.port),
-                ],
-                cwd=REPO,
-                capture_output=True,
-                text=True,
-                timeout=240,
-            )
+            stream = stream_mrd(mrd, SCANNER, client_args(server.port))
             assert stream.returncode == 0, stream.stdout + stream.stderr + server.log_text()
             assert wait_for(lambda: collector.counts["poses"] >= N_FRAMES, 30)
             session.put(
