@@ -13,20 +13,18 @@ lag behind accelerating motion; the default model here is the discrete white-noi
 from __future__ import annotations
 
 import functools
-import math
-import sys
 from collections import deque
 from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
 from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import KalmanFilter
 from scipy.optimize import linear_sum_assignment
 from scipy.stats import chi2
 
 from smarttrack.protocol.messages import DeviceState, PlaneGeometry
 
+from . import kalman
 from .registry import check, param
 
 __all__ = [
@@ -44,6 +42,7 @@ __all__ = [
     "WhiteNoiseAcceleration",
     "assignment_cost",
     "gaussian_log_likelihood",
+    "innovation_stats",
     "measurement_matrix",
     "motion_coupling",
     "motion_model",
@@ -174,8 +173,8 @@ class MotionModel:
     """How a track's state ``[x, y, z, vx, vy, vz]`` (mm, mm/s) moves and how well it is measured.
 
     A model is a small class registered in :data:`MOTION_MODELS` under its ``model`` setting name; it
-    gives the noise of its Kalman filter(s) and builds the track's estimator (:class:`KalmanEstimator` for
-    one filter). ``pixel_mm`` converts the settings given in pixels.
+    gives the noise of its Kalman filter(s), their switching matrix (one filter: ``[[1]]``) and builds the
+    track's estimator. ``pixel_mm`` converts the settings given in pixels.
     """
 
     name: ClassVar[str] = ""
@@ -185,6 +184,12 @@ class MotionModel:
             raise ValueError(f"pixel_mm must be positive, got {pixel_mm}")
         self.settings = settings
         self.pixel_mm = float(pixel_mm)
+        # Built once: every frame uses them, and frames repeat a handful of time steps.
+        self.r = np.asarray(self.measurement_noise(), dtype=np.float64)
+        self.r.setflags(write=False)
+        self.trans = self.switching()
+        self.trans.setflags(write=False)
+        self._steps: dict[float, tuple[np.ndarray, np.ndarray]] = {}
 
     def transition(self, dt_s: float) -> np.ndarray:
         """(6, 6) constant-velocity state transition over ``dt_s`` seconds."""
@@ -200,9 +205,29 @@ class MotionModel:
         """(2, 2) covariance of one in-plane measurement (mm^2)."""
         return np.eye(2) * self.settings.meas_std_mm**2
 
+    def switching(self) -> np.ndarray:
+        """(M, M) Markov matrix between the estimator's M filters (``[i, j]``: P(filter j next | i now))."""
+        return np.ones((1, 1))
+
+    def step(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """``F`` (6, 6) and the filters' stacked ``Q`` (M, 6, 6) of a step of ``dt_s``, cached (read-only)."""
+        key = round(float(dt_s), 9)
+        out = self._steps.get(key)
+        if out is None:
+            f, q = self.transition(key), np.stack(self.process_noise(key))
+            f.setflags(write=False)
+            q.setflags(write=False)
+            if len(self._steps) >= 64:  # a stream of ever-new gaps must not grow the cache without bound
+                self._steps.clear()
+            out = self._steps[key] = (f, q)
+        return out
+
     def estimator(self, x: np.ndarray, p: np.ndarray) -> KalmanEstimator:
-        """A fresh estimator at state ``x`` (6,) with covariance ``p`` (6, 6)."""
-        return KalmanEstimator([_kalman_filter(x, p, self.measurement_noise())])
+        """A fresh estimator: every filter at state ``x`` (6,) with covariance ``p`` (6, 6)."""
+        m = self.trans.shape[0]
+        cls = KalmanEstimator if m == 1 else ImmEstimator
+        xs = np.repeat(np.asarray(x, dtype=np.float64)[None], m, axis=0)
+        return cls(xs, np.repeat(np.asarray(p, dtype=np.float64)[None], m, axis=0), self.trans, self.r)
 
 
 MOTION_MODELS: dict[str, type[MotionModel]] = {}
@@ -259,9 +284,9 @@ class ImmModel(MotionModel):
         s = self.settings
         return tuple(_white_noise_q(round(dt_s, 9), float(std)) for std in (s.accel_low_std_mm_s2, s.accel_std_mm_s2))
 
-    def estimator(self, x: np.ndarray, p: np.ndarray) -> KalmanEstimator:
-        r = self.measurement_noise()
-        return ImmEstimator([_kalman_filter(x, p, r) for _ in range(2)], self.settings.imm_switch_prob)
+    def switching(self) -> np.ndarray:
+        p = self.settings.imm_switch_prob
+        return np.array([[1 - p, p], [p, 1 - p]])
 
 
 def motion_coupling(angles_rad: np.ndarray, tau_s: np.ndarray) -> np.ndarray:
@@ -304,16 +329,6 @@ def _white_noise_q(dt_s: float, std: float) -> np.ndarray:
     return q
 
 
-def _inv(a: np.ndarray) -> np.ndarray:
-    """Matrix inverse, in closed form for 2 x 2 (the innovation covariance; np.linalg.inv costs ~10 us)."""
-    if a.shape != (2, 2):
-        return np.linalg.inv(a)
-    det = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
-    if det == 0 or not np.isfinite(det):
-        return np.linalg.inv(a)  # raises LinAlgError as filterpy expects of its inv
-    return np.array([[a[1, 1], -a[0, 1]], [-a[1, 0], a[0, 0]]]) / det
-
-
 def gaussian_log_likelihood(y: np.ndarray, s: np.ndarray) -> float:
     """``log N(y; 0, S)`` of an innovation ``y`` (n,) with covariance ``S`` (n, n); ``-inf`` if S is not PD.
 
@@ -333,131 +348,103 @@ def gaussian_log_likelihood(y: np.ndarray, s: np.ndarray) -> float:
     return -0.5 * (float(y @ np.linalg.solve(s, y)) + logdet) if sign > 0 else -np.inf
 
 
-def _kalman_filter(x: np.ndarray, p: np.ndarray, r: np.ndarray) -> KalmanFilter:
-    kf = KalmanFilter(dim_x=6, dim_z=2)
-    kf.x, kf.P, kf.R = np.array(x, dtype=np.float64), np.array(p, dtype=np.float64), r
-    kf.inv = _inv  # filterpy's hook for the inverse of S in update
-    return kf
-
-
 class KalmanEstimator:
-    """One filterpy ``KalmanFilter``: ``predict(F, Q)`` then ``update(z, H)``, or ``coast()``.
+    """A track's Kalman filter(s) as stacked arrays: ``predict(F, Q)`` then ``update(z, H)``, or ``coast()``.
 
-    ``x`` / ``P`` are the track's state; ``filters`` the filterpy filters behind it (one here).
+    ``xs (M, 6)``, ``ps (M, 6, 6)`` are the M filters' states and covariances, ``mu (M,)`` their mode
+    probabilities, ``trans (M, M)`` the switching matrix, ``r (2, 2)`` the measurement noise; ``x`` / ``P``
+    the track's state (the mixture; for one filter, the filter's). The steps are
+    :mod:`~smarttrack.pipelines.kalman`'s, which the :class:`Tracker` also runs on all its tracks at once;
+    one filter (``M = 1``) is the plain Kalman filter.
+    ``likelihood (M,)`` holds each filter's likelihood of the last measurement.
     """
 
-    def __init__(self, filters: list[KalmanFilter]):
-        self.filters = filters
+    def __init__(self, xs: np.ndarray, ps: np.ndarray, trans: np.ndarray, r: np.ndarray, mu: np.ndarray | None = None):
+        self.trans, self.r = trans, r
+        m = trans.shape[0]
+        self.mu = np.full(m, 1.0 / m) if mu is None else np.asarray(mu, dtype=np.float64)
+        self.likelihood = np.ones(m)
+        self.set_filters(np.asarray(xs, dtype=np.float64), np.asarray(ps, dtype=np.float64))
 
-    @property
-    def x(self) -> np.ndarray:
-        return self.filters[0].x
+    def set_filters(self, xs: np.ndarray, ps: np.ndarray, x: np.ndarray | None = None, p: np.ndarray | None = None):
+        """Take new filter states (and their mixture, when the caller computed it for many tracks at once)."""
+        self.xs, self.ps = xs, ps
+        if x is None or p is None:
+            if len(xs) == 1:
+                x, p = xs[0], ps[0]
+            else:
+                xc, pc = kalman.combine(xs[None], ps[None], self.mu[None])
+                x, p = xc[0], pc[0]
+        self.x, self.P = x, p
 
-    @property
-    def P(self) -> np.ndarray:  # noqa: N802 - filterpy's name
-        return self.filters[0].P
-
-    def predict(self, f_mat: np.ndarray, qs: tuple[np.ndarray, ...]) -> None:
-        self.filters[0].predict(F=f_mat, Q=qs[0])
+    def predict(self, f_mat: np.ndarray, qs: tuple[np.ndarray, ...] | np.ndarray) -> None:
+        q = np.asarray(qs if isinstance(qs, np.ndarray) else np.stack(qs))
+        xs, ps = kalman.imm_predict(self.xs[None], self.ps[None], self.mu[None], self.trans, f_mat, q)
+        self.set_filters(xs[0], ps[0])
 
     def update(self, z: np.ndarray, h: np.ndarray) -> None:
-        self.filters[0].update(z, H=h)
+        """Correct every filter with a measurement ``z (2,)`` through ``h (2, 6)``."""
+        xs, ps, mu, like = kalman.imm_update(
+            self.xs[None], self.ps[None], self.mu[None], self.trans, np.asarray(z, dtype=np.float64)[None], h, self.r
+        )
+        self.mu, self.likelihood = mu[0], like[0]
+        self.set_filters(xs[0], ps[0])
 
     def coast(self) -> None:
-        """No measurement: keep the prediction (filterpy ``update(None)``)."""
-        self.filters[0].update(None)
+        """No measurement: the filters stay at their prediction, the mode probabilities unchanged."""
 
     def snapshot(self) -> dict:
-        """A copy of the estimator's state (:meth:`restore` puts it back; :meth:`to_dict` for a file)."""
-        return {"x": [f.x.copy() for f in self.filters], "P": [f.P.copy() for f in self.filters]}
+        """A copy of the estimator's state (:meth:`restore` puts it back; :meth:`Tracker.to_dict` for a file)."""
+        return {"x": self.xs.copy(), "P": self.ps.copy()}
 
     def restore(self, snap: dict) -> None:
-        for f, x, p in zip(self.filters, snap["x"], snap["P"], strict=True):
-            f.x, f.P = np.array(x, dtype=np.float64), np.array(p, dtype=np.float64)
+        if "mu" in snap:
+            self.mu = np.array(snap["mu"], dtype=np.float64)
+        self.set_filters(np.array(snap["x"], dtype=np.float64), np.array(snap["P"], dtype=np.float64))
 
 
 class ImmEstimator(KalmanEstimator):
-    """Interacting multiple models (Bar-Shalom; the steps of filterpy's ``IMMEstimator``) over filterpy
-    ``KalmanFilter`` s, with each model's likelihood from :func:`gaussian_log_likelihood`.
-
-    filterpy's ``IMMEstimator`` reads each filter's ``likelihood``, which filterpy evaluates through
-    scipy with no public way to replace it; owning the ~30 lines of mixing keeps the closed form without
-    reaching into filterpy's private state (the tests compare both on the same measurements).
-    """
-
-    def __init__(self, filters: list[KalmanFilter], switch_prob: float):
-        super().__init__(filters)
-        n = len(filters)
-        self.m = np.full((n, n), switch_prob / (n - 1))
-        np.fill_diagonal(self.m, 1 - switch_prob)
-        self.mu = np.full(n, 1.0 / n)
-        self._mix()
-        self._x, self._P = filters[0].x.copy(), filters[0].P.copy()
-
-    @property
-    def x(self) -> np.ndarray:
-        return self._x
-
-    @property
-    def P(self) -> np.ndarray:  # noqa: N802 - filterpy's name
-        return self._P
-
-    def _mix(self) -> None:
-        # Predicted mode probabilities cbar and the mixing weights omega[i, j] = P(model i | model j next).
-        self.cbar = np.dot(self.mu, self.m)
-        self.omega = (self.m * self.mu[:, None]) / self.cbar[None, :]
-
-    def _combine(self) -> None:
-        x = np.zeros(self._x.shape)
-        for f, mu in zip(self.filters, self.mu, strict=True):
-            x += f.x * mu
-        p = np.zeros(self._P.shape)
-        for f, mu in zip(self.filters, self.mu, strict=True):
-            y = f.x - x
-            p += mu * (np.outer(y, y) + f.P)
-        self._x, self._P = x, p
-
-    def predict(self, f_mat: np.ndarray, qs: tuple[np.ndarray, ...]) -> None:
-        xs, ps = [], []
-        for w in self.omega.T:
-            x = np.zeros(self._x.shape)
-            for f, wj in zip(self.filters, w, strict=True):
-                x += f.x * wj
-            p = np.zeros(self._P.shape)
-            for f, wj in zip(self.filters, w, strict=True):
-                y = f.x - x
-                p += wj * (np.outer(y, y) + f.P)
-            xs.append(x)
-            ps.append(p)
-        for f, x, p, q in zip(self.filters, xs, ps, qs, strict=True):
-            f.x, f.P = x, p
-            f.predict(F=f_mat, Q=q)
-        self._combine()
-
-    def update(self, z: np.ndarray, h: np.ndarray) -> None:
-        like = np.empty(len(self.filters))
-        for i, f in enumerate(self.filters):
-            f.update(z, H=h)
-            # As filterpy: a likelihood that underflows counts as the smallest float, not zero.
-            like[i] = math.exp(gaussian_log_likelihood(f.y, f.S)) or sys.float_info.min
-        self.mu = self.cbar * like
-        self.mu /= np.sum(self.mu)
-        self._mix()
-        self._combine()
-
-    def coast(self) -> None:
-        """No measurement: the mixture stays at its prediction, the mode probabilities unchanged."""
+    """Interacting multiple models (Bar-Shalom; the steps of filterpy's ``IMMEstimator``), each model's
+    likelihood in closed form (:func:`gaussian_log_likelihood`; filterpy's goes through scipy at ~0.1 ms a
+    call). The tests compare it with filterpy's ``IMMEstimator`` on the same measurements."""
 
     def snapshot(self) -> dict:
         snap = super().snapshot()
         snap["mu"] = self.mu.copy()
         return snap
 
-    def restore(self, snap: dict) -> None:
-        super().restore(snap)
-        self.mu = np.array(snap["mu"], dtype=np.float64)
-        self._mix()
-        self._combine()
+
+def innovation_stats(
+    xs: np.ndarray, ps: np.ndarray, h: np.ndarray, offset: np.ndarray, r: np.ndarray, plane_mm: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Gating numbers of K in-plane measurements for N tracks of M filters, all at once.
+
+    Parameters
+    ----------
+    xs, ps : (N, M, 6), (N, M, 6, 6)
+        The tracks' predicted filter states and covariances.
+    h, offset : (2, 6), (2,)
+        :func:`measurement_matrix` of the frame.
+    r : (2, 2)
+        Measurement noise (mm^2).
+    plane_mm : (K, 2)
+        Measurements (u, v) mm.
+
+    Returns
+    -------
+    maha : (N, K)
+        Mahalanobis distance under each track's closest filter (:meth:`Track.innovation_distance`).
+    nll : (N, K)
+        ``-2 log N`` up to a constant under each track's least certain filter (:meth:`Track.innovation_nll`).
+    """
+    z = np.asarray(plane_mm, dtype=np.float64).reshape(-1, 2) + offset
+    s = h @ ps @ h.T + r  # (N, M, 2, 2)
+    si, det = kalman.inv2(s)
+    innov = z[None, None] - np.einsum("ij,nmj->nmi", h, xs)[:, :, None]  # (N, M, K, 2)
+    quad = np.einsum("nmki,nmij,nmkj->nmk", innov, si, innov)
+    widest = np.argmax(det, axis=1)  # the first of equals, as a strict comparison in filter order
+    rows = np.arange(len(xs))
+    return np.sqrt(quad.min(axis=1)), quad[rows, widest] + np.log(det[rows, widest])[:, None]
 
 
 def measurement_matrix(geometry: PlaneGeometry, coupling: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -540,15 +527,20 @@ class Track:
     def velocity_mm_s(self) -> np.ndarray:
         return self.kf.x[3:].copy()
 
-    def predict(self, time_s: float) -> None:
-        """Advance the estimator to ``time_s`` (no-op for a step of zero; a step back is an error)."""
+    def step_to(self, time_s: float) -> float:
+        """The prediction step to ``time_s`` (s; zero: nothing to do). A step back is an error."""
         dt = float(time_s) - self.time_s
         if dt < -1e-9:
             raise ValueError(
                 f"track {self.id}: frame time {time_s:.4f} s is before the last update {self.time_s:.4f} s"
             )
+        return dt
+
+    def predict(self, time_s: float) -> None:
+        """Advance the estimator to ``time_s`` (no-op for a step of zero; a step back is an error)."""
+        dt = self.step_to(time_s)
         if dt > 0:
-            self.kf.predict(self.model.transition(dt), self.model.process_noise(dt))
+            self.kf.predict(*self.model.step(dt))
             self.time_s = float(time_s)
 
     def predicted_plane_mm(self, geometry: PlaneGeometry, coupling: np.ndarray | None = None) -> np.ndarray:
@@ -566,16 +558,7 @@ class Track:
         must still pass the gate of the manoeuvre model.
         """
         h, offset = measurement_matrix(geometry, coupling)
-        z = np.asarray(plane_mm, dtype=np.float64).reshape(-1, 2) + offset
-        r = self.model.measurement_noise()
-        out = None
-        for est in self.kf.filters:
-            s = h @ est.P @ h.T + r
-            innov = z - h @ est.x
-            d = np.sqrt(np.einsum("ki,ij,kj->k", innov, _inv(s), innov))
-            out = d if out is None else np.minimum(out, d)
-        assert out is not None  # an estimator holds at least one filter
-        return out
+        return innovation_stats(self.kf.xs[None], self.kf.ps[None], h, offset, self.model.r, plane_mm)[0][0]
 
     def innovation_nll(
         self, plane_mm: np.ndarray, geometry: PlaneGeometry, coupling: np.ndarray | None = None
@@ -590,18 +573,7 @@ class Track:
         a resting model's confident prediction can sit on the neighbouring device (measured at 10x input).
         """
         h, offset = measurement_matrix(geometry, coupling)
-        z = np.asarray(plane_mm, dtype=np.float64).reshape(-1, 2) + offset
-        r = self.model.measurement_noise()
-        widest = None
-        for est in self.kf.filters:
-            s = h @ est.P @ h.T + r
-            det = float(np.linalg.det(s))
-            if widest is None or det > widest[0]:
-                widest = (det, s, est.x)
-        assert widest is not None  # an estimator holds at least one filter
-        det, s, x = widest
-        innov = z - h @ x
-        return np.einsum("ki,ij,kj->k", innov, _inv(s), innov) + np.log(det)
+        return innovation_stats(self.kf.xs[None], self.kf.ps[None], h, offset, self.model.r, plane_mm)[1][0]
 
     def update(
         self, plane_mm: np.ndarray, geometry: PlaneGeometry, score: float, coupling: np.ndarray | None = None
@@ -611,9 +583,13 @@ class Track:
         z = np.asarray(plane_mm, dtype=np.float64) + offset
         # The normalised innovation squared against the combined prediction, for the windowed NIS test.
         y = z - h @ self.kf.x
-        s_mat = h @ self.kf.P @ h.T + self.model.measurement_noise()
-        self.nis.append(float(y @ _inv(s_mat) @ y))
+        si, _ = kalman.inv2(h @ self.kf.P @ h.T + self.model.r)
         self.kf.update(z, h)
+        self.updated(float(y @ si @ y), score)
+
+    def updated(self, nis: float, score: float) -> None:
+        """The bookkeeping of an update whose innovation chi-square was ``nis``."""
+        self.nis.append(nis)
         self.n_missed = 0
         self.n_updates += 1
         self.score = float(score)
@@ -640,6 +616,36 @@ class TrackEvent:
     track_id: int | None
     message: str
     context: dict[str, str | int | float | bool] = field(default_factory=dict)
+
+
+class _Stack:
+    """The filters of several tracks stacked for the vectorised steps, written back to each track's estimator.
+
+    ``xs (N, M, 6)``, ``ps (N, M, 6, 6)``, ``mu (N, M)``, and the mixtures ``x (N, 6)``, ``p (N, 6, 6)``.
+    """
+
+    def __init__(self, tracks: list[Track]):
+        self.tracks = tracks
+        self.xs = np.array([t.kf.xs for t in tracks])
+        self.ps = np.array([t.kf.ps for t in tracks])
+        self.mu = np.array([t.kf.mu for t in tracks])
+        self.x = np.array([t.kf.x for t in tracks])
+        self.p = np.array([t.kf.P for t in tracks])
+
+    def set(self, rows: list[int] | slice, xs: np.ndarray, ps: np.ndarray, mu: np.ndarray) -> None:
+        """New filter states of the tracks ``rows`` (a list of indices, or all): mix, store, write back."""
+        if xs.shape[1] == 1:
+            xc, pc = xs[:, 0], ps[:, 0]
+        else:
+            xc, pc = kalman.combine(xs, ps, mu)
+        # Fresh arrays (no in-place writes): a track's estimator holds views of the previous ones.
+        self.xs, self.ps, self.mu, self.x, self.p = (a.copy() for a in (self.xs, self.ps, self.mu, self.x, self.p))
+        self.xs[rows], self.ps[rows], self.mu[rows], self.x[rows], self.p[rows] = xs, ps, mu, xc, pc
+        index = range(len(self.tracks))[rows] if isinstance(rows, slice) else rows
+        for k, i in enumerate(index):
+            kf = self.tracks[i].kf
+            kf.mu = mu[k]
+            kf.set_filters(xs[k], ps[k], xc[k], pc[k])
 
 
 class Tracker:
@@ -737,30 +743,32 @@ class Tracker:
             raise ValueError(f"{scores.shape[0]} scores for {cand.shape[0]} candidates")
         live = [t for t in self.tracks if t.state != DeviceState.LOST]
         lost = [t for t in self.tracks if t.state == DeviceState.LOST]
-        for t in live:
-            t.predict(time_s)
+        stack = self._predict(live, time_s)
         events: list[TrackEvent] = []
         taken: set[int] = set()
         pairs: dict[int, int] = {}
         ambiguous: set[int] = set()
-        if live and len(cand):
-            pred = np.stack([t.predicted_plane_mm(geometry, coupling) for t in live])
+        failures: dict[int, tuple[str, float, float] | None] = {}
+        h, offset = measurement_matrix(geometry, coupling)
+        if stack is not None and len(cand):
+            pred = stack.x @ h.T - offset
             cost = assignment_cost(pred / self.pixel_mm, cand / self.pixel_mm, scores)
             dist_mm = np.linalg.norm(pred[:, None] - cand[None], axis=-1)
-            maha = np.stack([t.innovation_distance(cand, geometry, coupling) for t in live])
+            maha, nll = innovation_stats(stack.xs, stack.ps, h, offset, self.model.r, cand)
             gated = ((maha <= cfg.gate_sigma) | (dist_mm <= cfg.gate_min_mm)) & self._reachable(
                 live, cand, geometry, time_s
             )
             pairs = assign(cost, gated)
-            nll = np.stack([t.innovation_nll(cand, geometry, coupling) for t in live])
             ambiguous = self.ambiguous(nll, gated, pairs, self._device_like(scores))
+            self._update(stack, pairs, cand, scores, h, offset)
+            checks = self._check_values([live[i] for i in pairs], geometry, stack.x[list(pairs)])
+            failures = dict(zip(pairs, checks, strict=True))
         resets: list[tuple[int, int]] = []
         for i, t in enumerate(live):
             j = pairs.get(i)
             if j is not None:
-                t.update(cand[j], geometry, scores[j], coupling)
                 taken.add(j)
-                failed = self.divergence(t, geometry)
+                failed = failures[i]
                 if failed is not None:
                     events.append(self._diverged(t, *failed))
                     continue
@@ -887,8 +895,9 @@ class Tracker:
         """(n_tracks, K) whether a device could have moved from its last good position to each candidate
         at ``max_speed_mm_s`` (plus ``gate_min_mm``): a gate that has grown over a gap stays physical."""
         cfg = self.settings
-        last = np.stack([geometry.to_plane_mm(t.good_position_mm) for t in tracks])
-        reach = np.array([cfg.max_speed_mm_s * max(time_s - t.good_time_s, 0.0) for t in tracks]) + cfg.gate_min_mm
+        last = geometry.to_plane_mm(np.array([t.good_position_mm for t in tracks]))
+        elapsed_s = np.maximum(time_s - np.array([t.good_time_s for t in tracks]), 0.0)
+        reach = cfg.max_speed_mm_s * elapsed_s + cfg.gate_min_mm
         return np.linalg.norm(last[:, None] - cand[None], axis=-1) <= reach[:, None]
 
     def ambiguous(self, nll: np.ndarray, gated: np.ndarray, pairs: dict[int, int], device_like: np.ndarray) -> set[int]:
@@ -950,37 +959,104 @@ class Tracker:
         ``acceleration``: the velocity changed faster than ``max_accel_mm_s2`` since the last good state
         (once three updates have settled the velocity); ``fov`` / ``slab``: :meth:`_outside`.
         """
+        return self._check_values([t], geometry)[0]
+
+    def _check_values(
+        self, tracks: list[Track], geometry: PlaneGeometry, x: np.ndarray | None = None
+    ) -> list[tuple[str, float, float] | None]:
+        """:meth:`divergence` of several tracks (``x``: their states (N, 6), if at hand), their vector
+        arithmetic done once for all."""
+        if not tracks:
+            return []
         cfg = self.settings
-        nis = float(sum(t.nis))
-        limit = self._nis_limits[len(t.nis) - 1]
-        if nis > limit:
-            return "nis", nis, limit
-        speed = float(np.linalg.norm(t.velocity_mm_s))
-        if speed > cfg.max_speed_mm_s:
-            return "speed", speed, cfg.max_speed_mm_s
-        dt = t.time_s - t.good_time_s
-        if t.n_updates >= 3 and dt > 0:
-            accel = float(np.linalg.norm(t.velocity_mm_s - t.good_velocity_mm_s)) / dt
-            if accel > cfg.max_accel_mm_s2:
-                return "acceleration", accel, cfg.max_accel_mm_s2
-        return self._outside(t, geometry)
+        if x is None:
+            x = np.array([t.kf.x for t in tracks])
+        speed = np.linalg.norm(x[:, 3:], axis=1)
+        change = np.linalg.norm(x[:, 3:] - np.array([t.good_velocity_mm_s for t in tracks]), axis=1)
+        outside = self._outside_values(x[:, :3], geometry)
+        out: list[tuple[str, float, float] | None] = []
+        for i, t in enumerate(tracks):
+            nis = float(sum(t.nis))
+            limit = self._nis_limits[len(t.nis) - 1]
+            dt = t.time_s - t.good_time_s
+            if nis > limit:
+                out.append(("nis", nis, limit))
+            elif speed[i] > cfg.max_speed_mm_s:
+                out.append(("speed", float(speed[i]), cfg.max_speed_mm_s))
+            elif t.n_updates >= 3 and dt > 0 and change[i] / dt > cfg.max_accel_mm_s2:
+                out.append(("acceleration", float(change[i]) / dt, cfg.max_accel_mm_s2))
+            else:
+                out.append(outside[i])
+        return out
 
     def _outside(self, t: Track, geometry: PlaneGeometry) -> tuple[str, float, float] | None:
         """``("fov", |offset|, half FOV)`` for a device outside the in-plane FOV, ``("slab", ...)`` for one
         too far from the frame's plane, else None."""
-        pos = t.position_mm
-        if self.fov_mm is not None:
+        return self._outside_values(t.kf.x[None, :3], geometry)[0]
+
+    def _outside_values(self, pos: np.ndarray, geometry: PlaneGeometry) -> list[tuple[str, float, float] | None]:
+        """:meth:`_outside` of scanner positions ``(N, 3)`` mm."""
+        out: list[tuple[str, float, float] | None] = [None] * len(pos)
+        if self.slice_thickness_mm is not None:
+            off = np.abs(geometry.slice_offset_mm(pos))
+            limit = self.slice_thickness_mm / 2 + self.settings.slab_margin_mm
+            for i in np.flatnonzero(off > limit):
+                out[i] = ("slab", float(off[i]), limit)
+        if self.fov_mm is not None:  # after the slab: the FOV check comes first where both fail
             uv = np.abs(geometry.to_plane_mm(pos))
             half = np.asarray(self.fov_mm) / 2
-            if np.any(uv > half):
-                k = int(np.argmax(uv - half))
-                return "fov", float(uv[k]), float(half[k])
-        if self.slice_thickness_mm is not None:
-            off = abs(float(geometry.slice_offset_mm(pos)))
-            limit = self.slice_thickness_mm / 2 + self.settings.slab_margin_mm
-            if off > limit:
-                return "slab", off, limit
-        return None
+            for i in np.flatnonzero(np.any(uv > half, axis=1)):
+                k = int(np.argmax(uv[i] - half))
+                out[i] = ("fov", float(uv[i, k]), float(half[k]))
+        return out
+
+    def _predict(self, tracks: list[Track], time_s: float) -> _Stack | None:
+        """:meth:`Track.predict` of every track, the filters of all of them in one stack (returned)."""
+        if not tracks:
+            return None
+        steps = [t.step_to(time_s) for t in tracks]
+        model = self.model
+        stack = _Stack(tracks)
+        moving = [k for k, dt in enumerate(steps) if dt > 0]
+        if not moving:
+            return stack
+        group = [model.step(steps[k]) for k in moving]
+        if all(g[0] is group[0][0] for g in group):
+            f, q = group[0]  # one step for all (the usual frame): broadcast
+        else:  # tracks held back (a revert) step further than the rest
+            f, q = np.stack([g[0] for g in group])[:, None], np.stack([g[1] for g in group])
+        rows = moving if len(moving) < len(tracks) else slice(None)
+        xs, ps = kalman.imm_predict(stack.xs[rows], stack.ps[rows], stack.mu[rows], model.trans, f, q)
+        stack.set(rows, xs, ps, stack.mu[rows])
+        for k in moving:
+            tracks[k].time_s = float(time_s)
+        return stack
+
+    def _update(
+        self,
+        stack: _Stack,
+        pairs: dict[int, int],
+        cand: np.ndarray,
+        scores: np.ndarray,
+        h: np.ndarray,
+        offset: np.ndarray,
+    ) -> None:
+        """:meth:`Track.update` of track ``i`` with ``cand[j]`` for every ``i: j`` of ``pairs``, all at once."""
+        if not pairs:
+            return
+        rows = list(pairs)
+        z = cand[list(pairs.values())] + offset
+        r = self.model.r
+        # The normalised innovation squared against the combined prediction, for the windowed NIS test.
+        y = z - stack.x[rows] @ h.T
+        si, _ = kalman.inv2(h @ stack.p[rows] @ h.T + r)
+        nis = np.einsum("ni,nij,nj->n", y, si, y)
+        xs, ps, mu, like = kalman.imm_update(stack.xs[rows], stack.ps[rows], stack.mu[rows], self.model.trans, z, h, r)
+        stack.set(rows, xs, ps, mu)
+        for k, (i, j) in enumerate(pairs.items()):
+            t = stack.tracks[i]
+            t.kf.likelihood = like[k]
+            t.updated(float(nis[k]), scores[j])
 
     def _diverged(self, t: Track, check_name: str, value: float, limit: float) -> TrackEvent:
         t.revert()

@@ -142,7 +142,7 @@ def test_closed_form_likelihood_matches_filterpy():
     from filterpy.kalman import KalmanFilter
     from filterpy.stats import logpdf
 
-    from smarttrack.pipelines.tracking import _kalman_filter
+    from smarttrack.pipelines import kalman
 
     rng = np.random.default_rng(10)
     for _ in range(20):
@@ -154,19 +154,19 @@ def test_closed_form_likelihood_matches_filterpy():
             logpdf(x=np.append(y, 0.3), cov=np.eye(3) * 0.7), rel=1e-10
         )
     assert gaussian_log_likelihood(np.ones(2), np.zeros((2, 2))) == -np.inf
-    # On a filter's own innovation: the same number as filterpy's log_likelihood, and the closed-form
-    # inverse of S (filterpy's inv hook) gives the same update.
+    # On a filter's own innovation: the same number as filterpy's log_likelihood, and the stacked update
+    # (closed-form inverse of S, Joseph form) the same posterior.
     h = np.zeros((2, 6))
     h[0, 0] = h[1, 2] = 1.0
     p0 = np.diag(rng.uniform(0.5, 2.0, 6))
-    ours = _kalman_filter(np.arange(6.0), p0, np.eye(2) * 0.1)
     ref = KalmanFilter(dim_x=6, dim_z=2)
     ref.x, ref.P, ref.R = np.arange(6.0), p0.copy(), np.eye(2) * 0.1
-    for kf in (ours, ref):
-        kf.update(np.array([0.7, 1.4]), H=h)
-    assert gaussian_log_likelihood(ours.y, ours.S) == pytest.approx(ref.log_likelihood, rel=1e-10)
-    np.testing.assert_allclose(ours.x, ref.x, rtol=1e-12)
-    np.testing.assert_allclose(ours.P, ref.P, rtol=1e-12, atol=1e-15)
+    ref.update(np.array([0.7, 1.4]), H=h)
+    x, p, y, s = kalman.kf_update(np.arange(6.0)[None], p0[None], np.array([[0.7, 1.4]]), h, np.eye(2) * 0.1)
+    assert gaussian_log_likelihood(y[0], s[0]) == pytest.approx(ref.log_likelihood, rel=1e-10)
+    assert kalman.log_likelihood2(y, s)[0] == pytest.approx(ref.log_likelihood, rel=1e-10)
+    np.testing.assert_allclose(x[0], ref.x, rtol=1e-12)
+    np.testing.assert_allclose(p[0], ref.P, rtol=1e-12, atol=1e-15)
 
 
 def test_imm_estimator_matches_filterpy_imm():
