@@ -22,13 +22,29 @@ import numpy as np
 __all__ = [
     "combine",
     "inv2",
+    "kf_correct",
     "kf_predict",
     "kf_update",
+    "likelihood",
     "log_likelihood2",
+    "mode_posterior",
     "imm_predict",
     "imm_update",
     "mix",
 ]
+
+
+_SIGNS = np.array([[1.0, -1.0], [-1.0, 1.0]])
+
+
+def _t(a: np.ndarray) -> np.ndarray:
+    """The stacked matrices' transposes (``.mT`` of numpy >= 2)."""
+    return a.swapaxes(-1, -2)
+
+
+def _mv(a: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Stacked matrix-vector products ``a (..., i, j) @ v (..., j) -> (..., i)``."""
+    return (a @ v[..., None])[..., 0]
 
 
 def inv2(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -37,24 +53,21 @@ def inv2(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     A singular or non-finite matrix raises ``numpy.linalg.LinAlgError`` (as ``np.linalg.inv`` does), so a
     broken covariance fails loudly instead of propagating infinities.
     """
-    a, b, c, d = s[..., 0, 0], s[..., 0, 1], s[..., 1, 0], s[..., 1, 1]
-    det = a * d - b * c
-    if not np.all(np.isfinite(det)) or np.any(det == 0):
+    det = s[..., 0, 0] * s[..., 1, 1] - s[..., 0, 1] * s[..., 1, 0]
+    if not (np.isfinite(det).all() and det.all()):
         raise np.linalg.LinAlgError("singular innovation covariance")
-    out = np.empty_like(s)
-    out[..., 0, 0] = d
-    out[..., 0, 1] = -b
-    out[..., 1, 0] = -c
-    out[..., 1, 1] = a
-    return out / det[..., None, None], det
+    # The adjugate [[d, -b], [-c, a]]: the matrix reversed along both axes, transposed, signs flipped.
+    return _t(s[..., ::-1, ::-1]) * _SIGNS / det[..., None, None], det
 
 
 def log_likelihood2(y: np.ndarray, s: np.ndarray) -> np.ndarray:
     """``log N(y; 0, S)`` of stacked 2-element innovations ``y (..., 2)``, ``S (..., 2, 2)``; ``-inf`` where S
     is not positive definite (the closed form of :func:`~smarttrack.pipelines.tracking.gaussian_log_likelihood`)."""
     det = s[..., 0, 0] * s[..., 1, 1] - s[..., 0, 1] * s[..., 1, 0]
-    quad = s[..., 1, 1] * y[..., 0] ** 2 - (s[..., 0, 1] + s[..., 1, 0]) * y[..., 0] * y[..., 1]
-    quad = quad + s[..., 0, 0] * y[..., 1] ** 2
+    y0, y1 = y[..., 0], y[..., 1]
+    quad = s[..., 1, 1] * y0**2 - (s[..., 0, 1] + s[..., 1, 0]) * y0 * y1 + s[..., 0, 0] * y1**2
+    if (det > 0).all():
+        return -0.5 * (quad / det + np.log((2 * np.pi) ** 2 * det))
     with np.errstate(divide="ignore", invalid="ignore"):
         out = -0.5 * (quad / det + np.log((2 * np.pi) ** 2 * det))
     return np.where(det > 0, out, -np.inf)
@@ -62,9 +75,7 @@ def log_likelihood2(y: np.ndarray, s: np.ndarray) -> np.ndarray:
 
 def kf_predict(x: np.ndarray, p: np.ndarray, f: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``x = F x``, ``P = F P F^T + Q`` (filterpy ``KalmanFilter.predict``); ``f (..., n, n)`` and ``q`` broadcast."""
-    x = np.einsum("...ij,...j->...i", f, x)
-    p = f @ p @ np.swapaxes(f, -1, -2) + q
-    return x, p
+    return _mv(f, x), f @ p @ _t(f) + q
 
 
 def kf_update(
@@ -87,16 +98,61 @@ def kf_update(
     -------
     x, p, y, s : the posterior states and covariances, the innovations (..., 2) and their covariances.
     """
-    ht = np.swapaxes(h, -1, -2)
-    y = z - np.einsum("...ij,...j->...i", h, x)
-    pht = p @ ht
+    y = z - _mv(h, x)
+    pht = p @ _t(h)
     s = h @ pht + r
     si, _ = inv2(s)
-    k = pht @ si
-    x = x + np.einsum("...ij,...j->...i", k, y)
-    i_kh = np.eye(x.shape[-1]) - k @ h
-    p = i_kh @ p @ np.swapaxes(i_kh, -1, -2) + k @ r @ np.swapaxes(k, -1, -2)
+    x, p = kf_correct(x, p, y, pht, si, h, r)
     return x, p, y, s
+
+
+def kf_correct(
+    x: np.ndarray, p: np.ndarray, y: np.ndarray, pht: np.ndarray, si: np.ndarray, h: np.ndarray, r: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The second half of :func:`kf_update`, given the innovation ``y``, ``P H^T`` and ``S^-1`` (a caller that
+    computed them for its gate does not compute them again)."""
+    k = pht @ si
+    x = x + _mv(k, y)
+    i_kh = _eye(x.shape[-1]) - k @ h
+    return x, i_kh @ p @ _t(i_kh) + k @ r @ _t(k)
+
+
+def mode_posterior(mu: np.ndarray, trans: np.ndarray, like: np.ndarray) -> np.ndarray:
+    """The IMM's mode probabilities ``(N, M)`` after an update with each model's likelihood ``like``."""
+    if mu.shape[1] == 1:
+        return mu
+    post = (mu @ trans) * like
+    return post / post.sum(axis=1, keepdims=True)
+
+
+def likelihood(log_like: np.ndarray) -> np.ndarray:
+    """``exp`` of log likelihoods; one that underflows counts as the smallest float (as filterpy's)."""
+    like = np.exp(log_like)
+    like[like == 0.0] = sys.float_info.min
+    return like
+
+
+_EYES: dict[int, np.ndarray] = {}
+
+
+def _eye(n: int) -> np.ndarray:
+    eye = _EYES.get(n)
+    if eye is None:
+        eye = _EYES[n] = np.eye(n)
+        eye.setflags(write=False)
+    return eye
+
+
+def _weighted(w: np.ndarray, x: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Moment matching of stacked Gaussian mixtures: ``w (N, J, I)`` weights of components ``x (N, I, n)``,
+    ``p (N, I, n, n)``; returns each mixture's mean ``(N, J, n)`` and covariance
+    ``sum_i w_ji (P_i + (x_i - m_j)(x_i - m_j)^T)`` ``(N, J, n, n)``."""
+    n_, m_, k = p.shape[:3]
+    mean = w @ x
+    d = x[:, None, :, :] - mean[:, :, None, :]  # (N, J, I, n)
+    spread = _t(d * w[..., None]) @ d
+    cov = (w @ p.reshape(n_, m_, k * k)).reshape(n_, w.shape[1], k, k) + spread
+    return mean, cov
 
 
 def mix(x: np.ndarray, p: np.ndarray, mu: np.ndarray, trans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -107,19 +163,13 @@ def mix(x: np.ndarray, p: np.ndarray, mu: np.ndarray, trans: np.ndarray) -> tupl
     """
     cbar = mu @ trans
     omega = trans[None] * mu[:, :, None] / cbar[:, None, :]  # (N, i, j)
-    x0 = np.einsum("nij,nik->njk", omega, x)
-    d = x[:, None, :, :] - x0[:, :, None, :]  # (N, j, i, n): model i's state about model j's mixed one
-    spread = d[..., :, None] * d[..., None, :] + p[:, None]
-    p0 = np.einsum("nij,njikl->njkl", omega, spread)
-    return x0, p0
+    return _weighted(_t(omega), x, p)
 
 
 def combine(x: np.ndarray, p: np.ndarray, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The mixture's state ``(N, n)`` and covariance ``(N, n, n)`` (filterpy ``_compute_state_estimate``)."""
-    xc = np.einsum("nm,nmk->nk", mu, x)
-    d = x - xc[:, None, :]
-    pc = np.einsum("nm,nmkl->nkl", mu, d[..., :, None] * d[..., None, :] + p)
-    return xc, pc
+    mean, cov = _weighted(mu[:, None, :], x, p)
+    return mean[:, 0], cov[:, 0]
 
 
 def imm_predict(
@@ -128,10 +178,11 @@ def imm_predict(
     """Mix, then predict every model: ``f`` (n, n) or (N, 1, n, n), ``q`` (M, n, n) or (N, M, n, n).
 
     The mode probabilities stay ``mu`` until the update (the mixture after the prediction is
-    :func:`combine` with ``mu``, as filterpy's ``IMMEstimator``).
+    :func:`combine` with ``mu``, as filterpy's ``IMMEstimator``). One model (``M = 1``) needs no mixing.
     """
-    x0, p0 = mix(x, p, mu, trans)
-    return kf_predict(x0, p0, f, q)
+    if x.shape[1] > 1:
+        x, p = mix(x, p, mu, trans)
+    return kf_predict(x, p, f, q)
 
 
 def imm_update(
@@ -146,7 +197,5 @@ def imm_update(
     if h.ndim == 3:
         h = h[:, None]
     x, p, y, s = kf_update(x, p, z[:, None, :], h, r)
-    like = np.exp(log_likelihood2(y, s))
-    like = np.where(like == 0.0, sys.float_info.min, like)
-    post = (mu @ trans) * like
-    return x, p, post / post.sum(axis=1, keepdims=True), like
+    like = likelihood(log_likelihood2(y, s))
+    return x, p, mode_posterior(mu, trans, like), like

@@ -53,6 +53,20 @@ _FORBIDDEN = 1e12  # cost of a gated-out pair: never chosen over a real one
 _MISS = 1e6  # cost of leaving a track unassigned in the identity check: above any gated pair, below forbidden
 
 
+def _norm(d: np.ndarray) -> np.ndarray:
+    """Euclidean norms along the last axis (``np.linalg.norm(d, axis=-1)``, without its dispatch)."""
+    return np.sqrt((d * d).sum(axis=-1))
+
+
+@functools.lru_cache(maxsize=16)
+def _miss_block(n: int) -> np.ndarray:
+    """(n, n) cost of leaving each of n tracks unassigned in the identity check (read-only)."""
+    block = np.full((n, n), _FORBIDDEN)
+    np.fill_diagonal(block, _MISS)
+    block.setflags(write=False)
+    return block
+
+
 def assignment_cost(predicted_px: np.ndarray, candidates_px: np.ndarray, scores: np.ndarray) -> np.ndarray:
     """The paper's cost of giving candidate ``j`` to track ``i``: ``(distance_px + 1) / score``.
 
@@ -414,15 +428,14 @@ class ImmEstimator(KalmanEstimator):
         return snap
 
 
-def innovation_stats(
-    xs: np.ndarray, ps: np.ndarray, h: np.ndarray, offset: np.ndarray, r: np.ndarray, plane_mm: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Gating numbers of K in-plane measurements for N tracks of M filters, all at once.
+class Innovations:
+    """Every track's filters measured against every candidate of a frame: what gating, the identity check and
+    the update share, computed once.
 
     Parameters
     ----------
     xs, ps : (N, M, 6), (N, M, 6, 6)
-        The tracks' predicted filter states and covariances.
+        The tracks' predicted filter states and covariances (a mixture may ride as one more filter).
     h, offset : (2, 6), (2,)
         :func:`measurement_matrix` of the frame.
     r : (2, 2)
@@ -430,21 +443,36 @@ def innovation_stats(
     plane_mm : (K, 2)
         Measurements (u, v) mm.
 
-    Returns
-    -------
-    maha : (N, K)
-        Mahalanobis distance under each track's closest filter (:meth:`Track.innovation_distance`).
-    nll : (N, K)
-        ``-2 log N`` up to a constant under each track's least certain filter (:meth:`Track.innovation_nll`).
+    Attributes: ``pht (N, M, 6, 2)`` ``P H^T``, ``si``, ``det`` the inverse and determinant of each filter's
+    innovation covariance ``S = H P H^T + R``, ``y (N, M, K, 2)`` the innovations, ``quad (N, M, K)`` their
+    squared Mahalanobis distances ``y^T S^-1 y``.
     """
-    z = np.asarray(plane_mm, dtype=np.float64).reshape(-1, 2) + offset
-    s = h @ ps @ h.T + r  # (N, M, 2, 2)
-    si, det = kalman.inv2(s)
-    innov = z[None, None] - np.einsum("ij,nmj->nmi", h, xs)[:, :, None]  # (N, M, K, 2)
-    quad = np.einsum("nmki,nmij,nmkj->nmk", innov, si, innov)
-    widest = np.argmax(det, axis=1)  # the first of equals, as a strict comparison in filter order
-    rows = np.arange(len(xs))
-    return np.sqrt(quad.min(axis=1)), quad[rows, widest] + np.log(det[rows, widest])[:, None]
+
+    def __init__(
+        self, xs: np.ndarray, ps: np.ndarray, h: np.ndarray, offset: np.ndarray, r: np.ndarray, plane_mm: np.ndarray
+    ):
+        z = np.asarray(plane_mm, dtype=np.float64).reshape(-1, 2) + offset
+        self.pht = ps @ h.T
+        self.si, self.det = kalman.inv2(h @ self.pht + r)
+        self.y = z[None, None] - (xs @ h.T)[:, :, None]
+        self.quad = ((self.y @ self.si) * self.y).sum(axis=-1)
+
+    def gate(self, n_models: int) -> tuple[np.ndarray, np.ndarray]:
+        """``maha (N, K)``, the Mahalanobis distance under each track's closest of its first ``n_models``
+        filters (:meth:`Track.innovation_distance`), and ``nll (N, K)``, ``-2 log N`` up to a constant under
+        its least certain one (:meth:`Track.innovation_nll`)."""
+        quad, det = self.quad[:, :n_models], self.det[:, :n_models]
+        widest = np.argmax(det, axis=1)  # the first of equals, as a strict comparison in filter order
+        rows = np.arange(len(quad))
+        return np.sqrt(quad.min(axis=1)), quad[rows, widest] + np.log(det[rows, widest])[:, None]
+
+
+def innovation_stats(
+    xs: np.ndarray, ps: np.ndarray, h: np.ndarray, offset: np.ndarray, r: np.ndarray, plane_mm: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Gating numbers of K in-plane measurements ``plane_mm (K, 2)`` for N tracks of M filters ``xs (N, M, 6)``,
+    ``ps (N, M, 6, 6)``, all at once: :meth:`Innovations.gate` (``maha``, ``nll``, each (N, K))."""
+    return Innovations(xs, ps, h, offset, r, plane_mm).gate(xs.shape[1])
 
 
 def measurement_matrix(geometry: PlaneGeometry, coupling: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -626,6 +654,7 @@ class _Stack:
 
     def __init__(self, tracks: list[Track]):
         self.tracks = tracks
+        self.views = [t.kf.xs for t in tracks]  # what each estimator holds: changed elsewhere, the stack is stale
         self.xs = np.array([t.kf.xs for t in tracks])
         self.ps = np.array([t.kf.ps for t in tracks])
         self.mu = np.array([t.kf.mu for t in tracks])
@@ -638,14 +667,24 @@ class _Stack:
             xc, pc = xs[:, 0], ps[:, 0]
         else:
             xc, pc = kalman.combine(xs, ps, mu)
-        # Fresh arrays (no in-place writes): a track's estimator holds views of the previous ones.
-        self.xs, self.ps, self.mu, self.x, self.p = (a.copy() for a in (self.xs, self.ps, self.mu, self.x, self.p))
-        self.xs[rows], self.ps[rows], self.mu[rows], self.x[rows], self.p[rows] = xs, ps, mu, xc, pc
+        if isinstance(rows, slice):
+            self.xs, self.ps, self.mu, self.x, self.p = xs, ps, mu, xc, pc
+        else:
+            # Fresh arrays (no in-place writes): a track's estimator holds views of the previous ones.
+            self.xs, self.ps, self.mu, self.x, self.p = (a.copy() for a in (self.xs, self.ps, self.mu, self.x, self.p))
+            self.xs[rows], self.ps[rows], self.mu[rows], self.x[rows], self.p[rows] = xs, ps, mu, xc, pc
         index = range(len(self.tracks))[rows] if isinstance(rows, slice) else rows
         for k, i in enumerate(index):
             kf = self.tracks[i].kf
             kf.mu = mu[k]
-            kf.set_filters(xs[k], ps[k], xc[k], pc[k])
+            kf.set_filters(view := xs[k], ps[k], xc[k], pc[k])
+            self.views[i] = view
+
+    def holds(self, tracks: list[Track]) -> bool:
+        """Whether the stack is still that of ``tracks`` (none changed outside it: a revert, a reset)."""
+        return len(tracks) == len(self.tracks) and all(
+            t is u and t.kf.xs is v for t, u, v in zip(tracks, self.tracks, self.views, strict=True)
+        )
 
 
 class Tracker:
@@ -694,6 +733,8 @@ class Tracker:
         self.tracks: list[Track] = []
         self.reference_score = 0.0
         self.next_id = self.n_devices
+        self._stack: _Stack | None = None
+        self._planes: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
         self._nis_limits = [float(chi2.isf(settings.nis_p, 2 * n)) for n in range(1, settings.nis_window + 1)]
 
     @property
@@ -749,18 +790,24 @@ class Tracker:
         pairs: dict[int, int] = {}
         ambiguous: set[int] = set()
         failures: dict[int, tuple[str, float, float] | None] = {}
-        h, offset = measurement_matrix(geometry, coupling)
+        h, offset = self._measurement(geometry, coupling)
         if stack is not None and len(cand):
             pred = stack.x @ h.T - offset
-            cost = assignment_cost(pred / self.pixel_mm, cand / self.pixel_mm, scores)
-            dist_mm = np.linalg.norm(pred[:, None] - cand[None], axis=-1)
-            maha, nll = innovation_stats(stack.xs, stack.ps, h, offset, self.model.r, cand)
+            dist_mm = _norm(pred[:, None] - cand[None])
+            if len(scores) and not scores.min() > 0:
+                raise ValueError("candidate scores must be positive")
+            cost = (dist_mm / self.pixel_mm + 1.0) / scores  # assignment_cost, from the distances at hand
+            # The mixture rides as one more filter: its innovations are the NIS test's.
+            xs = np.concatenate([stack.xs, stack.x[:, None]], axis=1)
+            ps = np.concatenate([stack.ps, stack.p[:, None]], axis=1)
+            innov = Innovations(xs, ps, h, offset, self.model.r, cand)
+            maha, nll = innov.gate(stack.xs.shape[1])
             gated = ((maha <= cfg.gate_sigma) | (dist_mm <= cfg.gate_min_mm)) & self._reachable(
                 live, cand, geometry, time_s
             )
             pairs = assign(cost, gated)
             ambiguous = self.ambiguous(nll, gated, pairs, self._device_like(scores))
-            self._update(stack, pairs, cand, scores, h, offset)
+            self._update(stack, pairs, innov, scores, h)
             checks = self._check_values([live[i] for i in pairs], geometry, stack.x[list(pairs)])
             failures = dict(zip(pairs, checks, strict=True))
         resets: list[tuple[int, int]] = []
@@ -887,6 +934,30 @@ class Tracker:
             sd = np.hypot(sd, self.settings.max_speed_mm_s * max(float(time_s) - t.good_time_s, 0.0))
         return sd
 
+    def _measurement(self, geometry: PlaneGeometry, coupling: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`measurement_matrix`, kept per plane and coupling (frames repeat both; read-only arrays)."""
+        key = (geometry, None if coupling is None else np.asarray(coupling, dtype=np.float64).tobytes())
+        out = self._planes.get(key)
+        if out is None:
+            if len(self._planes) >= 64:  # a stream of ever-new planes or patterns must not grow it unbounded
+                self._planes.clear()
+            h, offset = measurement_matrix(geometry, coupling)
+            h.setflags(write=False)
+            offset.setflags(write=False)
+            out = self._planes[key] = (h, offset)
+        return out
+
+    def position_sds_mm(self, time_s: float) -> np.ndarray:
+        """(n_tracks, 3) :meth:`position_sd_mm` of every track, at once."""
+        tracks = self.tracks
+        var = np.array([t.kf.P.diagonal()[:3] for t in tracks])
+        sd = np.sqrt(np.clip(var, 0.0, None))
+        lost = [i for i, t in enumerate(tracks) if t.state == DeviceState.LOST]
+        if lost:
+            gone_s = np.maximum(float(time_s) - np.array([tracks[i].good_time_s for i in lost]), 0.0)
+            sd[lost] = np.hypot(sd[lost], self.settings.max_speed_mm_s * gone_s[:, None])
+        return sd
+
     def _device_like(self, scores: np.ndarray) -> np.ndarray:
         """Which candidates score like a device (the re-acquisition threshold of the reference score)."""
         return scores >= self.settings.reacquire_min_score * self.reference_score
@@ -898,7 +969,7 @@ class Tracker:
         last = geometry.to_plane_mm(np.array([t.good_position_mm for t in tracks]))
         elapsed_s = np.maximum(time_s - np.array([t.good_time_s for t in tracks]), 0.0)
         reach = cfg.max_speed_mm_s * elapsed_s + cfg.gate_min_mm
-        return np.linalg.norm(last[:, None] - cand[None], axis=-1) <= reach[:, None]
+        return _norm(last[:, None] - cand[None]) <= reach[:, None]
 
     def ambiguous(self, nll: np.ndarray, gated: np.ndarray, pairs: dict[int, int], device_like: np.ndarray) -> set[int]:
         """Tracks whose assigned candidate does not prove their identity.
@@ -928,15 +999,12 @@ class Tracker:
         cost = np.where(gated[:, cols], nll[:, cols], _FORBIDDEN)
         # Staying unassigned costs more than any gated pair: the alternatives compared are other candidates
         # for a track and other tracks for a candidate, never "nobody saw it".
-        dummy = np.full((n, n), _FORBIDDEN)
-        np.fill_diagonal(dummy, _MISS)
-        full = np.hstack([cost, dummy])
+        full = np.hstack([cost, _miss_block(n)])
 
         def solve(c: np.ndarray) -> tuple[float, np.ndarray]:
+            # Every row is assigned (there are at least as many columns), so the rows come back in order.
             r, k = linear_sum_assignment(c)
-            out = np.empty(n, dtype=np.int64)
-            out[r] = k
-            return float(c[r, k].sum()), out
+            return float(c[r, k].sum()), k
 
         best, chosen = solve(full)
         out = set()
@@ -945,9 +1013,10 @@ class Tracker:
             if chosen[i] != c:
                 out.add(i)
                 continue
-            alt = full.copy()
-            alt[i, c] = _FORBIDDEN
-            if solve(alt)[0] - best < cfg.identity_margin:
+            full[i, c] = _FORBIDDEN  # the alternatives without this pair, then the pair back
+            alt = solve(full)[0]
+            full[i, c] = cost[i, c]
+            if alt - best < cfg.identity_margin:
                 out.add(i)
         return out
 
@@ -971,8 +1040,8 @@ class Tracker:
         cfg = self.settings
         if x is None:
             x = np.array([t.kf.x for t in tracks])
-        speed = np.linalg.norm(x[:, 3:], axis=1)
-        change = np.linalg.norm(x[:, 3:] - np.array([t.good_velocity_mm_s for t in tracks]), axis=1)
+        speed = _norm(x[:, 3:])
+        change = _norm(x[:, 3:] - np.array([t.good_velocity_mm_s for t in tracks]))
         outside = self._outside_values(x[:, :3], geometry)
         out: list[tuple[str, float, float] | None] = []
         for i, t in enumerate(tracks):
@@ -1016,14 +1085,16 @@ class Tracker:
             return None
         steps = [t.step_to(time_s) for t in tracks]
         model = self.model
-        stack = _Stack(tracks)
+        # The previous frame's stack when nothing changed it since (the usual frame), else a fresh one.
+        stack = self._stack if self._stack is not None and self._stack.holds(tracks) else _Stack(tracks)
+        self._stack = stack
         moving = [k for k, dt in enumerate(steps) if dt > 0]
         if not moving:
             return stack
-        group = [model.step(steps[k]) for k in moving]
-        if all(g[0] is group[0][0] for g in group):
-            f, q = group[0]  # one step for all (the usual frame): broadcast
+        if all(steps[k] == steps[moving[0]] for k in moving):
+            f, q = model.step(steps[moving[0]])  # one step for all (the usual frame): broadcast
         else:  # tracks held back (a revert) step further than the rest
+            group = [model.step(steps[k]) for k in moving]
             f, q = np.stack([g[0] for g in group])[:, None], np.stack([g[1] for g in group])
         rows = moving if len(moving) < len(tracks) else slice(None)
         xs, ps = kalman.imm_predict(stack.xs[rows], stack.ps[rows], stack.mu[rows], model.trans, f, q)
@@ -1033,25 +1104,27 @@ class Tracker:
         return stack
 
     def _update(
-        self,
-        stack: _Stack,
-        pairs: dict[int, int],
-        cand: np.ndarray,
-        scores: np.ndarray,
-        h: np.ndarray,
-        offset: np.ndarray,
+        self, stack: _Stack, pairs: dict[int, int], innov: Innovations, scores: np.ndarray, h: np.ndarray
     ) -> None:
-        """:meth:`Track.update` of track ``i`` with ``cand[j]`` for every ``i: j`` of ``pairs``, all at once."""
+        """:meth:`Track.update` of track ``i`` with candidate ``j`` for every ``i: j`` of ``pairs``, all at once,
+        from the frame's :class:`Innovations` (its filters, then the mixture)."""
         if not pairs:
             return
-        rows = list(pairs)
-        z = cand[list(pairs.values())] + offset
+        # All tracks in order (the usual frame) update the whole stack without copying it.
+        rows: list[int] | slice = list(pairs)
+        if rows == list(range(len(stack.tracks))):
+            rows = slice(None)
+        cols = list(pairs.values())
+        m = stack.xs.shape[1]
+        sel = (list(pairs), slice(None), cols)
+        y, quad = innov.y[sel], innov.quad[sel]  # (n, M + 1, 2), (n, M + 1)
+        nis = quad[:, m]  # the normalised innovation squared against the mixture, for the windowed NIS test
         r = self.model.r
-        # The normalised innovation squared against the combined prediction, for the windowed NIS test.
-        y = z - stack.x[rows] @ h.T
-        si, _ = kalman.inv2(h @ stack.p[rows] @ h.T + r)
-        nis = np.einsum("ni,nij,nj->n", y, si, y)
-        xs, ps, mu, like = kalman.imm_update(stack.xs[rows], stack.ps[rows], stack.mu[rows], self.model.trans, z, h, r)
+        xs, ps = kalman.kf_correct(
+            stack.xs[rows], stack.ps[rows], y[:, :m], innov.pht[rows, :m], innov.si[rows, :m], h, r
+        )
+        like = kalman.likelihood(-0.5 * (quad[:, :m] + np.log((2 * np.pi) ** 2 * innov.det[rows, :m])))
+        mu = kalman.mode_posterior(stack.mu[rows], self.model.trans, like)
         stack.set(rows, xs, ps, mu)
         for k, (i, j) in enumerate(pairs.items()):
             t = stack.tracks[i]

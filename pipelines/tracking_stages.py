@@ -244,19 +244,26 @@ class TrackerStage(Stage):
                 events.append(
                     event(level, e.code, e.message, **where, **e.context, frame=frame.frame, plane=frame.plane)
                 )
-        moving = [t.velocity_mm_s for t in self.tracker.tracks if t.state == DeviceState.TRACKING]
-        ctx.motion_hint_mm_s = np.mean(moving, axis=0) if moving else None
+        tracks = self.tracker.tracks
+        # One array op per quantity for all devices (per-device numpy calls cost more than the maths).
+        x = np.array([t.kf.x for t in tracks])
+        moving = [i for i, t in enumerate(tracks) if t.state == DeviceState.TRACKING]
+        ctx.motion_hint_mm_s = x[moving, 3:].mean(axis=0) if moving else None
+        position = x[:, :3].tolist()
+        plane_mm = geometry.to_plane_mm(x[:, :3]).tolist()
+        velocity = x[:, 3:].tolist()
+        sd = self.tracker.position_sds_mm(frame.time_s).tolist()
         frame.outputs["poses"] = tuple(
             DevicePose(
                 id=t.id,
-                position_mm=tuple(t.position_mm.tolist()),
-                plane_mm=tuple(geometry.to_plane_mm(t.position_mm).tolist()),
-                velocity_mm_s=tuple(t.velocity_mm_s.tolist()),
+                position_mm=tuple(position[i]),
+                plane_mm=tuple(plane_mm[i]),
+                velocity_mm_s=tuple(velocity[i]),
                 score=float(t.score),
                 state=t.state,
-                position_sd_mm=tuple(self.tracker.position_sd_mm(t, frame.time_s).tolist()),
+                position_sd_mm=tuple(sd[i]),
             )
-            for t in self.tracker.tracks
+            for i, t in enumerate(tracks)
         )
         if self._state_path is not None:
             self._save_checkpoint(self._state_path, ctx.header, frame, events)
