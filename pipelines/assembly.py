@@ -35,13 +35,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from smarttrack.protocol.consistency import check_line
+from smarttrack.protocol.consistency import line_checker
 from smarttrack.protocol.errors import ProtocolError
 from smarttrack.protocol.messages import AcqFlag, Event, Level, ReadoutLine, SequenceHeader
 from smarttrack.protocol.timebase import MIN_TRS, TICK_TOLERANCE, infer_tick_us, tick_error
 from smarttrack.protocol.trajectory import RADIAL_FIT_TOLERANCE, fit_radial_line
 
 from .frame import Frame
+
+_REVERSE_BIT = AcqFlag.IS_REVERSE.bit
+_LAST_IN_REPETITION_BIT = AcqFlag.LAST_IN_REPETITION.bit
 
 __all__ = ["ANGLE_TOLERANCE_RAD", "MAX_HELD_FRAMES", "REORDER_FRAMES", "AssemblyNote", "FrameAssembler", "LateLine"]
 
@@ -169,7 +172,7 @@ class _OpenFrame:
             self.tr_ordinal[j] = tr_ordinal
         self.last_ns = max(self.last_ns, received_ns)
         self.kspace[e, :, j] = line.data
-        self.reversed[e, j] = line.has(AcqFlag.IS_REVERSE)
+        self.reversed[e, j] = bool(line.flags & _REVERSE_BIT)
         self.received[e, j] = True
         self.centers[e, j] = center
         self.traj_centers[e, j] = measured
@@ -185,8 +188,9 @@ class _OpenFrame:
 
     def received_keys(self) -> frozenset[tuple[int, int]]:
         """(profile, echo) of every line the frame got."""
-        slot_profile = {j: p for p, j in self.slots.items()}
-        return frozenset((slot_profile[int(j)], int(e)) for e, j in zip(*np.nonzero(self.received), strict=True))
+        profiles = list(self.slots)  # slots are numbered in the order the profiles came
+        echoes, slots = np.nonzero(self.received)
+        return frozenset((profiles[j], e) for e, j in zip(echoes.tolist(), slots.tolist(), strict=True))
 
     def tr_stamps(self) -> np.ndarray:
         """(P,) int64 stamps of the frame's TRs in acquisition order."""
@@ -276,6 +280,7 @@ class FrameAssembler:
         if reorder_frames < 0:
             raise ValueError(f"reorder_frames must be >= 0, got {reorder_frames}")
         self.header = header
+        self._check = line_checker(header)  # check_line against this header
         self.reorder_frames = int(reorder_frames)
         self.counters: Counter[str] = Counter()
         self.notes: list[AssemblyNote] = []
@@ -323,7 +328,7 @@ class FrameAssembler:
             stays usable.
         """
         try:
-            check_line(line, self.header)
+            self._check(line)
         except ProtocolError:
             self.counters["lines_rejected"] += 1
             raise
@@ -350,7 +355,7 @@ class FrameAssembler:
             if frame.put(line, angle, center, measured, received_ns, self._tr_count):
                 self._tr_count += 1
             self.counters["lines_accepted"] += 1
-        if line.has(AcqFlag.LAST_IN_REPETITION):
+        if line.flags & _LAST_IN_REPETITION_BIT:
             frame.flagged = True
         return self._complete()
 
@@ -402,7 +407,7 @@ class FrameAssembler:
         """(angle rad, forward raw centre, from traj) of a line; ProtocolError for a traj that is no spoke."""
         if line.traj is None:
             return float(self._angles[line.idx.kspace_encode_step_1]), self._centers[line.idx.contrast], False
-        reverse = line.has(AcqFlag.IS_REVERSE)
+        reverse = bool(line.flags & _REVERSE_BIT)
         key = (line.traj.tobytes(), reverse)
         fit = self._fits.get(key)
         if fit is None:

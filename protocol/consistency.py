@@ -12,10 +12,12 @@ for lines without ``traj`` (a line with ``traj`` is placed by its traj, which is
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from .errors import ProtocolError
 from .messages import AcqFlag, ReadoutLine, SequenceHeader
 
-__all__ = ["check_line", "CENTER_TOLERANCE", "DIRECTION_TOLERANCE"]
+__all__ = ["check_line", "line_checker", "CENTER_TOLERANCE", "DIRECTION_TOLERANCE"]
 
 DIRECTION_TOLERANCE = 1e-3
 # A line's integer centre matches a (possibly fractional) header centre when it is less than one sample away:
@@ -62,3 +64,38 @@ def check_line(line: ReadoutLine, header: SequenceHeader) -> None:
         got, want = getattr(line, name), getattr(plane, name)
         if max(abs(float(a) - float(b)) for a, b in zip(got, want, strict=True)) > DIRECTION_TOLERANCE:
             raise ProtocolError(name, f"{tuple(got)} differs from plane {idx.slice}'s {tuple(want)}")
+
+
+def line_checker(header: SequenceHeader) -> Callable[[ReadoutLine], None]:
+    """:func:`check_line` against one header, as a function of the line: what it compares is read from the
+    header once (a receiver checks every line of a measurement against the same header).
+
+    A line that passes every comparison on the quick path (its directions exactly the plane's, the usual case)
+    is accepted there; any other goes through :func:`check_line`, which raises the same error or accepts a line
+    within the tolerances, so both say the same of every line.
+    """
+    uid, n_coils, n_samples = header.measurement_uid, header.n_coils, header.n_samples
+    n_profiles, n_echoes, n_planes = header.n_profiles, header.n_echoes, len(header.planes)
+    reverse_bit = AcqFlag.IS_REVERSE.bit
+    reversed_ = [header.is_echo_reversed(e) for e in range(n_echoes)]
+    centers = [header.echo_center(e) for e in range(n_echoes)]
+    dirs = [(tuple(p.read_dir), tuple(p.phase_dir), tuple(p.slice_dir)) for p in header.planes]
+
+    def check(line: ReadoutLine) -> None:
+        idx = line.idx
+        e, pl = idx.contrast, idx.slice
+        if (
+            line.measurement_uid == uid
+            and line.active_channels == n_coils
+            and line.number_of_samples == n_samples
+            and idx.kspace_encode_step_1 < n_profiles
+            and e < n_echoes
+            and pl < n_planes
+            and bool(line.flags & reverse_bit) == reversed_[e]
+            and (line.traj is not None or abs(line.center_sample - centers[e]) < CENTER_TOLERANCE)
+            and (tuple(line.read_dir), tuple(line.phase_dir), tuple(line.slice_dir)) == dirs[pl]
+        ):
+            return
+        check_line(line, header)
+
+    return check

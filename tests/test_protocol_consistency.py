@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from protocol_factories import make_header, make_line, make_lines
 
-from smarttrack.protocol.consistency import check_line
+from smarttrack.protocol.consistency import check_line, line_checker
 from smarttrack.protocol.errors import ProtocolError
 from smarttrack.protocol.messages import AcqFlag, EncodingIdx
 
@@ -62,6 +62,23 @@ def test_contradictions_name_the_field(header, line, change, field):
     with pytest.raises(ProtocolError) as info:
         check_line(dataclasses.replace(line, **change(line)), header)
     assert info.value.field == field
+
+
+def test_line_checker_says_what_check_line_says(header, line):
+    """The per-header checker (the assembler's) accepts and refuses the same lines, with the same field."""
+    check = line_checker(header)
+    near = tuple(float(np.float32(v) + 1e-4) for v in line.read_dir)  # within the tolerance, not equal
+    for change, field in [*CONTRADICTIONS, (lambda ln: {"read_dir": near}, None), (lambda ln: {}, None)]:
+        bad = dataclasses.replace(line, **change(line))
+        if field is None:
+            check_line(bad, header)
+            check(bad)
+            continue
+        with pytest.raises(ProtocolError) as ref:
+            check_line(bad, header)
+        with pytest.raises(ProtocolError) as got:
+            check(bad)
+        assert (got.value.field, str(got.value)) == (ref.value.field, str(ref.value)) and ref.value.field == field
 
 
 def test_direction_tolerance_accepts_float32_rounding(header, line):
