@@ -1,7 +1,8 @@
 """``make bench``: speed and accuracy of the SMART pipeline on simulated streams (prints tables, no asserts).
 
     python -m smarttrack.client.bench [--frames N] [--speed-frames N]
-                                      [--only speed,mrd,eps,accuracy,kalman,metrics,integrity,crlb] [--json FILE]
+                                      [--only speed,tracker,mrd,eps,accuracy,kalman,metrics,integrity,crlb]
+                                      [--json FILE]
 
 - speed: per-stage p50 / p99 per frame at the paper's protocol (192 matrix, 4 echoes, 2 coils, 12 x 384
   samples), and measured in the same run, frame by frame, the compute floor: the bare finufft work one
@@ -9,6 +10,8 @@
   segment: 2 coils) on the 12 x 192 points of one pattern to the 192^2 grid, with the chain's eps /
   upsampfac / threads / fftw / maxbatchsize (the chain does exactly this call: the anatomical segment rides
   in the PC's batch); plus offline replay throughput (assembly included).
+- tracker: the tracker stage alone (spheres-linear, 5 devices moving, ``--speed-frames`` frames): per-frame
+  p50 / p99, wall and thread CPU (goal p50 <= 0.3 ms).
 - mrd: offline replay of an MRD file of the paper protocol (spheres-linear, ``--speed-frames`` frames), MRD
   reading included: us a line of the batch and the per-line reader, per-line ingest p50 / p99 / max (read +
   validate + assemble), frames/s and the ratio of ms a frame to the compute floor.
@@ -304,6 +307,55 @@ def _print_mrd(r: dict) -> None:
     )
 
 
+def bench_tracker(n_frames: int, scenario: str = "spheres-linear", passes: int = 5) -> dict:
+    """The tracker stage alone (5 devices, IMM, integrity checks, poses) on the frames of ``scenario``.
+
+    The frames go through the whole chain once; then the stage of a freshly configured chain runs on copies of
+    their outputs ``passes`` times (its state reset each pass), timed per frame (wall and thread CPU), the
+    initializing frame left out.
+    """
+    import dataclasses
+
+    from smarttrack.pipelines.chain import Pipeline
+    from smarttrack.pipelines.replay import replay_lines
+    from smarttrack.simulation.scenarios import make_scenario
+
+    sc = make_scenario(scenario, n_frames=n_frames, seed=0)
+    frames = [f for f, _ in replay_lines(Pipeline(_chain("spheres")), sc.header, (ln for _, ln in sc.lines()))]
+    pipe = Pipeline(_chain("spheres"))
+    pipe.configure(sc.header)
+    stage = next(s for s in pipe.stages if s.name == "tracker")
+    wall, cpu = [], []
+    for _ in range(passes):
+        stage.configure(pipe.ctx)
+        for k, f in enumerate(frames):
+            copy = dataclasses.replace(f, outputs=dict(f.outputs))
+            t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+            stage.process(copy, pipe.ctx)
+            if k:
+                wall.append((time.perf_counter_ns() - t0) / 1e6)
+                cpu.append((time.thread_time_ns() - c0) / 1e6)
+    return {
+        "scenario": scenario,
+        "devices": stage.tracker.n_devices,
+        "frames": len(frames),
+        "calls": len(wall),
+        "wall_ms": {"p50": _pct(wall, 50), "p99": _pct(wall, 99)},
+        "cpu_ms": {"p50": _pct(cpu, 50), "p99": _pct(cpu, 99)},
+    }
+
+
+def _print_tracker(r: dict) -> None:
+    print(
+        f"\n== tracker stage alone: {r['scenario']}, {r['devices']} devices, {r['frames']} frames x "
+        f"{r['calls'] // max(r['frames'] - 1, 1)} passes =="
+    )
+    print(
+        f"per frame p50 {r['wall_ms']['p50']:.3f} ms  p99 {r['wall_ms']['p99']:.3f} ms   thread CPU p50 "
+        f"{r['cpu_ms']['p50']:.3f} p99 {r['cpu_ms']['p99']:.3f} ms   (goal p50 <= 0.3 ms)"
+    )
+
+
 def bench_eps(n_frames: int) -> list[dict]:
     from smarttrack.pipelines.chain import Pipeline
     from smarttrack.simulation.scenarios import make_scenario
@@ -519,7 +571,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="smarttrack.client.bench", description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=None, help="frames per accuracy scenario (default: each's own)")
     parser.add_argument("--speed-frames", type=int, default=48, help="frames of the speed stream (default 48)")
-    parser.add_argument("--only", default="speed,mrd,eps,accuracy,kalman", help="sections to run")
+    parser.add_argument("--only", default="speed,tracker,mrd,eps,accuracy,kalman", help="sections to run")
     parser.add_argument("--scenarios", default="", help="comma-separated subset of the accuracy table")
     parser.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
     parser.add_argument("--crlb-snr", default="10,15,20,25,40,60", help="SNRs of the crlb section")
@@ -532,6 +584,9 @@ def main(argv: list[str] | None = None) -> int:
     if "speed" in sections:
         report["speed"] = bench_speed(args.speed_frames)
         _print_speed(report["speed"])
+    if "tracker" in sections:
+        report["tracker"] = bench_tracker(args.speed_frames)
+        _print_tracker(report["tracker"])
     if "mrd" in sections:
         report["mrd"] = bench_mrd(args.speed_frames)
         _print_mrd(report["mrd"])

@@ -15,7 +15,7 @@ from __future__ import annotations
 import functools
 from collections import deque
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 from filterpy.common import Q_discrete_white_noise
@@ -646,6 +646,14 @@ class TrackEvent:
     context: dict[str, str | int | float | bool] = field(default_factory=dict)
 
 
+class _PlaneArrays(NamedTuple):
+    """A plane's centre (3,), in-plane rows ``(read_dir, phase_dir)`` (2, 3) and slice direction (3,) in mm."""
+
+    origin: np.ndarray
+    rows: np.ndarray
+    slice_dir: np.ndarray
+
+
 class _Stack:
     """The filters of several tracks stacked for the vectorised steps, written back to each track's estimator.
 
@@ -735,6 +743,8 @@ class Tracker:
         self.next_id = self.n_devices
         self._stack: _Stack | None = None
         self._planes: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        self._plane_arrays: dict[PlaneGeometry, _PlaneArrays] = {}
+        self._half_fov = None if self.fov_mm is None else np.asarray(self.fov_mm) / 2
         self._nis_limits = [float(chi2.isf(settings.nis_p, 2 * n)) for n in range(1, settings.nis_window + 1)]
 
     @property
@@ -934,6 +944,19 @@ class Tracker:
             sd = np.hypot(sd, self.settings.max_speed_mm_s * max(float(time_s) - t.good_time_s, 0.0))
         return sd
 
+    def _plane(self, geometry: PlaneGeometry) -> _PlaneArrays:
+        """The plane's vectors as arrays (kept per plane: frames repeat it)."""
+        out = self._plane_arrays.get(geometry)
+        if out is None:
+            if len(self._plane_arrays) >= 64:
+                self._plane_arrays.clear()
+            out = self._plane_arrays[geometry] = _PlaneArrays(
+                np.asarray(geometry.position_mm, dtype=np.float64),
+                np.array([geometry.read_dir, geometry.phase_dir], dtype=np.float64),
+                np.asarray(geometry.slice_dir, dtype=np.float64),
+            )
+        return out
+
     def _measurement(self, geometry: PlaneGeometry, coupling: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """:func:`measurement_matrix`, kept per plane and coupling (frames repeat both; read-only arrays)."""
         key = (geometry, None if coupling is None else np.asarray(coupling, dtype=np.float64).tobytes())
@@ -966,7 +989,8 @@ class Tracker:
         """(n_tracks, K) whether a device could have moved from its last good position to each candidate
         at ``max_speed_mm_s`` (plus ``gate_min_mm``): a gate that has grown over a gap stays physical."""
         cfg = self.settings
-        last = geometry.to_plane_mm(np.array([t.good_position_mm for t in tracks]))
+        plane = self._plane(geometry)
+        last = (np.array([t.good_position_mm for t in tracks]) - plane.origin) @ plane.rows.T
         elapsed_s = np.maximum(time_s - np.array([t.good_time_s for t in tracks]), 0.0)
         reach = cfg.max_speed_mm_s * elapsed_s + cfg.gate_min_mm
         return _norm(last[:, None] - cand[None]) <= reach[:, None]
@@ -1040,22 +1064,25 @@ class Tracker:
         cfg = self.settings
         if x is None:
             x = np.array([t.kf.x for t in tracks])
+        n = len(tracks)
+        nis = [float(sum(t.nis)) for t in tracks]
+        limit = [self._nis_limits[len(t.nis) - 1] for t in tracks]
+        dt = np.array([t.time_s - t.good_time_s for t in tracks])
+        settled = np.array([t.n_updates >= 3 for t in tracks]) & (dt > 0)
         speed = _norm(x[:, 3:])
         change = _norm(x[:, 3:] - np.array([t.good_velocity_mm_s for t in tracks]))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            accel = np.where(settled, change / np.where(settled, dt, 1.0), 0.0)
         outside = self._outside_values(x[:, :3], geometry)
-        out: list[tuple[str, float, float] | None] = []
-        for i, t in enumerate(tracks):
-            nis = float(sum(t.nis))
-            limit = self._nis_limits[len(t.nis) - 1]
-            dt = t.time_s - t.good_time_s
-            if nis > limit:
-                out.append(("nis", nis, limit))
+        fails = (np.array(nis) > limit) | (speed > cfg.max_speed_mm_s) | (accel > cfg.max_accel_mm_s2)
+        out: list[tuple[str, float, float] | None] = list(outside) if any(outside) else [None] * n
+        for i in np.flatnonzero(fails).tolist():  # usually none: the checks' order decides which one is named
+            if nis[i] > limit[i]:
+                out[i] = ("nis", nis[i], limit[i])
             elif speed[i] > cfg.max_speed_mm_s:
-                out.append(("speed", float(speed[i]), cfg.max_speed_mm_s))
-            elif t.n_updates >= 3 and dt > 0 and change[i] / dt > cfg.max_accel_mm_s2:
-                out.append(("acceleration", float(change[i]) / dt, cfg.max_accel_mm_s2))
+                out[i] = ("speed", float(speed[i]), cfg.max_speed_mm_s)
             else:
-                out.append(outside[i])
+                out[i] = ("acceleration", float(change[i]) / float(dt[i]), cfg.max_accel_mm_s2)
         return out
 
     def _outside(self, t: Track, geometry: PlaneGeometry) -> tuple[str, float, float] | None:
@@ -1066,17 +1093,23 @@ class Tracker:
     def _outside_values(self, pos: np.ndarray, geometry: PlaneGeometry) -> list[tuple[str, float, float] | None]:
         """:meth:`_outside` of scanner positions ``(N, 3)`` mm."""
         out: list[tuple[str, float, float] | None] = [None] * len(pos)
+        plane = self._plane(geometry)
+        d = pos - plane.origin
         if self.slice_thickness_mm is not None:
-            off = np.abs(geometry.slice_offset_mm(pos))
+            off = np.abs(d @ plane.slice_dir)
             limit = self.slice_thickness_mm / 2 + self.settings.slab_margin_mm
-            for i in np.flatnonzero(off > limit):
-                out[i] = ("slab", float(off[i]), limit)
-        if self.fov_mm is not None:  # after the slab: the FOV check comes first where both fail
-            uv = np.abs(geometry.to_plane_mm(pos))
-            half = np.asarray(self.fov_mm) / 2
-            for i in np.flatnonzero(np.any(uv > half, axis=1)):
-                k = int(np.argmax(uv[i] - half))
-                out[i] = ("fov", float(uv[i, k]), float(half[k]))
+            bad = off > limit
+            if bad.any():
+                for i in np.flatnonzero(bad).tolist():
+                    out[i] = ("slab", float(off[i]), limit)
+        if self._half_fov is not None:  # after the slab: the FOV check comes first where both fail
+            uv = np.abs(d @ plane.rows.T)
+            half = self._half_fov
+            bad = (uv > half).any(axis=1)
+            if bad.any():
+                for i in np.flatnonzero(bad).tolist():
+                    k = int(np.argmax(uv[i] - half))
+                    out[i] = ("fov", float(uv[i, k]), float(half[k]))
         return out
 
     def _predict(self, tracks: list[Track], time_s: float) -> _Stack | None:
