@@ -254,7 +254,11 @@ def bench_mrd(n_frames: int, scenario: str = "spheres-linear") -> dict:
             floor.append((time.perf_counter_ns() - t1) / 1e6)
         t0 = time.perf_counter()
         header, it = read_mrd(path)
-        n = sum(1 for _ in replay_lines_configured(pipe, header, it))
+        pc_ms = 0.0
+        n = 0
+        for res in replay_lines_configured(pipe, header, it):
+            n += 1
+            pc_ms += res.stage_ms.get("phase_correlation", 0.0)  # the batched NUFFT runs inside it
         replay_s = time.perf_counter() - t0
     frame_ms = 1e3 * replay_s / n
     return {
@@ -272,6 +276,8 @@ def bench_mrd(n_frames: int, scenario: str = "spheres-linear") -> dict:
         "wire_ingest_cpu_ms": {"p50": _pct(wire_cpu_ms, 50), "p99": _pct(wire_cpu_ms, 99)},
         "replay_fps": n / replay_s,
         "replay_ms_per_frame": frame_ms,
+        "replay_pc_ms_per_frame": pc_ms / n,
+        "replay_other_ms_per_frame": frame_ms - pc_ms / n,
         "floor_ms": {"p50": _pct(floor, 50)},
         "ratio_to_floor": frame_ms / _pct(floor, 50),
     }
@@ -304,6 +310,11 @@ def _print_mrd(r: dict) -> None:
     print(
         f"replay, MRD reading included: {r['replay_fps']:.0f} frames/s = {r['replay_ms_per_frame']:.2f} ms a frame, "
         f"{r['ratio_to_floor']:.2f}x the floor {r['floor_ms']['p50']:.3f} ms   (goal >= 200 frames/s)"
+    )
+    print(
+        f"  of which the phase_correlation stage (NUFFT inside) {r['replay_pc_ms_per_frame']:.2f} ms, everything "
+        f"else (reading, validation, assembly, the other stages) {r['replay_other_ms_per_frame']:.2f} ms = "
+        f"{r['replay_other_ms_per_frame'] / floor:.2f}x the floor"
     )
 
 
@@ -563,7 +574,7 @@ def _print_speed(s: dict) -> None:
     )
     print(
         f"ratio to floor (p50): {s['ratio_p50']:.2f}x   offline replay throughput: {s['throughput_fps']:.0f} frames/s"
-        f"   configure: {s['configure_s']:.2f} s"
+        f" ({1e3 / s['throughput_fps'] / s['floor_ms']['p50']:.2f}x the floor)   configure: {s['configure_s']:.2f} s"
     )
 
 

@@ -380,7 +380,9 @@ class KalmanEstimator:
         self.likelihood = np.ones(m)
         self.set_filters(np.asarray(xs, dtype=np.float64), np.asarray(ps, dtype=np.float64))
 
-    def set_filters(self, xs: np.ndarray, ps: np.ndarray, x: np.ndarray | None = None, p: np.ndarray | None = None):
+    def set_filters(
+        self, xs: np.ndarray, ps: np.ndarray, x: np.ndarray | None = None, p: np.ndarray | None = None
+    ) -> None:
         """Take new filter states (and their mixture, when the caller computed it for many tracks at once)."""
         self.xs, self.ps = xs, ps
         if x is None or p is None:
@@ -1020,7 +1022,14 @@ class Tracker:
         cfg = self.settings
         n = nll.shape[0]
         cols = sorted(set(np.flatnonzero(device_like).tolist()) | set(pairs.values()))
-        cost = np.where(gated[:, cols], nll[:, cols], _FORBIDDEN)
+        allowed = gated[:, cols]
+        # The usual frame: each device's gate holds its own candidate and no other device's. Then every
+        # alternative leaves a device unassigned (_MISS), far above any margin, and no solve can say otherwise.
+        if int(allowed.sum()) == len(pairs) and all(
+            allowed[i, cols.index(j)] and nll[i, j] < _MISS - cfg.identity_margin for i, j in pairs.items()
+        ):
+            return set()
+        cost = np.where(allowed, nll[:, cols], _FORBIDDEN)
         # Staying unassigned costs more than any gated pair: the alternatives compared are other candidates
         # for a track and other tracks for a candidate, never "nobody saw it".
         full = np.hstack([cost, _miss_block(n)])
