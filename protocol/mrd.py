@@ -1244,8 +1244,11 @@ def _batch_checked(
         sent_ns = np.where(ok, (halves[:, 1] << 32) | halves[:, 0], 0)
     rows = np.flatnonzero(ok)
     if rows.size:  # finite data, and traj finite within MAX_TRAJ_K cycles per pixel
-        finite = np.isfinite(_row_reduce([block["data"][k] for k in rows], np.add))
-        ok[rows[~finite]] = False
+        data = [block["data"][k] for k in rows]
+        # One test of the whole batch; only a batch with a non-finite sample looks for its lines.
+        if not np.isfinite(np.concatenate(data)).all():
+            finite = np.isfinite(_row_reduce(data, np.add))
+            ok[rows[~finite]] = False
     for dims in np.unique(nt[ok & (nt >= 2)]):
         rows = np.flatnonzero(ok & (nt == dims))
         k_max = _row_reduce([block["traj"][k] for k in rows], np.maximum, int(dims))
