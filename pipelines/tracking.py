@@ -976,7 +976,7 @@ class Tracker:
         """(n_tracks, 3) :meth:`position_sd_mm` of every track, at once."""
         tracks = self.tracks
         var = np.array([t.kf.P.diagonal()[:3] for t in tracks])
-        sd = np.sqrt(np.clip(var, 0.0, None))
+        sd = np.sqrt(np.maximum(var, 0.0))  # np.clip(var, 0, None) without its dispatch
         lost = [i for i, t in enumerate(tracks) if t.state == DeviceState.LOST]
         if lost:
             gone_s = np.maximum(float(time_s) - np.array([tracks[i].good_time_s for i in lost]), 0.0)
@@ -1080,8 +1080,7 @@ class Tracker:
         settled = np.array([t.n_updates >= 3 for t in tracks]) & (dt > 0)
         speed = _norm(x[:, 3:])
         change = _norm(x[:, 3:] - np.array([t.good_velocity_mm_s for t in tracks]))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            accel = np.where(settled, change / np.where(settled, dt, 1.0), 0.0)
+        accel = np.where(settled, change / np.where(settled, dt, 1.0), 0.0)  # no division by a zero step
         outside = self._outside_values(x[:, :3], geometry)
         fails = (np.array(nis) > limit) | (speed > cfg.max_speed_mm_s) | (accel > cfg.max_accel_mm_s2)
         out: list[tuple[str, float, float] | None] = list(outside) if any(outside) else [None] * n

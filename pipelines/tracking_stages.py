@@ -248,7 +248,7 @@ class TrackerStage(Stage):
         # One array op per quantity for all devices (per-device numpy calls cost more than the maths).
         x = np.array([t.kf.x for t in tracks])
         moving = [i for i, t in enumerate(tracks) if t.state == DeviceState.TRACKING]
-        ctx.motion_hint_mm_s = x[moving, 3:].mean(axis=0) if moving else None
+        ctx.motion_hint_mm_s = x[moving, 3:].sum(axis=0) / len(moving) if moving else None  # np.mean's sum
         position = x[:, :3].tolist()
         plane_mm = geometry.to_plane_mm(x[:, :3]).tolist()
         velocity = x[:, 3:].tolist()
