@@ -40,7 +40,8 @@ The templates are a :class:`~smarttrack.forward.provider.TemplateProvider`, cach
 :func:`~smarttrack.pipelines.cache.default_cache_dir`, never the working directory).
 
 Every mistake (unknown stage, unknown key, wrong type, bad value) raises :class:`ChainConfigError` naming
-the file, the stage (by position and name) and the key.
+the file, the stage (by position and name) and the key. So does a stage that consumes a ``frame.outputs`` key
+no earlier stage produces (:func:`check_data_flow`, from the stages' declarations).
 """
 
 from __future__ import annotations
@@ -63,7 +64,7 @@ from smarttrack.protocol.messages import Event, Level, SequenceHeader
 from . import follow, recon_stages, tracking_stages  # noqa: F401 - registers the stages
 from .cache import cache_subdir, default_cache_dir
 from .frame import Frame
-from .registry import ChainContext, ParamError, Stage, event, get_stage, parse_params
+from .registry import ChainContext, ParamError, Stage, consumed_keys, event, get_stage, parse_params, stage_names
 from .result import FrameResult
 
 __all__ = [
@@ -73,6 +74,7 @@ __all__ = [
     "Pipeline",
     "TemplateConfig",
     "chain_path",
+    "check_data_flow",
     "load_chain",
     "load_templates",
     "parse_chain",
@@ -278,7 +280,34 @@ def parse_chain(data: dict[str, Any], source: str = "<chain>") -> Chain:
         if any(n == stage_name for n, _ in stages):
             raise ChainConfigError(source, f"{where}.name", "stage appears twice in the chain")
         stages.append((stage_name, params))
-    return Chain(source, name, n_devices, template, tuple(stages), description)
+    chain = Chain(source, name, n_devices, template, tuple(stages), description)
+    check_data_flow(chain)
+    return chain
+
+
+def check_data_flow(chain: Chain) -> None:
+    """Refuse a chain in which a stage consumes a ``frame.outputs`` key that no earlier stage produces.
+
+    From the stages' declarations (``consumes``, ``consumes_when``; :class:`~smarttrack.pipelines.registry.Stage`);
+    ChainConfigError naming the file, the stage (position and name), the key and the stages that produce it.
+    A ``consumes_previous`` key is never refused: it is absent on the first frame in any chain.
+    """
+    produced: set[str] = set()
+    for i, (name, params) in enumerate(chain.stages):
+        cls = get_stage(name)
+        for key in consumed_keys(cls, params):
+            if key in produced:
+                continue
+            later = [n for n, _ in chain.stages[i + 1 :] if key in get_stage(n).produces]
+            if later:
+                hint = f"{later[0]!r} produces it later in the chain: put it before"
+            else:
+                makers = [n for n in stage_names() if key in get_stage(n).produces]
+                hint = f"add a stage that produces it ({', '.join(makers) or 'none is registered'})"
+            raise ChainConfigError(
+                chain.source, f"stage[{i}] {name!r}", f"consumes {key!r}, which no earlier stage produces; {hint}"
+            )
+        produced.update(cls.produces)
 
 
 def _number(source: str, key: str, value: Any, lo: float, hi: float, unit: str = "") -> float:
@@ -440,17 +469,29 @@ class Pipeline:
         self.state_dir = Path(state_dir).expanduser() if state_dir is not None else None
         self._given_templates = templates
         self.cache_dir = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
+        check_data_flow(chain)  # parse_chain did, unless the Chain was built otherwise
         self.stages: list[Stage] = [get_stage(name)(params) for name, params in chain.stages]
         self.header: SequenceHeader | None = None
         self.ctx: ChainContext | None = None
+        # The outputs that cross frames (the stages' consumes_previous): the latest value of each, handed to
+        # the next frame as frame.previous.
+        self._carried_keys = tuple(dict.fromkeys(k for s in self.stages for k in s.consumes_previous))
+        self._carried: dict[str, Any] = {}
 
     @property
     def configured(self) -> bool:
         return self.ctx is not None
 
+    @property
+    def carried(self) -> dict[str, Any]:
+        """What the next frame gets as ``frame.previous``: the latest value of every ``consumes_previous`` key
+        that a frame since ``configure`` produced (a copy)."""
+        return dict(self._carried)
+
     def configure(self, header: SequenceHeader) -> None:
         """Prepare every stage for ``header``; ConfigureError says why a header cannot be served."""
         self.ctx = None
+        self._carried = {}  # a new header starts the stages afresh, and what crossed frames with them
         self._check_header(header)
         templates = self._given_templates
         if templates is not None:
@@ -472,7 +513,6 @@ class Pipeline:
             except ValueError as exc:
                 raise ConfigureError(f"{self.chain.source}: stage {stage.name!r}: {exc}") from exc
             ctx.configured.append(stage.name)
-            ctx.stage_params[stage.name] = stage.params
         self.header = header
         self._hash = header.reconstruction_hash()
         self.ctx = ctx
@@ -531,6 +571,7 @@ class Pipeline:
             )
         stage_ms: dict[str, float] = {}
         failed = False
+        frame.previous = dict(self._carried)
         for stage in self.stages:
             t0 = time.perf_counter_ns()
             try:
@@ -551,6 +592,10 @@ class Pipeline:
                 failed = True
                 break
             stage_ms[stage.name] = (time.perf_counter_ns() - t0) / 1e6
+        # Kept from a frame that failed later too: what the stage produced held when it produced it.
+        for key in self._carried_keys:
+            if key in frame.outputs:
+                self._carried[key] = frame.outputs[key]
         now = time.time_ns()
         events += frame.outputs.get("events", [])
         stamped = tuple(e if e.time_ns else Event(e.level, e.code, e.message, now, e.context) for e in events)

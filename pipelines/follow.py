@@ -72,6 +72,9 @@ class PlaneFollow(Stage):
     result has no requests).
     """
 
+    consumes = ("poses",)
+    produces = ("plane_requests", "events")
+
     @dataclass(frozen=True)
     class Params:
         device: int = param(
@@ -127,8 +130,6 @@ class PlaneFollow(Stage):
             check(self.max_position_sd_mm > 0, "max_position_sd_mm", f"must be > 0, got {self.max_position_sd_mm}")
 
     def configure(self, ctx: ChainContext) -> None:
-        if "tracker" not in ctx.configured:
-            raise ValueError(f"stage {self.name!r}: needs tracker earlier in the chain")
         p = self.params
         n_planes = len(ctx.header.planes)
         bad = [i for i in p.planes if i >= n_planes]

@@ -67,6 +67,9 @@ class Frame:
         Lines that arrived a second time (the first copy was kept).
     outputs : dict
         Where stages put their results for later stages, keyed by a short name (see each stage).
+    previous : dict
+        What earlier frames left for this one: the latest value of each key a stage declares in
+        ``consumes_previous`` (the Pipeline fills it before the stages run; absent before any frame set it).
     """
 
     header: SequenceHeader
@@ -84,6 +87,7 @@ class Frame:
     last_line_ns: int
     lines_duplicate: int = 0
     outputs: dict[str, Any] = field(default_factory=dict)
+    previous: dict[str, Any] = field(default_factory=dict)
 
     @property
     def measurement_uid(self) -> str:

@@ -13,6 +13,9 @@ Outputs they leave in ``frame.outputs``:
   spokes (cached with the pattern; read-only by convention).
 - ``"pc_images"``: (n_echoes, ny, nx) float32 coil-combined PC magnitudes per echo.
 - ``"pc_product"``: (ny, nx) float32 product over the configured echoes.
+- ``"pc_product_echoes"``: tuple of the 0-based echoes multiplied into ``pc_product``.
+- ``"motion_compensation_mm_s"``: (3,) the scanner-frame velocity whose motion ``phase_correlation`` undid
+  (set only when it compensated: ``frame.previous["motion_hint_mm_s"]``, the tracker's, was there).
 - ``"images"``: list of protocol ``Image`` to publish.
 """
 
@@ -70,6 +73,9 @@ def _require(condition: bool, stage: str, reason: str) -> None:
 class ReadoutReversal(Stage):
     """Flip ACQ_IS_REVERSE lines (the odd echoes of the bipolar readout) into forward sample order."""
 
+    consumes_optional = ("kspace",)  # else the frame's raw readouts
+    produces = ("kspace",)
+
     @dataclass(frozen=True)
     class Params:
         pass
@@ -88,6 +94,9 @@ class ReadoutOversampling(Stage):
 
     Any echo centre works, on or off the sample grid: k = 0 of the working readout is the raw centre
     over the oversampling (:func:`~smarttrack.pipelines.readout.remove_readout_oversampling`)."""
+
+    consumes = ("kspace",)
+    produces = ("kspace",)
 
     @dataclass(frozen=True)
     class Params:
@@ -123,6 +132,9 @@ class DensityCompensation(Stage):
     pattern first met while streaming (every frame of a golden-angle stream) gets the closed-form radial
     weights, within 5-7 % of Pipe-Menon's, at a 30th of the cost; if it comes again it repeats, and gets
     Pipe-Menon's."""
+
+    consumes = ()  # the frame's own spokes (angles, centres, TRs)
+    produces = ("pattern", "dcf")
 
     @dataclass(frozen=True)
     class Params:
@@ -298,6 +310,9 @@ class AnatomicalImage(_PlannedStage):
     otherwise its pattern's own weights over the window length (each frame a reconstruction of its own,
     averaged)."""
 
+    consumes = ("kspace", "pattern")
+    produces = ("anatomical", "images")
+
     @dataclass(frozen=True)
     class Params:
         echo: int = param(0, "0-based echo with anatomical contrast")
@@ -422,6 +437,11 @@ class PhaseCorrelation(_PlannedStage):
     adjoint NUFFT of all echoes x coils in one batched call per group of echoes with the same points,
     sum of squares over coils."""
 
+    consumes = ("kspace", "pattern")
+    # The tracked devices' mean velocity, known when the frame starts (the tracker's, of an earlier frame).
+    consumes_previous = ("motion_hint_mm_s",)
+    produces = ("pc_template", "pc_images", "motion_compensation_mm_s")
+
     @dataclass(frozen=True)
     class Params:
         eps: float = param(1e-3, "finufft precision")
@@ -533,7 +553,7 @@ class PhaseCorrelation(_PlannedStage):
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         k = working_kspace(frame)
         pattern = self._pattern(frame, ctx, k)
-        velocity = ctx.motion_hint_mm_s if self.params.motion_compensation else None
+        velocity = frame.previous.get("motion_hint_mm_s") if self.params.motion_compensation else None
         if velocity is not None:
             # Shift every profile back to the frame's mid-time: S_j e^{+2 pi i k . v tau_j}.
             geometry = ctx.header.planes[frame.plane]
@@ -571,7 +591,10 @@ class PhaseCorrelation(_PlannedStage):
 
 @register_stage("echo_product")
 class EchoProduct(Stage):
-    """Pixel-wise product of the PC images of the configured echoes."""
+    """Pixel-wise product of the PC images of the configured echoes; ``pc_product_echoes`` says which."""
+
+    consumes = ("pc_images",)
+    produces = ("pc_product", "pc_product_echoes", "images")
 
     @dataclass(frozen=True)
     class Params:
@@ -583,12 +606,13 @@ class EchoProduct(Stage):
             check(len(set(self.echoes)) == len(self.echoes), "echoes", f"repeats an echo: {self.echoes}")
 
     def configure(self, ctx: ChainContext) -> None:
-        _require("phase_correlation" in ctx.configured, self.name, "needs phase_correlation earlier in the chain")
         bad = [e for e in self.params.echoes if e >= ctx.header.n_echoes]
         _require(not bad, self.name, f"echoes {bad} but the header has {ctx.header.n_echoes} echoes")
+        self._echoes = self.params.echoes or tuple(range(ctx.header.n_echoes))
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         product = echo_product(frame.outputs["pc_images"], self.params.echoes or None)
         frame.outputs["pc_product"] = product
+        frame.outputs["pc_product_echoes"] = self._echoes
         if self.params.publish:
             frame.outputs.setdefault("images", []).append(_image(frame, "pc", product))

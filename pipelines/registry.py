@@ -4,13 +4,19 @@ A stage is a small class (like a Gadgetron gadget): ``Params`` is a frozen datac
 default and a one-line help (``param(default, "help")``); ``configure(ctx)`` runs once per SequenceHeader
 and precomputes everything (plans, weights, template subsets); ``process(frame, ctx)`` runs per frame and
 puts its results in ``frame.outputs``.
+
+Each stage declares its data flow as class attributes, the ``frame.outputs`` keys it reads and writes:
+``consumes`` (an earlier stage must produce them), ``consumes_when`` (consumed only with a parameter value),
+``consumes_optional`` (read when present), ``consumes_previous`` (read from the previous frame's outputs,
+which the Pipeline carries over: state that crosses frames) and ``produces``. The chain checks them once,
+when it is loaded (:func:`~smarttrack.pipelines.chain.check_data_flow`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import typing
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol, runtime_checkable
@@ -29,6 +35,8 @@ __all__ = [
     "ParamError",
     "Stage",
     "TemplateProvider",
+    "consumed_keys",
+    "data_flow_table",
     "get_stage",
     "param",
     "parse_params",
@@ -94,11 +102,9 @@ class ChainContext:
     forward_order: bool = False
     sample_transforms: list[Callable[[np.ndarray], np.ndarray]] = field(default_factory=list)
     patterns: PatternCache | None = None
-    motion_hint_mm_s: np.ndarray | None = None  # (3,) mean velocity of the tracked devices, set by the tracker
     # A stage (anatomical_image) whose adjoint NUFFT may ride in phase_correlation's batched execute.
     adjoint_rider: Any = None
     configured: list[str] = field(default_factory=list)  # names of the stages configured so far, in order
-    stage_params: dict[str, Any] = field(default_factory=dict)  # their Params, by name
 
     def __post_init__(self) -> None:
         if not self.n_samples:
@@ -143,9 +149,23 @@ def event(level: str, code: str, message: str, time_ns: int = 0, /, **context: s
 
 
 class Stage:
-    """Base of all stages. Subclasses set ``Params`` and are registered with :func:`register_stage`."""
+    """Base of all stages. Subclasses set ``Params``, declare their data flow and are registered with
+    :func:`register_stage`.
+
+    The declarations name ``frame.outputs`` keys: ``consumes`` must be produced by an earlier stage of the
+    chain; ``consumes_when`` are ``(parameter, value, keys)``: ``keys`` are consumed too when the parameter
+    has that value; ``consumes_optional`` are read when an earlier stage put them there (nothing is refused
+    for them); ``consumes_previous`` are read from ``frame.previous``, the latest values of those keys that
+    earlier frames produced (the Pipeline carries them; empty on the first frame after configure);
+    ``produces`` are the keys ``process`` may set.
+    """
 
     name: ClassVar[str] = ""
+    consumes: ClassVar[tuple[str, ...]] = ()
+    consumes_when: ClassVar[tuple[tuple[str, Any, tuple[str, ...]], ...]] = ()
+    consumes_optional: ClassVar[tuple[str, ...]] = ()
+    consumes_previous: ClassVar[tuple[str, ...]] = ()
+    produces: ClassVar[tuple[str, ...]] = ()
 
     @dataclass(frozen=True)
     class Params:
@@ -174,11 +194,51 @@ def register_stage(name: str) -> Callable[[type[Stage]], type[Stage]]:
         # dataclasses has no public reader of the frozen flag; typeshed leaves __dataclass_params__ out
         if not dataclasses.is_dataclass(params) or not params.__dataclass_params__.frozen:  # type: ignore[attr-defined]
             raise TypeError(f"{cls.__qualname__}.Params must be a frozen dataclass")
+        fields = {f.name for f in dataclasses.fields(params)}
+        for key, _, keys in cls.consumes_when:
+            if key not in fields or not all(isinstance(k, str) for k in keys):
+                raise TypeError(f"{cls.__qualname__}.consumes_when names {key!r}, not a parameter, or a key not a str")
         cls.name = name
         _STAGES[name] = cls
         return cls
 
     return deco
+
+
+def consumed_keys(stage_cls: type[Stage], params: Any) -> tuple[str, ...]:
+    """The ``frame.outputs`` keys a stage of ``stage_cls`` with ``params`` needs from earlier stages:
+    ``consumes`` and the ``consumes_when`` keys whose parameter has its value."""
+    keys = list(stage_cls.consumes)
+    for key, value, extra in stage_cls.consumes_when:
+        if getattr(params, key) == value:
+            keys += [k for k in extra if k not in keys]
+    return tuple(keys)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return f'"{value}"' if isinstance(value, str) else repr(value)
+
+
+def _keys(keys: Iterable[str]) -> str:
+    return ", ".join(f"`{k}`" for k in keys)
+
+
+def data_flow_table(names: Iterable[str] | None = None) -> str:
+    """The stages' declared data flow as a Markdown table (stage, consumes, produces), one row per stage in
+    ``names`` (default: every registered stage, sorted); pipelines/README.md holds it for the shipped ones."""
+    rows = ["| stage | consumes | produces |", "|---|---|---|"]
+    for name in stage_names() if names is None else names:
+        cls = get_stage(name)
+        parts = [_keys(cls.consumes)] if cls.consumes else []
+        parts += [f"with {key} = {_toml_value(value)}: {_keys(keys)}" for key, value, keys in cls.consumes_when]
+        if cls.consumes_optional:
+            parts.append(f"if present: {_keys(cls.consumes_optional)}")
+        if cls.consumes_previous:
+            parts.append(f"of the previous frame: {_keys(cls.consumes_previous)}")
+        rows.append(f"| `{name}` | {'; '.join(parts) or '-'} | {_keys(cls.produces) or '-'} |")
+    return "\n".join(rows) + "\n"
 
 
 def get_stage(name: str) -> type[Stage]:

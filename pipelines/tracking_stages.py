@@ -4,7 +4,10 @@ Outputs they leave in ``frame.outputs``:
 
 - ``"candidates"``: :class:`~smarttrack.pipelines.peaks.Candidates` in pixel (row, col) of the PC product.
 - ``"candidates_mm"``: (K, 2) float64 candidate (u, v) mm in the frame's plane.
+- ``"candidate_neighbourhood_px"``: int, the side of the square a candidate is the maximum of.
 - ``"poses"``: tuple of protocol ``DevicePose``, one per device once the tracker is initialized.
+- ``"motion_hint_mm_s"``: (3,) float64 mean scanner-frame velocity of the devices tracking in this frame, or
+  None; ``phase_correlation`` of the next frame reads it (``frame.previous``) to undo that motion.
 - ``"events"``: list of protocol ``Event`` (track lost / re-acquired, initialization).
 """
 
@@ -47,6 +50,9 @@ def pixels_to_plane_mm(header: SequenceHeader, rows: np.ndarray, cols: np.ndarra
 class CandidateDetection(Stage):
     """Local maxima of the PC product in a square neighbourhood above a noise threshold, strongest first."""
 
+    consumes = ("pc_product",)
+    produces = ("candidates", "candidates_mm", "candidate_neighbourhood_px")
+
     @dataclass(frozen=True)
     class Params:
         n_max: int = param(50, "keep at most this many candidates")
@@ -62,15 +68,12 @@ class CandidateDetection(Stage):
             )
             check(self.threshold_std >= 0, "threshold_std", f"must be >= 0, got {self.threshold_std}")
 
-    def configure(self, ctx: ChainContext) -> None:
-        if "echo_product" not in ctx.configured:
-            raise ValueError(f"stage {self.name!r}: needs echo_product earlier in the chain")
-
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         p = self.params
         cands = find_candidates(frame.outputs["pc_product"], p.n_max, p.neighbourhood_px, p.threshold_std)
         frame.outputs["candidates"] = cands
         frame.outputs["candidates_mm"] = pixels_to_plane_mm(ctx.header, cands.rows, cands.cols)
+        frame.outputs["candidate_neighbourhood_px"] = p.neighbourhood_px
 
 
 @register_stage("peak_refinement")
@@ -79,6 +82,10 @@ class PeakRefinement(Stage):
     strongest ``n_devices + n_extra`` candidates re-fitted each from its own PC with the others' signal
     subtracted (:mod:`~smarttrack.pipelines.refinement`), which removes the peak shifts several devices
     cause one another."""
+
+    consumes = ("pc_product", "candidates")
+    consumes_when = (("method", "cancellation", ("kspace", "pattern", "pc_template", "pc_product_echoes")),)
+    produces = ("candidates", "candidates_mm")
 
     @dataclass(frozen=True)
     class Params:
@@ -96,13 +103,6 @@ class PeakRefinement(Stage):
             check(0 <= self.n_extra <= 20, "n_extra", f"must be in [0, 20], got {self.n_extra}")
 
     def configure(self, ctx: ChainContext) -> None:
-        if "candidate_detection" not in ctx.configured:
-            raise ValueError(f"stage {self.name!r}: needs candidate_detection earlier in the chain")
-        if self.params.method != "cancellation":
-            return
-        if "phase_correlation" not in ctx.configured:
-            raise ValueError(f"stage {self.name!r}: method 'cancellation' needs phase_correlation earlier")
-        self._echoes = ctx.stage_params["echo_product"].echoes or None
         self._n_model = ctx.n_devices + self.params.n_extra
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
@@ -126,7 +126,7 @@ class PeakRefinement(Stage):
                 group.dcf.reshape(-1),
                 stencil,
                 start,
-                self._echoes,
+                frame.outputs["pc_product_echoes"],  # the echoes the product, and so the peaks, came from
                 p.n_iter,
             )
             # A fit that wanders off its peak (a weak or false candidate) keeps the 3-point position.
@@ -147,6 +147,12 @@ class TrackerStage(Stage):
     Initialized from the PC products of the first ``init_frames`` frames of a plane summed (the paper:
     the first fully sampled frame), taking the ``n_devices`` strongest local maxima.
     """
+
+    consumes = ("pc_product", "candidates", "candidates_mm", "candidate_neighbourhood_px")
+    consumes_when = (("motion_coupling", True, ("pattern",)),)
+    consumes_optional = ("motion_compensation_mm_s",)  # the motion phase_correlation undid, when it did
+    # The devices' mean velocity, for phase_correlation's motion compensation of the next frame.
+    produces = ("poses", "motion_hint_mm_s", "events")
 
     @dataclass(frozen=True)
     class Params(TrackerSettings):
@@ -172,8 +178,6 @@ class TrackerStage(Stage):
             check(self.init_search_mm >= 0, "init_search_mm", f"must be >= 0, got {self.init_search_mm}")
 
     def configure(self, ctx: ChainContext) -> None:
-        if "candidate_detection" not in ctx.configured:
-            raise ValueError(f"stage {self.name!r}: needs candidate_detection earlier in the chain")
         p = self.params
         header = ctx.header
         self.tracker = Tracker(
@@ -186,7 +190,6 @@ class TrackerStage(Stage):
         self._init_frames = p.init_frames or header.acceleration
         self._init_sum: dict[int, np.ndarray] = {}
         self._init_count: dict[int, int] = {}
-        self._neighbourhood = ctx.stage_params["candidate_detection"].neighbourhood_px
         self._motion_coupling = p.motion_coupling
         self._state_path = checkpoint_path(ctx.state_dir, header.measurement_uid) if ctx.state_dir else None
         self._checkpoint_failed = False
@@ -245,7 +248,7 @@ class TrackerStage(Stage):
                     event(level, e.code, e.message, **where, **e.context, frame=frame.frame, plane=frame.plane)
                 )
         moving = [t.velocity_mm_s for t in self.tracker.tracks if t.state == DeviceState.TRACKING]
-        ctx.motion_hint_mm_s = np.mean(moving, axis=0) if moving else None
+        frame.outputs["motion_hint_mm_s"] = np.mean(moving, axis=0) if moving else None
         frame.outputs["poses"] = tuple(
             DevicePose(
                 id=t.id,
@@ -339,7 +342,10 @@ class TrackerStage(Stage):
         summed = self._init_sum[pl]
         n = ctx.n_devices
         cands = refine_peak(
-            summed, find_candidates(summed, n_max=n, neighbourhood_px=self._neighbourhood, threshold_std=0.0)
+            summed,
+            find_candidates(
+                summed, n_max=n, neighbourhood_px=frame.outputs["candidate_neighbourhood_px"], threshold_std=0.0
+            ),
         )
         if len(cands) < n:
             # Not enough peaks yet: keep accumulating over the next frames.

@@ -54,7 +54,7 @@ def test_template_section_sets_the_grid_background_and_table():
             "n_theta": 512,
             "max_center_shift": 1.5,
         },
-        "stage": [{"name": "tracker"}],
+        "stage": [{"name": "readout_reversal"}],
     }
     settings = parse_chain(data, "x.toml").template.settings
     assert settings == TableSettings(
@@ -146,12 +146,93 @@ def test_load_chain_errors_name_file_stage_and_key(tmp_path, body, where, reason
     assert msg.startswith(str(path)) and where in msg and reason in msg
 
 
+def _reordered(data, name, before=None, drop=False):
+    """The chain's stages with ``name`` dropped, or moved before stage ``before``."""
+    stages = [t for t in data["stage"] if t["name"] != name]
+    if not drop:
+        moved = next(t for t in data["stage"] if t["name"] == name)
+        stages.insert(next(i for i, t in enumerate(stages) if t["name"] == before), moved)
+    return {**data, "stage": stages}
+
+
+@pytest.mark.parametrize(
+    "change, where, reason",
+    [
+        (
+            {"name": "echo_product", "before": "phase_correlation"},
+            "stage[4] 'echo_product'",
+            "consumes 'pc_images', which no earlier stage produces; 'phase_correlation' produces it later in the "
+            "chain: put it before",
+        ),
+        (
+            {"name": "candidate_detection", "drop": True},
+            "stage[6] 'peak_refinement'",
+            "consumes 'candidates', which no earlier stage produces; add a stage that produces it "
+            "(candidate_detection, peak_refinement)",
+        ),
+        (
+            {"name": "density_compensation", "drop": True},
+            "stage[2] 'anatomical_image'",
+            "consumes 'pattern', which no earlier stage produces; add a stage that produces it (density_compensation)",
+        ),
+        (
+            {"name": "readout_reversal", "drop": True},
+            "stage[0] 'readout_oversampling'",
+            "consumes 'kspace'",
+        ),
+    ],
+)
+def test_a_chain_whose_stage_consumes_what_no_earlier_stage_produces_is_refused(change, where, reason):
+    data = _reordered(_chain_dict(), **change)
+    with pytest.raises(ChainConfigError) as info:
+        parse_chain(data, "configs/x.toml")
+    assert (info.value.source, info.value.where) == ("configs/x.toml", where), str(info.value)
+    assert info.value.reason.startswith(reason), str(info.value)
+
+
+def test_a_tracker_without_candidate_detection_is_refused_and_conditional_inputs_count():
+    stages = [{"name": n} for n in ("readout_reversal", "density_compensation", "phase_correlation", "echo_product")]
+    with pytest.raises(ChainConfigError, match=r"x.toml: stage\[4\] 'tracker': consumes 'candidates'"):
+        parse_chain({"stage": [*stages, {"name": "tracker"}]}, "x.toml")
+    # peak_refinement's cancellation also needs the k-space, the template samples and the product's echoes.
+    from smarttrack.pipelines.registry import consumed_keys, get_stage
+
+    refine = get_stage("peak_refinement")
+    assert consumed_keys(refine, refine.Params()) == ("pc_product", "candidates")
+    assert set(consumed_keys(refine, refine.Params(method="cancellation"))) == {
+        "pc_product",
+        "candidates",
+        "kspace",
+        "pattern",
+        "pc_template",
+        "pc_product_echoes",
+    }
+    # A chain built without parse_chain is checked by the Pipeline.
+    chain = parse_chain(_chain_dict(), "x.toml")
+    broken = dataclasses.replace(chain, stages=chain.stages[1:])
+    with pytest.raises(ChainConfigError, match="stage\\[0\\] 'readout_oversampling': consumes 'kspace'"):
+        Pipeline(broken)
+
+
+def test_every_shipped_chain_validates_its_data_flow():
+    from smarttrack.pipelines.chain import check_data_flow, shipped_chains
+
+    for name in shipped_chains():
+        check_data_flow(load_chain(name))
+        data = read_chain_data(CONFIGS / f"{name}.toml")
+        for stage in data["stage"]:
+            if stage["name"] == "peak_refinement":
+                stage["method"] = "cancellation"
+        data["stage"].append({"name": "plane_follow", "device": 0})
+        check_data_flow(parse_chain(data, name))
+
+
 def test_configure_rejects_chains_in_the_wrong_order():
-    data = _chain_dict()
-    data["stage"] = [s for s in data["stage"] if s["name"] != "density_compensation"]
+    """What the declarations cannot say (the working readout) is checked when configuring."""
+    data = _reordered(_chain_dict(), "density_compensation", before="readout_oversampling")
     header = small_header()
     pipe = Pipeline(parse_chain(data, "x.toml"), templates=_provider(header, BlobTemplate(header)))
-    with pytest.raises(ConfigureError, match="needs density_compensation"):
+    with pytest.raises(ConfigureError, match="different readout length"):
         pipe.configure(small_header())
 
 
@@ -348,8 +429,11 @@ def test_shipped_chain_with_a_base_equals_its_full_form(path):
 
 def test_base_overrides_stages_and_template_key_by_key(tmp_path):
     (tmp_path / "b").mkdir()
+    before = "".join(
+        f'[[stage]]\nname = "{n}"\n' for n in ("readout_reversal", "density_compensation", "phase_correlation")
+    )
     (tmp_path / "b" / "root.toml").write_text(
-        'n_devices = 3\n[template]\ndevice = "sphere"\nspacing_mm = 0.3\n'
+        f'n_devices = 3\n[template]\ndevice = "sphere"\nspacing_mm = 0.3\n{before}[[stage]]\nname = "echo_product"\n'
         '[[stage]]\nname = "candidate_detection"\nn_max = 9\n[[stage]]\nname = "tracker"\nmax_coast_frames = 4\n'
     )
     (tmp_path / "b" / "mid.toml").write_text('base = "root.toml"\nname = "mid"\n[stage.tracker]\nmeas_std_mm = 0.5\n')
@@ -362,8 +446,8 @@ def test_base_overrides_stages_and_template_key_by_key(tmp_path):
     params = dict(chain.stages)
     assert (params["candidate_detection"].n_max, params["candidate_detection"].threshold_std) == (9, 2.0)
     assert (params["tracker"].max_coast_frames, params["tracker"].meas_std_mm) == (4, 0.5)
-    (tmp_path / "own.toml").write_text('base = "b/mid.toml"\n[[stage]]\nname = "tracker"\n')
-    assert [n for n, _ in load_chain(tmp_path / "own.toml").stages] == ["tracker"]  # [[stage]] replaces them
+    (tmp_path / "own.toml").write_text('base = "b/mid.toml"\n[[stage]]\nname = "readout_reversal"\n')
+    assert [n for n, _ in load_chain(tmp_path / "own.toml").stages] == ["readout_reversal"]  # [[stage]] replaces
 
 
 @pytest.mark.parametrize(
@@ -430,3 +514,117 @@ def test_a_shipped_chain_is_found_by_name_from_any_directory(tmp_path, monkeypat
         load_chain("spheres-fast")
     (tmp_path / "mine").write_text('[[stage]]\nname = "tracker"\n')
     assert chain_path("mine") == Path("mine")  # a file in the working directory wins over a shipped name
+
+
+def _table_order():
+    """The shipped chain's stages in its order, then every other registered stage."""
+    from smarttrack.pipelines.registry import stage_names
+
+    names = [n for n, _ in load_chain("spheres").stages]
+    return names + [n for n in stage_names() if n not in names]
+
+
+def test_readme_data_flow_table_matches_the_declarations():
+    from smarttrack.pipelines.registry import data_flow_table
+
+    readme = (Path(__file__).resolve().parents[1] / "pipelines" / "README.md").read_text()
+    start = readme.index("<!-- data-flow table: generated from the stages' declarations -->\n")
+    end = readme.index("<!-- end of the data-flow table -->")
+    table = readme[start:end].split("\n", 1)[1]
+    expected = data_flow_table(_table_order())
+    assert table == expected, f"pipelines/README.md, 'Data flow between stages', should read:\n{expected}"
+
+
+class _Recorder(dict):
+    """A dict that notes which keys the current stage reads and writes (the stages use these methods)."""
+
+    def __init__(self, log, data=()):
+        super().__init__(data)
+        self.log = log
+
+    def _note(self, op, key):
+        if self.log["stage"] is not None:
+            self.log[op].setdefault(self.log["stage"], set()).add(key)
+
+    def __getitem__(self, key):
+        self._note("read", key)
+        return super().__getitem__(key)
+
+    def get(self, key, default=None):
+        self._note("read", key)
+        return super().get(key, default)
+
+    def __contains__(self, key):
+        self._note("read", key)
+        return super().__contains__(key)
+
+    def __setitem__(self, key, value):
+        self._note("write", key)
+        super().__setitem__(key, value)
+
+    def setdefault(self, key, default=None):
+        self._note("write", key)
+        return super().setdefault(key, default)
+
+
+def test_stages_read_and_write_only_what_they_declare_and_the_motion_hint_crosses_frames():
+    """Every stage of a chain that uses them all (cancellation, plane_follow) touches only its declared keys;
+    the tracker's motion hint reaches the next frame's phase_correlation through frame.previous only."""
+    from smarttrack.pipelines.registry import consumed_keys, get_stage
+
+    header = small_header()
+    template = BlobTemplate(header)
+    data = _chain_dict(2)
+    for stage in data["stage"]:
+        if stage["name"] == "peak_refinement":
+            stage["method"] = "cancellation"
+    data["stage"].append({"name": "plane_follow", "device": 0})
+    chain = parse_chain(data, "x.toml")
+    pipe = Pipeline(chain, templates=_provider(header, template))
+    pipe.configure(header)
+    log = {"stage": None, "read": {}, "write": {}, "previous": {}}
+    for stage in pipe.stages:
+
+        def watched(frame, ctx, run=stage.process, name=stage.name):
+            log["stage"] = name
+            frame.previous = _Recorder({"stage": name, "read": log["previous"], "write": {}}, frame.previous)
+            try:
+                run(frame, ctx)
+            finally:
+                log["stage"] = None
+
+        stage.process = watched
+    speed_px_s = 30.0 / header.pixel_mm[0]
+    hints, compensated = [], []
+    frames = synthetic_frames(header, template, lambda t: np.array([[-15 + speed_px_s * t, 6.0], [5.0, -12.0]]), 8)
+    for frame, _ in frames:
+        assert pipe.carried == ({} if not hints else {"motion_hint_mm_s": hints[-1]})
+        frame.outputs = _Recorder(log)
+        res = pipe.process(frame)
+        assert not [e for e in res.events if e.code == "stage_failed"], res.events
+        hints.append(res.outputs["motion_hint_mm_s"])
+        compensated.append(res.outputs.get("motion_compensation_mm_s"))
+    # The hint the tracker left on frame i is what phase_correlation undid on frame i + 1.
+    assert compensated[0] is None and all(h is not None for h in hints[1:])
+    assert all(c is h for c, h in zip(compensated[1:], hints[:-1], strict=True) if h is not None)
+    params = dict(chain.stages)
+    # The anatomical image rides in phase_correlation's batched transform: its outputs appear in that step.
+    anatomical = next(s for s in pipe.stages if s.name == "anatomical_image")
+    assert anatomical.riding
+    rider = {"phase_correlation": set(anatomical.produces)}
+    for name in params:
+        cls = get_stage(name)
+        allowed = set(consumed_keys(cls, params[name])) | set(cls.consumes_optional) | set(cls.produces)
+        assert log["read"].get(name, set()) <= allowed, (name, log["read"][name] - allowed)
+        assert set(consumed_keys(cls, params[name])) <= log["read"].get(name, set()), name  # none declared idly
+        written = log["write"].get(name, set())
+        assert written <= set(cls.produces) | rider.get(name, set()), (name, written)
+        assert log["previous"].get(name, set()) <= set(cls.consumes_previous), name
+    assert log["previous"] == {"phase_correlation": {"motion_hint_mm_s"}}
+    # A frame that fails before the tracker keeps the hint; a new header drops it.
+    frame, _ = next(synthetic_frames(header, template, lambda t: np.array([[0.0, 0.0], [5.0, 5.0]]), 1))
+    broken = dataclasses.replace(frame, kspace=frame.kspace[..., :-2], outputs={})
+    assert any(e.code == "stage_failed" for e in pipe.process(broken).events)
+    assert pipe.carried["motion_hint_mm_s"] is hints[-1]
+    pipe.configure(header)
+    assert pipe.carried == {}

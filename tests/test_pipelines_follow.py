@@ -29,7 +29,6 @@ def _header():
 def _stage(header, **params):
     stage = PlaneFollow(parse_params(PlaneFollow, params))
     ctx = ChainContext(header=header, n_devices=1)
-    ctx.configured.append("tracker")
     stage.configure(ctx)
     return stage, ctx
 
@@ -297,13 +296,13 @@ def test_injected_detection_outliers_do_not_make_the_planes_jump(replace_true):
 
 def test_configure_refuses_a_chain_without_a_tracker_or_with_a_foreign_plane():
     header = _header()
-    stage = PlaneFollow(PlaneFollow.Params())
-    with pytest.raises(ValueError, match="needs tracker"):
-        stage.configure(ChainContext(header=header, n_devices=1))
+    data = read_chain_data(CONFIGS / "spheres.toml")
+    data["stage"] = [t for t in data["stage"] if t["name"] != "tracker"] + [{"name": "plane_follow", "device": 0}]
+    with pytest.raises(ChainConfigError, match=r"follow.toml: stage\[8\] 'plane_follow': consumes 'poses'.*tracker"):
+        parse_chain(data, "follow.toml")
     with pytest.raises(ValueError, match="planes"):
         _stage(header, planes=(2,))
     ctx = ChainContext(header=header, n_devices=2)
-    ctx.configured.append("tracker")
     with pytest.raises(ValueError, match="n_devices 1"):
         PlaneFollow(PlaneFollow.Params()).configure(ctx)
 
