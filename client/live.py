@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from smarttrack.protocol.keys import ScannerKeys
-from smarttrack.protocol.messages import DeviceState, Status
+from smarttrack.protocol.messages import DeviceState, SequenceHeader, Status
 
 from . import report as rpt
 from .outputs import OutputCollector, Received
@@ -224,7 +224,11 @@ def run_live(
     on_progress=None,
     wait_configured: bool = True,
 ) -> LiveResult:
-    """Stream ``source`` (looped as one measurement) to the server and collect its outputs.
+    """Stream ``source`` to the server and collect its outputs.
+
+    With ``duration_s`` and ``loop`` the source is looped, every loop a measurement of its own
+    (:func:`~smarttrack.client.streamer.looped` with ``new_measurements``): its header, then its lines once
+    the server has configured it (with ``wait_configured``). Without, it is streamed once.
 
     Parameters
     ----------
@@ -266,13 +270,30 @@ def run_live(
                     f"the server did not configure measurement {source.header.measurement_uid} "
                     f"within {configure_timeout_s:.0f} s (see its events/log)"
                 )
-            lines = looped(source, None) if loop and duration_s is not None else source.lines
+            looping = loop and duration_s is not None
+            lines = looped(source, None, new_measurements=True) if looping else source.lines
             done = threading.Event()
             box: dict[str, Any] = {}
 
+            previous = [source.header.measurement_uid]
+
+            def next_measurement(header: SequenceHeader) -> None:
+                """A loop's measurement starts after the previous one ended, and (like the first) its lines
+                once the server has configured it."""
+                if not streamer.wait_ended(previous[0], 10.0):
+                    log.warning("measurement %s still running at the next header", previous[0])
+                previous[0] = header.measurement_uid
+                streamer.publish_header(header)
+                if wait_configured and not streamer.wait_configured(header.measurement_uid, configure_timeout_s):
+                    log.warning(
+                        "measurement %s not configured by the server; streaming it anyway", header.measurement_uid
+                    )
+
             def stream() -> None:
                 try:
-                    box["stats"] = streamer.stream(lines, rate, stop=stop, duration_s=duration_s)
+                    box["stats"] = streamer.stream(
+                        lines, rate, stop=stop, duration_s=duration_s, on_header=next_measurement
+                    )
                 except BaseException as exc:  # re-raised on the caller's thread
                     box["error"] = exc
                 finally:
@@ -311,10 +332,21 @@ def run_live(
 
 
 def _session_of(status: Status | None, scanner: str, uid: str) -> dict[str, Any]:
+    """The status summary of ``uid``'s session, with the frame counts summed over the sessions of its loops
+    (each loop a measurement, :func:`~smarttrack.client.streamer.loop_uid`) that the status still lists."""
     if status is None:
         return {}
-    found = [s for s in status.sessions if s.get("scanner") == scanner and s.get("measurement_uid") == uid]
-    return found[-1] if found else {}
+    mine = [s for s in status.sessions if s.get("scanner") == scanner]
+    found = [s for s in mine if s.get("measurement_uid") == uid]
+    if not found:
+        return {}
+    out = dict(found[-1])
+    loops = [s for s in mine if str(s.get("measurement_uid", "")).startswith(f"{uid}-loop")]
+    for key in ("frames_dropped", "frames_failed"):
+        if out.get(key) is not None:
+            out[key] += sum(int(s.get(key) or 0) for s in loops)
+    out["loop_sessions_listed"] = len(loops)
+    return out
 
 
 def analyze(result: LiveResult, keys: ScannerKeys, warmup_s: float) -> dict[str, Any]:
@@ -354,6 +386,7 @@ def analyze(result: LiveResult, keys: ScannerKeys, warmup_s: float) -> dict[str,
             "max_lag_ms": stats.max_lag_ms,
             "slowest_put_ms": stats.put_ms_max,
             "interrupted": stats.interrupted,
+            "measurements": 1 + stats.headers_sent,  # a looped source: every loop a measurement
         },
         "lines": {
             "received_by_server": received,
@@ -479,7 +512,8 @@ def live_integrity(result: LiveResult, off_mm: float = 2.0) -> dict[str, Any] | 
                 true,
                 [d.plane_mm if planar else d.position_mm for d in p.devices],
                 [d.state for d in p.devices],
-                [d.id for d in p.devices],
+                # An id names a device within its measurement: a loop's new measurement starts a new tracker.
+                [(p.measurement_uid, d.id) for d in p.devices],
                 f"{p.frame}/{p.frame % period}",
             )
 

@@ -218,12 +218,28 @@ def loop_period_repetitions(source: LineSource) -> int:
     return int(math.ceil(source.n_repetitions / accel) * accel)
 
 
-def looped(source: LineSource, n_loops: int | None) -> Iterator[tuple[float, ReadoutLine]]:
-    """The source's lines repeated ``n_loops`` times (forever with None) as one continuing measurement.
+def loop_uid(measurement_uid: str, k: int) -> str:
+    """The ``measurement_uid`` of loop ``k`` when every loop is a measurement of its own (loop 0 keeps it)."""
+    return measurement_uid if k == 0 else f"{measurement_uid}-loop{k}"
+
+
+def looped(
+    source: LineSource, n_loops: int | None, new_measurements: bool = False
+) -> Iterator[tuple[float, ReadoutLine | SequenceHeader]]:
+    """The source's lines repeated ``n_loops`` times (forever with None).
 
     Loop ``k`` shifts ``idx.repetition`` by ``k * loop_period_repetitions``, and acquisition time, time
-    stamp and scan counter by one source duration; ACQ_LAST_IN_MEASUREMENT is kept only on the last line of
-    the last loop. Frame ``r`` of the stream shows frame ``r % loop_period_repetitions`` of the source.
+    stamp and scan counter by one source duration. Frame ``r`` of the stream shows frame
+    ``r % loop_period_repetitions`` of the source.
+
+    By default the loops are one continuing measurement: ACQ_LAST_IN_MEASUREMENT is kept only on the last
+    line of the last loop, and at every loop the devices jump back to their start within one frame.
+    ``new_measurements`` makes every loop after the first a measurement of its own instead: the loop
+    starts with its header (the source's, with :func:`loop_uid`; yielded as a ``SequenceHeader`` item at
+    the time of its first line), its lines carry that uid, and every loop's last line has
+    ACQ_LAST_IN_MEASUREMENT. A jump back is then a new measurement, not a teleport the tracker must
+    follow. The frame counters and the scanner clock keep running across measurements (a scanner's do),
+    so a report keys frames by ``(plane, repetition)`` over the whole stream.
     """
     period_reps = loop_period_repetitions(source)
     duration_s = source.duration_s
@@ -233,16 +249,23 @@ def looped(source: LineSource, n_loops: int | None) -> Iterator[tuple[float, Rea
     k = 0
     while n_loops is None or k < n_loops:
         last_loop = n_loops is not None and k == n_loops - 1
+        uid = loop_uid(source.header.measurement_uid, k) if new_measurements else None
+        if uid is not None and k > 0 and source.lines:
+            yield source.lines[0][0] + k * duration_s, dataclasses.replace(source.header, measurement_uid=uid)
         for i, (t, line) in enumerate(source.lines):
-            if k == 0 and (last_loop or not line.has(AcqFlag.LAST_IN_MEASUREMENT)):
+            if new_measurements:  # every loop ends its measurement
+                flags = (line.flags | end_bit) if i == n_lines - 1 else line.flags & ~end_bit
+            else:
+                flags = line.flags if (last_loop and i == n_lines - 1) else line.flags & ~end_bit
+            if k == 0 and flags == line.flags:
                 yield t, line
                 continue
-            flags = line.flags if (last_loop and i == n_lines - 1) else line.flags & ~end_bit
             idx = line.idx
             yield (
                 t + k * duration_s,
                 dataclasses.replace(
                     line,
+                    measurement_uid=line.measurement_uid if uid is None else uid,
                     flags=flags,
                     idx=EncodingIdx(
                         idx.kspace_encode_step_1, idx.contrast, idx.repetition + k * period_reps, idx.slice
@@ -265,6 +288,7 @@ class StreamStats:
     max_lag_ms: float = 0.0  # worst lateness of a line against its real-time schedule
     put_ms_max: float = 0.0
     interrupted: bool = False
+    headers_sent: int = 0  # headers of new measurements within the stream (looped with new_measurements)
     last_sent_ns: dict[tuple[int, int], int] = field(default_factory=dict)  # (plane, repetition) -> last line
 
     @property
@@ -352,6 +376,26 @@ class Streamer:
         for _ in range(WARMUP_QUERIES):
             list(self.session.get(self.keys.status, payload=blob, timeout=1.0))
 
+    def wait_ended(self, measurement_uid: str, timeout_s: float) -> bool:
+        """Wait until no server reports the session of ``measurement_uid`` as still taking lines (it ended at
+        its ACQ_LAST_IN_MEASUREMENT line, or failed); False after ``timeout_s``.
+
+        A scanner starts its next measurement after the last one's end: lines still queued for a server
+        must not meet the next header first.
+        """
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            states = [
+                s.get("state")
+                for status in self.query_status(timeout_s=1.0)
+                for s in status.sessions
+                if s.get("scanner") == self.keys.scanner and s.get("measurement_uid") == measurement_uid
+            ]
+            if states and all(st in ("ended", "failed") for st in states):
+                return True
+            time.sleep(0.05)
+        return False
+
     def wait_configured(self, measurement_uid: str, timeout_s: float) -> bool:
         """Wait until a server reports the session of ``measurement_uid`` as streaming (or failed: False)."""
         deadline = time.monotonic() + timeout_s
@@ -380,26 +424,39 @@ class Streamer:
 
     def stream(
         self,
-        lines: Iterable[tuple[float, ReadoutLine]],
+        lines: Iterable[tuple[float, ReadoutLine | SequenceHeader]],
         rate: float | None,
         stop: threading.Event | None = None,
         duration_s: float | None = None,
         on_sent: Callable[[ReadoutLine, int], None] | None = None,
+        on_header: Callable[[SequenceHeader], None] | None = None,
     ) -> StreamStats:
         """Publish lines, each at ``t_first + acquisition_time / rate`` (as fast as possible with None).
+
+        A ``SequenceHeader`` item (a new measurement, :func:`looped` with ``new_measurements``) is published
+        as the header, or handed to ``on_header``, which publishes it (and may wait for the server first and
+        after); the pacing starts again from the next line: the time spent there is a pause between
+        measurements, not lateness to catch up on.
 
         Stops early when ``stop`` is set, or at the first frame boundary after ``duration_s`` of wall time.
         """
         if rate is not None and not rate > 0:
             raise ValueError(f"rate must be > 0, got {rate}")
         stats = StreamStats(started_ns=time.time_ns())
-        t_start = time.perf_counter()
+        t_start = t_pace = time.perf_counter()  # the run's start (duration_s) and the pacing's
         t_first: float | None = None
         current: tuple[int, int] | None = None
         for t_acq, line in lines:
             if stop is not None and stop.is_set():
                 stats.interrupted = True
                 break
+            if isinstance(line, SequenceHeader):
+                if duration_s is not None and time.perf_counter() - t_start >= duration_s:
+                    break
+                (self.publish_header if on_header is None else on_header)(line)
+                stats.headers_sent += 1
+                t_pace, t_first = time.perf_counter(), None
+                continue
             now = time.perf_counter()
             frame_key = (line.idx.slice, line.idx.repetition)
             # After duration_s, finish the frame in progress: a frame cut short would count as missing lines.
@@ -408,7 +465,7 @@ class Streamer:
             current = frame_key
             if rate is not None:
                 t_first = t_acq if t_first is None else t_first
-                due = t_start + (t_acq - t_first) / rate
+                due = t_pace + (t_acq - t_first) / rate
                 wait = due - now
                 if wait > 0:
                     if stop is not None:

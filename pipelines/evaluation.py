@@ -8,7 +8,7 @@ episode is a run of lost frames, and its re-acquisition time is its length.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Hashable, Iterable, Sequence
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -269,14 +269,15 @@ class Integrity:
 
 
 def integrity_counts(
-    rows: Iterable[tuple[np.ndarray, np.ndarray, list[str], list[int], str]], off_mm: float = 2.0
+    rows: Iterable[tuple[np.ndarray, np.ndarray, list[str], Sequence[Hashable], str]], off_mm: float = 2.0
 ) -> dict[str, Any]:
     """The counts behind :class:`Integrity`, over frames given as ``(true (n, d), estimate (m, d), states (m,),
     ids (m,), label)``: ``tracking`` errors to the nearest true device, reports farther than ``off_mm``, and
     silent swaps (an id within ``off_mm`` of another true device than the one it named first; identity per
-    frame by :func:`track_identity` when ``m == n``). ``where`` lists the first labels of both.
+    frame by :func:`track_identity` when ``m == n``). ``where`` lists the first labels of both. An id is any
+    hashable: ``(measurement_uid, id)`` where ids restart with every measurement.
     """
-    named: dict[int, int] = {}
+    named: dict[Hashable, int] = {}
     errors: list[float] = []
     posed = reports = off = swaps = 0
     where: list[str] = []
@@ -297,9 +298,10 @@ def integrity_counts(
                     where.append(f"off {label}")
             if state == DeviceState.LOST or identity is None or dist[identity[i]] > off_mm:
                 continue  # a report on no device says nothing about identity (tracking_off counts it)
-            if named.setdefault(int(dev_id), int(identity[i])) != identity[i]:
+            key = dev_id.item() if isinstance(dev_id, np.generic) else dev_id
+            if named.setdefault(key, int(identity[i])) != identity[i]:
                 swaps += 1
-                named[int(dev_id)] = int(identity[i])
+                named[key] = int(identity[i])
                 where.append(f"swap {label} id {dev_id} {state}")
     err = np.asarray(errors) if errors else np.full(1, np.nan)
     return {

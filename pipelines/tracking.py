@@ -41,6 +41,7 @@ __all__ = [
     "Tracker",
     "TrackerSettings",
     "assign",
+    "constellation_jump",
     "WhiteNoiseAcceleration",
     "assignment_cost",
     "gaussian_log_likelihood",
@@ -99,6 +100,57 @@ def assign(cost: np.ndarray, allowed: np.ndarray | None = None) -> dict[int, int
     return {int(r): int(c) for r, c in zip(rows, cols, strict=True) if allowed is None or allowed[r, c]}
 
 
+def constellation_jump(
+    predicted_mm: np.ndarray, candidates_mm: np.ndarray, min_jump_mm: float, tol_mm: float
+) -> tuple[np.ndarray, dict[int, int]] | None:
+    """The constellation check: did the devices jump together, all by one displacement?
+
+    A rigid jump of every device within one frame (the patient or the phantom moved; a looped recording
+    starting over) lets a track's gate take in a neighbour's new position: the assignment can then follow
+    the wrong devices with nothing unusual in any single track. The constellation gives it away: one
+    displacement puts more of the predictions on candidates than staying put does. Each track-candidate
+    difference is tried as that displacement; its support is the number of tracks with a candidate within
+    ``tol_mm`` of their displaced prediction.
+
+    Parameters
+    ----------
+    predicted_mm : (n, 2) float
+        Predicted in-plane positions (mm) of the live tracks.
+    candidates_mm : (K, 2) float
+        The frame's device-like candidates (mm, same axes).
+    min_jump_mm : float
+        Displacements at most this long are motion the tracks follow; 0 switches the check off.
+    tol_mm : float
+        How close a displaced prediction must come to a candidate to support the displacement.
+
+    Returns
+    -------
+    None, or ``(shift_mm (2,), {track: candidate})``
+        When some displacement longer than ``min_jump_mm`` is supported by at least two tracks and half of
+        them, and by more than the zero displacement: that displacement (the mean of its supporting pairs)
+        and the pairs it supports.
+    """
+    pred = np.asarray(predicted_mm, dtype=np.float64).reshape(-1, 2)
+    cand = np.asarray(candidates_mm, dtype=np.float64).reshape(-1, 2)
+    n = len(pred)
+    if min_jump_mm <= 0 or n < 2 or len(cand) < 2:
+        return None
+    diff = cand[None, :, :] - pred[:, None, :]  # (n, K, 2): every displacement a pair would mean
+    shifts = diff.reshape(-1, 2)
+    shifts = shifts[np.linalg.norm(shifts, axis=-1) > min_jump_mm]
+    if not len(shifts):
+        return None
+    off = np.linalg.norm(diff[None] - shifts[:, None, None, :], axis=-1)  # (M, n, K)
+    support = (off.min(axis=2) <= tol_mm).sum(axis=1)
+    stay = int((np.linalg.norm(diff, axis=-1).min(axis=1) <= tol_mm).sum())
+    best = int(np.argmax(support))
+    if support[best] < max(2, math.ceil(n / 2)) or support[best] <= stay:
+        return None
+    pairs = assign(off[best], off[best] <= tol_mm)
+    shift = np.mean([diff[i, j] for i, j in pairs.items()], axis=0)
+    return shift, pairs
+
+
 @dataclass(frozen=True)
 class TrackerSettings:
     """Every tunable setting of a :class:`Tracker`, with its default, help and validation (the tracker
@@ -140,6 +192,11 @@ class TrackerSettings:
     slab_margin_mm: float = param(
         10.0, "divergence: lost when farther than half the slice thickness plus this from the frame's plane (mm)"
     )
+    constellation_jump_mm: float = param(
+        5.0,
+        "identity: when one displacement longer than this puts more devices on candidates than their "
+        "predictions do (a rigid jump of the constellation), every identity is reset (mm; 0: off)",
+    )
     identity_margin: float = param(
         9.0,
         "identity is kept only when every other association is this much less "
@@ -168,6 +225,11 @@ class TrackerSettings:
         check(self.nis_window >= 1, "nis_window", f"must be >= 1, got {self.nis_window}")
         check(0 < self.nis_p < 0.5, "nis_p", f"must be in (0, 0.5), got {self.nis_p}")
         check(self.slab_margin_mm >= 0, "slab_margin_mm", f"must be >= 0, got {self.slab_margin_mm}")
+        check(
+            self.constellation_jump_mm >= 0,
+            "constellation_jump_mm",
+            f"must be >= 0, got {self.constellation_jump_mm}",
+        )
 
 
 class MotionModel:
@@ -743,6 +805,10 @@ class Tracker:
         taken: set[int] = set()
         pairs: dict[int, int] = {}
         ambiguous: set[int] = set()
+        resets: list[tuple[int, int]] = []
+        jumped = self._constellation_reset(live, cand, scores, geometry, coupling, time_s, events, resets)
+        if jumped is not None:
+            taken, live = jumped, []  # every live track was restarted or lost by the check
         if live and len(cand):
             pred = np.stack([t.predicted_plane_mm(geometry, coupling) for t in live])
             cost = assignment_cost(pred / self.pixel_mm, cand / self.pixel_mm, scores)
@@ -754,7 +820,6 @@ class Tracker:
             pairs = assign(cost, gated)
             nll = np.stack([t.innovation_nll(cand, geometry, coupling) for t in live])
             ambiguous = self.ambiguous(nll, gated, pairs, self._device_like(scores))
-        resets: list[tuple[int, int]] = []
         for i, t in enumerate(live):
             j = pairs.get(i)
             if j is not None:
@@ -981,6 +1046,61 @@ class Tracker:
             if off > limit:
                 return "slab", off, limit
         return None
+
+    def _constellation_reset(
+        self,
+        live: list[Track],
+        cand: np.ndarray,
+        scores: np.ndarray,
+        geometry: PlaneGeometry,
+        coupling: np.ndarray | None,
+        time_s: float,
+        events: list[TrackEvent],
+        resets: list[tuple[int, int]],
+    ) -> set[int] | None:
+        """Apply :func:`constellation_jump` to the live tracks and this frame's device-like candidates.
+
+        On a jump no identity holds: each track the displacement puts on a candidate restarts there under a
+        new id (appended to ``resets``), every other live track is ``lost`` at its last good state (and
+        re-acquired later under a new id), and a ``constellation_jump`` event says so (appended to
+        ``events``). Returns the candidates taken, or None when there was no jump.
+        """
+        strong = np.flatnonzero(self._device_like(scores))
+        if len(live) < 2 or len(strong) < 2:
+            return None
+        pred = np.stack([t.predicted_plane_mm(geometry, coupling) for t in live])
+        cfg = self.settings
+        found = constellation_jump(pred, cand[strong], cfg.constellation_jump_mm, cfg.gate_min_mm)
+        if found is None:
+            return None
+        shift, pairs = found
+        lost_ids = []
+        for i, t in enumerate(live):
+            k = pairs.get(i)
+            if k is not None:
+                j = int(strong[k])
+                resets.append((t.id, self._restart(t, geometry, cand[j], scores[j], time_s)))
+            else:
+                lost_ids.append(t.id)
+                t.revert()
+                t.state = DeviceState.LOST
+                t.score = 0.0
+        jump_mm = float(np.linalg.norm(shift))
+        events.append(
+            TrackEvent(
+                "constellation_jump",
+                None,
+                f"{len(pairs)} of {len(live)} devices jumped together by {jump_mm:.1f} mm in one frame: "
+                f"identities reset",
+                {
+                    "jump_mm": round(jump_mm, 3),
+                    "limit_mm": cfg.constellation_jump_mm,
+                    "devices": len(pairs),
+                    "lost_ids": ",".join(str(i) for i in lost_ids),
+                },
+            )
+        )
+        return {int(strong[k]) for k in pairs.values()}
 
     def _diverged(self, t: Track, check_name: str, value: float, limit: float) -> TrackEvent:
         t.revert()

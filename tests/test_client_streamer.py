@@ -85,3 +85,31 @@ def test_stamps_give_the_tick_of_a_header_without_one_and_looping_uses_it():
     second = [ln for _, ln in looped(source, 2)][len(lines)]
     shift = second.acquisition_time_stamp - lines[0][1].acquisition_time_stamp
     assert shift * tick * 1e-6 == pytest.approx(source.duration_s, rel=0.05)
+
+
+def test_looped_as_new_measurements_starts_each_loop_with_its_own_header():
+    from smarttrack.client.streamer import loop_uid
+    from smarttrack.protocol.messages import SequenceHeader
+
+    src = limit_frames(_source(3), 3)
+    out = list(looped(src, 3, new_measurements=True))
+    headers = [(i, item) for i, (_, item) in enumerate(out) if isinstance(item, SequenceHeader)]
+    n = len(src.lines)
+    assert [i for i, _ in headers] == [n, 2 * n + 1]  # loop 0 goes under the header sent before the stream
+    assert [h.measurement_uid for _, h in headers] == [loop_uid("m-loop", 1), loop_uid("m-loop", 2)]
+    assert all(h.matrix == src.header.matrix and h.angles_rad == src.header.angles_rad for _, h in headers)
+    lines = [(t, ln) for t, ln in out if not isinstance(ln, SequenceHeader)]
+    ends = [i for i, (_, ln) in enumerate(lines) if ln.has(AcqFlag.LAST_IN_MEASUREMENT)]
+    assert ends == [n - 1, 2 * n - 1, 3 * n - 1]  # every loop ends its measurement
+    uids = [ln.measurement_uid for _, ln in lines]
+    assert uids == ["m-loop"] * n + [loop_uid("m-loop", 1)] * n + [loop_uid("m-loop", 2)] * n
+    times = np.array([t for t, _ in out])
+    assert np.all(np.diff(times) >= 0)  # a header comes at its loop's first line's time
+    # Each loop is a valid measurement under its own header; repetitions and clock keep running.
+    for k, (_, header) in enumerate([(0, src.header)] + headers):
+        asm = FrameAssembler(header)
+        frames = []
+        for _, ln in lines[k * n : (k + 1) * n]:
+            check_line(ln, header)
+            frames += asm.add(ln, 0)
+        assert [f.frame for f in frames] == [8 * k + r for r in range(3)] and all(f.complete for f in frames)

@@ -205,3 +205,67 @@ def test_a_lost_device_does_not_take_the_candidate_a_coasting_one_could_own():
     events = tracker.step(2.35, CORONAL, np.array([[6.0, 0.0]]), np.ones(1))
     assert tracker.tracks[0].state == DeviceState.COASTING
     assert [e.code for e in events] == ["identity_reset"]
+
+
+# Three devices at irregular places; the jump puts device 1 where device 0 was.
+_CONSTELLATION_UV = np.array([[0.0, 0.0], [12.0, 3.0], [31.0, -6.0]])
+_JUMP_UV = _CONSTELLATION_UV[0] - _CONSTELLATION_UV[1]
+
+
+def test_constellation_jump_finds_the_common_displacement_and_its_pairs():
+    from smarttrack.pipelines.tracking import constellation_jump
+
+    pred = _CONSTELLATION_UV
+    rng = np.random.default_rng(3)
+    cand = (pred + _JUMP_UV + rng.normal(0, 0.2, pred.shape))[[2, 0, 1]]  # candidates in another order
+    shift, pairs = constellation_jump(pred, cand, min_jump_mm=5.0, tol_mm=2.0)
+    np.testing.assert_allclose(shift, _JUMP_UV, atol=0.3)
+    assert pairs == {0: 1, 1: 2, 2: 0}
+    # Motion the tracks follow, one device missed, or the check off: no jump.
+    assert constellation_jump(pred, pred + 0.5, 5.0, 2.0) is None
+    assert constellation_jump(pred, pred[:2], 5.0, 2.0) is None
+    assert constellation_jump(pred, cand, 0.0, 2.0) is None
+    # A displacement supported by fewer tracks than stay put (one neighbour's spot) is no jump either.
+    assert constellation_jump(pred, np.vstack([pred, pred[0] - _JUMP_UV]), 5.0, 2.0) is None
+
+
+def _constellation_tracker(**settings):
+    tracker = _tracker(n=3, positions=CORONAL.to_scanner_mm(_CONSTELLATION_UV), **settings)
+    assert _follow(tracker, lambda t: _CONSTELLATION_UV, DT_S * np.arange(1, 15)) == []
+    return tracker
+
+
+def test_a_rigid_jump_of_every_device_resets_every_identity_with_an_event():
+    # Without the check the jump is a silent swap: device 0's track stays `tracking` on device 1.
+    unchecked = _constellation_tracker(constellation_jump_mm=0.0)
+    assert _follow(unchecked, lambda t: _CONSTELLATION_UV + _JUMP_UV, [1.5]) == []
+    t0 = unchecked.tracks[0]
+    assert t0.id == 0 and t0.state == DeviceState.TRACKING
+    np.testing.assert_allclose(CORONAL.to_plane_mm(t0.position_mm), _CONSTELLATION_UV[1] + _JUMP_UV, atol=0.1)
+
+    tracker = _constellation_tracker()
+    events = _follow(tracker, lambda t: _CONSTELLATION_UV + _JUMP_UV, [1.5])
+    assert [e.code for e in events] == ["constellation_jump", "identity_reset"]
+    jump = events[0].context
+    assert jump["devices"] == 3 and jump["jump_mm"] == pytest.approx(np.linalg.norm(_JUMP_UV), abs=0.01)
+    assert events[1].context == {"old_ids": "0,1,2", "new_ids": "3,4,5"}
+    assert all(t.state == DeviceState.REACQUIRED for t in tracker.tracks)
+    got = np.stack([CORONAL.to_plane_mm(t.position_mm) for t in tracker.tracks])
+    np.testing.assert_allclose(got, _CONSTELLATION_UV + _JUMP_UV, atol=1e-6)  # each on its own device
+    # From there on the new identities track.
+    assert _follow(tracker, lambda t: _CONSTELLATION_UV + _JUMP_UV, [1.6, 1.7]) == []
+    assert all(t.state == DeviceState.TRACKING for t in tracker.tracks)
+
+
+def test_rigid_motion_the_tracks_follow_is_no_jump_even_over_gaps():
+    velocity = np.array([0.0, 20.0])  # mm/s, every device: a rigid motion
+    moving = lambda t: _CONSTELLATION_UV + velocity * t  # noqa: E731
+    tracker = Tracker(TrackerSettings(), n_devices=3, pixel_mm=1.2, fov_mm=(400.0, 400.0), slice_thickness_mm=5.0)
+    tracker.initialize(CORONAL.to_scanner_mm(_CONSTELLATION_UV), np.ones(3), 0.0)
+    events = _follow(tracker, moving, DT_S * np.arange(1, 30))
+    assert events == []
+    # Every 6th frame, as at 10x input: the gates grow over 12 mm between neighbours, so the identity check
+    # may reset ids (identity_reset), but the displacement of 12 mm per step is followed, not a jump.
+    events = _follow(tracker, moving, DT_S * np.arange(30, 90, 6))
+    assert {e.code for e in events} <= {"identity_reset"}
+    assert all(t.state != DeviceState.LOST for t in tracker.tracks)
