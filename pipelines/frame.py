@@ -70,6 +70,9 @@ class Frame:
     previous : dict
         What earlier frames left for this one: the latest value of each key a stage declares in
         ``consumes_previous`` (the Pipeline fills it before the stages run; absent before any frame set it).
+    bridged : bool
+        Lines of a changed header, processed by the previous header's pipeline while the new one configures
+        (the server's bridge); its PoseFrame says so.
     """
 
     header: SequenceHeader
@@ -88,6 +91,7 @@ class Frame:
     lines_duplicate: int = 0
     outputs: dict[str, Any] = field(default_factory=dict)
     previous: dict[str, Any] = field(default_factory=dict)
+    bridged: bool = False
 
     @property
     def measurement_uid(self) -> str:

@@ -50,7 +50,8 @@ def pose_frame(
     ``processing_ms`` defaults to the pipeline's own time; the server passes its worker's measurement.
     With ``stale_after_ms`` (the server: :data:`STALE_AFTER_MS`), a frame published more than that after its
     last line arrived has ``stale`` set: its positions are where the devices were, not where they are.
-    Offline replay leaves it out (no live clock to be late against).
+    Offline replay leaves it out (no live clock to be late against). ``bridged`` is the frame's
+    (:attr:`Frame.bridged`).
     """
     published_ns = time.time_ns() if published_ns is None else published_ns
     return PoseFrame(
@@ -65,6 +66,7 @@ def pose_frame(
             processing_ms=result.processing_ms if processing_ms is None else processing_ms,
         ),
         stale=stale_after_ms is not None and is_stale(frame.last_line_ns, published_ns, stale_after_ms),
+        bridged=frame.bridged,
     )
 
 

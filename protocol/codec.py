@@ -351,6 +351,7 @@ def _pose_frame(f: Fields) -> PoseFrame:
             processing_ms=lat.number("processing_ms", lo=0.0),
         ),
         stale=f.boolean("stale", default=False),
+        bridged=f.boolean("bridged", default=False),
     )
 
 

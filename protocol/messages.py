@@ -228,6 +228,9 @@ class PoseFrame:
     latency: Latency
     # Published well after its last line arrived (the server fell behind): positions of the past, not now.
     stale: bool = False
+    # Lines of a changed header (same measurement) processed by the previous header's pipeline while the new
+    # one configured: positions from the old reconstruction settings.
+    bridged: bool = False
 
 
 @dataclass(frozen=True, eq=False)

@@ -365,6 +365,7 @@ class MeasurementSession:
         self._bridge_changes = bridge_changes
         self._bridge_frames0 = 0 if bridge is None else bridge.counters["frames_submitted"]
         self._ready_perf: float | None = None  # when poll first saw the pipeline ready
+        self._bridged_frames: set[tuple[int, int]] = set()  # (plane, repetition) with lines of the next header
         # Told of every frame handed to the worker queue, the frame dropped for it (if any) and how many were
         # dropped (more than one when a catch-up byte bound needed room); the sink factory may set it (the
         # node's Prometheus counters). Dispatcher thread.
@@ -448,7 +449,7 @@ class MeasurementSession:
                 self._hand_over(bridge)  # between frames: this line starts the first frame of the new pipeline
             else:
                 self.counters.add("lines_bridged")
-                bridge.add_line(line, received_ns)
+                bridge.add_bridged_line(line, received_ns)
                 return
         if self.state == State.CONFIGURING or (self.state == State.CATCHING_UP and self._backlog):
             self._hold(line, received_ns)
@@ -457,6 +458,12 @@ class MeasurementSession:
             self.counters.add(f"lines_while_{self.state}")
             return
         self._assemble(line, received_ns)
+
+    def add_bridged_line(self, line: ReadoutLine, received_ns: int) -> None:
+        """Take a line of the next header of this measurement, whose session bridges through this one: the
+        frame it belongs to is marked ``bridged`` when it is submitted."""
+        self._bridged_frames.add((line.idx.slice, line.idx.repetition))
+        self.add_line(line, received_ns)
 
     def poll(self) -> None:
         """Housekeeping: leave configuring, work off the backlog, start streaming, complete a stalled frame."""
@@ -732,6 +739,10 @@ class MeasurementSession:
             self.events.emit(self.scanner, level, code, str(note.message), **context)
 
     def _submit(self, frame: Frame) -> None:
+        if self._bridged_frames:
+            key = (frame.plane, frame.frame)
+            frame.bridged = key in self._bridged_frames
+            self._bridged_frames.discard(key)
         n_profiles, minimum = len(frame.profiles), self.settings.min_frame_profiles(self.header)
         if n_profiles < minimum:
             self.counters.add("frames_too_sparse")

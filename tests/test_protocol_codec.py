@@ -191,13 +191,14 @@ def test_pose_position_sd_is_optional_and_round_trips():
     assert from_dict(d, PoseFrame).devices[0].position_sd_mm is None
 
 
-def test_pose_frame_stale_flag_round_trips_and_defaults_to_false():
-    msg = dataclasses.replace(make_pose_frame(), stale=True)
-    assert decode(encode(msg), PoseFrame).stale is True
+@pytest.mark.parametrize("flag", ["stale", "bridged"])
+def test_pose_frame_flags_round_trip_and_default_to_false(flag):
+    msg = dataclasses.replace(make_pose_frame(), **{flag: True})
+    assert getattr(decode(encode(msg), PoseFrame), flag) is True
     d = _wire(make_pose_frame())
-    del d["stale"]  # a v1 sender before the field
-    assert from_dict(d, PoseFrame).stale is False
-    _refused(_set(_wire(make_pose_frame()), "stale", 1), "stale", "boolean")
+    del d[flag]  # a v1 sender before the field
+    assert getattr(from_dict(d, PoseFrame), flag) is False
+    _refused(_set(_wire(make_pose_frame()), flag, 1), flag, "boolean")
 
 
 @pytest.mark.parametrize(

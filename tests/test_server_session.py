@@ -429,6 +429,9 @@ def test_a_changed_header_is_bridged_by_the_running_pipeline_until_its_own_is_co
     assert wait_for(lambda: (mgr.poll(), new.worker.n_processed == 4)[1], 20)
     # Every frame posed once: by the old pipeline up to the handover, by the new one after it.
     assert sink.frames(old) == list(range(6)) and sink.frames(new) == list(range(6, 10))
+    # The frames of the new header that the old pipeline posed are marked bridged (their PoseFrame says so).
+    assert [p.item.bridged for p in sink.by_session[id(old)]] == [False] * 2 + [True] * 4
+    assert not any(p.item.bridged for p in sink.by_session[id(new)])
     evs = _events(events)
     codes = [e.code for e in evs]
     assert codes.count("session_bridged") == 1 and codes.count("session_handed_over") == 1
