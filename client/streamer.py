@@ -277,6 +277,12 @@ def looped(
         k += 1
 
 
+def query_source_info(session: zenoh.Session) -> zenoh.SourceInfo:
+    """The source info a query of this session carries: the server rate-limits status queries per querier
+    by it (``smarttrack.server.status.query_source``); without it a querier shares an anonymous bucket."""
+    return zenoh.SourceInfo(session.id, 0)
+
+
 @dataclass
 class StreamStats:
     """What a stream did. Times in ns are ``time.time_ns()`` of this host."""
@@ -362,7 +368,7 @@ class Streamer:
     def query_status(self, timeout_s: float = 2.0) -> list[Status]:
         """Status replies of the servers serving this scanner (those that answer within ``timeout_s``)."""
         out = []
-        for reply in self.session.get(self.keys.status, timeout=timeout_s):
+        for reply in self.session.get(self.keys.status, timeout=timeout_s, source_info=query_source_info(self.session)):
             if reply.ok is not None:
                 try:
                     out.append(decode(reply.ok.payload.to_bytes(), Status))
@@ -374,7 +380,11 @@ class Streamer:
         """Push a few 64 KiB queries through the transport so the first lines do not pay its set-up."""
         blob = bytes(WARMUP_PAYLOAD_BYTES)
         for _ in range(WARMUP_QUERIES):
-            list(self.session.get(self.keys.status, payload=blob, timeout=1.0))
+            list(
+                self.session.get(
+                    self.keys.status, payload=blob, timeout=1.0, source_info=query_source_info(self.session)
+                )
+            )
 
     def wait_ended(self, measurement_uid: str, timeout_s: float) -> bool:
         """Wait until no server reports the session of ``measurement_uid`` as still taking lines (it ended at

@@ -1060,20 +1060,25 @@ class Tracker:
     ) -> set[int] | None:
         """Apply :func:`constellation_jump` to the live tracks and this frame's device-like candidates.
 
-        On a jump no identity holds: each track the displacement puts on a candidate restarts there under a
+        The check takes the tracks with a settled velocity (three updates since their start). On a jump no
+        identity holds: each track the displacement puts on a candidate restarts there under a
         new id (appended to ``resets``), every other live track is ``lost`` at its last good state (and
         re-acquired later under a new id), and a ``constellation_jump`` event says so (appended to
         ``events``). Returns the candidates taken, or None when there was no jump.
         """
         strong = np.flatnonzero(self._device_like(scores))
-        if len(live) < 2 or len(strong) < 2:
+        # Only tracks whose velocity has settled (three updates since a start) predict well enough to tell
+        # a jump: a just (re)started one predicts no motion at all, and would see one in any moving frame.
+        settled = [i for i, t in enumerate(live) if t.n_updates >= 3]
+        if len(settled) < 2 or len(strong) < 2:
             return None
-        pred = np.stack([t.predicted_plane_mm(geometry, coupling) for t in live])
+        pred = np.stack([live[i].predicted_plane_mm(geometry, coupling) for i in settled])
         cfg = self.settings
         found = constellation_jump(pred, cand[strong], cfg.constellation_jump_mm, cfg.gate_min_mm)
         if found is None:
             return None
-        shift, pairs = found
+        shift, placed = found
+        pairs = {settled[i]: k for i, k in placed.items()}
         lost_ids = []
         for i, t in enumerate(live):
             k = pairs.get(i)

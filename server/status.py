@@ -8,7 +8,7 @@ import logging
 import math
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import metadata
@@ -81,17 +81,40 @@ class StatusSnapshot:
     taken_s: float  # time.monotonic() when it was taken
 
 
-class StatusService:
-    """Answers the status queryable on its own thread, from a snapshot, rate-limited.
+OVERFLOW_CLIENT = "overflow"  # the bucket shared by queriers that find the client table full
 
-    The Zenoh callback only appends the query to a bounded backlog (a full backlog refuses it: counted in
-    ``status_queries_refused``, the querier gets no reply). The service thread asks the owner of the state
-    (the dispatcher) for a fresh snapshot with :meth:`want_snapshot`, waits for it at most
-    ``max_wait_s`` (else it answers from the last one), and replies from it: the dispatcher builds at most one
-    snapshot per pass and at most one per ``min_snapshot_interval_s``, however many queries arrive, and
-    never encodes or sends a reply. Queries beyond ``rate_per_s`` (a token bucket of ``burst``) are counted
-    in ``status_queries_rate_limited`` and get a short error reply ``rate limited``, as many as the same
-    rate allows; the rest of a flood is dropped without a reply (``status_queries_refused`` too).
+
+def query_source(query: Any) -> str:
+    """Who asks, for the per-client rate limit: ``zid:<id>`` of the querier's session when the query carries
+    Zenoh's source info (``session.get(..., source_info=zenoh.SourceInfo(session.id, 0))``, as this project's
+    clients send it), else ``key:<key expression>``: anonymous queriers of one key share a bucket.
+
+    The source info is the querier's claim, not an authentication (the secure profile's ACL decides who may
+    query at all): it gives well-behaved clients a share of their own that an anonymous flood cannot use up.
+    """
+    info = getattr(query, "source_info", None)
+    if info is not None:
+        return f"zid:{info.source_id.zid}"
+    return f"key:{query.key_expr}"
+
+
+class StatusService:
+    """Answers the status queryable on its own thread, from a snapshot, rate-limited per client.
+
+    The Zenoh callback only appends the query to a bounded backlog (a full backlog, or one that holds
+    ``burst`` queries of the same client already, refuses it: counted in ``status_queries_refused``, the
+    querier gets no reply). The service thread asks the owner of the state (the dispatcher) for a fresh
+    snapshot with :meth:`want_snapshot`, waits for it at most ``max_wait_s`` (else it answers from the last
+    one), and replies from it: the dispatcher builds at most one snapshot per pass and at most one per
+    ``min_snapshot_interval_s``, however many queries arrive, and never encodes or sends a reply.
+
+    Each client (:func:`query_source`) has its own token bucket of ``rate_per_s`` and ``burst``, so one
+    flooding client does not starve another. Queries beyond its rate are counted in
+    ``status_queries_rate_limited`` and get a short error reply ``rate limited``, as many as the same rate
+    allows over all clients; the rest of a flood is dropped without a reply (``status_queries_refused`` too).
+    The client table is bounded (``max_clients``): a bucket refilled to full is forgotten (nothing is lost,
+    a new one starts full), and while the table is full of active clients a new one shares the
+    :data:`OVERFLOW_CLIENT` bucket (counted in ``status_clients_overflow``).
 
     Parameters
     ----------
@@ -114,11 +137,14 @@ class StatusService:
         backlog: int = 1024,
         max_wait_s: float = 0.2,
         min_snapshot_interval_s: float = 0.02,
+        max_clients: int = 64,
     ):
-        if rate_per_s <= 0 or burst < 1 or backlog < 1:
+        if rate_per_s <= 0 or burst < 1 or backlog < 1 or max_clients < 1:
             raise ValueError(
-                f"rate_per_s > 0, burst >= 1 and backlog >= 1 expected, got {rate_per_s}, {burst}, {backlog}"
+                f"rate_per_s > 0, burst >= 1, backlog >= 1 and max_clients >= 1 expected, got {rate_per_s}, "
+                f"{burst}, {backlog}, {max_clients}"
             )
+        self.max_clients = max_clients
         self.rate_per_s = rate_per_s
         self.burst = burst
         self.max_wait_s = max_wait_s
@@ -126,11 +152,13 @@ class StatusService:
         self._reply_key = reply_key
         self._counters = counters
         self._cond = threading.Condition()
-        self._backlog: deque[Any] = deque()
+        self._backlog: deque[tuple[Any, str]] = deque()  # (query, its client's bucket)
+        self._queued: Counter[str] = Counter()  # queries of each bucket in the backlog
         self._capacity = backlog
         self._snapshot: StatusSnapshot | None = None
         self._wanted = False
-        self._buckets: dict[str, tuple[float, float]] = {}  # name -> (tokens, refilled at monotonic s)
+        self._buckets: dict[str, tuple[float, float]] = {}  # client -> (tokens, refilled at monotonic s)
+        self._error_bucket: tuple[float, float] | None = None  # the error replies', over all clients
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="status", daemon=True)
         self._thread.start()
@@ -138,16 +166,36 @@ class StatusService:
 
     # ------------------------------------------------------------------------------ Zenoh callback
     def _on_query(self, query: Any) -> None:
+        source = query_source(query)
         with self._cond:
-            if len(self._backlog) >= self._capacity:
+            client = self._client(source)
+            if len(self._backlog) >= self._capacity or self._queued[client] >= self.burst:
                 refused = True
             else:
                 refused = False
-                self._backlog.append(query)
+                self._backlog.append((query, client))
+                self._queued[client] += 1
                 self._wanted = True
                 self._cond.notify_all()
         if refused:  # dropping the query ends it without a reply
             self._counters.add("status_queries_refused")
+
+    def _client(self, source: str) -> str:
+        """The bucket of ``source``: its own, or the overflow bucket while the table is full (under _cond)."""
+        if source in self._buckets:
+            return source
+        if len(self._buckets) >= self.max_clients:
+            now = time.monotonic()
+            for name, bucket in list(self._buckets.items()):
+                # A bucket that has refilled is a new client's bucket: forgetting it changes nothing.
+                if self._refill(bucket, now) >= self.burst and not self._queued[name] and name != OVERFLOW_CLIENT:
+                    del self._buckets[name]
+            if len(self._buckets) >= self.max_clients:
+                self._counters.add("status_clients_overflow")
+                self._buckets.setdefault(OVERFLOW_CLIENT, (float(self.burst), now))
+                return OVERFLOW_CLIENT
+        self._buckets[source] = (float(self.burst), time.monotonic())
+        return source
 
     # ------------------------------------------------------------------------------ the owner's side
     def want_snapshot(self) -> bool:
@@ -166,12 +214,23 @@ class StatusService:
             self._cond.notify_all()
 
     # ------------------------------------------------------------------------------ the service thread
-    def _take_token(self, bucket: str = "reply") -> bool:
+    def _refill(self, bucket: tuple[float, float] | None, now: float) -> float:
+        tokens, since = bucket if bucket is not None else (float(self.burst), now)
+        return min(float(self.burst), tokens + (now - since) * self.rate_per_s)
+
+    def _take_token(self, client: str) -> bool:
+        """One reply's token from ``client``'s bucket (under _cond: the callback's table pruning reads it)."""
         now = time.monotonic()
-        tokens, since = self._buckets.get(bucket, (float(self.burst), now))
-        tokens = min(float(self.burst), tokens + (now - since) * self.rate_per_s)
+        tokens = self._refill(self._buckets.get(client), now)
         ok = tokens >= 1.0
-        self._buckets[bucket] = (tokens - 1.0 if ok else tokens, now)
+        self._buckets[client] = (tokens - 1.0 if ok else tokens, now)
+        return ok
+
+    def _take_error_token(self) -> bool:
+        now = time.monotonic()
+        tokens = self._refill(self._error_bucket, now)
+        ok = tokens >= 1.0
+        self._error_bucket = (tokens - 1.0 if ok else tokens, now)
         return ok
 
     def _run(self) -> None:
@@ -186,10 +245,13 @@ class StatusService:
                 snapshot = self._snapshot
                 queries = list(self._backlog)
                 self._backlog.clear()
+                self._queued.clear()
+                # The tokens of the whole batch at once: the table is the callback's too.
+                allowed = [self._take_token(client) for _, client in queries]
             encoded: dict[str | None, bytes] = {}
-            for query in queries:
+            for (query, _client), ok in zip(queries, allowed, strict=True):
                 try:
-                    self._answer(query, snapshot, encoded)
+                    self._answer(query, ok, snapshot, encoded)
                 except Exception:  # one failed reply must not end the service
                     self._counters.add("status_reply_errors")
                     log.exception("status reply failed")
@@ -199,14 +261,16 @@ class StatusService:
     def _fresh_after(self, arrived_s: float) -> Callable[[], bool]:
         return lambda: (self._snapshot is not None and self._snapshot.taken_s >= arrived_s) or self._stop.is_set()
 
-    def _answer(self, query: Any, snapshot: StatusSnapshot | None, encoded: dict[str | None, bytes]) -> None:
+    def _answer(
+        self, query: Any, allowed: bool, snapshot: StatusSnapshot | None, encoded: dict[str | None, bytes]
+    ) -> None:
         from smarttrack.protocol.codec import encode
         from smarttrack.protocol.keys import ENCODING
 
-        if not self._take_token():
+        if not allowed:
             self._counters.add("status_queries_rate_limited")
             # The error replies are rate-limited too: beyond them a flood costs no reply at all.
-            if self._take_token("error"):
+            if self._take_error_token():
                 query.reply_err(b"rate limited")
             else:
                 self._counters.add("status_queries_refused")
@@ -230,6 +294,7 @@ class StatusService:
             self._cond.notify_all()
         self._thread.join(timeout_s)
         with self._cond:
-            for query in self._backlog:
+            for query, _client in self._backlog:
                 query.drop()
             self._backlog.clear()
+            self._queued.clear()

@@ -262,10 +262,10 @@ def test_rigid_motion_the_tracks_follow_is_no_jump_even_over_gaps():
     moving = lambda t: _CONSTELLATION_UV + velocity * t  # noqa: E731
     tracker = Tracker(TrackerSettings(), n_devices=3, pixel_mm=1.2, fov_mm=(400.0, 400.0), slice_thickness_mm=5.0)
     tracker.initialize(CORONAL.to_scanner_mm(_CONSTELLATION_UV), np.ones(3), 0.0)
-    events = _follow(tracker, moving, DT_S * np.arange(1, 30))
-    assert events == []
-    # Every 6th frame, as at 10x input: the gates grow over 12 mm between neighbours, so the identity check
-    # may reset ids (identity_reset), but the displacement of 12 mm per step is followed, not a jump.
-    events = _follow(tracker, moving, DT_S * np.arange(30, 90, 6))
+    # Every 6th frame from the start, as at 10x input: 12 mm per step, first from a standing start (no
+    # velocity yet), then followed. The gates grow over the 12 mm between neighbours, so the identity check
+    # may reset ids (identity_reset), but no step is a jump.
+    events = _follow(tracker, moving, DT_S * np.arange(6, 90, 6))
     assert {e.code for e in events} <= {"identity_reset"}
     assert all(t.state != DeviceState.LOST for t in tracker.tracks)
+    assert all(t.n_updates >= 3 for t in tracker.tracks)  # the check was armed for most of it
