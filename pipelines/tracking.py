@@ -197,6 +197,11 @@ class TrackerSettings:
         "identity: when one displacement longer than this puts more devices on candidates than their "
         "predictions do (a rigid jump of the constellation), every identity is reset (mm; 0: off)",
     )
+    constellation_accel_mm_s2: float = param(
+        50.0,
+        "identity: the constellation check's allowance for smooth motion over a gap: the jump must also "
+        "exceed half this acceleration times the gap squared (mm/s^2)",
+    )
     identity_margin: float = param(
         9.0,
         "identity is kept only when every other association is this much less "
@@ -225,6 +230,11 @@ class TrackerSettings:
         check(self.nis_window >= 1, "nis_window", f"must be >= 1, got {self.nis_window}")
         check(0 < self.nis_p < 0.5, "nis_p", f"must be in (0, 0.5), got {self.nis_p}")
         check(self.slab_margin_mm >= 0, "slab_margin_mm", f"must be >= 0, got {self.slab_margin_mm}")
+        check(
+            self.constellation_accel_mm_s2 >= 0,
+            "constellation_accel_mm_s2",
+            f"must be >= 0, got {self.constellation_accel_mm_s2}",
+        )
         check(
             self.constellation_jump_mm >= 0,
             "constellation_jump_mm",
@@ -1074,7 +1084,13 @@ class Tracker:
             return None
         pred = np.stack([live[i].predicted_plane_mm(geometry, coupling) for i in settled])
         cfg = self.settings
-        found = constellation_jump(pred, cand[strong], cfg.constellation_jump_mm, cfg.gate_min_mm)
+        if cfg.constellation_jump_mm <= 0:
+            return None
+        # Over a gap (dropped frames) smooth motion drifts from the prediction as fast as the constellation
+        # may accelerate: the jump must be longer than that drift too.
+        gap_s = max(0.0, float(time_s) - max(live[i].good_time_s for i in settled))
+        min_jump_mm = cfg.constellation_jump_mm + 0.5 * cfg.constellation_accel_mm_s2 * gap_s**2
+        found = constellation_jump(pred, cand[strong], min_jump_mm, cfg.gate_min_mm)
         if found is None:
             return None
         shift, placed = found
@@ -1099,7 +1115,8 @@ class Tracker:
                 f"identities reset",
                 {
                     "jump_mm": round(jump_mm, 3),
-                    "limit_mm": cfg.constellation_jump_mm,
+                    "limit_mm": round(min_jump_mm, 3),
+                    "gap_s": round(gap_s, 3),
                     "devices": len(pairs),
                     "lost_ids": ",".join(str(i) for i in lost_ids),
                 },
