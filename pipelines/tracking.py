@@ -126,9 +126,9 @@ def constellation_jump(
     Returns
     -------
     None, or ``(shift_mm (2,), {track: candidate})``
-        When some displacement longer than ``min_jump_mm`` is supported by at least two tracks and half of
-        them, and by more than the zero displacement: that displacement (the mean of its supporting pairs)
-        and the pairs it supports.
+        When some displacement longer than ``min_jump_mm`` is supported by both of two tracks, or by at
+        least three and half of more, and by more than the zero displacement: that displacement (the mean
+        of its supporting pairs) and the pairs it supports.
     """
     pred = np.asarray(predicted_mm, dtype=np.float64).reshape(-1, 2)
     cand = np.asarray(candidates_mm, dtype=np.float64).reshape(-1, 2)
@@ -144,7 +144,9 @@ def constellation_jump(
     support = (off.min(axis=2) <= tol_mm).sum(axis=1)
     stay = int((np.linalg.norm(diff, axis=-1).min(axis=1) <= tol_mm).sum())
     best = int(np.argmax(support))
-    if support[best] < max(2, math.ceil(n / 2)) or support[best] <= stay:
+    # Two tracks suffice for a pair; of more, a coincidence of two is likely (neighbours' displacements).
+    needed = 2 if n == 2 else max(3, math.ceil(n / 2))
+    if support[best] < needed or support[best] <= stay:
         return None
     pairs = assign(off[best], off[best] <= tol_mm)
     shift = np.mean([diff[i, j] for i, j in pairs.items()], axis=0)
@@ -198,7 +200,7 @@ class TrackerSettings:
         "predictions do (a rigid jump of the constellation), every identity is reset (mm; 0: off)",
     )
     constellation_accel_mm_s2: float = param(
-        50.0,
+        200.0,
         "identity: the constellation check's allowance for smooth motion over a gap: the jump must also "
         "exceed half this acceleration times the gap squared (mm/s^2)",
     )

@@ -248,7 +248,7 @@ def test_a_rigid_jump_of_every_device_resets_every_identity_with_an_event():
     assert [e.code for e in events] == ["constellation_jump", "identity_reset"]
     jump = events[0].context
     assert jump["devices"] == 3 and jump["jump_mm"] == pytest.approx(np.linalg.norm(_JUMP_UV), abs=0.01)
-    assert jump["gap_s"] == pytest.approx(DT_S) and jump["limit_mm"] == pytest.approx(5.0 + 0.5 * 50.0 * DT_S**2)
+    assert jump["gap_s"] == pytest.approx(DT_S) and jump["limit_mm"] == pytest.approx(5.0 + 0.5 * 200.0 * DT_S**2)
     assert events[1].context == {"old_ids": "0,1,2", "new_ids": "3,4,5"}
     assert all(t.state == DeviceState.REACQUIRED for t in tracker.tracks)
     got = np.stack([CORONAL.to_plane_mm(t.position_mm) for t in tracker.tracks])
@@ -274,7 +274,7 @@ def test_rigid_motion_the_tracks_follow_is_no_jump_even_over_gaps():
 
 def test_a_displacement_smooth_motion_can_make_over_a_gap_is_no_constellation_jump():
     tracker = _constellation_tracker()
-    # The same 12.4 mm, but 1 s after the last frame: within what the constellation may drift by accelerating
-    # (0.5 x 50 mm/s^2 x 1 s^2 = 25 mm on top of 5 mm); the identity check judges it instead.
-    events = _follow(tracker, lambda t: _CONSTELLATION_UV + _JUMP_UV, [2.4])
+    # The same 12.4 mm, but 0.5 s after the last frame: within what the constellation may drift by
+    # accelerating (0.5 x 200 mm/s^2 x 0.25 s^2 = 25 mm on top of 5 mm); the identity check judges it.
+    events = _follow(tracker, lambda t: _CONSTELLATION_UV + _JUMP_UV, [1.9])
     assert "constellation_jump" not in [e.code for e in events]
