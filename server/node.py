@@ -274,6 +274,7 @@ class ServerNode:
             )
 
         session.on_frame = partial(self.prometheus.frame_assembled, session.scanner)
+        session.on_busy = pubs.pose_pending
 
         def sink(p: Processed[Frame]) -> None:
             published_ns = pubs.publish_frame(p)

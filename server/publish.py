@@ -16,6 +16,12 @@ message *for that transport only*; every healthy subscriber still gets it. So:
   kind, so an image put (fragmented, up to ``max_wait_before_drop_fragments`` = 50 ms per full transport)
   never delays the next frame's pose; an image replaced before it went out is counted.
 
+- poses first: while a worker of the scanner processes a frame (its pose is on its way), the image and
+  plane-request threads wait before their next put, at most :data:`POSE_FIRST_MAX_DEFER_S`: under a burst
+  their encoding and fragmented puts would otherwise compete with the worker for the interpreter and the
+  link. Every put that waited is counted (``output_deferred.<kind>``), and one that gave up waiting
+  (``output_defer_timeouts.<kind>``).
+
 - plane requests (``plane_request``, from a chain's ``plane_follow`` stage): RELIABLE, BLOCK, ``express``,
   INTERACTIVE_HIGH, as protocol/README.md documents for that key: a command must not be lost. They go out
   from a thread of their own with a latest-wins slot per plane (a consumer takes the latest per plane), so a
@@ -58,6 +64,9 @@ log = logging.getLogger(__name__)
 # default wait is seen even when the clock rounds down.
 SLOW_PUT_MS = 0.8
 OUTPUT_KINDS = ("poses", "metrics", "events", "images")  # the DROP outputs a slow consumer misses
+# How long an image or plane request waits for a pose on its way: one frame period of the paper protocol,
+# so that under a sustained burst (a worker always busy) previews still go out, ten a second.
+POSE_FIRST_MAX_DEFER_S = 0.1
 
 
 class ScannerPublishers:
@@ -106,6 +115,26 @@ class ScannerPublishers:
         self._image_thread = ImageThread(self, f"images-{keys.scanner}")
         self._request_thread = RequestThread(self, f"plane-requests-{keys.scanner}")
         self.last_publish_ms = 0.0  # the worker's time in publish_frame for the last frame
+        self._busy_cond = threading.Condition()
+        self._busy_workers = 0  # workers of this scanner processing a frame (two while a header is bridged)
+        self.max_defer_s = POSE_FIRST_MAX_DEFER_S  # how long an image or request waits for a pose
+
+    def pose_pending(self, busy: bool) -> None:
+        """A worker of this scanner starts (True) or ends (False) processing a frame (Worker ``on_busy``)."""
+        with self._busy_cond:
+            self._busy_workers = max(0, self._busy_workers + (1 if busy else -1))
+            if not self._busy_workers:
+                self._busy_cond.notify_all()
+
+    def wait_for_poses(self, kind: str) -> None:
+        """Before a put of ``kind`` off the pose path: wait while a pose is on its way, at most
+        ``max_defer_s``."""
+        with self._busy_cond:
+            if not self._busy_workers:
+                return
+            self.counters.add(f"output_deferred.{kind}")
+            if not self._busy_cond.wait_for(lambda: not self._busy_workers, timeout=self.max_defer_s):
+                self.counters.add(f"output_defer_timeouts.{kind}")
 
     def image_publisher(self, kind: str) -> zenoh.Publisher:
         with self._images_lock:
@@ -199,6 +228,7 @@ class ImageThread:
 
     superseded_counter = "images_superseded"
     failed_counter = "images_failed"
+    kind = "images"
 
     def __init__(self, publishers: ScannerPublishers, name: str):
         self._pubs = publishers
@@ -243,6 +273,11 @@ class ImageThread:
                 self._cond.wait_for(lambda: self._slots or self._closed)
                 if not self._slots:
                     return
+            # Poses first; the slot is taken after the wait, so that what goes out is the latest.
+            self._pubs.wait_for_poses(self.kind)
+            with self._cond:
+                if not self._slots:
+                    continue
                 kind = next(iter(self._slots))
                 image = self._slots.pop(kind)
                 self._busy = True
@@ -264,6 +299,7 @@ class RequestThread(ImageThread):
 
     superseded_counter = "plane_requests_superseded"
     failed_counter = "plane_requests_failed"
+    kind = "plane_request"
 
     def _slot(self, item: PlaneRequest) -> int:  # type: ignore[override]
         return item.plane

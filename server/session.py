@@ -370,6 +370,9 @@ class MeasurementSession:
         # dropped (more than one when a catch-up byte bound needed room); the sink factory may set it (the
         # node's Prometheus counters). Dispatcher thread.
         self.on_frame: Callable[[Frame, Frame | None, int], None] | None = None
+        # Told when the worker starts and ends processing a frame (the sink factory may set it: the node's
+        # publishers hold images back while a pose is on its way).
+        self.on_busy: Callable[[bool], None] | None = None
         sink = make_sink(self)
         self.worker: Worker[Frame] = Worker(
             name=f"pipeline-{scanner}-{header.measurement_uid}",
@@ -381,6 +384,7 @@ class MeasurementSession:
             capacity=settings.max_queued_frames,
             on_caught_up=self._caught_up.set,
             size_of=lambda frame: frame.kspace.nbytes,
+            on_busy=self.on_busy,
         )
 
     @property

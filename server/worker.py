@@ -207,6 +207,9 @@ class Worker(Generic[T]):
         Called once the last item of a catch-up backlog (:meth:`LatestFrameQueue.catch_up`) is processed.
     size_of : callable (item) -> int, optional
         Bytes of an item, for the queue's catch-up byte bound.
+    on_busy : callable (bool) -> None, optional
+        Called with True before an item is processed and with False once it is (raised or not), before the
+        sink: while busy, the item's result (a pose) is on its way.
     """
 
     def __init__(
@@ -220,8 +223,10 @@ class Worker(Generic[T]):
         capacity: int = 2,
         on_caught_up: Callable[[], None] | None = None,
         size_of: Callable[[T], int] | None = None,
+        on_busy: Callable[[bool], None] | None = None,
     ):
         self.queue: LatestFrameQueue[T] = LatestFrameQueue(capacity, size_of)
+        self._on_busy = on_busy
         self._on_caught_up = on_caught_up
         self._configure = configure
         self._sink = sink
@@ -263,6 +268,15 @@ class Worker(Generic[T]):
         since = self._sink_since_ns
         return (time.perf_counter_ns() - since) / 1e6 if since else self.last_sink_ms
 
+    def _process(self, process: Callable[[T], Any], item: T) -> Any:
+        if self._on_busy is None:
+            return process(item)
+        self._on_busy(True)
+        try:
+            return process(item)
+        finally:
+            self._on_busy(False)
+
     @property
     def alive(self) -> bool:
         return self._thread.is_alive()
@@ -288,7 +302,7 @@ class Worker(Generic[T]):
             item, queued_ns, depth = got
             t0 = time.perf_counter_ns()
             try:
-                result = process(item)
+                result = self._process(process, item)
                 t1 = self._sink_since_ns = time.perf_counter_ns()
                 self.n_processed += 1
                 self._sink(

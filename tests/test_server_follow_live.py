@@ -182,3 +182,48 @@ def test_publishers_put_a_frames_requests_and_withhold_a_stale_frames(tmp_path):
     assert [q.geometry.position_mm for q in received] == [(0.0, 2.0, 0.0)]
     assert received[0].frame == frames[0].frame and received[0].reason == "follow"
     assert counters["plane_requests_withheld_stale"] == 1 and counters["output_puts.plane_request"] == 1
+
+
+def test_publishers_hold_plane_requests_back_while_a_pose_is_on_its_way():
+    """Poses first: while a worker processes a frame, the request thread waits before its put (counted);
+    once the pose is out it goes. The wait's bound is set long here, so only the pose's end releases it."""
+    from server_helpers import free_port, synthetic_lines
+
+    from smarttrack.pipelines.assembly import FrameAssembler
+    from smarttrack.pipelines.result import FrameResult
+    from smarttrack.server.metrics import Counters
+    from smarttrack.server.publish import ScannerPublishers
+    from smarttrack.server.worker import Processed
+    from smarttrack.simulation.sequence import small_header
+
+    header = small_header("publish-first")
+    asm = FrameAssembler(header)
+    frame = next(f for _, line in synthetic_lines(header, 2) for f in asm.add(line, time.time_ns()))
+    request = PlaneRequest(0, header.planes[0], "test", 1, "follow", header.measurement_uid, frame.frame, 0)
+    result = FrameResult(
+        header.measurement_uid, frame.frame, 0, frame.time_s, (), (), {}, (), 1.0, plane_requests=(request,)
+    )
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    received: list[PlaneRequest] = []
+    counters = Counters()
+    keys = ScannerKeys(scanner="posefirst")
+    with zenoh.open(_router_config(endpoint)) as server, zenoh.open(client_config(endpoint)) as client:
+        sub = client.declare_subscriber(
+            keys.plane_request, lambda s: received.append(decode(s.payload.to_bytes(), PlaneRequest))
+        )
+        pubs = ScannerPublishers(server, keys, counters)
+        pubs.max_defer_s = 60.0
+        try:
+            time.sleep(0.5)  # the subscription reaches the router
+            pubs.pose_pending(True)  # the next frame is being processed
+            frame.last_line_ns = time.time_ns()
+            pubs.publish_frame(Processed(frame, result, 1.0, 0.0, 0, 0))
+            assert wait_for(lambda: counters["output_deferred.plane_request"] == 1, 10)
+            assert not pubs.flush_plane_requests(0.3) and received == []  # held back behind the pose
+            pubs.pose_pending(False)  # its pose is out
+            assert pubs.flush_plane_requests(5.0)
+            assert wait_for(lambda: len(received) == 1, 10)
+        finally:
+            pubs.undeclare()
+            sub.undeclare()
+    assert counters["output_defer_timeouts.plane_request"] == 0

@@ -159,3 +159,34 @@ def test_worker_processes_a_catch_up_backlog_without_dropping_and_reports_caught
     assert seen == list(range(20)) and w.queue.n_dropped == 0 and not w.queue.catching_up
     w.finish()
     assert w.join(5)
+
+
+def test_worker_says_when_it_is_busy_with_an_item_also_when_it_fails():
+    calls: list = []
+
+    def process(i: int) -> int:
+        calls.append(("process", i))
+        if i == 1:
+            raise ValueError("bad frame")
+        return i
+
+    w = Worker(
+        "test",
+        lambda: process,
+        lambda p: calls.append(("sink", p.item)),
+        lambda: None,
+        lambda e: None,
+        lambda i, e: calls.append(("error", i)),
+        capacity=8,
+        on_busy=lambda busy: calls.append(("busy", busy)),
+    )
+    w.start()
+    for i in range(3):
+        w.submit(i)
+    w.finish()
+    assert w.join(5)
+
+    def item(i: int, end: str) -> list:
+        return [("busy", True), ("process", i), ("busy", False), (end, i)]
+
+    assert calls == item(0, "sink") + item(1, "error") + item(2, "sink")
