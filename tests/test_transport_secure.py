@@ -27,8 +27,9 @@ from smarttrack.client.streamer import Streamer
 from smarttrack.protocol.codec import decode, encode
 from smarttrack.protocol.keys import ScannerKeys
 from smarttrack.protocol.messages import PoseFrame
+from smarttrack.server.node import SHARED_NAMESPACE
 from smarttrack.simulation.sequence import small_header
-from smarttrack.transport.secure import SitePlan, access_control, write_site
+from smarttrack.transport.secure import SHARED_EVENTS, SitePlan, access_control, write_site
 from smarttrack.transport.zenoh_config import ZenohConnectError, add_zenoh_arguments, config_from_args, open_session
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="the secure profile needs openssl")
@@ -268,9 +269,22 @@ def test_secure_acl_navigation_read_only_scanner_own_namespace_no_forged_poses(s
         assert set(watched.payloads()) == {b"real pose"}
         assert replies == [b"real status"] and nav_replies == [b"real status"]
         assert alive_2 == []
+        # A refused scanner's events go to the shared namespace: the scanner reads them, and no other
+        # scanner's events.
+        shared = Inbox()
+        shared_subs = [scanner.declare_subscriber(f"{P}/{k}", shared) for k in (SHARED_EVENTS, "scanner-2/events")]
+        assert SHARED_EVENTS == f"{SHARED_NAMESPACE}/events"
+        deadline = time.monotonic() + 20
+        while b"refused" not in shared.payloads():
+            assert time.monotonic() < deadline, "the scanner cannot read the shared events"
+            server.put(f"{P}/{SHARED_EVENTS}", b"refused")
+            server.put(f"{P}/scanner-2/events", b"scanner-2 event")
+            time.sleep(0.1)
+        time.sleep(0.3)
+        assert set(shared.payloads()) == {b"refused"}
         # What a subscriber can check on top of the ACL: the pose's timestamp names the server's session.
         assert {ts for _, _, ts in watched.samples} == {str(server.info.zid())}
-        for entity in (late_sub, header_pub, lines_pub, fake_status, fake_alive, nav_sub):
+        for entity in (late_sub, header_pub, lines_pub, fake_status, fake_alive, nav_sub, *shared_subs):
             entity.undeclare()
     for entity in (*subs, status, poses_pub):
         entity.undeclare()

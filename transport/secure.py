@@ -36,6 +36,9 @@ ROUTER_CERT = "router"
 SERVER = "server"
 # Topics the server publishes (images are images/<kind>); everything a navigation client may read.
 OUTPUT_TOPICS = ("poses", "images/*", "metrics", "events")
+# Where the server publishes the events of scanner ids it keeps no namespace for (those it refused): the
+# server's ``SHARED_NAMESPACE``. A refused scanner must be able to read why.
+SHARED_EVENTS = "_server/events"
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 
@@ -114,7 +117,8 @@ def access_control(plan: SitePlan) -> dict:
 
     - a scanner sends ``put`` on its own ``header`` and ``lines``, plus what the header's AdvancedPublisher
       declares under ``header/@adv/**`` (a cache queryable and its replies, a liveliness token); it queries
-      its own ``status`` and ``alive`` and may read its own outputs (a console). It receives the server's
+      its own ``status`` and ``alive`` and may read its own outputs (a console) and ``<prefix>/_server/events``,
+      where the server says why it refused a header. It receives the server's
       subscriptions to its input, history queries for its header, status replies and the ``alive`` token.
     - the server (only when it is a client of a separate router: the embedded router *is* the server, and
       the ACL applies to remote principals only) puts outputs, answers ``status``, holds ``alive``,
@@ -143,6 +147,8 @@ def access_control(plan: SitePlan) -> dict:
         # would think nobody listens and send nothing.
         server_side = [f"{p}/*/header", f"{p}/*/lines", f"{ns}/header", f"{ns}/lines"]
         server_adv = [f"{p}/*/header/@adv/**", adv]
+        # Its own outputs, and the shared events: those of a refused header (session_refused) go there.
+        own_outputs = [f"{ns}/{t}" for t in OUTPUT_TOPICS] + [f"{p}/{SHARED_EVENTS}"]
         rules += [
             _rule(f"{rid}:publish", ["put"], ["ingress"], [f"{ns}/header", f"{ns}/lines"]),
             # The header's AdvancedPublisher: a cache queryable and a liveliness token under header/@adv,
@@ -172,8 +178,8 @@ def access_control(plan: SitePlan) -> dict:
                 ["egress"],
                 [f"{ns}/status", f"{ns}/alive", f"{p}/*/status", f"{p}/*/alive"],
             ),
-            _rule(f"{rid}:read-own", ["declare_subscriber"], ["ingress"], [f"{ns}/{t}" for t in OUTPUT_TOPICS]),
-            _rule(f"{rid}:read-own-in", ["put"], ["egress"], [f"{ns}/{t}" for t in OUTPUT_TOPICS]),
+            _rule(f"{rid}:read-own", ["declare_subscriber"], ["ingress"], own_outputs),
+            _rule(f"{rid}:read-own-in", ["put"], ["egress"], own_outputs),
         ]
         policies.append({"id": f"policy:{rid}", "subjects": [subject(sc)], "rules": [r["id"] for r in rules[first:]]})
 
