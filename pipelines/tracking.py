@@ -13,6 +13,7 @@ lag behind accelerating motion; the default model here is the discrete white-noi
 from __future__ import annotations
 
 import functools
+import math
 from collections import deque
 from dataclasses import dataclass, field
 from typing import ClassVar, NamedTuple
@@ -39,6 +40,7 @@ __all__ = [
     "Tracker",
     "TrackerSettings",
     "assign",
+    "constellation_jump",
     "WhiteNoiseAcceleration",
     "assignment_cost",
     "gaussian_log_likelihood",
@@ -112,6 +114,59 @@ def assign(cost: np.ndarray, allowed: np.ndarray | None = None) -> dict[int, int
     return {int(r): int(c) for r, c in zip(rows, cols, strict=True) if allowed is None or allowed[r, c]}
 
 
+def constellation_jump(
+    predicted_mm: np.ndarray, candidates_mm: np.ndarray, min_jump_mm: float, tol_mm: float
+) -> tuple[np.ndarray, dict[int, int]] | None:
+    """The constellation check: did the devices jump together, all by one displacement?
+
+    A rigid jump of every device within one frame (the patient or the phantom moved; a looped recording
+    starting over) lets a track's gate take in a neighbour's new position: the assignment can then follow
+    the wrong devices with nothing unusual in any single track. The constellation gives it away: one
+    displacement puts more of the predictions on candidates than staying put does. Each track-candidate
+    difference is tried as that displacement; its support is the number of tracks with a candidate within
+    ``tol_mm`` of their displaced prediction.
+
+    Parameters
+    ----------
+    predicted_mm : (n, 2) float
+        Predicted in-plane positions (mm) of the live tracks.
+    candidates_mm : (K, 2) float
+        The frame's device-like candidates (mm, same axes).
+    min_jump_mm : float
+        Displacements at most this long are motion the tracks follow; 0 switches the check off.
+    tol_mm : float
+        How close a displaced prediction must come to a candidate to support the displacement.
+
+    Returns
+    -------
+    None, or ``(shift_mm (2,), {track: candidate})``
+        When some displacement longer than ``min_jump_mm`` is supported by both of two tracks, or by at
+        least three and half of more, and by more than the zero displacement: that displacement (the mean
+        of its supporting pairs) and the pairs it supports.
+    """
+    pred = np.asarray(predicted_mm, dtype=np.float64).reshape(-1, 2)
+    cand = np.asarray(candidates_mm, dtype=np.float64).reshape(-1, 2)
+    n = len(pred)
+    if min_jump_mm <= 0 or n < 2 or len(cand) < 2:
+        return None
+    diff = cand[None, :, :] - pred[:, None, :]  # (n, K, 2): every displacement a pair would mean
+    shifts = diff.reshape(-1, 2)
+    shifts = shifts[np.linalg.norm(shifts, axis=-1) > min_jump_mm]
+    if not len(shifts):
+        return None
+    off = np.linalg.norm(diff[None] - shifts[:, None, None, :], axis=-1)  # (M, n, K)
+    support = (off.min(axis=2) <= tol_mm).sum(axis=1)
+    stay = int((np.linalg.norm(diff, axis=-1).min(axis=1) <= tol_mm).sum())
+    best = int(np.argmax(support))
+    # Two tracks suffice for a pair; of more, a coincidence of two is likely (neighbours' displacements).
+    needed = 2 if n == 2 else max(3, math.ceil(n / 2))
+    if support[best] < needed or support[best] <= stay:
+        return None
+    pairs = assign(off[best], off[best] <= tol_mm)
+    shift = np.mean([diff[i, j] for i, j in pairs.items()], axis=0)
+    return shift, pairs
+
+
 @dataclass(frozen=True)
 class TrackerSettings:
     """Every tunable setting of a :class:`Tracker`, with its default, help and validation (the tracker
@@ -153,6 +208,16 @@ class TrackerSettings:
     slab_margin_mm: float = param(
         10.0, "divergence: lost when farther than half the slice thickness plus this from the frame's plane (mm)"
     )
+    constellation_jump_mm: float = param(
+        5.0,
+        "identity: when one displacement longer than this puts more devices on candidates than their "
+        "predictions do (a rigid jump of the constellation), every identity is reset (mm; 0: off)",
+    )
+    constellation_accel_mm_s2: float = param(
+        200.0,
+        "identity: the constellation check's allowance for smooth motion over a gap: the jump must also "
+        "exceed half this acceleration times the gap squared (mm/s^2)",
+    )
     identity_margin: float = param(
         9.0,
         "identity is kept only when every other association is this much less "
@@ -181,6 +246,16 @@ class TrackerSettings:
         check(self.nis_window >= 1, "nis_window", f"must be >= 1, got {self.nis_window}")
         check(0 < self.nis_p < 0.5, "nis_p", f"must be in (0, 0.5), got {self.nis_p}")
         check(self.slab_margin_mm >= 0, "slab_margin_mm", f"must be >= 0, got {self.slab_margin_mm}")
+        check(
+            self.constellation_accel_mm_s2 >= 0,
+            "constellation_accel_mm_s2",
+            f"must be >= 0, got {self.constellation_accel_mm_s2}",
+        )
+        check(
+            self.constellation_jump_mm >= 0,
+            "constellation_jump_mm",
+            f"must be >= 0, got {self.constellation_jump_mm}",
+        )
 
 
 class MotionModel:
@@ -802,8 +877,12 @@ class Tracker:
         pairs: dict[int, int] = {}
         ambiguous: set[int] = set()
         failures: dict[int, tuple[str, float, float] | None] = {}
+        resets: list[tuple[int, int]] = []
+        jumped = self._constellation_reset(live, cand, scores, geometry, coupling, time_s, events, resets)
+        if jumped is not None:
+            taken, live = jumped, []  # every live track was restarted or lost by the check
         h, offset = self._measurement(geometry, coupling)
-        if stack is not None and len(cand):
+        if live and stack is not None and len(cand):
             pred = stack.x @ h.T - offset
             dist_mm = _norm(pred[:, None] - cand[None])
             if len(scores) and not scores.min() > 0:
@@ -822,7 +901,6 @@ class Tracker:
             self._update(stack, pairs, innov, scores, h)
             checks = self._check_values([live[i] for i in pairs], geometry, stack.x[list(pairs)])
             failures = dict(zip(pairs, checks, strict=True))
-        resets: list[tuple[int, int]] = []
         for i, t in enumerate(live):
             j = pairs.get(i)
             if j is not None:
@@ -1171,6 +1249,73 @@ class Tracker:
             t = stack.tracks[i]
             t.kf.likelihood = like[k]
             t.updated(float(nis[k]), scores[j])
+
+    def _constellation_reset(
+        self,
+        live: list[Track],
+        cand: np.ndarray,
+        scores: np.ndarray,
+        geometry: PlaneGeometry,
+        coupling: np.ndarray | None,
+        time_s: float,
+        events: list[TrackEvent],
+        resets: list[tuple[int, int]],
+    ) -> set[int] | None:
+        """Apply :func:`constellation_jump` to the live tracks and this frame's device-like candidates.
+
+        The check takes the tracks with a settled velocity (three updates since their start). On a jump no
+        identity holds: each track the displacement puts on a candidate restarts there under a
+        new id (appended to ``resets``), every other live track is ``lost`` at its last good state (and
+        re-acquired later under a new id), and a ``constellation_jump`` event says so (appended to
+        ``events``). Returns the candidates taken, or None when there was no jump.
+        """
+        strong = np.flatnonzero(self._device_like(scores))
+        # Only tracks whose velocity has settled (three updates since a start) predict well enough to tell
+        # a jump: a just (re)started one predicts no motion at all, and would see one in any moving frame.
+        settled = [i for i, t in enumerate(live) if t.n_updates >= 3]
+        if len(settled) < 2 or len(strong) < 2:
+            return None
+        pred = np.stack([live[i].predicted_plane_mm(geometry, coupling) for i in settled])
+        cfg = self.settings
+        if cfg.constellation_jump_mm <= 0:
+            return None
+        # Over a gap (dropped frames) smooth motion drifts from the prediction as fast as the constellation
+        # may accelerate: the jump must be longer than that drift too.
+        gap_s = max(0.0, float(time_s) - max(live[i].good_time_s for i in settled))
+        min_jump_mm = cfg.constellation_jump_mm + 0.5 * cfg.constellation_accel_mm_s2 * gap_s**2
+        found = constellation_jump(pred, cand[strong], min_jump_mm, cfg.gate_min_mm)
+        if found is None:
+            return None
+        shift, placed = found
+        pairs = {settled[i]: k for i, k in placed.items()}
+        lost_ids = []
+        for i, t in enumerate(live):
+            k = pairs.get(i)
+            if k is not None:
+                j = int(strong[k])
+                resets.append((t.id, self._restart(t, geometry, cand[j], scores[j], time_s)))
+            else:
+                lost_ids.append(t.id)
+                t.revert()
+                t.state = DeviceState.LOST
+                t.score = 0.0
+        jump_mm = float(np.linalg.norm(shift))
+        events.append(
+            TrackEvent(
+                "constellation_jump",
+                None,
+                f"{len(pairs)} of {len(live)} devices jumped together by {jump_mm:.1f} mm in one frame: "
+                f"identities reset",
+                {
+                    "jump_mm": round(jump_mm, 3),
+                    "limit_mm": round(min_jump_mm, 3),
+                    "gap_s": round(gap_s, 3),
+                    "devices": len(pairs),
+                    "lost_ids": ",".join(str(i) for i in lost_ids),
+                },
+            )
+        )
+        return {int(strong[k]) for k in pairs.values()}
 
     def _diverged(self, t: Track, check_name: str, value: float, limit: float) -> TrackEvent:
         t.revert()
