@@ -1275,10 +1275,11 @@ class Tracker:
         settled = [i for i, t in enumerate(live) if t.n_updates >= 3]
         if len(settled) < 2 or len(strong) < 2:
             return None
-        pred = np.stack([live[i].predicted_plane_mm(geometry, coupling) for i in settled])
         cfg = self.settings
         if cfg.constellation_jump_mm <= 0:
             return None
+        h, offset = self._measurement(geometry, coupling)  # predicted_plane_mm of them all at once
+        pred = np.array([live[i].kf.x for i in settled]) @ h.T - offset
         # Over a gap (dropped frames) smooth motion drifts from the prediction as fast as the constellation
         # may accelerate: the jump must be longer than that drift too.
         gap_s = max(0.0, float(time_s) - max(live[i].good_time_s for i in settled))
