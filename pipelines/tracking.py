@@ -151,12 +151,12 @@ def constellation_jump(
         return None
     diff = cand[None, :, :] - pred[:, None, :]  # (n, K, 2): every displacement a pair would mean
     shifts = diff.reshape(-1, 2)
-    shifts = shifts[np.linalg.norm(shifts, axis=-1) > min_jump_mm]
+    shifts = shifts[_norm(shifts) > min_jump_mm]
     if not len(shifts):
         return None
-    off = np.linalg.norm(diff[None] - shifts[:, None, None, :], axis=-1)  # (M, n, K)
+    off = _norm(diff[None] - shifts[:, None, None, :])  # (M, n, K)
     support = (off.min(axis=2) <= tol_mm).sum(axis=1)
-    stay = int((np.linalg.norm(diff, axis=-1).min(axis=1) <= tol_mm).sum())
+    stay = int((_norm(diff).min(axis=1) <= tol_mm).sum())
     best = int(np.argmax(support))
     # Two tracks suffice for a pair; of more, a coincidence of two is likely (neighbours' displacements).
     needed = 2 if n == 2 else max(3, math.ceil(n / 2))
