@@ -35,9 +35,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from smarttrack.protocol.consistency import check_line
+from smarttrack.protocol.consistency import POSITION_TOLERANCE_MM, PlaneRotated, check_line, line_geometry
 from smarttrack.protocol.errors import ProtocolError
-from smarttrack.protocol.messages import AcqFlag, Event, Level, ReadoutLine, SequenceHeader
+from smarttrack.protocol.messages import AcqFlag, Event, Level, PlaneGeometry, ReadoutLine, SequenceHeader
 from smarttrack.protocol.timebase import MIN_TRS, TICK_TOLERANCE, infer_tick_us, tick_error
 from smarttrack.protocol.trajectory import RADIAL_FIT_TOLERANCE, fit_radial_line
 
@@ -100,9 +100,10 @@ def _angle_diff(a: float, b: float) -> float:
 class _OpenFrame:
     """Buffers of a frame being filled; profile slots are taken in arrival order."""
 
-    def __init__(self, header: SequenceHeader, plane: int, repetition: int, first_ns: int):
+    def __init__(self, header: SequenceHeader, plane: int, repetition: int, first_ns: int, geometry: PlaneGeometry):
         p, e = header.profiles_per_frame, header.n_echoes
         self.plane = plane
+        self.geometry = geometry  # its first line's plane: every line of the frame must carry the same
         self.repetition = repetition
         self.slots: dict[int, int] = {}  # profile number -> slot
         self.kspace = np.zeros((e, header.n_coils, p, header.n_samples), np.complex64)
@@ -130,8 +131,18 @@ class _OpenFrame:
         j = self.slots.get(profile)
         return j is not None and bool(self.received[echo, j])
 
-    def check_fits(self, profile: int, angle: float) -> None:
-        """ProtocolError if the line's profile would be one too many, or its spoke contradicts its echoes'."""
+    def check_fits(self, profile: int, angle: float, position_mm: tuple[float, float, float]) -> None:
+        """ProtocolError if the line's profile would be one too many, its spoke contradicts its echoes', or its
+        plane position is not the frame's (a plane moves between frames, never within one)."""
+        moved = max(abs(float(a) - float(b)) for a, b in zip(position_mm, self.geometry.position_mm, strict=True))
+        if moved > POSITION_TOLERANCE_MM:
+            raise ProtocolError(
+                "position",
+                (
+                    f"{tuple(position_mm)} differs from {self.geometry.position_mm} of the other lines of frame "
+                    f"{self.repetition} of plane {self.plane}: a plane may move between frames, not within one"
+                ),
+            )
         j = self.slots.get(profile)
         if j is None:
             if len(self.slots) >= self.angles.size:
@@ -243,6 +254,7 @@ class _OpenFrame:
             first_line_ns=self.first_ns,
             last_line_ns=self.last_ns,
             lines_duplicate=self.duplicates,
+            line_geometry=self.geometry,
         )
 
 
@@ -264,7 +276,8 @@ class FrameAssembler:
         ``lines_stale`` (a line of a frame already completed: refused), ``lines_late`` (those of them their
         frame lacked when it completed, or whose frame is too old to tell: they came too late; the rest of
         ``lines_stale`` were resent copies), ``lines_rejected`` (contradicts the header, one profile too
-        many, a traj that is no radial line), ``frames_completed``, ``frames_incomplete``,
+        many, a traj that is no radial line, a plane position not its frame's), ``lines_rotated`` (those of them whose
+        plane was rotated away from the header's), ``frames_completed``, ``frames_incomplete``,
         ``frames_tick_mismatch``.
     notes : list of AssemblyNote
         Everything learned about the stream so far, in order (see :meth:`take_notes`).
@@ -324,8 +337,10 @@ class FrameAssembler:
         """
         try:
             check_line(line, self.header)
-        except ProtocolError:
+        except ProtocolError as exc:
             self.counters["lines_rejected"] += 1
+            if isinstance(exc, PlaneRotated):
+                self.counters["lines_rotated"] += 1
             raise
         idx = line.idx
         key = (idx.slice, idx.repetition)
@@ -340,12 +355,14 @@ class FrameAssembler:
             try:
                 angle, center, measured = self._spoke(line)
                 if frame is not None:
-                    frame.check_fits(idx.kspace_encode_step_1, angle)
+                    frame.check_fits(idx.kspace_encode_step_1, angle, line.position)
             except ProtocolError:
                 self.counters["lines_rejected"] += 1
                 raise
             if frame is None:
-                frame = self._open[key] = _OpenFrame(self.header, idx.slice, idx.repetition, received_ns)
+                frame = self._open[key] = _OpenFrame(
+                    self.header, idx.slice, idx.repetition, received_ns, line_geometry(line, self.header)
+                )
                 self._newest[idx.slice] = idx.repetition
             if frame.put(line, angle, center, measured, received_ns, self._tr_count):
                 self._tr_count += 1

@@ -227,7 +227,7 @@ class PlaneFollow(Stage):
         i = frame.plane
         if i not in self._commanded:
             return
-        seen = getattr(frame, "geometry", None) or ctx.header.planes[i]
+        seen = frame.geometry
         if seen != self._observed.get(i):
             self._observed[i] = seen
             self._commanded[i] = seen

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from smarttrack.protocol.messages import SequenceHeader
+from smarttrack.protocol.messages import PlaneGeometry, SequenceHeader
 
 __all__ = ["Frame", "header_spokes"]
 
@@ -65,6 +65,11 @@ class Frame:
         Receive clock (Unix-epoch ns) of the first and the last line of the frame.
     lines_duplicate : int
         Lines that arrived a second time (the first copy was kept).
+    line_geometry : PlaneGeometry or None
+        The plane as the frame's lines carry it (``position``, ``read_dir``, ``phase_dir``, ``slice_dir``):
+        where this frame was acquired, which may differ from ``header.planes[plane]`` by a translation when
+        the scanner moved the plane during the measurement. None: the header's plane (a hand-built frame).
+        Stages read :attr:`geometry`.
     outputs : dict
         Where stages put their results for later stages, keyed by a short name (see each stage).
     previous : dict
@@ -92,6 +97,17 @@ class Frame:
     outputs: dict[str, Any] = field(default_factory=dict)
     previous: dict[str, Any] = field(default_factory=dict)
     bridged: bool = False
+    line_geometry: PlaneGeometry | None = None
+
+    @property
+    def geometry(self) -> PlaneGeometry:
+        """The plane this frame was acquired in: its lines' geometry, else the header's ``planes[plane]``.
+
+        Every in-plane position of this frame maps to scanner coordinates through this geometry, never
+        through the header's: a plane moved between frames (automatic slice tracking) keeps the tracks in
+        scanner coordinates right.
+        """
+        return self.line_geometry if self.line_geometry is not None else self.header.planes[self.plane]
 
     @property
     def measurement_uid(self) -> str:

@@ -60,7 +60,7 @@ def _image(frame: Frame, kind: str, data: np.ndarray) -> Image:
         kind=kind,
         data=data,
         pixel_spacing_mm=header.pixel_mm,
-        geometry=header.planes[frame.plane],
+        geometry=frame.geometry,
     )
 
 
@@ -556,7 +556,7 @@ class PhaseCorrelation(_PlannedStage):
         velocity = frame.previous.get("motion_hint_mm_s") if self.params.motion_compensation else None
         if velocity is not None:
             # Shift every profile back to the frame's mid-time: S_j e^{+2 pi i k . v tau_j}.
-            geometry = ctx.header.planes[frame.plane]
+            geometry = frame.geometry
             v_px = np.array([geometry.read_dir, geometry.phase_dir]) @ velocity / np.array(ctx.header.pixel_mm)
             phase = np.exp(1j * (self._k_tau(pattern) @ v_px.astype(np.float32))).astype(np.complex64)
             k = k * (phase[0] if len(pattern.groups) == 1 else phase[pattern.echo_group][:, None])

@@ -190,6 +190,7 @@ class TrackerStage(Stage):
         self._init_frames = p.init_frames or header.acceleration
         self._init_sum: dict[int, np.ndarray] = {}
         self._init_count: dict[int, int] = {}
+        self._init_uv: dict[int, np.ndarray] = {}  # per plane: its prescribed centre in the summed frames' (u, v)
         self._motion_coupling = p.motion_coupling
         self._state_path = checkpoint_path(ctx.state_dir, header.measurement_uid) if ctx.state_dir else None
         self._checkpoint_failed = False
@@ -200,7 +201,9 @@ class TrackerStage(Stage):
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         header = ctx.header
-        geometry = header.planes[frame.plane]
+        # The frame's own plane: a plane the scanner moved between frames maps its in-plane positions from
+        # where it now is, so the tracks (in scanner mm) stay where the device is.
+        geometry = frame.geometry
         events = frame.outputs.setdefault("events", [])
         if self._resume_pending and self._state_path is not None:
             self._resume_pending = False
@@ -332,6 +335,12 @@ class TrackerStage(Stage):
     def _accumulate(self, frame: Frame, ctx: ChainContext, events: list) -> None:
         pl = frame.plane
         product = frame.outputs["pc_product"]
+        # The sum is in pixels of the plane: a plane moved in-plane during the initialization would smear it,
+        # so the sum starts again from the moved plane (a through-plane move keeps the pixels).
+        uv = np.asarray(frame.geometry.to_plane_mm(np.asarray(ctx.header.planes[pl].position_mm)))
+        if pl in self._init_sum and not np.allclose(self._init_uv.get(pl, uv), uv, atol=1e-3):
+            del self._init_sum[pl]
+        self._init_uv[pl] = uv
         if pl not in self._init_sum:
             self._init_sum[pl] = np.zeros_like(product, dtype=np.float64)
             self._init_count[pl] = 0
@@ -355,7 +364,7 @@ class TrackerStage(Stage):
                 )
             )
             return
-        geometry = ctx.header.planes[pl]
+        geometry = frame.geometry
         plane_mm = pixels_to_plane_mm(ctx.header, cands.rows, cands.cols)
         scores = cands.values / self._init_count[pl]
         # The sum says which devices there are; moving devices are where this frame's candidates put them.

@@ -8,19 +8,44 @@ counts, the ``idx`` ranges (any profile numbering: a profile in range belongs to
 against ``header.is_echo_reversed(contrast)``, the centre sample against ``header.echo_center(contrast)``
 for lines without ``traj`` (a line with ``traj`` is placed by its traj, which is the truth; its
 ``center_sample`` is informational), and the plane directions.
+
+The plane's geometry may change during a measurement by a translation only (protocol/README.md, "Plane
+geometry during a measurement"): a line's ``position`` is where its plane is now, and may differ from the
+header's; its directions must be the header's plane's (:data:`DIRECTION_TOLERANCE`), as the templates were
+simulated for that orientation. A rotated plane is refused (:class:`PlaneRotated`); a rotation needs a new
+measurement (a new header).
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from .errors import ProtocolError
-from .messages import AcqFlag, ReadoutLine, SequenceHeader
+from .messages import AcqFlag, PlaneGeometry, ReadoutLine, SequenceHeader
 
-__all__ = ["check_line", "CENTER_TOLERANCE", "DIRECTION_TOLERANCE"]
+__all__ = [
+    "CENTER_TOLERANCE",
+    "DIRECTION_TOLERANCE",
+    "POSITION_TOLERANCE_MM",
+    "PlaneRotated",
+    "check_line",
+    "line_geometry",
+    "moved_planes",
+]
 
+# Largest difference of a unit direction component from the header's plane (about 0.06 degrees): what float32
+# geometry in an MRD file keeps, far below any rotation that would change a template.
 DIRECTION_TOLERANCE = 1e-3
+# Lines of one frame whose plane centres differ by more than this (mm, per axis) were not acquired in one plane:
+# float32 positions of a plane 200 mm off-centre keep 2e-5 mm.
+POSITION_TOLERANCE_MM = 0.01
 # A line's integer centre matches a (possibly fractional) header centre when it is less than one sample away:
 # an integer header centre must match exactly, a fractional one (64.5) by either neighbour.
 CENTER_TOLERANCE = 1.0
+
+
+class PlaneRotated(ProtocolError):
+    """A line's plane directions are not its header plane's: the scanner rotated the plane mid-measurement."""
 
 
 def check_line(line: ReadoutLine, header: SequenceHeader) -> None:
@@ -61,4 +86,36 @@ def check_line(line: ReadoutLine, header: SequenceHeader) -> None:
     for name in ("read_dir", "phase_dir", "slice_dir"):
         got, want = getattr(line, name), getattr(plane, name)
         if max(abs(float(a) - float(b)) for a, b in zip(got, want, strict=True)) > DIRECTION_TOLERANCE:
-            raise ProtocolError(name, f"{tuple(got)} differs from plane {idx.slice}'s {tuple(want)}")
+            raise PlaneRotated(
+                name,
+                f"{tuple(got)} differs from plane {idx.slice}'s {tuple(want)}: the templates cover the header's "
+                "orientation only; a rotated plane needs a new measurement (header)",
+            )
+
+
+def line_geometry(line: ReadoutLine, header: SequenceHeader) -> PlaneGeometry:
+    """The plane a line that passed :func:`check_line` was acquired in: its ``position``, and the header's
+    plane directions (equal to the line's within :data:`DIRECTION_TOLERANCE`; the header's exact ones keep the
+    orientation the templates were made for). The header's own geometry object when nothing moved."""
+    plane = header.planes[line.idx.slice]
+    position = tuple(float(v) for v in line.position)
+    if max(abs(a - b) for a, b in zip(position, plane.position_mm, strict=True)) <= POSITION_TOLERANCE_MM / 10:
+        return plane
+    return PlaneGeometry((position[0], position[1], position[2]), plane.read_dir, plane.phase_dir, plane.slice_dir)
+
+
+def moved_planes(old: SequenceHeader, new: SequenceHeader) -> tuple[int, ...] | None:
+    """Indices of the planes ``new`` moves if it differs from ``old`` only in plane positions (a re-sent header
+    after a translation), else None (also when nothing differs, or the directions do)."""
+    if old.measurement_uid != new.measurement_uid or len(old.planes) != len(new.planes):
+        return None
+    moved = tuple(i for i, (a, b) in enumerate(zip(old.planes, new.planes, strict=True)) if a != b)
+    if not moved or replace(new, planes=old.planes) != old:
+        return None
+    for i in moved:
+        a, b = old.planes[i], new.planes[i]
+        for name in ("read_dir", "phase_dir", "slice_dir"):
+            got, want = getattr(b, name), getattr(a, name)
+            if max(abs(float(x) - float(y)) for x, y in zip(got, want, strict=True)) > DIRECTION_TOLERANCE:
+                return None
+    return moved

@@ -55,6 +55,7 @@ from typing import Any
 
 from smarttrack.pipelines.assembly import FrameAssembler, LateLine
 from smarttrack.pipelines.frame import Frame
+from smarttrack.protocol.consistency import PlaneRotated, moved_planes
 from smarttrack.protocol.errors import ProtocolError
 from smarttrack.protocol.messages import AcqFlag, Level, ReadoutLine, SequenceHeader
 
@@ -703,6 +704,8 @@ class MeasurementSession:
             }
             if isinstance(exc, LateLine) and exc.late:  # its frame was processed without it
                 self.events.emit(self.scanner, Level.WARNING, "line_late", str(exc), **context)
+            elif isinstance(exc, PlaneRotated):  # the templates do not cover the new orientation
+                self.events.emit(self.scanner, Level.ERROR, "plane_rotated", str(exc), **context)
             else:
                 self.events.emit(self.scanner, Level.WARNING, "line_rejected", str(exc), **context)
             frames = []
@@ -892,6 +895,20 @@ class SessionManager:
         cur = self.current.get(scanner)
         if cur is not None and cur.state in State.ACTIVE and cur.header == header:
             self.counters.add("headers_repeated")
+            return None
+        moved = None if cur is None or cur.state not in State.ACTIVE else moved_planes(cur.header, header)
+        if moved is not None:
+            # A plane translated mid-measurement, the header sent again: the lines carry where each plane is
+            # now, so the running session (its templates, its tracks) goes on.
+            self.counters.add("headers_planes_moved")
+            self.events.emit(
+                scanner,
+                Level.INFO,
+                "header_planes_moved",
+                f"header of measurement {header.measurement_uid} moves plane(s) {list(moved)}: session continues",
+                measurement_uid=header.measurement_uid,
+                planes=",".join(str(i) for i in moved),
+            )
             return None
         resources = self._resources_of(header)
         refusal = self._refusal(scanner, cur, resources)

@@ -217,7 +217,7 @@ def test_an_operator_move_of_the_plane_is_where_the_next_request_starts():
     header = _header()
     stage, ctx = _stage(header, confirm_frames=1, min_interval_s=0.0, planes=(0,))
     frame = _frame(header, 0, 0, _pose((0.0, 2.0, 0.0)))
-    frame.geometry = dataclasses.replace(CORONAL, position_mm=(0.0, 2.0, 0.0))  # the scanner's plane now
+    frame.line_geometry = dataclasses.replace(CORONAL, position_mm=(0.0, 2.0, 0.0))  # the scanner's plane now
     stage.process(frame, ctx)
     assert frame.outputs["plane_requests"] == []  # the plane the frame shows already holds the tip
 
