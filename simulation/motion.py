@@ -13,7 +13,7 @@ import numpy as np
 
 from .phantom import rotation_matrix
 
-__all__ = ["RigidMotion", "sweep_phase", "insertion_path"]
+__all__ = ["RigidMotion", "bending_insertion", "sweep_phase", "insertion_path"]
 
 Pose = tuple[np.ndarray, np.ndarray]  # rotations (n, 3, 3), translations (n, 3) mm
 
@@ -80,6 +80,17 @@ class RigidMotion:
         return cls(pose, pivot_mm)
 
     @classmethod
+    def breathing(cls, axis, amplitude_mm: float, frequency_hz: float, pivot_mm=(0.0, 0.0, 0.0)) -> RigidMotion:
+        """Respiratory translation along ``axis``: ``amplitude_mm sin(2 pi f t)`` (peak-to-peak twice it)."""
+        a = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
+
+        def pose(t):
+            s = amplitude_mm * np.sin(2 * np.pi * frequency_hz * t)
+            return np.broadcast_to(np.eye(3), (t.size, 3, 3)), s[:, None] * a
+
+        return cls(pose, pivot_mm)
+
+    @classmethod
     def chaos(
         cls,
         seed: int,
@@ -136,5 +147,31 @@ def insertion_path(tip0_mm, direction, depth_mm: float, peak_speed_mm_s: float, 
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
         s = depth_mm * (1 - np.cos(sweep_phase(t, lo, hi, period_s))) / 2
         return tip0 + s[:, None] * d
+
+    return path
+
+
+def bending_insertion(
+    tip0_mm, direction, bend_dir, speed_mm_s: float, bend_radius_mm: float, duration_s: float, motion: RigidMotion
+):
+    """A needle tip advanced at constant ``speed_mm_s`` for ``duration_s`` (then held) along a circular arc.
+
+    The arc starts at ``tip0_mm`` along ``direction`` and curves towards ``bend_dir`` (made orthogonal to it)
+    with radius ``bend_radius_mm``: after a path length ``s`` the tip has deviated by about ``s^2 / (2 R)``.
+    The tissue's ``motion`` (breathing) is applied on top. Returns ``f(t) -> (n, 3)``.
+    """
+    d = np.asarray(direction, dtype=np.float64) / np.linalg.norm(direction)
+    b = np.asarray(bend_dir, dtype=np.float64)
+    b = b - (b @ d) * d
+    b /= np.linalg.norm(b)
+    tip0 = np.asarray(tip0_mm, dtype=np.float64)
+
+    def path(t):
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        s = speed_mm_s * np.clip(t, 0.0, duration_s)
+        phi = s / bend_radius_mm
+        body = tip0 + bend_radius_mm * (np.sin(phi)[:, None] * d + (1 - np.cos(phi))[:, None] * b)
+        rot, trans = motion.pose_at(t)
+        return np.einsum("nij,nj->ni", rot, body - motion.pivot_mm) + motion.pivot_mm + trans
 
     return path

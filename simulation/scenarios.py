@@ -4,6 +4,9 @@
 moved along B0 (feet-head) at up to 40 mm/s, rocked in the coronal plane, or moved and rotated with abrupt
 velocity changes. ``needle-*``: a 20 G titanium/nitinol needle in tissue, stationary, or inserted and retracted
 along B0 or at 45 degrees to it. ``dualplane-needle``: an oblique needle with coronal and sagittal frames interleaved.
+``needle-insertion``: a 20 G needle with mandrin advanced at 2 mm/s for 60 s, 15 degrees out of the coronal plane and
+slowly bending out of the sagittal one, with 10 mm feet-head breathing at 0.25 Hz on top; coronal and sagittal
+frames interleaved. It leaves both initial slabs: the scenario of automatic slice tracking.
 Geometry scales with the header's FOV so a small test header keeps the object in view.
 """
 
@@ -19,9 +22,9 @@ import numpy as np
 
 from smarttrack.forward.devices import DeviceModel, make_device
 from smarttrack.forward.spins import SimulationGrid
-from smarttrack.protocol.messages import CORONAL, SAGITTAL, ReadoutLine, SequenceHeader
+from smarttrack.protocol.messages import CORONAL, SAGITTAL, PlaneGeometry, ReadoutLine, SequenceHeader
 
-from .motion import RigidMotion, insertion_path
+from .motion import RigidMotion, bending_insertion, insertion_path
 from .phantom import Background, CoilModel, Ellipsoid, FieldModel, Phantom
 from .sequence import paper_header
 from .stream import DeviceTrack, StreamSimulator
@@ -41,8 +44,11 @@ class FrameTruth:
     time_s: float
     position_mm: np.ndarray  # (n_devices, 3) scanner
     plane_mm: np.ndarray  # (n_devices, 2) (u, v) from the plane's FOV centre
+    # The plane the frame was acquired in, when the stream recorded it (a moving plane); None: the header's.
+    geometry: PlaneGeometry | None = None
 
     def to_record(self) -> dict:
+        extra = {} if self.geometry is None else {"plane_geometry": _geometry_record(self.geometry)}
         return {
             "measurement_uid": self.measurement_uid,
             "plane": self.plane,
@@ -52,7 +58,24 @@ class FrameTruth:
                 {"id": i, "position_mm": [float(v) for v in p], "plane_mm": [float(v) for v in q]}
                 for i, (p, q) in enumerate(zip(self.position_mm, self.plane_mm, strict=True))
             ],
+            **extra,
         }
+
+
+def _geometry_record(g: PlaneGeometry) -> dict:
+    return {
+        "position_mm": list(g.position_mm),
+        "read_dir": list(g.read_dir),
+        "phase_dir": list(g.phase_dir),
+        "slice_dir": list(g.slice_dir),
+    }
+
+
+def _geometry_of(r: dict | None) -> PlaneGeometry | None:
+    if r is None:
+        return None
+    vec = {k: tuple(float(v) for v in r[k]) for k in ("position_mm", "read_dir", "phase_dir", "slice_dir")}
+    return PlaneGeometry(**vec)  # type: ignore[arg-type]
 
 
 @dataclass
@@ -114,6 +137,7 @@ class GroundTruth:
                         time_s=float(r["time_s"]),
                         position_mm=np.array([d["position_mm"] for d in devs], dtype=np.float64).reshape(-1, 3),
                         plane_mm=np.array([d["plane_mm"] for d in devs], dtype=np.float64).reshape(-1, 2),
+                        geometry=_geometry_of(r.get("plane_geometry")),
                     )
                 )
             except (KeyError, TypeError, ValueError) as exc:
@@ -286,6 +310,39 @@ def _dualplane(h, rng, duration_s):
     return _needle_scenario(h, rng, (0.3, 0.3, 1.0), (0.0, 0.0, 0.0))
 
 
+# needle-insertion: the insertion and the breathing on top (issue's numbers: 20 G needle with mandrin).
+INSERTION_SPEED_MM_S = 2.0
+INSERTION_DURATION_S = 60.0
+INSERTION_OUT_OF_PLANE_DEG = 15.0
+INSERTION_BEND_RADIUS_MM = 800.0  # 120 mm of path deviate 9 mm (8.6 degrees): out of the sagittal slab too
+BREATHING_AMPLITUDE_MM = 5.0  # 10 mm peak to peak, feet-head (z, B0)
+BREATHING_HZ = 0.25
+
+
+@_register("needle-insertion", (CORONAL, SAGITTAL), 600)
+def _needle_insertion(h, rng, duration_s):
+    fov = h.fov_mm[0]
+    a = np.deg2rad(INSERTION_OUT_OF_PLANE_DEG)
+    d = np.array([0.0, np.sin(a), np.cos(a)])  # in the sagittal plane, 15 degrees out of the coronal one
+    needle = make_device("needle", direction=tuple(d))
+    e1 = np.asarray(needle.params["bevel_dir"])
+    spin = rng.uniform(-np.pi, np.pi)
+    true = make_device(
+        "needle",
+        direction=tuple(d),
+        bevel_dir=tuple(np.cos(spin) * e1 + np.sin(spin) * np.cross(d, e1)),
+        cannula_ppm=190.0 * rng.uniform(0.95, 1.05),
+        mandrin_ppm=600.0 * rng.uniform(0.95, 1.05),
+    )
+    # The tip starts in both slabs, a quarter FOV feet-wards, off the pixel grid.
+    tip0 = np.array([0.0, 0.0, -0.24 * fov]) + rng.uniform(-0.4, 0.4, 3)
+    tissue = RigidMotion.breathing((0.0, 0.0, 1.0), BREATHING_AMPLITUDE_MM, BREATHING_HZ)
+    path = bending_insertion(
+        tip0, d, (1.0, 0.0, 0.0), INSERTION_SPEED_MM_S, INSERTION_BEND_RADIUS_MM, INSERTION_DURATION_S, tissue
+    )
+    return _tissue(fov), tissue, [DeviceTrack(true, path)], needle
+
+
 def _default_grid(name: str) -> SimulationGrid:
     # The stream's own lattice: coarser than the paper's template grid (speed), larger for needles so the
     # shaft shows beyond the tip.
@@ -312,7 +369,7 @@ def make_scenario(
     ----------
     name : str
         ``spheres-stationary``, ``spheres-linear``, ``spheres-rotate``, ``spheres-chaos``,
-        ``needle-stationary``, ``needle-straight``, ``needle-45``, ``dualplane-needle``.
+        ``needle-stationary``, ``needle-straight``, ``needle-45``, ``dualplane-needle``, ``needle-insertion``.
     n_frames : int, optional
         Undersampled frames in all (planes interleaved); default per scenario.
     seed : int
@@ -362,6 +419,15 @@ def make_scenario(
         stamp_tick_us=stamp_tick_us,
     )
     truth = GroundTruth(_frame_truth(sim), position_fn=lambda t: sim.positions_at(t))
+
+    def record_plane(g: int, geometry: PlaneGeometry) -> None:
+        # The plane each frame was acquired in, as the stream ran (it may follow plane requests).
+        f = truth.frames[g]
+        truth.frames[g] = FrameTruth(
+            f.measurement_uid, f.plane, f.frame, f.time_s, f.position_mm, geometry.to_plane_mm(f.position_mm), geometry
+        )
+
+    sim.on_frame = record_plane
     return Scenario(name, header, device, len(tracks), n, sim, truth)
 
 

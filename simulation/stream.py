@@ -23,6 +23,13 @@ A neighbourhood is simulated once for all profiles ("state") and reused: in-plan
 ramp of it plus the B0 gradient's frequency change, through-slice motion selects states on a grid of slice
 offsets (``slice_step_mm``) and interpolates between the two nearest. The local background pattern is the
 one at the state's creation and travels with the device.
+
+Planes that move (a scanner honouring plane requests): :meth:`StreamSimulator.request_plane` queues a new
+geometry for a plane, applied from a later frame on, as a scanner applies a new slice position at the start of
+a frame, never within one. A frame's lines then carry the moved plane (``position``), its background and
+devices are simulated where that plane now is, and :attr:`StreamSimulator.geometries` records the plane each
+frame used. Only translations are applied: a rotated request is refused, as the tracker's templates (and a
+scanner mid-measurement) keep the orientation.
 """
 
 from __future__ import annotations
@@ -37,7 +44,8 @@ from smarttrack.forward.devices import DeviceModel
 from smarttrack.forward.forecast import forecast_echo, separable_background_echo
 from smarttrack.forward.spins import SimulationGrid, device_spins
 from smarttrack.forward.timing import sample_times_s, white_marker_kz_rad_per_mm
-from smarttrack.protocol.messages import AcqFlag, EncodingIdx, ReadoutLine, SequenceHeader, flags_of
+from smarttrack.protocol.consistency import DIRECTION_TOLERANCE
+from smarttrack.protocol.messages import AcqFlag, EncodingIdx, PlaneGeometry, ReadoutLine, SequenceHeader, flags_of
 from smarttrack.protocol.trajectory import radial_trajectory
 
 from .motion import RigidMotion
@@ -81,10 +89,12 @@ def background_lines(
     k: np.ndarray,
     t_s: np.ndarray,
     kz: np.ndarray,
+    geometry: PlaneGeometry | None = None,
 ) -> np.ndarray:
     """Analytic background of ``n`` lines: ``k`` ``(n, S, 2)``, ``t_s`` ``(n, S)`` after excitation,
-    ``kz`` ``(n,)`` rad/mm, pose per line -> ``(n, n_coils, S)`` complex128."""
-    geom = header.planes[plane]
+    ``kz`` ``(n,)`` rad/mm, pose per line -> ``(n, n_coils, S)`` complex128; in ``geometry`` (default the
+    header's plane ``plane``)."""
+    geom = header.planes[plane] if geometry is None else geometry
     px = np.asarray(header.pixel_mm)
     read, phase, normal = (np.asarray(v, dtype=np.float64) for v in (geom.read_dir, geom.phase_dir, geom.slice_dir))
     p0 = np.asarray(geom.position_mm, dtype=np.float64)
@@ -113,6 +123,7 @@ class _Ref:
     z_mm: float  # first slice offset seen: the slice-offset grid is anchored there
     rot: np.ndarray  # phantom pose at that time (local background)
     trans: np.ndarray
+    geometry: PlaneGeometry  # the plane at that time (states depend on its orientation only)
 
 
 class StreamSimulator:
@@ -193,6 +204,16 @@ class StreamSimulator:
         self._times = sample_times_s(header)
         self._kz = white_marker_kz_rad_per_mm(header)
         self._refs: dict[tuple[int, int], _Ref] = {}
+        # Planes as the scanner acquires them now, requests waiting for their frame, and the plane of every
+        # frame simulated so far (global frame order).
+        self._current = list(header.planes)
+        self._pending: list[tuple[int, int, PlaneGeometry]] = []  # (first frame, plane, geometry)
+        self._next_frame = 0
+        self.geometries: list[PlaneGeometry] = []
+        self.n_requests_applied = 0
+        self.n_requests_refused = 0
+        # Called with (global frame, its plane geometry) as each frame starts (the scenario's truth).
+        self.on_frame: Callable[[int, PlaneGeometry], None] | None = None
         self._states: dict[tuple[int, int, int], np.ndarray] = {}
         self.state_seconds = 0.0
 
@@ -233,6 +254,46 @@ class StreamSimulator:
             return np.zeros((t.size, 0, 3))
         return np.stack([tr.position_at(t) for tr in self.tracks], axis=1)
 
+    # -- moving planes -----------------------------------------------------------------------------
+    def request_plane(self, plane: int, geometry: PlaneGeometry, latency_frames: int = 0) -> bool:
+        """Move ``plane`` to ``geometry`` from the frame after the next ``latency_frames`` frames on.
+
+        The frame being streamed (its data are simulated when it starts) keeps its plane; with latency 0 the
+        next frame (of any plane) starts with the new geometry. A later request for the same plane replaces
+        an earlier one due at the same frame or after. Returns False (counted in ``n_requests_refused``) for a
+        plane index out of range or a geometry whose directions are not the header plane's: only
+        translations are honoured within a measurement.
+        """
+        if latency_frames < 0:
+            raise ValueError(f"latency_frames must be >= 0, got {latency_frames}")
+        if not 0 <= plane < self.n_planes or not _same_orientation(self.header.planes[plane], geometry):
+            self.n_requests_refused += 1
+            return False
+        due = self._next_frame + int(latency_frames)
+        self._pending = [q for q in self._pending if not (q[1] == plane and q[0] >= due)]
+        self._pending.append((due, plane, geometry))
+        return True
+
+    def geometry_of(self, g: int) -> PlaneGeometry:
+        """The plane frame ``g`` is (or will be) acquired in: as simulated, else the plane as it is now."""
+        if g < len(self.geometries):
+            return self.geometries[g]
+        return self._current[self.frame_of(g)[0]]
+
+    def _start_frame(self, g: int) -> PlaneGeometry:
+        """Apply the requests due at frame ``g`` and record the plane it uses."""
+        due = [q for q in self._pending if q[0] <= g]
+        if due:
+            self._pending = [q for q in self._pending if q[0] > g]
+            for _, plane, geometry in sorted(due, key=lambda q: q[0]):
+                self._current[plane] = geometry
+                self.n_requests_applied += 1
+        geom = self._current[self.frame_of(g)[0]]
+        if g == len(self.geometries):
+            self.geometries.append(geom)
+        self._next_frame = g + 1
+        return geom
+
     # -- device neighbourhoods ---------------------------------------------------------------------
     def _state(self, i: int, plane: int, n: int) -> np.ndarray:
         key = (i, plane, n)
@@ -242,7 +303,7 @@ class StreamSimulator:
 
         t0 = time.perf_counter()
         h, ref, dev = self.header, self._refs[(i, plane)], self.tracks[i].model
-        geom = h.planes[plane]
+        geom = ref.geometry
         px = np.asarray(h.pixel_mm)
         sp = self.grid.spacing_mm
         centre_mm = sp * np.round(ref.uv_mm / sp)
@@ -308,15 +369,18 @@ class StreamSimulator:
         logger.debug("device %d plane %d slice state %d (%.2f mm) in %.2f s", i, plane, n, z_off, dt)
         return out
 
-    def _device_lines(self, i: int, plane: int, prof, echo, t_line, pos_mm) -> np.ndarray:
-        """Device ``i``'s contribution ``(L, S)`` (unit coil) to the lines of one frame."""
+    def _device_lines(
+        self, i: int, plane: int, prof, echo, t_line, pos_mm, geom: PlaneGeometry | None = None
+    ) -> np.ndarray:
+        """Device ``i``'s contribution ``(L, S)`` (unit coil) to the lines of one frame acquired in ``geom``
+        (default the header's plane)."""
         h = self.header
-        geom = h.planes[plane]
+        geom = h.planes[plane] if geom is None else geom
         uv = geom.to_plane_mm(pos_mm)
         z = geom.slice_offset_mm(pos_mm)
         if (i, plane) not in self._refs:
             rot, trans = self.phantom_motion.pose_at(t_line[:1])
-            self._refs[(i, plane)] = _Ref(uv[0].copy(), float(z[0]), rot, trans)
+            self._refs[(i, plane)] = _Ref(uv[0].copy(), float(z[0]), rot, trans, geom)
         ref = self._refs[(i, plane)]
         q = (z - ref.z_mm) / self.slice_step_mm
         n0 = np.floor(q + 1e-9).astype(int)
@@ -348,21 +412,24 @@ class StreamSimulator:
         prof, echo, t_line = self.frame_lines(g)
         pos = self.positions_at(t_line)[:, i]
         coil = self.background.coils.at(pos)  # (L, C)
-        return coil[:, :, None] * self._device_lines(i, plane, prof, echo, t_line, pos)[:, None, :]
+        geom = self.geometry_of(g)
+        return coil[:, :, None] * self._device_lines(i, plane, prof, echo, t_line, pos, geom)[:, None, :]
 
     def frame_kspace(self, g: int, rng: np.random.Generator | None = None) -> tuple[np.ndarray, ...]:
         """Forward-order data of frame ``g``: ``(profiles, echoes, times, data (L, n_coils, S) complex64)``."""
         h = self.header
         plane, _ = self.frame_of(g)
+        geom = self.geometry_of(g)
         prof, echo, t_line = self.frame_lines(g)
         rot, trans = self.phantom_motion.pose_at(t_line)
         k = self._k[echo, prof]
         t_rel = self._times[echo]
-        data = background_lines(self.background, h, plane, rot, trans, k, t_rel, self._kz[echo])
+        data = background_lines(self.background, h, plane, rot, trans, k, t_rel, self._kz[echo], geom)
         pos = self.positions_at(t_line)  # (L, n_dev, 3)
         for i in range(len(self.tracks)):
             coil = self.background.coils.at(pos[:, i])  # (L, C)
-            data += coil[:, :, None] * self._device_lines(i, plane, prof, echo, t_line, pos[:, i])[:, None, :]
+            lines = self._device_lines(i, plane, prof, echo, t_line, pos[:, i], geom)
+            data += coil[:, :, None] * lines[:, None, :]
         if self.sigma > 0 and rng is not None:
             noise = rng.standard_normal((*data.shape, 2), dtype=np.float32) * np.float32(self.sigma / np.sqrt(2))
             data += noise[..., 0] + 1j * noise[..., 1]
@@ -376,10 +443,13 @@ class StreamSimulator:
         reverse_bit = AcqFlag.IS_REVERSE.bit
         # The wire's centre is forward order, per echo (MRD files count it in acquisition order instead).
         centres = [int(round(h.echo_center(e))) for e in range(h.n_echoes)]
+        self._next_frame, self.geometries = 0, []
         for g in range(self.n_frames):
             plane, rep = self.frame_of(g)
-            geom = h.planes[plane]
+            geom = self._start_frame(g)
             prof, echo, t_line, data = self.frame_kspace(g, rng)
+            if self.on_frame is not None:
+                self.on_frame(g, geom)
             n = prof.size
             for j in range(n):
                 flags = 0
@@ -415,3 +485,11 @@ class StreamSimulator:
                 )
                 counter += 1
                 yield float(t_line[j]), line
+
+
+def _same_orientation(a: PlaneGeometry, b: PlaneGeometry) -> bool:
+    """Whether ``b`` has ``a``'s read, phase and slice directions (within the protocol's tolerance)."""
+    return all(
+        float(np.max(np.abs(np.subtract(getattr(a, n), getattr(b, n))))) <= DIRECTION_TOLERANCE
+        for n in ("read_dir", "phase_dir", "slice_dir")
+    )
