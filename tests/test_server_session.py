@@ -569,3 +569,63 @@ def test_a_bridged_header_change_keeps_tracking_and_identities_with_a_cold_templ
     assert {d.id for d in first_new.poses} == {d.id for d in last_old.poses} or "identity_reset" in codes
     ig = evaluate_integrity(sc.truth, [pose_record(pose_frame(p.item, p.result)) for p in processed], codes)
     assert ig.silent_swaps == 0 and ig.tracking_off == 0, ig.text()
+
+
+def test_a_plane_moved_mid_measurement_keeps_the_session_and_its_tracks(tmp_path):
+    """The small spheres stream; at frame 10 the scanner moves the coronal plane 3 mm along read and 2 mm
+    through-plane and sends the header again with the moved plane: the same session goes on (no
+    reconfiguration), the frames map through the plane their lines carry, and the five tracks keep their ids
+    and their accuracy."""
+    from pathlib import Path
+
+    from smarttrack.forward.spins import SimulationGrid
+    from smarttrack.pipelines.chain import parse_chain, read_chain_data
+    from smarttrack.server.configure import PipelineFactory
+    from smarttrack.simulation.scenarios import make_scenario
+
+    n_frames, moved_at = 24, 10
+    data = read_chain_data(Path(__file__).resolve().parents[1] / "configs" / "spheres.toml")
+    data["template"]["spacing_mm"] = 0.3  # coarser templates and stream than shipped: a quarter of the time
+    chain = parse_chain(data, "spheres-coarse.toml")
+    grid = SimulationGrid(spacing_mm=0.4, box_mm=(12.0, 12.0))
+    sc = make_scenario("spheres-linear", n_frames=n_frames, seed=5, header=small_header("m-move"), grid=grid)
+    header = sc.header
+    moved = dataclasses.replace(header.planes[0], position_mm=(3.0, 2.0, 0.0))
+    sc.simulator.request_plane(0, moved, latency_frames=moved_at)
+    lines = [line for _, line in sc.lines()]
+    assert lines[-1].position == moved.position_mm
+    per_frame = header.profiles_per_frame * header.n_echoes
+    sink = SessionSink()
+    events = EventLog(min_interval_s=0.0)
+    mgr = SessionManager(
+        PipelineFactory(chain, tmp_path / "cache"), sink.make_sink, events, SessionSettings(max_queued_frames=64)
+    )
+    session = mgr.on_header("s0", header)
+    assert wait_for(lambda: (mgr.poll(), session.state == State.STREAMING)[1], 120)
+    for f in range(n_frames):
+        if f == moved_at:
+            assert mgr.on_header("s0", dataclasses.replace(header, planes=(moved,))) is None
+        for i, line in enumerate(lines[f * per_frame : (f + 1) * per_frame]):
+            mgr.on_line("s0", line, 10**9 * f + i)
+        mgr.poll()
+    assert wait_for(lambda: (mgr.poll(), session.worker.n_processed == n_frames)[1], 60)
+    mgr.close()
+    assert mgr.current["s0"] is session and mgr.counters["sessions_started"] == 1
+    assert mgr.counters["headers_planes_moved"] == 1
+    evs = _events(events)
+    assert [e.context["planes"] for e in evs if e.code == "header_planes_moved"] == ["0"]
+    done = sink.by_session[id(session)]
+    assert [p.item.frame for p in done] == list(range(n_frames))
+    assert [p.item.geometry for p in done] == [header.planes[0]] * moved_at + [moved] * (n_frames - moved_at)
+    assert done[-1].result.images[0].geometry == moved
+    ids = {tuple(sorted(d.id for d in p.result.poses)) for p in done}
+    assert len(ids) == 1 and len(next(iter(ids))) == 5  # initialized once, the same five tracks throughout
+    codes = {e.code for p in done for e in p.result.events}
+    assert sum(e.code == "tracking_initialized" for p in done for e in p.result.events) == 1
+    assert not codes & {"identity_reset", "track_lost", "track_diverged"}, codes
+    # Accuracy after the move, in-plane (x, z of the coronal plane): each track on its nearest true marker.
+    for p in done[moved_at:]:
+        true = sc.truth.position_at(p.item.time_s)
+        for d in p.result.poses:
+            err = np.linalg.norm(np.subtract(d.position_mm, true)[:, [0, 2]], axis=1)  # y: not measured
+            assert err.min() < 1.0, (p.item.frame, d.id, err.min())
