@@ -34,6 +34,7 @@ __all__ = ["LoopFrame", "LoopRun", "closed_loop", "main"]
 
 DEFAULT_CHAIN = "needle-insertion"
 DEFAULT_SCENARIO = "needle-insertion"
+SLAB_MM = 15.0  # the paper's slice thickness, for a figure drawn from a --json file
 
 
 @dataclass(frozen=True)
@@ -165,6 +166,29 @@ def _record(scenario, frame, result, g: int, device: int) -> LoopFrame:
     )
 
 
+def load_runs(path: str | Path) -> list[LoopRun]:
+    """The runs of a ``--json`` file."""
+    runs = []
+    for r in json.loads(Path(path).read_text()):
+        s = r["summary"]
+        frames = [
+            LoopFrame(**{**f, "plane_positions_mm": tuple(tuple(p) for p in f["plane_positions_mm"])})
+            for f in r["frames"]
+        ]
+        runs.append(
+            LoopRun(
+                s["follow"],
+                s["latency_frames"],
+                frames,
+                s["requests_applied"],
+                s["requests_refused"],
+                s["lines_rejected"],
+                s["wall_s"],
+            )
+        )
+    return runs
+
+
 def figure(runs: list[LoopRun], path: str | Path, slab_mm: float) -> Path:
     """Through-plane tip position with the planes' positions (one panel per run), and the error over time."""
     from .plotting import pyplot
@@ -185,6 +209,9 @@ def figure(runs: list[LoopRun], path: str | Path, slab_mm: float) -> Path:
         ax.set_ylabel("through-plane mm")
         ax.set_title(("with" if run.follow else "without") + " plane following", fontsize=10)
         ax.legend(fontsize=7, loc="upper left", ncol=2)
+        depth = ax.twinx()  # the insertion itself: the tip feet-head, breathing on top, in the planes
+        depth.plot(t, true[:, 2], color="0.5", lw=0.6)
+        depth.set_ylabel("tip feet-head z mm (grey)", fontsize=8, color="0.4")
     ax = axes[-1]
     for run in runs:
         t = np.array([f.time_s for f in run.frames])
@@ -219,7 +246,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", choices=("follow", "fixed"), default=None, help="one run only")
     p.add_argument("--json", default=None, metavar="FILE", help="write both runs' summaries and frames there")
     p.add_argument("--figure", default=None, metavar="PNG", help="draw the runs there (needs the plots extra)")
+    p.add_argument("--from-json", default=None, metavar="FILE", help="draw --figure from a --json file, run nothing")
     args = p.parse_args(argv)
+    if args.from_json:
+        runs = load_runs(args.from_json)
+        for run in runs:
+            print(json.dumps(run.summary()))
+        if args.figure:
+            print(f"figure: {figure(runs, args.figure, SLAB_MM)}")
+        return 0
     planes = SCENARIOS[args.scenario].planes
     runs = []
     for follow in (True, False):

@@ -2,6 +2,7 @@
 
 smart-client stream --scenario spheres-linear [--frames N] [--realtime | --fast] [--rate X] [--loop]
 smart-client stream --mrd FILE.h5 [--scanner ID]
+smart-client stream --scenario needle-insertion --follow [--follow-latency-frames 1] [--truth FILE]
 """
 
 from __future__ import annotations
@@ -92,6 +93,8 @@ def prepare(streamer: Streamer, source: LineSource, wait_server_s: float, wait_c
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.follow:
+        return run_following(args)
     try:
         source = load_source(args)
         scanner_keys = keys.ScannerKeys(args.prefix, args.scanner)
@@ -112,6 +115,54 @@ def run(args: argparse.Namespace) -> int:
         lines = looped(source, None) if args.loop else source.lines
         stats = streamer.stream(lines, rate, stop=stop)
     print(summary(source, stats, rate))
+    return 0
+
+
+def run_following(args: argparse.Namespace) -> int:
+    """A simulated scanner that honours plane requests (client/follow_stream.py): simulated as it streams."""
+    from smarttrack.simulation.scenarios import SCENARIOS, make_scenario
+    from smarttrack.simulation.sequence import small_header
+
+    from .follow_stream import PlaneRequestInbox, following_lines
+    from .streamer import LineSource
+
+    if not args.scenario or args.loop or args.follow_latency_frames < 0:
+        print("smart-client stream: --follow needs --scenario, no --loop, a latency >= 0", file=sys.stderr)
+        return 2
+    if args.scenario not in SCENARIOS:
+        print(f"smart-client stream: unknown scenario {args.scenario!r}", file=sys.stderr)
+        return 2
+    planes = SCENARIOS[args.scenario].planes
+    header = small_header(f"sim-{args.scenario}-{args.seed}-small", planes=planes) if args.small else None
+    total = None if args.frames is None else args.frames * len(planes)
+    sc = make_scenario(args.scenario, n_frames=total, seed=args.seed, header=header)
+    scanner_keys = keys.ScannerKeys(args.prefix, args.scanner)
+    inbox = PlaneRequestInbox(sc.header.measurement_uid)
+    rate = None if args.fast else args.rate
+    stop = stop_on_signals()
+    session = open_client_session(args, "stream")
+    if session is None:
+        return 1
+    with session, Streamer(session, scanner_keys, args.congestion) as streamer:
+        sub = session.declare_subscriber(scanner_keys.plane_request, inbox.on_sample)
+        try:
+            prepare(
+                streamer,
+                LineSource(sc.header, [], sc.truth, args.scenario, sc.n_devices),
+                args.wait_server_s,
+                args.wait_configured_s,
+            )
+            stats = streamer.stream(following_lines(sc, inbox, args.follow_latency_frames), rate, stop=stop)
+        finally:
+            sub.undeclare()
+    c = inbox.counts
+    print(
+        f"streamed {stats.lines_sent} lines of {args.scenario} [{sc.header.measurement_uid}] following plane "
+        f"requests: {c.received} received, {c.applied} applied, {c.refused} refused, {c.foreign} for another "
+        f"measurement, {c.malformed} malformed" + (" (interrupted)" if stats.interrupted else "")
+    )
+    if args.truth:
+        print(f"truth with the plane of every frame: {sc.truth.save(args.truth)}")
     return 0
 
 
@@ -138,6 +189,18 @@ def register(subparsers) -> None:
     pace.add_argument("--fast", action="store_true", help="as fast as the transport takes them")
     p.add_argument("--rate", type=float, default=1.0, help="speed factor of --realtime (default: %(default)s)")
     p.add_argument("--loop", action="store_true", help="repeat the source forever as one continuing measurement")
+    p.add_argument(
+        "--follow",
+        action="store_true",
+        help="honour plane requests (<prefix>/<scanner>/plane_request) as a scanner would; --scenario only",
+    )
+    p.add_argument(
+        "--follow-latency-frames",
+        type=int,
+        default=1,
+        help="with --follow: frames after the next one before a request applies (default: %(default)s)",
+    )
+    p.add_argument("--truth", default=None, metavar="FILE", help="with --follow: write the truth (JSON lines) there")
     add_stream_arguments(p)
     add_zenoh_arguments(p, "client")
     p.set_defaults(func=run)
