@@ -45,9 +45,9 @@ def _moved(geometry, by_mm):
     return dataclasses.replace(geometry, position_mm=position)
 
 
-def _insertion(n_frames, uid="geom"):
+def _insertion(n_frames, uid="geom", grid=GRID):
     header = small_header(uid, planes=(CORONAL, SAGITTAL))
-    return make_scenario("needle-insertion", n_frames=n_frames, seed=4, header=header, grid=GRID)
+    return make_scenario("needle-insertion", n_frames=n_frames, seed=4, header=header, grid=grid)
 
 
 def test_each_frame_carries_the_plane_its_lines_were_acquired_in():
@@ -99,7 +99,7 @@ def test_moved_planes_tells_a_translation_from_any_other_header_change():
 
 
 def test_the_simulator_applies_a_request_after_its_latency_and_records_the_plane_in_the_truth():
-    sc = _insertion(8)
+    sc = _insertion(8, grid=SimulationGrid(spacing_mm=0.6, box_mm=(12.0, 12.0)))  # no tracking: any signal does
     sim = sc.simulator
     moved = _moved(CORONAL, (0.0, 1.5, 0.0))
     lines = sc.lines()
