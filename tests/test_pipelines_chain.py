@@ -223,7 +223,8 @@ def test_every_shipped_chain_validates_its_data_flow():
         for stage in data["stage"]:
             if stage["name"] == "peak_refinement":
                 stage["method"] = "cancellation"
-        data["stage"].append({"name": "plane_follow", "device": 0})
+        if all(stage["name"] != "plane_follow" for stage in data["stage"]):  # needle-insertion has one
+            data["stage"].append({"name": "plane_follow", "device": 0})
         check_data_flow(parse_chain(data, name))
 
 
