@@ -1,7 +1,8 @@
 """``make bench``: speed and accuracy of the SMART pipeline on simulated streams (prints tables, no asserts).
 
     python -m smarttrack.client.bench [--frames N] [--speed-frames N]
-                                      [--only speed,mrd,eps,accuracy,kalman,metrics,integrity,crlb] [--json FILE]
+                                      [--only speed,mrd,eps,accuracy,kalman,lag,metrics,integrity,crlb,mismatch]
+                                      [--json FILE]
 
 - speed: per-stage p50 / p99 per frame at the paper's protocol (192 matrix, 4 echoes, 2 coils, 12 x 384
   samples), and measured in the same run, frame by frame, the compute floor: the bare finufft work one
@@ -15,6 +16,8 @@
 - eps: PC time and peak displacement against eps = 1e-6, to choose the finufft precision by measurement.
 - accuracy: the cases of configs/cases/accuracy.toml, every scenario through its chain against the ground truth.
 - kalman: spheres-linear with the paper's fixed noise, one white-noise-acceleration model, and the IMM.
+- lag: ``[--lag-snr 25]``: error and cross-correlation delay against the truth at rest, at 40 mm/s back and
+  forth and at 30 deg/s rotation (:mod:`smarttrack.client.lag_bench`).
 - metrics: what the server's Prometheus observations cost per frame of the paper protocol (48 lines, the
   spheres chain's 9 stages, 5 devices) and what one scrape costs.
 - integrity (not in the default run): ``--only integrity [--frames 128]``: spheres-linear and spheres-chaos
@@ -23,6 +26,9 @@
 - crlb (not in the default run): ``--only crlb [--scenarios spheres-stationary] [--crlb-snr 10,20,40]
   [--crlb-figure FILE]``: the detector's per-frame error against the Cramér-Rao bound over SNR
   (:mod:`smarttrack.client.crlb_bench`).
+- mismatch (not in the default run): ``--only mismatch [--frames N] [--scenarios radius-80,t2s-10]
+  [--mismatch-variants shipped,echoes 2-4]``: the ``spheres-mismatch-*`` scenarios (SNR 25) through the
+  spheres chain and its variants (:mod:`smarttrack.client.mismatch_bench`).
 """
 
 from __future__ import annotations
@@ -519,11 +525,15 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="smarttrack.client.bench", description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=None, help="frames per accuracy scenario (default: each's own)")
     parser.add_argument("--speed-frames", type=int, default=48, help="frames of the speed stream (default 48)")
-    parser.add_argument("--only", default="speed,mrd,eps,accuracy,kalman", help="sections to run")
+    parser.add_argument("--only", default="speed,mrd,eps,accuracy,kalman,lag", help="sections to run")
     parser.add_argument("--scenarios", default="", help="comma-separated subset of the accuracy table")
     parser.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
     parser.add_argument("--crlb-snr", default="10,15,20,25,40,60", help="SNRs of the crlb section")
     parser.add_argument("--crlb-figure", metavar="FILE", help="crlb section: also draw error and ratio vs SNR")
+    parser.add_argument("--lag-snr", type=float, default=25.0, help="SNR of the lag section (default 25)")
+    parser.add_argument(
+        "--mismatch-variants", default="", help="mismatch section: comma-separated chain variants (default all)"
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     sections = {s.strip() for s in args.only.split(",") if s.strip()}
@@ -566,6 +576,11 @@ def main(argv: list[str] | None = None) -> int:
                 f"{r['model']:38s} mean {r['mean_mm']:6.3f}  p95 {r['p95_mm']:6.3f}  max {r['max_mm']:6.3f} mm  "
                 f"lost {r['frames_lost']}  swaps {r['identity_swaps']}"
             )
+    if "lag" in sections:
+        from . import lag_bench
+
+        report["lag"] = lag_bench.bench_lag(snr=args.lag_snr, n_frames=args.frames)
+        lag_bench.print_lag(report["lag"])
     if "metrics" in sections:
         report["metrics"] = bench_metrics()
         _print_metrics(report["metrics"])
@@ -600,6 +615,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"figure: {args.crlb_figure}")
         report["crlb_interference"] = crlb_bench.bench_interference(scen[0])
         crlb_bench.print_interference(report["crlb_interference"])
+    if "mismatch" in sections:
+        from . import mismatch_bench
+
+        keys = [s for s in args.scenarios.split(",") if s] or None
+        variants = [s.strip() for s in args.mismatch_variants.split(",") if s.strip()] or None
+        report["mismatch"] = mismatch_bench.bench_mismatch(keys, variants, args.frames)
+        mismatch_bench.print_mismatch(report["mismatch"])
     print(f"\nbench took {time.perf_counter() - t_start:.0f} s")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -3,7 +3,8 @@
 Identities are fixed once, on the first evaluated frame, by the assignment of tracks to true devices that
 minimises the total distance; every later error is measured against that identity, so a swap shows up as
 error. A frame of a device is *lost* when its state is ``lost`` or its error exceeds ``loss_mm``; a loss
-episode is a run of lost frames, and its re-acquisition time is its length.
+episode is a run of lost frames, and its re-acquisition time is its length. :func:`tracking_lag` measures how
+far the tracked positions run behind the truth (the delay of their cross-correlation).
 """
 
 from __future__ import annotations
@@ -24,12 +25,15 @@ __all__ = [
     "AlignedTracks",
     "Evaluation",
     "Integrity",
+    "Lag",
     "align_poses",
     "evaluate_integrity",
+    "evaluate_lag",
     "evaluate_poses",
     "evaluate_tracks",
     "integrity_counts",
     "track_identity",
+    "tracking_lag",
 ]
 
 
@@ -231,6 +235,92 @@ def evaluate_poses(truth: GroundTruth, poses: list[dict], space: str = "auto", l
     """:func:`evaluate_tracks` of PoseFrame records against a GroundTruth (see :func:`align_poses`)."""
     a = align_poses(truth, poses, space)
     return evaluate_tracks(a.truth, a.estimate, a.states, a.times_s, loss_mm)
+
+
+@dataclass(frozen=True)
+class Lag:
+    """Delay of the tracked positions behind the truth, from their cross-correlation.
+
+    ``lag_frames`` > 0: the estimate follows the truth late (the estimate at frame ``f`` is closest to the
+    truth at ``f - lag_frames``); sub-frame by a parabola through the correlation peak. ``lag_ms`` is that
+    times the frame period ``frame_s``. ``correlation``: the normalised correlation at the peak (near 1 for a
+    well-defined lag). ``motion_mm``: RMS of the true positions about their means; below ``min_motion_mm``
+    (a device at rest) there is nothing to correlate and ``lag_frames`` / ``lag_ms`` / ``correlation`` are NaN.
+    """
+
+    n_frames: int
+    frame_s: float
+    motion_mm: float
+    lag_frames: float
+    lag_ms: float
+    correlation: float
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def tracking_lag(
+    truth: np.ndarray,
+    estimate: np.ndarray,
+    times_s: np.ndarray,
+    max_lag_frames: int = 10,
+    min_motion_mm: float = 0.5,
+) -> Lag:
+    """The cross-correlation delay of tracked positions against the truth, pooled over devices and axes.
+
+    Parameters
+    ----------
+    truth, estimate : (n_frames, n_devices, d) float
+        True and tracked positions (mm) of evenly spaced frames; tracks are paired with devices on the first
+        frame (:func:`track_identity`).
+    times_s : (n_frames,) float
+        Frame times; their median step is the frame period.
+    max_lag_frames : int
+        Delays searched, ``-max_lag_frames .. max_lag_frames``.
+    min_motion_mm : float
+        RMS motion below which no lag is defined.
+
+    The correlation at delay ``l`` is the normalised (Pearson) correlation of ``estimate[f]`` with
+    ``truth[f - l]`` over the frames where both exist, every device's and axis's mean over those frames
+    removed and the products summed over devices and axes.
+    """
+    truth = np.asarray(truth, dtype=np.float64)
+    estimate = np.asarray(estimate, dtype=np.float64)
+    times_s = np.asarray(times_s, dtype=np.float64)
+    if truth.ndim != 3 or estimate.shape != truth.shape or times_s.shape != truth.shape[:1]:
+        raise ValueError(f"truth {truth.shape}, estimate {estimate.shape}, times {times_s.shape} do not match")
+    n = truth.shape[0]
+    if n < 4:
+        raise ValueError(f"a lag needs at least 4 frames, got {n}")
+    frame_s = float(np.median(np.diff(times_s)))
+    x = truth[:, track_identity(truth[0], estimate[0])]
+    motion = float(np.sqrt(np.mean(np.sum((x - x.mean(axis=0)) ** 2, axis=-1))))
+    nan = float("nan")
+    if motion < min_motion_mm:
+        return Lag(n, frame_s, motion, nan, nan, nan)
+    max_lag = int(min(max_lag_frames, n - 3))
+    lags = np.arange(-max_lag, max_lag + 1)
+    corr = np.empty(lags.size)
+    for i, lag in enumerate(lags):
+        # estimate[f] against truth[f - lag] over the frames where both exist, each with its own means there
+        # (the means of the whole run would bias a motion that is not periodic within the run)
+        a, b = (estimate[lag:], x[: n - lag]) if lag >= 0 else (estimate[: n + lag], x[-lag:])
+        a, b = a - a.mean(axis=0), b - b.mean(axis=0)
+        corr[i] = np.sum(a * b) / np.sqrt(np.sum(a * a) * np.sum(b * b))
+    j = int(np.argmax(corr))
+    shift = 0.0
+    if 0 < j < lags.size - 1:
+        c0, c1, c2 = corr[j - 1], corr[j], corr[j + 1]
+        denom = c0 - 2 * c1 + c2
+        shift = 0.5 * (c0 - c2) / denom if denom < 0 else 0.0
+    lag_frames = float(lags[j] + shift)
+    return Lag(n, frame_s, motion, lag_frames, lag_frames * frame_s * 1e3, float(corr[j]))
+
+
+def evaluate_lag(truth: GroundTruth, poses: list[dict], space: str = "auto", **kwargs: Any) -> Lag:
+    """:func:`tracking_lag` of PoseFrame records against a GroundTruth (see :func:`align_poses`)."""
+    a = align_poses(truth, poses, space)
+    return tracking_lag(a.truth, a.estimate, a.times_s, **kwargs)
 
 
 @dataclass(frozen=True)

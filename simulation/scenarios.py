@@ -4,11 +4,14 @@
 moved along B0 (feet-head) at up to 40 mm/s, rocked in the coronal plane, or moved and rotated with abrupt
 velocity changes. ``needle-*``: a 20 G titanium/nitinol needle in tissue, stationary, or inserted and retracted
 along B0 or at 45 degrees to it. ``dualplane-needle``: an oblique needle with coronal and sagittal frames interleaved.
+``spheres-mismatch-*``: spheres-stationary at SNR 25 with one property of the devices or the background further
+from what the template assumes (:data:`MISMATCHES`); ``spheres-mismatch-none`` is their reference.
 Geometry scales with the header's FOV so a small test header keeps the object in view.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from collections.abc import Callable, Iterator
@@ -19,6 +22,7 @@ import numpy as np
 
 from smarttrack.forward.devices import DeviceModel, make_device
 from smarttrack.forward.spins import SimulationGrid
+from smarttrack.forward.timing import GAMMA_BAR_HZ_PER_T
 from smarttrack.protocol.messages import CORONAL, SAGITTAL, ReadoutLine, SequenceHeader
 
 from .motion import RigidMotion, insertion_path
@@ -26,9 +30,21 @@ from .phantom import Background, CoilModel, Ellipsoid, FieldModel, Phantom
 from .sequence import paper_header
 from .stream import DeviceTrack, StreamSimulator
 
-__all__ = ["SCENARIOS", "Scenario", "GroundTruth", "FrameTruth", "make_scenario", "write_mrd"]
+__all__ = [
+    "MISMATCHES",
+    "MISMATCH_SNR",
+    "SCENARIOS",
+    "Mismatch",
+    "Scenario",
+    "GroundTruth",
+    "FrameTruth",
+    "make_scenario",
+    "mismatch_field",
+    "write_mrd",
+]
 
 DEFAULT_SNR = 40.0
+MISMATCH_SNR = 25.0  # the mismatch scenarios' default: a new user's stream, not the goals' SNR 40
 
 
 @dataclass(frozen=True)
@@ -155,17 +171,18 @@ class Scenario:
 
 @dataclass(frozen=True)
 class _Spec:
-    build: Callable[..., tuple]
+    build: Callable[..., tuple]  # (header, rng, duration_s) -> (phantom, motion, tracks, device[, FieldModel])
     planes: tuple
     n_frames: int
+    snr: float = DEFAULT_SNR
 
 
 SCENARIOS: dict[str, _Spec] = {}
 
 
-def _register(name: str, planes: tuple, n_frames: int):
+def _register(name: str, planes: tuple, n_frames: int, snr: float = DEFAULT_SNR):
     def deco(fn):
-        SCENARIOS[name] = _Spec(fn, planes, n_frames)
+        SCENARIOS[name] = _Spec(fn, planes, n_frames, snr)
         return fn
 
     return deco
@@ -204,12 +221,20 @@ def _markers(fov: float, rng: np.random.Generator) -> np.ndarray:
     return base + jitter
 
 
-def _sphere_tracks(points: np.ndarray, motion: RigidMotion, rng: np.random.Generator) -> list[DeviceTrack]:
+def _sphere_tracks(
+    points: np.ndarray,
+    motion: RigidMotion,
+    rng: np.random.Generator,
+    radius_scale: float = 1.0,
+    chi_scale: float = 1.0,
+) -> list[DeviceTrack]:
     # The real markers are not the tracker's model: 5000 ppm is the paper's estimate, and ball sizes vary.
     tracks = []
     for j in range(len(points)):
         model = make_device(
-            "sphere", radius_mm=0.25 * rng.uniform(0.96, 1.04), delta_chi_ppm=rng.uniform(4500.0, 5500.0)
+            "sphere",
+            radius_mm=0.25 * radius_scale * rng.uniform(0.96, 1.04),
+            delta_chi_ppm=chi_scale * rng.uniform(4500.0, 5500.0),
         )
         tracks.append(DeviceTrack(model, (lambda t, j=j: motion.apply(points[j : j + 1], t)[:, 0])))
     return tracks
@@ -243,6 +268,79 @@ def _spheres_chaos(h, rng, duration_s):
         int(rng.integers(2**31)), duration_s, ((1, 0, 0), (0, 0, 1)), (0, 1, 0), bound_mm=min(15.0, 0.2 * fov)
     )
     return _agarose(fov), motion, _sphere_tracks(_markers(fov, rng), motion, rng), make_device("sphere")
+
+
+@dataclass(frozen=True)
+class Mismatch:
+    """How a mismatch scenario's spheres and background differ from spheres-stationary's (and so from the
+    template: a 0.25 mm sphere of 5000 ppm in a uniform background of T2* 30 ms, on resonance).
+
+    ``radius_scale`` / ``chi_scale`` multiply every sphere's radius / susceptibility (each keeps its +-4 % /
+    4500-5500 ppm spread); ``f0_hz``: the background's off-resonance at the plane centre (default 12 Hz);
+    ``gradient_ppm_per_cm``: the B0 gradient's magnitude, along the default gradient's direction (default
+    0.15 Hz/mm = 0.023 ppm/cm at 1.5 T); ``t2star_ms``: the T2* of every phantom compartment (default 35 and
+    50 ms); ``slab_offset_mm``: every sphere's centre this far from the slab centre (default within +-0.8 mm).
+    None keeps spheres-stationary's value.
+    """
+
+    radius_scale: float = 1.0
+    chi_scale: float = 1.0
+    f0_hz: float | None = None
+    gradient_ppm_per_cm: float | None = None
+    t2star_ms: float | None = None
+    slab_offset_mm: float | None = None
+    what: str = "spheres-stationary at SNR 25"
+
+
+MISMATCHES: dict[str, Mismatch] = {
+    "none": Mismatch(),
+    "radius-80": Mismatch(radius_scale=0.8, what="sphere radius -20 %"),
+    "radius-120": Mismatch(radius_scale=1.2, what="sphere radius +20 %"),
+    "chi-70": Mismatch(chi_scale=0.7, what="susceptibility -30 %"),
+    "chi-130": Mismatch(chi_scale=1.3, what="susceptibility +30 %"),
+    "b0-50hz": Mismatch(f0_hz=50.0, what="B0 offset 50 Hz"),
+    "gradient-1ppm": Mismatch(gradient_ppm_per_cm=1.0, what="B0 gradient 1 ppm/cm"),
+    "t2s-10": Mismatch(t2star_ms=10.0, what="T2* 10 ms"),
+    "t2s-30": Mismatch(t2star_ms=30.0, what="T2* 30 ms"),
+    "t2s-50": Mismatch(t2star_ms=50.0, what="T2* 50 ms"),
+    "offslab-2mm": Mismatch(slab_offset_mm=2.0, what="spheres 2 mm off the slab centre"),
+}
+
+
+def mismatch_field(h: SequenceHeader, m: Mismatch) -> FieldModel:
+    """The background off-resonance of mismatch ``m`` at ``h``'s field strength."""
+    default = FieldModel()
+    grad = np.asarray(default.gradient_hz_per_mm, dtype=np.float64)
+    if m.gradient_ppm_per_cm is not None:
+        hz_per_mm = m.gradient_ppm_per_cm * 1e-6 * GAMMA_BAR_HZ_PER_T * h.field_strength_t / 10.0
+        grad = grad / np.linalg.norm(grad) * hz_per_mm
+    return FieldModel(
+        default.f0_hz if m.f0_hz is None else float(m.f0_hz), (float(grad[0]), float(grad[1]), float(grad[2]))
+    )
+
+
+def _register_mismatch(key: str, m: Mismatch) -> None:
+    def build(h: SequenceHeader, rng, duration_s):
+        fov = h.fov_mm[0]
+        phantom = _agarose(fov)
+        if m.t2star_ms is not None:
+            phantom = Phantom(
+                tuple(dataclasses.replace(e, t2star_ms=m.t2star_ms) for e in phantom.ellipsoids), phantom.pivot_mm
+            )
+        points = _markers(fov, rng)
+        if m.slab_offset_mm is not None:
+            normal = np.asarray(h.planes[0].slice_dir, dtype=np.float64)
+            centre = np.asarray(h.planes[0].position_mm, dtype=np.float64)
+            points = points + np.outer(m.slab_offset_mm - (points - centre) @ normal, normal)
+        motion = RigidMotion.stationary()
+        tracks = _sphere_tracks(points, motion, rng, m.radius_scale, m.chi_scale)
+        return phantom, motion, tracks, make_device("sphere"), mismatch_field(h, m)
+
+    SCENARIOS[f"spheres-mismatch-{key}"] = _Spec(build, (CORONAL,), 32, MISMATCH_SNR)
+
+
+for _key, _m in MISMATCHES.items():
+    _register_mismatch(_key, _m)
 
 
 def _needle_scenario(h, rng, direction, tip0_frac, moving=True):
@@ -312,7 +410,8 @@ def make_scenario(
     ----------
     name : str
         ``spheres-stationary``, ``spheres-linear``, ``spheres-rotate``, ``spheres-chaos``,
-        ``needle-stationary``, ``needle-straight``, ``needle-45``, ``dualplane-needle``.
+        ``needle-stationary``, ``needle-straight``, ``needle-45``, ``dualplane-needle``,
+        ``spheres-mismatch-<key>`` for each key of :data:`MISMATCHES`.
     n_frames : int, optional
         Undersampled frames in all (planes interleaved); default per scenario.
     seed : int
@@ -320,8 +419,8 @@ def make_scenario(
     header : SequenceHeader, optional
         Default: the paper's protocol with the scenario's planes. Must have the planes the scenario needs.
     snr : float, optional
-        Fully sampled echo-1 image SNR (see :func:`smarttrack.simulation.stream.noise_sigma`); default 40;
-        ``float('inf')`` for no noise.
+        Fully sampled echo-1 image SNR (see :func:`smarttrack.simulation.stream.noise_sigma`); default the
+        scenario's (40; 25 for ``spheres-mismatch-*``); ``float('inf')`` for no noise.
     grid : SimulationGrid, optional
         Device-neighbourhood lattice of the stream.
     background : Background, optional
@@ -345,16 +444,16 @@ def make_scenario(
         raise ValueError(f"n_frames must be >= 1, got {n_frames}")
     rng = np.random.default_rng(seed)
     duration = n * header.profiles_per_frame * header.tr_ms * 1e-3
-    phantom, motion, tracks, device = spec.build(header, rng, duration)
+    phantom, motion, tracks, device, *offres = spec.build(header, rng, duration)
     if background is None:
-        background = Background(phantom, CoilModel.default(header.n_coils), FieldModel())
+        background = Background(phantom, CoilModel.default(header.n_coils), offres[0] if offres else FieldModel())
     sim = StreamSimulator(
         header,
         background,
         tracks,
         motion,
         n_frames=n,
-        snr=DEFAULT_SNR if snr is None else snr,
+        snr=spec.snr if snr is None else snr,
         seed=int(rng.integers(2**31)),
         grid=grid or _default_grid(name),
         slice_step_mm=1.0 if "needle" in name else 0.5,

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from smarttrack.pipelines.evaluation import evaluate_tracks, track_identity
+from smarttrack.pipelines.evaluation import evaluate_tracks, track_identity, tracking_lag
 from smarttrack.protocol.messages import DeviceState
 
 T, L = DeviceState.TRACKING, DeviceState.LOST
@@ -46,3 +46,36 @@ def test_track_identity_pairs_tracks_with_the_nearest_devices_overall():
     np.testing.assert_array_equal(est[np.argsort(identity)], est[[0, 2, 1]])  # tracks in device order
     with pytest.raises(ValueError, match="devices, d"):
         track_identity(truth, est[:2])
+
+
+def _back_and_forth(t_s):
+    """Two devices 20 mm apart moving back and forth along x (amplitude 15 mm, period 4 s): (n, 2, 2) mm."""
+    x = 15.0 * np.sin(2 * np.pi * t_s / 4.0)
+    return np.stack([np.stack([x, 0 * x], -1), np.stack([x + 20.0, 0 * x + 5.0], -1)], axis=1)
+
+
+@pytest.mark.parametrize("delay_frames", [0.0, 1.5, -0.7, 3.0])
+def test_tracking_lag_finds_the_delay_of_the_estimate_behind_the_truth(delay_frames):
+    dt = 0.1
+    t = np.arange(120) * dt
+    truth = _back_and_forth(t)
+    rng = np.random.default_rng(4)
+    est = _back_and_forth(t - delay_frames * dt)[:, ::-1] + rng.normal(0, 0.1, truth.shape)  # tracks swapped order
+    lag = tracking_lag(truth, est, t)
+    assert lag.frame_s == pytest.approx(dt)
+    assert lag.lag_frames == pytest.approx(delay_frames, abs=0.1)
+    assert lag.lag_ms == pytest.approx(delay_frames * 100.0, abs=10.0)
+    assert lag.correlation > 0.95 and lag.motion_mm > 5.0
+
+
+def test_tracking_lag_is_undefined_at_rest():
+    t = np.arange(32) * 0.1
+    truth = np.broadcast_to(np.array([[0.0, 0.0], [10.0, 0.0]]), (32, 2, 2))
+    est = truth + np.random.default_rng(2).normal(0, 0.1, truth.shape)
+    lag = tracking_lag(truth, est, t)
+    assert lag.motion_mm < 0.5 and np.isnan(lag.lag_frames) and np.isnan(lag.lag_ms)
+
+
+def test_tracking_lag_rejects_mismatched_shapes():
+    with pytest.raises(ValueError, match="do not match"):
+        tracking_lag(np.zeros((4, 2, 2)), np.zeros((4, 2, 2)), np.zeros(3))

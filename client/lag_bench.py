@@ -1,0 +1,65 @@
+"""Tracking lag: how far the tracked positions run behind the truth at rest and in motion.
+
+``python -m smarttrack.client.bench --only lag [--frames N] [--lag-snr 25]``
+
+spheres-stationary, spheres-linear (40 mm/s back and forth) and spheres-rotate (30 deg/s) through the shipped
+``spheres`` chain at SNR ``--lag-snr`` (default 25, the issue's condition; the scenarios' own is 40): the
+tracked error (mean, p95) and the delay of the cross-correlation of the tracked positions with the truth
+(:func:`smarttrack.pipelines.evaluation.tracking_lag`), in frames and ms. At rest there is no motion to
+correlate, and no lag.
+"""
+
+from __future__ import annotations
+
+DEFAULT_SCENARIOS = ("spheres-stationary", "spheres-linear", "spheres-rotate")
+MOTION = {
+    "spheres-stationary": "at rest",
+    "spheres-linear": "40 mm/s back and forth",
+    "spheres-rotate": "rotation 30 deg/s",
+}
+
+
+def bench_lag(scenarios=DEFAULT_SCENARIOS, snr: float = 25.0, n_frames: int | None = None, seed: int = 0) -> list:
+    """One row per scenario: error and lag of the shipped spheres chain (module docstring)."""
+    from smarttrack.pipelines.evaluation import evaluate_lag
+    from smarttrack.simulation.scenarios import make_scenario
+
+    from .mismatch_bench import chain_with, evaluate_lines
+
+    rows = []
+    for name in scenarios:
+        sc = make_scenario(name, n_frames=n_frames, seed=seed, snr=snr)
+        lines = [line for _, line in sc.lines()]
+        ev, poses, p50 = evaluate_lines(sc, lines, chain_with("spheres"))
+        lag = evaluate_lag(sc.truth, poses)
+        rows.append(
+            {
+                "scenario": name,
+                "motion": MOTION.get(name, ""),
+                "snr": snr,
+                "frames": sc.n_frames,
+                "mean_mm": ev.mean_mm,
+                "p95_mm": ev.p95_mm,
+                "frames_lost": ev.frames_lost,
+                "identity_swaps": ev.identity_swaps,
+                **{f"lag_{k}" if not k.startswith("lag") else k: v for k, v in lag.as_dict().items()},
+            }
+        )
+    return rows
+
+
+def print_lag(rows: list) -> None:
+    if not rows:
+        return
+    print(f"\n== tracking lag (configs/spheres.toml, SNR {rows[0]['snr']:g}; cross-correlation with the truth) ==")
+    print(
+        f"{'scenario':20s} {'motion':24s} {'frames':>6s} {'mean':>6s} {'p95':>6s} {'lost':>4s} {'swaps':>5s} "
+        f"{'motion':>7s} {'lag fr':>7s} {'lag ms':>7s} {'corr':>6s}"
+    )
+    for r in rows:
+        print(
+            f"{r['scenario']:20s} {r['motion']:24s} {r['frames']:6d} {r['mean_mm']:6.3f} {r['p95_mm']:6.3f} "
+            f"{r['frames_lost']:4d} {r['identity_swaps']:5d} {r['lag_motion_mm']:7.2f} {r['lag_frames']:7.2f} "
+            f"{r['lag_ms']:7.1f} {r['lag_correlation']:6.3f}"
+        )
+    print("(mm; motion = RMS of the true positions about their mean; lag > 0: the estimate behind the truth)")
