@@ -27,8 +27,8 @@
   [--crlb-figure FILE]``: the detector's per-frame error against the Cramér-Rao bound over SNR
   (:mod:`smarttrack.client.crlb_bench`).
 - mismatch (not in the default run): ``--only mismatch [--frames N] [--scenarios radius-80,t2s-10]
-  [--mismatch-variants shipped,echoes 2-4]``: the ``spheres-mismatch-*`` scenarios (SNR 25) through the
-  spheres chain and its variants (:mod:`smarttrack.client.mismatch_bench`).
+  [--mismatch-variants shipped,echoes 2-4] [--mismatch-seeds 0,1]``: the ``spheres-mismatch-*`` scenarios
+  (SNR 25) through the spheres chain and its variants (:mod:`smarttrack.client.mismatch_bench`).
 """
 
 from __future__ import annotations
@@ -534,6 +534,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--mismatch-variants", default="", help="mismatch section: comma-separated chain variants (default all)"
     )
+    parser.add_argument("--mismatch-seeds", default="0,1", help="mismatch section: scenario seeds (default 0,1)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     sections = {s.strip() for s in args.only.split(",") if s.strip()}
@@ -620,7 +621,8 @@ def main(argv: list[str] | None = None) -> int:
 
         keys = [s for s in args.scenarios.split(",") if s] or None
         variants = [s.strip() for s in args.mismatch_variants.split(",") if s.strip()] or None
-        report["mismatch"] = mismatch_bench.bench_mismatch(keys, variants, args.frames)
+        seeds = [int(v) for v in args.mismatch_seeds.split(",") if v.strip()]
+        report["mismatch"] = mismatch_bench.bench_mismatch(keys, variants, args.frames, seeds)
         mismatch_bench.print_mismatch(report["mismatch"])
     print(f"\nbench took {time.perf_counter() - t_start:.0f} s")
     if args.json:

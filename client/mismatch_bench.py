@@ -30,6 +30,7 @@ VARIANTS: dict[str, dict[str, dict[str, Any]]] = {
     "cancellation": {"peak_refinement": {"method": "cancellation"}},
 }
 MATCHED = "matched"  # the template simulated for the true property (where the template has a parameter for it)
+MATCHED_ECHOES = "matched, 2-4"  # that template and the product of echoes 2-4
 CHAIN = "spheres"
 PREFIX = "spheres-mismatch-"
 NOMINAL_RADIUS_MM = 0.25
@@ -94,11 +95,11 @@ def bench_mismatch(
     keys: list[str] | None = None,
     variants: list[str] | None = None,
     n_frames: int | None = None,
-    seed: int = 0,
+    seeds: tuple[int, ...] | list[int] = (0,),
     matched: bool = True,
 ) -> list[dict]:
-    """One row per mismatch case (``keys``: a subset of the MISMATCHES keys) and chain variant (module
-    docstring)."""
+    """One row per mismatch case (``keys``: a subset of the MISMATCHES keys), seed and chain variant (module
+    docstring); a seed draws other sphere positions, sizes, susceptibilities and noise."""
     from smarttrack.simulation.scenarios import MISMATCHES, SCENARIOS, make_scenario
 
     cases = [c for c in load_mismatch_cases() if keys is None or c.scenario.removeprefix(PREFIX) in keys]
@@ -109,56 +110,100 @@ def bench_mismatch(
     rows = []
     for case in cases:
         name, key = case.scenario, case.scenario.removeprefix(PREFIX)
-        t0 = time.perf_counter()
-        sc = make_scenario(name, n_frames=n_frames, seed=seed)
-        lines = [line for _, line in sc.lines()]
-        sim_s = time.perf_counter() - t0
         runs = [(label, chain_with(case.chain, VARIANTS[label])) for label in labels]
         template = matched_template(key) if matched else None
         if template is not None:
             runs.append((MATCHED, chain_with(case.chain, template=template)))
-        for label, chain in runs:
-            ev, _, p50 = evaluate_lines(sc, lines, chain)
-            rows.append(
-                {
-                    "mismatch": key,
-                    "what": MISMATCHES[key].what,
-                    "scenario": name,
-                    "variant": label,
-                    "goal": case.goal,
-                    "pass": not case.failures(ev),
-                    "snr": float(SCENARIOS[name].snr),
-                    "frames": sc.n_frames,
-                    "ms_p50": p50,
-                    "simulate_s": sim_s,
-                    **ev.as_dict(),
-                }
-            )
+            runs.append((MATCHED_ECHOES, chain_with(case.chain, VARIANTS["echoes 2-4"], template=template)))
+        for seed in seeds:
+            t0 = time.perf_counter()
+            sc = make_scenario(name, n_frames=n_frames, seed=seed)
+            lines = [line for _, line in sc.lines()]
+            sim_s = time.perf_counter() - t0
+            for label, chain in runs:
+                ev, _, p50 = evaluate_lines(sc, lines, chain)
+                rows.append(
+                    {
+                        "mismatch": key,
+                        "what": MISMATCHES[key].what,
+                        "scenario": name,
+                        "variant": label,
+                        "seed": seed,
+                        "goal": case.goal,
+                        "pass": not case.failures(ev),
+                        "snr": float(SCENARIOS[name].snr),
+                        "frames": sc.n_frames,
+                        "ms_p50": p50,
+                        "simulate_s": sim_s,
+                        **ev.as_dict(),
+                    }
+                )
     return rows
+
+
+def summarize(rows: list[dict]) -> list[dict]:
+    """Rows of the same mismatch and variant over seeds: mean of ``mean_mm`` / ``p95_mm``, the largest
+    ``max_mm``, the sums of ``frames_lost`` / ``identity_swaps``, ``pass`` when every seed passes, and
+    ``cost_mm``: ``mean_mm`` minus the shipped chain's on the reference (``none``) scenario."""
+    import numpy as np
+
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["mismatch"], r["variant"]), []).append(r)
+    out = []
+    for (key, label), rs in groups.items():
+        out.append(
+            {
+                "mismatch": key,
+                "what": rs[0]["what"],
+                "variant": label,
+                "goal": rs[0]["goal"],
+                "seeds": len(rs),
+                "frames": rs[0]["frames"],
+                "snr": rs[0]["snr"],
+                "mean_mm": float(np.mean([r["mean_mm"] for r in rs])),
+                "p95_mm": float(np.mean([r["p95_mm"] for r in rs])),
+                "max_mm": float(max(r["max_mm"] for r in rs)),
+                "frames_lost": int(sum(r["frames_lost"] for r in rs)),
+                "identity_swaps": int(sum(r["identity_swaps"] for r in rs)),
+                "pass": all(r["pass"] for r in rs),
+            }
+        )
+    ref = next((r["mean_mm"] for r in out if r["mismatch"] == "none" and r["variant"] == "shipped"), None)
+    for r in out:
+        r["cost_mm"] = r["mean_mm"] - ref if ref is not None else float("nan")
+    return out
 
 
 def print_mismatch(rows: list[dict]) -> None:
     if not rows:
         return
+    table = summarize(rows)
     print(
-        f"\n== template mismatch: spheres-mismatch-* (spheres-stationary, SNR {rows[0]['snr']:g}, "
-        f"{rows[0]['frames']} frames), configs/{CHAIN}.toml and variants =="
+        f"\n== template mismatch: spheres-mismatch-* (spheres-stationary, SNR {table[0]['snr']:g}, "
+        f"{table[0]['frames']} frames, {table[0]['seeds']} seed(s)), configs/{CHAIN}.toml and variants =="
     )
-    print(f"{'mismatch':36s} {'variant':14s} {'mean':>6s} {'p95':>6s} {'max':>6s} {'lost':>4s} {'swaps':>5s}")
-    base = {r["mismatch"]: r for r in rows if r["variant"] == "shipped"}
-    for r in rows:
+    print(
+        f"{'mismatch':34s} {'variant':14s} {'mean':>6s} {'cost':>6s} {'p95':>6s} {'max':>6s} {'lost':>4s} {'swaps':>5s}"
+    )
+    for r in table:
         goal = f"  {r['goal']} [{'PASS' if r['pass'] else 'FAIL'}]" if r["variant"] == "shipped" else ""
         print(
-            f"{r['what']:36s} {r['variant']:14s} {r['mean_mm']:6.3f} {r['p95_mm']:6.3f} {r['max_mm']:6.3f} "
-            f"{r['frames_lost']:4d} {r['identity_swaps']:5d}{goal}"
+            f"{r['what']:34s} {r['variant']:14s} {r['mean_mm']:6.3f} {r['cost_mm']:+6.3f} {r['p95_mm']:6.3f} "
+            f"{r['max_mm']:6.3f} {r['frames_lost']:4d} {r['identity_swaps']:5d}{goal}"
         )
-    best = {}
-    for r in rows:
+    shipped = {r["mismatch"]: r for r in table if r["variant"] == "shipped"}
+    best: dict[str, dict] = {}
+    for r in table:
         if r["mismatch"] not in best or r["mean_mm"] < best[r["mismatch"]]["mean_mm"]:
             best[r["mismatch"]] = r
-    print("\nper mismatch: shipped mean, best variant (mean), mm")
+    print("\nper mismatch: the shipped chain's mean and the best variant's, mm")
     for key, r in best.items():
-        b = base.get(key)
-        shipped = f"{b['mean_mm']:6.3f}" if b else "     -"
-        print(f"{r['what']:36s} shipped {shipped}   best {r['variant']:14s} {r['mean_mm']:6.3f}")
-    print("(mm; lost = frames with a device > 2 mm off or lost; matched = the template simulated for the true value)")
+        b = shipped.get(key)
+        text = f"{b['mean_mm']:6.3f}" if b else "     -"
+        print(f"{r['what']:34s} shipped {text}   best {r['variant']:14s} {r['mean_mm']:6.3f}")
+    print(
+        "(mm, means over seeds; cost = mean minus the shipped chain's on spheres-stationary at SNR 25; lost = frames "
+        "with a device > 2 mm off or lost, swaps: summed over seeds; matched = the template simulated for the true "
+        "value; matched, 2-4: with the product of echoes 2-4)"
+    )
