@@ -6,12 +6,19 @@ spheres-stationary, spheres-linear (40 mm/s back and forth) and spheres-rotate (
 ``spheres`` chain at SNR ``--lag-snr`` (default 25, the issue's condition; the scenarios' own is 40): the
 tracked error (mean, p95) and the delay of the cross-correlation of the tracked positions with the truth
 (:func:`smarttrack.pipelines.evaluation.tracking_lag`), in frames and ms. At rest there is no motion to
-correlate, and no lag.
+correlate, and no lag. Each scenario also with the tracker's single white-noise-acceleration model (400 mm/s^2)
+in place of the shipped IMM, and with the paper's fixed model, whose lag the measure must show.
 """
 
 from __future__ import annotations
 
 DEFAULT_SCENARIOS = ("spheres-stationary", "spheres-linear", "spheres-rotate")
+# label -> stage overrides of the spheres chain
+TRACKERS = {
+    "shipped (IMM)": {},
+    "white-noise acceleration": {"tracker": {"model": "white_noise_acceleration"}},
+    "paper (fixed noise)": {"tracker": {"model": "paper"}},
+}
 MOTION = {
     "spheres-stationary": "at rest",
     "spheres-linear": "40 mm/s back and forth",
@@ -20,7 +27,8 @@ MOTION = {
 
 
 def bench_lag(scenarios=DEFAULT_SCENARIOS, snr: float = 25.0, n_frames: int | None = None, seed: int = 0) -> list:
-    """One row per scenario: error and lag of the shipped spheres chain (module docstring)."""
+    """One row per scenario and tracker (:data:`TRACKERS`): error and lag through the spheres chain (module
+    docstring)."""
     from smarttrack.pipelines.evaluation import evaluate_lag
     from smarttrack.simulation.scenarios import make_scenario
 
@@ -30,22 +38,26 @@ def bench_lag(scenarios=DEFAULT_SCENARIOS, snr: float = 25.0, n_frames: int | No
     for name in scenarios:
         sc = make_scenario(name, n_frames=n_frames, seed=seed, snr=snr)
         lines = [line for _, line in sc.lines()]
-        ev, poses, p50 = evaluate_lines(sc, lines, chain_with("spheres"))
-        lag = evaluate_lag(sc.truth, poses)
-        rows.append(
-            {
-                "scenario": name,
-                "motion": MOTION.get(name, ""),
-                "snr": snr,
-                "frames": sc.n_frames,
-                "mean_mm": ev.mean_mm,
-                "p95_mm": ev.p95_mm,
-                "frames_lost": ev.frames_lost,
-                "identity_swaps": ev.identity_swaps,
-                **{f"lag_{k}" if not k.startswith("lag") else k: v for k, v in lag.as_dict().items()},
-            }
-        )
+        for label, overrides in TRACKERS.items():
+            ev, poses, _ = evaluate_lines(sc, lines, chain_with("spheres", overrides))
+            lag = evaluate_lag(sc.truth, poses)
+            rows.append(_row(name, label, snr, sc, ev, lag))
     return rows
+
+
+def _row(name, label, snr, sc, ev, lag) -> dict:
+    return {
+        "scenario": name,
+        "tracker": label,
+        "motion": MOTION.get(name, ""),
+        "snr": snr,
+        "frames": sc.n_frames,
+        "mean_mm": ev.mean_mm,
+        "p95_mm": ev.p95_mm,
+        "frames_lost": ev.frames_lost,
+        "identity_swaps": ev.identity_swaps,
+        **{f"lag_{k}" if not k.startswith("lag") else k: v for k, v in lag.as_dict().items()},
+    }
 
 
 def print_lag(rows: list) -> None:
@@ -53,13 +65,13 @@ def print_lag(rows: list) -> None:
         return
     print(f"\n== tracking lag (configs/spheres.toml, SNR {rows[0]['snr']:g}; cross-correlation with the truth) ==")
     print(
-        f"{'scenario':20s} {'motion':24s} {'frames':>6s} {'mean':>6s} {'p95':>6s} {'lost':>4s} {'swaps':>5s} "
-        f"{'motion':>7s} {'lag fr':>7s} {'lag ms':>7s} {'corr':>6s}"
+        f"{'scenario':20s} {'motion':24s} {'tracker':26s} {'frames':>6s} {'mean':>6s} {'p95':>6s} {'lost':>4s} "
+        f"{'swaps':>5s} {'motion':>7s} {'lag fr':>7s} {'lag ms':>7s} {'corr':>6s}"
     )
     for r in rows:
         print(
-            f"{r['scenario']:20s} {r['motion']:24s} {r['frames']:6d} {r['mean_mm']:6.3f} {r['p95_mm']:6.3f} "
-            f"{r['frames_lost']:4d} {r['identity_swaps']:5d} {r['lag_motion_mm']:7.2f} {r['lag_frames']:7.2f} "
-            f"{r['lag_ms']:7.1f} {r['lag_correlation']:6.3f}"
+            f"{r['scenario']:20s} {r['motion']:24s} {r['tracker']:26s} {r['frames']:6d} {r['mean_mm']:6.3f} "
+            f"{r['p95_mm']:6.3f} {r['frames_lost']:4d} {r['identity_swaps']:5d} {r['lag_motion_mm']:7.2f} "
+            f"{r['lag_frames']:7.2f} {r['lag_ms']:7.1f} {r['lag_correlation']:6.3f}"
         )
     print("(mm; motion = RMS of the true positions about their mean; lag > 0: the estimate behind the truth)")

@@ -263,7 +263,7 @@ def tracking_lag(
     truth: np.ndarray,
     estimate: np.ndarray,
     times_s: np.ndarray,
-    max_lag_frames: int = 10,
+    max_lag_frames: int = 20,
     min_motion_mm: float = 0.5,
 ) -> Lag:
     """The cross-correlation delay of tracked positions against the truth, pooled over devices and axes.
@@ -276,7 +276,8 @@ def tracking_lag(
     times_s : (n_frames,) float
         Frame times; their median step is the frame period.
     max_lag_frames : int
-        Delays searched, ``-max_lag_frames .. max_lag_frames``.
+        Delays searched, ``-max_lag_frames .. max_lag_frames`` (a peak at either end is returned as that end:
+        the lag is at least that long).
     min_motion_mm : float
         RMS motion below which no lag is defined.
 

@@ -79,3 +79,9 @@ def test_tracking_lag_is_undefined_at_rest():
 def test_tracking_lag_rejects_mismatched_shapes():
     with pytest.raises(ValueError, match="do not match"):
         tracking_lag(np.zeros((4, 2, 2)), np.zeros((4, 2, 2)), np.zeros(3))
+
+
+def test_tracking_lag_beyond_the_search_is_its_end():
+    t = np.arange(80) * 0.1
+    lag = tracking_lag(_back_and_forth(t), _back_and_forth(t - 0.5), t, max_lag_frames=3)
+    assert lag.lag_frames == 3.0
