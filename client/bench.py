@@ -76,14 +76,31 @@ def load_cases(path: str | Path | None = None) -> list[Case]:
     return cases
 
 
-def _chain(config: str, **stage_overrides):
+def _chain(config: str, insert: dict | None = None, **stage_overrides):
+    """A shipped chain with stage parameters changed; ``insert`` maps a stage name ('' for the start) to the
+    stage tables to put after it."""
     from smarttrack.pipelines.chain import chain_path, parse_chain, read_chain_data
 
     path = chain_path(config)
     data = read_chain_data(path)
+    stages = []
+    for extra in (insert or {}).get("", []):
+        stages.append(dict(extra))
     for stage in data["stage"]:
         stage.update(stage_overrides.get(stage["name"], {}))
+        stages.append(stage)
+        stages += [dict(extra) for extra in (insert or {}).get(stage["name"], [])]
+    data["stage"] = stages
     return parse_chain(data, str(path))
+
+
+def ml_chain_insert(noise: bool = True, **params) -> dict:
+    """``insert`` of :func:`_chain` that adds ``ml_refinement`` after ``peak_refinement`` (and
+    ``noise_estimation`` first, which gives it sigma and the tracker its covariance)."""
+    out: dict = {"peak_refinement": [{"name": "ml_refinement", **params}]}
+    if noise:
+        out[""] = [{"name": "noise_estimation"}]
+    return out
 
 
 def _frames(header, lines):

@@ -19,6 +19,12 @@ error removed (``ratio_sd``; for a moving device its mean over the run), ``floor
 the same frames without noise (undersampling streaks, the background, the other devices, template
 mismatch), and ``noise_mm``: the RMS of noisy minus noise-free estimates, the part noise causes, whose ratio to
 the bound (``ratio_noise``) is the detector's statistical efficiency.
+
+The same columns with ``ml_`` are the chain with ``noise_estimation`` and ``ml_refinement`` added
+(:mod:`smarttrack.pipelines.ml_refinement`, its defaults) on the same lines, against the same bound;
+``ml_predicted_mm`` is the stage's own inverse Fisher (what the tracker can take), ``ml_ms_*`` its time per
+frame and per modelled device, next to ``pc_ms_p50`` (phase_correlation in the same run, a yardstick of the
+machine's load).
 """
 
 from __future__ import annotations
@@ -69,13 +75,18 @@ def _unit_bounds(sc, pipe, frames, echoes=None) -> dict:
     return out
 
 
-def _detections(sc, pipe) -> tuple[dict, list, int]:
-    """``(g, device) -> (u, v) error mm`` of the detector, the frames, and the devices missed."""
+def _detections(sc, pipe, lines: list | None = None, stage_ms: dict | None = None) -> tuple[dict, list, int]:
+    """``(g, device) -> (u, v) error mm`` of the detector, the frames, and the devices missed (``lines``: the
+    stream's, when already made; ``stage_ms``: each stage's times are appended to it)."""
     from smarttrack.pipelines.replay import replay_lines
 
     errs, frames, missed = {}, [], 0
-    for frame, _ in replay_lines(pipe, sc.header, [line for _, line in sc.lines()]):
+    lines = [line for _, line in sc.lines()] if lines is None else lines
+    for frame, res in replay_lines(pipe, sc.header, lines):
         frames.append(frame)
+        if stage_ms is not None:
+            for name, ms in res.stage_ms.items():
+                stage_ms.setdefault(name, []).append(ms)
         cand = frame.outputs.get("candidates_mm")
         for i, p in enumerate(_device_truth_mm(sc, frame)):
             d = np.linalg.norm(cand - p, axis=1) if cand is not None and len(cand) else np.array([np.inf])
@@ -85,6 +96,19 @@ def _detections(sc, pipe) -> tuple[dict, list, int]:
                 continue
             errs[(_frame_index(sc, frame), i)] = cand[j] - p
     return errs, frames, missed
+
+
+def _matched(sc, frame) -> list[int]:
+    """Index of the candidate nearest each true device (within :data:`MATCH_MM`)."""
+    cand = frame.outputs.get("candidates_mm")
+    out = []
+    for p in _device_truth_mm(sc, frame):
+        if cand is None or not len(cand):
+            continue
+        d = np.linalg.norm(cand - p, axis=1)
+        if d.min() <= MATCH_MM:
+            out.append(int(np.argmin(d)))
+    return out
 
 
 def _rms(v: np.ndarray) -> float:
@@ -99,20 +123,39 @@ def bench_crlb(
     from smarttrack.simulation.scenarios import make_scenario
     from smarttrack.simulation.stream import noise_sigma
 
-    from .bench import _chain
+    from .bench import _chain, ml_chain_insert
 
     rows = []
     for name in scenarios:
         sc = make_scenario(name, n_frames=n_frames, seed=seed)
         pipe = Pipeline(_chain(_chain_name(name)))
+        ml_pipe = Pipeline(_chain(_chain_name(name), insert=ml_chain_insert()))
         sc.simulator.sigma = 0.0  # the same frames without noise: what the detector does that noise does not
-        clean, frames, _ = _detections(sc, pipe)
+        lines = [line for _, line in sc.lines()]
+        clean, frames, _ = _detections(sc, pipe, lines)
+        ml_clean, _, _ = _detections(sc, ml_pipe, lines)
         unit = _unit_bounds(sc, pipe, frames)
         unit_dephased = _unit_bounds(sc, pipe, frames, echoes=range(1, sc.header.n_echoes))
         for snr in snrs:
             sc.simulator.sigma = noise_sigma(sc.header, snr)
             sc.simulator.seed = seed + int(snr * 1000)  # a fresh noise stream per SNR, same frames
-            found, _, missed = _detections(sc, pipe)
+            lines = [line for _, line in sc.lines()]
+            found, _, missed = _detections(sc, pipe, lines)
+            stage_ms: dict = {}
+            ml_found, ml_frames, ml_missed = _detections(sc, ml_pipe, lines, stage_ms)
+            ml_keys = sorted(ml_found)
+            ml_err = np.array([ml_found[key] for key in ml_keys]).reshape(-1, 2)
+            ml_noise = np.array([ml_found[key] - ml_clean[key] for key in ml_keys if key in ml_clean]).reshape(-1, 2)
+            ml_cov = np.array([unit[key] for key in ml_keys]).reshape(-1, 2, 2) * sc.simulator.sigma**2
+            ml_bound = float(np.sqrt(np.mean(np.trace(ml_cov, axis1=1, axis2=2))))
+            # What the stage itself says: the inverse Fisher it gives the tracker, for the candidates matched.
+            predicted = [
+                np.trace(f.outputs["candidates_cov_mm2"][j])
+                for f in ml_frames
+                for j in _matched(sc, f)
+                if np.all(np.isfinite(f.outputs["candidates_cov_mm2"][j]))
+            ]
+            n_model = ml_pipe.ctx.n_devices
             keys = sorted(found)
             err = np.array([found[key] for key in keys]).reshape(-1, 2)
             noise_part = np.array([found[key] - clean[key] for key in keys if key in clean]).reshape(-1, 2)
@@ -143,6 +186,17 @@ def bench_crlb(
                     "ratio": _rms(err) / bound,
                     "ratio_sd": _rms(centred) / bound,
                     "ratio_noise": _rms(noise_part) / bound,
+                    "ml_detections": len(ml_err),
+                    "ml_missed": ml_missed,
+                    "ml_rms_mm": _rms(ml_err),
+                    "ml_floor_mm": _rms(np.array([ml_clean[key] for key in ml_keys if key in ml_clean]).reshape(-1, 2)),
+                    "ml_noise_mm": _rms(ml_noise),
+                    "ml_ratio": _rms(ml_err) / ml_bound,
+                    "ml_predicted_mm": float(np.sqrt(np.mean(predicted))) if predicted else float("nan"),
+                    "ml_ms_p50": float(np.median(stage_ms["ml_refinement"])),
+                    "ml_ms_p99": float(np.percentile(stage_ms["ml_refinement"], 99)),
+                    "ml_ms_per_device_p50": float(np.median(stage_ms["ml_refinement"])) / n_model,
+                    "pc_ms_p50": float(np.median(stage_ms["phase_correlation"])),
                 }
             )
     return rows
@@ -217,6 +271,23 @@ def print_crlb(rows: list[dict]) -> None:
         "(mm, radial RMS over devices and frames; sd: each device's mean error removed; floor: the same frames "
         "without noise; noise: noisy minus noise-free estimate; bound: sqrt(mean trace CRLB), all echoes; "
         "bnd1-3: echoes 2-4 only)"
+    )
+    print("\n== ml_refinement (joint ML on k-space, echoes 2-4, |k| >= 0.04) against the same bound ==")
+    print(
+        f"{'scenario':20s} {'snr':>4s} {'dets':>5s} {'miss':>4s} {'rms':>6s} {'floor':>6s} {'noise':>6s} "
+        f"{'pred':>6s} {'rms/b':>6s} {'det/b':>6s} {'ms p50':>7s} {'ms p99':>7s} {'ms/dev':>7s} {'pc ms':>6s}"
+    )
+    for r in rows:
+        print(
+            f"{r['scenario']:20s} {r['snr']:4.0f} {r['ml_detections']:5d} {r['ml_missed']:4d} {r['ml_rms_mm']:6.3f} "
+            f"{r['ml_floor_mm']:6.3f} {r['ml_noise_mm']:6.3f} {r['ml_predicted_mm']:6.3f} {r['ml_ratio']:6.2f} "
+            f"{r['ratio']:6.2f} {r['ml_ms_p50']:7.3f} {r['ml_ms_p99']:7.3f} {r['ml_ms_per_device_p50']:7.3f} "
+            f"{r['pc_ms_p50']:6.2f}"
+        )
+    print(
+        "(rms/b: ml_refinement's error over the bound, det/b: today's detector's; pred: the stage's own sd "
+        "(inverse Fisher, what the tracker gets); ms: the stage per frame, per device; pc ms: phase_correlation "
+        "in the same run, for the machine's load)"
     )
 
 

@@ -60,7 +60,7 @@ from smarttrack.forward.spins import SimulationGrid
 from smarttrack.forward.templates import TemplateMismatch, header_differences
 from smarttrack.protocol.messages import Event, Level, SequenceHeader
 
-from . import follow, recon_stages, tracking_stages  # noqa: F401 - registers the stages
+from . import follow, ml_refinement, recon_stages, tracking_stages  # noqa: F401 - registers the stages
 from .cache import cache_subdir, default_cache_dir
 from .frame import Frame
 from .registry import ChainContext, ParamError, Stage, event, get_stage, parse_params

@@ -37,6 +37,7 @@ __all__ = [
     "frame_spokes",
     "spoke_k_cycles",
     "position_fisher_px",
+    "template_spread",
     "position_crlb",
     "bound_from_fisher",
     "fit_amplitudes",
@@ -134,18 +135,27 @@ def position_fisher_px(
         raise ValueError(f"amplitude must be (n_echoes, n_coils) = ({n_e}, C), got {a2.shape}")
     s = _per_coil(sigma, a2.shape[1])
     snr2 = a2 / s[None, :] ** 2  # (E, C)
-    fisher = np.zeros((2, 2))
+    return 8 * np.pi**2 * np.einsum("e,eab->ab", snr2.sum(axis=1), template_spread(t, kk))
+
+
+def template_spread(template: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """``W_e Cov_e(k) = sum_j w_j (k_j - kbar)(k_j - kbar)^T``, ``w = |T_ej|^2``, per echo: (n_echoes, 2, 2) float64.
+
+    The amplitude-free part of the Fisher information (:func:`position_fisher_px`): ``template`` (n_echoes, ...)
+    at ``k`` (n_echoes, ..., 2) cycles/pixel; an echo without template energy gives zeros.
+    """
+    t = np.asarray(template)
+    n_e = t.shape[0]
+    kk = np.asarray(k, dtype=np.float64).reshape(n_e, -1, 2)
+    out = np.zeros((n_e, 2, 2))
     for e in range(n_e):
         w = (np.abs(t[e]) ** 2).ravel().astype(np.float64)
-        ke = kk[e].reshape(-1, 2)
         total = w.sum()
         if total <= 0:
             continue
-        mean = w @ ke / total
-        d = ke - mean
-        # W_e Cov_e(k) = sum_j w_j (k_j - mean)(k_j - mean)^T
-        fisher += 8 * np.pi**2 * snr2[e].sum() * (d.T * w) @ d
-    return fisher
+        d = kk[e] - w @ kk[e] / total
+        out[e] = (d.T * w) @ d
+    return out
 
 
 def bound_from_fisher(fisher_px: np.ndarray, pixel_mm: tuple[float, float]) -> PositionBound:

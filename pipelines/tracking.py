@@ -333,6 +333,16 @@ def gaussian_log_likelihood(y: np.ndarray, s: np.ndarray) -> float:
     return -0.5 * (float(y @ np.linalg.solve(s, y)) + logdet) if sign > 0 else -np.inf
 
 
+def measurement_covariances(cov_mm2: np.ndarray, default: np.ndarray, n: int) -> np.ndarray:
+    """(n, 2, 2) per-candidate covariances: ``cov_mm2`` with non-finite or not positive definite rows replaced
+    by ``default`` (2, 2)."""
+    cov = np.array(cov_mm2, dtype=np.float64).reshape(n, 2, 2)
+    ok = np.all(np.isfinite(cov), axis=(1, 2))
+    ok &= (cov[:, 0, 0] > 0) & (cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] * cov[:, 1, 0] > 0)
+    cov[~ok] = default
+    return cov
+
+
 def _kalman_filter(x: np.ndarray, p: np.ndarray, r: np.ndarray) -> KalmanFilter:
     kf = KalmanFilter(dim_x=6, dim_z=2)
     kf.x, kf.P, kf.R = np.array(x, dtype=np.float64), np.array(p, dtype=np.float64), r
@@ -360,8 +370,9 @@ class KalmanEstimator:
     def predict(self, f_mat: np.ndarray, qs: tuple[np.ndarray, ...]) -> None:
         self.filters[0].predict(F=f_mat, Q=qs[0])
 
-    def update(self, z: np.ndarray, h: np.ndarray) -> None:
-        self.filters[0].update(z, H=h)
+    def update(self, z: np.ndarray, h: np.ndarray, r: np.ndarray | None = None) -> None:
+        """Correct with ``z``; ``r`` (2, 2) is this measurement's covariance (None: the model's)."""
+        self.filters[0].update(z, R=r, H=h)
 
     def coast(self) -> None:
         """No measurement: keep the prediction (filterpy ``update(None)``)."""
@@ -434,10 +445,10 @@ class ImmEstimator(KalmanEstimator):
             f.predict(F=f_mat, Q=q)
         self._combine()
 
-    def update(self, z: np.ndarray, h: np.ndarray) -> None:
+    def update(self, z: np.ndarray, h: np.ndarray, r: np.ndarray | None = None) -> None:
         like = np.empty(len(self.filters))
         for i, f in enumerate(self.filters):
-            f.update(z, H=h)
+            f.update(z, R=r, H=h)
             # As filterpy: a likelihood that underflows counts as the smallest float, not zero.
             like[i] = math.exp(gaussian_log_likelihood(f.y, f.S)) or sys.float_info.min
         self.mu = self.cbar * like
@@ -557,28 +568,40 @@ class Track:
         return h @ self.kf.x - offset
 
     def innovation_distance(
-        self, plane_mm: np.ndarray, geometry: PlaneGeometry, coupling: np.ndarray | None = None
+        self,
+        plane_mm: np.ndarray,
+        geometry: PlaneGeometry,
+        coupling: np.ndarray | None = None,
+        meas_cov_mm2: np.ndarray | None = None,
     ) -> np.ndarray:
         """Mahalanobis distances (K,) of in-plane measurements ``(K, 2)`` mm from the prediction.
 
         With several filters (an IMM), each filter's own prediction counts and the smallest distance is kept:
         a device at rest for a while has all its probability on the low-noise model, and a sudden manoeuvre
-        must still pass the gate of the manoeuvre model.
+        must still pass the gate of the manoeuvre model. ``meas_cov_mm2`` (K, 2, 2): each measurement's own
+        covariance (:func:`measurement_covariances`; None: the model's).
         """
         h, offset = measurement_matrix(geometry, coupling)
         z = np.asarray(plane_mm, dtype=np.float64).reshape(-1, 2) + offset
-        r = self.model.measurement_noise()
+        r = self.model.measurement_noise() if meas_cov_mm2 is None else meas_cov_mm2
         out = None
         for est in self.kf.filters:
             s = h @ est.P @ h.T + r
             innov = z - h @ est.x
-            d = np.sqrt(np.einsum("ki,ij,kj->k", innov, _inv(s), innov))
+            if meas_cov_mm2 is None:
+                d = np.sqrt(np.einsum("ki,ij,kj->k", innov, _inv(s), innov))
+            else:
+                d = np.sqrt(np.einsum("ki,kij,kj->k", innov, np.linalg.inv(s), innov))
             out = d if out is None else np.minimum(out, d)
         assert out is not None  # an estimator holds at least one filter
         return out
 
     def innovation_nll(
-        self, plane_mm: np.ndarray, geometry: PlaneGeometry, coupling: np.ndarray | None = None
+        self,
+        plane_mm: np.ndarray,
+        geometry: PlaneGeometry,
+        coupling: np.ndarray | None = None,
+        meas_cov_mm2: np.ndarray | None = None,
     ) -> np.ndarray:
         """``-2 log N`` (K,) of in-plane measurements ``(K, 2)`` mm, up to a constant: the squared Mahalanobis
         distance plus ``log det S`` (S in mm^2), under the estimator's least certain filter (the manoeuvre
@@ -591,6 +614,12 @@ class Track:
         """
         h, offset = measurement_matrix(geometry, coupling)
         z = np.asarray(plane_mm, dtype=np.float64).reshape(-1, 2) + offset
+        if meas_cov_mm2 is not None:
+            # Each measurement its own covariance: the widest filter by its prediction alone.
+            widest_p = max(self.kf.filters, key=lambda est: float(np.linalg.det(h @ est.P @ h.T)))
+            s_k = h @ widest_p.P @ h.T + meas_cov_mm2  # (K, 2, 2)
+            innov = z - h @ widest_p.x
+            return np.einsum("ki,kij,kj->k", innov, np.linalg.inv(s_k), innov) + np.log(np.linalg.det(s_k))
         r = self.model.measurement_noise()
         widest = None
         for est in self.kf.filters:
@@ -604,16 +633,23 @@ class Track:
         return np.einsum("ki,ij,kj->k", innov, _inv(s), innov) + np.log(det)
 
     def update(
-        self, plane_mm: np.ndarray, geometry: PlaneGeometry, score: float, coupling: np.ndarray | None = None
+        self,
+        plane_mm: np.ndarray,
+        geometry: PlaneGeometry,
+        score: float,
+        coupling: np.ndarray | None = None,
+        meas_cov_mm2: np.ndarray | None = None,
     ) -> None:
-        """Correct with one in-plane measurement (2,) mm of this plane (``coupling``: see motion_coupling)."""
+        """Correct with one in-plane measurement (2,) mm of this plane (``coupling``: see motion_coupling;
+        ``meas_cov_mm2`` (2, 2): its covariance, None: the model's)."""
         h, offset = measurement_matrix(geometry, coupling)
         z = np.asarray(plane_mm, dtype=np.float64) + offset
+        r = self.model.measurement_noise() if meas_cov_mm2 is None else np.asarray(meas_cov_mm2, dtype=np.float64)
         # The normalised innovation squared against the combined prediction, for the windowed NIS test.
         y = z - h @ self.kf.x
-        s_mat = h @ self.kf.P @ h.T + self.model.measurement_noise()
+        s_mat = h @ self.kf.P @ h.T + r
         self.nis.append(float(y @ _inv(s_mat) @ y))
-        self.kf.update(z, h)
+        self.kf.update(z, h, None if meas_cov_mm2 is None else r)
         self.n_missed = 0
         self.n_updates += 1
         self.score = float(score)
@@ -712,6 +748,7 @@ class Tracker:
         candidates_mm: np.ndarray,
         scores: np.ndarray,
         coupling: np.ndarray | None = None,
+        meas_cov_mm2: np.ndarray | None = None,
     ) -> list[TrackEvent]:
         """Predict every track to ``time_s`` and correct it with this frame's candidates.
 
@@ -727,6 +764,8 @@ class Tracker:
             Their PC values (positive).
         coupling : (2, 2) float, optional
             :func:`motion_coupling` of the frame's profiles (s).
+        meas_cov_mm2 : (K, 2, 2) float, optional
+            Each candidate's measurement covariance (mm^2; rows of NaN: the model's constant).
         """
         if not self.initialized:
             raise RuntimeError("Tracker.step before initialize")
@@ -735,6 +774,8 @@ class Tracker:
         scores = np.asarray(scores, dtype=np.float64).reshape(-1)
         if scores.shape[0] != cand.shape[0]:
             raise ValueError(f"{scores.shape[0]} scores for {cand.shape[0]} candidates")
+        if meas_cov_mm2 is not None:
+            meas_cov_mm2 = measurement_covariances(meas_cov_mm2, self.model.measurement_noise(), cand.shape[0])
         live = [t for t in self.tracks if t.state != DeviceState.LOST]
         lost = [t for t in self.tracks if t.state == DeviceState.LOST]
         for t in live:
@@ -747,18 +788,18 @@ class Tracker:
             pred = np.stack([t.predicted_plane_mm(geometry, coupling) for t in live])
             cost = assignment_cost(pred / self.pixel_mm, cand / self.pixel_mm, scores)
             dist_mm = np.linalg.norm(pred[:, None] - cand[None], axis=-1)
-            maha = np.stack([t.innovation_distance(cand, geometry, coupling) for t in live])
+            maha = np.stack([t.innovation_distance(cand, geometry, coupling, meas_cov_mm2) for t in live])
             gated = ((maha <= cfg.gate_sigma) | (dist_mm <= cfg.gate_min_mm)) & self._reachable(
                 live, cand, geometry, time_s
             )
             pairs = assign(cost, gated)
-            nll = np.stack([t.innovation_nll(cand, geometry, coupling) for t in live])
+            nll = np.stack([t.innovation_nll(cand, geometry, coupling, meas_cov_mm2) for t in live])
             ambiguous = self.ambiguous(nll, gated, pairs, self._device_like(scores))
         resets: list[tuple[int, int]] = []
         for i, t in enumerate(live):
             j = pairs.get(i)
             if j is not None:
-                t.update(cand[j], geometry, scores[j], coupling)
+                t.update(cand[j], geometry, scores[j], coupling, None if meas_cov_mm2 is None else meas_cov_mm2[j])
                 taken.add(j)
                 failed = self.divergence(t, geometry)
                 if failed is not None:

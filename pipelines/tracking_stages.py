@@ -159,6 +159,11 @@ class TrackerStage(Stage):
         )
         init_search_mm: float = param(20.0, "init positions snap to the last init frame's candidates within (mm)")
         motion_coupling: bool = param(True, "model the PC peak's velocity-dependent offset within a frame")
+        measurement_noise: str = param(
+            "fixed",
+            "'fixed': meas_std_mm; 'fisher': each candidate's candidates_cov_mm2 (ml_refinement with "
+            "noise_estimation), meas_std_mm where it has none",
+        )
         resume_max_gap_s: float = param(
             30.0,
             "a checkpoint of the same measurement at most this old (wall s) is "
@@ -170,11 +175,20 @@ class TrackerStage(Stage):
             check(self.resume_max_gap_s >= 0, "resume_max_gap_s", f"must be >= 0, got {self.resume_max_gap_s}")
             check(self.init_frames >= 0, "init_frames", f"must be >= 0, got {self.init_frames}")
             check(self.init_search_mm >= 0, "init_search_mm", f"must be >= 0, got {self.init_search_mm}")
+            check(
+                self.measurement_noise in ("fixed", "fisher"),
+                "measurement_noise",
+                f"must be 'fixed' or 'fisher', got {self.measurement_noise!r}",
+            )
 
     def configure(self, ctx: ChainContext) -> None:
         if "candidate_detection" not in ctx.configured:
             raise ValueError(f"stage {self.name!r}: needs candidate_detection earlier in the chain")
         p = self.params
+        if p.measurement_noise == "fisher" and "ml_refinement" not in ctx.configured:
+            raise ValueError(
+                f"stage {self.name!r}: measurement_noise 'fisher' needs ml_refinement earlier in the chain"
+            )
         header = ctx.header
         self.tracker = Tracker(
             p,
@@ -237,7 +251,8 @@ class TrackerStage(Stage):
                 # The PC removed v_comp's motion: the peak sits at R p + B R (v - v_comp).
                 rows = np.array([geometry.read_dir, geometry.phase_dir])
                 measured = measured + coupling @ (rows @ v_comp)
-            steps = self.tracker.step(frame.time_s, geometry, measured, cands.values, coupling)
+            cov = frame.outputs.get("candidates_cov_mm2") if self.params.measurement_noise == "fisher" else None
+            steps = self.tracker.step(frame.time_s, geometry, measured, cands.values, coupling, cov)
             for e in steps:
                 level = Level.INFO if e.code == "track_reacquired" else Level.WARNING
                 where = {} if e.track_id is None else {"device": e.track_id}

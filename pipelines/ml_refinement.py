@@ -1,0 +1,478 @@
+"""Maximum-likelihood refinement of device positions on the raw k-space, and the covariance it gives.
+
+The model is the Cramér-Rao bound's (:mod:`smarttrack.pipelines.crlb`) with every device of the frame in it:
+``s_ec = sum_d a_ecd T_e exp(-2 pi i k_e . r_d) + background + noise`` on the working readout's samples of
+the echoes used. Starting from the PC peaks, each iteration
+
+1. fits the complex amplitudes ``a_ecd`` of all modelled devices jointly at their current positions by
+   least squares (per echo and coil: the other devices' modelled signal is what is subtracted from each
+   device's data, whatever their distance; far devices cost nothing extra);
+2. takes one Newton step per device on its concentrated log likelihood ``sum_ec |m_e(r)^H y_ecd|^2 /
+   (sigma_c^2 W_e)``, ``y_d`` the data less the other devices' model (the gradient and Hessian of
+   :func:`~smarttrack.pipelines.crlb.ml_position`, all devices at once). The least-squares residual is
+   orthogonal to every device's model, so ``m_d^H y_d = a_d W`` needs no sum over the samples; only the
+   five derivative correlations do.
+
+The background (the anatomy, incompletely dephased in echo 1) is the frame's low spatial frequencies: the
+samples nearer the k-space centre than ``background_k_min`` are left out of the likelihood, which is the
+limit of a free nuisance value per low-k sample. They carry little of the position information (the bound
+weights a sample by its distance from the weighted mean k), so the cost in the bound is small; the
+leftover background's bias was measured at 0.09 mm without it (pipelines/README.md). Echo 1 carries the
+whole background and is left out by default (measured: echoes 2-4 with ``k >= 0.04`` cycles/pixel give
+1.1x the all-echo bound at SNR 20; echo 1 added at ``k >= 0.25`` the same).
+
+The Fisher information at the estimate (the bound's closed form with the fitted amplitudes and the
+frame's noise sigma, :func:`~smarttrack.pipelines.crlb.template_spread`) is the measurement covariance the
+tracker can take per frame instead of a fixed constant.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from smarttrack.protocol.messages import Level
+
+from .crlb import template_spread
+from .frame import Frame
+from .noise import estimate_noise_sigma
+from .patterns import Pattern
+from .peaks import Candidates
+from .registry import ChainContext, Stage, check, event, param, register_stage
+from .tracking_stages import pixels_to_plane_mm
+
+__all__ = [
+    "LikelihoodModel",
+    "MlFit",
+    "MlRefinement",
+    "NoiseEstimation",
+    "likelihood_model",
+    "refine_ml",
+]
+
+_TWO_PI = 2 * np.pi
+
+
+@dataclass(frozen=True)
+class LikelihoodModel:
+    """What the refinement computes once per sampling pattern and plane.
+
+    Attributes
+    ----------
+    template : (E, N) complex64
+        Template samples of the echoes used, zero at the samples left out (background, missing lines).
+    k : (E, N, 2) float32
+        Their k, cycles/pixel (read, phase).
+    energy : (E,) float64
+        ``W_e = sum |T_e|^2``.
+    factors : (E, 5, N) float32
+        ``2 pi k_x, 2 pi k_y, (2 pi)^2 k_x^2, (2 pi)^2 k_x k_y, (2 pi)^2 k_y^2``: the derivative weights.
+    moments : (E, 5) float64
+        ``sum_j |T_ej|^2 factors[e, :, j]``.
+    spread : (E, 2, 2) float64
+        ``W_e Cov_e(k)`` (:func:`~smarttrack.pipelines.crlb.template_spread`).
+    shared_k : bool
+        Every echo samples the same k (one echo group): the phase ramps are computed once.
+    """
+
+    template: np.ndarray
+    k: np.ndarray
+    energy: np.ndarray
+    factors: np.ndarray
+    moments: np.ndarray
+    spread: np.ndarray
+    shared_k: bool
+
+
+def likelihood_model(template: np.ndarray, k: np.ndarray, keep: np.ndarray | None = None) -> LikelihoodModel:
+    """The :class:`LikelihoodModel` of template samples ``(E, ...)`` at k ``(E, ..., 2)``; ``keep`` (E, ...) bool
+    marks the samples the likelihood uses (None: all)."""
+    n_e = template.shape[0]
+    t = np.asarray(template, dtype=np.complex64).reshape(n_e, -1)
+    kk = np.asarray(k, dtype=np.float64).reshape(n_e, -1, 2)
+    if kk.shape[1] != t.shape[1]:
+        raise ValueError(f"template {template.shape} and k {k.shape} do not describe the same samples")
+    if keep is not None:
+        t = np.where(np.asarray(keep, dtype=bool).reshape(n_e, -1), t, 0).astype(np.complex64)
+    w = np.abs(t.astype(np.complex128)) ** 2
+    kx, ky = kk[..., 0], kk[..., 1]
+    tau2 = _TWO_PI**2
+    factors = np.stack([_TWO_PI * kx, _TWO_PI * ky, tau2 * kx * kx, tau2 * kx * ky, tau2 * ky * ky], 1)
+    return LikelihoodModel(
+        template=np.ascontiguousarray(t),
+        k=kk.astype(np.float32),
+        energy=w.sum(axis=1),
+        factors=factors.astype(np.float32),
+        moments=np.einsum("en,efn->ef", w, factors),
+        spread=template_spread(t, kk),
+        shared_k=bool(np.all(kk == kk[:1])),
+    )
+
+
+@dataclass(frozen=True)
+class MlFit:
+    """The result of :func:`refine_ml` for ``D`` devices.
+
+    ``positions_px`` (D, 2) float64 (read, phase) pixels from the FOV centre; ``amplitudes`` (E, C, D) complex128;
+    ``fisher_px`` (D, 2, 2) float64, pixels^-2 (with the ``sigma`` given: in units of it squared when 1);
+    ``log_lr`` (D,) float64 ``sum_ec |a_ecd|^2 W_e / sigma_c^2``: the log likelihood ratio of each device against
+    its absence (twice it is chi-square with ``2 E C`` degrees of freedom where there is none).
+    """
+
+    positions_px: np.ndarray
+    amplitudes: np.ndarray
+    fisher_px: np.ndarray
+    log_lr: np.ndarray
+
+
+def _ramps(model: LikelihoodModel, pos: np.ndarray) -> np.ndarray:
+    """(E or 1, D, N) complex64 ``exp(-2 pi i k . r_d)``."""
+    k = model.k[:1] if model.shared_k else model.k
+    phase = (k @ (-_TWO_PI * pos.T).astype(np.float32)).transpose(0, 2, 1)  # (E or 1, D, N) rad
+    out = np.empty(phase.shape, np.complex64)
+    out.real = np.cos(phase)  # float32 cos and sin: several times cheaper than a complex exp
+    out.imag = np.sin(phase)
+    return out
+
+
+def _fisher(model: LikelihoodModel, amps: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """(D, 2, 2) ``8 pi^2 sum_ec |a_ecd|^2 / sigma_c^2 W_e Cov_e(k)`` (the bound's closed form)."""
+    a2 = np.abs(amps) ** 2 / sigma[None, :, None] ** 2  # (E, C, D)
+    return 8 * np.pi**2 * np.einsum("ed,eab->dab", a2.sum(axis=1), model.spread)
+
+
+def _evaluate(
+    model: LikelihoodModel, data: np.ndarray, pos: np.ndarray, scale: np.ndarray, sigma: np.ndarray, newton: bool
+):
+    """Joint amplitudes, the joint concentrated log likelihood, each device's gradient and Hessian at ``pos``
+    (``newton`` False: the Hessian is minus the Fisher information, Gauss-Newton / Fisher scoring, which
+    needs two correlations of the residual instead of five)."""
+    basis = model.template[:, None, :] * _ramps(model, pos)  # (E, D, N)
+    conj_t = np.conj(basis).transpose(0, 2, 1)
+    n_d = basis.shape[1]
+    # One product for the Gram matrix and the data's correlations: [b_d'; s_c] . conj(b_d).
+    prod = (np.concatenate([basis, data], axis=1) @ conj_t).astype(np.complex128)  # (E, D + C, D)
+    gram = prod[:, :n_d].transpose(0, 2, 1)  # (E, D, D): [d, d'] = b_d^H b_d'
+    rhs = prod[:, n_d:]  # (E, C, D)
+    amps = np.linalg.solve(gram[:, None], rhs[..., None])[..., 0]  # normal equations per echo and coil
+    res = data - (amps.astype(np.complex64) @ basis)  # (E, C, N), orthogonal to every device's model
+    n_e, n_c, n = res.shape
+    n_f = 5 if newton else 2
+    weighted = (res[:, :, None, :] * model.factors[:, None, :n_f, :]).reshape(n_e, n_c * n_f, n)
+    corr = (weighted @ conj_t).reshape(n_e, n_c, n_f, -1).transpose(0, 1, 3, 2)  # (E, C, D, n_f)
+    corr = corr.astype(np.complex128)
+    w = model.energy[:, None, None]
+    z = amps * w  # m_d^H y_d = a_d W
+    mom = model.moments[:, None, None, :]  # (E, 1, 1, 5)
+    dz = 1j * (corr[..., :2] + amps[..., None] * mom[..., :2])  # (E, C, D, 2)
+    sc = scale[:, :, None]  # (E, C, 1)
+    # The joint concentrated log likelihood sum_ec s^H P s / sigma_c^2 (P the projection on all devices'
+    # models): its gradient in r_d is each device's own (envelope theorem), the Hessian's diagonal blocks
+    # are the per-device ones used for the steps.
+    total = float(np.sum(sc * w * (np.conj(rhs) * amps).real))
+    grad = 2 * np.einsum("ecd,ecd,ecda->da", sc, np.conj(z), dz).real
+    if not newton:
+        return amps, total, grad, -_fisher(model, amps, sigma)
+    d2 = -(corr[..., 2:] + amps[..., None] * mom[..., 2:])  # xx, xy, yy
+    d2z = np.stack([np.stack([d2[..., 0], d2[..., 1]], -1), np.stack([d2[..., 1], d2[..., 2]], -1)], -2)
+    hess = (
+        2
+        * (
+            np.einsum("ecd,ecda,ecdb->dab", sc, np.conj(dz), dz) + np.einsum("ecd,ecd,ecdab->dab", sc, np.conj(z), d2z)
+        ).real
+    )
+    return amps, total, grad, hess
+
+
+def refine_ml(
+    data: np.ndarray,
+    model: LikelihoodModel,
+    start_px: np.ndarray,
+    sigma: float | np.ndarray = 1.0,
+    *,
+    n_iter: int = 3,
+    max_step_px: float = 0.5,
+    newton: bool = False,
+) -> MlFit:
+    """Joint ML positions of ``D`` devices near ``start_px``: Newton steps with the amplitudes solved (module doc).
+
+    Parameters
+    ----------
+    data : (E, C, N) complex64
+        The frame's samples of the model's echoes, in the model's order (zeros where left out is fine).
+    model : LikelihoodModel
+        Template and k of the same samples.
+    start_px : (D, 2)
+        Starting positions (read, phase) pixels from the FOV centre (the PC peaks).
+    sigma : float or (C,)
+        Complex noise std per sample of ``data``, per coil (weights the coils; the Fisher is in its units).
+    n_iter : int
+        Newton steps (each device's own 2 x 2 block of the Hessian). Steps that lower the joint likelihood
+        are halved at the next evaluation, which then counts as one of the ``n_iter``.
+    max_step_px : float
+        Longest step.
+    newton : bool
+        Steps with the exact Hessian; False (default): Gauss-Newton, minus the Fisher information (measured:
+        as accurate from a PC peak, and cheaper).
+
+    Returns
+    -------
+    MlFit
+    """
+    s = np.ascontiguousarray(data, dtype=np.complex64)
+    n_e, n_c, _ = s.shape
+    if model.template.shape != (n_e, s.shape[2]):
+        raise ValueError(f"data {s.shape} and template {model.template.shape} do not describe the same samples")
+    sig = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (n_c,))
+    if not np.all(sig > 0):
+        raise ValueError(f"sigma must be positive, got {sig}")
+    scale = 1.0 / (np.maximum(model.energy, 1e-300)[:, None] * sig[None, :] ** 2)  # (E, C)
+    pos = np.array(start_px, dtype=np.float64).reshape(-1, 2)
+    n_d = pos.shape[0]
+    if n_d == 0:
+        return MlFit(pos, np.zeros((n_e, n_c, 0), complex), np.zeros((0, 2, 2)), np.zeros(0))
+    best_pos = pos.copy()
+    best_f = -np.inf
+    best_amps = np.zeros((n_e, n_c, n_d), complex)
+    step = np.zeros_like(pos)
+    for it in range(n_iter + 1):
+        amps, f, grad, hess = _evaluate(model, s, pos, scale, sig, newton)
+        if f < best_f:
+            # The last steps lowered the likelihood: go back halfway (and never return worse than the best).
+            step = step / 2
+            pos = best_pos + step
+            continue
+        best_pos, best_f, best_amps = pos, f, amps
+        if it == n_iter:
+            break
+        tr = hess[:, 0, 0] + hess[:, 1, 1]
+        det = hess[:, 0, 0] * hess[:, 1, 1] - hess[:, 0, 1] * hess[:, 1, 0]
+        concave = (tr < 0) & (det > 0)
+        safe_det = np.where(concave, det, 1.0)
+        # Newton -H^-1 g in closed form (2 x 2); not concave (far from a peak): ascent scaled by the curvature.
+        gx, gy = grad[:, 0], grad[:, 1]
+        newton_step = (
+            -np.stack([hess[:, 1, 1] * gx - hess[:, 0, 1] * gy, -hess[:, 1, 0] * gx + hess[:, 0, 0] * gy], -1)
+            / safe_det[:, None]
+        )
+        curv = np.maximum(np.sqrt(np.sum(hess**2, axis=(1, 2))), 1e-30)
+        new_step = np.where(concave[:, None], newton_step, grad / curv[:, None])
+        norm = np.linalg.norm(new_step, axis=1)
+        step = new_step * np.minimum(1.0, max_step_px / np.maximum(norm, 1e-30))[:, None]
+        pos = best_pos + step
+    fisher = _fisher(model, best_amps, sig)
+    log_lr = np.einsum("ecd,e->d", np.abs(best_amps) ** 2 / sig[None, :, None] ** 2, model.energy)
+    return MlFit(best_pos, best_amps, fisher, log_lr)
+
+
+@register_stage("noise_estimation")
+class NoiseEstimation(Stage):
+    """Thermal noise sigma per coil from each frame's oversampled readout margin (:mod:`~smarttrack.pipelines.noise`),
+    averaged over frames: ``outputs["noise_sigma"]`` (n_coils,) float64, complex std per raw sample."""
+
+    consumes: ClassVar[tuple[str, ...]] = ()
+    produces: ClassVar[tuple[str, ...]] = ("noise_sigma",)
+
+    @dataclass(frozen=True)
+    class Params:
+        memory: float = param(0.9, "weight of the past frames in the running mean of sigma^2, in [0, 1)")
+
+        def __post_init__(self) -> None:
+            check(0 <= self.memory < 1, "memory", f"must be in [0, 1), got {self.memory}")
+
+    def configure(self, ctx: ChainContext) -> None:
+        if ctx.header.oversampling < 2:
+            raise ValueError(
+                f"stage {self.name!r}: needs readout oversampling >= 2, the header has {ctx.header.oversampling}"
+            )
+        self._var: np.ndarray | None = None
+        self.frames_unknown = 0  # counter: frames whose sigma is not known for every coil
+
+    def process(self, frame: Frame, ctx: ChainContext) -> None:
+        var = estimate_noise_sigma(frame.kspace, ctx.header.oversampling, frame.received) ** 2
+        if self._var is None:
+            self._var = var
+        else:
+            # A coil with no line in this frame (NaN) keeps its mean; one seen for the first time starts it.
+            m = self.params.memory
+            mixed = m * self._var + (1 - m) * var
+            self._var = np.where(np.isnan(var), self._var, np.where(np.isnan(self._var), var, mixed))
+        frame.outputs["noise_sigma"] = np.sqrt(self._var)
+        if np.isnan(self._var).any():
+            # No received line of a coil yet: the refinement weighs coils alike and gives no covariance.
+            self.frames_unknown += 1
+            events = frame.outputs.setdefault("events", [])
+            events.append(
+                event(
+                    Level.WARNING,
+                    "noise_unknown",
+                    f"no noise estimate yet for coils {np.flatnonzero(np.isnan(self._var)).tolist()}",
+                    frame=frame.frame,
+                    plane=frame.plane,
+                    frames_unknown=self.frames_unknown,
+                )
+            )
+
+
+@register_stage("ml_refinement")
+class MlRefinement(Stage):
+    """Joint maximum-likelihood positions of the strongest candidates on the working k-space (module docstring).
+
+    Replaces the first ``n_devices + n_extra`` candidates' positions; a fit that moves farther than
+    ``max_shift_px`` from its peak keeps the peak (a weak or false candidate). With ``noise_sigma`` in the
+    frame (stage ``noise_estimation`` earlier), ``candidates_cov_mm2`` holds each refined candidate's
+    inverse Fisher information (NaN for the others), the tracker's measurement covariance.
+    """
+
+    consumes: ClassVar[tuple[str, ...]] = (
+        "kspace",
+        "pattern",
+        "pc_template",
+        "candidates",
+        "motion_compensation_mm_s",
+        "noise_sigma",
+    )
+    produces: ClassVar[tuple[str, ...]] = ("candidates", "candidates_mm", "candidates_cov_mm2", "ml_log_lr")
+
+    @dataclass(frozen=True)
+    class Params:
+        echoes: tuple[int, ...] = param((1, 2, 3), "0-based echoes in the likelihood; empty: all")
+        background_k_min: tuple[float, ...] = param(
+            (0.04,), "samples with |k| below this (cycles/pixel) are left out: one value, or one per echo used"
+        )
+        n_iter: int = param(2, "Newton steps (measured: 2 reach the bound as 3 and 5 do)")
+        step: str = param("gauss_newton", "'gauss_newton' (the Fisher as the Hessian) or 'newton' (exact Hessian)")
+        n_extra: int = param(0, "candidates beyond n_devices that the model holds")
+        max_step_px: float = param(0.5, "longest Newton step (pixels)")
+        max_shift_px: float = param(1.0, "a fit farther than this from its peak keeps the peak (pixels)")
+        cov_floor_mm: float = param(0.0, "added to the covariance's diagonal as a std (mm): model mismatch")
+
+        def __post_init__(self) -> None:
+            check(all(e >= 0 for e in self.echoes), "echoes", f"must be >= 0, got {self.echoes}")
+            check(len(set(self.echoes)) == len(self.echoes), "echoes", f"repeats an echo: {self.echoes}")
+            check(len(self.background_k_min) >= 1, "background_k_min", "needs at least one value")
+            check(
+                all(0 <= v < 0.5 for v in self.background_k_min),
+                "background_k_min",
+                f"must be in [0, 0.5), got {self.background_k_min}",
+            )
+            check(1 <= self.n_iter <= 20, "n_iter", f"must be in [1, 20], got {self.n_iter}")
+            steps = ("gauss_newton", "newton")
+            check(self.step in steps, "step", f"must be 'gauss_newton' or 'newton', got {self.step!r}")
+            check(0 <= self.n_extra <= 20, "n_extra", f"must be in [0, 20], got {self.n_extra}")
+            check(self.max_step_px > 0, "max_step_px", f"must be positive, got {self.max_step_px}")
+            check(self.max_shift_px > 0, "max_shift_px", f"must be positive, got {self.max_shift_px}")
+            check(self.cov_floor_mm >= 0, "cov_floor_mm", f"must be >= 0, got {self.cov_floor_mm}")
+
+    def configure(self, ctx: ChainContext) -> None:
+        for need in ("phase_correlation", "peak_refinement"):
+            if need not in ctx.configured:
+                raise ValueError(f"stage {self.name!r}: needs {need} earlier in the chain")
+        n_e = ctx.header.n_echoes
+        p = self.params
+        self._echoes = list(p.echoes) if p.echoes else list(range(n_e))
+        bad = [e for e in self._echoes if e >= n_e]
+        if bad:
+            raise ValueError(f"stage {self.name!r}: echoes {bad} but the header has {n_e} echoes")
+        if len(p.background_k_min) not in (1, len(self._echoes)):
+            raise ValueError(
+                f"stage {self.name!r}: background_k_min has {len(p.background_k_min)} values for "
+                f"{len(self._echoes)} echoes (give one, or one per echo)"
+            )
+        self._k_min = np.broadcast_to(np.asarray(p.background_k_min, dtype=np.float64), (len(self._echoes),))
+        self._n_model = ctx.n_devices + p.n_extra
+        # Raw-sample noise becomes sigma / sqrt(decimation) per working sample: the crop keeps 1/decimation
+        # of the readout's unitary spectrum.
+        self._noise_scale = 1.0 / np.sqrt(ctx.decimation)
+        self.failures = 0  # counter: candidates whose fit wandered and kept their PC peak
+
+    def _model(self, frame: Frame, pattern: Pattern) -> LikelihoodModel:
+        def build(received: np.ndarray | None = None) -> LikelihoodModel:
+            t = frame.outputs["pc_template"][self._echoes]
+            k = np.stack([pattern.group_of(e).k for e in self._echoes])  # (E, P, n, 2)
+            keep = np.linalg.norm(k, axis=-1) >= self._k_min[:, None, None]
+            if received is not None:
+                keep &= received[:, :, None]
+            return likelihood_model(t, k, keep)
+
+        received = frame.received[self._echoes]
+        if received.all():
+            return pattern.memo(("ml_refinement", frame.plane), build)
+        return build(received)  # a frame with missing lines: its own model, its zeros left out
+
+    def process(self, frame: Frame, ctx: ChainContext) -> None:
+        cands: Candidates = frame.outputs["candidates"]
+        n = min(self._n_model, len(cands))
+        nx, ny = ctx.header.matrix
+        cov = np.full((len(cands), 2, 2), np.nan)
+        frame.outputs["candidates_cov_mm2"] = cov
+        if n == 0:
+            frame.outputs["ml_log_lr"] = np.zeros(0)
+            return
+        pattern: Pattern = frame.outputs["pattern"]
+        model = self._model(frame, pattern)
+        k = frame.outputs["kspace"][self._echoes]
+        velocity = frame.outputs.get("motion_compensation_mm_s")
+        if velocity is not None:
+            # The same shift to mid-frame as the PC's: the tracker's motion coupling then applies alike.
+            geometry = ctx.header.planes[frame.plane]
+            v_px = np.array([geometry.read_dir, geometry.phase_dir]) @ velocity / np.array(ctx.header.pixel_mm)
+            tau = np.repeat(pattern.tau_s, k.shape[-1])  # (P * n,) profile-major, as the model's samples
+            shift = (model.k @ v_px.astype(np.float32)) * tau  # (E, N) cycles
+            k = k * np.exp((2j * np.pi) * shift).astype(np.complex64).reshape(k.shape[0], 1, *k.shape[2:])
+        sigma_raw = frame.outputs.get("noise_sigma")
+        have_sigma = sigma_raw is not None and np.all(np.isfinite(sigma_raw)) and np.all(np.asarray(sigma_raw) > 0)
+        sigma = np.asarray(sigma_raw) * self._noise_scale if have_sigma else 1.0
+        start = np.stack([cands.cols[:n] - nx // 2, cands.rows[:n] - ny // 2], axis=-1)
+        fit = refine_ml(
+            k.reshape(k.shape[0], k.shape[1], -1),
+            model,
+            start,
+            sigma,
+            n_iter=self.params.n_iter,
+            max_step_px=self.params.max_step_px,
+            newton=self.params.step == "newton",
+        )
+        pos = fit.positions_px
+        keep = np.all(np.isfinite(pos), axis=1) & (np.linalg.norm(pos - start, axis=1) <= self.params.max_shift_px)
+        if not keep.all():
+            self.failures += int(np.count_nonzero(~keep))
+            events = frame.outputs.setdefault("events", [])
+            events.append(
+                event(
+                    Level.INFO,
+                    "ml_refinement_kept_peak",
+                    f"{int(np.count_nonzero(~keep))} of {n} candidates moved more than "
+                    f"{self.params.max_shift_px} px in the ML fit and keep their PC peak",
+                    frame=frame.frame,
+                    plane=frame.plane,
+                    count=int(np.count_nonzero(~keep)),
+                )
+            )
+        pos = np.where(keep[:, None], pos, start)  # counter: self.failures
+        cols, rows = cands.cols.copy(), cands.rows.copy()
+        cols[:n] = pos[:, 0] + nx // 2
+        rows[:n] = pos[:, 1] + ny // 2
+        refined = Candidates(rows, cols, cands.values)
+        frame.outputs["candidates"] = refined
+        frame.outputs["candidates_mm"] = pixels_to_plane_mm(ctx.header, rows, cols)
+        frame.outputs["ml_log_lr"] = fit.log_lr
+        if have_sigma:
+            px = np.asarray(ctx.header.pixel_mm, dtype=np.float64)
+            fisher_mm = fit.fisher_px / (px[:, None] * px[None, :])
+            det = fisher_mm[:, 0, 0] * fisher_mm[:, 1, 1] - fisher_mm[:, 0, 1] ** 2
+            good = keep & (det > 0)
+            inv = (
+                np.stack(
+                    [
+                        np.stack([fisher_mm[:, 1, 1], -fisher_mm[:, 0, 1]], -1),
+                        np.stack([-fisher_mm[:, 1, 0], fisher_mm[:, 0, 0]], -1),
+                    ],
+                    -2,
+                )
+                / np.where(good, det, 1.0)[:, None, None]
+            )
+            inv += np.eye(2) * self.params.cov_floor_mm**2
+            cov[:n][good] = inv[good]

@@ -1,0 +1,187 @@
+"""ML refinement on the raw k-space: against the crlb reference, several devices jointly, the bound, the stages."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pipelines_helpers import BlobTemplate, spoke_k, synthetic_frames
+
+from smarttrack.pipelines import crlb
+from smarttrack.pipelines.chain import ConfigureError, Pipeline, parse_chain, read_chain_data
+from smarttrack.pipelines.ml_refinement import likelihood_model, refine_ml
+from smarttrack.pipelines.tracking import measurement_covariances
+from smarttrack.simulation.sequence import frame_profiles, small_header
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+POSITIONS = np.array([[-10.3, 5.6], [12.2, -8.7]])  # px, stationary
+AMPLITUDE = np.array([[1.0, 0.6j], [0.8, 0.5], [0.7j, 0.4]])  # (echoes, coils)
+
+
+@pytest.fixture(scope="module")
+def spokes():
+    """A small-protocol frame's raw spokes of three echoes and an analytic template at them."""
+    header = small_header()
+    template = BlobTemplate(header)
+    angles, centers = crlb.frame_spokes(header, frame_profiles(header, 2))
+    k = spoke_k(header, angles, centers)[1:]
+    t = np.stack([template.echo_kspace(e + 1, k[e]) for e in range(3)])
+    return header, t, k
+
+
+def _signal(t, k, positions, amplitudes):
+    """(E, C, P, S) of devices at ``positions`` (D, 2) px with amplitudes (D, E, C)."""
+    out = 0
+    for r, a in zip(positions, amplitudes, strict=True):
+        out = out + a[:, :, None, None] * (t * np.exp(-2j * np.pi * (k @ r)))[:, None]
+    return out
+
+
+def test_one_device_gives_crlbs_ml_position(spokes):
+    _, t, k = spokes
+    rng = np.random.default_rng(1)
+    data = _signal(t, k, [np.array([3.3, -2.1])], [AMPLITUDE])
+    data = data + 0.05 * (rng.standard_normal(data.shape) + 1j * rng.standard_normal(data.shape))
+    sigma = np.array([1.0, 1.5])
+    ref = crlb.ml_position(data, t, k, np.array([3.0, -2.3]), sigma, n_iter=20)
+    fit = refine_ml(data.reshape(3, 2, -1), likelihood_model(t, k), [[3.0, -2.3]], sigma, n_iter=6)
+    np.testing.assert_allclose(fit.positions_px[0], ref, atol=1e-4)
+    # The Fisher at the estimate is the bound's closed form with the fitted amplitudes.
+    amps = crlb.fit_amplitudes(data, t, k, fit.positions_px[0])
+    np.testing.assert_allclose(fit.fisher_px[0], crlb.position_fisher_px(t, k, amps, sigma), rtol=1e-3)
+
+
+def test_close_devices_are_refined_jointly(spokes):
+    """Two devices 3 px apart, noise-free: one alone is pulled by the other, the joint fit finds both."""
+    _, t, k = spokes
+    truth = np.array([[2.0, 1.0], [5.0, 1.0]])
+    amps = np.stack([AMPLITUDE, 0.8 * AMPLITUDE[:, ::-1]])
+    data = _signal(t, k, truth, amps)
+    alone = crlb.ml_position(data, t, k, truth[0], 1.0, n_iter=20)
+    assert np.linalg.norm(alone - truth[0]) > 0.05
+    start = truth + [[0.3, -0.2], [-0.25, 0.3]]
+    fit = refine_ml(data.reshape(3, 2, -1), likelihood_model(t, k), start, n_iter=10)
+    # Each device's own Newton block converges linearly when they overlap this much; float32 sums end it.
+    np.testing.assert_allclose(fit.positions_px, truth, atol=2e-3)
+    assert np.all(fit.log_lr > 0)
+
+
+def test_left_out_samples_do_not_count(spokes):
+    """A background at low k moves the fit; with those samples left out it does not."""
+    _, t, k = spokes
+    truth = np.array([[1.5, -0.5]])
+    data = _signal(t, k, truth, [AMPLITUDE])
+    kk = np.linalg.norm(k, axis=-1)
+    background = 40 * np.exp(-((kk / 0.02) ** 2))[:, None] * np.exp(1j * np.array([0.3, 1.2]))[None, :, None, None]
+    keep = kk >= 0.08
+    start = truth + 0.2
+    biased = refine_ml((data + background).reshape(3, 2, -1), likelihood_model(t, k), start, n_iter=8)
+    clean = refine_ml((data + background).reshape(3, 2, -1), likelihood_model(t, k, keep), start, n_iter=8)
+    assert np.linalg.norm(biased.positions_px - truth) > 10 * np.linalg.norm(clean.positions_px - truth)
+    np.testing.assert_allclose(clean.positions_px, truth, atol=1e-3)
+
+
+def test_errors_follow_the_bound(spokes):
+    """200 noise draws: the error covariance is the inverse Fisher (trace within 20 %)."""
+    _, t, k = spokes
+    truth = np.array([[1.2, 2.4]])
+    clean = _signal(t, k, truth, [AMPLITUDE])
+    sigma = np.array([0.6, 0.9])
+    model = likelihood_model(t, k)
+    rng = np.random.default_rng(5)
+    errs, fishers = [], []
+    for _ in range(200):
+        noise = (rng.standard_normal(clean.shape) + 1j * rng.standard_normal(clean.shape)) / np.sqrt(2)
+        data = clean + noise * sigma[None, :, None, None]
+        fit = refine_ml(data.reshape(3, 2, -1), model, truth, sigma)
+        errs.append(fit.positions_px[0] - truth[0])
+        fishers.append(fit.fisher_px[0])
+    bound = np.trace(np.linalg.inv(crlb.position_fisher_px(t, k, AMPLITUDE, sigma)))
+    assert 0.8 < np.trace(np.cov(np.array(errs).T)) / bound < 1.2
+    assert 0.9 < np.mean([np.trace(np.linalg.inv(f)) for f in fishers]) / bound < 1.1
+
+
+def _chain(insert_ml: bool = True, tracker: dict | None = None, **ml):
+    data = read_chain_data(CONFIGS / "spheres.toml")
+    data["n_devices"] = 2
+    del data["template"]
+    stages = [{"name": "noise_estimation"}] if insert_ml else []
+    for stage in data["stage"]:
+        stages.append(stage)
+        if stage["name"] == "peak_refinement" and insert_ml:
+            stages.append({"name": "ml_refinement", **ml})
+        if stage["name"] == "tracker":
+            stage.update(tracker or {})
+    data["stage"] = stages
+    return parse_chain(data, "x.toml")
+
+
+@pytest.fixture(scope="module")
+def stream():
+    header = small_header()
+    template = BlobTemplate(header)
+    frames = list(synthetic_frames(header, template, lambda t: POSITIONS, 8, noise=0.05))
+    return header, template, frames
+
+
+def _errors(pipe, header, frames):
+    errs, results = [], []
+    for frame, truth in frames:
+        res = pipe.process(frame.__class__(**{**frame.__dict__, "outputs": {}}))
+        results.append(res)
+        cand = res.outputs["candidates_mm"]
+        for p in truth * np.asarray(header.pixel_mm):
+            errs.append(np.min(np.linalg.norm(cand - p, axis=1)))
+    return np.array(errs), results
+
+
+def test_stage_in_the_chain_refines_the_peaks_and_gives_their_covariance(stream):
+    header, template, frames = stream
+    plain = Pipeline(_chain(False), templates=template)
+    plain.configure(header)
+    ml = Pipeline(_chain(True, tracker={"measurement_noise": "fisher"}), templates=template)
+    ml.configure(header)
+    base, _ = _errors(plain, header, frames)
+    refined, results = _errors(ml, header, frames)
+    assert np.sqrt(np.mean(refined**2)) < 0.7 * np.sqrt(np.mean(base**2))
+    out = results[-1].outputs
+    sigma_true = (
+        0.05
+        * np.sqrt(2)
+        * np.mean(
+            [
+                np.abs(
+                    template.echo_kspace(e, spoke_k(header, frames[0][0].angles_rad, frames[0][0].centers)[e])
+                ).mean()
+                for e in range(header.n_echoes)
+            ]
+        )
+    )
+    np.testing.assert_allclose(out["noise_sigma"], sigma_true, rtol=0.1)
+    cov = out["candidates_cov_mm2"]
+    assert cov.shape == (len(out["candidates_mm"]), 2, 2)
+    assert np.all(np.isfinite(cov[:2])) and np.all(np.linalg.eigvalsh(cov[:2]) > 0)
+    assert np.all(np.isnan(cov[2:]))
+    # The covariance says how far off the refined candidates are (within a factor 2 over 16 errors).
+    predicted = np.sqrt(np.mean([np.trace(r.outputs["candidates_cov_mm2"][:2]) for r in results]))
+    assert 0.5 < np.sqrt(np.mean(refined**2)) / predicted < 2.0
+    assert all(len(r.poses) == 2 for r in results[1:])
+    assert not [e for r in results for e in r.events if e.code == "stage_failed"]
+
+
+def test_stage_configuration_errors(stream):
+    header, template, _ = stream
+    with pytest.raises(ConfigureError, match="background_k_min"):
+        Pipeline(_chain(True, background_k_min=[0.1, 0.2]), templates=template).configure(header)
+    with pytest.raises(ConfigureError, match="ml_refinement"):
+        Pipeline(_chain(False, tracker={"measurement_noise": "fisher"}), templates=template).configure(header)
+
+
+def test_measurement_covariances_fall_back_to_the_constant():
+    default = np.eye(2) * 0.25**2
+    cov = np.array([np.eye(2) * 0.01, np.full((2, 2), np.nan), [[1.0, 2.0], [2.0, 1.0]]])
+    out = measurement_covariances(cov, default, 3)
+    np.testing.assert_array_equal(out[0], np.eye(2) * 0.01)
+    np.testing.assert_array_equal(out[1], default)
+    np.testing.assert_array_equal(out[2], default)  # not positive definite
