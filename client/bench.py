@@ -76,9 +76,12 @@ def load_cases(path: str | Path | None = None) -> list[Case]:
     return cases
 
 
-def _chain(config: str, insert: dict | None = None, **stage_overrides):
-    """A shipped chain with stage parameters changed; ``insert`` maps a stage name ('' for the start) to the
-    stage tables to put after it."""
+ML_STAGES = ("noise_estimation", "ml_refinement")
+
+
+def _chain(config: str, insert: dict | None = None, without: tuple[str, ...] = (), **stage_overrides):
+    """A shipped chain with stage parameters changed; the stages named in ``without`` left out, then ``insert``
+    maps a stage name ('' for the start) to the stage tables to put after it."""
     from smarttrack.pipelines.chain import chain_path, parse_chain, read_chain_data
 
     path = chain_path(config)
@@ -87,6 +90,8 @@ def _chain(config: str, insert: dict | None = None, **stage_overrides):
     for extra in (insert or {}).get("", []):
         stages.append(dict(extra))
     for stage in data["stage"]:
+        if stage["name"] in without:
+            continue
         stage.update(stage_overrides.get(stage["name"], {}))
         stages.append(stage)
         stages += [dict(extra) for extra in (insert or {}).get(stage["name"], [])]
@@ -95,11 +100,12 @@ def _chain(config: str, insert: dict | None = None, **stage_overrides):
 
 
 def ml_chain_insert(noise: bool = True, **params) -> dict:
-    """``insert`` of :func:`_chain` that adds ``ml_refinement`` after ``peak_refinement`` (and
-    ``noise_estimation`` first, which gives it sigma and the tracker its covariance)."""
+    """``insert`` of :func:`_chain` (with ``without=ML_STAGES``) that adds ``ml_refinement`` after
+    ``peak_refinement`` (and
+    ``noise_estimation`` after ``readout_oversampling``, which gives it sigma and the tracker its covariance)."""
     out: dict = {"peak_refinement": [{"name": "ml_refinement", **params}]}
     if noise:
-        out[""] = [{"name": "noise_estimation"}]
+        out["readout_oversampling"] = [{"name": "noise_estimation"}]
     return out
 
 
@@ -617,6 +623,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"figure: {args.crlb_figure}")
         report["crlb_interference"] = crlb_bench.bench_interference(scen[0])
         crlb_bench.print_interference(report["crlb_interference"])
+        report["crlb_ml_cost"] = crlb_bench.bench_ml_cost(scen[0])
+        crlb_bench.print_ml_cost(report["crlb_ml_cost"])
     print(f"\nbench took {time.perf_counter() - t_start:.0f} s")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -4,7 +4,8 @@
 [--crlb-figure FILE]``
 
 For every frame of a simulated scenario and every device: the detector's position is the candidate of
-``peak_refinement`` (PC product, peak, 3-point Gaussian fit; ``outputs["candidates_mm"]``, before the tracker)
+``peak_refinement`` (PC product, peak, 3-point Gaussian fit; ``outputs["candidates_mm"]``, before the tracker;
+the chain without its ML stages)
 nearest the true mid-frame position (a device with no candidate within :data:`MATCH_MM` counts as missed); its
 bound is :func:`smarttrack.pipelines.crlb.position_crlb` at the frame's own spokes and echo centres, with the
 chain's template, the simulator's noise sigma and the amplitudes ``a_ec`` of the device's own noise-free
@@ -123,13 +124,13 @@ def bench_crlb(
     from smarttrack.simulation.scenarios import make_scenario
     from smarttrack.simulation.stream import noise_sigma
 
-    from .bench import _chain, ml_chain_insert
+    from .bench import ML_STAGES, _chain, ml_chain_insert
 
     rows = []
     for name in scenarios:
         sc = make_scenario(name, n_frames=n_frames, seed=seed)
-        pipe = Pipeline(_chain(_chain_name(name)))
-        ml_pipe = Pipeline(_chain(_chain_name(name), insert=ml_chain_insert()))
+        pipe = Pipeline(_chain(_chain_name(name), without=ML_STAGES))  # today's detector: the Gaussian fit
+        ml_pipe = Pipeline(_chain(_chain_name(name), without=ML_STAGES, insert=ml_chain_insert()))
         sc.simulator.sigma = 0.0  # the same frames without noise: what the detector does that noise does not
         lines = [line for _, line in sc.lines()]
         clean, frames, _ = _detections(sc, pipe, lines)
@@ -314,3 +315,55 @@ def plot_crlb(rows: list[dict], path: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def bench_ml_cost(name: str = "spheres-stationary", n_rep: int = 200, seed: int = 0) -> dict:
+    """``ml_refinement``'s time on one frame of the paper protocol (its model cached, as for every repeating
+    pattern), ``n_rep`` times, interleaved with the compute floor of :mod:`smarttrack.client.bench` (one
+    frame's batched finufft execute, 2.2 ms p50 on the idle machine): their ratio is the yardstick on a
+    loaded machine."""
+    import time
+
+    from smarttrack.pipelines.chain import Pipeline
+    from smarttrack.pipelines.replay import replay_lines
+    from smarttrack.simulation.scenarios import make_scenario
+
+    from .bench import ML_STAGES, _chain, _floor_plan, ml_chain_insert
+
+    sc = make_scenario(name, n_frames=4, seed=seed)
+    pipe = Pipeline(_chain(_chain_name(name), without=ML_STAGES, insert=ml_chain_insert()))
+    frame = [f for f, _ in replay_lines(pipe, sc.header, [line for _, line in sc.lines()])][-1]
+    stage = next(s for s in pipe.stages if s.name == "ml_refinement")
+    before = {key: frame.outputs[key] for key in ("candidates", "candidates_mm", "candidates_cov_mm2")}
+    plan, data = _floor_plan(pipe, sc.header)
+    ml_ms, floor_ms = [], []
+    for _ in range(n_rep):
+        frame.outputs.update(before)
+        t0 = time.perf_counter()
+        stage.process(frame, pipe.ctx)
+        t1 = time.perf_counter()
+        plan(data)
+        t2 = time.perf_counter()
+        ml_ms.append((t1 - t0) * 1e3)
+        floor_ms.append((t2 - t1) * 1e3)
+    n_dev = pipe.ctx.n_devices
+    return {
+        "scenario": name,
+        "devices": n_dev,
+        "ml_ms_p50": float(np.median(ml_ms)),
+        "ml_ms_min": float(np.min(ml_ms)),
+        "ml_ms_per_device_p50": float(np.median(ml_ms)) / n_dev,
+        "floor_ms_p50": float(np.median(floor_ms)),
+        "floor_ms_min": float(np.min(floor_ms)),
+        "ratio_to_floor_p50": float(np.median(np.array(ml_ms) / np.array(floor_ms))),
+    }
+
+
+def print_ml_cost(r: dict) -> None:
+    print(f"\n== ml_refinement cost, one frame of {r['scenario']} ({r['devices']} devices), model cached ==")
+    print(
+        f"stage p50 {r['ml_ms_p50']:.3f} ms (min {r['ml_ms_min']:.3f}), {r['ml_ms_per_device_p50']:.3f} ms per "
+        f"device; compute floor p50 {r['floor_ms_p50']:.3f} ms (min {r['floor_ms_min']:.3f}); stage / floor "
+        f"{r['ratio_to_floor_p50']:.2f} (idle floor 2.2 ms: {2.2 * r['ratio_to_floor_p50'] / r['devices']:.3f} ms "
+        "per device)"
+    )

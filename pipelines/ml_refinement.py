@@ -7,11 +7,13 @@ the echoes used. Starting from the PC peaks, each iteration
 1. fits the complex amplitudes ``a_ecd`` of all modelled devices jointly at their current positions by
    least squares (per echo and coil: the other devices' modelled signal is what is subtracted from each
    device's data, whatever their distance; far devices cost nothing extra);
-2. takes one Newton step per device on its concentrated log likelihood ``sum_ec |m_e(r)^H y_ecd|^2 /
-   (sigma_c^2 W_e)``, ``y_d`` the data less the other devices' model (the gradient and Hessian of
-   :func:`~smarttrack.pipelines.crlb.ml_position`, all devices at once). The least-squares residual is
-   orthogonal to every device's model, so ``m_d^H y_d = a_d W`` needs no sum over the samples; only the
-   five derivative correlations do.
+2. takes one Gauss-Newton step per device on its concentrated log likelihood ``sum_ec |m_e(r)^H y_ecd|^2 /
+   (sigma_c^2 W_e)``, ``y_d`` the data less the other devices' model (the likelihood of
+   :func:`~smarttrack.pipelines.crlb.ml_position`, all devices at once): the gradient is also the joint
+   likelihood's (envelope theorem), the Hessian minus the bound's Fisher information (exact Newton on
+   request). The least-squares residual is orthogonal to every device's model, so ``m_d^H y_d = a_d W``
+   needs no sum over the samples; only two derivative correlations of the residual do (five for Newton).
+   Steps that lower the joint likelihood are halved.
 
 The background (the anatomy, incompletely dephased in echo 1) is the frame's low spatial frequencies: the
 samples nearer the k-space centre than ``background_k_min`` are left out of the likelihood, which is the

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -108,6 +109,8 @@ def _chain(insert_ml: bool = True, tracker: dict | None = None, **ml):
     del data["template"]
     stages = [{"name": "noise_estimation"}] if insert_ml else []
     for stage in data["stage"]:
+        if stage["name"] in ("noise_estimation", "ml_refinement"):
+            continue  # the shipped chain's own: this test places them (or leaves them out)
         stages.append(stage)
         if stage["name"] == "peak_refinement" and insert_ml:
             stages.append({"name": "ml_refinement", **ml})
@@ -185,3 +188,18 @@ def test_measurement_covariances_fall_back_to_the_constant():
     np.testing.assert_array_equal(out[0], np.eye(2) * 0.01)
     np.testing.assert_array_equal(out[1], default)
     np.testing.assert_array_equal(out[2], default)  # not positive definite
+
+
+def test_off_centre_reversed_echoes_are_fitted_at_their_own_k():
+    """A bipolar readout's reversed echoes one raw sample off centre: two echo groups, each its own k."""
+    header = dataclasses.replace(small_header(), echo_center_samples=(64.0, 65.0, 64.0, 65.0))
+    template = BlobTemplate(header)
+    frames = list(synthetic_frames(header, template, lambda t: POSITIONS, 4, noise=0.05))
+    errors = {}
+    for insert in (False, True):
+        pipe = Pipeline(_chain(insert), templates=template)
+        pipe.configure(header)
+        errors[insert], results = _errors(pipe, header, frames)
+        assert not [e for r in results for e in r.events if e.code == "stage_failed"]
+    assert len(next(iter(pipe.ctx.patterns)).groups) == 2
+    assert np.sqrt(np.mean(errors[True] ** 2)) < 0.5 * np.sqrt(np.mean(errors[False] ** 2))
