@@ -203,3 +203,21 @@ def test_off_centre_reversed_echoes_are_fitted_at_their_own_k():
         assert not [e for r in results for e in r.events if e.code == "stage_failed"]
     assert len(next(iter(pipe.ctx.patterns)).groups) == 2
     assert np.sqrt(np.mean(errors[True] ** 2)) < 0.5 * np.sqrt(np.mean(errors[False] ** 2))
+
+
+def test_tracker_weighs_each_candidate_by_its_own_covariance():
+    """A measurement 1 mm off the resting tracks: the one given a small covariance moves its track further,
+    a NaN covariance is the constant's."""
+    from smarttrack.pipelines.tracking import Tracker, TrackerSettings
+    from smarttrack.protocol.messages import CORONAL
+
+    moved = {}
+    for label, cov in {"small": np.eye(2) * 0.02**2, "constant": np.full((2, 2), np.nan), "none": None}.items():
+        tracker = Tracker(TrackerSettings(meas_std_mm=0.25), 1, pixel_mm=1.0)
+        tracker.initialize(np.zeros((1, 3)), np.ones(1), 0.0)
+        for i in range(1, 6):  # at rest at the origin: a confident prediction
+            tracker.step(0.1 * i, CORONAL, np.zeros((1, 2)), np.ones(1))
+        tracker.step(0.6, CORONAL, np.array([[1.0, 0.0]]), np.ones(1), meas_cov_mm2=None if cov is None else cov[None])
+        moved[label] = float(tracker.tracks[0].position_mm[0])
+    assert moved["constant"] == pytest.approx(moved["none"], abs=1e-12)
+    assert moved["none"] + 0.2 < moved["small"] < 1.0  # 0.02 mm against 0.25 mm: nearly all the way
