@@ -280,6 +280,9 @@ class NoiseEstimation(Stage):
     @dataclass(frozen=True)
     class Params:
         memory: float = param(0.9, "weight of the past frames in the running mean of sigma^2, in [0, 1)")
+        echo: int = param(
+            -1, "the echo whose readouts are used (-1: the last; the noise is every echo's, one costs a quarter)"
+        )
 
         def __post_init__(self) -> None:
             check(0 <= self.memory < 1, "memory", f"must be in [0, 1), got {self.memory}")
@@ -289,11 +292,16 @@ class NoiseEstimation(Stage):
             raise ValueError(
                 f"stage {self.name!r}: needs readout oversampling >= 2, the header has {ctx.header.oversampling}"
             )
+        n_e = ctx.header.n_echoes
+        if not -n_e <= self.params.echo < n_e:
+            raise ValueError(f"stage {self.name!r}: echo {self.params.echo} but the header has {n_e} echoes")
+        self._echo = self.params.echo % n_e
         self._var: np.ndarray | None = None
         self.frames_unknown = 0  # counter: frames whose sigma is not known for every coil
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
-        var = estimate_noise_sigma(frame.kspace, ctx.header.oversampling, frame.received) ** 2
+        e = slice(self._echo, self._echo + 1)
+        var = estimate_noise_sigma(frame.kspace[e], ctx.header.oversampling, frame.received[e]) ** 2
         if self._var is None:
             self._var = var
         else:
