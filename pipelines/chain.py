@@ -49,6 +49,7 @@ import logging
 import math
 import time
 import tomllib
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -58,11 +59,12 @@ from smarttrack.forward.devices import make_device
 from smarttrack.forward.provider import TableSettings, TemplateProvider, load_or_build
 from smarttrack.forward.spins import SimulationGrid
 from smarttrack.forward.templates import TemplateMismatch, header_differences
-from smarttrack.protocol.messages import Event, Level, SequenceHeader
+from smarttrack.protocol.messages import Event, Level, ReadoutLine, SequenceHeader
 
 from . import follow, recon_stages, tracking_stages  # noqa: F401 - registers the stages
 from .cache import cache_subdir, default_cache_dir
 from .frame import Frame
+from .incremental import LineState
 from .registry import ChainContext, ParamError, Stage, event, get_stage, parse_params
 from .result import FrameResult
 
@@ -410,6 +412,9 @@ def load_templates(config: TemplateConfig, header: SequenceHeader, cache_dir: st
     return TemplateProvider(header, tables)
 
 
+LINE_TIMES_KEPT = 100_000  # per-line work times the Pipeline keeps (for the benchmarks' p50 / p99)
+
+
 class Pipeline:
     """A chain instantiated for streaming: ``configure(header)`` once, then ``process(frame)`` per frame.
 
@@ -443,14 +448,49 @@ class Pipeline:
         self.stages: list[Stage] = [get_stage(name)(params) for name, params in chain.stages]
         self.header: SequenceHeader | None = None
         self.ctx: ChainContext | None = None
+        self._line_stages = [s for s in self.stages if s.handles_lines()]
+        self.line_ms: deque[float] = deque(maxlen=LINE_TIMES_KEPT)  # per-line work, most recent lines
+        self.line_counters: Counter[str] = Counter()  # lines, line_stage_failed
+        self._line_failures: dict[tuple[int, int], str] = {}
 
     @property
     def configured(self) -> bool:
         return self.ctx is not None
 
+    @property
+    def handles_lines(self) -> bool:
+        """Whether any stage works on lines as they arrive (:meth:`on_line` does something)."""
+        return bool(self._line_stages)
+
+    def on_line(self, line: ReadoutLine) -> None:
+        """Run the stages' per-line work on one accepted line (the assembler took it, not as a duplicate).
+
+        Call it before :meth:`process` of the line's own frame, and after that of any older frame the same
+        line completed (the motion hint a frame's lines use is the one known when it starts). A stage that
+        fails on a line sends its frame to the whole-frame path and is reported with that frame.
+        """
+        ctx = self.ctx
+        if ctx is None or not self._line_stages:
+            return
+        t0 = time.perf_counter_ns()
+        state = LineState.of(line)
+        for stage in self._line_stages:
+            try:
+                stage.on_line(state, ctx)
+            except Exception as exc:  # a bad line must not end the stream: its frame takes the whole-frame path
+                log.warning("stage %s failed on a line of frame %s: %s", stage.name, state.key, exc)
+                self.line_counters["line_stage_failed"] += 1
+                self._line_failures.setdefault(state.key, f"{stage.name}: {exc}")
+                while len(self._line_failures) > 64:
+                    self._line_failures.pop(next(iter(self._line_failures)))
+                break
+        self.line_counters["lines"] += 1
+        self.line_ms.append((time.perf_counter_ns() - t0) / 1e6)
+
     def configure(self, header: SequenceHeader) -> None:
         """Prepare every stage for ``header``; ConfigureError says why a header cannot be served."""
         self.ctx = None
+        self._line_failures.clear()  # per-line state belongs to the header it was gathered for
         self._check_header(header)
         templates = self._given_templates
         if templates is not None:
@@ -529,6 +569,18 @@ class Pipeline:
                     missing=frame.lines_missing,
                 )
             )
+        line_failure = self._line_failures.pop((frame.plane, frame.frame), None)
+        if line_failure is not None:
+            frame.outputs["line_failure"] = line_failure
+            events.append(
+                event(
+                    Level.WARNING,
+                    "line_stage_failed",
+                    f"per-line work failed, frame reconstructed whole: {line_failure}",
+                    frame=frame.frame,
+                    plane=frame.plane,
+                )
+            )
         stage_ms: dict[str, float] = {}
         failed = False
         for stage in self.stages:
@@ -567,4 +619,5 @@ class Pipeline:
             # A frame that failed moves no plane, whatever a stage put there before the failure.
             plane_requests=() if failed else tuple(frame.outputs.get("plane_requests", ())),
             outputs=frame.outputs,
+            recon_path=frame.outputs.get("recon_path", ""),
         )

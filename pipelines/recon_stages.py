@@ -22,12 +22,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from smarttrack.protocol.messages import Image
+from smarttrack.protocol.messages import Image, SequenceHeader
 
 from .cache import cache_subdir
 from .correlation import coil_combine_sos, echo_product, phase_correlate
 from .density import DCF_METHODS, isolated_spoke_dcf, pipe_menon_dcf, radial_dcf
 from .frame import Frame, header_spokes
+from .incremental import INCREMENTAL, WHOLE_FRAME, IncrementalGridder, LineState, PatternPredictor
 from .nufft import FFTW_PLANNING, AdjointPlan, PlanPool
 from .patterns import DcfDiskCache, Pattern, PatternCache
 from .readout import remove_readout_oversampling, to_forward_order
@@ -81,6 +82,10 @@ class ReadoutReversal(Stage):
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         frame.outputs["kspace"] = to_forward_order(working_kspace(frame), frame.reversed & frame.received)
 
+    def on_line(self, state: LineState, ctx: ChainContext) -> None:
+        if state.reversed:
+            state.data = state.data[:, ::-1]
+
 
 @register_stage("readout_oversampling")
 class ReadoutOversampling(Stage):
@@ -110,6 +115,10 @@ class ReadoutOversampling(Stage):
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         if self._factor > 1:
             frame.outputs["kspace"] = remove_readout_oversampling(working_kspace(frame), self._factor)
+
+    def on_line(self, state: LineState, ctx: ChainContext) -> None:
+        if self._factor > 1:
+            state.data = remove_readout_oversampling(state.data, self._factor)
 
 
 @register_stage("density_compensation")
@@ -192,17 +201,32 @@ class DensityCompensation(Stage):
             disk=disk,
             disk_writes=p.max_patterns,
         )
+        # A line's frame has a known pattern when its profile was seen in one: the header's own now, then
+        # every frame's (pipelines/incremental.py).
+        self._predictor = PatternPredictor()
         if header.acceleration <= p.max_patterns:
             tr_index = np.arange(header.profiles_per_frame)
             for s in range(header.acceleration):
                 angles, centers = header_spokes(header, ctx.segment_profiles(s))
-                ctx.patterns.get(angles, centers, tr_index, precise=True)
+                pattern = ctx.patterns.get(angles, centers, tr_index, precise=True)
+                self._predictor.learn(pattern, ctx.segment_profiles(s), seed=True)
+
+    @property
+    def predictor(self) -> PatternPredictor:
+        return self._predictor
+
+    def on_line(self, state: LineState, ctx: ChainContext) -> None:
+        self._predictor.on_line(state)
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         assert ctx.patterns is not None  # set by configure
         pattern = ctx.patterns.get(frame.angles_rad, frame.centers, frame.tr_index)
         frame.outputs["pattern"] = pattern
         frame.outputs["dcf"] = pattern.dcf
+        key = (frame.plane, frame.frame)
+        frame.outputs["predicted_profiles"] = self._predictor.predicted_profiles(key)
+        self._predictor.forget(key)
+        self._predictor.learn(pattern, frame.profiles)
 
 
 class _PlannedStage(Stage):
@@ -360,25 +384,42 @@ class AnatomicalImage(_PlannedStage):
 
     def _weights(self, frame: Frame, pattern: Pattern) -> np.ndarray:
         """(P, n_samples) float32 weights of this frame's echo in the window."""
-        echo = self.params.echo
-        table_dcf = self._table_dcf
-        if table_dcf is not None:
-
-            def table_share() -> np.ndarray | None:
-                header = frame.header
-                angles = np.asarray(header.angles_rad)[frame.profiles]
-                turn = np.abs((pattern.angles_rad - angles + np.pi) % (2 * np.pi) - np.pi)
-                shift = np.abs(pattern.centers[echo] * self._decimation - header.echo_center(echo))
-                on_table = turn.max() < 1e-6 and shift.max() < 1e-3
-                return np.ascontiguousarray(table_dcf[frame.profiles]) if on_table else None
-
-            share = pattern.memo(("anatomical_table_share", echo, frame.profiles.tobytes()), table_share)
-            if share is not None:
-                return share
+        share = self._table_share(frame.header, frame.profiles, pattern)
+        if share is not None:
+            return share
         # Not memoized: the pattern's weights may still be refined.
-        dcf = pattern.group_of(echo).dcf
+        dcf = pattern.group_of(self.params.echo).dcf
         assert dcf is not None  # PatternCache hands out patterns with their weights
         return dcf * np.float32(1.0 / self._n_slots)
+
+    def _table_share(self, header: SequenceHeader, profiles: np.ndarray, pattern: Pattern) -> np.ndarray | None:
+        echo = self.params.echo
+        table_dcf = self._table_dcf
+        if table_dcf is None:
+            return None
+
+        def table_share() -> np.ndarray | None:
+            angles = np.asarray(header.angles_rad)[profiles]
+            turn = np.abs((pattern.angles_rad - angles + np.pi) % (2 * np.pi) - np.pi)
+            shift = np.abs(pattern.centers[echo] * self._decimation - header.echo_center(echo))
+            on_table = turn.max() < 1e-6 and shift.max() < 1e-3
+            return np.ascontiguousarray(table_dcf[profiles]) if on_table else None
+
+        share: np.ndarray | None = pattern.memo(("anatomical_table_share", echo, profiles.tobytes()), table_share)
+        return share
+
+    def on_line(self, state: LineState, ctx: ChainContext) -> None:
+        """The line's weights in the PC's batch, when this stage rides in it and the line is of its echo."""
+        pattern = state.pattern
+        if not self._riding or pattern is None or state.echo != self.params.echo or state.profiles is None:
+            return
+        share = self._table_share(ctx.header, state.profiles, pattern)
+        if share is not None:
+            state.anatomical_weights = share[state.slot]
+            return
+        dcf = pattern.group_of(self.params.echo).dcf
+        assert dcf is not None  # PatternCache hands out patterns with their weights
+        state.anatomical_weights = dcf[state.slot] * np.float32(1.0 / self._n_slots)
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         k = working_kspace(frame)
@@ -441,6 +482,11 @@ class PhaseCorrelation(_PlannedStage):
             "undo the tracked devices' mean motion within the frame; measured "
             "at 60 mm/s: 1.07 -> 0.30 mm (pipelines/README.md)",
         )
+        incremental: bool = param(
+            True,
+            "grid each line as it arrives (pipelines/incremental.py) when its frame's pattern is known; "
+            "the frame's end then only transforms the grid",
+        )
 
         def __post_init__(self) -> None:
             _nufft_params(self.eps, self.nthreads, self.upsampfac, self.fftw, self.maxbatchsize)
@@ -487,18 +533,67 @@ class PhaseCorrelation(_PlannedStage):
             self._pool_for(self._group_rows(tuple(echoes), c))
         if rider is not None:
             rider.ride_in()
+        self._gridder: IncrementalGridder | None = None
+        if self.params.incremental:
+            # The batched adjoint of the PC (and of the anatomical image riding in it) is this stage's, on
+            # either path: line by line here, or whole-frame in process.
+            self._gridder = IncrementalGridder(
+                ctx.shape,
+                c,
+                self.params.eps,
+                self.params.upsampfac,
+                ride_echo=rider.params.echo if rider is not None else None,
+                ride_coils=rider.n_coils if rider is not None else 0,
+            )
         assert ctx.patterns is not None  # _check_ready
         for pattern in ctx.patterns:  # the header's own patterns: template samples and plans now, not on frame 1
             for plane in range(len(header.planes)):
                 self._template(pattern, plane)
             for group in pattern.groups:
                 self._pool_for(self._group_rows(group.echoes, c)).plan_for(group.points)
+            if self._gridder is not None:
+                self._gridder.prepare(pattern)
 
     def _group_rows(self, echoes: tuple[int, ...], n_coils: int) -> int:
         """Transforms of one echo group's batch: its echoes x coils, plus the anatomical image's coils when
         its echo is one of them."""
         ride = self._rider is not None and self._rider.params.echo in echoes
         return len(echoes) * n_coils + (self._rider.n_coils if ride else 0)
+
+    @property
+    def gridder(self) -> IncrementalGridder | None:
+        """The line-by-line gridder (None with ``incremental = false``)."""
+        return self._gridder
+
+    def _velocity_px(self, ctx: ChainContext, plane: int, velocity: np.ndarray) -> np.ndarray:
+        geometry = ctx.header.planes[plane]
+        v_px = np.array([geometry.read_dir, geometry.phase_dir]) @ velocity / np.array(ctx.header.pixel_mm)
+        return v_px.astype(np.float32)
+
+    def on_line(self, state: LineState, ctx: ChainContext) -> None:
+        """Phase-correlate, weight and spread one line onto its frame's grid (pipelines/incremental.py)."""
+        gridder = self._gridder
+        if gridder is None:
+            return
+        pattern = state.pattern
+        if state.skip or pattern is None:
+            gridder.invalidate(state.key, state.skip or "pattern_unknown")
+            return
+        k = state.data
+        slot, echo = state.slot, state.echo
+        g = int(pattern.echo_group[echo])
+        velocity = ctx.motion_hint_mm_s if self.params.motion_compensation else None
+        if velocity is not None:
+            # the row of process's phases: the same numbers, one profile of one echo group
+            v_px = self._velocity_px(ctx, state.key[0], velocity)
+            k = k * np.exp(1j * (self._k_tau(pattern)[g, slot] @ v_px)).astype(np.complex64)
+        template = self._template(pattern, state.key[0])[echo, slot]
+        cross = k * np.conj(template)
+        mag = np.abs(cross)
+        np.divide(cross, mag, out=cross, where=mag > 0)  # as phase_correlate: no phase where a sample is 0
+        dcf = pattern.groups[g].dcf
+        assert dcf is not None  # PatternCache hands out patterns with their weights
+        gridder.add(state, (cross * dcf[slot]).astype(np.complex64, copy=False), velocity)
 
     @property
     def plan_pools(self) -> dict[int, PlanPool]:
@@ -534,31 +629,46 @@ class PhaseCorrelation(_PlannedStage):
         k = working_kspace(frame)
         pattern = self._pattern(frame, ctx, k)
         velocity = ctx.motion_hint_mm_s if self.params.motion_compensation else None
+        gridded: list[np.ndarray] | None = None
+        path = "disabled"
+        if self._gridder is not None:
+            failure = frame.outputs.get("line_failure")
+            gridded, path = self._gridder.take(frame, pattern, velocity, frame.outputs.get("predicted_profiles"))
+            if failure:
+                gridded, path = None, "line_failed"
+        frame.outputs["recon_path"] = INCREMENTAL if gridded is not None else f"{WHOLE_FRAME}:{path}"
         if velocity is not None:
-            # Shift every profile back to the frame's mid-time: S_j e^{+2 pi i k . v tau_j}.
-            geometry = ctx.header.planes[frame.plane]
-            v_px = np.array([geometry.read_dir, geometry.phase_dir]) @ velocity / np.array(ctx.header.pixel_mm)
-            phase = np.exp(1j * (self._k_tau(pattern) @ v_px.astype(np.float32))).astype(np.complex64)
-            k = k * (phase[0] if len(pattern.groups) == 1 else phase[pattern.echo_group][:, None])
             frame.outputs["motion_compensation_mm_s"] = velocity
         template = self._template(pattern, frame.plane)
         frame.outputs["pc_template"] = template
-        m = phase_correlate(k, template)
-        e, c, p, n = m.shape
+        e, c, p, n = k.shape
+        m: np.ndarray | None = None
+        if gridded is None:
+            if velocity is not None:
+                # Shift every profile back to the frame's mid-time: S_j e^{+2 pi i k . v tau_j}.
+                v_px = self._velocity_px(ctx, frame.plane, velocity)
+                phase = np.exp(1j * (self._k_tau(pattern) @ v_px)).astype(np.complex64)
+                k = k * (phase[0] if len(pattern.groups) == 1 else phase[pattern.echo_group][:, None])
+            m = phase_correlate(k, template)
         rider = self._rider if self._rider is not None and self._rider.rides_with(frame) else None
         single = len(pattern.groups) == 1
         pc_images: np.ndarray | None = None if single else np.empty((e, *ctx.shape), np.float32)
-        for group in pattern.groups:
+        for gi, group in enumerate(pattern.groups):
             sel = group.contiguous or list(group.echoes)
             n_e = len(group.echoes)
             ride = rider if rider is not None and rider.params.echo in group.echoes else None
-            n_rows = n_e * c + (ride.n_coils if ride is not None else 0)  # not _group_rows: the rider may sit out
-            rows = self._buffer[: n_rows * p * n].reshape(n_rows, p * n)
-            assert group.dcf is not None  # PatternCache hands out patterns with their weights
-            np.multiply(m[sel], group.dcf, out=rows[: n_e * c].reshape(n_e, c, p, n))
-            if ride is not None:
-                ride.fill(frame, rows[n_e * c :])
-            images = self._pool_for(n_rows).plan_for(group.points)(rows)
+            if gridded is not None:
+                # the grid holds the rider's rows whenever it rides with this group (they are left unused
+                # when the anatomical stage sat this frame out)
+                images = gridded[gi]
+            else:
+                n_rows = n_e * c + (ride.n_coils if ride is not None else 0)  # not _group_rows: the rider may sit out
+                rows = self._buffer[: n_rows * p * n].reshape(n_rows, p * n)
+                assert group.dcf is not None and m is not None  # PatternCache hands out patterns with their weights
+                np.multiply(m[sel], group.dcf, out=rows[: n_e * c].reshape(n_e, c, p, n))
+                if ride is not None:
+                    ride.fill(frame, rows[n_e * c :])
+                images = self._pool_for(n_rows).plan_for(group.points)(rows)
             sos = coil_combine_sos(images[: n_e * c].reshape(n_e, c, *ctx.shape), axis=1)
             if pc_images is None:  # single: the one group's images are the frame's
                 pc_images = sos

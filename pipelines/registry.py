@@ -3,7 +3,10 @@
 A stage is a small class (like a Gadgetron gadget): ``Params`` is a frozen dataclass whose fields carry a
 default and a one-line help (``param(default, "help")``); ``configure(ctx)`` runs once per SequenceHeader
 and precomputes everything (plans, weights, template subsets); ``process(frame, ctx)`` runs per frame and
-puts its results in ``frame.outputs``.
+puts its results in ``frame.outputs``. A stage may also do part of its work as each readout line arrives
+(Gadgetron's per-acquisition gadgets): ``on_line(state, ctx)`` sees every accepted line of a frame before the
+frame completes, and leaves what the next stage's ``on_line`` needs in the
+:class:`~smarttrack.pipelines.incremental.LineState`. Stages without it are unchanged.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from smarttrack.protocol.messages import Event, Level, SequenceHeader
 from .frame import Frame
 
 if TYPE_CHECKING:
+    from .incremental import LineState
     from .patterns import PatternCache
 
 __all__ = [
@@ -160,6 +164,18 @@ class Stage:
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         """Work on one frame, reading and writing ``frame.outputs``."""
         raise NotImplementedError
+
+    def on_line(self, state: LineState, ctx: ChainContext) -> None:
+        """Work on one readout line as it arrives, before its frame is complete (optional).
+
+        Reads and updates ``state`` (the working readout, the predicted pattern, ...); set ``state.skip`` to
+        send the line's frame to the whole-frame path. The frame's ``process`` still runs at its end, and
+        gives the same result whichever lines ``on_line`` saw."""
+
+    @classmethod
+    def handles_lines(cls) -> bool:
+        """Whether the stage implements :meth:`on_line`."""
+        return cls.on_line is not Stage.on_line
 
 
 def register_stage(name: str) -> Callable[[type[Stage]], type[Stage]]:

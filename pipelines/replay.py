@@ -20,6 +20,7 @@ from smarttrack.protocol.messages import Level, PoseFrame, ReadoutLine, Sequence
 from .assembly import FrameAssembler
 from .chain import Pipeline
 from .frame import Frame
+from .incremental import line_key
 from .result import FrameResult
 
 __all__ = ["pose_record", "replay_lines", "write_jsonl"]
@@ -32,6 +33,7 @@ def replay_lines(
     header: SequenceHeader,
     lines: Iterable[ReadoutLine],
     every: int = 1,
+    incremental: bool = True,
 ) -> Iterator[tuple[Frame, FrameResult]]:
     """Configure ``pipeline`` for ``header`` and run every frame the lines complete, in order.
 
@@ -41,6 +43,9 @@ def replay_lines(
 
     ``every``: process only every ``every``-th completed frame (the first always), as a server that is
     ``every`` times too slow for the stream drops the others (latest frame wins): input faster than real time.
+
+    ``incremental``: run the stages' per-line work as each line is accepted (the server's path); False: every
+    frame is reconstructed whole at its end (the reference path).
     """
     if every < 1:
         raise ValueError(f"every must be >= 1, got {every}")
@@ -55,13 +60,26 @@ def replay_lines(
             if (n_done - 1) % every == 0:
                 yield frame, pipeline.process(frame)
 
+    per_line = incremental and pipeline.handles_lines
     for line in lines:
+        accepted = assembler.counters["lines_accepted"]
         try:
             frames = assembler.add(line, time.time_ns())
         except ProtocolError as exc:
             log.warning("skipped a line: %s", exc)
             continue
         _log_notes(assembler)
+        if per_line and assembler.counters["lines_accepted"] > accepted:
+            # The line's own frame after its per-line work; older frames it completed before it (their
+            # tracker updates the motion hint this frame's lines use).
+            key = line_key(line)
+            if any((f.plane, f.frame) == key for f in frames):
+                pipeline.on_line(line)
+                yield from run(frames)
+            else:
+                yield from run(frames)
+                pipeline.on_line(line)
+            continue
         yield from run(frames)
     frames = assembler.flush()
     _log_notes(assembler)

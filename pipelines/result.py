@@ -33,6 +33,9 @@ class FrameResult:
     processing_ms: float
     outputs: dict[str, Any] = field(default_factory=dict, repr=False)
     plane_requests: tuple[PlaneRequest, ...] = ()
+    # Which reconstruction served the frame: "incremental" (gridded line by line) or "whole_frame:<why>"
+    # (pipelines/incremental.py); empty for a chain without phase_correlation.
+    recon_path: str = ""
 
 
 STALE_AFTER_MS = 500.0  # a pose published later than this after its frame's last line is marked stale

@@ -1,0 +1,554 @@
+"""Gridding as lines arrive: each readout is phase-correlated, weighted and spread when it comes, so that a
+frame's last line leaves only its own spreading, one batched FFT, the deapodization and the crop.
+
+finufft's type 1 (the adjoint NUFFT the whole-frame path calls) is three steps: spread every weighted sample
+onto an oversampled grid with its kernel, FFT the grid, divide the central modes by the kernel's Fourier
+transform. The spreading is linear and each sample touches only ``ns x ns`` grid cells, so it can be done one
+line at a time into a grid that accumulates the frame. :class:`FineGrid` reproduces finufft's own steps: its
+grid size and kernel are finufft's (the kernel weights come from finufft's ``spreadinterponly`` mode, the
+deapodization from the ratio of a type-1 transform to the spread grid's FFT), so the images agree with
+:class:`~smarttrack.pipelines.nufft.AdjointPlan` within float32 rounding.
+
+Spreading a line uses a precomputed sparse interpolation matrix per profile (scipy.sparse, CSR over the grid
+cells the profile touches): measured against ``spreadinterponly`` per line in pipelines/README.md.
+
+What a line needs is known before its frame is complete only when the frame's sampling pattern is: the
+:class:`PatternPredictor` maps a line's profile number to a pattern it has seen (the header table's patterns
+at configure, and every pattern a processed frame had since). A frame whose pattern could not be predicted,
+or turned out other than predicted once it completed (foreign numbering, missing profiles, a motion hint
+that changed while it was filling), is reconstructed by the whole-frame path, and the frame says which path
+served it (``outputs["recon_path"]``).
+"""
+
+from __future__ import annotations
+
+from collections import Counter, OrderedDict
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import finufft
+import numpy as np
+import scipy.fft
+import scipy.sparse
+
+from smarttrack.protocol.messages import AcqFlag, ReadoutLine
+
+from .nufft import FFTW_PLANNING
+
+if TYPE_CHECKING:
+    from .frame import Frame
+    from .patterns import Pattern
+
+__all__ = [
+    "INCREMENTAL",
+    "MAX_OPEN_FRAMES",
+    "FineGrid",
+    "IncrementalGridder",
+    "LineState",
+    "PatternPredictor",
+    "SpreadOperator",
+    "line_key",
+]
+
+INCREMENTAL = "incremental"  # outputs["recon_path"] of a frame gridded line by line
+WHOLE_FRAME = "whole_frame"
+MAX_OPEN_FRAMES = 8  # frames whose lines are being gridded at once; older ones are given up (counted)
+
+
+def line_key(line: ReadoutLine) -> tuple[int, int]:
+    """``(plane, repetition)``: the frame a line belongs to (as :class:`~smarttrack.pipelines.frame.Frame`)."""
+    return (int(line.idx.slice), int(line.idx.repetition))
+
+
+@dataclass
+class LineState:
+    """One readout line on its way through the stages' ``on_line``: what each stage leaves for the next.
+
+    Attributes
+    ----------
+    line : ReadoutLine
+        The line as received (never modified).
+    key : (plane, repetition)
+        Its frame.
+    profile, echo : int
+        ``kspace_encode_step_1`` and ``contrast``.
+    data : (n_coils, n) complex64
+        The working readout: forward order once ``readout_reversal`` ran, without oversampling once
+        ``readout_oversampling`` ran.
+    pattern : Pattern or None
+        The frame's predicted sampling pattern (``density_compensation``); None: not predicted.
+    slot : int
+        The line's profile within the pattern (its acquisition-order index in the frame).
+    profiles : (P,) int64 or None
+        The frame's predicted profile numbers in acquisition order.
+    anatomical_weights : (n,) float32 or None
+        Weights of this line in the anatomical image's transform when it rides in the PC's batch.
+    skip : str
+        Why the line's frame goes to the whole-frame path (empty while it does not).
+    """
+
+    line: ReadoutLine
+    key: tuple[int, int]
+    profile: int
+    echo: int
+    data: np.ndarray
+    pattern: Pattern | None = None
+    slot: int = -1
+    profiles: np.ndarray | None = None
+    anatomical_weights: np.ndarray | None = None
+    skip: str = ""
+
+    @classmethod
+    def of(cls, line: ReadoutLine) -> LineState:
+        return cls(line, line_key(line), int(line.idx.kspace_encode_step_1), int(line.idx.contrast), line.data)
+
+    @property
+    def reversed(self) -> bool:
+        return self.line.has(AcqFlag.IS_REVERSE)
+
+
+# -- the oversampled grid ----------------------------------------------------------------------------------
+
+
+def _smooth_even_sizes(n: int, count: int) -> list[int]:
+    """The ``count`` smallest even integers >= n with no prime factor above 5 (FFT-friendly sizes)."""
+    out: list[int] = []
+    m = n + (n % 2)
+    while len(out) < count:
+        r = m
+        for p in (2, 3, 5):
+            while r % p == 0:
+                r //= p
+        if r == 1:
+            out.append(m)
+        m += 2
+    return out
+
+
+def _padded(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The nonzero entries of each row of ``w (n, nf)``: cell indices and weights, ``(n, k)`` each, zero-padded."""
+    rows, cols = np.nonzero(w)
+    counts = np.bincount(rows, minlength=w.shape[0])
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    pos = np.arange(rows.size) - starts[rows]
+    k = max(int(counts.max(initial=0)), 1)
+    cells = np.zeros((w.shape[0], k), np.int64)
+    weights = np.zeros((w.shape[0], k), np.float32)
+    cells[rows, pos] = cols
+    weights[rows, pos] = w[rows, cols]
+    return cells, weights
+
+
+class _Spreader1D:
+    """finufft's 1D kernel weights on a grid of ``nf`` cells, for ``n`` points at a time (``spreadinterponly``)."""
+
+    def __init__(self, nf: int, n: int, eps: float, upsampfac: float):
+        self.n = n
+        self._plan = finufft.Plan(
+            1, (nf,), n_trans=n, eps=eps, isign=+1, dtype="complex64", upsampfac=upsampfac, spreadinterponly=1
+        )
+        self._eye = np.eye(n, dtype=np.complex64)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """(n, nf) float32 weights of points ``x (n,)`` in radians."""
+        x = np.ascontiguousarray(x, dtype=np.float32)
+        self._plan.setpts(x)
+        return np.ascontiguousarray(self._plan.execute(self._eye).real, dtype=np.float32)
+
+
+@dataclass(frozen=True)
+class SpreadOperator:
+    """Spreading of one profile's samples: ``grid[:, cells] += (matrix @ samples.T).T``.
+
+    ``cells``: (n_cells,) int64 flat indices of the grid cells the profile touches, ascending; ``matrix``:
+    CSR (n_cells, n_samples) float32 kernel weights.
+    """
+
+    cells: np.ndarray
+    matrix: scipy.sparse.csr_matrix
+
+    def spread(self, grid: np.ndarray, rows: slice, samples: np.ndarray) -> None:
+        """Add ``samples: (n_rows, n_samples)`` complex64 into ``grid[rows]`` of a ``(n, nf_y * nf_x)`` grid."""
+        grid[rows, self.cells] += self.values(samples)
+
+    def values(self, samples: np.ndarray) -> np.ndarray:
+        """``(n_rows, n_cells)`` complex64: what ``samples: (n_rows, n_samples)`` add to the profile's cells."""
+        return (self.matrix @ samples.T).T
+
+
+class FineGrid:
+    """finufft's oversampled grid, kernel and deapodization for type-1 transforms onto ``shape``.
+
+    Built once per (shape, eps, upsampfac): a few small finufft transforms find the fine grid size finufft
+    uses and the per-mode correction it applies, so :meth:`images` of a grid spread with
+    :meth:`operator` equals finufft's type 1 of the same samples within float32 rounding.
+    """
+
+    def __init__(self, shape: tuple[int, int], eps: float, upsampfac: float):
+        self.shape = (int(shape[0]), int(shape[1]))
+        self.eps = float(eps)
+        self.upsampfac = float(upsampfac)
+        ny, nx = self.shape
+        self._spreaders: dict[int, tuple[_Spreader1D, _Spreader1D]] = {}
+        # The reference transforms only give the correction: FFTW's estimate plans them fastest.
+        opts = {"upsampfac": self.upsampfac, "nthreads": 1, "fftw": FFTW_PLANNING["estimate"]}
+        rng = np.random.default_rng(0)
+        m = 64
+        x_phase = rng.uniform(-np.pi, np.pi, m).astype(np.float32)
+        x_read = rng.uniform(-np.pi, np.pi, m).astype(np.float32)
+        c = (rng.standard_normal(m) + 1j * rng.standard_normal(m)).astype(np.complex64)
+        ref = finufft.Plan(1, self.shape, n_trans=1, eps=eps, isign=+1, dtype="complex64", **opts)
+        zero = np.zeros(1, np.float32)
+        ref.setpts(zero, zero)
+        ones = ref.execute(np.ones(1, np.complex64)).copy()
+        ref.setpts(x_phase, x_read)
+        want = ref.execute(c).copy()
+        self.nf: tuple[int, int] = (0, 0)
+        # finufft's fine grid is the smallest FFT-friendly even size >= upsampfac * n (at least twice the
+        # kernel width); which one is checked, not assumed: the correction only fits at finufft's size.
+        for nf_y in _smooth_even_sizes(int(np.ceil(self.upsampfac * ny)), 3):
+            for nf_x in _smooth_even_sizes(int(np.ceil(self.upsampfac * nx)), 3):
+                self._set_size((nf_y, nf_x))
+                point = self._spread_2d(zero, zero, np.ones(1, np.complex64))
+                correction = ones / self._modes(point)[0]
+                got = self._modes(self._spread_2d(x_phase, x_read, c))[0] * correction
+                if np.abs(got - want).max() <= 1e-4 * np.abs(want).max():
+                    self.nf = (nf_y, nf_x)
+                    self.correction = correction.astype(np.complex64)
+                    return
+        raise ValueError(f"no fine grid reproduces finufft's type 1 onto {shape} (eps {eps}, upsampfac {upsampfac})")
+
+    def _set_size(self, nf: tuple[int, int]) -> None:
+        ny, nx = self.shape
+        self._nf = nf
+        # finufft's mode order -n/2 .. n/2 - 1 (modeord 0) as indices into the fine grid's FFT
+        self._pick_y = np.arange(-(ny // 2), ny - ny // 2) % nf[0]
+        self._pick_x = np.arange(-(nx // 2), nx - nx // 2) % nf[1]
+
+    def _spread_2d(self, x_phase: np.ndarray, x_read: np.ndarray, c: np.ndarray) -> np.ndarray:
+        plan = finufft.Plan(
+            1, self._nf, n_trans=1, eps=self.eps, isign=+1, dtype="complex64", upsampfac=self.upsampfac,
+            spreadinterponly=1,
+        )  # fmt: skip
+        plan.setpts(x_phase, x_read)
+        return plan.execute(c).reshape(1, -1)
+
+    @property
+    def n_cells(self) -> int:
+        return self.nf[0] * self.nf[1]
+
+    def _modes(self, grid: np.ndarray) -> np.ndarray:
+        """(n_rows, ny, nx) complex64 central modes of ``grid: (n_rows, nf_y * nf_x)`` (finufft's sign +1)."""
+        n_rows = grid.shape[0]
+        g = grid.reshape(n_rows, *self._nf)
+        # Along the read axis first, keeping only the modes that survive the crop: the second FFT is smaller.
+        a = scipy.fft.ifft(g, axis=2, norm="forward")[:, :, self._pick_x]
+        b = scipy.fft.ifft(a, axis=1, norm="forward", overwrite_x=True)
+        return b[:, self._pick_y]
+
+    def images(self, grid: np.ndarray) -> np.ndarray:
+        """Batched FFT, crop and deapodization: ``(n_rows, nf_y * nf_x)`` -> ``(n_rows, ny, nx)`` complex64."""
+        out = self._modes(grid)
+        out *= self.correction
+        return out
+
+    def operator(self, x_phase: np.ndarray, x_read: np.ndarray) -> SpreadOperator:
+        """The :class:`SpreadOperator` of one profile's points (finufft radians, ``(n_samples,)`` each)."""
+        n = x_phase.size
+        spreaders = self._spreaders.get(n)
+        if spreaders is None:
+            spreaders = (
+                _Spreader1D(self.nf[0], n, self.eps, self.upsampfac),
+                _Spreader1D(self.nf[1], n, self.eps, self.upsampfac),
+            )
+            self._spreaders[n] = spreaders
+        w_y, w_x = spreaders[0](x_phase), spreaders[1](x_read)  # (n, nf_y), (n, nf_x)
+        cell_y, weight_y = _padded(w_y)  # (n, k_y): the cells each sample touches along y, and the weights
+        cell_x, weight_x = _padded(w_x)
+        # the kernel is a tensor product: every (y, x) pair of one sample
+        flat = (cell_y[:, :, None] * self.nf[1] + cell_x[:, None, :]).reshape(n, -1)
+        vals = (weight_y[:, :, None] * weight_x[:, None, :]).reshape(n, -1)
+        keep = vals != 0
+        samples = np.broadcast_to(np.arange(n)[:, None], keep.shape)[keep]
+        cells, inverse = np.unique(flat[keep], return_inverse=True)
+        matrix = scipy.sparse.csr_matrix((vals[keep], (inverse, samples)), shape=(cells.size, n), dtype=np.float32)
+        matrix.sum_duplicates()
+        return SpreadOperator(cells.astype(np.int64), matrix)
+
+
+# -- which pattern a frame will have -------------------------------------------------------------------------
+
+
+class PatternPredictor:
+    """The sampling pattern of a frame from its first line: profile number -> (pattern, slot).
+
+    Seeded with the header table's patterns in the header's numbering (:meth:`learn_table`) and taught every
+    pattern a processed frame had (:meth:`learn`). A profile number seen in two patterns is ambiguous (a
+    numbering that restarts every frame) and predicts nothing from then on. Only patterns whose density
+    weights are final are predicted (first-sight weights are replaced when the pattern repeats).
+    """
+
+    def __init__(self, capacity: int = 4096):
+        self._of_profile: dict[int, tuple[Pattern, np.ndarray]] = {}
+        self._ambiguous: set[int] = set()
+        self._seeded: set[int] = set()
+        self._capacity = capacity
+        self._open: OrderedDict[tuple[int, int], tuple[Pattern, dict[int, int], np.ndarray] | None] = OrderedDict()
+        self.counters: Counter[str] = Counter()
+
+    def learn(self, pattern: Pattern, profiles: np.ndarray, seed: bool = False) -> None:
+        """``profiles (P,)``: the profile numbers of a frame of ``pattern``, in its acquisition order.
+
+        ``seed``: a guess (the header table in its own numbering) that the first processed frame of another
+        pattern with the profile replaces; two processed frames that disagree make the profile ambiguous."""
+        profiles = np.asarray(profiles, dtype=np.int64)
+        if profiles.size != pattern.n_profiles:
+            return
+        for p in profiles.tolist():
+            if p in self._ambiguous:
+                continue
+            known = self._of_profile.get(p)
+            if known is not None and (known[0].key != pattern.key or not np.array_equal(known[1], profiles)):
+                if p in self._seeded and not seed:
+                    self._seeded.discard(p)
+                    self._of_profile[p] = (pattern, profiles)
+                    self.counters["profiles_relearned"] += 1
+                    continue
+                del self._of_profile[p]
+                self._ambiguous.add(p)
+                self.counters["profiles_ambiguous"] += 1
+                continue
+            if seed:
+                self._seeded.add(p)
+            elif known is not None:
+                self._seeded.discard(p)
+            if known is None and len(self._of_profile) >= self._capacity:
+                self._of_profile.pop(next(iter(self._of_profile)))
+            self._of_profile[p] = (pattern, profiles)
+
+    def on_line(self, state: LineState) -> None:
+        """Set ``state.pattern`` and ``state.slot`` (or ``state.skip``) for a line."""
+        key = state.key
+        if key not in self._open:
+            self._open[key] = self._predict(state.profile)
+            while len(self._open) > MAX_OPEN_FRAMES:
+                self._open.popitem(last=False)
+                self.counters["frames_given_up"] += 1
+        entry = self._open[key]
+        if entry is None:
+            state.skip = "pattern_unknown"
+            return
+        pattern, slots, profiles = entry
+        slot = slots.get(state.profile)
+        if slot is None:
+            state.skip = "profile_not_in_pattern"
+            return
+        state.pattern, state.slot, state.profiles = pattern, slot, profiles
+
+    def _predict(self, profile: int) -> tuple[Pattern, dict[int, int], np.ndarray] | None:
+        known = self._of_profile.get(profile)
+        if known is None or not known[0].precise:
+            self.counters["frames_unpredicted"] += 1
+            return None
+        self.counters["frames_predicted"] += 1
+        pattern, profiles = known
+        return pattern, {int(p): j for j, p in enumerate(profiles.tolist())}, profiles
+
+    def predicted_profiles(self, key: tuple[int, int]) -> np.ndarray | None:
+        """The profile order predicted for the frame of ``key`` (None: none predicted, or no line seen)."""
+        entry = self._open.get(key)
+        return None if entry is None else entry[2]
+
+    def forget(self, key: tuple[int, int]) -> None:
+        self._open.pop(key, None)
+
+
+# -- the per-frame accumulation -----------------------------------------------------------------------------
+
+
+@dataclass
+class _Accumulation:
+    """One frame being gridded: its pattern, the velocity its phases used and a grid per echo group."""
+
+    pattern: Pattern
+    velocity: np.ndarray | None
+    grids: list[np.ndarray]
+    rides: list[bool]  # whether each group's grid holds the anatomical rows
+    seen: set[tuple[int, int]] = field(default_factory=set)  # (echo, slot) of the lines spread
+    failed: str = ""
+
+
+class IncrementalGridder:
+    """The PC's batched adjoint, line by line: for each echo group of a frame a fine grid of its echoes x coils
+    (plus the anatomical image's coils when it rides), filled as lines arrive, transformed at the frame's end.
+
+    Parameters
+    ----------
+    shape : (ny, nx)
+        Image shape.
+    n_coils : int
+        Coils of the data.
+    eps, upsampfac
+        finufft options of the whole-frame transform it stands in for.
+    ride_echo : int or None
+        The echo whose data also feeds the anatomical image's rows (None: no rider).
+    ride_coils : int
+        Coils of the anatomical rows.
+    """
+
+    def __init__(
+        self,
+        shape: tuple[int, int],
+        n_coils: int,
+        eps: float,
+        upsampfac: float,
+        ride_echo: int | None = None,
+        ride_coils: int = 0,
+    ):
+        self.grid = FineGrid(shape, eps, upsampfac)
+        self.n_coils = n_coils
+        self.ride_echo = ride_echo
+        self.ride_coils = ride_coils
+        self._open: OrderedDict[tuple[int, int], _Accumulation] = OrderedDict()
+        self._spare: list[np.ndarray] = []  # zeroed grids to reuse
+        self.counters: Counter[str] = Counter()
+
+    # operators per (pattern, group, slot), memoized on the pattern
+    def _operator(self, pattern: Pattern, group: int, slot: int) -> SpreadOperator:
+        def build() -> list[SpreadOperator]:
+            g = pattern.groups[group]
+            n = pattern.n_samples
+            xp = g.points.x_phase.reshape(pattern.n_profiles, n)
+            xr = g.points.x_read.reshape(pattern.n_profiles, n)
+            return [self.grid.operator(xp[j], xr[j]) for j in range(pattern.n_profiles)]
+
+        ops: list[SpreadOperator] = pattern.memo(("spread_operators", self.grid.nf, self.grid.eps), build)
+        return ops[slot]
+
+    def prepare(self, pattern: Pattern) -> None:
+        """Build a pattern's spreading operators now (configure time), not at its first line."""
+        for g in range(len(pattern.groups)):
+            self._operator(pattern, g, 0)
+
+    def _rows(self, pattern: Pattern, group: int) -> tuple[int, bool]:
+        echoes = pattern.groups[group].echoes
+        ride = self.ride_echo is not None and self.ride_echo in echoes
+        return len(echoes) * self.n_coils + (self.ride_coils if ride else 0), ride
+
+    def _new_grid(self, n_rows: int) -> np.ndarray:
+        for i, g in enumerate(self._spare):
+            if g.shape[0] == n_rows:
+                return self._spare.pop(i)
+        return np.zeros((n_rows, self.grid.n_cells), np.complex64)
+
+    def _release(self, acc: _Accumulation) -> None:
+        for g in acc.grids:
+            g.fill(0)
+            if len(self._spare) < 2 * MAX_OPEN_FRAMES:
+                self._spare.append(g)
+
+    def invalidate(self, key: tuple[int, int], reason: str) -> None:
+        """The frame of ``key`` goes to the whole-frame path (``reason`` says why)."""
+        acc = self._open.get(key)
+        if acc is not None and not acc.failed:
+            acc.failed = reason
+        elif acc is None:
+            self._open[key] = _Accumulation(None, None, [], [], failed=reason)  # type: ignore[arg-type]
+            self._trim()
+
+    def _trim(self) -> None:
+        while len(self._open) > MAX_OPEN_FRAMES:
+            _, old = self._open.popitem(last=False)
+            if old.pattern is not None:
+                self._release(old)
+            self.counters["frames_given_up"] += 1
+
+    def add(
+        self,
+        state: LineState,
+        pc_samples: np.ndarray,
+        velocity: np.ndarray | None,
+    ) -> None:
+        """Spread one line: ``pc_samples (n_coils, n)`` complex64 its weighted phase-correlated samples;
+        ``state.anatomical_weights`` its anatomical weights when the rider takes it."""
+        pattern = state.pattern
+        assert pattern is not None  # callers pass predicted lines only
+        acc = self._open.get(state.key)
+        if acc is None:
+            grids, rides = [], []
+            for g in range(len(pattern.groups)):
+                n_rows, ride = self._rows(pattern, g)
+                grids.append(self._new_grid(n_rows))
+                rides.append(ride)
+            acc = self._open[state.key] = _Accumulation(
+                pattern, None if velocity is None else velocity.copy(), grids, rides
+            )
+            self._trim()
+        if acc.failed:
+            return
+        if acc.pattern is not pattern:
+            acc.failed = "pattern_changed"
+            return
+        if (state.echo, state.slot) in acc.seen:
+            self.counters["lines_duplicate"] += 1  # the assembler keeps the first copy: so does the grid
+            return
+        acc.seen.add((state.echo, state.slot))
+        g = int(pattern.echo_group[state.echo])
+        echoes = pattern.groups[g].echoes
+        i = echoes.index(state.echo)
+        c = self.n_coils
+        op = self._operator(pattern, g, state.slot)
+        grid = acc.grids[g]
+        rider_line = acc.rides[g] and state.echo == self.ride_echo
+        if rider_line and state.anatomical_weights is None:
+            acc.failed = "anatomical_weights_missing"
+            return
+        if rider_line:
+            assert state.anatomical_weights is not None  # checked above
+            n_e = len(echoes)
+            both = np.empty((c + self.ride_coils, pc_samples.shape[1]), np.complex64)
+            both[:c] = pc_samples
+            np.multiply(state.data, state.anatomical_weights, out=both[c:])
+            # PC rows and anatomical rows of one line in one sparse product
+            values = op.values(both)
+            grid[i * c : (i + 1) * c, op.cells] += values[:c]
+            grid[n_e * c : n_e * c + self.ride_coils, op.cells] += values[c:]
+        else:
+            op.spread(grid, slice(i * c, (i + 1) * c), pc_samples)
+        self.counters["lines_spread"] += 1
+
+    def take(
+        self, frame: Frame, pattern: Pattern, velocity: np.ndarray | None, profiles: np.ndarray | None
+    ) -> tuple[list[np.ndarray] | None, str]:
+        """The frame's coil images per echo group ``(n_rows, ny, nx)`` complex64, or None and why not.
+
+        ``profiles``: the profile order the lines were gridded for; the grid is only the frame's when its
+        pattern, its profile order and the velocity its phases used are the frame's."""
+        key = (frame.plane, frame.frame)
+        acc = self._open.pop(key, None)
+        if acc is None:
+            return None, "no_lines"
+        try:
+            if acc.failed:
+                return None, acc.failed
+            if acc.pattern.key != pattern.key:
+                return None, "pattern_mismatch"
+            if profiles is None or not np.array_equal(profiles, frame.profiles):
+                return None, "profile_order_mismatch"
+            same_velocity = (velocity is None and acc.velocity is None) or (
+                velocity is not None and acc.velocity is not None and np.array_equal(velocity, acc.velocity)
+            )
+            if not same_velocity:
+                return None, "motion_hint_changed"
+            rides_ok = all(r == self._rows(pattern, g)[1] for g, r in enumerate(acc.rides))
+            if not rides_ok:
+                return None, "rider_changed"
+            return [self.grid.images(g) for g in acc.grids], INCREMENTAL
+        finally:
+            if acc.pattern is not None:
+                self._release(acc)
+
+    def forget(self, key: tuple[int, int]) -> None:
+        acc = self._open.pop(key, None)
+        if acc is not None and acc.pattern is not None:
+            self._release(acc)

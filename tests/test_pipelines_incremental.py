@@ -1,0 +1,180 @@
+"""Gridding line by line (pipelines/incremental.py) against the whole-frame path, its reference and oracle."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pipelines_helpers import BlobTemplate, frame_lines, golden_angle_sampling, synthetic_frames
+
+from smarttrack.pipelines.assembly import FrameAssembler
+from smarttrack.pipelines.chain import Pipeline, parse_chain, read_chain_data
+from smarttrack.pipelines.incremental import INCREMENTAL, FineGrid
+from smarttrack.pipelines.nufft import AdjointPlan, NufftPoints
+from smarttrack.pipelines.patterns import spoke_points
+from smarttrack.pipelines.registry import Stage, get_stage
+from smarttrack.pipelines.replay import replay_lines
+from smarttrack.simulation.sequence import small_header
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+N_FRAMES = 12
+
+
+def _chain(n_devices: int = 2, **stage_overrides):
+    data = read_chain_data(CONFIGS / "spheres.toml")
+    data["n_devices"] = n_devices
+    del data["template"]
+    for stage in data["stage"]:
+        stage.update(stage_overrides.get(stage["name"], {}))
+    return parse_chain(data, "x.toml")
+
+
+def _positions(t):
+    # two devices moving at 20 px/s: the tracker's motion hint changes every frame
+    return np.array([[-10.3, 5.6], [12.2, -8.7]]) + 20.0 * t
+
+
+@pytest.fixture(scope="module")
+def stream():
+    header = small_header()
+    template = BlobTemplate(header)
+    frames = [f for f, _ in synthetic_frames(header, template, _positions, N_FRAMES)]
+    lines = [ln for f in frames for ln in frame_lines(f, first_tr=f.frame * header.profiles_per_frame)]
+    return header, template, lines
+
+
+def _run(header, template, lines, incremental: bool, chain=None):
+    pipe = Pipeline(chain or _chain(), templates=template)
+    return pipe, [r for _, r in replay_lines(pipe, header, lines, incremental=incremental)]
+
+
+def _assert_same(reference, results, paths=None):
+    assert [r.frame for r in results] == [r.frame for r in reference]
+    for ref, got in zip(reference, results, strict=True):
+        a, b = ref.outputs["pc_images"], got.outputs["pc_images"]
+        np.testing.assert_allclose(b, a, rtol=0, atol=2e-5 * np.abs(a).max())
+        if "anatomical" in ref.outputs:
+            x, y = ref.outputs["anatomical"], got.outputs["anatomical"]
+            np.testing.assert_allclose(y, x, rtol=0, atol=2e-5 * np.abs(x).max())
+        pa = np.array([p.position_mm for p in ref.poses])
+        pb = np.array([p.position_mm for p in got.poses])
+        np.testing.assert_allclose(pb, pa, atol=1e-4)  # mm
+        assert [p.state for p in got.poses] == [p.state for p in ref.poses]
+    if paths is not None:
+        assert [r.recon_path for r in results] == paths
+
+
+def test_fine_grid_spreading_matches_finufft_type1():
+    shape = (64, 48)
+    rng = np.random.default_rng(3)
+    n, p = 64, 6
+    angles = rng.uniform(0, 2 * np.pi, p)
+    pts = NufftPoints(spoke_points(angles, np.full(p, 31.7), n))
+    data = (rng.standard_normal((3, p * n)) + 1j * rng.standard_normal((3, p * n))).astype(np.complex64)
+    want = AdjointPlan(pts, shape, 3, eps=1e-3, upsampfac=1.25)(data)
+    grid = FineGrid(shape, 1e-3, 1.25)
+    assert grid.nf[0] >= 1.25 * shape[0] and grid.nf[1] >= 1.25 * shape[1]
+    acc = np.zeros((3, grid.n_cells), np.complex64)
+    for j in rng.permutation(p):  # any order of the profiles: spreading is a sum
+        op = grid.operator(pts.x_phase.reshape(p, n)[j], pts.x_read.reshape(p, n)[j])
+        op.spread(acc, slice(0, 3), data.reshape(3, p, n)[:, j])
+    got = grid.images(acc)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5 * np.abs(want).max())
+
+
+def test_stage_interface_without_on_line_is_unchanged():
+    assert not get_stage("echo_product").handles_lines()
+    assert get_stage("phase_correlation").handles_lines()
+
+    class Plain(Stage):
+        def process(self, frame, ctx):
+            pass
+
+    assert not Plain.handles_lines()
+    assert Plain(Plain.Params()).on_line(None, None) is None  # the default does nothing
+
+
+def test_incremental_matches_the_whole_frame_path(stream):
+    header, template, lines = stream
+    _, reference = _run(header, template, lines, incremental=False)
+    assert all(r.recon_path == "whole_frame:no_lines" for r in reference)
+    pipe, results = _run(header, template, lines, incremental=True)
+    _assert_same(reference, results, [INCREMENTAL] * N_FRAMES)
+    assert any("motion_compensation_mm_s" in r.outputs for r in results)  # the hint was used, and agreed
+    assert len(pipe.line_ms) == len(lines)
+    # switched off in the chain: the whole-frame path, saying why
+    _, off = _run(header, template, lines, True, _chain(phase_correlation={"incremental": False}))
+    _assert_same(reference, off, ["whole_frame:disabled"] * N_FRAMES)
+
+
+def test_lines_out_of_order_missing_and_duplicated_match_the_whole_frame_path(stream):
+    header, template, lines = stream
+    rng = np.random.default_rng(7)
+    per_frame = header.profiles_per_frame * header.n_echoes
+    mixed = []
+    for r in range(N_FRAMES):
+        chunk = lines[r * per_frame : (r + 1) * per_frame]
+        order = rng.permutation(len(chunk))
+        if r % 3 == 1:
+            order = order[: len(order) - 2]  # two lines lost (the profiles stay: the pattern is the same)
+        if r == 4:  # a whole profile lost: another pattern, known only when the frame completes
+            lost = chunk[0].idx.kspace_encode_step_1
+            order = np.array([i for i in order if chunk[i].idx.kspace_encode_step_1 != lost])
+        picked = [chunk[i] for i in order]
+        picked += [picked[i] for i in rng.choice(len(picked), 3, replace=False)]  # resent copies
+        mixed += picked
+    _, reference = _run(header, template, mixed, incremental=False)
+    _, results = _run(header, template, mixed, incremental=True)
+    paths = [INCREMENTAL] * N_FRAMES
+    paths[4] = "whole_frame:pattern_mismatch"
+    _assert_same(reference, results)
+    # A frame that lost lines completes only when the next one starts, whose first line then precedes the
+    # tracker's update of the motion hint: that frame is reconstructed whole, and says so.
+    for r, got in enumerate(results):
+        assert got.recon_path in (paths[r], "whole_frame:motion_hint_changed"), (r, got.recon_path)
+    assert sum(r.recon_path == INCREMENTAL for r in results) >= N_FRAMES // 2
+
+
+def test_foreign_numbering_is_learned_and_golden_angle_falls_back():
+    header = small_header()
+    template = BlobTemplate(header)
+    n = 2 * header.acceleration + 2
+    frames = [f for f, _ in synthetic_frames(header, template, _positions, n)]
+    angular = np.argsort(np.argsort(np.asarray(header.angles_rad)))  # profiles numbered by angle
+    lines = [ln for f in frames for ln in frame_lines(f, angular, with_traj=True, first_tr=f.frame * 8)]
+    _, reference = _run(header, template, lines, incremental=False)
+    _, results = _run(header, template, lines, incremental=True)
+    _assert_same(reference, results)
+    paths = [r.recon_path for r in results]
+    # the first sight of each pattern in the foreign numbering is reconstructed whole, every repeat line by line
+    assert all(p != INCREMENTAL for p in paths[: header.acceleration])
+    assert paths[header.acceleration :] == [INCREMENTAL] * (n - header.acceleration)
+
+    golden = [f for f, _ in synthetic_frames(header, template, _positions, 3, sampling=golden_angle_sampling(header))]
+    g_lines = [ln for f in golden for ln in frame_lines(f, with_traj=True, first_tr=f.frame * 8)]
+    g_ref = _run(header, template, g_lines, incremental=False)[1]
+    g_got = _run(header, template, g_lines, incremental=True)[1]
+    _assert_same(g_ref, g_got)
+    assert all(r.recon_path.startswith("whole_frame:") for r in g_got)
+
+
+def test_a_failing_line_stage_sends_its_frame_whole_with_an_event(stream):
+    header, template, lines = stream
+    first = lines[: header.profiles_per_frame * header.n_echoes]
+    _, reference = _run(header, template, first, incremental=False)
+    pipe = Pipeline(_chain(), templates=template)
+    pipe.configure(header)
+    asm = FrameAssembler(header)
+    # a readout two samples short: the assembler would refuse it; fed to the per-line work, a stage fails on it
+    pipe.on_line(dataclasses.replace(first[5], data=first[5].data[:, :-2]))
+    assert pipe.line_counters["line_stage_failed"] == 1
+    frames = []
+    for line in first:
+        frames += asm.add(line, 1)
+        pipe.on_line(line)
+    result = pipe.process(frames[0])
+    assert result.recon_path == "whole_frame:line_failed"
+    assert [e.code for e in result.events if e.code == "line_stage_failed"] == ["line_stage_failed"]
+    _assert_same(reference, [result])
