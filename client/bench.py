@@ -173,6 +173,126 @@ def bench_speed(n_frames: int, passes: int = 3) -> dict:
     }
 
 
+def bench_incremental(n_frames: int, passes: int = 2) -> dict:
+    """Last line -> pose, whole-frame against line-by-line gridding, and the per-line cost (paper protocol).
+
+    Both run the same lines through a FrameAssembler and the Pipeline in-process; the latency of a frame is
+    from handing its last line to the assembler to its FrameResult (the pose), i.e. the server's share
+    without Zenoh. Per-line cost: ``Pipeline.on_line`` alone, and with the assembler's ``add``.
+    """
+    from smarttrack.pipelines.assembly import FrameAssembler
+    from smarttrack.pipelines.chain import Pipeline
+    from smarttrack.pipelines.incremental import line_key
+    from smarttrack.simulation.scenarios import make_scenario
+
+    sc = make_scenario("spheres-stationary", n_frames=n_frames, seed=0)
+    lines = [line for _, line in sc.lines()]
+    pipe = Pipeline(_chain("spheres"))
+    out: dict = {}
+    for incremental in (False, True):
+        latency, ingest, paths = [], [], []
+        pipe.line_ms.clear()
+        for _ in range(passes):
+            pipe.configure(sc.header)
+            asm = FrameAssembler(sc.header)
+            for line in lines:
+                t0 = time.perf_counter_ns()
+                accepted = asm.counters["lines_accepted"]
+                frames = asm.add(line, time.time_ns())
+                if incremental and asm.counters["lines_accepted"] > accepted:
+                    key = line_key(line)
+                    if not any((f.plane, f.frame) == key for f in frames):
+                        results = [pipe.process(f) for f in frames]
+                        frames = []
+                    pipe.on_line(line)
+                t1 = time.perf_counter_ns()
+                results = [pipe.process(f) for f in frames]
+                t2 = time.perf_counter_ns()
+                if results:
+                    latency.append((t2 - t0) / 1e6)
+                    paths += [r.recon_path for r in results]
+                else:
+                    ingest.append((t1 - t0) / 1e6)
+        name = "incremental" if incremental else "whole_frame"
+        out[name] = {
+            "last_line_to_pose_ms": {"p50": _pct(latency, 50), "p99": _pct(latency, 99), "max": max(latency)},
+            "ingest_line_ms": {"p50": _pct(ingest, 50), "p99": _pct(ingest, 99)},
+            "frames": len(latency),
+            "paths": {p: paths.count(p) for p in sorted(set(paths))},
+        }
+        if incremental:
+            line_ms = list(pipe.line_ms)
+            out[name]["on_line_ms"] = {"p50": _pct(line_ms, 50), "p99": _pct(line_ms, 99), "max": max(line_ms)}
+    out["spreading"] = bench_spreading()
+    return out
+
+
+def bench_spreading(n_lines: int = 400) -> dict:
+    """One line's spreading (paper protocol: 192 samples, 4 rows = 2 PC coils + 2 anatomical coils) onto
+    finufft's 240^2 fine grid: the precomputed sparse matrix per profile against finufft's
+    ``spreadinterponly`` (a plan per profile, points set once; its output grid added to the frame's)."""
+    import finufft
+
+    from smarttrack.pipelines.incremental import FineGrid
+    from smarttrack.pipelines.nufft import NufftPoints
+    from smarttrack.pipelines.patterns import spoke_points
+
+    shape, n, rows = (192, 192), 192, 4
+    grid = FineGrid(shape, 1e-3, 1.25)
+    rng = np.random.default_rng(0)
+    pts = NufftPoints(spoke_points(rng.uniform(0, 2 * np.pi, 1), np.array([96.0]), n))
+    op = grid.operator(pts.x_phase, pts.x_read)
+    acc = np.zeros((rows, grid.n_cells), np.complex64)
+    data = (rng.standard_normal((rows, n)) + 1j * rng.standard_normal((rows, n))).astype(np.complex64)
+    plan = finufft.Plan(
+        1, grid.nf, n_trans=rows, eps=1e-3, isign=+1, dtype="complex64", upsampfac=1.25, spreadinterponly=1
+    )
+    plan.setpts(pts.x_phase, pts.x_read)
+    out_grid = np.empty((rows, *grid.nf), np.complex64)
+
+    def sparse() -> None:
+        op.spread(acc, slice(0, rows), data)
+
+    def spreadinterp() -> None:
+        plan.execute(data, out=out_grid)
+        np.add(acc, out_grid.reshape(rows, -1), out=acc)
+
+    times: dict = {}
+    for name, fn in (("sparse_matrix", sparse), ("spreadinterponly", spreadinterp)):
+        for _ in range(20):
+            fn()
+        t = []
+        for _ in range(n_lines):
+            t0 = time.perf_counter_ns()
+            fn()
+            t.append((time.perf_counter_ns() - t0) / 1e6)
+        times[name] = {"p50": _pct(t, 50), "p99": _pct(t, 99)}
+    return times
+
+
+def _print_incremental(r: dict, floor_ms: float | None) -> None:
+    print("\n== last line -> pose: whole-frame vs line-by-line gridding (paper protocol, in-process) ==")
+    floor = f"   floor {floor_ms:.3f} ms" if floor_ms else ""
+    print(f"{'path':14s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s}  frames by path{floor}")
+    for name in ("whole_frame", "incremental"):
+        v = r[name]["last_line_to_pose_ms"]
+        ratio = f"  ({v['p50'] / floor_ms:.2f}x floor)" if floor_ms else ""
+        print(f"{name:14s} {v['p50']:8.3f} {v['p99']:8.3f} {v['max']:8.3f}  {r[name]['paths']}{ratio}")
+    on = r["incremental"]["on_line_ms"]
+    ing = r["incremental"]["ingest_line_ms"]
+    print(
+        f"per-line work (Pipeline.on_line): p50 {on['p50']:.3f} ms, p99 {on['p99']:.3f} ms, max {on['max']:.3f} ms;"
+        f" with the assembler: p50 {ing['p50']:.3f}, p99 {ing['p99']:.3f} ms (whole-frame ingest p50"
+        f" {r['whole_frame']['ingest_line_ms']['p50']:.3f} ms)"
+    )
+    sp = r["spreading"]
+    print(
+        "one line's spreading (4 rows x 192 samples): sparse matrix p50 "
+        f"{sp['sparse_matrix']['p50']:.3f} / p99 {sp['sparse_matrix']['p99']:.3f} ms, finufft spreadinterponly "
+        f"p50 {sp['spreadinterponly']['p50']:.3f} / p99 {sp['spreadinterponly']['p99']:.3f} ms"
+    )
+
+
 def replay_lines_configured(pipe, header, lines):
     """Like replay_lines for an already configured pipeline (no second configure)."""
     from smarttrack.pipelines.assembly import FrameAssembler
@@ -532,6 +652,8 @@ def main(argv: list[str] | None = None) -> int:
     if "speed" in sections:
         report["speed"] = bench_speed(args.speed_frames)
         _print_speed(report["speed"])
+        report["incremental"] = bench_incremental(args.speed_frames)
+        _print_incremental(report["incremental"], report["speed"]["floor_ms"]["p50"])
     if "mrd" in sections:
         report["mrd"] = bench_mrd(args.speed_frames)
         _print_mrd(report["mrd"])

@@ -540,6 +540,9 @@ class IncrementalGridder:
             )
             if not same_velocity:
                 return None, "motion_hint_changed"
+            received = {(int(e), int(j)) for e, j in zip(*np.nonzero(frame.received), strict=True)}
+            if acc.seen != received:
+                return None, "lines_not_gridded"  # a line the frame has never reached the grid, or the reverse
             rides_ok = all(r == self._rows(pattern, g)[1] for g, r in enumerate(acc.rides))
             if not rides_ok:
                 return None, "rider_changed"

@@ -227,8 +227,20 @@ class PipelineFactory:
         return pipeline, seconds
 
     def __call__(self, header: SequenceHeader) -> Callable[[Frame], Any]:
-        """``header -> process(frame)``, the session's processor factory (runs on its worker thread)."""
-        return self.configure(header)[0].process
+        """``header -> process(frame)``, the session's processor factory (runs on its worker thread); the
+        function's ``on_line`` is the pipeline's per-line work (server/worker.py queues the lines)."""
+        return PipelineProcessor(self.configure(header)[0])
+
+
+class PipelineProcessor:
+    """A configured Pipeline as the worker's processor: ``process(frame)``, and ``on_line(line)``."""
+
+    def __init__(self, pipeline: Any):
+        self.pipeline = pipeline
+        self.on_line = pipeline.on_line if pipeline.handles_lines else None
+
+    def __call__(self, frame: Frame) -> Any:
+        return self.pipeline.process(frame)
 
 
 @dataclass

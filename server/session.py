@@ -681,6 +681,7 @@ class MeasurementSession:
     def _assemble(self, line: ReadoutLine, received_ns: int) -> None:
         if line.has(AcqFlag.LAST_IN_MEASUREMENT):
             self._end_seen = True  # its frame may still miss reordered lines: the end waits for them
+        accepted = self.assembler.counters["lines_accepted"]
         try:
             frames = self.assembler.add(line, received_ns)
         except ProtocolError as exc:
@@ -696,10 +697,35 @@ class MeasurementSession:
                 self.events.emit(self.scanner, Level.WARNING, "line_rejected", str(exc), **context)
             frames = []
         self._relay_assembler_notes()
+        # The pipeline's per-line work, on the worker thread in queue order: a line before its own frame, after
+        # any older frame it completed (whose tracker update its frame's motion compensation uses).
+        per_line = self.worker.on_line is not None and self.assembler.counters["lines_accepted"] > accepted
+        own = per_line and any((f.plane, f.frame) == (line.idx.slice, line.idx.repetition) for f in frames)
+        if own:
+            self._queue_line(line)
         for frame in frames:
             self._submit_first_whole(frame)
+        if per_line and not own:
+            self._queue_line(line)
         if self._end_seen and self.assembler.open_frame is None:
             self.end("last_in_measurement", drain_backlog=False)
+
+    def _queue_line(self, line: ReadoutLine) -> None:
+        if self.worker.submit_line(line):
+            return
+        # The lane was full: the per-line work is behind; the frames that lost a line are reconstructed whole.
+        self.counters.add("lines_not_gridded")
+        self.events.emit(
+            self.scanner,
+            Level.WARNING,
+            "line_work_behind",
+            f"the per-line work is {self.worker.queue.line_capacity} lines behind: a line was left ungridded, "
+            "its frame is reconstructed whole",
+            measurement_uid=self.measurement_uid,
+            repetition=line.idx.repetition,
+            plane=line.idx.slice,
+            lines_not_gridded=self.counters["lines_not_gridded"],
+        )
 
     def _submit_first_whole(self, frame: Frame) -> None:
         """Submit ``frame``, unless it is the first and lacks lines: the frame in progress when this server

@@ -8,6 +8,13 @@ After a cold start the queue first runs in *catch-up* mode: the frames that arri
 being configured are a backlog to process in order, every one of them (dropping them would make the
 tracker jump seconds of motion). Catch-up holds up to its own item and byte bounds and ends at the first
 ``get`` that empties the queue once the backlog has been handed over; from then on latest-frame-wins.
+
+Readout lines for the pipeline's per-line work (``Pipeline.on_line``) go through the same queue in a lane of
+their own (:meth:`LatestFrameQueue.put_line`): never dropped for a frame, taken in the order they were put
+relative to the frames, so the worker grids a frame's lines before it processes the frame, and processes
+the frame before it grids the next frame's lines (which use the motion hint the frame leaves). The lane is
+bounded; a line it drops sends its frame to the whole-frame path (the frame checks that every line reached
+its grid).
 """
 
 from __future__ import annotations
@@ -60,6 +67,12 @@ class LatestFrameQueue(Generic[T]):
         self.n_put = 0
         self.n_dropped = 0
         self.n_dropped_catching_up = 0
+        self._item_order: deque[int] = deque()  # put order of each waiting item
+        self._lines: deque[tuple[int, Any, int]] = deque()  # (put order, line, queued ns)
+        self._order = 0  # put order across both lanes
+        self.line_capacity = MAX_QUEUED_LINES
+        self.n_lines_put = 0
+        self.n_lines_dropped = 0
 
     @property
     def catching_up(self) -> bool:
@@ -119,19 +132,49 @@ class LatestFrameQueue(Generic[T]):
                 self.n_dropped += 1
                 if self._catching_up:
                     self.n_dropped_catching_up += 1
+            self._order += 1
             self._items.append((item, time.perf_counter_ns(), size))
+            self._item_order.append(self._order)
             self._bytes += size
             self.n_put += 1
             self._cond.notify()
             return dropped
 
-    def get(self, timeout_s: float | None = None) -> tuple[T, int, int] | None:
-        """``(item, queued_perf_ns, depth_behind)``, or None once closed and empty (or on timeout)."""
+    def put_line(self, line: Any) -> bool:
+        """Queue a line for the per-line work; False when the lane was full and its oldest line was dropped
+        (counted in ``n_lines_dropped``). Lines put after close are ignored (True: nothing was lost that
+        would still be processed)."""
         with self._cond:
-            if not self._cond.wait_for(lambda: self._items or self._closed, timeout=timeout_s):
+            if self._closed:
+                return True
+            dropped = len(self._lines) >= self.line_capacity
+            if dropped:
+                self._lines.popleft()
+                self.n_lines_dropped += 1
+            self._order += 1
+            self._lines.append((self._order, line, time.perf_counter_ns()))
+            self.n_lines_put += 1
+            self._cond.notify()
+            return not dropped
+
+    @property
+    def lines_waiting(self) -> int:
+        with self._cond:
+            return len(self._lines)
+
+    def get(self, timeout_s: float | None = None) -> tuple[T | LineWork, int, int] | None:
+        """``(item, queued_perf_ns, depth_behind)``, or None once closed and empty (or on timeout).
+
+        A line put before the oldest waiting item comes first, as a :class:`LineWork`."""
+        with self._cond:
+            if not self._cond.wait_for(lambda: self._items or self._lines or self._closed, timeout=timeout_s):
                 return None
+            if self._lines and (not self._items or self._lines[0][0] < self._item_order[0]):
+                _, line, line_ns = self._lines.popleft()
+                return LineWork(line), line_ns, len(self._items)
             if not self._items:
                 return None
+            self._item_order.popleft()
             item, t_ns, size = self._items.popleft()
             self._bytes -= size
             if self._catching_up and self._backlog_handed_over and not self._items:
@@ -146,6 +189,7 @@ class LatestFrameQueue(Generic[T]):
         return len(self._items) >= self._catch_up_items or over_bytes
 
     def _pop_oldest(self) -> T:
+        self._item_order.popleft()
         item, _, size = self._items.popleft()
         self._bytes -= size
         return item
@@ -165,12 +209,24 @@ class LatestFrameQueue(Generic[T]):
         with self._cond:
             n = len(self._items)
             self._items.clear()
+            self._item_order.clear()
+            self._lines.clear()
             self._bytes = 0
             return n
 
     def __len__(self) -> int:
         with self._cond:
             return len(self._items)
+
+
+MAX_QUEUED_LINES = 4096  # lines waiting for the per-line work (~8 paper-protocol frames)
+
+
+@dataclass(frozen=True)
+class LineWork:
+    """A readout line waiting in the queue's line lane."""
+
+    line: Any
 
 
 @dataclass(frozen=True)
@@ -232,6 +288,11 @@ class Worker(Generic[T]):
         self.n_processed = 0
         self.n_failed = 0
         self.last_sink_ms = 0.0  # how long the sink (publishing) took for the last item
+        # The per-line work of the configured processor (its ``on_line``), None when it has none; set on the
+        # worker thread before on_ready, read by the dispatcher to decide whether to queue lines at all.
+        self.on_line: Callable[[Any], None] | None = None
+        self.n_lines_done = 0
+        self.n_lines_failed = 0
         self._sink_since_ns = 0  # perf_counter_ns when the sink call in progress began; 0: none
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
 
@@ -241,6 +302,24 @@ class Worker(Generic[T]):
     def submit(self, item: T) -> T | None:
         """Queue an item; return the one dropped for it (latest-frame-wins), if any."""
         return self.queue.put(item)
+
+    def submit_line(self, line: Any) -> bool:
+        """Queue a line for the processor's per-line work (only once configured with one, see ``on_line``);
+        False when it was not queued or a line was dropped for it."""
+        if self.on_line is None:
+            return False
+        return self.queue.put_line(line)
+
+    def _line(self, line: Any) -> None:
+        on_line = self.on_line
+        if on_line is None:
+            return
+        try:
+            on_line(line)
+            self.n_lines_done += 1
+        except Exception:  # the frame's own check sends it to the whole-frame path
+            self.n_lines_failed += 1
+            log.exception("%s: per-line work failed", self._thread.name)
 
     def finish(self) -> None:
         """Process what is queued, then end (the stream ended)."""
@@ -280,12 +359,17 @@ class Worker(Generic[T]):
             return
         if self._stop.is_set():
             return
+        self.on_line = getattr(process, "on_line", None)
         self._on_ready()
         while not self._stop.is_set():
             got = self.queue.get()
             if got is None:
                 break
-            item, queued_ns, depth = got
+            work, queued_ns, depth = got
+            if isinstance(work, LineWork):
+                self._line(work.line)
+                continue
+            item: T = work
             t0 = time.perf_counter_ns()
             try:
                 result = process(item)

@@ -178,3 +178,20 @@ def test_a_failing_line_stage_sends_its_frame_whole_with_an_event(stream):
     assert result.recon_path == "whole_frame:line_failed"
     assert [e.code for e in result.events if e.code == "line_stage_failed"] == ["line_stage_failed"]
     _assert_same(reference, [result])
+
+
+def test_a_line_that_never_reached_the_grid_sends_its_frame_whole(stream):
+    header, template, lines = stream
+    first = lines[: header.profiles_per_frame * header.n_echoes]
+    _, reference = _run(header, template, first, incremental=False)
+    pipe = Pipeline(_chain(), templates=template)
+    pipe.configure(header)
+    asm = FrameAssembler(header)
+    frames = []
+    for i, line in enumerate(first):
+        frames += asm.add(line, 1)
+        if i != 9:  # the assembler has it, the per-line work never saw it (a lane that dropped it)
+            pipe.on_line(line)
+    result = pipe.process(frames[0])
+    assert result.recon_path == "whole_frame:lines_not_gridded"
+    _assert_same(reference, [result])
