@@ -176,9 +176,10 @@ def bench_speed(n_frames: int, passes: int = 3) -> dict:
 def bench_incremental(n_frames: int, passes: int = 2) -> dict:
     """Last line -> pose, whole-frame against line-by-line gridding, and the per-line cost (paper protocol).
 
-    Both run the same lines through a FrameAssembler and the Pipeline in-process; the latency of a frame is
-    from handing its last line to the assembler to its FrameResult (the pose), i.e. the server's share
-    without Zenoh. Per-line cost: ``Pipeline.on_line`` alone, and with the assembler's ``add``.
+    Two pipelines of the same chain take the same lines in the same loop (so a loaded machine slows both
+    alike), each through its own FrameAssembler, one reconstructing every frame whole, the other gridding
+    each line as it is accepted. The latency of a frame is from handing its last line to the assembler to
+    its FrameResult (the pose): the server's share without Zenoh. Per-line cost: ``Pipeline.on_line``.
     """
     from smarttrack.pipelines.assembly import FrameAssembler
     from smarttrack.pipelines.chain import Pipeline
@@ -187,44 +188,65 @@ def bench_incremental(n_frames: int, passes: int = 2) -> dict:
 
     sc = make_scenario("spheres-stationary", n_frames=n_frames, seed=0)
     lines = [line for _, line in sc.lines()]
-    pipe = Pipeline(_chain("spheres"))
-    out: dict = {}
-    for incremental in (False, True):
-        latency, ingest, paths = [], [], []
-        pipe.line_ms.clear()
-        for _ in range(passes):
+    names = ("whole_frame", "incremental")
+    pipes = {name: Pipeline(_chain("spheres")) for name in names}
+    latency: dict[str, list[float]] = {name: [] for name in names}
+    paths: dict[str, list[str]] = {name: [] for name in names}
+    for _ in range(passes):
+        asms = {}
+        for name, pipe in pipes.items():
             pipe.configure(sc.header)
-            asm = FrameAssembler(sc.header)
-            for line in lines:
+            asms[name] = FrameAssembler(sc.header)
+        for line in lines:
+            for name in names:
+                pipe, asm = pipes[name], asms[name]
                 t0 = time.perf_counter_ns()
                 accepted = asm.counters["lines_accepted"]
                 frames = asm.add(line, time.time_ns())
-                if incremental and asm.counters["lines_accepted"] > accepted:
+                results = []
+                if name == "incremental" and asm.counters["lines_accepted"] > accepted:
                     key = line_key(line)
                     if not any((f.plane, f.frame) == key for f in frames):
                         results = [pipe.process(f) for f in frames]
                         frames = []
                     pipe.on_line(line)
-                t1 = time.perf_counter_ns()
-                results = [pipe.process(f) for f in frames]
-                t2 = time.perf_counter_ns()
+                results += [pipe.process(f) for f in frames]
                 if results:
-                    latency.append((t2 - t0) / 1e6)
-                    paths += [r.recon_path for r in results]
-                else:
-                    ingest.append((t1 - t0) / 1e6)
-        name = "incremental" if incremental else "whole_frame"
+                    latency[name].append((time.perf_counter_ns() - t0) / 1e6)
+                    paths[name] += [r.recon_path for r in results]
+    out: dict = {}
+    for name in names:
+        v = latency[name]
         out[name] = {
-            "last_line_to_pose_ms": {"p50": _pct(latency, 50), "p99": _pct(latency, 99), "max": max(latency)},
-            "ingest_line_ms": {"p50": _pct(ingest, 50), "p99": _pct(ingest, 99)},
-            "frames": len(latency),
-            "paths": {p: paths.count(p) for p in sorted(set(paths))},
+            "last_line_to_pose_ms": {"min": min(v), "p50": _pct(v, 50), "p99": _pct(v, 99), "max": max(v)},
+            "frames": len(v),
+            "paths": {p: paths[name].count(p) for p in sorted(set(paths[name]))},
         }
-        if incremental:
-            line_ms = list(pipe.line_ms)
-            out[name]["on_line_ms"] = {"p50": _pct(line_ms, 50), "p99": _pct(line_ms, 99), "max": max(line_ms)}
+    line_ms = list(pipes["incremental"].line_ms)
+    out["incremental"]["on_line_ms"] = {"p50": _pct(line_ms, 50), "p99": _pct(line_ms, 99), "max": max(line_ms)}
+    out["frame_end"] = bench_frame_end(pipes["incremental"])
     out["spreading"] = bench_spreading()
     return out
+
+
+def bench_frame_end(pipe, repeats: int = 30) -> dict:
+    """What the frame's end costs on each path: finufft's batched type 1 of a frame (10 transforms:
+    spreading, FFT, deapodization) against the incremental grid's batched FFT, deapodization and crop."""
+    pc = next(s for s in pipe.stages if s.name == "phase_correlation")
+    gridder = pc.gridder
+    plan, data = _floor_plan(pipe, pipe.header)
+    grid = gridder.grid.new_grid(plan.n_trans)
+    times: dict = {"grid_backend": gridder.grid.backend}
+    for name, fn in (("finufft_type1", lambda: plan(data)), ("grid_fft_deapodize", lambda: gridder.grid.images(grid))):
+        fn()
+        t = []
+        for _ in range(repeats):
+            grid.fill(1.0)  # the grid is transformed in place
+            t0 = time.perf_counter_ns()
+            fn()
+            t.append((time.perf_counter_ns() - t0) / 1e6)
+        times[name] = {"min": min(t), "p50": _pct(t, 50), "p99": _pct(t, 99)}
+    return times
 
 
 def bench_spreading(n_lines: int = 400) -> dict:
@@ -272,18 +294,27 @@ def bench_spreading(n_lines: int = 400) -> dict:
 
 def _print_incremental(r: dict, floor_ms: float | None) -> None:
     print("\n== last line -> pose: whole-frame vs line-by-line gridding (paper protocol, in-process) ==")
-    floor = f"   floor {floor_ms:.3f} ms" if floor_ms else ""
-    print(f"{'path':14s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s}  frames by path{floor}")
+    print(f"{'path':14s} {'min ms':>8s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s}  x floor (p50)  frames by path")
     for name in ("whole_frame", "incremental"):
         v = r[name]["last_line_to_pose_ms"]
-        ratio = f"  ({v['p50'] / floor_ms:.2f}x floor)" if floor_ms else ""
-        print(f"{name:14s} {v['p50']:8.3f} {v['p99']:8.3f} {v['max']:8.3f}  {r[name]['paths']}{ratio}")
+        ratio = f"{v['p50'] / floor_ms:13.2f}" if floor_ms else f"{'':13s}"
+        print(
+            f"{name:14s} {v['min']:8.3f} {v['p50']:8.3f} {v['p99']:8.3f} {v['max']:8.3f}  {ratio}  {r[name]['paths']}"
+        )
+    if floor_ms:
+        print(f"{'compute floor':14s} {'':8s} {floor_ms:8.3f}   (one finufft execute of a frame, p50)")
     on = r["incremental"]["on_line_ms"]
-    ing = r["incremental"]["ingest_line_ms"]
+    print(f"per-line work (Pipeline.on_line): p50 {on['p50']:.3f} ms, p99 {on['p99']:.3f} ms, max {on['max']:.3f} ms")
+    fe = r["frame_end"]
     print(
-        f"per-line work (Pipeline.on_line): p50 {on['p50']:.3f} ms, p99 {on['p99']:.3f} ms, max {on['max']:.3f} ms;"
-        f" with the assembler: p50 {ing['p50']:.3f}, p99 {ing['p99']:.3f} ms (whole-frame ingest p50"
-        f" {r['whole_frame']['ingest_line_ms']['p50']:.3f} ms)"
+        "frame end: finufft type 1 of the frame min {:.3f} / p50 {:.3f} ms; grid FFT ({}) + deapodize + crop min"
+        " {:.3f} / p50 {:.3f} ms".format(
+            fe["finufft_type1"]["min"],
+            fe["finufft_type1"]["p50"],
+            fe["grid_backend"],
+            fe["grid_fft_deapodize"]["min"],
+            fe["grid_fft_deapodize"]["p50"],
+        )
     )
     sp = r["spreading"]
     print(

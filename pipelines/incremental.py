@@ -22,8 +22,12 @@ served it (``outputs["recon_path"]``).
 
 from __future__ import annotations
 
+import ctypes
+import logging
+import threading
 from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import finufft
@@ -49,6 +53,8 @@ __all__ = [
     "SpreadOperator",
     "line_key",
 ]
+
+log = logging.getLogger(__name__)
 
 INCREMENTAL = "incremental"  # outputs["recon_path"] of a frame gridded line by line
 WHOLE_FRAME = "whole_frame"
@@ -105,6 +111,86 @@ class LineState:
     @property
     def reversed(self) -> bool:
         return self.line.has(AcqFlag.IS_REVERSE)
+
+
+# -- FFTW, as finufft carries it -------------------------------------------------------------------------------
+#
+# The frame's end is one batched FFT of the fine grid: measured, scipy's pocketfft takes about twice what
+# finufft's whole type 1 (spreading included) takes with FFTW (pipelines/README.md). finufft's library exports
+# the single-precision FFTW it is linked with, so the grid is transformed by that FFTW, planned like finufft's
+# own FFT (2D, in place, MEASURE, two transforms a plan: the same problem as finufft's, so FFTW's wisdom from
+# finufft's plans serves it). Without those symbols, scipy.fft does it.
+
+_FFTW_BACKWARD = 1  # FFTW's sign +1: finufft's type 1 with isign = +1
+_FFTW_MEASURE = 0
+_FFTW_ALIGN = 64  # bytes; grids are allocated at this alignment, so a plan made on one serves every other
+_fftw_lock = threading.Lock()
+
+
+def _load_fftw() -> ctypes.CDLL | None:
+    try:
+        lib = ctypes.CDLL(str(Path(finufft.__file__).parent / "libfinufft.so"))
+        lib.fftwf_plan_many_dft.restype = ctypes.c_void_p
+        lib.fftwf_plan_many_dft.argtypes = [
+            ctypes.c_int, ctypes.POINTER(ctypes.c_int), ctypes.c_int,
+            ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_int,
+            ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_int,
+            ctypes.c_int, ctypes.c_uint,
+        ]  # fmt: skip
+        lib.fftwf_execute_dft.restype = None
+        lib.fftwf_execute_dft.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+        lib.fftwf_alignment_of.restype = ctypes.c_int
+        lib.fftwf_alignment_of.argtypes = [ctypes.c_void_p]
+        # finufft plans in whichever thread configures a pipeline; so may this module: one planner lock.
+        lib.fftwf_make_planner_thread_safe()
+        return lib
+    except (OSError, AttributeError) as exc:
+        log.info("finufft's FFTW is not reachable (%s): the grid's FFT uses scipy.fft", exc)
+        return None
+
+
+_FFTW = _load_fftw()
+
+
+def aligned_zeros(n_rows: int, n_cells: int) -> np.ndarray:
+    """A zeroed ``(n_rows, n_cells)`` complex64 array whose data starts on a 64-byte boundary."""
+    raw = np.zeros(n_rows * n_cells * 8 + _FFTW_ALIGN, np.uint8)
+    offset = (-raw.ctypes.data) % _FFTW_ALIGN
+    return raw[offset : offset + n_rows * n_cells * 8].view(np.complex64).reshape(n_rows, n_cells)
+
+
+class _FftwGrid:
+    """In-place batched 2D FFTs (sign +1, unnormalised) of ``(n_rows, nf_y * nf_x)`` aligned grids."""
+
+    def __init__(self, lib: ctypes.CDLL, nf: tuple[int, int]):
+        self._lib = lib
+        self._n_cells = nf[0] * nf[1]
+        dims = (ctypes.c_int * 2)(*nf)
+        self._plans: dict[int, int] = {}
+        with _fftw_lock:
+            for howmany in (2, 1):
+                scratch = aligned_zeros(howmany, self._n_cells)
+                ptr = scratch.ctypes.data
+                plan = lib.fftwf_plan_many_dft(
+                    2, dims, howmany, ptr, None, 1, self._n_cells, ptr, None, 1, self._n_cells,
+                    _FFTW_BACKWARD, _FFTW_MEASURE,
+                )  # fmt: skip
+                if not plan:
+                    raise RuntimeError(f"FFTW could not plan a {nf} transform")
+                self._plans[howmany] = plan
+
+    def __call__(self, grid: np.ndarray) -> None:
+        """Transform ``grid`` in place (its rows two by two, then the odd one)."""
+        base = grid.ctypes.data
+        if grid.dtype != np.complex64 or not grid.flags.c_contiguous or base % _FFTW_ALIGN:
+            raise ValueError("the FFTW grid transform needs a C-contiguous, 64-byte aligned complex64 grid")
+        step = self._n_cells * 8
+        n_rows = grid.shape[0]
+        for r in range(0, n_rows - 1, 2):
+            self._lib.fftwf_execute_dft(self._plans[2], base + r * step, base + r * step)
+        if n_rows % 2:
+            ptr = base + (n_rows - 1) * step
+            self._lib.fftwf_execute_dft(self._plans[1], ptr, ptr)
 
 
 # -- the oversampled grid ----------------------------------------------------------------------------------
@@ -215,15 +301,19 @@ class FineGrid:
                 if np.abs(got - want).max() <= 1e-4 * np.abs(want).max():
                     self.nf = (nf_y, nf_x)
                     self.correction = correction.astype(np.complex64)
+                    self._fftw = _FftwGrid(_FFTW, self.nf) if _FFTW is not None else None
                     return
         raise ValueError(f"no fine grid reproduces finufft's type 1 onto {shape} (eps {eps}, upsampfac {upsampfac})")
 
     def _set_size(self, nf: tuple[int, int]) -> None:
         ny, nx = self.shape
         self._nf = nf
-        # finufft's mode order -n/2 .. n/2 - 1 (modeord 0) as indices into the fine grid's FFT
-        self._pick_y = np.arange(-(ny // 2), ny - ny // 2) % nf[0]
-        self._pick_x = np.arange(-(nx // 2), nx - nx // 2) % nf[1]
+        # The grid is stored times (-1)^(iy + ix) (folded into the spreading weights): its FFT is then shifted
+        # by half the fine grid, and finufft's modes -n/2 .. n/2 - 1 are one slice, no gather.
+        self._pick_y = slice(nf[0] // 2 - ny // 2, nf[0] // 2 - ny // 2 + ny)
+        self._pick_x = slice(nf[1] // 2 - nx // 2, nf[1] // 2 - nx // 2 + nx)
+        iy, ix = np.indices(nf)
+        self._checker = np.where((iy + ix) % 2 == 0, 1.0, -1.0).astype(np.float32).ravel()
 
     def _spread_2d(self, x_phase: np.ndarray, x_read: np.ndarray, c: np.ndarray) -> np.ndarray:
         plan = finufft.Plan(
@@ -231,7 +321,7 @@ class FineGrid:
             spreadinterponly=1,
         )  # fmt: skip
         plan.setpts(x_phase, x_read)
-        return plan.execute(c).reshape(1, -1)
+        return plan.execute(c).reshape(1, -1) * self._checker
 
     @property
     def n_cells(self) -> int:
@@ -246,11 +336,28 @@ class FineGrid:
         b = scipy.fft.ifft(a, axis=1, norm="forward", overwrite_x=True)
         return b[:, self._pick_y]
 
+    @property
+    def backend(self) -> str:
+        """What transforms the grid: ``"fftw"`` (finufft's) or ``"scipy"``."""
+        return "fftw" if self._fftw is not None else "scipy"
+
+    def new_grid(self, n_rows: int) -> np.ndarray:
+        """A zeroed ``(n_rows, nf_y * nf_x)`` complex64 grid that :meth:`images` transforms in place."""
+        return aligned_zeros(n_rows, self.n_cells)
+
     def images(self, grid: np.ndarray) -> np.ndarray:
-        """Batched FFT, crop and deapodization: ``(n_rows, nf_y * nf_x)`` -> ``(n_rows, ny, nx)`` complex64."""
-        out = self._modes(grid)
-        out *= self.correction
-        return out
+        """Batched FFT, crop and deapodization: ``(n_rows, nf_y * nf_x)`` -> ``(n_rows, ny, nx)`` complex64.
+
+        With FFTW the grid is transformed in place (it holds the FFT afterwards); a grid from
+        :meth:`new_grid` is aligned for it, any other goes through scipy.fft and is left as it was."""
+        fftw = self._fftw
+        if fftw is None or grid.ctypes.data % _FFTW_ALIGN or not grid.flags.c_contiguous:
+            out = self._modes(grid)
+            out *= self.correction
+            return out
+        fftw(grid)
+        spectrum = grid.reshape(grid.shape[0], *self.nf)
+        return np.multiply(spectrum[:, self._pick_y, self._pick_x], self.correction)
 
     def operator(self, x_phase: np.ndarray, x_read: np.ndarray) -> SpreadOperator:
         """The :class:`SpreadOperator` of one profile's points (finufft radians, ``(n_samples,)`` each)."""
@@ -268,6 +375,7 @@ class FineGrid:
         # the kernel is a tensor product: every (y, x) pair of one sample
         flat = (cell_y[:, :, None] * self.nf[1] + cell_x[:, None, :]).reshape(n, -1)
         vals = (weight_y[:, :, None] * weight_x[:, None, :]).reshape(n, -1)
+        vals = vals * self._checker[flat]
         keep = vals != 0
         samples = np.broadcast_to(np.arange(n)[:, None], keep.shape)[keep]
         cells, inverse = np.unique(flat[keep], return_inverse=True)
@@ -439,7 +547,7 @@ class IncrementalGridder:
         for i, g in enumerate(self._spare):
             if g.shape[0] == n_rows:
                 return self._spare.pop(i)
-        return np.zeros((n_rows, self.grid.n_cells), np.complex64)
+        return self.grid.new_grid(n_rows)
 
     def _release(self, acc: _Accumulation) -> None:
         for g in acc.grids:

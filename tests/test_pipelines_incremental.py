@@ -77,11 +77,17 @@ def test_fine_grid_spreading_matches_finufft_type1():
     grid = FineGrid(shape, 1e-3, 1.25)
     assert grid.nf[0] >= 1.25 * shape[0] and grid.nf[1] >= 1.25 * shape[1]
     acc = np.zeros((3, grid.n_cells), np.complex64)
+    assert grid.backend in ("fftw", "scipy")
     for j in rng.permutation(p):  # any order of the profiles: spreading is a sum
         op = grid.operator(pts.x_phase.reshape(p, n)[j], pts.x_read.reshape(p, n)[j])
         op.spread(acc, slice(0, 3), data.reshape(3, p, n)[:, j])
-    got = grid.images(acc)
-    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5 * np.abs(want).max())
+    # scipy.fft on a grid FFTW cannot take (not 64-byte aligned), then in place with finufft's FFTW where found
+    unaligned = np.zeros(acc.size + 1, np.complex64)[1:].reshape(acc.shape)
+    unaligned[:] = acc
+    np.testing.assert_allclose(grid.images(unaligned), want, rtol=0, atol=1e-5 * np.abs(want).max())
+    aligned = grid.new_grid(3)
+    aligned[:] = acc
+    np.testing.assert_allclose(grid.images(aligned), want, rtol=0, atol=1e-5 * np.abs(want).max())
 
 
 def test_stage_interface_without_on_line_is_unchanged():
