@@ -8,7 +8,10 @@
   frame of this chain needs, one ``execute`` of 10 type-1 transforms (PC: 4 echoes x 2 coils, anatomical
   segment: 2 coils) on the 12 x 192 points of one pattern to the 192^2 grid, with the chain's eps /
   upsampfac / threads / fftw / maxbatchsize (the chain does exactly this call: the anatomical segment rides
-  in the PC's batch); plus offline replay throughput (assembly included).
+  in the PC's batch); plus offline replay throughput (assembly included). Then last line -> pose of the
+  whole-frame path against line-by-line gridding (min / p50 / p99 / max and x the floor, which path served
+  each frame), the per-line work p50 / p99, the frame-end transform of each path, and one line's spreading by
+  the sparse matrix against finufft's ``spreadinterponly``.
 - mrd: offline replay of an MRD file of the paper protocol (spheres-linear, ``--speed-frames`` frames), MRD
   reading included: us a line of the batch and the per-line reader, per-line ingest p50 / p99 / max (read +
   validate + assemble), frames/s and the ratio of ms a frame to the compute floor.

@@ -59,6 +59,7 @@ log = logging.getLogger(__name__)
 INCREMENTAL = "incremental"  # outputs["recon_path"] of a frame gridded line by line
 WHOLE_FRAME = "whole_frame"
 MAX_OPEN_FRAMES = 8  # frames whose lines are being gridded at once; older ones are given up (counted)
+MAX_SPARE_GRIDS = 2  # zeroed grids kept for the next frames (4.6 MB each at the paper protocol)
 
 
 def line_key(line: ReadoutLine) -> tuple[int, int]:
@@ -139,8 +140,8 @@ def _load_fftw() -> ctypes.CDLL | None:
         ]  # fmt: skip
         lib.fftwf_execute_dft.restype = None
         lib.fftwf_execute_dft.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
-        lib.fftwf_alignment_of.restype = ctypes.c_int
-        lib.fftwf_alignment_of.argtypes = [ctypes.c_void_p]
+        lib.fftwf_destroy_plan.restype = None
+        lib.fftwf_destroy_plan.argtypes = [ctypes.c_void_p]
         # finufft plans in whichever thread configures a pipeline; so may this module: one planner lock.
         lib.fftwf_make_planner_thread_safe()
         return lib
@@ -178,6 +179,11 @@ class _FftwGrid:
                 if not plan:
                     raise RuntimeError(f"FFTW could not plan a {nf} transform")
                 self._plans[howmany] = plan
+
+    def __del__(self) -> None:
+        plans, self._plans = self._plans, {}
+        for plan in plans.values():
+            self._lib.fftwf_destroy_plan(plan)
 
     def __call__(self, grid: np.ndarray) -> None:
         """Transform ``grid`` in place (its rows two by two, then the odd one)."""
@@ -521,22 +527,24 @@ class IncrementalGridder:
         self._spare: list[np.ndarray] = []  # zeroed grids to reuse
         self.counters: Counter[str] = Counter()
 
-    # operators per (pattern, group, slot), memoized on the pattern
+    # operators per (pattern, group, slot), memoized on the pattern, each built when first needed
     def _operator(self, pattern: Pattern, group: int, slot: int) -> SpreadOperator:
-        def build() -> list[SpreadOperator]:
+        key = ("spread_operators", self.grid.nf, self.grid.eps, group)
+        ops: list[SpreadOperator | None] = pattern.memo(key, lambda: [None] * pattern.n_profiles)
+        op = ops[slot]
+        if op is None:
             g = pattern.groups[group]
             n = pattern.n_samples
-            xp = g.points.x_phase.reshape(pattern.n_profiles, n)
-            xr = g.points.x_read.reshape(pattern.n_profiles, n)
-            return [self.grid.operator(xp[j], xr[j]) for j in range(pattern.n_profiles)]
-
-        ops: list[SpreadOperator] = pattern.memo(("spread_operators", self.grid.nf, self.grid.eps), build)
-        return ops[slot]
+            rows = slice(slot * n, (slot + 1) * n)
+            op = ops[slot] = self.grid.operator(g.points.x_phase[rows], g.points.x_read[rows])
+            self.counters["operators_built"] += 1
+        return op
 
     def prepare(self, pattern: Pattern) -> None:
-        """Build a pattern's spreading operators now (configure time), not at its first line."""
+        """Build a pattern's spreading operators now (configure time), not at its lines."""
         for g in range(len(pattern.groups)):
-            self._operator(pattern, g, 0)
+            for j in range(pattern.n_profiles):
+                self._operator(pattern, g, j)
 
     def _rows(self, pattern: Pattern, group: int) -> tuple[int, bool]:
         echoes = pattern.groups[group].echoes
@@ -552,7 +560,7 @@ class IncrementalGridder:
     def _release(self, acc: _Accumulation) -> None:
         for g in acc.grids:
             g.fill(0)
-            if len(self._spare) < 2 * MAX_OPEN_FRAMES:
+            if len(self._spare) < MAX_SPARE_GRIDS:
                 self._spare.append(g)
 
     def invalidate(self, key: tuple[int, int], reason: str) -> None:
