@@ -830,6 +830,10 @@ class MeasurementSession:
         def counted(p: Processed[Frame]) -> None:
             sink(p)
             self.counters.add("frames_published")
+            # which reconstruction served it (pipelines/README.md, "Lines as they arrive")
+            path = getattr(p.result, "recon_path", "")
+            if path:
+                self.counters.add("frames_incremental" if path == "incremental" else "frames_whole_frame")
 
         return counted
 

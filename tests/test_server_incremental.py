@@ -85,7 +85,8 @@ def test_a_streaming_session_grids_lines_on_its_worker_and_poses_as_the_offline_
         # a frame at a time, as a scanner sends them: its tracker update comes before the next frame's lines
         assert wait_for(lambda f=f: (mgr.poll(), session.worker.n_processed == f + 1)[1], 60)
     assert session.worker.n_lines_done == len(lines) and session.worker.n_lines_failed == 0
-    mgr.close()
+    mgr.close()  # joins the worker: every frame's sink has run
+    assert session.counters["frames_incremental"] == n_frames and not session.counters["frames_whole_frame"]
     served = [p.result for p in collected]
     assert [r.frame for r in served] == list(range(n_frames))
     assert [r.recon_path for r in served] == [INCREMENTAL] * n_frames
