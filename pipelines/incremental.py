@@ -490,6 +490,17 @@ class _Accumulation:
     rides: list[bool]  # whether each group's grid holds the anatomical rows
     seen: set[tuple[int, int]] = field(default_factory=set)  # (echo, slot) of the lines spread
     failed: str = ""
+    # A profile's lines add into a buffer over its own cells (a plain slice add), scattered into the grid once
+    # the profile's last echo is in (or at the frame's end): one scatter a profile instead of one a line.
+    local: dict[tuple[int, int], tuple[SpreadOperator, np.ndarray, int]] = field(default_factory=dict)
+
+    def scatter(self, group: int, slot: int) -> None:
+        op, values, _ = self.local.pop((group, slot))
+        self.grids[group][:, op.cells] += values
+
+    def scatter_all(self) -> None:
+        for group, slot in list(self.local):
+            self.scatter(group, slot)
 
 
 class IncrementalGridder:
@@ -613,12 +624,16 @@ class IncrementalGridder:
         echoes = pattern.groups[g].echoes
         i = echoes.index(state.echo)
         c = self.n_coils
-        op = self._operator(pattern, g, state.slot)
-        grid = acc.grids[g]
         rider_line = acc.rides[g] and state.echo == self.ride_echo
         if rider_line and state.anatomical_weights is None:
             acc.failed = "anatomical_weights_missing"
             return
+        slot = state.slot
+        entry = acc.local.get((g, slot))
+        if entry is None:
+            op = self._operator(pattern, g, slot)
+            entry = (op, np.zeros((acc.grids[g].shape[0], op.cells.size), np.complex64), 0)
+        op, local, n_lines = entry
         if rider_line:
             assert state.anatomical_weights is not None  # checked above
             n_e = len(echoes)
@@ -627,10 +642,13 @@ class IncrementalGridder:
             np.multiply(state.data, state.anatomical_weights, out=both[c:])
             # PC rows and anatomical rows of one line in one sparse product
             values = op.values(both)
-            grid[i * c : (i + 1) * c, op.cells] += values[:c]
-            grid[n_e * c : n_e * c + self.ride_coils, op.cells] += values[c:]
+            local[i * c : (i + 1) * c] += values[:c]
+            local[n_e * c : n_e * c + self.ride_coils] += values[c:]
         else:
-            op.spread(grid, slice(i * c, (i + 1) * c), pc_samples)
+            local[i * c : (i + 1) * c] += op.values(pc_samples)
+        acc.local[(g, slot)] = (op, local, n_lines + 1)
+        if n_lines + 1 == len(echoes):  # the profile's every echo of this group is in
+            acc.scatter(g, slot)
         self.counters["lines_spread"] += 1
 
     def take(
@@ -662,6 +680,7 @@ class IncrementalGridder:
             rides_ok = all(r == self._rows(pattern, g)[1] for g, r in enumerate(acc.rides))
             if not rides_ok:
                 return None, "rider_changed"
+            acc.scatter_all()  # profiles that lost a line
             return [self.grid.images(g) for g in acc.grids], INCREMENTAL
         finally:
             if acc.pattern is not None:
