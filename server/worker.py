@@ -361,6 +361,12 @@ class Worker(Generic[T]):
             return
         self.on_line = getattr(process, "on_line", None)
         self._on_ready()
+        try:
+            self._serve(process)
+        finally:
+            self.on_line = None  # it holds the pipeline, which must go with the thread (memory of ended sessions)
+
+    def _serve(self, process: Callable[[T], Any]) -> None:
         while not self._stop.is_set():
             got = self.queue.get()
             if got is None:
