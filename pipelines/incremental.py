@@ -28,7 +28,7 @@ import threading
 from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import finufft
 import numpy as np
@@ -92,6 +92,9 @@ class LineState:
         Weights of this line in the anatomical image's transform when it rides in the PC's batch.
     skip : str
         Why the line's frame goes to the whole-frame path (empty while it does not).
+    previous : dict
+        What earlier frames left (the Pipeline's ``frame.previous`` as it stands when the line arrives: for the
+        first line of a frame, what its ``process`` will see, unless an older frame is processed in between).
     """
 
     line: ReadoutLine
@@ -104,10 +107,15 @@ class LineState:
     profiles: np.ndarray | None = None
     anatomical_weights: np.ndarray | None = None
     skip: str = ""
+    previous: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
-    def of(cls, line: ReadoutLine) -> LineState:
-        return cls(line, line_key(line), int(line.idx.kspace_encode_step_1), int(line.idx.contrast), line.data)
+    def of(cls, line: ReadoutLine, previous: dict[str, Any] | None = None) -> LineState:
+        idx = line.idx
+        state = cls(line, line_key(line), int(idx.kspace_encode_step_1), int(idx.contrast), line.data)
+        if previous is not None:
+            state.previous = previous
+        return state
 
     @property
     def reversed(self) -> bool:

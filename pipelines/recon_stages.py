@@ -13,7 +13,14 @@ Outputs they leave in ``frame.outputs``:
   spokes (cached with the pattern; read-only by convention).
 - ``"pc_images"``: (n_echoes, ny, nx) float32 coil-combined PC magnitudes per echo.
 - ``"pc_product"``: (ny, nx) float32 product over the configured echoes.
+- ``"pc_product_echoes"``: tuple of the 0-based echoes multiplied into ``pc_product``.
+- ``"motion_compensation_mm_s"``: (3,) the scanner-frame velocity whose motion ``phase_correlation`` undid
+  (set only when it compensated: ``frame.previous["motion_hint_mm_s"]``, the tracker's, was there).
 - ``"images"``: list of protocol ``Image`` to publish.
+- ``"predicted_profiles"``: (P,) int64 profile order ``density_compensation`` predicted for the frame from its
+  first line (None: none predicted), against which its lines were gridded (pipelines/incremental.py).
+- ``"recon_path"``: which reconstruction ``phase_correlation`` used: ``"incremental"`` or
+  ``"whole_frame:<why>"``.
 """
 
 from __future__ import annotations
@@ -71,6 +78,9 @@ def _require(condition: bool, stage: str, reason: str) -> None:
 class ReadoutReversal(Stage):
     """Flip ACQ_IS_REVERSE lines (the odd echoes of the bipolar readout) into forward sample order."""
 
+    consumes_optional = ("kspace",)  # else the frame's raw readouts
+    produces = ("kspace",)
+
     @dataclass(frozen=True)
     class Params:
         pass
@@ -93,6 +103,9 @@ class ReadoutOversampling(Stage):
 
     Any echo centre works, on or off the sample grid: k = 0 of the working readout is the raw centre
     over the oversampling (:func:`~smarttrack.pipelines.readout.remove_readout_oversampling`)."""
+
+    consumes = ("kspace",)
+    produces = ("kspace",)
 
     @dataclass(frozen=True)
     class Params:
@@ -132,6 +145,9 @@ class DensityCompensation(Stage):
     pattern first met while streaming (every frame of a golden-angle stream) gets the closed-form radial
     weights, within 5-7 % of Pipe-Menon's, at a 30th of the cost; if it comes again it repeats, and gets
     Pipe-Menon's."""
+
+    consumes = ()  # the frame's own spokes (angles, centres, TRs)
+    produces = ("pattern", "dcf", "predicted_profiles")
 
     @dataclass(frozen=True)
     class Params:
@@ -322,6 +338,9 @@ class AnatomicalImage(_PlannedStage):
     otherwise its pattern's own weights over the window length (each frame a reconstruction of its own,
     averaged)."""
 
+    consumes = ("kspace", "pattern")
+    produces = ("anatomical", "images")
+
     @dataclass(frozen=True)
     class Params:
         echo: int = param(0, "0-based echo with anatomical contrast")
@@ -463,6 +482,13 @@ class PhaseCorrelation(_PlannedStage):
     adjoint NUFFT of all echoes x coils in one batched call per group of echoes with the same points,
     sum of squares over coils."""
 
+    consumes = ("kspace", "pattern")
+    # the profile order the frame's lines were gridded for; a per-line failure (set by the Pipeline)
+    consumes_optional = ("predicted_profiles", "line_failure")
+    # The tracked devices' mean velocity, known when the frame starts (the tracker's, of an earlier frame).
+    consumes_previous = ("motion_hint_mm_s",)
+    produces = ("pc_template", "pc_images", "motion_compensation_mm_s", "recon_path")
+
     @dataclass(frozen=True)
     class Params:
         eps: float = param(1e-3, "finufft precision")
@@ -582,7 +608,7 @@ class PhaseCorrelation(_PlannedStage):
         k = state.data
         slot, echo = state.slot, state.echo
         g = int(pattern.echo_group[echo])
-        velocity = ctx.motion_hint_mm_s if self.params.motion_compensation else None
+        velocity = state.previous.get("motion_hint_mm_s") if self.params.motion_compensation else None
         if velocity is not None:
             # the row of process's phases: the same numbers, one profile of one echo group
             v_px = self._velocity_px(ctx, state.key[0], velocity)
@@ -628,7 +654,7 @@ class PhaseCorrelation(_PlannedStage):
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         k = working_kspace(frame)
         pattern = self._pattern(frame, ctx, k)
-        velocity = ctx.motion_hint_mm_s if self.params.motion_compensation else None
+        velocity = frame.previous.get("motion_hint_mm_s") if self.params.motion_compensation else None
         gridded: list[np.ndarray] | None = None
         path = "disabled"
         if self._gridder is not None:
@@ -681,7 +707,10 @@ class PhaseCorrelation(_PlannedStage):
 
 @register_stage("echo_product")
 class EchoProduct(Stage):
-    """Pixel-wise product of the PC images of the configured echoes."""
+    """Pixel-wise product of the PC images of the configured echoes; ``pc_product_echoes`` says which."""
+
+    consumes = ("pc_images",)
+    produces = ("pc_product", "pc_product_echoes", "images")
 
     @dataclass(frozen=True)
     class Params:
@@ -693,12 +722,13 @@ class EchoProduct(Stage):
             check(len(set(self.echoes)) == len(self.echoes), "echoes", f"repeats an echo: {self.echoes}")
 
     def configure(self, ctx: ChainContext) -> None:
-        _require("phase_correlation" in ctx.configured, self.name, "needs phase_correlation earlier in the chain")
         bad = [e for e in self.params.echoes if e >= ctx.header.n_echoes]
         _require(not bad, self.name, f"echoes {bad} but the header has {ctx.header.n_echoes} echoes")
+        self._echoes = self.params.echoes or tuple(range(ctx.header.n_echoes))
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         product = echo_product(frame.outputs["pc_images"], self.params.echoes or None)
         frame.outputs["pc_product"] = product
+        frame.outputs["pc_product_echoes"] = self._echoes
         if self.params.publish:
             frame.outputs.setdefault("images", []).append(_image(frame, "pc", product))
