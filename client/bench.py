@@ -1,7 +1,9 @@
 """``make bench``: speed and accuracy of the SMART pipeline on simulated streams (prints tables, no asserts).
 
     python -m smarttrack.client.bench [--frames N] [--speed-frames N]
-                                      [--only speed,mrd,eps,accuracy,kalman,metrics,integrity,crlb] [--json FILE]
+                                      [--only speed,tracker,mrd,eps,accuracy,kalman,lag,metrics,integrity,crlb,
+                                              mismatch]
+                                      [--json FILE]
 
 - speed: per-stage p50 / p99 per frame at the paper's protocol (192 matrix, 4 echoes, 2 coils, 12 x 384
   samples), and measured in the same run, frame by frame, the compute floor: the bare finufft work one
@@ -12,12 +14,16 @@
   whole-frame path against line-by-line gridding (min / p50 / p99 / max and x the floor, which path served
   each frame), the per-line work p50 / p99, the frame-end transform of each path, and one line's spreading by
   the sparse matrix against finufft's ``spreadinterponly``.
+- tracker: the tracker stage alone (spheres-linear, 5 devices moving, ``--speed-frames`` frames): per-frame
+  p50 / p99, wall and thread CPU (goal p50 <= 0.3 ms).
 - mrd: offline replay of an MRD file of the paper protocol (spheres-linear, ``--speed-frames`` frames), MRD
   reading included: us a line of the batch and the per-line reader, per-line ingest p50 / p99 / max (read +
   validate + assemble), frames/s and the ratio of ms a frame to the compute floor.
 - eps: PC time and peak displacement against eps = 1e-6, to choose the finufft precision by measurement.
 - accuracy: the cases of configs/cases/accuracy.toml, every scenario through its chain against the ground truth.
 - kalman: spheres-linear with the paper's fixed noise, one white-noise-acceleration model, and the IMM.
+- lag: ``[--lag-snr 25]``: error and cross-correlation delay against the truth at rest, at 40 mm/s back and
+  forth and at 30 deg/s rotation (:mod:`smarttrack.client.lag_bench`).
 - metrics: what the server's Prometheus observations cost per frame of the paper protocol (48 lines, the
   spheres chain's 9 stages, 5 devices) and what one scrape costs.
 - integrity (not in the default run): ``--only integrity [--frames 128]``: spheres-linear and spheres-chaos
@@ -26,6 +32,9 @@
 - crlb (not in the default run): ``--only crlb [--scenarios spheres-stationary] [--crlb-snr 10,20,40]
   [--crlb-figure FILE]``: the detector's per-frame error against the Cramér-Rao bound over SNR
   (:mod:`smarttrack.client.crlb_bench`).
+- mismatch (not in the default run): ``--only mismatch [--frames N] [--scenarios radius-80,t2s-10]
+  [--mismatch-variants shipped,echoes 2-4] [--mismatch-seeds 0,1]``: the ``spheres-mismatch-*`` scenarios
+  (SNR 25) through the spheres chain and its variants (:mod:`smarttrack.client.mismatch_bench`).
 """
 
 from __future__ import annotations
@@ -405,7 +414,11 @@ def bench_mrd(n_frames: int, scenario: str = "spheres-linear") -> dict:
             floor.append((time.perf_counter_ns() - t1) / 1e6)
         t0 = time.perf_counter()
         header, it = read_mrd(path)
-        n = sum(1 for _ in replay_lines_configured(pipe, header, it))
+        pc_ms = 0.0
+        n = 0
+        for res in replay_lines_configured(pipe, header, it):
+            n += 1
+            pc_ms += res.stage_ms.get("phase_correlation", 0.0)  # the batched NUFFT runs inside it
         replay_s = time.perf_counter() - t0
     frame_ms = 1e3 * replay_s / n
     return {
@@ -423,6 +436,8 @@ def bench_mrd(n_frames: int, scenario: str = "spheres-linear") -> dict:
         "wire_ingest_cpu_ms": {"p50": _pct(wire_cpu_ms, 50), "p99": _pct(wire_cpu_ms, 99)},
         "replay_fps": n / replay_s,
         "replay_ms_per_frame": frame_ms,
+        "replay_pc_ms_per_frame": pc_ms / n,
+        "replay_other_ms_per_frame": frame_ms - pc_ms / n,
         "floor_ms": {"p50": _pct(floor, 50)},
         "ratio_to_floor": frame_ms / _pct(floor, 50),
     }
@@ -455,6 +470,60 @@ def _print_mrd(r: dict) -> None:
     print(
         f"replay, MRD reading included: {r['replay_fps']:.0f} frames/s = {r['replay_ms_per_frame']:.2f} ms a frame, "
         f"{r['ratio_to_floor']:.2f}x the floor {r['floor_ms']['p50']:.3f} ms   (goal >= 200 frames/s)"
+    )
+    print(
+        f"  of which the phase_correlation stage (NUFFT inside) {r['replay_pc_ms_per_frame']:.2f} ms, everything "
+        f"else (reading, validation, assembly, the other stages) {r['replay_other_ms_per_frame']:.2f} ms = "
+        f"{r['replay_other_ms_per_frame'] / floor:.2f}x the floor"
+    )
+
+
+def bench_tracker(n_frames: int, scenario: str = "spheres-linear", passes: int = 5) -> dict:
+    """The tracker stage alone (5 devices, IMM, integrity checks, poses) on the frames of ``scenario``.
+
+    The frames go through the whole chain once; then the stage of a freshly configured chain runs on copies of
+    their outputs ``passes`` times (its state reset each pass), timed per frame (wall and thread CPU), the
+    initializing frame left out.
+    """
+    import dataclasses
+
+    from smarttrack.pipelines.chain import Pipeline
+    from smarttrack.pipelines.replay import replay_lines
+    from smarttrack.simulation.scenarios import make_scenario
+
+    sc = make_scenario(scenario, n_frames=n_frames, seed=0)
+    frames = [f for f, _ in replay_lines(Pipeline(_chain("spheres")), sc.header, (ln for _, ln in sc.lines()))]
+    pipe = Pipeline(_chain("spheres"))
+    pipe.configure(sc.header)
+    stage = next(s for s in pipe.stages if s.name == "tracker")
+    wall, cpu = [], []
+    for _ in range(passes):
+        stage.configure(pipe.ctx)
+        for k, f in enumerate(frames):
+            copy = dataclasses.replace(f, outputs=dict(f.outputs))
+            t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+            stage.process(copy, pipe.ctx)
+            if k:
+                wall.append((time.perf_counter_ns() - t0) / 1e6)
+                cpu.append((time.thread_time_ns() - c0) / 1e6)
+    return {
+        "scenario": scenario,
+        "devices": stage.tracker.n_devices,
+        "frames": len(frames),
+        "calls": len(wall),
+        "wall_ms": {"p50": _pct(wall, 50), "p99": _pct(wall, 99)},
+        "cpu_ms": {"p50": _pct(cpu, 50), "p99": _pct(cpu, 99)},
+    }
+
+
+def _print_tracker(r: dict) -> None:
+    print(
+        f"\n== tracker stage alone: {r['scenario']}, {r['devices']} devices, {r['frames']} frames x "
+        f"{r['calls'] // max(r['frames'] - 1, 1)} passes =="
+    )
+    print(
+        f"per frame p50 {r['wall_ms']['p50']:.3f} ms  p99 {r['wall_ms']['p99']:.3f} ms   thread CPU p50 "
+        f"{r['cpu_ms']['p50']:.3f} p99 {r['cpu_ms']['p99']:.3f} ms   (goal p50 <= 0.3 ms)"
     )
 
 
@@ -665,7 +734,7 @@ def _print_speed(s: dict) -> None:
     )
     print(
         f"ratio to floor (p50): {s['ratio_p50']:.2f}x   offline replay throughput: {s['throughput_fps']:.0f} frames/s"
-        f"   configure: {s['configure_s']:.2f} s"
+        f" ({1e3 / s['throughput_fps'] / s['floor_ms']['p50']:.2f}x the floor)   configure: {s['configure_s']:.2f} s"
     )
 
 
@@ -673,11 +742,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="smarttrack.client.bench", description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=None, help="frames per accuracy scenario (default: each's own)")
     parser.add_argument("--speed-frames", type=int, default=48, help="frames of the speed stream (default 48)")
-    parser.add_argument("--only", default="speed,mrd,eps,accuracy,kalman", help="sections to run")
+    parser.add_argument("--only", default="speed,tracker,mrd,eps,accuracy,kalman,lag", help="sections to run")
     parser.add_argument("--scenarios", default="", help="comma-separated subset of the accuracy table")
     parser.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
     parser.add_argument("--crlb-snr", default="10,15,20,25,40,60", help="SNRs of the crlb section")
     parser.add_argument("--crlb-figure", metavar="FILE", help="crlb section: also draw error and ratio vs SNR")
+    parser.add_argument("--lag-snr", type=float, default=25.0, help="SNR of the lag section (default 25)")
+    parser.add_argument(
+        "--mismatch-variants", default="", help="mismatch section: comma-separated chain variants (default all)"
+    )
+    parser.add_argument("--mismatch-seeds", default="0,1", help="mismatch section: scenario seeds (default 0,1)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     sections = {s.strip() for s in args.only.split(",") if s.strip()}
@@ -688,6 +762,9 @@ def main(argv: list[str] | None = None) -> int:
         _print_speed(report["speed"])
         report["incremental"] = bench_incremental(args.speed_frames)
         _print_incremental(report["incremental"], report["speed"]["floor_ms"]["p50"])
+    if "tracker" in sections:
+        report["tracker"] = bench_tracker(args.speed_frames)
+        _print_tracker(report["tracker"])
     if "mrd" in sections:
         report["mrd"] = bench_mrd(args.speed_frames)
         _print_mrd(report["mrd"])
@@ -722,6 +799,11 @@ def main(argv: list[str] | None = None) -> int:
                 f"{r['model']:38s} mean {r['mean_mm']:6.3f}  p95 {r['p95_mm']:6.3f}  max {r['max_mm']:6.3f} mm  "
                 f"lost {r['frames_lost']}  swaps {r['identity_swaps']}"
             )
+    if "lag" in sections:
+        from . import lag_bench
+
+        report["lag"] = lag_bench.bench_lag(snr=args.lag_snr, n_frames=args.frames)
+        lag_bench.print_lag(report["lag"])
     if "metrics" in sections:
         report["metrics"] = bench_metrics()
         _print_metrics(report["metrics"])
@@ -756,6 +838,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"figure: {args.crlb_figure}")
         report["crlb_interference"] = crlb_bench.bench_interference(scen[0])
         crlb_bench.print_interference(report["crlb_interference"])
+    if "mismatch" in sections:
+        from . import mismatch_bench
+
+        keys = [s for s in args.scenarios.split(",") if s] or None
+        variants = [s.strip() for s in args.mismatch_variants.split(",") if s.strip()] or None
+        seeds = [int(v) for v in args.mismatch_seeds.split(",") if v.strip()]
+        report["mismatch"] = mismatch_bench.bench_mismatch(keys, variants, args.frames, seeds)
+        mismatch_bench.print_mismatch(report["mismatch"])
     print(f"\nbench took {time.perf_counter() - t_start:.0f} s")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

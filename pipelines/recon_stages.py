@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from smarttrack.protocol.messages import Image, SequenceHeader
+from smarttrack.protocol.messages import Image, PlaneGeometry, SequenceHeader
 
 from .cache import cache_subdir
 from .correlation import coil_combine_sos, echo_product, phase_correlate
@@ -65,7 +65,7 @@ def _image(frame: Frame, kind: str, data: np.ndarray) -> Image:
         kind=kind,
         data=data,
         pixel_spacing_mm=header.pixel_mm,
-        geometry=header.planes[frame.plane],
+        geometry=frame.geometry,
     )
 
 
@@ -591,9 +591,9 @@ class PhaseCorrelation(_PlannedStage):
         """The line-by-line gridder (None with ``incremental = false``)."""
         return self._gridder
 
-    def _velocity_px(self, ctx: ChainContext, plane: int, velocity: np.ndarray) -> np.ndarray:
-        geometry = ctx.header.planes[plane]
-        v_px = np.array([geometry.read_dir, geometry.phase_dir]) @ velocity / np.array(ctx.header.pixel_mm)
+    @staticmethod
+    def _velocity_px(geometry: PlaneGeometry, pixel_mm: tuple[float, ...], velocity: np.ndarray) -> np.ndarray:
+        v_px = np.array([geometry.read_dir, geometry.phase_dir]) @ velocity / np.array(pixel_mm)
         return v_px.astype(np.float32)
 
     def on_line(self, state: LineState, ctx: ChainContext) -> None:
@@ -611,7 +611,9 @@ class PhaseCorrelation(_PlannedStage):
         velocity = state.previous.get("motion_hint_mm_s") if self.params.motion_compensation else None
         if velocity is not None:
             # the row of process's phases: the same numbers, one profile of one echo group
-            v_px = self._velocity_px(ctx, state.key[0], velocity)
+            # A line's plane directions are its header plane's (protocol.consistency.line_geometry; only the
+            # position may move), the directions frame.geometry gives process.
+            v_px = self._velocity_px(ctx.header.planes[state.key[0]], ctx.header.pixel_mm, velocity)
             k = k * np.exp(1j * (self._k_tau(pattern)[g, slot] @ v_px)).astype(np.complex64)
         template = self._template(pattern, state.key[0])[echo, slot]
         cross = k * np.conj(template)
@@ -672,7 +674,7 @@ class PhaseCorrelation(_PlannedStage):
         if gridded is None:
             if velocity is not None:
                 # Shift every profile back to the frame's mid-time: S_j e^{+2 pi i k . v tau_j}.
-                v_px = self._velocity_px(ctx, frame.plane, velocity)
+                v_px = self._velocity_px(frame.geometry, ctx.header.pixel_mm, velocity)
                 phase = np.exp(1j * (self._k_tau(pattern) @ v_px)).astype(np.complex64)
                 k = k * (phase[0] if len(pattern.groups) == 1 else phase[pattern.echo_group][:, None])
             m = phase_correlate(k, template)
