@@ -10,7 +10,10 @@
   frame of this chain needs, one ``execute`` of 10 type-1 transforms (PC: 4 echoes x 2 coils, anatomical
   segment: 2 coils) on the 12 x 192 points of one pattern to the 192^2 grid, with the chain's eps /
   upsampfac / threads / fftw / maxbatchsize (the chain does exactly this call: the anatomical segment rides
-  in the PC's batch); plus offline replay throughput (assembly included).
+  in the PC's batch); plus offline replay throughput (assembly included). Then last line -> pose of the
+  whole-frame path against line-by-line gridding (min / p50 / p99 / max and x the floor, which path served
+  each frame), the per-line work p50 / p99, the frame-end transform of each path, and one line's spreading by
+  the sparse matrix against finufft's ``spreadinterponly``.
 - tracker: the tracker stage alone (spheres-linear, 5 devices moving, ``--speed-frames`` frames): per-frame
   p50 / p99, wall and thread CPU (goal p50 <= 0.3 ms).
 - mrd: offline replay of an MRD file of the paper protocol (spheres-linear, ``--speed-frames`` frames), MRD
@@ -203,6 +206,157 @@ def bench_speed(n_frames: int, passes: int = 3) -> dict:
         "throughput_fps": throughput,
         "configure_s": float(np.median(configure_s)),
     }
+
+
+def bench_incremental(n_frames: int, passes: int = 2) -> dict:
+    """Last line -> pose, whole-frame against line-by-line gridding, and the per-line cost (paper protocol).
+
+    Two pipelines of the same chain take the same lines in the same loop (so a loaded machine slows both
+    alike), each through its own FrameAssembler, one reconstructing every frame whole, the other gridding
+    each line as it is accepted. The latency of a frame is from handing its last line to the assembler to
+    its FrameResult (the pose): the server's share without Zenoh. Per-line cost: ``Pipeline.on_line``.
+    """
+    from smarttrack.pipelines.assembly import FrameAssembler
+    from smarttrack.pipelines.chain import Pipeline
+    from smarttrack.pipelines.incremental import line_key
+    from smarttrack.simulation.scenarios import make_scenario
+
+    sc = make_scenario("spheres-stationary", n_frames=n_frames, seed=0)
+    lines = [line for _, line in sc.lines()]
+    names = ("whole_frame", "incremental")
+    pipes = {name: Pipeline(_chain("spheres")) for name in names}
+    latency: dict[str, list[float]] = {name: [] for name in names}
+    paths: dict[str, list[str]] = {name: [] for name in names}
+    for _ in range(passes):
+        asms = {}
+        for name, pipe in pipes.items():
+            pipe.configure(sc.header)
+            asms[name] = FrameAssembler(sc.header)
+        for line in lines:
+            for name in names:
+                pipe, asm = pipes[name], asms[name]
+                t0 = time.perf_counter_ns()
+                accepted = asm.counters["lines_accepted"]
+                frames = asm.add(line, time.time_ns())
+                results = []
+                if name == "incremental" and asm.counters["lines_accepted"] > accepted:
+                    key = line_key(line)
+                    if not any((f.plane, f.frame) == key for f in frames):
+                        results = [pipe.process(f) for f in frames]
+                        frames = []
+                    pipe.on_line(line)
+                results += [pipe.process(f) for f in frames]
+                if results:
+                    latency[name].append((time.perf_counter_ns() - t0) / 1e6)
+                    paths[name] += [r.recon_path for r in results]
+    out: dict = {}
+    for name in names:
+        v = latency[name]
+        out[name] = {
+            "last_line_to_pose_ms": {"min": min(v), "p50": _pct(v, 50), "p99": _pct(v, 99), "max": max(v)},
+            "frames": len(v),
+            "paths": {p: paths[name].count(p) for p in sorted(set(paths[name]))},
+        }
+    line_ms = list(pipes["incremental"].line_ms)
+    out["incremental"]["on_line_ms"] = {"p50": _pct(line_ms, 50), "p99": _pct(line_ms, 99), "max": max(line_ms)}
+    out["frame_end"] = bench_frame_end(pipes["incremental"])
+    out["spreading"] = bench_spreading()
+    return out
+
+
+def bench_frame_end(pipe, repeats: int = 30) -> dict:
+    """What the frame's end costs on each path: finufft's batched type 1 of a frame (10 transforms:
+    spreading, FFT, deapodization) against the incremental grid's batched FFT, deapodization and crop."""
+    pc = next(s for s in pipe.stages if s.name == "phase_correlation")
+    gridder = pc.gridder
+    plan, data = _floor_plan(pipe, pipe.header)
+    grid = gridder.grid.new_grid(plan.n_trans)
+    times: dict = {"grid_backend": gridder.grid.backend}
+    for name, fn in (("finufft_type1", lambda: plan(data)), ("grid_fft_deapodize", lambda: gridder.grid.images(grid))):
+        fn()
+        t = []
+        for _ in range(repeats):
+            grid.fill(1.0)  # the grid is transformed in place
+            t0 = time.perf_counter_ns()
+            fn()
+            t.append((time.perf_counter_ns() - t0) / 1e6)
+        times[name] = {"min": min(t), "p50": _pct(t, 50), "p99": _pct(t, 99)}
+    return times
+
+
+def bench_spreading(n_lines: int = 400) -> dict:
+    """One line's spreading (paper protocol: 192 samples, 4 rows = 2 PC coils + 2 anatomical coils) onto
+    finufft's 240^2 fine grid: the precomputed sparse matrix per profile against finufft's
+    ``spreadinterponly`` (a plan per profile, points set once; its output grid added to the frame's)."""
+    import finufft
+
+    from smarttrack.pipelines.incremental import FineGrid
+    from smarttrack.pipelines.nufft import NufftPoints
+    from smarttrack.pipelines.patterns import spoke_points
+
+    shape, n, rows = (192, 192), 192, 4
+    grid = FineGrid(shape, 1e-3, 1.25)
+    rng = np.random.default_rng(0)
+    pts = NufftPoints(spoke_points(rng.uniform(0, 2 * np.pi, 1), np.array([96.0]), n))
+    op = grid.operator(pts.x_phase, pts.x_read)
+    acc = np.zeros((rows, grid.n_cells), np.complex64)
+    data = (rng.standard_normal((rows, n)) + 1j * rng.standard_normal((rows, n))).astype(np.complex64)
+    plan = finufft.Plan(
+        1, grid.nf, n_trans=rows, eps=1e-3, isign=+1, dtype="complex64", upsampfac=1.25, spreadinterponly=1
+    )
+    plan.setpts(pts.x_phase, pts.x_read)
+    out_grid = np.empty((rows, *grid.nf), np.complex64)
+
+    def sparse() -> None:
+        op.spread(acc, slice(0, rows), data)
+
+    def spreadinterp() -> None:
+        plan.execute(data, out=out_grid)
+        np.add(acc, out_grid.reshape(rows, -1), out=acc)
+
+    times: dict = {}
+    for name, fn in (("sparse_matrix", sparse), ("spreadinterponly", spreadinterp)):
+        for _ in range(20):
+            fn()
+        t = []
+        for _ in range(n_lines):
+            t0 = time.perf_counter_ns()
+            fn()
+            t.append((time.perf_counter_ns() - t0) / 1e6)
+        times[name] = {"p50": _pct(t, 50), "p99": _pct(t, 99)}
+    return times
+
+
+def _print_incremental(r: dict, floor_ms: float | None) -> None:
+    print("\n== last line -> pose: whole-frame vs line-by-line gridding (paper protocol, in-process) ==")
+    print(f"{'path':14s} {'min ms':>8s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s}  x floor (p50)  frames by path")
+    for name in ("whole_frame", "incremental"):
+        v = r[name]["last_line_to_pose_ms"]
+        ratio = f"{v['p50'] / floor_ms:13.2f}" if floor_ms else f"{'':13s}"
+        print(
+            f"{name:14s} {v['min']:8.3f} {v['p50']:8.3f} {v['p99']:8.3f} {v['max']:8.3f}  {ratio}  {r[name]['paths']}"
+        )
+    if floor_ms:
+        print(f"{'compute floor':14s} {'':8s} {floor_ms:8.3f}   (one finufft execute of a frame, p50)")
+    on = r["incremental"]["on_line_ms"]
+    print(f"per-line work (Pipeline.on_line): p50 {on['p50']:.3f} ms, p99 {on['p99']:.3f} ms, max {on['max']:.3f} ms")
+    fe = r["frame_end"]
+    print(
+        "frame end: finufft type 1 of the frame min {:.3f} / p50 {:.3f} ms; grid FFT ({}) + deapodize + crop min"
+        " {:.3f} / p50 {:.3f} ms".format(
+            fe["finufft_type1"]["min"],
+            fe["finufft_type1"]["p50"],
+            fe["grid_backend"],
+            fe["grid_fft_deapodize"]["min"],
+            fe["grid_fft_deapodize"]["p50"],
+        )
+    )
+    sp = r["spreading"]
+    print(
+        "one line's spreading (4 rows x 192 samples): sparse matrix p50 "
+        f"{sp['sparse_matrix']['p50']:.3f} / p99 {sp['sparse_matrix']['p99']:.3f} ms, finufft spreadinterponly "
+        f"p50 {sp['spreadinterponly']['p50']:.3f} / p99 {sp['spreadinterponly']['p99']:.3f} ms"
+    )
 
 
 def replay_lines_configured(pipe, header, lines):
@@ -629,6 +783,8 @@ def main(argv: list[str] | None = None) -> int:
     if "speed" in sections:
         report["speed"] = bench_speed(args.speed_frames)
         _print_speed(report["speed"])
+        report["incremental"] = bench_incremental(args.speed_frames)
+        _print_incremental(report["incremental"], report["speed"]["floor_ms"]["p50"])
     if "tracker" in sections:
         report["tracker"] = bench_tracker(args.speed_frames)
         _print_tracker(report["tracker"])
