@@ -300,16 +300,22 @@ def check_data_flow(chain: Chain) -> None:
         for key in consumed_keys(cls, params):
             if key in produced:
                 continue
-            later = [n for n, _ in chain.stages[i + 1 :] if key in get_stage(n).produces]
+            later = [n for n, _ in chain.stages[i + 1 :] if _originates(get_stage(n), key)]
             if later:
                 hint = f"{later[0]!r} produces it later in the chain: put it before"
             else:
-                makers = [n for n in stage_names() if key in get_stage(n).produces]
+                makers = [n for n in stage_names() if _originates(get_stage(n), key)]
                 hint = f"add a stage that produces it ({', '.join(makers) or 'none is registered'})"
             raise ChainConfigError(
                 chain.source, f"stage[{i}] {name!r}", f"consumes {key!r}, which no earlier stage produces; {hint}"
             )
         produced.update(cls.produces)
+
+
+def _originates(cls: type[Stage], key: str) -> bool:
+    """Whether stage ``cls`` can be the first to produce ``key``: a stage that refines a key it also consumes
+    (peak_refinement, ml_refinement of ``candidates``) needs another before it."""
+    return key in cls.produces and key not in cls.consumes
 
 
 def _number(source: str, key: str, value: Any, lo: float, hi: float, unit: str = "") -> float:

@@ -341,9 +341,9 @@ class MlRefinement(Stage):
         "pattern",
         "pc_template",
         "candidates",
-        "motion_compensation_mm_s",
-        "noise_sigma",
     )
+    # Without them: no motion shift; sigma 1, which leaves the positions as they are but not the covariances.
+    consumes_optional: ClassVar[tuple[str, ...]] = ("motion_compensation_mm_s", "noise_sigma")
     produces: ClassVar[tuple[str, ...]] = ("candidates", "candidates_mm", "candidates_cov_mm2", "ml_log_lr")
 
     @dataclass(frozen=True)
@@ -427,7 +427,7 @@ class MlRefinement(Stage):
         velocity = frame.outputs.get("motion_compensation_mm_s")
         if velocity is not None:
             # The same shift to mid-frame as the PC's: the tracker's motion coupling then applies alike.
-            geometry = ctx.header.planes[frame.plane]
+            geometry = frame.geometry
             v_px = np.array([geometry.read_dir, geometry.phase_dir]) @ velocity / np.array(ctx.header.pixel_mm)
             tau = np.repeat(pattern.tau_s, k.shape[-1])  # (P * n,) profile-major, as the model's samples
             shift = (model.k @ v_px.astype(np.float32)) * tau  # (E, N) cycles
