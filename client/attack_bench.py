@@ -199,51 +199,6 @@ class Client:
         self.session.close()
 
 
-def noise_lines(header, n_frames: int, seed: int = 0, last_in_measurement: bool = True) -> list[Any]:
-    """Lines of ``n_frames`` frames of noise, flagged like a scanner's (the last ends the measurement)."""
-    from smarttrack.protocol.messages import AcqFlag, EncodingIdx, ReadoutLine
-
-    rng = np.random.default_rng(seed)
-    per, g = header.profiles_per_frame, header.planes[0]
-    out = []
-    for rep in range(n_frames):
-        first = (rep % header.acceleration) * per
-        for j in range(per):
-            for e in range(header.n_echoes):
-                flags = 0
-                if j == 0 and e == 0:
-                    flags |= AcqFlag.FIRST_IN_REPETITION.bit
-                if j == per - 1 and e == header.n_echoes - 1:
-                    flags |= AcqFlag.LAST_IN_REPETITION.bit
-                    if last_in_measurement and rep == n_frames - 1:
-                        flags |= AcqFlag.LAST_IN_MEASUREMENT.bit
-                if e % 2:
-                    flags |= AcqFlag.IS_REVERSE.bit
-                t_us = ((rep * per + j) * header.tr_ms + header.te_ms[e]) * 1e3
-                data = (
-                    rng.standard_normal((header.n_coils, header.n_samples))
-                    + 1j * rng.standard_normal((header.n_coils, header.n_samples))
-                ).astype(np.complex64)
-                out.append(
-                    ReadoutLine(
-                        measurement_uid=header.measurement_uid,
-                        scan_counter=len(out),
-                        acquisition_time_stamp=int(round(t_us / (header.tick_us or 2.5))),
-                        sent_ns=0,
-                        flags=flags,
-                        idx=EncodingIdx(first + j, e, rep, 0),
-                        data=data,
-                        center_sample=header.readout_center,
-                        position=g.position_mm,
-                        read_dir=g.read_dir,
-                        phase_dir=g.phase_dir,
-                        slice_dir=g.slice_dir,
-                        sample_time_us=header.sample_time_us,
-                    )
-                )
-    return out
-
-
 def _settle(pid: int, seconds: float = 3.0) -> float:
     """RSS once the server had ``seconds`` to finish what it was doing."""
     time.sleep(seconds)
@@ -322,10 +277,11 @@ def _wait_state(streamer, uid: str, states: tuple[str, ...], timeout_s: float) -
 def attack_measurements(
     client: Client, server: Server, n_measurements: int = 30, n_frames: int = 20, rate: float = 4.0
 ) -> dict[str, Any]:
+    from smarttrack.simulation.noise_stream import noise_lines
     from smarttrack.simulation.sequence import paper_header
 
     base = paper_header("m-base")
-    template = noise_lines(base, n_frames)
+    template = [ln for _, ln in noise_lines(base, n_frames, last_in_measurement=True)]
     st = client.streamer("scanner0")
     rss_at: dict[int, float] = {}
     ended = 0
@@ -362,12 +318,13 @@ class HealthyScanner:
 
     def __init__(self, endpoint: str, scanner: str = "healthy"):
         from smarttrack.client.streamer import LineSource
+        from smarttrack.simulation.noise_stream import noise_lines
         from smarttrack.simulation.sequence import paper_header
 
         self.client = Client(endpoint)
         self.streamer = self.client.streamer(scanner)
         header = paper_header("healthy-0")
-        lines = noise_lines(header, 64, last_in_measurement=False)
+        lines = [ln for _, ln in noise_lines(header, 64)]
         tr_s = header.tr_ms * 1e-3
         self.source = LineSource(
             header, [(i // header.n_echoes * tr_s, ln) for i, ln in enumerate(lines)], name="healthy"

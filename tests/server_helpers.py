@@ -12,10 +12,10 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 from smarttrack.pipelines.chain import parse_chain
-from smarttrack.protocol.messages import AcqFlag, EncodingIdx, ReadoutLine, SequenceHeader
+
+# Hand-built noise streams: the builder lives with the simulation so that the benches (client/) share it.
+from smarttrack.simulation.noise_stream import noise_lines as synthetic_lines  # noqa: F401
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -34,54 +34,6 @@ ANATOMICAL_CHAIN = {
 
 def anatomical_chain():
     return parse_chain(ANATOMICAL_CHAIN, "tests/server_helpers.py")
-
-
-def synthetic_lines(
-    header: SequenceHeader, n_frames: int, seed: int = 0, plane: int = 0, first_frame: int = 0
-) -> list[tuple[float, ReadoutLine]]:
-    """Lines of ``n_frames`` frames of noise, flagged and timed like the scanner acquires them.
-
-    Profile-major, echo-minor; odd echoes ACQ_IS_REVERSE; FIRST/LAST_IN_REPETITION on the first/last line
-    of each frame. Returns ``(acquisition_time_s, line)`` with one TR per profile.
-    """
-    rng = np.random.default_rng(seed)
-    per = header.profiles_per_frame
-    g = header.planes[plane]
-    out = []
-    tr_s = header.tr_ms * 1e-3
-    for rep in range(first_frame, first_frame + n_frames):
-        first = (rep % header.acceleration) * per
-        for j in range(per):
-            for e in range(header.n_echoes):
-                flags = 0
-                if j == 0 and e == 0:
-                    flags |= AcqFlag.FIRST_IN_REPETITION.bit
-                if j == per - 1 and e == header.n_echoes - 1:
-                    flags |= AcqFlag.LAST_IN_REPETITION.bit
-                if e % 2:
-                    flags |= AcqFlag.IS_REVERSE.bit
-                t = (rep * per + j) * tr_s + header.te_ms[e] * 1e-3
-                data = (
-                    rng.standard_normal((header.n_coils, header.n_samples))
-                    + 1j * rng.standard_normal((header.n_coils, header.n_samples))
-                ).astype(np.complex64)
-                line = ReadoutLine(
-                    measurement_uid=header.measurement_uid,
-                    scan_counter=len(out),
-                    acquisition_time_stamp=int(round(t * 1e6 / header.tick_us)),
-                    sent_ns=0,
-                    flags=flags,
-                    idx=EncodingIdx(first + j, e, rep, plane),
-                    data=data,
-                    center_sample=header.readout_center,
-                    position=g.position_mm,
-                    read_dir=g.read_dir,
-                    phase_dir=g.phase_dir,
-                    slice_dir=g.slice_dir,
-                    sample_time_us=header.sample_time_us,
-                )
-                out.append((t, line))
-    return out
 
 
 def free_port() -> int:

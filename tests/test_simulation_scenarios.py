@@ -289,3 +289,25 @@ def test_golden_angle_stream_has_a_new_pattern_every_frame():
     assert sorted(per_frame) == list(range(6))
     assert all(len(p) == h.profiles_per_frame for p in per_frame.values())
     assert set().union(*per_frame.values()) == set(range(h.n_profiles))
+
+
+def test_noise_lines_are_flagged_and_timed_like_a_scanner_stream():
+    from smarttrack.simulation.noise_stream import noise_lines
+
+    h = small_header("noise")
+    per_frame = h.profiles_per_frame * h.n_echoes
+    lines = noise_lines(h, 2, plane=0, first_frame=1, last_in_measurement=True)
+    assert len(lines) == 2 * per_frame
+    for n, (t, ln) in enumerate(lines):
+        check_line(ln, h)
+        assert ln.scan_counter == n and ln.idx.repetition == 1 + n // per_frame
+        assert ln.acquisition_time_stamp == round(t * 1e6 / h.tick_us)
+        assert ln.has(AcqFlag.IS_REVERSE) == (ln.idx.contrast % 2 == 1)
+        assert ln.has(AcqFlag.FIRST_IN_REPETITION) == (n % per_frame == 0)
+        assert ln.has(AcqFlag.LAST_IN_REPETITION) == ((n + 1) % per_frame == 0)
+        assert ln.has(AcqFlag.LAST_IN_MEASUREMENT) == (n == len(lines) - 1)
+    # Frame 1 starts where frame 0 would have ended: one TR per profile, each echo at its TE.
+    assert lines[0][0] == pytest.approx(h.profiles_per_frame * h.tr_ms * 1e-3 + h.te_ms[0] * 1e-3)
+    assert not any(ln.has(AcqFlag.LAST_IN_MEASUREMENT) for _, ln in noise_lines(h, 1))
+    with pytest.raises(ValueError, match="tick"):
+        noise_lines(dataclasses.replace(h, tick_us=None), 1)
