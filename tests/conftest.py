@@ -8,7 +8,9 @@ and the test fails with a message naming the marker it needs. Marked tests are n
 
 from __future__ import annotations
 
+import shutil
 import subprocess
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -77,3 +79,65 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo):
     if report.when == "call" and item.nodeid in _violations and not report.failed:
         report.outcome = "failed"
         report.longrepr = "; ".join(_violations[item.nodeid]) + " without @pytest.mark.zenoh"
+
+
+# ----------------------------------------------------------------------------------- shared simulated inputs
+# Simulating a stream or a chain's templates costs seconds; several modules need the same ones. Each is built
+# once per session, on first use; tests only read them (a server gets a copy of the cache, see warm_cache).
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+@pytest.fixture(scope="session")
+def streams_dir(tmp_path_factory) -> Path:
+    """A ``--streams-dir`` holding the streams of :func:`small_stream`, kept as the clients keep theirs:
+    ``smart-client stream/soak/chaos-soak --scenario NAME --small --frames N --seed S --streams-dir DIR``
+    read them from there instead of simulating them again (read only)."""
+    return tmp_path_factory.mktemp("streams")
+
+
+@pytest.fixture(scope="session")
+def small_stream(streams_dir):
+    """``get(name, n_frames, seed)``: scenario ``name`` on the small protocol, ``n_frames`` frames per plane,
+    as a ``LineSource`` (do not modify it), simulated on first use and kept in :func:`streams_dir`."""
+    from smarttrack.client.streamer import scenario_source
+
+    sources = {}
+
+    def get(name: str, n_frames: int, seed: int):
+        key = (name, n_frames, seed)
+        if key not in sources:
+            sources[key] = scenario_source(name, n_frames=n_frames, seed=seed, small=True, cache_dir=streams_dir)
+        return sources[key]
+
+    return get
+
+
+@pytest.fixture(scope="session")
+def small_templates(tmp_path_factory):
+    """``get(chain, planes=(CORONAL,))``: a cache folder holding the templates of ``configs/<chain>.toml`` for
+    the small protocol on ``planes``, built on first use. Offline pipelines may use it as their cache (they
+    find, not build); a server gets a copy (:func:`warm_cache`)."""
+    from smarttrack.pipelines.chain import Pipeline, load_chain
+    from smarttrack.protocol.messages import CORONAL
+    from smarttrack.simulation.sequence import small_header
+
+    cache = tmp_path_factory.mktemp("small-templates")
+    built = set()
+
+    def get(chain: str, planes: tuple = (CORONAL,)) -> Path:
+        if (chain, planes) not in built:
+            header = small_header("small-templates", planes=planes)
+            Pipeline(load_chain(CONFIGS / f"{chain}.toml"), cache_dir=cache).configure(header)
+            built.add((chain, planes))
+        return cache
+
+    return get
+
+
+@pytest.fixture
+def warm_cache(small_templates, tmp_path) -> Path:
+    """This test's own server cache, holding the spheres chain's small-protocol templates (and any other of
+    :func:`small_templates` built so far)."""
+    cache = tmp_path / "cache"
+    shutil.copytree(small_templates("spheres"), cache)
+    return cache

@@ -42,6 +42,7 @@ __all__ = [
     "acquisition_traj",
     "mrd_center_sample",
     "vendor_xml",
+    "write_acquisitions",
     "write_foreign_mrd",
     "write_scenario",
     "ACCURACY_CASES",
@@ -275,10 +276,27 @@ def _imaging(
     return acq
 
 
+def write_acquisitions(path: str | os.PathLike, xml: str, acquisitions: Iterable[ismrmrd.Acquisition]) -> None:
+    """An MRD file of ``acquisitions`` under the XML header ``xml``, written by the ismrmrd library (overwrites).
+
+    The acquisitions go through ``ismrmrd.File`` in one batch; ``ismrmrd.Dataset.append_acquisition`` resizes
+    the HDF5 dataset for every acquisition (about 10 ms each, seconds per file). Both write the same HDF5 types
+    and layout, only the chunk size differs; the XML goes through ``Dataset.write_xml_header`` as given.
+    """
+    path = Path(path)
+    with ismrmrd.File(os.fspath(path), "w") as f:
+        f["dataset"].acquisitions = list(acquisitions)
+    ds = ismrmrd.Dataset(os.fspath(path), "dataset", create_if_needed=False)
+    try:
+        ds.write_xml_header(xml)
+    finally:
+        ds.close()
+
+
 def write_foreign_mrd(
     path: str | os.PathLike, header: SequenceHeader, lines: Iterable[tuple[float, ReadoutLine]], convention: Convention
 ) -> ForeignFile:
-    """Write a measurement as an MRD file in ``convention`` with ``ismrmrd.Dataset`` (overwrites ``path``).
+    """Write a measurement as an MRD file in ``convention`` with the ismrmrd library (overwrites ``path``).
 
     Parameters
     ----------
@@ -296,24 +314,20 @@ def write_foreign_mrd(
     ForeignFile
     """
     path = Path(path)
-    path.unlink(missing_ok=True)  # ismrmrd.Dataset appends to an existing file
     lines = list(lines)
     numbering = profile_numbers(header, convention)
     n_repetitions = 1 + max(ln.idx.repetition for _, ln in lines)
     rng = np.random.default_rng(SEED)
-    ds = ismrmrd.Dataset(os.fspath(path), "dataset", create_if_needed=True)
-    try:
-        ds.write_xml_header(vendor_xml(header, n_repetitions))
-        counter = 1  # vendors count acquisitions from 1, noise included
-        for _ in range(convention.n_noise):
-            ds.append_acquisition(_noise(header, convention, rng, counter))
-            counter += 1
-        for t_s, line in lines:
-            p = line.idx.kspace_encode_step_1
-            ds.append_acquisition(_imaging(header, line, t_s, int(numbering[p]), convention, counter))
-            counter += 1
-    finally:
-        ds.close()
+    acqs = []
+    counter = 1  # vendors count acquisitions from 1, noise included
+    for _ in range(convention.n_noise):
+        acqs.append(_noise(header, convention, rng, counter))
+        counter += 1
+    for t_s, line in lines:
+        p = line.idx.kspace_encode_step_1
+        acqs.append(_imaging(header, line, t_s, int(numbering[p]), convention, counter))
+        counter += 1
+    write_acquisitions(path, vendor_xml(header, n_repetitions), acqs)
     return ForeignFile(path, convention, convention.n_noise, len(lines), numbering)
 
 

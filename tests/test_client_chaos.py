@@ -50,7 +50,10 @@ def test_chaos_frame_faults_account_for_every_line():
 
 @pytest.mark.zenoh
 @pytest.mark.slow
-def test_chaos_soak_short_dense_run_reports_consistent_accounting(tmp_path):
+def test_chaos_soak_short_dense_run_reports_consistent_accounting(tmp_path, small_stream, streams_dir, warm_cache):
+    # The session's stream and templates (spheres-linear on the small protocol, seed 0, kept in the streams
+    # folder): the run's seconds go to the faults, not to simulating what other tests simulate too.
+    small_stream("spheres-linear", 24, 0)
     out = tmp_path / "chaos"
     proc = subprocess.run(
         [
@@ -61,14 +64,16 @@ def test_chaos_soak_short_dense_run_reports_consistent_accounting(tmp_path):
             "--small",
             "--frames",
             "24",
+            "--seed",
+            "0",
             "--duration-s",
             "20",
             "--out",
             str(out),
             "--streams-dir",
-            str(tmp_path / "streams"),
+            str(streams_dir),
             "--cache-dir",
-            str(tmp_path / "cache"),
+            str(warm_cache),
             "--kill-every-s",
             "12",
             "--stall-every-s",

@@ -14,7 +14,6 @@ from server_helpers import REPO, ServerProcess, client_args, stream_mrd, wait_fo
 
 from smarttrack.client.igtl import IgtlBridge, lps_to_ras
 from smarttrack.client.outputs import OutputCollector
-from smarttrack.client.streamer import scenario_source
 from smarttrack.protocol.mrd import write_mrd
 from smarttrack.transport.zenoh_config import add_zenoh_arguments, open_session
 
@@ -26,9 +25,9 @@ SCANNER = "igtl"
 
 
 @pytest.fixture(scope="module")
-def scenario_file(tmp_path_factory):
+def scenario_file(tmp_path_factory, small_stream):
     d = tmp_path_factory.mktemp("scenario")
-    source = scenario_source("spheres-linear", n_frames=N_FRAMES, seed=3, small=True)
+    source = small_stream("spheres-linear", N_FRAMES, 3)  # the session's stream (tests/conftest.py)
     path = d / "spheres-linear-small.h5"
     write_mrd(path, source.header, (ln for _, ln in source.lines), truth_json=source.truth.to_jsonl())
     return path, source
@@ -54,7 +53,7 @@ class _Poller:
 
 
 @pytest.mark.slow  # a live server, a stream and its clients: 30-60 s
-def test_transforms_match_the_truth_in_ras_and_land_on_the_bright_spots(scenario_file, tmp_path):
+def test_transforms_match_the_truth_in_ras_and_land_on_the_bright_spots(scenario_file, warm_cache, tmp_path):
     path, source = scenario_file
     config = tmp_path / "spheres-pc.toml"  # the shipped chain, publishing its phase-correlation product too
     config.write_text(f'base = "{CONFIG}"\nname = "spheres-pc"\n[stage.echo_product]\npublish = true\n')
@@ -65,7 +64,7 @@ def test_transforms_match_the_truth_in_ras_and_land_on_the_bright_spots(scenario
         "--max-queued-frames",
         "64",
         log_path=tmp_path / "server.log",
-        cache_dir=tmp_path / "cache",
+        cache_dir=warm_cache,
     )
     try:
         server.wait_ready()

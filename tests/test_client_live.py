@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -18,7 +19,6 @@ import numpy as np
 import pytest
 from server_helpers import REPO, ServerProcess, client_args, stream_mrd, wait_for
 
-from smarttrack.client.streamer import scenario_source
 from smarttrack.pipelines.evaluation import evaluate_tracks
 from smarttrack.protocol.mrd import write_mrd
 
@@ -39,15 +39,17 @@ def _client(*argv: str, log: Path) -> subprocess.Popen:
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    """One cache directory for this module's servers: the template is simulated once."""
-    return tmp_path_factory.mktemp("cache")
+def cache(tmp_path_factory, small_templates):
+    """One cache directory for this module's servers, starting with the session's small-protocol templates."""
+    cache = tmp_path_factory.mktemp("cache") / "cache"
+    shutil.copytree(small_templates("spheres"), cache)
+    return cache
 
 
 @pytest.fixture(scope="module")
-def scenario_file(tmp_path_factory):
+def scenario_file(tmp_path_factory, small_stream):
     d = tmp_path_factory.mktemp("scenario")
-    source = scenario_source("spheres-linear", n_frames=N_FRAMES, seed=3, small=True)
+    source = small_stream("spheres-linear", N_FRAMES, 3)  # the session's stream (tests/conftest.py)
     path = d / "spheres-linear-small.h5"
     write_mrd(path, source.header, (ln for _, ln in source.lines), truth_json=source.truth.to_jsonl())
     return path, source
@@ -106,7 +108,8 @@ def test_client_stream_watch_record_track_the_spheres_within_pipeline_accuracy(s
     assert ("GIF" in (rec.parent / "record.log").read_text()) == (videos[0].suffix == ".gif")
 
 
-def test_client_soak_reports_latency_losses_memory_and_accuracy(cache, tmp_path):
+def test_client_soak_reports_latency_losses_memory_and_accuracy(cache, small_stream, streams_dir, tmp_path):
+    small_stream("spheres-linear", 24, 0)  # the session's stream, kept in the streams folder the command reads
     out = tmp_path / "soak"
     proc = subprocess.run(
         [
@@ -119,6 +122,8 @@ def test_client_soak_reports_latency_losses_memory_and_accuracy(cache, tmp_path)
             "--small",
             "--frames",
             "24",
+            "--seed",
+            "0",
             "--duration-s",
             "6",
             "--rate",
@@ -126,7 +131,7 @@ def test_client_soak_reports_latency_losses_memory_and_accuracy(cache, tmp_path)
             "--out",
             str(out),
             "--streams-dir",
-            str(tmp_path / "streams"),
+            str(streams_dir),
             "--cache-dir",
             str(cache),
             "--warmup-s",

@@ -15,7 +15,6 @@ from smarttrack.pipelines.evaluation import evaluate_poses
 from smarttrack.pipelines.replay import pose_record, replay_lines
 from smarttrack.pipelines.result import pose_frame
 from smarttrack.simulation.scenarios import SCENARIOS, make_scenario
-from smarttrack.simulation.sequence import small_header
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -113,19 +112,21 @@ def _shuffled_within_frames(lines, per_frame, seed):
 
 @pytest.mark.slow  # each case replays its scenario twice, ordered and shuffled
 @pytest.mark.parametrize(
-    "name, config, n_frames",
+    "name, config, n_frames",  # n_frames per plane
     [
-        ("spheres-linear", "spheres.toml", 24),
+        ("spheres-linear", "spheres.toml", 32),
         pytest.param("dualplane-needle", "needle-dualplane.toml", 16, marks=pytest.mark.slow),
     ],
 )
-def test_lines_shuffled_within_each_frame_track_as_well_as_ordered(template_cache, name, config, n_frames):
+def test_lines_shuffled_within_each_frame_track_as_well_as_ordered(
+    small_stream, small_templates, name, config, n_frames
+):
     """The spec lets a frame's lines arrive in any order: the same stream shuffled frame by frame poses every
     frame, with the accuracy of the ordered stream."""
-    sc = make_scenario(
-        name, n_frames=n_frames, seed=3, header=small_header(f"shuffled-{name}", planes=SCENARIOS[name].planes)
-    )
-    ordered = [line for _, line in sc.lines()]
+    # The session's stream and templates (tests/conftest.py), shared with the live tests of the same scenario.
+    sc = small_stream(name, n_frames, 3)
+    template_cache = small_templates(config.removesuffix(".toml"), SCENARIOS[name].planes)
+    ordered = [line for _, line in sc.lines]
     shuffled = _shuffled_within_frames(ordered, sc.header.profiles_per_frame * sc.header.n_echoes, seed=11)
     assert sum(a is not b for a, b in zip(ordered, shuffled, strict=True)) > 0.9 * len(ordered)
     runs = []
@@ -137,6 +138,6 @@ def test_lines_shuffled_within_each_frame_track_as_well_as_ordered(template_cach
         runs.append(evaluate_poses(sc.truth, [pose_record(pose_frame(f, r)) for f, r in results]))
     ref, got = runs
     print(f"{name}: ordered {ref.mean_mm:.3f} mm, shuffled {got.mean_mm:.3f} mm")
-    assert got.n_frames == ref.n_frames == n_frames
+    assert got.n_frames == ref.n_frames == n_frames * len(SCENARIOS[name].planes)
     assert got.identity_swaps == ref.identity_swaps == 0 and got.frames_lost == ref.frames_lost
     assert abs(got.mean_mm - ref.mean_mm) <= 0.01 and abs(got.max_mm - ref.max_mm) <= 0.05

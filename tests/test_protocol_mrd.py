@@ -9,6 +9,7 @@ import ismrmrd
 import ismrmrd.xsd as mrdxml
 import numpy as np
 import pytest
+from foreign_mrd import write_acquisitions
 from protocol_factories import OBLIQUE, SENT_NS0, make_header, make_lines
 
 from smarttrack.protocol import mrd
@@ -303,23 +304,32 @@ def _acquisition(line: ReadoutLine, traj_dims: int, ours: bool) -> ismrmrd.Acqui
     return acq
 
 
-def _write_with_ismrmrd(path, doc, lines, *, traj_dims: int = 2, ours: bool = True, noise: bool = False) -> None:
+def _write_with_ismrmrd(
+    path, doc, lines, *, traj_dims: int = 2, ours: bool = True, noise: bool = False, batch: bool = True
+) -> None:
+    """Through the ismrmrd library: in one batch (``ismrmrd.File``), or line by line as a streaming converter
+    writes (``Dataset.append_acquisition``, ~10 ms a line)."""
+    acqs = [_acquisition(line, traj_dims, ours) for line in lines]
+    if noise:
+        acq = ismrmrd.Acquisition.from_array(np.ones((lines[0].active_channels, 16), np.complex64))
+        acq.set_flag(ismrmrd.ACQ_IS_NOISE_MEASUREMENT)
+        acqs.insert(0, acq)
+    if batch:
+        write_acquisitions(path, mrdxml.ToXML(doc), acqs)
+        return
     dset = ismrmrd.Dataset(str(path), create_if_needed=True)
     try:
         dset.write_xml_header(mrdxml.ToXML(doc))
-        if noise:
-            acq = ismrmrd.Acquisition.from_array(np.ones((lines[0].active_channels, 16), np.complex64))
-            acq.set_flag(ismrmrd.ACQ_IS_NOISE_MEASUREMENT)
+        for acq in acqs:
             dset.append_acquisition(acq)
-        for line in lines:
-            dset.append_acquisition(_acquisition(line, traj_dims, ours))
     finally:
         dset.close()
 
 
-def test_file_written_with_ismrmrd_reads_into_header_and_lines(tmp_path, header, lines):
+@pytest.mark.parametrize("batch", [False, True])
+def test_file_written_with_ismrmrd_reads_into_header_and_lines(tmp_path, header, lines, batch):
     path = tmp_path / "direct.h5"
-    _write_with_ismrmrd(path, _document(header, ours=True), lines)
+    _write_with_ismrmrd(path, _document(header, ours=True), lines, batch=batch)
     got_header, got = mrd.read_mrd(path)
     assert got_header == header
     assert_lines_equal(list(got), lines)

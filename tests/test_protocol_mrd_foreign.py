@@ -17,6 +17,7 @@ import ismrmrd
 import ismrmrd.xsd as mrdxml
 import numpy as np
 import pytest
+from foreign_mrd import write_acquisitions
 
 from smarttrack.protocol import mrd
 from smarttrack.protocol.codec import decode, encode
@@ -187,14 +188,7 @@ def vendor_acquisitions(v: Vendor, rng: np.random.Generator) -> list[ismrmrd.Acq
 
 def write_vendor(path, v: Vendor, acqs: list[ismrmrd.Acquisition] | None = None, seed: int = 7) -> list:
     acqs = vendor_acquisitions(v, np.random.default_rng(seed)) if acqs is None else acqs
-    Path(path).unlink(missing_ok=True)  # ismrmrd.Dataset appends to an existing file
-    dset = ismrmrd.Dataset(str(path), create_if_needed=True)
-    try:
-        dset.write_xml_header(mrdxml.ToXML(vendor_document(v)))
-        for acq in acqs:
-            dset.append_acquisition(acq)
-    finally:
-        dset.close()
+    write_acquisitions(path, mrdxml.ToXML(vendor_document(v)), acqs)
     return acqs
 
 

@@ -21,14 +21,12 @@ from smarttrack.pipelines.evaluation import evaluate_poses
 from smarttrack.pipelines.replay import pose_record, replay_lines
 from smarttrack.pipelines.result import pose_frame
 from smarttrack.protocol.keys import ScannerKeys
-from smarttrack.simulation.scenarios import make_scenario
-from smarttrack.simulation.sequence import small_header
 from smarttrack.transport.zenoh_config import add_zenoh_arguments, open_session
 
 pytestmark = pytest.mark.zenoh
 
 CONFIG = REPO / "configs" / "spheres.toml"
-N_FRAMES = 24  # 1.6 s of scan at the small protocol
+N_FRAMES = 32  # 2.2 s of scan at the small protocol: the session's spheres-linear stream (tests/conftest.py)
 
 
 def _shuffled_within_frames(timed, per_frame, seed):
@@ -41,11 +39,11 @@ def _shuffled_within_frames(timed, per_frame, seed):
     return out
 
 
-def test_server_tracks_a_stream_shuffled_within_each_frame_as_the_ordered_one(tmp_path):
-    sc = make_scenario("spheres-linear", header=small_header("shuffled-live"), n_frames=N_FRAMES, seed=3)
-    timed = list(sc.lines())
-    cache = tmp_path / "cache"
-    # The ordered stream offline: the reference, and it leaves the template in the server's cache.
+def test_server_tracks_a_stream_shuffled_within_each_frame_as_the_ordered_one(small_stream, warm_cache, tmp_path):
+    sc = small_stream("spheres-linear", N_FRAMES, 3)
+    timed = sc.lines
+    cache = warm_cache  # the server's, with the chain's templates in it
+    # The ordered stream offline: the reference.
     ordered = evaluate_poses(
         sc.truth,
         [

@@ -8,6 +8,7 @@ PlaneRequests computed from frames of that measurement, orientation kept.
 from __future__ import annotations
 
 import dataclasses
+import shutil
 import subprocess
 import sys
 import threading
@@ -25,7 +26,7 @@ from smarttrack.protocol.messages import CORONAL, SAGITTAL, PlaneRequest
 
 pytestmark = pytest.mark.zenoh  # a real server or Zenoh sessions on loopback
 
-N_FRAMES = 24  # per plane
+N_FRAMES = 16  # per plane: the stream of the shuffled-lines test (tests/test_pipelines_scenarios.py)
 
 
 def _follow_chain(directory):
@@ -42,10 +43,21 @@ def _follow_chain(directory):
     return path
 
 
-@pytest.mark.slow  # the needle templates of the small protocol are simulated first (~40 s on a loaded machine)
-def test_server_publishes_the_follow_stage_plane_requests(tmp_path):
+@pytest.mark.slow  # the needle templates of the small protocol (~40 s on a loaded machine), once a session
+def test_server_publishes_the_follow_stage_plane_requests(small_stream, small_templates, streams_dir, tmp_path):
+    # The session's stream and templates (tests/conftest.py): the client reads the stream from the streams
+    # folder, the server finds the needle templates in its copy of the cache.
+    small_stream("dualplane-needle", N_FRAMES, 3)
+    cache = tmp_path / "cache"
+    shutil.copytree(small_templates("needle-dualplane", (CORONAL, SAGITTAL)), cache)
     server = ServerProcess(
-        _follow_chain(tmp_path), "--scanner", "follow", "--max-queued-frames", "64", log_path=tmp_path / "server.log"
+        _follow_chain(tmp_path),
+        "--scanner",
+        "follow",
+        "--max-queued-frames",
+        "64",
+        log_path=tmp_path / "server.log",
+        cache_dir=cache,
     )
     received: list[PlaneRequest] = []
     lock = threading.Lock()
@@ -69,6 +81,10 @@ def test_server_publishes_the_follow_stage_plane_requests(tmp_path):
                     "--small",
                     "--frames",
                     str(N_FRAMES),
+                    "--seed",
+                    "3",
+                    "--streams-dir",
+                    str(streams_dir),
                     "--scanner",
                     "follow",
                     "--rate",
