@@ -83,7 +83,7 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo):
 
 # ----------------------------------------------------------------------------------- shared simulated inputs
 # Simulating a stream or a chain's templates costs seconds; several modules need the same ones. Each is built
-# once per session, on first use; tests only read them (a server gets a copy of the cache, see warm_cache).
+# once per session, by the first test that needs it; a server gets its own copy of a cache (warm_cache).
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
@@ -113,15 +113,29 @@ def small_stream(streams_dir):
 
 
 @pytest.fixture(scope="session")
-def small_templates(tmp_path_factory):
-    """``get(chain, planes=(CORONAL,))``: a cache folder holding the templates of ``configs/<chain>.toml`` for
-    the small protocol on ``planes``, built on first use. Offline pipelines may use it as their cache (they
-    find, not build); a server gets a copy (:func:`warm_cache`)."""
+def template_cache(tmp_path_factory) -> Path:
+    """The session's cache folder for offline pipelines on the paper's protocol
+    (``Pipeline(chain, cache_dir=template_cache)``): a chain's templates for a header are simulated by the
+    first test that needs them and found by the others. Never a server's ``--cache-dir`` nor a factory's
+    (their tracker checkpoints would cross tests): copy it."""
+    return tmp_path_factory.mktemp("templates")
+
+
+@pytest.fixture(scope="session")
+def small_template_cache(tmp_path_factory) -> Path:
+    """:func:`template_cache` for the small protocols (a few MiB, so that a server can get a copy)."""
+    return tmp_path_factory.mktemp("small-templates")
+
+
+@pytest.fixture(scope="session")
+def small_templates(small_template_cache):
+    """``get(chain, planes=(CORONAL,))``: :func:`small_template_cache`, holding the templates of
+    ``configs/<chain>.toml`` for the small protocol on ``planes`` (built on first use)."""
     from smarttrack.pipelines.chain import Pipeline, load_chain
     from smarttrack.protocol.messages import CORONAL
     from smarttrack.simulation.sequence import small_header
 
-    cache = tmp_path_factory.mktemp("small-templates")
+    cache = small_template_cache
     built = set()
 
     def get(chain: str, planes: tuple = (CORONAL,)) -> Path:

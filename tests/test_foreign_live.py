@@ -42,7 +42,9 @@ def scenario():
     )
 
 
-def test_vendor_file_streamed_live_into_a_cold_server_tracks_as_our_own_stream(scenario, tmp_path):
+def test_vendor_file_streamed_live_into_a_cold_server_tracks_as_our_own_stream(
+    scenario, small_template_cache, tmp_path
+):
     written = write_scenario(tmp_path / "vendor.h5", scenario, CONVENTIONS["vendor"])
     source = mrd_source(written.path)
     source = dataclasses.replace(
@@ -58,7 +60,7 @@ def test_vendor_file_streamed_live_into_a_cold_server_tracks_as_our_own_stream(s
         [
             pose_record(pose_frame(f, r))
             for f, r in replay_lines(
-                Pipeline(load_chain(CONFIG), cache_dir=tmp_path / "replay-cache"),
+                Pipeline(load_chain(CONFIG), cache_dir=small_template_cache),
                 scenario.header,
                 (ln for _, ln in scenario.lines()),
             )

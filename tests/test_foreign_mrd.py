@@ -185,8 +185,8 @@ def chain():
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("cache")
+def cache(small_template_cache):
+    return small_template_cache  # the session's: the spheres templates of the small protocols, also used elsewhere
 
 
 @pytest.fixture(scope="module")

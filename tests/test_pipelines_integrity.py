@@ -1,6 +1,7 @@
 """Integrity end to end: a stream too fast for the server (every k-th frame processed) against the truth."""
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -24,9 +25,9 @@ def _replay(scenario, n_frames, every, cache):
 
 
 @pytest.mark.slow
-def test_every_sixth_frame_gives_no_tracking_report_off_and_no_silent_swap(tmp_path):
+def test_every_sixth_frame_gives_no_tracking_report_off_and_no_silent_swap(template_cache):
     """10x real time at the paper's protocol leaves the server about one frame in six (latest frame wins)."""
-    sc, results, ig = _replay("spheres-linear", 96, 6, tmp_path)
+    sc, results, ig = _replay("spheres-linear", 96, 6, template_cache)
     assert [f.frame for f, _ in results] == list(range(0, 96, 6))
     assert ig.frames_posed == 16
     assert ig.tracking_off == 0, ig.text()
@@ -91,7 +92,9 @@ def linear_frames(linear_stream):
 
 @pytest.mark.slow  # a 40-frame stream replayed through two pipelines
 @pytest.mark.parametrize("te_shift_ms", [0.0, 0.05], ids=["restart", "header_change"])
-def test_a_new_pipeline_resumes_the_checkpoint_without_silent_swaps(tmp_path, linear_stream, te_shift_ms):
+def test_a_new_pipeline_resumes_the_checkpoint_without_silent_swaps(
+    tmp_path, template_cache, linear_stream, te_shift_ms
+):
     """A restarted server (same header) or a changed header (TE + 0.05 ms, same uid) across a 9-frame gap."""
     import dataclasses
 
@@ -101,7 +104,9 @@ def test_a_new_pipeline_resumes_the_checkpoint_without_silent_swaps(tmp_path, li
     frames = _frames(sc.header, lines)
     chain = parse_chain(read_chain_data(CONFIGS / "spheres.toml"), "spheres.toml")
     # The server's factory: its pipelines checkpoint under <cache>/tracker_state; a second factory on the
-    # same cache is the restarted server (or the session of the changed header).
+    # same cache is the restarted server (or the session of the changed header). The cache starts as a copy
+    # of the session's templates (the server's own checkpoints stay in this test's copy).
+    shutil.copytree(template_cache, tmp_path / "cache")
     first, _ = PipelineFactory(chain, tmp_path / "cache").configure(sc.header)
     results = [(f, first.process(f)) for f in frames[:20]]
     assert list((tmp_path / "cache" / "tracker_state").glob("*.json"))
@@ -123,14 +128,14 @@ def test_a_new_pipeline_resumes_the_checkpoint_without_silent_swaps(tmp_path, li
     assert all(t.time_s == pytest.approx(resumed[-1][0].time_s) for t in tracker.tracks if t.state != "lost")
 
 
-def _checkpoint_after_three_frames(tmp_path, sc, frames):
+def _checkpoint_after_three_frames(tmp_path, template_cache, sc, frames):
     """A pipeline with a state directory runs three frames: its chain, the directory, the checkpoint's path
     and what it holds."""
     from smarttrack.pipelines.checkpoints import WRITER, checkpoint_path
 
     chain = parse_chain(read_chain_data(CONFIGS / "spheres.toml"), "spheres.toml")
     state = tmp_path / "state"
-    first = Pipeline(chain, cache_dir=tmp_path.parent / "templates", state_dir=state)
+    first = Pipeline(chain, cache_dir=template_cache, state_dir=state)
     first.configure(sc.header)
     for f in frames[:3]:
         first.process(f)
@@ -140,23 +145,23 @@ def _checkpoint_after_three_frames(tmp_path, sc, frames):
 
 
 @pytest.mark.slow  # the paper protocol's templates and a replayed stream
-def test_an_old_or_foreign_checkpoint_is_not_resumed(tmp_path, linear_frames):
+def test_an_old_or_foreign_checkpoint_is_not_resumed(tmp_path, template_cache, linear_frames):
     sc, frames = linear_frames
-    chain, state, path, data = _checkpoint_after_three_frames(tmp_path, sc, frames)
+    chain, state, path, data = _checkpoint_after_three_frames(tmp_path, template_cache, sc, frames)
     data["wall_ns"] -= int(3600e9)  # an hour old
     path.write_text(json.dumps(data))
-    second = Pipeline(chain, cache_dir=tmp_path.parent / "templates", state_dir=state)
+    second = Pipeline(chain, cache_dir=template_cache, state_dir=state)
     second.configure(sc.header)
     codes = [e.code for f in frames[10:12] for e in second.process(f).events]
     assert "tracking_resumed" not in codes and "tracking_initialized" in codes
 
 
 @pytest.mark.slow  # the paper protocol's templates and a replayed stream
-def test_pose_frame_marks_a_late_frame_stale_only_when_asked(linear_frames, tmp_path):
+def test_pose_frame_marks_a_late_frame_stale_only_when_asked(linear_frames, template_cache):
     from smarttrack.pipelines.result import STALE_AFTER_MS, is_stale
 
     sc, frames = linear_frames
-    pipe = Pipeline(parse_chain(read_chain_data(CONFIGS / "spheres.toml"), "spheres.toml"), cache_dir=tmp_path)
+    pipe = Pipeline(parse_chain(read_chain_data(CONFIGS / "spheres.toml"), "spheres.toml"), cache_dir=template_cache)
     pipe.configure(sc.header)
     frame = frames[0]
     result = pipe.process(frame)
@@ -169,12 +174,12 @@ def test_pose_frame_marks_a_late_frame_stale_only_when_asked(linear_frames, tmp_
 
 
 @pytest.mark.slow  # the paper protocol's templates and a replayed stream
-def test_a_damaged_checkpoint_is_said_and_tracking_starts_afresh(tmp_path, linear_frames):
+def test_a_damaged_checkpoint_is_said_and_tracking_starts_afresh(tmp_path, template_cache, linear_frames):
     sc, frames = linear_frames
-    chain, state, path, data = _checkpoint_after_three_frames(tmp_path, sc, frames)
+    chain, state, path, data = _checkpoint_after_three_frames(tmp_path, template_cache, sc, frames)
     del data["tracker"]["tracks"][0]["estimator"]
     path.write_text(json.dumps(data))
-    second = Pipeline(chain, cache_dir=tmp_path.parent / "templates", state_dir=state)
+    second = Pipeline(chain, cache_dir=template_cache, state_dir=state)
     second.configure(sc.header)
     codes = [e.code for f in frames[10:12] for e in second.process(f).events]
     assert codes[:2] == ["checkpoint_failed", "tracking_initialized"]

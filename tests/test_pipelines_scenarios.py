@@ -19,11 +19,6 @@ from smarttrack.simulation.scenarios import SCENARIOS, make_scenario
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
-@pytest.fixture(scope="module")
-def template_cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("templates")
-
-
 def _run(name, config, n_frames, cache):
     data = read_chain_data(CONFIGS / config)
     sc = make_scenario(name, n_frames=n_frames, seed=1)
@@ -125,7 +120,7 @@ def test_lines_shuffled_within_each_frame_track_as_well_as_ordered(
     frame, with the accuracy of the ordered stream."""
     # The session's stream and templates (tests/conftest.py), shared with the live tests of the same scenario.
     sc = small_stream(name, n_frames, 3)
-    template_cache = small_templates(config.removesuffix(".toml"), SCENARIOS[name].planes)
+    template_cache = small_templates(config.removesuffix(".toml"), SCENARIOS[name].planes)  # the session's
     ordered = [line for _, line in sc.lines]
     shuffled = _shuffled_within_frames(ordered, sc.header.profiles_per_frame * sc.header.n_echoes, seed=11)
     assert sum(a is not b for a, b in zip(ordered, shuffled, strict=True)) > 0.9 * len(ordered)
