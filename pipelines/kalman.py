@@ -91,8 +91,8 @@ def kf_update(
         Measurements.
     h : (..., 2, n)
         Measurement matrices (broadcast against ``x``).
-    r : (2, 2)
-        Measurement noise covariance.
+    r : (2, 2) or (..., 2, 2)
+        Measurement noise covariance: one for all, or each measurement's own (broadcast against ``x``).
 
     Returns
     -------
@@ -188,7 +188,8 @@ def imm_predict(
 def imm_update(
     x: np.ndarray, p: np.ndarray, mu: np.ndarray, trans: np.ndarray, z: np.ndarray, h: np.ndarray, r: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Update every model with its track's measurement ``z (N, 2)`` through ``h`` (2, n) or (N, 2, n).
+    """Update every model with its track's measurement ``z (N, 2)`` through ``h`` (2, n) or (N, 2, n), of
+    covariance ``r`` (2, 2), or (N, 2, 2): each measurement its own.
 
     Returns the posterior ``x``, ``p``, mode probabilities ``mu (N, M)`` and each model's likelihood
     ``(N, M)`` (``exp`` of :func:`log_likelihood2`; one that underflows counts as the smallest float, as
@@ -196,6 +197,8 @@ def imm_update(
     """
     if h.ndim == 3:
         h = h[:, None]
+    if r.ndim == 3:
+        r = r[:, None]
     x, p, y, s = kf_update(x, p, z[:, None, :], h, r)
     like = likelihood(log_likelihood2(y, s))
     return x, p, mode_posterior(mu, trans, like), like

@@ -45,6 +45,7 @@ __all__ = [
     "assignment_cost",
     "gaussian_log_likelihood",
     "innovation_stats",
+    "measurement_covariances",
     "measurement_matrix",
     "motion_coupling",
     "motion_model",
@@ -437,6 +438,22 @@ def gaussian_log_likelihood(y: np.ndarray, s: np.ndarray) -> float:
     return -0.5 * (float(y @ np.linalg.solve(s, y)) + logdet) if sign > 0 else -np.inf
 
 
+def measurement_covariances(cov_mm2: np.ndarray, default: np.ndarray, n: int) -> np.ndarray:
+    """Per-candidate measurement covariances ``(n, 2, 2)`` mm^2 from ``cov_mm2`` (``n`` rows of (2, 2)).
+
+    A row that is not finite (a candidate the stage did not refine: NaN) or not positive definite takes
+    ``default`` (2, 2), the model's constant: every candidate gets a covariance the filter can invert.
+    """
+    cov = np.array(cov_mm2, dtype=np.float64)
+    if cov.shape != (n, 2, 2):
+        raise ValueError(f"measurement covariances of shape {cov.shape} for {n} candidates (expected ({n}, 2, 2))")
+    ok = np.isfinite(cov).all(axis=(1, 2))
+    with np.errstate(invalid="ignore"):  # NaN rows compare False: they are replaced anyway
+        ok &= (cov[:, 0, 0] > 0) & (cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] * cov[:, 1, 0] > 0)
+    cov[~ok] = default
+    return cov
+
+
 class KalmanEstimator:
     """A track's Kalman filter(s) as stacked arrays: ``predict(F, Q)`` then ``update(z, H)``, or ``coast()``.
 
@@ -473,10 +490,12 @@ class KalmanEstimator:
         xs, ps = kalman.imm_predict(self.xs[None], self.ps[None], self.mu[None], self.trans, f_mat, q)
         self.set_filters(xs[0], ps[0])
 
-    def update(self, z: np.ndarray, h: np.ndarray) -> None:
-        """Correct every filter with a measurement ``z (2,)`` through ``h (2, 6)``."""
+    def update(self, z: np.ndarray, h: np.ndarray, r: np.ndarray | None = None) -> None:
+        """Correct every filter with a measurement ``z (2,)`` through ``h (2, 6)``, of covariance ``r (2, 2)``
+        (None: the model's constant)."""
+        r = self.r if r is None else np.asarray(r, dtype=np.float64)
         xs, ps, mu, like = kalman.imm_update(
-            self.xs[None], self.ps[None], self.mu[None], self.trans, np.asarray(z, dtype=np.float64)[None], h, self.r
+            self.xs[None], self.ps[None], self.mu[None], self.trans, np.asarray(z, dtype=np.float64)[None], h, r
         )
         self.mu, self.likelihood = mu[0], like[0]
         self.set_filters(xs[0], ps[0])
@@ -515,13 +534,15 @@ class Innovations:
         The tracks' predicted filter states and covariances (a mixture may ride as one more filter).
     h, offset : (2, 6), (2,)
         :func:`measurement_matrix` of the frame.
-    r : (2, 2)
-        Measurement noise (mm^2).
+    r : (2, 2) or (K, 2, 2)
+        Measurement noise (mm^2): the model's constant, or each measurement's own
+        (:func:`measurement_covariances`).
     plane_mm : (K, 2)
         Measurements (u, v) mm.
 
     Attributes: ``pht (N, M, 6, 2)`` ``P H^T``, ``si``, ``det`` the inverse and determinant of each filter's
-    innovation covariance ``S = H P H^T + R``, ``y (N, M, K, 2)`` the innovations, ``quad (N, M, K)`` their
+    innovation covariance ``S = H P H^T + R`` (``(N, M, 2, 2)``, ``(N, M)`` for a constant R; ``(N, M, K, 2,
+    2)``, ``(N, M, K)`` for one per measurement), ``y (N, M, K, 2)`` the innovations, ``quad (N, M, K)`` their
     squared Mahalanobis distances ``y^T S^-1 y``.
     """
 
@@ -529,26 +550,48 @@ class Innovations:
         self, xs: np.ndarray, ps: np.ndarray, h: np.ndarray, offset: np.ndarray, r: np.ndarray, plane_mm: np.ndarray
     ):
         z = np.asarray(plane_mm, dtype=np.float64).reshape(-1, 2) + offset
+        self.r = r
+        self.per_measurement = r.ndim == 3
         self.pht = ps @ h.T
-        self.si, self.det = kalman.inv2(h @ self.pht + r)
         self.y = z[None, None] - (xs @ h.T)[:, :, None]
-        self.quad = ((self.y @ self.si) * self.y).sum(axis=-1)
+        if self.per_measurement:
+            # Each measurement its own S: one more axis (K) on S and its inverse.
+            self.si, self.det = kalman.inv2((h @ self.pht)[:, :, None] + r)
+            self.quad = ((self.y[..., None, :] @ self.si)[..., 0, :] * self.y).sum(axis=-1)
+        else:
+            self.si, self.det = kalman.inv2(h @ self.pht + r)
+            self.quad = ((self.y @ self.si) * self.y).sum(axis=-1)
 
     def gate(self, n_models: int) -> tuple[np.ndarray, np.ndarray]:
         """``maha (N, K)``, the Mahalanobis distance under each track's closest of its first ``n_models``
         filters (:meth:`Track.innovation_distance`), and ``nll (N, K)``, ``-2 log N`` up to a constant under
-        its least certain one (:meth:`Track.innovation_nll`)."""
+        its least certain one, the filter of largest ``det S`` (:meth:`Track.innovation_nll`; with a
+        covariance per measurement, per measurement)."""
         quad, det = self.quad[:, :n_models], self.det[:, :n_models]
+        maha = np.sqrt(quad.min(axis=1))
         widest = np.argmax(det, axis=1)  # the first of equals, as a strict comparison in filter order
+        if self.per_measurement:
+            q = np.take_along_axis(quad, widest[:, None], axis=1)[:, 0]
+            return maha, q + np.log(np.take_along_axis(det, widest[:, None], axis=1)[:, 0])
         rows = np.arange(len(quad))
-        return np.sqrt(quad.min(axis=1)), quad[rows, widest] + np.log(det[rows, widest])[:, None]
+        return maha, quad[rows, widest] + np.log(det[rows, widest])[:, None]
+
+    def pairs(self, tracks: list[int], cols: list[int], n_models: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What the update of track ``tracks[k]`` with measurement ``cols[k]`` needs from its first ``n_models``
+        filters: ``S^-1 (n, n_models, 2, 2)``, ``det S (n, n_models)`` and R (the constant (2, 2), or each
+        pair's own (n, 1, 2, 2), broadcast against the filters)."""
+        if self.per_measurement:
+            sel = (tracks, slice(None, n_models), cols)
+            return self.si[sel], self.det[sel], self.r[cols][:, None]
+        return self.si[tracks, :n_models], self.det[tracks, :n_models], self.r
 
 
 def innovation_stats(
     xs: np.ndarray, ps: np.ndarray, h: np.ndarray, offset: np.ndarray, r: np.ndarray, plane_mm: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Gating numbers of K in-plane measurements ``plane_mm (K, 2)`` for N tracks of M filters ``xs (N, M, 6)``,
-    ``ps (N, M, 6, 6)``, all at once: :meth:`Innovations.gate` (``maha``, ``nll``, each (N, K))."""
+    ``ps (N, M, 6, 6)``, all at once: :meth:`Innovations.gate` (``maha``, ``nll``, each (N, K)); ``r`` (2, 2)
+    or each measurement's own (K, 2, 2)."""
     return Innovations(xs, ps, h, offset, r, plane_mm).gate(xs.shape[1])
 
 
@@ -653,20 +696,37 @@ class Track:
         h, offset = measurement_matrix(geometry, coupling)
         return h @ self.kf.x - offset
 
+    def _r(self, meas_cov_mm2: np.ndarray | None, n: int) -> np.ndarray:
+        """The model's constant R, or :func:`measurement_covariances` of ``n`` measurements."""
+        if meas_cov_mm2 is None:
+            return self.model.r
+        return measurement_covariances(meas_cov_mm2, self.model.r, n)
+
     def innovation_distance(
-        self, plane_mm: np.ndarray, geometry: PlaneGeometry, coupling: np.ndarray | None = None
+        self,
+        plane_mm: np.ndarray,
+        geometry: PlaneGeometry,
+        coupling: np.ndarray | None = None,
+        meas_cov_mm2: np.ndarray | None = None,
     ) -> np.ndarray:
         """Mahalanobis distances (K,) of in-plane measurements ``(K, 2)`` mm from the prediction.
 
         With several filters (an IMM), each filter's own prediction counts and the smallest distance is kept:
         a device at rest for a while has all its probability on the low-noise model, and a sudden manoeuvre
-        must still pass the gate of the manoeuvre model.
+        must still pass the gate of the manoeuvre model. ``meas_cov_mm2`` (K, 2, 2): each measurement's
+        covariance (mm^2; :func:`measurement_covariances`; None: the model's constant).
         """
         h, offset = measurement_matrix(geometry, coupling)
-        return innovation_stats(self.kf.xs[None], self.kf.ps[None], h, offset, self.model.r, plane_mm)[0][0]
+        plane_mm = np.asarray(plane_mm, dtype=np.float64).reshape(-1, 2)
+        r = self._r(meas_cov_mm2, len(plane_mm))
+        return innovation_stats(self.kf.xs[None], self.kf.ps[None], h, offset, r, plane_mm)[0][0]
 
     def innovation_nll(
-        self, plane_mm: np.ndarray, geometry: PlaneGeometry, coupling: np.ndarray | None = None
+        self,
+        plane_mm: np.ndarray,
+        geometry: PlaneGeometry,
+        coupling: np.ndarray | None = None,
+        meas_cov_mm2: np.ndarray | None = None,
     ) -> np.ndarray:
         """``-2 log N`` (K,) of in-plane measurements ``(K, 2)`` mm, up to a constant: the squared Mahalanobis
         distance plus ``log det S`` (S in mm^2), under the estimator's least certain filter (the manoeuvre
@@ -676,20 +736,30 @@ class Track:
         device's prediction is far likelier its own than that of a device whose gate has grown over a gap.
         The least certain filter, because identity must hold whatever manoeuvre the device made: over a gap
         a resting model's confident prediction can sit on the neighbouring device (measured at 10x input).
+        ``meas_cov_mm2``: as :meth:`innovation_distance` (the least certain filter is then each measurement's).
         """
         h, offset = measurement_matrix(geometry, coupling)
-        return innovation_stats(self.kf.xs[None], self.kf.ps[None], h, offset, self.model.r, plane_mm)[1][0]
+        plane_mm = np.asarray(plane_mm, dtype=np.float64).reshape(-1, 2)
+        r = self._r(meas_cov_mm2, len(plane_mm))
+        return innovation_stats(self.kf.xs[None], self.kf.ps[None], h, offset, r, plane_mm)[1][0]
 
     def update(
-        self, plane_mm: np.ndarray, geometry: PlaneGeometry, score: float, coupling: np.ndarray | None = None
+        self,
+        plane_mm: np.ndarray,
+        geometry: PlaneGeometry,
+        score: float,
+        coupling: np.ndarray | None = None,
+        meas_cov_mm2: np.ndarray | None = None,
     ) -> None:
-        """Correct with one in-plane measurement (2,) mm of this plane (``coupling``: see motion_coupling)."""
+        """Correct with one in-plane measurement (2,) mm of this plane (``coupling``: see motion_coupling;
+        ``meas_cov_mm2`` (2, 2): its covariance in mm^2, None: the model's constant)."""
         h, offset = measurement_matrix(geometry, coupling)
         z = np.asarray(plane_mm, dtype=np.float64) + offset
+        r = self.model.r if meas_cov_mm2 is None else self._r(np.asarray(meas_cov_mm2)[None], 1)[0]
         # The normalised innovation squared against the combined prediction, for the windowed NIS test.
         y = z - h @ self.kf.x
-        si, _ = kalman.inv2(h @ self.kf.P @ h.T + self.model.r)
-        self.kf.update(z, h)
+        si, _ = kalman.inv2(h @ self.kf.P @ h.T + r)
+        self.kf.update(z, h, None if meas_cov_mm2 is None else r)
         self.updated(float(y @ si @ y), score)
 
     def updated(self, nis: float, score: float) -> None:
@@ -846,6 +916,7 @@ class Tracker:
         candidates_mm: np.ndarray,
         scores: np.ndarray,
         coupling: np.ndarray | None = None,
+        meas_cov_mm2: np.ndarray | None = None,
     ) -> list[TrackEvent]:
         """Predict every track to ``time_s`` and correct it with this frame's candidates.
 
@@ -861,6 +932,10 @@ class Tracker:
             Their PC values (positive).
         coupling : (2, 2) float, optional
             :func:`motion_coupling` of the frame's profiles (s).
+        meas_cov_mm2 : (K, 2, 2) float, optional
+            Each candidate's measurement covariance (mm^2), in the gate, the identity check, the NIS test and
+            the update; a row of NaN (or not positive definite) is the model's constant
+            (:func:`measurement_covariances`). None: the constant for all.
         """
         if not self.initialized:
             raise RuntimeError("Tracker.step before initialize")
@@ -869,6 +944,7 @@ class Tracker:
         scores = np.asarray(scores, dtype=np.float64).reshape(-1)
         if scores.shape[0] != cand.shape[0]:
             raise ValueError(f"{scores.shape[0]} scores for {cand.shape[0]} candidates")
+        r = self.model.r if meas_cov_mm2 is None else measurement_covariances(meas_cov_mm2, self.model.r, len(cand))
         live = [t for t in self.tracks if t.state != DeviceState.LOST]
         lost = [t for t in self.tracks if t.state == DeviceState.LOST]
         stack = self._predict(live, time_s)
@@ -891,7 +967,7 @@ class Tracker:
             # The mixture rides as one more filter: its innovations are the NIS test's.
             xs = np.concatenate([stack.xs, stack.x[:, None]], axis=1)
             ps = np.concatenate([stack.ps, stack.p[:, None]], axis=1)
-            innov = Innovations(xs, ps, h, offset, self.model.r, cand)
+            innov = Innovations(xs, ps, h, offset, r, cand)
             maha, nll = innov.gate(stack.xs.shape[1])
             gated = ((maha <= cfg.gate_sigma) | (dist_mm <= cfg.gate_min_mm)) & self._reachable(
                 live, cand, geometry, time_s
@@ -1238,11 +1314,12 @@ class Tracker:
         sel = (list(pairs), slice(None), cols)
         y, quad = innov.y[sel], innov.quad[sel]  # (n, M + 1, 2), (n, M + 1)
         nis = quad[:, m]  # the normalised innovation squared against the mixture, for the windowed NIS test
-        r = self.model.r
-        xs, ps = kalman.kf_correct(
-            stack.xs[rows], stack.ps[rows], y[:, :m], innov.pht[rows, :m], innov.si[rows, :m], h, r
-        )
-        like = kalman.likelihood(-0.5 * (quad[:, :m] + np.log((2 * np.pi) ** 2 * innov.det[rows, :m])))
+        if innov.per_measurement:
+            si, det, r = innov.pairs(list(pairs), cols, m)
+        else:
+            si, det, r = innov.si[rows, :m], innov.det[rows, :m], self.model.r
+        xs, ps = kalman.kf_correct(stack.xs[rows], stack.ps[rows], y[:, :m], innov.pht[rows, :m], si, h, r)
+        like = kalman.likelihood(-0.5 * (quad[:, :m] + np.log((2 * np.pi) ** 2 * det)))
         mu = kalman.mode_posterior(stack.mu[rows], self.model.trans, like)
         stack.set(rows, xs, ps, mu)
         for k, (i, j) in enumerate(pairs.items()):

@@ -31,9 +31,18 @@ def _assert_same(xs, ps, mu, like, ref: IMMEstimator, like_ref=True) -> None:
     np.testing.assert_allclose(mu, ref.mu, rtol=1e-9, atol=1e-12)
 
 
-def test_stacked_imm_of_five_devices_matches_filterpy():
+def _random_cov(rng: np.random.Generator) -> np.ndarray:
+    """A positive definite (2, 2) measurement covariance (mm^2) of 0.03-0.4 mm stds, correlated."""
+    a = rng.normal(0, 1, (2, 2))
+    q, _ = np.linalg.qr(a)
+    return q @ np.diag(rng.uniform(0.03, 0.4, 2) ** 2) @ q.T
+
+
+@pytest.mark.parametrize("per_measurement", [False, True], ids=["constant_r", "per_measurement_r"])
+def test_stacked_imm_of_five_devices_matches_filterpy(per_measurement):
     """Five devices of two models each, every device its own plane, coupling and time step: one stacked
-    predict and update per step against five filterpy IMMEstimators."""
+    predict and update per step against five filterpy IMMEstimators (with each measurement its own R:
+    filterpy's ``update(z, R=r)``)."""
     model = motion_model(TrackerSettings(model="imm"), pixel_mm=1.2)
     rng = np.random.default_rng(21)
     x0 = np.concatenate([rng.uniform(-30, 30, (N_DEVICES, 3)), np.zeros((N_DEVICES, 3))], axis=1)
@@ -62,10 +71,14 @@ def test_stacked_imm_of_five_devices_matches_filterpy():
         for n, ref in enumerate(refs):
             np.testing.assert_allclose(xc[n], ref.x, rtol=1e-9, atol=1e-9)
             np.testing.assert_allclose(pc[n], ref.P, rtol=1e-9, atol=1e-9)
-        xs, ps, mu, like = kalman.imm_update(xs, ps, mu, model.trans, np.array(zs), np.array(hs), model.r)
+        rs = np.array([_random_cov(rng) for _ in range(N_DEVICES)]) if per_measurement else None
+        r = model.r if rs is None else rs
+        xs, ps, mu, like = kalman.imm_update(xs, ps, mu, model.trans, np.array(zs), np.array(hs), r)
         for n, ref in enumerate(refs):
             for kf in ref.filters:
                 kf.H = hs[n]
+                if rs is not None:
+                    kf.R = rs[n]  # IMMEstimator.update takes no R: each filter's own
             ref.update(zs[n])
             _assert_same(xs[n], ps[n], mu[n], like[n], ref)
         switched |= mu[:, 1] > 0.5
@@ -91,10 +104,12 @@ def test_single_model_steps_are_filterpys_kalman_filter():
         assert like[0, 0] == pytest.approx(ref.likelihood, rel=1e-9) and mu[0, 0] == 1.0
 
 
-def test_tracker_of_five_devices_matches_filterpy_per_device():
+@pytest.mark.parametrize("per_measurement", [False, True], ids=["constant_r", "per_measurement_r"])
+def test_tracker_of_five_devices_matches_filterpy_per_device(per_measurement):
     """The Tracker's one-stack-per-frame path on five moving devices (coupling on, one device missing in some
     frames) gives every device the states, covariances, mode probabilities and likelihoods of its own filterpy
-    IMMEstimator fed the same measurements."""
+    IMMEstimator fed the same measurements; with ``meas_cov_mm2``, each measurement of its own R (a NaN row:
+    the constant), as filterpy's ``update(z, R=r, H=h)``."""
     settings = TrackerSettings(model="imm")
     tracker = Tracker(settings, N_DEVICES, pixel_mm=1.2)
     model = tracker.model
@@ -114,7 +129,21 @@ def test_tracker_of_five_devices_matches_filterpy_per_device():
         seen = [n for n in range(N_DEVICES) if not (n == 2 and i % 4 == 0)]  # device 2 missed every 4th
         cand = truth[seen][:, [0, 2]] + rng.normal(0, 0.2, (len(seen), 2))
         order = rng.permutation(len(seen))
-        events = tracker.step(time_s, CORONAL, cand[order], np.linspace(1.0, 0.5, len(seen)), coupling)
+        r_seen = np.broadcast_to(model.measurement_noise(), (len(seen), 2, 2)).copy()
+        cov = None
+        if per_measurement:
+            r_seen = np.array([_random_cov(rng) for _ in seen])
+            cov = r_seen.copy()
+            cov[i % len(seen)] = np.nan  # one candidate without its own covariance: the constant
+            r_seen[i % len(seen)] = model.measurement_noise()
+        events = tracker.step(
+            time_s,
+            CORONAL,
+            cand[order],
+            np.linspace(1.0, 0.5, len(seen)),
+            coupling,
+            None if cov is None else cov[order],
+        )
         assert events == []
         for n, (t, ref) in enumerate(zip(tracker.tracks, refs, strict=True)):
             f, q = model.step(time_s - last_s[n])
@@ -123,7 +152,12 @@ def test_tracker_of_five_devices_matches_filterpy_per_device():
             ref.predict()
             last_s[n] = time_s
             if n in seen:
-                ref.update(cand[seen.index(n)])
+                z, r = cand[seen.index(n)], r_seen[seen.index(n)]
+                y = z - h @ ref.x  # the NIS test's: against the mixture's prediction, with this measurement's R
+                assert t.nis[-1] == pytest.approx(y @ np.linalg.inv(h @ ref.P @ h.T + r) @ y, rel=1e-9)
+                for kf in ref.filters:
+                    kf.R = r
+                ref.update(z)
                 assert t.state == DeviceState.TRACKING
             else:
                 assert t.state == DeviceState.COASTING
@@ -132,17 +166,22 @@ def test_tracker_of_five_devices_matches_filterpy_per_device():
             np.testing.assert_allclose(t.kf.P, ref.P, rtol=1e-9, atol=1e-9)
         # Gating numbers from the same filters: the closest model's Mahalanobis distance, and -2 log N under
         # the least certain model, computed here with np.linalg.inv / det.
+        # With a covariance per measurement, the least certain model is each measurement's own.
         for t, ref in zip(tracker.tracks, refs, strict=True):
-            quad, logdet = [], []
+            quad, dets = [], []
             for kf in ref.filters:
-                s_mat = h @ kf.P @ h.T + model.measurement_noise()
+                s_mat = h @ kf.P @ h.T + r_seen  # (K, 2, 2)
                 y = cand - (h @ kf.x)
-                quad.append(np.einsum("ki,ij,kj->k", y, np.linalg.inv(s_mat), y))
-                logdet.append(np.linalg.det(s_mat))
+                quad.append(np.einsum("ki,kij,kj->k", y, np.linalg.inv(s_mat), y))
+                dets.append(np.linalg.det(s_mat))
             np.testing.assert_allclose(
-                t.innovation_distance(cand, CORONAL, coupling), np.sqrt(np.min(quad, 0)), rtol=1e-9
+                t.innovation_distance(cand, CORONAL, coupling, cov), np.sqrt(np.min(quad, 0)), rtol=1e-9
             )
-            w = int(np.argmax(logdet))
+            w = np.argmax(dets, axis=0)
+            k = np.arange(len(seen))
             np.testing.assert_allclose(
-                t.innovation_nll(cand, CORONAL, coupling), quad[w] + np.log(logdet[w]), rtol=1e-9, atol=1e-9
+                t.innovation_nll(cand, CORONAL, coupling, cov),
+                np.array(quad)[w, k] + np.log(np.array(dets)[w, k]),
+                rtol=1e-9,
+                atol=1e-9,
             )
