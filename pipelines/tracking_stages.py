@@ -149,7 +149,11 @@ class TrackerStage(Stage):
     """
 
     consumes = ("pc_product", "candidates", "candidates_mm", "candidate_neighbourhood_px")
-    consumes_when = (("motion_coupling", True, ("pattern",)),)
+    consumes_when = (
+        ("motion_coupling", True, ("pattern",)),
+        # Each refined candidate's inverse Fisher (ml_refinement with noise_estimation before it).
+        ("measurement_noise", "fisher", ("candidates_cov_mm2",)),
+    )
     consumes_optional = ("motion_compensation_mm_s",)  # the motion phase_correlation undid, when it did
     # The devices' mean velocity, for phase_correlation's motion compensation of the next frame.
     produces = ("poses", "motion_hint_mm_s", "events")
@@ -165,6 +169,11 @@ class TrackerStage(Stage):
         )
         init_search_mm: float = param(20.0, "init positions snap to the last init frame's candidates within (mm)")
         motion_coupling: bool = param(True, "model the PC peak's velocity-dependent offset within a frame")
+        measurement_noise: str = param(
+            "fixed",
+            "'fixed': meas_std_mm for every candidate; 'fisher': each candidate's candidates_cov_mm2 "
+            "(ml_refinement), meas_std_mm where it has none",
+        )
         resume_max_gap_s: float = param(
             30.0,
             "a checkpoint of the same measurement at most this old (wall s) is "
@@ -176,6 +185,11 @@ class TrackerStage(Stage):
             check(self.resume_max_gap_s >= 0, "resume_max_gap_s", f"must be >= 0, got {self.resume_max_gap_s}")
             check(self.init_frames >= 0, "init_frames", f"must be >= 0, got {self.init_frames}")
             check(self.init_search_mm >= 0, "init_search_mm", f"must be >= 0, got {self.init_search_mm}")
+            check(
+                self.measurement_noise in ("fixed", "fisher"),
+                "measurement_noise",
+                f"must be 'fixed' or 'fisher', got {self.measurement_noise!r}",
+            )
 
     def configure(self, ctx: ChainContext) -> None:
         p = self.params
@@ -192,6 +206,7 @@ class TrackerStage(Stage):
         self._init_count: dict[int, int] = {}
         self._init_uv: dict[int, np.ndarray] = {}  # per plane: its prescribed centre in the summed frames' (u, v)
         self._motion_coupling = p.motion_coupling
+        self._fisher = p.measurement_noise == "fisher"
         self._state_path = checkpoint_path(ctx.state_dir, header.measurement_uid) if ctx.state_dir else None
         self._checkpoint_failed = False
         # Read at the first frame, not here: a pipeline configured while another one of the same measurement
@@ -243,7 +258,9 @@ class TrackerStage(Stage):
                 # The PC removed v_comp's motion: the peak sits at R p + B R (v - v_comp).
                 rows = np.array([geometry.read_dir, geometry.phase_dir])
                 measured = measured + coupling @ (rows @ v_comp)
-            steps = self.tracker.step(frame.time_s, geometry, measured, cands.values, coupling)
+            # NaN rows (candidates ml_refinement left unrefined) take meas_std_mm in the tracker.
+            cov = frame.outputs["candidates_cov_mm2"] if self._fisher else None
+            steps = self.tracker.step(frame.time_s, geometry, measured, cands.values, coupling, cov)
             for e in steps:
                 level = Level.INFO if e.code == "track_reacquired" else Level.WARNING
                 where = {} if e.track_id is None else {"device": e.track_id}

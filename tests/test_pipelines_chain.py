@@ -160,19 +160,19 @@ def _reordered(data, name, before=None, drop=False):
     [
         (
             {"name": "echo_product", "before": "phase_correlation"},
-            "stage[4] 'echo_product'",
+            "stage[5] 'echo_product'",
             "consumes 'pc_images', which no earlier stage produces; 'phase_correlation' produces it later in the "
             "chain: put it before",
         ),
         (
             {"name": "candidate_detection", "drop": True},
-            "stage[6] 'peak_refinement'",
-            "consumes 'candidates', which no earlier stage produces; add a stage that produces it "
-            "(candidate_detection, peak_refinement)",
+            "stage[7] 'peak_refinement'",
+            "consumes 'candidates', which no earlier stage produces; 'ml_refinement' produces it later in the "
+            "chain: put it before",
         ),
         (
             {"name": "density_compensation", "drop": True},
-            "stage[2] 'anatomical_image'",
+            "stage[3] 'anatomical_image'",
             "consumes 'pattern', which no earlier stage produces; add a stage that produces it (density_compensation)",
         ),
         (

@@ -10,7 +10,7 @@ import pytest
 from pipelines_helpers import BlobTemplate, spoke_k, synthetic_frames
 
 from smarttrack.pipelines import crlb
-from smarttrack.pipelines.chain import ConfigureError, Pipeline, parse_chain, read_chain_data
+from smarttrack.pipelines.chain import ChainConfigError, ConfigureError, Pipeline, parse_chain, read_chain_data
 from smarttrack.pipelines.ml_refinement import likelihood_model, refine_ml
 from smarttrack.pipelines.tracking import measurement_covariances
 from smarttrack.simulation.sequence import frame_profiles, small_header
@@ -177,8 +177,9 @@ def test_stage_configuration_errors(stream):
     header, template, _ = stream
     with pytest.raises(ConfigureError, match="background_k_min"):
         Pipeline(_chain(True, background_k_min=[0.1, 0.2]), templates=template).configure(header)
-    with pytest.raises(ConfigureError, match="ml_refinement"):
-        Pipeline(_chain(False, tracker={"measurement_noise": "fisher"}), templates=template).configure(header)
+    # The tracker's declared data flow: 'fisher' consumes candidates_cov_mm2, which only ml_refinement produces.
+    with pytest.raises(ChainConfigError, match="'tracker'.*candidates_cov_mm2.*ml_refinement"):
+        _chain(False, tracker={"measurement_noise": "fisher"})
 
 
 def test_measurement_covariances_fall_back_to_the_constant():
