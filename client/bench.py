@@ -12,7 +12,8 @@
   upsampfac / threads / fftw / maxbatchsize (the chain does exactly this call: the anatomical segment rides
   in the PC's batch); plus offline replay throughput (assembly included).
 - tracker: the tracker stage alone (spheres-linear, 5 devices moving, ``--speed-frames`` frames): per-frame
-  p50 / p99, wall and thread CPU (goal p50 <= 0.3 ms).
+  p50 / p99, wall and thread CPU (goal p50 <= 0.3 ms), with the fixed measurement noise and with each
+  candidate's inverse Fisher (``measurement_noise = "fisher"``).
 - mrd: offline replay of an MRD file of the paper protocol (spheres-linear, ``--speed-frames`` frames), MRD
   reading included: us a line of the batch and the per-line reader, per-line ingest p50 / p99 / max (read +
   validate + assemble), frames/s and the ratio of ms a frame to the compute floor.
@@ -347,28 +348,46 @@ def _print_mrd(r: dict) -> None:
     )
 
 
-def bench_tracker(n_frames: int, scenario: str = "spheres-linear", passes: int = 5) -> dict:
-    """The tracker stage alone (5 devices, IMM, integrity checks, poses) on the frames of ``scenario``.
-
-    The frames go through the whole chain once; then the stage of a freshly configured chain runs on copies of
-    their outputs ``passes`` times (its state reset each pass), timed per frame (wall and thread CPU), the
-    initializing frame left out.
-    """
-    import dataclasses
-
+def tracker_frames(n_frames: int, scenario: str = "spheres-linear") -> tuple:
+    """The header and the frames (outputs of the whole shipped spheres chain) that :func:`bench_tracker` times."""
     from smarttrack.pipelines.chain import Pipeline
     from smarttrack.pipelines.replay import replay_lines
     from smarttrack.simulation.scenarios import make_scenario
 
     sc = make_scenario(scenario, n_frames=n_frames, seed=0)
-    frames = [f for f, _ in replay_lines(Pipeline(_chain("spheres")), sc.header, (ln for _, ln in sc.lines()))]
-    pipe = Pipeline(_chain("spheres"))
-    pipe.configure(sc.header)
+    return sc.header, [f for f, _ in replay_lines(Pipeline(_chain("spheres")), sc.header, (ln for _, ln in sc.lines()))]
+
+
+def bench_tracker(
+    n_frames: int,
+    scenario: str = "spheres-linear",
+    passes: int = 5,
+    measurement_noise: str = "fixed",
+    frames: tuple | None = None,
+) -> dict:
+    """The tracker stage alone (5 devices, IMM, integrity checks, poses) on the frames of ``scenario``.
+
+    The frames go through the whole chain once (or come as ``frames``, :func:`tracker_frames`); then the stage
+    of a freshly configured chain (its ``measurement_noise``: "fisher" takes each refined candidate's
+    ``candidates_cov_mm2``) runs on copies of their outputs ``passes`` times (its state reset each pass), timed
+    per frame (wall and thread CPU), the initializing frame left out.
+    """
+    import dataclasses
+
+    from smarttrack.pipelines.chain import Pipeline
+
+    header, frames_ = frames if frames is not None else tracker_frames(n_frames, scenario)
+    tracker = {"measurement_noise": measurement_noise}
+    if measurement_noise == "fisher":  # the needle chain's floor (configs/needle.toml)
+        pipe = Pipeline(_chain("spheres", tracker=tracker, ml_refinement={"cov_floor_mm": 0.05}))
+    else:
+        pipe = Pipeline(_chain("spheres", tracker=tracker))
+    pipe.configure(header)
     stage = next(s for s in pipe.stages if s.name == "tracker")
     wall, cpu = [], []
     for _ in range(passes):
         stage.configure(pipe.ctx)
-        for k, f in enumerate(frames):
+        for k, f in enumerate(frames_):
             copy = dataclasses.replace(f, outputs=dict(f.outputs))
             t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
             stage.process(copy, pipe.ctx)
@@ -377,8 +396,9 @@ def bench_tracker(n_frames: int, scenario: str = "spheres-linear", passes: int =
                 cpu.append((time.thread_time_ns() - c0) / 1e6)
     return {
         "scenario": scenario,
+        "measurement_noise": measurement_noise,
         "devices": stage.tracker.n_devices,
-        "frames": len(frames),
+        "frames": len(frames_),
         "calls": len(wall),
         "wall_ms": {"p50": _pct(wall, 50), "p99": _pct(wall, 99)},
         "cpu_ms": {"p50": _pct(cpu, 50), "p99": _pct(cpu, 99)},
@@ -388,7 +408,7 @@ def bench_tracker(n_frames: int, scenario: str = "spheres-linear", passes: int =
 def _print_tracker(r: dict) -> None:
     print(
         f"\n== tracker stage alone: {r['scenario']}, {r['devices']} devices, {r['frames']} frames x "
-        f"{r['calls'] // max(r['frames'] - 1, 1)} passes =="
+        f"{r['calls'] // max(r['frames'] - 1, 1)} passes, measurement_noise = {r['measurement_noise']!r} =="
     )
     print(
         f"per frame p50 {r['wall_ms']['p50']:.3f} ms  p99 {r['wall_ms']['p99']:.3f} ms   thread CPU p50 "
@@ -630,8 +650,11 @@ def main(argv: list[str] | None = None) -> int:
         report["speed"] = bench_speed(args.speed_frames)
         _print_speed(report["speed"])
     if "tracker" in sections:
-        report["tracker"] = bench_tracker(args.speed_frames)
+        frames = tracker_frames(args.speed_frames)
+        report["tracker"] = bench_tracker(args.speed_frames, frames=frames)
         _print_tracker(report["tracker"])
+        report["tracker_fisher"] = bench_tracker(args.speed_frames, measurement_noise="fisher", frames=frames)
+        _print_tracker(report["tracker_fisher"])
     if "mrd" in sections:
         report["mrd"] = bench_mrd(args.speed_frames)
         _print_mrd(report["mrd"])
