@@ -447,9 +447,9 @@ def measurement_covariances(cov_mm2: np.ndarray, default: np.ndarray, n: int) ->
     cov = np.array(cov_mm2, dtype=np.float64)
     if cov.shape != (n, 2, 2):
         raise ValueError(f"measurement covariances of shape {cov.shape} for {n} candidates (expected ({n}, 2, 2))")
+    # A NaN row compares False (numpy warns for none of these): it is replaced as a non-finite one.
     ok = np.isfinite(cov).all(axis=(1, 2))
-    with np.errstate(invalid="ignore"):  # NaN rows compare False: they are replaced anyway
-        ok &= (cov[:, 0, 0] > 0) & (cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] * cov[:, 1, 0] > 0)
+    ok &= (cov[:, 0, 0] > 0) & (cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] * cov[:, 1, 0] > 0)
     cov[~ok] = default
     return cov
 
@@ -541,9 +541,10 @@ class Innovations:
         Measurements (u, v) mm.
 
     Attributes: ``pht (N, M, 6, 2)`` ``P H^T``, ``si``, ``det`` the inverse and determinant of each filter's
-    innovation covariance ``S = H P H^T + R`` (``(N, M, 2, 2)``, ``(N, M)`` for a constant R; ``(N, M, K, 2,
-    2)``, ``(N, M, K)`` for one per measurement), ``y (N, M, K, 2)`` the innovations, ``quad (N, M, K)`` their
-    squared Mahalanobis distances ``y^T S^-1 y``.
+    innovation covariance ``S = H P H^T + R`` (``(N, M, 2, 2)``, ``(N, M)``) for a constant R; for one per
+    measurement ``s (N, M, K, 2, 2)`` and ``det (N, M, K)`` (the inverse of the assigned pairs' only:
+    :meth:`pairs`); ``y (N, M, K, 2)`` the innovations, ``quad (N, M, K)`` their squared Mahalanobis
+    distances ``y^T S^-1 y``.
     """
 
     def __init__(
@@ -555,9 +556,16 @@ class Innovations:
         self.pht = ps @ h.T
         self.y = z[None, None] - (xs @ h.T)[:, :, None]
         if self.per_measurement:
-            # Each measurement its own S: one more axis (K) on S and its inverse.
-            self.si, self.det = kalman.inv2((h @ self.pht)[:, :, None] + r)
-            self.quad = ((self.y[..., None, :] @ self.si)[..., 0, :] * self.y).sum(axis=-1)
+            # Each measurement its own S: one more axis (K). Only the assigned pairs need S^-1 (:meth:`pairs`);
+            # the distances come from S's adjugate, elementwise (a stacked matmul of 2 x 2s costs 3x more).
+            s = (h @ self.pht)[:, :, None] + r
+            det = s[..., 0, 0] * s[..., 1, 1] - s[..., 0, 1] * s[..., 1, 0]
+            if not (np.isfinite(det).all() and det.all()):
+                raise np.linalg.LinAlgError("singular innovation covariance")
+            y0, y1 = self.y[..., 0], self.y[..., 1]
+            self.s, self.det = s, det
+            cross = (s[..., 0, 1] + s[..., 1, 0]) * y0 * y1
+            self.quad = (s[..., 1, 1] * y0 * y0 - cross + s[..., 0, 0] * y1 * y1) / det
         else:
             self.si, self.det = kalman.inv2(h @ self.pht + r)
             self.quad = ((self.y @ self.si) * self.y).sum(axis=-1)
@@ -570,10 +578,10 @@ class Innovations:
         quad, det = self.quad[:, :n_models], self.det[:, :n_models]
         maha = np.sqrt(quad.min(axis=1))
         widest = np.argmax(det, axis=1)  # the first of equals, as a strict comparison in filter order
-        if self.per_measurement:
-            q = np.take_along_axis(quad, widest[:, None], axis=1)[:, 0]
-            return maha, q + np.log(np.take_along_axis(det, widest[:, None], axis=1)[:, 0])
         rows = np.arange(len(quad))
+        if self.per_measurement:  # widest (N, K): each pair's own filter
+            sel = (rows[:, None], widest, np.arange(quad.shape[2]))
+            return maha, quad[sel] + np.log(det[sel])
         return maha, quad[rows, widest] + np.log(det[rows, widest])[:, None]
 
     def pairs(self, tracks: list[int], cols: list[int], n_models: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -582,7 +590,8 @@ class Innovations:
         pair's own (n, 1, 2, 2), broadcast against the filters)."""
         if self.per_measurement:
             sel = (tracks, slice(None, n_models), cols)
-            return self.si[sel], self.det[sel], self.r[cols][:, None]
+            si, det = kalman.inv2(self.s[sel])
+            return si, det, self.r[cols][:, None]
         return self.si[tracks, :n_models], self.det[tracks, :n_models], self.r
 
 
