@@ -10,6 +10,11 @@ Each stage declares its data flow as class attributes, the ``frame.outputs`` key
 ``consumes_optional`` (read when present), ``consumes_previous`` (read from the previous frame's outputs,
 which the Pipeline carries over: state that crosses frames) and ``produces``. The chain checks them once,
 when it is loaded (:func:`~smarttrack.pipelines.chain.check_data_flow`).
+
+A stage may also do part of its work as each readout line arrives (Gadgetron's per-acquisition gadgets):
+``on_line(state, ctx)`` sees every accepted line of a frame before the frame completes, and leaves what the
+next stage's ``on_line`` needs in the :class:`~smarttrack.pipelines.incremental.LineState` (which also
+carries ``previous``, as ``frame.previous``). Stages without it are unchanged.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from smarttrack.protocol.messages import Event, Level, SequenceHeader
 from .frame import Frame
 
 if TYPE_CHECKING:
+    from .incremental import LineState
     from .patterns import PatternCache
 
 __all__ = [
@@ -180,6 +186,18 @@ class Stage:
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         """Work on one frame, reading and writing ``frame.outputs``."""
         raise NotImplementedError
+
+    def on_line(self, state: LineState, ctx: ChainContext) -> None:
+        """Work on one readout line as it arrives, before its frame is complete (optional).
+
+        Reads and updates ``state`` (the working readout, the predicted pattern, ...); set ``state.skip`` to
+        send the line's frame to the whole-frame path. The frame's ``process`` still runs at its end, and
+        gives the same result whichever lines ``on_line`` saw."""
+
+    @classmethod
+    def handles_lines(cls) -> bool:
+        """Whether the stage implements :meth:`on_line`."""
+        return cls.on_line is not Stage.on_line
 
 
 def register_stage(name: str) -> Callable[[type[Stage]], type[Stage]]:

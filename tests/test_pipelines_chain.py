@@ -167,8 +167,8 @@ def _reordered(data, name, before=None, drop=False):
         (
             {"name": "candidate_detection", "drop": True},
             "stage[7] 'peak_refinement'",
-            "consumes 'candidates', which no earlier stage produces; 'ml_refinement' produces it later in the "
-            "chain: put it before",
+            "consumes 'candidates', which no earlier stage produces; add a stage that produces it "
+            "(candidate_detection)",
         ),
         (
             {"name": "density_compensation", "drop": True},
