@@ -298,7 +298,7 @@ def test_configure_refuses_a_chain_without_a_tracker_or_with_a_foreign_plane():
     header = _header()
     data = read_chain_data(CONFIGS / "spheres.toml")
     data["stage"] = [t for t in data["stage"] if t["name"] != "tracker"] + [{"name": "plane_follow", "device": 0}]
-    with pytest.raises(ChainConfigError, match=r"follow.toml: stage\[8\] 'plane_follow': consumes 'poses'.*tracker"):
+    with pytest.raises(ChainConfigError, match=r"follow.toml: stage\[\d+\] 'plane_follow': consumes 'poses'.*tracker"):
         parse_chain(data, "follow.toml")
     with pytest.raises(ValueError, match="planes"):
         _stage(header, planes=(2,))

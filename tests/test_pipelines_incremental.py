@@ -26,6 +26,10 @@ def _chain(n_devices: int = 2, **stage_overrides):
     data = read_chain_data(CONFIGS / "spheres.toml")
     data["n_devices"] = n_devices
     del data["template"]
+    # The spheres chain without its k-space ML refinement: this module compares the two PC and gridding
+    # paths, whose images agree to float32; the ML fit's joint device set follows the order of near-equal
+    # secondary candidates and moves the poses by ~1e-3 mm where that order flips.
+    data["stage"] = [s for s in data["stage"] if s["name"] not in ("noise_estimation", "ml_refinement")]
     for stage in data["stage"]:
         stage.update(stage_overrides.get(stage["name"], {}))
     return parse_chain(data, "x.toml")
