@@ -536,10 +536,18 @@ def test_a_bridged_header_change_keeps_tracking_and_identities_with_a_cold_templ
                 mgr.on_line("s0", line, 10**9 * f + i)
             mgr.poll()
 
+    def feed_paced(frames, worker):
+        # A frame once the previous one is processed, as a scanner's pace allows: fed all at once, a slow
+        # machine's worker falls behind and drops frames by latest-frame-wins, which is not what this tests.
+        for f in frames:
+            done = worker.n_processed
+            feed([f])
+            assert wait_for(lambda done=done: (mgr.poll(), worker.n_processed > done)[1], 30), f"frame {f} unprocessed"
+
     old = mgr.on_header("s0", header)
     assert wait_for(lambda: (mgr.poll(), old.state == State.STREAMING)[1], 120)
-    feed(range(8))
-    assert wait_for(lambda: (mgr.poll(), old.worker.n_processed == 8)[1], 60)
+    feed_paced(range(8), old.worker)
+    assert old.worker.n_processed == 8
     new = mgr.on_header("s0", changed)
     f = 8
     while new.state == State.CONFIGURING and f < n_frames - 10:
@@ -548,8 +556,8 @@ def test_a_bridged_header_change_keeps_tracking_and_identities_with_a_cold_templ
         wait_for(lambda: (mgr.poll(), new.state != State.CONFIGURING)[1], 1.0)
     assert wait_for(lambda: (mgr.poll(), new.state == State.STREAMING)[1], 60)
     handed_over_at = f
-    feed(range(f, n_frames))
-    assert wait_for(lambda: (mgr.poll(), new.worker.n_processed == n_frames - handed_over_at)[1], 60)
+    feed_paced(range(f, n_frames), new.worker)
+    assert new.worker.n_processed == n_frames - handed_over_at
     mgr.close()
     # Every frame posed once: by the old pipeline up to the handover, by the new one after it.
     assert sink.frames(old) == list(range(handed_over_at))
