@@ -34,9 +34,10 @@ test: $(STAMP)
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; fi; exit $$rc
 
 # The quick loop while editing (under a minute on 2 cores): no Zenoh sessions, no server/router/client processes,
-# nothing marked slow. `make test` (CI) still runs everything.
+# nothing marked slow. `make test` (CI) still runs everything. Two pytest-xdist workers, a whole file to each (its
+# module fixtures built once), finufft single-threaded in each so that the two do not spin against each other.
 test-fast: $(STAMP)
-	@$(PY) -m pytest -q -m "not slow and not zenoh"; rc=$$?; \
+	@OMP_NUM_THREADS=1 $(PY) -m pytest -q -m "not slow and not zenoh" -n 2 --dist loadfile; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test-fast: pytest collected no tests" >&2; fi; exit $$rc
 
 # Fresh servers meeting the paper protocol: an empty cache (cold), then the cache it filled plus --prepare
