@@ -28,10 +28,16 @@ constraints: $(STAMP)
 	{ grep '^#' constraints.txt; $(PY) -m pip freeze --exclude-editable; } > constraints.txt.new
 	mv constraints.txt.new constraints.txt
 
+# Every test, in two runs: what needs no Zenoh session on two pytest-xdist workers (as test-fast), then the
+# Zenoh, server and client-process tests one at a time, since they run at a scanner's pace and measure it.
 # pytest exits 5 when it collected nothing: that fails the target, with a word why.
 test: $(STAMP)
-	@$(PY) -m pytest -q; rc=$$?; \
-	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; fi; exit $$rc
+	@OMP_NUM_THREADS=1 $(PY) -m pytest -q -m "not zenoh" -n 2 --dist loadfile; offline=$$?; \
+	$(PY) -m pytest -q -m zenoh; live=$$?; \
+	for rc in $$offline $$live; do \
+	  if [ $$rc -eq 5 ]; then echo "make test: a pytest run collected no tests" >&2; fi; \
+	done; \
+	if [ $$offline -ne 0 ]; then exit $$offline; fi; exit $$live
 
 # The quick loop while editing (under a minute on 2 cores): no Zenoh sessions, no server/router/client processes,
 # nothing marked slow. `make test` (CI) still runs everything. Two pytest-xdist workers, a whole file to each (its
