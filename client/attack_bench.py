@@ -281,7 +281,7 @@ def attack_measurements(
     from smarttrack.simulation.sequence import paper_header
 
     base = paper_header("m-base")
-    template = [ln for _, ln in noise_lines(base, n_frames, last_in_measurement=True)]
+    template = noise_lines(base, n_frames, last_in_measurement=True)  # (acquisition time s, line)
     st = client.streamer("scanner0")
     rss_at: dict[int, float] = {}
     ended = 0
@@ -292,7 +292,7 @@ def attack_measurements(
         if not st.wait_configured(uid, 60.0):
             return {"failed_at": m, "rss_at": rss_at}
         st.stream(
-            ((ln.acquisition_time_stamp * 2.5e-6, dataclasses.replace(ln, measurement_uid=uid)) for ln in template),
+            ((t_s, dataclasses.replace(ln, measurement_uid=uid)) for t_s, ln in template),
             rate=rate,
         )
         if _wait_state(st, uid, ("ended",), 30.0):
