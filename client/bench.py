@@ -23,8 +23,9 @@
 - eps: PC time and peak displacement against eps = 1e-6, to choose the finufft precision by measurement.
 - accuracy: the cases of configs/cases/accuracy.toml, every scenario through its chain against the ground truth.
 - kalman: spheres-linear with the paper's fixed noise, one white-noise-acceleration model, and the IMM.
-- lag: ``[--lag-snr 25]``: error and cross-correlation delay against the truth at rest, at 40 mm/s back and
-  forth and at 30 deg/s rotation (:mod:`smarttrack.client.lag_bench`).
+- lag: ``[--lag-snr 25] [--lag-mismatch radius-80]``: error and cross-correlation delay against the truth at
+  rest, at 40 mm/s back and forth and at 30 deg/s rotation, optionally with a template mismatch
+  (:mod:`smarttrack.client.lag_bench`).
 - metrics: what the server's Prometheus observations cost per frame of the paper protocol (48 lines, the
   spheres chain's 9 stages, 5 devices) and what one scrape costs.
 - integrity (not in the default run): ``--only integrity [--frames 128]``: spheres-linear and spheres-chaos
@@ -792,6 +793,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--crlb-figure", metavar="FILE", help="crlb section: also draw error and ratio vs SNR")
     parser.add_argument("--lag-snr", type=float, default=25.0, help="SNR of the lag section (default 25)")
     parser.add_argument(
+        "--lag-mismatch", default=None, help="lag section: a template mismatch of every scenario (e.g. radius-80)"
+    )
+    parser.add_argument(
         "--mismatch-variants", default="", help="mismatch section: comma-separated chain variants (default all)"
     )
     parser.add_argument("--mismatch-seeds", default="0,1", help="mismatch section: scenario seeds (default 0,1)")
@@ -848,7 +852,7 @@ def main(argv: list[str] | None = None) -> int:
     if "lag" in sections:
         from . import lag_bench
 
-        report["lag"] = lag_bench.bench_lag(snr=args.lag_snr, n_frames=args.frames)
+        report["lag"] = lag_bench.bench_lag(snr=args.lag_snr, n_frames=args.frames, mismatch=args.lag_mismatch)
         lag_bench.print_lag(report["lag"])
     if "metrics" in sections:
         report["metrics"] = bench_metrics()

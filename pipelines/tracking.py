@@ -186,7 +186,12 @@ class TrackerSettings:
     )
     accel_std_mm_s2: float = param(400.0, "white-noise acceleration std (mm/s^2; the manoeuvre model of 'imm')")
     accel_low_std_mm_s2: float = param(5.0, "acceleration std of the 'imm' model for a resting device (mm/s^2)")
-    imm_switch_prob: float = param(0.05, "'imm' model switching probability per frame")
+    accel_mid_std_mm_s2: float = param(
+        0.0,
+        "acceleration std of a third 'imm' model between the resting and the manoeuvre one, for a device "
+        "gliding or turning (mm/s^2; 0: two models)",
+    )
+    imm_switch_prob: float = param(0.05, "'imm' model switching probability per frame (to the other models, in all)")
     meas_std_mm: float = param(0.25, "measurement std per in-plane axis (mm)")
     init_pos_std_mm: float = param(2.0, "initial / re-acquisition position std (mm)")
     init_vel_std_mm_s: float = param(30.0, "initial / re-acquisition velocity std (mm/s)")
@@ -206,6 +211,11 @@ class TrackerSettings:
     )
     nis_window: int = param(5, "divergence: updates in the windowed innovation chi-square (NIS) test")
     nis_p: float = param(1e-6, "divergence: false-alarm probability of the windowed NIS test")
+    nis_model: str = param(
+        "mixture",
+        "divergence: the NIS test's innovations against the 'mixture' of the IMM's filters, or against each "
+        "update's 'best'-fitting filter (a device that starts to move is judged by the manoeuvre model)",
+    )
     slab_margin_mm: float = param(
         10.0, "divergence: lost when farther than half the slice thickness plus this from the frame's plane (mm)"
     )
@@ -219,6 +229,12 @@ class TrackerSettings:
         "identity: the constellation check's allowance for smooth motion over a gap: the jump must also "
         "exceed half this acceleration times the gap squared (mm/s^2)",
     )
+    meas_scale_memory: float = param(
+        0.0,
+        "adaptive measurement noise: weight of the past in the running scale of R that makes the updates' "
+        "innovations as large as their covariance says, in [0, 1) (0: off, R as given)",
+    )
+    meas_scale_max: float = param(25.0, "adaptive measurement noise: the largest scale of R (>= 1)")
     identity_margin: float = param(
         9.0,
         "identity is kept only when every other association is this much less "
@@ -244,8 +260,14 @@ class TrackerSettings:
         check(0 <= self.score_memory < 1, "score_memory", f"must be in [0, 1), got {self.score_memory}")
         for key in ("max_speed_mm_s", "max_accel_mm_s2", "identity_margin"):
             check(getattr(self, key) > 0, key, f"must be positive, got {getattr(self, key)}")
+        check(0 <= self.meas_scale_memory < 1, "meas_scale_memory", f"must be in [0, 1), got {self.meas_scale_memory}")
+        check(self.accel_mid_std_mm_s2 >= 0, "accel_mid_std_mm_s2", f"must be >= 0, got {self.accel_mid_std_mm_s2}")
+        check(self.meas_scale_max >= 1, "meas_scale_max", f"must be >= 1, got {self.meas_scale_max}")
         check(self.nis_window >= 1, "nis_window", f"must be >= 1, got {self.nis_window}")
         check(0 < self.nis_p < 0.5, "nis_p", f"must be in (0, 0.5), got {self.nis_p}")
+        check(
+            self.nis_model in ("mixture", "best"), "nis_model", f"must be 'mixture' or 'best', got {self.nis_model!r}"
+        )
         check(self.slab_margin_mm >= 0, "slab_margin_mm", f"must be >= 0, got {self.slab_margin_mm}")
         check(
             self.constellation_accel_mm_s2 >= 0,
@@ -363,20 +385,26 @@ class PaperModel(MotionModel):
 
 @register_motion_model
 class ImmModel(MotionModel):
-    """An interacting-multiple-model estimator of two white-noise-acceleration models:
-    ``accel_low_std_mm_s2`` for a device at rest or gliding, ``accel_std_mm_s2`` for manoeuvres,
-    switching with probability ``imm_switch_prob`` per frame. It averages a resting device's noise away
+    """An interacting-multiple-model estimator of white-noise-acceleration models: ``accel_low_std_mm_s2``
+    for a device at rest or gliding, ``accel_std_mm_s2`` for manoeuvres (and with ``accel_mid_std_mm_s2`` > 0
+    a third between them, for a device turning or changing its speed smoothly), leaving each model with
+    probability ``imm_switch_prob`` per frame, to the others alike. It averages a resting device's noise away
     and still follows a jerk."""
 
     name = "imm"
 
-    def process_noise(self, dt_s: float) -> tuple[np.ndarray, ...]:
+    def accelerations(self) -> tuple[float, ...]:
+        """The models' acceleration stds (mm/s^2), slowest first."""
         s = self.settings
-        return tuple(_white_noise_q(round(dt_s, 9), float(std)) for std in (s.accel_low_std_mm_s2, s.accel_std_mm_s2))
+        mid = (float(s.accel_mid_std_mm_s2),) if s.accel_mid_std_mm_s2 > 0 else ()
+        return (float(s.accel_low_std_mm_s2), *mid, float(s.accel_std_mm_s2))
+
+    def process_noise(self, dt_s: float) -> tuple[np.ndarray, ...]:
+        return tuple(_white_noise_q(round(dt_s, 9), std) for std in self.accelerations())
 
     def switching(self) -> np.ndarray:
-        p = self.settings.imm_switch_prob
-        return np.array([[1 - p, p], [p, 1 - p]])
+        p, m = self.settings.imm_switch_prob, len(self.accelerations())
+        return np.full((m, m), p / (m - 1)) + np.eye(m) * (1 - p - p / (m - 1))
 
 
 def motion_coupling(angles_rad: np.ndarray, tau_s: np.ndarray) -> np.ndarray:
@@ -902,6 +930,9 @@ class Tracker:
         self._plane_arrays: dict[PlaneGeometry, _PlaneArrays] = {}
         self._half_fov = None if self.fov_mm is None else np.asarray(self.fov_mm) / 2
         self._nis_limits = [float(chi2.isf(settings.nis_p, 2 * n)) for n in range(1, settings.nis_window + 1)]
+        # The running scale of R (meas_scale_memory > 0): what the innovations say the measurements' noise
+        # is, beyond the covariance they come with (:meth:`_adapt_meas_scale`).
+        self.meas_scale = 1.0
 
     @property
     def initialized(self) -> bool:
@@ -954,6 +985,8 @@ class Tracker:
         if scores.shape[0] != cand.shape[0]:
             raise ValueError(f"{scores.shape[0]} scores for {cand.shape[0]} candidates")
         r = self.model.r if meas_cov_mm2 is None else measurement_covariances(meas_cov_mm2, self.model.r, len(cand))
+        if self.meas_scale != 1.0:
+            r = r * self.meas_scale
         live = [t for t in self.tracks if t.state != DeviceState.LOST]
         lost = [t for t in self.tracks if t.state == DeviceState.LOST]
         stack = self._predict(live, time_s)
@@ -984,6 +1017,7 @@ class Tracker:
             pairs = assign(cost, gated)
             ambiguous = self.ambiguous(nll, gated, pairs, self._device_like(scores))
             self._update(stack, pairs, innov, scores, h)
+            self._adapt_meas_scale(innov, pairs, stack.xs.shape[1])
             checks = self._check_values([live[i] for i in pairs], geometry, stack.x[list(pairs)])
             failures = dict(zip(pairs, checks, strict=True))
         for i, t in enumerate(live):
@@ -1050,6 +1084,7 @@ class Tracker:
             "n_devices": self.n_devices,
             "next_id": self.next_id,
             "reference_score": self.reference_score,
+            "meas_scale": self.meas_scale,
             "tracks": [
                 {
                     "id": t.id,
@@ -1095,6 +1130,7 @@ class Tracker:
         self.tracks = tracks
         self.next_id = int(d["next_id"])
         self.reference_score = float(d["reference_score"])
+        self.meas_scale = float(d.get("meas_scale", 1.0))
 
     @property
     def last_time_s(self) -> float:
@@ -1322,11 +1358,14 @@ class Tracker:
         m = stack.xs.shape[1]
         sel = (list(pairs), slice(None), cols)
         y, quad = innov.y[sel], innov.quad[sel]  # (n, M + 1, 2), (n, M + 1)
-        nis = quad[:, m]  # the normalised innovation squared against the mixture, for the windowed NIS test
+        # The normalised innovation squared for the windowed NIS test: against the mixture, or against the
+        # best-fitting filter (nis_model = "best": a device that starts to move is judged by the manoeuvre
+        # model, as its gate is, not by the resting model its mixture still mostly is).
+        nis = quad[:, m] if self.settings.nis_model == "mixture" else quad[:, :m].min(axis=1)
         if innov.per_measurement:
             si, det, r = innov.pairs(list(pairs), cols, m)
         else:
-            si, det, r = innov.si[rows, :m], innov.det[rows, :m], self.model.r
+            si, det, r = innov.si[rows, :m], innov.det[rows, :m], innov.r
         xs, ps = kalman.kf_correct(stack.xs[rows], stack.ps[rows], y[:, :m], innov.pht[rows, :m], si, h, r)
         like = kalman.likelihood(-0.5 * (quad[:, :m] + np.log((2 * np.pi) ** 2 * det)))
         mu = kalman.mode_posterior(stack.mu[rows], self.model.trans, like)
@@ -1335,6 +1374,25 @@ class Tracker:
             t = stack.tracks[i]
             t.kf.likelihood = like[k]
             t.updated(float(nis[k]), scores[j])
+
+    def _adapt_meas_scale(self, innov: Innovations, pairs: dict[int, int], n_models: int) -> None:
+        """Update :attr:`meas_scale` from this frame's assigned innovations (``meas_scale_memory`` > 0).
+
+        Each pair's squared Mahalanobis distance against its mixture is chi-square with 2 degrees of freedom
+        when ``R`` (and the motion model) is right; the median over the pairs (robust to one wrong
+        association) against that distribution's median (``2 ln 2``) says by how much the innovation
+        covariance is too small or large. The scale follows it in the log, smoothed by ``meas_scale_memory``,
+        within ``[1, meas_scale_max]``: never below the covariance the measurements came with (a resting
+        device's noise is not averaged away for less).
+        """
+        cfg = self.settings
+        if cfg.meas_scale_memory <= 0 or not pairs:
+            return
+        quad = innov.quad[list(pairs), n_models, list(pairs.values())]
+        ratio = float(np.median(quad)) / (2 * math.log(2))
+        target = min(max(self.meas_scale * ratio, 1.0), cfg.meas_scale_max)
+        a = cfg.meas_scale_memory
+        self.meas_scale = float(np.exp(a * math.log(self.meas_scale) + (1 - a) * math.log(target)))
 
     def _constellation_reset(
         self,

@@ -199,6 +199,7 @@ class _Spec:
     planes: tuple
     n_frames: int
     snr: float = DEFAULT_SNR
+    spheres: bool = False  # build takes a Mismatch (make_scenario's ``mismatch``)
 
 
 SCENARIOS: dict[str, _Spec] = {}
@@ -264,36 +265,6 @@ def _sphere_tracks(
     return tracks
 
 
-@_register("spheres-stationary", (CORONAL,), 32)
-def _spheres_stationary(h: SequenceHeader, rng, duration_s):
-    fov = h.fov_mm[0]
-    motion = RigidMotion.stationary()
-    return _agarose(fov), motion, _sphere_tracks(_markers(fov, rng), motion, rng), make_device("sphere")
-
-
-@_register("spheres-linear", (CORONAL,), 300)
-def _spheres_linear(h, rng, duration_s):
-    fov = h.fov_mm[0]
-    motion = RigidMotion.linear((0, 0, 1), min(15.0, 0.2 * fov), 40.0, period_s=20.0)
-    return _agarose(fov), motion, _sphere_tracks(_markers(fov, rng), motion, rng), make_device("sphere")
-
-
-@_register("spheres-rotate", (CORONAL,), 300)
-def _spheres_rotate(h, rng, duration_s):
-    fov = h.fov_mm[0]
-    motion = RigidMotion.rotation((0, 1, 0), 30.0, 60.0, period_s=20.0)
-    return _agarose(fov), motion, _sphere_tracks(_markers(fov, rng), motion, rng), make_device("sphere")
-
-
-@_register("spheres-chaos", (CORONAL,), 300)
-def _spheres_chaos(h, rng, duration_s):
-    fov = h.fov_mm[0]
-    motion = RigidMotion.chaos(
-        int(rng.integers(2**31)), duration_s, ((1, 0, 0), (0, 0, 1)), (0, 1, 0), bound_mm=min(15.0, 0.2 * fov)
-    )
-    return _agarose(fov), motion, _sphere_tracks(_markers(fov, rng), motion, rng), make_device("sphere")
-
-
 @dataclass(frozen=True)
 class Mismatch:
     """How a mismatch scenario's spheres and background differ from spheres-stationary's (and so from the
@@ -343,28 +314,53 @@ def mismatch_field(h: SequenceHeader, m: Mismatch) -> FieldModel:
     )
 
 
-def _register_mismatch(key: str, m: Mismatch) -> None:
-    def build(h: SequenceHeader, rng, duration_s):
-        fov = h.fov_mm[0]
-        phantom = _agarose(fov)
-        if m.t2star_ms is not None:
-            phantom = Phantom(
-                tuple(dataclasses.replace(e, t2star_ms=m.t2star_ms) for e in phantom.ellipsoids), phantom.pivot_mm
-            )
-        points = _markers(fov, rng)
-        if m.slab_offset_mm is not None:
-            normal = np.asarray(h.planes[0].slice_dir, dtype=np.float64)
-            centre = np.asarray(h.planes[0].position_mm, dtype=np.float64)
-            points = points + np.outer(m.slab_offset_mm - (points - centre) @ normal, normal)
-        motion = RigidMotion.stationary()
-        tracks = _sphere_tracks(points, motion, rng, m.radius_scale, m.chi_scale)
-        return phantom, motion, tracks, make_device("sphere"), mismatch_field(h, m)
+def _spheres(h: SequenceHeader, rng, motion: RigidMotion, m: Mismatch) -> tuple:
+    """The agarose phantom and five spheres moving by ``motion``, with mismatch ``m`` applied (the rng draws
+    in the same order whatever ``m`` is, so every mismatch keeps the scenario's positions and noise)."""
+    fov = h.fov_mm[0]
+    phantom = _agarose(fov)
+    if m.t2star_ms is not None:
+        phantom = Phantom(
+            tuple(dataclasses.replace(e, t2star_ms=m.t2star_ms) for e in phantom.ellipsoids), phantom.pivot_mm
+        )
+    points = _markers(fov, rng)
+    if m.slab_offset_mm is not None:
+        normal = np.asarray(h.planes[0].slice_dir, dtype=np.float64)
+        centre = np.asarray(h.planes[0].position_mm, dtype=np.float64)
+        points = points + np.outer(m.slab_offset_mm - (points - centre) @ normal, normal)
+    tracks = _sphere_tracks(points, motion, rng, m.radius_scale, m.chi_scale)
+    return phantom, motion, tracks, make_device("sphere"), mismatch_field(h, m)
 
-    SCENARIOS[f"spheres-mismatch-{key}"] = _Spec(build, (CORONAL,), 32, MISMATCH_SNR)
 
+def _spheres_motion(name: str, h: SequenceHeader, rng, duration_s: float) -> RigidMotion:
+    fov = h.fov_mm[0]
+    if name == "linear":  # 40 mm/s back and forth
+        return RigidMotion.linear((0, 0, 1), min(15.0, 0.2 * fov), 40.0, period_s=20.0)
+    if name == "rotate":  # 30 deg/s
+        return RigidMotion.rotation((0, 1, 0), 30.0, 60.0, period_s=20.0)
+    if name == "chaos":
+        return RigidMotion.chaos(
+            int(rng.integers(2**31)), duration_s, ((1, 0, 0), (0, 0, 1)), (0, 1, 0), bound_mm=min(15.0, 0.2 * fov)
+        )
+    return RigidMotion.stationary()
+
+
+def _register_spheres(name: str, motion: str, n_frames: int, snr: float, fixed: Mismatch | None = None) -> None:
+    def build(h: SequenceHeader, rng, duration_s, mismatch: Mismatch | None = None):
+        if fixed is not None and mismatch is not None:
+            raise ValueError(f"scenario {name!r} is a mismatch already; give the mismatch to spheres-{motion}")
+        return _spheres(h, rng, _spheres_motion(motion, h, rng, duration_s), fixed or mismatch or MISMATCHES["none"])
+
+    SCENARIOS[name] = _Spec(build, (CORONAL,), n_frames, snr, spheres=True)
+
+
+_register_spheres("spheres-stationary", "stationary", 32, DEFAULT_SNR)
+_register_spheres("spheres-linear", "linear", 300, DEFAULT_SNR)
+_register_spheres("spheres-rotate", "rotate", 300, DEFAULT_SNR)
+_register_spheres("spheres-chaos", "chaos", 300, DEFAULT_SNR)
 
 for _key, _m in MISMATCHES.items():
-    _register_mismatch(_key, _m)
+    _register_spheres(f"spheres-mismatch-{_key}", "stationary", 32, MISMATCH_SNR, _m)
 
 
 def _needle_scenario(h, rng, direction, tip0_frac, moving=True):
@@ -460,6 +456,7 @@ def make_scenario(
     background: Background | None = None,
     traj: bool = False,
     stamp_tick_us: float | None = None,
+    mismatch: str | None = None,
 ) -> Scenario:
     """Build a named scenario (see :data:`SCENARIOS`).
 
@@ -488,6 +485,11 @@ def make_scenario(
     stamp_tick_us : float, optional
         Tick of the lines' ``acquisition_time_stamp`` (default ``header.tick_us``; required for a header
         without a tick).
+    mismatch : str, optional
+        A key of :data:`MISMATCHES` applied to a spheres scenario (``spheres-stationary``, ``-linear``,
+        ``-rotate``, ``-chaos``): its devices and background differ from the template as that mismatch
+        says, the positions, motion and noise stay the scenario's (``spheres-linear`` with ``radius-80``:
+        the 20 % smaller spheres moving). Default: none.
     """
     if name not in SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; known: {sorted(SCENARIOS)}")
@@ -501,7 +503,13 @@ def make_scenario(
         raise ValueError(f"n_frames must be >= 1, got {n_frames}")
     rng = np.random.default_rng(seed)
     duration = n * header.profiles_per_frame * header.tr_ms * 1e-3
-    phantom, motion, tracks, device, *offres = spec.build(header, rng, duration)
+    if mismatch is not None:
+        if not spec.spheres:
+            raise ValueError(f"mismatch applies to the spheres scenarios, not {name!r}")
+        if mismatch not in MISMATCHES:
+            raise ValueError(f"unknown mismatch {mismatch!r}; known: {sorted(MISMATCHES)}")
+    extra = () if mismatch is None else (MISMATCHES[mismatch],)
+    phantom, motion, tracks, device, *offres = spec.build(header, rng, duration, *extra)
     if background is None:
         background = Background(phantom, CoilModel.default(header.n_coils), offres[0] if offres else FieldModel())
     sim = StreamSimulator(

@@ -15,11 +15,12 @@ N_DEVICES = 5
 
 def _filterpy_imm(x0: np.ndarray, p0: np.ndarray, model) -> IMMEstimator:
     filters = []
-    for _ in range(2):
+    m = model.trans.shape[0]
+    for _ in range(m):
         kf = KalmanFilter(dim_x=6, dim_z=2)
         kf.x, kf.P, kf.R = x0.copy(), p0.copy(), model.measurement_noise()
         filters.append(kf)
-    return IMMEstimator(filters, mu=[0.5, 0.5], M=model.trans.copy())
+    return IMMEstimator(filters, mu=[1.0 / m] * m, M=model.trans.copy())
 
 
 def _assert_same(xs, ps, mu, like, ref: IMMEstimator, like_ref=True) -> None:
@@ -104,13 +105,19 @@ def test_single_model_steps_are_filterpys_kalman_filter():
         assert like[0, 0] == pytest.approx(ref.likelihood, rel=1e-9) and mu[0, 0] == 1.0
 
 
-@pytest.mark.parametrize("per_measurement", [False, True], ids=["constant_r", "per_measurement_r"])
-def test_tracker_of_five_devices_matches_filterpy_per_device(per_measurement):
+@pytest.mark.parametrize(
+    ("per_measurement", "three_models"),
+    [(False, False), (True, False), (True, True)],
+    ids=["constant_r", "per_measurement_r", "three_models_nis_best"],
+)
+def test_tracker_of_five_devices_matches_filterpy_per_device(per_measurement, three_models):
     """The Tracker's one-stack-per-frame path on five moving devices (coupling on, one device missing in some
     frames) gives every device the states, covariances, mode probabilities and likelihoods of its own filterpy
     IMMEstimator fed the same measurements; with ``meas_cov_mm2``, each measurement of its own R (a NaN row:
-    the constant), as filterpy's ``update(z, R=r, H=h)``."""
-    settings = TrackerSettings(model="imm")
+    the constant), as filterpy's ``update(z, R=r, H=h)``. With a third model (``accel_mid_std_mm_s2``) and
+    ``nis_model = "best"``, the NIS test's number is the best-fitting filter's."""
+    extra = {"accel_mid_std_mm_s2": 30.0, "nis_model": "best"} if three_models else {}
+    settings = TrackerSettings(model="imm", **extra)
     tracker = Tracker(settings, N_DEVICES, pixel_mm=1.2)
     model = tracker.model
     # 60 mm apart or more: every association is unambiguous, so every device keeps its id and its filter
@@ -153,8 +160,10 @@ def test_tracker_of_five_devices_matches_filterpy_per_device(per_measurement):
             last_s[n] = time_s
             if n in seen:
                 z, r = cand[seen.index(n)], r_seen[seen.index(n)]
-                y = z - h @ ref.x  # the NIS test's: against the mixture's prediction, with this measurement's R
-                assert t.nis[-1] == pytest.approx(y @ np.linalg.inv(h @ ref.P @ h.T + r) @ y, rel=1e-9)
+                # The NIS test's: against the mixture's prediction (or the best of the filters'), with this R
+                priors = [(kf.x, kf.P) for kf in ref.filters] if three_models else [(ref.x, ref.P)]
+                nis = [(z - h @ x) @ np.linalg.inv(h @ p @ h.T + r) @ (z - h @ x) for x, p in priors]
+                assert t.nis[-1] == pytest.approx(min(nis), rel=1e-9)
                 for kf in ref.filters:
                     kf.R = r
                 ref.update(z)

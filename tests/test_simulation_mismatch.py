@@ -72,3 +72,22 @@ def test_mismatch_scenario_differs_from_stationary_in_its_property_only(key, ref
         np.testing.assert_allclose(geom.slice_offset_mm(pos), geom.slice_offset_mm(ref_pos))
     else:
         np.testing.assert_allclose(geom.slice_offset_mm(pos), m.slab_offset_mm)
+
+
+def test_a_moving_spheres_scenario_takes_a_mismatch_as_a_parameter():
+    """``make_scenario(..., mismatch=key)``: spheres-linear with the spheres 20 % smaller, its motion and noise
+    the scenario's own; the mismatch scenarios themselves and the needles take none."""
+    h = small_header("mismatch-linear")
+    ref = make_scenario("spheres-linear", n_frames=N_FRAMES, seed=5, header=h)
+    sc = make_scenario("spheres-linear", n_frames=N_FRAMES, seed=5, header=h, mismatch="radius-80")
+    radius = [t.model.params["radius_mm"] for t in sc.simulator.tracks]
+    np.testing.assert_allclose(radius, [0.8 * t.model.params["radius_mm"] for t in ref.simulator.tracks])
+    times = np.linspace(0.0, 2.0, 5)
+    np.testing.assert_allclose(sc.position_at(times), ref.position_at(times))
+    assert sc.simulator.sigma == ref.simulator.sigma
+    with pytest.raises(ValueError, match="unknown mismatch"):
+        make_scenario("spheres-linear", n_frames=1, header=h, mismatch="radius-50")
+    with pytest.raises(ValueError, match="spheres scenarios"):
+        make_scenario("needle-straight", n_frames=1, mismatch="radius-80")
+    with pytest.raises(ValueError, match="a mismatch already"):
+        make_scenario("spheres-mismatch-chi-70", n_frames=1, header=h, mismatch="radius-80")
