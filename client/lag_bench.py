@@ -21,7 +21,7 @@ DEFAULT_SCENARIOS = ("spheres-stationary", "spheres-linear", "spheres-rotate")
 TRACKERS = {
     "shipped (IMM)": {},
     "IMM before (2 models, R 0.25)": {
-        "tracker": {"meas_std_mm": 0.25, "accel_mid_std_mm_s2": 0.0, "imm_switch_prob": 0.05, "nis_model": "mixture"}
+        "tracker": {"meas_std_mm": 0.25, "accel_low_std_mm_s2": 5.0, "accel_mid_std_mm_s2": 0.0, "nis_model": "mixture"}
     },
     "white-noise acceleration": {"tracker": {"model": "white_noise_acceleration"}},
     "paper (fixed noise)": {"tracker": {"model": "paper"}},

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
+from scipy.stats import chi2
 
 from smarttrack.protocol.messages import Level
 
@@ -50,6 +51,7 @@ __all__ = [
     "MlFit",
     "MlRefinement",
     "NoiseEstimation",
+    "false_alarm_log_lr",
     "likelihood_model",
     "refine_ml",
 ]
@@ -326,6 +328,26 @@ class NoiseEstimation(Stage):
             )
 
 
+def false_alarm_log_lr(p: float, n_echoes: int, n_coils: int) -> float:
+    """The log likelihood ratio (:attr:`MlFit.log_lr`) that noise alone exceeds with probability ``p``.
+
+    Where there is no device, twice the log likelihood ratio of a fitted one (its ``E x C`` complex
+    amplitudes free) is chi-square with ``2 E C`` degrees of freedom: the threshold is half its ``1 - p``
+    quantile. It holds at a given position; the fit's search over position raises the false alarms (2.6 p at
+    p = 0.1 in ``tests/test_pipelines_ml_refinement.py``).
+
+    Parameters
+    ----------
+    p : float
+        False-alarm probability per candidate, in (0, 1).
+    n_echoes, n_coils : int
+        Echoes and coils in the likelihood.
+    """
+    if not 0 < p < 1:
+        raise ValueError(f"p must be in (0, 1), got {p}")
+    return 0.5 * float(chi2.isf(p, 2 * n_echoes * n_coils))
+
+
 @register_stage("ml_refinement")
 class MlRefinement(Stage):
     """Joint maximum-likelihood positions of the strongest candidates on the working k-space (module docstring).
@@ -358,6 +380,11 @@ class MlRefinement(Stage):
         max_step_px: float = param(0.5, "longest Newton step (pixels)")
         max_shift_px: float = param(1.0, "a fit farther than this from its peak keeps the peak (pixels)")
         cov_floor_mm: float = param(0.0, "added to the covariance's diagonal as a std (mm): model mismatch")
+        false_alarm_p: float = param(
+            0.0,
+            "detection from the noise: a refined candidate whose likelihood ratio noise alone exceeds with this "
+            "probability is dropped (needs noise_sigma; 0: off)",
+        )
 
         def __post_init__(self) -> None:
             check(all(e >= 0 for e in self.echoes), "echoes", f"must be >= 0, got {self.echoes}")
@@ -375,6 +402,7 @@ class MlRefinement(Stage):
             check(self.max_step_px > 0, "max_step_px", f"must be positive, got {self.max_step_px}")
             check(self.max_shift_px > 0, "max_shift_px", f"must be positive, got {self.max_shift_px}")
             check(self.cov_floor_mm >= 0, "cov_floor_mm", f"must be >= 0, got {self.cov_floor_mm}")
+            check(0 <= self.false_alarm_p < 1, "false_alarm_p", f"must be in [0, 1), got {self.false_alarm_p}")
 
     def configure(self, ctx: ChainContext) -> None:
         for need in ("phase_correlation", "peak_refinement"):
@@ -486,3 +514,20 @@ class MlRefinement(Stage):
             )
             inv += np.eye(2) * self.params.cov_floor_mm**2
             cov[:n][good] = inv[good]
+            if self.params.false_alarm_p > 0:
+                self._drop_noise(frame, fit.log_lr, k.shape[0], k.shape[1])
+
+    def _drop_noise(self, frame: Frame, log_lr: np.ndarray, n_echoes: int, n_coils: int) -> None:
+        """Leave out the refined candidates whose likelihood ratio noise alone reaches with probability
+        ``false_alarm_p`` (:func:`false_alarm_log_lr`); the candidates beyond the refined ones stay."""
+        weak = log_lr < false_alarm_log_lr(self.params.false_alarm_p, n_echoes, n_coils)
+        if not weak.any():
+            return
+        out = frame.outputs
+        cands: Candidates = out["candidates"]
+        keep = np.ones(len(cands), bool)
+        keep[: len(weak)] = ~weak
+        out["candidates"] = Candidates(cands.rows[keep], cands.cols[keep], cands.values[keep])
+        out["candidates_mm"] = out["candidates_mm"][keep]
+        out["candidates_cov_mm2"] = out["candidates_cov_mm2"][keep]
+        out["ml_log_lr"] = log_lr[~weak]

@@ -11,7 +11,7 @@ from pipelines_helpers import BlobTemplate, spoke_k, synthetic_frames
 
 from smarttrack.pipelines import crlb
 from smarttrack.pipelines.chain import ChainConfigError, ConfigureError, Pipeline, parse_chain, read_chain_data
-from smarttrack.pipelines.ml_refinement import likelihood_model, refine_ml
+from smarttrack.pipelines.ml_refinement import false_alarm_log_lr, likelihood_model, refine_ml
 from smarttrack.pipelines.tracking import measurement_covariances
 from smarttrack.simulation.sequence import frame_profiles, small_header
 
@@ -101,6 +101,28 @@ def test_errors_follow_the_bound(spokes):
     bound = np.trace(np.linalg.inv(crlb.position_fisher_px(t, k, AMPLITUDE, sigma)))
     assert 0.8 < np.trace(np.cov(np.array(errs).T)) / bound < 1.2
     assert 0.9 < np.mean([np.trace(np.linalg.inv(f)) for f in fishers]) / bound < 1.1
+
+
+def test_false_alarm_threshold_from_the_noise(spokes):
+    """On noise alone (sigma known) the fitted log likelihood ratio exceeds ``false_alarm_log_lr(p)`` at least
+    p of the time and at most 4 p (the fit's search over position: measured 0.26 at p = 0.1); a device of the
+    test's amplitudes is far above the 1e-6 threshold."""
+    _, t, k = spokes
+    sigma = np.array([0.6, 0.9])
+    model = likelihood_model(t, k)
+    rng = np.random.default_rng(8)
+    start = np.array([[1.2, 2.4]])
+    lr = []
+    for _ in range(300):
+        noise = (rng.standard_normal((3, 2, *k.shape[1:3])) + 1j * rng.standard_normal((3, 2, *k.shape[1:3]))) / 2**0.5
+        lr.append(refine_ml((noise * sigma[None, :, None, None]).reshape(3, 2, -1), model, start, sigma).log_lr[0])
+    rate = np.mean(np.array(lr) > false_alarm_log_lr(0.1, 3, 2))
+    assert 0.1 <= rate < 0.4
+    clean = _signal(t, k, start, [AMPLITUDE])
+    device = refine_ml(clean.reshape(3, 2, -1), model, start, sigma).log_lr[0]
+    assert device > 10 * false_alarm_log_lr(1e-6, 3, 2)
+    with pytest.raises(ValueError, match="p must be"):
+        false_alarm_log_lr(0.0, 3, 2)
 
 
 def _chain(insert_ml: bool = True, tracker: dict | None = None, **ml):
