@@ -1,4 +1,5 @@
 import dataclasses
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -493,12 +494,17 @@ def test_bad_base_names_the_files_and_key(tmp_path, files, where, reason):
 
 
 def test_stage_defaults_are_the_values_the_shipped_chains_measured():
-    """A key the base chain leaves out gets the stage's default, so each default is the shipped, measured value."""
+    """A key the base chain leaves out gets the stage's default, so each default is the shipped, measured value
+    (but for the keys configs/spheres.toml sets itself, `[stage.<name>]`: the spheres' own measured values)."""
     full = read_chain_data(FULL_CHAINS / "spheres.toml")
+    own = tomllib.loads((CONFIGS / "spheres.toml").read_text()).get("stage", {})
+    assert set(own.get("tracker", {})) == {"meas_std_mm", "accel_low_std_mm_s2", "accel_mid_std_mm_s2", "nis_model"}
     stages = {t["name"]: t for t in full["stage"]}
     parsed = dict(parse_chain({"stage": [{"name": n} for n in stages]}, "defaults.toml").stages)
     for name, table in stages.items():
         for key, value in table.items():
+            if key in own.get(name, {}):
+                continue
             if key != "name" and not (name == "echo_product" and key == "echoes"):  # () means every echo
                 got = getattr(parsed[name], key)
                 assert (list(got) if isinstance(got, tuple) else got) == value, (name, key)
