@@ -5,6 +5,10 @@
   history).
 - Lines go out RELIABLE with BLOCK congestion control: under a burst Zenoh's default DROP silently loses
   lines (``smart-client soak --congestion drop`` measures how many), BLOCK back-pressures the scanner side.
+- Every line put while the lines publisher matches no subscriber (Zenoh's matching status, as this session
+  knows it at the put) is counted (:attr:`Streamer.lines_unmatched`, per measurement in
+  :attr:`Streamer.unmatched_by_uid`): Zenoh drops such a put by design, with no error, so a server that is
+  restarting (its subscriber gone, the new one not yet declared) would otherwise lose lines that no one counts.
 - Before the first line the transport is warmed up with a few status queries that carry a 64 KiB payload:
   the first large messages through a fresh Zenoh transport take 5-10 ms each, which would otherwise land on
   the first frame's latency.
@@ -295,6 +299,7 @@ class StreamStats:
     put_ms_max: float = 0.0
     interrupted: bool = False
     headers_sent: int = 0  # headers of new measurements within the stream (looped with new_measurements)
+    lines_unmatched: int = 0  # lines put while no subscriber matched the lines key (dropped by Zenoh, by design)
     last_sent_ns: dict[tuple[int, int], int] = field(default_factory=dict)  # (plane, repetition) -> last line
 
     @property
@@ -342,6 +347,11 @@ class Streamer:
             priority=zenoh.Priority.DATA_HIGH,
             express=express,
         )
+        self.lines_unmatched = 0
+        self.unmatched_by_uid: dict[str, int] = {}
+        # (time_ns, matching) at each put where the matching status differed from the put before
+        self.matching_changes: list[tuple[int, bool]] = []
+        self._matched: bool | None = None
 
     def close(self) -> None:
         self._lines_pub.undeclare()
@@ -426,9 +436,22 @@ class Streamer:
         self._header_pub.put(encode(header))
 
     def publish_line(self, line: ReadoutLine) -> int:
-        """Stamp ``sent_ns``, encode and put one line; return ``sent_ns``."""
+        """Stamp ``sent_ns``, encode and put one line; return ``sent_ns``.
+
+        A put while no subscriber matches the lines key is counted (``lines_unmatched``): Zenoh drops it.
+        """
         sent_ns = time.time_ns()
         payload = encode(dataclasses.replace(line, sent_ns=sent_ns))
+        # The session's own view, read at each put (about 1 us): a subscriber declared or gone elsewhere is
+        # seen here once its declaration has reached this session through the router.
+        matched = bool(self._lines_pub.matching_status.matching)
+        if matched != self._matched:
+            self.matching_changes.append((sent_ns, matched))
+            self._matched = matched
+        if not matched:
+            self.lines_unmatched += 1
+            uid = line.measurement_uid
+            self.unmatched_by_uid[uid] = self.unmatched_by_uid.get(uid, 0) + 1
         self._lines_pub.put(payload)
         return sent_ns
 
@@ -453,6 +476,7 @@ class Streamer:
         if rate is not None and not rate > 0:
             raise ValueError(f"rate must be > 0, got {rate}")
         stats = StreamStats(started_ns=time.time_ns())
+        unmatched_before = self.lines_unmatched
         t_start = t_pace = time.perf_counter()  # the run's start (duration_s) and the pacing's
         t_first: float | None = None
         current: tuple[int, int] | None = None
@@ -495,4 +519,5 @@ class Streamer:
             if on_sent is not None:
                 on_sent(line, sent_ns)
         stats.ended_ns = time.time_ns()
+        stats.lines_unmatched = self.lines_unmatched - unmatched_before
         return stats

@@ -59,6 +59,7 @@ _FIT_CACHE_SIZE = 4096  # fitted traj of repeated lines (a file repeats its traj
 REORDER_FRAMES = 1
 # Completed frames whose received lines are remembered, to tell a late line from a resent copy.
 _DONE_HISTORY = 64
+_MAX_GAPS = 16  # runs of unseen frames listed (all are counted)
 
 
 class LateLine(ProtocolError):
@@ -282,7 +283,7 @@ class FrameAssembler:
         ``lines_stale`` were resent copies), ``lines_rejected`` (contradicts the header, one profile too
         many, a traj that is no radial line, a plane position not its frame's), ``lines_rotated`` (those of them whose
         plane was rotated away from the header's), ``frames_completed``, ``frames_incomplete``,
-        ``frames_tick_mismatch``.
+        ``frames_tick_mismatch``, ``lines_missing`` (lines the completed frames lacked).
     notes : list of AssemblyNote
         Everything learned about the stream so far, in order (see :meth:`take_notes`).
     tick_source : str
@@ -302,6 +303,12 @@ class FrameAssembler:
         self.tick_source = "header" if header.tick_us is not None else "pending"
         self._open: dict[tuple[int, int], _OpenFrame] = {}  # (plane, repetition), in acquisition order
         self._newest: dict[int, int] = {}  # plane -> highest repetition opened
+        self._first: dict[int, int] = {}  # plane -> first (lowest) repetition opened
+        self._opened: Counter[int] = Counter()  # plane -> frames opened (each repetition opens at most once)
+        # (plane, first, last repetition) of the first runs of frames of which no line arrived: repetitions
+        # open in ascending order only (a line of an older one is refused as late), so a repetition skipped
+        # when a newer one opened never got a line here, the whole frame was lost before the server.
+        self.gaps: list[tuple[int, int, int]] = []
         self._done: OrderedDict[tuple[int, int], frozenset[tuple[int, int]]] = OrderedDict()  # recent, received
         self._held: list[_OpenFrame] = []  # closed while the tick is unknown
         self._tr_run: list[int] = []  # stamps of consecutive TRs of whole frames, for the time base
@@ -368,7 +375,12 @@ class FrameAssembler:
                 frame = self._open[key] = _OpenFrame(
                     self.header, idx.slice, idx.repetition, received_ns, line_geometry(line, self.header)
                 )
+                newest = self._newest.get(idx.slice)
+                if newest is not None and idx.repetition > newest + 1 and len(self.gaps) < _MAX_GAPS:
+                    self.gaps.append((idx.slice, newest + 1, idx.repetition - 1))
                 self._newest[idx.slice] = idx.repetition
+                self._first.setdefault(idx.slice, idx.repetition)
+                self._opened[idx.slice] += 1
             if frame.put(line, angle, center, measured, received_ns, self._tr_count):
                 self._tr_count += 1
             self.counters["lines_accepted"] += 1
@@ -395,6 +407,30 @@ class FrameAssembler:
     def open_frames(self) -> list[tuple[int, int]]:
         """``(plane, repetition)`` of every frame being filled, in acquisition order."""
         return list(self._open)
+
+    def line_account(self) -> dict[str, int]:
+        """Lines this measurement should have had against what arrived, over the frames it spanned.
+
+        ``frames_spanned``: per plane, first to newest repetition that opened; ``frames_unseen``: those of
+        which no line arrived; ``lines_expected`` = ``frames_spanned`` x lines per frame;
+        ``lines_missing_in_frames``: lines the completed frames lacked; ``lines_missing_unseen`` = the
+        unseen frames' lines; ``lines_missing`` the two together (the first runs of unseen frames are in
+        :attr:`gaps`). Frames before the first or after the newest that opened cannot be seen here: the
+        sender's count must say those.
+        """
+        per_frame = self.header.profiles_per_frame * self.header.n_echoes
+        spanned = sum(self._newest[pl] - first + 1 for pl, first in self._first.items())
+        unseen = spanned - sum(self._opened.values())
+        in_frames = int(self.counters["lines_missing"])
+        return {
+            "frames_spanned": spanned,
+            "frames_unseen": unseen,
+            "lines_expected": spanned * per_frame,
+            "lines_accepted": int(self.counters["lines_accepted"]),
+            "lines_missing_in_frames": in_frames,
+            "lines_missing_unseen": unseen * per_frame,
+            "lines_missing": in_frames + unseen * per_frame,
+        }
 
     def _refuse_late(self, line: ReadoutLine, key: tuple[int, int]) -> None:
         """Count and refuse a line whose frame has completed (or could only leave out of order)."""
@@ -474,6 +510,7 @@ class FrameAssembler:
         self.counters["frames_completed"] += 1
         if not done.full:
             self.counters["frames_incomplete"] += 1
+            self.counters["lines_missing"] += done.received.size - done.n_lines
         self._learn_time(done)
         self._held.append(done)
         if self.tick_source == "pending" and len(self._held) <= MAX_HELD_FRAMES:

@@ -456,6 +456,7 @@ class MeasurementSession:
                 self.counters.add("lines_bridged")
                 bridge.add_bridged_line(line, received_ns)
                 return
+        self.counters.add("lines_taken")  # every line this session's assembler, backlog or counters got
         if self.state == State.CONFIGURING or (self.state == State.CATCHING_UP and self._backlog):
             self._hold(line, received_ns)
             return
@@ -534,6 +535,40 @@ class MeasurementSession:
             f"measurement ended ({reason})",
             measurement_uid=self.measurement_uid,
             reason=reason,
+        )
+        self._account_lines()
+
+    def _account_lines(self) -> None:
+        """Event ``measurement_lines``: the lines the measurement's frames should have had against those that
+        arrived, so a loss before the server (a whole frame whose lines never reached it) is named, not only
+        the lines missing in frames that did arrive."""
+        account = self.assembler.line_account()
+        c = self.assembler.counters
+        missing = account["lines_missing"]
+        gaps = ", ".join(
+            f"plane {pl} frames {a}-{b}" if b > a else f"plane {pl} frame {a}" for pl, a, b in self.assembler.gaps
+        )
+        self.counters.add("lines_missing_measured", missing)
+        self.counters.add("frames_unseen", account["frames_unseen"])
+        self.events.emit(
+            self.scanner,
+            Level.WARNING if missing else Level.INFO,
+            "measurement_lines",
+            f"measurement {self.measurement_uid}: {self.counters['lines_taken']} lines taken; "
+            f"{account['frames_spanned']} frames spanned, {account['lines_expected']} lines expected, "
+            f"{missing} missing ({account['lines_missing_in_frames']} in frames that arrived, "
+            f"{account['lines_missing_unseen']} of {account['frames_unseen']} frames of which no line arrived"
+            + (f": {gaps}" if gaps else "")
+            + ")",
+            measurement_uid=self.measurement_uid,
+            lines_taken=self.counters["lines_taken"],
+            lines_duplicate=int(c["lines_duplicate"]),
+            lines_stale=int(c["lines_stale"]),
+            lines_rejected=int(c["lines_rejected"]),
+            lines_not_assembled=sum(
+                self.counters[k] for k in ("lines_dropped_configuring", "lines_while_ended", "lines_while_failed")
+            ),
+            **account,
         )
 
     def stop(self, timeout_s: float = 5.0) -> bool:

@@ -530,3 +530,21 @@ def test_assembler_last_flag_on_a_wrong_line_closes_nothing_early():
     done = [(i, f.frame) for i, line in enumerate(lines) for f in asm.add(line, 1)]
     assert done == [(P * 3 - 1, 0), (2 * P * 3 - 1, 1)]  # each at its own last line, whole
     assert asm.counters["frames_incomplete"] == 0 and asm.counters["lines_stale"] == 0
+
+
+def test_assembler_line_account_names_frames_of_which_no_line_arrived():
+    header = _header()
+    asm = FrameAssembler(header)
+    per_frame = P * header.n_echoes
+    for rep in (2, 3, 7, 8, 9, 12):  # joined at frame 2; frames 4-6 and 10-11 never reached it
+        lines = _frame_lines(header, rep)
+        if rep == 8:
+            lines = lines[2:]  # two lines of a frame that did arrive
+        _feed(asm, lines)
+    asm.flush()
+    account = asm.line_account()
+    assert account["frames_spanned"] == 11 and account["frames_unseen"] == 5
+    assert account["lines_expected"] == 11 * per_frame
+    assert account["lines_missing_in_frames"] == 2 and account["lines_missing_unseen"] == 5 * per_frame
+    assert account["lines_missing"] == account["lines_expected"] - account["lines_accepted"]
+    assert asm.gaps == [(0, 4, 6), (0, 10, 11)]

@@ -13,7 +13,7 @@ import pytest
 from server_helpers import anatomical_chain, synthetic_lines, wait_for
 
 from smarttrack.pipelines.assembly import FrameAssembler
-from smarttrack.protocol.messages import AcqFlag
+from smarttrack.protocol.messages import AcqFlag, Level
 from smarttrack.server.events import EventLog
 from smarttrack.server.node import pipeline_processor
 from smarttrack.server.session import (
@@ -78,8 +78,33 @@ def test_session_header_then_lines_processes_every_frame_and_ends(tmp_path):
     assert session.end_reason == "last_in_measurement"
     # Every line arrived while the pipeline was configuring, the last one ends the measurement: the session
     # ends while it catches up, and the worker still processes every frame of the backlog.
-    codes = _codes(events)
-    assert codes == ["session_started", "session_configuring", "session_catching_up", "session_ended"]
+    drained = [e for _, e in events.drain()]
+    codes = [e.code for e in drained]
+    assert codes == [
+        "session_started",
+        "session_configuring",
+        "session_catching_up",
+        "session_ended",
+        "measurement_lines",
+    ]
+    account = drained[-1].context
+    assert account["lines_taken"] == len(lines) == account["lines_expected"] and account["lines_missing"] == 0
+
+
+def test_session_end_names_the_frames_of_which_no_line_arrived(tmp_path):
+    mgr, sink, events = _manager(tmp_path, max_queued_frames=16)
+    header = small_header("m-gap")
+    lines = synthetic_lines(header, 6)
+    lines[-1] = (lines[-1][0], _ended(lines[-1][1]))
+    kept = [(t, ln) for t, ln in lines if ln.idx.repetition not in (2, 3)]  # lost before the server
+    session = mgr.on_header("s0", header)
+    _feed(mgr, "s0", kept)
+    assert wait_for(lambda: (mgr.poll(), session.state == State.ENDED and not session.worker.alive)[1], 20)
+    (account,) = [e for _, e in events.drain() if e.code == "measurement_lines"]
+    per_frame = len(lines) // 6
+    assert account.level == Level.WARNING and "plane 0 frames 2-3" in account.message
+    assert account.context["frames_unseen"] == 2 and account.context["lines_missing"] == 2 * per_frame
+    assert account.context["lines_taken"] == len(kept) == account.context["lines_expected"] - 2 * per_frame
 
 
 def test_session_lines_before_header_are_held_and_tracking_starts_at_next_full_frame(tmp_path):
