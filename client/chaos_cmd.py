@@ -205,8 +205,10 @@ class ChaosLines:
         plan: ChaosPlan,
         publish_header: Callable[[SequenceHeader], None],
         stop: threading.Event,
+        matching: Callable[[], bool | None] = lambda: True,
     ):
         self.source = source
+        self.matching = matching  # whether the last put matched a subscriber (Streamer.matching)
         self.plan = plan
         self.publish_header = publish_header
         self.stop = stop
@@ -224,6 +226,10 @@ class ChaosLines:
         self.n_duplicated = 0
         self.n_reordered_frames = 0
         self.n_sent = 0  # puts, counted by on_sent on the streaming thread
+        # "up" while a server process is up (between the readings of its counters), "restart" from the
+        # reading before a kill to the first reading of the next process; set while the stream is held.
+        self.phase = "up"
+        self.n_sent_by: dict[str, int] = {}  # "<phase>_matched" / "<phase>_unmatched" -> puts
         self.last_sent_ns: dict[tuple[str, int, int], int] = {}  # (uid, plane, repetition) -> last line's sent_ns
         self.headers: list[dict[str, Any]] = []  # what header went out when
 
@@ -243,6 +249,8 @@ class ChaosLines:
 
     def on_sent(self, line: ReadoutLine, sent_ns: int) -> None:
         self.n_sent += 1
+        key = f"{self.phase}_{'matched' if self.matching() else 'unmatched'}"
+        self.n_sent_by[key] = self.n_sent_by.get(key, 0) + 1
         self.last_sent_ns[(line.measurement_uid, line.idx.slice, line.idx.repetition)] = sent_ns
 
     # ------------------------------------------------------------------------------------- the stream
@@ -444,7 +452,7 @@ def _run_stream(
             if not streamer.wait_for_server(60.0):
                 raise RuntimeError(f"no smart-server serves {keys.prefix}/{keys.scanner} (no liveliness token)")
             streamer.warm_up()
-            lines = ChaosLines(source, plan, streamer.publish_header, stop)
+            lines = ChaosLines(source, plan, streamer.publish_header, stop, lambda: streamer.matching)
             # The first header waits for the pipeline (template generation on an empty cache is not a fault).
             first = dataclasses.replace(source.header, measurement_uid=f"{source.header.measurement_uid}-m000")
             streamer.publish_header(first)
@@ -475,12 +483,15 @@ def _run_stream(
             def now_s() -> float:
                 return time.monotonic() - t0
 
-            def snapshot() -> tuple[dict[str, int] | None, int, bool]:
-                """The server's counters and the lines sent, with the stream held and in-flight lines landed."""
+            def snapshot(phase: str) -> tuple[dict[str, int] | None, int, bool]:
+                """The server's counters and the lines sent, with the stream held and in-flight lines landed;
+                the lines after it are counted as sent in ``phase``."""
                 held = lines.hold()
                 try:
                     time.sleep(SETTLE_S)
-                    return _status_counters(streamer.query_status(timeout_s=5.0)), lines.n_sent, held
+                    got = _status_counters(streamer.query_status(timeout_s=5.0)), lines.n_sent, held
+                    lines.phase = phase
+                    return got
                 finally:
                     lines.release()
 
@@ -502,7 +513,7 @@ def _run_stream(
                     entry: dict[str, Any] = {"t_s": now_s(), "kind": fault.kind, **fault.params}
                     rec.faults.append(entry)
                     if fault.kind == "kill":
-                        counters, sent, held = snapshot()
+                        counters, sent, held = snapshot("restart")
                         ep = rec.epochs[-1]
                         ep.end_s, ep.end_sent, ep.end_counters, ep.killed = now_s(), sent, counters, True
                         ep.exact = ep.exact and held
@@ -512,7 +523,7 @@ def _run_stream(
                         server.__enter__()
                         server.wait_ready(300.0)
                         streamer.wait_for_server(30.0)
-                        counters, sent, held = snapshot()
+                        counters, sent, held = snapshot("up")
                         rec.epochs.append(Epoch(server.pid, now_s(), sent, counters or {}, exact=held))
                         entry["restarted_s"] = now_s()
                     elif fault.kind == "stall":
@@ -555,6 +566,7 @@ def _run_stream(
                 "dropped_on_purpose": lines.n_dropped,
                 "duplicated": lines.n_duplicated,
                 "reordered_frames": lines.n_reordered_frames,
+                **{f"sent_{k}": v for k, v in lines.n_sent_by.items()},
             }
             rec.last_sent_ns = dict(lines.last_sent_ns)
             rec.headers = list(lines.headers)
@@ -567,17 +579,29 @@ def _run_stream(
 
 # ---------------------------------------------------------------------------------------------- analysis
 def line_accounting(rec: ChaosRecord) -> dict[str, Any]:
-    """Lines sent vs counted by the server, per server process and in all.
+    """Lines sent vs counted by the server, per server process and in all, every line not counted named.
 
-    ``lost_silently`` = lines sent while a server process was up (between the two readings of its
+    ``lost_in_epochs`` = lines sent while a server process was up (between the two readings of its
     counters) minus what it counted as received (``<scanner>.lines_received``: every sample its subscriber
-    got, malformed or discarded ones included, each of those on a counter of its own).
+    got, malformed or discarded ones included, each of those on a counter of its own). Of those,
+    ``unmatched_while_up`` were put while the scanner's session knew no subscriber on the lines key (Zenoh
+    drops such a put by design); ``lost_silently`` is the rest, which no one names.
+
+    The lines sent during restarts (from the reading before a kill to the first reading of the next
+    process) are split by the same matching status: ``during_restarts.unmatched`` (no subscriber: dropped by
+    Zenoh at the scanner's session), ``during_restarts.to_next_server`` (counted by the new server before
+    its first reading) and ``during_restarts.to_killed_server`` (put while the killed server's subscriber was
+    still declared, before its death reached the scanner's session through the router: they went down the
+    killed process's link). ``explained`` is whether those three add up to what was sent.
     """
     key = f"{rec.scanner}."
     per = []
     in_epochs = counted = 0
     complete = exact = True
-    for ep in rec.epochs:
+    to_next = 0
+    for i, ep in enumerate(rec.epochs):
+        if i > 0:  # a fresh process counts from 0: what it had before its first reading came during the restart
+            to_next += ep.start_counters.get(f"{key}lines_received", 0)
         if ep.end_counters is None or ep.end_sent is None:
             complete = False
             per.append({"pid": ep.pid, "complete": False})
@@ -603,11 +627,23 @@ def line_accounting(rec: ChaosRecord) -> dict[str, Any]:
                 "killed": ep.killed,
                 "lines_sent": sent,
                 "lines_counted": got,
-                "lost_silently": sent - got,
+                "lost": sent - got,
                 "counters": delta,
             }
         )
     sent_total = rec.lines.get("sent", 0)
+    unmatched_up = rec.lines.get("sent_up_unmatched", 0)
+    restart_matched = rec.lines.get("sent_restart_matched", 0)
+    restarts = {
+        "sent": sent_total - in_epochs,
+        "unmatched": rec.lines.get("sent_restart_unmatched", 0),
+        "to_next_server": to_next,
+        "to_killed_server": restart_matched - to_next,
+    }
+    restarts["explained"] = (
+        restarts["sent"] == restarts["unmatched"] + restart_matched and restarts["to_killed_server"] >= 0
+    )
+    lost = in_epochs - counted if complete else None
     return {
         "generated": rec.lines.get("generated", 0),
         "sent": sent_total,
@@ -616,10 +652,31 @@ def line_accounting(rec: ChaosRecord) -> dict[str, Any]:
         "reordered_frames": rec.lines.get("reordered_frames", 0),
         "sent_while_server_up": in_epochs,
         "sent_during_restarts": sent_total - in_epochs,
+        "during_restarts": restarts,
         "counted_by_server": counted,
-        "lost_silently": in_epochs - counted if complete else None,
+        "lost_in_epochs": lost,
+        "unmatched_while_up": unmatched_up,
+        "lost_silently": None if lost is None else lost - unmatched_up,
         "exact": exact,
         "per_server_process": per,
+    }
+
+
+def server_line_accounts(rec: ChaosRecord) -> dict[str, Any]:
+    """What the server's ``measurement_lines`` events (one per measurement that ended) say was missing."""
+    accounts = [r.message.context for r in rec.events if r.message.code == "measurement_lines"]
+    unseen = [
+        {"uid": a.get("measurement_uid"), "frames_unseen": a.get("frames_unseen")}
+        for a in accounts
+        if a.get("frames_unseen")
+    ]
+    return {
+        "measurements": len(accounts),
+        "lines_expected": sum(int(a.get("lines_expected", 0)) for a in accounts),
+        "lines_missing": sum(int(a.get("lines_missing", 0)) for a in accounts),
+        "lines_missing_in_frames": sum(int(a.get("lines_missing_in_frames", 0)) for a in accounts),
+        "frames_unseen": sum(int(a.get("frames_unseen", 0)) for a in accounts),
+        "with_frames_unseen": unseen[:20],
     }
 
 
@@ -817,6 +874,7 @@ def analyze_chaos(rec: ChaosRecord) -> dict[str, Any]:
         },
         "duration_s": (rec.ended_ns - rec.started_ns) / 1e9,
         "lines": lines,
+        "server_line_accounts": server_line_accounts(rec),
         "frames": {
             "sent": frames_sent,
             "posed": len(posed & set(rec.last_sent_ns)),
@@ -857,6 +915,8 @@ def format_chaos(report: dict[str, Any]) -> str:
         report["server_rss"],
     )
 
+    rs, sa = ln["during_restarts"], report["server_line_accounts"]
+
     def f(v, fmt=".1f"):
         return "-" if v is None else format(v, fmt)
 
@@ -867,7 +927,17 @@ def format_chaos(report: dict[str, Any]) -> str:
         f"duplicated {ln['duplicated']}, {ln['reordered_frames']} frames reordered); sent while a server was up "
         f"{ln['sent_while_server_up']}, counted by the server {ln['counted_by_server']}, during restarts "
         f"{ln['sent_during_restarts']}" + ("" if ln["exact"] else " (a reading raced lines in flight: not exact)"),
-        f"lines lost silently: {ln['lost_silently']}",
+        "during restarts: "
+        + (
+            f"{rs['unmatched']} put with no subscriber matching (dropped by Zenoh), {rs['to_next_server']} counted "
+            f"by the next server before its first reading, {rs['to_killed_server']} routed to the killed server"
+            + ("" if rs["explained"] else " (do not add up)")
+        ),
+        f"lines lost while a server was up: {ln['lost_in_epochs']}, of them {ln['unmatched_while_up']} put with no "
+        f"subscriber matching; lost silently: {ln['lost_silently']}",
+        f"server's measurement_lines: {sa['measurements']} measurements, {sa['lines_missing']} of "
+        f"{sa['lines_expected']} lines missing ({sa['lines_missing_in_frames']} in frames that arrived, "
+        f"{sa['frames_unseen']} frames of which no line arrived)",
         f"frames: {report['frames']['posed']}/{report['frames']['sent']} posed, "
         f"{report['frames']['measurements']} measurements",
         f"tracking reports > {TRACKING_OFF_MM:g} mm from a true device: {it['tracking_off_2mm']} of "

@@ -391,6 +391,19 @@ def analyze(result: LiveResult, keys: ScannerKeys, warmup_s: float) -> dict[str,
         "lines": {
             "received_by_server": received,
             "lost": None if received is None else stats.lines_sent - received,
+            # of them, put while no subscriber matched the lines key (Zenoh drops those, by design)
+            "put_with_no_subscriber": stats.lines_unmatched,
+            # what the server's measurement_lines events (one per measurement that ended) found missing
+            "missing_by_measurement_accounts": sum(
+                int(r.message.context.get("lines_missing", 0))
+                for r in result.events
+                if r.message.code == "measurement_lines"
+            ),
+            "frames_unseen_by_server": sum(
+                int(r.message.context.get("frames_unseen", 0))
+                for r in result.events
+                if r.message.code == "measurement_lines"
+            ),
             "discarded_by_server_fifo": delta("inbound_overflow"),
             "malformed": delta("lines_malformed"),
             "missing_in_frames": missing,

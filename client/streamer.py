@@ -353,6 +353,11 @@ class Streamer:
         self.matching_changes: list[tuple[int, bool]] = []
         self._matched: bool | None = None
 
+    @property
+    def matching(self) -> bool | None:
+        """Whether a subscriber matched the lines key at the last put (None before the first)."""
+        return self._matched
+
     def close(self) -> None:
         self._lines_pub.undeclare()
         self._header_pub.undeclare()

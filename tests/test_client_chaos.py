@@ -113,7 +113,15 @@ def test_chaos_soak_short_dense_run_reports_consistent_accounting(tmp_path, smal
     assert ln["exact"] and all(p["exact"] for p in per)  # the stream was held at every reading
     assert sum(p["lines_sent"] for p in per) == ln["sent_while_server_up"] > 0
     assert sum(p["lines_counted"] for p in per) == ln["counted_by_server"] > 0
-    assert ln["lost_silently"] == ln["sent_while_server_up"] - ln["counted_by_server"]
+    assert ln["lost_in_epochs"] == ln["sent_while_server_up"] - ln["counted_by_server"]
+    assert ln["lost_silently"] == ln["lost_in_epochs"] - ln["unmatched_while_up"]
+    # Every line sent during the restart is named: dropped by Zenoh for want of a subscriber, counted by the
+    # next server before its first reading, or put down the killed server's link.
+    rs = ln["during_restarts"]
+    assert rs["sent"] == ln["sent_during_restarts"] > 0 and rs["explained"]
+    assert rs["unmatched"] > 0  # the server was down for longer than its death took to reach the scanner
+    sa = r["server_line_accounts"]
+    assert sa["measurements"] >= 1 and sa["lines_missing"] <= sa["lines_expected"]
     assert {"stall_callback", "flood", "burst", "te_change"} <= set(r["faults"])
     assert len({p["pid"] for p in r["server_rss"]["per_server_process"]}) == 2
     assert r["server_rss"]["max_mib"] > 10
@@ -128,6 +136,6 @@ def test_chaos_soak_short_dense_run_reports_consistent_accounting(tmp_path, smal
     assert len(r["header_to_pose_s"]["new_measurement"]) >= 1
     assert set(r["goals"]) == {"lines_lost_silently==0", "tracking_off_2mm==0", "silent_identity_changes==0"}
     text = (out / "report.txt").read_text()
-    assert "lines lost silently" in text and text in proc.stdout
+    assert "lost silently: " in text and "during restarts: " in text and text in proc.stdout
     for name in ("faults.jsonl", "server_rss.csv", "server_rss.png", "server.log", "router.log"):
         assert (out / name).stat().st_size > 0, name
