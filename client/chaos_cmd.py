@@ -55,6 +55,7 @@ import zenoh
 from smarttrack.protocol import keys as keyspace
 from smarttrack.protocol.keys import ScannerKeys
 from smarttrack.protocol.messages import DeviceState, ReadoutLine, SequenceHeader, Status
+from smarttrack.server.memory import freeze_long_lived
 from smarttrack.transport.signals import stop_on_signals
 from smarttrack.transport.zenoh_config import add_zenoh_arguments
 
@@ -483,13 +484,17 @@ def _run_stream(
             def now_s() -> float:
                 return time.monotonic() - t0
 
+            settle: list[float] = []  # s each reading waited for the server's line count to stop growing
+
             def snapshot(phase: str) -> tuple[dict[str, int] | None, int, bool]:
                 """The server's counters and the lines sent, with the stream held and in-flight lines landed;
                 the lines after it are counted as sent in ``phase``."""
                 held = lines.hold()
                 try:
                     time.sleep(SETTLE_S)
-                    got = _status_counters(streamer.query_status(timeout_s=5.0)), lines.n_sent, held
+                    status, settle_s = streamer.settled_status()
+                    settle.append(settle_s)
+                    got = _status_counters([status] if status else []), lines.n_sent, held
                     lines.phase = phase
                     return got
                 finally:
@@ -556,7 +561,9 @@ def _run_stream(
             time.sleep(2.0)
             rec.ended_ns = time.time_ns()
             ep = rec.epochs[-1]
-            ep.end_counters = _status_counters(streamer.query_status(timeout_s=5.0))
+            status, settle_s = streamer.settled_status()
+            settle.append(settle_s)
+            ep.end_counters = _status_counters([status] if status else [])
             ep.end_s, ep.end_sent = now_s(), lines.n_sent
             for r in collector.take():
                 getattr(rec, r.topic).append(r)
@@ -571,6 +578,7 @@ def _run_stream(
             rec.last_sent_ns = dict(lines.last_sent_ns)
             rec.headers = list(lines.headers)
             rec.faults.append({"t_s": now_s(), "kind": "end", "held_s": lines.held_s})
+            rec.lines["count_settled_max_s"] = round(max(settle, default=0.0), 2)
     finally:
         if stalled is not None:
             stalled[0].close()
@@ -658,6 +666,7 @@ def line_accounting(rec: ChaosRecord) -> dict[str, Any]:
         "unmatched_while_up": unmatched_up,
         "lost_silently": None if lost is None else lost - unmatched_up,
         "exact": exact,
+        "count_settled_max_s": rec.lines.get("count_settled_max_s"),
         "per_server_process": per,
     }
 
@@ -934,7 +943,8 @@ def format_chaos(report: dict[str, Any]) -> str:
             + ("" if rs["explained"] else " (do not add up)")
         ),
         f"lines lost while a server was up: {ln['lost_in_epochs']}, of them {ln['unmatched_while_up']} put with no "
-        f"subscriber matching; lost silently: {ln['lost_silently']}",
+        f"subscriber matching; lost silently: {ln['lost_silently']} (each reading waited until the server's line "
+        f"count stopped growing: at most {f(ln.get('count_settled_max_s'), '.1f')} s)",
         f"server's measurement_lines: {sa['measurements']} measurements, {sa['lines_missing']} of "
         f"{sa['lines_expected']} lines missing ({sa['lines_missing_in_frames']} in frames that arrived, "
         f"{sa['frames_unseen']} frames of which no line arrived)",
@@ -1019,6 +1029,9 @@ def run(args: argparse.Namespace) -> int:
     source = scenario_source(
         args.scenario, n_frames=args.frames, seed=args.seed, small=args.small, cache_dir=args.streams_dir
     )
+    # This process is scanner and navigation client: a full collection scanning the imports and the stream
+    # in memory would hold back both the lines and the poses' receive times (smarttrack.server.memory).
+    freeze_long_lived()
     print(f"chaos soak for {plan.duration_s:.0f} s through smart-router; logs in {out}", file=sys.stderr)
     try:
         rec = run_chaos(args, source, plan, out, stop)

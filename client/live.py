@@ -196,6 +196,7 @@ class LiveResult:
     status_after: Status | None = None
     rss: list[tuple[float, int]] = field(default_factory=list)
     configured: bool = False
+    settle_s: float = 0.0  # how long the server's line count took to stop growing after the stream
 
 
 def _still_preparing(events: list[Received]) -> bool:
@@ -324,8 +325,7 @@ def run_live(
                     time.sleep(0.05)
                 absorb(collector.take())
                 result.rss = list(rss.samples)
-            after = streamer.query_status()
-            result.status_after = after[0] if after else None
+            result.status_after, result.settle_s = streamer.settled_status()
     finally:
         collector.close()
     return result
@@ -391,6 +391,7 @@ def analyze(result: LiveResult, keys: ScannerKeys, warmup_s: float) -> dict[str,
         "lines": {
             "received_by_server": received,
             "lost": None if received is None else stats.lines_sent - received,
+            "count_settled_s": round(result.settle_s, 2),
             # of them, put while no subscriber matched the lines key (Zenoh drops those, by design)
             "put_with_no_subscriber": stats.lines_unmatched,
             # what the server's measurement_lines events (one per measurement that ended) found missing

@@ -391,6 +391,30 @@ class Streamer:
                     log.warning("undecodable status reply: %s", exc)
         return out
 
+    def settled_status(self, max_s: float = 15.0, quiet_s: float = 1.0) -> tuple[Status | None, float]:
+        """The first server's status once its count of this scanner's lines stopped growing for ``quiet_s``
+        (at most ``max_s``), and the s that took.
+
+        Lines still queued on their way (in Zenoh's queues and the sockets of scanner, router and server, a
+        few MiB when a loaded server reads late) are neither received nor lost: read too early, they look
+        lost. A count that no longer grows has every line that will ever arrive.
+        """
+        key = f"{self.keys.scanner}.lines_received"
+        t0 = time.monotonic()
+        last: Status | None = None
+        last_n, steady_since = -1, t0
+        while True:
+            replies = self.query_status(timeout_s=5.0)
+            now = time.monotonic()
+            if replies:
+                n = replies[0].counters.get(key, 0)
+                if n != last_n:
+                    last_n, steady_since = n, now
+                last = replies[0]
+            if now - steady_since >= quiet_s or now - t0 >= max_s:
+                return last, now - t0
+            time.sleep(0.25)
+
     def warm_up(self) -> None:
         """Push a few 64 KiB queries through the transport so the first lines do not pay its set-up."""
         blob = bytes(WARMUP_PAYLOAD_BYTES)
