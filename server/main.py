@@ -190,6 +190,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     from smarttrack.pipelines.chain import ChainConfigError, load_chain
 
     from .configure import PipelineFactory, prepare, read_header_file
+    from .memory import freeze_long_lived
     from .node import ServerNode
     from .prometheus import MetricsServer, ServerMetrics
     from .session import SessionSettings
@@ -268,6 +269,9 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
             slow_consumer_kib=args.slow_consumer_kib,
         )
         node.start()
+        # What start-up built lives as long as the process: out of the collector's way (server.memory).
+        frozen, ms = freeze_long_lived()
+        log.info("froze %d long-lived objects for the garbage collector in %.0f ms", frozen, ms)
         log.info(
             "smart-server ready: chain %s, serving %s/%s, zenoh id %s",
             chain.name,

@@ -19,7 +19,7 @@ import time
 
 log = logging.getLogger(__name__)
 
-__all__ = ["limit_malloc_arenas", "release_free_memory"]
+__all__ = ["freeze_long_lived", "limit_malloc_arenas", "release_free_memory"]
 
 M_ARENA_MAX = -8  # glibc's mallopt parameter (malloc.h)
 
@@ -72,3 +72,20 @@ def release_free_memory() -> float:
     ms = (time.perf_counter() - t0) * 1e3
     log.debug("released free memory in %.1f ms", ms)
     return ms
+
+
+def freeze_long_lived() -> tuple[int, float]:
+    """Collect, then move every object alive now into the permanent generation; (objects frozen, ms).
+
+    A process that has imported numpy, scipy, Zenoh and the pipelines tracks about 100 000 container
+    objects, and every full (generation 2) collection scans them all while holding the GIL: measured in
+    the server of a chaos soak on the loaded 2-core machine, gen-2 pauses of 90-430 ms, the longest
+    inside a 647 ms pose gap; ``gc.collect()`` of such a process took 140-200 ms there. Frozen objects are
+    never scanned again (nor collected: only what is alive for good, the imports and what start-up built,
+    should be frozen; objects freed by reference counting are freed as before). Called once, when start-up
+    is done.
+    """
+    t0 = time.perf_counter()
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count(), (time.perf_counter() - t0) * 1e3
