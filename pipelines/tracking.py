@@ -209,6 +209,12 @@ class TrackerSettings:
     slab_margin_mm: float = param(
         10.0, "divergence: lost when farther than half the slice thickness plus this from the frame's plane (mm)"
     )
+    slab_support_margin_mm: float = param(
+        2.0,
+        "support: a frame's candidates may update a device only while its prediction lies within half the "
+        "slice thickness plus this of the frame's plane; beyond, the slab that frame excites does not hold the "
+        "device, and what it detects there is something else (mm)",
+    )
     constellation_jump_mm: float = param(
         5.0,
         "identity: when one displacement longer than this puts more devices on candidates than their "
@@ -247,6 +253,11 @@ class TrackerSettings:
         check(self.nis_window >= 1, "nis_window", f"must be >= 1, got {self.nis_window}")
         check(0 < self.nis_p < 0.5, "nis_p", f"must be in (0, 0.5), got {self.nis_p}")
         check(self.slab_margin_mm >= 0, "slab_margin_mm", f"must be >= 0, got {self.slab_margin_mm}")
+        check(
+            self.slab_support_margin_mm >= 0,
+            "slab_support_margin_mm",
+            f"must be >= 0, got {self.slab_support_margin_mm}",
+        )
         check(
             self.constellation_accel_mm_s2 >= 0,
             "constellation_accel_mm_s2",
@@ -643,6 +654,11 @@ class Track:
         self.state = DeviceState.TRACKING
         self.n_missed = 0
         self.score = 0.0
+        # Planes whose slab its prediction left (their candidates do not support it; events once), with the
+        # frames of that plane in a row it was out, and the last (|offset|, limit) mm. Kept over a reset: a
+        # device re-found by one plane is still out of the other's slab.
+        self.out_of_slab: dict[PlaneGeometry, int] = {}
+        self.out_of_slab_mm = (0.0, 0.0)
         self.reset(position_mm, time_s)
 
     def reset(self, position_mm: np.ndarray, time_s: float) -> None:
@@ -790,8 +806,10 @@ class TrackEvent:
     """Something a :class:`Tracker` step changed.
 
     ``code``: ``"track_lost"`` (not seen for too long), ``"track_diverged"`` (a divergence check failed;
-    ``context["check"]`` names it: ``nis``, ``speed``, ``acceleration``, ``fov`` or ``slab``),
-    ``"track_reacquired"`` (a lost device found again, identity kept) or ``"identity_reset"`` (identities that
+    ``context["check"]`` names it: ``nis``, ``speed``, ``acceleration``, ``fov``, ``slab`` or ``slab_support``),
+    ``"track_reacquired"`` (a lost device found again, identity kept), ``"track_out_of_slab"`` /
+    ``"track_in_slab"`` (its prediction left / re-entered the slab of a frame's plane, whose candidates do
+    not support it meanwhile) or ``"identity_reset"`` (identities that
     cannot be guaranteed got new ids; ``context["old_ids"]`` / ``["new_ids"]`` list them, comma separated, in
     the same order). ``track_id`` is the device's id, None for an event about several.
     """
@@ -981,6 +999,7 @@ class Tracker:
             gated = ((maha <= cfg.gate_sigma) | (dist_mm <= cfg.gate_min_mm)) & self._reachable(
                 live, cand, geometry, time_s
             )
+            gated &= self._in_slab(live, stack.x[:, :3], geometry, events)[:, None]
             pairs = assign(cost, gated)
             ambiguous = self.ambiguous(nll, gated, pairs, self._device_like(scores))
             self._update(stack, pairs, innov, scores, h)
@@ -1004,10 +1023,13 @@ class Tracker:
                     self.next_id += 1
                     t.state = DeviceState.REACQUIRED
                 else:
-                    t.state = DeviceState.TRACKING
+                    # Out of another plane's slab, the axis that plane measured goes unmeasured: not confident.
+                    t.state = DeviceState.COASTING if t.out_of_slab else DeviceState.TRACKING
                 continue
             t.coast()
             failed = self._outside(t, geometry)
+            if failed is None and t.out_of_slab.get(geometry, 0) > cfg.max_coast_frames:
+                failed = ("slab_support", *t.out_of_slab_mm)
             if failed is not None:
                 events.append(self._diverged(t, *failed))
             elif t.n_missed > cfg.max_coast_frames:
@@ -1019,6 +1041,10 @@ class Tracker:
         for t in lost:
             t.n_missed += 1
             t.score = 0.0
+        # A device lost out of a plane's slab is not re-found until that plane moves: this plane cannot place
+        # it alone (the axis only the other measures drifts: a needle bending out of the sagittal plane), and
+        # what the plane it left still detects is something else (the shaft).
+        lost = [t for t in lost if not self._out_of_a_slab(t, geometry)]
         if lost and len(cand):
             # Candidates whose device is proven this frame (an unambiguous, checked update): the only ones
             # a lost device's identity may be argued by elimination against.
@@ -1149,6 +1175,63 @@ class Tracker:
     def _device_like(self, scores: np.ndarray) -> np.ndarray:
         """Which candidates score like a device (the re-acquisition threshold of the reference score)."""
         return scores >= self.settings.reacquire_min_score * self.reference_score
+
+    def _in_slab(
+        self, tracks: list[Track], pos_mm: np.ndarray, geometry: PlaneGeometry, events: list[TrackEvent]
+    ) -> np.ndarray:
+        """(n_tracks,) whether each predicted position ``(n_tracks, 3)`` scanner mm lies in the frame's slab
+        (half the slice thickness plus ``slab_support_margin_mm``), so that a candidate there can be it.
+
+        With two planes the through-plane position of one is measured in the other: a needle tip that left
+        the coronal slab fades from the coronal frames, whose candidates are then the shaft or noise 10-30 mm
+        away (measured, client/follow_bench.py without plane following). A device that leaves a slab gets
+        ``track_out_of_slab`` once (``track_in_slab`` when it is back). While it is out of a slab, the axis
+        that plane measured is not measured at all, so the device is never ``tracking`` (another plane's
+        update makes it ``coasting``), and after more than ``max_coast_frames`` frames of such a plane in a
+        row it is lost (``track_diverged``, check ``slab_support``), and not re-found until that plane moves
+        (:meth:`_out_of_a_slab`). One plane alone never measures the
+        through-plane position, so its prediction stays in the slab and nothing changes.
+        """
+        if self.slice_thickness_mm is None or not tracks:
+            return np.ones(len(tracks), dtype=bool)
+        plane = self._plane(geometry)
+        off = (pos_mm - plane.origin) @ plane.slice_dir
+        limit = self.slice_thickness_mm / 2 + self.settings.slab_support_margin_mm
+        inside = np.abs(off) <= limit
+        for t, ok, o in zip(tracks, inside.tolist(), off.tolist(), strict=True):
+            if not ok:
+                t.out_of_slab_mm = (abs(float(o)), float(limit))
+                t.out_of_slab[geometry] = t.out_of_slab.get(geometry, 0) + 1
+            if not ok and t.out_of_slab[geometry] == 1:
+                events.append(
+                    TrackEvent(
+                        "track_out_of_slab",
+                        t.id,
+                        f"device {t.id} is {abs(o):.1f} mm from the frame's plane, outside its slab "
+                        f"({limit:.1f} mm): that plane's candidates no longer support it",
+                        {"offset_mm": round(float(o), 2), "limit_mm": round(float(limit), 2)},
+                    )
+                )
+            elif ok and geometry in t.out_of_slab:
+                del t.out_of_slab[geometry]
+                events.append(
+                    TrackEvent(
+                        "track_in_slab",
+                        t.id,
+                        f"device {t.id} is back in the frame's slab ({abs(o):.1f} mm from its plane)",
+                        {"offset_mm": round(float(o), 2)},
+                    )
+                )
+        return inside
+
+    @staticmethod
+    def _out_of_a_slab(t: Track, geometry: PlaneGeometry) -> bool:
+        """Whether ``t`` was last out of a plane's slab; a plane that has since moved (``geometry`` has its
+        orientation and another position: a new prescription) no longer counts."""
+        for g in list(t.out_of_slab):
+            if g != geometry and np.allclose(g.slice_dir, geometry.slice_dir):
+                del t.out_of_slab[g]
+        return bool(t.out_of_slab)
 
     def _reachable(self, tracks: list[Track], cand: np.ndarray, geometry: PlaneGeometry, time_s: float) -> np.ndarray:
         """(n_tracks, K) whether a device could have moved from its last good position to each candidate

@@ -262,7 +262,7 @@ class TrackerStage(Stage):
             cov = frame.outputs["candidates_cov_mm2"] if self._fisher else None
             steps = self.tracker.step(frame.time_s, geometry, measured, cands.values, coupling, cov)
             for e in steps:
-                level = Level.INFO if e.code == "track_reacquired" else Level.WARNING
+                level = Level.INFO if e.code in ("track_reacquired", "track_in_slab") else Level.WARNING
                 where = {} if e.track_id is None else {"device": e.track_id}
                 events.append(
                     event(level, e.code, e.message, **where, **e.context, frame=frame.frame, plane=frame.plane)

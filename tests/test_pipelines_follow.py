@@ -263,9 +263,10 @@ def _dual_plane_track(tips_mm, outliers, seed=3):
 @pytest.mark.parametrize("replace_true", [False, True], ids=["extra_peak", "replaced_peak"])
 def test_injected_detection_outliers_do_not_make_the_planes_jump(replace_true):
     n = 120
-    # The tip advances 1 mm/s through the coronal slab (y) and 0.5 mm/s through the sagittal one (x); the
-    # tracker's planes stay where they are (nothing here honours a request), so it stays within their reach.
-    tips = [(0.5 * r * FRAME_S, 1.0 * r * FRAME_S, 5.0) for r in range(n)]
+    # The tip advances 0.7 mm/s through the coronal slab (y) and 0.5 mm/s through the sagittal one (x); the
+    # tracker's planes stay where they are (nothing here honours a request), so it stays within their slabs
+    # (7.5 mm half-thickness, plus the tracker's support margin): candidates outside would not support it.
+    tips = [(0.5 * r * FRAME_S, 0.7 * r * FRAME_S, 5.0) for r in range(n)]
     rng = np.random.default_rng(11)
     outliers = [None] * n
     for r in rng.choice(np.arange(5, n), size=15, replace=False):
@@ -288,7 +289,7 @@ def test_injected_detection_outliers_do_not_make_the_planes_jump(replace_true):
         assert np.abs(np.diff(np.concatenate([[0.0], pos]))).max() <= 3.0 + 1e-9
         assert np.abs(pos - truth).max() < 1.5, (plane, np.abs(pos - truth).max())
     # And the planes kept up: the last request of the coronal plane is within the dead band of the tip.
-    assert abs(moves[0][-1][1] - tips[-1][1]) < 1.5 + 1.0 * 0.5
+    assert abs(moves[0][-1][1] - tips[-1][1]) < 1.5 + 0.7 * 0.5
     # Frames the outliers made coast (or, three in a row, lose the device) asked for nothing.
     assert all(poses[r].state == DeviceState.TRACKING for plane in (0, 1) for r, _, _ in moves[plane])
     assert any(p.state != DeviceState.TRACKING for p in poses) == replace_true

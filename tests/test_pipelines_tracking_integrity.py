@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from smarttrack.pipelines.tracking import Tracker, TrackerSettings
-from smarttrack.protocol.messages import CORONAL, DeviceState
+from smarttrack.protocol.messages import CORONAL, SAGITTAL, DeviceState
+from smarttrack.simulation.sequence import small_header
 
 DT_S = 0.1
 
@@ -278,3 +279,33 @@ def test_a_displacement_smooth_motion_can_make_over_a_gap_is_no_constellation_ju
     # accelerating (0.5 x 200 mm/s^2 x 0.25 s^2 = 25 mm on top of 5 mm); the identity check judges it.
     events = _follow(tracker, lambda t: _CONSTELLATION_UV + _JUMP_UV, [1.9])
     assert "constellation_jump" not in [e.code for e in events]
+
+
+def test_a_tip_that_leaves_the_coronal_slab_is_never_tracking_from_what_that_plane_still_detects():
+    # Dual plane, fixed planes: the tip advances 2 mm/s through the coronal slab (y) and leaves it (7.5 mm half
+    # thickness) after about 4 s; the coronal frames then detect the shaft where it crosses the plane, 15 mm
+    # below the tip, as the needle-insertion scenario does without plane following. The sagittal frames see
+    # the tip, whose x (measured in the coronal plane only) drifts 1 mm/s: the needle bends.
+    header = small_header("slab-leave", planes=(CORONAL, SAGITTAL))
+    tracker = Tracker(TrackerSettings(), 1, 1.2, fov_mm=header.fov_mm, slice_thickness_mm=header.slice_thickness_mm)
+    rng = np.random.default_rng(5)
+    reports, codes = [], []
+    for r in range(120):
+        t = r * 0.1
+        tip = np.array([1.0 * t, 2.0 * t, 5.0 + 0.5 * t])
+        geometry = header.planes[r % 2]
+        seen = tip if r % 2 or abs(tip[1]) <= 7.5 else tip + np.array([0.0, -tip[1], -15.0])  # the shaft
+        cand = geometry.to_plane_mm(seen) + rng.normal(0, 0.15, 2)
+        if r == 0:
+            tracker.initialize(geometry.to_scanner_mm(cand[None]), np.array([1.0]), t)
+            continue
+        codes += [e.code for e in tracker.step(t, geometry, cand[None], np.array([1.0]))]
+        tr = tracker.tracks[0]
+        reports.append((tr.state, float(np.linalg.norm(tr.position_mm - tip))))
+    tracking = [err for state, err in reports if state == DeviceState.TRACKING]
+    assert len(tracking) > 40 and max(tracking) < 2.0  # tracking while the tip was in both slabs, and only then
+    assert max(err for state, err in reports if state == DeviceState.COASTING) < 3.0
+    assert "track_out_of_slab" in codes and "track_diverged" in codes  # named, then lost
+    # Lost for good: neither the sagittal plane alone nor the coronal one (which sees the shaft) re-finds it.
+    first_lost = next(i for i, (state, _) in enumerate(reports) if state == DeviceState.LOST)
+    assert all(state == DeviceState.LOST for state, _ in reports[first_lost:])
