@@ -127,6 +127,10 @@ class ConsumerMonitor:
         A link holding more than this in its socket's send queue ...
     n_polls : int
         ... for this many polls in a row is slow.
+    counts_missed : bool
+        Whether ``counters`` count the outputs put (``output_puts.<kind>``, the server's publishers): then
+        ``slow_consumer_cleared`` says what the consumer missed. A router (``smart-router``) forwards
+        without counting: False, and the event says so.
     """
 
     def __init__(
@@ -138,6 +142,7 @@ class ConsumerMonitor:
         interval_s: float = 0.5,
         send_queue_kib: int = DEFAULT_SEND_QUEUE_KIB,
         n_polls: int = 3,
+        counts_missed: bool = True,
     ):
         if interval_s <= 0 or send_queue_kib < 1 or n_polls < 1:
             raise ValueError(
@@ -151,6 +156,7 @@ class ConsumerMonitor:
         self.interval_s = interval_s
         self.send_queue_bytes = send_queue_kib * 1024
         self.n_polls = n_polls
+        self.counts_missed = counts_missed
         self._suspects: dict[tuple[str, str], _Suspect] = {}
         self._unknown_polls = 0
         self._last_slow_poses = 0
@@ -218,7 +224,7 @@ class ConsumerMonitor:
             s = self._suspects.pop(key)
             if s.slow:
                 self._cleared(s, "disconnected", now)
-        if queues is None:  # on a loaded host single puts are slow now and then: only a fallback
+        if queues is None and self.counts_missed:  # slow puts are a fallback for a server's own publishers
             self._check_unknown(now)
 
     def _detected(self, s: _Suspect, tx: int, now: float) -> None:
@@ -237,6 +243,19 @@ class ConsumerMonitor:
         )
 
     def _cleared(self, s: _Suspect, why: str, now: float) -> None:
+        if not self.counts_missed:
+            self._emit(
+                Level.INFO,
+                "slow_consumer_cleared",
+                f"subscriber {s.zid} at {s.remote} {why} after {now - s.since_s:.1f} s; what it missed is "
+                f"not counted here (a router forwards, it does not count outputs)",
+                zid=s.zid,
+                remote=s.remote,
+                reason=why,
+                slow_s=round(now - s.since_s, 1),
+                peak_send_queue_kib=s.peak_kib,
+            )
+            return
         counts = self._slow_counts("output_puts")
         missed = {k: max(0, counts[k] - s.slow_at_start.get(k, 0)) for k in OUTPUT_KINDS}
         for k, v in missed.items():

@@ -12,6 +12,13 @@ them. ``zenohd`` started with the same listen endpoints does the same job.
 
 Logs ``smart-router ready`` with its Zenoh id and endpoints, serves until SIGINT or SIGTERM, exits 0; an
 endpoint it cannot listen on exits 1.
+
+A subscriber that stops reading behind this router fills the router's socket to it, not the server's: the
+server's link to the router drains as usual (the router drops DROP outputs for the full transport only), so
+the server's consumer monitor cannot see it. The router watches its own links the same way
+(``smarttrack.server.consumers``, ``--slow-consumer-kib``; 0 turns it off) and publishes ``slow_consumer``
+/ ``slow_consumer_cleared`` on ``<prefix>/_router/events``, naming the subscriber's Zenoh id and address;
+what it missed is counted by no one (the server counts its puts, not per subscriber behind a router).
 """
 
 from __future__ import annotations
@@ -37,6 +44,13 @@ def build_parser(prog: str = "smart-router") -> argparse.ArgumentParser:
 def add_router_arguments(p: argparse.ArgumentParser) -> None:
     """The router's options: the shared Zenoh ones with the server's defaults (router on tcp/127.0.0.1:7447)."""
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR (default: %(default)s)")
+    p.add_argument("--prefix", default="smart", help="key prefix of the router's events (default: %(default)s)")
+    p.add_argument(
+        "--slow-consumer-kib",
+        type=int,
+        default=256,
+        help="a link whose send queue holds more than this for 3 polls is a slow consumer (0: do not watch)",
+    )
     # The "server" role's defaults are a router's: mode router, listening on the default endpoint.
     add_zenoh_arguments(p, "server")
 
@@ -62,10 +76,52 @@ def serve(args: argparse.Namespace, stop: threading.Event) -> int:
     with session:
         endpoints = json.loads(conf.get_json("listen/endpoints"))
         log.info("smart-router ready: zenoh id %s, listening on %s", session.info.zid(), endpoints)
-        stop.wait()
+        if args.slow_consumer_kib > 0:
+            watch_consumers(session, args.prefix, args.slow_consumer_kib, stop)
+        else:
+            stop.wait()
         log.info("shutting down")
     log.info("stopped")
     return 0
+
+
+ROUTER_NAMESPACE = "_router"  # <prefix>/_router/events: the router's own events
+
+
+def watch_consumers(session, prefix: str, send_queue_kib: int, stop: threading.Event, interval_s: float = 0.5) -> None:
+    """Until ``stop``: name subscribers whose link from this router does not drain, on the router's events key."""
+    import zenoh
+
+    from smarttrack.protocol.codec import encode
+    from smarttrack.protocol.keys import ENCODING
+    from smarttrack.server.consumers import ConsumerMonitor
+    from smarttrack.server.events import EventLog
+    from smarttrack.server.metrics import Counters
+
+    events = EventLog()
+    monitor = ConsumerMonitor(
+        session,
+        Counters(),
+        events,
+        lambda: [ROUTER_NAMESPACE],
+        interval_s=interval_s,
+        send_queue_kib=send_queue_kib,
+        counts_missed=False,
+    )
+    pub = session.declare_publisher(
+        f"{prefix}/{ROUTER_NAMESPACE}/events",
+        encoding=ENCODING,
+        congestion_control=zenoh.CongestionControl.DROP,
+        express=True,
+    )
+    monitor.start()
+    try:
+        while not stop.wait(interval_s):
+            for _, event in events.drain():
+                pub.put(encode(event))
+    finally:
+        monitor.close()
+        pub.undeclare()
 
 
 def main(argv: list[str] | None = None) -> int:
