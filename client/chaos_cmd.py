@@ -777,14 +777,22 @@ def tracking_integrity(rec: ChaosRecord) -> dict[str, Any]:
 
 
 def pose_gaps(rec: ChaosRecord, top: int = 5) -> dict[str, Any]:
-    """Gaps between consecutive poses here; those spanning a kill are the restarts, the rest count."""
-    t = np.asarray(sorted(r.received_ns for r in rec.poses), dtype=np.int64)
-    if len(t) < 2:
+    """Gaps between consecutive poses here; those spanning a kill are the restarts, the rest count.
+
+    Each of the longest says what was going on (faults, headers) and where the time went, from the pose that
+    ended it: ``frames_between`` (frames of that stream skipped: dropped or not posed), ``lines_sent_gap_ms``
+    (between the last lines of the two frames at the scanner side: a late scanner), ``server_wait_ms`` (its
+    last line received -> published, less processing: held while configuring, queued), ``processing_ms``
+    and ``delivery_ms`` (published -> received here).
+    """
+    poses = sorted(rec.poses, key=lambda r: r.received_ns)
+    if len(poses) < 2:
         return {"longest_outside_restarts_ms": None, "restarts": [], "longest": []}
     kills = np.asarray(rec.kills_ns, dtype=np.int64)
     gaps = []
     restarts = []
-    for a, b in zip(t[:-1], t[1:], strict=True):
+    for pa, pb in zip(poses[:-1], poses[1:], strict=True):
+        a, b = pa.received_ns, pb.received_ns
         spans_kill = bool(((kills >= a) & (kills <= b)).any()) if len(kills) else False
         if spans_kill:
             restarts.append(
@@ -794,10 +802,10 @@ def pose_gaps(rec: ChaosRecord, top: int = 5) -> dict[str, Any]:
                 }
             )
         else:
-            gaps.append((int(b - a), int(a)))
-    gaps.sort(reverse=True)
+            gaps.append((int(b - a), int(a), pa.message, pb.message))
+    gaps.sort(key=lambda g: -g[0])
     longest = []
-    for g, a in gaps[:top]:
+    for g, a, ma, mb in gaps[:top]:
         at_s = (a - rec.started_ns) / 1e9
         during = [
             f["kind"] + (f"({f['variant']})" if "variant" in f else "")
@@ -806,7 +814,22 @@ def pose_gaps(rec: ChaosRecord, top: int = 5) -> dict[str, Any]:
             and f["t_s"] - 1.0 <= at_s <= f["t_s"] + f.get("for_s", 1.0) + 1.0
         ]
         during += [h["why"] for h in rec.headers if a - 1e9 <= h["time_ns"] <= a + g]
-        longest.append({"gap_ms": g / 1e6, "at_s": at_s, "during": sorted(set(during))})
+        sent_a = rec.last_sent_ns.get((ma.measurement_uid, ma.plane, ma.frame))
+        sent_b = rec.last_sent_ns.get((mb.measurement_uid, mb.plane, mb.frame))
+        lat = mb.latency
+        longest.append(
+            {
+                "gap_ms": g / 1e6,
+                "at_s": at_s,
+                "during": sorted(set(during)),
+                "frames": f"{ma.measurement_uid}:{ma.frame} -> {mb.measurement_uid}:{mb.frame}",
+                "frames_between": mb.frame - ma.frame - 1 if mb.measurement_uid == ma.measurement_uid else None,
+                "lines_sent_gap_ms": None if sent_a is None or sent_b is None else (sent_b - sent_a) / 1e6,
+                "server_wait_ms": (lat.published_ns - lat.last_line_received_ns) / 1e6 - lat.processing_ms,
+                "processing_ms": lat.processing_ms,
+                "delivery_ms": (pb.received_ns - lat.published_ns) / 1e6,
+            }
+        )
     return {"longest_outside_restarts_ms": gaps[0][0] / 1e6 if gaps else None, "restarts": restarts, "longest": longest}
 
 
@@ -957,7 +980,7 @@ def format_chaos(report: dict[str, Any]) -> str:
         f"{it['identity_reset_events']} identity_reset events)",
         f"longest pose gap outside restarts: {f(gaps['longest_outside_restarts_ms'])} ms; "
         + "; ".join(
-            f"{g['gap_ms']:.0f} ms at {g['at_s']:.0f} s ({', '.join(g['during']) or 'no fault'})"
+            f"{g['gap_ms']:.0f} ms at {g['at_s']:.0f} s ({', '.join(g['during']) or 'no fault'}; {_gap_cause(g)})"
             for g in gaps["longest"][:3]
         ),
         "restarts: kill -> first pose " + ", ".join(f"{r['kill_to_pose_s']:.1f} s" for r in gaps["restarts"]),
@@ -978,6 +1001,20 @@ def format_chaos(report: dict[str, Any]) -> str:
         "goals: " + ", ".join(f"{k} {'ok' if v else 'MISSED'}" for k, v in report["goals"].items()),
     ]
     return "\n".join(out) + "\n"
+
+
+def _gap_cause(g: dict[str, Any]) -> str:
+    """Where a pose gap's time went, in words (from :func:`pose_gaps`)."""
+
+    def ms(v) -> str:
+        return "-" if v is None else f"{v:.0f}"
+
+    skipped = g.get("frames_between")
+    return (
+        f"{'-' if skipped is None else skipped} frames between, lines {ms(g.get('lines_sent_gap_ms'))} ms apart "
+        f"at the scanner, server wait {ms(g.get('server_wait_ms'))} + processing {ms(g.get('processing_ms'))} ms, "
+        f"delivery {ms(g.get('delivery_ms'))} ms"
+    )
 
 
 def _median(v: list[float | None]) -> float | None:

@@ -126,6 +126,8 @@ def test_chaos_soak_short_dense_run_reports_consistent_accounting(tmp_path, smal
     assert len({p["pid"] for p in r["server_rss"]["per_server_process"]}) == 2
     assert r["server_rss"]["max_mib"] > 10
     assert len(r["pose_gaps"]["restarts"]) == 1  # poses came back after the kill
+    longest = r["pose_gaps"]["longest"][0]  # where its time went, from the pose that ended it
+    assert longest["processing_ms"] > 0 and longest["gap_ms"] > 0 and "server_wait_ms" in longest
     assert 0 < r["frames"]["posed"] <= r["frames"]["sent"]
     lat = r["latency_end_to_end_ms"]
     assert lat["n"] == r["frames"]["poses_received"] and 0 < lat["p50"] <= lat["p99"]
