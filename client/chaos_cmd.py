@@ -70,7 +70,7 @@ log = logging.getLogger(__name__)
 TRACKING_OFF_MM = 2.0  # a `tracking` report farther than this from every true device is a confident wrong position
 IDENTITY_GATE_MM = 5.0  # a track is paired with a true device for identity only this close
 TE_CHANGE_MS = 0.05
-SETTLE_S = 0.5  # after holding the stream, lines in flight reach the server before its counters are read
+SETTLE_S = 0.5  # a reading waits until the server's line count has not grown for this long (lines in flight land)
 EVENT_WINDOW_S = 1.0  # an identity_reset this long after the pose that shows the change still explains it
 
 
@@ -491,8 +491,7 @@ def _run_stream(
                 the lines after it are counted as sent in ``phase``."""
                 held = lines.hold()
                 try:
-                    time.sleep(SETTLE_S)
-                    status, settle_s = streamer.settled_status()
+                    status, settle_s = streamer.settled_status(quiet_s=SETTLE_S)
                     settle.append(settle_s)
                     got = _status_counters([status] if status else []), lines.n_sent, held
                     lines.phase = phase
@@ -561,7 +560,7 @@ def _run_stream(
             time.sleep(2.0)
             rec.ended_ns = time.time_ns()
             ep = rec.epochs[-1]
-            status, settle_s = streamer.settled_status()
+            status, settle_s = streamer.settled_status(quiet_s=SETTLE_S)
             settle.append(settle_s)
             ep.end_counters = _status_counters([status] if status else [])
             ep.end_s, ep.end_sent = now_s(), lines.n_sent
@@ -606,7 +605,7 @@ def line_accounting(rec: ChaosRecord) -> dict[str, Any]:
     per = []
     in_epochs = counted = 0
     complete = exact = True
-    to_next = 0
+    to_next = unread = 0
     for i, ep in enumerate(rec.epochs):
         if i > 0:  # a fresh process counts from 0: what it had before its first reading came during the restart
             to_next += ep.start_counters.get(f"{key}lines_received", 0)
@@ -621,6 +620,12 @@ def line_accounting(rec: ChaosRecord) -> dict[str, Any]:
             for k, v in ep.end_counters.items()
             if (k.startswith(key) or k.startswith("sessions.")) and v - ep.start_counters.get(k, 0)
         }
+        key_rx = f"{key}lines_received"
+        if sent and key_rx not in ep.end_counters:  # the reading got no count of this scanner's lines at all
+            complete = False
+            unread += sent
+            per.append({"pid": ep.pid, "complete": False, "lines_sent": sent, "why": "no line count read"})
+            continue
         got = delta.get("lines_received", 0)
         in_epochs += sent
         counted += got
@@ -643,7 +648,7 @@ def line_accounting(rec: ChaosRecord) -> dict[str, Any]:
     unmatched_up = rec.lines.get("sent_up_unmatched", 0)
     restart_matched = rec.lines.get("sent_restart_matched", 0)
     restarts = {
-        "sent": sent_total - in_epochs,
+        "sent": sent_total - in_epochs - unread,
         "unmatched": rec.lines.get("sent_restart_unmatched", 0),
         "to_next_server": to_next,
         "to_killed_server": restart_matched - to_next,
@@ -659,7 +664,8 @@ def line_accounting(rec: ChaosRecord) -> dict[str, Any]:
         "duplicated": rec.lines.get("duplicated", 0),
         "reordered_frames": rec.lines.get("reordered_frames", 0),
         "sent_while_server_up": in_epochs,
-        "sent_during_restarts": sent_total - in_epochs,
+        "sent_during_restarts": sent_total - in_epochs - unread,
+        "sent_while_unread": unread,  # in server processes whose counters could not be read
         "during_restarts": restarts,
         "counted_by_server": counted,
         "lost_in_epochs": lost,

@@ -393,25 +393,27 @@ class Streamer:
 
     def settled_status(self, max_s: float = 15.0, quiet_s: float = 1.0) -> tuple[Status | None, float]:
         """The first server's status once its count of this scanner's lines stopped growing for ``quiet_s``
-        (at most ``max_s``), and the s that took.
+        (at most ``max_s``), and the s that took; None if no server answered.
 
         Lines still queued on their way (in Zenoh's queues and the sockets of scanner, router and server, a
         few MiB when a loaded server reads late) are neither received nor lost: read too early, they look
-        lost. A count that no longer grows has every line that will ever arrive.
+        lost. A count that no longer grows has every line that will ever arrive. Only fresh replies count
+        as evidence: a busy server answers from its last snapshot (``uptime_s`` does not advance), and a
+        count repeated from a stale snapshot says nothing.
         """
         key = f"{self.keys.scanner}.lines_received"
         t0 = time.monotonic()
         last: Status | None = None
-        last_n, steady_since = -1, t0
+        last_n, last_uptime, steady_since = -1, -1.0, None
         while True:
             replies = self.query_status(timeout_s=5.0)
             now = time.monotonic()
-            if replies:
+            if replies and replies[0].uptime_s > last_uptime:  # a fresh snapshot
                 n = replies[0].counters.get(key, 0)
                 if n != last_n:
                     last_n, steady_since = n, now
-                last = replies[0]
-            if now - steady_since >= quiet_s or now - t0 >= max_s:
+                last, last_uptime = replies[0], replies[0].uptime_s
+            if (steady_since is not None and now - steady_since >= quiet_s) or now - t0 >= max_s:
                 return last, now - t0
             time.sleep(0.25)
 
