@@ -55,6 +55,7 @@ import zenoh
 from smarttrack.protocol import keys as keyspace
 from smarttrack.protocol.keys import ScannerKeys
 from smarttrack.protocol.messages import DeviceState, ReadoutLine, SequenceHeader, Status
+from smarttrack.server.memory import freeze_long_lived
 from smarttrack.transport.signals import stop_on_signals
 from smarttrack.transport.zenoh_config import add_zenoh_arguments
 
@@ -69,7 +70,7 @@ log = logging.getLogger(__name__)
 TRACKING_OFF_MM = 2.0  # a `tracking` report farther than this from every true device is a confident wrong position
 IDENTITY_GATE_MM = 5.0  # a track is paired with a true device for identity only this close
 TE_CHANGE_MS = 0.05
-SETTLE_S = 0.5  # after holding the stream, lines in flight reach the server before its counters are read
+SETTLE_S = 0.5  # a reading waits until the server's line count has not grown for this long (lines in flight land)
 EVENT_WINDOW_S = 1.0  # an identity_reset this long after the pose that shows the change still explains it
 
 
@@ -205,8 +206,10 @@ class ChaosLines:
         plan: ChaosPlan,
         publish_header: Callable[[SequenceHeader], None],
         stop: threading.Event,
+        matching: Callable[[], bool | None] = lambda: True,
     ):
         self.source = source
+        self.matching = matching  # whether the last put matched a subscriber (Streamer.matching)
         self.plan = plan
         self.publish_header = publish_header
         self.stop = stop
@@ -224,6 +227,10 @@ class ChaosLines:
         self.n_duplicated = 0
         self.n_reordered_frames = 0
         self.n_sent = 0  # puts, counted by on_sent on the streaming thread
+        # "up" while a server process is up (between the readings of its counters), "restart" from the
+        # reading before a kill to the first reading of the next process; set while the stream is held.
+        self.phase = "up"
+        self.n_sent_by: dict[str, int] = {}  # "<phase>_matched" / "<phase>_unmatched" -> puts
         self.last_sent_ns: dict[tuple[str, int, int], int] = {}  # (uid, plane, repetition) -> last line's sent_ns
         self.headers: list[dict[str, Any]] = []  # what header went out when
 
@@ -243,6 +250,8 @@ class ChaosLines:
 
     def on_sent(self, line: ReadoutLine, sent_ns: int) -> None:
         self.n_sent += 1
+        key = f"{self.phase}_{'matched' if self.matching() else 'unmatched'}"
+        self.n_sent_by[key] = self.n_sent_by.get(key, 0) + 1
         self.last_sent_ns[(line.measurement_uid, line.idx.slice, line.idx.repetition)] = sent_ns
 
     # ------------------------------------------------------------------------------------- the stream
@@ -444,7 +453,7 @@ def _run_stream(
             if not streamer.wait_for_server(60.0):
                 raise RuntimeError(f"no smart-server serves {keys.prefix}/{keys.scanner} (no liveliness token)")
             streamer.warm_up()
-            lines = ChaosLines(source, plan, streamer.publish_header, stop)
+            lines = ChaosLines(source, plan, streamer.publish_header, stop, lambda: streamer.matching)
             # The first header waits for the pipeline (template generation on an empty cache is not a fault).
             first = dataclasses.replace(source.header, measurement_uid=f"{source.header.measurement_uid}-m000")
             streamer.publish_header(first)
@@ -475,12 +484,18 @@ def _run_stream(
             def now_s() -> float:
                 return time.monotonic() - t0
 
-            def snapshot() -> tuple[dict[str, int] | None, int, bool]:
-                """The server's counters and the lines sent, with the stream held and in-flight lines landed."""
+            settle: list[float] = []  # s each reading waited for the server's line count to stop growing
+
+            def snapshot(phase: str) -> tuple[dict[str, int] | None, int, bool]:
+                """The server's counters and the lines sent, with the stream held and in-flight lines landed;
+                the lines after it are counted as sent in ``phase``."""
                 held = lines.hold()
                 try:
-                    time.sleep(SETTLE_S)
-                    return _status_counters(streamer.query_status(timeout_s=5.0)), lines.n_sent, held
+                    status, settle_s = streamer.settled_status(quiet_s=SETTLE_S)
+                    settle.append(settle_s)
+                    got = _status_counters([status] if status else []), lines.n_sent, held
+                    lines.phase = phase
+                    return got
                 finally:
                     lines.release()
 
@@ -502,7 +517,7 @@ def _run_stream(
                     entry: dict[str, Any] = {"t_s": now_s(), "kind": fault.kind, **fault.params}
                     rec.faults.append(entry)
                     if fault.kind == "kill":
-                        counters, sent, held = snapshot()
+                        counters, sent, held = snapshot("restart")
                         ep = rec.epochs[-1]
                         ep.end_s, ep.end_sent, ep.end_counters, ep.killed = now_s(), sent, counters, True
                         ep.exact = ep.exact and held
@@ -512,7 +527,7 @@ def _run_stream(
                         server.__enter__()
                         server.wait_ready(300.0)
                         streamer.wait_for_server(30.0)
-                        counters, sent, held = snapshot()
+                        counters, sent, held = snapshot("up")
                         rec.epochs.append(Epoch(server.pid, now_s(), sent, counters or {}, exact=held))
                         entry["restarted_s"] = now_s()
                     elif fault.kind == "stall":
@@ -545,7 +560,9 @@ def _run_stream(
             time.sleep(2.0)
             rec.ended_ns = time.time_ns()
             ep = rec.epochs[-1]
-            ep.end_counters = _status_counters(streamer.query_status(timeout_s=5.0))
+            status, settle_s = streamer.settled_status(quiet_s=SETTLE_S)
+            settle.append(settle_s)
+            ep.end_counters = _status_counters([status] if status else [])
             ep.end_s, ep.end_sent = now_s(), lines.n_sent
             for r in collector.take():
                 getattr(rec, r.topic).append(r)
@@ -555,10 +572,12 @@ def _run_stream(
                 "dropped_on_purpose": lines.n_dropped,
                 "duplicated": lines.n_duplicated,
                 "reordered_frames": lines.n_reordered_frames,
+                **{f"sent_{k}": v for k, v in lines.n_sent_by.items()},
             }
             rec.last_sent_ns = dict(lines.last_sent_ns)
             rec.headers = list(lines.headers)
             rec.faults.append({"t_s": now_s(), "kind": "end", "held_s": lines.held_s})
+            rec.lines["count_settled_max_s"] = round(max(settle, default=0.0), 2)
     finally:
         if stalled is not None:
             stalled[0].close()
@@ -567,17 +586,29 @@ def _run_stream(
 
 # ---------------------------------------------------------------------------------------------- analysis
 def line_accounting(rec: ChaosRecord) -> dict[str, Any]:
-    """Lines sent vs counted by the server, per server process and in all.
+    """Lines sent vs counted by the server, per server process and in all, every line not counted named.
 
-    ``lost_silently`` = lines sent while a server process was up (between the two readings of its
+    ``lost_in_epochs`` = lines sent while a server process was up (between the two readings of its
     counters) minus what it counted as received (``<scanner>.lines_received``: every sample its subscriber
-    got, malformed or discarded ones included, each of those on a counter of its own).
+    got, malformed or discarded ones included, each of those on a counter of its own). Of those,
+    ``unmatched_while_up`` were put while the scanner's session knew no subscriber on the lines key (Zenoh
+    drops such a put by design); ``lost_silently`` is the rest, which no one names.
+
+    The lines sent during restarts (from the reading before a kill to the first reading of the next
+    process) are split by the same matching status: ``during_restarts.unmatched`` (no subscriber: dropped by
+    Zenoh at the scanner's session), ``during_restarts.to_next_server`` (counted by the new server before
+    its first reading) and ``during_restarts.to_killed_server`` (put while the killed server's subscriber was
+    still declared, before its death reached the scanner's session through the router: they went down the
+    killed process's link). ``explained`` is whether those three add up to what was sent.
     """
     key = f"{rec.scanner}."
     per = []
     in_epochs = counted = 0
     complete = exact = True
-    for ep in rec.epochs:
+    to_next = unread = 0
+    for i, ep in enumerate(rec.epochs):
+        if i > 0:  # a fresh process counts from 0: what it had before its first reading came during the restart
+            to_next += ep.start_counters.get(f"{key}lines_received", 0)
         if ep.end_counters is None or ep.end_sent is None:
             complete = False
             per.append({"pid": ep.pid, "complete": False})
@@ -589,6 +620,12 @@ def line_accounting(rec: ChaosRecord) -> dict[str, Any]:
             for k, v in ep.end_counters.items()
             if (k.startswith(key) or k.startswith("sessions.")) and v - ep.start_counters.get(k, 0)
         }
+        key_rx = f"{key}lines_received"
+        if sent and key_rx not in ep.end_counters:  # the reading got no count of this scanner's lines at all
+            complete = False
+            unread += sent
+            per.append({"pid": ep.pid, "complete": False, "lines_sent": sent, "why": "no line count read"})
+            continue
         got = delta.get("lines_received", 0)
         in_epochs += sent
         counted += got
@@ -603,11 +640,23 @@ def line_accounting(rec: ChaosRecord) -> dict[str, Any]:
                 "killed": ep.killed,
                 "lines_sent": sent,
                 "lines_counted": got,
-                "lost_silently": sent - got,
+                "lost": sent - got,
                 "counters": delta,
             }
         )
     sent_total = rec.lines.get("sent", 0)
+    unmatched_up = rec.lines.get("sent_up_unmatched", 0)
+    restart_matched = rec.lines.get("sent_restart_matched", 0)
+    restarts = {
+        "sent": sent_total - in_epochs - unread,
+        "unmatched": rec.lines.get("sent_restart_unmatched", 0),
+        "to_next_server": to_next,
+        "to_killed_server": restart_matched - to_next,
+    }
+    restarts["explained"] = (
+        restarts["sent"] == restarts["unmatched"] + restart_matched and restarts["to_killed_server"] >= 0
+    )
+    lost = in_epochs - counted if complete else None
     return {
         "generated": rec.lines.get("generated", 0),
         "sent": sent_total,
@@ -615,11 +664,34 @@ def line_accounting(rec: ChaosRecord) -> dict[str, Any]:
         "duplicated": rec.lines.get("duplicated", 0),
         "reordered_frames": rec.lines.get("reordered_frames", 0),
         "sent_while_server_up": in_epochs,
-        "sent_during_restarts": sent_total - in_epochs,
+        "sent_during_restarts": sent_total - in_epochs - unread,
+        "sent_while_unread": unread,  # in server processes whose counters could not be read
+        "during_restarts": restarts,
         "counted_by_server": counted,
-        "lost_silently": in_epochs - counted if complete else None,
+        "lost_in_epochs": lost,
+        "unmatched_while_up": unmatched_up,
+        "lost_silently": None if lost is None else lost - unmatched_up,
         "exact": exact,
+        "count_settled_max_s": rec.lines.get("count_settled_max_s"),
         "per_server_process": per,
+    }
+
+
+def server_line_accounts(rec: ChaosRecord) -> dict[str, Any]:
+    """What the server's ``measurement_lines`` events (one per measurement that ended) say was missing."""
+    accounts = [r.message.context for r in rec.events if r.message.code == "measurement_lines"]
+    unseen = [
+        {"uid": a.get("measurement_uid"), "frames_unseen": a.get("frames_unseen")}
+        for a in accounts
+        if a.get("frames_unseen")
+    ]
+    return {
+        "measurements": len(accounts),
+        "lines_expected": sum(int(a.get("lines_expected", 0)) for a in accounts),
+        "lines_missing": sum(int(a.get("lines_missing", 0)) for a in accounts),
+        "lines_missing_in_frames": sum(int(a.get("lines_missing_in_frames", 0)) for a in accounts),
+        "frames_unseen": sum(int(a.get("frames_unseen", 0)) for a in accounts),
+        "with_frames_unseen": unseen[:20],
     }
 
 
@@ -711,14 +783,22 @@ def tracking_integrity(rec: ChaosRecord) -> dict[str, Any]:
 
 
 def pose_gaps(rec: ChaosRecord, top: int = 5) -> dict[str, Any]:
-    """Gaps between consecutive poses here; those spanning a kill are the restarts, the rest count."""
-    t = np.asarray(sorted(r.received_ns for r in rec.poses), dtype=np.int64)
-    if len(t) < 2:
+    """Gaps between consecutive poses here; those spanning a kill are the restarts, the rest count.
+
+    Each of the longest says what was going on (faults, headers) and where the time went, from the pose that
+    ended it: ``frames_between`` (frames of that stream skipped: dropped or not posed), ``lines_sent_gap_ms``
+    (between the last lines of the two frames at the scanner side: a late scanner), ``server_wait_ms`` (its
+    last line received -> published, less processing: held while configuring, queued), ``processing_ms``
+    and ``delivery_ms`` (published -> received here).
+    """
+    poses = sorted(rec.poses, key=lambda r: r.received_ns)
+    if len(poses) < 2:
         return {"longest_outside_restarts_ms": None, "restarts": [], "longest": []}
     kills = np.asarray(rec.kills_ns, dtype=np.int64)
     gaps = []
     restarts = []
-    for a, b in zip(t[:-1], t[1:], strict=True):
+    for pa, pb in zip(poses[:-1], poses[1:], strict=True):
+        a, b = pa.received_ns, pb.received_ns
         spans_kill = bool(((kills >= a) & (kills <= b)).any()) if len(kills) else False
         if spans_kill:
             restarts.append(
@@ -728,10 +808,10 @@ def pose_gaps(rec: ChaosRecord, top: int = 5) -> dict[str, Any]:
                 }
             )
         else:
-            gaps.append((int(b - a), int(a)))
-    gaps.sort(reverse=True)
+            gaps.append((int(b - a), int(a), pa.message, pb.message))
+    gaps.sort(key=lambda g: -g[0])
     longest = []
-    for g, a in gaps[:top]:
+    for g, a, ma, mb in gaps[:top]:
         at_s = (a - rec.started_ns) / 1e9
         during = [
             f["kind"] + (f"({f['variant']})" if "variant" in f else "")
@@ -740,7 +820,22 @@ def pose_gaps(rec: ChaosRecord, top: int = 5) -> dict[str, Any]:
             and f["t_s"] - 1.0 <= at_s <= f["t_s"] + f.get("for_s", 1.0) + 1.0
         ]
         during += [h["why"] for h in rec.headers if a - 1e9 <= h["time_ns"] <= a + g]
-        longest.append({"gap_ms": g / 1e6, "at_s": at_s, "during": sorted(set(during))})
+        sent_a = rec.last_sent_ns.get((ma.measurement_uid, ma.plane, ma.frame))
+        sent_b = rec.last_sent_ns.get((mb.measurement_uid, mb.plane, mb.frame))
+        lat = mb.latency
+        longest.append(
+            {
+                "gap_ms": g / 1e6,
+                "at_s": at_s,
+                "during": sorted(set(during)),
+                "frames": f"{ma.measurement_uid}:{ma.frame} -> {mb.measurement_uid}:{mb.frame}",
+                "frames_between": mb.frame - ma.frame - 1 if mb.measurement_uid == ma.measurement_uid else None,
+                "lines_sent_gap_ms": None if sent_a is None or sent_b is None else (sent_b - sent_a) / 1e6,
+                "server_wait_ms": (lat.published_ns - lat.last_line_received_ns) / 1e6 - lat.processing_ms,
+                "processing_ms": lat.processing_ms,
+                "delivery_ms": (pb.received_ns - lat.published_ns) / 1e6,
+            }
+        )
     return {"longest_outside_restarts_ms": gaps[0][0] / 1e6 if gaps else None, "restarts": restarts, "longest": longest}
 
 
@@ -817,6 +912,7 @@ def analyze_chaos(rec: ChaosRecord) -> dict[str, Any]:
         },
         "duration_s": (rec.ended_ns - rec.started_ns) / 1e9,
         "lines": lines,
+        "server_line_accounts": server_line_accounts(rec),
         "frames": {
             "sent": frames_sent,
             "posed": len(posed & set(rec.last_sent_ns)),
@@ -857,6 +953,8 @@ def format_chaos(report: dict[str, Any]) -> str:
         report["server_rss"],
     )
 
+    rs, sa = ln["during_restarts"], report["server_line_accounts"]
+
     def f(v, fmt=".1f"):
         return "-" if v is None else format(v, fmt)
 
@@ -867,7 +965,18 @@ def format_chaos(report: dict[str, Any]) -> str:
         f"duplicated {ln['duplicated']}, {ln['reordered_frames']} frames reordered); sent while a server was up "
         f"{ln['sent_while_server_up']}, counted by the server {ln['counted_by_server']}, during restarts "
         f"{ln['sent_during_restarts']}" + ("" if ln["exact"] else " (a reading raced lines in flight: not exact)"),
-        f"lines lost silently: {ln['lost_silently']}",
+        "during restarts: "
+        + (
+            f"{rs['unmatched']} put with no subscriber matching (dropped by Zenoh), {rs['to_next_server']} counted "
+            f"by the next server before its first reading, {rs['to_killed_server']} routed to the killed server"
+            + ("" if rs["explained"] else " (do not add up)")
+        ),
+        f"lines lost while a server was up: {ln['lost_in_epochs']}, of them {ln['unmatched_while_up']} put with no "
+        f"subscriber matching; lost silently: {ln['lost_silently']} (each reading waited until the server's line "
+        f"count stopped growing: at most {f(ln.get('count_settled_max_s'), '.1f')} s)",
+        f"server's measurement_lines: {sa['measurements']} measurements, {sa['lines_missing']} of "
+        f"{sa['lines_expected']} lines missing ({sa['lines_missing_in_frames']} in frames that arrived, "
+        f"{sa['frames_unseen']} frames of which no line arrived)",
         f"frames: {report['frames']['posed']}/{report['frames']['sent']} posed, "
         f"{report['frames']['measurements']} measurements",
         f"tracking reports > {TRACKING_OFF_MM:g} mm from a true device: {it['tracking_off_2mm']} of "
@@ -877,7 +986,7 @@ def format_chaos(report: dict[str, Any]) -> str:
         f"{it['identity_reset_events']} identity_reset events)",
         f"longest pose gap outside restarts: {f(gaps['longest_outside_restarts_ms'])} ms; "
         + "; ".join(
-            f"{g['gap_ms']:.0f} ms at {g['at_s']:.0f} s ({', '.join(g['during']) or 'no fault'})"
+            f"{g['gap_ms']:.0f} ms at {g['at_s']:.0f} s ({', '.join(g['during']) or 'no fault'}; {_gap_cause(g)})"
             for g in gaps["longest"][:3]
         ),
         "restarts: kill -> first pose " + ", ".join(f"{r['kill_to_pose_s']:.1f} s" for r in gaps["restarts"]),
@@ -898,6 +1007,20 @@ def format_chaos(report: dict[str, Any]) -> str:
         "goals: " + ", ".join(f"{k} {'ok' if v else 'MISSED'}" for k, v in report["goals"].items()),
     ]
     return "\n".join(out) + "\n"
+
+
+def _gap_cause(g: dict[str, Any]) -> str:
+    """Where a pose gap's time went, in words (from :func:`pose_gaps`)."""
+
+    def ms(v) -> str:
+        return "-" if v is None else f"{v:.0f}"
+
+    skipped = g.get("frames_between")
+    return (
+        f"{'-' if skipped is None else skipped} frames between, lines {ms(g.get('lines_sent_gap_ms'))} ms apart "
+        f"at the scanner, server wait {ms(g.get('server_wait_ms'))} + processing {ms(g.get('processing_ms'))} ms, "
+        f"delivery {ms(g.get('delivery_ms'))} ms"
+    )
 
 
 def _median(v: list[float | None]) -> float | None:
@@ -949,6 +1072,9 @@ def run(args: argparse.Namespace) -> int:
     source = scenario_source(
         args.scenario, n_frames=args.frames, seed=args.seed, small=args.small, cache_dir=args.streams_dir
     )
+    # This process is scanner and navigation client: a full collection scanning the imports and the stream
+    # in memory would hold back both the lines and the poses' receive times (smarttrack.server.memory).
+    freeze_long_lived()
     print(f"chaos soak for {plan.duration_s:.0f} s through smart-router; logs in {out}", file=sys.stderr)
     try:
         rec = run_chaos(args, source, plan, out, stop)
