@@ -30,6 +30,7 @@ tracker can take per frame instead of a fixed constant.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -61,6 +62,9 @@ _TWO_PI = 2 * np.pi
 class LikelihoodModel:
     """What the refinement computes once per sampling pattern and plane.
 
+    The ``N`` samples are held in the model's own order: as given to :func:`likelihood_model`, or, on
+    spokes, sample-major (``order``), which :func:`refine_ml` applies to the data.
+
     Attributes
     ----------
     template : (E, N) complex64
@@ -73,10 +77,22 @@ class LikelihoodModel:
         ``2 pi k_x, 2 pi k_y, (2 pi)^2 k_x^2, (2 pi)^2 k_x k_y, (2 pi)^2 k_y^2``: the derivative weights.
     moments : (E, 5) float64
         ``sum_j |T_ej|^2 factors[e, :, j]``.
+    weights : (E, 6, N) complex64
+        ``|T_ej|^2 [1, factors[e, :, j]]`` (real values; complex so that the products with the phase ramps
+        need no conversion).
+    conj_template_factors : (E, 6, N) complex64
+        ``conj(T_ej) [1, factors[e, :, j]]``: the data's products with it are correlated with the ramps.
     spread : (E, 2, 2) float64
         ``W_e Cov_e(k)`` (:func:`~smarttrack.pipelines.crlb.template_spread`).
     shared_k : bool
         Every echo samples the same k (one echo group): the phase ramps are computed once.
+    spokes : tuple of two (E or 1, P, 2) float64, or None
+        Where the samples are ``P`` straight spokes of ``n = N / P`` equally spaced samples each (a radial
+        pattern): each spoke's first k and its step, ``k_ps = k0_p + s step_p``. The phase ramps then need
+        sines and cosines of two short tables per spoke, not of every sample (:func:`_ramps`).
+    order : (N,) int64 or None
+        With ``spokes``: the given (profile-major, ``p * n + s``) index of each of the model's samples, which
+        are sample-major (``s * P + p``); None: the given order.
     """
 
     template: np.ndarray
@@ -84,32 +100,63 @@ class LikelihoodModel:
     energy: np.ndarray
     factors: np.ndarray
     moments: np.ndarray
+    weights: np.ndarray
+    conj_template_factors: np.ndarray
     spread: np.ndarray
     shared_k: bool
+    spokes: tuple[np.ndarray, np.ndarray] | None = None
+    order: np.ndarray | None = None
+
+
+def _spoke_lines(k: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(k0, step)`` (E, P, 2) of k ``(E, P, n, 2)`` when every spoke is ``k0 + s step`` to rounding, else None."""
+    if k.ndim != 4 or k.shape[2] < 2:
+        return None
+    k0, step = k[:, :, 0], k[:, :, 1] - k[:, :, 0]
+    s = np.arange(k.shape[2], dtype=np.float64)[None, None, :, None]
+    line = k0[:, :, None] + s * step[:, :, None]
+    if not np.all(np.abs(line - k) <= 1e-9 * (1.0 + np.abs(k))):
+        return None
+    return np.ascontiguousarray(k0), np.ascontiguousarray(step)
 
 
 def likelihood_model(template: np.ndarray, k: np.ndarray, keep: np.ndarray | None = None) -> LikelihoodModel:
     """The :class:`LikelihoodModel` of template samples ``(E, ...)`` at k ``(E, ..., 2)``; ``keep`` (E, ...) bool
-    marks the samples the likelihood uses (None: all)."""
+    marks the samples the likelihood uses (None: all). k of shape ``(E, P, n, 2)`` that are straight spokes
+    give the model its ``spokes`` (faster phase ramps, the same values to float32 rounding)."""
     n_e = template.shape[0]
     t = np.asarray(template, dtype=np.complex64).reshape(n_e, -1)
-    kk = np.asarray(k, dtype=np.float64).reshape(n_e, -1, 2)
+    k64 = np.asarray(k, dtype=np.float64)
+    kk = k64.reshape(n_e, -1, 2)
     if kk.shape[1] != t.shape[1]:
         raise ValueError(f"template {template.shape} and k {k.shape} do not describe the same samples")
     if keep is not None:
         t = np.where(np.asarray(keep, dtype=bool).reshape(n_e, -1), t, 0).astype(np.complex64)
+    shared = bool(np.all(kk == kk[:1]))
+    spokes = _spoke_lines(k64)
+    order = None
+    if spokes is not None:
+        n_p, n = k64.shape[1], k64.shape[2]
+        order = (np.arange(n_p)[None, :] * n + np.arange(n)[:, None]).ravel()
+        t, kk = t[:, order], kk[:, order]
+        spokes = (spokes[0][: 1 if shared else n_e], spokes[1][: 1 if shared else n_e])
     w = np.abs(t.astype(np.complex128)) ** 2
     kx, ky = kk[..., 0], kk[..., 1]
     tau2 = _TWO_PI**2
     factors = np.stack([_TWO_PI * kx, _TWO_PI * ky, tau2 * kx * kx, tau2 * kx * ky, tau2 * ky * ky], 1)
+    with_one = np.concatenate([np.ones_like(w[:, None]), factors], axis=1)  # (E, 6, N): [1, factors]
     return LikelihoodModel(
         template=np.ascontiguousarray(t),
         k=kk.astype(np.float32),
         energy=w.sum(axis=1),
         factors=factors.astype(np.float32),
         moments=np.einsum("en,efn->ef", w, factors),
+        weights=(w[:, None] * with_one).astype(np.complex64),
+        conj_template_factors=(np.conj(t)[:, None] * with_one).astype(np.complex64),
         spread=template_spread(t, kk),
-        shared_k=bool(np.all(kk == kk[:1])),
+        shared_k=shared,
+        spokes=spokes,
+        order=order,
     )
 
 
@@ -129,14 +176,66 @@ class MlFit:
     log_lr: np.ndarray
 
 
-def _ramps(model: LikelihoodModel, pos: np.ndarray) -> np.ndarray:
-    """(E or 1, D, N) complex64 ``exp(-2 pi i k . r_d)``."""
-    k = model.k[:1] if model.shared_k else model.k
-    phase = (k @ (-_TWO_PI * pos.T).astype(np.float32)).transpose(0, 2, 1)  # (E or 1, D, N) rad
+@functools.lru_cache(maxsize=8)
+def _steps(n_hi: int, n_lo: int) -> tuple[np.ndarray, np.ndarray]:
+    """(1, n_hi, 1, 1) ``n_lo a`` and (1, n_lo, 1, 1) ``b`` float64: the sample steps of :func:`_ramps`'s tables."""
+    hi = (n_lo * np.arange(n_hi, dtype=np.float64))[None, :, None, None]
+    lo = np.arange(n_lo, dtype=np.float64)[None, :, None, None]
+    return hi, lo
+
+
+@functools.lru_cache(maxsize=64)
+def _split(n: int) -> tuple[int, int]:
+    """``(n_hi, n_lo)``, ``n_lo`` near ``sqrt(n)`` and ``n_hi * n_lo >= n`` (equal where ``n`` has such a divisor)."""
+    root = int(np.ceil(np.sqrt(n)))
+    for n_lo in range(root, min(n, 2 * root) + 1):
+        if n % n_lo == 0:
+            return n // n_lo, n_lo
+    return -(-n // root), root
+
+
+def _unit(phase: np.ndarray) -> np.ndarray:
+    """complex64 ``exp(i phase)`` of float64 phases: reduced to about [-pi, pi] in float64, then float32 cos and
+    sin (float64 ones cost several times more; the reduction keeps the float32 error at ~1e-7 rad)."""
+    reduced = (phase - _TWO_PI * np.rint(phase * (1 / _TWO_PI))).astype(np.float32)
     out = np.empty(phase.shape, np.complex64)
-    out.real = np.cos(phase)  # float32 cos and sin: several times cheaper than a complex exp
-    out.imag = np.sin(phase)
+    out.real = np.cos(reduced)
+    out.imag = np.sin(reduced)
     return out
+
+
+def _ramps(model: LikelihoodModel, pos: np.ndarray) -> np.ndarray:
+    """(E or 1, N, M) complex64 ``exp(-2 pi i k . r_m)`` of ``M`` positions ``pos`` (M, 2) pixels, the samples
+    in the model's order.
+
+    On spokes (``model.spokes``, samples sample-major) sample ``s = n_lo a + b`` of spoke ``p`` is
+    ``exp(-2 pi i n_lo a step_p . r) * exp(-2 pi i (k0_p + b step_p) . r)``: one complex product a sample, of
+    two tables of ``n_hi`` and ``n_lo`` values per spoke and position, each of whose rows runs over every
+    spoke and position (numpy's fast inner loop), where sines and cosines of every sample cost several
+    times more. The tables' phases are in float64: good to ~1e-7 rad with the product, where the float32
+    phases of the general path (up to a few hundred rad) are good to ~1e-5 rad.
+    """
+    rt = -_TWO_PI * np.asarray(pos, dtype=np.float64).T  # (2, M)
+    if model.spokes is None:
+        k = model.k[:1] if model.shared_k else model.k
+        phase = k @ rt.astype(np.float32)  # (E or 1, N, M) rad
+        out = np.empty(phase.shape, np.complex64)
+        out.real = np.cos(phase)  # float32 cos and sin: several times cheaper than a complex exp
+        out.imag = np.sin(phase)
+        return out
+    k0, step = model.spokes  # (Ek, P, 2)
+    n_k, n_p = k0.shape[:2]
+    n = model.k.shape[1] // n_p
+    n_hi, n_lo = _split(n)
+    a0 = (k0 @ rt)[:, None]  # (Ek, 1, P, M) rad
+    da = (step @ rt)[:, None]
+    steps_hi, steps_lo = _steps(n_hi, n_lo)
+    tables = _unit(np.concatenate([da * steps_hi, a0 + da * steps_lo], axis=1))  # (Ek, n_hi + n_lo, P, M)
+    hi, lo = tables[:, :n_hi], tables[:, n_hi:]
+    out = np.empty((n_k, n_hi, n_lo, n_p, pos.shape[0]), np.complex64)
+    np.multiply(hi[:, :, None], lo[:, None], out=out)
+    # sample-major: s = n_lo a + b runs first, so the samples past n (a table longer than the spoke) are last
+    return out.reshape(n_k, n_hi * n_lo * n_p, -1)[:, : n * n_p]
 
 
 def _fisher(model: LikelihoodModel, amps: np.ndarray, sigma: np.ndarray) -> np.ndarray:
@@ -145,35 +244,87 @@ def _fisher(model: LikelihoodModel, amps: np.ndarray, sigma: np.ndarray) -> np.n
     return 8 * np.pi**2 * np.einsum("ed,eab->dab", a2.sum(axis=1), model.spread)
 
 
+@functools.lru_cache(maxsize=32)
+def _pair_index(n_d: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The device pairs ``i < j`` of ``n_d`` devices (n_pairs,) int64 each, and ``arange(n_d)`` (the
+    diagonal); cached, as ``triu_indices`` costs more than the products it indexes."""
+    i, j = np.triu_indices(n_d, 1)
+    return i, j, np.arange(n_d)
+
+
+def _data_correlands(model: LikelihoodModel, data: np.ndarray, n_f: int) -> np.ndarray:
+    """(E, C * (1 + n_f), N) complex64 ``s_ec conj(T_e) [1, factors_1..n_f]``: what every evaluation correlates
+    with the devices' conjugate ramps (the data's part of the normal equations and of the residual's
+    derivative correlations), computed once per frame instead of once per evaluation."""
+    n_e, n_c, n = data.shape
+    out = np.empty((n_e, n_c, 1 + n_f, n), np.complex64)
+    np.multiply(data[:, :, None, :], model.conj_template_factors[:, None, : 1 + n_f, :], out=out)
+    return out.reshape(n_e, n_c * (1 + n_f), n)
+
+
 def _evaluate(
-    model: LikelihoodModel, data: np.ndarray, pos: np.ndarray, scale: np.ndarray, sigma: np.ndarray, newton: bool
+    model: LikelihoodModel,
+    correlands: np.ndarray,
+    n_c: int,
+    pos: np.ndarray,
+    scale: np.ndarray,
+    sigma: np.ndarray,
+    newton: bool,
 ):
     """Joint amplitudes, the joint concentrated log likelihood, each device's gradient and Hessian at ``pos``
     (``newton`` False: the Hessian is minus the Fisher information, Gauss-Newton / Fisher scoring, which
-    needs two correlations of the residual instead of five)."""
-    basis = model.template[:, None, :] * _ramps(model, pos)  # (E, D, N)
-    conj_t = np.conj(basis).transpose(0, 2, 1)
-    n_d = basis.shape[1]
-    # One product for the Gram matrix and the data's correlations: [b_d'; s_c] . conj(b_d).
-    prod = (np.concatenate([basis, data], axis=1) @ conj_t).astype(np.complex128)  # (E, D + C, D)
-    gram = prod[:, :n_d].transpose(0, 2, 1)  # (E, D, D): [d, d'] = b_d^H b_d'
-    rhs = prod[:, n_d:]  # (E, C, D)
-    amps = np.linalg.solve(gram[:, None], rhs[..., None])[..., 0]  # normal equations per echo and coil
-    res = data - (amps.astype(np.complex64) @ basis)  # (E, C, N), orthogonal to every device's model
-    n_e, n_c, n = res.shape
+    needs two correlations of the residual instead of five).
+
+    Every sum over the samples is one of two matrix products with the devices' conjugate phase ramps
+    ``R_d``: the data's (``correlands``, :func:`_data_correlands`) and the template weights' ``|T_e|^2
+    [1, factors]`` against each device pair's ``conj(R_i) R_j`` (the Gram matrix and the model's part of
+    the residual's correlations; the diagonal is the pattern's constant ``energy`` and ``moments``). The
+    residual ``s - sum_d a_d b_d`` itself is never formed.
+    """
     n_f = 5 if newton else 2
-    weighted = (res[:, :, None, :] * model.factors[:, None, :n_f, :]).reshape(n_e, n_c * n_f, n)
-    corr = (weighted @ conj_t).reshape(n_e, n_c, n_f, -1).transpose(0, 1, 3, 2)  # (E, C, D, n_f)
-    corr = corr.astype(np.complex128)
-    w = model.energy[:, None, None]
-    z = amps * w  # m_d^H y_d = a_d W
+    n_e, n = model.template.shape
+    n_d = pos.shape[0]
+    i, j, idx = _pair_index(n_d)
+    # The devices' conjugate ramps conj(R_d), the ramps of -r_d (cos and sin of a negated phase are exactly
+    # the conjugate), and each pair's conj(R_i) R_j, the ramp of r_j - r_i: one evaluation.
+    both = _ramps(model, np.concatenate([-pos, pos[j] - pos[i]]))  # (Ek, N, D + n_pairs), Ek = 1 or E
+    conj_r = both[:, :, :n_d]  # (Ek, N, D)
+    pairs = both[:, :, n_d:]  # (Ek, N, n_pairs)
+    if model.shared_k:
+        # One product for every echo: (E * C * (1 + n_f), N) @ (N, D).
+        dc = (correlands.reshape(-1, n) @ conj_r[0]).reshape(n_e, n_c, 1 + n_f, n_d)
+    else:
+        dc = (correlands @ conj_r).reshape(n_e, n_c, 1 + n_f, n_d)
+    dc = dc.astype(np.complex128)
+    # h[e, f, d, d'] = sum_n W[e, f, n] conj(R_dn) R_d'n, W = |T|^2 [1, factors]
+    h = np.empty((n_e, 1 + n_f, n_d, n_d), np.complex128)
+    diag = np.concatenate([model.energy[:, None], model.moments[:, :n_f]], axis=1)  # (E, 1 + n_f)
+    h[:, :, idx, idx] = diag[:, :, None]
+    if n_d > 1:
+        w = model.weights[:, : 1 + n_f]  # (E, 1 + n_f, N) complex64
+        if model.shared_k:
+            hp = (w.reshape(-1, n) @ pairs[0]).reshape(n_e, 1 + n_f, -1)
+        else:
+            hp = w @ pairs
+        hp = hp.astype(np.complex128)
+        h[:, :, i, j] = hp
+        h[:, :, j, i] = np.conj(hp)
+    gram = h[:, 0]  # (E, D, D): [d, d'] = b_d^H b_d'
+    rhs = dc[:, :, 0]  # (E, C, D): b_d^H s_c
+    # the normal equations per echo, every coil a right-hand side
+    amps = np.linalg.solve(gram, rhs.transpose(0, 2, 1)).transpose(0, 2, 1)  # (E, C, D)
+    # Correlations of the residual with f * conj(b_d): the data's less the modelled devices'.
+    model_part = (h[:, None, 1:] @ amps[:, :, None, :, None])[..., 0]  # (E, C, n_f, D)
+    corr = (dc[:, :, 1:] - model_part).transpose(0, 1, 3, 2)  # (E, C, D, n_f)
+    w_e = model.energy[:, None, None]
+    z = amps * w_e  # m_d^H y_d = a_d W
     mom = model.moments[:, None, None, :]  # (E, 1, 1, 5)
     dz = 1j * (corr[..., :2] + amps[..., None] * mom[..., :2])  # (E, C, D, 2)
     sc = scale[:, :, None]  # (E, C, 1)
     # The joint concentrated log likelihood sum_ec s^H P s / sigma_c^2 (P the projection on all devices'
     # models): its gradient in r_d is each device's own (envelope theorem), the Hessian's diagonal blocks
     # are the per-device ones used for the steps.
-    total = float(np.sum(sc * w * (np.conj(rhs) * amps).real))
+    total = float(np.sum(sc * w_e * (rhs.real * amps.real + rhs.imag * amps.imag)))
     grad = 2 * np.einsum("ecd,ecd,ecda->da", sc, np.conj(z), dz).real
     if not newton:
         return amps, total, grad, -_fisher(model, amps, sigma)
@@ -203,7 +354,8 @@ def refine_ml(
     Parameters
     ----------
     data : (E, C, N) complex64
-        The frame's samples of the model's echoes, in the model's order (zeros where left out is fine).
+        The frame's samples of the model's echoes, in the order given to :func:`likelihood_model` (zeros
+        where left out is fine; the model's ``order`` is applied here).
     model : LikelihoodModel
         Template and k of the same samples.
     start_px : (D, 2)
@@ -223,10 +375,11 @@ def refine_ml(
     -------
     MlFit
     """
-    s = np.ascontiguousarray(data, dtype=np.complex64)
+    s = np.asarray(data, dtype=np.complex64)
     n_e, n_c, _ = s.shape
     if model.template.shape != (n_e, s.shape[2]):
         raise ValueError(f"data {s.shape} and template {model.template.shape} do not describe the same samples")
+    s = np.take(s, model.order, axis=-1) if model.order is not None else np.ascontiguousarray(s)
     sig = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (n_c,))
     if not np.all(sig > 0):
         raise ValueError(f"sigma must be positive, got {sig}")
@@ -239,8 +392,9 @@ def refine_ml(
     best_f = -np.inf
     best_amps = np.zeros((n_e, n_c, n_d), complex)
     step = np.zeros_like(pos)
+    correlands = _data_correlands(model, s, 5 if newton else 2)
     for it in range(n_iter + 1):
-        amps, f, grad, hess = _evaluate(model, s, pos, scale, sig, newton)
+        amps, f, grad, hess = _evaluate(model, correlands, n_c, pos, scale, sig, newton)
         if f < best_f:
             # The last steps lowered the likelihood: go back halfway (and never return worse than the best).
             step = step / 2
@@ -412,6 +566,17 @@ class MlRefinement(Stage):
             return pattern.memo(("ml_refinement", frame.plane), build)
         return build(received)  # a frame with missing lines: its own model, its zeros left out
 
+    def _k_tau(self, pattern: Pattern) -> np.ndarray:
+        """(E, N, 2) float32 ``2 pi k tau`` of the echoes' samples, profile-major as the frame's k-space (rad
+        per pixel/s): the motion shift's phase per unit velocity, once per pattern."""
+
+        def build() -> np.ndarray:
+            k = np.stack([pattern.group_of(e).k for e in self._echoes])  # (E, P, n, 2)
+            kt = _TWO_PI * k * pattern.tau_s[None, :, None, None]
+            return kt.reshape(k.shape[0], -1, 2).astype(np.float32)
+
+        return pattern.memo(("ml_refinement_k_tau", tuple(self._echoes)), build)
+
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         cands: Candidates = frame.outputs["candidates"]
         n = min(self._n_model, len(cands))
@@ -423,21 +588,24 @@ class MlRefinement(Stage):
             return
         pattern: Pattern = frame.outputs["pattern"]
         model = self._model(frame, pattern)
-        k = frame.outputs["kspace"][self._echoes]
+        k = frame.outputs["kspace"][self._echoes]  # a copy (fancy index), changed in place below
+        data = k.reshape(k.shape[0], k.shape[1], -1)  # (E, C, N) profile-major, as the model's samples
         velocity = frame.outputs.get("motion_compensation_mm_s")
         if velocity is not None:
             # The same shift to mid-frame as the PC's: the tracker's motion coupling then applies alike.
             geometry = frame.geometry
             v_px = np.array([geometry.read_dir, geometry.phase_dir]) @ velocity / np.array(ctx.header.pixel_mm)
-            tau = np.repeat(pattern.tau_s, k.shape[-1])  # (P * n,) profile-major, as the model's samples
-            shift = (model.k @ v_px.astype(np.float32)) * tau  # (E, N) cycles
-            k = k * np.exp((2j * np.pi) * shift).astype(np.complex64).reshape(k.shape[0], 1, *k.shape[2:])
+            phase = self._k_tau(pattern) @ v_px.astype(np.float32)  # (E, N) rad
+            shift = np.empty(phase.shape, np.complex64)
+            shift.real = np.cos(phase)  # float32 cos and sin: several times cheaper than a complex exp
+            shift.imag = np.sin(phase)
+            data *= shift[:, None, :]
         sigma_raw = frame.outputs.get("noise_sigma")
         have_sigma = sigma_raw is not None and np.all(np.isfinite(sigma_raw)) and np.all(np.asarray(sigma_raw) > 0)
         sigma = np.asarray(sigma_raw) * self._noise_scale if have_sigma else 1.0
         start = np.stack([cands.cols[:n] - nx // 2, cands.rows[:n] - ny // 2], axis=-1)
         fit = refine_ml(
-            k.reshape(k.shape[0], k.shape[1], -1),
+            data,
             model,
             start,
             sigma,
