@@ -43,6 +43,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 import tomllib
@@ -206,6 +207,7 @@ def bench_speed(n_frames: int, passes: int = 3) -> dict:
         "ratio_p50": _pct(total, 50) / _pct(floor, 50),
         "throughput_fps": throughput,
         "configure_s": float(np.median(configure_s)),
+        "load_average": os.getloadavg(),
     }
 
 
@@ -385,6 +387,7 @@ def bench_mrd(n_frames: int, scenario: str = "spheres-linear") -> dict:
 
     from smarttrack.pipelines.assembly import FrameAssembler
     from smarttrack.pipelines.chain import Pipeline
+    from smarttrack.pipelines.replay import prefetched
     from smarttrack.protocol.mrd import read_mrd, write_mrd
     from smarttrack.simulation.scenarios import make_scenario
 
@@ -436,14 +439,25 @@ def bench_mrd(n_frames: int, scenario: str = "spheres-linear") -> dict:
             t1 = time.perf_counter_ns()
             plan(data)
             floor.append((time.perf_counter_ns() - t1) / 1e6)
-        t0 = time.perf_counter()
-        header, it = read_mrd(path)
-        pc_ms = 0.0
-        n = 0
-        for res in replay_lines_configured(pipe, header, it):
-            n += 1
-            pc_ms += res.stage_ms.get("phase_correlation", 0.0)  # the batched NUFFT runs inside it
-        replay_s = time.perf_counter() - t0
+        replays: dict[str, dict] = {}
+        # Alternating, twice each, so that a change of the machine's load hits both alike.
+        for name in ("sequential", "prefetched", "sequential", "prefetched"):
+            pipe.configure(header)
+            t0 = time.perf_counter()
+            header, it = read_mrd(path)
+            pc_ms = proc_ms = 0.0
+            n = 0
+            source = prefetched(it) if name == "prefetched" else it
+            for res in replay_lines_configured(pipe, header, source):
+                n += 1
+                pc_ms += res.stage_ms.get("phase_correlation", 0.0)  # the batched NUFFT runs inside it
+                proc_ms += res.processing_ms
+            replay_s = time.perf_counter() - t0
+            best = replays.get(name)
+            if best is None or replay_s < best["s"]:
+                replays[name] = {"s": replay_s, "pc_ms": pc_ms / n, "pipeline_ms": proc_ms / n, "frames": n}
+    seq, pre = replays["sequential"], replays["prefetched"]
+    replay_s, n, pc_ms = seq["s"], seq["frames"], seq["pc_ms"] * seq["frames"]
     frame_ms = 1e3 * replay_s / n
     return {
         "scenario": scenario,
@@ -460,6 +474,11 @@ def bench_mrd(n_frames: int, scenario: str = "spheres-linear") -> dict:
         "wire_ingest_cpu_ms": {"p50": _pct(wire_cpu_ms, 50), "p99": _pct(wire_cpu_ms, 99)},
         "replay_fps": n / replay_s,
         "replay_ms_per_frame": frame_ms,
+        "replay_pipeline_ms_per_frame": seq["pipeline_ms"],
+        "prefetched_fps": pre["frames"] / pre["s"],
+        "prefetched_ms_per_frame": 1e3 * pre["s"] / pre["frames"],
+        "prefetched_pipeline_ms_per_frame": pre["pipeline_ms"],
+        "load_average": os.getloadavg(),
         "replay_pc_ms_per_frame": pc_ms / n,
         "replay_other_ms_per_frame": frame_ms - pc_ms / n,
         "floor_ms": {"p50": _pct(floor, 50)},
@@ -494,6 +513,13 @@ def _print_mrd(r: dict) -> None:
     print(
         f"replay, MRD reading included: {r['replay_fps']:.0f} frames/s = {r['replay_ms_per_frame']:.2f} ms a frame, "
         f"{r['ratio_to_floor']:.2f}x the floor {r['floor_ms']['p50']:.3f} ms   (goal >= 200 frames/s)"
+    )
+    print(
+        f"replay with a reader thread (pipelines.replay.prefetched): {r['prefetched_fps']:.0f} frames/s = "
+        f"{r['prefetched_ms_per_frame']:.2f} ms a frame, {r['prefetched_ms_per_frame'] / floor:.2f}x the floor; "
+        f"the pipeline alone {r['prefetched_pipeline_ms_per_frame']:.2f} ms a frame in it "
+        f"({r['replay_pipeline_ms_per_frame']:.2f} ms in the sequential one)   (best of two runs each, alternating; "
+        f"load average {r['load_average'][0]:.1f})"
     )
     print(
         f"  of which the phase_correlation stage (NUFFT inside) {r['replay_pc_ms_per_frame']:.2f} ms, everything "
@@ -766,7 +792,10 @@ def _print_metrics(r: dict) -> None:
 
 
 def _print_speed(s: dict) -> None:
-    print(f"\n== speed: paper protocol, {s['frames']} frames (spheres-stationary, configs/spheres.toml) ==")
+    print(
+        f"\n== speed: paper protocol, {s['frames']} frames (spheres-stationary, configs/spheres.toml); load average "
+        f"{' / '.join(f'{v:.1f}' for v in s['load_average'])} =="
+    )
     print(f"{'stage':24s} {'p50 ms':>8s} {'p99 ms':>8s}")
     for k, v in s["stage_ms"].items():
         print(f"{k:24s} {v['p50']:8.3f} {v['p99']:8.3f}")

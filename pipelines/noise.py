@@ -14,6 +14,8 @@ simulator's (:func:`smarttrack.simulation.stream.noise_sigma`).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 __all__ = ["readout_margin_bins", "estimate_noise_sigma"]
@@ -77,15 +79,28 @@ def estimate_noise_sigma(
     if data.ndim != 4:
         raise ValueError(f"kspace must be (n_echoes, n_coils, P, n_samples), got shape {data.shape}")
     n_e, n_c, n_p, n_s = data.shape
-    bins = readout_margin_bins(n_s, oversampling, guard_fraction, edge_fraction)
-    spectrum = np.fft.fftshift(np.fft.fft(data, axis=-1, norm="ortho"), axes=-1)[..., bins]
-    power = np.abs(spectrum) ** 2  # (E, C, P, B)
+    bins = _unshifted_bins(n_s, oversampling, guard_fraction, edge_fraction)
+    spectrum = np.fft.fft(data, axis=-1, norm="ortho")[..., bins]  # (E, C, P, B), no fftshift copy
+    power = spectrum.real**2 + spectrum.imag**2
     keep = np.ones((n_e, n_p), dtype=bool) if received is None else np.asarray(received, dtype=bool)
     if keep.shape != (n_e, n_p):
         raise ValueError(f"received must be (n_echoes, P) = {(n_e, n_p)}, got {keep.shape}")
     out = np.full(n_c, np.nan)
+    if keep.all():  # every coil's values at once
+        out[:] = np.sqrt(np.median(power.transpose(1, 0, 2, 3).reshape(n_c, -1), axis=1) / np.log(2))
+        return out
     for c in range(n_c):
         values = power[:, c][keep]
         if values.size:
             out[c] = np.sqrt(np.median(values) / np.log(2))
     return out
+
+
+@functools.lru_cache(maxsize=16)
+def _unshifted_bins(n_samples: int, oversampling: int, guard_fraction: float, edge_fraction: float) -> np.ndarray:
+    """:func:`readout_margin_bins` as indices of the unshifted FFT (read-only, cached)."""
+    bins = np.fft.fftshift(np.arange(n_samples))[
+        readout_margin_bins(n_samples, oversampling, guard_fraction, edge_fraction)
+    ]
+    bins.setflags(write=False)
+    return bins

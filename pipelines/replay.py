@@ -9,10 +9,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import queue
+import threading
 import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import IO
+from typing import IO, TypeVar
 
 from smarttrack.protocol.errors import ProtocolError
 from smarttrack.protocol.messages import Level, PoseFrame, ReadoutLine, SequenceHeader
@@ -23,9 +25,73 @@ from .frame import Frame
 from .incremental import line_key
 from .result import FrameResult
 
-__all__ = ["pose_record", "replay_lines", "write_jsonl"]
+__all__ = ["pose_record", "prefetched", "replay_lines", "write_jsonl"]
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+_END = object()  # the reader thread's last item: the source is exhausted
+
+
+def prefetched(items: Iterable[T], chunk: int = 48, max_chunks: int = 16) -> Iterator[T]:
+    """``items`` read ahead in a thread of their own, in chunks through a bounded queue.
+
+    An MRD file's lines are read, checked and built in the reader thread while the caller's thread
+    reconstructs: HDF5 reads, numpy and finufft release the GIL, so on two cores the reading hides behind the
+    processing. The reader stays at most ``max_chunks`` chunks of ``chunk`` items ahead (bounded memory). An
+    exception of the source is raised in the caller's thread where its item would have come. Closing the
+    generator early (``close()``, or dropping it) stops the reader at its next chunk; the source's own
+    ``close`` (an :class:`~smarttrack.protocol.mrd.MrdLines` closes its file) runs in the reader thread when it
+    stops, so the file is never used by two threads at once.
+    """
+    if chunk < 1 or max_chunks < 1:
+        raise ValueError(f"chunk and max_chunks must be >= 1, got {chunk}, {max_chunks}")
+    q: queue.Queue = queue.Queue(maxsize=max_chunks)
+    stop = threading.Event()
+
+    def put(item: object) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def read() -> None:
+        it = iter(items)
+        try:
+            batch: list = []
+            for item in it:
+                batch.append(item)
+                if len(batch) >= chunk:
+                    if not put(batch):
+                        return
+                    batch = []
+            if batch and not put(batch):
+                return
+            put(_END)
+        except BaseException as exc:  # handed to the caller's thread, which raises it
+            put(exc)
+        finally:
+            close = getattr(it, "close", None)
+            if close is not None:
+                close()
+
+    reader = threading.Thread(target=read, name="prefetch", daemon=True)
+    reader.start()
+    try:
+        while True:
+            got = q.get()
+            if got is _END:
+                return
+            if isinstance(got, BaseException):
+                raise got
+            yield from got
+    finally:
+        stop.set()
+        reader.join()
 
 
 def replay_lines(
