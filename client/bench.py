@@ -165,6 +165,28 @@ def _pct(v, q):
     return float(np.percentile(np.asarray(v), q))
 
 
+def _time_stage_cpu(pipe) -> dict[str, list[float]]:
+    """Record each stage's ``process`` thread CPU time (ms) in the lists returned, by stage name (the
+    Pipeline's ``stage_ms`` are wall times)."""
+    out: dict[str, list[float]] = {}
+
+    def timed(stage, process):
+        times = out.setdefault(stage.name, [])
+
+        def run(frame, ctx):
+            c0 = time.thread_time_ns()
+            try:
+                process(frame, ctx)
+            finally:
+                times.append((time.thread_time_ns() - c0) / 1e6)
+
+        return run
+
+    for stage in pipe.stages:
+        stage.process = timed(stage, stage.process)
+    return out
+
+
 def bench_speed(n_frames: int, passes: int = 3) -> dict:
     from smarttrack.pipelines.chain import Pipeline
     from smarttrack.simulation.scenarios import make_scenario
@@ -173,8 +195,13 @@ def bench_speed(n_frames: int, passes: int = 3) -> dict:
     lines = [line for _, line in sc.lines()]
     frames = _frames(sc.header, lines)
     pipe = Pipeline(_chain("spheres"))
+    stage_cpu = _time_stage_cpu(pipe)
     stage_ms: dict[str, list[float]] = {}
     total, floor = [], []
+    # Thread CPU time beside the wall time: on a shared machine the other jobs' load lengthens the wall
+    # time (waiting for a core), much less the CPU time (cache and core sharing only).
+    total_cpu: list[float] = []
+    floor_cpu: list[float] = []
     configure_s = []
     plan = data = None
     for _ in range(passes):
@@ -186,13 +213,16 @@ def bench_speed(n_frames: int, passes: int = 3) -> dict:
             for _ in range(5):
                 plan(data)
         for f in frames:
+            c0 = time.thread_time_ns()
             res = pipe.process(_fresh(f))
+            total_cpu.append((time.thread_time_ns() - c0) / 1e6)
             total.append(res.processing_ms)
             for k, v in res.stage_ms.items():
                 stage_ms.setdefault(k, []).append(v)
-            t1 = time.perf_counter_ns()
+            t1, c1 = time.perf_counter_ns(), time.thread_time_ns()
             plan(data)
             floor.append((time.perf_counter_ns() - t1) / 1e6)
+            floor_cpu.append((time.thread_time_ns() - c1) / 1e6)
     # Offline throughput: lines -> assembly -> pipeline, configure excluded.
     pipe.configure(sc.header)
     t0 = time.perf_counter()
@@ -200,9 +230,13 @@ def bench_speed(n_frames: int, passes: int = 3) -> dict:
     throughput = n / (time.perf_counter() - t0)
     return {
         "frames": len(total),
-        "stage_ms": {k: {"p50": _pct(v, 50), "p99": _pct(v, 99)} for k, v in stage_ms.items()},
+        "stage_ms": {
+            k: {"p50": _pct(v, 50), "p99": _pct(v, 99), "cpu_p50": _pct(stage_cpu[k], 50)} for k, v in stage_ms.items()
+        },
         "total_ms": {"p50": _pct(total, 50), "p99": _pct(total, 99)},
         "floor_ms": {"p50": _pct(floor, 50), "p99": _pct(floor, 99)},
+        "total_cpu_ms": {"p50": _pct(total_cpu, 50), "p99": _pct(total_cpu, 99)},
+        "floor_cpu_ms": {"p50": _pct(floor_cpu, 50), "p99": _pct(floor_cpu, 99)},
         "floor_n_trans": plan.n_trans,
         "ratio_p50": _pct(total, 50) / _pct(floor, 50),
         "throughput_fps": throughput,
@@ -229,6 +263,7 @@ def bench_incremental(n_frames: int, passes: int = 2) -> dict:
     names = ("whole_frame", "incremental")
     pipes = {name: Pipeline(_chain("spheres")) for name in names}
     latency: dict[str, list[float]] = {name: [] for name in names}
+    latency_cpu: dict[str, list[float]] = {name: [] for name in names}  # thread CPU of the same spans
     paths: dict[str, list[str]] = {name: [] for name in names}
     for _ in range(passes):
         asms = {}
@@ -238,7 +273,7 @@ def bench_incremental(n_frames: int, passes: int = 2) -> dict:
         for line in lines:
             for name in names:
                 pipe, asm = pipes[name], asms[name]
-                t0 = time.perf_counter_ns()
+                t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
                 accepted = asm.counters["lines_accepted"]
                 frames = asm.add(line, time.time_ns())
                 results = []
@@ -251,12 +286,14 @@ def bench_incremental(n_frames: int, passes: int = 2) -> dict:
                 results += [pipe.process(f) for f in frames]
                 if results:
                     latency[name].append((time.perf_counter_ns() - t0) / 1e6)
+                    latency_cpu[name].append((time.thread_time_ns() - c0) / 1e6)
                     paths[name] += [r.recon_path for r in results]
     out: dict = {}
     for name in names:
         v = latency[name]
         out[name] = {
             "last_line_to_pose_ms": {"min": min(v), "p50": _pct(v, 50), "p99": _pct(v, 99), "max": max(v)},
+            "last_line_to_pose_cpu_ms": {"p50": _pct(latency_cpu[name], 50), "p99": _pct(latency_cpu[name], 99)},
             "frames": len(v),
             "paths": {p: paths[name].count(p) for p in sorted(set(paths[name]))},
         }
@@ -330,7 +367,7 @@ def bench_spreading(n_lines: int = 400) -> dict:
     return times
 
 
-def _print_incremental(r: dict, floor_ms: float | None) -> None:
+def _print_incremental(r: dict, floor_ms: float | None, floor_cpu_ms: float | None = None) -> None:
     print("\n== last line -> pose: whole-frame vs line-by-line gridding (paper protocol, in-process) ==")
     print(f"{'path':14s} {'min ms':>8s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s}  x floor (p50)  frames by path")
     for name in ("whole_frame", "incremental"):
@@ -341,6 +378,10 @@ def _print_incremental(r: dict, floor_ms: float | None) -> None:
         )
     if floor_ms:
         print(f"{'compute floor':14s} {'':8s} {floor_ms:8.3f}   (one finufft execute of a frame, p50)")
+    for name in ("whole_frame", "incremental"):
+        c = r[name]["last_line_to_pose_cpu_ms"]
+        ratio = f", {c['p50'] / floor_cpu_ms:.2f}x the floor's CPU {floor_cpu_ms:.3f} ms" if floor_cpu_ms else ""
+        print(f"  thread CPU, {name}: p50 {c['p50']:.3f} ms, p99 {c['p99']:.3f} ms{ratio}")
     on = r["incremental"]["on_line_ms"]
     print(f"per-line work (Pipeline.on_line): p50 {on['p50']:.3f} ms, p99 {on['p99']:.3f} ms, max {on['max']:.3f} ms")
     fe = r["frame_end"]
@@ -796,13 +837,18 @@ def _print_speed(s: dict) -> None:
         f"\n== speed: paper protocol, {s['frames']} frames (spheres-stationary, configs/spheres.toml); load average "
         f"{' / '.join(f'{v:.1f}' for v in s['load_average'])} =="
     )
-    print(f"{'stage':24s} {'p50 ms':>8s} {'p99 ms':>8s}")
+    print(f"{'stage':24s} {'p50 ms':>8s} {'p99 ms':>8s} {'CPU p50':>8s}")
     for k, v in s["stage_ms"].items():
-        print(f"{k:24s} {v['p50']:8.3f} {v['p99']:8.3f}")
+        print(f"{k:24s} {v['p50']:8.3f} {v['p99']:8.3f} {v['cpu_p50']:8.3f}")
     print(f"{'per frame (all stages)':24s} {s['total_ms']['p50']:8.3f} {s['total_ms']['p99']:8.3f}")
     print(
         f"{'compute floor':24s} {s['floor_ms']['p50']:8.3f} {s['floor_ms']['p99']:8.3f}"
         f"   (one finufft execute of the frame's {s['floor_n_trans']} transforms, measured after each frame)"
+    )
+    tc, fc = s["total_cpu_ms"], s["floor_cpu_ms"]
+    print(
+        f"{'thread CPU: per frame':24s} {tc['p50']:8.3f} {tc['p99']:8.3f}   floor {fc['p50']:.3f} / {fc['p99']:.3f}: "
+        f"{tc['p50'] / fc['p50']:.2f}x the floor (p50)"
     )
     print(
         f"ratio to floor (p50): {s['ratio_p50']:.2f}x   offline replay throughput: {s['throughput_fps']:.0f} frames/s"
@@ -833,7 +879,9 @@ def main(argv: list[str] | None = None) -> int:
         report["speed"] = bench_speed(args.speed_frames)
         _print_speed(report["speed"])
         report["incremental"] = bench_incremental(args.speed_frames)
-        _print_incremental(report["incremental"], report["speed"]["floor_ms"]["p50"])
+        _print_incremental(
+            report["incremental"], report["speed"]["floor_ms"]["p50"], report["speed"]["floor_cpu_ms"]["p50"]
+        )
     if "tracker" in sections:
         frames = tracker_frames(args.speed_frames)
         report["tracker"] = bench_tracker(args.speed_frames, frames=frames)

@@ -61,8 +61,8 @@ def prefetched(items: Iterable[T], chunk: int = 48, max_chunks: int = 16) -> Ite
 
     def read() -> None:
         it = iter(items)
+        batch: list = []
         try:
-            batch: list = []
             for item in it:
                 batch.append(item)
                 if len(batch) >= chunk:
@@ -72,8 +72,9 @@ def prefetched(items: Iterable[T], chunk: int = 48, max_chunks: int = 16) -> Ite
             if batch and not put(batch):
                 return
             put(_END)
-        except BaseException as exc:  # handed to the caller's thread, which raises it
-            put(exc)
+        except BaseException as exc:  # handed to the caller's thread after the items before it
+            if not batch or put(batch):
+                put(exc)
         finally:
             close = getattr(it, "close", None)
             if close is not None:
