@@ -62,9 +62,6 @@ _TWO_PI = 2 * np.pi
 class LikelihoodModel:
     """What the refinement computes once per sampling pattern and plane.
 
-    The ``N`` samples are held in the model's own order: as given to :func:`likelihood_model`, or, on
-    spokes, sample-major (``order``), which :func:`refine_ml` applies to the data.
-
     Attributes
     ----------
     template : (E, N) complex64
@@ -86,13 +83,6 @@ class LikelihoodModel:
         ``W_e Cov_e(k)`` (:func:`~smarttrack.pipelines.crlb.template_spread`).
     shared_k : bool
         Every echo samples the same k (one echo group): the phase ramps are computed once.
-    spokes : tuple of two (E or 1, P, 2) float64, or None
-        Where the samples are ``P`` straight spokes of ``n = N / P`` equally spaced samples each (a radial
-        pattern): each spoke's first k and its step, ``k_ps = k0_p + s step_p``. The phase ramps then need
-        sines and cosines of two short tables per spoke, not of every sample (:func:`_ramps`).
-    order : (N,) int64 or None
-        With ``spokes``: the given (profile-major, ``p * n + s``) index of each of the model's samples, which
-        are sample-major (``s * P + p``); None: the given order.
     """
 
     template: np.ndarray
@@ -104,42 +94,18 @@ class LikelihoodModel:
     conj_template_factors: np.ndarray
     spread: np.ndarray
     shared_k: bool
-    spokes: tuple[np.ndarray, np.ndarray] | None = None
-    order: np.ndarray | None = None
-
-
-def _spoke_lines(k: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """``(k0, step)`` (E, P, 2) of k ``(E, P, n, 2)`` when every spoke is ``k0 + s step`` to rounding, else None."""
-    if k.ndim != 4 or k.shape[2] < 2:
-        return None
-    k0, step = k[:, :, 0], k[:, :, 1] - k[:, :, 0]
-    s = np.arange(k.shape[2], dtype=np.float64)[None, None, :, None]
-    line = k0[:, :, None] + s * step[:, :, None]
-    if not np.all(np.abs(line - k) <= 1e-9 * (1.0 + np.abs(k))):
-        return None
-    return np.ascontiguousarray(k0), np.ascontiguousarray(step)
 
 
 def likelihood_model(template: np.ndarray, k: np.ndarray, keep: np.ndarray | None = None) -> LikelihoodModel:
     """The :class:`LikelihoodModel` of template samples ``(E, ...)`` at k ``(E, ..., 2)``; ``keep`` (E, ...) bool
-    marks the samples the likelihood uses (None: all). k of shape ``(E, P, n, 2)`` that are straight spokes
-    give the model its ``spokes`` (faster phase ramps, the same values to float32 rounding)."""
+    marks the samples the likelihood uses (None: all)."""
     n_e = template.shape[0]
     t = np.asarray(template, dtype=np.complex64).reshape(n_e, -1)
-    k64 = np.asarray(k, dtype=np.float64)
-    kk = k64.reshape(n_e, -1, 2)
+    kk = np.asarray(k, dtype=np.float64).reshape(n_e, -1, 2)
     if kk.shape[1] != t.shape[1]:
         raise ValueError(f"template {template.shape} and k {k.shape} do not describe the same samples")
     if keep is not None:
         t = np.where(np.asarray(keep, dtype=bool).reshape(n_e, -1), t, 0).astype(np.complex64)
-    shared = bool(np.all(kk == kk[:1]))
-    spokes = _spoke_lines(k64)
-    order = None
-    if spokes is not None:
-        n_p, n = k64.shape[1], k64.shape[2]
-        order = (np.arange(n_p)[None, :] * n + np.arange(n)[:, None]).ravel()
-        t, kk = t[:, order], kk[:, order]
-        spokes = (spokes[0][: 1 if shared else n_e], spokes[1][: 1 if shared else n_e])
     w = np.abs(t.astype(np.complex128)) ** 2
     kx, ky = kk[..., 0], kk[..., 1]
     tau2 = _TWO_PI**2
@@ -154,9 +120,7 @@ def likelihood_model(template: np.ndarray, k: np.ndarray, keep: np.ndarray | Non
         weights=(w[:, None] * with_one).astype(np.complex64),
         conj_template_factors=(np.conj(t)[:, None] * with_one).astype(np.complex64),
         spread=template_spread(t, kk),
-        shared_k=shared,
-        spokes=spokes,
-        order=order,
+        shared_k=bool(np.all(kk == kk[:1])),
     )
 
 
@@ -176,66 +140,14 @@ class MlFit:
     log_lr: np.ndarray
 
 
-@functools.lru_cache(maxsize=8)
-def _steps(n_hi: int, n_lo: int) -> tuple[np.ndarray, np.ndarray]:
-    """(1, n_hi, 1, 1) ``n_lo a`` and (1, n_lo, 1, 1) ``b`` float64: the sample steps of :func:`_ramps`'s tables."""
-    hi = (n_lo * np.arange(n_hi, dtype=np.float64))[None, :, None, None]
-    lo = np.arange(n_lo, dtype=np.float64)[None, :, None, None]
-    return hi, lo
-
-
-@functools.lru_cache(maxsize=64)
-def _split(n: int) -> tuple[int, int]:
-    """``(n_hi, n_lo)``, ``n_lo`` near ``sqrt(n)`` and ``n_hi * n_lo >= n`` (equal where ``n`` has such a divisor)."""
-    root = int(np.ceil(np.sqrt(n)))
-    for n_lo in range(root, min(n, 2 * root) + 1):
-        if n % n_lo == 0:
-            return n // n_lo, n_lo
-    return -(-n // root), root
-
-
-def _unit(phase: np.ndarray) -> np.ndarray:
-    """complex64 ``exp(i phase)`` of float64 phases: reduced to about [-pi, pi] in float64, then float32 cos and
-    sin (float64 ones cost several times more; the reduction keeps the float32 error at ~1e-7 rad)."""
-    reduced = (phase - _TWO_PI * np.rint(phase * (1 / _TWO_PI))).astype(np.float32)
-    out = np.empty(phase.shape, np.complex64)
-    out.real = np.cos(reduced)
-    out.imag = np.sin(reduced)
-    return out
-
-
 def _ramps(model: LikelihoodModel, pos: np.ndarray) -> np.ndarray:
-    """(E or 1, N, M) complex64 ``exp(-2 pi i k . r_m)`` of ``M`` positions ``pos`` (M, 2) pixels, the samples
-    in the model's order.
-
-    On spokes (``model.spokes``, samples sample-major) sample ``s = n_lo a + b`` of spoke ``p`` is
-    ``exp(-2 pi i n_lo a step_p . r) * exp(-2 pi i (k0_p + b step_p) . r)``: one complex product a sample, of
-    two tables of ``n_hi`` and ``n_lo`` values per spoke and position, each of whose rows runs over every
-    spoke and position (numpy's fast inner loop), where sines and cosines of every sample cost several
-    times more. The tables' phases are in float64: good to ~1e-7 rad with the product, where the float32
-    phases of the general path (up to a few hundred rad) are good to ~1e-5 rad.
-    """
-    rt = -_TWO_PI * np.asarray(pos, dtype=np.float64).T  # (2, M)
-    if model.spokes is None:
-        k = model.k[:1] if model.shared_k else model.k
-        phase = k @ rt.astype(np.float32)  # (E or 1, N, M) rad
-        out = np.empty(phase.shape, np.complex64)
-        out.real = np.cos(phase)  # float32 cos and sin: several times cheaper than a complex exp
-        out.imag = np.sin(phase)
-        return out
-    k0, step = model.spokes  # (Ek, P, 2)
-    n_k, n_p = k0.shape[:2]
-    n = model.k.shape[1] // n_p
-    n_hi, n_lo = _split(n)
-    a0 = (k0 @ rt)[:, None]  # (Ek, 1, P, M) rad
-    da = (step @ rt)[:, None]
-    steps_hi, steps_lo = _steps(n_hi, n_lo)
-    tables = _unit(np.concatenate([da * steps_hi, a0 + da * steps_lo], axis=1))  # (Ek, n_hi + n_lo, P, M)
-    hi, lo = tables[:, :n_hi], tables[:, n_hi:]
-    out = np.empty((n_k, n_hi, n_lo, n_p, pos.shape[0]), np.complex64)
-    np.multiply(hi[:, :, None], lo[:, None], out=out)
-    # sample-major: s = n_lo a + b runs first, so the samples past n (a table longer than the spoke) are last
-    return out.reshape(n_k, n_hi * n_lo * n_p, -1)[:, : n * n_p]
+    """(E or 1, D, N) complex64 ``exp(-2 pi i k . r_d)``."""
+    k = model.k[:1] if model.shared_k else model.k
+    phase = (k @ (-_TWO_PI * pos.T).astype(np.float32)).transpose(0, 2, 1)  # (E or 1, D, N) rad
+    out = np.empty(phase.shape, np.complex64)
+    out.real = np.cos(phase)  # float32 cos and sin: several times cheaper than a complex exp
+    out.imag = np.sin(phase)
+    return out
 
 
 def _fisher(model: LikelihoodModel, amps: np.ndarray, sigma: np.ndarray) -> np.ndarray:
@@ -285,16 +197,14 @@ def _evaluate(
     n_e, n = model.template.shape
     n_d = pos.shape[0]
     i, j, idx = _pair_index(n_d)
-    # The devices' conjugate ramps conj(R_d), the ramps of -r_d (cos and sin of a negated phase are exactly
-    # the conjugate), and each pair's conj(R_i) R_j, the ramp of r_j - r_i: one evaluation.
-    both = _ramps(model, np.concatenate([-pos, pos[j] - pos[i]]))  # (Ek, N, D + n_pairs), Ek = 1 or E
-    conj_r = both[:, :, :n_d]  # (Ek, N, D)
-    pairs = both[:, :, n_d:]  # (Ek, N, n_pairs)
+    ramps = _ramps(model, pos)  # (Ek, D, N), Ek = 1 (shared k) or E
+    conj_r = np.conj(ramps)
+    pairs = conj_r[:, i] * ramps[:, j]  # (Ek, n_pairs, N): conj(R_i) R_j
     if model.shared_k:
         # One product for every echo: (E * C * (1 + n_f), N) @ (N, D).
-        dc = (correlands.reshape(-1, n) @ conj_r[0]).reshape(n_e, n_c, 1 + n_f, n_d)
+        dc = (correlands.reshape(-1, n) @ conj_r[0].T).reshape(n_e, n_c, 1 + n_f, n_d)
     else:
-        dc = (correlands @ conj_r).reshape(n_e, n_c, 1 + n_f, n_d)
+        dc = (correlands @ conj_r.transpose(0, 2, 1)).reshape(n_e, n_c, 1 + n_f, n_d)
     dc = dc.astype(np.complex128)
     # h[e, f, d, d'] = sum_n W[e, f, n] conj(R_dn) R_d'n, W = |T|^2 [1, factors]
     h = np.empty((n_e, 1 + n_f, n_d, n_d), np.complex128)
@@ -303,9 +213,9 @@ def _evaluate(
     if n_d > 1:
         w = model.weights[:, : 1 + n_f]  # (E, 1 + n_f, N) complex64
         if model.shared_k:
-            hp = (w.reshape(-1, n) @ pairs[0]).reshape(n_e, 1 + n_f, -1)
+            hp = (w.reshape(-1, n) @ pairs[0].T).reshape(n_e, 1 + n_f, -1)
         else:
-            hp = w @ pairs
+            hp = w @ pairs.transpose(0, 2, 1)
         hp = hp.astype(np.complex128)
         h[:, :, i, j] = hp
         h[:, :, j, i] = np.conj(hp)
@@ -354,8 +264,7 @@ def refine_ml(
     Parameters
     ----------
     data : (E, C, N) complex64
-        The frame's samples of the model's echoes, in the order given to :func:`likelihood_model` (zeros
-        where left out is fine; the model's ``order`` is applied here).
+        The frame's samples of the model's echoes, in the model's order (zeros where left out is fine).
     model : LikelihoodModel
         Template and k of the same samples.
     start_px : (D, 2)
@@ -379,7 +288,7 @@ def refine_ml(
     n_e, n_c, _ = s.shape
     if model.template.shape != (n_e, s.shape[2]):
         raise ValueError(f"data {s.shape} and template {model.template.shape} do not describe the same samples")
-    s = np.take(s, model.order, axis=-1) if model.order is not None else np.ascontiguousarray(s)
+    s = np.ascontiguousarray(s)
     sig = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (n_c,))
     if not np.all(sig > 0):
         raise ValueError(f"sigma must be positive, got {sig}")

@@ -68,30 +68,6 @@ def test_close_devices_are_refined_jointly(spokes):
     assert np.all(fit.log_lr > 0)
 
 
-@pytest.mark.parametrize("shared", [False, True], ids=["echo_k", "shared_k"])
-def test_spoke_ramps_give_the_general_paths_fit(spokes, shared):
-    """k given as spokes (the tables' ramps, samples reordered) and the same k flattened (every sample's own
-    sine and cosine, the given order): the same fit of two close devices, to float32 rounding."""
-    _, t, k = spokes
-    k = np.repeat(k[:1], 3, axis=0)
-    if not shared:  # each echo's spokes turned a little: its own k
-        turn = 0.05 * np.arange(3)
-        rot = np.stack([np.stack([np.cos(turn), -np.sin(turn)], -1), np.stack([np.sin(turn), np.cos(turn)], -1)], -2)
-        k = np.einsum("eab,epsb->epsa", rot, k)
-    truth = np.array([[2.0, 1.0], [5.5, -0.5]])
-    data = _signal(t, k, truth, np.stack([AMPLITUDE, 0.8 * AMPLITUDE[:, ::-1]])).reshape(3, 2, -1)
-    on_spokes, flat = likelihood_model(t, k), likelihood_model(t, k.reshape(3, -1, 2))
-    assert on_spokes.spokes is not None and on_spokes.order is not None and flat.spokes is None
-    assert on_spokes.shared_k == flat.shared_k == shared
-    start = truth + [[0.3, -0.2], [-0.25, 0.3]]
-    for newton in (False, True):
-        a = refine_ml(data, on_spokes, start, n_iter=4, newton=newton)
-        b = refine_ml(data, flat, start, n_iter=4, newton=newton)
-        np.testing.assert_allclose(a.positions_px, b.positions_px, atol=1e-4)
-        np.testing.assert_allclose(a.fisher_px, b.fisher_px, rtol=1e-4)
-        np.testing.assert_allclose(np.abs(a.amplitudes), np.abs(b.amplitudes), rtol=1e-4)
-
-
 def test_left_out_samples_do_not_count(spokes):
     """A background at low k moves the fit; with those samples left out it does not."""
     _, t, k = spokes
