@@ -40,7 +40,8 @@ from smarttrack.protocol.messages import Level
 
 from .crlb import template_spread
 from .frame import Frame
-from .noise import estimate_noise_sigma
+from .incremental import LineState
+from .noise import estimate_noise_sigma, margin_power, sigma_from_power
 from .patterns import Pattern
 from .peaks import Candidates
 from .registry import ChainContext, Stage, check, event, param, register_stage
@@ -56,6 +57,7 @@ __all__ = [
 ]
 
 _TWO_PI = 2 * np.pi
+_FRAMES_KEPT = 8  # frames whose lines noise_estimation holds at once (a frame's lines, then the next's)
 
 
 @dataclass(frozen=True)
@@ -359,12 +361,32 @@ class NoiseEstimation(Stage):
         if not -n_e <= self.params.echo < n_e:
             raise ValueError(f"stage {self.name!r}: echo {self.params.echo} but the header has {n_e} echoes")
         self._echo = self.params.echo % n_e
+        self._oversampling = ctx.header.oversampling
         self._var: np.ndarray | None = None
+        # Margin powers (n_coils, B) of each line of the echo as it arrived, by frame: the frame's end then
+        # only takes their medians (the same numbers as from the whole frame, margin_power).
+        self._lines: dict[tuple[int, int], list[np.ndarray]] = {}
         self.frames_unknown = 0  # counter: frames whose sigma is not known for every coil
 
-    def process(self, frame: Frame, ctx: ChainContext) -> None:
+    def on_line(self, state: LineState, ctx: ChainContext) -> None:
+        if state.echo != self._echo:
+            return
+        lines = self._lines.setdefault(state.key, [])
+        lines.append(margin_power(state.line.data, self._oversampling))  # the raw line, as Frame.kspace holds it
+        while len(self._lines) > _FRAMES_KEPT:  # frames that never completed
+            self._lines.pop(next(iter(self._lines)))
+
+    def _sigma(self, frame: Frame) -> np.ndarray:
+        """(n_coils,) from the frame's lines' margin powers when every received line of the echo was seen
+        as it arrived, else from the frame's readouts (the whole-frame path, the reference)."""
         e = slice(self._echo, self._echo + 1)
-        var = estimate_noise_sigma(frame.kspace[e], ctx.header.oversampling, frame.received[e]) ** 2
+        seen = self._lines.pop((frame.plane, frame.frame), None)
+        if seen is not None and len(seen) == int(np.count_nonzero(frame.received[e])):
+            return sigma_from_power(np.stack(seen))
+        return estimate_noise_sigma(frame.kspace[e], self._oversampling, frame.received[e])
+
+    def process(self, frame: Frame, ctx: ChainContext) -> None:
+        var = self._sigma(frame) ** 2
         if self._var is None:
             self._var = var
         else:

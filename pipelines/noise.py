@@ -18,7 +18,7 @@ import functools
 
 import numpy as np
 
-__all__ = ["readout_margin_bins", "estimate_noise_sigma"]
+__all__ = ["readout_margin_bins", "margin_power", "sigma_from_power", "estimate_noise_sigma"]
 
 # Bins beyond the FOV edge left out (fraction of the FOV's half width): the object's projection extends
 # past its support by the readout's own blur, and a scanner's anti-aliasing filter rolls off at the end.
@@ -79,21 +79,45 @@ def estimate_noise_sigma(
     if data.ndim != 4:
         raise ValueError(f"kspace must be (n_echoes, n_coils, P, n_samples), got shape {data.shape}")
     n_e, n_c, n_p, n_s = data.shape
-    bins = _unshifted_bins(n_s, oversampling, guard_fraction, edge_fraction)
-    spectrum = np.fft.fft(data, axis=-1, norm="ortho")[..., bins]  # (E, C, P, B), no fftshift copy
-    power = spectrum.real**2 + spectrum.imag**2
+    power = margin_power(data, oversampling, guard_fraction=guard_fraction, edge_fraction=edge_fraction)
     keep = np.ones((n_e, n_p), dtype=bool) if received is None else np.asarray(received, dtype=bool)
     if keep.shape != (n_e, n_p):
         raise ValueError(f"received must be (n_echoes, P) = {(n_e, n_p)}, got {keep.shape}")
-    out = np.full(n_c, np.nan)
     if keep.all():  # every coil's values at once
-        out[:] = np.sqrt(np.median(power.transpose(1, 0, 2, 3).reshape(n_c, -1), axis=1) / np.log(2))
-        return out
+        return sigma_from_power(power.transpose(0, 2, 1, 3).reshape(-1, n_c, power.shape[-1]))
+    out = np.full(n_c, np.nan)
     for c in range(n_c):
         values = power[:, c][keep]
         if values.size:
             out[c] = np.sqrt(np.median(values) / np.log(2))
     return out
+
+
+def margin_power(
+    readouts: np.ndarray,
+    oversampling: int,
+    *,
+    guard_fraction: float = GUARD_FRACTION,
+    edge_fraction: float = EDGE_FRACTION,
+) -> np.ndarray:
+    """``|bin|^2`` of the margin bins of raw readouts ``(..., n_samples)`` complex: ``(..., B)`` float.
+
+    Row by row the same numbers whatever the batch (numpy's FFT transforms each row alone), so one line's
+    values and its frame's agree exactly."""
+    data = np.asarray(readouts)
+    bins = _unshifted_bins(data.shape[-1], oversampling, guard_fraction, edge_fraction)
+    spectrum = np.fft.fft(data, axis=-1, norm="ortho")[..., bins]  # no fftshift copy
+    return spectrum.real**2 + spectrum.imag**2
+
+
+def sigma_from_power(power: np.ndarray) -> np.ndarray:
+    """``sqrt(median |bin|^2 / ln 2)`` per coil of margin powers ``(L, n_coils, B)`` of ``L`` lines:
+    ``(n_coils,)`` float64 (NaN for no lines)."""
+    values = np.asarray(power)
+    n_c = values.shape[1]
+    if values.shape[0] == 0:
+        return np.full(n_c, np.nan)
+    return np.sqrt(np.median(values.transpose(1, 0, 2).reshape(n_c, -1), axis=1) / np.log(2))
 
 
 @functools.lru_cache(maxsize=16)

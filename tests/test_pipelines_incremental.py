@@ -205,3 +205,44 @@ def test_a_line_that_never_reached_the_grid_sends_its_frame_whole(stream):
     result = pipe.process(frames[0])
     assert result.recon_path == "whole_frame:lines_not_gridded"
     _assert_same(reference, [result])
+
+
+def test_noise_estimate_from_lines_as_they_arrive_equals_the_whole_frames(stream, monkeypatch):
+    """``noise_estimation`` takes each line's margin powers as it arrives; at the frame's end its sigma is the
+    whole-frame estimate's exactly, with lines out of order, lost and resent, and no frame is estimated whole."""
+    from smarttrack.pipelines import ml_refinement
+
+    header, template, lines = stream
+    rng = np.random.default_rng(3)
+    per_frame = header.profiles_per_frame * header.n_echoes
+    mixed = []
+    for r in range(4):
+        chunk = lines[r * per_frame : (r + 1) * per_frame]
+        picked = [chunk[i] for i in rng.permutation(len(chunk))]
+        if r == 1:  # two lines of the estimate's echo (the last) lost
+            lost = [i for i, ln in enumerate(picked) if ln.idx.contrast == header.n_echoes - 1][:2]
+            picked = [ln for i, ln in enumerate(picked) if i not in lost]
+        mixed += picked + picked[:2]  # resent copies
+    data = read_chain_data(CONFIGS / "spheres.toml")
+    del data["template"]
+    data["stage"] = [{"name": n} for n in ("readout_reversal", "readout_oversampling", "noise_estimation")]
+    whole_calls = []
+    whole = ml_refinement.estimate_noise_sigma
+
+    def counted(*args, **kwargs):
+        whole_calls.append(1)
+        return whole(*args, **kwargs)
+
+    monkeypatch.setattr(ml_refinement, "estimate_noise_sigma", counted)
+    sigmas = {}
+    for incremental in (False, True):
+        pipe = Pipeline(parse_chain(data, "x.toml"), templates=template)
+        whole_calls.clear()
+        sigmas[incremental] = [
+            r.outputs["noise_sigma"] for _, r in replay_lines(pipe, header, mixed, incremental=incremental)
+        ]
+        assert len(whole_calls) == (0 if incremental else len(sigmas[incremental]))
+    assert len(sigmas[True]) == len(sigmas[False]) >= 3
+    for a, b in zip(sigmas[False], sigmas[True], strict=True):
+        np.testing.assert_array_equal(a, b)
+        assert np.all(np.isfinite(a))
