@@ -262,6 +262,7 @@ def bench_incremental(n_frames: int, passes: int = 2) -> dict:
     lines = [line for _, line in sc.lines()]
     names = ("whole_frame", "incremental")
     pipes = {name: Pipeline(_chain("spheres")) for name in names}
+    stage_cpu = _time_stage_cpu(pipes["incremental"])  # what each stage leaves to the frame's end
     latency: dict[str, list[float]] = {name: [] for name in names}
     latency_cpu: dict[str, list[float]] = {name: [] for name in names}  # thread CPU of the same spans
     paths: dict[str, list[str]] = {name: [] for name in names}
@@ -299,6 +300,7 @@ def bench_incremental(n_frames: int, passes: int = 2) -> dict:
         }
     line_ms = list(pipes["incremental"].line_ms)
     out["incremental"]["on_line_ms"] = {"p50": _pct(line_ms, 50), "p99": _pct(line_ms, 99), "max": max(line_ms)}
+    out["incremental"]["stage_cpu_ms"] = {k: _pct(v, 50) for k, v in stage_cpu.items()}
     out["frame_end"] = bench_frame_end(pipes["incremental"])
     out["spreading"] = bench_spreading()
     return out
@@ -382,6 +384,12 @@ def _print_incremental(r: dict, floor_ms: float | None, floor_cpu_ms: float | No
         c = r[name]["last_line_to_pose_cpu_ms"]
         ratio = f", {c['p50'] / floor_cpu_ms:.2f}x the floor's CPU {floor_cpu_ms:.3f} ms" if floor_cpu_ms else ""
         print(f"  thread CPU, {name}: p50 {c['p50']:.3f} ms, p99 {c['p99']:.3f} ms{ratio}")
+    cpu = r["incremental"].get("stage_cpu_ms", {})
+    if cpu:
+        print(
+            "  at the frame's end, line by line, thread CPU p50 ms: "
+            + ", ".join(f"{k} {v:.3f}" for k, v in cpu.items())
+        )
     on = r["incremental"]["on_line_ms"]
     print(f"per-line work (Pipeline.on_line): p50 {on['p50']:.3f} ms, p99 {on['p99']:.3f} ms, max {on['max']:.3f} ms")
     fe = r["frame_end"]
