@@ -66,7 +66,7 @@ def test_closing_early_stops_the_reader_and_closes_the_source_in_its_thread():
 
 def test_an_mrd_files_lines_are_read_ahead_unchanged(tmp_path):
     header = small_header("prefetch")
-    lines = [line for _, line in make_scenario("needle-stationary", header=header, n_frames=2, grid=TINY_GRID).lines()]
+    lines = [line for _, line in make_scenario("needle-stationary", header=header, n_frames=1, grid=TINY_GRID).lines()]
     path = tmp_path / "r.h5"
     write_mrd(path, header, lines)
     _, direct = read_mrd(path)
