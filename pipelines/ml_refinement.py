@@ -30,6 +30,7 @@ tracker can take per frame instead of a fixed constant.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -40,7 +41,8 @@ from smarttrack.protocol.messages import Level
 
 from .crlb import template_spread
 from .frame import Frame
-from .noise import estimate_noise_sigma
+from .incremental import LineState
+from .noise import estimate_noise_sigma, margin_power, sigma_from_power
 from .patterns import Pattern
 from .peaks import Candidates
 from .registry import ChainContext, Stage, check, event, param, register_stage
@@ -57,6 +59,7 @@ __all__ = [
 ]
 
 _TWO_PI = 2 * np.pi
+_FRAMES_KEPT = 8  # frames whose lines noise_estimation holds at once (a frame's lines, then the next's)
 
 
 @dataclass(frozen=True)
@@ -75,6 +78,11 @@ class LikelihoodModel:
         ``2 pi k_x, 2 pi k_y, (2 pi)^2 k_x^2, (2 pi)^2 k_x k_y, (2 pi)^2 k_y^2``: the derivative weights.
     moments : (E, 5) float64
         ``sum_j |T_ej|^2 factors[e, :, j]``.
+    weights : (E, 6, N) complex64
+        ``|T_ej|^2 [1, factors[e, :, j]]`` (real values; complex so that the products with the phase ramps
+        need no conversion).
+    conj_template_factors : (E, 6, N) complex64
+        ``conj(T_ej) [1, factors[e, :, j]]``: the data's products with it are correlated with the ramps.
     spread : (E, 2, 2) float64
         ``W_e Cov_e(k)`` (:func:`~smarttrack.pipelines.crlb.template_spread`).
     shared_k : bool
@@ -86,6 +94,8 @@ class LikelihoodModel:
     energy: np.ndarray
     factors: np.ndarray
     moments: np.ndarray
+    weights: np.ndarray
+    conj_template_factors: np.ndarray
     spread: np.ndarray
     shared_k: bool
 
@@ -104,12 +114,15 @@ def likelihood_model(template: np.ndarray, k: np.ndarray, keep: np.ndarray | Non
     kx, ky = kk[..., 0], kk[..., 1]
     tau2 = _TWO_PI**2
     factors = np.stack([_TWO_PI * kx, _TWO_PI * ky, tau2 * kx * kx, tau2 * kx * ky, tau2 * ky * ky], 1)
+    with_one = np.concatenate([np.ones_like(w[:, None]), factors], axis=1)  # (E, 6, N): [1, factors]
     return LikelihoodModel(
         template=np.ascontiguousarray(t),
         k=kk.astype(np.float32),
         energy=w.sum(axis=1),
         factors=factors.astype(np.float32),
         moments=np.einsum("en,efn->ef", w, factors),
+        weights=(w[:, None] * with_one).astype(np.complex64),
+        conj_template_factors=(np.conj(t)[:, None] * with_one).astype(np.complex64),
         spread=template_spread(t, kk),
         shared_k=bool(np.all(kk == kk[:1])),
     )
@@ -147,35 +160,85 @@ def _fisher(model: LikelihoodModel, amps: np.ndarray, sigma: np.ndarray) -> np.n
     return 8 * np.pi**2 * np.einsum("ed,eab->dab", a2.sum(axis=1), model.spread)
 
 
+@functools.lru_cache(maxsize=32)
+def _pair_index(n_d: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The device pairs ``i < j`` of ``n_d`` devices (n_pairs,) int64 each, and ``arange(n_d)`` (the
+    diagonal); cached, as ``triu_indices`` costs more than the products it indexes."""
+    i, j = np.triu_indices(n_d, 1)
+    return i, j, np.arange(n_d)
+
+
+def _data_correlands(model: LikelihoodModel, data: np.ndarray, n_f: int) -> np.ndarray:
+    """(E, C * (1 + n_f), N) complex64 ``s_ec conj(T_e) [1, factors_1..n_f]``: what every evaluation correlates
+    with the devices' conjugate ramps (the data's part of the normal equations and of the residual's
+    derivative correlations), computed once per frame instead of once per evaluation."""
+    n_e, n_c, n = data.shape
+    out = np.empty((n_e, n_c, 1 + n_f, n), np.complex64)
+    np.multiply(data[:, :, None, :], model.conj_template_factors[:, None, : 1 + n_f, :], out=out)
+    return out.reshape(n_e, n_c * (1 + n_f), n)
+
+
 def _evaluate(
-    model: LikelihoodModel, data: np.ndarray, pos: np.ndarray, scale: np.ndarray, sigma: np.ndarray, newton: bool
+    model: LikelihoodModel,
+    correlands: np.ndarray,
+    n_c: int,
+    pos: np.ndarray,
+    scale: np.ndarray,
+    sigma: np.ndarray,
+    newton: bool,
 ):
     """Joint amplitudes, the joint concentrated log likelihood, each device's gradient and Hessian at ``pos``
     (``newton`` False: the Hessian is minus the Fisher information, Gauss-Newton / Fisher scoring, which
-    needs two correlations of the residual instead of five)."""
-    basis = model.template[:, None, :] * _ramps(model, pos)  # (E, D, N)
-    conj_t = np.conj(basis).transpose(0, 2, 1)
-    n_d = basis.shape[1]
-    # One product for the Gram matrix and the data's correlations: [b_d'; s_c] . conj(b_d).
-    prod = (np.concatenate([basis, data], axis=1) @ conj_t).astype(np.complex128)  # (E, D + C, D)
-    gram = prod[:, :n_d].transpose(0, 2, 1)  # (E, D, D): [d, d'] = b_d^H b_d'
-    rhs = prod[:, n_d:]  # (E, C, D)
-    amps = np.linalg.solve(gram[:, None], rhs[..., None])[..., 0]  # normal equations per echo and coil
-    res = data - (amps.astype(np.complex64) @ basis)  # (E, C, N), orthogonal to every device's model
-    n_e, n_c, n = res.shape
+    needs two correlations of the residual instead of five).
+
+    Every sum over the samples is one of two matrix products with the devices' conjugate phase ramps
+    ``R_d``: the data's (``correlands``, :func:`_data_correlands`) and the template weights' ``|T_e|^2
+    [1, factors]`` against each device pair's ``conj(R_i) R_j`` (the Gram matrix and the model's part of
+    the residual's correlations; the diagonal is the pattern's constant ``energy`` and ``moments``). The
+    residual ``s - sum_d a_d b_d`` itself is never formed.
+    """
     n_f = 5 if newton else 2
-    weighted = (res[:, :, None, :] * model.factors[:, None, :n_f, :]).reshape(n_e, n_c * n_f, n)
-    corr = (weighted @ conj_t).reshape(n_e, n_c, n_f, -1).transpose(0, 1, 3, 2)  # (E, C, D, n_f)
-    corr = corr.astype(np.complex128)
-    w = model.energy[:, None, None]
-    z = amps * w  # m_d^H y_d = a_d W
+    n_e, n = model.template.shape
+    n_d = pos.shape[0]
+    i, j, idx = _pair_index(n_d)
+    ramps = _ramps(model, pos)  # (Ek, D, N), Ek = 1 (shared k) or E
+    conj_r = np.conj(ramps)
+    pairs = conj_r[:, i] * ramps[:, j]  # (Ek, n_pairs, N): conj(R_i) R_j
+    if model.shared_k:
+        # One product for every echo: (E * C * (1 + n_f), N) @ (N, D).
+        dc = (correlands.reshape(-1, n) @ conj_r[0].T).reshape(n_e, n_c, 1 + n_f, n_d)
+    else:
+        dc = (correlands @ conj_r.transpose(0, 2, 1)).reshape(n_e, n_c, 1 + n_f, n_d)
+    dc = dc.astype(np.complex128)
+    # h[e, f, d, d'] = sum_n W[e, f, n] conj(R_dn) R_d'n, W = |T|^2 [1, factors]
+    h = np.empty((n_e, 1 + n_f, n_d, n_d), np.complex128)
+    diag = np.concatenate([model.energy[:, None], model.moments[:, :n_f]], axis=1)  # (E, 1 + n_f)
+    h[:, :, idx, idx] = diag[:, :, None]
+    if n_d > 1:
+        w = model.weights[:, : 1 + n_f]  # (E, 1 + n_f, N) complex64
+        if model.shared_k:
+            hp = (w.reshape(-1, n) @ pairs[0].T).reshape(n_e, 1 + n_f, -1)
+        else:
+            hp = w @ pairs.transpose(0, 2, 1)
+        hp = hp.astype(np.complex128)
+        h[:, :, i, j] = hp
+        h[:, :, j, i] = np.conj(hp)
+    gram = h[:, 0]  # (E, D, D): [d, d'] = b_d^H b_d'
+    rhs = dc[:, :, 0]  # (E, C, D): b_d^H s_c
+    # the normal equations per echo, every coil a right-hand side
+    amps = np.linalg.solve(gram, rhs.transpose(0, 2, 1)).transpose(0, 2, 1)  # (E, C, D)
+    # Correlations of the residual with f * conj(b_d): the data's less the modelled devices'.
+    model_part = (h[:, None, 1:] @ amps[:, :, None, :, None])[..., 0]  # (E, C, n_f, D)
+    corr = (dc[:, :, 1:] - model_part).transpose(0, 1, 3, 2)  # (E, C, D, n_f)
+    w_e = model.energy[:, None, None]
+    z = amps * w_e  # m_d^H y_d = a_d W
     mom = model.moments[:, None, None, :]  # (E, 1, 1, 5)
     dz = 1j * (corr[..., :2] + amps[..., None] * mom[..., :2])  # (E, C, D, 2)
     sc = scale[:, :, None]  # (E, C, 1)
     # The joint concentrated log likelihood sum_ec s^H P s / sigma_c^2 (P the projection on all devices'
     # models): its gradient in r_d is each device's own (envelope theorem), the Hessian's diagonal blocks
     # are the per-device ones used for the steps.
-    total = float(np.sum(sc * w * (np.conj(rhs) * amps).real))
+    total = float(np.sum(sc * w_e * (rhs.real * amps.real + rhs.imag * amps.imag)))
     grad = 2 * np.einsum("ecd,ecd,ecda->da", sc, np.conj(z), dz).real
     if not newton:
         return amps, total, grad, -_fisher(model, amps, sigma)
@@ -225,10 +288,11 @@ def refine_ml(
     -------
     MlFit
     """
-    s = np.ascontiguousarray(data, dtype=np.complex64)
+    s = np.asarray(data, dtype=np.complex64)
     n_e, n_c, _ = s.shape
     if model.template.shape != (n_e, s.shape[2]):
         raise ValueError(f"data {s.shape} and template {model.template.shape} do not describe the same samples")
+    s = np.ascontiguousarray(s)
     sig = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (n_c,))
     if not np.all(sig > 0):
         raise ValueError(f"sigma must be positive, got {sig}")
@@ -241,8 +305,9 @@ def refine_ml(
     best_f = -np.inf
     best_amps = np.zeros((n_e, n_c, n_d), complex)
     step = np.zeros_like(pos)
+    correlands = _data_correlands(model, s, 5 if newton else 2)
     for it in range(n_iter + 1):
-        amps, f, grad, hess = _evaluate(model, s, pos, scale, sig, newton)
+        amps, f, grad, hess = _evaluate(model, correlands, n_c, pos, scale, sig, newton)
         if f < best_f:
             # The last steps lowered the likelihood: go back halfway (and never return worse than the best).
             step = step / 2
@@ -298,12 +363,32 @@ class NoiseEstimation(Stage):
         if not -n_e <= self.params.echo < n_e:
             raise ValueError(f"stage {self.name!r}: echo {self.params.echo} but the header has {n_e} echoes")
         self._echo = self.params.echo % n_e
+        self._oversampling = ctx.header.oversampling
         self._var: np.ndarray | None = None
+        # Margin powers (n_coils, B) of each line of the echo as it arrived, by frame: the frame's end then
+        # only takes their medians (the same numbers as from the whole frame, margin_power).
+        self._lines: dict[tuple[int, int], list[np.ndarray]] = {}
         self.frames_unknown = 0  # counter: frames whose sigma is not known for every coil
 
-    def process(self, frame: Frame, ctx: ChainContext) -> None:
+    def on_line(self, state: LineState, ctx: ChainContext) -> None:
+        if state.echo != self._echo:
+            return
+        lines = self._lines.setdefault(state.key, [])
+        lines.append(margin_power(state.line.data, self._oversampling))  # the raw line, as Frame.kspace holds it
+        while len(self._lines) > _FRAMES_KEPT:  # frames that never completed
+            self._lines.pop(next(iter(self._lines)))
+
+    def _sigma(self, frame: Frame) -> np.ndarray:
+        """(n_coils,) from the frame's lines' margin powers when every received line of the echo was seen
+        as it arrived, else from the frame's readouts (the whole-frame path, the reference)."""
         e = slice(self._echo, self._echo + 1)
-        var = estimate_noise_sigma(frame.kspace[e], ctx.header.oversampling, frame.received[e]) ** 2
+        seen = self._lines.pop((frame.plane, frame.frame), None)
+        if seen is not None and len(seen) == int(np.count_nonzero(frame.received[e])):
+            return sigma_from_power(np.stack(seen))
+        return estimate_noise_sigma(frame.kspace[e], self._oversampling, frame.received[e])
+
+    def process(self, frame: Frame, ctx: ChainContext) -> None:
+        var = self._sigma(frame) ** 2
         if self._var is None:
             self._var = var
         else:
@@ -440,6 +525,17 @@ class MlRefinement(Stage):
             return pattern.memo(("ml_refinement", frame.plane), build)
         return build(received)  # a frame with missing lines: its own model, its zeros left out
 
+    def _k_tau(self, pattern: Pattern) -> np.ndarray:
+        """(E, N, 2) float32 ``2 pi k tau`` of the echoes' samples, profile-major as the frame's k-space (rad
+        per pixel/s): the motion shift's phase per unit velocity, once per pattern."""
+
+        def build() -> np.ndarray:
+            k = np.stack([pattern.group_of(e).k for e in self._echoes])  # (E, P, n, 2)
+            kt = _TWO_PI * k * pattern.tau_s[None, :, None, None]
+            return kt.reshape(k.shape[0], -1, 2).astype(np.float32)
+
+        return pattern.memo(("ml_refinement_k_tau", tuple(self._echoes)), build)
+
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         cands: Candidates = frame.outputs["candidates"]
         n = min(self._n_model, len(cands))
@@ -451,21 +547,24 @@ class MlRefinement(Stage):
             return
         pattern: Pattern = frame.outputs["pattern"]
         model = self._model(frame, pattern)
-        k = frame.outputs["kspace"][self._echoes]
+        k = frame.outputs["kspace"][self._echoes]  # a copy (fancy index), changed in place below
+        data = k.reshape(k.shape[0], k.shape[1], -1)  # (E, C, N) profile-major, as the model's samples
         velocity = frame.outputs.get("motion_compensation_mm_s")
         if velocity is not None:
             # The same shift to mid-frame as the PC's: the tracker's motion coupling then applies alike.
             geometry = frame.geometry
             v_px = np.array([geometry.read_dir, geometry.phase_dir]) @ velocity / np.array(ctx.header.pixel_mm)
-            tau = np.repeat(pattern.tau_s, k.shape[-1])  # (P * n,) profile-major, as the model's samples
-            shift = (model.k @ v_px.astype(np.float32)) * tau  # (E, N) cycles
-            k = k * np.exp((2j * np.pi) * shift).astype(np.complex64).reshape(k.shape[0], 1, *k.shape[2:])
+            phase = self._k_tau(pattern) @ v_px.astype(np.float32)  # (E, N) rad
+            shift = np.empty(phase.shape, np.complex64)
+            shift.real = np.cos(phase)  # float32 cos and sin: several times cheaper than a complex exp
+            shift.imag = np.sin(phase)
+            data *= shift[:, None, :]
         sigma_raw = frame.outputs.get("noise_sigma")
         have_sigma = sigma_raw is not None and np.all(np.isfinite(sigma_raw)) and np.all(np.asarray(sigma_raw) > 0)
         sigma = np.asarray(sigma_raw) * self._noise_scale if have_sigma else 1.0
         start = np.stack([cands.cols[:n] - nx // 2, cands.rows[:n] - ny // 2], axis=-1)
         fit = refine_ml(
-            k.reshape(k.shape[0], k.shape[1], -1),
+            data,
             model,
             start,
             sigma,
