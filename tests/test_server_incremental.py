@@ -99,7 +99,8 @@ def test_a_streaming_session_grids_lines_on_its_worker_and_poses_as_the_offline_
         )
         pa = np.array([p.position_mm for p in ref.poses])
         pb = np.array([p.position_mm for p in got.poses])
-        # 1 µm: the two gridding paths round differently in float32 (and differently again on another CPU's
-        # FFTW kernels); the ML fit's two fixed steps carry a part of the start's difference through, measured up
-        # to 0.44 µm on the CI machine. Still 30x below the stationary accuracy (0.03 mm).
-        np.testing.assert_allclose(pb, pa, atol=1e-3)
+        # 5 µm: the two gridding paths round differently in float32, and FFTW's plan choice and another CPU's
+        # kernels change that rounding from run to run; the ML fit's two fixed steps and the tracker carry a part
+        # of it through. Measured up to 0.44 µm on the CI machine and 1.06 µm here; 6x below the stationary
+        # accuracy (0.03 mm), and far below what a wrong or lost line moves.
+        np.testing.assert_allclose(pb, pa, atol=5e-3)
