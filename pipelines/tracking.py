@@ -547,9 +547,23 @@ class KalmanEstimator:
         return {"x": self.xs.copy(), "P": self.ps.copy()}
 
     def restore(self, snap: dict) -> None:
-        if "mu" in snap:
-            self.mu = np.array(snap["mu"], dtype=np.float64)
-        self.set_filters(np.array(snap["x"], dtype=np.float64), np.array(snap["P"], dtype=np.float64))
+        """Put back a :meth:`snapshot`; one of another motion model (another number of filters) is refused.
+
+        Raises
+        ------
+        ValueError
+            The snapshot's filter states or mode probabilities do not have this estimator's shapes (a state
+            saved under another chain's tracker settings).
+        """
+        xs, ps = np.array(snap["x"], dtype=np.float64), np.array(snap["P"], dtype=np.float64)
+        mu = np.array(snap["mu"], dtype=np.float64) if "mu" in snap else self.mu
+        if xs.shape != self.xs.shape or ps.shape != self.ps.shape or mu.shape != self.mu.shape:
+            raise ValueError(
+                f"filter state of shapes {xs.shape}, {ps.shape}, {mu.shape} for an estimator of "
+                f"{self.xs.shape}, {self.ps.shape}, {self.mu.shape}: saved under another motion model"
+            )
+        self.mu = mu
+        self.set_filters(xs, ps)
 
 
 class ImmEstimator(KalmanEstimator):

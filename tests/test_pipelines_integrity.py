@@ -183,3 +183,22 @@ def test_a_damaged_checkpoint_is_said_and_tracking_starts_afresh(tmp_path, templ
     second.configure(sc.header)
     codes = [e.code for f in frames[10:12] for e in second.process(f).events]
     assert codes[:2] == ["checkpoint_failed", "tracking_initialized"]
+
+
+@pytest.mark.slow  # the paper protocol's templates and a replayed stream
+def test_a_checkpoint_of_another_motion_model_is_refused_not_run(tmp_path, template_cache, linear_frames):
+    """A state saved under other tracker settings (here one filter fewer per track, as a chain with another
+    IMM mode set writes) is refused with an event; it must not fail the tracker on every frame after."""
+    sc, frames = linear_frames
+    chain, state, path, data = _checkpoint_after_three_frames(tmp_path, template_cache, sc, frames)
+    for track in data["tracker"]["tracks"]:
+        est = track["estimator"]
+        est["x"], est["P"] = est["x"][:-1], est["P"][:-1]
+        if "mu" in est:
+            est["mu"] = est["mu"][:-1]
+    path.write_text(json.dumps(data))
+    second = Pipeline(chain, cache_dir=template_cache, state_dir=state)
+    second.configure(sc.header)
+    codes = [e.code for f in frames[10:14] for e in second.process(f).events]
+    assert codes[:2] == ["checkpoint_failed", "tracking_initialized"]
+    assert "stage_failed" not in codes
