@@ -151,13 +151,15 @@ def constellation_jump(
     if min_jump_mm <= 0 or n < 2 or len(cand) < 2:
         return None
     diff = cand[None, :, :] - pred[:, None, :]  # (n, K, 2): every displacement a pair would mean
-    shifts = diff.reshape(-1, 2)
-    shifts = shifts[_norm(shifts) > min_jump_mm]
+    dist = _norm(diff)
+    stay = int((dist.min(axis=1) <= tol_mm).sum())
+    if stay == n:  # the usual frame: no displacement can be supported by more than every track
+        return None
+    shifts = diff.reshape(-1, 2)[dist.reshape(-1) > min_jump_mm]
     if not len(shifts):
         return None
     off = _norm(diff[None] - shifts[:, None, None, :])  # (M, n, K)
     support = (off.min(axis=2) <= tol_mm).sum(axis=1)
-    stay = int((_norm(diff).min(axis=1) <= tol_mm).sum())
     best = int(np.argmax(support))
     # Two tracks suffice for a pair; of more, a coincidence of two is likely (neighbours' displacements).
     needed = 2 if n == 2 else max(3, math.ceil(n / 2))
@@ -543,8 +545,12 @@ class KalmanEstimator:
         """No measurement: the filters stay at their prediction, the mode probabilities unchanged."""
 
     def snapshot(self) -> dict:
-        """A copy of the estimator's state (:meth:`restore` puts it back; :meth:`Tracker.to_dict` for a file)."""
-        return {"x": self.xs.copy(), "P": self.ps.copy()}
+        """The estimator's state (:meth:`restore` puts it back; :meth:`Tracker.to_dict` for a file).
+
+        Its arrays, not copies: no step writes into an estimator's arrays (each makes new ones), so what a
+        snapshot holds stays as it was taken.
+        """
+        return {"x": self.xs, "P": self.ps}
 
     def restore(self, snap: dict) -> None:
         if "mu" in snap:
@@ -559,7 +565,7 @@ class ImmEstimator(KalmanEstimator):
 
     def snapshot(self) -> dict:
         snap = super().snapshot()
-        snap["mu"] = self.mu.copy()
+        snap["mu"] = self.mu
         return snap
 
 
@@ -705,10 +711,11 @@ class Track:
 
     def commit(self) -> None:
         """Remember the current state as the last one every divergence check passed."""
-        self.good = self.kf.snapshot()
-        self.good_position_mm = self.kf.x[:3].copy()
+        kf = self.kf
+        self.good = kf.snapshot()  # views: the estimator's arrays are never written in place
+        self.good_position_mm = kf.x[:3]
         self.good_time_s = self.time_s
-        self.good_velocity_mm_s = self.kf.x[3:].copy()
+        self.good_velocity_mm_s = kf.x[3:]
 
     def revert(self) -> None:
         """Back to the last state every check passed (at its time: a lost device's position stays there)."""
@@ -946,6 +953,9 @@ class Tracker:
         self._stack: _Stack | None = None
         self._planes: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
         self._plane_arrays: dict[PlaneGeometry, _PlaneArrays] = {}
+        # The latest plane and measurement matrix by identity: one frame asks for them several times.
+        self._last_plane: tuple[PlaneGeometry | None, _PlaneArrays | None] = (None, None)
+        self._last_measurement: tuple = (None, None, None)
         self._half_fov = None if self.fov_mm is None else np.asarray(self.fov_mm) / 2
         self._nis_limits = [float(chi2.isf(settings.nis_p, 2 * n)) for n in range(1, settings.nis_window + 1)]
         # The running scale of R (meas_scale_memory > 0): what the innovations say the measurements' noise
@@ -1024,10 +1034,13 @@ class Tracker:
             if len(scores) and not scores.min() > 0:
                 raise ValueError("candidate scores must be positive")
             cost = (dist_mm / self.pixel_mm + 1.0) / scores  # assignment_cost, from the distances at hand
-            # The mixture rides as one more filter: its innovations are the NIS test's.
-            xs = np.concatenate([stack.xs, stack.x[:, None]], axis=1)
-            ps = np.concatenate([stack.ps, stack.p[:, None]], axis=1)
-            innov = Innovations(xs, ps, h, offset, r, cand)
+            if cfg.nis_model == "mixture" or cfg.meas_scale_memory > 0:
+                # The mixture rides as one more filter: its innovations are the NIS test's (and the scale's).
+                xs = np.concatenate([stack.xs, stack.x[:, None]], axis=1)
+                ps = np.concatenate([stack.ps, stack.p[:, None]], axis=1)
+                innov = Innovations(xs, ps, h, offset, r, cand)
+            else:
+                innov = Innovations(stack.xs, stack.ps, h, offset, r, cand)
             maha, nll = innov.gate(stack.xs.shape[1])
             gated = ((maha <= cfg.gate_sigma) | (dist_mm <= cfg.gate_min_mm)) & self._reachable(
                 live, cand, geometry, time_s
@@ -1173,6 +1186,9 @@ class Tracker:
 
     def _plane(self, geometry: PlaneGeometry) -> _PlaneArrays:
         """The plane's vectors as arrays (kept per plane: frames repeat it)."""
+        last_geometry, last = self._last_plane
+        if last_geometry is geometry and last is not None:  # the same frame's plane again: no dataclass hash
+            return last
         out = self._plane_arrays.get(geometry)
         if out is None:
             if len(self._plane_arrays) >= 64:
@@ -1182,10 +1198,14 @@ class Tracker:
                 np.array([geometry.read_dir, geometry.phase_dir], dtype=np.float64),
                 np.asarray(geometry.slice_dir, dtype=np.float64),
             )
+        self._last_plane = (geometry, out)
         return out
 
     def _measurement(self, geometry: PlaneGeometry, coupling: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """:func:`measurement_matrix`, kept per plane and coupling (frames repeat both; read-only arrays)."""
+        last = self._last_measurement
+        if last[0] is geometry and last[1] is coupling:  # the same objects again (the pattern's memo)
+            return last[2]
         key = (geometry, None if coupling is None else np.asarray(coupling, dtype=np.float64).tobytes())
         out = self._planes.get(key)
         if out is None:
@@ -1195,7 +1215,15 @@ class Tracker:
             h.setflags(write=False)
             offset.setflags(write=False)
             out = self._planes[key] = (h, offset)
+        if coupling is None or not coupling.flags.writeable:
+            self._last_measurement = (geometry, coupling, out)
         return out
+
+    def to_plane_mm(self, pos_mm: np.ndarray, geometry: PlaneGeometry) -> np.ndarray:
+        """``geometry.to_plane_mm`` of scanner positions ``(N, 3)`` mm -> ``(N, 2)`` (u, v) mm, from the
+        plane's arrays kept here."""
+        plane = self._plane(geometry)
+        return (pos_mm - plane.origin) @ plane.rows.T
 
     def position_sds_mm(self, time_s: float) -> np.ndarray:
         """(n_tracks, 3) :meth:`position_sd_mm` of every track, at once."""
@@ -1234,6 +1262,8 @@ class Tracker:
         off = (pos_mm - plane.origin) @ plane.slice_dir
         limit = self.slice_thickness_mm / 2 + self.settings.slab_support_margin_mm
         inside = np.abs(off) <= limit
+        if inside.all() and not any(t.out_of_slab for t in tracks):
+            return inside  # the usual frame: every device in the slab, none was out of one
         for t, ok, o in zip(tracks, inside.tolist(), off.tolist(), strict=True):
             if not ok:
                 t.out_of_slab_mm = (abs(float(o)), float(limit))
@@ -1355,24 +1385,24 @@ class Tracker:
         cfg = self.settings
         if x is None:
             x = np.array([t.kf.x for t in tracks])
-        n = len(tracks)
-        nis = [float(sum(t.nis)) for t in tracks]
-        limit = [self._nis_limits[len(t.nis) - 1] for t in tracks]
-        dt = np.array([t.time_s - t.good_time_s for t in tracks])
-        settled = np.array([t.n_updates >= 3 for t in tracks]) & (dt > 0)
-        speed = _norm(x[:, 3:])
-        change = _norm(x[:, 3:] - np.array([t.good_velocity_mm_s for t in tracks]))
-        accel = np.where(settled, change / np.where(settled, dt, 1.0), 0.0)  # no division by a zero step
-        outside = self._outside_values(x[:, :3], geometry)
-        fails = (np.array(nis) > limit) | (speed > cfg.max_speed_mm_s) | (accel > cfg.max_accel_mm_s2)
-        out: list[tuple[str, float, float] | None] = list(outside) if any(outside) else [None] * n
-        for i in np.flatnonzero(fails).tolist():  # usually none: the checks' order decides which one is named
-            if nis[i] > limit[i]:
-                out[i] = ("nis", nis[i], limit[i])
-            elif speed[i] > cfg.max_speed_mm_s:
-                out[i] = ("speed", float(speed[i]), cfg.max_speed_mm_s)
-            else:
-                out[i] = ("acceleration", float(change[i]) / float(dt[i]), cfg.max_accel_mm_s2)
+        out = self._outside_values(x[:, :3], geometry)
+        # Five devices' scalars: plain floats cost less than numpy's calls on arrays of five.
+        max_speed, max_accel = cfg.max_speed_mm_s, cfg.max_accel_mm_s2
+        for i, (t, (vx, vy, vz)) in enumerate(zip(tracks, x[:, 3:].tolist(), strict=True)):
+            nis, limit = float(sum(t.nis)), self._nis_limits[len(t.nis) - 1]
+            speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+            gx, gy, gz = t.good_velocity_mm_s.tolist()
+            dx, dy, dz = vx - gx, vy - gy, vz - gz
+            change = math.sqrt(dx * dx + dy * dy + dz * dz)
+            dt = t.time_s - t.good_time_s
+            accel = change / dt if t.n_updates >= 3 and dt > 0 else 0.0  # no division by a zero step
+            # The checks' order decides which one is named.
+            if nis > limit:
+                out[i] = ("nis", nis, limit)
+            elif speed > max_speed:
+                out[i] = ("speed", speed, max_speed)
+            elif accel > max_accel:
+                out[i] = ("acceleration", accel, max_accel)
         return out
 
     def _outside(self, t: Track, geometry: PlaneGeometry) -> tuple[str, float, float] | None:

@@ -39,6 +39,12 @@ __all__ = [
 ]
 
 
+def _read_only(a: np.ndarray) -> np.ndarray:
+    """``a``, no longer writeable (a memo shared by frames; the tracker may then key on its identity)."""
+    a.setflags(write=False)
+    return a
+
+
 def pixels_to_plane_mm(header: SequenceHeader, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     """Image pixel indices (row along phase, col along read; sub-pixel allowed) to (K, 2) (u, v) mm."""
     nx, ny = header.matrix
@@ -251,7 +257,9 @@ class TrackerStage(Stage):
             if self._motion_coupling:
                 # Where the PC peak of a moving device lands depends on the frame's spokes and their TRs.
                 pattern = frame.outputs["pattern"]
-                coupling = pattern.memo("motion_coupling", lambda: motion_coupling(pattern.angles_rad, pattern.tau_s))
+                coupling = pattern.memo(
+                    "motion_coupling", lambda: _read_only(motion_coupling(pattern.angles_rad, pattern.tau_s))
+                )
             measured = frame.outputs["candidates_mm"]
             v_comp = frame.outputs.get("motion_compensation_mm_s")
             if v_comp is not None and coupling is not None:
@@ -274,7 +282,7 @@ class TrackerStage(Stage):
         # np.mean's sum and division, without its dispatch
         frame.outputs["motion_hint_mm_s"] = x[moving, 3:].sum(axis=0) / len(moving) if moving else None
         position = x[:, :3].tolist()
-        plane_mm = geometry.to_plane_mm(x[:, :3]).tolist()
+        plane_mm = self.tracker.to_plane_mm(x[:, :3], geometry).tolist()
         velocity = x[:, 3:].tolist()
         sd = self.tracker.position_sds_mm(frame.time_s).tolist()
         frame.outputs["poses"] = tuple(
