@@ -506,6 +506,8 @@ class KalmanEstimator:
     ``likelihood (M,)`` holds each filter's likelihood of the last measurement.
     """
 
+    _p: np.ndarray | None
+
     def __init__(self, xs: np.ndarray, ps: np.ndarray, trans: np.ndarray, r: np.ndarray, mu: np.ndarray | None = None):
         self.trans, self.r = trans, r
         m = trans.shape[0]
@@ -524,7 +526,20 @@ class KalmanEstimator:
             else:
                 xc, pc = kalman.combine(xs[None], ps[None], self.mu[None])
                 x, p = xc[0], pc[0]
-        self.x, self.P = x, p
+        self.x, self._p = x, p
+
+    @property
+    def P(self) -> np.ndarray:
+        """(6, 6) the track's covariance (the mixture's): computed when first asked for after a step that
+        left it out (a prediction that an update follows)."""
+        p = self._p
+        if p is None:
+            p = self._p = kalman.combine(self.xs[None], self.ps[None], self.mu[None])[1][0]
+        return p
+
+    @P.setter
+    def P(self, p: np.ndarray) -> None:
+        self._p = p
 
     def predict(self, f_mat: np.ndarray, qs: tuple[np.ndarray, ...] | np.ndarray) -> None:
         q = np.asarray(qs if isinstance(qs, np.ndarray) else np.stack(qs))
@@ -876,26 +891,48 @@ class _Stack:
         self.ps = np.array([t.kf.ps for t in tracks])
         self.mu = np.array([t.kf.mu for t in tracks])
         self.x = np.array([t.kf.x for t in tracks])
-        self.p = np.array([t.kf.P for t in tracks])
+        self.p: np.ndarray | None = np.array([t.kf.P for t in tracks])
 
-    def set(self, rows: list[int] | slice, xs: np.ndarray, ps: np.ndarray, mu: np.ndarray) -> None:
-        """New filter states of the tracks ``rows`` (a list of indices, or all): mix, store, write back."""
+    def set(self, rows: list[int] | slice, xs: np.ndarray, ps: np.ndarray, mu: np.ndarray, cov: bool = True) -> None:
+        """New filter states of the tracks ``rows`` (a list of indices, or all): mix, store, write back.
+
+        ``cov = False`` leaves the mixtures' covariances to be computed when asked for (:attr:`p` is then
+        None and each estimator's ``P`` computes its own): after a prediction that an update follows, they
+        are only needed for the devices that coast.
+        """
+        pc: np.ndarray | None
         if xs.shape[1] == 1:
             xc, pc = xs[:, 0], ps[:, 0]
-        else:
+        elif cov:
             xc, pc = kalman.combine(xs, ps, mu)
+        else:
+            xc, pc = (mu[:, None, :] @ xs)[:, 0], None  # combine's mean alone
         if isinstance(rows, slice):
             self.xs, self.ps, self.mu, self.x, self.p = xs, ps, mu, xc, pc
+            index: list[int] | range = range(len(self.tracks))
         else:
             # Fresh arrays (no in-place writes): a track's estimator holds views of the previous ones.
-            self.xs, self.ps, self.mu, self.x, self.p = (a.copy() for a in (self.xs, self.ps, self.mu, self.x, self.p))
-            self.xs[rows], self.ps[rows], self.mu[rows], self.x[rows], self.p[rows] = xs, ps, mu, xc, pc
-        index = range(len(self.tracks))[rows] if isinstance(rows, slice) else rows
-        for k, i in enumerate(index):
-            kf = self.tracks[i].kf
-            kf.mu = mu[k]
-            kf.set_filters(view := xs[k], ps[k], xc[k], pc[k])
-            self.views[i] = view
+            self.xs, self.ps, self.mu, self.x = (a.copy() for a in (self.xs, self.ps, self.mu, self.x))
+            self.xs[rows], self.ps[rows], self.mu[rows], self.x[rows] = xs, ps, mu, xc
+            if self.p is not None and pc is not None:
+                self.p = self.p.copy()
+                self.p[rows] = pc
+            else:
+                self.p = None
+            index = rows
+        tracks, views = self.tracks, self.views
+        pcs = [None] * len(index) if pc is None else pc
+        # Iterating the arrays gives each track's views without an indexing call per array and track.
+        for i, xk, pk, mk, xck, pck in zip(index, xs, ps, mu, xc, pcs, strict=True):
+            kf = tracks[i].kf
+            kf.mu, kf.xs, kf.ps, kf.x, kf._p = mk, xk, pk, xck, pck
+            views[i] = xk
+
+    def mixture_p(self) -> np.ndarray:
+        """:attr:`p`, the mixtures' covariances ``(N, 6, 6)``, computed now if a step left them out."""
+        if self.p is None:
+            self.p = np.array([t.kf.P for t in self.tracks])
+        return self.p
 
     def holds(self, tracks: list[Track]) -> bool:
         """Whether the stack is still that of ``tracks`` (none changed outside it: a revert, a reset)."""
@@ -961,6 +998,9 @@ class Tracker:
         # The running scale of R (meas_scale_memory > 0): what the innovations say the measurements' noise
         # is, beyond the covariance they come with (:meth:`_adapt_meas_scale`).
         self.meas_scale = 1.0
+        # Whether the mixture's innovations are needed (the NIS test against it, the scale of R): its
+        # predicted covariance is then computed with the prediction, else only for the devices that coast.
+        self._mixture_innovations = settings.nis_model == "mixture" or settings.meas_scale_memory > 0
 
     @property
     def initialized(self) -> bool:
@@ -1024,20 +1064,21 @@ class Tracker:
         ambiguous: set[int] = set()
         failures: dict[int, tuple[str, float, float] | None] = {}
         resets: list[tuple[int, int]] = []
-        jumped = self._constellation_reset(live, cand, scores, geometry, coupling, time_s, events, resets)
+        h, offset = self._measurement(geometry, coupling)
+        # Where this frame should measure each live device (u, v) mm: the constellation check's and the gate's.
+        pred = None if stack is None else stack.x @ h.T - offset
+        jumped = self._constellation_reset(live, pred, cand, scores, geometry, time_s, events, resets)
         if jumped is not None:
             taken, live = jumped, []  # every live track was restarted or lost by the check
-        h, offset = self._measurement(geometry, coupling)
-        if live and stack is not None and len(cand):
-            pred = stack.x @ h.T - offset
+        if live and stack is not None and pred is not None and len(cand):
             dist_mm = _norm(pred[:, None] - cand[None])
             if len(scores) and not scores.min() > 0:
                 raise ValueError("candidate scores must be positive")
             cost = (dist_mm / self.pixel_mm + 1.0) / scores  # assignment_cost, from the distances at hand
-            if cfg.nis_model == "mixture" or cfg.meas_scale_memory > 0:
+            if self._mixture_innovations:
                 # The mixture rides as one more filter: its innovations are the NIS test's (and the scale's).
                 xs = np.concatenate([stack.xs, stack.x[:, None]], axis=1)
-                ps = np.concatenate([stack.ps, stack.p[:, None]], axis=1)
+                ps = np.concatenate([stack.ps, stack.mixture_p()[:, None]], axis=1)
                 innov = Innovations(xs, ps, h, offset, r, cand)
             else:
                 innov = Innovations(stack.xs, stack.ps, h, offset, r, cand)
@@ -1451,7 +1492,7 @@ class Tracker:
             f, q = np.stack([g[0] for g in group])[:, None], np.stack([g[1] for g in group])
         rows = moving if len(moving) < len(tracks) else slice(None)
         xs, ps = kalman.imm_predict(stack.xs[rows], stack.ps[rows], stack.mu[rows], model.trans, f, q)
-        stack.set(rows, xs, ps, stack.mu[rows])
+        stack.set(rows, xs, ps, stack.mu[rows], cov=self._mixture_innovations)
         for k in moving:
             tracks[k].time_s = float(time_s)
         return stack
@@ -1510,10 +1551,10 @@ class Tracker:
     def _constellation_reset(
         self,
         live: list[Track],
+        pred_mm: np.ndarray | None,
         cand: np.ndarray,
         scores: np.ndarray,
         geometry: PlaneGeometry,
-        coupling: np.ndarray | None,
         time_s: float,
         events: list[TrackEvent],
         resets: list[tuple[int, int]],
@@ -1524,7 +1565,8 @@ class Tracker:
         identity holds: each track the displacement puts on a candidate restarts there under a
         new id (appended to ``resets``), every other live track is ``lost`` at its last good state (and
         re-acquired later under a new id), and a ``constellation_jump`` event says so (appended to
-        ``events``). Returns the candidates taken, or None when there was no jump.
+        ``events``). ``pred_mm (n_live, 2)``: where this frame should measure each live track (None: none).
+        Returns the candidates taken, or None when there was no jump.
         """
         strong = np.flatnonzero(self._device_like(scores))
         # Only tracks whose velocity has settled (three updates since a start) predict well enough to tell
@@ -1535,8 +1577,9 @@ class Tracker:
         cfg = self.settings
         if cfg.constellation_jump_mm <= 0:
             return None
-        h, offset = self._measurement(geometry, coupling)  # predicted_plane_mm of them all at once
-        pred = np.array([live[i].kf.x for i in settled]) @ h.T - offset
+        if pred_mm is None:
+            return None
+        pred = pred_mm[settled]  # predicted_plane_mm of them all at once
         # Over a gap (dropped frames) smooth motion drifts from the prediction as fast as the constellation
         # may accelerate: the jump must be longer than that drift too.
         gap_s = max(0.0, float(time_s) - max(live[i].good_time_s for i in settled))
