@@ -112,7 +112,8 @@ def assign(cost: np.ndarray, allowed: np.ndarray | None = None) -> dict[int, int
         raise ValueError(f"allowed mask {allowed.shape} does not match cost {cost.shape}")
     work = cost if allowed is None else np.where(allowed, cost, _FORBIDDEN)
     rows, cols = linear_sum_assignment(work)
-    return {int(r): int(c) for r, c in zip(rows, cols, strict=True) if allowed is None or allowed[r, c]}
+    keep = [True] * len(rows) if allowed is None else allowed[rows, cols].tolist()
+    return {r: c for r, c, k in zip(rows.tolist(), cols.tolist(), keep, strict=True) if k}
 
 
 def constellation_jump(
@@ -1378,10 +1379,12 @@ class Tracker:
         allowed = gated[:, cols]
         # The usual frame: each device's gate holds its own candidate and no other device's. Then every
         # alternative leaves a device unassigned (_MISS), far above any margin, and no solve can say otherwise.
-        if int(allowed.sum()) == len(pairs) and all(
-            allowed[i, cols.index(j)] and nll[i, j] < _MISS - cfg.identity_margin for i, j in pairs.items()
-        ):
-            return set()
+        if int(allowed.sum()) == len(pairs):
+            rows, picked = list(pairs), list(pairs.values())
+            if allowed[rows, [cols.index(j) for j in picked]].all() and (
+                nll[rows, picked] < _MISS - cfg.identity_margin
+            ).all():
+                return set()
         cost = np.where(allowed, nll[:, cols], _FORBIDDEN)
         # Staying unassigned costs more than any gated pair: the alternatives compared are other candidates
         # for a track and other tracks for a candidate, never "nobody saw it".
@@ -1524,10 +1527,11 @@ class Tracker:
         like = kalman.likelihood(-0.5 * (quad[:, :m] + np.log((2 * np.pi) ** 2 * det)))
         mu = kalman.mode_posterior(stack.mu[rows], self.model.trans, like)
         stack.set(rows, xs, ps, mu)
-        for k, (i, j) in enumerate(pairs.items()):
-            t = stack.tracks[i]
-            t.kf.likelihood = like[k]
-            t.updated(float(nis[k]), scores[j])
+        tracks = stack.tracks
+        for (i, j), like_k, nis_k in zip(pairs.items(), like, nis.tolist(), strict=True):
+            t = tracks[i]
+            t.kf.likelihood = like_k
+            t.updated(nis_k, scores[j])
 
     def _adapt_meas_scale(self, innov: Innovations, pairs: dict[int, int], n_models: int) -> None:
         """Update :attr:`meas_scale` from this frame's assigned innovations (``meas_scale_memory`` > 0).
