@@ -1381,9 +1381,10 @@ class Tracker:
         # alternative leaves a device unassigned (_MISS), far above any margin, and no solve can say otherwise.
         if int(allowed.sum()) == len(pairs):
             rows, picked = list(pairs), list(pairs.values())
-            if allowed[rows, [cols.index(j) for j in picked]].all() and (
-                nll[rows, picked] < _MISS - cfg.identity_margin
-            ).all():
+            if (
+                allowed[rows, [cols.index(j) for j in picked]].all()
+                and (nll[rows, picked] < _MISS - cfg.identity_margin).all()
+            ):
                 return set()
         cost = np.where(allowed, nll[:, cols], _FORBIDDEN)
         # Staying unassigned costs more than any gated pair: the alternatives compared are other candidates
