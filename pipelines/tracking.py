@@ -112,7 +112,8 @@ def assign(cost: np.ndarray, allowed: np.ndarray | None = None) -> dict[int, int
         raise ValueError(f"allowed mask {allowed.shape} does not match cost {cost.shape}")
     work = cost if allowed is None else np.where(allowed, cost, _FORBIDDEN)
     rows, cols = linear_sum_assignment(work)
-    return {int(r): int(c) for r, c in zip(rows, cols, strict=True) if allowed is None or allowed[r, c]}
+    keep = [True] * len(rows) if allowed is None else allowed[rows, cols].tolist()
+    return {r: c for r, c, k in zip(rows.tolist(), cols.tolist(), keep, strict=True) if k}
 
 
 def constellation_jump(
@@ -151,13 +152,15 @@ def constellation_jump(
     if min_jump_mm <= 0 or n < 2 or len(cand) < 2:
         return None
     diff = cand[None, :, :] - pred[:, None, :]  # (n, K, 2): every displacement a pair would mean
-    shifts = diff.reshape(-1, 2)
-    shifts = shifts[_norm(shifts) > min_jump_mm]
+    dist = _norm(diff)
+    stay = int((dist.min(axis=1) <= tol_mm).sum())
+    if stay == n:  # the usual frame: no displacement can be supported by more than every track
+        return None
+    shifts = diff.reshape(-1, 2)[dist.reshape(-1) > min_jump_mm]
     if not len(shifts):
         return None
     off = _norm(diff[None] - shifts[:, None, None, :])  # (M, n, K)
     support = (off.min(axis=2) <= tol_mm).sum(axis=1)
-    stay = int((_norm(diff).min(axis=1) <= tol_mm).sum())
     best = int(np.argmax(support))
     # Two tracks suffice for a pair; of more, a coincidence of two is likely (neighbours' displacements).
     needed = 2 if n == 2 else max(3, math.ceil(n / 2))
@@ -504,6 +507,8 @@ class KalmanEstimator:
     ``likelihood (M,)`` holds each filter's likelihood of the last measurement.
     """
 
+    _p: np.ndarray | None
+
     def __init__(self, xs: np.ndarray, ps: np.ndarray, trans: np.ndarray, r: np.ndarray, mu: np.ndarray | None = None):
         self.trans, self.r = trans, r
         m = trans.shape[0]
@@ -522,7 +527,20 @@ class KalmanEstimator:
             else:
                 xc, pc = kalman.combine(xs[None], ps[None], self.mu[None])
                 x, p = xc[0], pc[0]
-        self.x, self.P = x, p
+        self.x, self._p = x, p
+
+    @property
+    def P(self) -> np.ndarray:
+        """(6, 6) the track's covariance (the mixture's): computed when first asked for after a step that
+        left it out (a prediction that an update follows)."""
+        p = self._p
+        if p is None:
+            p = self._p = kalman.combine(self.xs[None], self.ps[None], self.mu[None])[1][0]
+        return p
+
+    @P.setter
+    def P(self, p: np.ndarray) -> None:
+        self._p = p
 
     def predict(self, f_mat: np.ndarray, qs: tuple[np.ndarray, ...] | np.ndarray) -> None:
         q = np.asarray(qs if isinstance(qs, np.ndarray) else np.stack(qs))
@@ -543,8 +561,12 @@ class KalmanEstimator:
         """No measurement: the filters stay at their prediction, the mode probabilities unchanged."""
 
     def snapshot(self) -> dict:
-        """A copy of the estimator's state (:meth:`restore` puts it back; :meth:`Tracker.to_dict` for a file)."""
-        return {"x": self.xs.copy(), "P": self.ps.copy()}
+        """The estimator's state (:meth:`restore` puts it back; :meth:`Tracker.to_dict` for a file).
+
+        Its arrays, not copies: no step writes into an estimator's arrays (each makes new ones), so what a
+        snapshot holds stays as it was taken.
+        """
+        return {"x": self.xs, "P": self.ps}
 
     def restore(self, snap: dict) -> None:
         """Put back a :meth:`snapshot`; one of another motion model (another number of filters) is refused.
@@ -573,7 +595,7 @@ class ImmEstimator(KalmanEstimator):
 
     def snapshot(self) -> dict:
         snap = super().snapshot()
-        snap["mu"] = self.mu.copy()
+        snap["mu"] = self.mu
         return snap
 
 
@@ -719,10 +741,11 @@ class Track:
 
     def commit(self) -> None:
         """Remember the current state as the last one every divergence check passed."""
-        self.good = self.kf.snapshot()
-        self.good_position_mm = self.kf.x[:3].copy()
+        kf = self.kf
+        self.good = kf.snapshot()  # views: the estimator's arrays are never written in place
+        self.good_position_mm = kf.x[:3]
         self.good_time_s = self.time_s
-        self.good_velocity_mm_s = self.kf.x[3:].copy()
+        self.good_velocity_mm_s = kf.x[3:]
 
     def revert(self) -> None:
         """Back to the last state every check passed (at its time: a lost device's position stays there)."""
@@ -883,26 +906,48 @@ class _Stack:
         self.ps = np.array([t.kf.ps for t in tracks])
         self.mu = np.array([t.kf.mu for t in tracks])
         self.x = np.array([t.kf.x for t in tracks])
-        self.p = np.array([t.kf.P for t in tracks])
+        self.p: np.ndarray | None = np.array([t.kf.P for t in tracks])
 
-    def set(self, rows: list[int] | slice, xs: np.ndarray, ps: np.ndarray, mu: np.ndarray) -> None:
-        """New filter states of the tracks ``rows`` (a list of indices, or all): mix, store, write back."""
+    def set(self, rows: list[int] | slice, xs: np.ndarray, ps: np.ndarray, mu: np.ndarray, cov: bool = True) -> None:
+        """New filter states of the tracks ``rows`` (a list of indices, or all): mix, store, write back.
+
+        ``cov = False`` leaves the mixtures' covariances to be computed when asked for (:attr:`p` is then
+        None and each estimator's ``P`` computes its own): after a prediction that an update follows, they
+        are only needed for the devices that coast.
+        """
+        pc: np.ndarray | None
         if xs.shape[1] == 1:
             xc, pc = xs[:, 0], ps[:, 0]
-        else:
+        elif cov:
             xc, pc = kalman.combine(xs, ps, mu)
+        else:
+            xc, pc = (mu[:, None, :] @ xs)[:, 0], None  # combine's mean alone
         if isinstance(rows, slice):
             self.xs, self.ps, self.mu, self.x, self.p = xs, ps, mu, xc, pc
+            index: list[int] | range = range(len(self.tracks))
         else:
             # Fresh arrays (no in-place writes): a track's estimator holds views of the previous ones.
-            self.xs, self.ps, self.mu, self.x, self.p = (a.copy() for a in (self.xs, self.ps, self.mu, self.x, self.p))
-            self.xs[rows], self.ps[rows], self.mu[rows], self.x[rows], self.p[rows] = xs, ps, mu, xc, pc
-        index = range(len(self.tracks))[rows] if isinstance(rows, slice) else rows
-        for k, i in enumerate(index):
-            kf = self.tracks[i].kf
-            kf.mu = mu[k]
-            kf.set_filters(view := xs[k], ps[k], xc[k], pc[k])
-            self.views[i] = view
+            self.xs, self.ps, self.mu, self.x = (a.copy() for a in (self.xs, self.ps, self.mu, self.x))
+            self.xs[rows], self.ps[rows], self.mu[rows], self.x[rows] = xs, ps, mu, xc
+            if self.p is not None and pc is not None:
+                self.p = self.p.copy()
+                self.p[rows] = pc
+            else:
+                self.p = None
+            index = rows
+        tracks, views = self.tracks, self.views
+        pcs = [None] * len(index) if pc is None else pc
+        # Iterating the arrays gives each track's views without an indexing call per array and track.
+        for i, xk, pk, mk, xck, pck in zip(index, xs, ps, mu, xc, pcs, strict=True):
+            kf = tracks[i].kf
+            kf.mu, kf.xs, kf.ps, kf.x, kf._p = mk, xk, pk, xck, pck
+            views[i] = xk
+
+    def mixture_p(self) -> np.ndarray:
+        """:attr:`p`, the mixtures' covariances ``(N, 6, 6)``, computed now if a step left them out."""
+        if self.p is None:
+            self.p = np.array([t.kf.P for t in self.tracks])
+        return self.p
 
     def holds(self, tracks: list[Track]) -> bool:
         """Whether the stack is still that of ``tracks`` (none changed outside it: a revert, a reset)."""
@@ -960,11 +1005,17 @@ class Tracker:
         self._stack: _Stack | None = None
         self._planes: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
         self._plane_arrays: dict[PlaneGeometry, _PlaneArrays] = {}
+        # The latest plane and measurement matrix by identity: one frame asks for them several times.
+        self._last_plane: tuple[PlaneGeometry | None, _PlaneArrays | None] = (None, None)
+        self._last_measurement: tuple = (None, None, None)
         self._half_fov = None if self.fov_mm is None else np.asarray(self.fov_mm) / 2
         self._nis_limits = [float(chi2.isf(settings.nis_p, 2 * n)) for n in range(1, settings.nis_window + 1)]
         # The running scale of R (meas_scale_memory > 0): what the innovations say the measurements' noise
         # is, beyond the covariance they come with (:meth:`_adapt_meas_scale`).
         self.meas_scale = 1.0
+        # Whether the mixture's innovations are needed (the NIS test against it, the scale of R): its
+        # predicted covariance is then computed with the prediction, else only for the devices that coast.
+        self._mixture_innovations = settings.nis_model == "mixture" or settings.meas_scale_memory > 0
 
     @property
     def initialized(self) -> bool:
@@ -1028,20 +1079,24 @@ class Tracker:
         ambiguous: set[int] = set()
         failures: dict[int, tuple[str, float, float] | None] = {}
         resets: list[tuple[int, int]] = []
-        jumped = self._constellation_reset(live, cand, scores, geometry, coupling, time_s, events, resets)
+        h, offset = self._measurement(geometry, coupling)
+        # Where this frame should measure each live device (u, v) mm: the constellation check's and the gate's.
+        pred = None if stack is None else stack.x @ h.T - offset
+        jumped = self._constellation_reset(live, pred, cand, scores, geometry, time_s, events, resets)
         if jumped is not None:
             taken, live = jumped, []  # every live track was restarted or lost by the check
-        h, offset = self._measurement(geometry, coupling)
-        if live and stack is not None and len(cand):
-            pred = stack.x @ h.T - offset
+        if live and stack is not None and pred is not None and len(cand):
             dist_mm = _norm(pred[:, None] - cand[None])
             if len(scores) and not scores.min() > 0:
                 raise ValueError("candidate scores must be positive")
             cost = (dist_mm / self.pixel_mm + 1.0) / scores  # assignment_cost, from the distances at hand
-            # The mixture rides as one more filter: its innovations are the NIS test's.
-            xs = np.concatenate([stack.xs, stack.x[:, None]], axis=1)
-            ps = np.concatenate([stack.ps, stack.p[:, None]], axis=1)
-            innov = Innovations(xs, ps, h, offset, r, cand)
+            if self._mixture_innovations:
+                # The mixture rides as one more filter: its innovations are the NIS test's (and the scale's).
+                xs = np.concatenate([stack.xs, stack.x[:, None]], axis=1)
+                ps = np.concatenate([stack.ps, stack.mixture_p()[:, None]], axis=1)
+                innov = Innovations(xs, ps, h, offset, r, cand)
+            else:
+                innov = Innovations(stack.xs, stack.ps, h, offset, r, cand)
             maha, nll = innov.gate(stack.xs.shape[1])
             gated = ((maha <= cfg.gate_sigma) | (dist_mm <= cfg.gate_min_mm)) & self._reachable(
                 live, cand, geometry, time_s
@@ -1187,6 +1242,9 @@ class Tracker:
 
     def _plane(self, geometry: PlaneGeometry) -> _PlaneArrays:
         """The plane's vectors as arrays (kept per plane: frames repeat it)."""
+        last_geometry, last = self._last_plane
+        if last_geometry is geometry and last is not None:  # the same frame's plane again: no dataclass hash
+            return last
         out = self._plane_arrays.get(geometry)
         if out is None:
             if len(self._plane_arrays) >= 64:
@@ -1196,10 +1254,14 @@ class Tracker:
                 np.array([geometry.read_dir, geometry.phase_dir], dtype=np.float64),
                 np.asarray(geometry.slice_dir, dtype=np.float64),
             )
+        self._last_plane = (geometry, out)
         return out
 
     def _measurement(self, geometry: PlaneGeometry, coupling: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """:func:`measurement_matrix`, kept per plane and coupling (frames repeat both; read-only arrays)."""
+        last = self._last_measurement
+        if last[0] is geometry and last[1] is coupling:  # the same objects again (the pattern's memo)
+            return last[2]
         key = (geometry, None if coupling is None else np.asarray(coupling, dtype=np.float64).tobytes())
         out = self._planes.get(key)
         if out is None:
@@ -1209,7 +1271,15 @@ class Tracker:
             h.setflags(write=False)
             offset.setflags(write=False)
             out = self._planes[key] = (h, offset)
+        if coupling is None or not coupling.flags.writeable:
+            self._last_measurement = (geometry, coupling, out)
         return out
+
+    def to_plane_mm(self, pos_mm: np.ndarray, geometry: PlaneGeometry) -> np.ndarray:
+        """``geometry.to_plane_mm`` of scanner positions ``(N, 3)`` mm -> ``(N, 2)`` (u, v) mm, from the
+        plane's arrays kept here."""
+        plane = self._plane(geometry)
+        return (pos_mm - plane.origin) @ plane.rows.T
 
     def position_sds_mm(self, time_s: float) -> np.ndarray:
         """(n_tracks, 3) :meth:`position_sd_mm` of every track, at once."""
@@ -1248,6 +1318,8 @@ class Tracker:
         off = (pos_mm - plane.origin) @ plane.slice_dir
         limit = self.slice_thickness_mm / 2 + self.settings.slab_support_margin_mm
         inside = np.abs(off) <= limit
+        if inside.all() and not any(t.out_of_slab for t in tracks):
+            return inside  # the usual frame: every device in the slab, none was out of one
         for t, ok, o in zip(tracks, inside.tolist(), off.tolist(), strict=True):
             if not ok:
                 t.out_of_slab_mm = (abs(float(o)), float(limit))
@@ -1321,10 +1393,13 @@ class Tracker:
         allowed = gated[:, cols]
         # The usual frame: each device's gate holds its own candidate and no other device's. Then every
         # alternative leaves a device unassigned (_MISS), far above any margin, and no solve can say otherwise.
-        if int(allowed.sum()) == len(pairs) and all(
-            allowed[i, cols.index(j)] and nll[i, j] < _MISS - cfg.identity_margin for i, j in pairs.items()
-        ):
-            return set()
+        if int(allowed.sum()) == len(pairs):
+            rows, picked = list(pairs), list(pairs.values())
+            if (
+                allowed[rows, [cols.index(j) for j in picked]].all()
+                and (nll[rows, picked] < _MISS - cfg.identity_margin).all()
+            ):
+                return set()
         cost = np.where(allowed, nll[:, cols], _FORBIDDEN)
         # Staying unassigned costs more than any gated pair: the alternatives compared are other candidates
         # for a track and other tracks for a candidate, never "nobody saw it".
@@ -1369,24 +1444,24 @@ class Tracker:
         cfg = self.settings
         if x is None:
             x = np.array([t.kf.x for t in tracks])
-        n = len(tracks)
-        nis = [float(sum(t.nis)) for t in tracks]
-        limit = [self._nis_limits[len(t.nis) - 1] for t in tracks]
-        dt = np.array([t.time_s - t.good_time_s for t in tracks])
-        settled = np.array([t.n_updates >= 3 for t in tracks]) & (dt > 0)
-        speed = _norm(x[:, 3:])
-        change = _norm(x[:, 3:] - np.array([t.good_velocity_mm_s for t in tracks]))
-        accel = np.where(settled, change / np.where(settled, dt, 1.0), 0.0)  # no division by a zero step
-        outside = self._outside_values(x[:, :3], geometry)
-        fails = (np.array(nis) > limit) | (speed > cfg.max_speed_mm_s) | (accel > cfg.max_accel_mm_s2)
-        out: list[tuple[str, float, float] | None] = list(outside) if any(outside) else [None] * n
-        for i in np.flatnonzero(fails).tolist():  # usually none: the checks' order decides which one is named
-            if nis[i] > limit[i]:
-                out[i] = ("nis", nis[i], limit[i])
-            elif speed[i] > cfg.max_speed_mm_s:
-                out[i] = ("speed", float(speed[i]), cfg.max_speed_mm_s)
-            else:
-                out[i] = ("acceleration", float(change[i]) / float(dt[i]), cfg.max_accel_mm_s2)
+        out = self._outside_values(x[:, :3], geometry)
+        # Five devices' scalars: plain floats cost less than numpy's calls on arrays of five.
+        max_speed, max_accel = cfg.max_speed_mm_s, cfg.max_accel_mm_s2
+        for i, (t, (vx, vy, vz)) in enumerate(zip(tracks, x[:, 3:].tolist(), strict=True)):
+            nis, limit = float(sum(t.nis)), self._nis_limits[len(t.nis) - 1]
+            speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+            gx, gy, gz = t.good_velocity_mm_s.tolist()
+            dx, dy, dz = vx - gx, vy - gy, vz - gz
+            change = math.sqrt(dx * dx + dy * dy + dz * dz)
+            dt = t.time_s - t.good_time_s
+            accel = change / dt if t.n_updates >= 3 and dt > 0 else 0.0  # no division by a zero step
+            # The checks' order decides which one is named.
+            if nis > limit:
+                out[i] = ("nis", nis, limit)
+            elif speed > max_speed:
+                out[i] = ("speed", speed, max_speed)
+            elif accel > max_accel:
+                out[i] = ("acceleration", accel, max_accel)
         return out
 
     def _outside(self, t: Track, geometry: PlaneGeometry) -> tuple[str, float, float] | None:
@@ -1435,7 +1510,7 @@ class Tracker:
             f, q = np.stack([g[0] for g in group])[:, None], np.stack([g[1] for g in group])
         rows = moving if len(moving) < len(tracks) else slice(None)
         xs, ps = kalman.imm_predict(stack.xs[rows], stack.ps[rows], stack.mu[rows], model.trans, f, q)
-        stack.set(rows, xs, ps, stack.mu[rows])
+        stack.set(rows, xs, ps, stack.mu[rows], cov=self._mixture_innovations)
         for k in moving:
             tracks[k].time_s = float(time_s)
         return stack
@@ -1467,10 +1542,11 @@ class Tracker:
         like = kalman.likelihood(-0.5 * (quad[:, :m] + np.log((2 * np.pi) ** 2 * det)))
         mu = kalman.mode_posterior(stack.mu[rows], self.model.trans, like)
         stack.set(rows, xs, ps, mu)
-        for k, (i, j) in enumerate(pairs.items()):
-            t = stack.tracks[i]
-            t.kf.likelihood = like[k]
-            t.updated(float(nis[k]), scores[j])
+        tracks = stack.tracks
+        for (i, j), like_k, nis_k in zip(pairs.items(), like, nis.tolist(), strict=True):
+            t = tracks[i]
+            t.kf.likelihood = like_k
+            t.updated(nis_k, scores[j])
 
     def _adapt_meas_scale(self, innov: Innovations, pairs: dict[int, int], n_models: int) -> None:
         """Update :attr:`meas_scale` from this frame's assigned innovations (``meas_scale_memory`` > 0).
@@ -1494,10 +1570,10 @@ class Tracker:
     def _constellation_reset(
         self,
         live: list[Track],
+        pred_mm: np.ndarray | None,
         cand: np.ndarray,
         scores: np.ndarray,
         geometry: PlaneGeometry,
-        coupling: np.ndarray | None,
         time_s: float,
         events: list[TrackEvent],
         resets: list[tuple[int, int]],
@@ -1508,7 +1584,8 @@ class Tracker:
         identity holds: each track the displacement puts on a candidate restarts there under a
         new id (appended to ``resets``), every other live track is ``lost`` at its last good state (and
         re-acquired later under a new id), and a ``constellation_jump`` event says so (appended to
-        ``events``). Returns the candidates taken, or None when there was no jump.
+        ``events``). ``pred_mm (n_live, 2)``: where this frame should measure each live track (None: none).
+        Returns the candidates taken, or None when there was no jump.
         """
         strong = np.flatnonzero(self._device_like(scores))
         # Only tracks whose velocity has settled (three updates since a start) predict well enough to tell
@@ -1519,8 +1596,9 @@ class Tracker:
         cfg = self.settings
         if cfg.constellation_jump_mm <= 0:
             return None
-        h, offset = self._measurement(geometry, coupling)  # predicted_plane_mm of them all at once
-        pred = np.array([live[i].kf.x for i in settled]) @ h.T - offset
+        if pred_mm is None:
+            return None
+        pred = pred_mm[settled]  # predicted_plane_mm of them all at once
         # Over a gap (dropped frames) smooth motion drifts from the prediction as fast as the constellation
         # may accelerate: the jump must be longer than that drift too.
         gap_s = max(0.0, float(time_s) - max(live[i].good_time_s for i in settled))
