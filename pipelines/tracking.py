@@ -46,6 +46,7 @@ __all__ = [
     "gaussian_log_likelihood",
     "innovation_stats",
     "measurement_covariances",
+    "usable_covariances",
     "measurement_matrix",
     "motion_coupling",
     "motion_model",
@@ -489,11 +490,21 @@ def measurement_covariances(cov_mm2: np.ndarray, default: np.ndarray, n: int) ->
     cov = np.array(cov_mm2, dtype=np.float64)
     if cov.shape != (n, 2, 2):
         raise ValueError(f"measurement covariances of shape {cov.shape} for {n} candidates (expected ({n}, 2, 2))")
-    # A NaN row compares False (numpy warns for none of these): it is replaced as a non-finite one.
+    cov[~usable_covariances(cov)] = default
+    return cov
+
+
+def usable_covariances(cov_mm2: np.ndarray) -> np.ndarray:
+    """``(n,)`` bool: which of ``n`` (2, 2) covariances are finite and positive definite.
+
+    A NaN row is unusable by design (a candidate the refinement left alone); a finite row that is not
+    positive definite is a refinement's fault, which the tracker stage reports.
+    """
+    cov = np.asarray(cov_mm2, dtype=np.float64)
+    # A NaN row compares False (numpy warns for none of these): it is unusable as a non-finite one.
     ok = np.isfinite(cov).all(axis=(1, 2))
     ok &= (cov[:, 0, 0] > 0) & (cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] * cov[:, 1, 0] > 0)
-    cov[~ok] = default
-    return cov
+    return ok
 
 
 class KalmanEstimator:

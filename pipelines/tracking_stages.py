@@ -27,7 +27,7 @@ from .frame import Frame
 from .peaks import Candidates, find_candidates, refine_peak
 from .refinement import StencilPhasors, refine_with_cancellation
 from .registry import ChainContext, Stage, check, event, param, register_stage
-from .tracking import Tracker, TrackerSettings, assign, assignment_cost, motion_coupling
+from .tracking import Tracker, TrackerSettings, assign, assignment_cost, motion_coupling, usable_covariances
 
 __all__ = [
     "CandidateDetection",
@@ -268,6 +268,8 @@ class TrackerStage(Stage):
                 measured = measured + coupling @ (rows @ v_comp)
             # NaN rows (candidates ml_refinement left unrefined) take meas_std_mm in the tracker.
             cov = frame.outputs["candidates_cov_mm2"] if self._fisher else None
+            if cov is not None:
+                self._report_unusable_covariances(cov, frame, events)
             steps = self.tracker.step(frame.time_s, geometry, measured, cands.values, coupling, cov)
             for e in steps:
                 level = Level.INFO if e.code in ("track_reacquired", "track_in_slab") else Level.WARNING
@@ -299,6 +301,23 @@ class TrackerStage(Stage):
         )
         if self._state_path is not None:
             self._save_checkpoint(self._state_path, ctx.header, frame, events)
+
+    @staticmethod
+    def _report_unusable_covariances(cov: np.ndarray, frame: Frame, events: list) -> None:
+        """Finite covariances that are not positive definite are a refinement's fault: named, not silent."""
+        bad = np.flatnonzero(np.isfinite(cov).all(axis=(1, 2)) & ~usable_covariances(cov))
+        if bad.size:
+            events.append(
+                event(
+                    Level.WARNING,
+                    "covariance_not_positive_definite",
+                    f"candidates {bad.tolist()}: measurement covariance not positive definite; "
+                    "the tracker takes meas_std_mm for them",
+                    candidates=",".join(map(str, bad.tolist())),
+                    frame=frame.frame,
+                    plane=frame.plane,
+                )
+            )
 
     def _load_checkpoint(self, path: Path, header: SequenceHeader) -> dict | None:
         WRITER.flush(path)  # a previous session of this process may still be writing it

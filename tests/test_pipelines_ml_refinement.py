@@ -244,3 +244,23 @@ def test_tracker_weighs_each_candidate_by_its_own_covariance():
         moved[label] = float(tracker.tracks[0].position_mm[0])
     assert moved["constant"] == pytest.approx(moved["none"], abs=1e-12)
     assert moved["none"] + 0.2 < moved["small"] < 1.0  # 0.02 mm against 0.25 mm: nearly all the way
+
+
+def test_a_covariance_that_is_not_positive_definite_is_named_and_replaced(stream):
+    """A refinement's non-positive-definite covariance reaches the tracker as the constant, with an event."""
+    header, template, frames = stream
+    pipe = Pipeline(_chain(True, tracker={"measurement_noise": "fisher"}), templates=template)
+    pipe.configure(header)
+    for frame, _ in frames[:-1]:
+        pipe.process(frame.__class__(**{**frame.__dict__, "outputs": {}}))
+    last = frames[-1][0]
+    frame = last.__class__(**{**last.__dict__, "outputs": {}})
+    *before, tracker = pipe.stages
+    assert tracker.name == "tracker"
+    for stage in before:
+        stage.process(frame, pipe.ctx)
+    frame.outputs["candidates_cov_mm2"][0] = [[1.0, 2.0], [2.0, 1.0]]  # eigenvalues 3 and -1
+    tracker.process(frame, pipe.ctx)
+    named = [e for e in frame.outputs["events"] if e.code == "covariance_not_positive_definite"]
+    assert len(named) == 1 and named[0].context["candidates"] == "0"
+    assert len(frame.outputs["poses"]) == 2
