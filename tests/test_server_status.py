@@ -84,6 +84,12 @@ def test_a_flooding_client_does_not_starve_another(service):
     assert mine == {"ok": BURST, "err": 0, "none": 0}
     # The flood got its two bursts (its own id's and the anonymous key's) and no more.
     assert theirs["ok"] <= 2 * BURST + 2 and theirs["err"] + theirs["none"] >= 600 - 2 * BURST - 2
+    # Whether some of the flood reached the service beyond its tokens, or all of the excess was refused at the
+    # door (a full per-client backlog), depends on how fast the service drains it: both are refusals. Asked
+    # again at once, with its bucket not yet refilled (5 a second, 10 to fill), the flooder's queries enter the
+    # empty backlog and are answered over its rate: rate limited.
+    again = _replies(_ask(flooder, BURST, True))
+    assert again["ok"] < BURST
     snap = counters.snapshot()
     assert snap["status_queries_rate_limited"] >= 1 and snap["status_queries_refused"] >= 500
 
