@@ -243,37 +243,24 @@ class ConsumerMonitor:
         )
 
     def _cleared(self, s: _Suspect, why: str, now: float) -> None:
+        slow_s = now - s.since_s
+        said = f"subscriber {s.zid} at {s.remote} {why} after {slow_s:.1f} s"
+        fields = {"zid": s.zid, "remote": s.remote, "reason": why, "slow_s": round(slow_s, 1)}
+        fields["peak_send_queue_kib"] = s.peak_kib
         if not self.counts_missed:
-            self._emit(
-                Level.INFO,
-                "slow_consumer_cleared",
-                f"subscriber {s.zid} at {s.remote} {why} after {now - s.since_s:.1f} s; what it missed is "
-                f"not counted here (a router forwards, it does not count outputs)",
-                zid=s.zid,
-                remote=s.remote,
-                reason=why,
-                slow_s=round(now - s.since_s, 1),
-                peak_send_queue_kib=s.peak_kib,
-            )
+            said += "; what it missed is not counted here (a router forwards, it does not count outputs)"
+            self._emit(Level.INFO, "slow_consumer_cleared", said, **fields)
             return
         counts = self._slow_counts("output_puts")
         missed = {k: max(0, counts[k] - s.slow_at_start.get(k, 0)) for k in OUTPUT_KINDS}
         for k, v in missed.items():
             if v:
                 self.counters.add(f"slow_consumer_missed.{k}", v)
-        self._emit(
-            Level.INFO,
-            "slow_consumer_cleared",
-            f"subscriber {s.zid} at {s.remote} {why} after {now - s.since_s:.1f} s; it missed "
-            f"{missed['poses']} poses, {missed['images']} images, {missed['metrics']} metrics, "
-            f"{missed['events']} events",
-            zid=s.zid,
-            remote=s.remote,
-            reason=why,
-            slow_s=round(now - s.since_s, 1),
-            peak_send_queue_kib=s.peak_kib,
-            **{f"missed_{k}": v for k, v in missed.items()},
+        said += (
+            f"; it missed {missed['poses']} poses, {missed['images']} images, {missed['metrics']} metrics, "
+            f"{missed['events']} events"
         )
+        self._emit(Level.INFO, "slow_consumer_cleared", said, **fields, **{f"missed_{k}": v for k, v in missed.items()})
 
     def _check_unknown(self, now: float) -> None:
         """Slow pose puts that no link explains (queues unreadable): still say that someone is slow."""
