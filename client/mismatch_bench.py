@@ -28,9 +28,12 @@ VARIANTS: dict[str, dict[str, dict[str, Any]]] = {
     "threshold 0.5": {"candidate_detection": {"threshold_std": 0.5}},
     "threshold 2": {"candidate_detection": {"threshold_std": 2.0}},
     "cancellation": {"peak_refinement": {"method": "cancellation"}},
+    # The ML fit's low-k cut doubled: what a B0 gradient moves of the background's and the template's low k.
+    "k >= 0.08": {"ml_refinement": {"background_k_min": [0.08]}},
 }
 MATCHED = "matched"  # the template simulated for the true property (where the template has a parameter for it)
 MATCHED_ECHOES = "matched, 2-4"  # that template and the product of echoes 2-4
+MATCHED_WIDE = "matched, k >= 0.08"  # that template and the ML fit's wider low-k cut
 CHAIN = "spheres"
 PREFIX = "spheres-mismatch-"
 NOMINAL_RADIUS_MM = 0.25
@@ -49,6 +52,12 @@ def matched_template(key: str) -> dict[str, Any] | None:
         return {"params": {"delta_chi_ppm": NOMINAL_CHI_PPM * m.chi_scale}}
     if m.t2star_ms is not None:
         return {"t2star_ms": m.t2star_ms}
+    if m.gradient_ppm_per_cm is not None:
+        from smarttrack.simulation.scenarios import mismatch_field
+        from smarttrack.simulation.sequence import paper_header
+
+        # The gradient in Hz/mm depends on the field strength only: the scenarios' paper protocol's.
+        return {"b0_gradient_hz_per_mm": list(mismatch_field(paper_header(), m).gradient_hz_per_mm)}
     return None
 
 
@@ -115,6 +124,7 @@ def bench_mismatch(
         if template is not None:
             runs.append((MATCHED, chain_with(case.chain, template=template)))
             runs.append((MATCHED_ECHOES, chain_with(case.chain, VARIANTS["echoes 2-4"], template=template)))
+            runs.append((MATCHED_WIDE, chain_with(case.chain, VARIANTS["k >= 0.08"], template=template)))
         for seed in seeds:
             t0 = time.perf_counter()
             sc = make_scenario(name, n_frames=n_frames, seed=seed)
@@ -184,12 +194,12 @@ def print_mismatch(rows: list[dict]) -> None:
         f"{table[0]['frames']} frames, {table[0]['seeds']} seed(s)), configs/{CHAIN}.toml and variants =="
     )
     print(
-        f"{'mismatch':34s} {'variant':14s} {'mean':>6s} {'cost':>6s} {'p95':>6s} {'max':>6s} {'lost':>4s} {'swaps':>5s}"
+        f"{'mismatch':34s} {'variant':18s} {'mean':>6s} {'cost':>6s} {'p95':>6s} {'max':>6s} {'lost':>4s} {'swaps':>5s}"
     )
     for r in table:
         goal = f"  {r['goal']} [{'PASS' if r['pass'] else 'FAIL'}]" if r["variant"] == "shipped" else ""
         print(
-            f"{r['what']:34s} {r['variant']:14s} {r['mean_mm']:6.3f} {r['cost_mm']:+6.3f} {r['p95_mm']:6.3f} "
+            f"{r['what']:34s} {r['variant']:18s} {r['mean_mm']:6.3f} {r['cost_mm']:+6.3f} {r['p95_mm']:6.3f} "
             f"{r['max_mm']:6.3f} {r['frames_lost']:4d} {r['identity_swaps']:5d}{goal}"
         )
     shipped = {r["mismatch"]: r for r in table if r["variant"] == "shipped"}
@@ -201,9 +211,9 @@ def print_mismatch(rows: list[dict]) -> None:
     for key, r in best.items():
         b = shipped.get(key)
         text = f"{b['mean_mm']:6.3f}" if b else "     -"
-        print(f"{r['what']:34s} shipped {text}   best {r['variant']:14s} {r['mean_mm']:6.3f}")
+        print(f"{r['what']:34s} shipped {text}   best {r['variant']:18s} {r['mean_mm']:6.3f}")
     print(
         "(mm, means over seeds; cost = mean minus the shipped chain's on spheres-stationary at SNR 25; lost = frames "
         "with a device > 2 mm off or lost, swaps: summed over seeds; matched = the template simulated for the true "
-        "value; matched, 2-4: with the product of echoes 2-4)"
+        "value; matched, 2-4: with the product of echoes 2-4; k >= 0.08: the ML fit's low-k cut doubled)"
     )

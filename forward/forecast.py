@@ -24,7 +24,7 @@ import numpy as np
 
 from smarttrack.protocol.trajectory import to_finufft_points
 
-__all__ = ["forecast_echo", "separable_background_echo", "direct_signal"]
+__all__ = ["forecast_echo", "separable_background_echo", "direct_signal", "plane_gradient"]
 
 # Frequency coordinates are passed to finufft in kHz and times in ms (type 3 rescales, this keeps the
 # float32 coordinates near unity).
@@ -120,6 +120,31 @@ def forecast_echo(
     if t2star_ms is not None:
         out *= np.exp(-t / (t2star_ms * 1e-3)).astype(out.dtype)
     return out.reshape(shape)
+
+
+def plane_gradient(geometry, pixel_mm, gradient_hz_per_mm) -> tuple[np.ndarray, float]:
+    """A linear B0 gradient in a plane's terms, as :func:`separable_background_echo` takes it.
+
+    Parameters
+    ----------
+    geometry : PlaneGeometry
+        The plane (``read_dir``, ``phase_dir``, ``slice_dir``, scanner unit vectors).
+    pixel_mm : (2,) float
+        Pixel size (read, phase).
+    gradient_hz_per_mm : (3,) float
+        The gradient, scanner (x, y, z), Hz/mm.
+
+    Returns
+    -------
+    hz_per_px : (2,) float64
+        In-plane part, Hz per pixel along read and phase.
+    hz_per_mm_slice : float
+        Part along the slice normal, Hz/mm.
+    """
+    g = np.asarray(gradient_hz_per_mm, dtype=np.float64)
+    px = np.asarray(pixel_mm, dtype=np.float64)
+    in_plane = np.array([g @ np.asarray(geometry.read_dir), g @ np.asarray(geometry.phase_dir)]) * px
+    return in_plane, float(g @ np.asarray(geometry.slice_dir))
 
 
 def separable_background_echo(

@@ -116,6 +116,9 @@ class TableSettings:
         How many samples a spoke's k = 0 may sit from its table's (sets the readout padding).
     extra_centers : tuple of (echo, center)
         More k = 0 positions that get exact tables of their own (raw forward samples).
+    b0_gradient_hz_per_mm : (3,) float
+        The background's B0 gradient about the device, scanner (x, y, z), Hz/mm
+        (:class:`~smarttrack.forward.templates.DevicePerturbation`); none by default.
     """
 
     grid: SimulationGrid = SimulationGrid()
@@ -124,6 +127,7 @@ class TableSettings:
     n_theta: int | None = None
     max_center_shift: float = DEFAULT_MAX_CENTER_SHIFT
     extra_centers: tuple[tuple[int, float], ...] = ()
+    b0_gradient_hz_per_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         if self.t2star_ms is not None and not (math.isfinite(self.t2star_ms) and self.t2star_ms > 0):
@@ -137,6 +141,9 @@ class TableSettings:
         for item in self.extra_centers:
             if len(item) != 2 or int(item[0]) != item[0] or item[0] < 0 or not math.isfinite(item[1]):
                 raise ValueError(f"extra_centers holds (echo >= 0, finite centre) pairs, got {item!r}")
+        g = self.b0_gradient_hz_per_mm
+        if len(g) != 3 or not all(math.isfinite(v) and abs(v) <= 1000 for v in g):
+            raise ValueError(f"b0_gradient_hz_per_mm must be 3 finite values within +-1000 Hz/mm, got {g!r}")
 
     @property
     def pad(self) -> int:
@@ -146,7 +153,7 @@ class TableSettings:
     def to_dict(self) -> dict:
         """As JSON values, ``n_theta`` unresolved (None: chosen per header)."""
         return {
-            **physics_settings(self.grid, self.t2star_ms, self.eps),
+            **physics_settings(self.grid, self.t2star_ms, self.eps, self.b0_gradient_hz_per_mm),
             "n_theta": self.n_theta,
             "max_center_shift": float(self.max_center_shift),
             "extra_centers": sorted([int(e), float(c)] for e, c in self.extra_centers),
@@ -263,7 +270,13 @@ def build_table(
     t0 = time.perf_counter()
     bar = progress_bar(header.n_echoes + 1, f"template {device.name}", "step", enabled=progress)
     physics = DevicePerturbation(
-        device, header, plane, grid=settings.grid, t2star_ms=settings.t2star_ms, eps=settings.eps
+        device,
+        header,
+        plane,
+        grid=settings.grid,
+        t2star_ms=settings.t2star_ms,
+        eps=settings.eps,
+        b0_gradient_hz_per_mm=settings.b0_gradient_hz_per_mm,
     )
     bar.update(1)
     samples, echoes, centers, pad = _tables(header, plane, lambda _p, e, k, t: physics.echo(e, k, t), settings, bar)

@@ -36,7 +36,7 @@ from smarttrack.protocol.messages import SequenceHeader
 from smarttrack.protocol.trajectory import radial_trajectory
 
 from .devices import DeviceModel
-from .forecast import forecast_echo, separable_background_echo
+from .forecast import forecast_echo, plane_gradient, separable_background_echo
 from .progress import progress_bar
 from .spins import SimulationGrid, device_spins
 from .timing import sample_times_s, white_marker_kz_rad_per_mm
@@ -103,9 +103,19 @@ def header_differences(a: SequenceHeader, b: SequenceHeader, plane: int) -> list
     return [(k, fa.get(k), fb.get(k)) for k in sorted(set(fa) | set(fb)) if fa.get(k) != fb.get(k)]
 
 
-def physics_settings(grid: SimulationGrid, t2star_ms: float | None, eps: float) -> dict:
-    """What a template depends on besides the device and the header: the spin grid, background T2*, eps."""
-    return {**grid.to_dict(), "t2star_ms": t2star_ms, "eps": eps}
+def physics_settings(
+    grid: SimulationGrid,
+    t2star_ms: float | None,
+    eps: float,
+    b0_gradient_hz_per_mm: tuple[float, float, float] = (0.0, 0.0, 0.0),
+) -> dict:
+    """What a template depends on besides the device and the header: the spin grid, background T2*, eps, and
+    the background's B0 gradient where there is one (absent means none, so tables made before it still
+    match)."""
+    out = {**grid.to_dict(), "t2star_ms": t2star_ms, "eps": eps}
+    if any(b0_gradient_hz_per_mm):
+        out["b0_gradient_hz_per_mm"] = [float(g) for g in b0_gradient_hz_per_mm]
+    return out
 
 
 class DevicePerturbation:
@@ -128,6 +138,11 @@ class DevicePerturbation:
         T2* of the uniform background (None: no decay).
     eps : float
         finufft tolerance.
+    b0_gradient_hz_per_mm : (3,) float
+        The background's B0 gradient about the device, scanner (x, y, z), Hz/mm (a shim residual or a
+        susceptibility boundary nearby). Its in-plane part shifts the device's k-space by ``g t``, which the
+        position fit reads as a shift of the device when the template leaves it out (pipelines/README.md,
+        "Template mismatch"); its slice part is the slab's dephasing over the echo time.
     """
 
     def __init__(
@@ -139,6 +154,7 @@ class DevicePerturbation:
         grid: SimulationGrid | None = None,
         t2star_ms: float | None = DEFAULT_T2STAR_MS,
         eps: float = DEFAULT_EPS,
+        b0_gradient_hz_per_mm: tuple[float, float, float] = (0.0, 0.0, 0.0),
     ):
         self.device = device
         self.header = header
@@ -146,12 +162,20 @@ class DevicePerturbation:
         self.grid = grid or SimulationGrid()
         self.t2star_ms = t2star_ms
         self.eps = eps
+        self.b0_gradient_hz_per_mm = tuple(float(g) for g in b0_gradient_hz_per_mm)
+        if len(self.b0_gradient_hz_per_mm) != 3 or not np.all(np.isfinite(self.b0_gradient_hz_per_mm)):
+            raise ValueError(f"b0_gradient_hz_per_mm must be 3 finite Hz/mm (x, y, z), got {b0_gradient_hz_per_mm!r}")
         spins = device_spins(device, header, plane, self.grid)
+        g_px, self._gradient_hz_per_mm_slice = plane_gradient(
+            header.planes[plane], header.pixel_mm, self.b0_gradient_hz_per_mm
+        )
+        self._gradient_hz_per_px = (float(g_px[0]), float(g_px[1]))
         keep = (spins.fraction < 1).ravel()
         self._weights = (spins.weight * (1.0 - spins.fraction)).ravel()[keep]
         self._positions_px = spins.positions_px().reshape(-1, 2)[keep]
         self._z_mm = np.broadcast_to(spins.z_mm, spins.shape).ravel()[keep]
-        self._offres_hz = spins.offres_hz.ravel()[keep]
+        background_hz = self._positions_px @ g_px + self._z_mm * self._gradient_hz_per_mm_slice
+        self._offres_hz = spins.offres_hz.ravel()[keep] + background_hz
         n_u, n_v, n_w = spins.shape
         self._background = (
             np.full((n_u, n_v), spins.weight),
@@ -164,7 +188,7 @@ class DevicePerturbation:
 
     @property
     def settings(self) -> dict:
-        return physics_settings(self.grid, self.t2star_ms, self.eps)
+        return physics_settings(self.grid, self.t2star_ms, self.eps, self.b0_gradient_hz_per_mm)
 
     def echo(self, echo: int, k: np.ndarray, t_s: np.ndarray) -> np.ndarray:
         """The template of echo ``echo`` at ``k: (..., 2)`` cycles/pixel acquired at ``t_s`` (broadcastable to
@@ -183,7 +207,18 @@ class DevicePerturbation:
         )
         density, step, origin, profile, z_mm = self._background
         background = separable_background_echo(
-            density, step, origin, profile, z_mm, k, t, kz, eps=self.eps, dtype=dtype
+            density,
+            step,
+            origin,
+            profile,
+            z_mm,
+            k,
+            t,
+            kz,
+            gradient_hz_per_px=self._gradient_hz_per_px,
+            gradient_hz_per_mm_slice=self._gradient_hz_per_mm_slice,
+            eps=self.eps,
+            dtype=dtype,
         )
         decay = np.exp(-t / (self.t2star_ms * 1e-3)) if self.t2star_ms is not None else 1.0
         return ((with_device - background) * decay).astype(np.complex64)

@@ -13,6 +13,7 @@ A chain file (configs/*.toml)::
     box_mm = [25.0, 25.0]             #   the background T2*, the transforms' eps and the angular table
     t2star_ms = 30.0                  #   (smarttrack.forward.provider.TableSettings); defaults as shown
     eps = 1e-6
+    b0_gradient_hz_per_mm = [0, 0, 0] # optional: the background's B0 gradient about the devices, scanner xyz
 
     [[stage]]
     name = "readout_reversal"         # a registered stage; every other key is one of its parameters
@@ -98,6 +99,7 @@ _TEMPLATE_KEYS = {
     "eps",
     "n_theta",
     "max_center_shift",
+    "b0_gradient_hz_per_mm",
 }
 
 
@@ -398,6 +400,15 @@ def _parse_settings(source: str, table: dict[str, Any]) -> TableSettings:
         supersample=_integer(source, "supersample", table.get("supersample", grid0.supersample), 1, 16),
     )
     n_theta = table.get("n_theta")
+    gradient = table.get("b0_gradient_hz_per_mm", list(default.b0_gradient_hz_per_mm))
+    _expect(source, "template.b0_gradient_hz_per_mm", gradient, list, "an array [x, y, z] of Hz/mm")
+    if len(gradient) != 3:
+        raise ChainConfigError(
+            source, "template.b0_gradient_hz_per_mm", f"expected [x, y, z] Hz/mm, got {len(gradient)} values"
+        )
+    b0_gradient = tuple(
+        _number(source, f"b0_gradient_hz_per_mm[{i}]", g, -1000.0, 1000.0, " Hz/mm") for i, g in enumerate(gradient)
+    )
     return TableSettings(
         grid=grid,
         t2star_ms=_number(source, "t2star_ms", table.get("t2star_ms", default.t2star_ms), 0.1, 1e5, " ms"),
@@ -406,6 +417,7 @@ def _parse_settings(source: str, table: dict[str, Any]) -> TableSettings:
         max_center_shift=_number(
             source, "max_center_shift", table.get("max_center_shift", default.max_center_shift), 0.0, 64.0, " samples"
         ),
+        b0_gradient_hz_per_mm=(b0_gradient[0], b0_gradient[1], b0_gradient[2]),
     )
 
 

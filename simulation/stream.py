@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from smarttrack.forward.devices import DeviceModel
-from smarttrack.forward.forecast import forecast_echo, separable_background_echo
+from smarttrack.forward.forecast import forecast_echo, plane_gradient, separable_background_echo
 from smarttrack.forward.spins import SimulationGrid, device_spins
 from smarttrack.forward.timing import sample_times_s, white_marker_kz_rad_per_mm
 from smarttrack.protocol.consistency import DIRECTION_TOLERANCE
@@ -98,9 +98,7 @@ def background_lines(
     px = np.asarray(header.pixel_mm)
     read, phase, normal = (np.asarray(v, dtype=np.float64) for v in (geom.read_dir, geom.phase_dir, geom.slice_dir))
     p0 = np.asarray(geom.position_mm, dtype=np.float64)
-    grad = np.asarray(bg.offres.gradient_hz_per_mm, dtype=np.float64)
-    g_px = np.array([grad @ read * px[0], grad @ phase * px[1]])
-    g_z = grad @ normal
+    g_px, g_z = plane_gradient(geom, px, bg.offres.gradient_hz_per_mm)
     f_p0 = bg.offres.at(p0)
     amps = np.asarray(bg.coils.amplitudes)
     out = np.zeros((k.shape[0], amps.shape[0], k.shape[1]), dtype=np.complex128)
@@ -330,10 +328,7 @@ class StreamSimulator:
             np.concatenate([(ref.uv_mm / px)[None], np.stack([uu.ravel(), vv.ravel()], -1)]),
         )
         rho_uv = rho[1:].reshape(n_u, n_v)
-        read, phase, normal = (np.asarray(v, dtype=np.float64) for v in (geom.read_dir, geom.phase_dir, geom.slice_dir))
-        grad = np.asarray(self.background.offres.gradient_hz_per_mm, dtype=np.float64)
-        g_px = np.array([grad @ read * px[0], grad @ phase * px[1]])
-        g_z = float(grad @ normal)
+        g_px, g_z = plane_gradient(geom, px, self.background.offres.gradient_hz_per_mm)
         f_p0 = float(self.background.offres.at(np.asarray(geom.position_mm, dtype=np.float64)))
         pos = spins.positions_px()
         zz = np.broadcast_to(spins.z_mm, spins.shape)
@@ -396,8 +391,7 @@ class StreamSimulator:
         px = np.asarray(h.pixel_mm)
         delta_px = (uv - ref.uv_mm) / px
         k = self._k[echo, prof]  # (L, S, 2)
-        grad = np.asarray(self.background.offres.gradient_hz_per_mm, dtype=np.float64)
-        g_px = np.array([grad @ np.asarray(geom.read_dir) * px[0], grad @ np.asarray(geom.phase_dir) * px[1]])
+        g_px, _ = plane_gradient(geom, px, self.background.offres.gradient_hz_per_mm)
         t_rel = self._times[echo]  # (L, S) after excitation
         if not np.any(delta_px):
             return out  # still at the state's position

@@ -290,3 +290,36 @@ def test_build_table_matches_its_own_forecast_points(header):
     k = ((s - header.echo_center(e)) / header.n_samples)[None, :, None] * u[:, None, :]
     t = header.te_ms[e] * 1e-3 - (s - header.echo_center(e)) * header.sample_time_us * 1e-6  # echo 1 reversed
     assert _rel(table.samples[e, r], physics.echo(e, k, t[None])) < 2e-5
+
+
+def test_an_in_plane_b0_gradient_is_the_template_at_k_moved_by_the_gradient_times_t(header):
+    # A linear background field g . r adds exp(-2 pi i (g t) . r) to every spin, device and background alike:
+    # the template with it is the template without it at k + g t. Built independently here from the header's
+    # geometry; a gradient along the slice instead changes the slab's dephasing, not k.
+    geom = header.planes[0]
+    g_mm = 4.0 * np.asarray(geom.read_dir) - 2.5 * np.asarray(geom.phase_dir)  # Hz/mm, in plane only
+    g_px = np.array([g_mm @ np.asarray(geom.read_dir), g_mm @ np.asarray(geom.phase_dir)]) * np.asarray(header.pixel_mm)
+    with_gradient = DevicePerturbation(make_device("sphere"), header, grid=COARSE.grid, b0_gradient_hz_per_mm=g_mm)
+    without = DevicePerturbation(make_device("sphere"), header, grid=COARSE.grid)
+    angles = np.array(header.angles_rad[:6])
+    for e in (0, 2):
+        k = radial_trajectory(angles, header.n_samples, header.echo_center(e))
+        t = np.broadcast_to(sample_times_s(header)[e][None, :], k.shape[:-1])
+        moved = without.echo(e, k + g_px * t[..., None], t)
+        assert _rel(with_gradient.echo(e, k, t), moved) < 2e-4
+        assert _rel(without.echo(e, k, t), moved) > 1e-2  # the gradient matters at these times
+    assert with_gradient.settings["b0_gradient_hz_per_mm"] == [float(v) for v in g_mm]
+    assert "b0_gradient_hz_per_mm" not in without.settings  # tables made before the option still match
+    slice_only = DevicePerturbation(
+        make_device("sphere"), header, grid=COARSE.grid, b0_gradient_hz_per_mm=3.0 * np.asarray(geom.slice_dir)
+    )
+    k = radial_trajectory(angles, header.n_samples, header.echo_center(2))
+    t = np.broadcast_to(sample_times_s(header)[2][None, :], k.shape[:-1])
+    assert _rel(slice_only.echo(2, k, t), without.echo(2, k, t)) > 1e-3
+
+
+def test_a_b0_gradient_that_is_not_three_finite_values_is_refused(header):
+    with pytest.raises(ValueError, match="b0_gradient_hz_per_mm"):
+        DevicePerturbation(make_device("sphere"), header, grid=COARSE.grid, b0_gradient_hz_per_mm=(1.0, np.nan, 0.0))
+    with pytest.raises(ValueError, match="b0_gradient_hz_per_mm"):
+        TableSettings(b0_gradient_hz_per_mm=(1.0, 2.0))  # type: ignore[arg-type]

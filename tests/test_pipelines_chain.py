@@ -54,6 +54,7 @@ def test_template_section_sets_the_grid_background_and_table():
             "eps": 1e-5,
             "n_theta": 512,
             "max_center_shift": 1.5,
+            "b0_gradient_hz_per_mm": [2, -3.5, 0],
         },
         "stage": [{"name": "readout_reversal"}],
     }
@@ -64,6 +65,7 @@ def test_template_section_sets_the_grid_background_and_table():
         eps=1e-5,
         n_theta=512,
         max_center_shift=1.5,
+        b0_gradient_hz_per_mm=(2.0, -3.5, 0.0),
     )
     data["template"]["box_mm"] = 18
     assert parse_chain(data, "x.toml").template.settings.grid.box_mm == (18.0, 18.0)
@@ -119,6 +121,16 @@ def _write(tmp_path, text):
             "must be in",
         ),
         ('[template]\ndevice = "sphere"\neps = 0.5\n[[stage]]\nname = "tracker"\n', "template.eps", "must be in"),
+        (
+            '[template]\ndevice = "sphere"\nb0_gradient_hz_per_mm = [1, 2]\n[[stage]]\nname = "tracker"\n',
+            "template.b0_gradient_hz_per_mm",
+            "expected [x, y, z] Hz/mm",
+        ),
+        (
+            '[template]\ndevice = "sphere"\nb0_gradient_hz_per_mm = [1, 2, 5000]\n[[stage]]\nname = "tracker"\n',
+            "template.b0_gradient_hz_per_mm[2]",
+            "must be in",
+        ),
         (
             '[template]\ndevice = "sphere"\nn_theta = 4.5\n[[stage]]\nname = "tracker"\n',
             "template.n_theta",
