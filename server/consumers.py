@@ -116,8 +116,8 @@ class ConsumerMonitor:
     ----------
     session : zenoh.Session
     counters : Counters
-        The node's counters (read: ``output_puts_slow.<kind>``; written: ``slow_consumers_detected``,
-        ``slow_consumer_missed.<kind>``).
+        The node's counters (read: ``output_puts.<kind>``, the outputs put or, on a router, passing through,
+        and ``output_puts_slow.<kind>``; written: ``slow_consumers_detected``, ``slow_consumer_missed.<kind>``).
     events : EventLog
     scanners : callable () -> list of str
         The scanner namespaces whose events key gets the events (those with outputs).
@@ -127,10 +127,6 @@ class ConsumerMonitor:
         A link holding more than this in its socket's send queue ...
     n_polls : int
         ... for this many polls in a row is slow.
-    counts_missed : bool
-        Whether ``counters`` count the outputs put (``output_puts.<kind>``, the server's publishers): then
-        ``slow_consumer_cleared`` says what the consumer missed. A router (``smart-router``) forwards
-        without counting: False, and the event says so.
     """
 
     def __init__(
@@ -142,7 +138,6 @@ class ConsumerMonitor:
         interval_s: float = 0.5,
         send_queue_kib: int = DEFAULT_SEND_QUEUE_KIB,
         n_polls: int = 3,
-        counts_missed: bool = True,
     ):
         if interval_s <= 0 or send_queue_kib < 1 or n_polls < 1:
             raise ValueError(
@@ -156,7 +151,6 @@ class ConsumerMonitor:
         self.interval_s = interval_s
         self.send_queue_bytes = send_queue_kib * 1024
         self.n_polls = n_polls
-        self.counts_missed = counts_missed
         self._suspects: dict[tuple[str, str], _Suspect] = {}
         self._unknown_polls = 0
         self._last_slow_poses = 0
@@ -224,7 +218,7 @@ class ConsumerMonitor:
             s = self._suspects.pop(key)
             if s.slow:
                 self._cleared(s, "disconnected", now)
-        if queues is None and self.counts_missed:  # slow puts are a fallback for a server's own publishers
+        if queues is None:  # slow puts (a server's own publishers) are the fallback
             self._check_unknown(now)
 
     def _detected(self, s: _Suspect, tx: int, now: float) -> None:
@@ -247,10 +241,6 @@ class ConsumerMonitor:
         said = f"subscriber {s.zid} at {s.remote} {why} after {slow_s:.1f} s"
         fields = {"zid": s.zid, "remote": s.remote, "reason": why, "slow_s": round(slow_s, 1)}
         fields["peak_send_queue_kib"] = s.peak_kib
-        if not self.counts_missed:
-            said += "; what it missed is not counted here (a router forwards, it does not count outputs)"
-            self._emit(Level.INFO, "slow_consumer_cleared", said, **fields)
-            return
         counts = self._slow_counts("output_puts")
         missed = {k: max(0, counts[k] - s.slow_at_start.get(k, 0)) for k in OUTPUT_KINDS}
         for k, v in missed.items():

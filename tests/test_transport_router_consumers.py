@@ -1,4 +1,5 @@
-"""A subscriber that stops reading behind ``smart-router``: the router names it, the publisher cannot see it.
+"""A subscriber that stops reading behind ``smart-router``: the router names it and counts what it missed; the
+publisher cannot see it.
 
 A real ``smart-router`` process with a second listener whose sockets have small send buffers, a publisher in
 the server's place putting DROP outputs (its own consumer monitor watching its session), a healthy
@@ -70,10 +71,15 @@ def test_router_names_a_stalled_subscriber_that_the_publisher_behind_it_cannot_s
                 assert seen_by_server == 0
                 assert not [e for _, e in server_events.drain() if e.code == "slow_consumer"]
                 staller.close()
-                # Once the staller is gone the router says so (its link disconnected).
+                # Once the staller is gone the router says so (its link disconnected), and what it missed: the
+                # poses and images that passed while its link was full, at most what was put.
                 assert wait_for(lambda: any(e.code == "slow_consumer_cleared" for e in events), 15), [
                     e.code for e in events
                 ]
+                cleared = next(e for e in events if e.code == "slow_consumer_cleared")
+                assert 0 < cleared.context["missed_poses"] <= n, cleared.message
+                assert 0 < cleared.context["missed_images"] <= n, cleared.message
+                assert "missed" in cleared.message and "not counted" not in cleared.message
             finally:
                 staller.close()
                 ev_sub.undeclare()

@@ -17,8 +17,11 @@ A subscriber that stops reading behind this router fills the router's socket to 
 server's link to the router drains as usual (the router drops DROP outputs for the full transport only), so
 the server's consumer monitor cannot see it. The router watches its own links the same way
 (``smarttrack.server.consumers``, ``--slow-consumer-kib``; 0 turns it off) and publishes ``slow_consumer``
-/ ``slow_consumer_cleared`` on ``<prefix>/_router/events``, naming the subscriber's Zenoh id and address;
-what it missed is counted by no one (the server counts its puts, not per subscriber behind a router).
+/ ``slow_consumer_cleared`` on ``<prefix>/_router/events``, naming the subscriber's Zenoh id and address.
+To say what it missed, the router subscribes to every scanner's outputs (poses, images, metrics, events under
+``<prefix>``) and counts them as they pass: the outputs that passed while a link was full were dropped for
+it, and ``slow_consumer_cleared`` gives their number per kind (``missed_poses``, ...), as the server's own
+monitor does for the subscribers connected to it.
 """
 
 from __future__ import annotations
@@ -98,15 +101,15 @@ def watch_consumers(session, prefix: str, send_queue_kib: int, stop: threading.E
     from smarttrack.server.events import EventLog
     from smarttrack.server.metrics import Counters
 
-    events = EventLog()
+    events, counters = EventLog(), Counters()
+    counting = count_outputs(session, prefix, counters)
     monitor = ConsumerMonitor(
         session,
-        Counters(),
+        counters,
         events,
         lambda: [ROUTER_NAMESPACE],
         interval_s=interval_s,
         send_queue_kib=send_queue_kib,
-        counts_missed=False,
     )
     pub = session.declare_publisher(
         f"{prefix}/{ROUTER_NAMESPACE}/events",
@@ -122,6 +125,27 @@ def watch_consumers(session, prefix: str, send_queue_kib: int, stop: threading.E
     finally:
         monitor.close()
         pub.undeclare()
+        for sub in counting:
+            sub.undeclare()
+
+
+def count_outputs(session, prefix: str, counters) -> list:
+    """Subscribers that count every scanner's outputs passing this router in ``output_puts.<kind>`` (the
+    counters a server's publishers keep), leaving out the router's own events; undeclare them when done."""
+    from smarttrack.protocol.keys import parse, selector
+    from smarttrack.server.publish import OUTPUT_KINDS
+
+    def counter(kind: str):
+        name = f"output_puts.{kind}"
+
+        def on_sample(sample) -> None:
+            if kind == "events" and parse(str(sample.key_expr), prefix)[0] == ROUTER_NAMESPACE:
+                return
+            counters.add(name)
+
+        return on_sample
+
+    return [session.declare_subscriber(selector(kind, prefix), counter(kind)) for kind in OUTPUT_KINDS]
 
 
 def main(argv: list[str] | None = None) -> int:
