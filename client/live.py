@@ -342,9 +342,13 @@ def _session_of(status: Status | None, scanner: str, uid: str) -> dict[str, Any]
         return {}
     out = dict(found[-1])
     loops = [s for s in mine if str(s.get("measurement_uid", "")).startswith(f"{uid}-loop")]
-    for key in ("frames_dropped", "frames_failed"):
+    for key in ("frames_dropped", "frames_failed", "lines_shed_behind"):
         if out.get(key) is not None:
             out[key] += sum(int(s.get(key) or 0) for s in loops)
+    counters = dict(out.get("counters") or {})
+    for key in ("frames_incremental", "frames_whole_frame"):
+        counters[key] = sum(int((s.get("counters") or {}).get(key, 0)) for s in [found[-1], *loops])
+    out["counters"] = counters
     out["loop_sessions_listed"] = len(loops)
     return out
 
@@ -415,6 +419,11 @@ def analyze(result: LiveResult, keys: ScannerKeys, warmup_s: float) -> dict[str,
             "without_pose": len(set(stats.last_sent_ns) - pose_frames),
             "dropped_by_server": sess.get("frames_dropped"),
             "failed_in_pipeline": sess.get("frames_failed"),
+            # which reconstruction served the frames published: lines gridded as they came, or the whole frame
+            # (a line missing from the grid, or line work shed while the worker was a frame behind)
+            "incremental": sess.get("counters", {}).get("frames_incremental"),
+            "whole_frame": sess.get("counters", {}).get("frames_whole_frame"),
+            "line_work_shed_lines": sess.get("lines_shed_behind"),
         },
         "latency_end_to_end_ms": rpt.latency_summary(e2e),
         "latency_server_ms": rpt.latency_summary(server),

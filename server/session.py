@@ -603,6 +603,8 @@ class MeasurementSession:
             "queue_catching_up": queue.catching_up,
             "frames_dropped": queue.n_dropped,
             "frames_dropped_catching_up": queue.n_dropped_catching_up,
+            "lines_discarded_with_frames": queue.n_lines_discarded,
+            "lines_shed_behind": queue.n_lines_shed,
             "frames_processed": self.worker.n_processed,
             "frames_failed": self.worker.n_failed,
             "counters": c,
@@ -760,7 +762,7 @@ class MeasurementSession:
             self.end("last_in_measurement", drain_backlog=False)
 
     def _queue_line(self, line: ReadoutLine) -> None:
-        if self.worker.submit_line(line):
+        if self.worker.submit_line(line, (line.idx.slice, line.idx.repetition)):
             return
         # The lane was full: the per-line work is behind; the frames that lost a line are reconstructed whole.
         self.counters.add("lines_not_gridded")
@@ -856,7 +858,7 @@ class MeasurementSession:
             )
         catching_up = self.worker.queue.catching_up
         n_dropped_before = self.worker.queue.n_dropped
-        dropped = self.worker.submit(frame)
+        dropped = self.worker.submit(frame, (frame.plane, frame.frame))
         if dropped is not None:
             why = "catch-up backlog over its bounds" if catching_up else "pipeline behind"
             publish_ms = self.worker.publish_ms

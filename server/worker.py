@@ -14,7 +14,11 @@ their own (:meth:`LatestFrameQueue.put_line`): never dropped for a frame, taken 
 relative to the frames, so the worker grids a frame's lines before it processes the frame, and processes
 the frame before it grids the next frame's lines (which use the motion hint the frame leaves). The lane is
 bounded; a line it drops sends its frame to the whole-frame path (the frame checks that every line reached
-its grid).
+its grid). A frame dropped from the queue takes its waiting lines with it (``n_lines_discarded``): their
+work could serve nothing, and left in the lane it would delay every later frame by its length (at 10x
+real time, seconds: the lane filled with the lines of frames long dropped). And while two frames or more
+wait, the worker is a frame behind: it sheds the lines it takes (``n_lines_shed``) instead of gridding them,
+so their frames are reconstructed whole, which costs less than the line work they would wait behind.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
@@ -48,6 +52,12 @@ class LatestFrameQueue(Generic[T]):
         Items queued, and dropped to make room (in either mode).
     n_dropped_catching_up : int
         Of ``n_dropped``, those dropped because catch-up reached its bounds.
+    n_lines_put, n_lines_dropped : int
+        Lines queued for the per-line work, and dropped from a full lane (their frame goes whole-frame).
+    n_lines_discarded : int
+        Lines taken out of the lane with their dropped frame (:meth:`put` and :meth:`put_line` ``key``).
+    n_lines_shed : int
+        Lines :meth:`get` passed over while ``SHED_LINES_BEHIND`` frames or more waited.
     """
 
     def __init__(self, capacity: int, size_of: Callable[[T], int] | None = None):
@@ -55,7 +65,7 @@ class LatestFrameQueue(Generic[T]):
             raise ValueError(f"queue capacity must be >= 1, got {capacity}")
         self.capacity = capacity
         self._size_of = size_of or (lambda item: 0)
-        self._items: deque[tuple[T, int, int]] = deque()
+        self._items: deque[tuple[T, int, int, Hashable]] = deque()  # (item, queued ns, bytes, key)
         self._bytes = 0
         self._cond = threading.Condition()
         self._closed = False
@@ -68,11 +78,13 @@ class LatestFrameQueue(Generic[T]):
         self.n_dropped = 0
         self.n_dropped_catching_up = 0
         self._item_order: deque[int] = deque()  # put order of each waiting item
-        self._lines: deque[tuple[int, Any, int]] = deque()  # (put order, line, queued ns)
+        self._lines: deque[tuple[int, Any, int, Hashable]] = deque()  # (put order, line, queued ns, key)
         self._order = 0  # put order across both lanes
         self.line_capacity = MAX_QUEUED_LINES
         self.n_lines_put = 0
         self.n_lines_dropped = 0
+        self.n_lines_discarded = 0
+        self.n_lines_shed = 0
 
     @property
     def catching_up(self) -> bool:
@@ -119,31 +131,40 @@ class LatestFrameQueue(Generic[T]):
             done, self._caught_up = self._caught_up, False
             return done
 
-    def put(self, item: T) -> T | None:
+    def put(self, item: T, key: Hashable = None) -> T | None:
         """Queue ``item``; return the item dropped to make room, if any (the newest of them when a large item
-        needed more than one; ``n_dropped`` counts every one). Puts after close are refused."""
+        needed more than one; ``n_dropped`` counts every one). A dropped item's ``key`` (not None) takes the
+        waiting lines put with the same key out of the lane. Puts after close are refused."""
         size = int(self._size_of(item))
         with self._cond:
             if self._closed:
                 raise RuntimeError("put on a closed LatestFrameQueue")
             dropped = None
+            dropped_keys = set()
             while self._items and self._full(size):
-                dropped = self._pop_oldest()
+                dropped, dropped_key = self._pop_oldest()
+                dropped_keys.add(dropped_key)
                 self.n_dropped += 1
                 if self._catching_up:
                     self.n_dropped_catching_up += 1
+            dropped_keys.discard(None)
+            if dropped_keys and self._lines:
+                kept = deque(w for w in self._lines if w[3] not in dropped_keys)
+                self.n_lines_discarded += len(self._lines) - len(kept)
+                self._lines = kept
             self._order += 1
-            self._items.append((item, time.perf_counter_ns(), size))
+            self._items.append((item, time.perf_counter_ns(), size, key))
             self._item_order.append(self._order)
             self._bytes += size
             self.n_put += 1
             self._cond.notify()
             return dropped
 
-    def put_line(self, line: Any) -> bool:
+    def put_line(self, line: Any, key: Hashable = None) -> bool:
         """Queue a line for the per-line work; False when the lane was full and its oldest line was dropped
-        (counted in ``n_lines_dropped``). Lines put after close are ignored (True: nothing was lost that
-        would still be processed)."""
+        (counted in ``n_lines_dropped``). ``key``: its frame's, as that frame is :meth:`put` (its lines leave
+        with it when it is dropped). Lines put after close are ignored (True: nothing was lost that would
+        still be processed)."""
         with self._cond:
             if self._closed:
                 return True
@@ -152,7 +173,7 @@ class LatestFrameQueue(Generic[T]):
                 self._lines.popleft()
                 self.n_lines_dropped += 1
             self._order += 1
-            self._lines.append((self._order, line, time.perf_counter_ns()))
+            self._lines.append((self._order, line, time.perf_counter_ns(), key))
             self.n_lines_put += 1
             self._cond.notify()
             return not dropped
@@ -169,13 +190,15 @@ class LatestFrameQueue(Generic[T]):
         with self._cond:
             if not self._cond.wait_for(lambda: self._items or self._lines or self._closed, timeout=timeout_s):
                 return None
-            if self._lines and (not self._items or self._lines[0][0] < self._item_order[0]):
-                _, line, line_ns = self._lines.popleft()
-                return LineWork(line), line_ns, len(self._items)
+            while self._lines and (not self._items or self._lines[0][0] < self._item_order[0]):
+                _, line, line_ns, _ = self._lines.popleft()
+                if len(self._items) < SHED_LINES_BEHIND:
+                    return LineWork(line), line_ns, len(self._items)
+                self.n_lines_shed += 1
             if not self._items:
                 return None
             self._item_order.popleft()
-            item, t_ns, size = self._items.popleft()
+            item, t_ns, size, _ = self._items.popleft()
             self._bytes -= size
             if self._catching_up and self._backlog_handed_over and not self._items:
                 self._end_catch_up()
@@ -188,11 +211,11 @@ class LatestFrameQueue(Generic[T]):
         over_bytes = self._catch_up_bytes is not None and self._bytes + size > self._catch_up_bytes
         return len(self._items) >= self._catch_up_items or over_bytes
 
-    def _pop_oldest(self) -> T:
+    def _pop_oldest(self) -> tuple[T, Hashable]:
         self._item_order.popleft()
-        item, _, size = self._items.popleft()
+        item, _, size, key = self._items.popleft()
         self._bytes -= size
-        return item
+        return item, key
 
     def _end_catch_up(self) -> None:
         self._catching_up = False
@@ -219,7 +242,10 @@ class LatestFrameQueue(Generic[T]):
             return len(self._items)
 
 
-MAX_QUEUED_LINES = 4096  # lines waiting for the per-line work (~8 paper-protocol frames)
+MAX_QUEUED_LINES = 4096  # lines waiting for the per-line work (~85 paper-protocol frames of 48 lines)
+# Frames waiting from which on the per-line work is shed: one waits whenever a frame's last line has just
+# come in (its lines are taken before it); a second means the worker is a whole frame behind.
+SHED_LINES_BEHIND = 2
 
 
 @dataclass(frozen=True)
@@ -304,16 +330,17 @@ class Worker(Generic[T]):
     def start(self) -> None:
         self._thread.start()
 
-    def submit(self, item: T) -> T | None:
-        """Queue an item; return the one dropped for it (latest-frame-wins), if any."""
-        return self.queue.put(item)
+    def submit(self, item: T, key: Hashable = None) -> T | None:
+        """Queue an item; return the one dropped for it (latest-frame-wins), if any. ``key``: the item's, as
+        its lines were submitted (a dropped item's waiting lines are discarded)."""
+        return self.queue.put(item, key)
 
-    def submit_line(self, line: Any) -> bool:
+    def submit_line(self, line: Any, key: Hashable = None) -> bool:
         """Queue a line for the processor's per-line work (only once configured with one, see ``on_line``);
         False when it was not queued or a line was dropped for it."""
         if self.on_line is None:
             return False
-        return self.queue.put_line(line)
+        return self.queue.put_line(line, key)
 
     def _line(self, line: Any) -> None:
         on_line = self.on_line

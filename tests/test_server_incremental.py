@@ -26,20 +26,41 @@ def test_line_lane_keeps_put_order_with_the_frames_and_counts_what_it_drops():
     q.put_line("l1")
     q.put("f0")
     q.put_line("l2")
-    q.put("f1")
     got = []
     while (item := q.get(timeout_s=0.01)) is not None:
         got.append(item[0].line if isinstance(item[0], LineWork) else item[0])
-    assert got == ["l0", "l1", "f0", "l2", "f1"]
+        if item[0] == "f0":
+            q.put("f1")
+    assert got == ["l0", "l1", "f0", "l2", "f1"] and q.n_lines_shed == 0
     q.line_capacity = 2
     assert q.put_line("a") and q.put_line("b")
     assert not q.put_line("c")  # the oldest waiting line made room
     assert q.n_lines_dropped == 1 and q.lines_waiting == 2
-    # a frame dropped for latest-frame-wins leaves the lines alone
+    # a frame dropped for latest-frame-wins leaves the lines alone when they name no frame
     q.put("g0")
     q.put("g1")
     q.put("g2")
     assert q.n_dropped == 1 and q.lines_waiting == 2
+
+
+def test_a_dropped_frame_takes_its_lines_out_of_the_lane_and_a_worker_a_frame_behind_sheds_line_work():
+    # Behind at 10x real time: without this the lane holds the lines of every dropped frame, and each frame
+    # that is kept waits behind all of them.
+    q: LatestFrameQueue[str] = LatestFrameQueue(capacity=2)
+    for f in range(4):
+        for j in range(3):
+            q.put_line(f"l{f}.{j}", (0, f))
+        q.put(f"f{f}", (0, f))
+    q.put_line("l4.0", (0, 4))
+    assert q.n_dropped == 2 and q.n_lines_discarded == 6  # frames 0 and 1 and their three lines each
+    got = []
+    while (item := q.get(timeout_s=0.01)) is not None:
+        got.append(item[0].line if isinstance(item[0], LineWork) else item[0])
+    # Two frames waiting: the worker is a frame behind, so frame 2's lines are shed (it is reconstructed
+    # whole); with one waiting, frame 3's are gridded before it.
+    assert got == ["f2", "l3.0", "l3.1", "l3.2", "f3", "l4.0"]
+    assert q.n_lines_shed == 3
+    assert q.n_lines_dropped == 0  # discarded with a frame or shed is not a line lost to a full lane
 
 
 class BlobFactory(PipelineFactory):
