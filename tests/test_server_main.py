@@ -79,13 +79,26 @@ def _stream(session, scanner, header, lines, rate=2.0, garbage_every=None):
         return stats
 
 
+def _superseded_images(session, scanner) -> int:
+    """The server's count of images replaced in their slot before they went out (previews, latest wins)."""
+    replies = Streamer(session, ScannerKeys("smart", scanner)).query_status(timeout_s=5.0)
+    assert replies, "no status reply"
+    return int(replies[0].counters.get("images_superseded", 0))
+
+
 def test_server_streamed_lines_give_metrics_poses_and_images_per_frame(client):
     header = small_header("live-basic")
     lines = synthetic_lines(header, 10)
     col = OutputCollector(client, scanner="s-basic", topics=("poses", "metrics", "images", "events"))
     try:
+        superseded_before = _superseded_images(client, "s-basic")
         stats = _stream(client, "s-basic", header, lines)
         assert wait_for(lambda: col.counts["metrics"] >= 10, 20)
+        # An image replaced by the next frame's before it went out (a loaded host) is counted, not lost.
+        assert wait_for(
+            lambda: col.counts["images"] + _superseded_images(client, "s-basic") - superseded_before >= 10, 10
+        )
+        superseded = _superseded_images(client, "s-basic") - superseded_before
         got = col.take()
     finally:
         col.close()
@@ -100,7 +113,7 @@ def test_server_streamed_lines_give_metrics_poses_and_images_per_frame(client):
         sent = stats.last_sent_ns[(p.plane, p.frame)]
         assert sent <= p.latency.last_line_received_ns <= p.latency.published_ns  # one host, one clock
     images = _by_topic(got, "images")
-    assert len(images) == 10 and all(isinstance(i, Image) and i.kind == "anatomical" for i in images)
+    assert len(images) + superseded == 10 and all(isinstance(i, Image) and i.kind == "anatomical" for i in images)
     assert images[0].data.shape == (header.matrix[1], header.matrix[0])
 
 
