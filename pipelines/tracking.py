@@ -349,12 +349,19 @@ class MotionModel:
             out = self._steps[key] = (f, q)
         return out
 
-    def estimator(self, x: np.ndarray, p: np.ndarray) -> KalmanEstimator:
-        """A fresh estimator: every filter at state ``x`` (6,) with covariance ``p`` (6, 6)."""
+    def estimator(self, x: np.ndarray, p: np.ndarray, bank: FilterBank | None = None, row: int = 0) -> KalmanEstimator:
+        """A fresh estimator: every filter at state ``x`` (6,) with covariance ``p`` (6, 6); row ``row`` of
+        ``bank`` (None: a bank of its own)."""
         m = self.trans.shape[0]
         cls = KalmanEstimator if m == 1 else ImmEstimator
+        xs, ps = self.filters(x, p)
+        return cls(xs, ps, self.trans, self.r, bank=bank, row=row)
+
+    def filters(self, x: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Every filter at state ``x`` (6,) with covariance ``p`` (6, 6): ``(M, 6)``, ``(M, 6, 6)``."""
+        m = self.trans.shape[0]
         xs = np.repeat(np.asarray(x, dtype=np.float64)[None], m, axis=0)
-        return cls(xs, np.repeat(np.asarray(p, dtype=np.float64)[None], m, axis=0), self.trans, self.r)
+        return xs, np.repeat(np.asarray(p, dtype=np.float64)[None], m, axis=0)
 
 
 MOTION_MODELS: dict[str, type[MotionModel]] = {}
@@ -507,8 +514,88 @@ def usable_covariances(cov_mm2: np.ndarray) -> np.ndarray:
     return ok
 
 
+class FilterBank:
+    """The filters of every track of a :class:`Tracker` in one stack: the only copy of them.
+
+    ``xs (N, M, 6)``, ``ps (N, M, 6, 6)``, ``mu (N, M)``, ``likelihood (N, M)`` are the N tracks' M filters,
+    ``x (N, 6)`` their mixtures' states and ``p (N, 6, 6)`` their covariances (None until asked for, after a
+    step that left them out: :meth:`mixture_p`); ``good_xs``, ``good_ps``, ``good_mu``, ``good_x`` the last
+    state every divergence check passed (:meth:`commit`). A track's :class:`KalmanEstimator` is a view of one
+    row; the tracker's vectorised steps read and write the arrays directly, so a frame copies nothing in or out
+    per track. The steps write rows in place or replace whole arrays, never an array a snapshot handed out.
+    """
+
+    def __init__(self, n: int, m: int):
+        self.n, self.m = int(n), int(m)
+        self.xs = np.zeros((n, m, 6))
+        self.ps = np.zeros((n, m, 6, 6))
+        self.mu = np.full((n, m), 1.0 / m)
+        self.likelihood = np.ones((n, m))
+        self.x = np.zeros((n, 6))
+        self.p: np.ndarray | None = np.zeros((n, 6, 6))
+        self.good_xs, self.good_ps = self.xs.copy(), self.ps.copy()
+        self.good_mu, self.good_x = self.mu.copy(), self.x.copy()
+
+    def mixture(self, xs: np.ndarray, ps: np.ndarray, mu: np.ndarray, cov: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """The mixtures' states ``(n, 6)`` and (``cov``) covariances of filters ``xs``, ``ps``, ``mu``."""
+        if self.m == 1:
+            return xs[:, 0], ps[:, 0]
+        if cov:
+            return kalman.combine(xs, ps, mu)
+        return (mu[:, None, :] @ xs)[:, 0], None  # combine's mean alone
+
+    def set(
+        self,
+        rows: list[int] | slice,
+        xs: np.ndarray,
+        ps: np.ndarray,
+        mu: np.ndarray | None = None,
+        cov: bool = False,
+    ) -> None:
+        """New filter states of the tracks ``rows`` (a list of indices, or ``slice(None)``: all), their mixtures
+        with them (``cov = False`` leaves the covariances to :meth:`mixture_p`: after a prediction that an
+        update follows, or an update, they are only needed for what a caller asks)."""
+        xc, pc = self.mixture(xs, ps, self.mu[rows] if mu is None else mu, cov)
+        if isinstance(rows, slice):
+            self.xs, self.ps, self.x, self.p = xs, ps, xc, pc
+            if mu is not None:
+                self.mu = mu
+            return
+        self.xs[rows], self.ps[rows], self.x[rows] = xs, ps, xc
+        if mu is not None:
+            self.mu[rows] = mu
+        if self.p is not None and pc is not None:
+            self.p[rows] = pc
+        else:
+            self.p = None
+
+    def mixture_p(self) -> np.ndarray:
+        """:attr:`p`, the mixtures' covariances ``(N, 6, 6)``, computed now if a step left them out."""
+        if self.p is None:
+            self.p = self.mixture(self.xs, self.ps, self.mu, cov=True)[1]
+        assert self.p is not None
+        return self.p
+
+    def position_var(self) -> np.ndarray:
+        """``(N, 3)`` the mixtures' position variances (the diagonal of :meth:`mixture_p`'s first block), without
+        the full covariances when a step left them out."""
+        if self.p is not None:
+            return self.p[:, _DIAG3, _DIAG3]
+        d = self.xs[:, :, :3] - self.x[:, None, :3]
+        return (self.mu[:, :, None] * (self.ps[:, :, _DIAG3, _DIAG3] + d * d)).sum(axis=1)
+
+    def commit(self, rows: list[int] | slice) -> None:
+        """Remember the current state of ``rows`` as the last one every check passed (copies)."""
+        self.good_xs[rows], self.good_ps[rows] = self.xs[rows], self.ps[rows]
+        self.good_mu[rows], self.good_x[rows] = self.mu[rows], self.x[rows]
+
+
+_DIAG3 = np.arange(3)
+
+
 class KalmanEstimator:
-    """A track's Kalman filter(s) as stacked arrays: ``predict(F, Q)`` then ``update(z, H)``, or ``coast()``.
+    """A track's Kalman filter(s): ``predict(F, Q)`` then ``update(z, H)``, or ``coast()``; one row of a
+    :class:`FilterBank` (the tracker's, or its own).
 
     ``xs (M, 6)``, ``ps (M, 6, 6)`` are the M filters' states and covariances, ``mu (M,)`` their mode
     probabilities, ``trans (M, M)`` the switching matrix, ``r (2, 2)`` the measurement noise; ``x`` / ``P``
@@ -518,40 +605,61 @@ class KalmanEstimator:
     ``likelihood (M,)`` holds each filter's likelihood of the last measurement.
     """
 
-    _p: np.ndarray | None
-
-    def __init__(self, xs: np.ndarray, ps: np.ndarray, trans: np.ndarray, r: np.ndarray, mu: np.ndarray | None = None):
+    def __init__(
+        self,
+        xs: np.ndarray,
+        ps: np.ndarray,
+        trans: np.ndarray,
+        r: np.ndarray,
+        mu: np.ndarray | None = None,
+        bank: FilterBank | None = None,
+        row: int = 0,
+    ):
         self.trans, self.r = trans, r
         m = trans.shape[0]
+        self.bank = FilterBank(1, m) if bank is None else bank
+        self.row = int(row)
         self.mu = np.full(m, 1.0 / m) if mu is None else np.asarray(mu, dtype=np.float64)
         self.likelihood = np.ones(m)
         self.set_filters(np.asarray(xs, dtype=np.float64), np.asarray(ps, dtype=np.float64))
 
-    def set_filters(
-        self, xs: np.ndarray, ps: np.ndarray, x: np.ndarray | None = None, p: np.ndarray | None = None
-    ) -> None:
-        """Take new filter states (and their mixture, when the caller computed it for many tracks at once)."""
-        self.xs, self.ps = xs, ps
-        if x is None or p is None:
-            if len(xs) == 1:
-                x, p = xs[0], ps[0]
-            else:
-                xc, pc = kalman.combine(xs[None], ps[None], self.mu[None])
-                x, p = xc[0], pc[0]
-        self.x, self._p = x, p
+    @property
+    def xs(self) -> np.ndarray:
+        return self.bank.xs[self.row]
+
+    @property
+    def ps(self) -> np.ndarray:
+        return self.bank.ps[self.row]
+
+    @property
+    def mu(self) -> np.ndarray:
+        return self.bank.mu[self.row]
+
+    @mu.setter
+    def mu(self, mu: np.ndarray) -> None:
+        self.bank.mu[self.row] = mu
+
+    @property
+    def likelihood(self) -> np.ndarray:
+        return self.bank.likelihood[self.row]
+
+    @likelihood.setter
+    def likelihood(self, like: np.ndarray) -> None:
+        self.bank.likelihood[self.row] = like
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.bank.x[self.row]
+
+    def set_filters(self, xs: np.ndarray, ps: np.ndarray) -> None:
+        """Take new filter states (and compute their mixture)."""
+        self.bank.set([self.row], xs[None], ps[None], cov=self.bank.p is not None)
 
     @property
     def P(self) -> np.ndarray:
         """(6, 6) the track's covariance (the mixture's): computed when first asked for after a step that
         left it out (a prediction that an update follows)."""
-        p = self._p
-        if p is None:
-            p = self._p = kalman.combine(self.xs[None], self.ps[None], self.mu[None])[1][0]
-        return p
-
-    @P.setter
-    def P(self, p: np.ndarray) -> None:
-        self._p = p
+        return self.bank.mixture_p()[self.row]
 
     def predict(self, f_mat: np.ndarray, qs: tuple[np.ndarray, ...] | np.ndarray) -> None:
         q = np.asarray(qs if isinstance(qs, np.ndarray) else np.stack(qs))
@@ -571,13 +679,16 @@ class KalmanEstimator:
     def coast(self) -> None:
         """No measurement: the filters stay at their prediction, the mode probabilities unchanged."""
 
-    def snapshot(self) -> dict:
-        """The estimator's state (:meth:`restore` puts it back; :meth:`Tracker.to_dict` for a file).
+    def reset(self, xs: np.ndarray, ps: np.ndarray) -> None:
+        """Restart every filter at ``xs (M, 6)``, ``ps (M, 6, 6)`` with equal mode probabilities."""
+        m = self.trans.shape[0]
+        self.mu = np.full(m, 1.0 / m)
+        self.likelihood = np.ones(m)
+        self.set_filters(xs, ps)
 
-        Its arrays, not copies: no step writes into an estimator's arrays (each makes new ones), so what a
-        snapshot holds stays as it was taken.
-        """
-        return {"x": self.xs, "P": self.ps}
+    def snapshot(self) -> dict:
+        """The estimator's state (:meth:`restore` puts it back; :meth:`Tracker.to_dict` for a file), copied."""
+        return {"x": self.xs.copy(), "P": self.ps.copy()}
 
     def restore(self, snap: dict) -> None:
         """Put back a :meth:`snapshot`; one of another motion model (another number of filters) is refused.
@@ -606,7 +717,7 @@ class ImmEstimator(KalmanEstimator):
 
     def snapshot(self) -> dict:
         snap = super().snapshot()
-        snap["mu"] = self.mu
+        snap["mu"] = self.mu.copy()
         return snap
 
 
@@ -717,9 +828,20 @@ class Track:
         Time of that position (s since measurement start).
     model : MotionModel
         Motion and noise (:func:`motion_model`).
+    bank, row : FilterBank, int, optional
+        Where its filters live: row ``row`` of a tracker's stack of every device's filters (None: a bank of
+        its own).
     """
 
-    def __init__(self, track_id: int, position_mm: np.ndarray, time_s: float, model: MotionModel):
+    def __init__(
+        self,
+        track_id: int,
+        position_mm: np.ndarray,
+        time_s: float,
+        model: MotionModel,
+        bank: FilterBank | None = None,
+        row: int = 0,
+    ):
         position_mm = np.asarray(position_mm, dtype=np.float64).reshape(-1)
         if position_mm.shape != (3,) or not np.all(np.isfinite(position_mm)):
             raise ValueError(f"track position must be 3 finite scanner mm, got {position_mm}")
@@ -734,34 +856,70 @@ class Track:
         # device re-found by one plane is still out of the other's slab.
         self.out_of_slab: dict[PlaneGeometry, int] = {}
         self.out_of_slab_mm = (0.0, 0.0)
+        self.kf = model.estimator(*self._initial_state(position_mm), bank=bank, row=row)
         self.reset(position_mm, time_s)
+
+    def _initial_state(self, position_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """At ``position_mm`` at rest, with the initial uncertainty: ``x (6,)``, ``P (6, 6)``."""
+        s = self.model.settings
+        x = np.concatenate([np.asarray(position_mm, dtype=np.float64), np.zeros(3)])
+        return x, np.diag([s.init_pos_std_mm**2] * 3 + [s.init_vel_std_mm_s**2] * 3)
 
     def reset(self, position_mm: np.ndarray, time_s: float) -> None:
         """Restart the estimator at a position with zero velocity and the initial uncertainty."""
-        s = self.model.settings
-        x = np.concatenate([np.asarray(position_mm, dtype=np.float64), np.zeros(3)])
-        p = np.diag([s.init_pos_std_mm**2] * 3 + [s.init_vel_std_mm_s**2] * 3)
-        self.kf = self.model.estimator(x, p)
+        self.kf.reset(*self.model.filters(*self._initial_state(position_mm)))
         self.time_s = float(time_s)
         self.n_missed = 0
         # Divergence bookkeeping: the innovation chi-square of the latest updates, and the last state every
         # check passed (a failed check goes back to it: the lost device is searched for from there).
-        self.nis: deque[float] = deque(maxlen=s.nis_window)
+        self.nis: deque[float] = deque(maxlen=self.model.settings.nis_window)
         self.n_updates = 0
         self.commit()
 
     def commit(self) -> None:
         """Remember the current state as the last one every divergence check passed."""
-        kf = self.kf
-        self.good = kf.snapshot()  # views: the estimator's arrays are never written in place
-        self.good_position_mm = kf.x[:3]
+        self.kf.bank.commit([self.kf.row])
         self.good_time_s = self.time_s
-        self.good_velocity_mm_s = kf.x[3:]
 
     def revert(self) -> None:
         """Back to the last state every check passed (at its time: a lost device's position stays there)."""
         self.kf.restore(self.good)
         self.time_s = self.good_time_s
+
+    @property
+    def good(self) -> dict:
+        """The estimator's :meth:`~KalmanEstimator.snapshot` at the last :meth:`commit` (views of the bank's
+        copy: a commit overwrites them)."""
+        bank, row = self.kf.bank, self.kf.row
+        good = {"x": bank.good_xs[row], "P": bank.good_ps[row]}
+        if bank.m > 1:
+            good["mu"] = bank.good_mu[row]
+        return good
+
+    @good.setter
+    def good(self, snap: dict) -> None:
+        bank, row = self.kf.bank, self.kf.row
+        bank.good_xs[row], bank.good_ps[row] = snap["x"], snap["P"]
+        if "mu" in snap:
+            bank.good_mu[row] = snap["mu"]
+
+    @property
+    def good_position_mm(self) -> np.ndarray:
+        """(3,) the mixture's position at the last :meth:`commit` (mm)."""
+        return self.kf.bank.good_x[self.kf.row, :3]
+
+    @good_position_mm.setter
+    def good_position_mm(self, pos: np.ndarray) -> None:
+        self.kf.bank.good_x[self.kf.row, :3] = pos
+
+    @property
+    def good_velocity_mm_s(self) -> np.ndarray:
+        """(3,) the mixture's velocity at the last :meth:`commit` (mm/s)."""
+        return self.kf.bank.good_x[self.kf.row, 3:]
+
+    @good_velocity_mm_s.setter
+    def good_velocity_mm_s(self, vel: np.ndarray) -> None:
+        self.kf.bank.good_x[self.kf.row, 3:] = vel
 
     @property
     def position_sd_mm(self) -> np.ndarray:
@@ -904,69 +1062,6 @@ class _PlaneArrays(NamedTuple):
     slice_dir: np.ndarray
 
 
-class _Stack:
-    """The filters of several tracks stacked for the vectorised steps, written back to each track's estimator.
-
-    ``xs (N, M, 6)``, ``ps (N, M, 6, 6)``, ``mu (N, M)``, and the mixtures ``x (N, 6)``, ``p (N, 6, 6)``.
-    """
-
-    def __init__(self, tracks: list[Track]):
-        self.tracks = tracks
-        self.views = [t.kf.xs for t in tracks]  # what each estimator holds: changed elsewhere, the stack is stale
-        self.xs = np.array([t.kf.xs for t in tracks])
-        self.ps = np.array([t.kf.ps for t in tracks])
-        self.mu = np.array([t.kf.mu for t in tracks])
-        self.x = np.array([t.kf.x for t in tracks])
-        self.p: np.ndarray | None = np.array([t.kf.P for t in tracks])
-
-    def set(self, rows: list[int] | slice, xs: np.ndarray, ps: np.ndarray, mu: np.ndarray, cov: bool = True) -> None:
-        """New filter states of the tracks ``rows`` (a list of indices, or all): mix, store, write back.
-
-        ``cov = False`` leaves the mixtures' covariances to be computed when asked for (:attr:`p` is then
-        None and each estimator's ``P`` computes its own): after a prediction that an update follows, they
-        are only needed for the devices that coast.
-        """
-        pc: np.ndarray | None
-        if xs.shape[1] == 1:
-            xc, pc = xs[:, 0], ps[:, 0]
-        elif cov:
-            xc, pc = kalman.combine(xs, ps, mu)
-        else:
-            xc, pc = (mu[:, None, :] @ xs)[:, 0], None  # combine's mean alone
-        if isinstance(rows, slice):
-            self.xs, self.ps, self.mu, self.x, self.p = xs, ps, mu, xc, pc
-            index: list[int] | range = range(len(self.tracks))
-        else:
-            # Fresh arrays (no in-place writes): a track's estimator holds views of the previous ones.
-            self.xs, self.ps, self.mu, self.x = (a.copy() for a in (self.xs, self.ps, self.mu, self.x))
-            self.xs[rows], self.ps[rows], self.mu[rows], self.x[rows] = xs, ps, mu, xc
-            if self.p is not None and pc is not None:
-                self.p = self.p.copy()
-                self.p[rows] = pc
-            else:
-                self.p = None
-            index = rows
-        tracks, views = self.tracks, self.views
-        pcs = [None] * len(index) if pc is None else pc
-        # Iterating the arrays gives each track's views without an indexing call per array and track.
-        for i, xk, pk, mk, xck, pck in zip(index, xs, ps, mu, xc, pcs, strict=True):
-            kf = tracks[i].kf
-            kf.mu, kf.xs, kf.ps, kf.x, kf._p = mk, xk, pk, xck, pck
-            views[i] = xk
-
-    def mixture_p(self) -> np.ndarray:
-        """:attr:`p`, the mixtures' covariances ``(N, 6, 6)``, computed now if a step left them out."""
-        if self.p is None:
-            self.p = np.array([t.kf.P for t in self.tracks])
-        return self.p
-
-    def holds(self, tracks: list[Track]) -> bool:
-        """Whether the stack is still that of ``tracks`` (none changed outside it: a revert, a reset)."""
-        return len(tracks) == len(self.tracks) and all(
-            t is u and t.kf.xs is v for t, u, v in zip(tracks, self.tracks, self.views, strict=True)
-        )
-
-
 class Tracker:
     """All devices of one measurement: Hungarian assignment of candidates, coasting, loss, re-acquisition.
 
@@ -1013,7 +1108,7 @@ class Tracker:
         self.tracks: list[Track] = []
         self.reference_score = 0.0
         self.next_id = self.n_devices
-        self._stack: _Stack | None = None
+        self.bank = FilterBank(0, self.model.trans.shape[0])  # every track's filters, row i of track i
         self._planes: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
         self._plane_arrays: dict[PlaneGeometry, _PlaneArrays] = {}
         # The latest plane and measurement matrix by identity: one frame asks for them several times.
@@ -1037,7 +1132,8 @@ class Tracker:
         positions_mm = np.asarray(positions_mm, dtype=np.float64).reshape(-1, 3)
         if positions_mm.shape[0] != self.n_devices:
             raise ValueError(f"{positions_mm.shape[0]} initial positions for {self.n_devices} devices")
-        self.tracks = [Track(i, p, time_s, self.model) for i, p in enumerate(positions_mm)]
+        self.bank = FilterBank(len(positions_mm), self.model.trans.shape[0])
+        self.tracks = [Track(i, p, time_s, self.model, self.bank, i) for i, p in enumerate(positions_mm)]
         scores = np.asarray(scores, dtype=np.float64).reshape(-1)
         self.reference_score = float(np.median(scores)) if scores.size else 0.0
         for t, s in zip(self.tracks, scores, strict=False):
@@ -1081,9 +1177,13 @@ class Tracker:
         r = self.model.r if meas_cov_mm2 is None else measurement_covariances(meas_cov_mm2, self.model.r, len(cand))
         if self.meas_scale != 1.0:
             r = r * self.meas_scale
+        bank = self._bank()
         live = [t for t in self.tracks if t.state != DeviceState.LOST]
         lost = [t for t in self.tracks if t.state == DeviceState.LOST]
-        stack = self._predict(live, time_s)
+        # The live tracks' rows of the bank: all of them (the usual frame) take the arrays without a copy.
+        index = [t.kf.row for t in live]
+        rows: list[int] | slice = slice(None) if len(live) == bank.n else index
+        self._predict(live, rows, time_s)
         events: list[TrackEvent] = []
         taken: set[int] = set()
         pairs: dict[int, int] = {}
@@ -1091,34 +1191,39 @@ class Tracker:
         failures: dict[int, tuple[str, float, float] | None] = {}
         resets: list[tuple[int, int]] = []
         h, offset = self._measurement(geometry, coupling)
-        # Where this frame should measure each live device (u, v) mm: the constellation check's and the gate's.
-        pred = None if stack is None else stack.x @ h.T - offset
-        jumped = self._constellation_reset(live, pred, cand, scores, geometry, time_s, events, resets)
+        # Where this frame should measure each live device (u, v) mm, and how far each candidate is from it:
+        # the constellation check's and the gate's.
+        x_live = bank.x[rows]
+        pred = x_live @ h.T - offset if live else None
+        dist_mm = _norm(pred[:, None] - cand[None]) if pred is not None and len(cand) else None
+        device_like = self._device_like(scores)
+        jumped = self._constellation_reset(
+            live, pred, cand, scores, geometry, time_s, events, resets, dist_mm, device_like
+        )
         if jumped is not None:
             taken, live = jumped, []  # every live track was restarted or lost by the check
-        if live and stack is not None and pred is not None and len(cand):
-            dist_mm = _norm(pred[:, None] - cand[None])
+        if live and dist_mm is not None:
             if len(scores) and not scores.min() > 0:
                 raise ValueError("candidate scores must be positive")
             cost = (dist_mm / self.pixel_mm + 1.0) / scores  # assignment_cost, from the distances at hand
+            xs, ps = bank.xs[rows], bank.ps[rows]
             if self._mixture_innovations:
                 # The mixture rides as one more filter: its innovations are the NIS test's (and the scale's).
-                xs = np.concatenate([stack.xs, stack.x[:, None]], axis=1)
-                ps = np.concatenate([stack.ps, stack.mixture_p()[:, None]], axis=1)
-                innov = Innovations(xs, ps, h, offset, r, cand)
-            else:
-                innov = Innovations(stack.xs, stack.ps, h, offset, r, cand)
-            maha, nll = innov.gate(stack.xs.shape[1])
+                xs = np.concatenate([xs, x_live[:, None]], axis=1)
+                ps = np.concatenate([ps, bank.mixture_p()[rows][:, None]], axis=1)
+            innov = Innovations(xs, ps, h, offset, r, cand)
+            maha, nll = innov.gate(bank.m)
             gated = ((maha <= cfg.gate_sigma) | (dist_mm <= cfg.gate_min_mm)) & self._reachable(
-                live, cand, geometry, time_s
+                live, cand, geometry, time_s, index
             )
-            gated &= self._in_slab(live, stack.x[:, :3], geometry, events)[:, None]
+            gated &= self._in_slab(live, x_live[:, :3], geometry, events)[:, None]
             pairs = assign(cost, gated)
-            ambiguous = self.ambiguous(nll, gated, pairs, self._device_like(scores))
-            self._update(stack, pairs, innov, scores, h)
-            self._adapt_meas_scale(innov, pairs, stack.xs.shape[1])
-            checks = self._check_values([live[i] for i in pairs], geometry, stack.x[list(pairs)])
+            ambiguous = self.ambiguous(nll, gated, pairs, device_like)
+            self._update(live, index, pairs, innov, scores, h)
+            self._adapt_meas_scale(innov, pairs, bank.m)
+            checks = self._check_values([live[i] for i in pairs], geometry, bank.x[[index[i] for i in pairs]])
             failures = dict(zip(pairs, checks, strict=True))
+        committed: list[int] = []
         for i, t in enumerate(live):
             j = pairs.get(i)
             if j is not None:
@@ -1127,7 +1232,8 @@ class Tracker:
                 if failed is not None:
                     events.append(self._diverged(t, *failed))
                     continue
-                t.commit()
+                committed.append(t.kf.row)  # the commit of every updated track at once, below
+                t.good_time_s = t.time_s
                 self._remember_score(scores[j])
                 if i in ambiguous:
                     # The candidate is a device, but maybe another one: the estimate goes on (restarting it
@@ -1152,6 +1258,8 @@ class Tracker:
                 events.append(TrackEvent("track_lost", t.id, f"device {t.id} lost after {t.n_missed} frames"))
             else:
                 t.state = DeviceState.COASTING
+        if committed:
+            bank.commit(slice(None) if len(committed) == bank.n else committed)
         for t in lost:
             t.n_missed += 1
             t.score = 0.0
@@ -1221,8 +1329,10 @@ class Tracker:
         if int(d["n_devices"]) != self.n_devices:
             raise ValueError(f"state of {d['n_devices']} devices for a tracker of {self.n_devices}")
         tracks = []
-        for td in d["tracks"]:
-            t = Track(int(td["id"]), np.asarray(td["good_position_mm"]), float(td["time_s"]) + shift_s, self.model)
+        bank = FilterBank(len(d["tracks"]), self.model.trans.shape[0])
+        for i, td in enumerate(d["tracks"]):
+            position = np.asarray(td["good_position_mm"])
+            t = Track(int(td["id"]), position, float(td["time_s"]) + shift_s, self.model, bank, i)
             t.kf.restore(td["estimator"])
             t.good = {k: ([np.asarray(a) for a in v] if k != "mu" else np.asarray(v)) for k, v in td["good"].items()}
             t.good_position_mm = np.asarray(td["good_position_mm"], dtype=np.float64)
@@ -1233,7 +1343,7 @@ class Tracker:
             state = str(td["state"])
             t.state = DeviceState.LOST if state == DeviceState.LOST else DeviceState.COASTING
             tracks.append(t)
-        self.tracks = tracks
+        self.tracks, self.bank = tracks, bank
         self.next_id = int(d["next_id"])
         self.reference_score = float(d["reference_score"])
         self.meas_scale = float(d.get("meas_scale", 1.0))
@@ -1292,10 +1402,15 @@ class Tracker:
         plane = self._plane(geometry)
         return (pos_mm - plane.origin) @ plane.rows.T
 
+    def states(self) -> np.ndarray:
+        """(n_tracks, 6) every track's state ``[x, y, z, vx, vy, vz]`` (mm, mm/s; the mixture's), row i track i
+        (the tracker's own array: read, do not write)."""
+        return self._bank().x
+
     def position_sds_mm(self, time_s: float) -> np.ndarray:
         """(n_tracks, 3) :meth:`position_sd_mm` of every track, at once."""
         tracks = self.tracks
-        var = np.array([t.kf.P.diagonal()[:3] for t in tracks])
+        var = self._bank().position_var()
         sd = np.sqrt(np.maximum(var, 0.0))  # np.clip(var, 0, None) without its dispatch
         lost = [i for i, t in enumerate(tracks) if t.state == DeviceState.LOST]
         if lost:
@@ -1366,12 +1481,24 @@ class Tracker:
                 del t.out_of_slab[g]
         return bool(t.out_of_slab)
 
-    def _reachable(self, tracks: list[Track], cand: np.ndarray, geometry: PlaneGeometry, time_s: float) -> np.ndarray:
+    def _reachable(
+        self,
+        tracks: list[Track],
+        cand: np.ndarray,
+        geometry: PlaneGeometry,
+        time_s: float,
+        index: list[int] | None = None,
+    ) -> np.ndarray:
         """(n_tracks, K) whether a device could have moved from its last good position to each candidate
-        at ``max_speed_mm_s`` (plus ``gate_min_mm``): a gate that has grown over a gap stays physical."""
+        at ``max_speed_mm_s`` (plus ``gate_min_mm``): a gate that has grown over a gap stays physical.
+        ``index``: the tracks' bank rows, if at hand."""
         cfg = self.settings
         plane = self._plane(geometry)
-        last = (np.array([t.good_position_mm for t in tracks]) - plane.origin) @ plane.rows.T
+        if index is None:
+            index = [t.kf.row for t in tracks]
+        good = self._bank().good_x
+        last = (good[index, :3] if len(index) < len(good) else good[:, :3]) - plane.origin
+        last = last @ plane.rows.T
         elapsed_s = np.maximum(time_s - np.array([t.good_time_s for t in tracks]), 0.0)
         reach = cfg.max_speed_mm_s * elapsed_s + cfg.gate_min_mm
         return _norm(last[:, None] - cand[None]) <= reach[:, None]
@@ -1502,43 +1629,66 @@ class Tracker:
                     out[i] = ("fov", float(uv[i, k]), float(half[k]))
         return out
 
-    def _predict(self, tracks: list[Track], time_s: float) -> _Stack | None:
-        """:meth:`Track.predict` of every track, the filters of all of them in one stack (returned)."""
+    def _bank(self) -> FilterBank:
+        """The bank of :attr:`tracks`, row ``i`` track ``i`` (rebuilt from the tracks' own estimators when the
+        list was replaced from outside)."""
+        bank, tracks = self.bank, self.tracks
+        if bank.n == len(tracks) and all(t.kf.bank is bank and t.kf.row == i for i, t in enumerate(tracks)):
+            return bank
+        bank = FilterBank(len(tracks), self.model.trans.shape[0])
+        for i, t in enumerate(tracks):
+            old, row = t.kf.bank, t.kf.row
+            for name in ("xs", "ps", "mu", "likelihood", "x", "good_xs", "good_ps", "good_mu", "good_x"):
+                getattr(bank, name)[i] = getattr(old, name)[row]
+            assert bank.p is not None
+            bank.p[i] = old.mixture_p()[row]
+            t.kf.bank, t.kf.row = bank, i
+        self.bank = bank
+        return bank
+
+    def _predict(self, tracks: list[Track], rows: list[int] | slice, time_s: float) -> None:
+        """:meth:`Track.predict` of the live ``tracks`` (their bank ``rows``), all in one stacked step."""
         if not tracks:
-            return None
+            return
         steps = [t.step_to(time_s) for t in tracks]
-        model = self.model
-        # The previous frame's stack when nothing changed it since (the usual frame), else a fresh one.
-        stack = self._stack if self._stack is not None and self._stack.holds(tracks) else _Stack(tracks)
-        self._stack = stack
+        model, bank = self.model, self.bank
         moving = [k for k, dt in enumerate(steps) if dt > 0]
         if not moving:
-            return stack
+            return
         if all(steps[k] == steps[moving[0]] for k in moving):
             f, q = model.step(steps[moving[0]])  # one step for all (the usual frame): broadcast
         else:  # tracks held back (a revert) step further than the rest
             group = [model.step(steps[k]) for k in moving]
             f, q = np.stack([g[0] for g in group])[:, None], np.stack([g[1] for g in group])
-        rows = moving if len(moving) < len(tracks) else slice(None)
-        xs, ps = kalman.imm_predict(stack.xs[rows], stack.ps[rows], stack.mu[rows], model.trans, f, q)
-        stack.set(rows, xs, ps, stack.mu[rows], cov=self._mixture_innovations)
+        if len(moving) < len(tracks):
+            rows = [tracks[k].kf.row for k in moving]
+        xs, ps = kalman.imm_predict(bank.xs[rows], bank.ps[rows], bank.mu[rows], model.trans, f, q)
+        bank.set(rows, xs, ps, cov=self._mixture_innovations)
         for k in moving:
             tracks[k].time_s = float(time_s)
-        return stack
 
     def _update(
-        self, stack: _Stack, pairs: dict[int, int], innov: Innovations, scores: np.ndarray, h: np.ndarray
+        self,
+        live: list[Track],
+        index: list[int],
+        pairs: dict[int, int],
+        innov: Innovations,
+        scores: np.ndarray,
+        h: np.ndarray,
     ) -> None:
-        """:meth:`Track.update` of track ``i`` with candidate ``j`` for every ``i: j`` of ``pairs``, all at once,
-        from the frame's :class:`Innovations` (its filters, then the mixture)."""
+        """:meth:`Track.update` of track ``live[i]`` (bank row ``index[i]``) with candidate ``j`` for every
+        ``i: j`` of ``pairs``, all at once, from the frame's :class:`Innovations` (its filters, then the
+        mixture)."""
         if not pairs:
             return
-        # All tracks in order (the usual frame) update the whole stack without copying it.
-        rows: list[int] | slice = list(pairs)
-        if rows == list(range(len(stack.tracks))):
-            rows = slice(None)
+        bank = self.bank
+        # All tracks in order (the usual frame) update the whole bank without copying it.
+        sub: list[int] | slice = list(pairs)
+        brows: list[int] | slice = [index[i] for i in pairs]
+        if brows == list(range(bank.n)) and sub == list(range(len(live))):
+            sub = brows = slice(None)
         cols = list(pairs.values())
-        m = stack.xs.shape[1]
+        m = bank.m
         sel = (list(pairs), slice(None), cols)
         y, quad = innov.y[sel], innov.quad[sel]  # (n, M + 1, 2), (n, M + 1)
         # The normalised innovation squared for the windowed NIS test: against the mixture, or against the
@@ -1548,16 +1698,14 @@ class Tracker:
         if innov.per_measurement:
             si, det, r = innov.pairs(list(pairs), cols, m)
         else:
-            si, det, r = innov.si[rows, :m], innov.det[rows, :m], innov.r
-        xs, ps = kalman.kf_correct(stack.xs[rows], stack.ps[rows], y[:, :m], innov.pht[rows, :m], si, h, r)
+            si, det, r = innov.si[sub, :m], innov.det[sub, :m], innov.r
+        xs, ps = kalman.kf_correct(bank.xs[brows], bank.ps[brows], y[:, :m], innov.pht[sub, :m], si, h, r)
         like = kalman.likelihood(-0.5 * (quad[:, :m] + np.log((2 * np.pi) ** 2 * det)))
-        mu = kalman.mode_posterior(stack.mu[rows], self.model.trans, like)
-        stack.set(rows, xs, ps, mu)
-        tracks = stack.tracks
-        for (i, j), like_k, nis_k in zip(pairs.items(), like, nis.tolist(), strict=True):
-            t = tracks[i]
-            t.kf.likelihood = like_k
-            t.updated(nis_k, scores[j])
+        mu = kalman.mode_posterior(bank.mu[brows], self.model.trans, like)
+        bank.set(brows, xs, ps, mu)
+        bank.likelihood[brows] = like
+        for i, j, nis_k in zip(pairs, cols, nis.tolist(), strict=True):
+            live[i].updated(nis_k, scores[j])
 
     def _adapt_meas_scale(self, innov: Innovations, pairs: dict[int, int], n_models: int) -> None:
         """Update :attr:`meas_scale` from this frame's assigned innovations (``meas_scale_memory`` > 0).
@@ -1588,6 +1736,8 @@ class Tracker:
         time_s: float,
         events: list[TrackEvent],
         resets: list[tuple[int, int]],
+        dist_mm: np.ndarray | None = None,
+        device_like: np.ndarray | None = None,
     ) -> set[int] | None:
         """Apply :func:`constellation_jump` to the live tracks and this frame's device-like candidates.
 
@@ -1595,10 +1745,12 @@ class Tracker:
         identity holds: each track the displacement puts on a candidate restarts there under a
         new id (appended to ``resets``), every other live track is ``lost`` at its last good state (and
         re-acquired later under a new id), and a ``constellation_jump`` event says so (appended to
-        ``events``). ``pred_mm (n_live, 2)``: where this frame should measure each live track (None: none).
-        Returns the candidates taken, or None when there was no jump.
+        ``events``). ``pred_mm (n_live, 2)``: where this frame should measure each live track (None: none);
+        ``dist_mm (n_live, K)`` each candidate's distance from it, and ``device_like (K,)``
+        (:meth:`_device_like`), if at hand. Returns the candidates taken, or None when there was no jump.
         """
-        strong = np.flatnonzero(self._device_like(scores))
+        like = self._device_like(scores) if device_like is None else device_like
+        strong = np.flatnonzero(like)
         # Only tracks whose velocity has settled (three updates since a start) predict well enough to tell
         # a jump: a just (re)started one predicts no motion at all, and would see one in any moving frame.
         settled = [i for i, t in enumerate(live) if t.n_updates >= 3]
@@ -1609,6 +1761,12 @@ class Tracker:
             return None
         if pred_mm is None:
             return None
+        if dist_mm is not None:
+            # The usual frame: every settled track has a device-like candidate within gate_min_mm, so no
+            # displacement can be supported by more tracks than staying put (constellation_jump's own exit).
+            near = (dist_mm[:, like] <= cfg.gate_min_mm).any(axis=1)
+            if (near if len(settled) == len(live) else near[settled]).all():
+                return None
         pred = pred_mm[settled]  # predicted_plane_mm of them all at once
         # Over a gap (dropped frames) smooth motion drifts from the prediction as fast as the constellation
         # may accelerate: the jump must be longer than that drift too.

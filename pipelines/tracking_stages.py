@@ -278,8 +278,8 @@ class TrackerStage(Stage):
                     event(level, e.code, e.message, **where, **e.context, frame=frame.frame, plane=frame.plane)
                 )
         tracks = self.tracker.tracks
-        # One array op per quantity for all devices (per-device numpy calls cost more than the maths).
-        x = np.array([t.kf.x for t in tracks])
+        # One array op per quantity for all devices, from the tracker's stack (row i: track i).
+        x = self.tracker.states()
         moving = [i for i, t in enumerate(tracks) if t.state == DeviceState.TRACKING]
         # np.mean's sum and division, without its dispatch
         frame.outputs["motion_hint_mm_s"] = x[moving, 3:].sum(axis=0) / len(moving) if moving else None
