@@ -25,6 +25,7 @@ __all__ = [
     "kf_correct",
     "kf_predict",
     "kf_update",
+    "transition_operator",
     "likelihood",
     "log_likelihood2",
     "mode_posterior",
@@ -73,9 +74,25 @@ def log_likelihood2(y: np.ndarray, s: np.ndarray) -> np.ndarray:
     return np.where(det > 0, out, -np.inf)
 
 
-def kf_predict(x: np.ndarray, p: np.ndarray, f: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``x = F x``, ``P = F P F^T + Q`` (filterpy ``KalmanFilter.predict``); ``f (..., n, n)`` and ``q`` broadcast."""
-    return _mv(f, x), f @ p @ _t(f) + q
+def kf_predict(
+    x: np.ndarray, p: np.ndarray, f: np.ndarray, q: np.ndarray, ff: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """``x = F x``, ``P = F P F^T + Q`` (filterpy ``KalmanFilter.predict``); ``f (..., n, n)`` and ``q`` broadcast.
+
+    ``ff``: :func:`transition_operator` of a single ``f (n, n)``, if at hand: ``F P F^T`` of every covariance
+    of the stack is then one matrix product of the flattened covariances (two stacked products of small
+    matrices cost several times more in numpy's dispatch).
+    """
+    if ff is None:
+        return _mv(f, x), f @ p @ _t(f) + q
+    n = x.shape[-1]
+    return x @ f.T, (p.reshape(-1, n * n) @ ff).reshape(p.shape) + q
+
+
+def transition_operator(f: np.ndarray) -> np.ndarray:
+    """``(n^2, n^2)`` the matrix of ``P -> F P F^T`` on row-major flattened covariances (``kron(F, F)^T``),
+    for :func:`kf_predict`."""
+    return np.kron(f, f).T
 
 
 def kf_update(
@@ -173,16 +190,23 @@ def combine(x: np.ndarray, p: np.ndarray, mu: np.ndarray) -> tuple[np.ndarray, n
 
 
 def imm_predict(
-    x: np.ndarray, p: np.ndarray, mu: np.ndarray, trans: np.ndarray, f: np.ndarray, q: np.ndarray
+    x: np.ndarray,
+    p: np.ndarray,
+    mu: np.ndarray,
+    trans: np.ndarray,
+    f: np.ndarray,
+    q: np.ndarray,
+    ff: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Mix, then predict every model: ``f`` (n, n) or (N, 1, n, n), ``q`` (M, n, n) or (N, M, n, n).
+    """Mix, then predict every model: ``f`` (n, n) or (N, 1, n, n), ``q`` (M, n, n) or (N, M, n, n); ``ff``
+    :func:`transition_operator` of a single ``f``, if at hand (:func:`kf_predict`).
 
     The mode probabilities stay ``mu`` until the update (the mixture after the prediction is
     :func:`combine` with ``mu``, as filterpy's ``IMMEstimator``). One model (``M = 1``) needs no mixing.
     """
     if x.shape[1] > 1:
         x, p = mix(x, p, mu, trans)
-    return kf_predict(x, p, f, q)
+    return kf_predict(x, p, f, q, ff)
 
 
 def imm_update(

@@ -317,6 +317,7 @@ class MotionModel:
         self.trans = self.switching()
         self.trans.setflags(write=False)
         self._steps: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self._operators: dict[float, np.ndarray] = {}
 
     def transition(self, dt_s: float) -> np.ndarray:
         """(6, 6) constant-velocity state transition over ``dt_s`` seconds."""
@@ -347,6 +348,19 @@ class MotionModel:
             if len(self._steps) >= 64:  # a stream of ever-new gaps must not grow the cache without bound
                 self._steps.clear()
             out = self._steps[key] = (f, q)
+        return out
+
+    def step_operator(self, dt_s: float) -> np.ndarray:
+        """:func:`~smarttrack.pipelines.kalman.transition_operator` of :meth:`step`'s ``F`` (36, 36), cached
+        with it (read-only)."""
+        key = round(float(dt_s), 9)
+        out = self._operators.get(key)
+        if out is None:
+            out = kalman.transition_operator(self.step(key)[0])
+            out.setflags(write=False)
+            if len(self._operators) >= 64:
+                self._operators.clear()
+            self._operators[key] = out
         return out
 
     def estimator(self, x: np.ndarray, p: np.ndarray, bank: FilterBank | None = None, row: int = 0) -> KalmanEstimator:
@@ -1196,13 +1210,12 @@ class Tracker:
         x_live = bank.x[rows]
         pred = x_live @ h.T - offset if live else None
         dist_mm = _norm(pred[:, None] - cand[None]) if pred is not None and len(cand) else None
+        close = None if dist_mm is None else dist_mm <= cfg.gate_min_mm
         device_like = self._device_like(scores)
-        jumped = self._constellation_reset(
-            live, pred, cand, scores, geometry, time_s, events, resets, dist_mm, device_like
-        )
+        jumped = self._constellation_reset(live, pred, cand, scores, geometry, time_s, events, resets, close, device_like)
         if jumped is not None:
             taken, live = jumped, []  # every live track was restarted or lost by the check
-        if live and dist_mm is not None:
+        if live and dist_mm is not None and close is not None:
             if len(scores) and not scores.min() > 0:
                 raise ValueError("candidate scores must be positive")
             cost = (dist_mm / self.pixel_mm + 1.0) / scores  # assignment_cost, from the distances at hand
@@ -1213,7 +1226,7 @@ class Tracker:
                 ps = np.concatenate([ps, bank.mixture_p()[rows][:, None]], axis=1)
             innov = Innovations(xs, ps, h, offset, r, cand)
             maha, nll = innov.gate(bank.m)
-            gated = ((maha <= cfg.gate_sigma) | (dist_mm <= cfg.gate_min_mm)) & self._reachable(
+            gated = ((maha <= cfg.gate_sigma) | close) & self._reachable(
                 live, cand, geometry, time_s, index
             )
             gated &= self._in_slab(live, x_live[:, :3], geometry, events)[:, None]
@@ -1221,7 +1234,8 @@ class Tracker:
             ambiguous = self.ambiguous(nll, gated, pairs, device_like)
             self._update(live, index, pairs, innov, scores, h)
             self._adapt_meas_scale(innov, pairs, bank.m)
-            checks = self._check_values([live[i] for i in pairs], geometry, bank.x[[index[i] for i in pairs]])
+            updated = [index[i] for i in pairs]
+            checks = self._check_values([live[i] for i in pairs], geometry, bank.x[updated], bank.good_x[updated, 3:])
             failures = dict(zip(pairs, checks, strict=True))
         committed: list[int] = []
         for i, t in enumerate(live):
@@ -1371,10 +1385,12 @@ class Tracker:
             if len(self._plane_arrays) >= 64:
                 self._plane_arrays.clear()
             out = self._plane_arrays[geometry] = _PlaneArrays(
-                np.asarray(geometry.position_mm, dtype=np.float64),
+                np.array(geometry.position_mm, dtype=np.float64),
                 np.array([geometry.read_dir, geometry.phase_dir], dtype=np.float64),
-                np.asarray(geometry.slice_dir, dtype=np.float64),
+                np.array(geometry.slice_dir, dtype=np.float64),
             )
+            for a in out:
+                a.setflags(write=False)
         self._last_plane = (geometry, out)
         return out
 
@@ -1395,6 +1411,10 @@ class Tracker:
         if coupling is None or not coupling.flags.writeable:
             self._last_measurement = (geometry, coupling, out)
         return out
+
+    def plane_rows(self, geometry: PlaneGeometry) -> np.ndarray:
+        """(2, 3) the plane's ``(read_dir, phase_dir)``, kept here per plane (read-only)."""
+        return self._plane(geometry).rows
 
     def to_plane_mm(self, pos_mm: np.ndarray, geometry: PlaneGeometry) -> np.ndarray:
         """``geometry.to_plane_mm`` of scanner positions ``(N, 3)`` mm -> ``(N, 2)`` (u, v) mm, from the
@@ -1527,17 +1547,19 @@ class Tracker:
             return set()
         cfg = self.settings
         n = nll.shape[0]
-        cols = sorted(set(np.flatnonzero(device_like).tolist()) | set(pairs.values()))
-        allowed = gated[:, cols]
+        rows, picked = list(pairs), list(pairs.values())
+        columns = device_like.copy()
+        columns[picked] = True
         # The usual frame: each device's gate holds its own candidate and no other device's. Then every
         # alternative leaves a device unassigned (_MISS), far above any margin, and no solve can say otherwise.
-        if int(allowed.sum()) == len(pairs):
-            rows, picked = list(pairs), list(pairs.values())
-            if (
-                allowed[rows, [cols.index(j) for j in picked]].all()
-                and (nll[rows, picked] < _MISS - cfg.identity_margin).all()
-            ):
-                return set()
+        if (
+            int((gated & columns).sum()) == len(pairs)
+            and gated[rows, picked].all()
+            and (nll[rows, picked] < _MISS - cfg.identity_margin).all()
+        ):
+            return set()
+        cols = np.flatnonzero(columns).tolist()
+        allowed = gated[:, cols]
         cost = np.where(allowed, nll[:, cols], _FORBIDDEN)
         # Staying unassigned costs more than any gated pair: the alternatives compared are other candidates
         # for a track and other tracks for a candidate, never "nobody saw it".
@@ -1573,22 +1595,28 @@ class Tracker:
         return self._check_values([t], geometry)[0]
 
     def _check_values(
-        self, tracks: list[Track], geometry: PlaneGeometry, x: np.ndarray | None = None
+        self,
+        tracks: list[Track],
+        geometry: PlaneGeometry,
+        x: np.ndarray | None = None,
+        good_v: np.ndarray | None = None,
     ) -> list[tuple[str, float, float] | None]:
-        """:meth:`divergence` of several tracks (``x``: their states (N, 6), if at hand), their vector
-        arithmetic done once for all."""
+        """:meth:`divergence` of several tracks (``x``: their states (N, 6), ``good_v`` their last good
+        velocities (N, 3), if at hand), their vector arithmetic done once for all."""
         if not tracks:
             return []
         cfg = self.settings
         if x is None:
             x = np.array([t.kf.x for t in tracks])
+        if good_v is None:
+            good_v = np.array([t.good_velocity_mm_s for t in tracks])
         out = self._outside_values(x[:, :3], geometry)
         # Five devices' scalars: plain floats cost less than numpy's calls on arrays of five.
         max_speed, max_accel = cfg.max_speed_mm_s, cfg.max_accel_mm_s2
-        for i, (t, (vx, vy, vz)) in enumerate(zip(tracks, x[:, 3:].tolist(), strict=True)):
+        velocities = zip(x[:, 3:].tolist(), good_v.tolist(), strict=True)
+        for i, (t, ((vx, vy, vz), (gx, gy, gz))) in enumerate(zip(tracks, velocities, strict=True)):
             nis, limit = float(sum(t.nis)), self._nis_limits[len(t.nis) - 1]
             speed = math.sqrt(vx * vx + vy * vy + vz * vz)
-            gx, gy, gz = t.good_velocity_mm_s.tolist()
             dx, dy, dz = vx - gx, vy - gy, vz - gz
             change = math.sqrt(dx * dx + dy * dy + dz * dz)
             dt = t.time_s - t.good_time_s
@@ -1655,14 +1683,16 @@ class Tracker:
         moving = [k for k, dt in enumerate(steps) if dt > 0]
         if not moving:
             return
+        ff = None
         if all(steps[k] == steps[moving[0]] for k in moving):
             f, q = model.step(steps[moving[0]])  # one step for all (the usual frame): broadcast
+            ff = model.step_operator(steps[moving[0]])
         else:  # tracks held back (a revert) step further than the rest
             group = [model.step(steps[k]) for k in moving]
             f, q = np.stack([g[0] for g in group])[:, None], np.stack([g[1] for g in group])
         if len(moving) < len(tracks):
             rows = [tracks[k].kf.row for k in moving]
-        xs, ps = kalman.imm_predict(bank.xs[rows], bank.ps[rows], bank.mu[rows], model.trans, f, q)
+        xs, ps = kalman.imm_predict(bank.xs[rows], bank.ps[rows], bank.mu[rows], model.trans, f, q, ff)
         bank.set(rows, xs, ps, cov=self._mixture_innovations)
         for k in moving:
             tracks[k].time_s = float(time_s)
@@ -1736,7 +1766,7 @@ class Tracker:
         time_s: float,
         events: list[TrackEvent],
         resets: list[tuple[int, int]],
-        dist_mm: np.ndarray | None = None,
+        close: np.ndarray | None = None,
         device_like: np.ndarray | None = None,
     ) -> set[int] | None:
         """Apply :func:`constellation_jump` to the live tracks and this frame's device-like candidates.
@@ -1746,27 +1776,27 @@ class Tracker:
         new id (appended to ``resets``), every other live track is ``lost`` at its last good state (and
         re-acquired later under a new id), and a ``constellation_jump`` event says so (appended to
         ``events``). ``pred_mm (n_live, 2)``: where this frame should measure each live track (None: none);
-        ``dist_mm (n_live, K)`` each candidate's distance from it, and ``device_like (K,)``
+        ``close (n_live, K)`` which candidates lie within ``gate_min_mm`` of it, and ``device_like (K,)``
         (:meth:`_device_like`), if at hand. Returns the candidates taken, or None when there was no jump.
         """
         like = self._device_like(scores) if device_like is None else device_like
-        strong = np.flatnonzero(like)
         # Only tracks whose velocity has settled (three updates since a start) predict well enough to tell
         # a jump: a just (re)started one predicts no motion at all, and would see one in any moving frame.
         settled = [i for i, t in enumerate(live) if t.n_updates >= 3]
-        if len(settled) < 2 or len(strong) < 2:
+        if len(settled) < 2 or int(like.sum()) < 2:
             return None
         cfg = self.settings
         if cfg.constellation_jump_mm <= 0:
             return None
         if pred_mm is None:
             return None
-        if dist_mm is not None:
+        if close is not None:
             # The usual frame: every settled track has a device-like candidate within gate_min_mm, so no
             # displacement can be supported by more tracks than staying put (constellation_jump's own exit).
-            near = (dist_mm[:, like] <= cfg.gate_min_mm).any(axis=1)
+            near = (close & like).any(axis=1)
             if (near if len(settled) == len(live) else near[settled]).all():
                 return None
+        strong = np.flatnonzero(like)
         pred = pred_mm[settled]  # predicted_plane_mm of them all at once
         # Over a gap (dropped frames) smooth motion drifts from the prediction as fast as the constellation
         # may accelerate: the jump must be longer than that drift too.

@@ -264,7 +264,7 @@ class TrackerStage(Stage):
             v_comp = frame.outputs.get("motion_compensation_mm_s")
             if v_comp is not None and coupling is not None:
                 # The PC removed v_comp's motion: the peak sits at R p + B R (v - v_comp).
-                rows = np.array([geometry.read_dir, geometry.phase_dir])
+                rows = self.tracker.plane_rows(geometry)
                 measured = measured + coupling @ (rows @ v_comp)
             # NaN rows (candidates ml_refinement left unrefined) take meas_std_mm in the tracker.
             cov = frame.outputs["candidates_cov_mm2"] if self._fisher else None
