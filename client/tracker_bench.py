@@ -38,8 +38,8 @@ def repo_root() -> Path:
     return Path(__file__).resolve().parent.parent
 
 
-def load_baseline(rev: str) -> Any:
-    """The ``tracking_stages`` module of ``pipelines/`` at git revision ``rev``, imported as a second package.
+def load_baseline(rev: str, module: str = "tracking_stages") -> Any:
+    """The module ``module`` of ``pipelines/`` at git revision ``rev``, imported as a second package.
 
     Raises
     ------
@@ -62,7 +62,7 @@ def load_baseline(rev: str) -> Any:
     (root / "pipelines").rename(root / _BASELINE_PACKAGE)
     sys.path.insert(0, str(root))
     try:
-        return importlib.import_module(f"{_BASELINE_PACKAGE}.tracking_stages")
+        return importlib.import_module(f"{_BASELINE_PACKAGE}.{module}")
     finally:
         sys.path.remove(str(root))
 
