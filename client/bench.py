@@ -16,7 +16,10 @@
   the sparse matrix against finufft's ``spreadinterponly``.
 - tracker: the tracker stage alone (spheres-linear, 5 devices moving, ``--speed-frames`` frames): per-frame
   p50 / p99, wall and thread CPU (goal p50 <= 0.3 ms), with the fixed measurement noise and with each
-  candidate's inverse Fisher (``measurement_noise = "fisher"``).
+  candidate's inverse Fisher (``measurement_noise = "fisher"``); with ``--tracker-baseline REV``, the stage
+  against git revision REV's on the same frames of spheres-linear, spheres-chaos and needle-straight (their
+  shipped chains): identical output and thread CPU p50 / p99 of both, alternating, with the ratio
+  (:mod:`smarttrack.client.tracker_bench`).
 - mrd: offline replay of an MRD file of the paper protocol (spheres-linear, ``--speed-frames`` frames), MRD
   reading included: us a line of the batch and the per-line reader, per-line ingest p50 / p99 / max (read +
   validate + assemble), frames/s and the ratio of ms a frame to the compute floor.
@@ -871,6 +874,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--speed-frames", type=int, default=48, help="frames of the speed stream (default 48)")
     parser.add_argument("--only", default="speed,tracker,mrd,eps,accuracy,kalman,lag", help="sections to run")
     parser.add_argument("--scenarios", default="", help="comma-separated subset of the accuracy table")
+    parser.add_argument(
+        "--tracker-baseline",
+        default="",
+        metavar="REV",
+        help="tracker section: also this checkout's tracker stage against git revision REV's on the same frames "
+        "(identical output, thread CPU p50 / p99 and the ratio, alternating)",
+    )
     parser.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
     parser.add_argument("--crlb-snr", default="10,15,20,25,40,60", help="SNRs of the crlb section")
     parser.add_argument("--crlb-figure", metavar="FILE", help="crlb section: also draw error and ratio vs SNR")
@@ -900,6 +910,11 @@ def main(argv: list[str] | None = None) -> int:
         _print_tracker(report["tracker"])
         report["tracker_fisher"] = bench_tracker(args.speed_frames, measurement_noise="fisher", frames=frames)
         _print_tracker(report["tracker_fisher"])
+        if args.tracker_baseline:
+            from . import tracker_bench
+
+            report["tracker_baseline"] = tracker_bench.bench_against(args.tracker_baseline, args.speed_frames)
+            tracker_bench.print_against(report["tracker_baseline"])
     if "mrd" in sections:
         report["mrd"] = bench_mrd(args.speed_frames)
         _print_mrd(report["mrd"])

@@ -20,6 +20,7 @@ import sys
 import numpy as np
 
 __all__ = [
+    "all_finite_nonzero",
     "combine",
     "inv2",
     "kf_correct",
@@ -48,6 +49,12 @@ def _mv(a: np.ndarray, v: np.ndarray) -> np.ndarray:
     return (a @ v[..., None])[..., 0]
 
 
+def all_finite_nonzero(a: np.ndarray) -> bool:
+    """Whether every element of ``a`` is finite and not zero (``np.isfinite(a).all() and a.all()``; counting
+    costs a fraction of numpy's reductions on arrays this small)."""
+    return np.count_nonzero(np.isfinite(a)) == a.size and np.count_nonzero(a) == a.size
+
+
 def inv2(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Inverse and determinant of stacked 2 x 2 matrices ``(..., 2, 2)`` in closed form.
 
@@ -55,7 +62,7 @@ def inv2(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     broken covariance fails loudly instead of propagating infinities.
     """
     det = s[..., 0, 0] * s[..., 1, 1] - s[..., 0, 1] * s[..., 1, 0]
-    if not (np.isfinite(det).all() and det.all()):
+    if not all_finite_nonzero(det):
         raise np.linalg.LinAlgError("singular innovation covariance")
     # The adjugate [[d, -b], [-c, a]]: the matrix reversed along both axes, transposed, signs flipped.
     return _t(s[..., ::-1, ::-1]) * _SIGNS / det[..., None, None], det

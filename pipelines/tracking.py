@@ -550,7 +550,9 @@ class FilterBank:
         self.good_xs, self.good_ps = self.xs.copy(), self.ps.copy()
         self.good_mu, self.good_x = self.mu.copy(), self.x.copy()
 
-    def mixture(self, xs: np.ndarray, ps: np.ndarray, mu: np.ndarray, cov: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    def mixture(
+        self, xs: np.ndarray, ps: np.ndarray, mu: np.ndarray, cov: bool
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         """The mixtures' states ``(n, 6)`` and (``cov``) covariances of filters ``xs``, ``ps``, ``mu``."""
         if self.m == 1:
             return xs[:, 0], ps[:, 0]
@@ -771,7 +773,7 @@ class Innovations:
             # the distances come from S's adjugate, elementwise (a stacked matmul of 2 x 2s costs 3x more).
             s = (h @ self.pht)[:, :, None] + r
             det = s[..., 0, 0] * s[..., 1, 1] - s[..., 0, 1] * s[..., 1, 0]
-            if not (np.isfinite(det).all() and det.all()):
+            if not kalman.all_finite_nonzero(det):
                 raise np.linalg.LinAlgError("singular innovation covariance")
             y0, y1 = self.y[..., 0], self.y[..., 1]
             self.s, self.det = s, det
@@ -1069,11 +1071,13 @@ class TrackEvent:
 
 
 class _PlaneArrays(NamedTuple):
-    """A plane's centre (3,), in-plane rows ``(read_dir, phase_dir)`` (2, 3) and slice direction (3,) in mm."""
+    """A plane's centre (3,), in-plane rows ``(read_dir, phase_dir)`` (2, 3) and slice direction (3,) in mm, and
+    ``axes`` (3, 3) the columns ``(slice_dir, read_dir, phase_dir)``: a position's offsets along all three."""
 
     origin: np.ndarray
     rows: np.ndarray
     slice_dir: np.ndarray
+    axes: np.ndarray
 
 
 class Tracker:
@@ -1127,8 +1131,13 @@ class Tracker:
         self._plane_arrays: dict[PlaneGeometry, _PlaneArrays] = {}
         # The latest plane and measurement matrix by identity: one frame asks for them several times.
         self._last_plane: tuple[PlaneGeometry | None, _PlaneArrays | None] = (None, None)
-        self._last_measurement: tuple = (None, None, None)
+        self._measurement_ids: dict[tuple[int, int], tuple] = {}
         self._half_fov = None if self.fov_mm is None else np.asarray(self.fov_mm) / 2
+        # The slab and FOV limits along (slice_dir, read_dir, phase_dir), a hair inside: a position within
+        # them passes both checks whatever the rounding of its offsets (:meth:`_outside_values`).
+        slab = math.inf if self.slice_thickness_mm is None else self.slice_thickness_mm / 2 + settings.slab_margin_mm
+        half = (math.inf, math.inf) if self._half_fov is None else tuple(self._half_fov.tolist())
+        self._inside_limits = np.array([slab, *half]) * (1 - 1e-12)
         self._nis_limits = [float(chi2.isf(settings.nis_p, 2 * n)) for n in range(1, settings.nis_window + 1)]
         # The running scale of R (meas_scale_memory > 0): what the innovations say the measurements' noise
         # is, beyond the covariance they come with (:meth:`_adapt_meas_scale`).
@@ -1212,7 +1221,9 @@ class Tracker:
         dist_mm = _norm(pred[:, None] - cand[None]) if pred is not None and len(cand) else None
         close = None if dist_mm is None else dist_mm <= cfg.gate_min_mm
         device_like = self._device_like(scores)
-        jumped = self._constellation_reset(live, pred, cand, scores, geometry, time_s, events, resets, close, device_like)
+        jumped = self._constellation_reset(
+            live, pred, cand, scores, geometry, time_s, events, resets, close, device_like
+        )
         if jumped is not None:
             taken, live = jumped, []  # every live track was restarted or lost by the check
         if live and dist_mm is not None and close is not None:
@@ -1226,9 +1237,7 @@ class Tracker:
                 ps = np.concatenate([ps, bank.mixture_p()[rows][:, None]], axis=1)
             innov = Innovations(xs, ps, h, offset, r, cand)
             maha, nll = innov.gate(bank.m)
-            gated = ((maha <= cfg.gate_sigma) | close) & self._reachable(
-                live, cand, geometry, time_s, index
-            )
+            gated = ((maha <= cfg.gate_sigma) | close) & self._reachable(live, cand, geometry, time_s, index)
             gated &= self._in_slab(live, x_live[:, :3], geometry, events)[:, None]
             pairs = assign(cost, gated)
             ambiguous = self.ambiguous(nll, gated, pairs, device_like)
@@ -1384,10 +1393,10 @@ class Tracker:
         if out is None:
             if len(self._plane_arrays) >= 64:
                 self._plane_arrays.clear()
+            rows = np.array([geometry.read_dir, geometry.phase_dir], dtype=np.float64)
+            slice_dir = np.array(geometry.slice_dir, dtype=np.float64)
             out = self._plane_arrays[geometry] = _PlaneArrays(
-                np.array(geometry.position_mm, dtype=np.float64),
-                np.array([geometry.read_dir, geometry.phase_dir], dtype=np.float64),
-                np.array(geometry.slice_dir, dtype=np.float64),
+                np.array(geometry.position_mm, dtype=np.float64), rows, slice_dir, np.vstack([slice_dir, rows]).T
             )
             for a in out:
                 a.setflags(write=False)
@@ -1396,9 +1405,11 @@ class Tracker:
 
     def _measurement(self, geometry: PlaneGeometry, coupling: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """:func:`measurement_matrix`, kept per plane and coupling (frames repeat both; read-only arrays)."""
-        last = self._last_measurement
-        if last[0] is geometry and last[1] is coupling:  # the same objects again (the pattern's memo)
-            return last[2]
+        # The same objects again (the plane, each pattern's memo of its coupling; patterns take turns): by
+        # identity, without hashing the plane. The entry holds both objects, so their ids stay theirs.
+        known = self._measurement_ids.get((id(geometry), id(coupling)))
+        if known is not None and known[0] is geometry and known[1] is coupling:
+            return known[2]
         key = (geometry, None if coupling is None else np.asarray(coupling, dtype=np.float64).tobytes())
         out = self._planes.get(key)
         if out is None:
@@ -1408,8 +1419,10 @@ class Tracker:
             h.setflags(write=False)
             offset.setflags(write=False)
             out = self._planes[key] = (h, offset)
-        if coupling is None or not coupling.flags.writeable:
-            self._last_measurement = (geometry, coupling, out)
+        if coupling is None or not coupling.flags.writeable:  # a coupling nobody can change in place
+            if len(self._measurement_ids) >= 64:
+                self._measurement_ids.clear()
+            self._measurement_ids[(id(geometry), id(coupling))] = (geometry, coupling, out)
         return out
 
     def plane_rows(self, geometry: PlaneGeometry) -> np.ndarray:
@@ -1464,7 +1477,7 @@ class Tracker:
         off = (pos_mm - plane.origin) @ plane.slice_dir
         limit = self.slice_thickness_mm / 2 + self.settings.slab_support_margin_mm
         inside = np.abs(off) <= limit
-        if inside.all() and not any(t.out_of_slab for t in tracks):
+        if np.count_nonzero(inside) == len(inside) and not any(t.out_of_slab for t in tracks):
             return inside  # the usual frame: every device in the slab, none was out of one
         for t, ok, o in zip(tracks, inside.tolist(), off.tolist(), strict=True):
             if not ok:
@@ -1516,7 +1529,7 @@ class Tracker:
         plane = self._plane(geometry)
         if index is None:
             index = [t.kf.row for t in tracks]
-        good = self._bank().good_x
+        good = self.bank.good_x  # step validated the bank
         last = (good[index, :3] if len(index) < len(good) else good[:, :3]) - plane.origin
         last = last @ plane.rows.T
         elapsed_s = np.maximum(time_s - np.array([t.good_time_s for t in tracks]), 0.0)
@@ -1553,9 +1566,9 @@ class Tracker:
         # The usual frame: each device's gate holds its own candidate and no other device's. Then every
         # alternative leaves a device unassigned (_MISS), far above any margin, and no solve can say otherwise.
         if (
-            int((gated & columns).sum()) == len(pairs)
-            and gated[rows, picked].all()
-            and (nll[rows, picked] < _MISS - cfg.identity_margin).all()
+            np.count_nonzero(gated & columns) == len(pairs)
+            and np.count_nonzero(gated[rows, picked]) == len(pairs)
+            and np.count_nonzero(nll[rows, picked] < _MISS - cfg.identity_margin) == len(pairs)
         ):
             return set()
         cols = np.flatnonzero(columns).tolist()
@@ -1640,6 +1653,8 @@ class Tracker:
         out: list[tuple[str, float, float] | None] = [None] * len(pos)
         plane = self._plane(geometry)
         d = pos - plane.origin
+        if not np.count_nonzero(np.abs(d @ plane.axes) > self._inside_limits):
+            return out  # the usual frame: every device well inside the slab and the FOV
         if self.slice_thickness_mm is not None:
             off = np.abs(d @ plane.slice_dir)
             limit = self.slice_thickness_mm / 2 + self.settings.slab_margin_mm
@@ -1783,7 +1798,7 @@ class Tracker:
         # Only tracks whose velocity has settled (three updates since a start) predict well enough to tell
         # a jump: a just (re)started one predicts no motion at all, and would see one in any moving frame.
         settled = [i for i, t in enumerate(live) if t.n_updates >= 3]
-        if len(settled) < 2 or int(like.sum()) < 2:
+        if len(settled) < 2 or np.count_nonzero(like) < 2:
             return None
         cfg = self.settings
         if cfg.constellation_jump_mm <= 0:
@@ -1794,7 +1809,8 @@ class Tracker:
             # The usual frame: every settled track has a device-like candidate within gate_min_mm, so no
             # displacement can be supported by more tracks than staying put (constellation_jump's own exit).
             near = (close & like).any(axis=1)
-            if (near if len(settled) == len(live) else near[settled]).all():
+            near = near if len(settled) == len(live) else near[settled]
+            if np.count_nonzero(near) == len(near):
                 return None
         strong = np.flatnonzero(like)
         pred = pred_mm[settled]  # predicted_plane_mm of them all at once
