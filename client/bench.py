@@ -18,8 +18,8 @@
   p50 / p99, wall and thread CPU (goal p50 <= 0.3 ms), with the fixed measurement noise and with each
   candidate's inverse Fisher (``measurement_noise = "fisher"``); with ``--tracker-baseline REV``, the stage
   against git revision REV's on the same frames of spheres-linear, spheres-chaos and needle-straight (their
-  shipped chains): identical output and thread CPU p50 / p99 of both, alternating, with the ratio
-  (:mod:`smarttrack.client.tracker_bench`).
+  shipped chains; ``--scenarios``: those of the accuracy table, each through its chain): identical output and
+  thread CPU p50 / p99 of both, alternating, with the ratio (:mod:`smarttrack.client.tracker_bench`).
 - mrd: offline replay of an MRD file of the paper protocol (spheres-linear, ``--speed-frames`` frames), MRD
   reading included: us a line of the batch and the per-line reader, per-line ingest p50 / p99 / max (read +
   validate + assemble), frames/s and the ratio of ms a frame to the compute floor.
@@ -913,7 +913,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.tracker_baseline:
             from . import tracker_bench
 
-            report["tracker_baseline"] = tracker_bench.bench_against(args.tracker_baseline, args.speed_frames)
+            names = [s for s in args.scenarios.split(",") if s]
+            # --scenarios: those of the accuracy table, each through its shipped chain
+            pairs = tuple((c.scenario, c.chain) for c in load_cases() if c.scenario in names) if names else None
+            report["tracker_baseline"] = tracker_bench.bench_against(
+                args.tracker_baseline, args.speed_frames, pairs or tracker_bench.SCENARIOS
+            )
             tracker_bench.print_against(report["tracker_baseline"])
     if "mrd" in sections:
         report["mrd"] = bench_mrd(args.speed_frames)

@@ -29,7 +29,7 @@ import numpy as np
 
 _BASELINE_PACKAGE = "_smarttrack_tracker_baseline"
 
-# Two-device-model spheres scenarios and the needle: what the shipped chains' trackers see.
+# Five spheres moving, and in chaos (losses, jumps), and the needle: what the shipped chains' trackers see.
 SCENARIOS = (("spheres-linear", "spheres"), ("spheres-chaos", "spheres"), ("needle-straight", "needle"))
 
 
