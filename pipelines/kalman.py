@@ -20,11 +20,13 @@ import sys
 import numpy as np
 
 __all__ = [
+    "all_finite_nonzero",
     "combine",
     "inv2",
     "kf_correct",
     "kf_predict",
     "kf_update",
+    "transition_operator",
     "likelihood",
     "log_likelihood2",
     "mode_posterior",
@@ -47,6 +49,12 @@ def _mv(a: np.ndarray, v: np.ndarray) -> np.ndarray:
     return (a @ v[..., None])[..., 0]
 
 
+def all_finite_nonzero(a: np.ndarray) -> bool:
+    """Whether every element of ``a`` is finite and not zero (``np.isfinite(a).all() and a.all()``; counting
+    costs a fraction of numpy's reductions on arrays this small)."""
+    return np.count_nonzero(np.isfinite(a)) == a.size and np.count_nonzero(a) == a.size
+
+
 def inv2(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Inverse and determinant of stacked 2 x 2 matrices ``(..., 2, 2)`` in closed form.
 
@@ -54,7 +62,7 @@ def inv2(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     broken covariance fails loudly instead of propagating infinities.
     """
     det = s[..., 0, 0] * s[..., 1, 1] - s[..., 0, 1] * s[..., 1, 0]
-    if not (np.isfinite(det).all() and det.all()):
+    if not all_finite_nonzero(det):
         raise np.linalg.LinAlgError("singular innovation covariance")
     # The adjugate [[d, -b], [-c, a]]: the matrix reversed along both axes, transposed, signs flipped.
     return _t(s[..., ::-1, ::-1]) * _SIGNS / det[..., None, None], det
@@ -73,9 +81,25 @@ def log_likelihood2(y: np.ndarray, s: np.ndarray) -> np.ndarray:
     return np.where(det > 0, out, -np.inf)
 
 
-def kf_predict(x: np.ndarray, p: np.ndarray, f: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``x = F x``, ``P = F P F^T + Q`` (filterpy ``KalmanFilter.predict``); ``f (..., n, n)`` and ``q`` broadcast."""
-    return _mv(f, x), f @ p @ _t(f) + q
+def kf_predict(
+    x: np.ndarray, p: np.ndarray, f: np.ndarray, q: np.ndarray, ff: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """``x = F x``, ``P = F P F^T + Q`` (filterpy ``KalmanFilter.predict``); ``f (..., n, n)`` and ``q`` broadcast.
+
+    ``ff``: :func:`transition_operator` of a single ``f (n, n)``, if at hand: ``F P F^T`` of every covariance
+    of the stack is then one matrix product of the flattened covariances (two stacked products of small
+    matrices cost several times more in numpy's dispatch).
+    """
+    if ff is None:
+        return _mv(f, x), f @ p @ _t(f) + q
+    n = x.shape[-1]
+    return x @ f.T, (p.reshape(-1, n * n) @ ff).reshape(p.shape) + q
+
+
+def transition_operator(f: np.ndarray) -> np.ndarray:
+    """``(n^2, n^2)`` the matrix of ``P -> F P F^T`` on row-major flattened covariances (``kron(F, F)^T``),
+    for :func:`kf_predict`."""
+    return np.kron(f, f).T
 
 
 def kf_update(
@@ -173,16 +197,23 @@ def combine(x: np.ndarray, p: np.ndarray, mu: np.ndarray) -> tuple[np.ndarray, n
 
 
 def imm_predict(
-    x: np.ndarray, p: np.ndarray, mu: np.ndarray, trans: np.ndarray, f: np.ndarray, q: np.ndarray
+    x: np.ndarray,
+    p: np.ndarray,
+    mu: np.ndarray,
+    trans: np.ndarray,
+    f: np.ndarray,
+    q: np.ndarray,
+    ff: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Mix, then predict every model: ``f`` (n, n) or (N, 1, n, n), ``q`` (M, n, n) or (N, M, n, n).
+    """Mix, then predict every model: ``f`` (n, n) or (N, 1, n, n), ``q`` (M, n, n) or (N, M, n, n); ``ff``
+    :func:`transition_operator` of a single ``f``, if at hand (:func:`kf_predict`).
 
     The mode probabilities stay ``mu`` until the update (the mixture after the prediction is
     :func:`combine` with ``mu``, as filterpy's ``IMMEstimator``). One model (``M = 1``) needs no mixing.
     """
     if x.shape[1] > 1:
         x, p = mix(x, p, mu, trans)
-    return kf_predict(x, p, f, q)
+    return kf_predict(x, p, f, q, ff)
 
 
 def imm_update(

@@ -264,7 +264,7 @@ class TrackerStage(Stage):
             v_comp = frame.outputs.get("motion_compensation_mm_s")
             if v_comp is not None and coupling is not None:
                 # The PC removed v_comp's motion: the peak sits at R p + B R (v - v_comp).
-                rows = np.array([geometry.read_dir, geometry.phase_dir])
+                rows = self.tracker.plane_rows(geometry)
                 measured = measured + coupling @ (rows @ v_comp)
             # NaN rows (candidates ml_refinement left unrefined) take meas_std_mm in the tracker.
             cov = frame.outputs["candidates_cov_mm2"] if self._fisher else None
@@ -278,8 +278,8 @@ class TrackerStage(Stage):
                     event(level, e.code, e.message, **where, **e.context, frame=frame.frame, plane=frame.plane)
                 )
         tracks = self.tracker.tracks
-        # One array op per quantity for all devices (per-device numpy calls cost more than the maths).
-        x = np.array([t.kf.x for t in tracks])
+        # One array op per quantity for all devices, from the tracker's stack (row i: track i).
+        x = self.tracker.states()
         moving = [i for i, t in enumerate(tracks) if t.state == DeviceState.TRACKING]
         # np.mean's sum and division, without its dispatch
         frame.outputs["motion_hint_mm_s"] = x[moving, 3:].sum(axis=0) / len(moving) if moving else None
