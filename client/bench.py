@@ -32,8 +32,10 @@
   with every frame and with every 6th (10x real-time input on a server that keeps one frame in six):
   `tracking` reports > 2 mm off, their p50 / p99 error, silent identity swaps, identity resets.
 - crlb (not in the default run): ``--only crlb [--scenarios spheres-stationary] [--crlb-snr 10,20,40]
-  [--crlb-figure FILE]``: the detector's per-frame error against the Cramér-Rao bound over SNR
-  (:mod:`smarttrack.client.crlb_bench`).
+  [--crlb-figure FILE] [--crlb-floor]``: the detector's per-frame error against the Cramér-Rao bound over SNR
+  (:mod:`smarttrack.client.crlb_bench`); ``--crlb-floor``: ``ml_refinement``'s noise-free floor split into
+  the background, the other devices and the template's mismatch (``bench_ml_floor``, the first scenario,
+  ``--frames`` or 16 of them).
 - mismatch (not in the default run): ``--only mismatch [--frames N] [--scenarios radius-80,t2s-10]
   [--mismatch-variants shipped,echoes 2-4] [--mismatch-seeds 0,1]``: the ``spheres-mismatch-*`` scenarios
   (SNR 25) through the spheres chain and its variants (:mod:`smarttrack.client.mismatch_bench`).
@@ -94,13 +96,22 @@ def load_cases(path: str | Path | None = None) -> list[Case]:
 ML_STAGES = ("noise_estimation", "ml_refinement")
 
 
-def _chain(config: str, insert: dict | None = None, without: tuple[str, ...] = (), **stage_overrides):
+def _chain(
+    config: str,
+    insert: dict | None = None,
+    without: tuple[str, ...] = (),
+    template: dict | None = None,
+    **stage_overrides,
+):
     """A shipped chain with stage parameters changed; the stages named in ``without`` left out, then ``insert``
-    maps a stage name ('' for the start) to the stage tables to put after it."""
+    maps a stage name ('' for the start) to the stage tables to put after it; ``template``: keys of its
+    ``[template]`` table replaced."""
     from smarttrack.pipelines.chain import chain_path, parse_chain, read_chain_data
 
     path = chain_path(config)
     data = read_chain_data(path)
+    if template:
+        data["template"] = {**data.get("template", {}), **template}
     stages = []
     for extra in (insert or {}).get("", []):
         stages.append(dict(extra))
@@ -874,6 +885,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
     parser.add_argument("--crlb-snr", default="10,15,20,25,40,60", help="SNRs of the crlb section")
     parser.add_argument("--crlb-figure", metavar="FILE", help="crlb section: also draw error and ratio vs SNR")
+    parser.add_argument(
+        "--crlb-floor",
+        action="store_true",
+        help="crlb section: also split ml_refinement's noise-free floor into its causes (bench_ml_floor)",
+    )
     parser.add_argument("--lag-snr", type=float, default=25.0, help="SNR of the lag section (default 25)")
     parser.add_argument(
         "--lag-mismatch", default=None, help="lag section: a template mismatch of every scenario (e.g. radius-80)"
@@ -975,6 +991,13 @@ def main(argv: list[str] | None = None) -> int:
         crlb_bench.print_interference(report["crlb_interference"])
         report["crlb_ml_cost"] = crlb_bench.bench_ml_cost(scen[0])
         crlb_bench.print_ml_cost(report["crlb_ml_cost"])
+        if args.crlb_floor:
+            floor = crlb_bench.bench_ml_floor(scen[0], args.frames or 16)
+            crlb_bench.print_ml_floor(floor)
+            report["crlb_ml_floor"] = {
+                **floor,
+                "rows": [{k: v for k, v in r.items() if k != "errors"} for r in floor["rows"]],
+            }
     if "mismatch" in sections:
         from . import mismatch_bench
 

@@ -117,9 +117,10 @@ def _rms(v: np.ndarray) -> float:
 
 
 def bench_crlb(
-    scenarios=DEFAULT_SCENARIOS, snrs=DEFAULT_SNRS, n_frames: int | None = None, seed: int = 0
+    scenarios=DEFAULT_SCENARIOS, snrs=DEFAULT_SNRS, n_frames: int | None = None, seed: int = 0, **ml_params
 ) -> list[dict]:
-    """One row per scenario and SNR (module docstring); the detector run through the shipped chain."""
+    """One row per scenario and SNR (module docstring); the detector run through the shipped chain
+    (``ml_params``: ``ml_refinement``'s parameters, its defaults where left out)."""
     from smarttrack.pipelines.chain import Pipeline
     from smarttrack.simulation.scenarios import make_scenario
     from smarttrack.simulation.stream import noise_sigma
@@ -130,7 +131,7 @@ def bench_crlb(
     for name in scenarios:
         sc = make_scenario(name, n_frames=n_frames, seed=seed)
         pipe = Pipeline(_chain(_chain_name(name), without=ML_STAGES))  # today's detector: the Gaussian fit
-        ml_pipe = Pipeline(_chain(_chain_name(name), without=ML_STAGES, insert=ml_chain_insert()))
+        ml_pipe = Pipeline(_chain(_chain_name(name), without=ML_STAGES, insert=ml_chain_insert(**ml_params)))
         sc.simulator.sigma = 0.0  # the same frames without noise: what the detector does that noise does not
         lines = [line for _, line in sc.lines()]
         clean, frames, _ = _detections(sc, pipe, lines)
@@ -317,11 +318,14 @@ def plot_crlb(rows: list[dict], path: str) -> None:
     plt.close(fig)
 
 
-def bench_ml_cost(name: str = "spheres-stationary", n_rep: int = 200, seed: int = 0) -> dict:
+def bench_ml_cost(
+    name: str = "spheres-stationary", n_rep: int = 200, seed: int = 0, compare: dict | None = None
+) -> dict:
     """``ml_refinement``'s time on one frame of the paper protocol (its model cached, as for every repeating
     pattern), ``n_rep`` times, interleaved with the compute floor of :mod:`smarttrack.client.bench` (one
     frame's batched finufft execute, 2.2 ms p50 on the idle machine): their ratio is the yardstick on a
-    loaded machine."""
+    loaded machine. The stage with ``compare``'s parameters (default ``background_echo = -1``: without the
+    reference echo's background) runs interleaved too, on the same frame: ``compare_ms_p50``."""
     import time
 
     from smarttrack.pipelines.chain import Pipeline
@@ -330,13 +334,17 @@ def bench_ml_cost(name: str = "spheres-stationary", n_rep: int = 200, seed: int 
 
     from .bench import ML_STAGES, _chain, _floor_plan, ml_chain_insert
 
+    compare = {"background_echo": -1} if compare is None else compare
     sc = make_scenario(name, n_frames=4, seed=seed)
     pipe = Pipeline(_chain(_chain_name(name), without=ML_STAGES, insert=ml_chain_insert()))
     frame = [f for f, _ in replay_lines(pipe, sc.header, [line for _, line in sc.lines()])][-1]
     stage = next(s for s in pipe.stages if s.name == "ml_refinement")
+    other_pipe = Pipeline(_chain(_chain_name(name), without=ML_STAGES, insert=ml_chain_insert(**compare)))
+    other_pipe.configure(sc.header)
+    other = next(s for s in other_pipe.stages if s.name == "ml_refinement")
     before = {key: frame.outputs[key] for key in ("candidates", "candidates_mm", "candidates_cov_mm2")}
     plan, data = _floor_plan(pipe, sc.header)
-    ml_ms, floor_ms = [], []
+    ml_ms, other_ms, floor_ms = [], [], []
     for _ in range(n_rep):
         frame.outputs.update(before)
         t0 = time.perf_counter()
@@ -344,8 +352,14 @@ def bench_ml_cost(name: str = "spheres-stationary", n_rep: int = 200, seed: int 
         t1 = time.perf_counter()
         plan(data)
         t2 = time.perf_counter()
+        frame.outputs.update(before)
+        t3 = time.perf_counter()
+        other.process(frame, other_pipe.ctx)
+        t4 = time.perf_counter()
         ml_ms.append((t1 - t0) * 1e3)
         floor_ms.append((t2 - t1) * 1e3)
+        other_ms.append((t4 - t3) * 1e3)
+    frame.outputs.update(before)
     n_dev = pipe.ctx.n_devices
     return {
         "scenario": name,
@@ -353,6 +367,9 @@ def bench_ml_cost(name: str = "spheres-stationary", n_rep: int = 200, seed: int 
         "ml_ms_p50": float(np.median(ml_ms)),
         "ml_ms_min": float(np.min(ml_ms)),
         "ml_ms_per_device_p50": float(np.median(ml_ms)) / n_dev,
+        "compare": compare,
+        "compare_ms_p50": float(np.median(other_ms)),
+        "compare_ms_min": float(np.min(other_ms)),
         "floor_ms_p50": float(np.median(floor_ms)),
         "floor_ms_min": float(np.min(floor_ms)),
         "ratio_to_floor_p50": float(np.median(np.array(ml_ms) / np.array(floor_ms))),
@@ -367,3 +384,253 @@ def print_ml_cost(r: dict) -> None:
         f"{r['ratio_to_floor_p50']:.2f} (idle floor 2.2 ms: {2.2 * r['ratio_to_floor_p50'] / r['devices']:.3f} ms "
         "per device)"
     )
+    print(
+        f"the stage with {r['compare']} beside it: p50 {r['compare_ms_p50']:.3f} ms (min {r['compare_ms_min']:.3f}); "
+        f"difference p50 {r['ml_ms_p50'] - r['compare_ms_p50']:+.3f} ms, "
+        f"min {r['ml_ms_min'] - r['compare_ms_min']:+.3f} ms"
+    )
+
+
+# -- the ML refinement's noise-free floor, decomposed ----------------------------------------------------------
+
+FLOOR_ROWS = (
+    ("everything", "chain"),
+    ("devices only", "chain"),
+    ("device alone", "chain"),
+    ("device alone", "chain physics, exact"),
+    ("device alone", "simulator, slab centre"),
+    ("device alone", "simulator, own slice offset"),
+    ("device alone", "simulator, on resonance"),
+    ("device alone", "own signal"),
+    ("devices only", "simulator, slab centre"),
+    ("everything", "simulator, slab centre"),
+    ("devices only", "own signal"),
+    ("everything", "own signal"),
+)
+"""The (data, template) pairs of :func:`bench_ml_floor`, in its order."""
+
+
+def _to_working(ctx, h, raw: np.ndarray) -> np.ndarray:
+    """A frame's forward-order lines ``(P * E, C, S)`` (TR-major, as ``StreamSimulator.frame_kspace``) as the
+    chain's working k-space ``(E, C, P, n)`` complex64 (the readout reversal undone, the chain's per-readout
+    transforms, the oversampling crop, applied)."""
+    x = raw.reshape(-1, h.n_echoes, raw.shape[1], h.n_samples).transpose(1, 2, 0, 3)
+    return np.ascontiguousarray(ctx.transform_samples(np.ascontiguousarray(x, dtype=np.complex64)))
+
+
+def _clean(kspace: np.ndarray, beta: np.ndarray, used: list[int], reference: int) -> np.ndarray:
+    """Working k-space ``(E, C, P, n)`` with ``beta`` ``(len(used), C)`` times echo ``reference`` taken from the
+    echoes ``used`` (what ``ml_refinement``'s ``background_echo`` does to a frame, with its scales)."""
+    out = kspace.copy()
+    out[used] = kspace[used] - beta[:, :, None, None] * kspace[reference][None]
+    return out
+
+
+def _template_simulator(sc, models: list, offsets_mm: np.ndarray, on_resonance: bool = False):
+    """A simulator of ``sc``'s header, background and lattice with device ``i`` (``models[i]``) at the plane
+    centre, ``offsets_mm[i]`` along the slice normal: its noise-free device signals over the coil are
+    templates as the simulator makes them (closed-form field, the stream's lattice and background;
+    ``on_resonance``: without the background's B0 offset and gradient)."""
+    import dataclasses
+
+    from smarttrack.simulation.motion import RigidMotion
+    from smarttrack.simulation.phantom import FieldModel
+    from smarttrack.simulation.stream import DeviceTrack, StreamSimulator
+
+    sim = sc.simulator
+    geom = sc.header.planes[0]
+    centre = np.asarray(geom.position_mm, dtype=np.float64)
+    normal = np.asarray(geom.slice_dir, dtype=np.float64)
+
+    def at(z: float):
+        p = centre + z * normal
+        return lambda t: np.broadcast_to(p, (np.size(t), 3)).copy()
+
+    tracks = [DeviceTrack(m, at(float(z))) for m, z in zip(models, offsets_mm, strict=True)]
+    background = sim.background
+    if on_resonance:
+        background = dataclasses.replace(background, offres=FieldModel(0.0, (0.0, 0.0, 0.0)))
+    return StreamSimulator(
+        sc.header,
+        background,
+        tracks,
+        RigidMotion.stationary(),
+        n_frames=sim.n_frames,
+        snr=None,
+        grid=sim.grid,
+        slice_step_mm=sim.slice_step_mm,
+        lattice_phase=sim.lattice_phase,
+        eps=sim.eps,
+    )
+
+
+def bench_ml_floor(
+    name: str = "spheres-stationary", n_frames: int = 16, seed: int = 0, template: dict | None = None, **ml_params
+) -> dict:
+    """``ml_refinement``'s noise-free floor split by what the data hold and what template the fit uses.
+
+    Every noise-free frame of ``name`` goes through the chain with ``noise_estimation`` and without the ML
+    stage; ``ml_refinement`` (``ml_params``: its parameters, its defaults where left out) then runs on that
+    frame from its PC candidates, as in the chain, on a working k-space made of parts of the simulator's
+    signal (``StreamSimulator.device_kspace``; the background is the frame less its devices):
+    ``everything``, ``devices only`` (the background removed) or ``device alone`` (device ``i``'s own
+    signal; only device ``i`` is scored). With ``background_echo`` the reference echo's scales are fitted
+    on the whole frame and each part loses its own share (the cleaning is linear, so the parts add up). The
+    template is the chain's (its angular table interpolated at the frame's spokes), the same physics computed
+    exactly at the spokes (``chain physics, exact``: ``forward.templates.template_kspace`` with the
+    provider's default settings), or one the simulator makes (:func:`_template_simulator`): the nominal device at
+    the plane centre in the slab centre or at each device's own slice offset, or each device's ``own signal``
+    shifted to the centre (the data's exact shape: no template mismatch left). ``template``: keys of the
+    chain's ``[template]`` table replaced (its spin grid, T2*: built and cached when new).
+
+    Returns ``{"rows": [...], "parts": {...}}``: one row per :data:`FLOOR_ROWS` entry (radial RMS error
+    ``rms_mm`` over devices and frames, ``bias_mm`` the RMS over devices of each one's mean error, and the
+    error vectors ``errors`` (n, 2) mm in device-major order); ``parts`` the RMS of the differences that
+    isolate each cause, mm: ``background`` (everything less devices only), ``other devices`` (devices only
+    less device alone), ``template`` (device alone, the chain's template less the device's own signal),
+    ``template table interpolation`` (the chain's template less its physics exact at the spokes),
+    ``template field and lattice`` (that exact template less the simulator's nominal device on resonance),
+    ``background off-resonance`` (the simulator's nominal device on resonance less with the stream's B0
+    offset and gradient), ``devices unlike the template`` (the simulator's nominal device at each one's slice
+    offset less its own signal), ``slice offset`` (the nominal device at the slab centre less at the device's
+    own offset).
+    """
+    from smarttrack.pipelines import crlb
+    from smarttrack.pipelines.chain import Pipeline
+    from smarttrack.pipelines.patterns import Pattern
+    from smarttrack.pipelines.replay import replay_lines
+    from smarttrack.simulation.scenarios import make_scenario
+
+    from .bench import ML_STAGES, _chain, ml_chain_insert
+
+    sc = make_scenario(name, n_frames=n_frames, seed=seed)
+    h, sim = sc.header, sc.simulator
+    sim.sigma = 0.0
+    chain = _chain_name(name)
+    noise_only = {"readout_oversampling": ml_chain_insert()["readout_oversampling"]}
+    pc_pipe = Pipeline(_chain(chain, without=ML_STAGES, insert=noise_only, template=template))
+    ml_pipe = Pipeline(_chain(chain, without=ML_STAGES, insert=ml_chain_insert(**ml_params), template=template))
+    ml_pipe.configure(h)
+    ml_stage = next(s for s in ml_pipe.stages if s.name == "ml_refinement")
+    bg_echo = ml_stage.params.background_echo
+    # The stage that fits: the same, its data cleaned here (part by part) when it would clean them itself.
+    fit_pipe = Pipeline(
+        _chain(
+            chain, without=ML_STAGES, insert=ml_chain_insert(**{**ml_params, "background_echo": -1}), template=template
+        )
+    )
+    fit_pipe.configure(h)
+    stage = next(s for s in fit_pipe.stages if s.name == "ml_refinement")
+    used = [e for e in (stage.params.echoes or range(h.n_echoes)) if e != bg_echo]
+    frames = [f for f, _ in replay_lines(pc_pipe, h, [line for _, line in sc.lines()])]
+    ctx = pc_pipe.ctx
+    n_dev = len(sim.tracks)
+    geom = h.planes[0]
+    z_true = (sim.positions_at(np.zeros(1))[0] - np.asarray(geom.position_mm)) @ np.asarray(geom.slice_dir)
+    from smarttrack.forward.templates import DevicePerturbation, template_kspace
+
+    exact = template_kspace(DevicePerturbation(sc.device, h, 0))  # (E, n_profiles, S) raw, forward order
+    sims = {
+        "simulator, slab centre": _template_simulator(sc, [sc.device], np.zeros(1)),
+        "simulator, own slice offset": _template_simulator(sc, [sc.device] * n_dev, z_true),
+        "simulator, on resonance": _template_simulator(sc, [sc.device], np.zeros(1), on_resonance=True),
+    }
+    errs: dict[tuple[str, str], list] = {row: [[] for _ in range(n_dev)] for row in FLOOR_ROWS}
+    px = np.asarray(h.pixel_mm)
+    for frame in frames:
+        g = _frame_index(sc, frame)
+        truth = _device_truth_mm(sc, frame)
+        prof, _, t_line = sim.frame_lines(g)
+        own_raw = [sim.device_kspace(g, i) for i in range(n_dev)]
+        full = _to_working(ctx, h, sim.frame_kspace(g, None)[3])
+        own = [_to_working(ctx, h, d) for d in own_raw]
+        if bg_echo >= 0:
+            # The stage's own scales on the whole frame (fitted with the devices at the PC peaks), then each part
+            # loses its share: the cleaning is linear.
+            trial = frame.__class__(**{**frame.__dict__, "outputs": {**frame.outputs, "kspace": full}})
+            ml_stage.process(trial, ml_pipe.ctx)
+            beta = trial.outputs["ml_background_scale"]
+            full, own = _clean(full, beta, used, bg_echo), [_clean(x, beta, used, bg_echo) for x in own]
+        data = {"everything": full, "devices only": sum(own)}
+        angles, centers = crlb.frame_spokes(h, prof[:: h.n_echoes])
+        k_raw = crlb.spoke_k_cycles(h.n_samples, angles, centers)  # (E, P, S, 2)
+        spokes = exact[:, prof[:: h.n_echoes]].transpose(1, 0, 2).reshape(-1, 1, h.n_samples)  # TR-major lines
+        templates: dict[str, list] = {
+            "chain": [frame.outputs["pc_template"]] * n_dev,
+            "chain physics, exact": [_to_working(ctx, h, spokes)[:, 0]] * n_dev,
+        }
+        for label, tsim in sims.items():
+            tl = []
+            for i in range(n_dev):
+                j = min(i, len(tsim.tracks) - 1)
+                coil = tsim.background.coils.at(tsim.positions_at(t_line[:1])[0, j])  # (C,)
+                tl.append(_to_working(ctx, h, tsim.device_kspace(g, j)[:, :1] / coil[0])[:, 0])  # unit coil
+            templates[label] = tl
+        tl = []
+        for i in range(n_dev):
+            coil = sim.background.coils.at(sim.positions_at(t_line[:1])[0, i])
+            sig = (own_raw[i][:, 0] / coil[0]).reshape(-1, h.n_echoes, h.n_samples).transpose(1, 0, 2)
+            sig = sig * np.exp(2j * np.pi * (k_raw @ (truth[i] / px)))  # (E, P, S) back to the FOV centre
+            tl.append(_to_working(ctx, h, sig.transpose(1, 0, 2).reshape(-1, 1, h.n_samples))[:, 0])
+        templates["own signal"] = tl
+        saved = dict(frame.outputs)
+        pattern = saved["pattern"]
+        for d_label, t_label in FLOOR_ROWS:
+            for i in range(n_dev):
+                frame.outputs.clear()
+                frame.outputs.update(saved)
+                frame.outputs["kspace"] = own[i] if d_label == "device alone" else data[d_label]
+                if t_label != "chain":
+                    frame.outputs["pc_template"] = templates[t_label][i].astype(np.complex64)
+                    # a pattern of its own: the stage keeps its likelihood model with the pattern
+                    frame.outputs["pattern"] = Pattern(
+                        pattern.key, pattern.angles_rad, pattern.centers, pattern.tr_index, pattern.n_samples, h.tr_ms
+                    )
+                stage.process(frame, fit_pipe.ctx)
+                cand = frame.outputs["candidates_mm"]
+                errs[(d_label, t_label)][i].append(
+                    cand[int(np.argmin(np.linalg.norm(cand - truth[i], axis=1)))] - truth[i]
+                )
+        frame.outputs.clear()
+        frame.outputs.update(saved)
+    vec = {row: np.concatenate([np.reshape(v, (-1, 2)) for v in per]) for row, per in errs.items()}
+    rows = [
+        {
+            "scenario": name,
+            "data": d,
+            "template": t,
+            "frames": len(frames),
+            "rms_mm": _rms(vec[(d, t)]),
+            "bias_mm": _rms(np.array([np.mean(v, axis=0) for v in errs[(d, t)]])),
+            "errors": vec[(d, t)],
+        }
+        for d, t in FLOOR_ROWS
+    ]
+
+    def part(a: tuple[str, str], b: tuple[str, str]) -> float:
+        return _rms(vec[a] - vec[b])
+
+    alone = "device alone"
+    parts = {
+        "background": part(("everything", "chain"), ("devices only", "chain")),
+        "other devices": part(("devices only", "chain"), (alone, "chain")),
+        "template": _rms(vec[(alone, "chain")] - vec[(alone, "own signal")]),
+        "template table interpolation": part((alone, "chain"), (alone, "chain physics, exact")),
+        "template field and lattice": part((alone, "chain physics, exact"), (alone, "simulator, on resonance")),
+        "background off-resonance": part((alone, "simulator, on resonance"), (alone, "simulator, slab centre")),
+        "devices unlike the template": part((alone, "simulator, own slice offset"), (alone, "own signal")),
+        "slice offset": part((alone, "simulator, slab centre"), (alone, "simulator, own slice offset")),
+    }
+    return {"rows": rows, "parts": parts, "background_echo": bg_echo}
+
+
+def print_ml_floor(result: dict) -> None:
+    rows = result["rows"]
+    print(
+        f"\n== ml_refinement's noise-free floor ({rows[0]['scenario']}, {rows[0]['frames']} frames, from the PC "
+        f"peaks; background_echo {result['background_echo']}): parts of the frame against templates =="
+    )
+    print(f"{'data':14s} {'template':28s} {'rms mm':>7s} {'bias mm':>8s}")
+    for r in rows:
+        print(f"{r['data']:14s} {r['template']:28s} {r['rms_mm']:7.4f} {r['bias_mm']:8.4f}")
+    print("parts (rms of the differences, mm): " + ", ".join(f"{k} {v:.4f}" for k, v in result["parts"].items()))

@@ -56,6 +56,7 @@ __all__ = [
     "false_alarm_log_lr",
     "likelihood_model",
     "refine_ml",
+    "subtract_reference_background",
 ]
 
 _TWO_PI = 2 * np.pi
@@ -336,6 +337,73 @@ def refine_ml(
     return MlFit(best_pos, best_amps, fisher, log_lr)
 
 
+def subtract_reference_background(
+    data: np.ndarray,
+    reference: np.ndarray,
+    model: LikelihoodModel | None = None,
+    start_px: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The echoes' background as complex multiples of a reference echo's data, removed.
+
+    The white-marker dephasing gradient of echoes 2-4 scales the slab's whole signal by one complex factor
+    per echo (the through-slice integral at that echo's dephasing, with its T2* decay and off-resonance
+    phase; per coil, as the coils see the slab differently), so the background left in an echo is, to a few
+    per cent of its power, ``beta_ec`` times the undephased echo 1's, sample by sample on the same k
+    (pipelines/README.md, "The ML refinement's noise-free floor"). Echo 1 is nearly all background, so
+    ``beta_ec`` times its data is subtracted; the devices' echo-1 signal and noise come along scaled by
+    ``|beta|`` (a few per cent).
+
+    With ``model`` and ``start_px`` the scales are a nuisance of the likelihood: fitted by least squares
+    jointly with the amplitudes of the devices at ``start_px`` on the model's samples (the devices' own
+    low-k signal then does not leak into them); without, by least squares of each echo on the reference
+    over all samples.
+
+    Parameters
+    ----------
+    data : (E, C, N) complex
+        The echoes to clean, on the same samples as ``reference``.
+    reference : (C, N) complex
+        The reference echo's data per coil (the undephased echo 1).
+    model : LikelihoodModel, optional
+        The likelihood's template and k of the same ``E`` echoes and ``N`` samples (zero where left out).
+    start_px : (D, 2), optional
+        The devices' positions (read, phase) pixels from the FOV centre (the PC peaks).
+
+    Returns
+    -------
+    cleaned : (E, C, N) complex64
+    beta : (E, C) complex128
+    """
+    s = np.asarray(data)
+    ref = np.asarray(reference)
+    if s.ndim != 3 or ref.shape != s.shape[1:]:
+        raise ValueError(f"data {s.shape} and reference {ref.shape} do not describe the same coils and samples")
+    if model is None or start_px is None or len(start_px) == 0:
+        r = ref.astype(np.complex128)
+        power = np.broadcast_to(np.sum(np.abs(r) ** 2, axis=1), s.shape[:2])  # (E, C)
+        cross = np.einsum("cn,ecn->ec", np.conj(r), s)
+    else:
+        if model.template.shape != (s.shape[0], s.shape[2]):
+            raise ValueError(f"data {s.shape} and template {model.template.shape} do not describe the same samples")
+        used = model.template != 0  # (E, N): the likelihood's samples
+        u = np.where(used[:, None, :], ref[None], 0).astype(np.complex64)  # (E, C, N)
+        b = model.template[:, None, :] * _ramps(
+            model, np.asarray(start_px, dtype=np.float64).reshape(-1, 2)
+        )  # (E, D, N)
+        bc = np.conj(b)
+        gram = (bc @ b.transpose(0, 2, 1)).astype(np.complex128)  # (E, D, D)
+        bs = (bc @ s.astype(np.complex64).transpose(0, 2, 1)).astype(np.complex128)  # (E, D, C)
+        bu = (bc @ u.transpose(0, 2, 1)).astype(np.complex128)
+        solved = np.linalg.solve(gram, np.concatenate([bs, bu], axis=2))  # G^-1 [b^H s, b^H u]
+        n_c = s.shape[1]
+        # Schur complement of the devices' block: the scale's normal equation with their amplitudes eliminated
+        cross = np.einsum("ecn,ecn->ec", np.conj(u), s) - np.einsum("edc,edc->ec", np.conj(bu), solved[:, :, :n_c])
+        power = np.sum(np.abs(u) ** 2, axis=2) - np.einsum("edc,edc->ec", np.conj(bu), solved[:, :, n_c:]).real
+    beta = np.where(power > 0, cross / np.where(power > 0, power, 1.0), 0.0)  # a coil with no signal: none
+    out = (s - beta[:, :, None] * ref[None]).astype(np.complex64)
+    return out, beta
+
+
 @register_stage("noise_estimation")
 class NoiseEstimation(Stage):
     """Thermal noise sigma per coil from each frame's oversampled readout margin (:mod:`~smarttrack.pipelines.noise`),
@@ -451,7 +519,13 @@ class MlRefinement(Stage):
     )
     # Without them: no motion shift; sigma 1, which leaves the positions as they are but not the covariances.
     consumes_optional: ClassVar[tuple[str, ...]] = ("motion_compensation_mm_s", "noise_sigma")
-    produces: ClassVar[tuple[str, ...]] = ("candidates", "candidates_mm", "candidates_cov_mm2", "ml_log_lr")
+    produces: ClassVar[tuple[str, ...]] = (
+        "candidates",
+        "candidates_mm",
+        "candidates_cov_mm2",
+        "ml_log_lr",
+        "ml_background_scale",
+    )
 
     @dataclass(frozen=True)
     class Params:
@@ -465,6 +539,12 @@ class MlRefinement(Stage):
         max_step_px: float = param(0.5, "longest Newton step (pixels)")
         max_shift_px: float = param(1.0, "a fit farther than this from its peak keeps the peak (pixels)")
         cov_floor_mm: float = param(0.0, "added to the covariance's diagonal as a std (mm): model mismatch")
+        background_echo: int = param(
+            0,
+            "0-based echo whose data, scaled per echo and coil (least squares, jointly with the devices at their "
+            "peaks), is subtracted from the echoes used as their background: the undephased echo 1 "
+            "(subtract_reference_background); -1: none",
+        )
         false_alarm_p: float = param(
             0.0,
             "detection from the noise: a refined candidate whose likelihood ratio noise alone exceeds with this "
@@ -487,6 +567,12 @@ class MlRefinement(Stage):
             check(self.max_step_px > 0, "max_step_px", f"must be positive, got {self.max_step_px}")
             check(self.max_shift_px > 0, "max_shift_px", f"must be positive, got {self.max_shift_px}")
             check(self.cov_floor_mm >= 0, "cov_floor_mm", f"must be >= 0, got {self.cov_floor_mm}")
+            check(self.background_echo >= -1, "background_echo", f"must be >= -1, got {self.background_echo}")
+            check(
+                self.background_echo not in self.echoes,
+                "background_echo",
+                f"is one of the echoes used ({self.background_echo} in {self.echoes}): set it to -1 to use that echo",
+            )
             check(0 <= self.false_alarm_p < 1, "false_alarm_p", f"must be in [0, 1), got {self.false_alarm_p}")
 
     def configure(self, ctx: ChainContext) -> None:
@@ -495,7 +581,12 @@ class MlRefinement(Stage):
                 raise ValueError(f"stage {self.name!r}: needs {need} earlier in the chain")
         n_e = ctx.header.n_echoes
         p = self.params
-        self._echoes = list(p.echoes) if p.echoes else list(range(n_e))
+        if p.background_echo >= n_e:
+            raise ValueError(
+                f"stage {self.name!r}: background_echo {p.background_echo} but the header has {n_e} echoes"
+            )
+        # Empty echoes: all but the background's.
+        self._echoes = list(p.echoes) if p.echoes else [e for e in range(n_e) if e != p.background_echo]
         bad = [e for e in self._echoes if e >= n_e]
         if bad:
             raise ValueError(f"stage {self.name!r}: echoes {bad} but the header has {n_e} echoes")
@@ -547,8 +638,13 @@ class MlRefinement(Stage):
             return
         pattern: Pattern = frame.outputs["pattern"]
         model = self._model(frame, pattern)
-        k = frame.outputs["kspace"][self._echoes]  # a copy (fancy index), changed in place below
+        kspace = frame.outputs["kspace"]
+        k = kspace[self._echoes]  # a copy (fancy index), changed in place below
         data = k.reshape(k.shape[0], k.shape[1], -1)  # (E, C, N) profile-major, as the model's samples
+        start = np.stack([cands.cols[:n] - nx // 2, cands.rows[:n] - ny // 2], axis=-1)
+        if self.params.background_echo >= 0:
+            ref = kspace[self.params.background_echo].reshape(k.shape[1], -1)
+            data[:], frame.outputs["ml_background_scale"] = subtract_reference_background(data, ref, model, start)
         velocity = frame.outputs.get("motion_compensation_mm_s")
         if velocity is not None:
             # The same shift to mid-frame as the PC's: the tracker's motion coupling then applies alike.
@@ -562,7 +658,6 @@ class MlRefinement(Stage):
         sigma_raw = frame.outputs.get("noise_sigma")
         have_sigma = sigma_raw is not None and np.all(np.isfinite(sigma_raw)) and np.all(np.asarray(sigma_raw) > 0)
         sigma = np.asarray(sigma_raw) * self._noise_scale if have_sigma else 1.0
-        start = np.stack([cands.cols[:n] - nx // 2, cands.rows[:n] - ny // 2], axis=-1)
         fit = refine_ml(
             data,
             model,

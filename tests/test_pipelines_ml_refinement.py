@@ -11,7 +11,12 @@ from pipelines_helpers import BlobTemplate, spoke_k, synthetic_frames
 
 from smarttrack.pipelines import crlb
 from smarttrack.pipelines.chain import ChainConfigError, ConfigureError, Pipeline, parse_chain, read_chain_data
-from smarttrack.pipelines.ml_refinement import false_alarm_log_lr, likelihood_model, refine_ml
+from smarttrack.pipelines.ml_refinement import (
+    false_alarm_log_lr,
+    likelihood_model,
+    refine_ml,
+    subtract_reference_background,
+)
 from smarttrack.pipelines.tracking import measurement_covariances
 from smarttrack.simulation.sequence import frame_profiles, small_header
 
@@ -83,6 +88,42 @@ def test_left_out_samples_do_not_count(spokes):
     np.testing.assert_allclose(clean.positions_px, truth, atol=1e-3)
 
 
+def _disc(k: np.ndarray, centre_px, radius_px: float) -> np.ndarray:
+    """Spectrum of a uniform disc at raw k (..., 2) cycles/pixel: its sharp edge reaches past any low-k cut."""
+    from scipy.special import j1
+
+    x = 2 * np.pi * radius_px * np.maximum(np.linalg.norm(k, axis=-1), 1e-12)
+    return 2 * np.pi * radius_px**2 * j1(x) / x * np.exp(-2j * np.pi * (k @ np.asarray(centre_px, dtype=float)))
+
+
+def test_a_background_proportional_to_the_reference_echo_is_removed(spokes):
+    """An anatomy that is in each echo a complex multiple per coil of the reference echo's moves the fit; the
+    reference's least-squares scales recover the multiples and the cleaned data give the truth, with the
+    device's own reference-echo signal coming along."""
+    _, t, k = spokes
+    truth = np.array([[1.5, -0.5]])
+    data = _signal(t, k, truth, [AMPLITUDE])
+    coil = np.array([1.0, 0.7 - 0.3j])
+    anatomy = 30 * coil[:, None, None] * _disc(k[0], [6.0, -4.0], 20.0)[None]  # (C, P, S) on the echoes' samples
+    beta = np.array([[0.05, 0.04j], [0.03 - 0.02j, 0.035], [0.02j, 0.025]])  # (echoes, coils)
+    reference = anatomy + data[0]  # with a device signal of its own
+    noisy = data + beta[:, :, None, None] * anatomy[None]
+    model = likelihood_model(t, k, np.linalg.norm(k, axis=-1) >= 0.04)
+    start = truth + 0.2
+    biased = refine_ml(noisy.reshape(3, 2, -1), model, start, n_iter=8)
+    cleaned, fitted = subtract_reference_background(noisy.reshape(3, 2, -1), reference.reshape(2, -1))
+    clean = refine_ml(cleaned, model, start, n_iter=8)
+    np.testing.assert_allclose(fitted, beta, atol=1e-3)
+    assert np.linalg.norm(biased.positions_px - truth) > 10 * np.linalg.norm(clean.positions_px - truth)
+    np.testing.assert_allclose(clean.positions_px, truth, atol=1e-2)
+    # Jointly with the device's amplitudes on the likelihood's samples, from a start 0.2 px off: the same.
+    joint, fitted_joint = subtract_reference_background(noisy.reshape(3, 2, -1), reference.reshape(2, -1), model, start)
+    np.testing.assert_allclose(fitted_joint, beta, atol=1e-3)
+    np.testing.assert_allclose(refine_ml(joint, model, start, n_iter=8).positions_px, truth, atol=1e-2)
+    with pytest.raises(ValueError, match="same coils and samples"):
+        subtract_reference_background(noisy.reshape(3, 2, -1), reference.reshape(2, -1)[:1])
+
+
 def test_errors_follow_the_bound(spokes):
     """200 noise draws: the error covariance is the inverse Fisher (trace within 20 %)."""
     _, t, k = spokes
@@ -125,7 +166,7 @@ def test_false_alarm_threshold_from_the_noise(spokes):
         false_alarm_log_lr(0.0, 3, 2)
 
 
-def _chain(insert_ml: bool = True, tracker: dict | None = None, **ml):
+def _chain(insert_ml: bool = True, tracker: dict | None = None, product: list | None = None, **ml):
     data = read_chain_data(CONFIGS / "spheres.toml")
     data["n_devices"] = 2
     del data["template"]
@@ -138,6 +179,8 @@ def _chain(insert_ml: bool = True, tracker: dict | None = None, **ml):
             stages.append({"name": "ml_refinement", **ml})
         if stage["name"] == "tracker":
             stage.update(tracker or {})
+        if stage["name"] == "echo_product" and product is not None:
+            stage["echoes"] = product
     data["stage"] = stages
     return parse_chain(data, "x.toml")
 
@@ -195,8 +238,39 @@ def test_stage_in_the_chain_refines_the_peaks_and_gives_their_covariance(stream)
     assert not [e for r in results for e in r.events if e.code == "stage_failed"]
 
 
+def test_stage_removes_the_reference_echos_background(stream):
+    """Echo 1 holds a sharp-edged anatomy (and noise), echoes 2-4 the devices and the anatomy times a complex
+    factor per echo, as a white-marker dephasing leaves them: ``background_echo = 0`` takes it out again."""
+    header, template, frames = stream
+    factor = np.array([0.04, 0.03j, 0.025 - 0.01j])
+    rng = np.random.default_rng(3)
+    cases: dict[str, list] = {"plain": [], "anatomy": []}
+    for frame, truth in frames:
+        anatomy = 10 * _disc(spoke_k(header, frame.angles_rad, frame.centers)[0], [8.0, -5.0], 20.0)  # (P, S)
+        for label, scale in (("plain", 0.0), ("anatomy", 1.0)):
+            k = frame.kspace.copy()
+            k[0] = anatomy + 0.5 * (rng.standard_normal(k[0].shape) + 1j * rng.standard_normal(k[0].shape))
+            for e, f in enumerate(factor, 1):
+                part = scale * f * anatomy
+                k[e] += (part[..., ::-1] if header.is_echo_reversed(e) else part)[None]  # as acquired
+            cases[label].append((frame.__class__(**{**frame.__dict__, "kspace": k.astype(np.complex64)}), truth))
+    rms = {}
+    for label, echo in (("plain", -1), ("anatomy", -1), ("anatomy", 0)):
+        pipe = Pipeline(_chain(True, product=[1, 2, 3], background_echo=echo), templates=template)
+        pipe.configure(header)
+        errors, results = _errors(pipe, header, cases[label])
+        assert not [e for r in results for e in r.events if e.code == "stage_failed"]
+        rms[(label, echo)] = np.sqrt(np.mean(errors**2))
+    assert rms[("anatomy", 0)] < 0.1 * rms[("anatomy", -1)]  # measured 0.005 against 0.083 mm
+    assert rms[("anatomy", 0)] < 2.0 * rms[("plain", -1)]  # 0.003 mm: echo 1's noise comes along
+
+
 def test_stage_configuration_errors(stream):
     header, template, _ = stream
+    with pytest.raises(ChainConfigError, match="background_echo"):
+        _chain(True, background_echo=1)  # one of the echoes used
+    with pytest.raises(ConfigureError, match="background_echo 7"):
+        Pipeline(_chain(True, background_echo=7), templates=template).configure(header)
     with pytest.raises(ConfigureError, match="background_k_min"):
         Pipeline(_chain(True, background_k_min=[0.1, 0.2]), templates=template).configure(header)
     # The tracker's declared data flow: 'fisher' consumes candidates_cov_mm2, which only ml_refinement produces.
