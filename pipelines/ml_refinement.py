@@ -15,13 +15,17 @@ the echoes used. Starting from the PC peaks, each iteration
    needs no sum over the samples; only two derivative correlations of the residual do (five for Newton).
    Steps that lower the joint likelihood are halved.
 
-The background (the anatomy, incompletely dephased in echo 1) is the frame's low spatial frequencies: the
-samples nearer the k-space centre than ``background_k_min`` are left out of the likelihood, which is the
-limit of a free nuisance value per low-k sample. They carry little of the position information (the bound
-weights a sample by its distance from the weighted mean k), so the cost in the bound is small; the
-leftover background's bias was measured at 0.09 mm without it (pipelines/README.md). Echo 1 carries the
-whole background and is left out by default (measured: echoes 2-4 with ``k >= 0.04`` cycles/pixel give
-1.1x the all-echo bound at SNR 20; echo 1 added at ``k >= 0.25`` the same).
+The background (the anatomy) is handled twice. Echo 1 is not white-marker dephased and is nearly all
+background; the dephasing gradient scales the slab's signal in each later echo by one complex factor per
+echo and coil, so by default (``background_echo = 0``) echo 1's data times those factors, fitted by least
+squares jointly with the devices' amplitudes at their PC peaks, is subtracted from the echoes used
+(:func:`subtract_reference_background`; it took the background's part of the noise-free floor from 0.024
+to 0.002 mm, pipelines/README.md). What is left is the frame's lowest spatial frequencies: the samples
+nearer the k-space centre than ``background_k_min`` are left out of the likelihood, the limit of a free
+nuisance value per low-k sample. They carry little of the position information (the bound weights a
+sample by its distance from the weighted mean k), so the cost in the bound is small. Echo 1 itself is
+left out (measured before the reference echo: echoes 2-4 with ``k >= 0.04`` cycles/pixel give 1.1x the
+all-echo bound at SNR 20; echo 1 added at ``k >= 0.25`` the same).
 
 The Fisher information at the estimate (the bound's closed form with the fitted amplitudes and the
 frame's noise sigma, :func:`~smarttrack.pipelines.crlb.template_spread`) is the measurement covariance the

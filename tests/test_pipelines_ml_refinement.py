@@ -208,7 +208,9 @@ def test_stage_in_the_chain_refines_the_peaks_and_gives_their_covariance(stream)
     header, template, frames = stream
     plain = Pipeline(_chain(False), templates=template)
     plain.configure(header)
-    ml = Pipeline(_chain(True, tracker={"measurement_noise": "fisher"}), templates=template)
+    # The synthetic stream's echo-1 anatomy is in no other echo and its devices are strong in echo 1: not the
+    # white-marker physics the echo-1 reference assumes (test_stage_removes_the_reference_echos_background).
+    ml = Pipeline(_chain(True, tracker={"measurement_noise": "fisher"}, background_echo=-1), templates=template)
     ml.configure(header)
     base, _ = _errors(plain, header, frames)
     refined, results = _errors(ml, header, frames)
