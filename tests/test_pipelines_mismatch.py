@@ -44,7 +44,10 @@ def test_the_cases_are_every_mismatch_scenario_and_their_variants_parse():
         "t2s-10",
         "t2s-30",
         "t2s-50",
+        "gradient-1ppm",
     }
+    gradient = chain_with(CHAIN, template=matched["gradient-1ppm"]).template.settings.b0_gradient_hz_per_mm
+    assert any(gradient)
     template = chain_with(CHAIN, template=matched["radius-80"]).template
     assert template.params == {"radius_mm": pytest.approx(0.2)}
     assert chain_with(CHAIN, template=matched["t2s-10"]).template.settings.t2star_ms == 10.0
