@@ -812,6 +812,7 @@ def pose_gaps(rec: ChaosRecord, top: int = 5) -> dict[str, Any]:
     gaps.sort(key=lambda g: -g[0])
     longest = []
     for g, a, ma, mb in gaps[:top]:
+        b = a + g  # the ending pose's receive time
         at_s = (a - rec.started_ns) / 1e9
         during = [
             f["kind"] + (f"({f['variant']})" if "variant" in f else "")
@@ -833,7 +834,7 @@ def pose_gaps(rec: ChaosRecord, top: int = 5) -> dict[str, Any]:
                 "lines_sent_gap_ms": None if sent_a is None or sent_b is None else (sent_b - sent_a) / 1e6,
                 "server_wait_ms": (lat.published_ns - lat.last_line_received_ns) / 1e6 - lat.processing_ms,
                 "processing_ms": lat.processing_ms,
-                "delivery_ms": (pb.received_ns - lat.published_ns) / 1e6,
+                "delivery_ms": (b - lat.published_ns) / 1e6,
             }
         )
     return {"longest_outside_restarts_ms": gaps[0][0] / 1e6 if gaps else None, "restarts": restarts, "longest": longest}

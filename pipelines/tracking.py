@@ -205,6 +205,11 @@ class TrackerSettings:
     gate_min_mm: float = param(2.0, "candidates this close to the prediction always pass the gate (mm)")
     max_coast_frames: int = param(2, "frames without a measurement before a device is lost")
     reacquire_min_score: float = param(0.25, "re-acquisition needs this fraction of the reference PC score")
+    unsupported_min_score: bool = param(
+        True,
+        "a coasting, re-acquired or resumed device is supported only by a candidate of reacquire_min_score "
+        "(a noise peak in its wide gate is not it; off: any gated candidate, as before)",
+    )
     min_separation_mm: float = param(4.0, "a re-acquired device starts at least this far from the others (mm)")
     score_memory: float = param(0.9, "weight of the past in the running reference PC score, in [0, 1)")
     max_speed_mm_s: float = param(
@@ -1239,6 +1244,12 @@ class Tracker:
             maha, nll = innov.gate(bank.m)
             gated = ((maha <= cfg.gate_sigma) | close) & self._reachable(live, cand, geometry, time_s, index)
             gated &= self._in_slab(live, x_live[:, :3], geometry, events)[:, None]
+            # A track the last frame did not support (coasting, re-acquired, resumed after a gap) has a gate
+            # wide enough to take in the PC's noise peaks (2-20 % of a device's score): like re-acquisition,
+            # only a device-like candidate brings it back.
+            steady = np.fromiter((t.state == DeviceState.TRACKING for t in live), bool, len(live))
+            if cfg.unsupported_min_score and not steady.all():
+                gated &= steady[:, None] | device_like[None, :]
             pairs = assign(cost, gated)
             ambiguous = self.ambiguous(nll, gated, pairs, device_like)
             self._update(live, index, pairs, innov, scores, h)
@@ -1370,6 +1381,40 @@ class Tracker:
         self.next_id = int(d["next_id"])
         self.reference_score = float(d["reference_score"])
         self.meas_scale = float(d.get("meas_scale", 1.0))
+
+    def forget_velocities(self, time_s: float) -> None:
+        """Restart every live device's motion at ``time_s`` from its last position: the velocity unknown
+        (zero, ``init_vel_std_mm_s``, uncorrelated with the position), the position where it was with its
+        variance grown by that velocity uncertainty over the gap; ids kept, so that the next association
+        argues identity from the positions alone.
+
+        After a long gap (a restart) the velocity before it says little of the motion after (a breathing
+        marker reverses within 2 s): predicted with it, the first detections are sought in the wrong place;
+        and predicted with a forgotten velocity but its correlation kept, the first update makes the mean
+        velocity over the gap a confident estimate of the present one. Either loses tracks, or lets a coasting
+        one take a noise peak (pipelines/README.md, "Resuming after a restart")."""
+        bank = self._bank()
+        var = self.settings.init_vel_std_mm_s**2
+        rows = [i for i, t in enumerate(self.tracks) if t.state != DeviceState.LOST]
+        if not rows:
+            return
+        gap_s = np.array([max(float(time_s) - self.tracks[i].time_s, 0.0) for i in rows])
+        eye = np.eye(3)
+        for xs, ps in ((bank.xs, bank.ps), (bank.good_xs, bank.good_ps)):
+            x, p = xs[rows], ps[rows]  # (R, M, 6), (R, M, 6, 6) copies
+            x[..., 3:] = 0.0
+            p[..., 3:, :] = 0.0
+            p[..., :3, 3:] = 0.0
+            p[..., :3, :3] += (var * gap_s**2)[:, None, None, None] * eye
+            p[..., 3:, 3:] = eye * var
+            xs[rows], ps[rows] = x, p
+        bank.good_x[rows, 3:] = 0.0
+        bank.set(slice(None), bank.xs, bank.ps, cov=True)
+        for i in rows:
+            t = self.tracks[i]
+            t.time_s = float(time_s)
+            t.n_updates = 0  # the acceleration check starts again, as for a new track
+            t.nis.clear()
 
     @property
     def last_time_s(self) -> float:

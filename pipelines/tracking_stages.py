@@ -186,8 +186,19 @@ class TrackerStage(Stage):
             "resumed by a new pipeline (changed header, restarted server)",
         )
 
+        resume_velocity_max_gap_s: float = param(
+            0.5,
+            "over a longer resume gap (s) the checkpoint's velocities are forgotten: zero, with "
+            "init_vel_std_mm_s (a 1.7 s restart across a breathing reversal otherwise lost 3 of 5 tracks)",
+        )
+
         def __post_init__(self) -> None:
             super().__post_init__()
+            check(
+                self.resume_velocity_max_gap_s >= 0,
+                "resume_velocity_max_gap_s",
+                f"must be >= 0, got {self.resume_velocity_max_gap_s}",
+            )
             check(self.resume_max_gap_s >= 0, "resume_max_gap_s", f"must be >= 0, got {self.resume_max_gap_s}")
             check(self.init_frames >= 0, "init_frames", f"must be >= 0, got {self.init_frames}")
             check(self.init_search_mm >= 0, "init_search_mm", f"must be >= 0, got {self.init_search_mm}")
@@ -347,13 +358,18 @@ class TrackerStage(Stage):
             shift_s = frame.time_s - float(data["age_s"]) - last_s
             gap_s = float(data["age_s"])
         self.tracker.restore(data["tracker"], shift_s)
+        forget = gap_s > self.params.resume_velocity_max_gap_s
+        if forget:
+            self.tracker.forget_velocities(frame.time_s)
         ids = ",".join(str(t.id) for t in self.tracker.tracks)
         events.append(
             event(
                 Level.INFO,
                 "tracking_resumed",
-                f"{len(self.tracker.tracks)} devices resumed from the state of {gap_s:.2f} s before",
+                f"{len(self.tracker.tracks)} devices resumed from the state of {gap_s:.2f} s before"
+                + (", velocities forgotten" if forget else ""),
                 gap_s=float(gap_s),
+                velocities_forgotten=forget,
                 ids=ids,
                 frame=frame.frame,
                 plane=frame.plane,

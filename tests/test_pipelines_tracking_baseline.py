@@ -11,6 +11,7 @@ from smarttrack.protocol.messages import CORONAL
 # The last revision of the per-track estimators (each Track's own arrays, stacked per frame and written back).
 BASELINE = "991f002"
 SPHERES = {"meas_std_mm": 0.15, "accel_low_std_mm_s2": 2.0, "accel_mid_std_mm_s2": 30.0, "nis_model": "best"}
+AFTER_BASELINE = {"unsupported_min_score": False}
 
 
 def _close(v):
@@ -42,11 +43,16 @@ def _candidates(rng, frame, start, velocity):
 def test_stacked_tracker_matches_the_per_track_baseline(baseline, per_measurement):
     start = np.array([[-30.0, 0, -20], [-15, 0, 20], [0, 0, -20], [15, 0, 20], [30, 0, -20]])
     velocity = np.array([[20.0, 0, 0], [0, 0, -15], [-10, 0, 10], [5, 0, 0], [0, 0, 0]])
+    # The rule added after that revision (a coasting device needs a device-like candidate) off: the stack is
+    # what is compared.
     trackers = [
-        mod.Tracker(mod.TrackerSettings(**SPHERES), 5, 1.2, fov_mm=(120.0, 120.0), slice_thickness_mm=5.0)
-        for mod in (baseline, __import__("smarttrack.pipelines.tracking", fromlist=["Tracker"]))
+        mod.Tracker(mod.TrackerSettings(**settings), 5, 1.2, fov_mm=(120.0, 120.0), slice_thickness_mm=5.0)
+        for mod, settings in (
+            (baseline, SPHERES),
+            (__import__("smarttrack.pipelines.tracking", fromlist=["Tracker"]), {**SPHERES, **AFTER_BASELINE}),
+        )
     ]
-    assert isinstance(trackers[1], Tracker) and trackers[1].settings == TrackerSettings(**SPHERES)
+    assert isinstance(trackers[1], Tracker) and trackers[1].settings == TrackerSettings(**SPHERES, **AFTER_BASELINE)
     for t in trackers:
         t.initialize(start, np.ones(5), 0.0)
     rng = np.random.default_rng(4)

@@ -309,3 +309,87 @@ def test_a_tip_that_leaves_the_coronal_slab_is_never_tracking_from_what_that_pla
     # Lost for good: neither the sagittal plane alone nor the coronal one (which sees the shaft) re-finds it.
     first_lost = next(i for i, (state, _) in enumerate(reports) if state == DeviceState.LOST)
     assert all(state == DeviceState.LOST for state, _ in reports[first_lost:])
+
+
+# Five markers in a cross, 20 mm apart, breathing along v: 15 mm sin(2.5 t), 37.5 mm/s at most, reversing
+# every 1.26 s; 8 noise peaks a frame at 2-20 % of a device's score (the PC product's, measured on the paper
+# protocol: 1.6-23 %).
+_CROSS_MM = np.array([[0, 0], [20, 0], [-20, 0], [0, 20], [0, -20]], dtype=float)
+
+
+def _breathing_cross(t):
+    return _CROSS_MM + np.array([0.0, 15.0 * np.sin(2.5 * t)])
+
+
+def _cross_tracker():
+    tracker = Tracker(
+        TrackerSettings(meas_std_mm=0.15, accel_low_std_mm_s2=2.0, accel_mid_std_mm_s2=30.0, nis_model="best"),
+        n_devices=5,
+        pixel_mm=1.25,
+        fov_mm=(240.0, 240.0),
+        slice_thickness_mm=10.0,
+    )
+    rows = np.array([CORONAL.read_dir, CORONAL.phase_dir])
+    tracker.initialize(np.asarray(CORONAL.position_mm) + _breathing_cross(0.0) @ rows, np.ones(5), 0.0)
+    return tracker, rows
+
+
+def _cross_frame(rng, t):
+    noise = rng.uniform(-60.0, 60.0, (8, 2))
+    uv = np.vstack([_breathing_cross(t) + rng.normal(0.0, 0.15, (5, 2)), noise])
+    return uv, np.r_[np.ones(5), rng.uniform(0.02, 0.2, 8)]
+
+
+def _tracking_off(tracker, rows, t, limit_mm=2.0):
+    """How many ``tracking`` devices are farther than ``limit_mm`` from every marker at ``t``."""
+    uv = [rows @ (d.position_mm - np.asarray(CORONAL.position_mm)) for d in tracker.tracks if d.state == "tracking"]
+    return sum(np.linalg.norm(_breathing_cross(t) - p, axis=1).min() > limit_mm for p in uv)
+
+
+@pytest.mark.parametrize("last_frame", [15, 22, 26, 33, 41])
+def test_a_restart_across_a_breathing_reversal_is_never_tracking_off_the_markers(last_frame):
+    """A checkpoint at ``last_frame`` resumed 17 frames (1.7 s) later, as after a server kill; the markers
+    reversed meanwhile. The chaos soak found one ``tracking`` report 19.7 mm off in such a resume: the old
+    velocity's prediction lost three tracks, and a coasting one took a noise peak (the next test)."""
+    import json
+
+    dt_s, gap = 0.1015, 17
+    tracker, rows = _cross_tracker()
+    rng = np.random.default_rng(last_frame)
+    for i in range(1, last_frame + 1):
+        tracker.step(i * dt_s, CORONAL, *_cross_frame(rng, i * dt_s))
+    state = json.loads(json.dumps(tracker.to_dict()))
+    again, _ = _cross_tracker()
+    again.restore(state)
+    start_s = (last_frame + gap) * dt_s
+    again.forget_velocities(start_s)
+    assert all(np.allclose(t.velocity_mm_s, 0.0) for t in again.tracks)
+    assert all(t.time_s == start_s for t in again.tracks)
+    off, events = 0, []
+    for i in range(last_frame + gap, last_frame + gap + 15):
+        events += again.step(i * dt_s, CORONAL, *_cross_frame(rng, i * dt_s))
+        off += _tracking_off(again, rows, i * dt_s)
+    codes = [e.code for e in events]
+    assert off == 0 and codes.count("track_diverged") == 0
+    # Identity argued once, at the first frame (the gap takes in the neighbours), then kept: with the old
+    # velocity the later frames lost and re-found devices, 2-3 resets here.
+    assert codes.count("identity_reset") == 1
+    assert all(t.state == "tracking" for t in again.tracks)  # all five found again within 15 frames
+
+
+def test_a_coasting_device_is_not_brought_back_by_a_noise_peak():
+    tracker, rows = _cross_tracker()
+    rng = np.random.default_rng(0)
+    for i in range(1, 10):
+        tracker.step(i * 0.1, CORONAL, *_cross_frame(rng, i * 0.1))
+    uv, scores = _cross_frame(rng, 1.0)
+    # Device 0 not detected this frame: it coasts.
+    tracker.step(1.0, CORONAL, uv[1:5], scores[1:5])
+    assert tracker.tracks[0].state == DeviceState.COASTING
+    # Next frame a weak peak 1.5 mm from its prediction, and no device: a steady track would take it (a
+    # device that dims), a coasting one must not.
+    pred = rows @ (tracker.tracks[0].position_mm - np.asarray(CORONAL.position_mm)) + np.array([0.0, 1.5])
+    truth = _breathing_cross(1.1)
+    uv = np.vstack([truth[1:], pred[None]])
+    tracker.step(1.1, CORONAL, uv, np.r_[np.ones(4), 0.1])
+    assert tracker.tracks[0].state == DeviceState.COASTING
