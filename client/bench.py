@@ -1,8 +1,8 @@
 """``make bench``: speed and accuracy of the SMART pipeline on simulated streams (prints tables, no asserts).
 
     python -m smarttrack.client.bench [--frames N] [--speed-frames N]
-                                      [--only speed,tracker,mrd,eps,accuracy,kalman,lag,metrics,integrity,crlb,
-                                              mismatch]
+                                      [--only speed,tracker,mrd,eps,accuracy,kalman,lag,metrics,integrity,resume,
+                                              crlb,mismatch]
                                       [--json FILE]
 
 - speed: per-stage p50 / p99 per frame at the paper's protocol (192 matrix, 4 echoes, 2 coils, 12 x 384
@@ -34,6 +34,9 @@
 - integrity (not in the default run): ``--only integrity [--frames 128]``: spheres-linear and spheres-chaos
   with every frame and with every 6th (10x real-time input on a server that keeps one frame in six):
   `tracking` reports > 2 mm off, their p50 / p99 error, silent identity swaps, identity resets.
+- resume (not in the default run): ``--only resume [--scenarios spheres-linear]``: a checkpoint of every other
+  frame 60-102 resumed 9, 17 and 25 frames later, with and without what guards a resume: `tracking` reports > 2 mm
+  off, silent swaps, identity resets per resume (:mod:`smarttrack.client.resume_bench`).
 - crlb (not in the default run): ``--only crlb [--scenarios spheres-stationary] [--crlb-snr 10,20,40]
   [--crlb-figure FILE] [--crlb-floor]``: the detector's per-frame error against the Cramér-Rao bound over SNR
   (:mod:`smarttrack.client.crlb_bench`); ``--crlb-floor``: ``ml_refinement``'s noise-free floor split into
@@ -740,12 +743,13 @@ def bench_integrity(n_frames: int, rates: list[int], scenarios: list[str]) -> li
     from smarttrack.pipelines.result import pose_frame
     from smarttrack.simulation.scenarios import make_scenario
 
+    chains = {case.scenario: case.chain for case in load_cases()}
     rows = []
     for name in scenarios:
         sc = make_scenario(name, n_frames=n_frames, seed=1)
         lines = [line for _, line in sc.lines()]
         for rate in rates:
-            pipe = Pipeline(_chain("spheres"))
+            pipe = Pipeline(_chain(chains.get(name, "spheres")))  # each scenario through its accuracy chain
             poses, codes = [], []
             for frame, res in replay_lines(pipe, sc.header, lines, every=rate):
                 poses.append(pose_record(pose_frame(frame, res)))
@@ -997,6 +1001,11 @@ def main(argv: list[str] | None = None) -> int:
             "(mm, error of `tracking` reports to the nearest true device; silent = id moved to another device "
             "without identity_reset)"
         )
+    if "resume" in sections:
+        from . import resume_bench
+
+        report["resume"] = resume_bench.bench_resume(*([args.scenarios.split(",")[0]] if args.scenarios else []))
+        resume_bench.print_resume(report["resume"])
     if "crlb" in sections:
         from . import crlb_bench
 

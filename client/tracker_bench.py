@@ -29,6 +29,10 @@ import numpy as np
 
 _BASELINE_PACKAGE = "_smarttrack_tracker_baseline"
 
+# Parameters added since the baseline (991f002) that change what the tracker does, at the values that do
+# what it did, so that a comparison tells the same arithmetic faster from different behaviour.
+AS_BEFORE = {"unsupported_min_score": 0.0, "resume_velocity_max_gap_s": math.inf}
+
 # Five spheres moving, and in chaos (losses, jumps), and the needle: what the shipped chains' trackers see.
 SCENARIOS = (("spheres-linear", "spheres"), ("spheres-chaos", "spheres"), ("needle-straight", "needle"))
 
@@ -88,6 +92,10 @@ def tracker_stages(header: Any, chain: str, baseline: Any) -> tuple:
     new = next(s for s in pipe.stages if s.name == "tracker")
     cls = baseline.TrackerStage
     names = {f.name for f in dataclasses.fields(cls.Params)}
+    as_before = {k: v for k, v in AS_BEFORE.items() if k not in names}
+    if as_before:
+        new.params = dataclasses.replace(new.params, **as_before)
+        new.configure(pipe.ctx)
     old = cls(cls.Params(**{k: v for k, v in dataclasses.asdict(new.params).items() if k in names}))
     old.configure(pipe.ctx)
     return pipe, new, old

@@ -205,10 +205,10 @@ class TrackerSettings:
     gate_min_mm: float = param(2.0, "candidates this close to the prediction always pass the gate (mm)")
     max_coast_frames: int = param(2, "frames without a measurement before a device is lost")
     reacquire_min_score: float = param(0.25, "re-acquisition needs this fraction of the reference PC score")
-    unsupported_min_score: bool = param(
-        True,
-        "a coasting, re-acquired or resumed device is supported only by a candidate of reacquire_min_score "
-        "(a noise peak in its wide gate is not it; off: any gated candidate, as before)",
+    unsupported_min_score: float = param(
+        0.1,
+        "a coasting, re-acquired or resumed device is supported only by a candidate of this fraction of the "
+        "reference PC score (spheres-chaos: noise peaks p90 0.08, devices back from coasting >= 0.22; 0: any)",
     )
     min_separation_mm: float = param(4.0, "a re-acquired device starts at least this far from the others (mm)")
     score_memory: float = param(0.9, "weight of the past in the running reference PC score, in [0, 1)")
@@ -272,6 +272,11 @@ class TrackerSettings:
             check(getattr(self, key) > 0, key, f"must be positive, got {getattr(self, key)}")
         for key in ("gate_min_mm", "max_coast_frames", "reacquire_min_score", "min_separation_mm"):
             check(getattr(self, key) >= 0, key, f"must be >= 0, got {getattr(self, key)}")
+        check(
+            0 <= self.unsupported_min_score <= 1,
+            "unsupported_min_score",
+            f"must be in [0, 1], got {self.unsupported_min_score}",
+        )
         check(0 <= self.score_memory < 1, "score_memory", f"must be in [0, 1), got {self.score_memory}")
         for key in ("max_speed_mm_s", "max_accel_mm_s2", "identity_margin"):
             check(getattr(self, key) > 0, key, f"must be positive, got {getattr(self, key)}")
@@ -1245,11 +1250,13 @@ class Tracker:
             gated = ((maha <= cfg.gate_sigma) | close) & self._reachable(live, cand, geometry, time_s, index)
             gated &= self._in_slab(live, x_live[:, :3], geometry, events)[:, None]
             # A track the last frame did not support (coasting, re-acquired, resumed after a gap) has a gate
-            # wide enough to take in the PC's noise peaks (2-20 % of a device's score): like re-acquisition,
-            # only a device-like candidate brings it back.
+            # wide enough to take in the PC's noise peaks (median 4 %, p99 13 % of the reference score on
+            # spheres-chaos): only a candidate above most of them brings it back. A steady track takes any
+            # (a device that dims).
             steady = np.fromiter((t.state == DeviceState.TRACKING for t in live), bool, len(live))
-            if cfg.unsupported_min_score and not steady.all():
-                gated &= steady[:, None] | device_like[None, :]
+            if cfg.unsupported_min_score > 0 and not steady.all():
+                strong = scores >= cfg.unsupported_min_score * self.reference_score
+                gated &= steady[:, None] | strong[None, :]
             pairs = assign(cost, gated)
             ambiguous = self.ambiguous(nll, gated, pairs, device_like)
             self._update(live, index, pairs, innov, scores, h)

@@ -202,3 +202,22 @@ def test_a_checkpoint_of_another_motion_model_is_refused_not_run(tmp_path, templ
     codes = [e.code for f in frames[10:14] for e in second.process(f).events]
     assert codes[:2] == ["checkpoint_failed", "tracking_initialized"]
     assert "stage_failed" not in codes
+
+
+@pytest.mark.slow  # the paper protocol's templates, 89 frames and four resumes
+def test_a_resume_after_a_restart_gap_is_never_tracking_off_nor_swapped(template_cache):
+    """The chaos soak's failure, end to end: checkpoints of spheres-linear frames 86 and 88 resumed 1.7 s
+    later (17 frames, a kill's gap), through the spheres chain. Without the guards of a resume (velocities
+    forgotten over the gap, no weak peak for an unsupported track) the same resumes went wrong."""
+    from smarttrack.client.resume_bench import VARIANTS, bench_resume
+
+    rows = bench_resume(
+        checkpoints=range(86, 89, 2),
+        gaps=(17,),
+        variants={k: VARIANTS[k] for k in ("shipped", "neither (before)")},
+        cache_dir=template_cache,
+    )
+    shipped, before = rows
+    assert shipped["tracking_off"] == 0 and shipped["silent_swaps"] == 0, shipped
+    assert shipped["resets_max"] == 1 and shipped["tracking_reports"] > 100, shipped  # argued once, then kept
+    assert before["tracking_off"] + before["silent_swaps"] > 0, before  # the case tells the two apart

@@ -11,7 +11,8 @@ from smarttrack.protocol.messages import CORONAL
 # The last revision of the per-track estimators (each Track's own arrays, stacked per frame and written back).
 BASELINE = "991f002"
 SPHERES = {"meas_std_mm": 0.15, "accel_low_std_mm_s2": 2.0, "accel_mid_std_mm_s2": 30.0, "nis_model": "best"}
-AFTER_BASELINE = {"unsupported_min_score": False}
+# The tracker's settings added since, at what the baseline did.
+AFTER_BASELINE = {k: v for k, v in tracker_bench.AS_BEFORE.items() if k in TrackerSettings.__dataclass_fields__}
 
 
 def _close(v):

@@ -386,10 +386,10 @@ def test_a_coasting_device_is_not_brought_back_by_a_noise_peak():
     # Device 0 not detected this frame: it coasts.
     tracker.step(1.0, CORONAL, uv[1:5], scores[1:5])
     assert tracker.tracks[0].state == DeviceState.COASTING
-    # Next frame a weak peak 1.5 mm from its prediction, and no device: a steady track would take it (a
-    # device that dims), a coasting one must not.
+    # Next frame a weak peak (5 % of the reference score, a typical PC noise peak) 1.5 mm from its prediction,
+    # and no device: a steady track would take it (a device that dims), a coasting one must not.
     pred = rows @ (tracker.tracks[0].position_mm - np.asarray(CORONAL.position_mm)) + np.array([0.0, 1.5])
     truth = _breathing_cross(1.1)
     uv = np.vstack([truth[1:], pred[None]])
-    tracker.step(1.1, CORONAL, uv, np.r_[np.ones(4), 0.1])
+    tracker.step(1.1, CORONAL, uv, np.r_[np.ones(4), 0.05])
     assert tracker.tracks[0].state == DeviceState.COASTING
