@@ -14,8 +14,8 @@ Each attack gets a fresh server (a child process on a free loopback port) so the
 
 For each: RSS of the server before, after (once it settled) and at peak (sampled every 50 ms), whether it is
 still alive and answers a status query, and the events it published (code: count). With ``--healthy`` a
-scanner of its own Zenoh session streams the paper protocol in real time through the attack, and the
-longest gap between its poses is printed. Figures from a loaded machine are indicative.
+scanner of its own process and Zenoh session streams the paper protocol in real time through the attack, and
+the longest gap between its poses is printed. Figures from a loaded machine are indicative.
 """
 
 from __future__ import annotations
@@ -312,6 +312,12 @@ def attack_measurements(
     }
 
 
+def max_gap_ms(arrivals: list[float], t0: float, t1: float) -> float:
+    """The longest time without a pose between ``t0`` and ``t1`` (monotonic s), edges included."""
+    times = [t0] + [t for t in arrivals if t0 <= t <= t1] + [t1]
+    return max(b - a for a, b in zip(times, times[1:], strict=False)) * 1e3
+
+
 class HealthyScanner:
     """A scanner of its own Zenoh session streaming the paper protocol in real time through an attack, and the
     arrival times of its poses (the longest gap between two is what a navigation client would see)."""
@@ -350,9 +356,7 @@ class HealthyScanner:
         self.streamer.stream(looped(self.source, None), rate=1.0, stop=self._stop)
 
     def max_gap_ms(self, t0: float, t1: float) -> float:
-        """The longest time without a pose between ``t0`` and ``t1`` (monotonic s), edges included."""
-        times = [t0] + [t for t in self.arrivals if t0 <= t <= t1] + [t1]
-        return max(b - a for a, b in zip(times, times[1:], strict=False)) * 1e3
+        return max_gap_ms(self.arrivals, t0, t1)
 
     def close(self) -> None:
         self._stop.set()
@@ -362,15 +366,69 @@ class HealthyScanner:
         self.client.close()
 
 
+class HealthyProcess:
+    """:class:`HealthyScanner` in a process of its own (``python -m smarttrack.client.attack_bench --healthy-child
+    ENDPOINT``), so that the attacker's work in this process (encoding a 590 KB header, building 16 MiB lines,
+    streaming at 4x) does not hold up the healthy scanner's sends and receipts through the GIL: the gaps are
+    then the server's. Arrival times are ``time.monotonic()``, one clock for every process of the host."""
+
+    def __init__(self, endpoint: str):
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "smarttrack.client.attack_bench", "--healthy-child", endpoint],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        self.arrivals: list[float] = []
+
+    def start(self, timeout_s: float = 90.0) -> bool:
+        """True once the child's scanner is served and streaming (its first line on stdout)."""
+        assert self.proc.stdout is not None
+        ready: list[str] = []
+        stdout = self.proc.stdout
+        reader = threading.Thread(target=lambda: ready.append(stdout.readline()), daemon=True)
+        reader.start()
+        reader.join(timeout_s)
+        return bool(ready) and ready[0].strip() == "ready"
+
+    def stop(self) -> list[float]:
+        """Stop the child's stream (stdin closed) and read its poses' arrival times."""
+        out, _ = self.proc.communicate(input="", timeout=30.0)  # closes its stdin
+        self.arrivals = json.loads(out.strip().splitlines()[-1]) if out.strip() else []
+        return self.arrivals
+
+    def max_gap_ms(self, t0: float, t1: float) -> float:
+        return max_gap_ms(self.arrivals, t0, t1)
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self.stop()
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+
+def healthy_child(endpoint: str) -> int:
+    """The child of :class:`HealthyProcess`: stream until stdin closes, then print the arrival times (JSON)."""
+    healthy = HealthyScanner(endpoint)
+    ok = healthy.start()
+    print("ready" if ok else "not served", flush=True)
+    sys.stdin.read()  # until the parent closes it
+    healthy.close()
+    print(json.dumps(healthy.arrivals), flush=True)
+    return 0 if ok else 1
+
+
 def run_attack(name: str, args: argparse.Namespace, log_dir: Path) -> AttackResult:
     server = Server(args.config, args.cache_dir, list(args.server_args), log_dir, name)
-    client = healthy = None
+    client: Client | None = None
+    healthy: HealthyProcess | None = None
     try:
         server.wait_ready()
         client = Client(server.endpoint)
         time.sleep(0.5)
         if args.healthy:
-            healthy = HealthyScanner(server.endpoint)
+            healthy = HealthyProcess(server.endpoint)
             if not healthy.start():
                 raise RuntimeError("the healthy scanner's session did not start")
         result = AttackResult(name, rss_before_mib=rss_mib(server.proc.pid))
@@ -388,6 +446,7 @@ def run_attack(name: str, args: argparse.Namespace, log_dir: Path) -> AttackResu
             result.notes = attack_measurements(client, server, args.measurements, args.frames)
         if healthy is not None:
             t1 = time.monotonic()
+            healthy.stop()
             result.notes["healthy_poses"] = len([t for t in healthy.arrivals if t0 <= t <= t1])
             result.notes["healthy_max_pose_gap_ms"] = round(healthy.max_gap_ms(t0, t1))
         result.rss_after_mib = _settle(server.proc.pid)
@@ -426,6 +485,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--healthy-child"] and len(argv) == 2:
+        return healthy_child(argv[1])
     args = build_parser().parse_args(argv)
     names = [n.strip() for n in args.only.split(",") if n.strip()]
     unknown = sorted(set(names) - {*ATTACKS, BASELINE})

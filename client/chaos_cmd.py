@@ -719,7 +719,7 @@ def tracking_integrity(rec: ChaosRecord) -> dict[str, Any]:
     planar = len(src.header.planes) == 1
     resets = sorted(r.received_ns for r in rec.events if r.message.code == "identity_reset")
     n_tracking = n_off = 0
-    worst_off = 0.0
+    worst_mm = 0.0  # of every tracking report, off or not
     off_examples: list[dict[str, Any]] = []
     changes: list[dict[str, Any]] = []
     owner: dict[str, dict[int, int]] = {}  # uid -> true device -> track id
@@ -736,9 +736,9 @@ def tracking_integrity(rec: ChaosRecord) -> dict[str, Any]:
                 continue
             n_tracking += 1
             off = float(np.linalg.norm(truth - xy, axis=-1).min())
+            worst_mm = max(worst_mm, off)
             if off > TRACKING_OFF_MM:
                 n_off += 1
-                worst_off = max(worst_off, off)
                 if len(off_examples) < 10:
                     off_examples.append({"uid": p.measurement_uid, "frame": p.frame, "id": d.id, "off_mm": off})
         if not devs:
@@ -772,7 +772,7 @@ def tracking_integrity(rec: ChaosRecord) -> dict[str, Any]:
     return {
         "tracking_reports": n_tracking,
         "tracking_off_2mm": n_off,
-        "tracking_off_max_mm": worst_off,
+        "tracking_max_mm": worst_mm,
         "tracking_off_examples": off_examples,
         "identity_changes": len(changes),
         "identity_changes_silent": len(silent),
@@ -841,8 +841,15 @@ def pose_gaps(rec: ChaosRecord, top: int = 5) -> dict[str, Any]:
 
 
 def header_to_pose_s(rec: ChaosRecord) -> dict[str, list[float | None]]:
-    """Per header sent, by why: s until the first pose of a frame whose lines all went out after it (None: none)."""
+    """Per header sent, by why: s until the first pose of a frame whose lines all went out after it (None: none).
+
+    A TE change sent before the first pose of its measurement (the fault fell on a new measurement's first
+    frames, its pipeline still configuring) is ``te_change_at_start``: its pose waits for that configure.
+    """
     poses = sorted(rec.poses, key=lambda r: r.received_ns)
+    first_pose_ns: dict[str, int] = {}
+    for r in poses:
+        first_pose_ns.setdefault(r.message.measurement_uid, r.received_ns)
     out: dict[str, list[float | None]] = {}
     for h in rec.headers:
         first = next(
@@ -858,7 +865,10 @@ def header_to_pose_s(rec: ChaosRecord) -> dict[str, list[float | None]]:
         # A header of the last moments has no frame after it: not a figure.
         if first is None and h["time_ns"] > rec.ended_ns - 5e9:
             continue
-        out.setdefault(h["why"], []).append(None if first is None else (first - h["time_ns"]) / 1e9)
+        why = h["why"]
+        if why == "te_change" and first_pose_ns.get(h["uid"], h["time_ns"]) >= h["time_ns"]:
+            why = "te_change_at_start"
+        out.setdefault(why, []).append(None if first is None else (first - h["time_ns"]) / 1e9)
     return out
 
 
@@ -981,7 +991,7 @@ def format_chaos(report: dict[str, Any]) -> str:
         f"frames: {report['frames']['posed']}/{report['frames']['sent']} posed, "
         f"{report['frames']['measurements']} measurements",
         f"tracking reports > {TRACKING_OFF_MM:g} mm from a true device: {it['tracking_off_2mm']} of "
-        f"{it['tracking_reports']} (worst {it['tracking_off_max_mm']:.1f} mm)",
+        f"{it['tracking_reports']} (the worst {it['tracking_max_mm']:.2f} mm)",
         f"identity changes without identity_reset: {it['identity_changes_silent']} in "
         f"{it['frames_with_silent_identity_changes']} frames (of {it['identity_changes']}; "
         f"{it['identity_reset_events']} identity_reset events)",

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from enum import IntEnum
 
 import numpy as np
@@ -79,6 +79,10 @@ CORONAL = PlaneGeometry((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, 1.0), (0.0,
 SAGITTAL = PlaneGeometry((0.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0), (1.0, 0.0, 0.0))
 
 
+# SequenceHeader fields that do not change a template (reconstruction_hash).
+_NOT_RECONSTRUCTION = frozenset({"measurement_uid", "n_coils", "planes"})
+
+
 @dataclass(frozen=True)
 class SequenceHeader:
     """Everything needed to reconstruct a measurement; published once, kept for late joiners.
@@ -141,13 +145,20 @@ class SequenceHeader:
         return (self.fov_mm[0] / self.matrix[0], self.fov_mm[1] / self.matrix[1])
 
     def reconstruction_hash(self) -> str:
-        """Hash of every field a template depends on (not the uid, coils or plane positions)."""
-        d = asdict(self)
-        for k in ("measurement_uid", "n_coils", "planes"):
-            d.pop(k)
-        d["plane_orientations"] = [(p.read_dir, p.phase_dir, p.slice_dir) for p in self.planes]
-        blob = json.dumps(d, sort_keys=True, default=float).encode()
-        return hashlib.sha256(blob).hexdigest()[:16]
+        """Hash of every field a template depends on (not the uid, coils or plane positions).
+
+        Computed once per header: at the protocol's 65536 profiles it took 120 ms (a deep copy of the angles
+        by ``asdict``), on the thread that dispatches every scanner's messages. The fields other than
+        ``planes`` are scalars and tuples, so a shallow dict gives the same JSON, hence the same hash.
+        """
+        cached = self.__dict__.get("_reconstruction_hash")
+        if cached is None:
+            d = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in _NOT_RECONSTRUCTION}
+            d["plane_orientations"] = [(p.read_dir, p.phase_dir, p.slice_dir) for p in self.planes]
+            blob = json.dumps(d, sort_keys=True, default=float).encode()
+            cached = hashlib.sha256(blob).hexdigest()[:16]
+            self.__dict__["_reconstruction_hash"] = cached  # frozen: no field can change after this
+        return cached
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from server_helpers import REPO, synthetic_lines
 
-from smarttrack.client.chaos_cmd import ChaosPlan, fault_schedule, frame_faults
+from smarttrack.client.chaos_cmd import ChaosPlan, fault_schedule, frame_faults, header_to_pose_s
 from smarttrack.protocol.messages import AcqFlag
 from smarttrack.simulation.sequence import small_header
 
@@ -50,6 +50,32 @@ def test_chaos_frame_faults_account_for_every_line():
 
 @pytest.mark.zenoh
 @pytest.mark.slow
+def test_a_te_change_before_its_measurements_first_pose_is_told_apart():
+    """A TE change that falls on a new measurement's first frames waits for that measurement's configure, not
+    for a bridge: the report names it ``te_change_at_start``, so the TE-change figure is the bridge's."""
+    from types import SimpleNamespace
+
+    s = 1_000_000_000
+
+    def pose(frame, t_s):
+        return SimpleNamespace(message=SimpleNamespace(measurement_uid="m1", plane=0, frame=frame), received_ns=t_s * s)
+
+    rec = SimpleNamespace(
+        headers=[
+            {"uid": "m1", "why": "new_measurement", "time_ns": 0},
+            {"uid": "m1", "why": "te_change", "time_ns": int(0.05 * s)},  # configure still running
+            {"uid": "m1", "why": "te_change", "time_ns": 3 * s},  # while it streams
+        ],
+        poses=[pose(0, 1.5), pose(1, 1.6), pose(30, 3.2)],
+        last_sent_ns={("m1", 0, 0): int(0.2 * s), ("m1", 0, 1): int(0.3 * s), ("m1", 0, 30): int(3.1 * s)},
+        ended_ns=60 * s,
+    )
+    out = header_to_pose_s(rec)
+    assert out["new_measurement"] == [1.5]
+    assert out["te_change_at_start"] == [pytest.approx(1.45)]
+    assert out["te_change"] == [pytest.approx(0.2)]
+
+
 def test_chaos_soak_short_dense_run_reports_consistent_accounting(tmp_path, small_stream, streams_dir, warm_cache):
     # The session's stream and templates (spheres-linear on the small protocol, seed 0, kept in the streams
     # folder): the run's seconds go to the faults, not to simulating what other tests simulate too.
