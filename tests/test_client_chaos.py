@@ -48,8 +48,6 @@ def test_chaos_frame_faults_account_for_every_line():
     assert all(v > 0 for v in seen.values())
 
 
-@pytest.mark.zenoh
-@pytest.mark.slow
 def test_a_te_change_before_its_measurements_first_pose_is_told_apart():
     """A TE change that falls on a new measurement's first frames waits for that measurement's configure, not
     for a bridge: the report names it ``te_change_at_start``, so the TE-change figure is the bridge's."""
@@ -76,6 +74,8 @@ def test_a_te_change_before_its_measurements_first_pose_is_told_apart():
     assert out["te_change"] == [pytest.approx(0.2)]
 
 
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_chaos_soak_short_dense_run_reports_consistent_accounting(tmp_path, small_stream, streams_dir, warm_cache):
     # The session's stream and templates (spheres-linear on the small protocol, seed 0, kept in the streams
     # folder): the run's seconds go to the faults, not to simulating what other tests simulate too.
