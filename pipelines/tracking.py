@@ -1253,10 +1253,11 @@ class Tracker:
             # wide enough to take in the PC's noise peaks (median 4 %, p99 13 % of the reference score on
             # spheres-chaos): only a candidate above most of them brings it back. A steady track takes any
             # (a device that dims).
-            steady = np.fromiter((t.state == DeviceState.TRACKING for t in live), bool, len(live))
-            if cfg.unsupported_min_score > 0 and not steady.all():
-                strong = scores >= cfg.unsupported_min_score * self.reference_score
-                gated &= steady[:, None] | strong[None, :]
+            if cfg.unsupported_min_score > 0:
+                steady = np.fromiter((t.state == DeviceState.TRACKING for t in live), bool, len(live))
+                if not steady.all():
+                    strong = scores >= cfg.unsupported_min_score * self.reference_score
+                    gated &= steady[:, None] | strong[None, :]
             pairs = assign(cost, gated)
             ambiguous = self.ambiguous(nll, gated, pairs, device_like)
             self._update(live, index, pairs, innov, scores, h)
@@ -1402,10 +1403,11 @@ class Tracker:
         one take a noise peak (pipelines/README.md, "Resuming after a restart")."""
         bank = self._bank()
         var = self.settings.init_vel_std_mm_s**2
-        rows = [i for i, t in enumerate(self.tracks) if t.state != DeviceState.LOST]
-        if not rows:
+        live = [t for t in self.tracks if t.state != DeviceState.LOST]
+        if not live:
             return
-        gap_s = np.array([max(float(time_s) - self.tracks[i].time_s, 0.0) for i in rows])
+        rows = [t.kf.row for t in live]  # each track's row of the bank
+        gap_s = np.array([max(float(time_s) - t.time_s, 0.0) for t in live])
         eye = np.eye(3)
         for xs, ps in ((bank.xs, bank.ps), (bank.good_xs, bank.good_ps)):
             x, p = xs[rows], ps[rows]  # (R, M, 6), (R, M, 6, 6) copies
@@ -1417,8 +1419,7 @@ class Tracker:
             xs[rows], ps[rows] = x, p
         bank.good_x[rows, 3:] = 0.0
         bank.set(slice(None), bank.xs, bank.ps, cov=True)
-        for i in rows:
-            t = self.tracks[i]
+        for t in live:
             t.time_s = float(time_s)
             t.n_updates = 0  # the acceleration check starts again, as for a new track
             t.nis.clear()
