@@ -30,6 +30,10 @@ VARIANTS: dict[str, dict[str, dict[str, Any]]] = {
     "cancellation": {"peak_refinement": {"method": "cancellation"}},
     # The ML fit's low-k cut doubled: what a B0 gradient moves of the background's and the template's low k.
     "k >= 0.08": {"ml_refinement": {"background_k_min": [0.08]}},
+    # The background field at the devices as the shipped chain estimates it (pipelines/off_resonance.py): off,
+    # and with each device's frequency modelled within the readout too.
+    "field off": {"ml_refinement": {"off_resonance": "none"}},
+    "field + readout": {"ml_refinement": {"off_resonance": "field+readout"}},
 }
 MATCHED = "matched"  # the template simulated for the true property (where the template has a parameter for it)
 MATCHED_ECHOES = "matched, 2-4"  # that template and the product of echoes 2-4

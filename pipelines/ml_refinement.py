@@ -47,6 +47,7 @@ from .crlb import template_spread
 from .frame import Frame
 from .incremental import LineState
 from .noise import estimate_noise_sigma, margin_power, sigma_from_power
+from .off_resonance import FieldGradient, off_resonance_hz, template_k_gradient
 from .patterns import Pattern
 from .peaks import Candidates
 from .registry import ChainContext, Stage, check, event, param, register_stage
@@ -64,6 +65,9 @@ __all__ = [
 ]
 
 _TWO_PI = 2 * np.pi
+# off_resonance: a pattern's model is rebuilt when the gradient estimate moved by more than this fraction of
+# it (half the gradient in the template left 0.010 of the 0.0089 mm floor, pipelines/README.md)
+_FIELD_TOLERANCE = 0.1
 _FRAMES_KEPT = 8  # frames whose lines noise_estimation holds at once (a frame's lines, then the next's)
 
 
@@ -92,6 +96,9 @@ class LikelihoodModel:
         ``W_e Cov_e(k)`` (:func:`~smarttrack.pipelines.crlb.template_spread`).
     shared_k : bool
         Every echo samples the same k (one echo group): the phase ramps are computed once.
+    readout_time_s : (E, N) float32 or None
+        Each sample's time from its echo's k = 0 (negative before it; reversed echoes run backwards): where
+        a device's off-resonance turns into phase within the readout. None: off-resonance not modelled.
     """
 
     template: np.ndarray
@@ -103,11 +110,18 @@ class LikelihoodModel:
     conj_template_factors: np.ndarray
     spread: np.ndarray
     shared_k: bool
+    readout_time_s: np.ndarray | None = None
 
 
-def likelihood_model(template: np.ndarray, k: np.ndarray, keep: np.ndarray | None = None) -> LikelihoodModel:
+def likelihood_model(
+    template: np.ndarray,
+    k: np.ndarray,
+    keep: np.ndarray | None = None,
+    readout_time_s: np.ndarray | None = None,
+) -> LikelihoodModel:
     """The :class:`LikelihoodModel` of template samples ``(E, ...)`` at k ``(E, ..., 2)``; ``keep`` (E, ...) bool
-    marks the samples the likelihood uses (None: all)."""
+    marks the samples the likelihood uses (None: all); ``readout_time_s`` (E, ...) each sample's time from its
+    echo's k = 0, for the devices' off-resonance (None: not modelled)."""
     n_e = template.shape[0]
     t = np.asarray(template, dtype=np.complex64).reshape(n_e, -1)
     kk = np.asarray(k, dtype=np.float64).reshape(n_e, -1, 2)
@@ -130,6 +144,7 @@ def likelihood_model(template: np.ndarray, k: np.ndarray, keep: np.ndarray | Non
         conj_template_factors=(np.conj(t)[:, None] * with_one).astype(np.complex64),
         spread=template_spread(t, kk),
         shared_k=bool(np.all(kk == kk[:1])),
+        readout_time_s=None if readout_time_s is None else np.asarray(readout_time_s, np.float32).reshape(n_e, -1),
     )
 
 
@@ -140,19 +155,28 @@ class MlFit:
     ``positions_px`` (D, 2) float64 (read, phase) pixels from the FOV centre; ``amplitudes`` (E, C, D) complex128;
     ``fisher_px`` (D, 2, 2) float64, pixels^-2 (with the ``sigma`` given: in units of it squared when 1);
     ``log_lr`` (D,) float64 ``sum_ec |a_ecd|^2 W_e / sigma_c^2``: the log likelihood ratio of each device against
-    its absence (twice it is chi-square with ``2 E C`` degrees of freedom where there is none).
+    its absence (twice it is chi-square with ``2 E C`` degrees of freedom where there is none);
+    ``off_resonance_hz`` (D,) float64 each device's off-resonance from its amplitudes (None: no echo times given).
     """
 
     positions_px: np.ndarray
     amplitudes: np.ndarray
     fisher_px: np.ndarray
     log_lr: np.ndarray
+    off_resonance_hz: np.ndarray | None = None
 
 
-def _ramps(model: LikelihoodModel, pos: np.ndarray) -> np.ndarray:
-    """(E or 1, D, N) complex64 ``exp(-2 pi i k . r_d)``."""
-    k = model.k[:1] if model.shared_k else model.k
-    phase = (k @ (-_TWO_PI * pos.T).astype(np.float32)).transpose(0, 2, 1)  # (E or 1, D, N) rad
+def _ramps(model: LikelihoodModel, pos: np.ndarray, freq_hz: np.ndarray | None = None) -> np.ndarray:
+    """(E or 1, D, N) complex64 ``exp(-2 pi i (k . r_d + f_d t))``: each device's shift, and with ``freq_hz``
+    (D,) its off-resonance over the samples' readout times (then always one ramp per echo)."""
+    shared = model.shared_k and freq_hz is None
+    k = model.k[:1] if shared else model.k
+    phase = k @ (-_TWO_PI * pos.T).astype(np.float32)  # (E or 1, N, D) rad
+    if freq_hz is not None:
+        if model.readout_time_s is None:
+            raise ValueError("the model has no readout times: build it with readout_time_s to model off-resonance")
+        phase = phase + model.readout_time_s[:, :, None] * (-_TWO_PI * freq_hz).astype(np.float32)
+    phase = phase.transpose(0, 2, 1)  # (E or 1, D, N)
     out = np.empty(phase.shape, np.complex64)
     out.real = np.cos(phase)  # float32 cos and sin: several times cheaper than a complex exp
     out.imag = np.sin(phase)
@@ -191,6 +215,7 @@ def _evaluate(
     scale: np.ndarray,
     sigma: np.ndarray,
     newton: bool,
+    freq_hz: np.ndarray | None = None,
 ):
     """Joint amplitudes, the joint concentrated log likelihood, each device's gradient and Hessian at ``pos``
     (``newton`` False: the Hessian is minus the Fisher information, Gauss-Newton / Fisher scoring, which
@@ -200,16 +225,18 @@ def _evaluate(
     ``R_d``: the data's (``correlands``, :func:`_data_correlands`) and the template weights' ``|T_e|^2
     [1, factors]`` against each device pair's ``conj(R_i) R_j`` (the Gram matrix and the model's part of
     the residual's correlations; the diagonal is the pattern's constant ``energy`` and ``moments``). The
-    residual ``s - sum_d a_d b_d`` itself is never formed.
+    residual ``s - sum_d a_d b_d`` itself is never formed. With ``freq_hz`` (D,) each device's ramp carries
+    its off-resonance within the readout; the derivative weights in ``k`` are unchanged by it.
     """
     n_f = 5 if newton else 2
     n_e, n = model.template.shape
     n_d = pos.shape[0]
     i, j, idx = _pair_index(n_d)
-    ramps = _ramps(model, pos)  # (Ek, D, N), Ek = 1 (shared k) or E
+    ramps = _ramps(model, pos, freq_hz)  # (Ek, D, N), Ek = 1 (shared k) or E
+    shared = model.shared_k and freq_hz is None  # one ramp serves every echo
     conj_r = np.conj(ramps)
     pairs = conj_r[:, i] * ramps[:, j]  # (Ek, n_pairs, N): conj(R_i) R_j
-    if model.shared_k:
+    if shared:
         # One product for every echo: (E * C * (1 + n_f), N) @ (N, D).
         dc = (correlands.reshape(-1, n) @ conj_r[0].T).reshape(n_e, n_c, 1 + n_f, n_d)
     else:
@@ -221,7 +248,7 @@ def _evaluate(
     h[:, :, idx, idx] = diag[:, :, None]
     if n_d > 1:
         w = model.weights[:, : 1 + n_f]  # (E, 1 + n_f, N) complex64
-        if model.shared_k:
+        if shared:
             hp = (w.reshape(-1, n) @ pairs[0].T).reshape(n_e, 1 + n_f, -1)
         else:
             hp = w @ pairs.transpose(0, 2, 1)
@@ -267,6 +294,8 @@ def refine_ml(
     n_iter: int = 3,
     max_step_px: float = 0.5,
     newton: bool = False,
+    echo_times_s: np.ndarray | None = None,
+    readout_off_resonance: bool = False,
 ) -> MlFit:
     """Joint ML positions of ``D`` devices near ``start_px``: Newton steps with the amplitudes solved (module doc).
 
@@ -288,6 +317,12 @@ def refine_ml(
     newton : bool
         Steps with the exact Hessian; False (default): Gauss-Newton, minus the Fisher information (measured:
         as accurate from a PC peak, and cheaper).
+    echo_times_s : (E,) float, optional
+        The echoes' TE: each device's off-resonance is estimated from its amplitudes' phase across the echoes
+        (:func:`~smarttrack.pipelines.off_resonance.off_resonance_hz`), :attr:`MlFit.off_resonance_hz`.
+    readout_off_resonance : bool
+        With ``echo_times_s`` and the model's ``readout_time_s``: the estimate after each evaluation is
+        modelled within the readout at the next (each device's ramp carries it).
 
     Returns
     -------
@@ -311,14 +346,21 @@ def refine_ml(
     best_amps = np.zeros((n_e, n_c, n_d), complex)
     step = np.zeros_like(pos)
     correlands = _data_correlands(model, s, 5 if newton else 2)
+    te = None if echo_times_s is None else np.asarray(echo_times_s, dtype=np.float64).reshape(n_e)
+    in_readout = readout_off_resonance and te is not None
+    if in_readout and model.readout_time_s is None:
+        raise ValueError("readout_off_resonance needs a model built with readout_time_s")
+    freq = None  # in the readout: the devices' off-resonance (Hz) from the first evaluation on
     for it in range(n_iter + 1):
-        amps, f, grad, hess = _evaluate(model, correlands, n_c, pos, scale, sig, newton)
+        amps, f, grad, hess = _evaluate(model, correlands, n_c, pos, scale, sig, newton, freq)
         if f < best_f:
             # The last steps lowered the likelihood: go back halfway (and never return worse than the best).
             step = step / 2
             pos = best_pos + step
             continue
         best_pos, best_f, best_amps = pos, f, amps
+        if in_readout and te is not None:
+            freq = off_resonance_hz(amps, te)
         if it == n_iter:
             break
         tr = hess[:, 0, 0] + hess[:, 1, 1]
@@ -338,7 +380,7 @@ def refine_ml(
         pos = best_pos + step
     fisher = _fisher(model, best_amps, sig)
     log_lr = np.einsum("ecd,e->d", np.abs(best_amps) ** 2 / sig[None, :, None] ** 2, model.energy)
-    return MlFit(best_pos, best_amps, fisher, log_lr)
+    return MlFit(best_pos, best_amps, fisher, log_lr, None if te is None else off_resonance_hz(best_amps, te))
 
 
 def subtract_reference_background(
@@ -529,6 +571,8 @@ class MlRefinement(Stage):
         "candidates_cov_mm2",
         "ml_log_lr",
         "ml_background_scale",
+        "ml_off_resonance_hz",
+        "ml_field_gradient_hz_per_mm",
     )
 
     @dataclass(frozen=True)
@@ -549,6 +593,14 @@ class MlRefinement(Stage):
             "peaks), is subtracted from the echoes used as their background: the undephased echo 1 "
             "(subtract_reference_background); -1: none",
         )
+        off_resonance: str = param(
+            "field",
+            "the background field the template leaves out (off_resonance.py): 'field' estimates each device's "
+            "frequency from its amplitudes' phase across the echoes, fits the in-plane gradient across the devices "
+            "over the frames and moves the template in k by it; 'field+readout' also models each device's frequency "
+            "within the readout; 'none'",
+        )
+        field_memory: float = param(0.98, "off_resonance 'field': weight of the earlier frames in the gradient fit")
         false_alarm_p: float = param(
             0.0,
             "detection from the noise: a refined candidate whose likelihood ratio noise alone exceeds with this "
@@ -578,6 +630,9 @@ class MlRefinement(Stage):
                 f"is one of the echoes used ({self.background_echo} in {self.echoes}): set it to -1 to use that echo",
             )
             check(0 <= self.false_alarm_p < 1, "false_alarm_p", f"must be in [0, 1), got {self.false_alarm_p}")
+            modes = ("none", "field", "field+readout")
+            check(self.off_resonance in modes, "off_resonance", f"must be one of {modes}, got {self.off_resonance!r}")
+            check(0 <= self.field_memory < 1, "field_memory", f"must be in [0, 1), got {self.field_memory}")
 
     def configure(self, ctx: ChainContext) -> None:
         for need in ("phase_correlation", "peak_refinement"):
@@ -604,7 +659,27 @@ class MlRefinement(Stage):
         # Raw-sample noise becomes sigma / sqrt(decimation) per working sample: the crop keeps 1/decimation
         # of the readout's unitary spectrum.
         self._noise_scale = 1.0 / np.sqrt(ctx.decimation)
+        header = ctx.header
+        self._te_s = np.array([header.te_ms[e] for e in self._echoes]) * 1e-3
+        # A working sample spans `decimation` raw dwells; a reversed echo's forward-order samples run back in time.
+        step_s = ctx.decimation * header.sample_time_us * 1e-6
+        self._sample_step_s = np.array([-step_s if header.is_echo_reversed(e) else step_s for e in self._echoes])
+        self._with_freq = p.off_resonance != "none"
+        if self._with_freq and len(self._echoes) < 2:
+            raise ValueError(f"stage {self.name!r}: off_resonance needs at least two echoes, got {self._echoes}")
+        self._fields: dict[int, FieldGradient] = {}  # per plane
+        self._gradients: dict[int, np.ndarray] = {}  # per plane, each field's gradient once it has one
+        if self._with_freq:
+            if ctx.templates is None:
+                raise ValueError(f"stage {self.name!r}: off_resonance 'field' needs the template provider")
+            self._templates = ctx.templates
+            self._transform = ctx.transform_samples
+            self._decimation = ctx.decimation
         self.failures = 0  # counter: candidates whose fit wandered and kept their PC peak
+
+    def field_gradient_hz_per_px(self, plane: int) -> np.ndarray | None:
+        """(2,) the in-plane background gradient (read, phase) Hz/pixel learnt on ``plane`` (None: not yet)."""
+        return self._gradients.get(plane)
 
     def _model(self, frame: Frame, pattern: Pattern) -> LikelihoodModel:
         def build(received: np.ndarray | None = None) -> LikelihoodModel:
@@ -613,12 +688,54 @@ class MlRefinement(Stage):
             keep = np.linalg.norm(k, axis=-1) >= self._k_min[:, None, None]
             if received is not None:
                 keep &= received[:, :, None]
-            return likelihood_model(t, k, keep)
+            return likelihood_model(t, k, keep, self._readout_time_s(pattern, k.shape[2]))
 
         received = frame.received[self._echoes]
+        g_px = self.field_gradient_hz_per_px(frame.plane)
+        if g_px is not None:
+            return self._field_model(frame, pattern, g_px, None if received.all() else received)
         if received.all():
-            return pattern.memo(("ml_refinement", frame.plane), build)
+            return pattern.memo(("ml_refinement", frame.plane, self._with_freq), build)
         return build(received)  # a frame with missing lines: its own model, its zeros left out
+
+    def _field_model(
+        self, frame: Frame, pattern: Pattern, g_px: np.ndarray, received: np.ndarray | None
+    ) -> LikelihoodModel:
+        """The model with the template at ``k + g t`` (module :mod:`.off_resonance`), ``g_px`` (2,) Hz/pixel."""
+
+        def gradient() -> np.ndarray:
+            centers_raw = pattern.centers * self._decimation
+
+            def spokes(angles: np.ndarray, centers: np.ndarray) -> np.ndarray:
+                return self._templates.spokes(frame.plane, angles, centers)
+
+            d = template_k_gradient(spokes, pattern.angles_rad, centers_raw, self._templates.header.n_samples)
+            return np.stack([self._transform(d[0]), self._transform(d[1])])[:, self._echoes]  # (2, E, P, n)
+
+        held = pattern.memo(("ml_refinement_field", frame.plane), dict)  # the last model built, and its g
+        moved = np.linalg.norm(held["g_px"] - g_px) if "g_px" in held else np.inf
+        if received is None and moved <= _FIELD_TOLERANCE * np.linalg.norm(g_px):
+            return held["model"]
+        d_t = pattern.memo(("ml_refinement_dk", frame.plane), gradient)
+        k = np.stack([pattern.group_of(e).k for e in self._echoes])  # (E, P, n, 2)
+        tau = self._readout_time_s(pattern, k.shape[2])
+        assert tau is not None  # 'field' models the devices' frequencies too
+        t_abs = self._te_s[:, None, None] + tau
+        t = frame.outputs["pc_template"][self._echoes] + t_abs * (g_px[0] * d_t[0] + g_px[1] * d_t[1])
+        keep = np.linalg.norm(k, axis=-1) >= self._k_min[:, None, None]
+        if received is not None:
+            keep &= received[:, :, None]
+            return likelihood_model(t, k, keep, tau)
+        held["g_px"], held["model"] = g_px.copy(), likelihood_model(t, k, keep, tau)
+        return held["model"]
+
+    def _readout_time_s(self, pattern: Pattern, n_samples: int) -> np.ndarray | None:
+        """(E, P, n) float64 each working sample's time from its echo's k = 0 (None: off-resonance off)."""
+        if not self._with_freq:
+            return None
+        centers = np.stack([pattern.group_of(e).centers for e in self._echoes])  # (E, P)
+        offset = np.arange(n_samples, dtype=np.float64)[None, None, :] - centers[:, :, None]
+        return offset * self._sample_step_s[:, None, None]
 
     def _k_tau(self, pattern: Pattern) -> np.ndarray:
         """(E, N, 2) float32 ``2 pi k tau`` of the echoes' samples, profile-major as the frame's k-space (rad
@@ -670,6 +787,8 @@ class MlRefinement(Stage):
             n_iter=self.params.n_iter,
             max_step_px=self.params.max_step_px,
             newton=self.params.step == "newton",
+            echo_times_s=self._te_s if self._with_freq else None,
+            readout_off_resonance=self.params.off_resonance == "field+readout",
         )
         pos = fit.positions_px
         keep = np.all(np.isfinite(pos), axis=1) & (np.linalg.norm(pos - start, axis=1) <= self.params.max_shift_px)
@@ -688,6 +807,14 @@ class MlRefinement(Stage):
                 )
             )
         pos = np.where(keep[:, None], pos, start)  # counter: self.failures
+        if fit.off_resonance_hz is not None:
+            frame.outputs["ml_off_resonance_hz"] = np.where(keep, fit.off_resonance_hz, np.nan)
+            field = self._fields.setdefault(frame.plane, FieldGradient(self.params.field_memory))
+            field.add(pos[keep], fit.off_resonance_hz[keep])
+            g_px = field.gradient_hz_per_px()
+            if g_px is not None:
+                self._gradients[frame.plane] = g_px
+                frame.outputs["ml_field_gradient_hz_per_mm"] = g_px / np.asarray(ctx.header.pixel_mm)
         cols, rows = cands.cols.copy(), cands.rows.copy()
         cols[:n] = pos[:, 0] + nx // 2
         rows[:n] = pos[:, 1] + ny // 2
