@@ -810,7 +810,7 @@ class MlRefinement(Stage):
         if fit.off_resonance_hz is not None:
             frame.outputs["ml_off_resonance_hz"] = np.where(keep, fit.off_resonance_hz, np.nan)
             field = self._fields.setdefault(frame.plane, FieldGradient(self.params.field_memory))
-            field.add(pos[keep], fit.off_resonance_hz[keep])
+            field.add(pos[keep], fit.off_resonance_hz[keep], fit.log_lr[keep])  # weights: each one's precision
             g_px = field.gradient_hz_per_px()
             if g_px is not None:
                 self._gradients[frame.plane] = g_px

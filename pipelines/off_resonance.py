@@ -69,12 +69,17 @@ def _phase_slope_hz(a: np.ndarray, te: np.ndarray, m: int, around_hz: np.ndarray
 
 
 class FieldGradient:
-    """Running least-squares fit of ``f_d = f_0 + g . r_d`` over the devices of the frames of one plane.
+    """Running weighted least-squares fit of ``f_d = f_0 + g . r_d`` over the devices of the frames of one plane.
 
-    Each frame adds its devices' (position, frequency) pairs to the normal equations, the earlier frames'
+    Each frame adds its devices' (position, frequency, weight) to the normal equations, the earlier frames'
     weighted by ``memory`` (the field is static; the memory lets the fit follow a reshim or a moved patient).
-    The in-plane gradient is given once the positions seen span at least ``min_spread_px`` in both
-    directions (a single device, or devices on a line, say nothing about the gradient across it).
+    The weights need only be proportional to each frequency's precision (a device's likelihood ratio): the
+    scatter of the frequencies about the plane gives the scale, so the gradient's covariance comes from the
+    data, bias and noise alike. The gradient given is shrunk towards zero by its own uncertainty (``g (1 -
+    tr Cov(g) / |g|^2)``, none once it is well determined), so that noisy frequencies (a low SNR, a few
+    frames) cannot move the template by a gradient the data do not support; and none at all until the
+    positions seen span ``min_spread_px`` in both directions (a single device, or devices on a line, say
+    nothing about the gradient across it).
 
     Parameters
     ----------
@@ -91,26 +96,48 @@ class FieldGradient:
         self.min_spread_px = min_spread_px
         self._a = np.zeros((3, 3))  # sum w [1, x, y]^T [1, x, y]
         self._b = np.zeros(3)  # sum w f [1, x, y]
+        self._ff = 0.0  # sum w f^2
+        self._w2 = 0.0  # sum w^2 (the effective number of samples, (sum w)^2 / sum w^2)
 
-    def add(self, positions_px: np.ndarray, freq_hz: np.ndarray) -> None:
-        """Add one frame's devices: ``positions_px`` (D, 2) (read, phase) pixels, ``freq_hz`` (D,)."""
+    def add(self, positions_px: np.ndarray, freq_hz: np.ndarray, weights: np.ndarray | None = None) -> None:
+        """Add one frame's devices: ``positions_px`` (D, 2) (read, phase) pixels, ``freq_hz`` (D,), ``weights``
+        (D,) proportional to each frequency's precision (None: alike)."""
         pos = np.asarray(positions_px, dtype=np.float64).reshape(-1, 2)
         f = np.asarray(freq_hz, dtype=np.float64).reshape(-1)
-        ok = np.all(np.isfinite(pos), axis=1) & np.isfinite(f)
-        x = np.concatenate([np.ones((int(ok.sum()), 1)), pos[ok]], axis=1)
-        self._a = self.memory * self._a + x.T @ x
-        self._b = self.memory * self._b + x.T @ f[ok]
+        w = np.ones(f.shape) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+        ok = np.all(np.isfinite(pos), axis=1) & np.isfinite(f) & np.isfinite(w) & (w > 0)
+        pos, f, w = pos[ok], f[ok], w[ok]
+        x = np.concatenate([np.ones((f.size, 1)), pos], axis=1)
+        m = self.memory
+        self._a = m * self._a + (x * w[:, None]).T @ x
+        self._b = m * self._b + x.T @ (w * f)
+        self._ff = m * self._ff + float(w @ (f * f))
+        self._w2 = m * m * self._w2 + float(w @ w)
+
+    def fit(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``g`` (2,) Hz/pixel (read, phase) by least squares and its covariance (2, 2), or None while the
+        positions do not span the plane (or too few devices were seen for a scatter)."""
+        sw = self._a[0, 0]
+        if sw <= 0:
+            return None
+        mean = self._a[0, 1:] / sw
+        spread = self._a[1:, 1:] / sw - np.outer(mean, mean)
+        n_eff = sw * sw / self._w2
+        if n_eff <= 4 or np.linalg.eigvalsh(spread)[0] < self.min_spread_px**2:
+            return None
+        inv = np.linalg.inv(self._a)
+        theta = inv @ self._b
+        scatter = max(self._ff - float(theta @ self._b), 0.0) / sw * n_eff / (n_eff - 3)  # per unit weight
+        return theta[1:], scatter * sw / n_eff * inv[1:, 1:]
 
     def gradient_hz_per_px(self) -> np.ndarray | None:
-        """(2,) float64 ``g`` (read, phase) Hz/pixel, or None while the positions do not span the plane."""
-        n = self._a[0, 0]
-        if n <= 0:
+        """(2,) float64 ``g`` (read, phase) Hz/pixel shrunk by its uncertainty (class doc), or None."""
+        got = self.fit()
+        if got is None:
             return None
-        mean = self._a[0, 1:] / n
-        cov = self._a[1:, 1:] / n - np.outer(mean, mean)
-        if np.linalg.eigvalsh(cov)[0] < self.min_spread_px**2:
-            return None
-        return np.linalg.solve(self._a, self._b)[1:]
+        g, cov = got
+        power = float(g @ g)
+        return g * max(0.0, 1.0 - float(np.trace(cov)) / power) if power > 0 else g
 
 
 def template_k_gradient(

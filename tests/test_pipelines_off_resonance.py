@@ -45,6 +45,31 @@ def test_the_field_gradient_is_fitted_across_devices_and_frames():
         FieldGradient(memory=1.0)
 
 
+def test_a_gradient_the_frequencies_do_not_support_is_shrunk_away():
+    """Five devices over 20 frames, no gradient, frequencies with 20 Hz of noise: the least-squares gradient
+    is noise, and what the template gets is shrunk by its own uncertainty; with the noise at 0.2 Hz over a
+    real gradient, nearly all of it is kept."""
+    rng = np.random.default_rng(3)
+    pos = np.array([[0.0, -18.0], [0.0, 0.0], [17.0, -2.0], [-15.0, -1.0], [1.0, 14.0]])
+    for g_true, noise_hz in ((np.zeros(2), 20.0), (np.array([0.06, 0.14]), 0.2)):
+        field = FieldGradient(memory=0.98)
+        for _ in range(20):
+            field.add(pos, 12.0 + pos @ g_true + noise_hz * rng.standard_normal(5), np.full(5, 3.0))
+        got = field.fit()
+        assert got is not None
+        g_ls, cov = got
+        shrunk = field.gradient_hz_per_px()
+        assert shrunk is not None
+        if noise_hz > 1:
+            assert np.linalg.norm(shrunk) < 0.5 * np.linalg.norm(g_ls)
+        else:
+            np.testing.assert_allclose(shrunk, g_true, rtol=0.05)
+        # The scatter gives the covariance: the noise's own scale, 20 frames of five devices.
+        assert np.sqrt(np.trace(cov)) == pytest.approx(
+            noise_hz * np.sqrt(np.trace(np.linalg.inv(np.cov(pos.T, bias=True) * 5 * 20))), rel=0.5
+        )
+
+
 def test_the_templates_k_derivative_matches_a_direct_difference():
     header = small_header()
     template = BlobTemplate(header)
