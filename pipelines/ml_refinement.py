@@ -41,6 +41,7 @@ from typing import ClassVar
 import numpy as np
 from scipy.stats import chi2
 
+from smarttrack.forward.forecast import plane_gradient
 from smarttrack.protocol.messages import Level
 
 from .crlb import template_spread
@@ -691,12 +692,24 @@ class MlRefinement(Stage):
             return likelihood_model(t, k, keep, self._readout_time_s(pattern, k.shape[2]))
 
         received = frame.received[self._echoes]
-        g_px = self.field_gradient_hz_per_px(frame.plane)
-        if g_px is not None:
+        learnt = self.field_gradient_hz_per_px(frame.plane)
+        g_px = None if learnt is None else learnt - self._template_gradient_px(frame)
+        if g_px is not None and np.any(g_px):
             return self._field_model(frame, pattern, g_px, None if received.all() else received)
         if received.all():
             return pattern.memo(("ml_refinement", frame.plane, self._with_freq), build)
         return build(received)  # a frame with missing lines: its own model, its zeros left out
+
+    def _template_gradient_px(self, frame: Frame) -> np.ndarray:
+        """(2,) the in-plane gradient (read, phase) Hz/pixel the template was simulated in (``[template]
+        b0_gradient_hz_per_mm``, a site's B0 map): the learnt field less it is what the model adds."""
+        tables = getattr(self._templates, "tables", None)
+        gradient = tables[frame.plane].settings.get("b0_gradient_hz_per_mm") if tables else None
+        if not gradient:
+            return np.zeros(2)
+        return np.asarray(
+            plane_gradient(frame.geometry, self._templates.header.pixel_mm, gradient)[0], dtype=np.float64
+        )
 
     def _field_model(
         self, frame: Frame, pattern: Pattern, g_px: np.ndarray, received: np.ndarray | None
