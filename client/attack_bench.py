@@ -2,15 +2,15 @@
 
     python -m smarttrack.client.attack_bench [--only headerless,scanners,limits,measurements]
                                              [--config spheres] [--cache-dir DIR] [--measurements 30]
-                                             [--frames 20] [--healthy] [--json FILE] [-- SERVER ARGS ...]
+                                             [--frames 20] [--rate 1] [--healthy] [--json FILE] [-- SERVER ARGS ...]
 
 Each attack gets a fresh server (a child process on a free loopback port) so the figures do not mix:
 
 - headerless: 100 valid lines of 16 MiB (128 channels x 16384 samples) for a scanner that never sends a header;
 - scanners: the paper protocol's header for 15 new scanner ids;
 - limits: one valid header at the protocol's limits (matrix 2048, 65536 profiles);
-- measurements: ``--measurements`` measurements of ``--frames`` frames back to back, distinct uids; RSS is
-  also printed after the 5th and the last.
+- measurements: ``--measurements`` measurements of ``--frames`` frames back to back, distinct uids, at
+  ``--rate`` times real time (default 1, a scanner's own pace); RSS is also printed after the 5th and the last.
 
 For each: RSS of the server before, after (once it settled) and at peak (sampled every 50 ms), whether it is
 still alive and answers a status query, and the events it published (code: count). With ``--healthy`` a
@@ -275,7 +275,7 @@ def _wait_state(streamer, uid: str, states: tuple[str, ...], timeout_s: float) -
 
 
 def attack_measurements(
-    client: Client, server: Server, n_measurements: int = 30, n_frames: int = 20, rate: float = 4.0
+    client: Client, server: Server, n_measurements: int = 30, n_frames: int = 20, rate: float = 1.0
 ) -> dict[str, Any]:
     from smarttrack.simulation.noise_stream import noise_lines
     from smarttrack.simulation.sequence import paper_header
@@ -314,8 +314,27 @@ def attack_measurements(
 
 def max_gap_ms(arrivals: list[float], t0: float, t1: float) -> float:
     """The longest time without a pose between ``t0`` and ``t1`` (monotonic s), edges included."""
+    start, end = longest_gap(arrivals, t0, t1)
+    return (end - start) * 1e3
+
+
+def longest_gap(arrivals: list[float], t0: float, t1: float) -> tuple[float, float]:
+    """(start, end) monotonic s of the longest time without a pose between ``t0`` and ``t1``."""
     times = [t0] + [t for t in arrivals if t0 <= t <= t1] + [t1]
-    return max(b - a for a, b in zip(times, times[1:], strict=False)) * 1e3
+    return max(zip(times, times[1:], strict=False), key=lambda ab: ab[1] - ab[0])
+
+
+def gap_frames(metrics: list, gap: tuple[float, float]) -> str:
+    """What the healthy scanner's FrameMetrics say of the frames that ended a gap: ``frame: last line ->
+    publish ms (processing ms, its dearest stage and its ms)``, and how many frames its session dropped within it."""
+    start, end = gap
+    inside = [m for m in metrics if start - 1e-3 <= m[0] <= end + 0.2]
+    if not inside:
+        return "no metrics"
+    before = [m for m in metrics if m[0] < start - 1e-3]
+    dropped = inside[-1][4] - (before[-1][4] if before else inside[0][4])
+    shown = ", ".join(f"{int(m[1])}: {m[2]:.0f} ({m[3]:.0f}, {m[5]} {m[6]:.0f})" for m in inside[:4])
+    return f"{shown}; frames dropped {dropped}"
 
 
 class HealthyScanner:
@@ -336,8 +355,14 @@ class HealthyScanner:
             header, [(i // header.n_echoes * tr_s, ln) for i, ln in enumerate(lines)], name="healthy"
         )
         self.arrivals: list[float] = []
+        # Each frame's FrameMetrics as it arrives: (monotonic s, frame, last line -> publish ms, processing ms,
+        # frames dropped so far, the dearest stage, its ms), to say where the longest gap between poses went.
+        self.metrics: list[tuple[float, int, float, float, int, str, float]] = []
         self._sub = self.client.session.declare_subscriber(
             f"{self.client.prefix}/{scanner}/poses", lambda sample: self.arrivals.append(time.monotonic())
+        )
+        self._metrics_sub = self.client.session.declare_subscriber(
+            f"{self.client.prefix}/{scanner}/metrics", self._on_metrics
         )
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._stream, daemon=True)
@@ -355,6 +380,25 @@ class HealthyScanner:
 
         self.streamer.stream(looped(self.source, None), rate=1.0, stop=self._stop)
 
+    def _on_metrics(self, sample) -> None:
+        from smarttrack.protocol.codec import decode
+        from smarttrack.protocol.messages import FrameMetrics
+
+        m = decode(bytes(sample.payload), FrameMetrics)
+        latency_ms = (m.published_ns - m.last_line_ns) / 1e6
+        top = max(m.stage_ms, key=m.stage_ms.__getitem__) if m.stage_ms else ""
+        self.metrics.append(
+            (
+                time.monotonic(),
+                m.frame,
+                latency_ms,
+                sum(m.stage_ms.values()),
+                m.frames_dropped,
+                top,
+                m.stage_ms.get(top, 0.0),
+            )
+        )
+
     def max_gap_ms(self, t0: float, t1: float) -> float:
         return max_gap_ms(self.arrivals, t0, t1)
 
@@ -363,6 +407,7 @@ class HealthyScanner:
         if self._thread.is_alive():
             self._thread.join(5.0)
         self._sub.undeclare()
+        self._metrics_sub.undeclare()
         self.client.close()
 
 
@@ -380,6 +425,7 @@ class HealthyProcess:
             text=True,
         )
         self.arrivals: list[float] = []
+        self.metrics: list = []
 
     def start(self, timeout_s: float = 90.0) -> bool:
         """True once the child's scanner is served and streaming (its first line on stdout)."""
@@ -394,7 +440,8 @@ class HealthyProcess:
     def stop(self) -> list[float]:
         """Stop the child's stream (stdin closed) and read its poses' arrival times."""
         out, _ = self.proc.communicate(input="", timeout=30.0)  # closes its stdin
-        self.arrivals = json.loads(out.strip().splitlines()[-1]) if out.strip() else []
+        got = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
+        self.arrivals, self.metrics = got.get("arrivals", []), got.get("metrics", [])
         return self.arrivals
 
     def max_gap_ms(self, t0: float, t1: float) -> float:
@@ -415,7 +462,7 @@ def healthy_child(endpoint: str) -> int:
     print("ready" if ok else "not served", flush=True)
     sys.stdin.read()  # until the parent closes it
     healthy.close()
-    print(json.dumps(healthy.arrivals), flush=True)
+    print(json.dumps({"arrivals": healthy.arrivals, "metrics": healthy.metrics}), flush=True)
     return 0 if ok else 1
 
 
@@ -443,12 +490,13 @@ def run_attack(name: str, args: argparse.Namespace, log_dir: Path) -> AttackResu
         elif name == "limits":
             result.notes = attack_limits(client, server)
         else:
-            result.notes = attack_measurements(client, server, args.measurements, args.frames)
+            result.notes = attack_measurements(client, server, args.measurements, args.frames, args.rate)
         if healthy is not None:
             t1 = time.monotonic()
             healthy.stop()
             result.notes["healthy_poses"] = len([t for t in healthy.arrivals if t0 <= t <= t1])
             result.notes["healthy_max_pose_gap_ms"] = round(healthy.max_gap_ms(t0, t1))
+            result.notes["healthy_gap_frames_ms"] = gap_frames(healthy.metrics, longest_gap(healthy.arrivals, t0, t1))
         result.rss_after_mib = _settle(server.proc.pid)
         result.rss_peak_mib = sampler.stop()
         result.alive = server.alive
@@ -474,6 +522,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache-dir", default=None, help="the server's cache (default: its default cache)")
     p.add_argument("--measurements", type=int, default=30)
     p.add_argument("--frames", type=int, default=20, help="frames per measurement (default: %(default)s)")
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=1.0,
+        help="measurements: their lines at this multiple of real time (default: %(default)s, a scanner's pace)",
+    )
     p.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON")
     p.add_argument(
         "--healthy",

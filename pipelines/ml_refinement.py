@@ -69,6 +69,9 @@ _TWO_PI = 2 * np.pi
 # off_resonance: a pattern's model is rebuilt when the gradient estimate moved by more than this fraction of
 # it (half the gradient in the template left 0.010 of the 0.0089 mm floor, pipelines/README.md)
 _FIELD_TOLERANCE = 0.1
+# ... and not built for a gradient below this (Hz/pixel): it moves the template by under 5e-5 cycles/pixel over
+# the echoes, where the paper stream's 0.15 Hz/pixel moved the devices by 0.006 mm
+_FIELD_MIN_HZ_PER_PX = 0.005
 _FRAMES_KEPT = 8  # frames whose lines noise_estimation holds at once (a frame's lines, then the next's)
 
 
@@ -694,7 +697,7 @@ class MlRefinement(Stage):
         received = frame.received[self._echoes]
         learnt = self.field_gradient_hz_per_px(frame.plane)
         g_px = None if learnt is None else learnt - self._template_gradient_px(frame)
-        if g_px is not None and np.any(g_px):
+        if g_px is not None and np.linalg.norm(g_px) >= _FIELD_MIN_HZ_PER_PX:
             return self._field_model(frame, pattern, g_px, None if received.all() else received)
         if received.all():
             return pattern.memo(("ml_refinement", frame.plane, self._with_freq), build)

@@ -29,7 +29,6 @@ log = logging.getLogger("smarttrack.server")
 # glibc malloc arenas of the server process: few threads allocate much (the dispatcher, one worker per running
 # session), and each extra arena keeps memory that cannot be given back.
 MALLOC_ARENAS = 4
-GIL_SWITCH_MS = 5.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,14 +52,6 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="templates, density weights and configure times (default: $SMARTTRACK_CACHE_DIR, else "
         "$XDG_CACHE_HOME/smarttrack, else ~/.cache/smarttrack)",
-    )
-    p.add_argument(
-        "--gil-switch-ms",
-        type=float,
-        default=GIL_SWITCH_MS,
-        metavar="MS",
-        help="how long a thread holds the GIL while another waits (sys.setswitchinterval; Python's own is "
-        "5 ms; default: %(default)s)",
     )
     p.add_argument(
         "--prepare",
@@ -161,6 +152,14 @@ def build_parser() -> argparse.ArgumentParser:
         "processed, counted as frames_too_sparse (default: %(default)s)",
     )
     s.add_argument(
+        "--max-shared-speed",
+        type=float,
+        default=d.max_shared_speed,
+        metavar="X",
+        help="while several scanners are served, a session processes at most X times its real-time frame rate "
+        "(a faster stream drops its own frames, latest wins; 0: off; default: %(default)s)",
+    )
+    s.add_argument(
         "--no-bridge",
         dest="bridge_header_changes",
         action="store_false",
@@ -219,6 +218,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
             max_compute_ratio=args.max_compute_ratio,
             min_frame_profiles_fraction=args.min_frame_profiles_fraction,
             bridge_header_changes=args.bridge_header_changes,
+            max_shared_speed=args.max_shared_speed,
             **({} if args.memory_budget_mib is None else {"memory_budget_mib": args.memory_budget_mib}),
         )
         if args.scanner != "*":
@@ -312,10 +312,6 @@ def main(argv: list[str] | None = None) -> int:
         from .memory import limit_malloc_arenas
 
         limit_malloc_arenas(MALLOC_ARENAS)
-    if not 0.01 <= args.gil_switch_ms <= 100:
-        print(f"smart-server: --gil-switch-ms must be in [0.01, 100], got {args.gil_switch_ms}", file=sys.stderr)
-        return 2
-    sys.setswitchinterval(args.gil_switch_ms / 1e3)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     return run(args, stop)
 

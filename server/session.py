@@ -124,6 +124,11 @@ class SessionSettings:
         A changed header under the same uid that keeps the reconstruction (:func:`bridgeable_changes`) is
         served by the running pipeline until its own is configured (``session_bridged``); False: its lines
         wait in the backlog like those of any new header.
+    max_shared_speed : float
+        While more than one scanner is served, a session's worker starts a frame no sooner than the frame's
+        acquisition time over this after its last one: a stream faster than real time (a replay, an
+        attacker) then drops its own frames (latest-frame-wins, ``frame_dropped`` names the pacing) instead
+        of taking the other scanners' CPU; alone, it gets as many frames as the CPU allows. 0: off.
     """
 
     max_queued_frames: int = 2
@@ -149,6 +154,8 @@ class SessionSettings:
     # every third frame cut short): the paper protocol's frames with 4 of 12 profiles still gave a `tracking`
     # report 2.1 mm off, 6 of 12 none; the small protocol's 2 of 8 one 3.7 mm off, 3 and 4 of 8 none.
     min_frame_profiles_fraction: float = 0.5
+    # A real scanner cannot stream faster than its TR allows; 1.5x leaves room for a burst after a stall.
+    max_shared_speed: float = 1.5
 
     def __post_init__(self) -> None:
         if (
@@ -164,6 +171,7 @@ class SessionSettings:
             or not self.memory_budget_mib > 0
             or not self.max_compute_ratio > 0
             or not 0 <= self.min_frame_profiles_fraction <= 1
+            or not self.max_shared_speed >= 0
         ):
             raise ValueError(f"invalid session settings: {self}")
 
@@ -336,6 +344,7 @@ class MeasurementSession:
         estimate: ConfigureEstimate | None = None,
         bridge: MeasurementSession | None = None,
         bridge_changes: tuple[str, ...] = (),
+        pace_s: Callable[[], float] | None = None,
     ):
         self.scanner = scanner
         self.header = header
@@ -386,6 +395,7 @@ class MeasurementSession:
             on_caught_up=self._caught_up.set,
             size_of=lambda frame: frame.kspace.nbytes,
             on_busy=self.on_busy,
+            pace_s=pace_s,
         )
 
     @property
@@ -864,6 +874,11 @@ class MeasurementSession:
             publish_ms = self.worker.publish_ms
             if not catching_up and publish_ms >= BLOCKED_PUBLISH_MS:  # the worker waited for a client
                 why = f"publishing blocked for {publish_ms:.0f} ms (a client not reading?)"
+            elif not catching_up and self.worker.pacing:
+                why = (
+                    f"paced to {self.settings.max_shared_speed:g}x real time while other scanners are served "
+                    "(this stream is faster)"
+                )
             how = "oldest first" if catching_up else "latest frame wins"
             self.events.emit(
                 self.scanner,
@@ -876,6 +891,7 @@ class MeasurementSession:
                 frames_dropped=self.worker.queue.n_dropped,
                 catching_up=catching_up,
                 publish_ms=round(publish_ms, 1),
+                paced=self.worker.pacing,
             )
         if self.on_frame is not None:
             self.on_frame(frame, dropped, self.worker.queue.n_dropped - n_dropped_before)
@@ -1009,6 +1025,7 @@ class SessionManager:
             self._estimate(header),
             bridge=cur if changes is not None else None,
             bridge_changes=changes or (),
+            pace_s=lambda: self.frame_pace_s(header),
         )
         if resources is not None:
             self._resources[id(session)] = resources
@@ -1216,6 +1233,14 @@ class SessionManager:
                 f"{resources.compute_ratio:.1f} x its {resources.frame_ms:.0f} ms frame time",
             )
         return None
+
+    def frame_pace_s(self, header: SequenceHeader) -> float:
+        """The shortest time between two frame starts of a session of ``header`` now (worker thread): a frame's
+        acquisition time over ``max_shared_speed`` while another scanner has a session, else 0."""
+        speed = self.settings.max_shared_speed
+        if speed <= 0 or len(self.current) < 2:
+            return 0.0
+        return header.tr_ms * header.profiles_per_frame * 1e-3 / speed
 
     def _refuse(
         self,

@@ -306,8 +306,12 @@ class Worker(Generic[T]):
         on_caught_up: Callable[[], None] | None = None,
         size_of: Callable[[T], int] | None = None,
         on_busy: Callable[[bool], None] | None = None,
+        pace_s: Callable[[], float] | None = None,
     ):
         self.queue: LatestFrameQueue[T] = LatestFrameQueue(capacity, size_of)
+        self.pace_s = pace_s  # the shortest time between two frame starts now (None: not paced)
+        self.pacing = False  # waiting out pace_s after a frame (a frame dropped meanwhile names it)
+        self.n_paced = 0  # frames after which the worker waited
         self._on_busy = on_busy
         self._on_caught_up = on_caught_up
         self._configure = configure
@@ -407,6 +411,21 @@ class Worker(Generic[T]):
         finally:
             self.on_line = None  # it holds the pipeline, which must go with the thread (memory of ended sessions)
 
+    def _pace(self, started_ns: int) -> None:
+        """Wait until ``pace_s`` after the frame that started at ``started_ns`` (never while catching up: a
+        backlog is processed in order, every frame of it); frames that come meanwhile replace each other."""
+        if self.pace_s is None or self.queue.catching_up:
+            return
+        wait_s = self.pace_s() - (time.perf_counter_ns() - started_ns) / 1e9
+        if wait_s <= 0:
+            return
+        self.n_paced += 1
+        self.pacing = True
+        try:
+            self._stop.wait(wait_s)
+        finally:
+            self.pacing = False
+
     def _serve(self, process: Callable[[T], Any]) -> None:
         while not self._stop.is_set():
             got = self.queue.get()
@@ -441,3 +460,4 @@ class Worker(Generic[T]):
                 self._on_error(item, exc)
             if self.queue.take_caught_up() and self._on_caught_up is not None:
                 self._on_caught_up()
+            self._pace(t0)

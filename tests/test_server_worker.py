@@ -28,7 +28,7 @@ def test_latest_frame_queue_rejects_zero_capacity():
         LatestFrameQueue(0)
 
 
-def _worker(process, capacity=1, configure_delay_s=0.0):
+def _worker(process, capacity=1, configure_delay_s=0.0, pace_s=None):
     done: list[Processed[int]] = []
     errors: list[tuple[int, BaseException]] = []
     failures: list[BaseException] = []
@@ -46,6 +46,7 @@ def _worker(process, capacity=1, configure_delay_s=0.0):
         failures.append,
         lambda i, e: errors.append((i, e)),
         capacity=capacity,
+        pace_s=pace_s,
     )
     return w, done, errors, failures, ready
 
@@ -190,3 +191,36 @@ def test_worker_says_when_it_is_busy_with_an_item_also_when_it_fails():
         return [("busy", True), ("process", i), ("busy", False), (end, i)]
 
     assert calls == item(0, "sink") + item(1, "error") + item(2, "sink")
+
+
+def test_a_paced_worker_starts_frames_no_faster_than_its_pace_and_drops_the_rest():
+    """At a pace of 0.2 s a frame, frames put every 20 ms are processed 0.2 s apart, the newest each time;
+    the others are dropped (latest wins) while the worker says it is pacing. Pace 0: every frame."""
+    starts: list[float] = []
+    pace = [0.2]
+
+    def process(i: int) -> int:
+        starts.append(time.monotonic())
+        return i
+
+    w, done, _, _, ready = _worker(process, capacity=1, pace_s=lambda: pace[0])
+    w.start()
+    assert ready.wait(5)
+    seen_pacing = False
+    for i in range(30):
+        w.submit(i)
+        time.sleep(0.02)
+        seen_pacing |= w.pacing
+    pace[0] = 0.0
+    time.sleep(0.25)  # the last wait ends; from now on every frame is processed
+    for i in range(30, 35):
+        w.submit(i)
+        time.sleep(0.05)
+    w.finish()
+    assert w.join(5)
+    items = [p.item for p in done]
+    paced = [t for t, item in zip(starts, items, strict=True) if item < 30]
+    assert seen_pacing and w.n_paced >= 2
+    assert 2 <= len(paced) <= 5 and min(b - a for a, b in zip(paced, paced[1:], strict=False)) >= 0.19
+    assert w.queue.n_dropped >= 30 - len(paced) - 1
+    assert items[-5:] == [30, 31, 32, 33, 34]
