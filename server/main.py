@@ -156,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=d.max_shared_speed,
         metavar="X",
-        help="while several scanners are served, a session processes at most X times its real-time frame rate "
+        help="while another scanner is streaming, a session processes at most X times its real-time frame rate "
         "(a faster stream drops its own frames, latest wins; 0: off; default: %(default)s)",
     )
     s.add_argument(

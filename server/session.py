@@ -125,7 +125,8 @@ class SessionSettings:
         served by the running pipeline until its own is configured (``session_bridged``); False: its lines
         wait in the backlog like those of any new header.
     max_shared_speed : float
-        While more than one scanner is served, a session's worker starts a frame no sooner than the frame's
+        While another scanner's session is streaming (a line within ``STREAMING_S``), a session's worker
+        starts a frame no sooner than the frame's
         acquisition time over this after its last one: a stream faster than real time (a replay, an
         attacker) then drops its own frames (latest-frame-wins, ``frame_dropped`` names the pacing) instead
         of taking the other scanners' CPU; alone, it gets as many frames as the CPU allows. 0: off.
@@ -198,6 +199,9 @@ BACKLOG_LINES_PER_POLL = 1024
 # A frame dropped while the publish in progress (or the last one) took this long was dropped because
 # publishing waited for a client (a blocked put), not because the pipeline is slow; the event says so.
 BLOCKED_PUBLISH_MS = 50.0
+# A session that had a line this recently is streaming: the others' faster-than-real-time frames are paced
+# (SessionSettings.max_shared_speed). A session between measurements, or idle until its timeout, is not.
+STREAMING_S = 1.0
 
 
 # Header fields a running pipeline may keep serving across (contrast, not reconstruction shape or geometry):
@@ -367,7 +371,7 @@ class MeasurementSession:
         self._backlog = LineBacklog(settings.max_buffered_lines, settings.max_buffered_bytes)
         self._gate_open = False  # opens with the first frame that leaves the assembler
         self._end_seen = False  # the ACQ_LAST_IN_MEASUREMENT line came
-        self._last_line_perf = time.perf_counter()
+        self.last_line_perf = time.perf_counter()  # the last line's arrival (perf_counter s); also read by the manager
         self._ready = threading.Event()
         self._failed = threading.Event()
         self._caught_up = threading.Event()
@@ -457,7 +461,7 @@ class MeasurementSession:
     # ------------------------------------------------------------------------------ dispatcher thread
     def add_line(self, line: ReadoutLine, received_ns: int) -> None:
         """Take one line of this measurement (its uid was checked by the caller)."""
-        self._last_line_perf = time.perf_counter()
+        self.last_line_perf = time.perf_counter()
         bridge = self._bridging() if self.state == State.CONFIGURING else None
         if bridge is not None:
             if self._ready.is_set() and bridge.assembler.open_frame is None:
@@ -505,7 +509,7 @@ class MeasurementSession:
             and not self._backlog
             and self.assembler.open_frame is not None
         ):
-            if time.perf_counter() - self._last_line_perf > self.settings.idle_flush_s:
+            if time.perf_counter() - self.last_line_perf > self.settings.idle_flush_s:
                 for frame in self.assembler.flush():
                     self._submit_first_whole(frame)
                 self._relay_assembler_notes()
@@ -1025,7 +1029,7 @@ class SessionManager:
             self._estimate(header),
             bridge=cur if changes is not None else None,
             bridge_changes=changes or (),
-            pace_s=lambda: self.frame_pace_s(header),
+            pace_s=lambda: self.frame_pace_s(scanner, header),
         )
         if resources is not None:
             self._resources[id(session)] = resources
@@ -1234,11 +1238,16 @@ class SessionManager:
             )
         return None
 
-    def frame_pace_s(self, header: SequenceHeader) -> float:
-        """The shortest time between two frame starts of a session of ``header`` now (worker thread): a frame's
-        acquisition time over ``max_shared_speed`` while another scanner has a session, else 0."""
+    def frame_pace_s(self, scanner: str, header: SequenceHeader) -> float:
+        """The shortest time between two frame starts of ``scanner``'s session of ``header`` now (worker
+        thread): a frame's acquisition time over ``max_shared_speed`` while another scanner's session has had
+        a line within :data:`STREAMING_S`, else 0."""
         speed = self.settings.max_shared_speed
-        if speed <= 0 or len(self.current) < 2:
+        if speed <= 0:
+            return 0.0
+        now = time.perf_counter()
+        others = [s for sc, s in list(self.current.items()) if sc != scanner]
+        if not any(now - s.last_line_perf <= STREAMING_S for s in others):
             return 0.0
         return header.tr_ms * header.profiles_per_frame * 1e-3 / speed
 
@@ -1300,7 +1309,7 @@ class SessionManager:
         for session in list(self.current.values()):
             if session.state not in (State.CATCHING_UP, State.STREAMING):
                 continue
-            last = max(session._last_line_perf, session._configured_perf or 0.0)
+            last = max(session.last_line_perf, session._configured_perf or 0.0)
             if now - last > timeout_s:
                 self.counters.add("sessions_idle")
                 self.events.emit(
@@ -1338,7 +1347,7 @@ class SessionManager:
             if (
                 session.state in (State.ENDED, State.FAILED)
                 and not session.worker.alive
-                and now - session._last_line_perf > timeout_s
+                and now - session.last_line_perf > timeout_s
             ):
                 del self.current[scanner]
                 self._forget(session)

@@ -296,23 +296,25 @@ def test_events_of_scanner_ids_beyond_the_bound_share_one_namespace(tmp_path):
         assert server.terminate() == 0
 
 
-def test_a_session_is_paced_to_its_real_time_rate_only_while_another_scanner_is_served(tmp_path):
+def test_a_session_is_paced_to_its_real_time_rate_only_while_another_scanner_is_streaming(tmp_path):
     mgr, _ = _manager(PipelineFactory(anatomical_chain(), tmp_path), max_shared_speed=1.5)
     header = small_header("m-0")
     frame_s = header.tr_ms * header.profiles_per_frame * 1e-3
     try:
         assert mgr.on_header("s0", header) is not None
-        assert mgr.frame_pace_s(header) == 0.0  # alone: as fast as the CPU allows
+        assert mgr.frame_pace_s("s0", header) == 0.0  # alone: as fast as the CPU allows
         assert mgr.on_header("s1", small_header("m-1")) is not None
-        assert mgr.frame_pace_s(header) == pytest.approx(frame_s / 1.5)
+        assert mgr.frame_pace_s("s0", header) == pytest.approx(frame_s / 1.5)
         assert mgr.current["s0"].worker.pace_s() == pytest.approx(frame_s / 1.5)  # what its worker asks
+        mgr.current["s1"].last_line_perf -= 5.0  # s1 has sent nothing for 5 s: it no longer streams
+        assert mgr.frame_pace_s("s0", header) == 0.0
     finally:
         mgr.close()
     off, _ = _manager(PipelineFactory(anatomical_chain(), tmp_path), max_shared_speed=0.0)
     try:
         off.on_header("s0", header)
         off.on_header("s1", small_header("m-1"))
-        assert off.frame_pace_s(header) == 0.0
+        assert off.frame_pace_s("s0", header) == 0.0
     finally:
         off.close()
     with pytest.raises(ValueError, match="invalid session settings"):
