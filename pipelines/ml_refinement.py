@@ -27,6 +27,11 @@ sample by its distance from the weighted mean k), so the cost in the bound is sm
 left out (measured before the reference echo: echoes 2-4 with ``k >= 0.04`` cycles/pixel give 1.1x the
 all-echo bound at SNR 20; echo 1 added at ``k >= 0.25`` the same).
 
+The bore's own field is estimated from the data (:mod:`.off_resonance`, ``off_resonance = "field"``): each
+device's frequency from its amplitudes across the echoes, the in-plane gradient from a plane through them
+over the frames, and the template moved in k by that gradient (it otherwise reads as a shift of every
+device alike).
+
 The Fisher information at the estimate (the bound's closed form with the fitted amplitudes and the
 frame's noise sigma, :func:`~smarttrack.pipelines.crlb.template_spread`) is the measurement covariance the
 tracker can take per frame instead of a fixed constant.
