@@ -72,7 +72,7 @@ __all__ = [
 
 _TWO_PI = 2 * np.pi
 # off_resonance: a pattern's model is rebuilt when the gradient estimate moved by more than this fraction of
-# it (half the gradient in the template left 0.010 of the 0.0089 mm floor, pipelines/README.md)
+# it (half the gradient in the template left a floor of 0.0102 mm against 0.0079 with all of it, pipelines/README.md)
 _FIELD_TOLERANCE = 0.1
 # ... and not built for a gradient below this (Hz/pixel): it moves the template by under 5e-5 cycles/pixel over
 # the echoes, where the paper stream's 0.15 Hz/pixel moved the devices by 0.006 mm
@@ -691,22 +691,48 @@ class MlRefinement(Stage):
         return self._gradients.get(plane)
 
     def _model(self, frame: Frame, pattern: Pattern) -> LikelihoodModel:
-        def build(received: np.ndarray | None = None) -> LikelihoodModel:
-            t = frame.outputs["pc_template"][self._echoes]
-            k = np.stack([pattern.group_of(e).k for e in self._echoes])  # (E, P, n, 2)
-            keep = np.linalg.norm(k, axis=-1) >= self._k_min[:, None, None]
-            if received is not None:
-                keep &= received[:, :, None]
-            return likelihood_model(t, k, keep, self._readout_time_s(pattern, k.shape[2]))
-
+        """The likelihood model of this frame: once per pattern and plane (a frame with missing lines: its own,
+        its zeros left out), with the template moved by the learnt field when there is one."""
         received = frame.received[self._echoes]
+        full = bool(received.all())
+
+        def template() -> np.ndarray:  # (E, P, n): taken only when a model is built (a fancy-index copy)
+            return frame.outputs["pc_template"][self._echoes]
+
+        g_px = self._model_gradient_px(frame)
+        if g_px is None:
+            if full:
+                return pattern.memo(
+                    ("ml_refinement", frame.plane, self._with_freq), lambda: self._build(pattern, template())
+                )
+            return self._build(pattern, template(), received)
+        held = pattern.memo(("ml_refinement_field", frame.plane), dict)  # the last model built, and its g
+        moved = np.linalg.norm(held["g_px"] - g_px) if "g_px" in held else np.inf
+        if full and moved <= _FIELD_TOLERANCE * np.linalg.norm(g_px):
+            return held["model"]
+        moved_template = self._field_template(frame, pattern, template(), g_px)
+        model = self._build(pattern, moved_template, None if full else received)
+        if full:
+            held["g_px"], held["model"] = g_px, model
+        return model
+
+    def _build(self, pattern: Pattern, template: np.ndarray, received: np.ndarray | None = None) -> LikelihoodModel:
+        """:func:`likelihood_model` of ``template`` (E, P, n) at the pattern's k, the low k and the lines not
+        ``received`` (E, P) left out."""
+        k = np.stack([pattern.group_of(e).k for e in self._echoes])  # (E, P, n, 2)
+        keep = np.linalg.norm(k, axis=-1) >= self._k_min[:, None, None]
+        if received is not None:
+            keep &= received[:, :, None]
+        return likelihood_model(template, k, keep, self._readout_time_s(pattern, k.shape[2]))
+
+    def _model_gradient_px(self, frame: Frame) -> np.ndarray | None:
+        """(2,) Hz/pixel the model moves the template by: the learnt field less the template's own (None: none
+        learnt, or too small to matter)."""
         learnt = self.field_gradient_hz_per_px(frame.plane)
-        g_px = None if learnt is None else learnt - self._template_gradient_px(frame)
-        if g_px is not None and np.linalg.norm(g_px) >= _FIELD_MIN_HZ_PER_PX:
-            return self._field_model(frame, pattern, g_px, None if received.all() else received)
-        if received.all():
-            return pattern.memo(("ml_refinement", frame.plane, self._with_freq), build)
-        return build(received)  # a frame with missing lines: its own model, its zeros left out
+        if learnt is None:
+            return None
+        g_px = learnt - self._template_gradient_px(frame)
+        return g_px if np.linalg.norm(g_px) >= _FIELD_MIN_HZ_PER_PX else None
 
     def _template_gradient_px(self, frame: Frame) -> np.ndarray:
         """(2,) the in-plane gradient (read, phase) Hz/pixel the template was simulated in (``[template]
@@ -719,44 +745,36 @@ class MlRefinement(Stage):
             plane_gradient(frame.geometry, self._templates.header.pixel_mm, gradient)[0], dtype=np.float64
         )
 
-    def _field_model(
-        self, frame: Frame, pattern: Pattern, g_px: np.ndarray, received: np.ndarray | None
-    ) -> LikelihoodModel:
-        """The model with the template at ``k + g t`` (module :mod:`.off_resonance`), ``g_px`` (2,) Hz/pixel."""
+    def _field_template(self, frame: Frame, pattern: Pattern, template: np.ndarray, g_px: np.ndarray) -> np.ndarray:
+        """``template`` (E, P, n) at ``k + g t`` to first order (module :mod:`.off_resonance`), ``g_px`` (2,)
+        Hz/pixel; the template's k-derivative is taken once per pattern and plane."""
 
-        def gradient() -> np.ndarray:
-            centers_raw = pattern.centers * self._decimation
-
+        def derivative() -> np.ndarray:
             def spokes(angles: np.ndarray, centers: np.ndarray) -> np.ndarray:
                 return self._templates.spokes(frame.plane, angles, centers)
 
+            centers_raw = pattern.centers * self._decimation
             d = template_k_gradient(spokes, pattern.angles_rad, centers_raw, self._templates.header.n_samples)
             return np.stack([self._transform(d[0]), self._transform(d[1])])[:, self._echoes]  # (2, E, P, n)
 
-        held = pattern.memo(("ml_refinement_field", frame.plane), dict)  # the last model built, and its g
-        moved = np.linalg.norm(held["g_px"] - g_px) if "g_px" in held else np.inf
-        if received is None and moved <= _FIELD_TOLERANCE * np.linalg.norm(g_px):
-            return held["model"]
-        d_t = pattern.memo(("ml_refinement_dk", frame.plane), gradient)
-        k = np.stack([pattern.group_of(e).k for e in self._echoes])  # (E, P, n, 2)
-        tau = self._readout_time_s(pattern, k.shape[2])
+        d_t = pattern.memo(("ml_refinement_dk", frame.plane), derivative)
+        tau = self._readout_time_s(pattern, template.shape[-1])
         assert tau is not None  # 'field' models the devices' frequencies too
         t_abs = self._te_s[:, None, None] + tau
-        t = frame.outputs["pc_template"][self._echoes] + t_abs * (g_px[0] * d_t[0] + g_px[1] * d_t[1])
-        keep = np.linalg.norm(k, axis=-1) >= self._k_min[:, None, None]
-        if received is not None:
-            keep &= received[:, :, None]
-            return likelihood_model(t, k, keep, tau)
-        held["g_px"], held["model"] = g_px.copy(), likelihood_model(t, k, keep, tau)
-        return held["model"]
+        return template + t_abs * (g_px[0] * d_t[0] + g_px[1] * d_t[1])
 
     def _readout_time_s(self, pattern: Pattern, n_samples: int) -> np.ndarray | None:
-        """(E, P, n) float64 each working sample's time from its echo's k = 0 (None: off-resonance off)."""
+        """(E, P, n) float64 each working sample's time from its echo's k = 0, once per pattern (None:
+        off-resonance off)."""
         if not self._with_freq:
             return None
-        centers = np.stack([pattern.group_of(e).centers for e in self._echoes])  # (E, P)
-        offset = np.arange(n_samples, dtype=np.float64)[None, None, :] - centers[:, :, None]
-        return offset * self._sample_step_s[:, None, None]
+
+        def build() -> np.ndarray:
+            centers = np.stack([pattern.group_of(e).centers for e in self._echoes])  # (E, P)
+            offset = np.arange(n_samples, dtype=np.float64)[None, None, :] - centers[:, :, None]
+            return offset * self._sample_step_s[:, None, None]
+
+        return pattern.memo(("ml_refinement_readout_time", tuple(self._echoes), n_samples), build)
 
     def _k_tau(self, pattern: Pattern) -> np.ndarray:
         """(E, N, 2) float32 ``2 pi k tau`` of the echoes' samples, profile-major as the frame's k-space (rad

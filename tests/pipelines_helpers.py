@@ -63,6 +63,17 @@ def spoke_k(header, angles_rad: np.ndarray, centers: np.ndarray) -> np.ndarray:
     return np.stack([r * np.cos(angles)[None, :, None], r * np.sin(angles)[None, :, None]], axis=-1)
 
 
+def blob_frame_spokes(header, template, segment: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Frame ``segment``'s raw spokes of echoes 2-4 at the header's centres and ``template`` at them: centres
+    ``(n_echoes, P)``, k ``(3, P, S, 2)``, template ``(3, P, S)``."""
+    from smarttrack.pipelines import crlb
+    from smarttrack.simulation.sequence import frame_profiles
+
+    angles, centers = crlb.frame_spokes(header, frame_profiles(header, segment))
+    k = spoke_k(header, angles, centers)[1:]
+    return centers, k, np.stack([template.echo_kspace(e + 1, k[e]) for e in range(3)])
+
+
 class BlobTemplate:
     """A TemplateProvider of an analytic 'device': per echo a few blobs of random complex amplitude (a
     compact, echo-dependent artefact) at the FOV centre, exact at any spoke (its continuous spectrum)."""

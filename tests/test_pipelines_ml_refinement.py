@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pipelines_helpers import BlobTemplate, spoke_k, synthetic_frames
+from pipelines_helpers import BlobTemplate, blob_frame_spokes, spoke_k, synthetic_frames
 
 from smarttrack.pipelines import crlb
 from smarttrack.pipelines.chain import ChainConfigError, ConfigureError, Pipeline, parse_chain, read_chain_data
@@ -18,7 +18,7 @@ from smarttrack.pipelines.ml_refinement import (
     subtract_reference_background,
 )
 from smarttrack.pipelines.tracking import measurement_covariances
-from smarttrack.simulation.sequence import frame_profiles, small_header
+from smarttrack.simulation.sequence import small_header
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 POSITIONS = np.array([[-10.3, 5.6], [12.2, -8.7]])  # px, stationary
@@ -29,10 +29,7 @@ AMPLITUDE = np.array([[1.0, 0.6j], [0.8, 0.5], [0.7j, 0.4]])  # (echoes, coils)
 def spokes():
     """A small-protocol frame's raw spokes of three echoes and an analytic template at them."""
     header = small_header()
-    template = BlobTemplate(header)
-    angles, centers = crlb.frame_spokes(header, frame_profiles(header, 2))
-    k = spoke_k(header, angles, centers)[1:]
-    t = np.stack([template.echo_kspace(e + 1, k[e]) for e in range(3)])
+    _, k, t = blob_frame_spokes(header, BlobTemplate(header))
     return header, t, k
 
 

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from pipelines_helpers import BlobTemplate, spoke_k
+from pipelines_helpers import BlobTemplate, blob_frame_spokes, spoke_k
 
+from smarttrack.forward.timing import sample_times_s
 from smarttrack.pipelines import crlb
 from smarttrack.pipelines.ml_refinement import likelihood_model, refine_ml
 from smarttrack.pipelines.off_resonance import FieldGradient, off_resonance_hz, template_k_gradient
@@ -91,21 +92,12 @@ def test_the_templates_k_derivative_matches_a_direct_difference():
         assert np.abs(got - want)[away].max() < 2e-3 * scale
 
 
-def _readout_time_s(header, centers):
-    """(E, P, S) each sample's time from its echo's k = 0, reversed echoes running backwards."""
-    s = np.arange(header.n_samples)[None, None, :] - centers[:, :, None]
-    sign = np.array([-1.0 if header.is_echo_reversed(e) else 1.0 for e in range(header.n_echoes)])
-    return s * sign[:, None, None] * header.sample_time_us * 1e-6
-
-
 def test_the_ml_fit_estimates_and_models_a_devices_off_resonance():
     header = small_header()
-    template = BlobTemplate(header)
-    angles, centers = crlb.frame_spokes(header, frame_profiles(header, 2))
-    k = spoke_k(header, angles, centers)[1:]
-    t = np.stack([template.echo_kspace(e + 1, k[e]) for e in range(3)])
-    tau = _readout_time_s(header, centers)[1:]
+    _, k, t = blob_frame_spokes(header, BlobTemplate(header))
     te = np.asarray(header.te_ms[1:]) * 1e-3
+    # each sample's time from its echo's k = 0 (the spokes sit at the header's centres), every profile alike
+    tau = np.broadcast_to((sample_times_s(header)[1:] - te[:, None])[:, None, :], t.shape)
     r = np.array([3.3, -2.1])
     f = 150.0  # Hz: far off resonance, so that its shift along each spoke is visible in a noise-free fit
     amp = np.array([1.0, 0.8, 0.6])[:, None] * np.array([1.0, 0.6j])[None, :]  # (E, C): T2* decay, coil
