@@ -9,8 +9,9 @@ mapping without msgpack, for JSON files (headers, pose logs).
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
-from typing import Any, TypeVar, overload
+from typing import Any, TypeGuard, TypeVar, overload
 
 import msgpack
 import numpy as np
@@ -286,6 +287,11 @@ def _header(f: Fields) -> SequenceHeader:
 
 
 def _line(f: Fields) -> ReadoutLine:
+    fast = _line_fast(f.mapping)
+    return fast if fast is not None else _line_by_field(f)
+
+
+def _line_by_field(f: Fields) -> ReadoutLine:
     n_samples = f.integer("number_of_samples", lo=1, hi=limits.MAX_SAMPLES)
     n_channels = f.integer("active_channels", lo=1, hi=limits.MAX_CHANNELS)
     data = f.array("data", "<c8", ndim=2, max_elements=limits.MAX_CHANNELS * limits.MAX_SAMPLES)
@@ -321,6 +327,115 @@ def _line(f: Fields) -> ReadoutLine:
         phase_dir=f.unit_vector("phase_dir"),
         slice_dir=f.unit_vector("slice_dir"),
         sample_time_us=f.number("sample_time_us", lo=0.0),
+        traj=traj,
+    )
+
+
+# -- the line's fast path ---------------------------------------------------------------------------------------
+#
+# A line is the per-sample hot path of the server (48 a frame at the paper protocol, several thousand a second
+# from a fast stream): the field-by-field reads above cost about 35 us a line, most of it in calls. A line as
+# senders write it (exact ints, floats, unit vectors, finite arrays) is checked here in one pass with the same
+# limits; anything else (an int where a float goes, a missing key, a bad value) returns None and is read, and
+# named, by `_line`. A differential fuzz test holds the two to the same answer.
+
+_LINE_IDX = (
+    ("kspace_encode_step_1", limits.MAX_PROFILES - 1),
+    ("contrast", limits.MAX_ECHOES - 1),
+    ("repetition", _U32),
+    ("slice", limits.MAX_PLANES - 1),
+)
+_C8 = np.dtype("<c8")
+_F4 = np.dtype("<f4")
+
+
+def _fast_int(v: Any, hi: int) -> TypeGuard[int]:
+    return type(v) is int and 0 <= v <= hi
+
+
+def _fast_vector(v: Any, unit: bool) -> tuple[float, float, float] | None:
+    if type(v) is not list or len(v) != 3:
+        return None
+    x, y, z = v
+    if type(x) is not float or type(y) is not float or type(z) is not float:
+        return None
+    n2 = x * x + y * y + z * z
+    if not math.isfinite(n2) or (unit and abs(math.sqrt(n2) - 1.0) > 1e-3):
+        return None
+    return (x, y, z)
+
+
+def _fast_array(a: Any, dtype: np.dtype, dtype_str: str, shape: tuple[int, int]) -> np.ndarray | None:
+    if type(a) is not dict or a.get("dtype") != dtype_str:
+        return None
+    got = a.get("shape")  # compared item by item: a list equality would take True for 1
+    if type(got) is not list or len(got) != 2 or any(type(n) is not int for n in got) or tuple(got) != shape:
+        return None
+    blob = a.get("data")
+    if type(blob) is not bytes or len(blob) != shape[0] * shape[1] * dtype.itemsize:
+        return None
+    arr = np.frombuffer(blob, dtype=dtype).reshape(shape)
+    return arr if np.isfinite(arr).all() else None
+
+
+def _line_fast(m: dict[str, Any]) -> ReadoutLine | None:
+    """The line of a protocol map written the common way, checked as `_line` checks it; None: read it there."""
+    n_samples = m.get("number_of_samples")
+    n_channels = m.get("active_channels")
+    idx = m.get("idx")
+    uid = m.get("measurement_uid")
+    if not (
+        _fast_int(n_samples, limits.MAX_SAMPLES)
+        and n_samples >= 1
+        and _fast_int(n_channels, limits.MAX_CHANNELS)
+        and n_channels >= 1
+        and type(idx) is dict
+        and all(_fast_int(idx.get(k), hi) for k, hi in _LINE_IDX)
+        and type(uid) is str
+        and len(uid) <= 256
+        and _fast_int(m.get("scan_counter"), _U32)
+        and _fast_int(m.get("acquisition_time_stamp"), _U32)
+        and _fast_int(m.get("sent_ns"), _I64)
+        and _fast_int(m.get("flags"), _U64)
+        and _fast_int(m.get("center_sample"), n_samples - 1)
+    ):
+        return None
+    sample_time_us = m.get("sample_time_us")
+    if type(sample_time_us) is not float or not 0.0 <= sample_time_us < math.inf:
+        return None
+    position = _fast_vector(m.get("position"), unit=False)
+    read_dir = _fast_vector(m.get("read_dir"), unit=True)
+    phase_dir = _fast_vector(m.get("phase_dir"), unit=True)
+    slice_dir = _fast_vector(m.get("slice_dir"), unit=True)
+    if position is None or read_dir is None or phase_dir is None or slice_dir is None:
+        return None
+    data = _fast_array(m.get("data"), _C8, "<c8", (n_channels, n_samples))
+    if data is None:
+        return None
+    traj = m.get("traj")
+    if traj is not None:
+        traj = _fast_array(traj, _F4, "<f4", (n_samples, 2))
+        if traj is None or np.abs(traj).max(initial=0.0) > limits.MAX_TRAJ_K:
+            return None
+    return ReadoutLine(
+        measurement_uid=uid,
+        scan_counter=m["scan_counter"],
+        acquisition_time_stamp=m["acquisition_time_stamp"],
+        sent_ns=m["sent_ns"],
+        flags=m["flags"],
+        idx=EncodingIdx(
+            kspace_encode_step_1=idx["kspace_encode_step_1"],
+            contrast=idx["contrast"],
+            repetition=idx["repetition"],
+            slice=idx["slice"],
+        ),
+        data=data,
+        center_sample=m["center_sample"],
+        position=position,
+        read_dir=read_dir,
+        phase_dir=phase_dir,
+        slice_dir=slice_dir,
+        sample_time_us=sample_time_us,
         traj=traj,
     )
 

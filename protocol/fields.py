@@ -28,6 +28,11 @@ class Fields:
         self._m = mapping
         self._path = path
 
+    @property
+    def mapping(self) -> dict[str, Any]:
+        """The map itself (for a reader that checks it in one pass, as the line's fast path does)."""
+        return self._m
+
     def name(self, key: str) -> str:
         return f"{self._path}.{key}" if self._path else key
 

@@ -184,3 +184,109 @@ def test_from_dict_with_arbitrary_python_values(data):
         assert exc.field and exc.reason
     else:
         assert type(msg) in TYPE_NAMES
+
+
+# -- the line's fast path against the field-by-field reader -------------------------------------------------------
+
+_LINE_DICTS = [d for d in DICTS if d["type"] == "line"]
+
+
+def _near_misses(v):
+    """Values next to ``v`` that a sender might write instead: the other numeric type, a bool, the limits' edges."""
+    out = [None, True, False, "1", b"\x00", [], {}, float("nan"), float("inf"), -1, 2**64]
+    if type(v) is int:
+        out += [float(v), v + 1, v - 1, -v, 2**32, 2**63]
+    elif type(v) is float:
+        out += [int(v), -v, v * 1.01, 1e300, -0.0]
+    elif type(v) is list:
+        out += [tuple(v), v[:-1], v + v[-1:], [float(x) if type(x) is int else x for x in v]]
+        out += [[int(x) if type(x) is float else x for x in v], [True if x == 1 else x for x in v]]
+    elif type(v) is bytes:
+        out += [bytearray(v), v[:-1], v + b"\x00", np.full(len(v) // 4, np.nan, "<f4").tobytes()]
+    return out
+
+
+def _leaves(obj, prefix=()):
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            yield prefix + (k,), v
+            yield from _leaves(v, prefix + (k,))
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            yield prefix + (i,), v
+
+
+def _same_line(a, b) -> bool:
+    fa, fb = to_dict(a, arrays=True), to_dict(b, arrays=True)
+    return fa == fb and type(a.data) is type(b.data)
+
+
+def _agree(d) -> None:
+    """The fast path gives the field-by-field reader's line, or None where that reader refuses (or must name it)."""
+    from smarttrack.protocol import codec
+    from smarttrack.protocol.fields import Fields
+
+    fast = codec._line_fast(d)
+    try:
+        slow = codec._line_by_field(Fields(d, ""))
+    except ProtocolError:
+        assert fast is None, "the fast path took a line the field-by-field reader refuses"
+        return
+    if fast is not None:
+        assert _same_line(fast, slow)
+
+
+def test_line_fast_path_takes_the_common_lines():
+    from smarttrack.protocol import codec
+
+    for d in _LINE_DICTS:
+        line = codec._line_fast(copy.deepcopy(d))
+        assert line is not None and _same_line(line, from_dict(d))
+
+
+def test_line_fast_path_agrees_on_every_near_miss():
+    for d in _LINE_DICTS:
+        for path, value in list(_leaves(d)):
+            for other in _near_misses(value):
+                m = copy.deepcopy(d)
+                parent = _node(m, path[:-1])
+                parent[path[-1]] = other
+                _agree(m)
+            m = copy.deepcopy(d)
+            parent = _node(m, path[:-1])
+            del parent[path[-1]]
+            _agree(m)
+
+
+@FUZZ
+@given(st.integers(0, len(_LINE_DICTS) - 1), st.lists(_MUTATION, min_size=1, max_size=3))
+def test_line_fast_path_agrees_under_mutation(which, mutations):
+    d = copy.deepcopy(_LINE_DICTS[which])
+    for op, where, value in mutations:
+        paths = list(_paths(d))
+        if not paths:
+            break
+        parent_path, key = paths[int(where * len(paths))]
+        parent = _node(d, parent_path)
+        if op == "delete":
+            if isinstance(parent, dict):
+                del parent[key]
+            else:
+                parent.pop(key)
+        else:
+            parent[key] = value
+    _agree(d)
+
+
+def test_line_fast_path_refuses_a_bool_for_a_one():
+    """``[True, n] == [1, n]`` in Python: the shape is compared item by item, as the field reader reads it."""
+    from smarttrack.protocol import codec
+
+    d = copy.deepcopy(_LINE_DICTS[0])
+    d["data"] = to_dict(make_line(make_header(n_coils=1, n_samples=32), 0, 0, 0, 0, _RNG), arrays=True)["data"]
+    d["active_channels"] = 1
+    assert codec._line_fast(copy.deepcopy(d)) is not None
+    d["data"]["shape"][0] = True
+    _agree(d)
+    d["active_channels"] = True
+    _agree(d)
