@@ -184,12 +184,12 @@ def _pct(v, q):
 
 
 def _time_stage_cpu(pipe) -> dict[str, list[float]]:
-    """Record each stage's ``process`` thread CPU time (ms) in the lists returned, by stage name (the
-    Pipeline's ``stage_ms`` are wall times)."""
+    """Record each stage's ``process`` (and ``after_pose``) thread CPU time (ms) in the lists returned, by the
+    names of the Pipeline's ``stage_ms`` (which are wall times)."""
     out: dict[str, list[float]] = {}
 
-    def timed(stage, process):
-        times = out.setdefault(stage.name, [])
+    def timed(name, process):
+        times = out.setdefault(name, [])
 
         def run(frame, ctx):
             c0 = time.thread_time_ns()
@@ -201,7 +201,9 @@ def _time_stage_cpu(pipe) -> dict[str, list[float]]:
         return run
 
     for stage in pipe.stages:
-        stage.process = timed(stage, stage.process)
+        stage.process = timed(stage.name, stage.process)
+        if stage.works_after_pose():
+            stage.after_pose = timed(f"{stage.name}.after_pose", stage.after_pose)  # as the Pipeline names it
     return out
 
 
@@ -284,6 +286,7 @@ def bench_incremental(n_frames: int, passes: int = 2) -> dict:
     latency: dict[str, list[float]] = {name: [] for name in names}
     latency_cpu: dict[str, list[float]] = {name: [] for name in names}  # thread CPU of the same spans
     paths: dict[str, list[str]] = {name: [] for name in names}
+    after_pose: dict[str, list[float]] = {name: [] for name in names}  # ms of each frame's work after its poses
     for _ in range(passes):
         asms = {}
         for name, pipe in pipes.items():
@@ -299,14 +302,18 @@ def bench_incremental(n_frames: int, passes: int = 2) -> dict:
                 if name == "incremental" and asm.counters["lines_accepted"] > accepted:
                     key = line_key(line)
                     if not any((f.plane, f.frame) == key for f in frames):
-                        results = [pipe.process(f) for f in frames]
+                        results = [pipe.process_pose(f) for f in frames]
                         frames = []
                     pipe.on_line(line)
-                results += [pipe.process(f) for f in frames]
+                results += [pipe.process_pose(f) for f in frames]
                 if results:
+                    # to the poses (as the server publishes them); the images after them are timed apart
                     latency[name].append((time.perf_counter_ns() - t0) / 1e6)
                     latency_cpu[name].append((time.thread_time_ns() - c0) / 1e6)
                     paths[name] += [r.recon_path for r in results]
+                    completed = pipe.after_pose()
+                    if completed is not None:
+                        after_pose[name].append(completed.after_pose_ms)
     out: dict = {}
     for name in names:
         v = latency[name]
@@ -315,6 +322,7 @@ def bench_incremental(n_frames: int, passes: int = 2) -> dict:
             "last_line_to_pose_cpu_ms": {"p50": _pct(latency_cpu[name], 50), "p99": _pct(latency_cpu[name], 99)},
             "frames": len(v),
             "paths": {p: paths[name].count(p) for p in sorted(set(paths[name]))},
+            "after_pose_ms": {"p50": _pct(after_pose[name], 50), "p99": _pct(after_pose[name], 99)},
         }
     line_ms = list(pipes["incremental"].line_ms)
     out["incremental"]["on_line_ms"] = {"p50": _pct(line_ms, 50), "p99": _pct(line_ms, 99), "max": max(line_ms)}
@@ -402,6 +410,9 @@ def _print_incremental(r: dict, floor_ms: float | None, floor_cpu_ms: float | No
         c = r[name]["last_line_to_pose_cpu_ms"]
         ratio = f", {c['p50'] / floor_cpu_ms:.2f}x the floor's CPU {floor_cpu_ms:.3f} ms" if floor_cpu_ms else ""
         print(f"  thread CPU, {name}: p50 {c['p50']:.3f} ms, p99 {c['p99']:.3f} ms{ratio}")
+    for name in ("whole_frame", "incremental"):
+        a = r[name]["after_pose_ms"]
+        print(f"  after the poses (the images, not in the latency), {name}: p50 {a['p50']:.3f} / p99 {a['p99']:.3f} ms")
     cpu = r["incremental"].get("stage_cpu_ms", {})
     if cpu:
         print(

@@ -581,6 +581,7 @@ class TemplateProvider:
         offsets, w_angle = _kernel(frac, self.interpolation)
         rows = np.mod(base[:, None] + offsets[None, :], n_theta)  # (P, K)
         on_rows = not frac.any()
+        w_angle_c = w_angle.astype(np.complex64)
         columns = np.arange(n)
         for e in range(self.n_echoes):
             lut = self._lut[plane][e]
@@ -592,7 +593,8 @@ class TemplateProvider:
                 if on_rows:  # every spoke on a table angle: the rows themselves
                     line = samples[base[sel] % n_theta]
                 else:  # weights (0, 1, 0, 0) on a table angle still give the row bit for bit
-                    line = np.einsum("pk,pkj->pj", w_angle[sel], samples[rows[sel]])
+                    # (as a matmul: several times einsum's speed on these shapes, the same sums)
+                    line = np.matmul(w_angle_c[sel][:, None, :], samples[rows[sel]])[:, 0]
                 # Along the readout: sample s of the spoke is table sample s + (table centre - spoke centre).
                 shift = lut.centers[i] - centers[e, sel]
                 far = np.abs(shift) > pad - 2 + _SNAP
@@ -608,12 +610,11 @@ class TemplateProvider:
                     out[e, sel] = line[np.arange(sel.size)[:, None], start[:, None] + columns[None, :]]
                     continue
                 k_off, w_sample = _kernel(sub, self.interpolation)
-                acc = np.zeros((sel.size, n), dtype=np.complex64)
-                for j, off in enumerate(k_off):
-                    acc += w_sample[:, j : j + 1] * np.take_along_axis(
-                        line, start[:, None] + off + columns[None, :], axis=1
-                    )
-                out[e, sel] = acc
+                taps = line[
+                    np.arange(sel.size)[:, None, None],
+                    start[:, None, None] + k_off[None, :, None] + columns[None, None, :],
+                ]  # (P, K, n): each output sample's K neighbours along the readout
+                out[e, sel] = np.matmul(w_sample.astype(np.complex64)[:, None, :], taps)[:, 0]
         return out
 
     def profiles(self, plane: int, profiles: np.ndarray | None = None) -> np.ndarray:

@@ -52,7 +52,7 @@ import math
 import time
 import tomllib
 from collections import Counter, deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -303,7 +303,10 @@ def check_data_flow(chain: Chain) -> None:
             if key in produced:
                 continue
             later = [n for n, _ in chain.stages[i + 1 :] if _originates(get_stage(n), key)]
-            if later:
+            after = [n for n, _ in chain.stages if key in get_stage(n).produces_after_pose]
+            if after:
+                hint = f"{after[0]!r} produces it only after the frame's poses (after_pose)"
+            elif later:
                 hint = f"{later[0]!r} produces it later in the chain: put it before"
             else:
                 makers = [n for n in stage_names() if _originates(get_stage(n), key)]
@@ -504,6 +507,11 @@ class Pipeline:
         # the next frame as frame.previous.
         self._carried_keys = tuple(dict.fromkeys(k for s in self.stages for k in s.consumes_previous))
         self._carried: dict[str, Any] = {}
+        self._after_pose_stages = [s for s in self.stages if s.works_after_pose()]
+        # The frame whose after-pose work waits (process_pose -> after_pose): frame, result, failed, and how
+        # many of its events the result already holds.
+        self._pending: tuple[Frame, FrameResult, bool, int] | None = None
+        self.counters: Counter[str] = Counter()  # after_pose_unclaimed: completed by the next frame's process
 
     @property
     def configured(self) -> bool:
@@ -548,6 +556,7 @@ class Pipeline:
     def configure(self, header: SequenceHeader) -> None:
         """Prepare every stage for ``header``; ConfigureError says why a header cannot be served."""
         self.ctx = None
+        self._pending = None  # a frame of the old header: its stages are configured afresh
         self._carried = {}  # a new header starts the stages afresh, and what crossed frames with them
         self._line_failures.clear()  # per-line state belongs to the header it was gathered for
         self._check_header(header)
@@ -604,7 +613,23 @@ class Pipeline:
             raise ConfigureError("header needs at least one coil, echo and plane")
 
     def process(self, frame: Frame) -> FrameResult:
-        """Run every stage on one frame. A stage that fails ends this frame with an error event."""
+        """Run every stage on one frame, the work after its poses included (:meth:`process_pose` then
+        :meth:`after_pose`). A stage that fails ends this frame with an error event."""
+        self.process_pose(frame)
+        result = self.after_pose()
+        assert result is not None  # process_pose left the frame pending
+        return result
+
+    def process_pose(self, frame: Frame) -> FrameResult:
+        """Run every stage's ``process`` on one frame: its poses, without the work no pose needs.
+
+        That work (the stages' :meth:`~smarttrack.pipelines.registry.Stage.after_pose`: the anatomical image,
+        the zeroing of the frame's grids) waits for :meth:`after_pose`, so that a server hands the poses on
+        first; the result has no images until then. A frame left pending is completed before the next one.
+        """
+        if self._pending is not None:
+            self.after_pose()
+            self.counters["after_pose_unclaimed"] += 1
         header = self.header
         if self.ctx is None or header is None:  # configure sets both
             raise RuntimeError("Pipeline.process before configure")
@@ -669,7 +694,7 @@ class Pipeline:
         now = time.time_ns()
         events += frame.outputs.get("events", [])
         stamped = tuple(e if e.time_ns else Event(e.level, e.code, e.message, now, e.context) for e in events)
-        return FrameResult(
+        result = FrameResult(
             measurement_uid=header.measurement_uid,
             frame=frame.frame,
             plane=frame.plane,
@@ -683,4 +708,47 @@ class Pipeline:
             plane_requests=() if failed else tuple(frame.outputs.get("plane_requests", ())),
             outputs=frame.outputs,
             recon_path=frame.outputs.get("recon_path", ""),
+        )
+        self._pending = (frame, result, failed, len(frame.outputs.get("events", [])))
+        return result
+
+    def after_pose(self) -> FrameResult | None:
+        """The pending frame's work after its poses (``Stage.after_pose`` in chain order): its full result,
+        images included, with each such stage's time as ``stage_ms["<stage>.after_pose"]`` and
+        ``after_pose_ms`` the whole; None when no frame is pending. A frame that failed skips it."""
+        pending, self._pending = self._pending, None
+        if pending is None:
+            return None
+        frame, result, failed, n_events = pending
+        assert self.ctx is not None  # a pending frame was processed after configure
+        start = time.perf_counter_ns()
+        stage_ms = dict(result.stage_ms)
+        new_events: list[Event] = []
+        for stage in [] if failed else self._after_pose_stages:
+            t0 = time.perf_counter_ns()
+            try:
+                stage.after_pose(frame, self.ctx)
+            except Exception as exc:  # the poses are out: an image that fails is reported, the stream goes on
+                log.warning("stage %s failed after the poses of frame %d plane %d: %s", stage.name, frame.frame,
+                            frame.plane, exc)  # fmt: skip
+                new_events.append(
+                    event(
+                        Level.ERROR,
+                        "stage_failed",
+                        f"{stage.name} (after the poses): {exc}",
+                        stage=stage.name,
+                        frame=frame.frame,
+                        plane=frame.plane,
+                    )
+                )
+            stage_ms[f"{stage.name}.after_pose"] = (time.perf_counter_ns() - t0) / 1e6
+        new_events += frame.outputs.get("events", [])[n_events:]
+        now = time.time_ns()
+        stamped = tuple(e if e.time_ns else Event(e.level, e.code, e.message, now, e.context) for e in new_events)
+        return replace(
+            result,
+            images=tuple(frame.outputs.get("images", ())),
+            stage_ms=stage_ms,
+            events=result.events + stamped,
+            after_pose_ms=(time.perf_counter_ns() - start) / 1e6,
         )

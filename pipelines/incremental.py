@@ -544,6 +544,9 @@ class IncrementalGridder:
         self.ride_coils = ride_coils
         self._open: OrderedDict[tuple[int, int], _Accumulation] = OrderedDict()
         self._spare: list[np.ndarray] = []  # zeroed grids to reuse
+        # The frame taken with defer: its grids, whose anatomical rows are transformed (and every grid zeroed)
+        # by finish(), after the frame's poses.
+        self._deferred: tuple[tuple[int, int], _Accumulation] | None = None
         self.counters: Counter[str] = Counter()
 
     # operators per (pattern, group, slot), memoized on the pattern, each built when first needed
@@ -660,16 +663,25 @@ class IncrementalGridder:
         self.counters["lines_spread"] += 1
 
     def take(
-        self, frame: Frame, pattern: Pattern, velocity: np.ndarray | None, profiles: np.ndarray | None
+        self,
+        frame: Frame,
+        pattern: Pattern,
+        velocity: np.ndarray | None,
+        profiles: np.ndarray | None,
+        defer: bool = False,
     ) -> tuple[list[np.ndarray] | None, str]:
         """The frame's coil images per echo group ``(n_rows, ny, nx)`` complex64, or None and why not.
 
         ``profiles``: the profile order the lines were gridded for; the grid is only the frame's when its
-        pattern, its profile order and the velocity its phases used are the frame's."""
+        pattern, its profile order and the velocity its phases used are the frame's. ``defer``: only the PC's
+        rows now (a group's anatomical rows are left out of its images); :meth:`finish` transforms those and
+        zeroes the grids, once the frame's poses are out."""
+        self._release_deferred()
         key = (frame.plane, frame.frame)
         acc = self._open.pop(key, None)
         if acc is None:
             return None, "no_lines"
+        parked = False
         try:
             if acc.failed:
                 return None, acc.failed
@@ -689,10 +701,42 @@ class IncrementalGridder:
             if not rides_ok:
                 return None, "rider_changed"
             acc.scatter_all()  # profiles that lost a line
-            return [self.grid.images(g) for g in acc.grids], INCREMENTAL
+            if not defer:
+                return [self.grid.images(g) for g in acc.grids], INCREMENTAL
+            self._deferred, parked = (key, acc), True
+            return [
+                self.grid.images(g[: self._pc_rows(g, ride)]) for g, ride in zip(acc.grids, acc.rides, strict=True)
+            ], INCREMENTAL
         finally:
-            if acc.pattern is not None:
+            if acc.pattern is not None and not parked:
                 self._release(acc)
+
+    def _pc_rows(self, grid: np.ndarray, ride: bool) -> int:
+        return grid.shape[0] - (self.ride_coils if ride else 0)
+
+    def finish(self, key: tuple[int, int]) -> list[np.ndarray | None]:
+        """The anatomical rows of the frame ``key`` that :meth:`take` deferred, per echo group ``(ride_coils,
+        ny, nx)`` complex64 (None for a group without them, and for every group of a frame not deferred); its
+        grids are zeroed for the next frames."""
+        deferred = self._deferred
+        if deferred is None or deferred[0] != key:
+            return []
+        self._deferred = None
+        acc = deferred[1]
+        try:
+            return [
+                self.grid.images(g[self._pc_rows(g, ride) :]) if ride else None
+                for g, ride in zip(acc.grids, acc.rides, strict=True)
+            ]
+        finally:
+            self._release(acc)
+
+    def _release_deferred(self) -> None:
+        """A deferred frame whose :meth:`finish` never came (it failed after the PC): its grids back."""
+        if self._deferred is not None:
+            self._release(self._deferred[1])
+            self._deferred = None
+            self.counters["deferred_unfinished"] += 1
 
     def forget(self, key: tuple[int, int]) -> None:
         acc = self._open.pop(key, None)

@@ -164,9 +164,16 @@ def template_k_gradient(
     """
     angles = np.asarray(angles_rad, dtype=np.float64)
     centers = np.asarray(centers_raw, dtype=np.float64)
-    inward, outward = np.asarray(spokes(angles, centers - d_center)), np.asarray(spokes(angles, centers + d_center))
+    # The four displaced sets of spokes in one call: a provider's cost is mostly per call, not per spoke.
+    n_p = angles.size
+    displaced = np.asarray(
+        spokes(
+            np.concatenate([angles, angles, angles + d_angle_rad, angles - d_angle_rad]),
+            np.concatenate([centers - d_center, centers + d_center, centers, centers], axis=1),
+        )
+    )
+    inward, outward, ahead, behind = (displaced[:, i * n_p : (i + 1) * n_p] for i in range(4))
     d_r = (inward - outward) * (n_raw / (2 * d_center))
-    ahead, behind = np.asarray(spokes(angles + d_angle_rad, centers)), np.asarray(spokes(angles - d_angle_rad, centers))
     d_theta = (ahead - behind) / (2 * d_angle_rad)
     r = (np.arange(d_r.shape[-1])[None, None, :] - centers[:, :, None]) / n_raw  # (E, P, S) cycles/pixel
     safe = np.where(np.abs(r) > 0.5 / n_raw, r, np.inf)

@@ -339,7 +339,7 @@ class AnatomicalImage(_PlannedStage):
     averaged)."""
 
     consumes = ("kspace", "pattern")
-    produces = ("anatomical", "images")
+    produces_after_pose = ("anatomical", "images")
 
     @dataclass(frozen=True)
     class Params:
@@ -383,6 +383,7 @@ class AnatomicalImage(_PlannedStage):
         self._windows = {pl: _Window(n_slots, header.n_coils, ctx.shape) for pl in range(len(header.planes))}
         self._riding = False
         self._pending: tuple[Frame, np.ndarray] | None = None
+        self._own: tuple[Frame, Pattern, np.ndarray] | None = None  # not riding: the weighted echo to transform
         if self.params.share_pc_transform:
             ctx.adjoint_rider = self
 
@@ -447,8 +448,17 @@ class AnatomicalImage(_PlannedStage):
         if self._riding:
             self._pending = (frame, weights)
             return
+        self._own = (frame, pattern, k[self.params.echo] * weights)  # transformed after the poses
+
+    def after_pose(self, frame: Frame, ctx: ChainContext) -> None:
+        """Not riding in phase_correlation's transform: this frame's own, into the window (the image no pose
+        needs, made once the poses are out; riding, phase_correlation's after_pose hands it over)."""
+        own, self._own = self._own, None
+        if own is None or own[0] is not frame:
+            return
+        _, pattern, weighted = own
         self._own_plan.set_points(pattern.group_of(self.params.echo).points)
-        self._accumulate(frame, pattern, self._own_plan(k[self.params.echo] * weights))
+        self._accumulate(frame, pattern, self._own_plan(weighted))
 
     def rides_with(self, frame: Frame) -> bool:
         """Whether ``frame``'s weighted echo waits for phase_correlation's batch (not when this stage failed)."""
@@ -474,6 +484,17 @@ class AnatomicalImage(_PlannedStage):
             frame.outputs["anatomical"] = img
             if self.params.publish:
                 frame.outputs.setdefault("images", []).append(_image(frame, "anatomical", img))
+
+
+@dataclass
+class _RiderImages:
+    """What phase_correlation's after_pose finishes for one frame: the anatomical rider's coil images per echo
+    group (None where it does not ride; filled later for a frame gridded line by line)."""
+
+    frame: Frame
+    rider: AnatomicalImage | None
+    images: list[np.ndarray | None]
+    incremental: bool
 
 
 @register_stage("phase_correlation")
@@ -560,6 +581,7 @@ class PhaseCorrelation(_PlannedStage):
         if rider is not None:
             rider.ride_in()
         self._gridder: IncrementalGridder | None = None
+        self._after: _RiderImages | None = None
         if self.params.incremental:
             # The batched adjoint of the PC (and of the anatomical image riding in it) is this stage's, on
             # either path: line by line here, or whole-frame in process.
@@ -661,7 +683,9 @@ class PhaseCorrelation(_PlannedStage):
         path = "disabled"
         if self._gridder is not None:
             failure = frame.outputs.get("line_failure")
-            gridded, path = self._gridder.take(frame, pattern, velocity, frame.outputs.get("predicted_profiles"))
+            gridded, path = self._gridder.take(
+                frame, pattern, velocity, frame.outputs.get("predicted_profiles"), defer=True
+            )
             if failure:
                 gridded, path = None, "line_failed"
         frame.outputs["recon_path"] = INCREMENTAL if gridded is not None else f"{WHOLE_FRAME}:{path}"
@@ -679,6 +703,9 @@ class PhaseCorrelation(_PlannedStage):
                 k = k * (phase[0] if len(pattern.groups) == 1 else phase[pattern.echo_group][:, None])
             m = phase_correlate(k, template)
         rider = self._rider if self._rider is not None and self._rider.rides_with(frame) else None
+        # What after_pose hands the rider: its coil images per group (whole-frame: computed here; incremental:
+        # the grid's anatomical rows, transformed then).
+        self._after = _RiderImages(frame, rider, [None] * len(pattern.groups), gridded is not None)
         single = len(pattern.groups) == 1
         pc_images: np.ndarray | None = None if single else np.empty((e, *ctx.shape), np.float32)
         for gi, group in enumerate(pattern.groups):
@@ -702,9 +729,23 @@ class PhaseCorrelation(_PlannedStage):
                 pc_images = sos
             else:
                 pc_images[sel] = sos
-            if ride is not None:
-                ride.finish(frame, images[n_e * c :])
+            if ride is not None and gridded is None:
+                self._after.images[gi] = images[n_e * c :]
         frame.outputs["pc_images"] = pc_images
+
+    def after_pose(self, frame: Frame, ctx: ChainContext) -> None:
+        """The anatomical image riding in this frame's transform, once the poses are out: its rows of the
+        line-by-line grid transformed (the grids zeroed for the next frames), or the whole-frame batch's."""
+        after, self._after = self._after, None
+        if after is None or after.frame is not frame:
+            return
+        images = after.images
+        if after.incremental and self._gridder is not None:
+            images = self._gridder.finish((frame.plane, frame.frame)) or images
+        if after.rider is not None:
+            rows = [im for im in images if im is not None]
+            if rows:
+                after.rider.finish(frame, rows[0])
 
 
 @register_stage("echo_product")

@@ -163,7 +163,8 @@ class Stage:
     has that value; ``consumes_optional`` are read when an earlier stage put them there (nothing is refused
     for them); ``consumes_previous`` are read from ``frame.previous``, the latest values of those keys that
     earlier frames produced (the Pipeline carries them; empty on the first frame after configure);
-    ``produces`` are the keys ``process`` may set.
+    ``produces`` are the keys ``process`` may set; ``produces_after_pose`` the keys :meth:`after_pose` may set
+    (no stage's ``process`` can consume them: they come once the frame's poses are out).
     """
 
     name: ClassVar[str] = ""
@@ -172,6 +173,7 @@ class Stage:
     consumes_optional: ClassVar[tuple[str, ...]] = ()
     consumes_previous: ClassVar[tuple[str, ...]] = ()
     produces: ClassVar[tuple[str, ...]] = ()
+    produces_after_pose: ClassVar[tuple[str, ...]] = ()
 
     @dataclass(frozen=True)
     class Params:
@@ -194,10 +196,20 @@ class Stage:
         send the line's frame to the whole-frame path. The frame's ``process`` still runs at its end, and
         gives the same result whichever lines ``on_line`` saw."""
 
+    def after_pose(self, frame: Frame, ctx: ChainContext) -> None:
+        """Work on the frame that no pose needs (an image), once every stage's ``process`` ran and the frame's
+        poses are handed on (optional; :meth:`~smarttrack.pipelines.chain.Pipeline.after_pose`). Runs in chain
+        order, before the next frame's ``process``; sets only ``produces_after_pose`` keys."""
+
     @classmethod
     def handles_lines(cls) -> bool:
         """Whether the stage implements :meth:`on_line`."""
         return cls.on_line is not Stage.on_line
+
+    @classmethod
+    def works_after_pose(cls) -> bool:
+        """Whether the stage implements :meth:`after_pose`."""
+        return cls.after_pose is not Stage.after_pose
 
 
 def register_stage(name: str) -> Callable[[type[Stage]], type[Stage]]:
@@ -255,7 +267,10 @@ def data_flow_table(names: Iterable[str] | None = None) -> str:
             parts.append(f"if present: {_keys(cls.consumes_optional)}")
         if cls.consumes_previous:
             parts.append(f"of the previous frame: {_keys(cls.consumes_previous)}")
-        rows.append(f"| `{name}` | {'; '.join(parts) or '-'} | {_keys(cls.produces) or '-'} |")
+        produced = [_keys(cls.produces)] if cls.produces else []
+        if cls.produces_after_pose:
+            produced.append(f"after the poses: {_keys(cls.produces_after_pose)}")
+        rows.append(f"| `{name}` | {'; '.join(parts) or '-'} | {'; '.join(produced) or '-'} |")
     return "\n".join(rows) + "\n"
 
 

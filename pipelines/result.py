@@ -36,6 +36,8 @@ class FrameResult:
     # Which reconstruction served the frame: "incremental" (gridded line by line) or "whole_frame:<why>"
     # (pipelines/incremental.py); empty for a chain without phase_correlation.
     recon_path: str = ""
+    # The work after the poses (Pipeline.after_pose: images), ms; processing_ms is the poses' own.
+    after_pose_ms: float = 0.0
 
 
 STALE_AFTER_MS = 500.0  # a pose published later than this after its frame's last line is marked stale

@@ -233,14 +233,16 @@ class PipelineFactory:
 
 
 class PipelineProcessor:
-    """A configured Pipeline as the worker's processor: ``process(frame)``, and ``on_line(line)``."""
+    """A configured Pipeline as the worker's processor: ``process(frame)`` (the poses), ``after_pose()`` (the
+    rest of that frame: images; server/worker.py ``Processed.complete``) and ``on_line(line)``."""
 
     def __init__(self, pipeline: Any):
         self.pipeline = pipeline
         self.on_line = pipeline.on_line if pipeline.handles_lines else None
+        self.after_pose = pipeline.after_pose
 
     def __call__(self, frame: Frame) -> Any:
-        return self.pipeline.process(frame)
+        return self.pipeline.process_pose(frame)
 
 
 @dataclass

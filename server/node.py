@@ -293,7 +293,7 @@ class ServerNode:
                     frame=p.item.frame,
                     plane=p.item.plane,
                 )
-            for event in p.result.events:
+            for event in p.complete().events:
                 self.events.add(session.scanner, event)
 
         return sink

@@ -179,7 +179,7 @@ class ServerMetrics:
         series.frames_processed.inc()
         series.frame_latency.observe(max(0.0, (published_ns - frame.last_line_ns) / 1e9))
         stages = series.stages
-        for stage, ms in p.result.stage_ms.items():
+        for stage, ms in p.complete().stage_ms.items():  # the stages after the poses too
             (stages.get(stage) or series.stage(stage)).observe(max(0.0, ms / 1e3))
         (stages.get(QUEUE_WAIT_STAGE) or series.stage(QUEUE_WAIT_STAGE)).observe(max(0.0, p.queue_wait_ms / 1e3))
         by_state: dict[str, int] = {}

@@ -160,8 +160,9 @@ class ScannerPublishers:
         return put_ms
 
     def publish_frame(self, p: Processed[Frame]) -> int:
-        """Publish pose and metrics of one processed frame, hand its images to the image thread; return the
-        pose's published_ns."""
+        """Publish the poses of one processed frame and hand its plane requests on, then complete the frame
+        (``p.complete()``: its images, made after the poses) and publish its metrics and hand its images to
+        the image thread; return the pose's published_ns."""
         t0 = time.perf_counter_ns()
         frame: Frame = p.item
         result: Any = p.result
@@ -173,6 +174,13 @@ class ScannerPublishers:
                 pose_frame(frame, result, published_ns, processing_ms=p.processing_ms, stale_after_ms=STALE_AFTER_MS)
             ),
         )
+        requests = getattr(result, "plane_requests", ())
+        if requests and is_stale(frame.last_line_ns, published_ns, STALE_AFTER_MS):
+            self.counters.add("plane_requests_withheld_stale", len(requests))
+        else:
+            for request in requests:
+                self._request_thread.offer(request)
+        result = p.complete()
         stage_ms = dict(result.stage_ms)
         stage_ms["queue_wait"] = p.queue_wait_ms
         self._put(
@@ -180,12 +188,6 @@ class ScannerPublishers:
         )
         for image in result.images:
             self._image_thread.offer(image)
-        requests = getattr(result, "plane_requests", ())
-        if requests and is_stale(frame.last_line_ns, published_ns, STALE_AFTER_MS):
-            self.counters.add("plane_requests_withheld_stale", len(requests))
-        else:
-            for request in requests:
-                self._request_thread.offer(request)
         self.last_publish_ms = (time.perf_counter_ns() - t0) / 1e6
         return published_ns
 

@@ -28,7 +28,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Hashable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
 log = logging.getLogger(__name__)
@@ -257,7 +257,12 @@ class LineWork:
 
 @dataclass(frozen=True)
 class Processed(Generic[T]):
-    """What the worker hands to its sink for one item."""
+    """What the worker hands to its sink for one item.
+
+    ``result`` is what the processor returned (a frame's poses); :meth:`complete` runs the processor's work
+    after them (its ``after_pose``: the images) once, and returns the full result. The sink calls it once the
+    poses are out; the worker calls it after a sink that did not.
+    """
 
     item: T
     result: Any
@@ -265,6 +270,14 @@ class Processed(Generic[T]):
     queue_wait_ms: float
     depth_behind: int
     n_dropped: int
+    after_pose: Callable[[], Any] | None = None
+    _completed: list[Any] = field(default_factory=list, repr=False, compare=False)
+
+    def complete(self) -> Any:
+        if not self._completed:
+            full = self.after_pose() if self.after_pose is not None else None
+            self._completed.append(self.result if full is None else full)
+        return self._completed[0]
 
 
 class Worker(Generic[T]):
@@ -326,6 +339,7 @@ class Worker(Generic[T]):
         # The per-line work of the configured processor (its ``on_line``), None when it has none; set on the
         # worker thread before on_ready, read by the dispatcher to decide whether to queue lines at all.
         self.on_line: Callable[[Any], None] | None = None
+        self._after_pose: Callable[[], Any] | None = None  # the processor's work after a frame's poses
         self.n_lines_done = 0
         self.n_lines_failed = 0
         self._sink_since_ns = 0  # perf_counter_ns when the sink call in progress began; 0: none
@@ -405,11 +419,13 @@ class Worker(Generic[T]):
         if self._stop.is_set():
             return
         self.on_line = getattr(process, "on_line", None)
+        self._after_pose = getattr(process, "after_pose", None)
         self._on_ready()
         try:
             self._serve(process)
         finally:
-            self.on_line = None  # it holds the pipeline, which must go with the thread (memory of ended sessions)
+            # they hold the pipeline, which must go with the thread (memory of ended sessions)
+            self.on_line = self._after_pose = None
 
     def _pace(self, started_ns: int) -> None:
         """Wait until ``pace_s`` after the frame that started at ``started_ns`` (never while catching up: a
@@ -441,16 +457,19 @@ class Worker(Generic[T]):
                 result = self._process(process, item)
                 t1 = self._sink_since_ns = time.perf_counter_ns()
                 self.n_processed += 1
-                self._sink(
-                    Processed(
-                        item=item,
-                        result=result,
-                        processing_ms=(t1 - t0) / 1e6,
-                        queue_wait_ms=(t0 - queued_ns) / 1e6,
-                        depth_behind=depth,
-                        n_dropped=self.queue.n_dropped,
-                    )
+                processed = Processed(
+                    item=item,
+                    result=result,
+                    processing_ms=(t1 - t0) / 1e6,
+                    queue_wait_ms=(t0 - queued_ns) / 1e6,
+                    depth_behind=depth,
+                    n_dropped=self.queue.n_dropped,
+                    after_pose=self._after_pose,
                 )
+                try:
+                    self._sink(processed)
+                finally:
+                    processed.complete()  # the work after the poses, where the sink did not ask for it
                 self.last_sink_ms = (time.perf_counter_ns() - t1) / 1e6
                 self._sink_since_ns = 0
             except Exception as exc:  # one bad frame (or a failed publish) must not end the session

@@ -91,7 +91,7 @@ def run(
         sessions.append(session)
 
         def sink(p):
-            codes = [e.code for e in p.result.events]
+            codes = [e.code for e in p.complete().events]
             with lock:
                 posed.append((no, p.item.frame, time.perf_counter(), pose_record(pose_frame(p.item, p.result)), codes))
 

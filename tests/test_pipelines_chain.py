@@ -274,6 +274,41 @@ def _run(header, template, positions_px, n_frames, n_devices, drop=None):
     return track_frames(pipe, frames(), header)
 
 
+def test_poses_come_before_the_work_after_them_and_the_images_are_the_same():
+    """process_pose leaves the images (the stages' after_pose) for after_pose; together they are process."""
+    header = small_header()
+    template = BlobTemplate(header)
+    positions = np.array([[-10.3, 5.6], [12.2, -8.7]])
+    pipes = [Pipeline(parse_chain(_chain_dict(), "x.toml"), templates=_provider(header, template)) for _ in "ab"]
+    for pipe in pipes:
+        pipe.configure(header)
+    whole, split = pipes
+    for frame, _ in synthetic_frames(header, template, lambda t: positions, 10):
+        ref = whole.process(dataclasses.replace(frame, outputs={}))
+        pose = split.process_pose(frame)
+        assert pose.images == () and pose.after_pose_ms == 0.0
+        assert "anatomical" not in frame.outputs  # not made yet
+        assert [p.position_mm for p in pose.poses] == [p.position_mm for p in ref.poses]
+        full = split.after_pose()
+        assert split.after_pose() is None  # once
+        assert full.poses == pose.poses and full.processing_ms == pose.processing_ms
+        assert len(full.images) == len(ref.images) >= (1 if frame.frame >= header.acceleration - 1 else 0)
+        for a, b in zip(full.images, ref.images, strict=True):
+            np.testing.assert_array_equal(a.data, b.data)
+        assert {k for k in full.stage_ms if k.endswith(".after_pose")} == {
+            "anatomical_image.after_pose",
+            "phase_correlation.after_pose",
+        }
+    assert split.counters["after_pose_unclaimed"] == 0
+    # A frame left pending is completed by the next one's process_pose (its images made, in frame order).
+    frames = list(synthetic_frames(header, template, lambda t: positions, 2))
+    split.configure(header)
+    split.process_pose(frames[0][0])
+    split.process_pose(frames[1][0])
+    assert split.counters["after_pose_unclaimed"] == 1
+    assert split.after_pose().frame == 1
+
+
 def test_pipeline_tracks_stationary_synthetic_devices_sub_pixel():
     header = small_header()
     template = BlobTemplate(header)
@@ -285,7 +320,13 @@ def test_pipeline_tracks_stationary_synthetic_devices_sub_pixel():
     assert [p.state for p in last.poses] == [DeviceState.TRACKING] * 2
     assert {img.kind for img in last.images} == {"anatomical"}
     assert last.images[0].data.shape == (64, 64) and last.images[0].data.dtype == np.float32
-    assert set(last.stage_ms) == {n for n, _ in parse_chain(_chain_dict(), "x").stages}
+    from smarttrack.pipelines.registry import get_stage
+
+    names = [n for n, _ in parse_chain(_chain_dict(), "x").stages]
+    after = {f"{n}.after_pose" for n in names if get_stage(n).works_after_pose()}
+    assert after == {"anatomical_image.after_pose", "phase_correlation.after_pose"}
+    assert set(last.stage_ms) == set(names) | after
+    assert last.after_pose_ms > 0
 
 
 def test_pipeline_follows_linear_motion_and_reports_missing_lines():
@@ -613,6 +654,16 @@ def test_stages_read_and_write_only_what_they_declare_and_the_motion_hint_crosse
                 log["stage"] = None
 
         stage.process = watched
+        if stage.works_after_pose():
+
+            def watched_after(frame, ctx, run=stage.after_pose, name=stage.name):
+                log["stage"] = f"{name}.after_pose"
+                try:
+                    run(frame, ctx)
+                finally:
+                    log["stage"] = None
+
+            stage.after_pose = watched_after
     speed_px_s = 30.0 / header.pixel_mm[0]
     hints, compensated = [], []
     frames = synthetic_frames(header, template, lambda t: np.array([[-15 + speed_px_s * t, 6.0], [5.0, -12.0]]), 8)
@@ -627,18 +678,22 @@ def test_stages_read_and_write_only_what_they_declare_and_the_motion_hint_crosse
     assert compensated[0] is None and all(h is not None for h in hints[1:])
     assert all(c is h for c, h in zip(compensated[1:], hints[:-1], strict=True) if h is not None)
     params = dict(chain.stages)
-    # The anatomical image rides in phase_correlation's batched transform: its outputs appear in that step.
+    # The anatomical image rides in phase_correlation's batched transform: its outputs appear in that stage's
+    # work after the poses.
     anatomical = next(s for s in pipe.stages if s.name == "anatomical_image")
     assert anatomical.riding
-    rider = {"phase_correlation": set(anatomical.produces)}
+    rider = {"phase_correlation.after_pose": set(anatomical.produces_after_pose)}
     for name in params:
         cls = get_stage(name)
         allowed = set(consumed_keys(cls, params[name])) | set(cls.consumes_optional) | set(cls.produces)
         assert log["read"].get(name, set()) <= allowed, (name, log["read"][name] - allowed)
         assert set(consumed_keys(cls, params[name])) <= log["read"].get(name, set()), name  # none declared idly
         written = log["write"].get(name, set())
-        assert written <= set(cls.produces) | rider.get(name, set()), (name, written)
+        assert written <= set(cls.produces), (name, written)
+        after = log["write"].get(f"{name}.after_pose", set())
+        assert after <= set(cls.produces_after_pose) | rider.get(f"{name}.after_pose", set()), (name, after)
         assert log["previous"].get(name, set()) <= set(cls.consumes_previous), name
+    assert log["write"].get("phase_correlation.after_pose") == {"anatomical", "images"}
     assert log["previous"] == {"phase_correlation": {"motion_hint_mm_s"}}
     # A frame that fails before the tracker keeps the hint; a new header drops it.
     frame, _ = next(synthetic_frames(header, template, lambda t: np.array([[0.0, 0.0], [5.0, 5.0]]), 1))

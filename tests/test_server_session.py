@@ -73,7 +73,7 @@ def test_session_header_then_lines_processes_every_frame_and_ends(tmp_path):
     done = sink.by_uid["m-a"]
     assert [p.item.frame for p in done] == [0, 1, 2, 3, 4]
     assert all(p.item.complete for p in done)
-    image = done[-1].result.images[0]
+    image = done[-1].complete().images[0]
     assert image.kind == "anatomical" and image.data.shape == (header.matrix[1], header.matrix[0])
     assert session.end_reason == "last_in_measurement"
     # Every line arrived while the pipeline was configuring, the last one ends the measurement: the session
@@ -598,7 +598,7 @@ def test_a_bridged_header_change_keeps_tracking_and_identities_with_a_cold_templ
     assert "tracking_resumed" in new_codes and "tracking_initialized" not in new_codes
     last_old = sink.by_session[id(old)][-1].result
     assert len(first_new.poses) == len(last_old.poses) == 5  # no re-initialization
-    codes = [e.code for p in processed for e in p.result.events]
+    codes = [e.code for p in processed for e in p.complete().events]
     assert {d.id for d in first_new.poses} == {d.id for d in last_old.poses} or "identity_reset" in codes
     ig = evaluate_integrity(sc.truth, [pose_record(pose_frame(p.item, p.result)) for p in processed], codes)
     assert ig.silent_swaps == 0 and ig.tracking_off == 0, ig.text()
@@ -650,11 +650,11 @@ def test_a_plane_moved_mid_measurement_keeps_the_session_and_its_tracks(tmp_path
     done = sink.by_session[id(session)]
     assert [p.item.frame for p in done] == list(range(n_frames))
     assert [p.item.geometry for p in done] == [header.planes[0]] * moved_at + [moved] * (n_frames - moved_at)
-    assert done[-1].result.images[0].geometry == moved
+    assert done[-1].complete().images[0].geometry == moved
     ids = {tuple(sorted(d.id for d in p.result.poses)) for p in done}
     assert len(ids) == 1 and len(next(iter(ids))) == 5  # initialized once, the same five tracks throughout
-    codes = {e.code for p in done for e in p.result.events}
-    assert sum(e.code == "tracking_initialized" for p in done for e in p.result.events) == 1
+    codes = {e.code for p in done for e in p.complete().events}
+    assert sum(e.code == "tracking_initialized" for p in done for e in p.complete().events) == 1
     assert not codes & {"identity_reset", "track_lost", "track_diverged"}, codes
     # Accuracy after the move, in-plane (x, z of the coronal plane): each track on its nearest true marker.
     for p in done[moved_at:]:

@@ -224,3 +224,47 @@ def test_a_paced_worker_starts_frames_no_faster_than_its_pace_and_drops_the_rest
     assert 2 <= len(paced) <= 5 and min(b - a for a, b in zip(paced, paced[1:], strict=False)) >= 0.19
     assert w.queue.n_dropped >= 30 - len(paced) - 1
     assert items[-5:] == [30, 31, 32, 33, 34]
+
+
+class _TwoStep:
+    """A processor with work after its result (as PipelineProcessor: the poses, then the images)."""
+
+    def __init__(self, log: list[str]):
+        self.log = log
+        self._pending: int | None = None
+
+    def __call__(self, i: int) -> int:
+        self.log.append(f"pose {i}")
+        self._pending = i
+        return i
+
+    def after_pose(self) -> str | None:
+        i, self._pending = self._pending, None
+        if i is None:
+            return None
+        self.log.append(f"images {i}")
+        return f"full {i}"
+
+
+def test_the_sink_completes_a_frame_after_its_poses_and_the_worker_after_a_sink_that_did_not():
+    log: list[str] = []
+    processor = _TwoStep(log)
+    published: list[str] = []
+
+    def sink(p: Processed[int]) -> None:
+        log.append(f"published {p.result}")
+        if p.item % 2 == 0:  # odd frames: a sink that never asks
+            published.append(p.complete())
+            assert p.complete() is published[-1]  # once
+
+    w = Worker("test", lambda: processor, sink, lambda: None, pytest.fail, lambda i, e: pytest.fail(str(e)))
+    w.start()
+    for i in range(4):
+        w.submit(i)
+        deadline = time.monotonic() + 5
+        while f"images {i}" not in log and time.monotonic() < deadline:
+            time.sleep(0.005)
+    w.finish()
+    assert w.join(5)
+    assert log == [s for i in range(4) for s in (f"pose {i}", f"published {i}", f"images {i}")]
+    assert published == ["full 0", "full 2"]
