@@ -60,6 +60,10 @@ INCREMENTAL = "incremental"  # outputs["recon_path"] of a frame gridded line by 
 WHOLE_FRAME = "whole_frame"
 MAX_OPEN_FRAMES = 8  # frames whose lines are being gridded at once; older ones are given up (counted)
 MAX_SPARE_GRIDS = 2  # zeroed grids kept for the next frames (4.6 MB each at the paper protocol)
+# Spreading operators kept for the whole process (every pipeline of it), so that a protocol configured again
+# (a new measurement, a changed header, another scanner running it) builds none: ~45 kB an operator, 192 (8.6
+# MB) a paper-protocol plane.
+OPERATOR_CACHE_BYTES = 64 * 1024 * 1024
 
 
 def line_key(line: ReadoutLine) -> tuple[int, int]:
@@ -275,6 +279,58 @@ class SpreadOperator:
         """``(n_rows, n_cells)`` complex64: what ``samples: (n_rows, n_samples)`` add to the profile's cells."""
         return (self.matrix @ samples.T).T
 
+    @property
+    def nbytes(self) -> int:
+        m = self.matrix
+        return int(self.cells.nbytes + m.data.nbytes + m.indices.nbytes + m.indptr.nbytes)
+
+
+class OperatorCache:
+    """Spreading operators by grid and points, shared by the process's pipelines: least recently used out
+    beyond ``max_bytes``. Operators are immutable, so threads share them; two that build the same one at once
+    both build it (the second is kept)."""
+
+    def __init__(self, max_bytes: int = OPERATOR_CACHE_BYTES):
+        self.max_bytes = max_bytes
+        self._ops: OrderedDict[tuple, SpreadOperator] = OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+        self.counters: Counter[str] = Counter()  # hits, misses, evicted
+
+    @property
+    def nbytes(self) -> int:
+        return self._bytes
+
+    def get(self, key: tuple) -> SpreadOperator | None:
+        with self._lock:
+            op = self._ops.get(key)
+            if op is None:
+                self.counters["misses"] += 1
+                return None
+            self._ops.move_to_end(key)
+            self.counters["hits"] += 1
+            return op
+
+    def put(self, key: tuple, op: SpreadOperator) -> None:
+        with self._lock:
+            old = self._ops.pop(key, None)
+            if old is not None:
+                self._bytes -= old.nbytes
+            self._ops[key] = op
+            self._bytes += op.nbytes
+            while self._bytes > self.max_bytes and len(self._ops) > 1:
+                _, gone = self._ops.popitem(last=False)
+                self._bytes -= gone.nbytes
+                self.counters["evicted"] += 1
+
+    def clear(self) -> None:
+        with self._lock:
+            self._ops.clear()
+            self._bytes = 0
+
+
+OPERATORS = OperatorCache()
+
 
 class FineGrid:
     """finufft's oversampled grid, kernel and deapodization for type-1 transforms onto ``shape``.
@@ -374,7 +430,18 @@ class FineGrid:
         return np.multiply(spectrum[:, self._pick_y, self._pick_x], self.correction)
 
     def operator(self, x_phase: np.ndarray, x_read: np.ndarray) -> SpreadOperator:
-        """The :class:`SpreadOperator` of one profile's points (finufft radians, ``(n_samples,)`` each)."""
+        """The :class:`SpreadOperator` of one profile's points (finufft radians, ``(n_samples,)`` each), from
+        the process's :data:`OPERATORS` when another pipeline built it."""
+        x_phase = np.ascontiguousarray(x_phase, dtype=np.float32)
+        x_read = np.ascontiguousarray(x_read, dtype=np.float32)
+        key = (self.nf, self.eps, self.upsampfac, x_phase.tobytes(), x_read.tobytes())
+        op = OPERATORS.get(key)
+        if op is None:
+            op = self._build_operator(x_phase, x_read)
+            OPERATORS.put(key, op)
+        return op
+
+    def _build_operator(self, x_phase: np.ndarray, x_read: np.ndarray) -> SpreadOperator:
         n = x_phase.size
         spreaders = self._spreaders.get(n)
         if spreaders is None:

@@ -47,11 +47,13 @@ TIMES_FILE = "configure-times.json"
 DEFAULT_TEMPLATE_BUILD_S = 3.0
 DEFAULT_FRESH_PROCESS_S = 1.0
 DEFAULT_WARM_PROCESS_S = 0.3
+DEFAULT_REPEATED_S = 0.1  # measured: 0.09 s for the paper protocol configured a second time (spheres chain)
 _HISTORY = 8  # measurements kept per category
 
 # FFTW keeps its planning (wisdom) per process, by transform size: a matrix planned once plans instantly again.
 _planned_lock = threading.Lock()
 _planned_matrices: set[tuple[int, ...]] = set()
+_configured_hashes: set[str] = set()  # reconstructions configured in this process (their operators shared)
 
 
 def templates_cached(chain: Any, header: SequenceHeader, cache_dir: str | os.PathLike | None) -> bool | None:
@@ -87,18 +89,23 @@ class ConfigureEstimate:
         This process has planned FFTs for this matrix already.
     measured : bool
         From configure times measured before (else from the defaults of the development machine).
+    repeated : bool
+        This process has configured this reconstruction (hash) before: its spreading operators are shared
+        (pipelines.incremental.OPERATORS), which is most of a warm configuration.
     """
 
     estimate_s: float
     templates_cached: bool | None
     fftw_planned: bool
     measured: bool
+    repeated: bool = False
 
     @property
     def category(self) -> str:
-        """``cold`` / ``warm`` (templates) + ``-fresh`` / ``-planned`` (process)."""
+        """``cold`` / ``warm`` (templates) + ``-fresh`` / ``-planned`` / ``-repeated`` (process)."""
         cache = "cold" if self.templates_cached is False else "warm"
-        return f"{cache}-{'planned' if self.fftw_planned else 'fresh'}"
+        process = "repeated" if self.repeated else "planned" if self.fftw_planned else "fresh"
+        return f"{cache}-{process}"
 
     @property
     def cache(self) -> str:
@@ -141,23 +148,25 @@ class ConfigureEstimator:
         cached = templates_cached(chain, header, self.root)
         with _planned_lock:
             planned = tuple(header.matrix) in _planned_matrices
-        probe = ConfigureEstimate(0.0, cached, planned, False)
+            repeated = header.reconstruction_hash() in _configured_hashes
+        probe = ConfigureEstimate(0.0, cached, planned, False, repeated)
         n_planes = len(header.planes)
         with self._lock:
             seen = list(self._times.get(probe.category, ()))
         if seen:
             # Cold configure times are per plane (each plane simulates its template).
             scale = n_planes if cached is False else 1
-            return ConfigureEstimate(statistics.median(seen) * scale, cached, planned, True)
-        base = DEFAULT_WARM_PROCESS_S if planned else DEFAULT_FRESH_PROCESS_S
+            return ConfigureEstimate(statistics.median(seen) * scale, cached, planned, True, repeated)
+        base = DEFAULT_REPEATED_S if repeated else DEFAULT_WARM_PROCESS_S if planned else DEFAULT_FRESH_PROCESS_S
         if cached is False:
             base += DEFAULT_TEMPLATE_BUILD_S * n_planes
-        return ConfigureEstimate(base, cached, planned, False)
+        return ConfigureEstimate(base, cached, planned, False, repeated)
 
     def record(self, estimate: ConfigureEstimate, header: SequenceHeader, configure_s: float) -> None:
         """Count a configuration (cache hit or miss) and keep its measured time for later estimates."""
         with _planned_lock:
             _planned_matrices.add(tuple(header.matrix))
+            _configured_hashes.add(header.reconstruction_hash())
         value = configure_s / len(header.planes) if estimate.templates_cached is False else configure_s
         with self._lock:
             if estimate.templates_cached is False:

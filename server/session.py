@@ -424,6 +424,7 @@ class MeasurementSession:
                 estimate_s=round(self.estimate.estimate_s, 3),
                 templates=self.estimate.cache,
                 fftw_planned=self.estimate.fftw_planned,
+                repeated=self.estimate.repeated,
                 estimate_measured=self.estimate.measured,
             )
             what = {"miss": "simulating templates", "hit": "templates cached", "none": "no templates"}[

@@ -34,10 +34,11 @@ def test_client_prepare_builds_the_templates_once_and_then_finds_them(tmp_path, 
     assert first["configure_s"] > first["warm_configure_s"] > 0
     assert "wisdom" in first["fftw_wisdom"]
     assert templates_cached(chain, header, cache) is True
-    # The measured times make the next estimate: a cold one per plane, a warm one for this process.
-    # (cold-fresh, or cold-planned when this process planned 64 x 64 FFTs in an earlier test)
+    # The measured times make the next estimate: a cold one per plane, a warm one for this process, which
+    # configured this reconstruction already (its spreading operators shared).
+    # (cold-fresh, cold-planned or cold-repeated, after what this process configured in earlier tests)
     times = ConfigureEstimator(cache).snapshot()["measured_s"]
-    assert len(times) == 2 and "warm-planned" in times and any(k.startswith("cold-") for k in times)
+    assert len(times) == 2 and "warm-repeated" in times and any(k.startswith("cold-") for k in times)
 
     # The same protocol from an MRD file (another uid, same reconstruction): found in the cache.
     scan = small_header("prep-2")

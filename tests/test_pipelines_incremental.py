@@ -94,6 +94,30 @@ def test_fine_grid_spreading_matches_finufft_type1():
     np.testing.assert_allclose(grid.images(aligned), want, rtol=0, atol=1e-5 * np.abs(want).max())
 
 
+def test_spreading_operators_are_shared_by_grids_and_bounded_in_bytes():
+    """A second grid of the same size and options gets the operators the first built (a protocol configured
+    again builds none); the cache drops the least recently used beyond its bytes."""
+    from smarttrack.pipelines.incremental import OPERATORS, OperatorCache
+
+    shape, n, p = (32, 32), 32, 4
+    angles = np.linspace(0, np.pi, p, endpoint=False) + 0.123
+    pts = NufftPoints(spoke_points(angles, np.full(p, 15.5), n))
+    x_phase, x_read = pts.x_phase.reshape(p, n), pts.x_read.reshape(p, n)
+    first, second = FineGrid(shape, 1e-3, 1.25), FineGrid(shape, 1e-3, 1.25)
+    hits = OPERATORS.counters["hits"]
+    ops = [first.operator(x_phase[j], x_read[j]) for j in range(p)]
+    assert [second.operator(x_phase[j], x_read[j]) for j in range(p)] == ops  # the same objects
+    assert OPERATORS.counters["hits"] - hits >= p
+    # other options or other points: other operators
+    assert FineGrid(shape, 1e-4, 1.25).operator(x_phase[0], x_read[0]) is not ops[0]
+    assert first.operator(x_phase[0] + np.float32(1e-3), x_read[0]) is not ops[0]
+    small = OperatorCache(max_bytes=int(2.5 * ops[0].nbytes))
+    for j, op in enumerate(ops):
+        small.put(("k", j), op)
+    assert small.nbytes <= small.max_bytes and small.counters["evicted"] == p - 2
+    assert small.get(("k", 0)) is None and small.get(("k", p - 1)) is ops[p - 1]
+
+
 def test_stage_interface_without_on_line_is_unchanged():
     assert not get_stage("echo_product").handles_lines()
     assert get_stage("phase_correlation").handles_lines()
