@@ -356,8 +356,7 @@ def bench_spreading(n_lines: int = 400) -> dict:
     """One line's spreading (paper protocol: 192 samples, 4 rows = 2 PC coils + 2 anatomical coils) onto
     finufft's 240^2 fine grid: the precomputed sparse matrix per profile against finufft's
     ``spreadinterponly`` (a plan per profile, points set once; its output grid added to the frame's)."""
-    import finufft
-
+    from smarttrack.forward.planner import Plan
     from smarttrack.pipelines.incremental import FineGrid
     from smarttrack.pipelines.nufft import NufftPoints
     from smarttrack.pipelines.patterns import spoke_points
@@ -369,9 +368,7 @@ def bench_spreading(n_lines: int = 400) -> dict:
     op = grid.operator(pts.x_phase, pts.x_read)
     acc = np.zeros((rows, grid.n_cells), np.complex64)
     data = (rng.standard_normal((rows, n)) + 1j * rng.standard_normal((rows, n))).astype(np.complex64)
-    plan = finufft.Plan(
-        1, grid.nf, n_trans=rows, eps=1e-3, isign=+1, dtype="complex64", upsampfac=1.25, spreadinterponly=1
-    )
+    plan = Plan(1, grid.nf, n_trans=rows, eps=1e-3, isign=+1, dtype="complex64", upsampfac=1.25, spreadinterponly=1)
     plan.setpts(pts.x_phase, pts.x_read)
     out_grid = np.empty((rows, *grid.nf), np.complex64)
 

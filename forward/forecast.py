@@ -24,6 +24,8 @@ import numpy as np
 
 from smarttrack.protocol.trajectory import to_finufft_points
 
+from .planner import FFTW_PLANNER, Plan
+
 __all__ = ["forecast_echo", "separable_background_echo", "direct_signal", "plane_gradient"]
 
 # Frequency coordinates are passed to finufft in kHz and times in ms (type 3 rescales, this keeps the
@@ -109,7 +111,7 @@ def forecast_echo(
         for group in (~high, high):
             if not group.any():
                 continue
-            plan = finufft.Plan(3, 3, 1, eps=eps, isign=-1, dtype=np.dtype(dtype).name)
+            plan = Plan(3, 3, 1, eps=eps, isign=-1, dtype=np.dtype(dtype).name)
             src = (
                 np.ascontiguousarray(pos[group, 1], real),
                 np.ascontiguousarray(pos[group, 0], real),
@@ -211,7 +213,8 @@ def separable_background_echo(
     real = np.float32 if dtype == np.complex64 else np.float64
     x_phase, x_read = to_finufft_points(kk * step[None, :], real)
     modes = np.ascontiguousarray(rho.T.astype(dtype))  # (n_v, n_u): first mode axis pairs with x_phase
-    inplane = finufft.nufft2d2(x_phase, x_read, modes, eps=eps, isign=-1)
+    with FFTW_PLANNER:  # a one-off transform makes and frees a plan
+        inplane = finufft.nufft2d2(x_phase, x_read, modes, eps=eps, isign=-1)
     inplane = inplane * np.exp(-2j * np.pi * (kk @ mode0_px))
     kz_t = kz_rad_per_mm - 2 * np.pi * gradient_hz_per_mm_slice * t
     slab = (

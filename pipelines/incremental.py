@@ -35,6 +35,7 @@ import numpy as np
 import scipy.fft
 import scipy.sparse
 
+from smarttrack.forward.planner import FFTW_PLANNER, Plan
 from smarttrack.protocol.messages import AcqFlag, ReadoutLine
 
 from .nufft import FFTW_PLANNING
@@ -137,7 +138,6 @@ class LineState:
 _FFTW_BACKWARD = 1  # FFTW's sign +1: finufft's type 1 with isign = +1
 _FFTW_MEASURE = 0
 _FFTW_ALIGN = 64  # bytes; grids are allocated at this alignment, so a plan made on one serves every other
-_fftw_lock = threading.Lock()
 
 
 def _load_fftw() -> ctypes.CDLL | None:
@@ -180,7 +180,7 @@ class _FftwGrid:
         self._n_cells = nf[0] * nf[1]
         dims = (ctypes.c_int * 2)(*nf)
         self._plans: dict[int, int] = {}
-        with _fftw_lock:
+        with FFTW_PLANNER:
             for howmany in (2, 1):
                 scratch = aligned_zeros(howmany, self._n_cells)
                 ptr = scratch.ctypes.data
@@ -194,8 +194,9 @@ class _FftwGrid:
 
     def __del__(self) -> None:
         plans, self._plans = self._plans, {}
-        for plan in plans.values():
-            self._lib.fftwf_destroy_plan(plan)
+        with FFTW_PLANNER:  # freeing a plan is the planner's work too
+            for plan in plans.values():
+                self._lib.fftwf_destroy_plan(plan)
 
     def __call__(self, grid: np.ndarray) -> None:
         """Transform ``grid`` in place (its rows two by two, then the odd one)."""
@@ -248,7 +249,7 @@ class _Spreader1D:
 
     def __init__(self, nf: int, n: int, eps: float, upsampfac: float):
         self.n = n
-        self._plan = finufft.Plan(
+        self._plan = Plan(
             1, (nf,), n_trans=n, eps=eps, isign=+1, dtype="complex64", upsampfac=upsampfac, spreadinterponly=1
         )
         self._eye = np.eye(n, dtype=np.complex64)
@@ -353,7 +354,7 @@ class FineGrid:
         x_phase = rng.uniform(-np.pi, np.pi, m).astype(np.float32)
         x_read = rng.uniform(-np.pi, np.pi, m).astype(np.float32)
         c = (rng.standard_normal(m) + 1j * rng.standard_normal(m)).astype(np.complex64)
-        ref = finufft.Plan(1, self.shape, n_trans=1, eps=eps, isign=+1, dtype="complex64", **opts)
+        ref = Plan(1, self.shape, n_trans=1, eps=eps, isign=+1, dtype="complex64", **opts)
         zero = np.zeros(1, np.float32)
         ref.setpts(zero, zero)
         ones = ref.execute(np.ones(1, np.complex64)).copy()
@@ -386,7 +387,7 @@ class FineGrid:
         self._checker = np.where((iy + ix) % 2 == 0, 1.0, -1.0).astype(np.float32).ravel()
 
     def _spread_2d(self, x_phase: np.ndarray, x_read: np.ndarray, c: np.ndarray) -> np.ndarray:
-        plan = finufft.Plan(
+        plan = Plan(
             1, self._nf, n_trans=1, eps=self.eps, isign=+1, dtype="complex64", upsampfac=self.upsampfac,
             spreadinterponly=1,
         )  # fmt: skip

@@ -15,10 +15,21 @@ from collections import OrderedDict
 import finufft
 import numpy as np
 
+from smarttrack.forward.planner import FFTW_PLANNER, Plan
 from smarttrack.protocol.limits import MAX_TRAJ_K
 from smarttrack.protocol.trajectory import to_finufft_points
 
-__all__ = ["FFTW_PLANNING", "AdjointPlan", "NufftPoints", "PlanPool", "nufft_adjoint", "nufft_forward"]
+__all__ = [
+    "FFTW_PLANNER",
+    "FFTW_PLANNING",
+    "AdjointPlan",
+    "NufftPoints",
+    "Plan",
+    "PlanPool",
+    "nufft_adjoint",
+    "nufft_forward",
+]
+
 
 # FFTW planner flags (fftw3.h) for finufft's ``fftw`` option. MEASURE times candidate FFT algorithms once
 # per size in a process (~0.6 s, then FFTW's wisdom makes later plans of that size instant) and halves the
@@ -65,7 +76,8 @@ def nufft_forward(traj: np.ndarray, image: np.ndarray, eps: float = 1e-6) -> np.
     image = np.asarray(image)
     single = image.dtype == np.complex64
     x_phase, x_read = to_finufft_points(traj, np.float32 if single else np.float64)
-    out = finufft.nufft2d2(x_phase, x_read, np.ascontiguousarray(image), eps=eps, isign=-1)
+    with FFTW_PLANNER:  # a one-off transform makes and frees a plan
+        out = finufft.nufft2d2(x_phase, x_read, np.ascontiguousarray(image), eps=eps, isign=-1)
     return out.reshape(image.shape[:-2] + traj.shape[:-1])
 
 
@@ -95,7 +107,8 @@ def nufft_adjoint(traj: np.ndarray, data: np.ndarray, shape: tuple[int, int], ep
     x_phase, x_read = to_finufft_points(traj, np.float32 if single else np.float64)
     batch = data.shape[: data.ndim - (traj.ndim - 1)]
     flat = np.ascontiguousarray(data.reshape((-1, n_pts)) if batch else data.reshape(n_pts))
-    img = finufft.nufft2d1(x_phase, x_read, flat, shape, eps=eps, isign=+1)
+    with FFTW_PLANNER:  # a one-off transform makes and frees a plan
+        img = finufft.nufft2d1(x_phase, x_read, flat, shape, eps=eps, isign=+1)
     return img.reshape(batch + shape)
 
 
@@ -171,7 +184,7 @@ class AdjointPlan:
             "fftw": FFTW_PLANNING[fftw],
             "maxbatchsize": int(maxbatchsize),
         }
-        self._plan = finufft.Plan(1, self.shape, n_trans=self.n_trans, eps=eps, isign=+1, dtype="complex64", **opts)
+        self._plan = Plan(1, self.shape, n_trans=self.n_trans, eps=eps, isign=+1, dtype="complex64", **opts)
         self._points: NufftPoints | None = None
         self.setpts_calls = 0
         self._out = np.empty((self.n_trans, *self.shape), dtype=np.complex64)

@@ -118,6 +118,36 @@ def test_spreading_operators_are_shared_by_grids_and_bounded_in_bytes():
     assert small.get(("k", 0)) is None and small.get(("k", p - 1)) is ops[p - 1]
 
 
+_PLANNING_RACE = """
+import threading
+from smarttrack.pipelines.incremental import FineGrid
+from smarttrack.pipelines.nufft import AdjointPlan
+
+def work(i):
+    for r in range(4):
+        FineGrid((64 + 2 * (r % 2), 64), 1e-3, 1.25)  # finufft plans made and freed, and the grid's FFTW plans
+        AdjointPlan(None, (64, 64), n_trans=4, eps=1e-3, upsampfac=1.25, fftw="measure")
+
+threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
+for t in threads:
+    t.start()
+for t in threads:
+    t.join()
+print("ok")
+"""
+
+
+def test_fine_grids_and_finufft_plans_made_in_threads_at_once_do_not_corrupt_the_heap():
+    """Pipelines configure on their own worker threads: the grid's FFTW plans and finufft's must not be planned
+    at once (forward.planner.FFTW_PLANNER); without the lock this aborted the process ("corrupted size vs.
+    prev_size") in 3 runs of 3. In a child process, so that a crash is a failure, not a lost worker."""
+    import subprocess
+    import sys
+
+    run = subprocess.run([sys.executable, "-c", _PLANNING_RACE], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0 and run.stdout.strip() == "ok", run.stderr[-2000:]
+
+
 def test_stage_interface_without_on_line_is_unchanged():
     assert not get_stage("echo_product").handles_lines()
     assert get_stage("phase_correlation").handles_lines()
