@@ -51,7 +51,9 @@ def coil_combine_sos(images: np.ndarray, axis: int = 1) -> np.ndarray:
         coils = coils.astype(np.complex64)
     total: np.ndarray | None = None
     for coil in coils:
-        parts = np.ascontiguousarray(coil).view(np.float32)  # (..., 2 nx): re, im interleaved
+        if coil.ndim == 0 or coil.strides[-1] != coil.itemsize:  # a float32 view needs the last axis contiguous
+            coil = np.ascontiguousarray(coil)
+        parts = coil.view(np.float32)  # (..., 2 nx): re, im interleaved
         square = parts * parts
         power = square[..., 0::2] + square[..., 1::2]
         if total is None:

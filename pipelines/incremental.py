@@ -38,6 +38,7 @@ import scipy.sparse
 from smarttrack.forward.planner import FFTW_PLANNER, Plan
 from smarttrack.protocol.messages import AcqFlag, ReadoutLine
 
+from .correlation import coil_combine_sos
 from .nufft import FFTW_PLANNING
 
 if TYPE_CHECKING:
@@ -372,6 +373,7 @@ class FineGrid:
                 if np.abs(got - want).max() <= 1e-4 * np.abs(want).max():
                     self.nf = (nf_y, nf_x)
                     self.correction = correction.astype(np.complex64)
+                    self._correction_magnitude = np.abs(self.correction).astype(np.float32)
                     self._fftw = _FftwGrid(_FFTW, self.nf) if _FFTW is not None else None
                     return
         raise ValueError(f"no fine grid reproduces finufft's type 1 onto {shape} (eps {eps}, upsampfac {upsampfac})")
@@ -429,6 +431,24 @@ class FineGrid:
         fftw(grid)
         spectrum = grid.reshape(grid.shape[0], *self.nf)
         return np.multiply(spectrum[:, self._pick_y, self._pick_x], self.correction)
+
+    def coil_magnitudes(self, grid: np.ndarray, n_coils: int) -> np.ndarray:
+        """The root sum of squares of :meth:`images` over each ``n_coils`` consecutive rows: ``(n_rows, nf_y *
+        nf_x)`` -> ``(n_rows // n_coils, ny, nx)`` float32, without forming the complex images: the
+        deapodization is one factor per pixel, common to the coils, so it scales the sum (the PC's coil
+        combination at the frame's end). Transforms ``grid`` in place as :meth:`images` does."""
+        n_rows = grid.shape[0]
+        if n_rows % n_coils:
+            raise ValueError(f"{n_rows} rows are not whole groups of {n_coils} coils")
+        groups = (n_rows // n_coils, n_coils, *self.shape)
+        fftw = self._fftw
+        if fftw is None or grid.ctypes.data % _FFTW_ALIGN or not grid.flags.c_contiguous:
+            return coil_combine_sos(self.images(grid).reshape(groups), axis=1)
+        fftw(grid)
+        spectrum = grid.reshape(n_rows, *self.nf)[:, self._pick_y, self._pick_x]  # the crop, a view
+        sos = coil_combine_sos(spectrum.reshape(groups), axis=1)
+        sos *= self._correction_magnitude
+        return sos
 
     def operator(self, x_phase: np.ndarray, x_read: np.ndarray) -> SpreadOperator:
         """The :class:`SpreadOperator` of one profile's points (finufft radians, ``(n_samples,)`` each), from
@@ -737,13 +757,18 @@ class IncrementalGridder:
         velocity: np.ndarray | None,
         profiles: np.ndarray | None,
         defer: bool = False,
+        coil_magnitudes: bool = False,
     ) -> tuple[list[np.ndarray] | None, str]:
         """The frame's coil images per echo group ``(n_rows, ny, nx)`` complex64, or None and why not.
 
         ``profiles``: the profile order the lines were gridded for; the grid is only the frame's when its
         pattern, its profile order and the velocity its phases used are the frame's. ``defer``: only the PC's
         rows now (a group's anatomical rows are left out of its images); :meth:`finish` transforms those and
-        zeroes the grids, once the frame's poses are out."""
+        zeroes the grids, once the frame's poses are out. ``coil_magnitudes`` (with ``defer``): per group the
+        PC rows' root sum of squares over the coils, ``(n_echoes, ny, nx)`` float32
+        (:meth:`FineGrid.coil_magnitudes`), instead of their complex images."""
+        if coil_magnitudes and not defer:
+            raise ValueError("coil_magnitudes leaves the anatomical rows for finish(): it needs defer")
         self._release_deferred()
         key = (frame.plane, frame.frame)
         acc = self._open.pop(key, None)
@@ -772,9 +797,10 @@ class IncrementalGridder:
             if not defer:
                 return [self.grid.images(g) for g in acc.grids], INCREMENTAL
             self._deferred, parked = (key, acc), True
-            return [
-                self.grid.images(g[: self._pc_rows(g, ride)]) for g, ride in zip(acc.grids, acc.rides, strict=True)
-            ], INCREMENTAL
+            pc = [g[: self._pc_rows(g, ride)] for g, ride in zip(acc.grids, acc.rides, strict=True)]
+            if coil_magnitudes:
+                return [self.grid.coil_magnitudes(g, self.n_coils) for g in pc], INCREMENTAL
+            return [self.grid.images(g) for g in pc], INCREMENTAL
         finally:
             if acc.pattern is not None and not parked:
                 self._release(acc)

@@ -684,7 +684,7 @@ class PhaseCorrelation(_PlannedStage):
         if self._gridder is not None:
             failure = frame.outputs.get("line_failure")
             gridded, path = self._gridder.take(
-                frame, pattern, velocity, frame.outputs.get("predicted_profiles"), defer=True
+                frame, pattern, velocity, frame.outputs.get("predicted_profiles"), defer=True, coil_magnitudes=True
             )
             if failure:
                 gridded, path = None, "line_failed"
@@ -713,9 +713,9 @@ class PhaseCorrelation(_PlannedStage):
             n_e = len(group.echoes)
             ride = rider if rider is not None and rider.params.echo in group.echoes else None
             if gridded is not None:
-                # the grid holds the rider's rows whenever it rides with this group (they are left unused
-                # when the anatomical stage sat this frame out)
-                images = gridded[gi]
+                # the PC rows' coil combination, taken from the grid's spectrum (the grid's anatomical rows, when
+                # the rider rides with this group, wait for after_pose)
+                sos = gridded[gi]
             else:
                 n_rows = n_e * c + (ride.n_coils if ride is not None else 0)  # not _group_rows: the rider may sit out
                 rows = self._buffer[: n_rows * p * n].reshape(n_rows, p * n)
@@ -724,13 +724,14 @@ class PhaseCorrelation(_PlannedStage):
                 if ride is not None:
                     ride.fill(frame, rows[n_e * c :])
                 images = self._pool_for(n_rows).plan_for(group.points)(rows)
-            sos = coil_combine_sos(images[: n_e * c].reshape(n_e, c, *ctx.shape), axis=1)
+                sos = coil_combine_sos(images[: n_e * c].reshape(n_e, c, *ctx.shape), axis=1)
+                if ride is not None:
+                    # the rider's, finished after the poses: a copy, as the plan's buffer may serve another group
+                    self._after.images[gi] = images[n_e * c :].copy()
             if pc_images is None:  # single: the one group's images are the frame's
                 pc_images = sos
             else:
                 pc_images[sel] = sos
-            if ride is not None and gridded is None:
-                self._after.images[gi] = images[n_e * c :]
         frame.outputs["pc_images"] = pc_images
 
     def after_pose(self, frame: Frame, ctx: ChainContext) -> None:
