@@ -465,6 +465,27 @@ def load_templates(config: TemplateConfig, header: SequenceHeader, cache_dir: st
 LINE_TIMES_KEPT = 100_000  # per-line work times the Pipeline keeps (for the benchmarks' p50 / p99)
 
 
+def _stage_failed(stage: Stage, frame: Frame, exc: Exception, step: str = "") -> Event:
+    """The ``stage_failed`` event of a stage that raised on a frame (``step``: which of its work, when not its
+    ``process``), logged."""
+    where = f" {step}" if step else ""
+    log.warning("stage %s failed%s on frame %d plane %d: %s", stage.name, where, frame.frame, frame.plane, exc)
+    return event(
+        Level.ERROR,
+        "stage_failed",
+        f"{stage.name}{where}: {exc}",
+        stage=stage.name,
+        frame=frame.frame,
+        plane=frame.plane,
+    )
+
+
+def _stamped(events: list[Event]) -> tuple[Event, ...]:
+    """The events, those without a time given now."""
+    now = time.time_ns()
+    return tuple(e if e.time_ns else Event(e.level, e.code, e.message, now, e.context) for e in events)
+
+
 class Pipeline:
     """A chain instantiated for streaming: ``configure(header)`` once, then ``process(frame)`` per frame.
 
@@ -672,17 +693,7 @@ class Pipeline:
             try:
                 stage.process(frame, self.ctx)
             except Exception as exc:  # a broken frame must not end the stream: report it and go on
-                log.warning("stage %s failed on frame %d plane %d: %s", stage.name, frame.frame, frame.plane, exc)
-                events.append(
-                    event(
-                        Level.ERROR,
-                        "stage_failed",
-                        f"{stage.name}: {exc}",
-                        stage=stage.name,
-                        frame=frame.frame,
-                        plane=frame.plane,
-                    )
-                )
+                events.append(_stage_failed(stage, frame, exc))
                 stage_ms[stage.name] = (time.perf_counter_ns() - t0) / 1e6
                 failed = True
                 break
@@ -691,9 +702,8 @@ class Pipeline:
         for key in self._carried_keys:
             if key in frame.outputs:
                 self._carried[key] = frame.outputs[key]
-        now = time.time_ns()
         events += frame.outputs.get("events", [])
-        stamped = tuple(e if e.time_ns else Event(e.level, e.code, e.message, now, e.context) for e in events)
+        stamped = _stamped(events)
         result = FrameResult(
             measurement_uid=header.measurement_uid,
             frame=frame.frame,
@@ -729,22 +739,10 @@ class Pipeline:
             try:
                 stage.after_pose(frame, self.ctx)
             except Exception as exc:  # the poses are out: an image that fails is reported, the stream goes on
-                log.warning("stage %s failed after the poses of frame %d plane %d: %s", stage.name, frame.frame,
-                            frame.plane, exc)  # fmt: skip
-                new_events.append(
-                    event(
-                        Level.ERROR,
-                        "stage_failed",
-                        f"{stage.name} (after the poses): {exc}",
-                        stage=stage.name,
-                        frame=frame.frame,
-                        plane=frame.plane,
-                    )
-                )
+                new_events.append(_stage_failed(stage, frame, exc, "after the poses"))
             stage_ms[f"{stage.name}.after_pose"] = (time.perf_counter_ns() - t0) / 1e6
         new_events += frame.outputs.get("events", [])[n_events:]
-        now = time.time_ns()
-        stamped = tuple(e if e.time_ns else Event(e.level, e.code, e.message, now, e.context) for e in new_events)
+        stamped = _stamped(new_events)
         return replace(
             result,
             images=tuple(frame.outputs.get("images", ())),

@@ -143,17 +143,10 @@ def _node(obj, path):
     return obj
 
 
-_MUTATION = st.tuples(
-    st.sampled_from(["delete", "replace", "array"]),
-    st.floats(0.0, 1.0, exclude_max=True),
-    st.one_of(_JUNK, _HUGE_ARRAY),
-)
-
-
-@FUZZ
-@given(st.integers(0, len(DICTS) - 1), st.lists(_MUTATION, min_size=1, max_size=4))
-def test_decode_structurally_mutated_maps(which, mutations):
-    d = copy.deepcopy(DICTS[which])
+def _mutated(original, mutations):
+    """A deep copy of a message map with each ``(op, where, value)`` applied at the path ``where`` points to:
+    ``delete`` removes it, otherwise ``value`` replaces it."""
+    d = copy.deepcopy(original)
     for op, where, value in mutations:
         paths = list(_paths(d))
         if not paths:
@@ -167,6 +160,20 @@ def test_decode_structurally_mutated_maps(which, mutations):
                 parent.pop(key)
         else:
             parent[key] = value
+    return d
+
+
+_MUTATION = st.tuples(
+    st.sampled_from(["delete", "replace", "array"]),
+    st.floats(0.0, 1.0, exclude_max=True),
+    st.one_of(_JUNK, _HUGE_ARRAY),
+)
+
+
+@FUZZ
+@given(st.integers(0, len(DICTS) - 1), st.lists(_MUTATION, min_size=1, max_size=4))
+def test_decode_structurally_mutated_maps(which, mutations):
+    d = _mutated(DICTS[which], mutations)
     payload = msgpack.packb(d, use_bin_type=True)
     _decode_only_protocol_errors(payload)
 
@@ -261,21 +268,7 @@ def test_line_fast_path_agrees_on_every_near_miss():
 @FUZZ
 @given(st.integers(0, len(_LINE_DICTS) - 1), st.lists(_MUTATION, min_size=1, max_size=3))
 def test_line_fast_path_agrees_under_mutation(which, mutations):
-    d = copy.deepcopy(_LINE_DICTS[which])
-    for op, where, value in mutations:
-        paths = list(_paths(d))
-        if not paths:
-            break
-        parent_path, key = paths[int(where * len(paths))]
-        parent = _node(d, parent_path)
-        if op == "delete":
-            if isinstance(parent, dict):
-                del parent[key]
-            else:
-                parent.pop(key)
-        else:
-            parent[key] = value
-    _agree(d)
+    _agree(_mutated(_LINE_DICTS[which], mutations))
 
 
 def test_line_fast_path_refuses_a_bool_for_a_one():
