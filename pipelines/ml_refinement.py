@@ -582,6 +582,7 @@ class MlRefinement(Stage):
         "ml_background_scale",
         "ml_off_resonance_hz",
         "ml_field_gradient_hz_per_mm",
+        "candidates_vetted",
     )
 
     @dataclass(frozen=True)
@@ -613,7 +614,8 @@ class MlRefinement(Stage):
         false_alarm_p: float = param(
             0.0,
             "detection from the noise: a refined candidate whose likelihood ratio noise alone exceeds with this "
-            "probability is dropped (needs noise_sigma; 0: off)",
+            "probability is dropped, with the candidates beyond the refined ones that are no stronger in the PC "
+            "(needs noise_sigma; 0: off)",
         )
 
         def __post_init__(self) -> None:
@@ -795,6 +797,8 @@ class MlRefinement(Stage):
         frame.outputs["candidates_cov_mm2"] = cov
         if n == 0:
             frame.outputs["ml_log_lr"] = np.zeros(0)
+            if self.params.false_alarm_p > 0:
+                frame.outputs["candidates_vetted"] = True  # none to pass the test
             return
         pattern: Pattern = frame.outputs["pattern"]
         model = self._model(frame, pattern)
@@ -880,10 +884,15 @@ class MlRefinement(Stage):
             cov[:n][good] = inv[good]
             if self.params.false_alarm_p > 0:
                 self._drop_noise(frame, fit.log_lr, k.shape[0], k.shape[1])
+                frame.outputs["candidates_vetted"] = True
 
     def _drop_noise(self, frame: Frame, log_lr: np.ndarray, n_echoes: int, n_coils: int) -> None:
         """Leave out the refined candidates whose likelihood ratio noise alone reaches with probability
-        ``false_alarm_p`` (:func:`false_alarm_log_lr`); the candidates beyond the refined ones stay."""
+        ``false_alarm_p`` (:func:`false_alarm_log_lr`), and the candidates beyond the refined ones whose PC
+        value is no higher than such a one's: weaker than a peak the likelihood found to be noise, they are
+        noise as far as the frame can tell (on a stream of noise alone they fed the tracker 64 `tracking`
+        poses in 64 frames, with every refined candidate dropped). With every refined one a device, the
+        candidates beyond them stay."""
         weak = log_lr < false_alarm_log_lr(self.params.false_alarm_p, n_echoes, n_coils)
         if not weak.any():
             return
@@ -891,6 +900,8 @@ class MlRefinement(Stage):
         cands: Candidates = out["candidates"]
         keep = np.ones(len(cands), bool)
         keep[: len(weak)] = ~weak
+        noise_value = float(np.max(cands.values[: len(weak)][weak]))
+        keep[len(weak) :] = cands.values[len(weak) :] > noise_value
         out["candidates"] = Candidates(cands.rows[keep], cands.cols[keep], cands.values[keep])
         out["candidates_mm"] = out["candidates_mm"][keep]
         out["candidates_cov_mm2"] = out["candidates_cov_mm2"][keep]

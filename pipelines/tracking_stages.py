@@ -160,7 +160,8 @@ class TrackerStage(Stage):
         # Each refined candidate's inverse Fisher (ml_refinement with noise_estimation before it).
         ("measurement_noise", "fisher", ("candidates_cov_mm2",)),
     )
-    consumes_optional = ("motion_compensation_mm_s",)  # the motion phase_correlation undid, when it did
+    # the motion phase_correlation undid, when it did; whether the candidates passed a test against the noise
+    consumes_optional = ("motion_compensation_mm_s", "candidates_vetted")
     # The devices' mean velocity, for phase_correlation's motion compensation of the next frame.
     produces = ("poses", "motion_hint_mm_s", "events")
 
@@ -437,12 +438,27 @@ class TrackerStage(Stage):
         scores = cands.values / self._init_count[pl]
         # The sum says which devices there are; moving devices are where this frame's candidates put them.
         latest_mm, latest = frame.outputs["candidates_mm"], frame.outputs["candidates"]
+        matched: dict[int, int] = {}
         if len(latest):
             cost = assignment_cost(plane_mm / self.tracker.pixel_mm, latest_mm / self.tracker.pixel_mm, latest.values)
             near = np.linalg.norm(plane_mm[:, None] - latest_mm[None], axis=-1) <= self.params.init_search_mm
-            for i, j in assign(cost, near).items():
+            matched = assign(cost, near)
+            for i, j in matched.items():
                 plane_mm[i] = latest_mm[j]
                 scores[i] = latest.values[j]
+        if frame.outputs.get("candidates_vetted") and len(matched) < n:
+            # The candidates passed a test against the noise: a peak of the sum that none of them supports is
+            # not known to be a device (on noise alone every peak is one), so no track starts on it.
+            events.append(
+                event(
+                    Level.WARNING,
+                    "init_incomplete",
+                    f"{len(matched)} of {n} devices supported by candidates that passed the noise test",
+                    frame=frame.frame,
+                    plane=pl,
+                )
+            )
+            return
         self.tracker.initialize(geometry.to_scanner_mm(plane_mm), scores, frame.time_s)
         message = f"{n} devices from {self._init_count[pl]} frames of plane {pl}"
         events.append(event(Level.INFO, "tracking_initialized", message, frame=frame.frame, plane=pl))

@@ -237,6 +237,31 @@ def test_stage_in_the_chain_refines_the_peaks_and_gives_their_covariance(stream)
     assert not [e for r in results for e in r.events if e.code == "stage_failed"]
 
 
+def test_on_noise_alone_no_candidate_passes_and_no_track_starts(stream):
+    """A plane without devices (a needle not yet in it): with the detection from the noise every refined
+    candidate is noise, so are the weaker ones beyond them, and the tracker starts no track on the PC's peaks;
+    with devices, the stream tracks as without the test."""
+    header, template, frames = stream
+    pipes = {fa: Pipeline(_chain(True, background_echo=-1, false_alarm_p=fa), templates=template) for fa in (0.0, 1e-6)}
+    rng = np.random.default_rng(5)
+    scale = 0.05 * np.abs(frames[0][0].kspace).mean()
+    for fa, pipe in pipes.items():
+        pipe.configure(header)
+        for frame, _ in frames:
+            shape = frame.kspace.shape
+            noise = (rng.standard_normal(shape) + 1j * rng.standard_normal(shape)).astype(np.complex64) * scale
+            res = pipe.process(dataclasses.replace(frame, kspace=noise, outputs={}))
+            if fa:
+                assert len(res.outputs["candidates"]) == 0 and res.outputs["candidates_vetted"] is True
+                assert res.poses == () and [e.code for e in res.events] == ["init_incomplete"]
+        if not fa:
+            assert [p.state for p in res.poses].count("tracking") >= 1  # without the test: a "device" on noise
+    vetted = pipes[1e-6]
+    vetted.configure(header)
+    refined, results = _errors(vetted, header, frames)
+    assert all(len(r.poses) == 2 for r in results[1:]) and np.max(refined) < 0.5 * min(header.pixel_mm)
+
+
 def test_stage_removes_the_reference_echos_background(stream):
     """Echo 1 holds a sharp-edged anatomy (and noise), echoes 2-4 the devices and the anatomy times a complex
     factor per echo, as a white-marker dephasing leaves them: ``background_echo = 0`` takes it out again."""
