@@ -1160,17 +1160,26 @@ class Tracker:
     def initialized(self) -> bool:
         return bool(self.tracks)
 
-    def initialize(self, positions_mm: np.ndarray, scores: np.ndarray, time_s: float) -> None:
-        """Start one track per row of ``positions_mm: (n_devices, 3)`` scanner mm (strongest first)."""
+    def initialize(
+        self, positions_mm: np.ndarray, scores: np.ndarray, time_s: float, supported: np.ndarray | None = None
+    ) -> None:
+        """Start one track per row of ``positions_mm: (n_devices, 3)`` scanner mm (strongest first).
+
+        ``supported`` (n_devices,) bool: which starts a detection of this frame supports (None: all); the
+        others start ``lost`` (score 0, no position reported as tracked), to be re-acquired as any lost
+        track is, and the reference score is the supported ones'."""
         positions_mm = np.asarray(positions_mm, dtype=np.float64).reshape(-1, 3)
         if positions_mm.shape[0] != self.n_devices:
             raise ValueError(f"{positions_mm.shape[0]} initial positions for {self.n_devices} devices")
         self.bank = FilterBank(len(positions_mm), self.model.trans.shape[0])
         self.tracks = [Track(i, p, time_s, self.model, self.bank, i) for i, p in enumerate(positions_mm)]
         scores = np.asarray(scores, dtype=np.float64).reshape(-1)
-        self.reference_score = float(np.median(scores)) if scores.size else 0.0
-        for t, s in zip(self.tracks, scores, strict=False):
-            t.score = float(s)
+        held = np.ones(len(self.tracks), bool) if supported is None else np.asarray(supported, bool).reshape(-1)
+        self.reference_score = float(np.median(scores[held[: scores.size]])) if held[: scores.size].any() else 0.0
+        for t, s, ok in zip(self.tracks, scores, held, strict=False):
+            t.score = float(s) if ok else 0.0
+            if not ok:
+                t.state = DeviceState.LOST
 
     def step(
         self,

@@ -446,19 +446,26 @@ class TrackerStage(Stage):
             for i, j in matched.items():
                 plane_mm[i] = latest_mm[j]
                 scores[i] = latest.values[j]
-        if frame.outputs.get("candidates_vetted") and len(matched) < n:
+        supported: np.ndarray | None = None
+        if frame.outputs.get("candidates_vetted"):
             # The candidates passed a test against the noise: a peak of the sum that none of them supports is
-            # not known to be a device (on noise alone every peak is one), so no track starts on it.
-            events.append(
-                event(
-                    Level.WARNING,
-                    "init_incomplete",
-                    f"{len(matched)} of {n} devices supported by candidates that passed the noise test",
-                    frame=frame.frame,
-                    plane=pl,
+            # not known to be a device (on noise alone every peak is one). None supported: no track starts;
+            # some: the others start lost, to be re-acquired on a candidate that passes.
+            supported = np.zeros(n, bool)
+            supported[list(matched)] = True
+            if not supported.any():
+                events.append(
+                    event(
+                        Level.WARNING,
+                        "init_incomplete",
+                        f"0 of {n} devices supported by candidates that passed the noise test",
+                        frame=frame.frame,
+                        plane=pl,
+                    )
                 )
-            )
-            return
-        self.tracker.initialize(geometry.to_scanner_mm(plane_mm), scores, frame.time_s)
+                return
+        self.tracker.initialize(geometry.to_scanner_mm(plane_mm), scores, frame.time_s, supported)
         message = f"{n} devices from {self._init_count[pl]} frames of plane {pl}"
+        if supported is not None and not supported.all():
+            message += f", {int(supported.sum())} supported by this frame's tested candidates (the others lost)"
         events.append(event(Level.INFO, "tracking_initialized", message, frame=frame.frame, plane=pl))

@@ -262,6 +262,22 @@ def test_on_noise_alone_no_candidate_passes_and_no_track_starts(stream):
     assert all(len(r.poses) == 2 for r in results[1:]) and np.max(refined) < 0.5 * min(header.pixel_mm)
 
 
+def test_a_device_the_tested_candidates_do_not_support_starts_lost(stream):
+    """Three devices in the chain, two in the plane: the two start tracking, the third starts lost (without the
+    test it started tracking on a noise peak), and no pose of it says tracking."""
+    header, template, frames = stream
+    for fa, want in ((0.0, ["tracking"] * 3), (1e-6, ["tracking", "tracking", "lost"])):
+        chain = dataclasses.replace(_chain(True, background_echo=-1, false_alarm_p=fa), n_devices=3)
+        pipe = Pipeline(chain, templates=template)
+        pipe.configure(header)
+        results = [pipe.process(dataclasses.replace(f, outputs={})) for f, _ in frames]
+        assert [p.state for p in results[0].poses] == want
+        if fa:
+            assert all(p.state != "tracking" for r in results for p in r.poses if p.id == 2)
+            started = [e for e in results[0].events if e.code == "tracking_initialized"]
+            assert len(started) == 1 and "2 supported" in started[0].message
+
+
 def test_stage_removes_the_reference_echos_background(stream):
     """Echo 1 holds a sharp-edged anatomy (and noise), echoes 2-4 the devices and the anatomy times a complex
     factor per echo, as a white-marker dephasing leaves them: ``background_echo = 0`` takes it out again."""
