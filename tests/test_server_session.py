@@ -580,18 +580,21 @@ def test_a_bridged_header_change_keeps_tracking_and_identities_with_a_cold_templ
         f += 1
         wait_for(lambda: (mgr.poll(), new.state != State.CONFIGURING)[1], 1.0)
     assert wait_for(lambda: (mgr.poll(), new.state == State.STREAMING)[1], 60)
-    handed_over_at = f
     feed_paced(range(f, n_frames), new.worker)
-    assert new.worker.n_processed == n_frames - handed_over_at
     mgr.close()
-    # Every frame posed once: by the old pipeline up to the handover, by the new one after it.
-    assert sink.frames(old) == list(range(handed_over_at))
-    assert sink.frames(new) == list(range(handed_over_at, n_frames))
     evs = _events(events)
     configuring = [e for e in evs if e.code == "session_configuring"]
     assert [e.context["templates"] for e in configuring] == ["miss", "miss"]  # a cold cache for each header
     handed = [e for e in evs if e.code == "session_handed_over"]
-    assert len(handed) == 1 and handed[0].context["frames_bridged"] == handed_over_at - 8
+    assert len(handed) == 1
+    # The last frame fed while the loop saw the new session configuring went to the old one, or (when it
+    # became ready between the loop's look and the frame's lines) to the new one: either way, exactly once.
+    handed_over_at = 8 + handed[0].context["frames_bridged"]
+    assert handed_over_at in (f - 1, f)
+    assert new.worker.n_processed == n_frames - handed_over_at
+    # Every frame posed once: by the old pipeline up to the handover, by the new one after it.
+    assert sink.frames(old) == list(range(handed_over_at))
+    assert sink.frames(new) == list(range(handed_over_at, n_frames))
     processed = sink.by_session[id(old)] + sink.by_session[id(new)]
     first_new = sink.by_session[id(new)][0].result
     new_codes = [e.code for e in first_new.events]
