@@ -63,7 +63,7 @@ WHOLE_FRAME = "whole_frame"
 MAX_OPEN_FRAMES = 8  # frames whose lines are being gridded at once; older ones are given up (counted)
 MAX_SPARE_GRIDS = 2  # zeroed grids kept for the next frames (4.6 MB each at the paper protocol)
 # Spreading operators kept for the whole process (every pipeline of it), so that a protocol configured again
-# (a new measurement, a changed header, another scanner running it) builds none: ~45 kB an operator, 192 (8.6
+# (a new measurement, a changed header, another scanner running it) builds none: ~56 kB an operator, 192 (10.7
 # MB) a paper-protocol plane.
 OPERATOR_CACHE_BYTES = 64 * 1024 * 1024
 
@@ -324,11 +324,6 @@ class OperatorCache:
                 _, gone = self._ops.popitem(last=False)
                 self._bytes -= gone.nbytes
                 self.counters["evicted"] += 1
-
-    def clear(self) -> None:
-        with self._lock:
-            self._ops.clear()
-            self._bytes = 0
 
 
 OPERATORS = OperatorCache()
@@ -751,24 +746,14 @@ class IncrementalGridder:
         self.counters["lines_spread"] += 1
 
     def take(
-        self,
-        frame: Frame,
-        pattern: Pattern,
-        velocity: np.ndarray | None,
-        profiles: np.ndarray | None,
-        defer: bool = False,
-        coil_magnitudes: bool = False,
+        self, frame: Frame, pattern: Pattern, velocity: np.ndarray | None, profiles: np.ndarray | None
     ) -> tuple[list[np.ndarray] | None, str]:
-        """The frame's coil images per echo group ``(n_rows, ny, nx)`` complex64, or None and why not.
+        """The frame's PC rows per echo group, combined over the coils: ``(n_echoes, ny, nx)`` float32
+        (:meth:`FineGrid.coil_magnitudes`), or None and why not. The grids stay with the gridder until
+        :meth:`finish`, after the frame's poses, transforms their anatomical rows and zeroes them.
 
         ``profiles``: the profile order the lines were gridded for; the grid is only the frame's when its
-        pattern, its profile order and the velocity its phases used are the frame's. ``defer``: only the PC's
-        rows now (a group's anatomical rows are left out of its images); :meth:`finish` transforms those and
-        zeroes the grids, once the frame's poses are out. ``coil_magnitudes`` (with ``defer``): per group the
-        PC rows' root sum of squares over the coils, ``(n_echoes, ny, nx)`` float32
-        (:meth:`FineGrid.coil_magnitudes`), instead of their complex images."""
-        if coil_magnitudes and not defer:
-            raise ValueError("coil_magnitudes leaves the anatomical rows for finish(): it needs defer")
+        pattern, its profile order and the velocity its phases used are the frame's."""
         self._release_deferred()
         key = (frame.plane, frame.frame)
         acc = self._open.pop(key, None)
@@ -794,13 +779,11 @@ class IncrementalGridder:
             if not rides_ok:
                 return None, "rider_changed"
             acc.scatter_all()  # profiles that lost a line
-            if not defer:
-                return [self.grid.images(g) for g in acc.grids], INCREMENTAL
             self._deferred, parked = (key, acc), True
-            pc = [g[: self._pc_rows(g, ride)] for g, ride in zip(acc.grids, acc.rides, strict=True)]
-            if coil_magnitudes:
-                return [self.grid.coil_magnitudes(g, self.n_coils) for g in pc], INCREMENTAL
-            return [self.grid.images(g) for g in pc], INCREMENTAL
+            return [
+                self.grid.coil_magnitudes(g[: self._pc_rows(g, ride)], self.n_coils)
+                for g, ride in zip(acc.grids, acc.rides, strict=True)
+            ], INCREMENTAL
         finally:
             if acc.pattern is not None and not parked:
                 self._release(acc)
@@ -808,16 +791,18 @@ class IncrementalGridder:
     def _pc_rows(self, grid: np.ndarray, ride: bool) -> int:
         return grid.shape[0] - (self.ride_coils if ride else 0)
 
-    def finish(self, key: tuple[int, int]) -> list[np.ndarray | None]:
-        """The anatomical rows of the frame ``key`` that :meth:`take` deferred, per echo group ``(ride_coils,
-        ny, nx)`` complex64 (None for a group without them, and for every group of a frame not deferred); its
-        grids are zeroed for the next frames."""
+    def finish(self, key: tuple[int, int], anatomical: bool = True) -> list[np.ndarray | None]:
+        """The anatomical rows of the frame ``key`` that :meth:`take` left, per echo group ``(ride_coils, ny,
+        nx)`` complex64 (None for a group without them; empty for a frame not taken, or with ``anatomical``
+        False: the anatomical stage sat the frame out); its grids are zeroed for the next frames."""
         deferred = self._deferred
         if deferred is None or deferred[0] != key:
             return []
         self._deferred = None
         acc = deferred[1]
         try:
+            if not anatomical:
+                return []
             return [
                 self.grid.images(g[self._pc_rows(g, ride) :]) if ride else None
                 for g, ride in zip(acc.grids, acc.rides, strict=True)

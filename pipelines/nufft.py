@@ -19,17 +19,7 @@ from smarttrack.forward.planner import FFTW_PLANNER, Plan
 from smarttrack.protocol.limits import MAX_TRAJ_K
 from smarttrack.protocol.trajectory import to_finufft_points
 
-__all__ = [
-    "FFTW_PLANNER",
-    "FFTW_PLANNING",
-    "AdjointPlan",
-    "NufftPoints",
-    "Plan",
-    "PlanPool",
-    "nufft_adjoint",
-    "nufft_forward",
-]
-
+__all__ = ["FFTW_PLANNING", "AdjointPlan", "NufftPoints", "PlanPool", "nufft_adjoint", "nufft_forward"]
 
 # FFTW planner flags (fftw3.h) for finufft's ``fftw`` option. MEASURE times candidate FFT algorithms once
 # per size in a process (~0.6 s, then FFTW's wisdom makes later plans of that size instant) and halves the

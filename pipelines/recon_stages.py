@@ -683,9 +683,7 @@ class PhaseCorrelation(_PlannedStage):
         path = "disabled"
         if self._gridder is not None:
             failure = frame.outputs.get("line_failure")
-            gridded, path = self._gridder.take(
-                frame, pattern, velocity, frame.outputs.get("predicted_profiles"), defer=True, coil_magnitudes=True
-            )
+            gridded, path = self._gridder.take(frame, pattern, velocity, frame.outputs.get("predicted_profiles"))
             if failure:
                 gridded, path = None, "line_failed"
         frame.outputs["recon_path"] = INCREMENTAL if gridded is not None else f"{WHOLE_FRAME}:{path}"
@@ -742,7 +740,7 @@ class PhaseCorrelation(_PlannedStage):
             return
         images = after.images
         if after.incremental and self._gridder is not None:
-            images = self._gridder.finish((frame.plane, frame.frame)) or images
+            images = self._gridder.finish((frame.plane, frame.frame), anatomical=after.rider is not None)
         if after.rider is not None:
             rows = [im for im in images if im is not None]
             if rows:

@@ -425,13 +425,12 @@ class TrackerStage(Stage):
                 summed, n_max=n, neighbourhood_px=frame.outputs["candidate_neighbourhood_px"], threshold_std=0.0
             ),
         )
+
+        def incomplete(message: str) -> None:  # keep accumulating over the next frames
+            events.append(event(Level.WARNING, "init_incomplete", message, frame=frame.frame, plane=pl))
+
         if len(cands) < n:
-            # Not enough peaks yet: keep accumulating over the next frames.
-            events.append(
-                event(
-                    Level.WARNING, "init_incomplete", f"found {len(cands)} of {n} devices", frame=frame.frame, plane=pl
-                )
-            )
+            incomplete(f"found {len(cands)} of {n} devices")  # not enough peaks yet
             return
         geometry = frame.geometry
         plane_mm = pixels_to_plane_mm(ctx.header, cands.rows, cands.cols)
@@ -454,15 +453,7 @@ class TrackerStage(Stage):
             supported = np.zeros(n, bool)
             supported[list(matched)] = True
             if not supported.any():
-                events.append(
-                    event(
-                        Level.WARNING,
-                        "init_incomplete",
-                        f"0 of {n} devices supported by candidates that passed the noise test",
-                        frame=frame.frame,
-                        plane=pl,
-                    )
-                )
+                incomplete(f"0 of {n} devices supported by candidates that passed the noise test")
                 return
         self.tracker.initialize(geometry.to_scanner_mm(plane_mm), scores, frame.time_s, supported)
         message = f"{n} devices from {self._init_count[pl]} frames of plane {pl}"
