@@ -62,6 +62,8 @@ from typing import Any
 
 import numpy as np
 
+from smarttrack.forward.openmp import prefer_passive_wait
+
 
 @dataclass(frozen=True)
 class Case:
@@ -892,6 +894,7 @@ def _print_speed(s: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    prefer_passive_wait()  # as smart-server runs its pipelines, and before finufft loads
     parser = argparse.ArgumentParser(prog="smarttrack.client.bench", description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=None, help="frames per accuracy scenario (default: each's own)")
     parser.add_argument("--speed-frames", type=int, default=48, help="frames of the speed stream (default 48)")

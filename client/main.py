@@ -11,6 +11,8 @@ import importlib
 import logging
 import sys
 
+from smarttrack.forward.openmp import prefer_passive_wait
+
 # Sub-command modules inside smarttrack.client, in the order `--help` lists them.
 COMMAND_MODULES: tuple[str, ...] = (
     "stream_cmd",
@@ -42,6 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    prefer_passive_wait()  # before the commands' modules load finufft (replay, prepare, soak run pipelines here)
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     return int(args.func(args) or 0)

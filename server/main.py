@@ -20,6 +20,7 @@ import os
 import sys
 import threading
 
+from smarttrack.forward.openmp import prefer_passive_wait
 from smarttrack.protocol import keys
 from smarttrack.transport.signals import stop_on_signals
 from smarttrack.transport.zenoh_config import ZenohConnectError, add_zenoh_arguments, open_session
@@ -302,11 +303,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
 def main(argv: list[str] | None = None) -> int:
     # First, so that a SIGTERM during start-up (loading the chain, opening Zenoh) still shuts down cleanly.
     stop = stop_on_signals()
-    # finufft's OpenMP threads share the CPUs with Zenoh's and ours; spinning at barriers (the default) then
-    # stalls frames for whole scheduler slices. Measured on the 2-core dev machine under load: per-frame
-    # processing p50 48-125 ms spinning vs 20-25 ms passive. Read when libgomp loads, i.e. before the
-    # pipeline import in run(); an explicit setting in the environment wins.
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    prefer_passive_wait()  # before the pipeline import in run(): libgomp reads it when it loads
     args = build_parser().parse_args(argv)
     if "MALLOC_ARENA_MAX" not in os.environ:  # before Zenoh's and the workers' threads; see server.memory
         from .memory import limit_malloc_arenas

@@ -375,6 +375,9 @@ if __name__ == "__main__":  # .venv/bin/python tests/pipelines_helpers.py golden
     import json
     import sys
 
+    from smarttrack.forward.openmp import prefer_passive_wait
+
+    prefer_passive_wait()  # as smart-server runs its pipelines
     if len(sys.argv) < 2 or sys.argv[1] not in ("golden-angle", "bit-reversed"):
         sys.exit("usage: pipelines_helpers.py golden-angle|bit-reversed [n_frames] [method,method] [scenario]")
     args = sys.argv[2:]
