@@ -45,6 +45,7 @@ from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 from smarttrack.protocol.messages import SequenceHeader
 from smarttrack.protocol.trajectory import radial_trajectory
@@ -420,12 +421,60 @@ def _kernel(frac: np.ndarray, kind: str) -> tuple[np.ndarray, np.ndarray]:
     return np.array([-1, 0, 1, 2]), w.astype(np.float32)
 
 
+# The interpolant's derivative at a node is one-sided in each cell; the two cells' mean is the 5-point
+# central difference (cubic), or the 3-point one (linear): smooth across nodes, like a finite difference.
+_NODE_DERIVATIVE = {
+    "cubic": np.array([1 / 12, -2 / 3, 0.0, 2 / 3, -1 / 12]),
+    "linear": np.array([0.0, -0.5, 0.0, 0.5, 0.0]),
+}
+
+
+def _kernel_with_derivative(frac: np.ndarray, kind: str) -> tuple[np.ndarray, np.ndarray]:
+    """Offsets ``(5,)`` = -2..2 and weights ``(n, 2, 5)`` float32 at fractions ``(n,)`` in [0, 1): the
+    interpolant's value (as :func:`_kernel`) and its derivative per unit fraction (:data:`_NODE_DERIVATIVE`
+    at a node)."""
+    f = frac[:, None]
+    value = np.zeros((frac.size, 5))
+    derivative = np.zeros((frac.size, 5))
+    offsets, w = _kernel(frac, kind)
+    value[:, offsets + 2] = w
+    if kind == "linear":
+        derivative[:, [2, 3]] = [-1.0, 1.0]
+    else:  # d/df of the 4-point Lagrange weights
+        derivative[:, 1:] = np.hstack(
+            [
+                -(3 * f * f - 6 * f + 2) / 6,
+                (3 * f * f - 4 * f - 1) / 2,
+                -(3 * f * f - 2 * f - 2) / 2,
+                (3 * f * f - 1) / 6,
+            ]
+        )
+    on_node = frac == 0
+    derivative[on_node] = _NODE_DERIVATIVE[kind]
+    return np.arange(-2, 3), np.stack([value, derivative], axis=1).astype(np.float32)
+
+
 def _split(position: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Integer part and fraction in [0, 1) of ``position``; fractions within _SNAP of a node snap to it."""
     nearest = np.round(position)
     on_node = np.abs(position - nearest) < _SNAP
     base = np.where(on_node, nearest, np.floor(position))
     return base.astype(np.int64), np.where(on_node, 0.0, position - base)
+
+
+def _readout_shift(echo: int, spokes: np.ndarray, table_center: float, centers: np.ndarray, pad: int) -> np.ndarray:
+    """``table_center - centers`` (S,): how far along its table each spoke reads; a shift the table's padding
+    cannot serve raises (names the spoke)."""
+    shift = table_center - centers
+    far = np.abs(shift) > pad - 2 + _SNAP
+    if far.any():
+        j = np.argmax(far)
+        raise ValueError(
+            f"echo {echo}: spoke {spokes[j]}'s k = 0 at sample {centers[j]:.3f} is {abs(shift[j]):.3f} "
+            f"samples from the nearest table centre {table_center:.3f}; the tables serve up to {pad - 2} "
+            "(declare the centre in header.echo_center_samples or build with extra_centers)"
+        )
+    return shift
 
 
 @dataclass
@@ -562,16 +611,7 @@ class TemplateProvider:
             A plane out of range, shapes that disagree, non-finite values, or a centre too far from every
             table of its echo (named).
         """
-        if not 0 <= plane < self.n_planes:
-            raise ValueError(f"plane {plane} out of range for {self.n_planes} planes")
-        angles = np.asarray(angles_rad, dtype=np.float64)
-        if angles.ndim != 1:
-            raise ValueError(f"angles_rad must be (P,), got shape {angles.shape}")
-        centers = np.asarray(centers, dtype=np.float64)
-        if centers.shape != (self.n_echoes, angles.size):
-            raise ValueError(f"centers must be (n_echoes, P) = {(self.n_echoes, angles.size)}, got {centers.shape}")
-        if not (np.all(np.isfinite(angles)) and np.all(np.isfinite(centers))):
-            raise ValueError("angles_rad or centers contain non-finite values")
+        angles, centers = self._spoke_arguments(plane, angles_rad, centers)
         table = self.tables[plane]
         n_theta, n, pad = table.n_theta, self.n_samples, table.pad
         out = np.empty((self.n_echoes, angles.size, n), dtype=np.complex64)
@@ -596,15 +636,7 @@ class TemplateProvider:
                     # (as a matmul: several times einsum's speed on these shapes, the same sums)
                     line = np.matmul(w_angle_c[sel][:, None, :], samples[rows[sel]])[:, 0]
                 # Along the readout: sample s of the spoke is table sample s + (table centre - spoke centre).
-                shift = lut.centers[i] - centers[e, sel]
-                far = np.abs(shift) > pad - 2 + _SNAP
-                if far.any():
-                    j = np.argmax(far)
-                    raise ValueError(
-                        f"echo {e}: spoke {sel[j]}'s k = 0 at sample {centers[e, sel[j]]:.3f} is {abs(shift[j]):.3f} "
-                        f"samples from the nearest table centre {lut.centers[i]:.3f}; the tables serve up to {pad - 2} "
-                        "(declare the centre in header.echo_center_samples or build with extra_centers)"
-                    )
+                shift = _readout_shift(e, sel, lut.centers[i], centers[e, sel], pad)
                 start, sub = _split(shift + pad)
                 if not sub.any():
                     out[e, sel] = line[np.arange(sel.size)[:, None], start[:, None] + columns[None, :]]
@@ -616,6 +648,68 @@ class TemplateProvider:
                 ]  # (P, K, n): each output sample's K neighbours along the readout
                 out[e, sel] = np.matmul(w_sample.astype(np.complex64)[:, None, :], taps)[:, 0]
         return out
+
+    def spoke_derivatives(
+        self, plane: int, angles_rad: np.ndarray, centers: np.ndarray, echoes: Sequence[int] | None = None
+    ) -> np.ndarray:
+        """The derivatives of :meth:`spokes` in each spoke's angle and in its k = 0 sample.
+
+        They are the derivatives of the same interpolant, so the cost is about one :meth:`spokes` call where
+        central differences would take four (at a table angle or centre: the mean of the two cells' slopes,
+        a central difference). The arguments and errors are those of :meth:`spokes`; ``echoes`` picks the
+        echoes wanted (None: all).
+
+        Returns
+        -------
+        (2, len(echoes), P, n_samples) complex64
+            ``[d/d angle (per rad), d/d centre (per raw sample)]`` of the raw forward-order samples.
+        """
+        angles, centers = self._spoke_arguments(plane, angles_rad, centers)
+        wanted = list(range(self.n_echoes)) if echoes is None else [int(e) for e in echoes]
+        if any(not 0 <= e < self.n_echoes for e in wanted):
+            raise ValueError(f"echoes {wanted} out of range for {self.n_echoes} echoes")
+        table = self.tables[plane]
+        n_theta, n, pad = table.n_theta, self.n_samples, table.pad
+        out = np.empty((2, len(wanted), angles.size, n), dtype=np.complex64)
+        if not angles.size:
+            return out
+        base, frac = _split(np.mod(angles, 2 * np.pi) * (n_theta / (2 * np.pi)))
+        offsets, w_angle = _kernel_with_derivative(frac, self.interpolation)
+        w_angle[:, 1] *= n_theta / (2 * np.pi)  # per unit fraction -> per rad
+        rows = np.mod(base[:, None] + offsets[None, :], n_theta)  # (P, 5)
+        w_angle_c = w_angle.astype(np.complex64)
+        for slot, e in enumerate(wanted):
+            lut = self._lut[plane][e]
+            nearest = np.argmin(np.abs(centers[e][:, None] - lut.centers[None, :]), axis=1)
+            for i in np.unique(nearest):
+                sel = np.flatnonzero(nearest == i)
+                lines = np.matmul(w_angle_c[sel], lut.samples[i][rows[sel]])  # (S, 2, L): value, d/d angle
+                shift = _readout_shift(e, sel, lut.centers[i], centers[e, sel], pad)
+                start, sub = _split(shift + pad)
+                k_off, w_sample = _kernel_with_derivative(sub, self.interpolation)
+                # (S, 5, 2, n): each output sample's 5 neighbours along the readout, in both lines
+                taps = sliding_window_view(lines, n, axis=2)[np.arange(sel.size)[:, None], :, start[:, None] + k_off]
+                w_c = w_sample.astype(np.complex64)
+                out[0, slot, sel] = np.matmul(w_c[:, None, 0], taps[:, :, 1])[:, 0]
+                # Sample s is table sample s + (table centre - spoke centre): a later centre reads earlier.
+                out[1, slot, sel] = -np.matmul(w_c[:, None, 1], taps[:, :, 0])[:, 0]
+        return out
+
+    def _spoke_arguments(
+        self, plane: int, angles_rad: np.ndarray, centers: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``angles_rad`` (P,) and ``centers`` (n_echoes, P) as float64, checked (:meth:`spokes`' errors)."""
+        if not 0 <= plane < self.n_planes:
+            raise ValueError(f"plane {plane} out of range for {self.n_planes} planes")
+        angles = np.asarray(angles_rad, dtype=np.float64)
+        if angles.ndim != 1:
+            raise ValueError(f"angles_rad must be (P,), got shape {angles.shape}")
+        centers = np.asarray(centers, dtype=np.float64)
+        if centers.shape != (self.n_echoes, angles.size):
+            raise ValueError(f"centers must be (n_echoes, P) = {(self.n_echoes, angles.size)}, got {centers.shape}")
+        if not (np.all(np.isfinite(angles)) and np.all(np.isfinite(centers))):
+            raise ValueError("angles_rad or centers contain non-finite values")
+        return angles, centers
 
     def profiles(self, plane: int, profiles: np.ndarray | None = None) -> np.ndarray:
         """The header's own spokes (``angles_rad[profiles]``, every echo at ``header.echo_center(e)``):

@@ -53,7 +53,7 @@ from .crlb import template_spread
 from .frame import Frame
 from .incremental import LineState
 from .noise import estimate_noise_sigma, margin_power, sigma_from_power
-from .off_resonance import FieldGradient, off_resonance_hz, template_k_gradient
+from .off_resonance import FieldGradient, off_resonance_hz, spoke_derivatives_by_differences, template_k_gradient
 from .patterns import Pattern
 from .peaks import Candidates
 from .registry import ChainContext, Stage, check, event, param, register_stage
@@ -755,9 +755,14 @@ class MlRefinement(Stage):
             def spokes(angles: np.ndarray, centers: np.ndarray) -> np.ndarray:
                 return self._templates.spokes(frame.plane, angles, centers)
 
-            centers_raw = pattern.centers * self._decimation
-            d = template_k_gradient(spokes, pattern.angles_rad, centers_raw, self._templates.header.n_samples)
-            return np.stack([self._transform(d[0]), self._transform(d[1])])[:, self._echoes]  # (2, E, P, n)
+            angles, centers_raw = pattern.angles_rad, pattern.centers * self._decimation
+            own = getattr(self._templates, "spoke_derivatives", None)  # the forward model's provider has its own
+            if own is not None:
+                d_spoke = own(frame.plane, angles, centers_raw, self._echoes)
+            else:
+                d_spoke = spoke_derivatives_by_differences(spokes, angles, centers_raw)[:, self._echoes]
+            d = template_k_gradient(d_spoke, angles, centers_raw[self._echoes], self._templates.header.n_samples)
+            return self._transform(d)  # (2, E, P, n)
 
         d_t = pattern.memo(("ml_refinement_dk", frame.plane), derivative)
         tau = self._readout_time_s(pattern, template.shape[-1])

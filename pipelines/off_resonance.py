@@ -23,7 +23,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["FieldGradient", "off_resonance_hz", "template_k_gradient"]
+__all__ = ["FieldGradient", "off_resonance_hz", "spoke_derivatives_by_differences", "template_k_gradient"]
 
 _TWO_PI = 2 * np.pi
 
@@ -140,22 +140,49 @@ class FieldGradient:
         return g * max(0.0, 1.0 - float(np.trace(cov)) / power) if power > 0 else g
 
 
-def template_k_gradient(
+def spoke_derivatives_by_differences(
     spokes: Callable[[np.ndarray, np.ndarray], np.ndarray],
     angles_rad: np.ndarray,
     centers_raw: np.ndarray,
-    n_raw: int,
     d_angle_rad: float = 1e-3,
     d_center: float = 0.25,
 ) -> np.ndarray:
-    """The template's derivative in k at each sample of a set of spokes, by central differences.
+    """A template's derivatives in each spoke's angle and k = 0 sample, by central differences, for a
+    provider that has only ``spokes(angles (P,), centers (E, P))`` (the forward model's own provider
+    differentiates its interpolant directly,
+    :meth:`~smarttrack.forward.provider.TemplateProvider.spoke_derivatives`, and measures the same within
+    1.3e-4 of the largest value, at a fifth of the cost).
 
-    ``spokes(angles (P,), centers (E, P))`` gives the template ``(E, P, S)`` on the raw readout (a provider's
-    :meth:`~smarttrack.forward.provider.TemplateProvider.spokes` for one plane); a spoke's sample ``s`` is at
-    ``k = r u``, ``r = (s - c) / n_raw`` cycles/pixel and
-    ``u = (cos, sin)(angle)``, at its own acquisition time. Moving the centre by ``+d`` samples the template at
-    ``r - d / n_raw`` (the radial derivative), turning the angle samples along ``u_perp = (-sin, cos)``
-    (``dT/dtheta = r dT/dk_perp``, which says nothing at ``r = 0``: taken as 0 there).
+    Returns
+    -------
+    (2, E, P, S) complex ``[d/d angle (per rad), d/d centre (per raw sample)]``.
+    """
+    angles = np.asarray(angles_rad, dtype=np.float64)
+    centers = np.asarray(centers_raw, dtype=np.float64)
+    # The four displaced sets of spokes in one call: a provider's cost is mostly per call, not per spoke.
+    n_p = angles.size
+    displaced = np.asarray(
+        spokes(
+            np.concatenate([angles + d_angle_rad, angles - d_angle_rad, angles, angles]),
+            np.concatenate([centers, centers, centers + d_center, centers - d_center], axis=1),
+        )
+    )
+    ahead, behind, later, earlier = (displaced[:, i * n_p : (i + 1) * n_p] for i in range(4))
+    return np.stack([(ahead - behind) / (2 * d_angle_rad), (later - earlier) / (2 * d_center)])
+
+
+def template_k_gradient(
+    derivatives: np.ndarray, angles_rad: np.ndarray, centers_raw: np.ndarray, n_raw: int
+) -> np.ndarray:
+    """The template's derivative in k at each sample of a set of spokes, from its derivatives in the spokes'
+    angle and centre.
+
+    ``derivatives`` (2, E, P, S): ``d/d angle`` (per rad) and ``d/d centre`` (per raw sample) of the template
+    on the raw readout (:func:`spoke_derivatives_by_differences`, or a provider's own). A spoke's sample
+    ``s`` is at ``k = r u``, ``r = (s - c) / n_raw`` cycles/pixel and ``u = (cos, sin)(angle)``, at its own
+    acquisition time. Moving the centre by ``+d`` samples the template at ``r - d / n_raw`` (the radial
+    derivative); turning the angle samples along ``u_perp = (-sin, cos)`` (``dT/dtheta = r dT/dk_perp``,
+    which says nothing at ``r = 0``: taken as 0 there).
 
     Returns
     -------
@@ -164,17 +191,8 @@ def template_k_gradient(
     """
     angles = np.asarray(angles_rad, dtype=np.float64)
     centers = np.asarray(centers_raw, dtype=np.float64)
-    # The four displaced sets of spokes in one call: a provider's cost is mostly per call, not per spoke.
-    n_p = angles.size
-    displaced = np.asarray(
-        spokes(
-            np.concatenate([angles, angles, angles + d_angle_rad, angles - d_angle_rad]),
-            np.concatenate([centers - d_center, centers + d_center, centers, centers], axis=1),
-        )
-    )
-    inward, outward, ahead, behind = (displaced[:, i * n_p : (i + 1) * n_p] for i in range(4))
-    d_r = (inward - outward) * (n_raw / (2 * d_center))
-    d_theta = (ahead - behind) / (2 * d_angle_rad)
+    d_theta, d_center = derivatives[0], derivatives[1]
+    d_r = -n_raw * d_center
     r = (np.arange(d_r.shape[-1])[None, None, :] - centers[:, :, None]) / n_raw  # (E, P, S) cycles/pixel
     safe = np.where(np.abs(r) > 0.5 / n_raw, r, np.inf)
     d_perp = d_theta / safe

@@ -323,3 +323,53 @@ def test_a_b0_gradient_that_is_not_three_finite_values_is_refused(header):
         DevicePerturbation(make_device("sphere"), header, grid=COARSE.grid, b0_gradient_hz_per_mm=(1.0, np.nan, 0.0))
     with pytest.raises(ValueError, match="b0_gradient_hz_per_mm"):
         TableSettings(b0_gradient_hz_per_mm=(1.0, 2.0))  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("interpolation", ["cubic", "linear"])
+def test_spoke_derivatives_are_the_interpolants_own_and_match_the_blobs_slopes(header, interpolation):
+    prov = TemplateProvider.from_function(header, _blob(0.0), interpolation=interpolation)
+    n_theta, c = prov.tables[0].n_theta, float(header.readout_center)
+    rng = np.random.default_rng(4)
+    off = (rng.uniform(0, 2 * np.pi, 6), c + rng.uniform(-1.5, 1.5, (4, 6)))  # between table angles and samples
+    on = (2 * np.pi * np.array([0, 7, 100]) / n_theta, np.full((4, 3), c))  # on them: the slopes' mean
+    for angles, centers in (off, on):
+        got = prov.spoke_derivatives(0, angles, centers)
+        assert got.shape == (2, 4, angles.size, 128) and got.dtype == np.complex64
+        # Central differences of the same interpolant, steps within one table cell and one sample.
+        d_angle, d_center = 1e-3, 0.25
+        want_angle = (prov.spokes(0, angles + d_angle, centers) - prov.spokes(0, angles - d_angle, centers)) / (
+            2 * d_angle
+        )
+        want_center = (prov.spokes(0, angles, centers + d_center) - prov.spokes(0, angles, centers - d_center)) / (
+            2 * d_center
+        )
+        # Measured, of the largest slope, cubic: angle 4-8e-5, centre 0.4-1.0e-3 (the readout's 1-sample cells);
+        # linear: 1e-2 and 1e-1 between nodes (its slope is constant in each cell), 3e-5 at them.
+        tol = 2e-3 if interpolation == "cubic" else 0.2
+        assert np.abs(got[0] - want_angle).max() < tol * np.abs(want_angle).max()
+        assert np.abs(got[1] - want_center).max() < tol * np.abs(want_center).max()
+        # And the blob's own slopes, up to the interpolation's error: dT/dtheta = r grad T . u_perp,
+        # dT/dc = -grad T . u / n.
+        u = np.stack([np.cos(angles), np.sin(angles)], -1)[None, :, None]  # (1, P, 1, 2)
+        r = (np.arange(128)[None, None, :] - centers[:, :, None]) / 128  # (E, P, S)
+        k = r[..., None] * u
+        t = np.stack([_blob(0.0)(0, e, k[e], 0.0) for e in range(4)])
+        grad = t[..., None] * (-4 * np.pi**2 * 1.5**2 * k - 2j * np.pi * np.array([3.0, -2.0]))
+        exact_angle = r * (grad[..., 0] * -u[..., 1] + grad[..., 1] * u[..., 0])
+        exact_center = -(grad * u).sum(-1) / 128
+        # Measured, cubic: angle 2e-6-3e-5, centre 0.7-9e-4 (the differences above: 7e-4); linear 1.6e-2, 1e-1.
+        exact_tol = 2e-3 if interpolation == "cubic" else 0.2
+        assert np.abs(got[0] - exact_angle).max() < exact_tol * np.abs(exact_angle).max()
+        assert np.abs(got[1] - exact_center).max() < exact_tol * np.abs(exact_center).max()
+
+
+def test_spoke_derivatives_refuse_what_spokes_refuses(header):
+    prov = TemplateProvider.from_function(header, _blob(0.0), TableSettings(n_theta=64, max_center_shift=2.0))
+    c = np.full((4, 2), float(header.readout_center))
+    assert prov.spoke_derivatives(0, np.zeros(0), np.zeros((4, 0))).shape == (2, 4, 0, 128)
+    with pytest.raises(ValueError, match="plane 1 out of range"):
+        prov.spoke_derivatives(1, np.array([0.1, 0.2]), c)
+    far = c.copy()
+    far[3, 1] += 2.5
+    with pytest.raises(ValueError, match=r"echo 3: spoke 1's k = 0 .* 2\.500 samples"):
+        prov.spoke_derivatives(0, np.array([0.1, 0.2]), far)

@@ -10,7 +10,12 @@ from pipelines_helpers import BlobTemplate, blob_frame_spokes, spoke_k
 from smarttrack.forward.timing import sample_times_s
 from smarttrack.pipelines import crlb
 from smarttrack.pipelines.ml_refinement import likelihood_model, refine_ml
-from smarttrack.pipelines.off_resonance import FieldGradient, off_resonance_hz, template_k_gradient
+from smarttrack.pipelines.off_resonance import (
+    FieldGradient,
+    off_resonance_hz,
+    spoke_derivatives_by_differences,
+    template_k_gradient,
+)
 from smarttrack.simulation.sequence import frame_profiles, small_header
 
 TE_S = np.array([2.3e-3, 4.6e-3, 6.9e-3])  # three equally spaced echoes
@@ -75,7 +80,8 @@ def test_the_templates_k_derivative_matches_a_direct_difference():
     header = small_header()
     template = BlobTemplate(header)
     angles, centers = crlb.frame_spokes(header, frame_profiles(header, 3))
-    d = template_k_gradient(lambda a, c: template.spokes(0, a, c), angles, centers, header.n_samples)
+    d_spoke = spoke_derivatives_by_differences(lambda a, c: template.spokes(0, a, c), angles, centers)
+    d = template_k_gradient(d_spoke, angles, centers, header.n_samples)
     k = spoke_k(header, angles, centers)  # (E, P, S, 2)
     h = 1e-4
     for axis in range(2):
