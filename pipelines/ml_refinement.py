@@ -49,7 +49,6 @@ from scipy.stats import chi2
 from smarttrack.forward.forecast import plane_gradient
 from smarttrack.protocol.messages import Level
 
-from .crlb import template_spread
 from .frame import Frame
 from .incremental import LineState
 from .noise import estimate_noise_sigma, margin_power, sigma_from_power
@@ -138,20 +137,29 @@ def likelihood_model(
         raise ValueError(f"template {template.shape} and k {k.shape} do not describe the same samples")
     if keep is not None:
         t = np.where(np.asarray(keep, dtype=bool).reshape(n_e, -1), t, 0).astype(np.complex64)
-    w = np.abs(t.astype(np.complex128)) ** 2
+    w = t.real.astype(np.float64) ** 2 + t.imag.astype(np.float64) ** 2
     kx, ky = kk[..., 0], kk[..., 1]
     tau2 = _TWO_PI**2
-    factors = np.stack([_TWO_PI * kx, _TWO_PI * ky, tau2 * kx * kx, tau2 * kx * ky, tau2 * ky * ky], 1)
-    with_one = np.concatenate([np.ones_like(w[:, None]), factors], axis=1)  # (E, 6, N): [1, factors]
+    with_one = np.empty((n_e, 6, t.shape[1]))  # [1, factors]
+    with_one[:, 0] = 1.0
+    with_one[:, 1], with_one[:, 2] = _TWO_PI * kx, _TWO_PI * ky
+    with_one[:, 3], with_one[:, 4], with_one[:, 5] = tau2 * kx * kx, tau2 * kx * ky, tau2 * ky * ky
+    factors = with_one[:, 1:]
+    energy = w.sum(axis=1)
+    moments = np.einsum("en,efn->ef", w, factors)
+    # W Cov(k) = sum w k k^T - (sum w k)(sum w k)^T / W, from the moments (crlb.template_spread's value)
+    first = moments[:, :2] / _TWO_PI
+    second = moments[:, [2, 3, 3, 4]].reshape(n_e, 2, 2) / tau2
+    spread = second - first[:, :, None] * first[:, None, :] / np.where(energy > 0, energy, 1.0)[:, None, None]
     return LikelihoodModel(
         template=np.ascontiguousarray(t),
         k=kk.astype(np.float32),
-        energy=w.sum(axis=1),
+        energy=energy,
         factors=factors.astype(np.float32),
-        moments=np.einsum("en,efn->ef", w, factors),
+        moments=moments,
         weights=(w[:, None] * with_one).astype(np.complex64),
         conj_template_factors=(np.conj(t)[:, None] * with_one).astype(np.complex64),
-        spread=template_spread(t, kk),
+        spread=np.where(energy[:, None, None] > 0, spread, 0.0),
         shared_k=bool(np.all(kk == kk[:1])),
         readout_time_s=None if readout_time_s is None else np.asarray(readout_time_s, np.float32).reshape(n_e, -1),
     )
@@ -536,6 +544,7 @@ class NoiseEstimation(Stage):
             )
 
 
+@functools.lru_cache(maxsize=64)  # every frame asks it again; chi2.isf takes 0.2 ms
 def false_alarm_log_lr(p: float, n_echoes: int, n_coils: int) -> float:
     """The log likelihood ratio (:attr:`MlFit.log_lr`) that noise alone exceeds with probability ``p``.
 

@@ -55,6 +55,15 @@ def test_one_device_gives_crlbs_ml_position(spokes):
     np.testing.assert_allclose(fit.fisher_px[0], crlb.position_fisher_px(t, k, amps, sigma), rtol=1e-3)
 
 
+def test_the_models_spread_is_the_bounds(spokes):
+    """The model's ``W Cov(k)``, taken from its moments, is crlb.template_spread's, samples left out too."""
+    _, t, k = spokes
+    keep = np.linalg.norm(k, axis=-1) >= 0.04
+    model = likelihood_model(t, k, keep)
+    want = crlb.template_spread(np.where(keep, t, 0), k)
+    np.testing.assert_allclose(model.spread, want, rtol=1e-6)  # measured 5e-8: float32 |T|^2 there
+
+
 def test_close_devices_are_refined_jointly(spokes):
     """Two devices 3 px apart, noise-free: one alone is pulled by the other, the joint fit finds both."""
     _, t, k = spokes
