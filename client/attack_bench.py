@@ -2,7 +2,8 @@
 
     python -m smarttrack.client.attack_bench [--only headerless,scanners,limits,measurements]
                                              [--config spheres] [--cache-dir DIR] [--measurements 30]
-                                             [--frames 20] [--rate 1] [--healthy] [--json FILE] [-- SERVER ARGS ...]
+                                             [--frames 20] [--rate 1] [--healthy] [--content devices|noise]
+                                             [--json FILE] [-- SERVER ARGS ...]
 
 Each attack gets a fresh server (a child process on a free loopback port) so the figures do not mix:
 
@@ -12,10 +13,14 @@ Each attack gets a fresh server (a child process on a free loopback port) so the
 - measurements: ``--measurements`` measurements of ``--frames`` frames back to back, distinct uids, at
   ``--rate`` times real time (default 1, a scanner's own pace); RSS is also printed after the 5th and the last.
 
+With ``--content devices`` (the default) the measurements and the healthy scanner below stream simulated
+spheres in the phantom, so that each frame costs the server what a procedure's does; ``noise`` streams noise
+alone (cheaper frames once the chain tests its candidates against the noise).
+
 For each: RSS of the server before, after (once it settled) and at peak (sampled every 50 ms), whether it is
 still alive and answers a status query, and the events it published (code: count). With ``--healthy`` a
-scanner of its own process and Zenoh session streams the paper protocol in real time through the attack, and
-the longest gap between its poses is printed. Figures from a loaded machine are indicative.
+scanner of its own process and Zenoh session streams the paper protocol in real time through the attack (five
+spheres at rest), and the longest gap between its poses is printed. Figures from a loaded machine are indicative.
 """
 
 from __future__ import annotations
@@ -274,14 +279,40 @@ def _wait_state(streamer, uid: str, states: tuple[str, ...], timeout_s: float) -
     return False
 
 
-def attack_measurements(
-    client: Client, server: Server, n_measurements: int = 30, n_frames: int = 20, rate: float = 1.0
-) -> dict[str, Any]:
+CONTENTS = ("devices", "noise")
+# What the streams hold with ``--content devices``: the healthy scanner's five spheres at rest, the attacking
+# measurements' five spheres moving, both in the phantom (simulated); every frame then costs the server what
+# a procedure's does (peaks, ML fits, tracks). A stream of noise alone has no device to track, and once the
+# chain tests its candidates against the noise its frames cost less: its gaps flatter the server.
+HEALTHY_SCENARIO = "spheres-stationary"
+ATTACK_SCENARIO = "spheres-linear"
+
+
+def content_lines(header, n_frames: int, content: str, scenario: str) -> list[tuple[float, Any]]:
+    """``(acquisition time s, line)`` of ``n_frames`` frames of ``header`` whose last line ends the measurement:
+    the simulated ``scenario`` (``content`` "devices") or noise alone ("noise")."""
     from smarttrack.simulation.noise_stream import noise_lines
+    from smarttrack.simulation.scenarios import make_scenario
+
+    if content == "noise":
+        return noise_lines(header, n_frames, last_in_measurement=True)
+    if content != "devices":
+        raise ValueError(f"content must be one of {CONTENTS}, got {content!r}")
+    return list(make_scenario(scenario, n_frames=n_frames, header=header).lines())
+
+
+def attack_measurements(
+    client: Client,
+    server: Server,
+    n_measurements: int = 30,
+    n_frames: int = 20,
+    rate: float = 1.0,
+    content: str = "devices",
+) -> dict[str, Any]:
     from smarttrack.simulation.sequence import paper_header
 
     base = paper_header("m-base")
-    template = noise_lines(base, n_frames, last_in_measurement=True)  # (acquisition time s, line)
+    template = content_lines(base, n_frames, content, ATTACK_SCENARIO)  # (acquisition time s, line)
     st = client.streamer("scanner0")
     rss_at: dict[int, float] = {}
     ended = 0
@@ -341,15 +372,16 @@ class HealthyScanner:
     """A scanner of its own Zenoh session streaming the paper protocol in real time through an attack, and the
     arrival times of its poses (the longest gap between two is what a navigation client would see)."""
 
-    def __init__(self, endpoint: str, scanner: str = "healthy"):
+    def __init__(self, endpoint: str, scanner: str = "healthy", content: str = "devices"):
         from smarttrack.client.streamer import LineSource
-        from smarttrack.simulation.noise_stream import noise_lines
         from smarttrack.simulation.sequence import paper_header
 
+        # A uid of its own: a server of an earlier attack checkpointed the tracks of another run's uid, and the
+        # next server would resume them (tracking_resumed, identity_reset) rather than start afresh.
+        header = paper_header(f"healthy-{os.getpid()}")
+        lines = [ln for _, ln in content_lines(header, 64, content, HEALTHY_SCENARIO)]  # looped: one measurement
         self.client = Client(endpoint)
         self.streamer = self.client.streamer(scanner)
-        header = paper_header("healthy-0")
-        lines = [ln for _, ln in noise_lines(header, 64)]
         tr_s = header.tr_ms * 1e-3
         self.source = LineSource(
             header, [(i // header.n_echoes * tr_s, ln) for i, ln in enumerate(lines)], name="healthy"
@@ -417,9 +449,9 @@ class HealthyProcess:
     streaming at 4x) does not hold up the healthy scanner's sends and receipts through the GIL: the gaps are
     then the server's. Arrival times are ``time.monotonic()``, one clock for every process of the host."""
 
-    def __init__(self, endpoint: str):
+    def __init__(self, endpoint: str, content: str = "devices"):
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "smarttrack.client.attack_bench", "--healthy-child", endpoint],
+            [sys.executable, "-m", "smarttrack.client.attack_bench", "--healthy-child", endpoint, content],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             text=True,
@@ -455,15 +487,25 @@ class HealthyProcess:
                 self.proc.kill()
 
 
-def healthy_child(endpoint: str) -> int:
+def healthy_child(endpoint: str, content: str) -> int:
     """The child of :class:`HealthyProcess`: stream until stdin closes, then print the arrival times (JSON)."""
-    healthy = HealthyScanner(endpoint)
+    healthy = HealthyScanner(endpoint, content=content)
     ok = healthy.start()
     print("ready" if ok else "not served", flush=True)
     sys.stdin.read()  # until the parent closes it
     healthy.close()
     print(json.dumps({"arrivals": healthy.arrivals, "metrics": healthy.metrics}), flush=True)
     return 0 if ok else 1
+
+
+def scanner_events(client: Client, scanner: str) -> str:
+    """``code: count`` of the events published for ``scanner``, those the server's rate limit held back
+    included (each published event says how many it stood for)."""
+    counts: Counter[str] = Counter()
+    for key, ev in client.event_log:
+        if key.split("/")[-2:-1] == [scanner]:
+            counts[ev.code] += 1 + int(ev.context.get("suppressed_since_last", 0))
+    return ", ".join(f"{code} {n}" for code, n in sorted(counts.items())) or "none"
 
 
 def run_attack(name: str, args: argparse.Namespace, log_dir: Path) -> AttackResult:
@@ -475,7 +517,7 @@ def run_attack(name: str, args: argparse.Namespace, log_dir: Path) -> AttackResu
         client = Client(server.endpoint)
         time.sleep(0.5)
         if args.healthy:
-            healthy = HealthyProcess(server.endpoint)
+            healthy = HealthyProcess(server.endpoint, args.content)
             if not healthy.start():
                 raise RuntimeError("the healthy scanner's session did not start")
         result = AttackResult(name, rss_before_mib=rss_mib(server.proc.pid))
@@ -490,13 +532,14 @@ def run_attack(name: str, args: argparse.Namespace, log_dir: Path) -> AttackResu
         elif name == "limits":
             result.notes = attack_limits(client, server)
         else:
-            result.notes = attack_measurements(client, server, args.measurements, args.frames, args.rate)
+            result.notes = attack_measurements(client, server, args.measurements, args.frames, args.rate, args.content)
         if healthy is not None:
             t1 = time.monotonic()
             healthy.stop()
             result.notes["healthy_poses"] = len([t for t in healthy.arrivals if t0 <= t <= t1])
             result.notes["healthy_max_pose_gap_ms"] = round(healthy.max_gap_ms(t0, t1))
             result.notes["healthy_gap_frames_ms"] = gap_frames(healthy.metrics, longest_gap(healthy.arrivals, t0, t1))
+            result.notes["healthy_events"] = scanner_events(client, "healthy")
         result.rss_after_mib = _settle(server.proc.pid)
         result.rss_peak_mib = sampler.stop()
         result.alive = server.alive
@@ -528,6 +571,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=1.0,
         help="measurements: their lines at this multiple of real time (default: %(default)s, a scanner's pace)",
     )
+    p.add_argument(
+        "--content",
+        choices=CONTENTS,
+        default="devices",
+        help=f"what the healthy scanner and the measurements stream: simulated spheres ({HEALTHY_SCENARIO}, "
+        f"{ATTACK_SCENARIO}) or noise alone (default: %(default)s)",
+    )
     p.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON")
     p.add_argument(
         "--healthy",
@@ -540,8 +590,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if argv[:1] == ["--healthy-child"] and len(argv) == 2:
-        return healthy_child(argv[1])
+    if argv[:1] == ["--healthy-child"] and len(argv) == 3:
+        return healthy_child(argv[1], argv[2])
     args = build_parser().parse_args(argv)
     names = [n.strip() for n in args.only.split(",") if n.strip()]
     unknown = sorted(set(names) - {*ATTACKS, BASELINE})
