@@ -14,6 +14,9 @@ plane older than that plane's newest open frame cannot start a frame any more. A
 - when a newer frame opens after its ACQ_LAST_IN_REPETITION line came (the flag is a hint: it never closes a
   frame by itself, as a reordered frame's lines may still be in flight; it only shortens the wait to the
   start of the next frame);
+- when a line of a newer frame arrives ``straggle_ms`` after the frame's own last line (by the receive
+  clock): what was still in flight has come by then, so a frame whose flagged line is lost does not wait
+  for the frame after the next;
 - on :meth:`FrameAssembler.flush` (the stream went quiet, or ended).
 
 Completing a frame completes every older open frame, and frames leave in acquisition order: a whole frame
@@ -46,7 +49,16 @@ from .frame import Frame
 _REVERSE_BIT = AcqFlag.IS_REVERSE.bit
 _LAST_IN_REPETITION_BIT = AcqFlag.LAST_IN_REPETITION.bit
 
-__all__ = ["ANGLE_TOLERANCE_RAD", "MAX_HELD_FRAMES", "REORDER_FRAMES", "AssemblyNote", "FrameAssembler", "LateLine"]
+__all__ = [
+    "ANGLE_TOLERANCE_RAD",
+    "MAX_HELD_FRAMES",
+    "MIN_STRAGGLE_MS",
+    "REORDER_FRAMES",
+    "STRAGGLE_TRS",
+    "AssemblyNote",
+    "FrameAssembler",
+    "LateLine",
+]
 
 # The echoes of one profile share its spoke. At |k| = 0.5 this angle moves a sample by the fit tolerance.
 ANGLE_TOLERANCE_RAD = 2 * RADIAL_FIT_TOLERANCE
@@ -57,6 +69,12 @@ _FIT_CACHE_SIZE = 4096  # fitted traj of repeated lines (a file repeats its traj
 # arrive after the next frame started (a multi-threaded adapter) and costs an incomplete frame one frame of
 # latency when its ACQ_LAST_IN_REPETITION line is lost too; whole frames never wait for it.
 REORDER_FRAMES = 1
+# How long after a frame's last line its stragglers may still come, once a newer frame has begun: two TRs, and
+# at least a scheduler's hiccup at the adapter. A frame that lost its flagged line used to wait for the frame
+# after the next: in the 30-minute chaos soak the longest pose gaps outside restarts, 213-214 ms (the server
+# holding the frame 109 ms).
+MIN_STRAGGLE_MS = 20.0
+STRAGGLE_TRS = 2.0
 # Completed frames whose received lines are remembered, to tell a late line from a resent copy.
 _DONE_HISTORY = 64
 _MAX_GAPS = 16  # runs of unseen frames listed (all are counted)
@@ -273,6 +291,10 @@ class FrameAssembler:
     reorder_frames : int
         Frames that may open after a frame before it completes with lines missing (see the module
         docstring); at most ``reorder_frames + 1`` frames are open at once. 0: the next frame completes it.
+    straggle_ms : float or None
+        Once a newer frame has begun, a frame whose last line came this long before (receive times, the
+        ``received_ns`` of :meth:`add`) completes, lines missing or not; None: ``STRAGGLE_TRS`` TRs, at least
+        ``MIN_STRAGGLE_MS``; 0: never by time.
 
     Attributes
     ----------
@@ -290,12 +312,17 @@ class FrameAssembler:
         ``"header"``, ``"inferred"``, ``"tr_count"`` (none could be inferred) or ``"pending"``.
     """
 
-    def __init__(self, header: SequenceHeader, reorder_frames: int = REORDER_FRAMES):
+    def __init__(self, header: SequenceHeader, reorder_frames: int = REORDER_FRAMES, straggle_ms: float | None = None):
         if reorder_frames < 0:
             raise ValueError(f"reorder_frames must be >= 0, got {reorder_frames}")
+        if straggle_ms is None:
+            straggle_ms = max(MIN_STRAGGLE_MS, STRAGGLE_TRS * header.tr_ms)
+        if not straggle_ms >= 0:
+            raise ValueError(f"straggle_ms must be >= 0, got {straggle_ms}")
         self.header = header
         self._check = line_checker(header)  # check_line against this header
         self.reorder_frames = int(reorder_frames)
+        self.straggle_ns = int(straggle_ms * 1e6)
         self.counters: Counter[str] = Counter()
         self.notes: list[AssemblyNote] = []
         self._notes_taken = 0
@@ -386,7 +413,7 @@ class FrameAssembler:
             self.counters["lines_accepted"] += 1
         if line.flags & _LAST_IN_REPETITION_BIT:
             frame.flagged = True
-        return self._complete()
+        return self._complete(received_ns)
 
     def flush(self) -> list[Frame]:
         """Complete every open frame and any held back (end of stream, or the stream went quiet)."""
@@ -484,14 +511,16 @@ class FrameAssembler:
         return fit[0], fit[1], True
 
     # -- completion and time base --------------------------------------------------------------------
-    def _complete(self) -> list[Frame]:
-        """Close the frames the rules close, then let every closed or whole frame at the head leave."""
+    def _complete(self, now_ns: int = 0) -> list[Frame]:
+        """Close the frames the rules close (``now_ns``: the receive time of the line just added), then let
+        every closed or whole frame at the head leave."""
         frames = list(self._open.values())
         n = len(frames)
         last = -1
         for i, frame in enumerate(frames):
             newer = n - 1 - i
-            if newer > self.reorder_frames or (frame.flagged and newer > 0) or frame.closed:
+            straggled = self.straggle_ns > 0 and now_ns - frame.last_ns > self.straggle_ns
+            if newer > self.reorder_frames or (newer > 0 and (frame.flagged or straggled)) or frame.closed:
                 last = i
         for frame in frames[: last + 1]:
             frame.closed = True  # completing a frame completes every older one: frames leave in order

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from smarttrack.pipelines.assembly import MAX_HELD_FRAMES, FrameAssembler, LateLine
+from smarttrack.pipelines.assembly import MAX_HELD_FRAMES, MIN_STRAGGLE_MS, STRAGGLE_TRS, FrameAssembler, LateLine
 from smarttrack.protocol.errors import ProtocolError
 from smarttrack.protocol.messages import (
     CORONAL,
@@ -458,6 +458,32 @@ def test_assembler_duplicates_in_a_shuffled_frame_are_counted_and_not_used():
     assert frame.complete and frame.lines_duplicate == 1 and asm.counters["lines_duplicate"] == 1
     j = frame.profiles.tolist().index(copy.idx.kspace_encode_step_1)
     assert frame.kspace[copy.idx.contrast, 0, j, 1] != 0  # the first copy's samples
+
+
+def test_assembler_a_frame_that_lost_its_flagged_line_completes_once_its_stragglers_are_due():
+    """Not at the frame after the next: at the first line of a newer frame ``straggle_ms`` after its own last
+    line; a straggler within that time is still its own."""
+    header = _header()
+    ms = 1_000_000
+    asm = FrameAssembler(header)
+    assert asm.straggle_ns == int(max(MIN_STRAGGLE_MS, STRAGGLE_TRS * header.tr_ms) * ms)
+    f0, f1 = _frame_lines(header, 0), _frame_lines(header, 1)
+    f0.pop()  # the flagged line is lost
+    straggler = f0.pop(3)
+    t0 = 1000 * ms
+    assert _feed(asm, f0, t0) == []
+    assert asm.add(f1[0], t0 + asm.straggle_ns // 2) == []  # frame 1 began; frame 0's lines may be in flight
+    assert asm.add(straggler, t0 + asm.straggle_ns // 2) == []  # and one was: frame 0's own, and a new last
+    t1 = t0 + asm.straggle_ns // 2
+    assert asm.add(f1[1], t1 + asm.straggle_ns) == []  # not yet past the straggler's own time
+    (frame0,) = asm.add(f1[2], t1 + asm.straggle_ns + 1)
+    assert frame0.frame == 0 and frame0.lines_missing == 1
+    assert asm.open_frames == [(0, 1)]
+    # 0: only the frame after the next completes it, as before
+    asm = FrameAssembler(header, straggle_ms=0)
+    assert _feed(asm, f0, t0) == [] and _feed(asm, f1, t0 + 1000 * ms) == []
+    with pytest.raises(ValueError, match="straggle_ms"):
+        FrameAssembler(header, straggle_ms=-1.0)
 
 
 def test_assembler_takes_a_line_late_by_one_frame_and_refuses_one_later_without_folding_it():
