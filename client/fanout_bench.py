@@ -236,6 +236,8 @@ class Staller:
                 self.proc.send_signal(signal.SIGCONT)
             self.proc.kill()
             self.proc.wait(10)
+            if self.proc.stdout is not None:
+                self.proc.stdout.close()
         if self.relay is not None:
             self.relay.close()
 
