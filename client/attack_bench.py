@@ -501,9 +501,12 @@ def healthy_child(endpoint: str, content: str) -> int:
 def scanner_events(client: Client, scanner: str) -> str:
     """``code: count`` of the events published for ``scanner``, those the server's rate limit held back
     included (each published event says how many it stood for)."""
+    from smarttrack.protocol.keys import ScannerKeys
+
+    events_key = ScannerKeys(client.prefix, scanner).events
     counts: Counter[str] = Counter()
     for key, ev in client.event_log:
-        if key.split("/")[-2:-1] == [scanner]:
+        if key == events_key:
             counts[ev.code] += 1 + int(ev.context.get("suppressed_since_last", 0))
     return ", ".join(f"{code} {n}" for code, n in sorted(counts.items())) or "none"
 

@@ -761,15 +761,15 @@ class MlRefinement(Stage):
         Hz/pixel; the template's k-derivative is taken once per pattern and plane."""
 
         def derivative() -> np.ndarray:
-            def spokes(angles: np.ndarray, centers: np.ndarray) -> np.ndarray:
-                return self._templates.spokes(frame.plane, angles, centers)
-
+            plane, templates = frame.plane, self._templates
             angles, centers_raw = pattern.angles_rad, pattern.centers * self._decimation
-            own = getattr(self._templates, "spoke_derivatives", None)  # the forward model's provider has its own
+            own = getattr(templates, "spoke_derivatives", None)  # the forward model's provider has its own
             if own is not None:
-                d_spoke = own(frame.plane, angles, centers_raw, self._echoes)
+                d_spoke = own(plane, angles, centers_raw, self._echoes)
             else:
-                d_spoke = spoke_derivatives_by_differences(spokes, angles, centers_raw)[:, self._echoes]
+                d_spoke = spoke_derivatives_by_differences(
+                    lambda a, c: templates.spokes(plane, a, c), angles, centers_raw
+                )[:, self._echoes]
             d = template_k_gradient(d_spoke, angles, centers_raw[self._echoes], self._templates.header.n_samples)
             return self._transform(d)  # (2, E, P, n)
 
