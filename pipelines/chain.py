@@ -601,6 +601,8 @@ class Pipeline:
             except ValueError as exc:
                 raise ConfigureError(f"{self.chain.source}: stage {stage.name!r}: {exc}") from exc
             ctx.configured.append(stage.name)
+            if "kspace" in stage.produces and not stage.handles_lines():
+                ctx.line_readouts = False
         self.header = header
         self._hash = header.reconstruction_hash()
         self.ctx = ctx

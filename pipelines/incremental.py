@@ -50,6 +50,7 @@ __all__ = [
     "MAX_OPEN_FRAMES",
     "FineGrid",
     "IncrementalGridder",
+    "LineReadouts",
     "LineState",
     "PatternPredictor",
     "SpreadOperator",
@@ -126,6 +127,53 @@ class LineState:
     @property
     def reversed(self) -> bool:
         return self.line.has(AcqFlag.IS_REVERSE)
+
+
+class LineReadouts:
+    """Each open frame's working readouts as its lines arrived (``LineState.data`` at one point of the chain),
+    and the frame's working k-space made of them once it completes.
+
+    A stage that transforms each line as it comes (``readout_oversampling``) keeps its results here, so that
+    at the frame's end it hands on the same k-space without transforming the frame again. The k-space is the
+    frame's only if the lines held are exactly the lines it holds (the first copy of each; :meth:`take`);
+    otherwise the stage transforms the frame whole (``counters["frames_whole"]``). Held readouts are
+    read-only: later stages' ``on_line`` get them and must not write into them.
+    """
+
+    def __init__(self, frames_kept: int = MAX_OPEN_FRAMES):
+        self._frames: OrderedDict[tuple[int, int], dict[tuple[int, int], np.ndarray]] = OrderedDict()
+        self._frames_kept = frames_kept
+        self.counters: Counter[str] = Counter()
+
+    def add(self, state: LineState) -> None:
+        """Hold ``state.data`` (n_coils, n) of the line (its frame, profile and echo)."""
+        lines = self._frames.get(state.key)
+        if lines is None:
+            lines = self._frames[state.key] = {}
+            while len(self._frames) > self._frames_kept:  # frames that never completed
+                self._frames.popitem(last=False)
+        state.data.setflags(write=False)
+        lines[(state.profile, state.echo)] = state.data
+
+    def take(self, frame: Frame, n_samples: int) -> np.ndarray | None:
+        """``(n_echoes, n_coils, P, n_samples)`` complex64 of ``frame`` from its held lines, zeros where it has
+        none (None: its lines were not all held, or others were); forgets the frame."""
+        lines = self._frames.pop((frame.plane, frame.frame), None)
+        echoes, slots = np.nonzero(frame.received)
+        n_e, n_c, n_p, _ = frame.kspace.shape
+        if lines is None or len(lines) != echoes.size:
+            self.counters["frames_whole"] += 1
+            return None
+        out = np.zeros((n_e, n_c, n_p, n_samples), np.complex64)
+        profiles = frame.profiles.tolist()
+        for e, j in zip(echoes.tolist(), slots.tolist(), strict=True):
+            data = lines.get((profiles[j], e))
+            if data is None or data.shape != (n_c, n_samples):
+                self.counters["frames_whole"] += 1
+                return None
+            out[e, :, j] = data
+        self.counters["frames_from_lines"] += 1
+        return out
 
 
 # -- FFTW, as finufft carries it -------------------------------------------------------------------------------
@@ -509,7 +557,10 @@ class PatternPredictor:
         profiles = np.asarray(profiles, dtype=np.int64)
         if profiles.size != pattern.n_profiles:
             return
-        for p in profiles.tolist():
+        numbers = profiles.tolist()
+        if not seed and self._knows(pattern, profiles, numbers):
+            return
+        for p in numbers:
             if p in self._ambiguous:
                 continue
             known = self._of_profile.get(p)
@@ -530,6 +581,20 @@ class PatternPredictor:
             if known is None and len(self._of_profile) >= self._capacity:
                 self._of_profile.pop(next(iter(self._of_profile)))
             self._of_profile[p] = (pattern, profiles)
+
+    def _knows(self, pattern: Pattern, profiles: np.ndarray, numbers: list[int]) -> bool:
+        """Every profile of the frame already predicts this pattern in this order, as one earlier
+        :meth:`learn` set them (the same stored array), none of them a seed: learning again changes nothing
+        (the repeating pattern's usual frame, which then costs a few lookups instead of a pass)."""
+        first = self._of_profile.get(numbers[0])
+        if first is None or first[0] is not pattern or not np.array_equal(first[1], profiles):
+            return False
+        stored = first[1]
+        for p in numbers:
+            known = self._of_profile.get(p)
+            if known is None or known[0] is not pattern or known[1] is not stored:
+                return False
+        return self._seeded.isdisjoint(numbers)
 
     def on_line(self, state: LineState) -> None:
         """Set ``state.pattern`` and ``state.slot`` (or ``state.skip``) for a line."""

@@ -19,7 +19,7 @@ The background (the anatomy) is handled twice. Echo 1 is not white-marker dephas
 background; the dephasing gradient scales the slab's signal in each later echo by one complex factor per
 echo and coil, so by default (``background_echo = 0``) echo 1's data times those factors, fitted by least
 squares jointly with the devices' amplitudes at their PC peaks, is subtracted from the echoes used
-(:func:`subtract_reference_background`; it took the background's part of the noise-free floor from 0.024
+(:func:`refine_ml`'s ``reference``; it took the background's part of the noise-free floor from 0.024
 to 0.002 mm, pipelines/README.md). What is left is the frame's lowest spatial frequencies: the samples
 nearer the k-space centre than ``background_k_min`` are left out of the likelihood, the limit of a free
 nuisance value per low-k sample. They carry little of the position information (the bound weights a
@@ -102,6 +102,8 @@ class LikelihoodModel:
         ``conj(T_ej) [1, factors[e, :, j]]``: the data's products with it are correlated with the ramps.
     spread : (E, 2, 2) float64
         ``W_e Cov_e(k)`` (:func:`~smarttrack.pipelines.crlb.template_spread`).
+    used : (E, N) bool
+        The samples the likelihood uses (the template's non-zero ones).
     shared_k : bool
         Every echo samples the same k (one echo group): the phase ramps are computed once.
     readout_time_s : (E, N) float32 or None
@@ -117,6 +119,7 @@ class LikelihoodModel:
     weights: np.ndarray
     conj_template_factors: np.ndarray
     spread: np.ndarray
+    used: np.ndarray
     shared_k: bool
     readout_time_s: np.ndarray | None = None
 
@@ -160,6 +163,7 @@ def likelihood_model(
         weights=(w[:, None] * with_one).astype(np.complex64),
         conj_template_factors=(np.conj(t)[:, None] * with_one).astype(np.complex64),
         spread=np.where(energy[:, None, None] > 0, spread, 0.0),
+        used=t != 0,
         shared_k=bool(np.all(kk == kk[:1])),
         readout_time_s=None if readout_time_s is None else np.asarray(readout_time_s, np.float32).reshape(n_e, -1),
     )
@@ -173,7 +177,8 @@ class MlFit:
     ``fisher_px`` (D, 2, 2) float64, pixels^-2 (with the ``sigma`` given: in units of it squared when 1);
     ``log_lr`` (D,) float64 ``sum_ec |a_ecd|^2 W_e / sigma_c^2``: the log likelihood ratio of each device against
     its absence (twice it is chi-square with ``2 E C`` degrees of freedom where there is none);
-    ``off_resonance_hz`` (D,) float64 each device's off-resonance from its amplitudes (None: no echo times given).
+    ``off_resonance_hz`` (D,) float64 each device's off-resonance from its amplitudes (None: no echo times given);
+    ``background_scale`` (E, C) complex128 the reference's fitted multiples, removed (None: no reference given).
     """
 
     positions_px: np.ndarray
@@ -181,6 +186,7 @@ class MlFit:
     fisher_px: np.ndarray
     log_lr: np.ndarray
     off_resonance_hz: np.ndarray | None = None
+    background_scale: np.ndarray | None = None
 
 
 def _ramps(model: LikelihoodModel, pos: np.ndarray, freq_hz: np.ndarray | None = None) -> np.ndarray:
@@ -224,54 +230,61 @@ def _data_correlands(model: LikelihoodModel, data: np.ndarray, n_f: int) -> np.n
     return out.reshape(n_e, n_c * (1 + n_f), n)
 
 
-def _evaluate(
-    model: LikelihoodModel,
-    correlands: np.ndarray,
-    n_c: int,
-    pos: np.ndarray,
-    scale: np.ndarray,
-    sigma: np.ndarray,
-    newton: bool,
-    freq_hz: np.ndarray | None = None,
-):
-    """Joint amplitudes, the joint concentrated log likelihood, each device's gradient and Hessian at ``pos``
-    (``newton`` False: the Hessian is minus the Fisher information, Gauss-Newton / Fisher scoring, which
-    needs two correlations of the residual instead of five).
-
-    Every sum over the samples is one of two matrix products with the devices' conjugate phase ramps
-    ``R_d``: the data's (``correlands``, :func:`_data_correlands`) and the template weights' ``|T_e|^2
-    [1, factors]`` against each device pair's ``conj(R_i) R_j`` (the Gram matrix and the model's part of
-    the residual's correlations; the diagonal is the pattern's constant ``energy`` and ``moments``). The
-    residual ``s - sum_d a_d b_d`` itself is never formed. With ``freq_hz`` (D,) each device's ramp carries
-    its off-resonance within the readout; the derivative weights in ``k`` are unchanged by it.
-    """
-    n_f = 5 if newton else 2
-    n_e, n = model.template.shape
-    n_d = pos.shape[0]
-    i, j, idx = _pair_index(n_d)
-    ramps = _ramps(model, pos, freq_hz)  # (Ek, D, N), Ek = 1 (shared k) or E
-    shared = model.shared_k and freq_hz is None  # one ramp serves every echo
-    conj_r = np.conj(ramps)
-    pairs = conj_r[:, i] * ramps[:, j]  # (Ek, n_pairs, N): conj(R_i) R_j
-    if shared:
-        # One product for every echo: (E * C * (1 + n_f), N) @ (N, D).
-        dc = (correlands.reshape(-1, n) @ conj_r[0].T).reshape(n_e, n_c, 1 + n_f, n_d)
+def _correlate(correlands: np.ndarray, conj_ramps: np.ndarray) -> np.ndarray:
+    """(E, rows, D) complex128: ``correlands`` (E, rows, N) summed against the devices' conjugate phase
+    ramps ``conj(R_d)`` (Ek, D, N), one matrix product (Ek = 1: one ramp serves every echo)."""
+    n_e, _, n = correlands.shape
+    if conj_ramps.shape[0] == 1:
+        dc = (correlands.reshape(-1, n) @ conj_ramps[0].T).reshape(n_e, -1, conj_ramps.shape[1])
     else:
-        dc = (correlands @ conj_r.transpose(0, 2, 1)).reshape(n_e, n_c, 1 + n_f, n_d)
-    dc = dc.astype(np.complex128)
-    # h[e, f, d, d'] = sum_n W[e, f, n] conj(R_dn) R_d'n, W = |T|^2 [1, factors]
+        dc = correlands @ conj_ramps.transpose(0, 2, 1)
+    return dc.astype(np.complex128)
+
+
+def _weight_products(model: LikelihoodModel, ramps: np.ndarray, conj_ramps: np.ndarray, n_f: int) -> np.ndarray:
+    """(E, 1 + n_f, D, D) complex128 ``sum_n W[e, f, n] conj(R_dn) R_d'n``, ``W = |T|^2 [1, factors]``: the
+    Gram matrix of the devices' models (``f = 0``) and the model's part of the residual's correlations; the
+    diagonal is the pattern's constant ``energy`` and ``moments``, the pairs one matrix product."""
+    n_e, n = model.template.shape
+    n_d = ramps.shape[1]
+    i, j, idx = _pair_index(n_d)
     h = np.empty((n_e, 1 + n_f, n_d, n_d), np.complex128)
     diag = np.concatenate([model.energy[:, None], model.moments[:, :n_f]], axis=1)  # (E, 1 + n_f)
     h[:, :, idx, idx] = diag[:, :, None]
     if n_d > 1:
+        pairs = conj_ramps[:, i] * ramps[:, j]  # (Ek, n_pairs, N): conj(R_i) R_j
         w = model.weights[:, : 1 + n_f]  # (E, 1 + n_f, N) complex64
-        if shared:
+        if ramps.shape[0] == 1:
             hp = (w.reshape(-1, n) @ pairs[0].T).reshape(n_e, 1 + n_f, -1)
         else:
             hp = w @ pairs.transpose(0, 2, 1)
         hp = hp.astype(np.complex128)
         h[:, :, i, j] = hp
         h[:, :, j, i] = np.conj(hp)
+    return h
+
+
+def _evaluate(
+    model: LikelihoodModel,
+    dc: np.ndarray,
+    h: np.ndarray,
+    scale: np.ndarray,
+    sigma: np.ndarray,
+    newton: bool,
+):
+    """Joint amplitudes, the joint concentrated log likelihood, each device's gradient and Hessian from the
+    data's correlations with the devices' ramps ``dc`` (E, C x (1 + n_f), D) (:func:`_correlate` of
+    :func:`_data_correlands`) and the template weights' ``h`` (:func:`_weight_products`) at their positions
+    (``newton`` False: the Hessian is minus the Fisher information, Gauss-Newton / Fisher scoring, which
+    needs two correlations of the residual instead of five).
+
+    Every sum over the samples is in those two: the residual ``s - sum_d a_d b_d`` itself is never formed.
+    With the devices' off-resonance in their ramps, the derivative weights in ``k`` are unchanged by it.
+    """
+    n_f = h.shape[1] - 1
+    n_e, n_d = dc.shape[0], dc.shape[2]
+    n_c = dc.shape[1] // (1 + n_f)
+    dc = dc.reshape(n_e, n_c, 1 + n_f, n_d)
     gram = h[:, 0]  # (E, D, D): [d, d'] = b_d^H b_d'
     rhs = dc[:, :, 0]  # (E, C, D): b_d^H s_c
     # the normal equations per echo, every coil a right-hand side
@@ -308,6 +321,7 @@ def refine_ml(
     start_px: np.ndarray,
     sigma: float | np.ndarray = 1.0,
     *,
+    reference: np.ndarray | None = None,
     n_iter: int = 3,
     max_step_px: float = 0.5,
     newton: bool = False,
@@ -326,6 +340,13 @@ def refine_ml(
         Starting positions (read, phase) pixels from the FOV centre (the PC peaks).
     sigma : float or (C,)
         Complex noise std per sample of ``data``, per coil (weights the coils; the Fisher is in its units).
+    reference : (E, C, N) or (C, N) complex, optional
+        The background's shape in the data, per coil (the undephased echo 1, moved as ``data`` was; one for
+        every echo, or one per echo): the data's background is taken to be a complex multiple of it per echo
+        and coil, fitted by least squares on the model's samples jointly with the devices' amplitudes at
+        ``start_px`` (the devices' own low-k signal then does not leak into it), and removed before the
+        steps (:attr:`MlFit.background_scale`; module docstring). The fit shares the first evaluation's
+        products with the devices' ramps.
     n_iter : int
         Newton steps (each device's own 2 x 2 block of the Hessian). Steps that lower the joint likelihood
         are halved at the next evaluation, which then counts as one of the ``n_iter``.
@@ -362,14 +383,32 @@ def refine_ml(
     best_f = -np.inf
     best_amps = np.zeros((n_e, n_c, n_d), complex)
     step = np.zeros_like(pos)
-    correlands = _data_correlands(model, s, 5 if newton else 2)
+    n_f = 5 if newton else 2
+    if reference is not None:
+        r = np.asarray(reference, dtype=np.complex64)
+        if r.shape not in (s.shape, s.shape[1:]):
+            raise ValueError(f"reference {r.shape} and data {s.shape} do not describe the same coils and samples")
+        reference = np.broadcast_to(r, s.shape)
+    beta = None
+    correlands = None  # the data's, once the reference is out
     te = None if echo_times_s is None else np.asarray(echo_times_s, dtype=np.float64).reshape(n_e)
     in_readout = readout_off_resonance and te is not None
     if in_readout and model.readout_time_s is None:
         raise ValueError("readout_off_resonance needs a model built with readout_time_s")
     freq = None  # in the readout: the devices' off-resonance (Hz) from the first evaluation on
     for it in range(n_iter + 1):
-        amps, f, grad, hess = _evaluate(model, correlands, n_c, pos, scale, sig, newton, freq)
+        ramps = _ramps(model, pos, freq)  # (Ek, D, N), Ek = 1 (shared k) or E
+        conj_r = np.conj(ramps)
+        h = _weight_products(model, ramps, conj_r, n_f)
+        if correlands is None:
+            if reference is not None:
+                # At the start, with the first evaluation's ramps and Gram matrix.
+                template = np.conj(model.template)[:, None, :]
+                bsu = _correlate(np.concatenate([s * template, reference * template], axis=1), conj_r)
+                beta = _background_scale(model, s, reference, bsu[:, :n_c], bsu[:, n_c:], h[:, 0])
+                s = (s - beta[:, :, None] * reference).astype(np.complex64)
+            correlands = _data_correlands(model, s, n_f)
+        amps, f, grad, hess = _evaluate(model, _correlate(correlands, conj_r), h, scale, sig, newton)
         if f < best_f:
             # The last steps lowered the likelihood: go back halfway (and never return worse than the best).
             step = step / 2
@@ -397,16 +436,31 @@ def refine_ml(
         pos = best_pos + step
     fisher = _fisher(model, best_amps, sig)
     log_lr = np.einsum("ecd,e->d", np.abs(best_amps) ** 2 / sig[None, :, None] ** 2, model.energy)
-    return MlFit(best_pos, best_amps, fisher, log_lr, None if te is None else off_resonance_hz(best_amps, te))
+    return MlFit(best_pos, best_amps, fisher, log_lr, None if te is None else off_resonance_hz(best_amps, te), beta)
 
 
-def subtract_reference_background(
-    data: np.ndarray,
-    reference: np.ndarray,
-    model: LikelihoodModel | None = None,
-    start_px: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """The echoes' background as complex multiples of a reference echo's data, removed.
+def _background_scale(
+    model: LikelihoodModel, data: np.ndarray, reference: np.ndarray, bs: np.ndarray, bu: np.ndarray, gram: np.ndarray
+) -> np.ndarray:
+    """(E, C) complex128 least-squares multiples of ``reference`` (E, C, N) in ``data`` (E, C, N) on the
+    model's samples, jointly with the devices' amplitudes: the Schur complement of the devices' block, from
+    their correlations with the data ``bs`` and with the reference ``bu`` (E, C, D) and their Gram matrix
+    (E, D, D). A coil with no reference signal gets none."""
+    used = model.used[:, None, :]  # (E, 1, N)
+    u = np.where(used, reference, 0)
+    cross = np.einsum("ecn,ecn->ec", np.conj(u), data).astype(np.complex128)
+    power = np.einsum("ecn,ecn->ec", np.conj(u), u).real.astype(np.float64)
+    # G^-1 [b^H s, b^H u] for every coil at once
+    solved = np.linalg.solve(gram, np.concatenate([bs, bu], axis=1).transpose(0, 2, 1))  # (E, D, 2C)
+    n_c = bs.shape[1]
+    cross -= np.einsum("ecd,edc->ec", np.conj(bu), solved[:, :, :n_c])
+    power -= np.einsum("ecd,edc->ec", np.conj(bu), solved[:, :, n_c:]).real
+    return np.where(power > 0, cross / np.where(power > 0, power, 1.0), 0.0)
+
+
+def subtract_reference_background(data: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The echoes' background as complex multiples of a reference echo's data, fitted by least squares of
+    each echo and coil on the reference over all samples, and removed.
 
     The white-marker dephasing gradient of echoes 2-4 scales the slab's whole signal by one complex factor
     per echo (the through-slice integral at that echo's dephasing, with its T2* decay and off-resonance
@@ -414,12 +468,9 @@ def subtract_reference_background(
     per cent of its power, ``beta_ec`` times the undephased echo 1's, sample by sample on the same k
     (pipelines/README.md, "The ML refinement's noise-free floor"). Echo 1 is nearly all background, so
     ``beta_ec`` times its data is subtracted; the devices' echo-1 signal and noise come along scaled by
-    ``|beta|`` (a few per cent).
-
-    With ``model`` and ``start_px`` the scales are a nuisance of the likelihood: fitted by least squares
-    jointly with the amplitudes of the devices at ``start_px`` on the model's samples (the devices' own
-    low-k signal then does not leak into them); without, by least squares of each echo on the reference
-    over all samples.
+    ``|beta|`` (a few per cent). The stage fits the multiples jointly with the devices' amplitudes instead
+    (:func:`refine_ml`'s ``reference``), so that the devices' own low-k signal does not leak into them; this
+    plain fit is the variant it was measured against.
 
     Parameters
     ----------
@@ -427,10 +478,6 @@ def subtract_reference_background(
         The echoes to clean, on the same samples as ``reference``.
     reference : (C, N) complex
         The reference echo's data per coil (the undephased echo 1).
-    model : LikelihoodModel, optional
-        The likelihood's template and k of the same ``E`` echoes and ``N`` samples (zero where left out).
-    start_px : (D, 2), optional
-        The devices' positions (read, phase) pixels from the FOV centre (the PC peaks).
 
     Returns
     -------
@@ -441,27 +488,9 @@ def subtract_reference_background(
     ref = np.asarray(reference)
     if s.ndim != 3 or ref.shape != s.shape[1:]:
         raise ValueError(f"data {s.shape} and reference {ref.shape} do not describe the same coils and samples")
-    if model is None or start_px is None or len(start_px) == 0:
-        r = ref.astype(np.complex128)
-        power = np.broadcast_to(np.sum(np.abs(r) ** 2, axis=1), s.shape[:2])  # (E, C)
-        cross = np.einsum("cn,ecn->ec", np.conj(r), s)
-    else:
-        if model.template.shape != (s.shape[0], s.shape[2]):
-            raise ValueError(f"data {s.shape} and template {model.template.shape} do not describe the same samples")
-        used = model.template != 0  # (E, N): the likelihood's samples
-        u = np.where(used[:, None, :], ref[None], 0).astype(np.complex64)  # (E, C, N)
-        b = model.template[:, None, :] * _ramps(
-            model, np.asarray(start_px, dtype=np.float64).reshape(-1, 2)
-        )  # (E, D, N)
-        bc = np.conj(b)
-        gram = (bc @ b.transpose(0, 2, 1)).astype(np.complex128)  # (E, D, D)
-        bs = (bc @ s.astype(np.complex64).transpose(0, 2, 1)).astype(np.complex128)  # (E, D, C)
-        bu = (bc @ u.transpose(0, 2, 1)).astype(np.complex128)
-        solved = np.linalg.solve(gram, np.concatenate([bs, bu], axis=2))  # G^-1 [b^H s, b^H u]
-        n_c = s.shape[1]
-        # Schur complement of the devices' block: the scale's normal equation with their amplitudes eliminated
-        cross = np.einsum("ecn,ecn->ec", np.conj(u), s) - np.einsum("edc,edc->ec", np.conj(bu), solved[:, :, :n_c])
-        power = np.sum(np.abs(u) ** 2, axis=2) - np.einsum("edc,edc->ec", np.conj(bu), solved[:, :, n_c:]).real
+    r = ref.astype(np.complex128)
+    power = np.broadcast_to(np.sum(np.abs(r) ** 2, axis=1), s.shape[:2])  # (E, C)
+    cross = np.einsum("cn,ecn->ec", np.conj(r), s)
     beta = np.where(power > 0, cross / np.where(power > 0, power, 1.0), 0.0)  # a coil with no signal: none
     out = (s - beta[:, :, None] * ref[None]).astype(np.complex64)
     return out, beta
@@ -610,7 +639,7 @@ class MlRefinement(Stage):
             0,
             "0-based echo whose data, scaled per echo and coil (least squares, jointly with the devices at their "
             "peaks), is subtracted from the echoes used as their background: the undephased echo 1 "
-            "(subtract_reference_background); -1: none",
+            "(refine_ml's reference); -1: none",
         )
         off_resonance: str = param(
             "field",
@@ -820,9 +849,9 @@ class MlRefinement(Stage):
         k = kspace[self._echoes]  # a copy (fancy index), changed in place below
         data = k.reshape(k.shape[0], k.shape[1], -1)  # (E, C, N) profile-major, as the model's samples
         start = np.stack([cands.cols[:n] - nx // 2, cands.rows[:n] - ny // 2], axis=-1)
+        ref = None
         if self.params.background_echo >= 0:
-            ref = kspace[self.params.background_echo].reshape(k.shape[1], -1)
-            data[:], frame.outputs["ml_background_scale"] = subtract_reference_background(data, ref, model, start)
+            ref = kspace[self.params.background_echo].reshape(k.shape[1], -1)  # (C, N)
         velocity = frame.outputs.get("motion_compensation_mm_s")
         if velocity is not None:
             # The same shift to mid-frame as the PC's: the tracker's motion coupling then applies alike.
@@ -833,6 +862,8 @@ class MlRefinement(Stage):
             shift.real = np.cos(phase)  # float32 cos and sin: several times cheaper than a complex exp
             shift.imag = np.sin(phase)
             data *= shift[:, None, :]
+            if ref is not None:
+                ref = ref[None] * shift[:, None, :]  # the background moves as the data do: (E, C, N)
         sigma_raw = frame.outputs.get("noise_sigma")
         have_sigma = sigma_raw is not None and np.all(np.isfinite(sigma_raw)) and np.all(np.asarray(sigma_raw) > 0)
         sigma = np.asarray(sigma_raw) * self._noise_scale if have_sigma else 1.0
@@ -841,12 +872,15 @@ class MlRefinement(Stage):
             model,
             start,
             sigma,
+            reference=ref,
             n_iter=self.params.n_iter,
             max_step_px=self.params.max_step_px,
             newton=self.params.step == "newton",
             echo_times_s=self._te_s if self._with_freq else None,
             readout_off_resonance=self.params.off_resonance == "field+readout",
         )
+        if fit.background_scale is not None:
+            frame.outputs["ml_background_scale"] = fit.background_scale
         pos = fit.positions_px
         keep = np.all(np.isfinite(pos), axis=1) & (np.linalg.norm(pos - start, axis=1) <= self.params.max_shift_px)
         if not keep.all():

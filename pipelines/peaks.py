@@ -78,10 +78,15 @@ def find_candidates(
         rows, cols = np.nonzero(above & (image == local_max))
     else:
         # A PC product is peaky (~100 of 37k pixels above 1 std): test only those against their
-        # neighbourhood instead of filtering the whole image. Edge padding = the filter's "nearest" mode.
-        rows, cols = np.nonzero(above)
-        windows = np.lib.stride_tricks.sliding_window_view(np.pad(image, h, mode="edge"), (neighbourhood_px,) * 2)
-        is_max = image[rows, cols] >= windows[rows, cols].max(axis=(-2, -1))
+        # neighbourhood instead of filtering the whole image. Clipped indices = the filter's "nearest" mode
+        # (a padded copy of the image cost more than the test itself).
+        ny, nx = image.shape
+        flat = np.flatnonzero(above)
+        rows, cols = np.divmod(flat, nx)
+        offsets = np.arange(-h, h + 1)
+        near_rows = np.clip(rows[:, None] + offsets, 0, ny - 1)  # (n, w)
+        near_cols = np.clip(cols[:, None] + offsets, 0, nx - 1)
+        is_max = image.ravel()[flat] >= image[near_rows[:, :, None], near_cols[:, None, :]].max(axis=(1, 2))
         rows, cols = rows[is_max], cols[is_max]
     values = image[rows, cols]
     order = np.argsort(values, kind="stable")[::-1][:n_max]

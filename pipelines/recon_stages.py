@@ -35,7 +35,7 @@ from .cache import cache_subdir
 from .correlation import coil_combine_sos, echo_product, phase_correlate
 from .density import DCF_METHODS, isolated_spoke_dcf, pipe_menon_dcf, radial_dcf
 from .frame import Frame, header_spokes
-from .incremental import INCREMENTAL, WHOLE_FRAME, IncrementalGridder, LineState, PatternPredictor
+from .incremental import INCREMENTAL, WHOLE_FRAME, IncrementalGridder, LineReadouts, LineState, PatternPredictor
 from .nufft import FFTW_PLANNING, AdjointPlan, PlanPool
 from .patterns import DcfDiskCache, Pattern, PatternCache
 from .readout import remove_readout_oversampling, to_forward_order
@@ -115,23 +115,36 @@ class ReadoutOversampling(Stage):
         _require(ctx.forward_order, self.name, "needs readout_reversal earlier in the chain")
         os_factor = ctx.oversampling
         self._factor = os_factor
+        # Each line's crop as it arrives makes the frame's at its end (when the chain before this stage does
+        # to each line what it does to the frame).
+        self._lines = LineReadouts() if ctx.line_readouts else None
         if os_factor == 1:
             return
         n = ctx.n_samples
         # Fail now, with the header's numbers, rather than on the first frame.
         remove_readout_oversampling(np.zeros((1, n), np.complex64), os_factor)
         ctx.sample_transforms.append(lambda x: remove_readout_oversampling(x, os_factor))
-        ctx.n_samples = n // os_factor
+        ctx.n_samples = self._n_working = n // os_factor
         ctx.oversampling = 1
         ctx.decimation *= os_factor
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         if self._factor > 1:
-            frame.outputs["kspace"] = remove_readout_oversampling(working_kspace(frame), self._factor)
+            held = None if self._lines is None else self._lines.take(frame, self._n_working)
+            frame.outputs["kspace"] = (
+                held if held is not None else remove_readout_oversampling(working_kspace(frame), self._factor)
+            )
 
     def on_line(self, state: LineState, ctx: ChainContext) -> None:
         if self._factor > 1:
             state.data = remove_readout_oversampling(state.data, self._factor)
+            if self._lines is not None:
+                self._lines.add(state)
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """Frames whose working k-space came from their lines as they arrived, and frames cropped whole."""
+        return {} if self._lines is None else dict(self._lines.counters)
 
 
 @register_stage("density_compensation")

@@ -110,6 +110,9 @@ class ChainContext:
     patterns: PatternCache | None = None
     # A stage (anatomical_image) whose adjoint NUFFT may ride in phase_correlation's batched execute.
     adjoint_rider: Any = None
+    # Every stage so far that changes the working k-space does the same to each line in on_line, so a line's
+    # LineState.data is its frame's working readout (the Pipeline clears it after a stage that does not).
+    line_readouts: bool = True
     configured: list[str] = field(default_factory=list)  # names of the stages configured so far, in order
 
     def __post_init__(self) -> None:

@@ -300,3 +300,47 @@ def test_noise_estimate_from_lines_as_they_arrive_equals_the_whole_frames(stream
     for a, b in zip(sigmas[False], sigmas[True], strict=True):
         np.testing.assert_array_equal(a, b)
         assert np.all(np.isfinite(a))
+
+
+def _readout_chain():
+    data = read_chain_data(CONFIGS / "spheres.toml")
+    del data["template"]
+    data["stage"] = [{"name": n} for n in ("readout_reversal", "readout_oversampling")]
+    return parse_chain(data, "x.toml")
+
+
+def test_working_kspace_from_lines_as_they_arrive_equals_the_whole_frames(stream, monkeypatch):
+    """``readout_oversampling`` keeps each line's crop as it arrives and hands the frame's working k-space on
+    from them: the whole-frame crop exactly, with lines out of order, lost and resent; a chain whose earlier
+    k-space stage has no ``on_line`` crops every frame whole."""
+    from smarttrack.pipelines.recon_stages import ReadoutReversal
+
+    header, template, lines = stream
+    rng = np.random.default_rng(5)
+    per_frame = header.profiles_per_frame * header.n_echoes
+    mixed = []
+    for r in range(4):
+        chunk = lines[r * per_frame : (r + 1) * per_frame]
+        picked = [chunk[i] for i in rng.permutation(len(chunk))]
+        if r == 2:
+            picked = picked[3:]  # three lines lost
+        mixed += picked + picked[:2]  # resent copies
+    spaces = {}
+    for incremental in (False, True):
+        pipe = Pipeline(_readout_chain(), templates=template)
+        spaces[incremental] = [
+            r.outputs["kspace"] for _, r in replay_lines(pipe, header, mixed, incremental=incremental)
+        ]
+        crop = next(s for s in pipe.stages if s.name == "readout_oversampling")
+        frames = len(spaces[incremental])
+        assert crop.counters == ({"frames_from_lines": frames} if incremental else {"frames_whole": frames})
+    assert len(spaces[True]) == len(spaces[False]) == 4
+    for a, b in zip(spaces[False], spaces[True], strict=True):
+        np.testing.assert_array_equal(b, a)
+    monkeypatch.setattr(ReadoutReversal, "on_line", Stage.on_line)
+    pipe = Pipeline(_readout_chain(), templates=template)
+    got = [r.outputs["kspace"] for _, r in replay_lines(pipe, header, mixed, incremental=True)]
+    assert not pipe.ctx.line_readouts
+    assert next(s for s in pipe.stages if s.name == "readout_oversampling").counters == {}
+    for a, b in zip(spaces[False], got, strict=True):
+        np.testing.assert_array_equal(b, a)

@@ -123,11 +123,44 @@ def test_a_background_proportional_to_the_reference_echo_is_removed(spokes):
     assert np.linalg.norm(biased.positions_px - truth) > 10 * np.linalg.norm(clean.positions_px - truth)
     np.testing.assert_allclose(clean.positions_px, truth, atol=1e-2)
     # Jointly with the device's amplitudes on the likelihood's samples, from a start 0.2 px off: the same.
-    joint, fitted_joint = subtract_reference_background(noisy.reshape(3, 2, -1), reference.reshape(2, -1), model, start)
-    np.testing.assert_allclose(fitted_joint, beta, atol=1e-3)
-    np.testing.assert_allclose(refine_ml(joint, model, start, n_iter=8).positions_px, truth, atol=1e-2)
+    joint = refine_ml(noisy.reshape(3, 2, -1), model, start, reference=reference.reshape(2, -1), n_iter=8)
+    np.testing.assert_allclose(joint.background_scale, beta, atol=1e-3)
+    np.testing.assert_allclose(joint.positions_px, truth, atol=1e-2)
     with pytest.raises(ValueError, match="same coils and samples"):
         subtract_reference_background(noisy.reshape(3, 2, -1), reference.reshape(2, -1)[:1])
+    with pytest.raises(ValueError, match="same coils and samples"):
+        refine_ml(noisy.reshape(3, 2, -1), model, start, reference=reference.reshape(2, -1)[:1])
+
+
+def test_the_joint_background_scale_is_the_least_squares_of_devices_and_reference(spokes):
+    """refine_ml's reference multiples are those of an explicit least-squares fit of each echo and coil on the
+    devices' models at the start and the reference on the likelihood's samples (numpy's lstsq), and its
+    positions those of the fit on the data so cleaned: the multiples taken from the first evaluation's
+    products, the cleaned data never formed."""
+    _, t, k = spokes
+    truth = np.array([[1.5, -0.5], [8.0, 3.0]])
+    data = _signal(t, k, truth, [AMPLITUDE, 0.7 * AMPLITUDE])
+    coil = np.array([1.0, 0.7 - 0.3j])
+    anatomy = 30 * coil[:, None, None] * _disc(k[0], [6.0, -4.0], 20.0)[None]  # (C, P, S)
+    beta = np.array([[0.05, 0.04j], [0.03 - 0.02j, 0.035], [0.02j, 0.025]])
+    noisy = (data + beta[:, :, None, None] * anatomy[None]).reshape(3, 2, -1)
+    reference = (anatomy + data[0]).reshape(2, -1)
+    model = likelihood_model(t, k, np.linalg.norm(k, axis=-1) >= 0.04)
+    start = truth + 0.2
+    fit = refine_ml(noisy, model, start, reference=reference, n_iter=8)
+    used = np.linalg.norm(k, axis=-1).reshape(3, -1) >= 0.04
+    models = t.reshape(3, 1, -1) * np.exp(-2j * np.pi * (k.reshape(3, -1, 2) @ start.T)).transpose(0, 2, 1)
+    expected = np.empty((3, 2), complex)
+    for e in range(3):
+        for c in range(2):
+            basis = np.concatenate([models[e].T, np.where(used[e], reference[c], 0)[:, None]], axis=1)
+            expected[e, c] = np.linalg.lstsq(basis[used[e]], noisy[e, c][used[e]], rcond=None)[0][-1]
+    np.testing.assert_allclose(fit.background_scale, expected, rtol=1e-4, atol=1e-6)
+    cleaned = (noisy - expected[:, :, None] * reference[None]).astype(np.complex64)
+    np.testing.assert_allclose(refine_ml(cleaned, model, start, n_iter=8).positions_px, fit.positions_px, atol=1e-5)
+    # One reference per echo (the stage's, once the motion shift moved it) gives the same as one for all.
+    per_echo = refine_ml(noisy, model, start, reference=np.broadcast_to(reference, noisy.shape), n_iter=8)
+    np.testing.assert_allclose(per_echo.positions_px, fit.positions_px, atol=1e-9)
 
 
 def test_errors_follow_the_bound(spokes):
