@@ -404,21 +404,35 @@ def load_or_build(
     return table
 
 
+# The 4-point Lagrange weights of offsets -1, 0, 1, 2 at a fraction f in [0, 1) as polynomials in f:
+# _LAGRANGE[k] @ [1, f, f^2, f^3] is the weight of offset k - 1 (-f (f - 1) (f - 2) / 6, (f + 1) (f - 1) (f - 2) / 2,
+# -(f + 1) f (f - 2) / 2, (f + 1) f (f - 1) / 6), and _LAGRANGE_SLOPE[k] @ [1, f, f^2] its derivative. One matrix
+# product for every fraction: a few times faster than the factored forms on a frame's dozen spokes.
+_LAGRANGE = np.array(
+    [
+        [0.0, -1 / 3, 1 / 2, -1 / 6],
+        [1.0, -1 / 2, -1.0, 1 / 2],
+        [0.0, 1.0, 1 / 2, -1 / 2],
+        [0.0, -1 / 6, 0.0, 1 / 6],
+    ]
+)
+_LAGRANGE_SLOPE = np.array(
+    [
+        [-1 / 3, 1.0, -1 / 2],
+        [-1 / 2, -2.0, 3 / 2],
+        [1.0, 1.0, -3 / 2],
+        [-1 / 6, 0.0, 1 / 2],
+    ]
+)
+
+
 def _kernel(frac: np.ndarray, kind: str) -> tuple[np.ndarray, np.ndarray]:
     """Offsets ``(K,)`` and weights ``(n, K)`` float32 of an interpolation kernel at fractions ``(n,)`` in [0, 1)."""
     f = frac[:, None]
     if kind == "linear":
         return np.array([0, 1]), np.hstack([1 - f, f]).astype(np.float32)
     # 4-point Lagrange: exact for cubics, error O(h^4) on smooth (oversampled) data, 1 at the nodes.
-    w = np.hstack(
-        [
-            -f * (f - 1) * (f - 2) / 6,
-            (f + 1) * (f - 1) * (f - 2) / 2,
-            -(f + 1) * f * (f - 2) / 2,
-            (f + 1) * f * (f - 1) / 6,
-        ]
-    )
-    return np.array([-1, 0, 1, 2]), w.astype(np.float32)
+    return np.array([-1, 0, 1, 2]), (f ** np.arange(4) @ _LAGRANGE.T).astype(np.float32)
 
 
 # The interpolant's derivative at a node is one-sided in each cell; the two cells' mean is the 5-point
@@ -434,24 +448,16 @@ def _kernel_with_derivative(frac: np.ndarray, kind: str) -> tuple[np.ndarray, np
     interpolant's value (as :func:`_kernel`) and its derivative per unit fraction (:data:`_NODE_DERIVATIVE`
     at a node)."""
     f = frac[:, None]
-    value = np.zeros((frac.size, 5))
-    derivative = np.zeros((frac.size, 5))
-    offsets, w = _kernel(frac, kind)
-    value[:, offsets + 2] = w
+    out = np.zeros((frac.size, 2, 5))
     if kind == "linear":
-        derivative[:, [2, 3]] = [-1.0, 1.0]
-    else:  # d/df of the 4-point Lagrange weights
-        derivative[:, 1:] = np.hstack(
-            [
-                -(3 * f * f - 6 * f + 2) / 6,
-                (3 * f * f - 4 * f - 1) / 2,
-                -(3 * f * f - 2 * f - 2) / 2,
-                (3 * f * f - 1) / 6,
-            ]
-        )
-    on_node = frac == 0
-    derivative[on_node] = _NODE_DERIVATIVE[kind]
-    return np.arange(-2, 3), np.stack([value, derivative], axis=1).astype(np.float32)
+        out[:, 0, 2], out[:, 0, 3] = 1 - frac, frac
+        out[:, 1, 2], out[:, 1, 3] = -1.0, 1.0
+    else:
+        powers = f ** np.arange(4)  # (n, 4): 1, f, f^2, f^3
+        out[:, 0, 1:] = powers @ _LAGRANGE.T
+        out[:, 1, 1:] = powers[:, :3] @ _LAGRANGE_SLOPE.T
+    out[frac == 0, 1] = _NODE_DERIVATIVE[kind]
+    return np.arange(-2, 3), out.astype(np.float32)
 
 
 def _split(position: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
