@@ -267,24 +267,34 @@ def bench_speed(n_frames: int, passes: int = 3) -> dict:
     }
 
 
-def bench_incremental(n_frames: int, passes: int = 2) -> dict:
+def bench_incremental(n_frames: int, passes: int = 2, baseline: str = "") -> dict:
     """Last line -> pose, whole-frame against line-by-line gridding, and the per-line cost (paper protocol).
 
     Two pipelines of the same chain take the same lines in the same loop (so a loaded machine slows both
     alike), each through its own FrameAssembler, one reconstructing every frame whole, the other gridding
     each line as it is accepted. The latency of a frame is from handing its last line to the assembler to
     its FrameResult (the pose): the server's share without Zenoh. Per-line cost: ``Pipeline.on_line``.
+    ``baseline``: a git revision whose ``pipelines/`` (imported as a second package) runs a third pipeline,
+    line by line, in the same loop: the frame's end of this checkout against that revision's, stage by stage.
     """
     from smarttrack.pipelines.assembly import FrameAssembler
-    from smarttrack.pipelines.chain import Pipeline
+    from smarttrack.pipelines.chain import Pipeline, chain_path
     from smarttrack.pipelines.incremental import line_key
     from smarttrack.simulation.scenarios import make_scenario
 
     sc = make_scenario("spheres-stationary", n_frames=n_frames, seed=0)
     lines = [line for _, line in sc.lines()]
-    names = ("whole_frame", "incremental")
+    names: tuple[str, ...] = ("whole_frame", "incremental")
     pipes = {name: Pipeline(_chain("spheres")) for name in names}
+    if baseline:
+        from .tracker_bench import load_baseline
+
+        then = load_baseline(baseline, "chain")
+        path = chain_path("spheres")
+        names += ("baseline",)
+        pipes["baseline"] = then.Pipeline(then.parse_chain(then.read_chain_data(path), str(path)))
     stage_cpu = _time_stage_cpu(pipes["incremental"])  # what each stage leaves to the frame's end
+    baseline_cpu = _time_stage_cpu(pipes["baseline"]) if baseline else {}
     latency: dict[str, list[float]] = {name: [] for name in names}
     latency_cpu: dict[str, list[float]] = {name: [] for name in names}  # thread CPU of the same spans
     paths: dict[str, list[str]] = {name: [] for name in names}
@@ -294,14 +304,14 @@ def bench_incremental(n_frames: int, passes: int = 2) -> dict:
         for name, pipe in pipes.items():
             pipe.configure(sc.header)
             asms[name] = FrameAssembler(sc.header)
-        for line in lines:
-            for name in names:
+        for i, line in enumerate(lines):
+            for name in names if i % 2 else names[::-1]:  # each path first every other line
                 pipe, asm = pipes[name], asms[name]
                 t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
                 accepted = asm.counters["lines_accepted"]
                 frames = asm.add(line, time.time_ns())
                 results = []
-                if name == "incremental" and asm.counters["lines_accepted"] > accepted:
+                if name != "whole_frame" and asm.counters["lines_accepted"] > accepted:
                     key = line_key(line)
                     if not any((f.plane, f.frame) == key for f in frames):
                         results = [pipe.process_pose(f) for f in frames]
@@ -329,6 +339,13 @@ def bench_incremental(n_frames: int, passes: int = 2) -> dict:
     line_ms = list(pipes["incremental"].line_ms)
     out["incremental"]["on_line_ms"] = {"p50": _pct(line_ms, 50), "p99": _pct(line_ms, 99), "max": max(line_ms)}
     out["incremental"]["stage_cpu_ms"] = {k: _pct(v, 50) for k, v in stage_cpu.items()}
+    if baseline:
+        out["baseline"]["revision"] = baseline
+        out["baseline"]["on_line_ms"] = {
+            "p50": _pct(list(pipes["baseline"].line_ms), 50),
+            "p99": _pct(list(pipes["baseline"].line_ms), 99),
+        }
+        out["baseline"]["stage_cpu_ms"] = {k: _pct(v, 50) for k, v in baseline_cpu.items()}
     out["frame_end"] = bench_frame_end(pipes["incremental"])
     out["spreading"] = bench_spreading()
     return out
@@ -431,12 +448,31 @@ def _print_incremental(r: dict, floor_ms: float | None, floor_cpu_ms: float | No
             fe["grid_fft_deapodize"]["p50"],
         )
     )
+    if "baseline" in r:
+        _print_against_baseline(r)
     sp = r["spreading"]
     print(
         "one line's spreading (4 rows x 192 samples): sparse matrix p50 "
         f"{sp['sparse_matrix']['p50']:.3f} / p99 {sp['sparse_matrix']['p99']:.3f} ms, finufft spreadinterponly "
         f"p50 {sp['spreadinterponly']['p50']:.3f} / p99 {sp['spreadinterponly']['p99']:.3f} ms"
     )
+
+
+def _print_against_baseline(r: dict) -> None:
+    """This checkout's frame end (line by line) against the baseline revision's, from the same loop."""
+    now, then = r["incremental"], r["baseline"]
+    rev = then["revision"]
+    print(f"  line by line, this checkout against {rev} (the same lines, alternating), thread CPU p50 ms:")
+    a, b = now["last_line_to_pose_cpu_ms"], then["last_line_to_pose_cpu_ms"]
+    print(
+        f"    last line -> pose {a['p50']:.3f} against {b['p50']:.3f} ({a['p50'] / b['p50']:.3f}x); p99 {a['p99']:.3f}"
+        f" against {b['p99']:.3f}; per line p50 {now['on_line_ms']['p50']:.3f} / p99 {now['on_line_ms']['p99']:.3f}"
+        f" against {then['on_line_ms']['p50']:.3f} / {then['on_line_ms']['p99']:.3f} ms (wall)"
+    )
+    for name, v in now["stage_cpu_ms"].items():
+        if name in then["stage_cpu_ms"]:
+            w = then["stage_cpu_ms"][name]
+            print(f"    {name:32s} {v:7.3f} against {w:7.3f}  ({v / w if w else float('nan'):.2f}x)")
 
 
 def replay_lines_configured(pipe, header, lines):
@@ -907,6 +943,13 @@ def main(argv: list[str] | None = None) -> int:
         help="tracker section: also this checkout's tracker stage against git revision REV's on the same frames "
         "(identical output, thread CPU p50 / p99 and the ratio, alternating)",
     )
+    parser.add_argument(
+        "--speed-baseline",
+        default="",
+        metavar="REV",
+        help="speed section: also git revision REV's pipelines/ line by line in the same loop (last line -> pose "
+        "and each stage's thread CPU at the frame's end, this checkout against REV)",
+    )
     parser.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
     parser.add_argument("--crlb-snr", default="10,15,20,25,40,60", help="SNRs of the crlb section")
     parser.add_argument("--crlb-figure", metavar="FILE", help="crlb section: also draw error and ratio vs SNR")
@@ -931,7 +974,7 @@ def main(argv: list[str] | None = None) -> int:
     if "speed" in sections:
         report["speed"] = bench_speed(args.speed_frames)
         _print_speed(report["speed"])
-        report["incremental"] = bench_incremental(args.speed_frames)
+        report["incremental"] = bench_incremental(args.speed_frames, baseline=args.speed_baseline)
         _print_incremental(
             report["incremental"], report["speed"]["floor_ms"]["p50"], report["speed"]["floor_cpu_ms"]["p50"]
         )
