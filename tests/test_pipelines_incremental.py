@@ -261,25 +261,42 @@ def test_a_line_that_never_reached_the_grid_sends_its_frame_whole(stream):
     _assert_same(reference, [result])
 
 
+def _reordered(header, lines, seed, lose):
+    """The first four frames' lines shuffled within each frame, ``lose(r, lines)`` applied to frame ``r``'s,
+    and the first two of each frame sent again."""
+    rng = np.random.default_rng(seed)
+    per_frame = header.profiles_per_frame * header.n_echoes
+    mixed = []
+    for r in range(4):
+        chunk = lines[r * per_frame : (r + 1) * per_frame]
+        picked = lose(r, [chunk[i] for i in rng.permutation(len(chunk))])
+        mixed += picked + picked[:2]  # resent copies
+    return mixed
+
+
+def _readout_chain(*stages):
+    """The spheres chain's readout stages (and ``stages`` after them), no template."""
+    data = read_chain_data(CONFIGS / "spheres.toml")
+    del data["template"]
+    data["stage"] = [{"name": n} for n in ("readout_reversal", "readout_oversampling", *stages)]
+    return parse_chain(data, "x.toml")
+
+
 def test_noise_estimate_from_lines_as_they_arrive_equals_the_whole_frames(stream, monkeypatch):
     """``noise_estimation`` takes each line's margin powers as it arrives; at the frame's end its sigma is the
     whole-frame estimate's exactly, with lines out of order, lost and resent, and no frame is estimated whole."""
     from smarttrack.pipelines import ml_refinement
 
     header, template, lines = stream
-    rng = np.random.default_rng(3)
-    per_frame = header.profiles_per_frame * header.n_echoes
-    mixed = []
-    for r in range(4):
-        chunk = lines[r * per_frame : (r + 1) * per_frame]
-        picked = [chunk[i] for i in rng.permutation(len(chunk))]
-        if r == 1:  # two lines of the estimate's echo (the last) lost
-            lost = [i for i, ln in enumerate(picked) if ln.idx.contrast == header.n_echoes - 1][:2]
-            picked = [ln for i, ln in enumerate(picked) if i not in lost]
-        mixed += picked + picked[:2]  # resent copies
-    data = read_chain_data(CONFIGS / "spheres.toml")
-    del data["template"]
-    data["stage"] = [{"name": n} for n in ("readout_reversal", "readout_oversampling", "noise_estimation")]
+
+    def lose(r, picked):
+        if r != 1:
+            return picked
+        # two lines of the estimate's echo (the last) lost
+        lost = [i for i, ln in enumerate(picked) if ln.idx.contrast == header.n_echoes - 1][:2]
+        return [ln for i, ln in enumerate(picked) if i not in lost]
+
+    mixed = _reordered(header, lines, 3, lose)
     whole_calls = []
     whole = ml_refinement.estimate_noise_sigma
 
@@ -290,7 +307,7 @@ def test_noise_estimate_from_lines_as_they_arrive_equals_the_whole_frames(stream
     monkeypatch.setattr(ml_refinement, "estimate_noise_sigma", counted)
     sigmas = {}
     for incremental in (False, True):
-        pipe = Pipeline(parse_chain(data, "x.toml"), templates=template)
+        pipe = Pipeline(_readout_chain("noise_estimation"), templates=template)
         whole_calls.clear()
         sigmas[incremental] = [
             r.outputs["noise_sigma"] for _, r in replay_lines(pipe, header, mixed, incremental=incremental)
@@ -302,13 +319,6 @@ def test_noise_estimate_from_lines_as_they_arrive_equals_the_whole_frames(stream
         assert np.all(np.isfinite(a))
 
 
-def _readout_chain():
-    data = read_chain_data(CONFIGS / "spheres.toml")
-    del data["template"]
-    data["stage"] = [{"name": n} for n in ("readout_reversal", "readout_oversampling")]
-    return parse_chain(data, "x.toml")
-
-
 def test_working_kspace_from_lines_as_they_arrive_equals_the_whole_frames(stream, monkeypatch):
     """``readout_oversampling`` keeps each line's crop as it arrives and hands the frame's working k-space on
     from them: the whole-frame crop exactly, with lines out of order, lost and resent; a chain whose earlier
@@ -316,15 +326,7 @@ def test_working_kspace_from_lines_as_they_arrive_equals_the_whole_frames(stream
     from smarttrack.pipelines.recon_stages import ReadoutReversal
 
     header, template, lines = stream
-    rng = np.random.default_rng(5)
-    per_frame = header.profiles_per_frame * header.n_echoes
-    mixed = []
-    for r in range(4):
-        chunk = lines[r * per_frame : (r + 1) * per_frame]
-        picked = [chunk[i] for i in rng.permutation(len(chunk))]
-        if r == 2:
-            picked = picked[3:]  # three lines lost
-        mixed += picked + picked[:2]  # resent copies
+    mixed = _reordered(header, lines, 5, lambda r, picked: picked[3:] if r == 2 else picked)  # three lines lost
     spaces = {}
     for incremental in (False, True):
         pipe = Pipeline(_readout_chain(), templates=template)
