@@ -129,51 +129,76 @@ class LineState:
         return self.line.has(AcqFlag.IS_REVERSE)
 
 
+@dataclass
+class _HeldFrame:
+    """One frame's readouts as its lines arrived: profile slots in arrival order."""
+
+    kspace: np.ndarray  # (n_echoes, n_coils, P, n) complex64, zeros where no line came
+    have: np.ndarray  # (n_echoes, P) bool
+    slots: dict[int, int] = field(default_factory=dict)  # profile number -> slot
+    broken: bool = False  # a line that did not fit: the frame is cropped whole
+
+    def order(self, frame: Frame) -> np.ndarray | None:
+        """(P,) the held slot of each of the frame's profiles, in its order, when the held lines are exactly
+        the frame's (None: they are not)."""
+        profiles = frame.profiles.tolist()
+        if self.broken or len(self.slots) != len(profiles):
+            return None
+        order = [self.slots.get(p, -1) for p in profiles]
+        if -1 in order or not np.array_equal(self.have[:, order], frame.received):
+            return None
+        return np.array(order)
+
+
 class LineReadouts:
     """Each open frame's working readouts as its lines arrived (``LineState.data`` at one point of the chain),
     and the frame's working k-space made of them once it completes.
 
     A stage that transforms each line as it comes (``readout_oversampling``) keeps its results here, so that
-    at the frame's end it hands on the same k-space without transforming the frame again. The k-space is the
-    frame's only if the lines held are exactly the lines it holds (the first copy of each; :meth:`take`);
-    otherwise the stage transforms the frame whole (``counters["frames_whole"]``). Held readouts are
-    read-only: later stages' ``on_line`` get them and must not write into them.
+    at the frame's end it hands on the same k-space without transforming the frame again: one reordering of
+    the profiles into the frame's acquisition order. The k-space is the frame's only if the lines held are
+    exactly the lines it holds (the first copy of each; :meth:`take`); otherwise the stage transforms the
+    frame whole (``counters["frames_whole"]``).
+
+    Parameters
+    ----------
+    shape : (n_echoes, n_coils, profiles_per_frame, n_samples)
+        A frame's working k-space at most.
     """
 
-    def __init__(self, frames_kept: int = MAX_OPEN_FRAMES):
-        self._frames: OrderedDict[tuple[int, int], dict[tuple[int, int], np.ndarray]] = OrderedDict()
+    def __init__(self, shape: tuple[int, int, int, int], frames_kept: int = MAX_OPEN_FRAMES):
+        self.shape = shape
+        self._frames: OrderedDict[tuple[int, int], _HeldFrame] = OrderedDict()
         self._frames_kept = frames_kept
         self.counters: Counter[str] = Counter()
 
     def add(self, state: LineState) -> None:
-        """Hold ``state.data`` (n_coils, n) of the line (its frame, profile and echo)."""
-        lines = self._frames.get(state.key)
-        if lines is None:
-            lines = self._frames[state.key] = {}
+        """Copy ``state.data`` (n_coils, n) into its frame's slot of the line's profile."""
+        held = self._frames.get(state.key)
+        if held is None:
+            n_e, _, n_p, _ = self.shape
+            held = self._frames[state.key] = _HeldFrame(np.zeros(self.shape, np.complex64), np.zeros((n_e, n_p), bool))
             while len(self._frames) > self._frames_kept:  # frames that never completed
                 self._frames.popitem(last=False)
-        state.data.setflags(write=False)
-        lines[(state.profile, state.echo)] = state.data
+        slot = held.slots.get(state.profile)
+        if slot is None:
+            slot = held.slots[state.profile] = len(held.slots)
+        if slot >= self.shape[2] or not 0 <= state.echo < self.shape[0] or state.data.shape != self.shape[1::2]:
+            held.broken = True
+            return
+        held.kspace[state.echo, :, slot] = state.data
+        held.have[state.echo, slot] = True
 
-    def take(self, frame: Frame, n_samples: int) -> np.ndarray | None:
+    def take(self, frame: Frame) -> np.ndarray | None:
         """``(n_echoes, n_coils, P, n_samples)`` complex64 of ``frame`` from its held lines, zeros where it has
         none (None: its lines were not all held, or others were); forgets the frame."""
-        lines = self._frames.pop((frame.plane, frame.frame), None)
-        echoes, slots = np.nonzero(frame.received)
-        n_e, n_c, n_p, _ = frame.kspace.shape
-        if lines is None or len(lines) != echoes.size:
+        held = self._frames.pop((frame.plane, frame.frame), None)
+        order = None if held is None else held.order(frame)
+        if held is None or order is None:
             self.counters["frames_whole"] += 1
             return None
-        out = np.zeros((n_e, n_c, n_p, n_samples), np.complex64)
-        profiles = frame.profiles.tolist()
-        for e, j in zip(echoes.tolist(), slots.tolist(), strict=True):
-            data = lines.get((profiles[j], e))
-            if data is None or data.shape != (n_c, n_samples):
-                self.counters["frames_whole"] += 1
-                return None
-            out[e, :, j] = data
         self.counters["frames_from_lines"] += 1
-        return out
+        return held.kspace[:, :, order]
 
 
 # -- FFTW, as finufft carries it -------------------------------------------------------------------------------

@@ -115,22 +115,25 @@ class ReadoutOversampling(Stage):
         _require(ctx.forward_order, self.name, "needs readout_reversal earlier in the chain")
         os_factor = ctx.oversampling
         self._factor = os_factor
-        # Each line's crop as it arrives makes the frame's at its end (when the chain before this stage does
-        # to each line what it does to the frame).
-        self._lines = LineReadouts() if ctx.line_readouts else None
+        self._lines: LineReadouts | None = None
         if os_factor == 1:
             return
         n = ctx.n_samples
         # Fail now, with the header's numbers, rather than on the first frame.
         remove_readout_oversampling(np.zeros((1, n), np.complex64), os_factor)
         ctx.sample_transforms.append(lambda x: remove_readout_oversampling(x, os_factor))
-        ctx.n_samples = self._n_working = n // os_factor
+        ctx.n_samples = n // os_factor
+        if ctx.line_readouts:
+            # Each line's crop as it arrives makes the frame's at its end (the chain before this stage does to
+            # each line what it does to the frame).
+            h = ctx.header
+            self._lines = LineReadouts((h.n_echoes, h.n_coils, h.profiles_per_frame, ctx.n_samples))
         ctx.oversampling = 1
         ctx.decimation *= os_factor
 
     def process(self, frame: Frame, ctx: ChainContext) -> None:
         if self._factor > 1:
-            held = None if self._lines is None else self._lines.take(frame, self._n_working)
+            held = None if self._lines is None else self._lines.take(frame)
             frame.outputs["kspace"] = (
                 held if held is not None else remove_readout_oversampling(working_kspace(frame), self._factor)
             )
