@@ -403,8 +403,8 @@ def refine_ml(
         if correlands is None:
             if reference is not None:
                 # At the start, with the first evaluation's ramps and Gram matrix.
-                template = np.conj(model.template)[:, None, :]
-                bsu = _correlate(np.concatenate([s * template, reference * template], axis=1), conj_r)
+                conj_t = model.conj_template_factors[:, None, 0]  # (E, 1, N) conj(T)
+                bsu = _correlate(np.concatenate([s * conj_t, reference * conj_t], axis=1), conj_r)
                 beta = _background_scale(model, s, reference, bsu[:, :n_c], bsu[:, n_c:], h[:, 0])
                 s = (s - beta[:, :, None] * reference).astype(np.complex64)
             correlands = _data_correlands(model, s, n_f)
